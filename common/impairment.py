@@ -1,0 +1,103 @@
+"""Network impairment between plant and cloud (pure: no transport, no clock).
+
+An impairment model decides each packet's fate -- lost, or delivered after ``delay_s`` seconds -- from a
+seeded generator, one packet at a time in send order. The proxy service applies the fate on its clock
+(wall time, or sample ticks in lockstep); :class:`LockstepLink` is the in-process, tick-based shell.
+Models are picked by name from :data:`IMPAIRMENTS`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Packet:
+    """One plant sample (k, u_k, y_k) as it travels to the cloud."""
+
+    k: int  # sample index
+    t: float  # sample time, s since run start
+    u: float  # gear command, rad
+    y: float  # measured ball position, m
+
+
+@dataclass(frozen=True)
+class Fate:
+    lost: bool
+    delay_s: float  # one-way delay if delivered, s
+
+
+class Impairment(Protocol):
+    def fate(self, k: int) -> Fate:
+        """Fate of the next packet (sample index ``k``), drawn in send order."""
+        ...
+
+
+@dataclass
+class FixedDelayBernoulli:
+    """Fixed one-way delay (s) and independent (Bernoulli) loss with probability ``loss``."""
+
+    rng: np.random.Generator
+    delay_s: float = 0.040
+    loss: float = 0.025
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.delay_s) and self.delay_s >= 0):
+            raise ValueError(f"delay must be >= 0 s (got {self.delay_s})")
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"loss must be in [0, 1) (got {self.loss})")
+
+    def fate(self, k: int) -> Fate:
+        # one uniform draw per packet, always, so the stream does not depend on the loss value
+        return Fate(lost=bool(self.rng.random() < self.loss), delay_s=self.delay_s)
+
+
+IMPAIRMENTS: dict[str, Callable[..., Impairment]] = {"bernoulli": FixedDelayBernoulli}
+
+
+def make_impairment(name: str, rng: np.random.Generator, **params) -> Impairment:
+    try:
+        factory = IMPAIRMENTS[name]
+    except KeyError:
+        raise ValueError(f"unknown impairment {name!r} (known: {', '.join(IMPAIRMENTS)})") from None
+    return factory(rng=rng, **params)
+
+
+def delay_ticks(delay_s: float, Ts: float) -> int:
+    """A delay in whole sample periods (rounded up; 40 ms at 10 ms -> 4)."""
+    return max(0, math.ceil(delay_s / Ts - 1e-9))
+
+
+@dataclass
+class LockstepLink:
+    """Tick-based shell around an impairment: ``send`` at the sample's tick, ``deliver(k)`` at tick k."""
+
+    impairment: Impairment
+    Ts: float
+    _queue: list[tuple[int, int, Packet]] = field(default_factory=list)
+    sent: int = 0
+    lost: int = 0
+
+    def send(self, pkt: Packet) -> tuple[Fate, int | None]:
+        """Push a packet; returns its fate and arrival tick (None if lost)."""
+        fate = self.impairment.fate(pkt.k)
+        self.sent += 1
+        if fate.lost:
+            self.lost += 1
+            return fate, None
+        arrival = pkt.k + delay_ticks(fate.delay_s, self.Ts)
+        heapq.heappush(self._queue, (arrival, pkt.k, pkt))
+        return fate, arrival
+
+    def deliver(self, tick: int) -> list[Packet]:
+        """Packets whose arrival tick is <= ``tick``, in arrival then sample order."""
+        out = []
+        while self._queue and self._queue[0][0] <= tick:
+            out.append(heapq.heappop(self._queue)[2])
+        return out

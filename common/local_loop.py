@@ -1,0 +1,111 @@
+"""The plant side of a run: ball and beam under its local controller, one sample at a time.
+
+At sample k the loop reads the measurement y_k, computes the gear command u_k = PID(setpoint_k, y_k)
+(+ an optional PRBS dither for identification), records the sample and then holds u_k over
+[k Ts, (k+1) Ts). The plant never depends on the cloud.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.controller import PID, PIDConfig
+from common.plant import BallBeamPlant, PlantConfig
+from common.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class PlantSample:
+    """What the plant knows at sample k (SI units)."""
+
+    k: int
+    t: float  # s since run start
+    u: float  # gear command applied over the coming period, rad (saturated)
+    y: float  # measured position, m
+    r: float  # true position, m
+    rdot: float  # true velocity, m/s
+    setpoint: float  # m
+    off_beam: bool
+    saturated: bool
+
+
+class LocalLoop:
+    """Plant + local controller for one plant instance; ``step()`` yields the next :class:`PlantSample`."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        plant: PlantConfig,
+        pid: PIDConfig,
+        rng: np.random.Generator,
+        dither_rng: np.random.Generator | None = None,
+    ):
+        self.scenario = scenario
+        self.plant = BallBeamPlant(plant, rng, r0=scenario.r0)
+        self.pid = PID(pid)
+        self.Ts = plant.Ts
+        self.dither_rng = dither_rng
+        self._hold = max(1, round(scenario.dither_period_s / plant.Ts))
+        self._dither = 0.0
+        if scenario.dither > 0 and dither_rng is None:
+            raise ValueError("a scenario with dither needs a dither generator")
+
+    def step(self) -> PlantSample:
+        p = self.plant
+        k = p.k
+        t = k * self.Ts
+        sp = self.scenario.setpoint(t)
+        y = p.measure()
+        u = self.pid.step(sp, y)
+        if self.scenario.dither > 0 and k % self._hold == 0:
+            self._dither = self.scenario.dither * (1.0 if self.dither_rng.random() < 0.5 else -1.0)
+        u_applied = p.saturate(u + self._dither)
+        sample = PlantSample(
+            k=k,
+            t=t,
+            u=u_applied,
+            y=y,
+            r=p.position,
+            rdot=p.velocity,
+            setpoint=sp,
+            off_beam=not 0.0 <= p.position <= p.config.params.L,
+            saturated=u_applied != u + self._dither or self.pid.saturated,
+        )
+        p.step(u_applied)
+        return sample
+
+
+@dataclass
+class PlantTrace:
+    """A whole plant run as arrays (index = sample k)."""
+
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    rdot: np.ndarray
+    setpoint: np.ndarray
+    saturated: np.ndarray
+    beam: dict = field(default_factory=dict)
+
+    @property
+    def saturation_fraction(self) -> float:
+        return float(np.mean(self.saturated))
+
+    @classmethod
+    def from_samples(cls, samples: list[PlantSample], beam: dict) -> PlantTrace:
+        def col(name: str, dtype=float) -> np.ndarray:
+            return np.array([getattr(s, name) for s in samples], dtype=dtype)
+
+        return cls(
+            t=col("t"), u=col("u"), y=col("y"), r=col("r"), rdot=col("rdot"),
+            setpoint=col("setpoint"), saturated=col("saturated", bool), beam=beam,
+        )
+
+
+def simulate(loop: LocalLoop, n: int) -> PlantTrace:
+    """Run ``n`` samples of a local loop."""
+    samples = [loop.step() for _ in range(n)]
+    return PlantTrace.from_samples(samples, loop.plant.beam.as_dict())

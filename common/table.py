@@ -1,0 +1,56 @@
+"""The paper-style results table (architecture x metric) as text, shared by every command that scores runs."""
+
+from __future__ import annotations
+
+from common.experiment import PAPER_RESULTS
+
+
+def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
+    if v is None:
+        return "never"
+    if abs(v) >= 100:
+        return f"{v:.3g}{unit}"
+    return f"{v:.{digits}f}{unit}"
+
+
+def format_table(result: dict, title: str = "") -> str:
+    """Text table of a result dict as printed by ``twinsync experiment --json`` (one run or a seed mean)."""
+    head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
+            "paper mean|e|", "paper settle")
+    rows = [head]
+    for arch, m in result["architectures"].items():
+        paper = PAPER_RESULTS.get(arch)
+        if paper is None:
+            pm, ps = "-", "-"
+        elif paper["note"]:
+            pm, ps = paper["note"], paper["note"]
+        else:
+            pm, ps = _f(paper["mean_abs_error"], " m"), _f(paper["settling_time_s"], " s", 2)
+        rows.append((
+            arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
+            _f(m["rms_error_true"], " m"), _f(m["max_abs_error_after_25s_true"], " m"),
+            _f(m["settling_time_s"], " s", 2), _f(m["settling_time_robust_s"], " s", 2), pm, ps,
+        ))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    lines = [title] if title else []
+    for i, r in enumerate(rows):
+        cells = (c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True)))
+        lines.append("  ".join(cells))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    b = result.get("bound")
+    if b:
+        lines.append(
+            f"bound (steady-state Kalman, identified model): mean|e| filtered {b['mean_abs_filtered']:.4f} m, "
+            f"predicted across {b['delay_samples']} samples {b['mean_abs_predicted']:.4f} m "
+            f"(vs measured {b['mean_abs_predicted_measured']:.4f} m)"
+        )
+    if "acceleration_gain" in result:
+        lines.append(f"identified acceleration gain {result['acceleration_gain']:.4f} m/s^2/rad "
+                     f"(true linearisation {result.get('true_acceleration_gain', float('nan')):.4f})")
+    plant = result.get("plant") or {}
+    if plant.get("samples_off_beam"):
+        lines.append(f"warning: the ball was beyond the beam's end (0..L) for {plant['samples_off_beam']} samples, "
+                     f"first at t = {plant['first_off_beam_s']:.2f} s (the model integrates on as if the beam were "
+                     "longer)")
+    return "\n".join(lines)

@@ -1,0 +1,28 @@
+"""Architecture I: the model driven by an exact copy of the plant's controller, fed with the received y."""
+
+from __future__ import annotations
+
+from common.controller import PID
+from common.impairment import Packet
+from common.twins import TwinContext, register
+from common.twins.model_state import ModelState
+
+
+@register("controller-copy")
+class ControllerCopyTwin:
+    def __init__(self, ctx: TwinContext):
+        self.ctx = ctx
+        self.model = ModelState(ctx.model, ctx.scenario.r0)
+        self.pid = PID(ctx.pid)
+        self.y_fb = ctx.scenario.r0  # newest received measurement (held on loss), m
+        self.newest = -1
+
+    def receive(self, pkt: Packet) -> None:
+        if pkt.k > self.newest:
+            self.newest, self.y_fb = pkt.k, pkt.y
+
+    def step(self, k: int) -> float:
+        y = self.model.y
+        u = self.pid.step(self.ctx.scenario.setpoint(k * self.ctx.model.Ts), self.y_fb)
+        self.model.advance(u)
+        return y

@@ -1,0 +1,24 @@
+"""The identified model as a steppable state (physical basis [position m, velocity m/s])."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.sysid import IdentifiedModel
+
+
+class ModelState:
+    """x_{k+1} = A x_k + B (u_k - u0), y_k = C x_k, from an identified model."""
+
+    def __init__(self, model: IdentifiedModel, r0: float = 0.0):
+        A, B, C = model.physical()
+        self.A, self.B, self.C = A, B[:, 0], C[0]
+        self.u0 = model.u0
+        self.x = np.array([r0, 0.0])
+
+    @property
+    def y(self) -> float:
+        return float(self.C @ self.x)
+
+    def advance(self, u: float) -> None:
+        self.x = self.A @ self.x + self.B * (u - self.u0)

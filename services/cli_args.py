@@ -1,0 +1,78 @@
+"""Argument types shared by the subcommands (each raises a one-line error naming the problem)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from common.sysid import IdentifiedModel
+from common.twins import PAPER_ARCHS, resolve
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text})")
+    return v
+
+
+def probability(text: str) -> float:
+    v = non_negative_float(text)
+    if v >= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1) (got {text})")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (got {text})")
+    return v
+
+
+def positive_int(text: str) -> int:
+    v = non_negative_int(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError("must be >= 1")
+    return v
+
+
+def architectures(text: str) -> tuple[str, ...]:
+    """'all', one name/numeral, or a comma-separated list."""
+    if text == "all":
+        return PAPER_ARCHS
+    try:
+        return tuple(dict.fromkeys(resolve(part.strip()) for part in text.split(",")))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def architecture(text: str) -> str:
+    try:
+        return resolve(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def model_file(text: str) -> IdentifiedModel:
+    try:
+        return IdentifiedModel.load(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def progress(msg: str) -> None:
+    """A progress line on stderr (stdout stays clean for --json)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, allow_nan=False))

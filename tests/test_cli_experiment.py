@@ -1,0 +1,60 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def twinsync(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["experiment", "--arch", "quantum"], "unknown architecture 'quantum'"),
+        (["experiment", "--delay", "-0.1"], "--delay"),
+        (["experiment", "--loss", "1.0"], "[0, 1)"),
+        (["experiment", "--loss", "-0.2"], "--loss"),
+        (["experiment", "--model", "/nonexistent/model.json"], "not found"),
+        (["experiment", "--seed", "abc"], "--seed"),
+        (["bogus"], "invalid choice"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, needle):
+    r = twinsync(*args)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_corrupt_model_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "model.json"
+    bad.write_text("{garbage")
+    r = twinsync("experiment", "--model", str(bad))
+    assert r.returncode == 2 and "not valid JSON" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_identify_then_experiment_json(tmp_path):
+    model = tmp_path / "model.json"
+    r = twinsync("identify", "--seed", "0", "-o", str(model), "--json")
+    assert r.returncode == 0, r.stderr
+    assert abs(json.loads(r.stdout)["gain_error"]) < 0.05
+    r = twinsync("experiment", "--model", str(model), "--json", "--plot-dir", str(tmp_path / "plots"))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for arch in ("controller-copy", "kalman", "pid-tracking"):
+        m = out["architectures"][arch]
+        for key in ("mean_abs_error_true", "mean_abs_error_measured", "rms_error_true", "settling_time_s",
+                    "settling_time_robust_s"):
+            assert key in m
+    assert out["acceleration_gain"] < 0 and out["bound"]["mean_abs_predicted"] > 0
+    assert all((tmp_path / "plots" / p.split("/")[-1]).stat().st_size > 1000 for p in out["plots"])
+
+
+def test_help_everywhere():
+    for args in (["--help"], ["experiment", "--help"], ["identify", "--help"]):
+        r = twinsync(*args)
+        assert r.returncode == 0 and "usage" in r.stdout

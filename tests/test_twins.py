@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from common.impairment import Packet
+from common.scenario import PAPER
+from common.sysid import IdentifiedModel
+from common.twins import REGISTRY, TwinContext, make_twin, resolve
+
+# an exact ZOH double integrator with K = -0.21, Ts = 0.01: b1 = b2 = K Ts^2 / 2
+DI = IdentifiedModel(Ts=0.01, a=(-2.0, 1.0), b=(-0.21e-4 / 2, -0.21e-4 / 2), c=(-1.9, 0.9), noise_var=1e-3)
+
+
+def test_registry_accepts_names_and_the_papers_numerals():
+    assert resolve("I") == "controller-copy" and resolve("ii") == "kalman" and resolve("III") == "pid-tracking"
+    assert {"controller-copy", "kalman", "pid-tracking"} <= set(REGISTRY)
+    with pytest.raises(ValueError, match="unknown architecture 'foo'"):
+        resolve("foo")
+
+
+def test_physical_basis_of_a_double_integrator():
+    A, B, C = DI.physical()
+    assert np.allclose(A, [[1, 0.01], [0, 1]])
+    assert np.allclose(B[:, 0], [-0.21e-4 / 2, -0.21e-2])
+    assert DI.acceleration_gain == pytest.approx(-0.21)
+
+
+def test_kalman_twin_matches_a_hand_computed_step():
+    ctx = TwinContext(model=DI, scenario=PAPER)
+    twin = make_twin("kalman", ctx)
+    A, B, C = DI.physical()
+    Q, R = np.diag([0, 5e-6]), 1e-3
+    x, P = np.array([0.0, 0.0]), np.diag([1e-3, 1e-4])
+    # first packet (k = 0): update only (the initial state is at k = 0)
+    twin.receive(Packet(0, 0.0, 0.3, 0.05))
+    twin.step(0)
+    S = C @ P @ C.T + R
+    K = P @ C.T / S
+    x = x + (K * (0.05 - C @ x))[:, 0]
+    P = (np.eye(2) - K @ C) @ P
+    # second packet: paper eqs. (2)-(6) by hand
+    twin.receive(Packet(1, 0.01, -0.2, 0.02))
+    y1 = twin.step(1)
+    x = A @ x + B[:, 0] * 0.3
+    P = A @ P @ A.T + Q
+    S = C @ P @ C.T + R
+    K = P @ C.T / S
+    x = x + (K * (0.02 - C @ x))[:, 0]
+    P = (np.eye(2) - K @ C) @ P
+    assert np.allclose(twin.kf.x[:, 0], x, rtol=1e-12, atol=1e-15)
+    assert np.allclose(twin.kf.P, P, rtol=1e-12)
+    assert y1 == pytest.approx(float((C @ x)[0]))
+
+
+def test_kalman_bridges_a_lost_packet_predict_only():
+    ctx = TwinContext(model=DI, scenario=PAPER)
+    a, b = make_twin("kalman", ctx), make_twin("kalman", ctx)
+    for tw in (a, b):
+        tw.receive(Packet(0, 0.0, 0.3, 0.05))
+        tw.step(0)
+    a.receive(Packet(2, 0.02, 0.1, 0.04))  # packet 1 lost
+    a.step(2)
+    b.kf.predict(u=np.array([[0.3]]))  # gap: hold u_0
+    b.kf.predict(u=np.array([[0.3]]))
+    b.kf.update(np.array([[0.04]]))
+    assert np.allclose(a.kf.x, b.kf.x)
+
+
+def test_nowcast_predicts_to_now():
+    ctx = TwinContext(model=DI, scenario=PAPER)
+    plain, now = make_twin("kalman", ctx), make_twin("kalman-nowcast", ctx)
+    for tw in (plain, now):
+        tw.receive(Packet(0, 0.0, -0.5, 0.0))
+    assert now.step(0) == pytest.approx(plain.step(0))
+    # four samples later with nothing new: the nowcast extrapolates with u held, the paper's observer holds
+    assert plain.step(4) == pytest.approx(plain.step(0))
+    assert now.step(4) > plain.step(4)  # -0.5 rad accelerates the ball towards +r
+
+
+def test_pid_tracking_converges_to_a_constant_reference():
+    ctx = TwinContext(model=DI, scenario=PAPER)
+    twin = make_twin("pid-tracking", ctx)
+    twin.receive(Packet(0, 0.0, 0.0, 0.7))
+    ys = [twin.step(k) for k in range(1500)]
+    assert ys[-1] == pytest.approx(0.7, abs=1e-3)
+
+
+def test_controller_copy_with_a_perfect_model_and_no_noise_copies_the_plant_input():
+    ctx = TwinContext(model=DI, scenario=PAPER)
+    twin = make_twin("controller-copy", ctx)
+    from common.controller import PID
+
+    pid = PID(ctx.pid)
+    twin.receive(Packet(0, 0.0, 0.0, 0.2))
+    twin.step(0)
+    u_ref = pid.step(PAPER.setpoint(0.0), 0.2)
+    assert twin.pid.integral == pytest.approx(pid.integral)
+    assert np.isfinite(u_ref)
