@@ -8,13 +8,12 @@ and then steps to k.
 
 from __future__ import annotations
 
-import math
 import platform
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.bound import KalmanBound, kalman_bound
+from common.bound import kalman_bound
 from common.controller import PIDConfig
 from common.impairment import LockstepLink, Packet, delay_ticks, make_impairment
 from common.local_loop import LocalLoop, PlantTrace, simulate
@@ -120,23 +119,35 @@ class ExperimentResult:
     trace: PlantTrace
     runs: dict[str, TwinRun]
     metrics: dict[str, dict]
-    bound: KalmanBound
 
     def to_json(self) -> dict:
         cfg = self.config
-        return {
-            "seed": cfg.seed,
-            "scenario": cfg.scenario.name,
-            "delay_s": cfg.delay_s,
-            "loss": cfg.loss,
-            "samples": len(self.trace.t),
-            "acceleration_gain": self.model.acceleration_gain,
-            "true_acceleration_gain": cfg.plant.params.acceleration_gain,
-            "bound": self.bound.as_dict(),
-            "plant": {"saturation_fraction": self.trace.saturation_fraction, **self.trace.beam},
-            "packets_lost": int(next(iter(self.runs.values())).lost.sum()) if self.runs else 0,
-            "architectures": self.metrics,
-        }
+        return result_json(
+            model=self.model, plant=cfg.plant, scenario=cfg.scenario.name, seed=cfg.seed, delay_s=cfg.delay_s,
+            loss=cfg.loss, samples=len(self.trace.t), saturation_fraction=self.trace.saturation_fraction,
+            beam=self.trace.beam, packets_lost=int(next(iter(self.runs.values())).lost.sum()) if self.runs else 0,
+            metrics=self.metrics,
+        )
+
+
+def result_json(*, model: IdentifiedModel, plant: PlantConfig, scenario: str, seed: int, delay_s: float,
+                loss: float, samples: int, saturation_fraction: float, beam: dict, packets_lost: int,
+                metrics: dict[str, dict]) -> dict:
+    """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log."""
+    bound = kalman_bound(model, plant.process_var, plant.measurement_var, delay_ticks(delay_s, plant.Ts))
+    return {
+        "seed": seed,
+        "scenario": scenario,
+        "delay_s": delay_s,
+        "loss": loss,
+        "samples": samples,
+        "acceleration_gain": model.acceleration_gain,
+        "true_acceleration_gain": plant.params.acceleration_gain,
+        "bound": bound.as_dict(),
+        "plant": {"saturation_fraction": saturation_fraction, **beam},
+        "packets_lost": packets_lost,
+        "architectures": metrics,
+    }
 
 
 def run_experiment(cfg: ExperimentConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,
@@ -145,9 +156,7 @@ def run_experiment(cfg: ExperimentConfig, model: IdentifiedModel, archs: tuple[s
     trace = trace if trace is not None else simulate(cfg.local_loop(), cfg.n_samples)
     runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
     metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin) for a, run in runs.items()}
-    bound = kalman_bound(model, cfg.plant.process_var, cfg.plant.measurement_var,
-                         delay_ticks(cfg.delay_s, cfg.plant.Ts))
-    return ExperimentResult(cfg, model, trace, runs, metrics, bound)
+    return ExperimentResult(cfg, model, trace, runs, metrics)
 
 
 def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
@@ -175,7 +184,3 @@ def versions() -> dict[str, str]:
         except md.PackageNotFoundError:
             out[pkg] = "unknown"
     return out
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x

@@ -28,7 +28,7 @@ class PlantSample:
     rdot: float  # true velocity, m/s
     setpoint: float  # m
     off_beam: bool
-    saturated: bool
+    saturated: bool  # the applied command is at the gear-angle limit
 
 
 class LocalLoop:
@@ -71,7 +71,7 @@ class LocalLoop:
             rdot=p.velocity,
             setpoint=sp,
             off_beam=not 0.0 <= p.position <= p.config.params.L,
-            saturated=u_applied != u + self._dither or self.pid.saturated,
+            saturated=abs(u_applied) >= p.config.params.theta_max,
         )
         p.step(u_applied)
         return sample
@@ -105,7 +105,14 @@ class PlantTrace:
         )
 
 
+def beam_report(t: np.ndarray, off_beam: np.ndarray) -> dict:
+    """Samples with the ball beyond the beam's ends and the first such time (s), from per-sample flags."""
+    off = np.flatnonzero(off_beam)
+    return {"samples_off_beam": int(len(off)), "first_off_beam_s": float(t[off[0]]) if len(off) else None}
+
+
 def simulate(loop: LocalLoop, n: int) -> PlantTrace:
     """Run ``n`` samples of a local loop."""
     samples = [loop.step() for _ in range(n)]
-    return PlantTrace.from_samples(samples, loop.plant.beam.as_dict())
+    t = np.array([s.t for s in samples])
+    return PlantTrace.from_samples(samples, beam_report(t, np.array([s.off_beam for s in samples], bool)))

@@ -17,7 +17,7 @@ import numpy as np
 class ErrorMetrics:
     mean_abs: float  # m
     rms: float  # m
-    max_abs_after: float  # max |e| at t >= after_s, m
+    max_abs_after: float | None  # max |e| at t >= after_s, m (None: no sample that late)
     settling_time_s: float | None
     settling_time_robust_s: float | None
 
@@ -59,7 +59,7 @@ def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: flo
     return ErrorMetrics(
         mean_abs=float(np.mean(np.abs(e))),
         rms=float(np.sqrt(np.mean(e**2))),
-        max_abs_after=float(np.max(np.abs(late))) if len(late) else float("nan"),
+        max_abs_after=float(np.max(np.abs(late))) if len(late) else None,
         settling_time_s=settling_time(t, e, ref),
         settling_time_robust_s=settling_time(t, moving_rms(e, n), ref),
     )

@@ -28,7 +28,7 @@ def format_table(result: dict, title: str = "") -> str:
             pm, ps = _f(paper["mean_abs_error"], " m"), _f(paper["settling_time_s"], " s", 2)
         rows.append((
             arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
-            _f(m["rms_error_true"], " m"), _f(m["max_abs_error_after_25s_true"], " m"),
+            _f(m["rms_error_true"], " m"), _f(m["max_abs_error_after_25s_true"], " m") if m["max_abs_error_after_25s_true"] is not None else "-",
             _f(m["settling_time_s"], " s", 2), _f(m["settling_time_robust_s"], " s", 2), pm, ps,
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]

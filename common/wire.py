@@ -518,10 +518,10 @@ def json_schema(cls: type) -> dict[str, Any]:
     codec = _CODECS.get(cls)
     if codec is None:
         raise ValueError(f"not a wire message class: {cls!r}")
-    head = {"type": {"const": cls.TYPE, "description": "message type"}}
+    head = {"type": {"type": "string", "const": cls.TYPE, "description": "message type"}}
     schema = _object_schema(codec, head)
     schema["properties"]["v"] = {**schema["properties"]["v"], "const": WIRE_VERSION}
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": schema_name(cls), **schema}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
 
 
 __all__ = [

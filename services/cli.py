@@ -10,6 +10,9 @@ import sys
 COMMANDS: dict[str, str] = {
     "experiment": "services.cmd_experiment",
     "identify": "services.cmd_identify",
+    "report": "services.cmd_report",
+    "recover": "services.cmd_recover",
+    "up": "services.cmd_up",
 }
 
 

@@ -1,0 +1,148 @@
+"""Score run logs (MCAP): the same table and JSON as `twinsync experiment`, from one or several logs.
+
+One log: the paper-style table (or, with --json, exactly the result object of `twinsync experiment --json`).
+Several logs: one table with a row per run (file stem + architecture); --json gives {"runs": [{"path", ...}]}.
+--plot DIR writes Fig. 5-style outputs (y and y') and Fig. 6-style errors (with the 2 % band) overlaid across
+the runs. A log cut short (crash) is refused: run `twinsync recover` on it first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from common.experiment import PAPER_RESULTS
+from common.mcap_log import LogError
+from common.run_log import RunData, load_run
+from common.table import format_table
+from services import cli_args as ca
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="run log(s) written by the evaluator")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                   help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR")
+
+
+def usage_error(msg: str) -> Exception:
+    """A ``UsageError`` (one line on stderr, exit 2) that the running ``main`` catches.
+
+    ``python -m services.cli`` runs cli.py as ``__main__``: its ``main`` catches ``__main__.UsageError``, a
+    different class from the ``services.cli.UsageError`` a command imports, which would escape as a traceback.
+    """
+    from services.cli import UsageError
+
+    main = sys.modules.get("__main__")
+    cls = getattr(main, "UsageError", None)
+    if (cls is not UsageError and isinstance(cls, type) and issubclass(cls, Exception)
+            and callable(getattr(main, "build_parser", None)) and isinstance(getattr(main, "COMMANDS", None), dict)):
+        return cls(msg)
+    return UsageError(msg)
+
+
+def _usage(msg: str) -> Exception:
+    return usage_error(f"twinsync report: {msg}")
+
+
+def _load(path: Path) -> tuple[RunData, dict]:
+    try:
+        run = load_run(path)
+        return run, run.result()
+    except LogError as exc:
+        raise _usage(str(exc)) from None
+    except (KeyError, TypeError, ValueError) as exc:  # a message without the fields of our layout
+        raise _usage(f"{path} is not a valid twinsync run log (bad message: {type(exc).__name__}: {exc})") from None
+
+
+def _finite(obj):
+    """``obj`` with non-finite floats as None (JSON null): a run shorter than 25 s has no max|e| after 25 s."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def _labels(runs: list[RunData]) -> list[str]:
+    """``stem arch`` per run; the full path instead of the stem where two runs would share a label."""
+    labels = [f"{Path(r.path).stem} {r.arch}" for r in runs]
+    dup = {lb for lb in labels if labels.count(lb) > 1}
+    return [f"{r.path} {r.arch}" if lb in dup else lb for r, lb in zip(runs, labels, strict=True)]
+
+
+def _title(run: RunData, res: dict) -> str:
+    m = run.meta
+    return (f"{run.path} ({run.arch}, clock {m.clock}): seed {res['seed']}, scenario {res['scenario']}, "
+            f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost")
+
+
+def _paper(arch: str) -> str:
+    p = PAPER_RESULTS[arch]
+    return p["note"] or f"{p['mean_abs_error']:.4f} m, {p['settling_time_s']:.2f} s"
+
+
+def _notes(runs: list[RunData]) -> list[str]:
+    return [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
+            for r in runs if r.missing]
+
+
+def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
+    from common.plots import RunSeries, plot_runs_errors, plot_runs_outputs
+
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _usage(f"cannot create plot directory {outdir} ({exc.strerror or exc})") from None
+    series = [RunSeries(lb, r.t, r.r, r.y_twin) for r, lb in zip(runs, labels, strict=True)]
+    one = len(runs) == 1
+    f5 = plot_runs_outputs(outdir / "fig5_outputs.png", series,
+                           title=f"Plant and twin outputs: {labels[0]}" if one else "Plant and twin outputs")
+    f6 = plot_runs_errors(outdir / "fig6_errors.png", series,
+                          title=f"Synchronization error y - y' (vs true position): {labels[0]}" if one
+                          else "Synchronization error y - y' (vs true position)")
+    return [str(f5), str(f6)]
+
+
+def run(args: argparse.Namespace) -> int:
+    loaded = [_load(p) for p in args.logs]
+    runs = [r for r, _ in loaded]
+    results = [res for _, res in loaded]
+    labels = _labels(runs)
+    plots = _plots(args.plot, runs, labels) if args.plot is not None else None
+    if len(runs) == 1:
+        out: dict = dict(results[0])
+    else:
+        out = {"runs": [{"path": r.path, **res} for r, res in zip(runs, results, strict=True)]}
+    if plots is not None:
+        out["plots"] = plots
+    if args.json:
+        for note in _notes(runs):
+            ca.progress(note)
+        ca.print_json(_finite(out))
+        return 0
+    if len(runs) == 1:
+        print(format_table(results[0], title=_title(runs[0], results[0])))
+    else:
+        combined = {"architectures": {lb: res["architectures"][r.arch]
+                                      for r, res, lb in zip(runs, results, labels, strict=True)}}
+        bounds = [res["bound"] for res in results]
+        if all(b == bounds[0] for b in bounds):
+            combined["bound"] = bounds[0]  # one model and delay: one bound line
+        print(format_table(combined, title=f"{len(runs)} runs"))
+        for r, res, lb in zip(runs, results, labels, strict=True):
+            print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
+                  f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost, "
+                  f"{res['samples']} samples, identified gain {res['acceleration_gain']:.4f}")
+        paper = [f"{a} {_paper(a)}" for a in dict.fromkeys(r.arch for r in runs) if a in PAPER_RESULTS]
+        if paper:
+            print("paper (mean|e|, settle): " + "; ".join(paper))
+    for note in _notes(runs):
+        print(note)
+    if plots:
+        print("plots: " + ", ".join(plots))
+    return 0

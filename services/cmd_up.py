@@ -1,0 +1,86 @@
+"""Run the whole system: plant, proxy, twin and evaluator as separate processes over Zenoh.
+
+Identifies the model once (or loads --model), picks free loopback ports, starts the services with
+prefixed logs, waits for the scenario to end (or Ctrl-C / SIGTERM: everything stops cleanly), then prints
+the evaluator's table and the MCAP path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+from common.experiment import identify
+from services import cli_args as ca
+from services.launcher import Launcher, mesh_flags
+from services.run_args import CLOCKS
+
+SERVICES = ["evaluator", "twin", "proxy", "plant"]  # start order (any order works; this one is quickest)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--arch", type=ca.architecture, default="kalman", help="twin architecture (default kalman)")
+    p.add_argument("--clock", choices=CLOCKS, default="realtime", help="realtime (default) or lockstep")
+    p.add_argument("--seed", type=ca.non_negative_int, default=0, help="run seed (default 0)")
+    p.add_argument("--scenario", default="paper", help="built-in scenario or TOML file (default paper)")
+    p.add_argument("--duration", type=ca.non_negative_float, default=None, help="override the scenario length, s")
+    p.add_argument("--delay", type=ca.non_negative_float, default=0.040, help="uplink delay, s (default 0.040)")
+    p.add_argument("--loss", type=ca.probability, default=0.025, help="uplink loss (default 0.025)")
+    p.add_argument("--model", type=ca.model_file, default=None, help="identified model JSON (default: identify)")
+    p.add_argument("--log", type=Path, default=None, help="MCAP path (default runs/<time>-<arch>-<clock>.mcap)")
+    p.add_argument("--namespace", default="twinsync", help="key prefix (default twinsync)")
+    p.add_argument("--json", action="store_true", help="the evaluator prints the result as JSON")
+    p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+
+
+def run(args: argparse.Namespace) -> int:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    log = args.log or Path("runs") / f"{stamp}-{args.arch}-{args.clock}-seed{args.seed}.mcap"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    model_path = log.with_suffix(".model.json")
+    if args.model is None:
+        print(f"up: identifying the model (seed {args.seed}, 300 s closed-loop experiment)...", flush=True)
+        model, _ = identify(args.seed)
+    else:
+        model = args.model
+    model.save(model_path)
+    run_flags = ["--clock", args.clock, "--seed", str(args.seed), "--scenario", args.scenario,
+                 "--namespace", args.namespace]
+    if args.duration is not None:
+        run_flags += ["--duration", str(args.duration)]
+    link = ["--delay", str(args.delay), "--loss", str(args.loss)]
+    own = {
+        "plant": [],
+        "proxy": link,
+        "twin": ["--arch", args.arch, "--model", str(model_path)],
+        "evaluator": ["--arch", args.arch, "--model", str(model_path), "--log", str(log), *link]
+                     + (["--json"] if args.json else []),
+    }
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher()
+
+    def on_signal(signum, _frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        for name in SERVICES:
+            launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run_flags, *mesh[name]])
+        codes = launcher.wait(args.timeout)
+    except KeyboardInterrupt:
+        import traceback; traceback.print_exc()
+        print("up: interrupted; stopping the services", flush=True)
+        launcher.stop()
+        print(f"up: log (finished on shutdown): {log}", flush=True)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad:
+        print(f"up: services failed: {bad}", flush=True)
+        return 1
+    print(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)", flush=True)
+    return 0

@@ -1,0 +1,115 @@
+"""Start the four services as subprocesses (never fork: it breaks Zenoh), relay their output with readable
+prefixes, and stop them all cleanly.
+
+Our own small launcher rather than honcho: it has to compute per-run values first (free ports for the
+loopback mesh, the identified model, the log path) and pass them as flags, tear down in a defined order
+with a deadline, and run unchanged inside tests. Each child gets its own process group (session), so a
+Ctrl-C reaches the launcher only, which forwards SIGTERM to every group, waits, and SIGKILLs stragglers.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from common.zenoh_session import loopback_mesh
+
+COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    lines: list[str] = field(default_factory=list)
+
+
+def _relay(child: Child, colour: bool) -> None:
+    width = 9
+    tag = f"{child.name:<{width}}|"
+    if colour:
+        tag = f"\x1b[{COLOURS.get(child.name, '37')}m{tag}\x1b[0m"
+    assert child.proc.stdout is not None
+    for line in child.proc.stdout:
+        child.lines.append(line)
+        sys.stdout.write(f"{tag} {line}")
+        sys.stdout.flush()
+
+
+class Launcher:
+    """Runs named service commands; ``stop()`` ends every process group within ``grace_s``."""
+
+    def __init__(self, grace_s: float = 4.0, colour: bool | None = None):
+        self.children: dict[str, Child] = {}
+        self.grace_s = grace_s
+        self.colour = sys.stdout.isatty() if colour is None else colour
+        self._threads: list[threading.Thread] = []
+
+    def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
+        proc = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+            bufsize=1, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+        )
+        child = Child(name, proc)
+        self.children[name] = child
+        th = threading.Thread(target=_relay, args=(child, self.colour), daemon=True)
+        th.start()
+        self._threads.append(th)
+        return child
+
+    def wait(self, timeout_s: float | None = None) -> dict[str, int | None]:
+        """Wait until every child ended or one failed (then stop the rest); return exit codes."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            codes = {n: c.proc.poll() for n, c in self.children.items()}
+            if all(v is not None for v in codes.values()):
+                break
+            if any(v not in (None, 0) for v in codes.values()):
+                failed = [n for n, v in codes.items() if v not in (None, 0)]
+                print(f"launcher: {', '.join(failed)} exited with an error; stopping the others", flush=True)
+                self.stop()
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                print("launcher: run timed out; stopping everything", flush=True)
+                self.stop()
+                break
+            time.sleep(0.05)
+        for th in self._threads:
+            th.join(timeout=2.0)
+        return {n: c.proc.poll() for n, c in self.children.items()}
+
+    def stop(self) -> None:
+        """SIGTERM every process group, wait up to grace_s, then SIGKILL what is left."""
+        for c in self.children.values():
+            if c.proc.poll() is None:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + self.grace_s
+        for c in self.children.values():
+            left = max(0.0, deadline - time.monotonic())
+            try:
+                c.proc.wait(timeout=left)
+            except subprocess.TimeoutExpired:
+                print(f"launcher: {c.name} did not stop in {self.grace_s:g} s; killing it", flush=True)
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait()
+
+
+def mesh_flags(services: list[str]) -> dict[str, list[str]]:
+    """--listen/--connect flags of a fresh loopback full mesh for the named services."""
+    mesh = loopback_mesh(services)
+    out = {}
+    for s in services:
+        st = mesh.settings(s)
+        out[s] = [f for ep in st.listen for f in ("--listen", ep)] + [f for ep in st.connect for f in ("--connect", ep)]
+    return out

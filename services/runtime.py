@@ -1,0 +1,184 @@
+"""The thin shell every service shares: flags, a Zenoh session, bounded subscriber queues, liveliness,
+clean shutdown on SIGINT/SIGTERM and counting of bad messages.
+
+A subscriber callback puts (key, payload) on a bounded ``queue.Queue``; when it is full the callback
+blocks, which blocks Zenoh's reader and (with reliable + BLOCK publishers) the sender: backpressure, not
+drops. The main thread consumes with timeouts, so a signal is handled promptly; the session is closed in
+``finally`` (a callback subscriber left open hangs the interpreter at exit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import zenoh
+
+from common.wire import Keys, WireError, decode, encode
+from common.zenoh_session import MissingServices, SessionSettings, announce, open_session, publisher_for, wait_for
+
+SERVICES = ("plant", "proxy", "twin", "evaluator")
+
+
+class Shutdown(Exception):
+    """SIGINT or SIGTERM arrived."""
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh and run identity")
+    g.add_argument("--namespace", default="twinsync", help="key prefix of every key (default twinsync)")
+    g.add_argument("--plant", default="p0", help="plant instance id (default p0)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7451 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to (repeatable)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="zenoh JSON5 config file (default: $ZENOH_CONFIG, else loopback peer, scouting off)")
+    g.add_argument("--ready-timeout", type=float, default=30.0,
+                   help="seconds to wait for the other services before naming the missing ones (default 30)")
+
+
+@dataclass
+class Shell:
+    """One service's connection to the system."""
+
+    name: str
+    args: argparse.Namespace
+    keys: Keys = field(init=False)
+    session: zenoh.Session = field(init=False)
+    bad: Counter = field(default_factory=Counter)
+    _subs: list = field(default_factory=list)
+    _pubs: dict = field(default_factory=dict)
+    _tokens: list = field(default_factory=list)
+    _closing: threading.Event = field(default_factory=threading.Event)
+
+    def __post_init__(self) -> None:
+        try:
+            self.keys = Keys(self.args.namespace, self.args.plant)
+        except ValueError as exc:
+            raise SystemExit(f"{self.name}: {exc}") from None
+        settings = SessionSettings.from_env(
+            listen=list(self.args.listen), connect=list(self.args.connect),
+            **({"config_file": self.args.zenoh_config} if self.args.zenoh_config else {}),
+        )
+        self.session = open_session(settings)
+
+    # -- plumbing -------------------------------------------------------------------------------------
+    def subscribe(self, key: str, maxsize: int = 4096) -> queue.Queue:
+        """A bounded queue of (key, payload bytes, arrival ns) for ``key``."""
+        q: queue.Queue = queue.Queue(maxsize=maxsize)
+        closing = self._closing
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            while not closing.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    return
+                except queue.Full:
+                    continue
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+        return q
+
+    def publish(self, key: str, msg) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = publisher_for(self.session, key, lossless=True)
+        pub.put(encode(msg))
+
+    def announce(self) -> None:
+        """Declare this service alive (after its subscribers exist)."""
+        self._tokens.append(announce(self.session, self.keys, self.name))
+
+    def wait_for(self, services: set[str]) -> None:
+        try:
+            wait_for(self.session, self.keys, services, self.args.ready_timeout)
+        except MissingServices as exc:
+            raise SystemExit(f"{self.name}: {exc}") from None
+
+    def decode(self, key: str, payload: bytes, expected: type | None = None):
+        """Decoded message, or None (counted, one-line warning) for a malformed one or another plant's."""
+        try:
+            msg = decode(payload, expected)
+        except WireError as exc:
+            self.count_bad(key, str(exc))
+            return None
+        if getattr(msg, "plant", self.keys.plant) != self.keys.plant:
+            self.count_bad(key, f"message for plant {msg.plant!r}, not {self.keys.plant!r}")
+            return None
+        return msg
+
+    def count_bad(self, key: str, why: str) -> None:
+        self.bad[key] += 1
+        n = self.bad[key]
+        if n <= 3 or n % 1000 == 0:
+            print(f"warning: dropped bad message #{n} on {key}: {why}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        self._closing.set()
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+        self._tokens.clear()
+        self.session.close()
+
+
+def get(q: queue.Queue, timeout: float = 0.1):
+    """Next item of a subscriber queue, or None after ``timeout`` (s)."""
+    try:
+        return q.get(timeout=timeout)
+    except queue.Empty:
+        return None
+
+
+def get_nowait(q: queue.Queue):
+    try:
+        return q.get_nowait()
+    except queue.Empty:
+        return None
+
+
+def raise_shutdown(signum, _frame):
+    raise Shutdown(signal.Signals(signum).name)
+
+
+def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str] | None = None) -> int:
+    """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path."""
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, raise_shutdown)
+    signal.signal(signal.SIGINT, raise_shutdown)
+    try:
+        shell = Shell(name, args)
+    except Shutdown:
+        return 143
+    except zenoh.ZError as exc:
+        print(f"{name}: cannot open a zenoh session: {exc}", file=sys.stderr)
+        return 1
+    try:
+        return int(body(shell) or 0)
+    except Shutdown as sig:
+        print(f"{name}: {sig}, shutting down", file=sys.stderr, flush=True)
+        return 0
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        shell.close()
+        if shell.bad:
+            print(f"{name}: dropped bad messages: {dict(shell.bad)}", file=sys.stderr, flush=True)
+
+
+class ServiceParser(argparse.ArgumentParser):
+    """Bad flags: one line and exit code 2."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
