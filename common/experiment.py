@@ -54,7 +54,7 @@ class ExperimentConfig:
         return LockstepLink(imp, self.plant.Ts)
 
     def local_loop(self) -> LocalLoop:
-        return LocalLoop(self.scenario, self.plant, self.pid, rng_for(self.seed, "plant"))
+        return LocalLoop(self.scenario, self.plant, self.pid, rng_for(self.seed, "plant"), rng_for(self.seed, "dither"))
 
     def twin_context(self, model: IdentifiedModel) -> TwinContext:
         return TwinContext(model=model, scenario=self.scenario, pid=self.pid,

@@ -19,6 +19,7 @@ def format_table(result: dict, title: str = "") -> str:
             "paper mean|e|", "paper settle")
     rows = [head]
     for arch, m in result["architectures"].items():
+        late_max = m["max_abs_error_after_25s_true"]
         paper = PAPER_RESULTS.get(arch)
         if paper is None:
             pm, ps = "-", "-"
@@ -28,7 +29,7 @@ def format_table(result: dict, title: str = "") -> str:
             pm, ps = _f(paper["mean_abs_error"], " m"), _f(paper["settling_time_s"], " s", 2)
         rows.append((
             arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
-            _f(m["rms_error_true"], " m"), _f(m["max_abs_error_after_25s_true"], " m") if m["max_abs_error_after_25s_true"] is not None else "-",
+            _f(m["rms_error_true"], " m"), "-" if late_max is None else _f(late_max, " m"),
             _f(m["settling_time_s"], " s", 2), _f(m["settling_time_robust_s"], " s", 2), pm, ps,
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]

@@ -6,6 +6,8 @@ import argparse
 import importlib
 import sys
 
+from services.cli_args import UsageError
+
 #: subcommand name -> module exposing ``add_arguments(parser)`` and ``run(args) -> int`` (+ a docstring)
 COMMANDS: dict[str, str] = {
     "experiment": "services.cmd_experiment",
@@ -13,11 +15,8 @@ COMMANDS: dict[str, str] = {
     "report": "services.cmd_report",
     "recover": "services.cmd_recover",
     "up": "services.cmd_up",
+    "replay": "services.cmd_replay",
 }
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
 
 
 class Parser(argparse.ArgumentParser):

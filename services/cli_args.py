@@ -11,6 +11,10 @@ from common.sysid import IdentifiedModel
 from common.twins import PAPER_ARCHS, resolve
 
 
+class UsageError(Exception):
+    """Bad input from the user: printed as one line by ``twinsync``, exit code 2."""
+
+
 def non_negative_float(text: str) -> float:
     try:
         v = float(text)

@@ -84,6 +84,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def ca_usage(msg: str):
-    from services.cli import UsageError
+    from services.cli_args import UsageError
 
     return UsageError(f"twinsync experiment: {msg}")

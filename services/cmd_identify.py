@@ -80,15 +80,15 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
         u, y, Ts, info = uplink_arrays(args.from_log)
     except LogError as exc:
         raise _usage(str(exc)) from None
-    if info["samples_missing"] and not args.json:
-        ca.progress(f"warning: {info['samples_missing']} samples are missing from {UPLINK} in {args.from_log}; "
-                    "fitting across the gaps")
-    if not args.json:
-        ca.progress(f"identifying from {args.from_log}: {len(u)} samples of {UPLINK} (Ts {Ts:g} s)")
     try:
         model = fit_armax(u, y, Ts)
     except ValueError as exc:
         raise _usage(f"{args.from_log}: {exc}") from None
+    if info["samples_missing"]:
+        ca.progress(f"warning: {info['samples_missing']} samples are missing from {UPLINK} in {args.from_log}; "
+                    "the fit ran across the gaps")
+    if not args.json:
+        ca.progress(f"identified from {args.from_log}: {len(u)} samples of {UPLINK} (Ts {Ts:g} s)")
     theta_max = BallBeamParams().theta_max
     sat = float(np.mean(np.abs(u) >= theta_max)) if len(u) else 0.0
     return model, {"source": str(args.from_log), "saturation_fraction": sat, **info}

@@ -8,14 +8,13 @@ the evaluator's table and the MCAP path.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 from pathlib import Path
 
 from common.experiment import identify
 from services import cli_args as ca
-from services.launcher import Launcher, mesh_flags
+from services.launcher import mesh_flags, run_all
 from services.run_args import CLOCKS
 
 SERVICES = ["evaluator", "twin", "proxy", "plant"]  # start order (any order works; this one is quickest)
@@ -60,24 +59,11 @@ def run(args: argparse.Namespace) -> int:
                      + (["--json"] if args.json else []),
     }
     mesh = mesh_flags(SERVICES)
-    launcher = Launcher()
-
-    def on_signal(signum, _frame):
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_signal)
-    try:
-        for name in SERVICES:
-            launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run_flags, *mesh[name]])
-        codes = launcher.wait(args.timeout)
-    except KeyboardInterrupt:
-        import traceback; traceback.print_exc()
-        print("up: interrupted; stopping the services", flush=True)
-        launcher.stop()
-        print(f"up: log (finished on shutdown): {log}", flush=True)
+    codes = run_all({name: [sys.executable, "-m", f"services.{name}", *own[name], *run_flags, *mesh[name]]
+                     for name in SERVICES}, args.timeout)
+    if codes is None:
+        print(f"up: stopped; the log was finished on shutdown: {log}", flush=True)
         return 130
-    finally:
-        signal.signal(signal.SIGTERM, old)
     bad = {n: c for n, c in codes.items() if c != 0}
     if bad:
         print(f"up: services failed: {bad}", flush=True)

@@ -52,9 +52,19 @@ class Tally:
         self.arch = ""
         self.links = 0
         self.lost = 0
+        self.uplinks = 0
+        self.frames = 0
+        self.delivered = 0
         self.abs_err_sum = 0.0
         self.scored = 0
         self.lag: list[float] = []
+
+    def complete(self, n: int, clock: str) -> bool:
+        """Everything of an n-sample run is in: truth, uplink, link fates, twin output and the cloud stream
+        (lockstep: one frame per tick; realtime: every packet that was not lost)."""
+        cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
+        return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links >= n
+                and cloud_done)
 
     def arrays(self):
         ks = sorted(self.truth.keys() & self.twin.keys())
@@ -111,6 +121,11 @@ def body(sh: Shell) -> int:
                     elif cls.TYPE == "link":
                         tally.links += 1
                         tally.lost += bool(msg.lost)
+                    elif cls.TYPE == "uplink":
+                        tally.uplinks += 1
+                    elif cls.TYPE == "cloud":
+                        tally.frames += 1
+                        tally.delivered += len(msg.packets)
                     elif isinstance(msg, Control):
                         if msg.kind == "start":
                             n = int(msg.body.get("n", 0))
@@ -119,7 +134,7 @@ def body(sh: Shell) -> int:
             if now >= next_line:
                 next_line = now + 1.0
                 _live_line(tally, n)
-            complete = n is not None and len(tally.truth) >= n and len(tally.twin) >= n and tally.links >= n
+            complete = n is not None and tally.complete(n, args.clock)
             stalled = ended_at is not None and now - last_progress > args.stall_timeout
             if complete or stalled:
                 break

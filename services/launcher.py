@@ -113,3 +113,23 @@ def mesh_flags(services: list[str]) -> dict[str, list[str]]:
         st = mesh.settings(s)
         out[s] = [f for ep in st.listen for f in ("--listen", ep)] + [f for ep in st.connect for f in ("--connect", ep)]
     return out
+
+
+def run_all(commands: dict[str, list[str]], timeout_s: float | None = None) -> dict[str, int | None] | None:
+    """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None."""
+    launcher = Launcher()
+
+    def on_signal(signum, _frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        for name, argv in commands.items():
+            launcher.start(name, argv)
+        return launcher.wait(timeout_s)
+    except KeyboardInterrupt:
+        print("launcher: interrupted; stopping the services", flush=True)
+        launcher.stop()
+        return None
+    finally:
+        signal.signal(signal.SIGTERM, old)

@@ -34,7 +34,7 @@ def body(sh: Shell) -> int:
     args = sh.args
     scenario = scenario_of(args)
     plant_cfg = PlantConfig()
-    loop = LocalLoop(scenario, plant_cfg, PIDConfig(), rng_for(args.seed, "plant"))
+    loop = LocalLoop(scenario, plant_cfg, PIDConfig(), rng_for(args.seed, "plant"), rng_for(args.seed, "dither"))
     n = scenario.n_samples(plant_cfg.Ts)
     ctl = sh.subscribe(sh.keys.control("done"))
     sh.announce()

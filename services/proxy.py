@@ -49,6 +49,7 @@ def body(sh: Shell) -> int:
     link = LockstepLink(imp, Ts)
     held: list[tuple[int, int, UplinkSample]] = []  # realtime: (due ns, k, sample)
     sent_ns: dict[int, int] = {}  # lockstep: send time of packets in flight, by k
+    time_scale = 1.0  # realtime: wall seconds per recorded second
     print(f"proxy: {args.impairment} delay {args.delay * 1000:g} ms, loss {args.loss:.1%}, clock {args.clock}",
           flush=True)
     while True:
@@ -57,7 +58,9 @@ def body(sh: Shell) -> int:
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
-            if msg.kind == "done":
+            if msg.kind == "start":  # a faster replay scales wall-clock delays
+                time_scale = float(msg.body.get("Ts", Ts)) / Ts
+            elif msg.kind == "done":
                 return 0
         timeout = 0.1
         if realtime and held:
@@ -68,7 +71,7 @@ def body(sh: Shell) -> int:
             if s is not None:
                 if realtime:
                     fate = imp.fate(s.k)
-                    arrival = None if fate.lost else item[2] + round(fate.delay_s * 1e9)
+                    arrival = None if fate.lost else item[2] + round(fate.delay_s * time_scale * 1e9)
                     sh.publish(sh.keys.link, LinkEvent(plant, s.k, s.t, fate.lost, fate.delay_s, s.sent_ns, arrival))
                     if arrival is not None:
                         heapq.heappush(held, (arrival, s.k, s))

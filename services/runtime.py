@@ -93,9 +93,9 @@ class Shell:
             pub = self._pubs[key] = publisher_for(self.session, key, lossless=True)
         pub.put(encode(msg))
 
-    def announce(self) -> None:
-        """Declare this service alive (after its subscribers exist)."""
-        self._tokens.append(announce(self.session, self.keys, self.name))
+    def announce(self, service: str | None = None) -> None:
+        """Declare this service (or the role it stands in for) alive, after its subscribers exist."""
+        self._tokens.append(announce(self.session, self.keys, service or self.name))
 
     def wait_for(self, services: set[str]) -> None:
         try:

@@ -101,7 +101,8 @@ def body(sh: Shell) -> int:
             if start is None:
                 time.sleep(0.01)  # not started yet; cloud items queue up meanwhile
                 continue
-            due = int(start["t0_ns"]) + round((k + TICK_PHASE) * Ts * 1e9)
+            period = float(start.get("Ts", Ts))  # wall-clock period (a faster replay shortens it)
+            due = int(start["t0_ns"]) + round((k + TICK_PHASE) * period * 1e9)
             while True:  # take what arrives until the tick is due, then whatever is already queued
                 wait = (due - time.time_ns()) / 1e9
                 item = get(cloud, wait) if wait > 0 else get_nowait(cloud)

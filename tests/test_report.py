@@ -291,7 +291,8 @@ def test_identify_from_log_without_uplink(logs, tmp_path):
     with RunLogWriter(p, metadata={}) as w:
         w.write("/error", "twinsync.ErrorSample", ERROR_SCHEMA, {"k": 0, "t": 0.0, "e_true": 0.0, "e_measured": 0.0,
                                                                   "band": 0.0}, 1, 1)
-    one_line_error(twinsync("identify", "--from", str(p), "-o", str(tmp_path / "m.json")), "missing topics /plant/uplink")
+    r = twinsync("identify", "--from", str(p), "-o", str(tmp_path / "m.json"))
+    one_line_error(r, "missing topics /plant/uplink")
 
 
 def test_identify_from_cannot_be_combined_with_seed(ident_log, tmp_path):

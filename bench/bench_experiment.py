@@ -1,0 +1,126 @@
+"""Speed of one 50 s paper run in process (all three architectures), identification excluded.
+
+Identifies once (``identify(0)``, timed for information), then times ``run_experiment(ExperimentConfig(seed=0),
+model)`` -- one plant simulation plus the controller-copy, kalman and pid-tracking twins and their scoring --
+``--repeat`` times, and the parts separately: the plant simulation (``simulate``) and each twin (``run_twin``)
+on the same trace. Prints min/median, the 2 s budget and budget/median. A script, not a test: no assertions.
+
+    .venv/bin/python bench/bench_experiment.py [--repeat 5] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+from common.experiment import ExperimentConfig, identify, run_experiment, run_twin
+from common.local_loop import simulate
+from common.twins import PAPER_ARCHS, resolve
+
+BUDGET_S = 2.0
+
+
+def progress(msg: str) -> None:
+    print(f"[bench_experiment] {msg}", file=sys.stderr, flush=True)
+
+
+def timed(fn: Callable[[], object], repeat: int, label: str) -> list[float]:
+    """Wall times (s, perf_counter) of ``repeat`` calls of ``fn``."""
+    out = []
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+        progress(f"{label} {i + 1}/{repeat}: {out[-1] * 1000:.0f} ms")
+    return out
+
+
+def stats(xs: list[float]) -> dict:
+    return {"min_s": min(xs), "median_s": statistics.median(xs), "max_s": max(xs), "n": len(xs)}
+
+
+def host() -> dict:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
+            "machine": platform.machine()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=5, help="timed repetitions of each measurement (default 5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error("--repeat must be >= 1")
+
+    progress("identifying the model (seed 0, 300 s closed-loop experiment) ...")
+    t0 = time.perf_counter()
+    model, _ = identify(0)
+    identify_s = time.perf_counter() - t0
+    progress(f"identification took {identify_s:.2f} s")
+
+    cfg = ExperimentConfig(seed=0)
+    run_experiment(cfg, model)  # warm-up (imports, first-call caches); not counted
+    total = timed(lambda: run_experiment(cfg, model), args.repeat, "run_experiment")
+
+    trace = simulate(cfg.local_loop(), cfg.n_samples)
+    parts: dict[str, list[float]] = {
+        "plant simulation": timed(lambda: simulate(cfg.local_loop(), cfg.n_samples), args.repeat, "simulate"),
+    }
+    for arch in PAPER_ARCHS:
+        name = resolve(arch)
+        parts[f"twin {name}"] = timed(lambda a=arch: run_twin(cfg, model, trace, a), args.repeat, f"run_twin {name}")
+
+    tot = stats(total)
+    part_stats = {k: stats(v) for k, v in parts.items()}
+    parts_median = sum(s["median_s"] for s in part_stats.values())
+    result = {
+        "benchmark": "experiment_in_process",
+        "samples": cfg.n_samples,
+        "duration_s": cfg.n_samples * cfg.plant.Ts,
+        "architectures": [resolve(a) for a in PAPER_ARCHS],
+        "repeat": args.repeat,
+        "run_experiment": tot,
+        "parts": part_stats,
+        "parts_median_sum_s": parts_median,
+        "scoring_and_rest_s": tot["median_s"] - parts_median,
+        "budget_s": BUDGET_S,
+        "budget_over_median": BUDGET_S / tot["median_s"],
+        "identification_s": identify_s,
+        "host": host(),
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+
+    med = tot["median_s"]
+    print(f"in-process paper run: {cfg.n_samples} samples ({result['duration_s']:g} s), "
+          f"{len(PAPER_ARCHS)} architectures, {args.repeat} repetitions, identification excluded")
+    rows = [("part", "min ms", "median ms", "share", "samples/s")]
+    rows.append(("run_experiment (all)", f"{tot['min_s'] * 1e3:.1f}", f"{med * 1e3:.1f}", "100%",
+                 f"{cfg.n_samples / med:,.0f}"))
+    for name, s in part_stats.items():
+        rows.append((f"  {name}", f"{s['min_s'] * 1e3:.1f}", f"{s['median_s'] * 1e3:.1f}",
+                     f"{s['median_s'] / med:.0%}", f"{cfg.n_samples / s['median_s']:,.0f}"))
+    rows.append(("  scoring + rest (diff)", "", f"{result['scoring_and_rest_s'] * 1e3:.1f}",
+                 f"{result['scoring_and_rest_s'] / med:.0%}", ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for i, r in enumerate(rows):
+        print("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))))
+        if i == 0:
+            print("  ".join("-" * w for w in widths))
+    print(f"budget {BUDGET_S:g} s -> budget/median = {result['budget_over_median']:.1f}x")
+    print(f"identification (for information, not in the run): {identify_s:.2f} s")
+    h = result["host"]
+    print(f"host: {h['cpus']} CPUs, load {h['loadavg_1m']:.2f}, Python {h['python']} (shared host: figures are noisy)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""Helpers to run the real services (subprocesses over Zenoh on loopback) from tests."""
+
+from __future__ import annotations
+
+import sys
+import uuid
+from pathlib import Path
+
+from services.launcher import Launcher, mesh_flags
+
+SERVICES = ["evaluator", "twin", "proxy", "plant"]
+
+
+def service_argv(name: str, *, arch: str, clock: str, seed: int, duration: float, model: Path, log: Path,
+                 namespace: str, mesh: dict[str, list[str]], extra: dict[str, list[str]] | None = None) -> list[str]:
+    run = ["--clock", clock, "--seed", str(seed), "--duration", str(duration), "--namespace", namespace,
+           "--ready-timeout", "20"]
+    own = {
+        "plant": [],
+        "proxy": [],
+        "twin": ["--arch", arch, "--model", str(model)],
+        "evaluator": ["--arch", arch, "--model", str(model), "--log", str(log), "--json"],
+    }[name]
+    return [sys.executable, "-m", f"services.{name}", *own, *run, *mesh[name], *((extra or {}).get(name, []))]
+
+
+def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,
+               duration: float = 5.0, order: list[str] | None = None, delay_between_s: float = 0.0,
+               extra: dict[str, list[str]] | None = None, timeout_s: float = 120.0):
+    """Start the four services, wait for the end; return (exit codes, launcher, log path, namespace)."""
+    import time
+
+    namespace = f"t{uuid.uuid4().hex[:10]}"
+    log = tmp / f"{arch}-{clock}.mcap"
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False)
+    for name in order or SERVICES:
+        launcher.start(name, service_argv(name, arch=arch, clock=clock, seed=seed, duration=duration, model=model,
+                                          log=log, namespace=namespace, mesh=mesh, extra=extra))
+        if delay_between_s:
+            time.sleep(delay_between_s)
+    codes = launcher.wait(timeout_s)
+    return codes, launcher, log, namespace
+
+
+def evaluator_json(launcher: Launcher) -> dict:
+    """The JSON result the evaluator printed (with --json) at the end of its output."""
+    import json
+
+    text = "".join(launcher.children["evaluator"].lines)
+    obj, _ = json.JSONDecoder().raw_decode(text[text.index("{\n"):])
+    return obj
