@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install up test lint bench experiment clean
+.PHONY: install up replay test lint bench experiment clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,8 +15,19 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# `make up` variables (each optional): ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS
+UP_FLAGS = $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
+           $(if $(DURATION),--duration $(DURATION)) $(if $(MODEL),--model $(MODEL)) $(if $(LOG),--log $(LOG)) \
+           $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS))
+
 up: install
-	$(VENV)/bin/twinsync experiment
+	$(VENV)/bin/twinsync up $(UP_FLAGS)
+
+# `make replay FILE=run.mcap [ARCH=all] [CLOCK=lockstep] [STREAM=uplink] [SPEED=10] [LOG=out.mcap]`
+replay: install
+	@test -n "$(FILE)" || { echo "make replay: set FILE=path/to/run.mcap" >&2; exit 2; }
+	$(VENV)/bin/twinsync replay $(FILE) $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) \
+	    $(if $(STREAM),--stream $(STREAM)) $(if $(SPEED),--speed $(SPEED)) $(if $(LOG),--log $(LOG))
 
 experiment: install
 	$(VENV)/bin/twinsync experiment $(ARGS)
@@ -30,6 +41,7 @@ lint: install
 
 bench: install
 	$(PY) bench/bench_experiment.py
+	$(PY) bench/bench_services.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info

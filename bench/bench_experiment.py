@@ -33,11 +33,11 @@ def progress(msg: str) -> None:
 def timed(fn: Callable[[], object], repeat: int, label: str) -> list[float]:
     """Wall times (s, perf_counter) of ``repeat`` calls of ``fn``."""
     out = []
-    for i in range(repeat):
+    for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
-        progress(f"{label} {i + 1}/{repeat}: {out[-1] * 1000:.0f} ms")
+    progress(f"{label}: {', '.join(f'{x * 1000:.0f}' for x in out)} ms")
     return out
 
 

@@ -20,7 +20,6 @@ from common.run_log import TOPICS, RunMeta
 from common.sysid import IdentifiedModel, fit_armax
 from common.wire import TruthSample, UplinkSample
 from services import cli_args as ca
-from services.cmd_report import usage_error
 
 UPLINK = TOPICS[UplinkSample]
 TRUTH = TOPICS[TruthSample]
@@ -37,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _usage(msg: str) -> Exception:
-    return usage_error(f"twinsync identify: {msg}")
+    return ca.UsageError(f"twinsync identify: {msg}")
 
 
 def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:

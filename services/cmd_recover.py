@@ -16,7 +16,6 @@ from common.mcap_log import MAGIC, LogError, RunLog, read_log, recover
 from common.run_log import ERROR_TOPIC, TOPICS, RunMeta
 from common.wire import CloudFrame, LinkEvent, TruthSample, TwinSample, UplinkSample
 from services import cli_args as ca
-from services.cmd_report import usage_error
 
 _OP_HEADER, _OP_FOOTER, _OP_CHUNK = 0x01, 0x02, 0x06
 #: topics with one message per sample in a lockstep (or in-process) run; in real time /cloud is per packet
@@ -31,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _usage(msg: str) -> Exception:
-    return usage_error(f"twinsync recover: {msg}")
+    return ca.UsageError(f"twinsync recover: {msg}")
 
 
 def _header_library(path: Path) -> str | None:

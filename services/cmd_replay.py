@@ -86,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         }
         print(f"replay: {args.file} -> {arch} ({args.stream} stream, {args.clock}) -> {out}", file=sys.stderr,
               flush=True)
-        codes = run_all({s: [sys.executable, "-m", f"services.{s}", *cmds[s], *mesh[s]] for s in services})
+        codes = run_all({s: [sys.executable, "-m", f"services.{s}", *cmds[s], *mesh[s]] for s in services},
+                        out=sys.stderr if args.json else None)
         if codes is None:
             return 130
         if any(c != 0 for c in codes.values()):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 from common.experiment import PAPER_RESULTS
@@ -27,24 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR")
 
 
-def usage_error(msg: str) -> Exception:
-    """A ``UsageError`` (one line on stderr, exit 2) that the running ``main`` catches.
-
-    ``python -m services.cli`` runs cli.py as ``__main__``: its ``main`` catches ``__main__.UsageError``, a
-    different class from the ``services.cli.UsageError`` a command imports, which would escape as a traceback.
-    """
-    from services.cli import UsageError
-
-    main = sys.modules.get("__main__")
-    cls = getattr(main, "UsageError", None)
-    if (cls is not UsageError and isinstance(cls, type) and issubclass(cls, Exception)
-            and callable(getattr(main, "build_parser", None)) and isinstance(getattr(main, "COMMANDS", None), dict)):
-        return cls(msg)
-    return UsageError(msg)
-
-
 def _usage(msg: str) -> Exception:
-    return usage_error(f"twinsync report: {msg}")
+    return ca.UsageError(f"twinsync report: {msg}")
 
 
 def _load(path: Path) -> tuple[RunData, dict]:

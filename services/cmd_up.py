@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=ca.model_file, default=None, help="identified model JSON (default: identify)")
     p.add_argument("--log", type=Path, default=None, help="MCAP path (default runs/<time>-<arch>-<clock>.mcap)")
     p.add_argument("--namespace", default="twinsync", help="key prefix (default twinsync)")
-    p.add_argument("--json", action="store_true", help="the evaluator prints the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the run's result as one JSON object on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
 
 
@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     log.parent.mkdir(parents=True, exist_ok=True)
     model_path = log.with_suffix(".model.json")
     if args.model is None:
-        print(f"up: identifying the model (seed {args.seed}, 300 s closed-loop experiment)...", flush=True)
+        ca.progress(f"up: identifying the model (seed {args.seed}, 300 s closed-loop experiment)...")
         model, _ = identify(args.seed)
     else:
         model = args.model
@@ -55,18 +55,21 @@ def run(args: argparse.Namespace) -> int:
         "plant": [],
         "proxy": link,
         "twin": ["--arch", args.arch, "--model", str(model_path)],
-        "evaluator": ["--arch", args.arch, "--model", str(model_path), "--log", str(log), *link]
-                     + (["--json"] if args.json else []),
+        "evaluator": ["--arch", args.arch, "--model", str(model_path), "--log", str(log), *link],
     }
     mesh = mesh_flags(SERVICES)
     codes = run_all({name: [sys.executable, "-m", f"services.{name}", *own[name], *run_flags, *mesh[name]]
-                     for name in SERVICES}, args.timeout)
+                     for name in SERVICES}, args.timeout, out=sys.stderr if args.json else None)
     if codes is None:
-        print(f"up: stopped; the log was finished on shutdown: {log}", flush=True)
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
     bad = {n: c for n, c in codes.items() if c != 0}
     if bad:
-        print(f"up: services failed: {bad}", flush=True)
+        ca.progress(f"up: services failed: {bad}")
         return 1
-    print(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)", flush=True)
+    ca.progress(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)")
+    if args.json:
+        from services.cli import main as cli_main
+
+        return cli_main(["report", str(log), "--json"])
     return 0

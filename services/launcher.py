@@ -29,7 +29,7 @@ class Child:
     lines: list[str] = field(default_factory=list)
 
 
-def _relay(child: Child, colour: bool) -> None:
+def _relay(child: Child, colour: bool, out) -> None:
     width = 9
     tag = f"{child.name:<{width}}|"
     if colour:
@@ -37,17 +37,18 @@ def _relay(child: Child, colour: bool) -> None:
     assert child.proc.stdout is not None
     for line in child.proc.stdout:
         child.lines.append(line)
-        sys.stdout.write(f"{tag} {line}")
-        sys.stdout.flush()
+        out.write(f"{tag} {line}")
+        out.flush()
 
 
 class Launcher:
     """Runs named service commands; ``stop()`` ends every process group within ``grace_s``."""
 
-    def __init__(self, grace_s: float = 4.0, colour: bool | None = None):
+    def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None):
         self.children: dict[str, Child] = {}
         self.grace_s = grace_s
-        self.colour = sys.stdout.isatty() if colour is None else colour
+        self.out = out or sys.stdout  # where the children's prefixed lines go
+        self.colour = self.out.isatty() if colour is None else colour
         self._threads: list[threading.Thread] = []
 
     def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
@@ -57,7 +58,7 @@ class Launcher:
         )
         child = Child(name, proc)
         self.children[name] = child
-        th = threading.Thread(target=_relay, args=(child, self.colour), daemon=True)
+        th = threading.Thread(target=_relay, args=(child, self.colour, self.out), daemon=True)
         th.start()
         self._threads.append(th)
         return child
@@ -115,9 +116,10 @@ def mesh_flags(services: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def run_all(commands: dict[str, list[str]], timeout_s: float | None = None) -> dict[str, int | None] | None:
-    """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None."""
-    launcher = Launcher()
+def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None) -> dict[str, int | None] | None:
+    """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None.
+    The children's output goes to ``out`` (default stdout; stderr keeps stdout clean for --json)."""
+    launcher = Launcher(out=out)
 
     def on_signal(signum, _frame):
         raise KeyboardInterrupt

@@ -1,0 +1,393 @@
+"""The distributed system (four service processes over Zenoh on loopback) against the in-process run.
+
+a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator vs the same twin in process
+   (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
+   and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log).
+b) realtime (~10 s): plant -> twin latency minus the configured link delay, from the run's log: the proxy path
+   (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path
+   (send time of the first twin sample with latest_k >= k - plant send time - delay). Next to it, in the same
+   script run (before and after the runs), a raw Zenoh ping-pong between two processes (64 B payloads, the
+   services' publisher settings).
+
+A script, not a test: no assertions on timing. Shared hosts are noisy; compare figures of the same run only.
+
+    .venv/bin/python bench/bench_services.py [--arch kalman] [--realtime-duration 10] [--json] [--verbose]
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import contextlib
+import json
+import os
+import platform
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from common.experiment import ExperimentConfig, identify, run_twin
+from common.local_loop import simulate
+from common.mcap_log import read_log
+from common.scenario import PAPER
+from common.twins import resolve
+from common.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
+from services.launcher import Launcher, mesh_flags
+
+SERVICES = ["evaluator", "twin", "proxy", "plant"]
+PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
+PAYLOAD_BYTES = 64
+
+
+def progress(msg: str) -> None:
+    print(f"[bench_services] {msg}", file=sys.stderr, flush=True)
+
+
+class _ChildOutput:
+    """Stands in for sys.stdout while the launcher relays the services' output: everything to stderr with
+    --verbose, else only the evaluator's once-a-second live line, warnings and the launcher's own lines."""
+
+    KEEP = ("evaluator: samples", "launcher:", "warning:", "error:", "Error", "Traceback")
+
+    def __init__(self, verbose: bool):
+        self.verbose = verbose
+        self._lock = threading.Lock()
+
+    def write(self, s: str) -> int:
+        if self.verbose or any(k in s for k in self.KEEP):
+            with self._lock:
+                sys.stderr.write(s)
+        return len(s)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
+# -- distributed runs -----------------------------------------------------------------------------------------
+
+def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
+                    verbose: bool, timeout_s: float) -> dict:
+    """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
+    namespace = f"bench{uuid.uuid4().hex[:10]}"
+    log = tmp / f"{arch}-{clock}.mcap"
+    mesh = mesh_flags(SERVICES)
+    run = ["--clock", clock, "--seed", str(seed), "--duration", str(duration), "--namespace", namespace,
+           "--ready-timeout", "30"]
+    own = {"plant": [], "proxy": [], "twin": ["--arch", arch, "--model", str(model_path)],
+           "evaluator": ["--arch", arch, "--model", str(model_path), "--log", str(log), "--json"]}
+    launcher = Launcher(colour=False)
+    with contextlib.redirect_stdout(_ChildOutput(verbose)):
+        t0 = time.perf_counter()
+        try:
+            for name in SERVICES:
+                launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run, *mesh[name]])
+            codes = launcher.wait(timeout_s)
+        except BaseException:
+            launcher.stop()
+            raise
+        wall = time.perf_counter() - t0
+    return {"codes": codes, "wall_s": wall, "log": log, "ok": all(c == 0 for c in codes.values())}
+
+
+def data_phase(log) -> dict:
+    """Plant's first sample (its send time) to the evaluator's last data message (receive time), in s."""
+    up = log.messages("/plant/uplink")
+    truth = log.messages("/plant/truth")
+    first = min(o["sent_ns"] for _, _, o in up) if up else min(lt for lt, _, _ in truth)
+    last = max(lt for topic in ("/plant/truth", "/twin", "/link", "/cloud") for lt, _, _ in log.messages(topic))
+    return {"start_ns": first, "end_ns": last, "seconds": (last - first) / 1e9}
+
+
+def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
+    arch = resolve(args.arch)
+    duration = args.lockstep_duration
+    cfg = ExperimentConfig(seed=0, scenario=PAPER.with_duration(duration))
+    progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch} ...")
+    run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
+                          verbose=args.verbose, timeout_s=duration * 2 + 90)
+    if not run["ok"]:
+        raise SystemExit(f"bench_services: lockstep run failed, exit codes {run['codes']}")
+    log = read_log(run["log"])
+    phase = data_phase(log)
+    twin_msgs = sorted(log.messages("/twin"), key=lambda m: m[2]["k"])
+    samples = len(twin_msgs)
+    progress(f"lockstep done: wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s; in-process ...")
+
+    t0 = time.perf_counter()
+    trace = simulate(cfg.local_loop(), cfg.n_samples)
+    sim_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref = run_twin(cfg, model, trace, arch)
+    twin_s = time.perf_counter() - t0
+    inproc = sim_s + twin_s
+    y_dist = np.array([o["y"] for _, _, o in twin_msgs])
+    identical = bool(len(y_dist) == len(ref.y_twin) and np.array_equal(y_dist, ref.y_twin))
+    return {
+        "arch": arch, "duration_s": duration, "samples": samples, "expected_samples": cfg.n_samples,
+        "distributed_wall_s": run["wall_s"], "distributed_data_phase_s": phase["seconds"],
+        "distributed_samples_per_s": samples / phase["seconds"],
+        "in_process_simulate_s": sim_s, "in_process_twin_s": twin_s, "in_process_total_s": inproc,
+        "in_process_samples_per_s": cfg.n_samples / inproc,
+        "ratio_data_phase_over_in_process": phase["seconds"] / inproc,
+        "ratio_wall_over_in_process": run["wall_s"] / inproc,
+        "twin_output_bit_identical": identical,
+        "messages_logged": sum(log.counts.values()),
+    }
+
+
+def percentiles(xs: list[float]) -> dict:
+    if not xs:
+        return {"n": 0, "median": None, "p99": None, "min": None, "max": None}
+    a = np.asarray(xs, float)
+    return {"n": int(len(a)), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+            "min": float(a.min()), "max": float(a.max())}
+
+
+def realtime_latencies(log, delay_s: float, Ts: float) -> dict:
+    """Per delivered packet: proxy-path and twin-path latency minus the configured delay (ms)."""
+    delay_ns = round(delay_s * 1e9)
+    delivered: dict[int, tuple[int, int]] = {}  # k -> (plant sent_ns, evaluator receipt of its cloud frame)
+    for log_ns, _, frame in log.messages("/cloud"):
+        for p in frame["packets"]:
+            delivered.setdefault(p["k"], (p["sent_ns"], log_ns))
+    twin = sorted((o["k"], o["latest_k"] if o["latest_k"] is not None else -1, o["sent_ns"])
+                  for _, _, o in log.messages("/twin"))
+    twin_k = [t[0] for t in twin]
+    latest = np.maximum.accumulate([t[1] for t in twin]).tolist() if twin else []  # non-decreasing by design
+    proxy_ms, twin_ms, missed_tick = [], [], 0
+    intended = round(delay_s / Ts)  # the tick (after k) a packet is meant to count at
+    for k, (sent_ns, recv_ns) in sorted(delivered.items()):
+        proxy_ms.append((recv_ns - sent_ns - delay_ns) / 1e6)
+        i = bisect.bisect_left(latest, k)
+        if i < len(twin):
+            twin_ms.append((twin[i][2] - sent_ns - delay_ns) / 1e6)
+            missed_tick += twin_k[i] > k + intended
+    lost = sum(1 for _, _, o in log.messages("/link") if o["lost"])
+    # the plant's own lateness against its schedule t0 + k Ts: host scheduling noise seen by every process
+    starts = [o["body"] for _, _, o in log.messages("/control") if o["kind"] == "start"]
+    plant_late_ms = []
+    if starts:
+        t0_ns = int(starts[0]["t0_ns"])
+        plant_late_ms = [(o["sent_ns"] - t0_ns - round(o["k"] * Ts * 1e9)) / 1e6
+                         for _, _, o in log.messages("/plant/uplink")]
+    return {"delivered": len(delivered), "lost": lost, "proxy_path_ms": percentiles(proxy_ms),
+            "twin_path_ms": percentiles(twin_ms), "plant_send_lateness_ms": percentiles(plant_late_ms),
+            "packets_late_for_their_tick": missed_tick, "twin_tick_phase_ms": 0.5 * Ts * 1e3}
+
+
+def realtime_bench(tmp: Path, model_path: Path, args) -> dict:
+    arch = resolve(args.arch)
+    duration = args.realtime_duration
+    progress(f"realtime: {duration:g} s over Zenoh (4 processes), arch {arch} ...")
+    run = run_distributed(tmp, model_path, arch=arch, clock="realtime", duration=duration, seed=0,
+                          verbose=args.verbose, timeout_s=duration + 90)
+    if not run["ok"]:
+        raise SystemExit(f"bench_services: realtime run failed, exit codes {run['codes']}")
+    log = read_log(run["log"])
+    meta = log.metadata.get("run", {})
+    delay_s = float(meta.get("delay_s", 0.040))
+    Ts = float(meta.get("Ts", 0.01))
+    lat = realtime_latencies(log, delay_s, Ts)
+    progress(f"realtime done: wall {run['wall_s']:.2f} s")
+    return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "wall_s": run["wall_s"], **lat}
+
+
+# -- raw Zenoh ping-pong --------------------------------------------------------------------------------------
+
+def echo_main(listen: str) -> int:
+    """Child process: echo every ping back as a pong until stdin closes."""
+    with session_scope(SessionSettings(listen=[listen])) as session:
+        pub = publisher_for(session, PONG_KEY, lossless=True)
+        sub = session.declare_subscriber(PING_KEY, lambda sample: pub.put(sample.payload))
+        try:
+            print("ready", flush=True)
+            sys.stdin.read()
+        finally:
+            sub.undeclare()
+    return 0
+
+
+def ping_pong(n: int, warmup: int) -> dict:
+    """Round trips of 64 B payloads to an echo process (peers on 127.0.0.1, scouting off), in µs."""
+    ep = endpoint(free_port())
+    child = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--echo", ep], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    # a pong that never comes would block recv() forever: give up on the whole script instead
+    watchdog = threading.Timer(60.0, lambda: (progress("ping-pong stuck; aborting"), child.kill(), os._exit(3)))
+    watchdog.daemon = True
+    try:
+        line = child.stdout.readline() if child.stdout else ""
+        if line.strip() != "ready":
+            raise SystemExit(f"bench_services: echo process did not start (got {line!r})")
+        watchdog.start()
+        with session_scope(SessionSettings(connect=[ep])) as session:
+            pub = publisher_for(session, PING_KEY, lossless=True)
+            sub = session.declare_subscriber(PONG_KEY)  # FIFO channel, recv() in this thread
+            try:
+                deadline = time.monotonic() + 10.0
+                while True:  # until the link is up both ways
+                    pub.put(bytes(PAYLOAD_BYTES))
+                    time.sleep(0.02)
+                    if sub.try_recv() is not None:
+                        break
+                    if time.monotonic() > deadline:
+                        raise SystemExit("bench_services: no pong from the echo process within 10 s")
+                time.sleep(0.05)
+                while sub.try_recv() is not None:
+                    pass
+                pad = bytes(PAYLOAD_BYTES - 8)
+                rtt_ns = []
+                for i in range(warmup + n):
+                    payload = struct.pack("<q", i) + pad
+                    t0 = time.perf_counter_ns()
+                    pub.put(payload)
+                    reply = sub.recv()
+                    t1 = time.perf_counter_ns()
+                    if struct.unpack_from("<q", reply.payload.to_bytes())[0] != i:
+                        raise SystemExit("bench_services: ping-pong out of order")
+                    if i >= warmup:
+                        rtt_ns.append(t1 - t0)
+            finally:
+                sub.undeclare()
+    finally:
+        watchdog.cancel()
+        if child.stdin:
+            child.stdin.close()
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+    rtt_us = [x / 1e3 for x in rtt_ns]
+    rtt = percentiles(rtt_us)
+    one_way = percentiles([x / 2 for x in rtt_us])
+    return {"payload_bytes": PAYLOAD_BYTES, "round_trips": n, "warmup": warmup, "rtt_us": rtt, "one_way_us": one_way}
+
+
+# -- output ---------------------------------------------------------------------------------------------------
+
+def host() -> dict:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
+            "machine": platform.machine()}
+
+
+def table(rows: list[tuple[str, ...]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    out = []
+    for i, r in enumerate(rows):
+        out.append("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths,
+                                                                                                    strict=True))))
+        if i == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def _ms(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def print_report(res: dict) -> None:
+    ls = res.get("lockstep")
+    if ls:
+        print(f"a) lockstep, {ls['duration_s']:g} s paper scenario, arch {ls['arch']}: {ls['samples']} samples "
+              f"(of {ls['expected_samples']}), one run each")
+        rows = [("run", "seconds", "samples/s", "x in-process")]
+        rows.append(("in process: simulate + run_twin", f"{ls['in_process_total_s']:.3f}",
+                     f"{ls['in_process_samples_per_s']:,.0f}", "1.0"))
+        rows.append(("  simulate", f"{ls['in_process_simulate_s']:.3f}", "", ""))
+        rows.append(("  run_twin", f"{ls['in_process_twin_s']:.3f}", "", ""))
+        rows.append(("over Zenoh, data phase", f"{ls['distributed_data_phase_s']:.3f}",
+                     f"{ls['distributed_samples_per_s']:,.0f}", f"{ls['ratio_data_phase_over_in_process']:.1f}"))
+        rows.append(("over Zenoh, whole run (start..exit)", f"{ls['distributed_wall_s']:.3f}",
+                     f"{ls['samples'] / ls['distributed_wall_s']:,.0f}", f"{ls['ratio_wall_over_in_process']:.1f}"))
+        print(table(rows))
+        print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"
+              f"; {ls['messages_logged']} messages logged")
+        print()
+    rt = res.get("realtime")
+    if rt or res.get("ping_pong_before") or res.get("ping_pong_after"):
+        print("b) realtime latency beyond the configured delay, and raw Zenoh ping-pong (same script run)")
+        rows = [("path", "n", "median", "p99", "max", "unit")]
+        if rt:
+            for key, label in (("proxy_path_ms", "plant -> proxy -> evaluator (cloud frame) - delay"),
+                               ("twin_path_ms", "plant -> twin publishes a y' using k - delay"),
+                               ("plant_send_lateness_ms", "(plant's own send lateness vs t0 + k Ts)")):
+                s = rt[key]
+                rows.append((label, str(s["n"]), _ms(s["median"]), _ms(s["p99"]), _ms(s["max"]), "ms"))
+        for when, pp in (("before", res.get("ping_pong_before")), ("after", res.get("ping_pong_after"))):
+            if not pp:
+                continue
+            for key, label in (("rtt_us", f"ping-pong round trip, {pp['payload_bytes']} B, {when} runs"),
+                               ("one_way_us", f"ping-pong one way (rtt/2), {when} runs")):
+                s = pp[key]
+                rows.append((label, str(s["n"]), f"{s['median']:.1f}", f"{s['p99']:.1f}", f"{s['max']:.1f}", "us"))
+        print(table(rows))
+        if rt:
+            print(f"realtime run: {rt['duration_s']:g} s, arch {rt['arch']}, delay {rt['delay_s'] * 1e3:g} ms, "
+                  f"{rt['delivered']} packets delivered, {rt['lost']} lost, wall {rt['wall_s']:.1f} s; twin path "
+                  f"includes the twin's tick phase (ticks at t0 + (k + 1/2) Ts, ~{rt['twin_tick_phase_ms']:g} ms "
+                  f"by design); {rt['packets_late_for_their_tick']} packets missed their intended twin tick")
+    h = res["host"]
+    print(f"host: {h['cpus']} CPUs, load {h['loadavg_1m']:.2f} at the end, Python {h['python']}; a shared, "
+          "virtualised host (steal up to ~36 % seen): absolute figures are noisy, compare within one run")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arch", default="kalman", help="twin architecture for both runs (default kalman)")
+    p.add_argument("--lockstep-duration", type=float, default=50.0, help="lockstep scenario length, s (default 50)")
+    p.add_argument("--realtime-duration", type=float, default=10.0, help="realtime run length, s (default 10)")
+    p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
+    p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
+                   help="leave a part out (repeatable)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+    p.add_argument("--verbose", action="store_true", help="relay all service output to stderr")
+    p.add_argument("--keep", action="store_true", help="keep the temporary directory with the logs")
+    p.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)  # internal: the ping-pong echo child
+    args = p.parse_args(argv)
+    if args.echo:
+        return echo_main(args.echo)
+
+    res: dict = {"benchmark": "services_vs_in_process"}
+    tmp = Path(tempfile.mkdtemp(prefix="twinsync-bench-"))
+    try:
+        if "ping" not in args.skip:
+            progress(f"ping-pong: {args.pings} round trips of {PAYLOAD_BYTES} B to an echo process ...")
+            res["ping_pong_before"] = ping_pong(args.pings, warmup=300)
+        if {"lockstep", "realtime"} - set(args.skip):
+            progress("identifying the model (seed 0) ...")
+            model, _ = identify(0)
+            model_path = tmp / "model.json"
+            model.save(model_path)
+            if "lockstep" not in args.skip:
+                res["lockstep"] = lockstep_bench(tmp, model, model_path, args)
+            if "realtime" not in args.skip:
+                res["realtime"] = realtime_bench(tmp, model_path, args)
+            if "ping" not in args.skip:
+                progress("ping-pong again, after the runs ...")
+                res["ping_pong_after"] = ping_pong(args.pings, warmup=300)
+    finally:
+        if args.keep:
+            progress(f"logs kept in {tmp}")
+        else:
+            for f in tmp.iterdir():
+                f.unlink()
+            tmp.rmdir()
+    res["host"] = host()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_report(res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

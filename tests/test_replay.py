@@ -1,0 +1,120 @@
+"""Replay recorded runs into twins (real services over Zenoh) and recover a log cut by a real SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from common.mcap_log import LogError, read_log
+from common.run_log import load_run
+from tests.system import run_system
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory, model_seed0):
+    path = tmp_path_factory.mktemp("model") / "model.json"
+    model_seed0.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory, model_file):
+    tmp = tmp_path_factory.mktemp("rec")
+    codes, _, log, _ = run_system(tmp, model_file, arch="pid-tracking", clock="lockstep", seed=5, duration=8.0)
+    assert set(codes.values()) == {0}, codes
+    return log
+
+
+def replay(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", "replay", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.parametrize("stream", ["uplink", "cloud"])
+def test_replaying_a_lockstep_run_reproduces_the_twin_bit_identically(tmp_path, recording, stream):
+    out = tmp_path / f"replay-{stream}.mcap"
+    r = replay(str(recording), "--stream", stream, "--log", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    original, again = load_run(recording), load_run(out)
+    assert again.arch == original.arch == "pid-tracking"
+    assert np.array_equal(again.y_twin, original.y_twin)
+    assert np.array_equal(again.r, original.r)
+    assert again.meta.source == str(recording)  # the new log names its source
+    assert json.loads(r.stdout)["architectures"] == original.result()["architectures"]
+
+
+def test_replay_into_every_architecture_in_one_command(tmp_path, recording):
+    r = replay(str(recording), "--arch", "all", "--log", str(tmp_path), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    runs = json.loads(r.stdout)["runs"]
+    archs = [next(iter(run["architectures"])) for run in runs]
+    assert archs == ["controller-copy", "kalman", "pid-tracking"]
+    truth = [load_run(run["path"]).r for run in runs]
+    assert all(np.array_equal(truth[0], t) for t in truth)  # the same physical data for every twin
+    errs = {a: run["architectures"][a]["mean_abs_error_true"] for a, run in zip(archs, runs, strict=True)}
+    assert errs["controller-copy"] > errs["kalman"] and errs["controller-copy"] > errs["pid-tracking"]
+
+
+def test_replay_afresh_with_another_impairment_changes_the_loss_pattern(tmp_path, recording):
+    out = tmp_path / "lossy.mcap"
+    r = replay(str(recording), "--loss", "0.3", "--seed", "11", "--log", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    again = load_run(out)
+    assert again.packets_lost > 3 * load_run(recording).packets_lost
+    assert np.array_equal(again.r, load_run(recording).r)
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file at all", None])
+def test_replay_of_a_bad_file_is_one_line_exit_2(tmp_path, content):
+    path = tmp_path / "bad.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    r = replay(str(path))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1, r.stderr
+
+
+def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_file):
+    from services.launcher import Launcher, mesh_flags
+    from tests.system import SERVICES, service_argv
+
+    log = tmp_path / "killed.mcap"
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False)
+    for name in SERVICES:
+        launcher.start(name, service_argv(name, arch="kalman", clock="realtime", seed=0, duration=30.0,
+                                          model=model_file, log=log, namespace="sigkill", mesh=mesh))
+    try:
+        ev = launcher.children["evaluator"]
+        deadline = time.monotonic() + 60
+        while sum("mean|e|" in ln for ln in ev.lines) < 3:  # three live lines: ~3 s of data logged
+            assert time.monotonic() < deadline, "run did not start"
+            time.sleep(0.1)
+        time.sleep(0.7)
+        os.kill(ev.proc.pid, signal.SIGKILL)
+        killed_ns = time.time_ns()
+        ev.proc.wait(10)
+    finally:
+        launcher.stop()
+    with pytest.raises(LogError, match="recover"):
+        read_log(str(log))  # an unfinished file
+    out = tmp_path / "recovered.mcap"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "recover", str(log), "-o", str(out), "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["recovered"] > 0
+    rec = read_log(str(out))  # valid and indexed
+    start = next(o for _, _, o in rec.messages("/control") if o["kind"] == "start")["body"]
+    last_k = max(o["k"] for _, _, o in rec.messages("/plant/truth"))
+    sent_by_kill = (killed_ns - start["t0_ns"]) / 1e9 / start["Ts"]
+    # the chunk is closed at least every second: at most about a second of samples is lost
+    assert sent_by_kill - last_k < 1.5 / start["Ts"], (sent_by_kill, last_k)
+    run = load_run(out)
+    assert len(run.k) > 100
