@@ -2,8 +2,9 @@
 
 Identifies once (``identify(0)``, timed for information), then times ``run_experiment(ExperimentConfig(seed=0),
 model)`` -- one plant simulation plus the controller-copy, kalman and pid-tracking twins and their scoring --
-``--repeat`` times, and the parts separately: the plant simulation (``simulate``) and each twin (``run_twin``)
-on the same trace. Prints min/median, the 2 s budget and budget/median. A script, not a test: no assertions.
+``--repeat`` times, and the parts separately: the plant simulation (``simulate``), each twin (``run_twin``)
+on the same trace and the scoring. Prints min/median, the 2 s budget and budget/median.
+A script, not a test: no assertions.
 
     .venv/bin/python bench/bench_experiment.py [--repeat 5] [--json]
 """
@@ -19,7 +20,7 @@ import sys
 import time
 from collections.abc import Callable
 
-from common.experiment import ExperimentConfig, identify, run_experiment, run_twin
+from common.experiment import ExperimentConfig, identify, run_experiment, run_twin, score
 from common.local_loop import simulate
 from common.twins import PAPER_ARCHS, resolve
 
@@ -30,14 +31,16 @@ def progress(msg: str) -> None:
     print(f"[bench_experiment] {msg}", file=sys.stderr, flush=True)
 
 
-def timed(fn: Callable[[], object], repeat: int, label: str) -> list[float]:
-    """Wall times (s, perf_counter) of ``repeat`` calls of ``fn``."""
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    progress(f"{label}: {', '.join(f'{x * 1000:.0f}' for x in out)} ms")
+def interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, list[float]]:
+    """Wall times (s, perf_counter) of ``repeat`` rounds, each calling every function once in turn, so that
+    slow phases of a noisy host hit all measurements alike."""
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for i in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[name].append(time.perf_counter() - t0)
+        progress(f"round {i + 1}/{repeat}: run_experiment {out[next(iter(fns))][-1] * 1000:.0f} ms")
     return out
 
 
@@ -67,15 +70,18 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = ExperimentConfig(seed=0)
     run_experiment(cfg, model)  # warm-up (imports, first-call caches); not counted
-    total = timed(lambda: run_experiment(cfg, model), args.repeat, "run_experiment")
-
     trace = simulate(cfg.local_loop(), cfg.n_samples)
-    parts: dict[str, list[float]] = {
-        "plant simulation": timed(lambda: simulate(cfg.local_loop(), cfg.n_samples), args.repeat, "simulate"),
+    y_twins = [run_twin(cfg, model, trace, a).y_twin for a in PAPER_ARCHS]
+    fns: dict[str, Callable[[], object]] = {
+        "run_experiment": lambda: run_experiment(cfg, model),
+        "plant simulation": lambda: simulate(cfg.local_loop(), cfg.n_samples),
     }
     for arch in PAPER_ARCHS:
-        name = resolve(arch)
-        parts[f"twin {name}"] = timed(lambda a=arch: run_twin(cfg, model, trace, a), args.repeat, f"run_twin {name}")
+        fns[f"twin {resolve(arch)}"] = lambda a=arch: run_twin(cfg, model, trace, a)
+    fns["scoring (all twins)"] = lambda: [score(trace.t, trace.r, trace.y, y) for y in y_twins]
+    times = interleaved(fns, args.repeat)
+    total = times.pop("run_experiment")
+    parts = times
 
     tot = stats(total)
     part_stats = {k: stats(v) for k, v in parts.items()}
@@ -89,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         "run_experiment": tot,
         "parts": part_stats,
         "parts_median_sum_s": parts_median,
-        "scoring_and_rest_s": tot["median_s"] - parts_median,
+        "unaccounted_s": tot["median_s"] - parts_median,
         "budget_s": BUDGET_S,
         "budget_over_median": BUDGET_S / tot["median_s"],
         "identification_s": identify_s,
@@ -107,9 +113,10 @@ def main(argv: list[str] | None = None) -> int:
                  f"{cfg.n_samples / med:,.0f}"))
     for name, s in part_stats.items():
         rows.append((f"  {name}", f"{s['min_s'] * 1e3:.1f}", f"{s['median_s'] * 1e3:.1f}",
-                     f"{s['median_s'] / med:.0%}", f"{cfg.n_samples / s['median_s']:,.0f}"))
-    rows.append(("  scoring + rest (diff)", "", f"{result['scoring_and_rest_s'] * 1e3:.1f}",
-                 f"{result['scoring_and_rest_s'] / med:.0%}", ""))
+                     f"{s['median_s'] / med:.0%}",
+                     "" if name.startswith("scoring") else f"{cfg.n_samples / s['median_s']:,.0f}"))
+    rows.append(("  unaccounted (total - parts; noise)", "", f"{result['unaccounted_s'] * 1e3:.1f}",
+                 f"{result['unaccounted_s'] / med:.0%}", ""))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for i, r in enumerate(rows):
         print("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))))

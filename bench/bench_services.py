@@ -69,6 +69,9 @@ class _ChildOutput:
     def flush(self) -> None:
         sys.stderr.flush()
 
+    def isatty(self) -> bool:
+        return False
+
 
 # -- distributed runs -----------------------------------------------------------------------------------------
 
@@ -82,8 +85,8 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
            "--ready-timeout", "30"]
     own = {"plant": [], "proxy": [], "twin": ["--arch", arch, "--model", str(model_path)],
            "evaluator": ["--arch", arch, "--model", str(model_path), "--log", str(log), "--json"]}
-    launcher = Launcher(colour=False)
     with contextlib.redirect_stdout(_ChildOutput(verbose)):
+        launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0 = time.perf_counter()
         try:
             for name in SERVICES:

@@ -19,8 +19,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from common.experiment import ExperimentResult, versions
 from common.impairment import Packet
 from common.local_loop import PlantTrace
@@ -93,6 +91,12 @@ def _check_clock(clock: str) -> None:
         raise ValueError(f"clock must be one of {', '.join(CLOCKS)} for an in-process run (got {clock!r})")
 
 
+def _start(meta: RunMeta, log: _Log, n: int) -> Control:
+    """The run's start message, with the body the plant service sends."""
+    return Control(meta.plant, "start", {"t0_ns": log.t0_ns, "n": n, "Ts": meta.Ts, "clock": meta.clock,
+                                         "seed": meta.seed, "scenario": meta.scenario})
+
+
 def _plant_messages(log: _Log, meta: RunMeta, trace: PlantTrace, k: int, L: float) -> None:
     ns = log.tick_ns(k)
     t, u, y, r = float(trace.t[k]), float(trace.u[k]), float(trace.y[k]), float(trace.r[k])
@@ -129,8 +133,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:
         log = _Log(w, cfg.plant.Ts, t0_ns, chunk_period_s)
         start = log.tick_ns(0)
-        log.put(Control(meta.plant, "start", {"arch": name, "clock": clock, "seed": cfg.seed, "samples": n}),
-                start - 1_000_000)
+        log.put(_start(meta, log, n), start - 1_000_000)
         for k in range(n):
             ns = log.tick_ns(k)
             t, u, y, r = float(trace.t[k]), float(trace.u[k]), float(trace.y[k]), float(trace.r[k])
@@ -151,7 +154,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
             log.error(k, t, r, y, y_twin)
             log.end_of_tick(k)
         end = log.tick_ns(n) + _EVAL_NS
-        log.put(Control(meta.plant, "end", {"samples": n, "packets_lost": int(np.sum(run.lost))}), end)
+        log.put(Control(meta.plant, "end", {"n": n, **trace.beam}), end)
         w.add_metadata("summary", {"json": json.dumps(summary, allow_nan=False)})
     return path
 
@@ -179,11 +182,11 @@ def export_trace(trace: PlantTrace, path: str | Path, *, model: IdentifiedModel 
                               metadata={"run": meta.to_record(), "versions": versions()})
     with writer as w:
         log = _Log(w, pc.Ts, t0_ns, chunk_period_s)
-        log.put(Control(meta.plant, "start", {"clock": clock, "seed": seed, "samples": n}), log.tick_ns(0) - 1_000_000)
+        log.put(_start(meta, log, n), log.tick_ns(0) - 1_000_000)
         for k in range(n):
             _plant_messages(log, meta, trace, k, pc.params.L)
             log.end_of_tick(k)
-        log.put(Control(meta.plant, "end", {"samples": n}), log.tick_ns(n))
+        log.put(Control(meta.plant, "end", {"n": n, **trace.beam}), log.tick_ns(n))
     return path
 
 

@@ -103,13 +103,13 @@ def _last_k(log: RunLog) -> dict[str, int]:
 
 
 def _expected_samples(log: RunLog) -> int | None:
-    """Samples the run was to have, from its /control start message (where the writer put it there)."""
+    """Samples the run was to have: ``n`` in the body of its /control start message (as the plant sends it)."""
     if "/control" not in log.topics:
         return None
     for _, _, o in log.messages("/control"):
         body = o.get("body") if isinstance(o, dict) else None
-        if o.get("kind") == "start" and isinstance(body, dict) and type(body.get("samples")) is int:
-            return body["samples"]
+        if o.get("kind") == "start" and isinstance(body, dict) and type(body.get("n")) is int:
+            return body["n"]
     return None
 
 

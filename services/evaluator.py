@@ -18,11 +18,10 @@ from common.run_log import ERROR_SCHEMA, ERROR_TOPIC, TOPIC_OF_TYPE, RunMeta, op
 from common.table import format_table
 from common.wire import MESSAGE_TYPES, Control, TruthSample, TwinSample
 from services import cli_args as ca
-from services.run_args import add_run_arguments, scenario_of
+from services.run_args import add_run_arguments, load_model, scenario_of
 from services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
-from services.twin import load_model
 
-TYPE_OF_KEY_SUFFIX = {"uplink": "uplink", "truth": "truth", "cloud": "cloud", "link": "link", "twin": "twin"}
+DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin"}  # key suffix = message type
 CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 
 
@@ -100,7 +99,7 @@ def body(sh: Shell) -> int:
             if item is not None:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
-                mtype = "control" if suffix.startswith("control/") else TYPE_OF_KEY_SUFFIX.get(suffix)
+                mtype = "control" if suffix.startswith("control/") else suffix if suffix in DATA_KEYS else None
                 msg = sh.decode(key, payload, CLASS_OF_TYPE[mtype]) if mtype else None
                 if mtype is None:
                     sh.count_bad(key, "not a twinsync key")

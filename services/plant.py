@@ -17,7 +17,7 @@ from common.plant import PlantConfig
 from common.seeds import rng_for
 from common.wire import Control, TruthSample, UplinkSample
 from services.run_args import add_run_arguments, scenario_of
-from services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
+from services.runtime import ServiceParser, Shell, add_common_arguments, run_service
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
@@ -58,13 +58,7 @@ def body(sh: Shell) -> int:
     beam = loop.plant.beam.as_dict()
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n, **beam}))
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
-    deadline = time.monotonic() + args.done_timeout
-    while time.monotonic() < deadline:
-        item = get(ctl)
-        if item and sh.decode(item[0], item[1], Control):
-            return 0
-    print("plant: no 'done' from the evaluator in time", file=sys.stderr)
-    return 1
+    return 0 if sh.wait_done(ctl, args.done_timeout) else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,7 @@ from common.mcap_log import LogError, read_log
 from common.run_log import TOPICS
 from common.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, from_obj
 from services.run_args import CLOCKS
-from services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
+from services.runtime import ServiceParser, Shell, add_common_arguments, run_service
 
 STREAMS = ("uplink", "cloud")
 START_LEAD_S = 0.2
@@ -88,13 +88,7 @@ def body(sh: Shell) -> int:
         for msg in msgs:
             sh.publish(key_of[type(msg)], msg)
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n}))
-    deadline = time.monotonic() + args.done_timeout
-    while time.monotonic() < deadline:
-        item = get(ctl)
-        if item and sh.decode(item[0], item[1], Control):
-            return 0
-    print("replay: no 'done' from the evaluator in time", file=sys.stderr)
-    return 1
+    return 0 if sh.wait_done(ctl, args.done_timeout) else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from common.experiment import identify
 from common.scenario import Scenario, load_scenario
+from common.sysid import IdentifiedModel
 from services import cli_args as ca
 
 CLOCKS = ("realtime", "lockstep")
@@ -30,3 +32,14 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             raise SystemExit("error: --duration must be > 0")
         sc = sc.with_duration(args.duration)
     return sc
+
+
+def load_model(path: str | None, seed: int, who: str) -> IdentifiedModel:
+    """The model file given, or (none given) one identified afresh for ``seed``."""
+    if path:
+        try:
+            return IdentifiedModel.load(path)
+        except ValueError as exc:
+            raise SystemExit(f"{who}: {exc}") from None
+    print(f"{who}: no --model, identifying one (seed {seed})", flush=True)
+    return identify(seed)[0]

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from common.wire import Keys, WireError, decode, encode
+from common.wire import Control, Keys, WireError, decode, encode
 from common.zenoh_session import MissingServices, SessionSettings, announce, open_session, publisher_for, wait_for
 
 SERVICES = ("plant", "proxy", "twin", "evaluator")
@@ -102,6 +102,16 @@ class Shell:
             wait_for(self.session, self.keys, services, self.args.ready_timeout)
         except MissingServices as exc:
             raise SystemExit(f"{self.name}: {exc}") from None
+
+    def wait_done(self, ctl: queue.Queue, timeout_s: float) -> bool:
+        """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            item = get(ctl)
+            if item and (msg := self.decode(item[0], item[1], Control)) is not None and msg.kind == "done":
+                return True
+        print(f"{self.name}: no 'done' from the evaluator in {timeout_s:g} s", file=sys.stderr)
+        return False
 
     def decode(self, key: str, payload: bytes, expected: type | None = None):
         """Decoded message, or None (counted, one-line warning) for a malformed one or another plant's."""

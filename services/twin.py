@@ -11,14 +11,12 @@ from __future__ import annotations
 import sys
 import time
 
-from common.experiment import identify
 from common.impairment import Packet
 from common.plant import PlantConfig
-from common.sysid import IdentifiedModel
 from common.twins import TwinContext, make_twin
 from common.wire import CloudFrame, Control, TwinSample
 from services import cli_args as ca
-from services.run_args import add_run_arguments, scenario_of
+from services.run_args import add_run_arguments, load_model, scenario_of
 from services.runtime import ServiceParser, Shell, add_common_arguments, get, get_nowait, run_service
 
 TICK_PHASE = 0.5  # realtime: the twin's tick k happens at t0 + (k + TICK_PHASE) Ts
@@ -32,16 +30,6 @@ def parser() -> ServiceParser:
     add_run_arguments(p)
     add_common_arguments(p)
     return p
-
-
-def load_model(path: str | None, seed: int, who: str) -> IdentifiedModel:
-    if path:
-        try:
-            return IdentifiedModel.load(path)
-        except ValueError as exc:
-            raise SystemExit(f"{who}: {exc}") from None
-    print(f"{who}: no --model, identifying one (seed {seed})", flush=True)
-    return identify(seed)[0]
 
 
 def body(sh: Shell) -> int:

@@ -298,3 +298,10 @@ def test_identify_from_log_without_uplink(logs, tmp_path):
 def test_identify_from_cannot_be_combined_with_seed(ident_log, tmp_path):
     path, _, _ = ident_log
     one_line_error(twinsync("identify", "--from", str(path), "--seed", "3"), "cannot be combined")
+
+
+def test_help_of_the_log_commands():
+    for args, needle in ((["report", "--help"], "--plot"), (["recover", "--help"], "-o OUT.mcap"),
+                         (["identify", "--help"], "--from LOG.mcap")):
+        r = twinsync(*args)
+        assert r.returncode == 0 and "usage" in r.stdout and needle in r.stdout, r.stdout + r.stderr

@@ -44,8 +44,8 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     # `twinsync report` on the log gives the same numbers exactly
     r = subprocess.run([sys.executable, "-m", "services.cli", "report", str(log), "--json"], capture_output=True,
                        text=True, timeout=60)
-    if r.returncode == 0:
-        assert json.loads(r.stdout)["architectures"] == ref.metrics
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["architectures"] == ref.metrics
 
 
 def test_realtime_run_is_close_to_the_in_process_run(tmp_path, model_file, model_seed0):
@@ -161,3 +161,17 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
     ref = run_experiment(ExperimentConfig(seed=2, scenario=PAPER.with_duration(20.0)), model_seed0, ("kalman",))
     assert evaluator_json(launcher)["architectures"] == ref.metrics
     assert math.isfinite(ref.metrics["kalman"]["mean_abs_error_true"])
+
+
+def test_make_up_with_a_short_scenario(tmp_path, model_file):
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    log = tmp_path / "up.mcap"
+    r = subprocess.run(["make", "-s", "up", "DURATION=2", "CLOCK=lockstep", "ARCH=III", f"MODEL={model_file}",
+                        f"LOG={log}"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    for service in ("plant", "proxy", "twin", "evaluator"):
+        assert f"{service:<9}|" in r.stdout  # prefixed, readable logs of every service
+    assert "pid-tracking" in r.stdout and str(log) in r.stdout + r.stderr
+    assert read_log(str(log)).counts["/twin"] == 200
