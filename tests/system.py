@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import uuid
 from pathlib import Path
@@ -50,3 +51,20 @@ def evaluator_json(launcher: Launcher) -> dict:
     text = "".join(launcher.children["evaluator"].lines)
     obj, _ = json.JSONDecoder().raw_decode(text[text.index("{\n"):])
     return obj
+
+
+def twinsync(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the ``twinsync`` command (as ``python -m services.cli``) and capture its output."""
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
+    """Assert a bad-input failure: exit 2, no traceback, one stderr line holding every needle."""
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]

@@ -1,13 +1,8 @@
 import json
-import subprocess
-import sys
 
 import pytest
 
-
-def twinsync(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=120)
+from tests.system import one_line_error, twinsync
 
 
 @pytest.mark.parametrize(
@@ -23,18 +18,13 @@ def twinsync(*args, cwd=None):
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle):
-    r = twinsync(*args)
-    assert r.returncode == 2
-    assert "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and needle in lines[0], r.stderr
+    one_line_error(twinsync(*args), needle)
 
 
 def test_corrupt_model_file_is_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "model.json"
     bad.write_text("{garbage")
-    r = twinsync("experiment", "--model", str(bad))
-    assert r.returncode == 2 and "not valid JSON" in r.stderr and "Traceback" not in r.stderr
+    one_line_error(twinsync("experiment", "--model", str(bad)), "not valid JSON")
 
 
 def test_identify_then_experiment_json(tmp_path):

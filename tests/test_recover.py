@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,23 +15,10 @@ from common.experiment import ExperimentConfig, run_experiment
 from common.log_export import export_experiment
 from common.mcap_log import LogError, read_log
 from common.run_log import load_run
+from tests.system import one_line_error, twinsync
 
 PER_SAMPLE = ("/plant/uplink", "/plant/truth", "/link", "/twin", "/error", "/cloud")
 TICKS_PER_CHUNK = 100
-
-
-def twinsync(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=300)
-
-
-def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
-    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
-    assert "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, r.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -14,7 +13,7 @@ import pytest
 
 from common.mcap_log import LogError, read_log
 from common.run_log import load_run
-from tests.system import run_system
+from tests.system import one_line_error, run_system, twinsync
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +32,7 @@ def recording(tmp_path_factory, model_file):
 
 
 def replay(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", "replay", *args], capture_output=True, text=True,
-                          timeout=300)
+    return twinsync("replay", *args)
 
 
 @pytest.mark.parametrize("stream", ["uplink", "cloud"])
@@ -76,9 +74,7 @@ def test_replay_of_a_bad_file_is_one_line_exit_2(tmp_path, content):
     path = tmp_path / "bad.mcap"
     if content is not None:
         path.write_bytes(content)
-    r = replay(str(path))
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1, r.stderr
+    one_line_error(replay(str(path)), "replay")
 
 
 def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_file):
@@ -106,8 +102,7 @@ def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_f
     with pytest.raises(LogError, match="recover"):
         read_log(str(log))  # an unfinished file
     out = tmp_path / "recovered.mcap"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "recover", str(log), "-o", str(out), "--json"],
-                       capture_output=True, text=True, timeout=60)
+    r = twinsync("recover", str(log), "-o", str(out), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["recovered"] > 0
     rec = read_log(str(out))  # valid and indexed

@@ -18,7 +18,7 @@ from common.experiment import ExperimentConfig, run_experiment
 from common.mcap_log import read_log
 from common.run_log import load_run
 from common.scenario import PAPER
-from tests.system import evaluator_json, run_system
+from tests.system import evaluator_json, run_system, twinsync
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +42,7 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     assert live["architectures"] == ref.metrics  # the live numbers, exactly
     assert live["packets_lost"] == int(ref.runs[arch].lost.sum())
     # `twinsync report` on the log gives the same numbers exactly
-    r = subprocess.run([sys.executable, "-m", "services.cli", "report", str(log), "--json"], capture_output=True,
-                       text=True, timeout=60)
+    r = twinsync("report", str(log), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["architectures"] == ref.metrics
 

@@ -1,0 +1,384 @@
+"""Replay and report speed: how fast recorded runs go back through the services, and how fast a long log is scored.
+
+1) replay as fast as possible: a 50 s lockstep run is recorded with the real services (plant -> proxy -> twin ->
+   evaluator over Zenoh, arch kalman), then replayed with ``twinsync replay REC --clock lockstep --stream cloud``
+   and ``--stream uplink`` into kalman, one run each. Per run: the data phase (first to last message on
+   /plant/truth, /plant/uplink, /link, /cloud, /twin by log time in the run's own log) and the whole command's
+   wall time (process start to exit: service start-up, the replay reading its source, the final report);
+   samples/s, messages republished by the replay per s and messages logged by the evaluator (all topics) per s.
+   Next to it, a plain read of the same recording with the mcap library (``make_reader(f).iter_messages(
+   log_time_order=False)``): decoding nothing, with ``json.loads`` of every message, and ``read_log``.
+2) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``common.log_export`` from an
+   in-process kalman run of ``PAPER.with_duration(600)``: the command's wall time as a subprocess, next to its
+   interpreter start-up (``twinsync report --help``) and the in-process split: ``read_log``, ``load_run``'s
+   alignment (given the read log) and the scoring (``RunData.result``).
+
+A script, not a test: no assertions on timing. Shared hosts are noisy; compare figures of the same run only.
+
+    .venv/bin/python bench/bench_replay.py [--duration 50] [--report-duration 600] [--json] [--verbose]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+from mcap.reader import make_reader
+
+from common import run_log as run_log_module
+from common.experiment import ExperimentConfig, identify, run_experiment
+from common.log_export import export_experiment
+from common.mcap_log import read_log
+from common.run_log import load_run
+from common.scenario import PAPER
+from services.launcher import Launcher, mesh_flags
+
+SERVICES = ["evaluator", "twin", "proxy", "plant"]
+DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
+REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
+ARCH = "kalman"
+
+
+def progress(msg: str) -> None:
+    print(f"[bench_replay] {msg}", file=sys.stderr, flush=True)
+
+
+class _ChildOutput:
+    """Where the launcher relays the services' lines: all to stderr with --verbose, else only the evaluator's
+    live line, warnings and errors."""
+
+    KEEP = ("evaluator: samples", "launcher:", "warning:", "error:", "Error", "Traceback")
+
+    def __init__(self, verbose: bool):
+        self.verbose = verbose
+        self._lock = threading.Lock()
+
+    def write(self, s: str) -> int:
+        if self.verbose or any(k in s for k in self.KEEP):
+            with self._lock:
+                sys.stderr.write(s)
+        return len(s)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+def twinsync_cmd() -> list[str]:
+    exe = Path(sys.executable).parent / "twinsync"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "services.cli"]
+
+
+# -- 1) replay ------------------------------------------------------------------------------------------------
+
+def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
+    """A lockstep run of the four services (evaluator first); wall time from the first start to the last exit."""
+    log = tmp / f"recording-{ARCH}-lockstep.mcap"
+    mesh = mesh_flags(SERVICES)
+    run = ["--clock", "lockstep", "--seed", "0", "--duration", str(duration),
+           "--namespace", f"bench{uuid.uuid4().hex[:10]}", "--ready-timeout", "30"]
+    own = {"plant": [], "proxy": [], "twin": ["--arch", ARCH, "--model", str(model_path)],
+           "evaluator": ["--arch", ARCH, "--model", str(model_path), "--log", str(log), "--json"]}
+    launcher = Launcher(colour=False, out=_ChildOutput(verbose))
+    t0 = time.perf_counter()
+    try:
+        for name in SERVICES:
+            launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run, *mesh[name]])
+        codes = launcher.wait(duration * 2 + 90)
+    except BaseException:
+        launcher.stop()
+        raise
+    wall = time.perf_counter() - t0
+    if any(c != 0 for c in codes.values()):
+        raise SystemExit(f"bench_replay: recording run failed, exit codes {codes}")
+    return {"log": log, "wall_s": wall}
+
+
+def data_phase(log) -> float:
+    """First to last message on the data topics, by log time, s."""
+    times = [lt for topic in DATA_TOPICS if topic in log.topics for lt, _, _ in log.messages(topic)]
+    return (max(times) - min(times)) / 1e9
+
+
+def run_figures(path: Path, wall_s: float, replayed: int | None) -> dict:
+    log = read_log(path)
+    phase = data_phase(log)
+    samples = log.counts.get("/twin", 0)
+    logged = sum(log.counts.values())
+    return {"log": str(path), "wall_s": wall_s, "data_phase_s": phase, "samples": samples,
+            "samples_per_s": samples / phase, "messages_logged": logged, "logged_messages_per_s": logged / phase,
+            "messages_replayed": replayed, "replayed_messages_per_s": None if replayed is None else replayed / phase}
+
+
+def replay(tmp: Path, rec: Path, stream: str, replayed: int, verbose: bool) -> dict:
+    out = tmp / f"replay-{stream}-{ARCH}.mcap"
+    cmd = [*twinsync_cmd(), "replay", str(rec), "--arch", ARCH, "--clock", "lockstep", "--stream", stream,
+           "--log", str(out), "--json"]
+    progress(f"replay --stream {stream} -> {ARCH} ...")
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=300)  # cwd: it writes runs/ there
+    wall = time.perf_counter() - t0
+    if verbose:
+        sys.stderr.write(r.stderr)
+    if r.returncode != 0:
+        raise SystemExit(f"bench_replay: replay --stream {stream} failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    res = run_figures(out, wall, replayed)
+    res["command"] = " ".join(["twinsync", *cmd[len(twinsync_cmd()):]])
+    progress(f"replay --stream {stream}: wall {wall:.2f} s, data phase {res['data_phase_s']:.2f} s")
+    return res
+
+
+def plain_reads(path: Path, repeat: int) -> dict:
+    """Best-of-``repeat`` times of reading every message of ``path``: raw, with json.loads, with read_log."""
+
+    def raw() -> int:
+        n = 0
+        with open(path, "rb") as f:
+            for _ in make_reader(f).iter_messages(log_time_order=False):
+                n += 1
+        return n
+
+    def decoded() -> int:
+        n = 0
+        loads = json.loads
+        with open(path, "rb") as f:
+            for _schema, _channel, message in make_reader(f).iter_messages(log_time_order=False):
+                loads(message.data)
+                n += 1
+        return n
+
+    def repo_reader() -> int:
+        return sum(read_log(path).counts.values())
+
+    out = {}
+    for name, fn in (("mcap_raw", raw), ("mcap_json_loads", decoded), ("read_log", repo_reader)):
+        times, n = [], 0
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            n = fn()
+            times.append(time.perf_counter() - t0)
+        out[name] = {"messages": n, "best_s": min(times), "median_s": float(np.median(times)),
+                     "messages_per_s": n / min(times)}
+    return out
+
+
+def replay_bench(tmp: Path, model_path: Path, args) -> dict:
+    progress(f"recording: {args.duration:g} s lockstep run over Zenoh (4 processes), arch {ARCH} ...")
+    rec = record(tmp, model_path, args.duration, args.verbose)
+    live = run_figures(rec["log"], rec["wall_s"], None)
+    progress(f"recorded: wall {live['wall_s']:.2f} s, data phase {live['data_phase_s']:.2f} s")
+    counts = read_log(rec["log"]).counts
+    original = load_run(rec["log"])
+    runs = {}
+    for stream in ("cloud", "uplink"):
+        runs[stream] = replay(tmp, rec["log"], stream, sum(counts.get(t, 0) for t in REPLAYED[stream]), args.verbose)
+        again = load_run(runs[stream]["log"])
+        runs[stream]["twin_output_bit_identical"] = bool(np.array_equal(again.y_twin, original.y_twin))
+    progress(f"plain reads of the recording (best of {args.repeat}) ...")
+    reads = plain_reads(rec["log"], args.repeat)
+    return {"arch": ARCH, "duration_s": args.duration, "recording": {
+        "source": "recorded live: plant, proxy, twin, evaluator over Zenoh, clock lockstep",
+        "bytes": rec["log"].stat().st_size, "messages": sum(counts.values()), "counts": counts, **live},
+        "replays": runs, "plain_reads": reads}
+
+
+# -- 2) report ------------------------------------------------------------------------------------------------
+
+def report_bench(tmp: Path, model, args) -> dict:
+    duration = args.report_duration
+    cfg = ExperimentConfig(seed=0, scenario=PAPER.with_duration(duration))
+    progress(f"report: in-process {duration:g} s run ({cfg.n_samples} samples), arch {ARCH} ...")
+    t0 = time.perf_counter()
+    result = run_experiment(cfg, model, archs=(ARCH,))
+    experiment_s = time.perf_counter() - t0
+    path = tmp / f"report-{duration:g}s-{ARCH}.mcap"
+    progress(f"report: exporting it with common.log_export ({experiment_s:.1f} s for the run) ...")
+    t0 = time.perf_counter()
+    export_experiment(result, ARCH, path, clock="lockstep")
+    export_s = time.perf_counter() - t0
+
+    progress(f"report: twinsync report --json (subprocess), after --help for the start-up ({export_s:.1f} s export)")
+    t0 = time.perf_counter()
+    h = subprocess.run([*twinsync_cmd(), "report", "--help"], cwd=tmp, capture_output=True, text=True, timeout=120)
+    startup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    r = subprocess.run([*twinsync_cmd(), "report", str(path), "--json"], cwd=tmp, capture_output=True, text=True,
+                       timeout=300)
+    command_s = time.perf_counter() - t0
+    if r.returncode != 0 or h.returncode != 0:
+        raise SystemExit(f"bench_replay: twinsync report failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    reported = json.loads(r.stdout)
+
+    progress("report: in process: read_log, load_run alignment, scoring ...")
+    t0 = time.perf_counter()
+    log = read_log(path, required_topics=run_log_module.REQUIRED_TOPICS)
+    read_s = time.perf_counter() - t0
+    with mock.patch.object(run_log_module, "read_log", lambda *_a, **_k: log):  # load_run minus its read
+        t0 = time.perf_counter()
+        run = load_run(path)
+        align_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = run.result()
+    score_s = time.perf_counter() - t0
+    messages = sum(log.counts.values())
+    return {"arch": ARCH, "duration_s": duration, "samples": len(run.k), "bytes": path.stat().st_size,
+            "messages": messages, "source": "common.log_export.export_experiment of an in-process run",
+            "build_experiment_s": experiment_s, "build_export_s": export_s,
+            "command_wall_s": command_s, "startup_help_wall_s": startup_s,
+            "read_log_s": read_s, "align_s": align_s, "score_s": score_s,
+            "in_process_total_s": read_s + align_s + score_s,
+            "read_log_messages_per_s": messages / read_s,
+            "command_samples": reported.get("samples"),
+            "same_result_as_in_process": reported["architectures"] == _finite(res["architectures"])}
+
+
+def _finite(obj):
+    """``obj`` with non-finite floats as None, as ``twinsync report --json`` prints them."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+# -- output ---------------------------------------------------------------------------------------------------
+
+def host() -> dict:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
+            "machine": platform.machine()}
+
+
+def table(rows: list[tuple[str, ...]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    out = []
+    for i, r in enumerate(rows):
+        out.append("  ".join(c.ljust(w) if j == 0 else c.rjust(w)
+                             for j, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip())
+        if i == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def _rate(v: float | None) -> str:
+    return "-" if v is None else f"{v:,.0f}"
+
+
+def print_report(res: dict) -> None:
+    rb = res.get("replay")
+    if rb:
+        rec = rb["recording"]
+        print(f"1) replay as fast as possible: a {rb['duration_s']:g} s lockstep run recorded live (plant, proxy, "
+              f"twin, evaluator over Zenoh, arch {rb['arch']}): {rec['samples']} samples, {rec['messages']:,} "
+              f"messages, {rec['bytes'] / 1e6:.2f} MB; one run each")
+        rows = [("run", "data phase s", "whole cmd s", "samples/s", "replayed msg/s", "logged msg/s")]
+        rows.append(("live lockstep run (the recording)", f"{rec['data_phase_s']:.3f}", f"{rec['wall_s']:.3f}",
+                     _rate(rec["samples_per_s"]), "-", _rate(rec["logged_messages_per_s"])))
+        for stream, run in rb["replays"].items():
+            label = f"replay --stream {stream} -> {rb['arch']}" + (" (+ proxy)" if stream == "uplink" else "")
+            rows.append((label, f"{run['data_phase_s']:.3f}", f"{run['wall_s']:.3f}", _rate(run["samples_per_s"]),
+                         _rate(run["replayed_messages_per_s"]), _rate(run["logged_messages_per_s"])))
+        print(table(rows))
+        parts = [f"--stream {s}: {r['messages_replayed']:,} republished ({' '.join(REPLAYED[s])}), "
+                 f"{r['messages_logged']:,} logged, twin output bit-identical to the recording: "
+                 f"{'yes' if r['twin_output_bit_identical'] else 'NO'}" for s, r in rb["replays"].items()]
+        print("data phase: first to last message on " + ", ".join(DATA_TOPICS) + " by log time in the run's own log; "
+              "whole cmd: process start to exit (replay: service start-up, reading the source, the final report)")
+        print("replayed msg/s: messages republished by the replay service / data phase; logged msg/s: all messages "
+              "in the run's new log / data phase")
+        for p in parts:
+            print("  " + p)
+        print()
+        reads = rb["plain_reads"]
+        rows = [("plain read of the recording (same file)", "messages", "best s", "median s", "messages/s")]
+        for key, label in (("mcap_raw", "mcap iter_messages(log_time_order=False), no decoding"),
+                           ("mcap_json_loads", "  ... + json.loads of every message"),
+                           ("read_log", "common.mcap_log.read_log (what replay and report use)")):
+            s = reads[key]
+            rows.append((label, f"{s['messages']:,}", f"{s['best_s']:.3f}", f"{s['median_s']:.3f}",
+                         _rate(s["messages_per_s"])))
+        print(table(rows))
+        print()
+    rp = res.get("report")
+    if rp:
+        print(f"2) twinsync report on a {rp['duration_s']:g} s, 100 Hz log ({rp['samples']:,} samples, arch "
+              f"{rp['arch']}): exported with common.log_export from an in-process run; {rp['bytes'] / 1e6:.2f} MB, "
+              f"{rp['messages']:,} messages; one run each")
+        n = rp["samples"]
+        rows = [("step", "seconds", "samples/s")]
+        rows.append(("twinsync report LOG --json (subprocess, wall)", f"{rp['command_wall_s']:.3f}",
+                     _rate(n / rp["command_wall_s"])))
+        rows.append(("  start-up alone: twinsync report --help (wall)", f"{rp['startup_help_wall_s']:.3f}", ""))
+        rows.append(("in process: read_log", f"{rp['read_log_s']:.3f}", _rate(n / rp["read_log_s"])))
+        rows.append(("in process: load_run alignment (given the read log)", f"{rp['align_s']:.3f}",
+                     _rate(n / rp["align_s"])))
+        rows.append(("in process: scoring (RunData.result)", f"{rp['score_s']:.3f}", _rate(n / rp["score_s"])))
+        rows.append(("in process: total", f"{rp['in_process_total_s']:.3f}", _rate(n / rp["in_process_total_s"])))
+        print(table(rows))
+        print(f"read_log: {rp['read_log_messages_per_s']:,.0f} messages/s; the command's result equals the "
+              f"in-process one: {'yes' if rp['same_result_as_in_process'] else 'NO'}; building the log took "
+              f"{rp['build_experiment_s']:.1f} s (run) + {rp['build_export_s']:.1f} s (export)")
+    h = res["host"]
+    print(f"host: {h['cpus']} CPUs, load {h['loadavg_1m']:.2f} at the end, Python {h['python']}; a shared, "
+          "virtualised host: absolute figures are noisy, compare within one run")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=50.0, help="recorded lockstep run, s (default 50)")
+    p.add_argument("--report-duration", type=float, default=600.0, help="scenario of the report log, s (default 600)")
+    p.add_argument("--repeat", type=int, default=3, help="repetitions of each plain read (best of; default 3)")
+    p.add_argument("--skip", action="append", default=[], choices=["replay", "report"],
+                   help="leave a part out (repeatable)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
+    p.add_argument("--verbose", action="store_true", help="relay all service output to stderr")
+    p.add_argument("--keep", action="store_true", help="keep the temporary directory with the logs")
+    args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error("--repeat must be >= 1")
+
+    res: dict = {"benchmark": "replay_and_report"}
+    tmp = Path(tempfile.mkdtemp(prefix="twinsync-bench-replay-"))
+    t_start = time.perf_counter()
+    try:
+        progress("identifying the model (seed 0) ...")
+        model, _ = identify(0)
+        model_path = tmp / "model.json"
+        model.save(model_path)
+        if "replay" not in args.skip:
+            res["replay"] = replay_bench(tmp, model_path, args)
+        if "report" not in args.skip:
+            res["report"] = report_bench(tmp, model, args)
+    finally:
+        if args.keep:
+            progress(f"logs kept in {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    res["host"] = host()
+    res["total_s"] = time.perf_counter() - t_start
+    progress(f"done in {res['total_s']:.0f} s")
+    if args.json:
+        print(json.dumps(res, indent=2, default=str))
+    else:
+        print_report(res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
