@@ -42,6 +42,7 @@ lint: install
 bench: install
 	$(PY) bench/bench_experiment.py
 	$(PY) bench/bench_services.py
+	$(PY) bench/bench_replay.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info

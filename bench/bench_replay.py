@@ -94,6 +94,7 @@ def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
     own = {"plant": [], "proxy": [], "twin": ["--arch", ARCH, "--model", str(model_path)],
            "evaluator": ["--arch", ARCH, "--model", str(model_path), "--log", str(log), "--json"]}
     launcher = Launcher(colour=False, out=_ChildOutput(verbose))
+    start_ns = time.time_ns()
     t0 = time.perf_counter()
     try:
         for name in SERVICES:
@@ -103,25 +104,31 @@ def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
         launcher.stop()
         raise
     wall = time.perf_counter() - t0
+    end_ns = time.time_ns()
     if any(c != 0 for c in codes.values()):
         raise SystemExit(f"bench_replay: recording run failed, exit codes {codes}")
-    return {"log": log, "wall_s": wall}
+    return {"log": log, "wall_s": wall, "start_ns": start_ns, "end_ns": end_ns}
 
 
-def data_phase(log) -> float:
-    """First to last message on the data topics, by log time, s."""
+def data_phase(log) -> tuple[int, int]:
+    """Log times (Unix ns) of the first and the last message on the data topics."""
     times = [lt for topic in DATA_TOPICS if topic in log.topics for lt, _, _ in log.messages(topic)]
-    return (max(times) - min(times)) / 1e9
+    return min(times), max(times)
 
 
-def run_figures(path: Path, wall_s: float, replayed: int | None) -> dict:
+def run_figures(path: Path, wall_s: float, start_ns: int, end_ns: int, replayed: int | None) -> dict:
+    """Figures of one run from its log; start/end_ns: the command's start and exit (time.time_ns, the clock
+    the evaluator stamps log times with, same host)."""
     log = read_log(path)
-    phase = data_phase(log)
+    first, last = data_phase(log)
+    phase = (last - first) / 1e9
     samples = log.counts.get("/twin", 0)
     logged = sum(log.counts.values())
-    return {"log": str(path), "wall_s": wall_s, "data_phase_s": phase, "samples": samples,
-            "samples_per_s": samples / phase, "messages_logged": logged, "logged_messages_per_s": logged / phase,
-            "messages_replayed": replayed, "replayed_messages_per_s": None if replayed is None else replayed / phase}
+    return {"log": str(path), "wall_s": wall_s, "data_phase_s": phase, "before_data_s": (first - start_ns) / 1e9,
+            "after_data_s": (end_ns - last) / 1e9, "samples": samples, "samples_per_s": samples / phase,
+            "samples_per_wall_s": samples / wall_s, "messages_logged": logged, "logged_messages_per_s": logged / phase,
+            "messages_replayed": replayed, "replayed_messages_per_s": None if replayed is None else replayed / phase,
+            "counts": log.counts}
 
 
 def replay(tmp: Path, rec: Path, stream: str, replayed: int, verbose: bool) -> dict:
@@ -129,14 +136,16 @@ def replay(tmp: Path, rec: Path, stream: str, replayed: int, verbose: bool) -> d
     cmd = [*twinsync_cmd(), "replay", str(rec), "--arch", ARCH, "--clock", "lockstep", "--stream", stream,
            "--log", str(out), "--json"]
     progress(f"replay --stream {stream} -> {ARCH} ...")
+    start_ns = time.time_ns()
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=300)  # cwd: it writes runs/ there
     wall = time.perf_counter() - t0
+    end_ns = time.time_ns()
     if verbose:
         sys.stderr.write(r.stderr)
     if r.returncode != 0:
         raise SystemExit(f"bench_replay: replay --stream {stream} failed ({r.returncode}):\n{r.stderr[-3000:]}")
-    res = run_figures(out, wall, replayed)
+    res = run_figures(out, wall, start_ns, end_ns, replayed)
     res["command"] = " ".join(["twinsync", *cmd[len(twinsync_cmd()):]])
     progress(f"replay --stream {stream}: wall {wall:.2f} s, data phase {res['data_phase_s']:.2f} s")
     return res
@@ -179,9 +188,9 @@ def plain_reads(path: Path, repeat: int) -> dict:
 def replay_bench(tmp: Path, model_path: Path, args) -> dict:
     progress(f"recording: {args.duration:g} s lockstep run over Zenoh (4 processes), arch {ARCH} ...")
     rec = record(tmp, model_path, args.duration, args.verbose)
-    live = run_figures(rec["log"], rec["wall_s"], None)
+    live = run_figures(rec["log"], rec["wall_s"], rec["start_ns"], rec["end_ns"], None)
     progress(f"recorded: wall {live['wall_s']:.2f} s, data phase {live['data_phase_s']:.2f} s")
-    counts = read_log(rec["log"]).counts
+    counts = live["counts"]
     original = load_run(rec["log"])
     runs = {}
     for stream in ("cloud", "uplink"):
@@ -192,7 +201,7 @@ def replay_bench(tmp: Path, model_path: Path, args) -> dict:
     reads = plain_reads(rec["log"], args.repeat)
     return {"arch": ARCH, "duration_s": args.duration, "recording": {
         "source": "recorded live: plant, proxy, twin, evaluator over Zenoh, clock lockstep",
-        "bytes": rec["log"].stat().st_size, "messages": sum(counts.values()), "counts": counts, **live},
+        "bytes": rec["log"].stat().st_size, "messages": sum(counts.values()), **live},
         "replays": runs, "plain_reads": reads}
 
 
@@ -235,8 +244,9 @@ def report_bench(tmp: Path, model, args) -> dict:
     res = run.result()
     score_s = time.perf_counter() - t0
     messages = sum(log.counts.values())
-    return {"arch": ARCH, "duration_s": duration, "samples": len(run.k), "bytes": path.stat().st_size,
-            "messages": messages, "source": "common.log_export.export_experiment of an in-process run",
+    return {"arch": ARCH, "duration_s": duration, "Ts": cfg.plant.Ts, "samples": len(run.k),
+            "bytes": path.stat().st_size, "messages": messages,
+            "source": "common.log_export.export_experiment of an in-process run",
             "build_experiment_s": experiment_s, "build_export_s": export_s,
             "command_wall_s": command_s, "startup_help_wall_s": startup_s,
             "read_log_s": read_s, "align_s": align_s, "score_s": score_s,
@@ -287,19 +297,22 @@ def print_report(res: dict) -> None:
         print(f"1) replay as fast as possible: a {rb['duration_s']:g} s lockstep run recorded live (plant, proxy, "
               f"twin, evaluator over Zenoh, arch {rb['arch']}): {rec['samples']} samples, {rec['messages']:,} "
               f"messages, {rec['bytes'] / 1e6:.2f} MB; one run each")
-        rows = [("run", "data phase s", "whole cmd s", "samples/s", "replayed msg/s", "logged msg/s")]
-        rows.append(("live lockstep run (the recording)", f"{rec['data_phase_s']:.3f}", f"{rec['wall_s']:.3f}",
-                     _rate(rec["samples_per_s"]), "-", _rate(rec["logged_messages_per_s"])))
-        for stream, run in rb["replays"].items():
-            label = f"replay --stream {stream} -> {rb['arch']}" + (" (+ proxy)" if stream == "uplink" else "")
-            rows.append((label, f"{run['data_phase_s']:.3f}", f"{run['wall_s']:.3f}", _rate(run["samples_per_s"]),
+        rows = [("run", "data phase s", "whole cmd s", "before s", "after s", "samples/s", "replayed msg/s",
+                 "logged msg/s")]
+        for label, run in [("live lockstep run (the recording)", rec)] + [
+                (f"replay --stream {s} -> {rb['arch']}" + (" (+ proxy)" if s == "uplink" else ""), r)
+                for s, r in rb["replays"].items()]:
+            rows.append((label, f"{run['data_phase_s']:.3f}", f"{run['wall_s']:.3f}", f"{run['before_data_s']:.3f}",
+                         f"{run['after_data_s']:.3f}", _rate(run["samples_per_s"]),
                          _rate(run["replayed_messages_per_s"]), _rate(run["logged_messages_per_s"])))
         print(table(rows))
         parts = [f"--stream {s}: {r['messages_replayed']:,} republished ({' '.join(REPLAYED[s])}), "
                  f"{r['messages_logged']:,} logged, twin output bit-identical to the recording: "
                  f"{'yes' if r['twin_output_bit_identical'] else 'NO'}" for s, r in rb["replays"].items()]
         print("data phase: first to last message on " + ", ".join(DATA_TOPICS) + " by log time in the run's own log; "
-              "whole cmd: process start to exit (replay: service start-up, reading the source, the final report)")
+              "whole cmd: process start to exit; before: start to the first data message (service start-up, "
+              "discovery, the replay reading its source); after: last data message to exit (scoring, closing the "
+              "log, the replay's final report)")
         print("replayed msg/s: messages republished by the replay service / data phase; logged msg/s: all messages "
               "in the run's new log / data phase")
         for p in parts:
@@ -317,9 +330,9 @@ def print_report(res: dict) -> None:
         print()
     rp = res.get("report")
     if rp:
-        print(f"2) twinsync report on a {rp['duration_s']:g} s, 100 Hz log ({rp['samples']:,} samples, arch "
-              f"{rp['arch']}): exported with common.log_export from an in-process run; {rp['bytes'] / 1e6:.2f} MB, "
-              f"{rp['messages']:,} messages; one run each")
+        print(f"2) twinsync report on a {rp['duration_s']:g} s, {1 / rp['Ts']:g} Hz log ({rp['samples']:,} samples, "
+              f"arch {rp['arch']}): exported with common.log_export from an in-process run; "
+              f"{rp['bytes'] / 1e6:.2f} MB, {rp['messages']:,} messages; one run each")
         n = rp["samples"]
         rows = [("step", "seconds", "samples/s")]
         rows.append(("twinsync report LOG --json (subprocess, wall)", f"{rp['command_wall_s']:.3f}",

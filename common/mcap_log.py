@@ -13,6 +13,7 @@ every message of its complete chunks into a valid, indexed file.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -272,6 +273,8 @@ def read_log(path: str | os.PathLike[str], required_topics: Iterable[str] | None
     messages: dict[str, list[tuple[int, int, dict[str, Any]]]] = {}
     topics: dict[str, str] = {}
     metadata: dict[str, dict[str, str]] = {}
+    gc_was_on = gc.isenabled()
+    gc.disable()  # hundreds of thousands of small dicts, none cyclic: the collector only costs time here
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
@@ -302,6 +305,9 @@ def read_log(path: str | os.PathLike[str], required_topics: Iterable[str] | None
         raise
     except Exception as e:  # mcap raises McapError, struct.error, zstd errors, ... on a damaged file
         raise LogError(f"{path} is damaged ({type(e).__name__}: {e}); try `twinsync recover` on it") from None
+    finally:
+        if gc_was_on:
+            gc.enable()
     if required_topics is not None:
         missing = sorted(set(required_topics) - set(topics))
         if missing:

@@ -133,7 +133,7 @@ def body(sh: Shell) -> int:
             if now >= next_line:
                 next_line = now + 1.0
                 _live_line(tally, n)
-            complete = n is not None and tally.complete(n, args.clock)
+            complete = n is not None and ended_at is not None and tally.complete(n, args.clock)
             stalled = ended_at is not None and now - last_progress > args.stall_timeout
             if complete or stalled:
                 break

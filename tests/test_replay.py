@@ -113,3 +113,22 @@ def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_f
     assert sent_by_kill - last_k < 1.5 / start["Ts"], (sent_by_kill, last_k)
     run = load_run(out)
     assert len(run.k) > 100
+
+
+def test_make_up_identify_scenario_records_an_identification_experiment(tmp_path, model_file):
+    from common.mcap_log import read_log as read
+    from common.plant import BallBeamParams
+    from common.sysid import IdentifiedModel, fit_armax
+
+    log = tmp_path / "identify.mcap"
+    r = twinsync("up", "--scenario", "identify", "--clock", "lockstep", "--model", str(model_file), "--log", str(log))
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    model_path = tmp_path / "model.json"
+    r = twinsync("identify", "--from", str(log), "-o", str(model_path))
+    assert r.returncode == 0, r.stderr
+    model = IdentifiedModel.load(model_path)
+    uplink = sorted((o for _, _, o in read(str(log)).messages("/plant/uplink")), key=lambda o: o["k"])
+    assert len(uplink) == 30000  # the whole 300 s experiment was recorded
+    direct = fit_armax(np.array([o["u"] for o in uplink]), np.array([o["y"] for o in uplink]), 0.01)
+    assert model.acceleration_gain == direct.acceleration_gain
+    assert abs(model.acceleration_gain / BallBeamParams().acceleration_gain - 1) < 0.05

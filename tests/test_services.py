@@ -80,7 +80,8 @@ def test_a_missing_service_is_named(tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def test_sigterm_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, model_file):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, model_file, sig):
     log = tmp_path / "run.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--clock", "realtime", "--duration", "30",
                              "--model", str(model_file), "--log", str(log)],
@@ -90,7 +91,7 @@ def test_sigterm_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, m
         seen.append(line)
         if "samples" in line and "mean|e|" in line:
             break
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)  # SIGINT is what Ctrl-C sends
     t0 = time.monotonic()
     out, _ = proc.communicate(timeout=30)
     elapsed = time.monotonic() - t0
