@@ -12,7 +12,7 @@ from common.twins import PAPER_ARCHS, resolve
 
 
 class UsageError(Exception):
-    """Bad input from the user: printed as one line by ``twinsync``, exit code 2."""
+    """Bad input from the user: printed by ``twinsync`` as one line, prefixed with the command, exit code 2."""
 
 
 def non_negative_float(text: str) -> float:

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = load_scenario(args.scenario)
     except ValueError as exc:
-        raise ca_usage(str(exc)) from None
+        raise ca.UsageError(str(exc)) from None
     archs = args.arch if isinstance(args.arch, tuple) else ca.architectures(args.arch)
     results = []
     last = None
@@ -81,9 +81,3 @@ def run(args: argparse.Namespace) -> int:
     if "plots" in out:
         print("plots: " + ", ".join(out["plots"]))
     return 0
-
-
-def ca_usage(msg: str):
-    from services.cli_args import UsageError
-
-    return UsageError(f"twinsync experiment: {msg}")

@@ -35,10 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the model summary as JSON")
 
 
-def _usage(msg: str) -> Exception:
-    return ca.UsageError(f"twinsync identify: {msg}")
-
-
 def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
     """(u, y, Ts, info) of a run log's /plant/uplink in sample order; LogError on a bad log."""
     log = read_log(path, required_topics=(UPLINK,))
@@ -74,15 +70,15 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
 
 def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
     if args.seed is not None or args.duration is not None:
-        raise _usage("--from fits a recorded log; it cannot be combined with --seed or --duration")
+        raise ca.UsageError("--from fits a recorded log; it cannot be combined with --seed or --duration")
     try:
         u, y, Ts, info = uplink_arrays(args.from_log)
     except LogError as exc:
-        raise _usage(str(exc)) from None
+        raise ca.UsageError(str(exc)) from None
     try:
         model = fit_armax(u, y, Ts)
     except ValueError as exc:
-        raise _usage(f"{args.from_log}: {exc}") from None
+        raise ca.UsageError(f"{args.from_log}: {exc}") from None
     if info["samples_missing"]:
         ca.progress(f"warning: {info['samples_missing']} samples are missing from {UPLINK} in {args.from_log}; "
                     "the fit ran across the gaps")
@@ -100,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         seed = 0 if args.seed is None else args.seed
         duration = 300.0 if args.duration is None else args.duration
         if duration < 30:
-            raise _usage(f"--duration must be >= 30 s (got {duration:g})")
+            raise ca.UsageError(f"--duration must be >= 30 s (got {duration:g})")
         if not args.json:
             ca.progress(f"identifying: {duration:g} s closed-loop experiment (steps + PRBS dither), seed {seed}")
         model, trace = identify(seed, duration_s=duration)
@@ -108,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         model.save(args.output)
     except OSError as exc:
-        raise _usage(f"cannot write {args.output} ({exc.strerror or exc})") from None
+        raise ca.UsageError(f"cannot write {args.output} ({exc.strerror or exc})") from None
     true = BallBeamParams().acceleration_gain
     summary = {"model": str(args.output), "acceleration_gain": model.acceleration_gain,
                "true_acceleration_gain": true, "gain_error": model.acceleration_gain / true - 1.0,

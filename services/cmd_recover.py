@@ -29,10 +29,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
 
 
-def _usage(msg: str) -> Exception:
-    return ca.UsageError(f"twinsync recover: {msg}")
-
-
 def _header_library(path: Path) -> str | None:
     """The ``library`` string of the MCAP header record, None if the file ends before it is complete."""
     with open(path, "rb") as f:
@@ -137,9 +133,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         lib = _header_library(src) if src.is_file() and src.stat().st_size >= len(MAGIC) else ""
     except OSError as exc:
-        raise _usage(f"cannot read {src} ({exc.strerror or exc})") from None
+        raise ca.UsageError(f"cannot read {src} ({exc.strerror or exc})") from None
     if lib and "twinsync" not in lib:  # a foreign MCAP file: recovery would make a log no command reads
-        raise _usage(f"{src} is not a twinsync run log (written by {lib!r})")
+        raise ca.UsageError(f"{src} is not a twinsync run log (written by {lib!r})")
     cut = None
     try:
         size = src.stat().st_size if src.is_file() else 0
@@ -148,11 +144,11 @@ def run(args: argparse.Namespace) -> int:
             cut = _find_cut(src, size)
         log = read_log(dst)
     except LogError as exc:
-        raise _usage(str(exc)) from None
+        raise ca.UsageError(str(exc)) from None
     except ValueError as exc:  # destination is the source
-        raise _usage(str(exc)) from None
+        raise ca.UsageError(str(exc)) from None
     except OSError as exc:
-        raise _usage(f"cannot write {dst} ({exc.strerror or exc})") from None
+        raise ca.UsageError(f"cannot write {dst} ({exc.strerror or exc})") from None
 
     counts = log.counts
     span = _span(log)

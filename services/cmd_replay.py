@@ -43,23 +43,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not args.speed > 0:
-        raise UsageError(f"twinsync replay: --speed must be > 0 (got {args.speed:g})")
+        raise UsageError(f"--speed must be > 0 (got {args.speed:g})")
     try:
         log = read_log(str(args.file), required_topics=REQUIRED_TOPICS)
     except LogError as exc:
-        raise UsageError(f"twinsync replay: {exc}") from None
+        raise UsageError(f"{exc}") from None
     meta = RunMeta.from_record(log.metadata.get("run", {}))
     if args.stream == "cloud" and "/cloud" not in log.topics:
-        raise UsageError(f"twinsync replay: {args.file} has no /cloud channel; use --stream uplink")
+        raise UsageError(f"{args.file} has no /cloud channel; use --stream uplink")
     if "/plant/uplink" not in log.topics:
-        raise UsageError(f"twinsync replay: {args.file} has no /plant/uplink channel to replay")
+        raise UsageError(f"{args.file} has no /plant/uplink channel to replay")
     archs = args.arch or (ca.architecture(meta.arch),)
     model = args.model
     if model is None:
         try:
             model = IdentifiedModel.from_dict(json.loads(log.metadata["model"]["json"]))
         except (KeyError, ValueError):
-            raise UsageError(f"twinsync replay: {args.file} has no usable model metadata; pass --model") from None
+            raise UsageError(f"{args.file} has no usable model metadata; pass --model") from None
     out_dir = args.log if args.log is not None and len(archs) > 1 else Path("runs")
     out_dir.mkdir(parents=True, exist_ok=True)
     model_path = out_dir / f"replay-{args.file.stem}.model.json"

@@ -9,7 +9,6 @@ the runs. A log cut short (crash) is refused: run `twinsync recover` on it first
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from common.experiment import PAPER_RESULTS
@@ -26,29 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR")
 
 
-def _usage(msg: str) -> Exception:
-    return ca.UsageError(f"twinsync report: {msg}")
-
-
 def _load(path: Path) -> tuple[RunData, dict]:
     try:
         run = load_run(path)
         return run, run.result()
     except LogError as exc:
-        raise _usage(str(exc)) from None
+        raise ca.UsageError(str(exc)) from None
     except (KeyError, TypeError, ValueError) as exc:  # a message without the fields of our layout
-        raise _usage(f"{path} is not a valid twinsync run log (bad message: {type(exc).__name__}: {exc})") from None
-
-
-def _finite(obj):
-    """``obj`` with non-finite floats as None (JSON null): a run shorter than 25 s has no max|e| after 25 s."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
+        raise ca.UsageError(f"{path} is not a valid twinsync run log (bad message: {type(exc).__name__}: {exc})") \
+            from None
 
 
 def _labels(runs: list[RunData]) -> list[str]:
@@ -80,7 +65,7 @@ def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
     try:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _usage(f"cannot create plot directory {outdir} ({exc.strerror or exc})") from None
+        raise ca.UsageError(f"cannot create plot directory {outdir} ({exc.strerror or exc})") from None
     series = [RunSeries(lb, r.t, r.r, r.y_twin) for r, lb in zip(runs, labels, strict=True)]
     one = len(runs) == 1
     f5 = plot_runs_outputs(outdir / "fig5_outputs.png", series,
@@ -106,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         for note in _notes(runs):
             ca.progress(note)
-        ca.print_json(_finite(out))
+        ca.print_json(out)
         return 0
     if len(runs) == 1:
         print(format_table(results[0], title=_title(runs[0], results[0])))
