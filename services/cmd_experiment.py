@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         "mean": {"architectures": mean_over_seeds(results),
                  "acceleration_gain": sum(r["acceleration_gain"] for r in results) / len(results),
                  "true_acceleration_gain": results[0]["true_acceleration_gain"],
-                 "bound": results[-1]["bound"]},
+                 "bound": {k: sum(r["bound"][k] for r in results) / len(results) for k in results[0]["bound"]}},
         "runs": results,
     }
     if not args.no_plots and last is not None:
