@@ -19,7 +19,7 @@ from common.seeds import rng_for
 from common.wire import CloudFrame, Control, Delivered, LinkEvent, UplinkSample
 from services import cli_args as ca
 from services.run_args import add_run_arguments
-from services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
+from services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, get, run_service
 
 
 def parser() -> ServiceParser:
@@ -39,7 +39,7 @@ def body(sh: Shell) -> int:
     try:
         imp = make_impairment(args.impairment, rng_for(args.seed, "link"), delay_s=args.delay, loss=args.loss)
     except ValueError as exc:
-        raise SystemExit(f"proxy: {exc}") from None
+        raise BadInput(str(exc)) from None
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()

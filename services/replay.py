@@ -18,7 +18,7 @@ from common.mcap_log import LogError, read_log
 from common.run_log import TOPICS
 from common.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, from_obj
 from services.run_args import CLOCKS
-from services.runtime import ServiceParser, Shell, add_common_arguments, run_service
+from services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
 
 STREAMS = ("uplink", "cloud")
 START_LEAD_S = 0.2
@@ -40,28 +40,28 @@ def recorded(path: str, stream: str) -> tuple[list, dict]:
     try:
         log = read_log(path, required_topics=[TOPICS[TruthSample], TOPICS[UplinkSample]])
     except LogError as exc:
-        raise SystemExit(f"replay: {exc}") from None
+        raise BadInput(str(exc)) from None
     plant_cls = (UplinkSample,) if stream == "uplink" else (UplinkSample, CloudFrame, LinkEvent)
     per_k: dict[int, list] = {}
     for cls in (TruthSample, *plant_cls):
         if TOPICS[cls] not in log.topics:
-            raise SystemExit(f"replay: {path} has no {TOPICS[cls]} channel to replay")
+            raise BadInput(f"{path} has no {TOPICS[cls]} channel to replay")
         for _, _, obj in log.messages(TOPICS[cls]):
             msg = from_obj(obj, cls)
             k = msg.tick if isinstance(msg, CloudFrame) else msg.k
             if k is None:
-                raise SystemExit(f"replay: {path} holds a real-time cloud stream; replay --stream uplink instead")
+                raise BadInput(f"{path} holds a real-time cloud stream; replay --stream uplink instead")
             per_k.setdefault(k, []).append(msg)
     ks = sorted(per_k)
     if not ks or ks != list(range(ks[0], ks[0] + len(ks))):
-        raise SystemExit(f"replay: {path} has gaps in its sample sequence; run `twinsync recover` or replay uplink")
+        raise BadInput(f"{path} has gaps in its sample sequence; run `twinsync recover` or replay uplink")
     return [per_k[k] for k in ks], log.metadata.get("run", {})
 
 
 def body(sh: Shell) -> int:
     args = sh.args
     if not args.speed > 0:
-        raise SystemExit("replay: --speed must be > 0")
+        raise BadInput("--speed must be > 0")
     samples, run = recorded(args.file, args.stream)
     Ts = float(run.get("Ts", 0.01))
     plant = sh.keys.plant

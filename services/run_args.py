@@ -8,6 +8,7 @@ from common.experiment import identify
 from common.scenario import Scenario, load_scenario
 from common.sysid import IdentifiedModel
 from services import cli_args as ca
+from services.runtime import BadInput
 
 CLOCKS = ("realtime", "lockstep")
 
@@ -26,10 +27,10 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
     try:
         sc = load_scenario(args.scenario)
     except ValueError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        raise BadInput(str(exc)) from None
     if args.duration is not None:
         if args.duration <= 0:
-            raise SystemExit("error: --duration must be > 0")
+            raise BadInput("--duration must be > 0")
         sc = sc.with_duration(args.duration)
     return sc
 
@@ -40,6 +41,6 @@ def load_model(path: str | None, seed: int, who: str) -> IdentifiedModel:
         try:
             return IdentifiedModel.load(path)
         except ValueError as exc:
-            raise SystemExit(f"{who}: {exc}") from None
+            raise BadInput(str(exc)) from None
     print(f"{who}: no --model, identifying one (seed {seed})", flush=True)
     return identify(seed)[0]

@@ -23,11 +23,13 @@ import zenoh
 from common.wire import Control, Keys, WireError, decode, encode
 from common.zenoh_session import MissingServices, SessionSettings, announce, open_session, publisher_for, wait_for
 
-SERVICES = ("plant", "proxy", "twin", "evaluator")
-
 
 class Shutdown(Exception):
     """SIGINT or SIGTERM arrived."""
+
+
+class BadInput(Exception):
+    """A bad flag, file or id given to a service: one line on stderr, exit code 2."""
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,7 +64,7 @@ class Shell:
         try:
             self.keys = Keys(self.args.namespace, self.args.plant)
         except ValueError as exc:
-            raise SystemExit(f"{self.name}: {exc}") from None
+            raise BadInput(str(exc)) from None
         settings = SessionSettings.from_env(
             listen=list(self.args.listen), connect=list(self.args.connect),
             **({"config_file": self.args.zenoh_config} if self.args.zenoh_config else {}),
@@ -170,11 +172,17 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         shell = Shell(name, args)
     except Shutdown:
         return 143
+    except BadInput as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
     except zenoh.ZError as exc:
         print(f"{name}: cannot open a zenoh session: {exc}", file=sys.stderr)
         return 1
     try:
         return int(body(shell) or 0)
+    except BadInput as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
     except Shutdown as sig:
         print(f"{name}: {sig}, shutting down", file=sys.stderr, flush=True)
         return 0

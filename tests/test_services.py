@@ -175,3 +175,19 @@ def test_make_up_with_a_short_scenario(tmp_path, model_file):
         assert f"{service:<9}|" in r.stdout  # prefixed, readable logs of every service
     assert "pid-tracking" in r.stdout and str(log) in r.stdout + r.stderr
     assert read_log(str(log)).counts["/twin"] == 200
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["services.twin", "--model", "/nonexistent/model.json"], "not found"),
+    (["services.twin", "--arch", "quantum"], "unknown architecture"),
+    (["services.proxy", "--loss", "1.5"], "[0, 1)"),
+    (["services.plant", "--plant", "a/b"], "invalid plant id"),
+    (["services.plant", "--scenario", "nope"], "unknown scenario"),
+    (["services.replay", "/nonexistent.mcap"], "does not exist"),
+])
+def test_services_reject_bad_input_with_one_line_and_exit_2(argv, needle):
+    r = subprocess.run([sys.executable, "-m", *argv, "--listen", "tcp/127.0.0.1:0", "--ready-timeout", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
