@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from common.wire import Control, Keys, WireError, decode, encode
-from common.zenoh_session import MissingServices, SessionSettings, announce, open_session, publisher_for, wait_for
+from common.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
 
 
 class Shutdown(Exception):
@@ -65,11 +65,15 @@ class Shell:
             self.keys = Keys(self.args.namespace, self.args.plant)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
-        settings = SessionSettings.from_env(
-            listen=list(self.args.listen), connect=list(self.args.connect),
-            **({"config_file": self.args.zenoh_config} if self.args.zenoh_config else {}),
-        )
-        self.session = open_session(settings)
+        try:
+            settings = SessionSettings.from_env(
+                listen=list(self.args.listen), connect=list(self.args.connect),
+                **({"config_file": self.args.zenoh_config} if self.args.zenoh_config else {}),
+            )
+            config = settings.to_config()
+        except (ValueError, OSError) as exc:
+            raise BadInput(str(exc)) from None
+        self.session = zenoh.open(config)
 
     # -- plumbing -------------------------------------------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096) -> queue.Queue:

@@ -191,3 +191,33 @@ def test_services_reject_bad_input_with_one_line_and_exit_2(argv, needle):
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, model_file, model_seed0):
+    """ZENOH_CONFIG points the same services at a router (the multi-host shape), with no mesh flags."""
+    import zenoh
+
+    from common.zenoh_session import free_port
+    from services.launcher import Launcher
+    from tests.system import SERVICES, service_argv
+
+    port = free_port()
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps({
+        "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}}})))
+    try:
+        conf = tmp_path / "client.json5"
+        conf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                    "scouting": {"multicast": {"enabled": False}}}))
+        log = tmp_path / "routed.mcap"
+        launcher = Launcher(colour=False)
+        for name in SERVICES:
+            launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=4, duration=3.0,
+                                              model=model_file, log=log, namespace="routed",
+                                              mesh={s: [] for s in SERVICES}), env={"ZENOH_CONFIG": str(conf)})
+        codes = launcher.wait(120)
+    finally:
+        router.close()
+    assert set(codes.values()) == {0}, codes
+    ref = run_experiment(ExperimentConfig(seed=4, scenario=PAPER.with_duration(3.0)), model_seed0, ("kalman",))
+    assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
