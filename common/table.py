@@ -20,7 +20,7 @@ def format_table(result: dict, title: str = "") -> str:
     rows = [head]
     for arch, m in result["architectures"].items():
         late_max = m["max_abs_error_after_25s_true"]
-        paper = PAPER_RESULTS.get(arch)
+        paper = PAPER_RESULTS.get(arch.split()[-1])  # a row may be labelled "<run> <architecture>"
         if paper is None:
             pm, ps = "-", "-"
         elif paper["note"]:

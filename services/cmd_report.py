@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from common.experiment import PAPER_RESULTS
 from common.mcap_log import LogError
 from common.run_log import RunData, load_run
 from common.table import format_table
@@ -47,11 +46,6 @@ def _title(run: RunData, res: dict) -> str:
     m = run.meta
     return (f"{run.path} ({run.arch}, clock {m.clock}): seed {res['seed']}, scenario {res['scenario']}, "
             f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost")
-
-
-def _paper(arch: str) -> str:
-    p = PAPER_RESULTS[arch]
-    return p["note"] or f"{p['mean_abs_error']:.4f} m, {p['settling_time_s']:.2f} s"
 
 
 def _notes(runs: list[RunData]) -> list[str]:
@@ -106,9 +100,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
                   f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost, "
                   f"{res['samples']} samples, identified gain {res['acceleration_gain']:.4f}")
-        paper = [f"{a} {_paper(a)}" for a in dict.fromkeys(r.arch for r in runs) if a in PAPER_RESULTS]
-        if paper:
-            print("paper (mean|e|, settle): " + "; ".join(paper))
     for note in _notes(runs):
         print(note)
     if plots:

@@ -148,7 +148,8 @@ def test_report_several_logs(experiment, logs, tmp_path):
     rows = [ln for ln in r.stdout.splitlines() if ln.startswith("exp_")]
     assert rows[0].startswith("exp_kalman kalman") and rows[1].startswith("exp_pid-tracking pid-tracking")
     assert f"{experiment.metrics['pid-tracking']['mean_abs_error_true']:.4f} m" in rows[1]
-    assert "paper (mean|e|, settle): kalman 0.0193 m, 11.22 s; pid-tracking 0.0054 m, 1.77 s" in r.stdout
+    assert "0.0193 m" in rows[0] and "11.22 s" in rows[0]  # the paper's figures beside each run's
+    assert "0.0054 m" in rows[1] and "1.77 s" in rows[1]
 
 
 def test_report_same_stem_in_two_folders_gets_distinct_labels(logs, tmp_path):
