@@ -132,3 +132,16 @@ def test_make_up_identify_scenario_records_an_identification_experiment(tmp_path
     direct = fit_armax(np.array([o["u"] for o in uplink]), np.array([o["y"] for o in uplink]), 0.01)
     assert model.acceleration_gain == direct.acceleration_gain
     assert abs(model.acceleration_gain / BallBeamParams().acceleration_gain - 1) < 0.05
+
+
+def test_realtime_replay_at_a_speed_factor(tmp_path, recording):
+    out = tmp_path / "fast.mcap"
+    r = replay(str(recording), "--clock", "realtime", "--speed", "8", "--log", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    again, original = load_run(out), load_run(recording)
+    assert len(again.k) == len(original.k) and again.missing == 0  # every sample, in real time
+    start = next(o for _, _, o in again.log.messages("/control") if o["kind"] == "start")["body"]
+    assert start["speed"] == 8 and start["Ts"] == pytest.approx(0.01 / 8)
+    twin_times = [lt for lt, _, _ in again.log.messages("/twin")]
+    recorded_s = len(original.k) * 0.01
+    assert (max(twin_times) - min(twin_times)) / 1e9 < recorded_s / 2  # paced 8x faster than recorded
