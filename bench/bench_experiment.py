@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
 from collections.abc import Callable
+
+from benchlib import host, progress_for, table
 
 from common.experiment import ExperimentConfig, identify, run_experiment, run_twin, score
 from common.local_loop import simulate
@@ -27,8 +27,7 @@ from common.twins import PAPER_ARCHS, resolve
 BUDGET_S = 2.0
 
 
-def progress(msg: str) -> None:
-    print(f"[bench_experiment] {msg}", file=sys.stderr, flush=True)
+progress = progress_for("bench_experiment")
 
 
 def interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, list[float]]:
@@ -46,12 +45,6 @@ def interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, 
 
 def stats(xs: list[float]) -> dict:
     return {"min_s": min(xs), "median_s": statistics.median(xs), "max_s": max(xs), "n": len(xs)}
-
-
-def host() -> dict:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
-            "machine": platform.machine()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,11 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                      "" if name.startswith("scoring") else f"{cfg.n_samples / s['median_s']:,.0f}"))
     rows.append(("  unaccounted (total - parts; noise)", "", f"{result['unaccounted_s'] * 1e3:.1f}",
                  f"{result['unaccounted_s'] / med:.0%}", ""))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    for i, r in enumerate(rows):
-        print("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True))))
-        if i == 0:
-            print("  ".join("-" * w for w in widths))
+    print(table(rows))
     print(f"budget {BUDGET_S:g} s -> budget/median = {result['budget_over_median']:.1f}x")
     print(f"identification (for information, not in the run): {identify_s:.2f} s")
     h = result["host"]

@@ -22,19 +22,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
 from unittest import mock
 
 import numpy as np
+from benchlib import ChildOutput, host, progress_for, table
 from mcap.reader import make_reader
 
 from common import run_log as run_log_module
@@ -51,31 +49,7 @@ REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth
 ARCH = "kalman"
 
 
-def progress(msg: str) -> None:
-    print(f"[bench_replay] {msg}", file=sys.stderr, flush=True)
-
-
-class _ChildOutput:
-    """Where the launcher relays the services' lines: all to stderr with --verbose, else only the evaluator's
-    live line, warnings and errors."""
-
-    KEEP = ("evaluator: samples", "launcher:", "warning:", "error:", "Error", "Traceback")
-
-    def __init__(self, verbose: bool):
-        self.verbose = verbose
-        self._lock = threading.Lock()
-
-    def write(self, s: str) -> int:
-        if self.verbose or any(k in s for k in self.KEEP):
-            with self._lock:
-                sys.stderr.write(s)
-        return len(s)
-
-    def flush(self) -> None:
-        sys.stderr.flush()
-
-    def isatty(self) -> bool:
-        return False
+progress = progress_for("bench_replay")
 
 
 def twinsync_cmd() -> list[str]:
@@ -93,7 +67,7 @@ def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
            "--namespace", f"bench{uuid.uuid4().hex[:10]}", "--ready-timeout", "30"]
     own = {"plant": [], "proxy": [], "twin": ["--arch", ARCH, "--model", str(model_path)],
            "evaluator": ["--arch", ARCH, "--model", str(model_path), "--log", str(log), "--json"]}
-    launcher = Launcher(colour=False, out=_ChildOutput(verbose))
+    launcher = Launcher(colour=False, out=ChildOutput(verbose))
     start_ns = time.time_ns()
     t0 = time.perf_counter()
     try:
@@ -110,7 +84,7 @@ def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
     return {"log": log, "wall_s": wall, "start_ns": start_ns, "end_ns": end_ns}
 
 
-def data_phase(log) -> tuple[int, int]:
+def data_log_time_span(log) -> tuple[int, int]:
     """Log times (Unix ns) of the first and the last message on the data topics."""
     times = [lt for topic in DATA_TOPICS if topic in log.topics for lt, _, _ in log.messages(topic)]
     return min(times), max(times)
@@ -120,7 +94,7 @@ def run_figures(path: Path, wall_s: float, start_ns: int, end_ns: int, replayed:
     """Figures of one run from its log; start/end_ns: the command's start and exit (time.time_ns, the clock
     the evaluator stamps log times with, same host)."""
     log = read_log(path)
-    first, last = data_phase(log)
+    first, last = data_log_time_span(log)
     phase = (last - first) / 1e9
     samples = log.counts.get("/twin", 0)
     logged = sum(log.counts.values())
@@ -253,38 +227,10 @@ def report_bench(tmp: Path, model, args) -> dict:
             "in_process_total_s": read_s + align_s + score_s,
             "read_log_messages_per_s": messages / read_s,
             "command_samples": reported.get("samples"),
-            "same_result_as_in_process": reported["architectures"] == _finite(res["architectures"])}
-
-
-def _finite(obj):
-    """``obj`` with non-finite floats as None, as ``twinsync report --json`` prints them."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
+            "same_result_as_in_process": reported["architectures"] == res["architectures"]}
 
 
 # -- output ---------------------------------------------------------------------------------------------------
-
-def host() -> dict:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
-            "machine": platform.machine()}
-
-
-def table(rows: list[tuple[str, ...]]) -> str:
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    out = []
-    for i, r in enumerate(rows):
-        out.append("  ".join(c.ljust(w) if j == 0 else c.rjust(w)
-                             for j, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip())
-        if i == 0:
-            out.append("  ".join("-" * w for w in widths))
-    return "\n".join(out)
-
 
 def _rate(v: float | None) -> str:
     return "-" if v is None else f"{v:,.0f}"

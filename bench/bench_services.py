@@ -21,7 +21,6 @@ import bisect
 import contextlib
 import json
 import os
-import platform
 import struct
 import subprocess
 import sys
@@ -32,6 +31,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+from benchlib import ChildOutput, host, progress_for, table
 
 from common.experiment import ExperimentConfig, identify, run_twin
 from common.local_loop import simulate
@@ -46,31 +46,7 @@ PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
 
 
-def progress(msg: str) -> None:
-    print(f"[bench_services] {msg}", file=sys.stderr, flush=True)
-
-
-class _ChildOutput:
-    """Stands in for sys.stdout while the launcher relays the services' output: everything to stderr with
-    --verbose, else only the evaluator's once-a-second live line, warnings and the launcher's own lines."""
-
-    KEEP = ("evaluator: samples", "launcher:", "warning:", "error:", "Error", "Traceback")
-
-    def __init__(self, verbose: bool):
-        self.verbose = verbose
-        self._lock = threading.Lock()
-
-    def write(self, s: str) -> int:
-        if self.verbose or any(k in s for k in self.KEEP):
-            with self._lock:
-                sys.stderr.write(s)
-        return len(s)
-
-    def flush(self) -> None:
-        sys.stderr.flush()
-
-    def isatty(self) -> bool:
-        return False
+progress = progress_for("bench_services")
 
 
 # -- distributed runs -----------------------------------------------------------------------------------------
@@ -85,7 +61,7 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
            "--ready-timeout", "30"]
     own = {"plant": [], "proxy": [], "twin": ["--arch", arch, "--model", str(model_path)],
            "evaluator": ["--arch", arch, "--model", str(model_path), "--log", str(log), "--json"]}
-    with contextlib.redirect_stdout(_ChildOutput(verbose)):
+    with contextlib.redirect_stdout(ChildOutput(verbose)):
         launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0 = time.perf_counter()
         try:
@@ -99,7 +75,7 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
     return {"codes": codes, "wall_s": wall, "log": log, "ok": all(c == 0 for c in codes.values())}
 
 
-def data_phase(log) -> dict:
+def plant_to_evaluator_phase(log) -> dict:
     """Plant's first sample (its send time) to the evaluator's last data message (receive time), in s."""
     up = log.messages("/plant/uplink")
     truth = log.messages("/plant/truth")
@@ -118,7 +94,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     if not run["ok"]:
         raise SystemExit(f"bench_services: lockstep run failed, exit codes {run['codes']}")
     log = read_log(run["log"])
-    phase = data_phase(log)
+    phase = plant_to_evaluator_phase(log)
     twin_msgs = sorted(log.messages("/twin"), key=lambda m: m[2]["k"])
     samples = len(twin_msgs)
     progress(f"lockstep done: wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s; in-process ...")
@@ -275,23 +251,6 @@ def ping_pong(n: int, warmup: int) -> dict:
 
 
 # -- output ---------------------------------------------------------------------------------------------------
-
-def host() -> dict:
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    return {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_1m": load[0],
-            "machine": platform.machine()}
-
-
-def table(rows: list[tuple[str, ...]]) -> str:
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    out = []
-    for i, r in enumerate(rows):
-        out.append("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths,
-                                                                                                    strict=True))))
-        if i == 0:
-            out.append("  ".join("-" * w for w in widths))
-    return "\n".join(out)
-
 
 def _ms(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"

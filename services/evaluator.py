@@ -36,7 +36,8 @@ def parser() -> ServiceParser:
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--stall-timeout", type=float, default=5.0,
-                   help="s without progress after the plant's end before scoring what arrived (default 5)")
+                   help="s without progress after the plant's end before scoring what arrived (default 5; "
+                        "without an end, six times that)")
     add_run_arguments(p)
     add_common_arguments(p)
     return p
@@ -91,7 +92,7 @@ def body(sh: Shell) -> int:
         tally = Tally()
         n: int | None = None
         ended_at: float | None = None
-        last_progress = time.monotonic()
+        last_progress = last_truth = time.monotonic()
         next_line = time.monotonic() + 1.0
         while True:
             item = get(inbox, 0.1)
@@ -110,6 +111,7 @@ def body(sh: Shell) -> int:
                     last_progress = now
                     if isinstance(msg, TruthSample):
                         tally.truth[msg.k] = msg
+                        last_truth = now
                         _score(tally, log, msg.k, arrival_ns)
                     elif isinstance(msg, TwinSample):
                         tally.twin[msg.k] = msg.y
@@ -134,7 +136,12 @@ def body(sh: Shell) -> int:
                 next_line = now + 1.0
                 _live_line(tally, n)
             complete = n is not None and ended_at is not None and tally.complete(n, args.clock)
-            stalled = ended_at is not None and now - last_progress > args.stall_timeout
+            # after the plant's end: score once nothing new comes; without an end (the plant died): once no
+            # ground truth has come for six times as long
+            if ended_at is not None:
+                stalled = now - last_progress > args.stall_timeout
+            else:
+                stalled = n is not None and now - last_truth > 6 * args.stall_timeout
             if complete or stalled:
                 break
         if not complete:

@@ -221,3 +221,30 @@ def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, 
     assert set(codes.values()) == {0}, codes
     ref = run_experiment(ExperimentConfig(seed=4, scenario=PAPER.with_duration(3.0)), model_seed0, ("kalman",))
     assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
+
+
+def test_the_evaluator_scores_what_arrived_when_the_plant_dies(tmp_path, model_file):
+    from services.launcher import Launcher, mesh_flags
+    from tests.system import SERVICES, service_argv
+
+    log = tmp_path / "orphan.mcap"
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False)
+    for name in SERVICES:
+        extra = {"evaluator": ["--stall-timeout", "0.5"]}
+        launcher.start(name, service_argv(name, arch="kalman", clock="realtime", seed=0, duration=30.0,
+                                          model=model_file, log=log, namespace="orphan", mesh=mesh, extra=extra))
+    try:
+        ev = launcher.children["evaluator"]
+        deadline = time.monotonic() + 60
+        while sum("mean|e|" in ln for ln in ev.lines) < 2:
+            assert time.monotonic() < deadline, "run did not start"
+            time.sleep(0.1)
+        os.kill(launcher.children["plant"].proc.pid, signal.SIGKILL)
+        assert ev.proc.wait(60) == 0  # scores the incomplete run by itself, then exits
+    finally:
+        launcher.stop()
+    out = "".join(ev.lines)
+    assert "incomplete run" in out
+    run = load_run(log)  # a finished log
+    assert 0 < len(run.k) < 3000
