@@ -68,3 +68,18 @@ def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:
     for needle in needles:
         assert needle in lines[0], lines[0]
     return lines[0]
+
+
+def wait_scored(child, samples: int, timeout_s: float = 60.0) -> None:
+    """Wait until the evaluator's live line reports at least ``samples`` scored samples."""
+    import re
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for line in reversed(child.lines):
+            m = re.search(r"samples (\d+)/", line)
+            if m and int(m.group(1)) >= samples:
+                return
+        assert time.monotonic() < deadline, f"the run did not reach {samples} scored samples"
+        time.sleep(0.05)

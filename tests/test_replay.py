@@ -13,7 +13,7 @@ import pytest
 
 from common.mcap_log import LogError, read_log
 from common.run_log import load_run
-from tests.system import one_line_error, run_system, twinsync
+from tests.system import one_line_error, run_system, twinsync, wait_scored
 
 
 @pytest.fixture(scope="module")
@@ -89,10 +89,7 @@ def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_f
                                           model=model_file, log=log, namespace="sigkill", mesh=mesh))
     try:
         ev = launcher.children["evaluator"]
-        deadline = time.monotonic() + 60
-        while sum("mean|e|" in ln for ln in ev.lines) < 3:  # three live lines: ~3 s of data logged
-            assert time.monotonic() < deadline, "run did not start"
-            time.sleep(0.1)
+        wait_scored(ev, 250)  # a few seconds of data logged
         time.sleep(0.7)
         os.kill(ev.proc.pid, signal.SIGKILL)
         killed_ns = time.time_ns()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from common.experiment import ExperimentConfig, run_experiment
 from common.mcap_log import read_log
 from common.run_log import load_run
 from common.scenario import PAPER
-from tests.system import evaluator_json, run_system, twinsync
+from tests.system import evaluator_json, run_system, twinsync, wait_scored
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +88,10 @@ def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, 
                              "--model", str(model_file), "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     seen = []
-    for line in proc.stdout:  # wait until the run is live
+    for line in proc.stdout:  # wait until the run is live: the evaluator has scored samples
         seen.append(line)
-        if "samples" in line and "mean|e|" in line:
+        m = re.search(r"samples (\d+)/", line)
+        if m and int(m.group(1)) >= 50:
             break
     proc.send_signal(sig)  # SIGINT is what Ctrl-C sends
     t0 = time.monotonic()
@@ -236,10 +238,7 @@ def test_the_evaluator_scores_what_arrived_when_the_plant_dies(tmp_path, model_f
                                           model=model_file, log=log, namespace="orphan", mesh=mesh, extra=extra))
     try:
         ev = launcher.children["evaluator"]
-        deadline = time.monotonic() + 60
-        while sum("mean|e|" in ln for ln in ev.lines) < 2:
-            assert time.monotonic() < deadline, "run did not start"
-            time.sleep(0.1)
+        wait_scored(ev, 100)
         os.kill(launcher.children["plant"].proc.pid, signal.SIGKILL)
         assert ev.proc.wait(60) == 0  # scores the incomplete run by itself, then exits
     finally:
