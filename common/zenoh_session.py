@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import socket
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -57,23 +58,54 @@ def endpoint(port: int, host: str = LOOPBACK) -> str:
     return f"tcp/{host}:{port}"
 
 
-def free_port(host: str = LOOPBACK) -> int:
-    """A TCP port free right now on ``host`` (bind to port 0 and release; for tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for outgoing connections' source ports (Linux; a usual default elsewhere)."""
+    try:
+        lo, hi = open("/proc/sys/net/ipv4/ip_local_port_range").read().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999
 
 
 def free_ports(n: int, host: str = LOOPBACK) -> list[int]:
-    """``n`` distinct TCP ports free right now on ``host`` (all bound at once, then released)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_STREAM) for _ in range(n)]
+    """``n`` distinct TCP ports free right now on ``host``, chosen *below* the ephemeral range.
+
+    A port from bind(0) lies in the ephemeral range, where an outgoing connection (a peer retrying its
+    connect endpoints) can take it before the listener binds, or connect to itself on loopback when it is
+    its own target; ports outside the range avoid both. Which ports is not part of any result, so they
+    come from the OS's entropy, not from a run's seeded generators.
+    """
+    lo = 20000
+    hi = max(lo + 1000, _ephemeral_range()[0] - 1)
+    rng = random.SystemRandom()
+    ports: list[int] = []
+    socks: list[socket.socket] = []
     try:
-        for s in socks:
-            s.bind((host, 0))
-        return [int(s.getsockname()[1]) for s in socks]
+        for _ in range(200 * n):
+            if len(ports) == n:
+                break
+            port = rng.randrange(lo, hi)
+            if port in ports:
+                continue
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s.bind((host, port))
+            except OSError:
+                s.close()
+                continue
+            socks.append(s)
+            ports.append(port)
+        if len(ports) < n:
+            raise OSError(f"no {n} free TCP ports found on {host} in {lo}-{hi}")
+        return ports
     finally:
         for s in socks:
             s.close()
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port free right now on ``host`` (see :func:`free_ports`)."""
+    return free_ports(1, host)[0]
 
 
 @dataclass

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from common.experiment import versions
+from common.mcap_log import RunLogWriter
 from common.plant import PlantConfig
 from common.run_log import ERROR_SCHEMA, ERROR_TOPIC, TOPIC_OF_TYPE, RunMeta, open_run_log, run_result, schema_for
 from common.table import format_table
-from common.wire import MESSAGE_TYPES, Control, TruthSample, TwinSample
+from common.wire import MESSAGE_TYPES, CloudFrame, Control, LinkEvent, TruthSample, TwinSample, UplinkSample
 from services import cli_args as ca
 from services.run_args import add_run_arguments, load_model, scenario_of
 from services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
@@ -44,7 +45,7 @@ def parser() -> ServiceParser:
 
 
 class Tally:
-    """Aligned per-sample data of a run (by sample index k)."""
+    """Aligned per-sample data of a run (by sample index k) and the progress of its streams."""
 
     def __init__(self) -> None:
         self.truth: dict[int, TruthSample] = {}
@@ -58,19 +59,69 @@ class Tally:
         self.abs_err_sum = 0.0
         self.scored = 0
         self.lag: list[float] = []
+        self.n: int | None = None  # samples in the run, from the plant's start message
+        self.ended_at: float | None = None  # monotonic s when the plant's end arrived
+        self.last_progress = self.last_truth = time.monotonic()
 
-    def complete(self, n: int, clock: str) -> bool:
-        """Everything of an n-sample run is in: truth, uplink, link fates, twin output and the cloud stream
-        (lockstep: one frame per tick; realtime: every packet that was not lost)."""
+    def complete(self, clock: str) -> bool:
+        """Everything of the run is in: the plant's end, truth, uplink, link fates, twin output and the cloud
+        stream (lockstep: one frame per tick; realtime: every packet that was not lost)."""
+        n = self.n
+        if n is None or self.ended_at is None:
+            return False
         cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
         return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links >= n
                 and cloud_done)
+
+    def stalled(self, now: float, timeout_s: float) -> bool:
+        """After the plant's end: nothing new for ``timeout_s``; without an end (the plant died): no ground
+        truth for six times as long."""
+        if self.ended_at is not None:
+            return now - self.last_progress > timeout_s
+        return self.n is not None and now - self.last_truth > 6 * timeout_s
 
     def arrays(self):
         ks = sorted(self.truth.keys() & self.twin.keys())
         tr = [self.truth[k] for k in ks]
         col = lambda name, dt=float: np.array([getattr(s, name) for s in tr], dtype=dt)  # noqa: E731
         return col("t"), col("r"), col("y"), col("u"), col("off_beam", bool), np.array([self.twin[k] for k in ks])
+
+    def record(self, msg, log: RunLogWriter, now: float, arrival_ns: int, Ts: float) -> None:
+        """Take one decoded message (already logged) into the tally; log the error once both sides are in."""
+        self.last_progress = now
+        if isinstance(msg, TruthSample):
+            self.truth[msg.k] = msg
+            self.last_truth = now
+            self._score(log, msg.k, arrival_ns)
+        elif isinstance(msg, TwinSample):
+            self.twin[msg.k] = msg.y
+            self.arch = msg.arch
+            if msg.latest_k is not None:
+                self.lag.append((msg.k - msg.latest_k) * Ts)
+            self._score(log, msg.k, arrival_ns)
+        elif isinstance(msg, LinkEvent):
+            self.links += 1
+            self.lost += bool(msg.lost)
+        elif isinstance(msg, UplinkSample):
+            self.uplinks += 1
+        elif isinstance(msg, CloudFrame):
+            self.frames += 1
+            self.delivered += len(msg.packets)
+        elif isinstance(msg, Control):
+            if msg.kind == "start":
+                self.n = int(msg.body.get("n", 0))
+            elif msg.kind == "end":
+                self.ended_at = now
+
+    def _score(self, log: RunLogWriter, k: int, arrival_ns: int) -> None:
+        if k in self.truth and k in self.twin:
+            s = self.truth[k]
+            e = s.r - self.twin[k]
+            self.abs_err_sum += abs(e)
+            self.scored += 1
+            log.write(ERROR_TOPIC, "twinsync.ErrorSample", ERROR_SCHEMA,
+                      {"k": k, "t": s.t, "e_true": e, "e_measured": s.y - self.twin[k], "band": 0.02 * abs(s.r)},
+                      arrival_ns, arrival_ns)
 
 
 def body(sh: Shell) -> int:
@@ -85,14 +136,13 @@ def body(sh: Shell) -> int:
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{args.arch}-{args.clock}.mcap")
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
     prefix_len = len(sh.keys.prefix) + 1
-    with open_run_log(path, meta, model, versions()) as log:
+    with sh.critical():  # a signal never cuts an MCAP write: it is raised once the write is done
+        log = open_run_log(path, meta, model, versions())
+    with log:
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         print(f"evaluator: logging to {path}", flush=True)
         tally = Tally()
-        n: int | None = None
-        ended_at: float | None = None
-        last_progress = last_truth = time.monotonic()
         next_line = time.monotonic() + 1.0
         while True:
             item = get(inbox, 0.1)
@@ -101,59 +151,31 @@ def body(sh: Shell) -> int:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
                 mtype = "control" if suffix.startswith("control/") else suffix if suffix in DATA_KEYS else None
-                msg = sh.decode(key, payload, CLASS_OF_TYPE[mtype]) if mtype else None
                 if mtype is None:
                     sh.count_bad(key, "not a twinsync key")
-                if msg is not None:
-                    publish_ns = getattr(msg, "sent_ns", None) or arrival_ns
-                    cls = type(msg)
-                    log.write_json(TOPIC_OF_TYPE[cls.TYPE], *schema_for(cls), payload, arrival_ns, publish_ns)
-                    last_progress = now
-                    if isinstance(msg, TruthSample):
-                        tally.truth[msg.k] = msg
-                        last_truth = now
-                        _score(tally, log, msg.k, arrival_ns)
-                    elif isinstance(msg, TwinSample):
-                        tally.twin[msg.k] = msg.y
-                        tally.arch = msg.arch
-                        if msg.latest_k is not None:
-                            tally.lag.append((msg.k - msg.latest_k) * pc.Ts)
-                        _score(tally, log, msg.k, arrival_ns)
-                    elif cls.TYPE == "link":
-                        tally.links += 1
-                        tally.lost += bool(msg.lost)
-                    elif cls.TYPE == "uplink":
-                        tally.uplinks += 1
-                    elif cls.TYPE == "cloud":
-                        tally.frames += 1
-                        tally.delivered += len(msg.packets)
-                    elif isinstance(msg, Control):
-                        if msg.kind == "start":
-                            n = int(msg.body.get("n", 0))
-                        elif msg.kind == "end":
-                            ended_at = now
+                elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
+                    with sh.critical():
+                        cls = type(msg)
+                        log.write_json(TOPIC_OF_TYPE[cls.TYPE], *schema_for(cls), payload, arrival_ns,
+                                       getattr(msg, "sent_ns", None) or arrival_ns)
+                        tally.record(msg, log, now, arrival_ns, pc.Ts)
             if now >= next_line:
                 next_line = now + 1.0
-                _live_line(tally, n)
-            complete = n is not None and ended_at is not None and tally.complete(n, args.clock)
-            # after the plant's end: score once nothing new comes; without an end (the plant died): once no
-            # ground truth has come for six times as long
-            if ended_at is not None:
-                stalled = now - last_progress > args.stall_timeout
-            else:
-                stalled = n is not None and now - last_truth > 6 * args.stall_timeout
-            if complete or stalled:
+                _live_line(tally)
+            complete = tally.complete(args.clock)
+            if complete or tally.stalled(now, args.stall_timeout):
                 break
         if not complete:
             print(f"evaluator: warning: scoring an incomplete run ({len(tally.truth)} truth, {len(tally.twin)} twin "
-                  f"samples of {n})", file=sys.stderr, flush=True)
+                  f"samples of {tally.n})", file=sys.stderr, flush=True)
         t, r, y, u, off, y_twin = tally.arrays()
         if len(t) == 0:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             return 1
         result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost)
         result["log"] = str(path)
-        log.add_metadata("summary", {"json": json.dumps(result)})
+        with sh.critical():
+            log.add_metadata("summary", {"json": json.dumps(result)})
         sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
@@ -164,23 +186,11 @@ def body(sh: Shell) -> int:
     return 0
 
 
-def _score(tally: Tally, log, k: int, arrival_ns: int) -> None:
-    """Once both sides of sample k are in, log its error and update the running mean."""
-    if k in tally.truth and k in tally.twin:
-        s = tally.truth[k]
-        e = s.r - tally.twin[k]
-        tally.abs_err_sum += abs(e)
-        tally.scored += 1
-        log.write(ERROR_TOPIC, "twinsync.ErrorSample", ERROR_SCHEMA,
-                  {"k": k, "t": s.t, "e_true": e, "e_measured": s.y - tally.twin[k], "band": 0.02 * abs(s.r)},
-                  arrival_ns, arrival_ns)
-
-
-def _live_line(tally: Tally, n: int | None) -> None:
+def _live_line(tally: Tally) -> None:
     mean = tally.abs_err_sum / tally.scored if tally.scored else float("nan")
     loss = tally.lost / tally.links if tally.links else 0.0
     lag = 1000 * float(np.mean(tally.lag[-100:])) if tally.lag else float("nan")
-    total = f"/{n}" if n else ""
+    total = f"/{tally.n}" if tally.n else ""
     print(f"evaluator: samples {tally.scored}{total} | mean|e| {mean:.4f} m | loss seen {loss:.1%} | "
           f"twin lag {lag:.0f} ms", flush=True)
 

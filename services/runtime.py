@@ -16,6 +16,8 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import zenoh
@@ -46,12 +48,51 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for the other services before naming the missing ones (default 30)")
 
 
+class Interrupts:
+    """SIGINT/SIGTERM as a :class:`Shutdown` exception in the main thread, but never inside a critical
+    section (e.g. closing an MCAP chunk: an exception there would lose the chunk); a signal that arrives in
+    one is raised when the section ends. After the first signal, further ones are ignored."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending: str | None = None
+
+    def install(self) -> None:
+        signal.signal(signal.SIGTERM, self._handler)
+        signal.signal(signal.SIGINT, self._handler)
+
+    @staticmethod
+    def ignore() -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def _handler(self, signum, _frame) -> None:
+        self.ignore()
+        name = signal.Signals(signum).name
+        if self.depth:
+            self.pending = name
+            return
+        raise Shutdown(name)
+
+    @contextmanager
+    def critical(self) -> Iterator[None]:
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
+            if self.depth == 0 and self.pending is not None:
+                name, self.pending = self.pending, None
+                raise Shutdown(name)
+
+
 @dataclass
 class Shell:
     """One service's connection to the system."""
 
     name: str
     args: argparse.Namespace
+    interrupts: Interrupts = field(default_factory=Interrupts)
     keys: Keys = field(init=False)
     session: zenoh.Session = field(init=False)
     bad: Counter = field(default_factory=Counter)
@@ -98,6 +139,10 @@ class Shell:
         if pub is None:
             pub = self._pubs[key] = publisher_for(self.session, key, lossless=True)
         pub.put(encode(msg))
+
+    def critical(self):
+        """A section that a SIGINT/SIGTERM does not cut (the signal is raised as it ends)."""
+        return self.interrupts.critical()
 
     def announce(self, service: str | None = None) -> None:
         """Declare this service (or the role it stands in for) alive, after its subscribers exist."""
@@ -163,17 +208,13 @@ def get_nowait(q: queue.Queue):
         return None
 
 
-def raise_shutdown(signum, _frame):
-    raise Shutdown(signal.Signals(signum).name)
-
-
 def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str] | None = None) -> int:
     """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path."""
     args = parser.parse_args(argv)
-    signal.signal(signal.SIGTERM, raise_shutdown)
-    signal.signal(signal.SIGINT, raise_shutdown)
+    interrupts = Interrupts()
+    interrupts.install()
     try:
-        shell = Shell(name, args)
+        shell = Shell(name, args, interrupts)
     except Shutdown:
         return 143
     except BadInput as exc:
@@ -191,8 +232,7 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         print(f"{name}: {sig}, shutting down", file=sys.stderr, flush=True)
         return 0
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        interrupts.ignore()
         shell.close()
         if shell.bad:
             print(f"{name}: dropped bad messages: {dict(shell.bad)}", file=sys.stderr, flush=True)

@@ -106,7 +106,7 @@ def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, 
             continue
         assert str(log) not in cmd or pid == os.getpid(), cmd
     data = read_log(str(log))  # finished: the seeking reader accepts it
-    assert data.counts["/plant/truth"] > 0 and data.counts["/twin"] > 0
+    assert data.counts["/plant/truth"] > 0 and data.counts["/twin"] > 0, "".join(seen) + out
 
 
 def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_file, model_seed0):
