@@ -10,12 +10,12 @@ from services.cli_args import UsageError
 
 #: subcommand name -> module exposing ``add_arguments(parser)`` and ``run(args) -> int`` (+ a docstring)
 COMMANDS: dict[str, str] = {
+    "up": "services.cmd_up",
     "experiment": "services.cmd_experiment",
     "identify": "services.cmd_identify",
     "report": "services.cmd_report",
-    "recover": "services.cmd_recover",
-    "up": "services.cmd_up",
     "replay": "services.cmd_replay",
+    "recover": "services.cmd_recover",
 }
 
 
