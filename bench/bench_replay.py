@@ -41,9 +41,8 @@ from common.log_export import export_experiment
 from common.mcap_log import read_log
 from common.run_log import load_run
 from common.scenario import PAPER
-from services.launcher import Launcher, mesh_flags
+from services.launcher import Launcher, service_commands
 
-SERVICES = ["evaluator", "twin", "proxy", "plant"]
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
 ARCH = "kalman"
@@ -62,17 +61,14 @@ def twinsync_cmd() -> list[str]:
 def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
     """A lockstep run of the four services (evaluator first); wall time from the first start to the last exit."""
     log = tmp / f"recording-{ARCH}-lockstep.mcap"
-    mesh = mesh_flags(SERVICES)
-    run = ["--clock", "lockstep", "--seed", "0", "--duration", str(duration),
-           "--namespace", f"bench{uuid.uuid4().hex[:10]}", "--ready-timeout", "30"]
-    own = {"plant": [], "proxy": [], "twin": ["--arch", ARCH, "--model", str(model_path)],
-           "evaluator": ["--arch", ARCH, "--model", str(model_path), "--log", str(log), "--json"]}
+    commands = service_commands(arch=ARCH, clock="lockstep", seed=0, duration=duration, model=model_path, log=log,
+                                namespace=f"bench{uuid.uuid4().hex[:10]}", ready_timeout=30, evaluator_json=True)
     launcher = Launcher(colour=False, out=ChildOutput(verbose))
     start_ns = time.time_ns()
     t0 = time.perf_counter()
     try:
-        for name in SERVICES:
-            launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run, *mesh[name]])
+        for name, argv in commands.items():
+            launcher.start(name, argv)
         codes = launcher.wait(duration * 2 + 90)
     except BaseException:
         launcher.stop()

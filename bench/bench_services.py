@@ -39,9 +39,8 @@ from common.mcap_log import read_log
 from common.scenario import PAPER
 from common.twins import resolve
 from common.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
-from services.launcher import Launcher, mesh_flags
+from services.launcher import Launcher, service_commands
 
-SERVICES = ["evaluator", "twin", "proxy", "plant"]
 PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
 
@@ -56,17 +55,14 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
     """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}.mcap"
-    mesh = mesh_flags(SERVICES)
-    run = ["--clock", clock, "--seed", str(seed), "--duration", str(duration), "--namespace", namespace,
-           "--ready-timeout", "30"]
-    own = {"plant": [], "proxy": [], "twin": ["--arch", arch, "--model", str(model_path)],
-           "evaluator": ["--arch", arch, "--model", str(model_path), "--log", str(log), "--json"]}
+    commands = service_commands(arch=arch, clock=clock, seed=seed, duration=duration, model=model_path, log=log,
+                                namespace=namespace, ready_timeout=30, evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
         launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0 = time.perf_counter()
         try:
-            for name in SERVICES:
-                launcher.start(name, [sys.executable, "-m", f"services.{name}", *own[name], *run, *mesh[name]])
+            for name, argv in commands.items():
+                launcher.start(name, argv)
             codes = launcher.wait(timeout_s)
         except BaseException:
             launcher.stop()

@@ -16,7 +16,7 @@ A scenario is a frozen dataclass and can be loaded from TOML::
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -69,8 +69,6 @@ class Scenario:
         return np.array([self.setpoint(k * Ts) for k in range(self.n_samples(Ts))])
 
     def with_duration(self, duration_s: float) -> Scenario:
-        from dataclasses import replace
-
         return replace(self, duration_s=duration_s)
 
 

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
-    archs = args.arch if isinstance(args.arch, tuple) else ca.architectures(args.arch)
+    archs = args.arch  # argparse applies the type to the default "all" too
     results = []
     last = None
     for seed in range(args.seed, args.seed + args.seeds):

@@ -18,7 +18,7 @@ from common.run_log import REQUIRED_TOPICS, RunMeta
 from common.sysid import IdentifiedModel
 from services import cli_args as ca
 from services.cli_args import UsageError
-from services.launcher import mesh_flags, run_all
+from services.launcher import mesh_flags, run_all, service_commands
 from services.replay import STREAMS
 from services.run_args import CLOCKS
 
@@ -71,23 +71,17 @@ def run(args: argparse.Namespace) -> int:
     for arch in archs:
         out = args.log if args.log is not None and len(archs) == 1 else out_dir / f"replay-{args.file.stem}-{arch}.mcap"
         logs.append(out)
-        services = ["evaluator", "twin", "replay"] + (["proxy"] if args.stream == "uplink" else [])
-        mesh = mesh_flags(services)
-        common = ["--clock", args.clock, "--seed", str(seed), "--scenario", meta.scenario,
-                  "--namespace", meta.namespace]
-        link = ["--delay", str(delay), "--loss", str(loss)]
-        cmds = {
-            "evaluator": ["--arch", arch, "--model", str(model_path), "--log", str(out), "--source", str(args.file),
-                          *link, *common],
-            "twin": ["--arch", arch, "--model", str(model_path), *common],
-            "replay": [str(args.file), "--stream", args.stream, "--clock", args.clock, "--speed", str(args.speed),
-                       "--namespace", meta.namespace],
-            "proxy": [*link, *common],
-        }
+        roles = ("evaluator", "twin") + (("proxy",) if args.stream == "uplink" else ())
+        mesh = mesh_flags([*roles, "replay"])
+        commands = service_commands(arch=arch, clock=args.clock, seed=seed, model=model_path, log=out,
+                                    namespace=meta.namespace, scenario=meta.scenario, delay=delay, loss=loss,
+                                    source=str(args.file), services=roles, mesh=mesh)
+        commands["replay"] = [sys.executable, "-m", "services.replay", str(args.file), "--stream", args.stream,
+                              "--clock", args.clock, "--speed", str(args.speed), "--namespace", meta.namespace,
+                              *mesh["replay"]]
         print(f"replay: {args.file} -> {arch} ({args.stream} stream, {args.clock}) -> {out}", file=sys.stderr,
               flush=True)
-        codes = run_all({s: [sys.executable, "-m", f"services.{s}", *cmds[s], *mesh[s]] for s in services},
-                        out=sys.stderr if args.json else None)
+        codes = run_all(commands, out=sys.stderr if args.json else None)
         if codes is None:
             return 130
         if any(c != 0 for c in codes.values()):

@@ -14,10 +14,8 @@ from pathlib import Path
 
 from common.experiment import identify
 from services import cli_args as ca
-from services.launcher import mesh_flags, run_all
+from services.launcher import run_all, service_commands
 from services.run_args import CLOCKS
-
-SERVICES = ["evaluator", "twin", "proxy", "plant"]  # start order (any order works; this one is quickest)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,20 +44,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         model = args.model
     model.save(model_path)
-    run_flags = ["--clock", args.clock, "--seed", str(args.seed), "--scenario", args.scenario,
-                 "--namespace", args.namespace]
-    if args.duration is not None:
-        run_flags += ["--duration", str(args.duration)]
-    link = ["--delay", str(args.delay), "--loss", str(args.loss)]
-    own = {
-        "plant": [],
-        "proxy": link,
-        "twin": ["--arch", args.arch, "--model", str(model_path)],
-        "evaluator": ["--arch", args.arch, "--model", str(model_path), "--log", str(log), *link],
-    }
-    mesh = mesh_flags(SERVICES)
-    codes = run_all({name: [sys.executable, "-m", f"services.{name}", *own[name], *run_flags, *mesh[name]]
-                     for name in SERVICES}, args.timeout, out=sys.stderr if args.json else None)
+    commands = service_commands(arch=args.arch, clock=args.clock, seed=args.seed, model=model_path, log=log,
+                                namespace=args.namespace, scenario=args.scenario, duration=args.duration,
+                                delay=args.delay, loss=args.loss)
+    codes = run_all(commands, args.timeout, out=sys.stderr if args.json else None)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

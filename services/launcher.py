@@ -16,10 +16,12 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from common.zenoh_session import loopback_mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
+SERVICES = ("evaluator", "twin", "proxy", "plant")  # start order (any order works; consumers first is quickest)
 
 
 @dataclass
@@ -135,3 +137,27 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
         return None
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def service_commands(*, arch: str, clock: str, seed: int, model: Path, log: Path, namespace: str = "twinsync",
+                     scenario: str = "paper", duration: float | None = None, delay: float = 0.040,
+                     loss: float = 0.025, source: str = "", evaluator_json: bool = False,
+                     ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
+                     mesh: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+    """The argv (``python -m services.<name> ...``) of each service of one run, sharing one set of run flags
+    and a fresh loopback mesh (or the ``mesh`` given)."""
+    mesh = mesh if mesh is not None else mesh_flags(list(services))
+    run = ["--clock", clock, "--seed", str(seed), "--scenario", scenario, "--namespace", namespace]
+    if duration is not None:
+        run += ["--duration", str(duration)]
+    if ready_timeout is not None:
+        run += ["--ready-timeout", str(ready_timeout)]
+    link = ["--delay", str(delay), "--loss", str(loss)]
+    own = {
+        "plant": [],
+        "proxy": link,
+        "twin": ["--arch", arch, "--model", str(model)],
+        "evaluator": ["--arch", arch, "--model", str(model), "--log", str(log), *link]
+                     + (["--source", source] if source else []) + (["--json"] if evaluator_json else []),
+    }
+    return {s: [sys.executable, "-m", f"services.{s}", *own[s], *run, *mesh[s]] for s in services}

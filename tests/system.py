@@ -7,22 +7,19 @@ import sys
 import uuid
 from pathlib import Path
 
+from services import launcher
 from services.launcher import Launcher, mesh_flags
 
-SERVICES = ["evaluator", "twin", "proxy", "plant"]
+SERVICES = list(launcher.SERVICES)
 
 
 def service_argv(name: str, *, arch: str, clock: str, seed: int, duration: float, model: Path, log: Path,
                  namespace: str, mesh: dict[str, list[str]], extra: dict[str, list[str]] | None = None) -> list[str]:
-    run = ["--clock", clock, "--seed", str(seed), "--duration", str(duration), "--namespace", namespace,
-           "--ready-timeout", "20"]
-    own = {
-        "plant": [],
-        "proxy": [],
-        "twin": ["--arch", arch, "--model", str(model)],
-        "evaluator": ["--arch", arch, "--model", str(model), "--log", str(log), "--json"],
-    }[name]
-    return [sys.executable, "-m", f"services.{name}", *own, *run, *mesh[name], *((extra or {}).get(name, []))]
+    """One service's command line for a test run (the evaluator prints its result as JSON)."""
+    argv = launcher.service_commands(arch=arch, clock=clock, seed=seed, duration=duration, model=model, log=log,
+                                     namespace=namespace, ready_timeout=20, evaluator_json=True, services=(name,),
+                                     mesh=mesh)[name]
+    return argv + (extra or {}).get(name, [])
 
 
 def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,
