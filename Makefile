@@ -15,8 +15,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# `make up` variables (each optional): ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS
-UP_FLAGS = $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
+# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS
+UP_FLAGS = $(if $(CONFIG),--config $(CONFIG)) \
+           $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
            $(if $(DURATION),--duration $(DURATION)) $(if $(MODEL),--model $(MODEL)) $(if $(LOG),--log $(LOG)) \
            $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS))
 
@@ -24,6 +25,7 @@ up: install
 	$(VENV)/bin/twinsync up $(UP_FLAGS)
 
 # `make replay FILE=run.mcap [ARCH=all] [CLOCK=lockstep] [STREAM=uplink] [SPEED=10] [LOG=out.mcap]`
+# (SPEED paces a realtime replay: give CLOCK=realtime with it)
 replay: install
 	@test -n "$(FILE)" || { echo "make replay: set FILE=path/to/run.mcap" >&2; exit 2; }
 	$(VENV)/bin/twinsync replay $(FILE) $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) \

@@ -1,6 +1,6 @@
 """Speed of one 50 s paper run in process (all three architectures), identification excluded.
 
-Identifies once (``identify(0)``, timed for information), then times ``run_experiment(ExperimentConfig(seed=0),
+Identifies once (``identify()``, timed for information), then times ``run_experiment(RunConfig(seed=0),
 model)`` -- one plant simulation plus the controller-copy, kalman and pid-tracking twins and their scoring --
 ``--repeat`` times, and the parts separately: the plant simulation (``simulate``), each twin (``run_twin``)
 on the same trace and the scoring. Prints min/median, the 2 s budget and budget/median.
@@ -20,9 +20,10 @@ from collections.abc import Callable
 
 from benchlib import host, progress_for, table
 
-from common.experiment import ExperimentConfig, identify, run_experiment, run_twin, score
-from common.local_loop import simulate
-from common.twins import PAPER_ARCHS, resolve
+from twinsync.config import RunConfig
+from twinsync.experiment import identify, run_experiment, run_twin, score
+from twinsync.local_loop import simulate
+from twinsync.twins import PAPER_ARCHS, resolve
 
 BUDGET_S = 2.0
 
@@ -57,11 +58,11 @@ def main(argv: list[str] | None = None) -> int:
 
     progress("identifying the model (seed 0, 300 s closed-loop experiment) ...")
     t0 = time.perf_counter()
-    model, _ = identify(0)
+    model, _ = identify()
     identify_s = time.perf_counter() - t0
     progress(f"identification took {identify_s:.2f} s")
 
-    cfg = ExperimentConfig(seed=0)
+    cfg = RunConfig(seed=0)
     run_experiment(cfg, model)  # warm-up (imports, first-call caches); not counted
     trace = simulate(cfg.local_loop(), cfg.n_samples)
     y_twins = [run_twin(cfg, model, trace, a).y_twin for a in PAPER_ARCHS]

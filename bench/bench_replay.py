@@ -8,7 +8,7 @@
    samples/s, messages republished by the replay per s and messages logged by the evaluator (all topics) per s.
    Next to it, a plain read of the same recording with the mcap library (``make_reader(f).iter_messages(
    log_time_order=False)``): decoding nothing, with ``json.loads`` of every message, and ``read_log``.
-2) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``common.log_export`` from an
+2) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``twinsync.log_export`` from an
    in-process kalman run of ``PAPER.with_duration(600)``: the command's wall time as a subprocess, next to its
    interpreter start-up (``twinsync report --help``) and the in-process split: ``read_log``, ``load_run``'s
    alignment (given the read log) and the scoring (``RunData.result``).
@@ -35,13 +35,14 @@ import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 from mcap.reader import make_reader
 
-from common import run_log as run_log_module
-from common.experiment import ExperimentConfig, identify, run_experiment
-from common.log_export import export_experiment
-from common.mcap_log import read_log
-from common.run_log import load_run
-from common.scenario import PAPER
-from services.launcher import Launcher, service_commands
+from twinsync import run_log as run_log_module
+from twinsync.config import RunConfig
+from twinsync.experiment import identify, run_experiment
+from twinsync.log_export import export_experiment
+from twinsync.mcap_log import read_log
+from twinsync.run_log import load_run
+from twinsync.scenario import PAPER
+from twinsync.services.launcher import Launcher, service_commands
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
@@ -53,7 +54,7 @@ progress = progress_for("bench_replay")
 
 def twinsync_cmd() -> list[str]:
     exe = Path(sys.executable).parent / "twinsync"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "services.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "twinsync.services.cli"]
 
 
 # -- 1) replay ------------------------------------------------------------------------------------------------
@@ -179,13 +180,13 @@ def replay_bench(tmp: Path, model_path: Path, args) -> dict:
 
 def report_bench(tmp: Path, model, args) -> dict:
     duration = args.report_duration
-    cfg = ExperimentConfig(seed=0, scenario=PAPER.with_duration(duration))
+    cfg = RunConfig(seed=0, scenario=PAPER.with_duration(duration))
     progress(f"report: in-process {duration:g} s run ({cfg.n_samples} samples), arch {ARCH} ...")
     t0 = time.perf_counter()
     result = run_experiment(cfg, model, archs=(ARCH,))
     experiment_s = time.perf_counter() - t0
     path = tmp / f"report-{duration:g}s-{ARCH}.mcap"
-    progress(f"report: exporting it with common.log_export ({experiment_s:.1f} s for the run) ...")
+    progress(f"report: exporting it with twinsync.log_export ({experiment_s:.1f} s for the run) ...")
     t0 = time.perf_counter()
     export_experiment(result, ARCH, path, clock="lockstep")
     export_s = time.perf_counter() - t0
@@ -216,7 +217,7 @@ def report_bench(tmp: Path, model, args) -> dict:
     messages = sum(log.counts.values())
     return {"arch": ARCH, "duration_s": duration, "Ts": cfg.plant.Ts, "samples": len(run.k),
             "bytes": path.stat().st_size, "messages": messages,
-            "source": "common.log_export.export_experiment of an in-process run",
+            "source": "twinsync.log_export.export_experiment of an in-process run",
             "build_experiment_s": experiment_s, "build_export_s": export_s,
             "command_wall_s": command_s, "startup_help_wall_s": startup_s,
             "read_log_s": read_s, "align_s": align_s, "score_s": score_s,
@@ -273,7 +274,7 @@ def print_report(res: dict) -> None:
     rp = res.get("report")
     if rp:
         print(f"2) twinsync report on a {rp['duration_s']:g} s, {1 / rp['Ts']:g} Hz log ({rp['samples']:,} samples, "
-              f"arch {rp['arch']}): exported with common.log_export from an in-process run; "
+              f"arch {rp['arch']}): exported with twinsync.log_export from an in-process run; "
               f"{rp['bytes'] / 1e6:.2f} MB, {rp['messages']:,} messages; one run each")
         n = rp["samples"]
         rows = [("step", "seconds", "samples/s")]
@@ -313,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     try:
         progress("identifying the model (seed 0) ...")
-        model, _ = identify(0)
+        model, _ = identify()
         model_path = tmp / "model.json"
         model.save(model_path)
         if "replay" not in args.skip:

@@ -33,13 +33,14 @@ from pathlib import Path
 import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 
-from common.experiment import ExperimentConfig, identify, run_twin
-from common.local_loop import simulate
-from common.mcap_log import read_log
-from common.scenario import PAPER
-from common.twins import resolve
-from common.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
-from services.launcher import Launcher, service_commands
+from twinsync.config import RunConfig
+from twinsync.experiment import identify, run_twin
+from twinsync.local_loop import simulate
+from twinsync.mcap_log import read_log
+from twinsync.scenario import PAPER
+from twinsync.services.launcher import Launcher, service_commands
+from twinsync.twins import resolve
+from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
 PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
@@ -83,7 +84,7 @@ def plant_to_evaluator_phase(log) -> dict:
 def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     arch = resolve(args.arch)
     duration = args.lockstep_duration
-    cfg = ExperimentConfig(seed=0, scenario=PAPER.with_duration(duration))
+    cfg = RunConfig(seed=0, scenario=PAPER.with_duration(duration))
     progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch} ...")
     run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
                           verbose=args.verbose, timeout_s=duration * 2 + 90)
@@ -322,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
             res["ping_pong_before"] = ping_pong(args.pings, warmup=300)
         if {"lockstep", "realtime"} - set(args.skip):
             progress("identifying the model (seed 0) ...")
-            model, _ = identify(0)
+            model, _ = identify()
             model_path = tmp / "model.json"
             model.save(model_path)
             if "lockstep" not in args.skip:

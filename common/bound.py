@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from common.sysid import IdentifiedModel
+from twinsync.sysid import IdentifiedModel
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
-"""The plant's local controller: a discrete PID on the measured position.
+"""The plant's local controller: a discrete PID on the measured position (or a PD on a filtered one).
 
 Sign convention: the ball-and-beam gain is negative (a positive gear angle rolls the ball towards r = 0),
-so the gear command is ``theta = -sign * (P + I + D)`` with ``sign = +1`` for the paper's plant.
+so the gear command is ``theta = sign * (P + I + D)`` with ``sign`` the sign of the plant's gain (-1 here).
 
 * P and I act on the error e = r_set - y (m); D acts on -y (derivative on measurement, no setpoint kick),
   through a first-order filter of time constant ``tf`` (s), discretised by backward Euler.
@@ -18,45 +18,83 @@ from model error and the ramp's velocity error without much overshoot.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from typing import Protocol
+
+from twinsync.config import ControllerConfig, PlantConfig
 
 
-@dataclass(frozen=True)
-class PIDConfig:
-    """Gains in rad per m of error (kp), rad/(m s) (ki), rad s/m (kd); tf derivative filter (s)."""
+class Controller(Protocol):
+    """A local controller: ``step(setpoint m, measured y m) -> gear command rad`` once per sample."""
 
-    kp: float = 1.0
-    ki: float = 0.02
-    kd: float = 3.5
-    tf: float = 0.7
-    Ts: float = 0.01
-    u_max: float = 0.5  # output saturation, rad
-    sign: float = -1.0  # plant gain sign: theta = sign * (P + I + D)
+    saturated: bool
+
+    def step(self, setpoint: float, y: float) -> float: ...
 
 
 class PID:
-    """One controller instance; ``step(setpoint, y)`` returns the saturated gear command (rad)."""
+    """One PID instance (structure ``pid``); ``step(setpoint, y)`` returns the saturated gear command (rad).
 
-    def __init__(self, config: PIDConfig):
+    ``Ts`` sample period (s), ``u_max`` output saturation (rad), ``sign`` of the plant gain (theta = sign v).
+    """
+
+    def __init__(self, config: ControllerConfig, Ts: float, u_max: float, sign: float = -1.0):
         self.c = config
+        self.Ts, self.u_max, self.sign = Ts, u_max, sign
         self.integral = 0.0
         self.d_state = 0.0
         self.y_prev: float | None = None
         self.saturated = False
 
     def step(self, setpoint: float, y: float) -> float:
-        c = self.c
+        c, Ts = self.c, self.Ts
         e = setpoint - y
         if self.y_prev is None:
             self.y_prev = y
-        a = c.tf / (c.tf + c.Ts)
-        self.d_state = a * self.d_state - (1.0 - a) * (y - self.y_prev) / c.Ts
+        a = c.tf / (c.tf + Ts)
+        self.d_state = a * self.d_state - (1.0 - a) * (y - self.y_prev) / Ts  # filtered -dy/dt, backward Euler
         self.y_prev = y
         v = c.kp * e + c.ki * self.integral + c.kd * self.d_state
-        u = c.sign * v
-        u_sat = min(max(u, -c.u_max), c.u_max)
+        u = self.sign * v
+        u_sat = min(max(u, -self.u_max), self.u_max)
         self.saturated = u_sat != u
         # conditional integration: only integrate when not saturated or when it unwinds
         if not self.saturated or (e * v < 0):
-            self.integral += e * c.Ts
+            self.integral += e * Ts
         return u_sat
+
+
+class FilteredPD:
+    """A PD on a low-passed measurement (structure ``pd-filtered``, e.g. CTMS's Kp = Kd = 10 design)::
+
+        y_f[k] = a y_f[k-1] + (1 - a) y[k],   a = tau / (tau + Ts)      (first-order low-pass, backward Euler)
+        v = kp (r_set - y_f) - kd (y_f[k] - y_f[k-1]) / Ts,   theta = sign v, saturated at +-u_max
+    """
+
+    def __init__(self, config: ControllerConfig, Ts: float, u_max: float, sign: float = -1.0):
+        self.c = config
+        self.Ts, self.u_max, self.sign = Ts, u_max, sign
+        self.y_f: float | None = None
+        self.saturated = False
+
+    def step(self, setpoint: float, y: float) -> float:
+        c, Ts = self.c, self.Ts
+        if self.y_f is None:
+            self.y_f = y
+        a = c.filter_tau / (c.filter_tau + Ts)
+        y_f = a * self.y_f + (1.0 - a) * y
+        v = c.kp * (setpoint - y_f) - c.kd * (y_f - self.y_f) / Ts
+        self.y_f = y_f
+        u = self.sign * v
+        u_sat = min(max(u, -self.u_max), self.u_max)
+        self.saturated = u_sat != u
+        return u_sat
+
+
+STRUCTURES = {"pid": PID, "pd-filtered": FilteredPD}
+
+
+def make_controller(config: ControllerConfig, plant: PlantConfig) -> Controller:
+    """The controller of ``config.structure`` for a plant: its Ts, saturation and the sign of its gain."""
+    sign = math.copysign(1.0, plant.acceleration_gain)
+    return STRUCTURES[config.structure](config, plant.Ts, plant.theta_max, sign)

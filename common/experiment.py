@@ -9,20 +9,20 @@ and then steps to k.
 from __future__ import annotations
 
 import platform
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-from common.bound import kalman_bound
-from common.controller import PIDConfig
-from common.impairment import LockstepLink, Packet, delay_ticks, make_impairment
-from common.local_loop import LocalLoop, PlantTrace, simulate
-from common.metrics import error_metrics
-from common.plant import PlantConfig
-from common.scenario import PAPER, Scenario, identification_scenario
-from common.seeds import rng_for
-from common.sysid import IdentifiedModel, fit_armax
-from common.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
+from twinsync.bound import kalman_bound
+from twinsync.config import RunConfig
+from twinsync.impairment import LockstepLink, Packet, delay_ticks, make_impairment
+from twinsync.local_loop import LocalLoop, PlantTrace, simulate
+from twinsync.metrics import error_metrics
+from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
+from twinsync.seeds import rng_for
+from twinsync.sysid import IdentifiedModel, fit_armax
+from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 
 #: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
 PAPER_RESULTS: dict[str, dict] = {
@@ -32,44 +32,22 @@ PAPER_RESULTS: dict[str, dict] = {
 }
 
 
-@dataclass(frozen=True)
-class ExperimentConfig:
-    seed: int = 0
-    scenario: Scenario = PAPER
-    plant: PlantConfig = field(default_factory=PlantConfig)
-    pid: PIDConfig = field(default_factory=PIDConfig)
-    impairment: str = "bernoulli"
-    delay_s: float = 0.040
-    loss: float = 0.025
-
-    def __post_init__(self) -> None:
-        make_impairment(self.impairment, np.random.default_rng(0), delay_s=self.delay_s, loss=self.loss)
-
-    @property
-    def n_samples(self) -> int:
-        return self.scenario.n_samples(self.plant.Ts)
-
-    def link(self) -> LockstepLink:
-        imp = make_impairment(self.impairment, rng_for(self.seed, "link"), delay_s=self.delay_s, loss=self.loss)
-        return LockstepLink(imp, self.plant.Ts)
-
-    def local_loop(self) -> LocalLoop:
-        return LocalLoop(self.scenario, self.plant, self.pid, rng_for(self.seed, "plant"), rng_for(self.seed, "dither"))
-
-    def twin_context(self, model: IdentifiedModel) -> TwinContext:
-        return TwinContext(model=model, scenario=self.scenario, pid=self.pid,
-                           process_var=self.plant.process_var, measurement_var=self.plant.measurement_var)
+def make_link(cfg: RunConfig) -> LockstepLink:
+    """The run's uplink impairment on sample ticks, from the run seed's ``link`` stream."""
+    net = cfg.network
+    imp = make_impairment(net.model, rng_for(cfg.seed, "link"), delay_s=net.delay_s, loss=net.loss)
+    return LockstepLink(imp, cfg.plant.Ts)
 
 
-def identify(seed: int, plant: PlantConfig | None = None, pid: PIDConfig | None = None,
-             duration_s: float = 300.0) -> tuple[IdentifiedModel, PlantTrace]:
-    """Run the closed-loop identification experiment (steps + PRBS dither) and fit the model."""
-    plant = plant or PlantConfig()
-    scenario = identification_scenario(duration_s)
-    loop = LocalLoop(scenario, plant, pid or PIDConfig(), rng_for(seed, "identify-plant"),
-                     rng_for(seed, "identify-dither"))
-    trace = simulate(loop, scenario.n_samples(plant.Ts))
-    return fit_armax(trace.u, trace.y, plant.Ts), trace
+def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
+             ) -> tuple[IdentifiedModel, PlantTrace]:
+    """Run the closed-loop identification experiment (steps + PRBS dither) of ``cfg`` and fit the model;
+    ``progress(done, n)`` follows the experiment's samples."""
+    cfg = cfg or RunConfig()
+    scenario = cfg.identify.scenario()
+    trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
+                     progress)
+    return fit_armax(trace.u, trace.y, cfg.plant.Ts), trace
 
 
 @dataclass
@@ -79,19 +57,22 @@ class TwinRun:
     lost: np.ndarray  # bool per sample k
 
 
-def run_twin(cfg: ExperimentConfig, model: IdentifiedModel, trace: PlantTrace, arch: str) -> TwinRun:
-    """Feed a recorded plant trace through a fresh link (seeded) into one twin, tick by tick."""
-    twin = make_twin(arch, cfg.twin_context(model))
-    link = cfg.link()
+def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: str) -> TwinRun:
+    """Feed a recorded plant trace through a fresh link (seeded) into one twin, tick by tick, on the same node
+    cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
+    the twin node receives those packets and steps to k."""
+    clock = LockstepClock(cfg.plant.Ts)
+    proxy = ProxyNode(make_link(cfg).impairment, clock)
+    node = TwinNode(make_twin(arch, TwinContext.of_run(cfg, model)), clock)
     n = len(trace.t)
+    node.start(n)
     y_twin = np.empty(n)
     lost = np.zeros(n, bool)
     for k in range(n):
-        fate, _ = link.send(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])))
-        lost[k] = fate.lost
-        for pkt in link.deliver(k):
-            twin.receive(pkt)
-        y_twin[k] = twin.step(k)
+        sent = proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)
+        lost[k] = sent.fate.lost
+        (tick,) = node.on_frame(k, proxy.release(k))
+        y_twin[k] = tick.y
     return TwinRun(resolve(arch), y_twin, lost)
 
 
@@ -114,35 +95,37 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
 
 @dataclass
 class ExperimentResult:
-    config: ExperimentConfig
+    config: RunConfig
     model: IdentifiedModel
     trace: PlantTrace
     runs: dict[str, TwinRun]
     metrics: dict[str, dict]
 
     def to_json(self) -> dict:
-        cfg = self.config
         return result_json(
-            model=self.model, plant=cfg.plant, scenario=cfg.scenario.name, seed=cfg.seed, delay_s=cfg.delay_s,
-            loss=cfg.loss, samples=len(self.trace.t), saturation_fraction=self.trace.saturation_fraction,
+            config=self.config, model=self.model, samples=len(self.trace.t),
+            saturation_fraction=self.trace.saturation_fraction,
             beam=self.trace.beam, packets_lost=int(next(iter(self.runs.values())).lost.sum()) if self.runs else 0,
             metrics=self.metrics,
         )
 
 
-def result_json(*, model: IdentifiedModel, plant: PlantConfig, scenario: str, seed: int, delay_s: float,
-                loss: float, samples: int, saturation_fraction: float, beam: dict, packets_lost: int,
-                metrics: dict[str, dict]) -> dict:
+def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, saturation_fraction: float,
+                beam: dict, packets_lost: int, metrics: dict[str, dict], complete: bool = True,
+                samples_expected: int | None = None) -> dict:
     """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log."""
-    bound = kalman_bound(model, plant.process_var, plant.measurement_var, delay_ticks(delay_s, plant.Ts))
+    plant, noise, net = config.plant, config.noise, config.network
+    bound = kalman_bound(model, noise.process_var, noise.measurement_var, delay_ticks(net.delay_s, plant.Ts))
     return {
-        "seed": seed,
-        "scenario": scenario,
-        "delay_s": delay_s,
-        "loss": loss,
+        "seed": config.seed,
+        "scenario": config.scenario.name,
+        "delay_s": net.delay_s,
+        "loss": net.loss,
         "samples": samples,
+        "samples_expected": samples if samples_expected is None else samples_expected,
+        "complete": complete,
         "acceleration_gain": model.acceleration_gain,
-        "true_acceleration_gain": plant.params.acceleration_gain,
+        "true_acceleration_gain": plant.acceleration_gain,
         "bound": bound.as_dict(),
         "plant": {"saturation_fraction": saturation_fraction, **beam},
         "packets_lost": packets_lost,
@@ -150,26 +133,41 @@ def result_json(*, model: IdentifiedModel, plant: PlantConfig, scenario: str, se
     }
 
 
-def run_experiment(cfg: ExperimentConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,
+def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,
                    trace: PlantTrace | None = None) -> ExperimentResult:
     """Run the scenario once on the plant and score every architecture on the same samples and link."""
-    trace = trace if trace is not None else simulate(cfg.local_loop(), cfg.n_samples)
+    trace = trace if trace is not None else simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
     metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin) for a, run in runs.items()}
     return ExperimentResult(cfg, model, trace, runs, metrics)
 
 
+def run(cfg: RunConfig | None = None, archs: tuple[str, ...] | None = None,
+        model: IdentifiedModel | None = None) -> ExperimentResult:
+    """The experiment of ``cfg`` (default: the paper's) for ``archs`` (default: every architecture), with the
+    model identified for ``cfg`` (from the model cache) unless one is given."""
+    from twinsync.model_cache import cached_model
+    from twinsync.twins import ARCHITECTURES
+
+    cfg = cfg or RunConfig()
+    if model is None:
+        model, _, _ = cached_model(cfg)
+    return run_experiment(cfg, model, tuple(ARCHITECTURES) if archs is None else archs)
+
+
 def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
-    """Per architecture, the mean of each metric over seeds (None where any seed never settled)."""
+    """Per architecture, the mean of each metric over seeds; a settling time is the mean over the seeds that
+    settled (None if none did), beside ``settled_runs*``, how many did."""
     out: dict[str, dict] = {}
     for arch in results[0]["architectures"]:
         rows = [r["architectures"][arch] for r in results]
         agg = {}
         for key in rows[0]:
             vals = [row[key] for row in rows]
-            agg[key] = None if any(v is None for v in vals) else float(np.mean(vals))
+            present = [v for v in vals if v is not None]
+            agg[key] = float(np.mean(present)) if present else None  # settling: the mean over the runs that settled
             if key.startswith("settling"):
-                agg[key.replace("settling_time", "settled_runs").removesuffix("_s")] = sum(v is not None for v in vals)
+                agg[key.replace("settling_time", "settled_runs").removesuffix("_s")] = len(present)
         out[arch] = agg
     return out
 

@@ -7,13 +7,15 @@ At sample k the loop reads the measurement y_k, computes the gear command u_k = 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.controller import PID, PIDConfig
-from common.plant import BallBeamPlant, PlantConfig
-from common.scenario import Scenario
+from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig
+from twinsync.controller import make_controller
+from twinsync.plant import BallBeamPlant
+from twinsync.seeds import rng_for
 
 
 @dataclass(frozen=True)
@@ -36,15 +38,16 @@ class LocalLoop:
 
     def __init__(
         self,
-        scenario: Scenario,
+        scenario: ScenarioConfig,
         plant: PlantConfig,
-        pid: PIDConfig,
+        noise: NoiseConfig,
+        controller: ControllerConfig,
         rng: np.random.Generator,
         dither_rng: np.random.Generator | None = None,
     ):
         self.scenario = scenario
-        self.plant = BallBeamPlant(plant, rng, r0=scenario.r0)
-        self.pid = PID(pid)
+        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0)
+        self.pid = make_controller(controller, plant)
         self.Ts = plant.Ts
         self.dither_rng = dither_rng
         self._hold = max(1, round(scenario.dither_period_s / plant.Ts))
@@ -70,11 +73,18 @@ class LocalLoop:
             r=p.position,
             rdot=p.velocity,
             setpoint=sp,
-            off_beam=not 0.0 <= p.position <= p.config.params.L,
-            saturated=abs(u_applied) >= p.config.params.theta_max,
+            off_beam=not p.on_beam,
+            saturated=abs(u_applied) >= p.config.theta_max,
         )
         p.step(u_applied)
         return sample
+
+    @classmethod
+    def of_run(cls, cfg: RunConfig, scenario: ScenarioConfig | None = None, streams: str = "") -> LocalLoop:
+        """The local loop of a run (its scenario, or another such as the identification experiment), with the
+        run seed's generators ``{streams}plant`` and ``{streams}dither``."""
+        return cls(scenario or cfg.scenario, cfg.plant, cfg.noise, cfg.controller, rng_for(cfg.seed, f"{streams}plant"),
+                   rng_for(cfg.seed, f"{streams}dither"))
 
 
 @dataclass
@@ -88,6 +98,7 @@ class PlantTrace:
     rdot: np.ndarray
     setpoint: np.ndarray
     saturated: np.ndarray
+    off_beam: np.ndarray
     beam: dict = field(default_factory=dict)
 
     @property
@@ -101,7 +112,7 @@ class PlantTrace:
 
         return cls(
             t=col("t"), u=col("u"), y=col("y"), r=col("r"), rdot=col("rdot"),
-            setpoint=col("setpoint"), saturated=col("saturated", bool), beam=beam,
+            setpoint=col("setpoint"), saturated=col("saturated", bool), off_beam=col("off_beam", bool), beam=beam,
         )
 
 
@@ -111,8 +122,13 @@ def beam_report(t: np.ndarray, off_beam: np.ndarray) -> dict:
     return {"samples_off_beam": int(len(off)), "first_off_beam_s": float(t[off[0]]) if len(off) else None}
 
 
-def simulate(loop: LocalLoop, n: int) -> PlantTrace:
-    """Run ``n`` samples of a local loop."""
-    samples = [loop.step() for _ in range(n)]
+def simulate(loop: LocalLoop, n: int, progress: Callable[[int, int], None] | None = None,
+             every: int = 2000) -> PlantTrace:
+    """Run ``n`` samples of a local loop; ``progress(done, n)`` every ``every`` samples if given."""
+    samples = []
+    for i in range(n):
+        samples.append(loop.step())
+        if progress is not None and (i + 1) % every == 0:
+            progress(i + 1, n)
     t = np.array([s.t for s in samples])
     return PlantTrace.from_samples(samples, beam_report(t, np.array([s.off_beam for s in samples], bool)))

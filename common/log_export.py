@@ -1,36 +1,37 @@
-"""Write an in-process run as a run log in the layout of :mod:`common.run_log` (what the live evaluator writes).
+"""Write an in-process run as a run log in the layout of :mod:`twinsync.run_log` (what the live evaluator writes).
 
-:func:`export_experiment` turns one architecture of an :class:`~common.experiment.ExperimentResult` into a
+:func:`export_experiment` turns one architecture of an :class:`~twinsync.experiment.ExperimentResult` into a
 complete log (plant uplink and truth, link fates, lockstep cloud frames, twin output, errors, control start and
 end, ``run``/``model``/``versions``/``summary`` metadata); :func:`export_trace` writes just a plant trace
 (``/plant/uplink`` and ``/plant/truth``), e.g. the identification experiment, for ``twinsync identify --from``.
 
 Timestamps are Unix ns on the sample grid, ``t0_ns + k * Ts``, with a few microseconds between the stages of one
 tick (plant -> link -> cloud -> twin -> evaluator) so that log-time order is the lockstep order. The link is
-re-run from the experiment's seed (``cfg.link()``), which reproduces the packet fates the twin saw; a mismatch
+re-run from the experiment's seed (``make_link(cfg)``), which reproduces the packet fates the twin saw; a mismatch
 with the recorded losses raises ``ValueError``. Chunks are closed every ``chunk_period_s`` of *sample* time
 (not wall time), so the files are multi-chunk like live logs and their layout does not depend on the machine.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
 
-from common.experiment import ExperimentResult, versions
-from common.impairment import Packet
-from common.local_loop import PlantTrace
-from common.mcap_log import RunLogWriter
-from common.plant import PlantConfig
-from common.run_log import ERROR_SCHEMA, ERROR_TOPIC, TOPICS, RunMeta, open_run_log, schema_for
-from common.sysid import IdentifiedModel
-from common.twins import resolve
-from common.wire import (
+from twinsync.config import RunConfig
+from twinsync.experiment import ExperimentResult, make_link, versions
+from twinsync.impairment import Packet
+from twinsync.local_loop import PlantTrace
+from twinsync.log_time import STAGE_OFFSET_NS
+from twinsync.mcap_log import RunLogWriter
+from twinsync.run_log import TOPICS, RunMeta, open_run_log, schema_for
+from twinsync.sysid import IdentifiedModel
+from twinsync.twins import resolve
+from twinsync.wire import (
     CloudFrame,
     Control,
     Delivered,
+    ErrorSample,
     LinkEvent,
     Message,
     TruthSample,
@@ -40,13 +41,12 @@ from common.wire import (
 )
 
 CLOCKS = ("in-process", "lockstep")
-ERROR_SCHEMA_NAME = ERROR_SCHEMA["title"]
 
 # offsets within one tick, ns: the plant sends at the tick, the proxy logs the fate, delivers, the twin answers
-_LINK_NS = 50_000
-_CLOUD_NS = 100_000
-_TWIN_NS = 200_000
-_EVAL_NS = 250_000
+_LINK_NS = STAGE_OFFSET_NS[LinkEvent]
+_CLOUD_NS = STAGE_OFFSET_NS[CloudFrame]
+_TWIN_NS = STAGE_OFFSET_NS[TwinSample]
+_EVAL_NS = STAGE_OFFSET_NS[ErrorSample]
 _NO_AUTO_CHUNK_S = 1e9  # chunks are closed on sample time here, never by the wall-clock timer
 
 
@@ -68,22 +68,24 @@ class _Log:
         name, schema = schema_for(type(msg))
         self.w.write(TOPICS[type(msg)], name, schema, to_obj(msg), log_ns, log_ns if pub_ns is None else pub_ns)
 
-    def error(self, k: int, t: float, r: float, y: float, y_twin: float) -> None:
-        obj = {"k": k, "t": t, "e_true": r - y_twin, "e_measured": y - y_twin, "band": 0.02 * abs(r)}
-        ns = self.tick_ns(k) + _EVAL_NS
-        self.w.write(ERROR_TOPIC, ERROR_SCHEMA_NAME, ERROR_SCHEMA, obj, ns, ns)
+    def error(self, plant: str, k: int, t: float, r: float, y: float, y_twin: float) -> None:
+        self.put(ErrorSample(plant, k, t, r - y_twin, y - y_twin, 0.02 * abs(r)), self.tick_ns(k) + _EVAL_NS)
 
     def end_of_tick(self, k: int) -> None:
         if (k + 1) % self.ticks_per_chunk == 0:
             self.w.flush()
 
 
-def _meta(base: RunMeta, overrides: dict) -> RunMeta:
-    names = {f.name for f in dataclasses.fields(RunMeta)}
-    unknown = sorted(set(overrides) - names)
+def _meta(config: RunConfig, arch: str, clock: str, overrides: dict) -> RunMeta:
+    """The run record; ``overrides``: ``source``, or a configuration key given by its last part (``plant_id``,
+    ``namespace``, ``seed``)."""
+    extra = {"source": overrides.pop("source", "")}
+    known = {"plant_id", "namespace", "seed"}
+    unknown = sorted(set(overrides) - known)
     if unknown:
-        raise ValueError(f"unknown run metadata field(s) {', '.join(unknown)} (known: {', '.join(sorted(names))})")
-    return dataclasses.replace(base, **overrides)
+        raise ValueError(f"unknown run metadata field(s) {', '.join(unknown)} (known: source, "
+                         f"{', '.join(sorted(known))})")
+    return RunMeta(config=config.with_overrides(overrides) if overrides else config, arch=arch, clock=clock, **extra)
 
 
 def _check_clock(clock: str) -> None:
@@ -93,16 +95,17 @@ def _check_clock(clock: str) -> None:
 
 def _start(meta: RunMeta, log: _Log, n: int) -> Control:
     """The run's start message, with the body the plant service sends."""
-    return Control(meta.plant, "start", {"t0_ns": log.t0_ns, "n": n, "Ts": meta.Ts, "clock": meta.clock,
-                                         "seed": meta.seed, "scenario": meta.scenario})
+    c = meta.config
+    return Control(c.plant_id, "start", {"t0_ns": log.t0_ns, "n": n, "Ts": c.plant.Ts, "clock": meta.clock,
+                                         "seed": c.seed, "scenario": c.scenario.name})
 
 
-def _plant_messages(log: _Log, meta: RunMeta, trace: PlantTrace, k: int, L: float) -> None:
+def _plant_messages(log: _Log, plant: str, trace: PlantTrace, k: int) -> None:
     ns = log.tick_ns(k)
     t, u, y, r = float(trace.t[k]), float(trace.u[k]), float(trace.y[k]), float(trace.r[k])
-    log.put(UplinkSample(meta.plant, k, t, u, y, ns), ns)
-    log.put(TruthSample(meta.plant, k, t, r, float(trace.rdot[k]), u, y, float(trace.setpoint[k]),
-                        not 0.0 <= r <= L), ns)
+    log.put(UplinkSample(plant, k, t, u, y, ns), ns)
+    log.put(TruthSample(plant, k, t, r, float(trace.rdot[k]), u, y, float(trace.setpoint[k]),
+                        bool(trace.off_beam[k])), ns)
 
 
 def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, clock: str = "in-process",
@@ -110,7 +113,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     """Write architecture ``arch`` of an in-process experiment as a complete run log at ``path``.
 
     ``clock`` is stored in the ``run`` metadata ("in-process" or "lockstep"); ``meta_overrides`` replace other
-    :class:`~common.run_log.RunMeta` fields (e.g. ``plant="p1"``, ``source="..."``). Returns the path.
+    :class:`~twinsync.run_log.RunMeta` fields (e.g. ``plant="p1"``, ``source="..."``). Returns the path.
     """
     _check_clock(clock)
     cfg, trace = result.config, result.trace
@@ -118,17 +121,13 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     if name not in result.runs:
         raise ValueError(f"architecture {name!r} is not in this result (has: {', '.join(result.runs)})")
     run = result.runs[name]
-    meta = _meta(RunMeta(
-        seed=cfg.seed, clock=clock, arch=name, scenario=cfg.scenario.name, impairment=cfg.impairment,
-        delay_s=cfg.delay_s, loss=cfg.loss, Ts=cfg.plant.Ts, process_var=cfg.plant.process_var,
-        measurement_var=cfg.plant.measurement_var,
-    ), meta_overrides)
+    meta = _meta(cfg, name, clock, meta_overrides)
+    plant = meta.config.plant_id
     n = len(trace.t)
     summary = result.to_json()
     summary["architectures"] = {name: summary["architectures"][name]}
-    L = cfg.plant.params.L
     path = Path(path)
-    link = cfg.link()
+    link = make_link(cfg)
     latest: int | None = None
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:
         log = _Log(w, cfg.plant.Ts, t0_ns, chunk_period_s)
@@ -137,41 +136,39 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
         for k in range(n):
             ns = log.tick_ns(k)
             t, u, y, r = float(trace.t[k]), float(trace.u[k]), float(trace.y[k]), float(trace.r[k])
-            _plant_messages(log, meta, trace, k, L)
+            _plant_messages(log, plant, trace, k)
             fate, arrival = link.send(Packet(k, t, u, y))
             if fate.lost != bool(run.lost[k]):
                 raise ValueError(f"re-running the link gave a different fate for packet {k} than the recorded run "
                                  "(was the result made with another link seed or impairment?)")
             arrival_ns = None if arrival is None else log.tick_ns(arrival)
-            log.put(LinkEvent(meta.plant, k, t, fate.lost, fate.delay_s, ns, arrival_ns), ns + _LINK_NS)
+            log.put(LinkEvent(plant, k, t, fate.lost, fate.delay_s, ns, arrival_ns), ns + _LINK_NS)
             delivered = link.deliver(k)
             packets = tuple(Delivered(p.k, p.t, p.u, p.y, log.tick_ns(p.k), ns) for p in delivered)
-            log.put(CloudFrame(meta.plant, k, packets), ns + _CLOUD_NS)
+            log.put(CloudFrame(plant, k, packets), ns + _CLOUD_NS)
             for p in delivered:
                 latest = p.k if latest is None else max(latest, p.k)
             y_twin = float(run.y_twin[k])
-            log.put(TwinSample(meta.plant, name, k, t, y_twin, latest, ns + _TWIN_NS), ns + _TWIN_NS)
-            log.error(k, t, r, y, y_twin)
+            log.put(TwinSample(plant, name, k, t, y_twin, latest, ns + _TWIN_NS), ns + _TWIN_NS)
+            log.error(plant, k, t, r, y, y_twin)
             log.end_of_tick(k)
         end = log.tick_ns(n) + _EVAL_NS
-        log.put(Control(meta.plant, "end", {"n": n, **trace.beam}), end)
+        log.put(Control(plant, "end", {"n": n, **trace.beam}), end)
         w.add_metadata("summary", {"json": json.dumps(summary, allow_nan=False)})
     return path
 
 
 def export_trace(trace: PlantTrace, path: str | Path, *, model: IdentifiedModel | None = None,
-                 plant_config: PlantConfig | None = None, seed: int = 0, scenario: str = "identification",
-                 clock: str = "in-process", t0_ns: int | None = None, chunk_period_s: float = 1.0,
-                 **meta_overrides) -> Path:
+                 config: RunConfig | None = None, clock: str = "in-process", t0_ns: int | None = None,
+                 chunk_period_s: float = 1.0, **meta_overrides) -> Path:
     """Write just a plant trace (``/plant/uplink`` and ``/plant/truth``, control start and end) as a run log.
 
     Enough for ``twinsync identify --from``; without ``/twin`` it is not a scorable run. ``model`` (optional)
     goes in the ``model`` metadata record. Returns the path.
     """
     _check_clock(clock)
-    pc = plant_config or PlantConfig()
-    meta = _meta(RunMeta(seed=seed, clock=clock, arch="", scenario=scenario, Ts=pc.Ts, process_var=pc.process_var,
-                         measurement_var=pc.measurement_var), meta_overrides)
+    meta = _meta(config or RunConfig(), "", clock, meta_overrides)
+    pc, plant = meta.config.plant, meta.config.plant_id
     path = Path(path)
     n = len(trace.t)
     if model is not None:
@@ -184,9 +181,9 @@ def export_trace(trace: PlantTrace, path: str | Path, *, model: IdentifiedModel 
         log = _Log(w, pc.Ts, t0_ns, chunk_period_s)
         log.put(_start(meta, log, n), log.tick_ns(0) - 1_000_000)
         for k in range(n):
-            _plant_messages(log, meta, trace, k, pc.params.L)
+            _plant_messages(log, plant, trace, k)
             log.end_of_tick(k)
-        log.put(Control(meta.plant, "end", {"n": n, **trace.beam}), log.tick_ns(n))
+        log.put(Control(plant, "end", {"n": n, **trace.beam}), log.tick_ns(n))
     return path
 
 

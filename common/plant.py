@@ -11,65 +11,24 @@ command through a first-order lag, so alpha' != 0 and the centripetal term acts;
 the gear angle equals the (held) command.
 
 Once per sample, process noise N(0, q) is added to the ball velocity (m/s) and the measurement is the
-true position plus N(0, r) (m). The beam spans 0 <= r <= L; a ball beyond either end is counted and the
-first time recorded (the model keeps integrating as if the beam were longer, so the run stays defined).
+true position plus N(0, r) (m). The beam spans 0 <= r <= L; a ball beyond either end (by more than its
+radius) is counted and the first time recorded (the model keeps integrating as if the beam were longer, so
+the run stays defined).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class BallBeamParams:
-    """Physical parameters (SI units), defaults from the CTMS ball-and-beam page."""
-
-    m: float = 0.111  # ball mass, kg
-    R: float = 0.015  # ball radius, m
-    d: float = 0.03  # lever arm offset, m
-    g: float = 9.8  # gravity, m/s^2
-    L: float = 1.0  # beam length, m
-    J: float = 9.99e-6  # ball moment of inertia, kg m^2
-    theta_max: float = 0.5  # gear angle saturation, rad
-    servo_tau: float = 0.0  # servo first-order lag, s (0: none)
-
-    @property
-    def acceleration_gain(self) -> float:
-        """Linearised r'' per rad of gear angle (m/s^2/rad): -m g d / (L (J/R^2 + m)) ~ -0.21."""
-        return -self.m * self.g * self.d / (self.L * (self.J / self.R**2 + self.m))
-
-
-@dataclass(frozen=True)
-class PlantConfig:
-    """Sampling, integration and noise settings."""
-
-    params: BallBeamParams = field(default_factory=BallBeamParams)
-    Ts: float = 0.01  # sample period, s
-    dt: float = 0.001  # internal RK4 step, s
-    process_var: float = 5e-6  # variance of the velocity noise added once per sample, (m/s)^2
-    measurement_var: float = 1e-3  # variance of the position measurement noise, m^2
-
-    def __post_init__(self) -> None:
-        if self.Ts <= 0 or self.dt <= 0:
-            raise ValueError(f"Ts and dt must be positive (got Ts={self.Ts}, dt={self.dt})")
-        n = round(self.Ts / self.dt)
-        if n < 1 or abs(n * self.dt - self.Ts) > 1e-9 * self.Ts:
-            raise ValueError(f"Ts={self.Ts} s must be a whole multiple of dt={self.dt} s")
-        if self.process_var < 0 or self.measurement_var < 0:
-            raise ValueError("noise variances must be >= 0")
-
-    @property
-    def substeps(self) -> int:
-        return round(self.Ts / self.dt)
-
+from twinsync.config import NoiseConfig, PlantConfig
 
 State = tuple[float, float, float]  # (r m, r' m/s, theta rad)
 
 
-def ball_beam_rhs(x: State, theta_cmd: float, p: BallBeamParams) -> State:
+def ball_beam_rhs(x: State, theta_cmd: float, p: PlantConfig) -> State:
     """Time derivative of the state (r m, r' m/s, theta rad) under a held gear command (rad)."""
     r, rdot, theta = x
     if p.servo_tau > 0:
@@ -82,7 +41,7 @@ def ball_beam_rhs(x: State, theta_cmd: float, p: BallBeamParams) -> State:
     return (rdot, rddot, theta_dot)
 
 
-def rk4_step(x: State, theta_cmd: float, h: float, p: BallBeamParams) -> State:
+def rk4_step(x: State, theta_cmd: float, h: float, p: PlantConfig) -> State:
     """One classical Runge-Kutta step of ``h`` seconds of the ball-and-beam equations (plain floats: fast)."""
     f = ball_beam_rhs
     a1, b1, c1 = f(x, theta_cmd, p)
@@ -116,8 +75,10 @@ class BallBeamPlant:
     ``measure()`` returns the measurement of the current instant (drawn once per sample).
     """
 
-    def __init__(self, config: PlantConfig, rng: np.random.Generator, r0: float = 0.0, rdot0: float = 0.0):
+    def __init__(self, config: PlantConfig, noise: NoiseConfig, rng: np.random.Generator, r0: float = 0.0,
+                 rdot0: float = 0.0):
         self.config = config
+        self.noise = noise
         self.rng = rng
         self.x: State = (float(r0), float(rdot0), 0.0)
         self.k = 0
@@ -144,7 +105,7 @@ class BallBeamPlant:
         return self._y
 
     def saturate(self, u: float) -> float:
-        lim = self.config.params.theta_max
+        lim = self.config.theta_max
         return float(min(max(u, -lim), lim))
 
     def step(self, u: float) -> float:
@@ -153,11 +114,11 @@ class BallBeamPlant:
         u = self.saturate(u)
         x = self.x
         for _ in range(cfg.substeps):
-            x = rk4_step(x, u, cfg.dt, cfg.params)
-        if cfg.params.servo_tau <= 0:
+            x = rk4_step(x, u, cfg.dt, cfg)
+        if cfg.servo_tau <= 0:
             x = (x[0], x[1], u)
-        if cfg.process_var > 0:
-            x = (x[0], x[1] + float(self.rng.normal(0.0, math.sqrt(cfg.process_var))), x[2])
+        if self.noise.process_var > 0:
+            x = (x[0], x[1] + float(self.rng.normal(0.0, math.sqrt(self.noise.process_var))), x[2])
         self.x = x
         self.k += 1
         self._y = self._draw_measurement()
@@ -165,11 +126,19 @@ class BallBeamPlant:
         return self._y
 
     def _draw_measurement(self) -> float:
-        var = self.config.measurement_var
+        var = self.noise.measurement_var
         return float(self.x[0] + (self.rng.normal(0.0, math.sqrt(var)) if var > 0 else 0.0))
 
+    @property
+    def on_beam(self) -> bool:
+        """The ball is on the beam: its centre within [-R, L + R] (the beam spans [0, L] inclusive; a ball whose
+        centre is less than its own radius beyond an end still rests on it, so a ball starting at r0 = 0 that
+        noise nudges by micrometres is not "off the beam")."""
+        c = self.config
+        return -c.R <= self.x[0] <= c.L + c.R
+
     def _check_beam(self) -> None:
-        if not 0.0 <= self.x[0] <= self.config.params.L:
+        if not self.on_beam:
             self.beam.samples_off += 1
             if self.beam.first_time_s is None:
                 self.beam.first_time_s = self.t

@@ -18,18 +18,27 @@ identified model's JSON), ``versions`` (Python and packages), and ``summary`` (t
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from common.experiment import result_json, score
-from common.local_loop import beam_report
-from common.mcap_log import LogError, RunLog, RunLogWriter, read_log
-from common.plant import PlantConfig
-from common.sysid import IdentifiedModel
-from common.wire import CloudFrame, Control, LinkEvent, TruthSample, TwinSample, UplinkSample, json_schema, schema_name
+from twinsync.config import ConfigError, RunConfig
+from twinsync.experiment import result_json, score
+from twinsync.local_loop import beam_report
+from twinsync.mcap_log import LogError, RunLog, RunLogWriter, read_log
+from twinsync.sysid import IdentifiedModel
+from twinsync.wire import (
+    CloudFrame,
+    Control,
+    ErrorSample,
+    LinkEvent,
+    TruthSample,
+    TwinSample,
+    UplinkSample,
+    json_schema,
+    schema_name,
+)
 
 TOPICS: dict[type, str] = {
     UplinkSample: "/plant/uplink",
@@ -37,58 +46,61 @@ TOPICS: dict[type, str] = {
     LinkEvent: "/link",
     CloudFrame: "/cloud",
     TwinSample: "/twin",
+    ErrorSample: "/error",
     Control: "/control",
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
-ERROR_TOPIC = "/error"
-ERROR_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": "twinsync.ErrorSample",
-    "type": "object",
-    "properties": {
-        "k": {"type": "integer", "description": "sample index"},
-        "t": {"type": "number", "description": "sample time, s since run start"},
-        "e_true": {"type": "number", "description": "true position minus twin output, m"},
-        "e_measured": {"type": "number", "description": "measured position minus twin output, m"},
-        "band": {"type": "number", "description": "2 % of |true position|, m (the settling band)"},
-    },
-    "required": ["k", "t", "e_true", "e_measured", "band"],
-}
+ERROR_TOPIC = TOPICS[ErrorSample]
 REQUIRED_TOPICS = ("/plant/truth", "/twin")
+
+
+#: The flat ``run`` record fields of logs written before the configuration travelled whole, as dotted keys.
+_LEGACY_RUN_FIELDS = {"seed": ("seed", int), "delay_s": ("network.delay_s", float), "loss": ("network.loss", float),
+                      "namespace": ("namespace", str), "plant": ("plant_id", str), "Ts": ("plant.Ts", float),
+                      "process_var": ("noise.process_var", float), "measurement_var": ("noise.measurement_var", float),
+                      "impairment": ("network.model", str)}
 
 
 @dataclass(frozen=True)
 class RunMeta:
-    """A run's configuration as stored in the ``run`` metadata record."""
+    """A run as stored in the ``run`` metadata record: the whole configuration (TOML, under ``config``), the
+    architecture that ran, the clock it ran on, and the log a replay was fed from. A few fields are repeated
+    flat (seed, clock, architecture, scenario, delay, loss) for a human reading the file's metadata."""
 
-    seed: int = 0
-    clock: str = "lockstep"
-    arch: str = "kalman"
-    scenario: str = "paper"
-    impairment: str = "bernoulli"
-    delay_s: float = 0.040
-    loss: float = 0.025
-    namespace: str = "twinsync"
-    plant: str = "p0"
-    Ts: float = 0.01
-    process_var: float = 5e-6
-    measurement_var: float = 1e-3
+    config: RunConfig = field(default_factory=RunConfig)
+    arch: str = ""
+    clock: str = ""  # default: the configuration's ("in-process" for a log exported from the experiment)
     source: str = ""  # the log a replay was fed from ("" for a live plant)
 
+    def __post_init__(self) -> None:
+        if not self.clock:
+            object.__setattr__(self, "clock", self.config.clock)
+
     def to_record(self) -> dict[str, str]:
-        return {k: str(v) for k, v in asdict(self).items()}
+        c = self.config
+        return {"config": c.to_toml(), "arch": self.arch, "clock": self.clock, "source": self.source,
+                "seed": str(c.seed), "scenario": c.scenario.name, "delay_s": str(c.network.delay_s),
+                "loss": str(c.network.loss), "namespace": c.namespace, "plant": c.plant_id}
 
     @classmethod
     def from_record(cls, rec: dict[str, str]) -> RunMeta:
-        conv = {"int": int, "float": float}  # field annotations are strings (postponed evaluation)
-        kw: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name in rec:
-                try:
-                    kw[f.name] = conv.get(str(f.type), str)(rec[f.name])
-                except ValueError:
-                    raise LogError(f"bad run metadata {f.name}={rec[f.name]!r}") from None
-        return cls(**kw)
+        """The run of a log; LogError on a configuration that does not load."""
+        try:
+            if "config" in rec:
+                config = RunConfig.from_toml(rec["config"], source="the log's run configuration")
+            else:  # an older log: rebuild what it recorded, the rest takes its defaults
+                over = {}
+                for name, (key, conv) in _LEGACY_RUN_FIELDS.items():
+                    if name in rec:
+                        try:
+                            over[key] = conv(rec[name])
+                        except ValueError:
+                            raise LogError(f"bad run metadata {name}={rec[name]!r}") from None
+                config = RunConfig().with_overrides(over)
+        except ConfigError as exc:
+            raise LogError(f"bad run configuration in the log ({exc})") from None
+        clock = rec.get("clock", "")
+        return cls(config=config, arch=rec.get("arch", ""), clock=clock, source=rec.get("source", ""))
 
 
 def schema_for(cls: type) -> tuple[str, dict]:
@@ -124,24 +136,40 @@ class RunData:
     packets_lost: int
     missing: int  # plant samples without a twin output (or the reverse)
     log: RunLog
+    expected: int | None = None  # samples the run was to have (its start message), None if unknown
+    ended: bool = False  # the plant's end message is in the log
+
+    @property
+    def partial(self) -> bool:
+        """The log holds less than the whole run (stopped early, a service died, or cut short and recovered)."""
+        return not self.ended or (self.expected is not None and len(self.k) < self.expected)
 
     def result(self) -> dict:
         """The same object as ``twinsync experiment --json`` for this run."""
         if self.model is None:
             raise LogError(f"{self.path}: no model metadata; cannot compute the bound")
-        return run_result(self.meta, self.model, self.arch, self.t, self.r, self.y, self.u, self.off_beam,
-                          self.y_twin, self.packets_lost)
+        out = run_result(self.meta, self.model, self.arch, self.t, self.r, self.y, self.u, self.off_beam,
+                         self.y_twin, self.packets_lost, complete=not self.partial, samples_expected=self.expected)
+        summary = self.log.metadata.get("summary", {}).get("json")
+        if summary:
+            try:
+                lateness = json.loads(summary).get("lateness")
+            except (ValueError, AttributeError):
+                lateness = None
+            if lateness:
+                out["lateness"] = lateness
+        return out
 
 
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,
-               u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int) -> dict:
+               u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
+               samples_expected: int | None = None) -> dict:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one)."""
-    plant = PlantConfig(Ts=meta.Ts, process_var=meta.process_var, measurement_var=meta.measurement_var)
-    sat = float(np.mean(np.abs(u) >= plant.params.theta_max)) if len(u) else 0.0
+    sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
     return result_json(
-        model=model, plant=plant, scenario=meta.scenario, seed=meta.seed, delay_s=meta.delay_s, loss=meta.loss,
-        samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam), packets_lost=packets_lost,
-        metrics={arch: score(t, r, y, y_twin)},
+        config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
+        packets_lost=packets_lost,
+        metrics={arch: score(t, r, y, y_twin)}, complete=complete, samples_expected=samples_expected,
     )
 
 
@@ -162,6 +190,12 @@ def load_run(path: str | Path) -> RunData:
         raise LogError(f"{path}: no sample has both a plant truth and a twin output")
     arch = next(iter(twin.values()))["arch"]
     lost = sum(1 for _, _, o in log.messages("/link") if o["lost"]) if "/link" in log.topics else 0
+    expected, ended = None, False
+    for _, _, o in log.messages("/control") if "/control" in log.topics else ():
+        body = o.get("body") if isinstance(o, dict) else None
+        if o.get("kind") == "start" and isinstance(body, dict) and type(body.get("n")) is int:
+            expected = body["n"]
+        ended = ended or o.get("kind") == "end"
 
     def col(src: dict, key: str, dtype=float) -> np.ndarray:
         return np.array([src[k][key] for k in ks], dtype=dtype)
@@ -169,5 +203,5 @@ def load_run(path: str | Path) -> RunData:
     return RunData(
         path=str(path), meta=meta, model=model, arch=arch, k=ks, t=col(truth, "t"), r=col(truth, "r"),
         y=col(truth, "y"), u=col(truth, "u"), off_beam=col(truth, "off_beam", bool), y_twin=col(twin, "y"),
-        packets_lost=lost, missing=len(truth.keys() ^ twin.keys()), log=log,
+        packets_lost=lost, missing=len(truth.keys() ^ twin.keys()), log=log, expected=expected, ended=ended,
     )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from common.experiment import PAPER_RESULTS
+from twinsync.experiment import PAPER_RESULTS
 
 
 def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
@@ -13,8 +13,20 @@ def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
     return f"{v:.{digits}f}{unit}"
 
 
-def format_table(result: dict, title: str = "") -> str:
-    """Text table of a result dict as printed by ``twinsync experiment --json`` (one run or a seed mean)."""
+def _ms(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} ms"
+
+
+def _settle(m: dict, key: str, seeds: int | None) -> str:
+    """A settling time; over seeds, the mean of those that settled and how many did ("16.0 s (9/10)")."""
+    text = _f(m[key], " s", 2)
+    count = m.get(key.replace("settling_time", "settled_runs").removesuffix("_s"))
+    return text if seeds is None or count is None else f"{text} ({count}/{seeds})"
+
+
+def format_table(result: dict, title: str = "", seeds: int | None = None) -> str:
+    """Text table of a result dict as printed by ``twinsync experiment --json`` (one run, or with ``seeds`` the
+    mean over that many seeds)."""
     head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
             "paper mean|e|", "paper settle")
     rows = [head]
@@ -30,7 +42,7 @@ def format_table(result: dict, title: str = "") -> str:
         rows.append((
             arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
             _f(m["rms_error_true"], " m"), "-" if late_max is None else _f(late_max, " m"),
-            _f(m["settling_time_s"], " s", 2), _f(m["settling_time_robust_s"], " s", 2), pm, ps,
+            _settle(m, "settling_time_s", seeds), _settle(m, "settling_time_robust_s", seeds), pm, ps,
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = [title] if title else []
@@ -49,6 +61,19 @@ def format_table(result: dict, title: str = "") -> str:
     if "acceleration_gain" in result:
         lines.append(f"identified acceleration gain {result['acceleration_gain']:.4f} m/s^2/rad "
                      f"(true linearisation {result.get('true_acceleration_gain', float('nan')):.4f})")
+    lateness = result.get("lateness")
+    if lateness:
+        from twinsync.nodes.clock import fell_behind
+
+        parts = [f"{name} {s['late_ticks']}/{s['ticks']} (p99 {_ms(s['p99_ms'])}, max {_ms(s['max_ms'])})"
+                 for name, s in lateness.items()]
+        lines.append("real time, late ticks (> half a period): " + ", ".join(parts))
+        for name, s in lateness.items():
+            if (why := fell_behind(s)) is not None:
+                lines.append(f"warning: the {name} {why}")
+    if result.get("complete") is False:
+        lines.append(f"warning: partial run: {result['samples']} of {result.get('samples_expected') or '?'} samples "
+                     "scored")
     plant = result.get("plant") or {}
     if plant.get("samples_off_beam"):
         lines.append(f"warning: the ball was beyond the beam's end (0..L) for {plant['samples_off_beam']} samples, "

@@ -1,7 +1,7 @@
 """The wire: Zenoh key expressions, message dataclasses, their JSON encoding and JSON Schemas.
 
 Every message on the wire is one UTF-8 JSON object with a ``"type"`` field naming the message
-(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"control"``), a schema version ``"v"``
+(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"control"``), a schema version ``"v"``
 (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON because Foxglove plots
 jsonschema-encoded JSON directly, it is self-describing, and Python's float repr round-trips float64
 exactly (bit-identical replays rely on that). NaN and infinities are rejected at both ends.
@@ -202,6 +202,20 @@ class TwinSample:
 
 
 @dataclass(frozen=True, slots=True)
+class ErrorSample:
+    """Evaluator (logged, not published): the synchronization error of one sample, e = y - y'."""
+
+    TYPE: ClassVar[str] = "error"
+    plant: str = _f(_PLANT_DOC)
+    k: int = _f(_K_DOC)
+    t: float = _f(_T_DOC)
+    e_true: float = _f("true position minus twin output, m")
+    e_measured: float = _f("measured position minus twin output, m")
+    band: float = _f("2 % of |true position|, m (the settling band)")
+    v: int = _f(_V_DOC, default=WIRE_VERSION)
+
+
+@dataclass(frozen=True, slots=True)
 class Control:
     """Run control (start / end / done); ``body`` is a free JSON object."""
 
@@ -212,9 +226,10 @@ class Control:
     v: int = _f(_V_DOC, default=WIRE_VERSION)
 
 
-Message = UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | Control
-MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, Control)
-M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, Control)
+Message = UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | Control
+MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
+                                   Control)
+M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, Control)
 
 # ---------------------------------------------------------------------------------------------------
 # Per-class codecs, built once from the dataclass fields.

@@ -44,7 +44,7 @@ from typing import Any
 
 import zenoh
 
-from common.wire import Keys, check_id
+from twinsync.wire import Keys, check_id
 
 MODES = ("peer", "client", "router")
 LOOPBACK = "127.0.0.1"

@@ -6,17 +6,28 @@ import argparse
 import importlib
 import sys
 
-from services.cli_args import UsageError
+from twinsync.services.cli_args import UsageError
 
-#: subcommand name -> module exposing ``add_arguments(parser)`` and ``run(args) -> int`` (+ a docstring)
-COMMANDS: dict[str, str] = {
-    "up": "services.cmd_up",
-    "experiment": "services.cmd_experiment",
-    "identify": "services.cmd_identify",
-    "report": "services.cmd_report",
-    "replay": "services.cmd_replay",
-    "recover": "services.cmd_recover",
+#: subcommand name -> (module exposing ``add_arguments(parser)`` and ``run(args) -> int`` and a docstring, summary).
+#: Only the module of the command being run is imported, so ``twinsync --help`` starts fast.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("twinsync.services.cmd_up", "run the whole system: plant, proxy, twin, evaluator over Zenoh"),
+    "experiment": ("twinsync.services.cmd_experiment", "the paper's experiment in one process: table and figures"),
+    "identify": ("twinsync.services.cmd_identify", "identify the twin's model (ARMAX by PEM), checked, to JSON"),
+    "report": ("twinsync.services.cmd_report", "score run logs (MCAP): the experiment's table from logs alone"),
+    "replay": ("twinsync.services.cmd_replay", "replay a recorded run into twins of any architecture, compare"),
+    "recover": ("twinsync.services.cmd_recover", "rebuild a valid MCAP file from a log cut short"),
+    "config": ("twinsync.services.cmd_config", "show the resolved run configuration as TOML"),
 }
+
+
+def _version() -> str:
+    import importlib.metadata as md
+
+    try:
+        return md.version("twinsync")
+    except md.PackageNotFoundError:
+        return "unknown"
 
 
 class Parser(argparse.ArgumentParser):
@@ -24,13 +35,17 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def build_parser() -> Parser:
+def build_parser(command: str | None = None) -> Parser:
+    """The parser; the subcommand ``command`` in full (its module imported), the others by their summary."""
     parser = Parser(prog="twinsync", description="Digital-twin synchronization testbed (ball and beam, Zenoh, MCAP).")
+    parser.add_argument("--version", action="version", version=f"twinsync {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
-    for name, modname in COMMANDS.items():
+    for name, (modname, summary) in COMMANDS.items():
+        if name != command:
+            sub.add_parser(name, help=summary)
+            continue
         mod = importlib.import_module(modname)
-        doc = (mod.__doc__ or "").strip()
-        p = sub.add_parser(name, help=doc.splitlines()[0] if doc else None, description=doc,
+        p = sub.add_parser(name, help=summary, description=(mod.__doc__ or "").strip(),
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -38,7 +53,9 @@ def build_parser() -> Parser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
     try:
         args = parser.parse_args(argv)  # argparse's own messages already name the command
     except UsageError as exc:

@@ -7,8 +7,7 @@ import json
 import math
 import sys
 
-from common.sysid import IdentifiedModel
-from common.twins import PAPER_ARCHS, resolve
+from twinsync.twins import ARCHITECTURES, PAPER_ARCHS, resolve
 
 
 class UsageError(Exception):
@@ -50,8 +49,10 @@ def positive_int(text: str) -> int:
 
 
 def architectures(text: str) -> tuple[str, ...]:
-    """'all', one name/numeral, or a comma-separated list."""
+    """'all' (every architecture), 'paper' (the paper's three), one name/numeral, or a comma-separated list."""
     if text == "all":
+        return tuple(ARCHITECTURES)
+    if text == "paper":
         return PAPER_ARCHS
     try:
         return tuple(dict.fromkeys(resolve(part.strip()) for part in text.split(",")))
@@ -66,11 +67,19 @@ def architecture(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def model_file(text: str) -> IdentifiedModel:
+def model_file(text: str):
+    """An identified model file (``IdentifiedModel``), checked when the flag is parsed."""
+    from twinsync.sysid import IdentifiedModel
+
     try:
         return IdentifiedModel.load(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def arch_help(default: str) -> str:
+    return (f"twin architecture(s): {', '.join(ARCHITECTURES)} (or I, II, III), a comma list, 'paper' (I, II, III) "
+            f"or 'all' (default {default})")
 
 
 def progress(msg: str) -> None:

@@ -13,25 +13,28 @@ from pathlib import Path
 
 import numpy as np
 
-from common.experiment import identify
-from common.mcap_log import LogError, read_log
-from common.plant import BallBeamParams
-from common.run_log import TOPICS, RunMeta
-from common.sysid import IdentifiedModel, fit_armax
-from common.wire import TruthSample, UplinkSample
-from services import cli_args as ca
+from twinsync.config import ConfigError
+from twinsync.experiment import identify
+from twinsync.mcap_log import LogError, read_log
+from twinsync.run_log import TOPICS, RunMeta
+from twinsync.services import cli_args as ca
+from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
+from twinsync.sysid import IdentifiedModel, fit_armax
+from twinsync.wire import TruthSample, UplinkSample
 
 UPLINK = TOPICS[UplinkSample]
 TRUTH = TOPICS[TruthSample]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=ca.non_negative_int, default=None, help="seed of the experiment (default 0)")
+    add_config_arguments(p, named=("seed",), scenario=False)
     p.add_argument("--duration", type=ca.non_negative_float, default=None,
-                   help="experiment length, s (default 300)")
+                   help="experiment length, s (default 300) [identify.duration_s]")
     p.add_argument("--from", dest="from_log", type=Path, default=None, metavar="LOG.mcap",
                    help="fit from a run log's /plant/uplink u and y instead of running the experiment")
-    p.add_argument("-o", "--output", type=Path, default=Path("model.json"), help="model file to write")
+    p.add_argument("-o", "--output", type=Path, default=Path("model.json"), help="model file to write (default "
+                   "model.json; an existing file is kept unless --force)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing model file")
     p.add_argument("--json", action="store_true", help="print the model summary as JSON")
 
 
@@ -55,8 +58,6 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
     u = np.array([by_k[k][0] for k in ks])
     y = np.array([by_k[k][1] for k in ks])
     meta = RunMeta.from_record(log.metadata.get("run", {}))
-    if not meta.Ts > 0:
-        raise LogError(f"{path}: bad sample period Ts={meta.Ts} in the run metadata")
     info: dict = {"samples_missing": (ks[-1] - ks[0] + 1 - len(ks)) if ks else 0, "duplicates": dups}
     if TRUTH in log.topics:
         try:
@@ -65,12 +66,15 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
             raise LogError(f"{path}: a {TRUTH} message lacks k, t or off_beam") from None
         info["samples_off_beam"] = len(off)
         info["first_off_beam_s"] = off[0][1] if off else None
-    return u, y, meta.Ts, info
+    info["theta_max"] = meta.config.plant.theta_max
+    info["true_acceleration_gain"] = meta.config.plant.acceleration_gain
+    return u, y, meta.config.plant.Ts, info
 
 
 def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
-    if args.seed is not None or args.duration is not None:
-        raise ca.UsageError("--from fits a recorded log; it cannot be combined with --seed or --duration")
+    if args.cfg_seed is not None or args.duration is not None or args.config is not None or args.set_keys:
+        raise ca.UsageError("--from fits a recorded log; it cannot be combined with --seed, --duration, --config "
+                            "or --set")
     try:
         u, y, Ts, info = uplink_arrays(args.from_log)
     except LogError as exc:
@@ -84,28 +88,44 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
                     "the fit ran across the gaps")
     if not args.json:
         ca.progress(f"identified from {args.from_log}: {len(u)} samples of {UPLINK} (Ts {Ts:g} s)")
-    theta_max = BallBeamParams().theta_max
-    sat = float(np.mean(np.abs(u) >= theta_max)) if len(u) else 0.0
+    sat = float(np.mean(np.abs(u) >= info.pop("theta_max"))) if len(u) else 0.0
     return model, {"source": str(args.from_log), "saturation_fraction": sat, **info}
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.output.exists() and not args.force:
+        raise ca.UsageError(f"{args.output} exists; pass --force to overwrite it, or -o another file")
+    try:
+        writable_file(args.output, "model file")
+    except ValueError as exc:
+        raise ca.UsageError(str(exc)) from None
+    true = None
     if args.from_log is not None:
         model, extra = _fit_from_log(args)
     else:
-        seed = 0 if args.seed is None else args.seed
-        duration = 300.0 if args.duration is None else args.duration
-        if duration < 30:
-            raise ca.UsageError(f"--duration must be >= 30 s (got {duration:g})")
-        if not args.json:
-            ca.progress(f"identifying: {duration:g} s closed-loop experiment (steps + PRBS dither), seed {seed}")
-        model, trace = identify(seed, duration_s=duration)
+        try:
+            cfg = config_from_args(args)
+            if args.duration is not None:
+                cfg = cfg.with_overrides({"identify.duration_s": args.duration})
+        except ConfigError as exc:
+            raise ca.UsageError(str(exc)) from None
+        from twinsync.services.progress import Progress
+
+        n = cfg.identify.scenario().n_samples(cfg.plant.Ts)
+        with Progress(f"identifying (seed {cfg.seed}, {cfg.identify.duration_s:g} s experiment)", total=n) as bar:
+            try:
+                model, trace = identify(cfg, progress=lambda done, total: bar.update(done, total))
+            except ValueError as exc:
+                raise ca.UsageError(f"identification failed: {exc}") from None
+            bar.update(n, status="fitted")
         extra = {"saturation_fraction": trace.saturation_fraction, **trace.beam}
+        true = cfg.plant.acceleration_gain
     try:
         model.save(args.output)
     except OSError as exc:
         raise ca.UsageError(f"cannot write {args.output} ({exc.strerror or exc})") from None
-    true = BallBeamParams().acceleration_gain
+    if true is None:
+        true = extra.pop("true_acceleration_gain")
     summary = {"model": str(args.output), "acceleration_gain": model.acceleration_gain,
                "true_acceleration_gain": true, "gain_error": model.acceleration_gain / true - 1.0,
                "poles": [str(p) for p in model.poles], "samples": model.n_samples, **extra}

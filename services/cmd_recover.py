@@ -12,10 +12,10 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.mcap_log import MAGIC, LogError, RunLog, read_log, recover
-from common.run_log import ERROR_TOPIC, TOPICS, RunMeta
-from common.wire import CloudFrame, LinkEvent, TruthSample, TwinSample, UplinkSample
-from services import cli_args as ca
+from twinsync.mcap_log import MAGIC, LogError, RunLog, read_log, recover
+from twinsync.run_log import ERROR_TOPIC, TOPICS, RunMeta
+from twinsync.services import cli_args as ca
+from twinsync.wire import CloudFrame, LinkEvent, TruthSample, TwinSample, UplinkSample
 
 _OP_HEADER, _OP_FOOTER, _OP_CHUNK = 0x01, 0x02, 0x06
 #: topics with one message per sample in a lockstep (or in-process) run; in real time /cloud is per packet

@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from common.mcap_log import LogError
-from common.run_log import RunData, load_run
-from common.table import format_table
-from services import cli_args as ca
+from twinsync.mcap_log import LogError
+from twinsync.run_log import RunData, load_run
+from twinsync.services import cli_args as ca
+from twinsync.table import format_table
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,12 +49,19 @@ def _title(run: RunData, res: dict) -> str:
 
 
 def _notes(runs: list[RunData]) -> list[str]:
-    return [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
-            for r in runs if r.missing]
+    out = [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
+           for r in runs if r.missing]
+    for r in runs:
+        if r.partial:
+            of = f" of {r.expected}" if r.expected is not None else ""
+            end = "" if r.ended else "; the plant's end is missing"
+            out.append(f"warning: {r.path} is a partial run: {len(r.k)}{of} samples scored (stopped early, a "
+                       f"service died, or cut short){end}")
+    return out
 
 
 def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
-    from common.plots import RunSeries, plot_runs_errors, plot_runs_outputs
+    from twinsync.plots import RunSeries, plot_runs_errors, plot_runs_outputs
 
     try:
         outdir.mkdir(parents=True, exist_ok=True)

@@ -1,53 +1,72 @@
 """Run the whole system: plant, proxy, twin and evaluator as separate processes over Zenoh.
 
-Identifies the model once (or loads --model), picks free loopback ports, starts the services with
-prefixed logs, waits for the scenario to end (or Ctrl-C / SIGTERM: everything stops cleanly), then prints
-the evaluator's table and the MCAP path.
+Resolves the run configuration (--config, flags), checks everything before launching (exit 2, one line),
+takes the identified model from the cache (identifying once per configuration) or --model, picks free
+loopback ports, passes one configuration file to every service, shows the evaluator's live line, and at the
+end prints the evaluator's table and the MCAP path. Ctrl-C / SIGTERM stop everything cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-from common.experiment import identify
-from services import cli_args as ca
-from services.launcher import run_all, service_commands
-from services.run_args import CLOCKS
+from twinsync.config import ConfigError, RunConfig
+from twinsync.services import cli_args as ca
+from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--arch", type=ca.architecture, default="kalman", help="twin architecture (default kalman)")
-    p.add_argument("--clock", choices=CLOCKS, default="realtime", help="realtime (default) or lockstep")
-    p.add_argument("--seed", type=ca.non_negative_int, default=0, help="run seed (default 0)")
-    p.add_argument("--scenario", default="paper", help="built-in scenario or TOML file (default paper)")
-    p.add_argument("--duration", type=ca.non_negative_float, default=None, help="override the scenario length, s")
-    p.add_argument("--delay", type=ca.non_negative_float, default=0.040, help="uplink delay, s (default 0.040)")
-    p.add_argument("--loss", type=ca.probability, default=0.025, help="uplink loss (default 0.025)")
-    p.add_argument("--model", type=ca.model_file, default=None, help="identified model JSON (default: identify)")
-    p.add_argument("--log", type=Path, default=None, help="MCAP path (default runs/<time>-<arch>-<clock>.mcap)")
-    p.add_argument("--namespace", default="twinsync", help="key prefix (default twinsync)")
-    p.add_argument("--json", action="store_true", help="print the run's result as one JSON object on stdout")
+    add_config_arguments(p)
+    p.add_argument("--model", type=ca.model_file, default=None,
+                   help="identified model JSON (default: identified once per configuration and cached)")
+    p.add_argument("--log", type=Path, default=None,
+                   help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
+    p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
 
 
+def default_log(cfg: RunConfig) -> Path:
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}-seed{cfg.seed}.mcap"
+
+
+def resolve_model(cfg: RunConfig, given=None):
+    """The model given, or the cached one for ``cfg`` (identified, with a progress line, on a miss)."""
+    if given is not None:
+        return given, None
+    from twinsync.model_cache import cached_model
+
+    model, path, _ = cached_model(cfg, lambda: ca.progress(
+        f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
+        "cached for next time..."))
+    return model, path
+
+
 def run(args: argparse.Namespace) -> int:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    log = args.log or Path("runs") / f"{stamp}-{args.arch}-{args.clock}-seed{args.seed}.mcap"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    model_path = log.with_suffix(".model.json")
-    if args.model is None:
-        ca.progress(f"up: identifying the model (seed {args.seed}, 300 s closed-loop experiment)...")
-        model, _ = identify(args.seed)
-    else:
-        model = args.model
-    model.save(model_path)
-    commands = service_commands(arch=args.arch, clock=args.clock, seed=args.seed, model=model_path, log=log,
-                                namespace=args.namespace, scenario=args.scenario, duration=args.duration,
-                                delay=args.delay, loss=args.loss)
-    codes = run_all(commands, args.timeout, out=sys.stderr if args.json else None)
+    try:
+        cfg = config_from_args(args)
+        log = writable_file(args.log or default_log(cfg), "log")
+    except (ConfigError, ValueError) as exc:
+        raise ca.UsageError(str(exc)) from None
+    from twinsync.services.launcher import run_all, service_commands
+    from twinsync.services.progress import Progress
+
+    model, model_path = resolve_model(cfg, args.model)
+    with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
+        config_path = Path(tmp) / "run.toml"
+        config_path.write_text(cfg.to_toml())
+        if model_path is None:
+            model_path = Path(tmp) / "model.json"
+            model.save(model_path)
+        commands = service_commands(config=config_path, model=model_path, log=log)
+        ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}")
+        out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
+        with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+            codes = run_all(commands, args.timeout, out=out, progress=progress)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
@@ -57,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
         return 1
     ca.progress(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)")
     if args.json:
-        from services.cli import main as cli_main
+        from twinsync.run_log import load_run
 
-        return cli_main(["report", str(log), "--json"])
+        result = load_run(log).result()
+        result["log"] = str(log)
+        print(json.dumps(result, indent=2, allow_nan=False))
     return 0

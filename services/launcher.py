@@ -10,6 +10,7 @@ Ctrl-C reaches the launcher only, which forwards SIGTERM to every group, waits, 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,7 +19,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.zenoh_session import loopback_mesh
+from twinsync.services.progress import Progress
+from twinsync.zenoh_session import loopback_mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
 SERVICES = ("evaluator", "twin", "proxy", "plant")  # start order (any order works; consumers first is quickest)
@@ -31,25 +33,39 @@ class Child:
     lines: list[str] = field(default_factory=list)
 
 
-def _relay(child: Child, colour: bool, out) -> None:
+PROGRESS = re.compile(r"^progress samples (\d+)/(\d+)(?: \| (.*))?$")
+
+
+def _relay(child: Child, colour: bool, out, progress: Progress | None) -> None:
+    """Prefix each line of a child with its name (once: a service's own "name: " is dropped); a service's
+    ``progress samples i/n | ...`` lines go to the progress display, when there is one."""
     width = 9
     tag = f"{child.name:<{width}}|"
     if colour:
         tag = f"\x1b[{COLOURS.get(child.name, '37')}m{tag}\x1b[0m"
     assert child.proc.stdout is not None
+    own = f"{child.name}: "
     for line in child.proc.stdout:
         child.lines.append(line)
-        out.write(f"{tag} {line}")
-        out.flush()
+        text = line.removeprefix(own)
+        m = PROGRESS.match(text.rstrip("\n")) if progress is not None else None
+        if m:
+            progress.update(int(m.group(1)), int(m.group(2)), m.group(3) or "")
+        elif progress is not None:
+            progress.print(f"{tag} {text}")
+        else:
+            out.write(f"{tag} {text}")
+            out.flush()
 
 
 class Launcher:
     """Runs named service commands; ``stop()`` ends every process group within ``grace_s``."""
 
-    def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None):
+    def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None, progress: Progress | None = None):
         self.children: dict[str, Child] = {}
         self.grace_s = grace_s
         self.out = out or sys.stdout  # where the children's prefixed lines go
+        self.progress = progress
         self.colour = self.out.isatty() if colour is None else colour
         self._threads: list[threading.Thread] = []
 
@@ -60,7 +76,7 @@ class Launcher:
         )
         child = Child(name, proc)
         self.children[name] = child
-        th = threading.Thread(target=_relay, args=(child, self.colour, self.out), daemon=True)
+        th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress), daemon=True)
         th.start()
         self._threads.append(th)
         return child
@@ -118,10 +134,12 @@ def mesh_flags(services: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None) -> dict[str, int | None] | None:
+def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None,
+            progress: Progress | None = None) -> dict[str, int | None] | None:
     """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None.
-    The children's output goes to ``out`` (default stdout; stderr keeps stdout clean for --json)."""
-    launcher = Launcher(out=out)
+    The children's output goes to ``out`` (default stdout; stderr keeps stdout clean for --json), or through
+    ``progress``, which also shows the evaluator's live line."""
+    launcher = Launcher(out=out, progress=progress)
 
     def on_signal(signum, _frame):
         raise KeyboardInterrupt
@@ -139,25 +157,18 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
         signal.signal(signal.SIGTERM, old)
 
 
-def service_commands(*, arch: str, clock: str, seed: int, model: Path, log: Path, namespace: str = "twinsync",
-                     scenario: str = "paper", duration: float | None = None, delay: float = 0.040,
-                     loss: float = 0.025, source: str = "", evaluator_json: bool = False,
+def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
-    """The argv (``python -m services.<name> ...``) of each service of one run, sharing one set of run flags
-    and a fresh loopback mesh (or the ``mesh`` given)."""
+    """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
+    configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
-    run = ["--clock", clock, "--seed", str(seed), "--scenario", scenario, "--namespace", namespace]
-    if duration is not None:
-        run += ["--duration", str(duration)]
-    if ready_timeout is not None:
-        run += ["--ready-timeout", str(ready_timeout)]
-    link = ["--delay", str(delay), "--loss", str(loss)]
+    run = ["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
     own = {
         "plant": [],
-        "proxy": link,
-        "twin": ["--arch", arch, "--model", str(model)],
-        "evaluator": ["--arch", arch, "--model", str(model), "--log", str(log), *link]
+        "proxy": [],
+        "twin": ["--model", str(model)],
+        "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else []),
     }
-    return {s: [sys.executable, "-m", f"services.{s}", *own[s], *run, *mesh[s]] for s in services}
+    return {s: [sys.executable, "-m", f"twinsync.services.{s}", *own[s], *run, *mesh[s]] for s in services}

@@ -1,9 +1,10 @@
-"""plant service: the ball and beam under its local controller; publishes (k, u, y_measured) on the uplink
-key and the ground truth on the truth key. The local loop never depends on the cloud.
+"""plant service: the ball and beam under its local controller; publishes (k, u, y_measured) on the uplink key
+and the ground truth on the truth key. The local loop never depends on the cloud.
 
-Start order: waits for proxy, twin and evaluator, publishes ``control/start`` (t0, n, Ts), then runs
-n samples on the wall clock (realtime) or as fast as backpressure allows (lockstep), publishes
-``control/end`` and waits for the evaluator's ``control/done`` before closing.
+Start order: waits for proxy, twin and evaluator, publishes ``control/start`` (t0, n, Ts and the whole run
+configuration, which the other services check against their own), then runs n samples on the wall clock
+(realtime) or as fast as backpressure allows (lockstep), publishes ``control/end`` and waits for the
+evaluator's ``control/done`` before closing.
 """
 
 from __future__ import annotations
@@ -11,44 +12,44 @@ from __future__ import annotations
 import sys
 import time
 
-from common.controller import PIDConfig
-from common.local_loop import LocalLoop
-from common.plant import PlantConfig
-from common.seeds import rng_for
-from common.wire import Control, TruthSample, UplinkSample
-from services.run_args import add_run_arguments, scenario_of
-from services.runtime import ServiceParser, Shell, add_common_arguments, run_service
+from twinsync.local_loop import LocalLoop
+from twinsync.services.run_args import add_config_arguments
+from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, run_service
+from twinsync.wire import Control, TruthSample, UplinkSample
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
 
 def parser() -> ServiceParser:
-    p = ServiceParser(prog="python -m services.plant", description=__doc__.splitlines()[0])
-    add_run_arguments(p)
+    p = ServiceParser(prog="python -m twinsync.services.plant", description=__doc__.split("\n\n")[0])
+    add_config_arguments(p)
     add_common_arguments(p)
     p.add_argument("--done-timeout", type=float, default=30.0, help="s to wait for the evaluator at the end")
     return p
 
 
+def start_body(sh: Shell, t0_ns: int, n: int, **extra) -> dict:
+    """The body of a run's ``control/start``: timing, and the whole configuration for the others to check."""
+    cfg = sh.cfg
+    return {"t0_ns": t0_ns, "n": n, "Ts": cfg.plant.Ts, "clock": cfg.clock, "seed": cfg.seed,
+            "scenario": cfg.scenario.name, "config": cfg.to_dict(), **extra}
+
+
 def body(sh: Shell) -> int:
-    args = sh.args
-    scenario = scenario_of(args)
-    plant_cfg = PlantConfig()
-    loop = LocalLoop(scenario, plant_cfg, PIDConfig(), rng_for(args.seed, "plant"), rng_for(args.seed, "dither"))
-    n = scenario.n_samples(plant_cfg.Ts)
+    cfg = sh.cfg
+    loop = LocalLoop.of_run(cfg)
+    n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
     sh.announce()
     sh.wait_for({"proxy", "twin", "evaluator"})
-    realtime = args.clock == "realtime"
+    realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
-    sh.publish(sh.keys.control("start"), Control(sh.keys.plant, "start", {
-        "t0_ns": t0_ns, "n": n, "Ts": plant_cfg.Ts, "clock": args.clock, "seed": args.seed,
-        "scenario": scenario.name}))
-    print(f"plant: {n} samples, Ts {plant_cfg.Ts * 1000:g} ms, clock {args.clock}", flush=True)
+    sh.publish(sh.keys.control("start"), Control(sh.keys.plant, "start", start_body(sh, t0_ns, n)))
+    print(f"plant: {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     plant = sh.keys.plant
     for k in range(n):
         if realtime:
-            wait = t0_ns + round(k * plant_cfg.Ts * 1e9) - time.time_ns()
+            wait = t0_ns + round(k * Ts * 1e9) - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
         s = loop.step()
@@ -58,7 +59,7 @@ def body(sh: Shell) -> int:
     beam = loop.plant.beam.as_dict()
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n, **beam}))
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
-    return 0 if sh.wait_done(ctl, args.done_timeout) else 1
+    return 0 if sh.wait_done(ctl, sh.args.done_timeout) else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,22 +14,21 @@ from __future__ import annotations
 import sys
 import time
 
-from common.mcap_log import LogError, read_log
-from common.run_log import TOPICS
-from common.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, from_obj
-from services.run_args import CLOCKS
-from services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
-
-STREAMS = ("uplink", "cloud")
-START_LEAD_S = 0.2
+from twinsync.mcap_log import LogError, read_log
+from twinsync.run_log import TOPICS
+from twinsync.services.cmd_replay import STREAMS
+from twinsync.services.plant import START_LEAD_S, start_body
+from twinsync.services.run_args import add_config_arguments
+from twinsync.services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
+from twinsync.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, from_obj
 
 
 def parser() -> ServiceParser:
-    p = ServiceParser(prog="python -m services.replay", description=__doc__.splitlines()[0])
+    p = ServiceParser(prog="python -m twinsync.services.replay", description=__doc__.split("\n\n")[0])
     p.add_argument("file", help="recorded run log (MCAP)")
     p.add_argument("--stream", choices=STREAMS, default="uplink", help="what to republish (default uplink)")
-    p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
     p.add_argument("--speed", type=float, default=1.0, help="realtime: replay this many times faster (default 1)")
+    add_config_arguments(p)
     p.add_argument("--done-timeout", type=float, default=30.0, help="s to wait for the evaluator at the end")
     add_common_arguments(p)
     return p
@@ -62,21 +61,21 @@ def body(sh: Shell) -> int:
     args = sh.args
     if not args.speed > 0:
         raise BadInput("--speed must be > 0")
-    samples, run = recorded(args.file, args.stream)
-    Ts = float(run.get("Ts", 0.01))
+    samples, _ = recorded(args.file, args.stream)
+    Ts = sh.cfg.plant.Ts
     plant = sh.keys.plant
     ctl = sh.subscribe(sh.keys.control("done"))
     sh.announce()  # as "plant"
     if args.stream == "cloud":
         sh.announce("proxy")  # it replaces the proxy too
     sh.wait_for({"twin", "evaluator"} | ({"proxy"} if args.stream == "uplink" else set()))
-    realtime = args.clock == "realtime"
+    realtime = sh.cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     n = len(samples)
-    sh.publish(sh.keys.control("start"), Control(plant, "start", {
-        "t0_ns": t0_ns, "n": n, "Ts": Ts / args.speed if realtime else Ts, "clock": args.clock,
-        "replay_of": args.file, "stream": args.stream, "speed": args.speed}))
-    print(f"replay: {n} samples of {args.file} ({args.stream} stream), clock {args.clock}"
+    sh.publish(sh.keys.control("start"), Control(plant, "start", start_body(
+        sh, t0_ns, n, Ts=Ts / args.speed if realtime else Ts, replay_of=args.file, stream=args.stream,
+        speed=args.speed)))
+    print(f"replay: {n} samples of {args.file} ({args.stream} stream), clock {sh.cfg.clock}"
           + (f", speed x{args.speed:g}" if realtime else ""), flush=True)
     key_of = {UplinkSample: sh.keys.uplink, TruthSample: sh.keys.truth, CloudFrame: sh.keys.cloud,
               LinkEvent: sh.keys.link}

@@ -1,46 +1,106 @@
-"""Flags that describe the run (shared by the services and the launcher)."""
+"""The run configuration on the command line, shared by the commands and the services.
+
+``--config FILE`` (TOML) first, then ``--scenario NAME|FILE``, then the named flags (``--seed``, ``--delay`` ...),
+then each ``--set KEY=VALUE``; every flag defaults to "not given" so that the defaults stay in
+:mod:`twinsync.config` alone. ``config_from_args`` raises :class:`~twinsync.config.ConfigError` naming the key.
+"""
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
+from pathlib import Path
 
-from common.experiment import identify
-from common.scenario import Scenario, load_scenario
-from common.sysid import IdentifiedModel
-from services import cli_args as ca
-from services.runtime import BadInput
+from twinsync.config import CLOCKS, ConfigError, RunConfig, load_config, parse_assignment
 
-CLOCKS = ("realtime", "lockstep")
-
-
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("run")
-    g.add_argument("--clock", choices=CLOCKS, default="realtime",
-                   help="realtime: wall-clock Ts; lockstep: virtual time, deterministic, as fast as possible")
-    g.add_argument("--seed", type=ca.non_negative_int, default=0, help="run seed (default 0)")
-    g.add_argument("--scenario", default="paper", help="built-in scenario or TOML file (default paper)")
-    g.add_argument("--duration", type=ca.non_negative_float, default=None,
-                   help="override the scenario's duration, s")
-
-
-def scenario_of(args: argparse.Namespace) -> Scenario:
-    try:
-        sc = load_scenario(args.scenario)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
-    if args.duration is not None:
-        if args.duration <= 0:
-            raise BadInput("--duration must be > 0")
-        sc = sc.with_duration(args.duration)
-    return sc
+#: named flag -> (dotted key, help); each is optional on a command that lists it
+NAMED = {
+    "seed": ("seed", "run seed (default 0)"),
+    "clock": ("clock", "realtime (wall-clock Ts) or lockstep (virtual time, deterministic, as fast as possible)"),
+    "arch": ("twin.arch", "twin architecture: controller-copy, kalman, pid-tracking, kalman-nowcast (or I, II, "
+                          "III)"),
+    "duration": ("scenario.duration_s", "scenario duration, s"),
+    "delay": ("network.delay_s", "uplink one-way delay, s (default 0.040)"),
+    "loss": ("network.loss", "uplink loss probability in [0, 1) (default 0.025)"),
+    "namespace": ("namespace", "key prefix of every Zenoh key (default twinsync)"),
+    "plant": ("plant_id", "plant instance id (default p0)"),
+}
+FLAG_TYPES = {"seed": int, "duration": float, "delay": float, "loss": float}
 
 
-def load_model(path: str | None, seed: int, who: str) -> IdentifiedModel:
-    """The model file given, or (none given) one identified afresh for ``seed``."""
-    if path:
+def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tuple(NAMED),
+                         scenario: bool = True) -> None:
+    """``--config``, ``--set`` and the ``named`` flags (all optional, default: the configuration's)."""
+    g = p.add_argument_group("run configuration (defaults: twinsync config show)")
+    g.add_argument("--config", metavar="FILE", default=None,
+                   help="run configuration TOML (e.g. configs/beam-2m.toml); flags override single fields")
+    g.add_argument("--set", dest="set_keys", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration key, e.g. --set plant.L=2.0 --set twin.arch=III (repeatable)")
+    if scenario:
+        g.add_argument("--scenario", default=None, metavar="NAME|FILE",
+                       help="built-in scenario (paper, identify) or a scenario TOML file")
+    for name in named:
+        key, text = NAMED[name]
+        kw = {"choices": CLOCKS} if name == "clock" else {}
+        g.add_argument(f"--{name}", dest=f"cfg_{name}", default=None, metavar=None if kw else name.upper(),
+                       help=f"{text} [{key}]", **kw)
+
+
+def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """The resolved configuration: ``base`` (or the defaults), the file, the scenario, the named flags, --set."""
+    path = getattr(args, "config", None)
+    cfg = load_config(path) if path is not None or base is None else base
+    name_or_file = getattr(args, "scenario", None)
+    if name_or_file is not None:
+        from twinsync.scenario import load_scenario
+
+        cfg = replace(cfg, scenario=load_scenario(name_or_file))
+    over: dict = {}
+    for name, (key, _) in NAMED.items():
+        text = getattr(args, f"cfg_{name}", None)
+        if text is None:
+            continue
+        conv = FLAG_TYPES.get(name, str)
         try:
-            return IdentifiedModel.load(path)
-        except ValueError as exc:
-            raise BadInput(str(exc)) from None
-    print(f"{who}: no --model, identifying one (seed {seed})", flush=True)
-    return identify(seed)[0]
+            over[key] = conv(text)
+        except ValueError:
+            raise ConfigError(key, f"--{name} must be {'a whole number' if conv is int else 'a number'} "
+                                   f"(got {text!r})") from None
+    flags = {NAMED[name][0]: name for name in NAMED if getattr(args, f"cfg_{name}", None) is not None}
+    for item in getattr(args, "set_keys", []):
+        key, value = parse_assignment(item)
+        over[key] = value
+        flags.pop(key, None)
+    try:
+        return cfg.with_overrides(over) if over else cfg
+    except ConfigError as exc:  # name the flag that set the key
+        flag = flags.get(exc.key)
+        raise (ConfigError(f"--{flag} ({exc.key})", exc.problem) if flag else exc) from None
+
+
+def writable_file(path: Path, what: str) -> Path:
+    """``path`` if a file can be created there (its folder is made, a probe left nowhere); ValueError otherwise."""
+    existed = path.exists()
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(21, "is a folder")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+        if not existed:
+            path.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write the {what} {path} ({exc.strerror or exc})") from None
+    return path
+
+
+def writable_dir(path: Path, what: str) -> Path:
+    """``path`` as a folder that files can be written into (made if missing); ValueError otherwise."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".twinsync-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write into the {what} {path} ({exc.strerror or exc})") from None
+    return path

@@ -22,8 +22,11 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from common.wire import Control, Keys, WireError, decode, encode
-from common.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
+from twinsync.config import ConfigError, RunConfig
+from twinsync.services.run_args import config_from_args
+from twinsync.sysid import IdentifiedModel
+from twinsync.wire import Control, Keys, WireError, decode, encode
+from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
 
 
 class Shutdown(Exception):
@@ -35,9 +38,7 @@ class BadInput(Exception):
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("zenoh and run identity")
-    g.add_argument("--namespace", default="twinsync", help="key prefix of every key (default twinsync)")
-    g.add_argument("--plant", default="p0", help="plant instance id (default p0)")
+    g = p.add_argument_group("zenoh")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7451 (repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -92,6 +93,7 @@ class Shell:
 
     name: str
     args: argparse.Namespace
+    cfg: RunConfig
     interrupts: Interrupts = field(default_factory=Interrupts)
     keys: Keys = field(init=False)
     session: zenoh.Session = field(init=False)
@@ -103,7 +105,7 @@ class Shell:
 
     def __post_init__(self) -> None:
         try:
-            self.keys = Keys(self.args.namespace, self.args.plant)
+            self.keys = Keys(self.cfg.namespace, self.cfg.plant_id)
         except ValueError as exc:
             raise BadInput(str(exc)) from None
         try:
@@ -176,6 +178,24 @@ class Shell:
             return None
         return msg
 
+    def check_start(self, key: str, body: object) -> bool:
+        """A run's start message: True if it carries this service's configuration; a start with another
+        configuration is refused (BadInput: this service must not take part); a malformed one is counted."""
+        theirs = body.get("config") if isinstance(body, dict) else None
+        if not isinstance(theirs, dict):
+            self.count_bad(key, "start message without a configuration")
+            return False
+        try:
+            other = RunConfig.from_dict(theirs)
+        except ConfigError as exc:
+            self.count_bad(key, f"start message with a bad configuration ({exc})")
+            return False
+        diffs = self.cfg.differences(other)
+        if diffs:
+            more = f" (and {len(diffs) - 1} more)" if len(diffs) > 1 else ""
+            raise BadInput(f"my configuration differs from the run's: {diffs[0]}{more}; refusing to take part")
+        return True
+
     def count_bad(self, key: str, why: str) -> None:
         self.bad[key] += 1
         n = self.bad[key]
@@ -191,6 +211,20 @@ class Shell:
                 pass
         self._tokens.clear()
         self.session.close()
+
+
+def load_model(path: str | None, cfg: RunConfig, who: str) -> IdentifiedModel:
+    """The model file given, or (none given) the one identified for ``cfg`` (from the model cache)."""
+    if path:
+        try:
+            return IdentifiedModel.load(path)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+    from twinsync.model_cache import cached_model
+
+    model, _, _ = cached_model(cfg, lambda: print(f"{who}: no --model, identifying one (seed {cfg.seed})",
+                                                  flush=True))
+    return model
 
 
 def get(q: queue.Queue, timeout: float = 0.1):
@@ -211,10 +245,15 @@ def get_nowait(q: queue.Queue):
 def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str] | None = None) -> int:
     """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path."""
     args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
     interrupts = Interrupts()
     interrupts.install()
     try:
-        shell = Shell(name, args, interrupts)
+        shell = Shell(name, args, cfg, interrupts)
     except Shutdown:
         return 143
     except BadInput as exc:

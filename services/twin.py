@@ -1,9 +1,10 @@
 """twin service: the cloud digital twin. Consumes only the proxied (cloud) stream and publishes y'_k for its
 current sample time k; the architecture is picked by --arch from the twin registry.
 
-lockstep: one step per cloud frame, strictly in tick order. realtime: steps on its own Ts timer at
-t0 + (k + 1/2) Ts with whatever has arrived by then (the half-period phase lets a packet that is due at
-tick k's sample time, plus transport latency, count at tick k).
+The tick schedule is :class:`twinsync.nodes.TwinNode` on a clock: lockstep, one step per cloud frame,
+strictly in tick order; realtime, a step on its own Ts timer at t0 + (k + 1/2) Ts with whatever has arrived
+by then (the half-period phase lets a packet due at tick k's sample time, plus transport latency, count at
+tick k), each tick's lateness counted.
 """
 
 from __future__ import annotations
@@ -11,86 +12,77 @@ from __future__ import annotations
 import sys
 import time
 
-from common.impairment import Packet
-from common.plant import PlantConfig
-from common.twins import TwinContext, make_twin
-from common.wire import CloudFrame, Control, TwinSample
-from services import cli_args as ca
-from services.run_args import add_run_arguments, load_model, scenario_of
-from services.runtime import ServiceParser, Shell, add_common_arguments, get, get_nowait, run_service
-
-TICK_PHASE = 0.5  # realtime: the twin's tick k happens at t0 + (k + TICK_PHASE) Ts
+from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
+from twinsync.services.run_args import add_config_arguments
+from twinsync.services.runtime import (
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    get,
+    get_nowait,
+    load_model,
+    run_service,
+)
+from twinsync.twins import TwinContext, make_twin
+from twinsync.wire import CloudFrame, Control, TwinSample
 
 
 def parser() -> ServiceParser:
-    p = ServiceParser(prog="python -m services.twin", description=__doc__.splitlines()[0])
-    p.add_argument("--arch", type=ca.architecture, default="kalman",
-                   help="twin architecture: controller-copy|kalman|pid-tracking|kalman-nowcast or I|II|III")
-    p.add_argument("--model", default=None, help="identified model JSON (default: identify with --seed)")
-    add_run_arguments(p)
+    p = ServiceParser(prog="python -m twinsync.services.twin", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=None, help="identified model JSON (default: identify for the configuration)")
+    add_config_arguments(p)
     add_common_arguments(p)
     return p
 
 
 def body(sh: Shell) -> int:
-    args = sh.args
-    scenario = scenario_of(args)
-    model = load_model(args.model, args.seed, "twin")
-    pc = PlantConfig()
-    twin = make_twin(args.arch, TwinContext(model=model, scenario=scenario, process_var=pc.process_var,
-                                            measurement_var=pc.measurement_var))
+    cfg = sh.cfg
+    model = load_model(sh.args.model, cfg, "twin")
+    twin = make_twin(cfg.twin.arch, TwinContext.of_run(cfg, model))
     cloud = sh.subscribe(sh.keys.cloud)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()
     sh.wait_for({"evaluator"})
-    plant, Ts = sh.keys.plant, model.Ts
-    start: dict | None = None
-    k = 0
-    newest: int | None = None
-    print(f"twin: architecture {twin.name}, clock {args.clock}", flush=True)
+    plant, Ts = sh.keys.plant, cfg.plant.Ts
+    lockstep = cfg.clock == "lockstep"
+    node = TwinNode(twin, LockstepClock(Ts)) if lockstep else None  # realtime: built from the start message
+    print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
 
-    def emit(k: int) -> None:
-        y = twin.step(k)
-        sh.publish(sh.keys.twin, TwinSample(plant, twin.name, k, k * Ts, y, newest, time.time_ns()))
+    def publish(t: TwinTick) -> None:
+        sh.publish(sh.keys.twin, TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns()))
 
     while True:
         while (c := get(ctl, 0)) is not None:
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
-            if msg.kind == "start":
-                start = msg.body
+            if msg.kind == "start" and sh.check_start(c[0], msg.body):
+                if node is None:
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts))
+                node.start(int(msg.body["n"]))
             elif msg.kind == "done":
+                _report_lateness(node)
                 return 0
-        n = int(start["n"]) if start else None
-        if n is not None and k >= n:
+        if node is None:
+            time.sleep(0.01)  # realtime, not started yet; cloud items queue up meanwhile
+            continue
+        if node.done:
             time.sleep(0.05)  # finished: idle until 'done'
             continue
-        if args.clock == "lockstep":
+        if lockstep:
             item = get(cloud, 0.1)
-            if item is None:
+            if item is None or (frame := sh.decode(item[0], item[1], CloudFrame)) is None:
                 continue
-            frame = sh.decode(item[0], item[1], CloudFrame)
-            if frame is None:
+            ticks = node.on_frame(frame.tick, frame.packets)
+            if isinstance(ticks, Rejected):
+                sh.count_bad(item[0], ticks.reason)
                 continue
-            if frame.tick is None or frame.tick < k:
-                sh.count_bad(item[0], f"unexpected frame tick {frame.tick} (next is {k})")
-                continue
-            while k < frame.tick:  # should not happen on a reliable link: step the missing ticks empty
-                sh.count_bad(item[0], f"frame for tick {k} missing")
-                emit(k)
-                k += 1
-            for p in frame.packets:
-                twin.receive(Packet(p.k, p.t, p.u, p.y))
-                newest = p.k if newest is None else max(newest, p.k)
-            emit(k)
-            k += 1
+            for t in ticks:
+                if t.missing:  # should not happen on a reliable link: the tick was stepped empty
+                    sh.count_bad(item[0], f"frame for tick {t.k} missing")
+                publish(t)
         else:
-            if start is None:
-                time.sleep(0.01)  # not started yet; cloud items queue up meanwhile
-                continue
-            period = float(start.get("Ts", Ts))  # wall-clock period (a faster replay shortens it)
-            due = int(start["t0_ns"]) + round((k + TICK_PHASE) * period * 1e9)
+            due = node.due()
             while True:  # take what arrives until the tick is due, then whatever is already queued
                 wait = (due - time.time_ns()) / 1e9
                 item = get(cloud, wait) if wait > 0 else get_nowait(cloud)
@@ -98,13 +90,20 @@ def body(sh: Shell) -> int:
                     if wait <= 0:
                         break
                     continue
-                frame = sh.decode(item[0], item[1], CloudFrame)
-                if frame is not None:
-                    for p in frame.packets:
-                        twin.receive(Packet(p.k, p.t, p.u, p.y))
-                        newest = p.k if newest is None else max(newest, p.k)
-            emit(k)
-            k += 1
+                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                    node.receive(frame.packets)
+            publish(node.tick(time.time_ns()))
+
+
+def _report_lateness(node: TwinNode | None) -> None:
+    """Realtime: the twin's late ticks, and one plain line if it fell behind."""
+    if node is None or node.lateness is None:
+        return
+    s = node.lateness.summary()
+    print(f"twin: lateness ticks {s['ticks']} late {s['late_ticks']} median {s['median_ms']:.2f} ms "
+          f"p99 {s['p99_ms']:.2f} ms max {s['max_ms']:.2f} ms", flush=True)
+    if (line := fell_behind(s)) is not None:
+        print(f"twin: warning: {line}", file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

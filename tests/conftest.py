@@ -1,12 +1,21 @@
 from __future__ import annotations
 
+import os
+
 import pytest
 
-from common.experiment import identify
+from twinsync.experiment import identify
+
+
+@pytest.fixture(scope="session", autouse=True)
+def model_cache(tmp_path_factory):
+    """A model cache of the test session's own (commands and services started by tests inherit it)."""
+    os.environ["TWINSYNC_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
 
 
 @pytest.fixture(scope="session")
 def model_seed0():
     """The model identified on the default seed (one identification per test session)."""
-    model, _ = identify(0)
+    model, _ = identify()
     return model

@@ -2,39 +2,60 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
-from services import launcher
-from services.launcher import Launcher, mesh_flags
+from twinsync.config import RunConfig
+from twinsync.services import launcher
+from twinsync.services.launcher import Launcher, mesh_flags
 
 SERVICES = list(launcher.SERVICES)
 
 
+def run_config(*, arch: str, clock: str, seed: int, duration: float, namespace: str, **keys) -> RunConfig:
+    """A test run's configuration: the defaults with these values (``keys``: more dotted keys, "." as "__")."""
+    over = {"twin.arch": arch, "scenario.duration_s": duration, **{k.replace("__", "."): v for k, v in keys.items()}}
+    return RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(over)
+
+
+def config_file(cfg: RunConfig, folder: Path) -> Path:
+    """The configuration as a file the services read (one per namespace)."""
+    path = folder / f"{cfg.namespace}-{cfg.twin.arch}.toml"
+    path.write_text(cfg.to_toml())
+    return path
+
+
 def service_argv(name: str, *, arch: str, clock: str, seed: int, duration: float, model: Path, log: Path,
-                 namespace: str, mesh: dict[str, list[str]], extra: dict[str, list[str]] | None = None) -> list[str]:
+                 namespace: str, mesh: dict[str, list[str]], extra: dict[str, list[str]] | None = None,
+                 config: RunConfig | None = None) -> list[str]:
     """One service's command line for a test run (the evaluator prints its result as JSON)."""
-    argv = launcher.service_commands(arch=arch, clock=clock, seed=seed, duration=duration, model=model, log=log,
-                                     namespace=namespace, ready_timeout=20, evaluator_json=True, services=(name,),
-                                     mesh=mesh)[name]
+    cfg = config or run_config(arch=arch, clock=clock, seed=seed, duration=duration, namespace=namespace)
+    argv = launcher.service_commands(config=config_file(cfg, log.parent), model=model, log=log, ready_timeout=20,
+                                     evaluator_json=True, services=(name,), mesh=mesh)[name]
     return argv + (extra or {}).get(name, [])
 
 
 def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,
                duration: float = 5.0, order: list[str] | None = None, delay_between_s: float = 0.0,
-               extra: dict[str, list[str]] | None = None, timeout_s: float = 120.0):
+               extra: dict[str, list[str]] | None = None, timeout_s: float = 120.0, config: RunConfig | None = None):
     """Start the four services, wait for the end; return (exit codes, launcher, log path, namespace)."""
     import time
 
     namespace = f"t{uuid.uuid4().hex[:10]}"
+    if config is not None:
+        config = replace(config, namespace=namespace)
+        arch, clock = config.twin.arch, config.clock
     log = tmp / f"{arch}-{clock}.mcap"
     mesh = mesh_flags(SERVICES)
     launcher = Launcher(colour=False)
     for name in order or SERVICES:
         launcher.start(name, service_argv(name, arch=arch, clock=clock, seed=seed, duration=duration, model=model,
-                                          log=log, namespace=namespace, mesh=mesh, extra=extra))
+                                          log=log, namespace=namespace, mesh=mesh, extra=extra,
+                                          config=config))
         if delay_between_s:
             time.sleep(delay_between_s)
     codes = launcher.wait(timeout_s)
@@ -50,10 +71,11 @@ def evaluator_json(launcher: Launcher) -> dict:
     return obj
 
 
-def twinsync(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the ``twinsync`` command (as ``python -m services.cli``) and capture its output."""
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+def twinsync(*args: str, timeout: float = 300, env: dict[str, str] | None = None,
+             cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run the ``twinsync`` command (as ``python -m twinsync.services.cli``) and capture its output."""
+    return subprocess.run([sys.executable, "-m", "twinsync.services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, **(env or {})}, cwd=cwd)
 
 
 def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> str:

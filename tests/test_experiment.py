@@ -1,14 +1,15 @@
 import numpy as np
 
-from common.experiment import ExperimentConfig, run_experiment
-from common.impairment import FixedDelayBernoulli, LockstepLink, Packet
-from common.seeds import rng_for
+from twinsync.config import RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.impairment import FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.seeds import rng_for
 
 
 def test_same_seed_gives_identical_arrays(model_seed0):
-    a = run_experiment(ExperimentConfig(seed=4), model_seed0)
-    b = run_experiment(ExperimentConfig(seed=4), model_seed0)
-    c = run_experiment(ExperimentConfig(seed=5), model_seed0)
+    a = run_experiment(RunConfig(seed=4), model_seed0)
+    b = run_experiment(RunConfig(seed=4), model_seed0)
+    c = run_experiment(RunConfig(seed=5), model_seed0)
     for arch in a.runs:
         assert np.array_equal(a.runs[arch].y_twin, b.runs[arch].y_twin)
         assert np.array_equal(a.runs[arch].lost, b.runs[arch].lost)
@@ -16,7 +17,7 @@ def test_same_seed_gives_identical_arrays(model_seed0):
 
 
 def test_the_papers_qualitative_result(model_seed0):
-    res = run_experiment(ExperimentConfig(seed=0), model_seed0).metrics
+    res = run_experiment(RunConfig(seed=0), model_seed0).metrics
     i, ii, iii = (res[a]["mean_abs_error_true"] for a in ("controller-copy", "kalman", "pid-tracking"))
     assert i > 10 * ii and i > 10 * iii  # architecture I diverges
     assert ii < 0.02 and iii < 0.02

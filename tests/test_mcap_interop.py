@@ -19,9 +19,10 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from common.experiment import ExperimentConfig, run_experiment
-from common.log_export import export_experiment
-from common.mcap_log import read_log, recover
+from twinsync.config import RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.log_export import export_experiment
+from twinsync.mcap_log import read_log, recover
 
 INTEROP = Path(__file__).parent / "interop"
 MODULES = INTEROP / "node_modules"
@@ -87,7 +88,7 @@ def python_digest(path: Path) -> dict[str, dict]:
 @pytest.fixture(scope="module")
 def logs(model_seed0, tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("interop")
-    result = run_experiment(ExperimentConfig(seed=0), model_seed0, ("kalman",))
+    result = run_experiment(RunConfig(seed=0), model_seed0, ("kalman",))
     full = export_experiment(result, "kalman", d / "run.mcap", clock="lockstep")
     data = full.read_bytes()
     (d / "cut.mcap").write_bytes(data[: len(data) // 2])

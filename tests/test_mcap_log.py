@@ -12,8 +12,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from common.mcap_log import LogError, RunLogWriter, read_log, recover
-from common.wire import TruthSample, UplinkSample, json_schema, schema_name, to_obj
+from twinsync.mcap_log import LogError, RunLogWriter, read_log, recover
+from twinsync.wire import TruthSample, UplinkSample, json_schema, schema_name, to_obj
 
 UP, TRUTH = "/uplink", "/truth"
 META = {"run": {"seed": "42", "scenario": "step"}, "versions": {"twinsync": "0.1.0"}}

@@ -4,44 +4,46 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.plant import BallBeamParams, BallBeamPlant, PlantConfig, rk4_step
+from twinsync.config import NoiseConfig, PlantConfig
+from twinsync.plant import BallBeamPlant, rk4_step
 
-QUIET = PlantConfig(process_var=0.0, measurement_var=0.0)
+QUIET = NoiseConfig(process_var=0.0, measurement_var=0.0)
+P = PlantConfig()
 
 
 def test_linearised_gain_matches_the_issue():
-    assert BallBeamParams().acceleration_gain == pytest.approx(-0.21, abs=0.001)
+    assert PlantConfig().acceleration_gain == pytest.approx(-0.21, abs=0.001)
 
 
 @pytest.mark.parametrize("theta", [0.01, -0.05, 0.1])
 def test_small_angles_follow_the_linearisation(theta):
-    plant = BallBeamPlant(QUIET, np.random.default_rng(0), r0=0.5)
-    K = QUIET.params.acceleration_gain
+    plant = BallBeamPlant(P, QUIET, np.random.default_rng(0), r0=0.5)
+    K = P.acceleration_gain
     for k in range(1, 101):  # 1 s of a constant gear angle
         plant.step(theta)
-        t = k * QUIET.Ts
+        t = k * P.Ts
         assert plant.position == pytest.approx(0.5 + 0.5 * K * theta * t * t, rel=1e-4, abs=1e-12)
         assert plant.velocity == pytest.approx(K * theta * t, rel=1e-4)
 
 
 def test_large_angles_depart_from_the_linearisation_as_sin_does():
-    p = replace(BallBeamParams(), d=0.5, theta_max=2.0)  # alpha = 0.75 rad: sin matters
-    plant = BallBeamPlant(replace(QUIET, params=p), np.random.default_rng(0), r0=0.5)
+    p = replace(PlantConfig(), d=0.5, theta_max=2.0)  # alpha = 0.75 rad: sin matters
+    plant = BallBeamPlant(p, QUIET, np.random.default_rng(0), r0=0.5)
     plant.step(1.5)
-    accel = 2 * (plant.position - 0.5) / QUIET.Ts**2
+    accel = 2 * (plant.position - 0.5) / P.Ts**2
     expected = -p.m * p.g * math.sin(0.75) / (p.J / p.R**2 + p.m)
     assert accel == pytest.approx(expected, rel=1e-6)
     assert abs(accel) < abs(p.acceleration_gain * 1.5) * 0.95
 
 
 def test_saturation_limits_the_gear_angle():
-    plant = BallBeamPlant(QUIET, np.random.default_rng(0), r0=0.5)
+    plant = BallBeamPlant(P, QUIET, np.random.default_rng(0), r0=0.5)
     plant.step(5.0)
-    assert plant.x[2] == pytest.approx(QUIET.params.theta_max)
+    assert plant.x[2] == pytest.approx(P.theta_max)
 
 
 def _integrate(h: float, T: float = 1.0) -> np.ndarray:
-    p = replace(BallBeamParams(), servo_tau=0.05, d=0.3)  # lag + centripetal term: a genuinely nonlinear ODE
+    p = replace(PlantConfig(), servo_tau=0.05, d=0.3)  # lag + centripetal term: a genuinely nonlinear ODE
     x = (0.2, 0.1, 0.0)
     for _ in range(round(T / h)):
         x = rk4_step(x, 0.4, h, p)
@@ -57,7 +59,7 @@ def test_rk4_is_fourth_order():
 
 def test_noise_is_seeded_and_has_the_configured_variance():
     def run(seed):
-        plant = BallBeamPlant(PlantConfig(), np.random.default_rng(seed), r0=0.5)
+        plant = BallBeamPlant(P, NoiseConfig(), np.random.default_rng(seed), r0=0.5)
         ys = [plant.step(0.0) for _ in range(2000)]
         return np.array(ys), plant
 
@@ -66,13 +68,13 @@ def test_noise_is_seeded_and_has_the_configured_variance():
     y3, _ = run(8)
     assert np.array_equal(y1, y2) and not np.array_equal(y1, y3)
     # measurement noise: y - true position has variance 1e-3 (check on the last sample's draw set)
-    plant = BallBeamPlant(replace(PlantConfig(), process_var=0.0), np.random.default_rng(1), r0=0.5)
+    plant = BallBeamPlant(P, NoiseConfig(process_var=0.0), np.random.default_rng(1), r0=0.5)
     noise = np.array([plant.step(0.0) - plant.position for _ in range(4000)])
     assert np.var(noise) == pytest.approx(1e-3, rel=0.1)
 
 
 def test_ball_off_the_beam_is_reported():
-    plant = BallBeamPlant(QUIET, np.random.default_rng(0), r0=0.99)
+    plant = BallBeamPlant(P, QUIET, np.random.default_rng(0), r0=0.99)
     for _ in range(300):
         plant.step(-0.5)  # negative angle rolls the ball towards +r, past L = 1 m
     assert plant.beam.samples_off > 0
@@ -82,3 +84,11 @@ def test_ball_off_the_beam_is_reported():
 def test_config_rejects_a_step_that_does_not_divide_ts():
     with pytest.raises(ValueError, match="multiple"):
         PlantConfig(Ts=0.01, dt=0.003)
+
+
+def test_a_ball_starting_at_the_pivot_end_is_on_the_beam():
+    # newcomer defect: "first off the beam at t = 0.02 s" when r0 = 0 and noise nudged it by micrometres
+    plant = BallBeamPlant(P, NoiseConfig(), np.random.default_rng(3), r0=0.0)
+    for _ in range(50):
+        plant.step(-0.5)  # rolls towards +r
+    assert plant.beam.samples_off == 0 and plant.beam.first_time_s is None

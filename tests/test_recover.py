@@ -1,5 +1,5 @@
 """`twinsync recover` on run logs cut short at several offsets, on intact logs, and on bad input (CLI as a
-subprocess). The logs are real multi-chunk run logs from common.log_export (one chunk per simulated second)."""
+subprocess). The logs are real multi-chunk run logs from twinsync.log_export (one chunk per simulated second)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from common.experiment import ExperimentConfig, run_experiment
-from common.log_export import export_experiment
-from common.mcap_log import LogError, read_log
-from common.run_log import load_run
 from tests.system import one_line_error, twinsync
+from twinsync.config import RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.log_export import export_experiment
+from twinsync.mcap_log import LogError, read_log
+from twinsync.run_log import load_run
 
 PER_SAMPLE = ("/plant/uplink", "/plant/truth", "/link", "/twin", "/error", "/cloud")
 TICKS_PER_CHUNK = 100
@@ -23,7 +24,7 @@ TICKS_PER_CHUNK = 100
 
 @pytest.fixture(scope="module")
 def full(model_seed0, tmp_path_factory) -> Path:
-    result = run_experiment(ExperimentConfig(seed=0), model_seed0, ("kalman",))
+    result = run_experiment(RunConfig(seed=0), model_seed0, ("kalman",))
     return export_experiment(result, "kalman", tmp_path_factory.mktemp("full") / "run.mcap",
                              t0_ns=1_700_000_000_000_000_000)
 

@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from common.mcap_log import LogError, read_log
-from common.run_log import load_run
 from tests.system import one_line_error, run_system, twinsync, wait_scored
+from twinsync.mcap_log import LogError, read_log
+from twinsync.run_log import load_run
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +48,8 @@ def test_replaying_a_lockstep_run_reproduces_the_twin_bit_identically(tmp_path, 
     assert json.loads(r.stdout)["architectures"] == original.result()["architectures"]
 
 
-def test_replay_into_every_architecture_in_one_command(tmp_path, recording):
-    r = replay(str(recording), "--arch", "all", "--log", str(tmp_path), "--json")
+def test_replay_into_the_papers_architectures_in_one_command(tmp_path, recording):
+    r = replay(str(recording), "--arch", "paper", "--log", str(tmp_path), "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     runs = json.loads(r.stdout)["runs"]
     archs = [next(iter(run["architectures"])) for run in runs]
@@ -78,8 +78,8 @@ def test_replay_of_a_bad_file_is_one_line_exit_2(tmp_path, content):
 
 
 def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_file):
-    from services.launcher import Launcher, mesh_flags
     from tests.system import SERVICES, service_argv
+    from twinsync.services.launcher import Launcher, mesh_flags
 
     log = tmp_path / "killed.mcap"
     mesh = mesh_flags(SERVICES)
@@ -113,9 +113,9 @@ def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_f
 
 
 def test_make_up_identify_scenario_records_an_identification_experiment(tmp_path, model_file):
-    from common.mcap_log import read_log as read
-    from common.plant import BallBeamParams
-    from common.sysid import IdentifiedModel, fit_armax
+    from twinsync.config import PlantConfig
+    from twinsync.mcap_log import read_log as read
+    from twinsync.sysid import IdentifiedModel, fit_armax
 
     log = tmp_path / "identify.mcap"
     r = twinsync("up", "--scenario", "identify", "--clock", "lockstep", "--model", str(model_file), "--log", str(log))
@@ -128,7 +128,7 @@ def test_make_up_identify_scenario_records_an_identification_experiment(tmp_path
     assert len(uplink) == 30000  # the whole 300 s experiment was recorded
     direct = fit_armax(np.array([o["u"] for o in uplink]), np.array([o["y"] for o in uplink]), 0.01)
     assert model.acceleration_gain == direct.acceleration_gain
-    assert abs(model.acceleration_gain / BallBeamParams().acceleration_gain - 1) < 0.05
+    assert abs(model.acceleration_gain / PlantConfig().acceleration_gain - 1) < 0.05
 
 
 def test_realtime_replay_at_a_speed_factor(tmp_path, recording):

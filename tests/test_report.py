@@ -1,4 +1,4 @@
-"""`twinsync report` and `twinsync identify --from` on real run logs made by common.log_export, and the export
+"""`twinsync report` and `twinsync identify --from` on real run logs made by twinsync.log_export, and the export
 itself (layout, per-tick deliveries, bad arguments). The CLI runs as a subprocess."""
 
 from __future__ import annotations
@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from common.experiment import ExperimentConfig, identify, run_experiment
-from common.impairment import delay_ticks
-from common.log_export import export_experiment, export_trace
-from common.mcap_log import read_log
-from common.plant import BallBeamParams
-from common.run_log import load_run
-from common.sysid import fit_armax
 from tests.system import one_line_error, twinsync
+from twinsync.config import PlantConfig, RunConfig
+from twinsync.experiment import identify, run_experiment
+from twinsync.impairment import delay_ticks
+from twinsync.log_export import export_experiment, export_trace
+from twinsync.mcap_log import read_log
+from twinsync.run_log import load_run
+from twinsync.sysid import fit_armax
 
 T0 = 1_700_000_000_000_000_000
 ARCHS = ("kalman", "pid-tracking", "controller-copy")
@@ -26,7 +26,7 @@ ARCHS = ("kalman", "pid-tracking", "controller-copy")
 
 @pytest.fixture(scope="module")
 def experiment(model_seed0):
-    return run_experiment(ExperimentConfig(seed=0), model_seed0)
+    return run_experiment(RunConfig(seed=0), model_seed0)
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +45,8 @@ def expected_result(experiment, arch: str) -> dict:
 def test_export_layout_matches_the_in_process_run(experiment, logs):
     run = load_run(logs["kalman"])
     tr, n = experiment.trace, len(experiment.trace.t)
-    assert run.arch == "kalman" and run.meta.seed == 0 and run.meta.clock == "in-process" and run.missing == 0
-    assert run.meta.delay_s == experiment.config.delay_s and run.meta.loss == experiment.config.loss
+    assert run.arch == "kalman" and run.meta.config.seed == 0 and run.meta.clock == "in-process" and run.missing == 0
+    assert run.meta.config == experiment.config  # the whole configuration travels with the log
     assert np.array_equal(run.k, np.arange(n))
     for got, want in ((run.t, tr.t), (run.r, tr.r), (run.y, tr.y), (run.u, tr.u),
                       (run.y_twin, experiment.runs["kalman"].y_twin)):
@@ -100,9 +100,10 @@ def test_export_rejects_bad_arguments(experiment, tmp_path):
 
 
 def test_export_overrides_and_lockstep_clock(experiment, tmp_path):
-    p = export_experiment(experiment, "II", tmp_path / "ls.mcap", clock="lockstep", plant="p7", source="x.mcap")
+    p = export_experiment(experiment, "II", tmp_path / "ls.mcap", clock="lockstep", plant_id="p7", source="x.mcap")
     run = load_run(p)
-    assert (run.meta.clock, run.meta.plant, run.meta.source, run.arch) == ("lockstep", "p7", "x.mcap", "kalman")
+    assert (run.meta.clock, run.meta.config.plant_id, run.meta.source, run.arch) == ("lockstep", "p7", "x.mcap",
+                                                                                     "kalman")
     assert {o["plant"] for _, _, o in run.log.messages("/twin")} == {"p7"}
 
 
@@ -207,7 +208,7 @@ def test_report_bad_input_among_good_logs_names_the_bad_one(logs, bad_files):
 
 
 def test_report_plant_trace_without_twin_is_refused(tmp_path):
-    _, trace = identify(0, duration_s=30.0)
+    _, trace = identify(RunConfig().with_overrides({"identify.duration_s": 30.0}))
     p = export_trace(trace, tmp_path / "plant_only.mcap")
     one_line_error(twinsync("report", str(p)), "missing topics /twin")
 
@@ -219,7 +220,7 @@ def test_report_without_arguments():
 # ---- twinsync identify --from ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ident_log(tmp_path_factory):
-    model, trace = identify(0)
+    model, trace = identify()
     path = export_trace(trace, tmp_path_factory.mktemp("ident") / "identification.mcap", model=model, t0_ns=T0)
     return path, model, trace
 
@@ -232,22 +233,23 @@ def test_identify_from_log_equals_the_direct_fit(ident_log, tmp_path):
     out = json.loads(r.stdout)
     direct = fit_armax(trace.u, trace.y, 0.01)
     assert out["acceleration_gain"] == direct.acceleration_gain == model.acceleration_gain
-    true = BallBeamParams().acceleration_gain
+    true = PlantConfig().acceleration_gain
     assert abs(out["acceleration_gain"] / true - 1) < 0.05
     assert out["samples"] == len(trace.u) and out["source"] == str(path) and out["samples_missing"] == 0
     assert out["saturation_fraction"] == trace.saturation_fraction
-    from common.sysid import IdentifiedModel
+    from twinsync.sysid import IdentifiedModel
 
     assert IdentifiedModel.load(out_model) == direct
 
 
-def test_identify_from_an_experiment_log_uses_its_uplink(experiment, logs, tmp_path):
+def test_identify_from_an_experiment_log_is_refused_for_want_of_excitation(experiment, logs, tmp_path):
+    # the paper's scenario (one step, no dither, the ball off the beam's end) cannot identify the plant: the fit
+    # used to be written with a gain off by 26,904 % and exit 0; now it is refused, and nothing is written
     r = twinsync("identify", "--from", str(logs["kalman"]), "-o", str(tmp_path / "m.json"), "--json")
-    assert r.returncode == 0, r.stderr
+    one_line_error(r, "identification refused", str(logs["kalman"]))
+    assert not (tmp_path / "m.json").exists()
     up = read_log(logs["kalman"]).messages("/plant/uplink")
-    direct = fit_armax(np.array([o["u"] for _, _, o in up]), np.array([o["y"] for _, _, o in up]), 0.01)
-    assert json.loads(r.stdout)["acceleration_gain"] == direct.acceleration_gain
-    assert np.array_equal([o["u"] for _, _, o in up], experiment.trace.u)
+    assert np.array_equal([o["u"] for _, _, o in up], experiment.trace.u)  # it read the log's uplink
 
 
 def test_identify_from_log_too_few_samples(ident_log, tmp_path):
@@ -271,12 +273,12 @@ def test_identify_from_bad_input(bad_files, kind, tmp_path):
 
 def test_identify_from_log_without_uplink(logs, tmp_path):
     p = tmp_path / "no_uplink.mcap"
-    from common.mcap_log import RunLogWriter
-    from common.run_log import ERROR_SCHEMA
+    from twinsync.mcap_log import RunLogWriter
+    from twinsync.run_log import schema_for
+    from twinsync.wire import ErrorSample, to_obj
 
     with RunLogWriter(p, metadata={}) as w:
-        w.write("/error", "twinsync.ErrorSample", ERROR_SCHEMA, {"k": 0, "t": 0.0, "e_true": 0.0, "e_measured": 0.0,
-                                                                  "band": 0.0}, 1, 1)
+        w.write("/error", *schema_for(ErrorSample), to_obj(ErrorSample("p0", 0, 0.0, 0.0, 0.0, 0.0)), 1, 1)
     r = twinsync("identify", "--from", str(p), "-o", str(tmp_path / "m.json"))
     one_line_error(r, "missing topics /plant/uplink")
 

@@ -5,7 +5,7 @@ import signal
 
 import pytest
 
-from services.runtime import Interrupts, Shutdown
+from twinsync.services.runtime import Interrupts, Shutdown
 
 
 @pytest.fixture()

@@ -15,11 +15,13 @@ import time
 import numpy as np
 import pytest
 
-from common.experiment import ExperimentConfig, run_experiment
-from common.mcap_log import read_log
-from common.run_log import load_run
-from common.scenario import PAPER
 from tests.system import evaluator_json, run_system, twinsync, wait_scored
+from twinsync.config import RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.mcap_log import read_log
+from twinsync.nodes import fell_behind
+from twinsync.run_log import load_run
+from twinsync.scenario import PAPER
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +37,7 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     codes, launcher, log, _ = run_system(tmp_path, model_file, arch=arch, clock="lockstep", seed=3,
                                          duration=duration)
     assert codes == {"evaluator": 0, "twin": 0, "proxy": 0, "plant": 0}, codes
-    ref = run_experiment(ExperimentConfig(seed=3, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
+    ref = run_experiment(RunConfig(seed=3, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
     run = load_run(log)
     assert np.array_equal(run.y_twin, ref.runs[arch].y_twin)  # bit-identical twin output
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y, ref.trace.y)
@@ -48,20 +50,35 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     assert json.loads(r.stdout)["architectures"] == ref.metrics
 
 
-def test_realtime_run_is_close_to_the_in_process_run(tmp_path, model_file, model_seed0):
-    duration = 6.0
+def _realtime_run(tmp_path, model_file, duration):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     codes, launcher, log, _ = run_system(tmp_path, model_file, arch="kalman", clock="realtime", seed=1,
                                          duration=duration)
     assert set(codes.values()) == {0}, codes
-    ref = run_experiment(ExperimentConfig(seed=1, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
+    live = evaluator_json(launcher)
+    behind = [f"{name}: {why}" for name, s in live["lateness"].items() if (why := fell_behind(s))]
+    return log, live, behind
+
+
+def test_realtime_run_is_close_to_the_in_process_run(tmp_path, model_file, model_seed0):
+    """Within the documented tolerance -- unless the host made the run fall behind the wall clock (measured:
+    more than 1 % late ticks), when its numbers are not comparable: then retry once, and if it fell behind
+    again, skip with the measured lateness (a busy host, not a defect; the table says the same)."""
+    duration = 6.0
+    log, live, behind = _realtime_run(tmp_path / "a", model_file, duration)
+    if behind:
+        log, live, behind = _realtime_run(tmp_path / "b", model_file, duration)
+        if behind:
+            pytest.skip(f"the host was too busy twice for a real-time comparison: {behind[0]}")
+    ref = run_experiment(RunConfig(seed=1, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
     run = load_run(log)
     assert len(run.k) == len(ref.trace.t)  # every sample scored
     assert np.array_equal(run.r, ref.trace.r)  # the plant side is deterministic on any clock
-    live = evaluator_json(launcher)["architectures"]["kalman"]
-    want = ref.metrics["kalman"]
+    assert set(live["lateness"]) == {"plant", "proxy", "twin"} and live["lateness"]["twin"]["ticks"] == len(run.k)
+    got, want = live["architectures"]["kalman"], ref.metrics["kalman"]
     # documented tolerance (README "Clocks"): mean |e| within 25 % (a late packet now and then is stepped
     # one tick later than in lockstep); the twin's samples differ from lockstep in only a few per cent
-    assert live["mean_abs_error_true"] == pytest.approx(want["mean_abs_error_true"], rel=0.25)
+    assert got["mean_abs_error_true"] == pytest.approx(want["mean_abs_error_true"], rel=0.25)
     differs = np.mean(run.y_twin != ref.runs["kalman"].y_twin)
     assert differs < 0.2, differs
 
@@ -74,7 +91,8 @@ def test_start_order_does_not_matter(tmp_path, model_file):
 
 
 def test_a_missing_service_is_named(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "services.plant", "--ready-timeout", "1", "--namespace", "lonely",
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--ready-timeout", "1",
+                        "--namespace", "lonely",
                         "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
     assert "evaluator" in r.stderr and "proxy" in r.stderr and "twin" in r.stderr
@@ -84,7 +102,8 @@ def test_a_missing_service_is_named(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, model_file, sig):
     log = tmp_path / "run.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--clock", "realtime", "--duration", "30",
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime",
+                             "--duration", "30",
                              "--model", str(model_file), "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     seen = []
@@ -114,10 +133,10 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
 
     import zenoh
 
-    from common.wire import Keys, UplinkSample, encode
-    from common.zenoh_session import SessionSettings, open_session
-    from services.launcher import Launcher, mesh_flags
     from tests.system import SERVICES, service_argv
+    from twinsync.services.launcher import Launcher, mesh_flags
+    from twinsync.wire import Keys, UplinkSample, encode
+    from twinsync.zenoh_session import SessionSettings, open_session
 
     namespace = "garbage"
     log = tmp_path / "g.mcap"
@@ -160,7 +179,7 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
     assert sent[0] > 0
     out = "".join(line for c in launcher.children.values() for line in c.lines)
     assert "dropped bad message" in out
-    ref = run_experiment(ExperimentConfig(seed=2, scenario=PAPER.with_duration(20.0)), model_seed0, ("kalman",))
+    ref = run_experiment(RunConfig(seed=2, scenario=PAPER.with_duration(20.0)), model_seed0, ("kalman",))
     assert evaluator_json(launcher)["architectures"] == ref.metrics
     assert math.isfinite(ref.metrics["kalman"]["mean_abs_error_true"])
 
@@ -180,12 +199,12 @@ def test_make_up_with_a_short_scenario(tmp_path, model_file):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["services.twin", "--model", "/nonexistent/model.json"], "not found"),
-    (["services.twin", "--arch", "quantum"], "unknown architecture"),
-    (["services.proxy", "--loss", "1.5"], "[0, 1)"),
-    (["services.plant", "--plant", "a/b"], "invalid plant id"),
-    (["services.plant", "--scenario", "nope"], "unknown scenario"),
-    (["services.replay", "/nonexistent.mcap"], "does not exist"),
+    (["twinsync.services.twin", "--model", "/nonexistent/model.json"], "not found"),
+    (["twinsync.services.twin", "--arch", "quantum"], "unknown architecture"),
+    (["twinsync.services.proxy", "--loss", "1.5"], "[0, 1)"),
+    (["twinsync.services.plant", "--plant", "a/b"], "invalid plant id"),
+    (["twinsync.services.plant", "--scenario", "nope"], "unknown scenario"),
+    (["twinsync.services.replay", "/nonexistent.mcap"], "does not exist"),
 ])
 def test_services_reject_bad_input_with_one_line_and_exit_2(argv, needle):
     r = subprocess.run([sys.executable, "-m", *argv, "--listen", "tcp/127.0.0.1:0", "--ready-timeout", "1"],
@@ -199,9 +218,9 @@ def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, 
     """ZENOH_CONFIG points the same services at a router (the multi-host shape), with no mesh flags."""
     import zenoh
 
-    from common.zenoh_session import free_port
-    from services.launcher import Launcher
     from tests.system import SERVICES, service_argv
+    from twinsync.services.launcher import Launcher
+    from twinsync.zenoh_session import free_port
 
     port = free_port()
     router = zenoh.open(zenoh.Config.from_json5(json.dumps({
@@ -221,13 +240,13 @@ def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, 
     finally:
         router.close()
     assert set(codes.values()) == {0}, codes
-    ref = run_experiment(ExperimentConfig(seed=4, scenario=PAPER.with_duration(3.0)), model_seed0, ("kalman",))
+    ref = run_experiment(RunConfig(seed=4, scenario=PAPER.with_duration(3.0)), model_seed0, ("kalman",))
     assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
 
 
 def test_the_evaluator_scores_what_arrived_when_the_plant_dies(tmp_path, model_file):
-    from services.launcher import Launcher, mesh_flags
     from tests.system import SERVICES, service_argv
+    from twinsync.services.launcher import Launcher, mesh_flags
 
     log = tmp_path / "orphan.mcap"
     mesh = mesh_flags(SERVICES)

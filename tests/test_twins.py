@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from common.impairment import Packet
-from common.scenario import PAPER
-from common.sysid import IdentifiedModel
-from common.twins import REGISTRY, TwinContext, make_twin, resolve
+from twinsync.impairment import Packet
+from twinsync.scenario import PAPER
+from twinsync.sysid import IdentifiedModel
+from twinsync.twins import ARCHITECTURES, TwinContext, make_twin, resolve
 
 # an exact ZOH double integrator with K = -0.21, Ts = 0.01: b1 = b2 = K Ts^2 / 2
 DI = IdentifiedModel(Ts=0.01, a=(-2.0, 1.0), b=(-0.21e-4 / 2, -0.21e-4 / 2), c=(-1.9, 0.9), noise_var=1e-3)
@@ -12,7 +12,7 @@ DI = IdentifiedModel(Ts=0.01, a=(-2.0, 1.0), b=(-0.21e-4 / 2, -0.21e-4 / 2), c=(
 
 def test_registry_accepts_names_and_the_papers_numerals():
     assert resolve("I") == "controller-copy" and resolve("ii") == "kalman" and resolve("III") == "pid-tracking"
-    assert {"controller-copy", "kalman", "pid-tracking"} <= set(REGISTRY)
+    assert {"controller-copy", "kalman", "pid-tracking"} <= set(ARCHITECTURES)
     with pytest.raises(ValueError, match="unknown architecture 'foo'"):
         resolve("foo")
 
@@ -87,9 +87,9 @@ def test_pid_tracking_converges_to_a_constant_reference():
 def test_controller_copy_with_a_perfect_model_and_no_noise_copies_the_plant_input():
     ctx = TwinContext(model=DI, scenario=PAPER)
     twin = make_twin("controller-copy", ctx)
-    from common.controller import PID
+    from twinsync.controller import make_controller
 
-    pid = PID(ctx.pid)
+    pid = make_controller(ctx.controller, ctx.controller_plant)
     twin.receive(Packet(0, 0.0, 0.0, 0.2))
     twin.step(0)
     u_ref = pid.step(PAPER.setpoint(0.0), 0.2)

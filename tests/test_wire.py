@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from common.wire import (
+from twinsync.wire import (
     MESSAGE_TYPES,
     WIRE_VERSION,
     CloudFrame,

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.wire import Keys, UplinkSample, decode, encode
-from common.zenoh_session import (
+from twinsync.wire import Keys, UplinkSample, decode, encode
+from twinsync.zenoh_session import (
     MissingServices,
     SessionSettings,
     announce,

@@ -6,26 +6,35 @@ sample time (``step(k)``), returning y'_k (m) for its "now" k from what has arri
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from common.controller import PIDConfig
-from common.impairment import Packet
-from common.scenario import Scenario
-from common.sysid import IdentifiedModel
+from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig, TwinConfig
+from twinsync.impairment import Packet
+
+if TYPE_CHECKING:
+    from twinsync.sysid import IdentifiedModel
 
 
 @dataclass(frozen=True)
 class TwinContext:
-    """What the cloud knows: the identified model, the scenario (setpoints, r0) and the local controller's
-    design (for architecture I), and the paper's noise covariances (for architecture II)."""
+    """What the cloud is given: the identified model, the scenario (setpoints, r0), the local controller's
+    design with the sampling and saturation it runs at (for architecture I), the noise covariances (for
+    architecture II) and the twin's own settings."""
 
     model: IdentifiedModel
-    scenario: Scenario
-    pid: PIDConfig = field(default_factory=PIDConfig)
-    process_var: float = 5e-6  # (m/s)^2 per sample, on the ball velocity
-    measurement_var: float = 1e-3  # m^2
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    controller_plant: PlantConfig = field(default_factory=PlantConfig)  # the controller's Ts, saturation, sign
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    settings: TwinConfig = field(default_factory=TwinConfig)
+
+    @classmethod
+    def of_run(cls, cfg: RunConfig, model: IdentifiedModel) -> TwinContext:
+        return cls(model=model, scenario=cfg.scenario, controller=cfg.controller, controller_plant=cfg.plant,
+                   noise=cfg.noise, settings=cfg.twin)
 
 
 class Twin(Protocol):
@@ -40,6 +49,10 @@ class Twin(Protocol):
         ...
 
 
+#: Every architecture by name, and the module (in this package) that registers it: imported when first used,
+#: so naming and listing architectures (CLI help, config checks) costs no numerical imports.
+ARCHITECTURES: dict[str, str] = {"controller-copy": "controller_copy", "kalman": "kalman",
+                                 "kalman-nowcast": "kalman", "pid-tracking": "pid_tracking"}
 REGISTRY: dict[str, Callable[[TwinContext], Twin]] = {}
 ALIASES = {"I": "controller-copy", "II": "kalman", "III": "pid-tracking", "1": "controller-copy",
            "2": "kalman", "3": "pid-tracking"}
@@ -58,15 +71,18 @@ def register(name: str):
 def resolve(name: str) -> str:
     """Canonical architecture name for a name or the paper's numeral; ValueError if unknown."""
     canonical = ALIASES.get(name, ALIASES.get(name.upper(), name))
-    if canonical not in REGISTRY:
-        known = ", ".join(list(REGISTRY) + ["I", "II", "III"])
+    if canonical not in ARCHITECTURES:
+        known = ", ".join(list(ARCHITECTURES) + ["I", "II", "III"])
         raise ValueError(f"unknown architecture {name!r} (known: {known})")
     return canonical
 
 
+def twin_class(name: str) -> Callable[[TwinContext], Twin]:
+    canonical = resolve(name)
+    if canonical not in REGISTRY:
+        importlib.import_module(f"{__name__}.{ARCHITECTURES[canonical]}")
+    return REGISTRY[canonical]
+
+
 def make_twin(name: str, ctx: TwinContext) -> Twin:
-    return REGISTRY[resolve(name)](ctx)
-
-
-# populate the registry
-from common.twins import controller_copy, kalman, pid_tracking  # noqa: E402,F401
+    return twin_class(name)(ctx)

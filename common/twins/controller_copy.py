@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from common.controller import PID
-from common.impairment import Packet
-from common.twins import TwinContext, register
-from common.twins.model_state import ModelState
+from twinsync.controller import make_controller
+from twinsync.impairment import Packet
+from twinsync.twins import TwinContext, register
+from twinsync.twins.model_state import ModelState
 
 
 @register("controller-copy")
@@ -13,7 +13,7 @@ class ControllerCopyTwin:
     def __init__(self, ctx: TwinContext):
         self.ctx = ctx
         self.model = ModelState(ctx.model, ctx.scenario.r0)
-        self.pid = PID(ctx.pid)
+        self.pid = make_controller(ctx.controller, ctx.controller_plant)
         self.y_fb = ctx.scenario.r0  # newest received measurement (held on loss), m
         self.newest = -1
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from common.impairment import Packet
-from common.twins import TwinContext, register
+from twinsync.impairment import Packet
+from twinsync.twins import TwinContext, register
 
 
 @register("kalman")
@@ -24,10 +24,10 @@ class KalmanTwin:
         A, B, C = ctx.model.physical()
         kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
         kf.F, kf.B, kf.H = A, B, C
-        kf.Q = np.diag([0.0, ctx.process_var])
-        kf.R = np.array([[ctx.measurement_var]])
+        kf.Q = np.diag([0.0, ctx.noise.process_var])
+        kf.R = np.array([[ctx.noise.measurement_var]])
         kf.x = np.array([[ctx.scenario.r0], [0.0]])
-        kf.P = np.diag([ctx.measurement_var, 1e-4])
+        kf.P = np.diag([ctx.noise.measurement_var, 1e-4])
         self.kf = kf
         self.u0 = ctx.model.u0
         self.pending: dict[int, Packet] = {}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.sysid import IdentifiedModel
+from twinsync.sysid import IdentifiedModel
 
 
 class ModelState:

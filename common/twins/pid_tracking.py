@@ -9,14 +9,15 @@ The derivative uses a first-order filter of time constant 1/(10 w). On loss the 
 
 from __future__ import annotations
 
-from common.impairment import Packet
-from common.twins import TwinContext, register
-from common.twins.model_state import ModelState
+from twinsync.impairment import Packet
+from twinsync.twins import TwinContext, register
+from twinsync.twins.model_state import ModelState
 
 
 @register("pid-tracking")
 class PidTrackingTwin:
-    def __init__(self, ctx: TwinContext, w: float = 2.5):
+    def __init__(self, ctx: TwinContext):
+        w = ctx.settings.tracking_bandwidth
         self.model = ModelState(ctx.model, ctx.scenario.r0)
         self.Ts = ctx.model.Ts
         self.gain = ctx.model.acceleration_gain

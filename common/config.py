@@ -1,0 +1,462 @@
+"""The run configuration: one typed, frozen :class:`RunConfig` for every command and service.
+
+Every default of a run lives here, once, as a dataclass field default. A configuration is read from TOML
+(``--config FILE``), single fields are overridden with dotted keys (``--set network.delay_s=0.1`` or the
+named flags), and it is written back as TOML (``twinsync config show``); the round trip is exact. Unknown
+keys, wrong types and out-of-range values are refused with a :class:`ConfigError` naming the key::
+
+    seed = 0
+    clock = "realtime"          # realtime | lockstep
+    [plant]                     # ball and beam (CTMS parameters, SI units) and its sampling
+    L = 1.0
+    [noise]
+    measurement_var = 1e-3
+    [controller]                # the plant's local controller
+    structure = "pid"           # pid | pd-filtered
+    [scenario]
+    duration_s = 50.0
+    [[scenario.steps]]
+    t = 0.0
+    value = 1.0
+    [network]
+    delay_s = 0.040
+    [twin]
+    arch = "kalman"
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CLOCKS = ("realtime", "lockstep")
+CONTROLLER_STRUCTURES = ("pid", "pd-filtered")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; ``key`` is the dotted key at fault (one-line message)."""
+
+    def __init__(self, key: str, problem: str):
+        self.key, self.problem = key, problem
+        super().__init__(f"{key}: {problem}" if key else problem)
+
+
+def _need(ok: bool, key: str, problem: str) -> None:
+    if not ok:
+        raise ConfigError(key, problem)
+
+
+def _positive(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _need(math.isfinite(v) and v > 0, n, f"must be > 0 (got {v})")
+
+
+def _non_negative(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _need(math.isfinite(v) and v >= 0, n, f"must be >= 0 (got {v})")
+
+
+# ---- sections ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlantConfig:
+    """``[plant]``: the ball and beam's physical parameters (CTMS defaults, SI units) and its sampling."""
+
+    m: float = 0.111  # ball mass, kg
+    R: float = 0.015  # ball radius, m
+    d: float = 0.03  # lever arm offset, m
+    g: float = 9.8  # gravity, m/s^2
+    L: float = 1.0  # beam length, m (the beam spans 0 <= r <= L)
+    J: float = 9.99e-6  # ball moment of inertia, kg m^2
+    theta_max: float = 0.5  # gear angle saturation, rad
+    servo_tau: float = 0.0  # servo first-order lag, s (0: ideal servo)
+    Ts: float = 0.01  # sample period, s
+    dt: float = 0.001  # internal RK4 step, s
+
+    def __post_init__(self) -> None:
+        _positive(self, "m", "R", "d", "g", "L", "J", "theta_max", "Ts", "dt")
+        _non_negative(self, "servo_tau")
+        n = round(self.Ts / self.dt)
+        _need(n >= 1 and abs(n * self.dt - self.Ts) <= 1e-9 * self.Ts, "Ts",
+              f"must be a whole multiple of dt (Ts {self.Ts} s, dt {self.dt} s)")
+        _need(self.d <= self.L, "d", f"the lever arm must not exceed the beam length (d {self.d}, L {self.L})")
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps per sample."""
+        return round(self.Ts / self.dt)
+
+    @property
+    def acceleration_gain(self) -> float:
+        """Linearised r'' per rad of gear angle (m/s^2/rad): -m g d / (L (J/R^2 + m)), ~ -0.21 by default."""
+        return -self.m * self.g * self.d / (self.L * (self.J / self.R**2 + self.m))
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """``[noise]``: what the plant adds once per sample."""
+
+    process_var: float = 5e-6  # variance of the ball-velocity noise, (m/s)^2
+    measurement_var: float = 1e-3  # variance of the position measurement noise, m^2
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "process_var", "measurement_var")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """``[controller]``: the plant's local controller, a structure and its gains.
+
+    ``pid``: P and I on e = r_set - y, D on -y through a first-order filter ``tf`` (s); anti-windup by
+    conditional integration (README "Local controller"). ``pd-filtered``: P and D both act on the measurement
+    passed through a first-order low-pass of time constant ``filter_tau`` (s), as CTMS's Kp = Kd = 10 design
+    needs with a noisy sensor; ``ki`` must be 0 and ``tf`` is unused.
+    """
+
+    structure: str = "pid"
+    kp: float = 1.0  # rad per m of error
+    ki: float = 0.02  # rad per m s
+    kd: float = 3.5  # rad s per m
+    tf: float = 0.7  # pid: derivative filter time constant, s
+    filter_tau: float = 0.0  # pd-filtered: measurement filter time constant, s
+
+    def __post_init__(self) -> None:
+        _need(self.structure in CONTROLLER_STRUCTURES, "structure",
+              f"unknown structure {self.structure!r} (known: {', '.join(CONTROLLER_STRUCTURES)})")
+        _non_negative(self, "kp", "ki", "kd", "tf", "filter_tau")
+        if self.structure == "pd-filtered":
+            _need(self.ki == 0, "ki", "must be 0 for structure pd-filtered (a PD has no integral action)")
+            _need(self.filter_tau > 0, "filter_tau", "must be > 0 for structure pd-filtered")
+
+
+@dataclass(frozen=True)
+class Step:
+    """A setpoint step: ``value`` (m) from time ``t`` (s) on, replacing earlier steps."""
+
+    t: float
+    value: float
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "t")
+        _need(math.isfinite(self.value), "value", f"must be finite (got {self.value})")
+
+
+@dataclass(frozen=True)
+class Ramp:
+    """A ramp added to the setpoint: ``slope`` (m/s) from time ``t`` (s) on."""
+
+    t: float
+    slope: float
+
+    def __post_init__(self) -> None:
+        _non_negative(self, "t")
+        _need(math.isfinite(self.slope), "slope", f"must be finite (got {self.slope})")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """``[scenario]``: the setpoint profile, duration and initial condition (default: the paper's)."""
+
+    name: str = "paper"
+    duration_s: float = 50.0
+    r0: float = 0.0  # initial ball position, m (at rest)
+    steps: tuple[Step, ...] = (Step(0.0, 1.0),)
+    ramps: tuple[Ramp, ...] = (Ramp(25.0, 0.01),)
+    dither: float = 0.0  # amplitude of a PRBS added to the gear command, rad (identification)
+    dither_period_s: float = 0.1  # PRBS minimum hold time, s
+
+    def __post_init__(self) -> None:
+        _need(bool(self.name.strip()), "name", "must not be empty")
+        _positive(self, "duration_s", "dither_period_s")
+        _non_negative(self, "dither")
+        _need(math.isfinite(self.r0), "r0", f"must be finite (got {self.r0})")
+        # steps and ramps after the end are allowed: shortening a scenario (--duration) cuts them off
+
+    def n_samples(self, Ts: float) -> int:
+        return int(round(self.duration_s / Ts))
+
+    def setpoint(self, t: float) -> float:
+        """Setpoint (m) at time t (s)."""
+        value = 0.0
+        for s in self.steps:
+            if t >= s.t:
+                value = s.value
+        for r in self.ramps:
+            if t >= r.t:
+                value += r.slope * (t - r.t)
+        return value
+
+    def setpoints(self, Ts: float) -> np.ndarray:
+        """Setpoint at every sample k Ts, k = 0..n-1 (m)."""
+        return np.array([self.setpoint(k * Ts) for k in range(self.n_samples(Ts))])
+
+    def with_duration(self, duration_s: float) -> ScenarioConfig:
+        return replace(self, duration_s=duration_s)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """``[network]``: the uplink impairment (plant -> cloud), a model picked by name and its parameters."""
+
+    model: str = "bernoulli"  # fixed delay + independent loss (the paper's)
+    delay_s: float = 0.040  # one-way delay, s
+    loss: float = 0.025  # loss probability, [0, 1)
+
+    def __post_init__(self) -> None:
+        from twinsync.impairment import IMPAIRMENTS
+
+        _need(self.model in IMPAIRMENTS, "model", f"unknown model {self.model!r} (known: {', '.join(IMPAIRMENTS)})")
+        _non_negative(self, "delay_s")
+        _need(0.0 <= self.loss < 1.0, "loss", f"must be in [0, 1) (got {self.loss})")
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    """``[twin]``: the cloud twin's architecture (a name or the paper's numeral) and its settings."""
+
+    arch: str = "kalman"
+    tracking_bandwidth: float = 2.5  # pid-tracking (III): closed-loop bandwidth w, rad/s (poles at -w)
+
+    def __post_init__(self) -> None:
+        from twinsync.twins import resolve
+
+        try:
+            canonical = resolve(self.arch)
+        except ValueError as exc:
+            raise ConfigError("arch", str(exc)) from None
+        object.__setattr__(self, "arch", canonical)
+        _positive(self, "tracking_bandwidth")
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """``[identify]``: the closed-loop identification experiment (setpoint steps + a PRBS dither)."""
+
+    duration_s: float = 300.0
+    r0: float = 0.5  # m
+    levels: tuple[float, ...] = (0.3, 0.7, 0.5, 0.2, 0.8, 0.4, 0.6, 0.3, 0.75, 0.5)  # setpoints, m, equal spans
+    dither: float = 0.3  # PRBS amplitude on the gear command, rad
+    dither_period_s: float = 0.1  # PRBS minimum hold, s
+
+    def __post_init__(self) -> None:
+        _need(math.isfinite(self.duration_s) and self.duration_s >= 30, "duration_s",
+              f"must be >= 30 s (got {self.duration_s})")
+        _need(len(self.levels) > 0, "levels", "must hold at least one setpoint")
+        _positive(self, "dither", "dither_period_s")
+
+    def scenario(self) -> ScenarioConfig:
+        period = self.duration_s / len(self.levels)
+        return ScenarioConfig(name="identify", duration_s=self.duration_s, r0=self.r0, ramps=(),
+                              steps=tuple(Step(i * period, v) for i, v in enumerate(self.levels)),
+                              dither=self.dither, dither_period_s=self.dither_period_s)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: its identity, clock and seed, and every section above."""
+
+    seed: int = 0
+    clock: str = "realtime"
+    namespace: str = "twinsync"
+    plant_id: str = "p0"
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+
+    def __post_init__(self) -> None:
+        from twinsync.wire import check_id
+
+        _need(self.seed >= 0, "seed", f"must be >= 0 (got {self.seed})")
+        _need(self.clock in CLOCKS, "clock", f"must be one of {', '.join(CLOCKS)} (got {self.clock!r})")
+        for key in ("namespace", "plant_id"):
+            try:
+                check_id(getattr(self, key), key.replace("_", " "))
+            except ValueError as exc:
+                raise ConfigError(key, str(exc)) from None
+
+    @property
+    def n_samples(self) -> int:
+        return self.scenario.n_samples(self.plant.Ts)
+
+    # ---- conversions ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (TOML/JSON-ready): tuples as lists, nested sections as tables."""
+        return _plain(self)
+
+    def to_toml(self) -> str:
+        import tomli_w
+
+        return tomli_w.dumps(self.to_dict())
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        return _build(cls, data, "")
+
+    @classmethod
+    def from_toml(cls, text: str, source: str = "config") -> RunConfig:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("", f"{source} is not valid TOML ({exc})") from None
+        return cls.from_dict(data)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> RunConfig:
+        """A copy with dotted keys replaced (``{"network.delay_s": 0.1}``), validated whole."""
+        data = self.to_dict()
+        for key, value in overrides.items():
+            _set_dotted(data, key, _plain(value))
+        return RunConfig.from_dict(data)
+
+    def digest(self, *sections: str) -> str:
+        """A short hash of the whole configuration, or of the named sections/keys (e.g. the model's inputs)."""
+        d = self.to_dict()
+        part = {s: d[s] for s in sections} if sections else d
+        return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
+
+    def differences(self, other: RunConfig) -> list[str]:
+        """Dotted keys whose values differ, e.g. ``["network.delay_s: 0.04 != 0.1"]``."""
+        out: list[str] = []
+        _diff(self.to_dict(), other.to_dict(), "", out)
+        return out
+
+    def summary(self) -> str:
+        """One line for titles: seed, scenario, delay, loss."""
+        n = self.network
+        return f"seed {self.seed} · scenario {self.scenario.name} · delay {n.delay_s * 1000:g} ms · loss {n.loss:.1%}"
+
+
+#: The keys the model's identification depends on (its cache key).
+MODEL_INPUTS = ("seed", "plant", "noise", "controller", "identify")
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The defaults, updated from a TOML file and then by dotted-key overrides; ConfigError names the key."""
+    if path is None:
+        cfg = RunConfig()
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError("", f"config file {p} not found")
+        try:
+            text = p.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError("", f"cannot read config file {p} ({exc})") from None
+        try:
+            cfg = RunConfig.from_toml(text, source=f"config file {p}")
+        except ConfigError as exc:
+            raise ConfigError(exc.key, f"{exc.problem} (in {p})") from None
+    return cfg.with_overrides(overrides) if overrides else cfg
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``"network.delay_s=0.1"`` -> ("network.delay_s", 0.1): the value read as TOML, else as a string."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError("", f"expected KEY=VALUE (got {text!r})")
+    try:
+        return key, tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, value.strip()
+
+
+# ---- the strict converter ------------------------------------------------------------------------------
+def _plain(v: Any) -> Any:
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def _join(prefix: str, key: str) -> str:
+    if key.startswith("["):
+        return f"{prefix}{key}"
+    return f"{prefix}.{key}" if prefix else key
+
+
+_TYPE_NAMES = {int: "a whole number", float: "a number", str: "a string", bool: "true or false"}
+
+
+def _convert(tp: Any, value: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        _need(isinstance(value, dict), key, f"must be a table (got {value!r})")
+        return _build(tp, value, key)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        _need(isinstance(value, (list, tuple)), key, f"must be a list (got {value!r})")
+        return tuple(_convert(args[0], x, f"{key}[{i}]") for i, x in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return None if value is None else _convert(args[0], value, key)
+    if tp is float:
+        _need(isinstance(value, (int, float)) and not isinstance(value, bool), key,
+              f"must be {_TYPE_NAMES[float]} (got {value!r})")
+        _need(math.isfinite(value), key, f"must be finite (got {value!r})")
+        return float(value)
+    if tp is int:
+        _need(isinstance(value, int) and not isinstance(value, bool), key,
+              f"must be {_TYPE_NAMES[int]} (got {value!r})")
+        return value
+    if tp is bool:
+        _need(isinstance(value, bool), key, f"must be {_TYPE_NAMES[bool]} (got {value!r})")
+        return value
+    if tp is str:
+        _need(isinstance(value, str), key, f"must be {_TYPE_NAMES[str]} (got {value!r})")
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {key}")  # a programming error, not input
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls) if f.init}
+    for key in data:
+        if key not in known:
+            raise ConfigError(_join(prefix, key), f"unknown key (known here: {', '.join(sorted(known))})")
+    kwargs = {k: _convert(hints[k], v, _join(prefix, k)) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:  # a section's own check names its own key: put the section in front
+        raise ConfigError(_join(prefix, exc.key) if exc.key else prefix, exc.problem) from None
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if not isinstance(child, dict):
+            raise ConfigError(".".join(parts[: i + 1]), "unknown section" if child is None else "is not a section")
+        node = child
+    if parts[-1] not in node:
+        raise ConfigError(key, "unknown key")
+    node[parts[-1]] = value
+
+
+def _diff(a: Any, b: Any, prefix: str, out: list[str]) -> None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(a.keys() | b.keys()):
+            _diff(a.get(k), b.get(k), _join(prefix, k), out)
+    elif a != b:
+        out.append(f"{prefix}: {a!r} != {b!r}")

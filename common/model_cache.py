@@ -1,0 +1,59 @@
+"""Identified models cached by what determines them, so that ``make up`` does not re-identify every time.
+
+The key is a hash of the configuration keys the identification depends on (:data:`~twinsync.config.MODEL_INPUTS`:
+the seed, plant, noise, local controller and identification experiment) and of the source of the modules
+that compute it, so a change of either misses the cache. The folder is ``$TWINSYNC_CACHE``, else
+``$XDG_CACHE_HOME/twinsync``, else ``~/.cache/twinsync``; a corrupt entry is identified afresh.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from twinsync.config import MODEL_INPUTS, RunConfig
+from twinsync.sysid import IdentifiedModel
+
+_CODE = ("sysid.py", "plant.py", "controller.py", "local_loop.py", "seeds.py", "experiment.py")
+
+
+def cache_dir() -> Path:
+    if os.environ.get("TWINSYNC_CACHE"):
+        return Path(os.environ["TWINSYNC_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "twinsync"
+
+
+def model_key(cfg: RunConfig) -> str:
+    """Hash of the configuration and code that determine the identified model."""
+    h = hashlib.sha256(cfg.digest(*MODEL_INPUTS).encode())
+    here = Path(__file__).parent
+    for name in _CODE:
+        h.update((here / name).read_bytes())
+    return h.hexdigest()[:20]
+
+
+def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Path | None, bool]:
+    """(model, its cache file (None if the cache cannot be written), whether it came from the cache);
+    identifies and stores it on a miss. ``on_identify``
+    is called (no arguments) before a fresh identification, e.g. to say that it takes a while."""
+    from twinsync.experiment import identify
+
+    path = cache_dir() / "models" / f"model-{model_key(cfg)}.json"
+    if path.is_file():
+        try:
+            return IdentifiedModel.load(path), path, True
+        except ValueError:
+            pass  # corrupt entry: identify afresh
+    if on_identify is not None:
+        on_identify()
+    model, _ = identify(cfg)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        model.save(tmp)
+        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass  # a read-only cache only costs time
+    return model, path if path.is_file() else None, False

@@ -1,0 +1,51 @@
+"""Node cores: the algorithms of the proxy, the twin and the evaluator as pure, transport-free classes
+driven by a :class:`~twinsync.nodes.clock.Clock`. A service is a thin shell that moves bytes between Zenoh
+and its core; the in-process experiment runs the same cores.
+
+The per-sample contract (lockstep, and the in-process experiment), at tick k:
+
+1. the plant emits sample k (uplink (k, u_k, y_k), and the ground truth);
+2. the proxy node takes it (``ProxyNode.on_uplink(sample, k)``: one fate draw, in send order; a delivered
+   packet is held until tick k + ceil(delay / Ts)) and releases what is due at tick <= k
+   (``ProxyNode.release(k)``, in (due, k) order): the one cloud frame of tick k, possibly empty;
+3. the twin node receives that frame's packets and steps to k (``TwinNode.on_frame(k, packets)``),
+   giving y'_k;
+4. the evaluator node scores k once it has both the truth and y'_k (``EvaluatorNode.record``).
+
+Realtime replaces ticks by Unix ns: the proxy holds each packet for its delay in wall time from its arrival
+(``RealtimeClock.after``), the twin steps tick k at t0 + (k + 1/2) period with whatever has arrived by then
+(``TwinNode.due``/``tick(now)``) and records how late it ran (:class:`~twinsync.nodes.clock.Lateness`).
+
+Inputs a core refuses (a duplicate uplink k, a cloud frame for a past tick) come back as
+:class:`~twinsync.nodes.clock.Rejected` with a one-line reason instead of an exception.
+"""
+
+from twinsync.nodes.clock import (
+    TICK_PHASE,
+    Clock,
+    Lateness,
+    LockstepClock,
+    RealtimeClock,
+    Rejected,
+    fell_behind,
+)
+from twinsync.nodes.evaluator_node import EvaluatorNode, Live
+from twinsync.nodes.proxy_node import Held, ProxyNode, Sent
+from twinsync.nodes.twin_node import TwinNode, TwinTick
+
+__all__ = [
+    "TICK_PHASE",
+    "Clock",
+    "EvaluatorNode",
+    "Held",
+    "Lateness",
+    "Live",
+    "LockstepClock",
+    "ProxyNode",
+    "RealtimeClock",
+    "Rejected",
+    "Sent",
+    "TwinNode",
+    "TwinTick",
+    "fell_behind",
+]

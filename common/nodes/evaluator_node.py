@@ -1,0 +1,178 @@
+"""The evaluator's core: aligns a run's ground truth and twin output by sample index, follows the progress of
+every stream and decides when the run is complete (or stalled). Transport-free and log-free: it returns the
+error sample to log, the shell writes it.
+
+Times given to it (``now``) are monotonic seconds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+
+from twinsync.log_time import sample_time_ns
+from twinsync.nodes.clock import TICK_PHASE, Lateness
+from twinsync.wire import (
+    CloudFrame,
+    Control,
+    ErrorSample,
+    LinkEvent,
+    Message,
+    TruthSample,
+    TwinSample,
+    UplinkSample,
+)
+
+LATENESS_NODES = ("plant", "proxy", "twin")
+LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
+
+
+class Live(NamedTuple):
+    """The live figures of a run so far."""
+
+    scored: int  # samples with both truth and twin output
+    n: int | None  # samples in the run (None before the start message)
+    mean_abs_error: float  # m, NaN before the first scored sample
+    loss_seen: float  # lost / link events so far
+    twin_lag_ms: float  # mean (k - newest k) * Ts over the last LAG_WINDOW twin samples, NaN if none
+
+
+class EvaluatorNode:
+    """Aligned per-sample data of a run (by sample index k) and the progress of its streams."""
+
+    def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime") -> None:
+        self.Ts = Ts
+        self.clock = clock
+        self._t0_grid: int | None = None  # lockstep: the start's t0 (ns), origin of the sample-grid log times
+        self._last_log_ns = 0
+        self.truth: dict[int, TruthSample] = {}
+        self.twin: dict[int, float] = {}
+        self.arch = ""
+        self.links = 0
+        self.lost = 0
+        self.uplinks = 0
+        self.frames = 0
+        self.delivered = 0
+        self.abs_err_sum = 0.0
+        self.scored = 0
+        self.lag: deque[float] = deque(maxlen=LAG_WINDOW)  # s, the newest twin lags
+        self.n: int | None = None  # samples in the run, from the plant's start message
+        self.ended_at: float | None = None  # monotonic s when the plant's end arrived
+        self.lateness: dict[str, Lateness] = {}  # realtime: per node, how late it ran (from the messages' times)
+        self.t0_ns = self.period_ns = 0
+        self.last_progress = self.last_truth = time.monotonic() if now is None else now
+
+    def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> ErrorSample | None:
+        """Take one decoded message into the tally; the error sample of msg.k once both its truth and its twin
+        output are in (a truth or twin message completing the pair), else None. ``arrival_ns`` (Unix ns, when
+        the message reached the evaluator) measures the proxy's delivery lateness in real time."""
+        self.last_progress = now
+        if self.lateness:
+            self._lateness(msg, arrival_ns)
+        if isinstance(msg, TruthSample):
+            self.truth[msg.k] = msg
+            self.last_truth = now
+            return self._score(msg.k)
+        if isinstance(msg, TwinSample):
+            self.twin[msg.k] = msg.y
+            self.arch = msg.arch
+            if msg.latest_k is not None:
+                self.lag.append((msg.k - msg.latest_k) * self.Ts)
+            return self._score(msg.k)
+        if isinstance(msg, LinkEvent):
+            self.links += 1
+            self.lost += bool(msg.lost)
+        elif isinstance(msg, UplinkSample):
+            self.uplinks += 1
+        elif isinstance(msg, CloudFrame):
+            self.frames += 1
+            self.delivered += len(msg.packets)
+        elif isinstance(msg, Control):
+            if msg.kind == "start":
+                self.n = int(msg.body.get("n", 0))
+                if self.clock == "lockstep" and "t0_ns" in msg.body:
+                    self._t0_grid = int(msg.body["t0_ns"])
+                if msg.body.get("clock") == "realtime" and "t0_ns" in msg.body:
+                    self._start_lateness(int(msg.body["t0_ns"]), float(msg.body.get("Ts", self.Ts)))
+            elif msg.kind == "end":
+                self.ended_at = now
+        return None
+
+    def log_time_ns(self, msg: Message | ErrorSample, arrival_ns: int) -> int:
+        """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
+        offset, so the log spans the run's virtual time; a control message takes the latest such time), in real
+        time when it arrived. The arrival time is always kept as the message's publish time."""
+        if self._t0_grid is None:
+            return arrival_ns
+        grid = sample_time_ns(msg, self._t0_grid, self.Ts)
+        self._last_log_ns = grid if grid is not None else max(self._last_log_ns, self._t0_grid)
+        return self._last_log_ns
+
+    def _start_lateness(self, t0_ns: int, period_s: float) -> None:
+        """Real time: from the start message's t0 and wall period, each node's due times (the plant samples at
+        t0 + k P, the twin ticks at t0 + (k + 1/2) P, the proxy delivers at each packet's arrival time)."""
+        self.t0_ns, self.period_ns = t0_ns, round(period_s * 1e9)
+        self.lateness = {name: Lateness(self.period_ns) for name in LATENESS_NODES}
+
+    def _lateness(self, msg: Message, arrival_ns: int | None) -> None:
+        if isinstance(msg, UplinkSample):
+            self.lateness["plant"].record(msg.sent_ns - (self.t0_ns + msg.k * self.period_ns))
+        elif isinstance(msg, TwinSample):
+            self.lateness["twin"].record(msg.sent_ns - (self.t0_ns + round((msg.k + TICK_PHASE) * self.period_ns)))
+        elif isinstance(msg, CloudFrame) and arrival_ns is not None and msg.tick is None:
+            for p in msg.packets:
+                self.lateness["proxy"].record(arrival_ns - p.arrival_ns)
+
+    def lateness_summary(self) -> dict[str, dict] | None:
+        """Per node (plant, proxy, twin): ticks, late ticks and lateness median/p99/max (ms); None in lockstep."""
+        return {name: lat.summary() for name, lat in self.lateness.items()} if self.lateness else None
+
+    def _score(self, k: int) -> ErrorSample | None:
+        if k in self.truth and k in self.twin:
+            s = self.truth[k]
+            e = s.r - self.twin[k]
+            self.abs_err_sum += abs(e)
+            self.scored += 1
+            return ErrorSample(s.plant, k, s.t, e, s.y - self.twin[k], 0.02 * abs(s.r))
+        return None
+
+    def complete(self, clock: str) -> bool:
+        """Everything of the run is in: the plant's end, truth, uplink, link fates, twin output and the cloud
+        stream (lockstep: one frame per tick; realtime: every packet that was not lost)."""
+        n = self.n
+        if n is None or self.ended_at is None:
+            return False
+        cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
+        return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links >= n
+                and cloud_done)
+
+    def stalled(self, now: float, timeout_s: float) -> bool:
+        """After the plant's end: nothing new for ``timeout_s``; without an end (the plant died): no ground
+        truth for six times as long."""
+        if self.ended_at is not None:
+            return now - self.last_progress > timeout_s
+        return self.n is not None and now - self.last_truth > 6 * timeout_s
+
+    def arrays(self):
+        """t, r, y, u, off_beam and y' of the samples with both truth and twin output, in k order."""
+        ks = sorted(self.truth.keys() & self.twin.keys())
+        tr = [self.truth[k] for k in ks]
+        col = lambda name, dt=float: np.array([getattr(s, name) for s in tr], dtype=dt)  # noqa: E731
+        return col("t"), col("r"), col("y"), col("u"), col("off_beam", bool), np.array([self.twin[k] for k in ks])
+
+    def live(self) -> Live:
+        mean = self.abs_err_sum / self.scored if self.scored else float("nan")
+        loss = self.lost / self.links if self.links else 0.0
+        lag = 1000 * float(np.mean(list(self.lag))) if self.lag else float("nan")
+        return Live(self.scored, self.n, mean, loss, lag)
+
+    def live_line(self) -> str:
+        """The evaluator's once-a-second line."""
+        f = self.live()
+        late = "" if not self.lateness else " | late ticks " + " ".join(
+            f"{name} {lat.late_ticks}" for name, lat in self.lateness.items())
+        return (f"progress samples {f.scored}/{f.n or 0} | mean|e| {f.mean_abs_error:.4f} m | loss seen "
+                f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms{late}")

@@ -1,0 +1,131 @@
+"""The proxy's core: applies an impairment's fates on a clock. Transport-free; the proxy service and the
+in-process experiment move packets in and out of it.
+
+``on_uplink(pkt, now)`` draws the packet's fate (one draw per accepted packet, in send order) and, if it is
+delivered, holds it until ``clock.after(now, delay)``; ``release(now)`` pops everything due at or before
+``now`` in (due, k) order. Lockstep (``now`` = the sample's tick): at tick k the shell sends packet k, then
+releases what is due at <= k as the one cloud frame of tick k (possibly empty) -- exactly what
+:class:`twinsync.impairment.LockstepLink` does. Realtime (``now`` in ns): the shell waits until
+:meth:`ProxyNode.next_due` and publishes each released packet.
+
+A duplicate sample index is refused (:class:`~twinsync.nodes.clock.Rejected`) before any fate is drawn, so the
+fate stream stays that of the plant's send order, and nothing of it is held or framed.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+from twinsync.impairment import Fate, Impairment
+from twinsync.nodes.clock import Clock, Rejected
+
+
+class Sample(Protocol):
+    """What the proxy needs of an uplink packet (an impairment Packet, a wire UplinkSample...)."""
+
+    k: int
+    t: float
+    u: float
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
+class Held:
+    """A delivered packet in flight: the sample, its uplink send time (None if unknown), when it is due
+    (clock units) and the arrival time to report on the link key (Unix ns, None if unknown)."""
+
+    k: int
+    t: float
+    u: float
+    y: float
+    sent_ns: int | None
+    due: int
+    arrival_ns: int | None
+
+
+class Sent(NamedTuple):
+    """An accepted uplink packet: its fate, its due time (None if lost) and the held item (None if lost)."""
+
+    fate: Fate
+    due: int | None
+    held: Held | None
+
+
+class _SeenIndices:
+    """Set of non-negative sample indices seen: a bitmap for the dense run of indices (n/8 bytes), a set for
+    outliers far beyond it (so one absurd index cannot allocate gigabytes)."""
+
+    SLACK = 1 << 20  # indices up to this far beyond the bitmap grow it
+
+    def __init__(self) -> None:
+        self._bits = bytearray()
+        self._far: set[int] = set()
+
+    def add(self, k: int) -> bool:
+        """Add k; False if it was already there."""
+        byte, bit = divmod(k, 8)
+        if k < 0 or byte >= len(self._bits) + self.SLACK // 8:
+            if k in self._far:
+                return False
+            self._far.add(k)
+            return True
+        if byte >= len(self._bits):
+            self._bits.extend(bytes(max(byte + 1 - len(self._bits), len(self._bits))))
+        mask = 1 << bit
+        if self._bits[byte] & mask or k in self._far:
+            return False
+        self._bits[byte] |= mask
+        return True
+
+
+class ProxyNode:
+    """Impairment + hold queue on a clock (see the module docstring)."""
+
+    def __init__(self, impairment: Impairment, clock: Clock) -> None:
+        self.impairment = impairment
+        self.clock = clock
+        self._heap: list[tuple[int, int, int, Held]] = []  # (due, k, seq, held): seq breaks any tie
+        self._seq = itertools.count()
+        self._seen = _SeenIndices()
+        self.sent = 0  # accepted packets (fates drawn)
+        self.lost = 0
+        self.delivered = 0  # released so far
+        self.duplicates = 0  # refused: sample index seen before
+
+    def on_uplink(self, pkt: Sample, now: int) -> Sent | Rejected:
+        """Decide one uplink packet's fate at ``now`` (clock units) and hold it if delivered. ``pkt`` may carry
+        ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the link event."""
+        k = pkt.k
+        if not self._seen.add(k):
+            self.duplicates += 1
+            return Rejected(f"duplicate uplink sample k={k} (dropped, no fate drawn)")
+        fate = self.impairment.fate(k)
+        self.sent += 1
+        if fate.lost:
+            self.lost += 1
+            return Sent(fate, None, None)
+        due = self.clock.after(now, fate.delay_s)
+        sent_ns = getattr(pkt, "sent_ns", None)
+        held = Held(k, pkt.t, pkt.u, pkt.y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns))
+        heapq.heappush(self._heap, (due, k, next(self._seq), held))
+        return Sent(fate, due, held)
+
+    def release(self, now: int) -> list[Held]:
+        """The held packets due at or before ``now``, in (due, k) order."""
+        out = []
+        heap = self._heap
+        while heap and heap[0][0] <= now:
+            out.append(heapq.heappop(heap)[3])
+        self.delivered += len(out)
+        return out
+
+    def next_due(self) -> int | None:
+        """The earliest due time held (clock units), or None if nothing is held."""
+        return self._heap[0][0] if self._heap else None
+
+    def __len__(self) -> int:
+        """Packets held (in flight)."""
+        return len(self._heap)

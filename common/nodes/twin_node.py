@@ -1,0 +1,92 @@
+"""The twin's core: feeds delivered packets to a twin and steps it once per cloud tick. Transport-free.
+
+Lockstep: the shell hands over each cloud frame with :meth:`TwinNode.on_frame` (its packets are received,
+then the twin steps to the frame's tick); frames must come strictly in tick order. Realtime: the shell
+receives (:meth:`TwinNode.receive`) whatever arrives until :meth:`TwinNode.due`, then calls
+:meth:`TwinNode.tick` with the current time, which records the tick's lateness.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from twinsync.impairment import Packet
+from twinsync.nodes.clock import Clock, Lateness, Rejected
+from twinsync.nodes.proxy_node import Sample
+from twinsync.twins import Twin
+
+
+@dataclass(frozen=True, slots=True)
+class TwinTick:
+    """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
+    the tick ran (ns, realtime only) and whether it was stepped empty for a missing lockstep frame."""
+
+    k: int
+    y: float
+    newest: int | None
+    late_ns: int | None = None
+    missing: bool = False
+
+
+class TwinNode:
+    """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
+
+    def __init__(self, twin: Twin, clock: Clock) -> None:
+        self.twin = twin
+        self.clock = clock
+        self.k = 0
+        self.newest: int | None = None
+        self.n: int | None = None
+        self.received = 0
+        self.lateness: Lateness | None = None
+
+    def start(self, n: int) -> None:
+        """The run has ``n`` samples (the start message). Realtime: apply the start to the clock first; the
+        lateness record is sized from its period."""
+        self.n = int(n)
+        if self.clock.realtime and self.lateness is None:
+            self.lateness = self.clock.lateness()  # type: ignore[attr-defined]
+
+    @property
+    def done(self) -> bool:
+        """Every tick of the run is stepped (never before :meth:`start`)."""
+        return self.n is not None and self.k >= self.n
+
+    def receive(self, packets: Iterable[Sample]) -> None:
+        """Feed delivered packets (anything with k, t, u, y) to the twin, in the order given."""
+        for p in packets:
+            self.twin.receive(Packet(p.k, p.t, p.u, p.y))
+            self.newest = p.k if self.newest is None else max(self.newest, p.k)
+            self.received += 1
+
+    def due(self) -> int:
+        """When the next tick is due (clock units)."""
+        return self.clock.tick_due(self.k)
+
+    def tick(self, now: int | None = None) -> TwinTick:
+        """Step the twin to tick k with what it has received, and advance. With ``now`` (realtime), record how
+        late the tick ran relative to :meth:`due`."""
+        late = None
+        if now is not None:
+            late = now - self.due()
+            if self.lateness is not None:
+                self.lateness.record(late)
+        out = TwinTick(self.k, self.twin.step(self.k), self.newest, late)
+        self.k += 1
+        return out
+
+    def on_frame(self, tick: int | None, packets: Iterable[Sample]) -> list[TwinTick] | Rejected:
+        """Lockstep: one cloud frame. A frame for a past tick (or tick None, or beyond the run's n) is
+        refused without a step. A frame ahead of the next tick first steps the missing ticks empty
+        (``missing=True``: the shell reports each as an anomaly); then the frame's packets are received and
+        the twin steps to ``tick``."""
+        if tick is None or tick < self.k:
+            return Rejected(f"unexpected frame tick {tick} (next is {self.k})")
+        if self.n is not None and tick >= self.n:
+            return Rejected(f"unexpected frame tick {tick} (the run has {self.n} samples)")
+        out = [dataclasses.replace(self.tick(), missing=True) for _ in range(tick - self.k)]
+        self.receive(packets)
+        out.append(self.tick())
+        return out

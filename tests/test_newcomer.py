@@ -1,0 +1,224 @@
+"""Each rough edge a newcomer hit on a fresh clone (issue 7, "Newcomer defects"), as a test that failed before."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.system import one_line_error, twinsync
+from twinsync.config import RunConfig
+from twinsync.experiment import mean_over_seeds, run_experiment
+from twinsync.local_loop import LocalLoop, simulate
+from twinsync.log_export import export_experiment, export_trace
+from twinsync.mcap_log import read_log
+from twinsync.table import format_table
+
+ROOT = Path(__file__).parent.parent
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory, model_seed0):
+    path = tmp_path_factory.mktemp("model") / "model.json"
+    model_seed0.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def lockstep_log(tmp_path_factory, model_seed0):
+    """A complete run log of the lockstep layout (exported from the in-process run)."""
+    res = run_experiment(RunConfig(seed=0, clock="lockstep").with_overrides({"scenario.duration_s": 5.0}),
+                         model_seed0, ("kalman",))
+    return export_experiment(res, "kalman", tmp_path_factory.mktemp("log") / "run.mcap", clock="lockstep")
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["up", "--log", "/proc/x.mcap"], "/proc/x.mcap"),
+    (["up", "--duration", "0"], "scenario.duration_s"),
+    (["up", "--scenario", "nosuch"], "nosuch"),
+    (["up", "--loss", "2"], "--loss"),
+    (["experiment", "--plot-dir", "/proc/foo"], "/proc/foo"),
+])
+def test_bad_input_is_refused_before_anything_launches(tmp_path, args, needle):
+    r = twinsync(*args, cwd=tmp_path)
+    one_line_error(r, needle)
+    assert "plant|" not in r.stdout + r.stderr  # no service was started
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.fixture(scope="module")
+def lockstep_up(tmp_path_factory, model_file):
+    """A real lockstep `twinsync up --json` (four service processes) and its output."""
+    log = tmp_path_factory.mktemp("up") / "up.mcap"
+    r = twinsync("up", "--clock", "lockstep", "--duration", "3", "--model", str(model_file), "--log", str(log),
+                 "--json", timeout=180)
+    assert r.returncode == 0, r.stderr
+    return log, r
+
+
+def test_up_json_has_the_log_and_the_live_lines_name_each_service_once(lockstep_up):
+    log, r = lockstep_up
+    out = json.loads(r.stdout)
+    assert out["log"] == str(log) and out["complete"] is True and out["samples"] == 300
+    text = r.stderr
+    for name in ("plant", "proxy", "twin", "evaluator"):
+        assert re.search(rf"^{name}\s*\| ", text, re.M), text  # the launcher's prefix ...
+        assert not re.search(rf"^{name}\s*\| {name}: ", text, re.M), text  # ... and not the service's again
+
+
+def test_lockstep_logs_span_the_runs_virtual_time(lockstep_up):
+    log, _ = lockstep_up
+    data = read_log(str(log))
+    times = [t for t, _, _ in data.messages("/twin")]
+    pub = [p for _, p, _ in data.messages("/twin")]
+    assert max(times) - min(times) == round(299 * 0.01 * 1e9)  # 3 s of samples, not the ~0.3 s it took
+    assert max(pub) - min(pub) < max(times) - min(times)  # the wall-clock times are kept as publish times
+
+
+def test_error_messages_are_a_wire_type(lockstep_up):
+    log, _ = lockstep_up
+    _, _, obj = read_log(str(log)).messages("/error")[0]
+    assert obj["type"] == "error" and obj["v"] == 1 and obj["plant"] == "p0"
+    from twinsync.wire import ErrorSample, from_obj
+
+    assert isinstance(from_obj(obj, ErrorSample), ErrorSample)
+
+
+def test_report_says_a_run_is_partial(tmp_path, model_file):
+    import signal
+    import time
+
+    log = tmp_path / "cut.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime",
+                             "--duration", "30", "--model", str(model_file), "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:  # wait until the run is live, then Ctrl-C it
+        if "samples " in line and "/3000" in line and not line.rstrip().endswith(" 0/3000"):
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=30)
+    r = twinsync("report", str(log))
+    assert r.returncode == 0, r.stderr
+    assert "partial run" in r.stdout and "of 3000 samples" in r.stdout
+    r = twinsync("report", str(log), "--json")
+    assert json.loads(r.stdout)["complete"] is False
+
+
+def test_replay_of_a_realtime_log_on_the_cloud_stream_is_refused_up_front(tmp_path, model_file):
+    log = tmp_path / "rt.mcap"
+    r = twinsync("up", "--clock", "realtime", "--duration", "1", "--model", str(model_file), "--log", str(log),
+                 "--json", timeout=120)
+    assert r.returncode == 0, r.stderr
+    r = twinsync("replay", str(log), "--stream", "cloud", cwd=tmp_path)
+    one_line_error(r, "real-time", "--stream uplink")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_replay_speed_in_lockstep_is_refused(tmp_path, lockstep_log):
+    one_line_error(twinsync("replay", str(lockstep_log), "--speed", "10", cwd=tmp_path), "--speed", "lockstep")
+
+
+def test_identify_from_a_paper_scenario_log_is_refused(tmp_path):
+    cfg = RunConfig(seed=0)
+    trace = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
+    log = export_trace(trace, tmp_path / "paper.mcap", config=cfg)
+    r = twinsync("identify", "--from", str(log), "-o", str(tmp_path / "m.json"))
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_replay_writes_nothing_beside_its_output(tmp_path, lockstep_log):
+    out = tmp_path / "elsewhere" / "out.mcap"
+    work = tmp_path / "cwd"
+    work.mkdir()
+    r = twinsync("replay", str(lockstep_log), "--log", str(out), "--json", cwd=work)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and list(work.iterdir()) == []
+    assert sorted(p.name for p in out.parent.iterdir()) == ["out.mcap"]
+
+
+def test_identify_never_overwrites_a_model_silently(tmp_path):
+    (tmp_path / "model.json").write_text("mine")
+    one_line_error(twinsync("identify", cwd=tmp_path), "model.json", "--force")
+    assert (tmp_path / "model.json").read_text() == "mine"
+
+
+def test_arch_all_means_all_and_paper_the_three(model_file):
+    r = twinsync("experiment", "--model", str(model_file), "--json", "--no-plots", "--duration", "3")
+    assert set(json.loads(r.stdout)["architectures"]) == {"controller-copy", "kalman", "kalman-nowcast",
+                                                           "pid-tracking"}
+    r = twinsync("experiment", "--model", str(model_file), "--json", "--no-plots", "--duration", "3", "--arch",
+                 "paper")
+    assert list(json.loads(r.stdout)["architectures"]) == ["controller-copy", "kalman", "pid-tracking"]
+
+
+def test_settling_over_seeds_is_the_mean_of_those_that_settled():
+    def run(s):
+        return {"architectures": {"kalman": {"settling_time_s": s, "mean_abs_error_true": 0.01}}}
+
+    mean = mean_over_seeds([run(10.0), run(None), run(20.0)])["kalman"]
+    assert mean["settling_time_s"] == 15.0 and mean["settled_runs"] == 2
+    assert mean_over_seeds([run(None)])["kalman"]["settling_time_s"] is None
+    row = {"architectures": {"kalman": {
+        "mean_abs_error_true": 0.01, "mean_abs_error_measured": 0.02, "rms_error_true": 0.01,
+        "max_abs_error_after_25s_true": 0.02, "settling_time_s": 15.0, "settled_runs": 2,
+        "settling_time_robust_s": 3.0, "settled_runs_robust": 3}}}
+    text = format_table(row, seeds=3)
+    assert "15.00 s (2/3)" in text and "3.00 s (3/3)" in text
+
+
+def test_version_help_and_a_fast_light_start():
+    r = twinsync("--version")
+    assert r.returncode == 0 and r.stdout.startswith("twinsync ")
+    code = ("import sys, contextlib, io\nfrom twinsync.services.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n    main(['--help'])\n"
+            "heavy = [m for m in ('scipy', 'zenoh', 'matplotlib', 'filterpy', 'control', 'mcap') if m in sys.modules]\n"
+            "print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out  # `twinsync --help` imports none of the numerical or transport packages
+
+
+@pytest.mark.parametrize("service", ["plant", "proxy", "twin", "evaluator", "replay"])
+def test_service_help_describes_it_in_whole_sentences(service):
+    r = subprocess.run([sys.executable, "-m", f"twinsync.services.{service}", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0
+    desc = r.stdout.split("\n\n")[1].strip()
+    assert desc.startswith(f"{service} service") and desc.endswith("."), desc
+
+
+def test_arch_help_lists_the_names():
+    r = twinsync("experiment", "--help")
+    text = re.sub(r"-\s+", "-", re.sub(r"\s+", " ", r.stdout))  # argparse wraps lines at hyphens
+    for name in ("controller-copy", "kalman", "pid-tracking", "kalman-nowcast", "paper", "all"):
+        assert name in text
+
+
+def test_the_model_is_identified_once_per_configuration(tmp_path):
+    env = {"TWINSYNC_CACHE": str(tmp_path / "cache")}
+    args = ("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman", "--seed", "3")
+    first = twinsync(*args, env=env)
+    second = twinsync(*args, env=env)
+    assert first.returncode == 0 and second.returncode == 0
+    assert json.loads(first.stdout)["architectures"] == json.loads(second.stdout)["architectures"]
+    assert len(list((tmp_path / "cache" / "models").glob("*.json"))) == 1
+    other = twinsync(*args[:-1], "4", env=env)  # another seed: another model
+    assert other.returncode == 0 and len(list((tmp_path / "cache" / "models").glob("*.json"))) == 2
+
+
+def test_figures_never_overwrite_another_run(tmp_path, model_file):
+    for _ in range(2):
+        r = twinsync("experiment", "--model", str(model_file), "--duration", "3", "--plot-dir", str(tmp_path))
+        assert r.returncode == 0, r.stderr
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert len(pngs) == 4 and all("seed0" in p for p in pngs), pngs
+
+
+def test_readme_says_how_to_reach_the_command():
+    text = (ROOT / "README.md").read_text()
+    assert ".venv/bin/twinsync" in text and "source .venv/bin/activate" in text
