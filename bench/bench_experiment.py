@@ -22,7 +22,7 @@ from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
 from twinsync.experiment import identify, run_experiment, run_twin, score
-from twinsync.local_loop import simulate
+from twinsync.local_loop import LocalLoop, simulate
 from twinsync.twins import PAPER_ARCHS, resolve
 
 BUDGET_S = 2.0
@@ -64,11 +64,11 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = RunConfig(seed=0)
     run_experiment(cfg, model)  # warm-up (imports, first-call caches); not counted
-    trace = simulate(cfg.local_loop(), cfg.n_samples)
+    trace = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     y_twins = [run_twin(cfg, model, trace, a).y_twin for a in PAPER_ARCHS]
     fns: dict[str, Callable[[], object]] = {
         "run_experiment": lambda: run_experiment(cfg, model),
-        "plant simulation": lambda: simulate(cfg.local_loop(), cfg.n_samples),
+        "plant simulation": lambda: simulate(LocalLoop.of_run(cfg), cfg.n_samples),
     }
     for arch in PAPER_ARCHS:
         fns[f"twin {resolve(arch)}"] = lambda a=arch: run_twin(cfg, model, trace, a)

@@ -42,7 +42,7 @@ from twinsync.log_export import export_experiment
 from twinsync.mcap_log import read_log
 from twinsync.run_log import load_run
 from twinsync.scenario import PAPER
-from twinsync.services.launcher import Launcher, service_commands
+from twinsync.services.launcher import Launcher, service_commands, write_config
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
@@ -62,8 +62,10 @@ def twinsync_cmd() -> list[str]:
 def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
     """A lockstep run of the four services (evaluator first); wall time from the first start to the last exit."""
     log = tmp / f"recording-{ARCH}-lockstep.mcap"
-    commands = service_commands(arch=ARCH, clock="lockstep", seed=0, duration=duration, model=model_path, log=log,
-                                namespace=f"bench{uuid.uuid4().hex[:10]}", ready_timeout=30, evaluator_json=True)
+    cfg = RunConfig(seed=0, clock="lockstep", namespace=f"bench{uuid.uuid4().hex[:10]}").with_overrides(
+        {"twin.arch": ARCH, "scenario.duration_s": duration})
+    commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
+                                evaluator_json=True)
     launcher = Launcher(colour=False, out=ChildOutput(verbose))
     start_ns = time.time_ns()
     t0 = time.perf_counter()

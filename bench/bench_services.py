@@ -35,10 +35,11 @@ from benchlib import ChildOutput, host, progress_for, table
 
 from twinsync.config import RunConfig
 from twinsync.experiment import identify, run_twin
-from twinsync.local_loop import simulate
+from twinsync.local_loop import LocalLoop, simulate
 from twinsync.mcap_log import read_log
+from twinsync.run_log import RunMeta
 from twinsync.scenario import PAPER
-from twinsync.services.launcher import Launcher, service_commands
+from twinsync.services.launcher import Launcher, service_commands, write_config
 from twinsync.twins import resolve
 from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
@@ -56,8 +57,10 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
     """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}.mcap"
-    commands = service_commands(arch=arch, clock=clock, seed=seed, duration=duration, model=model_path, log=log,
-                                namespace=namespace, ready_timeout=30, evaluator_json=True)
+    cfg = RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(
+        {"twin.arch": arch, "scenario.duration_s": duration})
+    commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
+                                evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
         launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0 = time.perf_counter()
@@ -97,7 +100,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     progress(f"lockstep done: wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s; in-process ...")
 
     t0 = time.perf_counter()
-    trace = simulate(cfg.local_loop(), cfg.n_samples)
+    trace = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     sim_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     ref = run_twin(cfg, model, trace, arch)
@@ -167,9 +170,8 @@ def realtime_bench(tmp: Path, model_path: Path, args) -> dict:
     if not run["ok"]:
         raise SystemExit(f"bench_services: realtime run failed, exit codes {run['codes']}")
     log = read_log(run["log"])
-    meta = log.metadata.get("run", {})
-    delay_s = float(meta.get("delay_s", 0.040))
-    Ts = float(meta.get("Ts", 0.01))
+    run_cfg = RunMeta.from_record(log.metadata.get("run", {})).config
+    delay_s, Ts = run_cfg.network.delay_s, run_cfg.plant.Ts
     lat = realtime_latencies(log, delay_s, Ts)
     progress(f"realtime done: wall {run['wall_s']:.2f} s")
     return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "wall_s": run["wall_s"], **lat}

@@ -22,6 +22,10 @@ keys, wrong types and out-of-range values are refused with a :class:`ConfigError
     delay_s = 0.040
     [twin]
     arch = "kalman"
+    [[faults]]                  # plant faults from a time on (twinsync.faults)
+    kind = "actuator-gain"
+    t_s = 30.0
+    value = 0.7
 """
 
 from __future__ import annotations
@@ -206,6 +210,26 @@ class ScenarioConfig:
 
 
 @dataclass(frozen=True)
+class FaultConfig:
+    """A ``[[faults]]`` table: a plant fault of ``kind`` from time ``t_s`` on (see :mod:`twinsync.faults`)."""
+
+    kind: str
+    t_s: float
+    value: float = 0.0  # the kind's parameter: a factor (mass, actuator-gain) or a bias (sensor-bias, m)
+
+    def __post_init__(self) -> None:
+        from twinsync.faults import FAULTS
+
+        _need(self.kind in FAULTS, "kind", f"unknown fault {self.kind!r} (known: {', '.join(FAULTS)})")
+        _non_negative(self, "t_s")
+        _need(math.isfinite(self.value), "value", f"must be finite (got {self.value})")
+        if self.kind == "mass":
+            _need(self.value > 0, "value", f"a mass factor must be > 0 (got {self.value})")
+        elif self.kind == "actuator-gain":
+            _need(self.value >= 0, "value", f"an actuator gain factor must be >= 0 (got {self.value})")
+
+
+@dataclass(frozen=True)
 class NetworkConfig:
     """``[network]``: the uplink impairment (plant -> cloud), a model picked by name and its parameters."""
 
@@ -221,14 +245,28 @@ class NetworkConfig:
         _need(0.0 <= self.loss < 1.0, "loss", f"must be in [0, 1) (got {self.loss})")
 
 
+KNOWLEDGE = ("honest", "oracle")
+
+
 @dataclass(frozen=True)
 class TwinConfig:
-    """``[twin]``: the cloud twin's architecture (a name or the paper's numeral) and its settings."""
+    """``[twin]``: the cloud twin's architecture (a name or the paper's numeral) and its settings.
+
+    ``knowledge``: ``honest`` (the default) gives a twin only what a cloud can know -- the identified model with
+    its noise model, the controller design (I) and the setpoint schedule where the architecture needs it;
+    ``oracle`` also hands it the plant's true noise variances and initial position (labelled in every table,
+    to measure what that knowledge is worth).
+    """
 
     arch: str = "kalman"
     tracking_bandwidth: float = 2.5  # pid-tracking (III): closed-loop bandwidth w, rad/s (poles at -w)
+    knowledge: str = "honest"  # honest | oracle
+    window: int = 64  # samples a twin keeps to re-filter late or reordered packets (older ones are dropped)
 
     def __post_init__(self) -> None:
+        _need(self.knowledge in KNOWLEDGE, "knowledge", f"must be one of {', '.join(KNOWLEDGE)} "
+                                                        f"(got {self.knowledge!r})")
+        _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")
         from twinsync.twins import resolve
 
         try:
@@ -277,10 +315,14 @@ class RunConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     twin: TwinConfig = field(default_factory=TwinConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self) -> None:
         from twinsync.wire import check_id
 
+        for i, f in enumerate(self.faults):
+            _need(f.t_s < self.scenario.duration_s, f"faults[{i}].t_s",
+                  f"{f.t_s:g} s is not within the run (0 to {self.scenario.duration_s:g} s)")
         _need(self.seed >= 0, "seed", f"must be >= 0 (got {self.seed})")
         _need(self.clock in CLOCKS, "clock", f"must be one of {', '.join(CLOCKS)} (got {self.clock!r})")
         for key in ("namespace", "plant_id"):

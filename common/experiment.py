@@ -18,10 +18,10 @@ from twinsync.bound import kalman_bound
 from twinsync.config import RunConfig
 from twinsync.impairment import LockstepLink, Packet, delay_ticks, make_impairment
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
-from twinsync.metrics import error_metrics
+from twinsync.metrics import error_metrics, resync_time
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
-from twinsync.sysid import IdentifiedModel, fit_armax
+from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 
 #: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
@@ -47,7 +47,7 @@ def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] 
     scenario = cfg.identify.scenario()
     trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
                      progress)
-    return fit_armax(trace.u, trace.y, cfg.plant.Ts), trace
+    return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
 
 
 @dataclass
@@ -76,10 +76,14 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     return TwinRun(resolve(arch), y_twin, lost)
 
 
-def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray) -> dict:
-    """The metrics of one twin against the true and the measured position (JSON-ready)."""
+def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
+          fault_t: float | None = None) -> dict:
+    """The metrics of one twin against the true and the measured position (JSON-ready); with a fault at
+    ``fault_t`` (s), also the time the twin took to re-sync after it."""
     vs_true = error_metrics(t, r_true, y_twin)
     vs_meas = error_metrics(t, y_meas, y_twin)
+    extra = {} if fault_t is None else {
+        "resync_time_s": resync_time(t, np.asarray(r_true) - np.asarray(y_twin), r_true, fault_t)}
     return {
         "mean_abs_error_true": vs_true.mean_abs,
         "mean_abs_error_measured": vs_meas.mean_abs,
@@ -90,7 +94,13 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
         "settling_time_robust_s": vs_true.settling_time_robust_s,
         "settling_time_measured_s": vs_meas.settling_time_s,
         "settling_time_robust_measured_s": vs_meas.settling_time_robust_s,
+        **extra,
     }
+
+
+def first_fault_s(cfg: RunConfig) -> float | None:
+    """The time of the run's first plant fault, s (None without faults)."""
+    return min((f.t_s for f in cfg.faults), default=None)
 
 
 @dataclass
@@ -138,7 +148,7 @@ def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...
     """Run the scenario once on the plant and score every architecture on the same samples and link."""
     trace = trace if trace is not None else simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
-    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin) for a, run in runs.items()}
+    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg)) for a, run in runs.items()}
     return ExperimentResult(cfg, model, trace, runs, metrics)
 
 

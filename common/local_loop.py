@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig
+from twinsync.config import ControllerConfig, FaultConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig
 from twinsync.controller import make_controller
 from twinsync.plant import BallBeamPlant
 from twinsync.seeds import rng_for
@@ -44,9 +44,10 @@ class LocalLoop:
         controller: ControllerConfig,
         rng: np.random.Generator,
         dither_rng: np.random.Generator | None = None,
+        faults: tuple[FaultConfig, ...] = (),
     ):
         self.scenario = scenario
-        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0)
+        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0, faults=faults)
         self.pid = make_controller(controller, plant)
         self.Ts = plant.Ts
         self.dither_rng = dither_rng
@@ -81,10 +82,11 @@ class LocalLoop:
 
     @classmethod
     def of_run(cls, cfg: RunConfig, scenario: ScenarioConfig | None = None, streams: str = "") -> LocalLoop:
-        """The local loop of a run (its scenario, or another such as the identification experiment), with the
-        run seed's generators ``{streams}plant`` and ``{streams}dither``."""
+        """The local loop of a run (its scenario and faults), or of another scenario such as the identification
+        experiment (on the healthy plant), with the run seed's generators ``{streams}plant`` and
+        ``{streams}dither``."""
         return cls(scenario or cfg.scenario, cfg.plant, cfg.noise, cfg.controller, rng_for(cfg.seed, f"{streams}plant"),
-                   rng_for(cfg.seed, f"{streams}dither"))
+                   rng_for(cfg.seed, f"{streams}dither"), faults=cfg.faults if scenario is None else ())
 
 
 @dataclass

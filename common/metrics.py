@@ -46,6 +46,21 @@ def moving_rms(x: np.ndarray, n: int) -> np.ndarray:
     return np.sqrt((c[idx] - c[lo]) / (idx - lo))
 
 
+def resync_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, t_fault: float, window_s: float = 1.0,
+                band: float = 0.02) -> float | None:
+    """Time after a fault at ``t_fault`` (s) until the twin is in sync again for good: the robust settling rule
+    (1 s trailing moving RMS of the error within ``band`` |ref|) applied to the samples from the fault on,
+    measured from the fault; None if it never re-syncs (or no sample lies after the fault)."""
+    t = np.asarray(t, float)
+    after = t >= t_fault
+    if not after.any():
+        return None
+    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    rms = moving_rms(np.asarray(err, float), max(1, round(window_s / Ts)))
+    settled = settling_time(t[after], rms[after], np.asarray(ref, float)[after], band)
+    return None if settled is None else settled - float(t_fault)
+
+
 def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: float = 25.0,
                   window_s: float = 1.0) -> ErrorMetrics:
     """Metrics of e = ref - twin over aligned arrays (t in s, ref and twin in m)."""

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twinsync.config import NoiseConfig, PlantConfig
+from twinsync.config import FaultConfig, NoiseConfig, PlantConfig
+from twinsync.faults import FaultSchedule
 
 State = tuple[float, float, float]  # (r m, r' m/s, theta rad)
 
@@ -76,9 +77,11 @@ class BallBeamPlant:
     """
 
     def __init__(self, config: PlantConfig, noise: NoiseConfig, rng: np.random.Generator, r0: float = 0.0,
-                 rdot0: float = 0.0):
+                 rdot0: float = 0.0, faults: tuple[FaultConfig, ...] = ()):
         self.config = config
         self.noise = noise
+        self.faults = FaultSchedule(faults)
+        self._physics = config  # the parameters the ball obeys now (a fault may change them)
         self.rng = rng
         self.x: State = (float(r0), float(rdot0), 0.0)
         self.k = 0
@@ -111,10 +114,13 @@ class BallBeamPlant:
     def step(self, u: float) -> float:
         """Apply gear command ``u`` (rad) for one period; return the next measured position (m)."""
         cfg = self.config
-        u = self.saturate(u)
+        if self.faults.advance(self.t):
+            self._physics = self.faults.params(cfg)
+        u = self.faults.actuator(self.saturate(u), self.x[2]) if self.faults.active else self.saturate(u)
         x = self.x
+        phys = self._physics
         for _ in range(cfg.substeps):
-            x = rk4_step(x, u, cfg.dt, cfg)
+            x = rk4_step(x, u, cfg.dt, phys)
         if cfg.servo_tau <= 0:
             x = (x[0], x[1], u)
         if self.noise.process_var > 0:
@@ -127,7 +133,8 @@ class BallBeamPlant:
 
     def _draw_measurement(self) -> float:
         var = self.noise.measurement_var
-        return float(self.x[0] + (self.rng.normal(0.0, math.sqrt(var)) if var > 0 else 0.0))
+        y = float(self.x[0] + (self.rng.normal(0.0, math.sqrt(var)) if var > 0 else 0.0))
+        return self.faults.measurement(y) if self.faults.active else y
 
     @property
     def on_beam(self) -> bool:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from twinsync.config import ConfigError, RunConfig
-from twinsync.experiment import result_json, score
+from twinsync.experiment import first_fault_s, result_json, score
 from twinsync.local_loop import beam_report
 from twinsync.mcap_log import LogError, RunLog, RunLogWriter, read_log
 from twinsync.sysid import IdentifiedModel
@@ -169,7 +169,7 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
     return result_json(
         config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
         packets_lost=packets_lost,
-        metrics={arch: score(t, r, y, y_twin)}, complete=complete, samples_expected=samples_expected,
+        metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config))}, complete=complete, samples_expected=samples_expected,
     )
 
 

@@ -55,7 +55,7 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
     if b:
         lines.append(
             f"bound (steady-state Kalman, identified model): mean|e| filtered {b['mean_abs_filtered']:.4f} m, "
-            f"predicted across {b['delay_samples']} samples {b['mean_abs_predicted']:.4f} m "
+            f"predicted across {b['delay_samples']:g} samples {b['mean_abs_predicted']:.4f} m "
             f"(vs measured {b['mean_abs_predicted_measured']:.4f} m)"
         )
     if "acceleration_gain" in result:

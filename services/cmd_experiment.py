@@ -64,7 +64,10 @@ def run(args: argparse.Namespace) -> int:
             model = args.model
             if model is None:
                 progress.update(i, status=f"seed {seed}: identifying (cached for next time)")
-                model, _, _ = cached_model(cfg)
+                try:
+                    model, _, _ = cached_model(cfg)
+                except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
+                    raise ca.UsageError(f"seed {seed}: {exc}") from None
             progress.update(i, status=f"seed {seed}: running {len(archs)} architectures")
             last = run_experiment(cfg, model, archs)
             results.append(last.to_json())

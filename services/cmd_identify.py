@@ -19,7 +19,7 @@ from twinsync.mcap_log import LogError, read_log
 from twinsync.run_log import TOPICS, RunMeta
 from twinsync.services import cli_args as ca
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
-from twinsync.sysid import IdentifiedModel, fit_armax
+from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.wire import TruthSample, UplinkSample
 
 UPLINK = TOPICS[UplinkSample]
@@ -67,6 +67,7 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
         info["samples_off_beam"] = len(off)
         info["first_off_beam_s"] = off[0][1] if off else None
     info["theta_max"] = meta.config.plant.theta_max
+    info["plant"] = meta.config.plant
     info["true_acceleration_gain"] = meta.config.plant.acceleration_gain
     return u, y, meta.config.plant.Ts, info
 
@@ -80,7 +81,7 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
     except LogError as exc:
         raise ca.UsageError(str(exc)) from None
     try:
-        model = fit_armax(u, y, Ts)
+        model = fit_armax(u, y, Ts, limits=CheckLimits.for_plant(info.pop("plant")))
     except ValueError as exc:
         raise ca.UsageError(f"{args.from_log}: {exc}") from None
     if info["samples_missing"]:
@@ -116,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 model, trace = identify(cfg, progress=lambda done, total: bar.update(done, total))
             except ValueError as exc:
-                raise ca.UsageError(f"identification failed: {exc}") from None
+                raise ca.UsageError(str(exc)) from None
             bar.update(n, status="fitted")
         extra = {"saturation_fraction": trace.saturation_fraction, **trace.beam}
         true = cfg.plant.acceleration_gain

@@ -40,9 +40,12 @@ def resolve_model(cfg: RunConfig, given=None):
         return given, None
     from twinsync.model_cache import cached_model
 
-    model, path, _ = cached_model(cfg, lambda: ca.progress(
-        f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
-        "cached for next time..."))
+    try:
+        model, path, _ = cached_model(cfg, lambda: ca.progress(
+            f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
+            "cached for next time..."))
+    except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
+        raise ca.UsageError(f"seed {cfg.seed}: {exc}") from None
     return model, path
 
 

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from twinsync.config import RunConfig
 from twinsync.services.progress import Progress
 from twinsync.zenoh_session import loopback_mesh
 
@@ -155,6 +156,13 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
         return None
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def write_config(cfg: RunConfig, folder: Path) -> Path:
+    """The run's configuration as the file every service reads (``<namespace>-<arch>.toml`` in ``folder``)."""
+    path = Path(folder) / f"{cfg.namespace}-{cfg.twin.arch}.toml"
+    path.write_text(cfg.to_toml())
+    return path
 
 
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,

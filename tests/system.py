@@ -22,20 +22,13 @@ def run_config(*, arch: str, clock: str, seed: int, duration: float, namespace: 
     return RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(over)
 
 
-def config_file(cfg: RunConfig, folder: Path) -> Path:
-    """The configuration as a file the services read (one per namespace)."""
-    path = folder / f"{cfg.namespace}-{cfg.twin.arch}.toml"
-    path.write_text(cfg.to_toml())
-    return path
-
-
 def service_argv(name: str, *, arch: str, clock: str, seed: int, duration: float, model: Path, log: Path,
                  namespace: str, mesh: dict[str, list[str]], extra: dict[str, list[str]] | None = None,
                  config: RunConfig | None = None) -> list[str]:
     """One service's command line for a test run (the evaluator prints its result as JSON)."""
     cfg = config or run_config(arch=arch, clock=clock, seed=seed, duration=duration, namespace=namespace)
-    argv = launcher.service_commands(config=config_file(cfg, log.parent), model=model, log=log, ready_timeout=20,
-                                     evaluator_json=True, services=(name,), mesh=mesh)[name]
+    argv = launcher.service_commands(config=launcher.write_config(cfg, log.parent), model=model, log=log,
+                                     ready_timeout=20, evaluator_json=True, services=(name,), mesh=mesh)[name]
     return argv + (extra or {}).get(name, [])
 
 

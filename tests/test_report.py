@@ -63,7 +63,7 @@ def test_export_layout_matches_the_in_process_run(experiment, logs):
     ts_ns = round(experiment.config.plant.Ts * 1e9)
     assert [lt for lt, _, _ in log.messages("/plant/uplink")] == [T0 + k * ts_ns for k in range(n)]
     # lockstep frames: one per tick, each packet delivered exactly delay ticks after it was sent, none lost
-    d = delay_ticks(experiment.config.delay_s, experiment.config.plant.Ts)
+    d = delay_ticks(experiment.config.network.delay_s, experiment.config.plant.Ts)
     frames = [o for _, _, o in log.messages("/cloud")]
     assert [f["tick"] for f in frames] == list(range(n))
     delivered = [(f["tick"], p["k"]) for f in frames for p in f["packets"]]

@@ -2,16 +2,38 @@
 
 A twin is fed the plant samples that the network delivered (``receive``) and is stepped once per cloud
 sample time (``step(k)``), returning y'_k (m) for its "now" k from what has arrived by then.
+
+What a twin knows is its :class:`TwinContext`, built by :meth:`TwinContext.of_run` for the run's
+``twin.knowledge``:
+
+* ``honest`` (the default): what a cloud can know -- the identified model (A, B, C and its noise model: the
+  ARMAX C polynomial and innovations variance), the local controller's design with the sampling and saturation
+  it runs at (architecture I copies it: the paper's design), the setpoint schedule (I needs it) and the twin's
+  own settings. The plant's true noise variances and initial position are *not in the context* (``noise`` and
+  ``r0`` are None), so no twin can read them by accident; the scenario itself is reduced to its setpoint
+  schedule (:class:`SetpointSchedule`, which has no r0).
+* ``oracle``: the same plus ``noise`` (the plant's true :class:`~twinsync.config.NoiseConfig`) and ``r0`` (the
+  true initial position, m): the twins behave as before issue 8, so the cost of each piece of knowledge can be
+  measured.
 """
 
 from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Protocol
 
-from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig, TwinConfig
+from twinsync.config import (
+    ControllerConfig,
+    NoiseConfig,
+    PlantConfig,
+    Ramp,
+    RunConfig,
+    ScenarioConfig,
+    Step,
+    TwinConfig,
+)
 from twinsync.impairment import Packet
 
 if TYPE_CHECKING:
@@ -19,22 +41,75 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
+class SetpointSchedule:
+    """The setpoint profile of a scenario and nothing else (no initial position): steps (m from t s on) and
+    ramps (m/s added from t s on), evaluated exactly as :meth:`ScenarioConfig.setpoint`."""
+
+    steps: tuple[Step, ...] = ScenarioConfig().steps
+    ramps: tuple[Ramp, ...] = ScenarioConfig().ramps
+
+    @classmethod
+    def of(cls, scenario: ScenarioConfig) -> SetpointSchedule:
+        return cls(steps=scenario.steps, ramps=scenario.ramps)
+
+    def setpoint(self, t: float) -> float:
+        """Setpoint (m) at time t (s); the same arithmetic as ScenarioConfig.setpoint (bit for bit)."""
+        value = 0.0
+        for s in self.steps:
+            if t >= s.t:
+                value = s.value
+        for r in self.ramps:
+            if t >= r.t:
+                value += r.slope * (t - r.t)
+        return value
+
+
+@dataclass(frozen=True)
 class TwinContext:
-    """What the cloud is given: the identified model, the scenario (setpoints, r0), the local controller's
-    design with the sampling and saturation it runs at (for architecture I), the noise covariances (for
-    architecture II) and the twin's own settings."""
+    """What the cloud is given (see the module docstring for the knowledge levels).
+
+    ``model`` the identified model; ``setpoints`` the scenario's setpoint schedule (for architecture I);
+    ``controller`` and ``controller_plant`` the local controller's design and the sampling, saturation and gain
+    sign it runs at (for architecture I); ``settings`` the twin's own settings (``knowledge``, ``window``, ...).
+    Oracle only: ``noise`` the plant's true noise variances, ``r0`` its true initial position (m). An honest
+    context refuses them (ValueError), an oracle one requires them.
+    """
 
     model: IdentifiedModel
-    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    setpoints: SetpointSchedule = field(default_factory=SetpointSchedule)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     controller_plant: PlantConfig = field(default_factory=PlantConfig)  # the controller's Ts, saturation, sign
-    noise: NoiseConfig = field(default_factory=NoiseConfig)
     settings: TwinConfig = field(default_factory=TwinConfig)
+    noise: NoiseConfig | None = None  # oracle only: the plant's true noise variances
+    r0: float | None = None  # oracle only: the plant's true initial position, m
+
+    def __post_init__(self) -> None:
+        if self.oracle:
+            if self.noise is None or self.r0 is None:
+                raise ValueError("an oracle twin context needs the plant's noise and r0")
+        elif self.noise is not None or self.r0 is not None:
+            raise ValueError("an honest twin context must not carry the plant's noise or r0 "
+                             "(set settings.knowledge = 'oracle' to give them)")
+
+    @property
+    def oracle(self) -> bool:
+        """Whether the twin is handed the plant's true noise and initial position."""
+        return self.settings.knowledge == "oracle"
 
     @classmethod
     def of_run(cls, cfg: RunConfig, model: IdentifiedModel) -> TwinContext:
-        return cls(model=model, scenario=cfg.scenario, controller=cfg.controller, controller_plant=cfg.plant,
-                   noise=cfg.noise, settings=cfg.twin)
+        """The context of a run: ``noise`` and ``r0`` only when ``cfg.twin.knowledge`` is ``oracle``."""
+        oracle = cfg.twin.knowledge == "oracle"
+        return cls(model=model, setpoints=SetpointSchedule.of(cfg.scenario), controller=cfg.controller,
+                   controller_plant=cfg.plant, settings=cfg.twin, noise=cfg.noise if oracle else None,
+                   r0=cfg.scenario.r0 if oracle else None)
+
+    @classmethod
+    def oracle_of(cls, model: IdentifiedModel, noise: NoiseConfig | None = None, r0: float = 0.0,
+                  **kw) -> TwinContext:
+        """An oracle context (tests, studies): ``noise`` defaults to the paper's, ``r0`` to 0 m."""
+        settings = replace(kw.pop("settings", TwinConfig()), knowledge="oracle")
+        return cls(model=model, settings=settings, noise=noise if noise is not None else NoiseConfig(), r0=r0, **kw)
 
 
 class Twin(Protocol):
@@ -52,10 +127,11 @@ class Twin(Protocol):
 #: Every architecture by name, and the module (in this package) that registers it: imported when first used,
 #: so naming and listing architectures (CLI help, config checks) costs no numerical imports.
 ARCHITECTURES: dict[str, str] = {"controller-copy": "controller_copy", "kalman": "kalman",
-                                 "kalman-nowcast": "kalman", "pid-tracking": "pid_tracking"}
+                                 "kalman-nowcast": "kalman", "pid-tracking": "pid_tracking",
+                                 "pid-feedforward": "pid_tracking"}
 REGISTRY: dict[str, Callable[[TwinContext], Twin]] = {}
-ALIASES = {"I": "controller-copy", "II": "kalman", "III": "pid-tracking", "1": "controller-copy",
-           "2": "kalman", "3": "pid-tracking"}
+ALIASES = {"I": "controller-copy", "II": "kalman", "III": "pid-tracking", "III+": "pid-feedforward",
+           "1": "controller-copy", "2": "kalman", "3": "pid-tracking", "3+": "pid-feedforward"}
 PAPER_ARCHS = ("controller-copy", "kalman", "pid-tracking")
 
 
@@ -72,7 +148,7 @@ def resolve(name: str) -> str:
     """Canonical architecture name for a name or the paper's numeral; ValueError if unknown."""
     canonical = ALIASES.get(name, ALIASES.get(name.upper(), name))
     if canonical not in ARCHITECTURES:
-        known = ", ".join(list(ARCHITECTURES) + ["I", "II", "III"])
+        known = ", ".join(list(ARCHITECTURES) + ["I", "II", "III", "III+"])
         raise ValueError(f"unknown architecture {name!r} (known: {known})")
     return canonical
 

@@ -1,61 +1,188 @@
 """Architecture II: a Kalman observer (filterpy) on the identified model, fed with the received u and y.
 
-Q and R come from the paper's covariances: process noise 5e-6 (m/s)^2 per sample on the velocity state
-(G = [0, 1]^T in the model's physical basis), measurement noise 1e-3 m^2. Packets are filtered in sample
-order; a gap (lost packet) is bridged predict-only with the last received input held. ``kalman`` outputs
-the estimate of the newest received sample (the paper's observer, which lags by the network delay);
-``kalman-nowcast`` predicts that estimate forward to the twin's "now" k with the input held.
+The filter, in the model's physical basis x = [position m, velocity m/s] (``IdentifiedModel.physical``)::
+
+    x_{k+1} = A x_k + B (u_k - u0) + G w_k,   G = [0, 1]^T,  w ~ N(0, q)     process noise on the velocity
+    y_k     = C x_k + v_k,                                    v ~ N(0, r)     measurement noise
+
+What it knows depends on ``settings.knowledge`` (:class:`~twinsync.twins.TwinContext`):
+
+* ``honest``: q and r are derived from the identified noise model alone (:func:`noise_from_model`: the ARMAX C
+  polynomial and innovations variance *are* a steady-state Kalman predictor; (q, r) is the pair whose DARE
+  reproduces its gain K and its innovations variance S). The initial state is unknown: the prior is diffuse in
+  position and broad in velocity, and the filter starts at the first sample it receives with the exact limit
+  of a diffuse position prior after that sample's update::
+
+      x_0|0 = [y_first, 0]                  (P11 -> infinity: the update takes the measurement whole)
+      P_0|0 = diag(r, V0),  V0 = (1 m/s)^2  (velocity: 10x the fastest the controlled ball moves on a 1 m beam,
+                                             ~0.1 m/s; the velocity prior is forgotten within ~0.3 s)
+
+  Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant).
+* ``oracle``: Q = diag(0, noise.process_var), R = noise.measurement_var (the plant's true noise), prior
+  x0 = [r0, 0], P0 = diag(measurement_var, 1e-4) updated with the first sample (the behaviour before issue 8).
+
+Packets are buffered by sample index and folded in sample order; a gap (a lost packet) is bridged predict-only
+with the last received input held. Nothing that can still be used is thrown away: a packet that arrives late or
+out of order (older than the newest folded sample, but within ``settings.window`` samples of the newest
+accepted one) rewinds the filter to the posterior (x, P) of the sample before it -- kept in a ring over the
+window -- and re-filters every buffered sample after it, so the estimate is always that of a batch filter over
+the accepted packets sorted by k (tested). Refused and counted in ``rejected`` (a Counter by reason; see
+:mod:`twinsync.twins.gate`): duplicates, packets older than the window, packets from beyond the twin's own
+future, non-finite or absurd values. ``refiltered`` counts the samples folded again after a rewind.
+
+``kalman`` outputs the estimate of the newest folded sample (the paper's observer, which lags by the network
+delay); ``kalman-nowcast`` predicts that estimate forward to the twin's "now" k with the input held.
 """
 
 from __future__ import annotations
+
+from collections import Counter
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
+from twinsync.twins.gate import PacketGate
+from twinsync.twins.noise_model import NoiseFit, noise_from_model
+
+PRIOR_VELOCITY_VAR = 1.0  # (m/s)^2: the honest twin's velocity prior (see the module docstring)
+ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as before issue 8)
+
+Posterior = tuple[np.ndarray, np.ndarray, float]  # (x (2, 1), P (2, 2), u of that sample in rad)
 
 
 @register("kalman")
 class KalmanTwin:
+    """Architecture II (see the module docstring). ``kf`` is the filterpy filter; ``noise_fit`` the derived
+    (q, r) (honest; None for oracle); ``rejected`` the refusals by reason; ``refiltered`` the re-folded samples."""
+
     nowcast = False
 
     def __init__(self, ctx: TwinContext):
         A, B, C = ctx.model.physical()
+        self.oracle = ctx.oracle
+        self.noise_fit: NoiseFit | None = None
+        if ctx.oracle:
+            assert ctx.noise is not None and ctx.r0 is not None  # TwinContext guarantees both for oracle
+            q, r = ctx.noise.process_var, ctx.noise.measurement_var
+            x0, P0 = np.array([[ctx.r0], [0.0]]), np.diag([r, ORACLE_VELOCITY_VAR])
+        else:
+            self.noise_fit = noise_from_model(ctx.model)
+            q, r = self.noise_fit.q, self.noise_fit.r
+            # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
+            x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])
         kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
         kf.F, kf.B, kf.H = A, B, C
-        kf.Q = np.diag([0.0, ctx.noise.process_var])
-        kf.R = np.array([[ctx.noise.measurement_var]])
-        kf.x = np.array([[ctx.scenario.r0], [0.0]])
-        kf.P = np.diag([ctx.noise.measurement_var, 1e-4])
+        kf.Q = np.diag([0.0, q])  # Q = G q G^T
+        kf.R = np.array([[r]])  # R = r
+        kf.x, kf.P = x0.copy(), P0.copy()
         self.kf = kf
+        self.r = float(r)
+        self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
-        self.pending: dict[int, Packet] = {}
-        self.newest = -1  # index of the newest sample folded into the estimate
-        self.u_last = 0.0  # input applied after the newest folded sample, rad
         self.A, self.B, self.C = A, B[:, 0], C[0]
+        self.window = ctx.settings.window
+        self.gate = PacketGate(self.window)
+        self.rejected: Counter[str] = self.gate.rejected
+        self.refiltered = 0
+        self.packets: dict[int, Packet] = {}  # accepted packets within the window (folded or not), by k
+        self.posts: dict[int, Posterior] = {}  # posterior after each folded sample in the window, + one anchor
+        self.head = -1  # newest accepted sample index
+        self.newest = -1  # newest folded sample index (the estimate's sample)
+        self.u_last = 0.0  # input applied after the newest folded sample, rad
+        self.dirty: int | None = None  # oldest accepted sample not folded yet
+        self._epoch = 0  # bumped whenever the estimate changes (keys the nowcast cache)
+        self._now: tuple[int, int, np.ndarray] | None = None  # (epoch, k, x predicted to k)
 
+    # ---- packets -----------------------------------------------------------------------------------------
     def receive(self, pkt: Packet) -> None:
-        if pkt.k > self.newest:
-            self.pending[pkt.k] = pkt
+        """Buffer a delivered packet for the next step (or count and drop it: see the module docstring)."""
+        if not self.gate.admit(pkt):
+            return
+        k = pkt.k
+        if self.head >= 0 and k <= self.head - self.window:
+            self.gate.reject("too-old")
+            return
+        if k in self.packets:  # every accepted k within the window is still buffered
+            self.gate.reject("duplicate")
+            return
+        self.packets[k] = pkt
+        if k > self.head:
+            self.head = k
+        if self.dirty is None or k < self.dirty:
+            self.dirty = k
+
+    # ---- filtering ---------------------------------------------------------------------------------------
+    def _start(self, pkt: Packet) -> None:
+        """The first sample: the prior updated with it (oracle), or the diffuse prior's limit (honest)."""
+        kf = self.kf
+        if self.oracle:
+            kf.x, kf.P = self.x0.copy(), self.P0.copy()
+            kf.update(np.array([[pkt.y]]))
+        else:
+            kf.x = np.array([[pkt.y], [0.0]])  # x_0|0 = [y, 0]
+            kf.P = np.diag([self.r, PRIOR_VELOCITY_VAR])  # P_0|0 = diag(r, V0)
 
     def _fold(self) -> None:
+        """Fold every buffered sample from the oldest unfolded one on, in sample order (rewinding if needed)."""
+        j = self.dirty
+        if j is None:
+            return
         kf = self.kf
-        for k in sorted(self.pending):
-            pkt = self.pending.pop(k)
-            for _ in range(k - self.newest - 1):  # lost samples: predict only
-                kf.predict(u=np.array([[self.u_last - self.u0]]))
-            if self.newest >= 0:
-                kf.predict(u=np.array([[self.u_last - self.u0]]))
-            kf.update(np.array([[pkt.y]]))
-            self.newest, self.u_last = k, pkt.u
+        prev = max((s for s in self.posts if s < j), default=None)  # the folded sample before j
+        if prev is None:
+            last = None  # j is the earliest sample: (re)start the filter there
+        elif prev == self.newest:
+            last, u_hold = prev, self.u_last  # in order: the filter already holds prev's posterior
+        else:
+            x, P, u_hold = self.posts[prev]
+            kf.x, kf.P = x.copy(), P.copy()
+            last = prev
+        todo = sorted(k for k in self.packets if prev is None or k > prev)
+        self.refiltered += sum(1 for k in todo if k in self.posts)
+        for k in todo:
+            pkt = self.packets[k]
+            if last is None:
+                self._start(pkt)
+            else:
+                for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
+                    kf.predict(u=np.array([[u_hold - self.u0]]))
+                kf.update(np.array([[pkt.y]]))
+            self.posts[k] = (kf.x.copy(), kf.P.copy(), pkt.u)
+            last, u_hold = k, pkt.u
+        self.newest, self.u_last, self.dirty = last, u_hold, None
+        self._epoch += 1
+        self._prune()
 
+    def _prune(self) -> None:
+        """Keep the packets and posteriors within the window, and the newest posterior before it (the anchor a
+        late packet in the window re-filters from)."""
+        cut = self.head - self.window
+        for k in [k for k in self.packets if k <= cut]:
+            del self.packets[k]
+        old = [k for k in self.posts if k <= cut]
+        if len(old) > 1:
+            anchor = max(old)
+            for k in old:
+                if k != anchor:
+                    del self.posts[k]
+
+    # ---- output ------------------------------------------------------------------------------------------
     def step(self, k: int) -> float:
+        """Fold what arrived and return y'_k (m): the newest estimate, or (nowcast) its prediction to k."""
+        self.gate.stepped(k)
         self._fold()
-        x = self.kf.x[:, 0]
-        if self.nowcast and self.newest >= 0:
-            for _ in range(k - self.newest):
-                x = self.A @ x + self.B * (self.u_last - self.u0)
+        if not (self.nowcast and self.newest >= 0):
+            return float(self.C @ self.kf.x[:, 0])
+        cached = self._now
+        if cached is not None and cached[0] == self._epoch and self.newest <= cached[1] <= k:
+            _, kc, x = cached  # nothing new since: go on from the last nowcast
+        else:
+            kc, x = self.newest, self.kf.x[:, 0]
+        for _ in range(k - kc):
+            x = self.A @ x + self.B * (self.u_last - self.u0)
+        self._now = (self._epoch, max(k, kc), x)
         return float(self.C @ x)
 
 

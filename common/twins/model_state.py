@@ -8,7 +8,7 @@ from twinsync.sysid import IdentifiedModel
 
 
 class ModelState:
-    """x_{k+1} = A x_k + B (u_k - u0), y_k = C x_k, from an identified model."""
+    """x_{k+1} = A x_k + B (u_k - u0), y_k = C x_k, from an identified model; starts at rest at ``r0`` (m)."""
 
     def __init__(self, model: IdentifiedModel, r0: float = 0.0):
         A, B, C = model.physical()
@@ -18,7 +18,13 @@ class ModelState:
 
     @property
     def y(self) -> float:
+        """The model's output C x, m."""
         return float(self.C @ self.x)
 
+    def start(self, r: float) -> None:
+        """Put the model at rest at position ``r`` (m): x = [r, 0] (C = [1, 0] in this basis, so y = r)."""
+        self.x = np.array([r, 0.0])
+
     def advance(self, u: float) -> None:
+        """One sample with input ``u`` (rad, absolute: the model's operating point u0 is subtracted)."""
         self.x = self.A @ self.x + self.B * (u - self.u0)
