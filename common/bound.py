@@ -23,9 +23,12 @@ uplink delay (at tick k the twin holds the samples <= k - D), q = process_var, R
     figure. Two fine points, both quantified: (i) in closed loop those unreceived inputs are a function of the
     unreceived measurements, so a twin that knows the controller could, in principle, exploit their
     correlation with the noise; the exact optimum of such a twin (the Kalman predictor of plant + linearised
-    controller, ``true_mean_abs_closed_loop``) lies below (a) by ~|K| k_c (D Ts)^2 (k_c ~ kd/tf ~ 5 rad/m): 0.1 %
-    at 40 ms, 0.3 % at 100 ms. (ii) The steady state assumes the filter has converged: the start-up transient
-    from a twin's prior is in (c)'s ``run_mean_abs``.
+    controller, ``true_mean_abs_closed_loop``) lies below (a) by a relative amount of order |K| k_c (D Ts)^2
+    (k_c ~ kd/tf ~ 5 rad/m the loop's gain on fast position changes): 0.05 % at 40 ms, 0.4 % at 100 ms for the
+    defaults. (ii) The steady state assumes the filter has converged: the start-up transient from a twin's
+    prior is in (c)'s ``run_mean_abs``. (iii) A bound on the expectation: one 50 s run's mean |e| scatters
+    about it by ``run_sd`` (~6.5 % at the defaults: the error is correlated over ~0.5 s), so a single run can
+    come out below it; ``run_sd`` sums the covariances of |e_i|, |e_j| of the steady error process.
     What the linearisation leaves out: sin(alpha) vs alpha with alpha = (d/L) theta <= 0.015 rad changes the
     acceleration by alpha^2/6 < 4e-5 (relative); the centripetal term m r alpha'^2 is zero for an ideal servo
     (servo_tau = 0; with a servo lag the plant is of 3rd order and (a) is approximate). Saturation acts on the
@@ -43,11 +46,14 @@ uplink delay (at tick k the twin holds the samples <= k - D), q = process_var, R
 
     with the twin's filter m_{k+1} = A_m (m_k + L_m nu_k) + B_m (u_k - u0), nu_k = y_k - C_m m_k, and its output
     C_m (m_k - sum_{i=1}^{D-1} A_m^i L_m nu_{k-i}) (D >= 1; D = 0: C_m (m_k + L_m nu_k)). The stationary
-    covariance solves the discrete Lyapunov equation Sigma = F Sigma F^T + E N E^T, the mean (the setpoint at
-    ``setpoint``, the model's u0) mu = (I - F)^-1 b, and E|e| = E|N(H mu, H Sigma H^T + J N J^T)|. It is >= (a)
-    (up to the closed-loop fine point (i) above): no linear function of the same data beats the Kalman
-    predictor. (The loop has to be closed: open loop, the true r is an integrated random walk, and a model
-    whose poles are not exactly at z = 1 has an error that grows without bound.)
+    covariance solves the discrete Lyapunov equation Sigma = F Sigma F^T + E N E^T, the mean mu = (I - F)^-1 b
+    (b from the setpoint and the model's u0; a model whose poles are off z = 1 or whose u0 is not the plant's
+    is biased, and the bias is linear in the setpoint: it is taken quasi-statically at each sample of the
+    run's setpoint schedule), and E|e| = E|N(H mu, H Sigma H^T + J N J^T)| averaged over the schedule. It is
+    >= (a) (up to the closed-loop fine point (i) above): no linear function of the same data beats the Kalman
+    predictor. Left out: loss (b2 is lossless; compare it with (a)), the large-signal start (saturation), the
+    dynamic part of setpoint changes. (The loop has to be closed: open loop, the true r is an integrated random
+    walk, and a model whose poles are not exactly at z = 1 has an error that grows without bound.)
 
 (c) ``with_loss``: the expected error of the Kalman predictor (TRUE model) with intermittent observations
     (Sinopoli et al. 2004): packet k arrives with probability 1 - loss, independently. Given an arrival
@@ -63,19 +69,22 @@ uplink delay (at tick k the twin holds the samples <= k - D), q = process_var, R
     transient (ticks k < D predict from the prior alone) and its mean over a run of n samples,
     ``run_mean_abs``, which is what a run's mean |e| is to be compared with.
 
-The headline is :func:`ratio`: the best twin's mean |e| over (c)'s run mean (or steady figure).
+The headline is :func:`ratio`: the best twin's mean |e| over (c)'s run mean (or steady figure), uncertain by
+``Bounds.ratio_sd`` for one run. :func:`bounds` computes all three; :func:`bounds_for_run` takes them from a
+``RunConfig``. :func:`kalman_bound` / :class:`KalmanBound` (the old API) are unchanged and give (b1).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy import linalg
 from scipy.linalg import solve_discrete_are
 
-from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig
+from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig
 from twinsync.sysid import IdentifiedModel
 
 SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
@@ -130,13 +139,17 @@ def true_system(plant: PlantConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return A, B, np.array([[1.0, 0.0]])
 
 
-def gaussian_mean_abs(mu: float, sigma: float) -> float:
-    """E|X| for X ~ N(mu, sigma^2)."""
-    mu = abs(mu)
+def gaussian_mean_abs(mu, sigma: float):
+    """E|X| for X ~ N(mu, sigma^2) (mu a number or an array)."""
+    from scipy.special import erf
+
+    mu = np.abs(np.asarray(mu, float))
     if sigma <= 0.0:
-        return mu
-    z = mu / sigma
-    return sigma * SQRT_2_OVER_PI * math.exp(-0.5 * z * z) + mu * math.erf(z / math.sqrt(2.0))
+        out = mu
+    else:
+        z = mu / sigma
+        out = sigma * SQRT_2_OVER_PI * np.exp(-0.5 * z * z) + mu * erf(z / math.sqrt(2.0))
+    return float(out) if out.ndim == 0 else out
 
 
 def _filter_dare(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
@@ -261,17 +274,17 @@ def _closed_loop_optimum(A, B, C, lc: LinearController, q: float, R: float, D: i
     return math.sqrt(max(float((H @ Pd @ H.T)[0, 0]), 0.0))
 
 
-def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, q: float, R: float,
-                design_q: float, design_R: float, D: int, setpoint: float) -> tuple[float, float, float] | None:
-    """(sigma, bias, sigma vs measured) of the identified-model Kalman predictor on the true closed loop; None
-    if the joint system is not stable (no stationary error)."""
+def _joint(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, design_q: float, design_R: float,
+           D: int):
+    """The true closed loop and a Kalman predictor designed on ``model``: (F, E, b, bs, e_row, e_J) with
+    s' = F s + E [w, v] + b + bs * setpoint and e = r - y' = e_row s + e_J [w, v] (see the module doc)."""
     A, B, C = true_system(plant)
     Am, Bm, Cm = model.physical()
     Pm = _filter_dare(Am, Cm, np.diag([0.0, design_q]), design_R)
     Lm = (Pm @ Cm.T)[:, 0] / (float((Cm @ Pm @ Cm.T)[0, 0]) + design_R)
     F0, E0, _, Bs0 = _closed_loop(A, B, C, lc)
     nz, nh = F0.shape[0], max(D - 1, 0)
-    iz, im, ih = slice(0, nz), slice(nz, nz + 2), slice(nz + 2, nz + 2 + nh)
+    iz, im = slice(0, nz), slice(nz, nz + 2)  # then the innovations nu_{k-1} .. nu_{k-D+1}
     n = nz + 2 + nh
     cm, bm = Cm[0], Bm[:, 0]
     # rows of the signals in terms of the state (and [w, v])
@@ -285,13 +298,15 @@ def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController
     F = np.zeros((n, n))
     E = np.zeros((n, 2))
     b = np.zeros(n)
-    F[iz, iz], E[iz], b[iz] = F0, E0, Bs0 * setpoint
+    bs = np.zeros(n)  # the constant input per m of setpoint
+    F[iz, iz], E[iz], bs[iz] = F0, E0, Bs0
     # m' = Am m + Am Lm nu + Bm (u - u0)
     AL = Am @ Lm
     F[im] = np.outer(AL, nu_row) + np.outer(bm, u_row)
     F[im, im] += Am
     E[im, 1] = AL + bm * lc.Dc
-    b[im] = bm * (lc.Ec * setpoint - model.u0)
+    bs[im] = bm * lc.Ec
+    b[im] = -bm * model.u0
     if nh:
         F[nz + 2] = nu_row
         E[nz + 2, 1] = 1.0
@@ -310,17 +325,59 @@ def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController
         for i in range(nh):
             out[nz + 2 + i] = -(cm @ Ai @ Lm)
             Ai = Am @ Ai
-    e_row = y_row - out
-    e_J = -J
+    return F, E, b, bs, y_row - out, -J
+
+
+def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, q: float, R: float,
+                design_q: float, design_R: float, D: int) -> tuple[float, float, float, float] | None:
+    """(sigma, bias at setpoint 0, bias per m of setpoint, sigma vs measured) of the identified-model Kalman
+    predictor on the true closed loop; None if the joint system is not stable (no stationary error)."""
+    F, E, b, bs, e_row, e_J = _joint(plant, model, lc, design_q, design_R, D)
+    n = F.shape[0]
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0 - 1e-12:
         return None
     N = np.diag([q, R])
     Sigma = linalg.solve_discrete_lyapunov(F, E @ N @ E.T)
-    mu = np.linalg.solve(np.eye(n) - F, b)
+    mu0, mu1 = e_row @ np.linalg.solve(np.eye(n) - F, np.column_stack([b, bs]))
     var = float(e_row @ Sigma @ e_row + e_J @ N @ e_J)
     e_J_meas = e_J + np.array([0.0, 1.0])
     var_meas = float(e_row @ Sigma @ e_row + e_J_meas @ N @ e_J_meas)
-    return math.sqrt(max(var, 0.0)), float(e_row @ mu), math.sqrt(max(var_meas, 0.0))
+    return math.sqrt(max(var, 0.0)), float(mu0), float(mu1), math.sqrt(max(var_meas, 0.0))
+
+
+def exact_model(plant: PlantConfig) -> IdentifiedModel:
+    """The true linearised plant as an ARMAX model: A(q) = (1 - q^-1)^2, B(q) = K Ts^2/2 (q^-1 + q^-2)."""
+    b = plant.acceleration_gain * plant.Ts**2 / 2.0
+    return IdentifiedModel(Ts=plant.Ts, a=(-2.0, 1.0), b=(b, b), c=(0.0, 0.0), noise_var=0.0, method="exact")
+
+
+def _run_sd(plant: PlantConfig, lc: LinearController, q: float, R: float, D: int, n: int) -> float:
+    """The standard deviation of ONE run's mean |e| over n samples for the optimal predictor (a) in its steady
+    state: from the error's autocovariance gamma_tau (the joint system with the true model), the covariance
+    of |e_i|, |e_j| for zero-mean Gaussians, (2 gamma_0 / pi) (sqrt(1 - rho^2) + rho asin(rho) - 1), summed."""
+    F, E, _, _, e_row, e_J = _joint(plant, exact_model(plant), lc, q, R, D)
+    N = np.diag([q, R])
+    Sigma = linalg.solve_discrete_lyapunov(F, E @ N @ E.T)
+    g0 = float(e_row @ Sigma @ e_row + e_J @ N @ e_J)
+    # Cov(e_{k+tau}, e_k) = e_row F^tau Sigma e_row^T + e_row F^(tau-1) E N e_J^T, for tau = 0 .. T-1 by doubling
+    # blocks of powers (T grows until the correlation has died out, or reaches n)
+    X = np.column_stack([Sigma @ e_row, E @ N @ e_J])[:, :, None]  # (state, 2, lags)
+    Fp = F
+    while True:
+        X = np.concatenate([X, np.einsum("ij,jkl->ikl", Fp, X)], axis=2)
+        T = X.shape[2]
+        tail = np.abs(e_row @ X[:, 0, T // 2:]) / g0
+        if T >= n or float(tail.max()) < 1e-7:
+            break
+        Fp = Fp @ Fp
+    T = min(T, n)
+    lags = e_row @ X[:, 0, 1:T] + e_row @ X[:, 1, : T - 1]  # tau = 1 .. T-1
+    rho = np.clip(lags / g0, -1.0, 1.0)
+    tau = np.arange(1, T)
+    c = 2.0 * g0 / math.pi
+    var = c * (math.pi / 2.0 - 1.0)  # the lag-0 term: Var|e| = gamma_0 (1 - 2/pi)
+    var += float(np.sum(2.0 * (1.0 - tau / n) * c * (np.sqrt(1.0 - rho * rho) + rho * np.arcsin(rho) - 1.0)))
+    return math.sqrt(max(var, 0.0) / n)
 
 
 # ---- (c): intermittent observations ------------------------------------------------------------------
@@ -413,23 +470,23 @@ class LossBound:
         return self.mean_abs_se / self.mean_abs if self.mean_abs > 0 else 0.0
 
 
-def _transient_length(A: np.ndarray, q: float, R: float, D: int, P0: np.ndarray, cap: int) -> int:
-    """Ticks until the lossless Riccati from P0 has merged with the steady state (sigma within 1e-4)."""
+def _transient_length(A: np.ndarray, q: float, R: float, P0: np.ndarray, cap: int) -> int:
+    """Samples until the lossless Riccati from P0 has merged with the steady state (within 1e-4 in sigma)."""
     P_inf = _filter_dare(A, np.array([[1.0, 0.0]]), np.diag([0.0, q]), R)
     target = math.sqrt(P_inf[0, 0])
     P = P0.copy()
     Q = np.diag([0.0, q])
     for j in range(cap):
         if abs(math.sqrt(P[0, 0]) - target) <= 1e-4 * target and np.allclose(P, P_inf, rtol=1e-3, atol=0):
-            return j + D
+            return j
         S = P[0, 0] + R
         P = A @ (P - np.outer(P[:, 0], P[0, :]) / S) @ A.T + Q
-    return cap + D
+    return cap
 
 
 def loss_bound(plant: PlantConfig, noise: NoiseConfig, D: int, loss: float, rng: np.random.Generator,
                n_samples: int | None = None, prior_P0: np.ndarray | None = None, *, patterns: int = 256,
-               steps: int = 1000, burn_in: int = 300, target_rel_se: float = 0.002,
+               steps: int = 300, burn_in: int = 200, target_rel_se: float = 0.002,
                max_patterns: int = 4096) -> LossBound:
     """(c), with the transient from ``prior_P0`` over ``n_samples`` if both are given (see the module doc).
 
@@ -441,7 +498,8 @@ def loss_bound(plant: PlantConfig, noise: NoiseConfig, D: int, loss: float, rng:
     C = np.array([[1.0, 0.0]])
     if prior_P0 is not None:
         P0 = np.asarray(prior_P0, float).reshape(2, 2)
-        lead = max(_transient_length(A, q, R, D, P0, 100_000) - D, burn_in)  # samples before the steady window
+        # samples before the steady window: twice the lossless transient (loss lengthens it), at least burn_in
+        lead = max(2 * _transient_length(A, q, R, P0, 100_000), burn_in)
     else:
         P0 = _filter_dare(A, C, Q, R)
         lead = burn_in
@@ -486,7 +544,7 @@ def loss_bound(plant: PlantConfig, noise: NoiseConfig, D: int, loss: float, rng:
         run_mean_abs_se=float(per_p.std(ddof=1) / math.sqrt(per_p.size)) if per_p.size > 1 else 0.0,
         run_mean_abs_measured=float(per_pm.mean()),
     )
-    return LossBound(**{**steady.__dict__, "transient": tr})
+    return replace(steady, transient=tr)
 
 
 # ---- the three figures together -------------------------------------------------------------------------
@@ -508,8 +566,9 @@ class IdentifiedBound:
 
     claimed: KalmanBound  # b1: today's figure (kalman_bound)
     actual_sigma: float | None  # m, b2: the random part; None if the joint system is unstable
-    actual_bias: float | None  # m, its constant part (model offset u0, poles off z = 1, at ``setpoint``)
-    actual_mean_abs: float | None  # m, E|N(bias, sigma^2)|
+    actual_bias: float | None  # m, its constant part at the mean setpoint (model offset u0, poles off z = 1)
+    actual_bias_max: float | None  # m, the largest |bias| over the setpoints
+    actual_mean_abs: float | None  # m, E|N(bias, sigma^2)|, averaged over the setpoints
     actual_mean_abs_measured: float | None  # m
 
 
@@ -523,6 +582,9 @@ class Bounds:
     true: TrueBound
     identified: IdentifiedBound | None
     with_loss: LossBound
+    # m, the sampling spread (standard deviation) of ONE run's mean |e| over n_samples for a twin at (a) in its
+    # steady state: a run's ratio is uncertain by about run_sd / headline (None without n_samples)
+    run_sd: float | None = None
 
     @property
     def headline(self) -> float:
@@ -534,6 +596,11 @@ class Bounds:
     def ratio(self, mean_abs: float) -> float:
         """A twin's mean |e| (vs the true position) over :attr:`headline` (1 = as good as possible)."""
         return mean_abs / self.headline
+
+    @property
+    def ratio_sd(self) -> float | None:
+        """The sampling spread of one run's ratio (a twin at the bound scatters by this about 1)."""
+        return None if self.run_sd is None else self.run_sd / self.headline
 
     def as_dict(self) -> dict:
         """Flat and JSON-ready: every value a number (so per-key means over seeds work). The old keys of
@@ -557,6 +624,7 @@ class Bounds:
             d["identified_mean_abs_predicted"] = b.claimed.mean_abs_predicted
             if b.actual_mean_abs is not None:
                 d.update({"identified_actual_sigma": b.actual_sigma, "identified_actual_bias": b.actual_bias,
+                          "identified_actual_bias_max": b.actual_bias_max,
                           "identified_actual_mean_abs": b.actual_mean_abs,
                           "identified_actual_mean_abs_measured": b.actual_mean_abs_measured})
         d.update({
@@ -567,6 +635,8 @@ class Bounds:
             "with_loss_patterns": c.patterns,
             "with_loss_steps": c.steps,
         })
+        if self.run_sd is not None:
+            d["run_sd"] = self.run_sd
         t = c.transient
         if t is not None:
             d.update({
@@ -583,14 +653,15 @@ class Bounds:
 
 def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, model: IdentifiedModel | None,
            rng: np.random.Generator, n_samples: int | None = None, prior_P0: np.ndarray | None = None, *,
-           controller: ControllerConfig | None = None, setpoint: float = 0.0,
+           controller: ControllerConfig | None = None, setpoint: float | Sequence[float] | np.ndarray = 0.0,
            design_noise: NoiseConfig | None = None, patterns: int = 256) -> Bounds:
     """The three figures for a plant, its noise, the uplink (delay s, loss probability) and, for (b), the
     identified ``model``. ``rng`` drives (c)'s Monte Carlo; with ``n_samples`` and ``prior_P0`` (the twin's
     initial error covariance in [r, r']) (c) also gives the start-up transient and the run's mean.
     ``controller`` (default: the project's default) closes the true loop for (b2) and the closed-loop optimum;
-    ``setpoint`` is (b2)'s operating point (its constant part); ``design_noise`` the Q, R the twin's filter is
-    designed with (default: ``noise``)."""
+    ``setpoint`` (m) is (b2)'s operating point: a number, or the run's setpoint at every sample (the bias,
+    linear in the setpoint, is then taken quasi-statically at each and E|e| averaged); ``design_noise`` the Q,
+    R the twin's filter is designed with (default: ``noise``)."""
     from twinsync.impairment import delay_ticks
 
     D = delay_ticks(delay_s, plant.Ts)
@@ -603,14 +674,35 @@ def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, 
     if model is not None:
         dn = design_noise or noise
         claimed = kalman_bound(model, dn.process_var, dn.measurement_var, D)
-        mm = _mismatched(plant, model, lc, q, R, dn.process_var, dn.measurement_var, D, setpoint)
+        mm = _mismatched(plant, model, lc, q, R, dn.process_var, dn.measurement_var, D)
         if mm is None:
-            ident = IdentifiedBound(claimed, None, None, None, None)
+            ident = IdentifiedBound(claimed, None, None, None, None, None)
         else:
-            s, mu, sm = mm
-            ident = IdentifiedBound(claimed, s, mu, gaussian_mean_abs(mu, s), gaussian_mean_abs(mu, sm))
+            s, mu0, mu1, sm = mm
+            sp = np.atleast_1d(np.asarray(setpoint, float))
+            mu = mu0 + mu1 * sp
+            ident = IdentifiedBound(claimed, s, mu0 + mu1 * float(sp.mean()), float(np.max(np.abs(mu))),
+                                    float(np.mean(gaussian_mean_abs(mu, s))),
+                                    float(np.mean(gaussian_mean_abs(mu, sm))))
     c = loss_bound(plant, noise, D, loss, rng, n_samples, prior_P0, patterns=patterns)
-    return Bounds(delay_s=float(delay_s), delay_samples=D, loss=float(loss), true=a, identified=ident, with_loss=c)
+    run_sd = _run_sd(plant, lc, q, R, D, int(n_samples)) if n_samples else None
+    return Bounds(delay_s=float(delay_s), delay_samples=D, loss=float(loss), true=a, identified=ident, with_loss=c,
+                  run_sd=run_sd)
+
+
+def bounds_for_run(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int | None = None,
+                   prior_P0: np.ndarray | None = None) -> Bounds:
+    """:func:`bounds` for a run configuration: its plant, noise, uplink delay and loss, local controller and
+    setpoint schedule (over ``n_samples``, default the scenario's length); (c)'s generator is the run seed's
+    stream ``bound``, so the figures are reproducible. ``prior_P0``: the twin's initial error covariance in
+    [r, r'] for the start-up transient (None: steady figures only)."""
+    from twinsync.seeds import rng_for
+
+    n = cfg.n_samples if n_samples is None else int(n_samples)
+    sp = cfg.scenario.setpoints(cfg.plant.Ts)[:n]
+    return bounds(cfg.plant, cfg.noise, cfg.network.delay_s, cfg.network.loss, model, rng_for(cfg.seed, "bound"),
+                  n_samples=n, prior_P0=prior_P0, controller=cfg.controller,
+                  setpoint=sp if len(sp) else 0.0)
 
 
 def ratio(best_mean_abs: float, b: Bounds) -> float:

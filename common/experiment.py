@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twinsync.bound import kalman_bound
+from twinsync.bound import best_twin, bounds_for_run
 from twinsync.config import RunConfig
-from twinsync.impairment import LockstepLink, Packet, delay_ticks, make_impairment
+from twinsync.impairment import LockstepLink, Packet, make_impairment
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import error_metrics, resync_time
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
@@ -62,8 +62,8 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
     the twin node receives those packets and steps to k."""
     clock = LockstepClock(cfg.plant.Ts)
-    proxy = ProxyNode(make_link(cfg).impairment, clock)
-    node = TwinNode(make_twin(arch, TwinContext.of_run(cfg, model)), clock)
+    proxy = ProxyNode(make_link(cfg).impairment, clock, cfg.twin.window)
+    node = TwinNode(make_twin(arch, TwinContext.of_run(cfg, model)), clock, cfg.twin.window)
     n = len(trace.t)
     node.start(n)
     y_twin = np.empty(n)
@@ -124,9 +124,9 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
                 beam: dict, packets_lost: int, metrics: dict[str, dict], complete: bool = True,
                 samples_expected: int | None = None) -> dict:
     """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log."""
-    plant, noise, net = config.plant, config.noise, config.network
-    bound = kalman_bound(model, noise.process_var, noise.measurement_var, delay_ticks(net.delay_s, plant.Ts))
-    return {
+    net = config.network
+    bound = bounds_for_run(config, model, n_samples=samples, prior_P0=twin_prior(config))
+    out = {
         "seed": config.seed,
         "scenario": config.scenario.name,
         "delay_s": net.delay_s,
@@ -135,12 +135,25 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
         "samples_expected": samples if samples_expected is None else samples_expected,
         "complete": complete,
         "acceleration_gain": model.acceleration_gain,
-        "true_acceleration_gain": plant.acceleration_gain,
+        "true_acceleration_gain": config.plant.acceleration_gain,
         "bound": bound.as_dict(),
         "plant": {"saturation_fraction": saturation_fraction, **beam},
         "packets_lost": packets_lost,
         "architectures": metrics,
     }
+    if metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
+        name, best = best_twin(metrics)
+        out["bound_ratio"] = {"best": name, "mean_abs": best, "ratio": bound.ratio(best), "ratio_sd": bound.ratio_sd}
+    return out
+
+
+def twin_prior(cfg: RunConfig) -> np.ndarray:
+    """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
+    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
+    from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
+
+    v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
+    return np.diag([cfg.noise.measurement_var, v0])
 
 
 def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,

@@ -168,8 +168,8 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
     return result_json(
         config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
-        packets_lost=packets_lost,
-        metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config))}, complete=complete, samples_expected=samples_expected,
+        packets_lost=packets_lost, metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config))},
+        complete=complete, samples_expected=samples_expected,
     )
 
 
@@ -193,8 +193,8 @@ def load_run(path: str | Path) -> RunData:
     expected, ended = None, False
     for _, _, o in log.messages("/control") if "/control" in log.topics else ():
         body = o.get("body") if isinstance(o, dict) else None
-        if o.get("kind") == "start" and isinstance(body, dict) and type(body.get("n")) is int:
-            expected = body["n"]
+        if o.get("kind") == "start" and expected is None and isinstance(body, dict) and type(body.get("n")) is int:
+            expected = body["n"]  # the run's own start: the first
         ended = ended or o.get("kind") == "end"
 
     def col(src: dict, key: str, dtype=float) -> np.ndarray:

@@ -54,10 +54,16 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
     b = result.get("bound")
     if b:
         lines.append(
-            f"bound (steady-state Kalman, identified model): mean|e| filtered {b['mean_abs_filtered']:.4f} m, "
-            f"predicted across {b['delay_samples']:g} samples {b['mean_abs_predicted']:.4f} m "
-            f"(vs measured {b['mean_abs_predicted_measured']:.4f} m)"
-        )
+            f"bound (c) (true model, {b['delay_s'] * 1e3:g} ms, {b['loss']:.1%} loss, from the twin's prior): mean|e| "
+            f"{b['run_mean_abs']:.4f} m over the run (steady {b['with_loss_mean_abs']:.4f} m; (a) no loss "
+            f"{b['true_mean_abs_predicted']:.4f} m; vs measured {b['run_mean_abs_measured']:.4f} m)")
+        lines.append(
+            f"bound (b) (identified model): it claims {b['mean_abs_predicted']:.4f} m, a filter on it achieves "
+            f"{b['identified_actual_mean_abs']:.4f} m on the true plant")
+    r = result.get("bound_ratio")
+    if r:
+        lines.append(f"best twin {r['best']}: {r['mean_abs']:.4f} m = {r['ratio']:.2f} x bound (c)"
+                     + (f" (one run scatters +-{r['ratio_sd']:.2f})" if "ratio_sd" in r else ""))
     if "acceleration_gain" in result:
         lines.append(f"identified acceleration gain {result['acceleration_gain']:.4f} m/s^2/rad "
                      f"(true linearisation {result.get('true_acceleration_gain', float('nan')):.4f})")

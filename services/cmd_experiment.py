@@ -42,6 +42,13 @@ def _figures(plot_dir: Path, last, result: dict) -> list[str]:
     return [str(f5), str(f6)]
 
 
+def _mean_ratio(results: list[dict]) -> dict:
+    """Best twin / bound (c) over seeds: the mean ratio, and the architecture best in most seeds."""
+    best = [r["bound_ratio"]["best"] for r in results]
+    mean = lambda key: sum(r["bound_ratio"][key] for r in results) / len(results)  # noqa: E731
+    return {"best": max(set(best), key=best.count), "mean_abs": mean("mean_abs"), "ratio": mean("ratio")}
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         base = config_from_args(args)
@@ -77,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         "mean": {"architectures": mean_over_seeds(results),
                  "acceleration_gain": sum(r["acceleration_gain"] for r in results) / len(results),
                  "true_acceleration_gain": results[0]["true_acceleration_gain"],
-                 "bound": {k: sum(r["bound"][k] for r in results) / len(results) for k in results[0]["bound"]}},
+                 "bound": {k: sum(r["bound"][k] for r in results) / len(results) for k in results[0]["bound"]},
+                 "bound_ratio": _mean_ratio(results)},
         "runs": results,
     }
     if not args.no_plots and last is not None:

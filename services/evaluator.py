@@ -73,16 +73,17 @@ def body(sh: Shell) -> int:
                 if mtype is None:
                     sh.count_bad(key, "not a twinsync key")
                 elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                    with sh.critical():
-                        cls = type(msg)
-                        log.write_json(TOPIC_OF_TYPE[cls.TYPE], *schema_for(cls), payload,
-                                       tally.log_time_ns(msg, arrival_ns), arrival_ns)
-                        if isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body):
-                            continue
-                        err = tally.record(msg, now, arrival_ns)
-                        if err is not None:
-                            log.write(ERROR_TOPIC, *schema_for(ErrorSample), to_obj(err),
-                                      tally.log_time_ns(err, arrival_ns), arrival_ns)
+                    why = tally.check(msg)
+                    if why is not None:  # well-formed but not part of this run: counted, never logged as data
+                        sh.count_bad(key, why)
+                    elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
+                        with sh.critical():
+                            log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload,
+                                           tally.log_time_ns(msg, arrival_ns), arrival_ns)
+                            err = tally.record(msg, now, arrival_ns)
+                            if err is not None:
+                                log.write(ERROR_TOPIC, *schema_for(ErrorSample), to_obj(err),
+                                          tally.log_time_ns(err, arrival_ns), arrival_ns)
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)

@@ -31,7 +31,7 @@ def body(sh: Shell) -> int:
     Ts = cfg.plant.Ts
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(make_link(cfg).impairment, clock)
+    node = ProxyNode(make_link(cfg).impairment, clock, cfg.twin.window)
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()
@@ -39,13 +39,18 @@ def body(sh: Shell) -> int:
     plant = sh.keys.plant
     net = cfg.network
     print(f"proxy: {net.model} delay {net.delay_s * 1000:g} ms, loss {net.loss:.1%}, clock {cfg.clock}", flush=True)
+    started = False
     while True:
         while (c := get(ctl, 0)) is not None:  # control first: start (a faster replay scales delays) and done
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
-            if msg.kind == "start" and sh.check_start(c[0], msg.body) and realtime:
-                clock.apply_start(msg.body, Ts)
+            if msg.kind == "start" and started:
+                sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                started = True
+                if realtime:
+                    clock.apply_start(msg.body, Ts)
             elif msg.kind == "done":
                 return 0
         timeout = 0.1

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import queue
+import re
 import signal
 import sys
 import threading
@@ -23,10 +24,13 @@ from dataclasses import dataclass, field
 import zenoh
 
 from twinsync.config import ConfigError, RunConfig
+from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
 from twinsync.sysid import IdentifiedModel
 from twinsync.wire import Control, Keys, WireError, decode, encode
 from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
+
+_NUMBER = re.compile(r"-?\d[\d.e+-]*")
 
 
 class Shutdown(Exception):
@@ -97,7 +101,8 @@ class Shell:
     interrupts: Interrupts = field(default_factory=Interrupts)
     keys: Keys = field(init=False)
     session: zenoh.Session = field(init=False)
-    bad: Counter = field(default_factory=Counter)
+    bad: Counter = field(default_factory=Counter)  # dropped messages per key
+    bad_kinds: Counter = field(default_factory=Counter)  # ... per (key, kind of reason)
     _subs: list = field(default_factory=list)
     _pubs: dict = field(default_factory=dict)
     _tokens: list = field(default_factory=list)
@@ -182,6 +187,9 @@ class Shell:
         """A run's start message: True if it carries this service's configuration; a start with another
         configuration is refused (BadInput: this service must not take part); a malformed one is counted."""
         theirs = body.get("config") if isinstance(body, dict) else None
+        if isinstance(body, dict) and (why := start_problem(body)) is not None:
+            self.count_bad(key, why)
+            return False
         if not isinstance(theirs, dict):
             self.count_bad(key, "start message without a configuration")
             return False
@@ -197,10 +205,14 @@ class Shell:
         return True
 
     def count_bad(self, key: str, why: str) -> None:
+        """Count a dropped message by key and by the kind of reason (its text without the numbers); the first
+        three of each kind, and every thousandth, get a one-line warning."""
+        kind = _NUMBER.sub("#", why)
         self.bad[key] += 1
-        n = self.bad[key]
+        self.bad_kinds[(key, kind)] += 1
+        n = self.bad_kinds[(key, kind)]
         if n <= 3 or n % 1000 == 0:
-            print(f"warning: dropped bad message #{n} on {key}: {why}", file=sys.stderr, flush=True)
+            print(f"warning: dropped bad message #{self.bad[key]} on {key}: {why}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         self._closing.set()

@@ -45,7 +45,8 @@ def body(sh: Shell) -> int:
     sh.wait_for({"evaluator"})
     plant, Ts = sh.keys.plant, cfg.plant.Ts
     lockstep = cfg.clock == "lockstep"
-    node = TwinNode(twin, LockstepClock(Ts)) if lockstep else None  # realtime: built from the start message
+    window = cfg.twin.window
+    node = TwinNode(twin, LockstepClock(Ts), window) if lockstep else None  # realtime: from the start message
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
 
     def publish(t: TwinTick) -> None:
@@ -56,9 +57,11 @@ def body(sh: Shell) -> int:
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
-            if msg.kind == "start" and sh.check_start(c[0], msg.body):
+            if msg.kind == "start" and node is not None and node.n is not None:
+                sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts))
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window)
                 node.start(int(msg.body["n"]))
             elif msg.kind == "done":
                 _report_lateness(node)
@@ -78,8 +81,6 @@ def body(sh: Shell) -> int:
                 sh.count_bad(item[0], ticks.reason)
                 continue
             for t in ticks:
-                if t.missing:  # should not happen on a reliable link: the tick was stepped empty
-                    sh.count_bad(item[0], f"frame for tick {t.k} missing")
                 publish(t)
         else:
             due = node.due()

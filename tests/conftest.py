@@ -19,3 +19,11 @@ def model_seed0():
     """The model identified on the default seed (one identification per test session)."""
     model, _ = identify()
     return model
+
+
+@pytest.fixture(scope="session")
+def model_file(tmp_path_factory, model_seed0):
+    """That model as a file (for --model)."""
+    path = tmp_path_factory.mktemp("model") / "model.json"
+    model_seed0.save(path)
+    return path

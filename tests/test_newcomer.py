@@ -17,15 +17,9 @@ from twinsync.local_loop import LocalLoop, simulate
 from twinsync.log_export import export_experiment, export_trace
 from twinsync.mcap_log import read_log
 from twinsync.table import format_table
+from twinsync.twins import ARCHITECTURES
 
 ROOT = Path(__file__).parent.parent
-
-
-@pytest.fixture(scope="module")
-def model_file(tmp_path_factory, model_seed0):
-    path = tmp_path_factory.mktemp("model") / "model.json"
-    model_seed0.save(path)
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -150,8 +144,8 @@ def test_identify_never_overwrites_a_model_silently(tmp_path):
 
 def test_arch_all_means_all_and_paper_the_three(model_file):
     r = twinsync("experiment", "--model", str(model_file), "--json", "--no-plots", "--duration", "3")
-    assert set(json.loads(r.stdout)["architectures"]) == {"controller-copy", "kalman", "kalman-nowcast",
-                                                           "pid-tracking"}
+    assert set(json.loads(r.stdout)["architectures"]) == set(ARCHITECTURES) >= {
+        "controller-copy", "kalman", "kalman-nowcast", "pid-tracking", "pid-feedforward"}
     r = twinsync("experiment", "--model", str(model_file), "--json", "--no-plots", "--duration", "3", "--arch",
                  "paper")
     assert list(json.loads(r.stdout)["architectures"]) == ["controller-copy", "kalman", "pid-tracking"]

@@ -204,22 +204,40 @@ def test_seen_indices_are_exact_and_bounded():
 
 def test_twin_node_lockstep_frames_in_tick_order():
     rec = Recorder()
-    node = TwinNode(rec, LockstepClock(Ts))
-    node.start(6)
+    node = TwinNode(rec, LockstepClock(Ts), window=3)
+    node.start(8)
     (t0,) = node.on_frame(0, [])
-    assert (t0.k, t0.newest, t0.late_ns, t0.missing) == (0, None, None, False)
+    assert (t0.k, t0.newest, t0.late_ns) == (0, None, None)
     (t1,) = node.on_frame(1, [pkt(0)])
     assert (t1.k, t1.y, t1.newest) == (1, 0.0, 0)
-    ticks = node.on_frame(4, [pkt(1), pkt(3)])  # frames 2 and 3 missing: stepped empty first
-    assert [(t.k, t.missing, t.newest) for t in ticks] == [(2, True, 0), (3, True, 0), (4, False, 3)]
-    assert rec.seen_at_step() == {0: [], 1: [0], 2: [], 3: [], 4: [1, 3]}
+    assert node.on_frame(4, [pkt(1), pkt(3)]) == []  # ahead of tick 2: held, no step
+    assert isinstance(node.on_frame(4, [pkt(2)]), Rejected)  # a second frame for a held tick
+    assert isinstance(node.on_frame(6, []), Rejected) and node.k == 2  # beyond the window: refused
+    assert [t.k for t in node.on_frame(2, [pkt(1)])] == [2]
+    ticks = node.on_frame(3, [pkt(2)])  # tick 3 lets the held tick 4 step too, in order
+    assert [(t.k, t.newest) for t in ticks] == [(3, 2), (4, 3)]
+    assert rec.seen_at_step() == {0: [], 1: [0], 2: [1], 3: [2], 4: [1, 3]}
     steps = len(rec.log)
-    for tick in (3, 4, None, 6, 99):  # past, None, beyond the run: refused, no step
+    for tick in (3, 4, None, 8, 99):  # past, None, beyond the run: refused, no step
         r = node.on_frame(tick, [pkt(2)])
-        assert isinstance(r, Rejected) and "unexpected frame tick" in r.reason
+        assert isinstance(r, Rejected) and "frame tick" in r.reason
     assert len(rec.log) == steps and node.k == 5 and not node.done
-    node.on_frame(5, [])
+    for k in (5, 6, 7):
+        node.on_frame(k, [])
     assert node.done and node.newest == 3
+
+
+def test_proxy_node_refuses_indices_outside_its_window_without_drawing_a_fate():
+    imp = FixedDelayBernoulli(np.random.default_rng(1), delay_s=0.02, loss=0.5)
+    ref = FixedDelayBernoulli(np.random.default_rng(1), delay_s=0.02, loss=0.5)
+    node = ProxyNode(imp, LockstepClock(Ts), window=10)
+    for k, hostile in [(0, None), (-1, "outside"), (1, None), (10**12, "outside"), (12, "outside"), (1, "dup"),
+                       (11, None)]:
+        r = node.on_uplink(pkt(k), k)
+        if hostile:
+            assert isinstance(r, Rejected), (k, r)
+        else:
+            assert r.fate == ref.fate(k)  # the accepted packets draw exactly the stream of a clean run
 
 
 def test_twin_node_realtime_a_late_packet_counts_at_the_next_tick():
@@ -437,3 +455,23 @@ def test_cores_reproduce_the_in_process_loop_bit_for_bit(arch):
     assert twin.done and ref_lost.any()
     assert np.array_equal(got_lost, ref_lost)
     assert np.array_equal(got_y, ref_y)
+
+
+def test_evaluator_refuses_well_formed_hostile_messages_before_they_count():
+    ev = EvaluatorNode(Ts, now=0.0)
+    assert ev.check(Control("p0", "start", {"n": "abc"})) is not None  # a mistyped start
+    assert ev.check(Control("p0", "start", {"n": 4, "Ts": -1.0})) is not None
+    start = Control("p0", "start", {"n": 4, "t0_ns": 0, "Ts": Ts})
+    assert ev.check(start) is None
+    ev.record(start, 0.0)
+    assert ev.check(start) == "a second start message"
+    hostile = [truth(-1), truth(4), truth(10**12), TwinSample("p0", "kalman", -1, 0.0, 0.1, None, 0),
+               TwinSample("p0", "kalman", 1, 0.01, 1e300, None, 0),
+               TruthSample("p0", 2, 0.02, 1e300, 0.0, 0.0, 0.1, 0.1, False)]
+    for msg in hostile:
+        assert ev.check(msg) is not None, msg
+    ok = truth(0)
+    assert ev.check(ok) is None
+    ev.record(ok, 0.1)
+    assert ev.check(truth(0)) == "duplicate TruthSample for k=0"
+    assert len(ev.truth) == 1 and ev.scored == 0  # nothing hostile was counted

@@ -17,13 +17,6 @@ from twinsync.run_log import load_run
 
 
 @pytest.fixture(scope="module")
-def model_file(tmp_path_factory, model_seed0):
-    path = tmp_path_factory.mktemp("model") / "model.json"
-    model_seed0.save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
 def recording(tmp_path_factory, model_file):
     tmp = tmp_path_factory.mktemp("rec")
     codes, _, log, _ = run_system(tmp, model_file, arch="pid-tracking", clock="lockstep", seed=5, duration=8.0)

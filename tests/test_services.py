@@ -24,14 +24,7 @@ from twinsync.run_log import load_run
 from twinsync.scenario import PAPER
 
 
-@pytest.fixture(scope="module")
-def model_file(tmp_path_factory, model_seed0):
-    path = tmp_path_factory.mktemp("model") / "model.json"
-    model_seed0.save(path)
-    return path
-
-
-@pytest.mark.parametrize("arch", ["controller-copy", "kalman", "pid-tracking", "kalman-nowcast"])
+@pytest.mark.parametrize("arch", ["controller-copy", "kalman", "pid-tracking", "kalman-nowcast", "pid-feedforward"])
 def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, model_seed0, arch):
     duration = 8.0
     codes, launcher, log, _ = run_system(tmp_path, model_file, arch=arch, clock="lockstep", seed=3,
@@ -128,14 +121,14 @@ def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, 
     assert data.counts["/plant/truth"] > 0 and data.counts["/twin"] > 0, "".join(seen) + out
 
 
-def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_file, model_seed0):
+def test_garbage_and_hostile_values_on_every_key_are_counted_and_change_nothing(tmp_path, model_file, model_seed0):
     import threading
 
     import zenoh
 
     from tests.system import SERVICES, service_argv
     from twinsync.services.launcher import Launcher, mesh_flags
-    from twinsync.wire import Keys, UplinkSample, encode
+    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, TwinSample, UplinkSample, encode
     from twinsync.zenoh_session import SessionSettings, open_session
 
     namespace = "garbage"
@@ -153,6 +146,22 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
     wrong_version["v"] = 99
     junk = [b"\x00\xffnot json", b"{}", b'{"type":"uplink"}', json.dumps(wrong_version).encode(),
             encode(UplinkSample("other-plant", 3, 0.03, 0.0, 0.0, 1))]
+    # well-formed but hostile values, each on the key it targets: indices far in the future or the past,
+    # absurd magnitudes, mistyped start bodies, a start without the run's configuration
+    hostile = [
+        (keys.truth, TruthSample("p0", -1, -0.01, 0.5, 0.0, 0.0, 0.5, 1.0, False)),
+        (keys.truth, TruthSample("p0", 10**12, 1e10, 0.5, 0.0, 0.0, 0.5, 1.0, False)),
+        (keys.truth, TruthSample("p0", 5, 0.05, 1e300, 0.0, 0.0, 1e300, 1.0, False)),
+        (keys.twin, TwinSample("p0", "kalman", -1, -0.01, 0.5, None, 1)),
+        (keys.twin, TwinSample("p0", "kalman", 7, 0.07, 1e300, 7, 1)),
+        (keys.uplink, UplinkSample("p0", -5, -0.05, 0.0, 0.5, 1)),
+        (keys.uplink, UplinkSample("p0", 10**9, 1e7, 0.0, 0.5, 1)),
+        (keys.cloud, CloudFrame("p0", 10**9, ())),
+        (keys.cloud, CloudFrame("p0", -1, ())),
+        (keys.link, LinkEvent("p0", -1, -0.01, False, 0.04, 1, 2)),
+        (keys.control("start"), Control("p0", "start", {"n": "abc"})),
+        (keys.control("start"), Control("p0", "start", {"n": 3000, "t0_ns": 1, "Ts": 0.01})),
+    ]
     stop = threading.Event()
     sent = [0]
 
@@ -164,6 +173,9 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
                     for j in junk:
                         s.put(key, j, congestion_control=zenoh.CongestionControl.BLOCK)
                         sent[0] += 1
+                for key, msg in hostile:
+                    s.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+                    sent[0] += 1
                 time.sleep(0.005)
         finally:
             s.close()
@@ -181,6 +193,9 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, model_fil
     assert "dropped bad message" in out
     ref = run_experiment(RunConfig(seed=2, scenario=PAPER.with_duration(20.0)), model_seed0, ("kalman",))
     assert evaluator_json(launcher)["architectures"] == ref.metrics
+    for reason in ("outside the run", "absurd", "outside the window", "bad sample count", "without a configuration"):
+        assert reason in out, reason  # each hostile kind was seen and refused
+    assert load_run(log).y_twin.shape == (2000,)  # and the log holds the run's samples only
     assert math.isfinite(ref.metrics["kalman"]["mean_abs_error_true"])
 
 

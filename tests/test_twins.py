@@ -4,7 +4,7 @@ import pytest
 from twinsync.impairment import Packet
 from twinsync.scenario import PAPER
 from twinsync.sysid import IdentifiedModel
-from twinsync.twins import ARCHITECTURES, TwinContext, make_twin, resolve
+from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin, resolve
 
 # an exact ZOH double integrator with K = -0.21, Ts = 0.01: b1 = b2 = K Ts^2 / 2
 DI = IdentifiedModel(Ts=0.01, a=(-2.0, 1.0), b=(-0.21e-4 / 2, -0.21e-4 / 2), c=(-1.9, 0.9), noise_var=1e-3)
@@ -12,7 +12,8 @@ DI = IdentifiedModel(Ts=0.01, a=(-2.0, 1.0), b=(-0.21e-4 / 2, -0.21e-4 / 2), c=(
 
 def test_registry_accepts_names_and_the_papers_numerals():
     assert resolve("I") == "controller-copy" and resolve("ii") == "kalman" and resolve("III") == "pid-tracking"
-    assert {"controller-copy", "kalman", "pid-tracking"} <= set(ARCHITECTURES)
+    assert resolve("III+") == "pid-feedforward" and resolve("iii+") == "pid-feedforward"
+    assert {"controller-copy", "kalman", "pid-tracking", "pid-feedforward"} <= set(ARCHITECTURES)
     with pytest.raises(ValueError, match="unknown architecture 'foo'"):
         resolve("foo")
 
@@ -25,7 +26,8 @@ def test_physical_basis_of_a_double_integrator():
 
 
 def test_kalman_twin_matches_a_hand_computed_step():
-    ctx = TwinContext(model=DI, scenario=PAPER)
+    """Oracle knowledge: the paper's Q, R and the prior P0 = diag(1e-3, 1e-4) at r0 = 0 (as before issue 8)."""
+    ctx = TwinContext.oracle_of(DI, r0=PAPER.r0)
     twin = make_twin("kalman", ctx)
     A, B, C = DI.physical()
     Q, R = np.diag([0, 5e-6]), 1e-3
@@ -52,7 +54,7 @@ def test_kalman_twin_matches_a_hand_computed_step():
 
 
 def test_kalman_bridges_a_lost_packet_predict_only():
-    ctx = TwinContext(model=DI, scenario=PAPER)
+    ctx = TwinContext.oracle_of(DI)
     a, b = make_twin("kalman", ctx), make_twin("kalman", ctx)
     for tw in (a, b):
         tw.receive(Packet(0, 0.0, 0.3, 0.05))
@@ -66,7 +68,7 @@ def test_kalman_bridges_a_lost_packet_predict_only():
 
 
 def test_nowcast_predicts_to_now():
-    ctx = TwinContext(model=DI, scenario=PAPER)
+    ctx = TwinContext(model=DI)
     plain, now = make_twin("kalman", ctx), make_twin("kalman-nowcast", ctx)
     for tw in (plain, now):
         tw.receive(Packet(0, 0.0, -0.5, 0.0))
@@ -77,7 +79,7 @@ def test_nowcast_predicts_to_now():
 
 
 def test_pid_tracking_converges_to_a_constant_reference():
-    ctx = TwinContext(model=DI, scenario=PAPER)
+    ctx = TwinContext(model=DI)
     twin = make_twin("pid-tracking", ctx)
     twin.receive(Packet(0, 0.0, 0.0, 0.7))
     ys = [twin.step(k) for k in range(1500)]
@@ -85,7 +87,7 @@ def test_pid_tracking_converges_to_a_constant_reference():
 
 
 def test_controller_copy_with_a_perfect_model_and_no_noise_copies_the_plant_input():
-    ctx = TwinContext(model=DI, scenario=PAPER)
+    ctx = TwinContext(model=DI, setpoints=SetpointSchedule.of(PAPER))
     twin = make_twin("controller-copy", ctx)
     from twinsync.controller import make_controller
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from twinsync.log_time import sample_time_ns
 from twinsync.nodes.clock import TICK_PHASE, Lateness
+from twinsync.run_start import MAX_SAMPLES, start_problem
 from twinsync.wire import (
     CloudFrame,
     Control,
@@ -27,6 +28,9 @@ from twinsync.wire import (
 )
 
 LATENESS_NODES = ("plant", "proxy", "twin")
+MAX_ABS_M = 1e6  # m: a position (true, measured or the twin's) beyond this is not a ball on a beam
+
+
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
 
 
@@ -63,7 +67,31 @@ class EvaluatorNode:
         self.ended_at: float | None = None  # monotonic s when the plant's end arrived
         self.lateness: dict[str, Lateness] = {}  # realtime: per node, how late it ran (from the messages' times)
         self.t0_ns = self.period_ns = 0
+        self._uplink_ks: set[int] = set()
+        self._link_ks: set[int] = set()
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
+
+    def check(self, msg: Message) -> str | None:
+        """Why a well-formed message cannot be part of this run (None: it can): a sample index that is negative,
+        beyond the run's n (or absurdly far before the start is known), a duplicate, an absurd magnitude, or a
+        start message with mistyped fields. A refused message must not be recorded (nor logged as data)."""
+        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
+        if isinstance(msg, Control):
+            return (start_problem(msg.body) or ("a second start message" if self.n is not None else None)
+                    if msg.kind == "start" else None)
+        if k is not None:
+            limit = self.n if self.n is not None else MAX_SAMPLES
+            if not 0 <= k < limit:
+                return f"sample index k={k} outside the run (0..{limit - 1})"
+        seen = {TruthSample: self.truth, TwinSample: self.twin, UplinkSample: self._uplink_ks,
+                LinkEvent: self._link_ks}.get(type(msg))
+        if seen is not None and k in seen:
+            return f"duplicate {type(msg).__name__} for k={k}"
+        if isinstance(msg, TruthSample) and not (abs(msg.r) <= MAX_ABS_M and abs(msg.y) <= MAX_ABS_M):
+            return f"absurd position r={msg.r:g} m, y={msg.y:g} m"
+        if isinstance(msg, TwinSample) and not abs(msg.y) <= MAX_ABS_M:
+            return f"absurd twin output y'={msg.y:g} m"
+        return None
 
     def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> ErrorSample | None:
         """Take one decoded message into the tally; the error sample of msg.k once both its truth and its twin
@@ -84,9 +112,11 @@ class EvaluatorNode:
             return self._score(msg.k)
         if isinstance(msg, LinkEvent):
             self.links += 1
+            self._link_ks.add(msg.k)
             self.lost += bool(msg.lost)
         elif isinstance(msg, UplinkSample):
             self.uplinks += 1
+            self._uplink_ks.add(msg.k)
         elif isinstance(msg, CloudFrame):
             self.frames += 1
             self.delivered += len(msg.packets)

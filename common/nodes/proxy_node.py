@@ -84,9 +84,11 @@ class _SeenIndices:
 class ProxyNode:
     """Impairment + hold queue on a clock (see the module docstring)."""
 
-    def __init__(self, impairment: Impairment, clock: Clock) -> None:
+    def __init__(self, impairment: Impairment, clock: Clock, window: int = 64) -> None:
         self.impairment = impairment
         self.clock = clock
+        self.window = window  # an uplink index may run at most this far ahead of the newest one accepted
+        self.newest = -1
         self._heap: list[tuple[int, int, int, Held]] = []  # (due, k, seq, held): seq breaks any tie
         self._seq = itertools.count()
         self._seen = _SeenIndices()
@@ -99,9 +101,12 @@ class ProxyNode:
         """Decide one uplink packet's fate at ``now`` (clock units) and hold it if delivered. ``pkt`` may carry
         ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the link event."""
         k = pkt.k
+        if not 0 <= k <= self.newest + self.window:  # hostile or broken: drawing a fate would shift the stream
+            return Rejected(f"uplink sample k={k} outside the window 0..{self.newest + self.window}")
         if not self._seen.add(k):
             self.duplicates += 1
             return Rejected(f"duplicate uplink sample k={k} (dropped, no fate drawn)")
+        self.newest = max(self.newest, k)
         fate = self.impairment.fate(k)
         self.sent += 1
         if fate.lost:

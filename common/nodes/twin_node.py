@@ -8,7 +8,6 @@ receives (:meth:`TwinNode.receive`) whatever arrives until :meth:`TwinNode.due`,
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -20,22 +19,23 @@ from twinsync.twins import Twin
 
 @dataclass(frozen=True, slots=True)
 class TwinTick:
-    """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
-    the tick ran (ns, realtime only) and whether it was stepped empty for a missing lockstep frame."""
+    """One step of the twin: its output y'_k, the newest sample index it had (None if none yet) and how late
+    the tick ran (ns, realtime only)."""
 
     k: int
     y: float
     newest: int | None
     late_ns: int | None = None
-    missing: bool = False
 
 
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
-    def __init__(self, twin: Twin, clock: Clock) -> None:
+    def __init__(self, twin: Twin, clock: Clock, window: int = 64) -> None:
         self.twin = twin
         self.clock = clock
+        self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
+        self._ahead: dict[int, tuple[Sample, ...]] = {}
         self.k = 0
         self.newest: int | None = None
         self.n: int | None = None
@@ -78,15 +78,26 @@ class TwinNode:
         return out
 
     def on_frame(self, tick: int | None, packets: Iterable[Sample]) -> list[TwinTick] | Rejected:
-        """Lockstep: one cloud frame. A frame for a past tick (or tick None, or beyond the run's n) is
-        refused without a step. A frame ahead of the next tick first steps the missing ticks empty
-        (``missing=True``: the shell reports each as an anomaly); then the frame's packets are received and
-        the twin steps to ``tick``."""
+        """Lockstep: one cloud frame; the ticks it lets the twin step (in order). A frame for the next tick is
+        received and stepped, then any held frames that follow it. A frame ahead of the next tick (within
+        ``window``) is held until its turn -- on a reliable link frames come in order, so one ahead is out of
+        place, and stepping the ticks between empty would change the run. Refused without a step: a frame for
+        a past tick, a second frame for a held tick, tick None, beyond the run's n, or beyond the window."""
         if tick is None or tick < self.k:
             return Rejected(f"unexpected frame tick {tick} (next is {self.k})")
         if self.n is not None and tick >= self.n:
             return Rejected(f"unexpected frame tick {tick} (the run has {self.n} samples)")
-        out = [dataclasses.replace(self.tick(), missing=True) for _ in range(tick - self.k)]
-        self.receive(packets)
-        out.append(self.tick())
-        return out
+        if tick > self.k:
+            if tick > self.k + self.window:
+                return Rejected(f"frame tick {tick} too far ahead (next is {self.k}, window {self.window})")
+            if tick in self._ahead:
+                return Rejected(f"a second frame for tick {tick}")
+            self._ahead[tick] = tuple(packets)
+            return []
+        out = []
+        while True:
+            self.receive(packets)
+            out.append(self.tick())
+            if self.k not in self._ahead:
+                return out
+            packets = self._ahead.pop(self.k)

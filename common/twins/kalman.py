@@ -14,21 +14,31 @@ What it knows depends on ``settings.knowledge`` (:class:`~twinsync.twins.TwinCon
   of a diffuse position prior after that sample's update::
 
       x_0|0 = [y_first, 0]                  (P11 -> infinity: the update takes the measurement whole)
-      P_0|0 = diag(r, V0),  V0 = (1 m/s)^2  (velocity: 10x the fastest the controlled ball moves on a 1 m beam,
-                                             ~0.1 m/s; the velocity prior is forgotten within ~0.3 s)
+      P_0|0 = diag(r, V0),  V0 = (1 m/s)^2  (PRIOR_VELOCITY_VAR)
 
-  Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant).
+  V0: the twin does not know that the ball starts at rest, only that it is a ball on a beam: from rest at the
+  full gear angle it reaches sqrt(2 |K| theta_max L) ~ 0.46 m/s over a 1 m beam, so 1 m/s is a prior that
+  excludes no velocity the plant can have (~2 sigma beyond the fastest) and is otherwise uninformative; the
+  data overrule it within a few tenths of a second (the velocity variance after n samples is ~ 12 r / (n^3
+  Ts^2): 0.1 (m/s)^2 after 0.1 s). Its cost is measured: over the paper's scenario, seeds 0-9, the honest
+  nowcast's mean |e| is 1.06x the bound against 1.04x for the oracle's prior at rest; a prior of (0.5 m/s)^2
+  gains 0.3 %, one of (0.1 m/s)^2 1 % (knowing "at rest" is what closes the gap).
+
+  Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant yet).
 * ``oracle``: Q = diag(0, noise.process_var), R = noise.measurement_var (the plant's true noise), prior
-  x0 = [r0, 0], P0 = diag(measurement_var, 1e-4) updated with the first sample (the behaviour before issue 8).
+  x0 = [r0, 0], P0 = diag(measurement_var, 1e-4) at sample 0, predicted to the first received sample (with
+  u = 0 rad, none received yet) and updated with it (the behaviour before issue 8, bit for bit).
 
 Packets are buffered by sample index and folded in sample order; a gap (a lost packet) is bridged predict-only
 with the last received input held. Nothing that can still be used is thrown away: a packet that arrives late or
 out of order (older than the newest folded sample, but within ``settings.window`` samples of the newest
-accepted one) rewinds the filter to the posterior (x, P) of the sample before it -- kept in a ring over the
-window -- and re-filters every buffered sample after it, so the estimate is always that of a batch filter over
-the accepted packets sorted by k (tested). Refused and counted in ``rejected`` (a Counter by reason; see
-:mod:`twinsync.twins.gate`): duplicates, packets older than the window, packets from beyond the twin's own
-future, non-finite or absurd values. ``refiltered`` counts the samples folded again after a rewind.
+accepted one: k > head - window) rewinds the filter to the posterior (x, P) of the folded sample before it --
+kept in a ring over the window, plus the newest one before the window as an anchor -- and re-filters every
+buffered sample after it, so the estimate is always that of a batch filter over the accepted packets sorted by
+k (tested, exactly). Several late packets in one tick cost one re-filter; packets in order cost none.
+Refused and counted in ``rejected`` (a Counter by reason; see :mod:`twinsync.twins.gate`): duplicates, packets
+older than the window, packets from beyond the twin's own future, non-finite or absurd values. ``refiltered``
+counts the samples folded again after a rewind.
 
 ``kalman`` outputs the estimate of the newest folded sample (the paper's observer, which lags by the network
 delay); ``kalman-nowcast`` predicts that estimate forward to the twin's "now" k with the input held.
@@ -91,7 +101,7 @@ class KalmanTwin:
         self.head = -1  # newest accepted sample index
         self.newest = -1  # newest folded sample index (the estimate's sample)
         self.u_last = 0.0  # input applied after the newest folded sample, rad
-        self.dirty: int | None = None  # oldest accepted sample not folded yet
+        self.pending: list[int] = []  # accepted samples not folded yet
         self._epoch = 0  # bumped whenever the estimate changes (keys the nowcast cache)
         self._now: tuple[int, int, np.ndarray] | None = None  # (epoch, k, x predicted to k)
 
@@ -108,17 +118,19 @@ class KalmanTwin:
             self.gate.reject("duplicate")
             return
         self.packets[k] = pkt
+        self.pending.append(k)
         if k > self.head:
             self.head = k
-        if self.dirty is None or k < self.dirty:
-            self.dirty = k
 
     # ---- filtering ---------------------------------------------------------------------------------------
     def _start(self, pkt: Packet) -> None:
-        """The first sample: the prior updated with it (oracle), or the diffuse prior's limit (honest)."""
+        """The first sample: the prior at sample 0 predicted to it (the input taken as 0 rad until one is received)
+        and updated with it (oracle, as before issue 8), or the diffuse prior's limit (honest)."""
         kf = self.kf
-        if self.oracle:
+        if self.oracle:  # the prior is at sample 0: predicted to the first sample with no input received yet
             kf.x, kf.P = self.x0.copy(), self.P0.copy()
+            for _ in range(pkt.k):
+                kf.predict(u=np.array([[0.0 - self.u0]]))
             kf.update(np.array([[pkt.y]]))
         else:
             kf.x = np.array([[pkt.y], [0.0]])  # x_0|0 = [y, 0]
@@ -126,21 +138,25 @@ class KalmanTwin:
 
     def _fold(self) -> None:
         """Fold every buffered sample from the oldest unfolded one on, in sample order (rewinding if needed)."""
-        j = self.dirty
-        if j is None:
+        if not self.pending:
             return
         kf = self.kf
-        prev = max((s for s in self.posts if s < j), default=None)  # the folded sample before j
-        if prev is None:
-            last = None  # j is the earliest sample: (re)start the filter there
-        elif prev == self.newest:
-            last, u_hold = prev, self.u_last  # in order: the filter already holds prev's posterior
-        else:
-            x, P, u_hold = self.posts[prev]
-            kf.x, kf.P = x.copy(), P.copy()
-            last = prev
-        todo = sorted(k for k in self.packets if prev is None or k > prev)
-        self.refiltered += sum(1 for k in todo if k in self.posts)
+        j = min(self.pending)
+        u_hold = self.u_last
+        if j > self.newest:  # in order: the filter already holds the newest posterior
+            last = self.newest if self.newest >= 0 else None  # None: nothing folded yet, start at j
+            todo = sorted(self.pending)
+        else:  # late: rewind to the folded sample before j and re-filter everything after it
+            prev = max((s for s in self.posts if s < j), default=None)
+            if prev is None:
+                last = None  # j is the earliest sample: restart the filter there
+            else:
+                x, P, u_hold = self.posts[prev]
+                kf.x, kf.P = x.copy(), P.copy()
+                last = prev
+            todo = sorted(k for k in self.packets if prev is None or k > prev)
+            self.refiltered += sum(1 for k in todo if k in self.posts)
+        self.pending.clear()
         for k in todo:
             pkt = self.packets[k]
             if last is None:
@@ -151,13 +167,15 @@ class KalmanTwin:
                 kf.update(np.array([[pkt.y]]))
             self.posts[k] = (kf.x.copy(), kf.P.copy(), pkt.u)
             last, u_hold = k, pkt.u
-        self.newest, self.u_last, self.dirty = last, u_hold, None
+        self.newest, self.u_last = last, u_hold
         self._epoch += 1
-        self._prune()
+        if len(self.posts) > 2 * self.window + 1:  # amortised: a full prune every window folds
+            self._prune()
 
     def _prune(self) -> None:
         """Keep the packets and posteriors within the window, and the newest posterior before it (the anchor a
-        late packet in the window re-filters from)."""
+        late packet in the window re-filters from). Only memory depends on it (the acceptance rule is fixed:
+        k > head - window), so it runs when the ring holds 2 window + 1 posteriors, leaving window + 1."""
         cut = self.head - self.window
         for k in [k for k in self.packets if k <= cut]:
             del self.packets[k]
