@@ -45,6 +45,8 @@ bench: install
 	$(PY) bench/bench_experiment.py
 	$(PY) bench/bench_services.py
 	$(PY) bench/bench_replay.py
+	$(PY) bench/bench_wire.py
+	$(PY) bench/bench_twins.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info

@@ -84,8 +84,9 @@ def record(tmp: Path, model_path: Path, duration: float, verbose: bool) -> dict:
 
 
 def data_log_time_span(log) -> tuple[int, int]:
-    """Log times (Unix ns) of the first and the last message on the data topics."""
-    times = [lt for topic in DATA_TOPICS if topic in log.topics for lt, _, _ in log.messages(topic)]
+    """Wall-clock receive times (Unix ns) of the first and the last message on the data topics: the publish
+    time (a lockstep log's log_time is the sample grid, its publish_time when the evaluator received it)."""
+    times = [pt for topic in DATA_TOPICS if topic in log.topics for _, pt, _ in log.messages(topic)]
     return min(times), max(times)
 
 

@@ -79,8 +79,9 @@ def plant_to_evaluator_phase(log) -> dict:
     """Plant's first sample (its send time) to the evaluator's last data message (receive time), in s."""
     up = log.messages("/plant/uplink")
     truth = log.messages("/plant/truth")
-    first = min(o["sent_ns"] for _, _, o in up) if up else min(lt for lt, _, _ in truth)
-    last = max(lt for topic in ("/plant/truth", "/twin", "/link", "/cloud") for lt, _, _ in log.messages(topic))
+    first = min(o["sent_ns"] for _, _, o in up) if up else min(pt for _, pt, _ in truth)
+    # wall-clock receive times: publish_time (in lockstep, log_time is the sample grid)
+    last = max(pt for topic in ("/plant/truth", "/twin", "/link", "/cloud") for _, pt, _ in log.messages(topic))
     return {"start_ns": first, "end_ns": last, "seconds": (last - first) / 1e9}
 
 

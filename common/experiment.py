@@ -111,12 +111,14 @@ class ExperimentResult:
     runs: dict[str, TwinRun]
     metrics: dict[str, dict]
 
-    def to_json(self) -> dict:
+    def to_json(self, archs: tuple[str, ...] | None = None) -> dict:
+        """The result object (``twinsync experiment --json``), of every architecture run or only ``archs``."""
+        metrics = self.metrics if archs is None else {a: self.metrics[resolve(a)] for a in archs}
         return result_json(
             config=self.config, model=self.model, samples=len(self.trace.t),
             saturation_fraction=self.trace.saturation_fraction,
             beam=self.trace.beam, packets_lost=int(next(iter(self.runs.values())).lost.sum()) if self.runs else 0,
-            metrics=self.metrics,
+            metrics=metrics,
         )
 
 

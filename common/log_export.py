@@ -124,8 +124,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     meta = _meta(cfg, name, clock, meta_overrides)
     plant = meta.config.plant_id
     n = len(trace.t)
-    summary = result.to_json()
-    summary["architectures"] = {name: summary["architectures"][name]}
+    summary = result.to_json((name,))
     path = Path(path)
     link = make_link(cfg)
     latest: int | None = None

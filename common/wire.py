@@ -1,28 +1,34 @@
-"""The wire: Zenoh key expressions, message dataclasses, their JSON encoding and JSON Schemas.
+"""The wire: Zenoh key expressions, message types, their JSON encoding and JSON Schemas.
 
 Every message on the wire is one UTF-8 JSON object with a ``"type"`` field naming the message
-(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"control"``), a schema version ``"v"``
-(:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON because Foxglove plots
-jsonschema-encoded JSON directly, it is self-describing, and Python's float repr round-trips float64
-exactly (bit-identical replays rely on that). NaN and infinities are rejected at both ends.
+(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"control"``, ``"uplink_batch"``), a
+schema version ``"v"`` (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON because Foxglove plots
+jsonschema-encoded JSON directly and it is self-describing; floats are written in the shortest form that reads
+back as the same float64 (bit-identical replays rely on that). NaN and infinities are rejected at both ends.
 
-Decoding validates strictly (missing, extra and mistyped fields, bool is not int, int is accepted for
-float) with one validator per dataclass, built once at import from the dataclass fields.
+The messages are frozen :class:`msgspec.Struct` types, tagged by ``"type"``, unknown fields forbidden: msgspec
+encodes, decodes and validates them and generates their JSON Schemas. Decoding is strict (missing, extra and
+mistyped fields, bool is not int, int is accepted for float, a missing or other ``v``). Encoding is checked by the
+same decoder: the message is encoded, decoded back and compared, so :func:`encode` only ever emits what
+:func:`decode` accepts (a NaN, which msgspec would write as ``null``, or a bool in an int field is refused; numpy
+scalars and ints in float fields are written as the plain int/float the decoder returns). A Control's free body is
+written by the standard library's JSON, as it was before msgspec.
 
 Times: ``t`` is s since run start (sample time ``k * Ts``); ``*_ns`` are Unix-epoch ns (``time.time_ns()``).
 """
 
-from __future__ import annotations
-
-import dataclasses
+import enum
 import json
-import math
 import operator
-import types
+import re
 import typing
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar, overload
+from collections.abc import Iterable
+from dataclasses import dataclass
+from functools import cache
+from typing import Annotated, Any, ClassVar, TypeVar, overload
+
+import msgspec
+from msgspec import Meta
 
 WIRE_VERSION = 1
 """Schema version carried in every top-level message as ``v``."""
@@ -105,137 +111,194 @@ class Keys:
         return f"{self.prefix}/alive/*"
 
 
-def _f(doc: str, **kwargs: Any) -> Any:
-    """A dataclass field documented (with units) for the JSON Schema."""
-    return field(metadata={"doc": doc}, **kwargs)
+# ---------------------------------------------------------------------------------------------------
+# Field types. A float field is bounded by +-max float64: msgspec.convert (behind from_obj) then refuses NaN and
+# infinities too (a JSON payload cannot carry them anyway); the bounds are left out of the published schemas.
+
+_FMAX = 1.7976931348623157e308
+_Float = Annotated[float, Meta(ge=-_FMAX, le=_FMAX)]
 
 
-_V_DOC = f"wire schema version (always {WIRE_VERSION})"
-_PLANT_DOC = "plant id"
-_K_DOC = "sample index (0-based)"
-_T_DOC = "sample time, s since run start"
+class _Version(enum.IntEnum):
+    """The ``v`` of a message built without one: equal to (and hashing as) :data:`WIRE_VERSION` and encoded as it,
+    but a distinct object. msgspec fills a missing field in with its default; :func:`decode` tells a payload that
+    lacks ``v`` by this object and refuses it."""
+
+    DEFAULT = WIRE_VERSION
+    __repr__ = int.__repr__
 
 
-@dataclass(frozen=True, slots=True)
-class UplinkSample:
+_DEFAULT_V = _Version.DEFAULT
+
+
+def _doc(tp: Any, doc: str) -> Any:
+    return Annotated[tp, Meta(description=doc)]
+
+
+_V = _doc(int, f"wire schema version (always {WIRE_VERSION})")
+_Plant = _doc(str, "plant id")
+_K = _doc(int, "sample index (0-based)")
+_T = _doc(_Float, "sample time, s since run start")
+_U = _doc(_Float, "input: servo gear angle command, rad")
+_Y = _doc(_Float, "measured ball position, m")
+_SentNs = _doc(int, "time the plant sent the sample, Unix ns")
+
+
+# gc=False: instances hold only scalars and tuples of such structs (no reference cycles possible), so the cyclic
+# garbage collector need not track them; Control (a free dict body) and UplinkBatch keep gc on.
+class _Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", gc=False):
+    """Base of the top-level messages (``TYPE`` is the ``"type"`` tag)."""
+
+    TYPE: ClassVar[str]
+
+
+class UplinkSample(_Message, tag="uplink"):
     """Plant -> proxy: one sample as the plant sends it (input and measured output)."""
 
-    TYPE: ClassVar[str] = "uplink"
-    plant: str = _f(_PLANT_DOC)
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    u: float = _f("input: servo gear angle command, rad")
-    y: float = _f("measured ball position, m")
-    sent_ns: int = _f("time the plant sent the sample, Unix ns")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    k: _K
+    t: _T
+    u: _U
+    y: _Y
+    sent_ns: _SentNs
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class TruthSample:
+class TruthSample(_Message, tag="truth"):
     """Plant -> evaluator: ground truth of one sample."""
 
-    TYPE: ClassVar[str] = "truth"
-    plant: str = _f(_PLANT_DOC)
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    r: float = _f("true ball position, m")
-    rdot: float = _f("true ball velocity, m/s")
-    u: float = _f("input: servo gear angle command, rad")
-    y: float = _f("measured ball position, m")
-    setpoint: float = _f("position setpoint, m")
-    off_beam: bool = _f("ball is beyond either end of the beam")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    k: _K
+    t: _T
+    r: _doc(_Float, "true ball position, m")
+    rdot: _doc(_Float, "true ball velocity, m/s")
+    u: _U
+    y: _Y
+    setpoint: _doc(_Float, "position setpoint, m")
+    off_beam: _doc(bool, "ball is beyond either end of the beam")
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class Delivered:
+class Delivered(msgspec.Struct, frozen=True, forbid_unknown_fields=True, gc=False):
     """One packet the proxy delivered to the twin (an element of :class:`CloudFrame`, no type/v)."""
 
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    u: float = _f("input: servo gear angle command, rad")
-    y: float = _f("measured ball position, m")
-    sent_ns: int = _f("time the plant sent the sample, Unix ns")
-    arrival_ns: int = _f("time the packet is delivered (after the link delay), Unix ns")
+    k: _K
+    t: _T
+    u: _U
+    y: _Y
+    sent_ns: _SentNs
+    arrival_ns: _doc(int, "time the packet is delivered (after the link delay), Unix ns")
 
 
-@dataclass(frozen=True, slots=True)
-class CloudFrame:
+class CloudFrame(_Message, tag="cloud"):
     """Proxy -> twin. Lockstep: one frame per tick (``tick`` = sample index, packets possibly empty);
     real time: one frame per delivered packet with ``tick=None``."""
 
-    TYPE: ClassVar[str] = "cloud"
-    plant: str = _f(_PLANT_DOC)
-    tick: int | None = _f("lockstep tick (sample index), null in real time")
-    packets: tuple[Delivered, ...] = _f("packets delivered at this tick, oldest first")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    tick: _doc(int | None, "lockstep tick (sample index), null in real time")
+    packets: _doc(tuple[Delivered, ...], "packets delivered at this tick, oldest first")
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class LinkEvent:
+class LinkEvent(_Message, tag="link"):
     """Proxy -> evaluator: the fate of one uplink packet on the impaired cloud link."""
 
-    TYPE: ClassVar[str] = "link"
-    plant: str = _f(_PLANT_DOC)
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    lost: bool = _f("packet dropped by the link model")
-    delay_s: float = _f("link delay drawn for the packet, s")
-    sent_ns: int = _f("time the plant sent the sample, Unix ns")
-    arrival_ns: int | None = _f("time the packet is delivered, Unix ns; null if lost")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    k: _K
+    t: _T
+    lost: _doc(bool, "packet dropped by the link model")
+    delay_s: _doc(_Float, "link delay drawn for the packet, s")
+    sent_ns: _SentNs
+    arrival_ns: _doc(int | None, "time the packet is delivered, Unix ns; null if lost")
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class TwinSample:
+class TwinSample(_Message, tag="twin"):
     """Twin -> evaluator: the twin's output y' for one sample."""
 
-    TYPE: ClassVar[str] = "twin"
-    plant: str = _f(_PLANT_DOC)
-    arch: str = _f("twin architecture name")
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    y: float = _f("twin output y' (estimated ball position), m")
-    latest_k: int | None = _f("newest plant sample index the twin had, null if none yet")
-    sent_ns: int = _f("time the twin sent the sample, Unix ns")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    arch: _doc(str, "twin architecture name")
+    k: _K
+    t: _T
+    y: _doc(_Float, "twin output y' (estimated ball position), m")
+    latest_k: _doc(int | None, "newest plant sample index the twin had, null if none yet")
+    sent_ns: _doc(int, "time the twin sent the sample, Unix ns")
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class ErrorSample:
+class ErrorSample(_Message, tag="error"):
     """Evaluator (logged, not published): the synchronization error of one sample, e = y - y'."""
 
-    TYPE: ClassVar[str] = "error"
-    plant: str = _f(_PLANT_DOC)
-    k: int = _f(_K_DOC)
-    t: float = _f(_T_DOC)
-    e_true: float = _f("true position minus twin output, m")
-    e_measured: float = _f("measured position minus twin output, m")
-    band: float = _f("2 % of |true position|, m (the settling band)")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    k: _K
+    t: _T
+    e_true: _doc(_Float, "true position minus twin output, m")
+    e_measured: _doc(_Float, "measured position minus twin output, m")
+    band: _doc(_Float, "2 % of |true position|, m (the settling band)")
+    v: _V = _DEFAULT_V
 
 
-@dataclass(frozen=True, slots=True)
-class Control:
+class Control(_Message, tag="control", gc=True):
     """Run control (start / end / done); ``body`` is a free JSON object."""
 
-    TYPE: ClassVar[str] = "control"
-    plant: str = _f(_PLANT_DOC)
-    kind: str = _f("control kind, e.g. start, end, done")
-    body: dict[str, Any] = _f("free JSON object")
-    v: int = _f(_V_DOC, default=WIRE_VERSION)
+    plant: _Plant
+    kind: _doc(str, "control kind, e.g. start, end, done")
+    body: _doc(dict[str, Any], "free JSON object")
+    v: _V = _DEFAULT_V
 
 
-Message = UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | Control
+_COLUMNS = ("plants", "k", "t", "u", "y", "sent_ns")
+
+
+class UplinkBatch(_Message, tag="uplink_batch", gc=True):
+    """Plant(s) -> proxy: many uplink samples in one frame, column-wise (sample i is element i of every column).
+
+    For a fleet (many plants' samples of one tick) or a run of one plant's samples: one message instead of many.
+    :meth:`of` builds one from :class:`UplinkSample` messages, :meth:`samples` gives them back."""
+
+    plants: _doc(tuple[str, ...], "plant id of each sample")
+    k: _doc(tuple[int, ...], "sample index of each sample (0-based)")
+    t: _doc(tuple[_Float, ...], "sample time of each sample, s since run start")
+    u: _doc(tuple[_Float, ...], "input of each sample: servo gear angle command, rad")
+    y: _doc(tuple[_Float, ...], "measured ball position of each sample, m")
+    sent_ns: _doc(tuple[int, ...], "time the plant sent each sample, Unix ns")
+    v: _V = _DEFAULT_V
+
+    def __post_init__(self) -> None:
+        # Columns given as lists or arrays are kept as tuples (hashable, equal to what decode returns).
+        for name in _COLUMNS:
+            col = getattr(self, name)
+            if type(col) is not tuple:
+                msgspec.structs.force_setattr(self, name, tuple(col))
+        n = len(self.plants)
+        if any(len(getattr(self, name)) != n for name in _COLUMNS):
+            sizes = ", ".join(f"{name} {len(getattr(self, name))}" for name in _COLUMNS)
+            raise ValueError(f"columns of unequal length ({sizes})")
+
+    @classmethod
+    def of(cls, samples: Iterable[UplinkSample]) -> "UplinkBatch":
+        """The batch of these samples, in order."""
+        s = tuple(samples)
+        return cls(tuple(x.plant for x in s), tuple(x.k for x in s), tuple(x.t for x in s), tuple(x.u for x in s),
+                   tuple(x.y for x in s), tuple(x.sent_ns for x in s))
+
+    def samples(self) -> tuple[UplinkSample, ...]:
+        """The batch as one :class:`UplinkSample` per sample."""
+        return tuple(UplinkSample(*row) for row in zip(self.plants, self.k, self.t, self.u, self.y, self.sent_ns,
+                                                      strict=True))
+
+
+Message = UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | Control | UplinkBatch
 MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
-                                   Control)
-M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, Control)
+                                   Control, UplinkBatch)
+M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, Control, UplinkBatch)
+
+for _cls in MESSAGE_TYPES:
+    _cls.TYPE = _cls.__struct_config__.tag
+_BY_TYPE: dict[str, type] = {c.TYPE: c for c in MESSAGE_TYPES}
 
 # ---------------------------------------------------------------------------------------------------
-# Per-class codecs, built once from the dataclass fields.
-
-_Check = Callable[[Any, str], Any]  # (value, "where") -> validated value, raises WireError
-_Conv = Callable[[Any, str], Any]  # (value, "where") -> JSON-ready value, raises ValueError
+# Codec
 
 
 def _tname(x: Any) -> str:
@@ -245,253 +308,208 @@ def _tname(x: Any) -> str:
     return t.__name__ if t.__module__ == "builtins" else f"{t.__module__}.{t.__qualname__}"
 
 
-def _chk_int(x: Any, where: str) -> int:
-    if type(x) is int:
-        return x
-    raise WireError(f"{where} must be int, got {_tname(x)}")
-
-
-def _chk_float(x: Any, where: str) -> float:
-    if type(x) is float:
-        if x - x == 0.0:  # finite
-            return x
-        raise WireError(f"{where} is not finite ({x})")
-    if type(x) is int:
-        try:
-            return float(x)
-        except OverflowError:
-            raise WireError(f"{where} is out of float range") from None
-    raise WireError(f"{where} must be float, got {_tname(x)}")
-
-
-def _chk_str(x: Any, where: str) -> str:
-    if type(x) is str:
-        return x
-    raise WireError(f"{where} must be str, got {_tname(x)}")
-
-
-def _chk_bool(x: Any, where: str) -> bool:
-    if type(x) is bool:
-        return x
-    raise WireError(f"{where} must be bool, got {_tname(x)}")
-
-
-def _chk_dict(x: Any, where: str) -> dict[str, Any]:
-    if type(x) is dict:
-        return x
-    raise WireError(f"{where} must be a JSON object, got {_tname(x)}")
-
-
-def _chk_optional(inner: _Check) -> _Check:
-    def chk(x: Any, where: str) -> Any:
-        return None if x is None else inner(x, where)
-
-    return chk
-
-
-def _conv_int(x: Any, where: str) -> int:
-    if type(x) is int:
-        return x
-    if isinstance(x, bool):
-        raise ValueError(f"{where} must be int, got bool")
+def _enc_hook(x: Any) -> Any:
+    """What msgspec does not encode itself (numpy scalars, int and float subclasses, other numbers) as the plain
+    value; whether it suits its field is the decoder's call, in :func:`encode`."""
+    if getattr(x, "shape", None) == () and hasattr(x, "item"):  # a numpy scalar
+        return x.item()
+    for plain in (float, int, str):
+        if isinstance(x, plain):
+            return plain(x)
     try:
-        return operator.index(x)  # numpy integers
+        return operator.index(x)
     except TypeError:
-        raise ValueError(f"{where} must be int, got {_tname(x)}") from None
+        pass
+    if hasattr(x, "__float__"):
+        return float(x)
+    raise TypeError(f"{_tname(x)} is not a JSON value")
 
 
-def _conv_float(x: Any, where: str) -> float:
-    if type(x) is not float:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) and not hasattr(x, "__float__"):
-            raise ValueError(f"{where} must be float, got {_tname(x)}")
-        x = float(x)
-    if not math.isfinite(x):
-        raise ValueError(f"{where} is not finite ({x})")
-    return x
+_UNION = typing.Union[MESSAGE_TYPES]  # noqa: UP007 (the union of a tuple of types)
+_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+_DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(c) for c in MESSAGE_TYPES}
+_ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
+_JSON = msgspec.json.Decoder()  # any JSON value, as builtins
+_BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
+_EMPTY = msgspec.Raw(b"{}")
 
 
-def _conv_str(x: Any, where: str) -> str:
-    if type(x) is str:
-        return x
-    raise ValueError(f"{where} must be str, got {_tname(x)}")
+def _encode_control(msg: Control, dec: msgspec.json.Decoder) -> bytes:
+    """A Control's free body is written by the standard library's JSON (as before msgspec: it refuses NaN and
+    values that are not JSON, takes tuples and int keys); its other fields are checked by decoding them back."""
+    body = msg.body
+    if not isinstance(body, dict):
+        raise ValueError(f"control message: field 'body' must be a dict, got {_tname(body)}")
+    try:
+        raw = msgspec.Raw(_BODY_JSON.encode(body).encode("utf-8"))
+    except (TypeError, ValueError, RecursionError) as e:
+        raise ValueError(f"control message is not encodable as JSON: {e}") from None
+    dec.decode(_ENCODER.encode(msgspec.structs.replace(msg, body=_EMPTY)))
+    return _ENCODER.encode(msgspec.structs.replace(msg, body=raw))
 
 
-def _conv_bool(x: Any, where: str) -> bool:
-    if type(x) is not bool and getattr(getattr(x, "dtype", None), "kind", None) == "b":  # numpy bool
-        x = bool(x)
-    if type(x) is bool:
-        return x
-    raise ValueError(f"{where} must be bool, got {_tname(x)}")
+# msgspec's validation errors, "<what>[ - at `$<path>`]"; a path is .field, [index] or [...] (a dict value).
+_ERROR = re.compile(r"(?P<what>.*?)(?: - at `\$(?P<path>[^`]*)`)?", re.DOTALL)
+_SEGMENT = re.compile(r"\.(\w+)|\[(\d+|\.\.\.)\]")
+_EXPECTED = re.compile(r"Expected `(?P<t>[^`]+)`(?:, got `(?P<got>[^`]+)`)?.*", re.DOTALL)
+_A = {"object": "a JSON object", "array": "a JSON array", "int | null": "int"}
+_PLURAL = {"object": "JSON objects", "array": "JSON arrays", "int | null": "int"}
+_GOT = {"object": "dict", "array": "list"}  # msgspec's names of JSON values, as Python's
 
 
-def _conv_dict(x: Any, where: str) -> dict[str, Any]:
-    if not isinstance(x, dict):
-        raise ValueError(f"{where} must be a dict, got {_tname(x)}")
-    return x
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
 
 
-def _conv_optional(inner: _Conv) -> _Conv:
-    def conv(x: Any, where: str) -> Any:
-        return None if x is None else inner(x, where)
-
-    return conv
+def _is_struct(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, msgspec.Struct)
 
 
-@dataclass(frozen=True)
-class _Codec:
-    cls: type
-    name: str  # "uplink message" / "Delivered"
-    names: tuple[str, ...]
-    name_set: frozenset[str]
-    checks: tuple[tuple[str, _Check, str], ...]  # (field, checker, "where" for error messages)
-    convs: tuple[tuple[str, _Conv, str], ...]
-    schemas: tuple[tuple[str, dict[str, Any]], ...]
-
-    def from_obj(self, d: dict[str, Any], ignore: frozenset[str] = frozenset()) -> Any:
-        vals: dict[str, Any] = {}
-        for fname, chk, where in self.checks:
-            try:
-                x = d[fname]
-            except KeyError:
-                raise WireError(f"{self.name}: missing field {fname!r}") from None
-            vals[fname] = chk(x, where)
-        if len(d) != len(self.checks) + len(ignore):
-            extra = sorted(set(d) - self.name_set - ignore)
-            raise WireError(f"{self.name}: unexpected field(s) {', '.join(map(repr, extra))}")
-        return self.cls(**vals)
-
-    def to_obj(self, msg: Any) -> dict[str, Any]:
-        return {fname: conv(getattr(msg, fname), where) for fname, conv, where in self.convs}
-
-
-_SCALARS: dict[Any, tuple[_Check, _Conv, dict[str, Any]]] = {
-    int: (_chk_int, _conv_int, {"type": "integer"}),
-    float: (_chk_float, _conv_float, {"type": "number"}),
-    str: (_chk_str, _conv_str, {"type": "string"}),
-    bool: (_chk_bool, _conv_bool, {"type": "boolean"}),
-}
-
-
-def _field_codec(hint: Any, doc: str) -> tuple[_Check, _Conv, dict[str, Any]]:
-    if hint in _SCALARS:
-        chk, conv, sch = _SCALARS[hint]
-        return chk, conv, {**sch, "description": doc}
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (types.UnionType, typing.Union) and len(args) == 2 and type(None) in args:
-        (inner,) = [a for a in args if a is not type(None)]
-        chk, conv, sch = _SCALARS[inner]
-        return _chk_optional(chk), _conv_optional(conv), {"type": [sch["type"], "null"], "description": doc}
-    if origin is dict or hint is dict:
-        return _chk_dict, _conv_dict, {"type": "object", "description": doc}
-    if origin is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
-        sub = _build_codec(args[0], args[0].__name__)
-
-        def chk(x: Any, where: str) -> tuple[Any, ...]:
-            if type(x) is not list:
-                raise WireError(f"{where} must be a JSON array, got {_tname(x)}")
-            out = []
-            for e in x:
-                if type(e) is not dict:
-                    raise WireError(f"{where} elements must be JSON objects, got {_tname(e)}")
-                out.append(sub.from_obj(e))
-            return tuple(out)
-
-        def conv(x: Any, where: str) -> list[dict[str, Any]]:
-            if not isinstance(x, (tuple, list)):
-                raise ValueError(f"{where} must be a tuple, got {_tname(x)}")
-            out = []
-            for e in x:
-                if not isinstance(e, sub.cls):
-                    raise ValueError(f"{where} elements must be {sub.cls.__name__}, got {_tname(e)}")
-                out.append(sub.to_obj(e))
-            return out
-
-        return chk, conv, {"type": "array", "description": doc, "items": _object_schema(sub, {})}
-    raise TypeError(f"unsupported wire field type {hint!r}")
-
-
-def _build_codec(cls: type, name: str) -> _Codec:
-    hints = typing.get_type_hints(cls)
-    checks, convs, schemas = [], [], []
-    for f in dataclasses.fields(cls):
-        chk, conv, sch = _field_codec(hints[f.name], f.metadata.get("doc", ""))
-        where = f"{name}: field {f.name!r}"
-        checks.append((f.name, chk, where))
-        convs.append((f.name, conv, where))
-        schemas.append((f.name, sch))
-    names = tuple(n for n, _, _ in checks)
-    return _Codec(cls, name, names, frozenset(names), tuple(checks), tuple(convs), tuple(schemas))
-
-
-def _object_schema(codec: _Codec, head: dict[str, Any]) -> dict[str, Any]:
-    props = {**head, **dict(codec.schemas)}
-    return {
-        "type": "object",
-        "title": codec.cls.__name__,
-        "description": (codec.cls.__doc__ or "").split("\n")[0].strip(),
-        "properties": props,
-        "required": list(props),
-        "additionalProperties": False,
-    }
-
-
-_CODECS: dict[type, _Codec] = {c: _build_codec(c, f"{c.TYPE} message") for c in MESSAGE_TYPES}
-_BY_TYPE: dict[str, _Codec] = {c.TYPE: _CODECS[c] for c in MESSAGE_TYPES}
-_TYPE_AND_V = frozenset({"type"})
+def _explain(error: str, root: Any, cls: type) -> str:
+    """A msgspec validation error of a ``cls`` message as one line naming the message (or nested struct), the
+    field and what is wrong; ``root`` is what was validated (the message, or the JSON value), to look values up."""
+    m = _ERROR.fullmatch(error)
+    what = m["what"] if m else error
+    owner, tp, value = f"{cls.TYPE} message", cls, root
+    field: str | None = None
+    element: str | None = None
+    for name, index in _SEGMENT.findall((m["path"] if m else None) or ""):
+        if name:
+            if _is_struct(tp) and tp is not cls:
+                owner = tp.__name__
+            field, element = name, None
+            tp = _hints(tp).get(name) if _is_struct(tp) else None
+            value = value.get(name) if isinstance(value, dict) else getattr(value, name, None)
+        else:
+            element = index
+            args = typing.get_args(tp) if typing.get_origin(tp) in (tuple, list) else ()
+            tp = args[0] if args else None
+            ok = index.isdigit() and isinstance(value, (list, tuple)) and int(index) < len(value)
+            value = value[int(index)] if ok else None
+    where = f"{owner}: field {field!r}" if field else owner
+    if what.startswith(("Object missing required field", "Object contains unknown field")):
+        here = tp.__name__ if _is_struct(tp) and tp is not cls else f"{cls.TYPE} message"
+        if what.startswith("Object missing"):
+            return f"{here}: missing field {what.split('`')[1]!r}"
+        known = set(tp.__struct_fields__) if _is_struct(tp) else set()
+        if _is_struct(tp) and tp.__struct_config__.tag_field:
+            known.add(tp.__struct_config__.tag_field)
+        extra = sorted(set(value) - known) if isinstance(value, dict) and set(value) - known else \
+            [what.split("`")[1]]
+        return f"{here}: unexpected field(s) {', '.join(map(repr, extra))}"
+    # NaN (which msgspec writes as null) or an infinity in a float field
+    non_finite = tp is float and isinstance(value, float) and value - value != 0.0
+    if what.startswith("Number out of range"):
+        if tp is int:
+            return f"{where} must be int, got float"
+        if element == "...":
+            return f"{where} holds a number out of float range"
+        return f"{where} is not finite ({value if non_finite else 'out of float range'})"
+    e = _EXPECTED.fullmatch(what)
+    if e is None:
+        return f"{where}: {what}"
+    t, got = e["t"], e["got"]
+    if non_finite:
+        return f"{where} elements must be finite, got {value}" if element else f"{where} is not finite ({value})"
+    got = _GOT.get(got, got) if got else _tname(value)
+    if element and element != "...":
+        return f"{where} elements must be {_PLURAL.get(t, t)}, got {got}"
+    return f"{where} must be {_A.get(t, t)}, got {got}"
 
 
 def _reject_constant(name: str) -> Any:
     raise WireError(f"payload is not JSON: non-finite number {name}")
 
 
-_DECODER = json.JSONDecoder(parse_constant=_reject_constant)
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+def _syntax_error(payload: Any, error: msgspec.DecodeError) -> WireError:
+    """The WireError of a payload that is not (UTF-8) JSON, in the words of the standard library's reader."""
+    try:
+        text = bytes(payload).decode("utf-8")
+    except UnicodeDecodeError as u:
+        return WireError(f"payload is not UTF-8 ({u.reason} at byte {u.start})")
+    try:
+        json.loads(text, parse_constant=_reject_constant)
+    except WireError as w:
+        return w
+    except json.JSONDecodeError as j:
+        return WireError(f"payload is not JSON ({j.msg} at line {j.lineno} column {j.colno})")
+    except RecursionError:
+        return WireError("payload is not JSON we accept (nested too deeply)")
+    return WireError(f"payload is not JSON ({str(error).removeprefix('JSON is malformed: ')})")
+
+
+def _decode_error(payload: Any, error: str, expected: type | None, obj: Any = msgspec.UNSET) -> WireError:
+    """The WireError of a payload (or JSON value ``obj``) that failed validation, checked in the order the
+    reader needs: an object, its type, the expected type, the version, then the fields."""
+    if obj is msgspec.UNSET:
+        try:
+            obj = json.loads(bytes(payload))  # this path only: reads 1e999 as inf, to name it
+        except (ValueError, RecursionError):
+            return WireError(f"payload is not a valid message ({error})")
+    if type(obj) is not dict:
+        return WireError(f"payload is not a JSON object (got {_tname(obj)})")
+    if "type" not in obj:
+        return WireError("message has no 'type' field")
+    tname = obj["type"]
+    cls = _BY_TYPE.get(tname) if type(tname) is str else None
+    if cls is None:
+        return WireError(f"unknown message type {tname!r}")
+    if expected is not None and cls is not expected:
+        return WireError(f"expected a {getattr(expected, 'TYPE', getattr(expected, '__name__', expected))} "
+                         f"message, got {tname}")
+    v = obj.get("v")
+    if v is None:
+        return WireError(f"{tname} message: missing field 'v'")
+    if v != WIRE_VERSION or type(v) is not int:
+        return WireError(f"unsupported wire version {v!r} (expected {WIRE_VERSION})")
+    return WireError(_explain(error, obj, cls))
+
+
+def _refused(msg: Any, expected: type | None) -> WireError:
+    """The WireError of a message that decoded but is not acceptable (the version; the expected type)."""
+    if msg.v is _DEFAULT_V:
+        return WireError(f"{msg.TYPE} message: missing field 'v'")
+    if msg.v != WIRE_VERSION:
+        return WireError(f"unsupported wire version {msg.v!r} (expected {WIRE_VERSION})")
+    return WireError(f"expected a {getattr(expected, 'TYPE', getattr(expected, '__name__', expected))} message, "
+                     f"got {msg.TYPE}")
+
 
 # ---------------------------------------------------------------------------------------------------
 # Public API
 
 
-def to_obj(msg: Message) -> dict[str, Any]:
-    """The JSON object of ``msg`` (``{"type": ..., "v": ..., fields...}``); ValueError if not encodable."""
-    codec = _CODECS.get(type(msg))
-    if codec is None:
+def encode(msg: Message | ErrorSample) -> bytes:
+    """UTF-8 JSON of ``msg``. ValueError on NaN/inf or a mistyped field.
+
+    Checked by decoding it back with the strict decoder; what is written is what the decoder returned (plain ints
+    and floats: ``1.0`` for an int in a float field, numpy scalars as Python's)."""
+    cls = type(msg)
+    dec = _DECODERS.get(cls)
+    if dec is None:
         raise ValueError(f"not a wire message: {_tname(msg)}")
-    return {"type": codec.cls.TYPE, **codec.to_obj(msg)}
-
-
-def encode(msg: Message) -> bytes:
-    """UTF-8 JSON of ``msg``. ValueError on NaN/inf or a mistyped field."""
-    obj = to_obj(msg)
     try:
-        return _ENCODER.encode(obj).encode("utf-8")
-    except (TypeError, ValueError) as e:  # only a Control body can get here
-        raise ValueError(f"{obj['type']} message is not encodable as JSON: {e}") from None
+        if cls is Control:
+            return _encode_control(msg, dec)
+        back = dec.decode(_ENCODER.encode(msg))
+    except msgspec.ValidationError as e:
+        raise ValueError(_explain(str(e), msg, cls)) from None
+    except (TypeError, OverflowError, UnicodeEncodeError) as e:
+        raise ValueError(f"{cls.TYPE} message is not encodable as JSON: {e}") from None
+    if back != msg:  # e.g. NaN in an int-or-null field (written as null)
+        for name in cls.__struct_fields__:
+            a, b = getattr(msg, name), getattr(back, name)
+            if a != b and not (type(a) is list and tuple(a) == b):
+                raise ValueError(f"{cls.TYPE} message: field {name!r} does not survive the wire ({a!r} is read "
+                                 f"back as {b!r})")
+    return _ENCODER.encode(back)
 
 
-@overload
-def from_obj(obj: Any, expected: type[M]) -> M: ...
-@overload
-def from_obj(obj: Any, expected: None = None) -> Message: ...
-def from_obj(obj: Any, expected: type | None = None) -> Any:
-    """Validate a decoded JSON value and build its message; WireError naming the problem."""
-    if type(obj) is not dict:
-        raise WireError(f"payload is not a JSON object (got {_tname(obj)})")
-    try:
-        tname = obj["type"]
-    except KeyError:
-        raise WireError("message has no 'type' field") from None
-    codec = _BY_TYPE.get(tname) if type(tname) is str else None
-    if codec is None:
-        raise WireError(f"unknown message type {tname!r}")
-    if expected is not None and codec.cls is not expected:
-        exp = getattr(expected, "TYPE", getattr(expected, "__name__", str(expected)))
-        raise WireError(f"expected a {exp} message, got {tname}")
-    v = obj.get("v", None)
-    if v is None:
-        raise WireError(f"{codec.name}: missing field 'v'")
-    if v != WIRE_VERSION or type(v) is not int:
-        raise WireError(f"unsupported wire version {v!r} (expected {WIRE_VERSION})")
-    return codec.from_obj(obj, _TYPE_AND_V)
+def to_obj(msg: Message | ErrorSample) -> dict[str, Any]:
+    """The JSON object of ``msg`` (``{"type": ..., fields..., "v": ...}``), as :func:`encode` writes it (what goes
+    into an MCAP log); ValueError if not encodable."""
+    return _JSON.decode(encode(msg))
 
 
 @overload
@@ -500,24 +518,47 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M: ...
 def decode(payload: bytes | bytearray | memoryview, expected: None = None) -> Message: ...
 def decode(payload: bytes | bytearray | memoryview, expected: type | None = None) -> Any:
     """Parse and validate one payload; ``expected`` restricts the message class. Raises WireError."""
+    if isinstance(payload, str):
+        raise WireError("payload must be bytes, got str")
     try:
-        text = payload.decode("utf-8") if type(payload) is bytes else bytes(payload).decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise WireError(f"payload is not UTF-8 ({e.reason} at byte {e.start})") from None
-    except (TypeError, AttributeError):
-        raise WireError(f"payload must be bytes, got {_tname(payload)}") from None
-    try:
-        obj = _DECODER.decode(text)
-    except json.JSONDecodeError as e:
-        raise WireError(f"payload is not JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+        msg = _DECODERS.get(expected, _ANY_MESSAGE).decode(payload)
+    except msgspec.ValidationError as e:
+        raise _decode_error(payload, str(e), expected) from None
+    except msgspec.DecodeError as e:
+        raise _syntax_error(payload, e) from None
     except RecursionError:
         raise WireError("payload is not JSON we accept (nested too deeply)") from None
-    return from_obj(obj, expected)
+    except TypeError:
+        raise WireError(f"payload must be bytes, got {_tname(payload)}") from None
+    v = msg.v
+    if v != WIRE_VERSION or v is _DEFAULT_V or (expected is not None and type(msg) is not expected):
+        raise _refused(msg, expected)
+    return msg
+
+
+@overload
+def from_obj(obj: Any, expected: type[M]) -> M: ...
+@overload
+def from_obj(obj: Any, expected: None = None) -> Message: ...
+def from_obj(obj: Any, expected: type | None = None) -> Any:
+    """Validate a decoded JSON value (e.g. a message read back from an MCAP log) and build its message, as
+    :func:`decode` does a payload; WireError naming the problem."""
+    if type(obj) is not dict:
+        raise WireError(f"payload is not a JSON object (got {_tname(obj)})")
+    try:
+        msg = msgspec.convert(obj, expected if expected in _DECODERS else _UNION)
+    except msgspec.ValidationError as e:
+        raise _decode_error(None, str(e), expected, obj) from None
+    except RecursionError:
+        raise WireError("message is nested too deeply") from None
+    if msg.v is _DEFAULT_V or msg.v != WIRE_VERSION or (expected is not None and type(msg) is not expected):
+        raise _refused(msg, expected)
+    return msg
 
 
 def message_type(cls: type) -> str:
     """The ``"type"`` string of a message class."""
-    if cls not in _CODECS:
+    if cls not in _DECODERS:
         raise ValueError(f"not a wire message class: {cls!r}")
     return cls.TYPE
 
@@ -528,15 +569,49 @@ def schema_name(cls: type) -> str:
     return f"twinsync.{cls.__name__}"
 
 
+_KEY_ORDER = ("$schema", "type", "title", "description", "items", "properties", "required", "additionalProperties",
+              "const")
+
+
+def _tidy(node: Any, defs: dict[str, Any]) -> Any:
+    """msgspec's schema node, self-contained: references inlined, ``anyOf`` of plain types as a type list, the
+    float bounds dropped, a struct's description cut to its docstring's first line, keys in a fixed order."""
+    if isinstance(node, list):
+        return [_tidy(x, defs) for x in node]
+    if not isinstance(node, dict):
+        return node
+    if "$ref" in node:
+        return _tidy({**defs[node["$ref"].rsplit("/", 1)[1]], **{k: v for k, v in node.items() if k != "$ref"}},
+                     defs)
+    out = {k: _tidy(v, defs) for k, v in node.items() if k not in ("minimum", "maximum") or abs(v) != _FMAX}
+    alts = out.get("anyOf")
+    if alts and all(set(a) == {"type"} and isinstance(a["type"], str) for a in alts):
+        del out["anyOf"]
+        out["type"] = [a["type"] for a in alts]
+    if out.get("type") == "object" and "title" in out:
+        out["description"] = out.get("description", "").split("\n")[0].strip()
+    rank = {k: i for i, k in enumerate(_KEY_ORDER)}
+    return dict(sorted(out.items(), key=lambda kv: rank.get(kv[0], len(rank))))
+
+
+@cache
+def _schema(cls: type) -> dict[str, Any]:
+    gen = msgspec.json.schema(cls)
+    s = _tidy(gen["$defs"][cls.__name__], gen["$defs"])
+    props = s["properties"]
+    props["type"] = {"type": "string", "const": cls.TYPE, "description": "message type"}
+    props["v"] = {**props["v"], "const": WIRE_VERSION}
+    props["v"].pop("default", None)
+    s["required"] = list(props)  # v too: a message without one is refused
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", **s}
+
+
 def json_schema(cls: type) -> dict[str, Any]:
-    """JSON Schema (draft 2020-12) of one top-level message class; descriptions carry units."""
-    codec = _CODECS.get(cls)
-    if codec is None:
-        raise ValueError(f"not a wire message class: {cls!r}")
-    head = {"type": {"type": "string", "const": cls.TYPE, "description": "message type"}}
-    schema = _object_schema(codec, head)
-    schema["properties"]["v"] = {**schema["properties"]["v"], "const": WIRE_VERSION}
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
+    """JSON Schema (draft 2020-12) of one top-level message class: one self-contained ``"type": "object"`` schema
+    (what Foxglove needs to plot the fields), generated by msgspec; descriptions carry units."""
+    message_type(cls)
+    s = _schema(cls)
+    return {**s, "properties": dict(s["properties"]), "required": list(s["required"])}
 
 
 __all__ = [
@@ -544,12 +619,14 @@ __all__ = [
     "Control",
     "CloudFrame",
     "Delivered",
+    "ErrorSample",
     "Keys",
     "LinkEvent",
     "MESSAGE_TYPES",
     "Message",
     "TruthSample",
     "TwinSample",
+    "UplinkBatch",
     "UplinkSample",
     "WireError",
     "check_id",

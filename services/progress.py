@@ -35,7 +35,7 @@ class Progress:
 
             self._bar = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                                      TimeElapsedColumn(), TextColumn("{task.fields[status]}"),
-                                     console=Console(file=self.stream), transient=False)
+                                     console=Console(file=self.stream, force_terminal=True), transient=False)
             self._bar.start()
             self._task = self._bar.add_task(self.description, total=self.total, status="")
         return self

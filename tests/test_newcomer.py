@@ -216,3 +216,49 @@ def test_figures_never_overwrite_another_run(tmp_path, model_file):
 def test_readme_says_how_to_reach_the_command():
     text = (ROOT / "README.md").read_text()
     assert ".venv/bin/twinsync" in text and "source .venv/bin/activate" in text
+
+
+def test_progress_is_one_line_in_place_on_a_terminal_and_few_plain_lines_when_piped():
+    import io
+
+    from twinsync.services.progress import Progress
+
+    piped = io.StringIO()
+    with Progress("samples", total=5000, stream=piped, live=False, min_interval_s=3600) as bar:
+        for i in range(0, 5001, 100):
+            bar.update(i, status=f"mean|e| {i}")
+        bar.print("plant    | a line of other output\n")
+    lines = piped.getvalue().splitlines()
+    assert lines[0] == "samples 0/5000 | mean|e| 0" and lines[-2:] == [
+        "samples 5000/5000 | mean|e| 5000", "plant    | a line of other output"]
+    assert len(lines) == 3  # the first, the last (finished), the other line: not one per update
+    tty = io.StringIO()
+    with Progress("samples", total=5000, stream=tty, live=True) as bar:
+        for i in range(0, 5001, 100):
+            bar.update(i)
+    out = tty.getvalue()
+    assert "5000/5000" in out and "\x1b[" in out  # rich redraws the line in place (cursor control)
+    assert out.count("\n") < 10
+
+
+def test_identification_shows_progress(tmp_path):
+    r = twinsync("identify", "--duration", "60", "-o", str(tmp_path / "m.json"))
+    assert r.returncode == 0, r.stderr
+    assert "identifying" in r.stderr and "6000/6000" in r.stderr
+
+
+def test_the_python_api_in_five_lines(tmp_path):
+    code = f"""
+import sys
+import twinsync
+assert "scipy" not in sys.modules  # import twinsync is light
+cfg = twinsync.load_config("{ROOT / 'configs' / 'beam-2m.toml'}", {{"scenario.duration_s": 5.0}})
+res = twinsync.run(cfg, ("kalman",))
+print(res.trace.t.shape[0], res.metrics["kalman"]["mean_abs_error_true"] < 0.05, res.trace.beam["samples_off_beam"])
+twinsync.plots.plot_outputs("{tmp_path / 'fig5.png'}", res.trace.t, res.trace.r,
+                            {{a: r.y_twin for a, r in res.runs.items()}})
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["500", "True", "0"]
+    assert (tmp_path / "fig5.png").stat().st_size > 10_000

@@ -36,9 +36,7 @@ def logs(experiment, tmp_path_factory) -> dict[str, Path]:
 
 
 def expected_result(experiment, arch: str) -> dict:
-    res = experiment.to_json()
-    res["architectures"] = {arch: res["architectures"][arch]}
-    return res
+    return experiment.to_json((arch,))
 
 
 # ---- the export ---------------------------------------------------------------------------------------------
@@ -128,7 +126,7 @@ def test_report_table_for_one_log(experiment, logs):
     m = experiment.metrics["kalman"]
     assert f"{m['mean_abs_error_true']:.4f} m" in row and f"{m['settling_time_robust_s']:.2f} s" in row
     assert "0.0193 m" in row  # the paper's figure beside ours
-    assert any(ln.startswith("bound (steady-state Kalman") for ln in lines)
+    assert any(ln.startswith("bound (c) (true model") for ln in lines)
 
 
 def test_report_several_logs(experiment, logs, tmp_path):

@@ -1,32 +1,42 @@
-"""Tests of common.wire: keys, encode/decode round trips, strict validation, JSON Schemas."""
+"""Tests of common.wire: keys, encode/decode round trips, strict validation, JSON Schemas; the msgspec wire against
+the old hand-written codec's output (tests/wire_golden.json, made by
+``.venv/bin/python bench/bench_wire.py --write-golden tests/wire_golden.json`` from bench/_old_wire.py)."""
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 import sys
+from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from twinsync import wire
 from twinsync.wire import (
     MESSAGE_TYPES,
     WIRE_VERSION,
     CloudFrame,
     Control,
     Delivered,
+    ErrorSample,
     Keys,
     LinkEvent,
     TruthSample,
     TwinSample,
+    UplinkBatch,
     UplinkSample,
     WireError,
     decode,
     encode,
+    from_obj,
     json_schema,
     schema_name,
+    to_obj,
 )
 
 finite = st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=True)
@@ -49,7 +59,10 @@ def _samples() -> list:
         LinkEvent("p0", 4, 0.04, False, 0.02, 5, 9),
         TwinSample("p0", "kf", 5, 0.05, 0.21, None, 77),
         TwinSample("p0", "kf", 5, 0.05, 0.21, 4, 77),
+        ErrorSample("p0", 5, 0.05, 1.23e-05, -4.5e-06, 0.004),
         Control("p0", "end", {"reason": "done", "n": [1, 2.5, None]}),
+        UplinkBatch(("p0", "p1"), (5, 5), (0.05, 0.05), (0.1, -0.2), (0.25, 0.5), (10, 11)),
+        UplinkBatch((), (), (), (), (), ()),
     ]
 
 
@@ -275,3 +288,267 @@ def test_json_schema_types_and_units() -> None:
     assert json_schema(TruthSample)["properties"]["off_beam"]["type"] == "boolean"
     with pytest.raises(ValueError):
         json_schema(Delivered)
+    assert json_schema(UplinkBatch)["properties"]["y"] == {
+        "type": "array", "description": "measured ball position of each sample, m", "items": {"type": "number"}}
+
+
+def _walk(node: Any) -> list:
+    if isinstance(node, dict):
+        return [node, *(x for v in node.values() for x in _walk(v))]
+    if isinstance(node, list):
+        return [x for v in node for x in _walk(v)]
+    return []
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_json_schema_is_self_contained_and_a_fresh_copy(cls: type) -> None:
+    s = json_schema(cls)
+    assert not [n for n in _walk(s) if "$ref" in n or "$defs" in n or "anyOf" in n]  # Foxglove: one object schema
+    assert not [n for n in _walk(s) if "minimum" in n or "maximum" in n]  # the finiteness bounds stay internal
+    s["title"] = "x"
+    s["properties"].clear()
+    s["required"].clear()
+    assert json_schema(cls)["title"] == cls.__name__ and json_schema(cls)["required"][0] == "type"
+
+
+# ------------------------------------------------------------------------- the old wire (golden file)
+
+_GOLDEN = json.loads((Path(__file__).parent / "wire_golden.json").read_text(encoding="utf-8"))
+# Floats the old codec wrote in Python's repr and msgspec in its own shortest form ("1e-05" / "0.00001",
+# "1e+16" / "1e16"): the same float64, spelled differently. Every other message is byte-identical.
+_FLOAT_SPELLING = {"uplink-extremes", "uplink-exponents", "uplink-large", "cloud-one", "twin-unicode-arch", "error"}
+_NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def _build(cls_name: str, args: list) -> Any:
+    args = list(args)
+    if cls_name == "CloudFrame":
+        args[2] = tuple(Delivered(*p) for p in args[2])
+    return getattr(wire, cls_name)(*args)
+
+
+def _same_but_float_spelling(a: bytes, b: bytes) -> bool:
+    """Equal bytes but for the spelling of numbers, which must be the same float64 (bit for bit) or int."""
+    if _NUMBER.split(a) != _NUMBER.split(b):
+        return False
+    def spelt_as_float(tok: bytes) -> bool:
+        return any(c in tok for c in b".eE")
+
+    for x, y in zip(_NUMBER.findall(a), _NUMBER.findall(b), strict=True):
+        if x != y and not (spelt_as_float(x) and spelt_as_float(y) and _bits(float(x)) == _bits(float(y))):
+            return False
+    return True
+
+
+def test_same_but_float_spelling() -> None:
+    assert _same_but_float_spelling(b'{"a":1e-05,"b":"x1"}', b'{"a":0.00001,"b":"x1"}')
+    assert not _same_but_float_spelling(b'{"a":1e-05}', b'{"a":1e-06}')
+    assert not _same_but_float_spelling(b'{"a":0.0}', b'{"a":-0.0}')
+    assert not _same_but_float_spelling(b'{"a":1}', b'{"a":1.0}')
+    assert not _same_but_float_spelling(b'{"a":1}', b'{"b":1}')
+
+
+@pytest.mark.parametrize("case", _GOLDEN["messages"], ids=lambda c: c["id"])
+def test_encode_matches_the_old_wire(case: dict) -> None:
+    msg = _build(case["cls"], case["args"])
+    old = case["wire"].encode("utf-8")
+    new = encode(msg)
+    assert json.loads(new) == json.loads(old) == case["obj"] == to_obj(msg)
+    assert _same_but_float_spelling(new, old)
+    if case["id"] not in _FLOAT_SPELLING:
+        assert new == old
+    assert decode(old) == msg and decode(old, type(msg)) == msg
+    assert encode(decode(old)) == new  # one spelling per float64
+
+
+@pytest.mark.parametrize("name", sorted(_GOLDEN["schemas"]))
+def test_json_schema_matches_the_old_one(name: str) -> None:
+    # the same schema, key order included (the MCAP schema record is its json.dumps)
+    assert json.dumps(json_schema(getattr(wire, name))) == json.dumps(_GOLDEN["schemas"][name])
+
+
+def test_field_order_unchanged() -> None:
+    for name, fields in _GOLDEN["fields"].items():
+        assert getattr(wire, name).__struct_fields__ == tuple(fields)
+    assert UplinkSample("p0", 1, 0.5, 0.1, 0.2, 7) == UplinkSample(plant="p0", k=1, t=0.5, u=0.1, y=0.2, sent_ns=7, v=1)
+
+
+# Payloads the old decoder accepted and the new one refuses on purpose.
+_STRICTER = {
+    "ok-duplicate-key-bad-first": "field 'y' must be float, got str",  # msgspec validates every occurrence of a key
+    "ok-body-1e999": "field 'body' holds a number out of float range",  # an infinity, in a Control body too
+}
+
+
+def _payload(case: dict) -> bytes:
+    return case["payload"].encode("utf-8") if "payload" in case else bytes.fromhex(case["payload_hex"])
+
+
+@pytest.mark.parametrize("case", _GOLDEN["payloads"], ids=lambda c: c["id"])
+def test_decode_verdicts_match_the_old_wire(case: dict) -> None:
+    payload = _payload(case)
+    expected = getattr(wire, case["expected"]) if case["expected"] else None
+    if "refused" in case:
+        with pytest.raises(WireError) as e:
+            decode(payload, expected)
+        assert str(e.value) == case["refused"]  # the same one-line message
+    elif case["id"] in _STRICTER:
+        with pytest.raises(WireError, match=re.escape(_STRICTER[case["id"]])):
+            decode(payload, expected)
+    else:
+        assert json.dumps(to_obj(decode(payload, expected))) == json.dumps(case["accepted"])  # -0.0 is not 0.0
+
+
+@pytest.mark.parametrize("case", [c for c in _GOLDEN["payloads"] if c["id"] not in _STRICTER
+                                  and "payload" in c and not c.get("refused", "").startswith("payload is not JSON")],
+                         ids=lambda c: c["id"])
+def test_from_obj_verdicts_match_the_old_wire(case: dict) -> None:
+    obj = json.loads(case["payload"])  # as an MCAP reader has it: 1e999 is inf here
+    expected = getattr(wire, case["expected"]) if case["expected"] else None
+    if "refused" in case:
+        with pytest.raises(WireError) as e:
+            from_obj(obj, expected)
+        assert str(e.value) == case["refused"]
+    else:
+        assert json.dumps(to_obj(from_obj(obj, expected))) == json.dumps(case["accepted"])
+
+
+# ------------------------------------------------------------------------------ msgspec specifics
+
+
+def test_v_defaults_but_a_payload_must_carry_it() -> None:
+    m = UplinkSample("p0", 1, 0.0, 0.0, 0.0, 0)
+    assert m.v == WIRE_VERSION and repr(m).endswith("v=1)") and json.loads(encode(m))["v"] == 1
+    back = decode(encode(m))
+    assert back == m and hash(back) == hash(m) and type(back.v) is int
+    with pytest.raises(WireError, match=r"^unsupported wire version 2 \(expected 1\)$"):
+        decode(encode(UplinkSample("p0", 1, 0.0, 0.0, 0.0, 0, v=2)))
+    obj = json.loads(encode(m))
+    del obj["v"]
+    with pytest.raises(WireError, match="^uplink message: missing field 'v'$"):
+        from_obj(obj)
+
+
+def test_messages_are_frozen_hashable_values() -> None:
+    import pickle
+
+    import msgspec
+
+    m = CloudFrame("p0", 3, (Delivered(3, 0.03, 0.1, 0.2, 1, 2),))
+    with pytest.raises(AttributeError):
+        m.tick = 4  # type: ignore[misc]
+    assert {m: 1}[decode(encode(m))] == 1
+    assert pickle.loads(pickle.dumps(m)) == m
+    assert msgspec.structs.replace(m, tick=4).tick == 4 and m.tick == 3
+    assert UplinkSample.TYPE == "uplink" and {c.TYPE for c in MESSAGE_TYPES} == {
+        "uplink", "truth", "cloud", "link", "twin", "error", "control", "uplink_batch"}
+    with pytest.raises(TypeError):
+        hash(Control("p0", "end", {}))  # a dict body, as with the dataclasses
+
+
+def test_encode_is_checked_by_the_decoder() -> None:
+    # what the decoder would refuse or read back differently is refused at encode
+    with pytest.raises(ValueError, match="'latest_k' does not survive the wire"):
+        encode(TwinSample("p0", "kf", 1, 0.0, 0.0, math.nan, 0))  # type: ignore[arg-type]  (NaN would be null)
+    with pytest.raises(ValueError, match="'packets' does not survive the wire"):
+        encode(CloudFrame("p0", 1, ({"k": 1, "t": 0.0, "u": 0.0, "y": 0.0, "sent_ns": 1, "arrival_ns": 2},)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="Delivered: field 'y' is not finite"):
+        encode(CloudFrame("p0", 1, (Delivered(1, 0.0, 0.0, math.inf, 1, 2),)))
+    with pytest.raises(ValueError, match="'plant' must be str, got int"):
+        encode(UplinkSample(3, 0, 0.0, 0.0, 0.0, 0))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="not a wire message: twinsync.wire.Delivered"):
+        encode(Delivered(1, 0.0, 0.0, 0.0, 1, 2))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="not encodable"):
+        encode(UplinkSample("p0", 0, object(), 0.0, 0.0, 0))  # type: ignore[arg-type]
+    # a list for the tuple is fine; ints in float fields are written as floats
+    d = Delivered(1, 0, 1, 2, 3, 4)  # type: ignore[arg-type]
+    assert encode(CloudFrame("p0", 1, [d])) == encode(CloudFrame("p0", 1, (d,)))  # type: ignore[arg-type]
+    assert b'"t":0.0,"u":1.0,"y":2.0' in encode(CloudFrame("p0", 1, (d,)))
+
+
+def test_control_body_is_written_as_the_standard_library_does() -> None:
+    m = Control("p0", "x", {"a": (1, 2), 1: "b", "f": 1e-05, "s": "é\n"})  # type: ignore[dict-item]
+    assert encode(m) == b'{"type":"control","plant":"p0","kind":"x","body":{"a":[1,2],"1":"b","f":1e-05,' \
+                        b'"s":"\xc3\xa9\\n"},"v":1}'
+    assert to_obj(m)["body"] == {"a": [1, 2], "1": "b", "f": 1e-05, "s": "é\n"}
+    for bad in ({"s": {1}}, {"b": b"x"}, {"n": [1, math.nan]}):
+        with pytest.raises(ValueError, match="control message is not encodable as JSON"):
+            encode(Control("p0", "x", bad))
+    with pytest.raises(ValueError, match="'body' must be a dict, got list"):
+        encode(Control("p0", "x", []))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="^control message: field 'kind' must be str, got int$"):
+        encode(Control("p0", 3, {}))  # type: ignore[arg-type]
+
+
+def test_decode_refuses_non_bytes_and_deep_nesting() -> None:
+    with pytest.raises(WireError, match="^payload must be bytes, got str$"):
+        decode(encode(UplinkSample("p0", 1, 0.0, 0.0, 0.0, 0)).decode())  # type: ignore[arg-type]
+    with pytest.raises(WireError, match="^payload must be bytes, got int$"):
+        decode(3)  # type: ignore[arg-type]
+    deep = b'{"type":"control","plant":"p0","kind":"x","body":{"a":' + b"[" * 100_000 + b"]" * 100_000 + b'},"v":1}'
+    with pytest.raises(WireError, match="nested too deeply"):
+        decode(deep)
+
+
+def test_from_obj_refuses_non_finite_and_other_types() -> None:
+    obj = json.loads(json.dumps(to_obj(UplinkSample("p0", 1, 0.0, 0.0, 0.0, 0))).replace('"y": 0.0', '"y": NaN'))
+    with pytest.raises(WireError, match="^uplink message: field 'y' is not finite \\(nan\\)$"):
+        from_obj(obj)
+    with pytest.raises(WireError, match="expected a truth message, got uplink"):
+        from_obj(to_obj(UplinkSample("p0", 1, 0.0, 0.0, 0.0, 0)), TruthSample)
+    with pytest.raises(WireError, match="not a JSON object"):
+        from_obj([1])
+    m = TwinSample("p0", "kf", 5, 0.05, 0.21, None, 77)
+    assert from_obj(to_obj(m), TwinSample) == m
+
+
+@pytest.mark.parametrize("msg", _samples(), ids=lambda m: type(m).__name__)
+def test_to_obj_is_the_wire_json(msg: Any) -> None:
+    assert to_obj(msg) == json.loads(encode(msg))
+    assert list(to_obj(msg))[0] == "type" and list(to_obj(msg))[-1] == "v"
+
+
+# ------------------------------------------------------------------------------------ UplinkBatch
+
+
+def test_uplink_batch_of_samples_and_back() -> None:
+    samples = [UplinkSample(f"p{i}", 10, 0.1, 0.01 * i, 0.2 + i, 100 + i) for i in range(4)]
+    b = UplinkBatch.of(samples)
+    assert b.plants == ("p0", "p1", "p2", "p3") and b.k == (10,) * 4 and b.samples() == tuple(samples)
+    obj = json.loads(encode(b))
+    assert obj["type"] == "uplink_batch" and obj["y"] == [0.2, 1.2, 2.2, 3.2] and obj["v"] == WIRE_VERSION
+    assert decode(encode(b)) == b and decode(encode(b), UplinkBatch) == b and hash(decode(encode(b))) == hash(b)
+    assert UplinkBatch.of([]).samples() == ()
+
+
+def test_uplink_batch_columns_from_lists_and_arrays() -> None:
+    np = pytest.importorskip("numpy")
+    b = UplinkBatch(["a", "b"], np.arange(2), np.array([0.0, 0.01]), [0.5, 1], np.zeros(2), [1, 2])  # type: ignore[arg-type]
+    assert all(type(getattr(b, c)) is tuple for c in ("plants", "k", "t", "u", "y", "sent_ns"))
+    back = decode(encode(b), UplinkBatch)
+    assert back == b and back.u == (0.5, 1.0) and type(back.k[0]) is int
+    assert encode(back) == encode(b)
+
+
+def test_uplink_batch_refuses_unequal_columns_and_bad_elements() -> None:
+    with pytest.raises(ValueError, match=r"columns of unequal length \(plants 2, k 1,"):
+        UplinkBatch(("a", "b"), (1,), (0.0,), (0.0,), (0.0,), (1,))
+    good = json.loads(encode(UplinkBatch(("a", "b"), (1, 1), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (1, 2))))
+    short = {**good, "y": [0.0]}
+    with pytest.raises(WireError, match=r"^uplink_batch message: columns of unequal length \(.*y 1"):
+        _dec(short)
+    with pytest.raises(WireError, match="^uplink_batch message: field 'k' elements must be int, got bool$"):
+        _dec({**good, "k": [1, True]})
+    with pytest.raises(WireError, match="^uplink_batch message: field 'y' must be a JSON array, got dict$"):
+        _dec({**good, "y": {}})
+    with pytest.raises(ValueError, match="^uplink_batch message: field 'y' elements must be finite, got nan$"):
+        encode(UplinkBatch(("a",), (1,), (0.0,), (0.0,), (math.nan,), (1,)))
+
+
+@given(st.lists(st.tuples(st.text(min_size=1, max_size=8), kk, finite, finite, finite, ns), max_size=20))
+def test_uplink_batch_roundtrip_bit_identical(rows: list) -> None:
+    b = UplinkBatch.of(UplinkSample(*r) for r in rows)
+    back = decode(encode(b), UplinkBatch)
+    assert back == b
+    for col in ("t", "u", "y"):
+        assert [_bits(x) for x in getattr(back, col)] == [_bits(x) for x in getattr(b, col)]

@@ -128,7 +128,7 @@ class Twin(Protocol):
 #: so naming and listing architectures (CLI help, config checks) costs no numerical imports.
 ARCHITECTURES: dict[str, str] = {"controller-copy": "controller_copy", "kalman": "kalman",
                                  "kalman-nowcast": "kalman", "pid-tracking": "pid_tracking",
-                                 "pid-feedforward": "pid_tracking"}
+                                 "pid-feedforward": "pid_tracking", "ukf": "ukf"}
 REGISTRY: dict[str, Callable[[TwinContext], Twin]] = {}
 ALIASES = {"I": "controller-copy", "II": "kalman", "III": "pid-tracking", "III+": "pid-feedforward",
            "1": "controller-copy", "2": "kalman", "3": "pid-tracking", "3+": "pid-feedforward"}
