@@ -57,7 +57,8 @@ def main() -> int:
             ba.append(res["bound"]["true_mean_abs_predicted"])
             ratio.append(res["bound_ratio"]["ratio"])
         n = len(bc)
-        print(f"\n### {path.name} ({n} seeds{'; ' + str(len(refused)) + ' identifications refused' if refused else ''})")
+        refusals = f"; {len(refused)} identifications refused" if refused else ""
+        print(f"\n### {path.name} ({n} seeds{refusals})")
         resync = any("resync_time_s" in r[0] for r in rows.values() if r)
         head = "| architecture | mean\\|e\\| true (m) | settle robust (s, settled) |" + (" re-sync (s, re-synced) |"
                                                                                        if resync else "")
