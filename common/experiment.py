@@ -16,7 +16,7 @@ import numpy as np
 
 from twinsync.bound import best_twin, bounds_for_run
 from twinsync.config import RunConfig
-from twinsync.impairment import LockstepLink, Packet, make_impairment
+from twinsync.impairment import Impairment, Packet, make_impairment
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import error_metrics, resync_time
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
@@ -32,11 +32,10 @@ PAPER_RESULTS: dict[str, dict] = {
 }
 
 
-def make_link(cfg: RunConfig) -> LockstepLink:
-    """The run's uplink impairment on sample ticks, from the run seed's ``link`` stream."""
+def uplink_impairment(cfg: RunConfig) -> Impairment:
+    """The run's uplink impairment model, drawing from the run seed's ``link`` stream."""
     net = cfg.network
-    imp = make_impairment(net.model, rng_for(cfg.seed, "link"), delay_s=net.delay_s, loss=net.loss)
-    return LockstepLink(imp, cfg.plant.Ts)
+    return make_impairment(net.model, rng_for(cfg.seed, "link"), delay_s=net.delay_s, loss=net.loss)
 
 
 def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
@@ -62,7 +61,7 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
     the twin node receives those packets and steps to k."""
     clock = LockstepClock(cfg.plant.Ts)
-    proxy = ProxyNode(make_link(cfg).impairment, clock, cfg.twin.window)
+    proxy = ProxyNode(uplink_impairment(cfg), clock, cfg.twin.window)
     node = TwinNode(make_twin(arch, TwinContext.of_run(cfg, model)), clock, cfg.twin.window)
     n = len(trace.t)
     node.start(n)

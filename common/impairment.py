@@ -2,7 +2,7 @@
 
 An impairment model decides each packet's fate -- lost, or delivered after ``delay_s`` seconds -- from a
 seeded generator, one packet at a time in send order. The proxy service applies the fate on its clock
-(wall time, or sample ticks in lockstep); :class:`LockstepLink` is the in-process, tick-based shell.
+(wall time, or sample ticks in lockstep) through :class:`twinsync.nodes.ProxyNode`.
 Models are picked by name from :data:`IMPAIRMENTS`.
 """
 
@@ -76,7 +76,9 @@ def delay_ticks(delay_s: float, Ts: float) -> int:
 
 @dataclass
 class LockstepLink:
-    """Tick-based shell around an impairment: ``send`` at the sample's tick, ``deliver(k)`` at tick k."""
+    """Tick-based shell around an impairment: ``send`` at the sample's tick, ``deliver(k)`` at tick k -- the
+    lockstep link's semantics in a dozen lines, kept as the reference the node cores are tested against (runs
+    use :class:`twinsync.nodes.ProxyNode` on a lockstep clock)."""
 
     impairment: Impairment
     Ts: float

@@ -7,9 +7,10 @@ end, ``run``/``model``/``versions``/``summary`` metadata); :func:`export_trace` 
 
 Timestamps are Unix ns on the sample grid, ``t0_ns + k * Ts``, with a few microseconds between the stages of one
 tick (plant -> link -> cloud -> twin -> evaluator) so that log-time order is the lockstep order. The link is
-re-run from the experiment's seed (``make_link(cfg)``), which reproduces the packet fates the twin saw; a mismatch
-with the recorded losses raises ``ValueError``. Chunks are closed every ``chunk_period_s`` of *sample* time
-(not wall time), so the files are multi-chunk like live logs and their layout does not depend on the machine.
+re-run from the experiment's seed (the same proxy node as the run's), which reproduces the packet fates the twin
+saw; a mismatch with the recorded losses raises ``ValueError``. Chunks are closed every ``chunk_period_s`` of
+*sample* time (not wall time), so the files are multi-chunk like live logs and their layout does not depend on
+the machine.
 """
 
 from __future__ import annotations
@@ -19,11 +20,12 @@ import time
 from pathlib import Path
 
 from twinsync.config import RunConfig
-from twinsync.experiment import ExperimentResult, make_link, versions
+from twinsync.experiment import ExperimentResult, uplink_impairment, versions
 from twinsync.impairment import Packet
 from twinsync.local_loop import PlantTrace
 from twinsync.log_time import STAGE_OFFSET_NS
 from twinsync.mcap_log import RunLogWriter
+from twinsync.nodes import LockstepClock, ProxyNode
 from twinsync.run_log import TOPICS, RunMeta, open_run_log, schema_for
 from twinsync.sysid import IdentifiedModel
 from twinsync.twins import resolve
@@ -126,7 +128,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     n = len(trace.t)
     summary = result.to_json((name,))
     path = Path(path)
-    link = make_link(cfg)
+    proxy = ProxyNode(uplink_impairment(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
     latest: int | None = None
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:
         log = _Log(w, cfg.plant.Ts, t0_ns, chunk_period_s)
@@ -136,13 +138,14 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
             ns = log.tick_ns(k)
             t, u, y, r = float(trace.t[k]), float(trace.u[k]), float(trace.y[k]), float(trace.r[k])
             _plant_messages(log, plant, trace, k)
-            fate, arrival = link.send(Packet(k, t, u, y))
+            sent = proxy.on_uplink(Packet(k, t, u, y), k)
+            fate, arrival = sent.fate, sent.due
             if fate.lost != bool(run.lost[k]):
                 raise ValueError(f"re-running the link gave a different fate for packet {k} than the recorded run "
                                  "(was the result made with another link seed or impairment?)")
             arrival_ns = None if arrival is None else log.tick_ns(arrival)
             log.put(LinkEvent(plant, k, t, fate.lost, fate.delay_s, ns, arrival_ns), ns + _LINK_NS)
-            delivered = link.deliver(k)
+            delivered = proxy.release(k)
             packets = tuple(Delivered(p.k, p.t, p.u, p.y, log.tick_ns(p.k), ns) for p in delivered)
             log.put(CloudFrame(plant, k, packets), ns + _CLOUD_NS)
             for p in delivered:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 import time
 
-from twinsync.experiment import make_link
+from twinsync.experiment import uplink_impairment
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
@@ -31,7 +31,7 @@ def body(sh: Shell) -> int:
     Ts = cfg.plant.Ts
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(make_link(cfg).impairment, clock, cfg.twin.window)
+    node = ProxyNode(uplink_impairment(cfg), clock, cfg.twin.window)
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()

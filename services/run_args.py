@@ -18,7 +18,7 @@ NAMED = {
     "seed": ("seed", "run seed (default 0)"),
     "clock": ("clock", "realtime (wall-clock Ts) or lockstep (virtual time, deterministic, as fast as possible)"),
     "arch": ("twin.arch", "twin architecture: controller-copy, kalman, pid-tracking, kalman-nowcast, "
-                          "pid-feedforward (or I, II, III, III+)"),
+                          "pid-feedforward, ukf (or I, II, III, III+)"),
     "duration": ("scenario.duration_s", "scenario duration, s"),
     "delay": ("network.delay_s", "uplink one-way delay, s (default 0.040)"),
     "loss": ("network.loss", "uplink loss probability in [0, 1) (default 0.025)"),

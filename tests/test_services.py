@@ -22,9 +22,10 @@ from twinsync.mcap_log import read_log
 from twinsync.nodes import fell_behind
 from twinsync.run_log import load_run
 from twinsync.scenario import PAPER
+from twinsync.twins import ARCHITECTURES
 
 
-@pytest.mark.parametrize("arch", ["controller-copy", "kalman", "pid-tracking", "kalman-nowcast", "pid-feedforward"])
+@pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
 def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, model_seed0, arch):
     duration = 8.0
     codes, launcher, log, _ = run_system(tmp_path, model_file, arch=arch, clock="lockstep", seed=3,

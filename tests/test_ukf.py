@@ -4,11 +4,13 @@ import math
 
 import numpy as np
 import pytest
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from twinsync.impairment import Packet
 from twinsync.sysid import IdentifiedModel
 from twinsync.twins import TwinContext, make_twin
 from twinsync.twins.noise_model import steady_state
+from twinsync.twins.ukf import UKFTwin, _factor_rows, robust_sqrt
 
 TS = 0.01
 K_TRUE = -0.21
@@ -183,3 +185,115 @@ def test_runs_in_the_in_process_experiment():
     y = res.runs["ukf"].y_twin
     assert np.all(np.isfinite(y))
     assert res.metrics["ukf"]["mean_abs_error_true"] < 0.02
+
+
+# ---- the hand-written unscented step against filterpy's UnscentedKalmanFilter (the implementation it replaced) ----
+class FilterpyReference(UKFTwin):
+    """The twin with its predict / update done by filterpy (MerweScaledSigmaPoints(3, 1, 2, 0) with robust_sqrt,
+    the grey box as fx and hx), as the twin did before the rewrite; gate, ring and nowcast are the twin's."""
+
+    calls = 0  # filterpy steps taken by any reference (proves the reference ran)
+
+    def __init__(self, ctx):
+        super().__init__(ctx)
+        points = MerweScaledSigmaPoints(3, alpha=1.0, beta=2.0, kappa=0.0, sqrt_method=robust_sqrt)
+        self.ref = UnscentedKalmanFilter(dim_x=3, dim_z=1, dt=self.Ts, hx=self.hx, fx=self.fx, points=points)
+
+    def fx(self, x, dt, du=0.0):
+        (a00, a01, a10, a11), (b0, b1) = self._a, self._b
+        r, v, K = float(x[0]), float(x[1]), float(x[2])
+        Ku = K * du
+        return np.array([a00 * r + a01 * v + b0 * Ku, a10 * r + a11 * v + b1 * Ku, K])
+
+    def hx(self, x):
+        return np.array([self._c[0] * x[0] + self._c[1] * x[1]])
+
+    def _load(self, x, P):
+        FilterpyReference.calls += 1
+        self.ref.x, self.ref.P = np.array(x), np.array(P).reshape(3, 3)
+
+    def _out(self):
+        return tuple(self.ref.x.tolist()), tuple(self.ref.P.reshape(9).tolist())
+
+    def _predict(self, x, P, du, Q):
+        self._load(x, P)
+        self.ref.Q = np.array(Q).reshape(3, 3)
+        self.ref.predict(du=du)
+        return self._out()
+
+    def _update(self, x, P, y, R):
+        self._load(x, P)  # update() uses the sigma points predict() drew at the prior: draw them here
+        self.ref.sigmas_f = self.ref.points_fn.sigma_points(self.ref.x, self.ref.P)
+        self.ref.update(np.array([y]), R=np.array([[R]]))
+        return self._out()
+
+
+def feed(twin, order, ticks=None):
+    out = []
+    for i, p in enumerate(order):
+        twin.receive(p)
+        out.append((twin.step(p.k if ticks is None else ticks[i]), twin.gain))
+    return np.array(out)
+
+
+def assert_same(a, b, new, ref):
+    assert np.allclose(a, b, rtol=1e-9, atol=1e-12)
+    assert np.allclose(new.ukf.x, ref.ukf.x, rtol=1e-9, atol=1e-12)
+    assert np.allclose(new.ukf.P, ref.ukf.P, rtol=1e-9, atol=1e-18)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_filterpy_on_the_gain_step(seed):
+    pkts, _, _ = simulate(n=6000, seed=seed, gain_after=0.7 * K_TRUE, step_k=3000)
+    ctx = TwinContext(model=honest_double_integrator())
+    new, ref = make_twin("ukf", ctx), FilterpyReference(ctx)
+    assert_same(feed(new, pkts), feed(ref, pkts), new, ref)
+
+
+@pytest.mark.parametrize("oracle", [False, True])
+def test_matches_filterpy_with_loss_reordering_and_a_late_start(oracle):
+    """Lost samples (predict-only bridges), a swap (rewind + re-filter), a first packet at k = 5 (the oracle's
+    predict from sample 0), a hostile packet, and a held-gain model whose singular P takes the clipping path."""
+    pkts, _, _ = simulate(n=800, seed=5)
+    order = [p for p in pkts if p.k % 17 != 3][5:]
+    order[100], order[104] = order[104], order[100]
+    order.insert(300, Packet(order[299].k, 0.0, 0.1, 0.9))  # a duplicate index: refused
+    ticks = [i + 5 for i in range(len(order))]
+    model = honest_double_integrator()
+    ctx = TwinContext.oracle_of(model, r0=0.5) if oracle else TwinContext(model=model)
+    new, ref = make_twin("ukf", ctx), FilterpyReference(ctx)
+    assert_same(feed(new, order, ticks), feed(ref, order, ticks), new, ref)
+    assert new.refiltered == ref.refiltered > 0 and new.rejected == ref.rejected
+    held = []
+    for tw in (make_twin("ukf", ctx), FilterpyReference(ctx)):  # q_K = 0 and no prior on K: P is singular
+        tw.ukf.Q[2, 2] = 0.0
+        tw.P0 = tw.P0.copy()
+        tw.P0[2, 2] = 0.0
+        held.append((tw, feed(tw, order[:300], ticks[:300])))
+    assert_same(held[0][1], held[1][1], held[0][0], held[1][0])
+
+
+def test_matches_filterpy_on_the_paper_run(monkeypatch):
+    from twinsync import twins
+    from twinsync.config import RunConfig
+    from twinsync.experiment import run_experiment
+    from twinsync.model_cache import cached_model
+
+    cfg = RunConfig().with_overrides({"scenario.duration_s": 10.0})
+    model = cached_model(cfg)[0]
+    y_new = run_experiment(cfg, model, ("ukf",)).runs["ukf"].y_twin
+    make_twin("ukf", TwinContext(model=model))  # registered
+    monkeypatch.setitem(twins.REGISTRY, "ukf", FilterpyReference)
+    before = FilterpyReference.calls
+    y_ref = run_experiment(cfg, model, ("ukf",)).runs["ukf"].y_twin
+    assert FilterpyReference.calls > before + len(y_ref)  # the reference did run
+    assert np.all(np.isfinite(y_new)) and np.allclose(y_new, y_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_factor_matches_scipy_and_falls_back_like_robust_sqrt():
+    rng = np.random.default_rng(0)
+    mats = [(lambda A: A @ A.T + 1e-6 * np.eye(3))(rng.normal(size=(3, 3))) for _ in range(20)]
+    mats += [np.diag([1e-3, 1.0, 0.0]), np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])]
+    for P in mats:
+        U = np.array(_factor_rows(tuple(P.reshape(9).tolist())))
+        assert np.allclose(U, robust_sqrt(3.0 * P), rtol=1e-12, atol=1e-14)
