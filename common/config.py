@@ -168,6 +168,18 @@ class Ramp:
         _need(math.isfinite(self.slope), "slope", f"must be finite (got {self.slope})")
 
 
+def setpoint_at(steps: tuple[Step, ...], ramps: tuple[Ramp, ...], t: float) -> float:
+    """The setpoint (m) at time t (s): the latest step's value, plus every ramp begun by t."""
+    value = 0.0
+    for s in steps:
+        if t >= s.t:
+            value = s.value
+    for r in ramps:
+        if t >= r.t:
+            value += r.slope * (t - r.t)
+    return value
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """``[scenario]``: the setpoint profile, duration and initial condition (default: the paper's)."""
@@ -192,14 +204,7 @@ class ScenarioConfig:
 
     def setpoint(self, t: float) -> float:
         """Setpoint (m) at time t (s)."""
-        value = 0.0
-        for s in self.steps:
-            if t >= s.t:
-                value = s.value
-        for r in self.ramps:
-            if t >= r.t:
-                value += r.slope * (t - r.t)
-        return value
+        return setpoint_at(self.steps, self.ramps, t)
 
     def setpoints(self, Ts: float) -> np.ndarray:
         """Setpoint at every sample k Ts, k = 0..n-1 (m)."""

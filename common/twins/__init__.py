@@ -33,6 +33,7 @@ from twinsync.config import (
     ScenarioConfig,
     Step,
     TwinConfig,
+    setpoint_at,
 )
 from twinsync.impairment import Packet
 
@@ -53,15 +54,8 @@ class SetpointSchedule:
         return cls(steps=scenario.steps, ramps=scenario.ramps)
 
     def setpoint(self, t: float) -> float:
-        """Setpoint (m) at time t (s); the same arithmetic as ScenarioConfig.setpoint (bit for bit)."""
-        value = 0.0
-        for s in self.steps:
-            if t >= s.t:
-                value = s.value
-        for r in self.ramps:
-            if t >= r.t:
-                value += r.slope * (t - r.t)
-        return value
+        """Setpoint (m) at time t (s), as :meth:`ScenarioConfig.setpoint`."""
+        return setpoint_at(self.steps, self.ramps, t)
 
 
 @dataclass(frozen=True)
