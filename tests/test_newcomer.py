@@ -195,7 +195,8 @@ def test_arch_help_lists_the_names():
 
 def test_the_model_is_identified_once_per_configuration(tmp_path):
     env = {"TWINSYNC_CACHE": str(tmp_path / "cache")}
-    args = ("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman", "--seed", "3")
+    args = ("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman",
+            "--set", "identify.duration_s=60", "--seed", "3")
     first = twinsync(*args, env=env)
     second = twinsync(*args, env=env)
     assert first.returncode == 0 and second.returncode == 0
@@ -207,7 +208,8 @@ def test_the_model_is_identified_once_per_configuration(tmp_path):
 
 def test_figures_never_overwrite_another_run(tmp_path, model_file):
     for _ in range(2):
-        r = twinsync("experiment", "--model", str(model_file), "--duration", "3", "--plot-dir", str(tmp_path))
+        r = twinsync("experiment", "--model", str(model_file), "--duration", "3", "--arch", "paper", "--plot-dir",
+                     str(tmp_path))
         assert r.returncode == 0, r.stderr
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert len(pngs) == 4 and all("seed0" in p for p in pngs), pngs
