@@ -85,7 +85,7 @@ from scipy import linalg
 from scipy.linalg import solve_discrete_are
 
 from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 
 SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
 

@@ -24,13 +24,6 @@ from twinsync.seeds import rng_for
 from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 
-#: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
-PAPER_RESULTS: dict[str, dict] = {
-    "controller-copy": {"mean_abs_error": None, "settling_time_s": None, "note": "unstable"},
-    "kalman": {"mean_abs_error": 0.0193, "settling_time_s": 11.22, "note": ""},
-    "pid-tracking": {"mean_abs_error": 0.0054, "settling_time_s": 1.77, "note": ""},
-}
-
 
 def uplink_impairment(cfg: RunConfig) -> Impairment:
     """The run's uplink impairment model, drawing from the run seed's ``link`` stream."""

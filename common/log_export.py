@@ -25,9 +25,9 @@ from twinsync.impairment import Packet
 from twinsync.local_loop import PlantTrace
 from twinsync.log_time import STAGE_OFFSET_NS
 from twinsync.mcap_log import RunLogWriter
+from twinsync.model import IdentifiedModel
 from twinsync.nodes import LockstepClock, ProxyNode
 from twinsync.run_log import TOPICS, RunMeta, open_run_log, schema_for
-from twinsync.sysid import IdentifiedModel
 from twinsync.twins import resolve
 from twinsync.wire import (
     CloudFrame,

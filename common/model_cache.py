@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from twinsync.config import MODEL_INPUTS, RunConfig
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 
 _CODE = ("sysid.py", "plant.py", "controller.py", "local_loop.py", "seeds.py", "experiment.py")
 

@@ -24,10 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from twinsync.config import ConfigError, RunConfig
-from twinsync.experiment import first_fault_s, result_json, score
 from twinsync.local_loop import beam_report
 from twinsync.mcap_log import LogError, RunLog, RunLogWriter, read_log
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 from twinsync.wire import (
     CloudFrame,
     Control,
@@ -165,6 +164,8 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
                u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
                samples_expected: int | None = None) -> dict:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one)."""
+    from twinsync.experiment import first_fault_s, result_json, score  # scoring: imported when used
+
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
     return result_json(
         config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),

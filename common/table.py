@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from twinsync.experiment import PAPER_RESULTS
+#: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
+PAPER_RESULTS: dict[str, dict] = {
+    "controller-copy": {"mean_abs_error": None, "settling_time_s": None, "note": "unstable"},
+    "kalman": {"mean_abs_error": 0.0193, "settling_time_s": 11.22, "note": ""},
+    "pid-tracking": {"mean_abs_error": 0.0054, "settling_time_s": 1.77, "note": ""},
+}
 
 
 def _f(v: float | None, unit: str = "", digits: int = 4) -> str:

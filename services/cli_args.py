@@ -69,7 +69,7 @@ def architecture(text: str) -> str:
 
 def model_file(text: str):
     """An identified model file (``IdentifiedModel``), checked when the flag is parsed."""
-    from twinsync.sysid import IdentifiedModel
+    from twinsync.model import IdentifiedModel
 
     try:
         return IdentifiedModel.load(text)

@@ -14,12 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from twinsync.config import ConfigError
-from twinsync.experiment import identify
 from twinsync.mcap_log import LogError, read_log
+from twinsync.model import IdentifiedModel
 from twinsync.run_log import TOPICS, RunMeta
 from twinsync.services import cli_args as ca
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
-from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.wire import TruthSample, UplinkSample
 
 UPLINK = TOPICS[UplinkSample]
@@ -73,6 +72,8 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
 
 
 def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
+    from twinsync.sysid import CheckLimits, fit_armax  # scipy: imported when a fit runs
+
     if args.cfg_seed is not None or args.duration is not None or args.config is not None or args.set_keys:
         raise ca.UsageError("--from fits a recorded log; it cannot be combined with --seed, --duration, --config "
                             "or --set")
@@ -94,6 +95,8 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from twinsync.experiment import identify  # the simulation and the fit: imported when they run
+
     if args.output.exists() and not args.force:
         raise ca.UsageError(f"{args.output} exists; pass --force to overwrite it, or -o another file")
     try:

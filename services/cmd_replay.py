@@ -16,11 +16,11 @@ from pathlib import Path
 
 from twinsync.config import ConfigError
 from twinsync.mcap_log import LogError, read_log
+from twinsync.model import IdentifiedModel
 from twinsync.run_log import REQUIRED_TOPICS, RunMeta
 from twinsync.services import cli_args as ca
 from twinsync.services.cli_args import UsageError
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_dir, writable_file
-from twinsync.sysid import IdentifiedModel
 
 STREAMS = ("uplink", "cloud")
 

@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 import zenoh
 
 from twinsync.config import ConfigError, RunConfig
+from twinsync.model import IdentifiedModel
 from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
-from twinsync.sysid import IdentifiedModel
 from twinsync.wire import Control, Keys, WireError, decode, encode
 from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
 

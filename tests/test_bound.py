@@ -26,7 +26,7 @@ from twinsync.bound import (
 )
 from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig
 from twinsync.controller import make_controller
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 
 PLANT, NOISE = PlantConfig(), NoiseConfig()
 TS, K = PLANT.Ts, PLANT.acceleration_gain

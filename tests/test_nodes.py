@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from twinsync.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.model import IdentifiedModel
 from twinsync.nodes import (
     EvaluatorNode,
     Lateness,
@@ -20,7 +21,6 @@ from twinsync.nodes import (
 )
 from twinsync.nodes.proxy_node import _SeenIndices
 from twinsync.seeds import rng_for
-from twinsync.sysid import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
 from twinsync.wire import (
     CloudFrame,

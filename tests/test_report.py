@@ -235,7 +235,7 @@ def test_identify_from_log_equals_the_direct_fit(ident_log, tmp_path):
     assert abs(out["acceleration_gain"] / true - 1) < 0.05
     assert out["samples"] == len(trace.u) and out["source"] == str(path) and out["samples_missing"] == 0
     assert out["saturation_fraction"] == trace.saturation_fraction
-    from twinsync.sysid import IdentifiedModel
+    from twinsync.model import IdentifiedModel
 
     assert IdentifiedModel.load(out_model) == direct
 

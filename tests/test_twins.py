@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from twinsync.impairment import Packet
+from twinsync.model import IdentifiedModel
 from twinsync.scenario import PAPER
-from twinsync.sysid import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin, resolve
 
 # an exact ZOH double integrator with K = -0.21, Ts = 0.01: b1 = b2 = K Ts^2 / 2

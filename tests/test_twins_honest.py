@@ -13,7 +13,7 @@ from scipy.linalg import solve_discrete_are
 
 from twinsync.config import NoiseConfig, Ramp, RunConfig, ScenarioConfig, Step, TwinConfig
 from twinsync.impairment import Packet
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin
 from twinsync.twins.gate import MAX_ABS
 from twinsync.twins.kalman import PRIOR_VELOCITY_VAR

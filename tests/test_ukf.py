@@ -7,7 +7,7 @@ import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from twinsync.impairment import Packet
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 from twinsync.twins import TwinContext, make_twin
 from twinsync.twins.noise_model import steady_state
 from twinsync.twins.ukf import UKFTwin, _factor_rows, robust_sqrt

@@ -38,7 +38,7 @@ from twinsync.config import (
 from twinsync.impairment import Packet
 
 if TYPE_CHECKING:
-    from twinsync.sysid import IdentifiedModel
+    from twinsync.model import IdentifiedModel
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 
 
 class ModelState:

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from twinsync.sysid import IdentifiedModel
+from twinsync.model import IdentifiedModel
 
 _LOG10_RHO = (-14.0, 4.0)  # q / r searched over these decades (the paper's plant: 5e-3, i.e. -2.3)
 _GRID_STEP = 0.25  # decades, coarse grid before the 1-D refinement
