@@ -46,20 +46,17 @@ delay); ``kalman-nowcast`` predicts that estimate forward to the twin's "now" k 
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
-from twinsync.twins.gate import PacketGate
 from twinsync.twins.noise_model import NoiseFit, noise_from_model
+from twinsync.twins.ring import PacketRing
 
 PRIOR_VELOCITY_VAR = 1.0  # (m/s)^2: the honest twin's velocity prior (see the module docstring)
 ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as before issue 8)
 
-Posterior = tuple[np.ndarray, np.ndarray, float]  # (x (2, 1), P (2, 2), u of that sample in rad)
 
 
 @register("kalman")
@@ -92,35 +89,20 @@ class KalmanTwin:
         self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
         self.A, self.B, self.C = A, B[:, 0], C[0]
-        self.window = ctx.settings.window
-        self.gate = PacketGate(self.window)
-        self.rejected: Counter[str] = self.gate.rejected
-        self.refiltered = 0
-        self.packets: dict[int, Packet] = {}  # accepted packets within the window (folded or not), by k
-        self.posts: dict[int, Posterior] = {}  # posterior after each folded sample in the window, + one anchor
-        self.head = -1  # newest accepted sample index
-        self.newest = -1  # newest folded sample index (the estimate's sample)
-        self.u_last = 0.0  # input applied after the newest folded sample, rad
-        self.pending: list[int] = []  # accepted samples not folded yet
-        self._epoch = 0  # bumped whenever the estimate changes (keys the nowcast cache)
+        self.ring = PacketRing(ctx.settings.window)  # the buffered packets and posteriors (state: (x, P))
         self._now: tuple[int, int, np.ndarray] | None = None  # (epoch, k, x predicted to k)
+
+    # the ring's figures, read by tests and studies
+    rejected = property(lambda self: self.ring.rejected)
+    refiltered = property(lambda self: self.ring.refiltered)
+    packets = property(lambda self: self.ring.packets)
+    posts = property(lambda self: self.ring.posts)
+    newest = property(lambda self: self.ring.newest)
 
     # ---- packets -----------------------------------------------------------------------------------------
     def receive(self, pkt: Packet) -> None:
         """Buffer a delivered packet for the next step (or count and drop it: see the module docstring)."""
-        if not self.gate.admit(pkt):
-            return
-        k = pkt.k
-        if self.head >= 0 and k <= self.head - self.window:
-            self.gate.reject("too-old")
-            return
-        if k in self.packets:  # every accepted k within the window is still buffered
-            self.gate.reject("duplicate")
-            return
-        self.packets[k] = pkt
-        self.pending.append(k)
-        if k > self.head:
-            self.head = k
+        self.ring.receive(pkt)
 
     # ---- filtering ---------------------------------------------------------------------------------------
     def _start(self, pkt: Packet) -> None:
@@ -138,69 +120,42 @@ class KalmanTwin:
 
     def _fold(self) -> None:
         """Fold every buffered sample from the oldest unfolded one on, in sample order (rewinding if needed)."""
-        if not self.pending:
+        ring, kf = self.ring, self.kf
+        plan = ring.plan()
+        if plan is None:
             return
-        kf = self.kf
-        j = min(self.pending)
-        u_hold = self.u_last
-        if j > self.newest:  # in order: the filter already holds the newest posterior
-            last = self.newest if self.newest >= 0 else None  # None: nothing folded yet, start at j
-            todo = sorted(self.pending)
-        else:  # late: rewind to the folded sample before j and re-filter everything after it
-            prev = max((s for s in self.posts if s < j), default=None)
-            if prev is None:
-                last = None  # j is the earliest sample: restart the filter there
-            else:
-                x, P, u_hold = self.posts[prev]
-                kf.x, kf.P = x.copy(), P.copy()
-                last = prev
-            todo = sorted(k for k in self.packets if prev is None or k > prev)
-            self.refiltered += sum(1 for k in todo if k in self.posts)
-        self.pending.clear()
-        for k in todo:
-            pkt = self.packets[k]
+        if plan.resume is not None:  # a late packet: back to the posterior before it
+            x, P = plan.resume
+            kf.x, kf.P = x.copy(), P.copy()
+        last, u_hold = plan.last, plan.u_hold
+        for k in plan.todo:
+            pkt = ring.packets[k]
             if last is None:
                 self._start(pkt)
             else:
                 for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
                     kf.predict(u=np.array([[u_hold - self.u0]]))
                 kf.update(np.array([[pkt.y]]))
-            self.posts[k] = (kf.x.copy(), kf.P.copy(), pkt.u)
+            ring.keep(k, (kf.x.copy(), kf.P.copy()), pkt.u)
             last, u_hold = k, pkt.u
-        self.newest, self.u_last = last, u_hold
-        self._epoch += 1
-        if len(self.posts) > 2 * self.window + 1:  # amortised: a full prune every window folds
-            self._prune()
-
-    def _prune(self) -> None:
-        """Keep the packets and posteriors within the window, and the newest posterior before it (the anchor a
-        late packet in the window re-filters from). Only memory depends on it (the acceptance rule is fixed:
-        k > head - window), so it runs when the ring holds 2 window + 1 posteriors, leaving window + 1."""
-        cut = self.head - self.window
-        for k in [k for k in self.packets if k <= cut]:
-            del self.packets[k]
-        old = [k for k in self.posts if k <= cut]
-        if len(old) > 1:
-            anchor = max(old)
-            for k in old:
-                if k != anchor:
-                    del self.posts[k]
+        ring.done(plan)
 
     # ---- output ------------------------------------------------------------------------------------------
     def step(self, k: int) -> float:
         """Fold what arrived and return y'_k (m): the newest estimate, or (nowcast) its prediction to k."""
-        self.gate.stepped(k)
+        ring = self.ring
+        ring.gate.stepped(k)
         self._fold()
-        if not (self.nowcast and self.newest >= 0):
+        if not (self.nowcast and ring.newest >= 0):
             return float(self.C @ self.kf.x[:, 0])
         cached = self._now
-        if cached is not None and cached[0] == self._epoch and self.newest <= cached[1] <= k:
+        if cached is not None and cached[0] == ring.epoch and ring.newest <= cached[1] <= k:
             _, kc, x = cached  # nothing new since: go on from the last nowcast
         else:
-            kc, x = self.newest, self.kf.x[:, 0]
+            kc, x = ring.newest, self.kf.x[:, 0]
         for _ in range(k - kc):
-            x = self.A @ x + self.B * (self.u_last - self.u0)
-        self._now = (self._epoch, max(k, kc), x)
+            x = self.A @ x + self.B * (ring.u_last - self.u0)
+        self._now = (ring.epoch, max(k, kc), x)
         return float(self.C @ x)
 
 

@@ -71,16 +71,15 @@ the map of the mean, so this is the UKF's own prediction of the mean).
 from __future__ import annotations
 
 import math
-from collections import Counter
 
 import numpy as np
 import scipy.linalg
 
 from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
-from twinsync.twins.gate import PacketGate
 from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
 from twinsync.twins.noise_model import NoiseFit, noise_from_model
+from twinsync.twins.ring import PacketRing
 
 PRIOR_GAIN_REL = 0.10  # prior standard deviation of K, relative to the identified gain (module docstring)
 GAIN_DRIFT_REL = 0.20  # the random walk lets K move by this fraction of the identified gain ...
@@ -97,7 +96,6 @@ _WC0 = _WM0 + (1.0 - ALPHA**2 + BETA)  # ... and in the covariance
 
 Vec = tuple[float, float, float]
 Mat = tuple[float, float, float, float, float, float, float, float, float]  # 3 x 3, row-major
-Posterior = tuple[Vec, Mat, float]  # (x, P, u of that sample in rad)
 
 
 def robust_sqrt(M: np.ndarray) -> np.ndarray:
@@ -193,18 +191,15 @@ class UKFTwin:
         self.ukf = UKFState(x0, P0, np.diag([0.0, self.q, self.q_K]), np.array([[self.r]]))
         self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
-        self.window = ctx.settings.window
-        self.gate = PacketGate(self.window)
-        self.rejected: Counter[str] = self.gate.rejected
-        self.refiltered = 0
-        self.packets: dict[int, Packet] = {}  # accepted packets within the window (folded or not), by k
-        self.posts: dict[int, Posterior] = {}  # posterior after each folded sample in the window, + one anchor
-        self.head = -1  # newest accepted sample index
-        self.newest = -1  # newest folded sample index (the estimate's sample)
-        self.u_last = 0.0  # input applied after the newest folded sample, rad
-        self.pending: list[int] = []  # accepted samples not folded yet
-        self._epoch = 0  # bumped whenever the estimate changes (keys the nowcast cache)
+        self.ring = PacketRing(ctx.settings.window)  # the buffered packets and posteriors (state: (x, P))
         self._now: tuple[int, int, tuple[float, float]] | None = None  # (epoch, k, [r, r'] predicted to k)
+
+    # the ring's figures, read by tests and studies
+    rejected = property(lambda self: self.ring.rejected)
+    refiltered = property(lambda self: self.ring.refiltered)
+    packets = property(lambda self: self.ring.packets)
+    posts = property(lambda self: self.ring.posts)
+    newest = property(lambda self: self.ring.newest)
 
     # ---- model -------------------------------------------------------------------------------------------
     def _mean_step(self, r: float, v: float, du: float) -> tuple[float, float]:
@@ -317,19 +312,7 @@ class UKFTwin:
     # ---- packets -----------------------------------------------------------------------------------------
     def receive(self, pkt: Packet) -> None:
         """Buffer a delivered packet for the next step (or count and drop it: see the module docstring)."""
-        if not self.gate.admit(pkt):
-            return
-        k = pkt.k
-        if self.head >= 0 and k <= self.head - self.window:
-            self.gate.reject("too-old")
-            return
-        if k in self.packets:
-            self.gate.reject("duplicate")
-            return
-        self.packets[k] = pkt
-        self.pending.append(k)
-        if k > self.head:
-            self.head = k
+        self.ring.receive(pkt)
 
     # ---- filtering ---------------------------------------------------------------------------------------
     def _start(self, pkt: Packet, Q: Mat, R: float) -> tuple[Vec, Mat]:
@@ -346,32 +329,15 @@ class UKFTwin:
 
     def _fold(self) -> None:
         """Fold every buffered sample from the oldest unfolded one on, in sample order (rewinding if needed)."""
-        if not self.pending:
+        ring, st = self.ring, self.ukf
+        plan = ring.plan()
+        if plan is None:
             return
-        st = self.ukf
-        x, P = st.xs, st.Ps
+        x, P = plan.resume if plan.resume is not None else (st.xs, st.Ps)
         Q, R = self._noise()
-        pending = self.pending
-        u_hold = self.u_last
-        if len(pending) == 1 and pending[0] > self.newest:  # the common case: one new sample in order
-            last = self.newest if self.newest >= 0 else None
-            todo = pending[:]
-        elif (j := min(pending)) > self.newest:
-            last = self.newest if self.newest >= 0 else None
-            todo = sorted(pending)
-        else:  # late: rewind to the folded sample before j and re-filter everything after it
-            prev = max((s for s in self.posts if s < j), default=None)
-            if prev is None:
-                last = None
-            else:
-                x, P, u_hold = self.posts[prev]
-                last = prev
-            todo = sorted(k for k in self.packets if prev is None or k > prev)
-            self.refiltered += sum(1 for k in todo if k in self.posts)
-        pending.clear()
-        u0 = self.u0
-        for k in todo:
-            pkt = self.packets[k]
+        last, u_hold, u0 = plan.last, plan.u_hold, self.u0
+        for k in plan.todo:
+            pkt = ring.packets[k]
             if last is None:
                 x, P = self._start(pkt, Q, R)
             else:
@@ -379,42 +345,28 @@ class UKFTwin:
                 for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
                     x, P = self._predict(x, P, du, Q)
                 x, P = self._update(x, P, float(pkt.y), R)
-            self.posts[k] = (x, P, pkt.u)
+            ring.keep(k, (x, P), pkt.u)
             last, u_hold = k, pkt.u
         st.xs, st.Ps = x, P
-        self.newest, self.u_last = last, u_hold
-        self._epoch += 1
-        if len(self.posts) > 2 * self.window + 1:
-            self._prune()
-
-    def _prune(self) -> None:
-        """Keep the packets and posteriors within the window and the newest posterior before it (as II)."""
-        cut = self.head - self.window
-        for k in [k for k in self.packets if k <= cut]:
-            del self.packets[k]
-        old = [k for k in self.posts if k <= cut]
-        if len(old) > 1:
-            anchor = max(old)
-            for k in old:
-                if k != anchor:
-                    del self.posts[k]
+        ring.done(plan)
 
     # ---- output ------------------------------------------------------------------------------------------
     def step(self, k: int) -> float:
         """Fold what arrived and return y'_k (m): the newest estimate predicted to k (input held)."""
-        self.gate.stepped(k)
+        ring = self.ring
+        ring.gate.stepped(k)
         self._fold()
         x = self.ukf.xs
         c0, c1 = self._c
-        if not (self.nowcast and self.newest >= 0):
+        if not (self.nowcast and ring.newest >= 0):
             return float(c0 * x[0] + c1 * x[1])
         cached = self._now
-        if cached is not None and cached[0] == self._epoch and self.newest <= cached[1] <= k:
+        if cached is not None and cached[0] == ring.epoch and ring.newest <= cached[1] <= k:
             _, kc, (r, v) = cached
         else:
-            kc, r, v = self.newest, float(x[0]), float(x[1])
-        du = self.u_last - self.u0
+            kc, r, v = ring.newest, float(x[0]), float(x[1])
+        du = ring.u_last - self.u0
         for _ in range(k - kc):
             r, v = self._mean_step(r, v, du)
-        self._now = (self._epoch, max(k, kc), (r, v))
+        self._now = (ring.epoch, max(k, kc), (r, v))
         return float(c0 * r + c1 * v)
