@@ -355,7 +355,7 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
-        return _build(cls, data, "")
+        return build_section(cls, data, "")
 
     @classmethod
     def from_toml(cls, text: str, source: str = "config") -> RunConfig:
@@ -449,7 +449,7 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         _need(isinstance(value, dict), key, f"must be a table (got {value!r})")
-        return _build(tp, value, key)
+        return build_section(tp, value, key)
     if origin is tuple:
         args = typing.get_args(tp)
         _need(isinstance(value, (list, tuple)), key, f"must be a list (got {value!r})")
@@ -475,7 +475,8 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     raise TypeError(f"unsupported config type {tp!r} at {key}")  # a programming error, not input
 
 
-def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+def build_section(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    """A configuration section of type ``cls`` from plain data, checked strictly; keys named under ``prefix``."""
     hints = typing.get_type_hints(cls)
     known = {f.name for f in fields(cls) if f.init}
     for key in data:

@@ -50,6 +50,8 @@ TOPICS: dict[type, str] = {
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
 ERROR_TOPIC = TOPICS[ErrorSample]
+#: What a replay can republish from a log: the raw uplink (impaired afresh) or the recorded proxied stream.
+REPLAY_STREAMS = ("uplink", "cloud")
 REQUIRED_TOPICS = ("/plant/truth", "/twin")
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from twinsync.config import ConfigError, IdentifyConfig, Ramp, ScenarioConfig, Step, _build
+from twinsync.config import ConfigError, IdentifyConfig, Ramp, ScenarioConfig, Step, build_section
 
 Scenario = ScenarioConfig
 __all__ = ["PAPER", "BUILTIN", "Ramp", "Scenario", "Step", "identification_scenario", "load_scenario"]
@@ -50,6 +50,6 @@ def load_scenario(name_or_path: str) -> ScenarioConfig:
         raise ConfigError("scenario", f"scenario file {path}: {exc}") from None
     data.setdefault("name", path.stem)
     try:
-        return _build(ScenarioConfig, data, "scenario")
+        return build_section(ScenarioConfig, data, "scenario")
     except ConfigError as exc:
         raise ConfigError(exc.key, f"{exc.problem} (in {path})") from None

@@ -82,6 +82,18 @@ def arch_help(default: str) -> str:
             f"or 'all' (default {default})")
 
 
+def cached_model_or_refuse(cfg, on_identify=None):
+    """(model, its cache file or None) for ``cfg`` from the model cache (identified on a miss); a refused
+    identification becomes the command's one-line error (UsageError, exit 2)."""
+    from twinsync.model_cache import cached_model
+
+    try:
+        model, path, _ = cached_model(cfg, on_identify)
+    except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
+        raise UsageError(f"seed {cfg.seed}: {exc}") from None
+    return model, path
+
+
 def progress(msg: str) -> None:
     """A progress line on stderr (stdout stays clean for --json)."""
     print(msg, file=sys.stderr, flush=True)

@@ -57,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.experiment import mean_over_seeds, run_experiment
-    from twinsync.model_cache import cached_model
     from twinsync.services.progress import Progress
     from twinsync.table import format_table
 
@@ -71,10 +70,7 @@ def run(args: argparse.Namespace) -> int:
             model = args.model
             if model is None:
                 progress.update(i, status=f"seed {seed}: identifying (cached for next time)")
-                try:
-                    model, _, _ = cached_model(cfg)
-                except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
-                    raise ca.UsageError(f"seed {seed}: {exc}") from None
+                model, _ = ca.cached_model_or_refuse(cfg)
             progress.update(i, status=f"seed {seed}: running {len(archs)} architectures")
             last = run_experiment(cfg, model, archs)
             results.append(last.to_json())

@@ -17,18 +17,16 @@ from pathlib import Path
 from twinsync.config import ConfigError
 from twinsync.mcap_log import LogError, read_log
 from twinsync.model import IdentifiedModel
-from twinsync.run_log import REQUIRED_TOPICS, RunMeta
+from twinsync.run_log import REPLAY_STREAMS, REQUIRED_TOPICS, RunMeta
 from twinsync.services import cli_args as ca
 from twinsync.services.cli_args import UsageError
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_dir, writable_file
-
-STREAMS = ("uplink", "cloud")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, metavar="FILE.mcap", help="a recorded run log")
     p.add_argument("--arch", type=ca.architectures, default=None, help=ca.arch_help("the recording's"))
-    p.add_argument("--stream", choices=STREAMS, default="uplink",
+    p.add_argument("--stream", choices=REPLAY_STREAMS, default="uplink",
                    help="uplink: impair afresh (default); cloud: replay the recorded proxied stream (lockstep logs)")
     p.add_argument("--speed", type=float, default=None,
                    help="realtime only: times the recorded pace (default 1); lockstep runs as fast as it can")

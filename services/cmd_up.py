@@ -38,15 +38,9 @@ def resolve_model(cfg: RunConfig, given=None):
     """The model given, or the cached one for ``cfg`` (identified, with a progress line, on a miss)."""
     if given is not None:
         return given, None
-    from twinsync.model_cache import cached_model
-
-    try:
-        model, path, _ = cached_model(cfg, lambda: ca.progress(
-            f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
-            "cached for next time..."))
-    except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
-        raise ca.UsageError(f"seed {cfg.seed}: {exc}") from None
-    return model, path
+    return ca.cached_model_or_refuse(cfg, lambda: ca.progress(
+        f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
+        "cached for next time..."))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,8 +15,7 @@ import sys
 import time
 
 from twinsync.mcap_log import LogError, read_log
-from twinsync.run_log import TOPICS
-from twinsync.services.cmd_replay import STREAMS
+from twinsync.run_log import REPLAY_STREAMS, TOPICS
 from twinsync.services.plant import START_LEAD_S, start_body
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
@@ -26,7 +25,7 @@ from twinsync.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSam
 def parser() -> ServiceParser:
     p = ServiceParser(prog="python -m twinsync.services.replay", description=__doc__.split("\n\n")[0])
     p.add_argument("file", help="recorded run log (MCAP)")
-    p.add_argument("--stream", choices=STREAMS, default="uplink", help="what to republish (default uplink)")
+    p.add_argument("--stream", choices=REPLAY_STREAMS, default="uplink", help="what to republish (default uplink)")
     p.add_argument("--speed", type=float, default=1.0, help="realtime: replay this many times faster (default 1)")
     add_config_arguments(p)
     p.add_argument("--done-timeout", type=float, default=30.0, help="s to wait for the evaluator at the end")
