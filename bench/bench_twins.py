@@ -21,7 +21,7 @@ import numpy as np
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.experiment import uplink_impairment
+from twinsync.experiment import uplink_link
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, simulate
 from twinsync.model_cache import cached_model
@@ -33,7 +33,7 @@ BUDGET_US = 1000.0  # 1 kHz
 
 def delivered(cfg: RunConfig, trace) -> list[list[Packet]]:
     """The packets the paper's link delivers at each tick (the in-process experiment's order)."""
-    proxy = ProxyNode(uplink_impairment(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
+    proxy = ProxyNode(uplink_link(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
     out = []
     for k in range(len(trace.t)):
         proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)

@@ -700,7 +700,8 @@ def bounds_for_run(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int
 
     n = cfg.n_samples if n_samples is None else int(n_samples)
     sp = cfg.scenario.setpoints(cfg.plant.Ts)[:n]
-    return bounds(cfg.plant, cfg.noise, cfg.network.delay_s, cfg.network.loss, model, rng_for(cfg.seed, "bound"),
+    net = cfg.network
+    return bounds(cfg.plant, cfg.noise, net.mean_delay_s, net.loss_rate, model, rng_for(cfg.seed, "bound"),
                   n_samples=n, prior_P0=prior_P0, controller=cfg.controller,
                   setpoint=sp if len(sp) else 0.0)
 

@@ -43,16 +43,11 @@ from typing import Any
 
 import numpy as np
 
+from twinsync.errors import ConfigError
+from twinsync.netem import NetemProfile, load_profile
+
 CLOCKS = ("realtime", "lockstep")
 CONTROLLER_STRUCTURES = ("pid", "pd-filtered")
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot be used; ``key`` is the dotted key at fault (one-line message)."""
-
-    def __init__(self, key: str, problem: str):
-        self.key, self.problem = key, problem
-        super().__init__(f"{key}: {problem}" if key else problem)
 
 
 def _need(ok: bool, key: str, problem: str) -> None:
@@ -236,11 +231,21 @@ class FaultConfig:
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """``[network]``: the uplink impairment (plant -> cloud), a model picked by name and its parameters."""
+    """``[network]``: the uplink impairment (plant -> cloud), a model picked by name (``twinsync.impairment``).
 
-    model: str = "bernoulli"  # fixed delay + independent loss (the paper's)
-    delay_s: float = 0.040  # one-way delay, s
-    loss: float = 0.025  # loss probability, [0, 1)
+    ``bernoulli`` (the paper's): a fixed delay ``delay_s`` and independent loss ``loss``. ``netem``: the link is
+    ``[network.netem]``, a whole :class:`~twinsync.netem.NetemProfile` (netem's parameters in SI units: jitter,
+    bursty loss, reordering, duplication, corruption, a rate, outages); ``delay_s`` and ``loss`` are then not
+    used. ``profile`` names the built-in profile (``configs/net/``) or file that ``[network.netem]`` was loaded
+    from: reading a configuration with a profile fills the table with the profile's values, then the keys
+    written in it (so a file may say ``profile = "wifi-bursty"`` and change one field).
+    """
+
+    model: str = "bernoulli"  # bernoulli (fixed delay + independent loss, the paper's) | netem
+    delay_s: float = 0.040  # bernoulli: one-way delay, s
+    loss: float = 0.025  # bernoulli: loss probability, [0, 1)
+    profile: str = ""  # netem: the profile [network.netem] was loaded from (a label), "" if none
+    netem: NetemProfile = field(default_factory=NetemProfile)  # netem: the link
 
     def __post_init__(self) -> None:
         from twinsync.impairment import IMPAIRMENTS
@@ -248,6 +253,44 @@ class NetworkConfig:
         _need(self.model in IMPAIRMENTS, "model", f"unknown model {self.model!r} (known: {', '.join(IMPAIRMENTS)})")
         _non_negative(self, "delay_s")
         _need(0.0 <= self.loss < 1.0, "loss", f"must be in [0, 1) (got {self.loss})")
+
+    def link(self) -> NetemProfile:
+        """The uplink as a netem profile (``bernoulli``: exactly its delay and loss, the same fates)."""
+        from twinsync.impairment import IMPAIRMENTS
+
+        return IMPAIRMENTS[self.model](self)
+
+    @property
+    def mean_delay_s(self) -> float:
+        """The link's base one-way delay, s (netem: ``delay_s`` of the profile, before jitter)."""
+        return self.link().delay_s
+
+    @property
+    def loss_rate(self) -> float:
+        """The link's long-run loss probability (netem: the loss model's stationary rate, outages aside)."""
+        from twinsync.netem import expected_loss_rate
+
+        return expected_loss_rate(self.link())
+
+    def label(self) -> str:
+        """One phrase for titles: ``delay 40 ms, loss 2.5%`` or ``netem wifi-bursty (delay 10 ms, loss 3.0%)``."""
+        base = f"delay {self.mean_delay_s * 1000:g} ms · loss {self.loss_rate:.1%}"
+        return base if self.model == "bernoulli" else f"netem {self.profile or 'profile'} ({base})"
+
+    @staticmethod
+    def resolve_profile(data: dict[str, Any]) -> dict[str, Any]:
+        """A ``[network]`` table with its ``profile`` loaded: ``[network.netem]`` = the profile's values, then the
+        table's own keys; ``model`` netem unless given. Unchanged without a profile."""
+        name = data.get("profile")
+        if not name or not isinstance(name, str):
+            return data
+        try:
+            base = load_profile(name).to_dict()
+        except ConfigError as exc:
+            raise ConfigError("network.profile", exc.problem) from None
+        own = data.get("netem", {})
+        _need(isinstance(own, dict), "network.netem", f"must be a table (got {own!r})")
+        return {"model": "netem", **data, "netem": {**base, **own}}
 
 
 KNOWLEDGE = ("honest", "oracle")
@@ -342,8 +385,13 @@ class RunConfig:
 
     # ---- conversions ---------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Plain data (TOML/JSON-ready): tuples as lists, nested sections as tables."""
-        return _plain(self)
+        """Plain data (TOML/JSON-ready): tuples as lists, nested sections as tables; a bernoulli link's unused
+        netem fields (the default profile, no profile name) are left out (reading fills them in again)."""
+        d = _plain(self)
+        net = self.network
+        if net.model == "bernoulli" and not net.profile and net.netem == NetemProfile():
+            del d["network"]["profile"], d["network"]["netem"]
+        return d
 
     def to_toml(self) -> str:
         import tomli_w
@@ -355,7 +403,15 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        if isinstance(data.get("network"), dict):
+            data = {**data, "network": NetworkConfig.resolve_profile(data["network"])}
         return build_section(cls, data, "")
+
+    def with_network_profile(self, name: str) -> RunConfig:
+        """A copy whose uplink is the netem profile ``name`` (built in, or a TOML file), loaded afresh."""
+        data = self.to_dict()
+        data["network"] = {"model": "netem", "profile": name}
+        return RunConfig.from_dict(data)
 
     @classmethod
     def from_toml(cls, text: str, source: str = "config") -> RunConfig:
@@ -385,9 +441,8 @@ class RunConfig:
         return out
 
     def summary(self) -> str:
-        """One line for titles: seed, scenario, delay, loss."""
-        n = self.network
-        return f"seed {self.seed} · scenario {self.scenario.name} · delay {n.delay_s * 1000:g} ms · loss {n.loss:.1%}"
+        """One line for titles: seed, scenario, the link."""
+        return f"seed {self.seed} · scenario {self.scenario.name} · {self.network.label()}"
 
 
 #: The keys the model's identification depends on (its cache key).

@@ -16,19 +16,20 @@ import numpy as np
 
 from twinsync.bound import best_twin, bounds_for_run
 from twinsync.config import RunConfig
-from twinsync.impairment import Impairment, Packet, make_impairment
+from twinsync.health import SyncMonitor
+from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
-from twinsync.metrics import error_metrics, resync_time
+from twinsync.metrics import alarm_metrics, error_metrics, resync_time
+from twinsync.netem import NetemLink
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
 from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 
 
-def uplink_impairment(cfg: RunConfig) -> Impairment:
-    """The run's uplink impairment model, drawing from the run seed's ``link`` stream."""
-    net = cfg.network
-    return make_impairment(net.model, rng_for(cfg.seed, "link"), delay_s=net.delay_s, loss=net.loss)
+def uplink_link(cfg: RunConfig) -> NetemLink:
+    """The run's uplink (``network.link()`` as a netem link), drawing from the run seed's ``link`` stream."""
+    return NetemLink(cfg.network.link(), rng_for(cfg.seed, "link"))
 
 
 def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
@@ -47,35 +48,48 @@ class TwinRun:
     arch: str
     y_twin: np.ndarray  # y'_k, m
     lost: np.ndarray  # bool per sample k
+    health: np.ndarray  # the sync test's statistic per tick (>= 1 raises the alarm; NaN: cannot tell yet)
+    sync_est: np.ndarray  # the twin's estimate of its sync error per tick, m (NaN likewise)
+    alarm: np.ndarray  # bool per tick: the twin's sync alarm (twinsync.health)
 
 
 def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: str) -> TwinRun:
     """Feed a recorded plant trace through a fresh link (seeded) into one twin, tick by tick, on the same node
     cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
-    the twin node receives those packets and steps to k."""
+    the twin node receives those packets and steps to k (and tests its health)."""
     clock = LockstepClock(cfg.plant.Ts)
-    proxy = ProxyNode(uplink_impairment(cfg), clock, cfg.twin.window)
-    node = TwinNode(make_twin(arch, TwinContext.of_run(cfg, model)), clock, cfg.twin.window)
+    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
+    ctx = TwinContext.of_run(cfg, model)
+    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx))
     n = len(trace.t)
     node.start(n)
     y_twin = np.empty(n)
+    health = np.full(n, np.nan)
+    sync_est = np.full(n, np.nan)
     lost = np.zeros(n, bool)
+    alarm = np.zeros(n, bool)
     for k in range(n):
         sent = proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)
         lost[k] = sent.fate.lost
         (tick,) = node.on_frame(k, proxy.release(k))
         y_twin[k] = tick.y
-    return TwinRun(resolve(arch), y_twin, lost)
+        alarm[k] = tick.alarm
+        if tick.health is not None:
+            health[k], sync_est[k] = tick.health, tick.sync_est
+    return TwinRun(resolve(arch), y_twin, lost, health, sync_est, alarm)
 
 
 def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
-          fault_t: float | None = None) -> dict:
+          fault_t: float | None = None, alarm: np.ndarray | None = None) -> dict:
     """The metrics of one twin against the true and the measured position (JSON-ready); with a fault at
-    ``fault_t`` (s), also the time the twin took to re-sync after it."""
+    ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
+    sample), how its sync alarm did (:func:`~twinsync.metrics.alarm_metrics`)."""
     vs_true = error_metrics(t, r_true, y_twin)
     vs_meas = error_metrics(t, y_meas, y_twin)
     extra = {} if fault_t is None else {
         "resync_time_s": resync_time(t, np.asarray(r_true) - np.asarray(y_twin), r_true, fault_t)}
+    if alarm is not None:
+        extra.update(alarm_metrics(t, np.asarray(r_true) - np.asarray(y_twin), r_true, alarm, fault_t))
     return {
         "mean_abs_error_true": vs_true.mean_abs,
         "mean_abs_error_measured": vs_meas.mean_abs,
@@ -123,14 +137,15 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
     out = {
         "seed": config.seed,
         "scenario": config.scenario.name,
-        "delay_s": net.delay_s,
-        "loss": net.loss,
+        "delay_s": net.mean_delay_s,
+        "loss": net.loss_rate,
+        "network": net.label(),
         "samples": samples,
         "samples_expected": samples if samples_expected is None else samples_expected,
         "complete": complete,
         "acceleration_gain": model.acceleration_gain,
         "true_acceleration_gain": config.plant.acceleration_gain,
-        "bound": bound.as_dict(),
+        "bound": bound.as_dict() | ({} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
         "plant": {"saturation_fraction": saturation_fraction, **beam},
         "packets_lost": packets_lost,
         "architectures": metrics,
@@ -139,6 +154,10 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
         name, best = best_twin(metrics)
         out["bound_ratio"] = {"best": name, "mean_abs": best, "ratio": bound.ratio(best), "ratio_sd": bound.ratio_sd}
     return out
+
+
+#: How the bound sees a netem link: it knows a fixed delay and independent loss only.
+LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss at its stationary rate"
 
 
 def twin_prior(cfg: RunConfig) -> np.ndarray:
@@ -155,7 +174,8 @@ def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...
     """Run the scenario once on the plant and score every architecture on the same samples and link."""
     trace = trace if trace is not None else simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
-    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg)) for a, run in runs.items()}
+    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg), run.alarm)
+               for a, run in runs.items()}
     return ExperimentResult(cfg, model, trace, runs, metrics)
 
 
@@ -172,9 +192,15 @@ def run(cfg: RunConfig | None = None, archs: tuple[str, ...] | None = None,
     return run_experiment(cfg, model, tuple(ARCHITECTURES) if archs is None else archs)
 
 
+#: Times that a run may not have (None: never settled, re-synced, alarmed, lost sync): their mean over seeds is
+#: over the runs that had one, beside how many did (the key they are counted under).
+_COUNTED = {"resync_time_s": "resynced_runs", "alarm_latency_s": "alarmed_runs", "lost_sync_s": "lost_sync_runs"}
+
+
 def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
     """Per architecture, the mean of each metric over seeds; a settling time is the mean over the seeds that
-    settled (None if none did), beside ``settled_runs*``, how many did."""
+    settled (None if none did), beside ``settled_runs*``, how many did (likewise re-sync, alarm latency and loss
+    of sync, :data:`_COUNTED`); false alarms per hour are pooled (all false alarms over all hours in sync)."""
     out: dict[str, dict] = {}
     for arch in results[0]["architectures"]:
         rows = [r["architectures"][arch] for r in results]
@@ -185,6 +211,11 @@ def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
             agg[key] = float(np.mean(present)) if present else None  # settling: the mean over the runs that settled
             if key.startswith("settling"):
                 agg[key.replace("settling_time", "settled_runs").removesuffix("_s")] = len(present)
+            elif key in _COUNTED:
+                agg[_COUNTED[key]] = len(present)
+        if "false_alarms_per_hour" in agg:
+            hours = sum(row["in_sync_hours"] for row in rows)
+            agg["false_alarms_per_hour"] = sum(row["false_alarms"] for row in rows) / hours if hours > 0 else None
         out[arch] = agg
     return out
 

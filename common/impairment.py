@@ -1,9 +1,15 @@
 """Network impairment between plant and cloud (pure: no transport, no clock).
 
-An impairment model decides each packet's fate -- lost, or delivered after ``delay_s`` seconds -- from a
-seeded generator, one packet at a time in send order. The proxy service applies the fate on its clock
-(wall time, or sample ticks in lockstep) through :class:`twinsync.nodes.ProxyNode`.
-Models are picked by name from :data:`IMPAIRMENTS`.
+A link decides each packet's fate from a seeded generator, one packet at a time in send order: ``send(k, t)``
+returns its deliveries (none if lost, two for a duplicate, each with its delay and whether it arrives
+corrupted; :class:`twinsync.netem.NetemLink`). The proxy applies them on its clock (wall time, or sample ticks
+in lockstep) through :class:`twinsync.nodes.ProxyNode`.
+
+The run's ``network.model`` is picked by name from :data:`IMPAIRMENTS`, each a way to describe the link as a
+:class:`~twinsync.netem.NetemProfile`: ``bernoulli`` (the paper's fixed delay and independent loss: exactly
+the fates of :class:`FixedDelayBernoulli` on the same generator) and ``netem`` (the whole profile of
+``[network.netem]``). :class:`FixedDelayBernoulli` and :class:`LockstepLink` stay as the small reference
+implementations the node cores are tested against.
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+
+from twinsync.netem import Delivery, NetemProfile
 
 
 @dataclass(frozen=True)
@@ -58,15 +66,50 @@ class FixedDelayBernoulli:
         return Fate(lost=bool(self.rng.random() < self.loss), delay_s=self.delay_s)
 
 
-IMPAIRMENTS: dict[str, Callable[..., Impairment]] = {"bernoulli": FixedDelayBernoulli}
+def _bernoulli_profile(net) -> NetemProfile:
+    return NetemProfile(delay_s=net.delay_s, loss=net.loss)
+
+
+def _netem_profile(net) -> NetemProfile:
+    return net.netem
+
+
+#: ``network.model`` -> the link it describes, as a netem profile of the ``[network]`` section.
+IMPAIRMENTS: dict[str, Callable[..., NetemProfile]] = {"bernoulli": _bernoulli_profile, "netem": _netem_profile}
 
 
 def make_impairment(name: str, rng: np.random.Generator, **params) -> Impairment:
-    try:
-        factory = IMPAIRMENTS[name]
-    except KeyError:
-        raise ValueError(f"unknown impairment {name!r} (known: {', '.join(IMPAIRMENTS)})") from None
-    return factory(rng=rng, **params)
+    """The reference model by name (``bernoulli``: :class:`FixedDelayBernoulli`), for tests and studies."""
+    if name != "bernoulli":
+        raise ValueError(f"unknown reference impairment {name!r} (known: bernoulli)")
+    return FixedDelayBernoulli(rng=rng, **params)
+
+
+class Link(Protocol):
+    """What the proxy needs of a link: the deliveries of each packet, in send order."""
+
+    last_loss: str | None  # why the last packet sent was lost (random, burst, outage, queue), None if it was not
+
+    def send(self, k: int, t: float) -> list[Delivery]:
+        ...
+
+
+class ImpairmentLink:
+    """An :class:`Impairment` (one fate per packet) as a :class:`Link`: no delivery if lost, else one."""
+
+    def __init__(self, impairment: Impairment) -> None:
+        self.impairment = impairment
+        self.last_loss: str | None = None
+
+    def send(self, k: int, t: float) -> list[Delivery]:
+        fate = self.impairment.fate(k)
+        self.last_loss = "random" if fate.lost else None
+        return [] if fate.lost else [Delivery(fate.delay_s)]
+
+
+def as_link(x: Link | Impairment) -> Link:
+    """A link as it is, an impairment wrapped (:class:`ImpairmentLink`)."""
+    return x if hasattr(x, "send") else ImpairmentLink(x)  # type: ignore[return-value]
 
 
 def delay_ticks(delay_s: float, Ts: float) -> int:

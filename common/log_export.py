@@ -20,16 +20,18 @@ import time
 from pathlib import Path
 
 from twinsync.config import RunConfig
-from twinsync.experiment import ExperimentResult, uplink_impairment, versions
+from twinsync.experiment import ExperimentResult, uplink_link, versions
 from twinsync.impairment import Packet
 from twinsync.local_loop import PlantTrace
 from twinsync.log_time import STAGE_OFFSET_NS
 from twinsync.mcap_log import RunLogWriter
+from twinsync.metrics import SYNC_BAND
 from twinsync.model import IdentifiedModel
-from twinsync.nodes import LockstepClock, ProxyNode
+from twinsync.nodes import LockstepClock, ProxyNode, link_event
 from twinsync.run_log import TOPICS, RunMeta, open_run_log, schema_for
 from twinsync.twins import resolve
 from twinsync.wire import (
+    AlarmEvent,
     CloudFrame,
     Control,
     Delivered,
@@ -49,6 +51,7 @@ _LINK_NS = STAGE_OFFSET_NS[LinkEvent]
 _CLOUD_NS = STAGE_OFFSET_NS[CloudFrame]
 _TWIN_NS = STAGE_OFFSET_NS[TwinSample]
 _EVAL_NS = STAGE_OFFSET_NS[ErrorSample]
+_ALARM_NS = STAGE_OFFSET_NS[AlarmEvent]
 _NO_AUTO_CHUNK_S = 1e9  # chunks are closed on sample time here, never by the wall-clock timer
 
 
@@ -71,11 +74,16 @@ class _Log:
         self.w.write(TOPICS[type(msg)], name, schema, to_obj(msg), log_ns, log_ns if pub_ns is None else pub_ns)
 
     def error(self, plant: str, k: int, t: float, r: float, y: float, y_twin: float) -> None:
-        self.put(ErrorSample(plant, k, t, r - y_twin, y - y_twin, 0.02 * abs(r)), self.tick_ns(k) + _EVAL_NS)
+        self.put(ErrorSample(plant, k, t, r - y_twin, y - y_twin, SYNC_BAND * abs(r)), self.tick_ns(k) + _EVAL_NS)
 
     def end_of_tick(self, k: int) -> None:
         if (k + 1) % self.ticks_per_chunk == 0:
             self.w.flush()
+
+
+def _or_none(x: float) -> float | None:
+    """A float of a per-tick array, None where it is NaN (not known at that tick)."""
+    return None if x != x else float(x)
 
 
 def _meta(config: RunConfig, arch: str, clock: str, overrides: dict) -> RunMeta:
@@ -128,8 +136,9 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     n = len(trace.t)
     summary = result.to_json((name,))
     path = Path(path)
-    proxy = ProxyNode(uplink_impairment(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
+    proxy = ProxyNode(uplink_link(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
     latest: int | None = None
+    alarm_up = False
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:
         log = _Log(w, cfg.plant.Ts, t0_ns, chunk_period_s)
         start = log.tick_ns(0)
@@ -144,15 +153,19 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
                 raise ValueError(f"re-running the link gave a different fate for packet {k} than the recorded run "
                                  "(was the result made with another link seed or impairment?)")
             arrival_ns = None if arrival is None else log.tick_ns(arrival)
-            log.put(LinkEvent(plant, k, t, fate.lost, fate.delay_s, ns, arrival_ns), ns + _LINK_NS)
+            log.put(link_event(plant, k, t, sent, ns, arrival_ns), ns + _LINK_NS)
             delivered = proxy.release(k)
-            packets = tuple(Delivered(p.k, p.t, p.u, p.y, log.tick_ns(p.k), ns) for p in delivered)
+            packets = tuple(Delivered(p.k, p.t, p.u, p.y, log.tick_ns(p.k), ns, p.crc) for p in delivered)
             log.put(CloudFrame(plant, k, packets), ns + _CLOUD_NS)
             for p in delivered:
                 latest = p.k if latest is None else max(latest, p.k)
             y_twin = float(run.y_twin[k])
-            log.put(TwinSample(plant, name, k, t, y_twin, latest, ns + _TWIN_NS), ns + _TWIN_NS)
+            health, est, alarm = _or_none(run.health[k]), _or_none(run.sync_est[k]), bool(run.alarm[k])
+            log.put(TwinSample(plant, name, k, t, y_twin, latest, ns + _TWIN_NS, health, est, alarm), ns + _TWIN_NS)
             log.error(plant, k, t, r, y, y_twin)
+            if alarm != alarm_up:  # as the evaluator logs it
+                alarm_up = alarm
+                log.put(AlarmEvent(plant, name, k, t, alarm, health, est), ns + _ALARM_NS)
             log.end_of_tick(k)
         end = log.tick_ns(n) + _EVAL_NS
         log.put(Control(plant, "end", {"n": n, **trace.beam}), end)

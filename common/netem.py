@@ -84,6 +84,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from twinsync.errors import ConfigError
+
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 LOSS_MODELS = ("random", "gemodel", "state")
 
@@ -99,17 +101,15 @@ _STREAMS = ("delay", "duplicate", "corrupt", "reorder", "copy", "corrupt_bit")  
 PAYLOAD_BITS = 128  # a corrupted copy has one bit of its (u, y) payload flipped: u is bits 0-63, y 64-127 (float64 LE)
 
 
-class NetemError(ValueError):
-    """A profile or assignment that cannot be used; ``field`` names the profile field at fault."""
+class NetemError(ConfigError):
+    """A profile or assignment that cannot be used; ``field`` (= ``key``) names the profile field at fault."""
 
     def __init__(self, field_name: str, problem: str):
-        self.field, self.problem = field_name, problem
-        super().__init__(f"{field_name}: {problem}" if field_name else problem)
+        super().__init__(field_name, problem)
 
     @property
-    def key(self) -> str:
-        """The field, under the name twinsync.config.ConfigError uses (so one handler serves both)."""
-        return self.field
+    def field(self) -> str:
+        return self.key
 
 
 # ---- the profile ---------------------------------------------------------------------------------------
@@ -379,9 +379,10 @@ class Delivery(NamedTuple):
 
 
 def sample_crc(k: int, t: float, u: float, y: float) -> int:
-    """CRC-32 of a sample as the link carries it (k as int64, t, u, y as float64, little-endian): the frame check
-    the proxy computes before the link may damage the payload, and the twin recomputes to detect it."""
-    return zlib.crc32(struct.pack("<qddd", k, t, u, y))
+    """CRC-32 of a sample as the link carries it (k as int64 two's complement -- any int, taken modulo 2^64 --,
+    t, u, y as float64, little-endian): the frame check the proxy computes before the link may damage the
+    payload, and the twin recomputes to detect it."""
+    return zlib.crc32(struct.pack("<Qddd", k & 0xFFFF_FFFF_FFFF_FFFF, t, u, y))
 
 
 def corrupt_values(u: float, y: float, bit: int) -> tuple[float, float]:

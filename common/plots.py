@@ -34,14 +34,14 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from twinsync.metrics import SYNC_BAND
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 #: Beam length L of the default plant (m), ``BallBeamParams().L``: the "beam end" line is drawn at r = L.
 DEFAULT_BEAM_LENGTH_M = 1.0
-#: Settling band of the paper: |e| within 2 % of |y|.
-SETTLING_BAND = 0.02
 PANEL_WIDTH_IN = 10.0
 PANEL_HEIGHT_IN = 2.6
 HEADER_HEIGHT_IN = 0.7  # suptitle and the time label
@@ -258,7 +258,7 @@ def plot_outputs(path: str | Path, t: np.ndarray, y_true: np.ndarray, twins: Map
 def plot_errors(path: str | Path, t: np.ndarray, y_true: np.ndarray, twins: Mapping[str, np.ndarray],
                 title: str | RunLabel = "Synchronization error y - y' (vs true position)", *,
                 settling: Mapping[str, float | None] | None = None,
-                settling_robust: Mapping[str, float | None] | None = None, band: float = SETTLING_BAND) -> Path:
+                settling_robust: Mapping[str, float | None] | None = None, band: float = SYNC_BAND) -> Path:
     """Fig. 6 of one run: a panel per architecture with e = y - y' (m, true y), the +-band*|y| region and the
     settling times (paper definition and robust), over time (s)."""
     series = twin_series(t, y_true, twins, settling=settling, settling_robust=settling_robust)
@@ -274,7 +274,7 @@ def plot_runs_outputs(path: str | Path, runs: Sequence[RunSeries], title: str | 
 
 def plot_runs_errors(path: str | Path, runs: Sequence[RunSeries],
                      title: str | RunLabel = "Synchronization error y - y' (vs true position)",
-                     band: float = SETTLING_BAND, *, overlay: bool = False) -> Path:
+                     band: float = SYNC_BAND, *, overlay: bool = False) -> Path:
     """Fig. 6 across runs: one panel per run (or all on one axes with ``overlay=True``)."""
     return _save(errors_figure(runs, title, band=band, overlay=overlay), path)
 
@@ -301,7 +301,7 @@ def outputs_figure(runs: Sequence[RunSeries], title: str | RunLabel = "Plant and
 
 
 def errors_figure(runs: Sequence[RunSeries], title: str | RunLabel = "Synchronization error y - y' (vs true position)",
-                  *, band: float = SETTLING_BAND, overlay: bool = False) -> Figure:
+                  *, band: float = SYNC_BAND, overlay: bool = False) -> Figure:
     """The Fig. 6 figure (not saved): one axes per run, in order, sharing the time axis; e = y_true - y_twin,
     the +-``band``*|y_true| region shaded. ``title`` as in :func:`outputs_figure`."""
     runs = _check(runs)

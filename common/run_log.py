@@ -9,6 +9,7 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /cloud          CloudFrame    what the proxy delivered to the twin (with arrival times)
     /twin           TwinSample    twin output y'_k (m)
     /error          ErrorSample   e_k = y_k - y'_k against the true and the measured position (m)
+    /alarm          AlarmEvent    a twin's sync alarm raised or cleared (at sample k, with its health figures)
     /control        Control       run start / end / done
 
 Metadata records: ``run`` (configuration, seed, clock, architecture, source of a replay), ``model`` (the
@@ -28,6 +29,7 @@ from twinsync.local_loop import beam_report
 from twinsync.mcap_log import LogError, RunLog, RunLogWriter, read_log
 from twinsync.model import IdentifiedModel
 from twinsync.wire import (
+    AlarmEvent,
     CloudFrame,
     Control,
     ErrorSample,
@@ -46,6 +48,7 @@ TOPICS: dict[type, str] = {
     CloudFrame: "/cloud",
     TwinSample: "/twin",
     ErrorSample: "/error",
+    AlarmEvent: "/alarm",
     Control: "/control",
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
@@ -80,8 +83,9 @@ class RunMeta:
     def to_record(self) -> dict[str, str]:
         c = self.config
         return {"config": c.to_toml(), "arch": self.arch, "clock": self.clock, "source": self.source,
-                "seed": str(c.seed), "scenario": c.scenario.name, "delay_s": str(c.network.delay_s),
-                "loss": str(c.network.loss), "namespace": c.namespace, "plant": c.plant_id}
+                "seed": str(c.seed), "scenario": c.scenario.name, "delay_s": str(c.network.mean_delay_s),
+                "loss": str(c.network.loss_rate), "network": c.network.label(), "namespace": c.namespace,
+                "plant": c.plant_id}
 
     @classmethod
     def from_record(cls, rec: dict[str, str]) -> RunMeta:
@@ -134,6 +138,7 @@ class RunData:
     u: np.ndarray  # gear command, rad
     off_beam: np.ndarray
     y_twin: np.ndarray  # m
+    alarm: np.ndarray  # the twin's sync alarm per sample (False in logs written before it had one)
     packets_lost: int
     missing: int  # plant samples without a twin output (or the reverse)
     log: RunLog
@@ -150,7 +155,8 @@ class RunData:
         if self.model is None:
             raise LogError(f"{self.path}: no model metadata; cannot compute the bound")
         out = run_result(self.meta, self.model, self.arch, self.t, self.r, self.y, self.u, self.off_beam,
-                         self.y_twin, self.packets_lost, complete=not self.partial, samples_expected=self.expected)
+                         self.y_twin, self.packets_lost, complete=not self.partial, samples_expected=self.expected,
+                         alarm=self.alarm)
         summary = self.log.metadata.get("summary", {}).get("json")
         if summary:
             try:
@@ -164,14 +170,15 @@ class RunData:
 
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,
                u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
-               samples_expected: int | None = None) -> dict:
-    """Result object of one distributed or replayed run from its aligned arrays (as the in-process one)."""
+               samples_expected: int | None = None, alarm: np.ndarray | None = None) -> dict:
+    """Result object of one distributed or replayed run from its aligned arrays (as the in-process one);
+    ``alarm`` the twin's sync alarm per sample."""
     from twinsync.experiment import first_fault_s, result_json, score  # scoring: imported when used
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
     return result_json(
         config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
-        packets_lost=packets_lost, metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config))},
+        packets_lost=packets_lost, metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config), alarm)},
         complete=complete, samples_expected=samples_expected,
     )
 
@@ -206,5 +213,6 @@ def load_run(path: str | Path) -> RunData:
     return RunData(
         path=str(path), meta=meta, model=model, arch=arch, k=ks, t=col(truth, "t"), r=col(truth, "r"),
         y=col(truth, "y"), u=col(truth, "u"), off_beam=col(truth, "off_beam", bool), y_twin=col(twin, "y"),
+        alarm=np.array([twin[k].get("alarm", False) is True for k in ks], dtype=bool),
         packets_lost=lost, missing=len(truth.keys() ^ twin.keys()), log=log, expected=expected, ended=ended,
     )

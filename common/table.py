@@ -29,6 +29,40 @@ def _settle(m: dict, key: str, seeds: int | None) -> str:
     return text if seeds is None or count is None else f"{text} ({count}/{seeds})"
 
 
+def _runs(m: dict, key: str, seeds: int | None) -> str:
+    """ " (k/n)": over seeds, how many runs had the figure before it."""
+    return f" ({m[key]}/{seeds})" if seeds and key in m else ""
+
+
+def network_phrase(result: dict) -> str:
+    """The run's link for a title: its label (``delay 40 ms · loss 2.5%``, or the netem profile's), or, for a
+    result from before the label, its delay and loss."""
+    return result.get("network") or f"delay {result['delay_s'] * 1000:g} ms, loss {result['loss']:.1%}"
+
+
+def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
+    """The sync alarms of each architecture (twinsync.health), if the runs had them; over seeds, means."""
+    rows = {a: m for a, m in archs.items() if "alarms_raised" in m}
+    if not rows:
+        return []
+    per = " per run" if seeds else ""
+    out = [f"sync alarms{per}: raised; false (raised after a whole second in sync, by the truth) per hour in sync"
+           + ("; after the fault: lost sync (truth) and the alarm" if any("alarm_latency_s" in m for m in rows.values())
+              else "")]
+    width = max(len(a) for a in rows)
+    for arch, m in rows.items():
+        rate = m["false_alarms_per_hour"]
+        text = (f"  {arch.ljust(width)}  {m['alarms_raised']:g} raised; {m['false_alarms']:g} false in "
+                f"{m['in_sync_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
+        if "alarm_latency_s" in m:
+            lost, late = m["lost_sync_s"], m["alarm_latency_s"]
+            text += ("; lost sync " + ("never" if lost is None else f"+{lost:.2f} s")
+                     + _runs(m, "lost_sync_runs", seeds) + ", alarm " + ("none" if late is None else f"+{late:.2f} s")
+                     + _runs(m, "alarmed_runs", seeds))
+        out.append(text)
+    return out
+
+
 def format_table(result: dict, title: str = "", seeds: int | None = None) -> str:
     """Text table of a result dict as printed by ``twinsync experiment --json`` (one run, or with ``seeds`` the
     mean over that many seeds)."""
@@ -56,12 +90,15 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
         lines.append("  ".join(cells))
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    lines += _alarm_lines(result["architectures"], seeds)
     b = result.get("bound")
     if b:
         lines.append(
             f"bound (c) (true model, {b['delay_s'] * 1e3:g} ms, {b['loss']:.1%} loss, from the twin's prior): mean|e| "
             f"{b['run_mean_abs']:.4f} m over the run (steady {b['with_loss_mean_abs']:.4f} m; (a) no loss "
             f"{b['true_mean_abs_predicted']:.4f} m; vs measured {b['run_mean_abs_measured']:.4f} m)")
+        if b.get("link_approximation"):
+            lines.append(f"  (approximate for this link: {b['link_approximation']})")
         lines.append(
             f"bound (b) (identified model): it claims {b['mean_abs_predicted']:.4f} m, a filter on it achieves "
             f"{b['identified_actual_mean_abs']:.4f} m on the true plant")

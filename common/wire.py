@@ -1,10 +1,11 @@
 """The wire: Zenoh key expressions, message types, their JSON encoding and JSON Schemas.
 
 Every message on the wire is one UTF-8 JSON object with a ``"type"`` field naming the message
-(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"control"``, ``"uplink_batch"``), a
-schema version ``"v"`` (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON because Foxglove plots
-jsonschema-encoded JSON directly and it is self-describing; floats are written in the shortest form that reads
-back as the same float64 (bit-identical replays rely on that). NaN and infinities are rejected at both ends.
+(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"alarm"``, ``"control"``,
+``"uplink_batch"``), a schema version ``"v"`` (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON
+because Foxglove plots jsonschema-encoded JSON directly and it is self-describing; floats are written in the
+shortest form that reads back as the same float64 (bit-identical replays rely on that). NaN and infinities are
+rejected at both ends.
 
 The messages are frozen :class:`msgspec.Struct` types, tagged by ``"type"``, unknown fields forbidden: msgspec
 encodes, decodes and validates them and generates their JSON Schemas. Decoding is strict (missing, extra and
@@ -179,7 +180,8 @@ class TruthSample(_Message, tag="truth"):
     v: _V = _DEFAULT_V
 
 
-class Delivered(msgspec.Struct, frozen=True, forbid_unknown_fields=True, gc=False):
+# omit_defaults: a packet without a CRC (none computed) is written as before the CRC existed
+class Delivered(msgspec.Struct, frozen=True, forbid_unknown_fields=True, gc=False, omit_defaults=True):
     """One packet the proxy delivered to the twin (an element of :class:`CloudFrame`, no type/v)."""
 
     k: _K
@@ -188,6 +190,8 @@ class Delivered(msgspec.Struct, frozen=True, forbid_unknown_fields=True, gc=Fals
     y: _Y
     sent_ns: _SentNs
     arrival_ns: _doc(int, "time the packet is delivered (after the link delay), Unix ns")
+    crc: _doc(int | None, "CRC-32 of (k, t, u, y) as the plant sent them (twinsync.netem.sample_crc): a packet "
+                          "that fails it was corrupted on the link") = None
 
 
 class CloudFrame(_Message, tag="cloud"):
@@ -210,6 +214,9 @@ class LinkEvent(_Message, tag="link"):
     delay_s: _doc(_Float, "link delay drawn for the packet, s")
     sent_ns: _SentNs
     arrival_ns: _doc(int | None, "time the packet is delivered, Unix ns; null if lost")
+    cause: _doc(str | None, "why it was lost: random, burst, outage or queue; null if delivered") = None
+    copies: _doc(int, "copies the link delivers: 0 if lost, 2 for a duplicate") = 1
+    corrupted: _doc(int, "copies the link corrupted (the receiver's CRC check drops them)") = 0
     v: _V = _DEFAULT_V
 
 
@@ -223,6 +230,10 @@ class TwinSample(_Message, tag="twin"):
     y: _doc(_Float, "twin output y' (estimated ball position), m")
     latest_k: _doc(int | None, "newest plant sample index the twin had, null if none yet")
     sent_ns: _doc(int, "time the twin sent the sample, Unix ns")
+    health: _doc(_Float | None, "the twin's sync test: estimated sync error / alarm threshold (>= 1 raises the "
+                                "alarm), null while it cannot tell") = None
+    sync_est: _doc(_Float | None, "the twin's estimated sync error over the last second, m (null likewise)") = None
+    alarm: _doc(bool, "the twin has lost sync (its sync alarm is raised)") = False
     v: _V = _DEFAULT_V
 
 
@@ -235,6 +246,19 @@ class ErrorSample(_Message, tag="error"):
     e_true: _doc(_Float, "true position minus twin output, m")
     e_measured: _doc(_Float, "measured position minus twin output, m")
     band: _doc(_Float, "2 % of |true position|, m (the settling band)")
+    v: _V = _DEFAULT_V
+
+
+class AlarmEvent(_Message, tag="alarm"):
+    """Evaluator (logged, not published): a twin's sync alarm was raised or cleared at sample k."""
+
+    plant: _Plant
+    arch: _doc(str, "twin architecture name")
+    k: _K
+    t: _T
+    raised: _doc(bool, "true: raised (the twin lost sync); false: cleared")
+    health: _doc(_Float | None, "the twin's health figure at the change (see TwinSample.health)")
+    sync_est: _doc(_Float | None, "the twin's estimated sync error at the change, m")
     v: _V = _DEFAULT_V
 
 
@@ -288,10 +312,12 @@ class UplinkBatch(_Message, tag="uplink_batch", gc=True):
                                                       strict=True))
 
 
-Message = UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | Control | UplinkBatch
+Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | Control
+           | UplinkBatch)
 MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
-                                   Control, UplinkBatch)
-M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, Control, UplinkBatch)
+                                   AlarmEvent, Control, UplinkBatch)
+M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, Control,
+            UplinkBatch)
 
 for _cls in MESSAGE_TYPES:
     _cls.TYPE = _cls.__struct_config__.tag
@@ -602,7 +628,8 @@ def _schema(cls: type) -> dict[str, Any]:
     props["type"] = {"type": "string", "const": cls.TYPE, "description": "message type"}
     props["v"] = {**props["v"], "const": WIRE_VERSION}
     props["v"].pop("default", None)
-    s["required"] = list(props)  # v too: a message without one is refused
+    # every field but those added later with a default (an older payload lacks them); v too: without one, refused
+    s["required"] = [name for name in props if "default" not in props[name]]
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", **s}
 
 
@@ -620,6 +647,7 @@ __all__ = [
     "CloudFrame",
     "Delivered",
     "ErrorSample",
+    "AlarmEvent",
     "Keys",
     "LinkEvent",
     "MESSAGE_TYPES",

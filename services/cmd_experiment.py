@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError(str(exc)) from None
     from twinsync.experiment import mean_over_seeds, run_experiment
     from twinsync.services.progress import Progress
-    from twinsync.table import format_table
+    from twinsync.table import format_table, network_phrase
 
     archs = args.arch
     results = []
@@ -90,8 +90,8 @@ def run(args: argparse.Namespace) -> int:
         ca.print_json(out)
         return 0
     for r in results:
-        print(format_table(r, title=f"seed {r['seed']}: scenario {r['scenario']}, delay {r['delay_s'] * 1000:g} ms, "
-                                    f"loss {r['loss']:.1%}, {r['packets_lost']} packets lost"))
+        print(format_table(r, title=f"seed {r['seed']}: scenario {r['scenario']}, {network_phrase(r)}, "
+                                    f"{r['packets_lost']} packets lost"))
         print()
     if len(results) > 1:
         print(format_table(out["mean"], seeds=len(results),

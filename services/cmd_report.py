@@ -14,7 +14,7 @@ from pathlib import Path
 from twinsync.mcap_log import LogError
 from twinsync.run_log import RunData, load_run
 from twinsync.services import cli_args as ca
-from twinsync.table import format_table
+from twinsync.table import format_table, network_phrase
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,7 +45,7 @@ def _labels(runs: list[RunData]) -> list[str]:
 def _title(run: RunData, res: dict) -> str:
     m = run.meta
     return (f"{run.path} ({run.arch}, clock {m.clock}): seed {res['seed']}, scenario {res['scenario']}, "
-            f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost")
+            f"{network_phrase(res)}, {res['packets_lost']} packets lost")
 
 
 def _notes(runs: list[RunData]) -> list[str]:
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_table(combined, title=f"{len(runs)} runs"))
         for r, res, lb in zip(runs, results, labels, strict=True):
             print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
-                  f"delay {res['delay_s'] * 1000:g} ms, loss {res['loss']:.1%}, {res['packets_lost']} packets lost, "
+                  f"{network_phrase(res)}, {res['packets_lost']} packets lost, "
                   f"{res['samples']} samples, identified gain {res['acceleration_gain']:.4f}")
     for note in _notes(runs):
         print(note)

@@ -13,8 +13,8 @@ from pathlib import Path
 from twinsync.experiment import versions
 from twinsync.nodes import EvaluatorNode
 from twinsync.run_log import (
-    ERROR_TOPIC,
     TOPIC_OF_TYPE,
+    TOPICS,
     RunMeta,
     open_run_log,
     run_result,
@@ -26,7 +26,6 @@ from twinsync.table import format_table
 from twinsync.wire import (
     MESSAGE_TYPES,
     Control,
-    ErrorSample,
     to_obj,
 )
 
@@ -80,10 +79,9 @@ def body(sh: Shell) -> int:
                         with sh.critical():
                             log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload,
                                            tally.log_time_ns(msg, arrival_ns), arrival_ns)
-                            err = tally.record(msg, now, arrival_ns)
-                            if err is not None:
-                                log.write(ERROR_TOPIC, *schema_for(ErrorSample), to_obj(err),
-                                          tally.log_time_ns(err, arrival_ns), arrival_ns)
+                            for derived in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
+                                log.write(TOPICS[type(derived)], *schema_for(type(derived)), to_obj(derived),
+                                          tally.log_time_ns(derived, arrival_ns), arrival_ns)
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)
@@ -93,12 +91,12 @@ def body(sh: Shell) -> int:
         if not complete:
             print(f"evaluator: warning: scoring an incomplete run ({len(tally.truth)} truth, {len(tally.twin)} twin "
                   f"samples of {tally.n})", file=sys.stderr, flush=True)
-        t, r, y, u, off, y_twin = tally.arrays()
+        t, r, y, u, off, y_twin, alarm = tally.arrays()
         if len(t) == 0:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             return 1
         result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost, complete=complete,
-                            samples_expected=tally.n)
+                            samples_expected=tally.n, alarm=alarm)
         result["log"] = str(path)
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness

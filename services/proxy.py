@@ -1,6 +1,7 @@
-"""proxy service: the network impairment between plant and cloud. Takes the plant's uplink, applies the
-impairment model (fixed delay + Bernoulli loss, seeded) and republishes what survives on the cloud key;
-reports every packet's fate (loss marks, delay, arrival) on the link key.
+"""proxy service: the network impairment between plant and cloud. Takes the plant's uplink, applies the link
+(the paper's fixed delay + Bernoulli loss, or a netem profile: jitter, bursty loss, reordering, duplicates,
+corruption, a rate, outages; seeded) and republishes what survives on the cloud key; reports every packet's
+fate (loss marks and cause, delay, arrival, copies, corruption) on the link key.
 
 The hold-and-deliver logic is :class:`twinsync.nodes.ProxyNode` on a clock: lockstep, the delay counts in
 samples and one cloud frame per tick carries the packets due at that tick; realtime, each packet is held for
@@ -12,11 +13,11 @@ from __future__ import annotations
 import sys
 import time
 
-from twinsync.experiment import uplink_impairment
-from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
+from twinsync.experiment import uplink_link
+from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
-from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, UplinkSample
+from twinsync.wire import CloudFrame, Control, Delivered, UplinkSample
 
 
 def parser() -> ServiceParser:
@@ -31,14 +32,14 @@ def body(sh: Shell) -> int:
     Ts = cfg.plant.Ts
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(uplink_impairment(cfg), clock, cfg.twin.window)
+    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()
     sh.wait_for({"twin", "evaluator"})
     plant = sh.keys.plant
     net = cfg.network
-    print(f"proxy: {net.model} delay {net.delay_s * 1000:g} ms, loss {net.loss:.1%}, clock {cfg.clock}", flush=True)
+    print(f"proxy: {net.label()}, clock {cfg.clock}", flush=True)
     started = False
     while True:
         while (c := get(ctl, 0)) is not None:  # control first: start (a faster replay scales delays) and done
@@ -64,14 +65,14 @@ def body(sh: Shell) -> int:
             else:
                 now = time.time_ns()
                 arrival = None if sent.held is None else sent.held.arrival_ns
-                sh.publish(sh.keys.link, LinkEvent(plant, s.k, s.t, sent.fate.lost, sent.fate.delay_s, s.sent_ns,
-                                                   arrival))
+                sh.publish(sh.keys.link, link_event(plant, s.k, s.t, sent, s.sent_ns, arrival))
                 if not realtime:  # exactly one frame per tick, possibly empty
                     sh.publish(sh.keys.cloud, CloudFrame(plant, s.k, tuple(
-                        Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now) for h in node.release(s.k))))
+                        Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc) for h in node.release(s.k))))
         if realtime:
             for h in node.release(time.time_ns()):
-                sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due),)))
+                sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,
+                                                                             h.crc),)))
 
 
 def main(argv: list[str] | None = None) -> int:

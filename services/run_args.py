@@ -1,8 +1,10 @@
 """The run configuration on the command line, shared by the commands and the services.
 
-``--config FILE`` (TOML) first, then ``--scenario NAME|FILE``, then the named flags (``--seed``, ``--delay`` ...),
-then each ``--set KEY=VALUE``; every flag defaults to "not given" so that the defaults stay in
-:mod:`twinsync.config` alone. ``config_from_args`` raises :class:`~twinsync.config.ConfigError` naming the key.
+``--config FILE`` (TOML) first, then ``--scenario NAME|FILE``, then ``--net NAME|FILE`` (a netem profile) and
+``--net-set "loss=10% jitter=5ms"`` (netem fields, with units), then the named flags (``--seed``, ``--delay`` ...;
+with a netem link ``--delay`` and ``--loss`` set the profile's), then each ``--set KEY=VALUE``; every flag
+defaults to "not given" so that the defaults stay in :mod:`twinsync.config` alone. ``config_from_args`` raises
+:class:`~twinsync.config.ConfigError` naming the key.
 """
 
 from __future__ import annotations
@@ -39,6 +41,12 @@ def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tu
     if scenario:
         g.add_argument("--scenario", default=None, metavar="NAME|FILE",
                        help="built-in scenario (paper, identify) or a scenario TOML file")
+        g.add_argument("--net", default=None, metavar="NAME|FILE",
+                       help="uplink netem profile: built in (paper, wifi-bursty, cellular, congested, outage, "
+                            "flapping; configs/net/) or a profile TOML file [network.netem]")
+        g.add_argument("--net-set", dest="net_set", action="append", default=[], metavar="FIELD=VALUE ...",
+                       help='change netem fields of the uplink, with units: --net-set "loss=10%% jitter=5ms" '
+                            "(repeatable; a bernoulli link becomes the netem profile of its delay and loss)")
     for name in named:
         key, text = NAMED[name]
         kw = {"choices": CLOCKS} if name == "clock" else {}
@@ -55,18 +63,22 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         from twinsync.scenario import load_scenario
 
         cfg = replace(cfg, scenario=load_scenario(name_or_file))
+    cfg = _network(cfg, getattr(args, "net", None), getattr(args, "net_set", []))
     over: dict = {}
     for name, (key, _) in NAMED.items():
         text = getattr(args, f"cfg_{name}", None)
         if text is None:
             continue
         conv = FLAG_TYPES.get(name, str)
+        if cfg.network.model == "netem" and key in _NETEM_KEYS:
+            key = _NETEM_KEYS[key]
         try:
             over[key] = conv(text)
         except ValueError:
             raise ConfigError(key, f"--{name} must be {'a whole number' if conv is int else 'a number'} "
                                    f"(got {text!r})") from None
-    flags = {NAMED[name][0]: name for name in NAMED if getattr(args, f"cfg_{name}", None) is not None}
+    flags = {(_NETEM_KEYS.get(NAMED[name][0], NAMED[name][0]) if cfg.network.model == "netem" else NAMED[name][0]):
+             name for name in NAMED if getattr(args, f"cfg_{name}", None) is not None}
     for item in getattr(args, "set_keys", []):
         key, value = parse_assignment(item)
         over[key] = value
@@ -76,6 +88,30 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
     except ConfigError as exc:  # name the flag that set the key
         flag = flags.get(exc.key)
         raise (ConfigError(f"--{flag} ({exc.key})", exc.problem) if flag else exc) from None
+
+
+#: with a netem link, the named flags --delay and --loss set the profile's fields
+_NETEM_KEYS = {"network.delay_s": "network.netem.delay_s", "network.loss": "network.netem.loss"}
+
+
+def _network(cfg: RunConfig, net: str | None, net_set: list[str]) -> RunConfig:
+    """``--net`` (a profile loaded afresh) and ``--net-set`` (netem fields with units) applied to ``cfg``."""
+    if net is not None:
+        cfg = cfg.with_network_profile(net)
+    if not net_set:
+        return cfg
+    from twinsync.netem import parse_assignments
+
+    try:
+        changes = parse_assignments(" ".join(net_set).split())
+    except ConfigError as exc:
+        raise ConfigError(f"--net-set {exc.key}".strip(), exc.problem) from None
+    link = cfg.network.link()
+    try:
+        netem = link.replace(**changes)
+    except ConfigError as exc:
+        raise ConfigError(f"--net-set {exc.key}".strip(), exc.problem) from None
+    return replace(cfg, network=replace(cfg.network, model="netem", netem=netem))
 
 
 def writable_file(path: Path, what: str) -> Path:

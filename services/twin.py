@@ -1,5 +1,6 @@
 """twin service: the cloud digital twin. Consumes only the proxied (cloud) stream and publishes y'_k for its
-current sample time k; the architecture is picked by --arch from the twin registry.
+current sample time k with its health and sync alarm (twinsync.health); the architecture is picked by --arch
+from the twin registry.
 
 The tick schedule is :class:`twinsync.nodes.TwinNode` on a clock: lockstep, one step per cloud frame,
 strictly in tick order; realtime, a step on its own Ts timer at t0 + (k + 1/2) Ts with whatever has arrived
@@ -12,6 +13,7 @@ from __future__ import annotations
 import sys
 import time
 
+from twinsync.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -38,7 +40,8 @@ def parser() -> ServiceParser:
 def body(sh: Shell) -> int:
     cfg = sh.cfg
     model = load_model(sh.args.model, cfg, "twin")
-    twin = make_twin(cfg.twin.arch, TwinContext.of_run(cfg, model))
+    ctx = TwinContext.of_run(cfg, model)
+    twin = make_twin(cfg.twin.arch, ctx)
     cloud = sh.subscribe(sh.keys.cloud)
     ctl = sh.subscribe(sh.keys.control_all)
     sh.announce()
@@ -46,11 +49,13 @@ def body(sh: Shell) -> int:
     plant, Ts = sh.keys.plant, cfg.plant.Ts
     lockstep = cfg.clock == "lockstep"
     window = cfg.twin.window
-    node = TwinNode(twin, LockstepClock(Ts), window) if lockstep else None  # realtime: from the start message
+    monitor = SyncMonitor.of_context(ctx)
+    node = TwinNode(twin, LockstepClock(Ts), window, monitor) if lockstep else None  # realtime: at the start
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
 
     def publish(t: TwinTick) -> None:
-        sh.publish(sh.keys.twin, TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns()))
+        sh.publish(sh.keys.twin, TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
+                                            t.sync_est, t.alarm))
 
     while True:
         while (c := get(ctl, 0)) is not None:
@@ -61,7 +66,7 @@ def body(sh: Shell) -> int:
                 sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window)
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor)
                 node.start(int(msg.body["n"]))
             elif msg.kind == "done":
                 _report_lateness(node)

@@ -130,7 +130,8 @@ def test_proxy_node_lockstep_equals_lockstep_link(delay_s):
         fate, tick = link.send(pkt(k))
         sent = node.on_uplink(pkt(k), k)
         assert isinstance(sent, Sent)
-        assert (sent.fate, sent.due) == (fate, tick)
+        assert (sent.fate.lost, sent.due) == (fate.lost, tick)
+        assert sent.fate.delay_s == (0.0 if fate.lost else fate.delay_s)  # a lost packet has no delay
         expected = [(p.k, p.t, p.u, p.y) for p in link.deliver(k)]
         assert [(h.k, h.t, h.u, h.y) for h in node.release(k)] == expected
     assert (node.sent, node.lost) == (link.sent, link.lost) and 800 < node.lost < 1000
@@ -237,7 +238,8 @@ def test_proxy_node_refuses_indices_outside_its_window_without_drawing_a_fate():
         if hostile:
             assert isinstance(r, Rejected), (k, r)
         else:
-            assert r.fate == ref.fate(k)  # the accepted packets draw exactly the stream of a clean run
+            want = ref.fate(k)  # the accepted packets draw exactly the stream of a clean run
+            assert r.fate.lost == want.lost and r.fate.delay_s == (0.0 if want.lost else want.delay_s)
 
 
 def test_twin_node_realtime_a_late_packet_counts_at_the_next_tick():
@@ -395,13 +397,13 @@ def test_evaluator_is_incomplete_without_a_frame_and_stalls_after_the_end():
 
 def test_evaluator_scores_aligned_samples_and_live_figures():
     ev = EvaluatorNode(Ts, now=0.0)
-    assert ev.record(Control("p0", "start", {"n": 4}), 0.0) is None
-    assert ev.record(TwinSample("p0", "kalman", 0, 0.0, 0.09, None, 0), 0.1) is None  # no truth yet
-    row = ev.record(truth(0), 0.2)
+    assert ev.record(Control("p0", "start", {"n": 4}), 0.0) == []
+    assert ev.record(TwinSample("p0", "kalman", 0, 0.0, 0.09, None, 0), 0.1) == []  # no truth yet
+    (row,) = ev.record(truth(0), 0.2)
     assert row == ErrorSample(row.plant, 0, 0.0, 0.1 - 0.09, 0.1 - 0.09, 0.02 * 0.1)
     assert [k for k in to_obj(row) if k not in ("type", "v")] == ["plant", "k", "t", "e_true", "e_measured", "band"]
     ev.record(truth(1), 0.3)
-    row = ev.record(TwinSample("p0", "kalman", 1, Ts, 0.2, 0, 0), 0.4)
+    (row,) = ev.record(TwinSample("p0", "kalman", 1, Ts, 0.2, 0, 0), 0.4)
     assert row.k == 1 and row.e_true == truth(1).r - 0.2 and row.e_measured == truth(1).y - 0.2
     ev.record(LinkEvent("p0", 0, 0.0, True, 0.04, 0, None), 0.5)
     ev.record(LinkEvent("p0", 1, Ts, False, 0.04, 0, 1), 0.5)
@@ -410,8 +412,8 @@ def test_evaluator_scores_aligned_samples_and_live_figures():
     assert live.mean_abs_error == pytest.approx((0.01 + abs(truth(1).r - 0.2)) / 2)
     assert live.twin_lag_ms == pytest.approx(10.0)
     assert ev.live_line().startswith("progress samples 2/4 | mean|e| ") and "loss seen 50.0%" in ev.live_line()
-    t, r, y, u, off, y_twin = ev.arrays()
-    assert list(t) == [0.0, Ts] and list(y_twin) == [0.09, 0.2] and off.dtype == bool
+    t, r, y, u, off, y_twin, alarm = ev.arrays()
+    assert list(t) == [0.0, Ts] and list(y_twin) == [0.09, 0.2] and off.dtype == bool and not alarm.any()
     for k in range(2, 250):  # the lag figure is the mean over the last 100 twin samples only
         ev.record(TwinSample("p0", "kalman", k, k * Ts, 0.0, k - 4, 0), 1.0)
     assert ev.live().twin_lag_ms == pytest.approx(40.0) and len(ev.lag) == 100

@@ -52,8 +52,14 @@ def test_export_layout_matches_the_in_process_run(experiment, logs):
     lost = experiment.runs["kalman"].lost
     assert run.packets_lost == int(lost.sum()) > 0
     log = run.log
+    alarm = experiment.runs["kalman"].alarm
+    changes = int(np.count_nonzero(np.diff(np.concatenate([[False], alarm]))))
     assert log.counts == {"/plant/uplink": n, "/plant/truth": n, "/link": n, "/cloud": n, "/twin": n, "/error": n,
-                          "/control": 2}
+                          "/control": 2, **({"/alarm": changes} if changes else {})}
+    assert np.array_equal(run.alarm, alarm)  # the twin's sync alarm travels in /twin, its changes in /alarm
+    events = [o for _, _, o in log.messages("/alarm")] if changes else []
+    assert [e["raised"] for e in events] == [i % 2 == 0 for i in range(changes)]
+    assert all(alarm[e["k"]] == e["raised"] and (e["k"] == 0 or alarm[e["k"] - 1] != e["raised"]) for e in events)
     assert [o["kind"] for _, _, o in log.messages("/control")] == ["start", "end"]
     assert run.model == experiment.model
     assert json.loads(log.metadata["summary"]["json"]) == expected_result(experiment, "kalman")

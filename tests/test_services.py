@@ -34,6 +34,7 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     ref = run_experiment(RunConfig(seed=3, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
     run = load_run(log)
     assert np.array_equal(run.y_twin, ref.runs[arch].y_twin)  # bit-identical twin output
+    assert np.array_equal(run.alarm, ref.runs[arch].alarm)  # and its sync alarm
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y, ref.trace.y)
     live = evaluator_json(launcher)
     assert live["architectures"] == ref.metrics  # the live numbers, exactly

@@ -271,7 +271,8 @@ def test_json_schema_shape(cls: type) -> None:
     assert s["type"] == "object" and s["additionalProperties"] is False
     assert s["properties"]["type"]["const"] == cls.TYPE
     assert s["properties"]["v"]["const"] == WIRE_VERSION
-    assert set(s["required"]) == set(s["properties"])
+    assert set(s["required"]) == {k for k, p in s["properties"].items() if "default" not in p}  # added later: optional
+    assert {"type", "v"} <= set(s["required"])
     assert all(p.get("description") for p in s["properties"].values())
     json.dumps(s)  # serialisable as an MCAP schema
     assert schema_name(cls) == f"twinsync.{cls.__name__}"
@@ -318,6 +319,22 @@ _GOLDEN = json.loads((Path(__file__).parent / "wire_golden.json").read_text(enco
 # "1e+16" / "1e16"): the same float64, spelled differently. Every other message is byte-identical.
 _FLOAT_SPELLING = {"uplink-extremes", "uplink-exponents", "uplink-large", "cloud-one", "twin-unicode-arch", "error"}
 _NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+# Fields added since the old wire, with their defaults: a message built without them encodes as the old one with
+# these before "v" (and an old payload decodes with the defaults filled in).
+_ADDED = {"TwinSample": b',"health":null,"sync_est":null,"alarm":false',
+          "LinkEvent": b',"cause":null,"copies":1,"corrupted":0'}
+
+
+def _added_fields(cls_name: str) -> dict:
+    """The fields added to a message since the old wire, with their defaults, in order."""
+    return json.loads(b"{" + _ADDED[cls_name][1:] + b"}") if cls_name in _ADDED else {}
+
+
+def _old_wire_now(case: dict) -> bytes:
+    """The old wire's bytes of a golden case as this wire writes them (the added fields in place)."""
+    old = case["wire"].encode("utf-8")
+    added = _ADDED.get(case["cls"], b"")
+    return old.replace(b',"v":1}', added + b',"v":1}') if added else old
 
 
 def _build(cls_name: str, args: list) -> Any:
@@ -352,24 +369,40 @@ def test_same_but_float_spelling() -> None:
 def test_encode_matches_the_old_wire(case: dict) -> None:
     msg = _build(case["cls"], case["args"])
     old = case["wire"].encode("utf-8")
+    now = _old_wire_now(case)
     new = encode(msg)
-    assert json.loads(new) == json.loads(old) == case["obj"] == to_obj(msg)
-    assert _same_but_float_spelling(new, old)
+    assert json.loads(new) == json.loads(now) == {**case["obj"], **_added_fields(case["cls"])} == to_obj(msg)
+    assert _same_but_float_spelling(new, now)
     if case["id"] not in _FLOAT_SPELLING:
-        assert new == old
+        assert new == now
     assert decode(old) == msg and decode(old, type(msg)) == msg
     assert encode(decode(old)) == new  # one spelling per float64
 
 
 @pytest.mark.parametrize("name", sorted(_GOLDEN["schemas"]))
 def test_json_schema_matches_the_old_one(name: str) -> None:
-    # the same schema, key order included (the MCAP schema record is its json.dumps)
-    assert json.dumps(json_schema(getattr(wire, name))) == json.dumps(_GOLDEN["schemas"][name])
+    # the same schema, key order included (the MCAP schema record is its json.dumps), but for the fields added
+    # since (optional, with their defaults, before "v")
+    schema = json_schema(getattr(wire, name))
+    added = list(_added_fields(name))
+    assert [k for k in schema["properties"] if k not in added] == list(_GOLDEN["schemas"][name]["properties"])
+    assert list(schema["properties"])[len(schema["properties"]) - len(added) - 1:-1] == added
+    assert all("default" in schema["properties"][k] for k in added) and not set(added) & set(schema["required"])
+    for k in added:
+        del schema["properties"][k]
+    if name == "CloudFrame":  # Delivered's CRC, optional, added since
+        item = schema["properties"]["packets"]["items"]
+        assert "crc" not in item["required"] and item["properties"].pop("crc")["default"] is None
+    assert json.dumps(schema) == json.dumps(_GOLDEN["schemas"][name])
 
 
 def test_field_order_unchanged() -> None:
     for name, fields in _GOLDEN["fields"].items():
-        assert getattr(wire, name).__struct_fields__ == tuple(fields)
+        if name == "Delivered":  # no v: the CRC is appended
+            assert getattr(wire, name).__struct_fields__ == (*fields, "crc")
+            continue
+        added = tuple(_added_fields(name))
+        assert getattr(wire, name).__struct_fields__ == (*fields[:-1], *added, fields[-1])  # added before v
     assert UplinkSample("p0", 1, 0.5, 0.1, 0.2, 7) == UplinkSample(plant="p0", k=1, t=0.5, u=0.1, y=0.2, sent_ns=7, v=1)
 
 
@@ -441,7 +474,7 @@ def test_messages_are_frozen_hashable_values() -> None:
     assert pickle.loads(pickle.dumps(m)) == m
     assert msgspec.structs.replace(m, tick=4).tick == 4 and m.tick == 3
     assert UplinkSample.TYPE == "uplink" and {c.TYPE for c in MESSAGE_TYPES} == {
-        "uplink", "truth", "cloud", "link", "twin", "error", "control", "uplink_batch"}
+        "uplink", "truth", "cloud", "link", "twin", "error", "alarm", "control", "uplink_batch"}
     with pytest.raises(TypeError):
         hash(Control("p0", "end", {}))  # a dict body, as with the dataclasses
 

@@ -30,7 +30,7 @@ from twinsync.nodes.clock import (
     fell_behind,
 )
 from twinsync.nodes.evaluator_node import EvaluatorNode, Live
-from twinsync.nodes.proxy_node import Held, ProxyNode, Sent
+from twinsync.nodes.proxy_node import Held, ProxyNode, Sent, link_event
 from twinsync.nodes.twin_node import TwinNode, TwinTick
 
 __all__ = [
@@ -48,4 +48,5 @@ __all__ = [
     "TwinNode",
     "TwinTick",
     "fell_behind",
+    "link_event",
 ]

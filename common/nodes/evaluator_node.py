@@ -14,9 +14,11 @@ from typing import NamedTuple
 import numpy as np
 
 from twinsync.log_time import sample_time_ns
+from twinsync.metrics import SYNC_BAND
 from twinsync.nodes.clock import TICK_PHASE, Lateness
 from twinsync.run_start import MAX_SAMPLES, start_problem
 from twinsync.wire import (
+    AlarmEvent,
     CloudFrame,
     Control,
     ErrorSample,
@@ -42,6 +44,8 @@ class Live(NamedTuple):
     mean_abs_error: float  # m, NaN before the first scored sample
     loss_seen: float  # lost / link events so far
     twin_lag_ms: float  # mean (k - newest k) * Ts over the last LAG_WINDOW twin samples, NaN if none
+    alarm: bool  # the twin's sync alarm is up
+    alarms_raised: int  # times it was raised so far
 
 
 class EvaluatorNode:
@@ -54,6 +58,9 @@ class EvaluatorNode:
         self._last_log_ns = 0
         self.truth: dict[int, TruthSample] = {}
         self.twin: dict[int, float] = {}
+        self.alarm: dict[int, bool] = {}  # k -> the twin's sync alarm at its sample k
+        self.alarm_up = False  # the twin's alarm as of its latest sample
+        self.alarms_raised = 0
         self.arch = ""
         self.links = 0
         self.lost = 0
@@ -93,9 +100,10 @@ class EvaluatorNode:
             return f"absurd twin output y'={msg.y:g} m"
         return None
 
-    def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> ErrorSample | None:
-        """Take one decoded message into the tally; the error sample of msg.k once both its truth and its twin
-        output are in (a truth or twin message completing the pair), else None. ``arrival_ns`` (Unix ns, when
+    def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
+        """Take one decoded message into the tally; what it lets the evaluator log: the error sample of msg.k
+        once both its truth and its twin output are in (a truth or twin message completing the pair), and an
+        alarm event when a twin sample raises or clears the twin's sync alarm. ``arrival_ns`` (Unix ns, when
         the message reached the evaluator) measures the proxy's delivery lateness in real time."""
         self.last_progress = now
         if self.lateness:
@@ -106,10 +114,16 @@ class EvaluatorNode:
             return self._score(msg.k)
         if isinstance(msg, TwinSample):
             self.twin[msg.k] = msg.y
+            self.alarm[msg.k] = msg.alarm
             self.arch = msg.arch
             if msg.latest_k is not None:
                 self.lag.append((msg.k - msg.latest_k) * self.Ts)
-            return self._score(msg.k)
+            out = self._score(msg.k)
+            if msg.alarm != self.alarm_up:  # in the order the twin published (one publisher: sample order)
+                self.alarm_up = msg.alarm
+                self.alarms_raised += msg.alarm
+                out.append(AlarmEvent(msg.plant, msg.arch, msg.k, msg.t, msg.alarm, msg.health, msg.sync_est))
+            return out
         if isinstance(msg, LinkEvent):
             self.links += 1
             self._link_ks.add(msg.k)
@@ -129,9 +143,9 @@ class EvaluatorNode:
                     self._start_lateness(int(msg.body["t0_ns"]), float(msg.body.get("Ts", self.Ts)))
             elif msg.kind == "end":
                 self.ended_at = now
-        return None
+        return []
 
-    def log_time_ns(self, msg: Message | ErrorSample, arrival_ns: int) -> int:
+    def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
         offset, so the log spans the run's virtual time; a control message takes the latest such time), in real
         time when it arrived. The arrival time is always kept as the message's publish time."""
@@ -160,14 +174,14 @@ class EvaluatorNode:
         """Per node (plant, proxy, twin): ticks, late ticks and lateness median/p99/max (ms); None in lockstep."""
         return {name: lat.summary() for name, lat in self.lateness.items()} if self.lateness else None
 
-    def _score(self, k: int) -> ErrorSample | None:
+    def _score(self, k: int) -> list[ErrorSample | AlarmEvent]:
         if k in self.truth and k in self.twin:
             s = self.truth[k]
             e = s.r - self.twin[k]
             self.abs_err_sum += abs(e)
             self.scored += 1
-            return ErrorSample(s.plant, k, s.t, e, s.y - self.twin[k], 0.02 * abs(s.r))
-        return None
+            return [ErrorSample(s.plant, k, s.t, e, s.y - self.twin[k], SYNC_BAND * abs(s.r))]
+        return []
 
     def complete(self, clock: str) -> bool:
         """Everything of the run is in: the plant's end, truth, uplink, link fates, twin output and the cloud
@@ -187,22 +201,25 @@ class EvaluatorNode:
         return self.n is not None and now - self.last_truth > 6 * timeout_s
 
     def arrays(self):
-        """t, r, y, u, off_beam and y' of the samples with both truth and twin output, in k order."""
+        """t, r, y, u, off_beam, y' and the twin's alarm of the samples with both truth and twin output, in k
+        order."""
         ks = sorted(self.truth.keys() & self.twin.keys())
         tr = [self.truth[k] for k in ks]
         col = lambda name, dt=float: np.array([getattr(s, name) for s in tr], dtype=dt)  # noqa: E731
-        return col("t"), col("r"), col("y"), col("u"), col("off_beam", bool), np.array([self.twin[k] for k in ks])
+        return (col("t"), col("r"), col("y"), col("u"), col("off_beam", bool), np.array([self.twin[k] for k in ks]),
+                np.array([self.alarm[k] for k in ks], dtype=bool))
 
     def live(self) -> Live:
         mean = self.abs_err_sum / self.scored if self.scored else float("nan")
         loss = self.lost / self.links if self.links else 0.0
         lag = 1000 * float(np.mean(list(self.lag))) if self.lag else float("nan")
-        return Live(self.scored, self.n, mean, loss, lag)
+        return Live(self.scored, self.n, mean, loss, lag, self.alarm_up, self.alarms_raised)
 
     def live_line(self) -> str:
         """The evaluator's once-a-second line."""
         f = self.live()
         late = "" if not self.lateness else " | late ticks " + " ".join(
             f"{name} {lat.late_ticks}" for name, lat in self.lateness.items())
+        alarm = " | SYNC ALARM" if f.alarm else ""
         return (f"progress samples {f.scored}/{f.n or 0} | mean|e| {f.mean_abs_error:.4f} m | loss seen "
-                f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms{late}")
+                f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms | alarms {f.alarms_raised}{alarm}{late}")

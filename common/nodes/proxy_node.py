@@ -1,9 +1,12 @@
-"""The proxy's core: applies an impairment's fates on a clock. Transport-free; the proxy service and the
-in-process experiment move packets in and out of it.
+"""The proxy's core: applies a link's fates on a clock. Transport-free; the proxy service and the in-process
+experiment move packets in and out of it.
 
-``on_uplink(pkt, now)`` draws the packet's fate (one draw per accepted packet, in send order) and, if it is
-delivered, holds it until ``clock.after(now, delay)``; ``release(now)`` pops everything due at or before
-``now`` in (due, k) order. Lockstep (``now`` = the sample's tick): at tick k the shell sends packet k, then
+``on_uplink(pkt, now)`` draws the packet's fate from the link (one ``send`` per accepted packet, in send order:
+:class:`twinsync.netem.NetemLink`, or an impairment with one fate per packet) and holds each copy that is
+delivered (a duplicate is two) until ``clock.after(now, delay)``; ``release(now)`` pops everything due at or
+before ``now`` in (due, k) order. Every copy carries the CRC-32 of the sample as it was sent
+(:func:`twinsync.netem.sample_crc`); a copy the link corrupts has one payload bit flipped, so the receiver's
+check of the CRC finds it. Lockstep (``now`` = the sample's tick): at tick k the shell sends packet k, then
 releases what is due at <= k as the one cloud frame of tick k (possibly empty) -- exactly what
 :class:`twinsync.impairment.LockstepLink` does. Realtime (``now`` in ns): the shell waits until
 :meth:`ProxyNode.next_due` and publishes each released packet.
@@ -19,7 +22,8 @@ import itertools
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
-from twinsync.impairment import Fate, Impairment
+from twinsync.impairment import Fate, Impairment, Link, as_link
+from twinsync.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, Rejected
 
 
@@ -34,8 +38,9 @@ class Sample(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class Held:
-    """A delivered packet in flight: the sample, its uplink send time (None if unknown), when it is due
-    (clock units) and the arrival time to report on the link key (Unix ns, None if unknown)."""
+    """A delivered packet in flight: the sample (u, y as the link delivers them: flipped by a corruption), its
+    uplink send time (None if unknown), when it is due (clock units), the arrival time to report on the link key
+    (Unix ns, None if unknown) and the CRC-32 of the sample as sent."""
 
     k: int
     t: float
@@ -44,14 +49,32 @@ class Held:
     sent_ns: int | None
     due: int
     arrival_ns: int | None
+    crc: int | None = None
 
 
 class Sent(NamedTuple):
-    """An accepted uplink packet: its fate, its due time (None if lost) and the held item (None if lost)."""
+    """An accepted uplink packet: its fate (the first copy's delay), its due time and held item (None if lost),
+    every copy held (two for a duplicate), why it was lost (random, burst, outage, queue; None if it was not) and
+    how many copies the link corrupted."""
 
     fate: Fate
     due: int | None
     held: Held | None
+    copies: tuple[Held, ...] = ()
+    cause: str | None = None
+    corrupted: int = 0
+
+    @property
+    def duplicated(self) -> bool:
+        return len(self.copies) > 1
+
+
+def link_event(plant: str, k: int, t: float, sent: Sent, sent_ns: int, arrival_ns: int | None):
+    """The :class:`~twinsync.wire.LinkEvent` of an accepted uplink packet."""
+    from twinsync.wire import LinkEvent
+
+    return LinkEvent(plant, k, t, sent.fate.lost, sent.fate.delay_s, sent_ns, arrival_ns, sent.cause,
+                     len(sent.copies), sent.corrupted)
 
 
 class _SeenIndices:
@@ -84,8 +107,8 @@ class _SeenIndices:
 class ProxyNode:
     """Impairment + hold queue on a clock (see the module docstring)."""
 
-    def __init__(self, impairment: Impairment, clock: Clock, window: int = 64) -> None:
-        self.impairment = impairment
+    def __init__(self, link: Link | Impairment, clock: Clock, window: int = 64) -> None:
+        self.link = as_link(link)
         self.clock = clock
         self.window = window  # an uplink index may run at most this far ahead of the newest one accepted
         self.newest = -1
@@ -107,16 +130,24 @@ class ProxyNode:
             self.duplicates += 1
             return Rejected(f"duplicate uplink sample k={k} (dropped, no fate drawn)")
         self.newest = max(self.newest, k)
-        fate = self.impairment.fate(k)
+        link = self.link
+        deliveries = link.send(k, pkt.t)
         self.sent += 1
-        if fate.lost:
+        if not deliveries:
             self.lost += 1
-            return Sent(fate, None, None)
-        due = self.clock.after(now, fate.delay_s)
+            return Sent(Fate(True, 0.0), None, None, (), link.last_loss)
         sent_ns = getattr(pkt, "sent_ns", None)
-        held = Held(k, pkt.t, pkt.u, pkt.y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns))
-        heapq.heappush(self._heap, (due, k, next(self._seq), held))
-        return Sent(fate, due, held)
+        crc = sample_crc(k, pkt.t, pkt.u, pkt.y)
+        copies = []
+        for d in deliveries:
+            due = self.clock.after(now, d.delay_s)
+            u, y = corrupt_values(pkt.u, pkt.y, d.corrupt_bit) if d.corrupt else (pkt.u, pkt.y)
+            held = Held(k, pkt.t, u, y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns), crc)
+            heapq.heappush(self._heap, (due, k, next(self._seq), held))
+            copies.append(held)
+        first = copies[0]
+        return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None,
+                    sum(d.corrupt for d in deliveries))
 
     def release(self, now: int) -> list[Held]:
         """The held packets due at or before ``now``, in (due, k) order."""

@@ -4,6 +4,13 @@ Lockstep: the shell hands over each cloud frame with :meth:`TwinNode.on_frame` (
 then the twin steps to the frame's tick); frames must come strictly in tick order. Realtime: the shell
 receives (:meth:`TwinNode.receive`) whatever arrives until :meth:`TwinNode.due`, then calls
 :meth:`TwinNode.tick` with the current time, which records the tick's lateness.
+
+A delivered packet that carries a CRC (``crc``, :func:`twinsync.netem.sample_crc`) is checked first: one that
+fails it was corrupted on the link, and is counted in ``corrupt`` and dropped before the twin or the monitor
+sees it (a corrupt value within the plausible range would otherwise pass every other check).
+
+With a :class:`~twinsync.health.SyncMonitor` the node also tests each tick's health: every delivered packet
+and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
 """
 
 from __future__ import annotations
@@ -11,7 +18,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
+from twinsync.netem import sample_crc
 from twinsync.nodes.clock import Clock, Lateness, Rejected
 from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
@@ -19,20 +28,25 @@ from twinsync.twins import Twin
 
 @dataclass(frozen=True, slots=True)
 class TwinTick:
-    """One step of the twin: its output y'_k, the newest sample index it had (None if none yet) and how late
-    the tick ran (ns, realtime only)."""
+    """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
+    the tick ran (ns, realtime only) and, with a monitor, its health (:class:`~twinsync.health.Health`: the
+    test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm)."""
 
     k: int
     y: float
     newest: int | None
     late_ns: int | None = None
+    health: float | None = None
+    sync_est: float | None = None
+    alarm: bool = False
 
 
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
-    def __init__(self, twin: Twin, clock: Clock, window: int = 64) -> None:
+    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None) -> None:
         self.twin = twin
+        self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
         self._ahead: dict[int, tuple[Sample, ...]] = {}
@@ -40,6 +54,7 @@ class TwinNode:
         self.newest: int | None = None
         self.n: int | None = None
         self.received = 0
+        self.corrupt = 0  # packets dropped: their CRC did not match (corrupted on the link)
         self.lateness: Lateness | None = None
 
     def start(self, n: int) -> None:
@@ -55,9 +70,16 @@ class TwinNode:
         return self.n is not None and self.k >= self.n
 
     def receive(self, packets: Iterable[Sample]) -> None:
-        """Feed delivered packets (anything with k, t, u, y) to the twin, in the order given."""
+        """Feed delivered packets (anything with k, t, u, y, and optionally crc) to the twin, in the order given;
+        a packet whose CRC does not match is counted in ``corrupt`` and dropped."""
         for p in packets:
+            crc = getattr(p, "crc", None)
+            if crc is not None and sample_crc(p.k, p.t, p.u, p.y) != crc:
+                self.corrupt += 1
+                continue
             self.twin.receive(Packet(p.k, p.t, p.u, p.y))
+            if self.monitor is not None:
+                self.monitor.observe(p.k, p.y)
             self.newest = p.k if self.newest is None else max(self.newest, p.k)
             self.received += 1
 
@@ -73,7 +95,12 @@ class TwinNode:
             late = now - self.due()
             if self.lateness is not None:
                 self.lateness.record(late)
-        out = TwinTick(self.k, self.twin.step(self.k), self.newest, late)
+        y = self.twin.step(self.k)
+        if self.monitor is None:
+            out = TwinTick(self.k, y, self.newest, late)
+        else:
+            h = self.monitor.output(self.k, y)
+            out = TwinTick(self.k, y, self.newest, late, h.health, h.sync_est, h.alarm)
         self.k += 1
         return out
 
