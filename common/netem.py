@@ -456,24 +456,38 @@ class NetemLink:
     def __init__(self, profile: NetemProfile, rng: np.random.Generator) -> None:
         if not isinstance(profile, NetemProfile):
             raise TypeError(f"profile must be a NetemProfile (got {type(profile).__name__})")
-        self.profile = p = profile
         self._rng = rng
         self._gens = dict(zip(_STREAMS, rng.spawn(len(_STREAMS)), strict=True))
         self._block: tuple[list[float], ...] = ()
         self._i = _BLOCK
-        c = {name: _Correlated(v) if v else None for name, v in (
-            ("loss", p.loss_correlation), ("delay", p.delay_correlation), ("duplicate", p.duplicate_correlation),
-            ("corrupt", p.corrupt_correlation), ("reorder", p.reorder_correlation))}
-        self._c_loss, self._c_delay, self._c_dup, self._c_corrupt, self._c_reorder = c.values()
         self._state = 1  # gemodel: 1 Good, 2 Bad; state: 1..4 (netem's initial states)
         self._gap_count = 0  # packets sent normally since the last reordered one (netem's counter)
         self._held: list[float] = []  # departure times of the copies in the link (a heap)
         self._last_departure = -math.inf  # rate queue: the last copy's departure time
-        self._tx = p.tx_time_s
-        self._down = bool(p.outages) or (p.flap_period_s > 0 and p.flap_down_s > 0)
+        self._use(profile)
         self.last_loss: str | None = None  # why the last packet sent was lost: random, burst, outage, queue; or None
         self._n = dict.fromkeys(("sent", "delivered", "lost_random", "lost_burst", "lost_outage", "lost_queue",
                                  "duplicated", "corrupted", "reordered"), 0)
+
+    def _use(self, p: NetemProfile) -> None:
+        self.profile = p
+        c = {name: _Correlated(v) if v else None for name, v in (
+            ("loss", p.loss_correlation), ("delay", p.delay_correlation), ("duplicate", p.duplicate_correlation),
+            ("corrupt", p.corrupt_correlation), ("reorder", p.reorder_correlation))}
+        self._c_loss, self._c_delay, self._c_dup, self._c_corrupt, self._c_reorder = c.values()
+        self._tx = p.tx_time_s
+        self._down = bool(p.outages) or (p.flap_period_s > 0 and p.flap_down_s > 0)
+
+    def reconfigure(self, profile: NetemProfile) -> None:
+        """Go on with another profile from the next packet (a change at run time). The generators go on where
+        they are (every packet draws the same uniforms whatever the profile, so the fates stay a function of
+        the seed and of the packet at which each change came); the copies in flight keep their departure
+        times; a correlation restarts from a fresh value; a different loss model starts in its first state."""
+        if not isinstance(profile, NetemProfile):
+            raise TypeError(f"profile must be a NetemProfile (got {type(profile).__name__})")
+        if profile.loss_model != self.profile.loss_model:
+            self._state = 1
+        self._use(profile)
 
     def _refill(self) -> None:
         g = self._gens
@@ -823,6 +837,47 @@ def parse_assignments(items: Iterable[str]) -> dict[str, Any]:
         except ValueError as exc:
             raise NetemError(name, f"cannot read {value.strip()!r}{': ' + str(exc) if str(exc) else ''}") from None
     return out
+
+
+def requested_profile(current: NetemProfile, request: Mapping[str, Any]) -> NetemProfile:
+    """The profile a run-time change asks for, validated whole (a :class:`NetemError` names what is wrong; the
+    current profile is then to be kept). ``request`` is one of::
+
+        {"set": {"loss": 0.1, "jitter_s": 0.01}}        fields in SI units, on top of the current profile
+        {"assign": "loss=10% jitter=10ms"}              the same with units (parse_assignments)
+        {"profile": "wifi-bursty"}                     a built-in profile (or a TOML file on the proxy's host)
+        {"profile": {...every field...}}                a whole profile
+
+    optionally with both a ``profile`` and ``set``/``assign`` (applied on top of it)."""
+    if not isinstance(request, Mapping):
+        raise NetemError("", f"a change must be a JSON object (got {type(request).__name__})")
+    unknown = sorted(set(request) - {"set", "assign", "profile"})
+    if unknown:
+        raise NetemError("", f"unknown request key(s) {', '.join(map(repr, unknown))} (known: set, assign, profile)")
+    if not request:
+        raise NetemError("", "an empty change (give set, assign or profile)")
+    base = current
+    prof = request.get("profile")
+    if prof is not None:
+        if isinstance(prof, str):
+            base = load_profile(prof)
+        elif isinstance(prof, Mapping):
+            base = NetemProfile.from_dict(prof)
+        else:
+            raise NetemError("profile", f"must be a profile name or a table of fields (got {prof!r})")
+    changes: dict[str, Any] = {}
+    if "set" in request:
+        if not isinstance(request["set"], Mapping):
+            raise NetemError("set", f"must be a table of fields (got {request['set']!r})")
+        changes.update(request["set"])
+    if "assign" in request:
+        text = request["assign"]
+        if not isinstance(text, str):
+            raise NetemError("assign", f"must be a string such as 'loss=10% jitter=10ms' (got {text!r})")
+        changes.update(parse_assignments(text.split()))
+    if "outages" in changes and isinstance(changes["outages"], list):
+        changes["outages"] = tuple(tuple(w) if isinstance(w, list) else w for w in changes["outages"])
+    return base.replace(**changes)
 
 
 def parse_netem(spec: str | Iterable[str]) -> dict[str, Any]:

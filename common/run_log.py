@@ -10,6 +10,7 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /twin           TwinSample    twin output y'_k (m)
     /error          ErrorSample   e_k = y_k - y'_k against the true and the measured position (m)
     /alarm          AlarmEvent    a twin's sync alarm raised or cleared (at sample k, with its health figures)
+    /net            NetChange     the uplink's profile from sample k on (the start's, and each run-time change)
     /control        Control       run start / end / done
 
 Metadata records: ``run`` (configuration, seed, clock, architecture, source of a replay), ``model`` (the
@@ -34,6 +35,7 @@ from twinsync.wire import (
     Control,
     ErrorSample,
     LinkEvent,
+    NetChange,
     TruthSample,
     TwinSample,
     UplinkSample,
@@ -49,6 +51,7 @@ TOPICS: dict[type, str] = {
     TwinSample: "/twin",
     ErrorSample: "/error",
     AlarmEvent: "/alarm",
+    NetChange: "/net",
     Control: "/control",
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
@@ -139,6 +142,7 @@ class RunData:
     off_beam: np.ndarray
     y_twin: np.ndarray  # m
     alarm: np.ndarray  # the twin's sync alarm per sample (False in logs written before it had one)
+    net_changes: list  # the link's profiles as (first sample, label), from /net (empty before it existed)
     packets_lost: int
     missing: int  # plant samples without a twin output (or the reverse)
     log: RunLog
@@ -156,7 +160,7 @@ class RunData:
             raise LogError(f"{self.path}: no model metadata; cannot compute the bound")
         out = run_result(self.meta, self.model, self.arch, self.t, self.r, self.y, self.u, self.off_beam,
                          self.y_twin, self.packets_lost, complete=not self.partial, samples_expected=self.expected,
-                         alarm=self.alarm)
+                         alarm=self.alarm, net_changes=self.net_changes)
         summary = self.log.metadata.get("summary", {}).get("json")
         if summary:
             try:
@@ -170,17 +174,45 @@ class RunData:
 
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,
                u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
-               samples_expected: int | None = None, alarm: np.ndarray | None = None) -> dict:
+               samples_expected: int | None = None, alarm: np.ndarray | None = None,
+               net_changes: list[tuple[int, str]] | None = None) -> dict:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one);
-    ``alarm`` the twin's sync alarm per sample."""
+    ``alarm`` the twin's sync alarm per sample; ``net_changes`` the link's profiles as (first sample, label):
+    with a run-time change, ``link_periods`` gives the twin's error over each profile's span."""
     from twinsync.experiment import first_fault_s, result_json, score  # scoring: imported when used
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
-    return result_json(
+    out = result_json(
         config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
         packets_lost=packets_lost, metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config), alarm)},
         complete=complete, samples_expected=samples_expected,
     )
+    periods = link_periods(t, r, y_twin, meta.config.plant.Ts, net_changes or [])
+    if len(periods) > 1:
+        out["link_periods"] = periods
+    return out
+
+
+def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
+                 changes: list[tuple[int, str]]) -> list[dict]:
+    """The run split at each change of the link's profile: per span, its first sample and time, the profile's
+    label, how many samples were scored in it and the twin's mean |e| and RMS against the truth (m). A later
+    change for the same sample replaces an earlier one."""
+    starts: dict[int, str] = {}
+    for k, label in sorted(changes, key=lambda c: c[0]):
+        starts[int(k)] = label
+    ks = np.rint(np.asarray(t, float) / Ts).astype(int)
+    e = np.asarray(r, float) - np.asarray(y_twin, float)
+    bounds = sorted(starts)
+    out = []
+    for i, k0 in enumerate(bounds):
+        k1 = bounds[i + 1] if i + 1 < len(bounds) else None
+        sel = (ks >= k0) & (ks < k1) if k1 is not None else ks >= k0
+        n = int(np.count_nonzero(sel))
+        out.append({"from_k": k0, "from_s": k0 * Ts, "network": starts[k0], "samples": n,
+                    "mean_abs_error_true": float(np.mean(np.abs(e[sel]))) if n else None,
+                    "rms_error_true": float(np.sqrt(np.mean(e[sel] ** 2))) if n else None})
+    return out
 
 
 def load_run(path: str | Path) -> RunData:
@@ -214,5 +246,6 @@ def load_run(path: str | Path) -> RunData:
         path=str(path), meta=meta, model=model, arch=arch, k=ks, t=col(truth, "t"), r=col(truth, "r"),
         y=col(truth, "y"), u=col(truth, "u"), off_beam=col(truth, "off_beam", bool), y_twin=col(twin, "y"),
         alarm=np.array([twin[k].get("alarm", False) is True for k in ks], dtype=bool),
+        net_changes=[(o["k"], o["label"]) for _, _, o in log.messages("/net")] if "/net" in log.topics else [],
         packets_lost=lost, missing=len(truth.keys() ^ twin.keys()), log=log, expected=expected, ended=ended,
     )

@@ -91,6 +91,10 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines += _alarm_lines(result["architectures"], seeds)
+    for p in result.get("link_periods", []):
+        err = "-" if p["mean_abs_error_true"] is None else f"{p['mean_abs_error_true']:.4f} m"
+        lines.append(f"link from sample {p['from_k']} ({p['from_s']:.2f} s, {p['samples']} samples): mean|e| true "
+                     f"{err} -- {p['network']}")
     b = result.get("bound")
     if b:
         lines.append(

@@ -1,7 +1,7 @@
 """The wire: Zenoh key expressions, message types, their JSON encoding and JSON Schemas.
 
 Every message on the wire is one UTF-8 JSON object with a ``"type"`` field naming the message
-(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"alarm"``, ``"control"``,
+(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"alarm"``, ``"net"``, ``"control"``,
 ``"uplink_batch"``), a schema version ``"v"`` (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON
 because Foxglove plots jsonschema-encoded JSON directly and it is self-describing; floats are written in the
 shortest form that reads back as the same float64 (bit-identical replays rely on that). NaN and infinities are
@@ -92,6 +92,12 @@ class Keys:
     def twin(self) -> str:
         """Twin -> evaluator: twin output y' (:class:`TwinSample`)."""
         return f"{self.prefix}/twin"
+
+    @property
+    def net(self) -> str:
+        """The proxy's link: its queryable (get / change the profile at run time) and its changes
+        (:class:`NetChange`, proxy -> evaluator)."""
+        return f"{self.prefix}/net"
 
     def control(self, name: str) -> str:
         """Run control channel, e.g. ``"start"``, ``"end"``, ``"done"`` (:class:`Control`)."""
@@ -262,6 +268,19 @@ class AlarmEvent(_Message, tag="alarm"):
     v: _V = _DEFAULT_V
 
 
+class NetChange(_Message, tag="net", gc=True):
+    """Proxy -> evaluator: the uplink's profile from sample k on (at the start, and at each run-time change)."""
+
+    plant: _Plant
+    k: _doc(int, "first uplink sample index the profile applies to")
+    t: _T
+    label: _doc(str, "the link in one phrase, e.g. 'netem wifi-bursty (delay 10 ms, loss 3.0%)'")
+    profile: _doc(dict[str, Any], "the whole netem profile (twinsync.netem.NetemProfile fields, SI units)")
+    source: _doc(str, "start (the run's configuration) or set (a run-time change)")
+    sent_ns: _doc(int, "time the proxy applied it, Unix ns")
+    v: _V = _DEFAULT_V
+
+
 class Control(_Message, tag="control", gc=True):
     """Run control (start / end / done); ``body`` is a free JSON object."""
 
@@ -312,12 +331,12 @@ class UplinkBatch(_Message, tag="uplink_batch", gc=True):
                                                       strict=True))
 
 
-Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | Control
-           | UplinkBatch)
+Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | NetChange
+           | Control | UplinkBatch)
 MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
-                                   AlarmEvent, Control, UplinkBatch)
-M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, Control,
-            UplinkBatch)
+                                   AlarmEvent, NetChange, Control, UplinkBatch)
+M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, NetChange,
+            Control, UplinkBatch)
 
 for _cls in MESSAGE_TYPES:
     _cls.TYPE = _cls.__struct_config__.tag
@@ -648,6 +667,7 @@ __all__ = [
     "Delivered",
     "ErrorSample",
     "AlarmEvent",
+    "NetChange",
     "Keys",
     "LinkEvent",
     "MESSAGE_TYPES",

@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         log = writable_file(args.log or default_log(cfg), "log")
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
-    from twinsync.services.launcher import run_all, service_commands
+    from twinsync.services.cmd_net import control_file
+    from twinsync.services.launcher import SERVICES, mesh_flags, run_all, service_commands
     from twinsync.services.progress import Progress
 
     model, model_path = resolve_model(cfg, args.model)
@@ -59,11 +60,20 @@ def run(args: argparse.Namespace) -> int:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        commands = service_commands(config=config_path, model=model_path, log=log)
-        ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}")
+        mesh = mesh_flags(list(SERVICES))
+        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh)
+        proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
+        control = control_file(log.parent, cfg.namespace, cfg.plant_id)
+        control.write_text(json.dumps({"endpoints": [proxy_ep], "namespace": cfg.namespace, "plant": cfg.plant_id,
+                                       "log": str(log)}))
+        ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
+                    f"link control: twinsync net get --connect {proxy_ep}")
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
-        with Progress("samples", total=cfg.n_samples, stream=out) as progress:
-            codes = run_all(commands, args.timeout, out=out, progress=progress)
+        try:
+            with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+                codes = run_all(commands, args.timeout, out=out, progress=progress)
+        finally:
+            control.unlink(missing_ok=True)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

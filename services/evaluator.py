@@ -29,7 +29,7 @@ from twinsync.wire import (
     to_obj,
 )
 
-DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin"}  # key suffix = message type
+DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin", "net"}  # key suffix = message type
 CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 
 
@@ -96,7 +96,7 @@ def body(sh: Shell) -> int:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             return 1
         result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost, complete=complete,
-                            samples_expected=tally.n, alarm=alarm)
+                            samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
         result["log"] = str(path)
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness

@@ -6,18 +6,73 @@ fate (loss marks and cause, delay, arrival, copies, corruption) on the link key.
 The hold-and-deliver logic is :class:`twinsync.nodes.ProxyNode` on a clock: lockstep, the delay counts in
 samples and one cloud frame per tick carries the packets due at that tick; realtime, each packet is held for
 its delay in wall time, then published alone (tick = null).
+
+Run-time control: the proxy serves its link on the queryable ``<namespace>/<plant>/net``. A query without a
+payload gets the current profile as JSON (``{"k", "label", "profile", "changes"}``); a query whose payload is
+a JSON change (``{"set": {...}}``, ``{"assign": "loss=10% jitter=10ms"}`` or ``{"profile": NAME | {...}}``,
+:func:`twinsync.netem.requested_profile`) is validated whole -- invalid: an error reply naming the field, the
+running profile unchanged -- and applied from the next uplink sample; the reply says from which sample
+(``{"ok": true, "k": ...}``), and a :class:`~twinsync.wire.NetChange` on the same key tells the evaluator,
+which logs it on ``/net``. ``twinsync net get|set`` is such a query; so is any Zenoh ``get`` on the key.
 """
 
 from __future__ import annotations
 
+import json
+import queue
 import sys
+import threading
 import time
 
 from twinsync.experiment import uplink_link
+from twinsync.netem import requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
-from twinsync.wire import CloudFrame, Control, Delivered, UplinkSample
+from twinsync.wire import CloudFrame, Control, Delivered, NetChange, UplinkSample
+
+APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
+
+
+class NetService:
+    """The link's queryable: answers gets from a snapshot and hands validated changes to the main loop, which
+    applies them between two uplink samples (:meth:`apply_pending`)."""
+
+    def __init__(self, node: ProxyNode, label: str) -> None:
+        self.node = node
+        self.pending: queue.Queue = queue.Queue()
+        self.state = {"k": 0, "label": label, "profile": node.link.profile.to_dict(), "changes": 0}
+
+    def handle(self, payload: bytes) -> tuple[bool, bytes]:
+        """A query (Zenoh thread): get, or validate a change and wait for the main loop to apply it."""
+        if not payload.strip():
+            return True, json.dumps(self.state).encode()
+        try:
+            request = json.loads(payload)
+            profile = requested_profile(self.node.link.profile, request)
+        except ValueError as exc:  # JSONDecodeError, NetemError (ConfigError)
+            return False, json.dumps({"error": f"change refused, the running profile is unchanged: {exc}"}).encode()
+        done: dict = {"event": threading.Event()}
+        self.pending.put((profile, done))
+        if not done["event"].wait(APPLY_TIMEOUT_S):
+            why = "the proxy did not apply the change in time (is the run over?)"
+            return False, json.dumps({"error": why}).encode()
+        return True, json.dumps({"ok": True, **self.state}).encode()
+
+    def apply_pending(self, sh: Shell, t_of_k) -> None:
+        """Main loop: apply every change waiting, publish each as a NetChange."""
+        while True:
+            try:
+                profile, done = self.pending.get_nowait()
+            except queue.Empty:
+                return
+            k = self.node.reconfigure(profile)
+            label = profile.to_netem() or "a perfect link"
+            self.state = {"k": k, "label": label, "profile": profile.to_dict(), "changes": self.state["changes"] + 1}
+            sh.publish(sh.keys.net, NetChange(sh.keys.plant, k, t_of_k(k), label, profile.to_dict(), "set",
+                                              time.time_ns()))
+            print(f"proxy: link changed from sample {k}: {label}", flush=True)
+            done["event"].set()
 
 
 def parser() -> ServiceParser:
@@ -35,11 +90,14 @@ def body(sh: Shell) -> int:
     node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
+    net = cfg.network
+    control = NetService(node, net.label())
+    sh.serve(sh.keys.net, control.handle)
     sh.announce()
     sh.wait_for({"twin", "evaluator"})
     plant = sh.keys.plant
-    net = cfg.network
-    print(f"proxy: {net.label()}, clock {cfg.clock}", flush=True)
+    print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
+    sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
     started = False
     while True:
         while (c := get(ctl, 0)) is not None:  # control first: start (a faster replay scales delays) and done
@@ -58,6 +116,7 @@ def body(sh: Shell) -> int:
         if realtime and (due := node.next_due()) is not None:
             timeout = max(0.0, min(timeout, (due - time.time_ns()) / 1e9))
         item = get(uplink, timeout)
+        control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
         if item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
             sent = node.on_uplink(s, item[2] if realtime else s.k)
             if isinstance(sent, Rejected):

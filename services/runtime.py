@@ -10,6 +10,7 @@ drops. The main thread consumes with timeouts, so a signal is handled promptly; 
 from __future__ import annotations
 
 import argparse
+import json
 import queue
 import re
 import signal
@@ -17,7 +18,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -140,6 +141,23 @@ class Shell:
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
         return q
+
+    def serve(self, key: str, handler: Callable[[bytes], tuple[bool, bytes]]) -> None:
+        """A queryable on ``key``: ``handler(payload)`` (b"" for a query without one) returns (ok, reply bytes),
+        sent as a reply or as an error reply. It runs on a Zenoh thread: it must not block for long."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                ok, reply = handler(payload)
+            except Exception as exc:  # noqa: BLE001 - a query never takes the service down
+                ok, reply = False, json.dumps({"error": f"internal error: {exc}"}).encode()
+            if ok:
+                query.reply(key, reply)
+            else:
+                query.reply_err(reply)
+
+        self._subs.append(self.session.declare_queryable(key, on_query))
 
     def publish(self, key: str, msg) -> None:
         pub = self._pubs.get(key)

@@ -24,6 +24,7 @@ from twinsync.wire import (
     ErrorSample,
     LinkEvent,
     Message,
+    NetChange,
     TruthSample,
     TwinSample,
     UplinkSample,
@@ -31,6 +32,7 @@ from twinsync.wire import (
 
 LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_ABS_M = 1e6  # m: a position (true, measured or the twin's) beyond this is not a ball on a beam
+MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 
 
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
@@ -61,6 +63,7 @@ class EvaluatorNode:
         self.alarm: dict[int, bool] = {}  # k -> the twin's sync alarm at its sample k
         self.alarm_up = False  # the twin's alarm as of its latest sample
         self.alarms_raised = 0
+        self.net_changes: list[tuple[int, str]] = []  # (first sample, label) of the link's profiles, as they came
         self.arch = ""
         self.links = 0
         self.lost = 0
@@ -98,6 +101,15 @@ class EvaluatorNode:
             return f"absurd position r={msg.r:g} m, y={msg.y:g} m"
         if isinstance(msg, TwinSample) and not abs(msg.y) <= MAX_ABS_M:
             return f"absurd twin output y'={msg.y:g} m"
+        if isinstance(msg, NetChange):
+            from twinsync.netem import NetemProfile
+
+            try:
+                NetemProfile.from_dict(msg.profile)
+            except (ValueError, TypeError) as exc:
+                return f"a link change with a bad profile ({exc})"
+            if len(msg.label) > MAX_LABEL:
+                return f"a link change with a {len(msg.label)}-character label (at most {MAX_LABEL})"
         return None
 
     def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
@@ -128,6 +140,8 @@ class EvaluatorNode:
             self.links += 1
             self._link_ks.add(msg.k)
             self.lost += bool(msg.lost)
+        elif isinstance(msg, NetChange):
+            self.net_changes.append((msg.k, msg.label))
         elif isinstance(msg, UplinkSample):
             self.uplinks += 1
             self._uplink_ks.add(msg.k)

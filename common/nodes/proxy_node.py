@@ -149,6 +149,15 @@ class ProxyNode:
         return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None,
                     sum(d.corrupt for d in deliveries))
 
+    def reconfigure(self, profile) -> int:
+        """A run-time change of the link's profile (:meth:`twinsync.netem.NetemLink.reconfigure`); the first
+        uplink sample index it applies to: the next one after the newest accepted (lockstep: the next sample).
+        TypeError for a link that cannot change (an impairment with one fate per packet)."""
+        if not hasattr(self.link, "reconfigure"):
+            raise TypeError(f"a {type(self.link).__name__} link cannot be changed at run time")
+        self.link.reconfigure(profile)
+        return self.newest + 1
+
     def release(self, now: int) -> list[Held]:
         """The held packets due at or before ``now``, in (due, k) order."""
         out = []

@@ -1,0 +1,92 @@
+"""Run-time control of the link: ``twinsync net get|set`` against the proxy's queryable during a real lockstep
+run (real processes, real Zenoh on loopback); the change takes effect at the next uplink sample, the log shows
+it and the result splits by profile; a bad change is refused with one line and changes nothing."""
+
+from __future__ import annotations
+
+import io
+import re
+import time
+import uuid
+from contextlib import redirect_stderr, redirect_stdout
+from dataclasses import replace
+
+import pytest
+
+from tests.system import SERVICES, evaluator_json, service_argv
+from twinsync.config import RunConfig
+from twinsync.netem import NetemProfile, requested_profile
+from twinsync.run_log import load_run
+from twinsync.services import cli
+from twinsync.services.launcher import Launcher, mesh_flags
+
+
+def net(*argv: str) -> tuple[int, str, str]:
+    """``twinsync net ...`` in this process (the real command, its own Zenoh session): code, stdout, stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        code = cli.main(["net", *argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_requested_profile_validates_the_whole_change():
+    cur = NetemProfile(delay_s=0.04, loss=0.025)
+    assert requested_profile(cur, {"assign": "loss=10% jitter=5ms"}) == cur.replace(loss=0.1, jitter_s=0.005)
+    assert requested_profile(cur, {"set": {"delay_s": 0.1}}).delay_s == 0.1
+    assert requested_profile(cur, {"profile": "wifi-bursty", "set": {"duplicate": 0.0}}).loss_model == "gemodel"
+    for bad, needle in [({"set": {"loss": 1.5}}, "loss"), ({"assign": "delay=-5ms"}, "delay"),
+                        ({"set": {"distribution": "cauchy"}}, "distribution"), ({"set": {"bogus": 1}}, "bogus"),
+                        ({"profile": "nope"}, "unknown network profile"), ({"frobnicate": 1}, "unknown request"),
+                        ({}, "empty"), ([1, 2], "JSON object")]:
+        with pytest.raises(ValueError, match=needle):
+            requested_profile(cur, bad)
+
+
+def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tmp_path, model_file):
+    namespace = f"t{uuid.uuid4().hex[:10]}"
+    cfg = replace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 80.0}),
+                  namespace=namespace)
+    log = tmp_path / "run.mcap"
+    mesh = mesh_flags(SERVICES)
+    proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
+    launcher = Launcher(colour=False)
+    try:
+        for name in SERVICES:
+            launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=2, duration=80.0,
+                                              model=model_file, log=log, namespace=namespace, mesh=mesh,
+                                              config=cfg))
+        deadline = time.monotonic() + 60
+        while not any(re.match(r"progress samples [1-9]", ln) for ln in launcher.children["evaluator"].lines):
+            assert time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.02)
+        where = ["--connect", proxy_ep, "--namespace", namespace]
+        code, out, err = net("set", "loss=100%", *where)
+        assert code == 0, err
+        k = int(re.search(r"applies from sample (\d+)", out).group(1))
+        assert 0 < k < cfg.n_samples
+        code, out, err = net("set", "loss=150%", *where)  # refused whole, one line, nothing changed
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "loss" in err and "unchanged" in err
+        code, out, err = net("get", *where, "--json")
+        assert code == 0 and f'"k": {k}' in out and '"changes": 1' in out
+        codes = launcher.wait(120)
+    finally:
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    run = load_run(log)
+    changes = [o for _, _, o in run.log.messages("/net")]
+    assert [(c["k"], c["source"]) for c in changes] == [(0, "start"), (k, "set")]
+    assert changes[1]["profile"]["loss"] == 1.0
+    lost = {o["k"]: o["lost"] for _, _, o in run.log.messages("/link")}
+    assert all(lost[j] for j in range(k, cfg.n_samples))  # from the next sample on, every packet is lost
+    assert not all(lost[j] for j in range(k))
+    periods = evaluator_json(launcher)["link_periods"]
+    assert [(p["from_k"], p["samples"]) for p in periods] == [(0, k), (k, cfg.n_samples - k)]
+    assert periods[1]["mean_abs_error_true"] > periods[0]["mean_abs_error_true"]  # the twin is on its own
+    assert run.result()["link_periods"] == periods  # `twinsync report` splits the same way
+
+
+def test_net_without_a_running_system_says_so():
+    code, _, err = net("get", "--run-dir", "/nonexistent")
+    assert code == 2 and "no running `twinsync up`" in err
+    code, _, err = net("set", "--connect", "tcp/127.0.0.1:1", "bogus=1")
+    assert code == 2 and "bogus" in err  # checked before anything is sent
