@@ -15,11 +15,12 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS
+# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS NET
 UP_FLAGS = $(if $(CONFIG),--config $(CONFIG)) \
            $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
            $(if $(DURATION),--duration $(DURATION)) $(if $(MODEL),--model $(MODEL)) $(if $(LOG),--log $(LOG)) \
-           $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS))
+           $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(NET),--net $(NET)) \
+           $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS))
 
 up: install
 	$(VENV)/bin/twinsync up $(UP_FLAGS)

@@ -815,6 +815,13 @@ def _parse_value(name: str, text: str, alias: bool) -> Any:
     return text.strip()
 
 
+def parse_field(name: str, text: str) -> Any:
+    """One field's value from text with units (``parse_field("delay_s", "40ms")`` -> 0.04); ValueError if not."""
+    if name not in _FIELDS:
+        raise ValueError(f"unknown field {name!r}")
+    return _parse_value(name, text, alias=False)
+
+
 def parse_assignments(items: Iterable[str]) -> dict[str, Any]:
     """``["loss=0.1", "jitter=10ms", "delay=40ms", "rate=1mbit"]`` -> ``{"loss": 0.1, "jitter_s": 0.01, ...}``:
     field values (not yet validated as a profile: use ``profile.replace(**d)`` or ``NetemProfile(**d)``).

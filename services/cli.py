@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("twinsync.services.cmd_replay", "replay a recorded run into twins of any architecture, compare"),
     "recover": ("twinsync.services.cmd_recover", "rebuild a valid MCAP file from a log cut short"),
     "config": ("twinsync.services.cmd_config", "show the resolved run configuration as TOML"),
+    "sweep": ("twinsync.services.cmd_sweep", "sweep delay x loss (x netem fields) x seeds on Dask: table, curves"),
     "net": ("twinsync.services.cmd_net", "see or change a running system's uplink (netem profile) over Zenoh"),
 }
 

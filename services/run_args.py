@@ -41,12 +41,12 @@ def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tu
     if scenario:
         g.add_argument("--scenario", default=None, metavar="NAME|FILE",
                        help="built-in scenario (paper, identify) or a scenario TOML file")
-        g.add_argument("--net", default=None, metavar="NAME|FILE",
-                       help="uplink netem profile: built in (paper, wifi-bursty, cellular, congested, outage, "
-                            "flapping; configs/net/) or a profile TOML file [network.netem]")
-        g.add_argument("--net-set", dest="net_set", action="append", default=[], metavar="FIELD=VALUE ...",
-                       help='change netem fields of the uplink, with units: --net-set "loss=10%% jitter=5ms" '
-                            "(repeatable; a bernoulli link becomes the netem profile of its delay and loss)")
+    g.add_argument("--net", default=None, metavar="NAME|FILE",
+                   help="uplink netem profile: built in (paper, wifi-bursty, cellular, congested, outage, "
+                        "flapping; configs/net/) or a profile TOML file [network.netem]")
+    g.add_argument("--net-set", dest="net_set", action="append", default=[], metavar="FIELD=VALUE ...",
+                   help='change netem fields of the uplink, with units: --net-set "loss=10%% jitter=5ms" '
+                        "(repeatable; a bernoulli link becomes the netem profile of its delay and loss)")
     for name in named:
         key, text = NAMED[name]
         kw = {"choices": CLOCKS} if name == "clock" else {}

@@ -1,0 +1,70 @@
+"""Sweeps (twinsync.sweep, ``twinsync sweep``): the grid and its axes, and a real sweep on a local Dask cluster
+whose every row equals the same point run alone, resumed without rerunning anything."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from tests.system import one_line_error, twinsync
+from twinsync.config import ConfigError, RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.sweep import doubling_point, grid, parse_axis, summarize, sweep_base
+
+
+def test_axes_read_units_ranges_and_lists():
+    assert parse_axis("delay", "0:200ms:50ms").values == (0.0, 0.05, 0.1, 0.15, 0.2)
+    assert parse_axis("loss", "0:30%:10%").values == (0.0, 0.1, 0.2, 0.3)
+    assert parse_axis("loss", "0.025,0.1").values == (0.025, 0.1)
+    assert parse_axis("jitter_s", "0:10ms:5ms").values == (0.0, 0.005, 0.01)
+    for name, spec, needle in [("delay", "0:1s:0", "STEP"), ("delay", "1:0:0.1", "STOP"), ("loss", "a,b", "cannot"),
+                               ("bogus_s", "0:1:1", "unknown netem field"), ("delay", "0:1", "START:STOP:STEP")]:
+        with pytest.raises(ConfigError, match=needle):
+            parse_axis(name, spec)
+
+
+def test_the_grid_checks_every_link_before_running():
+    base = RunConfig()
+    pts = grid(base, [parse_axis("delay", "0:40ms:40ms"), parse_axis("loss", "0,0.1")], range(3))
+    assert len(pts) == 12 and {p.seed for p in pts} == {0, 1, 2}
+    assert pts[0].config(base, [parse_axis("delay", "0"), parse_axis("loss", "0")]).network.delay_s == 0.0
+    with pytest.raises(ConfigError, match="network.loss"):
+        grid(base, [parse_axis("loss", "0,1.5")], range(1))  # loss must be < 1
+    netem = sweep_base(base, [parse_axis("jitter_s", "0,0.01")])  # a netem field: on the netem model, same fates
+    assert netem.network.model == "netem" and netem.network.netem.delay_s == 0.04
+
+
+def test_doubling_interpolates_and_says_when_it_does_not_double():
+    rows = [{"arch": a, "delay": d, "seed": 0, "mean_abs_error_true": e}
+            for a, pts in {"x": [(0.0, 1.0), (0.1, 1.5), (0.2, 2.5)], "y": [(0.0, 1.0), (0.1, 1.2), (0.2, 1.4)]}.items()
+            for d, e in pts]
+    summary = summarize(rows, [parse_axis("delay", "0,0.1,0.2")])
+    assert doubling_point(summary, "delay", {}) == pytest.approx({"x": 0.15, "y": None}, nan_ok=True)
+
+
+def test_a_sweep_on_local_dask_equals_each_point_alone_and_resumes(tmp_path, model_seed0):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--delay", "0,80ms", "--loss", "0.05", "--arch", "II,III+", "--seeds", "1", "--duration", "6",
+            "--out", str(out), "--workers", "2", "--no-plots"]
+    r = twinsync(*argv)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(out / "runs.csv")))
+    assert len(rows) == 4 and len(list((out / "points").glob("*.json"))) == 2
+    for delay in (0.0, 0.08):
+        cfg = RunConfig().with_overrides({"scenario.duration_s": 6.0, "network.delay_s": delay, "network.loss": 0.05})
+        ref = run_experiment(cfg, model_seed0, ("kalman", "pid-feedforward")).to_json()
+        for arch, m in ref["architectures"].items():
+            (row,) = [x for x in rows if float(x["delay"]) == delay and x["arch"] == arch]
+            assert float(row["mean_abs_error_true"]) == m["mean_abs_error_true"]  # exactly: repr round trip
+            assert float(row["bound_c"]) == ref["bound"]["run_mean_abs"]
+    again = twinsync(*argv, "--json")
+    assert again.returncode == 0 and "0 to run" in again.stderr  # resumed: nothing rerun
+    assert json.loads(again.stdout)["runs"] == 2 and list(csv.DictReader(open(out / "runs.csv"))) == rows
+
+
+def test_bad_sweeps_exit_2_with_one_line(tmp_path):
+    one_line_error(twinsync("sweep", "--out", str(tmp_path)), "nothing to sweep")
+    one_line_error(twinsync("sweep", "--loss", "0:2:0.5", "--out", str(tmp_path)), "network.loss")
+    one_line_error(twinsync("sweep", "--net-param", "bogus=1", "--out", str(tmp_path)), "bogus")
