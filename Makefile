@@ -15,12 +15,14 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS NET
+# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS NET LIVE
+# (LIVE=1: watch it in the Foxglove app on ws://127.0.0.1:8765; LIVE=PORT or HOST:PORT elsewhere)
 UP_FLAGS = $(if $(CONFIG),--config $(CONFIG)) \
            $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
            $(if $(DURATION),--duration $(DURATION)) $(if $(MODEL),--model $(MODEL)) $(if $(LOG),--log $(LOG)) \
            $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(NET),--net $(NET)) \
-           $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS))
+           $(if $(DELAY),--delay $(DELAY)) $(if $(LOSS),--loss $(LOSS)) \
+           $(if $(LIVE),--live $(if $(filter 1,$(LIVE)),8765,$(LIVE)))
 
 up: install
 	$(VENV)/bin/twinsync up $(UP_FLAGS)

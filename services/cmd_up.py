@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+    p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
+                   help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
+                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json)")
 
 
 def default_log(cfg: RunConfig) -> Path:
@@ -47,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
         log = writable_file(args.log or default_log(cfg), "log")
+        if args.live is not None:
+            from twinsync.services.live_view import parse_address
+
+            parse_address(args.live)
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
@@ -61,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
         mesh = mesh_flags(list(SERVICES))
-        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh)
+        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live)
         proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)
         control.write_text(json.dumps({"endpoints": [proxy_ep], "namespace": cfg.namespace, "plant": cfg.plant_id,

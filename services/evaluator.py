@@ -21,11 +21,20 @@ from twinsync.run_log import (
     schema_for,
 )
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, get, load_model, run_service
+from twinsync.services.runtime import (
+    BadInput,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    get,
+    load_model,
+    run_service,
+)
 from twinsync.table import format_table
 from twinsync.wire import (
     MESSAGE_TYPES,
     Control,
+    encode,
     to_obj,
 )
 
@@ -39,6 +48,9 @@ def parser() -> ServiceParser:
     p.add_argument("--model", default=None, help="identified model JSON (for the bound; default: identify)")
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
+    p.add_argument("--live", default=None, metavar="[HOST:]PORT",
+                   help="serve every logged channel live to the Foxglove app (foxglove-sdk WebSocket server, "
+                        "loopback unless a host is given; port 0: any free one)")
     p.add_argument("--stall-timeout", type=float, default=5.0,
                    help="s without progress after the plant's end before scoring what arrived (default 5; "
                         "without an end, six times that)")
@@ -53,9 +65,29 @@ def body(sh: Shell) -> int:
     meta = RunMeta(config=cfg, arch=cfg.twin.arch, source=args.source)
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}.mcap")
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
-    prefix_len = len(sh.keys.prefix) + 1
+    live = None
+    if args.live is not None:
+        from twinsync.services.live_view import LiveView, parse_address
+
+        try:
+            live = LiveView(*parse_address(args.live),
+                            topics=[(topic, *schema_for(cls)) for cls, topic in TOPICS.items()])
+        except (ValueError, RuntimeError, OSError) as exc:
+            raise BadInput(f"cannot serve the live view on {args.live} ({exc})") from None
+        print(f"evaluator: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     with sh.critical():  # a signal never cuts an MCAP write: it is raised once the write is done
         log = open_run_log(path, meta, model, versions())
+    try:
+        return _evaluate(sh, model, meta, path, log, inbox, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> int:
+    """Take every message of the run into the log (and the live view) until it is complete; score it."""
+    args, cfg = sh.args, sh.cfg
+    prefix_len = len(sh.keys.prefix) + 1
     with log:
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
@@ -77,11 +109,18 @@ def body(sh: Shell) -> int:
                         sh.count_bad(key, why)
                     elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
                         with sh.critical():
-                            log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload,
-                                           tally.log_time_ns(msg, arrival_ns), arrival_ns)
+                            log_ns = tally.log_time_ns(msg, arrival_ns)
+                            log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload, log_ns,
+                                           arrival_ns)
+                            if live is not None:
+                                live.log(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload, log_ns)
                             for derived in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
-                                log.write(TOPICS[type(derived)], *schema_for(type(derived)), to_obj(derived),
-                                          tally.log_time_ns(derived, arrival_ns), arrival_ns)
+                                d_ns = tally.log_time_ns(derived, arrival_ns)
+                                log.write(TOPICS[type(derived)], *schema_for(type(derived)), to_obj(derived), d_ns,
+                                          arrival_ns)
+                                if live is not None:
+                                    live.log(TOPICS[type(derived)], *schema_for(type(derived)), encode(derived),
+                                             d_ns)
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)

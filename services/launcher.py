@@ -167,9 +167,10 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
 
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
-                     mesh: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+                     mesh: dict[str, list[str]] | None = None, live: str | None = None) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
-    configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given)."""
+    configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
+    ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
     run = ["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
     own = {
@@ -177,6 +178,7 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
         "proxy": [],
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
-                     + (["--source", source] if source else []) + (["--json"] if evaluator_json else []),
+                     + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
+                     + (["--live", live] if live is not None else []),
     }
     return {s: [sys.executable, "-m", f"twinsync.services.{s}", *own[s], *run, *mesh[s]] for s in services}

@@ -1,0 +1,91 @@
+"""The live view: the evaluator serves the run's channels to Foxglove through the foxglove-sdk WebSocket server;
+a real WebSocket client (the Foxglove protocol, ``foxglove.sdk.v1``) sees every channel advertised with its
+JSON Schema and receives the messages of a real lockstep run as the MCAP file has them."""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+import time
+import uuid
+from dataclasses import replace
+
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from tests.system import SERVICES, service_argv
+from twinsync.config import RunConfig
+from twinsync.run_log import load_run
+from twinsync.services.launcher import Launcher, mesh_flags
+from twinsync.services.live_view import parse_address
+from twinsync.wire import TwinSample, decode, json_schema
+
+TOPICS = {"/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin", "/error", "/control", "/net"}
+
+
+def test_live_addresses():
+    assert parse_address("8765") == ("127.0.0.1", 8765) and parse_address("0.0.0.0:0") == ("0.0.0.0", 0)
+    for bad in ("x", "70000", ":80"):
+        with pytest.raises(ValueError, match="--live"):
+            parse_address(bad)
+
+
+def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
+    namespace = f"t{uuid.uuid4().hex[:10]}"
+    cfg = replace(RunConfig(clock="lockstep", seed=1).with_overrides({"scenario.duration_s": 4.0}),
+                  namespace=namespace)
+    log = tmp_path / "run.mcap"
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False)
+    args = dict(arch="kalman", clock="lockstep", seed=1, duration=4.0, model=model_file, log=log,
+                namespace=namespace, mesh=mesh, config=cfg)
+    try:
+        launcher.start("evaluator", service_argv("evaluator", **args, extra={"evaluator": ["--live", "0"]}))
+        deadline = time.monotonic() + 30
+        url = None
+        while url is None:
+            assert time.monotonic() < deadline, "no live view"
+            m = next((re.search(r"live view on (ws://\S+)", ln) for ln in launcher.children["evaluator"].lines
+                      if "live view on" in ln), None)
+            url = m.group(1) if m else None
+            time.sleep(0.02)
+        twin_msgs, channels = [], {}
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+            for name in ("twin", "proxy", "plant"):  # the run starts once the client is in
+                launcher.start(name, service_argv(name, **args))
+            sub_id = 0
+            end = time.monotonic() + 60
+            while time.monotonic() < end and not (TOPICS <= {c["topic"] for c in channels.values()}
+                                                  and len(twin_msgs) >= cfg.n_samples):
+                try:
+                    frame = ws.recv(timeout=2)
+                except TimeoutError:
+                    continue
+                except ConnectionClosed:  # the evaluator is done
+                    break
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertise":
+                        for c in msg["channels"]:
+                            channels[c["id"]] = c
+                            sub_id += 1
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c["id"],
+                                                                                     "channelId": c["id"]}]}))
+                elif frame[0] == 0x01:  # message data: subscription id, log time, payload
+                    sid, _ = struct.unpack_from("<IQ", frame, 1)
+                    if channels[sid]["topic"] == "/twin":
+                        twin_msgs.append(decode(frame[13:], TwinSample))
+        codes = launcher.wait(60)
+    finally:
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    assert TOPICS <= {c["topic"] for c in channels.values()}
+    twin = next(c for c in channels.values() if c["topic"] == "/twin")
+    assert twin["encoding"] == "json" and twin["schemaEncoding"] == "jsonschema"
+    assert json.loads(twin["schema"]) == json_schema(TwinSample)
+    run = load_run(log)
+    # subscribed from the twin's first message on (advertised then): every twin sample, as logged
+    assert [m.y for m in twin_msgs] == list(run.y_twin)
