@@ -3,7 +3,8 @@
 a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator vs the same twin in process
    (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
    and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log).
-b) realtime (~10 s): plant -> twin latency minus the configured link delay, from the run's log: the proxy path
+b) realtime (~10 s at each sample rate of --rates, default 100 Hz and 1 kHz): plant -> twin latency minus the
+   configured link delay, from the run's log: the proxy path
    (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path
    (send time of the first twin sample with latest_k >= k - plant send time - delay). Next to it, in the same
    script run (before and after the runs), a raw Zenoh ping-pong between two processes (64 B payloads, the
@@ -53,12 +54,12 @@ progress = progress_for("bench_services")
 # -- distributed runs -----------------------------------------------------------------------------------------
 
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
-                    verbose: bool, timeout_s: float) -> dict:
+                    verbose: bool, timeout_s: float, Ts: float = 0.01) -> dict:
     """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
-    log = tmp / f"{arch}-{clock}.mcap"
+    log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz.mcap"
     cfg = RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(
-        {"twin.arch": arch, "scenario.duration_s": duration})
+        {"twin.arch": arch, "scenario.duration_s": duration, "plant.Ts": Ts})
     commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
                                 evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
@@ -162,12 +163,19 @@ def realtime_latencies(log, delay_s: float, Ts: float) -> dict:
             "packets_late_for_their_tick": missed_tick, "twin_tick_phase_ms": 0.5 * Ts * 1e3}
 
 
-def realtime_bench(tmp: Path, model_path: Path, args) -> dict:
+def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
+    from twinsync.model_cache import cached_model
+
     arch = resolve(args.arch)
     duration = args.realtime_duration
-    progress(f"realtime: {duration:g} s over Zenoh (4 processes), arch {arch} ...")
+    Ts = 1.0 / rate_hz
+    progress(f"realtime at {rate_hz:g} Hz: the model for Ts {Ts * 1e3:g} ms (cached after the first time) ...")
+    model, _, _ = cached_model(RunConfig().with_overrides({"plant.Ts": Ts}))
+    model_path = tmp / f"model-{rate_hz:g}hz.json"
+    model.save(model_path)
+    progress(f"realtime: {duration:g} s at {rate_hz:g} Hz over Zenoh (4 processes), arch {arch} ...")
     run = run_distributed(tmp, model_path, arch=arch, clock="realtime", duration=duration, seed=0,
-                          verbose=args.verbose, timeout_s=duration + 90)
+                          verbose=args.verbose, timeout_s=duration + 90, Ts=Ts)
     if not run["ok"]:
         raise SystemExit(f"bench_services: realtime run failed, exit codes {run['codes']}")
     log = read_log(run["log"])
@@ -175,7 +183,8 @@ def realtime_bench(tmp: Path, model_path: Path, args) -> dict:
     delay_s, Ts = run_cfg.network.delay_s, run_cfg.plant.Ts
     lat = realtime_latencies(log, delay_s, Ts)
     progress(f"realtime done: wall {run['wall_s']:.2f} s")
-    return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "wall_s": run["wall_s"], **lat}
+    return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "rate_hz": rate_hz,
+            "wall_s": run["wall_s"], **lat}
 
 
 # -- raw Zenoh ping-pong --------------------------------------------------------------------------------------
@@ -274,16 +283,17 @@ def print_report(res: dict) -> None:
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"
               f"; {ls['messages_logged']} messages logged")
         print()
-    rt = res.get("realtime")
-    if rt or res.get("ping_pong_before") or res.get("ping_pong_after"):
+    rts = res.get("realtime") or []
+    if rts or res.get("ping_pong_before") or res.get("ping_pong_after"):
         print("b) realtime latency beyond the configured delay, and raw Zenoh ping-pong (same script run)")
         rows = [("path", "n", "median", "p99", "max", "unit")]
-        if rt:
+        for rt in rts:
+            hz = f"{rt['rate_hz']:g} Hz: "
             for key, label in (("proxy_path_ms", "plant -> proxy -> evaluator (cloud frame) - delay"),
                                ("twin_path_ms", "plant -> twin publishes a y' using k - delay"),
                                ("plant_send_lateness_ms", "(plant's own send lateness vs t0 + k Ts)")):
                 s = rt[key]
-                rows.append((label, str(s["n"]), _ms(s["median"]), _ms(s["p99"]), _ms(s["max"]), "ms"))
+                rows.append((hz + label, str(s["n"]), _ms(s["median"]), _ms(s["p99"]), _ms(s["max"]), "ms"))
         for when, pp in (("before", res.get("ping_pong_before")), ("after", res.get("ping_pong_after"))):
             if not pp:
                 continue
@@ -292,8 +302,9 @@ def print_report(res: dict) -> None:
                 s = pp[key]
                 rows.append((label, str(s["n"]), f"{s['median']:.1f}", f"{s['p99']:.1f}", f"{s['max']:.1f}", "us"))
         print(table(rows))
-        if rt:
-            print(f"realtime run: {rt['duration_s']:g} s, arch {rt['arch']}, delay {rt['delay_s'] * 1e3:g} ms, "
+        for rt in rts:
+            print(f"realtime run at {rt['rate_hz']:g} Hz: {rt['duration_s']:g} s, arch {rt['arch']}, "
+                  f"delay {rt['delay_s'] * 1e3:g} ms, "
                   f"{rt['delivered']} packets delivered, {rt['lost']} lost, wall {rt['wall_s']:.1f} s; twin path "
                   f"includes the twin's tick phase (ticks at t0 + (k + 1/2) Ts, ~{rt['twin_tick_phase_ms']:g} ms "
                   f"by design); {rt['packets_late_for_their_tick']} packets missed their intended twin tick")
@@ -307,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arch", default="kalman", help="twin architecture for both runs (default kalman)")
     p.add_argument("--lockstep-duration", type=float, default=50.0, help="lockstep scenario length, s (default 50)")
     p.add_argument("--realtime-duration", type=float, default=10.0, help="realtime run length, s (default 10)")
+    p.add_argument("--rates", default="100,1000", help="realtime sample rates, Hz (default 100,1000)")
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")
@@ -332,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             if "lockstep" not in args.skip:
                 res["lockstep"] = lockstep_bench(tmp, model, model_path, args)
             if "realtime" not in args.skip:
-                res["realtime"] = realtime_bench(tmp, model_path, args)
+                res["realtime"] = [realtime_bench(tmp, args, float(r)) for r in args.rates.split(",")]
             if "ping" not in args.skip:
                 progress("ping-pong again, after the runs ...")
                 res["ping_pong_after"] = ping_pong(args.pings, warmup=300)

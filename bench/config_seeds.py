@@ -40,6 +40,7 @@ def main() -> int:
     p.add_argument("--archs", default="all", help="comma-separated architectures, or all")
     p.add_argument("--knowledge", choices=("honest", "oracle", "both"), default="honest")
     p.add_argument("--set", dest="sets", action="append", default=[], help="KEY=VALUE on every configuration")
+    p.add_argument("--net", default=None, help="a netem profile (configs/net/) on every configuration")
     args = p.parse_args()
     from twinsync.config import parse_assignment
     from twinsync.experiment import mean_over_seeds
@@ -51,6 +52,8 @@ def main() -> int:
     over = dict(parse_assignment(s) for s in args.sets)
     for path in paths:
         base = load_config(path, over or None)
+        if args.net:
+            base = base.with_network_profile(args.net)
         results: dict[str, list[dict]] = {k: [] for k in levels}
         refused = []
         for seed in range(args.seeds):
@@ -64,7 +67,8 @@ def main() -> int:
                 results[level].append(run_experiment(cfg, model, archs).to_json())
         n = len(results[levels[0]])
         refusals = f"; {len(refused)} identifications refused" if refused else ""
-        print(f"\n### {path.name} ({n} seeds{refusals})")
+        link = f", {base.network.label()}" if args.net else ""
+        print(f"\n### {path.name}{link} ({n} seeds{refusals})")
         if not n:
             continue
         fault = bool(base.faults)

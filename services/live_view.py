@@ -4,7 +4,8 @@ WebSocket server, with the same topics, JSON messages and JSON Schemas as its MC
 ``ws://HOST:PORT``.
 
 Every channel of the run log is declared when the server starts, so a client that connects before the run
-starts sees it whole; one that connects late sees it from then on (the MCAP file has it all). Log times are the MCAP file's (lockstep: the sample grid), so the plots read alike.
+starts sees it whole; one that connects late sees it from then on (the MCAP file has it all). Log times are
+the MCAP file's (lockstep: the sample grid), so the plots read alike.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from twinsync.config import ConfigError, RunConfig, load_config
 from twinsync.experiment import run_experiment, run_twin, uplink_link
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, simulate
-from twinsync.netem import NetemProfile, sample_crc
+from twinsync.netem import sample_crc
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.run_log import load_run
 
