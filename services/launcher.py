@@ -21,7 +21,7 @@ from pathlib import Path
 
 from twinsync.config import RunConfig
 from twinsync.services.progress import Progress
-from twinsync.zenoh_session import loopback_mesh
+from twinsync.zenoh_session import Mesh, loopback_mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
 SERVICES = ("evaluator", "twin", "proxy", "plant")  # start order (any order works; consumers first is quickest)
@@ -125,9 +125,10 @@ class Launcher:
                 c.proc.wait()
 
 
-def mesh_flags(services: list[str]) -> dict[str, list[str]]:
-    """--listen/--connect flags of a fresh loopback full mesh for the named services."""
-    mesh = loopback_mesh(services)
+def mesh_flags(services: list[str], mesh: Mesh | None = None) -> dict[str, list[str]]:
+    """--listen/--connect flags of a full mesh for the named services: ``mesh`` (endpoints anywhere, e.g. one
+    per host), or a fresh loopback one."""
+    mesh = mesh if mesh is not None else loopback_mesh(services)
     out = {}
     for s in services:
         st = mesh.settings(s)

@@ -4,6 +4,7 @@ import os
 
 import pytest
 
+from tests.netns import pair  # noqa: F401 -- the fixture: two network namespaces joined by a veth pair
 from twinsync.experiment import identify
 
 

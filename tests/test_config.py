@@ -151,10 +151,13 @@ def test_a_scenario_file_is_checked_as_strictly(tmp_path):
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_every_example_config_runs_through_experiment(tmp_path, path):
-    r = twinsync("experiment", "--config", str(path), "--json", "--no-plots", "--arch", "kalman,pid-tracking")
+    cfg = load_config(path)
+    cap = ["--duration", "60"] if cfg.scenario.duration_s > 60 else []  # a long scenario: its first minute
+    r = twinsync("experiment", "--config", str(path), "--json", "--no-plots", "--arch", "kalman,pid-tracking", *cap)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    cfg = load_config(path)
+    if cap:
+        cfg = cfg.with_overrides({"scenario.duration_s": 60.0})
     assert out["samples"] == cfg.n_samples and out["delay_s"] == cfg.network.delay_s
     if not cfg.faults:  # a twin that tracks: well under the scale of the scenario (a fault may break it)
         for arch in ("kalman", "pid-tracking"):

@@ -14,92 +14,16 @@ Everything is set up and torn down here; each part skips, naming why, where name
 
 from __future__ import annotations
 
-import json
 import math
-import shutil
-import subprocess
-import sys
-import uuid
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.netns import PORT, _run, skip_unless_tools
 from twinsync.netem import NetemLink, NetemProfile
 from twinsync.seeds import rng_for
 
-PROBE = Path(__file__).with_name("kernel_probe.py")
-PORT = 9999
 UDP_IP_ETH = 8 + 20 + 14  # bytes a UDP payload carries on the veth (what tbf counts)
-
-
-def _run(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(list(argv), capture_output=True, text=True, check=check, timeout=30)
-
-
-class Pair:
-    """Namespaces ``a`` (sender) and ``b`` (receiver), veth ``va`` (10.x.y.1) -- ``vb`` (10.x.y.2)."""
-
-    def __init__(self) -> None:
-        tag = uuid.uuid4().hex[:6]
-        self.a, self.b = f"tsa-{tag}", f"tsb-{tag}"
-        self.va, self.vb = f"va{tag}", f"vb{tag}"
-        octet = int(tag[:2], 16)
-        self.ip_a, self.ip_b = f"10.231.{octet}.1", f"10.231.{octet}.2"
-
-    def up(self) -> None:
-        for ns in (self.a, self.b):
-            _run("ip", "netns", "add", ns)
-            _run("ip", "-n", ns, "link", "set", "lo", "up")
-        _run("ip", "link", "add", self.va, "netns", self.a, "type", "veth", "peer", "name", self.vb, "netns", self.b)
-        _run("ip", "-n", self.a, "addr", "add", f"{self.ip_a}/30", "dev", self.va)
-        _run("ip", "-n", self.b, "addr", "add", f"{self.ip_b}/30", "dev", self.vb)
-        for ns, dev in ((self.a, self.va), (self.b, self.vb)):
-            _run("ip", "-n", ns, "link", "set", dev, "up")
-
-    def down(self) -> None:
-        for ns in (self.a, self.b):
-            _run("ip", "netns", "del", ns, check=False)
-
-    def probe(self, count: int, payload: int, interval_s: float) -> list[list[int]]:
-        """Send ``count`` packets from a to b; the received [seq, sent_ns, kernel_rx_ns]."""
-        rx = subprocess.Popen(["ip", "netns", "exec", self.b, sys.executable, str(PROBE), "recv", self.ip_b,
-                               str(PORT), "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            assert rx.stderr is not None and rx.stderr.readline().strip() == "ready"
-            _run("ip", "netns", "exec", self.a, sys.executable, str(PROBE), "send", self.ip_b, str(PORT), str(count),
-                 str(payload), str(interval_s))
-            out, err = rx.communicate(timeout=60)
-        finally:
-            if rx.poll() is None:
-                rx.kill()
-        assert rx.returncode == 0, err
-        return json.loads(out)["packets"]
-
-
-def _skip_unless_tools(*tools: str) -> None:
-    import os
-
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    for tool in tools:
-        if shutil.which(tool) is None:
-            pytest.skip(f"{tool} is not installed (Debian: iproute2 for ip and tc, nftables for nft)")
-
-
-@pytest.fixture
-def pair():
-    _skip_unless_tools("ip")
-    p = Pair()
-    try:
-        p.up()
-    except subprocess.CalledProcessError as exc:
-        p.down()
-        pytest.skip(f"cannot make network namespaces here ({exc.stderr.strip()})")
-    try:
-        yield p
-    finally:
-        p.down()
 
 
 def _bursts(lost: np.ndarray) -> list[int]:
@@ -115,7 +39,7 @@ def _bursts(lost: np.ndarray) -> list[int]:
 
 
 def test_kernel_netem_against_the_proxys_paper_profile(pair):
-    _skip_unless_tools("tc")
+    skip_unless_tools("tc")
     r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "netem", "delay", "40ms",
              "loss", "2.5%", check=False)
     if r.returncode != 0:
@@ -134,7 +58,7 @@ def test_kernel_netem_against_the_proxys_paper_profile(pair):
 
 
 def test_kernel_tbf_rate_limit_against_the_proxys_rate_model(pair):
-    _skip_unless_tools("tc")
+    skip_unless_tools("tc")
     rate_bps, payload, n = 4_000_000, 958, 250
     wire = payload + UDP_IP_ETH  # 1000 bytes on the veth
     r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "tbf", "rate",
@@ -155,7 +79,7 @@ def test_kernel_tbf_rate_limit_against_the_proxys_rate_model(pair):
 
 
 def test_kernel_random_drops_against_the_proxys_random_loss(pair):
-    _skip_unless_tools("nft")
+    skip_unless_tools("nft")
     per_mille = 25
     # on the receiving side's input hook: the link drops, the sender is not told (an output drop would be EPERM)
     cmds = [["nft", "add", "table", "inet", "ts"],

@@ -1,0 +1,74 @@
+"""The system spread over two "hosts": the plant in one network namespace, the proxy, twin and evaluator in
+another, Zenoh over TCP on the veth between them (each service listening on its namespace's address). In
+lockstep the run is bit-identical to the in-process one (the link between the hosts is only transport); where
+the kernel has netem, a real-time run with ``netem delay 40ms`` on that link and the proxy passing packets
+through is compared with the proxy applying the 40 ms itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.system import evaluator_json, service_argv
+from twinsync.config import RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.nodes import fell_behind
+from twinsync.run_log import load_run
+from twinsync.services.launcher import Launcher, mesh_flags
+from twinsync.zenoh_session import Mesh
+
+SERVICES = ("evaluator", "twin", "proxy", "plant")
+
+
+def run_across(pair, tmp_path, model_file, cfg: RunConfig, timeout_s: float = 120.0):
+    """The four services, the plant in namespace a and the others in b; exit codes, launcher, log."""
+    mesh = Mesh({"plant": f"tcp/{pair.ip_a}:7447", **{s: f"tcp/{pair.ip_b}:{7448 + i}"
+                                                       for i, s in enumerate(("proxy", "twin", "evaluator"))}})
+    flags = mesh_flags(list(SERVICES), mesh)
+    log = tmp_path / "run.mcap"
+    launcher = Launcher(colour=False)
+    try:
+        for name in SERVICES:
+            ns = pair.a if name == "plant" else pair.b
+            argv = service_argv(name, arch=cfg.twin.arch, clock=cfg.clock, seed=cfg.seed,
+                                duration=cfg.scenario.duration_s, model=model_file, log=log,
+                                namespace=cfg.namespace, mesh=flags, config=cfg)
+            launcher.start(name, ["ip", "netns", "exec", ns, *argv])
+        codes = launcher.wait(timeout_s)
+    finally:
+        launcher.stop()
+    return codes, launcher, log
+
+
+def test_lockstep_across_two_namespaces_is_bit_identical(pair, tmp_path, model_file, model_seed0):
+    cfg = RunConfig(clock="lockstep", seed=5, namespace="twohosts").with_overrides(
+        {"scenario.duration_s": 6.0, "twin.arch": "kalman-nowcast"})
+    codes, launcher, log = run_across(pair, tmp_path, model_file, cfg)
+    assert set(codes.values()) == {0}, codes
+    ref = run_experiment(cfg, model_seed0, ("kalman-nowcast",))
+    run = load_run(log)
+    assert np.array_equal(run.y_twin, ref.runs["kalman-nowcast"].y_twin)
+    assert evaluator_json(launcher)["architectures"] == ref.metrics
+
+
+def test_kernel_netem_delay_in_place_of_the_proxys(pair, tmp_path, model_file, model_seed0):
+    from tests.netns import _run
+
+    r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "netem", "delay", "40ms",
+             check=False)
+    if r.returncode != 0:
+        pytest.skip(f"the kernel has no netem here: tc says {r.stderr.strip()!r}")
+    duration = 8.0
+    kernel = RunConfig(clock="realtime", seed=1, namespace="twohosts").with_overrides(
+        {"scenario.duration_s": duration, "network.delay_s": 0.0, "network.loss": 0.0})  # the proxy passes through
+    codes, launcher, _ = run_across(pair, tmp_path, model_file, kernel)
+    assert set(codes.values()) == {0}, codes
+    live = evaluator_json(launcher)
+    behind = [why for s in live["lateness"].values() if (why := fell_behind(s))]
+    if behind:
+        pytest.skip(f"the host was too busy for a real-time comparison: {behind[0]}")
+    # the plant's uplink crosses the 40 ms link, its ground truth too: the twin sees the same 40 ms as with
+    # the proxy's delay; the documented real-time tolerance (README "Clocks"): mean |e| within 25 %
+    proxy = RunConfig(seed=1).with_overrides({"scenario.duration_s": duration, "network.loss": 0.0})
+    want = run_experiment(proxy, model_seed0, ("kalman",)).metrics["kalman"]["mean_abs_error_true"]
+    assert live["architectures"]["kalman"]["mean_abs_error_true"] == pytest.approx(want, rel=0.25)
