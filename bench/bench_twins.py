@@ -1,4 +1,5 @@
-"""Per-sample cost of every registered twin: receive + step, over one 50 s paper run (5000 samples).
+"""Per-sample cost of every registered twin: receive + step, over one 50 s paper run (5000 samples); and of the
+health test (twinsync.health) that the twin node runs beside each of them.
 
 The plant trace is simulated once (seed 0, the paper's scenario and link: 40 ms delay, 2.5 % loss); each twin
 (``twinsync.twins.ARCHITECTURES``) is fed the same delivered packets tick by tick, exactly as the in-process
@@ -22,6 +23,7 @@ from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
 from twinsync.experiment import uplink_link
+from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, simulate
 from twinsync.model_cache import cached_model
@@ -55,6 +57,20 @@ def time_twin(arch: str, ctx: TwinContext, ticks: list[list[Packet]]) -> np.ndar
     return ns
 
 
+def time_monitor(ctx: TwinContext, ticks: list[list[Packet]]) -> np.ndarray:
+    """Nanoseconds per tick of the health test every twin node runs beside its twin (observe + output)."""
+    mon = SyncMonitor.of_context(ctx)
+    ns = np.empty(len(ticks), dtype=np.int64)
+    clock = time.perf_counter_ns
+    for k, pkts in enumerate(ticks):
+        t0 = clock()
+        for p in pkts:
+            mon.observe(p.k, p.y)
+        mon.output(k, 0.5)
+        ns[k] = clock() - t0
+    return ns
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs per twin; the run with the lowest median is kept")
@@ -67,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     ticks = delivered(cfg, trace)
     ctx = TwinContext.of_run(cfg, model)
     results = {}
-    for arch in ARCHITECTURES:
+    for arch in (*ARCHITECTURES, "health test"):
         progress(f"{arch} x {args.repeat}")
-        runs = [time_twin(arch, ctx, ticks) / 1000.0 for _ in range(max(args.repeat, 1))]
+        runs = [(time_monitor(ctx, ticks) if arch == "health test" else time_twin(arch, ctx, ticks)) / 1000.0
+                for _ in range(max(args.repeat, 1))]
         us = min(runs, key=lambda r: float(np.median(r)))
         results[arch] = {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
                          "max_us": float(us.max()), "keeps_up_1khz": bool(np.percentile(us, 99) < BUDGET_US)}

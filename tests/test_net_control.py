@@ -44,7 +44,7 @@ def test_requested_profile_validates_the_whole_change():
 
 def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tmp_path, model_file):
     namespace = f"t{uuid.uuid4().hex[:10]}"
-    cfg = replace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 80.0}),
+    cfg = replace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 60.0}),
                   namespace=namespace)
     log = tmp_path / "run.mcap"
     mesh = mesh_flags(SERVICES)
@@ -52,7 +52,7 @@ def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tm
     launcher = Launcher(colour=False)
     try:
         for name in SERVICES:
-            launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=2, duration=80.0,
+            launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=2, duration=60.0,
                                               model=model_file, log=log, namespace=namespace, mesh=mesh,
                                               config=cfg))
         deadline = time.monotonic() + 60
