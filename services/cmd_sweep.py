@@ -95,13 +95,16 @@ def run(args: argparse.Namespace) -> int:
             model, _ = ca.cached_model_or_refuse(replace(base, seed=s), lambda s=s: ca.progress(
                 f"sweep: identifying the model of seed {s} (cached for next time)..."))
             models[s] = model.to_json()
-        _execute(args, base, axes, todo, ids, models, archs, out)
+        speed = _execute(args, base, axes, todo, ids, models, archs, out)
+        ca.progress(f"sweep: {len(todo)} runs in {speed['seconds']:.1f} s on {speed['workers']} worker(s): "
+                    f"{speed['runs_per_s']:.2f} runs/s (cluster start {speed['start_s']:.1f} s not counted)")
     return _finish(args, base, axes, points, ids, out)
 
 
-def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> None:
-    """Run the points on Dask (local cluster or the scheduler given), keeping each as it finishes."""
+def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
+    """Run the points on Dask (local cluster or the scheduler given), keeping each as it finishes; how fast."""
     import logging
+    import time
 
     from dask.distributed import Client, LocalCluster, as_completed
 
@@ -109,6 +112,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> None:
     from twinsync.sweep import run_point
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
+    t_start = time.perf_counter()
     cluster = None
     if args.scheduler:
         client = Client(args.scheduler, timeout="10s")
@@ -117,6 +121,8 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> None:
                                dashboard_address=None, silence_logs=logging.ERROR)
         client = Client(cluster)
     try:
+        workers = len(client.scheduler_info().get("workers", {})) or 1
+        t0 = time.perf_counter()
         shipped = {s: client.scatter(m, broadcast=True) for s, m in models.items()}
         futures = {client.submit(run_point, p.config(base, axes).to_toml(), shipped[p.seed], archs, p.values,
                                  key=f"twinsync-{ids[p]}", pure=False): p for p in todo}
@@ -129,6 +135,8 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> None:
                 tmp.write_text(json.dumps(record))
                 tmp.replace(out / "points" / f"{ids[p]}.json")
                 progress.update(i, len(todo), f"{dict(p.values)} seed {p.seed}")
+        seconds = time.perf_counter() - t0
+        return {"seconds": seconds, "runs_per_s": len(todo) / seconds, "workers": workers, "start_s": t0 - t_start}
     finally:
         client.close()
         if cluster is not None:
