@@ -46,6 +46,14 @@ class Pair:
         for ns in (self.a, self.b):
             _run("ip", "netns", "del", ns, check=False)
 
+    def qdisc(self, kind: str, *params: str) -> None:
+        """``tc qdisc add`` a root qdisc on a's end of the link, or skip naming what tc said."""
+        skip_unless_tools("tc")
+        r = _run("ip", "netns", "exec", self.a, "tc", "qdisc", "add", "dev", self.va, "root", kind, *params,
+                 check=False)
+        if r.returncode != 0:
+            pytest.skip(f"the kernel has no {kind} here: tc says {r.stderr.strip()!r}")
+
     def probe(self, count: int, payload: int, interval_s: float) -> list[list[int]]:
         """Send ``count`` packets from a to b; the received [seq, sent_ns, kernel_rx_ns]."""
         rx = subprocess.Popen(["ip", "netns", "exec", self.b, sys.executable, str(PROBE), "recv", self.ip_b,

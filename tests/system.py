@@ -32,6 +32,19 @@ def service_argv(name: str, *, arch: str, clock: str, seed: int, duration: float
     return argv + (extra or {}).get(name, [])
 
 
+def in_fresh_namespace(cfg: RunConfig) -> RunConfig:
+    """``cfg`` in a namespace of its own (no other test's messages can reach it)."""
+    return replace(cfg, namespace=f"t{uuid.uuid4().hex[:10]}")
+
+
+def argv_for(name: str, cfg: RunConfig, *, model: Path, log: Path, mesh: dict[str, list[str]],
+             extra: list[str] | None = None) -> list[str]:
+    """One service's command line for a run of ``cfg`` (its namespace, arch, clock... are the configuration's)."""
+    return service_argv(name, arch=cfg.twin.arch, clock=cfg.clock, seed=cfg.seed, duration=cfg.scenario.duration_s,
+                        model=model, log=log, namespace=cfg.namespace, mesh=mesh, config=cfg,
+                        extra={name: extra} if extra else None)
+
+
 def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,
                duration: float = 5.0, order: list[str] | None = None, delay_between_s: float = 0.0,
                extra: dict[str, list[str]] | None = None, timeout_s: float = 120.0, config: RunConfig | None = None):

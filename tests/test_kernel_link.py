@@ -39,11 +39,7 @@ def _bursts(lost: np.ndarray) -> list[int]:
 
 
 def test_kernel_netem_against_the_proxys_paper_profile(pair):
-    skip_unless_tools("tc")
-    r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "netem", "delay", "40ms",
-             "loss", "2.5%", check=False)
-    if r.returncode != 0:
-        pytest.skip(f"the kernel has no netem here: tc says {r.stderr.strip()!r}")
+    pair.qdisc("netem", "delay", "40ms", "loss", "2.5%")
     n = 4000
     got = pair.probe(n, 64, 0.001)
     seqs = {s for s, _, _ in got}
@@ -58,13 +54,9 @@ def test_kernel_netem_against_the_proxys_paper_profile(pair):
 
 
 def test_kernel_tbf_rate_limit_against_the_proxys_rate_model(pair):
-    skip_unless_tools("tc")
     rate_bps, payload, n = 4_000_000, 958, 250
     wire = payload + UDP_IP_ETH  # 1000 bytes on the veth
-    r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "tbf", "rate",
-             f"{rate_bps}bit", "burst", "1600", "limit", "1000000", check=False)
-    if r.returncode != 0:
-        pytest.skip(f"the kernel has no tbf here: tc says {r.stderr.strip()!r}")
+    pair.qdisc("tbf", "rate", f"{rate_bps}bit", "burst", "1600", "limit", "1000000")
     got = pair.probe(n, payload, 0.0)  # back to back: the queue builds, the bucket sets the pace
     assert [s for s, _, _ in got] == list(range(n))  # a rate limit drops nothing (the limit holds the burst)
     rx = np.array([x for _, _, x in got], dtype=np.int64)

@@ -8,14 +8,12 @@ import json
 import re
 import struct
 import time
-import uuid
-from dataclasses import replace
 
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from tests.system import SERVICES, service_argv
+from tests.system import SERVICES, argv_for, in_fresh_namespace
 from twinsync.config import RunConfig
 from twinsync.run_log import load_run
 from twinsync.services.launcher import Launcher, mesh_flags
@@ -33,16 +31,12 @@ def test_live_addresses():
 
 
 def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
-    namespace = f"t{uuid.uuid4().hex[:10]}"
-    cfg = replace(RunConfig(clock="lockstep", seed=1).with_overrides({"scenario.duration_s": 4.0}),
-                  namespace=namespace)
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=1).with_overrides({"scenario.duration_s": 4.0}))
     log = tmp_path / "run.mcap"
-    mesh = mesh_flags(SERVICES)
+    args = dict(model=model_file, log=log, mesh=mesh_flags(SERVICES))
     launcher = Launcher(colour=False)
-    args = dict(arch="kalman", clock="lockstep", seed=1, duration=4.0, model=model_file, log=log,
-                namespace=namespace, mesh=mesh, config=cfg)
     try:
-        launcher.start("evaluator", service_argv("evaluator", **args, extra={"evaluator": ["--live", "0"]}))
+        launcher.start("evaluator", argv_for("evaluator", cfg, **args, extra=["--live", "0"]))
         deadline = time.monotonic() + 30
         url = None
         while url is None:
@@ -55,7 +49,7 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
         with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
             assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
             for name in ("twin", "proxy", "plant"):  # the run starts once the client is in
-                launcher.start(name, service_argv(name, **args))
+                launcher.start(name, argv_for(name, cfg, **args))
             sub_id = 0
             end = time.monotonic() + 60
             while time.monotonic() < end and not (TOPICS <= {c["topic"] for c in channels.values()}

@@ -7,13 +7,11 @@ from __future__ import annotations
 import io
 import re
 import time
-import uuid
 from contextlib import redirect_stderr, redirect_stdout
-from dataclasses import replace
 
 import pytest
 
-from tests.system import SERVICES, evaluator_json, service_argv
+from tests.system import SERVICES, argv_for, evaluator_json, in_fresh_namespace
 from twinsync.config import RunConfig
 from twinsync.netem import NetemProfile, requested_profile
 from twinsync.run_log import load_run
@@ -43,18 +41,15 @@ def test_requested_profile_validates_the_whole_change():
 
 
 def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tmp_path, model_file):
-    namespace = f"t{uuid.uuid4().hex[:10]}"
-    cfg = replace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 60.0}),
-                  namespace=namespace)
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 60.0}))
+    namespace = cfg.namespace
     log = tmp_path / "run.mcap"
     mesh = mesh_flags(SERVICES)
     proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
     launcher = Launcher(colour=False)
     try:
         for name in SERVICES:
-            launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=2, duration=60.0,
-                                              model=model_file, log=log, namespace=namespace, mesh=mesh,
-                                              config=cfg))
+            launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=mesh))
         deadline = time.monotonic() + 60
         while not any(re.match(r"progress samples [1-9]", ln) for ln in launcher.children["evaluator"].lines):
             assert time.monotonic() < deadline, "the run did not start"

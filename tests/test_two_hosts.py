@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.system import evaluator_json, service_argv
+from tests.system import argv_for, evaluator_json
 from twinsync.config import RunConfig
 from twinsync.experiment import run_experiment
 from twinsync.nodes import fell_behind
@@ -30,10 +30,8 @@ def run_across(pair, tmp_path, model_file, cfg: RunConfig, timeout_s: float = 12
     try:
         for name in SERVICES:
             ns = pair.a if name == "plant" else pair.b
-            argv = service_argv(name, arch=cfg.twin.arch, clock=cfg.clock, seed=cfg.seed,
-                                duration=cfg.scenario.duration_s, model=model_file, log=log,
-                                namespace=cfg.namespace, mesh=flags, config=cfg)
-            launcher.start(name, ["ip", "netns", "exec", ns, *argv])
+            launcher.start(name, ["ip", "netns", "exec", ns, *argv_for(name, cfg, model=model_file, log=log,
+                                                                         mesh=flags)])
         codes = launcher.wait(timeout_s)
     finally:
         launcher.stop()
@@ -52,12 +50,7 @@ def test_lockstep_across_two_namespaces_is_bit_identical(pair, tmp_path, model_f
 
 
 def test_kernel_netem_delay_in_place_of_the_proxys(pair, tmp_path, model_file, model_seed0):
-    from tests.netns import _run
-
-    r = _run("ip", "netns", "exec", pair.a, "tc", "qdisc", "add", "dev", pair.va, "root", "netem", "delay", "40ms",
-             check=False)
-    if r.returncode != 0:
-        pytest.skip(f"the kernel has no netem here: tc says {r.stderr.strip()!r}")
+    pair.qdisc("netem", "delay", "40ms")
     duration = 8.0
     kernel = RunConfig(clock="realtime", seed=1, namespace="twohosts").with_overrides(
         {"scenario.duration_s": duration, "network.delay_s": 0.0, "network.loss": 0.0})  # the proxy passes through
