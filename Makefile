@@ -44,12 +44,9 @@ test: install
 lint: install
 	$(VENV)/bin/ruff check common services tests bench
 
+# every benchmark, one table, bench/results.json (each script can also be run alone: see bench/README.md)
 bench: install
-	$(PY) bench/bench_experiment.py
-	$(PY) bench/bench_services.py
-	$(PY) bench/bench_replay.py
-	$(PY) bench/bench_wire.py
-	$(PY) bench/bench_twins.py
+	$(PY) bench/run_all.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info

@@ -1,0 +1,147 @@
+"""``make bench``: every benchmark of bench/ in one run, one table of each figure beside its peer, and
+``bench/results.json`` with the headline figures under fixed keys (issue 10's list).
+
+Each script runs as its own process with ``--json`` (so each starts clean); their full outputs are kept in the
+results file under ``runs``. Figures a benchmark does not measure yet (fleets, the vectorised Monte Carlo) are
+``null`` and say so. The load average is noted before and after; on a shared host, compare figures of the same
+run only.
+
+    .venv/bin/python bench/run_all.py [--out bench/results.json] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchlib import host, progress_for, table
+
+HERE = Path(__file__).resolve().parent
+progress = progress_for("bench")
+
+#: script -> extra arguments (quick: shorter runs for a smoke test of the whole chain)
+SCRIPTS = {
+    "bench_experiment.py": ([], ["--repeat", "1"]),
+    "bench_services.py": ([], ["--lockstep-duration", "10", "--realtime-duration", "3", "--rates", "100",
+                               "--pings", "300"]),
+    "bench_replay.py": ([], ["--duration", "10", "--report-duration", "60", "--repeat", "1"]),
+    "bench_wire.py": ([], []),
+    "bench_twins.py": ([], ["--repeat", "1"]),
+}
+
+
+def run_script(name: str, extra: list[str]) -> dict:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, str(HERE / name), "--json", *extra], capture_output=True, text=True,
+                       timeout=3600)
+    if r.returncode != 0:
+        raise SystemExit(f"bench: {name} failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    out = json.loads(r.stdout)
+    out["_wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def dig(d, *path):
+    """d[path[0]][path[1]]..., None where anything is missing."""
+    for p in path:
+        if not isinstance(d, dict | list):
+            return None
+        try:
+            d = d[p]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return d
+
+
+def headline(runs: dict) -> dict:
+    s, rp, w = runs.get("bench_services.py", {}), runs.get("bench_replay.py", {}), runs.get("bench_wire.py", {})
+    ls = dig(s, "lockstep") or {}
+    rt = {round(x["rate_hz"]): x for x in (dig(s, "realtime") or [])}
+    pp = dig(s, "ping_pong_before") or {}
+    decode_rows = [r for r in (dig(w, "rows") or []) if "decode_old_us" in r and "decode_new_us" in r]
+    uplink_row = next((r for r in decode_rows if str(r.get("case", "")).startswith("uplink")), None)
+    replay_rates = [v for v in (dig(rp, "replay", "replays", k, "replayed_messages_per_s") for k in ("cloud", "uplink"))
+                    if v is not None]
+
+    def lat(rate: int, key: str) -> dict | None:
+        x = dig(rt.get(rate, {}), key)
+        return None if not x else {"median": x["median"], "p99": x["p99"]}
+
+    return {
+        "lockstep_vs_inprocess": (1 / ls["ratio_data_phase_over_in_process"]
+                                  if ls.get("ratio_data_phase_over_in_process") else None),
+        "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
+        "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
+        "proxy_added_latency_ms": lat(100, "proxy_path_ms"),
+        "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms"),
+        "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
+                                                      "p99": pp["one_way_us"]["p99"] / 1e3}),
+        "replay_msgs_per_s": max(replay_rates) if replay_rates else None,
+        "plain_mcap_read_msgs_per_s": dig(rp, "replay", "plain_reads", "mcap_raw", "messages_per_s"),
+        "report_60k_s": dig(rp, "report", "in_process_total_s"),
+        "report_60k_command_s": dig(rp, "report", "command_wall_s"),
+        "fleet_max_n_100hz": None,  # not measured yet: one process hosts one plant (issue 10, fleets)
+        "monte_carlo_runs_per_s": {"serial": _serial_runs_per_s(runs), "vectorised": None},  # vectorised: not built
+        "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
+                                                            "new": uplink_row["decode_new_us"]}),
+        "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
+    }
+
+
+def _serial_runs_per_s(runs: dict) -> float | None:
+    """Runs of the 50 s paper scenario per second, one after the other in process (bench_experiment)."""
+    med = dig(runs.get("bench_experiment.py", {}), "run_experiment", "median_s")
+    return None if not med else 1.0 / med
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "not measured"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+    return f"{v:,.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=HERE / "results.json")
+    p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test of the chain)")
+    args = p.parse_args(argv)
+    load_before = os.getloadavg()
+    runs = {}
+    for name, (full, quick) in SCRIPTS.items():
+        progress(f"{name} ...")
+        runs[name] = run_script(name, quick if args.quick else full)
+    head = headline(runs)
+    head["load_avg"] = {"before": load_before[0], "after": os.getloadavg()[0]}
+    result = {"host": host(), "quick": args.quick, **head, "runs": runs}
+    args.out.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    rows = [("figure", "value", "its peer in the same run")]
+    peers = {
+        "lockstep_vs_inprocess": "in-process = 1 (data phase over Zenoh / in process, inverted)",
+        "lockstep_samples_per_s": "",
+        "proxy_added_latency_ms": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
+        "proxy_added_latency_ms_1khz": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
+        "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
+        "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
+        "wire_decode_us": "old = the hand-written codec",
+        "monte_carlo_runs_per_s": "",
+        "fleet_max_n_100hz": "",
+    }
+    for key, peer in peers.items():
+        rows.append((key, _fmt(head[key]), peer))
+    print(table(rows))
+    print(f"load average {head['load_avg']['before']:.2f} before, {head['load_avg']['after']:.2f} after; "
+          f"{host()['cpus']} CPUs; every figure of every script in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
