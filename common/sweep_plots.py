@@ -11,6 +11,7 @@ import numpy as np
 
 DPI = 120
 _UNITS = {"delay": ("delay (ms)", 1e3), "loss": ("loss (%)", 100.0)}
+OFF_SCALE = 20.0  # an architecture whose smallest error is this many times the best one's is listed, not drawn
 
 
 def _axis_label(name: str) -> tuple[str, float]:
@@ -28,18 +29,26 @@ def plot_curve(path: str | Path, summary: Sequence[dict], axis: str, fixed: dict
     label, scale = _axis_label(axis)
     fig = Figure(figsize=(8.0, 4.6), dpi=DPI, layout="constrained")
     ax = fig.subplots()
-    for arch in sorted({s["arch"] for s in summary}):
-        pts = sorted((s for s in summary if s["arch"] == arch
-                      and all(s[k] == v for k, v in fixed.items() if k != axis)), key=lambda s: s[axis])
-        if not pts:
+    lines = {arch: sorted((s for s in summary if s["arch"] == arch
+                           and all(s[k] == v for k, v in fixed.items() if k != axis)), key=lambda s: s[axis])
+             for arch in sorted({s["arch"] for s in summary})}
+    lines = {a: pts for a, pts in lines.items() if pts}
+    best = min((min(p["mean"] for p in pts) for pts in lines.values()), default=0.0)
+    off = {a: pts for a, pts in lines.items() if best > 0 and min(p["mean"] for p in pts) > OFF_SCALE * best}
+    for arch, pts in lines.items():
+        if arch in off:
             continue
         x = np.array([p[axis] for p in pts]) * scale
         m = np.array([p["mean"] for p in pts]) * 1e3
         sd = np.array([p["sd"] for p in pts]) * 1e3
         (line,) = ax.plot(x, m, marker="o", ms=3, lw=1.4, label=arch)
         ax.fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.15, lw=0)
-    held = ", ".join(f"{k} {v * _axis_label(k)[1]:g}" for k, v in fixed.items() if k != axis)
+    held = ", ".join(f"{_axis_label(k)[0].split(' (')[0]} {v * _axis_label(k)[1]:g}"
+                     f"{_unit(k)}" for k, v in fixed.items() if k != axis)
     ax.set_title(f"{title}" + (f" ({held})" if held else ""), fontsize=10)
+    if off:
+        note = "off scale: " + ", ".join(f"{a} ({min(p['mean'] for p in pts):.3g} m at best)" for a, pts in off.items())
+        ax.text(0.01, 0.99, note, transform=ax.transAxes, va="top", fontsize=7, color="0.35")
     ax.set_xlabel(label, fontsize=9)
     ax.set_ylabel("mean |y - y'| vs true position (mm)", fontsize=9)
     ax.set_yscale("log")
@@ -91,6 +100,12 @@ def plot_heatmaps(path: str | Path, summary: Sequence[dict], x_axis: str, y_axis
     path = Path(path)
     fig.savefig(path, dpi=DPI)
     return path
+
+
+def _unit(name: str) -> str:
+    """The unit an axis value is shown in, as a suffix (" ms", " %")."""
+    label = _axis_label(name)[0]
+    return f" {label[label.index('(') + 1:-1]}" if "(" in label else ""
 
 
 def _plain_log_ticks(axis) -> None:
