@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--file", type=Path, default=None, metavar="F", help="set: switch to a profile TOML file first")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>.json)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a zenoh client configuration (a secure deployment's operator.json5: its certificate)")
     p.add_argument("--namespace", default="twinsync", help="the run's namespace (default twinsync)")
     p.add_argument("--plant", default="p0", help="the run's plant id (default p0)")
     p.add_argument("--run-dir", type=Path, default=RUN_DIR, help="where `twinsync up` left its control file")
@@ -74,6 +76,8 @@ def request_of(args: argparse.Namespace) -> dict | None:
 
 
 def endpoints_of(args: argparse.Namespace) -> list[str]:
+    """Where the proxy is: --connect, or the control file of a running ``twinsync up`` (whose secure deployment
+    also names the operator's zenoh configuration: taken unless --zenoh-config is given)."""
     if args.connect:
         return list(args.connect)
     path = control_file(args.run_dir, args.namespace, args.plant)
@@ -82,6 +86,8 @@ def endpoints_of(args: argparse.Namespace) -> list[str]:
         eps = rec["endpoints"]
         if not (isinstance(eps, list) and eps and all(isinstance(e, str) for e in eps)):
             raise ValueError("no endpoints")
+        if args.zenoh_config is None and isinstance(rec.get("zenoh_config"), str):
+            args.zenoh_config = rec["zenoh_config"]
     except FileNotFoundError:
         raise ca.UsageError(f"no running `twinsync up` for {args.namespace}/{args.plant} ({path} not found; "
                             "give --connect ENDPOINT)") from None
@@ -90,11 +96,12 @@ def endpoints_of(args: argparse.Namespace) -> list[str]:
     return eps
 
 
-def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: float) -> tuple[bool, dict] | None:
+def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: float,
+          zenoh_config: str | None = None) -> tuple[bool, dict] | None:
     """One Zenoh get on ``key``: (ok, the reply's JSON), or None if nothing answered."""
     from twinsync.zenoh_session import SessionSettings, session_scope
 
-    settings = SessionSettings(mode="client", connect=endpoints)
+    settings = SessionSettings(mode="client", connect=[] if zenoh_config else endpoints, config_file=zenoh_config)
     with session_scope(settings) as session:
         for reply in session.get(key, payload=payload, timeout=timeout_s):
             sample = reply.ok if reply.ok is not None else reply.err
@@ -116,9 +123,11 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError(str(exc)) from None
     eps = endpoints_of(args)
     try:
-        got = query(eps, keys.net, None if req is None else json.dumps(req).encode(), args.timeout)
+        got = query(eps, keys.net, None if req is None else json.dumps(req).encode(), args.timeout,
+                    args.zenoh_config)
     except Exception as exc:  # noqa: BLE001 - a zenoh configuration error (a bad endpoint) is the user's input
-        raise ca.UsageError(f"cannot reach {', '.join(eps)} ({exc})") from None
+        why = str(exc).split(" at /")[0].strip()
+        raise ca.UsageError(f"cannot reach {', '.join(eps)} ({why})") from None
     if got is None:
         ca.progress(f"net: no proxy answered on {keys.net} via {', '.join(eps)} within {args.timeout:g} s")
         return 1

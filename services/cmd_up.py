@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -28,6 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+    p.add_argument("--deploy", choices=("mesh", "secure"), default="mesh",
+                   help="mesh (default): peers on loopback, a full mesh; secure: every service a client of one Zenoh "
+                        "router over mutual TLS, with access control by role (twinsync.deploy)")
+    p.add_argument("--certs", type=Path, default=None, metavar="DIR",
+                   help="--deploy secure: the CA and role certificates (deploy/make-certs.sh DIR); default: fresh "
+                        "ones for this run")
     p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
                         "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json)")
@@ -46,6 +53,39 @@ def resolve_model(cfg: RunConfig, given=None):
         "cached for next time..."))
 
 
+def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
+    """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
+    configuration, the router started; (each service's flags, the router process, how an operator reaches it)."""
+    from twinsync.deploy import client_config, router_config
+    from twinsync.services.launcher import SERVICES
+    from twinsync.wire import Keys
+    from twinsync.zenoh_session import free_ports
+
+    if certs is None:
+        certs = tmp / "certs"
+        script = Path(__file__).resolve().parent.parent / "deploy" / "make-certs.sh"
+        r = subprocess.run(["bash", str(script), str(certs)], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise ca.UsageError(f"--deploy secure: cannot make certificates ({r.stderr.strip() or r.returncode}); "
+                                "give --certs DIR")
+    endpoint = f"tls/localhost:{free_ports(1)[0]}"
+    (tmp / "router.json5").write_text(json.dumps(router_config(certs, endpoint, Keys(cfg.namespace, cfg.plant_id))))
+    flags = {}
+    for role in (*SERVICES, "operator"):
+        path = tmp / f"{role}.json5"
+        path.write_text(json.dumps(client_config(certs, role, endpoint)))
+        flags[role] = ["--zenoh-config", str(path)]
+    router = subprocess.Popen([sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
+                               str(tmp / "router.json5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = router.stdout.readline() if router.stdout else ""
+    if line.strip() != "router: up":
+        err = router.stderr.read().strip() if router.stderr else ""
+        raise ca.UsageError(f"--deploy secure: the router did not start ({err or line.strip()})")
+    ca.progress(f"up: secure deployment: router on {endpoint}, mutual TLS, access control by role")
+    return {s: flags[s] for s in SERVICES}, router, {"endpoints": [endpoint],
+                                                      "zenoh_config": str(tmp / "operator.json5")}
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
@@ -54,6 +94,14 @@ def run(args: argparse.Namespace) -> int:
             from twinsync.services.live_view import parse_address
 
             parse_address(args.live)
+        if args.certs is not None:
+            from twinsync.deploy import missing_certs
+
+            if args.deploy != "secure":
+                raise ValueError("--certs is for --deploy secure")
+            if missing := missing_certs(args.certs):
+                raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
+                                 f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
@@ -67,20 +115,32 @@ def run(args: argparse.Namespace) -> int:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        mesh = mesh_flags(list(SERVICES))
+        router = None
+        if args.deploy == "secure":
+            mesh, router, reach = _secure(cfg, Path(tmp), args.certs)
+        else:
+            mesh = mesh_flags(list(SERVICES))
+            proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
+            reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live)
-        proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)
-        control.write_text(json.dumps({"endpoints": [proxy_ep], "namespace": cfg.namespace, "plant": cfg.plant_id,
-                                       "log": str(log)}))
+        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
+        how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach
+               else f"--zenoh-config {reach['zenoh_config']}")
         ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
-                    f"link control: twinsync net get --connect {proxy_ep}")
+                    f"link control: twinsync net get {how}")
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
         try:
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
                 codes = run_all(commands, args.timeout, out=out, progress=progress)
         finally:
             control.unlink(missing_ok=True)
+            if router is not None:
+                router.terminate()
+                try:
+                    router.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    router.kill()
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

@@ -289,9 +289,12 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
     except BadInput as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
-    except zenoh.ZError as exc:
-        print(f"{name}: cannot open a zenoh session: {exc}", file=sys.stderr)
-        return 1
+    except zenoh.ZError as exc:  # a router that is down, a certificate it refuses: the set-up is wrong
+        why = str(exc).split(" at /")[0].strip()
+        hint = (" (is the router up, and is this service's certificate one of the run's?)"
+                if args.zenoh_config else "")
+        print(f"{name}: error: cannot open a zenoh session: {why}{hint}", file=sys.stderr)
+        return 2
     try:
         return int(body(shell) or 0)
     except BadInput as exc:

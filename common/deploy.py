@@ -1,0 +1,93 @@
+"""The secure deployment: one Zenoh router, every service a client of it over mutual TLS, and access control
+by role on the key layout (pure: it builds configurations, it opens nothing).
+
+Each role has a certificate whose common name is the role (``deploy/make-certs.sh``). The router authenticates
+every client by its certificate and applies, default deny:
+
+* every role may subscribe, hold and follow liveliness tokens, and receive what is published (egress);
+* what a role may *put* (ingress) is only its own keys of the layout (:data:`PUTS`): the plant its uplink,
+  truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output; the
+  evaluator ``done``; a replay what the plant and the proxy put (it stands in for them);
+* the proxy alone may serve the link's queryable, and the operator alone may query it (``twinsync net``).
+
+So a valid certificate of the wrong role cannot spoof another role's messages (its puts are dropped at the
+router), and a client without a certificate signed by the run's CA cannot connect at all.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from twinsync.wire import Keys
+
+ROLES = ("router", "plant", "proxy", "twin", "evaluator", "replay", "operator")
+#: the keys (below ``<namespace>/<plant>/``) each role may put
+PUTS: dict[str, tuple[str, ...]] = {
+    "plant": ("uplink", "truth", "control/start", "control/end"),
+    "proxy": ("cloud", "link", "net"),
+    "twin": ("twin",),
+    "evaluator": ("control/done",),
+    "replay": ("uplink", "truth", "cloud", "link", "control/start", "control/end"),
+    "operator": (),
+}
+_FOLLOW = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"]
+
+
+def access_control(keys: Keys) -> dict[str, Any]:
+    """The router's ``access_control`` section for one plant's run (module docstring)."""
+    every = f"{keys.namespace}/**"
+    rules: list[dict[str, Any]] = [
+        {"id": "follow", "messages": _FOLLOW, "flows": ["ingress", "egress"], "permission": "allow",
+         "key_exprs": [every]},
+        {"id": "receive", "messages": ["put", "delete", "reply"], "flows": ["egress"], "permission": "allow",
+         "key_exprs": [every]},
+        {"id": "serve-net", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [keys.net]},
+        {"id": "answer-net", "messages": ["query"], "flows": ["egress"], "permission": "allow",
+         "key_exprs": [keys.net]},
+        {"id": "ask-net", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys.net]},
+    ]
+    policies = []
+    for role, own in PUTS.items():
+        ids = ["follow", "receive"]
+        if own:
+            rules.append({"id": f"put-{role}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+                          "key_exprs": [f"{keys.prefix}/{k}" for k in own]})
+            ids.append(f"put-{role}")
+        if role == "proxy":
+            ids += ["serve-net", "answer-net"]
+        if role == "operator":
+            ids.append("ask-net")
+        policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"subject-{role}"]})
+    subjects = [{"id": f"subject-{role}", "cert_common_names": [role]} for role in PUTS]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _tls(certs: Path, role: str, side: str) -> dict[str, Any]:
+    return {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+            f"{side}_private_key": str(certs / f"{role}.key"), f"{side}_certificate": str(certs / f"{role}.pem")}
+
+
+def router_config(certs: Path, endpoint: str, keys: Keys) -> dict[str, Any]:
+    """The router's Zenoh configuration: listen on ``endpoint`` (``tls/localhost:PORT``), mTLS, access control."""
+    return {"mode": "router", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": []},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": {"tls": _tls(certs, "router", "listen")}},
+            "access_control": access_control(keys)}
+
+
+def client_config(certs: Path, role: str, endpoint: str) -> dict[str, Any]:
+    """A role's Zenoh configuration: a client of the router at ``endpoint`` with the role's certificate."""
+    if role not in PUTS:
+        raise ValueError(f"unknown role {role!r} (known: {', '.join(PUTS)})")
+    return {"mode": "client", "listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {"link": {"tls": _tls(certs, role, "connect")}}}
+
+
+def missing_certs(certs: Path, roles: tuple[str, ...] = ROLES) -> list[str]:
+    """The certificate files of ``roles`` (and the CA) that ``certs`` lacks."""
+    need = ["ca.pem"] + [f"{r}.{ext}" for r in roles for ext in ("pem", "key")]
+    return [n for n in need if not (certs / n).is_file()]

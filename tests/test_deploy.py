@@ -1,0 +1,121 @@
+"""The secure deployment (twinsync.deploy, ``twinsync up --deploy secure``): one router, every service its
+client over mutual TLS with a certificate per role, access control by role. Real router, real certificates
+(deploy/make-certs.sh), real processes."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from contextlib import redirect_stderr, redirect_stdout
+
+import numpy as np
+import pytest
+import zenoh
+
+from tests.system import SERVICES, argv_for, evaluator_json, in_fresh_namespace, twinsync
+from twinsync.config import RunConfig
+from twinsync.deploy import PUTS, access_control, client_config, router_config
+from twinsync.experiment import run_experiment
+from twinsync.run_log import load_run
+from twinsync.services import cli
+from twinsync.services.launcher import Launcher
+from twinsync.wire import Control, Keys, TruthSample, encode
+from twinsync.zenoh_session import free_ports
+
+MAKE_CERTS = "deploy/make-certs.sh"
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (deploy/make-certs.sh needs it)")
+    d = tmp_path_factory.mktemp("certs")
+    subprocess.run(["bash", MAKE_CERTS, str(d)], check=True, capture_output=True)
+    return d
+
+
+def test_each_role_may_put_only_its_own_keys():
+    keys = Keys("ns", "p0")
+    acl = access_control(keys)
+    assert acl["default_permission"] == "deny"
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].startswith("put-")}
+    assert puts["put-twin"] == ["ns/p0/twin"] and puts["put-evaluator"] == ["ns/p0/control/done"]
+    assert "ns/p0/control/done" not in puts["put-plant"] and "put-operator" not in puts
+    every_put = [r for r in acl["rules"] if "put" in r["messages"] and "ingress" in r["flows"]]
+    assert all(r["id"].startswith("put-") for r in every_put)  # nothing else lets a client put
+    assert set(PUTS) == {p["subjects"][0].removeprefix("subject-") for p in acl["policies"]}
+
+
+def test_up_deploy_secure_is_bit_identical_to_the_in_process_run(tmp_path, model_file, model_seed0, certs):
+    log = tmp_path / "run.mcap"
+    r = twinsync("up", "--deploy", "secure", "--certs", str(certs), "--clock", "lockstep", "--duration", "5",
+                 "--model", str(model_file), "--log", str(log), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "mutual TLS" in r.stderr
+    ref = run_experiment(RunConfig().with_overrides({"scenario.duration_s": 5.0}), model_seed0, ("kalman",))
+    assert json.loads(r.stdout)["architectures"] == ref.metrics
+    assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
+
+
+def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, model_file, model_seed0, certs):
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=3).with_overrides({"scenario.duration_s": 40.0}))
+    keys = Keys(cfg.namespace, cfg.plant_id)
+    endpoint = f"tls/localhost:{free_ports(1)[0]}"
+    (tmp_path / "router.json5").write_text(json.dumps(router_config(certs, endpoint, keys)))
+    flags = {}
+    for role in (*SERVICES, "operator"):
+        (tmp_path / f"{role}.json5").write_text(json.dumps(client_config(certs, role, endpoint)))
+        flags[role] = ["--zenoh-config", str(tmp_path / f"{role}.json5")]
+    nocert = client_config(certs, "twin", endpoint)
+    for k in ("connect_private_key", "connect_certificate"):
+        del nocert["transport"]["link"]["tls"][k]
+    (tmp_path / "nocert.json5").write_text(json.dumps(nocert))
+    log = tmp_path / "run.mcap"
+    launcher = Launcher(colour=False)
+    try:
+        launcher.start("router", [sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
+                                  str(tmp_path / "router.json5")])
+        deadline = time.monotonic() + 30
+        while not any("router: up" in ln for ln in launcher.children["router"].lines):
+            assert time.monotonic() < deadline, "the router did not start"
+            time.sleep(0.05)
+        # no certificate: the service cannot connect, says so in one line, exit 2
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config",
+                            str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
+        for name in SERVICES:
+            launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=flags))
+        while not any(re.match(r"progress samples [1-9]", ln) for ln in launcher.children["evaluator"].lines):
+            assert time.monotonic() < deadline + 60, "the run did not start"
+            time.sleep(0.02)
+        # the operator may read the link through the router
+        out, err = io.StringIO(), io.StringIO()
+        with redirect_stdout(out), redirect_stderr(err):
+            code = cli.main(["net", "get", "--zenoh-config", str(tmp_path / "operator.json5"), "--connect",
+                             endpoint, "--namespace", cfg.namespace])
+        assert code == 0 and "from sample 0" in out.getvalue(), err.getvalue()
+        # a valid certificate of the wrong role (the twin's) puts on the plant's and the evaluator's keys
+        rogue = zenoh.open(zenoh.Config.from_file(str(tmp_path / "twin.json5")))
+        try:
+            for k in range(cfg.n_samples):
+                rogue.put(keys.truth, encode(TruthSample(cfg.plant_id, k, k * 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, False)))
+            rogue.put(keys.control("done"), encode(Control(cfg.plant_id, "done", {})))
+            rogue.put(keys.control("start"), encode(Control(cfg.plant_id, "start", {"n": 3})))
+            time.sleep(1.0)  # let the puts leave before the session closes
+        finally:
+            rogue.close()
+        codes = {n: launcher.children[n].proc.wait(timeout=120) for n in SERVICES}
+    finally:
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    ref = run_experiment(cfg, model_seed0, ("kalman",))
+    run = load_run(log)
+    assert run.expected == cfg.n_samples and not run.partial  # the spoofed done and start changed nothing
+    assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)
+    assert evaluator_json(launcher)["architectures"] == ref.metrics  # byte for byte: the same numbers
