@@ -3,7 +3,7 @@
 a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator vs the same twin in process
    (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
    and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log).
-b) realtime (~10 s at each sample rate of --rates, default 100 Hz and 1 kHz): plant -> twin latency minus the
+b) realtime (~10 s at each sample rate of --rates, default 100 Hz): plant -> twin latency minus the
    configured link delay, from the run's log: the proxy path
    (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path
    (send time of the first twin sample with latest_k >= k - plant send time - delay). Next to it, in the same
@@ -318,7 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arch", default="kalman", help="twin architecture for both runs (default kalman)")
     p.add_argument("--lockstep-duration", type=float, default=50.0, help="lockstep scenario length, s (default 50)")
     p.add_argument("--realtime-duration", type=float, default=10.0, help="realtime run length, s (default 10)")
-    p.add_argument("--rates", default="100,1000", help="realtime sample rates, Hz (default 100,1000)")
+    p.add_argument("--rates", default="100", help="realtime sample rates, Hz, comma-separated (default 100; at 1 kHz "
+                                                  "the default local controller cannot be identified: the proxy's "
+                                                  "1 kHz figure is bench/proxy_fidelity.py's)")
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")

@@ -158,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    from bench_services import ping_pong
+
     out = {}
+    progress("raw Zenoh ping-pong (two processes, 64 B), for comparison in this run ...")
+    pong = ping_pong(2000, warmup=200)
     with tempfile.TemporaryDirectory(prefix="twinsync-fidelity-") as tmp:
         for name in args.profiles.split(","):
             cfg = RunConfig(seed=args.seed, clock="realtime", namespace=f"fid{uuid.uuid4().hex[:8]}")
@@ -170,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             out[name] = stats(cfg, args.packets, model_fates(cfg, args.packets), real)
     h = host()
     if args.json:
-        print(json.dumps({"host": h, "profiles": out}, indent=2))
+        print(json.dumps({"host": h, "profiles": out, "ping_pong": pong}, indent=2))
         return 0
     for name, s in out.items():
         print(f"{name}: {s['packets']} packets at {s['rate_hz']:g} Hz, real proxy vs its model (same seed); "
@@ -187,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
         a = s["added_ms"]
         print(f"latency the proxy and Zenoh add beyond the model's delay: median {a['median']:.2f} ms, "
               f"p99 {a['p99']:.2f} ms, max {a['max']:.2f} ms\n")
+    ow = pong["one_way_us"]
+    print(f"raw Zenoh ping-pong in the same run, one way (rtt/2): median {ow['median'] / 1e3:.3f} ms, "
+          f"p99 {ow['p99'] / 1e3:.3f} ms")
     print(f"host: {h['cpus']} CPUs, load {h['loadavg_1m']:.2f}")
     return 0
 

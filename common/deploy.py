@@ -91,3 +91,22 @@ def missing_certs(certs: Path, roles: tuple[str, ...] = ROLES) -> list[str]:
     """The certificate files of ``roles`` (and the CA) that ``certs`` lacks."""
     need = ["ca.pem"] + [f"{r}.{ext}" for r in roles for ext in ("pem", "key")]
     return [n for n in need if not (certs / n).is_file()]
+
+
+def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: str, namespace: str = "twinsync",
+                  plant: str = "p0") -> list[Path]:
+    """The router's (listening on ``listen``) and every role's (connecting to ``connect``) Zenoh configuration as
+    ``out/<role>.json5``, naming the certificates in ``certs`` (the folder as the services will see it: in a
+    container, its mount point), for ``deploy/compose.yaml``, the systemd units or ``zenohd -c
+    out/router.json5``; the paths written."""
+    import json
+
+    certs, out = Path(certs), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "router.json5"]
+    written[0].write_text(json.dumps(router_config(certs, listen, Keys(namespace, plant)), indent=2))
+    for role in PUTS:
+        path = out / f"{role}.json5"
+        path.write_text(json.dumps(client_config(certs, role, connect), indent=2))
+        written.append(path)
+    return written

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,3 +120,29 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
     assert run.expected == cfg.n_samples and not run.partial  # the spoofed done and start changed nothing
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)
     assert evaluator_json(launcher)["architectures"] == ref.metrics  # byte for byte: the same numbers
+
+
+def test_the_compose_file_and_the_units_name_real_things(tmp_path):
+    """No Docker daemon here: the compose file is checked for what `docker compose config` would need -- every
+    service's command is a real module with its configuration files, the image builds from the Dockerfile."""
+    import yaml
+
+    from twinsync.deploy import write_configs
+
+    compose = yaml.safe_load(open("deploy/compose.yaml"))
+    services = compose["services"]
+    assert set(services) == {"router", *SERVICES}
+    written = {p.name for p in write_configs("/certs", tmp_path, connect="tls/router:7447", listen="tls/0.0.0.0:7447")}
+    for name, svc in services.items():
+        cmd = svc["command"]
+        assert cmd[:3] == ["python", "-m", f"twinsync.services.{name}"]
+        assert cmd[cmd.index("--zenoh-config") + 1].removeprefix("/zenoh/") in written
+        if "--config" in cmd:
+            assert (Path("configs") / Path(cmd[cmd.index("--config") + 1]).name).is_file()
+        assert svc["image"] == "twinsync:latest" and svc["restart"] == "on-failure"
+    assert Path("deploy/Dockerfile").is_file() and "pip install" in Path("deploy/Dockerfile").read_text()
+    router = json.loads((tmp_path / "router.json5").read_text())
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert router["transport"]["link"]["tls"]["root_ca_certificate"] == "/certs/ca.pem"
+    unit = Path("deploy/systemd/twinsync@.service").read_text()
+    assert "Restart=on-failure" in unit and "twinsync.services.%i" in unit

@@ -1,0 +1,39 @@
+# The secure deployment on one host with Docker Compose: the router and the four services, one image, the run
+# logs in ./runs. Before `docker compose -f deploy/compose.yaml up`:
+#   deploy/make-certs.sh deploy/certs router         # the CA and a certificate per role (the router's name: router)
+#   python -c "from twinsync.deploy import write_configs; write_configs('/certs', 'deploy/zenoh',
+#              connect='tls/router:7447', listen='tls/0.0.0.0:7447')"     # the configs name the certs' mount point
+# (or `twinsync up --deploy secure`, which does all of it in a temporary folder and needs no Docker).
+name: twinsync
+x-service: &service
+  image: twinsync:latest
+  build: {context: .., dockerfile: deploy/Dockerfile}
+  depends_on: [router]
+  volumes:
+    - ./certs:/certs:ro
+    - ./zenoh:/zenoh:ro
+    - ../runs:/app/runs
+    - ../configs:/app/configs:ro
+  restart: on-failure
+services:
+  router:
+    <<: *service
+    depends_on: []
+    command: ["python", "-m", "twinsync.services.router", "--zenoh-config", "/zenoh/router.json5"]
+  evaluator:
+    <<: *service
+    command: ["python", "-m", "twinsync.services.evaluator", "--zenoh-config", "/zenoh/evaluator.json5",
+              "--config", "/app/configs/paper.toml", "--log", "/app/runs/compose.mcap"]
+  twin:
+    <<: *service
+    command: ["python", "-m", "twinsync.services.twin", "--zenoh-config", "/zenoh/twin.json5",
+              "--config", "/app/configs/paper.toml"]
+  proxy:
+    <<: *service
+    command: ["python", "-m", "twinsync.services.proxy", "--zenoh-config", "/zenoh/proxy.json5",
+              "--config", "/app/configs/paper.toml"]
+  plant:
+    <<: *service
+    depends_on: [router, evaluator, twin, proxy]
+    command: ["python", "-m", "twinsync.services.plant", "--zenoh-config", "/zenoh/plant.json5",
+              "--config", "/app/configs/paper.toml"]
