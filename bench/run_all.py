@@ -32,6 +32,7 @@ SCRIPTS = {
     "bench_replay.py": ([], ["--duration", "10", "--report-duration", "60", "--repeat", "1"]),
     "bench_wire.py": ([], []),
     "bench_twins.py": ([], ["--repeat", "1"]),
+    "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
 }
 
 
@@ -78,7 +79,7 @@ def headline(runs: dict) -> dict:
         "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
         "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
         "proxy_added_latency_ms": lat(100, "proxy_path_ms"),
-        "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms"),
+        "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms") or _fidelity_latency(runs),
         "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                       "p99": pp["one_way_us"]["p99"] / 1e3}),
         "replay_msgs_per_s": max(replay_rates) if replay_rates else None,
@@ -91,6 +92,12 @@ def headline(runs: dict) -> dict:
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
     }
+
+
+def _fidelity_latency(runs: dict) -> dict | None:
+    """The real proxy at 1 kHz beyond its model's delay (proxy_fidelity, paper profile), ms."""
+    a = dig(runs.get("proxy_fidelity.py", {}), "profiles", "paper", "added_ms")
+    return None if not a else {"median": a["median"], "p99": a["p99"]}
 
 
 def _serial_runs_per_s(runs: dict) -> float | None:
