@@ -2,19 +2,28 @@
 another, Zenoh over TCP on the veth between them (each service listening on its namespace's address). In
 lockstep the run is bit-identical to the in-process one (the link between the hosts is only transport); where
 the kernel has netem, a real-time run with ``netem delay 40ms`` on that link and the proxy passing packets
-through is compared with the proxy applying the 40 ms itself."""
+through is compared with the proxy applying the 40 ms itself. And the secure deployment across the two: the
+router on the cloud's host, every service its client over mutual TLS, the plant's host with no other path."""
 
 from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from tests.system import argv_for, evaluator_json
 from twinsync.config import RunConfig
+from twinsync.deploy import client_config, router_config
 from twinsync.experiment import run_experiment
 from twinsync.nodes import fell_behind
 from twinsync.run_log import load_run
 from twinsync.services.launcher import Launcher, mesh_flags
+from twinsync.wire import Keys
 from twinsync.zenoh_session import Mesh
 
 SERVICES = ("evaluator", "twin", "proxy", "plant")
@@ -65,3 +74,39 @@ def test_kernel_netem_delay_in_place_of_the_proxys(pair, tmp_path, model_file, m
     proxy = RunConfig(seed=1).with_overrides({"scenario.duration_s": duration, "network.loss": 0.0})
     want = run_experiment(proxy, model_seed0, ("kalman",)).metrics["kalman"]["mean_abs_error_true"]
     assert live["architectures"]["kalman"]["mean_abs_error_true"] == pytest.approx(want, rel=0.25)
+
+
+def test_the_secure_deployment_across_two_namespaces(pair, tmp_path, model_file, model_seed0):
+    """The plant's host reaches the cloud only through the router (clients, not gossiping peers: no path
+    around it), over mutual TLS with the role certificates and access control; bit-identical in lockstep."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (deploy/make-certs.sh needs it)")
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", "deploy/make-certs.sh", str(certs), pair.ip_b], check=True, capture_output=True)
+    cfg = RunConfig(clock="lockstep", seed=6, namespace="twohosts").with_overrides({"scenario.duration_s": 5.0})
+    endpoint = f"tls/{pair.ip_b}:7447"
+    (tmp_path / "router.json5").write_text(json.dumps(router_config(certs, endpoint, Keys(cfg.namespace, "p0"))))
+    flags = {}
+    for role in SERVICES:
+        (tmp_path / f"{role}.json5").write_text(json.dumps(client_config(certs, role, endpoint)))
+        flags[role] = ["--zenoh-config", str(tmp_path / f"{role}.json5")]
+    log = tmp_path / "run.mcap"
+    launcher = Launcher(colour=False)
+    try:
+        launcher.start("router", ["ip", "netns", "exec", pair.b, sys.executable, "-m", "twinsync.services.router",
+                                  "--zenoh-config", str(tmp_path / "router.json5")])
+        deadline = time.monotonic() + 30
+        while not any("router: up" in ln for ln in launcher.children["router"].lines):
+            assert time.monotonic() < deadline, "the router did not start"
+            time.sleep(0.05)
+        for name in SERVICES:
+            ns = pair.a if name == "plant" else pair.b
+            launcher.start(name, ["ip", "netns", "exec", ns, *argv_for(name, cfg, model=model_file, log=log,
+                                                                         mesh=flags)])
+        codes = {n: launcher.children[n].proc.wait(timeout=120) for n in SERVICES}
+    finally:
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    ref = run_experiment(cfg, model_seed0, ("kalman",))
+    assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
+    assert evaluator_json(launcher)["architectures"] == ref.metrics
