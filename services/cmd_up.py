@@ -107,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
     from twinsync.services.cmd_net import control_file
     from twinsync.services.launcher import SERVICES, mesh_flags, run_all, service_commands
     from twinsync.services.progress import Progress
+    from twinsync.services.runtime import INCOMPLETE_EXIT
 
     model, model_path = resolve_model(cfg, args.model)
     with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
@@ -145,6 +146,10 @@ def run(args: argparse.Namespace) -> int:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
     bad = {n: c for n, c in codes.items() if c != 0}
+    if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
+        ca.progress(f"up: the run is incomplete ({', '.join(bad)}: exit {INCOMPLETE_EXIT}); what arrived is "
+                    f"scored in {log}")
+        return INCOMPLETE_EXIT
     if bad:
         ca.progress(f"up: services failed: {bad}")
         return 1

@@ -22,6 +22,7 @@ from twinsync.run_log import (
 )
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
+    INCOMPLETE_EXIT,
     BadInput,
     ServiceParser,
     Shell,
@@ -148,7 +149,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         print(format_table(result, title=f"run: {tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
                                          f"{result['packets_lost']} packets lost"), flush=True)
         print(f"log: {path}", flush=True)
-    return 0
+    return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
 
 
 def main(argv: list[str] | None = None) -> int:

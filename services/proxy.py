@@ -28,7 +28,15 @@ from twinsync.experiment import uplink_link
 from twinsync.netem import requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, get, run_service
+from twinsync.services.runtime import (
+    PEER_GRACE_S,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    get,
+    peer_gone,
+    run_service,
+)
 from twinsync.wire import CloudFrame, Control, Delivered, NetChange, UplinkSample
 
 APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
@@ -93,6 +101,7 @@ def body(sh: Shell) -> int:
     net = cfg.network
     control = NetService(node, net.label())
     sh.serve(sh.keys.net, control.handle)
+    evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"twin", "evaluator"})
     plant = sh.keys.plant
@@ -100,6 +109,8 @@ def body(sh: Shell) -> int:
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
     started = False
     while True:
+        if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+            return peer_gone("proxy", "evaluator", gone)
         while (c := get(ctl, 0)) is not None:  # control first: start (a faster replay scales delays) and done
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:

@@ -92,6 +92,37 @@ class Interrupts:
                 raise Shutdown(name)
 
 
+class PeerWatch:
+    """Whether a service this one needs is alive: ``gone_for()`` is how long (s) its liveliness token has been
+    gone, None while it is alive (or before it was ever seen: a peer that never came is ``wait_for``'s)."""
+
+    def __init__(self, service: str) -> None:
+        self.service = service
+        self._gone_since: float | None = None
+        self._ever = False
+
+    def seen(self, alive: bool) -> None:
+        self._ever = self._ever or alive
+        self._gone_since = None if alive else (self._gone_since or time.monotonic())
+
+    def gone_for(self) -> float | None:
+        if not self._ever or self._gone_since is None:
+            return None
+        return time.monotonic() - self._gone_since
+
+
+PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
+INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
+PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs was gone
+
+
+def peer_gone(name: str, peer: str, gone_s: float) -> int:
+    """Say that ``peer`` is gone and return the exit code to end with."""
+    print(f"{name}: error: the {peer} is gone (no liveliness for {gone_s:.1f} s); ending, the run is incomplete",
+          file=sys.stderr, flush=True)
+    return PEER_GONE_EXIT
+
+
 @dataclass
 class Shell:
     """One service's connection to the system."""
@@ -158,6 +189,17 @@ class Shell:
                 query.reply_err(reply)
 
         self._subs.append(self.session.declare_queryable(key, on_query))
+
+    def watch(self, service: str) -> PeerWatch:
+        """Follow ``service``'s liveliness token from now on (:class:`PeerWatch`)."""
+        w = PeerWatch(service)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            w.seen(sample.kind == zenoh.SampleKind.PUT)
+
+        self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive(service), on_token,
+                                                                       history=True))
+        return w
 
     def publish(self, key: str, msg) -> None:
         pub = self._pubs.get(key)

@@ -17,12 +17,14 @@ from twinsync.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
+    PEER_GRACE_S,
     ServiceParser,
     Shell,
     add_common_arguments,
     get,
     get_nowait,
     load_model,
+    peer_gone,
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin
@@ -44,6 +46,7 @@ def body(sh: Shell) -> int:
     twin = make_twin(cfg.twin.arch, ctx)
     cloud = sh.subscribe(sh.keys.cloud)
     ctl = sh.subscribe(sh.keys.control_all)
+    evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"evaluator"})
     plant, Ts = sh.keys.plant, cfg.plant.Ts
@@ -58,6 +61,8 @@ def body(sh: Shell) -> int:
                                             t.sync_est, t.alarm))
 
     while True:
+        if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+            return peer_gone("twin", "evaluator", gone)
         while (c := get(ctl, 0)) is not None:
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:

@@ -276,10 +276,37 @@ def test_the_evaluator_scores_what_arrived_when_the_plant_dies(tmp_path, model_f
         ev = launcher.children["evaluator"]
         wait_scored(ev, 100)
         os.kill(launcher.children["plant"].proc.pid, signal.SIGKILL)
-        assert ev.proc.wait(60) == 0  # scores the incomplete run by itself, then exits
+        assert ev.proc.wait(60) == 3  # scores the incomplete run by itself, then exits saying so (exit 3)
     finally:
         launcher.stop()
     out = "".join(ev.lines)
     assert "incomplete run" in out
     run = load_run(log)  # a finished log
     assert 0 < len(run.k) < 3000
+
+
+def test_twin_and_proxy_end_when_the_evaluator_is_gone(tmp_path, model_file):
+    """A killed evaluator: the twin and the proxy see its liveliness go, say so in one line and end with exit 3
+    (incomplete) within the grace period, instead of waiting for its `done` forever."""
+    from tests.system import SERVICES, argv_for, in_fresh_namespace
+    from twinsync.services.launcher import Launcher, mesh_flags
+    from twinsync.services.runtime import PEER_GRACE_S
+
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=0).with_overrides({"scenario.duration_s": 600.0}))
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False)
+    try:
+        for name in SERVICES:
+            launcher.start(name, argv_for(name, cfg, model=model_file, log=tmp_path / "run.mcap", mesh=mesh))
+        wait_scored(launcher.children["evaluator"], 100)
+        os.kill(launcher.children["evaluator"].proc.pid, signal.SIGKILL)
+        t0 = time.monotonic()
+        codes = {n: launcher.children[n].proc.wait(timeout=PEER_GRACE_S + 30) for n in ("twin", "proxy")}
+        took = time.monotonic() - t0
+    finally:
+        launcher.stop()
+    assert codes == {"twin": 3, "proxy": 3}, codes
+    assert took < PEER_GRACE_S + 30
+    for name in ("twin", "proxy"):
+        said = [ln for ln in launcher.children[name].lines if "the evaluator is gone" in ln]
+        assert len(said) == 1, launcher.children[name].lines[-5:]
