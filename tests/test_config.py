@@ -150,15 +150,16 @@ def test_a_scenario_file_is_checked_as_strictly(tmp_path):
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
-def test_every_example_config_runs_through_experiment(tmp_path, path):
+def test_every_example_config_runs_through_experiment(path):
+    """Each example configuration runs (in process, as `twinsync experiment --config` does; the command itself
+    is tested in test_cli_experiment.py), its twins tracking unless a fault breaks them."""
+    from twinsync.experiment import run
+
     cfg = load_config(path)
-    cap = ["--duration", "60"] if cfg.scenario.duration_s > 60 else []  # a long scenario: its first minute
-    r = twinsync("experiment", "--config", str(path), "--json", "--no-plots", "--arch", "kalman,pid-tracking", *cap)
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
-    if cap:
+    if cfg.scenario.duration_s > 60:  # a long scenario: its first minute
         cfg = cfg.with_overrides({"scenario.duration_s": 60.0})
-    assert out["samples"] == cfg.n_samples and out["delay_s"] == cfg.network.delay_s
+    out = run(cfg, archs=("kalman", "pid-tracking")).to_json()
+    assert out["samples"] == cfg.n_samples and out["delay_s"] == cfg.network.mean_delay_s
     if not cfg.faults:  # a twin that tracks: well under the scale of the scenario (a fault may break it)
         for arch in ("kalman", "pid-tracking"):
             assert out["architectures"][arch]["mean_abs_error_true"] < 0.05, (arch, out["architectures"][arch])
