@@ -50,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def request_of(args: argparse.Namespace) -> dict | None:
     """The change to send (None for get), checked here first so a typo never leaves the machine."""
-    from twinsync.netem import load_profile, parse_assignments
+    from twinsync.netem import load_profile, parse_assignments, profile_names
 
     if args.action == "get":
         if args.assignments or args.profile or args.file:
@@ -65,9 +65,9 @@ def request_of(args: argparse.Namespace) -> dict | None:
         if args.assignments:
             parse_assignments(args.assignments)
             req["assign"] = " ".join(args.assignments)
-        if args.profile:
-            load_profile(args.profile)
-            req["profile"] = args.profile
+        if args.profile:  # a built-in name travels as a name; a file is read here and travels as its fields
+            prof = load_profile(args.profile)
+            req["profile"] = args.profile if args.profile in profile_names() else prof.to_dict()
         if args.file:
             req["profile"] = load_profile(args.file).to_dict()
     except ConfigError as exc:

@@ -25,7 +25,7 @@ import threading
 import time
 
 from twinsync.experiment import uplink_link
-from twinsync.netem import requested_profile
+from twinsync.netem import profile_names, requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -57,6 +57,10 @@ class NetService:
             return True, json.dumps(self.state).encode()
         try:
             request = json.loads(payload)
+            name = request.get("profile") if isinstance(request, dict) else None
+            if isinstance(name, str) and name not in profile_names():  # never a path on the proxy's host
+                raise ValueError(f"profile: {name!r} is not a built-in profile ({', '.join(profile_names())}); "
+                                 "send a file's fields instead (twinsync net set --file F does)")
             profile = requested_profile(self.node.link.profile, request)
         except ValueError as exc:  # JSONDecodeError, NetemError (ConfigError)
             return False, json.dumps({"error": f"change refused, the running profile is unchanged: {exc}"}).encode()

@@ -85,3 +85,19 @@ def test_net_without_a_running_system_says_so():
     assert code == 2 and "no running `twinsync up`" in err
     code, _, err = net("set", "--connect", "tcp/127.0.0.1:1", "bogus=1")
     assert code == 2 and "bogus" in err  # checked before anything is sent
+
+
+def test_the_proxy_never_reads_a_path_it_is_sent():
+    """A change naming a profile by path is refused by the proxy (it would read a file on its own host); a file
+    is read by `twinsync net` and sent as its fields."""
+    from twinsync.experiment import uplink_link
+    from twinsync.nodes import LockstepClock, ProxyNode
+    from twinsync.services.proxy import NetService
+
+    svc = NetService(ProxyNode(uplink_link(RunConfig()), LockstepClock(0.01)), "paper")
+    ok, body = svc.handle(b'{"profile": "/etc/passwd"}')
+    assert not ok and "not a built-in profile" in body.decode()
+    ok, body = svc.handle(b'{"profile": "../configs/net/paper.toml"}')
+    assert not ok
+    ok, body = svc.handle(b"")
+    assert ok and b'"changes": 0' in body
