@@ -17,6 +17,7 @@ regenerates it from the old codec.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -205,16 +206,12 @@ def _per_call_us(fn: Any, repeat: int) -> float:
     return min(timer.repeat(repeat=repeat, number=n)) / n * 1e6
 
 
-#: fields the new wire added since the old codec (with defaults, so a message built without them is the old one)
-ADDED_SINCE = {"TwinSample": ("health", "sync_est", "alarm"), "LinkEvent": ("cause", "copies", "corrupted")}
-
-
-def _as_old(payload: bytes, cls_name: str) -> bytes:
-    """A new payload without the fields added since the old codec (which refuses unknown fields)."""
-    added = ADDED_SINCE.get(cls_name, ())
-    if not added:
-        return payload
-    return json.dumps({k: v for k, v in json.loads(payload).items() if k not in added}).encode()
+def _as_old(payload: bytes, old_cls: type) -> bytes:
+    """A new payload with only the fields the old codec's class has (the new wire added some since, with
+    defaults; the old codec refuses unknown fields)."""
+    known = {"type", *(f.name for f in dataclasses.fields(old_cls))}
+    obj = json.loads(payload)
+    return payload if set(obj) <= known else json.dumps({k: v for k, v in obj.items() if k in known}).encode()
 
 
 def bench(repeat: int) -> dict[str, Any]:
@@ -226,8 +223,8 @@ def bench(repeat: int) -> dict[str, Any]:
         mo, mn = build(old, cls_name, args), build(new, cls_name, args)
         po, pn = old.encode(mo), new.encode(mn)
         co, cn = getattr(old, cls_name), getattr(new, cls_name)
-        assert json.loads(po) == json.loads(_as_old(pn, cls_name))
-        assert new.decode(po, cn) == mn and old.decode(_as_old(pn, cls_name), co) == mo
+        assert json.loads(po) == json.loads(_as_old(pn, co))
+        assert new.decode(po, cn) == mn and old.decode(_as_old(pn, co), co) == mo
         rows.append({"case": cid, "bytes": len(pn),
                      "encode_old_us": _per_call_us(lambda mo=mo: old.encode(mo), repeat),
                      "encode_new_us": _per_call_us(lambda mn=mn: new.encode(mn), repeat),

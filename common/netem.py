@@ -104,9 +104,6 @@ PAYLOAD_BITS = 128  # a corrupted copy has one bit of its (u, y) payload flipped
 class NetemError(ConfigError):
     """A profile or assignment that cannot be used; ``field`` (= ``key``) names the profile field at fault."""
 
-    def __init__(self, field_name: str, problem: str):
-        super().__init__(field_name, problem)
-
     @property
     def field(self) -> str:
         return self.key

@@ -32,6 +32,14 @@ BOUND_KEYS = {"bound_c": "run_mean_abs", "bound_a": "true_mean_abs_predicted"}
 MAX_POINTS = 100_000  # a grid larger than this is a typo
 
 
+def netem_field(name: str) -> str:
+    """The netem profile field an axis name stands for: ``delay`` -> delay_s, netem's short names
+    (``jitter`` -> jitter_s), any field as itself."""
+    from twinsync.netem import ALIASES
+
+    return {"delay": "delay_s"}.get(name, ALIASES.get(name, name))
+
+
 @dataclass(frozen=True)
 class Axis:
     """One swept parameter: its name in the table (``delay``, ``loss`` or a netem field) and its values (SI)."""
@@ -43,16 +51,14 @@ class Axis:
         """The dotted configuration key it sets on ``cfg``'s link."""
         if cfg.network.model == "bernoulli" and self.name in ("delay", "loss"):
             return "network.delay_s" if self.name == "delay" else "network.loss"
-        field = {"delay": "delay_s", "loss": "loss"}.get(self.name, self.name)
-        return f"network.netem.{field}"
+        return f"network.netem.{netem_field(self.name)}"
 
 
 def _parse_value(name: str, text: str) -> float:
-    from twinsync.netem import ALIASES, parse_field
+    from twinsync.netem import parse_field
 
-    field = {"delay": "delay_s"}.get(name, ALIASES.get(name, name))
     try:
-        return float(parse_field(field, text))
+        return float(parse_field(netem_field(name), text))
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"--{name}" if name in ("delay", "loss") else name,
                           f"cannot read {text!r}{': ' + str(exc) if str(exc) else ''}") from None
@@ -60,10 +66,9 @@ def _parse_value(name: str, text: str) -> float:
 
 def parse_axis(name: str, spec: str) -> Axis:
     """``parse_axis("delay", "0:200ms:20ms")`` -> delay at 0, 0.02, ..., 0.2 s; ``"0.1,0.2"`` a list; one value."""
-    from twinsync.netem import ALIASES, NetemProfile
+    from twinsync.netem import NetemProfile
 
-    field = {"delay": "delay_s"}.get(name, ALIASES.get(name, name))
-    if name not in ("delay", "loss") and field not in NetemProfile.__dataclass_fields__:
+    if name not in ("delay", "loss") and netem_field(name) not in NetemProfile.__dataclass_fields__:
         raise ConfigError(name, f"unknown netem field (known: {', '.join(NetemProfile.__dataclass_fields__)})")
     spec = spec.strip()
     if ":" in spec:
@@ -195,6 +200,6 @@ def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
     link = base.network.link()
     out = {}
     for a in axes:
-        own = getattr(link, {"delay": "delay_s"}.get(a.name, a.name))
+        own = getattr(link, netem_field(a.name))
         out[a.name] = min(a.values, key=lambda v: abs(v - own))
     return out

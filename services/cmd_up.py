@@ -56,9 +56,8 @@ def resolve_model(cfg: RunConfig, given=None):
 def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
     """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
     configuration, the router started; (each service's flags, the router process, how an operator reaches it)."""
-    from twinsync.deploy import client_config, router_config
+    from twinsync.deploy import write_configs
     from twinsync.services.launcher import SERVICES
-    from twinsync.wire import Keys
     from twinsync.zenoh_session import free_ports
 
     if certs is None:
@@ -69,12 +68,8 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
             raise ca.UsageError(f"--deploy secure: cannot make certificates ({r.stderr.strip() or r.returncode}); "
                                 "give --certs DIR")
     endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    (tmp / "router.json5").write_text(json.dumps(router_config(certs, endpoint, Keys(cfg.namespace, cfg.plant_id))))
-    flags = {}
-    for role in (*SERVICES, "operator"):
-        path = tmp / f"{role}.json5"
-        path.write_text(json.dumps(client_config(certs, role, endpoint)))
-        flags[role] = ["--zenoh-config", str(path)]
+    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
+    flags = {role: ["--zenoh-config", str(tmp / f"{role}.json5")] for role in SERVICES}
     router = subprocess.Popen([sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
                                str(tmp / "router.json5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = router.stdout.readline() if router.stdout else ""
@@ -82,7 +77,7 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
         err = router.stderr.read().strip() if router.stderr else ""
         raise ca.UsageError(f"--deploy secure: the router did not start ({err or line.strip()})")
     ca.progress(f"up: secure deployment: router on {endpoint}, mutual TLS, access control by role")
-    return {s: flags[s] for s in SERVICES}, router, {"endpoints": [endpoint],
+    return flags, router, {"endpoints": [endpoint],
                                                       "zenoh_config": str(tmp / "operator.json5")}
 
 
@@ -105,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
-    from twinsync.services.launcher import SERVICES, mesh_flags, run_all, service_commands
+    from twinsync.services.launcher import SERVICES, listen_endpoint, mesh_flags, run_all, service_commands
     from twinsync.services.progress import Progress
     from twinsync.services.runtime import INCOMPLETE_EXIT
 
@@ -121,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
             mesh, router, reach = _secure(cfg, Path(tmp), args.certs)
         else:
             mesh = mesh_flags(list(SERVICES))
-            proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
+            proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)

@@ -136,6 +136,11 @@ def mesh_flags(services: list[str], mesh: Mesh | None = None) -> dict[str, list[
     return out
 
 
+def listen_endpoint(flags: list[str]) -> str:
+    """The endpoint a service's mesh flags (:func:`mesh_flags`) have it listen on."""
+    return flags[flags.index("--listen") + 1]
+
+
 def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None,
             progress: Progress | None = None) -> dict[str, int | None] | None:
     """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None.

@@ -45,6 +45,27 @@ def argv_for(name: str, cfg: RunConfig, *, model: Path, log: Path, mesh: dict[st
                         extra={name: extra} if extra else None)
 
 
+def secure_flags(certs: Path, folder: Path, endpoint: str, cfg: RunConfig) -> dict[str, list[str]]:
+    """The secure deployment's configurations in ``folder`` (twinsync.deploy.write_configs: the router's
+    listening on ``endpoint``, every role's a client of it); each service's ``--zenoh-config`` flags."""
+    from twinsync.deploy import write_configs
+
+    write_configs(certs, folder, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
+    return {s: ["--zenoh-config", str(folder / f"{s}.json5")] for s in SERVICES}
+
+
+def start_router(launcher: Launcher, config: Path, prefix: tuple[str, ...] = (), timeout_s: float = 30.0) -> None:
+    """Start the router service (``prefix``: e.g. ``ip netns exec NS``) and wait until it is up."""
+    import time
+
+    launcher.start("router", [*prefix, sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
+                              str(config)])
+    deadline = time.monotonic() + timeout_s
+    while not any("router: up" in ln for ln in launcher.children["router"].lines):
+        assert time.monotonic() < deadline, "the router did not start"
+        time.sleep(0.05)
+
+
 def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,
                duration: float = 5.0, order: list[str] | None = None, delay_between_s: float = 0.0,
                extra: dict[str, list[str]] | None = None, timeout_s: float = 120.0, config: RunConfig | None = None):

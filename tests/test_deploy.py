@@ -18,9 +18,17 @@ import numpy as np
 import pytest
 import zenoh
 
-from tests.system import SERVICES, argv_for, evaluator_json, in_fresh_namespace, twinsync
+from tests.system import (
+    SERVICES,
+    argv_for,
+    evaluator_json,
+    in_fresh_namespace,
+    secure_flags,
+    start_router,
+    twinsync,
+)
 from twinsync.config import RunConfig
-from twinsync.deploy import PUTS, access_control, client_config, router_config
+from twinsync.deploy import PUTS, access_control, client_config
 from twinsync.experiment import run_experiment
 from twinsync.run_log import load_run
 from twinsync.services import cli
@@ -67,11 +75,7 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
     cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=3).with_overrides({"scenario.duration_s": 40.0}))
     keys = Keys(cfg.namespace, cfg.plant_id)
     endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    (tmp_path / "router.json5").write_text(json.dumps(router_config(certs, endpoint, keys)))
-    flags = {}
-    for role in (*SERVICES, "operator"):
-        (tmp_path / f"{role}.json5").write_text(json.dumps(client_config(certs, role, endpoint)))
-        flags[role] = ["--zenoh-config", str(tmp_path / f"{role}.json5")]
+    flags = secure_flags(certs, tmp_path, endpoint, cfg)
     nocert = client_config(certs, "twin", endpoint)
     for k in ("connect_private_key", "connect_certificate"):
         del nocert["transport"]["link"]["tls"][k]
@@ -79,12 +83,8 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
     log = tmp_path / "run.mcap"
     launcher = Launcher(colour=False)
     try:
-        launcher.start("router", [sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
-                                  str(tmp_path / "router.json5")])
+        start_router(launcher, tmp_path / "router.json5")
         deadline = time.monotonic() + 30
-        while not any("router: up" in ln for ln in launcher.children["router"].lines):
-            assert time.monotonic() < deadline, "the router did not start"
-            time.sleep(0.05)
         # no certificate: the service cannot connect, says so in one line, exit 2
         r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config",
                             str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace], capture_output=True,

@@ -16,7 +16,7 @@ from twinsync.config import RunConfig
 from twinsync.netem import NetemProfile, requested_profile
 from twinsync.run_log import load_run
 from twinsync.services import cli
-from twinsync.services.launcher import Launcher, mesh_flags
+from twinsync.services.launcher import Launcher, listen_endpoint, mesh_flags
 
 
 def net(*argv: str) -> tuple[int, str, str]:
@@ -45,7 +45,7 @@ def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tm
     namespace = cfg.namespace
     log = tmp_path / "run.mcap"
     mesh = mesh_flags(SERVICES)
-    proxy_ep = mesh["proxy"][mesh["proxy"].index("--listen") + 1]
+    proxy_ep = listen_endpoint(mesh["proxy"])
     launcher = Launcher(colour=False)
     try:
         for name in SERVICES:

@@ -108,11 +108,11 @@ def test_crc_detects_every_single_bit_flip_of_the_payload():
     (["--net", "wifi-bursty", "--set", "network.netem.distribution=cauchy"], "network.netem.distribution"),
     (["--net", "wifi-bursty", "--delay", "-0.01"], "network.netem.delay_s"),
 ])
-def test_bad_links_on_the_command_line_exit_2_with_one_line(argv, needle, tmp_path):
+def test_bad_links_on_the_command_line_exit_2_with_one_line(argv, needle):
     one_line_error(twinsync("experiment", *argv, "--no-plots"), needle)
 
 
-def test_the_net_flag_reaches_the_run(tmp_path):
+def test_the_net_flag_reaches_the_run():
     r = twinsync("config", "show", "--net", "cellular", "--net-set", "loss=1% jitter=5ms")
     assert r.returncode == 0, r.stderr
     cfg = RunConfig.from_toml(r.stdout)

@@ -7,23 +7,18 @@ router on the cloud's host, every service its client over mutual TLS, the plant'
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 
-from tests.system import argv_for, evaluator_json
+from tests.system import argv_for, evaluator_json, secure_flags, start_router
 from twinsync.config import RunConfig
-from twinsync.deploy import client_config, router_config
 from twinsync.experiment import run_experiment
 from twinsync.nodes import fell_behind
 from twinsync.run_log import load_run
 from twinsync.services.launcher import Launcher, mesh_flags
-from twinsync.wire import Keys
 from twinsync.zenoh_session import Mesh
 
 SERVICES = ("evaluator", "twin", "proxy", "plant")
@@ -85,20 +80,11 @@ def test_the_secure_deployment_across_two_namespaces(pair, tmp_path, model_file,
     subprocess.run(["bash", "deploy/make-certs.sh", str(certs), pair.ip_b], check=True, capture_output=True)
     cfg = RunConfig(clock="lockstep", seed=6, namespace="twohosts").with_overrides({"scenario.duration_s": 5.0})
     endpoint = f"tls/{pair.ip_b}:7447"
-    (tmp_path / "router.json5").write_text(json.dumps(router_config(certs, endpoint, Keys(cfg.namespace, "p0"))))
-    flags = {}
-    for role in SERVICES:
-        (tmp_path / f"{role}.json5").write_text(json.dumps(client_config(certs, role, endpoint)))
-        flags[role] = ["--zenoh-config", str(tmp_path / f"{role}.json5")]
+    flags = secure_flags(certs, tmp_path, endpoint, cfg)
     log = tmp_path / "run.mcap"
     launcher = Launcher(colour=False)
     try:
-        launcher.start("router", ["ip", "netns", "exec", pair.b, sys.executable, "-m", "twinsync.services.router",
-                                  "--zenoh-config", str(tmp_path / "router.json5")])
-        deadline = time.monotonic() + 30
-        while not any("router: up" in ln for ln in launcher.children["router"].lines):
-            assert time.monotonic() < deadline, "the router did not start"
-            time.sleep(0.05)
+        start_router(launcher, tmp_path / "router.json5", prefix=("ip", "netns", "exec", pair.b))
         for name in SERVICES:
             ns = pair.a if name == "plant" else pair.b
             launcher.start(name, ["ip", "netns", "exec", ns, *argv_for(name, cfg, model=model_file, log=log,
