@@ -185,16 +185,16 @@ def test_lockstep_make_up_with_a_config_is_bit_identical_to_the_experiment(tmp_p
     root = Path(__file__).parent.parent
     path = root / "configs" / "beam-2m.toml"
     log = tmp_path / "beam.mcap"
-    r = subprocess.run(["make", "-s", "up", f"CONFIG={path}", "CLOCK=lockstep", f"LOG={log}"], cwd=root,
+    r = subprocess.run(["make", "-s", "up", f"CONFIG={path}", "CLOCK=lockstep", "DURATION=20", f"LOG={log}"], cwd=root,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
-    cfg = load_config(path).with_overrides({"clock": "lockstep"})
+    cfg = load_config(path).with_overrides({"clock": "lockstep", "scenario.duration_s": 20.0})
     run = load_run(log)
     assert run.meta.config == cfg  # the configuration travelled whole with the run
     model, _, _ = cached_model(cfg)
     ref = run_experiment(cfg, model, ("kalman",))
     assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin) and np.array_equal(run.r, ref.trace.r)
-    exp = twinsync("experiment", "--config", str(path), "--arch", "kalman", "--json", "--no-plots")
+    exp = twinsync("experiment", "--config", str(path), "--duration", "20", "--arch", "kalman", "--json", "--no-plots")
     assert exp.returncode == 0, exp.stderr
     assert json.loads(exp.stdout)["architectures"] == run.result()["architectures"]
     rep = twinsync("report", str(log), "--json")

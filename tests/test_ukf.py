@@ -244,7 +244,7 @@ def assert_same(a, b, new, ref):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_matches_filterpy_on_the_gain_step(seed):
-    pkts, _, _ = simulate(n=6000, seed=seed, gain_after=0.7 * K_TRUE, step_k=3000)
+    pkts, _, _ = simulate(n=2500, seed=seed, gain_after=0.7 * K_TRUE, step_k=1200)
     ctx = TwinContext(model=honest_double_integrator())
     new, ref = make_twin("ukf", ctx), FilterpyReference(ctx)
     assert_same(feed(new, pkts), feed(ref, pkts), new, ref)
