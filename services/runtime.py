@@ -111,6 +111,8 @@ class PeerWatch:
         return time.monotonic() - self._gone_since
 
 
+REALTIME_SWITCH_INTERVAL_S = 1e-4  # s: in real time a Zenoh callback waits at most about this for the GIL (Python's
+# default 5 ms delayed the evaluator's receipt of a packet behind its own MCAP writing by up to that much)
 PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
 INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
 PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs was gone
@@ -154,6 +156,8 @@ class Shell:
         except (ValueError, OSError) as exc:
             raise BadInput(str(exc)) from None
         self.session = zenoh.open(config)
+        if self.cfg.clock == "realtime":
+            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
 
     # -- plumbing -------------------------------------------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096) -> queue.Queue:
@@ -204,7 +208,9 @@ class Shell:
     def publish(self, key: str, msg) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = publisher_for(self.session, key, lossless=True)
+            # real time: express (sent at once, never held back to fill a batch); lockstep: batched for throughput
+            pub = self._pubs[key] = publisher_for(self.session, key, lossless=True,
+                                                  express=self.cfg.clock == "realtime")
         pub.put(encode(msg))
 
     def critical(self):
