@@ -87,6 +87,34 @@ def client_config(certs: Path, role: str, endpoint: str) -> dict[str, Any]:
             "transport": {"link": {"tls": _tls(certs, role, "connect")}}}
 
 
+def certificate_role(path: str | Path) -> str:
+    """The role a certificate is for: its subject's common name (ValueError naming the file if it is unreadable or
+    has none)."""
+    import ssl
+
+    try:
+        decoded = ssl._ssl._test_decode_cert(str(path))  # the standard library's own PEM reader (no private key)
+    except (OSError, ssl.SSLError) as exc:
+        raise ValueError(f"cannot read the certificate {path} ({exc})") from None
+    names = [v for rdn in decoded.get("subject", ()) for k, v in rdn if k == "commonName"]
+    if not names:
+        raise ValueError(f"the certificate {path} has no common name (make certificates with deploy/make-certs.sh)")
+    return names[0]
+
+
+def role_problem(service: str, role: str) -> str | None:
+    """Why a service cannot run with a certificate for ``role``, as the end of a sentence that names the
+    certificate (None: it can): the router would drop the puts
+    of every key the role does not own (:data:`PUTS`), so such a service would run and never be heard."""
+    own = PUTS.get(service)
+    if own is None or role == service:
+        return None
+    if role in PUTS and set(own) <= set(PUTS[role]):  # e.g. a replay's certificate may stand in for a plant
+        return None
+    return (f"is for the role {role!r}, not {service!r}: the router would deny this service's puts on "
+            f"{', '.join(own) or 'any key'} (use the {service}'s certificate, {service}.pem)")
+
+
 def missing_certs(certs: Path, roles: tuple[str, ...] = ROLES) -> list[str]:
     """The certificate files of ``roles`` (and the CA) that ``certs`` lacks."""
     need = ["ca.pem"] + [f"{r}.{ext}" for r in roles for ext in ("pem", "key")]

@@ -153,6 +153,7 @@ class Shell:
                 **({"config_file": self.args.zenoh_config} if self.args.zenoh_config else {}),
             )
             config = settings.to_config()
+            _check_certificate_role(self.name, config)
         except (ValueError, OSError) as exc:
             raise BadInput(str(exc)) from None
         self.session = zenoh.open(config)
@@ -289,6 +290,17 @@ class Shell:
                 pass
         self._tokens.clear()
         self.session.close()
+
+
+def _check_certificate_role(service: str, config: zenoh.Config) -> None:
+    """A TLS client certificate in the configuration must be this service's role's (ValueError naming it): with
+    another role's, the secure router would drop the service's puts and the run would wait for them."""
+    from twinsync.deploy import certificate_role, role_problem
+
+    path = json.loads(config.get_json("transport/link/tls/connect_certificate"))
+    if path:
+        if (why := role_problem(service, certificate_role(path))) is not None:
+            raise ValueError(f"the certificate {path} {why}")
 
 
 def load_model(path: str | None, cfg: RunConfig, who: str) -> IdentifiedModel:

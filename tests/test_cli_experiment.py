@@ -32,7 +32,8 @@ def test_identify_then_experiment_json(tmp_path):
     r = twinsync("identify", "--seed", "0", "-o", str(model), "--json")
     assert r.returncode == 0, r.stderr
     assert abs(json.loads(r.stdout)["gain_error"]) < 0.05
-    r = twinsync("experiment", "--model", str(model), "--duration", "20", "--json", "--plot-dir", str(tmp_path / "plots"))
+    r = twinsync("experiment", "--model", str(model), "--duration", "20", "--json", "--plot-dir",
+                 str(tmp_path / "plots"))
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for arch in ("controller-copy", "kalman", "pid-tracking"):

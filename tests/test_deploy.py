@@ -90,6 +90,14 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
                             str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace], capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
+        # a certificate of another CA: the router refuses the handshake; likewise one line, exit 2
+        other = tmp_path / "other-ca"
+        subprocess.run(["bash", MAKE_CERTS, str(other)], check=True, capture_output=True)
+        (tmp_path / "other.json5").write_text(json.dumps(client_config(other, "plant", endpoint)))
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config",
+                            str(tmp_path / "other.json5"), "--namespace", cfg.namespace], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
         for name in SERVICES:
             launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=flags))
         while not any(re.match(r"progress samples [1-9]", ln) for ln in launcher.children["evaluator"].lines):
@@ -120,6 +128,22 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
     assert run.expected == cfg.n_samples and not run.partial  # the spoofed done and start changed nothing
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)
     assert evaluator_json(launcher)["architectures"] == ref.metrics  # byte for byte: the same numbers
+
+
+@pytest.mark.parametrize("problem", ["another role's certificate", "a missing deploy file", "a router that is down"])
+def test_a_bad_secure_set_up_is_one_line_and_exit_2_at_start_up(tmp_path, certs, problem):
+    port = free_ports(1)[0]  # nothing listens there
+    config = tmp_path / "plant.json5"
+    role = "twin" if problem == "another role's certificate" else "plant"
+    if problem != "a missing deploy file":
+        config.write_text(json.dumps(client_config(certs, role, f"tls/localhost:{port}")))
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config", str(config)],
+                       capture_output=True, text=True, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("plant: error: "), r.stderr
+    expected = {"another role's certificate": "is for the role 'twin', not 'plant'",
+                "a missing deploy file": f"{config} does not exist", "a router that is down": "cannot open"}
+    assert expected[problem] in lines[0]
 
 
 def test_the_compose_file_and_the_units_name_real_things(tmp_path):
