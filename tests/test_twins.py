@@ -67,6 +67,29 @@ def test_kalman_bridges_a_lost_packet_predict_only():
     assert np.allclose(a.kf.x, b.kf.x)
 
 
+def test_the_written_out_kalman_filter_agrees_with_filterpy():
+    """twinsync.twins.linear2 (the Kalman twin's arithmetic, on floats and on batches) against filterpy's
+    KalmanFilter over 500 predicts and updates: the same filter up to rounding (the sums are written out, not
+    BLAS's), relative 1e-12."""
+    from filterpy.kalman import KalmanFilter
+
+    from twinsync.twins.linear2 import Coeffs, Kalman2
+
+    A, B, C = DI.physical()
+    x0, P0 = np.array([[0.1], [0.0]]), np.diag([1e-3, 1.0])
+    ref = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
+    ref.F, ref.B, ref.H, ref.Q, ref.R = A, B, C, np.diag([0.0, 5e-6]), np.array([[1e-3]])
+    ref.x, ref.P = x0.copy(), P0.copy()
+    kf = Kalman2(Coeffs.of(DI), 5e-6, 1e-3, x0, P0)
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        u, z = rng.normal(0.0, 0.3), rng.normal(0.1, 0.03)
+        for f in (ref, kf):
+            f.predict(u=np.array([[u]]))
+            f.update(np.array([[z]]))
+        assert np.allclose(kf.x, ref.x, rtol=1e-12, atol=1e-15) and np.allclose(kf.P, ref.P, rtol=1e-12)
+
+
 def test_nowcast_predicts_to_now():
     ctx = TwinContext(model=DI)
     plain, now = make_twin("kalman", ctx), make_twin("kalman-nowcast", ctx)

@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-from filterpy.kalman import KalmanFilter
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
@@ -17,6 +16,7 @@ from twinsync.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin
 from twinsync.twins.gate import MAX_ABS
 from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
+from twinsync.twins.linear2 import Coeffs, Kalman2, advance, output
 from twinsync.twins.noise_model import dare_filter, innovations_gain, noise_from_model, steady_state
 from twinsync.twins.pid_tracking import PidFeedforwardTwin, PidTrackingTwin, feedforward_bandwidth
 
@@ -181,11 +181,9 @@ class _KalmanBefore8:
     """The Kalman twin as it was before issue 8 (in-order folding, later copies of a sample overwrite)."""
 
     def __init__(self, model: IdentifiedModel, q: float, r: float, r0: float):
-        A, B, C = model.physical()
-        kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
-        kf.F, kf.B, kf.H = A, B, C
-        kf.Q, kf.R = np.diag([0.0, q]), np.array([[r]])
-        kf.x, kf.P = np.array([[r0], [0.0]]), np.diag([r, 1e-4])
+        # the filter's arithmetic as the twin's (written out on floats; tests/test_twins.py holds it against
+        # filterpy), so that this compares the folding bit for bit
+        kf = Kalman2(Coeffs.of(model), q, r, np.array([[r0], [0.0]]), np.diag([r, 1e-4]))
         self.kf, self.u0, self.pending, self.newest, self.u_last = kf, model.u0, {}, -1, 0.0
 
     def receive(self, pkt: Packet) -> None:
@@ -226,9 +224,8 @@ def batch_filter(ctx: TwinContext, packets: list[Packet]) -> np.ndarray:
     seen: dict[int, Packet] = {}
     for p in packets:
         seen.setdefault(p.k, p)
-    A, B, C = ctx.model.physical()
-    kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
-    kf.F, kf.B, kf.H, kf.Q, kf.R = A, B, C, twin.kf.Q.copy(), twin.kf.R.copy()
+    # the twin's filter arithmetic (held against filterpy in tests/test_twins.py), so the folding compares exactly
+    kf = Kalman2(Coeffs.of(ctx.model), twin.q, twin.r, np.zeros((2, 1)), np.eye(2))
     last, u = None, 0.0
     for k in sorted(seen):
         p = seen[k]
@@ -288,7 +285,7 @@ def test_reordered_duplicated_and_lost_packets_give_the_batch_filter_exactly(see
             assert twin.newest == newest
             xn = x.copy()
             for _ in range(k - newest):
-                xn = now.A @ xn + now.B * (delivered_u(delivered, newest) - ctx.model.u0)
+                xn = advance(xn[0], xn[1], delivered_u(delivered, newest) - ctx.model.u0, now.m)
             assert y_now == pytest.approx(xn[0], rel=0, abs=1e-15)
     dups = sum(len(ps) for ps in by_tick.values()) - len({p.k for ps in by_tick.values() for p in ps})
     assert twin.rejected["duplicate"] == dups and sum(twin.rejected.values()) == dups
@@ -413,8 +410,8 @@ def test_the_nowcast_across_a_long_outage_is_the_step_by_step_prediction():
     t0 = time.perf_counter()
     for k in range(1, 20001):  # 200 s of nothing: linear time, not quadratic
         y = twin.step(k)
-        x = twin.A @ x + twin.B * (u - twin.u0)
-        assert y == float(twin.C @ x)
+        x = advance(x[0], x[1], u - twin.u0, twin.m)
+        assert y == output(x[0], x[1], twin.m)
     assert time.perf_counter() - t0 < 10.0
 
 

@@ -1,4 +1,4 @@
-"""Architecture II: a Kalman observer (filterpy) on the identified model, fed with the received u and y.
+"""Architecture II: a Kalman observer on the identified model, fed with the received u and y.
 
 The filter, in the model's physical basis x = [position m, velocity m/s] (``IdentifiedModel.physical``)::
 
@@ -47,10 +47,10 @@ delay); ``kalman-nowcast`` predicts that estimate forward to the twin's "now" k 
 from __future__ import annotations
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
+from twinsync.twins import linear2 as lin
 from twinsync.twins.noise_model import NoiseFit, noise_from_model
 from twinsync.twins.ring import PacketRing
 
@@ -61,7 +61,8 @@ ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as 
 
 @register("kalman")
 class KalmanTwin:
-    """Architecture II (see the module docstring). ``kf`` is the filterpy filter; ``noise_fit`` the derived
+    """Architecture II (see the module docstring). ``kf`` is the filter (a filterpy-like view of
+    :class:`~twinsync.twins.linear2.Kalman2`, its arithmetic written out on floats); ``noise_fit`` the derived
     (q, r) (honest; None for oracle); ``rejected`` the refusals by reason; ``refiltered`` the re-folded samples."""
 
     nowcast = False
@@ -79,18 +80,13 @@ class KalmanTwin:
             q, r = self.noise_fit.q, self.noise_fit.r
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
             x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])
-        kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
-        kf.F, kf.B, kf.H = A, B, C
-        kf.Q = np.diag([0.0, q])  # Q = G q G^T
-        kf.R = np.array([[r]])  # R = r
-        kf.x, kf.P = x0.copy(), P0.copy()
-        self.kf = kf
-        self.r = float(r)
+        self.m = lin.Coeffs.of(ctx.model)
+        self.kf = lin.Kalman2(self.m, q, r, x0.copy(), P0.copy())  # floats, written out (twinsync.twins.linear2)
+        self.q, self.r = float(q), float(r)
         self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
-        self.A, self.B, self.C = A, B[:, 0], C[0]
         self.ring = PacketRing(ctx.settings.window)  # the buffered packets and posteriors (state: (x, P))
-        self._now: tuple[int, int, np.ndarray] | None = None  # (epoch, k, x predicted to k)
+        self._now: tuple[int, int, tuple[float, float]] | None = None  # (epoch, k, x predicted to k)
 
     # the ring's figures, read by tests and studies
     rejected = property(lambda self: self.ring.rejected)
@@ -108,12 +104,13 @@ class KalmanTwin:
     def _start(self, pkt: Packet) -> None:
         """The first sample: the prior at sample 0 predicted to it (the input taken as 0 rad until one is received)
         and updated with it (oracle, as before issue 8), or the diffuse prior's limit (honest)."""
-        kf = self.kf
+        kf, m = self.kf, self.m
         if self.oracle:  # the prior is at sample 0: predicted to the first sample with no input received yet
             kf.x, kf.P = self.x0.copy(), self.P0.copy()
+            st = kf.s
             for _ in range(pkt.k):
-                kf.predict(u=np.array([[0.0 - self.u0]]))
-            kf.update(np.array([[pkt.y]]))
+                st = lin.predict(st, 0.0 - self.u0, m, self.q)
+            kf.s = lin.update(st, pkt.y, m, self.r)
         else:
             kf.x = np.array([[pkt.y], [0.0]])  # x_0|0 = [y, 0]
             kf.P = np.diag([self.r, PRIOR_VELOCITY_VAR])  # P_0|0 = diag(r, V0)
@@ -125,18 +122,19 @@ class KalmanTwin:
         if plan is None:
             return
         if plan.resume is not None:  # a late packet: back to the posterior before it
-            x, P = plan.resume
-            kf.x, kf.P = x.copy(), P.copy()
+            kf.s = plan.resume
+        m, q, r = self.m, self.q, self.r
         last, u_hold = plan.last, plan.u_hold
         for k in plan.todo:
             pkt = ring.packets[k]
             if last is None:
                 self._start(pkt)
             else:
+                st = kf.s
                 for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
-                    kf.predict(u=np.array([[u_hold - self.u0]]))
-                kf.update(np.array([[pkt.y]]))
-            ring.keep(k, (kf.x.copy(), kf.P.copy()), pkt.u)
+                    st = lin.predict(st, u_hold - self.u0, m, q)
+                kf.s = lin.update(st, pkt.y, m, r)
+            ring.keep(k, kf.s, pkt.u)
             last, u_hold = k, pkt.u
         ring.done(plan)
 
@@ -146,17 +144,19 @@ class KalmanTwin:
         ring = self.ring
         ring.gate.stepped(k)
         self._fold()
+        m = self.m
         if not (self.nowcast and ring.newest >= 0):
-            return float(self.C @ self.kf.x[:, 0])
+            return lin.output(self.kf.s[0], self.kf.s[1], m)
         cached = self._now
         if cached is not None and cached[0] == ring.epoch and ring.newest <= cached[1] <= k:
             _, kc, x = cached  # nothing new since: go on from the last nowcast
         else:
-            kc, x = ring.newest, self.kf.x[:, 0]
+            kc, x = ring.newest, self.kf.s[:2]
+        du = ring.u_last - self.u0
         for _ in range(k - kc):
-            x = self.A @ x + self.B * (ring.u_last - self.u0)
+            x = lin.advance(x[0], x[1], du, m)
         self._now = (ring.epoch, max(k, kc), x)
-        return float(self.C @ x)
+        return lin.output(x[0], x[1], m)
 
 
 @register("kalman-nowcast")
