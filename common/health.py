@@ -88,11 +88,14 @@ class SyncMonitor:
         self.rejected: Counter[str] = Counter()
 
     @classmethod
-    def of_context(cls, ctx, **kw) -> SyncMonitor:
+    def of_context(cls, ctx, noise_fit=None, **kw) -> SyncMonitor:
         """The monitor of a twin with :class:`~twinsync.twins.TwinContext` ``ctx``: R from the identified noise
-        model (honest; the model's innovations variance if no (q, r) fits it) or the plant's (oracle)."""
+        model (honest; the model's innovations variance if no (q, r) fits it) or the plant's (oracle).
+        ``noise_fit``: the model's :func:`~twinsync.twins.noise_model.noise_from_model`, if already known."""
         if ctx.oracle:
             r_var = ctx.noise.measurement_var
+        elif noise_fit is not None:
+            r_var = noise_fit.r
         else:
             from twinsync.twins.noise_model import noise_from_model
 

@@ -63,11 +63,12 @@ ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as 
 class KalmanTwin:
     """Architecture II (see the module docstring). ``kf`` is the filter (a filterpy-like view of
     :class:`~twinsync.twins.linear2.Kalman2`, its arithmetic written out on floats); ``noise_fit`` the derived
-    (q, r) (honest; None for oracle); ``rejected`` the refusals by reason; ``refiltered`` the re-folded samples."""
+    (q, r) (honest; None for oracle; the argument gives it if already known); ``rejected`` the refusals by reason;
+    ``refiltered`` the re-folded samples."""
 
     nowcast = False
 
-    def __init__(self, ctx: TwinContext):
+    def __init__(self, ctx: TwinContext, noise_fit: NoiseFit | None = None):
         A, B, C = ctx.model.physical()
         self.oracle = ctx.oracle
         self.noise_fit: NoiseFit | None = None
@@ -76,7 +77,7 @@ class KalmanTwin:
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
             x0, P0 = np.array([[ctx.r0], [0.0]]), np.diag([r, ORACLE_VELOCITY_VAR])
         else:
-            self.noise_fit = noise_from_model(ctx.model)
+            self.noise_fit = noise_fit if noise_fit is not None else noise_from_model(ctx.model)
             q, r = self.noise_fit.q, self.noise_fit.r
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
             x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])

@@ -1,0 +1,66 @@
+"""Each run's uplink as a delivery schedule: the fates drawn by the scalar link, on the run's own generator.
+
+:func:`schedule` calls :func:`twinsync.experiment.uplink_link` (a :class:`~twinsync.netem.NetemLink` on
+``rng_for(seed, "link")``) once per sample in send order, exactly as :class:`~twinsync.nodes.ProxyNode` does in
+:func:`~twinsync.experiment.run_twin` (cheap: ~5 us a packet), and keeps when each copy is due (the lockstep
+clock: the delay in whole periods, rounded up). A corrupted copy is dropped by the twin node (its CRC-32 cannot
+match a single flipped bit), so it never reaches a twin or the monitor.
+
+The batch twins cover the schedules that are *in order*: the copies that reach the twin, in the order the
+proxy releases them (due tick, then k), have strictly increasing sample indices (no duplicate, no reordering).
+Then every architecture takes every such packet as it comes (none is stale, too old or a duplicate) and the
+Kalman twin never rewinds. A schedule that is not in order runs the scalar twin (:func:`in_order`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from twinsync.config import RunConfig
+from twinsync.impairment import delay_ticks
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """One run's uplink: ``lost`` (bool per sample: no copy delivered), and the copies that reach the twin
+    within the run, in release order: their sample index ``k`` and the tick ``due`` they are released at;
+    ``in_order``: ``k`` strictly increasing (module docstring)."""
+
+    lost: np.ndarray
+    k: np.ndarray
+    due: np.ndarray
+    in_order: bool
+
+    def arrival(self, n: int) -> np.ndarray:
+        """Per sample, the tick its packet reaches the twin (-1: never within the run); in-order schedules only."""
+        out = np.full(n, -1, dtype=np.int64)
+        out[self.k] = self.due
+        return out
+
+
+def schedule(cfg: RunConfig, t: np.ndarray) -> Schedule:
+    """The schedule of ``cfg``'s uplink for the sample times ``t`` (s) of its plant trace."""
+    from twinsync.experiment import uplink_link
+
+    link = uplink_link(cfg)
+    Ts = cfg.plant.Ts
+    n = len(t)
+    lost = np.zeros(n, bool)
+    copies: list[tuple[int, int, int]] = []  # (due, k, seq): the proxy's heap order
+    seq = 0
+    for k in range(n):
+        deliveries = link.send(k, float(t[k]))
+        if not deliveries:
+            lost[k] = True
+            continue
+        for d in deliveries:
+            due = k + delay_ticks(d.delay_s, Ts)
+            if not d.corrupt and due < n:
+                copies.append((due, k, seq))
+            seq += 1
+    copies.sort()
+    ks = np.array([c[1] for c in copies], dtype=np.int64)
+    dues = np.array([c[0] for c in copies], dtype=np.int64)
+    return Schedule(lost, ks, dues, bool(np.all(np.diff(ks) > 0)))
