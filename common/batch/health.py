@@ -51,49 +51,58 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
         js = np.flatnonzero(eligible[i])
         ej[i, : len(js)] = js
         ea[i, : len(js)] = arrival[i, js]
-    per_tick = np.zeros((b, n + 1), dtype=np.int64)
-    np.add.at(per_tick, (np.repeat(np.arange(b), width), ea.ravel()), 1)
-    max_adds = per_tick[:, :n].max(axis=0)
-    rows = np.arange(b)
-    pa = np.zeros(b, dtype=np.int64)  # next to add
-    pe = np.zeros(b, dtype=np.int64)  # next to expire
-    count = np.zeros(b, dtype=np.int64)
-    sum_r = np.zeros(b)
-    sum_y = np.zeros(b)
-    newest = np.full(b, -1, dtype=np.int64)
-    alarm = np.zeros(b, bool)
-    H = np.full((b, n), np.nan)
-    E = np.full((b, n), np.nan)
-    A = np.zeros((b, n), bool)
-    last = width - 1
-    for k in range(n):
-        for _ in range(int(max_adds[k])):
-            pac = np.minimum(pa, last)
-            add = ea[rows, pac] == k
-            j = ej[rows, pac]
-            sum_r = np.where(add, sum_r + res[rows, j], sum_r)
-            sum_y = np.where(add, sum_y + y_twin[rows, j], sum_y)
-            newest = np.where(add, j, newest)
-            count += add
-            pa += add
-        oldest = newest - n_window
-        while True:
-            pec = np.minimum(pe, last)
-            j = ej[rows, pec]
-            gone = (pe < pa) & (j <= oldest)
-            if not gone.any():
-                break
-            sum_r = np.where(gone, sum_r - res[rows, j], sum_r)
-            sum_y = np.where(gone, sum_y - y_twin[rows, j], sum_y)
-            count -= gone
-            pe += gone
-        cannot = (count < min_n) | (newest <= k - keep)
-        nn = np.maximum(count, 1)
-        est = np.abs(sum_r / nn)
-        bb = band * np.abs(sum_y / nn)
-        thr = bb + z * np.sqrt(r_var / nn)
-        alarm = np.where(cannot, alarm, np.where(est > thr, True, np.where(est <= bb, False, alarm)))
-        H[:, k] = np.where(cannot, np.nan, est / thr)
-        E[:, k] = np.where(cannot, np.nan, est)
-        A[:, k] = alarm
-    return MonitorOut(H, E, A)
+    # each residual's expiry tick: the first tick, at or after its arrival, whose newest residual is a window
+    # ahead of it (the newest residual per tick is known up front: the adds are in order)
+    newest = np.full((b, n + 1), -1, dtype=np.int64)
+    real = ea < n
+    rr, cc = np.nonzero(real)
+    np.maximum.at(newest, (rr, ea[rr, cc]), ej[rr, cc])
+    newest = np.maximum.accumulate(newest[:, :n], axis=1)
+    ex = np.full((b, width), n, dtype=np.int64)
+    for i in range(b):
+        m = int(lens[i])
+        ex[i, :m] = np.maximum(ea[i, :m], np.searchsorted(newest[i], ej[i, :m] + n_window, side="left"))
+    # the running sums as one sequence of additions per run: per tick S_a slots of adds (increasing sample),
+    # then S_e slots of expiries (increasing sample); an empty slot adds 0.0, which changes no sum (x + 0.0 == x)
+    ra, sa = _slots(ea, n)
+    re, se = _slots(ex, n)
+    width_t = sa + se
+    seq_r = np.zeros((b, n * width_t + 1))
+    seq_y = np.zeros((b, n * width_t + 1))
+    seq_c = np.zeros((b, n * width_t + 1), dtype=np.int64)
+    rows = np.repeat(np.arange(b)[:, None], width, axis=1)
+    r_val = res[rows, ej]
+    y_val = y_twin[rows, ej]
+    for slot_of, tick, sign in ((ra, ea, 1), (re + sa, ex, -1)):
+        ok = tick < n
+        pos = np.where(ok, tick * width_t + slot_of, n * width_t)
+        seq_r[rows[ok], pos[ok]] = sign * r_val[ok]
+        seq_y[rows[ok], pos[ok]] = sign * y_val[ok]
+        seq_c[rows[ok], pos[ok]] = sign
+    ends = np.arange(1, n + 1) * width_t - 1
+    sum_r = np.cumsum(seq_r[:, :-1], axis=1)[:, ends]  # add.accumulate: left to right, as the scalar sums
+    sum_y = np.cumsum(seq_y[:, :-1], axis=1)[:, ends]
+    count = np.cumsum(seq_c[:, :-1], axis=1)[:, ends]
+    ticks = np.arange(n)[None, :]
+    cannot = (count < min_n) | (newest <= ticks - keep)
+    nn = np.maximum(count, 1)
+    est = np.abs(sum_r / nn)
+    bb = band[:, None] * np.abs(sum_y / nn)
+    thr = bb + z[:, None] * np.sqrt(r_var[:, None] / nn)
+    # the alarm latch: raised when est > thr, cleared when est <= b, else (or when it cannot tell) held
+    event = np.where(cannot, -1, np.where(est > thr, 1, np.where(est <= bb, 0, -1)))
+    last = np.where(event >= 0, ticks, -1)
+    last = np.maximum.accumulate(last, axis=1)
+    alarm = np.where(last >= 0, event[np.arange(b)[:, None], np.maximum(last, 0)] == 1, False)
+    return MonitorOut(np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), alarm)
+
+
+def _slots(tick: np.ndarray, n: int) -> tuple[np.ndarray, int]:
+    """Each entry's rank among the entries of its row at the same tick (rows non-decreasing in tick), and the
+    largest number of entries at one tick (at least 1)."""
+    first = np.zeros_like(tick)
+    for i in range(tick.shape[0]):
+        first[i] = np.searchsorted(tick[i], tick[i], side="left")
+    rank = np.arange(tick.shape[1])[None, :] - first
+    real = tick < n
+    return rank, max(1, int(rank[real].max()) + 1) if real.any() else 1
