@@ -20,6 +20,10 @@ from twinsync.config import RunConfig
 from twinsync.local_loop import LocalLoop, PlantTrace, beam_report, simulate
 from twinsync.seeds import rng_for
 
+#: Fewer plants than this run the scalar loop: a numpy step costs about as much for 1 plant as for 100, ~7x a
+#: scalar step (measured: 0.35 s a scalar 50 s run, 2.5 s a batch of 1 or 20).
+MIN_BATCH = 8
+
 
 def batchable(cfg: RunConfig) -> bool:
     """Whether the batch plant covers this run's local loop (module docstring)."""
@@ -67,9 +71,10 @@ class BatchPID:
         return u_sat
 
 
-def simulate_batch(cfgs: list[RunConfig]) -> list[PlantTrace]:
+def simulate_batch(cfgs: list[RunConfig], min_batch: int | None = None) -> list[PlantTrace]:
     """The plant trace of each run (as ``simulate(LocalLoop.of_run(cfg), cfg.n_samples)``), vectorised over the
-    runs that :func:`batchable` covers and share a :func:`plant_key`, the scalar loop for the others."""
+    runs that :func:`batchable` covers and share a :func:`plant_key` (at least ``min_batch`` of them, default
+    :data:`MIN_BATCH`), the scalar loop for the others."""
     out: list[PlantTrace | None] = [None] * len(cfgs)
     groups: dict[str, list[int]] = {}
     for i, cfg in enumerate(cfgs):
@@ -78,6 +83,10 @@ def simulate_batch(cfgs: list[RunConfig]) -> list[PlantTrace]:
         else:
             out[i] = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     for idx in groups.values():
+        if len(idx) < (MIN_BATCH if min_batch is None else min_batch):  # the scalar loop is faster (same numbers)
+            for i in idx:
+                out[i] = simulate(LocalLoop.of_run(cfgs[i]), cfgs[i].n_samples)
+            continue
         for i, trace in zip(idx, _simulate_group([cfgs[i] for i in idx]), strict=True):
             out[i] = trace
     return out  # type: ignore[return-value]

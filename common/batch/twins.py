@@ -65,6 +65,7 @@ def kalman_batch(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray,
     init_out = lin.output(x0, x1, m)  # before the first packet: C x of the prior (honest: 0)
     st = init
     started = np.zeros(b, bool)
+    all_started = False
     u_hold = np.zeros(b)
     post0, post1 = np.empty((b, n)), np.empty((b, n))
     rec_all = arrival >= 0
@@ -76,6 +77,10 @@ def kalman_batch(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray,
             pred = st if j == 0 else lin.predict(st, u_hold - m.u0, m, q)
             upd = lin.update(pred, yj, m, r)
             st = tuple(np.where(rec, a, c) for a, c in zip(upd, pred, strict=True))
+        elif all_started:
+            pred = lin.predict(st, u_hold - m.u0, m, q)
+            upd = lin.update(pred, yj, m, r)
+            st = tuple(np.where(rec, a, c) for a, c in zip(upd, pred, strict=True))
         else:
             pred = lin.predict(st, u_hold - m.u0, m, q)
             upd = lin.update(pred, yj, m, r)
@@ -83,6 +88,7 @@ def kalman_batch(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray,
             st = tuple(np.where(started, np.where(rec, a, c), np.where(rec, s0, s)) for a, c, s0, s
                        in zip(upd, pred, start, st, strict=True))
         started |= rec
+        all_started = all_started or bool(started.all())
         u_hold = np.where(rec, u[:, j], u_hold)
         post0[:, j], post1[:, j] = st[0], st[1]
     have = newest >= 0
