@@ -2,6 +2,9 @@
 the table of every run, the curves and where each architecture's error doubles. Pure: whoever executes the
 points (Dask in ``twinsync sweep``, or a plain loop) is the caller.
 
+A Dask task runs a batch of points through the vectorised core (:func:`run_points`, :mod:`twinsync.batch`): the
+same rows, faster when the batch holds many runs.
+
 A grid point is the base configuration with a few dotted keys set (:class:`Point`); its id is the digest of
 the configuration it runs (so a finished point is recognised whatever the order it ran in). :func:`run_point`
 is a top-level function of plain data in, plain data out -- the configuration as TOML, the model as JSON, rows
@@ -146,7 +149,11 @@ def run_point(config_toml: str, model_json: str, archs: Sequence[str],
 
     cfg = RunConfig.from_toml(config_toml)
     model = IdentifiedModel.from_dict(json.loads(model_json))
-    res = run_experiment(cfg, model, tuple(archs)).to_json()
+    return _rows(run_experiment(cfg, model, tuple(archs)).to_json(), cfg, values)
+
+
+def _rows(res: dict, cfg: RunConfig, values: Sequence[tuple[str, float]]) -> list[dict]:
+    """A point's rows from its experiment result (``ExperimentResult.to_json()``)."""
     rows = []
     for arch, m in res["architectures"].items():
         row: dict[str, Any] = dict(values)
@@ -156,6 +163,22 @@ def run_point(config_toml: str, model_json: str, archs: Sequence[str],
         row["packets_lost"] = res["packets_lost"]
         rows.append(row)
     return rows
+
+
+def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
+               archs: Sequence[str]) -> list[list[dict]]:
+    """Several grid points' rows at once (one Dask task): ``points`` as (configuration TOML, axes' values),
+    ``models_json`` the model of each seed as JSON. The runs go through the vectorised core
+    (:func:`twinsync.batch.montecarlo.run_experiments`), which gives exactly :func:`run_point`'s rows."""
+    import json
+
+    from twinsync.batch.montecarlo import run_experiments
+    from twinsync.model import IdentifiedModel
+
+    cfgs = [RunConfig.from_toml(toml) for toml, _ in points]
+    models = {int(s): IdentifiedModel.from_dict(json.loads(m)) for s, m in models_json.items()}
+    results = run_experiments(cfgs, [models[c.seed] for c in cfgs], tuple(archs))
+    return [_rows(res.to_json(), cfg, values) for res, cfg, (_, values) in zip(results, cfgs, points, strict=True)]
 
 
 def summarize(rows: Sequence[dict], axes: Sequence[Axis], metric: str = "mean_abs_error_true") -> list[dict]:

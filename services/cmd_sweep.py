@@ -15,6 +15,8 @@ OUT/summary.json (per architecture and grid point, mean and sd over seeds; where
 doubles along each axis), and the figures OUT/error_vs_<axis>.png (the other axes at the base
 configuration's nearest grid point) and OUT/heatmap_<x>_<y>.png. ``--net-param jitter_s=0:20ms:5ms`` sweeps
 any netem field (the link then runs on the netem model; a bernoulli link becomes the same fates' profile).
+Each Dask task runs a batch of points (``--batch N``; by default the points split evenly over the workers, at most
+64 a task) through the vectorised in-process core (:mod:`twinsync.batch`): the same rows as one point at a time.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from pathlib import Path
 from twinsync.config import ConfigError
 from twinsync.services import cli_args as ca
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_dir
+
+MAX_TASK_POINTS = 64  # grid points per Dask task by default (a task's runs are vectorised together)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,6 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="an existing Dask scheduler, e.g. tcp://HOST:8786 (default: a local cluster)")
     x.add_argument("--workers", type=ca.positive_int, default=None,
                    help=f"local cluster: worker processes (default: the cores, {os.cpu_count()})")
+    x.add_argument("--batch", type=ca.positive_int, default=None, metavar="N",
+                   help="grid points per Dask task, run vectorised together (twinsync.batch; the same results); "
+                        f"default: the points split evenly over the workers, at most {MAX_TASK_POINTS} a task; "
+                        "1: one point a task on the scalar core")
     x.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     x.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -109,7 +117,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
     from dask.distributed import Client, LocalCluster, as_completed
 
     from twinsync.services.progress import Progress
-    from twinsync.sweep import run_point
+    from twinsync.sweep import run_point, run_points
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     t_start = time.perf_counter()
@@ -124,17 +132,31 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
         workers = len(client.scheduler_info().get("workers", {})) or 1
         t0 = time.perf_counter()
         shipped = {s: client.scatter(m, broadcast=True) for s, m in models.items()}
-        futures = {client.submit(run_point, p.config(base, axes).to_toml(), shipped[p.seed], archs, p.values,
-                                 key=f"twinsync-{ids[p]}", pure=False): p for p in todo}
+        size = args.batch or min(MAX_TASK_POINTS, -(-len(todo) // workers))
+        tasks = [todo[i: i + size] for i in range(0, len(todo), size)]
+        futures = {}
+        for task in tasks:
+            if size == 1:  # one point a task, the scalar core
+                (p,) = task
+                fut = client.submit(run_point, p.config(base, axes).to_toml(), shipped[p.seed], archs, p.values,
+                                    key=f"twinsync-{ids[p]}", pure=False)
+            else:  # the task's points vectorised together (the same rows)
+                fut = client.submit(run_points, [(p.config(base, axes).to_toml(), p.values) for p in task],
+                                    {p.seed: shipped[p.seed] for p in task}, archs,
+                                    key=f"twinsync-{ids[task[0]]}-{len(task)}", pure=False)
+            futures[fut] = task
+        done = 0
         with Progress("sweep runs", total=len(todo)) as progress:
-            for i, fut in enumerate(as_completed(futures), 1):
-                p = futures[fut]
-                rows = fut.result()
-                record = {"id": ids[p], "seed": p.seed, "values": dict(p.values), "rows": rows}
-                tmp = out / "points" / f"{ids[p]}.json.tmp"
-                tmp.write_text(json.dumps(record))
-                tmp.replace(out / "points" / f"{ids[p]}.json")
-                progress.update(i, len(todo), f"{dict(p.values)} seed {p.seed}")
+            for fut in as_completed(futures):
+                task = futures[fut]
+                result = fut.result()
+                for p, rows in zip(task, [result] if size == 1 else result, strict=True):
+                    record = {"id": ids[p], "seed": p.seed, "values": dict(p.values), "rows": rows}
+                    tmp = out / "points" / f"{ids[p]}.json.tmp"
+                    tmp.write_text(json.dumps(record))
+                    tmp.replace(out / "points" / f"{ids[p]}.json")
+                done += len(task)
+                progress.update(done, len(todo), f"{dict(task[-1].values)} seed {task[-1].seed}")
         seconds = time.perf_counter() - t0
         return {"seconds": seconds, "runs_per_s": len(todo) / seconds, "workers": workers, "start_s": t0 - t_start}
     finally:

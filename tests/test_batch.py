@@ -58,7 +58,7 @@ def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):
     cfgs, models = [p[0] for p in points], [p[1] for p in points]
     archs = tuple(ARCHITECTURES)
     stats = BatchStats()
-    got = run_experiments(cfgs, models, archs, stats)
+    got = run_experiments(cfgs, models, archs, stats, min_group=1, min_plants=1)
     assert not schedule(cfgs[-1], got[-1].trace.t).in_order
     assert stats.vectorised == 6 * 5 and stats.scalar == 7 + 5  # ukf everywhere; the last point's 5 others
     for cfg, model, res in zip(cfgs, models, got, strict=True):

@@ -47,7 +47,7 @@ def test_doubling_interpolates_and_says_when_it_does_not_double():
 def test_a_sweep_on_local_dask_equals_each_point_alone_and_resumes(tmp_path, model_seed0):
     out = tmp_path / "sweep"
     argv = ["sweep", "--delay", "0,80ms", "--loss", "0.05", "--arch", "II,III+", "--seeds", "1", "--duration", "6",
-            "--out", str(out), "--workers", "2", "--no-plots"]
+            "--out", str(out), "--workers", "2", "--no-plots", "--batch", "2"]  # one task: two points vectorised
     r = twinsync(*argv)
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader(open(out / "runs.csv")))
@@ -68,3 +68,17 @@ def test_bad_sweeps_exit_2_with_one_line(tmp_path):
     one_line_error(twinsync("sweep", "--out", str(tmp_path)), "nothing to sweep")
     one_line_error(twinsync("sweep", "--loss", "0:2:0.5", "--out", str(tmp_path)), "network.loss")
     one_line_error(twinsync("sweep", "--net-param", "bogus=1", "--out", str(tmp_path)), "bogus")
+
+
+def test_a_batch_of_points_gives_each_points_rows(model_seed0):
+    """run_points (one Dask task, vectorised: 8 points of one architecture) gives exactly run_point's rows."""
+    from twinsync.sweep import run_point, run_points
+
+    base = RunConfig().with_overrides({"scenario.duration_s": 4.0})
+    axes = [parse_axis("delay", "0,30ms,60ms,90ms"), parse_axis("loss", "0.02,0.2")]
+    points = grid(base, axes, [0])
+    tasks = [(p.config(base, axes).to_toml(), p.values) for p in points]
+    got = run_points(tasks, {0: model_seed0.to_json()}, ["kalman"])
+    assert len(got) == 8
+    for (toml, values), rows in zip(tasks, got, strict=True):
+        assert rows == run_point(toml, model_seed0.to_json(), ["kalman"], values)

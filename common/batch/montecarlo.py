@@ -6,8 +6,9 @@ A run is one (point, architecture). The plant traces are simulated once per dist
 (:mod:`twinsync.batch.link`); the runs whose schedule is in order and whose architecture the batch covers
 (:data:`~twinsync.batch.twins.BATCH_ARCHS`: not ``ukf``) are grouped (same architecture, length, sample time,
 twin settings, setpoints and controller) and run as one numpy computation per group of up to :data:`CHUNK`
-runs; every other run goes through the scalar :func:`~twinsync.experiment.run_twin`. Metrics per run with
-:func:`twinsync.experiment.score`, as the scalar experiment scores.
+runs (a group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so few); every other run goes
+through the scalar :func:`~twinsync.experiment.run_twin`. Metrics per run with :func:`twinsync.experiment.score`,
+as the scalar experiment scores.
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ from twinsync.twins import PAPER_ARCHS, TwinContext, resolve, twin_class
 from twinsync.twins.gate import MAX_ABS
 
 CHUNK = 256  # runs per numpy computation: (CHUNK, n) arrays of a 50 s run are ~10 MB each
+#: Fewer runs of an architecture than this run the scalar core: a numpy tick costs about as much for 1 run as for
+#: 50 (the batch of one 50 s run takes seconds, the scalar run ~0.4 s)
+MIN_GROUP = 8
 
 
 @dataclass
@@ -81,9 +85,12 @@ def _in_range(trace: PlantTrace) -> bool:
 
 
 def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel],
-                    archs: tuple[str, ...] = PAPER_ARCHS, stats: BatchStats | None = None) -> list[ExperimentResult]:
+                    archs: tuple[str, ...] = PAPER_ARCHS, stats: BatchStats | None = None,
+                    min_group: int = MIN_GROUP, min_plants: int | None = None) -> list[ExperimentResult]:
     """``[run_experiment(cfg, model, archs) for cfg, model in zip(cfgs, models)]``, vectorised (module
-    docstring); ``stats`` (if given) counts the runs vectorised and the scalar ones."""
+    docstring); ``stats`` (if given) counts the runs vectorised and the scalar ones. A group of fewer than
+    ``min_group`` runs (or plants: ``min_plants``, default :data:`twinsync.batch.plant.MIN_BATCH`) runs the scalar
+    core, which is faster for so few (the same numbers)."""
     if len(cfgs) != len(models):
         raise ValueError("one model per configuration")
     stats = stats if stats is not None else BatchStats()
@@ -94,7 +101,7 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     for i, key in enumerate(loop_of):
         first_of.setdefault(key, i)
     uniq = sorted(set(first_of.values()))
-    traces_u = dict(zip(uniq, simulate_batch([cfgs[i] for i in uniq]), strict=True))
+    traces_u = dict(zip(uniq, simulate_batch([cfgs[i] for i in uniq], min_plants), strict=True))
     traces = [traces_u[first_of[key]] for key in loop_of]
     scheds = [schedule(c, tr.t) for c, tr in zip(cfgs, traces, strict=True)]
     fits = _fits(models)
@@ -111,6 +118,11 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
                 runs[i][arch] = run_twin(cfg, model, tr, arch)
                 stats.scalar += 1
         for idx in groups.values():
+            if len(idx) < min_group:
+                for i in idx:
+                    runs[i][arch] = run_twin(cfgs[i], models[i], traces[i], arch)
+                stats.scalar += len(idx)
+                continue
             for lo in range(0, len(idx), CHUNK):
                 part = idx[lo: lo + CHUNK]
                 for i, run in zip(part, _run_group(arch, [cfgs[i] for i in part], [models[i] for i in part],
