@@ -2,7 +2,7 @@
 ``bench/results.json`` with the headline figures under fixed keys (issue 10's list).
 
 Each script runs as its own process with ``--json`` (so each starts clean); their full outputs are kept in the
-results file under ``runs``. Figures a benchmark does not measure yet (fleets, the vectorised Monte Carlo) are
+results file under ``runs``. Figures a benchmark does not measure yet (fleets) are
 ``null`` and say so. The load average is noted before and after; on a shared host, compare figures of the same
 run only.
 
@@ -33,6 +33,8 @@ SCRIPTS = {
     "bench_wire.py": ([], []),
     "bench_twins.py": ([], ["--repeat", "1"]),
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
+    "bench_montecarlo.py": (["--runs", "1000", "--serial-runs", "60"], ["--runs", "150", "--serial-runs", "9",
+                                                                        "--seeds", "2"]),
 }
 
 
@@ -87,7 +89,7 @@ def headline(runs: dict) -> dict:
         "report_60k_s": dig(rp, "report", "in_process_total_s"),
         "report_60k_command_s": dig(rp, "report", "command_wall_s"),
         "fleet_max_n_100hz": None,  # not measured yet: one process hosts one plant (issue 10, fleets)
-        "monte_carlo_runs_per_s": {"serial": _serial_runs_per_s(runs), "vectorised": None},  # vectorised: not built
+        "monte_carlo_runs_per_s": _monte_carlo(runs),
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
@@ -100,10 +102,14 @@ def _fidelity_latency(runs: dict) -> dict | None:
     return None if not a else {"median": a["median"], "p99": a["p99"]}
 
 
-def _serial_runs_per_s(runs: dict) -> float | None:
-    """Runs of the 50 s paper scenario per second, one after the other in process (bench_experiment)."""
-    med = dig(runs.get("bench_experiment.py", {}), "run_experiment", "median_s")
-    return None if not med else 1.0 / med
+def _monte_carlo(runs: dict) -> dict | None:
+    """Runs (seed x grid point x architecture) of the 50 s paper scenario per second, serially and vectorised
+    (bench_montecarlo, side by side in one process), and the ratio."""
+    mc = runs.get("bench_montecarlo.py", {})
+    serial, vector = dig(mc, "serial", "runs_per_s"), dig(mc, "vectorised", "runs_per_s")
+    if serial is None or vector is None:
+        return None
+    return {"serial": serial, "vectorised": vector, "ratio": vector / serial}
 
 
 def _fmt(v) -> str:
@@ -139,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
         "wire_decode_us": "old = the hand-written codec",
-        "monte_carlo_runs_per_s": "",
+        "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
         "fleet_max_n_100hz": "",
     }
     for key, peer in peers.items():
