@@ -166,10 +166,11 @@ def _rows(res: dict, cfg: RunConfig, values: Sequence[tuple[str, float]]) -> lis
 
 
 def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
-               archs: Sequence[str]) -> list[list[dict]]:
+               archs: Sequence[str], min_group: int | None = None) -> list[list[dict]]:
     """Several grid points' rows at once (one Dask task): ``points`` as (configuration TOML, axes' values),
     ``models_json`` the model of each seed as JSON. The runs go through the vectorised core
-    (:func:`twinsync.batch.montecarlo.run_experiments`), which gives exactly :func:`run_point`'s rows."""
+    (:func:`twinsync.batch.montecarlo.run_experiments`; ``min_group`` its smallest batch), which gives exactly
+    :func:`run_point`'s rows."""
     import json
 
     from twinsync.batch.montecarlo import run_experiments
@@ -177,7 +178,8 @@ def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models
 
     cfgs = [RunConfig.from_toml(toml) for toml, _ in points]
     models = {int(s): IdentifiedModel.from_dict(json.loads(m)) for s, m in models_json.items()}
-    results = run_experiments(cfgs, [models[c.seed] for c in cfgs], tuple(archs))
+    kw = {} if min_group is None else {"min_group": min_group, "min_plants": min_group}
+    results = run_experiments(cfgs, [models[c.seed] for c in cfgs], tuple(archs), **kw)
     return [_rows(res.to_json(), cfg, values) for res, cfg, (_, values) in zip(results, cfgs, points, strict=True)]
 
 

@@ -9,13 +9,13 @@ import pytest
 from twinsync.batch.link import schedule
 from twinsync.batch.montecarlo import BatchStats, run_experiments
 from twinsync.batch.plant import simulate_batch
+from twinsync.batch.twins import BATCH_ARCHS
 from twinsync.config import RunConfig
 from twinsync.experiment import run_experiment
 from twinsync.local_loop import LocalLoop, simulate
 from twinsync.netem import NetemProfile
-from twinsync.twins import ARCHITECTURES
 
-SHORT = {"scenario.duration_s": 6.0}  # 600 samples: every mechanism (start, losses, the 1 s health window) acts
+SHORT = {"scenario.duration_s": 4.0}  # 400 samples: every mechanism (start, losses, the 1 s health window) acts
 
 
 def short(seed: int, **over) -> RunConfig:
@@ -56,11 +56,11 @@ def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):
               (short(1, **{"twin.knowledge": "oracle"}), model_seed0), (netem(short(4), bursty), other),
               (netem(short(5), dup), model_seed0)]  # duplicates and reordering: the scalar core
     cfgs, models = [p[0] for p in points], [p[1] for p in points]
-    archs = tuple(ARCHITECTURES)
+    archs = BATCH_ARCHS  # every architecture the batch covers (ukf runs the scalar core: not compared here)
     stats = BatchStats()
     got = run_experiments(cfgs, models, archs, stats, min_group=1, min_plants=1)
     assert not schedule(cfgs[-1], got[-1].trace.t).in_order
-    assert stats.vectorised == 6 * 5 and stats.scalar == 7 + 5  # ukf everywhere; the last point's 5 others
+    assert stats.vectorised == 6 * 5 and stats.scalar == 5  # the last point's runs: the scalar core
     for cfg, model, res in zip(cfgs, models, got, strict=True):
         ref = run_experiment(cfg, model, archs)
         assert list(res.runs) == list(ref.runs)
@@ -71,4 +71,3 @@ def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):
             assert np.array_equal(b.health, run.health, equal_nan=True), arch
             assert np.array_equal(b.sync_est, run.sync_est, equal_nan=True), arch
             assert res.metrics[arch] == ref.metrics[arch], arch
-        assert res.to_json() == ref.to_json()

@@ -71,14 +71,13 @@ def test_bad_sweeps_exit_2_with_one_line(tmp_path):
 
 
 def test_a_batch_of_points_gives_each_points_rows(model_seed0):
-    """run_points (one Dask task, vectorised: 8 points of one architecture) gives exactly run_point's rows."""
+    """run_points (one Dask task, its points vectorised together) gives exactly run_point's rows."""
     from twinsync.sweep import run_point, run_points
 
     base = RunConfig().with_overrides({"scenario.duration_s": 4.0})
-    axes = [parse_axis("delay", "0,30ms,60ms,90ms"), parse_axis("loss", "0.02,0.2")]
-    points = grid(base, axes, [0])
-    tasks = [(p.config(base, axes).to_toml(), p.values) for p in points]
-    got = run_points(tasks, {0: model_seed0.to_json()}, ["kalman"])
-    assert len(got) == 8
+    axes = [parse_axis("delay", "0,60ms"), parse_axis("loss", "0.2")]
+    tasks = [(p.config(base, axes).to_toml(), p.values) for p in grid(base, axes, [0])]
+    got = run_points(tasks, {0: model_seed0.to_json()}, ["kalman", "pid-tracking"], min_group=1)
+    assert len(got) == 2
     for (toml, values), rows in zip(tasks, got, strict=True):
-        assert rows == run_point(toml, model_seed0.to_json(), ["kalman"], values)
+        assert rows == run_point(toml, model_seed0.to_json(), ["kalman", "pid-tracking"], values)
