@@ -4,11 +4,11 @@ over a list of (configuration, model) points, every architecture of each, bit-id
 A run is one (point, architecture). The plant traces are simulated once per distinct local loop and seed
 (:mod:`twinsync.batch.plant`); each point's uplink is drawn by the scalar link on its own generator
 (:mod:`twinsync.batch.link`); the runs whose schedule is in order and whose architecture the batch covers
-(:data:`~twinsync.batch.twins.BATCH_ARCHS`: not ``ukf``) are grouped (same architecture, length, sample time,
-twin settings, setpoints and controller) and run as one numpy computation per group of up to :data:`CHUNK`
-runs (a group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so few); every other run goes
-through the scalar :func:`~twinsync.experiment.run_twin`. Metrics per run with :func:`twinsync.experiment.score`,
-as the scalar experiment scores.
+(:data:`~twinsync.batch.twins.BATCH_ARCHS`: not ``ukf``; I with the ``pid`` controller only) are grouped (same
+architecture, length, sample time, twin settings, setpoints and controller) and run as one numpy computation per
+group of up to :data:`CHUNK` runs (a group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so
+few); every other run goes through the scalar :func:`~twinsync.experiment.run_twin`. Metrics per run with
+:func:`twinsync.experiment.score`, as the scalar experiment scores.
 """
 
 from __future__ import annotations
@@ -110,7 +110,8 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     for arch in names:
         groups: dict[tuple, list[int]] = {}
         for i, (cfg, model, sch, tr) in enumerate(zip(cfgs, models, scheds, traces, strict=True)):
-            if arch in BATCH_ARCHS and sch.in_order and _in_range(tr):
+            covered = arch in BATCH_ARCHS and (arch != "controller-copy" or cfg.controller.structure == "pid")
+            if covered and sch.in_order and _in_range(tr):
                 key = (len(tr.t), model.Ts, cfg.twin, cfg.scenario.steps, cfg.scenario.ramps, cfg.controller,
                        cfg.plant)
                 groups.setdefault(key, []).append(i)
