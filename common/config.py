@@ -310,8 +310,10 @@ class TwinConfig:
     tracking_bandwidth: float = 2.5  # pid-tracking (III): closed-loop bandwidth w, rad/s (poles at -w)
     knowledge: str = "honest"  # honest | oracle
     window: int = 64  # samples a twin keeps to re-filter late or reordered packets (older ones are dropped)
+    stale_after_s: float = 0.5  # s: the twin flags its output stale when no packet has arrived for longer
 
     def __post_init__(self) -> None:
+        _positive(self, "stale_after_s")
         _need(self.knowledge in KNOWLEDGE, "knowledge", f"must be one of {', '.join(KNOWLEDGE)} "
                                                         f"(got {self.knowledge!r})")
         _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")

@@ -8,7 +8,9 @@ every client by its certificate and applies, default deny:
 * what a role may *put* (ingress) is only its own keys of the layout (:data:`PUTS`): the plant its uplink,
   truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output; the
   evaluator ``done``; a replay what the plant and the proxy put (it stands in for them);
-* the proxy alone may serve the link's queryable, and the operator alone may query it (``twinsync net``).
+* the proxy alone may serve the link's queryable, and the operator alone may query it (``twinsync net``);
+* the plant (or a replay) alone may serve the retained start and end (queryables on ``control/start`` and
+  ``control/end``), which every role may query (a service that joins late gets them so).
 
 So a valid certificate of the wrong role cannot spoof another role's messages (its puts are dropped at the
 router), and a client without a certificate signed by the run's CA cannot connect at all.
@@ -37,6 +39,7 @@ _FOLLOW = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_qu
 def access_control(keys: Keys) -> dict[str, Any]:
     """The router's ``access_control`` section for one plant's run (module docstring)."""
     every = f"{keys.namespace}/**"
+    retained = [keys.control("start"), keys.control("end")]
     rules: list[dict[str, Any]] = [
         {"id": "follow", "messages": _FOLLOW, "flows": ["ingress", "egress"], "permission": "allow",
          "key_exprs": [every]},
@@ -47,10 +50,15 @@ def access_control(keys: Keys) -> dict[str, Any]:
         {"id": "answer-net", "messages": ["query"], "flows": ["egress"], "permission": "allow",
          "key_exprs": [keys.net]},
         {"id": "ask-net", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": [keys.net]},
+        {"id": "serve-start", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": retained},
+        {"id": "answer-start", "messages": ["query"], "flows": ["egress"], "permission": "allow",
+         "key_exprs": retained},
+        {"id": "ask-start", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": retained},
     ]
     policies = []
     for role, own in PUTS.items():
-        ids = ["follow", "receive"]
+        ids = ["follow", "receive", "ask-start"]
         if own:
             rules.append({"id": f"put-{role}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": [f"{keys.prefix}/{k}" for k in own]})
@@ -59,6 +67,8 @@ def access_control(keys: Keys) -> dict[str, Any]:
             ids += ["serve-net", "answer-net"]
         if role == "operator":
             ids.append("ask-net")
+        if role in ("plant", "replay"):
+            ids += ["serve-start", "answer-start"]
         policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"subject-{role}"]})
     subjects = [{"id": f"subject-{role}", "cert_common_names": [role]} for role in PUTS]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

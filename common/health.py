@@ -119,6 +119,10 @@ class SyncMonitor:
         else:
             self.rejected["too-old"] += 1
 
+    def resume(self, k: int) -> None:
+        """The twin joins at tick ``k`` (restarted): packets from k on count, earlier ones are too old."""
+        self.next_k = max(self.next_k, int(k))
+
     def output(self, k: int, y_twin: float) -> Health:
         """The twin showed y'_k (m) at tick k; the health after it."""
         self._out[k] = y_twin

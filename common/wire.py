@@ -240,6 +240,8 @@ class TwinSample(_Message, tag="twin"):
                                 "alarm), null while it cannot tell") = None
     sync_est: _doc(_Float | None, "the twin's estimated sync error over the last second, m (null likewise)") = None
     alarm: _doc(bool, "the twin has lost sync (its sync alarm is raised)") = False
+    stale: _doc(bool, "no packet has reached the twin for longer than twin.stale_after_s: its output is a "
+                      "prediction only (e.g. the proxy is down)") = False
     v: _V = _DEFAULT_V
 
 

@@ -3,7 +3,8 @@
 One log: the paper-style table (or, with --json, exactly the result object of `twinsync experiment --json`).
 Several logs: one table with a row per run (file stem + architecture); --json gives {"runs": [{"path", ...}]}.
 --plot DIR writes Fig. 5-style outputs (y and y') and Fig. 6-style errors (with the 2 % band) overlaid across
-the runs. A log cut short (crash) is refused: run `twinsync recover` on it first.
+the runs. A log cut short (crash) is refused: run `twinsync recover` on it first. A log with segments (a
+restarted evaluator wrote ``x.seg1.mcap``...) is read with them, stitched (twinsync.segments).
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ import argparse
 from pathlib import Path
 
 from twinsync.mcap_log import LogError
-from twinsync.run_log import RunData, load_run
+from twinsync.run_log import RunData
+from twinsync.segments import load_stitched
 from twinsync.services import cli_args as ca
 from twinsync.table import format_table, network_phrase
 
@@ -26,8 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _load(path: Path) -> tuple[RunData, dict]:
     try:
-        run = load_run(path)
-        return run, run.result()
+        run, segments = load_stitched(path)
+        res = run.result()
+        if segments is not None:
+            res["segments"] = segments
+        return run, res
     except LogError as exc:
         raise ca.UsageError(str(exc)) from None
     except (KeyError, TypeError, ValueError) as exc:  # a message without the fields of our layout
@@ -48,8 +53,15 @@ def _title(run: RunData, res: dict) -> str:
             f"{network_phrase(res)}, {res['packets_lost']} packets lost")
 
 
-def _notes(runs: list[RunData]) -> list[str]:
-    out = [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
+def _stitched(path: str, seg: dict) -> str:
+    gaps = ", ".join(f"k {g['first_k']}..{g['last_k']} ({g['seconds']:.2f} s)" for g in seg["gaps"]) or "none"
+    return f"note: {path}: stitched from {seg['count']} segments; gaps no segment holds: {gaps}"
+
+
+def _notes(runs: list[RunData], results: list[dict] | None = None) -> list[str]:
+    out = [_stitched(r.path, res["segments"]) for r, res in zip(runs, results or [], strict=False)
+           if "segments" in res]
+    out += [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
            for r in runs if r.missing]
     for r in runs:
         if r.partial:
@@ -90,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if plots is not None:
         out["plots"] = plots
     if args.json:
-        for note in _notes(runs):
+        for note in _notes(runs, results):
             ca.progress(note)
         ca.print_json(out)
         return 0
@@ -107,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
                   f"{network_phrase(res)}, {res['packets_lost']} packets lost, "
                   f"{res['samples']} samples, identified gain {res['acceleration_gain']:.4f}")
-    for note in _notes(runs):
+    for note in _notes(runs, results):
         print(note)
     if plots:
         print("plots: " + ", ".join(plots))

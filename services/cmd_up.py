@@ -18,6 +18,7 @@ from pathlib import Path
 
 from twinsync.config import ConfigError, RunConfig
 from twinsync.services import cli_args as ca
+from twinsync.services.launcher import MAX_RESTARTS, RESTART_POLICIES
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
 
 
@@ -29,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+    p.add_argument("--restart", choices=RESTART_POLICIES, default="on-failure",
+                   help="on-failure (default): restart a cloud service (proxy, twin, evaluator) that dies, with the "
+                        "same flags, after a short back-off; never: leave it down (said once). The plant is never "
+                        "stopped for a cloud service; a dead plant ends the run")
+    p.add_argument("--max-restarts", type=ca.non_negative_int, default=MAX_RESTARTS,
+                   help=f"restarts per cloud service at most (default {MAX_RESTARTS})")
     p.add_argument("--deploy", choices=("mesh", "secure"), default="mesh",
                    help="mesh (default): peers on loopback, a full mesh; secure: every service a client of one Zenoh "
                         "router over mutual TLS, with access control by role (twinsync.deploy)")
@@ -85,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
         log = writable_file(args.log or default_log(cfg), "log")
+        from twinsync.segments import segments_of
+
+        if log.exists() or len(segments_of(log)) > 1:
+            raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "
+                             "appends segments to it); give another --log or remove it")
         if args.live is not None:
             from twinsync.services.live_view import parse_address
 
@@ -100,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
-    from twinsync.services.launcher import SERVICES, listen_endpoint, mesh_flags, run_all, service_commands
+    from twinsync.services.launcher import SERVICES, Launcher, listen_endpoint, mesh_flags, run_all, service_commands
     from twinsync.services.progress import Progress
     from twinsync.services.runtime import INCOMPLETE_EXIT
 
@@ -118,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
             mesh = mesh_flags(list(SERVICES))
             proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
-        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live)
+        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
+                                    segments=True)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
         how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach
@@ -128,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
         try:
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
-                codes = run_all(commands, args.timeout, out=out, progress=progress)
+                launcher = Launcher(out=out, progress=progress, restart=args.restart, max_restarts=args.max_restarts)
+                codes = run_all(commands, args.timeout, launcher=launcher)
         finally:
             control.unlink(missing_ok=True)
             if router is not None:
@@ -141,6 +155,15 @@ def run(args: argparse.Namespace) -> int:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
     bad = {n: c for n, c in codes.items() if c != 0}
+    restarted = {n: c.restarts for n, c in launcher.children.items() if c.restarts}
+    if restarted:
+        ca.progress(f"up: restarted: {', '.join(f'{n} {k}x' for n, k in restarted.items())}; the evaluator's log "
+                    f"segments: `twinsync report {log}` stitches them")
+    plant_code = codes.get("plant")
+    if launcher.left_down and plant_code in (0, INCOMPLETE_EXIT):
+        down = ", ".join(f"{n} ({c})" for n, c in launcher.left_down.items())
+        ca.progress(f"up: the run is incomplete: left down: {down}; the plant completed its samples")
+        return INCOMPLETE_EXIT
     if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
         ca.progress(f"up: the run is incomplete ({', '.join(bad)}: exit {INCOMPLETE_EXIT}); what arrived is "
                     f"scored in {log}")

@@ -1,6 +1,13 @@
 """evaluator service: subscribes to the plant's ground truth and the twin's output (and everything else of
 the run), aligns them by sample index (:class:`twinsync.nodes.EvaluatorNode`), prints a live line each second
 and, at the end, the same table as ``twinsync experiment``; logs every message to an MCAP file.
+
+Restart: with ``--segments`` an existing log is never overwritten: the evaluator writes the next segment
+(``x.seg1.mcap``..., twinsync.segments). It gets the run's start and end with a ``get`` (the plant retains
+them), so one restarted mid-run scores what it sees (an incomplete prefix: counted, exit 3). Uplink samples
+that no proxy drew a fate for (it was down) are counted as lost, with the outage windows in the summary
+(``outages``, each with the twin's re-sync time after it), as are the twin's gaps (``twin_gaps``: restarted)
+and the samples it flagged stale.
 """
 
 from __future__ import annotations
@@ -10,8 +17,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from twinsync.experiment import versions
 from twinsync.nodes import EvaluatorNode
+from twinsync.nodes.outage import KWindows, OutageTracker
+from twinsync.recovery import recovery
 from twinsync.run_log import (
     TOPIC_OF_TYPE,
     TOPICS,
@@ -35,10 +46,14 @@ from twinsync.table import format_table
 from twinsync.wire import (
     MESSAGE_TYPES,
     Control,
+    LinkEvent,
+    TwinSample,
+    UplinkSample,
     encode,
     to_obj,
 )
 
+OUTAGE_HORIZON_S = 2.0  # s: an uplink sample without a link event this long after newer ones had no fate
 DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin", "net"}  # key suffix = message type
 CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 
@@ -47,6 +62,9 @@ def parser() -> ServiceParser:
     p = ServiceParser(prog="python -m twinsync.services.evaluator", description=__doc__.split("\n\n")[0])
     p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-<arch>-<clock>.mcap)")
     p.add_argument("--model", default=None, help="identified model JSON (for the bound; default: identify)")
+    p.add_argument("--segments", action="store_true",
+                   help="never overwrite: if the log exists, write the next segment (x.seg1.mcap...; what a "
+                        "restarted evaluator does under `twinsync up`)")
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--live", default=None, metavar="[HOST:]PORT",
@@ -65,6 +83,12 @@ def body(sh: Shell) -> int:
     model = load_model(args.model, cfg, "evaluator")
     meta = RunMeta(config=cfg, arch=cfg.twin.arch, source=args.source)
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}.mcap")
+    if args.segments:
+        from twinsync.segments import next_segment
+
+        if (seg := next_segment(path)) != path:
+            print(f"evaluator: {path} exists (an earlier evaluator's); writing the next segment {seg}", flush=True)
+            path = seg
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
     live = None
     if args.live is not None:
@@ -94,14 +118,21 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         sh.wait_for({"plant", "proxy", "twin"})
         print(f"evaluator: logging to {path}", flush=True)
         tally = EvaluatorNode(cfg.plant.Ts, clock=cfg.clock)
+        Ts = cfg.plant.Ts
+        outages = OutageTracker(max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts)))
+        stale = KWindows()  # twin samples flagged stale
+        retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
+        taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
         next_line = time.monotonic() + 1.0
         while True:
-            item = get(inbox, 0.1)
+            item = retained.pop(0) if retained else get(inbox, 0.1)
             now = time.monotonic()
             if item is not None:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
                 mtype = "control" if suffix.startswith("control/") else suffix if suffix in DATA_KEYS else None
+                if suffix in ("control/start", "control/end") and payload in taken:
+                    continue  # the same message again (the get's and the subscription's copies)
                 if mtype is None:
                     sh.count_bad(key, "not a twinsync key")
                 elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
@@ -109,6 +140,14 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                     if why is not None:  # well-formed but not part of this run: counted, never logged as data
                         sh.count_bad(key, why)
                     elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
+                        if isinstance(msg, Control) and msg.kind in ("start", "end"):
+                            taken.add(payload)
+                        elif isinstance(msg, UplinkSample):
+                            outages.uplink(msg.k)
+                        elif isinstance(msg, LinkEvent):
+                            outages.link(msg.k)
+                        elif isinstance(msg, TwinSample) and msg.stale:
+                            stale.add(msg.k)
                         with sh.critical():
                             log_ns = tally.log_time_ns(msg, arrival_ns)
                             log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload, log_ns,
@@ -125,9 +164,11 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)
-            complete = tally.complete(cfg.clock)
+            complete = tally.complete(cfg.clock, outages.lost)
             if complete or tally.stalled(now, args.stall_timeout):
                 break
+        outages.settle(final=True)
+        complete = tally.complete(cfg.clock, outages.lost)
         if not complete:
             print(f"evaluator: warning: scoring an incomplete run ({len(tally.truth)} truth, {len(tally.twin)} twin "
                   f"samples of {tally.n})", file=sys.stderr, flush=True)
@@ -135,9 +176,14 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         if len(t) == 0:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             return 1
-        result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost, complete=complete,
-                            samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
+        result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost + outages.lost,
+                            complete=complete, samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
         result["log"] = str(path)
+        result["packets_unfated"] = outages.lost  # of packets_lost: no proxy drew their fate (it was down)
+        result.update(recovery(np.rint(t / Ts).astype(int), t, r, y_twin, Ts, outages.unfated.summary(Ts)))
+        result["twin_stale"] = {"samples": len(stale), "windows": stale.summary(Ts)}
+        if result["outages"] or result["twin_gaps"]:
+            print(f"evaluator: recovery: {_recovery_line(result)}", flush=True)
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
         with sh.critical():
@@ -150,6 +196,18 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                                          f"{result['packets_lost']} packets lost"), flush=True)
         print(f"log: {path}", flush=True)
     return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
+
+
+def _recovery_line(result: dict) -> str:
+    """The outages and twin gaps of a run in one line."""
+    def s(v):
+        return "never" if v is None else f"{v:.2f} s"
+
+    parts = [f"proxy outage k {w['first_k']}..{w['last_k']} ({w['seconds']:.2f} s, {w['samples']} lost), twin "
+             f"re-sync after it {s(w['resync_s'])}" for w in result["outages"]]
+    parts += [f"twin gap k {g['first_k']}..{g['last_k']} ({g['seconds']:.2f} s), re-sync {s(g['resync_s'])}"
+              for g in result["twin_gaps"]]
+    return "; ".join(parts)
 
 
 def main(argv: list[str] | None = None) -> int:

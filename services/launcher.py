@@ -5,6 +5,13 @@ Our own small launcher rather than honcho: it has to compute per-run values firs
 loopback mesh, the identified model, the log path) and pass them as flags, tear down in a defined order
 with a deadline, and run unchanged inside tests. Each child gets its own process group (session), so a
 Ctrl-C reaches the launcher only, which forwards SIGTERM to every group, waits, and SIGKILLs stragglers.
+
+Restart policy (``restart``): ``None`` (the default for commands other than ``up``) stops everything when one
+child fails. ``"on-failure"`` restarts a cloud service (proxy, twin, evaluator) that ended with an error or was
+killed, with the same argv, after a short back-off and at most ``max_restarts`` times; ``"never"`` leaves it
+down and says so in one line. Under either policy the plant is never stopped for a cloud service; a plant that
+dies ends the run (said in one line, the others are stopped). A child that ended with exit 2 (bad input: it
+would fail the same way again) is not restarted.
 """
 
 from __future__ import annotations
@@ -25,6 +32,11 @@ from twinsync.zenoh_session import Mesh, loopback_mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
 SERVICES = ("evaluator", "twin", "proxy", "plant")  # start order (any order works; consumers first is quickest)
+CLOUD = ("proxy", "twin", "evaluator")  # the services a restart policy applies to (never the plant)
+RESTART_POLICIES = ("on-failure", "never")
+MAX_RESTARTS = 3  # per service and run
+RESTART_BACKOFF_S = 0.5  # s between a cloud service's end and its restart
+BAD_INPUT_EXIT = 2
 
 
 @dataclass
@@ -32,6 +44,10 @@ class Child:
     name: str
     proc: subprocess.Popen
     lines: list[str] = field(default_factory=list)
+    argv: list[str] = field(default_factory=list)
+    env: dict[str, str] | None = None
+    restarts: int = 0  # times this service was restarted
+    exits: list[int] = field(default_factory=list)  # the exit codes of its earlier runs (restarted ones)
 
 
 PROGRESS = re.compile(r"^progress samples (\d+)/(\d+)(?: \| (.*))?$")
@@ -62,7 +78,14 @@ def _relay(child: Child, colour: bool, out, progress: Progress | None) -> None:
 class Launcher:
     """Runs named service commands; ``stop()`` ends every process group within ``grace_s``."""
 
-    def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None, progress: Progress | None = None):
+    def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None, progress: Progress | None = None,
+                 restart: str | None = None, max_restarts: int = MAX_RESTARTS, backoff_s: float = RESTART_BACKOFF_S):
+        if restart is not None and restart not in RESTART_POLICIES:
+            raise ValueError(f"restart policy {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
+        self.restart, self.max_restarts, self.backoff_s = restart, int(max_restarts), float(backoff_s)
+        self.left_down: dict[str, int] = {}  # cloud services that ended with an error and stay down: exit code
+        self.events: list[str] = []  # the launcher's one-line notes (restarts, services left down)
+        self._due: dict[str, float] = {}  # restarts waiting for their back-off: monotonic time due
         self.children: dict[str, Child] = {}
         self.grace_s = grace_s
         self.out = out or sys.stdout  # where the children's prefixed lines go
@@ -71,25 +94,83 @@ class Launcher:
         self._threads: list[threading.Thread] = []
 
     def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
-        proc = subprocess.Popen(
+        child = Child(name, self._spawn(argv, env), argv=list(argv), env=env)
+        self.children[name] = child
+        self._relay(child)
+        return child
+
+    @staticmethod
+    def _spawn(argv: list[str], env: dict[str, str] | None) -> subprocess.Popen:
+        return subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
             bufsize=1, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
         )
-        child = Child(name, proc)
-        self.children[name] = child
+
+    def _relay(self, child: Child) -> None:
         th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress), daemon=True)
         th.start()
         self._threads.append(th)
-        return child
+
+    def say(self, line: str) -> None:
+        """One line of the launcher's own (also kept in ``events``)."""
+        self.events.append(line)
+        text = f"launcher: {line}"
+        if self.progress is not None:
+            self.progress.print(text + "\n")
+        else:
+            print(text, flush=True)
+
+    def _respawn(self, child: Child) -> None:
+        """Start a child again with its argv (the output keeps going to the same lines)."""
+        child.exits.append(child.proc.returncode)
+        child.restarts += 1
+        child.proc = self._spawn(child.argv, child.env)
+        self._relay(child)
+
+    def _policy(self, codes: dict[str, int | None]) -> bool:
+        """Apply the restart policy to the children that ended; True if the run must end now (the plant died)."""
+        now = time.monotonic()
+        for name, due in list(self._due.items()):
+            if now >= due:
+                del self._due[name]
+                child = self.children[name]
+                self._respawn(child)
+                codes[name] = None
+        for name, code in codes.items():
+            if code in (None, 0) or name in self._due or name in self.left_down:
+                continue
+            child = self.children[name]
+            plant = self.children.get("plant")
+            if name not in CLOUD:
+                self.say(f"the {name} exited with {_how(code)}; the run ends")
+                return True
+            over = plant is not None and plant.proc.poll() is not None  # the run is over: nothing to rejoin
+            if (self.restart == "on-failure" and code != BAD_INPUT_EXIT and child.restarts < self.max_restarts
+                    and not over):
+                self.say(f"the {name} exited with {_how(code)}; restarting it ({child.restarts + 1}/"
+                         f"{self.max_restarts}) in {self.backoff_s:g} s")
+                self._due[name] = now + self.backoff_s
+            else:
+                why = ("--restart never" if self.restart == "never" else "bad input" if code == BAD_INPUT_EXIT
+                       else "the plant has finished" if over else f"{self.max_restarts} restarts already")
+                self.say(f"the {name} exited with {_how(code)}; leaving it down ({why}); the run goes on without it")
+                self.left_down[name] = code
+        return False
 
     def wait(self, timeout_s: float | None = None) -> dict[str, int | None]:
         """Wait until every child ended or one failed (then stop the rest); return exit codes."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             codes = {n: c.proc.poll() for n, c in self.children.items()}
-            if all(v is not None for v in codes.values()):
+            if self.restart is not None:
+                if self._policy(codes):
+                    self.stop()
+                    break
+                if all(v is not None for v in codes.values()) and not self._due:
+                    break
+            elif all(v is not None for v in codes.values()):
                 break
-            if any(v not in (None, 0) for v in codes.values()):
+            elif any(v not in (None, 0) for v in codes.values()):
                 failed = [n for n, v in codes.items() if v not in (None, 0)]
                 print(f"launcher: {', '.join(failed)} exited with an error; stopping the others", flush=True)
                 self.stop()
@@ -125,6 +206,16 @@ class Launcher:
                 c.proc.wait()
 
 
+def _how(code: int) -> str:
+    """An exit code in words: ``exit 3`` or ``SIGKILL``."""
+    if code < 0:
+        try:
+            return signal.Signals(-code).name
+        except ValueError:
+            return f"signal {-code}"
+    return f"exit {code}"
+
+
 def mesh_flags(services: list[str], mesh: Mesh | None = None) -> dict[str, list[str]]:
     """--listen/--connect flags of a full mesh for the named services: ``mesh`` (endpoints anywhere, e.g. one
     per host), or a fresh loopback one."""
@@ -142,11 +233,14 @@ def listen_endpoint(flags: list[str]) -> str:
 
 
 def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None,
-            progress: Progress | None = None) -> dict[str, int | None] | None:
+            progress: Progress | None = None, restart: str | None = None,
+            max_restarts: int = MAX_RESTARTS, launcher: Launcher | None = None) -> dict[str, int | None] | None:
     """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None.
     The children's output goes to ``out`` (default stdout; stderr keeps stdout clean for --json), or through
-    ``progress``, which also shows the evaluator's live line."""
-    launcher = Launcher(out=out, progress=progress)
+    ``progress``, which also shows the evaluator's live line. ``restart``: the policy (:class:`Launcher`);
+    the codes returned are each service's last run's. ``launcher``: one made by the caller (to read its
+    ``events`` and ``left_down`` afterwards)."""
+    launcher = launcher or Launcher(out=out, progress=progress, restart=restart, max_restarts=max_restarts)
 
     def on_signal(signum, _frame):
         raise KeyboardInterrupt
@@ -173,10 +267,12 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
 
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
-                     mesh: dict[str, list[str]] | None = None, live: str | None = None) -> dict[str, list[str]]:
+                     mesh: dict[str, list[str]] | None = None, live: str | None = None,
+                     segments: bool = False) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
-    ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove."""
+    ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``segments``: a restarted evaluator
+    writes the log's next segment instead of overwriting it."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
     run = ["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
     own = {
@@ -185,6 +281,6 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
-                     + (["--live", live] if live is not None else []),
+                     + (["--live", live] if live is not None else []) + (["--segments"] if segments else []),
     }
     return {s: [sys.executable, "-m", f"twinsync.services.{s}", *own[s], *run, *mesh[s]] for s in services}

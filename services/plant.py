@@ -5,6 +5,12 @@ Start order: waits for proxy, twin and evaluator, publishes ``control/start`` (t
 configuration, which the other services check against their own), then runs n samples on the wall clock
 (realtime) or as fast as backpressure allows (lockstep), publishes ``control/end`` and waits for the
 evaluator's ``control/done`` before closing.
+
+The start and end are *retained*: the plant also serves each on a queryable on its own key, so a service that
+starts late or is restarted mid-run gets them with a ``get`` (:meth:`~twinsync.services.runtime.Shell.retained`).
+The local loop never waits for the cloud: a cloud service that dies changes nothing here. At the end the wait
+for ``done`` is bounded (``--done-timeout``, shorter once the evaluator's liveliness has been gone for the
+grace period); without it the plant ends with exit 3 (the run is incomplete).
 """
 
 from __future__ import annotations
@@ -14,8 +20,8 @@ import time
 
 from twinsync.local_loop import LocalLoop
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import ServiceParser, Shell, add_common_arguments, run_service
-from twinsync.wire import Control, TruthSample, UplinkSample
+from twinsync.services.runtime import INCOMPLETE_EXIT, ServiceParser, Shell, add_common_arguments, run_service
+from twinsync.wire import Control, TruthSample, UplinkSample, encode
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
@@ -40,11 +46,18 @@ def body(sh: Shell) -> int:
     loop = LocalLoop.of_run(cfg)
     n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
+    retained: dict[str, bytes] = {}  # kind -> the payload served on control/<kind> (once published)
+    for kind in ("start", "end"):
+        sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
+            kind, b'{"error": "not yet"}')))
+    evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"proxy", "twin", "evaluator"})
     realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
-    sh.publish(sh.keys.control("start"), Control(sh.keys.plant, "start", start_body(sh, t0_ns, n)))
+    start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
+    retained["start"] = encode(start)
+    sh.publish(sh.keys.control("start"), start)
     print(f"plant: {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     plant = sh.keys.plant
     for k in range(n):
@@ -57,9 +70,11 @@ def body(sh: Shell) -> int:
         sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))
         sh.publish(sh.keys.truth, TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
     beam = loop.plant.beam.as_dict()
-    sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n, **beam}))
+    end = Control(plant, "end", {"n": n, **beam})
+    retained["end"] = encode(end)
+    sh.publish(sh.keys.control("end"), end)
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
-    return 0 if sh.wait_done(ctl, sh.args.done_timeout) else 1
+    return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,6 +30,7 @@ from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, li
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
     PEER_GRACE_S,
+    Retained,
     ServiceParser,
     Shell,
     add_common_arguments,
@@ -111,20 +112,27 @@ def body(sh: Shell) -> int:
     plant = sh.keys.plant
     print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
-    started = False
+    started = late_start = False
+    control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     while True:
         if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
             return peer_gone("proxy", "evaluator", gone)
-        while (c := get(ctl, 0)) is not None:  # control first: start (a faster replay scales delays) and done
+        while (c := control_q.next()) is not None:  # control first: start (a faster replay scales delays) and done
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
             if msg.kind == "start" and started:
-                sh.count_bad(c[0], "a second start message (ignored)")
+                if not control_q.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 started = True
+                control_q.take(c[1])
+                late_start = control_q.was_retained(c)
                 if realtime:
                     clock.apply_start(msg.body, Ts)
+                    if late_start and (k_now := clock.sample_at(time.time_ns())) > 0:
+                        node.resume(k_now)  # restarted: the samples before now got no fate from this proxy
+                        print(f"proxy: joined the run under way at sample {k_now}", flush=True)
             elif msg.kind == "done":
                 return 0
         timeout = 0.1
@@ -133,6 +141,9 @@ def body(sh: Shell) -> int:
         item = get(uplink, timeout)
         control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
         if item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
+            if late_start and not realtime and node.newest < 0 < s.k:
+                node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
+                print(f"proxy: joined the run under way at sample {s.k}", flush=True)
             sent = node.on_uplink(s, item[2] if realtime else s.k)
             if isinstance(sent, Rejected):
                 sh.count_bad(item[0], sent.reason)

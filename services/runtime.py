@@ -111,6 +111,7 @@ class PeerWatch:
         return time.monotonic() - self._gone_since
 
 
+RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start, end) waits for replies
 PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
 INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
 PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs was gone
@@ -221,15 +222,34 @@ class Shell:
         except MissingServices as exc:
             raise SystemExit(f"{self.name}: {exc}") from None
 
-    def wait_done(self, ctl: queue.Queue, timeout_s: float) -> bool:
-        """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close)."""
+    def wait_done(self, ctl: queue.Queue, timeout_s: float, evaluator: PeerWatch | None = None) -> bool:
+        """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close), at most
+        ``timeout_s``, or (``evaluator`` watched) until its liveliness has been gone for :data:`PEER_GRACE_S`."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if evaluator is not None and (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+                print(f"{self.name}: no 'done': the evaluator is gone (no liveliness for {gone:.1f} s); the run is "
+                      "incomplete", file=sys.stderr, flush=True)
+                return False
             item = get(ctl)
             if item and (msg := self.decode(item[0], item[1], Control)) is not None and msg.kind == "done":
                 return True
-        print(f"{self.name}: no 'done' from the evaluator in {timeout_s:g} s", file=sys.stderr)
+        print(f"{self.name}: no 'done' from the evaluator in {timeout_s:g} s; the run is incomplete", file=sys.stderr,
+              flush=True)
         return False
+
+    def retained(self, key: str, timeout_s: float = RETAINED_TIMEOUT_S) -> list[tuple[str, bytes, int]]:
+        """What is retained on ``key`` (e.g. the plant's start, served on a queryable): the replies of one
+        ``get``, as subscriber items (key, payload, arrival ns). Call it after subscribing to ``key``, so
+        nothing is missed; an item may then come both ways (a service drops the second copy)."""
+        out = []
+        try:
+            for reply in self.session.get(key, timeout=timeout_s):
+                if reply.ok is not None:
+                    out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns()))
+        except zenoh.ZError as exc:
+            print(f"{self.name}: warning: cannot get {key} ({exc})", file=sys.stderr, flush=True)
+        return out
 
     def decode(self, key: str, payload: bytes, expected: type | None = None):
         """Decoded message, or None (counted, one-line warning) for a malformed one or another plant's."""
@@ -283,6 +303,33 @@ class Shell:
                 pass
         self._tokens.clear()
         self.session.close()
+
+
+class Retained:
+    """A service's control queue with what the plant retains in front of it: the replies of one ``get`` on
+    ``key`` (made now, after the subscription exists) come first from :meth:`next`, then the queue. The same
+    message may come both ways: :meth:`take` remembers what was acted on, :meth:`taken_again` recognises it."""
+
+    def __init__(self, sh: Shell, q: queue.Queue, key: str) -> None:
+        self.q = q
+        self._first = sh.retained(key)
+        self._retained_ids = {id(item) for item in self._first}
+        self._taken: set[bytes] = set()
+
+    def next(self):
+        """The next control item (key, payload, arrival ns), or None if there is none now."""
+        return self._first.pop(0) if self._first else get(self.q, 0)
+
+    def was_retained(self, item) -> bool:
+        """``item`` came from the get (the run was already under way when this service joined)."""
+        return id(item) in self._retained_ids
+
+    def take(self, payload: bytes) -> None:
+        self._taken.add(payload)
+
+    def taken_again(self, payload: bytes) -> bool:
+        """A second copy of a message already acted on (the get's and the subscription's)."""
+        return payload in self._taken
 
 
 def load_model(path: str | None, cfg: RunConfig, who: str) -> IdentifiedModel:

@@ -6,6 +6,12 @@ The tick schedule is :class:`twinsync.nodes.TwinNode` on a clock: lockstep, one 
 strictly in tick order; realtime, a step on its own Ts timer at t0 + (k + 1/2) Ts with whatever has arrived
 by then (the half-period phase lets a packet due at tick k's sample time, plus transport latency, count at
 tick k), each tick's lateness counted.
+
+Restart: the start is retained (the plant serves it), so a twin started mid-run gets it with a ``get`` and
+joins at the current tick -- real time: computed from t0 and the wall clock; lockstep: the first cloud frame's
+tick -- with its filter on its prior and the first packets (:meth:`TwinNode.resume`: only what a cloud knows).
+It says when its own health test first finds it in sync (its re-sync time). Each output says whether it is
+stale: no packet for longer than ``twin.stale_after_s`` (e.g. while the proxy is down).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, Twi
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
     PEER_GRACE_S,
+    Retained,
     ServiceParser,
     Shell,
     add_common_arguments,
@@ -53,26 +60,41 @@ def body(sh: Shell) -> int:
     lockstep = cfg.clock == "lockstep"
     window = cfg.twin.window
     monitor = SyncMonitor.of_context(ctx)
-    node = TwinNode(twin, LockstepClock(Ts), window, monitor) if lockstep else None  # realtime: at the start
+    stale_after = max(1, round(cfg.twin.stale_after_s / Ts))
+    node = TwinNode(twin, LockstepClock(Ts), window, monitor, stale_after) if lockstep else None  # realtime: at start
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
+    control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
+    late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
 
     def publish(t: TwinTick) -> None:
+        nonlocal resync_said
         sh.publish(sh.keys.twin, TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
-                                            t.sync_est, t.alarm))
+                                            t.sync_est, t.alarm, t.stale))
+        if joined_late and not resync_said and node is not None and node.synced_k is not None:
+            resync_said = True
+            print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
+                  f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
 
     while True:
         if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
             return peer_gone("twin", "evaluator", gone)
-        while (c := get(ctl, 0)) is not None:
+        while (c := control.next()) is not None:
             msg = sh.decode(c[0], c[1], Control)
             if msg is None:
                 continue
             if msg.kind == "start" and node is not None and node.n is not None:
-                sh.count_bad(c[0], "a second start message (ignored)")
+                if not control.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                control.take(c[1])
+                late_start = control.was_retained(c)
                 if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor)
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor, stale_after)
                 node.start(int(msg.body["n"]))
+                if late_start and not lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
+                    node.resume(k_now)
+                    joined_late = True
+                    print(f"twin: joined the run under way at tick {node.k}", flush=True)
             elif msg.kind == "done":
                 _report_lateness(node)
                 return 0
@@ -86,6 +108,10 @@ def body(sh: Shell) -> int:
             item = get(cloud, 0.1)
             if item is None or (frame := sh.decode(item[0], item[1], CloudFrame)) is None:
                 continue
+            if late_start and node.k == node.first_k == 0 and frame.tick is not None and frame.tick > 0:
+                node.resume(frame.tick)  # lockstep, restarted: from the first frame on
+                joined_late = True
+                print(f"twin: joined the run under way at tick {node.k}", flush=True)
             ticks = node.on_frame(frame.tick, frame.packets)
             if isinstance(ticks, Rejected):
                 sh.count_bad(item[0], ticks.reason)

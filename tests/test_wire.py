@@ -321,7 +321,7 @@ _FLOAT_SPELLING = {"uplink-extremes", "uplink-exponents", "uplink-large", "cloud
 _NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 # Fields added since the old wire, with their defaults: a message built without them encodes as the old one with
 # these before "v" (and an old payload decodes with the defaults filled in).
-_ADDED = {"TwinSample": b',"health":null,"sync_est":null,"alarm":false',
+_ADDED = {"TwinSample": b',"health":null,"sync_est":null,"alarm":false,"stale":false',
           "LinkEvent": b',"cause":null,"copies":1,"corrupted":0'}
 
 

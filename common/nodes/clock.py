@@ -8,6 +8,7 @@ an input instead of raising.
 
 from __future__ import annotations
 
+import math
 import random
 import time
 from collections.abc import Callable
@@ -106,6 +107,15 @@ class RealtimeClock:
 
     def arrival_ns(self, due: int, k: int, sent_ns: int | None) -> int | None:
         return due
+
+    def tick_at(self, now_ns: int) -> int:
+        """The first tick not yet due at ``now_ns`` (0 before the run): where a node joining late starts."""
+        period = self.period_s * 1e9
+        return max(0, math.floor((now_ns - self.t0_ns) / period - self.tick_phase) + 1)
+
+    def sample_at(self, now_ns: int) -> int:
+        """The newest plant sample sent by ``now_ns`` (-1 before the run): the plant samples at t0 + k P."""
+        return max(-1, math.floor((now_ns - self.t0_ns) / (self.period_s * 1e9)))
 
     @property
     def period_ns(self) -> int:

@@ -197,14 +197,15 @@ class EvaluatorNode:
             return [ErrorSample(s.plant, k, s.t, e, s.y - self.twin[k], SYNC_BAND * abs(s.r))]
         return []
 
-    def complete(self, clock: str) -> bool:
-        """Everything of the run is in: the plant's end, truth, uplink, link fates, twin output and the cloud
-        stream (lockstep: one frame per tick; realtime: every packet that was not lost)."""
+    def complete(self, clock: str, unfated: int = 0) -> bool:
+        """Everything of the run is in: the plant's end, truth, uplink, link fates (or, ``unfated``, samples
+        counted as lost because no proxy drew their fate), twin output and the cloud stream (lockstep: one frame
+        per tick; realtime: every packet that was not lost)."""
         n = self.n
         if n is None or self.ended_at is None:
             return False
         cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
-        return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links >= n
+        return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links + unfated >= n
                 and cloud_done)
 
     def stalled(self, now: float, timeout_s: float) -> bool:

@@ -149,6 +149,11 @@ class ProxyNode:
         return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None,
                     sum(d.corrupt for d in deliveries))
 
+    def resume(self, k: int) -> None:
+        """Join a run under way (a restarted proxy): sample ``k`` is the first this node takes, so the window
+        of accepted indices starts there (the samples before it got no fate from this node)."""
+        self.newest = max(self.newest, int(k) - 1)
+
     def reconfigure(self, profile) -> int:
         """A run-time change of the link's profile (:meth:`twinsync.netem.NetemLink.reconfigure`); the first
         uplink sample index it applies to: the next one after the newest accepted (lockstep: the next sample).

@@ -11,6 +11,12 @@ sees it (a corrupt value within the plausible range would otherwise pass every o
 
 With a :class:`~twinsync.health.SyncMonitor` the node also tests each tick's health: every delivered packet
 and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
+
+A twin that joins a run under way (restarted) starts at a later tick with :meth:`TwinNode.resume`: the twin is
+stepped once to the tick before, with nothing received (its prior), so its packet checks and its monitor follow
+from there; ``first_k`` is that tick and ``synced_k`` the first tick from which its own health test said it
+was in sync (a health figure below 1, no alarm): the re-sync time it reports. With ``stale_after`` (ticks),
+each tick says whether no packet has arrived for longer (``stale``: the output is a prediction only).
 """
 
 from __future__ import annotations
@@ -39,13 +45,19 @@ class TwinTick:
     health: float | None = None
     sync_est: float | None = None
     alarm: bool = False
+    stale: bool = False
 
 
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
-    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None) -> None:
+    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None,
+                 stale_after: int | None = None) -> None:
         self.twin = twin
+        self.stale_after = stale_after  # ticks without a packet after which the output is stale (None: never)
+        self.first_k = 0  # the first tick this node stepped (later than 0 after resume)
+        self.synced_k: int | None = None  # the first tick its health test said in sync
+        self._rx_k: int | None = None  # the tick being assembled when the newest packet arrived
         self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
@@ -63,6 +75,18 @@ class TwinNode:
         self.n = int(n)
         if self.clock.realtime and self.lateness is None:
             self.lateness = self.clock.lateness()  # type: ignore[attr-defined]
+
+    def resume(self, k: int) -> None:
+        """Join a run under way at tick ``k`` (a restart): the twin is stepped to k - 1 on its prior alone (no
+        packet), so its checks and its monitor take the packets of tick k on; nothing before k is output."""
+        if k <= self.k:
+            return
+        if self.n is not None:
+            k = min(k, self.n)
+        self.twin.step(k - 1)
+        if self.monitor is not None:
+            self.monitor.resume(k)
+        self.k = self.first_k = k
 
     @property
     def done(self) -> bool:
@@ -82,6 +106,7 @@ class TwinNode:
                 self.monitor.observe(p.k, p.y)
             self.newest = p.k if self.newest is None else max(self.newest, p.k)
             self.received += 1
+            self._rx_k = self.k
 
     def due(self) -> int:
         """When the next tick is due (clock units)."""
@@ -96,11 +121,15 @@ class TwinNode:
             if self.lateness is not None:
                 self.lateness.record(late)
         y = self.twin.step(self.k)
+        stale = self.stale_after is not None and self.k - (self.first_k if self._rx_k is None else self._rx_k) \
+            > self.stale_after
         if self.monitor is None:
-            out = TwinTick(self.k, y, self.newest, late)
+            out = TwinTick(self.k, y, self.newest, late, stale=stale)
         else:
             h = self.monitor.output(self.k, y)
-            out = TwinTick(self.k, y, self.newest, late, h.health, h.sync_est, h.alarm)
+            out = TwinTick(self.k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale)
+            if self.synced_k is None and h.health is not None and h.health < 1 and not h.alarm:
+                self.synced_k = self.k
         self.k += 1
         return out
 
