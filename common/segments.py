@@ -133,7 +133,7 @@ def load_stitched(path: str | Path) -> tuple[RunData, dict | None]:
                 runs.append(_load_recovered(p))  # the evaluator was killed: its complete chunks count
                 recovered.append(str(p))
         except LogError as exc:  # e.g. a segment that holds no scored sample
-            if p == paths[0] or "no sample has both" not in str(exc):
+            if p == paths[0] or not any(why in str(exc) for why in ("no sample has both", "missing topics")):
                 raise
             skipped.append(str(p))
     run, info = stitch(runs)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from twinsync.config import ConfigError, RunConfig
 from twinsync.services import cli_args as ca
-from twinsync.services.launcher import MAX_RESTARTS, RESTART_POLICIES
+from twinsync.services.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
 
 
@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
             proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
-                                    segments=True)
+                                    segments=True,
+                                    peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
         how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach

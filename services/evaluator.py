@@ -175,6 +175,9 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         t, r, y, u, off, y_twin, alarm = tally.arrays()
         if len(t) == 0:
             print("evaluator: no aligned samples to score", file=sys.stderr)
+            if args.segments and path.name != Path(args.log or path).name:  # a later segment: the run goes on
+                sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+                return INCOMPLETE_EXIT
             return 1
         result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost + outages.lost,
                             complete=complete, samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)

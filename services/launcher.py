@@ -36,6 +36,8 @@ CLOUD = ("proxy", "twin", "evaluator")  # the services a restart policy applies 
 RESTART_POLICIES = ("on-failure", "never")
 MAX_RESTARTS = 3  # per service and run
 RESTART_BACKOFF_S = 0.5  # s between a cloud service's end and its restart
+RESTART_PEER_GRACE_S = 30.0  # s a service waits for a peer that is gone, under --restart on-failure (a restart
+#                              takes seconds on a busy host: Python and its imports)
 BAD_INPUT_EXIT = 2
 
 
@@ -157,24 +159,31 @@ class Launcher:
                 self.left_down[name] = code
         return False
 
-    def wait(self, timeout_s: float | None = None) -> dict[str, int | None]:
-        """Wait until every child ended or one failed (then stop the rest); return exit codes."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            codes = {n: c.proc.poll() for n, c in self.children.items()}
-            if self.restart is not None:
-                if self._policy(codes):
-                    self.stop()
-                    break
-                if all(v is not None for v in codes.values()) and not self._due:
-                    break
-            elif all(v is not None for v in codes.values()):
-                break
-            elif any(v not in (None, 0) for v in codes.values()):
-                failed = [n for n, v in codes.items() if v not in (None, 0)]
-                print(f"launcher: {', '.join(failed)} exited with an error; stopping the others", flush=True)
+    def poll(self) -> bool:
+        """One look at the children (the restart policy applied): True when the run is over (every child
+        ended and none waits for a restart, or -- with a policy -- the plant died, when the rest are stopped;
+        without one, a child failed, when the rest are stopped)."""
+        codes = {n: c.proc.poll() for n, c in self.children.items()}
+        if self.restart is not None:
+            if self._policy(codes):
                 self.stop()
-                break
+                return True
+            return all(v is not None for v in codes.values()) and not self._due
+        if all(v is not None for v in codes.values()):
+            return True
+        if any(v not in (None, 0) for v in codes.values()):
+            failed = [n for n, v in codes.items() if v not in (None, 0)]
+            print(f"launcher: {', '.join(failed)} exited with an error; stopping the others", flush=True)
+            self.stop()
+            return True
+        return False
+
+    def wait(self, timeout_s: float | None = None) -> dict[str, int | None]:
+        """Wait until every child ended or one failed (then stop the rest; with a restart policy: restart or
+        leave down a cloud service, stop the rest when the plant died); return exit codes (each service's last
+        run's)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not self.poll():
             if deadline is not None and time.monotonic() > deadline:
                 print("launcher: run timed out; stopping everything", flush=True)
                 self.stop()
@@ -268,13 +277,15 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
-                     segments: bool = False) -> dict[str, list[str]]:
+                     segments: bool = False, peer_grace: float | None = None) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
     ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``segments``: a restarted evaluator
-    writes the log's next segment instead of overwriting it."""
+    writes the log's next segment instead of overwriting it; ``peer_grace`` (s): how long a service waits for
+    a peer it needs that is gone (longer than a restart takes, under a restart policy)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
-    run = ["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
+    run = (["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
+           + (["--peer-grace", str(peer_grace)] if peer_grace is not None else []))
     own = {
         "plant": [],
         "proxy": [],

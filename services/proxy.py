@@ -29,7 +29,6 @@ from twinsync.netem import profile_names, requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
-    PEER_GRACE_S,
     Retained,
     ServiceParser,
     Shell,
@@ -115,7 +114,7 @@ def body(sh: Shell) -> int:
     started = late_start = False
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     while True:
-        if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
             return peer_gone("proxy", "evaluator", gone)
         while (c := control_q.next()) is not None:  # control first: start (a faster replay scales delays) and done
             msg = sh.decode(c[0], c[1], Control)

@@ -52,6 +52,9 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh JSON5 config file (default: $ZENOH_CONFIG, else loopback peer, scouting off)")
     g.add_argument("--ready-timeout", type=float, default=30.0,
                    help="seconds to wait for the other services before naming the missing ones (default 30)")
+    g.add_argument("--peer-grace", type=float, default=PEER_GRACE_S, metavar="S",
+                   help=f"seconds a peer this service needs may be gone before it ends, the run incomplete (default "
+                        f"{PEER_GRACE_S:g}; `twinsync up --restart on-failure` gives more, time for a restart)")
 
 
 class Interrupts:
@@ -224,10 +227,10 @@ class Shell:
 
     def wait_done(self, ctl: queue.Queue, timeout_s: float, evaluator: PeerWatch | None = None) -> bool:
         """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close), at most
-        ``timeout_s``, or (``evaluator`` watched) until its liveliness has been gone for :data:`PEER_GRACE_S`."""
+        ``timeout_s``, or (``evaluator`` watched) until its liveliness has been gone for ``--peer-grace`` s."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if evaluator is not None and (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+            if evaluator is not None and (gone := evaluator.gone_for()) is not None and gone > self.args.peer_grace:
                 print(f"{self.name}: no 'done': the evaluator is gone (no liveliness for {gone:.1f} s); the run is "
                       "incomplete", file=sys.stderr, flush=True)
                 return False

@@ -23,7 +23,6 @@ from twinsync.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
-    PEER_GRACE_S,
     Retained,
     ServiceParser,
     Shell,
@@ -76,7 +75,7 @@ def body(sh: Shell) -> int:
                   f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
 
     while True:
-        if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
             return peer_gone("twin", "evaluator", gone)
         while (c := control.next()) is not None:
             msg = sh.decode(c[0], c[1], Control)

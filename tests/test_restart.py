@@ -1,0 +1,206 @@
+"""Crash and restart (issue 11 item 4): the pure cores (outage windows, gaps, segment names, a twin rejoining)
+and real processes killed with SIGKILL mid-run under the launcher's restart policy. Real-time runs can be slowed
+by a busy host: the system tests assert on counts, segments, exit codes and flags, never on timing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from tests.system import SERVICES, argv_for, in_fresh_namespace, twinsync, wait_scored
+from twinsync.config import RunConfig
+from twinsync.mcap_log import read_log
+from twinsync.nodes import LockstepClock, RealtimeClock, TwinNode
+from twinsync.nodes.outage import KWindows, OutageTracker
+from twinsync.recovery import gaps
+from twinsync.segments import next_segment, segment_path, segments_of
+from twinsync.services.launcher import RESTART_PEER_GRACE_S, Launcher, mesh_flags
+
+
+# ------------------------------------------------------------------------------------------- pure cores
+def test_kwindows_keeps_runs_of_indices_and_splits_them():
+    w = KWindows()
+    for k in [5, 3, 4, 9, 10, 6]:
+        assert w.add(k)
+    assert not w.add(4)
+    assert w.windows() == [(3, 6), (9, 10)] and len(w) == 6
+    assert w.discard(4) and not w.discard(4) and 4 not in w and 5 in w
+    assert w.windows() == [(3, 3), (5, 6), (9, 10)]
+    assert w.summary(0.01)[1] == {"first_k": 5, "last_k": 6, "samples": 2, "from_s": 0.05, "to_s": 0.06,
+                                  "seconds": 0.02}
+
+
+def test_outage_tracker_counts_uplink_samples_no_proxy_drew_a_fate_for():
+    tr = OutageTracker(horizon=10)
+    for k in range(100):
+        tr.uplink(k)
+        if not 40 <= k < 60:  # the proxy was down for samples 40..59
+            tr.link(k)
+    tr.link(99)
+    assert tr.unfated.windows() == [(40, 59)] and tr.lost == 20
+    tr.link(45)  # a late link event takes its sample back
+    assert tr.unfated.windows() == [(40, 44), (46, 59)]
+    tr.uplink(100)  # the end: what waits is unfated
+    tr.settle(final=True)
+    assert tr.lost == 20 and tr.unfated.windows()[-1] == (100, 100)
+
+
+def test_gaps_and_segment_names(tmp_path):
+    assert gaps(np.array([0, 1, 2, 7, 8, 12])) == [(3, 6), (9, 11)] and gaps(np.array([4])) == []
+    base = tmp_path / "x.mcap"
+    assert next_segment(base) == base
+    base.write_bytes(b"")
+    assert next_segment(base) == tmp_path / "x.seg1.mcap"
+    segment_path(base, 1).write_bytes(b"")
+    assert next_segment(base) == tmp_path / "x.seg2.mcap"
+    assert segments_of(base) == [base, tmp_path / "x.seg1.mcap"]
+    assert segments_of(tmp_path / "x.seg1.mcap") == [tmp_path / "x.seg1.mcap"]  # a segment alone
+
+
+def test_realtime_clock_says_where_a_late_node_joins():
+    c = RealtimeClock(t0_ns=1_000_000_000, period_s=0.01)
+    assert c.tick_at(0) == 0 and c.sample_at(0) == -1
+    assert c.tick_at(1_000_000_000 + 250_000_000) == 25  # tick 24 was due at 245 ms, tick 25 at 255 ms
+    assert c.sample_at(1_000_000_000 + 250_000_000) == 25
+
+
+def test_a_resumed_twin_starts_at_its_tick_and_flags_stale_output(model_seed0):
+    from twinsync.health import SyncMonitor
+    from twinsync.twins import TwinContext, make_twin
+    from twinsync.wire import Delivered
+
+    cfg = RunConfig(clock="lockstep")
+    ctx = TwinContext.of_run(cfg, model_seed0)
+    node = TwinNode(make_twin("kalman", ctx), LockstepClock(0.01), 64, SyncMonitor.of_context(ctx), stale_after=5)
+    node.start(1000)
+    node.resume(500)
+    assert node.k == node.first_k == 500
+    ticks = node.on_frame(500, [Delivered(500, 5.0, 0.0, 0.4, 0, 0)])
+    assert [t.k for t in ticks] == [500] and node.newest == 500  # packet taken: not "future"
+    stale = [node.on_frame(k, []) for k in range(501, 510)]
+    assert [t[0].stale for t in stale] == [False] * 5 + [True] * 4  # no packet for more than 5 ticks
+    assert node.on_frame(510, [Delivered(510, 5.1, 0.0, 0.4, 0, 0)])[0].stale is False
+
+
+# ------------------------------------------------------------------------------------------- real processes
+def _start(tmp_path, model_file, cfg, restart, extra=None):
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False, restart=restart, backoff_s=0.2)
+    log = tmp_path / "run.mcap"
+    for name in SERVICES:  # a peer's restart takes seconds on a busy host: as `twinsync up` does, wait longer
+        launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=mesh,
+                                      extra=["--peer-grace", str(RESTART_PEER_GRACE_S), *(extra or {}).get(name, [])]))
+    return launcher, log
+
+
+def _wait_line(child, needle, timeout_s=60.0, launcher=None):
+    """Wait for a line of ``child`` holding ``needle`` (``launcher``: applying its restart policy meanwhile)."""
+    deadline = time.monotonic() + timeout_s
+    while not any(needle in ln for ln in child.lines):
+        assert time.monotonic() < deadline, f"no {needle!r} from the {child.name}: {child.lines[-5:]}"
+        if launcher is not None:
+            assert not launcher.poll(), launcher.events
+        time.sleep(0.05)
+
+
+def _realtime(duration):
+    return in_fresh_namespace(RunConfig(clock="realtime", seed=2).with_overrides({"scenario.duration_s": duration}))
+
+
+def test_killed_twin_and_proxy_are_restarted_the_plant_keeps_its_count(tmp_path, model_file):
+    """kill -9 the twin, then the proxy, mid-run: the launcher restarts each; the plant sends every sample;
+    the twin rejoins and its samples resume; the proxy's outage is counted as loss with its window; the twin
+    flagged its output stale meanwhile; the run is incomplete (the twin's gap): exit 3."""
+    cfg = _realtime(8.0)
+    launcher, log = _start(tmp_path, model_file, cfg, "on-failure", {"evaluator": ["--stall-timeout", "1"]})
+    try:
+        ev = launcher.children["evaluator"]
+        wait_scored(ev, 100)
+        os.kill(launcher.children["twin"].proc.pid, signal.SIGKILL)
+        _wait_line(launcher.children["twin"], "joined the run under way", launcher=launcher)
+        before = len(launcher.children["proxy"].lines)
+        os.kill(launcher.children["proxy"].proc.pid, signal.SIGKILL)
+        codes = launcher.wait(120)
+    finally:
+        launcher.stop()
+    out = "".join(ev.lines)
+    assert codes["plant"] == 0, codes
+    assert launcher.children["twin"].restarts == 1 and launcher.children["proxy"].restarts == 1, launcher.events
+    assert launcher.children["twin"].exits == [-signal.SIGKILL] and launcher.children["proxy"].exits == [-9]
+    assert any("joined the run under way" in ln for ln in launcher.children["proxy"].lines[before:])
+    assert codes["evaluator"] == 3 and codes["twin"] == 0 and codes["proxy"] == 0, (codes, out[-2000:])
+    data = read_log(str(log))
+    n = cfg.n_samples
+    assert data.counts["/plant/truth"] == n and data.counts["/plant/uplink"] == n  # the plant never stopped
+    twin_ks = [o["k"] for _, _, o in data.messages("/twin")]
+    assert twin_ks[-1] == n - 1 and len(twin_ks) < n  # resumed to the end, with a gap
+    result = json.loads(data.metadata["summary"]["json"])
+    assert len(result["twin_gaps"]) == 1, result["twin_gaps"]
+    assert result["packets_unfated"] > 0 and result["outages"], result.get("outages")
+    w = result["outages"][0]
+    assert w["samples"] == w["last_k"] - w["first_k"] + 1 and w["seconds"] > 0
+    assert result["packets_lost"] >= result["packets_unfated"]
+    stale = [o["k"] for _, _, o in data.messages("/twin") if o.get("stale")]
+    assert stale and any(w["first_k"] <= k <= w["last_k"] + 60 for k in stale)  # stale during the outage
+    assert result["twin_stale"]["samples"] == len(stale)
+
+
+def test_killed_evaluator_appends_a_segment_and_report_stitches_them(tmp_path, model_file):
+    """kill -9 the evaluator: the restarted one writes run.seg1.mcap (the first is kept, cut short); `report`
+    stitches both, counting the segments and the gap between them."""
+    cfg = _realtime(12.0)  # long enough for a restart on a busy host (Python and its imports take seconds)
+    extra = {"evaluator": ["--stall-timeout", "1", "--segments"]}
+    launcher, log = _start(tmp_path, model_file, cfg, "on-failure", extra)
+    try:
+        wait_scored(launcher.children["evaluator"], 100)
+        size = log.stat().st_size
+        os.kill(launcher.children["evaluator"].proc.pid, signal.SIGKILL)
+        codes = launcher.wait(120)
+    finally:
+        launcher.stop()
+    assert codes["plant"] == 0 and launcher.children["evaluator"].restarts == 1, (codes, launcher.events)
+    seg = tmp_path / "run.seg1.mcap"
+    assert seg.exists() and log.stat().st_size >= size  # nothing overwritten
+    assert codes["evaluator"] == 3  # the second segment alone is incomplete
+    r = twinsync("report", str(log), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    s = res["segments"]
+    assert s["count"] == 2 and s["recovered"] == [str(log)] and s["paths"] == [str(log), str(seg)]
+    n = cfg.n_samples
+    held = n - sum(g["samples"] for g in s["gaps"])
+    assert res["samples"] <= held and res["samples"] > read_log(str(seg)).counts["/error"]
+    assert "stitched from 2 segments" in r.stderr
+
+
+def test_restart_never_leaves_the_service_down_and_the_plant_completes(tmp_path, model_file):
+    cfg = _realtime(4.0)
+    launcher, log = _start(tmp_path, model_file, cfg, "never", {"evaluator": ["--stall-timeout", "1"]})
+    try:
+        wait_scored(launcher.children["evaluator"], 50)
+        os.kill(launcher.children["twin"].proc.pid, signal.SIGKILL)
+        codes = launcher.wait(120)
+    finally:
+        launcher.stop()
+    said = [e for e in launcher.events if "twin" in e]
+    assert len(said) == 1 and "leaving it down (--restart never)" in said[0], launcher.events
+    assert codes["plant"] == 0 and codes["evaluator"] == 3 and launcher.left_down == {"twin": -9}, codes
+    assert read_log(str(log)).counts["/plant/truth"] == cfg.n_samples
+
+
+def test_up_refuses_an_existing_log(tmp_path):
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"old")
+    r = twinsync("up", "--log", str(log), "--duration", "1", "--restart", "never")
+    assert r.returncode == 2 and "never overwritten" in r.stderr and "Traceback" not in r.stderr
+    assert log.read_bytes() == b"old"
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
