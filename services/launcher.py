@@ -11,7 +11,8 @@ child fails. ``"on-failure"`` restarts a cloud service (proxy, twin, evaluator) 
 killed, with the same argv, after a short back-off and at most ``max_restarts`` times; ``"never"`` leaves it
 down and says so in one line. Under either policy the plant is never stopped for a cloud service; a plant that
 dies ends the run (said in one line, the others are stopped). A child that ended with exit 2 (bad input: it
-would fail the same way again) is not restarted.
+would fail the same way again) is not restarted; nor is one that ended with exit 3 (it ended by itself, saying
+the run is incomplete: e.g. a peer it needs stayed gone).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 
 from twinsync.config import RunConfig
 from twinsync.services.progress import Progress
+from twinsync.services.runtime import INCOMPLETE_EXIT
 from twinsync.zenoh_session import Mesh, loopback_mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
@@ -139,8 +141,8 @@ class Launcher:
                 self._respawn(child)
                 codes[name] = None
         for name, code in codes.items():
-            if code in (None, 0) or name in self._due or name in self.left_down:
-                continue
+            if code in (None, 0, INCOMPLETE_EXIT) or name in self._due or name in self.left_down:
+                continue  # running, done, or ended by itself saying the run is incomplete (e.g. a peer is gone)
             child = self.children[name]
             plant = self.children.get("plant")
             if name not in CLOUD:
