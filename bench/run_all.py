@@ -33,6 +33,7 @@ SCRIPTS = {
     "bench_wire.py": ([], []),
     "bench_twins.py": ([], ["--repeat", "1"]),
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
+    "bench_restart.py": ([], ["--duration", "25"]),
 }
 
 
@@ -91,7 +92,20 @@ def headline(runs: dict) -> dict:
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
+        "restart": _restart(runs.get("bench_restart.py", {})),
     }
+
+
+def _restart(r: dict) -> dict | None:
+    """Re-sync per restarted cloud service in a real-time run (bench_restart): twin gap and re-sync (s), proxy
+    outage and the twin's re-sync after it (s), the evaluator's gap between log segments (s)."""
+    if not r:
+        return None
+    return {"twin_gap_s": dig(r, "twin", "gap_s"), "twin_resync_s": dig(r, "twin", "resync_true_s"),
+            "twin_resync_own_health_s": dig(r, "twin", "resync_own_health_s"),
+            "proxy_outage_s": dig(r, "proxy", "outage_s"), "twin_resync_after_outage_s": dig(r, "proxy",
+                                                                                             "twin_resync_after_s"),
+            "evaluator_segments": dig(r, "evaluator", "segments"), "evaluator_gap_s": dig(r, "evaluator", "gap_s")}
 
 
 def _fidelity_latency(runs: dict) -> dict | None:
@@ -141,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         "wire_decode_us": "old = the hand-written codec",
         "monte_carlo_runs_per_s": "",
         "fleet_max_n_100hz": "",
+        "restart": "kill -9 each cloud service once in a real-time run",
     }
     for key, peer in peers.items():
         rows.append((key, _fmt(head[key]), peer))

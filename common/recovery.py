@@ -34,12 +34,12 @@ def resync_after(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, t_from: float
 
 
 def recovery(k: np.ndarray, t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
-             outages: list[dict]) -> dict:
+             outages: list[dict], twin_gaps: list[tuple[int, int]] | None = None) -> dict:
     """The run's recovery figures: ``twin_gaps`` (the twin was down: its output missing from first_k to last_k,
-    then its re-sync time after it came back) and ``outages`` (each proxy outage window with the twin's re-sync
-    time after it), both as lists of dicts."""
+    then its re-sync time after it came back; default: the gaps of the aligned ``k``) and ``outages`` (each
+    proxy outage window with the twin's re-sync time after it), both as lists of dicts."""
     out_gaps = []
-    for a, b in gaps(k):
+    for a, b in gaps(k) if twin_gaps is None else twin_gaps:
         back = (b + 1) * Ts
         out_gaps.append({"first_k": a, "last_k": b, "seconds": (b - a + 1) * Ts,
                          "resync_s": resync_after(t, r, y_twin, back)})

@@ -18,6 +18,7 @@ import numpy as np
 
 from twinsync.mcap_log import LogError, recover
 from twinsync.nodes.outage import KWindows
+from twinsync.recovery import recovery
 from twinsync.run_log import RunData, load_run
 
 _SEGMENT = re.compile(r"^(?P<stem>.+)\.seg(?P<i>[1-9]\d*)$")
@@ -63,18 +64,20 @@ class Segment:
     links: dict[int, bool]  # k -> lost, from /link
     uplinks: set[int]  # k of /plant/uplink
     truth: set[int]  # k of /plant/truth
+    twin: set[int]  # k of /twin
 
     @classmethod
     def of(cls, run: RunData) -> Segment:
         return cls(run, {k: bool(o.get("lost")) for k, o in _by_k(run, "/link").items()},
-                   set(_by_k(run, "/plant/uplink")), set(_by_k(run, "/plant/truth")))
+                   set(_by_k(run, "/plant/uplink")), set(_by_k(run, "/plant/truth")), set(_by_k(run, "/twin")))
 
 
 def stitch(segments: list[Segment]) -> tuple[RunData, dict]:
     """One run from its segments' (in order): the aligned arrays over the union of their samples (the first
     segment's value of a sample wins), link losses counted once per k, uplink samples that no proxy drew a fate
     for counted as lost; and the stitching figures: ``{"count", "paths", "gaps": [{"first_k", "last_k",
-    "samples", "from_s", "to_s", "seconds"}], "unfated": [...]}``."""
+    "samples", "from_s", "to_s", "seconds"}], "recovery": {"twin_gaps", "outages"}}`` (twinsync.recovery: the
+    twin's gaps and the proxy's outages, each with the twin's re-sync time after it)."""
     runs = [seg.run for seg in segments]
     first = runs[0]
     Ts = first.meta.config.plant.Ts
@@ -92,7 +95,9 @@ def stitch(segments: list[Segment]) -> tuple[RunData, dict]:
     links: dict[int, bool] = {}
     uplinks: set[int] = set()
     truth: set[int] = set()
+    twin: set[int] = set()
     for seg in segments:
+        twin |= seg.twin
         for k, lost_k in seg.links.items():
             links.setdefault(k, lost_k)
         uplinks |= seg.uplinks
@@ -111,8 +116,11 @@ def stitch(segments: list[Segment]) -> tuple[RunData, dict]:
     run = replace(first, k=ks, t=col(0), r=col(1), y=col(2), u=col(3), off_beam=col(4, bool), y_twin=col(5),
                   alarm=col(6, bool), net_changes=changes, packets_lost=lost, expected=expected,
                   ended=any(r.ended for r in runs), missing=sum(r.missing for r in runs))
+    no_twin = KWindows()  # the twin was down: truth logged, no twin output
+    for k in sorted(truth - twin):
+        no_twin.add(k)
     info = {"count": len(runs), "paths": [r.path for r in runs], "gaps": missing.summary(Ts),
-            "unfated": unfated.summary(Ts)}
+            "recovery": recovery(ks, run.t, run.r, run.y_twin, Ts, unfated.summary(Ts), no_twin.windows())}
     return run, info
 
 
