@@ -56,9 +56,10 @@ def _until(launcher: Launcher, cond, timeout_s: float = 120.0) -> None:
 
 
 def measure(duration_s: float, kills: tuple[float, float, float], seed: int = 0) -> dict:
+    """One real-time run of ``duration_s``; kill -9 the twin, the proxy and the evaluator at ``kills`` (s after
+    the run went live; each once the previous service is back)."""
     cfg = RunConfig(clock="realtime", seed=seed, namespace=f"b{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": duration_s})
-    n = cfg.n_samples
     with tempfile.TemporaryDirectory(prefix="bench-restart-") as tmp:
         tmp = Path(tmp)
         model = tmp / "model.json"
@@ -70,17 +71,17 @@ def measure(duration_s: float, kills: tuple[float, float, float], seed: int = 0)
         load_before = os.getloadavg()[0]
         for name, argv in commands.items():
             launcher.start(name, [*argv, *(["--stall-timeout", "2"] if name == "evaluator" else [])])
-        killed_at = {}
         try:
-            for name, frac in zip(("twin", "proxy", "evaluator"), kills, strict=True):
-                ev = launcher.children["evaluator"]
-                _until(launcher, lambda ev=ev, frac=frac: _scored(ev) >= frac * n)
+            ev = launcher.children["evaluator"]
+            _until(launcher, lambda: _scored(ev) > 0)
+            live = time.monotonic()  # about t0 of the run
+            for name, at in zip(("twin", "proxy", "evaluator"), kills, strict=True):
+                _until(launcher, lambda at=at: time.monotonic() - live >= at)
                 if name != "twin":  # the previous restart is back (its join line) before the next kill
                     prev = {"proxy": "twin", "evaluator": "proxy"}[name]
                     _until(launcher, lambda p=prev: any("joined the run under way" in ln
                                                         for ln in launcher.children[p].lines))
-                progress(f"kill -9 the {name} at about sample {int(frac * n)}")
-                killed_at[name] = time.monotonic()
+                progress(f"kill -9 the {name} about {time.monotonic() - live:.1f} s into the run")
                 os.kill(launcher.children[name].proc.pid, signal.SIGKILL)
             codes = launcher.wait(duration_s + 120)
         finally:
@@ -97,7 +98,7 @@ def measure(duration_s: float, kills: tuple[float, float, float], seed: int = 0)
     outage = rec["outages"][0] if rec["outages"] else None
     ev_gap = seg["gaps"] if seg else []
     return {
-        "duration_s": duration_s, "samples": n, "codes": codes, "restarts": {c.name: c.restarts for c in
+        "duration_s": duration_s, "samples": cfg.n_samples, "codes": codes, "restarts": {c.name: c.restarts for c in
                                                                               launcher.children.values()},
         "launcher_events": launcher.events,
         "twin": None if twin_gap is None else {"gap_s": twin_gap["seconds"], "resync_true_s": twin_gap["resync_s"],
@@ -117,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=40.0, help="s of the real-time run (default 40)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    out = {"host": host(), **measure(args.duration, (0.15, 0.4, 0.65))}
+    kills = tuple(args.duration * f for f in (0.125, 0.375, 0.625))  # 40 s: at 5, 15 and 25 s
+    out = {"host": host(), "kill_at_s": kills, **measure(args.duration, kills)}
     if args.json:
         print(json.dumps(out, indent=2, default=str))
     else:

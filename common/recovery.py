@@ -23,10 +23,12 @@ def gaps(ks: np.ndarray) -> list[tuple[int, int]]:
     return [(int(ks[i]) + 1, int(ks[i + 1]) - 1) for i in jumps]
 
 
-def resync_after(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, t_from: float) -> float | None:
-    """Seconds from ``t_from`` until the twin is in sync for good (module docstring), on the samples from then."""
+def resync_after(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, t_from: float,
+                 t_until: float | None = None) -> float | None:
+    """Seconds from ``t_from`` until the twin is in sync for good (module docstring), on the samples from then
+    (until ``t_until``, the next incident, if given)."""
     t = np.asarray(t, float)
-    sel = t >= t_from
+    sel = (t >= t_from) & (t < t_until) if t_until is not None else t >= t_from
     if not sel.any():
         return None
     r_sel = np.asarray(r, float)[sel]
@@ -34,14 +36,20 @@ def resync_after(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, t_from: float
 
 
 def recovery(k: np.ndarray, t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
-             outages: list[dict], twin_gaps: list[tuple[int, int]] | None = None) -> dict:
+             outages: list[dict], twin_gaps: list[tuple[int, int]] | None = None,
+             other_starts: list[int] = ()) -> dict:
     """The run's recovery figures: ``twin_gaps`` (the twin was down: its output missing from first_k to last_k,
     then its re-sync time after it came back; default: the gaps of the aligned ``k``) and ``outages`` (each
-    proxy outage window with the twin's re-sync time after it), both as lists of dicts."""
-    out_gaps = []
-    for a, b in gaps(k) if twin_gaps is None else twin_gaps:
-        back = (b + 1) * Ts
-        out_gaps.append({"first_k": a, "last_k": b, "seconds": (b - a + 1) * Ts,
-                         "resync_s": resync_after(t, r, y_twin, back)})
-    out_outages = [{**w, "resync_s": resync_after(t, r, y_twin, (w["last_k"] + 1) * Ts)} for w in outages]
+    proxy outage window with the twin's re-sync time after it), both as lists of dicts. Each re-sync is
+    measured up to the next incident (a gap, an outage, or one of ``other_starts``: k where e.g. the log has a
+    gap), so a later one does not hide it."""
+    spans = gaps(k) if twin_gaps is None else list(twin_gaps)
+    starts = sorted({a for a, _ in spans} | {w["first_k"] for w in outages} | set(other_starts))
+
+    def resync(last_k: int) -> float | None:
+        nxt = next((s for s in starts if s > last_k), None)
+        return resync_after(t, r, y_twin, (last_k + 1) * Ts, None if nxt is None else nxt * Ts)
+
+    out_gaps = [{"first_k": a, "last_k": b, "seconds": (b - a + 1) * Ts, "resync_s": resync(b)} for a, b in spans]
+    out_outages = [{**w, "resync_s": resync(w["last_k"])} for w in outages]
     return {"twin_gaps": out_gaps, "outages": out_outages}

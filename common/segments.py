@@ -120,7 +120,9 @@ def stitch(segments: list[Segment]) -> tuple[RunData, dict]:
     for k in sorted(truth - twin):
         no_twin.add(k)
     info = {"count": len(runs), "paths": [r.path for r in runs], "gaps": missing.summary(Ts),
-            "recovery": recovery(ks, run.t, run.r, run.y_twin, Ts, unfated.summary(Ts), no_twin.windows())}
+            "recovery": recovery(ks, run.t, run.r, run.y_twin, Ts, unfated.summary(Ts),
+                                 [w for w in no_twin.windows() if w[0] not in missing],
+                                 [a for a, _ in missing.windows()])}
     return run, info
 
 

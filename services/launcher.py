@@ -122,7 +122,8 @@ class Launcher:
         if self.progress is not None:
             self.progress.print(text + "\n")
         else:
-            print(text, flush=True)
+            self.out.write(text + "\n")
+            self.out.flush()
 
     def _respawn(self, child: Child) -> None:
         """Start a child again with its argv (the output keeps going to the same lines)."""

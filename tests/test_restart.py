@@ -88,6 +88,49 @@ def test_a_resumed_twin_starts_at_its_tick_and_flags_stale_output(model_seed0):
     assert node.on_frame(510, [Delivered(510, 5.1, 0.0, 0.4, 0, 0)])[0].stale is False
 
 
+def test_recovery_measures_each_resync_up_to_the_next_incident():
+    from twinsync.recovery import recovery
+
+    Ts = 0.01
+    k = np.array([*range(0, 100), *range(150, 1000)])  # the twin was down for samples 100..149
+    t = k * Ts
+    r = np.full(len(k), 0.5)
+    y_twin = r.copy()
+    y_twin[(k >= 150) & (k < 160)] += 0.2  # back at 150, off for 0.1 s
+    y_twin[(k >= 850) & (k < 860)] += 0.2  # after an outage at 600..649, off again late in the run
+    out = recovery(k, t, r, y_twin, Ts, [{"first_k": 600, "last_k": 649}])
+    g = out["twin_gaps"][0]
+    assert (g["first_k"], g["last_k"]) == (100, 149) and g["seconds"] == pytest.approx(0.5)
+    # measured up to the outage, so the late disturbance does not hide it: in sync once the 1 s RMS is
+    assert g["resync_s"] == pytest.approx(1.1, abs=0.02)
+    assert out["outages"][0]["resync_s"] is None  # out of band within the run's last second: not for good
+
+
+def test_launcher_restarts_up_to_the_cap_never_a_bad_input_and_never_the_plant(tmp_path):
+    py = sys.executable
+    flaky = tmp_path / "count.txt"
+    launcher = Launcher(colour=False, restart="on-failure", max_restarts=2, backoff_s=0.0, out=open(os.devnull, "w"))
+    launcher.start("plant", [py, "-c", "import time; time.sleep(60)"])
+    launcher.start("twin", [py, "-c", f"open({str(flaky)!r}, 'a').write('x'); raise SystemExit(1)"])
+    launcher.start("proxy", [py, "-c", "raise SystemExit(2)"])
+    launcher.start("evaluator", [py, "-c", "raise SystemExit(3)"])
+    deadline = time.monotonic() + 60
+    while len(launcher.left_down) < 2 or launcher.children["evaluator"].proc.poll() is None:
+        assert not launcher.poll() and time.monotonic() < deadline, launcher.events  # the plant runs on
+        time.sleep(0.02)
+    assert launcher.children["plant"].proc.poll() is None  # never stopped for a cloud service
+    launcher.stop()
+    codes = {n: c.proc.poll() for n, c in launcher.children.items()}
+    assert codes == {"plant": -signal.SIGTERM, "twin": 1, "proxy": 2, "evaluator": 3}, codes
+    assert flaky.read_text() == "xxx" and launcher.children["twin"].restarts == 2  # ran 3 times: 2 restarts
+    assert launcher.left_down == {"twin": 1, "proxy": 2}  # the evaluator ended by itself (incomplete)
+    assert sum("leaving it down" in e for e in launcher.events) == 2, launcher.events
+    dead = Launcher(colour=False, restart="on-failure", out=open(os.devnull, "w"))
+    dead.start("plant", [py, "-c", "raise SystemExit(1)"])
+    dead.start("twin", [py, "-c", "import time; time.sleep(60)"])
+    assert dead.wait(60)["twin"] is not None and "the plant exited with exit 1; the run ends" in dead.events[0]
+
+
 # ------------------------------------------------------------------------------------------- real processes
 def _start(tmp_path, model_file, cfg, restart, extra=None):
     mesh = mesh_flags(SERVICES)
