@@ -112,6 +112,7 @@ def body(sh: Shell) -> int:
     print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
     started = late_start = False
+    run_n = 0  # the run's samples (from the start)
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     while True:
         if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
@@ -125,6 +126,7 @@ def body(sh: Shell) -> int:
                     sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 started = True
+                run_n = int(msg.body["n"])
                 control_q.take(c[1])
                 late_start = control_q.was_retained(c)
                 if realtime:
@@ -140,7 +142,7 @@ def body(sh: Shell) -> int:
         item = get(uplink, timeout)
         control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
         if item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
-            if late_start and not realtime and node.newest < 0 < s.k:
+            if late_start and not realtime and node.newest < 0 < s.k < run_n:  # never beyond the run
                 node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
                 print(f"proxy: joined the run under way at sample {s.k}", flush=True)
             sent = node.on_uplink(s, item[2] if realtime else s.k)

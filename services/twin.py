@@ -107,7 +107,8 @@ def body(sh: Shell) -> int:
             item = get(cloud, 0.1)
             if item is None or (frame := sh.decode(item[0], item[1], CloudFrame)) is None:
                 continue
-            if late_start and node.k == node.first_k == 0 and frame.tick is not None and frame.tick > 0:
+            if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
+                    and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
                 node.resume(frame.tick)  # lockstep, restarted: from the first frame on
                 joined_late = True
                 print(f"twin: joined the run under way at tick {node.k}", flush=True)
