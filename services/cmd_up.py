@@ -158,8 +158,9 @@ def run(args: argparse.Namespace) -> int:
     bad = {n: c for n, c in codes.items() if c != 0}
     restarted = {n: c.restarts for n, c in launcher.children.items() if c.restarts}
     if restarted:
-        ca.progress(f"up: restarted: {', '.join(f'{n} {k}x' for n, k in restarted.items())}; the evaluator's log "
-                    f"segments: `twinsync report {log}` stitches them")
+        segs = (f"; the evaluator's log is in segments: `twinsync report {log}` stitches them"
+                if "evaluator" in restarted else "")
+        ca.progress(f"up: restarted: {', '.join(f'{n} {k}x' for n, k in restarted.items())}{segs}")
     plant_code = codes.get("plant")
     if launcher.left_down and plant_code in (0, INCOMPLETE_EXIT):
         down = ", ".join(f"{n} ({c})" for n, c in launcher.left_down.items())
