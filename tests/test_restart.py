@@ -86,6 +86,14 @@ def test_a_resumed_twin_starts_at_its_tick_and_flags_stale_output(model_seed0):
     stale = [node.on_frame(k, []) for k in range(501, 510)]
     assert [t[0].stale for t in stale] == [False] * 5 + [True] * 4  # no packet for more than 5 ticks
     assert node.on_frame(510, [Delivered(510, 5.1, 0.0, 0.4, 0, 0)])[0].stale is False
+    from twinsync.twins import ARCHITECTURES
+
+    for arch in sorted(ARCHITECTURES):  # every architecture can join late: its packets are taken from there
+        node = TwinNode(make_twin(arch, ctx), LockstepClock(0.01), 64, SyncMonitor.of_context(ctx))
+        node.start(1000)
+        node.resume(300)
+        out = [node.on_frame(k, [Delivered(k, k * 0.01, 0.0, 0.4, 0, 0)])[0] for k in range(300, 320)]
+        assert node.received == 20 and all(np.isfinite(t.y) for t in out), arch
 
 
 def test_recovery_measures_each_resync_up_to_the_next_incident():
