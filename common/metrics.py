@@ -4,10 +4,15 @@ e_k = y_k - y'_k at equal sample times k, against a reference y (the plant's tru
 measurement). Settling time (the paper's definition): the first time after which |e| stays within 2 % of
 |y|; ``None`` ("never") if |e| is outside the band at any sample of the final second. The robust variant
 applies the same rule to the 1 s trailing moving RMS of e, so a single noise spike cannot set it.
+
+Every sum here runs left to right over the samples in k order (``np.cumsum`` is sequential, unlike ``np.sum``'s
+pairwise summation), so :mod:`twinsync.scoring`, which takes one sample at a time, computes the same floats bit
+for bit.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -28,6 +33,17 @@ class ErrorMetrics:
         return asdict(self)
 
 
+def running_sum(x: np.ndarray) -> float:
+    """The sum of x added left to right (what a running total gives, one value at a time); 0.0 if empty."""
+    return float(np.cumsum(x)[-1]) if len(x) else 0.0
+
+
+def window_samples(t: np.ndarray, window_s: float = SYNC_WINDOW_S) -> int:
+    """Samples in a trailing window of ``window_s`` (s), from the series' first period t[1] - t[0]."""
+    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    return max(1, round(window_s / Ts))
+
+
 def settling_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, band: float = SYNC_BAND,
                   final_window_s: float = SYNC_WINDOW_S) -> float | None:
     """First time after which |err| <= band*|ref| for good; None if violated within the final window."""
@@ -42,8 +58,9 @@ def settling_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, band: float =
 
 
 def moving_rms(x: np.ndarray, n: int) -> np.ndarray:
-    """Trailing moving RMS over n samples (shorter at the start)."""
-    c = np.concatenate([[0.0], np.cumsum(np.asarray(x, float) ** 2)])
+    """Trailing moving RMS over n samples (shorter at the start), from the running sum of x^2 (left to right)."""
+    x = np.asarray(x, float)
+    c = np.concatenate([[0.0], np.cumsum(x * x)])
     idx = np.arange(1, len(x) + 1)
     lo = np.maximum(idx - n, 0)
     return np.sqrt((c[idx] - c[lo]) / (idx - lo))
@@ -58,8 +75,7 @@ def resync_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, t_fault: float,
     after = t >= t_fault
     if not after.any():
         return None
-    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
-    rms = moving_rms(np.asarray(err, float), max(1, round(window_s / Ts)))
+    rms = moving_rms(np.asarray(err, float), window_samples(t, window_s))
     settled = settling_time(t[after], rms[after], np.asarray(ref, float)[after], band)
     return None if settled is None else settled - float(t_fault)
 
@@ -71,12 +87,11 @@ def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: flo
     e = np.asarray(ref, float) - np.asarray(twin, float)
     if len(e) == 0:
         raise ValueError("no aligned samples to score")
-    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
     late = e[t >= after_s]
-    n = max(1, round(window_s / Ts))
+    n = window_samples(t, window_s)
     return ErrorMetrics(
-        mean_abs=float(np.mean(np.abs(e))),
-        rms=float(np.sqrt(np.mean(e**2))),
+        mean_abs=running_sum(np.abs(e)) / len(e),
+        rms=math.sqrt(running_sum(e * e) / len(e)),
         max_abs_after=float(np.max(np.abs(late))) if len(late) else None,
         settling_time_s=settling_time(t, e, ref),
         settling_time_robust_s=settling_time(t, moving_rms(e, n), ref),
@@ -102,7 +117,7 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
     alarm = np.asarray(alarm, bool)
     edges = np.flatnonzero(alarm & ~np.concatenate([[False], alarm[:-1]]))
     Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
-    n = max(1, round(window_s / Ts))
+    n = window_samples(t, window_s)
     out_of_sync = moving_rms(e, n) > band * np.abs(ref)
     recent = np.concatenate([[0], np.cumsum(out_of_sync)])  # out-of-sync samples over the window up to each one
     idx = np.arange(1, len(t) + 1)

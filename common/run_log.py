@@ -20,6 +20,7 @@ identified model's JSON), ``versions`` (Python and packages), and ``summary`` (t
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,18 +179,29 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
                net_changes: list[tuple[int, str]] | None = None) -> dict:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one);
     ``alarm`` the twin's sync alarm per sample; ``net_changes`` the link's profiles as (first sample, label):
-    with a run-time change, ``link_periods`` gives the twin's error over each profile's span."""
-    from twinsync.experiment import first_fault_s, result_json, score  # scoring: imported when used
+    with a run-time change, ``link_periods`` gives the twin's error over each profile's span. The evaluator
+    computes the same, bit for bit, one sample at a time (:class:`twinsync.scoring.RunScore`)."""
+    from twinsync.experiment import first_fault_s, score  # scoring: imported when used
+    from twinsync.scoring import Scored
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
+    scored = Scored(len(t), sat, beam_report(t, off_beam), score(t, r, y, y_twin, first_fault_s(meta.config), alarm),
+                    link_periods(t, r, y_twin, meta.config.plant.Ts, net_changes or []))
+    return result_of(meta, model, arch, scored, packets_lost, complete, samples_expected)
+
+
+def result_of(meta: RunMeta, model: IdentifiedModel, arch: str, scored, packets_lost: int, complete: bool = True,
+              samples_expected: int | None = None) -> dict:
+    """The result object of a run from its scored figures (a :class:`twinsync.scoring.Scored`)."""
+    from twinsync.experiment import result_json
+
     out = result_json(
-        config=meta.config, model=model, samples=len(t), saturation_fraction=sat, beam=beam_report(t, off_beam),
-        packets_lost=packets_lost, metrics={arch: score(t, r, y, y_twin, first_fault_s(meta.config), alarm)},
-        complete=complete, samples_expected=samples_expected,
+        config=meta.config, model=model, samples=scored.samples, saturation_fraction=scored.saturation_fraction,
+        beam=scored.beam, packets_lost=packets_lost, metrics={arch: scored.metrics}, complete=complete,
+        samples_expected=samples_expected,
     )
-    periods = link_periods(t, r, y_twin, meta.config.plant.Ts, net_changes or [])
-    if len(periods) > 1:
-        out["link_periods"] = periods
+    if len(scored.link_periods) > 1:
+        out["link_periods"] = scored.link_periods
     return out
 
 
@@ -198,6 +210,8 @@ def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
     """The run split at each change of the link's profile: per span, its first sample and time, the profile's
     label, how many samples were scored in it and the twin's mean |e| and RMS against the truth (m). A later
     change for the same sample replaces an earlier one."""
+    from twinsync.metrics import running_sum
+
     starts: dict[int, str] = {}
     for k, label in sorted(changes, key=lambda c: c[0]):
         starts[int(k)] = label
@@ -209,9 +223,10 @@ def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
         k1 = bounds[i + 1] if i + 1 < len(bounds) else None
         sel = (ks >= k0) & (ks < k1) if k1 is not None else ks >= k0
         n = int(np.count_nonzero(sel))
+        es = e[sel]
         out.append({"from_k": k0, "from_s": k0 * Ts, "network": starts[k0], "samples": n,
-                    "mean_abs_error_true": float(np.mean(np.abs(e[sel]))) if n else None,
-                    "rms_error_true": float(np.sqrt(np.mean(e[sel] ** 2))) if n else None})
+                    "mean_abs_error_true": running_sum(np.abs(es)) / n if n else None,
+                    "rms_error_true": math.sqrt(running_sum(es * es) / n) if n else None})
     return out
 
 

@@ -1,0 +1,305 @@
+"""Streaming scoring: the metrics of :mod:`twinsync.metrics` (and the plant and link figures of a run's result)
+from one aligned sample at a time, in k order, with O(1) state -- running sums, a few times and flags, and one
+trailing window of n + 1 running sums for the 1 s moving RMS (n samples of ``SYNC_WINDOW_S``).
+
+The numbers are those of the batch functions bit for bit: every sum is the same left-to-right float sum (the
+batch takes ``np.cumsum``), and every rule is a comparison of the same floats (tests/test_scoring.py checks
+random and real series, sample by sample, against :func:`twinsync.experiment.score`).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from twinsync.metrics import SYNC_BAND, SYNC_WINDOW_S
+
+
+class Settling:
+    """The paper's settling rule over a stream of (t, v, ref): the first time after which |v| <= band |ref| for
+    good; None if it was outside the band at a sample of the final ``final_window_s`` (s) or never had a sample
+    (:func:`twinsync.metrics.settling_time`)."""
+
+    __slots__ = ("band", "final_window_s", "first_t", "last_t", "out_t", "after_out_t", "_prev_out")
+
+    def __init__(self, band: float = SYNC_BAND, final_window_s: float = SYNC_WINDOW_S) -> None:
+        self.band, self.final_window_s = band, final_window_s
+        self.first_t: float | None = None  # s, the first sample's time
+        self.last_t = 0.0  # s, the newest sample's time
+        self.out_t: float | None = None  # s, the last sample outside the band
+        self.after_out_t: float | None = None  # s, the sample right after it
+        self._prev_out = False
+
+    def add(self, t: float, v: float, ref: float) -> bool:
+        """Take one sample; whether it is outside the band."""
+        if self.first_t is None:
+            self.first_t = t
+        if self._prev_out:
+            self.after_out_t = t
+        out = abs(v) > self.band * abs(ref)
+        if out:
+            self.out_t = t
+        self._prev_out = out
+        self.last_t = t
+        return out
+
+    def value(self) -> float | None:
+        if self.first_t is None:
+            return None
+        if self.out_t is None:
+            return float(self.first_t)
+        if self.out_t > self.last_t - self.final_window_s:
+            return None
+        return float(self.after_out_t)
+
+
+class MovingRms:
+    """Trailing moving RMS over the last n samples (fewer at the start): the running sum of x^2 and the n + 1
+    newest values of it (:func:`twinsync.metrics.moving_rms`). ``n`` may be set after the first sample (a
+    series' window comes from its first period): one sample's RMS does not depend on it."""
+
+    __slots__ = ("_sums", "_total", "_count", "n")
+
+    def __init__(self, n: int | None = None) -> None:
+        self.n = n
+        self._sums: deque[float] = deque([0.0], maxlen=None if n is None else n + 1)
+        self._total = 0.0
+        self._count = 0
+
+    def set_window(self, n: int) -> None:
+        self.n = n
+        self._sums = deque(self._sums, maxlen=n + 1)
+
+    def add(self, x: float) -> float:
+        """Take one value; the RMS of the window ending at it."""
+        self._total += x * x
+        self._sums.append(self._total)
+        self._count += 1
+        span = self._count if self.n is None else min(self._count, self.n)
+        return math.sqrt((self._total - self._sums[0]) / span)
+
+
+@dataclass
+class ErrorStream:
+    """:class:`twinsync.metrics.ErrorMetrics` of e = ref - twin, one sample at a time (t must be fed with the
+    RMS window set once the second sample is in: :class:`TwinScore` does)."""
+
+    after_s: float = 25.0
+    n: int = 0
+    sum_abs: float = 0.0  # m, left to right
+    sum_sq: float = 0.0  # m^2, left to right
+    max_after: float | None = None  # m
+    settling: Settling = field(default_factory=Settling)
+    robust: Settling = field(default_factory=Settling)
+    rms: MovingRms = field(default_factory=MovingRms)
+
+    def add(self, t: float, ref: float, twin: float) -> tuple[float, float]:
+        """Take one sample; (e, the moving RMS of e up to it)."""
+        e = ref - twin
+        a = abs(e)
+        self.n += 1
+        self.sum_abs += a
+        self.sum_sq += e * e
+        if t >= self.after_s and (self.max_after is None or a > self.max_after):
+            self.max_after = a
+        self.settling.add(t, e, ref)
+        m = self.rms.add(e)
+        self.robust.add(t, m, ref)
+        return e, m
+
+    def metrics(self) -> dict:
+        """mean_abs, rms, max_abs_after, settling_time_s, settling_time_robust_s (as ErrorMetrics.as_dict)."""
+        if not self.n:
+            raise ValueError("no aligned samples to score")
+        return {"mean_abs": self.sum_abs / self.n, "rms": math.sqrt(self.sum_sq / self.n),
+                "max_abs_after": self.max_after, "settling_time_s": self.settling.value(),
+                "settling_time_robust_s": self.robust.value()}
+
+
+class AlarmStream:
+    """:func:`twinsync.metrics.alarm_metrics` one sample at a time: rising edges, edges raised while the twin
+    had been in sync over the whole window before (a run of n + 1 samples in sync), the time in such quiet, and
+    with a fault the alarm latency and when sync was lost."""
+
+    def __init__(self, t_fault: float | None, band: float = SYNC_BAND) -> None:
+        self.t_fault, self.band = t_fault, band
+        self.n: int | None = None  # the RMS window, samples
+        self.prev = False
+        self.edges = self.false = self.quiet = 0
+        self.in_sync_run = 0  # samples in sync up to the newest
+        self.seen_fault = False
+        self.up_at_fault = False
+        self.edge_after_t: float | None = None  # s, the first edge at or after the fault
+        self.lost_t: float | None = None  # s, the first sample out of sync at or after the fault
+
+    def add(self, t: float, rms: float, ref: float, alarm: bool) -> None:
+        edge = alarm and not self.prev
+        self.prev = alarm
+        out = rms > self.band * abs(ref)
+        self.in_sync_run = 0 if out else self.in_sync_run + 1
+        quiet = self.n is not None and self.in_sync_run >= self.n + 1
+        self.edges += edge
+        self.quiet += quiet
+        self.false += edge and quiet
+        if self.t_fault is not None and t >= self.t_fault:
+            if not self.seen_fault:
+                self.seen_fault, self.up_at_fault = True, alarm and not edge
+            if edge and self.edge_after_t is None:
+                self.edge_after_t = t
+            if out and self.lost_t is None:
+                self.lost_t = t
+
+    def metrics(self, Ts: float) -> dict:
+        hours = float(self.quiet) * Ts / 3600.0
+        out: dict = {"alarms_raised": self.edges, "false_alarms": self.false, "in_sync_hours": hours,
+                     "false_alarms_per_hour": self.false / hours if hours > 0 else None}
+        if self.t_fault is not None:
+            t_fault = float(self.t_fault)
+            latency = 0.0 if self.up_at_fault else (
+                float(self.edge_after_t) - t_fault if self.edge_after_t is not None else None)
+            lost_s = float(self.lost_t) - t_fault if self.lost_t is not None else None
+            out.update(alarm_latency_s=latency, lost_sync_s=lost_s, missed_alarm=lost_s is not None and latency is None)
+        return out
+
+
+class TwinScore:
+    """One twin's metrics against the true and the measured position, one aligned sample at a time in k order:
+    the dict of :func:`twinsync.experiment.score` (with ``fault_t``, the re-sync time; with ``alarm``, the alarm
+    metrics)."""
+
+    def __init__(self, fault_t: float | None = None, alarm: bool = True, window_s: float = SYNC_WINDOW_S) -> None:
+        self.fault_t, self.window_s = fault_t, window_s
+        self.true, self.meas = ErrorStream(), ErrorStream()
+        self.resync = Settling()
+        self.alarm = AlarmStream(fault_t) if alarm else None
+        self.t0: float | None = None
+        self.Ts = 1.0  # s, the series' first period (t[1] - t[0]); 1.0 for one sample
+
+    def add(self, t: float, r: float, y: float, y_twin: float, alarm: bool = False) -> None:
+        if self.t0 is None:
+            self.t0 = t
+        elif self.true.n == 1:  # the second sample: the series' period, and the RMS window from it
+            self.Ts = float(t - self.t0)
+            n = max(1, round(self.window_s / self.Ts))
+            for s in (self.true.rms, self.meas.rms):
+                s.set_window(n)
+            if self.alarm is not None:
+                self.alarm.n = n
+        _, rms = self.true.add(t, r, y_twin)
+        self.meas.add(t, y, y_twin)
+        if self.fault_t is not None and t >= self.fault_t:
+            self.resync.add(t, rms, r)
+        if self.alarm is not None:
+            self.alarm.add(t, rms, r, alarm)
+
+    def metrics(self) -> dict:
+        vs_true, vs_meas = self.true.metrics(), self.meas.metrics()
+        extra: dict = {}
+        if self.fault_t is not None:
+            settled = self.resync.value()
+            extra["resync_time_s"] = None if settled is None else settled - float(self.fault_t)
+        if self.alarm is not None:
+            extra.update(self.alarm.metrics(self.Ts))
+        return {
+            "mean_abs_error_true": vs_true["mean_abs"],
+            "mean_abs_error_measured": vs_meas["mean_abs"],
+            "rms_error_true": vs_true["rms"],
+            "rms_error_measured": vs_meas["rms"],
+            "max_abs_error_after_25s_true": vs_true["max_abs_after"],
+            "settling_time_s": vs_true["settling_time_s"],
+            "settling_time_robust_s": vs_true["settling_time_robust_s"],
+            "settling_time_measured_s": vs_meas["settling_time_s"],
+            "settling_time_robust_measured_s": vs_meas["settling_time_robust_s"],
+            **extra,
+        }
+
+
+@dataclass
+class _Period:
+    k0: int
+    label: str
+    n: int = 0
+    sum_abs: float = 0.0
+    sum_sq: float = 0.0
+
+
+class LinkPeriods:
+    """:func:`twinsync.run_log.link_periods` one sample at a time: per profile span (from its first sample k0),
+    the samples scored in it and running sums of |e| and e^2. A change must come before any sample of its span
+    is scored (:meth:`accepts`); a later change for the same k0 replaces the earlier one. State: one span per
+    change, nothing per sample."""
+
+    def __init__(self, Ts: float) -> None:
+        self.Ts = Ts
+        self._starts: list[int] = []
+        self._spans: list[_Period] = []
+        self.newest_k: int | None = None  # round(t / Ts) of the newest sample scored
+
+    def accepts(self, k0: int) -> bool:
+        """Whether a change from sample k0 on can still be taken: no sample at or after k0 was scored yet."""
+        return self.newest_k is None or k0 > self.newest_k
+
+    def change(self, k0: int, label: str) -> None:
+        i = bisect.bisect_left(self._starts, k0)
+        if i < len(self._starts) and self._starts[i] == k0:
+            self._spans[i].label = label
+        else:
+            self._starts.insert(i, k0)
+            self._spans.insert(i, _Period(k0, label))
+
+    def add(self, t: float, e: float) -> None:
+        k = round(t / self.Ts)
+        self.newest_k = k if self.newest_k is None else max(self.newest_k, k)
+        i = bisect.bisect_right(self._starts, k) - 1
+        if i >= 0:
+            p = self._spans[i]
+            p.n += 1
+            p.sum_abs += abs(e)
+            p.sum_sq += e * e
+
+    def periods(self) -> list[dict]:
+        return [{"from_k": p.k0, "from_s": p.k0 * self.Ts, "network": p.label, "samples": p.n,
+                 "mean_abs_error_true": p.sum_abs / p.n if p.n else None,
+                 "rms_error_true": math.sqrt(p.sum_sq / p.n) if p.n else None} for p in self._spans]
+
+
+@dataclass(frozen=True)
+class Scored:
+    """What a run's result takes from its aligned samples (:func:`twinsync.run_log.result_of`)."""
+
+    samples: int
+    saturation_fraction: float
+    beam: dict
+    metrics: dict  # the twin's, :func:`twinsync.experiment.score`
+    link_periods: list[dict]
+
+
+class RunScore:
+    """A whole run's scoring, one aligned sample (truth + twin output) at a time in k order: the twin's metrics,
+    the plant's saturation fraction and beam report, and the link periods -- what the batch
+    :func:`twinsync.run_log.run_result` computes from arrays, bit for bit."""
+
+    def __init__(self, Ts: float, theta_max: float, fault_t: float | None = None, alarm: bool = True) -> None:
+        self.theta_max = theta_max
+        self.twin = TwinScore(fault_t, alarm)
+        self.links = LinkPeriods(Ts)
+        self.samples = self.saturated = self.off_beam = 0
+        self.first_off_beam_s: float | None = None
+
+    def add(self, t: float, r: float, y: float, u: float, off_beam: bool, y_twin: float, alarm: bool) -> None:
+        self.samples += 1
+        self.saturated += abs(u) >= self.theta_max
+        if off_beam:
+            self.off_beam += 1
+            if self.first_off_beam_s is None:
+                self.first_off_beam_s = float(t)
+        self.twin.add(t, r, y, y_twin, alarm)
+        self.links.add(t, r - y_twin)
+
+    def scored(self) -> Scored:
+        """The run's figures so far; ValueError without a sample."""
+        return Scored(self.samples, self.saturated / self.samples if self.samples else 0.0,
+                      {"samples_off_beam": self.off_beam, "first_off_beam_s": self.first_off_beam_s},
+                      self.twin.metrics(), self.links.periods())
