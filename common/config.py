@@ -310,11 +310,13 @@ class TwinConfig:
     tracking_bandwidth: float = 2.5  # pid-tracking (III): closed-loop bandwidth w, rad/s (poles at -w)
     knowledge: str = "honest"  # honest | oracle
     window: int = 64  # samples a twin keeps to re-filter late or reordered packets (older ones are dropped)
+    pair_window: int = 32768  # evaluator: samples of truth (or twin output) held at most awaiting the other
 
     def __post_init__(self) -> None:
         _need(self.knowledge in KNOWLEDGE, "knowledge", f"must be one of {', '.join(KNOWLEDGE)} "
                                                         f"(got {self.knowledge!r})")
         _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")
+        _need(self.pair_window >= 1, "pair_window", f"must be >= 1 (got {self.pair_window})")
         from twinsync.twins import resolve
 
         try:

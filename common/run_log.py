@@ -165,11 +165,11 @@ class RunData:
         summary = self.log.metadata.get("summary", {}).get("json")
         if summary:
             try:
-                lateness = json.loads(summary).get("lateness")
+                live = json.loads(summary)
+                extra = {key: live.get(key) for key in ("lateness", "counts")}
             except (ValueError, AttributeError):
-                lateness = None
-            if lateness:
-                out["lateness"] = lateness
+                extra = {}
+            out.update({key: value for key, value in extra.items() if value})
         return out
 
 

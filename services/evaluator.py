@@ -17,7 +17,7 @@ from twinsync.run_log import (
     TOPICS,
     RunMeta,
     open_run_log,
-    run_result,
+    result_of,
     schema_for,
 )
 from twinsync.services.run_args import add_config_arguments
@@ -93,7 +93,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         print(f"evaluator: logging to {path}", flush=True)
-        tally = EvaluatorNode(cfg.plant.Ts, clock=cfg.clock)
+        tally = EvaluatorNode.of_run(cfg)
         next_line = time.monotonic() + 1.0
         while True:
             item = get(inbox, 0.1)
@@ -129,15 +129,15 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             if complete or tally.stalled(now, args.stall_timeout):
                 break
         if not complete:
-            print(f"evaluator: warning: scoring an incomplete run ({len(tally.truth)} truth, {len(tally.twin)} twin "
-                  f"samples of {tally.n})", file=sys.stderr, flush=True)
-        t, r, y, u, off, y_twin, alarm = tally.arrays()
-        if len(t) == 0:
+            print(f"evaluator: warning: scoring an incomplete run ({tally.logged['truth']} truth, "
+                  f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
+        scored = tally.finish()
+        if scored is None:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             return 1
-        result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost, complete=complete,
-                            samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
+        result = result_of(meta, model, tally.arch, scored, tally.lost, complete=complete, samples_expected=tally.n)
         result["log"] = str(path)
+        result["counts"] = tally.counts()
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
         with sh.critical():

@@ -19,7 +19,7 @@ from twinsync.nodes import (
     TwinNode,
     fell_behind,
 )
-from twinsync.nodes.proxy_node import _SeenIndices
+from twinsync.nodes.seen import SeenIndices
 from twinsync.seeds import rng_for
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
 from twinsync.wire import (
@@ -192,7 +192,7 @@ def test_duplicate_uplink_does_not_crash_the_proxy_and_draws_no_fate():
 
 
 def test_seen_indices_are_exact_and_bounded():
-    seen = _SeenIndices()
+    seen = SeenIndices()
     assert all(seen.add(k) for k in range(0, 5000, 3))
     assert not any(seen.add(k) for k in range(0, 5000, 3))
     assert seen.add(1) and not seen.add(1)
@@ -369,7 +369,8 @@ def test_evaluator_completes_when_the_last_packet_is_lost(clock_name, delay_s):
         assert not ev.complete(clock_name)  # nothing is complete before the plant's end
         ev.record(m, now=float(i))
     assert ev.complete(clock_name)
-    assert (ev.links, ev.lost, ev.uplinks, len(ev.truth), len(ev.twin)) == (n, 2, n, n, n)
+    assert (ev.links, ev.lost, ev.uplinks, ev.logged["truth"], ev.logged["twin"]) == (n, 2, n, n, n)
+    assert ev.score.samples == n and ev.counts()["lost"] == {"truth": 0, "uplink": 0}  # scored as they came
     if clock_name == "lockstep":
         assert ev.frames == n  # one per tick, also for the tick of the lost last sample
     else:
@@ -412,8 +413,7 @@ def test_evaluator_scores_aligned_samples_and_live_figures():
     assert live.mean_abs_error == pytest.approx((0.01 + abs(truth(1).r - 0.2)) / 2)
     assert live.twin_lag_ms == pytest.approx(10.0)
     assert ev.live_line().startswith("progress samples 2/4 | mean|e| ") and "loss seen 50.0%" in ev.live_line()
-    t, r, y, u, off, y_twin, alarm = ev.arrays()
-    assert list(t) == [0.0, Ts] and list(y_twin) == [0.09, 0.2] and off.dtype == bool and not alarm.any()
+    assert ev.score.samples == 2 and ev.score.twin.true.sum_abs == 0.1 - 0.09 + abs(truth(1).r - 0.2)
     for k in range(2, 250):  # the lag figure is the mean over the last 100 twin samples only
         ev.record(TwinSample("p0", "kalman", k, k * Ts, 0.0, k - 4, 0), 1.0)
     assert ev.live().twin_lag_ms == pytest.approx(40.0) and len(ev.lag) == 100
@@ -476,4 +476,5 @@ def test_evaluator_refuses_well_formed_hostile_messages_before_they_count():
     assert ev.check(ok) is None
     ev.record(ok, 0.1)
     assert ev.check(truth(0)) == "duplicate TruthSample for k=0"
-    assert len(ev.truth) == 1 and ev.scored == 0  # nothing hostile was counted
+    assert ev.logged["truth"] == 1 and ev.scored == 0  # nothing hostile was counted
+    assert ev.duplicates["truth"] == 1

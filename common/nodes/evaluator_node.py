@@ -1,6 +1,14 @@
-"""The evaluator's core: aligns a run's ground truth and twin output by sample index, follows the progress of
-every stream and decides when the run is complete (or stalled). Transport-free and log-free: it returns the
-error sample to log, the shell writes it.
+"""The evaluator's core: aligns a run's ground truth and twin output by sample index, scores the aligned samples
+as they come (:class:`twinsync.scoring.RunScore`, in k order), follows the progress of every stream and decides
+when the run is complete (or stalled). Transport-free and log-free: it returns the error sample to log, the shell
+writes it.
+
+Memory is bounded whatever the run's length: a bit per sample index and stream (duplicates), and a pairing
+buffer -- the truth samples and twin outputs not scored yet, at most ``pair_window`` samples behind the newest.
+A sample neither partner of which can still come (its stream has moved ``reorder`` samples past it without it,
+or the other stream ``pair_window`` samples) is given up (counted, never scored); one arriving after its index
+was scored or given up is refused, so the log holds exactly what was scored and ``twinsync report`` gives the
+same numbers.
 
 Times given to it (``now``) are monotonic seconds.
 """
@@ -13,10 +21,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from twinsync.config import PlantConfig, TwinConfig
 from twinsync.log_time import sample_time_ns
 from twinsync.metrics import SYNC_BAND
 from twinsync.nodes.clock import TICK_PHASE, Lateness
+from twinsync.nodes.seen import SeenIndices
 from twinsync.run_start import MAX_SAMPLES, start_problem
+from twinsync.scoring import RunScore, Scored
 from twinsync.wire import (
     AlarmEvent,
     CloudFrame,
@@ -36,6 +47,9 @@ MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 
 
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
+LATENESS_KEPT = 2**14  # lateness values kept per node (exact median/p99 up to this many ticks, then a sample)
+MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each in the link periods)
+STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
 class Live(NamedTuple):
@@ -53,17 +67,29 @@ class Live(NamedTuple):
 class EvaluatorNode:
     """Aligned per-sample data of a run (by sample index k) and the progress of its streams."""
 
-    def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime") -> None:
+    def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime",
+                 theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
+                 pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window) -> None:
         self.Ts = Ts
         self.clock = clock
+        self.pair_window, self.reorder = pair_window, reorder
         self._t0_grid: int | None = None  # lockstep: the start's t0 (ns), origin of the sample-grid log times
         self._last_log_ns = 0
-        self.truth: dict[int, TruthSample] = {}
-        self.twin: dict[int, float] = {}
-        self.alarm: dict[int, bool] = {}  # k -> the twin's sync alarm at its sample k
+        self.score = RunScore(Ts, theta_max, fault_t)
+        self._seen = {name: SeenIndices() for name in STREAMS.values()}
+        self.logged = dict.fromkeys(STREAMS.values(), 0)  # samples taken (and logged) per stream
+        self.duplicates = dict.fromkeys(STREAMS.values(), 0)  # refused: index seen before
+        self.too_late = 0  # truth or twin samples refused: their index was scored or given up already
+        self.unpaired = 0  # indices given up: a truth without its twin output or the reverse
+        self.held_max = 0  # most samples held at once awaiting their partner
+        self._low = 0  # the next sample index to score: every one below was scored or given up
+        self._truth_wait: dict[int, TruthSample] = {}  # k >= _low: truth not scored yet
+        self._twin_wait: dict[int, tuple[float, bool]] = {}  # k >= _low: (y', alarm) not scored yet
+        self._newest = {"truth": -1, "twin": -1}
         self.alarm_up = False  # the twin's alarm as of its latest sample
         self.alarms_raised = 0
-        self.net_changes: list[tuple[int, str]] = []  # (first sample, label) of the link's profiles, as they came
+        self.net_changes = 0  # link profiles taken (the start's and each run-time change)
+        self.published: int | None = None  # samples the plant says it published (its end message)
         self.arch = ""
         self.links = 0
         self.lost = 0
@@ -77,14 +103,21 @@ class EvaluatorNode:
         self.ended_at: float | None = None  # monotonic s when the plant's end arrived
         self.lateness: dict[str, Lateness] = {}  # realtime: per node, how late it ran (from the messages' times)
         self.t0_ns = self.period_ns = 0
-        self._uplink_ks: set[int] = set()
-        self._link_ks: set[int] = set()
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
+
+    @classmethod
+    def of_run(cls, cfg, now: float | None = None) -> EvaluatorNode:
+        """The node of a run configuration (a :class:`twinsync.config.RunConfig`)."""
+        from twinsync.experiment import first_fault_s
+
+        return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
+                   cfg.twin.window)
 
     def check(self, msg: Message) -> str | None:
         """Why a well-formed message cannot be part of this run (None: it can): a sample index that is negative,
-        beyond the run's n (or absurdly far before the start is known), a duplicate, an absurd magnitude, or a
-        start message with mistyped fields. A refused message must not be recorded (nor logged as data)."""
+        beyond the run's n (or absurdly far before the start is known), a duplicate, a truth or twin sample whose
+        index was scored or given up already, an absurd magnitude, a link change for samples scored already, or
+        a start message with mistyped fields. A refused message must not be recorded (nor logged as data)."""
         k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
         if isinstance(msg, Control):
             return (start_problem(msg.body) or ("a second start message" if self.n is not None else None)
@@ -93,10 +126,16 @@ class EvaluatorNode:
             limit = self.n if self.n is not None else MAX_SAMPLES
             if not 0 <= k < limit:
                 return f"sample index k={k} outside the run (0..{limit - 1})"
-        seen = {TruthSample: self.truth, TwinSample: self.twin, UplinkSample: self._uplink_ks,
-                LinkEvent: self._link_ks}.get(type(msg))
-        if seen is not None and k in seen:
+        stream = STREAMS.get(type(msg))
+        if stream is not None and k in self._seen[stream]:
+            self.duplicates[stream] += 1
             return f"duplicate {type(msg).__name__} for k={k}"
+        if stream in ("truth", "twin"):
+            if k < self._low:
+                self.too_late += 1
+                return f"{type(msg).__name__} for k={k} too late: samples up to {self._low - 1} are scored"
+            if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's truth
+                return f"{type(msg).__name__} for k={k} too far ahead of the truth (at most k={ahead})"
         if isinstance(msg, TruthSample) and not (abs(msg.r) <= MAX_ABS_M and abs(msg.y) <= MAX_ABS_M):
             return f"absurd position r={msg.r:g} m, y={msg.y:g} m"
         if isinstance(msg, TwinSample) and not abs(msg.y) <= MAX_ABS_M:
@@ -110,6 +149,10 @@ class EvaluatorNode:
                 return f"a link change with a bad profile ({exc})"
             if len(msg.label) > MAX_LABEL:
                 return f"a link change with a {len(msg.label)}-character label (at most {MAX_LABEL})"
+            if not self.score.links.accepts(msg.k):
+                return f"a link change from k={msg.k} after samples from it on were scored"
+            if self.net_changes >= MAX_NET_CHANGES:
+                return f"more than {MAX_NET_CHANGES} link changes"
         return None
 
     def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
@@ -120,17 +163,20 @@ class EvaluatorNode:
         self.last_progress = now
         if self.lateness:
             self._lateness(msg, arrival_ns)
+        stream = STREAMS.get(type(msg))
+        if stream is not None:
+            self._seen[stream].add(msg.k)
+            self.logged[stream] += 1
         if isinstance(msg, TruthSample):
-            self.truth[msg.k] = msg
+            self._truth_wait[msg.k] = msg
             self.last_truth = now
-            return self._score(msg.k)
+            return self._pair(msg.k, "truth")
         if isinstance(msg, TwinSample):
-            self.twin[msg.k] = msg.y
-            self.alarm[msg.k] = msg.alarm
+            self._twin_wait[msg.k] = (msg.y, msg.alarm)
             self.arch = msg.arch
             if msg.latest_k is not None:
                 self.lag.append((msg.k - msg.latest_k) * self.Ts)
-            out = self._score(msg.k)
+            out = self._pair(msg.k, "twin")
             if msg.alarm != self.alarm_up:  # in the order the twin published (one publisher: sample order)
                 self.alarm_up = msg.alarm
                 self.alarms_raised += msg.alarm
@@ -138,13 +184,12 @@ class EvaluatorNode:
             return out
         if isinstance(msg, LinkEvent):
             self.links += 1
-            self._link_ks.add(msg.k)
             self.lost += bool(msg.lost)
         elif isinstance(msg, NetChange):
-            self.net_changes.append((msg.k, msg.label))
+            self.net_changes += 1
+            self.score.links.change(msg.k, msg.label)
         elif isinstance(msg, UplinkSample):
             self.uplinks += 1
-            self._uplink_ks.add(msg.k)
         elif isinstance(msg, CloudFrame):
             self.frames += 1
             self.delivered += len(msg.packets)
@@ -157,6 +202,8 @@ class EvaluatorNode:
                     self._start_lateness(int(msg.body["t0_ns"]), float(msg.body.get("Ts", self.Ts)))
             elif msg.kind == "end":
                 self.ended_at = now
+                n = msg.body.get("n") if isinstance(msg.body, dict) else None
+                self.published = n if type(n) is int else None
         return []
 
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
@@ -173,7 +220,7 @@ class EvaluatorNode:
         """Real time: from the start message's t0 and wall period, each node's due times (the plant samples at
         t0 + k P, the twin ticks at t0 + (k + 1/2) P, the proxy delivers at each packet's arrival time)."""
         self.t0_ns, self.period_ns = t0_ns, round(period_s * 1e9)
-        self.lateness = {name: Lateness(self.period_ns) for name in LATENESS_NODES}
+        self.lateness = {name: Lateness(self.period_ns, capacity=LATENESS_KEPT) for name in LATENESS_NODES}
 
     def _lateness(self, msg: Message, arrival_ns: int | None) -> None:
         if isinstance(msg, UplinkSample):
@@ -188,14 +235,72 @@ class EvaluatorNode:
         """Per node (plant, proxy, twin): ticks, late ticks and lateness median/p99/max (ms); None in lockstep."""
         return {name: lat.summary() for name, lat in self.lateness.items()} if self.lateness else None
 
-    def _score(self, k: int) -> list[ErrorSample | AlarmEvent]:
-        if k in self.truth and k in self.twin:
-            s = self.truth[k]
-            e = s.r - self.twin[k]
+    def _pair(self, k: int, stream: str) -> list[ErrorSample | AlarmEvent]:
+        """A truth or twin sample k is in: its error sample if that completes the pair; score what can be."""
+        if k > self._newest[stream]:
+            self._newest[stream] = k
+        out = []
+        if k in self._truth_wait and k in self._twin_wait:
+            s, y_twin = self._truth_wait[k], self._twin_wait[k][0]
+            e = s.r - y_twin
             self.abs_err_sum += abs(e)
             self.scored += 1
-            return [ErrorSample(s.plant, k, s.t, e, s.y - self.twin[k], SYNC_BAND * abs(s.r))]
-        return []
+            out.append(ErrorSample(s.plant, k, s.t, e, s.y - y_twin, SYNC_BAND * abs(s.r)))
+        self.held_max = max(self.held_max, len(self._truth_wait) + len(self._twin_wait))
+        self._advance()
+        return out
+
+    def _advance(self) -> None:
+        """Score the pairs from the lowest index on while they are complete; give up an index that cannot be."""
+        truth, twin = self._truth_wait, self._twin_wait
+        while truth or twin:
+            k = self._low
+            if k in truth and k in twin:
+                self._feed(k)
+            elif self._hopeless(k):
+                self.unpaired += 1
+                truth.pop(k, None)
+                twin.pop(k, None)
+            else:
+                return
+            self._low = k + 1
+
+    def _hopeless(self, k: int) -> bool:
+        """No partner for index k can come any more: the stream missing it has moved ``reorder`` samples past it,
+        or either has moved ``pair_window`` past it (a dead twin, a dead plant)."""
+        newest_truth, newest_twin = self._newest["truth"], self._newest["twin"]
+        return (max(newest_truth, newest_twin) - k >= self.pair_window
+                or (k not in self._truth_wait and newest_truth - k >= self.reorder)
+                or (k not in self._twin_wait and newest_twin - k >= self.reorder))
+
+    def _feed(self, k: int) -> None:
+        s = self._truth_wait.pop(k)
+        y_twin, alarm = self._twin_wait.pop(k)
+        self.score.add(s.t, s.r, s.y, s.u, s.off_beam, y_twin, alarm)
+
+    def finish(self) -> Scored | None:
+        """The run is over: score every pair still held (in k order), give up the rest; the run's scored
+        figures (None if no sample was scored)."""
+        truth, twin = self._truth_wait, self._twin_wait
+        for k in sorted(truth.keys() & twin.keys()):
+            self._feed(k)
+        self.unpaired += len(truth) + len(twin)
+        truth.clear()
+        twin.clear()
+        self._low = max(self._low, self._newest["truth"] + 1, self._newest["twin"] + 1)
+        return self.score.scored() if self.score.samples else None
+
+    def counts(self) -> dict:
+        """The run's sample counts: published (the plant's end message; None without one), logged per stream,
+        lost (published but not logged) on truth and uplink, refused (duplicates per stream, too late to pair),
+        unpaired, the most samples held awaiting a partner, and late ticks per node (realtime)."""
+        pub = self.published
+        return {"published": pub, "logged": dict(self.logged), "cloud_frames": self.frames,
+                "delivered": self.delivered, "link_changes": self.net_changes, "scored": self.score.samples,
+                "lost": None if pub is None else {s: pub - self.logged[s] for s in ("truth", "uplink")},
+                "duplicates_refused": dict(self.duplicates), "too_late_refused": self.too_late,
+                "unpaired": self.unpaired, "held_max": self.held_max,
+                "late_ticks": {name: lat.late_ticks for name, lat in self.lateness.items()}}
 
     def complete(self, clock: str) -> bool:
         """Everything of the run is in: the plant's end, truth, uplink, link fates, twin output and the cloud
@@ -204,7 +309,7 @@ class EvaluatorNode:
         if n is None or self.ended_at is None:
             return False
         cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
-        return (len(self.truth) >= n and len(self.twin) >= n and self.uplinks >= n and self.links >= n
+        return (self.logged["truth"] >= n and self.logged["twin"] >= n and self.uplinks >= n and self.links >= n
                 and cloud_done)
 
     def stalled(self, now: float, timeout_s: float) -> bool:
@@ -213,15 +318,6 @@ class EvaluatorNode:
         if self.ended_at is not None:
             return now - self.last_progress > timeout_s
         return self.n is not None and now - self.last_truth > 6 * timeout_s
-
-    def arrays(self):
-        """t, r, y, u, off_beam, y' and the twin's alarm of the samples with both truth and twin output, in k
-        order."""
-        ks = sorted(self.truth.keys() & self.twin.keys())
-        tr = [self.truth[k] for k in ks]
-        col = lambda name, dt=float: np.array([getattr(s, name) for s in tr], dtype=dt)  # noqa: E731
-        return (col("t"), col("r"), col("y"), col("u"), col("off_beam", bool), np.array([self.twin[k] for k in ks]),
-                np.array([self.alarm[k] for k in ks], dtype=bool))
 
     def live(self) -> Live:
         mean = self.abs_err_sum / self.scored if self.scored else float("nan")

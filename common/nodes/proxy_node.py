@@ -25,6 +25,7 @@ from typing import NamedTuple, Protocol
 from twinsync.impairment import Fate, Impairment, Link, as_link
 from twinsync.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, Rejected
+from twinsync.nodes.seen import SeenIndices
 
 
 class Sample(Protocol):
@@ -77,33 +78,6 @@ def link_event(plant: str, k: int, t: float, sent: Sent, sent_ns: int, arrival_n
                      len(sent.copies), sent.corrupted)
 
 
-class _SeenIndices:
-    """Set of non-negative sample indices seen: a bitmap for the dense run of indices (n/8 bytes), a set for
-    outliers far beyond it (so one absurd index cannot allocate gigabytes)."""
-
-    SLACK = 1 << 20  # indices up to this far beyond the bitmap grow it
-
-    def __init__(self) -> None:
-        self._bits = bytearray()
-        self._far: set[int] = set()
-
-    def add(self, k: int) -> bool:
-        """Add k; False if it was already there."""
-        byte, bit = divmod(k, 8)
-        if k < 0 or byte >= len(self._bits) + self.SLACK // 8:
-            if k in self._far:
-                return False
-            self._far.add(k)
-            return True
-        if byte >= len(self._bits):
-            self._bits.extend(bytes(max(byte + 1 - len(self._bits), len(self._bits))))
-        mask = 1 << bit
-        if self._bits[byte] & mask or k in self._far:
-            return False
-        self._bits[byte] |= mask
-        return True
-
-
 class ProxyNode:
     """Impairment + hold queue on a clock (see the module docstring)."""
 
@@ -114,7 +88,7 @@ class ProxyNode:
         self.newest = -1
         self._heap: list[tuple[int, int, int, Held]] = []  # (due, k, seq, held): seq breaks any tie
         self._seq = itertools.count()
-        self._seen = _SeenIndices()
+        self._seen = SeenIndices()
         self.sent = 0  # accepted packets (fates drawn)
         self.lost = 0
         self.delivered = 0  # released so far
