@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,9 +12,11 @@ from hypothesis import strategies as st
 
 from twinsync.config import RunConfig
 from twinsync.experiment import first_fault_s, run_experiment, score
+from twinsync.nodes import EvaluatorNode
 from twinsync.run_log import RunMeta, link_periods, run_result
 from twinsync.scenario import PAPER
 from twinsync.scoring import LinkPeriods, RunScore, TwinScore
+from twinsync.wire import Control, TruthSample, TwinSample
 
 THETA_MAX = 0.5
 
@@ -109,3 +113,50 @@ def test_the_stream_scores_real_runs_like_the_batch(real_runs, model_seed0, name
         assert ref.metrics["kalman"]["resync_time_s"] is not None or ref.metrics["kalman"]["lost_sync_s"] is None
     if name == "loss":
         assert ref.runs["kalman"].lost.mean() > 0.2
+
+
+def _truth(k: int, rng) -> TruthSample:
+    r = 0.3 + 0.1 * math.sin(0.05 * k)
+    y = r + 0.01 * float(rng.standard_normal())
+    return TruthSample("p0", k, k * 0.01, r, 0.0, float(rng.uniform(-0.6, 0.6)), y, 0.3, bool(rng.random() < 0.01))
+
+
+def _twin(k: int, rng) -> TwinSample:
+    y = 0.3 + 0.1 * math.sin(0.05 * k) + 0.02 * float(rng.standard_normal())
+    return TwinSample("p0", "kalman", k, k * 0.01, y, k, 0, bool(rng.random() < 0.2))
+
+
+def test_the_evaluator_pairs_in_bounded_memory_and_scores_what_the_log_holds():
+    """Truth and twin output shuffled within a few samples, twin outputs missing (a gap of 300: a dead twin),
+    duplicates and late copies: the node holds at most pair_window + reorder samples, refuses what it can no
+    longer pair, and its streamed score is the batch score of the truth/twin pairs it took (what the log holds)."""
+    rng = np.random.default_rng(11)
+    n, W, R = 3000, 200, 8
+    ev = EvaluatorNode(0.01, now=0.0, clock="lockstep", pair_window=W, reorder=R)
+    ev.record(Control("p0", "start", {"n": n, "Ts": 0.01, "t0_ns": 0}), 0.0)
+    msgs = []
+    for k in range(n):
+        msgs.append((k + rng.uniform(0, 4), _truth(k, rng)))
+        if not (1000 <= k < 1300 or rng.random() < 0.02):
+            msgs.append((k + rng.uniform(0, 4), _twin(k, rng)))
+        if rng.random() < 0.01:
+            msgs.append((k + rng.uniform(0, 30), msgs[-1][1]))  # a duplicate, maybe late
+    msgs.append((n + 100, _twin(1100, rng)))  # its index long given up
+    taken_truth, taken_twin, refused = {}, {}, 0
+    for _, m in sorted(msgs, key=lambda x: x[0]):
+        if ev.check(m) is not None:
+            refused += 1
+            continue
+        (taken_truth if isinstance(m, TruthSample) else taken_twin)[m.k] = m
+        ev.record(m, 1.0)
+        assert len(ev._truth_wait) + len(ev._twin_wait) <= 2 * (W + R)
+    assert refused >= 1 and ev.too_late >= 1 and sum(ev.duplicates.values()) >= 1
+    got = ev.finish()
+    ks = sorted(taken_truth.keys() & taken_twin.keys())
+    t = np.array([taken_truth[k].t for k in ks])
+    r, y, u = (np.array([getattr(taken_truth[k], f) for k in ks]) for f in ("r", "y", "u"))
+    y_twin = np.array([taken_twin[k].y for k in ks])
+    alarm = np.array([taken_twin[k].alarm for k in ks])
+    assert got.samples == len(ks) < n and ev.unpaired == n - len(ks)
+    assert_same(got.metrics, score(t, r, y, y_twin, None, alarm))
+    assert ev.held_max <= 2 * (W + R) and ev.counts()["scored"] == len(ks)
