@@ -33,6 +33,7 @@ SCRIPTS = {
     "bench_wire.py": ([], []),
     "bench_twins.py": ([], ["--repeat", "1"]),
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
+    "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
 }
 
 
@@ -91,7 +92,19 @@ def headline(runs: dict) -> dict:
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
+        "soak": _soak(runs.get("bench_soak.py", {})),
     }
+
+
+def _soak(soak: dict) -> dict | None:
+    """The realtime soak: RSS start/end/slope per process (MB, MB/min) and the run's counts."""
+    if not soak:
+        return None
+    return {"duration_s": soak.get("duration_s"),
+            "rss_mb": {name: {"start": r["start"], "end": r["end"], "slope_mb_per_min": r["slope_mb_per_min"]}
+                       for name, r in (soak.get("rss_mb") or {}).items()},
+            "counts": soak.get("counts"),
+            "exactly_once": {topic: o["ok"] for topic, o in (soak.get("exactly_once") or {}).items()}}
 
 
 def _fidelity_latency(runs: dict) -> dict | None:
@@ -141,8 +154,16 @@ def main(argv: list[str] | None = None) -> int:
         "wire_decode_us": "old = the hand-written codec",
         "monte_carlo_runs_per_s": "",
         "fleet_max_n_100hz": "",
+        "soak": "",
     }
+    soak = head["soak"]
     for key, peer in peers.items():
+        if key == "soak" and soak:  # compact: RSS slope per process, beside the counts
+            c = soak.get("counts") or {}
+            slopes = {n: r["slope_mb_per_min"] for n, r in soak["rss_mb"].items()}
+            rows.append(("soak_rss_slope_mb_per_min", _fmt(slopes),
+                         f"{soak['duration_s']:g} s; published {c.get('published')}, lost {_fmt(c.get('lost'))}"))
+            continue
         rows.append((key, _fmt(head[key]), peer))
     print(table(rows))
     print(f"load average {head['load_avg']['before']:.2f} before, {head['load_avg']['after']:.2f} after; "
