@@ -135,11 +135,12 @@ def main(argv: list[str] | None = None) -> int:
         n = result["samples_expected"]
         once = {topic: exactly_once(log, topic, n) for topic in ("/plant/truth", "/plant/uplink")}
     rss = {name: summarise(s, args.warmup) for name, s in samples.items() if s}
-    figures = {"duration_s": args.duration, "rate_hz": 100, "arch": args.arch, "wall_s": wall,
-               "rss_mb": rss, "counts": result.get("counts"), "lateness": result.get("lateness"),
-               "exactly_once": once, "samples": result["samples"], "complete": result["complete"],
-               "mean_abs_error_true": result["architectures"][args.arch.replace("_", "-")]["mean_abs_error_true"]
-               if args.arch in result["architectures"] else None,
+    series = {name: [[round(t, 1), round(mb, 2)] for t, mb in s] for name, s in samples.items()}
+    (metrics,) = result["architectures"].values()
+    figures = {"duration_s": args.duration, "rate_hz": 100, "arch": args.arch, "wall_s": wall, "rss_mb": rss,
+               "counts": result.get("counts"), "lateness": result.get("lateness"), "exactly_once": once,
+               "samples": result["samples"], "complete": result["complete"],
+               "mean_abs_error_true": metrics["mean_abs_error_true"], "rss_series": series,
                "load_avg": {"before": load_before, "after": os.getloadavg()[0]}, "host": host()}
     if args.json:
         print(json.dumps(figures, indent=2))

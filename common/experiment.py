@@ -19,7 +19,7 @@ from twinsync.config import RunConfig
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
-from twinsync.metrics import alarm_metrics, error_metrics, resync_time
+from twinsync.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
 from twinsync.netem import NetemLink
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
@@ -84,12 +84,13 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
     """The metrics of one twin against the true and the measured position (JSON-ready); with a fault at
     ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
     sample), how its sync alarm did (:func:`~twinsync.metrics.alarm_metrics`)."""
-    vs_true = error_metrics(t, r_true, y_twin)
+    e = np.asarray(r_true, float) - np.asarray(y_twin, float)
+    rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it
+    vs_true = error_metrics(t, r_true, y_twin, rms=rms)
     vs_meas = error_metrics(t, y_meas, y_twin)
-    extra = {} if fault_t is None else {
-        "resync_time_s": resync_time(t, np.asarray(r_true) - np.asarray(y_twin), r_true, fault_t)}
+    extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
     if alarm is not None:
-        extra.update(alarm_metrics(t, np.asarray(r_true) - np.asarray(y_twin), r_true, alarm, fault_t))
+        extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
     return {
         "mean_abs_error_true": vs_true.mean_abs,
         "mean_abs_error_measured": vs_meas.mean_abs,

@@ -67,22 +67,25 @@ def moving_rms(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def resync_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, t_fault: float, window_s: float = SYNC_WINDOW_S,
-                band: float = SYNC_BAND) -> float | None:
+                band: float = SYNC_BAND, rms: np.ndarray | None = None) -> float | None:
     """Time after a fault at ``t_fault`` (s) until the twin is in sync again for good: the robust settling rule
     (1 s trailing moving RMS of the error within ``band`` |ref|) applied to the samples from the fault on,
-    measured from the fault; None if it never re-syncs (or no sample lies after the fault)."""
+    measured from the fault; None if it never re-syncs (or no sample lies after the fault). ``rms``: that moving
+    RMS if already computed."""
     t = np.asarray(t, float)
     after = t >= t_fault
     if not after.any():
         return None
-    rms = moving_rms(np.asarray(err, float), window_samples(t, window_s))
+    if rms is None:
+        rms = moving_rms(np.asarray(err, float), window_samples(t, window_s))
     settled = settling_time(t[after], rms[after], np.asarray(ref, float)[after], band)
     return None if settled is None else settled - float(t_fault)
 
 
 def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: float = 25.0,
-                  window_s: float = SYNC_WINDOW_S) -> ErrorMetrics:
-    """Metrics of e = ref - twin over aligned arrays (t in s, ref and twin in m)."""
+                  window_s: float = SYNC_WINDOW_S, rms: np.ndarray | None = None) -> ErrorMetrics:
+    """Metrics of e = ref - twin over aligned arrays (t in s, ref and twin in m); ``rms``: the moving RMS of e
+    over ``window_s`` if already computed."""
     t = np.asarray(t, float)
     e = np.asarray(ref, float) - np.asarray(twin, float)
     if len(e) == 0:
@@ -94,12 +97,12 @@ def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: flo
         rms=math.sqrt(running_sum(e * e) / len(e)),
         max_abs_after=float(np.max(np.abs(late))) if len(late) else None,
         settling_time_s=settling_time(t, e, ref),
-        settling_time_robust_s=settling_time(t, moving_rms(e, n), ref),
+        settling_time_robust_s=settling_time(t, moving_rms(e, n) if rms is None else rms, ref),
     )
 
 
 def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.ndarray, t_fault: float | None = None,
-                  window_s: float = SYNC_WINDOW_S, band: float = SYNC_BAND) -> dict:
+                  window_s: float = SYNC_WINDOW_S, band: float = SYNC_BAND, rms: np.ndarray | None = None) -> dict:
     """How a twin's sync alarm (bool per sample) did against the truth (err = ref - y', m). In sync at a sample
     (by the truth): the 1 s trailing RMS of err within ``band`` |ref| (the robust settling rule).
 
@@ -110,6 +113,8 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
     * with a fault at ``t_fault`` (s): ``alarm_latency_s``, the first edge at or after it minus ``t_fault``
       (0 if the alarm was already up; None if none came); ``lost_sync_s``, when the twin first left sync after
       the fault (None: it never did); ``missed_alarm``, lost sync and no alarm.
+
+    ``rms``: the moving RMS of err over ``window_s`` if already computed.
     """
     t = np.asarray(t, float)
     e = np.asarray(err, float)
@@ -118,7 +123,7 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
     edges = np.flatnonzero(alarm & ~np.concatenate([[False], alarm[:-1]]))
     Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
     n = window_samples(t, window_s)
-    out_of_sync = moving_rms(e, n) > band * np.abs(ref)
+    out_of_sync = (moving_rms(e, n) if rms is None else rms) > band * np.abs(ref)
     recent = np.concatenate([[0], np.cumsum(out_of_sync)])  # out-of-sync samples over the window up to each one
     idx = np.arange(1, len(t) + 1)
     quiet = (recent[idx] - recent[np.maximum(idx - n - 1, 0)] == 0) & (idx > n)  # in sync the whole window

@@ -123,7 +123,7 @@ def _truth(k: int, rng) -> TruthSample:
 
 def _twin(k: int, rng) -> TwinSample:
     y = 0.3 + 0.1 * math.sin(0.05 * k) + 0.02 * float(rng.standard_normal())
-    return TwinSample("p0", "kalman", k, k * 0.01, y, k, 0, bool(rng.random() < 0.2))
+    return TwinSample("p0", "kalman", k, k * 0.01, y, k, 0, alarm=bool(rng.random() < 0.2))
 
 
 def test_the_evaluator_pairs_in_bounded_memory_and_scores_what_the_log_holds():
