@@ -148,6 +148,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
     else:
         print(format_table(result, title=f"run: {tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
                                          f"{result['packets_lost']} packets lost"), flush=True)
+        print(tally.counts_line(), flush=True)
         print(f"log: {path}", flush=True)
     return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
 

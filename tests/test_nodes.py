@@ -371,6 +371,7 @@ def test_evaluator_completes_when_the_last_packet_is_lost(clock_name, delay_s):
     assert ev.complete(clock_name)
     assert (ev.links, ev.lost, ev.uplinks, ev.logged["truth"], ev.logged["twin"]) == (n, 2, n, n, n)
     assert ev.score.samples == n and ev.counts()["lost"] == {"truth": 0, "uplink": 0}  # scored as they came
+    assert ev.counts_line().startswith(f"counts: published {n} | logged truth {n} twin {n} uplink {n} link {n} |")
     if clock_name == "lockstep":
         assert ev.frames == n  # one per tick, also for the tick of the lost last sample
     else:

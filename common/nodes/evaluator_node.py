@@ -312,6 +312,17 @@ class EvaluatorNode:
         return (self.logged["truth"] >= n and self.logged["twin"] >= n and self.uplinks >= n and self.links >= n
                 and cloud_done)
 
+    def counts_line(self) -> str:
+        """The counts in one line (the evaluator's last)."""
+        c = self.counts()
+        logged = " ".join(f"{name} {n}" for name, n in c["logged"].items())
+        lost = "?" if c["lost"] is None else "/".join(str(n) for n in c["lost"].values())
+        late = "" if not c["late_ticks"] else " | late ticks " + " ".join(
+            f"{name} {n}" for name, n in c["late_ticks"].items())
+        return (f"counts: published {c['published']} | logged {logged} | lost truth/uplink {lost} | refused "
+                f"{sum(c['duplicates_refused'].values())} duplicates, {c['too_late_refused']} too late | unpaired "
+                f"{c['unpaired']}{late}")
+
     def stalled(self, now: float, timeout_s: float) -> bool:
         """After the plant's end: nothing new for ``timeout_s``; without an end (the plant died): no ground
         truth for six times as long."""
