@@ -227,19 +227,21 @@ class _Period:
 
 class LinkPeriods:
     """:func:`twinsync.run_log.link_periods` one sample at a time: per profile span (from its first sample k0),
-    the samples scored in it and running sums of |e| and e^2. A change must come before any sample of its span
-    is scored (:meth:`accepts`); a later change for the same k0 replaces the earlier one. State: one span per
-    change, nothing per sample."""
+    the samples scored in it and running sums of |e| and e^2. A sample is counted into its span ``delay`` samples
+    after it was scored (kept meanwhile), so a change may come that late -- a proxy behind the plant names a k0
+    the twin's output has passed -- (:meth:`accepts`); a later change for the same k0 replaces the earlier one.
+    State: one span per change and ``delay`` samples, nothing that grows with the run."""
 
-    def __init__(self, Ts: float) -> None:
-        self.Ts = Ts
+    def __init__(self, Ts: float, delay: int = 1024) -> None:
+        self.Ts, self.delay = Ts, delay
         self._starts: list[int] = []
         self._spans: list[_Period] = []
-        self.newest_k: int | None = None  # round(t / Ts) of the newest sample scored
+        self._pending: deque[tuple[int, float]] = deque()  # (round(t / Ts), e) scored, not counted yet
+        self.counted_k: int | None = None  # the newest round(t / Ts) counted into a span
 
     def accepts(self, k0: int) -> bool:
-        """Whether a change from sample k0 on can still be taken: no sample at or after k0 was scored yet."""
-        return self.newest_k is None or k0 > self.newest_k
+        """Whether a change from sample k0 on can still be taken: no sample at or after k0 was counted yet."""
+        return self.counted_k is None or k0 > self.counted_k
 
     def change(self, k0: int, label: str) -> None:
         i = bisect.bisect_left(self._starts, k0)
@@ -250,8 +252,12 @@ class LinkPeriods:
             self._spans.insert(i, _Period(k0, label))
 
     def add(self, t: float, e: float) -> None:
-        k = round(t / self.Ts)
-        self.newest_k = k if self.newest_k is None else max(self.newest_k, k)
+        self._pending.append((round(t / self.Ts), e))
+        if len(self._pending) > self.delay:
+            self._count(*self._pending.popleft())
+
+    def _count(self, k: int, e: float) -> None:
+        self.counted_k = k if self.counted_k is None else max(self.counted_k, k)
         i = bisect.bisect_right(self._starts, k) - 1
         if i >= 0:
             p = self._spans[i]
@@ -260,6 +266,9 @@ class LinkPeriods:
             p.sum_sq += e * e
 
     def periods(self) -> list[dict]:
+        """Every span's figures (the run is over: the samples kept are counted first)."""
+        while self._pending:
+            self._count(*self._pending.popleft())
         return [{"from_k": p.k0, "from_s": p.k0 * self.Ts, "network": p.label, "samples": p.n,
                  "mean_abs_error_true": p.sum_abs / p.n if p.n else None,
                  "rms_error_true": math.sqrt(p.sum_sq / p.n) if p.n else None} for p in self._spans]

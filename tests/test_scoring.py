@@ -70,16 +70,26 @@ def test_the_stream_scores_random_series_like_the_batch(s):
 
 
 @settings(max_examples=60, deadline=None)
-@given(series(), st.lists(st.tuples(st.integers(0, 500), st.sampled_from(["a", "b", "c"])), max_size=5))
-def test_the_stream_splits_link_periods_like_the_batch(s, changes):
+@given(series(), st.lists(st.tuples(st.integers(0, 500), st.sampled_from(["a", "b", "c"]), st.integers(0, 400)),
+                          max_size=5), st.integers(1, 40))
+def test_the_stream_splits_link_periods_like_the_batch(s, changes, delay):
+    """Changes arrive during the run (at sample ``at``), some later than their k0: taken while no sample from
+    k0 on was counted yet (``delay`` samples after scoring), refused after that."""
     t, r, _, y_twin, _, _ = s
     Ts = float(t[1] - t[0]) if len(t) > 1 else 0.01
-    lp = LinkPeriods(Ts)
-    for k0, label in changes:
-        lp.change(k0, label)
-    for i in range(len(t)):
-        lp.add(float(t[i]), float(r[i]) - float(y_twin[i]))
-    assert lp.periods() == link_periods(t, r, y_twin, Ts, changes)
+    lp = LinkPeriods(Ts, delay)
+    taken = []
+    for i in range(len(t) + 1):
+        for k0, label, at in changes:
+            if at == i or (i == len(t) and at > i):
+                if lp.accepts(k0):
+                    lp.change(k0, label)
+                    taken.append((k0, label))
+                else:
+                    assert lp.counted_k >= k0
+        if i < len(t):
+            lp.add(float(t[i]), float(r[i]) - float(y_twin[i]))
+    assert lp.periods() == link_periods(t, r, y_twin, Ts, taken)
 
 
 @pytest.fixture(scope="module")

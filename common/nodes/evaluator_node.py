@@ -150,7 +150,7 @@ class EvaluatorNode:
             if len(msg.label) > MAX_LABEL:
                 return f"a link change with a {len(msg.label)}-character label (at most {MAX_LABEL})"
             if not self.score.links.accepts(msg.k):
-                return f"a link change from k={msg.k} after samples from it on were scored"
+                return f"a link change from k={msg.k} long after samples from it on were scored"
             if self.net_changes >= MAX_NET_CHANGES:
                 return f"more than {MAX_NET_CHANGES} link changes"
         return None
