@@ -62,9 +62,9 @@ def services_of(parent: int) -> dict[str, int]:
     return out
 
 
-def sample_rss(parent: int, interval: float, stop: threading.Event, samples: dict[str, list]) -> None:
-    """Every ``interval`` s until ``stop``: (s since start, MB) per service process of ``parent``."""
-    t0 = time.monotonic()
+def sample_rss(parent: int, interval: float, stop: threading.Event, samples: dict[str, list], t0: float) -> None:
+    """Every ``interval`` s until ``stop``: (s since the monotonic time ``t0``, MB) per service process of
+    ``parent``."""
     pids: dict[str, int] = {}
     while not stop.is_set():
         if len(pids) < len(SERVICES):
@@ -76,15 +76,20 @@ def sample_rss(parent: int, interval: float, stop: threading.Event, samples: dic
         stop.wait(interval)
 
 
-def summarise(series: list[tuple[float, float]], warmup_s: float) -> dict:
-    """RSS start (first sample after the warm-up) / end / max, MB, and the slope after the warm-up, MB/min."""
+def summarise(series: list[tuple[float, float]], warmup_s: float, data_end_s: float) -> dict:
+    """RSS over the data phase, MB: start (the first sample after the warm-up), end (the last before the plant's
+    last sample reached the evaluator: scoring and the final report come after it), max, and the slope between
+    them (least squares, MB/min); ``final``, the last sample of all."""
     t = np.array([s[0] for s in series])
     mb = np.array([s[1] for s in series])
-    after = t >= min(warmup_s, t[-1])
-    ta, ma = t[after], mb[after]
+    phase = (t >= min(warmup_s, t[-1])) & (t <= max(data_end_s, t[0]))
+    if not phase.any():
+        phase = t >= t[0]
+    ta, ma = t[phase], mb[phase]
     slope = float(np.polyfit(ta / 60.0, ma, 1)[0]) if len(ta) >= 3 and np.ptp(ta) > 0 else None
-    return {"start": float(ma[0]), "end": float(mb[-1]), "max": float(mb.max()), "first": float(mb[0]),
-            "slope_mb_per_min": slope, "samples": int(len(t)), "span_s": float(ta[-1] - ta[0])}
+    return {"first": float(mb[0]), "start": float(ma[0]), "end": float(ma[-1]), "max": float(ma.max()),
+            "final": float(mb[-1]), "slope_mb_per_min": slope, "samples": int(len(ta)),
+            "span_s": float(ta[-1] - ta[0])}
 
 
 def exactly_once(log, topic: str, n: int) -> dict:
@@ -111,11 +116,12 @@ def main(argv: list[str] | None = None) -> int:
                str(args.duration), "--arch", args.arch, "--log", str(log_path), "--json"]
         progress(f"twinsync up --clock realtime --duration {args.duration:g} (100 Hz), RSS every "
                  f"{args.interval:g} s ...")
-        t0 = time.monotonic()
+        t0, t0_wall_ns = time.monotonic(), time.time_ns()
         up = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         samples: dict[str, list] = {}
         stop = threading.Event()
-        sampler = threading.Thread(target=sample_rss, args=(up.pid, args.interval, stop, samples), daemon=True)
+        sampler = threading.Thread(target=sample_rss, args=(up.pid, args.interval, stop, samples, t0),
+                                   daemon=True)
         sampler.start()
         try:
             out, err = up.communicate(timeout=args.duration * 2 + 300)
@@ -134,10 +140,12 @@ def main(argv: list[str] | None = None) -> int:
         log = read_log(str(log_path))
         n = result["samples_expected"]
         once = {topic: exactly_once(log, topic, n) for topic in ("/plant/truth", "/plant/uplink")}
-    rss = {name: summarise(s, args.warmup) for name, s in samples.items() if s}
+        data_end_s = (max(lt for lt, _, _ in log.messages("/plant/truth")) - t0_wall_ns) / 1e9  # realtime: arrival
+    rss = {name: summarise(s, args.warmup, data_end_s) for name, s in samples.items() if s}
     series = {name: [[round(t, 1), round(mb, 2)] for t, mb in s] for name, s in samples.items()}
     (metrics,) = result["architectures"].values()
-    figures = {"duration_s": args.duration, "rate_hz": 100, "arch": args.arch, "wall_s": wall, "rss_mb": rss,
+    figures = {"duration_s": args.duration, "rate_hz": 100, "arch": args.arch, "wall_s": wall,
+               "data_phase_s": [args.warmup, data_end_s], "rss_mb": rss,
                "counts": result.get("counts"), "lateness": result.get("lateness"), "exactly_once": once,
                "samples": result["samples"], "complete": result["complete"],
                "mean_abs_error_true": metrics["mean_abs_error_true"], "rss_series": series,
@@ -145,12 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
-    rows = [("process", "RSS first MB", f"start (+{args.warmup:g} s)", "end", "max", "slope MB/min")]
+    rows = [("process", "RSS first MB", f"start ({args.warmup:g} s)", f"end ({data_end_s:.0f} s)", "max",
+             "slope MB/min", "final")]
     for name in SERVICES:
         if name in rss:
             r = rss[name]
             slope = "n/a" if r["slope_mb_per_min"] is None else f"{r['slope_mb_per_min']:+.3f}"
-            rows.append((name, f"{r['first']:.1f}", f"{r['start']:.1f}", f"{r['end']:.1f}", f"{r['max']:.1f}", slope))
+            rows.append((name, f"{r['first']:.1f}", f"{r['start']:.1f}", f"{r['end']:.1f}", f"{r['max']:.1f}", slope,
+                         f"{r['final']:.1f}"))
     print(table(rows))
     print(f"counts: {json.dumps(figures['counts'])}")
     for topic, o in once.items():
