@@ -36,6 +36,7 @@ SCRIPTS = {
     "bench_montecarlo.py": (["--runs", "1000", "--serial-runs", "60"], ["--runs", "150", "--serial-runs", "9",
                                                                         "--seeds", "2"]),
     "bench_restart.py": ([], ["--duration", "25"]),
+    "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
 }
 
 
@@ -95,6 +96,7 @@ def headline(runs: dict) -> dict:
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
         "restart": _restart(runs.get("bench_restart.py", {})),
+        "soak": _soak(runs.get("bench_soak.py", {})),
     }
 
 
@@ -108,6 +110,17 @@ def _restart(r: dict) -> dict | None:
             "proxy_outage_s": dig(r, "proxy", "outage_s"), "twin_resync_after_outage_s": dig(r, "proxy",
                                                                                              "twin_resync_after_s"),
             "evaluator_segments": dig(r, "evaluator", "segments"), "evaluator_gap_s": dig(r, "evaluator", "gap_s")}
+
+
+def _soak(soak: dict) -> dict | None:
+    """The realtime soak: RSS start/end/slope per process (MB, MB/min) and the run's counts."""
+    if not soak:
+        return None
+    return {"duration_s": soak.get("duration_s"),
+            "rss_mb": {name: {"start": r["start"], "end": r["end"], "slope_mb_per_min": r["slope_mb_per_min"]}
+                       for name, r in (soak.get("rss_mb") or {}).items()},
+            "counts": soak.get("counts"),
+            "exactly_once": {topic: o["ok"] for topic, o in (soak.get("exactly_once") or {}).items()}}
 
 
 def _fidelity_latency(runs: dict) -> dict | None:
@@ -162,8 +175,16 @@ def main(argv: list[str] | None = None) -> int:
         "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
         "fleet_max_n_100hz": "",
         "restart": "kill -9 each cloud service once in a real-time run",
+        "soak": "",
     }
+    soak = head["soak"]
     for key, peer in peers.items():
+        if key == "soak" and soak:  # compact: RSS slope per process, beside the counts
+            c = soak.get("counts") or {}
+            slopes = {n: r["slope_mb_per_min"] for n, r in soak["rss_mb"].items()}
+            rows.append(("soak_rss_slope_mb_per_min", _fmt(slopes),
+                         f"{soak['duration_s']:g} s; published {c.get('published')}, lost {_fmt(c.get('lost'))}"))
+            continue
         rows.append((key, _fmt(head[key]), peer))
     print(table(rows))
     print(f"load average {head['load_avg']['before']:.2f} before, {head['load_avg']['after']:.2f} after; "

@@ -311,12 +311,14 @@ class TwinConfig:
     knowledge: str = "honest"  # honest | oracle
     window: int = 64  # samples a twin keeps to re-filter late or reordered packets (older ones are dropped)
     stale_after_s: float = 0.5  # s: the twin flags its output stale when no packet has arrived for longer
+    pair_window: int = 32768  # evaluator: samples of truth (or twin output) held at most awaiting the other
 
     def __post_init__(self) -> None:
         _positive(self, "stale_after_s")
         _need(self.knowledge in KNOWLEDGE, "knowledge", f"must be one of {', '.join(KNOWLEDGE)} "
                                                         f"(got {self.knowledge!r})")
         _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")
+        _need(self.pair_window >= 1, "pair_window", f"must be >= 1 (got {self.pair_window})")
         from twinsync.twins import resolve
 
         try:

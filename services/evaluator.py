@@ -17,18 +17,16 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from twinsync.experiment import versions
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.outage import KWindows, OutageTracker
-from twinsync.recovery import recovery
+from twinsync.recovery import RecoveryStream
 from twinsync.run_log import (
     TOPIC_OF_TYPE,
     TOPICS,
     RunMeta,
     open_run_log,
-    run_result,
+    result_of,
     schema_for,
 )
 from twinsync.services.run_args import add_config_arguments
@@ -117,9 +115,11 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         print(f"evaluator: logging to {path}", flush=True)
-        tally = EvaluatorNode(cfg.plant.Ts, clock=cfg.clock)
+        tally = EvaluatorNode.of_run(cfg)
         Ts = cfg.plant.Ts
-        outages = OutageTracker(max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts)))
+        horizon = max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts))
+        outages = OutageTracker(horizon)
+        tally.recovery = RecoveryStream(Ts, 2 * horizon, outages.unfated)  # re-syncs, once outages are known
         stale = KWindows()  # twin samples flagged stale
         retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
@@ -170,20 +170,21 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         outages.settle(final=True)
         complete = tally.complete(cfg.clock, outages.lost)
         if not complete:
-            print(f"evaluator: warning: scoring an incomplete run ({len(tally.truth)} truth, {len(tally.twin)} twin "
-                  f"samples of {tally.n})", file=sys.stderr, flush=True)
-        t, r, y, u, off, y_twin, alarm = tally.arrays()
-        if len(t) == 0:
+            print(f"evaluator: warning: scoring an incomplete run ({tally.logged['truth']} truth, "
+                  f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
+        scored = tally.finish()
+        if scored is None:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             if args.segments and path.name != Path(args.log or path).name:  # a later segment: the run goes on
                 sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
                 return INCOMPLETE_EXIT
             return 1
-        result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost + outages.lost,
-                            complete=complete, samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
+        result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
+                           samples_expected=tally.n)
         result["log"] = str(path)
+        result["counts"] = tally.counts()
         result["packets_unfated"] = outages.lost  # of packets_lost: no proxy drew their fate (it was down)
-        result.update(recovery(np.rint(t / Ts).astype(int), t, r, y_twin, Ts, outages.unfated.summary(Ts)))
+        result.update(tally.recovery.result(outages.unfated.summary(Ts)))
         result["twin_stale"] = {"samples": len(stale), "windows": stale.summary(Ts)}
         if result["outages"] or result["twin_gaps"]:
             print(f"evaluator: recovery: {_recovery_line(result)}", flush=True)
@@ -197,6 +198,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
     else:
         print(format_table(result, title=f"run: {tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
                                          f"{result['packets_lost']} packets lost"), flush=True)
+        print(tally.counts_line(), flush=True)
         print(f"log: {path}", flush=True)
     return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
 

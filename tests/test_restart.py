@@ -114,6 +114,41 @@ def test_recovery_measures_each_resync_up_to_the_next_incident():
     assert out["outages"][0]["resync_s"] is None  # out of band within the run's last second: not for good
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_evaluators_streamed_recovery_equals_the_batch_one(seed):
+    """The evaluator's RecoveryStream (bounded: samples reach its trackers a delay after they are scored, when
+    the outage windows before them are known) gives recovery()'s figures exactly: gaps in the twin's output,
+    outages reported by an outage tracker as the uplink runs on, disturbances between them."""
+    from twinsync.recovery import RecoveryStream, recovery
+
+    rng = np.random.default_rng(seed)
+    Ts, n, horizon = 0.01, 3000, 200
+    missing = np.zeros(n, bool)
+    for a in rng.integers(100, n - 100, 3):  # the twin's gaps
+        missing[a:a + rng.integers(1, 80)] = True
+    unfated = np.zeros(n, bool)
+    for a in rng.integers(100, n - 300, 2):  # proxy outages (no fate drawn)
+        unfated[a:a + rng.integers(5, 150)] = True
+    r = 0.5 + 0.1 * np.sin(np.arange(n) * Ts)
+    y_twin = r + rng.normal(0, 0.002, n)
+    for a in rng.integers(0, n - 50, 6):  # disturbances
+        y_twin[a:a + 40] += rng.uniform(0.02, 0.2)
+    tracker = OutageTracker(horizon)
+    stream = RecoveryStream(Ts, 2 * horizon, tracker.unfated)
+    for k in range(n):
+        tracker.uplink(k)
+        if not unfated[k]:
+            tracker.link(k)
+        if not missing[k]:
+            stream.sample(k, k * Ts, float(r[k]), float(y_twin[k]))
+    tracker.settle(final=True)
+    ks = np.flatnonzero(~missing)
+    want = recovery(ks, ks * Ts, r[ks], y_twin[ks], Ts, tracker.unfated.summary(Ts))
+    assert stream.result(tracker.unfated.summary(Ts)) == want
+    assert want["twin_gaps"] and want["outages"]  # both kinds of incident were there
+    assert any(g["resync_s"] is not None for g in want["twin_gaps"] + want["outages"])
+
+
 def test_launcher_restarts_up_to_the_cap_never_a_bad_input_and_never_the_plant(tmp_path):
     py = sys.executable
     flaky = tmp_path / "count.txt"

@@ -69,6 +69,10 @@ class KWindows:
     def __len__(self) -> int:
         return self.count
 
+    @property
+    def n_windows(self) -> int:
+        return len(self._firsts)
+
     def windows(self) -> list[tuple[int, int]]:
         """The windows, in order: (first k, last k)."""
         return list(zip(self._firsts, self._lasts, strict=True))
