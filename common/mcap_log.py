@@ -17,12 +17,15 @@ import gc
 import json
 import os
 import shutil
+import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any
 
+import msgspec
+import numpy as np
 from mcap.reader import make_reader
 from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -214,13 +217,14 @@ class RunLogWriter:
 
 @dataclass
 class RunLog:
-    """A finished run log read into memory."""
+    """A finished run log: its metadata and topics, and its messages decoded as JSON. ``_messages`` None: they
+    are read from the file (every topic, once) when first asked for (a log opened by :func:`open_log`)."""
 
     path: str
     metadata: dict[str, dict[str, str]]
     schemas: dict[str, str]  # topic -> schema name
     library: str
-    _messages: dict[str, list[tuple[int, int, dict[str, Any]]]] = field(repr=False)
+    _messages: dict[str, list[tuple[int, int, dict[str, Any]]]] | None = field(repr=False)
 
     @property
     def topics(self) -> list[str]:
@@ -230,13 +234,19 @@ class RunLog:
     @property
     def counts(self) -> dict[str, int]:
         """Messages per topic."""
-        return {t: len(self._messages.get(t, ())) for t in self.topics}
+        msgs = self._all()
+        return {t: len(msgs.get(t, ())) for t in self.topics}
 
     def messages(self, topic: str) -> list[tuple[int, int, dict[str, Any]]]:
         """``(log_time_ns, publish_time_ns, obj)`` of ``topic`` in file order; KeyError if no such topic."""
         if topic not in self.schemas:
             raise KeyError(f"no topic {topic!r} in {self.path} (topics: {', '.join(self.topics) or 'none'})")
-        return self._messages.get(topic, [])
+        return self._all().get(topic, [])
+
+    def _all(self) -> dict[str, list[tuple[int, int, dict[str, Any]]]]:
+        if self._messages is None:
+            self._messages = _load_messages(LogScan(self.path))
+        return self._messages
 
 
 def _check_file(path: str) -> tuple[int, bool]:
@@ -263,56 +273,246 @@ def _cut_short(path: str) -> LogError:
     return LogError(f"{path} is cut short (unfinished MCAP); run `twinsync recover` on it")
 
 
-def read_log(path: str | os.PathLike[str], required_topics: Iterable[str] | None = None) -> RunLog:
-    """Read a finished twinsync MCAP log. LogError (one line) if it is missing, empty, not MCAP, cut
-    short, not written by twinsync, or lacks any of ``required_topics``."""
-    path = os.fspath(path)
-    _, finished = _check_file(path)
-    if not finished:
-        raise _cut_short(path)
+def _damaged(path: str, e: BaseException) -> LogError:
+    return LogError(f"{path} is damaged ({type(e).__name__}: {e}); try `twinsync recover` on it")
+
+
+# MCAP records (https://mcap.dev/spec): opcode (1 byte), content length (uint64), content; little endian.
+_OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
+_MESSAGE_DATA = 31  # a Message record's payload starts after opcode, length, channel id, sequence, log and publish time
+_U64 = struct.Struct("<Q")
+_CHUNK_HEAD = struct.Struct("<QQQQI")  # content length, message start/end time, uncompressed size, uncompressed crc
+
+
+def _gather(u8: np.ndarray, at: np.ndarray, width: int) -> np.ndarray:
+    """The little-endian unsigned ints of ``width`` bytes (2 or 8) at byte offsets ``at`` of ``u8``."""
+    idx = at[:, None] + np.arange(width)
+    return u8[idx].view(f"<u{width}").ravel()
+
+
+class _Decompressor:
+    """Decompresses chunks, one zstd context reused (one per reader: a context is not thread-safe)."""
+
+    def __init__(self) -> None:
+        self._zstd = None
+
+    def __call__(self, compression: str, data: bytes | memoryview, size: int) -> bytes:
+        if compression == "":
+            return bytes(data)
+        if compression == "zstd":
+            if self._zstd is None:
+                import zstandard  # mcap's own dependency
+
+                self._zstd = zstandard.ZstdDecompressor()
+            return self._zstd.decompress(data, max_output_size=size)
+        if compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(data)
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+class LogScan:
+    """A finished twinsync log opened for streaming: checked as :func:`read_log` checks it, its header, summary
+    and metadata read, no message yet. :meth:`chunks` then reads the messages of the topics asked for, one chunk
+    at a time, as raw payload bytes (the caller decodes them, e.g. with a typed msgspec decoder per topic): the
+    memory held is one chunk, not the file. The chunks are located by the summary's chunk index and the messages
+    of a topic inside a chunk by its message index (a chunk without one is scanned record by record)."""
+
+    def __init__(self, path: str | os.PathLike[str], required_topics: Iterable[str] | None = None):
+        self.path = path = os.fspath(path)
+        _, finished = _check_file(path)
+        if not finished:
+            raise _cut_short(path)
+        try:
+            with open(path, "rb") as f:
+                reader = make_reader(f)
+                self.library = reader.get_header().library
+                if "twinsync" not in self.library:
+                    raise LogError(f"{path} is not a twinsync run log (written by {self.library or 'unknown'!r})")
+                summary = reader.get_summary()
+                if summary is None:
+                    raise _cut_short(path)
+                self.metadata: dict[str, dict[str, str]] = {md.name: dict(md.metadata)
+                                                            for md in reader.iter_metadata()}
+        except LogError:
+            raise
+        except Exception as e:  # mcap raises McapError, struct.error, ... on a damaged file
+            raise _damaged(path, e) from None
+        self.schemas: dict[str, str] = {}  # topic -> schema name
+        self._topic_of: dict[int, str] = {}
+        for cid, ch in summary.channels.items():
+            sch = summary.schemas.get(ch.schema_id)
+            self.schemas[ch.topic] = sch.name if sch is not None else ""
+            self._topic_of[cid] = ch.topic
+        self._chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        if required_topics is not None:
+            missing = sorted(set(required_topics) - set(self.schemas))
+            if missing:
+                raise LogError(f"{path} is not a complete twinsync run log: missing topics {', '.join(missing)}")
+
+    def run_log(self) -> RunLog:
+        """The :class:`RunLog` of this file, its messages read when first asked for."""
+        return RunLog(self.path, self.metadata, dict(self.schemas), self.library, None)
+
+    def chunks(self, topics: Iterable[str], times: bool = False) -> Iterator[dict[str, list]]:
+        """Per chunk, in file order, the messages of each of ``topics`` it holds, in file order: payload bytes, or
+        with ``times`` ``(log_time_ns, publish_time_ns, payload)``. LogError on a damaged file."""
+        wanted = {cid: t for cid, t in self._topic_of.items() if t in set(topics)}
+        if not wanted:
+            return
+        try:
+            if not self._chunks:  # no chunk index (a file without chunks): the library reads it linearly
+                yield self._linear(wanted, times)
+                return
+            decompress = _Decompressor()
+            with open(self.path, "rb") as f:
+                for ci in self._chunks:
+                    indexed = ci.message_index_offsets
+                    if indexed and not any(cid in indexed for cid in wanted):
+                        continue  # none of these topics in this chunk: not even decompressed
+                    f.seek(ci.chunk_start_offset)
+                    raw = f.read(ci.chunk_length + ci.message_index_length)
+                    yield self._chunk(raw, ci, wanted, times, decompress)
+        except LogError:
+            raise
+        except Exception as e:  # struct.error, zstd errors, index errors on a damaged file
+            raise _damaged(self.path, e) from None
+
+    def decoded(self, decoders: dict[str, Any]) -> dict[str, list]:
+        """Every message of each topic of ``decoders`` (topic -> ``msgspec.json.Decoder``), decoded by its topic's
+        decoder, in file order, read chunk by chunk. LogError naming the message on one that does not decode."""
+        out: dict[str, list] = {t: [] for t in decoders}
+        for chunk in self.chunks(decoders):
+            for topic, payloads in chunk.items():
+                lst, dec = out[topic], decoders[topic].decode
+                try:
+                    lst.extend([dec(p) for p in payloads])
+                except (ValueError, TypeError, RecursionError):  # msgspec's errors are ValueErrors
+                    for i, p in enumerate(payloads):  # which one (the error path only)
+                        try:
+                            dec(p)
+                        except msgspec.ValidationError as e:
+                            raise LogError(f"{self.path}: message {len(lst) + i} on topic {topic!r} is not "
+                                           f"valid ({e})") from None
+                        except (ValueError, TypeError, RecursionError):
+                            raise LogError(f"{self.path}: message {len(lst) + i} on topic {topic!r} is not "
+                                           "JSON") from None
+                    raise
+        return out
+
+    def _chunk(self, raw: bytes, ci, wanted: dict[int, str], times: bool, decompress: _Decompressor) -> dict[str, list]:
+        if raw[0] != _OP_CHUNK:
+            raise ValueError(f"no chunk record at byte {ci.chunk_start_offset}")
+        _, _, _, size, _ = _CHUNK_HEAD.unpack_from(raw, 1)
+        (n,) = struct.unpack_from("<I", raw, 37)
+        compression = raw[41:41 + n].decode("utf-8")
+        (length,) = _U64.unpack_from(raw, 41 + n)
+        buf = decompress(compression, memoryview(raw)[49 + n:49 + n + length], size)
+        if len(buf) != size:
+            raise ValueError(f"chunk at byte {ci.chunk_start_offset} holds {len(buf)} bytes, not {size}")
+        indexed = ci.message_index_offsets
+        if not indexed:
+            return _scan_records(buf, wanted, times)
+        topics, cids, offsets = [], [], []
+        for cid, topic in wanted.items():
+            at = indexed.get(cid)
+            if at is None:
+                continue
+            rel = at - ci.chunk_start_offset
+            if raw[rel] != _OP_MESSAGE_INDEX or struct.unpack_from("<H", raw, rel + 9)[0] != cid:
+                raise ValueError(f"no message index of channel {cid} at byte {at}")
+            (n_bytes,) = struct.unpack_from("<I", raw, rel + 11)
+            pairs = np.frombuffer(raw, "<u8", count=n_bytes // 8, offset=rel + 15)  # (log time, offset) pairs
+            topics.append(topic)
+            cids.append(cid)
+            offsets.append(np.sort(pairs[1::2]))  # file order
+        if not topics:
+            return {}
+        sizes = [len(o) for o in offsets]
+        offs = np.concatenate(offsets).astype(np.int64)
+        u8 = np.frombuffer(buf, np.uint8)
+        if len(offs) == 0:
+            return {}
+        if int(offs.max()) + _MESSAGE_DATA > len(buf):
+            raise ValueError("a message index points past its chunk")
+        ends = offs + 9 + _gather(u8, offs + 1, 8).astype(np.int64)
+        if (np.any(u8[offs] != _OP_MESSAGE) or np.any(_gather(u8, offs + 9, 2) != np.repeat(cids, sizes))
+                or int(ends.max()) > len(buf) or np.any(ends < offs + _MESSAGE_DATA)):
+            raise ValueError("a message index points at no message of its channel")
+        data = [buf[a:b] for a, b in zip((offs + _MESSAGE_DATA).tolist(), ends.tolist(), strict=True)]
+        if times:
+            data = list(zip(_gather(u8, offs + 15, 8).tolist(), _gather(u8, offs + 23, 8).tolist(), data,
+                            strict=True))
+        out: dict[str, list] = {}
+        i = 0
+        for topic, n in zip(topics, sizes, strict=True):
+            out.setdefault(topic, []).extend(data[i:i + n])
+            i += n
+        return out
+
+    def _linear(self, wanted: dict[int, str], times: bool) -> dict[str, list]:
+        out: dict[str, list] = {}
+        with open(self.path, "rb") as f:
+            for _schema, _channel, m in make_reader(f).iter_messages(log_time_order=False):
+                topic = wanted.get(m.channel_id)
+                if topic is not None:
+                    out.setdefault(topic, []).append((m.log_time, m.publish_time, m.data) if times else m.data)
+        return out
+
+
+def _scan_records(buf: bytes, wanted: dict[int, str], times: bool) -> dict[str, list]:
+    """The wanted messages of a chunk without message indexes, record by record."""
+    out: dict[str, list] = {}
+    pos, end, unpack = 0, len(buf), _U64.unpack_from
+    while pos < end:
+        (length,) = unpack(buf, pos + 1)
+        body = pos + 9
+        if buf[pos] == _OP_MESSAGE:
+            topic = wanted.get(struct.unpack_from("<H", buf, body)[0])
+            if topic is not None:
+                data = buf[body + 22:body + length]
+                out.setdefault(topic, []).append(
+                    (unpack(buf, body + 6)[0], unpack(buf, body + 14)[0], data) if times else data)
+        pos = body + length
+    if pos != end:
+        raise ValueError("a chunk's last record is cut")
+    return out
+
+
+def _load_messages(scan: LogScan) -> dict[str, list[tuple[int, int, dict[str, Any]]]]:
+    """Every message of the log as ``(log_time_ns, publish_time_ns, obj)`` per topic (JSON decoded)."""
     messages: dict[str, list[tuple[int, int, dict[str, Any]]]] = {}
-    topics: dict[str, str] = {}
-    metadata: dict[str, dict[str, str]] = {}
+    loads = json.loads
     gc_was_on = gc.isenabled()
     gc.disable()  # hundreds of thousands of small dicts, none cyclic: the collector only costs time here
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            library = reader.get_header().library
-            if "twinsync" not in library:
-                raise LogError(f"{path} is not a twinsync run log (written by {library or 'unknown'!r})")
-            summary = reader.get_summary()
-            if summary is None:
-                raise _cut_short(path)
-            for ch in summary.channels.values():
-                sch = summary.schemas.get(ch.schema_id)
-                topics[ch.topic] = sch.name if sch is not None else ""
-            loads = json.loads
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                lst = messages.get(channel.topic)
-                if lst is None:
-                    lst = messages[channel.topic] = []
-                try:
-                    obj = loads(message.data)
-                except ValueError:
-                    raise LogError(
-                        f"{path}: message {len(lst)} on topic {channel.topic!r} is not JSON"
-                    ) from None
-                lst.append((message.log_time, message.publish_time, obj))
-            for md in reader.iter_metadata():
-                metadata[md.name] = dict(md.metadata)
-    except LogError:
-        raise
-    except Exception as e:  # mcap raises McapError, struct.error, zstd errors, ... on a damaged file
-        raise LogError(f"{path} is damaged ({type(e).__name__}: {e}); try `twinsync recover` on it") from None
+        for chunk in scan.chunks(scan.schemas, times=True):
+            for topic, items in chunk.items():
+                lst = messages.setdefault(topic, [])
+                for log_time, publish_time, data in items:
+                    try:
+                        obj = loads(data)
+                    except ValueError:
+                        raise LogError(f"{scan.path}: message {len(lst)} on topic {topic!r} is not JSON") from None
+                    lst.append((log_time, publish_time, obj))
     finally:
         if gc_was_on:
             gc.enable()
-    if required_topics is not None:
-        missing = sorted(set(required_topics) - set(topics))
-        if missing:
-            raise LogError(f"{path} is not a complete twinsync run log: missing topics {', '.join(missing)}")
-    return RunLog(path, metadata, topics, library, messages)
+    return messages
+
+
+def open_log(path: str | os.PathLike[str], required_topics: Iterable[str] | None = None) -> RunLog:
+    """A finished twinsync MCAP log checked as :func:`read_log` does, its metadata read, its messages read when
+    first asked for (cheap for a caller that needs the metadata, or streams with :class:`LogScan`)."""
+    return LogScan(path, required_topics).run_log()
+
+
+def read_log(path: str | os.PathLike[str], required_topics: Iterable[str] | None = None) -> RunLog:
+    """Read a finished twinsync MCAP log. LogError (one line) if it is missing, empty, not MCAP, cut
+    short, not written by twinsync, or lacks any of ``required_topics``."""
+    scan = LogScan(path, required_topics)
+    return RunLog(scan.path, scan.metadata, scan.schemas, scan.library, _load_messages(scan))
 
 
 @dataclass(frozen=True)
@@ -404,4 +604,5 @@ def _recover_stream(src: str, dst: str, size: int) -> RecoverReport:
     return RecoverReport(recovered, hint, False)
 
 
-__all__ = ["LIBRARY", "LogError", "RecoverReport", "RunLog", "RunLogWriter", "read_log", "recover"]
+__all__ = ["LIBRARY", "LogError", "LogScan", "RecoverReport", "RunLog", "RunLogWriter", "open_log", "read_log",
+           "recover"]

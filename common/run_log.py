@@ -20,14 +20,16 @@ identified model's JSON), ``versions`` (Python and packages), and ``summary`` (t
 from __future__ import annotations
 
 import json
+import operator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from twinsync.config import ConfigError, RunConfig
 from twinsync.local_loop import beam_report
-from twinsync.mcap_log import LogError, RunLog, RunLogWriter, read_log
+from twinsync.mcap_log import LogError, LogScan, RunLog, RunLogWriter
 from twinsync.model import IdentifiedModel
 from twinsync.wire import (
     AlarmEvent,
@@ -215,37 +217,81 @@ def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
     return out
 
 
+# What load_run reads of each message (msgspec ignores the other fields); gc=False: scalars only.
+class _Truth(msgspec.Struct, gc=False):
+    k: int
+    t: float
+    r: float
+    y: float
+    u: float
+    off_beam: bool
+
+
+class _Twin(msgspec.Struct, gc=False):
+    k: int
+    y: float
+    arch: str
+    alarm: bool = False
+
+
+class _Link(msgspec.Struct, gc=False):
+    lost: bool
+
+
+_K = operator.attrgetter("k")
+_TRUTH_COLS = operator.attrgetter("t", "r", "y", "u", "off_beam")  # bools as 0.0/1.0: exact
+_TWIN_COLS = operator.attrgetter("y", "alarm")
+_OBJECT = msgspec.json.Decoder()  # /control and /net: few messages, read as JSON objects
+
+
+def _last_of_each(ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct values of ``ks`` sorted, the position of each one's last occurrence)."""
+    uniq, first_from_end = np.unique(ks[::-1], return_index=True)
+    return uniq, len(ks) - 1 - first_from_end
+
+
 def load_run(path: str | Path) -> RunData:
-    """Read a run log and align truth and twin output by sample index; LogError on a bad file."""
-    log = read_log(str(path), required_topics=REQUIRED_TOPICS)
-    meta = RunMeta.from_record(log.metadata.get("run", {}))
+    """Read a run log and align truth and twin output by sample index; LogError on a bad file. The log is
+    streamed (a chunk at a time, each topic's messages decoded into typed structs); a sample logged twice counts
+    as its last copy."""
+    scan = LogScan(str(path), required_topics=REQUIRED_TOPICS)
+    meta = RunMeta.from_record(scan.metadata.get("run", {}))
     model = None
-    if "model" in log.metadata:
+    if "model" in scan.metadata:
         try:
-            model = IdentifiedModel.from_dict(json.loads(log.metadata["model"]["json"]))
+            model = IdentifiedModel.from_dict(json.loads(scan.metadata["model"]["json"]))
         except (KeyError, ValueError) as exc:
             raise LogError(f"{path}: bad model metadata ({exc})") from None
-    truth = {o["k"]: o for _, _, o in log.messages("/plant/truth")}
-    twin = {o["k"]: o for _, _, o in log.messages("/twin")}
-    ks = np.array(sorted(truth.keys() & twin.keys()), dtype=int)
+    decoders = {"/plant/truth": msgspec.json.Decoder(_Truth), "/twin": msgspec.json.Decoder(_Twin)}
+    decoders.update({t: msgspec.json.Decoder(_Link) if t == "/link" else _OBJECT
+                     for t in ("/link", "/control", "/net") if t in scan.schemas})
+    got = scan.decoded(decoders)
+    truth, twin = got["/plant/truth"], got["/twin"]
+    truth_k = np.fromiter(map(_K, truth), dtype=np.int64, count=len(truth))
+    twin_k = np.fromiter(map(_K, twin), dtype=np.int64, count=len(twin))
+    truth_ks, truth_at = _last_of_each(truth_k)
+    twin_ks, twin_at = _last_of_each(twin_k)
+    ks, in_truth, in_twin = np.intersect1d(truth_ks, twin_ks, assume_unique=True, return_indices=True)
     if len(ks) == 0:
         raise LogError(f"{path}: no sample has both a plant truth and a twin output")
-    arch = next(iter(twin.values()))["arch"]
-    lost = sum(1 for _, _, o in log.messages("/link") if o["lost"]) if "/link" in log.topics else 0
+    ti, wi = truth_at[in_truth], twin_at[in_twin]
+    arch = twin[int(twin_at[np.searchsorted(twin_ks, twin_k[0])])].arch  # the first sample's (its last copy's)
+    # columns: one tuple per message (attrgetter, in C), one float array per topic, the aligned rows picked out
+    tcols = np.array(list(map(_TRUTH_COLS, truth)), dtype=float).reshape(-1, 5)[ti]
+    wcols = np.array(list(map(_TWIN_COLS, twin)), dtype=float).reshape(-1, 2)[wi]
+    lost = sum(1 for m in got.get("/link", ()) if m.lost)
     expected, ended = None, False
-    for _, _, o in log.messages("/control") if "/control" in log.topics else ():
+    for o in got.get("/control", ()):
         body = o.get("body") if isinstance(o, dict) else None
         if o.get("kind") == "start" and expected is None and isinstance(body, dict) and type(body.get("n")) is int:
             expected = body["n"]  # the run's own start: the first
         ended = ended or o.get("kind") == "end"
 
-    def col(src: dict, key: str, dtype=float) -> np.ndarray:
-        return np.array([src[k][key] for k in ks], dtype=dtype)
-
     return RunData(
-        path=str(path), meta=meta, model=model, arch=arch, k=ks, t=col(truth, "t"), r=col(truth, "r"),
-        y=col(truth, "y"), u=col(truth, "u"), off_beam=col(truth, "off_beam", bool), y_twin=col(twin, "y"),
-        alarm=np.array([twin[k].get("alarm", False) is True for k in ks], dtype=bool),
-        net_changes=[(o["k"], o["label"]) for _, _, o in log.messages("/net")] if "/net" in log.topics else [],
-        packets_lost=lost, missing=len(truth.keys() ^ twin.keys()), log=log, expected=expected, ended=ended,
+        path=str(path), meta=meta, model=model, arch=arch, k=ks.astype(int), t=tcols[:, 0].copy(),
+        r=tcols[:, 1].copy(), y=tcols[:, 2].copy(), u=tcols[:, 3].copy(), off_beam=tcols[:, 4] != 0,
+        y_twin=wcols[:, 0].copy(), alarm=wcols[:, 1] != 0,
+        net_changes=[(o["k"], o["label"]) for o in got.get("/net", ())],
+        packets_lost=lost, missing=len(truth_ks) + len(twin_ks) - 2 * len(ks), log=scan.run_log(),
+        expected=expected, ended=ended,
     )
