@@ -201,11 +201,15 @@ class Shell:
                                                                        history=True))
         return w
 
-    def publish(self, key: str, msg) -> None:
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """The lossless publisher of ``key`` (declared once), for a caller that puts encoded payloads itself."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = publisher_for(self.session, key, lossless=True)
-        pub.put(encode(msg))
+        return pub
+
+    def publish(self, key: str, msg) -> None:
+        self.publisher(key).put(encode(msg))
 
     def critical(self):
         """A section that a SIGINT/SIGTERM does not cut (the signal is raised as it ends)."""
