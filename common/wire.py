@@ -581,6 +581,23 @@ def decode(payload: bytes | bytearray | memoryview, expected: type | None = None
     return msg
 
 
+def decode_many(payloads: Iterable[bytes | bytearray | memoryview], expected: type[M]) -> list[M]:
+    """:func:`decode` of each payload (all of type ``expected``), with the per-message checks done once for the
+    lot: fast for a log's worth of one topic. WireError (the first bad payload's) as decode raises it."""
+    payloads = payloads if isinstance(payloads, list) else list(payloads)
+    dec = _DECODERS.get(expected)
+    if dec is None:
+        raise ValueError(f"not a wire message class: {expected!r}")
+    try:
+        msgs = [dec.decode(p) for p in payloads]
+        good = all(m.v == WIRE_VERSION and m.v is not _DEFAULT_V for m in msgs)
+    except (ValueError, TypeError, RecursionError):  # msgspec's errors are ValueErrors
+        good = False
+    if not good:
+        msgs = [decode(p, expected) for p in payloads]  # raises the WireError of the first bad one
+    return msgs
+
+
 @overload
 def from_obj(obj: Any, expected: type[M]) -> M: ...
 @overload
@@ -679,6 +696,7 @@ __all__ = [
     "WireError",
     "check_id",
     "decode",
+    "decode_many",
     "encode",
     "from_obj",
     "json_schema",

@@ -12,10 +12,12 @@ The payloads are republished as logged (each checked by the wire's strict decode
 
 from __future__ import annotations
 
-import itertools
+import operator
 import sys
 import time
+from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
 from twinsync.mcap_log import LogError, LogScan
@@ -23,7 +25,7 @@ from twinsync.run_log import REPLAY_STREAMS, TOPICS
 from twinsync.services.plant import START_LEAD_S, start_body
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
-from twinsync.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, WireError, decode
+from twinsync.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, WireError, decode_many
 
 
 def parser() -> ServiceParser:
@@ -37,14 +39,30 @@ def parser() -> ServiceParser:
     return p
 
 
-def _tick(msg) -> int | None:
-    return msg.tick if type(msg) is CloudFrame else msg.k
+_SAMPLE_OF = {TruthSample: operator.attrgetter("k"), UplinkSample: operator.attrgetter("k"),
+              CloudFrame: operator.attrgetter("tick"), LinkEvent: operator.attrgetter("k")}
 
 
-def recorded(path: str, stream: str) -> tuple[list[list[tuple[type, bytes]]], dict]:
-    """The recorded messages to replay, per sample index in sample order, as (message class, payload bytes as
-    logged); and the run metadata. The log is streamed chunk by chunk; every payload is checked by the wire's strict
-    decoder of its topic's type (what is republished is what a subscriber accepts), then republished as it is."""
+@dataclass
+class Recording:
+    """What a replay republishes: ``messages[starts[i]:starts[i + 1]]`` are sample i's, each (message class,
+    payload bytes as logged); ``run`` the log's run metadata."""
+
+    messages: list[tuple[type, bytes]]
+    starts: list[int]
+    run: dict
+
+    @property
+    def n(self) -> int:
+        """Samples."""
+        return len(self.starts) - 1
+
+
+def recorded(path: str, stream: str) -> Recording:
+    """The recorded messages to replay in sample order: per sample its truth, uplink (and with ``stream`` cloud
+    its cloud frame and link events), each in file order. The log is streamed chunk by chunk; every payload is
+    checked by the wire's strict decoder of its topic's type (what is republished is what a subscriber accepts),
+    and republished as logged."""
     plant_cls = (UplinkSample,) if stream == "uplink" else (UplinkSample, CloudFrame, LinkEvent)
     classes = (TruthSample, *plant_cls)  # the order of one sample's messages
     try:
@@ -53,43 +71,46 @@ def recorded(path: str, stream: str) -> tuple[list[list[tuple[type, bytes]]], di
             if TOPICS[cls] not in scan.schemas:
                 raise BadInput(f"{path} has no {TOPICS[cls]} channel to replay")
         cls_of = {TOPICS[cls]: cls for cls in classes}
-        per_topic: dict[type, tuple[list[int], list[bytes]]] = {cls: ([], []) for cls in classes}
+        ks: dict[type, list] = {cls: [] for cls in classes}
+        data: dict[type, list[bytes]] = {cls: [] for cls in classes}
         for chunk in scan.chunks(cls_of):
             for topic, payloads in chunk.items():
                 cls = cls_of[topic]
-                ks, data = per_topic[cls]
                 try:
-                    ks.extend([_tick(decode(p, cls)) for p in payloads])
+                    ks[cls].extend(map(_SAMPLE_OF[cls], decode_many(payloads, cls)))
                 except WireError as exc:
                     raise BadInput(f"{path}: a {topic} message is not valid ({exc})") from None
-                data.extend(payloads)
+                data[cls].extend(payloads)
     except LogError as exc:
         raise BadInput(str(exc)) from None
-    per_k: dict[int, list[tuple[type, bytes]]] = {}
-    for cls in classes:  # per sample: its truth, uplink (, cloud frame, link events), each in file order
-        for k, payload in zip(*per_topic[cls], strict=True):
-            if k is None:
-                raise BadInput(f"{path} holds a real-time cloud stream; replay --stream uplink instead")
-            per_k.setdefault(k, []).append((cls, payload))
-    ks = sorted(per_k)
-    if not ks or ks != list(range(ks[0], ks[0] + len(ks))):
+    if None in ks.get(CloudFrame, ()):
+        raise BadInput(f"{path} holds a real-time cloud stream; replay --stream uplink instead")
+    k = np.array([x for cls in classes for x in ks[cls]], dtype=np.int64)
+    rank = np.repeat(np.arange(len(classes)), [len(ks[cls]) for cls in classes])
+    order = np.lexsort((rank, k))  # by sample, then class, then (stable) file order
+    k = k[order]
+    samples, starts = np.unique(k, return_index=True)
+    if not len(samples) or samples[-1] - samples[0] + 1 != len(samples):
         raise BadInput(f"{path} has gaps in its sample sequence; run `twinsync recover` or replay uplink")
-    return [per_k[k] for k in ks], scan.metadata.get("run", {})
+    flat = [(cls, p) for cls in classes for p in data[cls]]
+    return Recording([flat[i] for i in order.tolist()], [*starts.tolist(), len(k)], scan.metadata.get("run", {}))
 
 
 def body(sh: Shell) -> int:
     args = sh.args
     if not args.speed > 0:
         raise BadInput("--speed must be > 0")
-    samples, _ = recorded(args.file, args.stream)
+    rec = recorded(args.file, args.stream)
     Ts = sh.cfg.plant.Ts
     plant = sh.keys.plant
-    # one publisher per key, the payloads as Zenoh bytes ahead of time: the loop below only puts
+    # one publisher per key and the payloads as Zenoh bytes, ahead of time: the loop below only puts
     key_of = {UplinkSample: sh.keys.uplink, TruthSample: sh.keys.truth, CloudFrame: sh.keys.cloud,
               LinkEvent: sh.keys.link}
     put_of = {cls: sh.publisher(key).put for cls, key in key_of.items()}
-    frames = [[(put_of[cls], zenoh.ZBytes(payload)) for cls, payload in msgs] for msgs in samples]
-    del samples
+    puts = [put_of[cls] for cls, _ in rec.messages]
+    payloads = [zenoh.ZBytes(p) for _, p in rec.messages]
+    starts, n = rec.starts, rec.n
+    del rec
     ctl = sh.subscribe(sh.keys.control("done"))
     sh.announce()  # as "plant"
     if args.stream == "cloud":
@@ -97,23 +118,22 @@ def body(sh: Shell) -> int:
     sh.wait_for({"twin", "evaluator"} | ({"proxy"} if args.stream == "uplink" else set()))
     realtime = sh.cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
-    n = len(frames)
     sh.publish(sh.keys.control("start"), Control(plant, "start", start_body(
         sh, t0_ns, n, Ts=Ts / args.speed if realtime else Ts, replay_of=args.file, stream=args.stream,
         speed=args.speed)))
     print(f"replay: {n} samples of {args.file} ({args.stream} stream), clock {sh.cfg.clock}"
           + (f", speed x{args.speed:g}" if realtime else ""), flush=True)
-    published = sum(map(len, frames))
+    published = len(payloads)
     t0 = time.perf_counter()
     if realtime:
-        for i, msgs in enumerate(frames):
+        for i in range(n):
             wait = t0_ns + round(i * Ts / args.speed * 1e9) - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
-            for put, payload in msgs:
-                put(payload)
+            for j in range(starts[i], starts[i + 1]):
+                puts[j](payloads[j])
     else:  # as fast as the subscribers take them (reliable, blocking publishers: backpressure)
-        for put, payload in itertools.chain.from_iterable(frames):
+        for put, payload in zip(puts, payloads, strict=True):
             put(payload)
     took = time.perf_counter() - t0
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n}))
