@@ -11,10 +11,11 @@ import argparse
 import json
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from twinsync.config import ConfigError
-from twinsync.mcap_log import LogError, read_log
+from twinsync.mcap_log import LogError, LogScan
 from twinsync.model import IdentifiedModel
 from twinsync.run_log import TOPICS, RunMeta
 from twinsync.services import cli_args as ca
@@ -37,32 +38,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the model summary as JSON")
 
 
+class _Uplink(msgspec.Struct, gc=False):
+    """What the fit reads of an uplink message (msgspec skips the other fields)."""
+
+    k: int
+    u: float
+    y: float
+
+
+class _Truth(msgspec.Struct, gc=False):
+    k: int
+    t: float
+    off_beam: bool
+
+
 def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
-    """(u, y, Ts, info) of a run log's /plant/uplink in sample order; LogError on a bad log."""
-    log = read_log(path, required_topics=(UPLINK,))
-    by_k: dict[int, tuple[float, float]] = {}
-    dups = 0
-    for _, _, o in log.messages(UPLINK):
-        try:
-            k, u, y = o["k"], o["u"], o["y"]
-        except (KeyError, TypeError):
-            raise LogError(f"{path}: a {UPLINK} message lacks k, u or y") from None
-        if type(k) is not int or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (u, y)):
-            raise LogError(f"{path}: a {UPLINK} message has a non-numeric k, u or y")
-        if k in by_k:
-            dups += 1
-            continue
-        by_k[k] = (float(u), float(y))
-    ks = sorted(by_k)
-    u = np.array([by_k[k][0] for k in ks])
-    y = np.array([by_k[k][1] for k in ks])
-    meta = RunMeta.from_record(log.metadata.get("run", {}))
-    info: dict = {"samples_missing": (ks[-1] - ks[0] + 1 - len(ks)) if ks else 0, "duplicates": dups}
-    if TRUTH in log.topics:
-        try:
-            off = sorted((o["k"], o["t"]) for _, _, o in log.messages(TRUTH) if o["off_beam"])
-        except (KeyError, TypeError):
-            raise LogError(f"{path}: a {TRUTH} message lacks k, t or off_beam") from None
+    """(u, y, Ts, info) of a run log's /plant/uplink in sample order (a sample logged twice counts once, its first
+    copy); LogError on a bad log. The log is streamed, each message decoded into a typed struct."""
+    scan = LogScan(path, required_topics=(UPLINK,))
+    decoders = {UPLINK: msgspec.json.Decoder(_Uplink)}
+    if TRUTH in scan.schemas:
+        decoders[TRUTH] = msgspec.json.Decoder(_Truth)
+    got = scan.decoded(decoders)
+    up = got[UPLINK]
+    k = np.fromiter((m.k for m in up), dtype=np.int64, count=len(up))
+    ks, first = np.unique(k, return_index=True)
+    uy = np.array([(m.u, m.y) for m in up], dtype=float).reshape(-1, 2)[first]
+    u, y = uy[:, 0].copy(), uy[:, 1].copy()
+    meta = RunMeta.from_record(scan.metadata.get("run", {}))
+    info: dict = {"samples_missing": int(ks[-1] - ks[0] + 1 - len(ks)) if len(ks) else 0,
+                  "duplicates": len(k) - len(ks)}
+    if TRUTH in got:
+        off = sorted((m.k, m.t) for m in got[TRUTH] if m.off_beam)
         info["samples_off_beam"] = len(off)
         info["first_off_beam_s"] = off[0][1] if off else None
     info["theta_max"] = meta.config.plant.theta_max
