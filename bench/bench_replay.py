@@ -1,17 +1,23 @@
 """Replay and report speed: how fast recorded runs go back through the services, and how fast a long log is scored.
 
-1) replay as fast as possible: a 50 s lockstep run is recorded with the real services (plant -> proxy -> twin ->
+1) replay end to end: a 50 s lockstep run is recorded with the real services (plant -> proxy -> twin ->
    evaluator over Zenoh, arch kalman), then replayed with ``twinsync replay REC --clock lockstep --stream cloud``
    and ``--stream uplink`` into kalman, one run each. Per run: the data phase (first to last message on
    /plant/truth, /plant/uplink, /link, /cloud, /twin by log time in the run's own log) and the whole command's
    wall time (process start to exit: service start-up, the replay reading its source, the final report);
    samples/s, messages republished by the replay per s and messages logged by the evaluator (all topics) per s.
-   Next to it, a plain read of the same recording with the mcap library (``make_reader(f).iter_messages(
-   log_time_order=False)``): decoding nothing, with ``json.loads`` of every message, and ``read_log``.
-2) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``twinsync.log_export`` from an
+   The twin and the evaluator set this pace (lockstep backpressure), not the replay.
+2) republishing alone: the replay service (``python -m twinsync.services.replay LOG --stream cloud|uplink``,
+   clock lockstep) into ``bench/replay_sink.py``, a real Zenoh subscriber in its own process that stands in for
+   the twin, evaluator (and proxy) and counts every message: messages/s between the first and the last arrival at
+   the subscriber, next to the replay's own figure (its put loop) and the whole command. The log is the 600 s one
+   of 3) (the recording of 1) with --skip report). Beside it, plain reads of the same file: the mcap library
+   (``make_reader(f).iter_messages(log_time_order=False)``) decoding nothing, with ``json.loads`` of every
+   message, ``read_log`` (the whole file as dicts), and ``LogScan`` (what replay, report and identify stream).
+3) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``twinsync.log_export`` from an
    in-process kalman run of ``PAPER.with_duration(600)``: the command's wall time as a subprocess, next to its
-   interpreter start-up (``twinsync report --help``) and the in-process split: ``read_log``, ``load_run``'s
-   alignment (given the read log) and the scoring (``RunData.result``).
+   interpreter start-up (``twinsync report --help``); in process ``load_run`` (the log streamed and aligned), the
+   scoring (``RunData.result``), and ``identify --from``'s read of the same log (``uplink_arrays``) and its fit.
 
 A script, not a test: no assertions on timing. Shared hosts are noisy; compare figures of the same run only.
 
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -29,8 +36,8 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
-from unittest import mock
 
+import msgspec
 import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 from mcap.reader import make_reader
@@ -39,14 +46,18 @@ from twinsync import run_log as run_log_module
 from twinsync.config import RunConfig
 from twinsync.experiment import identify, run_experiment
 from twinsync.log_export import export_experiment
-from twinsync.mcap_log import read_log
-from twinsync.run_log import load_run
+from twinsync.mcap_log import LogScan, open_log, read_log
+from twinsync.run_log import RunMeta, load_run
 from twinsync.scenario import PAPER
+from twinsync.services.cmd_identify import uplink_arrays
 from twinsync.services.launcher import Launcher, service_commands, write_config
+from twinsync.zenoh_session import endpoint, free_port
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
 ARCH = "kalman"
+HERE = Path(__file__).resolve().parent
+_REPUBLISHED = re.compile(r"republished (\d+) messages in ([\d.]+) s")
 
 
 progress = progress_for("bench_replay")
@@ -147,8 +158,19 @@ def plain_reads(path: Path, repeat: int) -> dict:
     def repo_reader() -> int:
         return sum(read_log(path).counts.values())
 
+    def scan_raw() -> int:
+        scan = LogScan(path)
+        return sum(len(payloads) for chunk in scan.chunks(scan.schemas) for payloads in chunk.values())
+
+    def scan_typed() -> int:  # load_run's topics, each into its typed struct
+        decoders = {"/plant/truth": msgspec.json.Decoder(run_log_module._Truth),
+                    "/twin": msgspec.json.Decoder(run_log_module._Twin),
+                    "/link": msgspec.json.Decoder(run_log_module._Link)}
+        return sum(map(len, LogScan(path).decoded(decoders).values()))
+
     out = {}
-    for name, fn in (("mcap_raw", raw), ("mcap_json_loads", decoded), ("read_log", repo_reader)):
+    for name, fn in (("mcap_raw", raw), ("mcap_json_loads", decoded), ("read_log", repo_reader),
+                     ("logscan_raw", scan_raw), ("logscan_typed", scan_typed)):
         times, n = [], 0
         for _ in range(repeat):
             t0 = time.perf_counter()
@@ -171,15 +193,59 @@ def replay_bench(tmp: Path, model_path: Path, args) -> dict:
         runs[stream] = replay(tmp, rec["log"], stream, sum(counts.get(t, 0) for t in REPLAYED[stream]), args.verbose)
         again = load_run(runs[stream]["log"])
         runs[stream]["twin_output_bit_identical"] = bool(np.array_equal(again.y_twin, original.y_twin))
-    progress(f"plain reads of the recording (best of {args.repeat}) ...")
-    reads = plain_reads(rec["log"], args.repeat)
     return {"arch": ARCH, "duration_s": args.duration, "recording": {
         "source": "recorded live: plant, proxy, twin, evaluator over Zenoh, clock lockstep",
         "bytes": rec["log"].stat().st_size, "messages": sum(counts.values()), **live},
-        "replays": runs, "plain_reads": reads}
+        "replays": runs}
 
 
-# -- 2) report ------------------------------------------------------------------------------------------------
+# -- 2) republishing alone ------------------------------------------------------------------------------------
+
+def republish(tmp: Path, log: Path, stream: str, verbose: bool) -> dict:
+    """The replay service into replay_sink.py (its own process, the only subscriber): what both count and time."""
+    meta = RunMeta.from_record(open_log(log).metadata.get("run", {}))
+    cfg = meta.config.with_overrides({"clock": "lockstep", "namespace": f"bench{uuid.uuid4().hex[:10]}"})
+    config = write_config(cfg, tmp)
+    ep = endpoint(free_port())
+    roles = "twin,evaluator" + (",proxy" if stream == "uplink" else "")
+    progress(f"republish --stream {stream} of {log.name} into a counting subscriber ...")
+    sink = subprocess.Popen([sys.executable, str(HERE / "replay_sink.py"), "--listen", ep, "--namespace",
+                             cfg.namespace, "--plant", cfg.plant_id, "--roles", roles], stdout=subprocess.PIPE,
+                            stderr=None if verbose else subprocess.DEVNULL, text=True)
+    try:
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.replay", str(log), "--stream", stream,
+                            "--config", str(config), "--connect", ep], capture_output=True, text=True, timeout=600)
+        wall = time.perf_counter() - t0
+        out, _ = sink.communicate(timeout=60)
+    finally:
+        if sink.poll() is None:
+            sink.kill()
+            sink.wait()
+    m = _REPUBLISHED.search(r.stdout)
+    if r.returncode != 0 or sink.returncode != 0 or m is None:
+        raise SystemExit(f"bench_replay: republish --stream {stream} failed ({r.returncode}, sink "
+                         f"{sink.returncode}):\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
+    counted = json.loads(out.strip().splitlines()[-1])
+    published, put_s = int(m[1]), float(m[2])
+    res = {"stream": stream, "samples": counted["counts"]["truth"], "published": published,
+           "counted": counted["messages"], "counts": counted["counts"], "all_counted": counted["messages"] == published,
+           "counted_span_s": counted["span_s"], "counted_messages_per_s": counted["messages_per_s"],
+           "put_loop_s": put_s, "put_loop_messages_per_s": published / put_s if put_s > 0 else None,
+           "command_wall_s": wall}
+    progress(f"republish --stream {stream}: {published:,} put, {counted['messages']:,} counted, "
+             f"{_rate(res['counted_messages_per_s'])} msg/s at the subscriber")
+    return res
+
+
+def republish_bench(tmp: Path, log: Path, args) -> dict:
+    streams = {s: republish(tmp, log, s, args.verbose) for s in ("cloud", "uplink")}
+    progress(f"plain reads of {log.name} (best of {args.repeat}) ...")
+    return {"log": str(log), "bytes": log.stat().st_size, "streams": streams,
+            "plain_reads": plain_reads(log, args.repeat)}
+
+
+# -- 3) report ------------------------------------------------------------------------------------------------
 
 def report_bench(tmp: Path, model, args) -> dict:
     duration = args.report_duration
@@ -206,26 +272,39 @@ def report_bench(tmp: Path, model, args) -> dict:
         raise SystemExit(f"bench_replay: twinsync report failed ({r.returncode}):\n{r.stderr[-3000:]}")
     reported = json.loads(r.stdout)
 
-    progress("report: in process: read_log, load_run alignment, scoring ...")
+    progress("report: in process: load_run (streamed), scoring, identify --from's read and fit ...")
     t0 = time.perf_counter()
-    log = read_log(path, required_topics=run_log_module.REQUIRED_TOPICS)
-    read_s = time.perf_counter() - t0
-    with mock.patch.object(run_log_module, "read_log", lambda *_a, **_k: log):  # load_run minus its read
-        t0 = time.perf_counter()
-        run = load_run(path)
-        align_s = time.perf_counter() - t0
+    run = load_run(path)
+    load_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = run.result()
     score_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    u, y, Ts, info = uplink_arrays(path)
+    ident_read_s = time.perf_counter() - t0
+    from twinsync.sysid import CheckLimits, fit_armax
+
+    t0 = time.perf_counter()
+    try:
+        fit_armax(u, y, Ts, limits=CheckLimits.for_plant(info["plant"]))
+        fitted = True
+    except ValueError:  # the paper's scenario does not excite the plant enough: refused, after the work
+        fitted = False
+    fit_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    log = read_log(path, required_topics=run_log_module.REQUIRED_TOPICS)
+    whole_s = time.perf_counter() - t0
     messages = sum(log.counts.values())
+    del log
     return {"arch": ARCH, "duration_s": duration, "Ts": cfg.plant.Ts, "samples": len(run.k),
-            "bytes": path.stat().st_size, "messages": messages,
+            "bytes": path.stat().st_size, "messages": messages, "log": str(path),
             "source": "twinsync.log_export.export_experiment of an in-process run",
             "build_experiment_s": experiment_s, "build_export_s": export_s,
             "command_wall_s": command_s, "startup_help_wall_s": startup_s,
-            "read_log_s": read_s, "align_s": align_s, "score_s": score_s,
-            "in_process_total_s": read_s + align_s + score_s,
-            "read_log_messages_per_s": messages / read_s,
+            "load_run_s": load_s, "score_s": score_s, "in_process_total_s": load_s + score_s,
+            "identify_read_s": ident_read_s, "identify_fit_s": fit_s, "identify_fitted": fitted,
+            "identify_in_process_total_s": ident_read_s + fit_s,
+            "read_log_whole_file_s": whole_s, "read_log_messages_per_s": messages / whole_s,
             "command_samples": reported.get("samples"),
             "same_result_as_in_process": reported["architectures"] == res["architectures"]}
 
@@ -240,9 +319,9 @@ def print_report(res: dict) -> None:
     rb = res.get("replay")
     if rb:
         rec = rb["recording"]
-        print(f"1) replay as fast as possible: a {rb['duration_s']:g} s lockstep run recorded live (plant, proxy, "
-              f"twin, evaluator over Zenoh, arch {rb['arch']}): {rec['samples']} samples, {rec['messages']:,} "
-              f"messages, {rec['bytes'] / 1e6:.2f} MB; one run each")
+        print(f"1) replay end to end, as fast as the twin and the evaluator go: a {rb['duration_s']:g} s lockstep "
+              f"run recorded live (plant, proxy, twin, evaluator over Zenoh, arch {rb['arch']}): {rec['samples']} "
+              f"samples, {rec['messages']:,} messages, {rec['bytes'] / 1e6:.2f} MB; one run each")
         rows = [("run", "data phase s", "whole cmd s", "before s", "after s", "samples/s", "replayed msg/s",
                  "logged msg/s")]
         for label, run in [("live lockstep run (the recording)", rec)] + [
@@ -264,19 +343,36 @@ def print_report(res: dict) -> None:
         for p in parts:
             print("  " + p)
         print()
-        reads = rb["plain_reads"]
-        rows = [("plain read of the recording (same file)", "messages", "best s", "median s", "messages/s")]
+    pb = res.get("republish")
+    if pb:
+        print(f"2) republishing alone: the replay service (clock lockstep) into a counting Zenoh subscriber in its own "
+              f"process (bench/replay_sink.py); log {Path(pb['log']).name}, {pb['bytes'] / 1e6:.2f} MB; one run each")
+        rows = [("stream", "samples", "put", "counted", "at the subscriber msg/s", "put loop msg/s",
+                 "whole cmd s")]
+        for st, r in pb["streams"].items():
+            rows.append((f"--stream {st} ({' '.join(REPLAYED[st])})", f"{r['samples']:,}", f"{r['published']:,}",
+                         f"{r['counted']:,}" + ("" if r["all_counted"] else " (NOT all)"),
+                         _rate(r["counted_messages_per_s"]), _rate(r["put_loop_messages_per_s"]),
+                         f"{r['command_wall_s']:.3f}"))
+        print(table(rows))
+        print("at the subscriber: messages counted / first to last arrival; put loop: the replay's own figure; "
+              "whole cmd: process start to exit (start-up, reading and checking the log, discovery, the done)")
+        print()
+        reads = pb["plain_reads"]
+        rows = [("plain read of the same file", "messages", "best s", "median s", "messages/s")]
         for key, label in (("mcap_raw", "mcap iter_messages(log_time_order=False), no decoding"),
                            ("mcap_json_loads", "  ... + json.loads of every message"),
-                           ("read_log", "common.mcap_log.read_log (what replay and report use)")):
-            s = reads[key]
-            rows.append((label, f"{s['messages']:,}", f"{s['best_s']:.3f}", f"{s['median_s']:.3f}",
-                         _rate(s["messages_per_s"])))
+                           ("read_log", "common.mcap_log.read_log (the whole file as dicts)"),
+                           ("logscan_raw", "common.mcap_log.LogScan, raw payloads (replay streams this)"),
+                           ("logscan_typed", "  ... /plant/truth, /twin, /link into typed structs (load_run)")):
+            st = reads[key]
+            rows.append((label, f"{st['messages']:,}", f"{st['best_s']:.3f}", f"{st['median_s']:.3f}",
+                         _rate(st["messages_per_s"])))
         print(table(rows))
         print()
     rp = res.get("report")
     if rp:
-        print(f"2) twinsync report on a {rp['duration_s']:g} s, {1 / rp['Ts']:g} Hz log ({rp['samples']:,} samples, "
+        print(f"3) twinsync report on a {rp['duration_s']:g} s, {1 / rp['Ts']:g} Hz log ({rp['samples']:,} samples, "
               f"arch {rp['arch']}): exported with twinsync.log_export from an in-process run; "
               f"{rp['bytes'] / 1e6:.2f} MB, {rp['messages']:,} messages; one run each")
         n = rp["samples"]
@@ -284,11 +380,17 @@ def print_report(res: dict) -> None:
         rows.append(("twinsync report LOG --json (subprocess, wall)", f"{rp['command_wall_s']:.3f}",
                      _rate(n / rp["command_wall_s"])))
         rows.append(("  start-up alone: twinsync report --help (wall)", f"{rp['startup_help_wall_s']:.3f}", ""))
-        rows.append(("in process: read_log", f"{rp['read_log_s']:.3f}", _rate(n / rp["read_log_s"])))
-        rows.append(("in process: load_run alignment (given the read log)", f"{rp['align_s']:.3f}",
-                     _rate(n / rp["align_s"])))
+        rows.append(("in process: load_run (the log streamed, aligned)", f"{rp['load_run_s']:.3f}",
+                     _rate(n / rp["load_run_s"])))
         rows.append(("in process: scoring (RunData.result)", f"{rp['score_s']:.3f}", _rate(n / rp["score_s"])))
-        rows.append(("in process: total", f"{rp['in_process_total_s']:.3f}", _rate(n / rp["in_process_total_s"])))
+        rows.append(("in process: report total", f"{rp['in_process_total_s']:.3f}",
+                     _rate(n / rp["in_process_total_s"])))
+        rows.append(("in process: identify --from's read (uplink_arrays)", f"{rp['identify_read_s']:.3f}",
+                     _rate(n / rp["identify_read_s"])))
+        rows.append(("in process: identify --from's fit (fit_armax" + ("" if rp["identify_fitted"] else
+                     ", refused: too little excitation") + ")", f"{rp['identify_fit_s']:.3f}", ""))
+        rows.append(("for comparison: read_log, the whole file as dicts", f"{rp['read_log_whole_file_s']:.3f}",
+                     _rate(n / rp["read_log_whole_file_s"])))
         print(table(rows))
         print(f"read_log: {rp['read_log_messages_per_s']:,.0f} messages/s; the command's result equals the "
               f"in-process one: {'yes' if rp['same_result_as_in_process'] else 'NO'}; building the log took "
@@ -303,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=50.0, help="recorded lockstep run, s (default 50)")
     p.add_argument("--report-duration", type=float, default=600.0, help="scenario of the report log, s (default 600)")
     p.add_argument("--repeat", type=int, default=3, help="repetitions of each plain read (best of; default 3)")
-    p.add_argument("--skip", action="append", default=[], choices=["replay", "report"],
+    p.add_argument("--skip", action="append", default=[], choices=["replay", "republish", "report"],
                    help="leave a part out (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     p.add_argument("--verbose", action="store_true", help="relay all service output to stderr")
@@ -324,6 +426,11 @@ def main(argv: list[str] | None = None) -> int:
             res["replay"] = replay_bench(tmp, model_path, args)
         if "report" not in args.skip:
             res["report"] = report_bench(tmp, model, args)
+        if "republish" not in args.skip:
+            log = Path(res["report"]["log"]) if "report" in res else (
+                Path(res["replay"]["recording"]["log"]) if "replay" in res else None)
+            if log is not None:
+                res["republish"] = republish_bench(tmp, log, args)
     finally:
         if args.keep:
             progress(f"logs kept in {tmp}")

@@ -68,6 +68,8 @@ def headline(runs: dict) -> dict:
     uplink_row = next((r for r in decode_rows if str(r.get("case", "")).startswith("uplink")), None)
     replay_rates = [v for v in (dig(rp, "replay", "replays", k, "replayed_messages_per_s") for k in ("cloud", "uplink"))
                     if v is not None]
+    republish_rates = [v for v in (dig(rp, "republish", "streams", k, "counted_messages_per_s")
+                                   for k in ("cloud", "uplink")) if v is not None]
 
     def lat(rate: int, key: str) -> dict | None:
         x = dig(rt.get(rate, {}), key)
@@ -82,10 +84,12 @@ def headline(runs: dict) -> dict:
         "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms") or _fidelity_latency(runs),
         "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                       "p99": pp["one_way_us"]["p99"] / 1e3}),
-        "replay_msgs_per_s": max(replay_rates) if replay_rates else None,
-        "plain_mcap_read_msgs_per_s": dig(rp, "replay", "plain_reads", "mcap_raw", "messages_per_s"),
+        "replay_msgs_per_s": max(republish_rates) if republish_rates else None,
+        "replay_into_twin_msgs_per_s": max(replay_rates) if replay_rates else None,
+        "plain_mcap_read_msgs_per_s": dig(rp, "republish", "plain_reads", "mcap_raw", "messages_per_s"),
         "report_60k_s": dig(rp, "report", "in_process_total_s"),
         "report_60k_command_s": dig(rp, "report", "command_wall_s"),
+        "identify_from_60k_s": dig(rp, "report", "identify_in_process_total_s"),
         "fleet_max_n_100hz": None,  # not measured yet: one process hosts one plant (issue 10, fleets)
         "monte_carlo_runs_per_s": {"serial": _serial_runs_per_s(runs), "vectorised": None},  # vectorised: not built
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
@@ -137,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
         "proxy_added_latency_ms": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "proxy_added_latency_ms_1khz": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
+        "replay_into_twin_msgs_per_s": "end to end into the twin and evaluator (they set the pace)",
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
+        "identify_from_60k_s": "in process, the read and the fit of the same log",
         "wire_decode_us": "old = the hand-written codec",
         "monte_carlo_runs_per_s": "",
         "fleet_max_n_100hz": "",

@@ -20,10 +20,10 @@ from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import alarm_metrics, error_metrics, resync_time
+from twinsync.model import IdentifiedModel
 from twinsync.netem import NetemLink
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
-from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 
 
@@ -40,6 +40,8 @@ def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] 
     scenario = cfg.identify.scenario()
     trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
                      progress)
+    from twinsync.sysid import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
+
     return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
 
 
