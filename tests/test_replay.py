@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.system import one_line_error, run_system, twinsync, wait_scored
+from tests.system import in_fresh_namespace, one_line_error, run_system, twinsync, wait_scored
 from twinsync.mcap_log import LogError, read_log
 from twinsync.run_log import load_run
 
@@ -135,3 +135,63 @@ def test_realtime_replay_at_a_speed_factor(tmp_path, recording):
     twin_times = [lt for lt, _, _ in again.log.messages("/twin")]
     recorded_s = len(original.k) * 0.01
     assert (max(twin_times) - min(twin_times)) / 1e9 < recorded_s / 2  # paced 8x faster than recorded
+
+
+def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp_path):
+    """The replay service alone (a real process) into a real Zenoh subscriber standing in for the twin and the
+    evaluator: every message arrives, each key's in order, byte for byte as logged."""
+    import sys
+    import threading
+
+    import zenoh
+
+    from twinsync.config import RunConfig
+    from twinsync.mcap_log import RunLogWriter
+    from twinsync.run_log import TOPICS, RunMeta, schema_for
+    from twinsync.services.launcher import write_config
+    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, UplinkSample, encode
+    from twinsync.zenoh_session import SessionSettings, announce, endpoint, free_port, publisher_for
+
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep"))
+    n = 300
+    logged: dict[type, list[bytes]] = {cls: [] for cls in (TruthSample, UplinkSample, CloudFrame, LinkEvent)}
+    log = tmp_path / "rec.mcap"
+    with RunLogWriter(log, metadata={"run": RunMeta(config=cfg).to_record()}, timer=False) as w:
+        for k in range(n):
+            for msg in (UplinkSample("p0", k, k * 0.01, 0.1, 0.2 + k, 7), CloudFrame("p0", k, ()),
+                        LinkEvent("p0", k, k * 0.01, False, 0.0, 7, 7),
+                        TruthSample("p0", k, k * 0.01, 0.2, 0.0, 0.1, 0.2, 0.5, False)):
+                logged[type(msg)].append(encode(msg))
+                w.write_json(TOPICS[type(msg)], *schema_for(type(msg)), logged[type(msg)][-1], k, k)
+    keys = Keys(cfg.namespace, cfg.plant_id)
+    key_of = {TruthSample: keys.truth, UplinkSample: keys.uplink, CloudFrame: keys.cloud, LinkEvent: keys.link}
+    got: dict[str, list[bytes]] = {key: [] for key in key_of.values()}
+    lock, ended = threading.Lock(), threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            got[str(sample.key_expr)].append(sample.payload.to_bytes())
+
+    ep = endpoint(free_port())
+    session = zenoh.open(SessionSettings(listen=[ep]).to_config())
+    try:
+        subs = [session.declare_subscriber(key, on_sample) for key in key_of.values()]
+        subs.append(session.declare_subscriber(keys.control("end"), lambda _s: ended.set()))
+        tokens = [announce(session, keys, role) for role in ("twin", "evaluator")]
+        proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.replay", str(log), "--stream", "cloud",
+                                 "--config", str(write_config(cfg, tmp_path)), "--connect", ep],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert ended.wait(60), "no end from the replay"
+            publisher_for(session, keys.control("done"), lossless=True).put(encode(Control("p0", "done", {})))
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, err
+        assert f"republished {4 * n} messages" in out
+        with lock:
+            assert {cls: got[key] for cls, key in key_of.items()} == logged
+        del subs, tokens
+    finally:
+        session.close()
