@@ -202,8 +202,15 @@ class ScenarioConfig:
         return setpoint_at(self.steps, self.ramps, t)
 
     def setpoints(self, Ts: float) -> np.ndarray:
-        """Setpoint at every sample k Ts, k = 0..n-1 (m)."""
-        return np.array([self.setpoint(k * Ts) for k in range(self.n_samples(Ts))])
+        """Setpoint at every sample k Ts, k = 0..n-1 (m): :meth:`setpoint` of each, vectorised (the same float
+        operations in the same order, so the same values)."""
+        t = np.arange(self.n_samples(Ts)) * Ts
+        value = np.zeros_like(t)
+        for s in self.steps:
+            value = np.where(t >= s.t, s.value, value)
+        for r in self.ramps:
+            value = np.where(t >= r.t, value + r.slope * (t - r.t), value)
+        return value
 
     def with_duration(self, duration_s: float) -> ScenarioConfig:
         return replace(self, duration_s=duration_s)

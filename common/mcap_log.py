@@ -9,6 +9,10 @@ message is ``chunk_period_s`` old (on the next write, or from a background timer
 SIGKILL loses at most about ``chunk_period_s`` of messages (the OS keeps what was written; no fsync).
 A file cut short has no summary or footer; :func:`read_log` refuses it and :func:`recover` rewrites
 every message of its complete chunks into a valid, indexed file.
+
+Reading: :class:`LogScan` streams a finished log chunk by chunk, only the topics asked for, as raw payloads (each
+reader decodes its topics with a typed decoder: replay, report and ``identify --from`` do); :func:`read_log` reads
+every message as JSON into memory; :func:`open_log` gives the metadata and topics, its messages read when asked.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 from twinsync.config import ConfigError
-from twinsync.mcap_log import LogError, read_log
+from twinsync.mcap_log import LogError, open_log
 from twinsync.model import IdentifiedModel
 from twinsync.run_log import REPLAY_STREAMS, REQUIRED_TOPICS, RunMeta
 from twinsync.services import cli_args as ca
@@ -42,7 +42,7 @@ def _plan(args: argparse.Namespace):
     """Everything checked before a service starts: (replay configuration, model, recorded meta, out logs)."""
     args.cfg_clock = args.cfg_clock or "lockstep"  # a replay's default clock, whatever the recording's
     try:
-        log = read_log(str(args.file), required_topics=REQUIRED_TOPICS)
+        log = open_log(str(args.file), required_topics=REQUIRED_TOPICS)  # its metadata: no message read
     except LogError as exc:
         raise UsageError(f"{exc}") from None
     try:

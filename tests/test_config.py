@@ -212,3 +212,14 @@ def test_a_service_with_another_configuration_refuses_to_take_part(tmp_path, mod
     assert codes["twin"] == 2, codes
     text = "".join(launcher.children["twin"].lines)
     assert "network.delay_s: 0.1 != 0.04" in text or "network.delay_s: 0.04 != 0.1" in text, text
+
+
+def test_setpoints_equal_the_setpoint_of_every_sample():
+    from twinsync.config import Ramp, ScenarioConfig, Step
+
+    overlapping = ScenarioConfig(steps=(Step(0.0, 0.3), Step(1.5, 0.7), Step(1.0, 0.2)),
+                                 ramps=(Ramp(0.5, -0.03), Ramp(2.0, 0.1)), duration_s=5.0)
+    for sc in (ScenarioConfig().with_duration(120.0), overlapping, RunConfig().identify.scenario()):
+        for Ts in (0.01, 0.003):
+            each = np.array([sc.setpoint(k * Ts) for k in range(sc.n_samples(Ts))])
+            assert np.array_equal(sc.setpoints(Ts), each) and len(each) == sc.n_samples(Ts)
