@@ -24,7 +24,7 @@ from twinsync.model import IdentifiedModel
 from twinsync.netem import NetemLink
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
-from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
+from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 
 
 def uplink_link(cfg: RunConfig) -> NetemLink:
@@ -165,8 +165,6 @@ LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss 
 def twin_prior(cfg: RunConfig) -> np.ndarray:
     """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
     honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
-    from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
-
     v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
     return np.diag([cfg.noise.measurement_var, v0])
 

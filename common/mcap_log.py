@@ -362,7 +362,8 @@ class LogScan:
     def chunks(self, topics: Iterable[str], times: bool = False) -> Iterator[dict[str, list]]:
         """Per chunk, in file order, the messages of each of ``topics`` it holds, in file order: payload bytes, or
         with ``times`` ``(log_time_ns, publish_time_ns, payload)``. LogError on a damaged file."""
-        wanted = {cid: t for cid, t in self._topic_of.items() if t in set(topics)}
+        asked = set(topics)
+        wanted = {cid: t for cid, t in self._topic_of.items() if t in asked}
         if not wanted:
             return
         try:

@@ -118,6 +118,11 @@ class Twin(Protocol):
         ...
 
 
+#: The Kalman twins' velocity priors, (m/s)^2: honest (diffuse, see twins.kalman) and the oracle's (as before
+#: issue 8). Here, not in twins.kalman, so the bound's start-up transient reads them without the filter's imports.
+PRIOR_VELOCITY_VAR = 1.0
+ORACLE_VELOCITY_VAR = 1e-4
+
 #: Every architecture by name, and the module (in this package) that registers it: imported when first used,
 #: so naming and listing architectures (CLI help, config checks) costs no numerical imports.
 ARCHITECTURES: dict[str, str] = {"controller-copy": "controller_copy", "kalman": "kalman",

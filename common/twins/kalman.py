@@ -47,16 +47,11 @@ delay); ``kalman-nowcast`` predicts that estimate forward to the twin's "now" k 
 from __future__ import annotations
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from twinsync.impairment import Packet
-from twinsync.twins import TwinContext, register
+from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
 from twinsync.twins.noise_model import NoiseFit, noise_from_model
 from twinsync.twins.ring import PacketRing
-
-PRIOR_VELOCITY_VAR = 1.0  # (m/s)^2: the honest twin's velocity prior (see the module docstring)
-ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as before issue 8)
-
 
 
 @register("kalman")
@@ -79,6 +74,8 @@ class KalmanTwin:
             q, r = self.noise_fit.q, self.noise_fit.r
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
             x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])
+        from filterpy.kalman import KalmanFilter  # scipy.stats: imported when a twin is built, not for its constants
+
         kf = KalmanFilter(dim_x=2, dim_z=1, dim_u=1)
         kf.F, kf.B, kf.H = A, B, C
         kf.Q = np.diag([0.0, q])  # Q = G q G^T
