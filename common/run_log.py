@@ -23,6 +23,7 @@ import json
 import operator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import msgspec
 import numpy as np
@@ -217,9 +218,13 @@ def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
     return out
 
 
+#: A sample index as load_run reads it: any int an int64 holds (the arrays' dtype).
+SampleIndex = Annotated[int, msgspec.Meta(ge=-(2**63), le=2**63 - 1)]
+
+
 # What load_run reads of each message (msgspec ignores the other fields); gc=False: scalars only.
 class _Truth(msgspec.Struct, gc=False):
-    k: int
+    k: SampleIndex
     t: float
     r: float
     y: float
@@ -228,7 +233,7 @@ class _Truth(msgspec.Struct, gc=False):
 
 
 class _Twin(msgspec.Struct, gc=False):
-    k: int
+    k: SampleIndex
     y: float
     arch: str
     alarm: bool = False

@@ -17,7 +17,7 @@ import numpy as np
 from twinsync.config import ConfigError
 from twinsync.mcap_log import LogError, LogScan
 from twinsync.model import IdentifiedModel
-from twinsync.run_log import TOPICS, RunMeta
+from twinsync.run_log import TOPICS, RunMeta, SampleIndex
 from twinsync.services import cli_args as ca
 from twinsync.services.run_args import add_config_arguments, config_from_args, writable_file
 from twinsync.wire import TruthSample, UplinkSample
@@ -41,13 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class _Uplink(msgspec.Struct, gc=False):
     """What the fit reads of an uplink message (msgspec skips the other fields)."""
 
-    k: int
+    k: SampleIndex
     u: float
     y: float
 
 
 class _Truth(msgspec.Struct, gc=False):
-    k: int
+    k: SampleIndex
     t: float
     off_beam: bool
 
@@ -66,7 +66,7 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
     uy = np.array([(m.u, m.y) for m in up], dtype=float).reshape(-1, 2)[first]
     u, y = uy[:, 0].copy(), uy[:, 1].copy()
     meta = RunMeta.from_record(scan.metadata.get("run", {}))
-    info: dict = {"samples_missing": int(ks[-1] - ks[0] + 1 - len(ks)) if len(ks) else 0,
+    info: dict = {"samples_missing": int(ks[-1]) - int(ks[0]) + 1 - len(ks) if len(ks) else 0,
                   "duplicates": len(k) - len(ks)}
     if TRUTH in got:
         off = sorted((m.k, m.t) for m in got[TRUTH] if m.off_beam)

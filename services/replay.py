@@ -85,12 +85,15 @@ def recorded(path: str, stream: str) -> Recording:
         raise BadInput(str(exc)) from None
     if None in ks.get(CloudFrame, ()):
         raise BadInput(f"{path} holds a real-time cloud stream; replay --stream uplink instead")
-    k = np.array([x for cls in classes for x in ks[cls]], dtype=np.int64)
+    try:
+        k = np.array([x for cls in classes for x in ks[cls]], dtype=np.int64)
+    except OverflowError:
+        raise BadInput(f"{path} has a sample index beyond 64 bits") from None
     rank = np.repeat(np.arange(len(classes)), [len(ks[cls]) for cls in classes])
     order = np.lexsort((rank, k))  # by sample, then class, then (stable) file order
     k = k[order]
     samples, starts = np.unique(k, return_index=True)
-    if not len(samples) or samples[-1] - samples[0] + 1 != len(samples):
+    if not len(samples) or int(samples[-1]) - int(samples[0]) + 1 != len(samples):
         raise BadInput(f"{path} has gaps in its sample sequence; run `twinsync recover` or replay uplink")
     flat = [(cls, p) for cls in classes for p in data[cls]]
     return Recording([flat[i] for i in order.tolist()], [*starts.tolist(), len(k)], scan.metadata.get("run", {}))
