@@ -273,15 +273,16 @@ def report_bench(tmp: Path, model, args) -> dict:
     reported = json.loads(r.stdout)
 
     progress("report: in process: load_run (streamed), scoring, identify --from's read and fit ...")
-    t0 = time.perf_counter()
-    run = load_run(path)
-    load_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = run.result()
-    score_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    u, y, Ts, info = uplink_arrays(path)
-    ident_read_s = time.perf_counter() - t0
+
+    def timed(fn):
+        """(fn(), wall s, CPU s of this process): the CPU figure is less at the mercy of a loaded host."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        return out, time.perf_counter() - t0, time.process_time() - c0
+
+    run, load_s, load_cpu = timed(lambda: load_run(path))
+    res, score_s, score_cpu = timed(run.result)
+    (u, y, Ts, info), ident_read_s, ident_cpu = timed(lambda: uplink_arrays(path))
     from twinsync.sysid import CheckLimits, fit_armax
 
     t0 = time.perf_counter()
@@ -302,7 +303,9 @@ def report_bench(tmp: Path, model, args) -> dict:
             "build_experiment_s": experiment_s, "build_export_s": export_s,
             "command_wall_s": command_s, "startup_help_wall_s": startup_s,
             "load_run_s": load_s, "score_s": score_s, "in_process_total_s": load_s + score_s,
-            "identify_read_s": ident_read_s, "identify_fit_s": fit_s, "identify_fitted": fitted,
+            "load_run_cpu_s": load_cpu, "score_cpu_s": score_cpu, "in_process_total_cpu_s": load_cpu + score_cpu,
+            "identify_read_s": ident_read_s, "identify_read_cpu_s": ident_cpu, "identify_fit_s": fit_s,
+            "identify_fitted": fitted,
             "identify_in_process_total_s": ident_read_s + fit_s,
             "read_log_whole_file_s": whole_s, "read_log_messages_per_s": messages / whole_s,
             "command_samples": reported.get("samples"),
@@ -376,20 +379,21 @@ def print_report(res: dict) -> None:
               f"arch {rp['arch']}): exported with twinsync.log_export from an in-process run; "
               f"{rp['bytes'] / 1e6:.2f} MB, {rp['messages']:,} messages; one run each")
         n = rp["samples"]
-        rows = [("step", "seconds", "samples/s")]
-        rows.append(("twinsync report LOG --json (subprocess, wall)", f"{rp['command_wall_s']:.3f}",
+        rows = [("step", "seconds", "CPU s", "samples/s")]
+        rows.append(("twinsync report LOG --json (subprocess, wall)", f"{rp['command_wall_s']:.3f}", "",
                      _rate(n / rp["command_wall_s"])))
-        rows.append(("  start-up alone: twinsync report --help (wall)", f"{rp['startup_help_wall_s']:.3f}", ""))
+        rows.append(("  start-up alone: twinsync report --help (wall)", f"{rp['startup_help_wall_s']:.3f}", "", ""))
         rows.append(("in process: load_run (the log streamed, aligned)", f"{rp['load_run_s']:.3f}",
-                     _rate(n / rp["load_run_s"])))
-        rows.append(("in process: scoring (RunData.result)", f"{rp['score_s']:.3f}", _rate(n / rp["score_s"])))
+                     f"{rp['load_run_cpu_s']:.3f}", _rate(n / rp["load_run_s"])))
+        rows.append(("in process: scoring (RunData.result)", f"{rp['score_s']:.3f}", f"{rp['score_cpu_s']:.3f}",
+                     _rate(n / rp["score_s"])))
         rows.append(("in process: report total", f"{rp['in_process_total_s']:.3f}",
-                     _rate(n / rp["in_process_total_s"])))
+                     f"{rp['in_process_total_cpu_s']:.3f}", _rate(n / rp["in_process_total_s"])))
         rows.append(("in process: identify --from's read (uplink_arrays)", f"{rp['identify_read_s']:.3f}",
-                     _rate(n / rp["identify_read_s"])))
+                     f"{rp['identify_read_cpu_s']:.3f}", _rate(n / rp["identify_read_s"])))
         rows.append(("in process: identify --from's fit (fit_armax" + ("" if rp["identify_fitted"] else
-                     ", refused: too little excitation") + ")", f"{rp['identify_fit_s']:.3f}", ""))
-        rows.append(("for comparison: read_log, the whole file as dicts", f"{rp['read_log_whole_file_s']:.3f}",
+                     ", refused: too little excitation") + ")", f"{rp['identify_fit_s']:.3f}", "", ""))
+        rows.append(("for comparison: read_log, the whole file as dicts", f"{rp['read_log_whole_file_s']:.3f}", "",
                      _rate(n / rp["read_log_whole_file_s"])))
         print(table(rows))
         print(f"read_log: {rp['read_log_messages_per_s']:,.0f} messages/s; the command's result equals the "
