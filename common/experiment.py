@@ -20,11 +20,11 @@ from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
+from twinsync.model import IdentifiedModel
 from twinsync.netem import NetemLink
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.seeds import rng_for
-from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
-from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
+from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 
 
 def uplink_link(cfg: RunConfig) -> NetemLink:
@@ -40,6 +40,8 @@ def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] 
     scenario = cfg.identify.scenario()
     trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
                      progress)
+    from twinsync.sysid import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
+
     return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
 
 
@@ -164,8 +166,6 @@ LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss 
 def twin_prior(cfg: RunConfig) -> np.ndarray:
     """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
     honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
-    from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
-
     v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
     return np.diag([cfg.noise.measurement_var, v0])
 

@@ -49,14 +49,10 @@ from __future__ import annotations
 import numpy as np
 
 from twinsync.impairment import Packet
-from twinsync.twins import TwinContext, register
+from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
 from twinsync.twins import linear2 as lin
 from twinsync.twins.noise_model import NoiseFit, noise_from_model
 from twinsync.twins.ring import PacketRing
-
-PRIOR_VELOCITY_VAR = 1.0  # (m/s)^2: the honest twin's velocity prior (see the module docstring)
-ORACLE_VELOCITY_VAR = 1e-4  # (m/s)^2: the oracle prior's velocity variance (as before issue 8)
-
 
 
 @register("kalman")
