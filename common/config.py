@@ -326,6 +326,30 @@ class TwinConfig:
 
 
 @dataclass(frozen=True)
+class LimitsConfig:
+    """``[limits]``: what every consumer of samples accepts (the proxy, the twin, the evaluator); anything else is
+    refused, counted and logged on ``/rejected`` (:mod:`twinsync.limits`). The sample-index window W of every
+    stream is ``twin.window``.
+
+    A position (measured, true, the twin's, the setpoint) is accepted within ``beam_multiple`` beam half-lengths
+    of the pivot end (|y| <= beam_multiple L / 2: 50 m by default, far beyond any ball that stays near its beam,
+    and beyond the paper scenario's ramped setpoint for over an hour); an input within the saturation
+    ``plant.theta_max`` plus ``u_tolerance`` (rad); a sample time within ``t_tolerance`` (s) of k Ts; a true
+    velocity within ``rdot_max`` (m/s); a link delay within ``delay_max`` (s).
+    """
+
+    beam_multiple: float = 100.0  # |y| <= beam_multiple * L / 2, m
+    u_tolerance: float = 1e-9  # rad beyond plant.theta_max (rounding)
+    t_tolerance: float = 1e-6  # s: |t - k Ts| at most this
+    rdot_max: float = 100.0  # m/s: largest |true ball velocity|
+    delay_max: float = 3600.0  # s: largest link delay a link event may report
+
+    def __post_init__(self) -> None:
+        _positive(self, "beam_multiple", "t_tolerance", "rdot_max", "delay_max")
+        _non_negative(self, "u_tolerance")
+
+
+@dataclass(frozen=True)
 class IdentifyConfig:
     """``[identify]``: the closed-loop identification experiment (setpoint steps + a PRBS dither)."""
 
@@ -363,6 +387,7 @@ class RunConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     twin: TwinConfig = field(default_factory=TwinConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self) -> None:

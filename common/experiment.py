@@ -18,10 +18,11 @@ from twinsync.bound import best_twin, bounds_for_run
 from twinsync.config import RunConfig
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
+from twinsync.limits import Limits
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import alarm_metrics, error_metrics, resync_time
 from twinsync.netem import NetemLink
-from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
+from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.seeds import rng_for
 from twinsync.sysid import CheckLimits, IdentifiedModel, fit_armax
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
@@ -58,9 +59,10 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
     the twin node receives those packets and steps to k (and tests its health)."""
     clock = LockstepClock(cfg.plant.Ts)
-    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
+    limits = Limits.of(cfg)
+    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, limits)
     ctx = TwinContext.of_run(cfg, model)
-    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx))
+    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits)
     n = len(trace.t)
     node.start(n)
     y_twin = np.empty(n)
@@ -70,7 +72,7 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     alarm = np.zeros(n, bool)
     for k in range(n):
         sent = proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)
-        lost[k] = sent.fate.lost
+        lost[k] = isinstance(sent, Rejected) or sent.fate.lost  # refused: beyond the run's limits, never sent on
         (tick,) = node.on_frame(k, proxy.release(k))
         y_twin[k] = tick.y
         alarm[k] = tick.alarm

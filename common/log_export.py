@@ -22,6 +22,7 @@ from pathlib import Path
 from twinsync.config import RunConfig
 from twinsync.experiment import ExperimentResult, uplink_link, versions
 from twinsync.impairment import Packet
+from twinsync.limits import Limits
 from twinsync.local_loop import PlantTrace
 from twinsync.log_time import STAGE_OFFSET_NS
 from twinsync.mcap_log import RunLogWriter
@@ -136,7 +137,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     n = len(trace.t)
     summary = result.to_json((name,))
     path = Path(path)
-    proxy = ProxyNode(uplink_link(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window)
+    proxy = ProxyNode(uplink_link(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window, Limits.of(cfg))
     latest: int | None = None
     alarm_up = False
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:

@@ -108,6 +108,15 @@ class Keys:
         """Every control channel of this plant."""
         return f"{self.prefix}/control/*"
 
+    def rejected(self, service: str) -> str:
+        """Where ``service`` publishes what it refused (:class:`Rejection`, rate-limited; the evaluator logs it)."""
+        return f"{self.prefix}/rejected/{check_id(service, 'service name')}"
+
+    @property
+    def rejected_all(self) -> str:
+        """Every service's rejections."""
+        return f"{self.prefix}/rejected/*"
+
     def alive(self, service: str) -> str:
         """Liveliness token key of one service."""
         return f"{self.prefix}/alive/{check_id(service, 'service name')}"
@@ -121,6 +130,8 @@ class Keys:
 # ---------------------------------------------------------------------------------------------------
 # Field types. A float field is bounded by +-max float64: msgspec.convert (behind from_obj) then refuses NaN and
 # infinities too (a JSON payload cannot carry them anyway); the bounds are left out of the published schemas.
+
+MAX_KEY, MAX_REASON, MAX_DETAIL = 200, 64, 200  # characters of a Rejection's free-form fields
 
 _FMAX = 1.7976931348623157e308
 _Float = Annotated[float, Meta(ge=-_FMAX, le=_FMAX)]
@@ -290,6 +301,76 @@ class Control(_Message, tag="control", gc=True):
     v: _V = _DEFAULT_V
 
 
+class Rejection(_Message, tag="rejected"):
+    """Any service -> evaluator (logged on ``/rejected``): a message the service refused, counted by reason. Sent
+    for the first few of each (key, reason) and then at most once a second with the running count."""
+
+    plant: _Plant
+    service: _doc(Annotated[str, Meta(max_length=32)], "the service that refused it")
+    key: _doc(Annotated[str, Meta(max_length=MAX_KEY)], "the key it came on (cut to its first characters)")
+    reason: _doc(Annotated[str, Meta(max_length=MAX_REASON)], "why, as a short code of ours (e.g. duplicate, "
+                                                                "future, out-of-range, malformed)")
+    detail: _doc(Annotated[str, Meta(max_length=MAX_DETAIL)], "the refusal in one line (a sanitised, cut excerpt)")
+    k: _doc(int | None, "the sample index concerned, null if none")
+    count: _doc(Annotated[int, Meta(ge=1)], "refusals of this key and reason by this service so far")
+    v: _V = _DEFAULT_V
+
+
+# ---------------------------------------------------------------------------------------------------
+# Control bodies, typed: a Control's body stays a free JSON object on the wire (every log ever written decodes),
+# and a live consumer validates it as the Struct of its kind (control_body): strict, unknown fields refused.
+
+_MAX_SAMPLES = 10**8  # as twinsync.run_start.MAX_SAMPLES (no run is longer)
+_Text = Annotated[str, Meta(max_length=4096)]
+
+
+class StartBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The body of a run's ``control/start``: the run's timing and the whole configuration (the plant's; a
+    replay's also says what it replays)."""
+
+    n: _doc(Annotated[int, Meta(ge=1, le=_MAX_SAMPLES)], "samples in the run")
+    t0_ns: _doc(Annotated[int, Meta(ge=0)], "sample 0's time, Unix ns") = 0
+    Ts: _doc(Annotated[float, Meta(gt=0, lt=3600)] | None, "wall period of a sample, s") = None
+    clock: _doc(typing.Literal["realtime", "lockstep"] | None, "the run's clock") = None
+    seed: _doc(Annotated[int, Meta(ge=0)] | None, "the run's seed") = None
+    scenario: _doc(Annotated[str, Meta(max_length=200)] | None, "the scenario's name") = None
+    config: _doc(dict[str, Any] | None, "the whole run configuration (twinsync.config.RunConfig.to_dict)") = None
+    replay_of: _doc(_Text | None, "replay: the log replayed") = None
+    stream: _doc(typing.Literal["uplink", "cloud"] | None, "replay: the stream replayed") = None
+    speed: _doc(Annotated[float, Meta(gt=0, le=1e6)] | None, "replay: the speed-up") = None
+
+
+class EndBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The body of the plant's ``control/end``: samples sent and where the ball left the beam."""
+
+    n: _doc(Annotated[int, Meta(ge=0, le=_MAX_SAMPLES)], "samples sent")
+    samples_off_beam: _doc(Annotated[int, Meta(ge=0, le=_MAX_SAMPLES)], "samples with the ball off the beam") = 0
+    first_off_beam_s: _doc(Annotated[float, Meta(ge=0, le=_FMAX)] | None, "first time off the beam, s") = None
+
+
+class DoneBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The body of the evaluator's ``control/done``: the log it wrote."""
+
+    log: _doc(_Text, "the run log's path") = ""
+
+
+CONTROL_BODIES: dict[str, type] = {"start": StartBody, "end": EndBody, "done": DoneBody}
+
+
+def control_body(msg: Control) -> StartBody | EndBody | DoneBody:
+    """A Control's body as the typed struct of its kind (:data:`CONTROL_BODIES`); WireError (one line) for an
+    unknown kind or a body that is not that struct's."""
+    cls = CONTROL_BODIES.get(msg.kind)
+    if cls is None:
+        raise WireError(f"control message of unknown kind {msg.kind[:40]!r} (known: {', '.join(CONTROL_BODIES)})")
+    try:
+        return msgspec.convert(msg.body, cls)
+    except msgspec.ValidationError as e:
+        raise WireError(f"control {msg.kind} body: {e}") from None
+    except RecursionError:
+        raise WireError(f"control {msg.kind} body is nested too deeply") from None
+
+
 _COLUMNS = ("plants", "k", "t", "u", "y", "sent_ns")
 
 
@@ -332,11 +413,11 @@ class UplinkBatch(_Message, tag="uplink_batch", gc=True):
 
 
 Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | NetChange
-           | Control | UplinkBatch)
+           | Control | UplinkBatch | Rejection)
 MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
-                                   AlarmEvent, NetChange, Control, UplinkBatch)
+                                   AlarmEvent, NetChange, Control, UplinkBatch, Rejection)
 M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, NetChange,
-            Control, UplinkBatch)
+            Control, UplinkBatch, Rejection)
 
 for _cls in MESSAGE_TYPES:
     _cls.TYPE = _cls.__struct_config__.tag
@@ -662,8 +743,14 @@ def json_schema(cls: type) -> dict[str, Any]:
 
 __all__ = [
     "WIRE_VERSION",
+    "CONTROL_BODIES",
     "Control",
     "CloudFrame",
+    "DoneBody",
+    "EndBody",
+    "Rejection",
+    "StartBody",
+    "control_body",
     "Delivered",
     "ErrorSample",
     "AlarmEvent",

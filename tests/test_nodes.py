@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from twinsync.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.limits import StreamWindow
 from twinsync.model import IdentifiedModel
 from twinsync.nodes import (
     EvaluatorNode,
@@ -19,7 +20,6 @@ from twinsync.nodes import (
     TwinNode,
     fell_behind,
 )
-from twinsync.nodes.proxy_node import _SeenIndices
 from twinsync.seeds import rng_for
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
 from twinsync.wire import (
@@ -88,7 +88,7 @@ class FakeTime:
 
 
 def pkt(k: int) -> Packet:
-    return Packet(k, k * Ts, 0.1 * k, 0.01 * k)
+    return Packet(k, k * Ts, 1e-4 * k, 0.01 * k)  # within the default limits for k < 5000
 
 
 # --- clocks -------------------------------------------------------------------------------------------------
@@ -191,13 +191,15 @@ def test_duplicate_uplink_does_not_crash_the_proxy_and_draws_no_fate():
         assert sorted(frames) == [0, 1, 2, 3]
 
 
-def test_seen_indices_are_exact_and_bounded():
-    seen = _SeenIndices()
-    assert all(seen.add(k) for k in range(0, 5000, 3))
-    assert not any(seen.add(k) for k in range(0, 5000, 3))
-    assert seen.add(1) and not seen.add(1)
-    assert seen.add(10**15) and not seen.add(10**15) and seen.add(-1) and not seen.add(-1)
-    assert len(seen._bits) <= 2 * 5000 // 8  # the outliers did not grow the bitmap
+def test_stream_window_is_exact_and_bounded():
+    w = StreamWindow(8)
+    assert w.admit(0) is None and w.admit(0).code == "duplicate"
+    assert w.admit(9).code == "future" and w.admit(-1).code == "negative-index"
+    for k in range(1, 5000, 3):
+        assert w.admit(k) is None, k
+    assert w.admit(4999 - 9).code == "too-old" and w.admit(4996).code == "duplicate"
+    assert w.admit(4998) is None and w.admit(10**15).code == "future" and w.newest == 4999
+    assert len(w) <= 2 * 8 + 3  # only the indices within the window are kept
 
 
 # --- twin ---------------------------------------------------------------------------------------------------

@@ -11,18 +11,21 @@ releases what is due at <= k as the one cloud frame of tick k (possibly empty) -
 :class:`twinsync.impairment.LockstepLink` does. Realtime (``now`` in ns): the shell waits until
 :meth:`ProxyNode.next_due` and publishes each released packet.
 
-A duplicate sample index is refused (:class:`~twinsync.nodes.clock.Rejected`) before any fate is drawn, so the
-fate stream stays that of the plant's send order, and nothing of it is held or framed.
+A sample outside the uplink's window (:class:`twinsync.limits.StreamWindow`: a duplicate, an index far ahead or
+behind) or the run's physical limits (:class:`twinsync.limits.Limits`: |y|, |u|, t = k Ts) is refused
+(:class:`~twinsync.nodes.clock.Rejected`, its reason a :class:`~twinsync.limits.Refusal`) before any fate is
+drawn, so the fate stream stays that of the plant's send order, and nothing of it is held or framed.
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple, Protocol
 
 from twinsync.impairment import Fate, Impairment, Link, as_link
+from twinsync.limits import Limits, StreamWindow
 from twinsync.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, Rejected
 
@@ -77,44 +80,17 @@ def link_event(plant: str, k: int, t: float, sent: Sent, sent_ns: int, arrival_n
                      len(sent.copies), sent.corrupted)
 
 
-class _SeenIndices:
-    """Set of non-negative sample indices seen: a bitmap for the dense run of indices (n/8 bytes), a set for
-    outliers far beyond it (so one absurd index cannot allocate gigabytes)."""
-
-    SLACK = 1 << 20  # indices up to this far beyond the bitmap grow it
-
-    def __init__(self) -> None:
-        self._bits = bytearray()
-        self._far: set[int] = set()
-
-    def add(self, k: int) -> bool:
-        """Add k; False if it was already there."""
-        byte, bit = divmod(k, 8)
-        if k < 0 or byte >= len(self._bits) + self.SLACK // 8:
-            if k in self._far:
-                return False
-            self._far.add(k)
-            return True
-        if byte >= len(self._bits):
-            self._bits.extend(bytes(max(byte + 1 - len(self._bits), len(self._bits))))
-        mask = 1 << bit
-        if self._bits[byte] & mask or k in self._far:
-            return False
-        self._bits[byte] |= mask
-        return True
-
-
 class ProxyNode:
     """Impairment + hold queue on a clock (see the module docstring)."""
 
-    def __init__(self, link: Link | Impairment, clock: Clock, window: int = 64) -> None:
+    def __init__(self, link: Link | Impairment, clock: Clock, window: int = 64, limits: Limits | None = None) -> None:
         self.link = as_link(link)
         self.clock = clock
-        self.window = window  # an uplink index may run at most this far ahead of the newest one accepted
-        self.newest = -1
+        self.window = window  # an uplink index must be within this many samples of the newest one accepted
+        self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
         self._heap: list[tuple[int, int, int, Held]] = []  # (due, k, seq, held): seq breaks any tie
         self._seq = itertools.count()
-        self._seen = _SeenIndices()
+        self._uplink = StreamWindow(window, "uplink sample")
         self.sent = 0  # accepted packets (fates drawn)
         self.lost = 0
         self.delivered = 0  # released so far
@@ -124,12 +100,12 @@ class ProxyNode:
         """Decide one uplink packet's fate at ``now`` (clock units) and hold it if delivered. ``pkt`` may carry
         ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the link event."""
         k = pkt.k
-        if not 0 <= k <= self.newest + self.window:  # hostile or broken: drawing a fate would shift the stream
-            return Rejected(f"uplink sample k={k} outside the window 0..{self.newest + self.window}")
-        if not self._seen.add(k):
-            self.duplicates += 1
-            return Rejected(f"duplicate uplink sample k={k} (dropped, no fate drawn)")
-        self.newest = max(self.newest, k)
+        # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
+        why = self._uplink.problem(k) or self.limits.values(k, pkt.t, pkt.u, pkt.y)
+        if why is not None:
+            self.duplicates += why.code == "duplicate"
+            return Rejected(why)
+        self._uplink.take(k)
         link = self.link
         deliveries = link.send(k, pkt.t)
         self.sent += 1
@@ -157,6 +133,11 @@ class ProxyNode:
             raise TypeError(f"a {type(self.link).__name__} link cannot be changed at run time")
         self.link.reconfigure(profile)
         return self.newest + 1
+
+    @property
+    def newest(self) -> int:
+        """The newest uplink sample index accepted (-1: none yet)."""
+        return self._uplink.newest
 
     def release(self, now: int) -> list[Held]:
         """The held packets due at or before ``now``, in (due, k) order."""

@@ -7,7 +7,11 @@ receives (:meth:`TwinNode.receive`) whatever arrives until :meth:`TwinNode.due`,
 
 A delivered packet that carries a CRC (``crc``, :func:`twinsync.netem.sample_crc`) is checked first: one that
 fails it was corrupted on the link, and is counted in ``corrupt`` and dropped before the twin or the monitor
-sees it (a corrupt value within the plausible range would otherwise pass every other check).
+sees it (a corrupt value within the plausible range would otherwise pass every other check). A packet outside
+the run's physical limits (:class:`twinsync.limits.Limits`: |y|, |u|, t = k Ts), with a negative index or one
+more than ``window`` beyond the next tick (which would make ``newest`` jump) is
+counted in ``rejected`` by reason and dropped likewise; the twin's own gate then checks its index
+(:mod:`twinsync.twins.gate`).
 
 With a :class:`~twinsync.health.SyncMonitor` the node also tests each tick's health: every delivered packet
 and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
@@ -15,11 +19,13 @@ and every output go to the monitor, and each tick carries the health, the estima
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
+from twinsync.limits import Limits, Refusal
 from twinsync.netem import sample_crc
 from twinsync.nodes.clock import Clock, Lateness, Rejected
 from twinsync.nodes.proxy_node import Sample
@@ -44,8 +50,11 @@ class TwinTick:
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
-    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None) -> None:
+    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None,
+                 limits: Limits | None = None) -> None:
         self.twin = twin
+        self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
+        self.rejected: Counter[str] = Counter()  # packets refused here (outside the limits), by reason
         self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
@@ -72,10 +81,16 @@ class TwinNode:
     def receive(self, packets: Iterable[Sample]) -> None:
         """Feed delivered packets (anything with k, t, u, y, and optionally crc) to the twin, in the order given;
         a packet whose CRC does not match is counted in ``corrupt`` and dropped."""
+        limits = self.limits
         for p in packets:
             crc = getattr(p, "crc", None)
             if crc is not None and sample_crc(p.k, p.t, p.u, p.y) != crc:
                 self.corrupt += 1
+                continue
+            why = (limits.values(p.k, p.t, p.u, p.y) if 0 <= p.k <= self.k + self.window
+                   else Refusal("negative-index" if p.k < 0 else "future", f"packet k={p.k}", p.k))
+            if why is not None:  # neither the twin nor its monitor sees it
+                self.rejected[why.code] += 1
                 continue
             self.twin.receive(Packet(p.k, p.t, p.u, p.y))
             if self.monitor is not None:

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from twinsync.config import (
     ControllerConfig,
+    LimitsConfig,
     NoiseConfig,
     PlantConfig,
     Ramp,
@@ -38,6 +39,7 @@ from twinsync.config import (
 from twinsync.impairment import Packet
 
 if TYPE_CHECKING:
+    from twinsync.limits import Limits
     from twinsync.model import IdentifiedModel
 
 
@@ -64,7 +66,8 @@ class TwinContext:
 
     ``model`` the identified model; ``setpoints`` the scenario's setpoint schedule (for architecture I);
     ``controller`` and ``controller_plant`` the local controller's design and the sampling, saturation and gain
-    sign it runs at (for architecture I); ``settings`` the twin's own settings (``knowledge``, ``window``, ...).
+    sign it runs at (for architecture I); ``settings`` the twin's own settings (``knowledge``, ``window``, ...),
+    ``limit_settings`` the run's ``[limits]`` (with the plant's: :attr:`limits`).
     Oracle only: ``noise`` the plant's true noise variances, ``r0`` its true initial position (m). An honest
     context refuses them (ValueError), an oracle one requires them.
     """
@@ -74,6 +77,7 @@ class TwinContext:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     controller_plant: PlantConfig = field(default_factory=PlantConfig)  # the controller's Ts, saturation, sign
     settings: TwinConfig = field(default_factory=TwinConfig)
+    limit_settings: LimitsConfig = field(default_factory=LimitsConfig)  # the run's [limits]
     noise: NoiseConfig | None = None  # oracle only: the plant's true noise variances
     r0: float | None = None  # oracle only: the plant's true initial position, m
 
@@ -86,6 +90,13 @@ class TwinContext:
                              "(set settings.knowledge = 'oracle' to give them)")
 
     @property
+    def limits(self) -> Limits:
+        """The values a delivered packet may carry (twinsync.limits), from the plant, [limits] and the window."""
+        from twinsync.limits import Limits
+
+        return Limits.of_parts(self.controller_plant, self.limit_settings, self.settings.window)
+
+    @property
     def oracle(self) -> bool:
         """Whether the twin is handed the plant's true noise and initial position."""
         return self.settings.knowledge == "oracle"
@@ -95,8 +106,8 @@ class TwinContext:
         """The context of a run: ``noise`` and ``r0`` only when ``cfg.twin.knowledge`` is ``oracle``."""
         oracle = cfg.twin.knowledge == "oracle"
         return cls(model=model, setpoints=SetpointSchedule.of(cfg.scenario), controller=cfg.controller,
-                   controller_plant=cfg.plant, settings=cfg.twin, noise=cfg.noise if oracle else None,
-                   r0=cfg.scenario.r0 if oracle else None)
+                   controller_plant=cfg.plant, settings=cfg.twin, limit_settings=cfg.limits,
+                   noise=cfg.noise if oracle else None, r0=cfg.scenario.r0 if oracle else None)
 
     @classmethod
     def oracle_of(cls, model: IdentifiedModel, noise: NoiseConfig | None = None, r0: float = 0.0,

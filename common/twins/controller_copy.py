@@ -29,7 +29,7 @@ class ControllerCopyTwin:
     def __init__(self, ctx: TwinContext):
         self.setpoints = ctx.setpoints
         self.Ts = ctx.model.Ts
-        self.gate = PacketGate(ctx.settings.window)
+        self.gate = PacketGate(ctx.settings.window, ctx.limits)
         self.rejected: Counter[str] = self.gate.rejected
         self.held = HeldSample(self.gate)
         self.pid = make_controller(ctx.controller, ctx.controller_plant)

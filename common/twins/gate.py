@@ -7,8 +7,10 @@ position no ball-and-beam can have, a sample index the plant cannot have sent ye
 Reasons (:data:`REASONS`):
 
 * ``non-finite``: u or y is NaN or infinite.
-* ``out-of-range``: |y| > 1e6 m or |u| > 1e6 rad (:data:`MAX_ABS`): no plant measures that; a twin that took it
-  would be wrecked for the rest of the run (a Kalman filter never forgets such an innovation quickly).
+* ``out-of-range``: |y| or |u| beyond the run's physical limits (:class:`twinsync.limits.Limits`, from the
+  configuration: ``limits.beam_multiple`` beam half-lengths, the saturation ``plant.theta_max``): no plant
+  measures that; a twin that took it would be wrecked for the rest of the run (a Kalman filter never forgets
+  such an innovation quickly).
 * ``negative-index``: k < 0.
 * ``future``: k more than ``window`` samples beyond the twin's next tick. The plant sent sample k at its time
   k Ts, before the twin's tick k (the twin steps at (k + 1/2) Ts in real time, after the packets of tick k in
@@ -28,20 +30,23 @@ import math
 from collections import Counter
 
 from twinsync.impairment import Packet
+from twinsync.limits import Limits
 
-MAX_ABS = 1e6  # largest |y| (m) and |u| (rad) a twin accepts
+MAX_ABS = 1e6  # m: no position is ever this large (the backstop of the sync monitor, twinsync.health)
 REASONS = ("non-finite", "out-of-range", "negative-index", "future", "duplicate", "too-old", "stale")
 
 
 class PacketGate:
     """Value and index checks shared by every twin; ``rejected`` counts the refusals by reason.
 
-    ``window`` (samples) is the slack allowed beyond the twin's next tick (see the module docstring); call
-    :meth:`stepped` from the twin's ``step(k)``.
+    ``window`` (samples) is the slack allowed beyond the twin's next tick (see the module docstring); ``limits``
+    the run's (default: the default configuration's); call :meth:`stepped` from the twin's ``step(k)``.
     """
 
-    def __init__(self, window: int) -> None:
+    def __init__(self, window: int, limits: Limits | None = None) -> None:
         self.window = int(window)
+        limits = limits if limits is not None else Limits()
+        self.y_max, self.u_max = limits.y_max, limits.u_max
         self.rejected: Counter[str] = Counter()
         self.k_next = 0  # the twin's next tick: no genuine packet is newer than this (+ window)
 
@@ -58,7 +63,7 @@ class PacketGate:
         """Whether a packet passes the value and index checks (counted in ``rejected`` if not)."""
         if not (math.isfinite(pkt.y) and math.isfinite(pkt.u)):
             return self.reject("non-finite")
-        if abs(pkt.y) > MAX_ABS or abs(pkt.u) > MAX_ABS:
+        if abs(pkt.y) > self.y_max or abs(pkt.u) > self.u_max:
             return self.reject("out-of-range")
         if pkt.k < 0:
             return self.reject("negative-index")

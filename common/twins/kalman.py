@@ -89,7 +89,7 @@ class KalmanTwin:
         self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
         self.A, self.B, self.C = A, B[:, 0], C[0]
-        self.ring = PacketRing(ctx.settings.window)  # the buffered packets and posteriors (state: (x, P))
+        self.ring = PacketRing(ctx.settings.window, ctx.limits)  # the buffered packets and posteriors (state: (x, P))
         self._now: tuple[int, int, np.ndarray] | None = None  # (epoch, k, x predicted to k)
 
     # the ring's figures, read by tests and studies

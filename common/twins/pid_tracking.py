@@ -75,7 +75,7 @@ class PidTrackingTwin:
         self.gain = ctx.model.acceleration_gain  # m/s^2 per rad
         self.kp, self.ki, self.kd = 3 * w * w, w**3, 3 * w
         self.tf = 1.0 / (10 * w)
-        self.gate = PacketGate(ctx.settings.window)
+        self.gate = PacketGate(ctx.settings.window, ctx.limits)
         self.rejected: Counter[str] = self.gate.rejected
         self.held = HeldSample(self.gate)
         self.ref: float | None = r0  # newest received y (held on loss), m; None: none yet

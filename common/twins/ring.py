@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from twinsync.impairment import Packet
+from twinsync.limits import Limits
 from twinsync.twins.gate import PacketGate
 
 
@@ -37,9 +38,9 @@ class FoldPlan:
 class PacketRing:
     """Buffered packets and per-sample posteriors of one twin (see the module docstring)."""
 
-    def __init__(self, window: int) -> None:
+    def __init__(self, window: int, limits: Limits | None = None) -> None:
         self.window = window
-        self.gate = PacketGate(window)
+        self.gate = PacketGate(window, limits)
         self.packets: dict[int, Packet] = {}  # accepted packets within the window (folded or not), by k
         self.posts: dict[int, tuple[Any, float]] = {}  # (state, input after it) per folded sample, + one anchor
         self.head = -1  # newest accepted sample index

@@ -191,7 +191,7 @@ class UKFTwin:
         self.ukf = UKFState(x0, P0, np.diag([0.0, self.q, self.q_K]), np.array([[self.r]]))
         self.x0, self.P0 = x0, P0
         self.u0 = ctx.model.u0
-        self.ring = PacketRing(ctx.settings.window)  # the buffered packets and posteriors (state: (x, P))
+        self.ring = PacketRing(ctx.settings.window, ctx.limits)  # the buffered packets and posteriors (state: (x, P))
         self._now: tuple[int, int, tuple[float, float]] | None = None  # (epoch, k, [r, r'] predicted to k)
 
     # the ring's figures, read by tests and studies

@@ -1,0 +1,144 @@
+"""What a consumer of samples accepts: the physical limits of a run and the sample-index window of each stream.
+
+Every consumer (the proxy on the uplink, the twin on delivered packets, the evaluator on truth, twin output,
+uplink, link fates and the cloud stream) checks each well-formed sample against the run's :class:`Limits`
+(from the configuration: ``[plant]`` and ``[limits]``) and against the :class:`StreamWindow` of the stream it
+follows. A refusal is a short reason code (:data:`REASONS`) and a one-line text; nothing of the consumer's state
+changes. The codes are ours (a fixed vocabulary), so counting and logging them by reason stays bounded whatever
+arrives.
+
+Reasons:
+
+* ``non-finite``: a value is NaN or infinite (a payload cannot carry them; a core fed directly can).
+* ``out-of-range``: a position beyond ``beam_multiple`` beam half-lengths, an input beyond the saturation, a
+  velocity, delay or count no run produces.
+* ``bad-time``: t is not k Ts (within ``limits.t_tolerance``).
+* ``negative-index``: k < 0.
+* ``future``: k more than W beyond the newest index accepted on the stream (a genuine stream advances one sample
+  at a time; W = ``twin.window``).
+* ``too-old``: k more than W before the newest index accepted.
+* ``duplicate``: an index already accepted on the stream (the first copy wins).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from twinsync.config import LimitsConfig, PlantConfig, RunConfig
+
+REASONS = ("non-finite", "out-of-range", "bad-time", "negative-index", "future", "too-old", "duplicate")
+
+
+class Refusal(str):
+    """A refusal's one-line text (a ``str``), with its reason ``code`` (one of :data:`REASONS`, or another short
+    code of ours) and the sample index concerned (``k``, None if none)."""
+
+    code: str
+    k: int | None
+
+    def __new__(cls, code: str, text: str, k: int | None = None) -> Refusal:
+        obj = super().__new__(cls, text)
+        obj.code, obj.k = code, k
+        return obj
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The values a sample of this run may carry (see the module docstring); all in SI units."""
+
+    y_max: float = 50.0  # m: largest |position|
+    u_max: float = 0.5 + 1e-9  # rad: largest |input|
+    rdot_max: float = 100.0  # m/s: largest |true velocity|
+    delay_max: float = 3600.0  # s: largest link delay
+    Ts: float = 0.01  # s: sample period
+    t_tol: float = 1e-6  # s: largest |t - k Ts|
+    window: int = 64  # samples: W of every stream's window
+
+    @classmethod
+    def of(cls, cfg: RunConfig) -> Limits:
+        """The limits of a run."""
+        return cls.of_parts(cfg.plant, cfg.limits, cfg.twin.window)
+
+    @classmethod
+    def of_parts(cls, plant: PlantConfig, limits: LimitsConfig, window: int) -> Limits:
+        return cls(y_max=limits.beam_multiple * plant.L / 2, u_max=plant.theta_max + limits.u_tolerance,
+                   rdot_max=limits.rdot_max, delay_max=limits.delay_max, Ts=plant.Ts, t_tol=limits.t_tolerance,
+                   window=int(window))
+
+    def values(self, k: int, t: float, u: float | None = None, y: float | None = None,
+               **positions: float | None) -> Refusal | None:
+        """Why a sample (k, t, input u rad, measured y m, more positions in m by name) cannot be genuine, or None.
+        The index window is the stream's (:class:`StreamWindow`)."""
+        named = {"u": u, "y": y, **positions}
+        for name, v in named.items():
+            if v is not None and not math.isfinite(v):
+                return Refusal("non-finite", f"{name}={v} is not finite", k)
+        if u is not None and abs(u) > self.u_max:
+            return Refusal("out-of-range", f"input u={u:g} rad beyond the saturation {self.u_max:g} rad", k)
+        for name, v in named.items():
+            if name != "u" and v is not None and abs(v) > self.y_max:
+                return Refusal("out-of-range", f"position {name}={v:g} m beyond {self.y_max:g} m", k)
+        if not (math.isfinite(t) and abs(t - k * self.Ts) <= self.t_tol):
+            return Refusal("bad-time", f"t={t:g} s is not k Ts = {k * self.Ts:g} s (k={k})", k)
+        return None
+
+    def velocity(self, k: int, rdot: float) -> Refusal | None:
+        """Why a true velocity (m/s) cannot be genuine, or None."""
+        if not (math.isfinite(rdot) and abs(rdot) <= self.rdot_max):
+            return Refusal("out-of-range", f"velocity rdot={rdot:g} m/s beyond {self.rdot_max:g} m/s", k)
+        return None
+
+
+class StreamWindow:
+    """The sample indices a consumer accepts of one stream: k in [newest - W, newest + W] (newest: the newest
+    index accepted so far, -1 before the first), each once. Memory: the indices within the window only.
+
+    A consumer that joins a stream part-way (a restart) calls :meth:`resync` with an index it trusts."""
+
+    def __init__(self, window: int, name: str = "sample") -> None:
+        self.window = int(window)
+        self.name = name
+        self.newest = -1
+        self._seen: set[int] = set()
+
+    def problem(self, k: int) -> Refusal | None:
+        """Why k cannot be taken now (None: it can); nothing changes."""
+        if k < 0:
+            return Refusal("negative-index", f"{self.name} index k={k} is negative", k)
+        if k > self.newest + self.window:
+            return Refusal("future", f"{self.name} index k={k} beyond the window (newest {self.newest}, "
+                                     f"W {self.window})", k)
+        if k < self.newest - self.window:
+            return Refusal("too-old", f"{self.name} index k={k} before the window (newest {self.newest}, "
+                                      f"W {self.window})", k)
+        if k in self._seen:
+            return Refusal("duplicate", f"duplicate {self.name} index k={k}", k)
+        return None
+
+    def take(self, k: int) -> None:
+        """Record k as accepted (after :meth:`problem` said it can be)."""
+        self._seen.add(k)
+        if k > self.newest:
+            self.newest = k
+            if len(self._seen) > 2 * self.window + 2:  # amortised: prune below the window
+                cut = self.newest - self.window
+                self._seen = {s for s in self._seen if s >= cut}
+
+    def admit(self, k: int) -> Refusal | None:
+        """:meth:`problem`, and :meth:`take` if there is none."""
+        why = self.problem(k)
+        if why is None:
+            self.take(k)
+        return why
+
+    def resync(self, k: int) -> None:
+        """Follow the stream from index k on (e.g. after a restart): the window moves there."""
+        self.newest = int(k)
+        self._seen = {s for s in self._seen if s >= self.newest - self.window}
+
+    def __len__(self) -> int:
+        """Indices held (bounded by about 2 W + 2)."""
+        return len(self._seen)
