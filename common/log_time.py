@@ -9,6 +9,7 @@ from twinsync.wire import (
     ErrorSample,
     LinkEvent,
     NetChange,
+    Rejection,
     TruthSample,
     TwinSample,
     UplinkSample,
@@ -19,10 +20,13 @@ from twinsync.wire import (
 #: was received is its publish_time).
 STAGE_OFFSET_NS: dict[type, int] = {UplinkSample: 0, TruthSample: 0, LinkEvent: 50_000, CloudFrame: 100_000,
                                     TwinSample: 200_000, ErrorSample: 250_000, AlarmEvent: 260_000, NetChange: 40_000,
-                                    Control: 0}
+                                    Control: 0, Rejection: 0}
 
 
 def sample_time_ns(msg, t0_ns: int, Ts: float) -> int | None:
-    """A message's place on the sample grid (ns), None for one without a sample index (control)."""
+    """A message's place on the sample grid (ns), None for one without a sample index (control; a rejection: its
+    k is what was refused, possibly far from the run)."""
+    if isinstance(msg, Rejection):
+        return None
     k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
     return None if k is None else t0_ns + round(k * Ts * 1e9) + STAGE_OFFSET_NS[type(msg)]

@@ -12,6 +12,7 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /alarm          AlarmEvent    a twin's sync alarm raised or cleared (at sample k, with its health figures)
     /net            NetChange     the uplink's profile from sample k on (the start's, and each run-time change)
     /control        Control       run start / end / done
+    /rejected       Rejection     a message a service refused, by reason (the first few, then a count a second)
 
 Metadata records: ``run`` (configuration, seed, clock, architecture, source of a replay), ``model`` (the
 identified model's JSON), ``versions`` (Python and packages), and ``summary`` (the result JSON at the end).
@@ -36,6 +37,7 @@ from twinsync.wire import (
     ErrorSample,
     LinkEvent,
     NetChange,
+    Rejection,
     TruthSample,
     TwinSample,
     UplinkSample,
@@ -53,6 +55,7 @@ TOPICS: dict[type, str] = {
     AlarmEvent: "/alarm",
     NetChange: "/net",
     Control: "/control",
+    Rejection: "/rejected",
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
 ERROR_TOPIC = TOPICS[ErrorSample]
@@ -169,7 +172,17 @@ class RunData:
                 lateness = None
             if lateness:
                 out["lateness"] = lateness
+        out["rejected"] = self.rejected
         return out
+
+    @property
+    def rejected(self) -> dict:
+        """The rejections the log holds (``/rejected``): total, and per service and reason
+        (:func:`twinsync.rejections.from_log`)."""
+        from twinsync.rejections import from_log
+
+        return from_log(o for _, _, o in self.log.messages(TOPICS[Rejection])) if TOPICS[Rejection] in \
+            self.log.topics else from_log(())
 
 
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,

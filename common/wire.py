@@ -312,7 +312,7 @@ class Rejection(_Message, tag="rejected"):
                                                                 "future, out-of-range, malformed)")
     detail: _doc(Annotated[str, Meta(max_length=MAX_DETAIL)], "the refusal in one line (a sanitised, cut excerpt)")
     k: _doc(int | None, "the sample index concerned, null if none")
-    count: _doc(Annotated[int, Meta(ge=1)], "refusals of this key and reason by this service so far")
+    count: _doc(int, "refusals of this key and reason by this service so far (>= 1)")
     v: _V = _DEFAULT_V
 
 

@@ -11,7 +11,9 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
+from twinsync.limits import Limits, Refusal
 from twinsync.nodes import EvaluatorNode
+from twinsync.rejections import excerpt
 from twinsync.run_log import (
     TOPIC_OF_TYPE,
     TOPICS,
@@ -35,6 +37,7 @@ from twinsync.table import format_table
 from twinsync.wire import (
     MESSAGE_TYPES,
     Control,
+    Rejection,
     encode,
     to_obj,
 )
@@ -93,7 +96,20 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         print(f"evaluator: logging to {path}", flush=True)
-        tally = EvaluatorNode(cfg.plant.Ts, clock=cfg.clock)
+        tally = EvaluatorNode(cfg.plant.Ts, clock=cfg.clock, limits=Limits.of(cfg), arch=cfg.twin.arch)
+
+        def log_rejection(msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
+            """A rejection on /rejected (a service's, or the evaluator's own); it changes nothing else."""
+            arrival_ns = time.time_ns() if arrival_ns is None else arrival_ns
+            data = encode(msg) if payload is None else payload
+            with sh.critical():
+                log_ns = tally.log_time_ns(msg, arrival_ns)
+                log.write_json(TOPICS[Rejection], *schema_for(Rejection), data, log_ns, arrival_ns)
+                if live is not None:
+                    live.log(TOPICS[Rejection], *schema_for(Rejection), data, log_ns)
+            tally.record(msg, time.monotonic())
+
+        sh.on_rejection = log_rejection
         next_line = time.monotonic() + 1.0
         while True:
             item = get(inbox, 0.1)
@@ -101,13 +117,18 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             if item is not None:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
-                mtype = "control" if suffix.startswith("control/") else suffix if suffix in DATA_KEYS else None
+                mtype = ("control" if suffix.startswith("control/") else "rejected" if suffix.startswith("rejected/")
+                         else suffix if suffix in DATA_KEYS else None)
                 if mtype is None:
-                    sh.count_bad(key, "not a twinsync key")
+                    sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
                 elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                    why = tally.check(msg)
+                    why = tally.check(msg, now)
+                    if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
+                        why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
                     if why is not None:  # well-formed but not part of this run: counted, never logged as data
                         sh.count_bad(key, why)
+                    elif isinstance(msg, Rejection):
+                        log_rejection(msg, payload, arrival_ns)
                     elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
                         with sh.critical():
                             log_ns = tally.log_time_ns(msg, arrival_ns)
@@ -137,7 +158,11 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             return 1
         result = run_result(meta, model, tally.arch, t, r, y, u, off, y_twin, tally.lost, complete=complete,
                             samples_expected=tally.n, alarm=alarm, net_changes=tally.net_changes)
+        for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
+            if tally.rejections.latest.get(("evaluator", key, reason)) != count:
+                log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
         result["log"] = str(path)
+        result["rejected"] = tally.rejections.summary()
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
         with sh.critical():

@@ -25,6 +25,7 @@ import threading
 import time
 
 from twinsync.experiment import uplink_link
+from twinsync.limits import Limits
 from twinsync.netem import profile_names, requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
@@ -99,7 +100,7 @@ def body(sh: Shell) -> int:
     Ts = cfg.plant.Ts
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
+    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     net = cfg.network

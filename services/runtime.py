@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import queue
-import re
 import signal
 import sys
 import threading
@@ -25,13 +24,13 @@ from dataclasses import dataclass, field
 import zenoh
 
 from twinsync.config import ConfigError, RunConfig
+from twinsync.limits import Refusal
 from twinsync.model import IdentifiedModel
+from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
-from twinsync.wire import Control, Keys, WireError, decode, encode
+from twinsync.wire import Control, Keys, Rejection, WireError, control_body, decode, encode
 from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
-
-_NUMBER = re.compile(r"-?\d[\d.e+-]*")
 
 
 class Shutdown(Exception):
@@ -134,7 +133,9 @@ class Shell:
     keys: Keys = field(init=False)
     session: zenoh.Session = field(init=False)
     bad: Counter = field(default_factory=Counter)  # dropped messages per key
-    bad_kinds: Counter = field(default_factory=Counter)  # ... per (key, kind of reason)
+    rejections: RejectionLimiter = field(default_factory=RejectionLimiter)  # ... per (key, reason), exactly
+    #: where this service's Rejection messages go (default: published on <prefix>/rejected/<name>)
+    on_rejection: Callable[[Rejection], None] | None = None
     _subs: list = field(default_factory=list)
     _pubs: dict = field(default_factory=dict)
     _tokens: list = field(default_factory=list)
@@ -232,31 +233,41 @@ class Shell:
         return False
 
     def decode(self, key: str, payload: bytes, expected: type | None = None):
-        """Decoded message, or None (counted, one-line warning) for a malformed one or another plant's."""
+        """Decoded message, or None (counted, one-line warning) for a malformed one, another plant's, or a control
+        message whose body is not its kind's (:func:`twinsync.wire.control_body`) or whose kind is not its key's."""
         try:
             msg = decode(payload, expected)
         except WireError as exc:
-            self.count_bad(key, str(exc))
+            self.count_bad(key, Refusal("malformed", str(exc)))
             return None
         if getattr(msg, "plant", self.keys.plant) != self.keys.plant:
-            self.count_bad(key, f"message for plant {msg.plant!r}, not {self.keys.plant!r}")
+            self.count_bad(key, Refusal("other-plant", f"message for plant {msg.plant!r}, not {self.keys.plant!r}"))
             return None
+        if isinstance(msg, Control):
+            try:
+                control_body(msg)
+            except WireError as exc:
+                self.count_bad(key, Refusal("bad-control", str(exc)))
+                return None
+            if key.startswith(f"{self.keys.prefix}/control/") and key.rsplit("/", 1)[1] != msg.kind:
+                self.count_bad(key, Refusal("bad-control", f"a {msg.kind} control message on {key}"))
+                return None
         return msg
 
     def check_start(self, key: str, body: object) -> bool:
         """A run's start message: True if it carries this service's configuration; a start with another
         configuration is refused (BadInput: this service must not take part); a malformed one is counted."""
         theirs = body.get("config") if isinstance(body, dict) else None
-        if isinstance(body, dict) and (why := start_problem(body)) is not None:
-            self.count_bad(key, why)
+        if (why := start_problem(body)) is not None:
+            self.count_bad(key, Refusal("bad-start", why))
             return False
         if not isinstance(theirs, dict):
-            self.count_bad(key, "start message without a configuration")
+            self.count_bad(key, Refusal("bad-start", "start message without a configuration"))
             return False
         try:
             other = RunConfig.from_dict(theirs)
         except ConfigError as exc:
-            self.count_bad(key, f"start message with a bad configuration ({exc})")
+            self.count_bad(key, Refusal("bad-start", f"start message with a bad configuration ({exc})"))
             return False
         diffs = self.cfg.differences(other)
         if diffs:
@@ -264,15 +275,31 @@ class Shell:
             raise BadInput(f"my configuration differs from the run's: {diffs[0]}{more}; refusing to take part")
         return True
 
-    def count_bad(self, key: str, why: str) -> None:
-        """Count a dropped message by key and by the kind of reason (its text without the numbers); the first
-        three of each kind, and every thousandth, get a one-line warning."""
-        kind = _NUMBER.sub("#", why)
+    def count_bad(self, key: str, why: str, k: int | None = None) -> None:
+        """Count a dropped message by key and reason (:func:`twinsync.rejections.reason_of`: a
+        :class:`~twinsync.limits.Refusal`'s code, else the text without its numbers); the first three of each,
+        and every thousandth, get a one-line warning; the first few, then one a second with the count, are told
+        the evaluator (:class:`~twinsync.wire.Rejection`, logged on ``/rejected``)."""
+        key, reason, n, send = self.rejections.count(key, reason_of(why), time.monotonic())
         self.bad[key] += 1
-        self.bad_kinds[(key, kind)] += 1
-        n = self.bad_kinds[(key, kind)]
         if n <= 3 or n % 1000 == 0:
-            print(f"warning: dropped bad message #{self.bad[key]} on {key}: {why}", file=sys.stderr, flush=True)
+            print(f"warning: dropped bad message #{self.bad[key]} on {key}: {excerpt(why, 300)}", file=sys.stderr,
+                  flush=True)
+        if send:
+            k = getattr(why, "k", None) if k is None else k
+            if k is not None and not -(2**63) <= k < 2**63:
+                k = None
+            self.reject(Rejection(self.keys.plant, self.name, key, reason, excerpt(why), k, n))
+
+    def reject(self, msg: Rejection) -> None:
+        """Tell the evaluator of a rejection (or hand it to :attr:`on_rejection`); never fails the service."""
+        if self.on_rejection is not None:
+            self.on_rejection(msg)
+            return
+        try:
+            self.publish(self.keys.rejected(self.name), msg)
+        except (zenoh.ZError, ValueError) as exc:  # the session is closing, or a value we could not encode
+            print(f"warning: could not publish a rejection ({excerpt(exc, 200)})", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         self._closing.set()

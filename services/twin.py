@@ -14,6 +14,7 @@ import sys
 import time
 
 from twinsync.health import SyncMonitor
+from twinsync.limits import Limits
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -53,7 +54,8 @@ def body(sh: Shell) -> int:
     lockstep = cfg.clock == "lockstep"
     window = cfg.twin.window
     monitor = SyncMonitor.of_context(ctx)
-    node = TwinNode(twin, LockstepClock(Ts), window, monitor) if lockstep else None  # realtime: at the start
+    limits = Limits.of(cfg)
+    node = TwinNode(twin, LockstepClock(Ts), window, monitor, limits) if lockstep else None  # realtime: at start
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
 
     def publish(t: TwinTick) -> None:
@@ -71,7 +73,7 @@ def body(sh: Shell) -> int:
                 sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor)
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor, limits)
                 node.start(int(msg.body["n"]))
             elif msg.kind == "done":
                 _report_lateness(node)
@@ -87,6 +89,8 @@ def body(sh: Shell) -> int:
             if item is None or (frame := sh.decode(item[0], item[1], CloudFrame)) is None:
                 continue
             ticks = node.on_frame(frame.tick, frame.packets)
+            for why in node.drain_refusals():  # packets of the frame outside the run's limits
+                sh.count_bad(item[0], why)
             if isinstance(ticks, Rejected):
                 sh.count_bad(item[0], ticks.reason)
                 continue
@@ -103,6 +107,8 @@ def body(sh: Shell) -> int:
                     continue
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     node.receive(frame.packets)
+                    for why in node.drain_refusals():
+                        sh.count_bad(item[0], why)
             publish(node.tick(time.time_ns()))
 
 

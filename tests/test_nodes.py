@@ -477,5 +477,5 @@ def test_evaluator_refuses_well_formed_hostile_messages_before_they_count():
     ok = truth(0)
     assert ev.check(ok) is None
     ev.record(ok, 0.1)
-    assert ev.check(truth(0)) == "duplicate TruthSample for k=0"
+    assert ev.check(truth(0)) == "duplicate TruthSample index k=0"
     assert len(ev.truth) == 1 and ev.scored == 0  # nothing hostile was counted

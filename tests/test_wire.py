@@ -474,7 +474,7 @@ def test_messages_are_frozen_hashable_values() -> None:
     assert pickle.loads(pickle.dumps(m)) == m
     assert msgspec.structs.replace(m, tick=4).tick == 4 and m.tick == 3
     assert UplinkSample.TYPE == "uplink" and {c.TYPE for c in MESSAGE_TYPES} == {
-        "uplink", "truth", "cloud", "link", "twin", "error", "alarm", "net", "control", "uplink_batch"}
+        "uplink", "truth", "cloud", "link", "twin", "error", "alarm", "net", "control", "uplink_batch", "rejected"}
     with pytest.raises(TypeError):
         hash(Control("p0", "end", {}))  # a dict body, as with the dataclasses
 

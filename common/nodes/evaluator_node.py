@@ -7,15 +7,20 @@ Times given to it (``now``) are monotonic seconds.
 
 from __future__ import annotations
 
+import re
 import time
 from collections import deque
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
+from twinsync.limits import Limits, Refusal, StreamWindow
 from twinsync.log_time import sample_time_ns
 from twinsync.metrics import SYNC_BAND
+from twinsync.netem import sample_crc
 from twinsync.nodes.clock import TICK_PHASE, Lateness
+from twinsync.rejections import RejectionTally
 from twinsync.run_start import MAX_SAMPLES, start_problem
 from twinsync.wire import (
     AlarmEvent,
@@ -25,14 +30,19 @@ from twinsync.wire import (
     LinkEvent,
     Message,
     NetChange,
+    Rejection,
     TruthSample,
     TwinSample,
     UplinkSample,
+    WireError,
+    control_body,
 )
 
 LATENESS_NODES = ("plant", "proxy", "twin")
-MAX_ABS_M = 1e6  # m: a position (true, measured or the twin's) beyond this is not a ball on a beam
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
+MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
+MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
+_CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
 
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
@@ -53,9 +63,18 @@ class Live(NamedTuple):
 class EvaluatorNode:
     """Aligned per-sample data of a run (by sample index k) and the progress of its streams."""
 
-    def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime") -> None:
+    def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime", limits: Limits | None = None,
+                 arch: str | None = None) -> None:
         self.Ts = Ts
         self.clock = clock
+        self.limits = limits if limits is not None else replace(Limits(), Ts=Ts)
+        self.expected_arch = arch  # the run's twin architecture (None: any)
+        W = self.limits.window
+        self._windows: dict[type, StreamWindow] = {
+            TruthSample: StreamWindow(W, "TruthSample"), TwinSample: StreamWindow(W, "TwinSample"),
+            UplinkSample: StreamWindow(W, "UplinkSample"), LinkEvent: StreamWindow(W, "LinkEvent"),
+            **({CloudFrame: StreamWindow(W, "cloud frame tick")} if clock == "lockstep" else {})}
+        self.rejections = RejectionTally()  # the rejections logged (every service's)
         self._t0_grid: int | None = None  # lockstep: the start's t0 (ns), origin of the sample-grid log times
         self._last_log_ns = 0
         self.truth: dict[int, TruthSample] = {}
@@ -77,39 +96,101 @@ class EvaluatorNode:
         self.ended_at: float | None = None  # monotonic s when the plant's end arrived
         self.lateness: dict[str, Lateness] = {}  # realtime: per node, how late it ran (from the messages' times)
         self.t0_ns = self.period_ns = 0
-        self._uplink_ks: set[int] = set()
-        self._link_ks: set[int] = set()
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
 
-    def check(self, msg: Message) -> str | None:
-        """Why a well-formed message cannot be part of this run (None: it can): a sample index that is negative,
-        beyond the run's n (or absurdly far before the start is known), a duplicate, an absurd magnitude, or a
-        start message with mistyped fields. A refused message must not be recorded (nor logged as data)."""
-        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
+    def check(self, msg: Message, now: float | None = None) -> str | None:
+        """Why a well-formed message cannot be part of this run (None: it can), a
+        :class:`~twinsync.limits.Refusal` (its ``code`` the reason): a sample index that is negative, beyond the
+        run's n (or absurdly far before the start is known), outside its stream's window or a duplicate
+        (:class:`~twinsync.limits.StreamWindow`), a value outside the run's physical limits
+        (:class:`~twinsync.limits.Limits`), t not k Ts, another architecture's twin output, a link fate that no
+        link draws, a control message whose body is not its kind's (:func:`twinsync.wire.control_body`), a
+        rejection no service of the run sends (:class:`~twinsync.rejections.RejectionTally`). A refused message
+        must not be recorded (nor logged as data). ``now``: monotonic s (default: the clock's)."""
         if isinstance(msg, Control):
-            return (start_problem(msg.body) or ("a second start message" if self.n is not None else None)
-                    if msg.kind == "start" else None)
+            if msg.kind == "start":
+                why = start_problem(msg.body)
+                if why is None and self.n is not None:
+                    why = "a second start message"
+                return None if why is None else Refusal("bad-start", why)
+            try:
+                control_body(msg)
+            except WireError as exc:
+                return Refusal("bad-control", str(exc))
+            return None
+        if isinstance(msg, Rejection):
+            return self.rejections.problem(msg, time.monotonic() if now is None else now)
+        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
         if k is not None:
             limit = self.n if self.n is not None else MAX_SAMPLES
             if not 0 <= k < limit:
-                return f"sample index k={k} outside the run (0..{limit - 1})"
-        seen = {TruthSample: self.truth, TwinSample: self.twin, UplinkSample: self._uplink_ks,
-                LinkEvent: self._link_ks}.get(type(msg))
-        if seen is not None and k in seen:
-            return f"duplicate {type(msg).__name__} for k={k}"
-        if isinstance(msg, TruthSample) and not (abs(msg.r) <= MAX_ABS_M and abs(msg.y) <= MAX_ABS_M):
-            return f"absurd position r={msg.r:g} m, y={msg.y:g} m"
-        if isinstance(msg, TwinSample) and not abs(msg.y) <= MAX_ABS_M:
-            return f"absurd twin output y'={msg.y:g} m"
+                return Refusal("outside-run", f"sample index k={k} outside the run (0..{limit - 1})", k)
+        window = self._windows.get(type(msg))
+        if window is not None and k is not None and (why := window.problem(k)) is not None:
+            return why
+        return self._values(msg, k)
+
+    def _values(self, msg: Message, k: int | None) -> Refusal | None:
+        lim = self.limits
+        if isinstance(msg, TruthSample):
+            return (lim.values(k, msg.t, msg.u, msg.y, r=msg.r, setpoint=msg.setpoint)
+                    or lim.velocity(k, msg.rdot))
+        if isinstance(msg, TwinSample):
+            if self.expected_arch is not None and msg.arch != self.expected_arch:
+                return Refusal("wrong-arch", f"twin output of architecture {msg.arch[:40]!r}, not the run's "
+                                             f"{self.expected_arch!r}", k)
+            if msg.latest_k is not None and not 0 <= msg.latest_k <= k + lim.window + 1:
+                return Refusal("bad-index", f"twin output for k={k} with newest sample {msg.latest_k}", k)
+            if any(v is not None and v < 0 for v in (msg.health, msg.sync_est)) or msg.sent_ns < 0:
+                return Refusal("out-of-range", f"twin output for k={k} with a negative health, sync error or "
+                                               "send time", k)
+            return lim.values(k, msg.t, y=msg.y)
+        if isinstance(msg, UplinkSample):
+            if msg.sent_ns < 0:
+                return Refusal("out-of-range", f"uplink sample k={k} sent at {msg.sent_ns} ns", k)
+            return lim.values(k, msg.t, msg.u, msg.y)
+        if isinstance(msg, LinkEvent):
+            return self._link_problem(msg) or lim.values(k, msg.t)
+        if isinstance(msg, CloudFrame):
+            return self._frame_problem(msg)
         if isinstance(msg, NetChange):
             from twinsync.netem import NetemProfile
 
             try:
                 NetemProfile.from_dict(msg.profile)
             except (ValueError, TypeError) as exc:
-                return f"a link change with a bad profile ({exc})"
-            if len(msg.label) > MAX_LABEL:
-                return f"a link change with a {len(msg.label)}-character label (at most {MAX_LABEL})"
+                return Refusal("bad-profile", f"a link change with a bad profile ({exc})", k)
+            if len(msg.label) > MAX_LABEL or msg.source not in ("start", "set"):
+                return Refusal("bad-profile", f"a link change with a {len(msg.label)}-character label (at most "
+                                              f"{MAX_LABEL}) or a source other than start or set", k)
+            return lim.values(k, msg.t)
+        return None
+
+    def _link_problem(self, msg: LinkEvent) -> Refusal | None:
+        lim, k = self.limits, msg.k
+        if not 0.0 <= msg.delay_s <= lim.delay_max:
+            return Refusal("out-of-range", f"link delay {msg.delay_s:g} s for k={k} (0..{lim.delay_max:g} s)", k)
+        # (a log written before copies and causes existed has copies 1 and no cause on a loss: replays send it)
+        consistent = (0 <= msg.corrupted <= msg.copies <= MAX_COPIES and (msg.lost or msg.copies >= 1)
+                      and (msg.arrival_ns is None) == msg.lost and msg.sent_ns >= 0
+                      and (msg.cause is None or (msg.lost and _CAUSE.fullmatch(msg.cause) is not None)))
+        if not consistent:
+            return Refusal("bad-link-event", f"a link fate for k={k} that no link draws (lost {msg.lost}, copies "
+                                             f"{msg.copies}, corrupted {msg.corrupted})", k)
+        return None
+
+    def _frame_problem(self, msg: CloudFrame) -> Refusal | None:
+        if msg.tick is None and self.clock == "lockstep":  # (a realtime replay of a lockstep log has ticks)
+            return Refusal("bad-frame", "a real-time cloud frame (no tick) in a lockstep run")
+        limit = self.n if self.n is not None else MAX_SAMPLES
+        if len(msg.packets) > MAX_FRAME:
+            return Refusal("bad-frame", f"a cloud frame of {len(msg.packets)} packets (at most {MAX_FRAME})")
+        for p in msg.packets:
+            if not 0 <= p.k < limit or p.arrival_ns < 0:
+                return Refusal("outside-run", f"a delivered packet k={p.k} outside the run (0..{limit - 1})", p.k)
+            if p.crc is None or sample_crc(p.k, p.t, p.u, p.y) == p.crc:  # a corrupted copy is the link's
+                if (why := self.limits.values(p.k, p.t, p.u, p.y)) is not None:
+                    return why
         return None
 
     def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
@@ -118,6 +199,12 @@ class EvaluatorNode:
         alarm event when a twin sample raises or clears the twin's sync alarm. ``arrival_ns`` (Unix ns, when
         the message reached the evaluator) measures the proxy's delivery lateness in real time."""
         self.last_progress = now
+        if isinstance(msg, Rejection):
+            self.rejections.add(msg, now)
+            return []
+        window = self._windows.get(type(msg))
+        if window is not None:
+            window.take(msg.tick if isinstance(msg, CloudFrame) else msg.k)
         if self.lateness:
             self._lateness(msg, arrival_ns)
         if isinstance(msg, TruthSample):
@@ -138,13 +225,11 @@ class EvaluatorNode:
             return out
         if isinstance(msg, LinkEvent):
             self.links += 1
-            self._link_ks.add(msg.k)
             self.lost += bool(msg.lost)
         elif isinstance(msg, NetChange):
             self.net_changes.append((msg.k, msg.label))
         elif isinstance(msg, UplinkSample):
             self.uplinks += 1
-            self._uplink_ks.add(msg.k)
         elif isinstance(msg, CloudFrame):
             self.frames += 1
             self.delivered += len(msg.packets)

@@ -31,6 +31,8 @@ from twinsync.nodes.clock import Clock, Lateness, Rejected
 from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
 
+MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
+
 
 @dataclass(frozen=True, slots=True)
 class TwinTick:
@@ -55,6 +57,7 @@ class TwinNode:
         self.twin = twin
         self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
         self.rejected: Counter[str] = Counter()  # packets refused here (outside the limits), by reason
+        self._refusals: list[Refusal] = []  # ... not yet handed to the shell (drain_refusals)
         self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
@@ -88,15 +91,24 @@ class TwinNode:
                 self.corrupt += 1
                 continue
             why = (limits.values(p.k, p.t, p.u, p.y) if 0 <= p.k <= self.k + self.window
-                   else Refusal("negative-index" if p.k < 0 else "future", f"packet k={p.k}", p.k))
+                   else Refusal("negative-index" if p.k < 0 else "future",
+                                f"delivered packet k={p.k} outside 0..{self.k + self.window}", p.k))
             if why is not None:  # neither the twin nor its monitor sees it
                 self.rejected[why.code] += 1
+                if len(self._refusals) < MAX_PENDING_REFUSALS:
+                    self._refusals.append(why)
                 continue
             self.twin.receive(Packet(p.k, p.t, p.u, p.y))
             if self.monitor is not None:
                 self.monitor.observe(p.k, p.y)
             self.newest = p.k if self.newest is None else max(self.newest, p.k)
             self.received += 1
+
+    def drain_refusals(self) -> list[Refusal]:
+        """The packets refused since the last call (at most MAX_PENDING_REFUSALS of them; all are counted in
+        ``rejected``), for the shell to count and report."""
+        out, self._refusals = self._refusals, []
+        return out
 
     def due(self) -> int:
         """When the next tick is due (clock units)."""
