@@ -117,7 +117,7 @@ class EvaluatorNode:
                 control_body(msg)
             except WireError as exc:
                 return Refusal("bad-control", str(exc))
-            return None
+            return Refusal("bad-control", "a second end message") if msg.kind == "end" and self.ended_at else None
         if isinstance(msg, Rejection):
             return self.rejections.problem(msg, time.monotonic() if now is None else now)
         k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
