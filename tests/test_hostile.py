@@ -197,7 +197,8 @@ def _state(ev: EvaluatorNode) -> tuple:
 
 
 _bad_messages = st.one_of(H.bad_truth(N), H.bad_twin(N, "holder"), H.bad_uplink(N), H.bad_link(N), H.bad_frame(N),
-                          H.bad_control(), H.bad_net(N), H.bad_rejection(kinds=("service", "count")).map(lambda r: r[1]))
+                          H.bad_control(), H.bad_net(N),
+                          H.bad_rejection(kinds=("service", "count")).map(lambda r: r[1]))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
