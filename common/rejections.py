@@ -7,7 +7,8 @@ refused messages is a handful of rejections in the log. Keys and reasons are fol
 distinct ones (:data:`MAX_KEYS`, :data:`MAX_REASONS`), so a sender that varies them cannot grow the counts
 without bound. The evaluator logs each rejection on the MCAP topic ``/rejected`` (:class:`RejectionTally`
 refuses what a well-behaved service never sends: an unknown service, a count that does not grow, faster than
-the rate) and sums them, per service and reason, in the run's summary; ``twinsync report`` reads them back.
+the rate unless the count at least doubled) and sums them, per service and reason, in the run's summary;
+``twinsync report`` reads them back.
 
 Free-form text is ours (the reason codes) or a short sanitised excerpt (:func:`excerpt`) of what arrived.
 """
@@ -104,7 +105,8 @@ class RejectionTally:
                 return Refusal("bad-rejection", "too many distinct rejections")
         elif msg.count <= last:
             return Refusal("bad-rejection", f"a rejection count {msg.count} not above the last ({last})")
-        elif msg.count > FIRST and now - self._when[triple] < EVERY_S / 2:
+        elif msg.count > FIRST and msg.count < 2 * last and now - self._when[triple] < EVERY_S / 2:
+            # faster than a service sends them (a backlog may bunch a service's own: a doubled count passes)
             return Refusal("bad-rejection", "rejections faster than a service sends them")
         return None
 

@@ -167,6 +167,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             result["lateness"] = lateness
         with sh.critical():
             log.add_metadata("summary", {"json": json.dumps(result)})
+        sh.stop_receiving()  # nothing more is read: the done must not wait on our own full queue
         sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
     if args.json:
         print(json.dumps(result, indent=2), flush=True)

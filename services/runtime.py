@@ -301,6 +301,12 @@ class Shell:
         except (zenoh.ZError, ValueError) as exc:  # the session is closing, or a value we could not encode
             print(f"warning: could not publish a rejection ({excerpt(exc, 200)})", file=sys.stderr, flush=True)
 
+    def stop_receiving(self) -> None:
+        """The subscriber callbacks drop what arrives from now on: a service that no longer reads its queues must
+        not block on them (the evaluator's ``done`` reaches its own ``<prefix>/**`` subscriber: with a queue full
+        of a flood, that put would block for ever)."""
+        self._closing.set()
+
     def close(self) -> None:
         self._closing.set()
         for sub in self._subs:

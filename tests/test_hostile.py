@@ -7,7 +7,6 @@ memory and give exactly the numbers of the clean run."""
 from __future__ import annotations
 
 import json
-import threading
 import time
 from functools import cache
 
@@ -36,6 +35,7 @@ from twinsync.wire import (
     UplinkSample,
     WireError,
     control_body,
+    encode,
 )
 
 Ts = H.TS
@@ -291,7 +291,9 @@ def _drawn_puts(keys, n: int, arch: str, count: int) -> list[tuple[str, bytes]]:
 
 
 def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected(tmp_path, model_file, model_seed0):
-    import zenoh
+    import base64
+    import subprocess
+    import sys
 
     from tests.system import SERVICES, evaluator_json, service_argv, twinsync
     from twinsync.config import RunConfig
@@ -301,42 +303,38 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     from twinsync.scenario import PAPER
     from twinsync.services.launcher import Launcher, mesh_flags
     from twinsync.wire import Keys
-    from twinsync.zenoh_session import SessionSettings, open_session
 
     duration, n, arch = 6.0, 600, "kalman"
     namespace = f"hostile{time.time_ns() % 10**9}"
     keys = Keys(namespace, "p0")
     puts = _drawn_puts(keys, n, arch, 300)
     assert len({k for k, _ in puts}) >= 10  # every key of the run (and some that are not)
+    wrong_version = json.loads(encode(UplinkSample("p0", 1, 0.01, 0.0, 0.0, 1)))
+    wrong_version["v"] = 99
+    for key in (keys.uplink, keys.truth, keys.cloud, keys.link, keys.twin, keys.control("start"),
+                keys.control("end"), keys.control("done"), keys.net, keys.rejected("twin")):
+        puts += [(key, j) for j in (b"\x00\xffnot json", b"{}", b'{"type":"uplink"}',
+                                    json.dumps(wrong_version).encode(),
+                                    b'{"type":"control","plant":"p0","kind":"done","body":"abc","v":1}')]
     log = tmp_path / "h.mcap"
     mesh = mesh_flags(SERVICES + ["injector"])
     launcher = Launcher(colour=False)
     for name in SERVICES:
         launcher.start(name, service_argv(name, arch=arch, clock="lockstep", seed=2, duration=duration,
                                           model=model_file, log=log, namespace=namespace, mesh=mesh))
-    stop, sent = threading.Event(), [0]
-
-    def inject():
-        s = open_session(SessionSettings(listen=[mesh["injector"][1]], connect=list(mesh["injector"][3::2])))
-        try:
-            while not stop.is_set():  # the drawn messages, again and again, for the whole run
-                for key, payload in puts:
-                    s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-                    sent[0] += 1
-                time.sleep(0.02)
-        finally:
-            s.close()
-
-    th = threading.Thread(target=inject, daemon=True)
-    th.start()
+    file = tmp_path / "puts.json"
+    file.write_text(json.dumps([[key, base64.b64encode(p).decode()] for key, p in puts]))
+    injector = subprocess.Popen([sys.executable, "-m", "tests.inject", str(file), mesh["injector"][1],
+                                 *mesh["injector"][3::2]], stdout=subprocess.PIPE, text=True)
     try:
         codes = launcher.wait(120)
     finally:
-        stop.set()
-        th.join(10)
+        injector.terminate()
+        injected = injector.communicate(timeout=30)[0]
     out = "".join(line for c in launcher.children.values() for line in c.lines)
-    assert set(codes.values()) == {0}, (codes, out[-3000:])
-    assert sent[0] >= len(puts) and "Traceback" not in out
+    assert set(codes.values()) == {0}, (codes, "".join(ln for ln in launcher.children["evaluator"].lines
+                                                       if "warning: dropped" not in ln)[-3000:])
+    assert int(injected.split()[-1]) >= len(puts) and "Traceback" not in out
     ref = run_experiment(RunConfig(seed=2, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
     live = evaluator_json(launcher)
     assert live["architectures"] == ref.metrics  # exactly the clean run's numbers
@@ -346,9 +344,13 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     assert data.counts["/rejected"] > 0 and data.counts["/plant/truth"] == n  # only the run's samples as data
     rejected = live["rejected"]
     assert {"evaluator", "proxy", "twin"} <= set(rejected["by_service"]), rejected
-    ev = rejected["by_service"]["evaluator"]
-    for reason in ("malformed", "outside-run", "out-of-range", "bad-time", "bad-control", "bad-rejection"):
-        assert ev.get(reason, 0) > 0, (reason, ev)
+    # every refusal of the evaluator's own is counted (exactly, in the summary); the others' come over the wire, the
+    # first few of each reason and then a count a second (the plant reads its control key only after its last
+    # sample, so its few may come after the end)
+    for reason in ("malformed", "other-plant", "outside-run", "out-of-range", "bad-time", "bad-control",
+                   "bad-rejection", "not-a-key", "wrong-arch", "bad-link-event", "future", "duplicate"):
+        assert rejected["by_service"]["evaluator"].get(reason, 0) > 0, (reason, rejected)
+    assert sum(rejected["by_service"]["proxy"].values()) > 0 and sum(rejected["by_service"]["twin"].values()) > 0
     assert data.counts["/rejected"] < rejected["total"]  # rate-limited: fewer messages than rejections
     r = twinsync("report", str(log), "--json")
     assert r.returncode == 0, r.stderr

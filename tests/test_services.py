@@ -4,7 +4,6 @@ per test)."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import signal
@@ -121,84 +120,6 @@ def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, 
         assert str(log) not in cmd or pid == os.getpid(), cmd
     data = read_log(str(log))  # finished: the seeking reader accepts it
     assert data.counts["/plant/truth"] > 0 and data.counts["/twin"] > 0, "".join(seen) + out
-
-
-def test_garbage_and_hostile_values_on_every_key_are_counted_and_change_nothing(tmp_path, model_file, model_seed0):
-    import threading
-
-    import zenoh
-
-    from tests.system import SERVICES, service_argv
-    from twinsync.services.launcher import Launcher, mesh_flags
-    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, TwinSample, UplinkSample, encode
-    from twinsync.zenoh_session import SessionSettings, open_session
-
-    namespace = "garbage"
-    log = tmp_path / "g.mcap"
-    mesh = mesh_flags(SERVICES + ["injector"])
-    inj_listen = mesh["injector"][1]
-    launcher = Launcher(colour=False)
-    for name in SERVICES:
-        launcher.start(name, service_argv(name, arch="kalman", clock="lockstep", seed=2, duration=20.0,
-                                          model=model_file, log=log, namespace=namespace, mesh=mesh))
-    keys = Keys(namespace, "p0")
-    targets = [keys.uplink, keys.truth, keys.cloud, keys.link, keys.twin, keys.control("start"),
-               keys.control("end"), keys.control("done")]
-    wrong_version = json.loads(encode(UplinkSample("p0", 1, 0.01, 0.0, 0.0, 1)))
-    wrong_version["v"] = 99
-    junk = [b"\x00\xffnot json", b"{}", b'{"type":"uplink"}', json.dumps(wrong_version).encode(),
-            encode(UplinkSample("other-plant", 3, 0.03, 0.0, 0.0, 1))]
-    # well-formed but hostile values, each on the key it targets: indices far in the future or the past,
-    # absurd magnitudes, mistyped start bodies, a start without the run's configuration
-    hostile = [
-        (keys.truth, TruthSample("p0", -1, -0.01, 0.5, 0.0, 0.0, 0.5, 1.0, False)),
-        (keys.truth, TruthSample("p0", 10**12, 1e10, 0.5, 0.0, 0.0, 0.5, 1.0, False)),
-        (keys.truth, TruthSample("p0", 5, 0.05, 1e300, 0.0, 0.0, 1e300, 1.0, False)),
-        (keys.twin, TwinSample("p0", "kalman", -1, -0.01, 0.5, None, 1)),
-        (keys.twin, TwinSample("p0", "kalman", 7, 0.07, 1e300, 7, 1)),
-        (keys.uplink, UplinkSample("p0", -5, -0.05, 0.0, 0.5, 1)),
-        (keys.uplink, UplinkSample("p0", 10**9, 1e7, 0.0, 0.5, 1)),
-        (keys.cloud, CloudFrame("p0", 10**9, ())),
-        (keys.cloud, CloudFrame("p0", -1, ())),
-        (keys.link, LinkEvent("p0", -1, -0.01, False, 0.04, 1, 2)),
-        (keys.control("start"), Control("p0", "start", {"n": "abc"})),
-        (keys.control("start"), Control("p0", "start", {"n": 3000, "t0_ns": 1, "Ts": 0.01})),
-    ]
-    stop = threading.Event()
-    sent = [0]
-
-    def inject():
-        s = open_session(SessionSettings(listen=[inj_listen], connect=[a for a in mesh["injector"][3::2]]))
-        try:
-            while not stop.is_set():
-                for key in targets:
-                    for j in junk:
-                        s.put(key, j, congestion_control=zenoh.CongestionControl.BLOCK)
-                        sent[0] += 1
-                for key, msg in hostile:
-                    s.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
-                    sent[0] += 1
-                time.sleep(0.005)
-        finally:
-            s.close()
-
-    th = threading.Thread(target=inject, daemon=True)
-    th.start()
-    try:
-        codes = launcher.wait(120)
-    finally:
-        stop.set()
-        th.join(10)
-    assert set(codes.values()) == {0}, codes
-    assert sent[0] > 0
-    out = "".join(line for c in launcher.children.values() for line in c.lines)
-    assert "dropped bad message" in out
-    ref = run_experiment(RunConfig(seed=2, scenario=PAPER.with_duration(20.0)), model_seed0, ("kalman",))
-    assert evaluator_json(launcher)["architectures"] == ref.metrics
-    for reason in ("outside the run", "absurd", "outside the window", "bad sample count", "without a configuration"):
-        assert reason in out, reason  # each hostile kind was seen and refused
-    assert load_run(log).y_twin.shape == (2000,)  # and the log holds the run's samples only
-    assert math.isfinite(ref.metrics["kalman"]["mean_abs_error_true"])
 
 
 def test_make_up_with_a_short_scenario(tmp_path, model_file):

@@ -163,6 +163,10 @@ class EvaluatorNode:
             if len(msg.label) > MAX_LABEL or msg.source not in ("start", "set"):
                 return Refusal("bad-profile", f"a link change with a {len(msg.label)}-character label (at most "
                                               f"{MAX_LABEL}) or a source other than start or set", k)
+            uplink = self._windows[UplinkSample]
+            if k > uplink.newest + 1 + lim.window:  # a change applies from the proxy's next uplink sample
+                return Refusal("future", f"a link change from k={k}, beyond the uplink's window (newest "
+                                         f"{uplink.newest}, W {lim.window})", k)
             return lim.values(k, msg.t)
         return None
 

@@ -138,14 +138,15 @@ class TwinNode:
         place, and stepping the ticks between empty would change the run. Refused without a step: a frame for
         a past tick, a second frame for a held tick, tick None, beyond the run's n, or beyond the window."""
         if tick is None or tick < self.k:
-            return Rejected(f"unexpected frame tick {tick} (next is {self.k})")
+            return Rejected(Refusal("bad-frame", f"unexpected frame tick {tick} (next is {self.k})", tick))
         if self.n is not None and tick >= self.n:
-            return Rejected(f"unexpected frame tick {tick} (the run has {self.n} samples)")
+            return Rejected(Refusal("bad-frame", f"unexpected frame tick {tick} (the run has {self.n} samples)", tick))
         if tick > self.k:
             if tick > self.k + self.window:
-                return Rejected(f"frame tick {tick} too far ahead (next is {self.k}, window {self.window})")
+                return Rejected(Refusal("bad-frame", f"frame tick {tick} too far ahead (next is {self.k}, window "
+                                                     f"{self.window})", tick))
             if tick in self._ahead:
-                return Rejected(f"a second frame for tick {tick}")
+                return Rejected(Refusal("duplicate", f"a second frame for tick {tick}", tick))
             self._ahead[tick] = tuple(packets)
             return []
         out = []

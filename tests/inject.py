@@ -1,0 +1,38 @@
+"""A hostile injector, as its own process (a put that blocks under backpressure must not stall the test's
+threads reading the services' output): puts the (key, payload) pairs of a JSON file, again and again, until
+SIGTERM. Usage: python -m tests.inject FILE ENDPOINT_TO_LISTEN ENDPOINT_TO_CONNECT..."""
+
+from __future__ import annotations
+
+import base64
+import json
+import signal
+import sys
+import time
+
+
+def main(argv: list[str]) -> int:
+    import zenoh
+
+    from twinsync.zenoh_session import SessionSettings, open_session
+
+    path, listen, *connect = argv
+    puts = [(key, base64.b64decode(p)) for key, p in json.loads(open(path).read())]
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    s = open_session(SessionSettings(listen=[listen], connect=connect))
+    sent = 0
+    try:
+        while not stop:
+            for key, payload in puts:
+                s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                sent += 1
+            time.sleep(0.02)
+    finally:
+        s.close()
+        print(f"injector: sent {sent}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
