@@ -52,6 +52,11 @@ def _notes(runs: list[RunData]) -> list[str]:
     out = [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
            for r in runs if r.missing]
     for r in runs:
+        rej = r.rejected
+        if rej["total"]:
+            per = ", ".join(f"{svc} {sum(c.values())}" for svc, c in rej["by_service"].items())
+            out.append(f"note: {r.path}: {rej['total']} messages refused ({per}; /rejected in the log, by reason "
+                       "in --json)")
         if r.partial:
             of = f" of {r.expected}" if r.expected is not None else ""
             end = "" if r.ended else "; the plant's end is missing"
