@@ -172,7 +172,8 @@ class RunData:
                 lateness = None
             if lateness:
                 out["lateness"] = lateness
-        out["rejected"] = self.rejected
+        if TOPICS[Rejection] in self.log.topics:  # what services refused (a log with none has no /rejected)
+            out["rejected"] = self.rejected
         return out
 
     @property

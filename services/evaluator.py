@@ -162,7 +162,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             if tally.rejections.latest.get(("evaluator", key, reason)) != count:
                 log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
         result["log"] = str(path)
-        result["rejected"] = tally.rejections.summary()
+        if tally.rejections.latest:  # as `twinsync report` reads them from /rejected
+            result["rejected"] = tally.rejections.summary()
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
         with sh.critical():
