@@ -18,11 +18,12 @@ from twinsync.bound import best_twin, bounds_for_run
 from twinsync.config import RunConfig
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
+from twinsync.limits import Limits
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
 from twinsync.model import IdentifiedModel
 from twinsync.netem import NetemLink
-from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
+from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.seeds import rng_for
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 
@@ -60,9 +61,10 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
     the twin node receives those packets and steps to k (and tests its health)."""
     clock = LockstepClock(cfg.plant.Ts)
-    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
+    limits = Limits.of(cfg)
+    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, limits)
     ctx = TwinContext.of_run(cfg, model)
-    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx))
+    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits=limits)
     n = len(trace.t)
     node.start(n)
     y_twin = np.empty(n)
@@ -72,7 +74,7 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     alarm = np.zeros(n, bool)
     for k in range(n):
         sent = proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)
-        lost[k] = sent.fate.lost
+        lost[k] = isinstance(sent, Rejected) or sent.fate.lost  # refused: beyond the run's limits, never sent on
         (tick,) = node.on_frame(k, proxy.release(k))
         y_twin[k] = tick.y
         alarm[k] = tick.alarm

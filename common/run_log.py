@@ -12,6 +12,7 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /alarm          AlarmEvent    a twin's sync alarm raised or cleared (at sample k, with its health figures)
     /net            NetChange     the uplink's profile from sample k on (the start's, and each run-time change)
     /control        Control       run start / end / done
+    /rejected       Rejection     a message a service refused, by reason (the first few, then a count a second)
 
 Metadata records: ``run`` (configuration, seed, clock, architecture, source of a replay), ``model`` (the
 identified model's JSON), ``versions`` (Python and packages), and ``summary`` (the result JSON at the end).
@@ -40,6 +41,7 @@ from twinsync.wire import (
     ErrorSample,
     LinkEvent,
     NetChange,
+    Rejection,
     TruthSample,
     TwinSample,
     UplinkSample,
@@ -57,6 +59,7 @@ TOPICS: dict[type, str] = {
     AlarmEvent: "/alarm",
     NetChange: "/net",
     Control: "/control",
+    Rejection: "/rejected",
 }
 TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items()}
 ERROR_TOPIC = TOPICS[ErrorSample]
@@ -173,7 +176,18 @@ class RunData:
             except (ValueError, AttributeError):
                 extra = {}
             out.update({key: value for key, value in extra.items() if value})
+        if TOPICS[Rejection] in self.log.topics:  # what services refused (a log with none has no /rejected)
+            out["rejected"] = self.rejected
         return out
+
+    @property
+    def rejected(self) -> dict:
+        """The rejections the log holds (``/rejected``): total, and per service and reason
+        (:func:`twinsync.rejections.from_log`)."""
+        from twinsync.rejections import from_log
+
+        return from_log(o for _, _, o in self.log.messages(TOPICS[Rejection])) if TOPICS[Rejection] in \
+            self.log.topics else from_log(())
 
 
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,

@@ -18,9 +18,11 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
+from twinsync.limits import Refusal
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.outage import KWindows, OutageTracker
 from twinsync.recovery import RecoveryStream
+from twinsync.rejections import excerpt
 from twinsync.run_log import (
     TOPIC_OF_TYPE,
     TOPICS,
@@ -32,6 +34,7 @@ from twinsync.run_log import (
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
     INCOMPLETE_EXIT,
+    LATE_JOIN_S,
     BadInput,
     ServiceParser,
     Shell,
@@ -45,6 +48,7 @@ from twinsync.wire import (
     MESSAGE_TYPES,
     Control,
     LinkEvent,
+    Rejection,
     TwinSample,
     UplinkSample,
     encode,
@@ -123,25 +127,46 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         stale = KWindows()  # twin samples flagged stale
         retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
+
+        def log_rejection(msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
+            """A rejection on /rejected (a service's, or the evaluator's own); it changes nothing else."""
+            arrival_ns = time.time_ns() if arrival_ns is None else arrival_ns
+            data = encode(msg) if payload is None else payload
+            with sh.critical():
+                log_ns = tally.log_time_ns(msg, arrival_ns)
+                log.write_json(TOPICS[Rejection], *schema_for(Rejection), data, log_ns, arrival_ns)
+                if live is not None:
+                    live.log(TOPICS[Rejection], *schema_for(Rejection), data, log_ns)
+            tally.record(msg, time.monotonic())
+
+        sh.on_rejection = log_rejection
         next_line = time.monotonic() + 1.0
         while True:
+            from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
             item = retained.pop(0) if retained else get(inbox, 0.1)
             now = time.monotonic()
             if item is not None:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
-                mtype = "control" if suffix.startswith("control/") else suffix if suffix in DATA_KEYS else None
+                mtype = ("control" if suffix.startswith("control/") else "rejected" if suffix.startswith("rejected/")
+                         else suffix if suffix in DATA_KEYS else None)
                 if suffix in ("control/start", "control/end") and payload in taken:
                     continue  # the same message again (the get's and the subscription's copies)
                 if mtype is None:
-                    sh.count_bad(key, "not a twinsync key")
+                    sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
                 elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                    why = tally.check(msg)
+                    why = tally.check(msg, now)
+                    if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
+                        why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
                     if why is not None:  # well-formed but not part of this run: counted, never logged as data
                         sh.count_bad(key, why)
+                    elif isinstance(msg, Rejection):
+                        log_rejection(msg, payload, arrival_ns)
                     elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
                         if isinstance(msg, Control) and msg.kind in ("start", "end"):
                             taken.add(payload)
+                            if from_get and msg.kind == "start" and _under_way(msg.body):
+                                tally.joined(_current_sample(msg.body))
                         elif isinstance(msg, UplinkSample):
                             outages.uplink(msg.k)
                         elif isinstance(msg, LinkEvent):
@@ -181,7 +206,12 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             return 1
         result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
                            samples_expected=tally.n)
+        for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
+            if tally.rejections.latest.get(("evaluator", key, reason)) != count:
+                log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
         result["log"] = str(path)
+        if tally.rejections.latest:  # as `twinsync report` reads them from /rejected
+            result["rejected"] = tally.rejections.summary()
         result["counts"] = tally.counts()
         result["packets_unfated"] = outages.lost  # of packets_lost: no proxy drew their fate (it was down)
         result.update(tally.recovery.result(outages.unfated.summary(Ts)))
@@ -192,6 +222,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             result["lateness"] = lateness
         with sh.critical():
             log.add_metadata("summary", {"json": json.dumps(result)})
+        sh.stop_receiving()  # nothing more is read: the done must not wait on our own full queue
         sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
@@ -201,6 +232,18 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         print(tally.counts_line(), flush=True)
         print(f"log: {path}", flush=True)
     return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
+
+
+def _under_way(start: dict) -> bool:
+    """A start got by the get was sent longer than LATE_JOIN_S ago: this evaluator joins the run under way."""
+    return time.time_ns() - int(start.get("t0_ns", 0)) > LATE_JOIN_S * 1e9
+
+
+def _current_sample(start: dict) -> int | None:
+    """Real time: the sample the plant is at now (from the start's t0 and period); lockstep: None (unknown)."""
+    if start.get("clock") != "realtime":
+        return None
+    return max(0, (time.time_ns() - int(start["t0_ns"])) // round(float(start["Ts"]) * 1e9))
 
 
 def _recovery_line(result: dict) -> str:

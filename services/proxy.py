@@ -25,6 +25,7 @@ import threading
 import time
 
 from twinsync.experiment import uplink_link
+from twinsync.limits import Limits
 from twinsync.netem import profile_names, requested_profile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
@@ -99,7 +100,7 @@ def body(sh: Shell) -> int:
     Ts = cfg.plant.Ts
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window)
+    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
     uplink = sh.subscribe(sh.keys.uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     net = cfg.network
@@ -128,7 +129,7 @@ def body(sh: Shell) -> int:
                 started = True
                 run_n = int(msg.body["n"])
                 control_q.take(c[1])
-                late_start = control_q.was_retained(c)
+                late_start = control_q.joined_late(c, msg.body)
                 if realtime:
                     clock.apply_start(msg.body, Ts)
                     if late_start and (k_now := clock.sample_at(time.time_ns())) > 0:

@@ -20,6 +20,7 @@ import sys
 import time
 
 from twinsync.health import SyncMonitor
+from twinsync.limits import Limits
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -60,7 +61,9 @@ def body(sh: Shell) -> int:
     window = cfg.twin.window
     monitor = SyncMonitor.of_context(ctx)
     stale_after = max(1, round(cfg.twin.stale_after_s / Ts))
-    node = TwinNode(twin, LockstepClock(Ts), window, monitor, stale_after) if lockstep else None  # realtime: at start
+    limits = Limits.of(cfg)
+    node = (TwinNode(twin, LockstepClock(Ts), window, monitor, stale_after=stale_after, limits=limits) if lockstep
+            else None)  # realtime: at the start
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
     control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
@@ -86,9 +89,10 @@ def body(sh: Shell) -> int:
                     sh.count_bad(c[0], "a second start message (ignored)")
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 control.take(c[1])
-                late_start = control.was_retained(c)
+                late_start = control.joined_late(c, msg.body)
                 if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor, stale_after)
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor,
+                                    stale_after=stale_after, limits=limits)
                 node.start(int(msg.body["n"]))
                 if late_start and not lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
                     node.resume(k_now)
@@ -113,6 +117,8 @@ def body(sh: Shell) -> int:
                 joined_late = True
                 print(f"twin: joined the run under way at tick {node.k}", flush=True)
             ticks = node.on_frame(frame.tick, frame.packets)
+            for why in node.drain_refusals():  # packets of the frame outside the run's limits
+                sh.count_bad(item[0], why)
             if isinstance(ticks, Rejected):
                 sh.count_bad(item[0], ticks.reason)
                 continue
@@ -129,6 +135,8 @@ def body(sh: Shell) -> int:
                     continue
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     node.receive(frame.packets)
+                    for why in node.drain_refusals():
+                        sh.count_bad(item[0], why)
             publish(node.tick(time.time_ns()))
 
 

@@ -15,18 +15,22 @@ Times given to it (``now``) are monotonic seconds.
 
 from __future__ import annotations
 
+import re
 import time
 from collections import deque
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
 from twinsync.config import PlantConfig, TwinConfig
+from twinsync.limits import Limits, Refusal, StreamWindow
 from twinsync.log_time import sample_time_ns
 from twinsync.metrics import SYNC_BAND
+from twinsync.netem import sample_crc
 from twinsync.nodes.clock import TICK_PHASE, Lateness
-from twinsync.nodes.seen import SeenIndices
 from twinsync.recovery import RecoveryStream
+from twinsync.rejections import RejectionTally
 from twinsync.run_start import MAX_SAMPLES, start_problem
 from twinsync.scoring import RunScore, Scored
 from twinsync.wire import (
@@ -37,19 +41,26 @@ from twinsync.wire import (
     LinkEvent,
     Message,
     NetChange,
+    Rejection,
     TruthSample,
     TwinSample,
     UplinkSample,
+    WireError,
+    control_body,
 )
 
 LATENESS_NODES = ("plant", "proxy", "twin")
-MAX_ABS_M = 1e6  # m: a position (true, measured or the twin's) beyond this is not a ball on a beam
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
+MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
+MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
+_CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
 
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
 LATENESS_KEPT = 2**14  # lateness values kept per node (exact median/p99 up to this many ticks, then a sample)
 MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each in the link periods)
+RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a restarted service; module text)
+RESUMES = {TwinSample: TruthSample, LinkEvent: UplinkSample, CloudFrame: UplinkSample}  # stream: the one it follows
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
@@ -70,15 +81,26 @@ class EvaluatorNode:
 
     def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime",
                  theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
-                 pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window) -> None:
+                 pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
+                 limits: Limits | None = None, arch: str | None = None) -> None:
         self.Ts = Ts
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
+        self.limits = limits if limits is not None else replace(Limits(), Ts=Ts)
+        self.expected_arch = arch  # the run's twin architecture (None: any)
+        W = self.limits.window
+        # per stream, the indices it may take now: within W of its newest, each once (twinsync.limits)
+        self._windows: dict[type, StreamWindow] = {
+            TruthSample: StreamWindow(W, "TruthSample"), TwinSample: StreamWindow(W, "TwinSample"),
+            UplinkSample: StreamWindow(W, "UplinkSample"), LinkEvent: StreamWindow(W, "LinkEvent"),
+            **({CloudFrame: StreamWindow(W, "cloud frame tick")} if clock == "lockstep" else {})}
+        self.rejections = RejectionTally()  # the rejections logged (every service's)
+        self._join_pending = False  # joined a lockstep run under way: the next truth sample says where
+        self._last_taken: dict[type, float] = {}  # monotonic s: when each stream last gave a sample
         self._t0_grid: int | None = None  # lockstep: the start's t0 (ns), origin of the sample-grid log times
         self._last_log_ns = 0
         self.score = RunScore(Ts, theta_max, fault_t)
         self.recovery: RecoveryStream | None = None  # the re-syncs after a twin's gaps and proxy outages, if set
-        self._seen = {name: SeenIndices() for name in STREAMS.values()}
         self.logged = dict.fromkeys(STREAMS.values(), 0)  # samples taken (and logged) per stream
         self.duplicates = dict.fromkeys(STREAMS.values(), 0)  # refused: index seen before
         self.too_late = 0  # truth or twin samples refused: their index was scored or given up already
@@ -111,51 +133,154 @@ class EvaluatorNode:
     def of_run(cls, cfg, now: float | None = None) -> EvaluatorNode:
         """The node of a run configuration (a :class:`twinsync.config.RunConfig`)."""
         from twinsync.experiment import first_fault_s
+        from twinsync.twins import resolve
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
-                   cfg.twin.window)
+                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch))
 
-    def check(self, msg: Message) -> str | None:
-        """Why a well-formed message cannot be part of this run (None: it can): a sample index that is negative,
-        beyond the run's n (or absurdly far before the start is known), a duplicate, a truth or twin sample whose
-        index was scored or given up already, an absurd magnitude, a link change for samples scored already, or
-        a start message with mistyped fields. A refused message must not be recorded (nor logged as data)."""
-        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
+    def check(self, msg: Message, now: float | None = None) -> str | None:
+        """Why a well-formed message cannot be part of this run (None: it can), a
+        :class:`~twinsync.limits.Refusal` (its ``code`` the reason): a sample index that is negative, beyond the
+        run's n (or absurdly far before the start is known), outside its stream's window or a duplicate
+        (:class:`~twinsync.limits.StreamWindow`), a value outside the run's physical limits
+        (:class:`~twinsync.limits.Limits`), t not k Ts, another architecture's twin output, a link fate that no
+        link draws, a control message whose body is not its kind's (:func:`twinsync.wire.control_body`), a
+        rejection no service of the run sends (:class:`~twinsync.rejections.RejectionTally`). A refused message
+        must not be recorded (nor logged as data). ``now``: monotonic s (default: the clock's)."""
         if isinstance(msg, Control):
-            return (start_problem(msg.body) or ("a second start message" if self.n is not None else None)
-                    if msg.kind == "start" else None)
+            if msg.kind == "start":
+                why = start_problem(msg.body)
+                if why is None and self.n is not None:
+                    why = "a second start message"
+                return None if why is None else Refusal("bad-start", why)
+            try:
+                control_body(msg)
+            except WireError as exc:
+                return Refusal("bad-control", str(exc))
+            return Refusal("bad-control", "a second end message") if msg.kind == "end" and self.ended_at else None
+        if isinstance(msg, Rejection):
+            return self.rejections.problem(msg, time.monotonic() if now is None else now)
+        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
         if k is not None:
             limit = self.n if self.n is not None else MAX_SAMPLES
             if not 0 <= k < limit:
-                return f"sample index k={k} outside the run (0..{limit - 1})"
-        stream = STREAMS.get(type(msg))
-        if stream is not None and k in self._seen[stream]:
-            self.duplicates[stream] += 1
-            return f"duplicate {type(msg).__name__} for k={k}"
-        if stream in ("truth", "twin"):
+                return Refusal("outside-run", f"sample index k={k} outside the run (0..{limit - 1})", k)
+            if self._join_pending and isinstance(msg, TruthSample):
+                self.joined(k)
+        window = self._windows.get(type(msg))
+        if window is not None and k is not None:
+            if (why := window.problem(k, self._resume_point(type(msg), now))) is not None:
+                if why.code == "duplicate" and (stream := STREAMS.get(type(msg))) is not None:
+                    self.duplicates[stream] += 1
+                return why
+        if isinstance(msg, (TruthSample, TwinSample)):
             if k < self._low:
                 self.too_late += 1
-                return f"{type(msg).__name__} for k={k} too late: samples up to {self._low - 1} are scored"
+                return Refusal("too-old", f"{type(msg).__name__} for k={k} too late: samples up to {self._low - 1} "
+                                          "are scored", k)
             if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's truth
-                return f"{type(msg).__name__} for k={k} too far ahead of the truth (at most k={ahead})"
-        if isinstance(msg, TruthSample) and not (abs(msg.r) <= MAX_ABS_M and abs(msg.y) <= MAX_ABS_M):
-            return f"absurd position r={msg.r:g} m, y={msg.y:g} m"
-        if isinstance(msg, TwinSample) and not abs(msg.y) <= MAX_ABS_M:
-            return f"absurd twin output y'={msg.y:g} m"
+                return Refusal("future", f"{type(msg).__name__} for k={k} too far ahead of the truth (at most "
+                                         f"k={ahead})", k)
+        return self._values(msg, k)
+
+    def _resume_point(self, kind: type, now: float | None) -> int | None:
+        """Where a stream that went silent may resume (a restarted twin or proxy joins at the current sample):
+        after RESUME_SILENCE_S without a sample, its window reaches W beyond the newest index of the stream it
+        follows (the twin's output the truth, the proxy's link fates and frames the uplink); None while it is
+        flowing -- so a forged index ahead of a running stream is refused, not taken for a resumption."""
+        leader = RESUMES.get(kind)
+        last = self._last_taken.get(kind)
+        if leader is None or last is None:
+            return None
+        if (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
+            return None
+        return self._windows[leader].newest
+
+    def _values(self, msg: Message, k: int | None) -> Refusal | None:
+        lim = self.limits
+        if isinstance(msg, TruthSample):
+            return (lim.values(k, msg.t, msg.u, msg.y, r=msg.r, setpoint=msg.setpoint)
+                    or lim.velocity(k, msg.rdot))
+        if isinstance(msg, TwinSample):
+            if self.expected_arch is not None and msg.arch != self.expected_arch:
+                return Refusal("wrong-arch", f"twin output of architecture {msg.arch[:40]!r}, not the run's "
+                                             f"{self.expected_arch!r}", k)
+            if msg.latest_k is not None and not 0 <= msg.latest_k <= k + lim.window + 1:
+                return Refusal("bad-index", f"twin output for k={k} with newest sample {msg.latest_k}", k)
+            if any(v is not None and v < 0 for v in (msg.health, msg.sync_est)) or msg.sent_ns < 0:
+                return Refusal("out-of-range", f"twin output for k={k} with a negative health, sync error or "
+                                               "send time", k)
+            return lim.values(k, msg.t, y=msg.y)
+        if isinstance(msg, UplinkSample):
+            if msg.sent_ns < 0:
+                return Refusal("out-of-range", f"uplink sample k={k} sent at {msg.sent_ns} ns", k)
+            return lim.values(k, msg.t, msg.u, msg.y)
+        if isinstance(msg, LinkEvent):
+            return self._link_problem(msg) or lim.values(k, msg.t)
+        if isinstance(msg, CloudFrame):
+            return self._frame_problem(msg)
         if isinstance(msg, NetChange):
             from twinsync.netem import NetemProfile
 
             try:
                 NetemProfile.from_dict(msg.profile)
             except (ValueError, TypeError) as exc:
-                return f"a link change with a bad profile ({exc})"
-            if len(msg.label) > MAX_LABEL:
-                return f"a link change with a {len(msg.label)}-character label (at most {MAX_LABEL})"
+                return Refusal("bad-profile", f"a link change with a bad profile ({exc})", k)
+            if len(msg.label) > MAX_LABEL or msg.source not in ("start", "set"):
+                return Refusal("bad-profile", f"a link change with a {len(msg.label)}-character label (at most "
+                                              f"{MAX_LABEL}) or a source other than start or set", k)
             if not self.score.links.accepts(msg.k):
-                return f"a link change from k={msg.k} long after samples from it on were scored"
+                return Refusal("too-old", f"a link change from k={msg.k} long after samples from it on were "
+                                          "scored", k)
             if self.net_changes >= MAX_NET_CHANGES:
-                return f"more than {MAX_NET_CHANGES} link changes"
+                return Refusal("bad-profile", f"more than {MAX_NET_CHANGES} link changes", k)
+            uplink = self._windows[UplinkSample]
+            if k > uplink.newest + 1 + lim.window:  # a change applies from the proxy's next uplink sample
+                return Refusal("future", f"a link change from k={k}, beyond the uplink's window (newest "
+                                         f"{uplink.newest}, W {lim.window})", k)
+            return lim.values(k, msg.t)
         return None
+
+    def _link_problem(self, msg: LinkEvent) -> Refusal | None:
+        lim, k = self.limits, msg.k
+        if not 0.0 <= msg.delay_s <= lim.delay_max:
+            return Refusal("out-of-range", f"link delay {msg.delay_s:g} s for k={k} (0..{lim.delay_max:g} s)", k)
+        # (a log written before copies and causes existed has copies 1 and no cause on a loss: replays send it)
+        consistent = (0 <= msg.corrupted <= msg.copies <= MAX_COPIES and (msg.lost or msg.copies >= 1)
+                      and (msg.arrival_ns is None) == msg.lost and msg.sent_ns >= 0
+                      and (msg.cause is None or (msg.lost and _CAUSE.fullmatch(msg.cause) is not None)))
+        if not consistent:
+            return Refusal("bad-link-event", f"a link fate for k={k} that no link draws (lost {msg.lost}, copies "
+                                             f"{msg.copies}, corrupted {msg.corrupted})", k)
+        return None
+
+    def _frame_problem(self, msg: CloudFrame) -> Refusal | None:
+        if msg.tick is None and self.clock == "lockstep":  # (a realtime replay of a lockstep log has ticks)
+            return Refusal("bad-frame", "a real-time cloud frame (no tick) in a lockstep run")
+        limit = self.n if self.n is not None else MAX_SAMPLES
+        if len(msg.packets) > MAX_FRAME:
+            return Refusal("bad-frame", f"a cloud frame of {len(msg.packets)} packets (at most {MAX_FRAME})")
+        for p in msg.packets:
+            if not 0 <= p.k < limit or p.arrival_ns < 0:
+                return Refusal("outside-run", f"a delivered packet k={p.k} outside the run (0..{limit - 1})", p.k)
+            if p.crc is None or sample_crc(p.k, p.t, p.u, p.y) == p.crc:  # a corrupted copy is the link's
+                if (why := self.limits.values(p.k, p.t, p.u, p.y)) is not None:
+                    return why
+        return None
+
+    def joined(self, k: int | None) -> None:
+        """This evaluator joined the run under way (a restart), at about sample k (None: where the next truth
+        sample is): every stream's window moves there, and the samples before it are not waited for."""
+        if k is None:
+            self._join_pending = True
+            return
+        self._join_pending = False
+        for window in self._windows.values():
+            if k > window.newest:
+                window.resync(k)
+        self._low = max(self._low, k - self.limits.window)
+        for name in self._newest:
+            self._newest[name] = max(self._newest[name], self._low - 1)
 
     def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
         """Take one decoded message into the tally; what it lets the evaluator log: the error sample of msg.k
@@ -163,11 +288,17 @@ class EvaluatorNode:
         alarm event when a twin sample raises or clears the twin's sync alarm. ``arrival_ns`` (Unix ns, when
         the message reached the evaluator) measures the proxy's delivery lateness in real time."""
         self.last_progress = now
+        if isinstance(msg, Rejection):
+            self.rejections.add(msg, now)
+            return []
+        window = self._windows.get(type(msg))
+        if window is not None:
+            window.take(msg.tick if isinstance(msg, CloudFrame) else msg.k)
+            self._last_taken[type(msg)] = now
         if self.lateness:
             self._lateness(msg, arrival_ns)
         stream = STREAMS.get(type(msg))
         if stream is not None:
-            self._seen[stream].add(msg.k)
             self.logged[stream] += 1
         if isinstance(msg, TruthSample):
             self._truth_wait[msg.k] = msg

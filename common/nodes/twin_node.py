@@ -7,7 +7,11 @@ receives (:meth:`TwinNode.receive`) whatever arrives until :meth:`TwinNode.due`,
 
 A delivered packet that carries a CRC (``crc``, :func:`twinsync.netem.sample_crc`) is checked first: one that
 fails it was corrupted on the link, and is counted in ``corrupt`` and dropped before the twin or the monitor
-sees it (a corrupt value within the plausible range would otherwise pass every other check).
+sees it (a corrupt value within the plausible range would otherwise pass every other check). A packet outside
+the run's physical limits (:class:`twinsync.limits.Limits`: |y|, |u|, t = k Ts), with a negative index or one
+more than ``window`` beyond the next tick (which would make ``newest`` jump) is
+counted in ``rejected`` by reason and dropped likewise; the twin's own gate then checks its index
+(:mod:`twinsync.twins.gate`).
 
 With a :class:`~twinsync.health.SyncMonitor` the node also tests each tick's health: every delivered packet
 and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
@@ -21,15 +25,19 @@ each tick says whether no packet has arrived for longer (``stale``: the output i
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
+from twinsync.limits import Limits, Refusal
 from twinsync.netem import sample_crc
 from twinsync.nodes.clock import Clock, Lateness, Rejected
 from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
+
+MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,12 +60,15 @@ class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
     def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None,
-                 stale_after: int | None = None) -> None:
+                 stale_after: int | None = None, limits: Limits | None = None) -> None:
         self.twin = twin
         self.stale_after = stale_after  # ticks without a packet after which the output is stale (None: never)
         self.first_k = 0  # the first tick this node stepped (later than 0 after resume)
         self.synced_k: int | None = None  # the first tick its health test said in sync
         self._rx_k: int | None = None  # the tick being assembled when the newest packet arrived
+        self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
+        self.rejected: Counter[str] = Counter()  # packets refused here (outside the limits), by reason
+        self._refusals: list[Refusal] = []  # ... not yet handed to the shell (drain_refusals)
         self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
@@ -96,10 +107,19 @@ class TwinNode:
     def receive(self, packets: Iterable[Sample]) -> None:
         """Feed delivered packets (anything with k, t, u, y, and optionally crc) to the twin, in the order given;
         a packet whose CRC does not match is counted in ``corrupt`` and dropped."""
+        limits = self.limits
         for p in packets:
             crc = getattr(p, "crc", None)
             if crc is not None and sample_crc(p.k, p.t, p.u, p.y) != crc:
                 self.corrupt += 1
+                continue
+            why = (limits.values(p.k, p.t, p.u, p.y) if 0 <= p.k <= self.k + self.window
+                   else Refusal("negative-index" if p.k < 0 else "future",
+                                f"delivered packet k={p.k} outside 0..{self.k + self.window}", p.k))
+            if why is not None:  # neither the twin nor its monitor sees it
+                self.rejected[why.code] += 1
+                if len(self._refusals) < MAX_PENDING_REFUSALS:
+                    self._refusals.append(why)
                 continue
             self.twin.receive(Packet(p.k, p.t, p.u, p.y))
             if self.monitor is not None:
@@ -107,6 +127,12 @@ class TwinNode:
             self.newest = p.k if self.newest is None else max(self.newest, p.k)
             self.received += 1
             self._rx_k = self.k
+
+    def drain_refusals(self) -> list[Refusal]:
+        """The packets refused since the last call (at most MAX_PENDING_REFUSALS of them; all are counted in
+        ``rejected``), for the shell to count and report."""
+        out, self._refusals = self._refusals, []
+        return out
 
     def due(self) -> int:
         """When the next tick is due (clock units)."""
@@ -140,14 +166,15 @@ class TwinNode:
         place, and stepping the ticks between empty would change the run. Refused without a step: a frame for
         a past tick, a second frame for a held tick, tick None, beyond the run's n, or beyond the window."""
         if tick is None or tick < self.k:
-            return Rejected(f"unexpected frame tick {tick} (next is {self.k})")
+            return Rejected(Refusal("bad-frame", f"unexpected frame tick {tick} (next is {self.k})", tick))
         if self.n is not None and tick >= self.n:
-            return Rejected(f"unexpected frame tick {tick} (the run has {self.n} samples)")
+            return Rejected(Refusal("bad-frame", f"unexpected frame tick {tick} (the run has {self.n} samples)", tick))
         if tick > self.k:
             if tick > self.k + self.window:
-                return Rejected(f"frame tick {tick} too far ahead (next is {self.k}, window {self.window})")
+                return Rejected(Refusal("bad-frame", f"frame tick {tick} too far ahead (next is {self.k}, window "
+                                                     f"{self.window})", tick))
             if tick in self._ahead:
-                return Rejected(f"a second frame for tick {tick}")
+                return Rejected(Refusal("duplicate", f"a second frame for tick {tick}", tick))
             self._ahead[tick] = tuple(packets)
             return []
         out = []
