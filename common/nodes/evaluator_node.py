@@ -172,6 +172,8 @@ class EvaluatorNode:
             if (why := window.problem(k, self._resume_point(type(msg), now))) is not None:
                 if why.code == "duplicate" and (stream := STREAMS.get(type(msg))) is not None:
                     self.duplicates[stream] += 1
+                elif why.code == "too-old" and isinstance(msg, (TruthSample, TwinSample)):
+                    self.too_late += 1
                 return why
         if isinstance(msg, (TruthSample, TwinSample)):
             if k < self._low:
