@@ -15,9 +15,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# `make up` variables (each optional): CONFIG ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS NET LIVE
+# `make up` variables (each optional): CONFIG FLEET ARCH CLOCK SEED DURATION MODEL LOG SCENARIO DELAY LOSS NET LIVE
 # (LIVE=1: watch it in the Foxglove app on ws://127.0.0.1:8765; LIVE=PORT or HOST:PORT elsewhere)
-UP_FLAGS = $(if $(CONFIG),--config $(CONFIG)) \
+UP_FLAGS = $(if $(CONFIG),--config $(CONFIG)) $(if $(FLEET),--fleet $(FLEET)) \
            $(if $(ARCH),--arch $(ARCH)) $(if $(CLOCK),--clock $(CLOCK)) $(if $(SEED),--seed $(SEED)) \
            $(if $(DURATION),--duration $(DURATION)) $(if $(MODEL),--model $(MODEL)) $(if $(LOG),--log $(LOG)) \
            $(if $(SCENARIO),--scenario $(SCENARIO)) $(if $(NET),--net $(NET)) \

@@ -38,6 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
                         "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json)")
+    from twinsync.services.cmd_fleet import fleet_arg
+
+    p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
+                   help="a fleet: N plants (ids p0.., seeds seed+i) or a fleet file, in one plant, proxy, twin and "
+                        "evaluator process each (twinsync.fleet)")
 
 
 def default_log(cfg: RunConfig) -> Path:
@@ -82,6 +87,14 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fleet is not None:
+        from twinsync.services import cmd_fleet
+
+        try:
+            cfg = config_from_args(args)
+        except (ConfigError, ValueError) as exc:
+            raise ca.UsageError(str(exc)) from None
+        return cmd_fleet.run(args, cfg, args.log)
     try:
         cfg = config_from_args(args)
         log = writable_file(args.log or default_log(cfg), "log")

@@ -1,0 +1,150 @@
+"""A fleet's wire: one message per stage and tick for the whole fleet, column-wise (column i is the fleet's plant i,
+in the order of the start message's ``plants``), on the keys ``<namespace>/fleet/<stage>``.
+
+One message per tick rather than one per plant: the per-message cost (encode, Zenoh put, the subscriber's Python
+callback, decode, an MCAP record) is paid once per tick, not N times (``bench/bench_fleet.py`` measures both).
+Strict like :mod:`twinsync.wire` (msgspec: unknown fields, a wrong type, NaN or an infinity refused; columns of
+unequal length refused by :func:`decode`); Foxglove plots a plant as ``/fleet/truth.r[3]``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, ClassVar
+
+import msgspec
+from msgspec import Meta
+
+from twinsync.wire import Delivered, WireError, check_id
+
+_FMAX = 1.7976931348623157e308
+_F = Annotated[float, Meta(ge=-_FMAX, le=_FMAX)]
+_K = Annotated[int, Meta(ge=0)]
+FloatCol = tuple[_F, ...]
+
+
+class _FleetMessage(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", gc=False):
+    TYPE: ClassVar[str]
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+
+
+class FleetUplink(_FleetMessage, tag="fleet_uplink"):
+    """Plant process -> proxy: every plant's sample k (input u, rad; measured y, m); ``t`` s, ``sent_ns`` Unix ns."""
+
+    k: _K
+    t: _F
+    sent_ns: int
+    u: FloatCol
+    y: FloatCol
+    COLUMNS: ClassVar[tuple[str, ...]] = ("u", "y")
+
+
+class FleetTruth(_FleetMessage, tag="fleet_truth"):
+    """Plant process -> evaluator: every plant's ground truth of sample k (m, m/s, rad)."""
+
+    k: _K
+    t: _F
+    r: FloatCol
+    rdot: FloatCol
+    u: FloatCol
+    y: FloatCol
+    setpoint: FloatCol
+    off_beam: tuple[bool, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ("r", "rdot", "u", "y", "setpoint", "off_beam")
+
+
+class FleetLink(_FleetMessage, tag="fleet_link"):
+    """Proxy -> evaluator: every plant's uplink packet k's fate (as :class:`twinsync.wire.LinkEvent`, per column)."""
+
+    k: _K
+    t: _F
+    sent_ns: int
+    lost: tuple[bool, ...]
+    delay_s: FloatCol
+    arrival_ns: tuple[int | None, ...]
+    cause: tuple[str | None, ...]
+    copies: tuple[int, ...]
+    corrupted: tuple[int, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ("lost", "delay_s", "arrival_ns", "cause", "copies", "corrupted")
+
+
+class FleetCloud(_FleetMessage, tag="fleet_cloud"):
+    """Proxy -> twin process: packets delivered (lockstep: the frame of tick ``tick``, one per tick, possibly empty;
+    real time: what the proxy released at once, ``tick`` null); ``plant[j]`` is packet j's plant (fleet index)."""
+
+    tick: int | None
+    plant: tuple[Annotated[int, Meta(ge=0)], ...]
+    packets: tuple[Delivered, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+
+
+class FleetTwin(_FleetMessage, tag="fleet_twin"):
+    """Twin process -> evaluator: every twin's output y'_k (m), the newest sample it had (-1: none), its health,
+    estimated sync error (m; null: cannot tell) and sync alarm; ``sent_ns`` Unix ns."""
+
+    arch: str
+    k: _K
+    t: _F
+    sent_ns: int
+    y: FloatCol
+    latest_k: tuple[int, ...]
+    health: tuple[_F | None, ...]
+    sync_est: tuple[_F | None, ...]
+    alarm: tuple[bool, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ("y", "latest_k", "health", "sync_est", "alarm")
+
+
+class FleetError(_FleetMessage, tag="fleet_error"):
+    """Evaluator (logged): every plant's synchronization error at sample k, e = r - y' and y - y' (m), and the 2 %
+    band (m); NaN-free: a plant without both truth and twin output at k is null."""
+
+    k: _K
+    t: _F
+    e_true: tuple[_F | None, ...]
+    e_measured: tuple[_F | None, ...]
+    band: tuple[_F | None, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ("e_true", "e_measured", "band")
+
+
+FLEET_TYPES: tuple[type, ...] = (FleetUplink, FleetTruth, FleetLink, FleetCloud, FleetTwin, FleetError)
+for _c in FLEET_TYPES:
+    _c.TYPE = _c.__struct_config__.tag
+STAGES = {FleetUplink: "uplink", FleetTruth: "truth", FleetLink: "link", FleetCloud: "cloud", FleetTwin: "twin"}
+CLASS_OF_STAGE = {s: c for c, s in STAGES.items()}
+TOPICS = {FleetUplink: "/fleet/uplink", FleetTruth: "/fleet/truth", FleetLink: "/fleet/link",
+          FleetCloud: "/fleet/cloud", FleetTwin: "/fleet/twin", FleetError: "/fleet/error"}
+
+_ENC = msgspec.json.Encoder()
+_DEC = {c: msgspec.json.Decoder(c) for c in FLEET_TYPES}
+
+
+def key(namespace: str, fleet: str, stage: str) -> str:
+    """``<namespace>/<fleet>/<stage>``."""
+    return f"{check_id(namespace, 'namespace')}/{check_id(fleet, 'fleet id')}/{stage}"
+
+
+def encode(msg: _FleetMessage) -> bytes:
+    return _ENC.encode(msg)
+
+
+def decode(payload: bytes, cls: type, n: int | None = None) -> Any:
+    """A ``cls`` message; WireError (one line) for a malformed one or (with ``n``) columns not ``n`` long."""
+    try:
+        msg = _DEC[cls].decode(payload)
+    except msgspec.DecodeError as exc:
+        raise WireError(f"bad {cls.TYPE} message: {str(exc)[:200]}") from None
+    if n is not None:
+        for name in cls.COLUMNS:
+            if len(getattr(msg, name)) != n:
+                raise WireError(f"{cls.TYPE} message: column {name} has {len(getattr(msg, name))} entries, not {n}")
+    if cls is FleetCloud and (len(msg.plant) != len(msg.packets) or (n is not None and any(i >= n for i in msg.plant))):
+        raise WireError("fleet_cloud message: plant indices do not match its packets or the fleet")
+    return msg
+
+
+def schema_for(cls: type) -> tuple[str, dict]:
+    """The MCAP schema (name, JSON Schema) of a fleet message type."""
+    (schema,), defs = msgspec.json.schema_components([cls], ref_template="#/$defs/{name}")
+    schema = defs.get(cls.__name__, schema)
+    if defs:
+        schema = {**schema, "$defs": {k: v for k, v in defs.items() if k != cls.__name__}}
+    return f"twinsync.{cls.__name__}", schema

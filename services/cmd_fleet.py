@@ -1,0 +1,113 @@
+"""``twinsync up --fleet N|FILE``: a fleet -- one plant process hosting N plants, one proxy, one twin process with N
+twins, one evaluator writing one MCAP -- checked whole before anything starts (exit 2, one line), launched like
+``twinsync up`` (free loopback ports, one configuration file and one fleet file for every service, prefixed logs,
+the evaluator's live line), ending with the fleet's per-plant and fleet-wide table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from twinsync.config import ConfigError, RunConfig
+from twinsync.fleet import Fleet, fleet_of_size, load_fleet
+from twinsync.services import cli_args as ca
+
+FLEET_SERVICES = {"evaluator": "fleet_evaluator", "twin": "fleet_twin", "proxy": "fleet_proxy", "plant": "fleet_plant"}
+
+
+def fleet_arg(text: str) -> str:
+    """``--fleet``: a whole number >= 1, or a fleet file (checked later, with the configuration)."""
+    if text.strip().lstrip("+-").isdigit():
+        if int(text) < 1:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or a fleet file (got {text})")
+    return text
+
+
+def resolve_fleet(cfg: RunConfig, spec: str) -> Fleet:
+    """The fleet of ``--fleet`` (a size, or a fleet file); ConfigError naming what is wrong."""
+    s = spec.strip()
+    if s.lstrip("+-").isdigit():
+        return fleet_of_size(cfg, int(s))
+    return load_fleet(cfg, s)
+
+
+def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
+                   evaluator_json: bool = False, ready_timeout: float | None = None) -> dict[str, list[str]]:
+    """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``."""
+    from twinsync.services.launcher import mesh_flags
+
+    mesh = mesh if mesh is not None else mesh_flags(list(FLEET_SERVICES))
+    config = Path(folder) / "fleet-run.toml"
+    config.write_text(fleet.run.to_toml())
+    fleet_file = Path(folder) / "fleet.toml"
+    fleet_file.write_text(fleet.to_toml())
+    run = ["--config", str(config), "--fleet", str(fleet_file)]
+    run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
+    own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
+           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else [])}
+    return {s: [sys.executable, "-m", f"twinsync.services.{mod}", *own[s], *run, *mesh[s]]
+            for s, mod in FLEET_SERVICES.items()}
+
+
+def default_log(fleet: Fleet) -> Path:
+    cfg = fleet.base
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet{fleet.n}-{cfg.twin.arch}-{cfg.clock}.mcap"
+
+
+def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
+    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``log`` the --log given (or None)."""
+    from twinsync.services.cmd_up import resolve_model
+    from twinsync.services.launcher import run_all
+    from twinsync.services.progress import Progress
+    from twinsync.services.run_args import writable_file
+    from twinsync.services.runtime import INCOMPLETE_EXIT
+
+    if args.deploy != "mesh" or args.live is not None:
+        raise ca.UsageError("--fleet runs on the loopback mesh, without --live (not yet: --deploy secure, --live)")
+    try:
+        fleet = resolve_fleet(cfg, args.fleet)
+        log = writable_file(log or default_log(fleet), "log")
+    except (ConfigError, ValueError) as exc:
+        raise ca.UsageError(str(exc)) from None
+    model, model_path = resolve_model(cfg, args.model)
+    with tempfile.TemporaryDirectory(prefix="twinsync-fleet-") as tmp:
+        if model_path is None:
+            model_path = Path(tmp) / "model.json"
+            model.save(model_path)
+        commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, evaluator_json=args.json)
+        ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, clock "
+                    f"{cfg.clock}, {cfg.summary()}; log {log}")
+        out = sys.stderr if args.json else sys.stdout
+        with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+            codes = run_all(commands, args.timeout, out=out, progress=progress)
+    if codes is None:
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
+        return 130
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
+        ca.progress(f"up: the fleet run is incomplete ({', '.join(bad)}); what arrived is scored in {log}")
+        return INCOMPLETE_EXIT
+    if bad:
+        ca.progress(f"up: services failed: {bad}")
+        return 1
+    ca.progress(f"up: done; MCAP log {log}")
+    if args.json:
+        if (summary := log_summary(log)) is not None:
+            print(json.dumps(summary, indent=2))
+    return 0
+
+
+def log_summary(path: Path) -> dict | None:
+    """The ``summary`` metadata record of a fleet's MCAP log (its result), read without the messages."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "summary":
+                return json.loads(m.metadata["json"])
+    return None

@@ -1,0 +1,156 @@
+"""fleet evaluator service: takes every stream of a fleet's run (``<namespace>/fleet/**``) into one MCAP file (one
+topic per stage, ``/fleet/truth`` etc., a column per plant; the start message names the plants' order), aligns
+truth and twin outputs per tick (:class:`twinsync.nodes.fleet_tally.FleetTally`), prints a live line each second
+and at the end the per-plant and fleet-wide metrics (``--json``: one JSON object), also kept in the log's
+``summary`` metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from twinsync.experiment import versions
+from twinsync.fleet_wire import CLASS_OF_STAGE, TOPICS, FleetCloud, FleetError, encode, schema_for
+from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.run_log import TOPICS as RUN_TOPICS
+from twinsync.run_log import RunMeta, open_run_log
+from twinsync.run_log import schema_for as run_schema_for
+from twinsync.services.fleet_shell import FleetShell, fleet_parser
+from twinsync.services.runtime import INCOMPLETE_EXIT, Shell, get, load_model, run_service
+from twinsync.wire import Control
+
+SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
+MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
+
+
+def parser():
+    p = fleet_parser("python -m twinsync.services.fleet_evaluator", __doc__.split("\n\n")[0])
+    p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-fleet<N>-<arch>-<clock>.mcap)")
+    p.add_argument("--model", default=None, help="identified model JSON (default: identify)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
+    p.add_argument("--stall-timeout", type=float, default=5.0,
+                   help="s without progress after the plant's end before scoring what arrived (default 5)")
+    return p
+
+
+def body(sh: Shell) -> int:
+    fs = FleetShell(sh)
+    args, cfg = sh.args, sh.cfg
+    model = load_model(args.model, cfg, "evaluator")
+    meta = RunMeta(config=cfg, arch=cfg.twin.arch)
+    path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-fleet{fs.n}-{cfg.twin.arch}-{cfg.clock}.mcap")
+    inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
+    with sh.critical():
+        log = open_run_log(path, meta, model, versions())
+        log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
+    prefix_len = len(sh.keys.prefix) + 1
+    control_schema = run_schema_for(Control)
+    with log:
+        sh.announce("evaluator")
+        sh.wait_for({"plant", "proxy", "twin"})
+        print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
+        tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
+        lockstep = cfg.clock == "lockstep"
+        Ts_ns = round(cfg.plant.Ts * 1e9)
+        next_line = time.monotonic() + 1.0
+        early: list[tuple] = []  # data before the start message (another process's path may be quicker)
+
+        def take(key: str, payload: bytes, arrival_ns: int, now: float) -> None:
+            suffix = key[prefix_len:]
+            if suffix.startswith("control/"):
+                msg = sh.decode(key, payload, Control)
+                if msg is None:
+                    return
+                if msg.kind == "start":
+                    if tally.n is not None or not fs.check_start(key, msg.body):
+                        return
+                    tally.start(msg.body, now)
+                elif msg.kind == "end":
+                    tally.end(now)
+                with sh.critical():
+                    log.write_json(RUN_TOPICS[Control], *control_schema, payload,
+                                   tally.t0_ns if lockstep and tally.n is not None else arrival_ns, arrival_ns)
+                if msg.kind == "start":
+                    for e in early:
+                        take(*e, now)
+                    early.clear()
+                return
+            if (cls := CLASS_OF_STAGE.get(suffix)) is None:
+                if not suffix.startswith("alive/"):
+                    sh.count_bad(key, "not a fleet key")
+                return
+            if tally.n is None and len(early) < MAX_EARLY:
+                early.append((key, payload, arrival_ns))
+                return
+            if (msg := fs.decode((key, payload), cls)) is None:
+                return
+            if (why := tally.check(msg)) is not None:
+                sh.count_bad(key, why)
+                return
+            k = msg.tick if cls is FleetCloud else msg.k
+            log_ns = tally.t0_ns + k * Ts_ns if lockstep and k is not None else arrival_ns
+            with sh.critical():
+                log.write_json(TOPICS[cls], *SCHEMAS[cls], payload, log_ns, arrival_ns)
+                if (err := tally.record(msg, now, arrival_ns)) is not None:
+                    log.write_json(TOPICS[FleetError], *SCHEMAS[FleetError], encode(err),
+                                   tally.t0_ns + err.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
+
+        while True:
+            item = get(inbox, 0.1)
+            now = time.monotonic()
+            if item is not None:
+                take(*item, now)
+            if now >= next_line:
+                next_line = now + 1.0
+                print(tally.live_line(), flush=True)
+            complete = tally.complete()
+            if complete or tally.stalled(now, args.stall_timeout):
+                break
+        samples = tally.samples()
+        if not complete:
+            print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
+        per, fleet = tally.scores(fs.fleet.configs(), model)
+        result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
+                            "samples": samples, "packets_lost": int(tally.lost.sum()), "metrics": fleet,
+                            "bad_messages": sum(sh.bad.values())},
+                  "plants": per, "log": str(path)}
+        if (lateness := tally.lateness_summary()) is not None:
+            result["lateness"] = lateness
+        with sh.critical():
+            log.add_metadata("summary", {"json": json.dumps(result)})
+        sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+    if args.json:
+        print(json.dumps(result, indent=2), flush=True)
+    else:
+        _print_table(result)
+    return 0 if complete else INCOMPLETE_EXIT
+
+
+def _print_table(result: dict) -> None:
+    f = result["fleet"]
+    print(f"fleet of {f['plants']} plants, {f['arch']} twins, clock {f['clock']}: {f['samples']['truth']} samples "
+          f"of {f['samples']['expected']}, {f['packets_lost']} packets lost", flush=True)
+    for name in ("mean_abs_error_true", "rms_error_true", "settling_time_s", "alarms_raised"):
+        s = f["metrics"].get(name)
+        if s:
+            print(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
+                  f"({s['plants']} plants)", flush=True)
+    worst = sorted(result["plants"].items(),
+                   key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
+    for pid, p in worst:
+        print(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
+              f"{p['packets_lost']} lost", flush=True)
+    for name, s in (result.get("lateness") or {}).items():
+        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']} (p99 {s['p99_ms']:.2f} ms)", flush=True)
+    print(f"log: {result['log']}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("evaluator", parser(), body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""fleet twin service: the cloud twins of every plant of a fleet in one process: per plant its own twin (the run's
+architecture, from the registry) and sync monitor on a :class:`twinsync.nodes.TwinNode` -- the single twin's core,
+so each plant's y' is its single run's -- stepped together, one :class:`~twinsync.fleet_wire.FleetTwin` per tick
+for the fleet.
+
+Lockstep: a tick per cloud frame, strictly in tick order. Realtime: every twin ticks at t0 + (k + 1/2) Ts with
+whatever has arrived by then; the process's lateness is one record per tick.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from twinsync.fleet_wire import FleetCloud, FleetTwin
+from twinsync.health import SyncMonitor
+from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, fell_behind
+from twinsync.services.fleet_shell import FleetShell, fleet_parser
+from twinsync.services.runtime import PEER_GRACE_S, Shell, get, get_nowait, load_model, peer_gone, run_service
+from twinsync.twins import TwinContext, make_twin
+from twinsync.wire import Control
+
+
+def parser():
+    p = fleet_parser("python -m twinsync.services.fleet_twin", __doc__.split("\n\n")[0])
+    p.add_argument("--model", default=None, help="identified model JSON (default: identify for the configuration)")
+    return p
+
+
+def _nodes(fs: FleetShell, model, clock) -> tuple[list[TwinNode], str]:
+    nodes, name = [], ""
+    for c in fs.fleet.configs():
+        ctx = TwinContext.of_run(c, model)
+        twin = make_twin(c.twin.arch, ctx)
+        name = twin.name
+        nodes.append(TwinNode(twin, clock, c.twin.window, SyncMonitor.of_context(ctx)))
+    return nodes, name
+
+
+def _publish(fs: FleetShell, arch: str, k: int, Ts: float, ticks) -> None:
+    fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), [t.y for t in ticks],
+                                 [-1 if t.newest is None else t.newest for t in ticks], [t.health for t in ticks],
+                                 [t.sync_est for t in ticks], [t.alarm for t in ticks]))
+
+
+def body(sh: Shell) -> int:
+    fs = FleetShell(sh)
+    cfg = sh.cfg
+    model = load_model(sh.args.model, cfg, "twin")
+    Ts, N = cfg.plant.Ts, fs.n
+    lockstep = cfg.clock == "lockstep"
+    clock = LockstepClock(Ts) if lockstep else RealtimeClock(0, Ts)
+    nodes, arch = _nodes(fs, model, clock)
+    cloud = fs.subscribe("cloud")
+    ctl = sh.subscribe(sh.keys.control_all)
+    evaluator = sh.watch("evaluator")
+    sh.announce("twin")
+    sh.wait_for({"evaluator"})
+    print(f"twin: fleet of {N} twins, architecture {arch}, clock {cfg.clock}", flush=True)
+    n: int | None = None
+    k = 0
+    lateness = None
+    while True:
+        if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+            return peer_gone("twin", "evaluator", gone)
+        while (c := get(ctl, 0)) is not None:
+            msg = sh.decode(c[0], c[1], Control)
+            if msg is None:
+                continue
+            if msg.kind == "start" and n is None and fs.check_start(c[0], msg.body):
+                n = int(msg.body["n"])
+                if not lockstep:
+                    clock.apply_start(msg.body, Ts)
+                    lateness = clock.lateness()
+                for node in nodes:
+                    node.start(n)
+            elif msg.kind == "done":
+                if lateness is not None:
+                    s = lateness.summary()
+                    print(f"twin: lateness ticks {s['ticks']} late {s['late_ticks']} median {s['median_ms']:.2f} ms "
+                          f"p99 {s['p99_ms']:.2f} ms max {s['max_ms']:.2f} ms", flush=True)
+                    if (line := fell_behind(s)) is not None:
+                        print(f"twin: warning: {line}", file=sys.stderr, flush=True)
+                return 0
+        if n is None or k >= n:
+            time.sleep(0.01 if n is None else 0.05)
+            continue
+        if lockstep:
+            item = get(cloud, 0.1)
+            if item is None or (frame := fs.decode(item, FleetCloud)) is None:
+                continue
+            per: list[list] = [[] for _ in range(N)]
+            for i, p in zip(frame.plant, frame.packets, strict=True):
+                per[i].append(p)
+            out = [nodes[i].on_frame(frame.tick, per[i]) for i in range(N)]
+            if isinstance(out[0], Rejected):  # every node refuses a frame alike (the same tick for all)
+                sh.count_bad(item[0], out[0].reason)
+                continue
+            for j in range(len(out[0])):
+                _publish(fs, arch, k, Ts, [o[j] for o in out])
+                k += 1
+        else:
+            due = clock.tick_due(k)
+            while True:  # take what arrives until the tick is due, then whatever is already queued
+                wait = (due - time.time_ns()) / 1e9
+                item = get(cloud, wait) if wait > 0 else get_nowait(cloud)
+                if item is None:
+                    if wait <= 0:
+                        break
+                    continue
+                if (frame := fs.decode(item, FleetCloud)) is not None:
+                    for i, p in zip(frame.plant, frame.packets, strict=True):
+                        nodes[i].receive((p,))
+            lateness.record(time.time_ns() - due)
+            _publish(fs, arch, k, Ts, [node.tick() for node in nodes])
+            k += 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("twin", parser(), body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
