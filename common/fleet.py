@@ -65,6 +65,9 @@ class Fleet:
         cfgs = self.configs()
         ts, n0 = cfgs[0].plant.Ts, cfgs[0].n_samples
         for i, c in enumerate(cfgs):
+            if c.twin.arch != cfgs[0].twin.arch or c.clock != cfgs[0].clock or c.namespace != cfgs[0].namespace:
+                raise ConfigError(f"fleet.plants[{i}]", "twin.arch, clock and namespace must be the fleet's own "
+                                  "(one twin process, one clock)")
             if c.plant.Ts != ts or c.n_samples != n0:
                 raise ConfigError(f"fleet.plants[{i}]", f"Ts {c.plant.Ts:g} s and {c.n_samples} samples differ from "
                                   f"the first plant's ({ts:g} s, {n0}): a fleet is stepped together")

@@ -1,0 +1,121 @@
+"""Fleets (twinsync.fleet, the fleet services): the fleet's definition and its bad input, the steppable batch loop
+against the scalar one, the fleet wire's refusals, and one fleet of 20 in lockstep over Zenoh, bit-identical per
+plant to 20 single in-process runs."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tests.system import one_line_error, twinsync
+from twinsync.batch import loop as loop_module
+from twinsync.batch.loop import FleetLoop
+from twinsync.config import ConfigError, RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.fleet import Fleet, FleetPlant, fleet_from_dict, fleet_of_size
+from twinsync.fleet_wire import FleetCloud, FleetTruth, FleetUplink, decode, encode
+from twinsync.local_loop import LocalLoop
+from twinsync.wire import Delivered, WireError
+
+
+def test_a_fleet_of_n_is_n_plants_with_their_own_ids_and_seeds():
+    f = fleet_of_size(RunConfig(seed=7), 3)
+    assert f.ids == ("p0", "p1", "p2")
+    assert [(c.plant_id, c.seed) for c in f.configs()] == [("p0", 7), ("p1", 8), ("p2", 9)]
+    g = fleet_from_dict(RunConfig(), {"plants": [{"id": "a", "seed": 4}, {"id": "b", "set": {"network.loss": 0.2}}]})
+    assert [(c.plant_id, c.seed, c.network.loss) for c in g.configs()] == [("a", 4, 0.025), ("b", 1, 0.2)]
+    assert fleet_from_dict(RunConfig(), g.to_dict()) == g  # the fleet file written out reads back the same
+
+
+@pytest.mark.parametrize("data, needle", [
+    ({"n": 0}, "must be a whole number >= 1"),
+    ({"plants": []}, "1 to"),
+    ({"plants": [{"id": "a"}, {"id": "a"}]}, "duplicate plant id 'a'"),
+    ({"plants": [{"id": "a/b"}]}, "invalid plant id"),
+    ({"plants": [{"id": "a", "colour": 1}]}, "plants[0].colour: unknown key"),
+    ({"plants": [{"id": "a"}, {"id": "b", "set": {"plant.Ts": 0.02}}]}, "a fleet is stepped together"),
+    ({"plants": [{"id": "a", "set": {"twin.arch": "pid-tracking"}}, {"id": "b"}]}, "one twin process"),
+    ({"n": 2, "plants": []}, "one of n or plants"),
+])
+def test_a_bad_fleet_is_refused_naming_the_key(data, needle):
+    with pytest.raises(ConfigError, match=None) as e:
+        fleet_from_dict(RunConfig(), data)
+    assert needle in str(e.value)
+
+
+def test_bad_fleets_on_the_command_line_exit_2_with_one_line(tmp_path):
+    one_line_error(twinsync("up", "--fleet", "0", "--clock", "lockstep"), "--fleet", ">= 1")
+    f = tmp_path / "fleet.toml"
+    f.write_text('plants = [{id = "a"}, {id = "b"}, {id = "a"}]\n')
+    one_line_error(twinsync("up", "--fleet", str(f), "--clock", "lockstep"), "duplicate plant id 'a'", str(f))
+
+
+def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch):
+    """Batched plants (two groups: the noise differs) and one the batch does not cover (a servo lag: its scalar
+    loop), over more than a noise chunk."""
+    monkeypatch.setattr(loop_module, "CHUNK", 60)
+    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 1.5})
+    plants = (FleetPlant("a", 2), FleetPlant("b", 5), FleetPlant("c", 6, (("noise.measurement_var", 1e-5),)),
+              FleetPlant("d", 3, (("plant.servo_tau", 0.02),)), FleetPlant("e", 9, (("noise.measurement_var", 1e-5),)))
+    cfgs = Fleet(base, plants).configs()
+    loop = FleetLoop(cfgs)
+    assert len(loop.batches) == 2 and len(loop.scalar) == 1
+    refs = [LocalLoop.of_run(c) for c in cfgs]
+    for _ in range(base.n_samples):
+        s = loop.step()
+        for i, ref in enumerate(refs):
+            x = ref.step()
+            assert (x.u, x.y, x.r, x.rdot, x.setpoint, x.off_beam) == (s.u[i], s.y[i], s.r[i], s.rdot[i],
+                                                                      s.setpoint[i], s.off_beam[i]), (s.k, i)
+
+
+def test_the_fleet_wire_refuses_what_is_not_this_fleets():
+    m = FleetUplink(3, 0.03, 5, (0.1, 0.2), (0.3, 0.4))
+    assert decode(encode(m), FleetUplink, 2) == m
+    with pytest.raises(WireError, match="column u has 2 entries, not 3"):
+        decode(encode(m), FleetUplink, 3)
+    with pytest.raises(WireError, match="bad fleet_uplink"):
+        decode(b'{"type":"fleet_uplink","k":3,"t":0.03,"sent_ns":5,"u":[NaN],"y":[1.0]}', FleetUplink, 1)
+    with pytest.raises(WireError, match="bad fleet_truth"):
+        decode(encode(m), FleetTruth, 2)  # another stage's message
+    bad = FleetCloud(1, (0, 5), (Delivered(1, 0.01, 0.0, 0.0, 1, 2), Delivered(1, 0.01, 0.0, 0.0, 1, 2)))
+    with pytest.raises(WireError, match="plant indices"):
+        decode(encode(bad), FleetCloud, 2)
+
+
+def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(tmp_path, model_file, model_seed0):
+    import uuid
+
+    from twinsync.mcap_log import read_log
+    from twinsync.services.cmd_fleet import fleet_commands, log_summary
+    from twinsync.services.launcher import Launcher
+
+    base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
+        {"scenario.duration_s": 5.0})
+    fleet = fleet_of_size(base, 20)
+    plants = list(fleet.plants)
+    plants[4] = replace(plants[4], overrides=(("network.loss", 0.3),))  # a plant with its own link
+    plants[7] = replace(plants[7], overrides=(("plant.servo_tau", 0.02),))  # and one on the scalar plant loop
+    fleet = Fleet(base, tuple(plants))
+    log = tmp_path / "fleet.mcap"
+    launcher = Launcher(colour=False)
+    for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log,
+                                     ready_timeout=20).items():
+        launcher.start(name, argv)
+    codes = launcher.wait(120)
+    assert set(codes.values()) == {0}, (codes, "".join(launcher.children["evaluator"].lines)[-2000:])
+    result = log_summary(log)
+    assert result["fleet"]["complete"] and result["fleet"]["samples"]["truth"] == 20 * base.n_samples
+    run = read_log(log)
+    twin = sorted((m["k"], m) for _, _, m in run.messages("/fleet/twin"))
+    truth = sorted((m["k"], m) for _, _, m in run.messages("/fleet/truth"))
+    assert [k for k, _ in twin] == list(range(base.n_samples))
+    for i, cfg in enumerate(fleet.configs()):
+        ref = run_experiment(cfg, model_seed0, ("kalman",))
+        assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
+        assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
+        assert np.array_equal(np.array([m["r"][i] for _, m in truth]), ref.trace.r)
+        got = result["plants"][cfg.plant_id]
+        assert got["architectures"] == ref.metrics, cfg.plant_id  # every metric, exactly
+        assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
+    assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
