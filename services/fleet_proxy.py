@@ -11,9 +11,12 @@ import sys
 import time
 from typing import NamedTuple
 
+import numpy as np
+
 from twinsync.experiment import uplink_link
 from twinsync.fleet_wire import FleetCloud, FleetLink, FleetUplink
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
+from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import PEER_GRACE_S, Shell, get, peer_gone, run_service
 from twinsync.wire import Control, Delivered
@@ -33,19 +36,84 @@ def parser():
     return fleet_parser("python -m twinsync.services.fleet_proxy", __doc__.split("\n\n")[0])
 
 
+class _PerPlant:
+    """One :class:`ProxyNode` per plant (any link)."""
+
+    def __init__(self, cfgs, clock) -> None:
+        self.nodes = [ProxyNode(uplink_link(c), clock, c.twin.window) for c in cfgs]
+
+    def on_uplink(self, s: FleetUplink, now: int) -> FleetLink | Rejected:
+        lost, delay, arrival, cause, copies, corrupted = [], [], [], [], [], []
+        for i, node in enumerate(self.nodes):
+            sent = node.on_uplink(Packet(s.k, s.t, s.u[i], s.y[i], s.sent_ns), now)
+            if isinstance(sent, Rejected):  # a duplicate or out-of-window tick: the same for every plant
+                return sent
+            lost.append(sent.fate.lost)
+            delay.append(sent.fate.delay_s)
+            arrival.append(None if sent.held is None else sent.held.arrival_ns)
+            cause.append(sent.cause)
+            copies.append(len(sent.copies))
+            corrupted.append(sent.corrupted)
+        return FleetLink(s.k, s.t, s.sent_ns, lost, delay, arrival, cause, copies, corrupted)
+
+    def release(self, now: int, stamp: int | None) -> tuple[list[int], list[Delivered]]:
+        plant, packets = [], []
+        for i, node in enumerate(self.nodes):
+            for h in node.release(now):
+                plant.append(i)
+                packets.append(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due if stamp is None else stamp, h.crc))
+        return plant, packets
+
+    def next_due(self) -> int | None:
+        dues = [d for node in self.nodes if (d := node.next_due()) is not None]
+        return min(dues) if dues else None
+
+
+class _Vectorised:
+    """:class:`FleetLinkNode`: the paper's link on every plant, a tick's fates at once."""
+
+    def __init__(self, cfgs, clock) -> None:
+        self.node = FleetLinkNode(cfgs, clock, cfgs[0].twin.window)
+
+    def on_uplink(self, s: FleetUplink, now: int) -> FleetLink | Rejected:
+        f = self.node.on_uplink(s.k, s.t, np.array(s.u), np.array(s.y), s.sent_ns, now)
+        if isinstance(f, Rejected):
+            return f
+        n = self.node.N
+        lost = f.lost.tolist()
+        return FleetLink(s.k, s.t, s.sent_ns, lost, [0.0 if x else f.delay_s for x in lost],
+                         [None if x else f.arrival_ns for x in lost], ["random" if x else None for x in lost],
+                         [0 if x else 1 for x in lost], [0] * n)
+
+    def release(self, now: int, stamp: int | None) -> tuple[list[int], list[Delivered]]:
+        plant, packets = [], []
+        for h in self.node.release(now):
+            at = h.due if stamp is None else stamp
+            plant.extend(h.plants.tolist())
+            packets.extend(Delivered(h.k, h.t, u, y, h.sent_ns, at) for u, y in zip(h.u.tolist(), h.y.tolist(),
+                                                                                   strict=True))
+        return plant, packets
+
+    def next_due(self) -> int | None:
+        return self.node.next_due()
+
+
 def body(sh: Shell) -> int:
     fs = FleetShell(sh)
     cfg = sh.cfg
     Ts, N = cfg.plant.Ts, fs.n
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    nodes = [ProxyNode(uplink_link(c), clock, c.twin.window) for c in fs.fleet.configs()]
+    cfgs = fs.fleet.configs()
+    links = _Vectorised(cfgs, clock) if vectorisable(cfgs) else _PerPlant(cfgs, clock)
     uplink = fs.subscribe("uplink")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     sh.announce("proxy")
     sh.wait_for({"twin", "evaluator"})
-    print(f"proxy: fleet of {N} links, {cfg.network.label()} (each plant its own seed), clock {cfg.clock}", flush=True)
+    how = "vectorised" if isinstance(links, _Vectorised) else "one proxy core per plant"
+    print(f"proxy: fleet of {N} links ({how}), {cfg.network.label()} (each plant its own seed), clock {cfg.clock}",
+          flush=True)
     started = False
     next_due: int | None = None
     while True:
@@ -66,49 +134,21 @@ def body(sh: Shell) -> int:
             timeout = max(0.0, min(timeout, (next_due - time.time_ns()) / 1e9))
         item = get(uplink, timeout)
         if item is not None and (s := fs.decode(item, FleetUplink)) is not None:
-            now = item[2] if realtime else s.k
-            lost, delay, arrival, cause, copies, corrupted = [], [], [], [], [], []
-            bad = None
-            for i, node in enumerate(nodes):
-                sent = node.on_uplink(Packet(s.k, s.t, s.u[i], s.y[i], s.sent_ns), now)
-                if isinstance(sent, Rejected):  # a duplicate or out-of-window tick: the same for every plant
-                    bad = sent.reason
-                    break
-                lost.append(sent.fate.lost)
-                delay.append(sent.fate.delay_s)
-                arrival.append(None if sent.held is None else sent.held.arrival_ns)
-                cause.append(sent.cause)
-                copies.append(len(sent.copies))
-                corrupted.append(sent.corrupted)
-            if bad is not None:
-                sh.count_bad(item[0], bad)
+            link = links.on_uplink(s, item[2] if realtime else s.k)
+            if isinstance(link, Rejected):
+                sh.count_bad(item[0], link.reason)
             else:
-                fs.publish("link", FleetLink(s.k, s.t, s.sent_ns, lost, delay, arrival, cause, copies, corrupted))
+                fs.publish("link", link)
                 if not realtime:  # exactly one frame per tick, possibly empty
-                    stamp = time.time_ns()
-                    plant, packets = [], []
-                    for i, node in enumerate(nodes):
-                        for h in node.release(s.k):
-                            plant.append(i)
-                            packets.append(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, stamp, h.crc))
+                    plant, packets = links.release(s.k, time.time_ns())
                     fs.publish("cloud", FleetCloud(s.k, tuple(plant), tuple(packets)))
                 else:
-                    next_due = _min_due(nodes)
+                    next_due = links.next_due()
         if realtime and next_due is not None and next_due <= time.time_ns():
-            now = time.time_ns()
-            plant, packets = [], []
-            for i, node in enumerate(nodes):
-                for h in node.release(now):
-                    plant.append(i)
-                    packets.append(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due, h.crc))
+            plant, packets = links.release(time.time_ns(), None)
             if packets:
                 fs.publish("cloud", FleetCloud(None, tuple(plant), tuple(packets)))
-            next_due = _min_due(nodes)
-
-
-def _min_due(nodes: list[ProxyNode]) -> int | None:
-    dues = [d for node in nodes if (d := node.next_due()) is not None]
-    return min(dues) if dues else None
+            next_due = links.next_due()
 
 
 def main(argv: list[str] | None = None) -> int:

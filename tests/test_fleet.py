@@ -119,3 +119,32 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
         assert got["architectures"] == ref.metrics, cfg.plant_id  # every metric, exactly
         assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
     assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
+
+
+def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
+    """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
+    from twinsync.experiment import uplink_link
+    from twinsync.nodes import LockstepClock, ProxyNode
+    from twinsync.nodes import fleet_proxy_node as fpn
+    from twinsync.services.fleet_proxy import Packet
+
+    base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
+    plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))
+    cfgs = Fleet(base, plants).configs()
+    assert fpn.vectorisable(cfgs) and not fpn.vectorisable(
+        [cfgs[0], cfgs[1].with_overrides({"network.delay_s": 0.05})])
+    clock = LockstepClock(base.plant.Ts)
+    fleet = fpn.FleetLinkNode(cfgs, clock)
+    nodes = [ProxyNode(uplink_link(c), clock) for c in cfgs]
+    rng = np.random.default_rng(0)
+    for k in range(fpn.CHUNK + 30):
+        u, y = rng.normal(size=4), rng.normal(size=4)
+        f = fleet.on_uplink(k, k * 0.01, u, y, 1000 + k, k)
+        sent = [n.on_uplink(Packet(k, k * 0.01, float(u[i]), float(y[i]), 1000 + k), k) for i, n in enumerate(nodes)]
+        assert f.lost.tolist() == [s.fate.lost for s in sent], k
+        assert all(s.due == f.due and s.held.arrival_ns == f.arrival_ns for s in sent if s.held is not None)
+        got = [(int(i), h.k, float(a), float(b)) for h in fleet.release(k)
+               for i, a, b in zip(h.plants, h.u, h.y, strict=True)]
+        ref = [(i, h.k, h.u, h.y) for i, n in enumerate(nodes) for h in n.release(k)]
+        assert sorted(got) == sorted(ref), k
+    assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 1030)")
