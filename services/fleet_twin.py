@@ -12,12 +12,16 @@ from __future__ import annotations
 import sys
 import time
 
+import numpy as np
+
+from twinsync.batch.online import OnlineKalmanFleet, covered
 from twinsync.fleet_wire import FleetCloud, FleetTwin
 from twinsync.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, fell_behind
+from twinsync.nodes.fleet_proxy_node import vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import PEER_GRACE_S, Shell, get, get_nowait, load_model, peer_gone, run_service
-from twinsync.twins import TwinContext, make_twin
+from twinsync.twins import TwinContext, make_twin, twin_class
 from twinsync.wire import Control
 
 
@@ -37,6 +41,39 @@ def _nodes(fs: FleetShell, model, clock) -> tuple[list[TwinNode], str]:
     return nodes, name
 
 
+class _Vectorised:
+    """The honest Kalman twins and monitors of the fleet as one :class:`OnlineKalmanFleet` (in-order links)."""
+
+    def __init__(self, fs: FleetShell, model) -> None:
+        from twinsync.twins.noise_model import noise_from_model
+
+        fit = noise_from_model(model)
+        twins, monitors = [], []
+        for c in fs.fleet.configs():
+            ctx = TwinContext.of_run(c, model)
+            twins.append(twin_class("kalman")(ctx, noise_fit=fit))
+            monitors.append(SyncMonitor.of_context(ctx, noise_fit=fit))
+        self.core = OnlineKalmanFleet(twins, monitors)
+
+    def receive(self, frame: FleetCloud) -> None:
+        for i, p in zip(frame.plant, frame.packets, strict=True):
+            self.core.receive(i, p.k, p.u, p.y)
+
+    def publish(self, fs: FleetShell, arch: str, k: int, Ts: float) -> None:
+        t = self.core.tick(k)
+        nan = np.isnan(t.health)
+        health = [None if b else v for b, v in zip(nan.tolist(), t.health.tolist(), strict=True)]
+        est = [None if b else v for b, v in zip(nan.tolist(), t.sync_est.tolist(), strict=True)]
+        fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(), health, est,
+                                     t.alarm.tolist()))
+
+
+def vectorised(fs: FleetShell) -> bool:
+    """The fleet twin's vectorised core covers this fleet: honest Kalman twins on in-order links."""
+    cfgs = fs.fleet.configs()
+    return all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)
+
+
 def _publish(fs: FleetShell, arch: str, k: int, Ts: float, ticks) -> None:
     fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), [t.y for t in ticks],
                                  [-1 if t.newest is None else t.newest for t in ticks], [t.health for t in ticks],
@@ -50,13 +87,15 @@ def body(sh: Shell) -> int:
     Ts, N = cfg.plant.Ts, fs.n
     lockstep = cfg.clock == "lockstep"
     clock = LockstepClock(Ts) if lockstep else RealtimeClock(0, Ts)
-    nodes, arch = _nodes(fs, model, clock)
+    vec = _Vectorised(fs, model) if vectorised(fs) else None
+    nodes, arch = ([], "kalman") if vec is not None else _nodes(fs, model, clock)
     cloud = fs.subscribe("cloud")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     sh.announce("twin")
     sh.wait_for({"evaluator"})
-    print(f"twin: fleet of {N} twins, architecture {arch}, clock {cfg.clock}", flush=True)
+    how = "vectorised" if vec is not None else "one twin core per plant"
+    print(f"twin: fleet of {N} twins ({how}), architecture {arch}, clock {cfg.clock}", flush=True)
     n: int | None = None
     k = 0
     lateness = None
@@ -85,7 +124,17 @@ def body(sh: Shell) -> int:
         if n is None or k >= n:
             time.sleep(0.01 if n is None else 0.05)
             continue
-        if lockstep:
+        if lockstep and vec is not None:
+            item = get(cloud, 0.1)
+            if item is None or (frame := fs.decode(item, FleetCloud)) is None:
+                continue
+            if frame.tick != k:  # a reliable link brings the frames in order: anything else is not this run's
+                sh.count_bad(item[0], f"unexpected frame tick {frame.tick} (next is {k})")
+                continue
+            vec.receive(frame)
+            vec.publish(fs, arch, k, Ts)
+            k += 1
+        elif lockstep:
             item = get(cloud, 0.1)
             if item is None or (frame := fs.decode(item, FleetCloud)) is None:
                 continue
@@ -109,10 +158,16 @@ def body(sh: Shell) -> int:
                         break
                     continue
                 if (frame := fs.decode(item, FleetCloud)) is not None:
-                    for i, p in zip(frame.plant, frame.packets, strict=True):
-                        nodes[i].receive((p,))
+                    if vec is not None:
+                        vec.receive(frame)
+                    else:
+                        for i, p in zip(frame.plant, frame.packets, strict=True):
+                            nodes[i].receive((p,))
             lateness.record(time.time_ns() - due)
-            _publish(fs, arch, k, Ts, [node.tick() for node in nodes])
+            if vec is not None:
+                vec.publish(fs, arch, k, Ts)
+            else:
+                _publish(fs, arch, k, Ts, [node.tick() for node in nodes])
             k += 1
 
 

@@ -148,3 +148,40 @@ def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
         ref = [(i, h.k, h.u, h.y) for i, n in enumerate(nodes) for h in n.release(k)]
         assert sorted(got) == sorted(ref), k
     assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 1030)")
+
+
+def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
+    """y', the newest sample, the health test and the alarm, tick by tick, on lossy in-order links (the alarm is
+    raised and cleared on the way), against the scalar twin + monitor on a TwinNode per plant."""
+    from twinsync.batch.online import OnlineKalmanFleet
+    from twinsync.health import SyncMonitor
+    from twinsync.nodes import LockstepClock, TwinNode
+    from twinsync.nodes.fleet_proxy_node import FleetLinkNode
+    from twinsync.twins import TwinContext, make_twin
+
+    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
+    cfgs = fleet_of_size(base, 6).configs()
+    clock = LockstepClock(base.plant.Ts)
+    ctxs = [TwinContext.of_run(c, model_seed0) for c in cfgs]
+    fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
+    nodes = [TwinNode(make_twin("kalman", c), clock, c.settings.window, SyncMonitor.of_context(c)) for c in ctxs]
+    loop, link = FleetLoop(cfgs), FleetLinkNode(cfgs, clock)
+    alarms = set()
+    for k in range(base.n_samples):
+        s = loop.step()
+        link.on_uplink(k, s.t, s.u, s.y, 0, k)
+        held = link.release(k)
+        for h in held:
+            for i, u, y in zip(h.plants.tolist(), h.u.tolist(), h.y.tolist(), strict=True):
+                fleet.receive(i, h.k, u, y)
+        out = fleet.tick(k)
+        for i, node in enumerate(nodes):
+            pk = [Delivered(h.k, h.t, float(h.u[j]), float(h.y[j]), 0, 0) for h in held
+                  for j, p in enumerate(h.plants) if p == i]
+            (t,) = node.on_frame(k, pk)
+            assert t.y == out.y[i] and (-1 if t.newest is None else t.newest) == out.newest[i], (k, i)
+            assert (t.health, t.sync_est) == ((None, None) if np.isnan(out.health[i])
+                                              else (out.health[i], out.sync_est[i])), (k, i)
+            assert t.alarm == out.alarm[i], (k, i)
+            alarms.add((i, t.alarm))
+    assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
