@@ -1,0 +1,194 @@
+"""Fleets in real time at 100 Hz: the largest N at which one plant, one proxy, one twin and one evaluator process
+run N plant/twin pairs with < 0.1 % late ticks in every process and every sample logged (issue 10: N >= 200).
+
+For each N of ``--sizes`` (increasing) a fleet run of ``--duration`` s on the paper's scenario and link (the
+launcher's loopback mesh, as ``twinsync up --fleet N``); per process, sampled each second from /proc: RSS (VmRSS)
+and CPU time (utime + stime), so its CPU share and CPU per tick; from the evaluator's result: each process's late
+ticks (plant and twin: their sample/tick times; proxy: its deliveries) and the samples logged per stream against
+those published (N x n). What limits N is the busiest process (its CPU per tick against the 10 ms period).
+``--soak N`` adds one long run (``--soak-duration``, default 600 s) with RSS sampled throughout: first and last
+minute per process. A script, not a test (timing): the load average is noted.
+
+    .venv/bin/python bench/bench_fleet.py [--sizes 50,100,200,400] [--duration 15] [--soak 200] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from benchlib import ChildOutput, host, progress_for, table
+
+from twinsync.config import RunConfig
+from twinsync.fleet import fleet_of_size
+from twinsync.model_cache import cached_model
+from twinsync.services.cmd_fleet import fleet_commands, log_summary
+from twinsync.services.launcher import Launcher
+
+progress = progress_for("bench_fleet")
+LATE_BAR = 0.001  # < 0.1 % late ticks
+PROCESSES = ("plant", "proxy", "twin", "evaluator")
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def proc_sample(pid: int) -> tuple[float, float] | None:
+    """(RSS MB, CPU s) of a process from /proc, None once it is gone."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rss_kb = next((int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmRSS:")), None)
+    if rss_kb is None:  # a zombie: it has ended
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()
+    return rss_kb / 1024, (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+class Sampler(threading.Thread):
+    """Samples every child's RSS and CPU every ``every_s`` until stopped."""
+
+    def __init__(self, launcher: Launcher, every_s: float) -> None:
+        super().__init__(daemon=True)
+        self.launcher, self.every_s = launcher, every_s
+        self.samples: dict[str, list[tuple[float, float, float]]] = {p: [] for p in PROCESSES}  # (t, MB, CPU s)
+        self.stop = threading.Event()
+        self.t0 = time.monotonic()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            for name, child in self.launcher.children.items():
+                if (s := proc_sample(child.proc.pid)) is not None:
+                    self.samples[name].append((time.monotonic() - self.t0, *s))
+
+
+def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, verbose: bool,
+              keep_samples: bool = False) -> dict:
+    base = RunConfig(clock="realtime", namespace=f"bench{os.getpid()}n{n_plants}").with_overrides(
+        {"scenario.duration_s": duration})
+    fleet = fleet_of_size(base, n_plants)
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
+        log = Path(tmp) / "fleet.mcap"
+        launcher = Launcher(colour=False, out=ChildOutput(verbose))
+        for name, argv in fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log).items():
+            launcher.start(name, argv)
+        sampler = Sampler(launcher, every_s)
+        sampler.start()
+        t0 = time.monotonic()
+        codes = launcher.wait(duration + 120)
+        wall = time.monotonic() - t0
+        sampler.stop.set()
+        sampler.join()
+        result = log_summary(log) if log.exists() else None
+        log_mb = log.stat().st_size / 1e6 if log.exists() else None
+    n = base.n_samples
+    out: dict = {"plants": n_plants, "duration_s": duration, "ticks": n, "codes": codes, "wall_s": wall,
+                 "log_mb": log_mb}
+    if result is None:
+        out["ok"] = False
+        return out
+    f = result["fleet"]
+    lat = result.get("lateness") or {}
+    out["late_fraction"] = {p: s["late_fraction"] for p, s in lat.items()}
+    out["late_ticks"] = {p: s["late_ticks"] for p, s in lat.items()}
+    out["lateness_p99_ms"] = {p: s["p99_ms"] for p, s in lat.items()}
+    out["samples"] = f["samples"]
+    expected = n * n_plants
+    logged = all(f["samples"].get(s) == expected for s in ("uplink", "truth", "link", "twin"))
+    out["every_sample_logged"] = logged and f["complete"]
+    per: dict = {}
+    for p, rows in sampler.samples.items():
+        if len(rows) < 2:
+            continue
+        cpu = rows[-1][2] - rows[0][2]
+        span = rows[-1][0] - rows[0][0]
+        per[p] = {"rss_mb_first": rows[0][1], "rss_mb_last": rows[-1][1], "rss_mb_max": max(r[1] for r in rows),
+                  "cpu_share": cpu / span if span else None, "cpu_ms_per_tick": 1000 * cpu / span * base.plant.Ts
+                  if span else None}
+    out["process"] = per
+    if keep_samples:
+        out["rss_samples"] = sampler.samples
+    shares = {p: v["cpu_share"] for p, v in per.items() if v["cpu_share"] is not None}
+    out["busiest"] = max(shares, key=shares.get) if shares else None
+    out["ok"] = (set(codes.values()) == {0} and out["every_sample_logged"]
+                 and all(v < LATE_BAR for v in out["late_fraction"].values()))
+    return out
+
+
+def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dict:
+    """One long run; per process the RSS over the first and the last minute (MB, mean) and its samples."""
+    r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True)
+    rss = {}
+    for p, rows in r.pop("rss_samples", {}).items():
+        if rows:
+            t_end = rows[-1][0]
+            first = [mb for t, mb, _ in rows if t <= 60.0]
+            last = [mb for t, mb, _ in rows if t >= t_end - 60.0]
+            rss[p] = {"first_minute_mb": sum(first) / len(first), "last_minute_mb": sum(last) / len(last),
+                      "growth_mb_per_min": (sum(last) / len(last) - sum(first) / len(first))
+                      / max(1.0, (t_end - 60) / 60),
+                      "every_5s_mb": [round(mb, 1) for _, mb, _ in rows]}
+    r["rss"] = rss
+    return r
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", default="1,50,100,200,400,800",
+                   help="fleet sizes to run, increasing (comma-separated; 1: the host's baseline lateness, one pair)")
+    p.add_argument("--duration", type=float, default=15.0, help="s of each run")
+    p.add_argument("--soak", type=int, default=0, metavar="N", help="one long run of N plants (0: none)")
+    p.add_argument("--soak-duration", type=float, default=600.0)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--verbose", action="store_true", help="every line of the services on stderr")
+    args = p.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    cfg = RunConfig()
+    model, _, _ = cached_model(cfg, lambda: progress("identifying the model once (cached)..."))
+    load_before = os.getloadavg()[0]
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-model-") as tmp:
+        model_path = Path(tmp) / "model.json"
+        model.save(model_path)
+        for n in sizes:
+            progress(f"fleet of {n}, {args.duration:g} s in real time at 100 Hz (load {os.getloadavg()[0]:.2f}) ...")
+            r = fleet_run(n, args.duration, model_path, 1.0, args.verbose)
+            r["load_avg"] = os.getloadavg()[0]
+            runs.append(r)
+            progress(f"fleet of {n}: ok {r['ok']}, late {r.get('late_fraction')}, busiest {r.get('busiest')}")
+        soak_run = None
+        if args.soak:
+            progress(f"soak: fleet of {args.soak} for {args.soak_duration:g} s ...")
+            soak_run = soak(args.soak, args.soak_duration, model_path, args.verbose)
+            soak_run["load_avg"] = os.getloadavg()[0]
+    ok = [r["plants"] for r in runs if r["ok"]]
+    result = {"host": host(), "load_avg": {"before": load_before, "after": os.getloadavg()[0]}, "runs": runs,
+              "fleet_max_n_100hz": max(ok) if ok else None, "bar": 200, "soak": soak_run}
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
+        return 0
+    rows = [("N", "ok", "late plant/proxy/twin %", "logged", "CPU ms/tick plant/proxy/twin/eval", "RSS MB max", "load")]
+    for r in runs:
+        lf = r.get("late_fraction") or {}
+        cp = r.get("process") or {}
+        rows.append((str(r["plants"]), "yes" if r["ok"] else "no",
+                     "/".join(f"{100 * lf[k]:.2f}" for k in ("plant", "proxy", "twin") if k in lf),
+                     "yes" if r.get("every_sample_logged") else "no",
+                     "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in PROCESSES if k in cp),
+                     "/".join(f"{cp[k]['rss_mb_max']:.0f}" for k in PROCESSES if k in cp), f"{r['load_avg']:.2f}"))
+    print(table(rows))
+    print(f"largest N with < 0.1 % late ticks and every sample logged: {result['fleet_max_n_100hz']} (bar 200)")
+    if soak_run:
+        print("soak RSS MB first -> last: " + ", ".join(
+            f"{k} {v['first_minute_mb']:.0f} -> {v['last_minute_mb']:.0f}" for k, v in soak_run.get("rss", {}).items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
