@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true", help="every line of the services on stderr")
     args = p.parse_args(argv)
-    sizes = [int(s) for s in args.sizes.split(",")]
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     cfg = RunConfig()
     model, _, _ = cached_model(cfg, lambda: progress("identifying the model once (cached)..."))
     load_before = os.getloadavg()[0]
