@@ -2,9 +2,8 @@
 ``bench/results.json`` with the headline figures under fixed keys (issue 10's list).
 
 Each script runs as its own process with ``--json`` (so each starts clean); their full outputs are kept in the
-results file under ``runs``. Figures a benchmark does not measure yet (fleets) are
-``null`` and say so. The load average is noted before and after; on a shared host, compare figures of the same
-run only.
+results file under ``runs``. Figures a benchmark did not measure are ``null`` and say so. The load
+average is noted before and after; on a shared host, compare figures of the same run only.
 
     .venv/bin/python bench/run_all.py [--out bench/results.json] [--quick]
 """
@@ -35,6 +34,8 @@ SCRIPTS = {
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
     "bench_montecarlo.py": (["--runs", "1000", "--serial-runs", "60"], ["--runs", "150", "--serial-runs", "9",
                                                                         "--seeds", "2"]),
+    "bench_fleet.py": (["--sizes", "1,50,100,200,400,800", "--duration", "15", "--soak", "200"],
+                       ["--sizes", "1,50", "--duration", "5"]),
 }
 
 
@@ -88,7 +89,9 @@ def headline(runs: dict) -> dict:
         "plain_mcap_read_msgs_per_s": dig(rp, "replay", "plain_reads", "mcap_raw", "messages_per_s"),
         "report_60k_s": dig(rp, "report", "in_process_total_s"),
         "report_60k_command_s": dig(rp, "report", "command_wall_s"),
-        "fleet_max_n_100hz": None,  # not measured yet: one process hosts one plant (issue 10, fleets)
+        "fleet_max_n_100hz": dig(runs.get("bench_fleet.py", {}), "fleet_max_n_100hz"),
+        "fleet_late_fraction_by_n": _fleet_lateness(runs),
+        "fleet_soak_rss_mb": _fleet_soak(runs),
         "monte_carlo_runs_per_s": _monte_carlo(runs),
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
                                                             "new": uplink_row["decode_new_us"]}),
@@ -110,6 +113,21 @@ def _monte_carlo(runs: dict) -> dict | None:
     if serial is None or vector is None:
         return None
     return {"serial": serial, "vectorised": vector, "ratio": vector / serial}
+
+
+def _fleet_lateness(runs: dict) -> dict | None:
+    """Per fleet size: the largest late-tick fraction of its processes (bench_fleet; N = 1 is the host's baseline)."""
+    rows = dig(runs.get("bench_fleet.py", {}), "runs") or []
+    return {str(r["plants"]): max((r.get("late_fraction") or {"?": None}).values(), key=lambda v: v or 0)
+            for r in rows} or None
+
+
+def _fleet_soak(runs: dict) -> dict | None:
+    """The soak's RSS per process, first and last minute (MB)."""
+    rss = dig(runs.get("bench_fleet.py", {}), "soak", "rss")
+    if not rss:
+        return None
+    return {p: {"first": v["first_minute_mb"], "last": v["last_minute_mb"]} for p, v in rss.items()}
 
 
 def _fmt(v) -> str:
@@ -146,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
         "wire_decode_us": "old = the hand-written codec",
         "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
-        "fleet_max_n_100hz": "",
+        "fleet_max_n_100hz": "bar 200; worst late fraction by N (N = 1: the host): "
+                             + _fmt(head["fleet_late_fraction_by_n"]),
+        "fleet_soak_rss_mb": "per process, first -> last minute of the soak",
     }
     for key, peer in peers.items():
         rows.append((key, _fmt(head[key]), peer))
