@@ -121,6 +121,58 @@ def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, 
     return out
 
 
+def message_cost(n_plants: int, ticks: int) -> dict:
+    """One wire message per plant against one per tick for the fleet: the CPU (both ends, one process, two Zenoh
+    sessions on loopback) of publishing ``ticks`` ticks of N uplink samples and decoding them at a subscriber,
+    per tick (ms)."""
+    import threading as th
+
+    import numpy as np
+
+    from twinsync.fleet_wire import FleetUplink, decode, encode
+    from twinsync.wire import UplinkSample
+    from twinsync.wire import decode as wire_decode
+    from twinsync.wire import encode as wire_encode
+    from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
+
+    ep = endpoint(free_port())
+    u = np.random.default_rng(0).normal(size=n_plants)
+    out = {}
+    with session_scope(SessionSettings(listen=[ep])) as sub_s, session_scope(SessionSettings(connect=[ep])) as pub_s:
+        time.sleep(0.5)
+        for how in ("per_plant", "per_tick"):
+            want = ticks * (n_plants if how == "per_plant" else 1)
+            got, done = [0], th.Event()
+
+            def on(sample, how=how, got=got, done=done, want=want):
+                b = sample.payload.to_bytes()
+                decode(b, FleetUplink, n_plants) if how == "per_tick" else wire_decode(b, UplinkSample)
+                got[0] += 1
+                if got[0] >= want:
+                    done.set()
+
+            key = f"benchfleet/{how}"
+            sub = sub_s.declare_subscriber(key, on)
+            pub = publisher_for(pub_s, key, lossless=True, express=True)
+            time.sleep(0.3)
+            c0, w0 = time.process_time(), time.perf_counter()
+            ul, yl = u.tolist(), u.tolist()
+            for k in range(ticks):
+                if how == "per_tick":
+                    pub.put(encode(FleetUplink(k, k * 0.01, 1, ul, yl)))
+                else:
+                    for i in range(n_plants):
+                        pub.put(wire_encode(UplinkSample(f"p{i}", k, k * 0.01, ul[i], yl[i], 1)))
+            done.wait(60)
+            cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+            out[how] = {"cpu_ms_per_tick": 1000 * cpu / ticks, "wall_ms_per_tick": 1000 * wall / ticks,
+                        "received": got[0], "expected": want}
+            sub.undeclare()
+            pub.undeclare()
+    out["ratio"] = out["per_plant"]["cpu_ms_per_tick"] / out["per_tick"]["cpu_ms_per_tick"]
+    return out
+
+
 def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dict:
     """One long run; per process the RSS over the first and the last minute (MB, mean) and its samples."""
     r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True)
@@ -162,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
             r["load_avg"] = os.getloadavg()[0]
             runs.append(r)
             progress(f"fleet of {n}: ok {r['ok']}, late {r.get('late_fraction')}, busiest {r.get('busiest')}")
+        progress("one message per plant against one per tick (N = 200, 300 ticks) ...")
+        cost = message_cost(200, 300)
         soak_run = None
         if args.soak:
             progress(f"soak: fleet of {args.soak} for {args.soak_duration:g} s ...")
@@ -169,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
             soak_run["load_avg"] = os.getloadavg()[0]
     ok = [r["plants"] for r in runs if r["ok"]]
     result = {"host": host(), "load_avg": {"before": load_before, "after": os.getloadavg()[0]}, "runs": runs,
-              "fleet_max_n_100hz": max(ok) if ok else None, "bar": 200, "soak": soak_run}
+              "fleet_max_n_100hz": max(ok) if ok else None, "bar": 200, "message_cost_n200": cost, "soak": soak_run}
     if args.json:
         print(json.dumps(result, indent=2, default=str))
         return 0
@@ -183,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
                      "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in PROCESSES if k in cp),
                      "/".join(f"{cp[k]['rss_mb_max']:.0f}" for k in PROCESSES if k in cp), f"{r['load_avg']:.2f}"))
     print(table(rows))
+    print(f"uplink of 200 plants, CPU per tick (both ends): one message per plant "
+          f"{cost['per_plant']['cpu_ms_per_tick']:.2f} ms, one per tick {cost['per_tick']['cpu_ms_per_tick']:.2f} ms "
+          f"({cost['ratio']:.0f}x)")
     print(f"largest N with < 0.1 % late ticks and every sample logged: {result['fleet_max_n_100hz']} (bar 200)")
     if soak_run:
         print("soak RSS MB first -> last: " + ", ".join(
