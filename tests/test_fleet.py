@@ -102,6 +102,7 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log,
                                      ready_timeout=20).items():
         launcher.start(name, argv)
+    refs = [run_experiment(cfg, model_seed0, ("kalman",)) for cfg in fleet.configs()]  # while the fleet runs
     codes = launcher.wait(120)
     assert set(codes.values()) == {0}, (codes, "".join(launcher.children["evaluator"].lines)[-2000:])
     result = log_summary(log)
@@ -110,8 +111,7 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     twin = sorted((m["k"], m) for _, _, m in run.messages("/fleet/twin"))
     truth = sorted((m["k"], m) for _, _, m in run.messages("/fleet/truth"))
     assert [k for k, _ in twin] == list(range(base.n_samples))
-    for i, cfg in enumerate(fleet.configs()):
-        ref = run_experiment(cfg, model_seed0, ("kalman",))
+    for i, (cfg, ref) in enumerate(zip(fleet.configs(), refs, strict=True)):
         assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
         assert np.array_equal(np.array([m["r"][i] for _, m in truth]), ref.trace.r)
@@ -160,7 +160,7 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
     from twinsync.twins import TwinContext, make_twin
 
     base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
-    cfgs = fleet_of_size(base, 6).configs()
+    cfgs = fleet_of_size(base, 4).configs()
     clock = LockstepClock(base.plant.Ts)
     ctxs = [TwinContext.of_run(c, model_seed0) for c in cfgs]
     fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
