@@ -6,10 +6,11 @@ launcher's loopback mesh, as ``twinsync up --fleet N``); per process, sampled ea
 and CPU time (utime + stime), so its CPU share and CPU per tick; from the evaluator's result: each process's late
 ticks (plant and twin: their sample/tick times; proxy: its deliveries) and the samples logged per stream against
 those published (N x n). What limits N is the busiest process (its CPU per tick against the 10 ms period).
-``--soak N`` adds one long run (``--soak-duration``, default 600 s) with RSS sampled throughout: first and last
-minute per process. A script, not a test (timing): the load average is noted.
+``--soak N`` adds one long run (``--soak-duration``, default 600 s) with RSS sampled every 5 s: per process the
+second minute (after start-up) against the last. Also measured: one wire message per plant against one per tick.
+A script, not a test (timing): the load average is noted.
 
-    .venv/bin/python bench/bench_fleet.py [--sizes 50,100,200,400] [--duration 15] [--soak 200] [--json]
+    .venv/bin/python bench/bench_fleet.py [--sizes 1,50,100,200,400,800] [--duration 15] [--soak 200] [--json]
 """
 
 from __future__ import annotations
@@ -174,17 +175,18 @@ def message_cost(n_plants: int, ticks: int) -> dict:
 
 
 def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dict:
-    """One long run; per process the RSS over the first and the last minute (MB, mean) and its samples."""
+    """One long run; per process the RSS (MB, mean) over the second minute (after start-up) and the last minute,
+    the growth between them per minute, and every sample (5 s apart)."""
     r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True)
     rss = {}
     for p, rows in r.pop("rss_samples", {}).items():
         if rows:
             t_end = rows[-1][0]
-            first = [mb for t, mb, _ in rows if t <= 60.0]
-            last = [mb for t, mb, _ in rows if t >= t_end - 60.0]
-            rss[p] = {"first_minute_mb": sum(first) / len(first), "last_minute_mb": sum(last) / len(last),
-                      "growth_mb_per_min": (sum(last) / len(last) - sum(first) / len(first))
-                      / max(1.0, (t_end - 60) / 60),
+            early = [mb for t, mb, _ in rows if 60.0 <= t < 120.0] or [rows[0][1]]
+            late = [mb for t, mb, _ in rows if t >= t_end - 60.0]
+            a, b = sum(early) / len(early), sum(late) / len(late)
+            rss[p] = {"second_minute_mb": a, "last_minute_mb": b,
+                      "growth_mb_per_min": (b - a) / max(1.0, (t_end - 150) / 60),
                       "every_5s_mb": [round(mb, 1) for _, mb, _ in rows]}
     r["rss"] = rss
     return r
@@ -242,8 +244,9 @@ def main(argv: list[str] | None = None) -> int:
           f"({cost['ratio']:.0f}x)")
     print(f"largest N with < 0.1 % late ticks and every sample logged: {result['fleet_max_n_100hz']} (bar 200)")
     if soak_run:
-        print("soak RSS MB first -> last: " + ", ".join(
-            f"{k} {v['first_minute_mb']:.0f} -> {v['last_minute_mb']:.0f}" for k, v in soak_run.get("rss", {}).items()))
+        rss = soak_run.get("rss", {})
+        print("soak RSS MB second -> last minute: " + ", ".join(
+            f"{k} {v['second_minute_mb']:.0f} -> {v['last_minute_mb']:.0f}" for k, v in rss.items()))
     return 0
 
 

@@ -123,11 +123,11 @@ def _fleet_lateness(runs: dict) -> dict | None:
 
 
 def _fleet_soak(runs: dict) -> dict | None:
-    """The soak's RSS per process, first and last minute (MB)."""
+    """The soak's RSS per process, second (after start-up) and last minute (MB)."""
     rss = dig(runs.get("bench_fleet.py", {}), "soak", "rss")
     if not rss:
         return None
-    return {p: {"first": v["first_minute_mb"], "last": v["last_minute_mb"]} for p, v in rss.items()}
+    return {p: {"second_minute": v["second_minute_mb"], "last_minute": v["last_minute_mb"]} for p, v in rss.items()}
 
 
 def _fmt(v) -> str:
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
         "fleet_max_n_100hz": "bar 200; worst late fraction by N (N = 1: the host): "
                              + _fmt(head["fleet_late_fraction_by_n"]),
-        "fleet_soak_rss_mb": "per process, first -> last minute of the soak",
+        "fleet_soak_rss_mb": "per process, second -> last minute of the soak",
     }
     for key, peer in peers.items():
         rows.append((key, _fmt(head[key]), peer))
