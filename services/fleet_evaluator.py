@@ -14,15 +14,17 @@ from pathlib import Path
 
 from twinsync.experiment import versions
 from twinsync.fleet_wire import CLASS_OF_STAGE, TOPICS, FleetCloud, FleetError, encode, schema_for
+from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.run_log import TOPICS as RUN_TOPICS
-from twinsync.run_log import RunMeta, open_run_log
+from twinsync.run_log import RunMeta
 from twinsync.run_log import schema_for as run_schema_for
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import INCOMPLETE_EXIT, Shell, get, load_model, run_service
 from twinsync.wire import Control
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
+CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
 MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
 
 
@@ -44,7 +46,7 @@ def body(sh: Shell) -> int:
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-fleet{fs.n}-{cfg.twin.arch}-{cfg.clock}.mcap")
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
     with sh.critical():
-        log = open_run_log(path, meta, model, versions())
+        log = _open_log(path, meta, model)
         log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
     prefix_len = len(sh.keys.prefix) + 1
     control_schema = run_schema_for(Control)
@@ -127,6 +129,15 @@ def body(sh: Shell) -> int:
     else:
         _print_table(result)
     return 0 if complete else INCOMPLETE_EXIT
+
+
+def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
+    """The run's log (:func:`twinsync.run_log.open_run_log`'s records) in chunks of :data:`CHUNK_BYTES`: a fleet
+    writes ~100 kB a tick, and compressing a default 4 MB chunk at once holds up the receipt of what arrives
+    meanwhile (its arrival time, the proxy's measured lateness) by tens of ms."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, metadata={
+        "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
 
 
 def _print_table(result: dict) -> None:

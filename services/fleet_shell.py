@@ -9,6 +9,8 @@ twin, evaluator) at ``<namespace>/fleet/alive/<role>``.
 
 from __future__ import annotations
 
+import gc
+import os
 import queue
 import time
 from dataclasses import dataclass, field
@@ -44,6 +46,12 @@ class FleetShell:
             self.fleet = load_fleet(self.sh.cfg, self.sh.args.fleet)
         except ConfigError as exc:
             raise BadInput(str(exc)) from None
+        if self.sh.cfg.clock == "realtime" and os.environ.get("TWINSYNC_FLEET_GC") != "on":
+            # a tick's objects (decoded columns, lists) hold no cycles: reference counting frees them; the cyclic
+            # collector's full passes over a fleet's start-up objects only pause the tick (measured in bench_fleet)
+            gc.collect()
+            gc.freeze()
+            gc.disable()
 
     @property
     def n(self) -> int:
