@@ -185,3 +185,31 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
             assert t.alarm == out.alarm[i], (k, i)
             alarms.add((i, t.alarm))
     assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
+
+
+def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plant():
+    import msgspec
+
+    from twinsync.fleet_wire import FleetTwin
+    from twinsync.nodes.fleet_tally import FleetTally
+
+    tally = FleetTally(2, 0.01, "lockstep", now=0.0)
+    truth = FleetTruth(0, 0.0, (0.1, 0.2), (0.0, 0.0), (0.0, 0.0), (0.1, 0.2), (0.25, 0.25), (False, False))
+    assert "before the start" in tally.check(truth)
+    tally.start({"n": 3, "t0_ns": 0, "Ts": 0.01}, now=0.0)
+    assert tally.check(truth) is None and tally.record(truth, 0.0, 0) is None
+    assert "duplicate FleetTruth" in tally.check(truth)
+    assert "outside the run" in tally.check(msgspec.structs.replace(truth, k=3))
+    assert "absurd position" in tally.check(msgspec.structs.replace(truth, k=1, r=(0.1, 1e300)))
+    twin = FleetTwin("kalman", 0, 0.0, 0, (0.05, 0.25), (0, 0), (None, None), (None, None), (False, True))
+    err = tally.record(twin, 0.0, 0)
+    assert err.e_true == [0.1 - 0.05, 0.2 - 0.25]
+    per, fleet = tally.scores(fleet_of_size(RunConfig(), 2).configs(), None)
+    from twinsync.experiment import score
+
+    one = np.array
+    assert per["p1"]["architectures"]["kalman"] == score(one([0.0]), one([0.2]), one([0.2]), one([0.25]), None,
+                                                         one([True]))
+    means = [per[p]["architectures"]["kalman"]["mean_abs_error_true"] for p in ("p0", "p1")]
+    assert fleet["mean_abs_error_true"] == {"mean": float(np.mean(means)), "min": min(means), "max": max(means),
+                                            "plants": 2}
