@@ -114,7 +114,10 @@ def body(sh: Shell) -> int:
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
-        per, fleet = tally.scores(fs.fleet.configs(), model)
+        try:
+            per, fleet = tally.scores(fs.fleet.configs(), model)
+        finally:
+            tally.close()
         result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
                             "samples": samples, "packets_lost": int(tally.lost.sum()), "metrics": fleet,
                             "bad_messages": sum(sh.bad.values())},

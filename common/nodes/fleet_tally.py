@@ -2,13 +2,17 @@
 (n, N)), the progress of every stream, completion, lateness per process, and the per-plant and fleet-wide scores.
 Transport-free and log-free (the shell logs; this returns the error sample to log).
 
-Memory: the aligned columns the scores need (r, y, u, y' as float64; off-beam, alarm as bool) are allocated for
-the whole run up front, 34 bytes per plant and sample (200 plants, 10 min at 100 Hz: ~410 MB, touched as it fills);
-nothing else grows with the run but the lateness records (:class:`~twinsync.nodes.clock.Lateness`, bounded).
+Memory: the columns the scores need (r, y, u, y' as float64; off-beam, alarm as bool: 34 bytes per plant and
+sample, ~410 MB for 200 plants over 10 min at 100 Hz) go to files as they come (:class:`Columns`, written with
+``pwrite``: the page cache holds them, not the process), and are read back one plant at a time to score at the end;
+in memory only the ticks waiting for their other half (truth or twin output: a few) and the lateness records
+(:class:`~twinsync.nodes.clock.Lateness`, bounded). So the evaluator's RSS stays flat while the run lasts.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -22,11 +26,48 @@ MAX_ABS_M = 1e6  # m: beyond this is not a ball on a beam (as the single evaluat
 PROCESSES = ("plant", "proxy", "twin")
 
 
+class Columns:
+    """Per-tick rows of (N,) columns in files (one per column, row k at offset k * N * itemsize), in ``folder``
+    (default: a fresh temporary one, removed by :meth:`close`); :meth:`column` reads one plant's values back."""
+
+    SPEC = {"r": np.float64, "y": np.float64, "u": np.float64, "off": np.bool_, "y_twin": np.float64,
+            "alarm": np.bool_}
+
+    def __init__(self, n: int, N: int, folder: str | None = None) -> None:
+        self.n, self.N = n, N
+        self._tmp = tempfile.TemporaryDirectory(prefix="twinsync-fleet-cols-", dir=folder)
+        self._fd = {name: os.open(os.path.join(self._tmp.name, name), os.O_RDWR | os.O_CREAT, 0o600)
+                    for name in self.SPEC}
+        for name, dt in self.SPEC.items():
+            os.ftruncate(self._fd[name], n * N * np.dtype(dt).itemsize)
+
+    def write(self, name: str, k: int, row) -> None:
+        dt = self.SPEC[name]
+        a = np.asarray(row, dtype=dt)
+        os.pwrite(self._fd[name], a.tobytes(), k * self.N * a.itemsize)
+
+    def column(self, name: str, ks: np.ndarray, i: int) -> np.ndarray:
+        """Plant i's values at the ticks ``ks``."""
+        m = np.memmap(os.path.join(self._tmp.name, name), dtype=self.SPEC[name], mode="r", shape=(self.n, self.N))
+        out = np.array(m[ks, i])
+        del m
+        return out
+
+    def close(self) -> None:
+        for fd in self._fd.values():
+            os.close(fd)
+        self._fd = {}
+        self._tmp.cleanup()
+
+
 class FleetTally:
     """Aligned per-tick data of a fleet of ``n_plants`` and the progress of its streams (times: monotonic s)."""
 
-    def __init__(self, n_plants: int, Ts: float, clock: str, now: float | None = None) -> None:
+    def __init__(self, n_plants: int, Ts: float, clock: str, now: float | None = None,
+                 folder: str | None = None) -> None:
         self.N, self.Ts, self.clock = n_plants, Ts, clock
+        self._folder = folder  # where the columns' files go (default: the temporary directory)
+        self.cols: Columns | None = None
         self.n: int | None = None
         self.arch = ""
         self.ended_at: float | None = None
@@ -45,8 +86,9 @@ class FleetTally:
         self.n = n
         self.t0_ns = int(body["t0_ns"])
         N = self.N
-        self.r, self.y, self.u, self.y_twin = (np.zeros((n, N)) for _ in range(4))
-        self.off, self.alarm = np.zeros((n, N), bool), np.zeros((n, N), bool)
+        self.cols = Columns(n, N, self._folder)
+        self._truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # k -> (r, y) waiting for its twin output
+        self._twin: dict[int, np.ndarray] = {}  # k -> y' waiting for its truth
         self.have_truth, self.have_twin = np.zeros(n, bool), np.zeros(n, bool)
         self._seen = {s: np.zeros(n, bool) for s in ("uplink", "link")}
         if self.clock == "realtime":
@@ -78,19 +120,32 @@ class FleetTally:
         lat = self.lateness
         if isinstance(msg, FleetTruth):
             k = msg.k
-            self.r[k], self.y[k], self.u[k], self.off[k] = msg.r, msg.y, msg.u, msg.off_beam
+            c = self.cols
+            r, y = np.array(msg.r), np.array(msg.y)
+            c.write("r", k, r)
+            c.write("y", k, y)
+            c.write("u", k, msg.u)
+            c.write("off", k, msg.off_beam)
             self.have_truth[k] = True
+            if (yt := self._twin.pop(k, None)) is not None:
+                return self._error(k, r, y, yt)
+            self._truth[k] = (r, y)
             self.ticks["truth"] += 1
-            return self._error(k)
+            return None
         if isinstance(msg, FleetTwin):
             k = msg.k
-            self.y_twin[k], self.alarm[k] = msg.y, msg.alarm
+            yt = np.array(msg.y)
+            self.cols.write("y_twin", k, yt)
+            self.cols.write("alarm", k, msg.alarm)
             self.have_twin[k] = True
             self.arch = msg.arch
             self.ticks["twin"] += 1
             if lat:
                 lat["twin"].record(msg.sent_ns - (self.t0_ns + round((k + TICK_PHASE) * lat["twin"].period_ns)))
-            return self._error(k)
+            if (ry := self._truth.pop(k, None)) is not None:
+                return self._error(k, *ry, yt)
+            self._twin[k] = yt
+            return None
         if isinstance(msg, FleetUplink):
             self._seen["uplink"][msg.k] = True
             self.ticks["uplink"] += 1
@@ -111,12 +166,9 @@ class FleetTally:
                     lat["proxy"].record(late)
         return None
 
-    def _error(self, k: int) -> FleetError | None:
-        if not (self.have_truth[k] and self.have_twin[k]):
-            return None
-        e = self.r[k] - self.y_twin[k]
-        return FleetError(k, k * self.Ts, e.tolist(), (self.y[k] - self.y_twin[k]).tolist(),
-                          (SYNC_BAND * np.abs(self.r[k])).tolist())
+    def _error(self, k: int, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray) -> FleetError:
+        return FleetError(k, k * self.Ts, (r - y_twin).tolist(), (y - y_twin).tolist(),
+                          (SYNC_BAND * np.abs(r)).tolist())
 
     def end(self, now: float) -> None:
         self.ended_at = now
@@ -149,11 +201,12 @@ class FleetTally:
         t = ks * self.Ts  # k * Ts, as the plant computes it (one IEEE product)
         per = {}
         for i, cfg in enumerate(cfgs):
-            m = score(t, self.r[ks, i], self.y[ks, i], self.y_twin[ks, i], first_fault_s(cfg), self.alarm[ks, i])
+            col = lambda name, i=i: self.cols.column(name, ks, i)  # noqa: E731 (plant i's column, read back)
+            m = score(t, col("r"), col("y"), col("y_twin"), first_fault_s(cfg), col("alarm"))
             per[cfg.plant_id] = {"seed": cfg.seed, "samples": len(ks), "packets_lost": int(self.lost[i]),
-                                 "saturation_fraction": float(np.mean(np.abs(self.u[ks, i]) >= cfg.plant.theta_max))
+                                 "saturation_fraction": float(np.mean(np.abs(col("u")) >= cfg.plant.theta_max))
                                  if len(ks) else 0.0,
-                                 "samples_off_beam": int(self.off[ks, i].sum()), "architectures": {self.arch: m}}
+                                 "samples_off_beam": int(col("off").sum()), "architectures": {self.arch: m}}
         keys = next(iter(per.values()))["architectures"][self.arch].keys() if per else ()
         fleet = {}
         for name in keys:
@@ -162,6 +215,12 @@ class FleetTally:
             fleet[name] = ({"mean": float(np.mean(nums)), "min": float(min(nums)), "max": float(max(nums)),
                             "plants": len(nums)} if nums else None)
         return per, fleet
+
+    def close(self) -> None:
+        """Remove the columns' files."""
+        if self.cols is not None:
+            self.cols.close()
+            self.cols = None
 
     def lateness_summary(self) -> dict[str, dict] | None:
         return {p: lat.summary() for p, lat in self.lateness.items()} if self.lateness else None
