@@ -204,12 +204,16 @@ def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plan
     twin = FleetTwin("kalman", 0, 0.0, 0, (0.05, 0.25), (0, 0), (None, None), (None, None), (False, True))
     err = tally.record(twin, 0.0, 0)
     assert err.e_true == [0.1 - 0.05, 0.2 - 0.25]
+    late = FleetTwin("kalman", 1, 0.01, 0, (0.0, 0.0), (0, 0), (None, None), (None, None), (False, False))
+    assert tally.record(late, 0.0, 0) is None  # a twin tick before its truth (real time: a late plant tick)
+    assert tally.record(msgspec.structs.replace(truth, k=1), 0.0, 0).e_true == [0.1, 0.2]
+    assert tally.ticks["truth"] == tally.ticks["twin"] == 2
     per, fleet = tally.scores(fleet_of_size(RunConfig(), 2).configs(), None)
     from twinsync.experiment import score
 
     one = np.array
-    assert per["p1"]["architectures"]["kalman"] == score(one([0.0]), one([0.2]), one([0.2]), one([0.25]), None,
-                                                         one([True]))
+    assert per["p1"]["architectures"]["kalman"] == score(one([0.0, 0.01]), one([0.2, 0.2]), one([0.2, 0.2]),
+                                                         one([0.25, 0.0]), None, one([True, False]))
     means = [per[p]["architectures"]["kalman"]["mean_abs_error_true"] for p in ("p0", "p1")]
     assert fleet["mean_abs_error_true"] == {"mean": float(np.mean(means)), "min": min(means), "max": max(means),
                                             "plants": 2}

@@ -127,10 +127,10 @@ class FleetTally:
             c.write("u", k, msg.u)
             c.write("off", k, msg.off_beam)
             self.have_truth[k] = True
+            self.ticks["truth"] += 1
             if (yt := self._twin.pop(k, None)) is not None:
                 return self._error(k, r, y, yt)
             self._truth[k] = (r, y)
-            self.ticks["truth"] += 1
             return None
         if isinstance(msg, FleetTwin):
             k = msg.k
