@@ -2,9 +2,8 @@
 ``bench/results.json`` with the headline figures under fixed keys (issue 10's list).
 
 Each script runs as its own process with ``--json`` (so each starts clean); their full outputs are kept in the
-results file under ``runs``. Figures a benchmark does not measure yet (fleets) are
-``null`` and say so. The load average is noted before and after; on a shared host, compare figures of the same
-run only.
+results file under ``runs``. Figures a benchmark did not measure are ``null`` and say so. The load
+average is noted before and after; on a shared host, compare figures of the same run only.
 
     .venv/bin/python bench/run_all.py [--out bench/results.json] [--quick]
 """
@@ -37,6 +36,8 @@ SCRIPTS = {
                                                                         "--seeds", "2"]),
     "bench_restart.py": ([], ["--duration", "25"]),
     "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
+    "bench_fleet.py": (["--sizes", "1,50,100,200,400,800", "--duration", "15", "--soak", "200"],
+                       ["--sizes", "1,50", "--duration", "5"]),
 }
 
 
@@ -94,7 +95,9 @@ def headline(runs: dict) -> dict:
         "report_60k_s": dig(rp, "report", "in_process_total_s"),
         "report_60k_command_s": dig(rp, "report", "command_wall_s"),
         "identify_from_60k_s": dig(rp, "report", "identify_in_process_total_s"),
-        "fleet_max_n_100hz": None,  # not measured yet: one process hosts one plant (issue 10, fleets)
+        "fleet_max_n_100hz": dig(runs.get("bench_fleet.py", {}), "fleet_max_n_100hz"),
+        "fleet_late_fraction_by_n": _fleet_lateness(runs),
+        "fleet_soak_rss_mb": _fleet_soak(runs),
         "monte_carlo_runs_per_s": _monte_carlo(runs),
         "wire_decode_us": (None if uplink_row is None else {"old": uplink_row["decode_old_us"],
                                                             "new": uplink_row["decode_new_us"]}),
@@ -143,6 +146,21 @@ def _monte_carlo(runs: dict) -> dict | None:
     return {"serial": serial, "vectorised": vector, "ratio": vector / serial}
 
 
+def _fleet_lateness(runs: dict) -> dict | None:
+    """Per fleet size: the largest late-tick fraction of its processes (bench_fleet; N = 1 is the host's baseline)."""
+    rows = dig(runs.get("bench_fleet.py", {}), "runs") or []
+    return {str(r["plants"]): max((r.get("late_fraction") or {"?": None}).values(), key=lambda v: v or 0)
+            for r in rows} or None
+
+
+def _fleet_soak(runs: dict) -> dict | None:
+    """The soak's RSS per process, second (after start-up) and last minute (MB)."""
+    rss = dig(runs.get("bench_fleet.py", {}), "soak", "rss")
+    if not rss:
+        return None
+    return {p: {"second_minute": v["second_minute_mb"], "last_minute": v["last_minute_mb"]} for p, v in rss.items()}
+
+
 def _fmt(v) -> str:
     if v is None:
         return "not measured"
@@ -179,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         "identify_from_60k_s": "in process, the read and the fit of the same log",
         "wire_decode_us": "old = the hand-written codec",
         "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
-        "fleet_max_n_100hz": "",
+        "fleet_max_n_100hz": "bar 200; worst late fraction by N (N = 1: the host): "
+                             + _fmt(head["fleet_late_fraction_by_n"]),
+        "fleet_soak_rss_mb": "per process, second -> last minute of the soak",
         "restart": "kill -9 each cloud service once in a real-time run",
         "soak": "",
     }

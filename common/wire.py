@@ -340,6 +340,8 @@ class StartBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     replay_of: _doc(_Text | None, "replay: the log replayed") = None
     stream: _doc(typing.Literal["uplink", "cloud"] | None, "replay: the stream replayed") = None
     speed: _doc(Annotated[float, Meta(gt=0, le=1e6)] | None, "replay: the speed-up") = None
+    fleet: _doc(_Text | None, "a fleet's run: the digest of its definition (twinsync.fleet)") = None
+    plants: _doc(list[_Text] | None, "a fleet's run: its plant ids") = None
 
 
 class EndBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

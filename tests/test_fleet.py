@@ -1,0 +1,219 @@
+"""Fleets (twinsync.fleet, the fleet services): the fleet's definition and its bad input, the steppable batch loop
+against the scalar one, the fleet wire's refusals, and one fleet of 20 in lockstep over Zenoh, bit-identical per
+plant to 20 single in-process runs."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tests.system import one_line_error, twinsync
+from twinsync.batch import loop as loop_module
+from twinsync.batch.loop import FleetLoop
+from twinsync.config import ConfigError, RunConfig
+from twinsync.experiment import run_experiment
+from twinsync.fleet import Fleet, FleetPlant, fleet_from_dict, fleet_of_size
+from twinsync.fleet_wire import FleetCloud, FleetTruth, FleetUplink, decode, encode
+from twinsync.local_loop import LocalLoop
+from twinsync.wire import Delivered, WireError
+
+
+def test_a_fleet_of_n_is_n_plants_with_their_own_ids_and_seeds():
+    f = fleet_of_size(RunConfig(seed=7), 3)
+    assert f.ids == ("p0", "p1", "p2")
+    assert [(c.plant_id, c.seed) for c in f.configs()] == [("p0", 7), ("p1", 8), ("p2", 9)]
+    g = fleet_from_dict(RunConfig(), {"plants": [{"id": "a", "seed": 4}, {"id": "b", "set": {"network.loss": 0.2}}]})
+    assert [(c.plant_id, c.seed, c.network.loss) for c in g.configs()] == [("a", 4, 0.025), ("b", 1, 0.2)]
+    assert fleet_from_dict(RunConfig(), g.to_dict()) == g  # the fleet file written out reads back the same
+
+
+@pytest.mark.parametrize("data, needle", [
+    ({"n": 0}, "must be a whole number >= 1"),
+    ({"plants": []}, "1 to"),
+    ({"plants": [{"id": "a"}, {"id": "a"}]}, "duplicate plant id 'a'"),
+    ({"plants": [{"id": "a/b"}]}, "invalid plant id"),
+    ({"plants": [{"id": "a", "colour": 1}]}, "plants[0].colour: unknown key"),
+    ({"plants": [{"id": "a"}, {"id": "b", "set": {"plant.Ts": 0.02}}]}, "a fleet is stepped together"),
+    ({"plants": [{"id": "a", "set": {"twin.arch": "pid-tracking"}}, {"id": "b"}]}, "one twin process"),
+    ({"n": 2, "plants": []}, "one of n or plants"),
+])
+def test_a_bad_fleet_is_refused_naming_the_key(data, needle):
+    with pytest.raises(ConfigError, match=None) as e:
+        fleet_from_dict(RunConfig(), data)
+    assert needle in str(e.value)
+
+
+def test_bad_fleets_on_the_command_line_exit_2_with_one_line(tmp_path):
+    one_line_error(twinsync("up", "--fleet", "0", "--clock", "lockstep"), "--fleet", ">= 1")
+    f = tmp_path / "fleet.toml"
+    f.write_text('plants = [{id = "a"}, {id = "b"}, {id = "a"}]\n')
+    one_line_error(twinsync("up", "--fleet", str(f), "--clock", "lockstep"), "duplicate plant id 'a'", str(f))
+
+
+def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch):
+    """Batched plants (two groups: the noise differs) and one the batch does not cover (a servo lag: its scalar
+    loop), over more than a noise chunk."""
+    monkeypatch.setattr(loop_module, "CHUNK", 60)
+    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 1.5})
+    plants = (FleetPlant("a", 2), FleetPlant("b", 5), FleetPlant("c", 6, (("noise.measurement_var", 1e-5),)),
+              FleetPlant("d", 3, (("plant.servo_tau", 0.02),)), FleetPlant("e", 9, (("noise.measurement_var", 1e-5),)))
+    cfgs = Fleet(base, plants).configs()
+    loop = FleetLoop(cfgs)
+    assert len(loop.batches) == 2 and len(loop.scalar) == 1
+    refs = [LocalLoop.of_run(c) for c in cfgs]
+    for _ in range(base.n_samples):
+        s = loop.step()
+        for i, ref in enumerate(refs):
+            x = ref.step()
+            assert (x.u, x.y, x.r, x.rdot, x.setpoint, x.off_beam) == (s.u[i], s.y[i], s.r[i], s.rdot[i],
+                                                                      s.setpoint[i], s.off_beam[i]), (s.k, i)
+
+
+def test_the_fleet_wire_refuses_what_is_not_this_fleets():
+    m = FleetUplink(3, 0.03, 5, (0.1, 0.2), (0.3, 0.4))
+    assert decode(encode(m), FleetUplink, 2) == m
+    with pytest.raises(WireError, match="column u has 2 entries, not 3"):
+        decode(encode(m), FleetUplink, 3)
+    with pytest.raises(WireError, match="bad fleet_uplink"):
+        decode(b'{"type":"fleet_uplink","k":3,"t":0.03,"sent_ns":5,"u":[NaN],"y":[1.0]}', FleetUplink, 1)
+    with pytest.raises(WireError, match="bad fleet_truth"):
+        decode(encode(m), FleetTruth, 2)  # another stage's message
+    bad = FleetCloud(1, (0, 5), (Delivered(1, 0.01, 0.0, 0.0, 1, 2), Delivered(1, 0.01, 0.0, 0.0, 1, 2)))
+    with pytest.raises(WireError, match="plant indices"):
+        decode(encode(bad), FleetCloud, 2)
+
+
+def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(tmp_path, model_file, model_seed0):
+    import uuid
+
+    from twinsync.mcap_log import read_log
+    from twinsync.services.cmd_fleet import fleet_commands, log_summary
+    from twinsync.services.launcher import Launcher
+
+    base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
+        {"scenario.duration_s": 5.0})
+    fleet = fleet_of_size(base, 20)
+    plants = list(fleet.plants)
+    plants[4] = replace(plants[4], overrides=(("network.loss", 0.3),))  # a plant with its own link
+    plants[7] = replace(plants[7], overrides=(("plant.servo_tau", 0.02),))  # and one on the scalar plant loop
+    fleet = Fleet(base, tuple(plants))
+    log = tmp_path / "fleet.mcap"
+    launcher = Launcher(colour=False)
+    for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log,
+                                     ready_timeout=20).items():
+        launcher.start(name, argv)
+    refs = [run_experiment(cfg, model_seed0, ("kalman",)) for cfg in fleet.configs()]  # while the fleet runs
+    codes = launcher.wait(120)
+    assert set(codes.values()) == {0}, (codes, "".join(launcher.children["evaluator"].lines)[-2000:])
+    result = log_summary(log)
+    assert result["fleet"]["complete"] and result["fleet"]["samples"]["truth"] == 20 * base.n_samples
+    run = read_log(log)
+    twin = sorted((m["k"], m) for _, _, m in run.messages("/fleet/twin"))
+    truth = sorted((m["k"], m) for _, _, m in run.messages("/fleet/truth"))
+    assert [k for k, _ in twin] == list(range(base.n_samples))
+    for i, (cfg, ref) in enumerate(zip(fleet.configs(), refs, strict=True)):
+        assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
+        assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
+        assert np.array_equal(np.array([m["r"][i] for _, m in truth]), ref.trace.r)
+        got = result["plants"][cfg.plant_id]
+        assert got["architectures"] == ref.metrics, cfg.plant_id  # every metric, exactly
+        assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
+    assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
+
+
+def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
+    """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
+    from twinsync.experiment import uplink_link
+    from twinsync.nodes import LockstepClock, ProxyNode
+    from twinsync.nodes import fleet_proxy_node as fpn
+    from twinsync.services.fleet_proxy import Packet
+
+    base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
+    plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))
+    cfgs = Fleet(base, plants).configs()
+    assert fpn.vectorisable(cfgs) and not fpn.vectorisable(
+        [cfgs[0], cfgs[1].with_overrides({"network.delay_s": 0.05})])
+    clock = LockstepClock(base.plant.Ts)
+    fleet = fpn.FleetLinkNode(cfgs, clock)
+    nodes = [ProxyNode(uplink_link(c), clock) for c in cfgs]
+    rng = np.random.default_rng(0)
+    for k in range(fpn.CHUNK + 30):
+        u, y = rng.uniform(-0.4, 0.4, 4), rng.uniform(0.0, 1.0, 4)  # within the plant's limits
+        f = fleet.on_uplink(k, k * 0.01, u, y, 1000 + k, k)
+        sent = [n.on_uplink(Packet(k, k * 0.01, float(u[i]), float(y[i]), 1000 + k), k) for i, n in enumerate(nodes)]
+        assert f.lost.tolist() == [s.fate.lost for s in sent], k
+        assert all(s.due == f.due and s.held.arrival_ns == f.arrival_ns for s in sent if s.held is not None)
+        got = [(int(i), h.k, float(a), float(b)) for h in fleet.release(k)
+               for i, a, b in zip(h.plants, h.u, h.y, strict=True)]
+        ref = [(i, h.k, h.u, h.y) for i, n in enumerate(nodes) for h in n.release(k)]
+        assert sorted(got) == sorted(ref), k
+    assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 1030)")
+
+
+def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
+    """y', the newest sample, the health test and the alarm, tick by tick, on lossy in-order links (the alarm is
+    raised and cleared on the way), against the scalar twin + monitor on a TwinNode per plant."""
+    from twinsync.batch.online import OnlineKalmanFleet
+    from twinsync.health import SyncMonitor
+    from twinsync.nodes import LockstepClock, TwinNode
+    from twinsync.nodes.fleet_proxy_node import FleetLinkNode
+    from twinsync.twins import TwinContext, make_twin
+
+    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
+    cfgs = fleet_of_size(base, 4).configs()
+    clock = LockstepClock(base.plant.Ts)
+    ctxs = [TwinContext.of_run(c, model_seed0) for c in cfgs]
+    fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
+    nodes = [TwinNode(make_twin("kalman", c), clock, c.settings.window, SyncMonitor.of_context(c)) for c in ctxs]
+    loop, link = FleetLoop(cfgs), FleetLinkNode(cfgs, clock)
+    alarms = set()
+    for k in range(base.n_samples):
+        s = loop.step()
+        link.on_uplink(k, s.t, s.u, s.y, 0, k)
+        held = link.release(k)
+        for h in held:
+            for i, u, y in zip(h.plants.tolist(), h.u.tolist(), h.y.tolist(), strict=True):
+                fleet.receive(i, h.k, u, y)
+        out = fleet.tick(k)
+        for i, node in enumerate(nodes):
+            pk = [Delivered(h.k, h.t, float(h.u[j]), float(h.y[j]), 0, 0) for h in held
+                  for j, p in enumerate(h.plants) if p == i]
+            (t,) = node.on_frame(k, pk)
+            assert t.y == out.y[i] and (-1 if t.newest is None else t.newest) == out.newest[i], (k, i)
+            assert (t.health, t.sync_est) == ((None, None) if np.isnan(out.health[i])
+                                              else (out.health[i], out.sync_est[i])), (k, i)
+            assert t.alarm == out.alarm[i], (k, i)
+            alarms.add((i, t.alarm))
+    assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
+
+
+def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plant():
+    import msgspec
+
+    from twinsync.fleet_wire import FleetTwin
+    from twinsync.nodes.fleet_tally import FleetTally
+
+    tally = FleetTally(2, 0.01, "lockstep", now=0.0)
+    truth = FleetTruth(0, 0.0, (0.1, 0.2), (0.0, 0.0), (0.0, 0.0), (0.1, 0.2), (0.25, 0.25), (False, False))
+    assert "before the start" in tally.check(truth)
+    tally.start({"n": 3, "t0_ns": 0, "Ts": 0.01}, now=0.0)
+    assert tally.check(truth) is None and tally.record(truth, 0.0, 0) is None
+    assert "duplicate FleetTruth" in tally.check(truth)
+    assert "outside the run" in tally.check(msgspec.structs.replace(truth, k=3))
+    assert "absurd position" in tally.check(msgspec.structs.replace(truth, k=1, r=(0.1, 1e300)))
+    twin = FleetTwin("kalman", 0, 0.0, 0, (0.05, 0.25), (0, 0), (None, None), (None, None), (False, True))
+    err = tally.record(twin, 0.0, 0)
+    assert err.e_true == [0.1 - 0.05, 0.2 - 0.25]
+    late = FleetTwin("kalman", 1, 0.01, 0, (0.0, 0.0), (0, 0), (None, None), (None, None), (False, False))
+    assert tally.record(late, 0.0, 0) is None  # a twin tick before its truth (real time: a late plant tick)
+    assert tally.record(msgspec.structs.replace(truth, k=1), 0.0, 0).e_true == [0.1, 0.2]
+    assert tally.ticks["truth"] == tally.ticks["twin"] == 2
+    per, fleet = tally.scores(fleet_of_size(RunConfig(), 2).configs(), None)
+    from twinsync.experiment import score
+
+    one = np.array
+    assert per["p1"]["architectures"]["kalman"] == score(one([0.0, 0.01]), one([0.2, 0.2]), one([0.2, 0.2]),
+                                                         one([0.25, 0.0]), None, one([True, False]))
+    means = [per[p]["architectures"]["kalman"]["mean_abs_error_true"] for p in ("p0", "p1")]
+    assert fleet["mean_abs_error_true"] == {"mean": float(np.mean(means)), "min": min(means), "max": max(means),
+                                            "plants": 2}
