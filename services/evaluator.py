@@ -39,6 +39,7 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
+    finish_run,
     get,
     load_model,
     run_service,
@@ -220,10 +221,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             print(f"evaluator: recovery: {_recovery_line(result)}", flush=True)
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
-        with sh.critical():
-            log.add_metadata("summary", {"json": json.dumps(result)})
-        sh.stop_receiving()  # nothing more is read: the done must not wait on our own full queue
-        sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+        finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
     else:

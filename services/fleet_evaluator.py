@@ -20,7 +20,7 @@ from twinsync.run_log import TOPICS as RUN_TOPICS
 from twinsync.run_log import RunMeta
 from twinsync.run_log import schema_for as run_schema_for
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
-from twinsync.services.runtime import INCOMPLETE_EXIT, Shell, get, load_model, run_service
+from twinsync.services.runtime import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
 from twinsync.wire import Control
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
@@ -124,10 +124,7 @@ def body(sh: Shell) -> int:
                   "plants": per, "log": str(path)}
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
-        with sh.critical():
-            log.add_metadata("summary", {"json": json.dumps(result)})
-        sh.stop_receiving()  # nothing more is read: the done must not wait on our own full queue
-        sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+        finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
     else:

@@ -20,7 +20,15 @@ from twinsync.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, fell_behind
 from twinsync.nodes.fleet_proxy_node import vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
-from twinsync.services.runtime import PEER_GRACE_S, Shell, get, get_nowait, load_model, peer_gone, run_service
+from twinsync.services.runtime import (
+    PEER_GRACE_S,
+    Shell,
+    arrivals_until,
+    get,
+    load_model,
+    peer_gone,
+    run_service,
+)
 from twinsync.twins import TwinContext, make_twin, twin_class
 from twinsync.wire import Control
 
@@ -150,13 +158,7 @@ def body(sh: Shell) -> int:
                 k += 1
         else:
             due = clock.tick_due(k)
-            while True:  # take what arrives until the tick is due, then whatever is already queued
-                wait = (due - time.time_ns()) / 1e9
-                item = get(cloud, wait) if wait > 0 else get_nowait(cloud)
-                if item is None:
-                    if wait <= 0:
-                        break
-                    continue
+            for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
                 if (frame := fs.decode(item, FleetCloud)) is not None:
                     if vec is not None:
                         vec.receive(frame)

@@ -420,6 +420,28 @@ def get(q: queue.Queue, timeout: float = 0.1):
         return None
 
 
+def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:
+    """The items of a subscriber queue that arrive until ``due_ns`` (Unix ns: a tick's due time), then those
+    already queued: what a real-time tick takes in before it steps."""
+    while True:
+        wait = (due_ns - time.time_ns()) / 1e9
+        item = get(q, wait) if wait > 0 else get_nowait(q)
+        if item is None:
+            if wait <= 0:
+                return
+            continue
+        yield item
+
+
+def finish_run(sh: Shell, log, result: dict, path) -> None:
+    """The evaluator's end of a run: the result into the log's summary, then ``done`` to the others (after it
+    stops receiving: its own ``done`` must not wait behind its full queue)."""
+    with sh.critical():
+        log.add_metadata("summary", {"json": json.dumps(result)})
+    sh.stop_receiving()
+    sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+
+
 def get_nowait(q: queue.Queue):
     try:
         return q.get_nowait()

@@ -28,8 +28,8 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
+    arrivals_until,
     get,
-    get_nowait,
     load_model,
     peer_gone,
     run_service,
@@ -126,13 +126,7 @@ def body(sh: Shell) -> int:
                 publish(t)
         else:
             due = node.due()
-            while True:  # take what arrives until the tick is due, then whatever is already queued
-                wait = (due - time.time_ns()) / 1e9
-                item = get(cloud, wait) if wait > 0 else get_nowait(cloud)
-                if item is None:
-                    if wait <= 0:
-                        break
-                    continue
+            for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     node.receive(frame.packets)
                     for why in node.drain_refusals():
