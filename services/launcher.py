@@ -43,6 +43,13 @@ RESTART_PEER_GRACE_S = 30.0  # s a service waits for a peer that is gone, under 
 BAD_INPUT_EXIT = 2
 
 
+# glibc: a fixed mmap threshold (setting it turns off the dynamic one) returns large transient buffers (a chunk's
+# compression, Zenoh's batches) to the system when freed, instead of leaving the heap to grow around them: the
+# evaluator's RSS over a 100 Hz soak rose 0.52 MB/min without it, 0.27 with it (bench/bench_soak.py, 120 s).
+# The caller's environment wins.
+SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072"}
+
+
 @dataclass
 class Child:
     name: str
@@ -107,7 +114,8 @@ class Launcher:
     def _spawn(argv: list[str], env: dict[str, str] | None) -> subprocess.Popen:
         return subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-            bufsize=1, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            bufsize=1, start_new_session=True,
+            env={**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
         )
 
     def _relay(self, child: Child) -> None:
