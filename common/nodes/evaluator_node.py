@@ -3,8 +3,12 @@ as they come (:class:`twinsync.scoring.RunScore`, in k order), follows the progr
 when the run is complete (or stalled). Transport-free and log-free: it returns the error sample to log, the shell
 writes it.
 
-Memory is bounded whatever the run's length: a bit per sample index and stream (duplicates), and a pairing
-buffer -- the truth samples and twin outputs not scored yet, at most ``pair_window`` samples behind the newest.
+Every message is checked first (:meth:`EvaluatorNode.check`): the run's physical limits, and per stream a window
+of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once; a stream
+silent for RESUME_SILENCE_S -- a restarted twin or proxy -- may resume up to W beyond the stream it follows).
+
+Memory is bounded whatever the run's length: those windows, and a pairing buffer -- the truth samples and twin
+outputs not scored yet, at most ``pair_window`` samples behind the newest.
 A sample neither partner of which can still come (its stream has moved ``reorder`` samples past it without it,
 or the other stream ``pair_window`` samples) is given up (counted, never scored); one arriving after its index
 was scored or given up is refused, so the log holds exactly what was scored and ``twinsync report`` gives the
