@@ -356,6 +356,7 @@ class DoneBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The body of the evaluator's ``control/done``: the log it wrote."""
 
     log: _doc(_Text, "the run log's path") = ""
+    messages: _doc(Annotated[int, Meta(ge=0)] | None, "messages a counting sink took in (bench/replay_sink.py)") = None
 
 
 CONTROL_BODIES: dict[str, type] = {"start": StartBody, "end": EndBody, "done": DoneBody}
