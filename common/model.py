@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 MODEL_FORMAT = "twinsync-model/1"
+MAX_COEFFICIENT = 1e3  # |a|, |b|, |c|, |u0| and the noise variance of a real fit are far below this (a ~ (-2, 1))
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,13 @@ class IdentifiedModel:
         vals = [m.Ts, *m.a, *m.b, *m.c, m.noise_var, m.u0]
         if not all(math.isfinite(v) for v in vals) or m.Ts <= 0:
             raise ValueError("model has non-finite coefficients or Ts <= 0")
+        absurd = [f"{name}={v:g}" for name, v in (("a", max(map(abs, m.a))), ("b", max(map(abs, m.b))),
+                                                    ("c", max(map(abs, m.c))), ("u0", abs(m.u0)))
+                  if v > MAX_COEFFICIENT]
+        if absurd or not 0 <= m.noise_var <= MAX_COEFFICIENT or m.Ts >= 3600:
+            raise ValueError(f"model coefficients no ball-and-beam identification gives ({', '.join(absurd) or ''}"
+                             f"{'' if 0 <= m.noise_var <= MAX_COEFFICIENT else f' noise_var={m.noise_var:g}'}"
+                             f"{' Ts >= 3600 s' if m.Ts >= 3600 else ''}; each at most {MAX_COEFFICIENT:g})")
         return m
 
     @classmethod

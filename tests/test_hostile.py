@@ -355,3 +355,16 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     r = twinsync("report", str(log), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["rejected"] == rejected  # the log holds the counts the summary gives
+
+
+@pytest.mark.parametrize("field, value", [("b", [1e300, 1e300]), ("a", [-2e5, 1.0]), ("noise_var", 1e300),
+                                          ("u0", 1e9)])
+def test_a_model_file_with_absurd_coefficients_is_refused(model_seed0, field, value):
+    """A model file is input too: coefficients no ball-and-beam fit gives are refused at load, naming them."""
+    from twinsync.model import IdentifiedModel
+
+    d = json.loads(model_seed0.to_json())
+    assert IdentifiedModel.from_dict(d) == model_seed0
+    d[field] = value
+    with pytest.raises(ValueError, match=field):
+        IdentifiedModel.from_dict(d)
