@@ -225,6 +225,12 @@ class _Period:
     sum_sq: float = 0.0
 
 
+# samples a link change may come after the twin's output passed its first sample: the proxy's messages reach the
+# evaluator on their own connection, which in lockstep can lag the twin's by what the socket buffers hold (a
+# change 1,024 samples late was seen under load); 8,192 pending (k, e) pairs are well under a megabyte
+LINK_CHANGE_LAG = 8192
+
+
 class LinkPeriods:
     """:func:`twinsync.run_log.link_periods` one sample at a time: per profile span (from its first sample k0),
     the samples scored in it and running sums of |e| and e^2. A sample is counted into its span ``delay`` samples
@@ -232,7 +238,7 @@ class LinkPeriods:
     the twin's output has passed -- (:meth:`accepts`); a later change for the same k0 replaces the earlier one.
     State: one span per change and ``delay`` samples, nothing that grows with the run."""
 
-    def __init__(self, Ts: float, delay: int = 1024) -> None:
+    def __init__(self, Ts: float, delay: int = LINK_CHANGE_LAG) -> None:
         self.Ts, self.delay = Ts, delay
         self._starts: list[int] = []
         self._spans: list[_Period] = []
