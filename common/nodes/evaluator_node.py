@@ -240,10 +240,12 @@ class EvaluatorNode:
                                           "scored", k)
             if self.net_changes >= MAX_NET_CHANGES:
                 return Refusal("bad-profile", f"more than {MAX_NET_CHANGES} link changes", k)
-            uplink = self._windows[UplinkSample]
-            if k > uplink.newest + 1 + lim.window:  # a change applies from the proxy's next uplink sample
-                return Refusal("future", f"a link change from k={k}, beyond the uplink's window (newest "
-                                         f"{uplink.newest}, W {lim.window})", k)
+            # a change applies from the proxy's next uplink sample; what this evaluator has of the plant's streams
+            # may lag the proxy (its own connection), by at most the pairing buffer
+            newest = max(self._windows[UplinkSample].newest, self._windows[TruthSample].newest)
+            if k > newest + 1 + self.pair_window:
+                return Refusal("future", f"a link change from k={k}, beyond the uplink's reach (newest {newest}, "
+                                         f"at most {self.pair_window} ahead)", k)
             return lim.values(k, msg.t)
         return None
 
