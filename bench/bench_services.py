@@ -22,6 +22,7 @@ import bisect
 import contextlib
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -29,12 +30,13 @@ import tempfile
 import threading
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 
-from twinsync.config import RunConfig
+from twinsync.config import RunConfig, load_config
 from twinsync.experiment import identify, run_twin
 from twinsync.local_loop import LocalLoop, simulate
 from twinsync.mcap_log import read_log
@@ -44,6 +46,9 @@ from twinsync.services.launcher import Launcher, service_commands, write_config
 from twinsync.twins import resolve
 from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
+#: the run configuration of a real-time rate that the defaults do not suit (Hz -> file under the project root)
+RATE_CONFIGS = {1000: "configs/realtime-1khz.toml"}
+ROOT = Path(__file__).resolve().parent.parent
 PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
 
@@ -54,11 +59,12 @@ progress = progress_for("bench_services")
 # -- distributed runs -----------------------------------------------------------------------------------------
 
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
-                    verbose: bool, timeout_s: float, Ts: float = 0.01) -> dict:
+                    verbose: bool, timeout_s: float, Ts: float = 0.01, env: dict[str, str] | None = None,
+                    base: RunConfig | None = None) -> dict:
     """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz.mcap"
-    cfg = RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(
+    cfg = replace(base or RunConfig(), seed=seed, clock=clock, namespace=namespace).with_overrides(
         {"twin.arch": arch, "scenario.duration_s": duration, "plant.Ts": Ts})
     commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
                                 evaluator_json=True)
@@ -67,7 +73,7 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
         t0 = time.perf_counter()
         try:
             for name, argv in commands.items():
-                launcher.start(name, argv)
+                launcher.start(name, argv, env)
             codes = launcher.wait(timeout_s)
         except BaseException:
             launcher.stop()
@@ -163,6 +169,43 @@ def realtime_latencies(log, delay_s: float, Ts: float) -> dict:
             "packets_late_for_their_tick": missed_tick, "twin_tick_phase_ms": 0.5 * Ts * 1e3}
 
 
+def stage_summary(folder: Path, delay_s: float) -> dict:
+    """Where a packet's time goes (ms, median/p99 over packets), from the services' stage traces
+    (twinsync.stage_trace): plant put -> proxy callback -> its main thread -> due -> wake -> put -> evaluator
+    callback -> its main thread; and the twin's tick wake-up lateness."""
+    from twinsync.stage_trace import read_traces
+
+    tr = read_traces(folder)
+    ev = {r["k"]: r for r in tr.get("evaluator", [])}
+    delay_ns = round(delay_s * 1e9)
+    spans: dict[str, list[float]] = {}
+
+    def add(name: str, a: int | None, b: int | None, minus: int = 0) -> None:
+        if a is not None and b is not None:
+            spans.setdefault(name, []).append((b - a - minus) / 1e6)
+
+    seen: set[int] = set()
+    for r in tr.get("proxy", []):
+        if r["k"] in seen:  # a duplicate's second copy
+            continue
+        seen.add(r["k"])
+        add("1 uplink hop: plant put -> proxy callback", r["sent"], r["cb"])
+        add("2 proxy queue hop: callback -> main thread", r["cb"], r["pickup"])
+        add("3 hold beyond the delay: due - plant put - delay", r["sent"], r["due"], delay_ns)
+        add("4 release wake-up: wake - due", r["due"], r["wake"])
+        add("5 wake -> cloud put", r["wake"], r["put"])
+        add("6 cloud put (Zenoh put call)", r["put"], r["put_done"])
+        e = ev.get(r["k"])
+        if e is not None:
+            add("7 cloud hop: proxy put -> evaluator callback", r["put"], e["cb"])
+            add("8 evaluator queue hop: callback -> main thread", e["cb"], e["pickup"])
+            add("= plant put -> evaluator callback - delay", r["sent"], e["cb"], delay_ns)
+    for r in tr.get("twin", []):
+        add("twin tick wake-up: wake - due", r["due"], r["wake"])
+        add("twin tick: wake -> output put", r["wake"], r["done"])
+    return {name: percentiles(v) for name, v in sorted(spans.items())}
+
+
 def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
     from twinsync.model_cache import cached_model
 
@@ -170,18 +213,27 @@ def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
     duration = args.realtime_duration
     Ts = 1.0 / rate_hz
     progress(f"realtime at {rate_hz:g} Hz: the model for Ts {Ts * 1e3:g} ms (cached after the first time) ...")
-    model, _, _ = cached_model(RunConfig().with_overrides({"plant.Ts": Ts}))
+    base = load_config(ROOT / RATE_CONFIGS[round(rate_hz)]) if round(rate_hz) in RATE_CONFIGS else RunConfig()
+    model, _, _ = cached_model(base.with_overrides({"plant.Ts": Ts}))
     model_path = tmp / f"model-{rate_hz:g}hz.json"
     model.save(model_path)
     progress(f"realtime: {duration:g} s at {rate_hz:g} Hz over Zenoh (4 processes), arch {arch} ...")
+    trace_dir = tmp / f"trace-{rate_hz:g}hz"
+    env = {"TWINSYNC_TRACE": str(trace_dir)} if args.trace else None
     run = run_distributed(tmp, model_path, arch=arch, clock="realtime", duration=duration, seed=0,
-                          verbose=args.verbose, timeout_s=duration + 90, Ts=Ts)
+                          verbose=args.verbose, timeout_s=duration + 90, Ts=Ts, env=env, base=base)
     if not run["ok"]:
         raise SystemExit(f"bench_services: realtime run failed, exit codes {run['codes']}")
     log = read_log(run["log"])
     run_cfg = RunMeta.from_record(log.metadata.get("run", {})).config
     delay_s, Ts = run_cfg.network.delay_s, run_cfg.plant.Ts
     lat = realtime_latencies(log, delay_s, Ts)
+    summary = json.loads(log.metadata.get("summary", {}).get("json", "{}"))
+    lat["lateness"] = summary.get("lateness")  # the evaluator's, per node: late ticks (> half a period late)
+    lat["late_tick_fraction"] = {name: v["late_fraction"] for name, v in (summary.get("lateness") or {}).items()}
+    lat["config"] = RATE_CONFIGS.get(round(rate_hz), "defaults")
+    if args.trace:
+        lat["stages_ms"] = stage_summary(trace_dir, delay_s)
     progress(f"realtime done: wall {run['wall_s']:.2f} s")
     return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "rate_hz": rate_hz,
             "wall_s": run["wall_s"], **lat}
@@ -308,9 +360,37 @@ def print_report(res: dict) -> None:
                   f"{rt['delivered']} packets delivered, {rt['lost']} lost, wall {rt['wall_s']:.1f} s; twin path "
                   f"includes the twin's tick phase (ticks at t0 + (k + 1/2) Ts, ~{rt['twin_tick_phase_ms']:g} ms "
                   f"by design); {rt['packets_late_for_their_tick']} packets missed their intended twin tick")
+    for rt in rts:
+        for name, v in (rt.get("lateness") or {}).items():
+            print(f"{rt['rate_hz']:g} Hz: {name} late ticks {v['late_ticks']} of {v['ticks']} "
+                  f"({v['late_fraction']:.3%}; late = more than {v['tolerance_ms']:g} ms after due), lateness median "
+                  f"{_ms(v['median_ms'])} p99 {_ms(v['p99_ms'])} max {_ms(v['max_ms'])} ms")
+    for rt in rts:
+        if rt.get("stages_ms"):
+            print(f"\nstages at {rt['rate_hz']:g} Hz (--trace), ms")
+            rows = [("stage", "n", "median", "p99", "max")]
+            rows += [(name, str(s["n"]), _ms(s["median"]), _ms(s["p99"]), _ms(s["max"]))
+                     for name, s in rt["stages_ms"].items()]
+            print(table(rows))
     h = res["host"]
     print(f"host: {h['cpus']} CPUs, load {h['loadavg_1m']:.2f} at the end, Python {h['python']}; a shared, "
           "virtualised host (steal up to ~36 % seen): absolute figures are noisy, compare within one run")
+
+
+def headline(res: dict) -> dict:
+    """The figures issue 10 asks for, side by side: proxy-added latency (ms) at 100 Hz and 1 kHz, the raw Zenoh
+    one way (ms) measured in the same run, and each process's late-tick fraction at 1 kHz."""
+    rt = {round(r["rate_hz"]): r for r in res.get("realtime") or []}
+    pp = res.get("ping_pong_before")
+
+    def lat(rate: int) -> dict | None:
+        s = rt.get(rate, {}).get("proxy_path_ms")
+        return None if not s or s["median"] is None else {"median": s["median"], "p99": s["p99"]}
+
+    return {"proxy_added_latency_ms": lat(100), "proxy_added_latency_ms_1khz": lat(1000),
+            "raw_zenoh_one_way_ms": None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
+                                                         "p99": pp["one_way_us"]["p99"] / 1e3},
+            "late_tick_fraction_1khz": rt.get(1000, {}).get("late_tick_fraction")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -318,12 +398,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arch", default="kalman", help="twin architecture for both runs (default kalman)")
     p.add_argument("--lockstep-duration", type=float, default=50.0, help="lockstep scenario length, s (default 50)")
     p.add_argument("--realtime-duration", type=float, default=10.0, help="realtime run length, s (default 10)")
-    p.add_argument("--rates", default="100", help="realtime sample rates, Hz, comma-separated (default 100; at 1 kHz "
-                                                  "the default local controller cannot be identified: the proxy's "
-                                                  "1 kHz figure is bench/proxy_fidelity.py's)")
+    p.add_argument("--rates", default="100,1000", help="realtime sample rates, Hz, comma-separated (default 100,1000;"
+                                                       " 1 kHz runs configs/realtime-1khz.toml, its model identified "
+                                                       "at 1 kHz: the defaults' process noise throws the ball off the "
+                                                       "beam there)")
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")
+    p.add_argument("--trace", action="store_true", help="realtime: the services stamp each stage of a packet "
+                                                        "($TWINSYNC_TRACE); print where the latency goes")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     p.add_argument("--verbose", action="store_true", help="relay all service output to stderr")
     p.add_argument("--keep", action="store_true", help="keep the temporary directory with the logs")
@@ -354,9 +437,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.keep:
             progress(f"logs kept in {tmp}")
         else:
-            for f in tmp.iterdir():
-                f.unlink()
-            tmp.rmdir()
+            shutil.rmtree(tmp, ignore_errors=True)
+    res.update(headline(res))
     res["host"] = host()
     if args.json:
         print(json.dumps(res, indent=2))

@@ -47,6 +47,7 @@ from twinsync.services.runtime import (
 from twinsync.table import format_table
 from twinsync.wire import (
     MESSAGE_TYPES,
+    CloudFrame,
     Control,
     LinkEvent,
     Rejection,
@@ -119,6 +120,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
     with log:
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
+        sh.realtime_settled()
         print(f"evaluator: logging to {path}", flush=True)
         tally = EvaluatorNode.of_run(cfg)
         Ts = cfg.plant.Ts
@@ -141,10 +143,12 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             tally.record(msg, time.monotonic())
 
         sh.on_rejection = log_rejection
+        trace = sh.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
         next_line = time.monotonic() + 1.0
         while True:
             from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
             item = retained.pop(0) if retained else get(inbox, 0.1)
+            pickup = time.time_ns() if trace is not None else 0
             now = time.monotonic()
             if item is not None:
                 key, payload, arrival_ns = item
@@ -156,6 +160,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 if mtype is None:
                     sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
                 elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
+                    if trace is not None and isinstance(msg, CloudFrame) and msg.packets:
+                        trace.add(msg.packets[0].k, arrival_ns, pickup)
                     why = tally.check(msg, now)
                     if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
                         why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")

@@ -20,7 +20,14 @@ import time
 
 from twinsync.local_loop import LocalLoop
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import INCOMPLETE_EXIT, ServiceParser, Shell, add_common_arguments, run_service
+from twinsync.services.runtime import (
+    INCOMPLETE_EXIT,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    run_service,
+    sleep_until,
+)
 from twinsync.wire import Control, TruthSample, UplinkSample, encode
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
@@ -53,6 +60,7 @@ def body(sh: Shell) -> int:
     evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"proxy", "twin", "evaluator"})
+    sh.realtime_settled()
     realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
@@ -62,9 +70,7 @@ def body(sh: Shell) -> int:
     plant = sh.keys.plant
     for k in range(n):
         if realtime:
-            wait = t0_ns + round(k * Ts * 1e9) - time.time_ns()
-            if wait > 0:
-                time.sleep(wait / 1e9)
+            sleep_until(t0_ns + round(k * Ts * 1e9))
         s = loop.step()
         now = time.time_ns()
         sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))

@@ -5,7 +5,8 @@ fate (loss marks and cause, delay, arrival, copies, corruption) on the link key.
 
 The hold-and-deliver logic is :class:`twinsync.nodes.ProxyNode` on a clock: lockstep, the delay counts in
 samples and one cloud frame per tick carries the packets due at that tick; realtime, each packet is held for
-its delay in wall time, then published alone (tick = null).
+its delay in wall time from the plant's send time (the transport to the proxy is part of the delay), then published
+alone (tick = null), at its due time: the main loop blocks until just before it, then polls the clock.
 
 Run-time control: the proxy serves its link on the queryable ``<namespace>/<plant>/net``. A query without a
 payload gets the current profile as JSON (``{"k", "label", "profile", "changes"}``); a query whose payload is
@@ -35,6 +36,7 @@ from twinsync.services.runtime import (
     Shell,
     add_common_arguments,
     get,
+    get_until,
     peer_gone,
     run_service,
 )
@@ -109,9 +111,12 @@ def body(sh: Shell) -> int:
     evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"twin", "evaluator"})
+    sh.realtime_settled()
     plant = sh.keys.plant
     print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
+    trace = sh.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
+    seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
     started = late_start = False
     run_n = 0  # the run's samples (from the start)
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
@@ -137,16 +142,17 @@ def body(sh: Shell) -> int:
                         print(f"proxy: joined the run under way at sample {k_now}", flush=True)
             elif msg.kind == "done":
                 return 0
-        timeout = 0.1
-        if realtime and (due := node.next_due()) is not None:
-            timeout = max(0.0, min(timeout, (due - time.time_ns()) / 1e9))
-        item = get(uplink, timeout)
+        item = get_until(uplink, node.next_due()) if realtime else get(uplink, 0.1)  # realtime: by the next due
+        pickup = time.time_ns() if trace is not None else 0
         control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
         if item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
             if late_start and not realtime and node.newest < 0 < s.k < run_n:  # never beyond the run
                 node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
                 print(f"proxy: joined the run under way at sample {s.k}", flush=True)
-            sent = node.on_uplink(s, item[2] if realtime else s.k)
+            # realtime: the link's delay counts from the plant's send time (the transport to here is part of it)
+            sent = node.on_uplink(s, item[2], s.sent_ns) if realtime else node.on_uplink(s, s.k)
+            if trace is not None:
+                seen[s.k] = (s.sent_ns, item[2], pickup)
             if isinstance(sent, Rejected):
                 sh.count_bad(item[0], sent.reason)
             else:
@@ -157,9 +163,13 @@ def body(sh: Shell) -> int:
                     sh.publish(sh.keys.cloud, CloudFrame(plant, s.k, tuple(
                         Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc) for h in node.release(s.k))))
         if realtime:
-            for h in node.release(time.time_ns()):
+            wake = time.time_ns()
+            for h in node.release(wake):
+                put = time.time_ns() if trace is not None else 0
                 sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,
                                                                              h.crc),)))
+                if trace is not None:
+                    trace.add(h.k, *seen.get(h.k, (None, None, None)), h.due, wake, put, time.time_ns())
 
 
 def main(argv: list[str] | None = None) -> int:

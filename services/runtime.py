@@ -10,6 +10,7 @@ drops. The main thread consumes with timeouts, so a signal is handled promptly; 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import queue
 import signal
@@ -29,6 +30,7 @@ from twinsync.model import IdentifiedModel
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
+from twinsync.stage_trace import StageTrace, stage_trace
 from twinsync.wire import Control, Keys, Rejection, WireError, control_body, decode, encode
 from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
 
@@ -115,6 +117,9 @@ class PeerWatch:
 
 REALTIME_SWITCH_INTERVAL_S = 1e-4  # s: in real time a Zenoh callback waits at most about this for the GIL (Python's
 # default 5 ms delayed the evaluator's receipt of a packet behind its own MCAP writing by up to that much)
+SPIN_LEAD_NS = 150_000  # ns: real time, a wait for a due time blocks until this long before it, then polls the
+# clock (a timed wait on a lock or a sleep wakes ~0.1 ms late, more on a busy host; the poll: ~1 % of a core at 100 Hz)
+GC_GEN0_REALTIME = 50_000  # real time: allocations between two young collections (Python's default is 700)
 LATE_JOIN_S = 1.0  # s: a start got by the get, sent longer ago than this, means the run is under way (a restart)
 RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start, end) waits for replies
 PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
@@ -147,6 +152,7 @@ class Shell:
     _pubs: dict = field(default_factory=dict)
     _tokens: list = field(default_factory=list)
     _closing: threading.Event = field(default_factory=threading.Event)
+    _traces: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         try:
@@ -342,8 +348,33 @@ class Shell:
         of a flood, that put would block for ever)."""
         self._closing.set()
 
+    def realtime_settled(self) -> None:
+        """Real time, once set up (before the run's loop): what start-up allocated is frozen out of the cyclic
+        collector (``gc.freeze``) and young collections are rarer, so the collector's passes -- a full one over the
+        start-up heap takes milliseconds -- do not make ticks late; reference counting still frees what a tick
+        allocates (its messages hold no cycles). Nothing in lockstep."""
+        if self.cfg.clock != "realtime":
+            return
+        gc.collect()
+        gc.freeze()
+        _, gen1, gen2 = gc.get_threshold()
+        gc.set_threshold(GC_GEN0_REALTIME, gen1, gen2)
+
+    def stage_trace(self, fields: tuple[str, ...]) -> StageTrace | None:
+        """A bench-only trace of this service's real-time stages (:mod:`twinsync.stage_trace`; None unless
+        ``$TWINSYNC_TRACE`` is set), written when the shell closes."""
+        trace = stage_trace(self.name, fields)
+        if trace is not None:
+            self._traces.append(trace)
+        return trace
+
     def close(self) -> None:
         self._closing.set()
+        for trace in self._traces:
+            try:
+                trace.close()
+            except OSError as exc:
+                print(f"{self.name}: warning: cannot write the stage trace ({exc})", file=sys.stderr, flush=True)
         for sub in self._subs:
             try:
                 sub.undeclare()
@@ -422,15 +453,46 @@ def get(q: queue.Queue, timeout: float = 0.1):
 
 def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:
     """The items of a subscriber queue that arrive until ``due_ns`` (Unix ns: a tick's due time), then those
-    already queued: what a real-time tick takes in before it steps."""
+    already queued: what a real-time tick takes in before it steps. It blocks until SPIN_LEAD_NS before the due
+    time, then polls the queue and the clock (yielding the GIL), so it returns at the due time, not a wake-up
+    later."""
     while True:
-        wait = (due_ns - time.time_ns()) / 1e9
-        item = get(q, wait) if wait > 0 else get_nowait(q)
-        if item is None:
-            if wait <= 0:
-                return
-            continue
-        yield item
+        wait_ns = due_ns - time.time_ns()
+        if wait_ns > SPIN_LEAD_NS:
+            item = get(q, (wait_ns - SPIN_LEAD_NS) / 1e9)
+        else:
+            item = get_nowait(q)
+            if item is None:
+                if wait_ns <= 0:
+                    return
+                time.sleep(0)  # lets the subscriber callbacks take the GIL
+                continue
+        if item is not None:
+            yield item
+
+
+def get_until(q: queue.Queue, due_ns: int | None, timeout_s: float = 0.1):
+    """The next item of a subscriber queue, or None at ``due_ns`` (Unix ns; None: after ``timeout_s``), whichever
+    comes first; like :func:`arrivals_until`, it blocks until SPIN_LEAD_NS before the due time, then polls."""
+    if due_ns is None:
+        return get(q, timeout_s)
+    wait_ns = due_ns - time.time_ns()
+    if wait_ns > SPIN_LEAD_NS:
+        item = get(q, min(timeout_s, (wait_ns - SPIN_LEAD_NS) / 1e9))
+        if item is not None or time.time_ns() < due_ns - SPIN_LEAD_NS:
+            return item
+    while (item := get_nowait(q)) is None and time.time_ns() < due_ns:
+        time.sleep(0)
+    return item
+
+
+def sleep_until(due_ns: int) -> None:
+    """Sleep until ``due_ns`` (Unix ns): a sleep to SPIN_LEAD_NS before it, then a poll of the clock."""
+    wait_ns = due_ns - time.time_ns() - SPIN_LEAD_NS
+    if wait_ns > 0:
+        time.sleep(wait_ns / 1e9)
+    while time.time_ns() < due_ns:
+        time.sleep(0)
 
 
 def finish_run(sh: Shell, log, result: dict, path) -> None:

@@ -56,6 +56,7 @@ def body(sh: Shell) -> int:
     evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"evaluator"})
+    sh.realtime_settled()
     plant, Ts = sh.keys.plant, cfg.plant.Ts
     lockstep = cfg.clock == "lockstep"
     window = cfg.twin.window
@@ -67,6 +68,8 @@ def body(sh: Shell) -> int:
     print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
     control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
+
+    trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
 
     def publish(t: TwinTick) -> None:
         nonlocal resync_said
@@ -131,7 +134,10 @@ def body(sh: Shell) -> int:
                     node.receive(frame.packets)
                     for why in node.drain_refusals():
                         sh.count_bad(item[0], why)
-            publish(node.tick(time.time_ns()))
+            wake = time.time_ns()
+            publish(node.tick(wake))
+            if trace is not None:
+                trace.add(node.k - 1, due, wake, time.time_ns())
 
 
 def _report_lateness(node: TwinNode | None) -> None:

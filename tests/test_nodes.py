@@ -173,6 +173,33 @@ def test_realtime_proxy_scales_the_delay_with_the_replay_speed():
     assert sent.held.sent_ns == 111 and sent.held.arrival_ns == sent.due
 
 
+def test_realtime_proxy_counts_the_delay_from_the_plants_send_time_clamped_to_the_arrival():
+    # the delay starts at the plant's send time (origin): the 0.3 ms transport to the proxy is part of it;
+    # never due before the arrival (a transport slower than the delay), never later than the delay from the
+    # arrival (a send time in the future: a skewed clock credits nothing)
+    delay = 40 * MS
+    cases = {  # (sent, arrival) -> due
+        (0, 300_000): delay,
+        (0, 50 * MS): 50 * MS,
+        (10 * MS, 9 * MS): 9 * MS + delay,
+        (-(2**62), 1_000): 1_000,
+    }
+    for (sent_ns, arrival), due in cases.items():
+        node = ProxyNode(Scripted(delay_s=0.04), RealtimeClock(0, Ts))
+        got = node.on_uplink(UplinkSample("p0", 0, 0.0, 0.1, 0.2, sent_ns), arrival, sent_ns)
+        assert (got.due, got.held.arrival_ns, got.held.sent_ns) == (due, due, sent_ns), (sent_ns, arrival)
+    # the fates are the link's, in send order, whatever the origin: only the hold's start moves
+    link = dict(delay_s=0.04, loss=0.3)
+    a = ProxyNode(FixedDelayBernoulli(rng=rng_for(3, "link"), **link), RealtimeClock(0, Ts))
+    b = ProxyNode(FixedDelayBernoulli(rng=rng_for(3, "link"), **link), RealtimeClock(0, Ts))
+    for k in range(200):
+        up = UplinkSample("p0", k, k * Ts, 0.0, 0.0, k * 10 * MS)
+        fa, fb = a.on_uplink(up, k * 10 * MS + 500_000), b.on_uplink(up, k * 10 * MS + 500_000, up.sent_ns)
+        assert fa.fate == fb.fate
+        assert fb.due is None or fb.due == fa.due - 500_000
+    assert a.lost == b.lost > 0
+
+
 def test_duplicate_uplink_does_not_crash_the_proxy_and_draws_no_fate():
     for clock in (LockstepClock(Ts), RealtimeClock(0, Ts)):
         imp = Scripted(delay_s=0.02)

@@ -48,3 +48,38 @@ def test_after_the_first_signal_further_ones_are_ignored(interrupts):
             for _ in range(1000):
                 pass
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+
+
+def test_the_precise_waits_end_at_the_due_time_not_before_and_take_what_arrives():
+    import queue
+    import threading
+    import time
+
+    from twinsync.services.runtime import SPIN_LEAD_NS, arrivals_until, get_until, sleep_until
+
+    q: queue.Queue = queue.Queue()
+    for lead in (3 * SPIN_LEAD_NS, SPIN_LEAD_NS // 2, -1):  # a blocking wait then the poll; the poll alone; past
+        due = time.time_ns() + lead
+        assert get_until(q, due) is None and time.time_ns() >= due
+        due = time.time_ns() + lead
+        sleep_until(due)
+        assert time.time_ns() >= due
+    assert get_until(q, None, 0.001) is None
+    # what is queued, and what arrives before the due time, is taken; the wait ends at the due time
+    q.put("queued")
+    due = time.time_ns() + 20 * SPIN_LEAD_NS
+    threading.Timer(0.001, q.put, args=("arrived",)).start()
+    assert list(arrivals_until(q, due)) == ["queued", "arrived"] and time.time_ns() >= due
+    q.put("next")
+    assert get_until(q, time.time_ns() + 10**9) == "next"
+
+
+def test_the_stage_trace_is_off_unless_asked_for_and_round_trips(tmp_path):
+    from twinsync.stage_trace import TRACE_ENV, read_traces, stage_trace
+
+    assert stage_trace("proxy", ("k", "cb"), env={}) is None
+    trace = stage_trace("proxy", ("k", "cb"), env={TRACE_ENV: str(tmp_path / "t")})
+    trace.add(0, 10)
+    trace.add(1, None)
+    trace.close()
+    assert read_traces(tmp_path / "t") == {"proxy": [{"k": 0, "cb": 10}, {"k": 1, "cb": None}]}

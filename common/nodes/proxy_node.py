@@ -1,10 +1,11 @@
 """The proxy's core: applies a link's fates on a clock. Transport-free; the proxy service and the in-process
 experiment move packets in and out of it.
 
-``on_uplink(pkt, now)`` draws the packet's fate from the link (one ``send`` per accepted packet, in send order:
-:class:`twinsync.netem.NetemLink`, or an impairment with one fate per packet) and holds each copy that is
-delivered (a duplicate is two) until ``clock.after(now, delay)``; ``release(now)`` pops everything due at or
-before ``now`` in (due, k) order. Every copy carries the CRC-32 of the sample as it was sent
+``on_uplink(pkt, now, origin)`` draws the packet's fate from the link (one ``send`` per accepted packet, in send
+order: :class:`twinsync.netem.NetemLink`, or an impairment with one fate per packet) and holds each copy that is
+delivered (a duplicate is two) until ``clock.after(now, delay)`` -- realtime, from ``origin``, the plant's send
+time, so the transport to the proxy counts in the delay (:meth:`ProxyNode.on_uplink`); ``release(now)`` pops
+everything due at or before ``now`` in (due, k) order. Every copy carries the CRC-32 of the sample as it was sent
 (:func:`twinsync.netem.sample_crc`); a copy the link corrupts has one payload bit flipped, so the receiver's
 check of the CRC finds it. Lockstep (``now`` = the sample's tick): at tick k the shell sends packet k, then
 releases what is due at <= k as the one cloud frame of tick k (possibly empty) -- exactly what
@@ -96,9 +97,16 @@ class ProxyNode:
         self.delivered = 0  # released so far
         self.duplicates = 0  # refused: sample index seen before
 
-    def on_uplink(self, pkt: Sample, now: int) -> Sent | Rejected:
-        """Decide one uplink packet's fate at ``now`` (clock units) and hold it if delivered. ``pkt`` may carry
-        ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the link event."""
+    def on_uplink(self, pkt: Sample, now: int, origin: int | None = None) -> Sent | Rejected:
+        """Decide one uplink packet's fate at ``now`` (clock units: when it reached the proxy) and hold it if
+        delivered. ``pkt`` may carry ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the
+        link event.
+
+        ``origin`` (realtime: the plant's send time, ns) is where the link's delay starts, as on a network: a copy
+        is due at ``clock.after(origin, delay)``, so the transport to the proxy is part of the delay, not added to
+        it -- clamped to [``now``, ``clock.after(now, delay)``]: never due before it arrived (a transport slower
+        than the delay: released at once), never later than the delay from its arrival (a send time in the
+        future: a clock skew credits nothing). None: the delay starts at ``now`` (lockstep)."""
         k = pkt.k
         # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
         why = self._uplink.problem(k) or self.limits.values(k, pkt.t, pkt.u, pkt.y)
@@ -117,6 +125,8 @@ class ProxyNode:
         copies = []
         for d in deliveries:
             due = self.clock.after(now, d.delay_s)
+            if origin is not None:
+                due = max(now, min(due, self.clock.after(origin, d.delay_s)))
             u, y = corrupt_values(pkt.u, pkt.y, d.corrupt_bit) if d.corrupt else (pkt.u, pkt.y)
             held = Held(k, pkt.t, u, y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns), crc)
             heapq.heappush(self._heap, (due, k, next(self._seq), held))
