@@ -20,14 +20,7 @@ import time
 
 from twinsync.local_loop import LocalLoop
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import (
-    INCOMPLETE_EXIT,
-    ServiceParser,
-    Shell,
-    add_common_arguments,
-    run_service,
-    sleep_until,
-)
+from twinsync.services.runtime import INCOMPLETE_EXIT, ServiceParser, Shell, add_common_arguments, run_service
 from twinsync.wire import Control, TruthSample, UplinkSample, encode
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
@@ -70,7 +63,9 @@ def body(sh: Shell) -> int:
     plant = sh.keys.plant
     for k in range(n):
         if realtime:
-            sleep_until(t0_ns + round(k * Ts * 1e9))
+            wait = t0_ns + round(k * Ts * 1e9) - time.time_ns()
+            if wait > 0:
+                time.sleep(wait / 1e9)
         s = loop.step()
         now = time.time_ns()
         sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))

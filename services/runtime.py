@@ -117,8 +117,9 @@ class PeerWatch:
 
 REALTIME_SWITCH_INTERVAL_S = 1e-4  # s: in real time a Zenoh callback waits at most about this for the GIL (Python's
 # default 5 ms delayed the evaluator's receipt of a packet behind its own MCAP writing by up to that much)
-SPIN_LEAD_NS = 150_000  # ns: real time, a wait for a due time blocks until this long before it, then polls the
-# clock (a timed wait on a lock or a sleep wakes ~0.1 ms late, more on a busy host; the poll: ~1 % of a core at 100 Hz)
+SPIN_LEAD_NS = 100_000  # ns: real time, the proxy's wait for a packet's due time blocks until this long before it,
+# then polls the clock (a timed wait on a lock wakes ~0.1 ms late, more on a busy host). Only the proxy: its release
+# time is the link's arrival time; the plant and the twin have half a period of tolerance and sleep
 GC_GEN0_REALTIME = 50_000  # real time: allocations between two young collections (Python's default is 700)
 LATE_JOIN_S = 1.0  # s: a start got by the get, sent longer ago than this, means the run is under way (a restart)
 RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start, end) waits for replies
@@ -453,27 +454,21 @@ def get(q: queue.Queue, timeout: float = 0.1):
 
 def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:
     """The items of a subscriber queue that arrive until ``due_ns`` (Unix ns: a tick's due time), then those
-    already queued: what a real-time tick takes in before it steps. It blocks until SPIN_LEAD_NS before the due
-    time, then polls the queue and the clock (yielding the GIL), so it returns at the due time, not a wake-up
-    later."""
+    already queued: what a real-time tick takes in before it steps."""
     while True:
-        wait_ns = due_ns - time.time_ns()
-        if wait_ns > SPIN_LEAD_NS:
-            item = get(q, (wait_ns - SPIN_LEAD_NS) / 1e9)
-        else:
-            item = get_nowait(q)
-            if item is None:
-                if wait_ns <= 0:
-                    return
-                time.sleep(0)  # lets the subscriber callbacks take the GIL
-                continue
-        if item is not None:
-            yield item
+        wait = (due_ns - time.time_ns()) / 1e9
+        item = get(q, wait) if wait > 0 else get_nowait(q)
+        if item is None:
+            if wait <= 0:
+                return
+            continue
+        yield item
 
 
 def get_until(q: queue.Queue, due_ns: int | None, timeout_s: float = 0.1):
     """The next item of a subscriber queue, or None at ``due_ns`` (Unix ns; None: after ``timeout_s``), whichever
-    comes first; like :func:`arrivals_until`, it blocks until SPIN_LEAD_NS before the due time, then polls."""
+    comes first. It blocks until SPIN_LEAD_NS before the due time, then polls the queue and the clock (yielding
+    the GIL), so it returns at the due time, not a wake-up later (the proxy's release of a held packet)."""
     if due_ns is None:
         return get(q, timeout_s)
     wait_ns = due_ns - time.time_ns()
@@ -482,17 +477,8 @@ def get_until(q: queue.Queue, due_ns: int | None, timeout_s: float = 0.1):
         if item is not None or time.time_ns() < due_ns - SPIN_LEAD_NS:
             return item
     while (item := get_nowait(q)) is None and time.time_ns() < due_ns:
-        time.sleep(0)
+        time.sleep(0)  # lets the subscriber callbacks take the GIL
     return item
-
-
-def sleep_until(due_ns: int) -> None:
-    """Sleep until ``due_ns`` (Unix ns): a sleep to SPIN_LEAD_NS before it, then a poll of the clock."""
-    wait_ns = due_ns - time.time_ns() - SPIN_LEAD_NS
-    if wait_ns > 0:
-        time.sleep(wait_ns / 1e9)
-    while time.time_ns() < due_ns:
-        time.sleep(0)
 
 
 def finish_run(sh: Shell, log, result: dict, path) -> None:

@@ -50,26 +50,24 @@ def test_after_the_first_signal_further_ones_are_ignored(interrupts):
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
 
 
-def test_the_precise_waits_end_at_the_due_time_not_before_and_take_what_arrives():
+def test_the_waits_for_a_due_time_end_at_it_not_before_and_take_what_arrives():
     import queue
-    import threading
     import time
 
-    from twinsync.services.runtime import SPIN_LEAD_NS, arrivals_until, get_until, sleep_until
+    from twinsync.services.runtime import SPIN_LEAD_NS, arrivals_until, get_until
 
     q: queue.Queue = queue.Queue()
     for lead in (3 * SPIN_LEAD_NS, SPIN_LEAD_NS // 2, -1):  # a blocking wait then the poll; the poll alone; past
         due = time.time_ns() + lead
         assert get_until(q, due) is None and time.time_ns() >= due
-        due = time.time_ns() + lead
-        sleep_until(due)
-        assert time.time_ns() >= due
     assert get_until(q, None, 0.001) is None
     # what is queued, and what arrives before the due time, is taken; the wait ends at the due time
     q.put("queued")
-    due = time.time_ns() + 20 * SPIN_LEAD_NS
-    threading.Timer(0.001, q.put, args=("arrived",)).start()
-    assert list(arrivals_until(q, due)) == ["queued", "arrived"] and time.time_ns() >= due
+    due = time.time_ns() + 500 * SPIN_LEAD_NS
+    items = arrivals_until(q, due)
+    assert next(items) == "queued"
+    q.put("arrived")
+    assert list(items) == ["arrived"] and time.time_ns() >= due
     q.put("next")
     assert get_until(q, time.time_ns() + 10**9) == "next"
 
