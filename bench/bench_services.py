@@ -47,7 +47,7 @@ from twinsync.twins import resolve
 from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
 #: the run configuration of a real-time rate that the defaults do not suit (Hz -> file under the project root)
-RATE_CONFIGS = {1000: "configs/realtime-1khz.toml"}
+RATE_CONFIGS = {1000: "bench/realtime-1khz.toml"}
 ROOT = Path(__file__).resolve().parent.parent
 PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
@@ -71,6 +71,7 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
     with contextlib.redirect_stdout(ChildOutput(verbose)):
         launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0 = time.perf_counter()
+        cpu = CpuSampler(launcher.children)
         try:
             for name, argv in commands.items():
                 launcher.start(name, argv, env)
@@ -78,8 +79,37 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
         except BaseException:
             launcher.stop()
             raise
+        finally:
+            cpu_s = cpu.stop()
         wall = time.perf_counter() - t0
-    return {"codes": codes, "wall_s": wall, "log": log, "ok": all(c == 0 for c in codes.values())}
+    return {"codes": codes, "wall_s": wall, "log": log, "ok": all(c == 0 for c in codes.values()), "cpu_s": cpu_s}
+
+
+class CpuSampler:
+    """CPU seconds (user + system, from /proc/<pid>/stat) of each named child process, sampled every
+    ``period_s`` until :meth:`stop`: the last sample before a process exits is its total (within a period)."""
+
+    def __init__(self, children: dict, period_s: float = 0.2) -> None:
+        self.children, self.period_s = children, period_s
+        self.cpu_s: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            for name, child in list(self.children.items()):
+                try:
+                    fields = Path(f"/proc/{child.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                except (OSError, IndexError):
+                    continue
+                self.cpu_s[name] = (int(fields[11]) + int(fields[12])) / self._tick
+
+    def stop(self) -> dict[str, float]:
+        self._stop.set()
+        self._thread.join()
+        return dict(self.cpu_s)
 
 
 def plant_to_evaluator_phase(log) -> dict:
@@ -232,6 +262,7 @@ def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
     lat["lateness"] = summary.get("lateness")  # the evaluator's, per node: late ticks (> half a period late)
     lat["late_tick_fraction"] = {name: v["late_fraction"] for name, v in (summary.get("lateness") or {}).items()}
     lat["config"] = RATE_CONFIGS.get(round(rate_hz), "defaults")
+    lat["cpu_s"] = run["cpu_s"]  # per service, the whole process (start-up, the run, the end)
     if args.trace:
         lat["stages_ms"] = stage_summary(trace_dir, delay_s)
     progress(f"realtime done: wall {run['wall_s']:.2f} s")
@@ -366,6 +397,11 @@ def print_report(res: dict) -> None:
                   f"({v['late_fraction']:.3%}; late = more than {v['tolerance_ms']:g} ms after due), lateness median "
                   f"{_ms(v['median_ms'])} p99 {_ms(v['p99_ms'])} max {_ms(v['max_ms'])} ms")
     for rt in rts:
+        if rt.get("cpu_s"):
+            print(f"{rt['rate_hz']:g} Hz: CPU seconds per process over the whole run ({rt['duration_s']:g} s of "
+                  f"samples, wall {rt['wall_s']:.1f} s): " + ", ".join(f"{name} {v:.2f}" for name, v in
+                                                                     sorted(rt["cpu_s"].items())))
+    for rt in rts:
         if rt.get("stages_ms"):
             print(f"\nstages at {rt['rate_hz']:g} Hz (--trace), ms")
             rows = [("stage", "n", "median", "p99", "max")]
@@ -399,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lockstep-duration", type=float, default=50.0, help="lockstep scenario length, s (default 50)")
     p.add_argument("--realtime-duration", type=float, default=10.0, help="realtime run length, s (default 10)")
     p.add_argument("--rates", default="100,1000", help="realtime sample rates, Hz, comma-separated (default 100,1000;"
-                                                       " 1 kHz runs configs/realtime-1khz.toml, its model identified "
+                                                       " 1 kHz runs bench/realtime-1khz.toml, its model identified "
                                                        "at 1 kHz: the defaults' process noise throws the ball off the "
                                                        "beam there)")
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")

@@ -223,3 +223,13 @@ def test_setpoints_equal_the_setpoint_of_every_sample():
         for Ts in (0.01, 0.003):
             each = np.array([sc.setpoint(k * Ts) for k in range(sc.n_samples(Ts))])
             assert np.array_equal(sc.setpoints(Ts), each) and len(each) == sc.n_samples(Ts)
+
+
+def test_the_1khz_bench_config_keeps_the_identification_experiment_on_the_beam():
+    """bench/realtime-1khz.toml (Ts = 1 ms, the process noise per sample scaled by the rate): the ball stays on
+    the beam through the identification experiment's first 30 s, so a model can be identified at 1 kHz."""
+    cfg = load_config(Path(__file__).parent.parent / "bench" / "realtime-1khz.toml")
+    assert cfg.plant.Ts == 0.001
+    cfg = replace(cfg, scenario=cfg.identify.scenario())
+    y = np.asarray(simulate(LocalLoop.of_run(cfg), 30_000).y)
+    assert np.all((y > -0.1) & (y < 1.1))
