@@ -244,6 +244,8 @@ def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
     Ts = 1.0 / rate_hz
     progress(f"realtime at {rate_hz:g} Hz: the model for Ts {Ts * 1e3:g} ms (cached after the first time) ...")
     base = load_config(ROOT / RATE_CONFIGS[round(rate_hz)]) if round(rate_hz) in RATE_CONFIGS else RunConfig()
+    if args.delay is not None:
+        base = base.with_overrides({"network.delay_s": args.delay})
     model, _, _ = cached_model(base.with_overrides({"plant.Ts": Ts}))
     model_path = tmp / f"model-{rate_hz:g}hz.json"
     model.save(model_path)
@@ -438,6 +440,9 @@ def main(argv: list[str] | None = None) -> int:
                                                        " 1 kHz runs bench/realtime-1khz.toml, its model identified "
                                                        "at 1 kHz: the defaults' process noise throws the ball off the "
                                                        "beam there)")
+    p.add_argument("--delay", type=float, default=None, metavar="S",
+                   help="realtime: the link's delay, s (default the configuration's, 0.04: a whole number of periods, "
+                        "so a packet's release coincides with the plant's next sample)")
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")

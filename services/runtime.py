@@ -118,8 +118,9 @@ class PeerWatch:
 REALTIME_SWITCH_INTERVAL_S = 1e-4  # s: in real time a Zenoh callback waits at most about this for the GIL (Python's
 # default 5 ms delayed the evaluator's receipt of a packet behind its own MCAP writing by up to that much)
 SPIN_LEAD_NS = 100_000  # ns: real time, the proxy's wait for a packet's due time blocks until this long before it,
-# then polls the clock (a timed wait on a lock wakes ~0.1 ms late, more on a busy host). Only the proxy: its release
-# time is the link's arrival time; the plant and the twin have half a period of tolerance and sleep
+# then polls the clock (a timed wait on a lock wakes ~0.1 ms late: measured 90 µs median at load 4; the poll then ends
+# ~1 µs after the due time). Only the proxy: its release time is the link's arrival time; the plant and the twin have
+# half a period of tolerance and sleep
 GC_GEN0_REALTIME = 50_000  # real time: allocations between two young collections (Python's default is 700)
 LATE_JOIN_S = 1.0  # s: a start got by the get, sent longer ago than this, means the run is under way (a restart)
 RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start, end) waits for replies
@@ -467,17 +468,19 @@ def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:
 
 def get_until(q: queue.Queue, due_ns: int | None, timeout_s: float = 0.1):
     """The next item of a subscriber queue, or None at ``due_ns`` (Unix ns; None: after ``timeout_s``), whichever
-    comes first. It blocks until SPIN_LEAD_NS before the due time, then polls the queue and the clock (yielding
-    the GIL), so it returns at the due time, not a wake-up later (the proxy's release of a held packet)."""
+    comes first, at the due time and not a wake-up later: it blocks until SPIN_LEAD_NS before the due time, then
+    polls the queue and the clock (the proxy's release of a held packet)."""
     if due_ns is None:
         return get(q, timeout_s)
-    wait_ns = due_ns - time.time_ns()
-    if wait_ns > SPIN_LEAD_NS:
-        item = get(q, min(timeout_s, (wait_ns - SPIN_LEAD_NS) / 1e9))
+    wait_ns = due_ns - SPIN_LEAD_NS - time.time_ns()
+    if wait_ns > 0:
+        item = get(q, min(timeout_s, wait_ns / 1e9))
         if item is not None or time.time_ns() < due_ns - SPIN_LEAD_NS:
             return item
+    # a busy poll without a system call: time.sleep(0) sleeps ~50 µs (timer slack), sched_yield gives the core away
+    # for a time slice on a busy host; the interpreter still hands the GIL to a callback every switch interval
     while (item := get_nowait(q)) is None and time.time_ns() < due_ns:
-        time.sleep(0)  # lets the subscriber callbacks take the GIL
+        pass
     return item
 
 
