@@ -117,7 +117,7 @@ def body(sh: Shell) -> int:
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
     trace = sh.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
     seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
-    started = late_start = False
+    started = late_start = replay = False
     run_n = 0  # the run's samples (from the start)
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     while True:
@@ -133,6 +133,7 @@ def body(sh: Shell) -> int:
             elif msg.kind == "start" and sh.check_start(c[0], msg.body):
                 started = True
                 run_n = int(msg.body["n"])
+                replay = "replay_of" in msg.body
                 control_q.take(c[1])
                 late_start = control_q.joined_late(c, msg.body)
                 if realtime:
@@ -149,8 +150,9 @@ def body(sh: Shell) -> int:
             if late_start and not realtime and node.newest < 0 < s.k < run_n:  # never beyond the run
                 node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
                 print(f"proxy: joined the run under way at sample {s.k}", flush=True)
-            # realtime: the link's delay counts from the plant's send time (the transport to here is part of it)
-            sent = node.on_uplink(s, item[2], s.sent_ns) if realtime else node.on_uplink(s, s.k)
+            # realtime: the link's delay counts from the plant's send time (the transport to here is part of it),
+            # but not in a replay: its samples carry the recording's send times
+            sent = node.on_uplink(s, item[2], None if replay else s.sent_ns) if realtime else node.on_uplink(s, s.k)
             if trace is not None:
                 seen[s.k] = (s.sent_ns, item[2], pickup)
             if isinstance(sent, Rejected):

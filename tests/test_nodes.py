@@ -173,16 +173,17 @@ def test_realtime_proxy_scales_the_delay_with_the_replay_speed():
     assert sent.held.sent_ns == 111 and sent.held.arrival_ns == sent.due
 
 
-def test_realtime_proxy_counts_the_delay_from_the_plants_send_time_clamped_to_the_arrival():
+def test_realtime_proxy_counts_the_delay_from_the_plants_send_time_never_before_the_arrival():
     # the delay starts at the plant's send time (origin): the 0.3 ms transport to the proxy is part of it;
-    # never due before the arrival (a transport slower than the delay), never later than the delay from the
-    # arrival (a send time in the future: a skewed clock credits nothing)
+    # never due before the arrival (a transport slower than the delay); a send time in the future (a skewed clock)
+    # or over a second old (a recording's, a hostile one) is no transport time: the delay starts at the arrival
     delay = 40 * MS
     cases = {  # (sent, arrival) -> due
         (0, 300_000): delay,
         (0, 50 * MS): 50 * MS,
         (10 * MS, 9 * MS): 9 * MS + delay,
-        (-(2**62), 1_000): 1_000,
+        (0, 1_000 * MS + 1): 1_000 * MS + 1 + delay,
+        (-(2**62), 1_000): 1_000 + delay,
     }
     for (sent_ns, arrival), due in cases.items():
         node = ProxyNode(Scripted(delay_s=0.04), RealtimeClock(0, Ts))

@@ -13,8 +13,8 @@ The per-sample contract (lockstep, and the in-process experiment), at tick k:
 4. the evaluator node scores k once it has both the truth and y'_k (``EvaluatorNode.record``).
 
 Realtime replaces ticks by Unix ns: the proxy holds each packet for its delay in wall time from the plant's send
-time (``RealtimeClock.after``; never released before it arrived, never held longer than the delay from its
-arrival), the twin steps tick k at t0 + (k + 1/2) period with whatever has arrived by then
+time (``RealtimeClock.after``; never released before it arrived; a send time that is no transport time counts
+from the arrival), the twin steps tick k at t0 + (k + 1/2) period with whatever has arrived by then
 (``TwinNode.due``/``tick(now)``) and records how late it ran (:class:`~twinsync.nodes.clock.Lateness`).
 
 Inputs a core refuses (a duplicate uplink k, a cloud frame for a past tick) come back as

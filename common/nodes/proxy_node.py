@@ -30,6 +30,8 @@ from twinsync.limits import Limits, StreamWindow
 from twinsync.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, Rejected
 
+TRANSIT_CREDIT_MAX_S = 1.0  # s: a send time up to this long before the arrival counts as the start of the delay
+
 
 class Sample(Protocol):
     """What the proxy needs of an uplink packet (an impairment Packet, a wire UplinkSample...)."""
@@ -104,9 +106,9 @@ class ProxyNode:
 
         ``origin`` (realtime: the plant's send time, ns) is where the link's delay starts, as on a network: a copy
         is due at ``clock.after(origin, delay)``, so the transport to the proxy is part of the delay, not added to
-        it -- clamped to [``now``, ``clock.after(now, delay)``]: never due before it arrived (a transport slower
-        than the delay: released at once), never later than the delay from its arrival (a send time in the
-        future: a clock skew credits nothing). None: the delay starts at ``now`` (lockstep)."""
+        it -- never before it arrived (a transport slower than the delay: released at once). An origin after
+        ``now`` or more than TRANSIT_CREDIT_MAX_S before it is not a transport time (a skewed clock, a hostile
+        value, a recorded send time) and is ignored, as is None (lockstep): the delay starts at ``now``."""
         k = pkt.k
         # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
         why = self._uplink.problem(k) or self.limits.values(k, pkt.t, pkt.u, pkt.y)
@@ -121,12 +123,14 @@ class ProxyNode:
             self.lost += 1
             return Sent(Fate(True, 0.0), None, None, (), link.last_loss)
         sent_ns = getattr(pkt, "sent_ns", None)
+        if origin is not None and not 0 <= now - origin <= self.clock.after(0, TRANSIT_CREDIT_MAX_S):
+            origin = None
         crc = sample_crc(k, pkt.t, pkt.u, pkt.y)
         copies = []
         for d in deliveries:
             due = self.clock.after(now, d.delay_s)
             if origin is not None:
-                due = max(now, min(due, self.clock.after(origin, d.delay_s)))
+                due = max(now, self.clock.after(origin, d.delay_s))
             u, y = corrupt_values(pkt.u, pkt.y, d.corrupt_bit) if d.corrupt else (pkt.u, pkt.y)
             held = Held(k, pkt.t, u, y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns), crc)
             heapq.heappush(self._heap, (due, k, next(self._seq), held))
