@@ -24,6 +24,9 @@ from twinsync.errors import ConfigError
 
 FLEET_ID = "fleet"  # the key chunk of a fleet's run (its control and data streams)
 MAX_FLEET = 100_000  # plants: more is a typo, not a fleet
+DEFAULT_BUCKETS = 16  # a sharded fleet's shard buckets (twinsync.shard), unless the fleet file or --buckets says
+MAX_BUCKETS = 4096
+MAX_TWINS = 64  # twin processes (workers) a sharded fleet starts with
 _PLANT_KEYS = {"id", "seed", "set"}
 
 
@@ -42,10 +45,21 @@ class Fleet:
 
     base: RunConfig
     plants: tuple[FleetPlant, ...]
+    #: sharded (twinsync.shard): the cloud and twin streams per bucket, ``twins`` worker processes at the start;
+    #: None: one twin process, one cloud stream
+    buckets: int | None = None
+    twins: int = 1
 
     def __post_init__(self) -> None:
         from twinsync.wire import check_id
 
+        for name, v, hi in (("buckets", self.buckets, MAX_BUCKETS), ("twins", self.twins, MAX_TWINS)):
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= hi:
+                raise ConfigError(f"fleet.{name}", f"must be a whole number from 1 to {hi} (got {v!r})")
+        if self.buckets is None and self.twins != 1:
+            raise ConfigError("fleet.twins", "more than one twin process needs a sharded fleet (buckets)")
         n = len(self.plants)
         if not 1 <= n <= MAX_FLEET:
             raise ConfigError("fleet", f"must have 1 to {MAX_FLEET} plants (got {n})")
@@ -99,9 +113,16 @@ class Fleet:
         return replace(self.base, plant_id=FLEET_ID)
 
     def to_dict(self) -> dict[str, Any]:
-        """The fleet file's data (every plant written out): ``{"plants": [{"id", "seed", "set"?}, ...]}``."""
-        return {"plants": [{"id": p.id, "seed": p.seed, **({"set": dict(p.overrides)} if p.overrides else {})}
-                           for p in self.plants]}
+        """The fleet file's data (every plant written out): ``{"plants": [{"id", "seed", "set"?}, ...]}``, and
+        (sharded) ``buckets`` and ``twins``."""
+        shard = {} if self.buckets is None else {"buckets": self.buckets, "twins": self.twins}
+        return {**shard, "plants": [{"id": p.id, "seed": p.seed, **({"set": dict(p.overrides)} if p.overrides else {})}
+                                    for p in self.plants]}
+
+    def sharded(self, buckets: int | None = None, twins: int = 1) -> Fleet:
+        """This fleet sharded over ``twins`` worker processes in ``buckets`` buckets (default: the fleet's own, else
+        :data:`DEFAULT_BUCKETS`)."""
+        return replace(self, buckets=buckets or self.buckets or DEFAULT_BUCKETS, twins=twins)
 
     def to_toml(self) -> str:
         import tomli_w
@@ -123,9 +144,15 @@ def fleet_of_size(base: RunConfig, n: int) -> Fleet:
 
 def fleet_from_dict(base: RunConfig, data: dict[str, Any], source: str = "fleet") -> Fleet:
     """A fleet from a fleet file's data: ``{"n": N}`` or ``{"plants": [...]}`` (module docstring)."""
-    unknown = set(data) - {"n", "plants"}
+    unknown = set(data) - {"n", "plants", "buckets", "twins"}
     if unknown:
-        raise ConfigError(sorted(unknown)[0], f"unknown key in {source} (known here: n, plants)")
+        raise ConfigError(sorted(unknown)[0], f"unknown key in {source} (known here: n, plants, buckets, twins)")
+    shard = {k: data[k] for k in ("buckets", "twins") if k in data}
+    if shard:
+        rest = {k: v for k, v in data.items() if k not in shard}
+        if "buckets" not in shard:
+            shard["buckets"] = DEFAULT_BUCKETS
+        return replace(fleet_from_dict(base, rest, source), **shard)
     if ("n" in data) == ("plants" in data):
         raise ConfigError("", f"{source} needs one of n or plants")
     if "n" in data:

@@ -93,6 +93,26 @@ class FleetTwin(_FleetMessage, tag="fleet_twin"):
     COLUMNS: ClassVar[tuple[str, ...]] = ("y", "latest_k", "health", "sync_est", "alarm")
 
 
+class FleetTwinPart(_FleetMessage, tag="fleet_twin_part"):
+    """A sharded fleet's twin process (worker ``worker``) -> evaluator: the twins of one bucket at tick k, as
+    :class:`FleetTwin` for the bucket's plants (``plant``: fleet indices); on ``<namespace>/fleet/twin/<bucket>``."""
+
+    arch: str
+    worker: str
+    bucket: Annotated[int, Meta(ge=0)]
+    k: _K
+    t: _F
+    sent_ns: int
+    plant: tuple[Annotated[int, Meta(ge=0)], ...]
+    y: FloatCol
+    latest_k: tuple[int, ...]
+    health: tuple[_F | None, ...]
+    sync_est: tuple[_F | None, ...]
+    alarm: tuple[bool, ...]
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+    PART_COLUMNS: ClassVar[tuple[str, ...]] = ("y", "latest_k", "health", "sync_est", "alarm")
+
+
 class FleetError(_FleetMessage, tag="fleet_error"):
     """Evaluator (logged): every plant's synchronization error at sample k, e = r - y' and y - y' (m), and the 2 %
     band (m); NaN-free: a plant without both truth and twin output at k is null."""
@@ -105,21 +125,34 @@ class FleetError(_FleetMessage, tag="fleet_error"):
     COLUMNS: ClassVar[tuple[str, ...]] = ("e_true", "e_measured", "band")
 
 
-FLEET_TYPES: tuple[type, ...] = (FleetUplink, FleetTruth, FleetLink, FleetCloud, FleetTwin, FleetError)
+FLEET_TYPES: tuple[type, ...] = (FleetUplink, FleetTruth, FleetLink, FleetCloud, FleetTwin, FleetTwinPart, FleetError)
 for _c in FLEET_TYPES:
     _c.TYPE = _c.__struct_config__.tag
 STAGES = {FleetUplink: "uplink", FleetTruth: "truth", FleetLink: "link", FleetCloud: "cloud", FleetTwin: "twin"}
 CLASS_OF_STAGE = {s: c for c, s in STAGES.items()}
 TOPICS = {FleetUplink: "/fleet/uplink", FleetTruth: "/fleet/truth", FleetLink: "/fleet/link",
-          FleetCloud: "/fleet/cloud", FleetTwin: "/fleet/twin", FleetError: "/fleet/error"}
+          FleetCloud: "/fleet/cloud", FleetTwin: "/fleet/twin", FleetTwinPart: "/fleet/twin_part",
+          FleetError: "/fleet/error"}
 
 _ENC = msgspec.json.Encoder()
 _DEC = {c: msgspec.json.Decoder(c) for c in FLEET_TYPES}
 
 
-def key(namespace: str, fleet: str, stage: str) -> str:
-    """``<namespace>/<fleet>/<stage>``."""
-    return f"{check_id(namespace, 'namespace')}/{check_id(fleet, 'fleet id')}/{stage}"
+def key(namespace: str, fleet: str, stage: str, bucket: int | None = None) -> str:
+    """``<namespace>/<fleet>/<stage>``, or (a sharded fleet's cloud and twin streams) ``.../<stage>/<bucket>``."""
+    base = f"{check_id(namespace, 'namespace')}/{check_id(fleet, 'fleet id')}/{stage}"
+    return base if bucket is None else f"{base}/{bucket}"
+
+
+def stage_of(suffix: str) -> tuple[type | None, int | None]:
+    """The message class and bucket of a key's suffix after ``<namespace>/<fleet>/`` (None, None: not a stage);
+    ``cloud/<b>`` and ``twin/<b>`` (b a whole number) are a sharded fleet's."""
+    stage, _, rest = suffix.partition("/")
+    if not rest:
+        return CLASS_OF_STAGE.get(stage), None
+    if stage in ("cloud", "twin") and rest.isdigit() and len(rest) < 7:
+        return (FleetCloud if stage == "cloud" else FleetTwinPart), int(rest)
+    return None, None
 
 
 def encode(msg: _FleetMessage) -> bytes:
@@ -138,6 +171,11 @@ def decode(payload: bytes, cls: type, n: int | None = None) -> Any:
                 raise WireError(f"{cls.TYPE} message: column {name} has {len(getattr(msg, name))} entries, not {n}")
     if cls is FleetCloud and (len(msg.plant) != len(msg.packets) or (n is not None and any(i >= n for i in msg.plant))):
         raise WireError("fleet_cloud message: plant indices do not match its packets or the fleet")
+    if cls is FleetTwinPart:
+        m = len(msg.plant)
+        wrong = any(len(getattr(msg, c)) != m for c in cls.PART_COLUMNS)
+        if wrong or (n is not None and any(i >= n for i in msg.plant)):
+            raise WireError("fleet_twin_part message: columns do not match its plants or the fleet")
     return msg
 
 

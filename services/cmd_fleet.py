@@ -36,22 +36,72 @@ def resolve_fleet(cfg: RunConfig, spec: str) -> Fleet:
     return load_fleet(cfg, s)
 
 
+def service_names(fleet: Fleet, joins: int = 0) -> list[str]:
+    """The launcher's names of a fleet's processes: plant, proxy, evaluator and ``twin``, or (sharded) one
+    ``twin-t<j>`` per initial twin process and ``twin-j<j>`` per one that joins later."""
+    from twinsync.services.fleet_shell import initial_workers
+
+    if fleet.buckets is None:
+        return list(FLEET_SERVICES)
+    return ([s for s in FLEET_SERVICES if s != "twin"] + [f"twin-{w}" for w in initial_workers(fleet.twins)]
+            + [f"twin-j{j}" for j in range(joins)])
+
+
 def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
-                   evaluator_json: bool = False, ready_timeout: float | None = None) -> dict[str, list[str]]:
-    """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``."""
+                   evaluator_json: bool = False, ready_timeout: float | None = None,
+                   join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None
+                   ) -> dict[str, list[str]]:
+    """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
+    fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
+    joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes)."""
     from twinsync.services.launcher import mesh_flags
 
-    mesh = mesh if mesh is not None else mesh_flags(list(FLEET_SERVICES))
+    names = service_names(fleet, len(join_after))
+    mesh = mesh if mesh is not None else mesh_flags(names)
     config = Path(folder) / "fleet-run.toml"
     config.write_text(fleet.run.to_toml())
     fleet_file = Path(folder) / "fleet.toml"
     fleet_file.write_text(fleet.to_toml())
     run = ["--config", str(config), "--fleet", str(fleet_file)]
     run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
+    stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
     own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
-           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else [])}
-    return {s: [sys.executable, "-m", f"twinsync.services.{mod}", *own[s], *run, *mesh[s]]
-            for s, mod in FLEET_SERVICES.items()}
+           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall}
+    for name in names:
+        if name.startswith("twin-"):
+            w = name.removeprefix("twin-")
+            own[name] = ["--model", str(model), "--worker", w]
+            if w.startswith("j"):
+                after = join_after[int(w[1:])]
+                own[name] += ["--join"] + ([] if after is None else ["--join-after", str(after)])
+    mod = {**FLEET_SERVICES, **{n: "fleet_twin" for n in names if n.startswith("twin-")}}
+    return {s: [sys.executable, "-m", f"twinsync.services.{mod[s]}", *own[s], *run, *mesh[s]] for s in names}
+
+
+def sharding_problem(fleet: Fleet) -> None:
+    """ConfigError (one line) for a sharded fleet the twin processes cannot run: lockstep, the vectorised core."""
+    from twinsync.batch.online import covered
+    from twinsync.nodes.fleet_proxy_node import vectorisable
+
+    cfgs = fleet.configs()
+    if fleet.base.clock != "lockstep":
+        raise ConfigError("clock", "a sharded fleet (--twins, --buckets) runs in lockstep for now")
+    if not (all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)):
+        raise ConfigError("fleet", "a sharded fleet needs honest kalman twins on fixed-delay, random-loss links "
+                          "with one delay (the vectorised twin core)")
+
+
+def add_shard_arguments(p: argparse.ArgumentParser) -> None:
+    """``twinsync up --fleet``'s sharding flags."""
+    from twinsync.fleet import MAX_BUCKETS, MAX_TWINS
+
+    p.add_argument("--twins", type=int, default=None, metavar="M",
+                   help=f"--fleet: shard the twins over M twin processes (twinsync.shard; lockstep; at most "
+                        f"{MAX_TWINS})")
+    p.add_argument("--buckets", type=int, default=None, metavar="G",
+                   help=f"--fleet: shard buckets (default the fleet file's, else 16; at most {MAX_BUCKETS})")
+    p.add_argument("--join-after", type=ca.non_negative_float, action="append", default=None, metavar="S",
+                   help="--fleet: start one more twin process that joins the run S s after it is up (repeatable)")
 
 
 def default_log(fleet: Fleet) -> Path:
@@ -71,6 +121,10 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
         raise ca.UsageError("--fleet runs on the loopback mesh, without --live (not yet: --deploy secure, --live)")
     try:
         fleet = resolve_fleet(cfg, args.fleet)
+        if args.twins is not None or args.buckets is not None or args.join_after:
+            fleet = fleet.sharded(args.buckets, args.twins or 1)
+        if fleet.buckets is not None:
+            sharding_problem(fleet)
         log = writable_file(log or default_log(fleet), "log")
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
@@ -79,7 +133,8 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, evaluator_json=args.json)
+        commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, evaluator_json=args.json,
+                                  join_after=tuple(args.join_after or ()))
         ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, clock "
                     f"{cfg.clock}, {cfg.summary()}; log {log}")
         out = sys.stderr if args.json else sys.stdout

@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
                    help="a fleet: N plants (ids p0.., seeds seed+i) or a fleet file, in one plant, proxy, twin and "
                         "evaluator process each (twinsync.fleet)")
+    from twinsync.services.cmd_fleet import add_shard_arguments
+
+    add_shard_arguments(p)
 
 
 def default_log(cfg: RunConfig) -> Path:
@@ -94,6 +97,8 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
+        raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is not None:
         from twinsync.services import cmd_fleet
 

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
-from twinsync.fleet_wire import CLASS_OF_STAGE, TOPICS, FleetCloud, FleetError, encode, schema_for
+from twinsync.fleet_wire import TOPICS, FleetCloud, FleetError, FleetTwin, FleetTwinPart, encode, schema_for, stage_of
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.run_log import TOPICS as RUN_TOPICS
@@ -25,6 +25,7 @@ from twinsync.wire import Control
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
 CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
+SHARD_GRACE_S = 1.0  # s without a twin part, every bucket's last tick in, before a sharded run's gaps are gaps
 MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
 
 
@@ -52,9 +53,14 @@ def body(sh: Shell) -> int:
     control_schema = run_schema_for(Control)
     with log:
         sh.announce("evaluator")
-        sh.wait_for({"plant", "proxy", "twin"})
+        sh.wait_for({"plant", "proxy"} | fs.twin_services())
         print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
         tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
+        rows = None
+        if fs.fleet.buckets is not None:
+            from twinsync.shard import TwinRows
+
+            rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
         lockstep = cfg.clock == "lockstep"
         Ts_ns = round(cfg.plant.Ts * 1e9)
         next_line = time.monotonic() + 1.0
@@ -80,7 +86,8 @@ def body(sh: Shell) -> int:
                         take(*e, now)
                     early.clear()
                 return
-            if (cls := CLASS_OF_STAGE.get(suffix)) is None:
+            cls, _ = stage_of(suffix)
+            if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
                 if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
                     sh.count_bad(key, "not a fleet key")
                 return
@@ -89,6 +96,19 @@ def body(sh: Shell) -> int:
                 return
             if (msg := fs.decode((key, payload), cls)) is None:
                 return
+            if cls is FleetTwinPart:  # a sharded fleet's bucket: logged as it came, its tick's row once whole
+                if (why := rows.check(msg)) is not None:
+                    sh.count_bad(key, why)
+                    return
+                with sh.critical():
+                    log.write_json(TOPICS[cls], *SCHEMAS[cls], payload,
+                                   tally.t0_ns + msg.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
+                row = rows.take(msg, now)
+                if row is False:
+                    sh.count_bad(key, f"duplicate twin part of bucket {msg.bucket} at k={msg.k} (from {msg.worker})")
+                if not row:
+                    return
+                msg, cls, payload = row, FleetTwin, encode(row)
             if (why := tally.check(msg)) is not None:
                 sh.count_bad(key, why)
                 return
@@ -109,6 +129,8 @@ def body(sh: Shell) -> int:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)
             complete = tally.complete()
+            if not complete and rows is not None:  # a sharded run: the twins' gaps (a worker gone) recorded
+                complete = tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S)
             if complete or tally.stalled(now, args.stall_timeout):
                 break
         samples = tally.samples()
@@ -124,6 +146,10 @@ def body(sh: Shell) -> int:
                   "plants": per, "log": str(path)}
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
+        if rows is not None:
+            result["shard"], per_plant = rows.summary(fs.fleet.ids)
+            for pid, rec in per_plant.items():
+                per[pid].update(rec)
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
@@ -157,6 +183,13 @@ def _print_table(result: dict) -> None:
               f"{p['packets_lost']} lost", flush=True)
     for name, s in (result.get("lateness") or {}).items():
         print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']} (p99 {s['p99_ms']:.2f} ms)", flush=True)
+    if (sh := result.get("shard")) is not None:
+        print(f"  sharded in {sh['buckets']} buckets over twin processes {', '.join(sh['workers'])}: "
+              f"{sh['missing_bucket_ticks']} bucket ticks not served, {sh['duplicates']} duplicates", flush=True)
+        for b, rec in sh["per_bucket"].items():
+            served = ", ".join(f"{w} {a}..{z}" for w, a, z in rec["served"])
+            print(f"    bucket {b} ({len(rec['plants'])} plants): {served}"
+                  + (f"; gaps {rec['gaps']}" if rec["gaps"] else ""), flush=True)
     print(f"log: {result['log']}", flush=True)
 
 

@@ -34,7 +34,7 @@ def body(sh: Shell) -> int:
     n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
     sh.announce("plant")
-    sh.wait_for({"proxy", "twin", "evaluator"})
+    sh.wait_for({"proxy", "evaluator"} | fs.twin_services())
     realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     sh.publish(sh.keys.control("start"), Control(sh.keys.plant, "start", fs.start_body(t0_ns)))

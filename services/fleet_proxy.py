@@ -98,6 +98,23 @@ class _Vectorised:
         return self.node.next_due()
 
 
+def _publish_cloud(fs: FleetShell, tick: int | None, plant: list[int], packets: list[Delivered],
+                   bucket: list[int] | None) -> None:
+    """The cloud frame, or (a sharded fleet: ``bucket`` the bucket of each fleet index) one per bucket on
+    ``cloud/<b>`` (lockstep: every bucket's, possibly empty; real time: those with packets)."""
+    if bucket is None:
+        fs.publish("cloud", FleetCloud(tick, tuple(plant), tuple(packets)))
+        return
+    per: list[tuple[list[int], list[Delivered]]] = [([], []) for _ in range(fs.fleet.buckets)]
+    for i, p in zip(plant, packets, strict=True):
+        b = per[bucket[i]]
+        b[0].append(i)
+        b[1].append(p)
+    for b, (pl, pk) in enumerate(per):
+        if pl or (tick is not None and b in fs.nonempty_buckets):
+            fs.publish(f"cloud/{b}", FleetCloud(tick, tuple(pl), tuple(pk)))
+
+
 def body(sh: Shell) -> int:
     fs = FleetShell(sh)
     cfg = sh.cfg
@@ -106,11 +123,16 @@ def body(sh: Shell) -> int:
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
     cfgs = fs.fleet.configs()
     links = _Vectorised(cfgs, clock) if vectorisable(cfgs) else _PerPlant(cfgs, clock)
+    bucket = None
+    if fs.fleet.buckets is not None:
+        from twinsync.shard import buckets_of
+
+        bucket = buckets_of(fs.fleet.ids, fs.fleet.buckets)
     uplink = fs.subscribe("uplink")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     sh.announce("proxy")
-    sh.wait_for({"twin", "evaluator"})
+    sh.wait_for({"evaluator"} | fs.twin_services())
     how = "vectorised" if isinstance(links, _Vectorised) else "one proxy core per plant"
     print(f"proxy: fleet of {N} links ({how}), {cfg.network.label()} (each plant its own seed), clock {cfg.clock}",
           flush=True)
@@ -141,13 +163,13 @@ def body(sh: Shell) -> int:
                 fs.publish("link", link)
                 if not realtime:  # exactly one frame per tick, possibly empty
                     plant, packets = links.release(s.k, time.time_ns())
-                    fs.publish("cloud", FleetCloud(s.k, tuple(plant), tuple(packets)))
+                    _publish_cloud(fs, s.k, plant, packets, bucket)
                 else:
                     next_due = links.next_due()
         if realtime and next_due is not None and next_due <= time.time_ns():
             plant, packets = links.release(time.time_ns(), None)
             if packets:
-                fs.publish("cloud", FleetCloud(None, tuple(plant), tuple(packets)))
+                _publish_cloud(fs, None, plant, packets, bucket)
             next_due = links.next_due()
 
 

@@ -57,6 +57,24 @@ class FleetShell:
     def n(self) -> int:
         return self.fleet.n
 
+    @property
+    def nonempty_buckets(self) -> frozenset[int]:
+        """A sharded fleet's buckets with plants (an empty one has no streams)."""
+        from twinsync.shard import bucket_plants
+
+        if self.fleet.buckets is None:
+            return frozenset()
+        if not hasattr(self, "_nonempty"):
+            self._nonempty = frozenset(b for b, p in enumerate(bucket_plants(self.fleet.ids, self.fleet.buckets)) if p)
+        return self._nonempty
+
+    def twin_services(self) -> set[str]:
+        """The liveliness names the run waits for as its twin: ``twin``, or (sharded) every initial worker's
+        ``twin-t<j>``."""
+        if self.fleet.buckets is None:
+            return {"twin"}
+        return {f"twin-{w}" for w in initial_workers(self.fleet.twins)}
+
     def key(self, stage: str) -> str:
         return key(self.sh.cfg.namespace, self.sh.cfg.plant_id, stage)
 
@@ -93,6 +111,11 @@ class FleetShell:
             raise BadInput(f"my fleet differs from the run's (digest {self.fleet.digest()} != {body['fleet']}); "
                            "refusing to take part")
         return True
+
+
+def initial_workers(m: int) -> list[str]:
+    """The worker ids of a sharded fleet's twin processes at the start: ``t0..t{m-1}``."""
+    return [f"t{j}" for j in range(m)]
 
 
 def now_ns() -> int:

@@ -22,6 +22,7 @@ from twinsync.nodes.fleet_proxy_node import vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import (
     PEER_GRACE_S,
+    BadInput,
     Shell,
     arrivals_until,
     get,
@@ -36,6 +37,18 @@ from twinsync.wire import Control
 def parser():
     p = fleet_parser("python -m twinsync.services.fleet_twin", __doc__.split("\n\n")[0])
     p.add_argument("--model", default=None, help="identified model JSON (default: identify for the configuration)")
+    g = p.add_argument_group("a sharded fleet (twinsync.shard; the fleet file's buckets)")
+    g.add_argument("--worker", default=None, metavar="ID",
+                   help="this twin process's worker id (default t0; with --join j<pid>)")
+    g.add_argument("--join", action="store_true",
+                   help="join a run under way: take the buckets this worker wins from their owners (hand-over)")
+    g.add_argument("--join-after", type=float, default=0.0, metavar="S",
+                   help="with --join: wait S s after this process is up before joining (default 0)")
+    g.add_argument("--join-from", type=int, default=0, metavar="K",
+                   help="with --join: take the buckets over from tick K at the earliest (a hand-over at a tick "
+                        "chosen ahead: tests and benchmarks)")
+    g.add_argument("--die-at", type=int, default=None, metavar="K",
+                   help="fault injection (tests, benchmarks): SIGKILL this process after its tick K of a bucket")
     return p
 
 
@@ -92,6 +105,12 @@ def body(sh: Shell) -> int:
     fs = FleetShell(sh)
     cfg = sh.cfg
     model = load_model(sh.args.model, cfg, "twin")
+    if fs.fleet.buckets is not None:
+        from twinsync.services import fleet_shard
+
+        return fleet_shard.body(sh, fs, model)
+    if sh.args.join or sh.args.worker is not None:
+        raise BadInput("--join and --worker are for a sharded fleet (a fleet file with buckets, or --twins)")
     Ts, N = cfg.plant.Ts, fs.n
     lockstep = cfg.clock == "lockstep"
     clock = LockstepClock(Ts) if lockstep else RealtimeClock(0, Ts)

@@ -173,13 +173,15 @@ class FleetTally:
     def end(self, now: float) -> None:
         self.ended_at = now
 
-    def complete(self) -> bool:
+    def complete(self, twin: bool = True) -> bool:
+        """Every stream in (``twin`` False: but the twin output, a sharded run's, whose gaps its caller knows)."""
         n = self.n
         if n is None or self.ended_at is None:
             return False
         t = self.ticks
         cloud = t["cloud"] >= n if self.clock == "lockstep" else self.delivered >= self.not_lost
-        return t["truth"] >= n and t["twin"] >= n and t["uplink"] >= n and t["link"] >= n and cloud
+        return (t["truth"] >= n and (t["twin"] >= n or not twin) and t["uplink"] >= n and t["link"] >= n
+                and cloud)
 
     def stalled(self, now: float, timeout_s: float) -> bool:
         if self.ended_at is not None:

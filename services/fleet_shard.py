@@ -1,0 +1,382 @@
+"""A sharded fleet's twin process (a worker, :mod:`twinsync.shard`): the twins of the buckets it owns, each bucket
+its own vectorised core (:class:`~twinsync.batch.online.OnlineKalmanFleet` over the bucket's plants: the same
+arithmetic per plant as the unsharded fleet twin), fed by ``<namespace>/fleet/cloud/<bucket>`` and publishing one
+:class:`~twinsync.fleet_wire.FleetTwinPart` per bucket and tick on ``.../twin/<bucket>``.
+
+Keys: the worker's liveliness token ``<namespace>/fleet/twins/<worker>`` (the live set every worker assigns buckets
+from), its hand-over queryable ``<namespace>/fleet/shard/<worker>/<bucket>``. A worker started at the run's start
+(``t0..``) serves the buckets it wins among the initial workers; one that joins (``--join``) subscribes to the
+buckets it wins, waits for each one's first frame F, then asks the current owner for the bucket's state: the owner
+answers after its tick K = max(F - 1, what it did) and stops serving the bucket; the newcomer continues from K + 1
+(what it buffered). When a worker's token goes, each survivor takes the buckets it now wins and is not serving:
+afresh, from the first frame it gets (the evaluator records the gap). Lockstep only, for now.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from twinsync.batch.online import OnlineKalmanFleet
+from twinsync.fleet_wire import FleetCloud, FleetTwinPart, decode, stage_of
+from twinsync.health import SyncMonitor
+from twinsync.services.fleet_shell import FleetShell, initial_workers
+from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, get, peer_gone
+from twinsync.shard import bucket_plants, load_state, owner, owners, start_at, state_of
+from twinsync.twins import TwinContext, twin_class
+from twinsync.wire import Control, WireError, check_id
+
+FIRST_FRAME_TIMEOUT_S = 5.0  # s a newcomer waits for a frame of each bucket it wins (none: the run is over)
+HANDOVER_TIMEOUT_S = 10.0  # s a newcomer waits for an owner's state (none: the owner is gone; it starts afresh)
+
+
+@dataclass
+class _Bucket:
+    b: int
+    plants: tuple[int, ...]
+    core: OnlineKalmanFleet
+    sub: object = None
+    next_k: int | None = None  # None: takes the first frame it gets (a fresh start)
+    buffer: list | None = None  # a newcomer's frames while it waits for the state (None: serving)
+    lost_at: float | None = None  # monotonic s the token of its previous worker was lost (a takeover)
+    handover: list = field(default_factory=list)  # pending queries: (query, from_tick)
+
+
+class Worker:
+    """One worker's buckets, live set and hand-overs (module docstring)."""
+
+    def __init__(self, sh: Shell, fs: FleetShell, model, me: str) -> None:
+        from twinsync.twins.noise_model import noise_from_model
+
+        self.sh, self.fs, self.me = sh, fs, me
+        self.G = fs.fleet.buckets
+        self.Ts = sh.cfg.plant.Ts
+        self.n = sh.cfg.n_samples
+        self.cfgs = fs.fleet.configs()
+        self.fit = noise_from_model(model)
+        self.model = model
+        self.plants = bucket_plants(fs.fleet.ids, self.G)
+        self.mine: dict[int, _Bucket] = {}
+        self.cloud: queue.Queue = queue.Queue(maxsize=4096)
+        self.events: queue.Queue = queue.Queue()  # liveliness: (put?, worker, monotonic s)
+        self.queries: queue.Queue = queue.Queue()  # hand-over requests: (bucket, query)
+        self.live: set[str] = set()
+        self.prefix = sh.keys.prefix
+        self._zsubs: list = []
+        self._tokens: list = []
+        self.skipped = 0  # buffered frames the state already covered
+
+    # -- zenoh plumbing ----------------------------------------------------------------------------------------
+    def _on_cloud(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        while not self.sh._closing.is_set():
+            try:
+                self.cloud.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def declare(self) -> None:
+        lv = self.sh.session.liveliness()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            w = str(sample.key_expr).rsplit("/", 1)[-1]
+            self.events.put((sample.kind == zenoh.SampleKind.PUT, w, time.monotonic()))
+
+        self._zsubs.append(lv.declare_subscriber(f"{self.prefix}/twins/*", on_token, history=True))
+        self._zsubs.append(self.sh.session.declare_queryable(f"{self.prefix}/shard/{self.me}/*", self._on_query))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        tail = str(query.key_expr).rsplit("/", 1)[-1]
+        self.queries.put((int(tail) if tail.isdigit() else -1, query))
+
+    def token(self) -> None:
+        self._tokens.append(self.sh.session.liveliness().declare_token(f"{self.prefix}/twins/{self.me}"))
+
+    def _core(self, b: int) -> OnlineKalmanFleet:
+        twins, monitors = [], []
+        for i in self.plants[b]:
+            ctx = TwinContext.of_run(self.cfgs[i], self.model)
+            twins.append(twin_class("kalman")(ctx, noise_fit=self.fit))
+            monitors.append(SyncMonitor.of_context(ctx, noise_fit=self.fit))
+        return OnlineKalmanFleet(twins, monitors)
+
+    def take(self, b: int, *, next_k: int | None = None, buffer: bool = False, lost_at: float | None = None) -> None:
+        """Serve bucket b (subscribe to its cloud stream)."""
+        bk = _Bucket(b, tuple(self.plants[b]), self._core(b), next_k=next_k, buffer=[] if buffer else None,
+                     lost_at=lost_at)
+        if next_k is not None:
+            start_at(bk.core, next_k)
+        bk.sub = self.sh.session.declare_subscriber(self.fs.key(f"cloud/{b}"), self._on_cloud)
+        self.mine[b] = bk
+
+    def drop(self, b: int) -> None:
+        bk = self.mine.pop(b)
+        bk.sub.undeclare()
+
+    def close(self) -> None:
+        for bk in self.mine.values():
+            bk.sub.undeclare()
+        self.mine.clear()
+        for s in self._zsubs:
+            s.undeclare()
+        self._zsubs.clear()
+        self._tokens.clear()
+
+    # -- the twin of a bucket ----------------------------------------------------------------------------------
+    def on_frame(self, item: tuple) -> None:
+        cls, b = stage_of(item[0][len(self.prefix) + 1:])
+        bk = self.mine.get(b) if cls is FleetCloud else None
+        if bk is None:
+            return  # a bucket handed over (what was queued of it): its new owner has it
+        try:
+            frame = decode(item[1], FleetCloud, self.fs.n)
+        except WireError as exc:
+            self.sh.count_bad(item[0], str(exc))
+            return
+        if frame.tick is None or any(i not in bk.plants for i in frame.plant):
+            self.sh.count_bad(item[0], f"not a lockstep frame of bucket {b}'s plants")
+            return
+        if bk.buffer is not None:
+            bk.buffer.append(frame)
+            return
+        self.step(bk, frame, item[0])
+
+    def step(self, bk: _Bucket, frame: FleetCloud, key: str) -> None:
+        if bk.next_k is None:  # a fresh start: from the first frame it gets
+            bk.next_k = frame.tick
+            start_at(bk.core, frame.tick)
+        if frame.tick < bk.next_k:
+            self.skipped += 1
+            return
+        if frame.tick != bk.next_k or frame.tick >= self.n:
+            self.sh.count_bad(key, f"unexpected frame tick {frame.tick} of bucket {bk.b} (next is {bk.next_k})")
+            return
+        index = {i: j for j, i in enumerate(bk.plants)}
+        for i, p in zip(frame.plant, frame.packets, strict=True):
+            bk.core.receive(index[i], p.k, p.u, p.y)
+        k = bk.next_k
+        t = bk.core.tick(k)
+        nan = np.isnan(t.health).tolist()
+        health = [None if m else v for m, v in zip(nan, t.health.tolist(), strict=True)]
+        est = [None if m else v for m, v in zip(nan, t.sync_est.tolist(), strict=True)]
+        self.fs.publish(f"twin/{bk.b}", FleetTwinPart("kalman", self.me, bk.b, k, k * self.Ts, time.time_ns(),
+                                                      bk.plants, t.y.tolist(), t.newest.tolist(), health, est,
+                                                      t.alarm.tolist()))
+        bk.next_k = k + 1
+        if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
+            os.kill(os.getpid(), signal.SIGKILL)  # fault injection: a worker that dies (no goodbye, no hand-over)
+        if bk.lost_at is not None:
+            ms = (time.monotonic() - bk.lost_at) * 1e3
+            print(f"twin {self.me}: took over bucket {bk.b} at tick {k}, serving {ms:.0f} ms after the token of its "
+                  "worker was lost", flush=True)
+            bk.lost_at = None
+        self.serve_handover(bk)
+
+    # -- hand-over: the owner's side ---------------------------------------------------------------------------
+    def on_query(self, b: int, query) -> None:
+        bk = self.mine.get(b)
+        try:
+            req = json.loads(query.payload.to_bytes()) if query.payload is not None else None
+            ok = isinstance(req, dict) and type(req.get("from")) is int and isinstance(req.get("worker"), str)
+        except ValueError:
+            ok = False
+        if bk is None or bk.buffer is not None or not ok:
+            why = "not serving that bucket" if ok else "a hand-over request needs worker and from (a tick)"
+            query.reply_err(json.dumps({"error": why}).encode())
+            query.drop()
+            if not ok:
+                self.sh.count_bad(str(query.key_expr), why)
+            return
+        bk.handover.append((query, req["from"], req["worker"]))
+        self.serve_handover(bk)
+
+    def serve_handover(self, bk: _Bucket) -> None:
+        """Answer a pending hand-over once this bucket has done tick from - 1 (or the run is over)."""
+        if not bk.handover:
+            return
+        done = -1 if bk.next_k is None else bk.next_k - 1
+        query, frm, to = bk.handover[0]
+        if done < frm - 1 and done < self.n - 1:
+            return
+        state = state_of(bk.core, done) if bk.next_k is not None else None
+        query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done}).encode())
+        query.drop()  # the final reply: the asker's get ends now, not when this object is collected
+        for q, _, _ in bk.handover[1:]:
+            q.reply_err(b'{"error": "handed over"}')
+            q.drop()
+        bk.handover.clear()
+        print(f"twin {self.me}: handed bucket {bk.b} over to {to} after tick {done}", flush=True)
+        self.drop(bk.b)
+
+    # -- hand-over: the newcomer's side ------------------------------------------------------------------------
+    def join(self) -> None:
+        """Take the buckets this worker wins among the live workers (with it): buffer, then ask the owners."""
+        deadline = time.monotonic() + max(self.sh.args.join_after, 0.0)
+        while time.monotonic() < deadline:
+            time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+        deadline = time.monotonic() + self.sh.args.ready_timeout
+        while True:
+            live = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+                    self.sh.session.liveliness().get(f"{self.prefix}/twins/*", timeout=1.0) if r.ok is not None}
+            live.discard(self.me)
+            if live:
+                break
+            if time.monotonic() > deadline:
+                raise SystemExit(f"twin {self.me}: --join: no twin process of this fleet alive in "
+                                 f"{self.sh.args.ready_timeout:g} s")
+            time.sleep(0.1)
+        was = owners(self.G, live)
+        now = owners(self.G, live | {self.me})
+        wins = [b for b in range(self.G) if now[b] == self.me and self.plants[b]]
+        for b in wins:
+            self.take(b, buffer=True)
+        self.token()
+        self.live = live | {self.me}
+        deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+        while any(not self.mine[b].buffer for b in wins if b in self.mine) and time.monotonic() < deadline:
+            if (item := get(self.cloud, 0.05)) is not None:
+                self.on_frame(item)
+        asks = {}
+        for b in wins:  # every owner asked at once: the buckets are handed over at about the same tick
+            bk = self.mine[b]
+            if not bk.buffer:
+                print(f"twin {self.me}: no frame of bucket {b} in {FIRST_FRAME_TIMEOUT_S:g} s: leaving it to "
+                      f"{was[b]}", flush=True)
+                self.drop(b)
+                continue
+            first = max(bk.buffer[0].tick, self.sh.args.join_from)
+            body = json.dumps({"worker": self.me, "from": first}).encode()
+            asks[b] = self.sh.session.get(f"{self.prefix}/shard/{was[b]}/{b}", payload=body,
+                                          timeout=HANDOVER_TIMEOUT_S)
+        t0 = time.monotonic()
+        for b, replies in asks.items():
+            bk = self.mine[b]
+            buffered = bk.buffer[0].tick
+            reply = _first_ok(replies)
+            ms = (time.monotonic() - t0) * 1e3
+            frames, bk.buffer = bk.buffer, None
+            if reply is None:  # its owner is gone: afresh from what was buffered
+                print(f"twin {self.me}: no state of bucket {b} from {was[b]}: starting it afresh at tick "
+                      f"{buffered}", flush=True)
+                bk.next_k = None
+            else:
+                try:
+                    k = reply["k"] if reply.get("state") is None else load_state(bk.core, reply["state"])
+                    if type(k) is not int or k < buffered - 1:
+                        raise ValueError(f"handed over after tick {k}, before my first frame {buffered}")
+                except (ValueError, KeyError, TypeError) as exc:
+                    self.sh.count_bad(f"{self.prefix}/shard/{was[b]}/{b}", f"bad hand-over reply ({exc})")
+                    bk.next_k = None
+                else:
+                    bk.next_k = k + 1
+                    if reply.get("state") is None:
+                        start_at(bk.core, k + 1)
+                    print(f"twin {self.me}: took bucket {b} from {was[b]} after its tick {k} (hand-over "
+                          f"{ms:.0f} ms)", flush=True)
+            for f in frames:
+                self.step(bk, f, self.fs.key(f"cloud/{b}"))
+            # what arrived meanwhile is queued behind: on_frame takes it in order
+
+    # -- the live set ------------------------------------------------------------------------------------------
+    def on_event(self, put: bool, w: str, at: float) -> None:
+        if put:
+            self.live.add(w)  # a newcomer asks for what it wins: nothing to do until it does
+            return
+        self.live.discard(w)
+        if w == self.me or not self.live:
+            return
+        now = owners(self.G, self.live)
+        for b in range(self.G):
+            if now[b] == self.me and b not in self.mine and self.plants[b]:
+                print(f"twin {self.me}: worker {w} is gone: taking bucket {b}", flush=True)
+                self.take(b, lost_at=at)
+
+
+def _first_ok(replies) -> dict | None:
+    """The first good reply of a get (a dict), or None (an error reply, none in time, not JSON)."""
+    for r in replies:
+        if r.ok is not None:
+            try:
+                out = json.loads(r.ok.payload.to_bytes())
+            except ValueError:
+                return None
+            return out if isinstance(out, dict) else None
+    return None
+
+
+def worker_id(args) -> str:
+    me = args.worker or (f"j{os.getpid()}" if args.join else "t0")
+    try:
+        return check_id(me, "worker id")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def body(sh: Shell, fs: FleetShell, model) -> int:
+    """The worker's run (lockstep): serve, hand over, take over, until the evaluator's ``done``."""
+    from twinsync.services.fleet_twin import vectorised
+
+    cfg = sh.cfg
+    if cfg.clock != "lockstep":
+        raise BadInput("a sharded fleet's twins run in lockstep for now (--clock lockstep)")
+    if not vectorised(fs):
+        raise BadInput("a sharded fleet needs the vectorised twin core (honest kalman twins on in-order links)")
+    me = worker_id(sh.args)
+    initial = initial_workers(fs.fleet.twins)
+    if not sh.args.join and me not in initial:
+        raise BadInput(f"worker {me!r} is not one of the run's initial twin processes ({', '.join(initial)}); "
+                       "one more is started with --join")
+    w = Worker(sh, fs, model, me)
+    ctl = sh.subscribe(sh.keys.control_all)
+    evaluator = sh.watch("evaluator")
+    w.declare()
+    try:
+        if sh.args.join:
+            w.join()
+        else:
+            w.live = set(initial)
+            for b in range(w.G):
+                if owner(b, initial) == me and w.plants[b]:
+                    w.take(b, next_k=0)
+            w.token()
+            sh.announce(f"twin-{me}")
+            sh.wait_for({"evaluator"})
+        print(f"twin {me}: sharded fleet of {fs.n} twins in {w.G} buckets; serving {sorted(w.mine)}", flush=True)
+        while True:
+            if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
+                return peer_gone("twin", "evaluator", gone)
+            while (c := get(ctl, 0)) is not None:
+                msg = sh.decode(c[0], c[1], Control)
+                if msg is not None and msg.kind == "done":
+                    print(f"twin {me}: done, serving {sorted(w.mine)}", flush=True)
+                    return 0
+                if msg is not None and msg.kind == "start":
+                    fs.check_start(c[0], msg.body)
+            while True:
+                try:
+                    put, who, at = w.events.get_nowait()
+                except queue.Empty:
+                    break
+                w.on_event(put, who, at)
+            while True:
+                try:
+                    b, query = w.queries.get_nowait()
+                except queue.Empty:
+                    break
+                w.on_query(b, query)
+            for _ in range(64):
+                item = get(w.cloud, 0.02)
+                if item is None:
+                    break
+                w.on_frame(item)
+    finally:
+        w.close()
+
