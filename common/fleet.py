@@ -122,7 +122,7 @@ class Fleet:
     def sharded(self, buckets: int | None = None, twins: int = 1) -> Fleet:
         """This fleet sharded over ``twins`` worker processes in ``buckets`` buckets (default: the fleet's own, else
         :data:`DEFAULT_BUCKETS`)."""
-        return replace(self, buckets=buckets or self.buckets or DEFAULT_BUCKETS, twins=twins)
+        return replace(self, buckets=buckets if buckets is not None else self.buckets or DEFAULT_BUCKETS, twins=twins)
 
     def to_toml(self) -> str:
         import tomli_w

@@ -224,9 +224,8 @@ class TwinRows:
         return FleetTwin(row[0], part.k, part.t, row[1], row[2], row[3], row[4], row[5], row[6])
 
     def settled(self, now: float, grace_s: float) -> bool:
-        """Every bucket's last tick is in and no part came for ``grace_s`` (the gaps are gaps, not stragglers)."""
-        return (all(self.record.has_last(b) for b in self.needed) and self.last_part is not None
-                and now - self.last_part > grace_s)
+        """No part came for ``grace_s`` (with every other stream in: the gaps are gaps, not stragglers)."""
+        return self.last_part is not None and now - self.last_part > grace_s
 
     def summary(self, ids: Sequence[str]) -> tuple[dict, dict[str, dict]]:
         """The run's shard record (buckets, workers, duplicates, per bucket its plants, served and gaps) and per

@@ -79,13 +79,11 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
 
 
 def sharding_problem(fleet: Fleet) -> None:
-    """ConfigError (one line) for a sharded fleet the twin processes cannot run: lockstep, the vectorised core."""
+    """ConfigError (one line) for a sharded fleet the twin processes cannot run (they need the vectorised core)."""
     from twinsync.batch.online import covered
     from twinsync.nodes.fleet_proxy_node import vectorisable
 
     cfgs = fleet.configs()
-    if fleet.base.clock != "lockstep":
-        raise ConfigError("clock", "a sharded fleet (--twins, --buckets) runs in lockstep for now")
     if not (all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)):
         raise ConfigError("fleet", "a sharded fleet needs honest kalman twins on fixed-delay, random-loss links "
                           "with one delay (the vectorised twin core)")
@@ -96,7 +94,7 @@ def add_shard_arguments(p: argparse.ArgumentParser) -> None:
     from twinsync.fleet import MAX_BUCKETS, MAX_TWINS
 
     p.add_argument("--twins", type=int, default=None, metavar="M",
-                   help=f"--fleet: shard the twins over M twin processes (twinsync.shard; lockstep; at most "
+                   help=f"--fleet: shard the twins over M twin processes (twinsync.shard; at most "
                         f"{MAX_TWINS})")
     p.add_argument("--buckets", type=int, default=None, metavar="G",
                    help=f"--fleet: shard buckets (default the fleet file's, else 16; at most {MAX_BUCKETS})")
@@ -122,7 +120,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     try:
         fleet = resolve_fleet(cfg, args.fleet)
         if args.twins is not None or args.buckets is not None or args.join_after:
-            fleet = fleet.sharded(args.buckets, args.twins or 1)
+            fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
         if fleet.buckets is not None:
             sharding_problem(fleet)
         log = writable_file(log or default_log(fleet), "log")

@@ -129,10 +129,10 @@ def body(sh: Shell) -> int:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)
             complete = tally.complete()
-            if not complete and rows is not None:  # a sharded run: the twins' gaps (a worker gone) recorded
-                complete = tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S)
             if complete or tally.stalled(now, args.stall_timeout):
                 break
+            if rows is not None and tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S):
+                break  # a sharded run with gaps in its twins' output (a worker gone): recorded, the run incomplete
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)

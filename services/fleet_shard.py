@@ -9,7 +9,11 @@ from), its hand-over queryable ``<namespace>/fleet/shard/<worker>/<bucket>``. A 
 buckets it wins, waits for each one's first frame F, then asks the current owner for the bucket's state: the owner
 answers after its tick K = max(F - 1, what it did) and stops serving the bucket; the newcomer continues from K + 1
 (what it buffered). When a worker's token goes, each survivor takes the buckets it now wins and is not serving:
-afresh, from the first frame it gets (the evaluator records the gap). Lockstep only, for now.
+afresh, from the first frame it gets (lockstep) or the tick due (real time); the evaluator records the gap.
+
+Real time: every bucket ticks at t0 + (k + 1/2) Ts with what has arrived; a newcomer's request names the packets of
+its first frame, and the owner hands over after a tick once it has them too (one publisher, one link per peer:
+it then has every packet before them, the newcomer every one after; what both have is refused once, by sample k).
 """
 
 from __future__ import annotations
@@ -27,13 +31,15 @@ import zenoh
 from twinsync.batch.online import OnlineKalmanFleet
 from twinsync.fleet_wire import FleetCloud, FleetTwinPart, decode, stage_of
 from twinsync.health import SyncMonitor
+from twinsync.nodes import RealtimeClock
 from twinsync.services.fleet_shell import FleetShell, initial_workers
-from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, get, peer_gone
+from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, peer_gone
 from twinsync.shard import bucket_plants, load_state, owner, owners, start_at, state_of
 from twinsync.twins import TwinContext, twin_class
 from twinsync.wire import Control, WireError, check_id
 
 FIRST_FRAME_TIMEOUT_S = 5.0  # s a newcomer waits for a frame of each bucket it wins (none: the run is over)
+GONE_CONFIRM_S = 0.05  # s a worker's token must stay gone (and a get not find it) before its buckets are taken
 HANDOVER_TIMEOUT_S = 10.0  # s a newcomer waits for an owner's state (none: the owner is gone; it starts afresh)
 
 
@@ -46,7 +52,12 @@ class _Bucket:
     next_k: int | None = None  # None: takes the first frame it gets (a fresh start)
     buffer: list | None = None  # a newcomer's frames while it waits for the state (None: serving)
     lost_at: float | None = None  # monotonic s the token of its previous worker was lost (a takeover)
-    handover: list = field(default_factory=list)  # pending queries: (query, from_tick)
+    handover: list = field(default_factory=list)  # pending queries: (query, request)
+
+    @property
+    def index(self) -> dict[int, int]:
+        """Fleet index -> the plant's column in the bucket's core."""
+        return {i: j for j, i in enumerate(self.plants)}
 
 
 class Worker:
@@ -68,10 +79,13 @@ class Worker:
         self.events: queue.Queue = queue.Queue()  # liveliness: (put?, worker, monotonic s)
         self.queries: queue.Queue = queue.Queue()  # hand-over requests: (bucket, query)
         self.live: set[str] = set()
+        self.gone: dict[str, float] = {}  # worker -> monotonic s its token was lost (to confirm)
         self.prefix = sh.keys.prefix
         self._zsubs: list = []
         self._tokens: list = []
         self.skipped = 0  # buffered frames the state already covered
+        self.lockstep = sh.cfg.clock == "lockstep"
+        self.t0_ns: int | None = None  # real time: the run's start (the start message's, or an owner's reply)
 
     # -- zenoh plumbing ----------------------------------------------------------------------------------------
     def _on_cloud(self, sample: zenoh.Sample) -> None:
@@ -141,13 +155,21 @@ class Worker:
         except WireError as exc:
             self.sh.count_bad(item[0], str(exc))
             return
-        if frame.tick is None or any(i not in bk.plants for i in frame.plant):
-            self.sh.count_bad(item[0], f"not a lockstep frame of bucket {b}'s plants")
+        if (frame.tick is None) == self.lockstep or any(i not in bk.plants for i in frame.plant):
+            self.sh.count_bad(item[0], f"not a {self.sh.cfg.clock} frame of bucket {b}'s plants")
             return
         if bk.buffer is not None:
             bk.buffer.append(frame)
-            return
-        self.step(bk, frame, item[0])
+        elif self.lockstep:
+            self.step(bk, frame, item[0])
+        else:
+            self.receive(bk, frame)
+
+    def receive(self, bk: _Bucket, frame: FleetCloud) -> None:
+        """Real time: a frame's packets into the bucket's twins (folded at its next tick)."""
+        index = bk.index
+        for i, p in zip(frame.plant, frame.packets, strict=True):
+            bk.core.receive(index[i], p.k, p.u, p.y)
 
     def step(self, bk: _Bucket, frame: FleetCloud, key: str) -> None:
         if bk.next_k is None:  # a fresh start: from the first frame it gets
@@ -159,9 +181,11 @@ class Worker:
         if frame.tick != bk.next_k or frame.tick >= self.n:
             self.sh.count_bad(key, f"unexpected frame tick {frame.tick} of bucket {bk.b} (next is {bk.next_k})")
             return
-        index = {i: j for j, i in enumerate(bk.plants)}
-        for i, p in zip(frame.plant, frame.packets, strict=True):
-            bk.core.receive(index[i], p.k, p.u, p.y)
+        self.receive(bk, frame)
+        self.tick(bk)
+
+    def tick(self, bk: _Bucket) -> None:
+        """The bucket's tick ``next_k``: its twins' outputs published; a pending hand-over served after it."""
         k = bk.next_k
         t = bk.core.tick(k)
         nan = np.isnan(t.health).tolist()
@@ -185,7 +209,9 @@ class Worker:
         bk = self.mine.get(b)
         try:
             req = json.loads(query.payload.to_bytes()) if query.payload is not None else None
-            ok = isinstance(req, dict) and type(req.get("from")) is int and isinstance(req.get("worker"), str)
+            ok = (isinstance(req, dict) and type(req.get("from")) is int and isinstance(req.get("worker"), str)
+                  and isinstance(req.get("after", {}), dict)
+                  and all(type(v) is int and k.isdigit() for k, v in req.get("after", {}).items()))
         except ValueError:
             ok = False
         if bk is None or bk.buffer is not None or not ok:
@@ -195,7 +221,7 @@ class Worker:
             if not ok:
                 self.sh.count_bad(str(query.key_expr), why)
             return
-        bk.handover.append((query, req["from"], req["worker"]))
+        bk.handover.append((query, req))
         self.serve_handover(bk)
 
     def serve_handover(self, bk: _Bucket) -> None:
@@ -203,13 +229,21 @@ class Worker:
         if not bk.handover:
             return
         done = -1 if bk.next_k is None else bk.next_k - 1
-        query, frm, to = bk.handover[0]
-        if done < frm - 1 and done < self.n - 1:
-            return
+        query, req = bk.handover[0]
+        if done < self.n - 1:
+            if self.lockstep and done < req["from"] - 1:
+                return
+            # real time: once every packet of the newcomer's first frame is in (all before it are, then: one link)
+            index = bk.index
+            if not self.lockstep and any(int(i) not in index or bk.core.newest[index[int(i)]] < k
+                                         for i, k in req.get("after", {}).items()):
+                return
         state = state_of(bk.core, done) if bk.next_k is not None else None
-        query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done}).encode())
+        query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done,
+                                                     "t0_ns": self.t0_ns}).encode())
         query.drop()  # the final reply: the asker's get ends now, not when this object is collected
-        for q, _, _ in bk.handover[1:]:
+        to = req["worker"]
+        for q, _ in bk.handover[1:]:
             q.reply_err(b'{"error": "handed over"}')
             q.drop()
         bk.handover.clear()
@@ -222,6 +256,7 @@ class Worker:
         deadline = time.monotonic() + max(self.sh.args.join_after, 0.0)
         while time.monotonic() < deadline:
             time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+        self.sh.wait_for(self.fs.twin_services())  # the run's initial workers are up: the live set is whole
         deadline = time.monotonic() + self.sh.args.ready_timeout
         while True:
             live = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
@@ -252,15 +287,27 @@ class Worker:
                       f"{was[b]}", flush=True)
                 self.drop(b)
                 continue
-            first = max(bk.buffer[0].tick, self.sh.args.join_from)
-            body = json.dumps({"worker": self.me, "from": first}).encode()
+            f0 = bk.buffer[0]
+            first = max(f0.tick, self.sh.args.join_from) if self.lockstep else 0
+            after = {} if self.lockstep else {str(i): p.k for i, p in zip(f0.plant, f0.packets, strict=True)}
+            body = json.dumps({"worker": self.me, "from": first, "after": after}).encode()
             asks[b] = self.sh.session.get(f"{self.prefix}/shard/{was[b]}/{b}", payload=body,
                                           timeout=HANDOVER_TIMEOUT_S)
         t0 = time.monotonic()
         for b, replies in asks.items():
             bk = self.mine[b]
-            buffered = bk.buffer[0].tick
+            buffered = bk.buffer[0].tick if self.lockstep else -1
             reply = _first_ok(replies)
+            if reply == "refused":  # the owner is alive and does not serve it: another does; leave it be
+                print(f"twin {self.me}: {was[b]} does not serve bucket {b}: leaving it", flush=True)
+                bk.buffer = None
+                self.drop(b)
+                continue
+            if reply is not None and not self.lockstep:
+                if type(reply.get("t0_ns")) is not int:
+                    reply = None
+                elif self.t0_ns is None:
+                    self.t0_ns = reply["t0_ns"]
             ms = (time.monotonic() - t0) * 1e3
             frames, bk.buffer = bk.buffer, None
             if reply is None:  # its owner is gone: afresh from what was buffered
@@ -282,28 +329,64 @@ class Worker:
                     print(f"twin {self.me}: took bucket {b} from {was[b]} after its tick {k} (hand-over "
                           f"{ms:.0f} ms)", flush=True)
             for f in frames:
-                self.step(bk, f, self.fs.key(f"cloud/{b}"))
+                if self.lockstep:
+                    self.step(bk, f, self.fs.key(f"cloud/{b}"))
+                else:  # what the owner had is refused by the core (each plant's packets come in order)
+                    before = bk.core.refused
+                    self.receive(bk, f)
+                    self.skipped += bk.core.refused - before
+                    bk.core.refused = before
+        if not self.lockstep and self.t0_ns is None:
+            raise SystemExit(f"twin {self.me}: --join: no owner answered with the run's start; cannot tick")
+        if not self.lockstep:
+            for bk in self.mine.values():
+                if bk.next_k is None:  # no state: afresh at the tick due now
+                    bk.next_k = max(0, (time.time_ns() - self.t0_ns) // round(self.Ts * 1e9))
+                    start_at(bk.core, bk.next_k)
             # what arrived meanwhile is queued behind: on_frame takes it in order
 
     # -- the live set ------------------------------------------------------------------------------------------
     def on_event(self, put: bool, w: str, at: float) -> None:
+        """A worker's token came (``put``) or went at ``at`` (monotonic s): a loss is acted on by :meth:`confirm`."""
+        if w == self.me:
+            return
         if put:
             self.live.add(w)  # a newcomer asks for what it wins: nothing to do until it does
-            return
-        self.live.discard(w)
-        if w == self.me or not self.live:
-            return
-        now = owners(self.G, self.live)
-        for b in range(self.G):
-            if now[b] == self.me and b not in self.mine and self.plants[b]:
-                print(f"twin {self.me}: worker {w} is gone: taking bucket {b}", flush=True)
-                self.take(b, lost_at=at)
+            self.gone.pop(w, None)
+        elif w in self.live:
+            self.gone.setdefault(w, at)
+
+    def confirm(self, k: int) -> None:
+        """Take the buckets of the workers gone for :data:`GONE_CONFIRM_S` whose token a liveliness get does not
+        find either (a link re-established between two peers can drop and redeclare a token); ``k``: real time, the
+        tick due next."""
+        now = time.monotonic()
+        for w, at in list(self.gone.items()):
+            if now - at < GONE_CONFIRM_S:
+                continue
+            del self.gone[w]
+            if any(r.ok is not None for r in self.sh.session.liveliness().get(f"{self.prefix}/twins/{w}",
+                                                                               timeout=GONE_CONFIRM_S)):
+                continue
+            self.live.discard(w)
+            if not self.live:
+                continue
+            owner_now = owners(self.G, self.live)
+            if not self.lockstep and self.t0_ns is not None:  # not before the wall clock's tick: the gone may
+                # have served up to it (this worker may lag behind it)
+                k = max(k, (time.time_ns() - self.t0_ns) // round(self.Ts * 1e9) + 1)
+            for b in range(self.G):
+                if owner_now[b] == self.me and b not in self.mine and self.plants[b]:
+                    print(f"twin {self.me}: worker {w} is gone: taking bucket {b}", flush=True)
+                    self.take(b, lost_at=at, next_k=None if self.lockstep else k)
 
 
-def _first_ok(replies) -> dict | None:
-    """The first good reply of a get (a dict), or None (an error reply, none in time, not JSON)."""
+def _first_ok(replies) -> dict | str | None:
+    """The first good reply of a get (a dict), ``"refused"`` (an error reply), or None (none in time, not JSON)."""
     for r in replies:
-        if r.ok is not None:
+        if r.ok is None:
+            return "refused"
+        else:
             try:
                 out = json.loads(r.ok.payload.to_bytes())
             except ValueError:
@@ -324,9 +407,6 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
     """The worker's run (lockstep): serve, hand over, take over, until the evaluator's ``done``."""
     from twinsync.services.fleet_twin import vectorised
 
-    cfg = sh.cfg
-    if cfg.clock != "lockstep":
-        raise BadInput("a sharded fleet's twins run in lockstep for now (--clock lockstep)")
     if not vectorised(fs):
         raise BadInput("a sharded fleet needs the vectorised twin core (honest kalman twins on in-order links)")
     me = worker_id(sh.args)
@@ -350,6 +430,8 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
             sh.announce(f"twin-{me}")
             sh.wait_for({"evaluator"})
         print(f"twin {me}: sharded fleet of {fs.n} twins in {w.G} buckets; serving {sorted(w.mine)}", flush=True)
+        clock = None if w.lockstep else RealtimeClock(0, w.Ts)
+        k = min((bk.next_k for bk in w.mine.values()), default=0)
         while True:
             if (gone := evaluator.gone_for()) is not None and gone > PEER_GRACE_S:
                 return peer_gone("twin", "evaluator", gone)
@@ -358,25 +440,40 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
                 if msg is not None and msg.kind == "done":
                     print(f"twin {me}: done, serving {sorted(w.mine)}", flush=True)
                     return 0
-                if msg is not None and msg.kind == "start":
-                    fs.check_start(c[0], msg.body)
+                if msg is not None and msg.kind == "start" and fs.check_start(c[0], msg.body) and w.t0_ns is None:
+                    w.t0_ns = int(msg.body["t0_ns"])
             while True:
                 try:
                     put, who, at = w.events.get_nowait()
                 except queue.Empty:
                     break
                 w.on_event(put, who, at)
+            if w.gone:
+                w.confirm(k)
             while True:
                 try:
                     b, query = w.queries.get_nowait()
                 except queue.Empty:
                     break
                 w.on_query(b, query)
-            for _ in range(64):
-                item = get(w.cloud, 0.02)
-                if item is None:
-                    break
+            if w.lockstep:
+                for _ in range(64):
+                    item = get(w.cloud, 0.02)
+                    if item is None:
+                        break
+                    w.on_frame(item)
+                continue
+            if w.t0_ns is None or k >= w.n:
+                time.sleep(0.01)
+                continue
+            if clock.t0_ns != w.t0_ns:
+                clock.apply_start({"t0_ns": w.t0_ns}, w.Ts)
+            for item in arrivals_until(w.cloud, clock.tick_due(k)):
                 w.on_frame(item)
+            for bk in list(w.mine.values()):
+                if bk.buffer is None and bk.next_k == k:
+                    w.tick(bk)
+            k += 1
     finally:
         w.close()
 
