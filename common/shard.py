@@ -3,8 +3,10 @@
 Plants are hashed by plant id into ``G`` buckets (:func:`buckets_of`, the same in every process); the fleet
 proxy publishes the cloud stream per bucket on ``<namespace>/fleet/cloud/<bucket>`` and a worker subscribes to the
 buckets it owns. Every process computes the same bucket -> worker assignment from the live set of workers
-(:func:`owners`, rendezvous hashing: a newcomer takes only the buckets it wins, about 1/(M+1) of them; a worker
-that is gone gives each of its buckets to the survivor that scores next highest).
+(:func:`owners`, rendezvous hashing) at the start; a newcomer asks every live worker what it serves and takes a
+balanced share (:func:`newcomer_takes`: about 1/(M+1) of the buckets, only from the others); when a worker is gone,
+the survivors ask each other what they serve and each takes the orphans it is the rendezvous owner of
+(:func:`orphans_to`: the same answer in every survivor, whenever it asks).
 
 Hand-over to a newcomer loses nothing: it subscribes to its future buckets first (buffering), then asks each
 current owner for the bucket's twin state; the owner answers after its tick K (the exact state, :func:`state_of`)
@@ -65,6 +67,29 @@ def owners(buckets: int, workers: Iterable[str]) -> list[str]:
 def owned(buckets: int, workers: Iterable[str], me: str) -> set[int]:
     """The buckets ``me`` owns among ``workers`` (``me`` counted in)."""
     return {b for b, w in enumerate(owners(buckets, {*workers, me})) if w == me}
+
+
+def newcomer_takes(serving: dict[str, Iterable[int]], me: str) -> dict[int, str]:
+    """The buckets a newcomer ``me`` takes (bucket -> its current owner), given what every live worker serves:
+    ``total // (M + 1)`` of them, each from the worker serving most at the time (ties by id), the one of its buckets
+    that scores highest for ``me`` -- so the load is balanced to within one bucket, and only the newcomer gains."""
+    load = {w: sorted(bs) for w, bs in serving.items() if w != me}
+    total = sum(len(bs) for bs in load.values())
+    out: dict[int, str] = {}
+    for _ in range(total // (len(load) + 1) if load else 0):
+        w = max(sorted(load), key=lambda x: len(load[x]))
+        b = max(load[w], key=lambda x: _score(str(x), me))
+        load[w].remove(b)
+        out[b] = w
+    return out
+
+
+def orphans_to(serving: dict[str, Iterable[int]], buckets: Iterable[int], live: Iterable[str]) -> dict[int, str]:
+    """The buckets (of ``buckets``) no live worker serves, each to its rendezvous owner among ``live``: every
+    survivor that looks computes the same owner for an orphan, whenever it looks."""
+    served = set().union(*(set(bs) for bs in serving.values())) if serving else set()
+    ws = sorted(set(live))
+    return {b: owner(b, ws) for b in sorted(set(buckets) - served)} if ws else {}
 
 
 # -- the exact twin state of a bucket (the vectorised core's arrays) ----------------------------------------------

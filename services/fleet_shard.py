@@ -5,10 +5,12 @@ arithmetic per plant as the unsharded fleet twin), fed by ``<namespace>/fleet/cl
 
 Keys: the worker's liveliness token ``<namespace>/fleet/twins/<worker>`` (the live set every worker assigns buckets
 from), its hand-over queryable ``<namespace>/fleet/shard/<worker>/<bucket>``. A worker started at the run's start
-(``t0..``) serves the buckets it wins among the initial workers; one that joins (``--join``) subscribes to the
-buckets it wins, waits for each one's first frame F, then asks the current owner for the bucket's state: the owner
+(``t0..``) serves the buckets it wins among the initial workers; one that joins (``--join``) asks every live worker
+what it serves (``.../shard/<worker>/serving``), subscribes to a balanced share (:func:`twinsync.shard.
+newcomer_takes`), waits for each one's first frame F, then asks the current owner for the bucket's state: the owner
 answers after its tick K = max(F - 1, what it did) and stops serving the bucket; the newcomer continues from K + 1
-(what it buffered). When a worker's token goes, each survivor takes the buckets it now wins and is not serving:
+(what it buffered). When a worker's token goes (and stays gone), each survivor asks the others what they serve and
+takes the orphans it is the rendezvous owner of (:func:`twinsync.shard.orphans_to`):
 afresh, from the first frame it gets (lockstep) or the tick due (real time); the evaluator records the gap.
 
 Real time: every bucket ticks at t0 + (k + 1/2) Ts with what has arrived; a newcomer's request names the packets of
@@ -23,6 +25,7 @@ import os
 import queue
 import signal
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +37,7 @@ from twinsync.health import SyncMonitor
 from twinsync.nodes import RealtimeClock
 from twinsync.services.fleet_shell import FleetShell, initial_workers
 from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, peer_gone
-from twinsync.shard import bucket_plants, load_state, owner, owners, start_at, state_of
+from twinsync.shard import bucket_plants, load_state, newcomer_takes, orphans_to, owner, start_at, state_of
 from twinsync.twins import TwinContext, twin_class
 from twinsync.wire import Control, WireError, check_id
 
@@ -79,6 +82,7 @@ class Worker:
         self.events: queue.Queue = queue.Queue()  # liveliness: (put?, worker, monotonic s)
         self.queries: queue.Queue = queue.Queue()  # hand-over requests: (bucket, query)
         self.live: set[str] = set()
+        self.serving: frozenset[int] = frozenset()  # what this worker serves (read by the zenoh thread)
         self.gone: dict[str, float] = {}  # worker -> monotonic s its token was lost (to confirm)
         self.prefix = sh.keys.prefix
         self._zsubs: list = []
@@ -109,7 +113,28 @@ class Worker:
 
     def _on_query(self, query: zenoh.Query) -> None:
         tail = str(query.key_expr).rsplit("/", 1)[-1]
+        if tail == "serving":  # answered at once, here: what this worker serves (a frozenset, replaced whole)
+            query.reply(str(query.key_expr), json.dumps(sorted(self.serving)).encode())
+            query.drop()
+            return
         self.queries.put((int(tail) if tail.isdigit() else -1, query))
+
+    def ask_serving(self, workers: Iterable[str]) -> dict[str, list[int]]:
+        """What each of ``workers`` serves (its answer to ``shard/<w>/serving``; none in time: left out)."""
+        gets = {w: self.sh.session.get(f"{self.prefix}/shard/{w}/serving", timeout=HANDOVER_TIMEOUT_S / 4)
+                for w in workers if w != self.me}
+        out = {self.me: sorted(self.serving)}
+        for w, replies in gets.items():
+            for r in replies:
+                if r.ok is not None:
+                    try:
+                        got = json.loads(r.ok.payload.to_bytes())
+                    except ValueError:
+                        break
+                    if isinstance(got, list) and all(type(b) is int and 0 <= b < self.G for b in got):
+                        out[w] = got
+                break
+        return out
 
     def token(self) -> None:
         self._tokens.append(self.sh.session.liveliness().declare_token(f"{self.prefix}/twins/{self.me}"))
@@ -130,9 +155,11 @@ class Worker:
             start_at(bk.core, next_k)
         bk.sub = self.sh.session.declare_subscriber(self.fs.key(f"cloud/{b}"), self._on_cloud)
         self.mine[b] = bk
+        self.serving = frozenset(self.mine)
 
     def drop(self, b: int) -> None:
         bk = self.mine.pop(b)
+        self.serving = frozenset(self.mine)
         bk.sub.undeclare()
 
     def close(self) -> None:
@@ -200,7 +227,7 @@ class Worker:
         if bk.lost_at is not None:
             ms = (time.monotonic() - bk.lost_at) * 1e3
             print(f"twin {self.me}: took over bucket {bk.b} at tick {k}, serving {ms:.0f} ms after the token of its "
-                  "worker was lost", flush=True)
+                  f"worker was lost (lost at monotonic {bk.lost_at:.3f} s)", flush=True)
             bk.lost_at = None
         self.serve_handover(bk)
 
@@ -252,7 +279,8 @@ class Worker:
 
     # -- hand-over: the newcomer's side ------------------------------------------------------------------------
     def join(self) -> None:
-        """Take the buckets this worker wins among the live workers (with it): buffer, then ask the owners."""
+        """Take a balanced share of what the live workers serve (:func:`newcomer_takes`): buffer, then ask the
+        owners."""
         deadline = time.monotonic() + max(self.sh.args.join_after, 0.0)
         while time.monotonic() < deadline:
             time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
@@ -268,9 +296,9 @@ class Worker:
                 raise SystemExit(f"twin {self.me}: --join: no twin process of this fleet alive in "
                                  f"{self.sh.args.ready_timeout:g} s")
             time.sleep(0.1)
-        was = owners(self.G, live)
-        now = owners(self.G, live | {self.me})
-        wins = [b for b in range(self.G) if now[b] == self.me and self.plants[b]]
+        was = newcomer_takes(self.ask_serving(live), self.me)
+        wins = sorted(was)
+        print(f"twin {self.me}: joining {', '.join(sorted(live))}: taking buckets {wins}", flush=True)
         for b in wins:
             self.take(b, buffer=True)
         self.token()
@@ -371,12 +399,13 @@ class Worker:
             self.live.discard(w)
             if not self.live:
                 continue
-            owner_now = owners(self.G, self.live)
+            orphans = orphans_to(self.ask_serving(self.live - {w}), (b for b in range(self.G) if self.plants[b]),
+                                 self.live)
             if not self.lockstep and self.t0_ns is not None:  # not before the wall clock's tick: the gone may
                 # have served up to it (this worker may lag behind it)
                 k = max(k, (time.time_ns() - self.t0_ns) // round(self.Ts * 1e9) + 1)
-            for b in range(self.G):
-                if owner_now[b] == self.me and b not in self.mine and self.plants[b]:
+            for b, who in orphans.items():
+                if who == self.me and b not in self.mine:
                     print(f"twin {self.me}: worker {w} is gone: taking bucket {b}", flush=True)
                     self.take(b, lost_at=at, next_k=None if self.lockstep else k)
 

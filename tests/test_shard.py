@@ -17,7 +17,17 @@ from twinsync.config import RunConfig
 from twinsync.fleet import fleet_of_size
 from twinsync.fleet_wire import FleetTwinPart
 from twinsync.health import SyncMonitor
-from twinsync.shard import TwinRows, bucket_plants, buckets_of, load_state, owners, start_at, state_of
+from twinsync.shard import (
+    TwinRows,
+    bucket_plants,
+    buckets_of,
+    load_state,
+    newcomer_takes,
+    orphans_to,
+    owners,
+    start_at,
+    state_of,
+)
 from twinsync.twins import TwinContext, make_twin
 
 
@@ -34,6 +44,14 @@ def test_buckets_are_balanced_and_owners_move_only_to_a_newcomer_or_from_the_gon
         assert {z for a, z in zip(before, after, strict=True) if a != z} == {"new"}
         gone = owners(64, workers[1:]) if len(workers) > 1 else before
         assert all(a == z for a, z in zip(before, gone, strict=True) if a != workers[0])
+    serving = {"t0": [0, 1, 2, 3, 4, 5, 6], "t1": [7, 8, 9], "t2": [10, 11]}
+    took = newcomer_takes(serving, "new")
+    assert len(took) == 12 // 4 and all(b in serving[w] for b, w in took.items())
+    left = {w: len(bs) - sum(1 for x in took.values() if x == w) for w, bs in serving.items()}
+    assert max(left.values()) - min(left.values()) <= 1 + 1 and left["t0"] <= 4  # from the most loaded first
+    orphans = orphans_to({"t0": [0, 1], "t2": [4]}, range(6), ["t0", "t2"])
+    assert sorted(orphans) == [2, 3, 5] and orphans == orphans_to({"t0": [0, 1, 2], "t2": [4]}, range(6),
+                                                                   ["t2", "t0"]) | {2: orphans[2]}
 
 
 def _cores(model, n=3, seed=4):

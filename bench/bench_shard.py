@@ -1,0 +1,125 @@
+"""Sharding a fleet over twin processes (twinsync.shard) in real time: a fleet of N plants in G buckets served by two
+twin processes (t0, t1); a third (j0) started mid-run joins and takes the buckets it wins by hand-over; later t1 is
+killed (SIGKILL) and t0 takes its buckets afresh.
+
+Figures: the hand-over time per bucket (the newcomer's request to the owner's state, ms) and whether anything was
+lost or served twice across it (the evaluator's sequence numbers per bucket); after the kill, the time until its
+token's loss was seen (from the kill, ms: one monotonic clock on this host), until each bucket was served again
+(from the loss, ms), and the bucket ticks nobody served (the gap). Real time on a shared host: the load is noted.
+
+    .venv/bin/python bench/bench_shard.py [--plants 50] [--buckets 16] [--duration 12] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import statistics
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+from benchlib import ChildOutput, host, progress_for
+
+from twinsync.config import RunConfig
+from twinsync.experiment import identify
+from twinsync.fleet import fleet_of_size
+from twinsync.services.cmd_fleet import fleet_commands, log_summary
+from twinsync.services.launcher import Launcher
+
+progress = progress_for("shard")
+HANDOVER = re.compile(r"took bucket (\d+) from (\S+) after its tick (\d+) \(hand-over (\d+) ms\)")
+TAKEOVER = re.compile(r"took over bucket (\d+) at tick (\d+), serving (\d+) ms after .* monotonic ([\d.]+) s\)")
+
+
+def _stats(xs: list[float]) -> dict | None:
+    if not xs:
+        return None
+    return {"median": statistics.median(xs), "max": max(xs), "n": len(xs)}
+
+
+def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: float, verbose: bool) -> dict:
+    base = RunConfig(seed=1, clock="realtime", namespace=f"b{uuid.uuid4().hex[:10]}").with_overrides(
+        {"scenario.duration_s": duration})
+    fleet = fleet_of_size(base, plants).sharded(buckets, 2)
+    model, _ = identify()
+    load = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="twinsync-bench-shard-") as tmp:
+        mp = Path(tmp) / "model.json"
+        model.save(mp)
+        log = Path(tmp) / "fleet.mcap"
+        cmds = fleet_commands(fleet=fleet, folder=Path(tmp), model=mp, log=log, ready_timeout=60,
+                              join_after=(None,), stall_timeout=5)
+        joiner = cmds.pop("twin-j0")
+        launcher = Launcher(colour=False, out=ChildOutput(verbose))
+        for name, argv in cmds.items():
+            launcher.start(name, argv)
+        plant = launcher.children["plant"]
+        while not any(ln.startswith("plant: fleet of") for ln in plant.lines):
+            if plant.proc.poll() is not None:
+                raise SystemExit("shard: the plant ended before the run started")
+            time.sleep(0.05)
+        started = time.monotonic()
+        progress(f"run started; j0 joins at +{join_s:g} s, t1 killed at +{kill_s:g} s")
+        time.sleep(max(0.0, started + join_s - time.monotonic()))
+        launcher.start("twin-j0", joiner)
+        time.sleep(max(0.0, started + kill_s - time.monotonic()))
+        t1 = launcher.children.pop("twin-t1")
+        killed_at = time.monotonic()
+        os.killpg(t1.proc.pid, signal.SIGKILL)
+        codes = launcher.wait(duration + 120)
+        summary = log_summary(log)
+        lines = {n: "".join(c.lines) for n, c in launcher.children.items()}
+    hand = [m.groups() for m in HANDOVER.finditer(lines.get("twin-j0", ""))]
+    take = [m.groups() for m in TAKEOVER.finditer(lines.get("twin-t0", ""))]
+    shard = (summary or {}).get("shard") or {}
+    per = shard.get("per_bucket", {})
+    handed = {b for b, _, _, _ in hand}
+    lossless = all(not per[b]["gaps"] for b in handed) if per else None
+    gap_ticks = [sum(g[1] - g[0] + 1 for g in per[b]["gaps"]) for b, _, _, _ in take if b in per]
+    return {
+        "plants": plants, "buckets": buckets, "duration_s": duration, "load_avg_before": load,
+        "load_avg_after": os.getloadavg()[0], "exit_codes": codes,
+        "handover": {"buckets": len(hand), "of": len(per), "ms": _stats([float(h[3]) for h in hand]),
+                     "lossless": lossless, "duplicates": shard.get("duplicates")},
+        "takeover": {"buckets": len(take),
+                     "token_lost_after_kill_ms": _stats([(float(t[3]) - killed_at) * 1e3 for t in take]),
+                     "served_after_loss_ms": _stats([float(t[2]) for t in take]),
+                     "gap_s": _stats([g * base.plant.Ts for g in gap_ticks])},
+        "served": {b: r["served"] for b, r in per.items()},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--plants", type=int, default=50)
+    p.add_argument("--buckets", type=int, default=16)
+    p.add_argument("--duration", type=float, default=12.0, help="s of the run (real time)")
+    p.add_argument("--join-at", type=float, default=3.0, help="s into the run the newcomer is started")
+    p.add_argument("--kill-at", type=float, default=8.0, help="s into the run t1 is killed")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--verbose", action="store_true")
+    args = p.parse_args(argv)
+    r = measure(args.plants, args.buckets, args.duration, args.join_at, args.kill_at, args.verbose)
+    out = {"host": host(), **r}
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    h, t = r["handover"], r["takeover"]
+    print(f"fleet of {r['plants']} in {r['buckets']} buckets, real time, {r['duration_s']:g} s; load "
+          f"{r['load_avg_before']:.2f} -> {r['load_avg_after']:.2f}")
+    print(f"hand-over to a newcomer: {h['buckets']} of {h['of']} buckets, {json.dumps(h['ms'])} ms, lossless "
+          f"{h['lossless']}, duplicates {h['duplicates']}")
+    print(f"takeover after a kill: {t['buckets']} buckets; token lost {json.dumps(t['token_lost_after_kill_ms'])} ms "
+          f"after the kill; served again {json.dumps(t['served_after_loss_ms'])} ms after the loss; gap "
+          f"{json.dumps(t['gap_s'])} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
