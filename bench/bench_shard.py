@@ -7,7 +7,10 @@ lost or served twice across it (the evaluator's sequence numbers per bucket); af
 token's loss was seen (from the kill, ms: one monotonic clock on this host), until each bucket was served again
 (from the loss, ms), and the bucket ticks nobody served (the gap). Real time on a shared host: the load is noted.
 
-    .venv/bin/python bench/bench_shard.py [--plants 50] [--buckets 16] [--duration 12] [--json]
+    .venv/bin/python bench/bench_shard.py [--plants 20] [--buckets 8] [--duration 15] [--json]
+
+A bucket costs a cloud frame and a twin part per tick (each a message the evaluator takes and logs): on this 2-core
+host shared with other work, 50 plants in 16 buckets at 100 Hz fell seconds behind; the defaults stay within it.
 """
 
 from __future__ import annotations
@@ -67,8 +70,11 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
         started = time.monotonic()
         progress(f"run started; j0 joins at +{join_s:g} s, t1 killed at +{kill_s:g} s")
         time.sleep(max(0.0, started + join_s - time.monotonic()))
-        launcher.start("twin-j0", joiner)
-        time.sleep(max(0.0, started + kill_s - time.monotonic()))
+        j0 = launcher.start("twin-j0", joiner)
+        while not any("sharded fleet of" in ln for ln in j0.lines) and j0.proc.poll() is None:
+            time.sleep(0.05)  # joined (its start-up is seconds on a busy host): then the kill, a second later at least
+        joined_s = time.monotonic() - started
+        time.sleep(max(0.0, started + max(kill_s, joined_s + 1.0) - time.monotonic()))
         t1 = launcher.children.pop("twin-t1")
         killed_at = time.monotonic()
         os.killpg(t1.proc.pid, signal.SIGKILL)
@@ -80,10 +86,15 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
     shard = (summary or {}).get("shard") or {}
     per = shard.get("per_bucket", {})
     handed = {b for b, _, _, _ in hand}
-    lossless = all(not per[b]["gaps"] for b in handed) if per else None
+    def seamless(b: str) -> bool:  # j0's first tick right after its owner's last one
+        iv = per[b]["served"]
+        return any(z[0] == "j0" and a[0] != "j0" and z[1] == a[2] + 1 for a, z in zip(iv[:-1], iv[1:], strict=True))
+
+    lossless = all(seamless(b) for b in handed) if per else None
     gap_ticks = [sum(g[1] - g[0] + 1 for g in per[b]["gaps"]) for b, _, _, _ in take if b in per]
     return {
         "plants": plants, "buckets": buckets, "duration_s": duration, "load_avg_before": load,
+        "joined_at_s": joined_s, "killed_at_s": killed_at - started,
         "load_avg_after": os.getloadavg()[0], "exit_codes": codes,
         "handover": {"buckets": len(hand), "of": len(per), "ms": _stats([float(h[3]) for h in hand]),
                      "lossless": lossless, "duplicates": shard.get("duplicates")},
@@ -97,11 +108,12 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--plants", type=int, default=50)
-    p.add_argument("--buckets", type=int, default=16)
-    p.add_argument("--duration", type=float, default=12.0, help="s of the run (real time)")
-    p.add_argument("--join-at", type=float, default=3.0, help="s into the run the newcomer is started")
-    p.add_argument("--kill-at", type=float, default=8.0, help="s into the run t1 is killed")
+    p.add_argument("--plants", type=int, default=20)
+    p.add_argument("--buckets", type=int, default=8)
+    p.add_argument("--duration", type=float, default=15.0, help="s of the run (real time)")
+    p.add_argument("--join-at", type=float, default=1.0, help="s into the run the newcomer is started")
+    p.add_argument("--kill-at", type=float, default=8.0,
+                   help="s into the run t1 is killed (a second after the newcomer joined at the earliest)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true")
     args = p.parse_args(argv)

@@ -38,6 +38,7 @@ SCRIPTS = {
     "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
     "bench_fleet.py": (["--sizes", "1,50,100,200,400,800", "--duration", "15", "--soak", "200"],
                        ["--sizes", "1,50", "--duration", "5"]),
+    "bench_shard.py": ([], ["--plants", "10", "--buckets", "4", "--duration", "12"]),
 }
 
 
@@ -103,6 +104,7 @@ def headline(runs: dict) -> dict:
                                                             "new": uplink_row["decode_new_us"]}),
         "twin_step_p99_us": {a: v["p99_us"] for a, v in (dig(runs.get("bench_twins.py", {}), "twins") or {}).items()},
         "restart": _restart(runs.get("bench_restart.py", {})),
+        "fleet_shard": _shard(runs.get("bench_shard.py", {})),
         "soak": _soak(runs.get("bench_soak.py", {})),
     }
 
@@ -117,6 +119,19 @@ def _restart(r: dict) -> dict | None:
             "proxy_outage_s": dig(r, "proxy", "outage_s"), "twin_resync_after_outage_s": dig(r, "proxy",
                                                                                              "twin_resync_after_s"),
             "evaluator_segments": dig(r, "evaluator", "segments"), "evaluator_gap_s": dig(r, "evaluator", "gap_s")}
+
+
+def _shard(r: dict) -> dict | None:
+    """A sharded fleet in real time (bench_shard): the hand-over to a newcomer (ms per bucket, median; lossless:
+    its first tick right after the owner's last), and after a kill -9 the token's loss (ms after the kill), the
+    buckets served again (ms after the loss) and the gap (s), medians."""
+    if not r:
+        return None
+    return {"handover_ms": dig(r, "handover", "ms", "median"), "handover_lossless": dig(r, "handover", "lossless"),
+            "handover_duplicates": dig(r, "handover", "duplicates"),
+            "token_lost_after_kill_ms": dig(r, "takeover", "token_lost_after_kill_ms", "median"),
+            "served_after_loss_ms": dig(r, "takeover", "served_after_loss_ms", "median"),
+            "takeover_gap_s": dig(r, "takeover", "gap_s", "median")}
 
 
 def _soak(soak: dict) -> dict | None:
@@ -201,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                              + _fmt(head["fleet_late_fraction_by_n"]),
         "fleet_soak_rss_mb": "per process, second -> last minute of the soak",
         "restart": "kill -9 each cloud service once in a real-time run",
+        "fleet_shard": "hand-over to a newcomer vs takeover after a kill -9, one real-time sharded run",
         "soak": "",
     }
     soak = head["soak"]

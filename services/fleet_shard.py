@@ -284,19 +284,20 @@ class Worker:
         deadline = time.monotonic() + max(self.sh.args.join_after, 0.0)
         while time.monotonic() < deadline:
             time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
-        self.sh.wait_for(self.fs.twin_services())  # the run's initial workers are up: the live set is whole
         deadline = time.monotonic() + self.sh.args.ready_timeout
-        while True:
+        needed = {b for b in range(self.G) if self.plants[b]}
+        while True:  # until every bucket is served by a live worker (the run's initial ones all up, no orphans)
             live = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
                     self.sh.session.liveliness().get(f"{self.prefix}/twins/*", timeout=1.0) if r.ok is not None}
             live.discard(self.me)
-            if live:
+            serving = self.ask_serving(live) if live else {}
+            if live and needed <= set().union(*map(set, serving.values())):
                 break
             if time.monotonic() > deadline:
-                raise SystemExit(f"twin {self.me}: --join: no twin process of this fleet alive in "
-                                 f"{self.sh.args.ready_timeout:g} s")
+                raise SystemExit(f"twin {self.me}: --join: the fleet's buckets not all served by live twin processes "
+                                 f"in {self.sh.args.ready_timeout:g} s")
             time.sleep(0.1)
-        was = newcomer_takes(self.ask_serving(live), self.me)
+        was = newcomer_takes(serving, self.me)
         wins = sorted(was)
         print(f"twin {self.me}: joining {', '.join(sorted(live))}: taking buckets {wins}", flush=True)
         for b in wins:
