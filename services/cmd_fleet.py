@@ -54,6 +54,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
     joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes)."""
+    from twinsync.services.fleet_twin import SHARD_LEASE_MS
     from twinsync.services.launcher import mesh_flags
 
     names = service_names(fleet, len(join_after))
@@ -70,7 +71,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     for name in names:
         if name.startswith("twin-"):
             w = name.removeprefix("twin-")
-            own[name] = ["--model", str(model), "--worker", w]
+            own[name] = ["--model", str(model), "--worker", w, "--lease-ms", str(SHARD_LEASE_MS)]
             if w.startswith("j"):
                 after = join_after[int(w[1:])]
                 own[name] += ["--join"] + ([] if after is None else ["--join-after", str(after)])

@@ -33,6 +33,8 @@ from twinsync.services.runtime import (
 from twinsync.twins import TwinContext, make_twin, twin_class
 from twinsync.wire import Control
 
+SHARD_LEASE_MS = 1000  # ms: Zenoh's default is 10 s; a sharded fleet's twin process gone silent is noticed within it
+
 
 def parser():
     p = fleet_parser("python -m twinsync.services.fleet_twin", __doc__.split("\n\n")[0])
@@ -47,6 +49,9 @@ def parser():
     g.add_argument("--join-from", type=int, default=0, metavar="K",
                    help="with --join: take the buckets over from tick K at the earliest (a hand-over at a tick "
                         "chosen ahead: tests and benchmarks)")
+    g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
+                   help=f"the Zenoh lease of this process's links (ms; default Zenoh's 10 s, `twinsync up --twins`: "
+                        f"{SHARD_LEASE_MS}): a silent (hung) twin process is noticed gone within it, its token with it")
     g.add_argument("--die-at", type=int, default=None, metavar="K",
                    help="fault injection (tests, benchmarks): SIGKILL this process after its tick K of a bucket")
     return p

@@ -162,6 +162,8 @@ class Shell:
             _check_certificate_role(self.name, config)
         except (ValueError, OSError) as exc:
             raise BadInput(str(exc)) from None
+        if (lease_ms := getattr(self.args, "lease_ms", None)) is not None:  # how soon peers notice this one silent
+            config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
         self.session = zenoh.open(config)
         if self.cfg.clock == "realtime":
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
