@@ -1,13 +1,14 @@
 """Sharding a fleet over twin processes (twinsync.shard) in real time: a fleet of N plants in G buckets served by two
 twin processes (t0, t1); a third (j0) started mid-run joins and takes the buckets it wins by hand-over; later t1 is
-killed (SIGKILL) and t0 takes its buckets afresh.
+killed (SIGKILL) and t0 takes its buckets afresh; two seconds later j0 hangs (SIGSTOP: silent, its links open) and
+t0 takes its buckets once the lease (1 s) ends.
 
 Figures: the hand-over time per bucket (the newcomer's request to the owner's state, ms) and whether anything was
 lost or served twice across it (the evaluator's sequence numbers per bucket); after the kill, the time until its
 token's loss was seen (from the kill, ms: one monotonic clock on this host), until each bucket was served again
 (from the loss, ms), and the bucket ticks nobody served (the gap). Real time on a shared host: the load is noted.
 
-    .venv/bin/python bench/bench_shard.py [--plants 20] [--buckets 8] [--duration 15] [--json]
+    .venv/bin/python bench/bench_shard.py [--plants 20] [--buckets 8] [--duration 16] [--json]
 
 A bucket costs a cloud frame and a twin part per tick (each a message the evaluator takes and logs): on this 2-core
 host shared with other work, 50 plants in 16 buckets at 100 Hz fell seconds behind; the defaults stay within it.
@@ -33,6 +34,7 @@ from twinsync.config import RunConfig
 from twinsync.experiment import identify
 from twinsync.fleet import fleet_of_size
 from twinsync.services.cmd_fleet import fleet_commands, log_summary
+from twinsync.services.fleet_twin import SHARD_LEASE_MS
 from twinsync.services.launcher import Launcher
 
 progress = progress_for("shard")
@@ -46,7 +48,8 @@ def _stats(xs: list[float]) -> dict | None:
     return {"median": statistics.median(xs), "max": max(xs), "n": len(xs)}
 
 
-def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: float, verbose: bool) -> dict:
+def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: float, verbose: bool,
+            hang_after_s: float = 2.0) -> dict:
     base = RunConfig(seed=1, clock="realtime", namespace=f"b{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": duration})
     fleet = fleet_of_size(base, plants).sharded(buckets, 2)
@@ -78,11 +81,18 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
         t1 = launcher.children.pop("twin-t1")
         killed_at = time.monotonic()
         os.killpg(t1.proc.pid, signal.SIGKILL)
+        time.sleep(max(0.0, killed_at + hang_after_s - time.monotonic()))
+        j0 = launcher.children.pop("twin-j0")
+        hung_at = time.monotonic()
+        os.killpg(j0.proc.pid, signal.SIGSTOP)  # a hung process: silent, its links open until the lease ends
         codes = launcher.wait(duration + 120)
+        os.killpg(j0.proc.pid, signal.SIGKILL)
         summary = log_summary(log)
-        lines = {n: "".join(c.lines) for n, c in launcher.children.items()}
+        lines = {n: "".join(c.lines) for n, c in {**launcher.children, "twin-j0": j0, "twin-t1": t1}.items()}
     hand = [m.groups() for m in HANDOVER.finditer(lines.get("twin-j0", ""))]
-    take = [m.groups() for m in TAKEOVER.finditer(lines.get("twin-t0", ""))]
+    takes = [m.groups() for m in TAKEOVER.finditer(lines.get("twin-t0", ""))]
+    take = [t for t in takes if float(t[3]) < hung_at]
+    hung = [t for t in takes if float(t[3]) >= hung_at]
     shard = (summary or {}).get("shard") or {}
     per = shard.get("per_bucket", {})
     handed = {b for b, _, _, _ in hand}
@@ -102,6 +112,9 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
                      "token_lost_after_kill_ms": _stats([(float(t[3]) - killed_at) * 1e3 for t in take]),
                      "served_after_loss_ms": _stats([float(t[2]) for t in take]),
                      "gap_s": _stats([g * base.plant.Ts for g in gap_ticks])},
+        "hung": {"buckets": len(hung), "token_lost_after_stop_ms": _stats([(float(t[3]) - hung_at) * 1e3
+                                                                             for t in hung]),
+                 "served_after_loss_ms": _stats([float(t[2]) for t in hung])},
         "served": {b: r["served"] for b, r in per.items()},
     }
 
@@ -110,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--plants", type=int, default=20)
     p.add_argument("--buckets", type=int, default=8)
-    p.add_argument("--duration", type=float, default=15.0, help="s of the run (real time)")
+    p.add_argument("--duration", type=float, default=16.0, help="s of the run (real time)")
     p.add_argument("--join-at", type=float, default=1.0, help="s into the run the newcomer is started")
     p.add_argument("--kill-at", type=float, default=8.0,
                    help="s into the run t1 is killed (a second after the newcomer joined at the earliest)")
@@ -130,6 +143,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"takeover after a kill: {t['buckets']} buckets; token lost {json.dumps(t['token_lost_after_kill_ms'])} ms "
           f"after the kill; served again {json.dumps(t['served_after_loss_ms'])} ms after the loss; gap "
           f"{json.dumps(t['gap_s'])} s")
+    g = r["hung"]
+    print(f"takeover after a hang (SIGSTOP): {g['buckets']} buckets; token lost "
+          f"{json.dumps(g['token_lost_after_stop_ms'])} ms after the stop (lease {SHARD_LEASE_MS} ms); served again "
+          f"{json.dumps(g['served_after_loss_ms'])} ms after the loss")
     return 0
 
 

@@ -131,7 +131,8 @@ def _shard(r: dict) -> dict | None:
             "handover_duplicates": dig(r, "handover", "duplicates"),
             "token_lost_after_kill_ms": dig(r, "takeover", "token_lost_after_kill_ms", "median"),
             "served_after_loss_ms": dig(r, "takeover", "served_after_loss_ms", "median"),
-            "takeover_gap_s": dig(r, "takeover", "gap_s", "median")}
+            "takeover_gap_s": dig(r, "takeover", "gap_s", "median"),
+            "hung_token_lost_after_stop_ms": dig(r, "hung", "token_lost_after_stop_ms", "median")}
 
 
 def _soak(soak: dict) -> dict | None:

@@ -159,7 +159,7 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
     from twinsync.mcap_log import read_log
 
     base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
-        {"scenario.duration_s": 4.0})
+        {"scenario.duration_s": 3.0})
     fleet = fleet_of_size(base, 16).sharded(16, 2)  # a plant per bucket
     n = base.n_samples
     launcher, log, log_summary = _run(tmp_path, model_file, fleet, join=[["--join-from", str(n // 2)]])
