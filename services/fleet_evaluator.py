@@ -61,6 +61,7 @@ def body(sh: Shell) -> int:
             from twinsync.shard import TwinRows
 
             rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
+            tally.cloud_frames = len(fs.nonempty_buckets)
         lockstep = cfg.clock == "lockstep"
         Ts_ns = round(cfg.plant.Ts * 1e9)
         next_line = time.monotonic() + 1.0

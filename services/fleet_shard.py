@@ -299,9 +299,9 @@ class Worker:
             time.sleep(0.1)
         was = newcomer_takes(serving, self.me)
         wins = sorted(was)
-        print(f"twin {self.me}: joining {', '.join(sorted(live))}: taking buckets {wins}", flush=True)
         for b in wins:
             self.take(b, buffer=True)
+        print(f"twin {self.me}: joining {', '.join(sorted(live))}: taking buckets {wins}", flush=True)
         self.token()
         self.live = live | {self.me}
         deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S

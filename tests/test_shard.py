@@ -148,8 +148,16 @@ def _run(tmp_path, model_file, fleet, *, join=(), extra=None, kill=None):
     for name, flags in (extra or {}).items():
         cmds[name] += flags
     launcher = Launcher(colour=False)
+    plant = cmds.pop("plant")
     for name, argv in cmds.items():
         launcher.start(name, argv)
+    if join:  # the plant once the newcomer has subscribed (a run over before it did would be no test of it)
+        import time
+
+        deadline = time.monotonic() + 60
+        while not any("joining" in ln for ln in launcher.children["twin-j0"].lines) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    launcher.start("plant", plant)
     return launcher, log, log_summary
 
 

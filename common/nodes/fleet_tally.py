@@ -66,6 +66,7 @@ class FleetTally:
     def __init__(self, n_plants: int, Ts: float, clock: str, now: float | None = None,
                  folder: str | None = None) -> None:
         self.N, self.Ts, self.clock = n_plants, Ts, clock
+        self.cloud_frames = 1  # lockstep cloud frames per tick (a sharded fleet: one per bucket with plants)
         self._folder = folder  # where the columns' files go (default: the temporary directory)
         self.cols: Columns | None = None
         self.n: int | None = None
@@ -179,7 +180,7 @@ class FleetTally:
         if n is None or self.ended_at is None:
             return False
         t = self.ticks
-        cloud = t["cloud"] >= n if self.clock == "lockstep" else self.delivered >= self.not_lost
+        cloud = t["cloud"] >= n * self.cloud_frames if self.clock == "lockstep" else self.delivered >= self.not_lost
         return (t["truth"] >= n and (t["twin"] >= n or not twin) and t["uplink"] >= n and t["link"] >= n
                 and cloud)
 
