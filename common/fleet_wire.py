@@ -98,7 +98,7 @@ class FleetTwinPart(_FleetMessage, tag="fleet_twin_part"):
     :class:`FleetTwin` for the bucket's plants (``plant``: fleet indices); on ``<namespace>/fleet/twin/<bucket>``."""
 
     arch: str
-    worker: str
+    worker: Annotated[str, Meta(min_length=1, max_length=64)]
     bucket: Annotated[int, Meta(ge=0)]
     k: _K
     t: _F

@@ -27,6 +27,8 @@ import numpy as np
 
 from twinsync.batch.online import OnlineKalmanFleet
 
+MAX_ABS_M = 1e6  # m: a twin output beyond this is not a ball on a beam (as the fleet evaluator's tally)
+
 
 def _score(a: str, b: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{a}\x00{b}".encode()).digest()[:8], "big")
@@ -223,6 +225,8 @@ class TwinRows:
             return f"twin part of bucket {part.bucket}: not that bucket's plants"
         if not 0 <= part.k < self.record.n:
             return f"twin part tick k={part.k} outside the run"
+        if part.y and not max(map(abs, part.y)) <= MAX_ABS_M:
+            return "absurd twin output in a twin part"
         return None
 
     def take(self, part, now: float):

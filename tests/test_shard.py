@@ -110,10 +110,18 @@ def _part(b, k, worker, plants):
 
 
 def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
+    from twinsync.fleet_wire import decode, encode
+    from twinsync.wire import WireError
+
+    with pytest.raises(WireError, match="columns do not match"):
+        decode(encode(msgspec.structs.replace(_part(0, 0, "t0", [0]), plant=(0, 1))), FleetTwinPart, 3)
+    with pytest.raises(WireError, match="worker"):
+        decode(encode(_part(0, 0, "w" * 65, [0])), FleetTwinPart, 3)
     ids = ["a", "b", "c"]
     rows = TwinRows(ids, 2, n=6)
     p0, p1 = rows.plants
     assert rows.check(_part(0, 0, "t0", p1)) is not None and rows.check(_part(0, 6, "t0", p0)) is not None
+    assert "absurd" in rows.check(msgspec.structs.replace(_part(0, 0, "t0", p0), y=(1e300,) * len(p0)))
     for k in range(6):
         assert (rows.take(_part(0, k, "t0" if k < 3 else "j0", p0), 0.0) is None) is True
     got = [rows.take(_part(1, k, "t1", p1), 0.0) for k in (0, 1, 4, 5)]
