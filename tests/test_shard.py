@@ -31,6 +31,19 @@ from twinsync.shard import (
 from twinsync.twins import TwinContext, make_twin
 
 
+def test_a_sharded_fleet_file_reads_back_and_its_bad_values_are_refused():
+    from twinsync.config import ConfigError
+    from twinsync.fleet import DEFAULT_BUCKETS, fleet_from_dict
+
+    f = fleet_of_size(RunConfig(), 5).sharded(8, 2)
+    assert fleet_from_dict(RunConfig(), f.to_dict()) == f and f.digest() != fleet_of_size(RunConfig(), 5).digest()
+    assert fleet_from_dict(RunConfig(), {"n": 3, "twins": 2}).buckets == DEFAULT_BUCKETS
+    for data, needle in (({"n": 3, "buckets": 0}, "fleet.buckets"), ({"n": 3, "twins": 99}, "fleet.twins"),
+                         ({"n": 3, "buckets": True}, "fleet.buckets")):
+        with pytest.raises(ConfigError, match=needle):
+            fleet_from_dict(RunConfig(), data)
+
+
 def test_buckets_are_balanced_and_owners_move_only_to_a_newcomer_or_from_the_gone():
     ids = [f"plant{i}" for i in range(37)]
     b = buckets_of(ids, 8)
