@@ -139,6 +139,9 @@ def body(sh: Shell) -> int:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
         try:
             per, fleet = tally.scores(fs.fleet.configs(), model)
+        except ValueError as exc:  # no tick with both truth and twin output (e.g. every twin process gone)
+            print(f"evaluator: warning: nothing to score ({exc})", file=sys.stderr, flush=True)
+            per, fleet, complete = {}, {}, False
         finally:
             tally.close()
         result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
@@ -150,7 +153,7 @@ def body(sh: Shell) -> int:
         if rows is not None:
             result["shard"], per_plant = rows.summary(fs.fleet.ids)
             for pid, rec in per_plant.items():
-                per[pid].update(rec)
+                per.setdefault(pid, {}).update(rec)
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
@@ -177,13 +180,15 @@ def _print_table(result: dict) -> None:
         if s:
             print(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
                   f"({s['plants']} plants)", flush=True)
-    worst = sorted(result["plants"].items(),
+    scored = {pid: p for pid, p in result["plants"].items() if "architectures" in p}
+    worst = sorted(scored.items(),
                    key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
     for pid, p in worst:
         print(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
               f"{p['packets_lost']} lost", flush=True)
     for name, s in (result.get("lateness") or {}).items():
-        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']} (p99 {s['p99_ms']:.2f} ms)", flush=True)
+        p99 = "" if s.get("p99_ms") is None else f" (p99 {s['p99_ms']:.2f} ms)"
+        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']}{p99}", flush=True)
     if (sh := result.get("shard")) is not None:
         print(f"  sharded in {sh['buckets']} buckets over twin processes {', '.join(sh['workers'])}: "
               f"{sh['missing_bucket_ticks']} bucket ticks not served, {sh['duplicates']} duplicates", flush=True)
