@@ -265,6 +265,11 @@ class Worker:
             if not self.lockstep and any(int(i) not in index or bk.core.newest[index[int(i)]] < k
                                          for i, k in req.get("after", {}).items()):
                 return
+        if req["worker"] not in self.live or req["worker"] in self.gone:  # the asker died waiting: keep the bucket
+            query.reply_err(b'{"error": "the asking worker is gone"}')
+            query.drop()
+            bk.handover.pop(0)
+            return
         state = state_of(bk.core, done) if bk.next_k is not None else None
         query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done,
                                                      "t0_ns": self.t0_ns}).encode())
