@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
-from twinsync.fleet_wire import CLASS_OF_STAGE, TOPICS, FleetCloud, FleetError, encode, schema_for
+from twinsync.fleet_wire import TOPICS, FleetCloud, FleetError, FleetTwin, FleetTwinPart, encode, schema_for, stage_of
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.run_log import TOPICS as RUN_TOPICS
@@ -25,6 +25,7 @@ from twinsync.wire import Control
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
 CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
+SHARD_GRACE_S = 1.0  # s without a twin part, every bucket's last tick in, before a sharded run's gaps are gaps
 MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
 
 
@@ -52,9 +53,15 @@ def body(sh: Shell) -> int:
     control_schema = run_schema_for(Control)
     with log:
         sh.announce("evaluator")
-        sh.wait_for({"plant", "proxy", "twin"})
+        sh.wait_for({"plant", "proxy"} | fs.twin_services())
         print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
         tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
+        rows = None
+        if fs.fleet.buckets is not None:
+            from twinsync.shard import TwinRows
+
+            rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
+            tally.cloud_frames = len(fs.nonempty_buckets)
         lockstep = cfg.clock == "lockstep"
         Ts_ns = round(cfg.plant.Ts * 1e9)
         next_line = time.monotonic() + 1.0
@@ -80,7 +87,8 @@ def body(sh: Shell) -> int:
                         take(*e, now)
                     early.clear()
                 return
-            if (cls := CLASS_OF_STAGE.get(suffix)) is None:
+            cls, _ = stage_of(suffix)
+            if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
                 if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
                     sh.count_bad(key, "not a fleet key")
                 return
@@ -89,6 +97,19 @@ def body(sh: Shell) -> int:
                 return
             if (msg := fs.decode((key, payload), cls)) is None:
                 return
+            if cls is FleetTwinPart:  # a sharded fleet's bucket: logged as it came, its tick's row once whole
+                if (why := rows.check(msg)) is not None:
+                    sh.count_bad(key, why)
+                    return
+                with sh.critical():
+                    log.write_json(TOPICS[cls], *SCHEMAS[cls], payload,
+                                   tally.t0_ns + msg.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
+                row = rows.take(msg, now)
+                if row is False:
+                    sh.count_bad(key, f"duplicate twin part of bucket {msg.bucket} at k={msg.k} (from {msg.worker})")
+                if not row:
+                    return
+                msg, cls, payload = row, FleetTwin, encode(row)
             if (why := tally.check(msg)) is not None:
                 sh.count_bad(key, why)
                 return
@@ -111,11 +132,16 @@ def body(sh: Shell) -> int:
             complete = tally.complete()
             if complete or tally.stalled(now, args.stall_timeout):
                 break
+            if rows is not None and tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S):
+                break  # a sharded run with gaps in its twins' output (a worker gone): recorded, the run incomplete
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
         try:
             per, fleet = tally.scores(fs.fleet.configs(), model)
+        except ValueError as exc:  # no tick with both truth and twin output (e.g. every twin process gone)
+            print(f"evaluator: warning: nothing to score ({exc})", file=sys.stderr, flush=True)
+            per, fleet, complete = {}, {}, False
         finally:
             tally.close()
         result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
@@ -124,6 +150,10 @@ def body(sh: Shell) -> int:
                   "plants": per, "log": str(path)}
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
+        if rows is not None:
+            result["shard"], per_plant = rows.summary(fs.fleet.ids)
+            for pid, rec in per_plant.items():
+                per.setdefault(pid, {}).update(rec)
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
@@ -150,13 +180,22 @@ def _print_table(result: dict) -> None:
         if s:
             print(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
                   f"({s['plants']} plants)", flush=True)
-    worst = sorted(result["plants"].items(),
+    scored = {pid: p for pid, p in result["plants"].items() if "architectures" in p}
+    worst = sorted(scored.items(),
                    key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
     for pid, p in worst:
         print(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
               f"{p['packets_lost']} lost", flush=True)
     for name, s in (result.get("lateness") or {}).items():
-        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']} (p99 {s['p99_ms']:.2f} ms)", flush=True)
+        p99 = "" if s.get("p99_ms") is None else f" (p99 {s['p99_ms']:.2f} ms)"
+        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']}{p99}", flush=True)
+    if (sh := result.get("shard")) is not None:
+        print(f"  sharded in {sh['buckets']} buckets over twin processes {', '.join(sh['workers'])}: "
+              f"{sh['missing_bucket_ticks']} bucket ticks not served, {sh['duplicates']} duplicates", flush=True)
+        for b, rec in sh["per_bucket"].items():
+            served = ", ".join(f"{w} {a}..{z}" for w, a, z in rec["served"])
+            print(f"    bucket {b} ({len(rec['plants'])} plants): {served}"
+                  + (f"; gaps {rec['gaps']}" if rec["gaps"] else ""), flush=True)
     print(f"log: {result['log']}", flush=True)
 
 
