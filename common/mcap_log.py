@@ -22,6 +22,7 @@ import json
 import os
 import shutil
 import struct
+import tempfile
 import threading
 import time
 from collections.abc import Iterable, Iterator
@@ -30,6 +31,7 @@ from typing import IO, Any
 
 import msgspec
 import numpy as np
+from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
 from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -56,12 +58,46 @@ def _check_metadata(name: str, data: dict[str, str]) -> dict[str, str]:
     return dict(data)
 
 
+class _SpilledChunkIndexes:
+    """The writer's list of chunk indexes, kept in an anonymous temporary file rather than in memory: the ``mcap``
+    writer holds one :class:`~mcap.records.ChunkIndex` object per chunk until the summary, which over a long run
+    (a fleet closes tens of chunks a second) grows the process by MBs a minute. ``append`` writes the record's bytes
+    (exactly those the summary holds); iterating gives one object whose ``write`` copies them all into the summary."""
+
+    def __init__(self) -> None:
+        self._file = tempfile.TemporaryFile(prefix="twinsync-chunk-index-")
+        self._builder = RecordBuilder()
+        self.count = 0
+
+    def append(self, index) -> None:
+        index.write(self._builder)
+        self._file.write(self._builder.end())
+        self.count += 1
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self):
+        if self.count:
+            yield self
+
+    def write(self, builder: RecordBuilder) -> None:
+        self._file.seek(0)
+        while block := self._file.read(1 << 20):
+            builder.write(block)
+        self._file.seek(0, os.SEEK_END)
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class RunLogWriter:
     """Writes one run's MCAP log; use as a context manager or call :meth:`finish`.
 
     ``chunk_period_s`` (s): the current chunk is closed and the file flushed once its oldest message
     is that old, checked on every write and, if ``timer`` is True, by a daemon thread while idle.
-    Thread-safe (one lock).
+    Thread-safe (one lock). Memory stays flat however long the run: the chunk indexes the summary needs wait in a
+    temporary file (:class:`_SpilledChunkIndexes`), not in the process.
     """
 
     def __init__(
@@ -84,6 +120,9 @@ class RunLogWriter:
         self._lock = threading.Lock()
         self._file: IO[bytes] = open(self.path, "wb")  # closed in finish()
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSIONS[compression])
+        self._indexes: _SpilledChunkIndexes | None = None
+        if isinstance(getattr(self._writer, "_Writer__chunk_indices", None), list):  # mcap 1.x's private list
+            self._indexes = self._writer._Writer__chunk_indices = _SpilledChunkIndexes()  # type: ignore[attr-defined]
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._sequence: dict[int, int] = {}
@@ -180,6 +219,8 @@ class RunLogWriter:
                 self._writer.finish()
             finally:
                 self._file.close()
+                if self._indexes is not None:
+                    self._indexes.close()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)
 

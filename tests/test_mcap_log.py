@@ -229,3 +229,21 @@ def test_foreign_mcap_and_required_topics(tmp_path: Path) -> None:
         _write(rw, 1)  # uplink only
     with pytest.raises(LogError, match="missing topics /truth"):
         read_log(ours, required_topics=[UP, TRUTH])
+
+
+def test_chunk_indexes_wait_on_disk_and_the_file_is_the_mcap_writers_byte_for_byte(tmp_path: Path) -> None:
+    """The writer keeps no chunk index in memory (a long run's RSS stays flat); the file is exactly the one the
+    mcap writer makes with its own in-memory list."""
+    def make(path: Path, own_list: bool) -> bytes:
+        w = RunLogWriter(path, metadata=META, timer=False, chunk_size=2_000, chunk_period_s=1e9)
+        if own_list:
+            w._writer._Writer__chunk_indices = []  # the mcap writer's own list
+        for k in range(600):
+            _write(w, k)
+        if not own_list:
+            assert len(w._indexes) > 20 and not isinstance(w._writer._Writer__chunk_indices, list)
+        w.finish()
+        return path.read_bytes()
+
+    assert make(tmp_path / "spilled.mcap", False) == make(tmp_path / "listed.mcap", True)
+    assert read_log(tmp_path / "spilled.mcap").counts == {TRUTH: 300, UP: 600}
