@@ -68,6 +68,14 @@ class Limits:
                    rdot_max=limits.rdot_max, delay_max=limits.delay_max, Ts=plant.Ts, t_tol=limits.t_tolerance,
                    window=int(window))
 
+    @classmethod
+    def widest(cls, cfgs) -> Limits:
+        """One set of limits for a fleet's plants (one sample period): each bound the widest of theirs."""
+        each = [cls.of(c) for c in cfgs]
+        return cls(y_max=max(x.y_max for x in each), u_max=max(x.u_max for x in each),
+                   rdot_max=max(x.rdot_max for x in each), delay_max=max(x.delay_max for x in each), Ts=each[0].Ts,
+                   t_tol=max(x.t_tol for x in each), window=max(x.window for x in each))
+
     def values(self, k: int, t: float, u: float | None = None, y: float | None = None,
                **positions: float | None) -> Refusal | None:
         """Why a sample (k, t, input u rad, measured y m, more positions in m by name) cannot be genuine, or None.
@@ -83,6 +91,35 @@ class Limits:
                 return Refusal("out-of-range", f"position {name}={v:g} m beyond {self.y_max:g} m", k)
         if not (math.isfinite(t) and abs(t - k * self.Ts) <= self.t_tol):
             return Refusal("bad-time", f"t={t:g} s is not k Ts = {k * self.Ts:g} s (k={k})", k)
+        return None
+
+    def columns(self, k, t, u=None, y=None, **positions) -> Refusal | None:
+        """:meth:`values` over a fleet's columns at once (array-likes of shape (N,); ``k`` and ``t`` one tick's, or a
+        column each, e.g. the packets of a cloud frame): why they cannot be genuine, naming the first entry
+        concerned, or None."""
+        import numpy as np
+
+        named = {name: np.asarray(v, dtype=float) for name, v in {"u": u, "y": y, **positions}.items() if v is not None}
+        ks = np.asarray(k, dtype=float)
+        kof = (lambda i: int(k)) if ks.ndim == 0 else (lambda i: int(k[i]))  # noqa: E731
+        for name, v in named.items():
+            if (bad := ~np.isfinite(v)).any():
+                i = int(np.argmax(bad))
+                return Refusal("non-finite", f"{name}[{i}]={v[i]} is not finite", kof(i))
+        if "u" in named and (bad := np.abs(named["u"]) > self.u_max).any():
+            i = int(np.argmax(bad))
+            return Refusal("out-of-range", f"input u[{i}]={named['u'][i]:g} rad beyond the saturation "
+                                           f"{self.u_max:g} rad", kof(i))
+        for name, v in named.items():
+            if name != "u" and (bad := np.abs(v) > self.y_max).any():
+                i = int(np.argmax(bad))
+                return Refusal("out-of-range", f"position {name}[{i}]={v[i]:g} m beyond {self.y_max:g} m", kof(i))
+        with np.errstate(invalid="ignore", over="ignore"):
+            bad = ~(np.abs(np.asarray(t, dtype=float) - ks * self.Ts) <= self.t_tol)
+        if bad.any():
+            i = int(np.argmax(bad)) if bad.ndim else 0
+            ti = float(np.asarray(t, dtype=float).reshape(-1)[i] if np.ndim(t) else t)
+            return Refusal("bad-time", f"t={ti:g} s is not k Ts = {kof(i) * self.Ts:g} s (k={kof(i)})", kof(i))
         return None
 
     def velocity(self, k: int, rdot: float) -> Refusal | None:

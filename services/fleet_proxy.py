@@ -3,6 +3,10 @@
 single proxy. Per uplink tick it publishes one :class:`~twinsync.fleet_wire.FleetLink` (every plant's fate) and, in
 lockstep, one :class:`~twinsync.fleet_wire.FleetCloud` frame (the packets due at that tick, possibly none); in real
 time a frame of whatever is due whenever something is (``tick`` null).
+
+An uplink tick with a column outside the run's limits (:meth:`twinsync.limits.Limits.columns`: |u|, |y|, t = k Ts;
+any plant's) is refused whole and counted before any plant's link sees it, as one out of order (a duplicate, an
+index ahead or behind: the vectorised link takes tick k + 1 only, one core per plant its window); the run goes on.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import numpy as np
 
 from twinsync.experiment import uplink_link
 from twinsync.fleet_wire import FleetCloud, FleetLink, FleetUplink
+from twinsync.limits import Limits
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
 from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
@@ -40,7 +45,7 @@ class _PerPlant:
     """One :class:`ProxyNode` per plant (any link)."""
 
     def __init__(self, cfgs, clock) -> None:
-        self.nodes = [ProxyNode(uplink_link(c), clock, c.twin.window) for c in cfgs]
+        self.nodes = [ProxyNode(uplink_link(c), clock, c.twin.window, Limits.of(c)) for c in cfgs]
 
     def on_uplink(self, s: FleetUplink, now: int) -> FleetLink | Rejected:
         lost, delay, arrival, cause, copies, corrupted = [], [], [], [], [], []
@@ -106,6 +111,7 @@ def body(sh: Shell) -> int:
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
     cfgs = fs.fleet.configs()
     links = _Vectorised(cfgs, clock) if vectorisable(cfgs) else _PerPlant(cfgs, clock)
+    limits = Limits.widest(cfgs)  # each plant's link checks its own on top (one core per plant)
     uplink = fs.subscribe("uplink")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
@@ -134,8 +140,10 @@ def body(sh: Shell) -> int:
             timeout = max(0.0, min(timeout, (next_due - time.time_ns()) / 1e9))
         item = get(uplink, timeout)
         if item is not None and (s := fs.decode(item, FleetUplink)) is not None:
-            link = links.on_uplink(s, item[2] if realtime else s.k)
-            if isinstance(link, Rejected):
+            link = limits.columns(s.k, s.t, s.u, s.y) or links.on_uplink(s, item[2] if realtime else s.k)
+            if isinstance(link, str):  # a Refusal
+                sh.count_bad(item[0], link)
+            elif isinstance(link, Rejected):
                 sh.count_bad(item[0], link.reason)
             else:
                 fs.publish("link", link)

@@ -17,6 +17,7 @@ import numpy as np
 from twinsync.batch.online import OnlineKalmanFleet, covered
 from twinsync.fleet_wire import FleetCloud, FleetTwin
 from twinsync.health import SyncMonitor
+from twinsync.limits import Limits, Refusal
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, fell_behind
 from twinsync.nodes.fleet_proxy_node import vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
@@ -45,7 +46,7 @@ def _nodes(fs: FleetShell, model, clock) -> tuple[list[TwinNode], str]:
         ctx = TwinContext.of_run(c, model)
         twin = make_twin(c.twin.arch, ctx)
         name = twin.name
-        nodes.append(TwinNode(twin, clock, c.twin.window, SyncMonitor.of_context(ctx)))
+        nodes.append(TwinNode(twin, clock, c.twin.window, SyncMonitor.of_context(ctx), limits=Limits.of(c)))
     return nodes, name
 
 
@@ -61,11 +62,18 @@ class _Vectorised:
             ctx = TwinContext.of_run(c, model)
             twins.append(twin_class("kalman")(ctx, noise_fit=fit))
             monitors.append(SyncMonitor.of_context(ctx, noise_fit=fit))
-        self.core = OnlineKalmanFleet(twins, monitors)
+        self.core = OnlineKalmanFleet(twins, monitors, Limits.widest(fs.fleet.configs()))
 
-    def receive(self, frame: FleetCloud) -> None:
-        for i, p in zip(frame.plant, frame.packets, strict=True):
+    def receive(self, frame: FleetCloud) -> Refusal | None:
+        """Take a frame's packets, or refuse it whole (:meth:`OnlineKalmanFleet.frame_problem`)."""
+        ps = frame.packets
+        why = self.core.frame_problem(frame.plant, [p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
+                                      [p.y for p in ps])
+        if why is not None:
+            return why
+        for i, p in zip(frame.plant, ps, strict=True):
             self.core.receive(i, p.k, p.u, p.y)
+        return None
 
     def publish(self, fs: FleetShell, arch: str, k: int, Ts: float) -> None:
         t = self.core.tick(k)
@@ -139,7 +147,9 @@ def body(sh: Shell) -> int:
             if frame.tick != k:  # a reliable link brings the frames in order: anything else is not this run's
                 sh.count_bad(item[0], f"unexpected frame tick {frame.tick} (next is {k})")
                 continue
-            vec.receive(frame)
+            if (why := vec.receive(frame)) is not None:
+                sh.count_bad(item[0], why)
+                continue
             vec.publish(fs, arch, k, Ts)
             k += 1
         elif lockstep:
@@ -161,7 +171,8 @@ def body(sh: Shell) -> int:
             for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
                 if (frame := fs.decode(item, FleetCloud)) is not None:
                     if vec is not None:
-                        vec.receive(frame)
+                        if (why := vec.receive(frame)) is not None:
+                            sh.count_bad(item[0], why)
                     else:
                         for i, p in zip(frame.plant, frame.packets, strict=True):
                             nodes[i].receive((p,))

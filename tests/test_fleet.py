@@ -83,12 +83,36 @@ def test_the_fleet_wire_refuses_what_is_not_this_fleets():
         decode(encode(bad), FleetCloud, 2)
 
 
+def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
+    """(stage, payload) of well-formed fleet messages each consumer refuses whatever the state of the run: a column
+    with 1e300, an index far in the future, a lockstep cloud frame without its tick, junk."""
+    from twinsync.fleet_wire import FleetLink, FleetTwin
+
+    z, f = (0.0,) * n, (False,) * n
+    huge = (0.0,) * 3 + (1e300,) + (0.0,) * (n - 4)
+    far = 10**12
+    msgs = [("uplink", FleetUplink(0, 0.0, 1, huge, z)), ("uplink", FleetUplink(far, far * 0.01, 1, z, z)),
+            ("truth", FleetTruth(1, 0.01, huge, z, z, z, z, f)),
+            ("truth", FleetTruth(far, far * 0.01, z, z, z, z, z, f)),
+            ("twin", FleetTwin("kalman", 2, 0.02, 1, huge, (0,) * n, (None,) * n, (None,) * n, f)),
+            ("link", FleetLink(far, far * 0.01, 1, f, z, (None,) * n, (None,) * n, (1,) * n, (0,) * n)),
+            ("cloud", FleetCloud(None, (3,), (Delivered(5, 0.05, 0.0, 0.2, 1, 1),))),
+            *(("cloud", FleetCloud(k, (3,), (Delivered(k, k * 0.01, 0.0, 1e300, 1, 1),))) for k in range(0, 500, 7))]
+    return [(stage, encode(m)) for stage, m in msgs] + [(s, b"{}") for s in ("uplink", "truth", "cloud", "twin")]
+
+
 def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(tmp_path, model_file, model_seed0):
+    """A fleet of 20 in lockstep, with hostile fleet messages put on every stage meanwhile (each refused and counted;
+    the run goes on), is 20 single runs: per plant, every output and metric exactly."""
+    import base64
+    import json
+    import subprocess
+    import sys
     import uuid
 
     from twinsync.mcap_log import read_log
-    from twinsync.services.cmd_fleet import fleet_commands, log_summary
-    from twinsync.services.launcher import Launcher
+    from twinsync.services.cmd_fleet import FLEET_SERVICES, fleet_commands, log_summary
+    from twinsync.services.launcher import Launcher, mesh_flags
 
     base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": 5.0})
@@ -99,14 +123,29 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     fleet = Fleet(base, tuple(plants))
     log = tmp_path / "fleet.mcap"
     launcher = Launcher(colour=False)
-    for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log,
+    mesh = mesh_flags(list(FLEET_SERVICES) + ["injector"])
+    for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, mesh=mesh,
                                      ready_timeout=20).items():
         launcher.start(name, argv)
-    refs = [run_experiment(cfg, model_seed0, ("kalman",)) for cfg in fleet.configs()]  # while the fleet runs
-    codes = launcher.wait(120)
-    assert set(codes.values()) == {0}, (codes, "".join(launcher.children["evaluator"].lines)[-2000:])
+    puts = tmp_path / "puts.json"  # hostile fleet messages, put again and again while the fleet runs
+    puts.write_text(json.dumps([[f"{base.namespace}/fleet/{stage}", base64.b64encode(p).decode()]
+                                for stage, p in _hostile_fleet_puts(20)]))
+    injector = subprocess.Popen([sys.executable, "-m", "tests.inject", str(puts), mesh["injector"][1],
+                                 *mesh["injector"][3::2]], stdout=subprocess.PIPE, text=True)
+    try:
+        refs = [run_experiment(cfg, model_seed0, ("kalman",)) for cfg in fleet.configs()]  # while the fleet runs
+        codes = launcher.wait(120)
+    finally:
+        injector.terminate()
+        injected = int(injector.communicate(timeout=30)[0].split()[-1])
+    out = {name: "".join(c.lines) for name, c in launcher.children.items()}
+    assert set(codes.values()) == {0}, (codes, out["evaluator"][-2000:])
+    assert injected > 0 and not any("Traceback" in o for o in out.values())
+    for name in ("proxy", "twin", "evaluator"):  # each refused (and counted) the hostile messages it takes
+        assert "dropped bad message" in out[name], name
     result = log_summary(log)
     assert result["fleet"]["complete"] and result["fleet"]["samples"]["truth"] == 20 * base.n_samples
+    assert result["fleet"]["bad_messages"] > 0
     run = read_log(log)
     twin = sorted((m["k"], m) for _, _, m in run.messages("/fleet/twin"))
     truth = sorted((m["k"], m) for _, _, m in run.messages("/fleet/truth"))
@@ -217,3 +256,44 @@ def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plan
     means = [per[p]["architectures"]["kalman"]["mean_abs_error_true"] for p in ("p0", "p1")]
     assert fleet["mean_abs_error_true"] == {"mean": float(np.mean(means)), "min": min(means), "max": max(means),
                                             "plants": 2}
+
+
+def test_the_fleet_cores_refuse_a_hostile_column_whole_and_change_nothing(model_seed0):
+    """A fleet tick with one plant's column beyond the limits, a sample far in the future or past, a duplicate: the
+    fleet proxy's check and the online twin core refuse it whole (a reason code, the plant named), and the twins'
+    outputs afterwards are a clean core's."""
+    from twinsync.batch.online import OnlineKalmanFleet
+    from twinsync.health import SyncMonitor
+    from twinsync.limits import Limits
+    from twinsync.twins import TwinContext, make_twin
+
+    cfgs = fleet_of_size(RunConfig(seed=4), 3).configs()
+    lim = Limits.widest(cfgs)
+    assert lim.columns(2, 0.02, [0.1, 0.0, 0.2], [0.3, 0.4, 0.5]) is None
+    assert lim.columns(2, 0.02, [0.1, 1e300, 0.2], [0.3, 0.4, 0.5]).code == "out-of-range"
+    assert "y[2]" in lim.columns(2, 0.02, [0.1, 0.0, 0.2], [0.3, 0.4, -1e300])
+    assert lim.columns(2, 7.0, [0.1, 0.0, 0.2], [0.3, 0.4, 0.5]).code == "bad-time"
+    ctxs = [TwinContext.of_run(c, model_seed0) for c in cfgs]
+
+    def core():
+        return OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs],
+                                 lim)
+
+    hostile, clean = core(), core()
+    big = 2**63 - 1
+    for k in range(40):
+        plant, ks, ts = [0, 1, 2], [k] * 3, [k * 0.01] * 3
+        u, y = [0.01, -0.02, 0.0], [0.25 + 0.001 * k, 0.3, 0.2]
+        for frame in ([0, 1, 2], [k, k, k], ts, u, [0.25, 1e300, 0.2]), \
+                     ([1], [k + 70], [(k + 70) * 0.01], [0.0], [0.2]), \
+                     ([2], [big], [big * 0.01], [0.0], [0.2]), \
+                     ([0, 0], [k, k], ts[:2], u[:2], y[:2]):
+            assert hostile.frame_problem(*frame) is not None, (k, frame)
+        if k:
+            assert hostile.frame_problem([0], [k - 1], [(k - 1) * 0.01], [0.0], [0.2]).code == "duplicate"
+        for c in (hostile, clean):
+            assert c.frame_problem(plant, ks, ts, u, y) is None
+            for i in plant:
+                c.receive(i, k, u[i], y[i])
+        a, b = hostile.tick(k), clean.tick(k)
+        assert np.array_equal(a.y, b.y) and np.array_equal(a.alarm, b.alarm) and np.array_equal(a.newest, b.newest)

@@ -9,7 +9,10 @@ never rewinds, and the monitor's window is a FIFO (residuals added in increasing
 first): the same additions and subtractions per instance, in the same order, as :class:`twinsync.twins.kalman.
 KalmanTwin` on a :class:`twinsync.nodes.TwinNode` with a :class:`twinsync.health.SyncMonitor` (tested, bit for bit).
 A packet that is not in order (only a hostile sender makes one on such a link) is refused and counted in
-``refused``: the scalar twin would rewind, which this core does not.
+``refused``: the scalar twin would rewind, which this core does not. A whole frame is checked first
+(:meth:`OnlineKalmanFleet.frame_problem`): a packet outside the run's limits, an index not after its plant's newest
+(a duplicate, a past one) or more than W beyond the newer of that and the twins' tick refuses the frame; nothing
+changes.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from twinsync.health import SyncMonitor
+from twinsync.limits import Limits, Refusal
 from twinsync.twins import linear2 as lin
 from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
 
@@ -44,9 +48,10 @@ class OnlineKalmanFleet:
     """B honest Kalman twins and their monitors (module docstring). ``receive(i, k, u, y)`` buffers plant i's
     packet; ``tick(k)`` folds what came and returns :class:`TwinTicks`."""
 
-    def __init__(self, twins: list, monitors: list[SyncMonitor]) -> None:
+    def __init__(self, twins: list, monitors: list[SyncMonitor], limits: Limits | None = None) -> None:
         b = len(twins)
         self.b = b
+        self.limits = limits if limits is not None else Limits()
         self.m = lin.Coeffs.stack([t.m for t in twins])
         self.q = np.array([t.q for t in twins])
         self.r = np.array([t.r for t in twins])
@@ -70,6 +75,36 @@ class OnlineKalmanFleet:
         self.newest[i] = k
         self._pending[i].append((k, u, y))
         self.mon.observe(i, k, y)
+
+    def frame_problem(self, plant, k, t, u, y) -> Refusal | None:
+        """Why a frame's packets (columns: plant index, sample k, t s, u rad, y m) cannot all be genuine now, or
+        None (module docstring); nothing changes."""
+        if not len(plant):
+            return None
+        if (why := self.limits.columns(k, t, u, y)) is not None:
+            return why
+        pl = np.asarray(plant, dtype=np.int64)
+        if pl.min() < 0 or pl.max() >= self.b:
+            return Refusal("out-of-range", f"plant index beyond the fleet of {self.b}")
+        kk = np.asarray(k, dtype=np.float64)  # (an index up to 2**63 - 1 compares as a float)
+        newest = self.newest[pl]
+        W = self.limits.window
+        if (bad := kk <= newest).any():
+            j = int(np.argmax(bad))
+            code = "duplicate" if kk[j] == newest[j] else "too-old"
+            return Refusal(code, f"plant {pl[j]}: sample k={int(k[j])} not after its newest {newest[j]}", int(k[j]))
+        if (bad := kk > np.maximum(newest, self.mon.next_k) + W).any():
+            j = int(np.argmax(bad))
+            return Refusal("future", f"plant {pl[j]}: sample k={int(k[j])} beyond the window (newest {newest[j]}, "
+                                     f"tick {self.mon.next_k}, W {W})", int(k[j]))
+        if len(pl) > 1:  # a plant's packets within the frame: strictly increasing
+            order = np.argsort(pl, kind="stable")
+            same = pl[order][1:] == pl[order][:-1]
+            if (bad := same & (kk[order][1:] <= kk[order][:-1])).any():
+                j = int(order[1:][np.argmax(bad)])
+                return Refusal("duplicate", f"plant {pl[j]}: sample k={int(k[j])} twice or out of order in a frame",
+                               int(k[j]))
+        return None
 
     def _fold(self) -> None:
         pend = self._pending

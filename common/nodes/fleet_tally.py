@@ -90,7 +90,7 @@ class FleetTally:
         self._truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # k -> (r, y) waiting for its twin output
         self._twin: dict[int, np.ndarray] = {}  # k -> y' waiting for its truth
         self.have_truth, self.have_twin = np.zeros(n, bool), np.zeros(n, bool)
-        self._seen = {s: np.zeros(n, bool) for s in ("uplink", "link")}
+        self._seen = {s: np.zeros(n, bool) for s in ("uplink", "link", "cloud")}
         if self.clock == "realtime":
             period = round(float(body.get("Ts", self.Ts)) * 1e9)
             self.lateness = {p: Lateness(period) for p in PROCESSES}
@@ -108,6 +108,16 @@ class FleetTally:
             seen = self._seen["uplink" if isinstance(msg, FleetUplink) else "link"]
         if seen is not None and seen[k]:
             return f"duplicate {type(msg).__name__} for k={k}"
+        if isinstance(msg, FleetCloud):
+            if (k is None) != (self.clock == "realtime"):
+                return f"a {self.clock} cloud frame with tick {k}"
+            if k is not None and self._seen["cloud"][k]:
+                return f"duplicate cloud frame for tick {k}"
+            if msg.packets and not max(max(abs(p.u), abs(p.y)) for p in msg.packets) <= MAX_ABS_M:
+                return "absurd sample in a cloud frame"
+            return None
+        if isinstance(msg, FleetUplink) and not max(map(abs, msg.u + msg.y), default=0.0) <= MAX_ABS_M:
+            return "absurd sample in an uplink tick"
         if isinstance(msg, FleetTruth) and not max(map(abs, msg.r + msg.y)) <= MAX_ABS_M:
             return "absurd position in a truth tick"
         if isinstance(msg, FleetTwin) and not max(map(abs, msg.y)) <= MAX_ABS_M:
@@ -158,6 +168,8 @@ class FleetTally:
             self.lost += lost
             self.not_lost += self.N - int(lost.sum())
         elif isinstance(msg, FleetCloud):
+            if msg.tick is not None:
+                self._seen["cloud"][msg.tick] = True
             self.ticks["cloud"] += 1
             self.delivered += len(msg.packets)
             if lat and msg.tick is None:
