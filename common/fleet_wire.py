@@ -136,7 +136,8 @@ def decode(payload: bytes, cls: type, n: int | None = None) -> Any:
         for name in cls.COLUMNS:
             if len(getattr(msg, name)) != n:
                 raise WireError(f"{cls.TYPE} message: column {name} has {len(getattr(msg, name))} entries, not {n}")
-    if cls is FleetCloud and (len(msg.plant) != len(msg.packets) or (n is not None and any(i >= n for i in msg.plant))):
+    if cls is FleetCloud and (len(msg.plant) != len(msg.packets)
+                              or (n is not None and max(msg.plant, default=-1) >= n)):
         raise WireError("fleet_cloud message: plant indices do not match its packets or the fleet")
     return msg
 

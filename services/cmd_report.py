@@ -4,7 +4,9 @@ One log: the paper-style table (or, with --json, exactly the result object of `t
 Several logs: one table with a row per run (file stem + architecture); --json gives {"runs": [{"path", ...}]}.
 --plot DIR writes Fig. 5-style outputs (y and y') and Fig. 6-style errors (with the 2 % band) overlaid across
 the runs. A log cut short (crash) is refused: run `twinsync recover` on it first. A log with segments (a
-restarted evaluator wrote ``x.seg1.mcap``...) is read with them, stitched (twinsync.segments).
+restarted evaluator wrote ``x.seg1.mcap``...) is read with them, stitched (twinsync.segments). A fleet's log
+(``twinsync up --fleet``) is reported on its own: the fleet-wide metrics and a row per plant (--json: the fleet
+result object, as ``up --fleet --json``), streamed from the log (twinsync.fleet_report).
 """
 
 from __future__ import annotations
@@ -94,7 +96,35 @@ def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
     return [str(f5), str(f6)]
 
 
+def _fleet_log(path: Path) -> bool:
+    from twinsync.fleet_report import is_fleet_log
+    from twinsync.mcap_log import LogScan
+
+    try:
+        return is_fleet_log(LogScan(path))
+    except LogError as exc:
+        raise ca.UsageError(str(exc)) from None
+
+
+def _fleet_report(args: argparse.Namespace) -> int:
+    from twinsync.fleet_report import fleet_log_result, format_fleet
+
+    if len(args.logs) > 1 or args.plot is not None:
+        raise ca.UsageError("a fleet log is reported on its own (one log, without --plot)")
+    try:
+        result = fleet_log_result(str(args.logs[0]))
+    except LogError as exc:
+        raise ca.UsageError(str(exc)) from None
+    if args.json:
+        ca.print_json(result)
+    else:
+        print(format_fleet(result, per_plant=True))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if any(_fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
+        return _fleet_report(args)
     loaded = [_load(p) for p in args.logs]
     runs = [r for r, _ in loaded]
     results = [res for _, res in loaded]

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
+from twinsync.fleet_report import format_fleet, result_of
 from twinsync.fleet_wire import CLASS_OF_STAGE, TOPICS, FleetCloud, FleetError, encode, schema_for
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
@@ -115,20 +116,14 @@ def body(sh: Shell) -> int:
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
         try:
-            per, fleet = tally.scores(fs.fleet.configs(), model)
+            result = result_of(tally, fs.fleet, model, cfg.clock, complete, sum(sh.bad.values()), str(path))
         finally:
             tally.close()
-        result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
-                            "samples": samples, "packets_lost": int(tally.lost.sum()), "metrics": fleet,
-                            "bad_messages": sum(sh.bad.values())},
-                  "plants": per, "log": str(path)}
-        if (lateness := tally.lateness_summary()) is not None:
-            result["lateness"] = lateness
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
     else:
-        _print_table(result)
+        print(format_fleet(result), flush=True)
     return 0 if complete else INCOMPLETE_EXIT
 
 
@@ -139,25 +134,6 @@ def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
     path.parent.mkdir(parents=True, exist_ok=True)
     return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, metadata={
         "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
-
-
-def _print_table(result: dict) -> None:
-    f = result["fleet"]
-    print(f"fleet of {f['plants']} plants, {f['arch']} twins, clock {f['clock']}: {f['samples']['truth']} samples "
-          f"of {f['samples']['expected']}, {f['packets_lost']} packets lost", flush=True)
-    for name in ("mean_abs_error_true", "rms_error_true", "settling_time_s", "alarms_raised"):
-        s = f["metrics"].get(name)
-        if s:
-            print(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
-                  f"({s['plants']} plants)", flush=True)
-    worst = sorted(result["plants"].items(),
-                   key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
-    for pid, p in worst:
-        print(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
-              f"{p['packets_lost']} lost", flush=True)
-    for name, s in (result.get("lateness") or {}).items():
-        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']} (p99 {s['p99_ms']:.2f} ms)", flush=True)
-    print(f"log: {result['log']}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

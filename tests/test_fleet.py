@@ -158,6 +158,12 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
         assert got["architectures"] == ref.metrics, cfg.plant_id  # every metric, exactly
         assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
     assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
+    r = twinsync("report", str(log), "--json")  # the log streamed through the evaluator's core: its result
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == result
+    r = twinsync("report", str(log))
+    assert r.returncode == 0 and "fleet of 20 plants" in r.stdout and len(r.stdout.splitlines()) > 20
+    one_line_error(twinsync("report", str(log), str(log)), "a fleet log is reported on its own")
 
 
 def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():

@@ -26,6 +26,11 @@ MAX_ABS_M = 1e6  # m: beyond this is not a ball on a beam (as the single evaluat
 PROCESSES = ("plant", "proxy", "twin")
 
 
+def _absurd(col) -> bool:
+    """A column (floats, NaN-free: the wire refuses NaN) with a value beyond :data:`MAX_ABS_M` (C-speed min/max)."""
+    return bool(col) and (max(col) > MAX_ABS_M or min(col) < -MAX_ABS_M)
+
+
 class Columns:
     """Per-tick rows of (N,) columns in files (one per column, row k at offset k * N * itemsize), in ``folder``
     (default: a fresh temporary one, removed by :meth:`close`); :meth:`column` reads one plant's values back."""
@@ -113,14 +118,15 @@ class FleetTally:
                 return f"a {self.clock} cloud frame with tick {k}"
             if k is not None and self._seen["cloud"][k]:
                 return f"duplicate cloud frame for tick {k}"
-            if msg.packets and not max(max(abs(p.u), abs(p.y)) for p in msg.packets) <= MAX_ABS_M:
+            ps = msg.packets
+            if ps and (_absurd([p.u for p in ps]) or _absurd([p.y for p in ps])):
                 return "absurd sample in a cloud frame"
             return None
-        if isinstance(msg, FleetUplink) and not max(map(abs, msg.u + msg.y), default=0.0) <= MAX_ABS_M:
+        if isinstance(msg, FleetUplink) and (_absurd(msg.u) or _absurd(msg.y)):
             return "absurd sample in an uplink tick"
-        if isinstance(msg, FleetTruth) and not max(map(abs, msg.r + msg.y)) <= MAX_ABS_M:
+        if isinstance(msg, FleetTruth) and (_absurd(msg.r) or _absurd(msg.y)):
             return "absurd position in a truth tick"
-        if isinstance(msg, FleetTwin) and not max(map(abs, msg.y)) <= MAX_ABS_M:
+        if isinstance(msg, FleetTwin) and _absurd(msg.y):
             return "absurd twin output in a twin tick"
         return None
 
@@ -173,9 +179,8 @@ class FleetTally:
             self.ticks["cloud"] += 1
             self.delivered += len(msg.packets)
             if lat and msg.tick is None:
-                late = max((arrival_ns - p.arrival_ns for p in msg.packets), default=None)
-                if late is not None:  # one record per frame: the proxy's release of that moment
-                    lat["proxy"].record(late)
+                if msg.packets:  # one record per frame: the proxy's release of that moment
+                    lat["proxy"].record(arrival_ns - min([p.arrival_ns for p in msg.packets]))
         return None
 
     def _error(self, k: int, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray) -> FleetError:
