@@ -175,18 +175,20 @@ def message_cost(n_plants: int, ticks: int) -> dict:
 
 
 def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dict:
-    """One long run; per process the RSS (MB, mean) over the second minute (after start-up) and the last minute,
-    the growth between them per minute, and every sample (5 s apart)."""
+    """One long run; per process the RSS (MB, mean) over the second minute (after start-up) and the last minute of
+    the data phase (``duration`` - 60 s to ``duration`` s after the launch: start-up takes seconds, so the window
+    ends before the evaluator's scoring at the end, which reads the columns back and peaks: ``end_peak_mb``), the
+    growth between them per minute, and every sample (5 s apart)."""
     r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True)
     rss = {}
     for p, rows in r.pop("rss_samples", {}).items():
         if rows:
-            t_end = rows[-1][0]
             early = [mb for t, mb, _ in rows if 60.0 <= t < 120.0] or [rows[0][1]]
-            late = [mb for t, mb, _ in rows if t >= t_end - 60.0]
+            late = [mb for t, mb, _ in rows if duration - 60.0 <= t < duration] or [rows[-1][1]]
             a, b = sum(early) / len(early), sum(late) / len(late)
             rss[p] = {"second_minute_mb": a, "last_minute_mb": b,
-                      "growth_mb_per_min": (b - a) / max(1.0, (t_end - 150) / 60),
+                      "growth_mb_per_min": (b - a) / max(1.0, (duration - 90.0) / 60),
+                      "end_peak_mb": max((mb for t, mb, _ in rows if t >= duration), default=None),
                       "every_5s_mb": [round(mb, 1) for _, mb, _ in rows]}
     r["rss"] = rss
     return r
@@ -245,8 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"largest N with < 0.1 % late ticks and every sample logged: {result['fleet_max_n_100hz']} (bar 200)")
     if soak_run:
         rss = soak_run.get("rss", {})
-        print("soak RSS MB second -> last minute: " + ", ".join(
-            f"{k} {v['second_minute_mb']:.0f} -> {v['last_minute_mb']:.0f}" for k, v in rss.items()))
+        print("soak RSS MB second -> last minute of the data phase (MB/min): " + ", ".join(
+            f"{k} {v['second_minute_mb']:.1f} -> {v['last_minute_mb']:.1f} ({v['growth_mb_per_min']:+.2f})"
+            for k, v in rss.items()))
     return 0
 
 
