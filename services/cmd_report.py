@@ -102,8 +102,8 @@ def _fleet_log(path: Path) -> bool:
 
     try:
         return is_fleet_log(LogScan(path))
-    except LogError as exc:
-        raise ca.UsageError(str(exc)) from None
+    except LogError:  # not readable as it is: the single-plant path says why (or stitches its segments)
+        return False
 
 
 def _fleet_report(args: argparse.Namespace) -> int:

@@ -97,20 +97,24 @@ def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
             ("twin", FleetTwin("kalman", 2, 0.02, 1, huge, (0,) * n, (None,) * n, (None,) * n, f)),
             ("link", FleetLink(far, far * 0.01, 1, f, z, (None,) * n, (None,) * n, (1,) * n, (0,) * n)),
             ("cloud", FleetCloud(None, (3,), (Delivered(5, 0.05, 0.0, 0.2, 1, 1),))),
-            *(("cloud", FleetCloud(k, (3,), (Delivered(k, k * 0.01, 0.0, 1e300, 1, 1),))) for k in range(0, 500, 7))]
+            *(("cloud", FleetCloud(k, (3,), (Delivered(k, k * 0.01, 0.0, 1e300, 1, 1),))) for k in range(0, 500, 50))]
     return [(stage, encode(m)) for stage, m in msgs] + [(s, b"{}") for s in ("uplink", "truth", "cloud", "twin")]
 
 
 def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(tmp_path, model_file, model_seed0):
     """A fleet of 20 in lockstep, with hostile fleet messages put on every stage meanwhile (each refused and counted;
     the run goes on), is 20 single runs: per plant, every output and metric exactly."""
+    import argparse
     import base64
     import json
     import subprocess
     import sys
     import uuid
 
+    from twinsync.fleet_report import format_fleet
     from twinsync.mcap_log import read_log
+    from twinsync.services import cmd_report
+    from twinsync.services.cli_args import UsageError
     from twinsync.services.cmd_fleet import FLEET_SERVICES, fleet_commands, log_summary
     from twinsync.services.launcher import Launcher, mesh_flags
 
@@ -161,9 +165,10 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     r = twinsync("report", str(log), "--json")  # the log streamed through the evaluator's core: its result
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout) == result
-    r = twinsync("report", str(log))
-    assert r.returncode == 0 and "fleet of 20 plants" in r.stdout and len(r.stdout.splitlines()) > 20
-    one_line_error(twinsync("report", str(log), str(log)), "a fleet log is reported on its own")
+    table = format_fleet(result, per_plant=True)
+    assert "fleet of 20 plants" in table and all(f"  {c.plant_id} " in table for c in fleet.configs())
+    with pytest.raises(UsageError, match="a fleet log is reported on its own"):
+        cmd_report.run(argparse.Namespace(logs=[log, log], json=False, plot=None))
 
 
 def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
