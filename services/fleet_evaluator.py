@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from twinsync.experiment import versions
+from twinsync.fleet_report import format_fleet, result_of
 from twinsync.fleet_wire import TOPICS, FleetCloud, FleetError, FleetTwin, FleetTwinPart, encode, schema_for, stage_of
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
@@ -138,27 +139,22 @@ def body(sh: Shell) -> int:
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
         try:
-            per, fleet = tally.scores(fs.fleet.configs(), model)
+            result = result_of(tally, fs.fleet, model, cfg.clock, complete, sum(sh.bad.values()), str(path))
         except ValueError as exc:  # no tick with both truth and twin output (e.g. every twin process gone)
             print(f"evaluator: warning: nothing to score ({exc})", file=sys.stderr, flush=True)
-            per, fleet, complete = {}, {}, False
+            complete = False
+            result = result_of(tally, fs.fleet, None, cfg.clock, False, sum(sh.bad.values()), str(path), score=False)
         finally:
             tally.close()
-        result = {"fleet": {"plants": fs.n, "arch": tally.arch, "clock": cfg.clock, "complete": complete,
-                            "samples": samples, "packets_lost": int(tally.lost.sum()), "metrics": fleet,
-                            "bad_messages": sum(sh.bad.values())},
-                  "plants": per, "log": str(path)}
-        if (lateness := tally.lateness_summary()) is not None:
-            result["lateness"] = lateness
         if rows is not None:
             result["shard"], per_plant = rows.summary(fs.fleet.ids)
             for pid, rec in per_plant.items():
-                per.setdefault(pid, {}).update(rec)
+                result["plants"].setdefault(pid, {}).update(rec)
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(result, indent=2), flush=True)
     else:
-        _print_table(result)
+        print(format_fleet(result), flush=True)
     return 0 if complete else INCOMPLETE_EXIT
 
 
@@ -169,34 +165,6 @@ def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
     path.parent.mkdir(parents=True, exist_ok=True)
     return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, metadata={
         "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
-
-
-def _print_table(result: dict) -> None:
-    f = result["fleet"]
-    print(f"fleet of {f['plants']} plants, {f['arch']} twins, clock {f['clock']}: {f['samples']['truth']} samples "
-          f"of {f['samples']['expected']}, {f['packets_lost']} packets lost", flush=True)
-    for name in ("mean_abs_error_true", "rms_error_true", "settling_time_s", "alarms_raised"):
-        s = f["metrics"].get(name)
-        if s:
-            print(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
-                  f"({s['plants']} plants)", flush=True)
-    scored = {pid: p for pid, p in result["plants"].items() if "architectures" in p}
-    worst = sorted(scored.items(),
-                   key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
-    for pid, p in worst:
-        print(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
-              f"{p['packets_lost']} lost", flush=True)
-    for name, s in (result.get("lateness") or {}).items():
-        p99 = "" if s.get("p99_ms") is None else f" (p99 {s['p99_ms']:.2f} ms)"
-        print(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']}{p99}", flush=True)
-    if (sh := result.get("shard")) is not None:
-        print(f"  sharded in {sh['buckets']} buckets over twin processes {', '.join(sh['workers'])}: "
-              f"{sh['missing_bucket_ticks']} bucket ticks not served, {sh['duplicates']} duplicates", flush=True)
-        for b, rec in sh["per_bucket"].items():
-            served = ", ".join(f"{w} {a}..{z}" for w, a, z in rec["served"])
-            print(f"    bucket {b} ({len(rec['plants'])} plants): {served}"
-                  + (f"; gaps {rec['gaps']}" if rec["gaps"] else ""), flush=True)
-    print(f"log: {result['log']}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

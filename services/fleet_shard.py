@@ -34,6 +34,7 @@ import zenoh
 from twinsync.batch.online import OnlineKalmanFleet
 from twinsync.fleet_wire import FleetCloud, FleetTwinPart, decode, stage_of
 from twinsync.health import SyncMonitor
+from twinsync.limits import Limits, Refusal
 from twinsync.nodes import RealtimeClock
 from twinsync.services.fleet_shell import FleetShell, initial_workers
 from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, peer_gone
@@ -145,7 +146,7 @@ class Worker:
             ctx = TwinContext.of_run(self.cfgs[i], self.model)
             twins.append(twin_class("kalman")(ctx, noise_fit=self.fit))
             monitors.append(SyncMonitor.of_context(ctx, noise_fit=self.fit))
-        return OnlineKalmanFleet(twins, monitors)
+        return OnlineKalmanFleet(twins, monitors, Limits.widest([self.cfgs[i] for i in self.plants[b]]))
 
     def take(self, b: int, *, next_k: int | None = None, buffer: bool = False, lost_at: float | None = None) -> None:
         """Serve bucket b (subscribe to its cloud stream)."""
@@ -186,17 +187,29 @@ class Worker:
             self.sh.count_bad(item[0], f"not a {self.sh.cfg.clock} frame of bucket {b}'s plants")
             return
         if bk.buffer is not None:
+            ps = frame.packets
+            if ps and (why := bk.core.limits.columns([p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
+                                              [p.y for p in ps])) is not None:
+                self.sh.count_bad(item[0], why)  # the rest (order, duplicates) is the core's when it is replayed
+                return
             bk.buffer.append(frame)
         elif self.lockstep:
             self.step(bk, frame, item[0])
-        else:
-            self.receive(bk, frame)
+        elif (why := self.receive(bk, frame)) is not None:
+            self.sh.count_bad(item[0], why)
 
-    def receive(self, bk: _Bucket, frame: FleetCloud) -> None:
-        """Real time: a frame's packets into the bucket's twins (folded at its next tick)."""
-        index = bk.index
-        for i, p in zip(frame.plant, frame.packets, strict=True):
-            bk.core.receive(index[i], p.k, p.u, p.y)
+    def receive(self, bk: _Bucket, frame: FleetCloud, check: bool = True) -> Refusal | None:
+        """A frame's packets into the bucket's twins (real time: folded at its next tick), or the frame refused
+        whole (:meth:`OnlineKalmanFleet.frame_problem`: beyond the limits, a duplicate, far ahead); ``check=False``
+        (a hand-over's buffer, checked when it came): the core drops the packets it already holds one by one."""
+        index, ps = bk.index, frame.packets
+        local = [index[i] for i in frame.plant]
+        if check and (why := bk.core.frame_problem(local, [p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
+                                                   [p.y for p in ps])) is not None:
+            return why
+        for i, p in zip(local, ps, strict=True):
+            bk.core.receive(i, p.k, p.u, p.y)
+        return None
 
     def step(self, bk: _Bucket, frame: FleetCloud, key: str) -> None:
         if bk.next_k is None:  # a fresh start: from the first frame it gets
@@ -208,7 +221,9 @@ class Worker:
         if frame.tick != bk.next_k or frame.tick >= self.n:
             self.sh.count_bad(key, f"unexpected frame tick {frame.tick} of bucket {bk.b} (next is {bk.next_k})")
             return
-        self.receive(bk, frame)
+        if (why := self.receive(bk, frame)) is not None:
+            self.sh.count_bad(key, why)  # refused whole: the genuine frame of the tick may still come
+            return
         self.tick(bk)
 
     def tick(self, bk: _Bucket) -> None:
@@ -367,7 +382,7 @@ class Worker:
                     self.step(bk, f, self.fs.key(f"cloud/{b}"))
                 else:  # what the owner had is refused by the core (each plant's packets come in order)
                     before = bk.core.refused
-                    self.receive(bk, f)
+                    self.receive(bk, f, check=False)
                     self.skipped += bk.core.refused - before
                     bk.core.refused = before
         if not self.lockstep and self.t0_ns is None:
