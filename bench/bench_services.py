@@ -2,7 +2,9 @@
 
 a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator vs the same twin in process
    (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
-   and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log).
+   and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log);
+   ``--compare B:W`` adds runs with other lockstep flows (batch B, window W) side by side, ``--cpu`` each
+   service's CPU per sample.
 b) realtime (~10 s at each sample rate of --rates, default 100 Hz): plant -> twin latency minus the
    configured link delay, from the run's log: the proxy path
    (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path
@@ -22,6 +24,7 @@ import bisect
 import contextlib
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -54,12 +57,14 @@ progress = progress_for("bench_services")
 # -- distributed runs -----------------------------------------------------------------------------------------
 
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
-                    verbose: bool, timeout_s: float, Ts: float = 0.01) -> dict:
-    """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path."""
+                    verbose: bool, timeout_s: float, Ts: float = 0.01, flow: tuple[int, int] | None = None) -> dict:
+    """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path. ``flow``:
+    lockstep (batch B, window W), else the configuration's defaults."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
-    log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz.mcap"
+    log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz-{uuid.uuid4().hex[:6]}.mcap"
     cfg = RunConfig(seed=seed, clock=clock, namespace=namespace).with_overrides(
-        {"twin.arch": arch, "scenario.duration_s": duration, "plant.Ts": Ts})
+        {"twin.arch": arch, "scenario.duration_s": duration, "plant.Ts": Ts,
+         **({"lockstep.batch": flow[0], "lockstep.window": flow[1]} if flow else {})})
     commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
                                 evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
@@ -86,20 +91,49 @@ def plant_to_evaluator_phase(log) -> dict:
     return {"start_ns": first, "end_ns": last, "seconds": (last - first) / 1e9}
 
 
+def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple[int, int] | None = None,
+                 cpu: bool = False) -> dict:
+    """One lockstep run over Zenoh: wall and data phase (s), samples, the log; ``cpu``: each service's CPU s."""
+    arch = resolve(args.arch)
+    label = "defaults" if flow is None else f"B={flow[0]} W={flow[1]}"
+    progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch}, {label} ...")
+    cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
+    if cpu_dir:
+        os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime.py)
+    try:
+        run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
+                              verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow)
+    finally:
+        os.environ.pop("TWINSYNC_CPU", None)
+    if not run["ok"]:
+        raise SystemExit(f"bench_services: lockstep run failed ({label}), exit codes {run['codes']}")
+    log = read_log(run["log"])
+    phase = plant_to_evaluator_phase(log)
+    twin_msgs = sorted(log.messages("/twin"), key=lambda m: m[2]["k"])
+    progress(f"lockstep done ({label}): wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s")
+    out = {"flow": label, "wall_s": run["wall_s"], "data_phase_s": phase["seconds"], "samples": len(twin_msgs),
+           "samples_per_s": len(twin_msgs) / phase["seconds"], "log": log, "twin_msgs": twin_msgs}
+    if cpu_dir:
+        out["cpu_s"] = {p.name.split(".")[0]: json.loads(p.read_text())["cpu_s"] for p in Path(cpu_dir).iterdir()}
+    return out
+
+
 def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     arch = resolve(args.arch)
     duration = args.lockstep_duration
     cfg = RunConfig(seed=0, scenario=PAPER.with_duration(duration))
-    progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch} ...")
-    run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
-                          verbose=args.verbose, timeout_s=duration * 2 + 90)
-    if not run["ok"]:
-        raise SystemExit(f"bench_services: lockstep run failed, exit codes {run['codes']}")
-    log = read_log(run["log"])
-    phase = plant_to_evaluator_phase(log)
-    twin_msgs = sorted(log.messages("/twin"), key=lambda m: m[2]["k"])
-    samples = len(twin_msgs)
-    progress(f"lockstep done: wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s; in-process ...")
+    main = lockstep_run(tmp, model_path, args, duration, cpu=args.cpu)
+    compared = [lockstep_run(tmp, model_path, args, duration, flow=f) for f in args.compare]
+    cpu_per_sample = None
+    if args.cpu:  # marginal CPU per sample: against a run a fifth as long (the fixed costs cancel out)
+        short = lockstep_run(tmp, model_path, args, duration / 5, cpu=True)
+        dn = main["samples"] - short["samples"]
+        cpu_per_sample = {name: (main["cpu_s"][name] - short["cpu_s"].get(name, 0.0)) / dn * 1e6
+                          for name in sorted(main["cpu_s"])}
+    log, phase_s, samples, twin_msgs = main["log"], main["data_phase_s"], main["samples"], main["twin_msgs"]
+    run = {"wall_s": main["wall_s"]}
+    phase = {"seconds": phase_s}
+    progress("in-process ...")
 
     t0 = time.perf_counter()
     trace = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
@@ -120,6 +154,11 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         "ratio_wall_over_in_process": run["wall_s"] / inproc,
         "twin_output_bit_identical": identical,
         "messages_logged": sum(log.counts.values()),
+        "flow": {"batch": cfg.lockstep.batch, "window": cfg.lockstep.window},
+        "compared": [{k: v for k, v in c.items() if k not in ("log", "twin_msgs")} | {
+            "ratio_data_phase_over_in_process": c["data_phase_s"] / inproc,
+            "ratio_wall_over_in_process": c["wall_s"] / inproc} for c in compared],
+        "cpu_us_per_sample": cpu_per_sample,
     }
 
 
@@ -279,9 +318,19 @@ def print_report(res: dict) -> None:
                      f"{ls['distributed_samples_per_s']:,.0f}", f"{ls['ratio_data_phase_over_in_process']:.1f}"))
         rows.append(("over Zenoh, whole run (start..exit)", f"{ls['distributed_wall_s']:.3f}",
                      f"{ls['samples'] / ls['distributed_wall_s']:,.0f}", f"{ls['ratio_wall_over_in_process']:.1f}"))
+        for c in ls.get("compared") or []:
+            rows.append((f"  {c['flow']}: data phase", f"{c['data_phase_s']:.3f}", f"{c['samples_per_s']:,.0f}",
+                         f"{c['ratio_data_phase_over_in_process']:.1f}"))
+            rows.append((f"  {c['flow']}: whole run", f"{c['wall_s']:.3f}", f"{c['samples'] / c['wall_s']:,.0f}",
+                         f"{c['ratio_wall_over_in_process']:.1f}"))
         print(table(rows))
+        f = ls.get("flow") or {}
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"
-              f"; {ls['messages_logged']} messages logged")
+              f"; {ls['messages_logged']} messages logged; over Zenoh with lockstep.batch {f.get('batch')}, "
+              f"lockstep.window {f.get('window')} (the defaults) unless named")
+        if ls.get("cpu_us_per_sample"):
+            print("CPU per sample (user + system, every thread; marginal: against a run a fifth as long): "
+                  + ", ".join(f"{name} {us:.0f} us" for name, us in ls["cpu_us_per_sample"].items()))
         print()
     rts = res.get("realtime") or []
     if rts or res.get("ping_pong_before") or res.get("ping_pong_after"):
@@ -313,6 +362,16 @@ def print_report(res: dict) -> None:
           "virtualised host (steal up to ~36 % seen): absolute figures are noisy, compare within one run")
 
 
+def _flow(text: str) -> tuple[int, int]:
+    """``B:W`` as (batch, window), checked as the configuration checks them."""
+    try:
+        b, w = (int(x) for x in text.split(":"))
+        RunConfig().with_overrides({"lockstep.batch": b, "lockstep.window": w})
+    except Exception as exc:  # noqa: BLE001 - argparse turns it into one line, exit 2
+        raise argparse.ArgumentTypeError(f"{text!r} is not B:W with 1 <= B <= W ({exc})") from None
+    return b, w
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--arch", default="kalman", help="twin architecture for both runs (default kalman)")
@@ -324,6 +383,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")
+    p.add_argument("--compare", action="append", default=[], metavar="B:W", type=_flow,
+                   help="lockstep: also run with lockstep.batch B and lockstep.window W, e.g. 1:1 (a round trip "
+                        "per sample); repeatable")
+    p.add_argument("--cpu", action="store_true",
+                   help="lockstep: each service's CPU per sample (one more run, a fifth as long, to subtract)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     p.add_argument("--verbose", action="store_true", help="relay all service output to stderr")
     p.add_argument("--keep", action="store_true", help="keep the temporary directory with the logs")
@@ -354,9 +418,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.keep:
             progress(f"logs kept in {tmp}")
         else:
-            for f in tmp.iterdir():
-                f.unlink()
-            tmp.rmdir()
+            shutil.rmtree(tmp, ignore_errors=True)
     res["host"] = host()
     if args.json:
         print(json.dumps(res, indent=2))

@@ -361,6 +361,24 @@ class LimitsConfig:
 
 
 @dataclass(frozen=True)
+class LockstepConfig:
+    """``[lockstep]``: the services' lockstep flow (no effect in real time, nor on any number of the run). The plant
+    sends ``batch`` samples a message (the proxy and twin answer a batch with a batch) and runs at most ``window``
+    samples ahead of the twin output the evaluator has taken (it grants credit as it takes batches in)."""
+
+    batch: int = 64  # samples per message (B)
+    window: int = 512  # samples the plant may be ahead of the evaluator (W >= B)
+
+    def __post_init__(self) -> None:
+        from twinsync.wire import MAX_BATCH
+
+        _need(type(self.batch) is int and 1 <= self.batch <= MAX_BATCH, "batch",
+              f"must be an int from 1 to {MAX_BATCH} (got {self.batch!r})")
+        _need(type(self.window) is int and self.batch <= self.window <= 10**6, "window",
+              f"must be an int from batch ({self.batch}) to 1000000 (got {self.window!r})")
+
+
+@dataclass(frozen=True)
 class IdentifyConfig:
     """``[identify]``: the closed-loop identification experiment (setpoint steps + a PRBS dither)."""
 
@@ -399,6 +417,7 @@ class RunConfig:
     twin: TwinConfig = field(default_factory=TwinConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
+    lockstep: LockstepConfig = field(default_factory=LockstepConfig)
     faults: tuple[FaultConfig, ...] = ()
 
     def __post_init__(self) -> None:

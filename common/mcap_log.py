@@ -30,8 +30,9 @@ from typing import IO, Any
 
 import msgspec
 import numpy as np
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.records import Channel, Header, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
@@ -41,6 +42,46 @@ LIBRARY = f"twinsync/{LIBRARY_IDENTIFIER}"
 
 _COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+
+
+def json_bytes(obj: dict[str, Any]) -> bytes:
+    """``obj`` as :meth:`RunLogWriter.write` logs it (UTF-8 JSON, compact, NaN refused)."""
+    return _JSON.encode(obj).encode("utf-8")
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode, length, channel id, sequence, log and publish time
+
+
+class _Writer(Writer):
+    """mcap's Writer with a lean :meth:`add_message` for a chunked file: the same bytes, statistics and indexes as
+    the library's (a test compares the files), one ``struct.pack`` per message instead of a record object and six
+    writes. Relies on the private state of mcap 1.6's Writer and ChunkBuilder; any other layout (or no chunk):
+    the library's own."""
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if buf is None or stats is None or not hasattr(chunk, "message_indices"):
+            return super().add_message(channel_id, log_time, data, publish_time, sequence)
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        self._Writer__maybe_finalize_chunk()
 
 
 class LogError(ValueError):
@@ -83,7 +124,7 @@ class RunLogWriter:
         self.chunk_period_s = float(chunk_period_s)
         self._lock = threading.Lock()
         self._file: IO[bytes] = open(self.path, "wb")  # closed in finish()
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSIONS[compression])
+        self._writer = _Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSIONS[compression])
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._sequence: dict[int, int] = {}
@@ -124,7 +165,7 @@ class RunLogWriter:
         publish_time_ns: int,
     ) -> None:
         """Log ``obj`` as JSON on ``topic``; the schema and channel are registered on first use."""
-        data = _JSON.encode(obj).encode("utf-8")
+        data = json_bytes(obj)
         self.write_json(topic, schema_name, schema, data, log_time_ns, publish_time_ns)
 
     def write_json(
@@ -149,6 +190,33 @@ class RunLogWriter:
             self._sequence[cid] = seq + 1
             self._writer.add_message(cid, log_time_ns, data, publish_time_ns, sequence=seq)
             self.message_count += 1
+            now = time.monotonic()
+            if self._chunk_opened is None:
+                self._chunk_opened = now
+            elif now - self._chunk_opened >= self.chunk_period_s:
+                self._close_chunk()
+
+    def write_many(self, records: Iterable[tuple[str, str, dict[str, Any], bytes, int, int]]) -> None:
+        """:meth:`write_json` of each (topic, schema name, schema, data, log time ns, publish time ns), in order,
+        under one lock: the same file as those calls one by one (the chunk's age is checked once, at the end)."""
+        with self._lock:
+            self._check_open()
+            channels, sequence, add = self._channels, self._sequence, self._writer.add_message
+            count = 0
+            for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
+                chan = channels.get(topic)
+                if chan is None:
+                    chan = self._register(topic, schema_name, schema)
+                elif chan[1] != schema_name:
+                    raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
+                cid = chan[0]
+                seq = sequence[cid]
+                sequence[cid] = seq + 1
+                add(cid, log_time_ns, data, publish_time_ns, seq)
+                count += 1
+            if not count:
+                return
+            self.message_count += count
             now = time.monotonic()
             if self._chunk_opened is None:
                 self._chunk_opened = now

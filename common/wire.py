@@ -99,6 +99,17 @@ class Keys:
         (:class:`NetChange`, proxy -> evaluator)."""
         return f"{self.prefix}/net"
 
+    def batch(self, stream: str) -> str:
+        """Lockstep: many samples of one stream in one message (:class:`Batch`), e.g. ``batch/uplink``."""
+        if stream not in BATCH_STREAMS:
+            raise ValueError(f"no batch stream {stream!r} (one of {', '.join(BATCH_STREAMS)})")
+        return f"{self.prefix}/batch/{stream}"
+
+    @property
+    def credit(self) -> str:
+        """Lockstep: the evaluator's grants to the plant (:class:`Credit`)."""
+        return f"{self.prefix}/credit"
+
     def control(self, name: str) -> str:
         """Run control channel, e.g. ``"start"``, ``"end"``, ``"done"`` (:class:`Control`)."""
         return f"{self.prefix}/control/{check_id(name, 'control name')}"
@@ -415,6 +426,77 @@ class UplinkBatch(_Message, tag="uplink_batch", gc=True):
         """The batch as one :class:`UplinkSample` per sample."""
         return tuple(UplinkSample(*row) for row in zip(self.plants, self.k, self.t, self.u, self.y, self.sent_ns,
                                                       strict=True))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Lockstep batches and credit: a run's samples B at a time on the batch keys, the plant held W samples ahead of
+# the evaluator at most. Not in MESSAGE_TYPES: a batch is never logged (its items are, one MCAP message each).
+
+BATCH_STREAMS = ("uplink", "truth", "link", "cloud", "twin")
+MAX_BATCH = 10_000  # items in one batch at most (config.LockstepConfig.batch is at most this)
+
+
+class Batch(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", tag="batch", gc=False):
+    """Lockstep: many messages of one stream in one (plant -> proxy and evaluator, proxy -> twin and evaluator,
+    twin -> evaluator). Each item is the whole JSON of one message of the stream's type, exactly as it goes alone
+    on the stream's own key: a consumer decodes and checks each on its own (a bad one is refused, the rest taken),
+    and the evaluator logs each item's bytes as they came. Arrays of messages, not columns: the items' bytes are
+    what is logged, so they are written once, by the sender, and never re-encoded."""
+
+    plant: _Plant
+    stream: _doc(typing.Literal["uplink", "truth", "link", "cloud", "twin"], "the stream of every item")
+    items: _doc(Annotated[tuple[msgspec.Raw, ...], Meta(max_length=MAX_BATCH)],
+                "the stream's messages, in the order they were sent")
+    v: _V = _DEFAULT_V
+
+
+class Credit(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", tag="credit", gc=False):
+    """Lockstep, evaluator -> plant: the plant may send every sample k < ``upto``. An absolute index, so a later
+    grant supersedes one that was lost; the evaluator repeats its newest grant on a timer."""
+
+    plant: _Plant
+    upto: _doc(Annotated[int, Meta(ge=0, le=10**9)], "samples below this index may be sent")
+    v: _V = _DEFAULT_V
+
+
+_BATCH_ENCODER = msgspec.json.Encoder()
+_BATCH_DECODER = msgspec.json.Decoder(Batch)
+_CREDIT_DECODER = msgspec.json.Decoder(Credit)
+
+
+def encode_batch(plant: str, stream: str, payloads: Iterable[bytes]) -> bytes:
+    """The :class:`Batch` of already encoded messages (each :func:`encode`'s bytes) of one stream."""
+    return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(msgspec.Raw(p) for p in payloads)))
+
+
+def decode_batch(payload: bytes | bytearray | memoryview) -> Batch:
+    """A :class:`Batch` envelope (its items still raw: decode each with :func:`decode`); WireError (one line)."""
+    try:
+        batch = _BATCH_DECODER.decode(payload)
+    except msgspec.ValidationError as e:
+        raise WireError(f"batch message: {e}") from None
+    except (msgspec.DecodeError, RecursionError, TypeError) as e:
+        raise WireError(f"batch message is not JSON we accept ({str(e)[:80]})") from None
+    if batch.v is _DEFAULT_V or batch.v != WIRE_VERSION:
+        raise WireError(f"batch message: missing or unsupported wire version {batch.v!r}")
+    return batch
+
+
+def encode_credit(plant: str, upto: int) -> bytes:
+    return _BATCH_ENCODER.encode(Credit(plant, int(upto)))
+
+
+def decode_credit(payload: bytes | bytearray | memoryview) -> Credit:
+    """A :class:`Credit`; WireError (one line)."""
+    try:
+        credit = _CREDIT_DECODER.decode(payload)
+    except msgspec.ValidationError as e:
+        raise WireError(f"credit message: {e}") from None
+    except (msgspec.DecodeError, RecursionError, TypeError) as e:
+        raise WireError(f"credit message is not JSON we accept ({str(e)[:80]})") from None
+    if credit.v is _DEFAULT_V or credit.v != WIRE_VERSION:
+        raise WireError(f"credit message: missing or unsupported wire version {credit.v!r}")
+    return credit
 
 
 Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | NetChange
@@ -765,6 +847,13 @@ def json_schema(cls: type) -> dict[str, Any]:
 
 __all__ = [
     "WIRE_VERSION",
+    "BATCH_STREAMS",
+    "Batch",
+    "Credit",
+    "decode_batch",
+    "decode_credit",
+    "encode_batch",
+    "encode_credit",
     "CONTROL_BODIES",
     "Control",
     "CloudFrame",

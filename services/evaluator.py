@@ -17,14 +17,17 @@ import sys
 import time
 from pathlib import Path
 
+import zenoh
+
 from twinsync.experiment import versions
 from twinsync.limits import Refusal
+from twinsync.mcap_log import json_bytes
 from twinsync.nodes import EvaluatorNode
+from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
 from twinsync.recovery import RecoveryStream
 from twinsync.rejections import excerpt
 from twinsync.run_log import (
-    TOPIC_OF_TYPE,
     TOPICS,
     RunMeta,
     open_run_log,
@@ -46,6 +49,7 @@ from twinsync.services.runtime import (
 )
 from twinsync.table import format_table
 from twinsync.wire import (
+    BATCH_STREAMS,
     MESSAGE_TYPES,
     Control,
     LinkEvent,
@@ -53,12 +57,14 @@ from twinsync.wire import (
     TwinSample,
     UplinkSample,
     encode,
+    encode_credit,
     to_obj,
 )
 
 OUTAGE_HORIZON_S = 2.0  # s: an uplink sample without a link event this long after newer ones had no fate
 DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin", "net"}  # key suffix = message type
 CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
+CHANNELS = {cls: (topic, *schema_for(cls)) for cls, topic in TOPICS.items()}  # the log's (topic, schema name, schema)
 
 
 def parser() -> ServiceParser:
@@ -123,6 +129,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         tally = EvaluatorNode.of_run(cfg)
         Ts = cfg.plant.Ts
         horizon = max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts))
+        if cfg.clock == "lockstep":  # the plant's uplink may be up to a window (and a batch) ahead of the link fates
+            horizon = max(horizon, cfg.lockstep.window + cfg.lockstep.batch)
         outages = OutageTracker(horizon)
         tally.recovery = RecoveryStream(Ts, 2 * horizon, outages.unfated)  # re-syncs, once outages are known
         stale = KWindows()  # twin samples flagged stale
@@ -141,6 +149,57 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             tally.record(msg, time.monotonic())
 
         sh.on_rejection = log_rejection
+
+        def take(key: str, suffix: str, payload: bytes, msg, arrival_ns: int, now: float, from_get: bool,
+                 out: list | None = None) -> None:
+            """One decoded message (alone, or an item of a batch): checked, then logged and recorded. Called in a
+            critical section (a signal never cuts an MCAP write). ``out``: its log records (and those it derives)
+            are appended there, for one :meth:`~twinsync.mcap_log.RunLogWriter.write_many` of a batch."""
+            why = tally.check(msg, now)
+            if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
+                why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
+            if why is not None:  # well-formed but not part of this run: counted, never logged as data
+                sh.count_bad(key, why)
+            elif isinstance(msg, Rejection):
+                log_rejection(msg, payload, arrival_ns)
+            elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
+                if isinstance(msg, Control) and msg.kind in ("start", "end"):
+                    taken.add(payload)
+                    if from_get and msg.kind == "start" and _under_way(msg.body):
+                        tally.joined(_current_sample(msg.body))
+                elif isinstance(msg, UplinkSample):
+                    outages.uplink(msg.k)
+                elif isinstance(msg, LinkEvent):
+                    outages.link(msg.k)
+                elif isinstance(msg, TwinSample) and msg.stale:
+                    stale.add(msg.k)
+                log_ns = tally.log_time_ns(msg, arrival_ns)
+                topic, name, schema = CHANNELS[type(msg)]
+                if out is None:
+                    log.write_json(topic, name, schema, payload, log_ns, arrival_ns)
+                else:
+                    out.append((topic, name, schema, payload, log_ns, arrival_ns))
+                if live is not None:
+                    live.log(topic, name, schema, payload, log_ns)
+                for derived in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
+                    d_ns = tally.log_time_ns(derived, arrival_ns)
+                    topic, name, schema = CHANNELS[type(derived)]
+                    if out is None:
+                        log.write(topic, name, schema, to_obj(derived), d_ns, arrival_ns)
+                    else:
+                        out.append((topic, name, schema, json_bytes(to_obj(derived)), d_ns, arrival_ns))
+                    if live is not None:
+                        live.log(topic, name, schema, encode(derived), d_ns)
+
+        lockstep = cfg.clock == "lockstep"
+        grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
+        credit_key = sh.keys.credit
+        # to the plant only (never into this evaluator's own full inbox: its put would wait on itself), and a grant
+        # dropped under congestion is superseded by the next (absolute indices, repeated on a timer)
+        credit_pub = sh.session.declare_publisher(
+            credit_key, encoding=zenoh.Encoding.APPLICATION_JSON, reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE) \
+            if lockstep else None
         next_line = time.monotonic() + 1.0
         while True:
             from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
@@ -149,44 +208,32 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             if item is not None:
                 key, payload, arrival_ns = item
                 suffix = key[prefix_len:]
-                mtype = ("control" if suffix.startswith("control/") else "rejected" if suffix.startswith("rejected/")
-                         else suffix if suffix in DATA_KEYS else None)
-                if suffix in ("control/start", "control/end") and payload in taken:
-                    continue  # the same message again (the get's and the subscription's copies)
-                if mtype is None:
-                    sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
-                elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                    why = tally.check(msg, now)
-                    if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
-                        why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
-                    if why is not None:  # well-formed but not part of this run: counted, never logged as data
-                        sh.count_bad(key, why)
-                    elif isinstance(msg, Rejection):
-                        log_rejection(msg, payload, arrival_ns)
-                    elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
-                        if isinstance(msg, Control) and msg.kind in ("start", "end"):
-                            taken.add(payload)
-                            if from_get and msg.kind == "start" and _under_way(msg.body):
-                                tally.joined(_current_sample(msg.body))
-                        elif isinstance(msg, UplinkSample):
-                            outages.uplink(msg.k)
-                        elif isinstance(msg, LinkEvent):
-                            outages.link(msg.k)
-                        elif isinstance(msg, TwinSample) and msg.stale:
-                            stale.add(msg.k)
+                if key == credit_key:
+                    pass  # its own grants (the plant's to read)
+                elif suffix.startswith("batch/"):  # lockstep: a stream's messages B at a time, each taken alone
+                    stream = suffix[len("batch/"):]
+                    cls = CLASS_OF_TYPE.get(stream) if stream in BATCH_STREAMS else None
+                    if cls is None:
+                        sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+                    elif (batch := sh.decode_batch(key, payload, stream)) is not None:
+                        with sh.critical():  # one section for the batch, its records written at once
+                            records: list = []
+                            for data, msg in sh.decode_items(key, batch, cls):
+                                take(key, suffix, data, msg, arrival_ns, now, False, records)
+                            log.write_many(records)
+                else:
+                    mtype = ("control" if suffix.startswith("control/") else "rejected"
+                             if suffix.startswith("rejected/") else suffix if suffix in DATA_KEYS else None)
+                    if suffix in ("control/start", "control/end") and payload in taken:
+                        continue  # the same message again (the get's and the subscription's copies)
+                    if mtype is None:
+                        sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+                    elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
                         with sh.critical():
-                            log_ns = tally.log_time_ns(msg, arrival_ns)
-                            log.write_json(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload, log_ns,
-                                           arrival_ns)
-                            if live is not None:
-                                live.log(TOPIC_OF_TYPE[msg.TYPE], *schema_for(type(msg)), payload, log_ns)
-                            for derived in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
-                                d_ns = tally.log_time_ns(derived, arrival_ns)
-                                log.write(TOPICS[type(derived)], *schema_for(type(derived)), to_obj(derived), d_ns,
-                                          arrival_ns)
-                                if live is not None:
-                                    live.log(TOPICS[type(derived)], *schema_for(type(derived)), encode(derived),
-                                             d_ns)
+                            take(key, suffix, payload, msg, arrival_ns, now, from_get)
+            if credit_pub is not None and tally.ended_at is None and (
+                    upto := grants.due(tally.twin_progress, now)) is not None:
+                credit_pub.put(encode_credit(sh.keys.plant, upto))
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)

@@ -18,10 +18,20 @@ from __future__ import annotations
 import sys
 import time
 
+from twinsync.limits import Refusal
 from twinsync.local_loop import LocalLoop
+from twinsync.nodes.credit import CreditGate
 from twinsync.services.run_args import add_config_arguments
-from twinsync.services.runtime import INCOMPLETE_EXIT, ServiceParser, Shell, add_common_arguments, run_service
-from twinsync.wire import Control, TruthSample, UplinkSample, encode
+from twinsync.services.runtime import (
+    INCOMPLETE_EXIT,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    get,
+    get_nowait,
+    run_service,
+)
+from twinsync.wire import Control, TruthSample, UplinkSample, WireError, decode_credit, encode, encode_batch
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
@@ -51,30 +61,72 @@ def body(sh: Shell) -> int:
         sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
             kind, b'{"error": "not yet"}')))
     evaluator = sh.watch("evaluator")
+    realtime = cfg.clock == "realtime"
+    credit = None if realtime else sh.subscribe(sh.keys.credit)  # lockstep: the evaluator's grants
     sh.announce()
     sh.wait_for({"proxy", "twin", "evaluator"})
-    realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
     retained["start"] = encode(start)
     sh.publish(sh.keys.control("start"), start)
     print(f"plant: {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     plant = sh.keys.plant
-    for k in range(n):
-        if realtime:
+    if realtime:
+        for k in range(n):
             wait = t0_ns + round(k * Ts * 1e9) - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
-        s = loop.step()
-        now = time.time_ns()
-        sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))
-        sh.publish(sh.keys.truth, TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
+            s = loop.step()
+            now = time.time_ns()
+            sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))
+            sh.publish(sh.keys.truth, TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
+    else:
+        _lockstep(sh, loop, n, credit, evaluator)
     beam = loop.plant.beam.as_dict()
     end = Control(plant, "end", {"n": n, **beam})
     retained["end"] = encode(end)
     sh.publish(sh.keys.control("end"), end)
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
     return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
+
+
+def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
+    """Lockstep: the samples B at a time (one uplink and one truth batch each), each batch once the evaluator's
+    credit covers it (:class:`~twinsync.nodes.credit.CreditGate`; not while the evaluator is gone)."""
+    plant, B = sh.keys.plant, sh.cfg.lockstep.batch
+    gate = CreditGate(sh.cfg.lockstep.window)
+    up_pub, truth_pub = sh.publisher(sh.keys.batch("uplink")), sh.publisher(sh.keys.batch("truth"))
+
+    def take(item) -> None:
+        """One grant off the credit key (a bad one counted)."""
+        try:
+            c = decode_credit(item[1])
+        except WireError as exc:
+            sh.count_bad(item[0], Refusal("malformed", str(exc)))
+            return
+        if c.plant != plant:
+            sh.count_bad(item[0], Refusal("other-plant", f"credit for another plant, not {plant!r}"))
+            return
+        gate.grant(c.upto, time.monotonic())
+
+    k = 0
+    while k < n:
+        b = min(B, n - k)
+        while (item := get_nowait(credit)) is not None:  # every grant queued (the newest counts)
+            take(item)
+        while not gate.may_send(k + b, time.monotonic()) and evaluator.gone_for() is None:
+            if (item := get(credit, 0.05)) is not None:
+                take(item)
+        ups, truths = [], []
+        for _ in range(b):
+            s = loop.step()
+            ups.append(encode(UplinkSample(plant, s.k, s.t, s.u, s.y, time.time_ns())))
+            truths.append(encode(TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam)))
+        up_pub.put(encode_batch(plant, "uplink", ups))
+        truth_pub.put(encode_batch(plant, "truth", truths))
+        k += b
+    if gate.stalls:
+        print(f"plant: {gate.stalls} batches sent without credit (no grant for {gate.stall_s:g} s)", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:

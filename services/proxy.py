@@ -38,7 +38,7 @@ from twinsync.services.runtime import (
     peer_gone,
     run_service,
 )
-from twinsync.wire import CloudFrame, Control, Delivered, NetChange, UplinkSample
+from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, NetChange, UplinkSample, encode, encode_batch
 
 APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
 
@@ -102,6 +102,9 @@ def body(sh: Shell) -> int:
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
     node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
     uplink = sh.subscribe(sh.keys.uplink)
+    batch_key, link_key, cloud_key = (sh.keys.batch(stream) for stream in ("uplink", "link", "cloud"))
+    if not realtime:  # lockstep: the plant's batches, in the same queue (a replay sends samples one by one)
+        sh.subscribe(batch_key, into=uplink)
     ctl = sh.subscribe(sh.keys.control_all)
     net = cfg.network
     control = NetService(node, net.label())
@@ -113,6 +116,22 @@ def body(sh: Shell) -> int:
     print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
     started = late_start = False
+
+    def lockstep_sample(key: str, s: UplinkSample) -> tuple[LinkEvent, CloudFrame] | None:
+        """Lockstep: one uplink sample's fate and the one cloud frame of its tick (None: refused, counted)."""
+        if late_start and node.newest < 0 < s.k < run_n:  # never beyond the run
+            node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
+            print(f"proxy: joined the run under way at sample {s.k}", flush=True)
+        sent = node.on_uplink(s, s.k)
+        if isinstance(sent, Rejected):
+            sh.count_bad(key, sent.reason)
+            return None
+        now = time.time_ns()
+        arrival = None if sent.held is None else sent.held.arrival_ns
+        return (link_event(plant, s.k, s.t, sent, s.sent_ns, arrival),  # exactly one frame per tick, maybe empty
+                CloudFrame(plant, s.k, tuple(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
+                                             for h in node.release(s.k))))
+
     run_n = 0  # the run's samples (from the start)
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     while True:
@@ -142,20 +161,28 @@ def body(sh: Shell) -> int:
             timeout = max(0.0, min(timeout, (due - time.time_ns()) / 1e9))
         item = get(uplink, timeout)
         control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
-        if item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
-            if late_start and not realtime and node.newest < 0 < s.k < run_n:  # never beyond the run
-                node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
-                print(f"proxy: joined the run under way at sample {s.k}", flush=True)
-            sent = node.on_uplink(s, item[2] if realtime else s.k)
+        if item is not None and not realtime:
+            if item[0] == batch_key:  # lockstep: a batch answered by one batch of link events, one of frames
+                if (batch := sh.decode_batch(item[0], item[1], "uplink")) is not None:
+                    links, frames = [], []
+                    for _, s in sh.decode_items(item[0], batch, UplinkSample):
+                        if (out := lockstep_sample(item[0], s)) is not None:
+                            links.append(encode(out[0]))
+                            frames.append(encode(out[1]))
+                    if links:
+                        sh.publisher(link_key).put(encode_batch(plant, "link", links))
+                        sh.publisher(cloud_key).put(encode_batch(plant, "cloud", frames))
+            elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
+                    out := lockstep_sample(item[0], s)) is not None:
+                sh.publish(sh.keys.link, out[0])
+                sh.publish(sh.keys.cloud, out[1])
+        elif item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
+            sent = node.on_uplink(s, item[2])
             if isinstance(sent, Rejected):
                 sh.count_bad(item[0], sent.reason)
             else:
-                now = time.time_ns()
                 arrival = None if sent.held is None else sent.held.arrival_ns
                 sh.publish(sh.keys.link, link_event(plant, s.k, s.t, sent, s.sent_ns, arrival))
-                if not realtime:  # exactly one frame per tick, possibly empty
-                    sh.publish(sh.keys.cloud, CloudFrame(plant, s.k, tuple(
-                        Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc) for h in node.release(s.k))))
         if realtime:
             for h in node.release(time.time_ns()):
                 sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,

@@ -20,6 +20,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
@@ -29,7 +30,18 @@ from twinsync.model import IdentifiedModel
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
-from twinsync.wire import Control, Keys, Rejection, WireError, control_body, decode, encode
+from twinsync.wire import (
+    Batch,
+    Control,
+    Keys,
+    Rejection,
+    WireError,
+    control_body,
+    decode,
+    decode_batch,
+    decode_many,
+    encode,
+)
 from twinsync.zenoh_session import MissingServices, SessionSettings, announce, publisher_for, wait_for
 
 
@@ -167,9 +179,10 @@ class Shell:
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
 
     # -- plumbing -------------------------------------------------------------------------------------
-    def subscribe(self, key: str, maxsize: int = 4096) -> queue.Queue:
-        """A bounded queue of (key, payload bytes, arrival ns) for ``key``."""
-        q: queue.Queue = queue.Queue(maxsize=maxsize)
+    def subscribe(self, key: str, maxsize: int = 4096, into: queue.Queue | None = None) -> queue.Queue:
+        """A bounded queue of (key, payload bytes, arrival ns) for ``key`` (``into``: that queue, shared with
+        another key's subscription: one queue, in arrival order)."""
+        q: queue.Queue = queue.Queue(maxsize=maxsize) if into is None else into
         closing = self._closing
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -288,6 +301,38 @@ class Shell:
                 self.count_bad(key, Refusal("bad-control", f"a {msg.kind} control message on {key}"))
                 return None
         return msg
+
+    def decode_batch(self, key: str, payload: bytes, stream: str) -> Batch | None:
+        """Lockstep: a :class:`~twinsync.wire.Batch` envelope of ``stream`` (its items still raw: each is checked
+        by :meth:`decode` on its own), or None (counted, as :meth:`decode` does) for a malformed one, another
+        plant's or another stream's."""
+        try:
+            batch = decode_batch(payload)
+        except WireError as exc:
+            self.count_bad(key, Refusal("malformed", str(exc)))
+            return None
+        if batch.plant != self.keys.plant:
+            self.count_bad(key, Refusal("other-plant", f"batch for plant {excerpt(batch.plant, 32)!r}, not "
+                                                       f"{self.keys.plant!r}"))
+            return None
+        if batch.stream != stream:
+            self.count_bad(key, Refusal("malformed", f"a {batch.stream} batch on {key}"))
+            return None
+        return batch
+
+    def decode_items(self, key: str, batch: Batch, expected: type) -> list[tuple[bytes, Any]]:
+        """The items of a batch (:meth:`decode_batch`) that :meth:`decode` takes, as (bytes, message), in order;
+        each bad one counted as :meth:`decode` counts it. Decoded together first (one check for the lot: the
+        common case); any item refused, each on its own."""
+        payloads = [bytes(raw) for raw in batch.items]
+        plant = self.keys.plant
+        try:
+            msgs = decode_many(payloads, expected)
+        except WireError:
+            msgs = None
+        if msgs is not None and all(m.plant == plant for m in msgs):
+            return list(zip(payloads, msgs, strict=True))
+        return [(p, m) for p in payloads if (m := self.decode(key, p, expected)) is not None]
 
     def check_start(self, key: str, body: object) -> bool:
         """A run's start message: True if it carries this service's configuration; a start with another
@@ -473,7 +518,7 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         print(f"{name}: error: cannot open a zenoh session: {why}{hint}", file=sys.stderr)
         return 2
     try:
-        return int(body(shell) or 0)
+        return int(_profiled(name, body, shell) or 0)
     except BadInput as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
@@ -485,6 +530,34 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         shell.close()
         if shell.bad:
             print(f"{name}: dropped bad messages: {dict(shell.bad)}", file=sys.stderr, flush=True)
+
+
+def _profiled(name: str, body, shell: Shell):
+    """``body(shell)``; benchmarking aids, off by default: under cProfile if ``$TWINSYNC_PROFILE`` names a directory
+    (written to <dir>/<name>.prof: ``python -m pstats`` reads it), and with ``$TWINSYNC_CPU`` a directory, the
+    process's CPU seconds (user + system, every thread) spent in the body written to <dir>/<name>.cpu.json."""
+    import os
+
+    profile_dir, cpu_dir = os.environ.get("TWINSYNC_PROFILE"), os.environ.get("TWINSYNC_CPU")
+    if not profile_dir and not cpu_dir:
+        return body(shell)
+    import cProfile
+    import resource
+
+    def cpu_s() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    prof = cProfile.Profile() if profile_dir else None
+    cpu0 = cpu_s()
+    try:
+        return prof.runcall(body, shell) if prof is not None else body(shell)
+    finally:
+        if prof is not None:
+            prof.dump_stats(os.path.join(profile_dir, f"{name}.prof"))
+        if cpu_dir:
+            with open(os.path.join(cpu_dir, f"{name}.cpu.json"), "w") as f:
+                json.dump({"cpu_s": cpu_s() - cpu0}, f)
 
 
 class ServiceParser(argparse.ArgumentParser):

@@ -35,7 +35,7 @@ from twinsync.services.runtime import (
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin
-from twinsync.wire import CloudFrame, Control, TwinSample
+from twinsync.wire import CloudFrame, Control, TwinSample, encode, encode_batch
 
 
 def parser() -> ServiceParser:
@@ -52,12 +52,15 @@ def body(sh: Shell) -> int:
     ctx = TwinContext.of_run(cfg, model)
     twin = make_twin(cfg.twin.arch, ctx)
     cloud = sh.subscribe(sh.keys.cloud)
+    batch_key = sh.keys.batch("cloud")
+    lockstep = cfg.clock == "lockstep"
+    if lockstep:  # the proxy's batches, in the same queue (a replay sends frames one by one)
+        sh.subscribe(batch_key, into=cloud)
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"evaluator"})
     plant, Ts = sh.keys.plant, cfg.plant.Ts
-    lockstep = cfg.clock == "lockstep"
     window = cfg.twin.window
     monitor = SyncMonitor.of_context(ctx)
     stale_after = max(1, round(cfg.twin.stale_after_s / Ts))
@@ -68,14 +71,38 @@ def body(sh: Shell) -> int:
     control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
 
-    def publish(t: TwinTick) -> None:
+    def publish(t: TwinTick, into: list[bytes] | None = None) -> None:
+        """Publish tick t's output (``into``: append its bytes, for a batch)."""
         nonlocal resync_said
-        sh.publish(sh.keys.twin, TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
-                                            t.sync_est, t.alarm, t.stale))
+        out = TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health, t.sync_est,
+                         t.alarm, t.stale)
+        if into is None:
+            sh.publish(sh.keys.twin, out)
+        else:
+            into.append(encode(out))
         if joined_late and not resync_said and node is not None and node.synced_k is not None:
             resync_said = True
             print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
                   f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
+
+    twin_batch_key = sh.keys.batch("twin")
+
+    def step_frame(key: str, frame: CloudFrame, into: list[bytes] | None = None) -> None:
+        """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step."""
+        nonlocal joined_late
+        if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
+                and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
+            node.resume(frame.tick)  # lockstep, restarted: from the first frame on
+            joined_late = True
+            print(f"twin: joined the run under way at tick {node.k}", flush=True)
+        ticks = node.on_frame(frame.tick, frame.packets)
+        for why in node.drain_refusals():  # packets of the frame outside the run's limits
+            sh.count_bad(key, why)
+        if isinstance(ticks, Rejected):
+            sh.count_bad(key, ticks.reason)
+            return
+        for t in ticks:
+            publish(t, into)
 
     while True:
         if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
@@ -109,21 +136,17 @@ def body(sh: Shell) -> int:
             continue
         if lockstep:
             item = get(cloud, 0.1)
-            if item is None or (frame := sh.decode(item[0], item[1], CloudFrame)) is None:
+            if item is None:
                 continue
-            if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
-                    and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
-                node.resume(frame.tick)  # lockstep, restarted: from the first frame on
-                joined_late = True
-                print(f"twin: joined the run under way at tick {node.k}", flush=True)
-            ticks = node.on_frame(frame.tick, frame.packets)
-            for why in node.drain_refusals():  # packets of the frame outside the run's limits
-                sh.count_bad(item[0], why)
-            if isinstance(ticks, Rejected):
-                sh.count_bad(item[0], ticks.reason)
-                continue
-            for t in ticks:
-                publish(t)
+            if item[0] != batch_key:
+                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                    step_frame(item[0], frame)
+            elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
+                outputs: list[bytes] = []
+                for _, frame in sh.decode_items(item[0], batch, CloudFrame):
+                    step_frame(item[0], frame, outputs)
+                if outputs:
+                    sh.publisher(twin_batch_key).put(encode_batch(plant, "twin", outputs))
         else:
             due = node.due()
             for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued

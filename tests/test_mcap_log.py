@@ -229,3 +229,22 @@ def test_foreign_mcap_and_required_topics(tmp_path: Path) -> None:
         _write(rw, 1)  # uplink only
     with pytest.raises(LogError, match="missing topics /truth"):
         read_log(ours, required_topics=[UP, TRUTH])
+
+
+def test_the_lean_message_writer_writes_the_librarys_bytes() -> None:
+    """RunLogWriter's add_message (one pack per message) against mcap's own, on the same calls: the same file, byte
+    for byte (records, chunk indexes, statistics), with times out of order, several channels and chunk breaks."""
+    from twinsync.mcap_log import _Writer
+
+    def build(cls: type) -> bytes:
+        out = io.BytesIO()
+        w = cls(out, chunk_size=700)  # a few messages a chunk: chunks close on size, mid-run
+        w.start(profile="", library="t")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
+        for i in range(200):
+            w.add_message(chans[i % 3], (i * 7919) % 1000, b'{"k":%d}' % i, 5 * i, sequence=i // 3)
+        w.finish()
+        return out.getvalue()
+
+    assert build(_Writer) == build(Writer)

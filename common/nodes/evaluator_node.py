@@ -347,6 +347,11 @@ class EvaluatorNode:
                 self.published = n if type(n) is int else None
         return []
 
+    @property
+    def twin_progress(self) -> int:
+        """The samples below this index are behind the twin's newest output taken (lockstep credit follows it)."""
+        return self._windows[TwinSample].newest + 1
+
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
         offset, so the log spans the run's virtual time; a control message takes the latest such time), in real
