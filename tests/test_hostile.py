@@ -290,6 +290,28 @@ def _drawn_puts(keys, n: int, arch: str, count: int) -> list[tuple[str, bytes]]:
     return out
 
 
+def _hostile_batches(keys, puts: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    """Lockstep batches of the hostile samples drawn for each stream (each item refused on its own), batches that
+    are not (junk, another plant's, another stream's), and junk on the plant's credit key."""
+    from twinsync.wire import BATCH_STREAMS, encode_batch, encode_credit
+
+    out: list = []
+    for stream in BATCH_STREAMS:
+        items = []
+        for key, payload in puts:
+            if key == getattr(keys, stream):
+                try:
+                    json.loads(payload)
+                    items.append(payload)
+                except ValueError:
+                    pass
+        out += [(keys.batch(stream), encode_batch("p0", stream, items[i:i + 5])) for i in range(0, len(items), 5)]
+        other = "truth" if stream != "truth" else "twin"
+        out += [(keys.batch(stream), p) for p in (b"junk", b"{}", encode_batch("other", stream, items[:2]),
+                                                  encode_batch("p0", other, items[:2]))]
+    return out + [(keys.credit, p) for p in (b"junk", b'{"type":"credit"}', encode_credit("other", 10**6))]
+
+
 def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected(tmp_path, model_file, model_seed0):
     import base64
     import subprocess
@@ -316,6 +338,7 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
         puts += [(key, j) for j in (b"\x00\xffnot json", b"{}", b'{"type":"uplink"}',
                                     json.dumps(wrong_version).encode(),
                                     b'{"type":"control","plant":"p0","kind":"done","body":"abc","v":1}')]
+    puts += _hostile_batches(keys, puts)
     log = tmp_path / "h.mcap"
     mesh = mesh_flags(SERVICES + ["injector"])
     launcher = Launcher(colour=False)
