@@ -84,6 +84,7 @@ def headline(runs: dict) -> dict:
         "lockstep_vs_inprocess": (1 / ls["ratio_data_phase_over_in_process"]
                                   if ls.get("ratio_data_phase_over_in_process") else None),
         "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
+        "lockstep_whole_run_x_inprocess": ls.get("ratio_wall_over_in_process"),
         "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
         "proxy_added_latency_ms": lat(100, "proxy_path_ms"),
         "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms") or _fidelity_latency(runs),
@@ -189,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     peers = {
         "lockstep_vs_inprocess": "in-process = 1 (data phase over Zenoh / in process, inverted)",
         "lockstep_samples_per_s": "",
+        "lockstep_whole_run_x_inprocess": "whole run over Zenoh (start-up included) / in process (target <= 3)",
         "proxy_added_latency_ms": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "proxy_added_latency_ms_1khz": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),

@@ -23,12 +23,18 @@ from twinsync.run_log import load_run
 from twinsync.scenario import PAPER
 from twinsync.twins import ARCHITECTURES
 
+# lockstep (batch B, window W) per architecture: the defaults, a round trip per sample, a window of one batch, odd
+# batches that leave a part at the end; the flow sets the pace only, never a number
+FLOWS = {"controller-copy": (1, 1), "kalman-nowcast": (7, 16), "pid-feedforward": (64, 64), "pid-tracking": (13, 200)}
+
 
 @pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
 def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, model_seed0, arch):
     duration = 8.0
-    codes, launcher, log, _ = run_system(tmp_path, model_file, arch=arch, clock="lockstep", seed=3,
-                                         duration=duration)
+    flow = {"lockstep.batch": FLOWS[arch][0], "lockstep.window": FLOWS[arch][1]} if arch in FLOWS else {}
+    cfg = RunConfig(seed=3, clock="lockstep").with_overrides({"twin.arch": arch, "scenario.duration_s": duration,
+                                                              **flow})
+    codes, launcher, log, _ = run_system(tmp_path, model_file, config=cfg)
     assert codes == {"evaluator": 0, "twin": 0, "proxy": 0, "plant": 0}, codes
     ref = run_experiment(RunConfig(seed=3, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
     run = load_run(log)
