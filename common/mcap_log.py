@@ -52,6 +52,17 @@ def json_bytes(obj: dict[str, Any]) -> bytes:
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode, length, channel id, sequence, log and publish time
 
 
+class _MessageIndex(MessageIndex):
+    """mcap's MessageIndex, its entries written in one ``struct.pack`` (the same bytes)."""
+
+    def write(self, stream) -> None:
+        records = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack(f"<HI{2 * len(records)}Q", self.channel_id, len(records) * 16,
+                                 *(x for record in records for x in record)))
+        stream.finish_record()
+
+
 class _Writer(Writer):
     """mcap's Writer with a lean :meth:`add_message` for a chunked file: the same bytes, statistics and indexes as
     the library's (a test compares the files), one ``struct.pack`` per message instead of a record object and six
@@ -76,7 +87,7 @@ class _Writer(Writer):
             chunk.message_end_time = log_time
         index = chunk.message_indices.get(channel_id)
         if index is None:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = chunk.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, buf.tell()))
         chunk.num_messages += 1
         buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
