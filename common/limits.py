@@ -72,6 +72,14 @@ class Limits:
                **positions: float | None) -> Refusal | None:
         """Why a sample (k, t, input u rad, measured y m, more positions in m by name) cannot be genuine, or None.
         The index window is the stream's (:class:`StreamWindow`)."""
+        y_max = self.y_max  # the common case first: everything in range (so finite: NaN compares False), t on k Ts
+        if ((u is None or abs(u) <= self.u_max) and (y is None or abs(y) <= y_max)
+                and abs(t - k * self.Ts) <= self.t_tol):
+            for v in positions.values():
+                if v is not None and not abs(v) <= y_max:
+                    break
+            else:
+                return None
         named = {"u": u, "y": y, **positions}
         for name, v in named.items():
             if v is not None and not math.isfinite(v):
