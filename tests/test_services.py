@@ -23,9 +23,9 @@ from twinsync.run_log import load_run
 from twinsync.scenario import PAPER
 from twinsync.twins import ARCHITECTURES
 
-# lockstep (batch B, window W) per architecture: the defaults, a round trip per sample, a window of one batch, odd
+# lockstep (batch B, window W) per architecture: the defaults, one sample a message, a window of one batch, odd
 # batches that leave a part at the end; the flow sets the pace only, never a number
-FLOWS = {"controller-copy": (1, 1), "kalman-nowcast": (7, 16), "pid-feedforward": (64, 64), "pid-tracking": (13, 200)}
+FLOWS = {"controller-copy": (1, 8), "kalman-nowcast": (7, 16), "pid-feedforward": (64, 64), "pid-tracking": (13, 200)}
 
 
 @pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
