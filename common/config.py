@@ -366,8 +366,8 @@ class LockstepConfig:
     sends ``batch`` samples a message (the proxy and twin answer a batch with a batch) and runs at most ``window``
     samples ahead of the twin output the evaluator has taken (it grants credit as it takes batches in)."""
 
-    batch: int = 64  # samples per message (B)
-    window: int = 512  # samples the plant may be ahead of the evaluator (W >= B)
+    batch: int = 256  # samples per message (B)
+    window: int = 2048  # samples the plant may be ahead of the evaluator (W >= B)
 
     def __post_init__(self) -> None:
         from twinsync.wire import MAX_BATCH
