@@ -61,6 +61,7 @@ from twinsync.wire import (
     to_obj,
 )
 
+CREDIT_SILENCE_S = 2.0  # s: lockstep credit follows the truth instead of the twin's output once that is this silent
 OUTAGE_HORIZON_S = 2.0  # s: an uplink sample without a link event this long after newer ones had no fate
 DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin", "net"}  # key suffix = message type
 CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
@@ -232,7 +233,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                         with sh.critical():
                             take(key, suffix, payload, msg, arrival_ns, now, from_get)
             if credit_pub is not None and tally.ended_at is None and (
-                    upto := grants.due(tally.twin_progress, now)) is not None:
+                    upto := grants.due(tally.credit_progress(now, CREDIT_SILENCE_S), now)) is not None:
                 credit_pub.put(encode_credit(sh.keys.plant, upto))
             if now >= next_line:
                 next_line = now + 1.0

@@ -94,3 +94,18 @@ def test_batch_and_window_come_from_the_configuration_validated():
     assert keys.batch("truth") == "ns/p0/batch/truth" and keys.credit == "ns/p0/credit"
     with pytest.raises(ValueError):
         keys.batch("error")
+
+
+def test_the_evaluators_credit_follows_the_twin_and_the_truth_once_the_twin_is_silent():
+    from twinsync.nodes import EvaluatorNode
+    from twinsync.wire import Control, TruthSample, TwinSample
+
+    ev = EvaluatorNode(0.01, now=0.0, clock="lockstep", arch="kalman")
+    ev.record(Control("p0", "start", {"n": 100, "t0_ns": 0, "clock": "lockstep"}), 0.0)
+    assert ev.credit_progress(0.0, 2.0) == 0  # nothing of the twin yet: nothing beyond W is granted
+    for k in range(10):
+        ev.record(TruthSample("p0", k, k * 0.01, 0.5, 0.0, 0.0, 0.5, 0.5, False), 0.0)
+    for k in range(3):
+        ev.record(TwinSample("p0", "kalman", k, k * 0.01, 0.5, k, 1), 0.5)
+    assert ev.credit_progress(2.0, 2.0) == 3  # the twin's output: three samples
+    assert ev.credit_progress(2.5, 2.0) == 10  # silent for 2 s (a proxy outage stopped it): the truth's

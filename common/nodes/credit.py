@@ -4,9 +4,10 @@ The evaluator grants by absolute sample index (:class:`CreditGrant`: "samples be
 ``upto`` = its progress + W), as it takes batches in and again on a timer, so a later grant supersedes a lost
 one. The plant (:class:`CreditGate`) sends a batch once it lies below the grant. A gate that has waited
 ``stall_s`` without any new grant goes on by that batch anyway (counted in ``stalls``): a grantor that is gone
-or restarting (a restarted evaluator, a twin down whose output the grant follows) slows the plant, it never
-hangs it. Credit changes the pace only: every service still takes every sample in order, so the numbers of a
-run are those of the in-process run whatever W and B are.
+or restarting slows the plant, it never hangs it; and the evaluator's progress follows the ground truth instead
+of the twin's output while that has been silent for a while (a twin restarting, or stopped by a proxy outage:
+:meth:`~twinsync.nodes.EvaluatorNode.credit_progress`). Credit changes the pace only: every service still
+takes every sample in order, so the numbers of a run are those of the in-process run whatever W and B are.
 
 Times given to these cores are monotonic seconds; transport-free.
 """

@@ -347,10 +347,15 @@ class EvaluatorNode:
                 self.published = n if type(n) is int else None
         return []
 
-    @property
-    def twin_progress(self) -> int:
-        """The samples below this index are behind the twin's newest output taken (lockstep credit follows it)."""
-        return self._windows[TwinSample].newest + 1
+    def credit_progress(self, now: float, silence_s: float) -> int:
+        """Lockstep credit follows this index: the samples below it are behind the twin's newest output taken --
+        or, once that output has been silent for ``silence_s`` (a twin stopped by a proxy outage, or restarting),
+        behind the newest ground truth, so the plant goes on at the evaluator's pace while the twin is away."""
+        twin = self._windows[TwinSample].newest + 1
+        last = self._last_taken.get(TwinSample)
+        if last is not None and now - last >= silence_s:
+            return max(twin, self._windows[TruthSample].newest + 1)
+        return twin
 
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
