@@ -13,7 +13,7 @@ import msgspec
 
 from twinsync.config import ConfigError
 from twinsync.fleet import Fleet, fleet_from_dict
-from twinsync.fleet_wire import TOPICS, FleetError, decode
+from twinsync.fleet_wire import TOPICS, FleetError, FleetTwinPart, decode
 from twinsync.mcap_log import LogError, LogScan
 from twinsync.model import IdentifiedModel
 from twinsync.nodes.fleet_tally import FleetTally
@@ -58,7 +58,11 @@ def fleet_log_result(path: str) -> dict:
         raise LogError(f"{path}: bad fleet metadata ({type(exc).__name__}: {exc})") from None
     cfg = meta.config
     tally = FleetTally(fleet.n, cfg.plant.Ts, cfg.clock)
-    stages = {t: c for c, t in TOPICS.items() if c is not FleetError}
+    if fleet.buckets is not None:  # sharded: a lockstep cloud frame per bucket with plants and tick
+        from twinsync.shard import bucket_plants
+
+        tally.cloud_frames = sum(1 for p in bucket_plants(fleet.ids, fleet.buckets) if p)
+    stages = {t: c for c, t in TOPICS.items() if c not in (FleetError, FleetTwinPart)}  # (the parts: in the rows)
     try:
         for chunk in scan.chunks([CONTROL_TOPIC, *stages], times=True):
             for _, _, payload in chunk.get(CONTROL_TOPIC, ()):

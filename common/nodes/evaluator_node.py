@@ -347,6 +347,16 @@ class EvaluatorNode:
                 self.published = n if type(n) is int else None
         return []
 
+    def credit_progress(self, now: float, silence_s: float) -> int:
+        """Lockstep credit follows this index: the samples below it are behind the twin's newest output taken --
+        or, once that output has been silent for ``silence_s`` (a twin stopped by a proxy outage, or restarting),
+        behind the newest ground truth, so the plant goes on at the evaluator's pace while the twin is away."""
+        twin = self._windows[TwinSample].newest + 1
+        last = self._last_taken.get(TwinSample)
+        if last is not None and now - last >= silence_s:
+            return max(twin, self._windows[TruthSample].newest + 1)
+        return twin
+
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
         offset, so the log spans the run's virtual time; a control message takes the latest such time), in real

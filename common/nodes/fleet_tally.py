@@ -96,7 +96,8 @@ class FleetTally:
         self._truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # k -> (r, y) waiting for its twin output
         self._twin: dict[int, np.ndarray] = {}  # k -> y' waiting for its truth
         self.have_truth, self.have_twin = np.zeros(n, bool), np.zeros(n, bool)
-        self._seen = {s: np.zeros(n, bool) for s in ("uplink", "link", "cloud")}
+        self._seen = {s: np.zeros(n, bool) for s in ("uplink", "link")}
+        self._cloud_seen = np.zeros(n, np.int32)  # lockstep: cloud frames taken per tick (at most cloud_frames)
         if self.clock == "realtime":
             period = round(float(body.get("Ts", self.Ts)) * 1e9)
             self.lateness = {p: Lateness(period) for p in PROCESSES}
@@ -117,7 +118,7 @@ class FleetTally:
         if isinstance(msg, FleetCloud):
             if (k is None) != (self.clock == "realtime"):
                 return f"a {self.clock} cloud frame with tick {k}"
-            if k is not None and self._seen["cloud"][k]:
+            if k is not None and self._cloud_seen[k] >= self.cloud_frames:
                 return f"duplicate cloud frame for tick {k}"
             ps = msg.packets
             if ps and (_absurd([p.u for p in ps]) or _absurd([p.y for p in ps])):
@@ -176,7 +177,7 @@ class FleetTally:
             self.not_lost += self.N - int(lost.sum())
         elif isinstance(msg, FleetCloud):
             if msg.tick is not None:
-                self._seen["cloud"][msg.tick] = True
+                self._cloud_seen[msg.tick] += 1
             self.ticks["cloud"] += 1
             self.delivered += len(msg.packets)
             if lat and msg.tick is None:
