@@ -80,10 +80,15 @@ def fleet_log_result(path: str) -> dict:
                         tally.record(msg, 0.0, arrival_ns)
         if tally.n is None:
             raise LogError(f"{path}: no fleet start message in the log")
-        bad = 0
-        if summary := md.get("summary", {}).get("json"):
-            bad = json.loads(summary).get("fleet", {}).get("bad_messages", 0)
-        return result_of(tally, fleet, model, cfg.clock, tally.complete(), bad, path)
+        logged = json.loads(md["summary"]["json"]) if md.get("summary", {}).get("json") else {}
+        result = result_of(tally, fleet, model, cfg.clock, tally.complete(), logged.get("fleet", {}).get(
+            "bad_messages", 0), path)
+        if "shard" in logged:  # who served which ticks: the evaluator's record (the log keeps the parts too)
+            result["shard"] = logged["shard"]
+            for pid, rec in logged.get("plants", {}).items():
+                served = {key: rec[key] for key in ("served", "twin_gaps") if key in rec}
+                result["plants"].setdefault(pid, {}).update(served)
+        return result
     except (msgspec.DecodeError, WireError, KeyError, TypeError, ValueError) as exc:
         raise LogError(f"{path} is not a valid fleet run log (bad message: {type(exc).__name__}: "
                        f"{str(exc)[:200]})") from None

@@ -101,3 +101,19 @@ def progress(msg: str) -> None:
 
 def print_json(obj) -> None:
     print(json.dumps(obj, indent=2, allow_nan=False))
+
+
+def failed_services_exit(codes: dict[str, int], log, what: str = "run") -> int | None:
+    """The exit code of ``twinsync up`` when a service did not end with 0 (said on stderr): 3 (incomplete) if every
+    such service ended incomplete (what arrived is scored in ``log``), else 1; None if all ended with 0."""
+    from twinsync.services.runtime import INCOMPLETE_EXIT
+
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
+        progress(f"up: the {what} is incomplete ({', '.join(bad)}: exit {INCOMPLETE_EXIT}); what arrived is scored "
+                 f"in {log}")
+        return INCOMPLETE_EXIT
+    if bad:
+        progress(f"up: services failed: {bad}")
+        return 1
+    return None

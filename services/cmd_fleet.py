@@ -114,7 +114,6 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     from twinsync.services.launcher import run_all
     from twinsync.services.progress import Progress
     from twinsync.services.run_args import writable_file
-    from twinsync.services.runtime import INCOMPLETE_EXIT
 
     if args.deploy != "mesh" or args.live is not None:
         raise ca.UsageError("--fleet runs on the loopback mesh, without --live (not yet: --deploy secure, --live)")
@@ -142,13 +141,8 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
-    bad = {n: c for n, c in codes.items() if c != 0}
-    if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
-        ca.progress(f"up: the fleet run is incomplete ({', '.join(bad)}); what arrived is scored in {log}")
-        return INCOMPLETE_EXIT
-    if bad:
-        ca.progress(f"up: services failed: {bad}")
-        return 1
+    if (code := ca.failed_services_exit(codes, log, "fleet run")) is not None:
+        return code
     ca.progress(f"up: done; MCAP log {log}")
     if args.json:
         if (summary := log_summary(log)) is not None:

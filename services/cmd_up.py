@@ -173,7 +173,6 @@ def run(args: argparse.Namespace) -> int:
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
-    bad = {n: c for n, c in codes.items() if c != 0}
     restarted = {n: c.restarts for n, c in launcher.children.items() if c.restarts}
     if restarted:
         segs = (f"; the evaluator's log is in segments: `twinsync report {log}` stitches them"
@@ -184,13 +183,8 @@ def run(args: argparse.Namespace) -> int:
         down = ", ".join(f"{n} ({c})" for n, c in launcher.left_down.items())
         ca.progress(f"up: the run is incomplete: left down: {down}; the plant completed its samples")
         return INCOMPLETE_EXIT
-    if bad and set(bad.values()) == {INCOMPLETE_EXIT}:
-        ca.progress(f"up: the run is incomplete ({', '.join(bad)}: exit {INCOMPLETE_EXIT}); what arrived is "
-                    f"scored in {log}")
-        return INCOMPLETE_EXIT
-    if bad:
-        ca.progress(f"up: services failed: {bad}")
-        return 1
+    if (code := ca.failed_services_exit(codes, log)) is not None:
+        return code
     ca.progress(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)")
     if args.json:
         from twinsync.run_log import load_run

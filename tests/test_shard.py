@@ -217,6 +217,9 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
         assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
         assert result["plants"][cfg.plant_id]["architectures"] == ref.metrics, cfg.plant_id
+    from twinsync.fleet_report import fleet_log_result
+
+    assert fleet_log_result(str(log)) == result  # `twinsync report`: the log streamed again, the shard record kept
 
 
 def test_a_killed_twin_process_hands_its_buckets_to_the_survivor_and_the_gap_is_recorded(tmp_path, model_file):
