@@ -6,8 +6,9 @@ every client by its certificate and applies, default deny:
 
 * every role may subscribe, hold and follow liveliness tokens, and receive what is published (egress);
 * what a role may *put* (ingress) is only its own keys of the layout (:data:`PUTS`): the plant its uplink,
-  truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output; the
-  evaluator ``done``; a replay what the plant and the proxy put (it stands in for them);
+  truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output (each of
+  these also as lockstep batches, and each service its own rejections); the evaluator ``done`` and the lockstep
+  credit; a replay what the plant and the proxy put (it stands in for them);
 * the proxy alone may serve the link's queryable, and the operator alone may query it (``twinsync net``);
 * the plant (or a replay) alone may serve the retained start and end (queryables on ``control/start`` and
   ``control/end``), which every role may query (a service that joins late gets them so).
@@ -26,10 +27,10 @@ from twinsync.wire import Keys
 ROLES = ("router", "plant", "proxy", "twin", "evaluator", "replay", "operator")
 #: the keys (below ``<namespace>/<plant>/``) each role may put
 PUTS: dict[str, tuple[str, ...]] = {
-    "plant": ("uplink", "truth", "control/start", "control/end"),
-    "proxy": ("cloud", "link", "net"),
-    "twin": ("twin",),
-    "evaluator": ("control/done",),
+    "plant": ("uplink", "truth", "control/start", "control/end", "batch/uplink", "batch/truth", "rejected/plant"),
+    "proxy": ("cloud", "link", "net", "batch/link", "batch/cloud", "rejected/proxy"),
+    "twin": ("twin", "batch/twin", "rejected/twin"),
+    "evaluator": ("control/done", "credit"),
     "replay": ("uplink", "truth", "cloud", "link", "control/start", "control/end"),
     "operator": (),
 }

@@ -53,7 +53,8 @@ def test_each_role_may_put_only_its_own_keys():
     acl = access_control(keys)
     assert acl["default_permission"] == "deny"
     puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].startswith("put-")}
-    assert puts["put-twin"] == ["ns/p0/twin"] and puts["put-evaluator"] == ["ns/p0/control/done"]
+    assert puts["put-twin"] == ["ns/p0/twin", "ns/p0/batch/twin", "ns/p0/rejected/twin"]
+    assert puts["put-evaluator"] == ["ns/p0/control/done", "ns/p0/credit"]
     assert "ns/p0/control/done" not in puts["put-plant"] and "put-operator" not in puts
     every_put = [r for r in acl["rules"] if "put" in r["messages"] and "ingress" in r["flows"]]
     assert all(r["id"].startswith("put-") for r in every_put)  # nothing else lets a client put
