@@ -86,7 +86,7 @@ def fleet_log_result(path: str) -> dict:
         if "shard" in logged:  # who served which ticks: the evaluator's record (the log keeps the parts too)
             result["shard"] = logged["shard"]
             for pid, rec in logged.get("plants", {}).items():
-                served = {key: rec[key] for key in ("served", "twin_gaps") if key in rec}
+                served = {key: rec[key] for key in ("bucket", "served", "twin_gaps") if key in rec}
                 result["plants"].setdefault(pid, {}).update(served)
         return result
     except (msgspec.DecodeError, WireError, KeyError, TypeError, ValueError) as exc:

@@ -41,7 +41,9 @@ def test_requested_profile_validates_the_whole_change():
 
 
 def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tmp_path, model_file):
-    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=2).with_overrides({"scenario.duration_s": 60.0}))
+    # a sample a message and no run-ahead: the run lasts long enough for the set (batched, it is over in a second)
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=2).with_overrides(
+        {"scenario.duration_s": 60.0, "lockstep.batch": 1, "lockstep.window": 1}))
     namespace = cfg.namespace
     log = tmp_path / "run.mcap"
     mesh = mesh_flags(SERVICES)
