@@ -22,15 +22,9 @@ from twinsync.limits import Limits
 from twinsync.local_loop import LocalLoop, PlantTrace, simulate
 from twinsync.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
 from twinsync.model import IdentifiedModel
-from twinsync.netem import NetemLink
+from twinsync.netem import uplink_link
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
-from twinsync.seeds import rng_for
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
-
-
-def uplink_link(cfg: RunConfig) -> NetemLink:
-    """The run's uplink (``network.link()`` as a netem link), drawing from the run seed's ``link`` stream."""
-    return NetemLink(cfg.network.link(), rng_for(cfg.seed, "link"))
 
 
 def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,

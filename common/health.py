@@ -97,10 +97,10 @@ class SyncMonitor:
         elif noise_fit is not None:
             r_var = noise_fit.r
         else:
-            from twinsync.twins.noise_model import noise_from_model
+            from twinsync.twins.noise_model import noise_fit_of
 
             try:
-                r_var = noise_from_model(ctx.model).r
+                r_var = noise_fit_of(ctx).r
             except ValueError:
                 r_var = float(ctx.model.noise_var)
         return cls(r_var, ctx.model.Ts, keep=kw.pop("keep", ctx.settings.window + 1), **kw)

@@ -8,12 +8,18 @@ that compute it, so a change of either misses the cache. The folder is ``$TWINSY
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from twinsync.config import MODEL_INPUTS, RunConfig
 from twinsync.model import IdentifiedModel
+
+if TYPE_CHECKING:
+    from twinsync.twins.noise_model import NoiseFit
 
 _CODE = ("sysid.py", "plant.py", "controller.py", "local_loop.py", "seeds.py", "experiment.py")
 
@@ -57,3 +63,45 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
     except OSError:
         pass  # a read-only cache only costs time
     return model, path if path.is_file() else None, False
+
+
+_NOISE_CODE = ("twins/noise_model.py", "model.py")  # what computes an honest twin's (q, r) from a model
+
+
+def noise_fit_path(model: IdentifiedModel) -> Path:
+    """The cache file of ``model``'s noise fit: a hash of the model's JSON and of the code that fits it."""
+    h = hashlib.sha256(model.to_json().encode())
+    here = Path(__file__).parent
+    for name in _NOISE_CODE:
+        h.update((here / name).read_bytes())
+    return cache_dir() / "noise" / f"noise-{h.hexdigest()[:20]}.json"
+
+
+def cached_noise_fit(model: IdentifiedModel) -> NoiseFit:
+    """:func:`~twinsync.twins.noise_model.noise_from_model` of ``model`` from the cache (the same float64 numbers:
+    JSON round-trips them exactly), fitted and stored on a miss: a twin's start-up then skips scipy.optimize's
+    imports (~0.4 s of CPU). A corrupt entry is fitted afresh; a read-only cache only costs time; the fit's
+    ValueError (no (q, r) fits) is not cached."""
+    from twinsync.twins.noise_model import NoiseFit, noise_from_model
+
+    path = noise_fit_path(model)
+    try:
+        d = json.loads(path.read_text())
+        return NoiseFit(q=float(d["q"]), r=float(d["r"]), S=float(d["S"]), K_model=_pair(d["K_model"]),
+                        K_fit=_pair(d["K_fit"]), mismatch=float(d["mismatch"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no entry, or a corrupt one: fit afresh
+    fit = noise_from_model(model)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(dataclasses.asdict(fit)))
+        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass
+    return fit
+
+
+def _pair(v) -> tuple[float, float]:
+    a, b = v
+    return float(a), float(b)

@@ -80,11 +80,14 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from statistics import NormalDist
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from twinsync.errors import ConfigError
+
+if TYPE_CHECKING:
+    from twinsync.config import RunConfig
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 LOSS_MODELS = ("random", "gemodel", "state")
@@ -982,7 +985,14 @@ def parse_netem(spec: str | Iterable[str]) -> dict[str, Any]:
     return out
 
 
+
+def uplink_link(cfg: RunConfig) -> NetemLink:
+    """The run's uplink (``network.link()`` as a netem link), drawing from the run seed's ``link`` stream."""
+    from twinsync.seeds import rng_for
+
+    return NetemLink(cfg.network.link(), rng_for(cfg.seed, "link"))
+
 __all__ = ["ALIASES", "DISTRIBUTIONS", "LOSS_MODELS", "PAYLOAD_BITS", "PROFILE_DIR", "Delivery", "NetemError",
            "NetemLink", "NetemProfile", "corrupt_values", "expected_delay_quantile", "expected_loss_rate",
            "expected_mean_burst", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments", "parse_netem",
-           "parse_probability", "parse_rate", "parse_time", "profile_names", "sample_crc"]
+           "parse_probability", "parse_rate", "parse_time", "profile_names", "sample_crc", "uplink_link"]

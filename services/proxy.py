@@ -25,9 +25,8 @@ import sys
 import threading
 import time
 
-from twinsync.experiment import uplink_link
 from twinsync.limits import Limits
-from twinsync.netem import profile_names, requested_profile
+from twinsync.netem import profile_names, requested_profile, uplink_link
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 
 from twinsync.health import SyncMonitor
 from twinsync.limits import Limits
+from twinsync.model_cache import cached_noise_fit
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -49,7 +51,8 @@ def parser() -> ServiceParser:
 def body(sh: Shell) -> int:
     cfg = sh.cfg
     model = load_model(sh.args.model, cfg, "twin")
-    ctx = TwinContext.of_run(cfg, model)
+    # an honest twin's (q, r) from the model cache: the same numbers, without the fit's imports (scipy.optimize)
+    ctx = replace(TwinContext.of_run(cfg, model), noise_fits=cached_noise_fit)
     twin = make_twin(cfg.twin.arch, ctx)
     cloud = sh.subscribe(sh.keys.cloud)
     batch_key = sh.keys.batch("cloud")

@@ -466,3 +466,34 @@ def test_pid_feedforward_holds_the_input_on_loss():
     for k in range(1, 50):  # nothing arrives: the last input keeps accelerating the model (K < 0, u < 0)
         y = twin.step(k)
     assert y > 0.5 and twin.u_ff == -0.4
+
+
+def test_the_cached_noise_fit_is_the_fit_and_a_twin_made_with_it_is_the_same(tmp_path, monkeypatch):
+    """The twin service's (q, r) from the model cache: the same float64 numbers as the fit, a corrupt entry fitted
+    afresh; a Kalman twin given the cache as its context's source gives the same outputs bit for bit."""
+    from twinsync.model_cache import cached_noise_fit, noise_fit_path
+
+    monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
+    model = innovations_model(3e-6, 2e-3, a=(-1.98, 0.985))
+    fit = noise_from_model(model)
+    assert not noise_fit_path(model).exists()
+    assert cached_noise_fit(model) == fit  # a miss: fitted, stored
+    assert noise_fit_path(model).is_file()
+    assert cached_noise_fit(model) == fit  # a hit: read back exactly
+    noise_fit_path(model).write_text("{not json")
+    assert cached_noise_fit(model) == fit  # corrupt: fitted afresh
+    assert noise_fit_path(innovations_model(5e-6, 1e-3)) != noise_fit_path(model)  # keyed by the model
+    calls = []
+
+    def counted(m):
+        calls.append(m)
+        return cached_noise_fit(m)
+
+    packets = packets_of(300)
+    plain = make_twin("kalman", TwinContext(model=model))
+    cached = make_twin("kalman", TwinContext(model=model, noise_fits=counted))
+    assert calls == [model] and cached.noise_fit == plain.noise_fit
+    for k, pkt in enumerate(packets):
+        plain.receive(pkt)
+        cached.receive(pkt)
+        assert plain.step(k) == cached.step(k)

@@ -41,6 +41,7 @@ from twinsync.impairment import Packet
 if TYPE_CHECKING:
     from twinsync.limits import Limits
     from twinsync.model import IdentifiedModel
+    from twinsync.twins.noise_model import NoiseFit
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,9 @@ class TwinContext:
     sign it runs at (for architecture I); ``settings`` the twin's own settings (``knowledge``, ``window``, ...),
     ``limit_settings`` the run's ``[limits]`` (with the plant's: :attr:`limits`).
     Oracle only: ``noise`` the plant's true noise variances, ``r0`` its true initial position (m). An honest
-    context refuses them (ValueError), an oracle one requires them.
+    context refuses them (ValueError), an oracle one requires them. ``noise_fits``: where an honest twin gets
+    :func:`~twinsync.twins.noise_model.noise_from_model` of its model (the same numbers, e.g. from a cache; None:
+    computed).
     """
 
     model: IdentifiedModel
@@ -80,6 +83,7 @@ class TwinContext:
     limit_settings: LimitsConfig = field(default_factory=LimitsConfig)  # the run's [limits]
     noise: NoiseConfig | None = None  # oracle only: the plant's true noise variances
     r0: float | None = None  # oracle only: the plant's true initial position, m
+    noise_fits: Callable[[IdentifiedModel], NoiseFit] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if self.oracle:

@@ -51,7 +51,7 @@ import numpy as np
 from twinsync.impairment import Packet
 from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
 from twinsync.twins import linear2 as lin
-from twinsync.twins.noise_model import NoiseFit, noise_from_model
+from twinsync.twins.noise_model import NoiseFit, noise_fit_of
 from twinsync.twins.ring import PacketRing
 
 
@@ -73,7 +73,7 @@ class KalmanTwin:
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
             x0, P0 = np.array([[ctx.r0], [0.0]]), np.diag([r, ORACLE_VELOCITY_VAR])
         else:
-            self.noise_fit = noise_fit if noise_fit is not None else noise_from_model(ctx.model)
+            self.noise_fit = noise_fit if noise_fit is not None else noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
             x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])

@@ -43,11 +43,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from twinsync.model import IdentifiedModel
+
+if TYPE_CHECKING:
+    from twinsync.twins import TwinContext
 
 _LOG10_RHO = (-14.0, 4.0)  # q / r searched over these decades (the paper's plant: 5e-3, i.e. -2.3)
 _GRID_STEP = 0.25  # decades, coarse grid before the 1-D refinement
@@ -143,6 +146,8 @@ def steady_state(A: np.ndarray, C: np.ndarray, q: float, r: float) -> tuple[np.n
 
 def noise_from_model(model: IdentifiedModel) -> NoiseFit:
     """(q, r) whose steady-state filter reproduces the model's innovations gain and variance (module docstring)."""
+    from scipy.optimize import minimize_scalar  # ~0.4 s of imports: only when a fit runs (a twin's start-up)
+
     A, _, C = model.physical()
     K_id = innovations_gain(model)
     sigma2 = float(model.noise_var)
@@ -172,3 +177,9 @@ def noise_from_model(model: IdentifiedModel) -> NoiseFit:
     mismatch = math.sqrt(float(np.mean(((K - K_id) / scale) ** 2)))
     return NoiseFit(q=rho * r, r=r, S=sigma2, K_model=(float(K_id[0]), float(K_id[1])),
                     K_fit=(float(K[0]), float(K[1])), mismatch=mismatch)
+
+
+def noise_fit_of(ctx: TwinContext) -> NoiseFit:
+    """:func:`noise_from_model` of the context's model, through the context's ``noise_fits`` if it has one (the
+    twin service's: :func:`twinsync.model_cache.cached_noise_fit`, the same numbers without the fit's imports)."""
+    return (ctx.noise_fits or noise_from_model)(ctx.model)

@@ -51,7 +51,7 @@ from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
 from twinsync.twins.gate import HeldSample, PacketGate
 from twinsync.twins.model_state import ModelState
-from twinsync.twins.noise_model import noise_from_model
+from twinsync.twins.noise_model import noise_fit_of
 
 # The III+ bandwidth is kept within [W_MIN, W_MAX_TS / Ts] whatever the noise model says: slower than 0.1 rad/s
 # (a 10 s time constant) the twin would not correct its start within a run; faster than 0.1 / Ts the discrete
@@ -133,7 +133,7 @@ class PidFeedforwardTwin(PidTrackingTwin):
             assert ctx.noise is not None  # TwinContext guarantees it for oracle
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
         else:
-            fit = noise_from_model(ctx.model)
+            fit = noise_fit_of(ctx)
             q, r = fit.q, fit.r
         return feedforward_bandwidth(q, r, ctx.model.Ts)
 

@@ -78,7 +78,7 @@ import scipy.linalg
 from twinsync.impairment import Packet
 from twinsync.twins import TwinContext, register
 from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
-from twinsync.twins.noise_model import NoiseFit, noise_from_model
+from twinsync.twins.noise_model import NoiseFit, noise_fit_of
 from twinsync.twins.ring import PacketRing
 
 PRIOR_GAIN_REL = 0.10  # prior standard deviation of K, relative to the identified gain (module docstring)
@@ -179,7 +179,7 @@ class UKFTwin:
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
             x0, P0 = np.array([ctx.r0, 0.0, K0]), np.diag([r, ORACLE_VELOCITY_VAR, var_K0])
         else:
-            self.noise_fit = noise_from_model(ctx.model)
+            self.noise_fit = noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
             x0, P0 = np.array([0.0, 0.0, K0]), np.diag([r, PRIOR_VELOCITY_VAR, var_K0])
         self.q, self.r = float(q), float(r)
