@@ -81,11 +81,25 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-from scipy import linalg
-from scipy.linalg import solve_discrete_are
 
 from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig
 from twinsync.model import IdentifiedModel
+
+
+def solve_discrete_are(*args, **kw) -> np.ndarray:
+    """``scipy.linalg.solve_discrete_are``, imported when first solved (scipy.linalg: ~0.3 s of imports a service
+    that only reads the bound, e.g. from the model cache, never pays)."""
+    from scipy.linalg import solve_discrete_are as solve
+
+    return solve(*args, **kw)
+
+
+def solve_discrete_lyapunov(*args, **kw) -> np.ndarray:
+    """``scipy.linalg.solve_discrete_lyapunov``, imported when first solved."""
+    from scipy.linalg import solve_discrete_lyapunov as solve
+
+    return solve(*args, **kw)
+
 
 SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
 
@@ -337,7 +351,7 @@ def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0 - 1e-12:
         return None
     N = np.diag([q, R])
-    Sigma = linalg.solve_discrete_lyapunov(F, E @ N @ E.T)
+    Sigma = solve_discrete_lyapunov(F, E @ N @ E.T)
     mu0, mu1 = e_row @ np.linalg.solve(np.eye(n) - F, np.column_stack([b, bs]))
     var = float(e_row @ Sigma @ e_row + e_J @ N @ e_J)
     e_J_meas = e_J + np.array([0.0, 1.0])
@@ -357,7 +371,7 @@ def _run_sd(plant: PlantConfig, lc: LinearController, q: float, R: float, D: int
     of |e_i|, |e_j| for zero-mean Gaussians, (2 gamma_0 / pi) (sqrt(1 - rho^2) + rho asin(rho) - 1), summed."""
     F, E, _, _, e_row, e_J = _joint(plant, exact_model(plant), lc, q, R, D)
     N = np.diag([q, R])
-    Sigma = linalg.solve_discrete_lyapunov(F, E @ N @ E.T)
+    Sigma = solve_discrete_lyapunov(F, E @ N @ E.T)
     g0 = float(e_row @ Sigma @ e_row + e_J @ N @ e_J)
     # Cov(e_{k+tau}, e_k) = e_row F^tau Sigma e_row^T + e_row F^(tau-1) E N e_J^T, for tau = 0 .. T-1 by doubling
     # blocks of powers (T grows until the correlation has died out, or reaches n)

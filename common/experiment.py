@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twinsync.bound import best_twin, bounds_for_run
+from twinsync.bound import Bounds, best_twin, bounds_for_run
 from twinsync.config import RunConfig
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
@@ -129,10 +129,12 @@ class ExperimentResult:
 
 def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, saturation_fraction: float,
                 beam: dict, packets_lost: int, metrics: dict[str, dict], complete: bool = True,
-                samples_expected: int | None = None) -> dict:
-    """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log."""
+                samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> dict:
+    """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log.
+    ``bounds_for``: what gives the bound, called as :func:`~twinsync.bound.bounds_for_run` (default; the evaluator's
+    is :func:`twinsync.model_cache.cached_bounds`: the same numbers without scipy)."""
     net = config.network
-    bound = bounds_for_run(config, model, n_samples=samples, prior_P0=twin_prior(config))
+    bound = (bounds_for or bounds_for_run)(config, model, n_samples=samples, prior_P0=twin_prior(config))
     out = {
         "seed": config.seed,
         "scenario": config.scenario.name,

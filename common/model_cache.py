@@ -105,3 +105,62 @@ def cached_noise_fit(model: IdentifiedModel) -> NoiseFit:
 def _pair(v) -> tuple[float, float]:
     a, b = v
     return float(a), float(b)
+
+
+_BOUND_CODE = ("bound.py", "config.py", "model.py", "seeds.py")  # what computes a run's bound
+
+
+def bounds_path(cfg: RunConfig, model: IdentifiedModel, n_samples: int | None, prior_P0) -> Path:
+    """The cache file of a run's bound: a hash of the configuration (all of it but the namespace), the model, the
+    run's length, the twin's prior and the code that computes it."""
+    import numpy as np
+
+    d = cfg.to_dict()
+    d.pop("namespace", None)
+    h = hashlib.sha256(json.dumps(d, sort_keys=True).encode())
+    h.update(model.to_json().encode())
+    h.update(repr(n_samples).encode())
+    h.update(b"-" if prior_P0 is None else np.ascontiguousarray(prior_P0, dtype=float).tobytes())
+    here = Path(__file__).parent
+    for name in _BOUND_CODE:
+        h.update((here / name).read_bytes())
+    return cache_dir() / "bounds" / f"bound-{h.hexdigest()[:20]}.json"
+
+
+def cached_bounds(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int | None = None, prior_P0=None):
+    """:func:`~twinsync.bound.bounds_for_run` from the cache (the same float64 numbers: JSON round-trips them
+    exactly), computed and stored on a miss: the evaluator's end of a run then skips scipy.linalg and .special
+    (~0.4 s of imports). Without a model it is computed (nothing to key it by). A corrupt entry is computed
+    afresh; a read-only cache only costs time."""
+    import msgspec
+
+    from twinsync.bound import Bounds, bounds_for_run
+
+    if model is None:
+        return bounds_for_run(cfg, model, n_samples, prior_P0)
+    path = bounds_path(cfg, model, n_samples, prior_P0)
+    try:
+        return msgspec.json.decode(path.read_bytes(), type=Bounds)
+    except (OSError, msgspec.DecodeError, msgspec.ValidationError):
+        pass  # no entry, or a corrupt one: compute afresh
+    bounds = bounds_for_run(cfg, model, n_samples, prior_P0)
+    data = msgspec.json.encode(bounds, enc_hook=_plain)
+    if msgspec.json.decode(data, type=Bounds) != bounds:  # a NaN (JSON null) would not come back as it was
+        return bounds
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass
+    return bounds
+
+
+def _plain(obj):
+    """numpy scalars as Python numbers (msgspec's encoder hook)."""
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise NotImplementedError(f"cannot cache a {type(obj).__name__}")

@@ -208,14 +208,15 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
 
 
 def result_of(meta: RunMeta, model: IdentifiedModel, arch: str, scored, packets_lost: int, complete: bool = True,
-              samples_expected: int | None = None) -> dict:
-    """The result object of a run from its scored figures (a :class:`twinsync.scoring.Scored`)."""
+              samples_expected: int | None = None, bounds_for=None) -> dict:
+    """The result object of a run from its scored figures (a :class:`twinsync.scoring.Scored`); ``bounds_for``:
+    what gives the bound (:func:`twinsync.experiment.result_json`)."""
     from twinsync.experiment import result_json
 
     out = result_json(
         config=meta.config, model=model, samples=scored.samples, saturation_fraction=scored.saturation_fraction,
         beam=scored.beam, packets_lost=packets_lost, metrics={arch: scored.metrics}, complete=complete,
-        samples_expected=samples_expected,
+        samples_expected=samples_expected, bounds_for=bounds_for,
     )
     if len(scored.link_periods) > 1:
         out["link_periods"] = scored.link_periods

@@ -22,6 +22,7 @@ import zenoh
 from twinsync.experiment import versions
 from twinsync.limits import Refusal
 from twinsync.mcap_log import json_bytes
+from twinsync.model_cache import cached_bounds
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
@@ -260,7 +261,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 return INCOMPLETE_EXIT
             return 1
         result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
-                           samples_expected=tally.n)
+                           samples_expected=tally.n, bounds_for=cached_bounds)  # the bound: without scipy
         for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
             if tally.rejections.latest.get(("evaluator", key, reason)) != count:
                 log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))

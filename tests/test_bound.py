@@ -356,3 +356,27 @@ def test_the_monte_carlo_is_reproducible_from_the_generator():
     two = bounds(PLANT, NOISE, 0.1, 0.1, SEED0, np.random.default_rng(9), n_samples=5000, prior_P0=TWIN_P0)
     assert one.as_dict() == two.as_dict()
     assert one.with_loss.rel_se < 0.01 and one.with_loss.transient.run_mean_abs_se < 0.01 * one.headline
+
+
+def test_the_cached_bound_is_the_bound_read_back_exactly(tmp_path, monkeypatch):
+    """The evaluator's bound from the model cache: equal to bounds_for_run (every field, float64 exact), stored
+    on a miss, read on a hit, a corrupt entry computed afresh, keyed by what it depends on (not the namespace)."""
+    from twinsync.bound import bounds_for_run
+    from twinsync.config import RunConfig
+    from twinsync.model_cache import bounds_path, cached_bounds
+
+    monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
+    cfg = RunConfig(seed=3).with_overrides({"scenario.duration_s": 2.0})
+    ref = bounds_for_run(cfg, SEED0, n_samples=150, prior_P0=TWIN_P0)
+    path = bounds_path(cfg, SEED0, 150, TWIN_P0)
+    assert not path.exists()
+    assert cached_bounds(cfg, SEED0, 150, TWIN_P0) == ref and path.is_file()  # a miss: computed, stored
+    hit = cached_bounds(cfg, SEED0, 150, TWIN_P0)
+    assert hit == ref and json.dumps(hit.as_dict()) == json.dumps(ref.as_dict())
+    assert hit.ratio(0.01) == ref.ratio(0.01) and hit.ratio_sd == ref.ratio_sd
+    path.write_text('{"delay_s": "no"}')
+    assert cached_bounds(cfg, SEED0, 150, TWIN_P0) == ref  # corrupt: computed afresh
+    assert bounds_path(replace(cfg, namespace="elsewhere"), SEED0, 150, TWIN_P0) == path
+    assert len({path, bounds_path(replace(cfg, seed=4), SEED0, 150, TWIN_P0), bounds_path(cfg, SEED0, 151, TWIN_P0),
+                bounds_path(cfg, SEED0, 150, None), bounds_path(cfg, replace(SEED0, noise_var=2e-6), 150, TWIN_P0),
+                bounds_path(cfg.with_overrides({"network.loss": 0.1}), SEED0, 150, TWIN_P0)}) == 6
