@@ -39,12 +39,13 @@ import types
 import typing
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from twinsync.errors import ConfigError
 from twinsync.netem import NetemProfile, load_profile
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where used: naming a configuration (CLI help, checks) needs no numpy
 
 CLOCKS = ("realtime", "lockstep")
 CONTROLLER_STRUCTURES = ("pid", "pd-filtered")
@@ -204,6 +205,8 @@ class ScenarioConfig:
     def setpoints(self, Ts: float) -> np.ndarray:
         """Setpoint at every sample k Ts, k = 0..n-1 (m): :meth:`setpoint` of each, vectorised (the same float
         operations in the same order, so the same values)."""
+        import numpy as np
+
         t = np.arange(self.n_samples(Ts)) * Ts
         value = np.zeros_like(t)
         for s in self.steps:

@@ -82,11 +82,11 @@ from pathlib import Path
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-import numpy as np
-
 from twinsync.errors import ConfigError
 
 if TYPE_CHECKING:
+    import numpy as np  # imported where used: reading and naming profiles needs no numpy
+
     from twinsync.config import RunConfig
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
@@ -635,6 +635,8 @@ def loss_chain(profile: NetemProfile) -> tuple[np.ndarray, np.ndarray, np.ndarra
     """The loss model as a Markov chain: stationary distribution pi, transition matrix T and each state's loss
     probability e (the packet's loss drawn in the state it finds -- for ``state``, the state it moves to, which
     is the same chain read one step later). Ignores correlation of ``random`` loss."""
+    import numpy as np
+
     p = profile
     if p.loss_model == "random":
         return np.array([1.0]), np.array([[1.0]]), np.array([p.loss])
@@ -651,6 +653,8 @@ def loss_chain(profile: NetemProfile) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def _stationary(T: np.ndarray) -> np.ndarray:
+    import numpy as np
+
     n = len(T)
     A = np.vstack([T.T - np.eye(n), np.ones(n)])
     b = np.zeros(n + 1)
@@ -667,6 +671,8 @@ def expected_loss_rate(profile: NetemProfile) -> float:
 
 def expected_mean_burst(profile: NetemProfile) -> float:
     """Mean length of a run of consecutive losses of the loss model: P(loss) / P(loss, then not)."""
+    import numpy as np
+
     pi, T, e = loss_chain(profile)
     lost = float(pi @ e)
     ends = float(np.sum(pi * e * (T @ (1.0 - e))))
@@ -676,6 +682,8 @@ def expected_mean_burst(profile: NetemProfile) -> float:
 def expected_delay_quantile(profile: NetemProfile, q: float) -> float | None:
     """The q-quantile of the delay of a delivered original, where it follows from the profile alone (no rate,
     no delay correlation, reorder with gap 1); else None."""
+    import numpy as np
+
     p = profile
     if p.rate_bps or p.delay_correlation or (p.reorder and p.reorder_gap != 1):
         return None

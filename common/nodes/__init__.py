@@ -21,18 +21,39 @@ Inputs a core refuses (a duplicate uplink k, a cloud frame for a past tick) come
 :class:`~twinsync.nodes.clock.Rejected` with a one-line reason instead of an exception.
 """
 
-from twinsync.nodes.clock import (
-    TICK_PHASE,
-    Clock,
-    Lateness,
-    LockstepClock,
-    RealtimeClock,
-    Rejected,
-    fell_behind,
-)
-from twinsync.nodes.evaluator_node import EvaluatorNode, Live
-from twinsync.nodes.proxy_node import Held, ProxyNode, Sent, link_event
-from twinsync.nodes.twin_node import TwinNode, TwinTick
+import importlib
+from typing import TYPE_CHECKING
+
+#: each name of this package and the module (in it) that defines it: imported when first used (PEP 562), so a
+#: service imports only the cores it runs (the plant and the twin never import the evaluator's scoring)
+_WHERE = {"TICK_PHASE": "clock", "Clock": "clock", "Lateness": "clock", "LockstepClock": "clock",
+          "RealtimeClock": "clock", "Rejected": "clock", "fell_behind": "clock",
+          "EvaluatorNode": "evaluator_node", "Live": "evaluator_node",
+          "Held": "proxy_node", "ProxyNode": "proxy_node", "Sent": "proxy_node", "link_event": "proxy_node",
+          "TwinNode": "twin_node", "TwinTick": "twin_node"}
+
+if TYPE_CHECKING:
+    from twinsync.nodes.clock import (
+        TICK_PHASE,
+        Clock,
+        Lateness,
+        LockstepClock,
+        RealtimeClock,
+        Rejected,
+        fell_behind,
+    )
+    from twinsync.nodes.evaluator_node import EvaluatorNode, Live
+    from twinsync.nodes.proxy_node import Held, ProxyNode, Sent, link_event
+    from twinsync.nodes.twin_node import TwinNode, TwinTick
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value  # once: the next lookup is the module's own
+    return value
+
 
 __all__ = [
     "TICK_PHASE",
