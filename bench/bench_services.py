@@ -63,8 +63,9 @@ progress = progress_for("bench_services")
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
                     verbose: bool, timeout_s: float, Ts: float = 0.01, env: dict[str, str] | None = None,
                     base: RunConfig | None = None, flow: tuple[int, int] | None = None) -> dict:
-    """Start the four services (evaluator first), wait for the end; exit codes, wall time, log path. ``flow``:
-    lockstep (batch B, window W), else the configuration's defaults."""
+    """Start the four services (evaluator first), wait for the end; exit codes, wall time (and its start as Unix
+    ns, ``t0_ns``, to set against the log's times), log path, each process's CPU s. ``flow``: lockstep (batch B,
+    window W), else the configuration's defaults."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz-{uuid.uuid4().hex[:6]}.mcap"
     cfg = replace(base or RunConfig(), seed=seed, clock=clock, namespace=namespace).with_overrides(
@@ -74,7 +75,7 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
                                 evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
         launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
-        t0 = time.perf_counter()
+        t0, t0_ns = time.perf_counter(), time.time_ns()
         cpu = CpuSampler(launcher.children)
         try:
             for name, argv in commands.items():
@@ -86,7 +87,8 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
         finally:
             cpu_s = cpu.stop()
         wall = time.perf_counter() - t0
-    return {"codes": codes, "wall_s": wall, "log": log, "ok": all(c == 0 for c in codes.values()), "cpu_s": cpu_s}
+    return {"codes": codes, "wall_s": wall, "t0_ns": t0_ns, "log": log, "ok": all(c == 0 for c in codes.values()),
+            "cpu_s": cpu_s}
 
 
 class CpuSampler:
@@ -147,7 +149,12 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     twin_msgs = sorted(log.messages("/twin"), key=lambda m: m[2]["k"])
     progress(f"lockstep done ({label}): wall {run['wall_s']:.2f} s, data phase {phase['seconds']:.2f} s")
     out = {"flow": label, "wall_s": run["wall_s"], "data_phase_s": phase["seconds"], "samples": len(twin_msgs),
-           "samples_per_s": len(twin_msgs) / phase["seconds"], "log": log, "twin_msgs": twin_msgs}
+           "samples_per_s": len(twin_msgs) / phase["seconds"], "log": log, "twin_msgs": twin_msgs,
+           # the whole run in three: the services' start (spawn to the plant's first sample), the data phase, the
+           # end (the evaluator's last data message to the last exit: its backlog, scoring, the MCAP, done, exits)
+           "startup_s": (phase["start_ns"] - run["t0_ns"]) / 1e9,
+           "end_s": run["wall_s"] - (phase["end_ns"] - run["t0_ns"]) / 1e9,
+           "process_cpu_s": run["cpu_s"]}
     if cpu_dir:
         out["cpu_s"] = {p.name.split(".")[0]: json.loads(p.read_text())["cpu_s"] for p in Path(cpu_dir).iterdir()}
     return out
@@ -166,7 +173,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         cpu_per_sample = {name: (main["cpu_s"][name] - short["cpu_s"].get(name, 0.0)) / dn * 1e6
                           for name in sorted(main["cpu_s"])}
     log, phase_s, samples, twin_msgs = main["log"], main["data_phase_s"], main["samples"], main["twin_msgs"]
-    run = {"wall_s": main["wall_s"]}
+    run = {"wall_s": main["wall_s"], "startup_s": main["startup_s"], "end_s": main["end_s"]}
     phase = {"seconds": phase_s}
     progress("in-process ...")
 
@@ -182,6 +189,8 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     return {
         "arch": arch, "duration_s": duration, "samples": samples, "expected_samples": cfg.n_samples,
         "distributed_wall_s": run["wall_s"], "distributed_data_phase_s": phase["seconds"],
+        "distributed_startup_s": run["startup_s"], "distributed_end_s": run["end_s"],
+        "distributed_process_cpu_s": main["process_cpu_s"],
         "distributed_samples_per_s": samples / phase["seconds"],
         "in_process_simulate_s": sim_s, "in_process_twin_s": twin_s, "in_process_total_s": inproc,
         "in_process_samples_per_s": cfg.n_samples / inproc,
@@ -402,6 +411,9 @@ def print_report(res: dict) -> None:
                      f"{ls['distributed_samples_per_s']:,.0f}", f"{ls['ratio_data_phase_over_in_process']:.1f}"))
         rows.append(("over Zenoh, whole run (start..exit)", f"{ls['distributed_wall_s']:.3f}",
                      f"{ls['samples'] / ls['distributed_wall_s']:,.0f}", f"{ls['ratio_wall_over_in_process']:.1f}"))
+        if ls.get("distributed_startup_s") is not None:
+            rows.append(("  start-up (spawn..first sample)", f"{ls['distributed_startup_s']:.3f}", "", ""))
+            rows.append(("  end (last message..last exit)", f"{ls['distributed_end_s']:.3f}", "", ""))
         for c in ls.get("compared") or []:
             rows.append((f"  {c['flow']}: data phase", f"{c['data_phase_s']:.3f}", f"{c['samples_per_s']:,.0f}",
                          f"{c['ratio_data_phase_over_in_process']:.1f}"))
@@ -412,6 +424,9 @@ def print_report(res: dict) -> None:
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"
               f"; {ls['messages_logged']} messages logged; over Zenoh with lockstep.batch {f.get('batch')}, "
               f"lockstep.window {f.get('window')} (the defaults) unless named")
+        if ls.get("distributed_process_cpu_s"):
+            print("CPU seconds per process over the whole run (start-up, data, end; sampled every 0.2 s): "
+                  + ", ".join(f"{name} {s:.2f}" for name, s in sorted(ls["distributed_process_cpu_s"].items())))
         if ls.get("cpu_us_per_sample"):
             print("CPU per sample (user + system, every thread; marginal: against a run a fifth as long): "
                   + ", ".join(f"{name} {us:.0f} us" for name, us in ls["cpu_us_per_sample"].items()))
