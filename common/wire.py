@@ -545,6 +545,7 @@ _ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
 _JSON = msgspec.json.Decoder()  # any JSON value, as builtins
 _BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
 _EMPTY = msgspec.Raw(b"{}")
+_json_str = json.encoder.encode_basestring  # a str as _BODY_JSON writes it (ensure_ascii off)
 
 
 def _encode_control(msg: Control, dec: msgspec.json.Decoder) -> bytes:
@@ -723,6 +724,21 @@ def to_obj(msg: Message | ErrorSample) -> dict[str, Any]:
     """The JSON object of ``msg`` (``{"type": ..., fields..., "v": ...}``), as :func:`encode` writes it (what goes
     into an MCAP log); ValueError if not encodable."""
     return _JSON.decode(encode(msg))
+
+
+def logged_json(msg: Message | ErrorSample | AlarmEvent) -> bytes:
+    """``msg`` as a run log holds a message it derives (the standard library's compact JSON of :func:`to_obj`,
+    UTF-8: what :func:`twinsync.mcap_log.json_bytes` writes of it), the same bytes. An :class:`ErrorSample` of
+    plain finite floats (the evaluator's, one per sample) is formatted directly, without the round trips; anything
+    else (or a value that is not plainly encodable) goes through :func:`to_obj` (ValueError if not encodable)."""
+    if type(msg) is ErrorSample:
+        k, t, a, b, c = msg.k, msg.t, msg.e_true, msg.e_measured, msg.band
+        if (type(k) is int and type(t) is float and type(a) is float and type(b) is float and type(c) is float
+                and type(msg.plant) is str and msg.v == WIRE_VERSION
+                and -_FMAX <= t <= _FMAX and -_FMAX <= a <= _FMAX and -_FMAX <= b <= _FMAX and -_FMAX <= c <= _FMAX):
+            return (f'{{"type":"error","plant":{_json_str(msg.plant)},"k":{k!r},"t":{t!r},"e_true":{a!r},'
+                    f'"e_measured":{b!r},"band":{c!r},"v":{WIRE_VERSION}}}').encode()
+    return _BODY_JSON.encode(to_obj(msg)).encode("utf-8")
 
 
 @overload

@@ -21,7 +21,6 @@ import zenoh
 
 from twinsync.experiment import versions
 from twinsync.limits import Refusal
-from twinsync.mcap_log import json_bytes
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
@@ -59,7 +58,7 @@ from twinsync.wire import (
     UplinkSample,
     encode,
     encode_credit,
-    to_obj,
+    logged_json,
 )
 
 CREDIT_SILENCE_S = 2.0  # s: lockstep credit follows the truth instead of the twin's output once that is this silent
@@ -154,46 +153,57 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         sh.on_rejection = log_rejection
         trace = sh.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
 
+        check, record, log_time_ns = tally.check, tally.record, tally.log_time_ns
+        on_uplink, on_link, on_stale = outages.uplink, outages.link, stale.add
+
         def take(key: str, suffix: str, payload: bytes, msg, arrival_ns: int, now: float, from_get: bool,
                  out: list | None = None) -> None:
             """One decoded message (alone, or an item of a batch): checked, then logged and recorded. Called in a
             critical section (a signal never cuts an MCAP write). ``out``: its log records (and those it derives)
             are appended there, for one :meth:`~twinsync.mcap_log.RunLogWriter.write_many` of a batch."""
-            why = tally.check(msg, now)
-            if why is None and isinstance(msg, Rejection) and msg.service != suffix[len("rejected/"):]:
+            why = check(msg, now)
+            cls = type(msg)  # (the wire's message classes have no subclasses)
+            if why is None and cls is Rejection and msg.service != suffix[len("rejected/"):]:
                 why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
             if why is not None:  # well-formed but not part of this run: counted, never logged as data
                 sh.count_bad(key, why)
-            elif isinstance(msg, Rejection):
+                return
+            if cls is Rejection:
                 log_rejection(msg, payload, arrival_ns)
-            elif not (isinstance(msg, Control) and msg.kind == "start" and not sh.check_start(key, msg.body)):
-                if isinstance(msg, Control) and msg.kind in ("start", "end"):
+                return
+            if cls is UplinkSample:
+                on_uplink(msg.k)
+            elif cls is LinkEvent:
+                on_link(msg.k)
+            elif cls is TwinSample:
+                if msg.stale:
+                    on_stale(msg.k)
+            elif cls is Control:
+                if msg.kind == "start" and not sh.check_start(key, msg.body):
+                    return
+                if msg.kind in ("start", "end"):
                     taken.add(payload)
                     if from_get and msg.kind == "start" and _under_way(msg.body):
                         tally.joined(_current_sample(msg.body))
-                elif isinstance(msg, UplinkSample):
-                    outages.uplink(msg.k)
-                elif isinstance(msg, LinkEvent):
-                    outages.link(msg.k)
-                elif isinstance(msg, TwinSample) and msg.stale:
-                    stale.add(msg.k)
-                log_ns = tally.log_time_ns(msg, arrival_ns)
-                topic, name, schema = CHANNELS[type(msg)]
+            log_ns = log_time_ns(msg, arrival_ns)
+            topic, name, schema = CHANNELS[cls]
+            if out is None:
+                log.write_json(topic, name, schema, payload, log_ns, arrival_ns)
+            else:
+                out.append((topic, name, schema, payload, log_ns, arrival_ns))
+            if live is not None:
+                live.log(topic, name, schema, payload, log_ns)
+            derived = record(msg, now, arrival_ns)  # error samples, alarm changes
+            for d in derived:
+                d_ns = log_time_ns(d, arrival_ns)
+                topic, name, schema = CHANNELS[type(d)]
+                data = logged_json(d)  # the bytes json_bytes(to_obj(d)) would give
                 if out is None:
-                    log.write_json(topic, name, schema, payload, log_ns, arrival_ns)
+                    log.write_json(topic, name, schema, data, d_ns, arrival_ns)
                 else:
-                    out.append((topic, name, schema, payload, log_ns, arrival_ns))
+                    out.append((topic, name, schema, data, d_ns, arrival_ns))
                 if live is not None:
-                    live.log(topic, name, schema, payload, log_ns)
-                for derived in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
-                    d_ns = tally.log_time_ns(derived, arrival_ns)
-                    topic, name, schema = CHANNELS[type(derived)]
-                    if out is None:
-                        log.write(topic, name, schema, to_obj(derived), d_ns, arrival_ns)
-                    else:
-                        out.append((topic, name, schema, json_bytes(to_obj(derived)), d_ns, arrival_ns))
-                    if live is not None:
-                        live.log(topic, name, schema, encode(derived), d_ns)
+                    live.log(topic, name, schema, encode(d), d_ns)
 
         lockstep = cfg.clock == "lockstep"
         grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)

@@ -29,7 +29,7 @@ import numpy as np
 
 from twinsync.config import PlantConfig, TwinConfig
 from twinsync.limits import Limits, Refusal, StreamWindow
-from twinsync.log_time import sample_time_ns
+from twinsync.log_time import STAGE_OFFSET_NS, sample_time_ns
 from twinsync.metrics import SYNC_BAND
 from twinsync.netem import sample_crc
 from twinsync.nodes.clock import TICK_PHASE, Lateness
@@ -65,6 +65,8 @@ LATENESS_KEPT = 2**14  # lateness values kept per node (exact median/p99 up to t
 MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each in the link periods)
 RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a restarted service; module text)
 RESUMES = {TwinSample: TruthSample, LinkEvent: UplinkSample, CloudFrame: UplinkSample}  # stream: the one it follows
+_GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSample, LinkEvent, TwinSample, ErrorSample,
+                                                          AlarmEvent)}  # those with an int k always: log_time_ns
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
@@ -98,6 +100,9 @@ class EvaluatorNode:
             TruthSample: StreamWindow(W, "TruthSample"), TwinSample: StreamWindow(W, "TwinSample"),
             UplinkSample: StreamWindow(W, "UplinkSample"), LinkEvent: StreamWindow(W, "LinkEvent"),
             **({CloudFrame: StreamWindow(W, "cloud frame tick")} if clock == "lockstep" else {})}
+        self._value_checks = {TruthSample: self._truth_values, TwinSample: self._twin_values,  # check(), by type
+                              UplinkSample: self._uplink_values, LinkEvent: self._link_values,
+                              CloudFrame: self._frame_values, NetChange: self._net_values}
         self.rejections = RejectionTally()  # the rejections logged (every service's)
         self._join_pending = False  # joined a lockstep run under way: the next truth sample says where
         self._last_taken: dict[type, float] = {}  # monotonic s: when each stream last gave a sample
@@ -151,7 +156,8 @@ class EvaluatorNode:
         link draws, a control message whose body is not its kind's (:func:`twinsync.wire.control_body`), a
         rejection no service of the run sends (:class:`~twinsync.rejections.RejectionTally`). A refused message
         must not be recorded (nor logged as data). ``now``: monotonic s (default: the clock's)."""
-        if isinstance(msg, Control):
+        cls = type(msg)
+        if cls is Control:
             if msg.kind == "start":
                 why = start_problem(msg.body)
                 if why is None and self.n is not None:
@@ -162,32 +168,33 @@ class EvaluatorNode:
             except WireError as exc:
                 return Refusal("bad-control", str(exc))
             return Refusal("bad-control", "a second end message") if msg.kind == "end" and self.ended_at else None
-        if isinstance(msg, Rejection):
+        if cls is Rejection:
             return self.rejections.problem(msg, time.monotonic() if now is None else now)
-        k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
+        k = msg.tick if cls is CloudFrame else getattr(msg, "k", None)
+        paired = cls is TruthSample or cls is TwinSample
         if k is not None:
             limit = self.n if self.n is not None else MAX_SAMPLES
             if not 0 <= k < limit:
                 return Refusal("outside-run", f"sample index k={k} outside the run (0..{limit - 1})", k)
-            if self._join_pending and isinstance(msg, TruthSample):
+            if self._join_pending and cls is TruthSample:
                 self.joined(k)
-        window = self._windows.get(type(msg))
-        if window is not None and k is not None:
-            if (why := window.problem(k, self._resume_point(type(msg), now))) is not None:
-                if why.code == "duplicate" and (stream := STREAMS.get(type(msg))) is not None:
+            window = self._windows.get(cls)
+            if window is not None and (why := window.problem(k, self._resume_point(cls, now))) is not None:
+                if why.code == "duplicate" and (stream := STREAMS.get(cls)) is not None:
                     self.duplicates[stream] += 1
-                elif why.code == "too-old" and isinstance(msg, (TruthSample, TwinSample)):
+                elif why.code == "too-old" and paired:
                     self.too_late += 1
                 return why
-        if isinstance(msg, (TruthSample, TwinSample)):
+        if paired:
             if k < self._low:
                 self.too_late += 1
-                return Refusal("too-old", f"{type(msg).__name__} for k={k} too late: samples up to {self._low - 1} "
+                return Refusal("too-old", f"{cls.__name__} for k={k} too late: samples up to {self._low - 1} "
                                           "are scored", k)
             if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's truth
-                return Refusal("future", f"{type(msg).__name__} for k={k} too far ahead of the truth (at most "
+                return Refusal("future", f"{cls.__name__} for k={k} too far ahead of the truth (at most "
                                          f"k={ahead})", k)
-        return self._values(msg, k)
+        values = self._value_checks.get(cls)
+        return None if values is None else values(msg, k)
 
     def _resume_point(self, kind: type, now: float | None) -> int | None:
         """Where a stream that went silent may resume (a restarted twin or proxy joins at the current sample):
@@ -202,52 +209,56 @@ class EvaluatorNode:
             return None
         return self._windows[leader].newest
 
-    def _values(self, msg: Message, k: int | None) -> Refusal | None:
+    def _truth_values(self, msg: TruthSample, k: int) -> Refusal | None:
         lim = self.limits
-        if isinstance(msg, TruthSample):
-            return (lim.values(k, msg.t, msg.u, msg.y, r=msg.r, setpoint=msg.setpoint)
-                    or lim.velocity(k, msg.rdot))
-        if isinstance(msg, TwinSample):
-            if self.expected_arch is not None and msg.arch != self.expected_arch:
-                return Refusal("wrong-arch", f"twin output of architecture {msg.arch[:40]!r}, not the run's "
-                                             f"{self.expected_arch!r}", k)
-            if msg.latest_k is not None and not 0 <= msg.latest_k <= k + lim.window + 1:
-                return Refusal("bad-index", f"twin output for k={k} with newest sample {msg.latest_k}", k)
-            if any(v is not None and v < 0 for v in (msg.health, msg.sync_est)) or msg.sent_ns < 0:
-                return Refusal("out-of-range", f"twin output for k={k} with a negative health, sync error or "
-                                               "send time", k)
-            return lim.values(k, msg.t, y=msg.y)
-        if isinstance(msg, UplinkSample):
-            if msg.sent_ns < 0:
-                return Refusal("out-of-range", f"uplink sample k={k} sent at {msg.sent_ns} ns", k)
-            return lim.values(k, msg.t, msg.u, msg.y)
-        if isinstance(msg, LinkEvent):
-            return self._link_problem(msg) or lim.values(k, msg.t)
-        if isinstance(msg, CloudFrame):
-            return self._frame_problem(msg)
-        if isinstance(msg, NetChange):
-            from twinsync.netem import NetemProfile
+        return lim.values(k, msg.t, msg.u, msg.y, r=msg.r, setpoint=msg.setpoint) or lim.velocity(k, msg.rdot)
 
-            try:
-                NetemProfile.from_dict(msg.profile)
-            except (ValueError, TypeError) as exc:
-                return Refusal("bad-profile", f"a link change with a bad profile ({exc})", k)
-            if len(msg.label) > MAX_LABEL or msg.source not in ("start", "set"):
-                return Refusal("bad-profile", f"a link change with a {len(msg.label)}-character label (at most "
-                                              f"{MAX_LABEL}) or a source other than start or set", k)
-            if not self.score.links.accepts(msg.k):
-                return Refusal("too-old", f"a link change from k={msg.k} long after samples from it on were "
-                                          "scored", k)
-            if self.net_changes >= MAX_NET_CHANGES:
-                return Refusal("bad-profile", f"more than {MAX_NET_CHANGES} link changes", k)
-            # a change applies from the proxy's next uplink sample; what this evaluator has of the plant's streams
-            # may lag the proxy (its own connection), by at most the pairing buffer
-            newest = max(self._windows[UplinkSample].newest, self._windows[TruthSample].newest)
-            if k > newest + 1 + self.pair_window:
-                return Refusal("future", f"a link change from k={k}, beyond the uplink's reach (newest {newest}, "
-                                         f"at most {self.pair_window} ahead)", k)
-            return lim.values(k, msg.t)
-        return None
+    def _twin_values(self, msg: TwinSample, k: int) -> Refusal | None:
+        lim = self.limits
+        if self.expected_arch is not None and msg.arch != self.expected_arch:
+            return Refusal("wrong-arch", f"twin output of architecture {msg.arch[:40]!r}, not the run's "
+                                         f"{self.expected_arch!r}", k)
+        if msg.latest_k is not None and not 0 <= msg.latest_k <= k + lim.window + 1:
+            return Refusal("bad-index", f"twin output for k={k} with newest sample {msg.latest_k}", k)
+        if any(v is not None and v < 0 for v in (msg.health, msg.sync_est)) or msg.sent_ns < 0:
+            return Refusal("out-of-range", f"twin output for k={k} with a negative health, sync error or "
+                                           "send time", k)
+        return lim.values(k, msg.t, y=msg.y)
+
+    def _uplink_values(self, msg: UplinkSample, k: int) -> Refusal | None:
+        if msg.sent_ns < 0:
+            return Refusal("out-of-range", f"uplink sample k={k} sent at {msg.sent_ns} ns", k)
+        return self.limits.values(k, msg.t, msg.u, msg.y)
+
+    def _link_values(self, msg: LinkEvent, k: int) -> Refusal | None:
+        return self._link_problem(msg) or self.limits.values(k, msg.t)
+
+    def _frame_values(self, msg: CloudFrame, k: int | None) -> Refusal | None:
+        return self._frame_problem(msg)
+
+    def _net_values(self, msg: NetChange, k: int) -> Refusal | None:
+        lim = self.limits
+        from twinsync.netem import NetemProfile
+
+        try:
+            NetemProfile.from_dict(msg.profile)
+        except (ValueError, TypeError) as exc:
+            return Refusal("bad-profile", f"a link change with a bad profile ({exc})", k)
+        if len(msg.label) > MAX_LABEL or msg.source not in ("start", "set"):
+            return Refusal("bad-profile", f"a link change with a {len(msg.label)}-character label (at most "
+                                          f"{MAX_LABEL}) or a source other than start or set", k)
+        if not self.score.links.accepts(msg.k):
+            return Refusal("too-old", f"a link change from k={msg.k} long after samples from it on were "
+                                      "scored", k)
+        if self.net_changes >= MAX_NET_CHANGES:
+            return Refusal("bad-profile", f"more than {MAX_NET_CHANGES} link changes", k)
+        # a change applies from the proxy's next uplink sample; what this evaluator has of the plant's streams
+        # may lag the proxy (its own connection), by at most the pairing buffer
+        newest = max(self._windows[UplinkSample].newest, self._windows[TruthSample].newest)
+        if k > newest + 1 + self.pair_window:
+            return Refusal("future", f"a link change from k={k}, beyond the uplink's reach (newest {newest}, "
+                                     f"at most {self.pair_window} ahead)", k)
+        return lim.values(k, msg.t)
 
     def _link_problem(self, msg: LinkEvent) -> Refusal | None:
         lim, k = self.limits, msg.k
@@ -296,23 +307,24 @@ class EvaluatorNode:
         alarm event when a twin sample raises or clears the twin's sync alarm. ``arrival_ns`` (Unix ns, when
         the message reached the evaluator) measures the proxy's delivery lateness in real time."""
         self.last_progress = now
-        if isinstance(msg, Rejection):
+        cls = type(msg)
+        if cls is Rejection:
             self.rejections.add(msg, now)
             return []
-        window = self._windows.get(type(msg))
+        window = self._windows.get(cls)
         if window is not None:
-            window.take(msg.tick if isinstance(msg, CloudFrame) else msg.k)
-            self._last_taken[type(msg)] = now
+            window.take(msg.tick if cls is CloudFrame else msg.k)
+            self._last_taken[cls] = now
         if self.lateness:
             self._lateness(msg, arrival_ns)
-        stream = STREAMS.get(type(msg))
+        stream = STREAMS.get(cls)
         if stream is not None:
             self.logged[stream] += 1
-        if isinstance(msg, TruthSample):
+        if cls is TruthSample:
             self._truth_wait[msg.k] = msg
             self.last_truth = now
             return self._pair(msg.k, "truth")
-        if isinstance(msg, TwinSample):
+        if cls is TwinSample:
             self._twin_wait[msg.k] = (msg.y, msg.alarm)
             self.arch = msg.arch
             if msg.latest_k is not None:
@@ -323,18 +335,18 @@ class EvaluatorNode:
                 self.alarms_raised += msg.alarm
                 out.append(AlarmEvent(msg.plant, msg.arch, msg.k, msg.t, msg.alarm, msg.health, msg.sync_est))
             return out
-        if isinstance(msg, LinkEvent):
+        if cls is LinkEvent:
             self.links += 1
             self.lost += bool(msg.lost)
-        elif isinstance(msg, NetChange):
-            self.net_changes += 1
-            self.score.links.change(msg.k, msg.label)
-        elif isinstance(msg, UplinkSample):
+        elif cls is UplinkSample:
             self.uplinks += 1
-        elif isinstance(msg, CloudFrame):
+        elif cls is CloudFrame:
             self.frames += 1
             self.delivered += len(msg.packets)
-        elif isinstance(msg, Control):
+        elif cls is NetChange:
+            self.net_changes += 1
+            self.score.links.change(msg.k, msg.label)
+        elif cls is Control:
             if msg.kind == "start":
                 self.n = int(msg.body.get("n", 0))
                 if self.clock == "lockstep" and "t0_ns" in msg.body:
@@ -361,9 +373,15 @@ class EvaluatorNode:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
         offset, so the log spans the run's virtual time; a control message takes the latest such time), in real
         time when it arrived. The arrival time is always kept as the message's publish time."""
-        if self._t0_grid is None:
+        t0 = self._t0_grid
+        if t0 is None:
             return arrival_ns
-        grid = sample_time_ns(msg, self._t0_grid, self.Ts)
+        cls = type(msg)
+        offset = _GRID_OFFSET_NS.get(cls)
+        if offset is not None:  # a sample of the grid (as sample_time_ns, without its dispatch)
+            self._last_log_ns = grid = t0 + round(msg.k * self.Ts * 1e9) + offset
+            return grid
+        grid = sample_time_ns(msg, t0, self.Ts)
         self._last_log_ns = grid if grid is not None else max(self._last_log_ns, self._t0_grid)
         return self._last_log_ns
 
