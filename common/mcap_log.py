@@ -96,6 +96,43 @@ class _Writer(Writer):
         buf.write(data)
         self._Writer__maybe_finalize_chunk()
 
+    def add_messages(self, messages: Iterable[tuple[int, int, bytes, int, int]]) -> None:
+        """:meth:`add_message` of each (channel id, log time, data, publish time, sequence), in order: the same
+        bytes, with the writer's state looked up once (again after a chunk is finalised)."""
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        size = getattr(self, "_Writer__chunk_size", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if buf is None or stats is None or size is None or not hasattr(chunk, "message_indices"):
+            for m in messages:
+                self.add_message(*m)
+            return
+        counts, indices, head, opcode = stats.channel_message_counts, chunk.message_indices, _MESSAGE_HEAD.pack, \
+            Opcode.MESSAGE
+        for channel_id, log_time, data, publish_time, sequence in messages:
+            if stats.message_count == 0 or log_time < stats.message_start_time:
+                stats.message_start_time = log_time
+            if log_time > stats.message_end_time:
+                stats.message_end_time = log_time
+            counts[channel_id] += 1
+            stats.message_count += 1
+            if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+                chunk.message_start_time = log_time
+            if log_time > chunk.message_end_time:
+                chunk.message_end_time = log_time
+            index = indices.get(channel_id)
+            if index is None:
+                index = indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
+            index.records.append((log_time, buf.tell()))
+            chunk.num_messages += 1
+            buf.write(head(opcode, 22 + len(data), channel_id, sequence, log_time, publish_time))
+            buf.write(data)
+            if buf.tell() > size:  # (mcap's __maybe_finalize_chunk: the chunk's bytes beyond the chunk size)
+                self._Writer__finalize_chunk()
+                chunk = self._Writer__chunk_builder
+                stats, indices = self._Writer__statistics, chunk.message_indices
+                counts, buf = stats.channel_message_counts, chunk.record_writer._buffer
+
 
 class LogError(ValueError):
     """A run log that cannot be read (one-line message naming the file and the problem)."""
@@ -251,19 +288,24 @@ class RunLogWriter:
         under one lock: the same file as those calls one by one (the chunk's age is checked once, at the end)."""
         with self._lock:
             self._check_open()
-            channels, sequence, add = self._channels, self._sequence, self._writer.add_message
+            channels, sequence = self._channels, self._sequence
+            messages: list[tuple[int, int, bytes, int, int]] = []  # added to the writer at once
             count = 0
             for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
                 chan = channels.get(topic)
-                if chan is None:
+                if chan is None:  # (a new channel's records go into the chunk before its first message)
+                    self._writer.add_messages(messages)
+                    messages = []
                     chan = self._register(topic, schema_name, schema)
                 elif chan[1] != schema_name:
+                    self._writer.add_messages(messages)
                     raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
                 cid = chan[0]
                 seq = sequence[cid]
                 sequence[cid] = seq + 1
-                add(cid, log_time_ns, data, publish_time_ns, seq)
+                messages.append((cid, log_time_ns, data, publish_time_ns, seq))
                 count += 1
+            self._writer.add_messages(messages)
             if not count:
                 return
             self.message_count += count

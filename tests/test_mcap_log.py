@@ -266,3 +266,52 @@ def test_the_lean_message_writer_writes_the_librarys_bytes() -> None:
         return out.getvalue()
 
     assert build(_Writer) == build(Writer)
+
+
+def test_the_lean_batch_writer_writes_the_librarys_bytes() -> None:
+    """add_messages (a batch's messages, the writer's state looked up once) against mcap's own add_message one call
+    at a time: the same file, byte for byte, with batches spanning chunk breaks and times out of order."""
+    from twinsync.mcap_log import _Writer
+
+    calls = [(i % 3, (i * 7919) % 1000, b'{"k":%d}' % i, 5 * i, i // 3) for i in range(200)]
+
+    def build(cls: type, batched: bool) -> bytes:
+        out = io.BytesIO()
+        w = cls(out, chunk_size=700)
+        w.start(profile="", library="t")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans = [w.register_channel(f"/c{i}", "json", sid) for i in range(3)]
+        msgs = [(chans[c], t, d, p, s) for c, t, d, p, s in calls]
+        if batched:
+            for i in range(0, len(msgs), 37):
+                w.add_messages(msgs[i:i + 37])
+        else:
+            for m in msgs:
+                w.add_message(*m)
+        w.finish()
+        return out.getvalue()
+
+    assert build(_Writer, True) == build(Writer, False)
+
+
+def test_write_many_writes_the_bytes_of_write_json_one_by_one(tmp_path: Path) -> None:
+    """A batch of records (a channel first seen mid-batch, chunks closing on size) written at once is the file of
+    the same records written one by one."""
+
+    def records(n: int) -> list:
+        return [("/a" if i % 4 else f"/b{i // 40}", "s", {}, b'{"i":%d,"pad":"%s"}' % (i, b"x" * (i % 17)), 10 * i,
+                 10 * i + 1) for i in range(n)]
+
+    def make(path: Path, batched: bool) -> bytes:
+        w = RunLogWriter(path, chunk_period_s=3600, chunk_size=600, timer=False, compression="none")
+        recs = records(300)
+        if batched:
+            for i in range(0, len(recs), 64):
+                w.write_many(recs[i:i + 64])
+        else:
+            for r in recs:
+                w.write_json(*r)
+        w.finish()
+        return path.read_bytes()
+
+    assert make(tmp_path / "many.mcap", True) == make(tmp_path / "each.mcap", False)
