@@ -26,7 +26,8 @@ STAGE_OFFSET_NS: dict[type, int] = {UplinkSample: 0, TruthSample: 0, LinkEvent: 
 def sample_time_ns(msg, t0_ns: int, Ts: float) -> int | None:
     """A message's place on the sample grid (ns), None for one without a sample index (control; a rejection: its
     k is what was refused, possibly far from the run)."""
-    if isinstance(msg, Rejection):
+    cls = type(msg)  # (the wire's classes have no subclasses; a Struct class's isinstance costs more)
+    if cls is Rejection:
         return None
-    k = msg.tick if isinstance(msg, CloudFrame) else getattr(msg, "k", None)
+    k = msg.tick if cls is CloudFrame else getattr(msg, "k", None)
     return None if k is None else t0_ns + round(k * Ts * 1e9) + STAGE_OFFSET_NS[type(msg)]

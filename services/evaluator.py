@@ -244,7 +244,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                     if mtype is None:
                         sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
                     elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                        if trace is not None and isinstance(msg, CloudFrame) and msg.packets:
+                        if trace is not None and type(msg) is CloudFrame and msg.packets:
                             trace.add(msg.packets[0].k, arrival_ns, pickup)
                         with sh.critical():
                             take(key, suffix, payload, msg, arrival_ns, now, from_get)

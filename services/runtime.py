@@ -301,7 +301,7 @@ class Shell:
         if getattr(msg, "plant", self.keys.plant) != self.keys.plant:
             self.count_bad(key, Refusal("other-plant", f"message for plant {msg.plant!r}, not {self.keys.plant!r}"))
             return None
-        if isinstance(msg, Control):
+        if type(msg) is Control:  # (the wire's classes have no subclasses; a Struct class's isinstance costs more)
             try:
                 control_body(msg)
             except WireError as exc:

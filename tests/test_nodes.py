@@ -3,8 +3,12 @@ evaluator's completion rules; time is always injected (no wall-clock timing)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from twinsync.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
 from twinsync.limits import StreamWindow
@@ -509,3 +513,23 @@ def test_evaluator_refuses_well_formed_hostile_messages_before_they_count():
     assert ev.check(truth(0)) == "duplicate TruthSample index k=0"
     assert ev.logged["truth"] == 1 and ev.scored == 0  # nothing hostile was counted
     assert ev.duplicates["truth"] == 1
+
+
+_ODD = st.sampled_from([0.0, -0.0, 1e-300, 0.5, 0.5 + 2e-9, 2.0, 25.0, 25.0 + 1e-12, 50.0, 1e9, 1e300, math.inf,
+                        -math.inf, math.nan])
+
+
+@given(st.tuples(*[st.one_of(_ODD, st.floats(-100, 100)) for _ in range(6)]), st.integers(0, 50))
+def test_evaluator_truth_verdict_is_that_of_the_limits(values, k):
+    """The evaluator's fast path for a truth sample's values refuses exactly what Limits.values and .velocity
+    refuse, with the same reason (hostile and borderline values: NaN, inf, just past each bound, t off k Ts)."""
+    r, rdot, u, y, setpoint, dt = values
+    node = EvaluatorNode(0.01, now=0.0, clock="lockstep")
+    t = k * 0.01 + (dt * 1e-6 if math.isfinite(dt) else dt)
+    msg = TruthSample("p0", k, t, r, rdot, u, y, setpoint, False)
+    lim = node.limits
+    expected = lim.values(k, t, u, y, r=r, setpoint=setpoint) or lim.velocity(k, rdot)
+    got = node.check(msg, 0.0)
+    assert (got is None) == (expected is None)
+    if expected is not None:
+        assert (got.code, str(got)) == (expected.code, str(expected))

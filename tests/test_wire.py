@@ -585,3 +585,18 @@ def test_uplink_batch_roundtrip_bit_identical(rows: list) -> None:
     assert back == b
     for col in ("t", "u", "y"):
         assert [_bits(x) for x in getattr(back, col)] == [_bits(x) for x in getattr(b, col)]
+
+
+@given(st.text(max_size=12), st.integers(0, 2**62), st.tuples(*[st.floats(allow_nan=False, allow_infinity=False)
+                                                                 | st.sampled_from([1e-5, 2.5e-7, 1e16, -0.0, 5e-324])
+                                                                 for _ in range(4)]))
+def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
+    """An error sample's logged bytes (formatted directly) are those json_bytes(to_obj()) wrote before, whatever the
+    floats (exponents, subnormals, -0.0) and the plant id (quotes, control and non-ASCII characters); an int in a
+    float field, and an alarm event, take the general path to the same bytes."""
+    from twinsync.mcap_log import json_bytes
+
+    t, a, b, c = floats
+    for msg in (wire.ErrorSample(plant, k, t, a, b, c), wire.ErrorSample(plant, k, 1, a, b, 2),
+                wire.AlarmEvent(plant, "kalman", k, t, True, None, abs(a))):
+        assert wire.logged_json(msg) == json_bytes(wire.to_obj(msg))

@@ -19,6 +19,7 @@ Times given to it (``now``) are monotonic seconds.
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from collections import deque
@@ -211,6 +212,12 @@ class EvaluatorNode:
 
     def _truth_values(self, msg: TruthSample, k: int) -> Refusal | None:
         lim = self.limits
+        y_max, rdot = lim.y_max, msg.rdot
+        # the common case first: exactly the conditions under which Limits.values and .velocity both pass
+        if (abs(msg.u) <= lim.u_max and abs(msg.y) <= y_max and abs(msg.t - k * lim.Ts) <= lim.t_tol
+                and abs(msg.r) <= y_max and abs(msg.setpoint) <= y_max and math.isfinite(rdot)
+                and abs(rdot) <= lim.rdot_max):
+            return None
         return lim.values(k, msg.t, msg.u, msg.y, r=msg.r, setpoint=msg.setpoint) or lim.velocity(k, msg.rdot)
 
     def _twin_values(self, msg: TwinSample, k: int) -> Refusal | None:
@@ -392,11 +399,12 @@ class EvaluatorNode:
         self.lateness = {name: Lateness(self.period_ns, capacity=LATENESS_KEPT) for name in LATENESS_NODES}
 
     def _lateness(self, msg: Message, arrival_ns: int | None) -> None:
-        if isinstance(msg, UplinkSample):
+        cls = type(msg)  # (not isinstance: a Struct class's check costs more than the type's identity)
+        if cls is UplinkSample:
             self.lateness["plant"].record(msg.sent_ns - (self.t0_ns + msg.k * self.period_ns))
-        elif isinstance(msg, TwinSample):
+        elif cls is TwinSample:
             self.lateness["twin"].record(msg.sent_ns - (self.t0_ns + round((msg.k + TICK_PHASE) * self.period_ns)))
-        elif isinstance(msg, CloudFrame) and arrival_ns is not None and msg.tick is None:
+        elif cls is CloudFrame and arrival_ns is not None and msg.tick is None:
             for p in msg.packets:
                 self.lateness["proxy"].record(arrival_ns - p.arrival_ns)
 
