@@ -19,7 +19,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,16 +95,19 @@ class Interrupts:
             return
         raise Shutdown(name)
 
-    @contextmanager
-    def critical(self) -> Iterator[None]:
+    def critical(self) -> Interrupts:
+        """A critical section (``with``; nestable): this object, whose enter and exit are plain methods (entered
+        once per message: cheaper than a generator-based context manager)."""
+        return self
+
+    def __enter__(self) -> None:
         self.depth += 1
-        try:
-            yield
-        finally:
-            self.depth -= 1
-            if self.depth == 0 and self.pending is not None:
-                name, self.pending = self.pending, None
-                raise Shutdown(name)
+
+    def __exit__(self, *_exc) -> None:
+        self.depth -= 1
+        if self.depth == 0 and self.pending is not None:
+            name, self.pending = self.pending, None
+            raise Shutdown(name)
 
 
 class PeerWatch:
