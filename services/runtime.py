@@ -19,7 +19,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,16 +95,19 @@ class Interrupts:
             return
         raise Shutdown(name)
 
-    @contextmanager
-    def critical(self) -> Iterator[None]:
+    def critical(self) -> Interrupts:
+        """A critical section (``with``; nestable): this object, whose enter and exit are plain methods (entered
+        once per message: cheaper than a generator-based context manager)."""
+        return self
+
+    def __enter__(self) -> None:
         self.depth += 1
-        try:
-            yield
-        finally:
-            self.depth -= 1
-            if self.depth == 0 and self.pending is not None:
-                name, self.pending = self.pending, None
-                raise Shutdown(name)
+
+    def __exit__(self, *_exc) -> None:
+        self.depth -= 1
+        if self.depth == 0 and self.pending is not None:
+            name, self.pending = self.pending, None
+            raise Shutdown(name)
 
 
 class PeerWatch:
@@ -301,7 +303,7 @@ class Shell:
         if getattr(msg, "plant", self.keys.plant) != self.keys.plant:
             self.count_bad(key, Refusal("other-plant", f"message for plant {msg.plant!r}, not {self.keys.plant!r}"))
             return None
-        if isinstance(msg, Control):
+        if type(msg) is Control:  # (the wire's classes have no subclasses; a Struct class's isinstance costs more)
             try:
                 control_body(msg)
             except WireError as exc:
