@@ -47,7 +47,7 @@ def run_script(name: str, extra: list[str]) -> dict:
     r = subprocess.run([sys.executable, str(HERE / name), "--json", *extra], capture_output=True, text=True,
                        timeout=3600)
     if r.returncode != 0:
-        raise SystemExit(f"bench: {name} failed ({r.returncode}):\n{r.stderr[-3000:]}")
+        raise RuntimeError(f"{name} failed ({r.returncode}): {r.stderr.strip()[-3000:]}")
     out = json.loads(r.stdout)
     out["_wall_s"] = time.perf_counter() - t0
     return out
@@ -193,16 +193,33 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=HERE / "results.json")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke test of the chain)")
+    p.add_argument("--only", action="append", default=[], metavar="SCRIPT",
+                   help="run only this benchmark (repeatable), e.g. bench_fleet.py")
     args = p.parse_args(argv)
     load_before = os.getloadavg()
-    runs = {}
+    if unknown := [n for n in args.only if n not in SCRIPTS]:
+        p.error(f"--only: no benchmark {unknown[0]!r} (one of {', '.join(SCRIPTS)})")
+    runs, failed = {}, []
+
+    def save() -> dict:  # after every script: a run cut short keeps what it measured
+        head = headline(runs)
+        head["load_avg"] = {"before": load_before[0], "after": os.getloadavg()[0]}
+        args.out.write_text(json.dumps({"host": host(), "quick": args.quick, "failed": failed, **head,
+                                        "runs": runs}, indent=2, default=str) + "\n")
+        return head
+
     for name, (full, quick) in SCRIPTS.items():
+        if args.only and name not in args.only:
+            continue
         progress(f"{name} ...")
-        runs[name] = run_script(name, quick if args.quick else full)
-    head = headline(runs)
-    head["load_avg"] = {"before": load_before[0], "after": os.getloadavg()[0]}
-    result = {"host": host(), "quick": args.quick, **head, "runs": runs}
-    args.out.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        try:
+            runs[name] = run_script(name, quick if args.quick else full)
+        except (RuntimeError, ValueError, subprocess.TimeoutExpired) as exc:  # the others still run
+            failed.append(name)
+            runs[name] = {"error": str(exc)}
+            progress(f"{name} FAILED: {str(exc)[-500:]}")
+        save()
+    head = save()
     rows = [("figure", "value", "its peer in the same run")]
     peers = {
         "lockstep_vs_inprocess": "in-process = 1 (data phase over Zenoh / in process, inverted)",
@@ -232,11 +249,18 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(("soak_rss_slope_mb_per_min", _fmt(slopes),
                          f"{soak['duration_s']:g} s; published {c.get('published')}, lost {_fmt(c.get('lost'))}"))
             continue
-        rows.append((key, _fmt(head[key]), peer))
+        v = head[key]
+        if isinstance(v, dict) and len(_fmt(v)) > 48:  # long: a row per part, the peer on the first
+            for i, (sub, x) in enumerate(v.items()):
+                rows.append((f"{key}.{sub}", _fmt(x), peer if i == 0 else ""))
+            continue
+        rows.append((key, _fmt(v), peer))
     print(table(rows))
     print(f"load average {head['load_avg']['before']:.2f} before, {head['load_avg']['after']:.2f} after; "
           f"{host()['cpus']} CPUs; every figure of every script in {args.out}")
-    return 0
+    if failed:
+        print(f"bench: failed: {', '.join(failed)} (their errors are in {args.out})", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -184,7 +184,7 @@ class Launcher:
             return True
         if any(v not in (None, 0) for v in codes.values()):
             failed = [n for n, v in codes.items() if v not in (None, 0)]
-            print(f"launcher: {', '.join(failed)} exited with an error; stopping the others", flush=True)
+            self.say(f"{', '.join(failed)} exited with an error; stopping the others")
             self.stop()
             return True
         return False
@@ -196,7 +196,7 @@ class Launcher:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self.poll():
             if deadline is not None and time.monotonic() > deadline:
-                print("launcher: run timed out; stopping everything", flush=True)
+                self.say("run timed out; stopping everything")
                 self.stop()
                 break
             time.sleep(0.05)
@@ -218,7 +218,7 @@ class Launcher:
             try:
                 c.proc.wait(timeout=left)
             except subprocess.TimeoutExpired:
-                print(f"launcher: {c.name} did not stop in {self.grace_s:g} s; killing it", flush=True)
+                self.say(f"{c.name} did not stop in {self.grace_s:g} s; killing it")
                 try:
                     os.killpg(c.proc.pid, signal.SIGKILL)
                 except ProcessLookupError:
@@ -271,7 +271,7 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
             launcher.start(name, argv)
         return launcher.wait(timeout_s)
     except KeyboardInterrupt:
-        print("launcher: interrupted; stopping the services", flush=True)
+        launcher.say("interrupted; stopping the services")
         launcher.stop()
         return None
     finally:

@@ -73,7 +73,9 @@ def test_up_deploy_secure_is_bit_identical_to_the_in_process_run(tmp_path, model
 
 
 def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, model_file, model_seed0, certs):
-    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=3).with_overrides({"scenario.duration_s": 40.0}))
+    # a sample a message, no run-ahead: the run is still going while the operator reads and the rogue puts
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=3).with_overrides(
+        {"scenario.duration_s": 40.0, "lockstep.batch": 1, "lockstep.window": 1}))
     keys = Keys(cfg.namespace, cfg.plant_id)
     endpoint = f"tls/localhost:{free_ports(1)[0]}"
     flags = secure_flags(certs, tmp_path, endpoint, cfg)
