@@ -9,9 +9,10 @@ unequal length refused by :func:`decode`); Foxglove plots a plant as ``/fleet/tr
 
 from __future__ import annotations
 
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, NamedTuple
 
 import msgspec
+import numpy as np
 from msgspec import Meta
 
 from twinsync.wire import Delivered, WireError, check_id
@@ -20,6 +21,8 @@ _FMAX = 1.7976931348623157e308
 _F = Annotated[float, Meta(ge=-_FMAX, le=_FMAX)]
 _K = Annotated[int, Meta(ge=0)]
 FloatCol = tuple[_F, ...]
+_K64 = Annotated[int, Meta(ge=0, le=2**63 - 1)]  # (a cloud frame's columns decode into int64 arrays)
+_I64 = Annotated[int, Meta(ge=-(2**63), le=2**63 - 1)]
 
 
 class _FleetMessage(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="type", gc=False):
@@ -69,12 +72,52 @@ class FleetLink(_FleetMessage, tag="fleet_link"):
 
 class FleetCloud(_FleetMessage, tag="fleet_cloud"):
     """Proxy -> twin process: packets delivered (lockstep: the frame of tick ``tick``, one per tick, possibly empty;
-    real time: what the proxy released at once, ``tick`` null); ``plant[j]`` is packet j's plant (fleet index)."""
+    real time: what the proxy released at once, ``tick`` null), column-wise: packet j is plant ``plant[j]`` (fleet
+    index), sample ``k[j]`` (``t`` s, ``u`` rad, ``y`` m, ``sent_ns``, ``arrival_ns`` Unix ns, ``crc`` as
+    :class:`twinsync.wire.Delivered`; null: none computed). :meth:`arrays` gives the columns as numpy arrays."""
 
     tick: int | None
     plant: tuple[Annotated[int, Meta(ge=0)], ...]
-    packets: tuple[Delivered, ...]
+    k: tuple[_K64, ...]
+    t: FloatCol
+    u: FloatCol
+    y: FloatCol
+    sent_ns: tuple[_I64, ...]
+    arrival_ns: tuple[_I64, ...]
+    crc: tuple[int | None, ...]
     COLUMNS: ClassVar[tuple[str, ...]] = ()
+    PACKET_COLUMNS: ClassVar[tuple[str, ...]] = ("plant", "k", "t", "u", "y", "sent_ns", "arrival_ns", "crc")
+
+    def arrays(self) -> CloudColumns:
+        """The packet columns as numpy arrays (plant, k, sent_ns, arrival_ns int64; t, u, y float64)."""
+        i64 = np.int64
+        return CloudColumns(np.array(self.plant, i64), np.array(self.k, i64), np.array(self.t), np.array(self.u),
+                            np.array(self.y), np.array(self.sent_ns, i64), np.array(self.arrival_ns, i64))
+
+    def packets(self) -> list[Delivered]:
+        """The packets as :class:`twinsync.wire.Delivered` (one core per plant)."""
+        return [Delivered(*p) for p in zip(self.k, self.t, self.u, self.y, self.sent_ns, self.arrival_ns, self.crc,
+                                           strict=True)]
+
+    @classmethod
+    def of(cls, tick: int | None, plant, k, t, u, y, sent_ns, arrival_ns, crc=None) -> FleetCloud:
+        """A frame from its columns (sequences or arrays; ``crc`` None: none computed for any packet)."""
+        col = (lambda v: tuple(v.tolist()) if isinstance(v, np.ndarray) else tuple(v))  # noqa: E731
+        n = len(plant)
+        return cls(tick, col(plant), col(k), col(t), col(u), col(y), col(sent_ns), col(arrival_ns),
+                   (None,) * n if crc is None else col(crc))
+
+
+class CloudColumns(NamedTuple):
+    """A cloud frame's packet columns (:meth:`FleetCloud.arrays`)."""
+
+    plant: np.ndarray
+    k: np.ndarray
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    sent_ns: np.ndarray
+    arrival_ns: np.ndarray
 
 
 class FleetTwin(_FleetMessage, tag="fleet_twin"):
@@ -169,9 +212,11 @@ def decode(payload: bytes, cls: type, n: int | None = None) -> Any:
         for name in cls.COLUMNS:
             if len(getattr(msg, name)) != n:
                 raise WireError(f"{cls.TYPE} message: column {name} has {len(getattr(msg, name))} entries, not {n}")
-    if cls is FleetCloud and (len(msg.plant) != len(msg.packets)
-                              or (n is not None and max(msg.plant, default=-1) >= n)):
-        raise WireError("fleet_cloud message: plant indices do not match its packets or the fleet")
+    if cls is FleetCloud:
+        m = len(msg.plant)
+        if any(len(getattr(msg, c)) != m for c in cls.PACKET_COLUMNS) or (n is not None and max(msg.plant, default=-1)
+                                                                          >= n):
+            raise WireError("fleet_cloud message: columns of unequal length, or a plant index beyond the fleet")
     if cls is FleetTwinPart:
         m = len(msg.plant)
         wrong = any(len(getattr(msg, c)) != m for c in cls.PART_COLUMNS)

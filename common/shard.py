@@ -102,7 +102,7 @@ _MON = ("fk", "fr", "fy", "head", "count", "sum_r", "sum_y", "newest", "alarm", 
 def state_of(core: OnlineKalmanFleet, k: int) -> dict:
     """The whole state of ``core`` after its tick ``k`` (JSON-able lists; float64 round-trips exactly through
     msgspec's JSON). Only at a tick boundary: nothing may be pending."""
-    if any(core._pending) or core.mon._adds or any(core.mon._pending):
+    if core.has_pending():
         raise ValueError("a bucket's state is taken at a tick boundary only (packets pending)")
     mon = core.mon
     return {"k": k, "st": [a.tolist() for a in core.st], **{f"c_{n}": getattr(core, n).tolist() for n in _CORE},

@@ -24,7 +24,7 @@ from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
 from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import PEER_GRACE_S, Shell, get, peer_gone, run_service
-from twinsync.wire import Control, Delivered
+from twinsync.wire import Control
 
 
 class Packet(NamedTuple):
@@ -61,13 +61,14 @@ class _PerPlant:
             corrupted.append(sent.corrupted)
         return FleetLink(s.k, s.t, s.sent_ns, lost, delay, arrival, cause, copies, corrupted)
 
-    def release(self, now: int, stamp: int | None) -> tuple[list[int], list[Delivered]]:
-        plant, packets = [], []
+    def release(self, now: int, stamp: int | None) -> Released:
+        cols: list[list] = [[] for _ in range(8)]
         for i, node in enumerate(self.nodes):
             for h in node.release(now):
-                plant.append(i)
-                packets.append(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due if stamp is None else stamp, h.crc))
-        return plant, packets
+                for c, v in zip(cols, (i, h.k, h.t, h.u, h.y, h.sent_ns, h.due if stamp is None else stamp, h.crc),
+                                strict=True):
+                    c.append(v)
+        return Released(*(np.array(c, dtype=object if j == 7 else None) for j, c in enumerate(cols)))
 
     def next_due(self) -> int | None:
         dues = [d for node in self.nodes if (d := node.next_due()) is not None]
@@ -90,34 +91,52 @@ class _Vectorised:
                          [None if x else f.arrival_ns for x in lost], ["random" if x else None for x in lost],
                          [0 if x else 1 for x in lost], [0] * n)
 
-    def release(self, now: int, stamp: int | None) -> tuple[list[int], list[Delivered]]:
-        plant, packets = [], []
-        for h in self.node.release(now):
-            at = h.due if stamp is None else stamp
-            plant.extend(h.plants.tolist())
-            packets.extend(Delivered(h.k, h.t, u, y, h.sent_ns, at) for u, y in zip(h.u.tolist(), h.y.tolist(),
-                                                                                   strict=True))
-        return plant, packets
+    def release(self, now: int, stamp: int | None) -> Released:
+        held = self.node.release(now)
+        if not held:
+            return Released.empty()
+        size = [len(h.plants) for h in held]
+        rep = (lambda f: np.repeat(np.array([f(h) for h in held]), size))  # noqa: E731
+        return Released(np.concatenate([h.plants for h in held]), rep(lambda h: h.k), rep(lambda h: h.t),
+                        np.concatenate([h.u for h in held]), np.concatenate([h.y for h in held]),
+                        rep(lambda h: h.sent_ns), rep(lambda h: h.due if stamp is None else stamp), None)
 
     def next_due(self) -> int | None:
         return self.node.next_due()
 
 
-def _publish_cloud(fs: FleetShell, tick: int | None, plant: list[int], packets: list[Delivered],
-                   bucket: list[int] | None) -> None:
+class Released(NamedTuple):
+    """Packets released at once, column-wise (:class:`FleetCloud`'s columns; ``crc`` None: none computed)."""
+
+    plant: np.ndarray
+    k: np.ndarray
+    t: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    sent_ns: np.ndarray
+    arrival_ns: np.ndarray
+    crc: np.ndarray | None
+
+    @staticmethod
+    def empty() -> Released:
+        i, f = np.zeros(0, np.int64), np.zeros(0)
+        return Released(i, i, f, f, f, i, i, None)
+
+    def select(self, rows: np.ndarray) -> Released:
+        return Released(*(None if c is None else c[rows] for c in self))
+
+
+def _publish_cloud(fs: FleetShell, tick: int | None, rel: Released, bucket: np.ndarray | None) -> None:
     """The cloud frame, or (a sharded fleet: ``bucket`` the bucket of each fleet index) one per bucket on
     ``cloud/<b>`` (lockstep: every bucket's, possibly empty; real time: those with packets)."""
     if bucket is None:
-        fs.publish("cloud", FleetCloud(tick, tuple(plant), tuple(packets)))
+        fs.publish("cloud", FleetCloud.of(tick, *rel))
         return
-    per: list[tuple[list[int], list[Delivered]]] = [([], []) for _ in range(fs.fleet.buckets)]
-    for i, p in zip(plant, packets, strict=True):
-        b = per[bucket[i]]
-        b[0].append(i)
-        b[1].append(p)
-    for b, (pl, pk) in enumerate(per):
-        if pl or (tick is not None and b in fs.nonempty_buckets):
-            fs.publish(f"cloud/{b}", FleetCloud(tick, tuple(pl), tuple(pk)))
+    of = bucket[rel.plant] if len(rel.plant) else np.zeros(0, np.int64)
+    for b in range(fs.fleet.buckets):
+        rows = np.flatnonzero(of == b)
+        if len(rows) or (tick is not None and b in fs.nonempty_buckets):
+            fs.publish(f"cloud/{b}", FleetCloud.of(tick, *rel.select(rows)))
 
 
 def body(sh: Shell) -> int:
@@ -133,7 +152,7 @@ def body(sh: Shell) -> int:
     if fs.fleet.buckets is not None:
         from twinsync.shard import buckets_of
 
-        bucket = buckets_of(fs.fleet.ids, fs.fleet.buckets)
+        bucket = np.array(buckets_of(fs.fleet.ids, fs.fleet.buckets), dtype=np.int64)
     uplink = fs.subscribe("uplink")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
@@ -170,14 +189,13 @@ def body(sh: Shell) -> int:
             else:
                 fs.publish("link", link)
                 if not realtime:  # exactly one frame per tick, possibly empty
-                    plant, packets = links.release(s.k, time.time_ns())
-                    _publish_cloud(fs, s.k, plant, packets, bucket)
+                    _publish_cloud(fs, s.k, links.release(s.k, time.time_ns()), bucket)
                 else:
                     next_due = links.next_due()
         if realtime and next_due is not None and next_due <= time.time_ns():
-            plant, packets = links.release(time.time_ns(), None)
-            if packets:
-                _publish_cloud(fs, None, plant, packets, bucket)
+            rel = links.release(time.time_ns(), None)
+            if len(rel.plant):
+                _publish_cloud(fs, None, rel, bucket)
             next_due = links.next_due()
 
 

@@ -57,11 +57,20 @@ class _Bucket:
     buffer: list | None = None  # a newcomer's frames while it waits for the state (None: serving)
     lost_at: float | None = None  # monotonic s the token of its previous worker was lost (a takeover)
     handover: list = field(default_factory=list)  # pending queries: (query, request)
+    _lut: np.ndarray | None = None  # fleet index -> column (:meth:`local`)
 
     @property
     def index(self) -> dict[int, int]:
         """Fleet index -> the plant's column in the bucket's core."""
         return {i: j for j, i in enumerate(self.plants)}
+
+    def local(self, plant: np.ndarray) -> np.ndarray:
+        """Fleet indices (< the fleet's size) -> their columns in the bucket's core (-1: not this bucket's)."""
+        if self._lut is None:
+            self._lut = np.full(max(self.plants, default=-1) + 1, -1, dtype=np.int64)
+            self._lut[list(self.plants)] = np.arange(len(self.plants))
+        inside = plant < len(self._lut)
+        return np.where(inside, self._lut[np.where(inside, plant, 0)], -1)
 
 
 class Worker:
@@ -183,13 +192,12 @@ class Worker:
         except WireError as exc:
             self.sh.count_bad(item[0], str(exc))
             return
-        if (frame.tick is None) == self.lockstep or any(i not in bk.plants for i in frame.plant):
+        cols = frame.arrays()
+        if (frame.tick is None) == self.lockstep or (bk.local(cols.plant) < 0).any():
             self.sh.count_bad(item[0], f"not a {self.sh.cfg.clock} frame of bucket {b}'s plants")
             return
         if bk.buffer is not None:
-            ps = frame.packets
-            if ps and (why := bk.core.limits.columns([p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
-                                              [p.y for p in ps])) is not None:
+            if frame.plant and (why := bk.core.limits.columns(cols.k, cols.t, cols.u, cols.y)) is not None:
                 self.sh.count_bad(item[0], why)  # the rest (order, duplicates) is the core's when it is replayed
                 return
             bk.buffer.append(frame)
@@ -202,13 +210,11 @@ class Worker:
         """A frame's packets into the bucket's twins (real time: folded at its next tick), or the frame refused
         whole (:meth:`OnlineKalmanFleet.frame_problem`: beyond the limits, a duplicate, far ahead); ``check=False``
         (a hand-over's buffer, checked when it came): the core drops the packets it already holds one by one."""
-        index, ps = bk.index, frame.packets
-        local = [index[i] for i in frame.plant]
-        if check and (why := bk.core.frame_problem(local, [p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
-                                                   [p.y for p in ps])) is not None:
+        c = frame.arrays()
+        local = bk.local(c.plant)
+        if check and (why := bk.core.frame_problem(local, c.k, c.t, c.u, c.y)) is not None:
             return why
-        for i, p in zip(local, ps, strict=True):
-            bk.core.receive(i, p.k, p.u, p.y)
+        bk.core.receive_frame(local, c.k, c.u, c.y)
         return None
 
     def step(self, bk: _Bucket, frame: FleetCloud, key: str) -> None:
@@ -338,7 +344,7 @@ class Worker:
                 continue
             f0 = bk.buffer[0]
             first = max(f0.tick, self.sh.args.join_from) if self.lockstep else 0
-            after = {} if self.lockstep else {str(i): p.k for i, p in zip(f0.plant, f0.packets, strict=True)}
+            after = {} if self.lockstep else {str(i): k for i, k in zip(f0.plant, f0.k, strict=True)}
             body = json.dumps({"worker": self.me, "from": first, "after": after}).encode()
             asks[b] = self.sh.session.get(f"{self.prefix}/shard/{was[b]}/{b}", payload=body,
                                           timeout=HANDOVER_TIMEOUT_S)

@@ -84,13 +84,10 @@ class _Vectorised:
 
     def receive(self, frame: FleetCloud) -> Refusal | None:
         """Take a frame's packets, or refuse it whole (:meth:`OnlineKalmanFleet.frame_problem`)."""
-        ps = frame.packets
-        why = self.core.frame_problem(frame.plant, [p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
-                                      [p.y for p in ps])
-        if why is not None:
+        c = frame.arrays()
+        if (why := self.core.frame_problem(c.plant, c.k, c.t, c.u, c.y)) is not None:
             return why
-        for i, p in zip(frame.plant, ps, strict=True):
-            self.core.receive(i, p.k, p.u, p.y)
+        self.core.receive_frame(c.plant, c.k, c.u, c.y)
         return None
 
     def publish(self, fs: FleetShell, arch: str, k: int, Ts: float) -> None:
@@ -181,7 +178,7 @@ def body(sh: Shell) -> int:
             if item is None or (frame := fs.decode(item, FleetCloud)) is None:
                 continue
             per: list[list] = [[] for _ in range(N)]
-            for i, p in zip(frame.plant, frame.packets, strict=True):
+            for i, p in zip(frame.plant, frame.packets(), strict=True):
                 per[i].append(p)
             out = [nodes[i].on_frame(frame.tick, per[i]) for i in range(N)]
             if isinstance(out[0], Rejected):  # every node refuses a frame alike (the same tick for all)
@@ -198,7 +195,7 @@ def body(sh: Shell) -> int:
                         if (why := vec.receive(frame)) is not None:
                             sh.count_bad(item[0], why)
                     else:
-                        for i, p in zip(frame.plant, frame.packets, strict=True):
+                        for i, p in zip(frame.plant, frame.packets(), strict=True):
                             nodes[i].receive((p,))
             lateness.record(time.time_ns() - due)
             if vec is not None:

@@ -4,6 +4,7 @@ plant to 20 single in-process runs."""
 
 from dataclasses import replace
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -78,9 +79,17 @@ def test_the_fleet_wire_refuses_what_is_not_this_fleets():
         decode(b'{"type":"fleet_uplink","k":3,"t":0.03,"sent_ns":5,"u":[NaN],"y":[1.0]}', FleetUplink, 1)
     with pytest.raises(WireError, match="bad fleet_truth"):
         decode(encode(m), FleetTruth, 2)  # another stage's message
-    bad = FleetCloud(1, (0, 5), (Delivered(1, 0.01, 0.0, 0.0, 1, 2), Delivered(1, 0.01, 0.0, 0.0, 1, 2)))
-    with pytest.raises(WireError, match="plant indices"):
-        decode(encode(bad), FleetCloud, 2)
+    cloud = FleetCloud.of(1, (0, 1), (1, 1), (0.01, 0.01), (0.0, 0.1), (0.2, 0.3), (1, 1), (2, 2), (7, None))
+    got = decode(encode(cloud), FleetCloud, 2)
+    assert got == cloud and got.packets()[0] == Delivered(1, 0.01, 0.0, 0.2, 1, 2, 7)
+    assert got.arrays().y.tolist() == [0.2, 0.3] and got.arrays().k.dtype == np.int64
+    with pytest.raises(WireError, match="beyond the fleet"):
+        decode(encode(msgspec.structs.replace(cloud, plant=(0, 5))), FleetCloud, 2)
+    for col in FleetCloud.PACKET_COLUMNS:  # every column as long as the others
+        with pytest.raises(WireError, match="unequal length"):
+            decode(encode(msgspec.structs.replace(cloud, **{col: getattr(cloud, col)[:1]})), FleetCloud, 2)
+    with pytest.raises(WireError, match="bad fleet_cloud"):  # beyond int64: refused at the wire
+        decode(encode(cloud).replace(b'"k":[1,', b'"k":[9223372036854775808,'), FleetCloud, 2)
 
 
 def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
@@ -96,8 +105,9 @@ def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
             ("truth", FleetTruth(far, far * 0.01, z, z, z, z, z, f)),
             ("twin", FleetTwin("kalman", 2, 0.02, 1, huge, (0,) * n, (None,) * n, (None,) * n, f)),
             ("link", FleetLink(far, far * 0.01, 1, f, z, (None,) * n, (None,) * n, (1,) * n, (0,) * n)),
-            ("cloud", FleetCloud(None, (3,), (Delivered(5, 0.05, 0.0, 0.2, 1, 1),))),
-            *(("cloud", FleetCloud(k, (3,), (Delivered(k, k * 0.01, 0.0, 1e300, 1, 1),))) for k in range(0, 500, 50))]
+            ("cloud", FleetCloud.of(None, (3,), (5,), (0.05,), (0.0,), (0.2,), (1,), (1,))),
+            *(("cloud", FleetCloud.of(k, (3,), (k,), (k * 0.01,), (0.0,), (1e300,), (1,), (1,)))
+              for k in range(0, 500, 50))]
     return [(stage, encode(m)) for stage, m in msgs] + [(s, b"{}") for s in ("uplink", "truth", "cloud", "twin")]
 
 
@@ -216,12 +226,17 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
     fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
     nodes = [TwinNode(make_twin("kalman", c), clock, c.settings.window, SyncMonitor.of_context(c)) for c in ctxs]
     loop, link = FleetLoop(cfgs), FleetLinkNode(cfgs, clock)
-    alarms = set()
+    alarms, carry = set(), []
     for k in range(base.n_samples):
         s = loop.step()
         link.on_uplink(k, s.t, s.u, s.y, 0, k)
         held = link.release(k)
-        for h in held:
+        held, carry = (carry + held, []) if k % 2 else ([], held)  # an even tick's packets a tick late: two per plant
+        if k % 4 == 1 and held:  # as one frame (a plant's packets in two rounds, one a past sample), or one by one
+            fleet.receive_frame(np.concatenate([h.plants for h in held]),
+                                np.concatenate([np.full(len(h.plants), h.k) for h in held]),
+                                np.concatenate([h.u for h in held]), np.concatenate([h.y for h in held]))
+        for h in held if k % 4 == 3 else ():
             for i, u, y in zip(h.plants.tolist(), h.u.tolist(), h.y.tolist(), strict=True):
                 fleet.receive(i, h.k, u, y)
         out = fleet.tick(k)

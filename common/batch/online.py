@@ -64,17 +64,39 @@ class OnlineKalmanFleet:
         self.last = np.full(b, -1, dtype=np.int64)  # newest folded sample per twin
         self.u_hold = np.zeros(b)
         self.newest = np.full(b, -1, dtype=np.int64)  # newest received (buffered) sample
-        self._pending: list[list[tuple[int, float, float]]] = [[] for _ in range(b)]
+        self._pending: list[tuple[np.ndarray, ...]] = []  # frames taken, not yet folded: (plant, k, u, y)
         self.refused = 0
         self.mon = _OnlineMonitor(monitors)
 
     def receive(self, i: int, k: int, u: float, y: float) -> None:
-        if k <= self.newest[i]:
-            self.refused += 1
+        """Plant i's packet (a duplicate or past one refused and counted)."""
+        self.receive_frame(np.array([i], np.int64), np.array([k], np.int64), np.array([u], float),
+                           np.array([y], float))
+
+    def receive_frame(self, plant: np.ndarray, k: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+        """A frame's packets (columns, in arrival order: plant index, sample k, u rad, y m) taken at once, as
+        :meth:`receive` packet by packet."""
+        if not len(plant):
             return
-        self.newest[i] = k
-        self._pending[i].append((k, u, y))
-        self.mon.observe(i, k, y)
+        pl, kk = np.asarray(plant, np.int64), np.asarray(k, np.int64)
+        u, y = np.asarray(u, np.float64), np.asarray(y, np.float64)
+        if not (kk > self.newest[pl]).all() or not _increasing_per_plant(pl, kk):
+            for j in range(len(pl)):  # a duplicate or past packet among them: one by one, as they came
+                if kk[j] > self.newest[pl[j]]:
+                    self._take(pl[j:j + 1], kk[j:j + 1], u[j:j + 1], y[j:j + 1])
+                else:
+                    self.refused += 1
+            return
+        self._take(pl, kk, u, y)
+
+    def _take(self, pl: np.ndarray, kk: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+        np.maximum.at(self.newest, pl, kk)  # (a plant's k increase within the frame)
+        self._pending.append((pl, kk, u, y))
+        self.mon.observe_frame(pl, kk, y)
+
+    def has_pending(self) -> bool:
+        """Packets taken and not yet folded or added to a monitor (a state is taken at a tick boundary only)."""
+        return bool(self._pending) or self.mon.has_pending()
 
     def frame_problem(self, plant, k, t, u, y) -> Refusal | None:
         """Why a frame's packets (columns: plant index, sample k, t s, u rad, y m) cannot all be genuine now, or
@@ -107,15 +129,19 @@ class OnlineKalmanFleet:
         return None
 
     def _fold(self) -> None:
-        pend = self._pending
-        rounds = max(len(p) for p in pend)
+        """Fold the frames taken: per round one packet per plant (its packets in arrival order), masked."""
+        pl, kk_all, uu_all, yy_all = (np.concatenate(c) for c in zip(*self._pending, strict=True))
+        self._pending.clear()
         m, q, r = self.m, self.q, self.r
         zeros, v0 = np.zeros(self.b), np.full(self.b, PRIOR_VELOCITY_VAR)
-        for j in range(rounds):
-            has = np.array([len(p) > j for p in pend])
-            kk = np.array([p[j][0] if len(p) > j else -1 for p in pend], dtype=np.int64)
-            uu = np.array([p[j][1] if len(p) > j else 0.0 for p in pend])
-            yy = np.array([p[j][2] if len(p) > j else 0.0 for p in pend])
+        for sel in _rounds(pl):
+            idx = pl[sel]
+            has = np.zeros(self.b, bool)
+            has[idx] = True
+            kk = np.full(self.b, -1, dtype=np.int64)
+            kk[idx] = kk_all[sel]
+            uu, yy = np.zeros(self.b), np.zeros(self.b)
+            uu[idx], yy[idx] = uu_all[sel], yy_all[sel]
             start = has & (self.last < 0)
             fold = has & (self.last >= 0)
             st = self.st
@@ -130,11 +156,9 @@ class OnlineKalmanFleet:
             self.st = tuple(np.where(fold, a, np.where(start, f, c)) for a, f, c in zip(upd, first, st, strict=True))
             self.last = np.where(has, kk, self.last)
             self.u_hold = np.where(has, uu, self.u_hold)
-        for p in pend:
-            p.clear()
 
     def tick(self, k: int) -> TwinTicks:
-        if any(self._pending):
+        if self._pending:
             self._fold()
         y = np.where(self.last >= 0, lin.output(self.st[0], self.st[1], self.m), self.init_out)
         health, est, alarm = self.mon.output(k, y)
@@ -165,32 +189,34 @@ class _OnlineMonitor:
         self.alarm = np.zeros(b, bool)
         self.out = np.zeros((b, self.keep + 1))  # y'_k at k mod (keep + 1), for the last keep ticks
         self.next_k = 0
-        self._adds: list[tuple[int, int, float]] = []  # (plant, k, y) observed this tick, in arrival order
-        self._pending: list[dict[int, float]] = [{} for _ in range(b)]
+        self._adds: list[tuple[np.ndarray, ...]] = []  # (plant, k, y) of past samples observed this tick, in order
+        self._ahead_k = np.full((b, self.keep + 1), -1, dtype=np.int64)  # a sample of a tick to come, at k mod keep+1
+        self._ahead_y = np.zeros((b, self.keep + 1))
         self.rejected = 0
 
-    def observe(self, i: int, k: int, y: float) -> None:
-        if k >= self.next_k:
-            if k > self.next_k + self.keep:
-                self.rejected += 1
-            else:
-                self._pending[i][k] = y
-        elif k >= self.next_k - self.keep:
-            self._adds.append((i, k, y))
-        else:
-            self.rejected += 1
+    def observe_frame(self, pl: np.ndarray, kk: np.ndarray, y: np.ndarray) -> None:
+        """Samples received (plant, k, y m; each plant's k increasing): a past tick's residual is added at the next
+        output, against the output kept; one of this tick or up to ``keep`` ahead waits for its tick; others are
+        rejected (counted)."""
+        nk, keep = self.next_k, self.keep
+        ahead = (kk >= nk) & (kk <= nk + keep)
+        past = (kk < nk) & (kk >= nk - keep)
+        self.rejected += len(kk) - int(ahead.sum()) - int(past.sum())
+        if ahead.any():
+            slot = kk[ahead] % (keep + 1)
+            self._ahead_k[pl[ahead], slot] = kk[ahead]
+            self._ahead_y[pl[ahead], slot] = y[ahead]
+        if past.any():
+            self._adds.append((pl[past], kk[past], y[past]))
 
-    def _add_rounds(self, items: list[tuple[int, int, float, float]]) -> None:
+    def has_pending(self) -> bool:
+        return bool(self._adds) or bool((self._ahead_k >= self.next_k).any())
+
+    def _add_rounds(self, i: np.ndarray, kk_all: np.ndarray, res_all: np.ndarray, yt_all: np.ndarray) -> None:
         """Add (plant, k, residual, y') in order per plant: one masked vector add per round."""
-        per: list[list[tuple[int, float, float]]] = [[] for _ in range(self.b)]
-        for i, k, res, yt in items:
-            per[i].append((k, res, yt))
-        for j in range(max((len(p) for p in per), default=0)):
-            has = np.array([len(p) > j for p in per])
-            idx = np.flatnonzero(has)
-            kk = np.array([per[i][j][0] for i in idx], dtype=np.int64)
-            res = np.array([per[i][j][1] for i in idx])
-            yt = np.array([per[i][j][2] for i in idx])
+        for sel in _rounds(i):
+            idx = i[sel]
+            kk, res, yt = kk_all[sel], res_all[sel], yt_all[sel]
             lim = self.limit[idx]
             rc = np.minimum(np.maximum(res, -lim), lim)
             slot = (self.head[idx] + self.count[idx]) % self.cap
@@ -202,19 +228,22 @@ class _OnlineMonitor:
 
     def output(self, k: int, y_twin: np.ndarray):
         keep = self.keep
-        items = []
-        for i, kp, y in self._adds:  # past samples: residuals against the outputs kept
-            yt = float(self.out[i, kp % (keep + 1)])
-            items.append((i, kp, y - yt, yt))
-        self._adds.clear()
+        parts = []
+        if self._adds:  # past samples: residuals against the outputs kept
+            i, kp, y = (np.concatenate(c) for c in zip(*self._adds, strict=True))
+            self._adds.clear()
+            yt = self.out[i, kp % (keep + 1)]
+            parts.append((i, kp, y - yt, yt))
         self.out[:, k % (keep + 1)] = y_twin
         self.next_k = k + 1
-        yl = y_twin.tolist()
-        for i, pend in enumerate(self._pending):
-            if pend and (y := pend.pop(k, None)) is not None:
-                items.append((i, k, y - yl[i], yl[i]))
-        if items:
-            self._add_rounds(items)
+        slot = k % (keep + 1)
+        if (now := self._ahead_k[:, slot] == k).any():  # samples of this tick: residuals against its output
+            i = np.flatnonzero(now)
+            y, yt = self._ahead_y[i, slot], y_twin[i]
+            self._ahead_k[i, slot] = -1
+            parts.append((i, np.full(len(i), k, dtype=np.int64), y - yt, yt))
+        if parts:
+            self._add_rounds(*(np.concatenate(c) for c in zip(*parts, strict=True)))
         oldest = self.newest - self.n_window
         rows = np.arange(self.b)
         while True:  # expire oldest first
@@ -234,3 +263,25 @@ class _OnlineMonitor:
         thr = bb + self.z * np.sqrt(self.r_var / nn)
         self.alarm = np.where(cannot, self.alarm, np.where(est > thr, True, np.where(est <= bb, False, self.alarm)))
         return np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), self.alarm.copy()
+
+
+def _increasing_per_plant(pl: np.ndarray, kk: np.ndarray) -> bool:
+    """Each plant's sample indices strictly increase through the frame."""
+    if len(pl) < 2:
+        return True
+    order = np.argsort(pl, kind="stable")
+    same = pl[order][1:] == pl[order][:-1]
+    return not (same & (kk[order][1:] <= kk[order][:-1])).any()
+
+
+def _rounds(pl: np.ndarray) -> list[np.ndarray]:
+    """The entries (positions) of round j = each plant's j-th entry, in order, for j = 0, 1, ... (one per plant)."""
+    n = len(pl)
+    if n < 2 or len(np.unique(pl)) == n:
+        return [np.arange(n)]
+    order = np.argsort(pl, kind="stable")
+    sp = pl[order]
+    pos = np.arange(n)
+    first = np.maximum.accumulate(np.where(np.r_[True, sp[1:] != sp[:-1]], pos, 0))
+    rank = pos - first
+    return [order[rank == j] for j in range(int(rank.max()) + 1)]

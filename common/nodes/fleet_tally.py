@@ -120,8 +120,7 @@ class FleetTally:
                 return f"a {self.clock} cloud frame with tick {k}"
             if k is not None and self._cloud_seen[k] >= self.cloud_frames:
                 return f"duplicate cloud frame for tick {k}"
-            ps = msg.packets
-            if ps and (_absurd([p.u for p in ps]) or _absurd([p.y for p in ps])):
+            if msg.plant and (_absurd(msg.u) or _absurd(msg.y)):
                 return "absurd sample in a cloud frame"
             return None
         if isinstance(msg, FleetUplink) and (_absurd(msg.u) or _absurd(msg.y)):
@@ -179,10 +178,10 @@ class FleetTally:
             if msg.tick is not None:
                 self._cloud_seen[msg.tick] += 1
             self.ticks["cloud"] += 1
-            self.delivered += len(msg.packets)
+            self.delivered += len(msg.plant)
             if lat and msg.tick is None:
-                if msg.packets:  # one record per frame: the proxy's release of that moment
-                    lat["proxy"].record(arrival_ns - min([p.arrival_ns for p in msg.packets]))
+                if msg.plant:  # one record per frame: the proxy's release of that moment
+                    lat["proxy"].record(arrival_ns - min(msg.arrival_ns))
         return None
 
     def _error(self, k: int, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray) -> FleetError:
