@@ -26,6 +26,7 @@ from twinsync.wire import Control
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
 CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
+LOG_COMPRESSION = "lz4"  # a fleet's chunks: zstd (level 3) took ~0.8 ms a tick at N = 200, lz4 ~0.3 (larger file)
 SHARD_GRACE_S = 1.0  # s without a twin part, every bucket's last tick in, before a sharded run's gaps are gaps
 MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
 
@@ -163,7 +164,7 @@ def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
     writes ~100 kB a tick, and compressing a default 4 MB chunk at once holds up the receipt of what arrives
     meanwhile (its arrival time, the proxy's measured lateness) by tens of ms."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, metadata={
+    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, compression=LOG_COMPRESSION, metadata={
         "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
 
 

@@ -277,7 +277,7 @@ def _increasing_per_plant(pl: np.ndarray, kk: np.ndarray) -> bool:
 def _rounds(pl: np.ndarray) -> list[np.ndarray]:
     """The entries (positions) of round j = each plant's j-th entry, in order, for j = 0, 1, ... (one per plant)."""
     n = len(pl)
-    if n < 2 or len(np.unique(pl)) == n:
+    if n < 2 or np.bincount(pl).max() == 1:
         return [np.arange(n)]
     order = np.argsort(pl, kind="stable")
     sp = pl[order]
