@@ -235,13 +235,10 @@ class Worker:
     def tick(self, bk: _Bucket) -> None:
         """The bucket's tick ``next_k``: its twins' outputs published; a pending hand-over served after it."""
         k = bk.next_k
-        t = bk.core.tick(k)
-        nan = np.isnan(t.health).tolist()
-        health = [None if m else v for m, v in zip(nan, t.health.tolist(), strict=True)]
-        est = [None if m else v for m, v in zip(nan, t.sync_est.tolist(), strict=True)]
+        t = bk.core.tick(k)  # (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)
         self.fs.publish(f"twin/{bk.b}", FleetTwinPart("kalman", self.me, bk.b, k, k * self.Ts, time.time_ns(),
-                                                      bk.plants, t.y.tolist(), t.newest.tolist(), health, est,
-                                                      t.alarm.tolist()))
+                                                      bk.plants, t.y.tolist(), t.newest.tolist(), t.health.tolist(),
+                                                      t.sync_est.tolist(), t.alarm.tolist()))
         bk.next_k = k + 1
         if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
             os.kill(os.getpid(), signal.SIGKILL)  # fault injection: a worker that dies (no goodbye, no hand-over)

@@ -12,8 +12,6 @@ from __future__ import annotations
 import sys
 import time
 
-import numpy as np
-
 from twinsync.batch.online import OnlineKalmanFleet, covered
 from twinsync.fleet_wire import FleetCloud, FleetTwin
 from twinsync.health import SyncMonitor
@@ -91,12 +89,9 @@ class _Vectorised:
         return None
 
     def publish(self, fs: FleetShell, arch: str, k: int, Ts: float) -> None:
-        t = self.core.tick(k)
-        nan = np.isnan(t.health)
-        health = [None if b else v for b, v in zip(nan.tolist(), t.health.tolist(), strict=True)]
-        est = [None if b else v for b, v in zip(nan.tolist(), t.sync_est.tolist(), strict=True)]
-        fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(), health, est,
-                                     t.alarm.tolist()))
+        t = self.core.tick(k)  # (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)
+        fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(),
+                                     t.health.tolist(), t.sync_est.tolist(), t.alarm.tolist()))
 
 
 def vectorised(fs: FleetShell) -> bool:
