@@ -245,16 +245,17 @@ class _OnlineMonitor:
         if parts:
             self._add_rounds(*(np.concatenate(c) for c in zip(*parts, strict=True)))
         oldest = self.newest - self.n_window
-        rows = np.arange(self.b)
-        while True:  # expire oldest first
-            go = (self.count > 0) & (self.fk[rows, self.head] <= oldest)
+        idx = np.arange(self.b)
+        while True:  # expire oldest first (again: only those whose oldest just expired)
+            h = self.head[idx]
+            go = (self.count[idx] > 0) & (self.fk[idx, h] <= oldest[idx])
             if not go.any():
                 break
-            h = self.head
-            self.sum_r = np.where(go, self.sum_r - self.fr[rows, h], self.sum_r)
-            self.sum_y = np.where(go, self.sum_y - self.fy[rows, h], self.sum_y)
-            self.head = np.where(go, (h + 1) % self.cap, h)
-            self.count = np.where(go, self.count - 1, self.count)
+            idx, h = idx[go], h[go]
+            self.sum_r[idx] = self.sum_r[idx] - self.fr[idx, h]
+            self.sum_y[idx] = self.sum_y[idx] - self.fy[idx, h]
+            self.head[idx] = (h + 1) % self.cap
+            self.count[idx] -= 1
         n = self.count
         cannot = (n < self.min_n) | (self.newest <= k - keep)
         nn = np.maximum(n, 1)
