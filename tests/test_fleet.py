@@ -252,6 +252,33 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
     assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
 
 
+def test_a_frame_taken_at_once_is_its_packets_one_by_one_duplicates_and_past_ones_refused(model_seed0):
+    """receive_frame on frames with a plant twice, a duplicate and a past packet (a hand-over's replay) is receive
+    packet by packet: the same refusals, newest samples and outputs, exactly."""
+    from twinsync.batch.online import OnlineKalmanFleet
+    from twinsync.health import SyncMonitor
+    from twinsync.twins import TwinContext, make_twin
+
+    ctxs = [TwinContext.of_run(c, model_seed0) for c in fleet_of_size(RunConfig(seed=1), 3).configs()]
+    a, b = ({"twins": [make_twin("kalman", c) for c in ctxs], "monitors": [SyncMonitor.of_context(c) for c in ctxs]}
+            for _ in range(2))
+    at_once, one_by_one = OnlineKalmanFleet(**a), OnlineKalmanFleet(**b)
+    frames = {0: [(0, 0), (1, 0)], 1: [(0, 1), (2, 0), (2, 1), (0, 1)], 2: [(1, 2), (1, 1), (0, 2), (2, 2)],
+              3: [(2, 1), (1, 3), (0, 3), (1, 3)]}
+    for k in range(6):
+        pk = frames.get(k, [])
+        pl, kk = np.array([p for p, _ in pk], np.int64), np.array([s for _, s in pk], np.int64)
+        y = 0.4 + 0.01 * kk + 0.001 * pl
+        at_once.receive_frame(pl, kk, np.zeros(len(pk)), y)
+        for i, s, yy in zip(pl.tolist(), kk.tolist(), y.tolist(), strict=True):
+            one_by_one.receive(i, s, 0.0, yy)
+        x, r = at_once.tick(k), one_by_one.tick(k)
+        assert x.y.tolist() == r.y.tolist() and x.newest.tolist() == r.newest.tolist(), k
+        np.testing.assert_array_equal(x.health, r.health)
+        np.testing.assert_array_equal(x.sync_est, r.sync_est)
+    assert at_once.refused == one_by_one.refused == 4
+
+
 def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plant():
     import msgspec
 

@@ -81,13 +81,15 @@ class OnlineKalmanFleet:
         pl, kk = np.asarray(plant, np.int64), np.asarray(k, np.int64)
         u, y = np.asarray(u, np.float64), np.asarray(y, np.float64)
         if not (kk > self.newest[pl]).all() or not _increasing_per_plant(pl, kk):
-            for j in range(len(pl)):  # a duplicate or past packet among them: one by one, as they came
-                if kk[j] > self.newest[pl[j]]:
-                    self._take(pl[j:j + 1], kk[j:j + 1], u[j:j + 1], y[j:j + 1])
-                else:
-                    self.refused += 1
-            return
-        self._take(pl, kk, u, y)
+            take = np.zeros(len(pl), bool)  # a duplicate or past packet among them: as one by one, as they came
+            newest: dict[int, int] = {}
+            for j, (i, k, was) in enumerate(zip(pl.tolist(), kk.tolist(), self.newest[pl].tolist(), strict=True)):
+                if k > newest.get(i, was):
+                    take[j], newest[i] = True, k
+            self.refused += len(pl) - int(take.sum())
+            pl, kk, u, y = pl[take], kk[take], u[take], y[take]
+        if len(pl):
+            self._take(pl, kk, u, y)
 
     def _take(self, pl: np.ndarray, kk: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
         np.maximum.at(self.newest, pl, kk)  # (a plant's k increase within the frame)
