@@ -12,8 +12,6 @@ from __future__ import annotations
 import sys
 import time
 
-import numpy as np
-
 from twinsync.batch.online import OnlineKalmanFleet, covered
 from twinsync.fleet_wire import FleetCloud, FleetTwin
 from twinsync.health import SyncMonitor
@@ -84,22 +82,16 @@ class _Vectorised:
 
     def receive(self, frame: FleetCloud) -> Refusal | None:
         """Take a frame's packets, or refuse it whole (:meth:`OnlineKalmanFleet.frame_problem`)."""
-        ps = frame.packets
-        why = self.core.frame_problem(frame.plant, [p.k for p in ps], [p.t for p in ps], [p.u for p in ps],
-                                      [p.y for p in ps])
-        if why is not None:
+        c = frame.arrays()
+        if (why := self.core.frame_problem(c.plant, c.k, c.t, c.u, c.y)) is not None:
             return why
-        for i, p in zip(frame.plant, ps, strict=True):
-            self.core.receive(i, p.k, p.u, p.y)
+        self.core.receive_frame(c.plant, c.k, c.u, c.y)
         return None
 
     def publish(self, fs: FleetShell, arch: str, k: int, Ts: float) -> None:
-        t = self.core.tick(k)
-        nan = np.isnan(t.health)
-        health = [None if b else v for b, v in zip(nan.tolist(), t.health.tolist(), strict=True)]
-        est = [None if b else v for b, v in zip(nan.tolist(), t.sync_est.tolist(), strict=True)]
-        fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(), health, est,
-                                     t.alarm.tolist()))
+        t = self.core.tick(k)  # (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)
+        fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(),
+                                     t.health.tolist(), t.sync_est.tolist(), t.alarm.tolist()))
 
 
 def vectorised(fs: FleetShell) -> bool:
@@ -181,7 +173,7 @@ def body(sh: Shell) -> int:
             if item is None or (frame := fs.decode(item, FleetCloud)) is None:
                 continue
             per: list[list] = [[] for _ in range(N)]
-            for i, p in zip(frame.plant, frame.packets, strict=True):
+            for i, p in zip(frame.plant, frame.packets(), strict=True):
                 per[i].append(p)
             out = [nodes[i].on_frame(frame.tick, per[i]) for i in range(N)]
             if isinstance(out[0], Rejected):  # every node refuses a frame alike (the same tick for all)
@@ -198,7 +190,7 @@ def body(sh: Shell) -> int:
                         if (why := vec.receive(frame)) is not None:
                             sh.count_bad(item[0], why)
                     else:
-                        for i, p in zip(frame.plant, frame.packets, strict=True):
+                        for i, p in zip(frame.plant, frame.packets(), strict=True):
                             nodes[i].receive((p,))
             lateness.record(time.time_ns() - due)
             if vec is not None:

@@ -4,6 +4,7 @@ plant to 20 single in-process runs."""
 
 from dataclasses import replace
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -78,9 +79,17 @@ def test_the_fleet_wire_refuses_what_is_not_this_fleets():
         decode(b'{"type":"fleet_uplink","k":3,"t":0.03,"sent_ns":5,"u":[NaN],"y":[1.0]}', FleetUplink, 1)
     with pytest.raises(WireError, match="bad fleet_truth"):
         decode(encode(m), FleetTruth, 2)  # another stage's message
-    bad = FleetCloud(1, (0, 5), (Delivered(1, 0.01, 0.0, 0.0, 1, 2), Delivered(1, 0.01, 0.0, 0.0, 1, 2)))
-    with pytest.raises(WireError, match="plant indices"):
-        decode(encode(bad), FleetCloud, 2)
+    cloud = FleetCloud.of(1, (0, 1), (1, 1), (0.01, 0.01), (0.0, 0.1), (0.2, 0.3), (1, 1), (2, 2), (7, None))
+    got = decode(encode(cloud), FleetCloud, 2)
+    assert got == cloud and got.packets()[0] == Delivered(1, 0.01, 0.0, 0.2, 1, 2, 7)
+    assert got.arrays().y.tolist() == [0.2, 0.3] and got.arrays().k.dtype == np.int64
+    with pytest.raises(WireError, match="beyond the fleet"):
+        decode(encode(msgspec.structs.replace(cloud, plant=(0, 5))), FleetCloud, 2)
+    for col in FleetCloud.PACKET_COLUMNS:  # every column as long as the others
+        with pytest.raises(WireError, match="unequal length"):
+            decode(encode(msgspec.structs.replace(cloud, **{col: getattr(cloud, col)[:1]})), FleetCloud, 2)
+    with pytest.raises(WireError, match="bad fleet_cloud"):  # beyond int64: refused at the wire
+        decode(encode(cloud).replace(b'"k":[1,', b'"k":[9223372036854775808,'), FleetCloud, 2)
 
 
 def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
@@ -96,8 +105,9 @@ def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
             ("truth", FleetTruth(far, far * 0.01, z, z, z, z, z, f)),
             ("twin", FleetTwin("kalman", 2, 0.02, 1, huge, (0,) * n, (None,) * n, (None,) * n, f)),
             ("link", FleetLink(far, far * 0.01, 1, f, z, (None,) * n, (None,) * n, (1,) * n, (0,) * n)),
-            ("cloud", FleetCloud(None, (3,), (Delivered(5, 0.05, 0.0, 0.2, 1, 1),))),
-            *(("cloud", FleetCloud(k, (3,), (Delivered(k, k * 0.01, 0.0, 1e300, 1, 1),))) for k in range(0, 500, 50))]
+            ("cloud", FleetCloud.of(None, (3,), (5,), (0.05,), (0.0,), (0.2,), (1,), (1,))),
+            *(("cloud", FleetCloud.of(k, (3,), (k,), (k * 0.01,), (0.0,), (1e300,), (1,), (1,)))
+              for k in range(0, 500, 50))]
     return [(stage, encode(m)) for stage, m in msgs] + [(s, b"{}") for s in ("uplink", "truth", "cloud", "twin")]
 
 
@@ -216,12 +226,17 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
     fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
     nodes = [TwinNode(make_twin("kalman", c), clock, c.settings.window, SyncMonitor.of_context(c)) for c in ctxs]
     loop, link = FleetLoop(cfgs), FleetLinkNode(cfgs, clock)
-    alarms = set()
+    alarms, carry = set(), []
     for k in range(base.n_samples):
         s = loop.step()
         link.on_uplink(k, s.t, s.u, s.y, 0, k)
         held = link.release(k)
-        for h in held:
+        held, carry = (carry + held, []) if k % 2 else ([], held)  # an even tick's packets a tick late: two per plant
+        if k % 4 == 1 and held:  # as one frame (a plant's packets in two rounds, one a past sample), or one by one
+            fleet.receive_frame(np.concatenate([h.plants for h in held]),
+                                np.concatenate([np.full(len(h.plants), h.k) for h in held]),
+                                np.concatenate([h.u for h in held]), np.concatenate([h.y for h in held]))
+        for h in held if k % 4 == 3 else ():
             for i, u, y in zip(h.plants.tolist(), h.u.tolist(), h.y.tolist(), strict=True):
                 fleet.receive(i, h.k, u, y)
         out = fleet.tick(k)
@@ -235,6 +250,33 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
             assert t.alarm == out.alarm[i], (k, i)
             alarms.add((i, t.alarm))
     assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
+
+
+def test_a_frame_taken_at_once_is_its_packets_one_by_one_duplicates_and_past_ones_refused(model_seed0):
+    """receive_frame on frames with a plant twice, a duplicate and a past packet (a hand-over's replay) is receive
+    packet by packet: the same refusals, newest samples and outputs, exactly."""
+    from twinsync.batch.online import OnlineKalmanFleet
+    from twinsync.health import SyncMonitor
+    from twinsync.twins import TwinContext, make_twin
+
+    ctxs = [TwinContext.of_run(c, model_seed0) for c in fleet_of_size(RunConfig(seed=1), 3).configs()]
+    a, b = ({"twins": [make_twin("kalman", c) for c in ctxs], "monitors": [SyncMonitor.of_context(c) for c in ctxs]}
+            for _ in range(2))
+    at_once, one_by_one = OnlineKalmanFleet(**a), OnlineKalmanFleet(**b)
+    frames = {0: [(0, 0), (1, 0)], 1: [(0, 1), (2, 0), (2, 1), (0, 1)], 2: [(1, 2), (1, 1), (0, 2), (2, 2)],
+              3: [(2, 1), (1, 3), (0, 3), (1, 3)]}
+    for k in range(6):
+        pk = frames.get(k, [])
+        pl, kk = np.array([p for p, _ in pk], np.int64), np.array([s for _, s in pk], np.int64)
+        y = 0.4 + 0.01 * kk + 0.001 * pl
+        at_once.receive_frame(pl, kk, np.zeros(len(pk)), y)
+        for i, s, yy in zip(pl.tolist(), kk.tolist(), y.tolist(), strict=True):
+            one_by_one.receive(i, s, 0.0, yy)
+        x, r = at_once.tick(k), one_by_one.tick(k)
+        assert x.y.tolist() == r.y.tolist() and x.newest.tolist() == r.newest.tolist(), k
+        np.testing.assert_array_equal(x.health, r.health)
+        np.testing.assert_array_equal(x.sync_est, r.sync_est)
+    assert at_once.refused == one_by_one.refused == 4
 
 
 def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plant():
