@@ -109,7 +109,9 @@ class FleetCloud(_FleetMessage, tag="fleet_cloud"):
 
 
 class CloudColumns(NamedTuple):
-    """A cloud frame's packet columns (:meth:`FleetCloud.arrays`)."""
+    """A cloud frame's packet columns (:meth:`FleetCloud.arrays`; the packets a fleet proxy releases at once,
+    :meth:`FleetCloud.of` takes them): plant index, k, sent_ns, arrival_ns int64; t s, u rad, y m float64; ``crc``
+    None: none computed (:meth:`FleetCloud.arrays` leaves it out)."""
 
     plant: np.ndarray
     k: np.ndarray
@@ -118,6 +120,16 @@ class CloudColumns(NamedTuple):
     y: np.ndarray
     sent_ns: np.ndarray
     arrival_ns: np.ndarray
+    crc: np.ndarray | None = None
+
+    @staticmethod
+    def empty() -> CloudColumns:
+        i, f = np.zeros(0, np.int64), np.zeros(0)
+        return CloudColumns(i, i, f, f, f, i, i, None)
+
+    def select(self, rows: np.ndarray) -> CloudColumns:
+        """The packets at ``rows`` (an index or mask array)."""
+        return CloudColumns(*(None if c is None else c[rows] for c in self))
 
 
 class FleetTwin(_FleetMessage, tag="fleet_twin"):

@@ -55,13 +55,7 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
     if on_identify is not None:
         on_identify()
     model, _ = identify(cfg)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        model.save(tmp)
-        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
-    except OSError:
-        pass  # a read-only cache only costs time
+    _store(path, model.save)
     return model, path if path.is_file() else None, False
 
 
@@ -92,13 +86,7 @@ def cached_noise_fit(model: IdentifiedModel) -> NoiseFit:
     except (OSError, ValueError, KeyError, TypeError):
         pass  # no entry, or a corrupt one: fit afresh
     fit = noise_from_model(model)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(dataclasses.asdict(fit)))
-        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
-    except OSError:
-        pass
+    _store(path, lambda tmp: tmp.write_text(json.dumps(dataclasses.asdict(fit))))
     return fit
 
 
@@ -147,14 +135,20 @@ def cached_bounds(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int 
     data = msgspec.json.encode(bounds, enc_hook=_plain)
     if msgspec.json.decode(data, type=Bounds) != bounds:  # a NaN (JSON null) would not come back as it was
         return bounds
+    _store(path, lambda tmp: tmp.write_bytes(data))
+    return bounds
+
+
+def _store(path: Path, write) -> None:
+    """A cache entry: ``write(tmp)`` then an atomic rename (a concurrent reader never sees half a file); a
+    read-only cache only costs time."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)  # atomic: a concurrent reader never sees half a file
+        write(tmp)
+        tmp.replace(path)
     except OSError:
         pass
-    return bounds
 
 
 def _plain(obj):

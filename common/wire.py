@@ -471,15 +471,7 @@ def encode_batch(plant: str, stream: str, payloads: Iterable[bytes]) -> bytes:
 
 def decode_batch(payload: bytes | bytearray | memoryview) -> Batch:
     """A :class:`Batch` envelope (its items still raw: decode each with :func:`decode`); WireError (one line)."""
-    try:
-        batch = _BATCH_DECODER.decode(payload)
-    except msgspec.ValidationError as e:
-        raise WireError(f"batch message: {e}") from None
-    except (msgspec.DecodeError, RecursionError, TypeError) as e:
-        raise WireError(f"batch message is not JSON we accept ({str(e)[:80]})") from None
-    if batch.v is _DEFAULT_V or batch.v != WIRE_VERSION:
-        raise WireError(f"batch message: missing or unsupported wire version {batch.v!r}")
-    return batch
+    return _decode_envelope(_BATCH_DECODER, payload, "batch")
 
 
 def encode_credit(plant: str, upto: int) -> bytes:
@@ -488,15 +480,20 @@ def encode_credit(plant: str, upto: int) -> bytes:
 
 def decode_credit(payload: bytes | bytearray | memoryview) -> Credit:
     """A :class:`Credit`; WireError (one line)."""
+    return _decode_envelope(_CREDIT_DECODER, payload, "credit")
+
+
+def _decode_envelope(decoder: msgspec.json.Decoder, payload, what: str):
+    """A lockstep envelope (batch, credit) decoded strictly, its wire version checked; WireError (one line)."""
     try:
-        credit = _CREDIT_DECODER.decode(payload)
+        msg = decoder.decode(payload)
     except msgspec.ValidationError as e:
-        raise WireError(f"credit message: {e}") from None
+        raise WireError(f"{what} message: {e}") from None
     except (msgspec.DecodeError, RecursionError, TypeError) as e:
-        raise WireError(f"credit message is not JSON we accept ({str(e)[:80]})") from None
-    if credit.v is _DEFAULT_V or credit.v != WIRE_VERSION:
-        raise WireError(f"credit message: missing or unsupported wire version {credit.v!r}")
-    return credit
+        raise WireError(f"{what} message is not JSON we accept ({str(e)[:80]})") from None
+    if msg.v is _DEFAULT_V or msg.v != WIRE_VERSION:
+        raise WireError(f"{what} message: missing or unsupported wire version {msg.v!r}")
+    return msg
 
 
 Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | NetChange

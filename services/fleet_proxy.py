@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from twinsync.experiment import uplink_link
-from twinsync.fleet_wire import FleetCloud, FleetLink, FleetUplink
+from twinsync.fleet_wire import CloudColumns, FleetCloud, FleetLink, FleetUplink
 from twinsync.limits import Limits
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
 from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
@@ -61,14 +61,14 @@ class _PerPlant:
             corrupted.append(sent.corrupted)
         return FleetLink(s.k, s.t, s.sent_ns, lost, delay, arrival, cause, copies, corrupted)
 
-    def release(self, now: int, stamp: int | None) -> Released:
+    def release(self, now: int, stamp: int | None) -> CloudColumns:
         cols: list[list] = [[] for _ in range(8)]
         for i, node in enumerate(self.nodes):
             for h in node.release(now):
                 for c, v in zip(cols, (i, h.k, h.t, h.u, h.y, h.sent_ns, h.due if stamp is None else stamp, h.crc),
                                 strict=True):
                     c.append(v)
-        return Released(*(np.array(c, dtype=object if j == 7 else None) for j, c in enumerate(cols)))
+        return CloudColumns(*(np.array(c, dtype=object if j == 7 else None) for j, c in enumerate(cols)))
 
     def next_due(self) -> int | None:
         dues = [d for node in self.nodes if (d := node.next_due()) is not None]
@@ -91,13 +91,13 @@ class _Vectorised:
                          [None if x else f.arrival_ns for x in lost], ["random" if x else None for x in lost],
                          [0 if x else 1 for x in lost], [0] * n)
 
-    def release(self, now: int, stamp: int | None) -> Released:
+    def release(self, now: int, stamp: int | None) -> CloudColumns:
         held = self.node.release(now)
         if not held:
-            return Released.empty()
+            return CloudColumns.empty()
         size = [len(h.plants) for h in held]
         rep = (lambda f: np.repeat(np.array([f(h) for h in held]), size))  # noqa: E731
-        return Released(np.concatenate([h.plants for h in held]), rep(lambda h: h.k), rep(lambda h: h.t),
+        return CloudColumns(np.concatenate([h.plants for h in held]), rep(lambda h: h.k), rep(lambda h: h.t),
                         np.concatenate([h.u for h in held]), np.concatenate([h.y for h in held]),
                         rep(lambda h: h.sent_ns), rep(lambda h: h.due if stamp is None else stamp), None)
 
@@ -105,28 +105,7 @@ class _Vectorised:
         return self.node.next_due()
 
 
-class Released(NamedTuple):
-    """Packets released at once, column-wise (:class:`FleetCloud`'s columns; ``crc`` None: none computed)."""
-
-    plant: np.ndarray
-    k: np.ndarray
-    t: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    sent_ns: np.ndarray
-    arrival_ns: np.ndarray
-    crc: np.ndarray | None
-
-    @staticmethod
-    def empty() -> Released:
-        i, f = np.zeros(0, np.int64), np.zeros(0)
-        return Released(i, i, f, f, f, i, i, None)
-
-    def select(self, rows: np.ndarray) -> Released:
-        return Released(*(None if c is None else c[rows] for c in self))
-
-
-def _publish_cloud(fs: FleetShell, tick: int | None, rel: Released, bucket: np.ndarray | None) -> None:
+def _publish_cloud(fs: FleetShell, tick: int | None, rel: CloudColumns, bucket: np.ndarray | None) -> None:
     """The cloud frame, or (a sharded fleet: ``bucket`` the bucket of each fleet index) one per bucket on
     ``cloud/<b>`` (lockstep: every bucket's, possibly empty; real time: those with packets)."""
     if bucket is None:
