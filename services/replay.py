@@ -6,7 +6,8 @@ it unchanged.
 --stream cloud: the recorded proxied stream (cloud frames and link events), the uplink (for the new log
   only) and the ground truth, so the impairment is identical; no proxy runs. Announces itself as "plant"
   and "proxy".
-Pace: lockstep (as fast as backpressure allows) or realtime at the recorded pace times --speed.
+Pace: lockstep (as fast as the evaluator's credit allows, in batches of lockstep.batch samples, as the plant and
+the proxy send them) or realtime at the recorded pace times --speed, one message a put.
 The payloads are republished as logged (each checked by the wire's strict decoder first), not re-encoded.
 """
 
@@ -22,10 +23,21 @@ import zenoh
 
 from twinsync.mcap_log import LogError, LogScan
 from twinsync.run_log import REPLAY_STREAMS, TOPICS
+from twinsync.services.credit_sender import CreditSender
 from twinsync.services.plant import START_LEAD_S, start_body
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import BadInput, ServiceParser, Shell, add_common_arguments, run_service
-from twinsync.wire import CloudFrame, Control, LinkEvent, TruthSample, UplinkSample, WireError, decode_many
+from twinsync.wire import (
+    MAX_BATCH,
+    CloudFrame,
+    Control,
+    LinkEvent,
+    TruthSample,
+    UplinkSample,
+    WireError,
+    decode_many,
+    encode_batch,
+)
 
 
 def parser() -> ServiceParser:
@@ -106,43 +118,75 @@ def body(sh: Shell) -> int:
     rec = recorded(args.file, args.stream)
     Ts = sh.cfg.plant.Ts
     plant = sh.keys.plant
-    # one publisher per key and the payloads as Zenoh bytes, ahead of time: the loop below only puts
-    key_of = {UplinkSample: sh.keys.uplink, TruthSample: sh.keys.truth, CloudFrame: sh.keys.cloud,
-              LinkEvent: sh.keys.link}
-    put_of = {cls: sh.publisher(key).put for cls, key in key_of.items()}
-    puts = [put_of[cls] for cls, _ in rec.messages]
-    payloads = [zenoh.ZBytes(p) for _, p in rec.messages]
-    starts, n = rec.starts, rec.n
+    realtime = sh.cfg.clock == "realtime"
+    published = len(rec.messages)
+    # every payload ahead of time, so the loops below only put: real time, one message a put on the stream's
+    # own key; lockstep, per B samples one batch a stream (as the plant and the proxy send them) under credit
+    sends = _realtime_sends(sh, rec) if realtime else _lockstep_sends(sh, rec, sh.cfg.lockstep.batch)
+    n = rec.n
     del rec
     ctl = sh.subscribe(sh.keys.control("done"))
+    credit = None if realtime else CreditSender(sh, sh.watch("evaluator"))
     sh.announce()  # as "plant"
     if args.stream == "cloud":
         sh.announce("proxy")  # it replaces the proxy too
     sh.wait_for({"twin", "evaluator"} | ({"proxy"} if args.stream == "uplink" else set()))
-    realtime = sh.cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     sh.publish(sh.keys.control("start"), Control(plant, "start", start_body(
         sh, t0_ns, n, Ts=Ts / args.speed if realtime else Ts, replay_of=args.file, stream=args.stream,
         speed=args.speed)))
     print(f"replay: {n} samples of {args.file} ({args.stream} stream), clock {sh.cfg.clock}"
           + (f", speed x{args.speed:g}" if realtime else ""), flush=True)
-    published = len(payloads)
     t0 = time.perf_counter()
     if realtime:
-        for i in range(n):
+        for i, puts in enumerate(sends):
             wait = t0_ns + round(i * Ts / args.speed * 1e9) - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
-            for j in range(starts[i], starts[i + 1]):
-                puts[j](payloads[j])
-    else:  # as fast as the subscribers take them (reliable, blocking publishers: backpressure)
-        for put, payload in zip(puts, payloads, strict=True):
-            put(payload)
+            for put, payload in puts:
+                put(payload)
+    else:
+        for upto, puts in sends:
+            credit.wait_for_credit(upto)
+            for put, payload in puts:
+                put(payload)
+        if (note := credit.stall_note("replay")) is not None:
+            print(note, flush=True)
     took = time.perf_counter() - t0
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n}))
     print(f"replay: republished {published} messages in {took:.3f} s ({published / max(took, 1e-9):,.0f} msg/s)",
           flush=True)
     return 0 if sh.wait_done(ctl, args.done_timeout) else 1
+
+
+_STREAM_OF = {UplinkSample: "uplink", TruthSample: "truth", LinkEvent: "link", CloudFrame: "cloud"}
+
+
+def _realtime_sends(sh: Shell, rec: Recording) -> list[list[tuple]]:
+    """Per sample, its (put, payload) pairs: each message alone on its stream's key, in recorded order."""
+    key_of = {UplinkSample: sh.keys.uplink, TruthSample: sh.keys.truth, CloudFrame: sh.keys.cloud,
+              LinkEvent: sh.keys.link}
+    put_of = {cls: sh.publisher(key).put for cls, key in key_of.items()}
+    msgs, starts = rec.messages, rec.starts
+    return [[(put_of[cls], zenoh.ZBytes(p)) for cls, p in msgs[starts[i]:starts[i + 1]]] for i in range(rec.n)]
+
+
+def _lockstep_sends(sh: Shell, rec: Recording, B: int) -> list[tuple[int, list[tuple]]]:
+    """Per B samples, (the sample index the batch reaches, its (put, batch payload) pairs): one :class:`Batch` a
+    stream, the items the logged payloads in recorded order, the streams in the order the plant and the proxy
+    send them (uplink, truth; link, cloud). A stream with more than MAX_BATCH items in B samples is split."""
+    put_of = {cls: sh.publisher(sh.keys.batch(stream)).put for cls, stream in _STREAM_OF.items()}
+    msgs, starts, plant, n = rec.messages, rec.starts, sh.keys.plant, rec.n
+    sends = []
+    for a in range(0, n, B):
+        b = min(a + B, n)
+        items: dict[type, list[bytes]] = {cls: [] for cls in _STREAM_OF}
+        for cls, p in msgs[starts[a]:starts[b]]:
+            items[cls].append(p)
+        puts = [(put_of[cls], zenoh.ZBytes(encode_batch(plant, stream, items[cls][j:j + MAX_BATCH])))
+                for cls, stream in _STREAM_OF.items() for j in range(0, len(items[cls]), MAX_BATCH)]
+        sends.append((b, puts))
+    return sends
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -142,17 +142,18 @@ def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp
     evaluator: every message arrives, each key's in order, byte for byte as logged."""
     import sys
     import threading
+    from dataclasses import replace
 
     import zenoh
 
-    from twinsync.config import RunConfig
+    from twinsync.config import LockstepConfig, RunConfig
     from twinsync.mcap_log import RunLogWriter
     from twinsync.run_log import TOPICS, RunMeta, schema_for
     from twinsync.services.launcher import write_config
-    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, UplinkSample, encode
+    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, UplinkSample, decode_batch, encode
     from twinsync.zenoh_session import SessionSettings, announce, endpoint, free_port, publisher_for
 
-    cfg = in_fresh_namespace(RunConfig(clock="lockstep"))
+    cfg = in_fresh_namespace(replace(RunConfig(clock="lockstep"), lockstep=LockstepConfig(batch=64)))
     n = 300
     logged: dict[type, list[bytes]] = {cls: [] for cls in (TruthSample, UplinkSample, CloudFrame, LinkEvent)}
     log = tmp_path / "rec.mcap"
@@ -164,13 +165,16 @@ def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp
                 logged[type(msg)].append(encode(msg))
                 w.write_json(TOPICS[type(msg)], *schema_for(type(msg)), logged[type(msg)][-1], k, k)
     keys = Keys(cfg.namespace, cfg.plant_id)
-    key_of = {TruthSample: keys.truth, UplinkSample: keys.uplink, CloudFrame: keys.cloud, LinkEvent: keys.link}
+    # lockstep: one batch a stream per lockstep.batch samples, as the plant and the proxy send them
+    key_of = {cls: keys.batch(s) for cls, s in ((TruthSample, "truth"), (UplinkSample, "uplink"),
+                                                  (CloudFrame, "cloud"), (LinkEvent, "link"))}
     got: dict[str, list[bytes]] = {key: [] for key in key_of.values()}
     lock, ended = threading.Lock(), threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
+        batch = decode_batch(sample.payload.to_bytes())
         with lock:
-            got[str(sample.key_expr)].append(sample.payload.to_bytes())
+            got[str(sample.key_expr)].extend(bytes(item) for item in batch.items)
 
     ep = endpoint(free_port())
     session = zenoh.open(SessionSettings(listen=[ep]).to_config())
