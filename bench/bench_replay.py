@@ -210,7 +210,8 @@ def republish(tmp: Path, log: Path, stream: str, verbose: bool) -> dict:
     roles = "twin,evaluator" + (",proxy" if stream == "uplink" else "")
     progress(f"republish --stream {stream} of {log.name} into a counting subscriber ...")
     sink = subprocess.Popen([sys.executable, str(HERE / "replay_sink.py"), "--listen", ep, "--namespace",
-                             cfg.namespace, "--plant", cfg.plant_id, "--roles", roles], stdout=subprocess.PIPE,
+                             cfg.namespace, "--plant", cfg.plant_id, "--roles", roles,
+                             "--window", str(cfg.lockstep.window)], stdout=subprocess.PIPE,
                             stderr=None if verbose else subprocess.DEVNULL, text=True)
     try:
         t0 = time.perf_counter()
