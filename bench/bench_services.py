@@ -38,18 +38,21 @@ from pathlib import Path
 import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 
-from twinsync.config import RunConfig, load_config
+from twinsync.config import RealtimeConfig, RunConfig, load_config
 from twinsync.experiment import identify, run_twin
 from twinsync.local_loop import LocalLoop, simulate
 from twinsync.mcap_log import read_log
 from twinsync.run_log import RunMeta
 from twinsync.scenario import PAPER
+from twinsync.scheduling import check as check_scheduling
 from twinsync.services.launcher import Launcher, service_commands, write_config
 from twinsync.twins import resolve
 from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
 #: the run configuration of a real-time rate that the defaults do not suit (Hz -> file under the project root)
 RATE_CONFIGS = {1000: "bench/realtime-1khz.toml"}
+#: the file whose ``[realtime]`` section is the scheduling "on" (SCHED_FIFO...) at every rate; "off" is the defaults
+SCHEDULED_CONFIG = "bench/realtime-1khz.toml"
 ROOT = Path(__file__).resolve().parent.parent
 PING_KEY, PONG_KEY = "twinsync-bench/ping", "twinsync-bench/pong"
 PAYLOAD_BYTES = 64
@@ -283,7 +286,14 @@ def stage_summary(folder: Path, delay_s: float) -> dict:
     return {name: percentiles(v) for name, v in sorted(spans.items())}
 
 
-def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
+def scheduling_of(label: str) -> RealtimeConfig:
+    """The ``[realtime]`` of a run labelled ``off`` (the defaults: time-shared) or ``on`` (SCHEDULED_CONFIG's)."""
+    return load_config(ROOT / SCHEDULED_CONFIG).realtime if label == "on" else RealtimeConfig()
+
+
+def realtime_bench(tmp: Path, args, rate_hz: float, scheduling: str | None = None) -> dict:
+    """One real-time run at ``rate_hz``; ``scheduling``: ``off`` or ``on`` (:func:`scheduling_of`), None: as the
+    rate's configuration says."""
     from twinsync.model_cache import cached_model
 
     arch = resolve(args.arch)
@@ -293,11 +303,17 @@ def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
     base = load_config(ROOT / RATE_CONFIGS[round(rate_hz)]) if round(rate_hz) in RATE_CONFIGS else RunConfig()
     if args.delay is not None:
         base = base.with_overrides({"network.delay_s": args.delay})
+    if scheduling is not None:
+        base = replace(base, realtime=scheduling_of(scheduling))
+    sched = "off" if base.realtime == RealtimeConfig() else "on"
+    if sched == "on" and (why := check_scheduling(replace(base, clock="realtime"))) is not None:
+        raise SystemExit(f"bench_services: {why}")
     model, _, _ = cached_model(base.with_overrides({"plant.Ts": Ts}))
     model_path = tmp / f"model-{rate_hz:g}hz.json"
     model.save(model_path)
-    progress(f"realtime: {duration:g} s at {rate_hz:g} Hz over Zenoh (4 processes), arch {arch} ...")
-    trace_dir = tmp / f"trace-{rate_hz:g}hz"
+    progress(f"realtime: {duration:g} s at {rate_hz:g} Hz over Zenoh (4 processes), arch {arch}, scheduling {sched} "
+             f"...")
+    trace_dir = tmp / f"trace-{rate_hz:g}hz-{sched}"
     env = {"TWINSYNC_TRACE": str(trace_dir)} if args.trace else None
     run = run_distributed(tmp, model_path, arch=arch, clock="realtime", duration=duration, seed=0,
                           verbose=args.verbose, timeout_s=duration + 90, Ts=Ts, env=env, base=base)
@@ -316,7 +332,13 @@ def realtime_bench(tmp: Path, args, rate_hz: float) -> dict:
         lat["stages_ms"] = stage_summary(trace_dir, delay_s)
     progress(f"realtime done: wall {run['wall_s']:.2f} s")
     return {"arch": arch, "duration_s": duration, "delay_s": delay_s, "Ts": Ts, "rate_hz": rate_hz,
-            "wall_s": run["wall_s"], **lat}
+            "wall_s": run["wall_s"], "scheduling": sched, "scheduling_settings": _plain_realtime(base.realtime),
+            **lat}
+
+
+def _plain_realtime(rt: RealtimeConfig) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in vars(rt).items()}
+
 
 
 # -- raw Zenoh ping-pong --------------------------------------------------------------------------------------
@@ -397,6 +419,13 @@ def _ms(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
+def _label(rt: dict) -> str:
+    """A real-time run's row prefix: its rate and scheduling."""
+    s = rt.get("scheduling_settings") or {}
+    on = f"SCHED_FIFO {s.get('priority')}" if rt.get("scheduling") == "on" else "time-shared"
+    return f"{rt['rate_hz']:g} Hz, {on}: "
+
+
 def print_report(res: dict) -> None:
     ls = res.get("lockstep")
     if ls:
@@ -436,7 +465,7 @@ def print_report(res: dict) -> None:
         print("b) realtime latency beyond the configured delay, and raw Zenoh ping-pong (same script run)")
         rows = [("path", "n", "median", "p99", "max", "unit")]
         for rt in rts:
-            hz = f"{rt['rate_hz']:g} Hz: "
+            hz = _label(rt)
             for key, label in (("proxy_path_ms", "plant -> proxy -> evaluator (cloud frame) - delay"),
                                ("twin_path_ms", "plant -> twin publishes a y' using k - delay"),
                                ("plant_send_lateness_ms", "(plant's own send lateness vs t0 + k Ts)")):
@@ -451,24 +480,24 @@ def print_report(res: dict) -> None:
                 rows.append((label, str(s["n"]), f"{s['median']:.1f}", f"{s['p99']:.1f}", f"{s['max']:.1f}", "us"))
         print(table(rows))
         for rt in rts:
-            print(f"realtime run at {rt['rate_hz']:g} Hz: {rt['duration_s']:g} s, arch {rt['arch']}, "
+            print(f"realtime run at {_label(rt)}{rt['duration_s']:g} s, arch {rt['arch']}, "
                   f"delay {rt['delay_s'] * 1e3:g} ms, "
                   f"{rt['delivered']} packets delivered, {rt['lost']} lost, wall {rt['wall_s']:.1f} s; twin path "
                   f"includes the twin's tick phase (ticks at t0 + (k + 1/2) Ts, ~{rt['twin_tick_phase_ms']:g} ms "
                   f"by design); {rt['packets_late_for_their_tick']} packets missed their intended twin tick")
     for rt in rts:
         for name, v in (rt.get("lateness") or {}).items():
-            print(f"{rt['rate_hz']:g} Hz: {name} late ticks {v['late_ticks']} of {v['ticks']} "
+            print(f"{_label(rt)}{name} late ticks {v['late_ticks']} of {v['ticks']} "
                   f"({v['late_fraction']:.3%}; late = more than {v['tolerance_ms']:g} ms after due), lateness median "
                   f"{_ms(v['median_ms'])} p99 {_ms(v['p99_ms'])} max {_ms(v['max_ms'])} ms")
     for rt in rts:
         if rt.get("cpu_s"):
-            print(f"{rt['rate_hz']:g} Hz: CPU seconds per process over the whole run ({rt['duration_s']:g} s of "
+            print(f"{_label(rt)}CPU seconds per process over the whole run ({rt['duration_s']:g} s of "
                   f"samples, wall {rt['wall_s']:.1f} s): " + ", ".join(f"{name} {v:.2f}" for name, v in
                                                                      sorted(rt["cpu_s"].items())))
     for rt in rts:
         if rt.get("stages_ms"):
-            print(f"\nstages at {rt['rate_hz']:g} Hz (--trace), ms")
+            print(f"\nstages at {_label(rt)}(--trace), ms")
             rows = [("stage", "n", "median", "p99", "max")]
             rows += [(name, str(s["n"]), _ms(s["median"]), _ms(s["p99"]), _ms(s["max"]))
                      for name, s in rt["stages_ms"].items()]
@@ -481,17 +510,23 @@ def print_report(res: dict) -> None:
 def headline(res: dict) -> dict:
     """The figures issue 10 asks for, side by side: proxy-added latency (ms) at 100 Hz and 1 kHz, the raw Zenoh
     one way (ms) measured in the same run, and each process's late-tick fraction at 1 kHz."""
-    rt = {round(r["rate_hz"]): r for r in res.get("realtime") or []}
+    runs = res.get("realtime") or []
+    # the headline: with the real-time scheduling on where it was measured (as an operator runs it), else off
+    rt = {round(r["rate_hz"]): r for r in sorted(runs, key=lambda r: r.get("scheduling") == "on")}
+    off = {round(r["rate_hz"]): r for r in runs if r.get("scheduling") == "off"}
     pp = res.get("ping_pong_before")
 
-    def lat(rate: int) -> dict | None:
-        s = rt.get(rate, {}).get("proxy_path_ms")
+    def lat(runs: dict, rate: int) -> dict | None:
+        s = runs.get(rate, {}).get("proxy_path_ms")
         return None if not s or s["median"] is None else {"median": s["median"], "p99": s["p99"]}
 
-    return {"proxy_added_latency_ms": lat(100), "proxy_added_latency_ms_1khz": lat(1000),
+    return {"proxy_added_latency_ms": lat(rt, 100), "proxy_added_latency_ms_1khz": lat(rt, 1000),
+            "proxy_added_latency_ms_unscheduled": lat(off, 100),
             "raw_zenoh_one_way_ms": None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                          "p99": pp["one_way_us"]["p99"] / 1e3},
-            "late_tick_fraction_1khz": rt.get(1000, {}).get("late_tick_fraction")}
+            "late_tick_fraction_1khz": rt.get(1000, {}).get("late_tick_fraction"),
+            "late_tick_fraction_1khz_unscheduled": off.get(1000, {}).get("late_tick_fraction"),
+            "scheduling": {f"{rate}hz": r.get("scheduling") for rate, r in sorted(rt.items())}}
 
 
 def _flow(text: str) -> tuple[int, int]:
@@ -519,6 +554,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pings", type=int, default=3000, help="ping-pong round trips measured (default 3000)")
     p.add_argument("--skip", action="append", default=[], choices=["lockstep", "realtime", "ping"],
                    help="leave a part out (repeatable)")
+    p.add_argument("--schedule", choices=["both", "off", "on", "config"], default="both",
+                   help="realtime: each rate time-shared (off: the [realtime] defaults) and with the real-time "
+                        f"scheduling of {SCHEDULED_CONFIG}'s [realtime] (on: SCHED_FIFO...), side by side (both, the "
+                        "default), one of them, or as the rate's configuration says (config)")
     p.add_argument("--trace", action="store_true", help="realtime: the services stamp each stage of a packet "
                                                         "($TWINSYNC_TRACE); print where the latency goes")
     p.add_argument("--compare", action="append", default=[], metavar="B:W", type=_flow,
@@ -548,7 +587,9 @@ def main(argv: list[str] | None = None) -> int:
             if "lockstep" not in args.skip:
                 res["lockstep"] = lockstep_bench(tmp, model, model_path, args)
             if "realtime" not in args.skip:
-                res["realtime"] = [realtime_bench(tmp, args, float(r)) for r in args.rates.split(",")]
+                modes = {"both": ("off", "on"), "off": ("off",), "on": ("on",), "config": (None,)}[args.schedule]
+                res["realtime"] = [realtime_bench(tmp, args, float(r), m) for r in args.rates.split(",")
+                                   for m in modes]
             if "ping" not in args.skip:
                 progress("ping-pong again, after the runs ...")
                 res["ping_pong_after"] = ping_pong(args.pings, warmup=300)

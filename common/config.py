@@ -382,6 +382,44 @@ class LockstepConfig:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """``[realtime]``: how the services are scheduled on the real-time clock (never in lockstep), as an operator of a
+    real plant runs them (:mod:`twinsync.scheduling` applies it at each service's start; not permitted: exit 2).
+
+    ``priority`` is the SCHED_FIFO priority (1..99) of the control path -- plant, proxy and twin, every thread --
+    0 leaves them time-shared (the default). ``evaluator_priority`` is the evaluator's (below ``priority``: it is not
+    on the control path; 0: time-shared) and ``evaluator_nice`` its nice value when time-shared (0..19). ``cpus`` and
+    ``evaluator_cpus`` pin the control path and the evaluator to CPUs (affinity; empty: any). ``lock_memory`` locks
+    each service's pages in RAM (mlockall: no page fault on the hot path). ``timer_slack_ns`` is every real-time
+    service's timer slack (how late the kernel may end a timed sleep to group wake-ups; Linux's default is 50 µs,
+    a SCHED_FIFO thread has none; 0: the kernel's default).
+    """
+
+    priority: int = 0  # SCHED_FIFO 1..99 of plant, proxy, twin; 0: off (time-shared, SCHED_OTHER)
+    evaluator_priority: int = 0  # SCHED_FIFO of the evaluator, below priority; 0: time-shared
+    evaluator_nice: int = 0  # the evaluator's nice value when time-shared, 0..19
+    cpus: tuple[int, ...] = ()  # CPUs of plant, proxy, twin (empty: any)
+    evaluator_cpus: tuple[int, ...] = ()  # CPUs of the evaluator (empty: any)
+    lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE) in each real-time service
+    timer_slack_ns: int = 1000  # ns, each real-time service's timer slack (0: the kernel's default, 50 µs)
+
+    def __post_init__(self) -> None:
+        _need(0 <= self.priority <= 99, "priority", f"must be from 1 to 99, or 0 for off (got {self.priority})")
+        _need(0 <= self.evaluator_priority <= 99, "evaluator_priority",
+              f"must be from 1 to 99, or 0 for time-shared (got {self.evaluator_priority})")
+        _need(self.evaluator_priority == 0 or self.evaluator_priority < self.priority, "evaluator_priority",
+              f"must be below priority ({self.priority}): the evaluator is not on the control path "
+              f"(got {self.evaluator_priority})")
+        _need(0 <= self.evaluator_nice <= 19, "evaluator_nice", f"must be from 0 to 19 (got {self.evaluator_nice})")
+        for key in ("cpus", "evaluator_cpus"):
+            cpus = getattr(self, key)
+            _need(all(c >= 0 for c in cpus) and len(set(cpus)) == len(cpus), key,
+                  f"must be distinct CPU numbers >= 0 (got {list(cpus)})")
+        _need(0 <= self.timer_slack_ns <= 10**9, "timer_slack_ns",
+              f"must be from 0 to 1000000000 ns (got {self.timer_slack_ns})")
+
+
+@dataclass(frozen=True)
 class IdentifyConfig:
     """``[identify]``: the closed-loop identification experiment (setpoint steps + a PRBS dither)."""
 
@@ -422,6 +460,7 @@ class RunConfig:
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     lockstep: LockstepConfig = field(default_factory=LockstepConfig)
     faults: tuple[FaultConfig, ...] = ()
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)  # scheduling on the real-time clock
 
     def __post_init__(self) -> None:
         from twinsync.wire import check_id

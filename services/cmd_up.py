@@ -109,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
         return cmd_fleet.run(args, cfg, args.log)
     try:
         cfg = config_from_args(args)
+        from twinsync.scheduling import check as check_scheduling
+
+        if (why := check_scheduling(cfg)) is not None:  # real time: [realtime] permitted here, before launching
+            raise ValueError(why)
         log = writable_file(args.log or default_log(cfg), "log")
         from twinsync.segments import segments_of
 

@@ -186,9 +186,24 @@ class Shell:
             raise BadInput(str(exc)) from None
         if (lease_ms := getattr(self.args, "lease_ms", None)) is not None:  # how soon peers notice this one silent
             config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-        self.session = zenoh.open(config)
-        if self.cfg.clock == "realtime":
+        plan = self._schedule() if self.cfg.clock == "realtime" else None  # before the session: its threads inherit
+        self.session = zenoh.open(config)  # the policy, the CPUs and the timer slack
+        if plan is not None:
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+
+    def _schedule(self):
+        """Real time: apply this service's ``[realtime]`` scheduling (:mod:`twinsync.scheduling`), or BadInput (exit
+        2); the plan applied."""
+        from twinsync.scheduling import SchedulingError, apply, plan_for
+
+        plan = plan_for(self.name, self.cfg.realtime)
+        try:
+            apply(plan)
+        except SchedulingError as exc:
+            raise BadInput(str(exc)) from None
+        if plan.privileged or plan.cpus or plan.nice:
+            print(f"{self.name}: scheduling: {plan.describe()}", flush=True)
+        return plan
 
     # -- plumbing -------------------------------------------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096, into: queue.Queue | None = None) -> queue.Queue:
@@ -206,7 +221,10 @@ class Shell:
                 except queue.Full:
                     continue
 
-        self._subs.append(self.session.declare_subscriber(key, on_sample))
+        # real time: the callback runs on the Zenoh thread that received the sample (no hop to a Python thread of
+        # zenoh's first: the arrival stamp is the receipt's); it only queues, so it never holds that thread long
+        handler = zenoh.handlers.Callback(on_sample, indirect=self.cfg.clock != "realtime")
+        self._subs.append(self.session.declare_subscriber(key, handler))
         return q
 
     def serve(self, key: str, handler: Callable[[bytes], tuple[bool, bytes]]) -> None:
