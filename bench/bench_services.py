@@ -280,6 +280,13 @@ def stage_summary(folder: Path, delay_s: float) -> dict:
             add("7 cloud hop: proxy put -> evaluator callback", r["put"], e["cb"])
             add("8 evaluator queue hop: callback -> main thread", e["cb"], e["pickup"])
             add("= plant put -> evaluator callback - delay", r["sent"], e["cb"], delay_ns)
+    rx: dict[int, int] = {}
+    for r in tr.get("twin-rx", []):
+        rx.setdefault(r["k"], r["cb"])
+    for r in tr.get("proxy", []):
+        if (cb := rx.pop(r["k"], None)) is not None:  # the first copy's
+            add("7' cloud hop: proxy put -> twin callback", r["put"], cb)
+            add("=' plant put -> twin callback - delay", r["sent"], cb, delay_ns)
     for r in tr.get("twin", []):
         add("twin tick wake-up: wake - due", r["due"], r["wake"])
         add("twin tick: wake -> output put", r["wake"], r["done"])

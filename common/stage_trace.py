@@ -14,7 +14,9 @@ Stages (field names; every time is ``time.time_ns()`` of the process that stamps
   handed to Zenoh) and ``put_done`` (the put returned);
 - evaluator, one row per cloud frame: ``k``, ``cb`` (its subscriber callback: the arrival it logs) and
   ``pickup`` (its main thread took the item);
-- twin, one row per tick: ``k``, ``due``, ``wake`` (the tick loop's wake-up) and ``done`` (its output put).
+- twin, one row per tick: ``k``, ``due``, ``wake`` (the tick loop's wake-up) and ``done`` (its output put);
+- twin-rx, one row per cloud packet the twin takes in: ``k`` and ``cb`` (its subscriber callback): the receipt on
+  the control path (the evaluator's is busy logging what the plant sent at the same moment).
 """
 
 from __future__ import annotations

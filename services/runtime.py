@@ -429,10 +429,11 @@ class Shell:
         _, gen1, gen2 = gc.get_threshold()
         gc.set_threshold(GC_GEN0_REALTIME, gen1, gen2)
 
-    def stage_trace(self, fields: tuple[str, ...]) -> StageTrace | None:
+    def stage_trace(self, fields: tuple[str, ...], name: str | None = None) -> StageTrace | None:
         """A bench-only trace of this service's real-time stages (:mod:`twinsync.stage_trace`; None unless
-        ``$TWINSYNC_TRACE`` is set), written when the shell closes."""
-        trace = stage_trace(self.name, fields)
+        ``$TWINSYNC_TRACE`` is set), written when the shell closes; ``name``: a second trace's (default the
+        service's)."""
+        trace = stage_trace(name or self.name, fields)
         if trace is not None:
             self._traces.append(trace)
         return trace

@@ -76,6 +76,7 @@ def body(sh: Shell) -> int:
     late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
 
     trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
+    rx = sh.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
 
     def publish(t: TwinTick, into: list[bytes] | None = None) -> None:
         """Publish tick t's output (``into``: append its bytes, for a batch)."""
@@ -157,6 +158,9 @@ def body(sh: Shell) -> int:
             due = node.due()
             for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                    if rx is not None:
+                        for p in frame.packets:
+                            rx.add(p.k, item[2])
                     node.receive(frame.packets)
                     for why in node.drain_refusals():
                         sh.count_bad(item[0], why)
