@@ -313,8 +313,6 @@ def realtime_bench(tmp: Path, args, rate_hz: float, scheduling: str | None = Non
     if scheduling is not None:
         base = replace(base, realtime=scheduling_of(scheduling))
     sched = "off" if base.realtime == RealtimeConfig() else "on"
-    if sched == "on" and (why := check_scheduling(replace(base, clock="realtime"))) is not None:
-        raise SystemExit(f"bench_services: {why}")
     model, _, _ = cached_model(base.with_overrides({"plant.Ts": Ts}))
     model_path = tmp / f"model-{rate_hz:g}hz.json"
     model.save(model_path)
@@ -595,6 +593,13 @@ def main(argv: list[str] | None = None) -> int:
                 res["lockstep"] = lockstep_bench(tmp, model, model_path, args)
             if "realtime" not in args.skip:
                 modes = {"both": ("off", "on"), "off": ("off",), "on": ("on",), "config": (None,)}[args.schedule]
+                on = RunConfig(clock="realtime", realtime=scheduling_of("on"))
+                if "on" in modes and (why := check_scheduling(on)) is not None:  # not root, no CAP_SYS_NICE...
+                    if args.schedule == "on":
+                        raise SystemExit(f"bench_services: {why}")
+                    progress(f"the scheduled runs are left out: {why}")
+                    res["scheduling_left_out"] = why
+                    modes = tuple(m for m in modes if m != "on")
                 res["realtime"] = [realtime_bench(tmp, args, float(r), m) for r in args.rates.split(",")
                                    for m in modes]
             if "ping" not in args.skip:

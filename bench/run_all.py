@@ -90,6 +90,8 @@ def headline(runs: dict) -> dict:
         "proxy_added_latency_ms": lat(100, "proxy_path_ms"),
         "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms") or _fidelity_latency(runs),
         "late_tick_fraction_1khz": dig(s, "late_tick_fraction_1khz"),
+        "late_tick_fraction_1khz_unscheduled": dig(s, "late_tick_fraction_1khz_unscheduled"),
+        "proxy_added_latency_ms_unscheduled": dig(s, "proxy_added_latency_ms_unscheduled"),
         "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                       "p99": pp["one_way_us"]["p99"] / 1e3}),
         "replay_msgs_per_s": max(republish_rates) if republish_rates else None,
@@ -227,7 +229,10 @@ def main(argv: list[str] | None = None) -> int:
         "lockstep_whole_run_x_inprocess": "whole run over Zenoh (start-up included) / in process (target <= 3)",
         "proxy_added_latency_ms": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "proxy_added_latency_ms_1khz": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
-        "late_tick_fraction_1khz": "bar < 0.001 each (bench/realtime-1khz.toml, its model identified at 1 kHz)",
+        "late_tick_fraction_1khz": "bar < 0.001 each (bench/realtime-1khz.toml, its model identified at 1 kHz, "
+                                   "its [realtime]: SCHED_FIFO; time-shared: "
+                                   + _fmt(head["late_tick_fraction_1khz_unscheduled"]) + ")",
+        "proxy_added_latency_ms_unscheduled": "the same path time-shared (the [realtime] defaults)",
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
         "replay_into_twin_msgs_per_s": "end to end into the twin and evaluator (they set the pace)",
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
