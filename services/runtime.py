@@ -379,7 +379,8 @@ class Shell:
         except ConfigError as exc:
             self.count_bad(key, Refusal("bad-start", f"start message with a bad configuration ({exc})"))
             return False
-        diffs = self.cfg.differences(other)
+        # (the scheduling is each host's own: [realtime] may differ, it changes no number)
+        diffs = [d for d in self.cfg.differences(other) if not d.startswith("realtime.")]
         if diffs:
             more = f" (and {len(diffs) - 1} more)" if len(diffs) > 1 else ""
             raise BadInput(f"my configuration differs from the run's: {diffs[0]}{more}; refusing to take part")
