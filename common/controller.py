@@ -45,21 +45,27 @@ class PID:
         self.d_state = 0.0
         self.y_prev: float | None = None
         self.saturated = False
+        # per-sample constants, hoisted (the same values step() would compute each time)
+        self._a = config.tf / (config.tf + Ts)
+        self._b = 1.0 - self._a
+        self._kp, self._ki, self._kd = config.kp, config.ki, config.kd
 
     def step(self, setpoint: float, y: float) -> float:
-        c, Ts = self.c, self.Ts
+        Ts = self.Ts
         e = setpoint - y
-        if self.y_prev is None:
-            self.y_prev = y
-        a = c.tf / (c.tf + Ts)
-        self.d_state = a * self.d_state - (1.0 - a) * (y - self.y_prev) / Ts  # filtered -dy/dt, backward Euler
+        y_prev = self.y_prev
+        if y_prev is None:
+            y_prev = y
+        d_state = self._a * self.d_state - self._b * (y - y_prev) / Ts  # filtered -dy/dt, backward Euler
+        self.d_state = d_state
         self.y_prev = y
-        v = c.kp * e + c.ki * self.integral + c.kd * self.d_state
+        v = self._kp * e + self._ki * self.integral + self._kd * d_state
         u = self.sign * v
-        u_sat = min(max(u, -self.u_max), self.u_max)
-        self.saturated = u_sat != u
+        lim = self.u_max
+        u_sat = min(max(u, -lim), lim)
+        self.saturated = saturated = u_sat != u
         # conditional integration: only integrate when not saturated or when it unwinds
-        if not self.saturated or (e * v < 0):
+        if not saturated or (e * v < 0):
             self.integral += e * Ts
         return u_sat
 

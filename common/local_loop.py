@@ -9,18 +9,26 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
-from twinsync.config import ControllerConfig, FaultConfig, NoiseConfig, PlantConfig, RunConfig, ScenarioConfig
+from twinsync.config import (
+    ControllerConfig,
+    FaultConfig,
+    NoiseConfig,
+    PlantConfig,
+    RunConfig,
+    ScenarioConfig,
+    setpoint_at,
+)
 from twinsync.controller import make_controller
-from twinsync.plant import BallBeamPlant
+from twinsync.plant import NOISE_BLOCK, BallBeamPlant
 from twinsync.seeds import rng_for
 
 
-@dataclass(frozen=True)
-class PlantSample:
-    """What the plant knows at sample k (SI units)."""
+class PlantSample(NamedTuple):
+    """What the plant knows at sample k (SI units). A named tuple: made once per sample, it must be cheap."""
 
     k: int
     t: float  # s since run start
@@ -34,7 +42,10 @@ class PlantSample:
 
 
 class LocalLoop:
-    """Plant + local controller for one plant instance; ``step()`` yields the next :class:`PlantSample`."""
+    """Plant + local controller for one plant instance; ``step()`` yields the next :class:`PlantSample`.
+
+    ``noise_block`` > 1: the plant draws its noise in blocks (the same numbers; its generator is then reached through
+    ``plant.rng``: :class:`~twinsync.plant.NormalStream`), as :meth:`of_run`, which owns its generators, does."""
 
     def __init__(
         self,
@@ -45,9 +56,10 @@ class LocalLoop:
         rng: np.random.Generator,
         dither_rng: np.random.Generator | None = None,
         faults: tuple[FaultConfig, ...] = (),
+        noise_block: int = 1,
     ):
         self.scenario = scenario
-        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0, faults=faults)
+        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0, faults=faults, noise_block=noise_block)
         self.pid = make_controller(controller, plant)
         self.Ts = plant.Ts
         self.dither_rng = dither_rng
@@ -55,28 +67,23 @@ class LocalLoop:
         self._dither = 0.0
         if scenario.dither > 0 and dither_rng is None:
             raise ValueError("a scenario with dither needs a dither generator")
+        self._steps, self._ramps = scenario.steps, scenario.ramps  # scenario.setpoint(t), one call fewer
+        self._lim = plant.theta_max
+        self._lo, self._hi = -plant.R, plant.L + plant.R  # the plant's on_beam bounds
 
     def step(self) -> PlantSample:
         p = self.plant
         k = p.k
         t = k * self.Ts
-        sp = self.scenario.setpoint(t)
-        y = p.measure()
+        sp = setpoint_at(self._steps, self._ramps, t)
+        y = p._y  # p.measure()
         u = self.pid.step(sp, y)
         if self.scenario.dither > 0 and k % self._hold == 0:
             self._dither = self.scenario.dither * (1.0 if self.dither_rng.random() < 0.5 else -1.0)
-        u_applied = p.saturate(u + self._dither)
-        sample = PlantSample(
-            k=k,
-            t=t,
-            u=u_applied,
-            y=y,
-            r=p.position,
-            rdot=p.velocity,
-            setpoint=sp,
-            off_beam=not p.on_beam,
-            saturated=abs(u_applied) >= p.config.theta_max,
-        )
+        lim = self._lim
+        u_applied = float(min(max(u + self._dither, -lim), lim))  # p.saturate
+        r, rdot, _ = p.x
+        sample = PlantSample(k, t, u_applied, y, r, rdot, sp, not self._lo <= r <= self._hi, abs(u_applied) >= lim)
         p.step(u_applied)
         return sample
 
@@ -86,7 +93,8 @@ class LocalLoop:
         experiment (on the healthy plant), with the run seed's generators ``{streams}plant`` and
         ``{streams}dither``."""
         return cls(scenario or cfg.scenario, cfg.plant, cfg.noise, cfg.controller, rng_for(cfg.seed, f"{streams}plant"),
-                   rng_for(cfg.seed, f"{streams}dither"), faults=cfg.faults if scenario is None else ())
+                   rng_for(cfg.seed, f"{streams}dither"), faults=cfg.faults if scenario is None else (),
+                   noise_block=NOISE_BLOCK)
 
 
 @dataclass
@@ -109,13 +117,13 @@ class PlantTrace:
 
     @classmethod
     def from_samples(cls, samples: list[PlantSample], beam: dict) -> PlantTrace:
-        def col(name: str, dtype=float) -> np.ndarray:
-            return np.array([getattr(s, name) for s in samples], dtype=dtype)
+        _, t, u, y, r, rdot, sp, off, sat = zip(*samples, strict=True) if samples else ((),) * 9
 
-        return cls(
-            t=col("t"), u=col("u"), y=col("y"), r=col("r"), rdot=col("rdot"),
-            setpoint=col("setpoint"), saturated=col("saturated", bool), off_beam=col("off_beam", bool), beam=beam,
-        )
+        def col(values: tuple, dtype=float) -> np.ndarray:
+            return np.array(values, dtype=dtype)
+
+        return cls(t=col(t), u=col(u), y=col(y), r=col(r), rdot=col(rdot), setpoint=col(sp), saturated=col(sat, bool),
+                   off_beam=col(off, bool), beam=beam)
 
 
 def beam_report(t: np.ndarray, off_beam: np.ndarray) -> dict:
@@ -127,10 +135,15 @@ def beam_report(t: np.ndarray, off_beam: np.ndarray) -> dict:
 def simulate(loop: LocalLoop, n: int, progress: Callable[[int, int], None] | None = None,
              every: int = 2000) -> PlantTrace:
     """Run ``n`` samples of a local loop; ``progress(done, n)`` every ``every`` samples if given."""
-    samples = []
-    for i in range(n):
-        samples.append(loop.step())
-        if progress is not None and (i + 1) % every == 0:
-            progress(i + 1, n)
-    t = np.array([s.t for s in samples])
-    return PlantTrace.from_samples(samples, beam_report(t, np.array([s.off_beam for s in samples], bool)))
+    step = loop.step
+    if progress is None:
+        samples = [step() for _ in range(n)]
+    else:
+        samples = []
+        for i in range(n):
+            samples.append(step())
+            if (i + 1) % every == 0:
+                progress(i + 1, n)
+    trace = PlantTrace.from_samples(samples, {})
+    trace.beam = beam_report(trace.t, trace.off_beam)
+    return trace

@@ -342,3 +342,16 @@ def test_the_plant_alone_is_the_frozen_one_for_any_command(servo_tau, noise, g):
             a, b = old.step(u), new.step(u)
             assert struct.pack("<4d", a, *old.x) == struct.pack("<4d", b, *new.x), (u, r0)
     assert overflowed == (g > 1e300)
+
+
+@pytest.mark.parametrize("block", [1, 2, 7, 512])
+def test_normals_in_blocks_are_the_single_draws_and_leave_the_generator_where_they_would(block):
+    from twinsync.plant import NormalStream
+
+    one, many = np.random.default_rng(5), NormalStream(np.random.default_rng(5), block)
+    for n in (0, 1, 6, 7, 20, 1):  # a block's end, the middle of one, none drawn since the last look
+        want = [float(one.standard_normal()) for _ in range(n)]
+        got = [many.next() for _ in range(n)]
+        assert struct.pack(f"<{n}d", *got) == struct.pack(f"<{n}d", *want)
+        assert many.rng.bit_generator.state == one.bit_generator.state
+        assert many.rng.random() == one.random()  # the generator itself goes on from there
