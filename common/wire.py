@@ -469,6 +469,24 @@ def encode_batch(plant: str, stream: str, payloads: Iterable[bytes]) -> bytes:
     return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(msgspec.Raw(p) for p in payloads)))
 
 
+def encode_messages_batch(plant: str, stream: str, msgs: list) -> bytes:
+    """``encode_batch(plant, stream, [encode(m) for m in msgs])``, byte for byte, for messages of one type: checked
+    by one strict decode of them all as an array (what is written is what it returned, as :func:`encode` does); if
+    any fails, each is encoded alone (and :func:`encode`'s error raised). Cheaper per message than encode."""
+    cls = type(msgs[0]) if msgs else None
+    dec = _LIST_DECODERS.get(cls)
+    back = None
+    if dec is not None and all(type(m) is cls for m in msgs):
+        try:
+            back = dec.decode(_ENCODER.encode(msgs))
+        except (msgspec.ValidationError, TypeError, OverflowError, UnicodeEncodeError):
+            back = None
+    if back is None or back != msgs:
+        return encode_batch(plant, stream, [encode(m) for m in msgs])
+    # items as structs, not Raw: msgspec writes each as _ENCODER would alone (the bytes encode() returns)
+    return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(back)))
+
+
 def decode_batch(payload: bytes | bytearray | memoryview) -> Batch:
     """A :class:`Batch` envelope (its items still raw: decode each with :func:`decode`); WireError (one line)."""
     return _decode_envelope(_BATCH_DECODER, payload, "batch")
@@ -539,6 +557,8 @@ _UNION = typing.Union[MESSAGE_TYPES]  # noqa: UP007 (the union of a tuple of typ
 _ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 _DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(c) for c in MESSAGE_TYPES}
 _ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
+_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {  # encode_messages_batch: an array of one message type
+    c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES if c is not Control}
 _JSON = msgspec.json.Decoder()  # any JSON value, as builtins
 _BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
 _EMPTY = msgspec.Raw(b"{}")

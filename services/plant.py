@@ -31,7 +31,7 @@ from twinsync.services.runtime import (
     get_nowait,
     run_service,
 )
-from twinsync.wire import Control, TruthSample, UplinkSample, WireError, decode_credit, encode, encode_batch
+from twinsync.wire import Control, TruthSample, UplinkSample, WireError, decode_credit, encode, encode_messages_batch
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
@@ -96,6 +96,7 @@ def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
     credit covers it (:class:`~twinsync.nodes.credit.CreditGate`; not while the evaluator is gone)."""
     plant, B = sh.keys.plant, sh.cfg.lockstep.batch
     gate = CreditGate(sh.cfg.lockstep.window)
+    time_ns = time.time_ns
     up_pub, truth_pub = sh.publisher(sh.keys.batch("uplink")), sh.publisher(sh.keys.batch("truth"))
 
     def take(item) -> None:
@@ -121,10 +122,10 @@ def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
         ups, truths = [], []
         for _ in range(b):
             s = loop.step()
-            ups.append(encode(UplinkSample(plant, s.k, s.t, s.u, s.y, time.time_ns())))
-            truths.append(encode(TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam)))
-        up_pub.put(encode_batch(plant, "uplink", ups))
-        truth_pub.put(encode_batch(plant, "truth", truths))
+            ups.append(UplinkSample(plant, s.k, s.t, s.u, s.y, time_ns()))
+            truths.append(TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
+        up_pub.put(encode_messages_batch(plant, "uplink", ups))
+        truth_pub.put(encode_messages_batch(plant, "truth", truths))
         k += b
     if gate.stalls:
         print(f"plant: {gate.stalls} batches sent without credit (no grant for {gate.stall_s:g} s)", flush=True)

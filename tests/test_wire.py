@@ -600,3 +600,25 @@ def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
     for msg in (wire.ErrorSample(plant, k, t, a, b, c), wire.ErrorSample(plant, k, 1, a, b, 2),
                 wire.AlarmEvent(plant, "kalman", k, t, True, None, abs(a))):
         assert wire.logged_json(msg) == json_bytes(wire.to_obj(msg))
+
+
+@given(st.lists(st.tuples(kk, finite, finite, finite, finite | st.integers(-5, 5), st.booleans()), max_size=12))
+def test_a_batch_of_messages_is_the_batch_of_their_encodings(rows: list) -> None:
+    """encode_messages_batch (one strict decode of the array) writes the bytes of encode_batch over encode() of each,
+    an int in a float field written as encode writes it (1.0) and numpy floats as Python's."""
+    import numpy as np
+
+    ups = [UplinkSample("p1", k, t, np.float64(u), y, 7) for k, t, u, y, _, _ in rows]
+    truths = [wire.TruthSample("p1", k, t, y, u, u, y, sp, off) for k, t, u, y, sp, off in rows]
+    for stream, msgs in (("uplink", ups), ("truth", truths)):
+        assert wire.encode_messages_batch("p1", stream, msgs) == wire.encode_batch("p1", stream,
+                                                                                   [encode(m) for m in msgs])
+
+
+def test_a_batch_of_messages_refuses_what_encode_refuses():
+    good = UplinkSample("p1", 0, 0.0, 0.1, 0.2, 7)
+    with pytest.raises(ValueError) as alone:
+        encode(UplinkSample("p1", 1, 0.01, math.nan, 0.2, 7))
+    with pytest.raises(ValueError) as batched:
+        wire.encode_messages_batch("p1", "uplink", [good, UplinkSample("p1", 1, 0.01, math.nan, 0.2, 7)])
+    assert str(batched.value) == str(alone.value)
