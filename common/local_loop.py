@@ -41,6 +41,9 @@ class PlantSample(NamedTuple):
     saturated: bool  # the applied command is at the gear-angle limit
 
 
+_new_tuple = tuple.__new__
+
+
 class LocalLoop:
     """Plant + local controller for one plant instance; ``step()`` yields the next :class:`PlantSample`.
 
@@ -83,7 +86,8 @@ class LocalLoop:
         lim = self._lim
         u_applied = float(min(max(u + self._dither, -lim), lim))  # p.saturate
         r, rdot, _ = p.x
-        sample = PlantSample(k, t, u_applied, y, r, rdot, sp, not self._lo <= r <= self._hi, abs(u_applied) >= lim)
+        sample = _new_tuple(PlantSample, (k, t, u_applied, y, r, rdot, sp, not self._lo <= r <= self._hi,
+                                          abs(u_applied) >= lim))  # PlantSample(...) without its Python __new__
         p.step(u_applied)
         return sample
 

@@ -183,17 +183,23 @@ class BallBeamPlant:
         u = float(min(max(u, -lim), lim))
         if faults.active:
             u = faults.actuator(u, self.x[2])
-        if self._tau > 0:
-            r, v, th = self._lagged(u)
-        else:
-            r, v, th = self._ideal(u)
+        r, v, th = self._lagged(u) if self._tau > 0 else self._ideal(u)
+        normal = self._normals.next
         if self._sd_process is not None:
-            v = v + (0.0 + self._sd_process * self._normals.next())
+            v = v + (0.0 + self._sd_process * normal())
         self.x = (r, v, th)
-        self.k += 1
-        self._y = self._draw_measurement()
-        self._check_beam()
-        return self._y
+        self.k = k = self.k + 1
+        sd = self._sd_measure  # _draw_measurement and _check_beam, inlined
+        y = r + (0.0 + sd * normal() if sd is not None else 0.0)
+        if faults.active:
+            y = faults.measurement(y)
+        self._y = y
+        if not self._lo <= r <= self._hi:
+            beam = self.beam
+            beam.samples_off += 1
+            if beam.first_time_s is None:
+                beam.first_time_s = k * self.config.Ts
+        return y
 
     def _ideal(self, u: float) -> State:
         """One sample under the ideal servo: :func:`rk4_step` ``substeps`` times, then the gear at ``u``.
@@ -217,8 +223,8 @@ class BallBeamPlant:
         hb = self._hh * c
         dv = h6 * (c + 2.0 * c + 2.0 * c + c)
         for _ in range(self._n):
-            v2 = v + hb  # = v3 (b2 = b1)
-            r = r + h6 * (v + 2.0 * v2 + 2.0 * v2 + (v + hc))
+            w = 2.0 * (v + hb)  # 2 a2 = 2 a3 (b2 = b1)
+            r = r + h6 * (v + w + w + (v + hc))
             v = v + dv
         return (r, v, u)
 
