@@ -13,6 +13,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from twinsync.config import NoiseConfig, PlantConfig, RunConfig, Step
 from twinsync.local_loop import LocalLoop, simulate
@@ -355,3 +357,24 @@ def test_normals_in_blocks_are_the_single_draws_and_leave_the_generator_where_th
         assert struct.pack(f"<{n}d", *got) == struct.pack(f"<{n}d", *want)
         assert many.rng.bit_generator.state == one.bit_generator.state
         assert many.rng.random() == one.random()  # the generator itself goes on from there
+
+
+_pos = st.floats(min_value=1e-6, max_value=1e6, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(m=_pos, g=_pos, d_over_l=st.floats(min_value=1e-3, max_value=1.0), servo_tau=st.sampled_from([0.0, 0.01, 0.3]),
+       theta_max=st.floats(min_value=0.01, max_value=3.0), r0=st.floats(min_value=-5.0, max_value=5.0),
+       noisy=st.booleans(), seed=st.integers(0, 2**32 - 1),
+       cmds=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64) | st.sampled_from([0.0, -0.0]),
+                     min_size=1, max_size=25))
+def test_the_plant_is_the_frozen_one_for_any_parameters(m, g, d_over_l, servo_tau, theta_max, r0, noisy, seed, cmds):
+    p = replace(PlantConfig(), m=m, g=g, d=d_over_l, L=1.0, servo_tau=servo_tau, theta_max=theta_max)
+    noise = NoiseConfig() if noisy else NoiseConfig(process_var=0.0, measurement_var=0.0)
+    old = _Plant(p, noise, np.random.default_rng(seed), r0=r0)
+    new = BallBeamPlant(p, noise, np.random.default_rng(seed), r0=r0, noise_block=7)
+    for u in cmds:
+        a, b = old.step(u), new.step(u)
+        assert struct.pack("<4d", a, *old.x) == struct.pack("<4d", b, *new.x), u
+    assert old.rng.bit_generator.state == new.rng.bit_generator.state
+    assert (old.samples_off, old.first_time_s) == (new.beam.samples_off, new.beam.first_time_s)
