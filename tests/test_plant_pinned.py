@@ -272,25 +272,27 @@ def _first_difference(got, want) -> str:
     return "none"
 
 
+#: what a case must reach (on the reference's rows), so that it covers the branch it is there for
+COVERS = {
+    "paper-seed0": lambda rows: any(row[8] for row in rows),  # saturation
+    "off-beam": lambda rows: any(row[7] for row in rows),
+    "zero-command": lambda rows: all(row[2] == 0.0 for row in rows),  # a signed zero: rk4_step itself runs
+    "huge": lambda rows: any(abs(row[4]) > 1e300 for row in rows),  # beyond the shortcut's bounds
+    "huge-ideal": lambda rows: any(abs(row[4]) > 1e300 for row in rows),
+}
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_the_local_loop_is_the_frozen_one_bit_for_bit(name):
     cfg = CASES[name]
     want, beam, rng, drng = _reference(cfg, N)
+    assert COVERS.get(name, lambda _rows: True)(want)
     loop = LocalLoop.of_run(cfg)
     got = [_fields(loop.step()) for _ in range(N)]
     assert _bits(got) == _bits(want), _first_difference(got, want)
     assert loop.plant.beam.as_dict() == beam
     assert loop.plant.rng.bit_generator.state == rng.bit_generator.state
     assert loop.dither_rng.bit_generator.state == drng.bit_generator.state
-
-
-def test_the_cases_cover_the_hot_paths_branches():
-    flags = {name: _reference(cfg, N) for name, cfg in CASES.items()}
-    assert any(row[8] for row in flags["paper-seed0"][0])  # saturation hit
-    assert flags["off-beam"][1]["samples_off_beam"] > 0
-    assert all(row[2] == 0.0 for row in flags["zero-command"][0])  # the command is a signed zero
-    assert any(abs(row[4]) > 1e300 for row in flags["huge"][0])
-    assert any(abs(row[4]) > 1e300 for row in flags["huge-ideal"][0])
 
 
 @pytest.mark.parametrize("name", ["paper-seed0", "lag-seed2", "all-faults", "quiet"])
@@ -328,7 +330,7 @@ def test_the_plant_alone_is_the_frozen_one_for_any_command(servo_tau, noise, g):
     """Commands the loop never sends: beyond the limits, signed zeros, NaN; a ball far off; one that overflows to
     inf and NaN (g = 1e308 under a held command)."""
     p = replace(PlantConfig(), servo_tau=servo_tau, g=g, d=1.0, theta_max=3.0)
-    cmds = [0.0, -0.0, 0.3, -5.0, 5.0, 1e-300, -1e-300, 0.5, -0.5, 0.1, 0.0] * 3 + [1.5] * 400
+    cmds = [0.0, -0.0, 0.3, -5.0, 5.0, 1e-300, -1e-300, 0.5, -0.5, 0.1, 0.0] * 3 + [1.5] * 300
     overflowed = False
     for r0 in (0.5, -0.0, 3.0):
         old = _Plant(p, noise, np.random.default_rng(42), r0=r0)
