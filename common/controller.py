@@ -82,14 +82,16 @@ class FilteredPD:
         self.Ts, self.u_max, self.sign = Ts, u_max, sign
         self.y_f: float | None = None
         self.saturated = False
+        self._a = config.filter_tau / (config.filter_tau + Ts)  # hoisted (the value step() would compute)
+        self._b = 1.0 - self._a
 
     def step(self, setpoint: float, y: float) -> float:
         c, Ts = self.c, self.Ts
-        if self.y_f is None:
-            self.y_f = y
-        a = c.filter_tau / (c.filter_tau + Ts)
-        y_f = a * self.y_f + (1.0 - a) * y
-        v = c.kp * (setpoint - y_f) - c.kd * (y_f - self.y_f) / Ts
+        y_prev = self.y_f
+        if y_prev is None:
+            y_prev = y
+        y_f = self._a * y_prev + self._b * y
+        v = c.kp * (setpoint - y_f) - c.kd * (y_f - y_prev) / Ts
         self.y_f = y_f
         u = self.sign * v
         u_sat = min(max(u, -self.u_max), self.u_max)

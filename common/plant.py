@@ -34,7 +34,7 @@ from twinsync.faults import FaultSchedule
 
 State = tuple[float, float, float]  # (r m, r' m/s, theta rad)
 
-NOISE_BLOCK = 512  # standard normals drawn at once by a plant that owns its generator (LocalLoop.of_run)
+NOISE_BLOCK = 256  # standard normals drawn at once by a plant that owns its generator (LocalLoop.of_run; ~8 kB)
 _BIG = 1e150  # the ideal-servo shortcut holds while |r|, |r'| and |h r''| stay below this (see BallBeamPlant._ideal)
 
 
