@@ -140,8 +140,11 @@ class BallBeamPlant:
         """The parameters the ball obeys now (a fault may change them) and the constants of its equation."""
         cfg = self.config
         self._physics = phys
-        self._m, self._mg, self._den, self._dl = phys.m, phys.m * phys.g, phys.J / phys.R**2 + phys.m, phys.d / phys.L
-        self._tau = phys.servo_tau
+        try:
+            self._den: float | None = phys.J / phys.R**2 + phys.m
+        except ZeroDivisionError:  # R**2 underflows: rk4_step itself raises it, at the first step as before
+            self._den = None
+        self._m, self._mg, self._dl, self._tau = phys.m, phys.m * phys.g, phys.d / phys.L, phys.servo_tau
         h = cfg.dt
         self._h, self._hh, self._h6, self._n = h, 0.5 * h, h / 6.0, cfg.substeps
         # the ideal-servo shortcut's bounds: n^2 h B and m n^2 h B stay far below the largest float
@@ -183,7 +186,10 @@ class BallBeamPlant:
         u = float(min(max(u, -lim), lim))
         if faults.active:
             u = faults.actuator(u, self.x[2])
-        r, v, th = self._lagged(u) if self._tau > 0 else self._ideal(u)
+        if self._den is None:
+            r, v, th = self._reference(u)
+        else:
+            r, v, th = self._lagged(u) if self._tau > 0 else self._ideal(u)
         normal = self._normals.next
         if self._sd_process is not None:
             v = v + (0.0 + self._sd_process * normal())
@@ -215,10 +221,7 @@ class BallBeamPlant:
         h = self._h
         hc = h * c
         if not (self._shortcut and s != 0.0 and -_BIG < hc < _BIG and -_BIG < r < _BIG and -_BIG < v < _BIG):
-            x, dt, phys = self.x, self._h, self._physics
-            for _ in range(self._n):
-                x = rk4_step(x, u, dt, phys)
-            return (x[0], x[1], u)
+            return self._reference(u)
         h6 = self._h6
         hb = self._hh * c
         dv = h6 * (c + 2.0 * c + 2.0 * c + c)
@@ -227,6 +230,13 @@ class BallBeamPlant:
             r = r + h6 * (v + w + w + (v + hc))
             v = v + dv
         return (r, v, u)
+
+    def _reference(self, u: float) -> State:
+        """One sample by :func:`rk4_step` itself (what the fast paths reproduce)."""
+        x, dt, phys = self.x, self._h, self._physics
+        for _ in range(self._n):
+            x = rk4_step(x, u, dt, phys)
+        return x if self._tau > 0 else (x[0], x[1], u)
 
     def _lagged(self, u: float) -> State:
         """One sample under the servo lag: :func:`rk4_step` ``substeps`` times with ball_beam_rhs inlined (its

@@ -380,3 +380,12 @@ def test_the_plant_is_the_frozen_one_for_any_parameters(m, g, d_over_l, servo_ta
         assert struct.pack("<4d", a, *old.x) == struct.pack("<4d", b, *new.x), u
     assert old.rng.bit_generator.state == new.rng.bit_generator.state
     assert (old.samples_off, old.first_time_s) == (new.beam.samples_off, new.beam.first_time_s)
+
+
+def test_a_radius_whose_square_underflows_fails_at_the_first_step_as_before():
+    p = replace(PlantConfig(), R=1e-170)
+    old, new = _Plant(p, NoiseConfig(), np.random.default_rng(0)), BallBeamPlant(p, NoiseConfig(),
+                                                                               np.random.default_rng(0))
+    for plant in (old, new):
+        with pytest.raises(ZeroDivisionError):
+            plant.step(0.1)
