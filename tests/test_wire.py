@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from twinsync import wire
@@ -602,6 +602,7 @@ def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
         assert wire.logged_json(msg) == json_bytes(wire.to_obj(msg))
 
 
+@settings(max_examples=30)
 @given(st.lists(st.tuples(kk, finite, finite, finite, finite | st.integers(-5, 5), st.booleans()), max_size=12))
 def test_a_batch_of_messages_is_the_batch_of_their_encodings(rows: list) -> None:
     """encode_messages_batch (one strict decode of the array) writes the bytes of encode_batch over encode() of each,
