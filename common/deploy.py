@@ -36,9 +36,45 @@ PUTS: dict[str, tuple[str, ...]] = {
 }
 _FOLLOW = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"]
 
+#: a fleet's keys (below ``<namespace>/fleet/``, :data:`twinsync.fleet.FLEET_ID`) each role may put: its batch
+#: streams (``cloud/<b>`` and ``twin/<b>`` a sharded fleet's buckets), start/end and done, its own rejections
+FLEET_PUTS: dict[str, tuple[str, ...]] = {
+    "plant": ("uplink", "truth", "control/start", "control/end", "rejected/plant"),
+    "proxy": ("cloud", "cloud/*", "link", "rejected/proxy"),
+    "twin": ("twin", "twin/*", "rejected/twin"),
+    "evaluator": ("control/done",),
+    "operator": (),
+}
+#: a fleet's liveliness tokens each role may declare: its own ``alive/<role>`` (a sharded twin process's
+#: ``alive/twin-<worker>``) and the twin processes' shard tokens ``twins/<worker>`` (the live set every worker
+#: assigns buckets from: a token of another role would be a worker that never serves)
+FLEET_TOKENS: dict[str, tuple[str, ...]] = {
+    "plant": ("alive/plant",), "proxy": ("alive/proxy",), "evaluator": ("alive/evaluator",),
+    "twin": ("alive/twin", "alive/twin-$*", "twins/*"), "operator": (),
+}
+#: a sharded fleet's state hand-over (``services/fleet_shard.py``): the twin processes alone serve and query
+#: ``shard/<worker>/<bucket>`` (and ``shard/<worker>/serving``)
+FLEET_SHARD = "shard/**"
+LAYOUTS = ("pair", "fleet")  # what a router's access control covers: one plant's run, or a fleet's
 
-def access_control(keys: Keys) -> dict[str, Any]:
-    """The router's ``access_control`` section for one plant's run (module docstring)."""
+
+def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict[str, Any]:
+    return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
+
+
+def _policies(roles, ids_of) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    subjects = [{"id": f"subject-{role}", "cert_common_names": [role]} for role in roles]
+    policies = [{"id": f"policy-{role}", "rules": ids_of(role), "subjects": [f"subject-{role}"]} for role in roles]
+    return subjects, policies
+
+
+def access_control(keys: Keys, layout: str = "pair") -> dict[str, Any]:
+    """The router's ``access_control`` section for one plant's run (module docstring), or (``layout="fleet"``,
+    ``keys`` the fleet's: :func:`fleet_access_control`) a fleet's."""
+    if layout == "fleet":
+        return fleet_access_control(keys)
+    if layout != "pair":
+        raise ValueError(f"unknown layout {layout!r} (one of {', '.join(LAYOUTS)})")
     every = f"{keys.namespace}/**"
     retained = [keys.control("start"), keys.control("end")]
     rules: list[dict[str, Any]] = [
@@ -57,12 +93,10 @@ def access_control(keys: Keys) -> dict[str, Any]:
          "key_exprs": retained},
         {"id": "ask-start", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": retained},
     ]
-    policies = []
-    for role, own in PUTS.items():
+
+    def ids_of(role: str) -> list[str]:
         ids = ["follow", "receive", "ask-start"]
-        if own:
-            rules.append({"id": f"put-{role}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-                          "key_exprs": [f"{keys.prefix}/{k}" for k in own]})
+        if PUTS[role]:
             ids.append(f"put-{role}")
         if role == "proxy":
             ids += ["serve-net", "answer-net"]
@@ -70,8 +104,43 @@ def access_control(keys: Keys) -> dict[str, Any]:
             ids.append("ask-net")
         if role in ("plant", "replay"):
             ids += ["serve-start", "answer-start"]
-        policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"subject-{role}"]})
-    subjects = [{"id": f"subject-{role}", "cert_common_names": [role]} for role in PUTS]
+        return ids
+
+    rules += [_rule(f"put-{role}", ["put"], "ingress", [f"{keys.prefix}/{k}" for k in own])
+              for role, own in PUTS.items() if own]
+    subjects, policies = _policies(PUTS, ids_of)
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def fleet_access_control(keys: Keys) -> dict[str, Any]:
+    """The router's ``access_control`` section for a fleet's run (``keys``: ``<namespace>/fleet``), default deny:
+    every role may subscribe and follow liveliness and receive what is published; it may put only its own keys
+    (:data:`FLEET_PUTS`) and declare only its own liveliness tokens (:data:`FLEET_TOKENS`); the twin processes
+    alone serve and ask the shard hand-over (:data:`FLEET_SHARD`). There is no replay of a fleet: the replay's
+    certificate is refused everything."""
+    every, shard = f"{keys.namespace}/**", [f"{keys.prefix}/{FLEET_SHARD}"]
+    rules: list[dict[str, Any]] = [
+        _rule("follow", [m for m in _FOLLOW if m != "liveliness_token"], "ingress", [every]),
+        _rule("follow-out", _FOLLOW, "egress", [every]),
+        _rule("receive", ["put", "delete", "reply"], "egress", [every]),
+        _rule("serve-shard", ["declare_queryable", "reply"], "ingress", shard),
+        _rule("answer-shard", ["query"], "egress", shard),
+        _rule("ask-shard", ["query"], "ingress", shard),
+    ]
+    for role in FLEET_PUTS:
+        if FLEET_PUTS[role]:
+            rules.append(_rule(f"put-{role}", ["put"], "ingress", [f"{keys.prefix}/{k}" for k in FLEET_PUTS[role]]))
+        if FLEET_TOKENS[role]:
+            rules.append(_rule(f"token-{role}", ["liveliness_token"], "ingress",
+                               [f"{keys.prefix}/{k}" for k in FLEET_TOKENS[role]]))
+
+    def ids_of(role: str) -> list[str]:
+        ids = ["follow", "follow-out", "receive"]
+        ids += [f"{kind}-{role}" for kind, own in (("put", FLEET_PUTS), ("token", FLEET_TOKENS)) if own[role]]
+        return ids + (["serve-shard", "answer-shard", "ask-shard"] if role == "twin" else [])
+
+    subjects, policies = _policies(FLEET_PUTS, ids_of)
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -81,12 +150,13 @@ def _tls(certs: Path, role: str, side: str) -> dict[str, Any]:
             f"{side}_private_key": str(certs / f"{role}.key"), f"{side}_certificate": str(certs / f"{role}.pem")}
 
 
-def router_config(certs: Path, endpoint: str, keys: Keys) -> dict[str, Any]:
-    """The router's Zenoh configuration: listen on ``endpoint`` (``tls/localhost:PORT``), mTLS, access control."""
+def router_config(certs: Path, endpoint: str, keys: Keys, layout: str = "pair") -> dict[str, Any]:
+    """The router's Zenoh configuration: listen on ``endpoint`` (``tls/localhost:PORT``), mTLS, access control
+    (:func:`access_control` of ``layout``)."""
     return {"mode": "router", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": []},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {"link": {"tls": _tls(certs, "router", "listen")}},
-            "access_control": access_control(keys)}
+            "access_control": access_control(keys, layout)}
 
 
 def client_config(certs: Path, role: str, endpoint: str) -> dict[str, Any]:
@@ -133,17 +203,18 @@ def missing_certs(certs: Path, roles: tuple[str, ...] = ROLES) -> list[str]:
 
 
 def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: str, namespace: str = "twinsync",
-                  plant: str = "p0") -> list[Path]:
+                  plant: str = "p0", layout: str = "pair") -> list[Path]:
     """The router's (listening on ``listen``) and every role's (connecting to ``connect``) Zenoh configuration as
     ``out/<role>.json5``, naming the certificates in ``certs`` (the folder as the services will see it: in a
     container, its mount point), for ``deploy/compose.yaml``, the systemd units or ``zenohd -c
-    out/router.json5``; the paths written."""
+    out/router.json5``; the paths written. ``layout="fleet"``: a fleet's run (``plant`` its
+    :data:`twinsync.fleet.FLEET_ID`), :func:`fleet_access_control`."""
     import json
 
     certs, out = Path(certs), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "router.json5"]
-    written[0].write_text(json.dumps(router_config(certs, listen, Keys(namespace, plant)), indent=2))
+    written[0].write_text(json.dumps(router_config(certs, listen, Keys(namespace, plant), layout), indent=2))
     for role in PUTS:
         path = out / f"{role}.json5"
         path.write_text(json.dumps(client_config(certs, role, connect), indent=2))

@@ -115,9 +115,12 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     from twinsync.services.progress import Progress
     from twinsync.services.run_args import writable_file
 
-    if args.deploy != "mesh" or args.live is not None:
-        raise ca.UsageError("--fleet runs on the loopback mesh, without --live (not yet: --deploy secure, --live)")
+    from twinsync.services.cmd_up import _secure, _stop_router, check_deploy_flags
+
+    if args.live is not None:
+        raise ca.UsageError("--fleet runs without --live (not yet)")
     try:
+        check_deploy_flags(args)
         fleet = resolve_fleet(cfg, args.fleet)
         if args.twins is not None or args.buckets is not None or args.join_after:
             fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
@@ -127,17 +130,25 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     model, model_path = resolve_model(cfg, args.model)
+    join_after = tuple(args.join_after or ())
     with tempfile.TemporaryDirectory(prefix="twinsync-fleet-") as tmp:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, evaluator_json=args.json,
-                                  join_after=tuple(args.join_after or ()))
-        ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, clock "
-                    f"{cfg.clock}, {cfg.summary()}; log {log}")
-        out = sys.stderr if args.json else sys.stdout
-        with Progress("samples", total=cfg.n_samples, stream=out) as progress:
-            codes = run_all(commands, args.timeout, out=out, progress=progress)
+        router = mesh = None
+        try:
+            if args.deploy == "secure":  # the fleet's keys under the fleet's access control (twinsync.deploy)
+                mesh, router, _ = _secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
+                                          layout="fleet")
+            commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
+                                      evaluator_json=args.json, join_after=join_after)
+            ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, "
+                        f"clock {cfg.clock}, {cfg.summary()}; log {log}")
+            out = sys.stderr if args.json else sys.stdout
+            with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+                codes = run_all(commands, args.timeout, out=out, progress=progress)
+        finally:
+            _stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

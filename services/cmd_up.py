@@ -68,9 +68,11 @@ def resolve_model(cfg: RunConfig, given=None):
         "cached for next time..."))
 
 
-def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
+def _secure(cfg: RunConfig, tmp: Path, certs: Path | None, names: list[str] | None = None, layout: str = "pair"):
     """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
-    configuration, the router started; (each service's flags, the router process, how an operator reaches it)."""
+    configuration (``layout``: one plant's run or a fleet's, :func:`twinsync.deploy.access_control`), the router
+    started; (each service's flags -- of ``names``, default the pair's; ``twin-t0`` runs as the role ``twin`` --,
+    the router process, how an operator reaches it)."""
     from twinsync.deploy import write_configs
     from twinsync.services.launcher import SERVICES
     from twinsync.zenoh_session import free_ports
@@ -83,8 +85,9 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
             raise ca.UsageError(f"--deploy secure: cannot make certificates ({r.stderr.strip() or r.returncode}); "
                                 "give --certs DIR")
     endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
-    flags = {role: ["--zenoh-config", str(tmp / f"{role}.json5")] for role in SERVICES}
+    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id,
+                  layout=layout)
+    flags = {name: ["--zenoh-config", str(tmp / f"{name.split('-')[0]}.json5")] for name in (names or SERVICES)}
     router = subprocess.Popen([sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
                                str(tmp / "router.json5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = router.stdout.readline() if router.stdout else ""
@@ -94,6 +97,31 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
     ca.progress(f"up: secure deployment: router on {endpoint}, mutual TLS, access control by role")
     return flags, router, {"endpoints": [endpoint],
                                                       "zenoh_config": str(tmp / "operator.json5")}
+
+
+def _stop_router(router: subprocess.Popen | None) -> None:
+    if router is not None:
+        router.terminate()
+        try:
+            router.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+
+
+def check_deploy_flags(args: argparse.Namespace) -> None:
+    """``--live`` and ``--certs`` checked before anything starts (ValueError, one line)."""
+    if args.live is not None:
+        from twinsync.services.live_view import parse_address
+
+        parse_address(args.live)
+    if args.certs is not None:
+        from twinsync.deploy import missing_certs
+
+        if args.deploy != "secure":
+            raise ValueError("--certs is for --deploy secure")
+        if missing := missing_certs(args.certs):
+            raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
+                             f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,18 +143,7 @@ def run(args: argparse.Namespace) -> int:
         if log.exists() or len(segments_of(log)) > 1:
             raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "
                              "appends segments to it); give another --log or remove it")
-        if args.live is not None:
-            from twinsync.services.live_view import parse_address
-
-            parse_address(args.live)
-        if args.certs is not None:
-            from twinsync.deploy import missing_certs
-
-            if args.deploy != "secure":
-                raise ValueError("--certs is for --deploy secure")
-            if missing := missing_certs(args.certs):
-                raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
-                                 f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
+        check_deploy_flags(args)
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
@@ -164,12 +181,7 @@ def run(args: argparse.Namespace) -> int:
                 codes = run_all(commands, args.timeout, launcher=launcher)
         finally:
             control.unlink(missing_ok=True)
-            if router is not None:
-                router.terminate()
-                try:
-                    router.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    router.kill()
+            _stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
