@@ -506,6 +506,10 @@ class RunConfig:
 #: The keys the model's identification depends on (its cache key).
 MODEL_INPUTS = ("seed", "plant", "noise", "controller", "identify")
 
+#: The model cache's bound (:mod:`twinsync.model_cache`: identified models, noise fits, bounds): at most this many
+#: MB of entries, the least recently used pruned first; ``$TWINSYNC_CACHE_MAX_MB`` overrides it.
+CACHE_MAX_MB = 64.0
+
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
     """The defaults, updated from a TOML file and then by dotted-key overrides; ConfigError names the key."""

@@ -15,6 +15,9 @@ every client by its certificate and applies, default deny:
 
 So a valid certificate of the wrong role cannot spoof another role's messages (its puts are dropped at the
 router), and a client without a certificate signed by the run's CA cannot connect at all.
+
+A fleet's run (``<namespace>/fleet/...``) has its own rules (:func:`fleet_access_control`): the same idea on the
+fleet's keys, with each role's liveliness tokens its own too and the shard hand-over the twin processes' alone.
 """
 
 from __future__ import annotations

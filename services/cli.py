@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("twinsync.services.cmd_config", "show the resolved run configuration as TOML"),
     "sweep": ("twinsync.services.cmd_sweep", "sweep delay x loss (x netem fields) x seeds on Dask: table, curves"),
     "net": ("twinsync.services.cmd_net", "see or change a running system's uplink (netem profile) over Zenoh"),
+    "cache": ("twinsync.services.cmd_cache", "the model cache: its folder, entries and bound; --prune, --clear"),
 }
 
 

@@ -110,12 +110,10 @@ def default_log(fleet: Fleet) -> Path:
 
 def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``log`` the --log given (or None)."""
-    from twinsync.services.cmd_up import resolve_model
+    from twinsync.services.cmd_up import _secure, _stop_router, check_deploy_flags, resolve_model
     from twinsync.services.launcher import run_all
     from twinsync.services.progress import Progress
     from twinsync.services.run_args import writable_file
-
-    from twinsync.services.cmd_up import _secure, _stop_router, check_deploy_flags
 
     if args.live is not None:
         raise ca.UsageError("--fleet runs without --live (not yet)")
