@@ -11,7 +11,10 @@ Restart: the start is retained (the plant serves it), so a twin started mid-run 
 joins at the current tick -- real time: computed from t0 and the wall clock; lockstep: the first cloud frame's
 tick -- with its filter on its prior and the first packets (:meth:`TwinNode.resume`: only what a cloud knows).
 It says when its own health test first finds it in sync (its re-sync time). Each output says whether it is
-stale: no packet for longer than ``twin.stale_after_s`` (e.g. while the proxy is down).
+stale: no packet for longer than ``twin.stale_after_s`` (e.g. while the proxy is down). In lockstep a restarted
+proxy resumes at its first uplink sample: a frame ahead of the next tick after a silence of ``RESUME_SILENCE_S`` (as the
+evaluator's rule for a resuming stream) has the twin step the ticks between without packets, as a real-time twin
+ticks through a proxy's outage (those outputs are stale; the evaluator records the outage's unfated samples).
 """
 
 from __future__ import annotations
@@ -92,15 +95,26 @@ def body(sh: Shell) -> int:
                   f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
 
     twin_batch_key = sh.keys.batch("twin")
+    last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
 
-    def step_frame(key: str, frame: CloudFrame, into: list[bytes] | None = None) -> None:
-        """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step."""
+    def step_frame(key: str, frame: CloudFrame, into: list[bytes] | None = None, silent_s: float = 0.0) -> None:
+        """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step.
+        ``silent_s``: how long the cloud stream had been silent before this frame's message."""
         nonlocal joined_late
         if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
                 and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
             node.resume(frame.tick)  # lockstep, restarted: from the first frame on
             joined_late = True
             print(f"twin: joined the run under way at tick {node.k}", flush=True)
+        elif (frame.tick is not None and node.n is not None and node.k < frame.tick < node.n
+              and silent_s >= _resume_silence_s()):  # a restarted proxy resumes at its first uplink sample
+            first = node.k
+            while node.k < frame.tick:  # the ticks it never served: stepped without packets (stale), as in real time
+                ticks = node.on_frame(node.k, ())
+                for t in ticks if not isinstance(ticks, Rejected) else ():
+                    publish(t, into)
+            print(f"twin: the cloud stream resumed at tick {frame.tick} after {silent_s:.1f} s of silence (a restarted "
+                  f"proxy): ticks {first}..{frame.tick - 1} stepped without packets", flush=True)
         ticks = node.on_frame(frame.tick, frame.packets)
         for why in node.drain_refusals():  # packets of the frame outside the run's limits
             sh.count_bad(key, why)
@@ -134,8 +148,8 @@ def body(sh: Shell) -> int:
             elif msg.kind == "done":
                 _report_lateness(node)
                 return 0
-        if node is None:
-            time.sleep(0.01)  # realtime, not started yet; cloud items queue up meanwhile
+        if node is None or node.n is None:
+            time.sleep(0.01)  # not started yet (a restarted twin: the retained start not yet got); cloud items queue up
             continue
         if node.done:
             time.sleep(0.05)  # finished: idle until 'done'
@@ -144,13 +158,15 @@ def body(sh: Shell) -> int:
             item = get(cloud, 0.1)
             if item is None:
                 continue
+            silent_s = 0.0 if last_rx_ns is None else (item[2] - last_rx_ns) / 1e9
+            last_rx_ns = item[2]
             if item[0] != batch_key:
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
-                    step_frame(item[0], frame)
+                    step_frame(item[0], frame, silent_s=silent_s)
             elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
                 outputs: list[bytes] = []
-                for _, frame in sh.decode_items(item[0], batch, CloudFrame):
-                    step_frame(item[0], frame, outputs)
+                for i, (_, frame) in enumerate(sh.decode_items(item[0], batch, CloudFrame)):
+                    step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
                 if outputs:
                     sh.publisher(twin_batch_key).put(encode_batch(plant, "twin", outputs))
         else:
@@ -164,6 +180,14 @@ def body(sh: Shell) -> int:
             publish(node.tick(wake))
             if trace is not None:
                 trace.add(node.k - 1, due, wake, time.time_ns())
+
+
+def _resume_silence_s() -> float:
+    """The evaluator's silence (s) after which a stream may resume further on (imported only when needed: the
+    twin does not import the evaluator's cores otherwise)."""
+    from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
+
+    return RESUME_SILENCE_S
 
 
 def _report_lateness(node: TwinNode | None) -> None:

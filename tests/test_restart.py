@@ -280,6 +280,114 @@ def test_restart_never_leaves_the_service_down_and_the_plant_completes(tmp_path,
     assert read_log(str(log)).counts["/plant/truth"] == cfg.n_samples
 
 
+class _PlantHold:
+    """The test's own peer on the run's mesh, following the ground truth the plant sends (lockstep batches): it
+    holds the plant (SIGSTOP, from the subscriber's callback) once it has sent beyond a sample, so that however
+    fast the run or slow the host, the run does not end before a restarted service is back."""
+
+    def __init__(self, mesh: dict[str, list[str]], cfg: RunConfig, plant_pid: int) -> None:
+        import threading
+
+        from twinsync.services.launcher import listen_endpoint
+        from twinsync.wire import Keys, TruthSample, decode, decode_batch
+        from twinsync.zenoh_session import SessionSettings, open_session
+
+        self.newest, self.pid, self._beyond, self.held = -1, plant_pid, None, threading.Event()
+
+        def on_batch(sample) -> None:
+            items = decode_batch(sample.payload.to_bytes()).items
+            if items:
+                self.newest = max(self.newest, decode(bytes(items[-1]), TruthSample).k)
+            if self._beyond is not None and self.newest > self._beyond and not self.held.is_set():
+                os.kill(self.pid, signal.SIGSTOP)
+                self.held.set()
+
+        self.session = open_session(SessionSettings(connect=[listen_endpoint(mesh["plant"])]))
+        self.sub = self.session.declare_subscriber(Keys(cfg.namespace, cfg.plant_id).batch("truth"), on_batch)
+
+    def hold_beyond(self, k: int, launcher, timeout_s: float = 60.0) -> None:
+        """Let the plant go on, and hold it once it has sent beyond sample ``k``."""
+        self.held.clear()
+        self._beyond = k
+        os.kill(self.pid, signal.SIGCONT)
+        assert self.held.wait(timeout_s), f"the plant did not go on beyond sample {k} (at {self.newest})"
+        assert not launcher.poll(), launcher.events
+
+    def release(self) -> None:
+        self._beyond = None
+        try:
+            os.kill(self.pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass  # the plant has ended
+
+
+def _pulse_until_joined(hold: _PlantHold, launcher, name: str, timeout_s: float = 60.0) -> None:
+    """Let the held plant go on a batch at a time (it answers the restarted service's get for the retained start
+    meanwhile) until the restarted ``name`` says it joined the run under way."""
+    child, deadline = launcher.children[name], time.monotonic() + timeout_s
+    while not any("joined the run under way" in ln for ln in child.lines):
+        assert time.monotonic() < deadline, f"the {name} did not rejoin: {child.lines[-5:]}"
+        hold.hold_beyond(hold.newest, launcher)
+        time.sleep(0.2)
+
+
+def test_lockstep_killed_twin_and_proxy_resume_the_run_and_the_log_says_what_was_lost(tmp_path, model_file):
+    """Lockstep (batches, credit): kill -9 the twin, then the proxy; the plant goes on without each (credit follows
+    the truth once the twin's output is silent), the launcher restarts each and it resumes the run: the twin
+    from the first frame it gets (the gap in its output recorded), the proxy from the first uplink sample (the
+    samples it never drew a fate for recorded as an outage, the twin stepping through them stale)."""
+    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=2).with_overrides(
+        {"scenario.duration_s": 30.0, "lockstep.batch": 16, "lockstep.window": 64}))
+    W = cfg.lockstep.window
+    mesh = mesh_flags(SERVICES)
+    launcher = Launcher(colour=False, restart="on-failure", backoff_s=0.2)
+    log = tmp_path / "run.mcap"
+    for name in [s for s in SERVICES if s != "plant"]:
+        launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=mesh,
+                                      extra=["--peer-grace", str(RESTART_PEER_GRACE_S)]
+                                      + (["--stall-timeout", "1"] if name == "evaluator" else [])))
+    launcher.start("plant", argv_for("plant", cfg, model=model_file, log=log, mesh=mesh,
+                                     extra=["--peer-grace", str(RESTART_PEER_GRACE_S)]))
+    hold = _PlantHold(mesh, cfg, launcher.children["plant"].proc.pid)
+    try:
+        ev, twin, proxy = (launcher.children[s] for s in ("evaluator", "twin", "proxy"))
+        hold.hold_beyond(200, launcher)
+        os.kill(twin.proc.pid, signal.SIGKILL)
+        hold.hold_beyond(hold.newest + 2 * W, launcher)  # beyond the credit the twin's output gave: by the truth
+        _pulse_until_joined(hold, launcher, "twin")
+        hold.hold_beyond(hold.newest + 2 * W, launcher)  # the twin's output again
+        os.kill(proxy.proc.pid, signal.SIGKILL)
+        hold.hold_beyond(hold.newest + 2 * W, launcher)
+        _pulse_until_joined(hold, launcher, "proxy")
+        hold.release()
+        codes = launcher.wait(120)
+    finally:
+        hold.release()
+        hold.session.close()
+        launcher.stop()
+    out = "".join(ev.lines)
+    assert launcher.children["twin"].restarts == 1 and launcher.children["proxy"].restarts == 1, launcher.events
+    assert codes == {"plant": 0, "evaluator": 3, "twin": 0, "proxy": 0}, (codes, out[-2000:])  # 3: the twin's gap
+    assert any("joined the run under way at sample" in ln for ln in proxy.lines)
+    assert any("the cloud stream resumed" in ln for ln in twin.lines), twin.lines[-5:]
+    data = read_log(str(log))
+    n = cfg.n_samples
+    assert data.counts["/plant/truth"] == n and data.counts["/plant/uplink"] == n  # the plant sent every sample
+    twin_ks = [o["k"] for _, _, o in data.messages("/twin")]
+    assert twin_ks == sorted(set(twin_ks)) and twin_ks[-1] == n - 1  # resumed to the end, each tick once
+    result = json.loads(data.metadata["summary"]["json"])
+    (gap,) = result["twin_gaps"]  # the twin's absence: its output's gap, as the log's samples say
+    missing = sorted(set(range(n)) - set(twin_ks))
+    assert (gap["first_k"], gap["last_k"]) == (missing[0], missing[-1]) and len(missing) > W
+    (w,) = result["outages"]  # the proxy's: the samples it never drew a fate for, after the twin's gap
+    assert w["first_k"] > gap["last_k"] and w["samples"] == w["last_k"] - w["first_k"] + 1 == result["packets_unfated"]
+    assert w["samples"] > W and result["packets_lost"] >= result["packets_unfated"]
+    stale = {o["k"] for _, _, o in data.messages("/twin") if o.get("stale")}
+    through = set(range(w["first_k"] + 1 + round(cfg.twin.stale_after_s / cfg.plant.Ts), w["last_k"] + 1))
+    assert through and through <= stale  # the twin stepped through the outage on its predictions, flagged stale
+    assert result["twin_stale"]["samples"] == len(stale)
+
+
 def test_up_refuses_an_existing_log(tmp_path):
     log = tmp_path / "x.mcap"
     log.write_bytes(b"old")
