@@ -49,11 +49,12 @@ def service_names(fleet: Fleet, joins: int = 0) -> list[str]:
 
 def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
                    evaluator_json: bool = False, ready_timeout: float | None = None,
-                   join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None
-                   ) -> dict[str, list[str]]:
+                   join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
+                   live: str | None = None, live_plants: str | None = None) -> dict[str, list[str]]:
     """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
-    joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes)."""
+    joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
+    ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants)."""
     from twinsync.services.fleet_twin import SHARD_LEASE_MS
     from twinsync.services.launcher import mesh_flags
 
@@ -67,7 +68,9 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
     stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
     own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
-           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall}
+           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall
+           + (["--live", live] if live is not None else [])
+           + (["--live-plants", live_plants] if live is not None and live_plants is not None else [])}
     for name in names:
         if name.startswith("twin-"):
             w = name.removeprefix("twin-")
@@ -103,6 +106,15 @@ def add_shard_arguments(p: argparse.ArgumentParser) -> None:
                    help="--fleet: start one more twin process that joins the run S s after it is up (repeatable)")
 
 
+def add_live_arguments(p: argparse.ArgumentParser) -> None:
+    """``twinsync up --fleet --live``'s choice of plants (twinsync.fleet_live)."""
+    from twinsync.fleet_live import DEFAULT_LIVE_PLANTS
+
+    p.add_argument("--live-plants", default=None, metavar="ID,ID",
+                   help=f"--fleet --live: the plants whose error /fleet/live carries besides the fleet-wide mean, max "
+                        f"and worst plant (default the first {DEFAULT_LIVE_PLANTS})")
+
+
 def default_log(fleet: Fleet) -> Path:
     cfg = fleet.base
     return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet{fleet.n}-{cfg.twin.arch}-{cfg.clock}.mcap"
@@ -115,11 +127,15 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     from twinsync.services.progress import Progress
     from twinsync.services.run_args import writable_file
 
-    if args.live is not None:
-        raise ca.UsageError("--fleet runs without --live (not yet)")
     try:
         check_deploy_flags(args)
         fleet = resolve_fleet(cfg, args.fleet)
+        if args.live_plants is not None:
+            from twinsync.fleet_live import selected_plants
+
+            if args.live is None:
+                raise ValueError("--live-plants is for --live")
+            selected_plants(fleet.ids, args.live_plants)
         if args.twins is not None or args.buckets is not None or args.join_after:
             fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
         if fleet.buckets is not None:
@@ -139,7 +155,8 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
                 mesh, router, _ = _secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
                                           layout="fleet")
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
-                                      evaluator_json=args.json, join_after=join_after)
+                                      evaluator_json=args.json, join_after=join_after, live=args.live,
+                                      live_plants=args.live_plants)
             ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, "
                         f"clock {cfg.clock}, {cfg.summary()}; log {log}")
             out = sys.stderr if args.json else sys.stdout

@@ -44,15 +44,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "ones for this run")
     p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
-                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json)")
+                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json); a fleet's also "
+                        "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
     from twinsync.services.cmd_fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
                    help="a fleet: N plants (ids p0.., seeds seed+i) or a fleet file, in one plant, proxy, twin and "
                         "evaluator process each (twinsync.fleet)")
-    from twinsync.services.cmd_fleet import add_shard_arguments
+    from twinsync.services.cmd_fleet import add_live_arguments, add_shard_arguments
 
     add_shard_arguments(p)
+    add_live_arguments(p)
 
 
 def default_log(cfg: RunConfig) -> Path:
@@ -127,6 +129,8 @@ def check_deploy_flags(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
+    if args.fleet is None and args.live_plants is not None:
+        raise ca.UsageError("--live-plants picks a fleet's plants for --live: give --fleet N|FILE")
     if args.fleet is not None:
         from twinsync.services import cmd_fleet
 

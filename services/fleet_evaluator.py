@@ -14,7 +14,17 @@ from pathlib import Path
 
 from twinsync.experiment import versions
 from twinsync.fleet_report import format_fleet, result_of
-from twinsync.fleet_wire import TOPICS, FleetCloud, FleetError, FleetTwin, FleetTwinPart, encode, schema_for, stage_of
+from twinsync.fleet_wire import (
+    TOPICS,
+    FleetCloud,
+    FleetError,
+    FleetTwin,
+    FleetTwinPart,
+    decode,
+    encode,
+    schema_for,
+    stage_of,
+)
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.run_log import TOPICS as RUN_TOPICS
@@ -38,7 +48,48 @@ def parser():
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--stall-timeout", type=float, default=5.0,
                    help="s without progress after the plant's end before scoring what arrived (default 5)")
+    p.add_argument("--live", default=None, metavar="[HOST:]PORT",
+                   help="serve every logged channel and /fleet/live (twinsync.fleet_live) to the Foxglove app")
+    p.add_argument("--live-plants", default=None, metavar="ID,ID",
+                   help="--live: the plants whose error /fleet/live carries (default the first 4)")
     return p
+
+
+def _live(sh: Shell, fs: FleetShell, log):
+    """--live: (the log teed to a Foxglove server that also gets /fleet/live, the server), or (log, None)."""
+    from twinsync.fleet_live import LIVE_TOPIC, FleetLiveView, encode_live, live_schema, selected_plants
+    from twinsync.services.live_view import LiveView, Teed, parse_address
+    from twinsync.services.runtime import BadInput
+
+    args = sh.args
+    if args.live is None:
+        return log, None
+    try:
+        view = FleetLiveView(fs.fleet.ids, selected_plants(fs.fleet.ids, args.live_plants), sh.cfg.plant.Ts)
+        host, port = parse_address(args.live)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    error_topic, (name, schema) = TOPICS[FleetError], live_schema()
+    topics = [(TOPICS[c], *SCHEMAS[c]) for c in TOPICS] + [(RUN_TOPICS[Control], *run_schema_for(Control)),
+                                                          (LIVE_TOPIC, name, schema)]
+    try:
+        live = LiveView(host, port, name=f"twinsync fleet {sh.cfg.namespace}", topics=topics)
+    except Exception as exc:  # noqa: BLE001 - the port taken, a bad host: one line
+        raise BadInput(f"cannot serve the live view on {args.live} ({exc})") from None
+    print(f"evaluator: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; {LIVE_TOPIC} "
+          f"follows {', '.join(view.selected)})", flush=True)
+    seen = 0
+
+    def after(topic: str, data: bytes, log_ns: int) -> None:
+        nonlocal seen
+        if topic != error_topic:
+            return
+        seen += 1
+        if (seen - 1) % view.every == 0:  # errors come a tick each, in order: decoded only when due
+            err = decode(data, FleetError)
+            live.log(LIVE_TOPIC, name, schema, encode_live(view.summary(err.k, err.t, err.e_true)), log_ns)
+
+    return Teed(log, live, after), live
 
 
 def body(sh: Shell) -> int:
@@ -51,6 +102,21 @@ def body(sh: Shell) -> int:
     with sh.critical():
         log = _open_log(path, meta, model)
         log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
+    try:
+        log, live = _live(sh, fs, log)
+    except BaseException:
+        log.finish()
+        raise
+    try:
+        return _evaluate(sh, fs, model, path, log, inbox)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
+    """Take every stream of the fleet's run (``inbox``) into ``log`` until it is complete; score it."""
+    args, cfg = sh.args, sh.cfg
     prefix_len = len(sh.keys.prefix) + 1
     control_schema = run_schema_for(Control)
     with log:

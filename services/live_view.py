@@ -62,3 +62,28 @@ class LiveView:
         for ch in self._channels.values():
             ch.close()
         self.server.stop()
+
+
+class Teed:
+    """A run log that also serves what it writes live: :meth:`write_json` goes to the log, then to ``live``
+    (:class:`LiveView`), then to ``after(topic, data, log_time_ns)`` if given; everything else is the log's."""
+
+    def __init__(self, log, live: LiveView, after=None) -> None:
+        self._log, self._live, self._after = log, live, after
+
+    def write_json(self, topic: str, schema_name: str, schema: dict, data: bytes, log_time_ns: int,
+                   publish_time_ns: int) -> None:
+        self._log.write_json(topic, schema_name, schema, data, log_time_ns, publish_time_ns)
+        self._live.log(topic, schema_name, schema, data, log_time_ns)
+        if self._after is not None:
+            self._after(topic, data, log_time_ns)
+
+    def __getattr__(self, name: str):
+        return getattr(self._log, name)
+
+    def __enter__(self) -> Teed:
+        self._log.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._log.__exit__(*exc)

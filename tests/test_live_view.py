@@ -83,3 +83,87 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
     run = load_run(log)
     # subscribed from the twin's first message on (advertised then): every twin sample, as logged
     assert [m.y for m in twin_msgs] == list(run.y_twin)
+
+
+def test_a_fleets_live_summary_is_the_fleet_wide_and_the_selected_plants_error():
+    from twinsync.fleet_live import FleetLiveView, selected_plants
+
+    ids = ("a", "b", "c", "d", "e")
+    assert selected_plants(ids, None) == ("a", "b", "c", "d") and selected_plants(ids, "e, b,e") == ("e", "b")
+    for bad in ("x", "a,zz", " , "):
+        with pytest.raises(ValueError, match="--live-plants"):
+            selected_plants(ids, bad)
+    view = FleetLiveView(ids, ("b", "e"), Ts=0.01)
+    assert view.every == 10 and view.due(20) and not view.due(21)
+    s = view.summary(20, 0.2, (0.1, -0.4, None, 0.2, None))
+    assert (s.scored, s.worst, s.max_abs_e, s.selected) == (3, "b", 0.4, {"b": -0.4, "e": None})
+    assert s.mean_abs_e == pytest.approx(0.7 / 3)
+    assert view.summary(0, 0.0, (None,) * 5).mean_abs_e is None
+
+
+def test_a_websocket_client_watches_a_fleet_live(tmp_path, model_file):
+    """``--fleet --live``: every logged channel and /fleet/live, each of its messages the logged /fleet/error's
+    fleet-wide mean and max |e| and the selected plants' e at its tick."""
+    import uuid
+
+    from twinsync.fleet import fleet_of_size
+    from twinsync.fleet_live import LIVE_TOPIC
+    from twinsync.mcap_log import read_log
+    from twinsync.services.cmd_fleet import fleet_commands
+
+    base = RunConfig(seed=4, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
+        {"scenario.duration_s": 3.0})
+    fleet = fleet_of_size(base, 4)
+    log = tmp_path / "fleet.mcap"
+    cmds = fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, ready_timeout=20,
+                          stall_timeout=3, live="0", live_plants="p3,p1")
+    launcher = Launcher(colour=False)
+    live: list[dict] = []
+    channels: dict[int, dict] = {}
+    try:
+        launcher.start("evaluator", cmds.pop("evaluator"))
+        deadline = time.monotonic() + 30
+        url = None
+        while url is None:
+            assert time.monotonic() < deadline, "no live view"
+            m = next((re.search(r"live view on (ws://\S+)", ln) for ln in launcher.children["evaluator"].lines
+                      if "live view on" in ln), None)
+            url = m.group(1) if m else None
+            time.sleep(0.02)
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+            for name, argv in cmds.items():  # the run starts once the client is in
+                launcher.start(name, argv)
+            end = time.monotonic() + 60
+            while time.monotonic() < end:
+                try:
+                    frame = ws.recv(timeout=2)
+                except TimeoutError:
+                    continue
+                except ConnectionClosed:  # the evaluator is done
+                    break
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertise":
+                        for c in msg["channels"]:
+                            channels[c["id"]] = c
+                            if c["topic"] == LIVE_TOPIC:
+                                ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c["id"],
+                                                                                         "channelId": c["id"]}]}))
+                elif frame[0] == 0x01:
+                    live.append(json.loads(frame[13:]))
+        codes = launcher.wait(60)
+    finally:
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    assert {"/fleet/truth", "/fleet/twin", "/fleet/error", "/fleet/link", LIVE_TOPIC} <= {
+        c["topic"] for c in channels.values()}
+    errors = {m["k"]: m for _, _, m in read_log(log).messages("/fleet/error")}
+    assert [m["k"] for m in live] == list(range(0, base.n_samples, 10))  # every 0.1 s of the run, from its start
+    for m in live:
+        e = errors[m["k"]]["e_true"]
+        scored = [(abs(x), i) for i, x in enumerate(e) if x is not None]
+        assert scored and m["scored"] == len(scored)
+        assert (m["max_abs_e"], m["worst"]) == (max(scored)[0], f"p{max(scored)[1]}")
+        assert m["mean_abs_e"] == pytest.approx(sum(a for a, _ in scored) / len(scored), rel=1e-12)
+        assert m["selected"] == {"p3": e[3], "p1": e[1]}
