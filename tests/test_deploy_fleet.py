@@ -143,3 +143,21 @@ def test_a_secure_sharded_fleet_hands_a_bucket_over_under_the_router(tmp_path, m
     assert any(rec["served"][-1][0] == "j0" for rec in shard["per_bucket"].values()), shard  # handed over
     for cfg, ref in zip(fleet.configs(), refs, strict=True):
         assert result["plants"][cfg.plant_id]["architectures"] == ref.metrics, cfg.plant_id
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--deploy", "secure", "--certs", "no-such-dir"], "lacks ca.pem"),
+    (["--certs", "no-such-dir"], "--certs is for --deploy secure"),
+    (["--live", "0", "--live-plants", "p9"], "--live-plants: p9 not in the fleet"),
+])
+def test_a_bad_secure_or_live_fleet_is_one_line_and_exit_2_before_anything_starts(args, needle):
+    import io
+    from contextlib import redirect_stderr, redirect_stdout
+
+    from twinsync.services import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        code = cli.main(["up", "--fleet", "4", "--clock", "lockstep", *args])
+    lines = err.getvalue().strip().splitlines()
+    assert code == 2 and len(lines) == 1 and needle in lines[0] and not out.getvalue(), err.getvalue()
