@@ -25,7 +25,8 @@ from twinsync.services.run_args import add_config_arguments, config_from_args, w
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--model", type=ca.model_file, default=None,
-                   help="identified model JSON (default: identified once per configuration and cached)")
+                   help="identified model JSON (default: identified once per configuration and cached: twinsync "
+                        "cache)")
     p.add_argument("--log", type=Path, default=None,
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
