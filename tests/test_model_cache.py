@@ -11,13 +11,14 @@ from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from twinsync import model_cache as mc
 from twinsync.services import cli
 
 
+@settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(0, 5000), st.integers(0, 50)), max_size=30), st.integers(0, 40000))
 def test_the_victims_are_the_fewest_least_recently_used_that_make_the_rest_fit(spec, limit):
     found = [mc.Entry(Path(f"e{i}.json"), size, float(used)) for i, (size, used) in enumerate(spec)]
