@@ -18,20 +18,17 @@ from __future__ import annotations
 import sys
 import time
 
-from twinsync.limits import Refusal
 from twinsync.local_loop import LocalLoop
-from twinsync.nodes.credit import CreditGate
+from twinsync.services.credit_sender import CreditSender
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
     INCOMPLETE_EXIT,
     ServiceParser,
     Shell,
     add_common_arguments,
-    get,
-    get_nowait,
     run_service,
 )
-from twinsync.wire import Control, TruthSample, UplinkSample, WireError, decode_credit, encode, encode_messages_batch
+from twinsync.wire import Control, TruthSample, UplinkSample, encode, encode_messages_batch
 
 START_LEAD_S = 0.2  # realtime: t0 is this far after the start message, so everyone is ticking by then
 
@@ -62,7 +59,7 @@ def body(sh: Shell) -> int:
             kind, b'{"error": "not yet"}')))
     evaluator = sh.watch("evaluator")
     realtime = cfg.clock == "realtime"
-    credit = None if realtime else sh.subscribe(sh.keys.credit)  # lockstep: the evaluator's grants
+    credit = None if realtime else CreditSender(sh, evaluator)  # lockstep: the evaluator's grants
     sh.announce()
     sh.wait_for({"proxy", "twin", "evaluator"})
     sh.realtime_settled()
@@ -82,7 +79,7 @@ def body(sh: Shell) -> int:
             sh.publish(sh.keys.uplink, UplinkSample(plant, s.k, s.t, s.u, s.y, now))
             sh.publish(sh.keys.truth, TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
     else:
-        _lockstep(sh, loop, n, credit, evaluator)
+        _lockstep(sh, loop, n, credit)
     beam = loop.plant.beam.as_dict()
     end = Control(plant, "end", {"n": n, **beam})
     retained["end"] = encode(end)
@@ -91,34 +88,16 @@ def body(sh: Shell) -> int:
     return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
 
 
-def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
+def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit: CreditSender) -> None:
     """Lockstep: the samples B at a time (one uplink and one truth batch each), each batch once the evaluator's
-    credit covers it (:class:`~twinsync.nodes.credit.CreditGate`; not while the evaluator is gone)."""
+    credit covers it (:class:`~twinsync.services.credit_sender.CreditSender`; not while the evaluator is gone)."""
     plant, B = sh.keys.plant, sh.cfg.lockstep.batch
-    gate = CreditGate(sh.cfg.lockstep.window)
     time_ns = time.time_ns
     up_pub, truth_pub = sh.publisher(sh.keys.batch("uplink")), sh.publisher(sh.keys.batch("truth"))
-
-    def take(item) -> None:
-        """One grant off the credit key (a bad one counted)."""
-        try:
-            c = decode_credit(item[1])
-        except WireError as exc:
-            sh.count_bad(item[0], Refusal("malformed", str(exc)))
-            return
-        if c.plant != plant:
-            sh.count_bad(item[0], Refusal("other-plant", f"credit for another plant, not {plant!r}"))
-            return
-        gate.grant(c.upto, time.monotonic())
-
     k = 0
     while k < n:
         b = min(B, n - k)
-        while (item := get_nowait(credit)) is not None:  # every grant queued (the newest counts)
-            take(item)
-        while not gate.may_send(k + b, time.monotonic()) and evaluator.gone_for() is None:
-            if (item := get(credit, 0.05)) is not None:
-                take(item)
+        credit.wait_for_credit(k + b)
         ups, truths = [], []
         for _ in range(b):
             s = loop.step()
@@ -127,8 +106,8 @@ def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
         up_pub.put(encode_messages_batch(plant, "uplink", ups))
         truth_pub.put(encode_messages_batch(plant, "truth", truths))
         k += b
-    if gate.stalls:
-        print(f"plant: {gate.stalls} batches sent without credit (no grant for {gate.stall_s:g} s)", flush=True)
+    if (note := credit.stall_note("plant")) is not None:
+        print(note, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
