@@ -174,6 +174,16 @@ class StreamWindow:
                 cut = self.newest - self.window
                 self._seen = {s for s in self._seen if s >= cut}
 
+    def take_range(self, a: int, b: int) -> None:
+        """:meth:`take` of each k in [a, b] (a > :attr:`newest`, b - a <= W: each could be taken in turn): the
+        same window (the indices before newest - W it may keep or drop were never consulted again)."""
+        seen = self._seen
+        seen.update(range(a, b + 1))
+        self.newest = b
+        if len(seen) > 2 * self.window + 2:
+            cut = b - self.window
+            self._seen = {s for s in seen if s >= cut}
+
     def admit(self, k: int) -> Refusal | None:
         """:meth:`problem`, and :meth:`take` if there is none."""
         why = self.problem(k)

@@ -17,6 +17,7 @@ every message as JSON into memory; :func:`open_log` gives the metadata and topic
 
 from __future__ import annotations
 
+import bisect
 import gc
 import json
 import os
@@ -27,6 +28,7 @@ import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from itertools import accumulate
 from typing import IO, Any
 
 import msgspec
@@ -132,6 +134,72 @@ class _Writer(Writer):
                 chunk = self._Writer__chunk_builder
                 stats, indices = self._Writer__statistics, chunk.message_indices
                 counts, buf = stats.channel_message_counts, chunk.record_writer._buffer
+
+
+    def add_columns(self, cids: list[int], log_times: list[int], datas: list, publish_times: list[int],
+                    sequences: list[int]) -> None:
+        """:meth:`add_messages` of the messages given as columns (channel id, log time, data, publish time,
+        sequence: one list each, in order): the same bytes, statistics and indexes, the chunk's state updated
+        once per run of messages that stays within one chunk (its heads packed, its bytes written at once)."""
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        size = getattr(self, "_Writer__chunk_size", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if buf is None or stats is None or size is None or not hasattr(chunk, "message_indices"):
+            self.add_messages(zip(cids, log_times, datas, publish_times, sequences, strict=True))
+            return
+        n = len(datas)
+        head, opcode = _MESSAGE_HEAD.pack, Opcode.MESSAGE
+        lengths = [len(d) for d in datas]
+        i = 0
+        while i < n:
+            pos = buf.tell()
+            ends = list(accumulate((31 + m for m in lengths[i:]), initial=pos))  # each message's start, then end
+            # (mcap's __maybe_finalize_chunk: after the first message that takes the chunk's bytes beyond its size)
+            j = min(n, i + bisect.bisect_right(ends, size, 1) )
+            seg = slice(i, j)
+            lts, cs = log_times[seg], cids[seg]
+            lo, hi = min(lts), max(lts)
+            if stats.message_count == 0 or lo < stats.message_start_time:
+                stats.message_start_time = lo
+            if hi > stats.message_end_time:
+                stats.message_end_time = hi
+            if chunk.num_messages == 0 or lo < chunk.message_start_time:
+                chunk.message_start_time = lo
+            if hi > chunk.message_end_time:
+                chunk.message_end_time = hi
+            stats.message_count += j - i
+            chunk.num_messages += j - i
+            counts, indices = stats.channel_message_counts, chunk.message_indices
+            starts = ends[:j - i]
+            if cs.count(cs[0]) == len(cs):  # one channel (the common case)
+                groups = {cs[0]: (lts, starts)}
+            else:
+                groups = {}
+                for c, lt, at in zip(cs, lts, starts, strict=True):
+                    g = groups.get(c)
+                    if g is None:
+                        g = groups[c] = ([], [])
+                    g[0].append(lt)
+                    g[1].append(at)
+            for c, (g_lts, g_at) in groups.items():
+                counts[c] += len(g_lts)
+                index = indices.get(c)
+                if index is None:
+                    index = indices[c] = _MessageIndex(channel_id=c, records=[])
+                index.records.extend(zip(g_lts, g_at, strict=True))
+            parts = []
+            for c, lt, d, length, pt, sq in zip(cs, lts, datas[seg], lengths[seg], publish_times[seg],
+                                                sequences[seg], strict=True):
+                parts.append(head(opcode, 22 + length, c, sq, lt, pt))
+                parts.append(d)
+            buf.write(b"".join(parts))
+            i = j
+            if buf.tell() > size:
+                self._Writer__finalize_chunk()
+                chunk = self._Writer__chunk_builder
+                stats = self._Writer__statistics
+                buf = chunk.record_writer._buffer
 
 
 class LogError(ValueError):
@@ -289,23 +357,34 @@ class RunLogWriter:
         with self._lock:
             self._check_open()
             channels, sequence = self._channels, self._sequence
-            messages: list[tuple[int, int, bytes, int, int]] = []  # added to the writer at once
+            cids: list[int] = []  # the messages as columns, added to the writer at once
+            log_times: list[int] = []
+            datas: list = []
+            publish_times: list[int] = []
+            seqs: list[int] = []
+            last_topic = last_name = cid = None
             count = 0
             for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
-                chan = channels.get(topic)
-                if chan is None:  # (a new channel's records go into the chunk before its first message)
-                    self._writer.add_messages(messages)
-                    messages = []
-                    chan = self._register(topic, schema_name, schema)
-                elif chan[1] != schema_name:
-                    self._writer.add_messages(messages)
-                    raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
-                cid = chan[0]
+                if topic is not last_topic or schema_name is not last_name:  # (a batch's records: a few channels)
+                    chan = channels.get(topic)
+                    if chan is None:  # (a new channel's records go into the chunk before its first message)
+                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+                        count += len(cids)
+                        cids, log_times, datas, publish_times, seqs = [], [], [], [], []
+                        chan = self._register(topic, schema_name, schema)
+                    elif chan[1] != schema_name:
+                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+                        raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
+                    last_topic, last_name, cid = topic, schema_name, chan[0]
                 seq = sequence[cid]
                 sequence[cid] = seq + 1
-                messages.append((cid, log_time_ns, data, publish_time_ns, seq))
-                count += 1
-            self._writer.add_messages(messages)
+                cids.append(cid)
+                log_times.append(log_time_ns)
+                datas.append(data)
+                publish_times.append(publish_time_ns)
+                seqs.append(seq)
+            self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+            count += len(cids)
             if not count:
                 return
             self.message_count += count

@@ -110,6 +110,11 @@ class RecoveryStream:
         while self._line and self._line[0][0] <= k - self.delay:
             self._feed(*self._line.popleft())
 
+    def samples(self, k: list[int], t: list, r: list, y_twin: list) -> None:
+        """:meth:`sample` of each scored sample in turn (k strictly increasing)."""
+        for args in zip(k, t, r, y_twin, strict=True):
+            self.sample(*args)
+
     def _feed(self, k: int, t: float, r: float, y_twin: float) -> None:
         key = (len(self.gaps), None if self._outages is None else (self._outages.count, self._outages.n_windows))
         if self._known[0] != key:  # recomputed only when a gap or an outage window came or changed

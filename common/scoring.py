@@ -14,6 +14,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from twinsync.metrics import SYNC_BAND, SYNC_WINDOW_S
 
 
@@ -44,6 +46,24 @@ class Settling:
         self._prev_out = out
         self.last_t = t
         return out
+
+    def add_many(self, t: np.ndarray, v: np.ndarray, ref: np.ndarray) -> None:
+        """:meth:`add` of each sample in turn (float64 arrays)."""
+        if not len(t):
+            return
+        if self.first_t is None:
+            self.first_t = float(t[0])
+        out = np.abs(v) > self.band * np.abs(ref)
+        after = np.flatnonzero(out[:-1])  # a sample right after one outside: the next one's time
+        if len(after):
+            self.after_out_t = float(t[after[-1] + 1])
+        elif self._prev_out:
+            self.after_out_t = float(t[0])
+        outs = np.flatnonzero(out)
+        if len(outs):
+            self.out_t = float(t[outs[-1]])
+        self._prev_out = bool(out[-1])
+        self.last_t = float(t[-1])
 
     def value(self) -> float | None:
         if self.first_t is None:
@@ -80,6 +100,23 @@ class MovingRms:
         span = self._count if self.n is None else min(self._count, self.n)
         return math.sqrt((self._total - self._sums[0]) / span)
 
+    def add_many(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`add` of each value in turn (a float64 array, the window set); the RMS of each window."""
+        n, m = self.n, len(x)
+        if not m:
+            return np.empty(0)
+        held = np.fromiter(self._sums, float, len(self._sums))
+        totals = np.cumsum(np.concatenate(([self._total], x * x)))[1:]  # left to right, as += does
+        both = np.concatenate((held, totals))
+        i = np.arange(m)
+        first = np.maximum(0, len(held) + i - n)  # the oldest running sum the window holds after each
+        span = np.minimum(self._count + 1 + i, n)
+        rms = np.sqrt((totals - both[first]) / span)
+        self._total = float(totals[-1])
+        self._count += m
+        self._sums = deque(both[-(n + 1):].tolist(), maxlen=n + 1)
+        return rms
+
 
 @dataclass
 class ErrorStream:
@@ -108,6 +145,21 @@ class ErrorStream:
         m = self.rms.add(e)
         self.robust.add(t, m, ref)
         return e, m
+
+    def add_many(self, t: np.ndarray, ref: np.ndarray, twin: np.ndarray) -> np.ndarray:
+        """:meth:`add` of each sample in turn (float64 arrays, the RMS window set); the moving RMS of e at each."""
+        e = ref - twin
+        a = np.abs(e)
+        self.n += len(e)
+        self.sum_abs = float(np.cumsum(np.concatenate(([self.sum_abs], a)))[-1])  # left to right, as += does
+        self.sum_sq = float(np.cumsum(np.concatenate(([self.sum_sq], e * e)))[-1])
+        late = a[t >= self.after_s]
+        if len(late) and (self.max_after is None or late.max() > self.max_after):
+            self.max_after = float(late.max())
+        self.settling.add_many(t, e, ref)
+        m = self.rms.add_many(e)
+        self.robust.add_many(t, m, ref)
+        return m
 
     def metrics(self) -> dict:
         """mean_abs, rms, max_abs_after, settling_time_s, settling_time_robust_s (as ErrorMetrics.as_dict)."""
@@ -151,6 +203,34 @@ class AlarmStream:
             if out and self.lost_t is None:
                 self.lost_t = t
 
+    def add_many(self, t: np.ndarray, rms: np.ndarray, ref: np.ndarray, alarm: np.ndarray) -> None:
+        """:meth:`add` of each sample in turn (float64 arrays, ``alarm`` bool)."""
+        m = len(t)
+        if not m:
+            return
+        prev = np.concatenate(([self.prev], alarm[:-1]))
+        edge = alarm & ~prev
+        self.prev = bool(alarm[-1])
+        out = rms > self.band * np.abs(ref)
+        i = np.arange(m)
+        last_out = np.maximum.accumulate(np.where(out, i, -1))
+        run = np.where(last_out >= 0, i - last_out, self.in_sync_run + 1 + i)
+        quiet = run >= self.n + 1 if self.n is not None else np.zeros(m, bool)
+        self.in_sync_run = int(run[-1])
+        self.edges += int(np.count_nonzero(edge))
+        self.quiet += int(np.count_nonzero(quiet))
+        self.false += int(np.count_nonzero(edge & quiet))
+        if self.t_fault is not None:
+            after = t >= self.t_fault
+            if after.any():
+                if not self.seen_fault:
+                    j = int(np.argmax(after))
+                    self.seen_fault, self.up_at_fault = True, bool(alarm[j] and not edge[j])
+                if self.edge_after_t is None and (edge & after).any():
+                    self.edge_after_t = float(t[np.argmax(edge & after)])
+                if self.lost_t is None and (out & after).any():
+                    self.lost_t = float(t[np.argmax(out & after)])
+
     def metrics(self, Ts: float) -> dict:
         hours = float(self.quiet) * Ts / 3600.0
         out: dict = {"alarms_raised": self.edges, "false_alarms": self.false, "in_sync_hours": hours,
@@ -193,6 +273,16 @@ class TwinScore:
             self.resync.add(t, rms, r)
         if self.alarm is not None:
             self.alarm.add(t, rms, r, alarm)
+
+    def add_many(self, t: np.ndarray, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray, alarm: np.ndarray) -> None:
+        """:meth:`add` of each sample in turn (float64 arrays, ``alarm`` bool; the first two samples taken)."""
+        rms = self.true.add_many(t, r, y_twin)
+        self.meas.add_many(t, y, y_twin)
+        if self.fault_t is not None:
+            after = t >= self.fault_t
+            self.resync.add_many(t[after], rms[after], r[after])
+        if self.alarm is not None:
+            self.alarm.add_many(t, rms, r, alarm)
 
     def metrics(self) -> dict:
         vs_true, vs_meas = self.true.metrics(), self.meas.metrics()
@@ -262,6 +352,29 @@ class LinkPeriods:
         if len(self._pending) > self.delay:
             self._count(*self._pending.popleft())
 
+    def add_many(self, t: np.ndarray, e: np.ndarray) -> None:
+        """:meth:`add` of each sample in turn (float64 arrays)."""
+        pending = self._pending
+        pending.extend(zip(np.rint(t / self.Ts).astype(np.int64).tolist(), e.tolist(), strict=True))
+        if len(pending) > self.delay:
+            self._count_many([pending.popleft() for _ in range(len(pending) - self.delay)])
+
+    def _count_many(self, entries: list[tuple[int, float]]) -> None:
+        """:meth:`_count` of each (k, e) in turn."""
+        if not entries:
+            return
+        ks = np.array([k for k, _ in entries], dtype=np.int64)
+        es = np.array([e for _, e in entries], dtype=float)
+        top = int(ks.max())
+        self.counted_k = top if self.counted_k is None else max(self.counted_k, top)
+        span = np.searchsorted(np.array(self._starts, dtype=np.int64), ks, side="right") - 1
+        for i in np.unique(span[span >= 0]).tolist():
+            sel = es[span == i]
+            p = self._spans[i]
+            p.n += len(sel)
+            p.sum_abs = float(np.cumsum(np.concatenate(([p.sum_abs], np.abs(sel))))[-1])  # left to right
+            p.sum_sq = float(np.cumsum(np.concatenate(([p.sum_sq], sel * sel)))[-1])
+
     def _count(self, k: int, e: float) -> None:
         self.counted_k = k if self.counted_k is None else max(self.counted_k, k)
         i = bisect.bisect_right(self._starts, k) - 1
@@ -273,8 +386,8 @@ class LinkPeriods:
 
     def periods(self) -> list[dict]:
         """Every span's figures (the run is over: the samples kept are counted first)."""
-        while self._pending:
-            self._count(*self._pending.popleft())
+        self._count_many(list(self._pending))
+        self._pending.clear()
         return [{"from_k": p.k0, "from_s": p.k0 * self.Ts, "network": p.label, "samples": p.n,
                  "mean_abs_error_true": p.sum_abs / p.n if p.n else None,
                  "rms_error_true": math.sqrt(p.sum_sq / p.n) if p.n else None} for p in self._spans]
@@ -312,6 +425,26 @@ class RunScore:
                 self.first_off_beam_s = float(t)
         self.twin.add(t, r, y, y_twin, alarm)
         self.links.add(t, r - y_twin)
+
+    def add_many(self, t: list, r: list, y: list, u: list, off_beam: list, y_twin: list, alarm: list) -> None:
+        """:meth:`add` of each aligned sample in turn (lists, in k order): the same state, bit for bit (every sum
+        the same left-to-right float sum, numpy's cumsum; every rule the same comparison of the same floats)."""
+        w = 0
+        while w < len(t) and self.twin.true.n < 2:  # the first two samples set the series' period and window
+            self.add(t[w], r[w], y[w], u[w], off_beam[w], y_twin[w], alarm[w])
+            w += 1
+        if w == len(t):
+            return
+        T, R, Y, U, YT = (np.array(c[w:], dtype=float) for c in (t, r, y, u, y_twin))
+        off = np.array(off_beam[w:], dtype=bool)
+        self.samples += len(T)
+        self.saturated += int(np.count_nonzero(np.abs(U) >= self.theta_max))
+        if off.any():
+            self.off_beam += int(np.count_nonzero(off))
+            if self.first_off_beam_s is None:
+                self.first_off_beam_s = float(T[np.argmax(off)])
+        self.twin.add_many(T, R, Y, YT, np.array(alarm[w:], dtype=bool))
+        self.links.add_many(T, R - YT)
 
     def scored(self) -> Scored:
         """The run's figures so far; ValueError without a sample."""

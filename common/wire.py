@@ -29,6 +29,7 @@ from functools import cache
 from typing import Annotated, Any, ClassVar, TypeVar, overload
 
 import msgspec
+import numpy as np
 from msgspec import Meta
 
 WIRE_VERSION = 1
@@ -738,6 +739,21 @@ def logged_json(msg: Message | ErrorSample | AlarmEvent) -> bytes:
     return _BODY_JSON.encode(to_obj(msg)).encode("utf-8")
 
 
+def logged_errors(plant: str, k: list[int], t: list[float], e_true: list[float], e_measured: list[float],
+                  band: list[float]) -> list[bytes]:
+    """:func:`logged_json` of each ``ErrorSample(plant, k[i], t[i], e_true[i], e_measured[i], band[i])``, from
+    columns of plain ints and floats (a list's ``tolist()``, msgspec's fields): the same bytes, formatted at
+    once; a column with a value that is not finite goes through :func:`logged_json` sample by sample."""
+    with np.errstate(invalid="ignore"):
+        finite = bool((np.abs(np.array((t, e_true, e_measured, band), dtype=float)) <= _FMAX).all())
+    if not finite or type(plant) is not str:
+        return [logged_json(ErrorSample(plant, *row)) for row in zip(k, t, e_true, e_measured, band, strict=True)]
+    head = f'{{"type":"error","plant":{_json_str(plant)},"k":'
+    tail = f',"v":{WIRE_VERSION}}}'
+    return [f'{head}{a!r},"t":{b!r},"e_true":{c!r},"e_measured":{d!r},"band":{e!r}{tail}'.encode()
+            for a, b, c, d, e in zip(k, t, e_true, e_measured, band, strict=True)]
+
+
 @overload
 def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M: ...
 @overload
@@ -776,6 +792,28 @@ def decode_many(payloads: Iterable[bytes | bytearray | memoryview], expected: ty
         good = False
     if not good:
         msgs = [decode(p, expected) for p in payloads]  # raises the WireError of the first bad one
+    return msgs
+
+
+_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES}
+
+
+def decode_all(payloads: list, expected: type[M]) -> list[M] | None:
+    """Already-split JSON messages (e.g. a :class:`Batch`'s raw items) of type ``expected`` decoded in one call
+    (as one JSON array): the messages, or None if any is one that :func:`decode` would refuse (decode each
+    then, for its error)."""
+    dec = _LIST_DECODERS.get(expected)
+    if dec is None:
+        raise ValueError(f"not a wire message class: {expected!r}")
+    try:
+        msgs = dec.decode(b"[" + b",".join(payloads) + b"]")
+    except (ValueError, TypeError, RecursionError):  # msgspec's errors are ValueErrors
+        return None
+    if len(msgs) != len(payloads):  # an item that was not one JSON value (e.g. "1,2")
+        return None
+    for m in msgs:
+        if m.v is _DEFAULT_V or m.v != WIRE_VERSION:
+            return None
     return msgs
 
 

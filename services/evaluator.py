@@ -51,14 +51,18 @@ from twinsync.table import format_table
 from twinsync.wire import (
     BATCH_STREAMS,
     MESSAGE_TYPES,
+    AlarmEvent,
     CloudFrame,
     Control,
+    ErrorSample,
     LinkEvent,
     Rejection,
     TwinSample,
     UplinkSample,
+    decode_all,
     encode,
     encode_credit,
+    logged_errors,
     logged_json,
 )
 
@@ -206,6 +210,54 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 if live is not None:
                     live.log(topic, name, schema, encode(d), d_ns)
 
+        plant = sh.keys.plant
+
+        def take_batch(batch, cls: type, arrival_ns: int, now: float, out: list) -> bool:
+            """A lockstep batch taken as a whole (:meth:`~twinsync.nodes.EvaluatorNode.take_batch`: every item
+            passes, the same verdicts and numbers as :func:`take` of each), its records appended to ``out``;
+            False (nothing taken) if it is not such a batch: take each item alone then."""
+            payloads = [bytes(raw) for raw in batch.items]
+            msgs = decode_all(payloads, cls)
+            if msgs is None or [m.plant for m in msgs].count(plant) != len(msgs):
+                return False
+            got = tally.take_batch(msgs, now, arrival_ns)
+            if got is None:
+                return False
+            times, errors, alarms = got
+            k0, k1 = (msgs[0].tick, msgs[-1].tick) if cls is CloudFrame else (msgs[0].k, msgs[-1].k)
+            if cls is UplinkSample:
+                outages.uplinks(k0, k1)
+            elif cls is LinkEvent:
+                outages.links(k0, k1)
+            elif cls is TwinSample:
+                for m in msgs:
+                    if m.stale:
+                        on_stale(m.k)
+            topic, name, schema = CHANNELS[cls]
+            if errors is None:
+                out += [(topic, name, schema, p, t, arrival_ns) for p, t in zip(payloads, times, strict=True)]
+                if live is not None:
+                    for p, t in zip(payloads, times, strict=True):
+                        live.log(topic, name, schema, p, t)
+                return True
+            e_topic, e_name, e_schema = CHANNELS[ErrorSample]
+            data = logged_errors(plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
+            j = 0
+            for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
+                out.append((topic, name, schema, p, t, arrival_ns))
+                out.append((e_topic, e_name, e_schema, d, d_ns, arrival_ns))
+                if live is not None:
+                    live.log(topic, name, schema, p, t)
+                    live.log(e_topic, e_name, e_schema, encode(ErrorSample(
+                        plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
+                while j < len(alarms) and alarms[j][0] == i:
+                    _, a, a_ns = alarms[j]
+                    j += 1
+                    out.append((*CHANNELS[AlarmEvent], logged_json(a), a_ns, arrival_ns))
+                    if live is not None:
+                        live.log(*CHANNELS[AlarmEvent], encode(a), a_ns)
+            return True
+
         lockstep = cfg.clock == "lockstep"
         grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
         credit_key = sh.keys.credit
@@ -234,8 +286,9 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                     elif (batch := sh.decode_batch(key, payload, stream)) is not None:
                         with sh.critical():  # one section for the batch, its records written at once
                             records: list = []
-                            for data, msg in sh.decode_items(key, batch, cls):
-                                take(key, suffix, data, msg, arrival_ns, now, False, records)
+                            if not take_batch(batch, cls, arrival_ns, now, records):  # each item alone
+                                for data, msg in sh.decode_items(key, batch, cls):
+                                    take(key, suffix, data, msg, arrival_ns, now, False, records)
                             log.write_many(records)
                 else:
                     mtype = ("control" if suffix.startswith("control/") else "rejected"

@@ -71,6 +71,95 @@ _GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSamp
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
+def _uplink_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
+    """_uplink_values passes for every item (its fast conditions, column-wise)."""
+    lim = node.limits
+    t, u, y, sent = np.array([(m.t, m.u, m.y, m.sent_ns) for m in msgs], dtype=float).T
+    return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= lim.y_max).all() and (sent >= 0).all()
+                and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
+
+
+def _truth_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
+    """_truth_values passes for every item."""
+    lim = node.limits
+    y_max = lim.y_max
+    t, u, y, r, sp, rdot = np.array([(m.t, m.u, m.y, m.r, m.setpoint, m.rdot) for m in msgs], dtype=float).T
+    return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= y_max).all() and (np.abs(r) <= y_max).all()
+                and (np.abs(sp) <= y_max).all() and (np.abs(rdot) <= lim.rdot_max).all()
+                and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
+
+
+def _link_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
+    """_link_values passes for every item."""
+    lim = node.limits
+    lost = [m.lost for m in msgs]
+    if [m.arrival_ns is None for m in msgs] != lost:
+        return False
+    if not all(m.lost and _CAUSE.fullmatch(m.cause) is not None for m in msgs if m.cause is not None):
+        return False
+    t, delay, corrupted, copies, sent, lost_f = np.array(
+        [(m.t, m.delay_s, m.corrupted, m.copies, m.sent_ns, m.lost) for m in msgs], dtype=float).T
+    return bool(((delay >= 0.0) & (delay <= lim.delay_max)).all()
+                and ((corrupted >= 0) & (corrupted <= copies) & (copies <= MAX_COPIES)).all()
+                and ((lost_f == 1.0) | (copies >= 1)).all() and (sent >= 0).all()
+                and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
+
+
+def _frame_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
+    """_frame_problem finds nothing in any item (every packet's values within the limits: its CRC is not
+    consulted then)."""
+    if max(len(m.packets) for m in msgs) > MAX_FRAME:
+        return False
+    rows = [(p.k, p.t, p.u, p.y, p.arrival_ns) for m in msgs for p in m.packets]
+    if not rows:
+        return True
+    lim = node.limits
+    pk, t, u, y, arrival = np.array(rows, dtype=float).T
+    if not (((pk >= 0) & (pk < limit)).all() and (arrival >= 0).all()):
+        return False
+    return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= lim.y_max).all()
+                and (np.abs(t - pk * lim.Ts) <= lim.t_tol).all())
+
+
+def _twin_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
+    """_twin_values passes for every item."""
+    lim = node.limits
+    if node.expected_arch is not None and [m.arch for m in msgs].count(node.expected_arch) != len(msgs):
+        return False
+    t, y, sent, latest, health, sync = np.array(
+        [(m.t, m.y, m.sent_ns, 0 if m.latest_k is None else m.latest_k, 0.0 if m.health is None else m.health,
+          0.0 if m.sync_est is None else m.sync_est) for m in msgs], dtype=float).T
+    if not (latest >= 0).all() or not all(m.latest_k is None or m.latest_k <= m.k + lim.window + 1 for m in msgs):
+        return False
+    return bool((health >= 0).all() and (sync >= 0).all() and (sent >= 0).all() and (np.abs(y) <= lim.y_max).all()
+                and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
+
+
+_BATCH_VALUES = {UplinkSample: _uplink_ok, TruthSample: _truth_ok, LinkEvent: _link_ok, CloudFrame: _frame_ok,
+                 TwinSample: _twin_ok}  # take_batch's value checks, by stream
+
+
+class BatchErrors(NamedTuple):
+    """The error samples of a twin batch, one per item, as columns (plain ints and floats): the fields of each
+    :class:`~twinsync.wire.ErrorSample` (the plant's id is the batch's) and its log time."""
+
+    k: list[int]
+    t: list[float]
+    e_true: list[float]
+    e_measured: list[float]
+    band: list[float]
+    times: list[int]
+
+
+class BatchTaken(NamedTuple):
+    """What :meth:`EvaluatorNode.take_batch` took: each item's log time; a twin batch's error samples (item i's
+    right after it) and alarm changes, (item position, AlarmEvent, log time) each after that item's error."""
+
+    times: list[int]
+    errors: BatchErrors | None
+    alarms: list
+
+
 class Live(NamedTuple):
     """The live figures of a run so far."""
 
@@ -365,6 +454,121 @@ class EvaluatorNode:
                 n = msg.body.get("n") if isinstance(msg.body, dict) else None
                 self.published = n if type(n) is int else None
         return []
+
+    # -- lockstep batches ------------------------------------------------------------------------------------
+    def take_batch(self, msgs: list, now: float, arrival_ns: int) -> BatchTaken | None:
+        """A lockstep batch of one stream's messages (uplink, truth, link, cloud or twin: all of one class, in the
+        order sent) taken as a whole, with what :meth:`check` then :meth:`record` (and :meth:`log_time_ns`) of each
+        in turn would give -- the same verdicts, state and numbers -- when that is plain from the batch's columns
+        (numpy): consecutive indices right after the stream's newest, every value within the limits, the pairing
+        in its usual course (the truth ahead of the twin's output, every pair completed by its twin sample).
+        Returns what it logs (:class:`BatchTaken`); None, with nothing changed, for any other batch: check and
+        record each alone then."""
+        n = len(msgs)
+        if not n or self.lateness:
+            return None
+        cls = type(msgs[0])
+        window = self._windows.get(cls)
+        check = _BATCH_VALUES.get(cls)
+        if window is None or check is None:
+            return None
+        ks = [m.tick for m in msgs] if cls is CloudFrame else [m.k for m in msgs]
+        k0 = ks[0]
+        if type(k0) is not int or ks != list(range(k0, k0 + n)):  # (a frame without a tick: None)
+            return None
+        limit = self.n if self.n is not None else MAX_SAMPLES
+        if not (0 <= k0 and k0 + n <= limit and window.newest < k0 <= window.newest + window.window):
+            return None
+        kl = k0 + n - 1
+        truth, twin = self._truth_wait, self._twin_wait
+        nt, ntw, low, pw = self._newest["truth"], self._newest["twin"], self._low, self.pair_window
+        if cls is TruthSample:  # none completes a pair (the twin is behind), none given up on the way
+            if (self._join_pending or k0 != nt + 1 or twin or len(truth) != nt - low + 1 or ntw >= low
+                    or kl - low >= pw):
+                return None
+        elif cls is TwinSample:  # each completes its pair, in k order, and is scored at once
+            if (twin or k0 != low or ntw >= k0 or nt - k0 >= pw or not (kl + 1 in truth or nt <= kl)
+                    or not all(map(truth.__contains__, ks))):
+                return None
+        if not check(self, msgs, np.arange(k0, k0 + n, dtype=float), limit):
+            return None
+        # -- every item passes: take them (what record() does, item by item)
+        window.take_range(k0, kl)
+        self._last_taken[cls] = self.last_progress = now
+        stream = STREAMS.get(cls)
+        if stream is not None:
+            self.logged[stream] += n
+        times = self._grid_times(cls, k0, n, arrival_ns)
+        errors, derived = None, []
+        if cls is UplinkSample:
+            self.uplinks += n
+        elif cls is LinkEvent:
+            self.links += n
+            self.lost += [m.lost for m in msgs].count(True)
+        elif cls is CloudFrame:
+            self.frames += n
+            self.delivered += sum(len(m.packets) for m in msgs)
+        elif cls is TruthSample:
+            truth.update(zip(ks, msgs, strict=True))
+            self.last_truth = now
+            self._newest["truth"] = kl
+            self.held_max = max(self.held_max, len(truth))
+        else:
+            errors, derived = self._twin_batch(msgs, ks, times, arrival_ns)
+        return BatchTaken(times, errors, derived)
+
+    def _grid_times(self, cls: type, k0: int, n: int, arrival_ns: int, offset: int | None = None) -> list[int]:
+        """The log times of n consecutive samples from k0 of class ``cls`` (:meth:`log_time_ns`'s, in bulk)."""
+        t0 = self._t0_grid
+        if t0 is None:
+            return [arrival_ns] * n
+        base = t0 + (STAGE_OFFSET_NS[cls] if offset is None else offset)
+        grid = (np.rint(np.arange(k0, k0 + n, dtype=float) * self.Ts * 1e9).astype(np.int64)).tolist()
+        out = [base + g for g in grid]  # (python ints: round(k Ts 1e9) as log_time_ns takes it, half to even)
+        self._last_log_ns = out[-1]
+        return out
+
+    def _twin_batch(self, msgs: list, ks: list[int], times: list[int], arrival_ns: int) -> tuple[BatchErrors, list]:
+        """A twin batch whose every sample completes its pair (take_batch's conditions): the pairs scored in k
+        order, their error samples and the alarm's changes."""
+        truth, Ts = self._truth_wait, self.Ts
+        n = len(msgs)
+        self.held_max = max(self.held_max, len(truth) + 1)
+        pairs = [truth.pop(k) for k in ks]
+        y_twin = [m.y for m in msgs]
+        r = [s.r for s in pairs]
+        t = [s.t for s in pairs]
+        R, YT = np.array(r, dtype=float), np.array(y_twin, dtype=float)
+        e = R - YT  # (the same IEEE differences as s.r - y, one by one)
+        e_list = e.tolist()
+        abs_sum = self.abs_err_sum
+        for a in np.abs(e).tolist():  # left to right, as += does
+            abs_sum += a
+        errors = BatchErrors(ks, t, e_list, (np.array([s.y for s in pairs], dtype=float) - YT).tolist(),
+                             (SYNC_BAND * np.abs(R)).tolist(), self._grid_times(ErrorSample, ks[0], n, arrival_ns))
+        derived: list = []
+        alarm_up = self.alarm_up
+        if [m.alarm for m in msgs].count(alarm_up) != n:
+            for i, m in enumerate(msgs):
+                if m.alarm != alarm_up:  # in the order the twin published (one publisher: sample order)
+                    alarm_up = m.alarm
+                    self.alarms_raised += m.alarm
+                    a = AlarmEvent(m.plant, m.arch, m.k, m.t, m.alarm, m.health, m.sync_est)
+                    derived.append((i, a, self.log_time_ns(a, arrival_ns)))
+        self.abs_err_sum = abs_sum
+        self.alarm_up = alarm_up
+        self.scored += n
+        self.arch = msgs[-1].arch
+        self.lag.extend((m.k - m.latest_k) * Ts for m in msgs if m.latest_k is not None)
+        if self._t0_grid is not None:  # (the last record's, as log_time_ns leaves it)
+            self._last_log_ns = derived[-1][2] if derived and derived[-1][0] == n - 1 else errors.times[-1]
+        self._newest["twin"] = ks[-1]
+        self._low = ks[-1] + 1
+        self.score.add_many(t, r, [s.y for s in pairs], [s.u for s in pairs], [s.off_beam for s in pairs], y_twin,
+                            [m.alarm for m in msgs])
+        if self.recovery is not None:
+            self.recovery.samples(ks, t, r, y_twin)
+        return errors, derived
 
     def credit_progress(self, now: float, silence_s: float) -> int:
         """Lockstep credit follows this index: the samples below it are behind the twin's newest output taken --

@@ -62,6 +62,41 @@ class KWindows:
             self._lasts.insert(i + 1, last)
         return True
 
+    def add_range(self, a: int, b: int) -> None:
+        """Add every k in [a, b] (a <= b): the set :meth:`add` of each would give, in one merge."""
+        firsts, lasts = self._firsts, self._lasts
+        i = bisect.bisect_left(lasts, a - 1)  # the windows from i on end at or after a - 1 (touch or overlap)
+        j = bisect.bisect_right(firsts, b + 1)  # those before j start at or before b + 1
+        covered = sum(max(0, min(lasts[x], b) - max(firsts[x], a) + 1) for x in range(i, j))
+        self.count += b - a + 1 - covered
+        if i < j:
+            a, b = min(a, firsts[i]), max(b, lasts[j - 1])
+        firsts[i:j] = [a]
+        lasts[i:j] = [b]
+
+    def discard_range(self, a: int, b: int) -> None:
+        """Remove every k in [a, b] (a <= b): the set :meth:`discard` of each would give, in one cut."""
+        firsts, lasts = self._firsts, self._lasts
+        i = bisect.bisect_left(lasts, a)  # the windows from i on end at or after a
+        j = bisect.bisect_right(firsts, b)  # those before j start at or before b
+        if i >= j:
+            return
+        self.count -= sum(min(lasts[x], b) - max(firsts[x], a) + 1 for x in range(i, j))
+        keep_f, keep_l = [], []
+        if firsts[i] < a:
+            keep_f.append(firsts[i])
+            keep_l.append(a - 1)
+        if lasts[j - 1] > b:
+            keep_f.append(b + 1)
+            keep_l.append(lasts[j - 1])
+        firsts[i:j] = keep_f
+        lasts[i:j] = keep_l
+
+    def overlaps(self, a: int, b: int) -> bool:
+        """Whether any k in [a, b] is in the set."""
+        i = bisect.bisect_left(self._lasts, a)
+        return i < len(self._firsts) and self._firsts[i] <= b
+
     def __contains__(self, k: int) -> bool:
         i = bisect.bisect_right(self._firsts, k) - 1
         return i >= 0 and k <= self._lasts[i]
@@ -106,6 +141,24 @@ class OutageTracker:
         self._fated.add(k)
         self._waiting.discard(k)
         self.unfated.discard(k)  # a late link event takes it back
+
+    def uplinks(self, a: int, b: int) -> None:
+        """:meth:`uplink` of each k in [a, b], in order (the same state: the samples settled at each step are
+        those settled once at the end)."""
+        if self._fated.overlaps(a, b):
+            for k in range(a, b + 1):
+                if k not in self._fated:
+                    self._waiting.add(k)
+        else:
+            self._waiting.add_range(a, b)
+        self.newest = max(self.newest, b)
+        self.settle()
+
+    def links(self, a: int, b: int) -> None:
+        """:meth:`link` of each k in [a, b]."""
+        self._fated.add_range(a, b)
+        self._waiting.discard_range(a, b)
+        self.unfated.discard_range(a, b)
 
     def settle(self, final: bool = False) -> None:
         """Move the samples waiting longer than the horizon (``final``: all of them) to ``unfated``."""
