@@ -146,7 +146,7 @@ class _Writer(Writer):
         size = getattr(self, "_Writer__chunk_size", None)
         buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
         if buf is None or stats is None or size is None or not hasattr(chunk, "message_indices"):
-            self.add_messages(zip(cids, log_times, datas, publish_times, sequences, strict=True))
+            self.add_messages(zip(cids, log_times, [bytes(d) for d in datas], publish_times, sequences, strict=True))
             return
         n = len(datas)
         head, opcode = _MESSAGE_HEAD.pack, Opcode.MESSAGE
@@ -188,11 +188,10 @@ class _Writer(Writer):
                 if index is None:
                     index = indices[c] = _MessageIndex(channel_id=c, records=[])
                 index.records.extend(zip(g_lts, g_at, strict=True))
-            parts = []
-            for c, lt, d, length, pt, sq in zip(cs, lts, datas[seg], lengths[seg], publish_times[seg],
-                                                sequences[seg], strict=True):
-                parts.append(head(opcode, 22 + length, c, sq, lt, pt))
-                parts.append(d)
+            parts = [b""] * (2 * (j - i))
+            parts[::2] = [head(opcode, 22 + length, c, sq, lt, pt) for c, lt, length, pt, sq in zip(
+                cs, lts, lengths[seg], publish_times[seg], sequences[seg], strict=True)]
+            parts[1::2] = datas[seg]
             buf.write(b"".join(parts))
             i = j
             if buf.tell() > size:
@@ -393,6 +392,51 @@ class RunLogWriter:
                 self._chunk_opened = now
             elif now - self._chunk_opened >= self.chunk_period_s:
                 self._close_chunk()
+
+    def write_columns(self, channels: list[tuple[str, str, dict[str, Any]]], which: list[int] | None, datas: list,
+                      log_times: list[int], publish_time_ns: int) -> None:
+        """:meth:`write_many` of records given as columns: message i on ``channels[which[i]]`` (each a (topic, schema
+        name, schema); ``which`` None: all on the first), its bytes ``datas[i]`` (bytes-like) logged at
+        ``log_times[i]``, every one published at ``publish_time_ns``: the same file."""
+        with self._lock:
+            self._check_open()
+            ids = []
+            for topic, schema_name, _ in channels:
+                chan = self._channels.get(topic)
+                if chan is None or chan[1] != schema_name:  # a channel's first message: its records go before it
+                    break
+                ids.append(chan[0])
+            else:
+                self._add_columns(ids, which, datas, log_times, publish_time_ns)
+                return
+        per = [channels[0]] * len(datas) if which is None else [channels[w] for w in which]
+        self.write_many([(*c, d, t, publish_time_ns) for c, d, t in zip(per, datas, log_times, strict=True)])
+
+    def _add_columns(self, ids: list[int], which: list[int] | None, datas: list, log_times: list[int],
+                     publish_time_ns: int) -> None:
+        n = len(datas)
+        if not n:
+            return
+        sequence = self._sequence
+        if which is None:
+            cid = ids[0]
+            seq0 = sequence[cid]
+            sequence[cid] = seq0 + n
+            cids, seqs = [cid] * n, list(range(seq0, seq0 + n))
+        else:
+            cids = [ids[w] for w in which]
+            seqs = []
+            for cid in cids:
+                seq = sequence[cid]
+                sequence[cid] = seq + 1
+                seqs.append(seq)
+        self._writer.add_columns(cids, log_times, datas, [publish_time_ns] * n, seqs)
+        self.message_count += n
+        now = time.monotonic()
+        if self._chunk_opened is None:
+            self._chunk_opened = now
+        elif now - self._chunk_opened >= self.chunk_period_s:
+            self._close_chunk()
 
     def tick(self) -> None:
         """Close the open chunk if its oldest message is ``chunk_period_s`` old (call while idle)."""

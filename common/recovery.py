@@ -111,9 +111,25 @@ class RecoveryStream:
             self._feed(*self._line.popleft())
 
     def samples(self, k: list[int], t: list, r: list, y_twin: list) -> None:
-        """:meth:`sample` of each scored sample in turn (k strictly increasing)."""
-        for args in zip(k, t, r, y_twin, strict=True):
-            self.sample(*args)
+        """:meth:`sample` of each scored sample in turn (k strictly increasing): at once while there is no
+        incident (no gap, no outage, nothing to track: a sample passed on to the trackers changes nothing)."""
+        if not k:
+            return
+        key = (len(self.gaps), None if self._outages is None else (self._outages.count, self._outages.n_windows))
+        if (self.gaps or self._trackers or (key[1] is not None and key[1][0]) or k[-1] - k[0] != len(k) - 1
+                or (self._prev_k is not None and k[0] != self._prev_k + 1)):
+            for args in zip(k, t, r, y_twin, strict=True):
+                self.sample(*args)
+            return
+        self._prev_k = k[-1]
+        line = self._line
+        line.extend(zip(k, t, r, y_twin, strict=True))
+        cut, fed = k[-1] - self.delay, False
+        while line and line[0][0] <= cut:
+            line.popleft()
+            fed = True
+        if fed and self._known[0] != key:  # as _feed leaves it: no incidents
+            self._known = (key, ([], []))
 
     def _feed(self, k: int, t: float, r: float, y_twin: float) -> None:
         key = (len(self.gaps), None if self._outages is None else (self._outages.count, self._outages.n_windows))

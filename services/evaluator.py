@@ -212,11 +212,11 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
 
         plant = sh.keys.plant
 
-        def take_batch(batch, cls: type, arrival_ns: int, now: float, out: list) -> bool:
+        def take_batch(batch, cls: type, arrival_ns: int, now: float) -> bool:
             """A lockstep batch taken as a whole (:meth:`~twinsync.nodes.EvaluatorNode.take_batch`: every item
-            passes, the same verdicts and numbers as :func:`take` of each), its records appended to ``out``;
-            False (nothing taken) if it is not such a batch: take each item alone then."""
-            payloads = [bytes(raw) for raw in batch.items]
+            passes, the same verdicts and numbers as :func:`take` of each), logged at once; False (nothing taken)
+            if it is not such a batch: take each item alone then."""
+            payloads = batch.items  # (msgspec.Raw: the bytes each item came as, logged as they are)
             msgs = decode_all(payloads, cls)
             if msgs is None or [m.plant for m in msgs].count(plant) != len(msgs):
                 return False
@@ -233,29 +233,42 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 for m in msgs:
                     if m.stale:
                         on_stale(m.k)
-            topic, name, schema = CHANNELS[cls]
+            channel = CHANNELS[cls]
             if errors is None:
-                out += [(topic, name, schema, p, t, arrival_ns) for p, t in zip(payloads, times, strict=True)]
+                log.write_columns([channel], None, payloads, times, arrival_ns)
                 if live is not None:
                     for p, t in zip(payloads, times, strict=True):
-                        live.log(topic, name, schema, p, t)
+                        live.log(*channel, bytes(p), t)
                 return True
-            e_topic, e_name, e_schema = CHANNELS[ErrorSample]
             data = logged_errors(plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
-            j = 0
-            for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
-                out.append((topic, name, schema, p, t, arrival_ns))
-                out.append((e_topic, e_name, e_schema, d, d_ns, arrival_ns))
-                if live is not None:
-                    live.log(topic, name, schema, p, t)
-                    live.log(e_topic, e_name, e_schema, encode(ErrorSample(
+            if not alarms:  # each item, then its error sample
+                datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
+                times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
+                log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(msgs), datas, times, arrival_ns)
+            else:
+                which, datas, log_times = [], [], []
+                j = 0
+                for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
+                    which += (0, 1)
+                    datas += (p, d)
+                    log_times += (t, d_ns)
+                    while j < len(alarms) and alarms[j][0] == i:
+                        which.append(2)
+                        datas.append(logged_json(alarms[j][1]))
+                        log_times.append(alarms[j][2])
+                        j += 1
+                log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent]], which, datas, log_times,
+                                  arrival_ns)
+            if live is not None:
+                j = 0
+                for i, (p, t, d_ns) in enumerate(zip(payloads, got.times,
+                                                     errors.times, strict=True)):
+                    live.log(*channel, bytes(p), t)
+                    live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
                         plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
-                while j < len(alarms) and alarms[j][0] == i:
-                    _, a, a_ns = alarms[j]
-                    j += 1
-                    out.append((*CHANNELS[AlarmEvent], logged_json(a), a_ns, arrival_ns))
-                    if live is not None:
-                        live.log(*CHANNELS[AlarmEvent], encode(a), a_ns)
+                    while j < len(alarms) and alarms[j][0] == i:
+                        live.log(*CHANNELS[AlarmEvent], encode(alarms[j][1]), alarms[j][2])
+                        j += 1
             return True
 
         lockstep = cfg.clock == "lockstep"
@@ -286,7 +299,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                     elif (batch := sh.decode_batch(key, payload, stream)) is not None:
                         with sh.critical():  # one section for the batch, its records written at once
                             records: list = []
-                            if not take_batch(batch, cls, arrival_ns, now, records):  # each item alone
+                            if not take_batch(batch, cls, arrival_ns, now):  # each item alone
                                 for data, msg in sh.decode_items(key, batch, cls):
                                     take(key, suffix, data, msg, arrival_ns, now, False, records)
                             log.write_many(records)

@@ -71,10 +71,16 @@ _GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSamp
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
+def _columns(msgs: list, *names: str) -> list[np.ndarray]:
+    """The named fields of every message, a float64 column each (ints as floats: exact up to 2**53, and every
+    check below compares them with small bounds, which a larger one fails either way)."""
+    return [np.array([getattr(m, name) for m in msgs], dtype=float) for name in names]
+
+
 def _uplink_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool:
     """_uplink_values passes for every item (its fast conditions, column-wise)."""
     lim = node.limits
-    t, u, y, sent = np.array([(m.t, m.u, m.y, m.sent_ns) for m in msgs], dtype=float).T
+    t, u, y, sent = _columns(msgs, "t", "u", "y", "sent_ns")
     return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= lim.y_max).all() and (sent >= 0).all()
                 and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
 
@@ -83,7 +89,7 @@ def _truth_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> boo
     """_truth_values passes for every item."""
     lim = node.limits
     y_max = lim.y_max
-    t, u, y, r, sp, rdot = np.array([(m.t, m.u, m.y, m.r, m.setpoint, m.rdot) for m in msgs], dtype=float).T
+    t, u, y, r, sp, rdot = _columns(msgs, "t", "u", "y", "r", "setpoint", "rdot")
     return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= y_max).all() and (np.abs(r) <= y_max).all()
                 and (np.abs(sp) <= y_max).all() and (np.abs(rdot) <= lim.rdot_max).all()
                 and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
@@ -97,8 +103,8 @@ def _link_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool
         return False
     if not all(m.lost and _CAUSE.fullmatch(m.cause) is not None for m in msgs if m.cause is not None):
         return False
-    t, delay, corrupted, copies, sent, lost_f = np.array(
-        [(m.t, m.delay_s, m.corrupted, m.copies, m.sent_ns, m.lost) for m in msgs], dtype=float).T
+    t, delay, corrupted, copies, sent = _columns(msgs, "t", "delay_s", "corrupted", "copies", "sent_ns")
+    lost_f = np.array(lost, dtype=float)
     return bool(((delay >= 0.0) & (delay <= lim.delay_max)).all()
                 and ((corrupted >= 0) & (corrupted <= copies) & (copies <= MAX_COPIES)).all()
                 and ((lost_f == 1.0) | (copies >= 1)).all() and (sent >= 0).all()
@@ -110,11 +116,11 @@ def _frame_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> boo
     consulted then)."""
     if max(len(m.packets) for m in msgs) > MAX_FRAME:
         return False
-    rows = [(p.k, p.t, p.u, p.y, p.arrival_ns) for m in msgs for p in m.packets]
-    if not rows:
+    packets = [p for m in msgs for p in m.packets]
+    if not packets:
         return True
     lim = node.limits
-    pk, t, u, y, arrival = np.array(rows, dtype=float).T
+    pk, t, u, y, arrival = _columns(packets, "k", "t", "u", "y", "arrival_ns")
     if not (((pk >= 0) & (pk < limit)).all() and (arrival >= 0).all()):
         return False
     return bool((np.abs(u) <= lim.u_max).all() and (np.abs(y) <= lim.y_max).all()
@@ -126,12 +132,11 @@ def _twin_ok(node: EvaluatorNode, msgs: list, k: np.ndarray, limit: int) -> bool
     lim = node.limits
     if node.expected_arch is not None and [m.arch for m in msgs].count(node.expected_arch) != len(msgs):
         return False
-    t, y, sent, latest, health, sync = np.array(
-        [(m.t, m.y, m.sent_ns, 0 if m.latest_k is None else m.latest_k, 0.0 if m.health is None else m.health,
-          0.0 if m.sync_est is None else m.sync_est) for m in msgs], dtype=float).T
-    if not (latest >= 0).all() or not all(m.latest_k is None or m.latest_k <= m.k + lim.window + 1 for m in msgs):
-        return False
-    return bool((health >= 0).all() and (sync >= 0).all() and (sent >= 0).all() and (np.abs(y) <= lim.y_max).all()
+    t, y, sent = _columns(msgs, "t", "y", "sent_ns")
+    latest, health, sync = (np.array([0 if v is None else v for v in col], dtype=float) for col in (
+        [m.latest_k for m in msgs], [m.health for m in msgs], [m.sync_est for m in msgs]))
+    return bool((latest >= 0).all() and (latest <= k + (lim.window + 1)).all() and (health >= 0).all()
+                and (sync >= 0).all() and (sent >= 0).all() and (np.abs(y) <= lim.y_max).all()
                 and (np.abs(t - k * lim.Ts) <= lim.t_tol).all())
 
 
@@ -559,7 +564,7 @@ class EvaluatorNode:
         self.alarm_up = alarm_up
         self.scored += n
         self.arch = msgs[-1].arch
-        self.lag.extend((m.k - m.latest_k) * Ts for m in msgs if m.latest_k is not None)
+        self.lag.extend([(m.k - m.latest_k) * Ts for m in msgs[-LAG_WINDOW:] if m.latest_k is not None])
         if self._t0_grid is not None:  # (the last record's, as log_time_ns leaves it)
             self._last_log_ns = derived[-1][2] if derived and derived[-1][0] == n - 1 else errors.times[-1]
         self._newest["twin"] = ks[-1]
