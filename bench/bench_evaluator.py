@@ -19,6 +19,7 @@ import io
 import json
 import os
 import queue
+import shutil
 import sys
 import tempfile
 import threading
@@ -76,7 +77,7 @@ def inbox_items(path: Path) -> tuple[RunConfig, IdentifiedModel, list, int]:
             (control if topic == "/control" else per[STREAMS[topic]]).extend(payloads)
     start = next(c for c in control if b'"kind":"start"' in c)
     end = next(c for c in control if b'"kind":"end"' in c)
-    t_ns = time.time_ns()
+    t_ns = 1_700_000_000 * 10**9  # (fixed arrival times: two trees write the same log)
     items = [(keys.control("start"), start, t_ns)]
     n = len(per["truth"])
     for i in range(0, n, B):
@@ -87,8 +88,9 @@ def inbox_items(path: Path) -> tuple[RunConfig, IdentifiedModel, list, int]:
     return cfg, model, items, n
 
 
-def evaluate(path: Path, repeat: int) -> dict:
-    """The best CPU seconds of ``repeat`` runs of the evaluator's loop over the log's messages."""
+def evaluate(path: Path, repeat: int, keep: Path | None = None) -> dict:
+    """The best CPU seconds of ``repeat`` runs of the evaluator's loop over the log's messages (``keep``: the log
+    it wrote copied there, e.g. to compare two trees' logs)."""
     cfg, model, items, n = inbox_items(path)
     best = None
     get = ev.get
@@ -110,6 +112,8 @@ def evaluate(path: Path, repeat: int) -> dict:
                 if rc != 0:
                     raise SystemExit(f"bench_evaluator: the evaluator ended with {rc} on {path}")
                 best = cpu if best is None else min(best, cpu)
+            if keep is not None:
+                shutil.copyfile(out, keep)
         finally:
             ev.get = get
     return {"log": str(path), "samples": n, "cpu_s": best, "us_per_sample": best / n * 1e6}
@@ -120,13 +124,15 @@ def main() -> None:
     p.add_argument("log", type=Path, help="a lockstep run's log")
     p.add_argument("short", type=Path, nargs="?", help="a shorter lockstep run's log (for the marginal cost)")
     p.add_argument("--repeat", type=int, default=3, help="runs of each, the best kept (default 3)")
+    p.add_argument("--keep-log", type=Path, default=None, metavar="PATH", help="copy the log the evaluator wrote "
+                   "(of the first run) there")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args()
     for f in (a.log, a.short):
         if f is not None and not f.is_file():
             print(f"bench_evaluator: error: no such log {f}", file=sys.stderr)
             raise SystemExit(2)
-    runs = [evaluate(a.log, a.repeat)] + ([evaluate(a.short, a.repeat)] if a.short else [])
+    runs = [evaluate(a.log, a.repeat, a.keep_log)] + ([evaluate(a.short, a.repeat)] if a.short else [])
     res = {"runs": runs, "load_avg": os.getloadavg()[0]}
     if a.short:
         long, short = runs

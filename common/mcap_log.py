@@ -54,6 +54,7 @@ def json_bytes(obj: dict[str, Any]) -> bytes:
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode, length, channel id, sequence, log and publish time
+_RECORD_HEAD = _MESSAGE_HEAD.size  # bytes of a Message record before its data (31)
 
 
 class _MessageIndex(MessageIndex):
@@ -154,7 +155,7 @@ class _Writer(Writer):
         i = 0
         while i < n:
             pos = buf.tell()
-            ends = list(accumulate((31 + m for m in lengths[i:]), initial=pos))  # each message's start, then end
+            ends = list(accumulate(map(_RECORD_HEAD.__add__, lengths[i:]), initial=pos))  # each one's start, then end
             # (mcap's __maybe_finalize_chunk: after the first message that takes the chunk's bytes beyond its size)
             j = min(n, i + bisect.bisect_right(ends, size, 1) )
             seg = slice(i, j)
@@ -423,6 +424,16 @@ class RunLogWriter:
             seq0 = sequence[cid]
             sequence[cid] = seq0 + n
             cids, seqs = [cid] * n, list(range(seq0, seq0 + n))
+        elif len(set(ids)) == len(ids):  # each channel's messages numbered on from its sequence, in order
+            w = np.asarray(which, dtype=np.intp)
+            cids = np.asarray(ids, dtype=np.int64)[w].tolist()
+            seq = np.empty(n, dtype=np.int64)
+            for c, cid in enumerate(ids):
+                mine = w == c
+                m = int(np.count_nonzero(mine))
+                seq[mine] = np.arange(sequence[cid], sequence[cid] + m)
+                sequence[cid] += m
+            seqs = seq.tolist()
         else:
             cids = [ids[w] for w in which]
             seqs = []

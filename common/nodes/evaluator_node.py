@@ -528,8 +528,11 @@ class EvaluatorNode:
         if t0 is None:
             return [arrival_ns] * n
         base = t0 + (STAGE_OFFSET_NS[cls] if offset is None else offset)
-        grid = (np.rint(np.arange(k0, k0 + n, dtype=float) * self.Ts * 1e9).astype(np.int64)).tolist()
-        out = [base + g for g in grid]  # (python ints: round(k Ts 1e9) as log_time_ns takes it, half to even)
+        grid = np.rint(np.arange(k0, k0 + n, dtype=float) * self.Ts * 1e9)  # round(k Ts 1e9): half to even
+        if 0 <= base < 2**62 and grid[-1] < 2**62:  # (int64 sums that cannot overflow)
+            out = (grid.astype(np.int64) + base).tolist()
+        else:
+            out = [base + g for g in grid.astype(np.int64).tolist()]
         self._last_log_ns = out[-1]
         return out
 
