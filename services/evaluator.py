@@ -261,8 +261,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                                   arrival_ns)
             if live is not None:
                 j = 0
-                for i, (p, t, d_ns) in enumerate(zip(payloads, got.times,
-                                                     errors.times, strict=True)):
+                for i, (p, t, d_ns) in enumerate(zip(payloads, got.times, errors.times, strict=True)):
                     live.log(*channel, bytes(p), t)
                     live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
                         plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
