@@ -6,7 +6,7 @@ opening, scoring at the end, closing the file -- cancel out), as ``bench_service
 Make the logs with ``bench_services.py --skip realtime --skip ping --keep --lockstep-duration 50`` (and 10). Run it
 with each tree's interpreter to compare them on the same input (the code under test is what that one imports):
 
-    .venv/bin/python bench/bench_evaluator.py LONG.mcap [SHORT.mcap] [--repeat 3] [--json]
+    .venv/bin/python bench/evaluator_cpu.py LONG.mcap [SHORT.mcap] [--repeat 3] [--json]
 
 A script, not a test: no assertions on timing; a shared host is noisy (the best of ``--repeat`` is kept).
 """
@@ -110,7 +110,7 @@ def evaluate(path: Path, repeat: int, keep: Path | None = None) -> dict:
                     rc = ev._evaluate(_shell(cfg), model, meta, out, log, q, None)
                 cpu = time.process_time() - t0
                 if rc != 0:
-                    raise SystemExit(f"bench_evaluator: the evaluator ended with {rc} on {path}")
+                    raise SystemExit(f"evaluator_cpu: the evaluator ended with {rc} on {path}")
                 best = cpu if best is None else min(best, cpu)
             if keep is not None:
                 shutil.copyfile(out, keep)
@@ -130,7 +130,7 @@ def main() -> None:
     a = p.parse_args()
     for f in (a.log, a.short):
         if f is not None and not f.is_file():
-            print(f"bench_evaluator: error: no such log {f}", file=sys.stderr)
+            print(f"evaluator_cpu: error: no such log {f}", file=sys.stderr)
             raise SystemExit(2)
     runs = [evaluate(a.log, a.repeat, a.keep_log)] + ([evaluate(a.short, a.repeat)] if a.short else [])
     res = {"runs": runs, "load_avg": os.getloadavg()[0]}
