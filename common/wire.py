@@ -811,9 +811,9 @@ def decode_all(payloads: list, expected: type[M]) -> list[M] | None:
         return None
     if len(msgs) != len(payloads):  # an item that was not one JSON value (e.g. "1,2")
         return None
-    for m in msgs:
-        if m.v is _DEFAULT_V or m.v != WIRE_VERSION:
-            return None
+    vs = [m.v for m in msgs]  # every one WIRE_VERSION, as a plain int (a missing v is msgspec's _DEFAULT_V)
+    if vs.count(WIRE_VERSION) != len(vs) or (vs and set(map(type, vs)) != {int}):
+        return None
     return msgs
 
 

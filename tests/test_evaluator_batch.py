@@ -26,6 +26,10 @@ from twinsync.wire import (
     TruthSample,
     TwinSample,
     UplinkSample,
+    WireError,
+    decode,
+    decode_all,
+    encode,
     logged_errors,
     logged_json,
     to_obj,
@@ -271,3 +275,18 @@ def test_write_columns_writes_the_file_write_many_writes(tmp_path):
     assert paths[0][0].read_bytes() == paths[1][0].read_bytes()
     with open(paths[1][0], "rb") as f:
         assert sum(1 for _ in make_reader(f).iter_messages()) == paths[1][1]
+
+
+def test_decode_all_takes_what_decode_takes_and_nothing_else():
+    good = encode(UplinkSample("p0", 1, 0.01, 0.0, 0.0, 5))
+    bad = [good.replace(b',"v":1', b""), good.replace(b'"v":1', b'"v":2'), good.replace(b'"k":1', b'"k":1.5'),
+           good.replace(b'"type":"uplink"', b'"type":"truth"'), good[:-1], good.replace(b'"v":1', b'"v":true')]
+    assert decode_all([good, good], UplinkSample) == [decode(good, UplinkSample)] * 2
+    for b in bad:
+        try:
+            decode(b, UplinkSample)
+        except WireError:
+            pass
+        else:
+            raise AssertionError(f"decode took {b!r}")
+        assert decode_all([good, b], UplinkSample) is None
