@@ -17,6 +17,7 @@ every message as JSON into memory; :func:`open_log` gives the metadata and topic
 
 from __future__ import annotations
 
+import bisect
 import gc
 import json
 import os
@@ -27,6 +28,7 @@ import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from itertools import accumulate
 from typing import IO, Any
 
 import msgspec
@@ -52,6 +54,7 @@ def json_bytes(obj: dict[str, Any]) -> bytes:
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # a Message record: opcode, length, channel id, sequence, log and publish time
+_RECORD_HEAD = _MESSAGE_HEAD.size  # bytes of a Message record before its data (31)
 
 
 class _MessageIndex(MessageIndex):
@@ -132,6 +135,71 @@ class _Writer(Writer):
                 chunk = self._Writer__chunk_builder
                 stats, indices = self._Writer__statistics, chunk.message_indices
                 counts, buf = stats.channel_message_counts, chunk.record_writer._buffer
+
+
+    def add_columns(self, cids: list[int], log_times: list[int], datas: list, publish_times: list[int],
+                    sequences: list[int]) -> None:
+        """:meth:`add_messages` of the messages given as columns (channel id, log time, data, publish time,
+        sequence: one list each, in order): the same bytes, statistics and indexes, the chunk's state updated
+        once per run of messages that stays within one chunk (its heads packed, its bytes written at once)."""
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        size = getattr(self, "_Writer__chunk_size", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if buf is None or stats is None or size is None or not hasattr(chunk, "message_indices"):
+            self.add_messages(zip(cids, log_times, [bytes(d) for d in datas], publish_times, sequences, strict=True))
+            return
+        n = len(datas)
+        head, opcode = _MESSAGE_HEAD.pack, Opcode.MESSAGE
+        lengths = [len(d) for d in datas]
+        i = 0
+        while i < n:
+            pos = buf.tell()
+            ends = list(accumulate(map(_RECORD_HEAD.__add__, lengths[i:]), initial=pos))  # each one's start, then end
+            # (mcap's __maybe_finalize_chunk: after the first message that takes the chunk's bytes beyond its size)
+            j = min(n, i + bisect.bisect_right(ends, size, 1) )
+            seg = slice(i, j)
+            lts, cs = log_times[seg], cids[seg]
+            lo, hi = min(lts), max(lts)
+            if stats.message_count == 0 or lo < stats.message_start_time:
+                stats.message_start_time = lo
+            if hi > stats.message_end_time:
+                stats.message_end_time = hi
+            if chunk.num_messages == 0 or lo < chunk.message_start_time:
+                chunk.message_start_time = lo
+            if hi > chunk.message_end_time:
+                chunk.message_end_time = hi
+            stats.message_count += j - i
+            chunk.num_messages += j - i
+            counts, indices = stats.channel_message_counts, chunk.message_indices
+            starts = ends[:j - i]
+            if cs.count(cs[0]) == len(cs):  # one channel (the common case)
+                groups = {cs[0]: (lts, starts)}
+            else:
+                groups = {}
+                for c, lt, at in zip(cs, lts, starts, strict=True):
+                    g = groups.get(c)
+                    if g is None:
+                        g = groups[c] = ([], [])
+                    g[0].append(lt)
+                    g[1].append(at)
+            for c, (g_lts, g_at) in groups.items():
+                counts[c] += len(g_lts)
+                index = indices.get(c)
+                if index is None:
+                    index = indices[c] = _MessageIndex(channel_id=c, records=[])
+                index.records.extend(zip(g_lts, g_at, strict=True))
+            parts = [b""] * (2 * (j - i))
+            parts[::2] = [head(opcode, 22 + length, c, sq, lt, pt) for c, lt, length, pt, sq in zip(
+                cs, lts, lengths[seg], publish_times[seg], sequences[seg], strict=True)]
+            parts[1::2] = datas[seg]
+            buf.write(b"".join(parts))
+            i = j
+            if buf.tell() > size:
+                self._Writer__finalize_chunk()
+                chunk = self._Writer__chunk_builder
+                stats = self._Writer__statistics
+                buf = chunk.record_writer._buffer
 
 
 class LogError(ValueError):
@@ -289,23 +357,34 @@ class RunLogWriter:
         with self._lock:
             self._check_open()
             channels, sequence = self._channels, self._sequence
-            messages: list[tuple[int, int, bytes, int, int]] = []  # added to the writer at once
+            cids: list[int] = []  # the messages as columns, added to the writer at once
+            log_times: list[int] = []
+            datas: list = []
+            publish_times: list[int] = []
+            seqs: list[int] = []
+            last_topic = last_name = cid = None
             count = 0
             for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
-                chan = channels.get(topic)
-                if chan is None:  # (a new channel's records go into the chunk before its first message)
-                    self._writer.add_messages(messages)
-                    messages = []
-                    chan = self._register(topic, schema_name, schema)
-                elif chan[1] != schema_name:
-                    self._writer.add_messages(messages)
-                    raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
-                cid = chan[0]
+                if topic is not last_topic or schema_name is not last_name:  # (a batch's records: a few channels)
+                    chan = channels.get(topic)
+                    if chan is None:  # (a new channel's records go into the chunk before its first message)
+                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+                        count += len(cids)
+                        cids, log_times, datas, publish_times, seqs = [], [], [], [], []
+                        chan = self._register(topic, schema_name, schema)
+                    elif chan[1] != schema_name:
+                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+                        raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
+                    last_topic, last_name, cid = topic, schema_name, chan[0]
                 seq = sequence[cid]
                 sequence[cid] = seq + 1
-                messages.append((cid, log_time_ns, data, publish_time_ns, seq))
-                count += 1
-            self._writer.add_messages(messages)
+                cids.append(cid)
+                log_times.append(log_time_ns)
+                datas.append(data)
+                publish_times.append(publish_time_ns)
+                seqs.append(seq)
+            self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+            count += len(cids)
             if not count:
                 return
             self.message_count += count
@@ -314,6 +393,61 @@ class RunLogWriter:
                 self._chunk_opened = now
             elif now - self._chunk_opened >= self.chunk_period_s:
                 self._close_chunk()
+
+    def write_columns(self, channels: list[tuple[str, str, dict[str, Any]]], which: list[int] | None, datas: list,
+                      log_times: list[int], publish_time_ns: int) -> None:
+        """:meth:`write_many` of records given as columns: message i on ``channels[which[i]]`` (each a (topic, schema
+        name, schema); ``which`` None: all on the first), its bytes ``datas[i]`` (bytes-like) logged at
+        ``log_times[i]``, every one published at ``publish_time_ns``: the same file."""
+        with self._lock:
+            self._check_open()
+            ids = []
+            for topic, schema_name, _ in channels:
+                chan = self._channels.get(topic)
+                if chan is None or chan[1] != schema_name:  # a channel's first message: its records go before it
+                    break
+                ids.append(chan[0])
+            else:
+                self._add_columns(ids, which, datas, log_times, publish_time_ns)
+                return
+        per = [channels[0]] * len(datas) if which is None else [channels[w] for w in which]
+        self.write_many([(*c, d, t, publish_time_ns) for c, d, t in zip(per, datas, log_times, strict=True)])
+
+    def _add_columns(self, ids: list[int], which: list[int] | None, datas: list, log_times: list[int],
+                     publish_time_ns: int) -> None:
+        n = len(datas)
+        if not n:
+            return
+        sequence = self._sequence
+        if which is None:
+            cid = ids[0]
+            seq0 = sequence[cid]
+            sequence[cid] = seq0 + n
+            cids, seqs = [cid] * n, list(range(seq0, seq0 + n))
+        elif len(set(ids)) == len(ids):  # each channel's messages numbered on from its sequence, in order
+            w = np.asarray(which, dtype=np.intp)
+            cids = np.asarray(ids, dtype=np.int64)[w].tolist()
+            seq = np.empty(n, dtype=np.int64)
+            for c, cid in enumerate(ids):
+                mine = w == c
+                m = int(np.count_nonzero(mine))
+                seq[mine] = np.arange(sequence[cid], sequence[cid] + m)
+                sequence[cid] += m
+            seqs = seq.tolist()
+        else:
+            cids = [ids[w] for w in which]
+            seqs = []
+            for cid in cids:
+                seq = sequence[cid]
+                sequence[cid] = seq + 1
+                seqs.append(seq)
+        self._writer.add_columns(cids, log_times, datas, [publish_time_ns] * n, seqs)
+        self.message_count += n
+        now = time.monotonic()
+        if self._chunk_opened is None:
+            self._chunk_opened = now
+        elif now - self._chunk_opened >= self.chunk_period_s:
+            self._close_chunk()
 
     def tick(self) -> None:
         """Close the open chunk if its oldest message is ``chunk_period_s`` old (call while idle)."""

@@ -51,14 +51,18 @@ from twinsync.table import format_table
 from twinsync.wire import (
     BATCH_STREAMS,
     MESSAGE_TYPES,
+    AlarmEvent,
     CloudFrame,
     Control,
+    ErrorSample,
     LinkEvent,
     Rejection,
     TwinSample,
     UplinkSample,
+    decode_all,
     encode,
     encode_credit,
+    logged_errors,
     logged_json,
 )
 
@@ -206,6 +210,66 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 if live is not None:
                     live.log(topic, name, schema, encode(d), d_ns)
 
+        plant = sh.keys.plant
+
+        def take_batch(batch, cls: type, arrival_ns: int, now: float) -> bool:
+            """A lockstep batch taken as a whole (:meth:`~twinsync.nodes.EvaluatorNode.take_batch`: every item
+            passes, the same verdicts and numbers as :func:`take` of each), logged at once; False (nothing taken)
+            if it is not such a batch: take each item alone then."""
+            payloads = batch.items  # (msgspec.Raw: the bytes each item came as, logged as they are)
+            msgs = decode_all(payloads, cls)
+            if msgs is None or [m.plant for m in msgs].count(plant) != len(msgs):
+                return False
+            got = tally.take_batch(msgs, now, arrival_ns)
+            if got is None:
+                return False
+            times, errors, alarms = got
+            k0, k1 = (msgs[0].tick, msgs[-1].tick) if cls is CloudFrame else (msgs[0].k, msgs[-1].k)
+            if cls is UplinkSample:
+                outages.uplinks(k0, k1)
+            elif cls is LinkEvent:
+                outages.links(k0, k1)
+            elif cls is TwinSample:
+                for m in msgs:
+                    if m.stale:
+                        on_stale(m.k)
+            channel = CHANNELS[cls]
+            if errors is None:
+                log.write_columns([channel], None, payloads, times, arrival_ns)
+                if live is not None:
+                    for p, t in zip(payloads, times, strict=True):
+                        live.log(*channel, bytes(p), t)
+                return True
+            data = logged_errors(plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
+            if not alarms:  # each item, then its error sample
+                datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
+                times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
+                log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(msgs), datas, times, arrival_ns)
+            else:
+                which, datas, log_times = [], [], []
+                j = 0
+                for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
+                    which += (0, 1)
+                    datas += (p, d)
+                    log_times += (t, d_ns)
+                    while j < len(alarms) and alarms[j][0] == i:
+                        which.append(2)
+                        datas.append(logged_json(alarms[j][1]))
+                        log_times.append(alarms[j][2])
+                        j += 1
+                log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent]], which, datas, log_times,
+                                  arrival_ns)
+            if live is not None:
+                j = 0
+                for i, (p, t, d_ns) in enumerate(zip(payloads, got.times, errors.times, strict=True)):
+                    live.log(*channel, bytes(p), t)
+                    live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
+                        plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
+                    while j < len(alarms) and alarms[j][0] == i:
+                        live.log(*CHANNELS[AlarmEvent], encode(alarms[j][1]), alarms[j][2])
+                        j += 1
+            return True
+
         lockstep = cfg.clock == "lockstep"
         grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
         credit_key = sh.keys.credit
@@ -234,8 +298,9 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                     elif (batch := sh.decode_batch(key, payload, stream)) is not None:
                         with sh.critical():  # one section for the batch, its records written at once
                             records: list = []
-                            for data, msg in sh.decode_items(key, batch, cls):
-                                take(key, suffix, data, msg, arrival_ns, now, False, records)
+                            if not take_batch(batch, cls, arrival_ns, now):  # each item alone
+                                for data, msg in sh.decode_items(key, batch, cls):
+                                    take(key, suffix, data, msg, arrival_ns, now, False, records)
                             log.write_many(records)
                 else:
                     mtype = ("control" if suffix.startswith("control/") else "rejected"
