@@ -475,7 +475,7 @@ def encode_messages_batch(plant: str, stream: str, msgs: list) -> bytes:
     by one strict decode of them all as an array (what is written is what it returned, as :func:`encode` does); if
     any fails, each is encoded alone (and :func:`encode`'s error raised). Cheaper per message than encode."""
     cls = type(msgs[0]) if msgs else None
-    dec = _LIST_DECODERS.get(cls)
+    dec = None if cls is Control else _LIST_DECODERS.get(cls)
     back = None
     if dec is not None and all(type(m) is cls for m in msgs):
         try:
@@ -558,8 +558,9 @@ _UNION = typing.Union[MESSAGE_TYPES]  # noqa: UP007 (the union of a tuple of typ
 _ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 _DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(c) for c in MESSAGE_TYPES}
 _ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
-_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {  # encode_messages_batch: an array of one message type
-    c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES if c is not Control}
+# an array of one message type: decode_all, and encode_messages_batch's check (not for a Control: its body is
+# written by the standard library's JSON, see _encode_control)
+_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES}
 _JSON = msgspec.json.Decoder()  # any JSON value, as builtins
 _BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
 _EMPTY = msgspec.Raw(b"{}")
@@ -813,9 +814,6 @@ def decode_many(payloads: Iterable[bytes | bytearray | memoryview], expected: ty
     if not good:
         msgs = [decode(p, expected) for p in payloads]  # raises the WireError of the first bad one
     return msgs
-
-
-_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES}
 
 
 def decode_all(payloads: list, expected: type[M]) -> list[M] | None:
