@@ -149,12 +149,14 @@ class FleetTwin(_FleetMessage, tag="fleet_twin"):
 
 
 class FleetTwinPart(_FleetMessage, tag="fleet_twin_part"):
-    """A sharded fleet's twin process (worker ``worker``) -> evaluator: the twins of one bucket at tick k, as
-    :class:`FleetTwin` for the bucket's plants (``plant``: fleet indices); on ``<namespace>/fleet/twin/<bucket>``."""
+    """A sharded fleet's twin process (worker ``worker``) -> evaluator: the twins of the buckets ``buckets`` it
+    ticked at tick k (one part per worker and tick: every bucket it serves), as :class:`FleetTwin` for those buckets'
+    plants (``plant``: fleet indices, bucket after bucket in the order of ``buckets``, each bucket's plants in the
+    fleet's order); on ``<namespace>/fleet/twin/<worker>``."""
 
     arch: str
     worker: Annotated[str, Meta(min_length=1, max_length=64)]
-    bucket: Annotated[int, Meta(ge=0)]
+    buckets: tuple[Annotated[int, Meta(ge=0)], ...]
     k: _K
     t: _F
     sent_ns: int
@@ -194,19 +196,21 @@ _DEC = {c: msgspec.json.Decoder(c) for c in FLEET_TYPES}
 
 
 def key(namespace: str, fleet: str, stage: str, bucket: int | None = None) -> str:
-    """``<namespace>/<fleet>/<stage>``, or (a sharded fleet's cloud and twin streams) ``.../<stage>/<bucket>``."""
+    """``<namespace>/<fleet>/<stage>``, or (a sharded fleet's cloud stream) ``.../<stage>/<bucket>``."""
     base = f"{check_id(namespace, 'namespace')}/{check_id(fleet, 'fleet id')}/{stage}"
     return base if bucket is None else f"{base}/{bucket}"
 
 
-def stage_of(suffix: str) -> tuple[type | None, int | None]:
-    """The message class and bucket of a key's suffix after ``<namespace>/<fleet>/`` (None, None: not a stage);
-    ``cloud/<b>`` and ``twin/<b>`` (b a whole number) are a sharded fleet's."""
+def stage_of(suffix: str) -> tuple[type | None, int | str | None]:
+    """The message class and bucket or worker of a key's suffix after ``<namespace>/<fleet>/`` (None, None: not a
+    stage); ``cloud/<b>`` (b a whole number: the bucket) and ``twin/<w>`` (w a worker id) are a sharded fleet's."""
     stage, _, rest = suffix.partition("/")
     if not rest:
         return CLASS_OF_STAGE.get(stage), None
-    if stage in ("cloud", "twin") and rest.isdigit() and len(rest) < 7:
-        return (FleetCloud if stage == "cloud" else FleetTwinPart), int(rest)
+    if stage == "cloud" and rest.isdigit() and len(rest) < 7:
+        return FleetCloud, int(rest)
+    if stage == "twin" and 0 < len(rest) <= 64 and "/" not in rest:
+        return FleetTwinPart, rest
     return None, None
 
 
@@ -232,7 +236,7 @@ def decode(payload: bytes, cls: type, n: int | None = None) -> Any:
     if cls is FleetTwinPart:
         m = len(msg.plant)
         wrong = any(len(getattr(msg, c)) != m for c in cls.PART_COLUMNS)
-        if wrong or (n is not None and any(i >= n for i in msg.plant)):
+        if wrong or (n is not None and max(msg.plant, default=-1) >= n):
             raise WireError("fleet_twin_part message: columns do not match its plants or the fleet")
     return msg
 

@@ -205,10 +205,13 @@ class ServedRecord:
 
 
 class TwinRows:
-    """The evaluator's assembly of a sharded fleet's twin parts into whole-fleet :class:`FleetTwin` rows: a row is
-    out once every bucket with plants has its part of tick k; :attr:`record` keeps who served what (a part of a
-    (bucket, tick) already served is a duplicate: refused and counted). A tick some bucket never gets (a worker
-    died) stays out: not scored, in :meth:`ServedRecord.gaps`."""
+    """The evaluator's assembly of a sharded fleet's twin parts (one per worker and tick, covering the buckets it
+    served at that tick) into whole-fleet :class:`FleetTwin` rows: a row is out once every bucket with plants has
+    its columns of tick k; :attr:`record` keeps who served what (a bucket's columns of a (bucket, tick) already
+    served are a duplicate: refused and counted, the part's other buckets taken). A tick some bucket never gets (a
+    worker died) stays out: not scored, in :meth:`ServedRecord.gaps`."""
+
+    MAX_LAYOUTS = 4096  # bucket sets whose plant layout is kept (a worker's set changes at a hand-over only)
 
     def __init__(self, ids: Sequence[str], buckets: int, n: int) -> None:
         self.N = len(ids)
@@ -216,41 +219,72 @@ class TwinRows:
         self.needed = [b for b, p in enumerate(self.plants) if p]
         self.record = ServedRecord(buckets, n)
         self._rows: dict[int, list] = {}
+        self._layouts: dict[tuple[int, ...], tuple[tuple[int, ...], np.ndarray]] = {}
         self.workers: set[str] = set()
         self.last_part: float | None = None  # monotonic s of the newest part taken
 
+    def layout(self, buckets: tuple[int, ...]) -> tuple[tuple[int, ...], np.ndarray] | None:
+        """The plants (fleet indices, as a part lists them, and as an index array) of a part over ``buckets``; None
+        if those are not this fleet's buckets with plants, strictly increasing."""
+        got = self._layouts.get(buckets)
+        if got is not None:
+            return got
+        G = len(self.plants)
+        if not buckets or any(not 0 <= b < G or not self.plants[b] for b in buckets) or any(
+                a >= b for a, b in zip(buckets, buckets[1:], strict=False)):
+            return None
+        plants = tuple(i for b in buckets for i in self.plants[b])
+        got = (plants, np.array(plants, dtype=np.int64))
+        if len(self._layouts) < self.MAX_LAYOUTS:
+            self._layouts[buckets] = got
+        return got
+
     def check(self, part) -> str | None:
         """Why a well-formed part cannot be this fleet's (None: it can)."""
-        if not 0 <= part.bucket < len(self.plants) or tuple(part.plant) != tuple(self.plants[part.bucket]):
-            return f"twin part of bucket {part.bucket}: not that bucket's plants"
+        lay = self.layout(part.buckets)
+        if lay is None or part.plant != lay[0]:
+            return f"twin part of buckets {list(part.buckets)[:8]}: not those buckets' plants"
         if not 0 <= part.k < self.record.n:
             return f"twin part tick k={part.k} outside the run"
-        if part.y and not max(map(abs, part.y)) <= MAX_ABS_M:
+        if part.y and not (max(part.y) <= MAX_ABS_M and min(part.y) >= -MAX_ABS_M):
             return "absurd twin output in a twin part"
         return None
 
     def take(self, part, now: float):
-        """A checked part; the whole row of its tick (a :class:`FleetTwin`) once complete, else None; False for a
-        duplicate."""
+        """A checked part: (the whole row of its tick, a :class:`FleetTwin`, once complete, else None; the part's
+        buckets refused as duplicates)."""
         from twinsync.fleet_wire import FleetTwin
 
-        if not self.record.take(part.bucket, part.k, part.worker):
-            return False
-        self.workers.add(part.worker)
+        k, worker = part.k, part.worker
+        took = [self.record.take(b, k, worker) for b in part.buckets]
+        dups = [b for b, ok in zip(part.buckets, took, strict=True) if not ok]
+        if len(dups) == len(took):
+            return None, dups
+        self.workers.add(worker)
         self.last_part = now
-        row = self._rows.get(part.k)
+        row = self._rows.get(k)
         if row is None:
             N = self.N
-            row = self._rows[part.k] = [part.arch, 0, [0.0] * N, [-1] * N, [None] * N, [None] * N, [False] * N, 0]
+            row = self._rows[k] = [part.arch, 0, np.empty(N), np.empty(N, np.int64), np.empty(N), np.empty(N),
+                                   np.empty(N, bool), 0]
         row[1] = max(row[1], part.sent_ns)
-        for j, i in enumerate(part.plant):
-            row[2][i], row[3][i], row[4][i] = part.y[j], part.latest_k[j], part.health[j]
-            row[5][i], row[6][i] = part.sync_est[j], part.alarm[j]
-        row[7] += 1
+        idx = self.layout(part.buckets)[1]
+        if dups:  # only the columns of the buckets taken
+            keep = np.concatenate([np.full(len(self.plants[b]), ok) for b, ok in zip(part.buckets, took,
+                                                                                      strict=True)])
+            idx = idx[keep]
+            cols = [np.asarray(c, dtype=a.dtype)[keep] for c, a in zip(
+                (part.y, part.latest_k, part.health, part.sync_est, part.alarm), row[2:7], strict=True)]
+        else:
+            cols = (part.y, part.latest_k, part.health, part.sync_est, part.alarm)
+        for a, c in zip(row[2:7], cols, strict=True):
+            a[idx] = c  # (null health or estimate: NaN, encoded as null again)
+        row[7] += len(took) - len(dups)
         if row[7] < len(self.needed):
-            return None
-        del self._rows[part.k]
-        return FleetTwin(row[0], part.k, part.t, row[1], row[2], row[3], row[4], row[5], row[6])
+            return None, dups
+        del self._rows[k]
+        return FleetTwin(row[0], k, part.t, row[1], row[2].tolist(), row[3].tolist(), row[4].tolist(),
+                         row[5].tolist(), row[6].tolist()), dups
 
     def settled(self, now: float, grace_s: float) -> bool:
         """No part came for ``grace_s`` (with every other stream in: the gaps are gaps, not stragglers)."""

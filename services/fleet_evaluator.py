@@ -89,7 +89,7 @@ def body(sh: Shell) -> int:
                         take(*e, now)
                     early.clear()
                 return
-            cls, _ = stage_of(suffix)
+            cls, where = stage_of(suffix)
             if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
                 if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
                     sh.count_bad(key, "not a fleet key")
@@ -99,17 +99,17 @@ def body(sh: Shell) -> int:
                 return
             if (msg := fs.decode((key, payload), cls)) is None:
                 return
-            if cls is FleetTwinPart:  # a sharded fleet's bucket: logged as it came, its tick's row once whole
-                if (why := rows.check(msg)) is not None:
+            if cls is FleetTwinPart:  # a sharded fleet's worker's buckets: logged as it came, the row once whole
+                if (why := rows.check(msg)) is not None or (why := _worker_problem(msg, where)) is not None:
                     sh.count_bad(key, why)
                     return
                 with sh.critical():
                     log.write_json(TOPICS[cls], *SCHEMAS[cls], payload,
                                    tally.t0_ns + msg.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
-                row = rows.take(msg, now)
-                if row is False:
-                    sh.count_bad(key, f"duplicate twin part of bucket {msg.bucket} at k={msg.k} (from {msg.worker})")
-                if not row:
+                row, dups = rows.take(msg, now)
+                if dups:
+                    sh.count_bad(key, f"duplicate twin part of buckets {dups[:8]} at k={msg.k} (from {msg.worker})")
+                if row is None:
                     return
                 msg, cls, payload = row, FleetTwin, encode(row)
             if (why := tally.check(msg)) is not None:
@@ -157,6 +157,11 @@ def body(sh: Shell) -> int:
     else:
         print(format_fleet(result), flush=True)
     return 0 if complete else INCOMPLETE_EXIT
+
+
+def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:
+    """Why a twin part on ``.../twin/<key_worker>`` is not that worker's (None: it is)."""
+    return None if part.worker == key_worker else f"a twin part of worker {part.worker!r} on {key_worker!r}'s key"
 
 
 def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:

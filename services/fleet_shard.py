@@ -1,7 +1,8 @@
 """A sharded fleet's twin process (a worker, :mod:`twinsync.shard`): the twins of the buckets it owns, each bucket
 its own vectorised core (:class:`~twinsync.batch.online.OnlineKalmanFleet` over the bucket's plants: the same
 arithmetic per plant as the unsharded fleet twin), fed by ``<namespace>/fleet/cloud/<bucket>`` and publishing one
-:class:`~twinsync.fleet_wire.FleetTwinPart` per bucket and tick on ``.../twin/<bucket>``.
+:class:`~twinsync.fleet_wire.FleetTwinPart` per tick for all the buckets it ticked (lockstep: those of the frames
+taken at once) on ``.../twin/<worker>``: the per-message cost is paid per worker and tick, not per bucket.
 
 Keys: the worker's liveliness token ``<namespace>/fleet/twins/<worker>`` (the live set every worker assigns buckets
 from), its hand-over queryable ``<namespace>/fleet/shard/<worker>/<bucket>``. A worker started at the run's start
@@ -37,7 +38,7 @@ from twinsync.health import SyncMonitor
 from twinsync.limits import Limits, Refusal
 from twinsync.nodes import RealtimeClock
 from twinsync.services.fleet_shell import FleetShell, initial_workers
-from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, peer_gone
+from twinsync.services.runtime import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, get_nowait, peer_gone
 from twinsync.shard import bucket_plants, load_state, newcomer_takes, orphans_to, owner, start_at, state_of
 from twinsync.twins import TwinContext, twin_class
 from twinsync.wire import Control, WireError, check_id
@@ -100,6 +101,7 @@ class Worker:
         self.skipped = 0  # buffered frames the state already covered
         self.lockstep = sh.cfg.clock == "lockstep"
         self.t0_ns: int | None = None  # real time: the run's start (the start message's, or an owner's reply)
+        self._out: dict[int, dict[int, object]] = {}  # tick -> bucket -> its TwinTicks, to publish (:meth:`flush`)
 
     # -- zenoh plumbing ----------------------------------------------------------------------------------------
     def _on_cloud(self, sample: zenoh.Sample) -> None:
@@ -235,19 +237,30 @@ class Worker:
     def tick(self, bk: _Bucket) -> None:
         """The bucket's tick ``next_k``: its twins' outputs published; a pending hand-over served after it."""
         k = bk.next_k
-        t = bk.core.tick(k)  # (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)
-        self.fs.publish(f"twin/{bk.b}", FleetTwinPart("kalman", self.me, bk.b, k, k * self.Ts, time.time_ns(),
-                                                      bk.plants, t.y.tolist(), t.newest.tolist(), t.health.tolist(),
-                                                      t.sync_est.tolist(), t.alarm.tolist()))
+        self._out.setdefault(k, {})[bk.b] = (bk.plants, bk.core.tick(k))  # published by flush()
         bk.next_k = k + 1
-        if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
-            os.kill(os.getpid(), signal.SIGKILL)  # fault injection: a worker that dies (no goodbye, no hand-over)
         if bk.lost_at is not None:
             ms = (time.monotonic() - bk.lost_at) * 1e3
             print(f"twin {self.me}: took over bucket {bk.b} at tick {k}, serving {ms:.0f} ms after the token of its "
                   f"worker was lost (lost at monotonic {bk.lost_at:.3f} s)", flush=True)
             bk.lost_at = None
         self.serve_handover(bk)
+
+    def flush(self) -> None:
+        """Publish the outputs of the buckets ticked since the last flush: one part per tick, its buckets in
+        increasing order (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)."""
+        for k in sorted(self._out):
+            got = self._out[k]
+            bs = sorted(got)
+            ts = [got[b][1] for b in bs]
+            y, newest, health, est, alarm = ((getattr(ts[0], c) if len(ts) == 1 else np.concatenate(
+                [getattr(t, c) for t in ts])).tolist() for c in ("y", "newest", "health", "sync_est", "alarm"))
+            plants = got[bs[0]][0] if len(bs) == 1 else tuple(i for b in bs for i in got[b][0])
+            self.fs.publish(f"twin/{self.me}", FleetTwinPart("kalman", self.me, tuple(bs), k, k * self.Ts,
+                                                             time.time_ns(), plants, y, newest, health, est, alarm))
+            if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
+                os.kill(os.getpid(), signal.SIGKILL)  # fault injection: a worker that dies (no goodbye, no hand-over)
+        self._out.clear()
 
     # -- hand-over: the owner's side ---------------------------------------------------------------------------
     def on_query(self, b: int, query) -> None:
@@ -388,6 +401,7 @@ class Worker:
                     self.receive(bk, f, check=False)
                     self.skipped += bk.core.refused - before
                     bk.core.refused = before
+        self.flush()
         if not self.lockstep and self.t0_ns is None:
             raise SystemExit(f"twin {self.me}: --join: no owner answered with the run's start; cannot tick")
         if not self.lockstep:
@@ -509,12 +523,13 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
                 except queue.Empty:
                     break
                 w.on_query(b, query)
-            if w.lockstep:
-                for _ in range(64):
-                    item = get(w.cloud, 0.02)
-                    if item is None:
-                        break
+            if w.lockstep:  # the frames queued (up to 64) at once, then their ticks' parts
+                item, taken = get(w.cloud, 0.02), 0
+                while item is not None:
                     w.on_frame(item)
+                    taken += 1
+                    item = get_nowait(w.cloud) if taken < 64 else None
+                w.flush()
                 continue
             if w.t0_ns is None or k >= w.n:
                 time.sleep(0.01)
@@ -526,6 +541,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
             for bk in list(w.mine.values()):
                 if bk.buffer is None and bk.next_k == k:
                     w.tick(bk)
+            w.flush()
             k += 1
     finally:
         w.close()

@@ -52,7 +52,7 @@ def parser():
                    help=f"the Zenoh lease of this process's links (ms; default Zenoh's 10 s, `twinsync up --twins`: "
                         f"{SHARD_LEASE_MS}): a silent (hung) twin process is noticed gone within it, its token with it")
     g.add_argument("--die-at", type=int, default=None, metavar="K",
-                   help="fault injection (tests, benchmarks): SIGKILL this process after its tick K of a bucket")
+                   help="fault injection (tests, benchmarks): SIGKILL this process once it published its tick K")
     return p
 
 

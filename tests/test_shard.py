@@ -116,10 +116,10 @@ def test_a_buckets_state_handed_over_continues_bit_for_bit(model_seed0):
     assert fresh.tick(40).newest.tolist() == [-1, -1, -1]
 
 
-def _part(b, k, worker, plants):
+def _part(b, k, worker, plants, y=0.1):
     m = len(plants)
-    return FleetTwinPart("kalman", worker, b, k, k * 0.01, k, tuple(plants), (0.1,) * m, (k,) * m, (None,) * m,
-                         (None,) * m, (False,) * m)
+    return FleetTwinPart("kalman", worker, b if isinstance(b, tuple) else (b,), k, k * 0.01, k, tuple(plants),
+                         (y,) * m, (k,) * m, (None,) * m, (None,) * m, (False,) * m)
 
 
 def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
@@ -135,16 +135,37 @@ def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
     p0, p1 = rows.plants
     assert rows.check(_part(0, 0, "t0", p1)) is not None and rows.check(_part(0, 6, "t0", p0)) is not None
     assert "absurd" in rows.check(msgspec.structs.replace(_part(0, 0, "t0", p0), y=(1e300,) * len(p0)))
+    assert rows.check(_part((1, 0), 0, "t0", p1 + p0)) is not None  # a worker's buckets: in increasing order
     for k in range(6):
-        assert (rows.take(_part(0, k, "t0" if k < 3 else "j0", p0), 0.0) is None) is True
-    got = [rows.take(_part(1, k, "t1", p1), 0.0) for k in (0, 1, 4, 5)]
+        assert rows.take(_part(0, k, "t0" if k < 3 else "j0", p0), 0.0) == (None, [])
+    got = [rows.take(_part(1, k, "t1", p1), 0.0)[0] for k in (0, 1, 4, 5)]
     assert [g.k for g in got] == [0, 1, 4, 5] and got[0].latest_k == [0, 0, 0]
-    assert rows.take(_part(1, 1, "t0", p1), 0.0) is False  # a tick served twice: refused
+    assert rows.take(_part(1, 1, "t0", p1), 0.0) == (None, [1])  # a tick served twice: refused
     summary, per = rows.summary(ids)
     assert summary["per_bucket"]["0"]["served"] == [["t0", 0, 2], ["j0", 3, 5]]
     assert summary["per_bucket"]["1"]["gaps"] == [[2, 3]] and summary["missing_bucket_ticks"] == 2
     assert summary["duplicates"] == 1 and summary["workers"] == ["j0", "t0", "t1"]
     assert per[ids[p1[0]]]["served"] == [["t1", 0, 1], ["t1", 4, 5]]
+
+
+def test_a_workers_part_of_several_buckets_fills_their_plants_and_refuses_only_a_duplicate_bucket():
+    from twinsync.fleet_wire import encode
+
+    ids = [f"p{i}" for i in range(7)]
+    rows = TwinRows(ids, 3, n=4)
+    p0, p1, p2 = rows.plants
+    both = _part((0, 2), 0, "t0", p0 + p2, y=0.25)
+    assert rows.check(both) is None and rows.check(_part((0, 2), 0, "t0", p2 + p0)) is not None
+    assert rows.take(both, 0.0) == (None, [])
+    row, dups = rows.take(_part(1, 0, "t1", p1, y=0.5), 0.0)
+    assert dups == [] and row.y == [0.5 if i in p1 else 0.25 for i in range(7)]
+    assert all(h != h for h in row.health) and encode(row).count(b"null") == 14  # null: NaN, logged as null
+    row, dups = rows.take(_part((0, 1), 1, "j0", p0 + p1, y=0.75), 0.0)  # bucket 0 first ...
+    assert (row, dups) == (None, [])
+    row, dups = rows.take(_part((0, 2), 1, "t0", p0 + p2, y=0.125), 0.0)  # ... then again: only bucket 2 taken
+    assert dups == [0] and row.y == [0.125 if i in p2 else 0.75 for i in range(7)]
+    summary, _ = rows.summary(ids)
+    assert summary["duplicates"] == 1 and summary["per_bucket"]["0"]["served"] == [["t0", 0, 0], ["j0", 1, 1]]
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -201,7 +222,9 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
     assert shard["missing_bucket_ticks"] == 0, shard
     parts: dict[int, list[tuple[int, str]]] = {}
     for _, _, m in read_log(log).messages("/fleet/twin_part"):
-        parts.setdefault(m["bucket"], []).append((m["k"], m["worker"]))
+        for b in m["buckets"]:
+            parts.setdefault(b, []).append((m["k"], m["worker"]))
+
     assert set(parts) == set(range(16))
     for b, got in parts.items():  # sequence numbers: every tick of every bucket exactly once
         assert sorted(k for k, _ in got) == list(range(n)), b
@@ -247,5 +270,13 @@ def test_a_killed_twin_process_hands_its_buckets_to_the_survivor_and_the_gap_is_
         (w0, _, last0), (w1, first1, last1) = rec["served"]
         assert (w0, w1) == ("t1", "t0") and last0 >= 99 and last1 == base.n_samples - 1
         assert rec["gaps"] == ([[last0 + 1, first1 - 1]] if first1 > last0 + 1 else [])
+    from twinsync.mcap_log import read_log
+
+    parts: dict[tuple[str, int], list] = {}
+    for _, _, m in read_log(log).messages("/fleet/twin_part"):
+        parts.setdefault((m["worker"], m["k"]), []).append(m["buckets"])
+    assert all(len(p) == 1 for p in parts.values())  # in real time: one part per worker and tick, all its buckets
+    assert {tuple(parts["t0", 1][0]), tuple(parts["t1", 1][0])} == {tuple(sorted(int(b) for b, r in shard[
+        "per_bucket"].items() if r["served"][0][0] == w)) for w in ("t0", "t1")}
     assert shard["duplicates"] == 0 and json.dumps(shard), (shard, "".join(
         ln for ln in launcher.children["evaluator"].lines if "duplicate" in ln)[:3000])
