@@ -4,9 +4,10 @@ Transport-free and log-free (the shell logs; this returns the error sample to lo
 
 Memory: the columns the scores need (r, y, u, y' as float64; off-beam, alarm as bool: 34 bytes per plant and
 sample, ~410 MB for 200 plants over 10 min at 100 Hz) go to files as they come (:class:`Columns`, written with
-``pwrite``: the page cache holds them, not the process), and are read back one plant at a time to score at the end;
-in memory only the ticks waiting for their other half (truth or twin output: a few) and the lateness records
-(:class:`~twinsync.nodes.clock.Lateness`, bounded). So the evaluator's RSS stays flat while the run lasts.
+``pwrite``: the page cache holds them, not the process), and are read back a block of plants at a time to score at
+the end (:data:`SCORE_BLOCK_BYTES`: one pass over the files per block, not per plant); in memory only the ticks
+waiting for their other half (truth or twin output: a few) and the lateness records (:class:`~twinsync.nodes.clock.
+Lateness`, bounded). So the evaluator's RSS stays flat while the run lasts.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from twinsync.nodes.clock import TICK_PHASE, Lateness
 from twinsync.run_start import MAX_SAMPLES
 
 MAX_ABS_M = 1e6  # m: beyond this is not a ball on a beam (as the single evaluator)
+SCORE_BLOCK_BYTES = 32 * 2**20  # bytes of columns read back at once to score (a block of plants, every tick)
 PROCESSES = ("plant", "proxy", "twin")
 
 
@@ -33,7 +35,7 @@ def _absurd(col) -> bool:
 
 class Columns:
     """Per-tick rows of (N,) columns in files (one per column, row k at offset k * N * itemsize), in ``folder``
-    (default: a fresh temporary one, removed by :meth:`close`); :meth:`column` reads one plant's values back."""
+    (default: a fresh temporary one, removed by :meth:`close`); :meth:`block` reads a block of plants' values back."""
 
     SPEC = {"r": np.float64, "y": np.float64, "u": np.float64, "off": np.bool_, "y_twin": np.float64,
             "alarm": np.bool_}
@@ -51,11 +53,14 @@ class Columns:
         a = np.asarray(row, dtype=dt)
         os.pwrite(self._fd[name], a.tobytes(), k * self.N * a.itemsize)
 
-    def column(self, name: str, ks: np.ndarray, i: int) -> np.ndarray:
-        """Plant i's values at the ticks ``ks``."""
-        m = np.memmap(os.path.join(self._tmp.name, name), dtype=self.SPEC[name], mode="r", shape=(self.n, self.N))
-        out = np.array(m[ks, i])
-        del m
+    def block(self, ks: np.ndarray, i0: int, i1: int) -> dict[str, np.ndarray]:
+        """Plants i0..i1-1's values at the ticks ``ks``, per column an array of shape (i1 - i0, len(ks)) whose rows
+        are contiguous: one pass over the files per block of plants, not one per plant and column."""
+        out = {}
+        for name, dt in self.SPEC.items():
+            m = np.memmap(os.path.join(self._tmp.name, name), dtype=dt, mode="r", shape=(self.n, self.N))
+            out[name] = np.ascontiguousarray(m[ks, i0:i1].T)
+            del m
         return out
 
     def close(self) -> None:
@@ -220,8 +225,14 @@ class FleetTally:
         ks = np.flatnonzero(self.have_truth & self.have_twin)
         t = ks * self.Ts  # k * Ts, as the plant computes it (one IEEE product)
         per = {}
+        per_plant = max(1, len(ks)) * sum(np.dtype(d).itemsize for d in Columns.SPEC.values())
+        size = max(1, SCORE_BLOCK_BYTES // per_plant)
+        block, i0 = {}, 0
         for i, cfg in enumerate(cfgs):
-            col = lambda name, i=i: self.cols.column(name, ks, i)  # noqa: E731 (plant i's column, read back)
+            if i == 0 or i >= i0 + size:
+                i0 = i
+                block = self.cols.block(ks, i0, min(len(cfgs), i0 + size))
+            col = lambda name, b=block, j=i - i0: b[name][j]  # noqa: E731 (plant i's column, read back)
             m = score(t, col("r"), col("y"), col("y_twin"), first_fault_s(cfg), col("alarm"))
             per[cfg.plant_id] = {"seed": cfg.seed, "samples": len(ks), "packets_lost": int(self.lost[i]),
                                  "saturation_fraction": float(np.mean(np.abs(col("u")) >= cfg.plant.theta_max))
