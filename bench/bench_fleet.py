@@ -3,7 +3,8 @@ run N plant/twin pairs with < 0.1 % late ticks in every process and every sample
 
 For each N of ``--sizes`` (increasing) a fleet run of ``--duration`` s on the paper's scenario and link (the
 launcher's loopback mesh, as ``twinsync up --fleet N``); per process, sampled each second from /proc: RSS (VmRSS)
-and CPU time (utime + stime), so its CPU share and CPU per tick; from the evaluator's result: each process's late
+and CPU time (utime + stime), so its CPU share and CPU per tick (the median second's: the data phase; also over the
+whole run, start-up and the end's scoring included); from the evaluator's result: each process's late
 ticks (plant and twin: their sample/tick times; proxy: its deliveries) and the samples logged per stream against
 those published (N x n). What limits N is the busiest process (its CPU per tick against the 10 ms period).
 ``--soak N`` adds one long run (``--soak-duration``, default 600 s) with RSS sampled every 5 s: per process the
@@ -109,9 +110,11 @@ def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, 
             continue
         cpu = rows[-1][2] - rows[0][2]
         span = rows[-1][0] - rows[0][0]
+        rates = sorted((b[2] - a[2]) / (b[0] - a[0]) for a, b in zip(rows, rows[1:], strict=False) if b[0] > a[0])
+        steady = rates[len(rates) // 2]  # the median sampling interval's: the data phase (not start-up, the end)
         per[p] = {"rss_mb_first": rows[0][1], "rss_mb_last": rows[-1][1], "rss_mb_max": max(r[1] for r in rows),
-                  "cpu_share": cpu / span if span else None, "cpu_ms_per_tick": 1000 * cpu / span * base.plant.Ts
-                  if span else None}
+                  "cpu_share": steady, "cpu_ms_per_tick": 1000 * steady * base.plant.Ts,
+                  "cpu_ms_per_tick_whole_run": 1000 * cpu / span * base.plant.Ts if span else None}
     out["process"] = per
     if keep_samples:
         out["rss_samples"] = sampler.samples

@@ -10,8 +10,8 @@ token's loss was seen (from the kill, ms: one monotonic clock on this host), unt
 
     .venv/bin/python bench/bench_shard.py [--plants 20] [--buckets 8] [--duration 16] [--json]
 
-A bucket costs a cloud frame and a twin part per tick (each a message the evaluator takes and logs): on this 2-core
-host shared with other work, 50 plants in 16 buckets at 100 Hz fell seconds behind; the defaults stay within it.
+A bucket costs a cloud frame per tick, a worker one twin part per tick for all its buckets (each a message the
+evaluator takes and logs); the late fraction per process and the twin parts logged are printed too.
 """
 
 from __future__ import annotations
@@ -46,6 +46,16 @@ def _stats(xs: list[float]) -> dict | None:
     if not xs:
         return None
     return {"median": statistics.median(xs), "max": max(xs), "n": len(xs)}
+
+
+def _count_parts(log: Path) -> int | None:
+    """The twin parts the evaluator logged (per bucket and tick, or per worker and tick)."""
+    from twinsync.mcap_log import read_log
+
+    try:
+        return sum(1 for _ in read_log(log).messages("/fleet/twin_part"))
+    except Exception:  # noqa: BLE001 - a figure, not a check
+        return None
 
 
 def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: float, verbose: bool,
@@ -88,6 +98,7 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
         codes = launcher.wait(duration + 120)
         os.killpg(j0.proc.pid, signal.SIGKILL)
         summary = log_summary(log)
+        parts = _count_parts(log)
         lines = {n: "".join(c.lines) for n, c in {**launcher.children, "twin-j0": j0, "twin-t1": t1}.items()}
     hand = [m.groups() for m in HANDOVER.finditer(lines.get("twin-j0", ""))]
     takes = [m.groups() for m in TAKEOVER.finditer(lines.get("twin-t0", ""))]
@@ -116,6 +127,8 @@ def measure(plants: int, buckets: int, duration: float, join_s: float, kill_s: f
                                                                              for t in hung]),
                  "served_after_loss_ms": _stats([float(t[2]) for t in hung])},
         "served": {b: r["served"] for b, r in per.items()},
+        "late_fraction": {p: s["late_fraction"] for p, s in ((summary or {}).get("lateness") or {}).items()},
+        "twin_parts_logged": parts,
     }
 
 
@@ -143,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"takeover after a kill: {t['buckets']} buckets; token lost {json.dumps(t['token_lost_after_kill_ms'])} ms "
           f"after the kill; served again {json.dumps(t['served_after_loss_ms'])} ms after the loss; gap "
           f"{json.dumps(t['gap_s'])} s")
+    late = ", ".join(f"{p} {100 * v:.2f} %" for p, v in r["late_fraction"].items())
+    print(f"late ticks: {late}; twin parts logged {r['twin_parts_logged']}")
     g = r["hung"]
     print(f"takeover after a hang (SIGSTOP): {g['buckets']} buckets; token lost "
           f"{json.dumps(g['token_lost_after_stop_ms'])} ms after the stop (lease {SHARD_LEASE_MS} ms); served again "
