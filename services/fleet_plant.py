@@ -33,6 +33,7 @@ def body(sh: Shell) -> int:
     loop = FleetLoop(fs.fleet.configs())
     n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
+    fs.declare("uplink", "truth")
     sh.announce("plant")
     sh.wait_for({"proxy", "evaluator"} | fs.twin_services())
     realtime = cfg.clock == "realtime"
@@ -49,9 +50,10 @@ def body(sh: Shell) -> int:
             lateness.record(time.time_ns() - due)
         s = loop.step()
         now = time.time_ns()
-        fs.publish("uplink", FleetUplink(k, s.t, now, s.u.tolist(), s.y.tolist()))
-        fs.publish("truth", FleetTruth(k, s.t, s.r.tolist(), s.rdot.tolist(), s.u.tolist(), s.y.tolist(),
-                                       s.setpoint.tolist(), s.off_beam.tolist()))
+        u, y = s.u.tolist(), s.y.tolist()
+        fs.publish("uplink", FleetUplink(k, s.t, now, u, y))
+        fs.publish("truth", FleetTruth(k, s.t, s.r.tolist(), s.rdot.tolist(), u, y, s.setpoint.tolist(),
+                                       s.off_beam.tolist()))
     off = sum(loop.beam(i)["samples_off_beam"] for i in range(fs.n))
     sh.publish(sh.keys.control("end"), Control(sh.keys.plant, "end", {"n": n, "samples_off_beam": off}))
     print(f"plant: sent {n} ticks of {fs.n} plants ({n * fs.n} samples)", flush=True)

@@ -135,6 +135,7 @@ def body(sh: Shell) -> int:
     uplink = fs.subscribe("uplink")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
+    fs.declare("link", *(["cloud"] if bucket is None else [f"cloud/{b}" for b in sorted(fs.nonempty_buckets)]))
     sh.announce("proxy")
     sh.wait_for({"evaluator"} | fs.twin_services())
     how = "vectorised" if isinstance(links, _Vectorised) else "one proxy core per plant"

@@ -485,6 +485,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     w.declare()
+    fs.declare(f"twin/{me}")
     try:
         if sh.args.join:
             w.join()

@@ -78,11 +78,18 @@ class FleetShell:
     def key(self, stage: str) -> str:
         return key(self.sh.cfg.namespace, self.sh.cfg.plant_id, stage)
 
+    def declare(self, *stages: str) -> None:
+        """Declare the publishers of ``stages`` now (before the run's start: not on a tick's path)."""
+        for stage in stages:
+            if stage not in self._pubs:
+                self._pubs[stage] = publisher_for(self.sh.session, self.key(stage), lossless=True,
+                                                  express=self.sh.cfg.clock == "realtime")
+
     def publish(self, stage: str, msg) -> None:
         pub = self._pubs.get(stage)
         if pub is None:
-            pub = self._pubs[stage] = publisher_for(self.sh.session, self.key(stage), lossless=True,
-                                                    express=self.sh.cfg.clock == "realtime")
+            self.declare(stage)
+            pub = self._pubs[stage]
         pub.put(encode(msg))
 
     def subscribe(self, stage: str, maxsize: int = 4096) -> queue.Queue:

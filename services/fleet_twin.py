@@ -124,6 +124,7 @@ def body(sh: Shell) -> int:
     cloud = fs.subscribe("cloud")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
+    fs.declare("twin")
     sh.announce("twin")
     sh.wait_for({"evaluator"})
     how = "vectorised" if vec is not None else "one twin core per plant"
