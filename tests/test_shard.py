@@ -130,6 +130,10 @@ def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
         decode(encode(msgspec.structs.replace(_part(0, 0, "t0", [0]), plant=(0, 1))), FleetTwinPart, 3)
     with pytest.raises(WireError, match="worker"):
         decode(encode(_part(0, 0, "w" * 65, [0])), FleetTwinPart, 3)
+    from twinsync.fleet_wire import FleetCloud, stage_of
+
+    assert stage_of("twin/t0") == (FleetTwinPart, "t0") and stage_of("cloud/3") == (FleetCloud, 3)
+    assert stage_of("twin/t0/1") == (None, None) and stage_of("cloud/x") == (None, None)
     ids = ["a", "b", "c"]
     rows = TwinRows(ids, 2, n=6)
     p0, p1 = rows.plants
