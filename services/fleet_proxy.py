@@ -75,6 +75,9 @@ class _PerPlant:
         return min(dues) if dues else None
 
 
+_CAUSE = np.array([None, "random"], dtype=object)  # a vectorised link's cause column: delivered, lost
+
+
 class _Vectorised:
     """:class:`FleetLinkNode`: the paper's link on every plant, a tick's fates at once."""
 
@@ -86,10 +89,10 @@ class _Vectorised:
         if isinstance(f, Rejected):
             return f
         n = self.node.N
-        lost = f.lost.tolist()
-        return FleetLink(s.k, s.t, s.sent_ns, lost, [0.0 if x else f.delay_s for x in lost],
-                         [None if x else f.arrival_ns for x in lost], ["random" if x else None for x in lost],
-                         [0 if x else 1 for x in lost], [0] * n)
+        which = f.lost.astype(np.intp)  # (column-wise: 0 delivered, 1 lost)
+        return FleetLink(s.k, s.t, s.sent_ns, f.lost.tolist(), np.where(f.lost, 0.0, f.delay_s).tolist(),
+                         np.array([f.arrival_ns, None], dtype=object)[which].tolist(),
+                         _CAUSE[which].tolist(), (1 - which).tolist(), [0] * n)
 
     def release(self, now: int, stamp: int | None) -> CloudColumns:
         held = self.node.release(now)
