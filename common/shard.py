@@ -96,7 +96,7 @@ def orphans_to(serving: dict[str, Iterable[int]], buckets: Iterable[int], live: 
 
 # -- the exact twin state of a bucket (the vectorised core's arrays) ----------------------------------------------
 _CORE = ("last", "u_hold", "newest")
-_MON = ("fk", "fr", "fy", "head", "count", "sum_r", "sum_y", "newest", "alarm", "out")
+_MON = ("fk", "fr", "fy", "head", "count", "sum_r", "sum_y", "newest", "alarm", "out", "_ahead_k", "_ahead_y")
 
 
 def state_of(core: OnlineKalmanFleet, k: int) -> dict:

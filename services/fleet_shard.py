@@ -296,12 +296,14 @@ class Worker:
             if not self.lockstep and any(int(i) not in index or bk.core.newest[index[int(i)]] < k
                                          for i, k in req.get("after", {}).items()):
                 return
+        if bk.core.has_pending() and done < self.n - 1:
+            return  # packets taken since the bucket's last tick: its state after the next one (tick() asks again)
         if req["worker"] not in self.live or req["worker"] in self.gone:  # the asker died waiting: keep the bucket
             query.reply_err(b'{"error": "the asking worker is gone"}')
             query.drop()
             bk.handover.pop(0)
             return
-        state = state_of(bk.core, done) if bk.next_k is not None else None
+        state = state_of(bk.core, done) if bk.next_k is not None and not bk.core.has_pending() else None
         query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done,
                                                      "t0_ns": self.t0_ns}).encode())
         query.drop()  # the final reply: the asker's get ends now, not when this object is collected

@@ -79,15 +79,16 @@ def _cores(model, n=3, seed=4):
 
 def test_a_buckets_state_handed_over_continues_bit_for_bit(model_seed0):
     """Core A runs 60 ticks of lossy, delayed packets; B takes A's state after tick 29 (through JSON, as on the
-    wire) and continues: every output of B equals A's, to the bit."""
+    wire) and continues: every output of B equals A's, to the bit. Plant 2's packets come a tick early (a twin
+    behind the wall clock): its sample 30, taken before tick 29, waits in A's monitor and goes with the state."""
     one = _cores(model_seed0)
     a, b = one(), one()
     rng = np.random.default_rng(1)
     packets = [(k, i, float(rng.uniform(-0.3, 0.3)), float(rng.uniform(0.1, 0.9)))
-               for k in range(60) for i in range(3) if rng.random() > 0.3]
+               for k in range(60) for i in range(3) if rng.random() > 0.3 or i == 2]  # (plant 2: none lost)
     due = {}
     for p in packets:
-        due.setdefault(p[0] + 4, []).append(p)  # delivered 4 ticks later
+        due.setdefault(p[0] + (4 if p[1] < 2 else -1), []).append(p)  # delivered 4 ticks later (plant 2: early)
     outs = []
     for k in range(60):
         for core in (a, b) if k >= 30 else (a,):

@@ -97,7 +97,8 @@ class OnlineKalmanFleet:
         self.mon.observe_frame(pl, kk, y)
 
     def has_pending(self) -> bool:
-        """Packets taken and not yet folded or added to a monitor (a state is taken at a tick boundary only)."""
+        """Packets taken and not yet folded or added to a monitor (a state is taken at a tick boundary only; the
+        samples of ticks to come, which a twin behind the wall clock holds, are part of the state)."""
         return bool(self._pending) or self.mon.has_pending()
 
     def frame_problem(self, plant, k, t, u, y) -> Refusal | None:
@@ -212,7 +213,8 @@ class _OnlineMonitor:
             self._adds.append((pl[past], kk[past], y[past]))
 
     def has_pending(self) -> bool:
-        return bool(self._adds) or bool((self._ahead_k >= self.next_k).any())
+        """Past samples not yet added (a sample of a tick to come waits in ``_ahead_*``: part of the state)."""
+        return bool(self._adds)
 
     def _add_rounds(self, i: np.ndarray, kk_all: np.ndarray, res_all: np.ndarray, yt_all: np.ndarray) -> None:
         """Add (plant, k, residual, y') in order per plant: one masked vector add per round."""
