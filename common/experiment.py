@@ -8,9 +8,10 @@ and then steps to k.
 
 from __future__ import annotations
 
+import math
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from twinsync.model import IdentifiedModel
 from twinsync.netem import uplink_link
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
+from twinsync.twins.noise_model import noise_from_model
 
 
 def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
@@ -58,23 +60,43 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     limits = Limits.of(cfg)
     proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, limits)
     ctx = TwinContext.of_run(cfg, model)
+    if ctx.noise_fits is None:  # the twin and its monitor both want the model's (q, r): one fit for the two
+        ctx = replace(ctx, noise_fits=_once(noise_from_model))
     node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits=limits)
     n = len(trace.t)
     node.start(n)
-    y_twin = np.empty(n)
-    health = np.full(n, np.nan)
-    sync_est = np.full(n, np.nan)
-    lost = np.zeros(n, bool)
-    alarm = np.zeros(n, bool)
-    for k in range(n):
-        sent = proxy.on_uplink(Packet(k, float(trace.t[k]), float(trace.u[k]), float(trace.y[k])), k)
-        lost[k] = isinstance(sent, Rejected) or sent.fate.lost  # refused: beyond the run's limits, never sent on
-        (tick,) = node.on_frame(k, proxy.release(k))
+    nan = math.nan
+    y_twin, lost, alarm = [0.0] * n, [False] * n, [False] * n
+    health, sync_est = [nan] * n, [nan] * n
+    on_uplink, release, on_frame = proxy.on_uplink, proxy.release, node.on_frame
+    for k, t, u, y in zip(range(n), trace.t.tolist(), trace.u.tolist(), trace.y.tolist(), strict=True):
+        sent = on_uplink(Packet(k, t, u, y), k)
+        lost[k] = type(sent) is Rejected or sent.fate.lost  # refused: beyond the run's limits, never sent on
+        (tick,) = on_frame(k, release(k))
         y_twin[k] = tick.y
         alarm[k] = tick.alarm
         if tick.health is not None:
             health[k], sync_est[k] = tick.health, tick.sync_est
+    y_twin, lost, alarm = np.array(y_twin, float), np.array(lost, bool), np.array(alarm, bool)
+    health, sync_est = np.array(health, float), np.array(sync_est, float)
     return TwinRun(resolve(arch), y_twin, lost, health, sync_est, alarm)
+
+
+def _once(fn: Callable):
+    """``fn`` of one argument, remembering its result (or its ValueError) for the last argument it was called with."""
+    memo: list = []
+
+    def once(arg):
+        if not memo or memo[0] is not arg:
+            try:
+                memo[:] = [arg, fn(arg), None]
+            except ValueError as exc:
+                memo[:] = [arg, None, exc]
+        if memo[2] is not None:
+            raise memo[2]
+        return memo[1]
+
+    return once
 
 
 def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,

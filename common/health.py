@@ -43,7 +43,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import Counter
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from twinsync.metrics import SYNC_BAND
 from twinsync.twins.gate import MAX_ABS
@@ -54,8 +54,7 @@ CLIP = 5.0  # a residual counts at most this many sensor standard deviations
 MIN_FRACTION = 0.5  # the test needs this share of a full window of residuals
 
 
-@dataclass(frozen=True, slots=True)
-class Health:
+class Health(NamedTuple):
     """The health of a twin at one tick: ``health`` (e^ / threshold, None without enough residuals), ``sync_est``
     (e^, m, None likewise) and ``alarm`` (raised: the twin has lost sync)."""
 
@@ -128,27 +127,33 @@ class SyncMonitor:
 
     def output(self, k: int, y_twin: float) -> Health:
         """The twin showed y'_k (m) at tick k; the health after it."""
-        self._out[k] = y_twin
-        self._out.pop(k - self.keep, None)
+        out = self._out
+        out[k] = y_twin
+        out.pop(k - self.keep, None)
         self.next_k = k + 1
         if (y := self._pending.pop(k, None)) is not None:
             self._add(k, y - y_twin, y_twin)
         return self.status(k)
 
     def _add(self, k: int, residual: float, y_twin: float) -> None:
-        r = min(max(residual, -self.limit), self.limit)
+        limit = self.limit
+        r = -limit if -limit > residual else residual  # min(max(residual, -limit), limit), without the calls
+        if limit < r:
+            r = limit
         self._res[k] = (r, y_twin)
         heapq.heappush(self._heap, k)
         self._sum_r += r
         self._sum_y += y_twin
-        self.newest = max(self.newest, k)
+        if k > self.newest:
+            self.newest = k
 
     # ---- the test ------------------------------------------------------------------------------------------
     def status(self, tick: int) -> Health:
         """Expire residuals older than a window before the newest, then test (module docstring)."""
         oldest = self.newest - self.n_window
-        while self._heap and self._heap[0] <= oldest:
-            r, y = self._res.pop(heapq.heappop(self._heap))
+        heap = self._heap
+        while heap and heap[0] <= oldest:
+            r, y = self._res.pop(heapq.heappop(heap))
             self._sum_r -= r
             self._sum_y -= y
         n = len(self._res)

@@ -18,7 +18,7 @@ import heapq
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 from twinsync.netem import Delivery, NetemProfile
 
@@ -26,9 +26,9 @@ if TYPE_CHECKING:
     import numpy as np
 
 
-@dataclass(frozen=True)
-class Packet:
-    """One plant sample (k, u_k, y_k) as it travels to the cloud."""
+class Packet(NamedTuple):
+    """One plant sample (k, u_k, y_k) as it travels to the cloud (immutable; a named tuple: cheap to make, one
+    per sample on the hot path)."""
 
     k: int  # sample index
     t: float  # sample time, s since run start
@@ -36,8 +36,9 @@ class Packet:
     y: float  # measured ball position, m
 
 
-@dataclass(frozen=True)
-class Fate:
+class Fate(NamedTuple):
+    """A packet's fate: lost, or delivered after ``delay_s``."""
+
     lost: bool
     delay_s: float  # one-way delay if delivered, s
 

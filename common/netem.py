@@ -382,7 +382,11 @@ def sample_crc(k: int, t: float, u: float, y: float) -> int:
     """CRC-32 of a sample as the link carries it (k as int64 two's complement -- any int, taken modulo 2^64 --,
     t, u, y as float64, little-endian): the frame check the proxy computes before the link may damage the
     payload, and the twin recomputes to detect it."""
-    return zlib.crc32(struct.pack("<Qddd", k & 0xFFFF_FFFF_FFFF_FFFF, t, u, y))
+    return _crc32(_pack_sample(k & 0xFFFF_FFFF_FFFF_FFFF, t, u, y))
+
+
+_pack_sample = struct.Struct("<Qddd").pack
+_crc32 = zlib.crc32
 
 
 def corrupt_values(u: float, y: float, bit: int) -> tuple[float, float]:

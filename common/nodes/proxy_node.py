@@ -20,15 +20,16 @@ drawn, so the fate stream stays that of the plant's send order, and nothing of i
 
 from __future__ import annotations
 
-import heapq
 import itertools
-from dataclasses import dataclass, replace
+import math
+from dataclasses import replace
+from heapq import heappop, heappush
 from typing import NamedTuple, Protocol
 
 from twinsync.impairment import Fate, Impairment, Link, as_link
 from twinsync.limits import Limits, StreamWindow
 from twinsync.netem import corrupt_values, sample_crc
-from twinsync.nodes.clock import Clock, Rejected
+from twinsync.nodes.clock import Clock, LockstepClock, Rejected
 
 TRANSIT_CREDIT_MAX_S = 1.0  # s: a send time up to this long before the arrival counts as the start of the delay
 
@@ -42,11 +43,10 @@ class Sample(Protocol):
     y: float
 
 
-@dataclass(frozen=True, slots=True)
-class Held:
+class Held(NamedTuple):
     """A delivered packet in flight: the sample (u, y as the link delivers them: flipped by a corruption), its
     uplink send time (None if unknown), when it is due (clock units), the arrival time to report on the link key
-    (Unix ns, None if unknown) and the CRC-32 of the sample as sent."""
+    (Unix ns, None if unknown) and the CRC-32 of the sample as sent. Immutable (a named tuple: one per copy)."""
 
     k: int
     t: float
@@ -56,6 +56,9 @@ class Held:
     due: int
     arrival_ns: int | None
     crc: int | None = None
+
+
+_LOST = Fate(True, 0.0)
 
 
 class Sent(NamedTuple):
@@ -98,6 +101,8 @@ class ProxyNode:
         self.lost = 0
         self.delivered = 0  # released so far
         self.duplicates = 0  # refused: sample index seen before
+        # a lockstep clock's period: its delays in ticks are worked out inline (the same arithmetic)
+        self._lockstep_Ts: float | None = clock.Ts if type(clock) is LockstepClock else None
 
     def on_uplink(self, pkt: Sample, now: int, origin: int | None = None) -> Sent | Rejected:
         """Decide one uplink packet's fate at ``now`` (clock units: when it reached the proxy) and hold it if
@@ -109,35 +114,55 @@ class ProxyNode:
         it -- never before it arrived (a transport slower than the delay: released at once). An origin after
         ``now`` or more than TRANSIT_CREDIT_MAX_S before it is not a transport time (a skewed clock, a hostile
         value, a recorded send time) and is ignored, as is None (lockstep): the delay starts at ``now``."""
-        k = pkt.k
-        # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
-        why = self._uplink.problem(k) or self.limits.values(k, pkt.t, pkt.u, pkt.y)
-        if why is not None:
-            self.duplicates += why.code == "duplicate"
-            return Rejected(why)
-        self._uplink.take(k)
+        k, t, u, y = pkt.k, pkt.t, pkt.u, pkt.y
+        window, lim = self._uplink, self.limits
+        newest = window.newest
+        # the common case without a call: the next indices (never seen: every index taken is <= newest), values in
+        # range and t on k Ts -- exactly where StreamWindow.problem and Limits.values find nothing
+        if not (newest < k <= newest + window.window and abs(u) <= lim.u_max and abs(y) <= lim.y_max
+                and abs(t - k * lim.Ts) <= lim.t_tol):
+            # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
+            why = window.problem(k) or lim.values(k, t, u, y)
+            if why is not None:
+                self.duplicates += why.code == "duplicate"
+                return Rejected(why)
+        window.take(k)
         link = self.link
-        deliveries = link.send(k, pkt.t)
+        deliveries = link.send(k, t)
         self.sent += 1
         if not deliveries:
             self.lost += 1
-            return Sent(Fate(True, 0.0), None, None, (), link.last_loss)
+            return Sent(_LOST, None, None, (), link.last_loss)
         sent_ns = getattr(pkt, "sent_ns", None)
-        if origin is not None and not 0 <= now - origin <= self.clock.after(0, TRANSIT_CREDIT_MAX_S):
+        clock = self.clock
+        Ts = self._lockstep_Ts
+        if origin is not None and not 0 <= now - origin <= clock.after(0, TRANSIT_CREDIT_MAX_S):
             origin = None
-        crc = sample_crc(k, pkt.t, pkt.u, pkt.y)
+        crc = sample_crc(k, t, u, y)
+        heap, seq = self._heap, self._seq
         copies = []
+        corrupted = 0
         for d in deliveries:
-            due = self.clock.after(now, d.delay_s)
-            if origin is not None:
-                due = max(now, self.clock.after(origin, d.delay_s))
-            u, y = corrupt_values(pkt.u, pkt.y, d.corrupt_bit) if d.corrupt else (pkt.u, pkt.y)
-            held = Held(k, pkt.t, u, y, sent_ns, due, self.clock.arrival_ns(due, k, sent_ns), crc)
-            heapq.heappush(self._heap, (due, k, next(self._seq), held))
+            delay = d.delay_s
+            if Ts is not None:  # LockstepClock.after and .arrival_ns, inline
+                ticks = max(0, math.ceil(delay / Ts - 1e-9))
+                due = now + ticks if origin is None else max(now, origin + ticks)
+                arrival = None if sent_ns is None else sent_ns + round((due - k) * Ts * 1e9)
+            else:
+                due = clock.after(now, delay)
+                if origin is not None:
+                    due = max(now, clock.after(origin, delay))
+                arrival = clock.arrival_ns(due, k, sent_ns)
+            if d.corrupt:
+                corrupted += 1
+                du, dy = corrupt_values(u, y, d.corrupt_bit)
+                held = Held(k, t, du, dy, sent_ns, due, arrival, crc)
+            else:
+                held = Held(k, t, u, y, sent_ns, due, arrival, crc)
+            heappush(heap, (due, k, next(seq), held))
             copies.append(held)
         first = copies[0]
-        return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None,
-                    sum(d.corrupt for d in deliveries))
+        return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None, corrupted)
 
     def resume(self, k: int) -> None:
         """Join a run under way (a restarted proxy): sample ``k`` is the first this node takes, so the window
@@ -161,10 +186,12 @@ class ProxyNode:
 
     def release(self, now: int) -> list[Held]:
         """The held packets due at or before ``now``, in (due, k) order."""
-        out = []
         heap = self._heap
+        if not heap or heap[0][0] > now:
+            return []
+        out = []
         while heap and heap[0][0] <= now:
-            out.append(heapq.heappop(heap)[3])
+            out.append(heappop(heap)[3])
         self.delivered += len(out)
         return out
 

@@ -27,7 +27,8 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import replace
+from typing import NamedTuple
 
 from twinsync.health import SyncMonitor
 from twinsync.impairment import Packet
@@ -40,11 +41,11 @@ from twinsync.twins import Twin
 MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
 
 
-@dataclass(frozen=True, slots=True)
-class TwinTick:
+class TwinTick(NamedTuple):
     """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
     the tick ran (ns, realtime only) and, with a monitor, its health (:class:`~twinsync.health.Health`: the
-    test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm)."""
+    test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm). Immutable (a
+    named tuple: one per tick)."""
 
     k: int
     y: float
@@ -107,24 +108,30 @@ class TwinNode:
     def receive(self, packets: Iterable[Sample]) -> None:
         """Feed delivered packets (anything with k, t, u, y, and optionally crc) to the twin, in the order given;
         a packet whose CRC does not match is counted in ``corrupt`` and dropped."""
-        limits = self.limits
+        limits, twin, monitor = self.limits, self.twin, self.monitor
+        y_max, u_max, Ts, t_tol = limits.y_max, limits.u_max, limits.Ts, limits.t_tol
+        top = self.k + self.window
         for p in packets:
+            k, t, u, y = p.k, p.t, p.u, p.y
             crc = getattr(p, "crc", None)
-            if crc is not None and sample_crc(p.k, p.t, p.u, p.y) != crc:
+            if crc is not None and sample_crc(k, t, u, y) != crc:
                 self.corrupt += 1
                 continue
-            why = (limits.values(p.k, p.t, p.u, p.y) if 0 <= p.k <= self.k + self.window
-                   else Refusal("negative-index" if p.k < 0 else "future",
-                                f"delivered packet k={p.k} outside 0..{self.k + self.window}", p.k))
-            if why is not None:  # neither the twin nor its monitor sees it
-                self.rejected[why.code] += 1
-                if len(self._refusals) < MAX_PENDING_REFUSALS:
-                    self._refusals.append(why)
-                continue
-            self.twin.receive(Packet(p.k, p.t, p.u, p.y))
-            if self.monitor is not None:
-                self.monitor.observe(p.k, p.y)
-            self.newest = p.k if self.newest is None else max(self.newest, p.k)
+            # the common case without a call (where Limits.values finds nothing), else the reason
+            if not (0 <= k <= top and abs(u) <= u_max and abs(y) <= y_max and abs(t - k * Ts) <= t_tol):
+                why = (limits.values(k, t, u, y) if 0 <= k <= top
+                       else Refusal("negative-index" if k < 0 else "future", f"delivered packet k={k} outside "
+                                    f"0..{top}", k))
+                if why is not None:  # neither the twin nor its monitor sees it
+                    self.rejected[why.code] += 1
+                    if len(self._refusals) < MAX_PENDING_REFUSALS:
+                        self._refusals.append(why)
+                    continue
+            twin.receive(p if type(p) is Packet else Packet(k, t, u, y))
+            if monitor is not None:
+                monitor.observe(k, y)
+            newest = self.newest
+            self.newest = k if newest is None or k > newest else newest
             self.received += 1
             self._rx_k = self.k
 
@@ -146,17 +153,19 @@ class TwinNode:
             late = now - self.due()
             if self.lateness is not None:
                 self.lateness.record(late)
-        y = self.twin.step(self.k)
-        stale = self.stale_after is not None and self.k - (self.first_k if self._rx_k is None else self._rx_k) \
+        k = self.k
+        y = self.twin.step(k)
+        stale = self.stale_after is not None and k - (self.first_k if self._rx_k is None else self._rx_k) \
             > self.stale_after
-        if self.monitor is None:
-            out = TwinTick(self.k, y, self.newest, late, stale=stale)
+        monitor = self.monitor
+        if monitor is None:
+            out = TwinTick(k, y, self.newest, late, stale=stale)
         else:
-            h = self.monitor.output(self.k, y)
-            out = TwinTick(self.k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale)
+            h = monitor.output(k, y)
+            out = TwinTick(k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale)
             if self.synced_k is None and h.health is not None and h.health < 1 and not h.alarm:
-                self.synced_k = self.k
-        self.k += 1
+                self.synced_k = k
+        self.k = k + 1
         return out
 
     def on_frame(self, tick: int | None, packets: Iterable[Sample]) -> list[TwinTick] | Rejected:
@@ -178,9 +187,10 @@ class TwinNode:
             self._ahead[tick] = tuple(packets)
             return []
         out = []
+        ahead = self._ahead
         while True:
             self.receive(packets)
             out.append(self.tick())
-            if self.k not in self._ahead:
+            if not ahead or self.k not in ahead:
                 return out
-            packets = self._ahead.pop(self.k)
+            packets = ahead.pop(self.k)

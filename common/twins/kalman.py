@@ -120,17 +120,18 @@ class KalmanTwin:
             return
         if plan.resume is not None:  # a late packet: back to the posterior before it
             kf.s = plan.resume
-        m, q, r = self.m, self.q, self.r
+        m, q, r, u0 = self.m, self.q, self.r, self.u0
+        predict, update, packets = lin.predict, lin.update, ring.packets
         last, u_hold = plan.last, plan.u_hold
         for k in plan.todo:
-            pkt = ring.packets[k]
+            pkt = packets[k]
             if last is None:
                 self._start(pkt)
             else:
                 st = kf.s
                 for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
-                    st = lin.predict(st, u_hold - self.u0, m, q)
-                kf.s = lin.update(st, pkt.y, m, r)
+                    st = predict(st, u_hold - u0, m, q)
+                kf.s = update(st, pkt.y, m, r)
             ring.keep(k, kf.s, pkt.u)
             last, u_hold = k, pkt.u
         ring.done(plan)

@@ -16,16 +16,14 @@ Memory: the packets and posteriors within the window plus one anchor before it, 
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from twinsync.impairment import Packet
 from twinsync.limits import Limits
 from twinsync.twins.gate import PacketGate
 
 
-@dataclass
-class FoldPlan:
+class FoldPlan(NamedTuple):
     """One fold: resume from ``resume`` (a stored state; None: the filter's current one, or a fresh start when
     ``last`` is None), the sample it belongs to, the input held after it (rad), and the samples to fold."""
 
@@ -59,7 +57,8 @@ class PacketRing:
         if not self.gate.admit(pkt):
             return
         k = pkt.k
-        if self.head >= 0 and k <= self.head - self.window:
+        head = self.head
+        if head >= 0 and k <= head - self.window:
             self.gate.reject("too-old")
             return
         if k in self.packets:  # every accepted k within the window is still buffered
@@ -67,27 +66,30 @@ class PacketRing:
             return
         self.packets[k] = pkt
         self.pending.append(k)
-        if k > self.head:
+        if k > head:
             self.head = k
 
     def plan(self) -> FoldPlan | None:
         """What the next fold does (None: nothing arrived). In order, it goes on from the current estimate; a
         late packet rewinds to the posterior of the folded sample before it and re-filters everything after."""
-        if not self.pending:
+        pending = self.pending
+        if not pending:
             return None
-        j = min(self.pending)
+        j = pending[0] if len(pending) == 1 else min(pending)
         if j > self.newest:  # in order: the filter already holds the newest posterior
-            plan = FoldPlan(None, self.newest if self.newest >= 0 else None, self.u_last, sorted(self.pending))
+            self.pending = []
+            newest = self.newest
+            return FoldPlan(None, newest if newest >= 0 else None, self.u_last,
+                            pending if len(pending) == 1 else sorted(pending))
+        prev = max((s for s in self.posts if s < j), default=None)
+        todo = sorted(k for k in self.packets if prev is None or k > prev)
+        self.refiltered += sum(1 for k in todo if k in self.posts)
+        if prev is None:  # j is the earliest sample: restart the filter there
+            plan = FoldPlan(None, None, self.u_last, todo)
         else:
-            prev = max((s for s in self.posts if s < j), default=None)
-            todo = sorted(k for k in self.packets if prev is None or k > prev)
-            self.refiltered += sum(1 for k in todo if k in self.posts)
-            if prev is None:  # j is the earliest sample: restart the filter there
-                plan = FoldPlan(None, None, self.u_last, todo)
-            else:
-                state, u_hold = self.posts[prev]
-                plan = FoldPlan(state, prev, u_hold, todo)
-        self.pending.clear()
+            state, u_hold = self.posts[prev]
+            plan = FoldPlan(state, prev, u_hold, todo)
+        pending.clear()
         return plan
 
     def keep(self, k: int, state: Any, u: float) -> None:
