@@ -68,9 +68,9 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     nan = math.nan
     y_twin, lost, alarm = [0.0] * n, [False] * n, [False] * n
     health, sync_est = [nan] * n, [nan] * n
-    on_uplink, release, on_frame = proxy.on_uplink, proxy.release, node.on_frame
+    on_uplink, release, on_frame, new = proxy.on_uplink, proxy.release, node.on_frame, tuple.__new__
     for k, t, u, y in zip(range(n), trace.t.tolist(), trace.u.tolist(), trace.y.tolist(), strict=True):
-        sent = on_uplink(Packet(k, t, u, y), k)
+        sent = on_uplink(new(Packet, (k, t, u, y)), k)  # (tuple.__new__: Packet's fields, without its __new__)
         lost[k] = type(sent) is Rejected or sent.fate.lost  # refused: beyond the run's limits, never sent on
         (tick,) = on_frame(k, release(k))
         y_twin[k] = tick.y

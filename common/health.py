@@ -52,6 +52,7 @@ WINDOW_S = 1.0  # s of samples the test averages over (the settling rule's windo
 Z = 4.0  # standard deviations of the window mean beyond the band that raise the alarm
 CLIP = 5.0  # a residual counts at most this many sensor standard deviations
 MIN_FRACTION = 0.5  # the test needs this share of a full window of residuals
+_new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
 
 
 class Health(NamedTuple):
@@ -158,7 +159,7 @@ class SyncMonitor:
             self._sum_y -= y
         n = len(self._res)
         if n < self.min_n or self.newest <= tick - self.keep:  # too few residuals, or none recent: cannot tell
-            return Health(None, None, self.alarm)
+            return _new(Health, (None, None, self.alarm))
         est = abs(self._sum_r / n)
         b = self.band * abs(self._sum_y / n)
         threshold = b + self.z * math.sqrt(self.r_var / n)
@@ -166,4 +167,4 @@ class SyncMonitor:
             self.alarm = True
         elif est <= b:
             self.alarm = False
-        return Health(est / threshold, est, self.alarm)
+        return _new(Health, (est / threshold, est, self.alarm))

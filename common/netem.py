@@ -423,6 +423,7 @@ class _Correlated:
 
 
 _STD_NORMAL = NormalDist()
+_new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
 
 
 def jitter_quantile(distribution: str, u: float) -> float:
@@ -509,7 +510,10 @@ class NetemLink:
         n = self._n
         n["sent"] += 1
         # every draw first, a fixed number per packet and stream
-        lost = self._loss_draw()
+        if p.loss_model == "random" and self._c_loss is None:  # _loss_draw's common case, inline
+            lost = "lost_random" if self._rng.random() < p.loss else None
+        else:
+            lost = self._loss_draw()
         if self._i >= _BLOCK:
             self._refill()
         i = self._i
@@ -548,11 +552,12 @@ class NetemLink:
             delay = 0.0  # sent at once, ahead of the queue (netem: time_to_send = now, head of the queue)
         else:
             self._gap_count += 1
-            delay = self._delay(u_delay)
+            delay = p.delay_s if p.jitter_s == 0.0 else self._delay(u_delay)  # (_delay's first case, inline)
             if self._tx:
                 delay = self._serialise(t, delay)
         heapq.heappush(held, t + delay)
-        first = Delivery(delay, True, False, int(b_bit[2 * i] * PAYLOAD_BITS)) if corrupt else Delivery(delay)
+        first = (_new(Delivery, (delay, True, False, int(b_bit[2 * i] * PAYLOAD_BITS))) if corrupt
+                 else _new(Delivery, (delay, False, False, -1)))
         if corrupt:
             n["corrupted"] += 1
         if u_dup < p.duplicate and len(held) < p.limit:
@@ -560,8 +565,8 @@ class NetemLink:
             if self._tx:
                 d2 = self._serialise(t, d2)
             heapq.heappush(held, t + d2)
-            copy = (Delivery(d2, True, True, int(b_bit[2 * i + 1] * PAYLOAD_BITS)) if b_copy[2 * i + 1] < p.corrupt
-                    else Delivery(d2, False, True))
+            copy = (_new(Delivery, (d2, True, True, int(b_bit[2 * i + 1] * PAYLOAD_BITS)))
+                    if b_copy[2 * i + 1] < p.corrupt else _new(Delivery, (d2, False, True, -1)))
             n["duplicated"] += 1
             n["corrupted"] += copy.corrupt
             n["delivered"] += 2

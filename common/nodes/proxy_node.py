@@ -26,12 +26,13 @@ from dataclasses import replace
 from heapq import heappop, heappush
 from typing import NamedTuple, Protocol
 
-from twinsync.impairment import Fate, Impairment, Link, as_link
+from twinsync.impairment import Fate, Impairment, Link, Packet, as_link
 from twinsync.limits import Limits, StreamWindow
 from twinsync.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, LockstepClock, Rejected
 
 TRANSIT_CREDIT_MAX_S = 1.0  # s: a send time up to this long before the arrival counts as the start of the delay
+_new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
 
 
 class Sample(Protocol):
@@ -132,8 +133,8 @@ class ProxyNode:
         self.sent += 1
         if not deliveries:
             self.lost += 1
-            return Sent(_LOST, None, None, (), link.last_loss)
-        sent_ns = getattr(pkt, "sent_ns", None)
+            return _new(Sent, (_LOST, None, None, (), link.last_loss, 0))
+        sent_ns = None if type(pkt) is Packet else getattr(pkt, "sent_ns", None)  # (a missing attribute costs)
         clock = self.clock
         Ts = self._lockstep_Ts
         if origin is not None and not 0 <= now - origin <= clock.after(0, TRANSIT_CREDIT_MAX_S):
@@ -156,13 +157,14 @@ class ProxyNode:
             if d.corrupt:
                 corrupted += 1
                 du, dy = corrupt_values(u, y, d.corrupt_bit)
-                held = Held(k, t, du, dy, sent_ns, due, arrival, crc)
+                held = _new(Held, (k, t, du, dy, sent_ns, due, arrival, crc))
             else:
-                held = Held(k, t, u, y, sent_ns, due, arrival, crc)
+                held = _new(Held, (k, t, u, y, sent_ns, due, arrival, crc))
             heappush(heap, (due, k, next(seq), held))
             copies.append(held)
         first = copies[0]
-        return Sent(Fate(False, deliveries[0].delay_s), first.due, first, tuple(copies), None, corrupted)
+        fate = _new(Fate, (False, deliveries[0].delay_s))
+        return _new(Sent, (fate, first.due, first, tuple(copies), None, corrupted))
 
     def resume(self, k: int) -> None:
         """Join a run under way (a restarted proxy): sample ``k`` is the first this node takes, so the window

@@ -39,6 +39,7 @@ from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
 
 MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
+_new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
 
 
 class TwinTick(NamedTuple):
@@ -127,7 +128,7 @@ class TwinNode:
                     if len(self._refusals) < MAX_PENDING_REFUSALS:
                         self._refusals.append(why)
                     continue
-            twin.receive(p if type(p) is Packet else Packet(k, t, u, y))
+            twin.receive(p if type(p) is Packet else _new(Packet, (k, t, u, y)))
             if monitor is not None:
                 monitor.observe(k, y)
             newest = self.newest
@@ -159,10 +160,10 @@ class TwinNode:
             > self.stale_after
         monitor = self.monitor
         if monitor is None:
-            out = TwinTick(k, y, self.newest, late, stale=stale)
+            out = _new(TwinTick, (k, y, self.newest, late, None, None, False, stale))
         else:
             h = monitor.output(k, y)
-            out = TwinTick(k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale)
+            out = _new(TwinTick, (k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale))
             if self.synced_k is None and h.health is not None and h.health < 1 and not h.alarm:
                 self.synced_k = k
         self.k = k + 1

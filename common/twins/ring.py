@@ -22,6 +22,8 @@ from twinsync.impairment import Packet
 from twinsync.limits import Limits
 from twinsync.twins.gate import PacketGate
 
+_new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
+
 
 class FoldPlan(NamedTuple):
     """One fold: resume from ``resume`` (a stored state; None: the filter's current one, or a fresh start when
@@ -79,8 +81,8 @@ class PacketRing:
         if j > self.newest:  # in order: the filter already holds the newest posterior
             self.pending = []
             newest = self.newest
-            return FoldPlan(None, newest if newest >= 0 else None, self.u_last,
-                            pending if len(pending) == 1 else sorted(pending))
+            return _new(FoldPlan, (None, newest if newest >= 0 else None, self.u_last,
+                                   pending if len(pending) == 1 else sorted(pending)))
         prev = max((s for s in self.posts if s < j), default=None)
         todo = sorted(k for k in self.packets if prev is None or k > prev)
         self.refiltered += sum(1 for k in todo if k in self.posts)
