@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -139,6 +140,72 @@ def twin_digests(model) -> dict[str, str]:
             run = run_twin(oracle, model, trace, arch)
             out[f"twin-oracle/{arch}/{seed}"] = _digest([run.y_twin, run.lost, run.health, run.sync_est, run.alarm])
     return out
+
+
+# ---- the Riccati solver of the honest twins' noise fit: today's against a frozen copy of the code before ---------
+_Mat = tuple[tuple[float, float], tuple[float, float]]
+
+
+def _mul(a: _Mat, b: _Mat) -> _Mat:
+    return ((a[0][0] * b[0][0] + a[0][1] * b[1][0], a[0][0] * b[0][1] + a[0][1] * b[1][1]),
+            (a[1][0] * b[0][0] + a[1][1] * b[1][0], a[1][0] * b[0][1] + a[1][1] * b[1][1]))
+
+
+def _t(a: _Mat) -> _Mat:
+    return ((a[0][0], a[1][0]), (a[0][1], a[1][1]))
+
+
+def _add(a: _Mat, b: _Mat) -> _Mat:
+    return ((a[0][0] + b[0][0], a[0][1] + b[0][1]), (a[1][0] + b[1][0], a[1][1] + b[1][1]))
+
+
+def _inv_i_plus(a: _Mat) -> _Mat:
+    p, q, r, s = 1.0 + a[0][0], a[0][1], a[1][0], 1.0 + a[1][1]
+    det = p * s - q * r
+    return ((s / det, -q / det), (-r / det, p / det))
+
+
+def _old_dare_filter(A, C, q, r, tol=1e-14):
+    F = ((float(A[0, 0]), float(A[1, 0])), (float(A[0, 1]), float(A[1, 1])))
+    c0, c1 = float(C[0, 0]), float(C[0, 1])
+    G = ((c0 * c0 / r, c0 * c1 / r), (c1 * c0 / r, c1 * c1 / r))
+    H = ((0.0, 0.0), (0.0, float(q)))
+    for _ in range(100):
+        M = _inv_i_plus(_mul(G, H))
+        FM = _mul(F, M)
+        Ft = _t(F)
+        H_new = _add(H, _mul(_mul(Ft, H), _mul(M, F)))
+        G = _add(G, _mul(_mul(FM, G), Ft))
+        F = _mul(FM, F)
+        change = max(abs(H_new[i][j] - H[i][j]) for i in range(2) for j in range(2))
+        size = max(abs(H_new[i][j]) for i in range(2) for j in range(2))
+        H = H_new
+        if not math.isfinite(size):
+            break
+        if change <= tol * size:
+            return np.array(H)
+    raise ValueError("no stabilising solution")
+
+
+def test_the_riccati_solver_gives_the_numbers_of_the_code_before(model_seed0):
+    from twinsync.twins.noise_model import dare_filter
+
+    A, _, C = model_seed0.physical()
+    rng = np.random.default_rng(3)
+    cases = [(A, C, 10.0**e, 1.0) for e in np.arange(-14.0, 4.01, 0.25)]
+    cases += [(A + 0.05 * rng.standard_normal((2, 2)), C + 0.1 * rng.standard_normal((1, 2)),
+               10.0 ** rng.uniform(-8, 2), 10.0 ** rng.uniform(-4, 1)) for _ in range(300)]
+    converged = 0
+    for a, c, q, r in cases:
+        try:
+            old = _old_dare_filter(a, c, q, r)
+        except ValueError:
+            with pytest.raises(ValueError):
+                dare_filter(a, c, q, r)
+            continue
+        converged += 1
+        assert np.array_equal(dare_filter(a, c, q, r), old), (a, c, q, r)
+    assert converged > 100
 
 
 def _stored() -> dict[str, str]:

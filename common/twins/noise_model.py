@@ -77,29 +77,6 @@ def innovations_gain(model: IdentifiedModel) -> np.ndarray:
     return T @ np.array([c1 - a1, c2 - a2])  # K = T K_c
 
 
-Mat = tuple[tuple[float, float], tuple[float, float]]
-
-
-def _mul(a: Mat, b: Mat) -> Mat:
-    return ((a[0][0] * b[0][0] + a[0][1] * b[1][0], a[0][0] * b[0][1] + a[0][1] * b[1][1]),
-            (a[1][0] * b[0][0] + a[1][1] * b[1][0], a[1][0] * b[0][1] + a[1][1] * b[1][1]))
-
-
-def _t(a: Mat) -> Mat:
-    return ((a[0][0], a[1][0]), (a[0][1], a[1][1]))
-
-
-def _add(a: Mat, b: Mat) -> Mat:
-    return ((a[0][0] + b[0][0], a[0][1] + b[0][1]), (a[1][0] + b[1][0], a[1][1] + b[1][1]))
-
-
-def _inv_i_plus(a: Mat) -> Mat:
-    """(I + a)^-1 of a 2x2 matrix."""
-    p, q, r, s = 1.0 + a[0][0], a[0][1], a[1][0], 1.0 + a[1][1]
-    det = p * s - q * r
-    return ((s / det, -q / det), (-r / det, p / det))
-
-
 def dare_filter(A: np.ndarray, C: np.ndarray, q: float, r: float, tol: float = 1e-14) -> np.ndarray:
     """The a-priori steady-state covariance P of a 2-state, 1-output filter with Q = diag(0, q), R = r::
 
@@ -115,24 +92,39 @@ def dare_filter(A: np.ndarray, C: np.ndarray, q: float, r: float, tol: float = 1
     in plain floats: ~100x faster than ``scipy.linalg.solve_discrete_are`` for 2 x 2, and as accurate (tested).
     ValueError if it does not converge (no stabilising solution).
     """
-    F: Mat = ((float(A[0, 0]), float(A[1, 0])), (float(A[0, 1]), float(A[1, 1])))  # F = A'
+    # the 2 x 2 products written out on floats, each entry as _mul, _add and _inv_i_plus compute it (same operations,
+    # same order: the same numbers, without a tuple per product)
+    f00, f01, f10, f11 = float(A[0, 0]), float(A[1, 0]), float(A[0, 1]), float(A[1, 1])  # F = A'
     c0, c1 = float(C[0, 0]), float(C[0, 1])
-    G: Mat = ((c0 * c0 / r, c0 * c1 / r), (c1 * c0 / r, c1 * c1 / r))  # G = C' C / r
-    H: Mat = ((0.0, 0.0), (0.0, float(q)))  # H = Q
+    g00, g01, g10, g11 = c0 * c0 / r, c0 * c1 / r, c1 * c0 / r, c1 * c1 / r  # G = C' C / r
+    h00, h01, h10, h11 = 0.0, 0.0, 0.0, float(q)  # H = Q
     for _ in range(100):
-        M = _inv_i_plus(_mul(G, H))  # (I + G H)^-1
-        FM = _mul(F, M)
-        Ft = _t(F)
-        H_new = _add(H, _mul(_mul(Ft, H), _mul(M, F)))  # H + F' H (I + G H)^-1 F
-        G = _add(G, _mul(_mul(FM, G), Ft))  # G + F (I + G H)^-1 G F'
-        F = _mul(FM, F)  # F (I + G H)^-1 F
-        change = max(abs(H_new[i][j] - H[i][j]) for i in range(2) for j in range(2))
-        size = max(abs(H_new[i][j]) for i in range(2) for j in range(2))
-        H = H_new
+        gh00, gh01 = g00 * h00 + g01 * h10, g00 * h01 + g01 * h11  # G H
+        gh10, gh11 = g10 * h00 + g11 * h10, g10 * h01 + g11 * h11
+        p_, q_, r_, s_ = 1.0 + gh00, gh01, gh10, 1.0 + gh11
+        det = p_ * s_ - q_ * r_
+        m00, m01, m10, m11 = s_ / det, -q_ / det, -r_ / det, p_ / det  # M = (I + G H)^-1
+        fm00, fm01 = f00 * m00 + f01 * m10, f00 * m01 + f01 * m11  # F M
+        fm10, fm11 = f10 * m00 + f11 * m10, f10 * m01 + f11 * m11
+        x00, x01 = f00 * h00 + f10 * h10, f00 * h01 + f10 * h11  # F' H
+        x10, x11 = f01 * h00 + f11 * h10, f01 * h01 + f11 * h11
+        y00, y01 = m00 * f00 + m01 * f10, m00 * f01 + m01 * f11  # M F
+        y10, y11 = m10 * f00 + m11 * f10, m10 * f01 + m11 * f11
+        n00, n01 = h00 + (x00 * y00 + x01 * y10), h01 + (x00 * y01 + x01 * y11)  # H + F' H M F
+        n10, n11 = h10 + (x10 * y00 + x11 * y10), h11 + (x10 * y01 + x11 * y11)
+        z00, z01 = fm00 * g00 + fm01 * g10, fm00 * g01 + fm01 * g11  # F M G
+        z10, z11 = fm10 * g00 + fm11 * g10, fm10 * g01 + fm11 * g11
+        g00, g01 = g00 + (z00 * f00 + z01 * f01), g01 + (z00 * f10 + z01 * f11)  # G + F M G F'
+        g10, g11 = g10 + (z10 * f00 + z11 * f01), g11 + (z10 * f10 + z11 * f11)
+        f00, f01, f10, f11 = (fm00 * f00 + fm01 * f10, fm00 * f01 + fm01 * f11,  # F M F
+                              fm10 * f00 + fm11 * f10, fm10 * f01 + fm11 * f11)
+        change = max(abs(n00 - h00), abs(n01 - h01), abs(n10 - h10), abs(n11 - h11))
+        size = max(abs(n00), abs(n01), abs(n10), abs(n11))
+        h00, h01, h10, h11 = n00, n01, n10, n11
         if not math.isfinite(size):
             break
         if change <= tol * size:
-            return np.array(H)
+            return np.array(((h00, h01), (h10, h11)))
     raise ValueError("the Riccati equation has no stabilising solution (doubling did not converge)")
 
 
