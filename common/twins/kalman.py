@@ -78,6 +78,7 @@ class KalmanTwin:
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
             x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])
         self.m = lin.Coeffs.of(ctx.model)
+        self._c = self.m.floats()
         self.kf = lin.Kalman2(self.m, q, r, x0.copy(), P0.copy())  # floats, written out (twinsync.twins.linear2)
         self.q, self.r = float(q), float(r)
         self.x0, self.P0 = x0, P0
@@ -120,18 +121,15 @@ class KalmanTwin:
             return
         if plan.resume is not None:  # a late packet: back to the posterior before it
             kf.s = plan.resume
-        m, q, r, u0 = self.m, self.q, self.r, self.u0
-        predict, update, packets = lin.predict, lin.update, ring.packets
+        c, q, r, u0 = self._c, self.q, self.r, self.u0
+        fold, packets = lin.predict_update, ring.packets
         last, u_hold = plan.last, plan.u_hold
         for k in plan.todo:
             pkt = packets[k]
             if last is None:
                 self._start(pkt)
-            else:
-                st = kf.s
-                for _ in range(k - last):  # k - last - 1 lost samples, then this one: predict with u held
-                    st = predict(st, u_hold - u0, m, q)
-                kf.s = update(st, pkt.y, m, r)
+            else:  # k - last - 1 lost samples, then this one: predict with u held, then update
+                kf.s = fold(kf.s, k - last, u_hold - u0, pkt.y, c, q, r)
             ring.keep(k, kf.s, pkt.u)
             last, u_hold = k, pkt.u
         ring.done(plan)

@@ -48,6 +48,10 @@ class Coeffs:
         return cls(float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1]), float(B[0, 0]), float(B[1, 0]),
                    float(C[0, 0]), float(C[0, 1]), float(model.u0))
 
+    def floats(self) -> tuple[float, ...]:
+        """(a00, a01, a10, a11, b0, b1, c0, c1): the coefficients of one twin, for :func:`predict_update`."""
+        return (self.a00, self.a01, self.a10, self.a11, self.b0, self.b1, self.c0, self.c1)
+
     @classmethod
     def stack(cls, coeffs: list[Coeffs]) -> Coeffs:
         """The coefficients of B models as arrays of shape (B,)."""
@@ -94,6 +98,40 @@ def update(s: State, z: Num, m: Coeffs, r: Num) -> State:
     g01 = -(k0 * m.c1)
     g10 = -(k1 * m.c0)
     g11 = 1.0 - k1 * m.c1
+    n00 = g00 * p00 + g01 * p10
+    n01 = g00 * p01 + g01 * p11
+    n10 = g10 * p00 + g11 * p10
+    n11 = g10 * p01 + g11 * p11
+    kr0 = k0 * r
+    kr1 = k1 * r
+    return (x0 + k0 * inn, x1 + k1 * inn, n00 * g00 + n01 * g01 + kr0 * k0, n00 * g10 + n01 * g11 + kr0 * k1,
+            n10 * g00 + n11 * g01 + kr1 * k0, n10 * g10 + n11 * g11 + kr1 * k1)
+
+
+def predict_update(s: State, steps: int, du: float, z: float, c: tuple[float, ...], q: float, r: float) -> State:
+    """One twin on floats: ``steps`` (>= 1) :func:`predict` with the input du (rad), then :func:`update` with z (m),
+    written out with the coefficients ``c`` = :meth:`Coeffs.floats` -- the same operations in the same order as
+    those two (the same numbers), without their calls and attribute lookups."""
+    a00, a01, a10, a11, b0, b1, c0, c1 = c
+    x0, x1, p00, p01, p10, p11 = s
+    for _ in range(steps):
+        x0, x1 = a00 * x0 + a01 * x1 + b0 * du, a10 * x0 + a11 * x1 + b1 * du
+        f00 = a00 * p00 + a01 * p10
+        f01 = a00 * p01 + a01 * p11
+        f10 = a10 * p00 + a11 * p10
+        f11 = a10 * p01 + a11 * p11
+        p00, p01, p10, p11 = (f00 * a00 + f01 * a01, f00 * a10 + f01 * a11,
+                              f10 * a00 + f11 * a01, f10 * a10 + f11 * a11 + q)
+    inn = z - (c0 * x0 + c1 * x1)
+    h0 = p00 * c0 + p01 * c1
+    h1 = p10 * c0 + p11 * c1
+    sv = (c0 * h0 + c1 * h1) + r
+    k0 = h0 / sv
+    k1 = h1 / sv
+    g00 = 1.0 - k0 * c0
+    g01 = -(k0 * c1)
+    g10 = -(k1 * c0)
+    g11 = 1.0 - k1 * c1
     n00 = g00 * p00 + g01 * p10
     n01 = g00 * p01 + g01 * p11
     n10 = g10 * p00 + g11 * p10
