@@ -469,6 +469,22 @@ def encode_batch(plant: str, stream: str, payloads: Iterable[bytes]) -> bytes:
     return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(msgspec.Raw(p) for p in payloads)))
 
 
+def encode_batch_of(plant: str, stream: str, msgs: Iterable["Message"]) -> bytes:
+    """``encode_batch(plant, stream, [encode(m) for m in msgs])`` -- the same bytes, and the same ValueError for a
+    message :func:`encode` refuses -- for messages of one class, encoded and checked (decoded back and compared)
+    all at once: one encode, one decode and one comparison for the lot instead of three each."""
+    msgs = tuple(msgs)
+    dec = _BATCH_OF.get(type(msgs[0])) if msgs else None
+    if dec is not None and all(type(m) is type(msgs[0]) for m in msgs):
+        try:
+            back = dec.decode(_ENCODER.encode(msgs))
+        except (msgspec.ValidationError, TypeError, OverflowError, UnicodeEncodeError):
+            back = None  # encode says what is wrong, below
+        if back is not None and back == msgs:  # each item as encode writes it: what the decoder returned
+            return _BATCH_ENCODER.encode(Batch(plant, stream, back))
+    return encode_batch(plant, stream, [encode(m) for m in msgs])
+
+
 def decode_batch(payload: bytes | bytearray | memoryview) -> Batch:
     """A :class:`Batch` envelope (its items still raw: decode each with :func:`decode`); WireError (one line)."""
     return _decode_envelope(_BATCH_DECODER, payload, "batch")
@@ -539,6 +555,7 @@ _UNION = typing.Union[MESSAGE_TYPES]  # noqa: UP007 (the union of a tuple of typ
 _ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 _DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(c) for c in MESSAGE_TYPES}
 _ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
+_BATCH_OF = {c: msgspec.json.Decoder(tuple[c, ...]) for c in MESSAGE_TYPES if c is not Control}  # encode_batch_of
 _JSON = msgspec.json.Decoder()  # any JSON value, as builtins
 _BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
 _EMPTY = msgspec.Raw(b"{}")
@@ -866,6 +883,7 @@ __all__ = [
     "decode_batch",
     "decode_credit",
     "encode_batch",
+    "encode_batch_of",
     "encode_credit",
     "CONTROL_BODIES",
     "Control",

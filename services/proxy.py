@@ -39,7 +39,7 @@ from twinsync.services.runtime import (
     peer_gone,
     run_service,
 )
-from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, NetChange, UplinkSample, encode, encode_batch
+from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, NetChange, UplinkSample, encode_batch_of
 
 APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
 
@@ -131,10 +131,13 @@ def body(sh: Shell) -> int:
             sh.count_bad(key, sent.reason)
             return None
         now = time.time_ns()
-        arrival = None if sent.held is None else sent.held.arrival_ns
-        return (link_event(plant, s.k, s.t, sent, s.sent_ns, arrival),  # exactly one frame per tick, maybe empty
-                CloudFrame(plant, s.k, tuple(Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
-                                             for h in node.release(s.k))))
+        held = sent.held
+        # link_event's LinkEvent, built here (the wire is imported already)
+        event = LinkEvent(plant, s.k, s.t, sent.fate.lost, sent.fate.delay_s, s.sent_ns,
+                          None if held is None else held.arrival_ns, sent.cause, len(sent.copies), sent.corrupted)
+        return (event,  # exactly one frame per tick, maybe empty
+                CloudFrame(plant, s.k, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
+                                              for h in node.release(s.k)])))
 
     run_n = 0  # the run's samples (from the start)
     control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
@@ -170,11 +173,11 @@ def body(sh: Shell) -> int:
                     links, frames = [], []
                     for _, s in sh.decode_items(item[0], batch, UplinkSample):
                         if (out := lockstep_sample(item[0], s)) is not None:
-                            links.append(encode(out[0]))
-                            frames.append(encode(out[1]))
-                    if links:
-                        sh.publisher(link_key).put(encode_batch(plant, "link", links))
-                        sh.publisher(cloud_key).put(encode_batch(plant, "cloud", frames))
+                            links.append(out[0])
+                            frames.append(out[1])
+                    if links:  # each item as encode writes it, the lot encoded and checked at once
+                        sh.publisher(link_key).put(encode_batch_of(plant, "link", links))
+                        sh.publisher(cloud_key).put(encode_batch_of(plant, "cloud", frames))
             elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
                     out := lockstep_sample(item[0], s)) is not None:
                 sh.publish(sh.keys.link, out[0])

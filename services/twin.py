@@ -37,7 +37,7 @@ from twinsync.services.runtime import (
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin
-from twinsync.wire import CloudFrame, Control, TwinSample, encode, encode_batch
+from twinsync.wire import CloudFrame, Control, TwinSample, encode_batch_of
 
 
 def parser() -> ServiceParser:
@@ -77,15 +77,15 @@ def body(sh: Shell) -> int:
 
     trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
 
-    def publish(t: TwinTick, into: list[bytes] | None = None) -> None:
-        """Publish tick t's output (``into``: append its bytes, for a batch)."""
+    def publish(t: TwinTick, into: list[TwinSample] | None = None) -> None:
+        """Publish tick t's output (``into``: append it, for a batch)."""
         nonlocal resync_said
         out = TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health, t.sync_est,
                          t.alarm, t.stale)
         if into is None:
             sh.publish(sh.keys.twin, out)
         else:
-            into.append(encode(out))
+            into.append(out)
         if joined_late and not resync_said and node is not None and node.synced_k is not None:
             resync_said = True
             print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
@@ -93,7 +93,7 @@ def body(sh: Shell) -> int:
 
     twin_batch_key = sh.keys.batch("twin")
 
-    def step_frame(key: str, frame: CloudFrame, into: list[bytes] | None = None) -> None:
+    def step_frame(key: str, frame: CloudFrame, into: list[TwinSample] | None = None) -> None:
         """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step."""
         nonlocal joined_late
         if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
@@ -148,11 +148,11 @@ def body(sh: Shell) -> int:
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     step_frame(item[0], frame)
             elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
-                outputs: list[bytes] = []
+                outputs: list[TwinSample] = []
                 for _, frame in sh.decode_items(item[0], batch, CloudFrame):
                     step_frame(item[0], frame, outputs)
-                if outputs:
-                    sh.publisher(twin_batch_key).put(encode_batch(plant, "twin", outputs))
+                if outputs:  # each item as encode writes it, the lot encoded and checked at once
+                    sh.publisher(twin_batch_key).put(encode_batch_of(plant, "twin", outputs))
         else:
             due = node.due()
             for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued

@@ -600,3 +600,29 @@ def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
     for msg in (wire.ErrorSample(plant, k, t, a, b, c), wire.ErrorSample(plant, k, 1, a, b, 2),
                 wire.AlarmEvent(plant, "kalman", k, t, True, None, abs(a))):
         assert wire.logged_json(msg) == json_bytes(wire.to_obj(msg))
+
+
+def test_a_batch_encoded_at_once_is_the_batch_of_each_message_encoded_alone():
+    import msgspec
+    import numpy as np
+
+    from twinsync.wire import CloudFrame, Delivered, LinkEvent, TwinSample, encode_batch, encode_batch_of
+
+    twins = [TwinSample("p0", "kalman", k, k * 0.01, 0.1 * k - 0.3, k - 4 if k > 4 else None, 10**18 + k,
+                        None if k < 3 else 0.5 / (k + 1), None if k < 3 else 1e-3 * k, k % 7 == 0, False)
+             for k in range(40)]
+    links = [LinkEvent("p0", k, k * 0.01, k % 5 == 0, 0.0 if k % 5 == 0 else 0.04, 10**18 + k,
+                       None if k % 5 == 0 else 10**18 + k + 4 * 10**7, "random" if k % 5 == 0 else None,
+                       0 if k % 5 == 0 else 1 + (k % 11 == 0), int(k % 13 == 0)) for k in range(40)]
+    frames = [CloudFrame("p0", k, tuple(Delivered(j, j * 0.01, 0.2, -0.1 * j, 10**18 + j, 10**18 + k, j * 977)
+                                        for j in range(max(0, k - 5), k - 3))) for k in range(40)]
+    replace = msgspec.structs.replace
+    odd = [replace(twins[5], y=1), replace(twins[6], y=np.float64(0.25)), replace(twins[7], t=np.float32(0.07))]
+    for msgs in (twins, links, frames, odd, twins[:1], []):
+        assert encode_batch_of("p0", "twin", msgs) == encode_batch("p0", "twin", [encode(m) for m in msgs])
+    for bad in (replace(twins[3], y=math.nan), replace(twins[3], k=1.5)):
+        with pytest.raises(ValueError) as alone:
+            encode(bad)
+        with pytest.raises(ValueError) as together:
+            encode_batch_of("p0", "twin", [twins[0], bad])
+        assert str(together.value) == str(alone.value)
