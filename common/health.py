@@ -108,7 +108,7 @@ class SyncMonitor:
     # ---- input ---------------------------------------------------------------------------------------------
     def observe(self, k: int, y: float) -> None:
         """A delivered sample k with measurement y (m)."""
-        if not (math.isfinite(y) and abs(y) <= MAX_ABS):
+        if not abs(y) <= MAX_ABS:  # (NaN and infinities too: MAX_ABS is finite)
             self.rejected["bad-value"] += 1
         elif k in self._res or k in self._pending:
             self.rejected["duplicate"] += 1

@@ -138,11 +138,15 @@ class KalmanTwin:
     def step(self, k: int) -> float:
         """Fold what arrived and return y'_k (m): the newest estimate, or (nowcast) its prediction to k."""
         ring = self.ring
-        ring.gate.stepped(k)
-        self._fold()
+        gate = ring.gate
+        if k + 1 > gate.k_next:  # gate.stepped(k), inline
+            gate.k_next = k + 1
+        if ring.pending:
+            self._fold()
         m = self.m
         if not (self.nowcast and ring.newest >= 0):
-            return lin.output(self.kf.s[0], self.kf.s[1], m)
+            s, c = self.kf.s, self._c
+            return c[6] * s[0] + c[7] * s[1]  # lin.output: y = C x
         cached = self._now
         if cached is not None and cached[0] == ring.epoch and ring.newest <= cached[1] <= k:
             _, kc, x = cached  # nothing new since: go on from the last nowcast
