@@ -35,7 +35,7 @@ from twinsync.impairment import Packet
 from twinsync.limits import Limits, Refusal
 from twinsync.netem import sample_crc
 from twinsync.nodes.clock import Clock, Lateness, Rejected
-from twinsync.nodes.proxy_node import Held, Sample
+from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
 
 MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
@@ -128,8 +128,7 @@ class TwinNode:
                     if len(self._refusals) < MAX_PENDING_REFUSALS:
                         self._refusals.append(why)
                     continue
-            # our own immutable samples as they are (a Held carries k, t, u, y first), anything else as a Packet
-            twin.receive(p if type(p) is Packet or type(p) is Held else _new(Packet, (k, t, u, y)))
+            twin.receive(p if type(p) is Packet else _new(Packet, (k, t, u, y)))  # the twin is given the sample only
             if monitor is not None:
                 monitor.observe(k, y)
             newest = self.newest
