@@ -469,20 +469,22 @@ def encode_batch(plant: str, stream: str, payloads: Iterable[bytes]) -> bytes:
     return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(msgspec.Raw(p) for p in payloads)))
 
 
-def encode_batch_of(plant: str, stream: str, msgs: Iterable["Message"]) -> bytes:
-    """``encode_batch(plant, stream, [encode(m) for m in msgs])`` -- the same bytes, and the same ValueError for a
-    message :func:`encode` refuses -- for messages of one class, encoded and checked (decoded back and compared)
-    all at once: one encode, one decode and one comparison for the lot instead of three each."""
-    msgs = tuple(msgs)
-    dec = _BATCH_OF.get(type(msgs[0])) if msgs else None
-    if dec is not None and all(type(m) is type(msgs[0]) for m in msgs):
+def encode_messages_batch(plant: str, stream: str, msgs: list) -> bytes:
+    """``encode_batch(plant, stream, [encode(m) for m in msgs])``, byte for byte, for messages of one type: checked
+    by one strict decode of them all as an array (what is written is what it returned, as :func:`encode` does); if
+    any fails, each is encoded alone (and :func:`encode`'s error raised). Cheaper per message than encode."""
+    cls = type(msgs[0]) if msgs else None
+    dec = _LIST_DECODERS.get(cls)
+    back = None
+    if dec is not None and all(type(m) is cls for m in msgs):
         try:
             back = dec.decode(_ENCODER.encode(msgs))
         except (msgspec.ValidationError, TypeError, OverflowError, UnicodeEncodeError):
-            back = None  # encode says what is wrong, below
-        if back is not None and back == msgs:  # each item as encode writes it: what the decoder returned
-            return _BATCH_ENCODER.encode(Batch(plant, stream, back))
-    return encode_batch(plant, stream, [encode(m) for m in msgs])
+            back = None
+    if back is None or back != msgs:
+        return encode_batch(plant, stream, [encode(m) for m in msgs])
+    # items as structs, not Raw: msgspec writes each as _ENCODER would alone (the bytes encode() returns)
+    return _BATCH_ENCODER.encode(Batch(plant, stream, tuple(back)))
 
 
 def decode_batch(payload: bytes | bytearray | memoryview) -> Batch:
@@ -555,7 +557,8 @@ _UNION = typing.Union[MESSAGE_TYPES]  # noqa: UP007 (the union of a tuple of typ
 _ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 _DECODERS: dict[Any, msgspec.json.Decoder] = {c: msgspec.json.Decoder(c) for c in MESSAGE_TYPES}
 _ANY_MESSAGE = msgspec.json.Decoder(_UNION)  # the "type" tag picks the class
-_BATCH_OF = {c: msgspec.json.Decoder(tuple[c, ...]) for c in MESSAGE_TYPES if c is not Control}  # encode_batch_of
+_LIST_DECODERS: dict[Any, msgspec.json.Decoder] = {  # encode_messages_batch: an array of one message type
+    c: msgspec.json.Decoder(list[c]) for c in MESSAGE_TYPES if c is not Control}
 _JSON = msgspec.json.Decoder()  # any JSON value, as builtins
 _BODY_JSON = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)  # a Control body
 _EMPTY = msgspec.Raw(b"{}")
@@ -883,7 +886,6 @@ __all__ = [
     "decode_batch",
     "decode_credit",
     "encode_batch",
-    "encode_batch_of",
     "encode_credit",
     "CONTROL_BODIES",
     "Control",

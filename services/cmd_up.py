@@ -25,7 +25,8 @@ from twinsync.services.run_args import add_config_arguments, config_from_args, w
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--model", type=ca.model_file, default=None,
-                   help="identified model JSON (default: identified once per configuration and cached)")
+                   help="identified model JSON (default: identified once per configuration and cached: twinsync "
+                        "cache)")
     p.add_argument("--log", type=Path, default=None,
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
@@ -44,15 +45,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "ones for this run")
     p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
-                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json)")
+                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json); a fleet's also "
+                        "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
     from twinsync.services.cmd_fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
                    help="a fleet: N plants (ids p0.., seeds seed+i) or a fleet file, in one plant, proxy, twin and "
                         "evaluator process each (twinsync.fleet)")
-    from twinsync.services.cmd_fleet import add_shard_arguments
+    from twinsync.services.cmd_fleet import add_live_arguments, add_shard_arguments
 
     add_shard_arguments(p)
+    add_live_arguments(p)
 
 
 def default_log(cfg: RunConfig) -> Path:
@@ -68,9 +71,11 @@ def resolve_model(cfg: RunConfig, given=None):
         "cached for next time..."))
 
 
-def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
+def _secure(cfg: RunConfig, tmp: Path, certs: Path | None, names: list[str] | None = None, layout: str = "pair"):
     """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
-    configuration, the router started; (each service's flags, the router process, how an operator reaches it)."""
+    configuration (``layout``: one plant's run or a fleet's, :func:`twinsync.deploy.access_control`), the router
+    started; (each service's flags -- of ``names``, default the pair's; ``twin-t0`` runs as the role ``twin`` --,
+    the router process, how an operator reaches it)."""
     from twinsync.deploy import write_configs
     from twinsync.services.launcher import SERVICES
     from twinsync.zenoh_session import free_ports
@@ -83,8 +88,9 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
             raise ca.UsageError(f"--deploy secure: cannot make certificates ({r.stderr.strip() or r.returncode}); "
                                 "give --certs DIR")
     endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
-    flags = {role: ["--zenoh-config", str(tmp / f"{role}.json5")] for role in SERVICES}
+    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id,
+                  layout=layout)
+    flags = {name: ["--zenoh-config", str(tmp / f"{name.split('-')[0]}.json5")] for name in (names or SERVICES)}
     router = subprocess.Popen([sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
                                str(tmp / "router.json5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = router.stdout.readline() if router.stdout else ""
@@ -96,9 +102,36 @@ def _secure(cfg: RunConfig, tmp: Path, certs: Path | None):
                                                       "zenoh_config": str(tmp / "operator.json5")}
 
 
+def _stop_router(router: subprocess.Popen | None) -> None:
+    if router is not None:
+        router.terminate()
+        try:
+            router.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+
+
+def check_deploy_flags(args: argparse.Namespace) -> None:
+    """``--live`` and ``--certs`` checked before anything starts (ValueError, one line)."""
+    if args.live is not None:
+        from twinsync.services.live_view import parse_address
+
+        parse_address(args.live)
+    if args.certs is not None:
+        from twinsync.deploy import missing_certs
+
+        if args.deploy != "secure":
+            raise ValueError("--certs is for --deploy secure")
+        if missing := missing_certs(args.certs):
+            raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
+                             f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
+    if args.fleet is None and args.live_plants is not None:
+        raise ca.UsageError("--live-plants picks a fleet's plants for --live: give --fleet N|FILE")
     if args.fleet is not None:
         from twinsync.services import cmd_fleet
 
@@ -109,24 +142,17 @@ def run(args: argparse.Namespace) -> int:
         return cmd_fleet.run(args, cfg, args.log)
     try:
         cfg = config_from_args(args)
+        from twinsync.scheduling import check as check_scheduling
+
+        if (why := check_scheduling(cfg)) is not None:  # real time: [realtime] permitted here, before launching
+            raise ValueError(why)
         log = writable_file(args.log or default_log(cfg), "log")
         from twinsync.segments import segments_of
 
         if log.exists() or len(segments_of(log)) > 1:
             raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "
                              "appends segments to it); give another --log or remove it")
-        if args.live is not None:
-            from twinsync.services.live_view import parse_address
-
-            parse_address(args.live)
-        if args.certs is not None:
-            from twinsync.deploy import missing_certs
-
-            if args.deploy != "secure":
-                raise ValueError("--certs is for --deploy secure")
-            if missing := missing_certs(args.certs):
-                raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
-                                 f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
+        check_deploy_flags(args)
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cmd_net import control_file
@@ -164,12 +190,7 @@ def run(args: argparse.Namespace) -> int:
                 codes = run_all(commands, args.timeout, launcher=launcher)
         finally:
             control.unlink(missing_ok=True)
-            if router is not None:
-                router.terminate()
-                try:
-                    router.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    router.kill()
+            _stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

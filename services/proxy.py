@@ -39,7 +39,7 @@ from twinsync.services.runtime import (
     peer_gone,
     run_service,
 )
-from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, NetChange, UplinkSample, encode_batch_of
+from twinsync.wire import CloudFrame, Control, Delivered, LinkEvent, NetChange, UplinkSample, encode_messages_batch
 
 APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
 
@@ -176,8 +176,8 @@ def body(sh: Shell) -> int:
                             links.append(out[0])
                             frames.append(out[1])
                     if links:  # each item as encode writes it, the lot encoded and checked at once
-                        sh.publisher(link_key).put(encode_batch_of(plant, "link", links))
-                        sh.publisher(cloud_key).put(encode_batch_of(plant, "cloud", frames))
+                        sh.publisher(link_key).put(encode_messages_batch(plant, "link", links))
+                        sh.publisher(cloud_key).put(encode_messages_batch(plant, "cloud", frames))
             elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
                     out := lockstep_sample(item[0], s)) is not None:
                 sh.publish(sh.keys.link, out[0])

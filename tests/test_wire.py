@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from twinsync import wire
@@ -602,11 +602,36 @@ def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
         assert wire.logged_json(msg) == json_bytes(wire.to_obj(msg))
 
 
-def test_a_batch_encoded_at_once_is_the_batch_of_each_message_encoded_alone():
+@settings(max_examples=30)
+@given(st.lists(st.tuples(kk, finite, finite, finite, finite | st.integers(-5, 5), st.booleans()), max_size=12))
+def test_a_batch_of_messages_is_the_batch_of_their_encodings(rows: list) -> None:
+    """encode_messages_batch (one strict decode of the array) writes the bytes of encode_batch over encode() of each,
+    an int in a float field written as encode writes it (1.0) and numpy floats as Python's."""
+    import numpy as np
+
+    ups = [UplinkSample("p1", k, t, np.float64(u), y, 7) for k, t, u, y, _, _ in rows]
+    truths = [wire.TruthSample("p1", k, t, y, u, u, y, sp, off) for k, t, u, y, sp, off in rows]
+    for stream, msgs in (("uplink", ups), ("truth", truths)):
+        assert wire.encode_messages_batch("p1", stream, msgs) == wire.encode_batch("p1", stream,
+                                                                                   [encode(m) for m in msgs])
+
+
+def test_a_batch_of_messages_refuses_what_encode_refuses():
+    good = UplinkSample("p1", 0, 0.0, 0.1, 0.2, 7)
+    with pytest.raises(ValueError) as alone:
+        encode(UplinkSample("p1", 1, 0.01, math.nan, 0.2, 7))
+    with pytest.raises(ValueError) as batched:
+        wire.encode_messages_batch("p1", "uplink", [good, UplinkSample("p1", 1, 0.01, math.nan, 0.2, 7)])
+    assert str(batched.value) == str(alone.value)
+
+
+def test_the_link_cloud_and_twin_batches_are_the_batches_of_their_encodings():
+    """encode_messages_batch on the lockstep proxy's and twin's streams (LinkEvent, CloudFrame with its Delivered
+    packets, TwinSample with None fields): the bytes of encode_batch over encode, and encode's refusals."""
     import msgspec
     import numpy as np
 
-    from twinsync.wire import CloudFrame, Delivered, LinkEvent, TwinSample, encode_batch, encode_batch_of
+    from twinsync.wire import CloudFrame, Delivered, LinkEvent, TwinSample, encode_batch, encode_messages_batch
 
     twins = [TwinSample("p0", "kalman", k, k * 0.01, 0.1 * k - 0.3, k - 4 if k > 4 else None, 10**18 + k,
                         None if k < 3 else 0.5 / (k + 1), None if k < 3 else 1e-3 * k, k % 7 == 0, False)
@@ -619,10 +644,10 @@ def test_a_batch_encoded_at_once_is_the_batch_of_each_message_encoded_alone():
     replace = msgspec.structs.replace
     odd = [replace(twins[5], y=1), replace(twins[6], y=np.float64(0.25)), replace(twins[7], t=np.float32(0.07))]
     for msgs in (twins, links, frames, odd, twins[:1], []):
-        assert encode_batch_of("p0", "twin", msgs) == encode_batch("p0", "twin", [encode(m) for m in msgs])
+        assert encode_messages_batch("p0", "twin", msgs) == encode_batch("p0", "twin", [encode(m) for m in msgs])
     for bad in (replace(twins[3], y=math.nan), replace(twins[3], k=1.5)):
         with pytest.raises(ValueError) as alone:
             encode(bad)
         with pytest.raises(ValueError) as together:
-            encode_batch_of("p0", "twin", [twins[0], bad])
+            encode_messages_batch("p0", "twin", [twins[0], bad])
         assert str(together.value) == str(alone.value)
