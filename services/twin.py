@@ -40,7 +40,7 @@ from twinsync.services.runtime import (
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin
-from twinsync.wire import CloudFrame, Control, TwinSample, encode, encode_batch
+from twinsync.wire import CloudFrame, Control, TwinSample, encode_messages_batch
 
 
 def parser() -> ServiceParser:
@@ -81,15 +81,15 @@ def body(sh: Shell) -> int:
     trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
     rx = sh.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
 
-    def publish(t: TwinTick, into: list[bytes] | None = None) -> None:
-        """Publish tick t's output (``into``: append its bytes, for a batch)."""
+    def publish(t: TwinTick, into: list[TwinSample] | None = None) -> None:
+        """Publish tick t's output (``into``: append it, for a batch)."""
         nonlocal resync_said
         out = TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health, t.sync_est,
                          t.alarm, t.stale)
         if into is None:
             sh.publish(sh.keys.twin, out)
         else:
-            into.append(encode(out))
+            into.append(out)
         if joined_late and not resync_said and node is not None and node.synced_k is not None:
             resync_said = True
             print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
@@ -98,7 +98,7 @@ def body(sh: Shell) -> int:
     twin_batch_key = sh.keys.batch("twin")
     last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
 
-    def step_frame(key: str, frame: CloudFrame, into: list[bytes] | None = None, silent_s: float = 0.0) -> None:
+    def step_frame(key: str, frame: CloudFrame, into: list[TwinSample] | None = None, silent_s: float = 0.0) -> None:
         """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step.
         ``silent_s``: how long the cloud stream had been silent before this frame's message."""
         nonlocal joined_late
@@ -165,11 +165,11 @@ def body(sh: Shell) -> int:
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     step_frame(item[0], frame, silent_s=silent_s)
             elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
-                outputs: list[bytes] = []
+                outputs: list[TwinSample] = []
                 for i, (_, frame) in enumerate(sh.decode_items(item[0], batch, CloudFrame)):
                     step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
-                if outputs:
-                    sh.publisher(twin_batch_key).put(encode_batch(plant, "twin", outputs))
+                if outputs:  # each item as encode writes it, the lot encoded and checked at once
+                    sh.publisher(twin_batch_key).put(encode_messages_batch(plant, "twin", outputs))
         else:
             due = node.due()
             for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
