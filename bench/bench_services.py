@@ -45,6 +45,7 @@ from twinsync.mcap_log import read_log
 from twinsync.run_log import RunMeta
 from twinsync.scenario import PAPER
 from twinsync.services.launcher import Launcher, service_commands, write_config
+from twinsync.startup_trace import MOMENTS, STARTUP_TRACE_ENV, read_timelines
 from twinsync.twins import resolve
 from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
@@ -88,7 +89,8 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
             cpu_s = cpu.stop()
         wall = time.perf_counter() - t0
     return {"codes": codes, "wall_s": wall, "t0_ns": t0_ns, "log": log, "ok": all(c == 0 for c in codes.values()),
-            "cpu_s": cpu_s}
+            "cpu_s": cpu_s, "spawned_ns": {n: c.spawned_ns for n, c in launcher.children.items()},
+            "exited_ns": {n: c.exited_ns for n, c in launcher.children.items()}}
 
 
 class CpuSampler:
@@ -128,6 +130,21 @@ def plant_to_evaluator_phase(log) -> dict:
     return {"start_ns": first, "end_ns": last, "seconds": (last - first) / 1e9}
 
 
+def timeline_ms(run: dict, stamps: dict[str, dict[str, int]], phase: dict) -> dict[str, dict[str, float]]:
+    """Each service's start-up and end moments (twinsync.startup_trace), with the launcher's spawn and exit and
+    the data phase's first sample and last message, in ms from the run's start (the first spawn)."""
+    t0 = run["t0_ns"]
+    out: dict[str, dict[str, float]] = {}
+    for name, spawned in run["spawned_ns"].items():
+        own = {"spawn": spawned, **stamps.get(name, {}), "exit": run["exited_ns"].get(name)}
+        if name == "plant":
+            own["first sample"] = phase["start_ns"]
+        if name == "evaluator":
+            own["last message"] = phase["end_ns"]
+        out[name] = {m: (ns - t0) / 1e6 for m, ns in sorted(own.items(), key=lambda kv: kv[1] or 0) if ns}
+    return out
+
+
 def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple[int, int] | None = None,
                  cpu: bool = False) -> dict:
     """One lockstep run over Zenoh: wall and data phase (s), samples, the log; ``cpu``: each service's CPU s."""
@@ -137,9 +154,11 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
     if cpu_dir:
         os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime.py)
+    timeline_dir = tempfile.mkdtemp(prefix="timeline-", dir=tmp)  # each service's start-up and end moments
     try:
         run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
-                              verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow)
+                              verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow,
+                              env={STARTUP_TRACE_ENV: timeline_dir})
     finally:
         os.environ.pop("TWINSYNC_CPU", None)
     if not run["ok"]:
@@ -154,7 +173,9 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
            # end (the evaluator's last data message to the last exit: its backlog, scoring, the MCAP, done, exits)
            "startup_s": (phase["start_ns"] - run["t0_ns"]) / 1e9,
            "end_s": run["wall_s"] - (phase["end_ns"] - run["t0_ns"]) / 1e9,
-           "process_cpu_s": run["cpu_s"]}
+           "process_cpu_s": run["cpu_s"], "timeline_ms": timeline_ms(run, read_timelines(Path(timeline_dir)), phase),
+           "timeline_cpu_ms": {name: {m: ns / 1e6 for m, ns in cpu.items()}
+                               for name, cpu in read_timelines(Path(timeline_dir), "cpu").items()}}
     if cpu_dir:
         out["cpu_s"] = {p.name.split(".")[0]: json.loads(p.read_text())["cpu_s"] for p in Path(cpu_dir).iterdir()}
     return out
@@ -173,7 +194,8 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         cpu_per_sample = {name: (main["cpu_s"][name] - short["cpu_s"].get(name, 0.0)) / dn * 1e6
                           for name in sorted(main["cpu_s"])}
     log, phase_s, samples, twin_msgs = main["log"], main["data_phase_s"], main["samples"], main["twin_msgs"]
-    run = {"wall_s": main["wall_s"], "startup_s": main["startup_s"], "end_s": main["end_s"]}
+    run = {"wall_s": main["wall_s"], "startup_s": main["startup_s"], "end_s": main["end_s"],
+           "timeline_ms": main["timeline_ms"], "timeline_cpu_ms": main["timeline_cpu_ms"]}
     phase = {"seconds": phase_s}
     progress("in-process ...")
 
@@ -191,6 +213,8 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         "distributed_wall_s": run["wall_s"], "distributed_data_phase_s": phase["seconds"],
         "distributed_startup_s": run["startup_s"], "distributed_end_s": run["end_s"],
         "distributed_process_cpu_s": main["process_cpu_s"],
+        "distributed_timeline_ms": run["timeline_ms"],
+        "distributed_timeline_cpu_ms": run["timeline_cpu_ms"],
         "distributed_samples_per_s": samples / phase["seconds"],
         "in_process_simulate_s": sim_s, "in_process_twin_s": twin_s, "in_process_total_s": inproc,
         "in_process_samples_per_s": cfg.n_samples / inproc,
@@ -397,6 +421,25 @@ def _ms(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
+TIMELINE_ROWS = ("spawn", *MOMENTS[:MOMENTS.index("start") + 1], "first sample", "last message",
+                 *MOMENTS[MOMENTS.index("start") + 1:], "exit")
+
+
+def print_timeline(tl: dict[str, dict[str, float]], cpu: dict[str, dict[str, float]]) -> None:
+    """The start-up and end of the main lockstep run: each service's moments, ms from the first spawn; and its
+    process's CPU ms by its start and by its close."""
+    names = [n for n in ("plant", "proxy", "twin", "evaluator") if n in tl] + sorted(set(tl) - {
+        "plant", "proxy", "twin", "evaluator"})
+    rows = [("start-up and end, ms from the first spawn", *names)]
+    for m in TIMELINE_ROWS:
+        if any(m in tl[n] for n in names):
+            rows.append((m, *(f"{tl[n][m]:.0f}" if m in tl[n] else "" for n in names)))
+    for m in ("start", "closed"):
+        if any(m in cpu.get(n, {}) for n in names):
+            rows.append((f"(CPU ms by {m})", *(f"{cpu[n][m]:.0f}" if m in cpu.get(n, {}) else "" for n in names)))
+    print(table(rows))
+
+
 def print_report(res: dict) -> None:
     ls = res.get("lockstep")
     if ls:
@@ -424,6 +467,8 @@ def print_report(res: dict) -> None:
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"
               f"; {ls['messages_logged']} messages logged; over Zenoh with lockstep.batch {f.get('batch')}, "
               f"lockstep.window {f.get('window')} (the defaults) unless named")
+        if ls.get("distributed_timeline_ms"):
+            print_timeline(ls["distributed_timeline_ms"], ls.get("distributed_timeline_cpu_ms") or {})
         if ls.get("distributed_process_cpu_s"):
             print("CPU seconds per process over the whole run (start-up, data, end; sampled every 0.2 s): "
                   + ", ".join(f"{name} {s:.2f}" for name, s in sorted(ls["distributed_process_cpu_s"].items())))

@@ -36,6 +36,7 @@ import json
 import os
 import random
 import socket
+import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -250,36 +251,48 @@ def _service_of(key_expr: object) -> str:
 
 
 def wait_for(
-    session: zenoh.Session, keys: Keys, services: Iterable[str], timeout_s: float, poll_s: float = 0.005
+    session: zenoh.Session, keys: Keys, services: Iterable[str], timeout_s: float, poll_s: float = 0.1
 ) -> set[str]:
     """Wait until every named service's token is alive; return all services alive then.
 
-    Raises :class:`MissingServices` naming the absent ones after ``timeout_s`` (s).
+    Raises :class:`MissingServices` naming the absent ones after ``timeout_s`` (s). No polling: a token's arrival
+    (or a reply of the get) wakes the wait at once; ``poll_s`` (s) only bounds how long it sleeps between two looks
+    at the deadline (and at a signal).
     """
     wanted = {_service_of(keys.alive(s)) for s in services}
     deadline = time.monotonic() + timeout_s
     alive: set[str] = set()
+    lock = threading.Lock()
+    changed = threading.Event()
+
+    def seen(key_expr: object, present: bool) -> None:  # (a zenoh thread)
+        with lock:
+            (alive.add if present else alive.discard)(_service_of(key_expr))
+        changed.set()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        seen(sample.key_expr, sample.kind == zenoh.SampleKind.PUT)
+
+    def on_reply(reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            seen(reply.ok.key_expr, True)
+
     liveliness = session.liveliness()
-    # Subscriber first (with history), then a get: a token declared in between is not missed.
-    sub = liveliness.declare_subscriber(keys.alive_all, history=True)
+    # Subscriber first (with history), then a get: a token declared in between is not missed. Both deliver to
+    # callbacks: the wait never blocks on the get (it ends when every peer has replied, or at its timeout).
+    sub = liveliness.declare_subscriber(keys.alive_all, on_token, history=True)
     try:
-        get_timeout = max(0.05, min(timeout_s, 2.0))
-        for reply in liveliness.get(keys.alive_all, timeout=get_timeout):
-            if reply.ok is not None:
-                alive.add(_service_of(reply.ok.key_expr))
-            if wanted <= alive:
-                break
+        liveliness.get(keys.alive_all, handler=on_reply, timeout=max(0.05, min(timeout_s, 2.0)))
         while True:
-            while (sample := sub.try_recv()) is not None:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    alive.add(_service_of(sample.key_expr))
-                else:
-                    alive.discard(_service_of(sample.key_expr))
-            if wanted <= alive:
-                return alive
-            if time.monotonic() >= deadline:
-                raise MissingServices(wanted - alive, timeout_s, keys.prefix)
-            time.sleep(poll_s)
+            changed.clear()  # (before the look: a token arriving after it wakes the wait below)
+            with lock:
+                if wanted <= alive:
+                    return set(alive)
+            now = time.monotonic()
+            if now >= deadline:
+                with lock:
+                    raise MissingServices(wanted - alive, timeout_s, keys.prefix)
+            changed.wait(min(poll_s, deadline - now))
     finally:
         sub.undeclare()
 

@@ -42,6 +42,7 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
+    exit_service,
     finish_run,
     get,
     load_model,
@@ -258,6 +259,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             complete = tally.complete(cfg.clock, outages.lost)
             if complete or tally.stalled(now, args.stall_timeout):
                 break
+        sh.timeline.mark("complete")  # (the bench's end timeline: every message taken)
         outages.settle(final=True)
         complete = tally.complete(cfg.clock, outages.lost)
         if not complete:
@@ -322,8 +324,8 @@ def _recovery_line(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("evaluator", parser(), body, argv)
+    return run_service("evaluator", parser(), body, argv, open_at_once=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_service(main())

@@ -46,8 +46,26 @@ BAD_INPUT_EXIT = 2
 # glibc: a fixed mmap threshold (setting it turns off the dynamic one) returns large transient buffers (a chunk's
 # compression, Zenoh's batches) to the system when freed, instead of leaving the heap to grow around them: the
 # evaluator's RSS over a 100 Hz soak rose 0.52 MB/min without it, 0.27 with it (bench/bench_soak.py, 120 s).
+# OpenBLAS (numpy's BLAS) single-threaded: its thread pool, started at numpy's import, cost every service ~60 ms of
+# CPU (~80 ms wall) at start-up, four services on 2 cores; the services' matrices are 2x2 to 4x4, far below the size
+# OpenBLAS would split across threads, so the numbers are the same.
 # The caller's environment wins.
-SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072"}
+SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def with_bytecode_cache(env: dict[str, str]) -> dict[str, str]:
+    """A service's environment, bytecode cached: with ``PYTHONDONTWRITEBYTECODE`` set (as in many containers and
+    CI jobs) and no ``PYTHONPYCACHEPREFIX``, every service compiled every twinsync module from source at every start
+    (0.65 s of CPU a process, 4 processes on 2 cores: most of a run's start-up); then the services write and read
+    their bytecode under the model cache's folder (``<cache>/pycache``, never beside the sources), compiled once
+    per source version. A ``PYTHONPYCACHEPREFIX`` of the caller's wins (bytecode writing then stays as it is)."""
+    if not env.get("PYTHONDONTWRITEBYTECODE") or env.get("PYTHONPYCACHEPREFIX"):
+        return env
+    from twinsync.model_cache import cache_dir
+
+    out = {k: v for k, v in env.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    out["PYTHONPYCACHEPREFIX"] = str(cache_dir() / "pycache")
+    return out
 
 
 @dataclass
@@ -59,21 +77,36 @@ class Child:
     env: dict[str, str] | None = None
     restarts: int = 0  # times this service was restarted
     exits: list[int] = field(default_factory=list)  # the exit codes of its earlier runs (restarted ones)
+    spawned_ns: int = 0  # Unix ns just before its (last) process was spawned
+    exited_ns: int | None = None  # Unix ns when the launcher saw that process end (None: running)
 
 
 PROGRESS = re.compile(r"^progress samples (\d+)/(\d+)(?: \| (.*))?$")
 
 
-def _relay(child: Child, colour: bool, out, progress: Progress | None) -> None:
+def _relay(child: Child, colour: bool, out, progress: Progress | None, ended: threading.Event) -> None:
     """Prefix each line of a child with its name (once: a service's own "name: " is dropped); a service's
-    ``progress samples i/n | ...`` lines go to the progress display, when there is one."""
+    ``progress samples i/n | ...`` lines go to the progress display, when there is one. At the end of its output
+    it waits for the process and sets ``ended`` (the launcher's wait wakes at once, never a poll period later)."""
     width = 9
     tag = f"{child.name:<{width}}|"
     if colour:
         tag = f"\x1b[{COLOURS.get(child.name, '37')}m{tag}\x1b[0m"
-    assert child.proc.stdout is not None
+    proc = child.proc  # (a restart gives the child a new process, and a new relay)
+    assert proc.stdout is not None
     own = f"{child.name}: "
-    for line in child.proc.stdout:
+    try:
+        _relay_lines(child, proc.stdout, tag, own, out, progress)
+    finally:
+        proc.wait()
+        if child.proc is proc:
+            child.exited_ns = time.time_ns()
+        ended.set()
+
+
+def _relay_lines(child: Child, stdout, tag: str, own: str, out, progress: Progress | None) -> None:
+    """Each line of ``stdout`` until its end: kept, and to the progress display or ``out`` (:func:`_relay`)."""
+    for line in stdout:
         child.lines.append(line)
         text = line.removeprefix(own)
         m = PROGRESS.match(text.rstrip("\n")) if progress is not None else None
@@ -103,9 +136,11 @@ class Launcher:
         self.progress = progress
         self.colour = self.out.isatty() if colour is None else colour
         self._threads: list[threading.Thread] = []
+        self._ended = threading.Event()  # set by a relay thread when its child's process ended
 
     def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
-        child = Child(name, self._spawn(argv, env), argv=list(argv), env=env)
+        spawned_ns = time.time_ns()
+        child = Child(name, self._spawn(argv, env), argv=list(argv), env=env, spawned_ns=spawned_ns)
         self.children[name] = child
         self._relay(child)
         return child
@@ -115,11 +150,12 @@ class Launcher:
         return subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
             bufsize=1, start_new_session=True,
-            env={**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            env=with_bytecode_cache({**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}),
         )
 
     def _relay(self, child: Child) -> None:
-        th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress), daemon=True)
+        th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress, self._ended),
+                              daemon=True)
         th.start()
         self._threads.append(th)
 
@@ -137,6 +173,7 @@ class Launcher:
         """Start a child again with its argv (the output keeps going to the same lines)."""
         child.exits.append(child.proc.returncode)
         child.restarts += 1
+        child.spawned_ns, child.exited_ns = time.time_ns(), None
         child.proc = self._spawn(child.argv, child.env)
         self._relay(child)
 
@@ -194,12 +231,15 @@ class Launcher:
         leave down a cloud service, stop the rest when the plant died); return exit codes (each service's last
         run's)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while not self.poll():
+        while True:
+            self._ended.clear()  # (before the look: an end after it wakes the wait below at once)
+            if self.poll():
+                break
             if deadline is not None and time.monotonic() > deadline:
                 self.say("run timed out; stopping everything")
                 self.stop()
                 break
-            time.sleep(0.05)
+            self._ended.wait(0.05)  # a child's end, or the next look (a restart's back-off, the deadline)
         for th in self._threads:
             th.join(timeout=2.0)
         return {n: c.proc.poll() for n, c in self.children.items()}

@@ -15,7 +15,6 @@ grace period); without it the plant ends with exit 3 (the run is incomplete).
 
 from __future__ import annotations
 
-import sys
 import time
 
 from twinsync.limits import Refusal
@@ -27,6 +26,7 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
+    exit_service,
     get,
     get_nowait,
     run_service,
@@ -70,6 +70,7 @@ def body(sh: Shell) -> int:
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
     retained["start"] = encode(start)
     sh.publish(sh.keys.control("start"), start)
+    sh.timeline.mark("start")
     print(f"plant: {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     plant = sh.keys.plant
     if realtime:
@@ -131,8 +132,8 @@ def _lockstep(sh: Shell, loop: LocalLoop, n: int, credit, evaluator) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("plant", parser(), body, argv)
+    return run_service("plant", parser(), body, argv, open_at_once=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_service(main())

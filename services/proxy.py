@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import queue
-import sys
 import threading
 import time
 
@@ -34,6 +33,7 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
+    exit_service,
     get,
     get_until,
     peer_gone,
@@ -106,7 +106,7 @@ def body(sh: Shell) -> int:
     batch_key, link_key, cloud_key = (sh.keys.batch(stream) for stream in ("uplink", "link", "cloud"))
     if not realtime:  # lockstep: the plant's batches, in the same queue (a replay sends samples one by one)
         sh.subscribe(batch_key, into=uplink)
-    ctl = sh.subscribe(sh.keys.control_all)
+    ctl = sh.subscribe(sh.keys.control_all, wake=uplink)  # a control message ends the wait for uplink at once
     net = cfg.network
     control = NetService(node, net.label())
     sh.serve(sh.keys.net, control.handle)
@@ -201,8 +201,8 @@ def body(sh: Shell) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("proxy", parser(), body, argv)
+    return run_service("proxy", parser(), body, argv, open_at_once=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_service(main())

@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NoReturn
 
 import zenoh
 
@@ -29,8 +29,10 @@ from twinsync.limits import Refusal
 from twinsync.model import IdentifiedModel
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
+from twinsync.services import PYTHON_UP_NS
 from twinsync.services.run_args import config_from_args
 from twinsync.stage_trace import StageTrace, stage_trace
+from twinsync.startup_trace import NoTimeline, startup_timeline
 from twinsync.wire import (
     Batch,
     Control,
@@ -141,6 +143,13 @@ RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start,
 PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
 INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
 PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs was gone
+# ms a service's open waits for its connect endpoints (zenoh's scouting delay, 500 by default) when it opens at once
+# (``run_service(open_at_once=True)``): every service that opened before the others listened waited the whole 500 ms
+# out, 0.5 s of each run's start-up. 0: the open connects to the endpoints that are up and returns; those that are not
+# are retried in the background, and a peer that comes later connects to this one as it opens (a full mesh). The open
+# then no longer waits for the connected peers' declarations either, so nothing may rely on them before their
+# liveliness is seen: ``wait_for`` does, and :class:`Retained` waits for the plant before its get
+OPEN_AT_ONCE_DELAY_MS = 0
 
 
 def peer_gone(name: str, peer: str, gone_s: float) -> int:
@@ -169,6 +178,10 @@ class Shell:
     _tokens: list = field(default_factory=list)
     _closing: threading.Event = field(default_factory=threading.Event)
     _traces: list = field(default_factory=list)
+    #: the bench's start-up and end timeline (twinsync.startup_trace; a no-op unless $TWINSYNC_STARTUP_TRACE is set)
+    timeline: NoTimeline = field(default_factory=NoTimeline)
+    #: open the session without waiting for connect endpoints that are not up yet (:data:`OPEN_AT_ONCE_DELAY_MS`)
+    open_at_once: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -186,14 +199,20 @@ class Shell:
             raise BadInput(str(exc)) from None
         if (lease_ms := getattr(self.args, "lease_ms", None)) is not None:  # how soon peers notice this one silent
             config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+        if self.open_at_once and settings.config_file is None:
+            config.insert_json5("scouting/delay", str(OPEN_AT_ONCE_DELAY_MS))
         self.session = zenoh.open(config)
+        self.timeline.mark("session")
         if self.cfg.clock == "realtime":
             sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
 
     # -- plumbing -------------------------------------------------------------------------------------
-    def subscribe(self, key: str, maxsize: int = 4096, into: queue.Queue | None = None) -> queue.Queue:
+    def subscribe(self, key: str, maxsize: int = 4096, into: queue.Queue | None = None,
+                  wake: queue.Queue | None = None) -> queue.Queue:
         """A bounded queue of (key, payload bytes, arrival ns) for ``key`` (``into``: that queue, shared with
-        another key's subscription: one queue, in arrival order)."""
+        another key's subscription: one queue, in arrival order). ``wake``: another queue, which gets a None
+        after each item (unless it is full), so that a main loop blocked on it sees this key's item at once (e.g.
+        the run's ``done`` while it waits for data: :func:`get` returns None, as on a timeout)."""
         q: queue.Queue = queue.Queue(maxsize=maxsize) if into is None else into
         closing = self._closing
 
@@ -202,9 +221,14 @@ class Shell:
             while not closing.is_set():
                 try:
                     q.put(item, timeout=0.1)
-                    return
+                    break
                 except queue.Full:
                     continue
+            if wake is not None:
+                try:
+                    wake.put_nowait(None)
+                except queue.Full:
+                    pass  # the loop has items to take anyway
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
         return q
@@ -256,12 +280,14 @@ class Shell:
     def announce(self, service: str | None = None) -> None:
         """Declare this service (or the role it stands in for) alive, after its subscribers exist."""
         self._tokens.append(announce(self.session, self.keys, service or self.name))
+        self.timeline.mark("announced")
 
     def wait_for(self, services: set[str]) -> None:
         try:
             wait_for(self.session, self.keys, services, self.args.ready_timeout)
         except MissingServices as exc:
             raise SystemExit(f"{self.name}: {exc}") from None
+        self.timeline.mark("peers")
 
     def wait_done(self, ctl: queue.Queue, timeout_s: float, evaluator: PeerWatch | None = None) -> bool:
         """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close), at most
@@ -274,6 +300,7 @@ class Shell:
                 return False
             item = get(ctl)
             if item and (msg := self.decode(item[0], item[1], Control)) is not None and msg.kind == "done":
+                self.timeline.mark("finished")
                 return True
         print(f"{self.name}: no 'done' from the evaluator in {timeout_s:g} s; the run is incomplete", file=sys.stderr,
               flush=True)
@@ -365,6 +392,7 @@ class Shell:
         if diffs:
             more = f" (and {len(diffs) - 1} more)" if len(diffs) > 1 else ""
             raise BadInput(f"my configuration differs from the run's: {diffs[0]}{more}; refusing to take part")
+        self.timeline.mark("start")
         return True
 
     def count_bad(self, key: str, why: str, k: int | None = None) -> None:
@@ -433,6 +461,8 @@ class Shell:
                 pass
         self._tokens.clear()
         self.session.close()
+        self.timeline.mark("closed")
+        self.timeline.close()
 
 
 def _check_certificate_role(service: str, config: zenoh.Config) -> None:
@@ -448,11 +478,15 @@ def _check_certificate_role(service: str, config: zenoh.Config) -> None:
 
 class Retained:
     """A service's control queue with what the plant retains in front of it: the replies of one ``get`` on
-    ``key`` (made now, after the subscription exists) come first from :meth:`next`, then the queue. The same
+    ``key`` (made now, after the subscription exists, once the plant is alive) come first from :meth:`next`, then
+    the queue. The same
     message may come both ways: :meth:`take` remembers what was acted on, :meth:`taken_again` recognises it."""
 
     def __init__(self, sh: Shell, q: queue.Queue, key: str) -> None:
         self.q = q
+        # the plant serves what it retains; its queryables are declared before its token, so once it is seen alive
+        # the get reaches them (a session that opened at once may not know a peer's declarations before)
+        sh.wait_for({"plant"})
         self._first = sh.retained(key)
         self._retained_ids = {id(item) for item in self._first}
         self._taken: set[bytes] = set()
@@ -540,6 +574,7 @@ def finish_run(sh: Shell, log, result: dict, path) -> None:
         log.add_metadata("summary", {"json": json.dumps(result)})
     sh.stop_receiving()
     sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
+    sh.timeline.mark("finished")
 
 
 def get_nowait(q: queue.Queue):
@@ -549,18 +584,24 @@ def get_nowait(q: queue.Queue):
         return None
 
 
-def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str] | None = None) -> int:
-    """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path."""
+def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str] | None = None, *,
+                open_at_once: bool = False) -> int:
+    """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path. ``open_at_once``: the
+    session's open does not wait for peers (:data:`OPEN_AT_ONCE_DELAY_MS`)."""
+    timeline = startup_timeline(name)
+    timeline.mark("python", PYTHON_UP_NS)
+    timeline.mark("imported")
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args)
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
+    timeline.mark("configured")
     interrupts = Interrupts()
     interrupts.install()
     try:
-        shell = Shell(name, args, cfg, interrupts)
+        shell = Shell(name, args, cfg, interrupts, timeline=timeline, open_at_once=open_at_once)
     except Shutdown:
         return 143
     except BadInput as exc:
@@ -582,9 +623,19 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         return 0
     finally:
         interrupts.ignore()
+        shell.timeline.mark("returned")
         shell.close()
         if shell.bad:
             print(f"{name}: dropped bad messages: {dict(shell.bad)}", file=sys.stderr, flush=True)
+
+
+def exit_service(code: int) -> NoReturn:
+    """End a service's process (``python -m``) with ``code``, after :func:`run_service` closed its session and
+    finished its files: the heap is frozen first (``gc.freeze``), so the interpreter's exit does not walk it with the
+    collector again (~30 ms of CPU a service, four at once at a run's end; its exit then takes ~8 ms); the exit is
+    otherwise the usual one (atexit, threads joined, streams flushed, objects freed by reference counting)."""
+    gc.freeze()
+    sys.exit(code)
 
 
 def _profiled(name: str, body, shell: Shell):

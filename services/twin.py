@@ -31,6 +31,7 @@ from twinsync.services.runtime import (
     Shell,
     add_common_arguments,
     arrivals_until,
+    exit_service,
     get,
     load_model,
     peer_gone,
@@ -59,7 +60,7 @@ def body(sh: Shell) -> int:
     lockstep = cfg.clock == "lockstep"
     if lockstep:  # the proxy's batches, in the same queue (a replay sends frames one by one)
         sh.subscribe(batch_key, into=cloud)
-    ctl = sh.subscribe(sh.keys.control_all)
+    ctl = sh.subscribe(sh.keys.control_all, wake=cloud)  # a control message ends the wait for frames at once
     evaluator = sh.watch("evaluator")
     sh.announce()
     sh.wait_for({"evaluator"})
@@ -138,7 +139,7 @@ def body(sh: Shell) -> int:
             time.sleep(0.01)  # realtime, not started yet; cloud items queue up meanwhile
             continue
         if node.done:
-            time.sleep(0.05)  # finished: idle until 'done'
+            get(cloud, 0.05)  # finished: idle until 'done' (its wake-up; a frame now would change nothing)
             continue
         if lockstep:
             item = get(cloud, 0.1)
@@ -178,8 +179,8 @@ def _report_lateness(node: TwinNode | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("twin", parser(), body, argv)
+    return run_service("twin", parser(), body, argv, open_at_once=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_service(main())

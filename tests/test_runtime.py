@@ -81,3 +81,24 @@ def test_the_stage_trace_is_off_unless_asked_for_and_round_trips(tmp_path):
     trace.add(1, None)
     trace.close()
     assert read_traces(tmp_path / "t") == {"proxy": [{"k": 0, "cb": 10}, {"k": 1, "cb": None}]}
+
+
+def test_the_startup_timeline_is_off_unless_asked_for_keeps_first_stamps_and_round_trips(tmp_path):
+    from twinsync.startup_trace import STARTUP_TRACE_ENV, NoTimeline, Timeline, read_timelines, startup_timeline
+
+    off = startup_timeline("plant", env={})
+    assert type(off) is NoTimeline
+    off.mark("session")
+    off.close()
+    assert not list(tmp_path.iterdir())
+    tl = startup_timeline("plant", env={STARTUP_TRACE_ENV: str(tmp_path / "t")})
+    assert isinstance(tl, Timeline)
+    tl.mark("python", 5)
+    tl.mark("session")
+    first = tl.stamps["session"]
+    tl.mark("session")  # a moment met again keeps its first stamp
+    tl.mark("python", 7)
+    tl.close()
+    assert read_timelines(tmp_path / "t") == {"plant": {"python": 5, "session": first}}
+    cpu = read_timelines(tmp_path / "t", "cpu")["plant"]
+    assert set(cpu) == {"session"} and cpu["session"] > 0  # no CPU time for a stamp given from elsewhere

@@ -1,0 +1,33 @@
+"""The launcher's own parts: the services' environment, and its wait for the children's end."""
+
+import sys
+
+from twinsync.services.launcher import SERVICE_ENV, Launcher, with_bytecode_cache
+
+
+def test_services_get_a_bytecode_cache_when_bytecode_writing_is_off_and_the_callers_prefix_wins(tmp_path,
+                                                                                                 monkeypatch):
+    monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
+    env = with_bytecode_cache({"PYTHONDONTWRITEBYTECODE": "1", "PATH": "/bin"})
+    assert env == {"PATH": "/bin", "PYTHONPYCACHEPREFIX": str(tmp_path / "pycache")}  # never beside the sources
+    given = {"PYTHONDONTWRITEBYTECODE": "1", "PYTHONPYCACHEPREFIX": "/elsewhere"}
+    assert with_bytecode_cache(given) == given
+    assert with_bytecode_cache({"PATH": "/bin"}) == {"PATH": "/bin"}  # bytecode written as Python does by default
+    assert with_bytecode_cache({"PYTHONDONTWRITEBYTECODE": ""}) == {"PYTHONDONTWRITEBYTECODE": ""}  # (empty: unset)
+    assert SERVICE_ENV["OPENBLAS_NUM_THREADS"] == "1"
+
+
+def test_the_wait_ends_with_the_children_and_stamps_their_spawn_and_exit(tmp_path, monkeypatch):
+    monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
+    out = tmp_path / "out.txt"
+    with open(out, "w") as f:
+        launcher = Launcher(colour=False, out=f)
+        code = "import os, sys; print(os.environ.get('OPENBLAS_NUM_THREADS'), sys.flags.dont_write_bytecode); "
+        launcher.start("a", [sys.executable, "-c", code + "sys.exit(0)"])
+        launcher.start("b", [sys.executable, "-c", code + "sys.exit(0)"], env={"OPENBLAS_NUM_THREADS": "2"})
+        codes = launcher.wait(timeout_s=60)
+    assert codes == {"a": 0, "b": 0}
+    for child in launcher.children.values():
+        assert child.exited_ns is not None and child.exited_ns > child.spawned_ns > 0
+    text = out.read_text()
+    assert "a        | 1 0\n" in text and "b        | 2 0\n" in text  # the launcher's default; the caller's env wins
