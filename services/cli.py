@@ -32,6 +32,18 @@ def _version() -> str:
         return "unknown"
 
 
+class _Version(argparse.Action):
+    """``--version``: the installed version, looked up only when asked for (importlib.metadata: ~25 ms of every
+    command's start otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"twinsync {_version()}")  # (on stdout, as argparse's own version action)
+        parser.exit()
+
+
 class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, not usage + message
         raise UsageError(f"{self.prog}: {message}")
@@ -40,7 +52,7 @@ class Parser(argparse.ArgumentParser):
 def build_parser(command: str | None = None) -> Parser:
     """The parser; the subcommand ``command`` in full (its module imported), the others by their summary."""
     parser = Parser(prog="twinsync", description="Digital-twin synchronization testbed (ball and beam, Zenoh, MCAP).")
-    parser.add_argument("--version", action="version", version=f"twinsync {_version()}")
+    parser.add_argument("--version", action=_Version, help="show program's version number and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name, (modname, summary) in COMMANDS.items():
         if name != command:

@@ -26,11 +26,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from twinsync.config import RunConfig
 from twinsync.services.progress import Progress
-from twinsync.services.runtime import INCOMPLETE_EXIT
-from twinsync.zenoh_session import Mesh, loopback_mesh
+
+if TYPE_CHECKING:  # (imported when used: `twinsync up --help` starts without zenoh and numpy)
+    from twinsync.zenoh_session import Mesh
 
 COLOURS = {"plant": "32", "proxy": "33", "twin": "36", "evaluator": "35"}
 SERVICES = ("evaluator", "twin", "proxy", "plant")  # start order (any order works; consumers first is quickest)
@@ -179,6 +181,8 @@ class Launcher:
 
     def _policy(self, codes: dict[str, int | None]) -> bool:
         """Apply the restart policy to the children that ended; True if the run must end now (the plant died)."""
+        from twinsync.services.runtime import INCOMPLETE_EXIT
+
         now = time.monotonic()
         for name, due in list(self._due.items()):
             if now >= due:
@@ -279,6 +283,8 @@ def _how(code: int) -> str:
 def mesh_flags(services: list[str], mesh: Mesh | None = None) -> dict[str, list[str]]:
     """--listen/--connect flags of a full mesh for the named services: ``mesh`` (endpoints anywhere, e.g. one
     per host), or a fresh loopback one."""
+    from twinsync.zenoh_session import loopback_mesh
+
     mesh = mesh if mesh is not None else loopback_mesh(services)
     out = {}
     for s in services:
