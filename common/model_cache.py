@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from twinsync.bytecode import cache_dir
 from twinsync.config import MODEL_INPUTS, RunConfig
 from twinsync.model import IdentifiedModel
 
@@ -22,13 +23,6 @@ if TYPE_CHECKING:
     from twinsync.twins.noise_model import NoiseFit
 
 _CODE = ("sysid.py", "plant.py", "controller.py", "local_loop.py", "seeds.py", "experiment.py")
-
-
-def cache_dir() -> Path:
-    if os.environ.get("TWINSYNC_CACHE"):
-        return Path(os.environ["TWINSYNC_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "twinsync"
 
 
 def model_key(cfg: RunConfig) -> str:

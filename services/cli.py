@@ -6,7 +6,7 @@ import argparse
 import importlib
 import sys
 
-from twinsync.services.cli_args import UsageError
+from twinsync.bytecode import use_bytecode_cache
 
 #: subcommand name -> (module exposing ``add_arguments(parser)`` and ``run(args) -> int`` and a docstring, summary).
 #: Only the module of the command being run is imported, so ``twinsync --help`` starts fast.
@@ -46,6 +46,8 @@ class _Version(argparse.Action):
 
 class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, not usage + message
+        from twinsync.services.cli_args import UsageError
+
         raise UsageError(f"{self.prog}: {message}")
 
 
@@ -67,6 +69,10 @@ def build_parser(command: str | None = None) -> Parser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the command itself (its console script), not a caller in its own process
+        use_bytecode_cache()  # (twinsync.bytecode: no recompiling of every module at every start)
+    from twinsync.services.cli_args import UsageError  # (imported after: its imports use the bytecode cache)
+
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)

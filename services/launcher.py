@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from twinsync.bytecode import with_bytecode_cache
 from twinsync.config import RunConfig
 from twinsync.services.progress import Progress
 
@@ -53,21 +54,6 @@ BAD_INPUT_EXIT = 2
 # OpenBLAS would split across threads, so the numbers are the same.
 # The caller's environment wins.
 SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "OPENBLAS_NUM_THREADS": "1"}
-
-
-def with_bytecode_cache(env: dict[str, str]) -> dict[str, str]:
-    """A service's environment, bytecode cached: with ``PYTHONDONTWRITEBYTECODE`` set (as in many containers and
-    CI jobs) and no ``PYTHONPYCACHEPREFIX``, every service compiled every twinsync module from source at every start
-    (0.65 s of CPU a process, 4 processes on 2 cores: most of a run's start-up); then the services write and read
-    their bytecode under the model cache's folder (``<cache>/pycache``, never beside the sources), compiled once
-    per source version. A ``PYTHONPYCACHEPREFIX`` of the caller's wins (bytecode writing then stays as it is)."""
-    if not env.get("PYTHONDONTWRITEBYTECODE") or env.get("PYTHONPYCACHEPREFIX"):
-        return env
-    from twinsync.model_cache import cache_dir
-
-    out = {k: v for k, v in env.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    out["PYTHONPYCACHEPREFIX"] = str(cache_dir() / "pycache")
-    return out
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 import sys
 
-from twinsync.services.launcher import SERVICE_ENV, Launcher, with_bytecode_cache
+from twinsync.bytecode import use_bytecode_cache, with_bytecode_cache
+from twinsync.services.launcher import SERVICE_ENV, Launcher
 
 
 def test_services_get_a_bytecode_cache_when_bytecode_writing_is_off_and_the_callers_prefix_wins(tmp_path,
@@ -15,6 +16,18 @@ def test_services_get_a_bytecode_cache_when_bytecode_writing_is_off_and_the_call
     assert with_bytecode_cache({"PATH": "/bin"}) == {"PATH": "/bin"}  # bytecode written as Python does by default
     assert with_bytecode_cache({"PYTHONDONTWRITEBYTECODE": ""}) == {"PYTHONDONTWRITEBYTECODE": ""}  # (empty: unset)
     assert SERVICE_ENV["OPENBLAS_NUM_THREADS"] == "1"
+
+
+def test_the_command_caches_its_own_bytecode_likewise(tmp_path, monkeypatch):
+    monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
+    monkeypatch.delenv("PYTHONPYCACHEPREFIX", raising=False)
+    monkeypatch.setattr(sys, "pycache_prefix", None)
+    monkeypatch.setattr(sys, "dont_write_bytecode", False)
+    use_bytecode_cache()
+    assert sys.pycache_prefix is None  # bytecode written as Python does by default: nothing changed
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    use_bytecode_cache()
+    assert sys.pycache_prefix == str(tmp_path / "pycache") and not sys.dont_write_bytecode
 
 
 def test_the_wait_ends_with_the_children_and_stamps_their_spawn_and_exit(tmp_path, monkeypatch):
