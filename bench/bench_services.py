@@ -4,7 +4,8 @@ a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator
    (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
    and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log);
    ``--compare B:W`` adds runs with other lockstep flows (batch B, window W) side by side, ``--cpu`` each
-   service's CPU per sample.
+   service's CPU per sample; the main run's start-up and end as a timeline per service (each one's moments,
+   twinsync.startup_trace, with the launcher's spawn and exit: where the time outside the data phase goes).
 b) realtime (~10 s at each sample rate of --rates, default 100 Hz): plant -> twin latency minus the
    configured link delay, from the run's log: the proxy path
    (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path

@@ -102,3 +102,25 @@ def test_the_startup_timeline_is_off_unless_asked_for_keeps_first_stamps_and_rou
     assert read_timelines(tmp_path / "t") == {"plant": {"python": 5, "session": first}}
     cpu = read_timelines(tmp_path / "t", "cpu")["plant"]
     assert set(cpu) == {"session"} and cpu["session"] > 0  # no CPU time for a stamp given from elsewhere
+
+
+def test_a_subscription_can_wake_a_loop_blocked_on_another_queue():
+    import argparse
+
+    from twinsync.config import RunConfig
+    from twinsync.services.runtime import Shell
+    from twinsync.wire import Control
+    from twinsync.zenoh_session import endpoint, free_port
+
+    args = argparse.Namespace(listen=[endpoint(free_port())], connect=[], zenoh_config=None, ready_timeout=1.0,
+                              peer_grace=5.0)
+    sh = Shell("proxy", args, RunConfig(namespace="wake"), open_at_once=True)
+    try:
+        data = sh.subscribe(sh.keys.uplink)
+        ctl = sh.subscribe(sh.keys.control_all, wake=data)
+        sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {}))
+        assert data.get(timeout=10.0) is None  # the wake-up (queue.Empty, were there none)
+        key, payload, _ = ctl.get(timeout=10.0)
+        assert key == sh.keys.control("done") and sh.decode(key, payload, Control).kind == "done"
+    finally:
+        sh.close()
