@@ -479,8 +479,8 @@ def _check_certificate_role(service: str, config: zenoh.Config) -> None:
 class Retained:
     """A service's control queue with what the plant retains in front of it: the replies of one ``get`` on
     ``key`` (made now, after the subscription exists, once the plant is alive) come first from :meth:`next`, then
-    the queue. The same
-    message may come both ways: :meth:`take` remembers what was acted on, :meth:`taken_again` recognises it."""
+    the queue. The same message may come both ways: :meth:`take` remembers what was acted on, :meth:`taken_again`
+    recognises it."""
 
     def __init__(self, sh: Shell, q: queue.Queue, key: str) -> None:
         self.q = q
