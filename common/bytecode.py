@@ -1,6 +1,6 @@
 """Where Python's bytecode goes when writing it is off (``PYTHONDONTWRITEBYTECODE``, as in many containers and CI
-jobs): without it every twinsync process compiles every module it imports from source at every start -- 0.65 s of
-CPU a service, four services on 2 cores: most of a run's start-up. Then the services (and the ``twinsync`` command)
+jobs): without it every twinsync process compiles every module it imports from source at every start -- 60-75 ms of
+CPU a service (130 the evaluator's), four services on 2 cores. Then the services (and the ``twinsync`` command)
 write and read their bytecode under the cache folder (``<cache>/pycache``, twinsync's caches: ``$TWINSYNC_CACHE``,
 else ``$XDG_CACHE_HOME/twinsync``, else ``~/.cache/twinsync``), never beside the sources, compiled once per source
 version. A ``PYTHONPYCACHEPREFIX`` of the caller's wins (bytecode writing then stays as it is)."""

@@ -38,14 +38,14 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
     """(model, its cache file (None if the cache cannot be written), whether it came from the cache);
     identifies and stores it on a miss. ``on_identify``
     is called (no arguments) before a fresh identification, e.g. to say that it takes a while."""
-    from twinsync.experiment import identify
-
     path = cache_dir() / "models" / f"model-{model_key(cfg)}.json"
     if path.is_file():
         try:
             return IdentifiedModel.load(path), path, True
         except ValueError:
             pass  # corrupt entry: identify afresh
+    from twinsync.experiment import identify  # (a miss only: a hit, e.g. `twinsync up`'s, does without its imports)
+
     if on_identify is not None:
         on_identify()
     model, _ = identify(cfg)

@@ -49,9 +49,9 @@ BAD_INPUT_EXIT = 2
 # glibc: a fixed mmap threshold (setting it turns off the dynamic one) returns large transient buffers (a chunk's
 # compression, Zenoh's batches) to the system when freed, instead of leaving the heap to grow around them: the
 # evaluator's RSS over a 100 Hz soak rose 0.52 MB/min without it, 0.27 with it (bench/bench_soak.py, 120 s).
-# OpenBLAS (numpy's BLAS) single-threaded: its thread pool, started at numpy's import, cost every service ~60 ms of
-# CPU (~80 ms wall) at start-up, four services on 2 cores; the services' matrices are 2x2 to 4x4, far below the size
-# OpenBLAS would split across threads, so the numbers are the same.
+# OpenBLAS (numpy's BLAS) single-threaded: its thread pool, started at numpy's import, cost every service ~70 ms of
+# wall (15-20 ms of CPU) at start-up, four services on 2 cores; the services' matrices are 2x2 to 4x4, far below the
+# size OpenBLAS would split across threads, so the numbers are the same.
 # The caller's environment wins.
 SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "OPENBLAS_NUM_THREADS": "1"}
 
