@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
+from twinsync.bytecode import cache_dir
 from twinsync.config import CACHE_MAX_MB, MODEL_INPUTS, RunConfig
 from twinsync.model import IdentifiedModel
 
@@ -30,13 +31,6 @@ if TYPE_CHECKING:
     from twinsync.twins.noise_model import NoiseFit
 
 _CODE = ("sysid.py", "plant.py", "controller.py", "local_loop.py", "seeds.py", "experiment.py")
-
-
-def cache_dir() -> Path:
-    if os.environ.get("TWINSYNC_CACHE"):
-        return Path(os.environ["TWINSYNC_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "twinsync"
 
 
 def model_key(cfg: RunConfig) -> str:
@@ -52,8 +46,6 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
     """(model, its cache file (None if the cache cannot be written), whether it came from the cache);
     identifies and stores it on a miss. ``on_identify``
     is called (no arguments) before a fresh identification, e.g. to say that it takes a while."""
-    from twinsync.experiment import identify
-
     path = cache_dir() / "models" / f"model-{model_key(cfg)}.json"
     if path.is_file():
         try:
@@ -62,6 +54,8 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
             return model, path, True
         except (OSError, ValueError):
             pass  # corrupt entry, or pruned since: identify afresh
+    from twinsync.experiment import identify  # (a miss only: a hit, e.g. `twinsync up`'s, does without its imports)
+
     if on_identify is not None:
         on_identify()
     model, _ = identify(cfg)

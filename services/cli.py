@@ -6,7 +6,7 @@ import argparse
 import importlib
 import sys
 
-from twinsync.services.cli_args import UsageError
+from twinsync.bytecode import use_bytecode_cache
 
 #: subcommand name -> (module exposing ``add_arguments(parser)`` and ``run(args) -> int`` and a docstring, summary).
 #: Only the module of the command being run is imported, so ``twinsync --help`` starts fast.
@@ -33,15 +33,29 @@ def _version() -> str:
         return "unknown"
 
 
+class _Version(argparse.Action):
+    """``--version``: the installed version, looked up only when asked for (importlib.metadata: ~25 ms of every
+    command's start otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"twinsync {_version()}")  # (on stdout, as argparse's own version action)
+        parser.exit()
+
+
 class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, not usage + message
+        from twinsync.services.cli_args import UsageError
+
         raise UsageError(f"{self.prog}: {message}")
 
 
 def build_parser(command: str | None = None) -> Parser:
     """The parser; the subcommand ``command`` in full (its module imported), the others by their summary."""
     parser = Parser(prog="twinsync", description="Digital-twin synchronization testbed (ball and beam, Zenoh, MCAP).")
-    parser.add_argument("--version", action="version", version=f"twinsync {_version()}")
+    parser.add_argument("--version", action=_Version, help="show program's version number and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name, (modname, summary) in COMMANDS.items():
         if name != command:
@@ -56,6 +70,10 @@ def build_parser(command: str | None = None) -> Parser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # the command itself (its console script), not a caller in its own process
+        use_bytecode_cache()  # (twinsync.bytecode: no recompiling of every module at every start)
+    from twinsync.services.cli_args import UsageError  # (imported after: its imports use the bytecode cache)
+
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)
