@@ -203,7 +203,8 @@ def test_killed_twin_and_proxy_are_restarted_the_plant_keeps_its_count(tmp_path,
     """kill -9 the twin, then the proxy, mid-run: the launcher restarts each; the plant sends every sample;
     the twin rejoins and its samples resume; the proxy's outage is counted as loss with its window; the twin
     flagged its output stale meanwhile; the run is incomplete (the twin's gap): exit 3."""
-    cfg = _realtime(8.0)
+    # stale after 0.1 s without packets: a proxy restarted 0.2 s after its kill is back within ~0.4 s on a quiet host
+    cfg = _realtime(8.0).with_overrides({"twin.stale_after_s": 0.1})
     launcher, log = _start(tmp_path, model_file, cfg, "on-failure", {"evaluator": ["--stall-timeout", "1"]})
     try:
         ev = launcher.children["evaluator"]
