@@ -87,17 +87,22 @@ def predict(s: State, du: Num, m: Coeffs, q: Num) -> State:
 
 def update(s: State, z: Num, m: Coeffs, r: Num) -> State:
     """One Kalman update with the measurement z (m), Joseph form."""
+    return _update(s, z, m.c0, m.c1, r)
+
+
+def _update(s: State, z: Num, c0: Num, c1: Num, r: Num) -> State:
+    """:func:`update` with C = [c0, c1]."""
     x0, x1, p00, p01, p10, p11 = s
-    inn = z - (m.c0 * x0 + m.c1 * x1)
-    h0 = p00 * m.c0 + p01 * m.c1  # P C'
-    h1 = p10 * m.c0 + p11 * m.c1
-    sv = (m.c0 * h0 + m.c1 * h1) + r  # C P C' + r
+    inn = z - (c0 * x0 + c1 * x1)
+    h0 = p00 * c0 + p01 * c1  # P C'
+    h1 = p10 * c0 + p11 * c1
+    sv = (c0 * h0 + c1 * h1) + r  # C P C' + r
     k0 = h0 / sv
     k1 = h1 / sv
-    g00 = 1.0 - k0 * m.c0  # I - K C
-    g01 = -(k0 * m.c1)
-    g10 = -(k1 * m.c0)
-    g11 = 1.0 - k1 * m.c1
+    g00 = 1.0 - k0 * c0  # I - K C
+    g01 = -(k0 * c1)
+    g10 = -(k1 * c0)
+    g11 = 1.0 - k1 * c1
     n00 = g00 * p00 + g01 * p10
     n01 = g00 * p01 + g01 * p11
     n10 = g10 * p00 + g11 * p10
@@ -110,8 +115,8 @@ def update(s: State, z: Num, m: Coeffs, r: Num) -> State:
 
 def predict_update(s: State, steps: int, du: float, z: float, c: tuple[float, ...], q: float, r: float) -> State:
     """One twin on floats: ``steps`` (>= 1) :func:`predict` with the input du (rad), then :func:`update` with z (m),
-    written out with the coefficients ``c`` = :meth:`Coeffs.floats` -- the same operations in the same order as
-    those two (the same numbers), without their calls and attribute lookups."""
+    with the coefficients ``c`` = :meth:`Coeffs.floats`: the predictions written out (the same operations in the same
+    order as :func:`predict`: the same numbers), without its calls and attribute lookups."""
     a00, a01, a10, a11, b0, b1, c0, c1 = c
     x0, x1, p00, p01, p10, p11 = s
     for _ in range(steps):
@@ -122,24 +127,7 @@ def predict_update(s: State, steps: int, du: float, z: float, c: tuple[float, ..
         f11 = a10 * p01 + a11 * p11
         p00, p01, p10, p11 = (f00 * a00 + f01 * a01, f00 * a10 + f01 * a11,
                               f10 * a00 + f11 * a01, f10 * a10 + f11 * a11 + q)
-    inn = z - (c0 * x0 + c1 * x1)
-    h0 = p00 * c0 + p01 * c1
-    h1 = p10 * c0 + p11 * c1
-    sv = (c0 * h0 + c1 * h1) + r
-    k0 = h0 / sv
-    k1 = h1 / sv
-    g00 = 1.0 - k0 * c0
-    g01 = -(k0 * c1)
-    g10 = -(k1 * c0)
-    g11 = 1.0 - k1 * c1
-    n00 = g00 * p00 + g01 * p10
-    n01 = g00 * p01 + g01 * p11
-    n10 = g10 * p00 + g11 * p10
-    n11 = g10 * p01 + g11 * p11
-    kr0 = k0 * r
-    kr1 = k1 * r
-    return (x0 + k0 * inn, x1 + k1 * inn, n00 * g00 + n01 * g01 + kr0 * k0, n00 * g10 + n01 * g11 + kr0 * k1,
-            n10 * g00 + n11 * g01 + kr1 * k0, n10 * g10 + n11 * g11 + kr1 * k1)
+    return _update((x0, x1, p00, p01, p10, p11), z, c0, c1, r)
 
 
 class Kalman2:
