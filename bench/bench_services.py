@@ -571,7 +571,14 @@ def headline(res: dict) -> dict:
         s = runs.get(rate, {}).get("proxy_path_ms")
         return None if not s or s["median"] is None else {"median": s["median"], "p99": s["p99"]}
 
+    def at_twin(runs: dict, rate: int) -> dict | None:
+        """--trace: the same path measured at the twin's receipt (its Zenoh callback), the proxy's consumer on the
+        control path, where the evaluator's (the logger's) own receive delay is not in it."""
+        s = (runs.get(rate, {}).get("stages_ms") or {}).get("=' plant put -> twin callback - delay")
+        return None if not s or s.get("median") is None else {"median": s["median"], "p99": s["p99"]}
+
     return {"proxy_added_latency_ms": lat(rt, 100), "proxy_added_latency_ms_1khz": lat(rt, 1000),
+            "proxy_added_latency_ms_at_twin": at_twin(rt, 100),
             "proxy_added_latency_ms_unscheduled": lat(off, 100),
             "raw_zenoh_one_way_ms": None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                          "p99": pp["one_way_us"]["p99"] / 1e3},

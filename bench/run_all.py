@@ -26,7 +26,7 @@ progress = progress_for("bench")
 #: script -> extra arguments (quick: shorter runs for a smoke test of the whole chain)
 SCRIPTS = {
     "bench_experiment.py": ([], ["--repeat", "1"]),
-    "bench_services.py": ([], ["--lockstep-duration", "10", "--realtime-duration", "3", "--rates", "100",
+    "bench_services.py": (["--trace"], ["--lockstep-duration", "10", "--realtime-duration", "3", "--rates", "100",
                                "--pings", "300"]),
     "bench_replay.py": ([], ["--duration", "10", "--report-duration", "60", "--repeat", "1"]),
     "bench_wire.py": ([], []),
@@ -94,6 +94,7 @@ def headline(runs: dict) -> dict:
         "late_tick_fraction_1khz": dig(s, "late_tick_fraction_1khz"),
         "late_tick_fraction_1khz_unscheduled": dig(s, "late_tick_fraction_1khz_unscheduled"),
         "proxy_added_latency_ms_unscheduled": dig(s, "proxy_added_latency_ms_unscheduled"),
+        "proxy_added_latency_ms_at_twin": dig(s, "proxy_added_latency_ms_at_twin"),
         "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                       "p99": pp["one_way_us"]["p99"] / 1e3}),
         "replay_msgs_per_s": max(republish_rates) if republish_rates else None,
@@ -238,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                                    "its [realtime]: SCHED_FIFO; time-shared: "
                                    + _fmt(head["late_tick_fraction_1khz_unscheduled"]) + ")",
         "proxy_added_latency_ms_unscheduled": "the same path time-shared (the [realtime] defaults)",
+        "proxy_added_latency_ms_at_twin": "the same path to the twin's receipt (--trace; the proxy's consumer on the "
+                                          "control path; above: to the evaluator's)",
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
         "replay_into_twin_msgs_per_s": "end to end into the twin and evaluator (they set the pace)",
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
