@@ -1,6 +1,7 @@
 """A hostile injector, as its own process (a put that blocks under backpressure must not stall the test's
 threads reading the services' output): puts the (key, payload) pairs of a JSON file, again and again, until
-SIGTERM. Usage: python -m tests.inject FILE ENDPOINT_TO_LISTEN ENDPOINT_TO_CONNECT..."""
+SIGTERM; prints one line once its session is open.
+Usage: python -m tests.inject FILE ENDPOINT_TO_LISTEN ENDPOINT_TO_CONNECT..."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ def main(argv: list[str]) -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     s = open_session(SessionSettings(listen=[listen], connect=connect))
+    print("injector: ready", flush=True)  # the test starts the run now (a run may end in well under a second)
     sent = 0
     try:
         while not stop:

@@ -342,14 +342,15 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     log = tmp_path / "h.mcap"
     mesh = mesh_flags(SERVICES + ["injector"])
     launcher = Launcher(colour=False)
-    for name in SERVICES:
-        launcher.start(name, service_argv(name, arch=arch, clock="lockstep", seed=2, duration=duration,
-                                          model=model_file, log=log, namespace=namespace, mesh=mesh))
     file = tmp_path / "puts.json"
     file.write_text(json.dumps([[key, base64.b64encode(p).decode()] for key, p in puts]))
     injector = subprocess.Popen([sys.executable, "-m", "tests.inject", str(file), mesh["injector"][1],
                                  *mesh["injector"][3::2]], stdout=subprocess.PIPE, text=True)
-    try:
+    try:  # the injector first: a lockstep run of 600 samples is over in well under a second once its services are up
+        assert injector.stdout.readline().strip() == "injector: ready"
+        for name in SERVICES:
+            launcher.start(name, service_argv(name, arch=arch, clock="lockstep", seed=2, duration=duration,
+                                              model=model_file, log=log, namespace=namespace, mesh=mesh))
         codes = launcher.wait(120)
     finally:
         injector.terminate()

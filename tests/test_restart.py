@@ -337,8 +337,10 @@ def test_lockstep_killed_twin_and_proxy_resume_the_run_and_the_log_says_what_was
     the truth once the twin's output is silent), the launcher restarts each and it resumes the run: the twin
     from the first frame it gets (the gap in its output recorded), the proxy from the first uplink sample (the
     samples it never drew a fate for recorded as an outage, the twin stepping through them stale)."""
+    # 12,000 samples: the hold stops the plant from a callback, and a fast plant on a busy host runs on meanwhile
+    # (~15,000 samples/s: a callback 0.1 s late is 1,500 samples), so the run must be long enough not to end first
     cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=2).with_overrides(
-        {"scenario.duration_s": 30.0, "lockstep.batch": 16, "lockstep.window": 64}))
+        {"scenario.duration_s": 120.0, "lockstep.batch": 16, "lockstep.window": 64}))
     W = cfg.lockstep.window
     mesh = mesh_flags(SERVICES)
     launcher = Launcher(colour=False, restart="on-failure", backoff_s=0.2)
