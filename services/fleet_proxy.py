@@ -84,6 +84,11 @@ class _Vectorised:
     def __init__(self, cfgs, clock) -> None:
         self.node = FleetLinkNode(cfgs, clock, cfgs[0].twin.window)
 
+    @property
+    def missed(self) -> int:
+        """Real time: ticks that never reached the proxy (gone past: FleetLinkNode._missed_before)."""
+        return self.node.missed
+
     def on_uplink(self, s: FleetUplink, now: int) -> FleetLink | Rejected:
         f = self.node.on_uplink(s.k, s.t, np.array(s.u), np.array(s.y), s.sent_ns, now)
         if isinstance(f, Rejected):
@@ -158,6 +163,8 @@ def body(sh: Shell) -> int:
                 if realtime:
                     clock.apply_start(msg.body, Ts)
             elif msg.kind == "done":
+                if missed := getattr(links, "missed", 0):
+                    print(f"proxy: {missed} ticks never reached the proxy (their packets lost before it)", flush=True)
                 return 0
         timeout = 0.1
         if realtime and next_due is not None:

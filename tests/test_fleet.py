@@ -208,6 +208,31 @@ def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
         ref = [(i, h.k, h.u, h.y) for i, n in enumerate(nodes) for h in n.release(k)]
         assert sorted(got) == sorted(ref), k
     assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 1030)")
+    assert fleet.on_uplink(1040, 10.4, u, y, 0, 1040) == fpn.Rejected(  # lockstep: every tick comes, in order
+        "uplink tick k=1040 out of order (expected 1030)")
+
+
+def test_a_realtime_fleet_link_goes_on_past_ticks_that_never_came_with_the_fates_of_the_whole_run():
+    """Real time: ticks lost before the proxy (never sent to it) are skipped, and the later ticks' fates are those
+    of a link that saw every tick; a tick the plant cannot have sent yet (by the wall clock) is refused."""
+    from twinsync.nodes import RealtimeClock
+    from twinsync.nodes import fleet_proxy_node as fpn
+
+    cfgs = fleet_of_size(RunConfig(seed=3).with_overrides({"network.loss": 0.3}), 5).configs()
+    Ts_ns = round(cfgs[0].plant.Ts * 1e9)
+    every, gappy = (fpn.FleetLinkNode(cfgs, RealtimeClock(0, cfgs[0].plant.Ts)) for _ in range(2))
+    u, y = np.zeros(5), np.full(5, 0.2)
+    missing = set(range(40, 58)) | {300}
+    for k in range(400):
+        now = k * Ts_ns + 1000  # each tick arrives just after its sample instant
+        f = every.on_uplink(k, k * 0.01, u, y, now, now)
+        if k not in missing:
+            g = gappy.on_uplink(k, k * 0.01, u, y, now, now)
+            assert g.lost.tolist() == f.lost.tolist() and g.due == f.due, k
+    assert gappy.missed == len(missing) and gappy.newest == every.newest == 399
+    far = 399 + 50  # 50 samples ahead of the wall clock: hostile or confused, never taken
+    assert gappy.on_uplink(far, far * 0.01, u, y, 0, 400 * Ts_ns) == fpn.Rejected(
+        f"uplink tick k={far} out of order (expected 400)")
 
 
 def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):

@@ -72,6 +72,7 @@ class FleetLinkNode:
         self._queue: deque[HeldTick] = deque()  # one delay for all: due times increase with k
         self.newest = -1
         self.sent = self.lost = self.delivered = 0
+        self.missed = 0  # real time: ticks that never reached the proxy (skipped: _missed_before)
 
     def _uniforms(self) -> np.ndarray:
         if self._col >= self._u.shape[1]:
@@ -85,7 +86,11 @@ class FleetLinkNode:
                   ) -> TickFates | Rejected:
         """Tick k's packets (every plant's u, y) sent at ``now`` (clock units): their fates, the delivered held."""
         if k != self.newest + 1:  # the fleet's plant sends every tick once, in order: anything else shifts the draws
-            return Rejected(f"uplink tick k={k} out of order (expected {self.newest + 1})")
+            if not self._missed_before(k, now):
+                return Rejected(f"uplink tick k={k} out of order (expected {self.newest + 1})")
+            for _ in range(k - self.newest - 1):  # their draws, unused: tick k's fates are those the run draws for it
+                self._uniforms()
+            self.missed += k - self.newest - 1
         self.newest = k
         lost = self._uniforms() < self.loss
         due = self.clock.after(now, self.delay_s)
@@ -95,6 +100,12 @@ class FleetLinkNode:
         if len(keep):
             self._queue.append(HeldTick(due, k, t, keep, u[keep], y[keep], sent_ns))
         return TickFates(k, lost, self.delay_s, due, self.clock.arrival_ns(due, k, sent_ns))
+
+    def _missed_before(self, k: int, now: int) -> bool:
+        """Real time: ticks newest+1 .. k-1 never came (lost before the proxy, e.g. a link that broke across a
+        long stall) and k is one the plant has sent by ``now`` (one sample's slack for the hosts' clocks): go on
+        from k. Never in lockstep (the plant's ticks all come, in order), nor a k from the future."""
+        return self.clock.realtime and self.newest + 1 < k <= self.clock.sample_at(now) + 1
 
     def release(self, now: int) -> list[HeldTick]:
         """The held ticks due at or before ``now``, oldest first."""
