@@ -122,6 +122,7 @@ def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
     with log:
         sh.announce("evaluator")
         sh.wait_for({"plant", "proxy"} | fs.twin_services())
+        sh.realtime_settled()
         print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
         tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
         rows = None

@@ -9,6 +9,7 @@ evaluator's ``control/done``.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -19,6 +20,15 @@ from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.plant import START_LEAD_S
 from twinsync.services.runtime import Shell, run_service
 from twinsync.wire import Control
+
+
+PUT_TRACE_ENV = "TWINSYNC_PUT_TRACE"  # set (any value): print the ticks whose puts took over 2 ms (diagnosis)
+
+
+def _runqueue_wait_ns() -> int:
+    """ns this thread has waited on a run queue (runnable, not running) so far (``/proc/thread-self/schedstat``)."""
+    with open("/proc/thread-self/schedstat") as f:
+        return int(f.read().split()[1])
 
 
 def parser():
@@ -36,11 +46,13 @@ def body(sh: Shell) -> int:
     fs.declare("uplink", "truth")
     sh.announce("plant")
     sh.wait_for({"proxy", "evaluator"} | fs.twin_services())
+    sh.realtime_settled()
     realtime = cfg.clock == "realtime"
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     sh.publish(sh.keys.control("start"), Control(sh.keys.plant, "start", fs.start_body(t0_ns)))
     print(f"plant: fleet of {fs.n} plants, {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     lateness = Lateness(round(Ts * 1e9)) if realtime else None
+    put_trace: list[tuple[int, int, int, int, int]] | None = [] if os.environ.get(PUT_TRACE_ENV) else None
     for k in range(n):
         if realtime:
             due = t0_ns + round(k * Ts * 1e9)
@@ -50,10 +62,17 @@ def body(sh: Shell) -> int:
             lateness.record(time.time_ns() - due)
         s = loop.step()
         now = time.time_ns()
+        rq0 = _runqueue_wait_ns() if put_trace is not None else 0
         u, y = s.u.tolist(), s.y.tolist()
         fs.publish("uplink", FleetUplink(k, s.t, now, u, y))
+        t1 = time.time_ns()
         fs.publish("truth", FleetTruth(k, s.t, s.r.tolist(), s.rdot.tolist(), u, y, s.setpoint.tolist(),
                                        s.off_beam.tolist()))
+        if put_trace is not None:
+            t2 = time.time_ns()
+            if t2 - now > 2_000_000:
+                put_trace.append((k, (now - t0_ns) // 1000, (t1 - now) // 1000, (t2 - t1) // 1000,
+                                  (_runqueue_wait_ns() - rq0) // 1000))
     off = sum(loop.beam(i)["samples_off_beam"] for i in range(fs.n))
     sh.publish(sh.keys.control("end"), Control(sh.keys.plant, "end", {"n": n, "samples_off_beam": off}))
     print(f"plant: sent {n} ticks of {fs.n} plants ({n * fs.n} samples)", flush=True)
@@ -61,6 +80,9 @@ def body(sh: Shell) -> int:
         s = lateness.summary()
         print(f"plant: lateness ticks {s['ticks']} late {s['late_ticks']} median {s['median_ms']:.2f} ms "
               f"p99 {s['p99_ms']:.2f} ms max {s['max_ms']:.2f} ms", flush=True)
+    for k, at_us, up_us, tr_us, rq_us in put_trace or ():
+        print(f"plant: put trace tick {k} at {at_us / 1000:.1f} ms uplink {up_us / 1000:.2f} ms "
+              f"truth {tr_us / 1000:.2f} ms (of which waiting for a CPU {rq_us / 1000:.2f} ms)", flush=True)
     return 0 if sh.wait_done(ctl, sh.args.done_timeout) else 1
 
 

@@ -141,6 +141,7 @@ def body(sh: Shell) -> int:
     fs.declare("link", *(["cloud"] if bucket is None else [f"cloud/{b}" for b in sorted(fs.nonempty_buckets)]))
     sh.announce("proxy")
     sh.wait_for({"evaluator"} | fs.twin_services())
+    sh.realtime_settled()
     how = "vectorised" if isinstance(links, _Vectorised) else "one proxy core per plant"
     print(f"proxy: fleet of {N} links ({how}), {cfg.network.label()} (each plant its own seed), clock {cfg.clock}",
           flush=True)

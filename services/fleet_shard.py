@@ -499,6 +499,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
             w.token()
             sh.announce(f"twin-{me}")
             sh.wait_for({"evaluator"})
+        sh.realtime_settled()
         print(f"twin {me}: sharded fleet of {fs.n} twins in {w.G} buckets; serving {sorted(w.mine)}", flush=True)
         clock = None if w.lockstep else RealtimeClock(0, w.Ts)
         k = min((bk.next_k for bk in w.mine.values()), default=0)

@@ -127,6 +127,7 @@ def body(sh: Shell) -> int:
     fs.declare("twin")
     sh.announce("twin")
     sh.wait_for({"evaluator"})
+    sh.realtime_settled()
     how = "vectorised" if vec is not None else "one twin core per plant"
     print(f"twin: fleet of {N} twins ({how}), architecture {arch}, clock {cfg.clock}", flush=True)
     n: int | None = None
