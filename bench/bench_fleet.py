@@ -70,10 +70,14 @@ class Sampler(threading.Thread):
                     self.samples[name].append((time.monotonic() - self.t0, *s))
 
 
+SCHEDULES = {"default": {}, "scheduled": {"realtime.priority": 80, "realtime.evaluator_priority": 70}}
+
+
 def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, verbose: bool,
-              keep_samples: bool = False) -> dict:
+              keep_samples: bool = False, schedule: str = "default") -> dict:
+    """One fleet run; ``schedule``: a :data:`SCHEDULES` entry (scheduled: SCHED_FIFO control path and evaluator)."""
     base = RunConfig(clock="realtime", namespace=f"bench{os.getpid()}n{n_plants}").with_overrides(
-        {"scenario.duration_s": duration})
+        {"scenario.duration_s": duration, **SCHEDULES[schedule]})
     fleet = fleet_of_size(base, n_plants)
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
         log = Path(tmp) / "fleet.mcap"
@@ -90,8 +94,8 @@ def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, 
         result = log_summary(log) if log.exists() else None
         log_mb = log.stat().st_size / 1e6 if log.exists() else None
     n = base.n_samples
-    out: dict = {"plants": n_plants, "duration_s": duration, "ticks": n, "codes": codes, "wall_s": wall,
-                 "log_mb": log_mb}
+    out: dict = {"plants": n_plants, "schedule": schedule, "duration_s": duration, "ticks": n, "codes": codes,
+                 "wall_s": wall, "log_mb": log_mb}
     if result is None:
         out["ok"] = False
         return out
@@ -177,12 +181,12 @@ def message_cost(n_plants: int, ticks: int) -> dict:
     return out
 
 
-def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dict:
+def soak(n_plants: int, duration: float, model_path: Path, verbose: bool, schedule: str = "default") -> dict:
     """One long run; per process the RSS (MB, mean) over the second minute (after start-up) and the last minute of
     the data phase (``duration`` - 60 s to ``duration`` s after the launch: start-up takes seconds, so the window
     ends before the evaluator's scoring at the end, which reads the columns back and peaks: ``end_peak_mb``), the
     growth between them per minute, and every sample (5 s apart)."""
-    r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True)
+    r = fleet_run(n_plants, duration, model_path, 5.0, verbose, keep_samples=True, schedule=schedule)
     rss = {}
     for p, rows in r.pop("rss_samples", {}).items():
         if rows:
@@ -197,6 +201,18 @@ def soak(n_plants: int, duration: float, model_path: Path, verbose: bool) -> dic
     return r
 
 
+def _scheduling_problem() -> str | None:
+    """Why this host would refuse the scheduled variant (one line), None if it permits it."""
+    from twinsync.scheduling import HostGrants, plan_for, problem
+
+    cfg = RunConfig(clock="realtime").with_overrides(SCHEDULES["scheduled"])
+    grants = HostGrants.of_this_process()
+    for role in ("plant", "evaluator"):
+        if (why := problem(plan_for(role, cfg.realtime), grants)) is not None:
+            return why
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", default="1,50,100,200,400,800",
@@ -204,10 +220,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=15.0, help="s of each run")
     p.add_argument("--soak", type=int, default=0, metavar="N", help="one long run of N plants (0: none)")
     p.add_argument("--soak-duration", type=float, default=600.0)
+    p.add_argument("--scheduled", action="store_true",
+                   help="each run also with real-time scheduling (realtime.priority=80, evaluator_priority=70), "
+                        "labelled, right after the default one")
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true", help="every line of the services on stderr")
     args = p.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    schedules = ("default", "scheduled") if args.scheduled else ("default",)
+    if args.scheduled and (why := _scheduling_problem()) is not None:
+        print(f"bench_fleet: error: --scheduled: {why}", file=sys.stderr)
+        return 2
     cfg = RunConfig()
     model, _, _ = cached_model(cfg, lambda: progress("identifying the model once (cached)..."))
     load_before = os.getloadavg()[0]
@@ -216,29 +239,40 @@ def main(argv: list[str] | None = None) -> int:
         model_path = Path(tmp) / "model.json"
         model.save(model_path)
         for n in sizes:
-            progress(f"fleet of {n}, {args.duration:g} s in real time at 100 Hz (load {os.getloadavg()[0]:.2f}) ...")
-            r = fleet_run(n, args.duration, model_path, 1.0, args.verbose)
-            r["load_avg"] = os.getloadavg()[0]
-            runs.append(r)
-            progress(f"fleet of {n}: ok {r['ok']}, late {r.get('late_fraction')}, busiest {r.get('busiest')}")
+            for sched in schedules:
+                progress(f"fleet of {n} ({sched}), {args.duration:g} s in real time at 100 Hz "
+                         f"(load {os.getloadavg()[0]:.2f}) ...")
+                r = fleet_run(n, args.duration, model_path, 1.0, args.verbose, schedule=sched)
+                r["load_avg"] = os.getloadavg()[0]
+                runs.append(r)
+                progress(f"fleet of {n} ({sched}): ok {r['ok']}, late {r.get('late_fraction')}, "
+                         f"busiest {r.get('busiest')}")
         progress("one message per plant against one per tick (N = 200, 300 ticks) ...")
         cost = message_cost(200, 300)
-        soak_run = None
-        if args.soak:
-            progress(f"soak: fleet of {args.soak} for {args.soak_duration:g} s ...")
-            soak_run = soak(args.soak, args.soak_duration, model_path, args.verbose)
+        soaks = []
+        for sched in schedules if args.soak else ():
+            progress(f"soak: fleet of {args.soak} ({sched}) for {args.soak_duration:g} s "
+                     f"(load {os.getloadavg()[0]:.2f}) ...")
+            soak_run = soak(args.soak, args.soak_duration, model_path, args.verbose, schedule=sched)
             soak_run["load_avg"] = os.getloadavg()[0]
-    ok = [r["plants"] for r in runs if r["ok"]]
+            soaks.append(soak_run)
+            progress(f"soak ({sched}): ok {soak_run['ok']}, late ticks {soak_run.get('late_ticks')}")
+        soak_run = soaks[0] if soaks else None
+    ok = [r["plants"] for r in runs if r["ok"] and r["schedule"] == "default"]
+    ok_sched = [r["plants"] for r in runs if r["ok"] and r["schedule"] == "scheduled"]
     result = {"host": host(), "load_avg": {"before": load_before, "after": os.getloadavg()[0]}, "runs": runs,
-              "fleet_max_n_100hz": max(ok) if ok else None, "bar": 200, "message_cost_n200": cost, "soak": soak_run}
+              "fleet_max_n_100hz": max(ok) if ok else None, "bar": 200, "message_cost_n200": cost, "soak": soak_run,
+              "fleet_max_n_100hz_scheduled": (max(ok_sched) if ok_sched else None) if args.scheduled else None,
+              "soak_scheduled": soaks[1] if len(soaks) > 1 else None}
     if args.json:
         print(json.dumps(result, indent=2, default=str))
         return 0
-    rows = [("N", "ok", "late plant/proxy/twin %", "logged", "CPU ms/tick plant/proxy/twin/eval", "RSS MB max", "load")]
+    rows = [("N", "schedule", "ok", "late plant/proxy/twin %", "logged", "CPU ms/tick plant/proxy/twin/eval",
+             "RSS MB max", "load")]
     for r in runs:
         lf = r.get("late_fraction") or {}
         cp = r.get("process") or {}
-        rows.append((str(r["plants"]), "yes" if r["ok"] else "no",
+        rows.append((str(r["plants"]), r["schedule"], "yes" if r["ok"] else "no",
                      "/".join(f"{100 * lf[k]:.2f}" for k in ("plant", "proxy", "twin") if k in lf),
                      "yes" if r.get("every_sample_logged") else "no",
                      "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in PROCESSES if k in cp),
@@ -248,7 +282,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{cost['per_plant']['cpu_ms_per_tick']:.2f} ms, one per tick {cost['per_tick']['cpu_ms_per_tick']:.2f} ms "
           f"({cost['ratio']:.0f}x)")
     print(f"largest N with < 0.1 % late ticks and every sample logged: {result['fleet_max_n_100hz']} (bar 200)")
-    if soak_run:
+    if args.scheduled:
+        print(f"with real-time scheduling: {result['fleet_max_n_100hz_scheduled']}")
+    for soak_run in soaks:
+        print(f"soak of {soak_run['plants']} ({soak_run['schedule']}, {soak_run['duration_s']:g} s): "
+              f"ok {soak_run['ok']}, late ticks {soak_run.get('late_ticks')} of {soak_run['ticks']}")
         rss = soak_run.get("rss", {})
         print("soak RSS MB second -> last minute of the data phase (MB/min): " + ", ".join(
             f"{k} {v['second_minute_mb']:.1f} -> {v['last_minute_mb']:.1f} ({v['growth_mb_per_min']:+.2f})"

@@ -21,7 +21,6 @@ from twinsync.services.plant import START_LEAD_S
 from twinsync.services.runtime import Shell, run_service
 from twinsync.wire import Control
 
-
 PUT_TRACE_ENV = "TWINSYNC_PUT_TRACE"  # set (any value): print the ticks whose puts took over 2 ms (diagnosis)
 
 
@@ -59,7 +58,10 @@ def body(sh: Shell) -> int:
             wait = due - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
-            lateness.record(time.time_ns() - due)
+            late_ns = time.time_ns() - due
+            lateness.record(late_ns)
+            if put_trace is not None and late_ns > lateness.tolerance_ns:
+                print(f"plant: late tick {k} at {(due - t0_ns) / 1e6:.0f} ms by {late_ns / 1e6:.2f} ms", flush=True)
         s = loop.step()
         now = time.time_ns()
         rq0 = _runqueue_wait_ns() if put_trace is not None else 0
