@@ -52,6 +52,10 @@ LOOPBACK = "127.0.0.1"
 
 # Retry of connect endpoints that are not up yet (zenoh's defaults: 1 s initial, 4 s max).
 _CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+# Batches a link's data queue holds before a lossless (BLOCK) put waits (zenoh's default 2, its maximum 16): express
+# puts are one batch each, so with 2 a receiver off the CPU for two ticks (a loaded host) blocked the fleet plant's
+# put of truth or uplink tens of ms (``$TWINSYNC_PUT_TRACE``); 16 absorbs such a stall, losing nothing.
+_TX_QUEUE_DATA_BATCHES = 16
 
 
 def endpoint(port: int, host: str = LOOPBACK) -> str:
@@ -169,6 +173,7 @@ class SessionSettings:
                 "connect/retry": _CONNECT_RETRY,
                 "scouting/multicast/enabled": bool(self.multicast_scouting),
                 "scouting/gossip/enabled": bool(self.gossip),
+                "transport/link/tx/queue/size/data": _TX_QUEUE_DATA_BATCHES,
             }
         for key, value in overrides.items():
             conf.insert_json5(key, json.dumps(value))
