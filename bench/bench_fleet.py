@@ -11,7 +11,11 @@ those published (N x n). What limits N is the busiest process (its CPU per tick 
 second minute (after start-up) against the last. Also measured: one wire message per plant against one per tick.
 A script, not a test (timing): the load average is noted.
 
-    .venv/bin/python bench/bench_fleet.py [--sizes 1,50,100,200,400,800] [--duration 15] [--soak 200] [--json]
+``--scheduled``: each run (and the soak) also with SCHED_FIFO (``realtime.priority=80``,
+``realtime.evaluator_priority=70``), labelled ``schedule: scheduled`` beside ``default``.
+
+    .venv/bin/python bench/bench_fleet.py [--sizes 1,50,100,200,400,800] [--duration 15] [--soak 200] [--scheduled]
+        [--json]
 """
 
 from __future__ import annotations

@@ -49,6 +49,7 @@ def test_default_config_is_safe() -> None:
     assert _json(conf, "scouting/gossip/enabled") is False
     assert _json(conf, "listen/endpoints") == ["tcp/127.0.0.1:0"]
     assert _json(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert _json(conf, "transport/link/tx/queue/size/data") == 16  # lossless puts absorb a receiver's short stall
     client = SessionSettings(mode="client", connect=[endpoint(7447)]).to_config()
     assert _json(client, "listen/endpoints") == []
     with pytest.raises(ValueError, match="invalid zenoh mode 'bogus'"):
