@@ -45,6 +45,7 @@ from twinsync.services.runtime import (
     exit_service,
     finish_run,
     get,
+    get_nowait,
     load_model,
     run_service,
 )
@@ -144,12 +145,16 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         stale = KWindows()  # twin samples flagged stale
         retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
+        pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
 
         def log_rejection(msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
             """A rejection on /rejected (a service's, or the evaluator's own); it changes nothing else."""
             arrival_ns = time.time_ns() if arrival_ns is None else arrival_ns
             data = encode(msg) if payload is None else payload
             with sh.critical():
+                if pending:  # (after the records of the turn taken before it)
+                    log.write_many(pending)
+                    pending.clear()
                 log_ns = tally.log_time_ns(msg, arrival_ns)
                 log.write_json(TOPICS[Rejection], *schema_for(Rejection), data, log_ns, arrival_ns)
                 if live is not None:
@@ -281,40 +286,54 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE) \
             if lockstep else None
         next_line = time.monotonic() + 1.0
+        drain = cfg.clock == "realtime"  # real time: take everything queued in one loop turn (one log write)
+
+        def handle(item, from_get: bool, pickup: int, now: float, records: list) -> None:
+            """One subscriber item (key, payload, arrival ns): taken, its log records appended to ``records`` (one
+            :meth:`~twinsync.mcap_log.RunLogWriter.write_many` per loop turn). Called in a critical section."""
+            key, payload, arrival_ns = item
+            suffix = key[prefix_len:]
+            if key == credit_key:
+                return  # its own grants (the plant's to read)
+            if suffix.startswith("batch/"):  # lockstep: a stream's messages B at a time, each taken alone
+                stream = suffix[len("batch/"):]
+                cls = CLASS_OF_TYPE.get(stream) if stream in BATCH_STREAMS else None
+                if cls is None:
+                    sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+                elif (batch := sh.decode_batch(key, payload, stream)) is not None:
+                    if records:  # (the batch's columns follow the records already taken)
+                        log.write_many(records)
+                        records.clear()
+                    if not take_batch(batch, cls, arrival_ns, now):  # each item alone
+                        for data, msg in sh.decode_items(key, batch, cls):
+                            take(key, suffix, data, msg, arrival_ns, now, False, records)
+                return
+            mtype = ("control" if suffix.startswith("control/") else "rejected"
+                     if suffix.startswith("rejected/") else suffix if suffix in DATA_KEYS else None)
+            if suffix in ("control/start", "control/end") and payload in taken:
+                return  # the same message again (the get's and the subscription's copies)
+            if mtype is None:
+                sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+            elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
+                if trace is not None and type(msg) is CloudFrame and msg.packets:
+                    trace.add(msg.packets[0].k, arrival_ns, pickup)
+                take(key, suffix, payload, msg, arrival_ns, now, from_get, records)
+
         while True:
             from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
             item = retained.pop(0) if retained else get(inbox, 0.1)
             pickup = time.time_ns() if trace is not None else 0
             now = time.monotonic()
             if item is not None:
-                key, payload, arrival_ns = item
-                suffix = key[prefix_len:]
-                if key == credit_key:
-                    pass  # its own grants (the plant's to read)
-                elif suffix.startswith("batch/"):  # lockstep: a stream's messages B at a time, each taken alone
-                    stream = suffix[len("batch/"):]
-                    cls = CLASS_OF_TYPE.get(stream) if stream in BATCH_STREAMS else None
-                    if cls is None:
-                        sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
-                    elif (batch := sh.decode_batch(key, payload, stream)) is not None:
-                        with sh.critical():  # one section for the batch, its records written at once
-                            records: list = []
-                            if not take_batch(batch, cls, arrival_ns, now):  # each item alone
-                                for data, msg in sh.decode_items(key, batch, cls):
-                                    take(key, suffix, data, msg, arrival_ns, now, False, records)
-                            log.write_many(records)
-                else:
-                    mtype = ("control" if suffix.startswith("control/") else "rejected"
-                             if suffix.startswith("rejected/") else suffix if suffix in DATA_KEYS else None)
-                    if suffix in ("control/start", "control/end") and payload in taken:
-                        continue  # the same message again (the get's and the subscription's copies)
-                    if mtype is None:
-                        sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
-                    elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                        if trace is not None and type(msg) is CloudFrame and msg.packets:
-                            trace.add(msg.packets[0].k, arrival_ns, pickup)
-                        with sh.critical():
-                            take(key, suffix, payload, msg, arrival_ns, now, from_get)
+                with sh.critical():  # one section for the turn, its records written at once
+                    handle(item, from_get, pickup, now, pending)
+                    # real time: what else is queued now, in the same turn, until the run is complete
+                    while drain and not retained and not tally.complete(cfg.clock, outages.lost) \
+                            and (item := get_nowait(inbox)) is not None:
+                        handle(item, False, time.time_ns() if trace is not None else 0, now, pending)
+                    if pending:
+                        log.write_many(pending)
+                        pending.clear()
             if credit_pub is not None and tally.ended_at is None and (
                     upto := grants.due(tally.credit_progress(now, CREDIT_SILENCE_S), now)) is not None:
                 credit_pub.put(encode_credit(sh.keys.plant, upto))
