@@ -1,7 +1,7 @@
 """The thin shell every service shares: flags, a Zenoh session, bounded subscriber queues, liveliness,
 clean shutdown on SIGINT/SIGTERM and counting of bad messages.
 
-A subscriber callback puts (key, payload) on a bounded ``queue.Queue``; when it is full the callback
+A subscriber callback puts (key, payload) on a bounded inbox (``twinsync.inbox``); when it is full the callback
 blocks, which blocks Zenoh's reader and (with reliable + BLOCK publishers) the sender: backpressure, not
 drops. The main thread consumes with timeouts, so a signal is handled promptly; the session is closed in
 ``finally`` (a callback subscriber left open hangs the interpreter at exit).
@@ -25,6 +25,7 @@ from typing import Any, NoReturn
 import zenoh
 
 from twinsync.config import ConfigError, RunConfig
+from twinsync.inbox import Inbox
 from twinsync.limits import Refusal
 from twinsync.model import IdentifiedModel
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
@@ -222,13 +223,14 @@ class Shell:
         return plan
 
     # -- plumbing -------------------------------------------------------------------------------------
-    def subscribe(self, key: str, maxsize: int = 4096, into: queue.Queue | None = None,
-                  wake: queue.Queue | None = None) -> queue.Queue:
-        """A bounded queue of (key, payload bytes, arrival ns) for ``key`` (``into``: that queue, shared with
-        another key's subscription: one queue, in arrival order). ``wake``: another queue, which gets a None
-        after each item (unless it is full), so that a main loop blocked on it sees this key's item at once (e.g.
-        the run's ``done`` while it waits for data: :func:`get` returns None, as on a timeout)."""
-        q: queue.Queue = queue.Queue(maxsize=maxsize) if into is None else into
+    def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
+                  wake: Inbox | queue.Queue | None = None) -> Inbox:
+        """A bounded queue (:class:`~twinsync.inbox.Inbox`) of (key, payload bytes, arrival ns) for ``key``
+        (``into``: that queue, shared with another key's subscription: one queue, in arrival order). ``wake``:
+        another queue, which gets a None after each item (unless it is full), so that a main loop blocked on it
+        sees this key's item at once (e.g. the run's ``done`` while it waits for data: :func:`get` returns None,
+        as on a timeout)."""
+        q = Inbox(maxsize) if into is None else into
         closing = self._closing
 
         def on_sample(sample: zenoh.Sample) -> None:
