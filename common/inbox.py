@@ -14,8 +14,6 @@ import time
 from collections import deque
 from typing import Any
 
-FULL_POLL_S = 0.0005  # s: a put on a full inbox looks again this often (back-pressure; rare: the consumer is behind)
-
 
 class Inbox:
     """A bounded FIFO for many producers and one consumer. ``maxsize`` bounds it (concurrent producers may
@@ -25,6 +23,8 @@ class Inbox:
         self.maxsize = maxsize
         self._items: deque = deque()
         self._ready = threading.Event()
+        self._room = threading.Event()  # set by a take while a producer waits for room
+        self._blocked = False  # a producer waits (or waited) for room
 
     def qsize(self) -> int:
         return len(self._items)
@@ -41,10 +41,15 @@ class Inbox:
             if not block:
                 raise queue.Full
             end = None if timeout is None else time.monotonic() + timeout
-            while 0 < self.maxsize <= len(self._items):
-                if end is not None and time.monotonic() >= end:
+            while True:
+                self._blocked = True  # (the consumer's next take sets room)
+                self._room.clear()
+                if not 0 < self.maxsize <= len(self._items):
+                    break
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
                     raise queue.Full
-                time.sleep(FULL_POLL_S)
+                self._room.wait(left)
         self._items.append(item)
         if not self._ready.is_set():  # (once per burst: the consumer clears it only when it found nothing)
             self._ready.set()
@@ -55,25 +60,32 @@ class Inbox:
     def get(self, block: bool = True, timeout: float | None = None) -> Any:
         """The oldest item; when empty, wait up to ``timeout`` s (None: for ever), then ``queue.Empty``."""
         items, ready = self._items, self._ready
-        try:
-            return items.popleft()
-        except IndexError:
-            if not block:
-                raise queue.Empty from None
+        if items:
+            return self._took(items.popleft())
+        if not block:
+            raise queue.Empty
         end = None if timeout is None else time.monotonic() + timeout
         while True:
             ready.clear()
             if items:  # (an item put between the failed pop and the clear: its set came before the clear)
-                return items.popleft()
+                return self._took(items.popleft())
             left = None if end is None else end - time.monotonic()
             if left is not None and left <= 0:
                 raise queue.Empty
             ready.wait(left)
             if items:
-                return items.popleft()
+                return self._took(items.popleft())
 
     def get_nowait(self) -> Any:
         try:
-            return self._items.popleft()
+            item = self._items.popleft()
         except IndexError:
             raise queue.Empty from None
+        return self._took(item) if self._blocked else item
+
+    def _took(self, item: Any) -> Any:
+        """``item``, taken: a producer waiting for room is woken."""
+        if self._blocked:
+            self._blocked = False
+            self._room.set()
+        return item
