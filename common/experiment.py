@@ -9,7 +9,6 @@ and then steps to k.
 from __future__ import annotations
 
 import math
-import platform
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -25,6 +24,7 @@ from twinsync.metrics import alarm_metrics, error_metrics, moving_rms, resync_ti
 from twinsync.model import IdentifiedModel
 from twinsync.netem import uplink_link
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
+from twinsync.run_log import versions  # noqa: F401  (re-exported: its old home)
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 from twinsync.twins.noise_model import noise_from_model
 
@@ -238,16 +238,4 @@ def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
             hours = sum(row["in_sync_hours"] for row in rows)
             agg["false_alarms_per_hour"] = sum(row["false_alarms"] for row in rows) / hours if hours > 0 else None
         out[arch] = agg
-    return out
-
-
-def versions() -> dict[str, str]:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("twinsync", "numpy", "scipy", "filterpy", "control", "eclipse-zenoh", "mcap"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = "unknown"
     return out

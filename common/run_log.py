@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import operator
+import platform
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -31,7 +32,6 @@ import msgspec
 import numpy as np
 
 from twinsync.config import ConfigError, RunConfig
-from twinsync.local_loop import beam_report
 from twinsync.mcap_log import LogError, LogScan, RunLog, RunLogWriter
 from twinsync.model import IdentifiedModel
 from twinsync.wire import (
@@ -199,6 +199,7 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
     with a run-time change, ``link_periods`` gives the twin's error over each profile's span. The evaluator
     computes the same, bit for bit, one sample at a time (:class:`twinsync.scoring.RunScore`)."""
     from twinsync.experiment import first_fault_s, score  # scoring: imported when used
+    from twinsync.local_loop import beam_report  # only to score (keeps the services' start-up light)
     from twinsync.scoring import Scored
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
@@ -330,3 +331,17 @@ def load_run(path: str | Path) -> RunData:
         packets_lost=lost, missing=len(truth_ks) + len(twin_ks) - 2 * len(ks), log=scan.run_log(),
         expected=expected, ended=ended,
     )
+
+
+def versions() -> dict[str, str]:
+    """Python's and the relevant packages' versions (the run log's ``versions`` record)."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("twinsync", "numpy", "scipy", "filterpy", "control", "eclipse-zenoh", "mcap"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import zenoh
 
-from twinsync.experiment import versions
 from twinsync.limits import Refusal
 from twinsync.model_cache import cached_bounds
 from twinsync.nodes import EvaluatorNode
@@ -33,6 +32,7 @@ from twinsync.run_log import (
     open_run_log,
     result_of,
     schema_for,
+    versions,
 )
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
