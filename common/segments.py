@@ -10,7 +10,6 @@ run none of them holds (the gaps, while no evaluator ran).
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -20,34 +19,7 @@ from twinsync.mcap_log import LogError, recover
 from twinsync.nodes.outage import KWindows
 from twinsync.recovery import recovery
 from twinsync.run_log import RunData, load_run
-
-_SEGMENT = re.compile(r"^(?P<stem>.+)\.seg(?P<i>[1-9]\d*)$")
-
-
-def segment_path(path: str | Path, i: int) -> Path:
-    """Segment ``i`` of the log ``path`` (0: the log itself): ``x.mcap`` -> ``x.seg<i>.mcap``."""
-    path = Path(path)
-    return path if i == 0 else path.with_name(f"{path.stem}.seg{i}{path.suffix}")
-
-
-def next_segment(path: str | Path) -> Path:
-    """Where an evaluator given ``path`` writes: the log itself if it does not exist, else the first free
-    segment (never an existing file)."""
-    i = 0
-    while segment_path(path, i).exists():
-        i += 1
-    return segment_path(path, i)
-
-
-def segments_of(path: str | Path) -> list[Path]:
-    """The log and its existing segments, in order (just ``[path]`` for a path that names a segment itself)."""
-    path = Path(path)
-    if _SEGMENT.match(path.stem):
-        return [path]
-    out = [path]
-    while (seg := segment_path(path, len(out))).exists():
-        out.append(seg)
-    return out
+from twinsync.segment_paths import next_segment, segment_path, segments_of  # noqa: F401  (re-exported)
 
 
 def _by_k(run: RunData, topic: str) -> dict[int, dict]:

@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         if (why := check_scheduling(cfg)) is not None:  # real time: [realtime] permitted here, before launching
             raise ValueError(why)
         log = writable_file(args.log or default_log(cfg), "log")
-        from twinsync.segments import segments_of
+        from twinsync.segment_paths import segments_of
 
         if log.exists() or len(segments_of(log)) > 1:
             raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "

@@ -100,7 +100,7 @@ def body(sh: Shell) -> int:
     meta = RunMeta(config=cfg, arch=cfg.twin.arch, source=args.source)
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}.mcap")
     if args.segments:
-        from twinsync.segments import next_segment
+        from twinsync.segment_paths import next_segment
 
         if (seg := next_segment(path)) != path:
             print(f"evaluator: {path} exists (an earlier evaluator's); writing the next segment {seg}", flush=True)

@@ -1,0 +1,38 @@
+"""What the services import before their first sample: their start-up CPU is most of a lockstep run's wall time
+(issue 10), so what only scores, identifies or plots stays out of them until it is used."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from twinsync.bytecode import with_bytecode_cache
+
+# never in a service process: heavy libraries the data path does not use
+NO_SERVICE_IMPORTS = ("scipy", "matplotlib", "filterpy", "control", "twinsync.experiment", "twinsync.bound",
+                      "twinsync.sysid", "twinsync.plots", "twinsync.segments")
+# besides, per service: what it needs only after the run (the evaluator scores with local_loop on use)
+NOT_IN = {"evaluator": ("twinsync.local_loop", "twinsync.health", "twinsync.twins"), "proxy": ("twinsync.twins",),
+          "plant": ("twinsync.twins", "twinsync.mcap_log"), "twin": ("twinsync.mcap_log",)}
+
+
+def modules_after(code: str) -> set[str]:
+    """The modules in ``sys.modules`` of a fresh interpreter after running ``code``."""
+    out = subprocess.run([sys.executable, "-c", f"{code}\nimport json, sys; print(json.dumps(sorted(sys.modules)))"],
+                         capture_output=True, text=True, check=True, env=with_bytecode_cache(dict(os.environ)))
+    return set(json.loads(out.stdout))
+
+
+@pytest.mark.parametrize("service", sorted(NOT_IN))
+def test_a_service_imports_only_what_its_data_path_needs(service):
+    mods = modules_after(f"import twinsync.services.{service}")
+    assert f"twinsync.services.{service}" in mods
+    bad = sorted(m for m in mods for top in NO_SERVICE_IMPORTS + NOT_IN[service] if m == top or m.startswith(top + "."))
+    assert not bad, f"the {service} service imports {bad} at start-up"
+
+
+def test_up_checks_the_log_path_without_the_log_readers():
+    mods = modules_after("from twinsync.services import cmd_up\nfrom twinsync.segment_paths import segments_of")
+    assert not {"numpy", "mcap", "twinsync.run_log", "twinsync.segments"} & mods
