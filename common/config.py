@@ -31,7 +31,6 @@ keys, wrong types and out-of-range values are refused with a :class:`ConfigError
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import tomllib
@@ -529,6 +528,8 @@ class RunConfig:
         """A short hash of the whole configuration, or of the named sections/keys (e.g. the model's inputs)."""
         d = self.to_dict()
         part = {s: d[s] for s in sections} if sections else d
+        import hashlib  # here: loading OpenSSL costs a service that never asks a digest ~3 ms of start-up
+
         return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 
     def differences(self, other: RunConfig) -> list[str]:
