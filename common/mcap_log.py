@@ -35,9 +35,7 @@ import msgspec
 import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.reader import make_reader
 from mcap.records import Channel, Header, Message, MessageIndex, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -620,6 +618,8 @@ class LogScan:
     of a topic inside a chunk by its message index (a chunk without one is scanned record by record)."""
 
     def __init__(self, path: str | os.PathLike[str], required_topics: Iterable[str] | None = None):
+        from mcap.reader import make_reader  # reading only: a writer (the evaluator) starts without it
+
         self.path = path = os.fspath(path)
         _, finished = _check_file(path)
         if not finished:
@@ -753,6 +753,8 @@ class LogScan:
         return out
 
     def _linear(self, wanted: dict[int, str], times: bool) -> dict[str, list]:
+        from mcap.reader import make_reader  # reading only: a writer (the evaluator) starts without it
+
         out: dict[str, list] = {}
         with open(self.path, "rb") as f:
             for _schema, _channel, m in make_reader(f).iter_messages(log_time_order=False):
@@ -828,6 +830,8 @@ class RecoverReport:
 def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> RecoverReport:
     """Rewrite every message of the complete chunks of an unfinished MCAP ``src`` (with schemas,
     channels and metadata) into a valid, indexed ``dst``. An intact ``src`` is copied byte for byte."""
+    from mcap.reader import make_reader  # reading only: a writer (the evaluator) starts without it
+
     src, dst = os.fspath(src), os.fspath(dst)
     size, finished = _check_file(src)
     if os.path.exists(dst) and os.path.samefile(src, dst):
@@ -853,6 +857,8 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Recover
 
 
 def _recover_stream(src: str, dst: str, size: int) -> RecoverReport:
+    from mcap.stream_reader import StreamReader  # reading only: a writer (the evaluator) starts without it
+
     recovered = 0
     good_end = 0
     cut: BaseException | None = None

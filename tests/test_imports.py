@@ -13,9 +13,11 @@ from twinsync.bytecode import with_bytecode_cache
 # never in a service process: heavy libraries the data path does not use
 NO_SERVICE_IMPORTS = ("scipy", "matplotlib", "filterpy", "control", "twinsync.experiment", "twinsync.bound",
                       "twinsync.sysid", "twinsync.plots", "twinsync.segments")
-# besides, per service: what it needs only after the run (the evaluator scores with local_loop on use)
-NOT_IN = {"evaluator": ("twinsync.local_loop", "twinsync.health", "twinsync.twins"), "proxy": ("twinsync.twins",),
-          "plant": ("twinsync.twins", "twinsync.mcap_log"), "twin": ("twinsync.mcap_log",)}
+# besides, per service: what it needs only after the run or never (the evaluator scores with local_loop, reads no log)
+NOT_IN = {"evaluator": ("twinsync.local_loop", "twinsync.health", "twinsync.twins", "mcap.reader",
+                        "mcap.stream_reader"),
+          "proxy": ("twinsync.twins",), "plant": ("twinsync.twins", "twinsync.mcap_log"),
+          "twin": ("twinsync.mcap_log",)}
 
 
 def modules_after(code: str) -> set[str]:
