@@ -19,7 +19,6 @@ from pathlib import Path
 
 import zenoh
 
-from twinsync.experiment import versions
 from twinsync.limits import Refusal
 from twinsync.model_cache import cached_bounds
 from twinsync.nodes import EvaluatorNode
@@ -33,6 +32,7 @@ from twinsync.run_log import (
     open_run_log,
     result_of,
     schema_for,
+    versions,
 )
 from twinsync.services.run_args import add_config_arguments
 from twinsync.services.runtime import (
@@ -101,7 +101,7 @@ def body(sh: Shell) -> int:
     meta = RunMeta(config=cfg, arch=cfg.twin.arch, source=args.source)
     path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}.mcap")
     if args.segments:
-        from twinsync.segments import next_segment
+        from twinsync.segment_paths import next_segment
 
         if (seg := next_segment(path)) != path:
             print(f"evaluator: {path} exists (an earlier evaluator's); writing the next segment {seg}", flush=True)
