@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-from twinsync.experiment import versions
 from twinsync.fleet_report import format_fleet, result_of
 from twinsync.fleet_wire import (
     TOPICS,
@@ -28,7 +27,7 @@ from twinsync.fleet_wire import (
 from twinsync.mcap_log import RunLogWriter
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.run_log import TOPICS as RUN_TOPICS
-from twinsync.run_log import RunMeta
+from twinsync.run_log import RunMeta, versions
 from twinsync.run_log import schema_for as run_schema_for
 from twinsync.services.fleet_shell import FleetShell, fleet_parser
 from twinsync.services.runtime import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
