@@ -104,7 +104,7 @@ def body(sh: Shell) -> int:
     node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
     uplink = sh.subscribe(sh.keys.uplink)
     batch_key, link_key, cloud_key = (sh.keys.batch(stream) for stream in ("uplink", "link", "cloud"))
-    if not realtime:  # lockstep: the plant's batches, in the same queue (a replay sends samples one by one)
+    if not realtime:  # lockstep: the plant's (or a replay's) batches, in the same queue
         sh.subscribe(batch_key, into=uplink)
     ctl = sh.subscribe(sh.keys.control_all, wake=uplink)  # a control message ends the wait for uplink at once
     net = cfg.network
