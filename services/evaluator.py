@@ -249,8 +249,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             data = logged_errors(plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
             if not alarms:  # each item, then its error sample
                 datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
-                times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
-                log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(msgs), datas, times, arrival_ns)
+                log_times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
+                log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(msgs), datas, log_times, arrival_ns)
             else:
                 which, datas, log_times = [], [], []
                 j = 0
@@ -267,7 +267,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                                   arrival_ns)
             if live is not None:
                 j = 0
-                for i, (p, t, d_ns) in enumerate(zip(payloads, got.times, errors.times, strict=True)):
+                for i, (p, t, d_ns) in enumerate(zip(payloads, times, errors.times, strict=True)):
                     live.log(*channel, bytes(p), t)
                     live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
                         plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
