@@ -234,7 +234,8 @@ class Shell:
         closing = self._closing
 
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            arrival_ns = time.time_ns()  # (first: the stamp is the receipt's, before any conversion)
+            item = (str(sample.key_expr), sample.payload.to_bytes(), arrival_ns)
             while not closing.is_set():
                 try:
                     q.put(item, timeout=0.1)
@@ -247,9 +248,11 @@ class Shell:
                 except queue.Full:
                     pass  # the loop has items to take anyway
 
-        # real time: the callback runs on the Zenoh thread that received the sample (no hop to a Python thread of
-        # zenoh's first: the arrival stamp is the receipt's); it only queues, so it never holds that thread long
-        handler = zenoh.handlers.Callback(on_sample, indirect=self.cfg.clock != "realtime")
+        # indirect, in real time too: zenoh-python's one callback thread runs it, fed by a channel from zenoh's receive
+        # threads. A direct callback runs on a receive thread that Python does not know, so every call made and
+        # destroyed a Python thread state to take the GIL: at 100 Hz it cost the evaluator a third of its CPU and
+        # 0.07 ms of every arrival at a busy instant (bench_services.py --trace, side by side), the hop costs less
+        handler = zenoh.handlers.Callback(on_sample, indirect=True)
         self._subs.append(self.session.declare_subscriber(key, handler))
         return q
 
@@ -568,6 +571,17 @@ def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:
             if wait <= 0:
                 return
             continue
+        yield item
+
+
+def queued_at(q: queue.Queue, due_ns: int) -> Iterator:
+    """The items of a subscriber queue queued at ``due_ns`` (Unix ns: a tick's due time), then those queued while
+    they are taken: the same items as :func:`arrivals_until` takes, but it sleeps until the due time instead of
+    waking for each arrival (the twin's tick: a frame is only counted at the tick, and a wake-up at each arrival
+    costs a CPU at the instant the proxy's other receivers need one)."""
+    if (wait_ns := due_ns - time.time_ns()) > 0:
+        time.sleep(wait_ns / 1e9)
+    while (item := get_nowait(q)) is not None:
         yield item
 
 

@@ -33,11 +33,11 @@ from twinsync.services.runtime import (
     ServiceParser,
     Shell,
     add_common_arguments,
-    arrivals_until,
     exit_service,
     get,
     load_model,
     peer_gone,
+    queued_at,
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin
@@ -173,7 +173,7 @@ def body(sh: Shell) -> int:
                     sh.publisher(twin_batch_key).put(encode_messages_batch(plant, "twin", outputs))
         else:
             due = node.due()
-            for item in arrivals_until(cloud, due):  # what arrives until the tick is due, then what is queued
+            for item in queued_at(cloud, due):  # what arrived until the tick is due, then what is queued
                 if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
                     if rx is not None:
                         for p in frame.packets:

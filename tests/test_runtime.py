@@ -72,6 +72,27 @@ def test_the_waits_for_a_due_time_end_at_it_not_before_and_take_what_arrives():
     assert get_until(q, time.time_ns() + 10**9) == "next"
 
 
+def test_a_tick_takes_what_was_queued_at_its_due_time_and_not_before_it():
+    import threading
+    import time
+
+    from twinsync.inbox import Inbox
+    from twinsync.services.runtime import queued_at
+
+    q = Inbox(16)
+    q.put("queued")
+    due = time.time_ns() + 50_000_000
+    later = threading.Timer(0.02, q.put, ("arrived while it slept",))  # before the due time, from another thread
+    later.start()
+    items = queued_at(q, due)
+    assert next(items) == "queued" and time.time_ns() >= due  # nothing is taken before the due time
+    assert list(items) == ["arrived while it slept"]
+    later.join()
+    q.put("after")
+    assert list(queued_at(q, time.time_ns() - 1)) == ["after"]  # a due time past: what is queued, at once
+    assert list(queued_at(q, time.time_ns() - 1)) == []
+
+
 def test_the_stage_trace_is_off_unless_asked_for_and_round_trips(tmp_path):
     from twinsync.stage_trace import TRACE_ENV, read_traces, stage_trace
 
