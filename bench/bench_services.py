@@ -318,9 +318,16 @@ def stage_summary(folder: Path, delay_s: float) -> dict:
     return {name: percentiles(v) for name, v in sorted(spans.items())}
 
 
+OWN_RECEIVE = "on-own-receive"  # the scheduled run with the evaluator's receive threads at its own priority
+
+
 def scheduling_of(label: str) -> RealtimeConfig:
-    """The ``[realtime]`` of a run labelled ``off`` (the defaults: time-shared) or ``on`` (SCHEDULED_CONFIG's)."""
-    return load_config(ROOT / SCHEDULED_CONFIG).realtime if label == "on" else RealtimeConfig()
+    """The ``[realtime]`` of a run labelled ``off`` (the defaults: time-shared), ``on`` (SCHEDULED_CONFIG's) or
+    ``on-own-receive`` (SCHEDULED_CONFIG's without ``evaluator_receive_priority``: the peer of ``on`` at 100 Hz)."""
+    if label == "off":
+        return RealtimeConfig()
+    rt = load_config(ROOT / SCHEDULED_CONFIG).realtime
+    return replace(rt, evaluator_receive_priority=0) if label == OWN_RECEIVE else rt
 
 
 def realtime_bench(tmp: Path, args, rate_hz: float, scheduling: str | None = None) -> dict:
@@ -337,7 +344,7 @@ def realtime_bench(tmp: Path, args, rate_hz: float, scheduling: str | None = Non
         base = base.with_overrides({"network.delay_s": args.delay})
     if scheduling is not None:
         base = replace(base, realtime=scheduling_of(scheduling))
-    sched = "off" if base.realtime == RealtimeConfig() else "on"
+    sched = scheduling or ("off" if base.realtime == RealtimeConfig() else "on")
     model, _, _ = cached_model(base.with_overrides({"plant.Ts": Ts}))
     model_path = tmp / f"model-{rate_hz:g}hz.json"
     model.save(model_path)
@@ -471,7 +478,10 @@ def print_timeline(tl: dict[str, dict[str, float]], cpu: dict[str, dict[str, flo
 def _label(rt: dict) -> str:
     """A real-time run's row prefix: its rate and scheduling."""
     s = rt.get("scheduling_settings") or {}
-    on = f"SCHED_FIFO {s.get('priority')}" if rt.get("scheduling") == "on" else "time-shared"
+    on = "time-shared" if rt.get("scheduling") == "off" else f"SCHED_FIFO {s.get('priority')}"
+    if rt.get("scheduling") != "off":
+        on += (f" (evaluator receive {r})" if (r := s.get("evaluator_receive_priority")) else
+               f" (evaluator receive {s.get('evaluator_priority')}, its own)")
     return f"{rt['rate_hz']:g} Hz, {on}: "
 
 
@@ -565,6 +575,7 @@ def headline(res: dict) -> dict:
     # the headline: with the real-time scheduling on where it was measured (as an operator runs it), else off
     rt = {round(r["rate_hz"]): r for r in sorted(runs, key=lambda r: r.get("scheduling") == "on")}
     off = {round(r["rate_hz"]): r for r in runs if r.get("scheduling") == "off"}
+    own = {round(r["rate_hz"]): r for r in runs if r.get("scheduling") == OWN_RECEIVE}
     pp = res.get("ping_pong_before")
 
     def lat(runs: dict, rate: int) -> dict | None:
@@ -580,6 +591,9 @@ def headline(res: dict) -> dict:
     return {"proxy_added_latency_ms": lat(rt, 100), "proxy_added_latency_ms_1khz": lat(rt, 1000),
             "proxy_added_latency_ms_at_twin": at_twin(rt, 100),
             "proxy_added_latency_ms_unscheduled": lat(off, 100),
+            # the same scheduling, the evaluator's receive threads at its own priority (below the control path's)
+            "proxy_added_latency_ms_evaluator_own_receive": lat(own, 100),
+            "proxy_added_latency_ms_at_twin_evaluator_own_receive": at_twin(own, 100),
             "raw_zenoh_one_way_ms": None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                          "p99": pp["one_way_us"]["p99"] / 1e3},
             "late_tick_fraction_1khz": rt.get(1000, {}).get("late_tick_fraction"),
@@ -615,7 +629,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--schedule", choices=["both", "off", "on", "config"], default="both",
                    help="realtime: each rate time-shared (off: the [realtime] defaults) and with the real-time "
                         f"scheduling of {SCHEDULED_CONFIG}'s [realtime] (on: SCHED_FIFO...), side by side (both, the "
-                        "default), one of them, or as the rate's configuration says (config)")
+                        "default; at 100 Hz also on with the evaluator's receive threads at its own priority), one "
+                        "of them, or as the rate's configuration says (config)")
     p.add_argument("--trace", action="store_true", help="realtime: the services stamp each stage of a packet "
                                                         "($TWINSYNC_TRACE); print where the latency goes")
     p.add_argument("--compare", action="append", default=[], metavar="B:W", type=_flow,
@@ -654,7 +669,8 @@ def main(argv: list[str] | None = None) -> int:
                     res["scheduling_left_out"] = why
                     modes = tuple(m for m in modes if m != "on")
                 res["realtime"] = [realtime_bench(tmp, args, float(r), m) for r in args.rates.split(",")
-                                   for m in modes]
+                                   for m in modes + ((OWN_RECEIVE,) if "on" in modes and round(float(r)) == 100
+                                                     and scheduling_of("on").evaluator_receive_priority else ())]
             if "ping" not in args.skip:
                 progress("ping-pong again, after the runs ...")
                 res["ping_pong_after"] = ping_pong(args.pings, warmup=300)

@@ -388,7 +388,10 @@ class RealtimeConfig:
     ``priority`` is the SCHED_FIFO priority (1..99) of the control path -- plant, proxy and twin, every thread --
     0 leaves them time-shared (the default). ``evaluator_priority`` is the evaluator's (below ``priority``: it is not
     on the control path; 0: time-shared) and ``evaluator_nice`` its nice value when time-shared (0..19). ``cpus`` and
-    ``evaluator_cpus`` pin the control path and the evaluator to CPUs (affinity; empty: any). ``lock_memory`` locks
+    ``evaluator_cpus`` pin the control path and the evaluator to CPUs (affinity; empty: any).
+    ``evaluator_receive_priority`` is the SCHED_FIFO priority of the evaluator's receive threads only (zenoh's network
+    and receive threads and the callback thread, which stamp each arrival and queue it: the log's receipt times), up
+    to ``priority``; 0: the evaluator's own. ``lock_memory`` locks
     each service's pages in RAM (mlockall: no page fault on the hot path). ``timer_slack_ns`` is every real-time
     service's timer slack (how late the kernel may end a timed sleep to group wake-ups; Linux's default is 50 µs,
     a SCHED_FIFO thread has none; 0: the kernel's default).
@@ -399,6 +402,7 @@ class RealtimeConfig:
     evaluator_nice: int = 0  # the evaluator's nice value when time-shared, 0..19
     cpus: tuple[int, ...] = ()  # CPUs of plant, proxy, twin (empty: any)
     evaluator_cpus: tuple[int, ...] = ()  # CPUs of the evaluator (empty: any)
+    evaluator_receive_priority: int = 0  # SCHED_FIFO of the evaluator's receive threads, up to priority; 0: its own
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE) in each real-time service
     timer_slack_ns: int = 1000  # ns, each real-time service's timer slack (0: the kernel's default, 50 µs)
 
@@ -409,6 +413,10 @@ class RealtimeConfig:
         _need(self.evaluator_priority == 0 or self.evaluator_priority < self.priority, "evaluator_priority",
               f"must be below priority ({self.priority}): the evaluator is not on the control path "
               f"(got {self.evaluator_priority})")
+        _need(self.evaluator_receive_priority == 0 or self.evaluator_priority <= self.evaluator_receive_priority
+              <= self.priority, "evaluator_receive_priority",
+              f"must be from evaluator_priority ({self.evaluator_priority}) to priority ({self.priority}), or 0 for "
+              f"the evaluator's own (got {self.evaluator_receive_priority})")
         _need(0 <= self.evaluator_nice <= 19, "evaluator_nice", f"must be from 0 to 19 (got {self.evaluator_nice})")
         for key in ("cpus", "evaluator_cpus"):
             cpus = getattr(self, key)

@@ -25,6 +25,7 @@ CONTROL_PATH = ("plant", "proxy", "twin")  # the roles on the control path; ever
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23  # capability bits (linux/capability.h)
 PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
 MCL_CURRENT, MCL_FUTURE = 1, 2  # mlockall flags (sys/mman.h)
+ZENOH_RECEIVE_THREADS = ("net-", "rx-")  # name prefixes of zenoh's runtime threads that read and route arrivals
 
 
 class SchedulingError(Exception):
@@ -34,7 +35,8 @@ class SchedulingError(Exception):
 @dataclass(frozen=True)
 class Plan:
     """What one service applies at its start: SCHED_FIFO ``priority`` (0: time-shared at ``nice``), ``cpus``
-    (empty: leave the affinity), ``lock_memory``, ``timer_slack_ns`` (0: the kernel's default)."""
+    (empty: leave the affinity), ``lock_memory``, ``timer_slack_ns`` (0: the kernel's default); and, at its first
+    arrival, ``receive_priority`` (SCHED_FIFO of its receive threads: :func:`raise_receive_threads`; 0: none)."""
 
     role: str
     priority: int = 0
@@ -42,11 +44,12 @@ class Plan:
     cpus: tuple[int, ...] = ()
     lock_memory: bool = False
     timer_slack_ns: int = 0
+    receive_priority: int = 0
 
     @property
     def privileged(self) -> bool:
         """Whether any part needs a permission (SCHED_FIFO, locked memory)."""
-        return self.priority > 0 or self.lock_memory
+        return self.priority > 0 or self.receive_priority > 0 or self.lock_memory
 
     def describe(self) -> str:
         """One line: what the plan sets."""
@@ -58,6 +61,8 @@ class Plan:
             parts.append("memory locked")
         if self.timer_slack_ns:
             parts.append(f"timer slack {self.timer_slack_ns} ns")
+        if self.receive_priority:
+            parts.append(f"receive threads SCHED_FIFO priority {self.receive_priority}")
         return ", ".join(parts)
 
 
@@ -66,7 +71,7 @@ def plan_for(role: str, rt: RealtimeConfig) -> Plan:
     if role in CONTROL_PATH:
         return Plan(role, rt.priority, 0, rt.cpus, rt.lock_memory, rt.timer_slack_ns)
     return Plan(role, rt.evaluator_priority, 0 if rt.evaluator_priority else rt.evaluator_nice, rt.evaluator_cpus,
-                rt.lock_memory, rt.timer_slack_ns)
+                rt.lock_memory, rt.timer_slack_ns, rt.evaluator_receive_priority)
 
 
 @dataclass(frozen=True)
@@ -98,12 +103,13 @@ class HostGrants:
 
 def problem(plan: Plan, grants: HostGrants) -> str | None:
     """Why ``plan`` would not be permitted on this host (one line naming the key), or None."""
-    if plan.priority and not grants.has(CAP_SYS_NICE) and (
-            grants.rtprio_limit != resource.RLIM_INFINITY and grants.rtprio_limit < plan.priority):
-        key = "realtime.priority" if plan.role in CONTROL_PATH else "realtime.evaluator_priority"
-        return (f"{key} = {plan.priority} (SCHED_FIFO) is not permitted: not root, no CAP_SYS_NICE and RLIMIT_RTPRIO "
-                f"is {grants.rtprio_limit} (run as root, `setcap cap_sys_nice+ep` the interpreter, or raise rtprio "
-                "in /etc/security/limits.conf); 0 turns it off")
+    for key, priority in ((f"realtime.{_prefix(plan)}priority", plan.priority),
+                          ("realtime.evaluator_receive_priority", plan.receive_priority)):
+        if priority and not grants.has(CAP_SYS_NICE) and (
+                grants.rtprio_limit != resource.RLIM_INFINITY and grants.rtprio_limit < priority):
+            return (f"{key} = {priority} (SCHED_FIFO) is not permitted: not root, no CAP_SYS_NICE and RLIMIT_RTPRIO "
+                    f"is {grants.rtprio_limit} (run as root, `setcap cap_sys_nice+ep` the interpreter, or raise "
+                    "rtprio in /etc/security/limits.conf); 0 turns it off")
     if plan.lock_memory and not grants.has(CAP_IPC_LOCK) and grants.memlock_limit != resource.RLIM_INFINITY:
         return ("realtime.lock_memory is not permitted: not root, no CAP_IPC_LOCK and RLIMIT_MEMLOCK is "
                 f"{grants.memlock_limit} bytes, not unlimited (false turns it off)")
@@ -157,6 +163,13 @@ class Syscalls:
         except OSError:
             return [0]
 
+    def thread_name(self, tid: int) -> str:
+        """A thread's name (its comm; "" when it is gone)."""
+        try:
+            return Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+        except OSError:
+            return ""
+
 
 def apply(plan: Plan, calls: Syscalls | None = None) -> None:
     """Apply ``plan`` to every thread of this process (later threads inherit it); the timer slack to the calling
@@ -184,6 +197,27 @@ def apply(plan: Plan, calls: Syscalls | None = None) -> None:
         hint = " (not root, no CAP_SYS_NICE, RLIMIT_RTPRIO too low, or a cgroup without a real-time budget)" if (
             "SCHED_FIFO" in what) else ""
         raise SchedulingError(f"cannot set {what}: {exc.strerror or exc}{hint}; 0 / false / [] turns it off") from None
+
+
+def raise_receive_threads(plan: Plan, calls: Syscalls | None = None) -> list[str]:
+    """Give the receive threads ``plan.receive_priority`` (SCHED_FIFO): the calling thread (zenoh-python's callback
+    thread, on its first arrival: it stamps and queues each one) and zenoh's threads that read the links and route
+    what they read (named ``net-N`` and ``rx-N``; they exist once a sample has come). The names of the threads
+    raised; SchedulingError: one line."""
+    calls = calls or Syscalls()
+    raised = []
+    try:
+        calls.set_fifo(0, plan.receive_priority)
+        raised.append("callback")
+        for tid in calls.threads():
+            if (name := calls.thread_name(tid)).startswith(ZENOH_RECEIVE_THREADS):
+                calls.set_fifo(tid, plan.receive_priority)
+                raised.append(name)
+    except OSError as exc:
+        raise SchedulingError(f"cannot set SCHED_FIFO priority {plan.receive_priority} "
+                              f"(realtime.evaluator_receive_priority) on the receive threads: "
+                              f"{exc.strerror or exc}; 0 turns it off") from None
+    return raised
 
 
 def _prefix(plan: Plan) -> str:

@@ -75,6 +75,12 @@ CLASS_OF_TYPE = {cls.TYPE: cls for cls in MESSAGE_TYPES}
 CHANNELS = {cls: (topic, *schema_for(cls)) for cls, topic in TOPICS.items()}  # the log's (topic, schema name, schema)
 
 
+# s: real time, the least time from one loop turn to the next (a turn takes everything queued). A turn per arrival
+# woke the main thread for each of them: at 1 kHz (five messages a sample) that cost about 0.3 of a CPU more
+# (bench_services.py, 8.2 against 5.5 CPU-s a 10 s run); arrivals keep their stamps, taken as they come
+REALTIME_TURN_S = 0.002
+
+
 def parser() -> ServiceParser:
     p = ServiceParser(prog="python -m twinsync.services.evaluator", description=__doc__.split("\n\n")[0])
     p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-<arch>-<clock>.mcap)")
@@ -343,6 +349,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             complete = tally.complete(cfg.clock, outages.lost)
             if complete or tally.stalled(now, args.stall_timeout):
                 break
+            if drain and item is not None:
+                time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
         sh.timeline.mark("complete")  # (the bench's end timeline: every message taken)
         outages.settle(final=True)
         complete = tally.complete(cfg.clock, outages.lost)

@@ -183,6 +183,8 @@ class Shell:
     timeline: NoTimeline = field(default_factory=NoTimeline)
     #: open the session without waiting for connect endpoints that are not up yet (:data:`OPEN_AT_ONCE_DELAY_MS`)
     open_at_once: bool = False
+    #: real time: the plan whose receive threads the first arrival raises (``realtime.evaluator_receive_priority``)
+    _receive_plan: object = None
 
     def __post_init__(self) -> None:
         try:
@@ -220,7 +222,24 @@ class Shell:
             raise BadInput(str(exc)) from None
         if plan.privileged or plan.cpus or plan.nice:
             print(f"{self.name}: scheduling: {plan.describe()}", flush=True)
+        if plan.receive_priority:
+            self._receive_plan = plan
         return plan
+
+    def _raise_receive_threads(self) -> None:
+        """On the first arrival, in the callback thread: its receive threads at ``realtime.evaluator_receive_
+        priority`` (:func:`twinsync.scheduling.raise_receive_threads`); a refusal is one line, and it goes on."""
+        from twinsync.scheduling import SchedulingError, raise_receive_threads
+
+        plan, self._receive_plan = self._receive_plan, None
+        if plan is None:  # (another callback thread raised them)
+            return
+        try:
+            raised = raise_receive_threads(plan)
+            print(f"{self.name}: scheduling: receive threads ({', '.join(raised)}) SCHED_FIFO priority "
+                  f"{plan.receive_priority}", flush=True)
+        except SchedulingError as exc:
+            print(f"{self.name}: warning: {exc}", file=sys.stderr, flush=True)
 
     # -- plumbing -------------------------------------------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
@@ -235,6 +254,8 @@ class Shell:
 
         def on_sample(sample: zenoh.Sample) -> None:
             arrival_ns = time.time_ns()  # (first: the stamp is the receipt's, before any conversion)
+            if self._receive_plan is not None:
+                self._raise_receive_threads()
             item = (str(sample.key_expr), sample.payload.to_bytes(), arrival_ns)
             while not closing.is_set():
                 try:

@@ -38,6 +38,7 @@ UNPRIVILEGED = HostGrants(euid=1000, capabilities=0, rtprio_limit=0, memlock_lim
     ("evaluator_nice", 20, "0 to 19"), ("evaluator_nice", -5, "0 to 19"),
     ("cpus", [0, 0], "distinct"), ("evaluator_cpus", [-1], "distinct"),
     ("timer_slack_ns", -1, "timer_slack_ns"),
+    ("evaluator_receive_priority", 5, "to priority (0)"),  # the control path time-shared: none above it
 ])
 def test_bad_realtime_settings_are_refused_naming_the_key(key, value, needle):
     with pytest.raises(ConfigError) as exc:
@@ -61,6 +62,23 @@ def test_the_control_path_and_the_evaluator_get_their_own_plans():
         assert plan_for(role, rt) == Plan(role, 80, 0, (0,), True, rt.timer_slack_ns)
     assert plan_for("evaluator", rt) == Plan("evaluator", 0, 10, (1,), True, rt.timer_slack_ns)
     assert plan_for("evaluator", RealtimeConfig(priority=80, evaluator_priority=70, evaluator_nice=10)).nice == 0
+
+
+def test_the_evaluator_s_receive_priority_lies_between_its_own_and_the_control_path_s():
+    base = {"realtime.priority": 80, "realtime.evaluator_priority": 70}
+    for bad in (60, 81):
+        with pytest.raises(ConfigError) as exc:
+            RunConfig().with_overrides({**base, "realtime.evaluator_receive_priority": bad})
+        assert "realtime.evaluator_receive_priority" in str(exc.value) and "from evaluator_priority (70) to " \
+            "priority (80)" in str(exc.value)
+    rt = RunConfig().with_overrides({**base, "realtime.evaluator_receive_priority": 80}).realtime
+    assert plan_for("evaluator", rt).receive_priority == 80 and "receive threads SCHED_FIFO priority 80" in \
+        plan_for("evaluator", rt).describe()
+    assert all(plan_for(role, rt).receive_priority == 0 for role in ("plant", "proxy", "twin"))
+    timeshared = RealtimeConfig(priority=80, evaluator_receive_priority=50)  # the evaluator time-shared: allowed
+    assert plan_for("evaluator", timeshared).privileged
+    why = problem(plan_for("evaluator", timeshared), UNPRIVILEGED)
+    assert "realtime.evaluator_receive_priority = 50" in why and "RLIMIT_RTPRIO is 0" in why
 
 
 class Recorder(Syscalls):
@@ -92,6 +110,20 @@ class Recorder(Syscalls):
 
     def threads(self):
         return [11, 12]
+
+    def thread_name(self, tid):
+        return {11: "python", 12: "rx-0"}.get(tid, "")
+
+
+def test_the_receive_threads_are_raised_by_name_and_a_refusal_is_one_line():
+    from twinsync.scheduling import raise_receive_threads
+
+    rec = Recorder()
+    assert raise_receive_threads(Plan("evaluator", 70, receive_priority=80), rec) == ["callback", "rx-0"]
+    assert rec.calls == [("fifo", 0, 80), ("fifo", 12, 80)]  # the caller, then zenoh's; never the main thread
+    with pytest.raises(SchedulingError) as exc:
+        raise_receive_threads(Plan("evaluator", 70, receive_priority=80), Recorder("fifo"))
+    assert "realtime.evaluator_receive_priority" in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_apply_sets_every_thread_and_nothing_that_is_off():
@@ -192,21 +224,44 @@ def test_a_realtime_run_with_priority_on_runs_every_thread_sched_fifo(tmp_path, 
     except PermissionError:
         pytest.skip("SCHED_FIFO is not permitted here")
     cfg = in_fresh_namespace(RunConfig(clock="realtime").with_overrides(
-        {"scenario.duration_s": 2.0, "realtime.priority": 10, "realtime.evaluator_priority": 5}))
+        {"scenario.duration_s": 2.0, "realtime.priority": 10, "realtime.evaluator_priority": 5,
+         "realtime.evaluator_receive_priority": 10}))
     mesh = mesh_flags(SERVICES)
     launcher = Launcher(colour=False)
     log = tmp_path / "rt.mcap"
     for name in SERVICES:
         launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=mesh))
     seen: dict[str, tuple[set[int], int]] = {}
+    receive: dict[str, int] = {}  # the evaluator's threads once its receive threads are raised: name -> priority
     deadline = time.monotonic() + 60
-    while len(seen) < len(SERVICES) and time.monotonic() < deadline:
+    while (len(seen) < len(SERVICES) or not receive) and time.monotonic() < deadline:
         for name, child in launcher.children.items():
             if name not in seen and any("scheduling: SCHED_FIFO" in ln for ln in child.lines):
                 pid = child.proc.pid
                 seen[name] = (_policy(pid), os.sched_getparam(pid).sched_priority)
+            if name == "evaluator" and not receive and any("receive threads (" in ln for ln in child.lines):
+                receive = _priorities(child.proc.pid)
         time.sleep(0.05)
     codes = launcher.wait(60)
     assert set(codes.values()) == {0}, codes
     assert seen == {"plant": ({os.SCHED_FIFO}, 10), "proxy": ({os.SCHED_FIFO}, 10), "twin": ({os.SCHED_FIFO}, 10),
                     "evaluator": ({os.SCHED_FIFO}, 5)}
+    # the evaluator's receive threads (zenoh's net-N and rx-N, and the callback thread) at the control path's
+    # priority; its main thread stays at its own
+    assert receive.pop("main") == 5
+    assert any(n.startswith("rx-") for n in receive) and any(n.startswith("net-") for n in receive)
+    assert all(p == 10 for n, p in receive.items() if n.startswith(("rx-", "net-"))), receive
+    assert sum(p == 10 for n, p in receive.items() if not n.startswith(("rx-", "net-"))) == 1, receive  # callback
+
+
+def _priorities(pid: int) -> dict[str, int]:
+    """Each thread of ``pid`` by name (``main`` for the main thread; others named alike get a ``#tid``): its
+    SCHED_FIFO priority."""
+    out = {}
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        try:
+            name = "main" if tid == pid else open(f"/proc/{pid}/task/{tid}/comm").read().strip()
+            out[name if name not in out else f"{name}#{tid}"] = os.sched_getparam(tid).sched_priority
+        except OSError:
+            pass
+    return out
