@@ -56,6 +56,12 @@ _CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase
 # puts are one batch each, so with 2 a receiver off the CPU for two ticks (a loaded host) blocked the fleet plant's
 # put of truth or uplink tens of ms (``$TWINSYNC_PUT_TRACE``); 16 absorbs such a stall, losing nothing.
 _TX_QUEUE_DATA_BATCHES = 16
+# Zenoh's shared-memory transport optimisation (on by default) copies every payload over 3 KB into a shared-memory
+# pool when both peers are on one host. The pool is made at the first such put, which then blocks 5-6 ms: the fleet
+# plant's first tick of every run was late by it ($TWINSYNC_PUT_TRACE), and the pools cost each fleet process 30-75 MB
+# of RSS. Off, payloads go over the link: lockstep throughput is the same (bench_services.py, run both ways). An
+# operator's Zenoh config file decides for itself.
+_SHM_TRANSPORT_OPTIMIZATION = False
 
 
 def endpoint(port: int, host: str = LOOPBACK) -> str:
@@ -174,6 +180,7 @@ class SessionSettings:
                 "scouting/multicast/enabled": bool(self.multicast_scouting),
                 "scouting/gossip/enabled": bool(self.gossip),
                 "transport/link/tx/queue/size/data": _TX_QUEUE_DATA_BATCHES,
+                "transport/shared_memory/transport_optimization/enabled": _SHM_TRANSPORT_OPTIMIZATION,
             }
         for key, value in overrides.items():
             conf.insert_json5(key, json.dumps(value))

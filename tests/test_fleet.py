@@ -51,10 +51,11 @@ def test_bad_fleets_on_the_command_line_exit_2_with_one_line(tmp_path):
     one_line_error(twinsync("up", "--fleet", str(f), "--clock", "lockstep"), "duplicate plant id 'a'", str(f))
 
 
-def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch):
+@pytest.mark.parametrize("chunk", [60, 1])  # 1: a chunk narrower than a group, each read draws several plants ahead
+def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch, chunk):
     """Batched plants (two groups: the noise differs) and one the batch does not cover (a servo lag: its scalar
     loop), over more than a noise chunk."""
-    monkeypatch.setattr(loop_module, "CHUNK", 60)
+    monkeypatch.setattr(loop_module, "CHUNK", chunk)
     base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 1.5})
     plants = (FleetPlant("a", 2), FleetPlant("b", 5), FleetPlant("c", 6, (("noise.measurement_var", 1e-5),)),
               FleetPlant("d", 3, (("plant.servo_tau", 0.02),)), FleetPlant("e", 9, (("noise.measurement_var", 1e-5),)))
@@ -68,6 +69,32 @@ def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch):
             x = ref.step()
             assert (x.u, x.y, x.r, x.rdot, x.setpoint, x.off_beam) == (s.u[i], s.y[i], s.r[i], s.rdot[i],
                                                                       s.setpoint[i], s.off_beam[i]), (s.k, i)
+
+
+@pytest.mark.parametrize(("b", "width"), [(7, 3), (3, 7), (1, 1), (0, 4)])
+def test_chunked_draws_are_each_generators_stream_and_no_read_draws_a_whole_chunk(b, width):
+    from twinsync.batch.draws import ChunkedDraws
+
+    counts = []
+
+    def draw(g, n):
+        counts.append(n)
+        return g.standard_normal(n)
+
+    draws = ChunkedDraws([np.random.default_rng(s) for s in range(b)], width, draw)
+    got = np.stack([draws.next() for _ in range(5 * width + 2)], axis=1) if b else None
+    for i in range(b):  # each instance's values: its generator's stream, drawn one at a time
+        ref = np.random.default_rng(i)
+        assert got[i].tolist() == [float(ref.standard_normal()) for _ in range(5 * width + 2)]
+    assert set(counts) <= {width}  # whole chunks only
+    per_read = []  # after the first chunk: how many instances a read draws ahead
+    draws = ChunkedDraws([np.random.default_rng(s) for s in range(b)], width, draw)
+    draws.next()
+    for _ in range(3 * width):
+        counts.clear()
+        draws.next()
+        per_read.append(len(counts))
+    assert max(per_read, default=0) <= -(-b // width)  # never a whole chunk of every instance at once (b > 1)
 
 
 def test_the_fleet_wire_refuses_what_is_not_this_fleets():

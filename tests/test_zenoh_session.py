@@ -50,6 +50,8 @@ def test_default_config_is_safe() -> None:
     assert _json(conf, "listen/endpoints") == ["tcp/127.0.0.1:0"]
     assert _json(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
     assert _json(conf, "transport/link/tx/queue/size/data") == 16  # lossless puts absorb a receiver's short stall
+    # no shared-memory copies of large payloads (its pool, made at the first, blocked that put 5-6 ms)
+    assert _json(conf, "transport/shared_memory/transport_optimization/enabled") is False
     client = SessionSettings(mode="client", connect=[endpoint(7447)]).to_config()
     assert _json(client, "listen/endpoints") == []
     with pytest.raises(ValueError, match="invalid zenoh mode 'bogus'"):
@@ -102,6 +104,14 @@ def test_pubsub_roundtrip_of_encoded_message() -> None:
         assert got is not None, "no sample received"
         assert decode(got.payload.to_bytes(), UplinkSample) == msg
         assert str(got.key_expr) == keys.uplink
+        big = bytes(range(256)) * 200  # 51 kB: over the link, whole (a fleet tick's batch is of this size)
+        for _ in range(3):
+            pub.put(big)
+        bigs = []
+        while len(bigs) < 3 and (sample := _recv(sub, 3.0)) is not None:
+            if (data := sample.payload.to_bytes()) != encode(msg):  # (a copy of the puts before the subscription)
+                bigs.append(data)
+        assert bigs == [big] * 3
 
 
 def test_wait_for_present_and_missing() -> None:

@@ -3,8 +3,7 @@ a fleet's plant process (:mod:`twinsync.batch.plant` runs whole traces; this is 
 
 :class:`BatchLoop` mirrors :func:`twinsync.batch.plant._simulate_group` expression by expression (so each plant's
 numbers are its scalar loop's, bit for bit); each plant's noise comes from its own generator, drawn ahead in chunks
-of :data:`CHUNK` samples in the scalar order (``standard_normal(a)`` then ``standard_normal(b)`` is
-``standard_normal(a + b)``, draw for draw). :class:`FleetLoop` steps a fleet: the plants the batch covers
+of :data:`CHUNK` samples in the scalar order (:class:`~twinsync.batch.draws.ChunkedDraws`). :class:`FleetLoop` steps a fleet: the plants the batch covers
 (:func:`~twinsync.batch.plant.batchable`) grouped by :func:`~twinsync.batch.plant.plant_key`, any other plant on its
 own scalar loop.
 """
@@ -16,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twinsync.batch.draws import ChunkedDraws
 from twinsync.batch.plant import BatchPID, batchable, plant_key
 from twinsync.config import RunConfig
 from twinsync.local_loop import LocalLoop
@@ -53,9 +53,8 @@ class BatchLoop:
         self._mv, self._pv = mv > 0, pv > 0
         self._per_step = int(self._mv) + int(self._pv)
         self._sm, self._sp = (math.sqrt(mv) if mv > 0 else 0.0), (math.sqrt(pv) if pv > 0 else 0.0)
-        self._rngs = [rng_for(c.seed, "plant") for c in cfgs]
-        self._z = np.empty((self.b, 0))
-        self._col = 0
+        self._normals = ChunkedDraws([rng_for(c.seed, "plant") for c in cfgs], max(1, CHUNK * self._per_step),
+                                     np.random.Generator.standard_normal)
         ref = make_controller(cfg.controller, p)
         self.pid = BatchPID(cfg.controller, ref.Ts, ref.u_max, ref.sign, self.b)
         self.r = np.full(self.b, float(self.sc.r0))
@@ -70,13 +69,7 @@ class BatchLoop:
 
     def _draw(self) -> np.ndarray:
         """The next standard normal of every plant (each its own generator, in the scalar order)."""
-        if self._col >= self._z.shape[1]:
-            width = max(1, CHUNK * self._per_step)
-            self._z = np.stack([g.standard_normal(width) for g in self._rngs])
-            self._col = 0
-        z = self._z[:, self._col]
-        self._col += 1
-        return z
+        return self._normals.next()
 
     def step(self) -> LoopStep:
         p, Ts = self.p, self.Ts

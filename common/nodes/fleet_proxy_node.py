@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twinsync.batch.draws import ChunkedDraws
 from twinsync.batch.link import fixed_delay_random_loss
 from twinsync.config import RunConfig
 from twinsync.nodes.clock import Clock, Rejected  # noqa: F401 (Rejected: part of the API)
@@ -66,21 +67,15 @@ class FleetLinkNode:
         self.window = window
         self.delay_s = cfgs[0].network.link().delay_s
         self.loss = np.array([c.network.link().loss for c in cfgs])
-        self._rngs = [rng_for(c.seed, "link") for c in cfgs]
-        self._u = np.empty((self.N, 0))
-        self._col = 0
+        self._draws = ChunkedDraws([rng_for(c.seed, "link") for c in cfgs], CHUNK, np.random.Generator.random)
         self._queue: deque[HeldTick] = deque()  # one delay for all: due times increase with k
         self.newest = -1
         self.sent = self.lost = self.delivered = 0
         self.missed = 0  # real time: ticks that never reached the proxy (skipped: _missed_before)
 
     def _uniforms(self) -> np.ndarray:
-        if self._col >= self._u.shape[1]:
-            self._u = np.stack([g.random(CHUNK) for g in self._rngs])
-            self._col = 0
-        col = self._u[:, self._col]
-        self._col += 1
-        return col
+        """The next uniform of every plant's link (each its own generator, in the scalar order)."""
+        return self._draws.next()
 
     def on_uplink(self, k: int, t: float, u: np.ndarray, y: np.ndarray, sent_ns: int, now: int
                   ) -> TickFates | Rejected:
