@@ -3,9 +3,9 @@ a fleet's plant process (:mod:`twinsync.batch.plant` runs whole traces; this is 
 
 :class:`BatchLoop` mirrors :func:`twinsync.batch.plant._simulate_group` expression by expression (so each plant's
 numbers are its scalar loop's, bit for bit); each plant's noise comes from its own generator, drawn ahead in chunks
-of :data:`CHUNK` samples in the scalar order (:class:`~twinsync.batch.draws.ChunkedDraws`). :class:`FleetLoop` steps a fleet: the plants the batch covers
-(:func:`~twinsync.batch.plant.batchable`) grouped by :func:`~twinsync.batch.plant.plant_key`, any other plant on its
-own scalar loop.
+of :data:`CHUNK` samples in the scalar order (:class:`~twinsync.batch.draws.ChunkedDraws`). :class:`FleetLoop` steps
+a fleet: the plants the batch covers (:func:`~twinsync.batch.plant.batchable`) grouped by
+:func:`~twinsync.batch.plant.plant_key`, any other plant on its own scalar loop.
 """
 
 from __future__ import annotations
