@@ -227,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scheduled", action="store_true",
                    help="each run also with real-time scheduling (realtime.priority=80, evaluator_priority=70), "
                         "labelled, right after the default one")
+    p.add_argument("--scheduled-soak", action="store_true",
+                   help="with --scheduled: the soak too (another --soak-duration)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true", help="every line of the services on stderr")
     args = p.parse_args(argv)
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         progress("one message per plant against one per tick (N = 200, 300 ticks) ...")
         cost = message_cost(200, 300)
         soaks = []
-        for sched in schedules if args.soak else ():
+        for sched in (schedules if args.scheduled_soak else ("default",)) if args.soak else ():
             progress(f"soak: fleet of {args.soak} ({sched}) for {args.soak_duration:g} s "
                      f"(load {os.getloadavg()[0]:.2f}) ...")
             soak_run = soak(args.soak, args.soak_duration, model_path, args.verbose, schedule=sched)

@@ -38,7 +38,7 @@ SCRIPTS = {
                                                                         "--seeds", "2"]),
     "bench_restart.py": ([], ["--duration", "25"]),
     "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
-    "bench_fleet.py": (["--sizes", "1,50,100,200,400,800", "--duration", "15", "--soak", "200"],
+    "bench_fleet.py": (["--sizes", "1,50,100,200,400,800,1000", "--duration", "15", "--soak", "200", "--scheduled"],
                        ["--sizes", "1,50", "--duration", "5"]),
     "bench_shard.py": ([], ["--plants", "10", "--buckets", "4", "--duration", "12"]),
 }
@@ -89,12 +89,17 @@ def headline(runs: dict) -> dict:
         "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
         "lockstep_whole_run_x_inprocess": ls.get("ratio_wall_over_in_process"),
         "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
-        "proxy_added_latency_ms": lat(100, "proxy_path_ms"),
-        "proxy_added_latency_ms_1khz": lat(1000, "proxy_path_ms") or _fidelity_latency(runs),
+        # bench_services' own headline: each rate's scheduled run (the last run of a rate may be another variant)
+        "proxy_added_latency_ms": dig(s, "proxy_added_latency_ms") or lat(100, "proxy_path_ms"),
+        "proxy_added_latency_ms_1khz": (dig(s, "proxy_added_latency_ms_1khz") or lat(1000, "proxy_path_ms")
+                                        or _fidelity_latency(runs)),
         "late_tick_fraction_1khz": dig(s, "late_tick_fraction_1khz"),
         "late_tick_fraction_1khz_unscheduled": dig(s, "late_tick_fraction_1khz_unscheduled"),
         "proxy_added_latency_ms_unscheduled": dig(s, "proxy_added_latency_ms_unscheduled"),
         "proxy_added_latency_ms_at_twin": dig(s, "proxy_added_latency_ms_at_twin"),
+        "proxy_added_latency_ms_evaluator_own_receive": dig(s, "proxy_added_latency_ms_evaluator_own_receive"),
+        "proxy_added_latency_ms_at_twin_evaluator_own_receive": dig(
+            s, "proxy_added_latency_ms_at_twin_evaluator_own_receive"),
         "raw_zenoh_one_way_ms": (None if not pp else {"median": pp["one_way_us"]["median"] / 1e3,
                                                       "p99": pp["one_way_us"]["p99"] / 1e3}),
         "replay_msgs_per_s": max(republish_rates) if republish_rates else None,
@@ -104,6 +109,7 @@ def headline(runs: dict) -> dict:
         "report_60k_command_s": dig(rp, "report", "command_wall_s"),
         "identify_from_60k_s": dig(rp, "report", "identify_in_process_total_s"),
         "fleet_max_n_100hz": dig(runs.get("bench_fleet.py", {}), "fleet_max_n_100hz"),
+        "fleet_max_n_100hz_scheduled": dig(runs.get("bench_fleet.py", {}), "fleet_max_n_100hz_scheduled"),
         "fleet_late_fraction_by_n": _fleet_lateness(runs),
         "fleet_soak_rss_mb": _fleet_soak(runs),
         "monte_carlo_runs_per_s": _monte_carlo(runs),
@@ -175,8 +181,8 @@ def _monte_carlo(runs: dict) -> dict | None:
 def _fleet_lateness(runs: dict) -> dict | None:
     """Per fleet size: the largest late-tick fraction of its processes (bench_fleet; N = 1 is the host's baseline)."""
     rows = dig(runs.get("bench_fleet.py", {}), "runs") or []
-    return {str(r["plants"]): max((r.get("late_fraction") or {"?": None}).values(), key=lambda v: v or 0)
-            for r in rows} or None
+    return {f"{r['plants']}{'' if r.get('schedule', 'default') == 'default' else ' ' + r['schedule']}":
+            max((r.get("late_fraction") or {"?": None}).values(), key=lambda v: v or 0) for r in rows} or None
 
 
 def _fleet_soak(runs: dict) -> dict | None:
@@ -241,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
         "proxy_added_latency_ms_unscheduled": "the same path time-shared (the [realtime] defaults)",
         "proxy_added_latency_ms_at_twin": "the same path to the twin's receipt (--trace; the proxy's consumer on the "
                                           "control path; above: to the evaluator's)",
+        "proxy_added_latency_ms_evaluator_own_receive": "the same scheduling, the evaluator's receive threads at its "
+                                                        "own priority (70, below the control path's 80)",
+        "proxy_added_latency_ms_at_twin_evaluator_own_receive": "... and in that run to the twin's receipt",
         "replay_msgs_per_s": "plain_mcap_read_msgs_per_s: " + _fmt(head["plain_mcap_read_msgs_per_s"]),
         "replay_into_twin_msgs_per_s": "end to end into the twin and evaluator (they set the pace)",
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
@@ -249,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
         "fleet_max_n_100hz": "bar 200; worst late fraction by N (N = 1: the host): "
                              + _fmt(head["fleet_late_fraction_by_n"]),
+        "fleet_max_n_100hz_scheduled": "the same sizes with SCHED_FIFO (realtime.priority 80, evaluator 70)",
         "fleet_soak_rss_mb": "per process, second -> last minute of the soak",
         "restart": "kill -9 each cloud service once in a real-time run",
         "fleet_shard": "hand-over to a newcomer vs takeover after a kill -9, one real-time sharded run",
