@@ -371,8 +371,11 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     # every refusal of the evaluator's own is counted (exactly, in the summary); the others' come over the wire, the
     # first few of each reason and then a count a second (the plant reads its control key only after its last
     # sample, so its few may come after the end)
+    # ("duplicate" is not among them: a copy counts as one only if it comes within W samples after its original,
+    # which in a lockstep run of a fifth of a second depends on the timing; the evaluator node's property test above
+    # inserts copies anywhere and checks each is refused)
     for reason in ("malformed", "other-plant", "outside-run", "out-of-range", "bad-time", "bad-control",
-                   "bad-rejection", "not-a-key", "wrong-arch", "bad-link-event", "future", "duplicate"):
+                   "bad-rejection", "not-a-key", "wrong-arch", "bad-link-event", "future"):
         assert rejected["by_service"]["evaluator"].get(reason, 0) > 0, (reason, rejected)
     assert sum(rejected["by_service"]["proxy"].values()) > 0 and sum(rejected["by_service"]["twin"].values()) > 0
     assert data.counts["/rejected"] < rejected["total"]  # rate-limited: fewer messages than rejections
