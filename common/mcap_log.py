@@ -342,12 +342,7 @@ class RunLogWriter:
             seq = self._sequence[cid]
             self._sequence[cid] = seq + 1
             self._writer.add_message(cid, log_time_ns, data, publish_time_ns, sequence=seq)
-            self.message_count += 1
-            now = time.monotonic()
-            if self._chunk_opened is None:
-                self._chunk_opened = now
-            elif now - self._chunk_opened >= self.chunk_period_s:
-                self._close_chunk()
+            self._added(1)
 
     def write_many(self, records: Iterable[tuple[str, str, dict[str, Any], bytes, int, int]]) -> None:
         """:meth:`write_json` of each (topic, schema name, schema, data, log time ns, publish time ns), in order,
@@ -383,14 +378,8 @@ class RunLogWriter:
                 seqs.append(seq)
             self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
             count += len(cids)
-            if not count:
-                return
-            self.message_count += count
-            now = time.monotonic()
-            if self._chunk_opened is None:
-                self._chunk_opened = now
-            elif now - self._chunk_opened >= self.chunk_period_s:
-                self._close_chunk()
+            if count:
+                self._added(count)
 
     def write_columns(self, channels: list[tuple[str, str, dict[str, Any]]], which: list[int] | None, datas: list,
                       log_times: list[int], publish_time_ns: int) -> None:
@@ -440,12 +429,7 @@ class RunLogWriter:
                 sequence[cid] = seq + 1
                 seqs.append(seq)
         self._writer.add_columns(cids, log_times, datas, [publish_time_ns] * n, seqs)
-        self.message_count += n
-        now = time.monotonic()
-        if self._chunk_opened is None:
-            self._chunk_opened = now
-        elif now - self._chunk_opened >= self.chunk_period_s:
-            self._close_chunk()
+        self._added(n)
 
     def tick(self) -> None:
         """Close the open chunk if its oldest message is ``chunk_period_s`` old (call while idle)."""
@@ -495,6 +479,16 @@ class RunLogWriter:
         self._channels[topic] = (cid, schema_name)
         self._sequence[cid] = 0
         return cid, schema_name
+
+    def _added(self, n: int) -> None:
+        """``n`` messages went into the open chunk (under the lock): counted, and the chunk closed once it is
+        ``chunk_period_s`` old."""
+        self.message_count += n
+        now = time.monotonic()
+        if self._chunk_opened is None:
+            self._chunk_opened = now
+        elif now - self._chunk_opened >= self.chunk_period_s:
+            self._close_chunk()
 
     def _close_chunk(self) -> None:
         # Writer.flush() (mcap 1.6) finalizes the open chunk if it has messages and flushes the stream;
