@@ -67,10 +67,12 @@ progress = progress_for("bench_services")
 
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
                     verbose: bool, timeout_s: float, Ts: float = 0.01, env: dict[str, str] | None = None,
-                    base: RunConfig | None = None, flow: tuple[int, int] | None = None) -> dict:
+                    base: RunConfig | None = None, flow: tuple[int, int] | None = None,
+                    fork: bool | None = None) -> dict:
     """Start the four services (evaluator first), wait for the end; exit codes, wall time (and its start as Unix
     ns, ``t0_ns``, to set against the log's times), log path, each process's CPU s. ``flow``: lockstep (batch B,
-    window W), else the configuration's defaults."""
+    window W), else the configuration's defaults. ``fork``: the services forked from the launcher's fork server
+    (None: as ``$TWINSYNC_FORK_SERVER`` says, on by default), or each a fresh interpreter (False)."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz-{uuid.uuid4().hex[:6]}.mcap"
     cfg = replace(base or RunConfig(), seed=seed, clock=clock, namespace=namespace).with_overrides(
@@ -79,9 +81,9 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
     commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
                                 evaluator_json=True)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
-        launcher = Launcher(colour=False)  # made inside the redirect: it relays to the sys.stdout it sees
         t0, t0_ns = time.perf_counter(), time.time_ns()
-        cpu = CpuSampler(launcher.children)
+        launcher = Launcher(colour=False, fork=fork)  # made inside the redirect: it relays to the sys.stdout it sees
+        cpu = CpuSampler(launcher)
         try:
             for name, argv in commands.items():
                 launcher.start(name, argv, env)
@@ -92,17 +94,23 @@ def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, durat
         finally:
             cpu_s = cpu.stop()
         wall = time.perf_counter() - t0
+    spawned = {n: c.spawned_ns for n, c in launcher.children.items()}
+    if launcher.fork_servers:
+        spawned[FORK_SERVER] = launcher.fork_servers[0].spawned_ns
     return {"codes": codes, "wall_s": wall, "t0_ns": t0_ns, "log": log, "ok": all(c == 0 for c in codes.values()),
-            "cpu_s": cpu_s, "spawned_ns": {n: c.spawned_ns for n, c in launcher.children.items()},
-            "exited_ns": {n: c.exited_ns for n, c in launcher.children.items()}}
+            "cpu_s": cpu_s, "spawned_ns": spawned, "exited_ns": {n: c.exited_ns for n, c in launcher.children.items()}}
+
+
+FORK_SERVER = "fork_server"  # its name in the timelines and CPU figures (it writes its own start-up timeline)
 
 
 class CpuSampler:
-    """CPU seconds (user + system, from /proc/<pid>/stat) of each named child process, sampled every
-    ``period_s`` until :meth:`stop`: the last sample before a process exits is its total (within a period)."""
+    """CPU seconds (user + system, from /proc/<pid>/stat) of each child process of a launcher, and of its fork server
+    (the imports it shares with the services it forks: a forked service's own CPU counts from its fork), sampled
+    every ``period_s`` until :meth:`stop`: the last sample before a process exits is its total (within a period)."""
 
-    def __init__(self, children: dict, period_s: float = 0.2) -> None:
-        self.children, self.period_s = children, period_s
+    def __init__(self, launcher, period_s: float = 0.2) -> None:
+        self.launcher, self.period_s = launcher, period_s
         self.cpu_s: dict[str, float] = {}
         self._stop = threading.Event()
         self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -111,9 +119,12 @@ class CpuSampler:
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
-            for name, child in list(self.children.items()):
+            pids = {name: child.proc.pid for name, child in list(self.launcher.children.items())}
+            if self.launcher.fork_servers:
+                pids[FORK_SERVER] = self.launcher.fork_servers[0].pid
+            for name, pid in pids.items():
                 try:
-                    fields = Path(f"/proc/{child.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
                 except (OSError, IndexError):
                     continue
                 self.cpu_s[name] = (int(fields[11]) + int(fields[12])) / self._tick
@@ -150,21 +161,24 @@ def timeline_ms(run: dict, stamps: dict[str, dict[str, int]], phase: dict) -> di
 
 
 def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple[int, int] | None = None,
-                 cpu: bool = False) -> dict:
-    """One lockstep run over Zenoh: wall and data phase (s), samples, the log; ``cpu``: each service's CPU s."""
+                 cpu: bool = False, fork: bool | None = None) -> dict:
+    """One lockstep run over Zenoh: wall and data phase (s), samples, the log; ``cpu``: each service's CPU s;
+    ``fork``: :func:`run_distributed`'s."""
     arch = resolve(args.arch)
-    label = "defaults" if flow is None else f"B={flow[0]} W={flow[1]}"
+    label = ("defaults" if flow is None else f"B={flow[0]} W={flow[1]}") + (", fresh" if fork is False else "")
     progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch}, {label} ...")
     cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
     if cpu_dir:
         os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime.py)
     timeline_dir = tempfile.mkdtemp(prefix="timeline-", dir=tmp)  # each service's start-up and end moments
+    os.environ[STARTUP_TRACE_ENV] = timeline_dir  # (the fork server's too: it has the launcher's environment)
     try:
         run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
                               verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow,
-                              env={STARTUP_TRACE_ENV: timeline_dir})
+                              env={STARTUP_TRACE_ENV: timeline_dir}, fork=fork)
     finally:
         os.environ.pop("TWINSYNC_CPU", None)
+        os.environ.pop(STARTUP_TRACE_ENV, None)
     if not run["ok"]:
         raise SystemExit(f"bench_services: lockstep run failed ({label}), exit codes {run['codes']}")
     log = read_log(run["log"])
@@ -185,11 +199,30 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     return out
 
 
+WHOLE = ("wall_s", "startup_s", "data_phase_s", "end_s")
+
+
+def _whole(run: dict) -> dict:
+    """A lockstep run's whole-run figures (s)."""
+    return {k: run[k] for k in WHOLE}
+
+
+def _medians(runs: list[dict]) -> dict:
+    """The median of each whole-run figure over ``runs``, and every run's wall time (``wall_s_runs``)."""
+    return {**{k: float(np.median([r[k] for r in runs])) for k in WHOLE}, "wall_s_runs": [r["wall_s"] for r in runs]}
+
+
 def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     arch = resolve(args.arch)
     duration = args.lockstep_duration
     cfg = RunConfig(seed=0, scenario=PAPER.with_duration(duration))
     main = lockstep_run(tmp, model_path, args, duration, cpu=args.cpu)
+    forked, fresh = [main], []  # the whole run both ways, alternated (one run's start-up varies by ~30 ms)
+    for i in range(max(1, args.repeats) * 2 - 1):
+        if i % 2 == 0:
+            fresh.append(_whole(lockstep_run(tmp, model_path, args, duration, fork=False)))
+        else:
+            forked.append(_whole(lockstep_run(tmp, model_path, args, duration)))
     compared = [lockstep_run(tmp, model_path, args, duration, flow=f) for f in args.compare]
     cpu_per_sample = None
     if args.cpu:  # marginal CPU per sample: against a run a fifth as long (the fixed costs cancel out)
@@ -197,10 +230,11 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         dn = main["samples"] - short["samples"]
         cpu_per_sample = {name: (main["cpu_s"][name] - short["cpu_s"].get(name, 0.0)) / dn * 1e6
                           for name in sorted(main["cpu_s"])}
-    log, phase_s, samples, twin_msgs = main["log"], main["data_phase_s"], main["samples"], main["twin_msgs"]
-    run = {"wall_s": main["wall_s"], "startup_s": main["startup_s"], "end_s": main["end_s"],
-           "timeline_ms": main["timeline_ms"], "timeline_cpu_ms": main["timeline_cpu_ms"]}
-    phase = {"seconds": phase_s}
+    log, samples, twin_msgs = main["log"], main["samples"], main["twin_msgs"]
+    whole = _medians([_whole(main), *forked[1:]])
+    run = {**whole, "timeline_ms": main["timeline_ms"], "timeline_cpu_ms": main["timeline_cpu_ms"]}
+    phase = {"seconds": whole["data_phase_s"]}
+    fresh_whole = _medians(fresh)
     progress("in-process ...")
 
     t0 = time.perf_counter()
@@ -220,6 +254,8 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         "distributed_timeline_ms": run["timeline_ms"],
         "distributed_timeline_cpu_ms": run["timeline_cpu_ms"],
         "distributed_samples_per_s": samples / phase["seconds"],
+        "distributed_wall_s_runs": whole["wall_s_runs"],
+        "fresh_interpreters": {**fresh_whole, "ratio_wall_over_in_process": fresh_whole["wall_s"] / inproc},
         "in_process_simulate_s": sim_s, "in_process_twin_s": twin_s, "in_process_total_s": inproc,
         "in_process_samples_per_s": cfg.n_samples / inproc,
         "ratio_data_phase_over_in_process": phase["seconds"] / inproc,
@@ -497,11 +533,17 @@ def print_report(res: dict) -> None:
         rows.append(("  run_twin", f"{ls['in_process_twin_s']:.3f}", "", ""))
         rows.append(("over Zenoh, data phase", f"{ls['distributed_data_phase_s']:.3f}",
                      f"{ls['distributed_samples_per_s']:,.0f}", f"{ls['ratio_data_phase_over_in_process']:.1f}"))
-        rows.append(("over Zenoh, whole run (start..exit)", f"{ls['distributed_wall_s']:.3f}",
-                     f"{ls['samples'] / ls['distributed_wall_s']:,.0f}", f"{ls['ratio_wall_over_in_process']:.1f}"))
+        n = len(ls.get("distributed_wall_s_runs") or [1])
+        rows.append((f"over Zenoh, whole run (start..exit; median of {n})", f"{ls['distributed_wall_s']:.3f}",
+                     f"{ls['samples'] / ls['distributed_wall_s']:,.0f}", f"{ls['ratio_wall_over_in_process']:.2f}"))
         if ls.get("distributed_startup_s") is not None:
             rows.append(("  start-up (spawn..first sample)", f"{ls['distributed_startup_s']:.3f}", "", ""))
             rows.append(("  end (last message..last exit)", f"{ls['distributed_end_s']:.3f}", "", ""))
+        if fr := ls.get("fresh_interpreters"):
+            rows.append((f"  each service a fresh interpreter (no fork server; median of {len(fr['wall_s_runs'])})",
+                         f"{fr['wall_s']:.3f}", f"{ls['samples'] / fr['wall_s']:,.0f}",
+                         f"{fr['ratio_wall_over_in_process']:.2f}"))
+            rows.append(("    its start-up, end", f"{fr['startup_s']:.3f}, {fr['end_s']:.3f}", "", ""))
         for c in ls.get("compared") or []:
             rows.append((f"  {c['flow']}: data phase", f"{c['data_phase_s']:.3f}", f"{c['samples_per_s']:,.0f}",
                          f"{c['ratio_data_phase_over_in_process']:.1f}"))
@@ -636,6 +678,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", action="append", default=[], metavar="B:W", type=_flow,
                    help="lockstep: also run with lockstep.batch B and lockstep.window W, e.g. 1:1 (a round trip "
                         "per sample); repeatable")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="lockstep: runs of the whole scenario each way -- forked from the fork server (the default) "
+                        "and each service a fresh interpreter -- alternated; the whole-run figures are their medians "
+                        "(default 3)")
     p.add_argument("--cpu", action="store_true",
                    help="lockstep: each service's CPU per sample (one more run, a fifth as long, to subtract)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")

@@ -43,22 +43,28 @@ def rss_mb(pid: int) -> float | None:
 
 
 def services_of(parent: int) -> dict[str, int]:
-    """The service processes started by the ``up`` process ``parent`` (by their module name), pid each."""
-    out = {}
+    """The service processes started by the ``up`` process ``parent`` (by their module name), pid each: its
+    children, or the children of its fork server (``twinsync.services.fork_server``; a forked service's command
+    line is its own argv, set by setproctitle, one string)."""
+    procs: dict[int, tuple[int, list[bytes]]] = {}  # pid -> (ppid, command-line words)
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         try:
             stat = (entry / "stat").read_text()
             ppid = int(stat.rsplit(")", 1)[1].split()[1])
-            if ppid != parent:
-                continue
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").split()
         except (OSError, ValueError, IndexError):
             continue
-        for name in SERVICES:
-            if f"twinsync.services.{name}".encode() in cmd:
-                out[name] = int(entry.name)
+        procs[int(entry.name)] = (ppid, cmd)
+    parents = {parent} | {pid for pid, (ppid, cmd) in procs.items()
+                          if ppid == parent and b"twinsync.services.fork_server" in cmd}
+    out = {}
+    for pid, (ppid, cmd) in procs.items():
+        if ppid in parents:
+            for name in SERVICES:
+                if f"twinsync.services.{name}".encode() in cmd:
+                    out[name] = pid
     return out
 
 

@@ -368,7 +368,7 @@ class LinkPeriods:
         top = int(ks.max())
         self.counted_k = top if self.counted_k is None else max(self.counted_k, top)
         span = np.searchsorted(np.array(self._starts, dtype=np.int64), ks, side="right") - 1
-        for i in np.unique(span[span >= 0]).tolist():
+        for i in sorted(set(span[span >= 0].tolist())):  # (np.unique's first call imports numpy.ma: 13 ms)
             sel = es[span == i]
             p = self._spans[i]
             p.n += len(sel)

@@ -9,7 +9,9 @@ process's CPU ns}}``). Off, it is a
 
 Moments (in the order a service meets them; the launcher's ``spawn`` and ``exit`` are its own):
 
-- ``python``: the interpreter is up (``twinsync.services`` imported, before the service's own imports);
+- ``python``: the interpreter is up (``twinsync.services`` imported, before the service's own imports), or, for a
+  service forked from the fork server, its fork (the server's own timeline, ``fork_server``, has ``python`` and
+  ``imported``: its imports done);
 - ``imported``: the service's module imported (its ``main`` runs);
 - ``configured``: flags parsed, the run configuration built and checked;
 - ``session``: its Zenoh session open;

@@ -1,5 +1,10 @@
-"""Start the four services as subprocesses (never fork: it breaks Zenoh), relay their output with readable
-prefixes, and stop them all cleanly.
+"""Start the four services as processes of their own, relay their output with readable prefixes, and stop them all
+cleanly.
+
+Each service is forked from a fork server (``twinsync.services.fork_server``: one process that imported what every
+service imports, and never opened a Zenoh session, so a fork is safe), or -- with ``$TWINSYNC_FORK_SERVER=off``, off
+Linux, or for anything else than a twinsync service -- started as a fresh interpreter (``subprocess.Popen``). Either
+way a service is its own process, session and process group, with the environment and argv given here.
 
 Our own small launcher rather than honcho: it has to compute per-run values first (free ports for the
 loopback mesh, the identified model, the log path) and pass them as flags, tear down in a defined order
@@ -30,6 +35,8 @@ from typing import TYPE_CHECKING
 
 from twinsync.bytecode import with_bytecode_cache
 from twinsync.config import RunConfig
+from twinsync.services import fork_server
+from twinsync.services.fork_server import ForkedProcess, ForkServer
 from twinsync.services.progress import Progress
 
 if TYPE_CHECKING:  # (imported when used: `twinsync up --help` starts without zenoh and numpy)
@@ -56,10 +63,15 @@ BAD_INPUT_EXIT = 2
 SERVICE_ENV = {"MALLOC_MMAP_THRESHOLD_": "131072", "OPENBLAS_NUM_THREADS": "1"}
 
 
+def service_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """A service's environment: :data:`SERVICE_ENV` under the caller's, unbuffered output, ``env`` on top."""
+    return with_bytecode_cache({**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+
+
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | ForkedProcess
     lines: list[str] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
     env: dict[str, str] | None = None
@@ -111,7 +123,8 @@ class Launcher:
     """Runs named service commands; ``stop()`` ends every process group within ``grace_s``."""
 
     def __init__(self, grace_s: float = 4.0, colour: bool | None = None, out=None, progress: Progress | None = None,
-                 restart: str | None = None, max_restarts: int = MAX_RESTARTS, backoff_s: float = RESTART_BACKOFF_S):
+                 restart: str | None = None, max_restarts: int = MAX_RESTARTS, backoff_s: float = RESTART_BACKOFF_S,
+                 fork: bool | None = None):
         if restart is not None and restart not in RESTART_POLICIES:
             raise ValueError(f"restart policy {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
         self.restart, self.max_restarts, self.backoff_s = restart, int(max_restarts), float(backoff_s)
@@ -125,6 +138,9 @@ class Launcher:
         self.colour = self.out.isatty() if colour is None else colour
         self._threads: list[threading.Thread] = []
         self._ended = threading.Event()  # set by a relay thread when its child's process ended
+        self.fork = fork_server.enabled() if fork is None else bool(fork)  # fork services from a fork server
+        self.fork_server: ForkServer | None = None  # started with the first service, ended with the run
+        self.fork_servers: list[ForkServer] = []  # every one this launcher started (a benchmark reads their pids)
 
     def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
         spawned_ns = time.time_ns()
@@ -133,13 +149,28 @@ class Launcher:
         self._relay(child)
         return child
 
-    @staticmethod
-    def _spawn(argv: list[str], env: dict[str, str] | None) -> subprocess.Popen:
-        return subprocess.Popen(
-            argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-            bufsize=1, start_new_session=True,
-            env=with_bytecode_cache({**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}),
-        )
+    def _spawn(self, argv: list[str], env: dict[str, str] | None) -> subprocess.Popen | ForkedProcess:
+        """A service forked from the fork server (started with the first), else a fresh interpreter."""
+        full = service_env(env)
+        if self.fork and fork_server.forkable(argv, full, service_env()) is None:
+            if self.fork_server is None:
+                self.fork_server = ForkServer(service_env())
+                self.fork_servers.append(self.fork_server)
+            proc = self.fork_server.spawn(argv, full)
+            if proc is not None:
+                return proc
+            if self.fork_server.ready is False and self.fork:
+                self.fork = False  # once: the rest start fresh too
+                self.say(f"fork server: {self.fork_server.why}; starting the services as fresh interpreters")
+        return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                text=True, bufsize=1, start_new_session=True, env=full)
+
+    def close(self) -> None:
+        """End the fork server (after the run: the services it forked are not affected); the next start makes a
+        new one."""
+        server, self.fork_server = self.fork_server, None
+        if server is not None:
+            server.close()
 
     def _relay(self, child: Child) -> None:
         th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress, self._ended),
@@ -232,6 +263,7 @@ class Launcher:
             self._ended.wait(0.05)  # a child's end, or the next look (a restart's back-off, the deadline)
         for th in self._threads:
             th.join(timeout=2.0)
+        self.close()
         return {n: c.proc.poll() for n, c in self.children.items()}
 
     def stop(self) -> None:
@@ -254,6 +286,7 @@ class Launcher:
                 except ProcessLookupError:
                     pass
                 c.proc.wait()
+        self.close()
 
 
 def _how(code: int) -> str:

@@ -24,13 +24,13 @@ from typing import Any, NoReturn
 
 import zenoh
 
+import twinsync.services as _services
 from twinsync.config import ConfigError, RunConfig
 from twinsync.inbox import Inbox
 from twinsync.limits import Refusal
 from twinsync.model import IdentifiedModel
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
-from twinsync.services import PYTHON_UP_NS
 from twinsync.services.run_args import config_from_args
 from twinsync.stage_trace import StageTrace, stage_trace
 from twinsync.startup_trace import NoTimeline, startup_timeline
@@ -646,7 +646,7 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
     """Parse flags, open the shell, run ``body(shell)``; close everything on any exit path. ``open_at_once``: the
     session's open does not wait for peers (:data:`OPEN_AT_ONCE_DELAY_MS`)."""
     timeline = startup_timeline(name)
-    timeline.mark("python", PYTHON_UP_NS)
+    timeline.mark("python", _services.PYTHON_UP_NS)  # (read now: a forked service sets its own)
     timeline.mark("imported")
     args = parser.parse_args(argv)
     try:
