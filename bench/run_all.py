@@ -27,7 +27,7 @@ progress = progress_for("bench")
 SCRIPTS = {
     "bench_experiment.py": ([], ["--repeat", "1"]),
     "bench_services.py": (["--trace"], ["--lockstep-duration", "10", "--realtime-duration", "3", "--rates", "100",
-                               "--pings", "300"]),
+                               "--pings", "300", "--repeats", "1"]),
     "bench_replay.py": ([], ["--duration", "10", "--report-duration", "60", "--repeat", "1"]),
     "bench_wire.py": ([], []),
     "bench_plant.py": ([], ["--repeat", "1", "--samples", "1000"]),
@@ -88,6 +88,7 @@ def headline(runs: dict) -> dict:
                                   if ls.get("ratio_data_phase_over_in_process") else None),
         "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
         "lockstep_whole_run_x_inprocess": ls.get("ratio_wall_over_in_process"),
+        "lockstep_whole_run_x_inprocess_fresh": (ls.get("fresh_interpreters") or {}).get("ratio_wall_over_in_process"),
         "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
         # bench_services' own headline: each rate's scheduled run (the last run of a rate may be another variant)
         "proxy_added_latency_ms": dig(s, "proxy_added_latency_ms") or lat(100, "proxy_path_ms"),
@@ -238,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     peers = {
         "lockstep_vs_inprocess": "in-process = 1 (data phase over Zenoh / in process, inverted)",
         "lockstep_samples_per_s": "",
-        "lockstep_whole_run_x_inprocess": "whole run over Zenoh (start-up included) / in process (target <= 3)",
+        "lockstep_whole_run_x_inprocess": "whole run over Zenoh (start-up included; median of 3) / in process "
+                                          "(target <= 3); each service a fresh interpreter (no fork server): "
+                                          + _fmt(head["lockstep_whole_run_x_inprocess_fresh"]),
         "proxy_added_latency_ms": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "proxy_added_latency_ms_1khz": "raw_zenoh_one_way_ms: " + _fmt(head["raw_zenoh_one_way_ms"]),
         "late_tick_fraction_1khz": "bar < 0.001 each (bench/realtime-1khz.toml, its model identified at 1 kHz, "
