@@ -344,9 +344,13 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
 
 
 def write_config(cfg: RunConfig, folder: Path) -> Path:
-    """The run's configuration as the file every service reads (``<namespace>-<arch>.toml`` in ``folder``)."""
+    """The run's configuration as the file every service reads (``<namespace>-<arch>.toml`` in ``folder``), written
+    whole then renamed into place: a service that reads it while it is written again (the same run's, started a
+    moment before: a forked service reads it within milliseconds) sees the whole file, never an empty one."""
     path = Path(folder) / f"{cfg.namespace}-{cfg.twin.arch}.toml"
-    path.write_text(cfg.to_toml())
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(cfg.to_toml())
+    tmp.replace(path)
     return path
 
 

@@ -44,3 +44,30 @@ def test_the_wait_ends_with_the_children_and_stamps_their_spawn_and_exit(tmp_pat
         assert child.exited_ns is not None and child.exited_ns > child.spawned_ns > 0
     text = out.read_text()
     assert "a        | 1 0\n" in text and "b        | 2 0\n" in text  # the launcher's default; the caller's env wins
+
+
+def test_a_config_file_written_again_is_never_read_empty_or_half(tmp_path):
+    """A run's services read the file the launcher may still be writing again (tests build each service's argv,
+    writing the same file, as they start them; a forked service reads it at once): always the whole file."""
+    import threading
+
+    from twinsync.config import RunConfig, load_config
+    from twinsync.services.launcher import write_config
+
+    cfg = RunConfig(namespace="whole")
+    path = write_config(cfg, tmp_path)
+    stop = threading.Event()
+
+    def rewrite():
+        while not stop.is_set():
+            write_config(cfg, tmp_path)
+
+    writer = threading.Thread(target=rewrite)
+    writer.start()
+    try:
+        seen = {load_config(path).namespace for _ in range(300)}
+    finally:
+        stop.set()
+        writer.join()
+    assert seen == {"whole"}
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left behind
