@@ -217,7 +217,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
     duration = args.lockstep_duration
     cfg = RunConfig(seed=0, scenario=PAPER.with_duration(duration))
     main = lockstep_run(tmp, model_path, args, duration, cpu=args.cpu)
-    forked, fresh = [main], []  # the whole run both ways, alternated (one run's start-up varies by ~30 ms)
+    forked, fresh = [_whole(main)], []  # the whole run both ways, alternated (one run's start-up varies by ~30 ms)
     for i in range(max(1, args.repeats) * 2 - 1):
         if i % 2 == 0:
             fresh.append(_whole(lockstep_run(tmp, model_path, args, duration, fork=False)))
@@ -231,7 +231,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         cpu_per_sample = {name: (main["cpu_s"][name] - short["cpu_s"].get(name, 0.0)) / dn * 1e6
                           for name in sorted(main["cpu_s"])}
     log, samples, twin_msgs = main["log"], main["samples"], main["twin_msgs"]
-    whole = _medians([_whole(main), *forked[1:]])
+    whole = _medians(forked)
     run = {**whole, "timeline_ms": main["timeline_ms"], "timeline_cpu_ms": main["timeline_cpu_ms"]}
     phase = {"seconds": whole["data_phase_s"]}
     fresh_whole = _medians(fresh)

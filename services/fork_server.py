@@ -208,7 +208,8 @@ class ForkServer:
     def _reply(self) -> dict | None:
         try:
             return self._replies.get(timeout=READY_TIMEOUT_S)
-        except queue.Empty:
+        except queue.Empty:  # a server this slow is stuck: no more requests (a late answer would be another's)
+            self._open = False
             return None
 
     def _read(self) -> None:

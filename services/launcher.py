@@ -4,11 +4,12 @@ cleanly.
 Each service is forked from a fork server (``twinsync.services.fork_server``: one process that imported what every
 service imports, and never opened a Zenoh session, so a fork is safe), or -- with ``$TWINSYNC_FORK_SERVER=off``, off
 Linux, or for anything else than a twinsync service -- started as a fresh interpreter (``subprocess.Popen``). Either
-way a service is its own process, session and process group, with the environment and argv given here.
+way a service is its own process and process group, outside the launcher's session, with the environment and argv
+given here.
 
 Our own small launcher rather than honcho: it has to compute per-run values first (free ports for the
 loopback mesh, the identified model, the log path) and pass them as flags, tear down in a defined order
-with a deadline, and run unchanged inside tests. Each child gets its own process group (session), so a
+with a deadline, and run unchanged inside tests. Each child gets its own process group, so a
 Ctrl-C reaches the launcher only, which forwards SIGTERM to every group, waits, and SIGKILLs stragglers.
 
 Restart policy (``restart``): ``None`` (the default for commands other than ``up``) stops everything when one
@@ -159,7 +160,7 @@ class Launcher:
             proc = self.fork_server.spawn(argv, full)
             if proc is not None:
                 return proc
-            if self.fork_server.ready is False and self.fork:
+            if self.fork_server.ready is False:
                 self.fork = False  # once: the rest start fresh too
                 self.say(f"fork server: {self.fork_server.why}; starting the services as fresh interpreters")
         return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
