@@ -29,6 +29,7 @@ from twinsync.config import ConfigError, RunConfig
 from twinsync.inbox import Inbox
 from twinsync.limits import Refusal
 from twinsync.model import IdentifiedModel
+from twinsync.rejections import SERVICES as REPORTING_SERVICES
 from twinsync.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.run_start import start_problem
 from twinsync.services.run_args import config_from_args
@@ -126,6 +127,10 @@ class PeerWatch:
         self._ever = self._ever or alive
         self._gone_since = None if alive else (self._gone_since or time.monotonic())
 
+    def alive(self) -> bool:
+        """Seen alive, and not gone since."""
+        return self._ever and self._gone_since is None
+
     def gone_for(self) -> float | None:
         if not self._ever or self._gone_since is None:
             return None
@@ -144,6 +149,7 @@ RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start,
 PEER_GRACE_S = 5.0  # a service ends when a peer it needs has been gone this long (a restart may come back sooner)
 INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
 PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs was gone
+MAX_HELD_REJECTIONS = 10_000  # Rejection messages a service holds until the evaluator is seen (bounded input)
 # ms a service's open waits for its connect endpoints (zenoh's scouting delay, 500 by default) when it opens at once
 # (``run_service(open_at_once=True)``): every service that opened before the others listened waited the whole 500 ms
 # out, 0.5 s of each run's start-up. 0: the open connects to the endpoints that are up and returns; those that are not
@@ -174,6 +180,10 @@ class Shell:
     rejections: RejectionLimiter = field(default_factory=RejectionLimiter)  # ... per (key, reason), exactly
     #: where this service's Rejection messages go (default: published on <prefix>/rejected/<name>)
     on_rejection: Callable[[Rejection], None] | None = None
+    #: a reporting service's Rejection messages held until the evaluator is seen alive (None: published at once): one
+    #: sent before that may reach no subscriber, and the next report of its kind comes a second later at the soonest
+    _held_rejections: list | None = None
+    _evaluator_watch: PeerWatch | None = None  # (:meth:`watch`: a service that watches the evaluator releases them too)
     _subs: list = field(default_factory=list)
     _pubs: dict = field(default_factory=dict)
     _tokens: list = field(default_factory=list)
@@ -187,6 +197,8 @@ class Shell:
     _receive_plan: object = None
 
     def __post_init__(self) -> None:
+        if self.name in REPORTING_SERVICES:
+            self._held_rejections = []
         try:
             self.keys = Keys(self.cfg.namespace, self.cfg.plant_id)
         except ValueError as exc:
@@ -303,6 +315,8 @@ class Shell:
 
         self._subs.append(self.session.liveliness().declare_subscriber(self.keys.alive(service), on_token,
                                                                        history=True))
+        if service == "evaluator":
+            self._evaluator_watch = w
         return w
 
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -332,6 +346,8 @@ class Shell:
         except MissingServices as exc:
             raise SystemExit(f"{self.name}: {exc}") from None
         self.timeline.mark("peers")
+        if "evaluator" in services:  # its subscribers are declared before its token: what is sent now reaches it
+            self._release_rejections()
 
     def wait_done(self, ctl: queue.Queue, timeout_s: float, evaluator: PeerWatch | None = None) -> bool:
         """Wait for the evaluator's ``control/done`` on ``ctl`` (so nothing is cut at close), at most
@@ -461,10 +477,25 @@ class Shell:
         if self.on_rejection is not None:
             self.on_rejection(msg)
             return
+        if self._held_rejections is not None:  # the evaluator not seen yet
+            if self._evaluator_watch is None or not self._evaluator_watch.alive():
+                if len(self._held_rejections) < MAX_HELD_REJECTIONS:  # (a later report of its kind has the count)
+                    self._held_rejections.append(msg)
+                return
+            self._release_rejections()
+        self._publish_rejection(msg)
+
+    def _publish_rejection(self, msg: Rejection) -> None:
         try:
             self.publish(self.keys.rejected(self.name), msg)
         except (zenoh.ZError, ValueError) as exc:  # the session is closing, or a value we could not encode
             print(f"warning: could not publish a rejection ({excerpt(exc, 200)})", file=sys.stderr, flush=True)
+
+    def _release_rejections(self) -> None:
+        """Publish the rejections held until now, and the next ones at once."""
+        held, self._held_rejections = self._held_rejections, None
+        for msg in held or ():
+            self._publish_rejection(msg)
 
     def stop_receiving(self) -> None:
         """The subscriber callbacks drop what arrives from now on: a service that no longer reads its queues must
@@ -494,6 +525,7 @@ class Shell:
         return trace
 
     def close(self) -> None:
+        self._release_rejections()  # (a service that never waited for the evaluator: what it holds, sent now)
         self._closing.set()
         for trace in self._traces:
             try:

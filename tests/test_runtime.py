@@ -1,7 +1,9 @@
 """The services' signal handling: a SIGTERM never cuts a critical section (an MCAP chunk being closed)."""
 
+import json
 import os
 import signal
+import time
 
 import pytest
 
@@ -143,5 +145,43 @@ def test_a_subscription_can_wake_a_loop_blocked_on_another_queue():
         assert data.get(timeout=10.0) is None  # the wake-up (queue.Empty, were there none)
         key, payload, _ = ctl.get(timeout=10.0)
         assert key == sh.keys.control("done") and sh.decode(key, payload, Control).kind == "done"
+    finally:
+        sh.close()
+
+
+def test_a_reporting_service_holds_its_rejections_until_the_evaluator_is_alive():
+    """A refusal reported before the evaluator is up would reach no one (and the next report of its kind comes a
+    second later at the soonest): the twin holds its reports until it has seen the evaluator, then sends them."""
+    import argparse
+
+    import zenoh
+
+    from twinsync.config import RunConfig
+    from twinsync.services.runtime import Shell
+    from twinsync.wire import Rejection, decode
+    from twinsync.zenoh_session import announce, endpoint, free_port
+
+    ep = endpoint(free_port())
+    args = argparse.Namespace(listen=[ep], connect=[], zenoh_config=None, ready_timeout=10.0, peer_grace=5.0)
+    sh = Shell("twin", args, RunConfig(namespace="held"), open_at_once=True)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    try:
+        with zenoh.open(conf) as evaluator:
+            got = evaluator.declare_subscriber(sh.keys.rejected("twin"))
+            time.sleep(0.3)  # (the subscription known to the twin's session: anything published now would arrive)
+            sh.count_bad(sh.keys.cloud, "malformed: not json")
+            time.sleep(0.3)
+            assert got.try_recv() is None  # held: the evaluator is not alive yet
+            token = announce(evaluator, sh.keys, "evaluator")
+            sh.wait_for({"evaluator"})
+            sample = got.recv()  # released once it is seen
+            msg = decode(sample.payload.to_bytes(), Rejection)
+            assert (msg.service, msg.key, msg.count) == ("twin", sh.keys.cloud, 1)
+            sh.count_bad(sh.keys.cloud, "malformed: not json")
+            assert decode(got.recv().payload.to_bytes(), Rejection).count == 2  # and the next ones at once
+            token.undeclare()
+            got.undeclare()
     finally:
         sh.close()
