@@ -171,11 +171,11 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     if cpu_dir:
         os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime.py)
     timeline_dir = tempfile.mkdtemp(prefix="timeline-", dir=tmp)  # each service's start-up and end moments
-    os.environ[STARTUP_TRACE_ENV] = timeline_dir  # (the fork server's too: it has the launcher's environment)
+    os.environ[STARTUP_TRACE_ENV] = timeline_dir  # every service's and the fork server's (the launcher's environment)
     try:
         run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
                               verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow,
-                              env={STARTUP_TRACE_ENV: timeline_dir}, fork=fork)
+                              fork=fork)
     finally:
         os.environ.pop("TWINSYNC_CPU", None)
         os.environ.pop(STARTUP_TRACE_ENV, None)

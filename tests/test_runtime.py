@@ -170,7 +170,14 @@ def test_a_reporting_service_holds_its_rejections_until_the_evaluator_is_alive()
     try:
         with zenoh.open(conf) as evaluator:
             got = evaluator.declare_subscriber(sh.keys.rejected("twin"))
-            time.sleep(0.3)  # (the subscription known to the twin's session: anything published now would arrive)
+            probe = Rejection(sh.keys.plant, "twin", "probe", "probe", "", None, 1)
+            deadline = time.monotonic() + 10
+            while got.try_recv() is None:  # until the twin's session knows the subscription: a put now arrives
+                assert time.monotonic() < deadline, "the subscription never reached the twin"
+                sh.publish(sh.keys.rejected("twin"), probe)
+                time.sleep(0.05)
+            while got.try_recv() is not None:  # (probes still on their way)
+                time.sleep(0.1)
             sh.count_bad(sh.keys.cloud, "malformed: not json")
             time.sleep(0.3)
             assert got.try_recv() is None  # held: the evaluator is not alive yet
