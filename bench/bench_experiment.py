@@ -21,8 +21,8 @@ from collections.abc import Callable
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.experiment import identify, run_experiment, run_twin, score
-from twinsync.local_loop import LocalLoop, simulate
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import identify, run_experiment, run_twin, score
 from twinsync.twins import PAPER_ARCHS, resolve
 
 BUDGET_S = 2.0

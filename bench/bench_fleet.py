@@ -32,10 +32,10 @@ from pathlib import Path
 from benchlib import ChildOutput, host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.fleet import fleet_of_size
-from twinsync.model_cache import cached_model
-from twinsync.services.cmd_fleet import fleet_commands, log_summary
-from twinsync.services.launcher import Launcher
+from twinsync.fleet.spec import fleet_of_size
+from twinsync.services.cli.commands.fleet import fleet_commands, log_summary
+from twinsync.services.runtime.launcher import Launcher
+from twinsync.studies.model_cache import cached_model
 
 progress = progress_for("bench_fleet")
 LATE_BAR = 0.001  # < 0.1 % late ticks
@@ -141,11 +141,11 @@ def message_cost(n_plants: int, ticks: int) -> dict:
 
     import numpy as np
 
-    from twinsync.fleet_wire import FleetUplink, decode, encode
-    from twinsync.wire import UplinkSample
-    from twinsync.wire import decode as wire_decode
-    from twinsync.wire import encode as wire_encode
-    from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
+    from twinsync.transport.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
+    from twinsync.wire.fleet import FleetUplink, decode, encode
+    from twinsync.wire.messages import UplinkSample
+    from twinsync.wire.messages import decode as wire_decode
+    from twinsync.wire.messages import encode as wire_encode
 
     ep = endpoint(free_port())
     u = np.random.default_rng(0).normal(size=n_plants)
@@ -207,7 +207,7 @@ def soak(n_plants: int, duration: float, model_path: Path, verbose: bool, schedu
 
 def _scheduling_problem() -> str | None:
     """Why this host would refuse the scheduled variant (one line), None if it permits it."""
-    from twinsync.scheduling import HostGrants, plan_for, problem
+    from twinsync.transport.scheduling import HostGrants, plan_for, problem
 
     cfg = RunConfig(clock="realtime").with_overrides(SCHEDULES["scheduled"])
     grants = HostGrants.of_this_process()

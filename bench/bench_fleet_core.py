@@ -20,15 +20,15 @@ import numpy as np
 from benchlib import host, progress_for, table
 from msgspec import Meta
 
-from twinsync.batch.online import OnlineKalmanFleet
 from twinsync.config import RunConfig
-from twinsync.fleet import fleet_of_size
-from twinsync.fleet_wire import FleetCloud, decode, encode
-from twinsync.health import SyncMonitor
-from twinsync.model_cache import cached_model
+from twinsync.fleet.spec import fleet_of_size
+from twinsync.monitor.health import SyncMonitor
+from twinsync.studies.model_cache import cached_model
 from twinsync.twins import TwinContext, twin_class
 from twinsync.twins.noise_model import noise_from_model
-from twinsync.wire import Delivered
+from twinsync.twins.online import OnlineKalmanFleet
+from twinsync.wire.fleet import FleetCloud, decode, encode
+from twinsync.wire.messages import Delivered
 
 progress = progress_for("bench_fleet_core")
 DELAY_TICKS, LOSS = 10, 0.01
@@ -104,10 +104,10 @@ def evaluator_ms(n: int, ticks: int) -> dict:
     it."""
     import tempfile
 
-    from twinsync.fleet_wire import TOPICS, FleetError, FleetLink, FleetTruth, FleetTwin, FleetUplink, schema_for
-    from twinsync.mcap_log import RunLogWriter
+    from twinsync.logs.mcap_log import RunLogWriter
     from twinsync.nodes.fleet_tally import FleetTally
-    from twinsync.services.fleet_evaluator import CHUNK_BYTES, LOG_COMPRESSION
+    from twinsync.services.fleet.evaluator import CHUNK_BYTES, LOG_COMPRESSION
+    from twinsync.wire.fleet import TOPICS, FleetError, FleetLink, FleetTruth, FleetTwin, FleetUplink, schema_for
 
     rng = np.random.default_rng(0)
     schemas = {c: schema_for(c) for c in TOPICS}

@@ -27,14 +27,14 @@ ARCHS = ("kalman", "kalman-nowcast", "controller-copy", "pid-tracking", "pid-fee
 def measure(repeat: int) -> dict:
     """µs of CPU per sample of each part and each architecture's run_twin (min over ``repeat`` rounds)."""
     from twinsync.config import RunConfig
-    from twinsync.experiment import run_twin
-    from twinsync.health import SyncMonitor
-    from twinsync.impairment import Packet
     from twinsync.limits import Limits
-    from twinsync.local_loop import LocalLoop, simulate
-    from twinsync.model_cache import cached_model
-    from twinsync.netem import uplink_link
+    from twinsync.link.impairment import Packet
+    from twinsync.link.netem import uplink_link
+    from twinsync.monitor.health import SyncMonitor
     from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
+    from twinsync.plant.loop import LocalLoop, simulate
+    from twinsync.studies.experiment import run_twin
+    from twinsync.studies.model_cache import cached_model
     from twinsync.twins import TwinContext, make_twin
     from twinsync.twins.noise_model import noise_from_model
 

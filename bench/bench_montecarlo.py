@@ -23,10 +23,10 @@ from itertools import product
 
 from benchlib import host, progress_for, table
 
-from twinsync.batch.montecarlo import BatchStats, run_experiments
 from twinsync.config import RunConfig
-from twinsync.experiment import identify, run_experiment
-from twinsync.model_cache import cached_model
+from twinsync.studies.experiment import identify, run_experiment
+from twinsync.studies.model_cache import cached_model
+from twinsync.studies.montecarlo import BatchStats, run_experiments
 from twinsync.twins import PAPER_ARCHS, resolve
 
 progress = progress_for("bench_montecarlo")

@@ -24,8 +24,8 @@ from pathlib import Path
 from benchlib import host, progress_for, table
 
 from twinsync.config import FaultConfig, RunConfig
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.wire import TruthSample, UplinkSample, encode, encode_batch, encode_messages_batch
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.wire.messages import TruthSample, UplinkSample, encode, encode_batch, encode_messages_batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import test_plant_pinned as frozen  # noqa: E402  (the code before, kept verbatim by the pinning test)
@@ -43,7 +43,7 @@ def cases(n: int) -> dict[str, RunConfig]:
 
 
 def lockstep_work(cfg: RunConfig, n: int, old: bool) -> None:
-    """The lockstep plant's loop body (services/plant.py _lockstep) without the publishers."""
+    """The lockstep plant's loop body (services/single/plant.py _lockstep) without the publishers."""
     plant = "plant"
     if old:
         rows = iter(frozen._reference(cfg, n)[0])  # the frozen loop first, then the old per-message encoding

@@ -7,14 +7,14 @@
    wall time (process start to exit: service start-up, the replay reading its source, the final report);
    samples/s, messages republished by the replay per s and messages logged by the evaluator (all topics) per s.
    The twin and the evaluator set this pace (lockstep backpressure), not the replay.
-2) republishing alone: the replay service (``python -m twinsync.services.replay LOG --stream cloud|uplink``,
+2) republishing alone: the replay service (``python -m twinsync.services.single.replay LOG --stream cloud|uplink``,
    clock lockstep) into ``bench/replay_sink.py``, a real Zenoh subscriber in its own process that stands in for
    the twin, evaluator (and proxy) and counts every message: messages/s between the first and the last arrival at
    the subscriber, next to the replay's own figure (its put loop) and the whole command. The log is the 600 s one
    of 3) (the recording of 1) with --skip report). Beside it, plain reads of the same file: the mcap library
    (``make_reader(f).iter_messages(log_time_order=False)``) decoding nothing, with ``json.loads`` of every
    message, ``read_log`` (the whole file as dicts), and ``LogScan`` (what replay, report and identify stream).
-3) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``twinsync.log_export`` from an
+3) ``twinsync report`` on a 600 s, 100 Hz log (60,000 samples), exported with ``twinsync.logs.export`` from an
    in-process kalman run of ``PAPER.with_duration(600)``: the command's wall time as a subprocess, next to its
    interpreter start-up (``twinsync report --help``); in process ``load_run`` (the log streamed and aligned), the
    scoring (``RunData.result``), and ``identify --from``'s read of the same log (``uplink_arrays``) and its fit.
@@ -42,16 +42,16 @@ import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 from mcap.reader import make_reader
 
-from twinsync import run_log as run_log_module
 from twinsync.config import RunConfig
-from twinsync.experiment import identify, run_experiment
-from twinsync.log_export import export_experiment
-from twinsync.mcap_log import LogScan, open_log, read_log
-from twinsync.run_log import RunMeta, load_run
-from twinsync.scenario import PAPER
-from twinsync.services.cmd_identify import uplink_arrays
-from twinsync.services.launcher import Launcher, service_commands, write_config
-from twinsync.zenoh_session import endpoint, free_port
+from twinsync.logs import run_log as run_log_module
+from twinsync.logs.export import export_experiment
+from twinsync.logs.mcap_log import LogScan, open_log, read_log
+from twinsync.logs.run_log import RunMeta, load_run
+from twinsync.plant.scenario import PAPER
+from twinsync.services.cli.commands.identify import uplink_arrays
+from twinsync.services.runtime.launcher import Launcher, service_commands, write_config
+from twinsync.studies.experiment import identify, run_experiment
+from twinsync.transport.zenoh_session import endpoint, free_port
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
@@ -65,7 +65,7 @@ progress = progress_for("bench_replay")
 
 def twinsync_cmd() -> list[str]:
     exe = Path(sys.executable).parent / "twinsync"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "twinsync.services.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "twinsync.services.cli.main"]
 
 
 # -- 1) replay ------------------------------------------------------------------------------------------------
@@ -215,7 +215,7 @@ def republish(tmp: Path, log: Path, stream: str, verbose: bool) -> dict:
                             stderr=None if verbose else subprocess.DEVNULL, text=True)
     try:
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "twinsync.services.replay", str(log), "--stream", stream,
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.single.replay", str(log), "--stream", stream,
                             "--config", str(config), "--connect", ep], capture_output=True, text=True, timeout=600)
         wall = time.perf_counter() - t0
         out, _ = sink.communicate(timeout=60)
@@ -256,7 +256,7 @@ def report_bench(tmp: Path, model, args) -> dict:
     result = run_experiment(cfg, model, archs=(ARCH,))
     experiment_s = time.perf_counter() - t0
     path = tmp / f"report-{duration:g}s-{ARCH}.mcap"
-    progress(f"report: exporting it with twinsync.log_export ({experiment_s:.1f} s for the run) ...")
+    progress(f"report: exporting it with twinsync.logs.export ({experiment_s:.1f} s for the run) ...")
     t0 = time.perf_counter()
     export_experiment(result, ARCH, path, clock="lockstep")
     export_s = time.perf_counter() - t0
@@ -284,7 +284,7 @@ def report_bench(tmp: Path, model, args) -> dict:
     run, load_s, load_cpu = timed(lambda: load_run(path))
     res, score_s, score_cpu = timed(run.result)
     (u, y, Ts, info), ident_read_s, ident_cpu = timed(lambda: uplink_arrays(path))
-    from twinsync.sysid import CheckLimits, fit_armax
+    from twinsync.sysid.armax import CheckLimits, fit_armax
 
     t0 = time.perf_counter()
     try:
@@ -300,7 +300,7 @@ def report_bench(tmp: Path, model, args) -> dict:
     del log
     return {"arch": ARCH, "duration_s": duration, "Ts": cfg.plant.Ts, "samples": len(run.k),
             "bytes": path.stat().st_size, "messages": messages, "log": str(path),
-            "source": "twinsync.log_export.export_experiment of an in-process run",
+            "source": "twinsync.logs.export.export_experiment of an in-process run",
             "build_experiment_s": experiment_s, "build_export_s": export_s,
             "command_wall_s": command_s, "startup_help_wall_s": startup_s,
             "load_run_s": load_s, "score_s": score_s, "in_process_total_s": load_s + score_s,
@@ -366,8 +366,8 @@ def print_report(res: dict) -> None:
         rows = [("plain read of the same file", "messages", "best s", "median s", "messages/s")]
         for key, label in (("mcap_raw", "mcap iter_messages(log_time_order=False), no decoding"),
                            ("mcap_json_loads", "  ... + json.loads of every message"),
-                           ("read_log", "common.mcap_log.read_log (the whole file as dicts)"),
-                           ("logscan_raw", "common.mcap_log.LogScan, raw payloads (replay streams this)"),
+                           ("read_log", "twinsync.logs.mcap_log.read_log (the whole file as dicts)"),
+                           ("logscan_raw", "twinsync.logs.mcap_log.LogScan, raw payloads (replay streams this)"),
                            ("logscan_typed", "  ... /plant/truth, /twin, /link into typed structs (load_run)")):
             st = reads[key]
             rows.append((label, f"{st['messages']:,}", f"{st['best_s']:.3f}", f"{st['median_s']:.3f}",
@@ -377,7 +377,7 @@ def print_report(res: dict) -> None:
     rp = res.get("report")
     if rp:
         print(f"3) twinsync report on a {rp['duration_s']:g} s, {1 / rp['Ts']:g} Hz log ({rp['samples']:,} samples, "
-              f"arch {rp['arch']}): exported with twinsync.log_export from an in-process run; "
+              f"arch {rp['arch']}): exported with twinsync.logs.export from an in-process run; "
               f"{rp['bytes'] / 1e6:.2f} MB, {rp['messages']:,} messages; one run each")
         n = rp["samples"]
         rows = [("step", "seconds", "CPU s", "samples/s")]

@@ -27,8 +27,7 @@ from pathlib import Path
 from benchlib import ChildOutput, host, progress_for
 
 from twinsync.config import RunConfig
-from twinsync.experiment import identify
-from twinsync.services.launcher import (
+from twinsync.services.runtime.launcher import (
     RESTART_PEER_GRACE_S,
     SERVICES,
     Launcher,
@@ -36,6 +35,7 @@ from twinsync.services.launcher import (
     service_commands,
     write_config,
 )
+from twinsync.studies.experiment import identify
 
 progress = progress_for("restart")
 
@@ -87,7 +87,7 @@ def measure(duration_s: float, kills: tuple[float, float, float], seed: int = 0)
         finally:
             launcher.stop()
         load_after = os.getloadavg()[0]
-        from twinsync.segments import load_stitched
+        from twinsync.logs.segments import load_stitched
 
         run, seg = load_stitched(log)
         res = run.result()

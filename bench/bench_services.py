@@ -5,7 +5,7 @@ a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator
    and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log);
    ``--compare B:W`` adds runs with other lockstep flows (batch B, window W) side by side, ``--cpu`` each
    service's CPU per sample; the main run's start-up and end as a timeline per service (each one's moments,
-   twinsync.startup_trace, with the launcher's spawn and exit: where the time outside the data phase goes).
+   twinsync.diagnostics.startup_trace, with the launcher's spawn and exit: where the time outside the data phase goes).
 b) realtime (~10 s at each sample rate of --rates, default 100 Hz): plant -> twin latency minus the
    configured link delay, from the run's log: the proxy path
    (evaluator receipt of the cloud frame carrying packet k - its plant send time - delay) and the twin path
@@ -40,16 +40,16 @@ import numpy as np
 from benchlib import ChildOutput, host, progress_for, table
 
 from twinsync.config import RealtimeConfig, RunConfig, load_config
-from twinsync.experiment import identify, run_twin
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.mcap_log import read_log
-from twinsync.run_log import RunMeta
-from twinsync.scenario import PAPER
-from twinsync.scheduling import check as check_scheduling
-from twinsync.services.launcher import Launcher, service_commands, write_config
-from twinsync.startup_trace import MOMENTS, STARTUP_TRACE_ENV, read_timelines
+from twinsync.diagnostics.startup_trace import MOMENTS, STARTUP_TRACE_ENV, read_timelines
+from twinsync.logs.mcap_log import read_log
+from twinsync.logs.run_log import RunMeta
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.plant.scenario import PAPER
+from twinsync.services.runtime.launcher import Launcher, service_commands, write_config
+from twinsync.studies.experiment import identify, run_twin
+from twinsync.transport.scheduling import check as check_scheduling
+from twinsync.transport.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 from twinsync.twins import resolve
-from twinsync.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 
 #: the run configuration of a real-time rate that the defaults do not suit (Hz -> file under the project root)
 RATE_CONFIGS = {1000: "bench/realtime-1khz.toml"}
@@ -146,7 +146,8 @@ def plant_to_evaluator_phase(log) -> dict:
 
 
 def timeline_ms(run: dict, stamps: dict[str, dict[str, int]], phase: dict) -> dict[str, dict[str, float]]:
-    """Each service's start-up and end moments (twinsync.startup_trace), with the launcher's spawn and exit and
+    """Each service's start-up and end moments (twinsync.diagnostics.startup_trace), with the launcher's spawn and exit
+    and
     the data phase's first sample and last message, in ms from the run's start (the first spawn)."""
     t0 = run["t0_ns"]
     out: dict[str, dict[str, float]] = {}
@@ -169,7 +170,7 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch}, {label} ...")
     cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
     if cpu_dir:
-        os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime.py)
+        os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime/shell.py)
     timeline_dir = tempfile.mkdtemp(prefix="timeline-", dir=tmp)  # each service's start-up and end moments
     os.environ[STARTUP_TRACE_ENV] = timeline_dir  # every service's and the fork server's (the launcher's environment)
     try:
@@ -312,9 +313,10 @@ def realtime_latencies(log, delay_s: float, Ts: float) -> dict:
 
 def stage_summary(folder: Path, delay_s: float) -> dict:
     """Where a packet's time goes (ms, median/p99 over packets), from the services' stage traces
-    (twinsync.stage_trace): plant put -> proxy callback -> its main thread -> due -> wake -> put -> evaluator
+    (twinsync.diagnostics.stage_trace): plant put -> proxy callback -> its main thread -> due -> wake -> put ->
+    evaluator
     callback -> its main thread; and the twin's tick wake-up lateness."""
-    from twinsync.stage_trace import read_traces
+    from twinsync.diagnostics.stage_trace import read_traces
 
     tr = read_traces(folder)
     ev = {r["k"]: r for r in tr.get("evaluator", [])}
@@ -369,7 +371,7 @@ def scheduling_of(label: str) -> RealtimeConfig:
 def realtime_bench(tmp: Path, args, rate_hz: float, scheduling: str | None = None) -> dict:
     """One real-time run at ``rate_hz``; ``scheduling``: ``off`` or ``on`` (:func:`scheduling_of`), None: as the
     rate's configuration says."""
-    from twinsync.model_cache import cached_model
+    from twinsync.studies.model_cache import cached_model
 
     arch = resolve(args.arch)
     duration = args.realtime_duration

@@ -1,4 +1,5 @@
-"""Sharding a fleet over twin processes (twinsync.shard) in real time: a fleet of N plants in G buckets served by two
+"""Sharding a fleet over twin processes (twinsync.fleet.shard) in real time: a fleet of N plants in G buckets served by
+two
 twin processes (t0, t1); a third (j0) started mid-run joins and takes the buckets it wins by hand-over; later t1 is
 killed (SIGKILL) and t0 takes its buckets afresh; two seconds later j0 hangs (SIGSTOP: silent, its links open) and
 t0 takes its buckets once the lease (1 s) ends.
@@ -31,11 +32,11 @@ from pathlib import Path
 from benchlib import ChildOutput, host, progress_for
 
 from twinsync.config import RunConfig
-from twinsync.experiment import identify
-from twinsync.fleet import fleet_of_size
-from twinsync.services.cmd_fleet import fleet_commands, log_summary
-from twinsync.services.fleet_twin import SHARD_LEASE_MS
-from twinsync.services.launcher import Launcher
+from twinsync.fleet.spec import fleet_of_size
+from twinsync.services.cli.commands.fleet import fleet_commands, log_summary
+from twinsync.services.fleet.twin import SHARD_LEASE_MS
+from twinsync.services.runtime.launcher import Launcher
+from twinsync.studies.experiment import identify
 
 progress = progress_for("shard")
 HANDOVER = re.compile(r"took bucket (\d+) from (\S+) after its tick (\d+) \(hand-over (\d+) ms\)")
@@ -50,7 +51,7 @@ def _stats(xs: list[float]) -> dict | None:
 
 def _count_parts(log: Path) -> int | None:
     """The twin parts the evaluator logged (per bucket and tick, or per worker and tick)."""
-    from twinsync.mcap_log import read_log
+    from twinsync.logs.mcap_log import read_log
 
     try:
         return sum(1 for _ in read_log(log).messages("/fleet/twin_part"))

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from benchlib import host, progress_for, table
 
-from twinsync.mcap_log import read_log
+from twinsync.logs.mcap_log import read_log
 
 SERVICES = ("plant", "proxy", "twin", "evaluator")
 progress = progress_for("bench_soak")
@@ -44,7 +44,7 @@ def rss_mb(pid: int) -> float | None:
 
 def services_of(parent: int) -> dict[str, int]:
     """The service processes started by the ``up`` process ``parent`` (by their module name), pid each: its
-    children, or the children of its fork server (``twinsync.services.fork_server``; a forked service's command
+    children, or the children of its fork server (``twinsync.services.runtime.fork_server``; a forked service's command
     line is its own argv, set by setproctitle, one string)."""
     procs: dict[int, tuple[int, list[bytes]]] = {}  # pid -> (ppid, command-line words)
     for entry in Path("/proc").iterdir():
@@ -58,12 +58,12 @@ def services_of(parent: int) -> dict[str, int]:
             continue
         procs[int(entry.name)] = (ppid, cmd)
     parents = {parent} | {pid for pid, (ppid, cmd) in procs.items()
-                          if ppid == parent and b"twinsync.services.fork_server" in cmd}
+                          if ppid == parent and b"twinsync.services.runtime.fork_server" in cmd}
     out = {}
     for pid, (ppid, cmd) in procs.items():
         if ppid in parents:
             for name in SERVICES:
-                if f"twinsync.services.{name}".encode() in cmd:
+                if f"twinsync.services.single.{name}".encode() in cmd:
                     out[name] = pid
     return out
 
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="twinsync-soak-") as tmp:
         log_path = Path(tmp) / "soak.mcap"
-        cmd = [sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime", "--duration",
+        cmd = [sys.executable, "-m", "twinsync.services.cli.main", "up", "--clock", "realtime", "--duration",
                str(args.duration), "--arch", args.arch, "--log", str(log_path), "--json"]
         progress(f"twinsync up --clock realtime --duration {args.duration:g} (100 Hz), RSS every "
                  f"{args.interval:g} s ...")

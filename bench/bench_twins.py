@@ -1,5 +1,5 @@
 """Per-sample cost of every registered twin: receive + step, over one 50 s paper run (5000 samples); and of the
-health test (twinsync.health) that the twin node runs beside each of them.
+health test (twinsync.monitor.health) that the twin node runs beside each of them.
 
 The plant trace is simulated once (seed 0, the paper's scenario and link: 40 ms delay, 2.5 % loss); each twin
 (``twinsync.twins.ARCHITECTURES``) is fed the same delivered packets tick by tick, exactly as the in-process
@@ -22,12 +22,12 @@ import numpy as np
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.experiment import uplink_link
-from twinsync.health import SyncMonitor
-from twinsync.impairment import Packet
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.model_cache import cached_model
+from twinsync.link.impairment import Packet
+from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import uplink_link
+from twinsync.studies.model_cache import cached_model
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
 
 BUDGET_US = 1000.0  # 1 kHz

@@ -1,7 +1,8 @@
 """The wire codec, old against new: encode and decode per message, in one run.
 
 "old" is the hand-written JSON codec over dataclasses the wire had before msgspec, kept verbatim in
-``bench/_old_wire.py``; "new" is ``twinsync.wire`` (msgspec Structs). Per message type: microseconds per call of
+``bench/_old_wire.py``; "new" is ``twinsync.wire.messages`` (msgspec Structs). Per message type: microseconds per call
+of
 ``encode(msg)`` and ``decode(payload, cls)`` (best of ``--repeat`` timing runs of about 0.2 s each), the speed-up,
 and the payload size; the batch row (new only) is per batch and per sample. The load average is printed before
 and after: the host is shared, compare figures of the same run only.
@@ -29,7 +30,7 @@ from typing import Any
 import _old_wire as old
 import benchlib
 
-from twinsync import wire as new
+from twinsync.wire import messages as new
 
 # ------------------------------------------------------------------------------------------------- golden cases
 

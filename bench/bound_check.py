@@ -1,4 +1,4 @@
-"""The three bound figures (twinsync.bound) for seeds 0..9 with each seed's identified model, beside what the
+"""The three bound figures (twinsync.scoring.bound) for seeds 0..9 with each seed's identified model, beside what the
 twins achieve in the same run; and the time bounds() takes.
 
     .venv/bin/python bench/bound_check.py [--seeds N] [--no-runs]
@@ -19,9 +19,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from twinsync.bound import best_twin, bounds, bounds_for_run
 from twinsync.config import NetworkConfig, RunConfig
-from twinsync.model_cache import cached_model
+from twinsync.scoring.bound import best_twin, bounds, bounds_for_run
+from twinsync.studies.model_cache import cached_model
 
 POINTS = ((0.040, 0.025), (0.100, 0.10))
 ARCHS = ("kalman", "kalman-nowcast", "pid-tracking")
@@ -61,7 +61,7 @@ def main() -> None:
                    f"{d['with_loss_mean_abs']:.5f} ±{d['with_loss_mean_abs_se'] / d['with_loss_mean_abs']:.2%}",
                    f"{d['run_mean_abs']:.5f}", f"{bd.as_dict()['run_mean_abs']:.5f}"]
             if not args.no_runs:
-                from twinsync.experiment import run_experiment
+                from twinsync.studies.experiment import run_experiment
 
                 res = run_experiment(cfg, model, ARCHS).to_json()
                 archs = res["architectures"]

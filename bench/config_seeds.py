@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from twinsync.config import load_config  # noqa: E402
-from twinsync.experiment import run_experiment  # noqa: E402
-from twinsync.model_cache import cached_model  # noqa: E402
+from twinsync.studies.experiment import run_experiment  # noqa: E402
+from twinsync.studies.model_cache import cached_model  # noqa: E402
 
 
 def _fmt(v) -> str:
@@ -43,7 +43,7 @@ def main() -> int:
     p.add_argument("--net", default=None, help="a netem profile (configs/net/) on every configuration")
     args = p.parse_args()
     from twinsync.config import parse_assignment
-    from twinsync.experiment import mean_over_seeds
+    from twinsync.studies.experiment import mean_over_seeds
     from twinsync.twins import ARCHITECTURES
 
     archs = tuple(ARCHITECTURES) if args.archs == "all" else tuple(args.archs.split(","))

@@ -29,13 +29,13 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from twinsync.config import RunConfig
-from twinsync.experiment import versions
-from twinsync.mcap_log import LogScan
-from twinsync.model import IdentifiedModel
-from twinsync.run_log import RunMeta, open_run_log
-from twinsync.services import evaluator as ev
-from twinsync.services.runtime import Interrupts, RejectionLimiter, Shell
-from twinsync.wire import Keys, encode_batch
+from twinsync.logs.mcap_log import LogScan
+from twinsync.logs.run_log import RunMeta, open_run_log
+from twinsync.services.runtime.shell import Interrupts, RejectionLimiter, Shell
+from twinsync.services.single import evaluator as ev
+from twinsync.studies.experiment import versions
+from twinsync.sysid.model import IdentifiedModel
+from twinsync.wire.messages import Keys, encode_batch
 
 STREAMS = {"/plant/uplink": "uplink", "/plant/truth": "truth", "/link": "link", "/cloud": "cloud", "/twin": "twin"}
 

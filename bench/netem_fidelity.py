@@ -1,5 +1,5 @@
 """Fidelity of the netem-style link models: what each built-in profile (configs/net/*.toml) does to packets,
-measured on the pure model (twinsync.netem.NetemLink, no Zenoh, no clock), against what the profile configures.
+measured on the pure model (twinsync.link.netem.NetemLink, no Zenoh, no clock), against what the profile configures.
 
 For each profile, ``--packets`` packets (default 100,000: 1000 s at 100 Hz, t = k * Ts) go through a fresh link on
 the run seed's ``link`` stream. Measured: one-way delay quantiles p5 / p50 / p95 of the delivered packets (first
@@ -26,7 +26,7 @@ import time
 import numpy as np
 from benchlib import host, progress_for, table
 
-from twinsync.netem import (
+from twinsync.link.netem import (
     NetemLink,
     NetemProfile,
     expected_delay_quantile,

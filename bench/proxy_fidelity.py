@@ -4,7 +4,7 @@ go through, per profile.
 This script stands in for the plant (it publishes the uplink on the wall clock, t0 + k Ts) and for the twin
 and the evaluator (their liveliness tokens; it subscribes to the cloud and link keys); the proxy is the real
 service, a separate process over Zenoh on loopback, on the run seed's link stream. Beside it, the same packets
-through the pure model (twinsync.netem.NetemLink, same seed): the fates must be the same (loss, duplicates,
+through the pure model (twinsync.link.netem.NetemLink, same seed): the fates must be the same (loss, duplicates,
 corruption), and each delivered packet's measured one-way time (receipt here - the plant's send time) is the
 model's delay plus what the proxy and Zenoh add; that addition is reported (median, p99, max), and the
 measured statistics (delay quantiles, loss, mean burst, out-of-order, duplicates, corrupt copies caught by the
@@ -31,11 +31,18 @@ import numpy as np
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.netem import NetemLink, sample_crc
+from twinsync.link.netem import NetemLink, sample_crc
 from twinsync.seeds import rng_for
-from twinsync.services.launcher import write_config
-from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, UplinkSample, decode, encode
-from twinsync.zenoh_session import SessionSettings, announce, endpoint, free_ports, publisher_for, session_scope
+from twinsync.services.runtime.launcher import write_config
+from twinsync.transport.zenoh_session import (
+    SessionSettings,
+    announce,
+    endpoint,
+    free_ports,
+    publisher_for,
+    session_scope,
+)
+from twinsync.wire.messages import CloudFrame, Control, Keys, LinkEvent, UplinkSample, decode, encode
 
 progress = progress_for("proxy_fidelity")
 
@@ -50,7 +57,7 @@ def run_proxy(cfg: RunConfig, n: int, tmp: Path) -> dict:
     ports = free_ports(2)
     me, proxy_ep = endpoint(ports[0]), endpoint(ports[1])
     cfg_path = write_config(cfg, tmp)
-    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.proxy", "--config", str(cfg_path),
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg_path),
                              "--listen", proxy_ep, "--connect", me, "--ready-timeout", "30"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     keys = Keys(cfg.namespace, cfg.plant_id)

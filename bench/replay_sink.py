@@ -22,8 +22,8 @@ import zenoh
 
 from twinsync.config import LockstepConfig
 from twinsync.nodes.credit import CreditGrant
-from twinsync.wire import Control, Keys, decode_batch, encode, encode_credit
-from twinsync.zenoh_session import SessionSettings, announce, publisher_for
+from twinsync.transport.zenoh_session import SessionSettings, announce, publisher_for
+from twinsync.wire.messages import Control, Keys, decode_batch, encode, encode_credit
 
 
 class Counter:

@@ -11,10 +11,10 @@ import json
 
 from hypothesis import strategies as st
 
-from twinsync.impairment import Packet
 from twinsync.limits import Limits
-from twinsync.netem import NetemProfile
-from twinsync.wire import (
+from twinsync.link.impairment import Packet
+from twinsync.link.netem import NetemProfile
+from twinsync.wire.messages import (
     CloudFrame,
     Control,
     Delivered,

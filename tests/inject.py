@@ -15,7 +15,7 @@ import time
 def main(argv: list[str]) -> int:
     import zenoh
 
-    from twinsync.zenoh_session import SessionSettings, open_session
+    from twinsync.transport.zenoh_session import SessionSettings, open_session
 
     path, listen, *connect = argv
     puts = [(key, base64.b64decode(p)) for key, p in json.loads(open(path).read())]

@@ -10,8 +10,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from twinsync.config import RunConfig
-from twinsync.services import launcher
-from twinsync.services.launcher import Launcher, mesh_flags
+from twinsync.services.runtime import launcher
+from twinsync.services.runtime.launcher import Launcher, mesh_flags
 
 SERVICES = list(launcher.SERVICES)
 
@@ -46,9 +46,9 @@ def argv_for(name: str, cfg: RunConfig, *, model: Path, log: Path, mesh: dict[st
 
 
 def secure_flags(certs: Path, folder: Path, endpoint: str, cfg: RunConfig) -> dict[str, list[str]]:
-    """The secure deployment's configurations in ``folder`` (twinsync.deploy.write_configs: the router's
+    """The secure deployment's configurations in ``folder`` (twinsync.transport.deploy.write_configs: the router's
     listening on ``endpoint``, every role's a client of it); each service's ``--zenoh-config`` flags."""
-    from twinsync.deploy import write_configs
+    from twinsync.transport.deploy import write_configs
 
     write_configs(certs, folder, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
     return {s: ["--zenoh-config", str(folder / f"{s}.json5")] for s in SERVICES}
@@ -58,7 +58,7 @@ def start_router(launcher: Launcher, config: Path, prefix: tuple[str, ...] = (),
     """Start the router service (``prefix``: e.g. ``ip netns exec NS``) and wait until it is up."""
     import time
 
-    launcher.start("router", [*prefix, sys.executable, "-m", "twinsync.services.router", "--zenoh-config",
+    launcher.start("router", [*prefix, sys.executable, "-m", "twinsync.services.runtime.router", "--zenoh-config",
                               str(config)])
     deadline = time.monotonic() + timeout_s
     while not any("router: up" in ln for ln in launcher.children["router"].lines):
@@ -100,8 +100,8 @@ def evaluator_json(launcher: Launcher) -> dict:
 
 def twinsync(*args: str, timeout: float = 300, env: dict[str, str] | None = None,
              cwd: Path | None = None) -> subprocess.CompletedProcess:
-    """Run the ``twinsync`` command (as ``python -m twinsync.services.cli``) and capture its output."""
-    return subprocess.run([sys.executable, "-m", "twinsync.services.cli", *args], capture_output=True, text=True,
+    """Run the ``twinsync`` command (as ``python -m twinsync.services.cli.main``) and capture its output."""
+    return subprocess.run([sys.executable, "-m", "twinsync.services.cli.main", *args], capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, **(env or {})}, cwd=cwd)
 
 

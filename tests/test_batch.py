@@ -6,14 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from twinsync.batch.link import schedule
-from twinsync.batch.montecarlo import BatchStats, run_experiments
-from twinsync.batch.plant import simulate_batch
-from twinsync.batch.twins import BATCH_ARCHS
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.netem import NetemProfile
+from twinsync.link.netem import NetemProfile
+from twinsync.link.schedule import schedule
+from twinsync.plant.batch import simulate_batch
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import run_experiment
+from twinsync.studies.montecarlo import BatchStats, run_experiments
+from twinsync.twins.batch import BATCH_ARCHS
 
 SHORT = {"scenario.duration_s": 4.0}  # 400 samples: every mechanism (start, losses, the 1 s health window) acts
 

@@ -1,4 +1,4 @@
-"""The three bound figures (twinsync.bound): each against an independent seeded Monte Carlo, their order, and
+"""The three bound figures (twinsync.scoring.bound): each against an independent seeded Monte Carlo, their order, and
 the old API's numbers.
 
 Every Monte Carlo comparison uses its own standard error (the spread of independent chains' time means) and
@@ -13,7 +13,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from twinsync.bound import (
+from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig
+from twinsync.plant.controller import make_controller
+from twinsync.scoring.bound import (
     SQRT_2_OVER_PI,
     KalmanBound,
     best_twin,
@@ -24,9 +26,7 @@ from twinsync.bound import (
     ratio,
     true_system,
 )
-from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig
-from twinsync.controller import make_controller
-from twinsync.model import IdentifiedModel
+from twinsync.sysid.model import IdentifiedModel
 
 PLANT, NOISE = PlantConfig(), NoiseConfig()
 TS, K = PLANT.Ts, PLANT.acceleration_gain
@@ -361,9 +361,9 @@ def test_the_monte_carlo_is_reproducible_from_the_generator():
 def test_the_cached_bound_is_the_bound_read_back_exactly(tmp_path, monkeypatch):
     """The evaluator's bound from the model cache: equal to bounds_for_run (every field, float64 exact), stored
     on a miss, read on a hit, a corrupt entry computed afresh, keyed by what it depends on (not the namespace)."""
-    from twinsync.bound import bounds_for_run
     from twinsync.config import RunConfig
-    from twinsync.model_cache import bounds_path, cached_bounds
+    from twinsync.scoring.bound import bounds_for_run
+    from twinsync.studies.model_cache import bounds_path, cached_bounds
 
     monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
     cfg = RunConfig(seed=3).with_overrides({"scenario.duration_s": 2.0})

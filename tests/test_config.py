@@ -12,8 +12,8 @@ import pytest
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig, load_config, parse_assignment
-from twinsync.experiment import run_experiment
-from twinsync.local_loop import LocalLoop, simulate
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import run_experiment
 
 CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.toml"))
 
@@ -153,7 +153,7 @@ def test_a_scenario_file_is_checked_as_strictly(tmp_path):
 def test_every_example_config_runs_through_experiment(path):
     """Each example configuration runs (in process, as `twinsync experiment --config` does; the command itself
     is tested in test_cli_experiment.py), its twins tracking unless a fault breaks them."""
-    from twinsync.experiment import run
+    from twinsync.studies.experiment import run
 
     cfg = load_config(path)
     if cfg.scenario.duration_s > 60:  # a long scenario: its first minute
@@ -179,8 +179,8 @@ def test_lockstep_make_up_with_a_config_is_bit_identical_to_the_experiment(tmp_p
     rebuilds the whole configuration from the log alone."""
     import subprocess
 
-    from twinsync.model_cache import cached_model
-    from twinsync.run_log import load_run
+    from twinsync.logs.run_log import load_run
+    from twinsync.studies.model_cache import cached_model
 
     root = Path(__file__).parent.parent
     path = root / "configs" / "beam-2m.toml"

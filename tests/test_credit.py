@@ -1,4 +1,4 @@
-"""Lockstep flow control (twinsync.nodes.credit) and the lockstep batch and credit messages (twinsync.wire)."""
+"""Lockstep flow control (twinsync.nodes.credit) and the lockstep batch and credit messages (twinsync.wire.messages)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from twinsync.config import ConfigError, RunConfig
 from twinsync.nodes.credit import CreditGate, CreditGrant
-from twinsync.wire import (
+from twinsync.wire.messages import (
     MAX_BATCH,
     Keys,
     UplinkSample,
@@ -98,7 +98,7 @@ def test_batch_and_window_come_from_the_configuration_validated():
 
 def test_the_evaluators_credit_follows_the_twin_and_the_truth_once_the_twin_is_silent():
     from twinsync.nodes import EvaluatorNode
-    from twinsync.wire import Control, TruthSample, TwinSample
+    from twinsync.wire.messages import Control, TruthSample, TwinSample
 
     ev = EvaluatorNode(0.01, now=0.0, clock="lockstep", arch="kalman")
     ev.record(Control("p0", "start", {"n": 100, "t0_ns": 0, "clock": "lockstep"}), 0.0)

@@ -1,4 +1,4 @@
-"""The secure deployment (twinsync.deploy, ``twinsync up --deploy secure``): one router, every service its
+"""The secure deployment (twinsync.transport.deploy, ``twinsync up --deploy secure``): one router, every service its
 client over mutual TLS with a certificate per role, access control by role. Real router, real certificates
 (deploy/make-certs.sh), real processes."""
 
@@ -28,13 +28,13 @@ from tests.system import (
     twinsync,
 )
 from twinsync.config import RunConfig
-from twinsync.deploy import PUTS, access_control, client_config
-from twinsync.experiment import run_experiment
-from twinsync.run_log import load_run
-from twinsync.services import cli
-from twinsync.services.launcher import Launcher
-from twinsync.wire import Control, Keys, TruthSample, encode
-from twinsync.zenoh_session import free_ports
+from twinsync.logs.run_log import load_run
+from twinsync.services.cli import main as cli
+from twinsync.services.runtime.launcher import Launcher
+from twinsync.studies.experiment import run_experiment
+from twinsync.transport.deploy import PUTS, access_control, client_config
+from twinsync.transport.zenoh_session import free_ports
+from twinsync.wire.messages import Control, Keys, TruthSample, encode
 
 MAKE_CERTS = "deploy/make-certs.sh"
 
@@ -89,7 +89,7 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
         start_router(launcher, tmp_path / "router.json5")
         deadline = time.monotonic() + 30
         # no certificate: the service cannot connect, says so in one line, exit 2
-        r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config",
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config",
                             str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace], capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
@@ -97,7 +97,7 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
         other = tmp_path / "other-ca"
         subprocess.run(["bash", MAKE_CERTS, str(other)], check=True, capture_output=True)
         (tmp_path / "other.json5").write_text(json.dumps(client_config(other, "plant", endpoint)))
-        r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config",
+        r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config",
                             str(tmp_path / "other.json5"), "--namespace", cfg.namespace], capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
@@ -140,7 +140,7 @@ def test_a_bad_secure_set_up_is_one_line_and_exit_2_at_start_up(tmp_path, certs,
     role = "twin" if problem == "another role's certificate" else "plant"
     if problem != "a missing deploy file":
         config.write_text(json.dumps(client_config(certs, role, f"tls/localhost:{port}")))
-    r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--zenoh-config", str(config)],
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config", str(config)],
                        capture_output=True, text=True, timeout=60)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("plant: error: "), r.stderr
@@ -154,7 +154,7 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     service's command is a real module with its configuration files, the image builds from the Dockerfile."""
     import yaml
 
-    from twinsync.deploy import write_configs
+    from twinsync.transport.deploy import write_configs
 
     compose = yaml.safe_load(open("deploy/compose.yaml"))
     services = compose["services"]
@@ -162,7 +162,8 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     written = {p.name for p in write_configs("/certs", tmp_path, connect="tls/router:7447", listen="tls/0.0.0.0:7447")}
     for name, svc in services.items():
         cmd = svc["command"]
-        assert cmd[:3] == ["python", "-m", f"twinsync.services.{name}"]
+        module = "runtime.router" if name == "router" else f"single.{name}"
+        assert cmd[:3] == ["python", "-m", f"twinsync.services.{module}"]
         assert cmd[cmd.index("--zenoh-config") + 1].removeprefix("/zenoh/") in written
         if "--config" in cmd:
             assert (Path("configs") / Path(cmd[cmd.index("--config") + 1]).name).is_file()

@@ -1,4 +1,5 @@
-"""A fleet's secure deployment (``twinsync up --fleet N --deploy secure``, twinsync.deploy.fleet_access_control): the
+"""A fleet's secure deployment (``twinsync up --fleet N --deploy secure``,
+twinsync.transport.deploy.fleet_access_control): the
 fleet's keys by role as a pure function, a real router with real certificates refusing what a role does not own (a
 put, a liveliness token, a queryable), and a sharded fleet with a twin process joining mid-run under the router:
 the hand-over works under the access control and every plant's numbers are its in-process run's."""
@@ -16,11 +17,11 @@ import zenoh
 
 from tests.system import start_router
 from twinsync.config import RunConfig
-from twinsync.deploy import FLEET_PUTS, access_control, write_configs
-from twinsync.fleet import FLEET_ID, fleet_of_size
-from twinsync.services.launcher import Launcher
-from twinsync.wire import Keys
-from twinsync.zenoh_session import free_ports
+from twinsync.fleet.spec import FLEET_ID, fleet_of_size
+from twinsync.services.runtime.launcher import Launcher
+from twinsync.transport.deploy import FLEET_PUTS, access_control, write_configs
+from twinsync.transport.zenoh_session import free_ports
+from twinsync.wire.messages import Keys
 
 
 @pytest.fixture(scope="module")
@@ -105,8 +106,8 @@ def test_the_router_refuses_a_fleet_put_token_or_queryable_of_another_role(tmp_p
 
 
 def test_a_secure_sharded_fleet_hands_a_bucket_over_under_the_router(tmp_path, model_file, model_seed0, certs):
-    from twinsync.experiment import run_experiment
-    from twinsync.services.cmd_fleet import fleet_commands, log_summary, service_names
+    from twinsync.services.cli.commands.fleet import fleet_commands, log_summary, service_names
+    from twinsync.studies.experiment import run_experiment
 
     base = RunConfig(seed=5, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": 3.0})
@@ -154,7 +155,7 @@ def test_a_bad_secure_or_live_fleet_is_one_line_and_exit_2_before_anything_start
     import io
     from contextlib import redirect_stderr, redirect_stdout
 
-    from twinsync.services import cli
+    from twinsync.services.cli import main as cli
 
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):

@@ -12,12 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
-from twinsync.mcap_log import RunLogWriter
+from twinsync.logs.mcap_log import RunLogWriter
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.outage import KWindows, OutageTracker
-from twinsync.recovery import RecoveryStream
-from twinsync.scoring import RunScore
-from twinsync.wire import (
+from twinsync.scoring.recovery import RecoveryStream
+from twinsync.scoring.streaming import RunScore
+from twinsync.wire.messages import (
     CloudFrame,
     Control,
     Delivered,

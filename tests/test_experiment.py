@@ -1,9 +1,9 @@
 import numpy as np
 
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.impairment import FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.link.impairment import FixedDelayBernoulli, LockstepLink, Packet
 from twinsync.seeds import rng_for
+from twinsync.studies.experiment import run_experiment
 
 
 def test_same_seed_gives_identical_arrays(model_seed0):

@@ -9,8 +9,8 @@ import pytest
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, NoiseConfig, PlantConfig, RunConfig
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.plant import BallBeamPlant
+from twinsync.plant.ball_beam import BallBeamPlant
+from twinsync.plant.loop import LocalLoop, simulate
 
 BASE = RunConfig().with_overrides({"scenario.duration_s": 40.0})
 

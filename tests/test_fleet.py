@@ -1,4 +1,4 @@
-"""Fleets (twinsync.fleet, the fleet services): the fleet's definition and its bad input, the steppable batch loop
+"""Fleets (twinsync.fleet.spec, the fleet services): the fleet's definition and its bad input, the steppable batch loop
 against the scalar one, the fleet wire's refusals, and one fleet of 20 in lockstep over Zenoh, bit-identical per
 plant to 20 single in-process runs."""
 
@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from tests.system import one_line_error, twinsync
-from twinsync.batch import loop as loop_module
-from twinsync.batch.loop import FleetLoop
 from twinsync.config import ConfigError, RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.fleet import Fleet, FleetPlant, fleet_from_dict, fleet_of_size
-from twinsync.fleet_wire import FleetCloud, FleetTruth, FleetUplink, decode, encode
-from twinsync.local_loop import LocalLoop
-from twinsync.wire import Delivered, WireError
+from twinsync.fleet.spec import Fleet, FleetPlant, fleet_from_dict, fleet_of_size
+from twinsync.plant import batch_loop as loop_module
+from twinsync.plant.batch_loop import FleetLoop
+from twinsync.plant.loop import LocalLoop
+from twinsync.studies.experiment import run_experiment
+from twinsync.wire.fleet import FleetCloud, FleetTruth, FleetUplink, decode, encode
+from twinsync.wire.messages import Delivered, WireError
 
 
 def test_a_fleet_of_n_is_n_plants_with_their_own_ids_and_seeds():
@@ -73,7 +73,7 @@ def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch, chunk):
 
 @pytest.mark.parametrize(("b", "width"), [(7, 3), (3, 7), (1, 1), (0, 4)])
 def test_chunked_draws_are_each_generators_stream_and_no_read_draws_a_whole_chunk(b, width):
-    from twinsync.batch.draws import ChunkedDraws
+    from twinsync.draws import ChunkedDraws
 
     counts = []
 
@@ -122,7 +122,7 @@ def test_the_fleet_wire_refuses_what_is_not_this_fleets():
 def _hostile_fleet_puts(n: int) -> list[tuple[str, bytes]]:
     """(stage, payload) of well-formed fleet messages each consumer refuses whatever the state of the run: a column
     with 1e300, an index far in the future, a lockstep cloud frame without its tick, junk."""
-    from twinsync.fleet_wire import FleetLink, FleetTwin
+    from twinsync.wire.fleet import FleetLink, FleetTwin
 
     z, f = (0.0,) * n, (False,) * n
     huge = (0.0,) * 3 + (1e300,) + (0.0,) * (n - 4)
@@ -148,12 +148,12 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     import sys
     import uuid
 
-    from twinsync.fleet_report import format_fleet
-    from twinsync.mcap_log import read_log
-    from twinsync.services import cmd_report
-    from twinsync.services.cli_args import UsageError
-    from twinsync.services.cmd_fleet import FLEET_SERVICES, fleet_commands, log_summary
-    from twinsync.services.launcher import Launcher, mesh_flags
+    from twinsync.fleet.report import format_fleet
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.services.cli.args import UsageError
+    from twinsync.services.cli.commands import report as cmd_report
+    from twinsync.services.cli.commands.fleet import FLEET_SERVICES, fleet_commands, log_summary
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
 
     base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": 5.0})
@@ -210,10 +210,10 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
 
 def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
     """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
-    from twinsync.experiment import uplink_link
     from twinsync.nodes import LockstepClock, ProxyNode
     from twinsync.nodes import fleet_proxy_node as fpn
-    from twinsync.services.fleet_proxy import Packet
+    from twinsync.services.fleet.proxy import Packet
+    from twinsync.studies.experiment import uplink_link
 
     base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
     plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))
@@ -265,11 +265,11 @@ def test_a_realtime_fleet_link_goes_on_past_ticks_that_never_came_with_the_fates
 def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
     """y', the newest sample, the health test and the alarm, tick by tick, on lossy in-order links (the alarm is
     raised and cleared on the way), against the scalar twin + monitor on a TwinNode per plant."""
-    from twinsync.batch.online import OnlineKalmanFleet
-    from twinsync.health import SyncMonitor
+    from twinsync.monitor.health import SyncMonitor
     from twinsync.nodes import LockstepClock, TwinNode
     from twinsync.nodes.fleet_proxy_node import FleetLinkNode
     from twinsync.twins import TwinContext, make_twin
+    from twinsync.twins.online import OnlineKalmanFleet
 
     base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
     cfgs = fleet_of_size(base, 4).configs()
@@ -307,9 +307,9 @@ def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
 def test_a_frame_taken_at_once_is_its_packets_one_by_one_duplicates_and_past_ones_refused(model_seed0):
     """receive_frame on frames with a plant twice, a duplicate and a past packet (a hand-over's replay) is receive
     packet by packet: the same refusals, newest samples and outputs, exactly."""
-    from twinsync.batch.online import OnlineKalmanFleet
-    from twinsync.health import SyncMonitor
+    from twinsync.monitor.health import SyncMonitor
     from twinsync.twins import TwinContext, make_twin
+    from twinsync.twins.online import OnlineKalmanFleet
 
     ctxs = [TwinContext.of_run(c, model_seed0) for c in fleet_of_size(RunConfig(seed=1), 3).configs()]
     a, b = ({"twins": [make_twin("kalman", c) for c in ctxs], "monitors": [SyncMonitor.of_context(c) for c in ctxs]}
@@ -334,8 +334,8 @@ def test_a_frame_taken_at_once_is_its_packets_one_by_one_duplicates_and_past_one
 def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plant():
     import msgspec
 
-    from twinsync.fleet_wire import FleetTwin
     from twinsync.nodes.fleet_tally import FleetTally
+    from twinsync.wire.fleet import FleetTwin
 
     tally = FleetTally(2, 0.01, "lockstep", now=0.0)
     truth = FleetTruth(0, 0.0, (0.1, 0.2), (0.0, 0.0), (0.0, 0.0), (0.1, 0.2), (0.25, 0.25), (False, False))
@@ -353,7 +353,7 @@ def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plan
     assert tally.record(msgspec.structs.replace(truth, k=1), 0.0, 0).e_true == [0.1, 0.2]
     assert tally.ticks["truth"] == tally.ticks["twin"] == 2
     per, fleet = tally.scores(fleet_of_size(RunConfig(), 2).configs(), None)
-    from twinsync.experiment import score
+    from twinsync.studies.experiment import score
 
     one = np.array
     assert per["p1"]["architectures"]["kalman"] == score(one([0.0, 0.01]), one([0.2, 0.2]), one([0.2, 0.2]),
@@ -367,10 +367,10 @@ def test_the_fleet_cores_refuse_a_hostile_column_whole_and_change_nothing(model_
     """A fleet tick with one plant's column beyond the limits, a sample far in the future or past, a duplicate: the
     fleet proxy's check and the online twin core refuse it whole (a reason code, the plant named), and the twins'
     outputs afterwards are a clean core's."""
-    from twinsync.batch.online import OnlineKalmanFleet
-    from twinsync.health import SyncMonitor
     from twinsync.limits import Limits
+    from twinsync.monitor.health import SyncMonitor
     from twinsync.twins import TwinContext, make_twin
+    from twinsync.twins.online import OnlineKalmanFleet
 
     cfgs = fleet_of_size(RunConfig(seed=4), 3).configs()
     lim = Limits.widest(cfgs)

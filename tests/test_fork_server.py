@@ -1,4 +1,5 @@
-"""The fork server (``twinsync.services.fork_server``): real servers, real forked services, real exit statuses."""
+"""The fork server (``twinsync.services.runtime.fork_server``): real servers, real forked services, real exit
+statuses."""
 
 from __future__ import annotations
 
@@ -13,13 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from twinsync.services import fork_server
-from twinsync.services.fork_server import ORPHAN_EXIT, ForkServer, forkable
-from twinsync.services.launcher import Launcher, service_env
+from twinsync.services.runtime import fork_server
+from twinsync.services.runtime.fork_server import ORPHAN_EXIT, ForkServer, forkable
+from twinsync.services.runtime.launcher import Launcher, service_env
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="the fork server is Linux-only")
 
-CLI = [sys.executable, "-m", "twinsync.services.cli"]
+CLI = [sys.executable, "-m", "twinsync.services.cli.main"]
 
 
 def _ppid(pid: int) -> int:
@@ -37,7 +38,7 @@ def test_only_twinsync_services_of_this_interpreter_with_the_same_start_up_varia
     env = service_env()
     assert forkable([*CLI, "cache"], env, env) is None
     assert "not a twinsync service" in forkable([sys.executable, "-c", "pass"], env, env)
-    assert "not a twinsync service" in forkable(["/usr/bin/python3", "-m", "twinsync.services.cli"], env, env)
+    assert "not a twinsync service" in forkable(["/usr/bin/python3", "-m", "twinsync.services.cli.main"], env, env)
     assert "not a twinsync service" in forkable([sys.executable, "-m", "json.tool"], env, env)
     assert "PYTHONHASHSEED" in forkable([*CLI, "cache"], {**env, "PYTHONHASHSEED": "7"}, env)
     assert "MALLOC_ARENA_MAX" in forkable([*CLI, "cache"], {**env, "MALLOC_ARENA_MAX": "2"}, env)
@@ -72,13 +73,13 @@ def test_a_forked_service_has_its_own_process_environment_title_and_exit_code(se
 def test_the_server_has_one_thread_and_a_child_shows_its_own_command_line(server, tmp_path):
     cfg = tmp_path / "run.toml"
     cfg.write_text("")
-    argv = [sys.executable, "-m", "twinsync.services.proxy", "--config", str(cfg), "--ready-timeout", "60",
+    argv = [sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg), "--ready-timeout", "60",
             "--listen", "tcp/127.0.0.1:0"]
     proc = server.spawn(argv, service_env())
     assert proc is not None, server.why
     assert len(os.listdir(f"/proc/{server.pid}/task")) == 1  # no Zenoh runtime, no BLAS pool: a fork is safe
     deadline = time.monotonic() + 10
-    while "twinsync.services.proxy" not in (cmd := Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode()):
+    while "twinsync.services.single.proxy" not in (cmd := Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode()):
         assert time.monotonic() < deadline, cmd
         time.sleep(0.01)
     assert str(cfg) in cmd  # `ps` shows the service, not the fork server
@@ -91,7 +92,7 @@ def test_a_child_outlives_its_server_and_its_end_is_still_seen(tmp_path):
     try:
         cfg = tmp_path / "run.toml"
         cfg.write_text("")
-        proc = server.spawn([sys.executable, "-m", "twinsync.services.proxy", "--config", str(cfg),
+        proc = server.spawn([sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg),
                              "--ready-timeout", "60", "--listen", "tcp/127.0.0.1:0"], service_env())
         assert proc is not None, server.why
         os.kill(server.pid, signal.SIGKILL)
@@ -108,7 +109,7 @@ def test_a_child_outlives_its_server_and_its_end_is_still_seen(tmp_path):
 def test_a_server_with_a_thread_refuses_to_fork(tmp_path):
     script = textwrap.dedent("""
         import threading, time
-        from twinsync.services.fork_server import fork_unsafe
+        from twinsync.services.runtime.fork_server import fork_unsafe
         assert fork_unsafe() is None, fork_unsafe()
         threading.Thread(target=time.sleep, args=(5,), daemon=True).start()
         print(fork_unsafe())
@@ -127,7 +128,7 @@ def _waiting_proxy(tmp_path: Path) -> list[str]:
     """A proxy that waits for peers that never come (until stopped)."""
     cfg = tmp_path / "run.toml"
     cfg.write_text("")
-    return [sys.executable, "-m", "twinsync.services.proxy", "--config", str(cfg), "--ready-timeout", "60",
+    return [sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg), "--ready-timeout", "60",
             "--listen", "tcp/127.0.0.1:0"]
 
 

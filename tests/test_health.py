@@ -1,4 +1,4 @@
-"""The twins' health test and sync alarm (twinsync.health): the pure monitor on synthetic residuals, hostile
+"""The twins' health test and sync alarm (twinsync.monitor.health): the pure monitor on synthetic residuals, hostile
 input, and the alarm over a real run with a plant fault."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from twinsync.config import load_config
-from twinsync.experiment import run
-from twinsync.health import CLIP, SyncMonitor, Z
-from twinsync.metrics import alarm_metrics
+from twinsync.monitor.health import CLIP, SyncMonitor, Z
+from twinsync.scoring.metrics import alarm_metrics
+from twinsync.studies.experiment import run
 
 R = 1e-3  # m^2, the paper's sensor noise
 TS = 0.01

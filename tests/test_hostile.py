@@ -16,15 +16,15 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from tests import hostile as H
-from twinsync.health import SyncMonitor
-from twinsync.impairment import FixedDelayBernoulli, Packet
 from twinsync.limits import Limits, StreamWindow
-from twinsync.model import IdentifiedModel
+from twinsync.link.impairment import FixedDelayBernoulli, Packet
+from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import EvaluatorNode, LockstepClock, ProxyNode, Rejected, Sent, TwinNode
-from twinsync.rejections import FIRST, RejectionLimiter, RejectionTally, excerpt, from_log, reason_of
+from twinsync.nodes.rejections import FIRST, RejectionLimiter, RejectionTally, excerpt, from_log, reason_of
 from twinsync.seeds import rng_for
+from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
-from twinsync.wire import (
+from twinsync.wire.messages import (
     CloudFrame,
     Control,
     Delivered,
@@ -293,7 +293,7 @@ def _drawn_puts(keys, n: int, arch: str, count: int) -> list[tuple[str, bytes]]:
 def _hostile_batches(keys, puts: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
     """Lockstep batches of the hostile samples drawn for each stream (each item refused on its own), batches that
     are not (junk, another plant's, another stream's), and junk on the plant's credit key."""
-    from twinsync.wire import BATCH_STREAMS, encode_batch, encode_credit
+    from twinsync.wire.messages import BATCH_STREAMS, encode_batch, encode_credit
 
     out: list = []
     for stream in BATCH_STREAMS:
@@ -319,12 +319,12 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
 
     from tests.system import SERVICES, evaluator_json, service_argv, twinsync
     from twinsync.config import RunConfig
-    from twinsync.experiment import run_experiment
-    from twinsync.mcap_log import read_log
-    from twinsync.run_log import load_run
-    from twinsync.scenario import PAPER
-    from twinsync.services.launcher import Launcher, mesh_flags
-    from twinsync.wire import Keys
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.logs.run_log import load_run
+    from twinsync.plant.scenario import PAPER
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
+    from twinsync.studies.experiment import run_experiment
+    from twinsync.wire.messages import Keys
 
     duration, n, arch = 6.0, 600, "kalman"
     namespace = f"hostile{time.time_ns() % 10**9}"
@@ -388,7 +388,7 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
                                           ("u0", 1e9)])
 def test_a_model_file_with_absurd_coefficients_is_refused(model_seed0, field, value):
     """A model file is input too: coefficients no ball-and-beam fit gives are refused at load, naming them."""
-    from twinsync.model import IdentifiedModel
+    from twinsync.sysid.model import IdentifiedModel
 
     d = json.loads(model_seed0.to_json())
     assert IdentifiedModel.from_dict(d) == model_seed0

@@ -8,16 +8,17 @@ import sys
 
 import pytest
 
-from twinsync.bytecode import with_bytecode_cache
+from twinsync.diagnostics.bytecode import with_bytecode_cache
 
 # never in a service process: heavy libraries the data path does not use
-NO_SERVICE_IMPORTS = ("scipy", "matplotlib", "filterpy", "control", "twinsync.experiment", "twinsync.bound",
-                      "twinsync.sysid", "twinsync.plots", "twinsync.segments")
+NO_SERVICE_IMPORTS = ("scipy", "matplotlib", "filterpy", "control", "twinsync.studies.experiment",
+                      "twinsync.scoring.bound", "twinsync.sysid.armax", "twinsync.report.plots",
+                      "twinsync.logs.segments")
 # besides, per service: what it needs only after the run or never (the evaluator scores with local_loop, reads no log)
-NOT_IN = {"evaluator": ("twinsync.local_loop", "twinsync.health", "twinsync.twins", "mcap.reader",
+NOT_IN = {"evaluator": ("twinsync.plant.loop", "twinsync.monitor.health", "twinsync.twins", "mcap.reader",
                         "mcap.stream_reader"),
-          "proxy": ("twinsync.twins",), "plant": ("twinsync.twins", "twinsync.mcap_log"),
-          "twin": ("twinsync.mcap_log",)}
+          "proxy": ("twinsync.twins",), "plant": ("twinsync.twins", "twinsync.logs.mcap_log"),
+          "twin": ("twinsync.logs.mcap_log",)}
 
 
 def modules_after(code: str) -> set[str]:
@@ -29,12 +30,13 @@ def modules_after(code: str) -> set[str]:
 
 @pytest.mark.parametrize("service", sorted(NOT_IN))
 def test_a_service_imports_only_what_its_data_path_needs(service):
-    mods = modules_after(f"import twinsync.services.{service}")
-    assert f"twinsync.services.{service}" in mods
+    mods = modules_after(f"import twinsync.services.single.{service}")
+    assert f"twinsync.services.single.{service}" in mods
     bad = sorted(m for m in mods for top in NO_SERVICE_IMPORTS + NOT_IN[service] if m == top or m.startswith(top + "."))
     assert not bad, f"the {service} service imports {bad} at start-up"
 
 
 def test_up_checks_the_log_path_without_the_log_readers():
-    mods = modules_after("from twinsync.services import cmd_up\nfrom twinsync.segment_paths import segments_of")
-    assert not {"numpy", "mcap", "twinsync.run_log", "twinsync.segments"} & mods
+    mods = modules_after("from twinsync.services.cli.commands import up\n"
+                         "from twinsync.logs.segment_paths import segments_of")
+    assert not {"numpy", "mcap", "twinsync.logs.run_log", "twinsync.logs.segments"} & mods

@@ -1,12 +1,12 @@
-"""The subscriber inbox (twinsync.inbox): a bounded FIFO with queue.Queue's methods and exceptions."""
+"""The subscriber inbox (twinsync.transport.inbox): a bounded FIFO with queue.Queue's methods and exceptions."""
 
 import queue
 import threading
 
 import pytest
 
-from twinsync.inbox import Inbox
-from twinsync.services.runtime import get, get_nowait
+from twinsync.services.runtime.shell import get, get_nowait
+from twinsync.transport.inbox import Inbox
 
 
 def test_it_is_a_bounded_fifo_with_the_queue_exceptions():

@@ -3,7 +3,7 @@ veth pair, UDP probes sent across (tests/kernel_probe.py, kernel receive timesta
 
 - ``tc netem delay 40ms loss 2.5%`` against the proxy's paper profile: delay and loss. Skips where the kernel
   has no netem (this kind of host: "Specified qdisc kind is unknown"), with that reason.
-- ``tc tbf`` (a token bucket rate limit) against the netem rate model of :class:`twinsync.netem.NetemLink`: a
+- ``tc tbf`` (a token bucket rate limit) against the netem rate model of :class:`twinsync.link.netem.NetemLink`: a
   burst of packets leaves at the rate, one transmission time apart.
 - nftables ``numgen random`` drops (independent loss) against the netem random loss model: loss rate and loss
   bursts.
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from tests.netns import PORT, _run, skip_unless_tools
-from twinsync.netem import NetemLink, NetemProfile
+from twinsync.link.netem import NetemLink, NetemProfile
 from twinsync.seeds import rng_for
 
 UDP_IP_ETH = 8 + 20 + 14  # bytes a UDP payload carries on the veth (what tbf counts)

@@ -2,8 +2,8 @@
 
 import sys
 
-from twinsync.bytecode import use_bytecode_cache, with_bytecode_cache
-from twinsync.services.launcher import SERVICE_ENV, Launcher
+from twinsync.diagnostics.bytecode import use_bytecode_cache, with_bytecode_cache
+from twinsync.services.runtime.launcher import SERVICE_ENV, Launcher
 
 
 def test_services_get_a_bytecode_cache_when_bytecode_writing_is_off_and_the_callers_prefix_wins(tmp_path,
@@ -52,7 +52,7 @@ def test_a_config_file_written_again_is_never_read_empty_or_half(tmp_path):
     import threading
 
     from twinsync.config import RunConfig, load_config
-    from twinsync.services.launcher import write_config
+    from twinsync.services.runtime.launcher import write_config
 
     cfg = RunConfig(namespace="whole")
     path = write_config(cfg, tmp_path)

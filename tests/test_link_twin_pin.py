@@ -1,5 +1,5 @@
 """The link's and the twins' numbers, pinned bit for bit: every packet's fate and release under each impairment
-mechanism of :mod:`twinsync.netem` (through :class:`~twinsync.nodes.ProxyNode` on both clocks), and every twin's
+mechanism of :mod:`twinsync.link.netem` (through :class:`~twinsync.nodes.ProxyNode` on both clocks), and every twin's
 output, health, sync estimate, alarm and loss marks per sample for each architecture of the registry, on three
 links and two seeds -- as SHA-256 digests of their exact bytes (``repr`` of every float, float64 arrays), stored
 in ``tests/data/link_twin_pin.json``. The digests were written by the code before the per-sample cost was cut
@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from twinsync.config import RunConfig
-from twinsync.experiment import run_twin
-from twinsync.impairment import Packet
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.netem import NetemLink, NetemProfile
+from twinsync.link.impairment import Packet
+from twinsync.link.netem import NetemLink, NetemProfile
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
+from twinsync.plant.loop import LocalLoop, simulate
 from twinsync.seeds import rng_for
+from twinsync.studies.experiment import run_twin
 from twinsync.twins import ARCHITECTURES
 
 DATA = Path(__file__).resolve().parent / "data" / "link_twin_pin.json"
@@ -235,7 +235,7 @@ def test_every_twins_output_per_sample_is_unchanged(model_seed0):
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         sys.exit("usage: python tests/test_link_twin_pin.py --write")
-    from twinsync.experiment import identify
+    from twinsync.studies.experiment import identify
 
     digests = link_digests() | twin_digests(identify()[0])
     DATA.parent.mkdir(exist_ok=True)

@@ -15,10 +15,10 @@ from websockets.sync.client import connect
 
 from tests.system import SERVICES, argv_for, in_fresh_namespace
 from twinsync.config import RunConfig
-from twinsync.run_log import load_run
-from twinsync.services.launcher import Launcher, mesh_flags
-from twinsync.services.live_view import parse_address
-from twinsync.wire import TwinSample, decode, json_schema
+from twinsync.logs.run_log import load_run
+from twinsync.services.runtime.launcher import Launcher, mesh_flags
+from twinsync.services.runtime.live_view import parse_address
+from twinsync.wire.messages import TwinSample, decode, json_schema
 
 TOPICS = {"/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin", "/error", "/control", "/net"}
 
@@ -86,7 +86,7 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
 
 
 def test_a_fleets_live_summary_is_the_fleet_wide_and_the_selected_plants_error():
-    from twinsync.fleet_live import FleetLiveView, selected_plants
+    from twinsync.fleet.live import FleetLiveView, selected_plants
 
     ids = ("a", "b", "c", "d", "e")
     assert selected_plants(ids, None) == ("a", "b", "c", "d") and selected_plants(ids, "e, b,e") == ("e", "b")
@@ -106,10 +106,10 @@ def test_a_websocket_client_watches_a_fleet_live(tmp_path, model_file):
     fleet-wide mean and max |e| and the selected plants' e at its tick."""
     import uuid
 
-    from twinsync.fleet import fleet_of_size
-    from twinsync.fleet_live import LIVE_TOPIC
-    from twinsync.mcap_log import read_log
-    from twinsync.services.cmd_fleet import fleet_commands
+    from twinsync.fleet.live import LIVE_TOPIC
+    from twinsync.fleet.spec import fleet_of_size
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.services.cli.commands.fleet import fleet_commands
 
     base = RunConfig(seed=4, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": 3.0})

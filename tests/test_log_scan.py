@@ -12,11 +12,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from twinsync.mcap_log import LIBRARY, LogError, LogScan, RunLogWriter, open_log, read_log
-from twinsync.run_log import TOPICS, RunMeta, load_run, schema_for
-from twinsync.services.replay import recorded
-from twinsync.services.runtime import BadInput
-from twinsync.wire import (
+from twinsync.logs.mcap_log import LIBRARY, LogError, LogScan, RunLogWriter, open_log, read_log
+from twinsync.logs.run_log import TOPICS, RunMeta, load_run, schema_for
+from twinsync.services.runtime.shell import BadInput
+from twinsync.services.single.replay import recorded
+from twinsync.wire.messages import (
     CloudFrame,
     Control,
     Delivered,

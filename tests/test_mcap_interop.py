@@ -20,9 +20,9 @@ import pytest
 from mcap.reader import make_reader
 
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.log_export import export_experiment
-from twinsync.mcap_log import read_log, recover
+from twinsync.logs.export import export_experiment
+from twinsync.logs.mcap_log import read_log, recover
+from twinsync.studies.experiment import run_experiment
 
 INTEROP = Path(__file__).parent / "interop"
 MODULES = INTEROP / "node_modules"

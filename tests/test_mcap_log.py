@@ -12,8 +12,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from twinsync.mcap_log import LogError, RunLogWriter, read_log, recover
-from twinsync.wire import TruthSample, UplinkSample, json_schema, schema_name, to_obj
+from twinsync.logs.mcap_log import LogError, RunLogWriter, read_log, recover
+from twinsync.wire.messages import TruthSample, UplinkSample, json_schema, schema_name, to_obj
 
 UP, TRUTH = "/uplink", "/truth"
 META = {"run": {"seed": "42", "scenario": "step"}, "versions": {"twinsync": "0.1.0"}}
@@ -252,7 +252,7 @@ def test_chunk_indexes_wait_on_disk_and_the_file_is_the_mcap_writers_byte_for_by
 def test_the_lean_message_writer_writes_the_librarys_bytes() -> None:
     """RunLogWriter's add_message (one pack per message) against mcap's own, on the same calls: the same file, byte
     for byte (records, chunk indexes, statistics), with times out of order, several channels and chunk breaks."""
-    from twinsync.mcap_log import _Writer
+    from twinsync.logs.mcap_log import _Writer
 
     def build(cls: type) -> bytes:
         out = io.BytesIO()
@@ -271,7 +271,7 @@ def test_the_lean_message_writer_writes_the_librarys_bytes() -> None:
 def test_the_lean_batch_writer_writes_the_librarys_bytes() -> None:
     """add_messages (a batch's messages, the writer's state looked up once) against mcap's own add_message one call
     at a time: the same file, byte for byte, with batches spanning chunk breaks and times out of order."""
-    from twinsync.mcap_log import _Writer
+    from twinsync.logs.mcap_log import _Writer
 
     calls = [(i % 3, (i * 7919) % 1000, b'{"k":%d}' % i, 5 * i, i // 3) for i in range(200)]
 

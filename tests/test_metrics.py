@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from twinsync.metrics import error_metrics, moving_rms, settling_time
+from twinsync.scoring.metrics import error_metrics, moving_rms, settling_time
 
 T = np.arange(0, 10, 0.01)
 

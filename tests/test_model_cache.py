@@ -1,4 +1,5 @@
-"""The model cache's bound (twinsync.model_cache.prune, ``twinsync cache``): least recently used first, a hit marks
+"""The model cache's bound (twinsync.studies.model_cache.prune, ``twinsync cache``): least recently used first, a hit
+marks
 its entry used, one pruner at a time, a reader of a pruned entry still reads it whole, writers' leftovers removed;
 pure cores on a temporary folder."""
 
@@ -14,8 +15,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twinsync import model_cache as mc
-from twinsync.services import cli
+from twinsync.services.cli import main as cli
+from twinsync.studies import model_cache as mc
 
 
 @settings(max_examples=60, deadline=None)

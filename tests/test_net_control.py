@@ -13,10 +13,10 @@ import pytest
 
 from tests.system import SERVICES, argv_for, evaluator_json, in_fresh_namespace
 from twinsync.config import RunConfig
-from twinsync.netem import NetemProfile, requested_profile
-from twinsync.run_log import load_run
-from twinsync.services import cli
-from twinsync.services.launcher import Launcher, listen_endpoint, mesh_flags
+from twinsync.link.netem import NetemProfile, requested_profile
+from twinsync.logs.run_log import load_run
+from twinsync.services.cli import main as cli
+from twinsync.services.runtime.launcher import Launcher, listen_endpoint, mesh_flags
 
 
 def net(*argv: str) -> tuple[int, str, str]:
@@ -92,9 +92,9 @@ def test_net_without_a_running_system_says_so():
 def test_the_proxy_never_reads_a_path_it_is_sent():
     """A change naming a profile by path is refused by the proxy (it would read a file on its own host); a file
     is read by `twinsync net` and sent as its fields."""
-    from twinsync.experiment import uplink_link
     from twinsync.nodes import LockstepClock, ProxyNode
-    from twinsync.services.proxy import NetService
+    from twinsync.services.single.proxy import NetService
+    from twinsync.studies.experiment import uplink_link
 
     svc = NetService(ProxyNode(uplink_link(RunConfig()), LockstepClock(0.01)), "paper")
     ok, body = svc.handle(b'{"profile": "/etc/passwd"}')

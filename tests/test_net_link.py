@@ -9,12 +9,12 @@ import pytest
 
 from tests.system import one_line_error, run_system, twinsync
 from twinsync.config import ConfigError, RunConfig, load_config
-from twinsync.experiment import run_experiment, run_twin, uplink_link
-from twinsync.impairment import Packet
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.netem import sample_crc
+from twinsync.link.impairment import Packet
+from twinsync.link.netem import sample_crc
+from twinsync.logs.run_log import load_run
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
-from twinsync.run_log import load_run
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import run_experiment, run_twin, uplink_link
 
 SHORT = {"scenario.duration_s": 8.0}
 
@@ -90,7 +90,7 @@ def test_duplicates_and_corrupt_copies_never_reach_the_twin_twice_or_damaged():
 
 
 def test_crc_detects_every_single_bit_flip_of_the_payload():
-    from twinsync.netem import PAYLOAD_BITS, corrupt_values
+    from twinsync.link.netem import PAYLOAD_BITS, corrupt_values
 
     k, t, u, y = 123, 1.23, 0.0123, 0.777
     crc = sample_crc(k, t, u, y)

@@ -1,4 +1,4 @@
-"""netem-style link models (twinsync.netem): statistics in lockstep against sampling tolerances (binomial or
+"""netem-style link models (twinsync.link.netem): statistics in lockstep against sampling tolerances (binomial or
 Markov-chain standard errors, 5 sigma), never timing; determinism; the paper model bit-identical with
 FixedDelayBernoulli; validation and parsing."""
 
@@ -11,8 +11,8 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from twinsync.impairment import FixedDelayBernoulli, make_impairment
-from twinsync.netem import (
+from twinsync.link.impairment import FixedDelayBernoulli, make_impairment
+from twinsync.link.netem import (
     PAYLOAD_BITS,
     PROFILE_DIR,
     Delivery,

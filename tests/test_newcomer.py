@@ -12,11 +12,11 @@ import pytest
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import RunConfig
-from twinsync.experiment import mean_over_seeds, run_experiment
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.log_export import export_experiment, export_trace
-from twinsync.mcap_log import read_log
-from twinsync.table import format_table
+from twinsync.logs.export import export_experiment, export_trace
+from twinsync.logs.mcap_log import read_log
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.report.table import format_table
+from twinsync.studies.experiment import mean_over_seeds, run_experiment
 from twinsync.twins import ARCHITECTURES
 
 ROOT = Path(__file__).parent.parent
@@ -77,7 +77,7 @@ def test_error_messages_are_a_wire_type(lockstep_up):
     log, _ = lockstep_up
     _, _, obj = read_log(str(log)).messages("/error")[0]
     assert obj["type"] == "error" and obj["v"] == 1 and obj["plant"] == "p0"
-    from twinsync.wire import ErrorSample, from_obj
+    from twinsync.wire.messages import ErrorSample, from_obj
 
     assert isinstance(from_obj(obj, ErrorSample), ErrorSample)
 
@@ -87,7 +87,7 @@ def test_report_says_a_run_is_partial(tmp_path, model_file):
     import time
 
     log = tmp_path / "cut.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime",
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--clock", "realtime",
                              "--duration", "30", "--model", str(model_file), "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     for line in proc.stdout:  # wait until the run is live, then Ctrl-C it
@@ -169,7 +169,7 @@ def test_settling_over_seeds_is_the_mean_of_those_that_settled():
 def test_version_help_and_a_fast_light_start():
     r = twinsync("--version")
     assert r.returncode == 0 and r.stdout.startswith("twinsync ")
-    code = ("import sys, contextlib, io\nfrom twinsync.services.cli import main\n"
+    code = ("import sys, contextlib, io\nfrom twinsync.services.cli.main import main\n"
             "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n    main(['--help'])\n"
             "heavy = [m for m in ('scipy', 'zenoh', 'matplotlib', 'filterpy', 'control', 'mcap') if m in sys.modules]\n"
             "print(heavy)")
@@ -179,7 +179,7 @@ def test_version_help_and_a_fast_light_start():
 
 @pytest.mark.parametrize("service", ["plant", "proxy", "twin", "evaluator", "replay"])
 def test_service_help_describes_it_in_whole_sentences(service):
-    r = subprocess.run([sys.executable, "-m", f"twinsync.services.{service}", "--help"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", f"twinsync.services.single.{service}", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0
     desc = r.stdout.split("\n\n")[1].strip()
@@ -223,7 +223,7 @@ def test_readme_says_how_to_reach_the_command():
 def test_progress_is_one_line_in_place_on_a_terminal_and_few_plain_lines_when_piped():
     import io
 
-    from twinsync.services.progress import Progress
+    from twinsync.services.cli.progress import Progress
 
     piped = io.StringIO()
     with Progress("samples", total=5000, stream=piped, live=False, min_interval_s=3600) as bar:
@@ -257,7 +257,7 @@ assert "scipy" not in sys.modules  # import twinsync is light
 cfg = twinsync.load_config("{ROOT / 'configs' / 'beam-2m.toml'}", {{"scenario.duration_s": 5.0}})
 res = twinsync.run(cfg, ("kalman",))
 print(res.trace.t.shape[0], res.metrics["kalman"]["mean_abs_error_true"] < 0.05, res.trace.beam["samples_off_beam"])
-twinsync.plots.plot_outputs("{tmp_path / 'fig5.png'}", res.trace.t, res.trace.r,
+twinsync.report.plots.plot_outputs("{tmp_path / 'fig5.png'}", res.trace.t, res.trace.r,
                             {{a: r.y_twin for a, r in res.runs.items()}})
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)

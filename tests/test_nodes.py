@@ -10,9 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from twinsync.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
 from twinsync.limits import StreamWindow
-from twinsync.model import IdentifiedModel
+from twinsync.link.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
 from twinsync.nodes import (
     EvaluatorNode,
     Lateness,
@@ -25,8 +24,9 @@ from twinsync.nodes import (
     fell_behind,
 )
 from twinsync.seeds import rng_for
+from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
-from twinsync.wire import (
+from twinsync.wire.messages import (
     CloudFrame,
     Control,
     Delivered,
@@ -473,7 +473,7 @@ def test_cores_reproduce_the_in_process_loop_bit_for_bit(arch):
     ref_twin, link = make_twin(arch, TwinContext(model=model)), LockstepLink(
         FixedDelayBernoulli(rng_for(2, "link"), delay_s=0.025, loss=0.1), Ts)
     ref_y, ref_lost = np.empty(n), np.zeros(n, bool)
-    for k in range(n):  # the in-process experiment's loop (twinsync.experiment.run_twin)
+    for k in range(n):  # the in-process experiment's loop (twinsync.studies.experiment.run_twin)
         fate, _ = link.send(Packet(k, float(t[k]), float(u[k]), float(y[k])))
         ref_lost[k] = fate.lost
         for p in link.deliver(k):

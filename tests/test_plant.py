@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from twinsync.config import NoiseConfig, PlantConfig
-from twinsync.plant import BallBeamPlant, rk4_step
+from twinsync.plant.ball_beam import BallBeamPlant, rk4_step
 
 QUIET = NoiseConfig(process_var=0.0, measurement_var=0.0)
 P = PlantConfig()

@@ -17,8 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from twinsync.config import NoiseConfig, PlantConfig, RunConfig, Step
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.plant import BallBeamPlant
+from twinsync.plant.ball_beam import BallBeamPlant
+from twinsync.plant.loop import LocalLoop, simulate
 
 # --- the frozen reference (the code as it was before the optimisation; do not "fix" or speed it up) -------------
 
@@ -350,7 +350,7 @@ def test_the_plant_alone_is_the_frozen_one_for_any_command(servo_tau, noise, g):
 
 @pytest.mark.parametrize("block", [1, 2, 7, 512])
 def test_normals_in_blocks_are_the_single_draws_and_leave_the_generator_where_they_would(block):
-    from twinsync.plant import NormalStream
+    from twinsync.plant.ball_beam import NormalStream
 
     one, many = np.random.default_rng(5), NormalStream(np.random.default_rng(5), block)
     for n in (0, 1, 6, 7, 20, 1):  # a block's end, the middle of one, none drawn since the last look

@@ -1,4 +1,4 @@
-"""Figures (twinsync.plots): readable PNGs, one panel per architecture/run, the band and the beam end, per-panel
+"""Figures (twinsync.report.plots): readable PNGs, one panel per architecture/run, the band and the beam end, per-panel
 y-limits (a diverging twin squashes nobody else), settling markers, and file names that never overwrite."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from twinsync import plots as P
+from twinsync.report import plots as P
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 ARCHS = ("controller-copy", "kalman", "pid-tracking")

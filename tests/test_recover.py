@@ -1,5 +1,5 @@
 """`twinsync recover` on run logs cut short at several offsets, on intact logs, and on bad input (CLI as a
-subprocess). The logs are real multi-chunk run logs from twinsync.log_export (one chunk per simulated second)."""
+subprocess). The logs are real multi-chunk run logs from twinsync.logs.export (one chunk per simulated second)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from mcap.writer import Writer
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.log_export import export_experiment
-from twinsync.mcap_log import LogError, read_log
-from twinsync.run_log import load_run
+from twinsync.logs.export import export_experiment
+from twinsync.logs.mcap_log import LogError, read_log
+from twinsync.logs.run_log import load_run
+from twinsync.studies.experiment import run_experiment
 
 PER_SAMPLE = ("/plant/uplink", "/plant/truth", "/link", "/twin", "/error", "/cloud")
 TICKS_PER_CHUNK = 100

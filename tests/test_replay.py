@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from tests.system import in_fresh_namespace, one_line_error, run_system, twinsync, wait_scored
-from twinsync.mcap_log import LogError, read_log
-from twinsync.run_log import load_run
+from twinsync.logs.mcap_log import LogError, read_log
+from twinsync.logs.run_log import load_run
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_replay_of_a_bad_file_is_one_line_exit_2(tmp_path, content):
 
 def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_file):
     from tests.system import SERVICES, service_argv
-    from twinsync.services.launcher import Launcher, mesh_flags
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
 
     log = tmp_path / "killed.mcap"
     mesh = mesh_flags(SERVICES)
@@ -107,8 +107,8 @@ def test_sigkill_of_the_evaluator_loses_at_most_about_a_second(tmp_path, model_f
 
 def test_make_up_identify_scenario_records_an_identification_experiment(tmp_path, model_file):
     from twinsync.config import PlantConfig
-    from twinsync.mcap_log import read_log as read
-    from twinsync.sysid import IdentifiedModel, fit_armax
+    from twinsync.logs.mcap_log import read_log as read
+    from twinsync.sysid.armax import IdentifiedModel, fit_armax
 
     log = tmp_path / "identify.mcap"
     r = twinsync("up", "--scenario", "identify", "--clock", "lockstep", "--model", str(model_file), "--log", str(log))
@@ -147,11 +147,20 @@ def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp
     import zenoh
 
     from twinsync.config import LockstepConfig, RunConfig
-    from twinsync.mcap_log import RunLogWriter
-    from twinsync.run_log import TOPICS, RunMeta, schema_for
-    from twinsync.services.launcher import write_config
-    from twinsync.wire import CloudFrame, Control, Keys, LinkEvent, TruthSample, UplinkSample, decode_batch, encode
-    from twinsync.zenoh_session import SessionSettings, announce, endpoint, free_port, publisher_for
+    from twinsync.logs.mcap_log import RunLogWriter
+    from twinsync.logs.run_log import TOPICS, RunMeta, schema_for
+    from twinsync.services.runtime.launcher import write_config
+    from twinsync.transport.zenoh_session import SessionSettings, announce, endpoint, free_port, publisher_for
+    from twinsync.wire.messages import (
+        CloudFrame,
+        Control,
+        Keys,
+        LinkEvent,
+        TruthSample,
+        UplinkSample,
+        decode_batch,
+        encode,
+    )
 
     cfg = in_fresh_namespace(replace(RunConfig(clock="lockstep"), lockstep=LockstepConfig(batch=64)))
     n = 300
@@ -182,7 +191,7 @@ def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp
         subs = [session.declare_subscriber(key, on_sample) for key in key_of.values()]
         subs.append(session.declare_subscriber(keys.control("end"), lambda _s: ended.set()))
         tokens = [announce(session, keys, role) for role in ("twin", "evaluator")]
-        proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.replay", str(log), "--stream", "cloud",
+        proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.single.replay", str(log), "--stream", "cloud",
                                  "--config", str(write_config(cfg, tmp_path)), "--connect", ep],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:

@@ -1,4 +1,4 @@
-"""`twinsync report` and `twinsync identify --from` on real run logs made by twinsync.log_export, and the export
+"""`twinsync report` and `twinsync identify --from` on real run logs made by twinsync.logs.export, and the export
 itself (layout, per-tick deliveries, bad arguments). The CLI runs as a subprocess."""
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from mcap.writer import Writer
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import PlantConfig, RunConfig
-from twinsync.experiment import identify, run_experiment
-from twinsync.impairment import delay_ticks
-from twinsync.log_export import export_experiment, export_trace
-from twinsync.mcap_log import read_log
-from twinsync.run_log import load_run
-from twinsync.sysid import fit_armax
+from twinsync.link.impairment import delay_ticks
+from twinsync.logs.export import export_experiment, export_trace
+from twinsync.logs.mcap_log import read_log
+from twinsync.logs.run_log import load_run
+from twinsync.studies.experiment import identify, run_experiment
+from twinsync.sysid.armax import fit_armax
 
 T0 = 1_700_000_000_000_000_000
 ARCHS = ("kalman", "pid-tracking", "controller-copy")
@@ -241,7 +241,7 @@ def test_identify_from_log_equals_the_direct_fit(ident_log, tmp_path):
     assert abs(out["acceleration_gain"] / true - 1) < 0.05
     assert out["samples"] == len(trace.u) and out["source"] == str(path) and out["samples_missing"] == 0
     assert out["saturation_fraction"] == trace.saturation_fraction
-    from twinsync.model import IdentifiedModel
+    from twinsync.sysid.model import IdentifiedModel
 
     assert IdentifiedModel.load(out_model) == direct
 
@@ -277,9 +277,9 @@ def test_identify_from_bad_input(bad_files, kind, tmp_path):
 
 def test_identify_from_log_without_uplink(logs, tmp_path):
     p = tmp_path / "no_uplink.mcap"
-    from twinsync.mcap_log import RunLogWriter
-    from twinsync.run_log import schema_for
-    from twinsync.wire import ErrorSample, to_obj
+    from twinsync.logs.mcap_log import RunLogWriter
+    from twinsync.logs.run_log import schema_for
+    from twinsync.wire.messages import ErrorSample, to_obj
 
     with RunLogWriter(p, metadata={}) as w:
         w.write("/error", *schema_for(ErrorSample), to_obj(ErrorSample("p0", 0, 0.0, 0.0, 0.0, 0.0)), 1, 1)

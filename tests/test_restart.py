@@ -15,12 +15,12 @@ import pytest
 
 from tests.system import SERVICES, argv_for, in_fresh_namespace, twinsync, wait_scored
 from twinsync.config import RunConfig
-from twinsync.mcap_log import read_log
+from twinsync.logs.mcap_log import read_log
+from twinsync.logs.segments import next_segment, segment_path, segments_of
 from twinsync.nodes import LockstepClock, RealtimeClock, TwinNode
 from twinsync.nodes.outage import KWindows, OutageTracker
-from twinsync.recovery import gaps
-from twinsync.segments import next_segment, segment_path, segments_of
-from twinsync.services.launcher import RESTART_PEER_GRACE_S, Launcher, mesh_flags
+from twinsync.scoring.recovery import gaps
+from twinsync.services.runtime.launcher import RESTART_PEER_GRACE_S, Launcher, mesh_flags
 
 
 # ------------------------------------------------------------------------------------------- pure cores
@@ -71,9 +71,9 @@ def test_realtime_clock_says_where_a_late_node_joins():
 
 
 def test_a_resumed_twin_starts_at_its_tick_and_flags_stale_output(model_seed0):
-    from twinsync.health import SyncMonitor
+    from twinsync.monitor.health import SyncMonitor
     from twinsync.twins import TwinContext, make_twin
-    from twinsync.wire import Delivered
+    from twinsync.wire.messages import Delivered
 
     cfg = RunConfig(clock="lockstep")
     ctx = TwinContext.of_run(cfg, model_seed0)
@@ -97,7 +97,7 @@ def test_a_resumed_twin_starts_at_its_tick_and_flags_stale_output(model_seed0):
 
 
 def test_recovery_measures_each_resync_up_to_the_next_incident():
-    from twinsync.recovery import recovery
+    from twinsync.scoring.recovery import recovery
 
     Ts = 0.01
     k = np.array([*range(0, 100), *range(150, 1000)])  # the twin was down for samples 100..149
@@ -119,7 +119,7 @@ def test_the_evaluators_streamed_recovery_equals_the_batch_one(seed):
     """The evaluator's RecoveryStream (bounded: samples reach its trackers a delay after they are scored, when
     the outage windows before them are known) gives recovery()'s figures exactly: gaps in the twin's output,
     outages reported by an outage tracker as the uplink runs on, disturbances between them."""
-    from twinsync.recovery import RecoveryStream, recovery
+    from twinsync.scoring.recovery import RecoveryStream, recovery
 
     rng = np.random.default_rng(seed)
     Ts, n, horizon = 0.01, 3000, 200
@@ -289,9 +289,9 @@ class _PlantHold:
     def __init__(self, mesh: dict[str, list[str]], cfg: RunConfig, plant_pid: int) -> None:
         import threading
 
-        from twinsync.services.launcher import listen_endpoint
-        from twinsync.wire import Keys, TruthSample, decode, decode_batch
-        from twinsync.zenoh_session import SessionSettings, open_session
+        from twinsync.services.runtime.launcher import listen_endpoint
+        from twinsync.transport.zenoh_session import SessionSettings, open_session
+        from twinsync.wire.messages import Keys, TruthSample, decode, decode_batch
 
         self.newest, self.pid, self._beyond, self.held = -1, plant_pid, None, threading.Event()
 

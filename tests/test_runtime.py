@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from twinsync.services.runtime import Interrupts, Shutdown
+from twinsync.services.runtime.shell import Interrupts, Shutdown
 
 
 @pytest.fixture()
@@ -56,7 +56,7 @@ def test_the_waits_for_a_due_time_end_at_it_not_before_and_take_what_arrives():
     import queue
     import time
 
-    from twinsync.services.runtime import SPIN_LEAD_NS, arrivals_until, get_until
+    from twinsync.services.runtime.shell import SPIN_LEAD_NS, arrivals_until, get_until
 
     q: queue.Queue = queue.Queue()
     for lead in (3 * SPIN_LEAD_NS, SPIN_LEAD_NS // 2, -1):  # a blocking wait then the poll; the poll alone; past
@@ -78,8 +78,8 @@ def test_a_tick_takes_what_was_queued_at_its_due_time_and_not_before_it():
     import threading
     import time
 
-    from twinsync.inbox import Inbox
-    from twinsync.services.runtime import queued_at
+    from twinsync.services.runtime.shell import queued_at
+    from twinsync.transport.inbox import Inbox
 
     q = Inbox(16)
     q.put("queued")
@@ -96,7 +96,7 @@ def test_a_tick_takes_what_was_queued_at_its_due_time_and_not_before_it():
 
 
 def test_the_stage_trace_is_off_unless_asked_for_and_round_trips(tmp_path):
-    from twinsync.stage_trace import TRACE_ENV, read_traces, stage_trace
+    from twinsync.diagnostics.stage_trace import TRACE_ENV, read_traces, stage_trace
 
     assert stage_trace("proxy", ("k", "cb"), env={}) is None
     trace = stage_trace("proxy", ("k", "cb"), env={TRACE_ENV: str(tmp_path / "t")})
@@ -107,7 +107,13 @@ def test_the_stage_trace_is_off_unless_asked_for_and_round_trips(tmp_path):
 
 
 def test_the_startup_timeline_is_off_unless_asked_for_keeps_first_stamps_and_round_trips(tmp_path):
-    from twinsync.startup_trace import STARTUP_TRACE_ENV, NoTimeline, Timeline, read_timelines, startup_timeline
+    from twinsync.diagnostics.startup_trace import (
+        STARTUP_TRACE_ENV,
+        NoTimeline,
+        Timeline,
+        read_timelines,
+        startup_timeline,
+    )
 
     off = startup_timeline("plant", env={})
     assert type(off) is NoTimeline
@@ -131,9 +137,9 @@ def test_a_subscription_can_wake_a_loop_blocked_on_another_queue():
     import argparse
 
     from twinsync.config import RunConfig
-    from twinsync.services.runtime import Shell
-    from twinsync.wire import Control
-    from twinsync.zenoh_session import endpoint, free_port
+    from twinsync.services.runtime.shell import Shell
+    from twinsync.transport.zenoh_session import endpoint, free_port
+    from twinsync.wire.messages import Control
 
     args = argparse.Namespace(listen=[endpoint(free_port())], connect=[], zenoh_config=None, ready_timeout=1.0,
                               peer_grace=5.0)
@@ -157,9 +163,9 @@ def test_a_reporting_service_holds_its_rejections_until_the_evaluator_is_alive()
     import zenoh
 
     from twinsync.config import RunConfig
-    from twinsync.services.runtime import Shell
-    from twinsync.wire import Rejection, decode
-    from twinsync.zenoh_session import announce, endpoint, free_port
+    from twinsync.services.runtime.shell import Shell
+    from twinsync.transport.zenoh_session import announce, endpoint, free_port
+    from twinsync.wire.messages import Rejection, decode
 
     ep = endpoint(free_port())
     args = argparse.Namespace(listen=[ep], connect=[], zenoh_config=None, ready_timeout=10.0, peer_grace=5.0)

@@ -1,4 +1,4 @@
-"""Real-time scheduling ([realtime], twinsync.scheduling): validation, what each service applies, the one-line
+"""Real-time scheduling ([realtime], twinsync.transport.scheduling): validation, what each service applies, the one-line
 refusal when the host does not permit it, and one real run with SCHED_FIFO on."""
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import pytest
 from system import SERVICES, argv_for, in_fresh_namespace, one_line_error, twinsync
 
 from twinsync.config import ConfigError, RealtimeConfig, RunConfig
-from twinsync.scheduling import (
+from twinsync.services.runtime.launcher import Launcher, mesh_flags
+from twinsync.transport.scheduling import (
     CAP_SYS_NICE,
     HostGrants,
     Plan,
@@ -25,7 +26,6 @@ from twinsync.scheduling import (
     plan_for,
     problem,
 )
-from twinsync.services.launcher import Launcher, mesh_flags
 
 NOBODY = 65534
 UNPRIVILEGED = HostGrants(euid=1000, capabilities=0, rtprio_limit=0, memlock_limit=64 * 1024,
@@ -116,7 +116,7 @@ class Recorder(Syscalls):
 
 
 def test_the_receive_threads_are_raised_by_name_and_a_refusal_is_one_line():
-    from twinsync.scheduling import raise_receive_threads
+    from twinsync.transport.scheduling import raise_receive_threads
 
     rec = Recorder()
     assert raise_receive_threads(Plan("evaluator", 70, receive_priority=80), rec) == ["callback", "rx-0"]
@@ -187,15 +187,15 @@ def test_up_refuses_sched_fifo_for_an_unprivileged_user_in_one_line(tmp_path):
         resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
 
     log = tmp_path / "x.mcap"
-    r = subprocess.run([*prefix, sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime",
+    r = subprocess.run([*prefix, sys.executable, "-m", "twinsync.services.cli.main", "up", "--clock", "realtime",
                         "--duration", "1", "--set", "realtime.priority=50", "--log", str(log)],
                        capture_output=True, text=True, timeout=60, env=env, cwd="/tmp", preexec_fn=limit_rtprio)
     one_line_error(r, "realtime.priority = 50", "RLIMIT_RTPRIO is 0")
     assert not log.exists()
     # a service started by hand hits the kernel's refusal: one line, exit 2, before it opens a session
-    r = subprocess.run([*prefix, sys.executable, "-m", "twinsync.services.plant", "--set", "realtime.priority=50",
-                        "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60, env=env,
-                       cwd="/tmp", preexec_fn=limit_rtprio)
+    r = subprocess.run([*prefix, sys.executable, "-m", "twinsync.services.single.plant", "--set",
+                        "realtime.priority=50", "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True,
+                       timeout=60, env=env, cwd="/tmp", preexec_fn=limit_rtprio)
     one_line_error(r, "plant: error: cannot set SCHED_FIFO priority 50 (realtime.priority)", "not permitted")
 
 

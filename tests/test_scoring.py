@@ -11,12 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from twinsync.config import RunConfig
-from twinsync.experiment import first_fault_s, run_experiment, score
+from twinsync.logs.run_log import RunMeta, link_periods, run_result
 from twinsync.nodes import EvaluatorNode
-from twinsync.run_log import RunMeta, link_periods, run_result
-from twinsync.scenario import PAPER
-from twinsync.scoring import LinkPeriods, RunScore, TwinScore
-from twinsync.wire import Control, TruthSample, TwinSample
+from twinsync.plant.scenario import PAPER
+from twinsync.scoring.streaming import LinkPeriods, RunScore, TwinScore
+from twinsync.studies.experiment import first_fault_s, run_experiment, score
+from twinsync.wire.messages import Control, TruthSample, TwinSample
 
 THETA_MAX = 0.5
 

@@ -16,11 +16,11 @@ import pytest
 
 from tests.system import evaluator_json, run_system, twinsync, wait_scored
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.mcap_log import read_log
+from twinsync.logs.mcap_log import read_log
+from twinsync.logs.run_log import load_run
 from twinsync.nodes import fell_behind
-from twinsync.run_log import load_run
-from twinsync.scenario import PAPER
+from twinsync.plant.scenario import PAPER
+from twinsync.studies.experiment import run_experiment
 from twinsync.twins import ARCHITECTURES
 
 # lockstep (batch B, window W) per architecture: the defaults, one sample a message, a window of one batch, odd
@@ -91,7 +91,7 @@ def test_start_order_does_not_matter(tmp_path, model_file):
 
 
 def test_a_missing_service_is_named(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "twinsync.services.plant", "--ready-timeout", "1",
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--ready-timeout", "1",
                         "--namespace", "lonely",
                         "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
@@ -102,7 +102,7 @@ def test_a_missing_service_is_named(tmp_path):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, model_file, sig):
     log = tmp_path / "run.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli", "up", "--clock", "realtime",
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--clock", "realtime",
                              "--duration", "30",
                              "--model", str(model_file), "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -143,12 +143,12 @@ def test_make_up_with_a_short_scenario(tmp_path, model_file):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["twinsync.services.twin", "--model", "/nonexistent/model.json"], "not found"),
-    (["twinsync.services.twin", "--arch", "quantum"], "unknown architecture"),
-    (["twinsync.services.proxy", "--loss", "1.5"], "[0, 1)"),
-    (["twinsync.services.plant", "--plant", "a/b"], "invalid plant id"),
-    (["twinsync.services.plant", "--scenario", "nope"], "unknown scenario"),
-    (["twinsync.services.replay", "/nonexistent.mcap"], "does not exist"),
+    (["twinsync.services.single.twin", "--model", "/nonexistent/model.json"], "not found"),
+    (["twinsync.services.single.twin", "--arch", "quantum"], "unknown architecture"),
+    (["twinsync.services.single.proxy", "--loss", "1.5"], "[0, 1)"),
+    (["twinsync.services.single.plant", "--plant", "a/b"], "invalid plant id"),
+    (["twinsync.services.single.plant", "--scenario", "nope"], "unknown scenario"),
+    (["twinsync.services.single.replay", "/nonexistent.mcap"], "does not exist"),
 ])
 def test_services_reject_bad_input_with_one_line_and_exit_2(argv, needle):
     r = subprocess.run([sys.executable, "-m", *argv, "--listen", "tcp/127.0.0.1:0", "--ready-timeout", "1"],
@@ -163,8 +163,8 @@ def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, 
     import zenoh
 
     from tests.system import SERVICES, service_argv
-    from twinsync.services.launcher import Launcher
-    from twinsync.zenoh_session import free_port
+    from twinsync.services.runtime.launcher import Launcher
+    from twinsync.transport.zenoh_session import free_port
 
     port = free_port()
     router = zenoh.open(zenoh.Config.from_json5(json.dumps({
@@ -190,7 +190,7 @@ def test_services_run_as_clients_of_a_zenoh_router_from_a_config_file(tmp_path, 
 
 def test_the_evaluator_scores_what_arrived_when_the_plant_dies(tmp_path, model_file):
     from tests.system import SERVICES, service_argv
-    from twinsync.services.launcher import Launcher, mesh_flags
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
 
     log = tmp_path / "orphan.mcap"
     mesh = mesh_flags(SERVICES)
@@ -216,8 +216,8 @@ def test_twin_and_proxy_end_when_the_evaluator_is_gone(tmp_path, model_file):
     """A killed evaluator: the twin and the proxy see its liveliness go, say so in one line and end with exit 3
     (incomplete) within the grace period, instead of waiting for its `done` forever."""
     from tests.system import SERVICES, argv_for, in_fresh_namespace
-    from twinsync.services.launcher import Launcher, mesh_flags
-    from twinsync.services.runtime import PEER_GRACE_S
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
+    from twinsync.services.runtime.shell import PEER_GRACE_S
 
     cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=0).with_overrides({"scenario.duration_s": 600.0}))
     mesh = mesh_flags(SERVICES)

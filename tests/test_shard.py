@@ -1,4 +1,4 @@
-"""Sharding a fleet over twin processes (twinsync.shard, services/fleet_shard.py): the buckets and their owners, a
+"""Sharding a fleet over twin processes (twinsync.fleet.shard, services/fleet/shard.py): the buckets and their owners, a
 bucket's state handed over bit for bit, the evaluator's record of who served what, bad input, and two real runs
 over Zenoh: (a) lockstep, two twin processes from the start and a third joining mid-run -- every bucket's ticks
 served exactly once (sequence numbers), every plant's output equal to its unsharded single run; (b) real time, one
@@ -12,12 +12,8 @@ import numpy as np
 import pytest
 
 from tests.system import one_line_error, twinsync
-from twinsync.batch.online import OnlineKalmanFleet
 from twinsync.config import RunConfig
-from twinsync.fleet import fleet_of_size
-from twinsync.fleet_wire import FleetTwinPart
-from twinsync.health import SyncMonitor
-from twinsync.shard import (
+from twinsync.fleet.shard import (
     TwinRows,
     bucket_plants,
     buckets_of,
@@ -28,12 +24,16 @@ from twinsync.shard import (
     start_at,
     state_of,
 )
+from twinsync.fleet.spec import fleet_of_size
+from twinsync.monitor.health import SyncMonitor
 from twinsync.twins import TwinContext, make_twin
+from twinsync.twins.online import OnlineKalmanFleet
+from twinsync.wire.fleet import FleetTwinPart
 
 
 def test_a_sharded_fleet_file_reads_back_and_its_bad_values_are_refused():
     from twinsync.config import ConfigError
-    from twinsync.fleet import DEFAULT_BUCKETS, fleet_from_dict
+    from twinsync.fleet.spec import DEFAULT_BUCKETS, fleet_from_dict
 
     f = fleet_of_size(RunConfig(), 5).sharded(8, 2)
     assert fleet_from_dict(RunConfig(), f.to_dict()) == f and f.digest() != fleet_of_size(RunConfig(), 5).digest()
@@ -124,14 +124,14 @@ def _part(b, k, worker, plants, y=0.1):
 
 
 def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
-    from twinsync.fleet_wire import decode, encode
-    from twinsync.wire import WireError
+    from twinsync.wire.fleet import decode, encode
+    from twinsync.wire.messages import WireError
 
     with pytest.raises(WireError, match="columns do not match"):
         decode(encode(msgspec.structs.replace(_part(0, 0, "t0", [0]), plant=(0, 1))), FleetTwinPart, 3)
     with pytest.raises(WireError, match="worker"):
         decode(encode(_part(0, 0, "w" * 65, [0])), FleetTwinPart, 3)
-    from twinsync.fleet_wire import FleetCloud, stage_of
+    from twinsync.wire.fleet import FleetCloud, stage_of
 
     assert stage_of("twin/t0") == (FleetTwinPart, "t0") and stage_of("cloud/3") == (FleetCloud, 3)
     assert stage_of("twin/t0/1") == (None, None) and stage_of("cloud/x") == (None, None)
@@ -154,7 +154,7 @@ def test_the_evaluators_rows_record_who_served_what_the_gaps_and_duplicates():
 
 
 def test_a_workers_part_of_several_buckets_fills_their_plants_and_refuses_only_a_duplicate_bucket():
-    from twinsync.fleet_wire import encode
+    from twinsync.wire.fleet import encode
 
     ids = [f"p{i}" for i in range(7)]
     rows = TwinRows(ids, 3, n=4)
@@ -184,8 +184,8 @@ def test_bad_sharding_exits_2_with_one_line(args, needle):
 
 
 def _run(tmp_path, model_file, fleet, *, join=(), extra=None, kill=None):
-    from twinsync.services.cmd_fleet import fleet_commands, log_summary
-    from twinsync.services.launcher import Launcher
+    from twinsync.services.cli.commands.fleet import fleet_commands, log_summary
+    from twinsync.services.runtime.launcher import Launcher
 
     log = tmp_path / "fleet.mcap"
     cmds = fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, ready_timeout=20,
@@ -210,8 +210,8 @@ def _run(tmp_path, model_file, fleet, *, join=(), extra=None, kill=None):
 
 def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the_unsharded_run(
         tmp_path, model_file, model_seed0):
-    from twinsync.experiment import run_experiment
-    from twinsync.mcap_log import read_log
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.studies.experiment import run_experiment
 
     base = RunConfig(seed=3, clock="lockstep", namespace=f"t{uuid.uuid4().hex[:10]}").with_overrides(
         {"scenario.duration_s": 3.0})
@@ -245,7 +245,7 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
         assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
         assert result["plants"][cfg.plant_id]["architectures"] == ref.metrics, cfg.plant_id
-    from twinsync.fleet_report import fleet_log_result
+    from twinsync.fleet.report import fleet_log_result
 
     assert fleet_log_result(str(log)) == result  # `twinsync report`: the log streamed again, the shard record kept
 
@@ -275,7 +275,7 @@ def test_a_killed_twin_process_hands_its_buckets_to_the_survivor_and_the_gap_is_
         (w0, _, last0), (w1, first1, last1) = rec["served"]
         assert (w0, w1) == ("t1", "t0") and last0 >= 99 and last1 == base.n_samples - 1
         assert rec["gaps"] == ([[last0 + 1, first1 - 1]] if first1 > last0 + 1 else [])
-    from twinsync.mcap_log import read_log
+    from twinsync.logs.mcap_log import read_log
 
     parts: dict[tuple[str, int], list] = {}
     for _, _, m in read_log(log).messages("/fleet/twin_part"):

@@ -1,4 +1,4 @@
-"""Sweeps (twinsync.sweep, ``twinsync sweep``): the grid and its axes, and a real sweep on a local Dask cluster
+"""Sweeps (twinsync.studies.sweep, ``twinsync sweep``): the grid and its axes, and a real sweep on a local Dask cluster
 whose every row equals the same point run alone, resumed without rerunning anything."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig
-from twinsync.experiment import run_experiment
-from twinsync.sweep import doubling_point, grid, parse_axis, summarize, sweep_base
+from twinsync.studies.experiment import run_experiment
+from twinsync.studies.sweep import doubling_point, grid, parse_axis, summarize, sweep_base
 
 
 def test_axes_read_units_ranges_and_lists():
@@ -72,7 +72,7 @@ def test_bad_sweeps_exit_2_with_one_line(tmp_path):
 
 def test_a_batch_of_points_gives_each_points_rows(model_seed0):
     """run_points (one Dask task, its points vectorised together) gives exactly run_point's rows."""
-    from twinsync.sweep import run_point, run_points
+    from twinsync.studies.sweep import run_point, run_points
 
     base = RunConfig().with_overrides({"scenario.duration_s": 4.0})
     axes = [parse_axis("delay", "0,60ms"), parse_axis("loss", "0.2")]

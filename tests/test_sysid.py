@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from twinsync.config import PlantConfig, RunConfig
-from twinsync.experiment import identify
-from twinsync.local_loop import LocalLoop, simulate
-from twinsync.sysid import (
+from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.studies.experiment import identify
+from twinsync.sysid.armax import (
     CheckLimits,
     IdentificationError,
     IdentifiedModel,

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from twinsync.impairment import Packet
-from twinsync.model import IdentifiedModel
-from twinsync.scenario import PAPER
+from twinsync.link.impairment import Packet
+from twinsync.plant.scenario import PAPER
+from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin, resolve
 
 # an exact ZOH double integrator with K = -0.21, Ts = 0.01: b1 = b2 = K Ts^2 / 2
@@ -112,7 +112,7 @@ def test_pid_tracking_converges_to_a_constant_reference():
 def test_controller_copy_with_a_perfect_model_and_no_noise_copies_the_plant_input():
     ctx = TwinContext(model=DI, setpoints=SetpointSchedule.of(PAPER))
     twin = make_twin("controller-copy", ctx)
-    from twinsync.controller import make_controller
+    from twinsync.plant.controller import make_controller
 
     pid = make_controller(ctx.controller, ctx.controller_plant)
     twin.receive(Packet(0, 0.0, 0.0, 0.2))

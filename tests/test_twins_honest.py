@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from scipy.linalg import solve_discrete_are
 
 from twinsync.config import NoiseConfig, Ramp, RunConfig, ScenarioConfig, Step, TwinConfig
-from twinsync.impairment import Packet
-from twinsync.model import IdentifiedModel
+from twinsync.link.impairment import Packet
+from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin
 from twinsync.twins.gate import MAX_ABS
 from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
@@ -471,7 +471,7 @@ def test_pid_feedforward_holds_the_input_on_loss():
 def test_the_cached_noise_fit_is_the_fit_and_a_twin_made_with_it_is_the_same(tmp_path, monkeypatch):
     """The twin service's (q, r) from the model cache: the same float64 numbers as the fit, a corrupt entry fitted
     afresh; a Kalman twin given the cache as its context's source gives the same outputs bit for bit."""
-    from twinsync.model_cache import cached_noise_fit, noise_fit_path
+    from twinsync.studies.model_cache import cached_noise_fit, noise_fit_path
 
     monkeypatch.setenv("TWINSYNC_CACHE", str(tmp_path))
     model = innovations_model(3e-6, 2e-3, a=(-1.98, 0.985))

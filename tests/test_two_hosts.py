@@ -15,11 +15,11 @@ import pytest
 
 from tests.system import argv_for, evaluator_json, secure_flags, start_router
 from twinsync.config import RunConfig
-from twinsync.experiment import run_experiment
+from twinsync.logs.run_log import load_run
 from twinsync.nodes import fell_behind
-from twinsync.run_log import load_run
-from twinsync.services.launcher import Launcher, mesh_flags
-from twinsync.zenoh_session import Mesh
+from twinsync.services.runtime.launcher import Launcher, mesh_flags
+from twinsync.studies.experiment import run_experiment
+from twinsync.transport.zenoh_session import Mesh
 
 SERVICES = ("evaluator", "twin", "proxy", "plant")
 

@@ -1,4 +1,4 @@
-"""The grey-box UKF twin (common/twins/ukf.py): tracking, a gain step, determinism, hostile packets, the experiment."""
+"""The grey-box UKF twin (common/twinsync/twins/ukf.py): tracking, a gain step, determinism, hostile packets, the experiment."""
 
 import math
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from twinsync.impairment import Packet
-from twinsync.model import IdentifiedModel
+from twinsync.link.impairment import Packet
+from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import TwinContext, make_twin
 from twinsync.twins.noise_model import steady_state
 from twinsync.twins.ukf import UKFTwin, _factor_rows, robust_sqrt
@@ -176,8 +176,8 @@ def test_an_honest_context_never_reads_the_plant():
 
 def test_runs_in_the_in_process_experiment():
     from twinsync.config import RunConfig
-    from twinsync.experiment import run_experiment
-    from twinsync.model_cache import cached_model
+    from twinsync.studies.experiment import run_experiment
+    from twinsync.studies.model_cache import cached_model
 
     cfg = RunConfig().with_overrides({"scenario.duration_s": 10.0})
     model = cached_model(cfg)[0]
@@ -276,8 +276,8 @@ def test_matches_filterpy_with_loss_reordering_and_a_late_start(oracle):
 def test_matches_filterpy_on_the_paper_run(monkeypatch):
     from twinsync import twins
     from twinsync.config import RunConfig
-    from twinsync.experiment import run_experiment
-    from twinsync.model_cache import cached_model
+    from twinsync.studies.experiment import run_experiment
+    from twinsync.studies.model_cache import cached_model
 
     cfg = RunConfig().with_overrides({"scenario.duration_s": 10.0})
     model = cached_model(cfg)[0]

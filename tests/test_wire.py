@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twinsync import wire
-from twinsync.wire import (
+from twinsync.wire import messages as wire
+from twinsync.wire.messages import (
     MESSAGE_TYPES,
     WIRE_VERSION,
     CloudFrame,
@@ -489,7 +489,7 @@ def test_encode_is_checked_by_the_decoder() -> None:
         encode(CloudFrame("p0", 1, (Delivered(1, 0.0, 0.0, math.inf, 1, 2),)))
     with pytest.raises(ValueError, match="'plant' must be str, got int"):
         encode(UplinkSample(3, 0, 0.0, 0.0, 0.0, 0))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="not a wire message: twinsync.wire.Delivered"):
+    with pytest.raises(ValueError, match="not a wire message: twinsync.wire.messages.Delivered"):
         encode(Delivered(1, 0.0, 0.0, 0.0, 1, 2))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="not encodable"):
         encode(UplinkSample("p0", 0, object(), 0.0, 0.0, 0))  # type: ignore[arg-type]
@@ -594,7 +594,7 @@ def test_logged_json_is_the_standard_librarys_json_of_to_obj(plant, k, floats):
     """An error sample's logged bytes (formatted directly) are those json_bytes(to_obj()) wrote before, whatever the
     floats (exponents, subnormals, -0.0) and the plant id (quotes, control and non-ASCII characters); an int in a
     float field, and an alarm event, take the general path to the same bytes."""
-    from twinsync.mcap_log import json_bytes
+    from twinsync.logs.mcap_log import json_bytes
 
     t, a, b, c = floats
     for msg in (wire.ErrorSample(plant, k, t, a, b, c), wire.ErrorSample(plant, k, 1, a, b, 2),
@@ -631,7 +631,7 @@ def test_the_link_cloud_and_twin_batches_are_the_batches_of_their_encodings():
     import msgspec
     import numpy as np
 
-    from twinsync.wire import CloudFrame, Delivered, LinkEvent, TwinSample, encode_batch, encode_messages_batch
+    from twinsync.wire.messages import CloudFrame, Delivered, LinkEvent, TwinSample, encode_batch, encode_messages_batch
 
     twins = [TwinSample("p0", "kalman", k, k * 0.01, 0.1 * k - 0.3, k - 4 if k > 4 else None, 10**18 + k,
                         None if k < 3 else 0.5 / (k + 1), None if k < 3 else 1e-3 * k, k % 7 == 0, False)

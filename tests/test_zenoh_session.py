@@ -10,8 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from twinsync.wire import Keys, UplinkSample, decode, encode
-from twinsync.zenoh_session import (
+from twinsync.transport.zenoh_session import (
     MissingServices,
     SessionSettings,
     announce,
@@ -24,6 +23,7 @@ from twinsync.zenoh_session import (
     session_scope,
     wait_for,
 )
+from twinsync.wire.messages import Keys, UplinkSample, decode, encode
 
 pytestmark = pytest.mark.timeout(30)
 

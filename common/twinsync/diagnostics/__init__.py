@@ -1,0 +1,1 @@
+"""Bench-only diagnostics: stage traces, start-up timelines, the bytecode cache location."""

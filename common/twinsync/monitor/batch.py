@@ -1,0 +1,108 @@
+"""The sync test (:class:`twinsync.monitor.health.SyncMonitor`) over B runs whose packets arrive in order.
+
+The monitor does not feed back into the twin, so it runs after the twins, over their whole outputs. With packets
+in order (:mod:`twinsync.link.schedule`) the scalar monitor's running sums see, per tick, the residuals of the
+packets arriving then in increasing sample order (a packet of the tick itself last, at the output), then the
+expiry of the residuals a window behind the newest, oldest first: the same additions and subtractions here, per
+run, in the same order (so the float sums are the same numbers). A packet older than the outputs kept (``keep``)
+has no residual, as in the scalar monitor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from twinsync.monitor.health import SyncMonitor
+
+
+@dataclass(frozen=True)
+class MonitorOut:
+    """Per run and tick: the test statistic and estimated sync error (NaN: cannot tell), and the alarm."""
+
+    health: np.ndarray  # (B, n)
+    sync_est: np.ndarray  # (B, n), m
+    alarm: np.ndarray  # (B, n) bool
+
+
+def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray, arrival: np.ndarray
+                  ) -> MonitorOut:
+    """The monitor of each run (fresh ``monitors``, one per run: their constants are read, their state unused)
+    over the twins' outputs ``y_twin`` (B, n), the measurements ``y`` (B, n) and each sample's arrival tick
+    (B, n; -1: never) of in-order schedules."""
+    b, n = y.shape
+    m0 = monitors[0]
+    n_window, min_n, keep = m0.n_window, m0.min_n, m0.keep
+    if any((m.n_window, m.min_n, m.keep) != (n_window, min_n, keep) for m in monitors):
+        raise ValueError("a monitor batch needs one window, minimum and keep")
+    limit = np.array([m.limit for m in monitors])
+    r_var = np.array([m.r_var for m in monitors])
+    band = np.array([m.band for m in monitors])
+    z = np.array([m.z for m in monitors])
+    res = np.minimum(np.maximum(y - y_twin, -limit[:, None]), limit[:, None])  # clipped residual per sample
+    j_idx = np.arange(n)
+    eligible = (arrival >= 0) & (j_idx[None, :] >= arrival - keep)  # the output of j is still kept on arrival
+    lens = eligible.sum(axis=1)
+    width = max(1, int(lens.max()))
+    ej = np.zeros((b, width), dtype=np.int64)  # eligible samples, increasing (= arrival order)
+    ea = np.full((b, width), n, dtype=np.int64)  # their arrival ticks (n: padding, never)
+    for i in range(b):
+        js = np.flatnonzero(eligible[i])
+        ej[i, : len(js)] = js
+        ea[i, : len(js)] = arrival[i, js]
+    # each residual's expiry tick: the first tick, at or after its arrival, whose newest residual is a window
+    # ahead of it (the newest residual per tick is known up front: the adds are in order)
+    newest = np.full((b, n + 1), -1, dtype=np.int64)
+    real = ea < n
+    rr, cc = np.nonzero(real)
+    np.maximum.at(newest, (rr, ea[rr, cc]), ej[rr, cc])
+    newest = np.maximum.accumulate(newest[:, :n], axis=1)
+    ex = np.full((b, width), n, dtype=np.int64)
+    for i in range(b):
+        m = int(lens[i])
+        ex[i, :m] = np.maximum(ea[i, :m], np.searchsorted(newest[i], ej[i, :m] + n_window, side="left"))
+    # the running sums as one sequence of additions per run: per tick S_a slots of adds (increasing sample),
+    # then S_e slots of expiries (increasing sample); an empty slot adds 0.0, which changes no sum (x + 0.0 == x)
+    ra, sa = _slots(ea, n)
+    re, se = _slots(ex, n)
+    width_t = sa + se
+    seq_r = np.zeros((b, n * width_t + 1))
+    seq_y = np.zeros((b, n * width_t + 1))
+    seq_c = np.zeros((b, n * width_t + 1), dtype=np.int64)
+    rows = np.repeat(np.arange(b)[:, None], width, axis=1)
+    r_val = res[rows, ej]
+    y_val = y_twin[rows, ej]
+    for slot_of, tick, sign in ((ra, ea, 1), (re + sa, ex, -1)):
+        ok = tick < n
+        pos = np.where(ok, tick * width_t + slot_of, n * width_t)
+        seq_r[rows[ok], pos[ok]] = sign * r_val[ok]
+        seq_y[rows[ok], pos[ok]] = sign * y_val[ok]
+        seq_c[rows[ok], pos[ok]] = sign
+    ends = np.arange(1, n + 1) * width_t - 1
+    sum_r = np.cumsum(seq_r[:, :-1], axis=1)[:, ends]  # add.accumulate: left to right, as the scalar sums
+    sum_y = np.cumsum(seq_y[:, :-1], axis=1)[:, ends]
+    count = np.cumsum(seq_c[:, :-1], axis=1)[:, ends]
+    ticks = np.arange(n)[None, :]
+    cannot = (count < min_n) | (newest <= ticks - keep)
+    nn = np.maximum(count, 1)
+    est = np.abs(sum_r / nn)
+    bb = band[:, None] * np.abs(sum_y / nn)
+    thr = bb + z[:, None] * np.sqrt(r_var[:, None] / nn)
+    # the alarm latch: raised when est > thr, cleared when est <= b, else (or when it cannot tell) held
+    event = np.where(cannot, -1, np.where(est > thr, 1, np.where(est <= bb, 0, -1)))
+    last = np.where(event >= 0, ticks, -1)
+    last = np.maximum.accumulate(last, axis=1)
+    alarm = np.where(last >= 0, event[np.arange(b)[:, None], np.maximum(last, 0)] == 1, False)
+    return MonitorOut(np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), alarm)
+
+
+def _slots(tick: np.ndarray, n: int) -> tuple[np.ndarray, int]:
+    """Each entry's rank among the entries of its row at the same tick (rows non-decreasing in tick), and the
+    largest number of entries at one tick (at least 1)."""
+    first = np.zeros_like(tick)
+    for i in range(tick.shape[0]):
+        first[i] = np.searchsorted(tick[i], tick[i], side="left")
+    rank = np.arange(tick.shape[1])[None, :] - first
+    real = tick < n
+    return rank, max(1, int(rank[real].max()) + 1) if real.any() else 1

@@ -1,0 +1,1 @@
+"""What a person reads: the paper-style table and the PNG figures."""

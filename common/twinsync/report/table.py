@@ -1,0 +1,134 @@
+"""The paper-style results table (architecture x metric) as text, shared by every command that scores runs."""
+
+from __future__ import annotations
+
+#: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
+PAPER_RESULTS: dict[str, dict] = {
+    "controller-copy": {"mean_abs_error": None, "settling_time_s": None, "note": "unstable"},
+    "kalman": {"mean_abs_error": 0.0193, "settling_time_s": 11.22, "note": ""},
+    "pid-tracking": {"mean_abs_error": 0.0054, "settling_time_s": 1.77, "note": ""},
+}
+
+
+def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
+    if v is None:
+        return "never"
+    if abs(v) >= 100:
+        return f"{v:.3g}{unit}"
+    return f"{v:.{digits}f}{unit}"
+
+
+def _ms(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} ms"
+
+
+def _settle(m: dict, key: str, seeds: int | None) -> str:
+    """A settling time; over seeds, the mean of those that settled and how many did ("16.0 s (9/10)")."""
+    text = _f(m[key], " s", 2)
+    count = m.get(key.replace("settling_time", "settled_runs").removesuffix("_s"))
+    return text if seeds is None or count is None else f"{text} ({count}/{seeds})"
+
+
+def _runs(m: dict, key: str, seeds: int | None) -> str:
+    """ " (k/n)": over seeds, how many runs had the figure before it."""
+    return f" ({m[key]}/{seeds})" if seeds and key in m else ""
+
+
+def network_phrase(result: dict) -> str:
+    """The run's link for a title: its label (``delay 40 ms · loss 2.5%``, or the netem profile's), or, for a
+    result from before the label, its delay and loss."""
+    return result.get("network") or f"delay {result['delay_s'] * 1000:g} ms, loss {result['loss']:.1%}"
+
+
+def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
+    """The sync alarms of each architecture (twinsync.monitor.health), if the runs had them; over seeds, means."""
+    rows = {a: m for a, m in archs.items() if "alarms_raised" in m}
+    if not rows:
+        return []
+    per = " per run" if seeds else ""
+    out = [f"sync alarms{per}: raised; false (raised after a whole second in sync, by the truth) per hour in sync"
+           + ("; after the fault: lost sync (truth) and the alarm" if any("alarm_latency_s" in m for m in rows.values())
+              else "")]
+    width = max(len(a) for a in rows)
+    for arch, m in rows.items():
+        rate = m["false_alarms_per_hour"]
+        text = (f"  {arch.ljust(width)}  {m['alarms_raised']:g} raised; {m['false_alarms']:g} false in "
+                f"{m['in_sync_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
+        if "alarm_latency_s" in m:
+            lost, late = m["lost_sync_s"], m["alarm_latency_s"]
+            text += ("; lost sync " + ("never" if lost is None else f"+{lost:.2f} s")
+                     + _runs(m, "lost_sync_runs", seeds) + ", alarm " + ("none" if late is None else f"+{late:.2f} s")
+                     + _runs(m, "alarmed_runs", seeds))
+        out.append(text)
+    return out
+
+
+def format_table(result: dict, title: str = "", seeds: int | None = None) -> str:
+    """Text table of a result dict as printed by ``twinsync experiment --json`` (one run, or with ``seeds`` the
+    mean over that many seeds)."""
+    head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
+            "paper mean|e|", "paper settle")
+    rows = [head]
+    for arch, m in result["architectures"].items():
+        late_max = m["max_abs_error_after_25s_true"]
+        paper = PAPER_RESULTS.get(arch.split()[-1])  # a row may be labelled "<run> <architecture>"
+        if paper is None:
+            pm, ps = "-", "-"
+        elif paper["note"]:
+            pm, ps = paper["note"], paper["note"]
+        else:
+            pm, ps = _f(paper["mean_abs_error"], " m"), _f(paper["settling_time_s"], " s", 2)
+        rows.append((
+            arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
+            _f(m["rms_error_true"], " m"), "-" if late_max is None else _f(late_max, " m"),
+            _settle(m, "settling_time_s", seeds), _settle(m, "settling_time_robust_s", seeds), pm, ps,
+        ))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    lines = [title] if title else []
+    for i, r in enumerate(rows):
+        cells = (c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in enumerate(zip(r, widths, strict=True)))
+        lines.append("  ".join(cells))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    lines += _alarm_lines(result["architectures"], seeds)
+    for p in result.get("link_periods", []):
+        err = "-" if p["mean_abs_error_true"] is None else f"{p['mean_abs_error_true']:.4f} m"
+        lines.append(f"link from sample {p['from_k']} ({p['from_s']:.2f} s, {p['samples']} samples): mean|e| true "
+                     f"{err} -- {p['network']}")
+    b = result.get("bound")
+    if b:
+        lines.append(
+            f"bound (c) (true model, {b['delay_s'] * 1e3:g} ms, {b['loss']:.1%} loss, from the twin's prior): mean|e| "
+            f"{b['run_mean_abs']:.4f} m over the run (steady {b['with_loss_mean_abs']:.4f} m; (a) no loss "
+            f"{b['true_mean_abs_predicted']:.4f} m; vs measured {b['run_mean_abs_measured']:.4f} m)")
+        if b.get("link_approximation"):
+            lines.append(f"  (approximate for this link: {b['link_approximation']})")
+        lines.append(
+            f"bound (b) (identified model): it claims {b['mean_abs_predicted']:.4f} m, a filter on it achieves "
+            f"{b['identified_actual_mean_abs']:.4f} m on the true plant")
+    r = result.get("bound_ratio")
+    if r:
+        lines.append(f"best twin {r['best']}: {r['mean_abs']:.4f} m = {r['ratio']:.2f} x bound (c)"
+                     + (f" (one run scatters +-{r['ratio_sd']:.2f})" if "ratio_sd" in r else ""))
+    if "acceleration_gain" in result:
+        lines.append(f"identified acceleration gain {result['acceleration_gain']:.4f} m/s^2/rad "
+                     f"(true linearisation {result.get('true_acceleration_gain', float('nan')):.4f})")
+    lateness = result.get("lateness")
+    if lateness:
+        from twinsync.nodes.clock import fell_behind
+
+        parts = [f"{name} {s['late_ticks']}/{s['ticks']} (p99 {_ms(s['p99_ms'])}, max {_ms(s['max_ms'])})"
+                 for name, s in lateness.items()]
+        lines.append("real time, late ticks (> half a period): " + ", ".join(parts))
+        for name, s in lateness.items():
+            if (why := fell_behind(s)) is not None:
+                lines.append(f"warning: the {name} {why}")
+    if result.get("complete") is False:
+        lines.append(f"warning: partial run: {result['samples']} of {result.get('samples_expected') or '?'} samples "
+                     "scored")
+    plant = result.get("plant") or {}
+    if plant.get("samples_off_beam"):
+        lines.append(f"warning: the ball was beyond the beam's end (0..L) for {plant['samples_off_beam']} samples, "
+                     f"first at t = {plant['first_off_beam_s']:.2f} s (the model integrates on as if the beam were "
+                     "longer)")
+    return "\n".join(lines)

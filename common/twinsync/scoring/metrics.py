@@ -1,0 +1,145 @@
+"""Synchronization metrics on aligned sample series (definitions in the README, "Metrics").
+
+e_k = y_k - y'_k at equal sample times k, against a reference y (the plant's true position or its
+measurement). Settling time (the paper's definition): the first time after which |e| stays within 2 % of
+|y|; ``None`` ("never") if |e| is outside the band at any sample of the final second. The robust variant
+applies the same rule to the 1 s trailing moving RMS of e, so a single noise spike cannot set it.
+
+Every sum here runs left to right over the samples in k order (``np.cumsum`` is sequential, unlike ``np.sum``'s
+pairwise summation), so :mod:`twinsync.scoring.streaming`, which takes one sample at a time, computes the same floats
+bit
+for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+SYNC_BAND = 0.02  # in sync: |e| (or its 1 s RMS) within this share of |y| (the paper's 2 %)
+SYNC_WINDOW_S = 1.0  # s, the robust rule's trailing window (and the final window that must stay in band)
+
+
+@dataclass(frozen=True)
+class ErrorMetrics:
+    mean_abs: float  # m
+    rms: float  # m
+    max_abs_after: float | None  # max |e| at t >= after_s, m (None: no sample that late)
+    settling_time_s: float | None
+    settling_time_robust_s: float | None
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def running_sum(x: np.ndarray) -> float:
+    """The sum of x added left to right (what a running total gives, one value at a time); 0.0 if empty."""
+    return float(np.cumsum(x)[-1]) if len(x) else 0.0
+
+
+def window_samples(t: np.ndarray, window_s: float = SYNC_WINDOW_S) -> int:
+    """Samples in a trailing window of ``window_s`` (s), from the series' first period t[1] - t[0]."""
+    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    return max(1, round(window_s / Ts))
+
+
+def settling_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, band: float = SYNC_BAND,
+                  final_window_s: float = SYNC_WINDOW_S) -> float | None:
+    """First time after which |err| <= band*|ref| for good; None if violated within the final window."""
+    t = np.asarray(t, float)
+    outside = np.abs(err) > band * np.abs(ref)
+    if not outside.any():
+        return float(t[0]) if len(t) else None
+    last = int(np.flatnonzero(outside)[-1])
+    if t[last] > t[-1] - final_window_s:
+        return None
+    return float(t[last + 1])
+
+
+def moving_rms(x: np.ndarray, n: int) -> np.ndarray:
+    """Trailing moving RMS over n samples (shorter at the start), from the running sum of x^2 (left to right)."""
+    x = np.asarray(x, float)
+    c = np.concatenate([[0.0], np.cumsum(x * x)])
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - n, 0)
+    return np.sqrt((c[idx] - c[lo]) / (idx - lo))
+
+
+def resync_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, t_fault: float, window_s: float = SYNC_WINDOW_S,
+                band: float = SYNC_BAND, rms: np.ndarray | None = None) -> float | None:
+    """Time after a fault at ``t_fault`` (s) until the twin is in sync again for good: the robust settling rule
+    (1 s trailing moving RMS of the error within ``band`` |ref|) applied to the samples from the fault on,
+    measured from the fault; None if it never re-syncs (or no sample lies after the fault). ``rms``: that moving
+    RMS if already computed."""
+    t = np.asarray(t, float)
+    after = t >= t_fault
+    if not after.any():
+        return None
+    if rms is None:
+        rms = moving_rms(np.asarray(err, float), window_samples(t, window_s))
+    settled = settling_time(t[after], rms[after], np.asarray(ref, float)[after], band)
+    return None if settled is None else settled - float(t_fault)
+
+
+def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: float = 25.0,
+                  window_s: float = SYNC_WINDOW_S, rms: np.ndarray | None = None) -> ErrorMetrics:
+    """Metrics of e = ref - twin over aligned arrays (t in s, ref and twin in m); ``rms``: the moving RMS of e
+    over ``window_s`` if already computed."""
+    t = np.asarray(t, float)
+    e = np.asarray(ref, float) - np.asarray(twin, float)
+    if len(e) == 0:
+        raise ValueError("no aligned samples to score")
+    late = e[t >= after_s]
+    n = window_samples(t, window_s)
+    return ErrorMetrics(
+        mean_abs=running_sum(np.abs(e)) / len(e),
+        rms=math.sqrt(running_sum(e * e) / len(e)),
+        max_abs_after=float(np.max(np.abs(late))) if len(late) else None,
+        settling_time_s=settling_time(t, e, ref),
+        settling_time_robust_s=settling_time(t, moving_rms(e, n) if rms is None else rms, ref),
+    )
+
+
+def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.ndarray, t_fault: float | None = None,
+                  window_s: float = SYNC_WINDOW_S, band: float = SYNC_BAND, rms: np.ndarray | None = None) -> dict:
+    """How a twin's sync alarm (bool per sample) did against the truth (err = ref - y', m). In sync at a sample
+    (by the truth): the 1 s trailing RMS of err within ``band`` |ref| (the robust settling rule).
+
+    * ``alarms_raised``: rising edges over the run.
+    * ``false_alarms``: edges raised while the twin had been in sync at every sample of the window before (the
+      span the alarm's own test looks at: nothing in it justified an alarm); ``in_sync_hours``, the time during
+      which an edge would have been false, and ``false_alarms_per_hour`` their ratio (None for no such time).
+    * with a fault at ``t_fault`` (s): ``alarm_latency_s``, the first edge at or after it minus ``t_fault``
+      (0 if the alarm was already up; None if none came); ``lost_sync_s``, when the twin first left sync after
+      the fault (None: it never did); ``missed_alarm``, lost sync and no alarm.
+
+    ``rms``: the moving RMS of err over ``window_s`` if already computed.
+    """
+    t = np.asarray(t, float)
+    e = np.asarray(err, float)
+    ref = np.asarray(ref, float)
+    alarm = np.asarray(alarm, bool)
+    edges = np.flatnonzero(alarm & ~np.concatenate([[False], alarm[:-1]]))
+    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    n = window_samples(t, window_s)
+    out_of_sync = (moving_rms(e, n) if rms is None else rms) > band * np.abs(ref)
+    recent = np.concatenate([[0], np.cumsum(out_of_sync)])  # out-of-sync samples over the window up to each one
+    idx = np.arange(1, len(t) + 1)
+    quiet = (recent[idx] - recent[np.maximum(idx - n - 1, 0)] == 0) & (idx > n)  # in sync the whole window
+    false = int(np.count_nonzero(quiet[edges]))
+    hours = float(np.count_nonzero(quiet)) * Ts / 3600.0
+    out: dict = {"alarms_raised": int(len(edges)), "false_alarms": false, "in_sync_hours": hours,
+                 "false_alarms_per_hour": false / hours if hours > 0 else None}
+    if t_fault is not None:
+        after = t >= t_fault
+        t_edge = t[edges]
+        first = t_edge[t_edge >= t_fault]
+        i_fault = int(np.argmax(after))
+        up_at_fault = bool(after.any() and alarm[i_fault] and i_fault not in set(edges.tolist()))
+        latency = 0.0 if up_at_fault else (float(first[0]) - float(t_fault) if len(first) else None)
+        lost = np.flatnonzero(out_of_sync[after])
+        lost_s = float(t[after][lost[0]]) - float(t_fault) if len(lost) else None
+        out.update(alarm_latency_s=latency, lost_sync_s=lost_s, missed_alarm=lost_s is not None and latency is None)
+    return out

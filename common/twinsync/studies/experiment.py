@@ -1,0 +1,242 @@
+"""The paper's experiment in one process: identify, run the plant, push its samples through the impaired
+uplink into each twin, and score y' against the plant.
+
+The per-sample order here is the contract the distributed services follow in lockstep: at tick k the
+plant emits sample k, the link takes it, delivers what is due at tick k, the twin receives those packets
+and then steps to k.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from twinsync.config import RunConfig
+from twinsync.limits import Limits
+from twinsync.link.impairment import Packet
+from twinsync.link.netem import uplink_link
+from twinsync.logs.run_log import versions  # noqa: F401  (re-exported: its old home)
+from twinsync.monitor.health import SyncMonitor
+from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
+from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
+from twinsync.scoring.bound import Bounds, best_twin, bounds_for_run
+from twinsync.scoring.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
+from twinsync.sysid.model import IdentifiedModel
+from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
+from twinsync.twins.noise_model import noise_from_model
+
+
+def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
+             ) -> tuple[IdentifiedModel, PlantTrace]:
+    """Run the closed-loop identification experiment (steps + PRBS dither) of ``cfg`` and fit the model;
+    ``progress(done, n)`` follows the experiment's samples."""
+    cfg = cfg or RunConfig()
+    scenario = cfg.identify.scenario()
+    trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
+                     progress)
+    from twinsync.sysid.armax import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
+
+    return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
+
+
+@dataclass
+class TwinRun:
+    arch: str
+    y_twin: np.ndarray  # y'_k, m
+    lost: np.ndarray  # bool per sample k
+    health: np.ndarray  # the sync test's statistic per tick (>= 1 raises the alarm; NaN: cannot tell yet)
+    sync_est: np.ndarray  # the twin's estimate of its sync error per tick, m (NaN likewise)
+    alarm: np.ndarray  # bool per tick: the twin's sync alarm (twinsync.monitor.health)
+
+
+def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: str) -> TwinRun:
+    """Feed a recorded plant trace through a fresh link (seeded) into one twin, tick by tick, on the same node
+    cores as the services in lockstep: at tick k the proxy node takes sample k and releases what is due at k,
+    the twin node receives those packets and steps to k (and tests its health)."""
+    clock = LockstepClock(cfg.plant.Ts)
+    limits = Limits.of(cfg)
+    proxy = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, limits)
+    ctx = TwinContext.of_run(cfg, model)
+    if ctx.noise_fits is None:  # the twin and its monitor both want the model's (q, r): one fit for the two
+        ctx = replace(ctx, noise_fits=_once(noise_from_model))
+    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits=limits)
+    n = len(trace.t)
+    node.start(n)
+    nan = math.nan
+    y_twin, lost, alarm = [0.0] * n, [False] * n, [False] * n
+    health, sync_est = [nan] * n, [nan] * n
+    on_uplink, release, on_frame, new = proxy.on_uplink, proxy.release, node.on_frame, tuple.__new__
+    for k, t, u, y in zip(range(n), trace.t.tolist(), trace.u.tolist(), trace.y.tolist(), strict=True):
+        sent = on_uplink(new(Packet, (k, t, u, y)), k)  # (tuple.__new__: Packet's fields, without its __new__)
+        lost[k] = type(sent) is Rejected or sent.fate.lost  # refused: beyond the run's limits, never sent on
+        (tick,) = on_frame(k, release(k))
+        y_twin[k] = tick.y
+        alarm[k] = tick.alarm
+        if tick.health is not None:
+            health[k], sync_est[k] = tick.health, tick.sync_est
+    y_twin, lost, alarm = np.array(y_twin, float), np.array(lost, bool), np.array(alarm, bool)
+    health, sync_est = np.array(health, float), np.array(sync_est, float)
+    return TwinRun(resolve(arch), y_twin, lost, health, sync_est, alarm)
+
+
+def _once(fn: Callable):
+    """``fn`` of one argument, remembering its result (or its ValueError) for the last argument it was called with."""
+    memo: list = []
+
+    def once(arg):
+        if not memo or memo[0] is not arg:
+            try:
+                memo[:] = [arg, fn(arg), None]
+            except ValueError as exc:
+                memo[:] = [arg, None, exc]
+        if memo[2] is not None:
+            raise memo[2]
+        return memo[1]
+
+    return once
+
+
+def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
+          fault_t: float | None = None, alarm: np.ndarray | None = None) -> dict:
+    """The metrics of one twin against the true and the measured position (JSON-ready); with a fault at
+    ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
+    sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
+    e = np.asarray(r_true, float) - np.asarray(y_twin, float)
+    rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it
+    vs_true = error_metrics(t, r_true, y_twin, rms=rms)
+    vs_meas = error_metrics(t, y_meas, y_twin)
+    extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
+    if alarm is not None:
+        extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
+    return {
+        "mean_abs_error_true": vs_true.mean_abs,
+        "mean_abs_error_measured": vs_meas.mean_abs,
+        "rms_error_true": vs_true.rms,
+        "rms_error_measured": vs_meas.rms,
+        "max_abs_error_after_25s_true": vs_true.max_abs_after,
+        "settling_time_s": vs_true.settling_time_s,
+        "settling_time_robust_s": vs_true.settling_time_robust_s,
+        "settling_time_measured_s": vs_meas.settling_time_s,
+        "settling_time_robust_measured_s": vs_meas.settling_time_robust_s,
+        **extra,
+    }
+
+
+def first_fault_s(cfg: RunConfig) -> float | None:
+    """The time of the run's first plant fault, s (None without faults)."""
+    return min((f.t_s for f in cfg.faults), default=None)
+
+
+@dataclass
+class ExperimentResult:
+    config: RunConfig
+    model: IdentifiedModel
+    trace: PlantTrace
+    runs: dict[str, TwinRun]
+    metrics: dict[str, dict]
+
+    def to_json(self, archs: tuple[str, ...] | None = None) -> dict:
+        """The result object (``twinsync experiment --json``), of every architecture run or only ``archs``."""
+        metrics = self.metrics if archs is None else {a: self.metrics[resolve(a)] for a in archs}
+        return result_json(
+            config=self.config, model=self.model, samples=len(self.trace.t),
+            saturation_fraction=self.trace.saturation_fraction,
+            beam=self.trace.beam, packets_lost=int(next(iter(self.runs.values())).lost.sum()) if self.runs else 0,
+            metrics=metrics,
+        )
+
+
+def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, saturation_fraction: float,
+                beam: dict, packets_lost: int, metrics: dict[str, dict], complete: bool = True,
+                samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> dict:
+    """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log.
+    ``bounds_for``: what gives the bound, called as :func:`~twinsync.scoring.bound.bounds_for_run` (default; the
+    evaluator's
+    is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy)."""
+    net = config.network
+    bound = (bounds_for or bounds_for_run)(config, model, n_samples=samples, prior_P0=twin_prior(config))
+    out = {
+        "seed": config.seed,
+        "scenario": config.scenario.name,
+        "delay_s": net.mean_delay_s,
+        "loss": net.loss_rate,
+        "network": net.label(),
+        "samples": samples,
+        "samples_expected": samples if samples_expected is None else samples_expected,
+        "complete": complete,
+        "acceleration_gain": model.acceleration_gain,
+        "true_acceleration_gain": config.plant.acceleration_gain,
+        "bound": bound.as_dict() | ({} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
+        "plant": {"saturation_fraction": saturation_fraction, **beam},
+        "packets_lost": packets_lost,
+        "architectures": metrics,
+    }
+    if metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
+        name, best = best_twin(metrics)
+        out["bound_ratio"] = {"best": name, "mean_abs": best, "ratio": bound.ratio(best), "ratio_sd": bound.ratio_sd}
+    return out
+
+
+#: How the bound sees a netem link: it knows a fixed delay and independent loss only.
+LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss at its stationary rate"
+
+
+def twin_prior(cfg: RunConfig) -> np.ndarray:
+    """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
+    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
+    v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
+    return np.diag([cfg.noise.measurement_var, v0])
+
+
+def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,
+                   trace: PlantTrace | None = None) -> ExperimentResult:
+    """Run the scenario once on the plant and score every architecture on the same samples and link."""
+    trace = trace if trace is not None else simulate(LocalLoop.of_run(cfg), cfg.n_samples)
+    runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
+    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg), run.alarm)
+               for a, run in runs.items()}
+    return ExperimentResult(cfg, model, trace, runs, metrics)
+
+
+def run(cfg: RunConfig | None = None, archs: tuple[str, ...] | None = None,
+        model: IdentifiedModel | None = None) -> ExperimentResult:
+    """The experiment of ``cfg`` (default: the paper's) for ``archs`` (default: every architecture), with the
+    model identified for ``cfg`` (from the model cache) unless one is given."""
+    from twinsync.studies.model_cache import cached_model
+    from twinsync.twins import ARCHITECTURES
+
+    cfg = cfg or RunConfig()
+    if model is None:
+        model, _, _ = cached_model(cfg)
+    return run_experiment(cfg, model, tuple(ARCHITECTURES) if archs is None else archs)
+
+
+#: Times that a run may not have (None: never settled, re-synced, alarmed, lost sync): their mean over seeds is
+#: over the runs that had one, beside how many did (the key they are counted under).
+_COUNTED = {"resync_time_s": "resynced_runs", "alarm_latency_s": "alarmed_runs", "lost_sync_s": "lost_sync_runs"}
+
+
+def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
+    """Per architecture, the mean of each metric over seeds; a settling time is the mean over the seeds that
+    settled (None if none did), beside ``settled_runs*``, how many did (likewise re-sync, alarm latency and loss
+    of sync, :data:`_COUNTED`); false alarms per hour are pooled (all false alarms over all hours in sync)."""
+    out: dict[str, dict] = {}
+    for arch in results[0]["architectures"]:
+        rows = [r["architectures"][arch] for r in results]
+        agg = {}
+        for key in rows[0]:
+            vals = [row[key] for row in rows]
+            present = [v for v in vals if v is not None]
+            agg[key] = float(np.mean(present)) if present else None  # settling: the mean over the runs that settled
+            if key.startswith("settling"):
+                agg[key.replace("settling_time", "settled_runs").removesuffix("_s")] = len(present)
+            elif key in _COUNTED:
+                agg[_COUNTED[key]] = len(present)
+        if "false_alarms_per_hour" in agg:
+            hours = sum(row["in_sync_hours"] for row in rows)
+            agg["false_alarms_per_hour"] = sum(row["false_alarms"] for row in rows) / hours if hours > 0 else None
+        out[arch] = agg
+    return out

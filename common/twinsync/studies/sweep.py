@@ -1,0 +1,230 @@
+"""Sweeps: a grid of runs over the link (delay x loss x netem parameters) and seeds, the run of one grid point,
+the table of every run, the curves and where each architecture's error doubles. Pure: whoever executes the
+points (Dask in ``twinsync sweep``, or a plain loop) is the caller.
+
+A Dask task runs a batch of points through the vectorised core (:func:`run_points`, :mod:`twinsync.batch`): the
+same rows, faster when the batch holds many runs.
+
+A grid point is the base configuration with a few dotted keys set (:class:`Point`); its id is the digest of
+the configuration it runs (so a finished point is recognised whatever the order it ran in). :func:`run_point`
+is a top-level function of plain data in, plain data out -- the configuration as TOML, the model as JSON, rows
+of numbers back -- so that it ships to a worker process on any host, and gives exactly what
+:func:`twinsync.studies.experiment.run_experiment` gives for that configuration and model.
+
+Axes (``parse_axis``): ``delay`` (s; the link's base delay), ``loss`` (probability; random loss) and any netem
+field (``jitter_s=0:20ms:5ms``), with values as ``START:STOP:STEP`` (inclusive, units as netem's parsing reads
+them: 40ms, 2.5%), or a comma list. A sweep over netem fields, or over delay/loss of a netem link, runs on the
+netem model (a bernoulli link becomes the netem profile of its delay and loss: the same fates).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from itertools import product
+from typing import Any
+
+import numpy as np
+
+from twinsync.config import ConfigError, RunConfig
+
+#: The row's figures per run and architecture (keys of the experiment's metrics), and the bound's.
+METRICS = ("mean_abs_error_true", "rms_error_true", "settling_time_robust_s")
+BOUND_KEYS = {"bound_c": "run_mean_abs", "bound_a": "true_mean_abs_predicted"}
+MAX_POINTS = 100_000  # a grid larger than this is a typo
+
+
+def netem_field(name: str) -> str:
+    """The netem profile field an axis name stands for: ``delay`` -> delay_s, netem's short names
+    (``jitter`` -> jitter_s), any field as itself."""
+    from twinsync.link.netem import ALIASES
+
+    return {"delay": "delay_s"}.get(name, ALIASES.get(name, name))
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One swept parameter: its name in the table (``delay``, ``loss`` or a netem field) and its values (SI)."""
+
+    name: str
+    values: tuple[float, ...]
+
+    def key(self, cfg: RunConfig) -> str:
+        """The dotted configuration key it sets on ``cfg``'s link."""
+        if cfg.network.model == "bernoulli" and self.name in ("delay", "loss"):
+            return "network.delay_s" if self.name == "delay" else "network.loss"
+        return f"network.netem.{netem_field(self.name)}"
+
+
+def _parse_value(name: str, text: str) -> float:
+    from twinsync.link.netem import parse_field
+
+    try:
+        return float(parse_field(netem_field(name), text))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"--{name}" if name in ("delay", "loss") else name,
+                          f"cannot read {text!r}{': ' + str(exc) if str(exc) else ''}") from None
+
+
+def parse_axis(name: str, spec: str) -> Axis:
+    """``parse_axis("delay", "0:200ms:20ms")`` -> delay at 0, 0.02, ..., 0.2 s; ``"0.1,0.2"`` a list; one value."""
+    from twinsync.link.netem import NetemProfile
+
+    if name not in ("delay", "loss") and netem_field(name) not in NetemProfile.__dataclass_fields__:
+        raise ConfigError(name, f"unknown netem field (known: {', '.join(NetemProfile.__dataclass_fields__)})")
+    spec = spec.strip()
+    if ":" in spec:
+        parts = spec.split(":")
+        if len(parts) != 3:
+            raise ConfigError(name, f"a range is START:STOP:STEP (got {spec!r})")
+        start, stop, step = (_parse_value(name, p) for p in parts)
+        if not step > 0 or stop < start:
+            raise ConfigError(name, f"a range needs STEP > 0 and STOP >= START (got {spec!r})")
+        n = math.floor((stop - start) / step + 1e-9) + 1
+        if n > MAX_POINTS:
+            raise ConfigError(name, f"{n} values is too many (at most {MAX_POINTS})")
+        values = tuple(round(start + i * step, 12) for i in range(n))
+    else:
+        values = tuple(_parse_value(name, p) for p in spec.split(",") if p.strip())
+    if not values:
+        raise ConfigError(name, f"no values in {spec!r}")
+    return Axis(name, values)
+
+
+@dataclass(frozen=True)
+class Point:
+    """One run of the grid: the axes' values (by axis name, SI) and the seed."""
+
+    values: tuple[tuple[str, float], ...]
+    seed: int
+
+    def config(self, base: RunConfig, axes: Sequence[Axis]) -> RunConfig:
+        """``base`` with this point's link and seed (validated: a value the link refuses names its key)."""
+        over: dict[str, Any] = {"seed": self.seed}
+        by_name = dict(self.values)
+        for axis in axes:
+            over[axis.key(base)] = by_name[axis.name]
+        return base.with_overrides(over)
+
+    def id(self, base: RunConfig, axes: Sequence[Axis]) -> str:
+        return self.config(base, axes).digest()
+
+
+def sweep_base(cfg: RunConfig, axes: Sequence[Axis]) -> RunConfig:
+    """The configuration a sweep starts from: on the netem model when an axis is a netem field (a bernoulli link
+    as the netem profile of its delay and loss, which gives the same fates)."""
+    if cfg.network.model == "bernoulli" and any(a.name not in ("delay", "loss") for a in axes):
+        from dataclasses import replace
+
+        return replace(cfg, network=replace(cfg.network, model="netem", netem=cfg.network.link()))
+    return cfg
+
+
+def grid(base: RunConfig, axes: Sequence[Axis], seeds: Iterable[int]) -> list[Point]:
+    """Every point: the product of the axes' values, for each seed (seeds innermost). Each configuration is
+    checked here, so a bad value is refused before anything runs."""
+    names = [a.name for a in axes]
+    if len(set(names)) != len(names):
+        raise ConfigError("", f"an axis is given twice ({', '.join(names)})")
+    seeds = list(seeds)
+    total = math.prod(len(a.values) for a in axes) * len(seeds)
+    if total > MAX_POINTS:
+        raise ConfigError("", f"{total} runs is too many (at most {MAX_POINTS})")
+    points = [Point(tuple(zip(names, combo, strict=True)), s)
+              for combo in product(*(a.values for a in axes)) for s in seeds]
+    for p in points[:: max(1, len(seeds))]:  # one per combination: the link is what the axes change
+        p.config(base, axes)
+    return points
+
+
+def run_point(config_toml: str, model_json: str, archs: Sequence[str],
+              values: Sequence[tuple[str, float]]) -> list[dict]:
+    """One grid point's rows, one per architecture: the axes' values, seed, arch, the metrics, the bound's
+    figures and the packets lost. Plain data in and out (for a worker process on any host)."""
+    import json
+
+    from twinsync.studies.experiment import run_experiment
+    from twinsync.sysid.model import IdentifiedModel
+
+    cfg = RunConfig.from_toml(config_toml)
+    model = IdentifiedModel.from_dict(json.loads(model_json))
+    return _rows(run_experiment(cfg, model, tuple(archs)).to_json(), cfg, values)
+
+
+def _rows(res: dict, cfg: RunConfig, values: Sequence[tuple[str, float]]) -> list[dict]:
+    """A point's rows from its experiment result (``ExperimentResult.to_json()``)."""
+    rows = []
+    for arch, m in res["architectures"].items():
+        row: dict[str, Any] = dict(values)
+        row.update(seed=cfg.seed, arch=arch)
+        row.update({k: m[k] for k in METRICS})
+        row.update({k: res["bound"][src] for k, src in BOUND_KEYS.items()})
+        row["packets_lost"] = res["packets_lost"]
+        rows.append(row)
+    return rows
+
+
+def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
+               archs: Sequence[str], min_group: int | None = None) -> list[list[dict]]:
+    """Several grid points' rows at once (one Dask task): ``points`` as (configuration TOML, axes' values),
+    ``models_json`` the model of each seed as JSON. The runs go through the vectorised core
+    (:func:`twinsync.studies.montecarlo.run_experiments`; ``min_group`` its smallest batch), which gives exactly
+    :func:`run_point`'s rows."""
+    import json
+
+    from twinsync.studies.montecarlo import run_experiments
+    from twinsync.sysid.model import IdentifiedModel
+
+    cfgs = [RunConfig.from_toml(toml) for toml, _ in points]
+    models = {int(s): IdentifiedModel.from_dict(json.loads(m)) for s, m in models_json.items()}
+    kw = {} if min_group is None else {"min_group": min_group, "min_plants": min_group}
+    results = run_experiments(cfgs, [models[c.seed] for c in cfgs], tuple(archs), **kw)
+    return [_rows(res.to_json(), cfg, values) for res, cfg, (_, values) in zip(results, cfgs, points, strict=True)]
+
+
+def summarize(rows: Sequence[dict], axes: Sequence[Axis], metric: str = "mean_abs_error_true") -> list[dict]:
+    """Per architecture and combination of the axes: the mean of ``metric`` over the seeds, its standard
+    deviation (ddof 1; 0 for one seed) and how many seeds."""
+    names = [a.name for a in axes]
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        v = r[metric]
+        if v is not None:
+            groups.setdefault((r["arch"], *(r[n] for n in names)), []).append(float(v))
+    out = []
+    for key, vals in sorted(groups.items(), key=lambda kv: (kv[0][0], *kv[0][1:])):
+        arr = np.asarray(vals)
+        out.append({"arch": key[0], **dict(zip(names, key[1:], strict=True)), "mean": float(arr.mean()),
+                    "sd": float(arr.std(ddof=1)) if len(arr) > 1 else 0.0, "seeds": len(arr)})
+    return out
+
+
+def doubling_point(summary: Sequence[dict], axis: str, fixed: dict[str, float]) -> dict[str, float | None]:
+    """Per architecture, the value of ``axis`` at which its mean error is twice its value at the axis's first
+    (smallest) value, the other axes held at ``fixed``: linear interpolation between grid values; None if it
+    does not double within the grid."""
+    out: dict[str, float | None] = {}
+    for arch in sorted({s["arch"] for s in summary}):
+        line = sorted(((s[axis], s["mean"]) for s in summary if s["arch"] == arch
+                       and all(s[k] == v for k, v in fixed.items() if k != axis)), key=lambda p: p[0])
+        if not line:
+            continue
+        target = 2.0 * line[0][1]
+        out[arch] = None
+        for (xa, ea), (xb, eb) in zip(line, line[1:], strict=False):
+            if eb >= target:
+                out[arch] = xb if eb == ea else xa + (target - ea) * (xb - xa) / (eb - ea)
+                break
+    return out
+
+
+def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
+    """Per axis, the grid value nearest to the base configuration's own (its link's delay and loss, or the
+    netem field): the point the curves through the grid are drawn at."""
+    link = base.network.link()
+    out = {}
+    for a in axes:
+        own = getattr(link, netem_field(a.name))
+        out[a.name] = min(a.values, key=lambda v: abs(v - own))
+    return out

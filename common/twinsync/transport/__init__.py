@@ -1,0 +1,1 @@
+"""The I/O wing for Zenoh: session configuration, the secure deployment, subscriber inboxes, scheduling."""

@@ -1,0 +1,1 @@
+"""The wire: key expressions, message types, their encoding and JSON Schemas (single-plant and fleet)."""

@@ -1,0 +1,1 @@
+"""The ``twinsync`` command: its entry point, shared argument types and progress display."""

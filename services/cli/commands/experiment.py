@@ -1,0 +1,102 @@
+"""Run the paper's experiment in one process: identify (or load) a model, run the scenario, score the twins.
+
+Prints a paper-style table (architecture x metric) with the paper's figures and the Kalman bound beside ours,
+and writes PNGs like the paper's Fig. 5 (outputs, one panel per architecture) and Fig. 6 (errors with the
+2 % band); figure names carry the run's configuration and never overwrite another run's.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from twinsync.config import ConfigError
+from twinsync.services.cli import args as ca
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_dir
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p, named=("seed", "duration", "delay", "loss"))
+    p.add_argument("--arch", type=ca.architectures, default="all", help=ca.arch_help("all"))
+    p.add_argument("--seeds", type=ca.positive_int, default=1, help="run N seeds from the seed on and average")
+    p.add_argument("--model", type=ca.model_file, default=None,
+                   help="identified model JSON (default: identify for each seed, cached)")
+    p.add_argument("--plot-dir", type=Path, default=Path("out"), help="where the PNGs go (default ./out)")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNGs")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+
+
+def _figures(plot_dir: Path, last, result: dict) -> list[str]:
+    from twinsync.report.plots import RunLabel, figure_paths, plot_errors, plot_outputs, unique_stem
+
+    label = RunLabel.from_result(result)
+    paths = figure_paths(plot_dir, unique_stem(label, plot_dir, reserve=True))
+    t, tr = last.trace.t, last.trace
+    twins = {a: r.y_twin for a, r in last.runs.items()}
+    settle = {a: m["settling_time_s"] for a, m in last.metrics.items()}
+    robust = {a: m["settling_time_robust_s"] for a, m in last.metrics.items()}
+    f5 = plot_outputs(paths.outputs, t, tr.r, twins, label, setpoint=tr.setpoint, y_measured=tr.y, settling=settle,
+                      beam_length=last.config.plant.L)
+    f6 = plot_errors(paths.errors, t, tr.r, twins, label, settling=settle, settling_robust=robust)
+    return [str(f5), str(f6)]
+
+
+def _mean_ratio(results: list[dict]) -> dict:
+    """Best twin / bound (c) over seeds: the mean ratio, and the architecture best in most seeds."""
+    best = [r["bound_ratio"]["best"] for r in results]
+    mean = lambda key: sum(r["bound_ratio"][key] for r in results) / len(results)  # noqa: E731
+    return {"best": max(set(best), key=best.count), "mean_abs": mean("mean_abs"), "ratio": mean("ratio")}
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        base = config_from_args(args)
+        if not args.no_plots:
+            writable_dir(args.plot_dir, "plot folder")
+    except (ConfigError, ValueError) as exc:
+        raise ca.UsageError(str(exc)) from None
+    from twinsync.report.table import format_table, network_phrase
+    from twinsync.services.cli.progress import Progress
+    from twinsync.studies.experiment import mean_over_seeds, run_experiment
+
+    archs = args.arch
+    results = []
+    last = None
+    seeds = range(base.seed, base.seed + args.seeds)
+    with Progress("seeds" if args.seeds > 1 else "experiment", total=len(seeds)) as progress:
+        for i, seed in enumerate(seeds):
+            cfg = replace(base, seed=seed)
+            model = args.model
+            if model is None:
+                progress.update(i, status=f"seed {seed}: identifying (cached for next time)")
+                model, _ = ca.cached_model_or_refuse(cfg)
+            progress.update(i, status=f"seed {seed}: running {len(archs)} architectures")
+            last = run_experiment(cfg, model, archs)
+            results.append(last.to_json())
+            progress.update(i + 1, status=f"seed {seed} done")
+    out: dict = results[0] if len(results) == 1 else {
+        "seeds": [r["seed"] for r in results],
+        "mean": {"architectures": mean_over_seeds(results),
+                 "acceleration_gain": sum(r["acceleration_gain"] for r in results) / len(results),
+                 "true_acceleration_gain": results[0]["true_acceleration_gain"],
+                 "bound": {k: sum(r["bound"][k] for r in results) / len(results) for k in results[0]["bound"]},
+                 "bound_ratio": _mean_ratio(results)},
+        "runs": results,
+    }
+    if not args.no_plots and last is not None:
+        out["plots"] = _figures(args.plot_dir, last, results[-1])
+    if args.json:
+        ca.print_json(out)
+        return 0
+    for r in results:
+        print(format_table(r, title=f"seed {r['seed']}: scenario {r['scenario']}, {network_phrase(r)}, "
+                                    f"{r['packets_lost']} packets lost"))
+        print()
+    if len(results) > 1:
+        print(format_table(out["mean"], seeds=len(results),
+                           title=f"mean over {len(results)} seeds ({results[0]['seed']}..{results[-1]['seed']}); "
+                                 "settling: mean over the seeds that settled (how many)"))
+    if "plots" in out:
+        print("plots: " + ", ".join(out["plots"]))
+    return 0

@@ -1,0 +1,187 @@
+"""``twinsync up --fleet N|FILE``: a fleet -- one plant process hosting N plants, one proxy, one twin process with N
+twins, one evaluator writing one MCAP -- checked whole before anything starts (exit 2, one line), launched like
+``twinsync up`` (free loopback ports, one configuration file and one fleet file for every service, prefixed logs,
+the evaluator's live line), ending with the fleet's per-plant and fleet-wide table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from twinsync.config import ConfigError, RunConfig
+from twinsync.fleet.spec import Fleet, fleet_of_size, load_fleet
+from twinsync.services.cli import args as ca
+
+FLEET_SERVICES = {"evaluator": "fleet.evaluator", "twin": "fleet.twin", "proxy": "fleet.proxy", "plant": "fleet.plant"}
+
+
+def fleet_arg(text: str) -> str:
+    """``--fleet``: a whole number >= 1, or a fleet file (checked later, with the configuration)."""
+    if text.strip().lstrip("+-").isdigit():
+        if int(text) < 1:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or a fleet file (got {text})")
+    return text
+
+
+def resolve_fleet(cfg: RunConfig, spec: str) -> Fleet:
+    """The fleet of ``--fleet`` (a size, or a fleet file); ConfigError naming what is wrong."""
+    s = spec.strip()
+    if s.lstrip("+-").isdigit():
+        return fleet_of_size(cfg, int(s))
+    return load_fleet(cfg, s)
+
+
+def service_names(fleet: Fleet, joins: int = 0) -> list[str]:
+    """The launcher's names of a fleet's processes: plant, proxy, evaluator and ``twin``, or (sharded) one
+    ``twin-t<j>`` per initial twin process and ``twin-j<j>`` per one that joins later."""
+    from twinsync.services.fleet.shell import initial_workers
+
+    if fleet.buckets is None:
+        return list(FLEET_SERVICES)
+    return ([s for s in FLEET_SERVICES if s != "twin"] + [f"twin-{w}" for w in initial_workers(fleet.twins)]
+            + [f"twin-j{j}" for j in range(joins)])
+
+
+def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
+                   evaluator_json: bool = False, ready_timeout: float | None = None,
+                   join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
+                   live: str | None = None, live_plants: str | None = None) -> dict[str, list[str]]:
+    """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
+    fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
+    joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
+    ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants)."""
+    from twinsync.services.fleet.twin import SHARD_LEASE_MS
+    from twinsync.services.runtime.launcher import mesh_flags
+
+    names = service_names(fleet, len(join_after))
+    mesh = mesh if mesh is not None else mesh_flags(names)
+    config = Path(folder) / "fleet-run.toml"
+    config.write_text(fleet.run.to_toml())
+    fleet_file = Path(folder) / "fleet.toml"
+    fleet_file.write_text(fleet.to_toml())
+    run = ["--config", str(config), "--fleet", str(fleet_file)]
+    run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
+    stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
+    own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
+           "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall
+           + (["--live", live] if live is not None else [])
+           + (["--live-plants", live_plants] if live is not None and live_plants is not None else [])}
+    for name in names:
+        if name.startswith("twin-"):
+            w = name.removeprefix("twin-")
+            own[name] = ["--model", str(model), "--worker", w, "--lease-ms", str(SHARD_LEASE_MS)]
+            if w.startswith("j"):
+                after = join_after[int(w[1:])]
+                own[name] += ["--join"] + ([] if after is None else ["--join-after", str(after)])
+    mod = {**FLEET_SERVICES, **{n: "fleet.twin" for n in names if n.startswith("twin-")}}
+    return {s: [sys.executable, "-m", f"twinsync.services.{mod[s]}", *own[s], *run, *mesh[s]] for s in names}
+
+
+def sharding_problem(fleet: Fleet) -> None:
+    """ConfigError (one line) for a sharded fleet the twin processes cannot run (they need the vectorised core)."""
+    from twinsync.nodes.fleet_proxy_node import vectorisable
+    from twinsync.twins.online import covered
+
+    cfgs = fleet.configs()
+    if not (all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)):
+        raise ConfigError("fleet", "a sharded fleet needs honest kalman twins on fixed-delay, random-loss links "
+                          "with one delay (the vectorised twin core)")
+
+
+def add_shard_arguments(p: argparse.ArgumentParser) -> None:
+    """``twinsync up --fleet``'s sharding flags."""
+    from twinsync.fleet.spec import MAX_BUCKETS, MAX_TWINS
+
+    p.add_argument("--twins", type=int, default=None, metavar="M",
+                   help=f"--fleet: shard the twins over M twin processes (twinsync.fleet.shard; at most "
+                        f"{MAX_TWINS})")
+    p.add_argument("--buckets", type=int, default=None, metavar="G",
+                   help=f"--fleet: shard buckets (default the fleet file's, else 16; at most {MAX_BUCKETS})")
+    p.add_argument("--join-after", type=ca.non_negative_float, action="append", default=None, metavar="S",
+                   help="--fleet: start one more twin process that joins the run S s after it is up (repeatable)")
+
+
+def add_live_arguments(p: argparse.ArgumentParser) -> None:
+    """``twinsync up --fleet --live``'s choice of plants (twinsync.fleet.live)."""
+    from twinsync.fleet.live import DEFAULT_LIVE_PLANTS
+
+    p.add_argument("--live-plants", default=None, metavar="ID,ID",
+                   help=f"--fleet --live: the plants whose error /fleet/live carries besides the fleet-wide mean, max "
+                        f"and worst plant (default the first {DEFAULT_LIVE_PLANTS})")
+
+
+def default_log(fleet: Fleet) -> Path:
+    cfg = fleet.base
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet{fleet.n}-{cfg.twin.arch}-{cfg.clock}.mcap"
+
+
+def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
+    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``log`` the --log given (or None)."""
+    from twinsync.services.cli.commands.up import _secure, _stop_router, check_deploy_flags, resolve_model
+    from twinsync.services.cli.progress import Progress
+    from twinsync.services.cli.run_args import writable_file
+    from twinsync.services.runtime.launcher import run_all
+
+    try:
+        check_deploy_flags(args)
+        fleet = resolve_fleet(cfg, args.fleet)
+        if args.live_plants is not None:
+            from twinsync.fleet.live import selected_plants
+
+            if args.live is None:
+                raise ValueError("--live-plants is for --live")
+            selected_plants(fleet.ids, args.live_plants)
+        if args.twins is not None or args.buckets is not None or args.join_after:
+            fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
+        if fleet.buckets is not None:
+            sharding_problem(fleet)
+        log = writable_file(log or default_log(fleet), "log")
+    except (ConfigError, ValueError) as exc:
+        raise ca.UsageError(str(exc)) from None
+    model, model_path = resolve_model(cfg, args.model)
+    join_after = tuple(args.join_after or ())
+    with tempfile.TemporaryDirectory(prefix="twinsync-fleet-") as tmp:
+        if model_path is None:
+            model_path = Path(tmp) / "model.json"
+            model.save(model_path)
+        router = mesh = None
+        try:
+            if args.deploy == "secure":  # the fleet's keys under the fleet's access control (twinsync.transport.deploy)
+                mesh, router, _ = _secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
+                                          layout="fleet")
+            commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
+                                      evaluator_json=args.json, join_after=join_after, live=args.live,
+                                      live_plants=args.live_plants)
+            ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, "
+                        f"clock {cfg.clock}, {cfg.summary()}; log {log}")
+            out = sys.stderr if args.json else sys.stdout
+            with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+                codes = run_all(commands, args.timeout, out=out, progress=progress)
+        finally:
+            _stop_router(router)
+    if codes is None:
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
+        return 130
+    if (code := ca.failed_services_exit(codes, log, "fleet run")) is not None:
+        return code
+    ca.progress(f"up: done; MCAP log {log}")
+    if args.json:
+        if (summary := log_summary(log)) is not None:
+            print(json.dumps(summary, indent=2))
+    return 0
+
+
+def log_summary(path: Path) -> dict | None:
+    """The ``summary`` metadata record of a fleet's MCAP log (its result), read without the messages."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "summary":
+                return json.loads(m.metadata["json"])
+    return None

@@ -1,0 +1,143 @@
+"""See or change the uplink of a running system: the proxy's netem profile, over Zenoh.
+
+``twinsync net get`` prints the link the proxy applies now (the sample it took effect at, the profile as
+``tc netem`` arguments, and with --json every field). ``twinsync net set loss=10% jitter=10ms`` changes fields
+(netem's names and units: delay=40ms, loss=2.5%, rate=1mbit, outages=20s-22s ...); ``--profile NAME`` switches
+to a built-in profile (paper, wifi-bursty, cellular, congested, outage, flapping) and ``--file F`` to a profile
+TOML, with any assignments on top. A change is validated whole by the proxy: an invalid one is refused with
+one line (exit 2) and the running profile stays; a valid one applies from the next uplink sample, which the
+reply names, and the evaluator logs it (``/net`` in the MCAP file; the run's table splits by profile).
+
+Which run: ``twinsync up`` leaves ``control-<namespace>-<plant>.json`` beside its log (``runs/`` by default)
+with the proxy's endpoint; ``--connect ENDPOINT`` (e.g. ``tcp/127.0.0.1:7447``) reaches any other. The query
+is a plain Zenoh ``get`` on ``<namespace>/<plant>/net`` with a JSON payload (none to read): ``{"assign":
+"loss=10%"}``, ``{"set": {"loss": 0.1}}`` or ``{"profile": "wifi-bursty"}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from twinsync.config import ConfigError
+from twinsync.services.cli import args as ca
+
+RUN_DIR = Path("runs")
+
+
+def control_file(folder: Path, namespace: str, plant: str) -> Path:
+    """Where ``twinsync up`` records how to reach a running system's link control."""
+    return folder / f"control-{namespace}-{plant}.json"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("get", "set"), help="get: print the link; set: change it")
+    p.add_argument("assignments", nargs="*", metavar="FIELD=VALUE",
+                   help="set: netem fields with units, e.g. loss=10%% jitter=10ms delay=80ms")
+    p.add_argument("--profile", default=None, metavar="NAME", help="set: switch to a built-in profile first")
+    p.add_argument("--file", type=Path, default=None, metavar="F", help="set: switch to a profile TOML file first")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>.json)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a zenoh client configuration (a secure deployment's operator.json5: its certificate)")
+    p.add_argument("--namespace", default="twinsync", help="the run's namespace (default twinsync)")
+    p.add_argument("--plant", default="p0", help="the run's plant id (default p0)")
+    p.add_argument("--run-dir", type=Path, default=RUN_DIR, help="where `twinsync up` left its control file")
+    p.add_argument("--timeout", type=ca.non_negative_float, default=5.0, help="s to wait for the proxy (default 5)")
+    p.add_argument("--json", action="store_true", help="print the proxy's reply as JSON")
+
+
+def request_of(args: argparse.Namespace) -> dict | None:
+    """The change to send (None for get), checked here first so a typo never leaves the machine."""
+    from twinsync.link.netem import load_profile, parse_assignments, profile_names
+
+    if args.action == "get":
+        if args.assignments or args.profile or args.file:
+            raise ca.UsageError("get takes no assignments, --profile or --file (did you mean set?)")
+        return None
+    if not (args.assignments or args.profile or args.file):
+        raise ca.UsageError("set needs FIELD=VALUE assignments, --profile NAME or --file F")
+    if args.profile and args.file:
+        raise ca.UsageError("give --profile or --file, not both")
+    req: dict = {}
+    try:
+        if args.assignments:
+            parse_assignments(args.assignments)
+            req["assign"] = " ".join(args.assignments)
+        if args.profile:  # a built-in name travels as a name; a file is read here and travels as its fields
+            prof = load_profile(args.profile)
+            req["profile"] = args.profile if args.profile in profile_names() else prof.to_dict()
+        if args.file:
+            req["profile"] = load_profile(args.file).to_dict()
+    except ConfigError as exc:
+        raise ca.UsageError(str(exc)) from None
+    return req
+
+
+def endpoints_of(args: argparse.Namespace) -> list[str]:
+    """Where the proxy is: --connect, or the control file of a running ``twinsync up`` (whose secure deployment
+    also names the operator's zenoh configuration: taken unless --zenoh-config is given)."""
+    if args.connect:
+        return list(args.connect)
+    path = control_file(args.run_dir, args.namespace, args.plant)
+    try:
+        rec = json.loads(path.read_text())
+        eps = rec["endpoints"]
+        if not (isinstance(eps, list) and eps and all(isinstance(e, str) for e in eps)):
+            raise ValueError("no endpoints")
+        if args.zenoh_config is None and isinstance(rec.get("zenoh_config"), str):
+            args.zenoh_config = rec["zenoh_config"]
+    except FileNotFoundError:
+        raise ca.UsageError(f"no running `twinsync up` for {args.namespace}/{args.plant} ({path} not found; "
+                            "give --connect ENDPOINT)") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ca.UsageError(f"cannot read {path} ({exc}); give --connect ENDPOINT") from None
+    return eps
+
+
+def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: float,
+          zenoh_config: str | None = None) -> tuple[bool, dict] | None:
+    """One Zenoh get on ``key``: (ok, the reply's JSON), or None if nothing answered."""
+    from twinsync.transport.zenoh_session import SessionSettings, session_scope
+
+    settings = SessionSettings(mode="client", connect=[] if zenoh_config else endpoints, config_file=zenoh_config)
+    with session_scope(settings) as session:
+        for reply in session.get(key, payload=payload, timeout=timeout_s):
+            sample = reply.ok if reply.ok is not None else reply.err
+            try:
+                body = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                body = {"error": sample.payload.to_string()}
+            return reply.ok is not None, body if isinstance(body, dict) else {"reply": body}
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    from twinsync.wire.messages import Keys
+
+    req = request_of(args)
+    try:
+        keys = Keys(args.namespace, args.plant)
+    except ValueError as exc:
+        raise ca.UsageError(str(exc)) from None
+    eps = endpoints_of(args)
+    try:
+        got = query(eps, keys.net, None if req is None else json.dumps(req).encode(), args.timeout,
+                    args.zenoh_config)
+    except Exception as exc:  # noqa: BLE001 - a zenoh configuration error (a bad endpoint) is the user's input
+        why = str(exc).split(" at /")[0].strip()
+        raise ca.UsageError(f"cannot reach {', '.join(eps)} ({why})") from None
+    if got is None:
+        ca.progress(f"net: no proxy answered on {keys.net} via {', '.join(eps)} within {args.timeout:g} s")
+        return 1
+    ok, body = got
+    if not ok:
+        raise ca.UsageError(str(body.get("error", body)))
+    if args.json:
+        ca.print_json(body)
+    else:
+        what = "changed; applies from" if req is not None else "from"
+        print(f"{keys.net}: {what} sample {body.get('k')}: {body.get('label')} "
+              f"({body.get('changes', 0)} change(s) so far)")
+    return 0

@@ -1,0 +1,161 @@
+"""Score run logs (MCAP): the same table and JSON as `twinsync experiment`, from one or several logs.
+
+One log: the paper-style table (or, with --json, exactly the result object of `twinsync experiment --json`).
+Several logs: one table with a row per run (file stem + architecture); --json gives {"runs": [{"path", ...}]}.
+--plot DIR writes Fig. 5-style outputs (y and y') and Fig. 6-style errors (with the 2 % band) overlaid across
+the runs. A log cut short (crash) is refused: run `twinsync recover` on it first. A log with segments (a
+restarted evaluator wrote ``x.seg1.mcap``...) is read with them, stitched (twinsync.logs.segments). A fleet's log
+(``twinsync up --fleet``) is reported on its own: the fleet-wide metrics and a row per plant (--json: the fleet
+result object, as ``up --fleet --json``), streamed from the log (twinsync.fleet.report).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from twinsync.logs.mcap_log import LogError
+from twinsync.logs.run_log import RunData
+from twinsync.logs.segments import load_stitched
+from twinsync.report.table import format_table, network_phrase
+from twinsync.services.cli import args as ca
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="run log(s) written by the evaluator")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                   help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR")
+
+
+def _load(path: Path) -> tuple[RunData, dict]:
+    try:
+        run, segments = load_stitched(path)
+        res = run.result()
+        if segments is not None:
+            res["segments"] = segments
+        return run, res
+    except LogError as exc:
+        raise ca.UsageError(str(exc)) from None
+    except (KeyError, TypeError, ValueError) as exc:  # a message without the fields of our layout
+        raise ca.UsageError(f"{path} is not a valid twinsync run log (bad message: {type(exc).__name__}: {exc})") \
+            from None
+
+
+def _labels(runs: list[RunData]) -> list[str]:
+    """``stem arch`` per run; the full path instead of the stem where two runs would share a label."""
+    labels = [f"{Path(r.path).stem} {r.arch}" for r in runs]
+    dup = {lb for lb in labels if labels.count(lb) > 1}
+    return [f"{r.path} {r.arch}" if lb in dup else lb for r, lb in zip(runs, labels, strict=True)]
+
+
+def _title(run: RunData, res: dict) -> str:
+    m = run.meta
+    return (f"{run.path} ({run.arch}, clock {m.clock}): seed {res['seed']}, scenario {res['scenario']}, "
+            f"{network_phrase(res)}, {res['packets_lost']} packets lost")
+
+
+def _stitched(path: str, seg: dict) -> str:
+    gaps = ", ".join(f"k {g['first_k']}..{g['last_k']} ({g['seconds']:.2f} s)" for g in seg["gaps"]) or "none"
+    return f"note: {path}: stitched from {seg['count']} segments; gaps no segment holds: {gaps}"
+
+
+def _notes(runs: list[RunData], results: list[dict] | None = None) -> list[str]:
+    out = [_stitched(r.path, res["segments"]) for r, res in zip(runs, results or [], strict=False)
+           if "segments" in res]
+    out += [f"note: {r.path}: {r.missing} samples have a plant truth or a twin output but not both (not scored)"
+           for r in runs if r.missing]
+    for r in runs:
+        rej = r.rejected
+        if rej["total"]:
+            per = ", ".join(f"{svc} {sum(c.values())}" for svc, c in rej["by_service"].items())
+            out.append(f"note: {r.path}: {rej['total']} messages refused ({per}; /rejected in the log, by reason "
+                       "in --json)")
+        if r.partial:
+            of = f" of {r.expected}" if r.expected is not None else ""
+            end = "" if r.ended else "; the plant's end is missing"
+            out.append(f"warning: {r.path} is a partial run: {len(r.k)}{of} samples scored (stopped early, a "
+                       f"service died, or cut short){end}")
+    return out
+
+
+def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
+    from twinsync.report.plots import RunSeries, plot_runs_errors, plot_runs_outputs
+
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ca.UsageError(f"cannot create plot directory {outdir} ({exc.strerror or exc})") from None
+    series = [RunSeries(lb, r.t, r.r, r.y_twin) for r, lb in zip(runs, labels, strict=True)]
+    one = len(runs) == 1
+    f5 = plot_runs_outputs(outdir / "fig5_outputs.png", series,
+                           title=f"Plant and twin outputs: {labels[0]}" if one else "Plant and twin outputs")
+    f6 = plot_runs_errors(outdir / "fig6_errors.png", series,
+                          title=f"Synchronization error y - y' (vs true position): {labels[0]}" if one
+                          else "Synchronization error y - y' (vs true position)")
+    return [str(f5), str(f6)]
+
+
+def _fleet_log(path: Path) -> bool:
+    from twinsync.fleet.report import is_fleet_log
+    from twinsync.logs.mcap_log import LogScan
+
+    try:
+        return is_fleet_log(LogScan(path))
+    except LogError:  # not readable as it is: the single-plant path says why (or stitches its segments)
+        return False
+
+
+def _fleet_report(args: argparse.Namespace) -> int:
+    from twinsync.fleet.report import fleet_log_result, format_fleet
+
+    if len(args.logs) > 1 or args.plot is not None:
+        raise ca.UsageError("a fleet log is reported on its own (one log, without --plot)")
+    try:
+        result = fleet_log_result(str(args.logs[0]))
+    except LogError as exc:
+        raise ca.UsageError(str(exc)) from None
+    if args.json:
+        ca.print_json(result)
+    else:
+        print(format_fleet(result, per_plant=True))
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if any(_fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
+        return _fleet_report(args)
+    loaded = [_load(p) for p in args.logs]
+    runs = [r for r, _ in loaded]
+    results = [res for _, res in loaded]
+    labels = _labels(runs)
+    plots = _plots(args.plot, runs, labels) if args.plot is not None else None
+    if len(runs) == 1:
+        out: dict = dict(results[0])
+    else:
+        out = {"runs": [{"path": r.path, **res} for r, res in zip(runs, results, strict=True)]}
+    if plots is not None:
+        out["plots"] = plots
+    if args.json:
+        for note in _notes(runs, results):
+            ca.progress(note)
+        ca.print_json(out)
+        return 0
+    if len(runs) == 1:
+        print(format_table(results[0], title=_title(runs[0], results[0])))
+    else:
+        combined = {"architectures": {lb: res["architectures"][r.arch]
+                                      for r, res, lb in zip(runs, results, labels, strict=True)}}
+        bounds = [res["bound"] for res in results]
+        if all(b == bounds[0] for b in bounds):
+            combined["bound"] = bounds[0]  # one model and delay: one bound line
+        print(format_table(combined, title=f"{len(runs)} runs"))
+        for r, res, lb in zip(runs, results, labels, strict=True):
+            print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
+                  f"{network_phrase(res)}, {res['packets_lost']} packets lost, "
+                  f"{res['samples']} samples, identified gain {res['acceleration_gain']:.4f}")
+    for note in _notes(runs, results):
+        print(note)
+    if plots:
+        print("plots: " + ", ".join(plots))
+    return 0

@@ -1,0 +1,225 @@
+"""Run the whole system: plant, proxy, twin and evaluator as separate processes over Zenoh.
+
+Resolves the run configuration (--config, flags), checks everything before launching (exit 2, one line),
+takes the identified model from the cache (identifying once per configuration) or --model, picks free
+loopback ports, passes one configuration file to every service, shows the evaluator's live line, and at the
+end prints the evaluator's table and the MCAP path. Ctrl-C / SIGTERM stop everything cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from twinsync.config import ConfigError, RunConfig
+from twinsync.services.cli import args as ca
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_file
+from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    p.add_argument("--model", type=ca.model_file, default=None,
+                   help="identified model JSON (default: identified once per configuration and cached: twinsync "
+                        "cache)")
+    p.add_argument("--log", type=Path, default=None,
+                   help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
+    p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
+    p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+    p.add_argument("--restart", choices=RESTART_POLICIES, default="on-failure",
+                   help="on-failure (default): restart a cloud service (proxy, twin, evaluator) that dies, with the "
+                        "same flags, after a short back-off; never: leave it down (said once). The plant is never "
+                        "stopped for a cloud service; a dead plant ends the run")
+    p.add_argument("--max-restarts", type=ca.non_negative_int, default=MAX_RESTARTS,
+                   help=f"restarts per cloud service at most (default {MAX_RESTARTS})")
+    p.add_argument("--deploy", choices=("mesh", "secure"), default="mesh",
+                   help="mesh (default): peers on loopback, a full mesh; secure: every service a client of one Zenoh "
+                        "router over mutual TLS, with access control by role (twinsync.transport.deploy)")
+    p.add_argument("--certs", type=Path, default=None, metavar="DIR",
+                   help="--deploy secure: the CA and role certificates (deploy/make-certs.sh DIR); default: fresh "
+                        "ones for this run")
+    p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
+                   help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
+                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json); a fleet's also "
+                        "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
+    from twinsync.services.cli.commands.fleet import fleet_arg
+
+    p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
+                   help="a fleet: N plants (ids p0.., seeds seed+i) or a fleet file, in one plant, proxy, twin and "
+                        "evaluator process each (twinsync.fleet.spec)")
+    from twinsync.services.cli.commands.fleet import add_live_arguments, add_shard_arguments
+
+    add_shard_arguments(p)
+    add_live_arguments(p)
+
+
+def default_log(cfg: RunConfig) -> Path:
+    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}-seed{cfg.seed}.mcap"
+
+
+def resolve_model(cfg: RunConfig, given=None):
+    """The model given, or the cached one for ``cfg`` (identified, with a progress line, on a miss)."""
+    if given is not None:
+        return given, None
+    return ca.cached_model_or_refuse(cfg, lambda: ca.progress(
+        f"identifying the model ({cfg.identify.duration_s:g} s closed-loop experiment, seed {cfg.seed}); "
+        "cached for next time..."))
+
+
+def _secure(cfg: RunConfig, tmp: Path, certs: Path | None, names: list[str] | None = None, layout: str = "pair"):
+    """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
+    configuration (``layout``: one plant's run or a fleet's, :func:`twinsync.transport.deploy.access_control`), the
+    router
+    started; (each service's flags -- of ``names``, default the pair's; ``twin-t0`` runs as the role ``twin`` --,
+    the router process, how an operator reaches it)."""
+    from twinsync.services.runtime.launcher import SERVICES
+    from twinsync.transport import deploy as deploy_module
+    from twinsync.transport.deploy import write_configs
+    from twinsync.transport.zenoh_session import free_ports
+
+    if certs is None:
+        certs = tmp / "certs"
+        script = Path(deploy_module.__file__).with_name("make-certs.sh")
+        r = subprocess.run(["bash", str(script), str(certs)], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise ca.UsageError(f"--deploy secure: cannot make certificates ({r.stderr.strip() or r.returncode}); "
+                                "give --certs DIR")
+    endpoint = f"tls/localhost:{free_ports(1)[0]}"
+    write_configs(certs, tmp, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id,
+                  layout=layout)
+    flags = {name: ["--zenoh-config", str(tmp / f"{name.split('-')[0]}.json5")] for name in (names or SERVICES)}
+    router = subprocess.Popen([sys.executable, "-m", "twinsync.services.runtime.router", "--zenoh-config",
+                               str(tmp / "router.json5")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = router.stdout.readline() if router.stdout else ""
+    if line.strip() != "router: up":
+        err = router.stderr.read().strip() if router.stderr else ""
+        raise ca.UsageError(f"--deploy secure: the router did not start ({err or line.strip()})")
+    ca.progress(f"up: secure deployment: router on {endpoint}, mutual TLS, access control by role")
+    return flags, router, {"endpoints": [endpoint],
+                                                      "zenoh_config": str(tmp / "operator.json5")}
+
+
+def _stop_router(router: subprocess.Popen | None) -> None:
+    if router is not None:
+        router.terminate()
+        try:
+            router.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+
+
+def check_deploy_flags(args: argparse.Namespace) -> None:
+    """``--live`` and ``--certs`` checked before anything starts (ValueError, one line)."""
+    if args.live is not None:
+        from twinsync.services.runtime.live_view import parse_address
+
+        parse_address(args.live)
+    if args.certs is not None:
+        from twinsync.transport.deploy import missing_certs
+
+        if args.deploy != "secure":
+            raise ValueError("--certs is for --deploy secure")
+        if missing := missing_certs(args.certs):
+            raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
+                             f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
+        raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
+    if args.fleet is None and args.live_plants is not None:
+        raise ca.UsageError("--live-plants picks a fleet's plants for --live: give --fleet N|FILE")
+    if args.fleet is not None:
+        from twinsync.services.cli.commands import fleet as cmd_fleet
+
+        try:
+            cfg = config_from_args(args)
+        except (ConfigError, ValueError) as exc:
+            raise ca.UsageError(str(exc)) from None
+        return cmd_fleet.run(args, cfg, args.log)
+    try:
+        cfg = config_from_args(args)
+        from twinsync.transport.scheduling import check as check_scheduling
+
+        if (why := check_scheduling(cfg)) is not None:  # real time: [realtime] permitted here, before launching
+            raise ValueError(why)
+        log = writable_file(args.log or default_log(cfg), "log")
+        from twinsync.logs.segment_paths import segments_of
+
+        if log.exists() or len(segments_of(log)) > 1:
+            raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "
+                             "appends segments to it); give another --log or remove it")
+        check_deploy_flags(args)
+    except (ConfigError, ValueError) as exc:
+        raise ca.UsageError(str(exc)) from None
+    from twinsync.services.cli.commands.net import control_file
+    from twinsync.services.cli.progress import Progress
+    from twinsync.services.runtime.launcher import (
+        SERVICES,
+        Launcher,
+        listen_endpoint,
+        mesh_flags,
+        run_all,
+        service_commands,
+    )
+    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
+
+    model, model_path = resolve_model(cfg, args.model)
+    with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
+        config_path = Path(tmp) / "run.toml"
+        config_path.write_text(cfg.to_toml())
+        if model_path is None:
+            model_path = Path(tmp) / "model.json"
+            model.save(model_path)
+        router = None
+        if args.deploy == "secure":
+            mesh, router, reach = _secure(cfg, Path(tmp), args.certs)
+        else:
+            mesh = mesh_flags(list(SERVICES))
+            proxy_ep = listen_endpoint(mesh["proxy"])
+            reach = {"endpoints": [proxy_ep]}
+        commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
+                                    segments=True,
+                                    peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None)
+        control = control_file(log.parent, cfg.namespace, cfg.plant_id)
+        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
+        how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach
+               else f"--zenoh-config {reach['zenoh_config']}")
+        ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
+                    f"link control: twinsync net get {how}")
+        out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
+        try:
+            with Progress("samples", total=cfg.n_samples, stream=out) as progress:
+                launcher = Launcher(out=out, progress=progress, restart=args.restart, max_restarts=args.max_restarts)
+                codes = run_all(commands, args.timeout, launcher=launcher)
+        finally:
+            control.unlink(missing_ok=True)
+            _stop_router(router)
+    if codes is None:
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
+        return 130
+    restarted = {n: c.restarts for n, c in launcher.children.items() if c.restarts}
+    if restarted:
+        segs = (f"; the evaluator's log is in segments: `twinsync report {log}` stitches them"
+                if "evaluator" in restarted else "")
+        ca.progress(f"up: restarted: {', '.join(f'{n} {k}x' for n, k in restarted.items())}{segs}")
+    plant_code = codes.get("plant")
+    if launcher.left_down and plant_code in (0, INCOMPLETE_EXIT):
+        down = ", ".join(f"{n} ({c})" for n, c in launcher.left_down.items())
+        ca.progress(f"up: the run is incomplete: left down: {down}; the plant completed its samples")
+        return INCOMPLETE_EXIT
+    if (code := ca.failed_services_exit(codes, log)) is not None:
+        return code
+    ca.progress(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)")
+    if args.json:
+        from twinsync.logs.run_log import load_run
+
+        result = load_run(log).result()
+        result["log"] = str(log)
+        print(json.dumps(result, indent=2, allow_nan=False))
+    return 0

@@ -1,0 +1,142 @@
+"""The run configuration on the command line, shared by the commands and the services.
+
+``--config FILE`` (TOML) first, then ``--scenario NAME|FILE``, then ``--net NAME|FILE`` (a netem profile) and
+``--net-set "loss=10% jitter=5ms"`` (netem fields, with units), then the named flags (``--seed``, ``--delay`` ...;
+with a netem link ``--delay`` and ``--loss`` set the profile's), then each ``--set KEY=VALUE``; every flag
+defaults to "not given" so that the defaults stay in :mod:`twinsync.config` alone. ``config_from_args`` raises
+:class:`~twinsync.config.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+from twinsync.config import CLOCKS, ConfigError, RunConfig, load_config, parse_assignment
+
+#: named flag -> (dotted key, help); each is optional on a command that lists it
+NAMED = {
+    "seed": ("seed", "run seed (default 0)"),
+    "clock": ("clock", "realtime (wall-clock Ts) or lockstep (virtual time, deterministic, as fast as possible)"),
+    "arch": ("twin.arch", "twin architecture: controller-copy, kalman, pid-tracking, kalman-nowcast, "
+                          "pid-feedforward, ukf (or I, II, III, III+)"),
+    "duration": ("scenario.duration_s", "scenario duration, s"),
+    "delay": ("network.delay_s", "uplink one-way delay, s (default 0.040)"),
+    "loss": ("network.loss", "uplink loss probability in [0, 1) (default 0.025)"),
+    "namespace": ("namespace", "key prefix of every Zenoh key (default twinsync)"),
+    "plant": ("plant_id", "plant instance id (default p0)"),
+}
+FLAG_TYPES = {"seed": int, "duration": float, "delay": float, "loss": float}
+
+
+def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tuple(NAMED),
+                         scenario: bool = True) -> None:
+    """``--config``, ``--set`` and the ``named`` flags (all optional, default: the configuration's)."""
+    g = p.add_argument_group("run configuration (defaults: twinsync config show)")
+    g.add_argument("--config", metavar="FILE", default=None,
+                   help="run configuration TOML (e.g. configs/beam-2m.toml); flags override single fields")
+    g.add_argument("--set", dest="set_keys", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one configuration key, e.g. --set plant.L=2.0 --set twin.arch=III (repeatable)")
+    if scenario:
+        g.add_argument("--scenario", default=None, metavar="NAME|FILE",
+                       help="built-in scenario (paper, identify) or a scenario TOML file")
+    g.add_argument("--net", default=None, metavar="NAME|FILE",
+                   help="uplink netem profile: built in (paper, wifi-bursty, cellular, congested, outage, "
+                        "flapping; configs/net/) or a profile TOML file [network.netem]")
+    g.add_argument("--net-set", dest="net_set", action="append", default=[], metavar="FIELD=VALUE ...",
+                   help='change netem fields of the uplink, with units: --net-set "loss=10%% jitter=5ms" '
+                        "(repeatable; a bernoulli link becomes the netem profile of its delay and loss)")
+    for name in named:
+        key, text = NAMED[name]
+        kw = {"choices": CLOCKS} if name == "clock" else {}
+        g.add_argument(f"--{name}", dest=f"cfg_{name}", default=None, metavar=None if kw else name.upper(),
+                       help=f"{text} [{key}]", **kw)
+
+
+def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """The resolved configuration: ``base`` (or the defaults), the file, the scenario, the named flags, --set."""
+    path = getattr(args, "config", None)
+    cfg = load_config(path) if path is not None or base is None else base
+    name_or_file = getattr(args, "scenario", None)
+    if name_or_file is not None:
+        from twinsync.plant.scenario import load_scenario
+
+        cfg = replace(cfg, scenario=load_scenario(name_or_file))
+    cfg = _network(cfg, getattr(args, "net", None), getattr(args, "net_set", []))
+    over: dict = {}
+    for name, (key, _) in NAMED.items():
+        text = getattr(args, f"cfg_{name}", None)
+        if text is None:
+            continue
+        conv = FLAG_TYPES.get(name, str)
+        if cfg.network.model == "netem" and key in _NETEM_KEYS:
+            key = _NETEM_KEYS[key]
+        try:
+            over[key] = conv(text)
+        except ValueError:
+            raise ConfigError(key, f"--{name} must be {'a whole number' if conv is int else 'a number'} "
+                                   f"(got {text!r})") from None
+    flags = {(_NETEM_KEYS.get(NAMED[name][0], NAMED[name][0]) if cfg.network.model == "netem" else NAMED[name][0]):
+             name for name in NAMED if getattr(args, f"cfg_{name}", None) is not None}
+    for item in getattr(args, "set_keys", []):
+        key, value = parse_assignment(item)
+        over[key] = value
+        flags.pop(key, None)
+    try:
+        return cfg.with_overrides(over) if over else cfg
+    except ConfigError as exc:  # name the flag that set the key
+        flag = flags.get(exc.key)
+        raise (ConfigError(f"--{flag} ({exc.key})", exc.problem) if flag else exc) from None
+
+
+#: with a netem link, the named flags --delay and --loss set the profile's fields
+_NETEM_KEYS = {"network.delay_s": "network.netem.delay_s", "network.loss": "network.netem.loss"}
+
+
+def _network(cfg: RunConfig, net: str | None, net_set: list[str]) -> RunConfig:
+    """``--net`` (a profile loaded afresh) and ``--net-set`` (netem fields with units) applied to ``cfg``."""
+    if net is not None:
+        cfg = cfg.with_network_profile(net)
+    if not net_set:
+        return cfg
+    from twinsync.link.netem import parse_assignments
+
+    try:
+        changes = parse_assignments(" ".join(net_set).split())
+    except ConfigError as exc:
+        raise ConfigError(f"--net-set {exc.key}".strip(), exc.problem) from None
+    link = cfg.network.link()
+    try:
+        netem = link.replace(**changes)
+    except ConfigError as exc:
+        raise ConfigError(f"--net-set {exc.key}".strip(), exc.problem) from None
+    return replace(cfg, network=replace(cfg.network, model="netem", netem=netem))
+
+
+def writable_file(path: Path, what: str) -> Path:
+    """``path`` if a file can be created there (its folder is made, a probe left nowhere); ValueError otherwise."""
+    existed = path.exists()
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(21, "is a folder")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+        if not existed:
+            path.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write the {what} {path} ({exc.strerror or exc})") from None
+    return path
+
+
+def writable_dir(path: Path, what: str) -> Path:
+    """``path`` as a folder that files can be written into (made if missing); ValueError otherwise."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".twinsync-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write into the {what} {path} ({exc.strerror or exc})") from None
+    return path

@@ -1,0 +1,247 @@
+"""fleet evaluator service: takes every stream of a fleet's run (``<namespace>/fleet/**``) into one MCAP file (one
+topic per stage, ``/fleet/truth`` etc., a column per plant; the start message names the plants' order), aligns
+truth and twin outputs per tick (:class:`twinsync.nodes.fleet_tally.FleetTally`), prints a live line each second
+and at the end the per-plant and fleet-wide metrics (``--json``: one JSON object), also kept in the log's
+``summary`` metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from twinsync.fleet.report import format_fleet, result_of
+from twinsync.logs.mcap_log import RunLogWriter
+from twinsync.logs.run_log import TOPICS as RUN_TOPICS
+from twinsync.logs.run_log import RunMeta, versions
+from twinsync.logs.run_log import schema_for as run_schema_for
+from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.services.fleet.shell import FleetShell, fleet_parser
+from twinsync.services.runtime.shell import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
+from twinsync.wire.fleet import (
+    TOPICS,
+    FleetCloud,
+    FleetError,
+    FleetTwin,
+    FleetTwinPart,
+    decode,
+    encode,
+    schema_for,
+    stage_of,
+)
+from twinsync.wire.messages import Control
+
+SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
+CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
+LOG_COMPRESSION = "lz4"  # a fleet's chunks: zstd (level 3) took ~0.8 ms a tick at N = 200, lz4 ~0.3 (larger file)
+SHARD_GRACE_S = 1.0  # s without a twin part, every bucket's last tick in, before a sharded run's gaps are gaps
+MAX_EARLY = 10_000  # messages kept from before the start message (beyond: counted as bad)
+
+
+def parser():
+    p = fleet_parser("python -m twinsync.services.fleet.evaluator", __doc__.split("\n\n")[0])
+    p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-fleet<N>-<arch>-<clock>.mcap)")
+    p.add_argument("--model", default=None, help="identified model JSON (default: identify)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
+    p.add_argument("--stall-timeout", type=float, default=5.0,
+                   help="s without progress after the plant's end before scoring what arrived (default 5)")
+    p.add_argument("--live", default=None, metavar="[HOST:]PORT",
+                   help="serve every logged channel and /fleet/live (twinsync.fleet.live) to the Foxglove app")
+    p.add_argument("--live-plants", default=None, metavar="ID,ID",
+                   help="--live: the plants whose error /fleet/live carries (default the first 4)")
+    return p
+
+
+def _live(sh: Shell, fs: FleetShell, log):
+    """--live: (the log teed to a Foxglove server that also gets /fleet/live, the server), or (log, None)."""
+    from twinsync.fleet.live import LIVE_TOPIC, FleetLiveView, encode_live, live_schema, selected_plants
+    from twinsync.services.runtime.live_view import LiveView, Teed, parse_address
+    from twinsync.services.runtime.shell import BadInput
+
+    args = sh.args
+    if args.live is None:
+        return log, None
+    try:
+        view = FleetLiveView(fs.fleet.ids, selected_plants(fs.fleet.ids, args.live_plants), sh.cfg.plant.Ts)
+        host, port = parse_address(args.live)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    error_topic, (name, schema) = TOPICS[FleetError], live_schema()
+    topics = [(TOPICS[c], *SCHEMAS[c]) for c in TOPICS] + [(RUN_TOPICS[Control], *run_schema_for(Control)),
+                                                          (LIVE_TOPIC, name, schema)]
+    try:
+        live = LiveView(host, port, name=f"twinsync fleet {sh.cfg.namespace}", topics=topics)
+    except Exception as exc:  # noqa: BLE001 - the port taken, a bad host: one line
+        raise BadInput(f"cannot serve the live view on {args.live} ({exc})") from None
+    print(f"evaluator: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket; {LIVE_TOPIC} "
+          f"follows {', '.join(view.selected)})", flush=True)
+    seen = 0
+
+    def after(topic: str, data: bytes, log_ns: int) -> None:
+        nonlocal seen
+        if topic != error_topic:
+            return
+        seen += 1
+        if (seen - 1) % view.every == 0:  # errors come a tick each, in order: decoded only when due
+            err = decode(data, FleetError)
+            live.log(LIVE_TOPIC, name, schema, encode_live(view.summary(err.k, err.t, err.e_true)), log_ns)
+
+    return Teed(log, live, after), live
+
+
+def body(sh: Shell) -> int:
+    fs = FleetShell(sh)
+    args, cfg = sh.args, sh.cfg
+    model = load_model(args.model, cfg, "evaluator")
+    meta = RunMeta(config=cfg, arch=cfg.twin.arch)
+    path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-fleet{fs.n}-{cfg.twin.arch}-{cfg.clock}.mcap")
+    inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
+    with sh.critical():
+        log = _open_log(path, meta, model)
+        log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
+    try:
+        log, live = _live(sh, fs, log)
+    except BaseException:
+        log.finish()
+        raise
+    try:
+        return _evaluate(sh, fs, model, path, log, inbox)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
+    """Take every stream of the fleet's run (``inbox``) into ``log`` until it is complete; score it."""
+    args, cfg = sh.args, sh.cfg
+    prefix_len = len(sh.keys.prefix) + 1
+    control_schema = run_schema_for(Control)
+    with log:
+        sh.announce("evaluator")
+        sh.wait_for({"plant", "proxy"} | fs.twin_services())
+        sh.realtime_settled()
+        print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
+        tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
+        rows = None
+        if fs.fleet.buckets is not None:
+            from twinsync.fleet.shard import TwinRows
+
+            rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
+            tally.cloud_frames = len(fs.nonempty_buckets)
+        lockstep = cfg.clock == "lockstep"
+        Ts_ns = round(cfg.plant.Ts * 1e9)
+        next_line = time.monotonic() + 1.0
+        early: list[tuple] = []  # data before the start message (another process's path may be quicker)
+
+        def take(key: str, payload: bytes, arrival_ns: int, now: float) -> None:
+            suffix = key[prefix_len:]
+            if suffix.startswith("control/"):
+                msg = sh.decode(key, payload, Control)
+                if msg is None:
+                    return
+                if msg.kind == "start":
+                    if tally.n is not None or not fs.check_start(key, msg.body):
+                        return
+                    tally.start(msg.body, now)
+                elif msg.kind == "end":
+                    tally.end(now)
+                with sh.critical():
+                    log.write_json(RUN_TOPICS[Control], *control_schema, payload,
+                                   tally.t0_ns if lockstep and tally.n is not None else arrival_ns, arrival_ns)
+                if msg.kind == "start":
+                    for e in early:
+                        take(*e, now)
+                    early.clear()
+                return
+            cls, where = stage_of(suffix)
+            if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
+                if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
+                    sh.count_bad(key, "not a fleet key")
+                return
+            if tally.n is None and len(early) < MAX_EARLY:
+                early.append((key, payload, arrival_ns))
+                return
+            if (msg := fs.decode((key, payload), cls)) is None:
+                return
+            if cls is FleetTwinPart:  # a sharded fleet's worker's buckets: logged as it came, the row once whole
+                if (why := rows.check(msg)) is not None or (why := _worker_problem(msg, where)) is not None:
+                    sh.count_bad(key, why)
+                    return
+                with sh.critical():
+                    log.write_json(TOPICS[cls], *SCHEMAS[cls], payload,
+                                   tally.t0_ns + msg.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
+                row, dups = rows.take(msg, now)
+                if dups:
+                    sh.count_bad(key, f"duplicate twin part of buckets {dups[:8]} at k={msg.k} (from {msg.worker})")
+                if row is None:
+                    return
+                msg, cls, payload = row, FleetTwin, encode(row)
+            if (why := tally.check(msg)) is not None:
+                sh.count_bad(key, why)
+                return
+            k = msg.tick if cls is FleetCloud else msg.k
+            log_ns = tally.t0_ns + k * Ts_ns if lockstep and k is not None else arrival_ns
+            with sh.critical():
+                log.write_json(TOPICS[cls], *SCHEMAS[cls], payload, log_ns, arrival_ns)
+                if (err := tally.record(msg, now, arrival_ns)) is not None:
+                    log.write_json(TOPICS[FleetError], *SCHEMAS[FleetError], encode(err),
+                                   tally.t0_ns + err.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
+
+        while True:
+            item = get(inbox, 0.1)
+            now = time.monotonic()
+            if item is not None:
+                take(*item, now)
+            if now >= next_line:
+                next_line = now + 1.0
+                print(tally.live_line(), flush=True)
+            complete = tally.complete()
+            if complete or tally.stalled(now, args.stall_timeout):
+                break
+            if rows is not None and tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S):
+                break  # a sharded run with gaps in its twins' output (a worker gone): recorded, the run incomplete
+        samples = tally.samples()
+        if not complete:
+            print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
+        try:
+            result = result_of(tally, fs.fleet, model, cfg.clock, complete, sum(sh.bad.values()), str(path))
+        except ValueError as exc:  # no tick with both truth and twin output (e.g. every twin process gone)
+            print(f"evaluator: warning: nothing to score ({exc})", file=sys.stderr, flush=True)
+            complete = False
+            result = result_of(tally, fs.fleet, None, cfg.clock, False, sum(sh.bad.values()), str(path), score=False)
+        finally:
+            tally.close()
+        if rows is not None:
+            result["shard"], per_plant = rows.summary(fs.fleet.ids)
+            for pid, rec in per_plant.items():
+                result["plants"].setdefault(pid, {}).update(rec)
+        finish_run(sh, log, result, path)
+    if args.json:
+        print(json.dumps(result, indent=2), flush=True)
+    else:
+        print(format_fleet(result), flush=True)
+    return 0 if complete else INCOMPLETE_EXIT
+
+
+def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:
+    """Why a twin part on ``.../twin/<key_worker>`` is not that worker's (None: it is)."""
+    return None if part.worker == key_worker else f"a twin part of worker {part.worker!r} on {key_worker!r}'s key"
+
+
+def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
+    """The run's log (:func:`twinsync.logs.run_log.open_run_log`'s records) in chunks of :data:`CHUNK_BYTES`: a fleet
+    writes ~100 kB a tick, and compressing a default 4 MB chunk at once holds up the receipt of what arrives
+    meanwhile (its arrival time, the proxy's measured lateness) by tens of ms."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, compression=LOG_COMPRESSION, metadata={
+        "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("evaluator", parser(), body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

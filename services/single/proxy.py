@@ -1,0 +1,219 @@
+"""proxy service: the network impairment between plant and cloud. Takes the plant's uplink, applies the link
+(the paper's fixed delay + Bernoulli loss, or a netem profile: jitter, bursty loss, reordering, duplicates,
+corruption, a rate, outages; seeded) and republishes what survives on the cloud key; reports every packet's
+fate (loss marks and cause, delay, arrival, copies, corruption) on the link key.
+
+The hold-and-deliver logic is :class:`twinsync.nodes.ProxyNode` on a clock: lockstep, the delay counts in
+samples and one cloud frame per tick carries the packets due at that tick; realtime, each packet is held for
+its delay in wall time from the plant's send time (the transport to the proxy is part of the delay), then published
+alone (tick = null), at its due time: the main loop blocks until just before it, then polls the clock.
+
+Run-time control: the proxy serves its link on the queryable ``<namespace>/<plant>/net``. A query without a
+payload gets the current profile as JSON (``{"k", "label", "profile", "changes"}``); a query whose payload is
+a JSON change (``{"set": {...}}``, ``{"assign": "loss=10% jitter=10ms"}`` or ``{"profile": NAME | {...}}``,
+:func:`twinsync.link.netem.requested_profile`) is validated whole -- invalid: an error reply naming the field, the
+running profile unchanged -- and applied from the next uplink sample; the reply says from which sample
+(``{"ok": true, "k": ...}``), and a :class:`~twinsync.wire.messages.NetChange` on the same key tells the evaluator,
+which logs it on ``/net``. ``twinsync net get|set`` is such a query; so is any Zenoh ``get`` on the key.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+
+from twinsync.limits import Limits
+from twinsync.link.netem import profile_names, requested_profile, uplink_link
+from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected, link_event
+from twinsync.services.cli.run_args import add_config_arguments
+from twinsync.services.runtime.shell import (
+    Retained,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    exit_service,
+    get,
+    get_until,
+    peer_gone,
+    run_service,
+)
+from twinsync.wire.messages import (
+    CloudFrame,
+    Control,
+    Delivered,
+    LinkEvent,
+    NetChange,
+    UplinkSample,
+    encode_messages_batch,
+)
+
+APPLY_TIMEOUT_S = 5.0  # a change waits this long for the main loop to apply it before the reply gives up
+
+
+class NetService:
+    """The link's queryable: answers gets from a snapshot and hands validated changes to the main loop, which
+    applies them between two uplink samples (:meth:`apply_pending`)."""
+
+    def __init__(self, node: ProxyNode, label: str) -> None:
+        self.node = node
+        self.pending: queue.Queue = queue.Queue()
+        self.state = {"k": 0, "label": label, "profile": node.link.profile.to_dict(), "changes": 0}
+
+    def handle(self, payload: bytes) -> tuple[bool, bytes]:
+        """A query (Zenoh thread): get, or validate a change and wait for the main loop to apply it."""
+        if not payload.strip():
+            return True, json.dumps(self.state).encode()
+        try:
+            request = json.loads(payload)
+            name = request.get("profile") if isinstance(request, dict) else None
+            if isinstance(name, str) and name not in profile_names():  # never a path on the proxy's host
+                raise ValueError(f"profile: {name!r} is not a built-in profile ({', '.join(profile_names())}); "
+                                 "send a file's fields instead (twinsync net set --file F does)")
+            profile = requested_profile(self.node.link.profile, request)
+        except ValueError as exc:  # JSONDecodeError, NetemError (ConfigError)
+            return False, json.dumps({"error": f"change refused, the running profile is unchanged: {exc}"}).encode()
+        done: dict = {"event": threading.Event()}
+        self.pending.put((profile, done))
+        if not done["event"].wait(APPLY_TIMEOUT_S):
+            why = "the proxy did not apply the change in time (is the run over?)"
+            return False, json.dumps({"error": why}).encode()
+        return True, json.dumps({"ok": True, **self.state}).encode()
+
+    def apply_pending(self, sh: Shell, t_of_k) -> None:
+        """Main loop: apply every change waiting, publish each as a NetChange."""
+        while True:
+            try:
+                profile, done = self.pending.get_nowait()
+            except queue.Empty:
+                return
+            k = self.node.reconfigure(profile)
+            label = profile.to_netem() or "a perfect link"
+            self.state = {"k": k, "label": label, "profile": profile.to_dict(), "changes": self.state["changes"] + 1}
+            sh.publish(sh.keys.net, NetChange(sh.keys.plant, k, t_of_k(k), label, profile.to_dict(), "set",
+                                              time.time_ns()))
+            print(f"proxy: link changed from sample {k}: {label}", flush=True)
+            done["event"].set()
+
+
+def parser() -> ServiceParser:
+    p = ServiceParser(prog="python -m twinsync.services.single.proxy", description=__doc__.split("\n\n")[0])
+    add_config_arguments(p)
+    add_common_arguments(p)
+    return p
+
+
+def body(sh: Shell) -> int:
+    cfg = sh.cfg
+    Ts = cfg.plant.Ts
+    realtime = cfg.clock == "realtime"
+    clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
+    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
+    uplink = sh.subscribe(sh.keys.uplink)
+    batch_key, link_key, cloud_key = (sh.keys.batch(stream) for stream in ("uplink", "link", "cloud"))
+    if not realtime:  # lockstep: the plant's (or a replay's) batches, in the same queue
+        sh.subscribe(batch_key, into=uplink)
+    ctl = sh.subscribe(sh.keys.control_all, wake=uplink)  # a control message ends the wait for uplink at once
+    net = cfg.network
+    control = NetService(node, net.label())
+    sh.serve(sh.keys.net, control.handle)
+    evaluator = sh.watch("evaluator")
+    sh.announce()
+    sh.wait_for({"twin", "evaluator"})
+    sh.realtime_settled()
+    plant = sh.keys.plant
+    print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
+    sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
+    trace = sh.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
+    seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
+    started = late_start = replay = False
+
+    def lockstep_sample(key: str, s: UplinkSample) -> tuple[LinkEvent, CloudFrame] | None:
+        """Lockstep: one uplink sample's fate and the one cloud frame of its tick (None: refused, counted)."""
+        if late_start and node.newest < 0 < s.k < run_n:  # never beyond the run
+            node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
+            print(f"proxy: joined the run under way at sample {s.k}", flush=True)
+        sent = node.on_uplink(s, s.k)
+        if isinstance(sent, Rejected):
+            sh.count_bad(key, sent.reason)
+            return None
+        now = time.time_ns()
+        held = sent.held
+        # link_event's LinkEvent, built here (the wire is imported already)
+        event = LinkEvent(plant, s.k, s.t, sent.fate.lost, sent.fate.delay_s, s.sent_ns,
+                          None if held is None else held.arrival_ns, sent.cause, len(sent.copies), sent.corrupted)
+        return (event,  # exactly one frame per tick, maybe empty
+                CloudFrame(plant, s.k, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
+                                              for h in node.release(s.k)])))
+
+    run_n = 0  # the run's samples (from the start)
+    control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
+    while True:
+        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
+            return peer_gone("proxy", "evaluator", gone)
+        while (c := control_q.next()) is not None:  # control first: start (a faster replay scales delays) and done
+            msg = sh.decode(c[0], c[1], Control)
+            if msg is None:
+                continue
+            if msg.kind == "start" and started:
+                if not control_q.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                started = True
+                run_n = int(msg.body["n"])
+                replay = "replay_of" in msg.body
+                control_q.take(c[1])
+                late_start = control_q.joined_late(c, msg.body)
+                if realtime:
+                    clock.apply_start(msg.body, Ts)
+                    if late_start and (k_now := clock.sample_at(time.time_ns())) > 0:
+                        node.resume(k_now)  # restarted: the samples before now got no fate from this proxy
+                        print(f"proxy: joined the run under way at sample {k_now}", flush=True)
+            elif msg.kind == "done":
+                return 0
+        item = get_until(uplink, node.next_due()) if realtime else get(uplink, 0.1)  # realtime: by the next due
+        pickup = time.time_ns() if trace is not None else 0
+        control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
+        if item is not None and not realtime:
+            if item[0] == batch_key:  # lockstep: a batch answered by one batch of link events, one of frames
+                if (batch := sh.decode_batch(item[0], item[1], "uplink")) is not None:
+                    links, frames = [], []
+                    for _, s in sh.decode_items(item[0], batch, UplinkSample):
+                        if (out := lockstep_sample(item[0], s)) is not None:
+                            links.append(out[0])
+                            frames.append(out[1])
+                    if links:  # each item as encode writes it, the lot encoded and checked at once
+                        sh.publisher(link_key).put(encode_messages_batch(plant, "link", links))
+                        sh.publisher(cloud_key).put(encode_messages_batch(plant, "cloud", frames))
+            elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
+                    out := lockstep_sample(item[0], s)) is not None:
+                sh.publish(sh.keys.link, out[0])
+                sh.publish(sh.keys.cloud, out[1])
+        elif item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
+            # realtime: the link's delay counts from the plant's send time (the transport to here is part of it),
+            # but not in a replay: its samples carry the recording's send times
+            sent = node.on_uplink(s, item[2], None if replay else s.sent_ns)
+            if trace is not None:
+                seen[s.k] = (s.sent_ns, item[2], pickup)
+            if isinstance(sent, Rejected):
+                sh.count_bad(item[0], sent.reason)
+            else:
+                arrival = None if sent.held is None else sent.held.arrival_ns
+                sh.publish(sh.keys.link, link_event(plant, s.k, s.t, sent, s.sent_ns, arrival))
+        if realtime:
+            wake = time.time_ns()
+            for h in node.release(wake):
+                put = time.time_ns() if trace is not None else 0
+                sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,
+                                                                             h.crc),)))
+                if trace is not None:
+                    trace.add(h.k, *seen.get(h.k, (None, None, None)), h.due, wake, put, time.time_ns())
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("proxy", parser(), body, argv, open_at_once=True)
+
+
+if __name__ == "__main__":
+    exit_service(main())

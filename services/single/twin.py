@@ -1,0 +1,214 @@
+"""twin service: the cloud digital twin. Consumes only the proxied (cloud) stream and publishes y'_k for its
+current sample time k with its health and sync alarm (twinsync.monitor.health); the architecture is picked by --arch
+from the twin registry.
+
+The tick schedule is :class:`twinsync.nodes.TwinNode` on a clock: lockstep, one step per cloud frame,
+strictly in tick order; realtime, a step on its own Ts timer at t0 + (k + 1/2) Ts with whatever has arrived
+by then (the half-period phase lets a packet due at tick k's sample time, plus transport latency, count at
+tick k), each tick's lateness counted.
+
+Restart: the start is retained (the plant serves it), so a twin started mid-run gets it with a ``get`` and
+joins at the current tick -- real time: computed from t0 and the wall clock; lockstep: the first cloud frame's
+tick -- with its filter on its prior and the first packets (:meth:`TwinNode.resume`: only what a cloud knows).
+It says when its own health test first finds it in sync (its re-sync time). Each output says whether it is
+stale: no packet for longer than ``twin.stale_after_s`` (e.g. while the proxy is down). In lockstep a restarted
+proxy resumes at its first uplink sample: a frame ahead of the next tick after a silence of ``RESUME_SILENCE_S`` (as the
+evaluator's rule for a resuming stream) has the twin step the ticks between without packets, as a real-time twin
+ticks through a proxy's outage (those outputs are stale; the evaluator records the outage's unfated samples).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import replace
+
+from twinsync.limits import Limits
+from twinsync.monitor.health import SyncMonitor
+from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
+from twinsync.services.cli.run_args import add_config_arguments
+from twinsync.services.runtime.shell import (
+    Retained,
+    ServiceParser,
+    Shell,
+    add_common_arguments,
+    exit_service,
+    get,
+    load_model,
+    peer_gone,
+    queued_at,
+    run_service,
+)
+from twinsync.studies.model_cache import cached_noise_fit
+from twinsync.twins import TwinContext, make_twin
+from twinsync.wire.messages import CloudFrame, Control, TwinSample, encode_messages_batch
+
+
+def parser() -> ServiceParser:
+    p = ServiceParser(prog="python -m twinsync.services.single.twin", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=None, help="identified model JSON (default: identify for the configuration)")
+    add_config_arguments(p)
+    add_common_arguments(p)
+    return p
+
+
+def body(sh: Shell) -> int:
+    cfg = sh.cfg
+    model = load_model(sh.args.model, cfg, "twin")
+    # an honest twin's (q, r) from the model cache: the same numbers, without the fit's imports (scipy.optimize)
+    ctx = replace(TwinContext.of_run(cfg, model), noise_fits=cached_noise_fit)
+    twin = make_twin(cfg.twin.arch, ctx)
+    cloud = sh.subscribe(sh.keys.cloud)
+    batch_key = sh.keys.batch("cloud")
+    lockstep = cfg.clock == "lockstep"
+    if lockstep:  # the proxy's batches, in the same queue (a replay sends frames one by one)
+        sh.subscribe(batch_key, into=cloud)
+    ctl = sh.subscribe(sh.keys.control_all, wake=cloud)  # a control message ends the wait for frames at once
+    evaluator = sh.watch("evaluator")
+    sh.announce()
+    sh.wait_for({"evaluator"})
+    sh.realtime_settled()
+    plant, Ts = sh.keys.plant, cfg.plant.Ts
+    window = cfg.twin.window
+    monitor = SyncMonitor.of_context(ctx)
+    stale_after = max(1, round(cfg.twin.stale_after_s / Ts))
+    limits = Limits.of(cfg)
+    node = (TwinNode(twin, LockstepClock(Ts), window, monitor, stale_after=stale_after, limits=limits) if lockstep
+            else None)  # realtime: at the start
+    print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
+    control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
+    late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
+
+    trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
+    rx = sh.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
+
+    def publish(t: TwinTick, into: list[TwinSample] | None = None) -> None:
+        """Publish tick t's output (``into``: append it, for a batch)."""
+        nonlocal resync_said
+        out = TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health, t.sync_est,
+                         t.alarm, t.stale)
+        if into is None:
+            sh.publish(sh.keys.twin, out)
+        else:
+            into.append(out)
+        if joined_late and not resync_said and node is not None and node.synced_k is not None:
+            resync_said = True
+            print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
+                  f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
+
+    twin_batch_key = sh.keys.batch("twin")
+    last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
+
+    def step_frame(key: str, frame: CloudFrame, into: list[TwinSample] | None = None, silent_s: float = 0.0) -> None:
+        """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step.
+        ``silent_s``: how long the cloud stream had been silent before this frame's message."""
+        nonlocal joined_late
+        if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
+                and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
+            node.resume(frame.tick)  # lockstep, restarted: from the first frame on
+            joined_late = True
+            print(f"twin: joined the run under way at tick {node.k}", flush=True)
+        elif (frame.tick is not None and node.n is not None and node.k < frame.tick < node.n
+              and silent_s >= _resume_silence_s()):  # a restarted proxy resumes at its first uplink sample
+            first = node.k
+            while node.k < frame.tick:  # the ticks it never served: stepped without packets (stale), as in real time
+                ticks = node.on_frame(node.k, ())
+                for t in ticks if not isinstance(ticks, Rejected) else ():
+                    publish(t, into)
+            print(f"twin: the cloud stream resumed at tick {frame.tick} after {silent_s:.1f} s of silence (a restarted "
+                  f"proxy): ticks {first}..{frame.tick - 1} stepped without packets", flush=True)
+        ticks = node.on_frame(frame.tick, frame.packets)
+        for why in node.drain_refusals():  # packets of the frame outside the run's limits
+            sh.count_bad(key, why)
+        if isinstance(ticks, Rejected):
+            sh.count_bad(key, ticks.reason)
+            return
+        for t in ticks:
+            publish(t, into)
+
+    while True:
+        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
+            return peer_gone("twin", "evaluator", gone)
+        while (c := control.next()) is not None:
+            msg = sh.decode(c[0], c[1], Control)
+            if msg is None:
+                continue
+            if msg.kind == "start" and node is not None and node.n is not None:
+                if not control.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                control.take(c[1])
+                late_start = control.joined_late(c, msg.body)
+                if node is None:
+                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor,
+                                    stale_after=stale_after, limits=limits)
+                node.start(int(msg.body["n"]))
+                if late_start and not lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
+                    node.resume(k_now)
+                    joined_late = True
+                    print(f"twin: joined the run under way at tick {node.k}", flush=True)
+            elif msg.kind == "done":
+                _report_lateness(node)
+                return 0
+        if node is None or node.n is None:
+            time.sleep(0.01)  # not started yet (a restarted twin: the retained start not yet got); cloud items queue up
+            continue
+        if node.done:
+            get(cloud, 0.05)  # finished: idle until 'done' (its wake-up; a frame now would change nothing)
+            continue
+        if lockstep:
+            item = get(cloud, 0.1)
+            if item is None:
+                continue
+            silent_s = 0.0 if last_rx_ns is None else (item[2] - last_rx_ns) / 1e9
+            last_rx_ns = item[2]
+            if item[0] != batch_key:
+                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                    step_frame(item[0], frame, silent_s=silent_s)
+            elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
+                outputs: list[TwinSample] = []
+                for i, (_, frame) in enumerate(sh.decode_items(item[0], batch, CloudFrame)):
+                    step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
+                if outputs:  # each item as encode writes it, the lot encoded and checked at once
+                    sh.publisher(twin_batch_key).put(encode_messages_batch(plant, "twin", outputs))
+        else:
+            due = node.due()
+            for item in queued_at(cloud, due):  # what arrived until the tick is due, then what is queued
+                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                    if rx is not None:
+                        for p in frame.packets:
+                            rx.add(p.k, item[2])
+                    node.receive(frame.packets)
+                    for why in node.drain_refusals():
+                        sh.count_bad(item[0], why)
+            wake = time.time_ns()
+            publish(node.tick(wake))
+            if trace is not None:
+                trace.add(node.k - 1, due, wake, time.time_ns())
+
+
+def _resume_silence_s() -> float:
+    """The evaluator's silence (s) after which a stream may resume further on (imported only when needed: the
+    twin does not import the evaluator's cores otherwise)."""
+    from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
+
+    return RESUME_SILENCE_S
+
+
+def _report_lateness(node: TwinNode | None) -> None:
+    """Realtime: the twin's late ticks, and one plain line if it fell behind."""
+    if node is None or node.lateness is None:
+        return
+    s = node.lateness.summary()
+    print(f"twin: lateness ticks {s['ticks']} late {s['late_ticks']} median {s['median_ms']:.2f} ms "
+          f"p99 {s['p99_ms']:.2f} ms max {s['max_ms']:.2f} ms", flush=True)
+    if (line := fell_behind(s)) is not None:
+        print(f"twin: warning: {line}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("twin", parser(), body, argv, open_at_once=True)
+
+
+if __name__ == "__main__":
+    exit_service(main())
