@@ -1,4 +1,4 @@
-"""The grey-box UKF twin (common/twinsync/twins/ukf.py): tracking, a gain step, determinism, hostile packets, the experiment."""
+"""The grey-box UKF twin (twinsync.twins.ukf): tracking, a gain step, determinism, hostile packets, the experiment."""
 
 import math
 

@@ -21,7 +21,7 @@ class Progress:
         self.total = total
         self.live = self.stream.isatty() if live is None else live
         self.min_interval_s = min_interval_s
-        self._last_plain = 0.0
+        self._last_plain: float | None = None  # monotonic s of the last plain line (None: none yet)
         self._pending: str | None = None
         self._lock = threading.Lock()
         self._bar = None
@@ -58,7 +58,7 @@ class Progress:
             line = f"{self.description} {done:g}{of}" + (f" | {status}" if status else "") + "\n"
             now = time.monotonic()
             finished = self.total is not None and done >= self.total
-            if finished or now - self._last_plain >= self.min_interval_s:
+            if finished or self._last_plain is None or now - self._last_plain >= self.min_interval_s:
                 self._last_plain = now
                 self._pending = None
                 self._write(line)

@@ -1,1 +1,6 @@
 """Fleets: N plants of one run, their sharding over twin processes, the live view and the fleet report."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["live", "report", "shard", "spec"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

@@ -1,1 +1,6 @@
 """A twin's sync monitor: the test on its error against what it receives, scalar and batched."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["batch", "health"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

@@ -1,2 +1,7 @@
 """The plant side: the nonlinear ball and beam, its local controller, faults, scenarios and the local loop,
 scalar and batched."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["ball_beam", "batch", "batch_loop", "controller", "faults", "loop", "scenario"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

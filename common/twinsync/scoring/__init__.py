@@ -1,1 +1,6 @@
 """Scoring a run: the metrics, their streaming form, the bounds and recovery after a service was down."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["bound", "metrics", "recovery", "streaming"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

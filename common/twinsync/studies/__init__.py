@@ -1,1 +1,6 @@
 """Studies in one process: the paper's experiment, Monte Carlo over many runs, sweeps, the model cache."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["experiment", "model_cache", "montecarlo", "sweep"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

@@ -1,1 +1,6 @@
 """The I/O wing for Zenoh: session configuration, the secure deployment, subscriber inboxes, scheduling."""
+
+from twinsync._lazy import lazy_submodules
+
+__all__ = ["deploy", "inbox", "scheduling", "zenoh_session"]
+__getattr__ = lazy_submodules(__name__, tuple(__all__))

@@ -1,0 +1,21 @@
+"""Submodules of a package imported on first attribute access, so ``import twinsync`` stays light."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from types import ModuleType
+
+
+def lazy_submodules(package: str, names: tuple[str, ...]) -> Callable[[str], ModuleType]:
+    """A module ``__getattr__`` for ``package``: imports ``package.<name>``, for each of ``names``, when first used."""
+
+    def __getattr__(name: str) -> ModuleType:
+        if name in names:
+            return importlib.import_module(f"{package}.{name}")
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    return __getattr__
+
+
+__all__ = ["lazy_submodules"]
