@@ -147,8 +147,7 @@ def plant_to_evaluator_phase(log) -> dict:
 
 def timeline_ms(run: dict, stamps: dict[str, dict[str, int]], phase: dict) -> dict[str, dict[str, float]]:
     """Each service's start-up and end moments (twinsync.diagnostics.startup_trace), with the launcher's spawn and exit
-    and
-    the data phase's first sample and last message, in ms from the run's start (the first spawn)."""
+    and the data phase's first sample and last message, in ms from the run's start (the first spawn)."""
     t0 = run["t0_ns"]
     out: dict[str, dict[str, float]] = {}
     for name, spawned in run["spawned_ns"].items():
@@ -314,8 +313,7 @@ def realtime_latencies(log, delay_s: float, Ts: float) -> dict:
 def stage_summary(folder: Path, delay_s: float) -> dict:
     """Where a packet's time goes (ms, median/p99 over packets), from the services' stage traces
     (twinsync.diagnostics.stage_trace): plant put -> proxy callback -> its main thread -> due -> wake -> put ->
-    evaluator
-    callback -> its main thread; and the twin's tick wake-up lateness."""
+    evaluator callback -> its main thread; and the twin's tick wake-up lateness."""
     from twinsync.diagnostics.stage_trace import read_traces
 
     tr = read_traces(folder)

@@ -1,6 +1,5 @@
 """Sharding a fleet over twin processes (twinsync.fleet.shard) in real time: a fleet of N plants in G buckets served by
-two
-twin processes (t0, t1); a third (j0) started mid-run joins and takes the buckets it wins by hand-over; later t1 is
+two twin processes (t0, t1); a third (j0) started mid-run joins and takes the buckets it wins by hand-over; later t1 is
 killed (SIGKILL) and t0 takes its buckets afresh; two seconds later j0 hangs (SIGSTOP: silent, its links open) and
 t0 takes its buckets once the lease (1 s) ends.
 

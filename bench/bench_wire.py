@@ -2,8 +2,7 @@
 
 "old" is the hand-written JSON codec over dataclasses the wire had before msgspec, kept verbatim in
 ``bench/_old_wire.py``; "new" is ``twinsync.wire.messages`` (msgspec Structs). Per message type: microseconds per call
-of
-``encode(msg)`` and ``decode(payload, cls)`` (best of ``--repeat`` timing runs of about 0.2 s each), the speed-up,
+of ``encode(msg)`` and ``decode(payload, cls)`` (best of ``--repeat`` timing runs of about 0.2 s each), the speed-up,
 and the payload size; the batch row (new only) is per batch and per sample. The load average is printed before
 and after: the host is shared, compare figures of the same run only.
 

@@ -1,6 +1,5 @@
 """The model cache's bound (twinsync.studies.model_cache.prune, ``twinsync cache``): least recently used first, a hit
-marks
-its entry used, one pruner at a time, a reader of a pruned entry still reads it whole, writers' leftovers removed;
+marks its entry used, one pruner at a time, a reader of a pruned entry still reads it whole, writers' leftovers removed;
 pure cores on a temporary folder."""
 
 from __future__ import annotations

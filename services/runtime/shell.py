@@ -2,8 +2,7 @@
 clean shutdown on SIGINT/SIGTERM and counting of bad messages.
 
 A subscriber callback puts (key, payload) on a bounded inbox (``twinsync.transport.inbox``); when it is full the
-callback
-blocks, which blocks Zenoh's reader and (with reliable + BLOCK publishers) the sender: backpressure, not
+callback blocks, which blocks Zenoh's reader and (with reliable + BLOCK publishers) the sender: backpressure, not
 drops. The main thread consumes with timeouts, so a signal is handled promptly; the session is closed in
 ``finally`` (a callback subscriber left open hangs the interpreter at exit).
 """
@@ -226,8 +225,7 @@ class Shell:
 
     def _schedule(self):
         """Real time: apply this service's ``[realtime]`` scheduling (:mod:`twinsync.transport.scheduling`), or
-        BadInput (exit
-        2); the plan applied."""
+        BadInput (exit 2); the plan applied."""
         from twinsync.transport.scheduling import SchedulingError, apply, plan_for
 
         plan = plan_for(self.name, self.cfg.realtime)
@@ -408,8 +406,7 @@ class Shell:
 
     def decode_batch(self, key: str, payload: bytes, stream: str) -> Batch | None:
         """Lockstep: a :class:`~twinsync.wire.messages.Batch` envelope of ``stream`` (its items still raw: each is
-        checked
-        by :meth:`decode` on its own), or None (counted, as :meth:`decode` does) for a malformed one, another
+        checked by :meth:`decode` on its own), or None (counted, as :meth:`decode` does) for a malformed one, another
         plant's or another stream's."""
         try:
             batch = decode_batch(payload)

@@ -211,8 +211,7 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
 def result_of(meta: RunMeta, model: IdentifiedModel, arch: str, scored, packets_lost: int, complete: bool = True,
               samples_expected: int | None = None, bounds_for=None) -> dict:
     """The result object of a run from its scored figures (a :class:`twinsync.scoring.streaming.Scored`);
-    ``bounds_for``:
-    what gives the bound (:func:`twinsync.studies.experiment.result_json`)."""
+    ``bounds_for``: what gives the bound (:func:`twinsync.studies.experiment.result_json`)."""
     from twinsync.studies.experiment import result_json
 
     out = result_json(

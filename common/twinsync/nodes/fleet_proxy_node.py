@@ -4,8 +4,7 @@ one uniform per packet from its own generator (lost if below its loss rate), so 
 comparison of a (N,) array of uniforms drawn ahead in chunks (``rng.random(a)`` then ``rng.random(b)`` is
 ``rng.random(a + b)``, draw for draw) -- the same fates, packet for packet, as one
 :class:`~twinsync.nodes.ProxyNode` per plant on :func:`twinsync.studies.experiment.uplink_link` (tested), and every
-plant's
-packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant (:func:`vectorisable`).
+plant's packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant (:func:`vectorisable`).
 
 Without corruption no CRC is computed: the twin's CRC check is for corrupted copies, which this link never makes.
 """

@@ -7,8 +7,7 @@ applies the same rule to the 1 s trailing moving RMS of e, so a single noise spi
 
 Every sum here runs left to right over the samples in k order (``np.cumsum`` is sequential, unlike ``np.sum``'s
 pairwise summation), so :mod:`twinsync.scoring.streaming`, which takes one sample at a time, computes the same floats
-bit
-for bit.
+bit for bit.
 """
 
 from __future__ import annotations

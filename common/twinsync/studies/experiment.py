@@ -154,8 +154,7 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
                 samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> dict:
     """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log.
     ``bounds_for``: what gives the bound, called as :func:`~twinsync.scoring.bound.bounds_for_run` (default; the
-    evaluator's
-    is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy)."""
+    evaluator's is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy)."""
     net = config.network
     bound = (bounds_for or bounds_for_run)(config, model, n_samples=samples, prior_P0=twin_prior(config))
     out = {

@@ -8,8 +8,7 @@ folds every packet as it comes -- predictions across the lost samples with the i
 never rewinds, and the monitor's window is a FIFO (residuals added in increasing sample order, expired oldest
 first): the same additions and subtractions per instance, in the same order, as :class:`twinsync.twins.kalman.
 KalmanTwin` on a :class:`twinsync.nodes.TwinNode` with a :class:`twinsync.monitor.health.SyncMonitor` (tested, bit for
-bit).
-A packet that is not in order (only a hostile sender makes one on such a link) is refused and counted in
+bit). A packet that is not in order (only a hostile sender makes one on such a link) is refused and counted in
 ``refused``: the scalar twin would rewind, which this core does not. A whole frame is checked first
 (:meth:`OnlineKalmanFleet.frame_problem`): a packet outside the run's limits, an index not after its plant's newest
 (a duplicate, a past one) or more than W beyond the newer of that and the twins' tick refuses the frame; nothing

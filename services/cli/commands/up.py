@@ -74,8 +74,7 @@ def resolve_model(cfg: RunConfig, given=None):
 def _secure(cfg: RunConfig, tmp: Path, certs: Path | None, names: list[str] | None = None, layout: str = "pair"):
     """The secure deployment in ``tmp``: certificates (given, or fresh), the router's and each role's Zenoh
     configuration (``layout``: one plant's run or a fleet's, :func:`twinsync.transport.deploy.access_control`), the
-    router
-    started; (each service's flags -- of ``names``, default the pair's; ``twin-t0`` runs as the role ``twin`` --,
+    router started; (each service's flags -- of ``names``, default the pair's; ``twin-t0`` runs as the role ``twin`` --,
     the router process, how an operator reaches it)."""
     from twinsync.services.runtime.launcher import SERVICES
     from twinsync.transport import deploy as deploy_module
