@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 
@@ -49,3 +50,28 @@ def test_help_everywhere():
     for args in (["--help"], ["experiment", "--help"], ["identify", "--help"]):
         r = twinsync(*args)
         assert r.returncode == 0 and "usage" in r.stdout
+
+
+_ROOT = Path(__file__).resolve().parent.parent
+_CONFIGS = sorted(p.name for p in (_ROOT / "configs").glob("*.toml"))
+_PROFILES = sorted(p.stem for p in (_ROOT / "configs" / "net").glob("*.toml"))
+
+
+@pytest.mark.parametrize("config, net", [(c, "paper") for c in _CONFIGS] + [("paper.toml", n) for n in _PROFILES
+                                                                             if n != "paper"])
+def test_experiment_over_seeds_on_every_example_config_and_net_profile(config, net, tmp_path):
+    """``experiment --seeds 2`` (the mean over seeds) on every example configuration and every built-in link: a
+    mean of every number of the bound, its texts kept (a netem link's approximation note crashed the mean)."""
+    duration = "35" if config.startswith("fault-") else "4"  # the faults come at 30 s
+    r = twinsync("experiment", "--config", str(_ROOT / "configs" / config), "--net", net, "--seeds", "2",
+                 "--duration", duration, "--no-plots", "--json", "--arch", "paper")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    bounds = [run["bound"] for run in out["runs"]]
+    assert out["seeds"] == [0, 1] and set(out["mean"]["bound"]) == set(bounds[0])
+    for key, value in out["mean"]["bound"].items():
+        if isinstance(value, str):
+            assert value == bounds[0][key]
+        elif value is not None:
+            present = [b[key] for b in bounds if b[key] is not None]
+            assert value == pytest.approx(sum(present) / len(present))

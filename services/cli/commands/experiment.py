@@ -49,6 +49,20 @@ def _mean_ratio(results: list[dict]) -> dict:
     return {"best": max(set(best), key=best.count), "mean_abs": mean("mean_abs"), "ratio": mean("ratio")}
 
 
+def _mean_bound(results: list[dict]) -> dict:
+    """The bound over seeds: each number the mean over the seeds that have one (None if none has), each text (how
+    the bound sees a netem link) as the first seed's."""
+    out = {}
+    for key, first in results[0]["bound"].items():
+        vals = [r["bound"][key] for r in results]
+        if isinstance(first, str):
+            out[key] = first
+            continue
+        present = [v for v in vals if v is not None]
+        out[key] = sum(present) / len(present) if present else None
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         base = config_from_args(args)
@@ -80,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         "mean": {"architectures": mean_over_seeds(results),
                  "acceleration_gain": sum(r["acceleration_gain"] for r in results) / len(results),
                  "true_acceleration_gain": results[0]["true_acceleration_gain"],
-                 "bound": {k: sum(r["bound"][k] for r in results) / len(results) for k in results[0]["bound"]},
+                 "bound": _mean_bound(results),
                  "bound_ratio": _mean_ratio(results)},
         "runs": results,
     }
