@@ -1,4 +1,6 @@
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -75,3 +77,12 @@ def test_experiment_over_seeds_on_every_example_config_and_net_profile(config, n
         elif value is not None:
             present = [b[key] for b in bounds if b[key] is not None]
             assert value == pytest.approx(sum(present) / len(present))
+
+
+def test_json_into_a_closed_pipe_exits_quietly():
+    """``twinsync config show --json | head -0``: the reader is gone before the first write; no traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "config", "show", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 0 and "Traceback" not in err and "BrokenPipe" not in err, err
