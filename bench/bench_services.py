@@ -170,7 +170,7 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch}, {label} ...")
     cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
     if cpu_dir:
-        os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (services/runtime/shell.py)
+        os.environ["TWINSYNC_CPU"] = cpu_dir  # the services write their CPU seconds there (twinsync.diagnostics.hooks)
     timeline_dir = tempfile.mkdtemp(prefix="timeline-", dir=tmp)  # each service's start-up and end moments
     os.environ[STARTUP_TRACE_ENV] = timeline_dir  # every service's and the fork server's (the launcher's environment)
     try:

@@ -1,6 +1,6 @@
-"""The lockstep evaluator's CPU per sample without Zenoh: its loop (``services/evaluator._evaluate``) in this process,
-fed the batches of recorded lockstep runs (start, then per B samples a batch of each stream, then the end), its log
-written to a temporary file. With two logs of different lengths, the marginal CPU per sample (the fixed costs --
+"""The lockstep evaluator's CPU per sample without Zenoh: its loop (``services/single/evaluator._evaluate``) in this
+process, fed the batches of recorded lockstep runs (start, then per B samples a batch of each stream, then the end),
+its log written to a temporary file. With two logs of different lengths, the marginal CPU per sample (the fixed costs --
 opening, scoring at the end, closing the file -- cancel out), as ``bench_services.py --cpu`` measures it over Zenoh.
 
 Make the logs with ``bench_services.py --skip realtime --skip ping --keep --lockstep-duration 50`` (and 10). Run it
@@ -24,14 +24,14 @@ import sys
 import tempfile
 import threading
 import time
-from collections import Counter
 from pathlib import Path
 from types import SimpleNamespace
 
 from twinsync.config import RunConfig
+from twinsync.diagnostics.hooks import BenchHooks
 from twinsync.logs.mcap_log import LogScan
 from twinsync.logs.run_log import RunMeta, open_run_log
-from twinsync.services.runtime.shell import Interrupts, RejectionLimiter, Shell
+from twinsync.services.runtime.shell import Shell
 from twinsync.services.single import evaluator as ev
 from twinsync.studies.experiment import versions
 from twinsync.sysid.model import IdentifiedModel
@@ -50,17 +50,32 @@ class _Session:
         return _Publisher()
 
 
+class _NoZenoh:
+    """The shell's session part without Zenoh: nothing retained, publishing nowhere."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.keys = Keys(cfg.namespace, cfg.plant_id)
+        self.session = _Session()
+        self.closing = threading.Event()
+
+    def publish(self, key: str, msg) -> None:
+        pass
+
+    def retained(self, key: str) -> list:
+        return []
+
+    def stop_receiving(self) -> None:
+        self.closing.set()
+
+    def close(self) -> None:
+        pass
+
+
 def _shell(cfg: RunConfig) -> Shell:
     """A Shell without Zenoh: no peers to wait for, nothing retained, publishing nowhere."""
-    sh = Shell.__new__(Shell)
-    sh.name, sh.cfg, sh.interrupts = "evaluator", cfg, Interrupts()
-    sh.args = SimpleNamespace(stall_timeout=5.0, json=True, segments=False, log=None)
-    sh.keys = Keys(cfg.namespace, cfg.plant_id)
-    sh.session = _Session()
-    sh.bad, sh.rejections, sh.on_rejection = Counter(), RejectionLimiter(), None
-    sh._subs, sh._pubs, sh._tokens, sh._closing, sh._traces = [], {}, [], threading.Event(), []
-    sh.announce = sh.wait_for = sh.publish = lambda *a, **k: None
-    sh.retained = lambda *a, **k: []
+    args = SimpleNamespace(stall_timeout=5.0, json=True, segments=False, log=None)
+    sh = Shell("evaluator", args, cfg, hooks=BenchHooks("evaluator", env={}), link=_NoZenoh(cfg))
+    sh.announce = sh.wait_for = lambda *a, **k: None
     return sh
 
 

@@ -168,7 +168,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             tally.record(msg, time.monotonic())
 
         sh.on_rejection = log_rejection
-        trace = sh.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
+        trace = sh.hooks.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
 
         check, record, log_time_ns = tally.check, tally.record, tally.log_time_ns
         on_uplink, on_link, on_stale = outages.uplink, outages.link, stale.add
@@ -351,7 +351,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
                 break
             if drain and item is not None:
                 time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
-        sh.timeline.mark("complete")  # (the bench's end timeline: every message taken)
+        sh.hooks.mark("complete")  # (the bench's end timeline: every message taken)
         outages.settle(final=True)
         complete = tally.complete(cfg.clock, outages.lost)
         if not complete:

@@ -67,7 +67,7 @@ def body(sh: Shell) -> int:
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
     retained["start"] = encode(start)
     sh.publish(sh.keys.control("start"), start)
-    sh.timeline.mark("start")
+    sh.hooks.mark("start")
     print(f"plant: {n} samples, Ts {Ts * 1000:g} ms, clock {cfg.clock}", flush=True)
     plant = sh.keys.plant
     if realtime:

@@ -125,7 +125,7 @@ def body(sh: Shell) -> int:
     plant = sh.keys.plant
     print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
     sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
-    trace = sh.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
+    trace = sh.hooks.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
     seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
     started = late_start = replay = False
 

@@ -79,8 +79,8 @@ def body(sh: Shell) -> int:
     control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
     late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
 
-    trace = sh.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
-    rx = sh.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
+    trace = sh.hooks.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
+    rx = sh.hooks.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
 
     def publish(t: TwinTick, into: list[TwinSample] | None = None) -> None:
         """Publish tick t's output (``into``: append it, for a batch)."""
