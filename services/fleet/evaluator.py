@@ -115,93 +115,138 @@ def body(sh: Shell) -> int:
 
 def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
     """Take every stream of the fleet's run (``inbox``) into ``log`` until it is complete; score it."""
-    args, cfg = sh.args, sh.cfg
-    prefix_len = len(sh.keys.prefix) + 1
-    control_schema = run_schema_for(Control)
+    args = sh.args
     with log:
         sh.announce("evaluator")
         sh.wait_for({"plant", "proxy"} | fs.twin_services())
         sh.realtime_settled()
         print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
-        tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
-        rows = None
+        run = FleetEvaluation(sh, fs, log)
+        complete = run.take_all(inbox)
+        result, complete = run.score(model, path, complete)
+        finish_run(sh, log, result, path)
+    if args.json:
+        print(json.dumps(result, indent=2), flush=True)
+    else:
+        print(format_fleet(result), flush=True)
+    return 0 if complete else INCOMPLETE_EXIT
+
+
+class FleetEvaluation:
+    """A fleet's run as the evaluator takes it: each subscriber item checked by the tally
+    (:class:`~twinsync.nodes.fleet_tally.FleetTally`), logged with its error columns; a sharded fleet's twin parts
+    joined into rows (:class:`~twinsync.fleet.shard.TwinRows`); what comes before the start message kept until it
+    comes (another process's path may be quicker)."""
+
+    def __init__(self, sh: Shell, fs: FleetShell, log) -> None:
+        self.sh, self.fs, self.log = sh, fs, log
+        cfg = sh.cfg
+        self.prefix_len = len(sh.keys.prefix) + 1
+        self.control_schema = run_schema_for(Control)
+        self.tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
+        self.rows = None
         if fs.fleet.buckets is not None:
             from twinsync.fleet.shard import TwinRows
 
-            rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
-            tally.cloud_frames = len(fs.nonempty_buckets)
-        lockstep = cfg.clock == "lockstep"
-        Ts_ns = round(cfg.plant.Ts * 1e9)
+            self.rows = TwinRows(fs.fleet.ids, fs.fleet.buckets, cfg.n_samples)
+            self.tally.cloud_frames = len(fs.nonempty_buckets)
+        self.lockstep = cfg.clock == "lockstep"
+        self.Ts_ns = round(cfg.plant.Ts * 1e9)
+        self.early: list[tuple] = []  # data before the start message
+
+    def take_all(self, inbox) -> bool:
+        """The loop: every item taken, a live line each second, until the run is complete (True) or stalled, or a
+        sharded run's twins' output has gaps that stay (a worker gone)."""
+        tally, rows, stall_timeout = self.tally, self.rows, self.sh.args.stall_timeout
         next_line = time.monotonic() + 1.0
-        early: list[tuple] = []  # data before the start message (another process's path may be quicker)
-
-        def take(key: str, payload: bytes, arrival_ns: int, now: float) -> None:
-            suffix = key[prefix_len:]
-            if suffix.startswith("control/"):
-                msg = sh.decode(key, payload, Control)
-                if msg is None:
-                    return
-                if msg.kind == "start":
-                    if tally.n is not None or not fs.check_start(key, msg.body):
-                        return
-                    tally.start(msg.body, now)
-                elif msg.kind == "end":
-                    tally.end(now)
-                with sh.critical():
-                    log.write_json(RUN_TOPICS[Control], *control_schema, payload,
-                                   tally.t0_ns if lockstep and tally.n is not None else arrival_ns, arrival_ns)
-                if msg.kind == "start":
-                    for e in early:
-                        take(*e, now)
-                    early.clear()
-                return
-            cls, where = stage_of(suffix)
-            if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
-                if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
-                    sh.count_bad(key, "not a fleet key")
-                return
-            if tally.n is None and len(early) < MAX_EARLY:
-                early.append((key, payload, arrival_ns))
-                return
-            if (msg := fs.decode((key, payload), cls)) is None:
-                return
-            if cls is FleetTwinPart:  # a sharded fleet's worker's buckets: logged as it came, the row once whole
-                if (why := rows.check(msg)) is not None or (why := _worker_problem(msg, where)) is not None:
-                    sh.count_bad(key, why)
-                    return
-                with sh.critical():
-                    log.write_json(TOPICS[cls], *SCHEMAS[cls], payload,
-                                   tally.t0_ns + msg.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
-                row, dups = rows.take(msg, now)
-                if dups:
-                    sh.count_bad(key, f"duplicate twin part of buckets {dups[:8]} at k={msg.k} (from {msg.worker})")
-                if row is None:
-                    return
-                msg, cls, payload = row, FleetTwin, encode(row)
-            if (why := tally.check(msg)) is not None:
-                sh.count_bad(key, why)
-                return
-            k = msg.tick if cls is FleetCloud else msg.k
-            log_ns = tally.t0_ns + k * Ts_ns if lockstep and k is not None else arrival_ns
-            with sh.critical():
-                log.write_json(TOPICS[cls], *SCHEMAS[cls], payload, log_ns, arrival_ns)
-                if (err := tally.record(msg, now, arrival_ns)) is not None:
-                    log.write_json(TOPICS[FleetError], *SCHEMAS[FleetError], encode(err),
-                                   tally.t0_ns + err.k * Ts_ns if lockstep else arrival_ns, arrival_ns)
-
         while True:
             item = get(inbox, 0.1)
             now = time.monotonic()
             if item is not None:
-                take(*item, now)
+                self.take(*item, now)
             if now >= next_line:
                 next_line = now + 1.0
                 print(tally.live_line(), flush=True)
             complete = tally.complete()
-            if complete or tally.stalled(now, args.stall_timeout):
-                break
+            if complete or tally.stalled(now, stall_timeout):
+                return complete
             if rows is not None and tally.complete(twin=False) and rows.settled(now, SHARD_GRACE_S):
-                break  # a sharded run with gaps in its twins' output (a worker gone): recorded, the run incomplete
+                return False  # a sharded run with gaps in its twins' output (a worker gone): recorded, incomplete
+
+    def take(self, key: str, payload: bytes, arrival_ns: int, now: float) -> None:
+        """One subscriber item: a control message, or a stage's columns checked, logged and recorded."""
+        sh, tally, rows = self.sh, self.tally, self.rows
+        suffix = key[self.prefix_len:]
+        if suffix.startswith("control/"):
+            self.take_control(key, payload, arrival_ns, now)
+            return
+        cls, where = stage_of(suffix)
+        if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
+            if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
+                sh.count_bad(key, "not a fleet key")
+            return
+        if tally.n is None and len(self.early) < MAX_EARLY:
+            self.early.append((key, payload, arrival_ns))
+            return
+        if (msg := self.fs.decode((key, payload), cls)) is None:
+            return
+        if cls is FleetTwinPart:  # a sharded fleet's worker's buckets: logged as it came, the row once whole
+            if (row := self.take_twin_part(key, payload, msg, where, arrival_ns, now)) is None:
+                return
+            msg, cls, payload = row, FleetTwin, encode(row)
+        if (why := tally.check(msg)) is not None:
+            sh.count_bad(key, why)
+            return
+        k = msg.tick if cls is FleetCloud else msg.k
+        log_ns = self._grid_ns(k) if self.lockstep and k is not None else arrival_ns
+        with sh.critical():
+            self.log.write_json(TOPICS[cls], *SCHEMAS[cls], payload, log_ns, arrival_ns)
+            if (err := tally.record(msg, now, arrival_ns)) is not None:
+                self.log.write_json(TOPICS[FleetError], *SCHEMAS[FleetError], encode(err),
+                                    self._grid_ns(err.k) if self.lockstep else arrival_ns, arrival_ns)
+
+    def _grid_ns(self, k: int) -> int:
+        """Lockstep: sample k's log time (Unix ns) on the run's virtual grid, t0 + k Ts."""
+        return self.tally.t0_ns + k * self.Ts_ns
+
+    def take_control(self, key: str, payload: bytes, arrival_ns: int, now: float) -> None:
+        """A control message: the start (the fleet's; then what came before it is taken) or the end, logged."""
+        sh, tally = self.sh, self.tally
+        msg = sh.decode(key, payload, Control)
+        if msg is None:
+            return
+        if msg.kind == "start":
+            if tally.n is not None or not self.fs.check_start(key, msg.body):
+                return
+            tally.start(msg.body, now)
+        elif msg.kind == "end":
+            tally.end(now)
+        with sh.critical():
+            self.log.write_json(RUN_TOPICS[Control], *self.control_schema, payload,
+                                tally.t0_ns if self.lockstep and tally.n is not None else arrival_ns, arrival_ns)
+        if msg.kind == "start":
+            for e in self.early:
+                self.take(*e, now)
+            self.early.clear()
+
+    def take_twin_part(self, key: str, payload: bytes, part: FleetTwinPart, worker: str, arrival_ns: int,
+                       now: float) -> FleetTwin | None:
+        """A sharded fleet's twin part: checked, logged as it came; the tick's whole row once every bucket is in."""
+        rows = self.rows
+        if (why := rows.check(part)) is not None or (why := _worker_problem(part, worker)) is not None:
+            self.sh.count_bad(key, why)
+            return None
+        with self.sh.critical():
+            self.log.write_json(TOPICS[FleetTwinPart], *SCHEMAS[FleetTwinPart], payload,
+                                self._grid_ns(part.k) if self.lockstep else arrival_ns, arrival_ns)
+        row, dups = rows.take(part, now)
+        if dups:
+            self.sh.count_bad(key, f"duplicate twin part of buckets {dups[:8]} at k={part.k} (from {part.worker})")
+        return row
+
+    def score(self, model, path: Path, complete: bool) -> tuple[dict, bool]:
+        """The fleet's result (nothing to score: the counts only, incomplete), and whether the run is complete."""
+        sh, fs, tally, cfg = self.sh, self.fs, self.tally, self.sh.cfg
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
@@ -213,16 +258,11 @@ def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
             result = result_of(tally, fs.fleet, None, cfg.clock, False, sum(sh.bad.values()), str(path), score=False)
         finally:
             tally.close()
-        if rows is not None:
-            result["shard"], per_plant = rows.summary(fs.fleet.ids)
+        if self.rows is not None:
+            result["shard"], per_plant = self.rows.summary(fs.fleet.ids)
             for pid, rec in per_plant.items():
                 result["plants"].setdefault(pid, {}).update(rec)
-        finish_run(sh, log, result, path)
-    if args.json:
-        print(json.dumps(result, indent=2), flush=True)
-    else:
-        print(format_fleet(result), flush=True)
-    return 0 if complete else INCOMPLETE_EXIT
+        return result, complete
 
 
 def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:

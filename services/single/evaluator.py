@@ -135,260 +135,285 @@ def body(sh: Shell) -> int:
 def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> int:
     """Take every message of the run into the log (and the live view) until it is complete; score it."""
     args, cfg = sh.args, sh.cfg
-    prefix_len = len(sh.keys.prefix) + 1
     with log:
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         sh.realtime_settled()
         print(f"evaluator: logging to {path}", flush=True)
-        tally = EvaluatorNode.of_run(cfg)
-        Ts = cfg.plant.Ts
-        horizon = max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts))
-        if cfg.clock == "lockstep":  # the plant's uplink may be up to a window (and a batch) ahead of the link fates
-            horizon = max(horizon, cfg.lockstep.window + cfg.lockstep.batch)
-        outages = OutageTracker(horizon)
-        tally.recovery = RecoveryStream(Ts, 2 * horizon, outages.unfated)  # re-syncs, once outages are known
-        stale = KWindows()  # twin samples flagged stale
-        retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
-        taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
-        pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
-
-        def log_rejection(msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
-            """A rejection on /rejected (a service's, or the evaluator's own); it changes nothing else."""
-            arrival_ns = time.time_ns() if arrival_ns is None else arrival_ns
-            data = encode(msg) if payload is None else payload
-            with sh.critical():
-                if pending:  # (after the records of the turn taken before it)
-                    log.write_many(pending)
-                    pending.clear()
-                log_ns = tally.log_time_ns(msg, arrival_ns)
-                log.write_json(TOPICS[Rejection], *schema_for(Rejection), data, log_ns, arrival_ns)
-                if live is not None:
-                    live.log(TOPICS[Rejection], *schema_for(Rejection), data, log_ns)
-            tally.record(msg, time.monotonic())
-
-        sh.on_rejection = log_rejection
-        trace = sh.hooks.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
-
-        check, record, log_time_ns = tally.check, tally.record, tally.log_time_ns
-        on_uplink, on_link, on_stale = outages.uplink, outages.link, stale.add
-
-        def take(key: str, suffix: str, payload: bytes, msg, arrival_ns: int, now: float, from_get: bool,
-                 out: list | None = None) -> None:
-            """One decoded message (alone, or an item of a batch): checked, then logged and recorded. Called in a
-            critical section (a signal never cuts an MCAP write). ``out``: its log records (and those it derives)
-            are appended there, for one :meth:`~twinsync.logs.mcap_log.RunLogWriter.write_many` of a batch."""
-            why = check(msg, now)
-            cls = type(msg)  # (the wire's message classes have no subclasses)
-            if why is None and cls is Rejection and msg.service != suffix[len("rejected/"):]:
-                why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
-            if why is not None:  # well-formed but not part of this run: counted, never logged as data
-                sh.count_bad(key, why)
-                return
-            if cls is Rejection:
-                log_rejection(msg, payload, arrival_ns)
-                return
-            if cls is UplinkSample:
-                on_uplink(msg.k)
-            elif cls is LinkEvent:
-                on_link(msg.k)
-            elif cls is TwinSample:
-                if msg.stale:
-                    on_stale(msg.k)
-            elif cls is Control:
-                if msg.kind == "start" and not sh.check_start(key, msg.body):
-                    return
-                if msg.kind in ("start", "end"):
-                    taken.add(payload)
-                    if from_get and msg.kind == "start" and _under_way(msg.body):
-                        tally.joined(_current_sample(msg.body))
-            log_ns = log_time_ns(msg, arrival_ns)
-            topic, name, schema = CHANNELS[cls]
-            if out is None:
-                log.write_json(topic, name, schema, payload, log_ns, arrival_ns)
-            else:
-                out.append((topic, name, schema, payload, log_ns, arrival_ns))
-            if live is not None:
-                live.log(topic, name, schema, payload, log_ns)
-            derived = record(msg, now, arrival_ns)  # error samples, alarm changes
-            for d in derived:
-                d_ns = log_time_ns(d, arrival_ns)
-                topic, name, schema = CHANNELS[type(d)]
-                data = logged_json(d)  # the bytes json_bytes(to_obj(d)) would give
-                if out is None:
-                    log.write_json(topic, name, schema, data, d_ns, arrival_ns)
-                else:
-                    out.append((topic, name, schema, data, d_ns, arrival_ns))
-                if live is not None:
-                    live.log(topic, name, schema, encode(d), d_ns)
-
-        plant = sh.keys.plant
-
-        def take_batch(batch, cls: type, arrival_ns: int, now: float) -> bool:
-            """A lockstep batch taken as a whole (:meth:`~twinsync.nodes.EvaluatorNode.take_batch`: every item
-            passes, the same verdicts and numbers as :func:`take` of each), logged at once; False (nothing taken)
-            if it is not such a batch: take each item alone then."""
-            payloads = batch.items  # (msgspec.Raw: the bytes each item came as, logged as they are)
-            msgs = decode_all(payloads, cls)
-            if msgs is None or [m.plant for m in msgs].count(plant) != len(msgs):
-                return False
-            got = tally.take_batch(msgs, now, arrival_ns)
-            if got is None:
-                return False
-            times, errors, alarms = got
-            k0, k1 = (msgs[0].tick, msgs[-1].tick) if cls is CloudFrame else (msgs[0].k, msgs[-1].k)
-            if cls is UplinkSample:
-                outages.uplinks(k0, k1)
-            elif cls is LinkEvent:
-                outages.links(k0, k1)
-            elif cls is TwinSample:
-                for m in msgs:
-                    if m.stale:
-                        on_stale(m.k)
-            channel = CHANNELS[cls]
-            if errors is None:
-                log.write_columns([channel], None, payloads, times, arrival_ns)
-                if live is not None:
-                    for p, t in zip(payloads, times, strict=True):
-                        live.log(*channel, bytes(p), t)
-                return True
-            data = logged_errors(plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
-            if not alarms:  # each item, then its error sample
-                datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
-                log_times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
-                log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(msgs), datas, log_times, arrival_ns)
-            else:
-                which, datas, log_times = [], [], []
-                j = 0
-                for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
-                    which += (0, 1)
-                    datas += (p, d)
-                    log_times += (t, d_ns)
-                    while j < len(alarms) and alarms[j][0] == i:
-                        which.append(2)
-                        datas.append(logged_json(alarms[j][1]))
-                        log_times.append(alarms[j][2])
-                        j += 1
-                log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent]], which, datas, log_times,
-                                  arrival_ns)
-            if live is not None:
-                j = 0
-                for i, (p, t, d_ns) in enumerate(zip(payloads, times, errors.times, strict=True)):
-                    live.log(*channel, bytes(p), t)
-                    live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
-                        plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])), d_ns)
-                    while j < len(alarms) and alarms[j][0] == i:
-                        live.log(*CHANNELS[AlarmEvent], encode(alarms[j][1]), alarms[j][2])
-                        j += 1
-            return True
-
-        lockstep = cfg.clock == "lockstep"
-        grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
-        credit_key = sh.keys.credit
-        # to the plant only (never into this evaluator's own full inbox: its put would wait on itself), and a grant
-        # dropped under congestion is superseded by the next (absolute indices, repeated on a timer)
-        credit_pub = sh.session.declare_publisher(
-            credit_key, encoding=zenoh.Encoding.APPLICATION_JSON, reliability=zenoh.Reliability.RELIABLE,
-            congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE) \
-            if lockstep else None
-        next_line = time.monotonic() + 1.0
-        drain = cfg.clock == "realtime"  # real time: take everything queued in one loop turn (one log write)
-
-        def handle(item, from_get: bool, pickup: int, now: float, records: list) -> None:
-            """One subscriber item (key, payload, arrival ns): taken, its log records appended to ``records`` (one
-            :meth:`~twinsync.logs.mcap_log.RunLogWriter.write_many` per loop turn). Called in a critical section."""
-            key, payload, arrival_ns = item
-            suffix = key[prefix_len:]
-            if key == credit_key:
-                return  # its own grants (the plant's to read)
-            if suffix.startswith("batch/"):  # lockstep: a stream's messages B at a time, each taken alone
-                stream = suffix[len("batch/"):]
-                cls = CLASS_OF_TYPE.get(stream) if stream in BATCH_STREAMS else None
-                if cls is None:
-                    sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
-                elif (batch := sh.decode_batch(key, payload, stream)) is not None:
-                    if records:  # (the batch's columns follow the records already taken)
-                        log.write_many(records)
-                        records.clear()
-                    if not take_batch(batch, cls, arrival_ns, now):  # each item alone
-                        for data, msg in sh.decode_items(key, batch, cls):
-                            take(key, suffix, data, msg, arrival_ns, now, False, records)
-                return
-            mtype = ("control" if suffix.startswith("control/") else "rejected"
-                     if suffix.startswith("rejected/") else suffix if suffix in DATA_KEYS else None)
-            if suffix in ("control/start", "control/end") and payload in taken:
-                return  # the same message again (the get's and the subscription's copies)
-            if mtype is None:
-                sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
-            elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
-                if trace is not None and type(msg) is CloudFrame and msg.packets:
-                    trace.add(msg.packets[0].k, arrival_ns, pickup)
-                take(key, suffix, payload, msg, arrival_ns, now, from_get, records)
-
-        while True:
-            from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
-            item = retained.pop(0) if retained else get(inbox, 0.1)
-            pickup = time.time_ns() if trace is not None else 0
-            now = time.monotonic()
-            if item is not None:
-                with sh.critical():  # one section for the turn, its records written at once
-                    handle(item, from_get, pickup, now, pending)
-                    # real time: what else is queued now, in the same turn, until the run is complete
-                    while drain and not retained and not tally.complete(cfg.clock, outages.lost) \
-                            and (item := get_nowait(inbox)) is not None:
-                        handle(item, False, time.time_ns() if trace is not None else 0, now, pending)
-                    if pending:
-                        log.write_many(pending)
-                        pending.clear()
-            if credit_pub is not None and tally.ended_at is None and (
-                    upto := grants.due(tally.credit_progress(now, CREDIT_SILENCE_S), now)) is not None:
-                credit_pub.put(encode_credit(sh.keys.plant, upto))
-            if now >= next_line:
-                next_line = now + 1.0
-                print(tally.live_line(), flush=True)
-            complete = tally.complete(cfg.clock, outages.lost)
-            if complete or tally.stalled(now, args.stall_timeout):
-                break
-            if drain and item is not None:
-                time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
+        run = Evaluation(sh, log, inbox, live)
+        run.take_all()
         sh.hooks.mark("complete")  # (the bench's end timeline: every message taken)
-        outages.settle(final=True)
-        complete = tally.complete(cfg.clock, outages.lost)
-        if not complete:
-            print(f"evaluator: warning: scoring an incomplete run ({tally.logged['truth']} truth, "
-                  f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
-        scored = tally.finish()
-        if scored is None:
+        complete, result = run.score(model, meta, path)
+        if result is None:
             print("evaluator: no aligned samples to score", file=sys.stderr)
             if args.segments and path.name != Path(args.log or path).name:  # a later segment: the run goes on
                 sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
                 return INCOMPLETE_EXIT
             return 1
+        finish_run(sh, log, result, path)
+    if args.json:
+        print(json.dumps(result, indent=2), flush=True)
+    else:
+        print(format_table(result, title=f"run: {run.tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
+                                         f"{result['packets_lost']} packets lost"), flush=True)
+        print(run.tally.counts_line(), flush=True)
+        print(f"log: {path}", flush=True)
+    return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
+
+
+class Evaluation:
+    """One run as the evaluator takes it: each subscriber item checked by the tally
+    (:class:`~twinsync.nodes.EvaluatorNode`), logged (and served live) with what it derives (error samples, alarm
+    changes), the outages and the twin's stale samples followed; in lockstep, the plant's credit granted. Every
+    method that writes the log is called in a critical section (a signal never cuts an MCAP write)."""
+
+    def __init__(self, sh: Shell, log, inbox, live) -> None:
+        self.sh, self.log, self.inbox, self.live = sh, log, inbox, live
+        cfg = self.cfg = sh.cfg
+        self.prefix_len = len(sh.keys.prefix) + 1
+        self.plant = sh.keys.plant
+        self.tally = tally = EvaluatorNode.of_run(cfg)
+        Ts = cfg.plant.Ts
+        horizon = max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts))
+        if cfg.clock == "lockstep":  # the plant's uplink may be up to a window (and a batch) ahead of the link fates
+            horizon = max(horizon, cfg.lockstep.window + cfg.lockstep.batch)
+        self.outages = OutageTracker(horizon)
+        tally.recovery = RecoveryStream(Ts, 2 * horizon, self.outages.unfated)  # re-syncs, once outages are known
+        self.stale = KWindows()  # twin samples flagged stale
+        self.retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
+        self.taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
+        self.pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
+        sh.on_rejection = self.log_rejection
+        self.trace = sh.hooks.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
+        self.grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
+        self.credit_key = sh.keys.credit
+        # to the plant only (never into this evaluator's own full inbox: its put would wait on itself), and a grant
+        # dropped under congestion is superseded by the next (absolute indices, repeated on a timer)
+        self.credit_pub = sh.session.declare_publisher(
+            self.credit_key, encoding=zenoh.Encoding.APPLICATION_JSON, reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE) \
+            if cfg.clock == "lockstep" else None
+        self.next_line = time.monotonic() + 1.0
+        self.drain = cfg.clock == "realtime"  # real time: take everything queued in one loop turn (one log write)
+
+    def take_all(self) -> None:
+        """The loop: a turn per item (real time: every item queued then), the plant's credit, a live line each
+        second, until the run is complete or stalled."""
+        tally, outages, retained, pending, trace = self.tally, self.outages, self.retained, self.pending, self.trace
+        clock, stall_timeout = self.cfg.clock, self.sh.args.stall_timeout
+        while True:
+            from_get = bool(retained)  # the run was under way when this evaluator came (a restart)
+            item = retained.pop(0) if retained else get(self.inbox, 0.1)
+            pickup = time.time_ns() if trace is not None else 0
+            now = time.monotonic()
+            if item is not None:
+                with self.sh.critical():  # one section for the turn, its records written at once
+                    self.handle(item, from_get, pickup, now, pending)
+                    # real time: what else is queued now, in the same turn, until the run is complete
+                    while self.drain and not retained and not tally.complete(clock, outages.lost) \
+                            and (item := get_nowait(self.inbox)) is not None:
+                        self.handle(item, False, time.time_ns() if trace is not None else 0, now, pending)
+                    if pending:
+                        self.log.write_many(pending)
+                        pending.clear()
+            if self.credit_pub is not None and tally.ended_at is None and (
+                    upto := self.grants.due(tally.credit_progress(now, CREDIT_SILENCE_S), now)) is not None:
+                self.credit_pub.put(encode_credit(self.plant, upto))
+            if now >= self.next_line:
+                self.next_line = now + 1.0
+                print(tally.live_line(), flush=True)
+            if tally.complete(clock, outages.lost) or tally.stalled(now, stall_timeout):
+                return
+            if self.drain and item is not None:
+                time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
+
+    def handle(self, item, from_get: bool, pickup: int, now: float, records: list) -> None:
+        """One subscriber item (key, payload, arrival ns): taken, its log records appended to ``records`` (one
+        :meth:`~twinsync.logs.mcap_log.RunLogWriter.write_many` per loop turn)."""
+        key, payload, arrival_ns = item
+        suffix = key[self.prefix_len:]
+        if key == self.credit_key:
+            return  # its own grants (the plant's to read)
+        sh = self.sh
+        if suffix.startswith("batch/"):  # lockstep: a stream's messages B at a time, each taken alone
+            stream = suffix[len("batch/"):]
+            cls = CLASS_OF_TYPE.get(stream) if stream in BATCH_STREAMS else None
+            if cls is None:
+                sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+            elif (batch := sh.decode_batch(key, payload, stream)) is not None:
+                if records:  # (the batch's columns follow the records already taken)
+                    self.log.write_many(records)
+                    records.clear()
+                if not self.take_batch(batch, cls, arrival_ns, now):  # each item alone
+                    for data, msg in sh.decode_items(key, batch, cls):
+                        self.take(key, suffix, data, msg, arrival_ns, now, False, records)
+            return
+        mtype = ("control" if suffix.startswith("control/") else "rejected"
+                 if suffix.startswith("rejected/") else suffix if suffix in DATA_KEYS else None)
+        if suffix in ("control/start", "control/end") and payload in self.taken:
+            return  # the same message again (the get's and the subscription's copies)
+        if mtype is None:
+            sh.count_bad(key, Refusal("not-a-key", "not a twinsync key"))
+        elif (msg := sh.decode(key, payload, CLASS_OF_TYPE[mtype])) is not None:
+            if self.trace is not None and type(msg) is CloudFrame and msg.packets:
+                self.trace.add(msg.packets[0].k, arrival_ns, pickup)
+            self.take(key, suffix, payload, msg, arrival_ns, now, from_get, records)
+
+    def take(self, key: str, suffix: str, payload: bytes, msg, arrival_ns: int, now: float, from_get: bool,
+             out: list | None = None) -> None:
+        """One decoded message (alone, or an item of a batch): checked, then logged and recorded. ``out``: its log
+        records (and those it derives) are appended there, for one
+        :meth:`~twinsync.logs.mcap_log.RunLogWriter.write_many` of a batch."""
+        tally, sh = self.tally, self.sh
+        why = tally.check(msg, now)
+        cls = type(msg)  # (the wire's message classes have no subclasses)
+        if why is None and cls is Rejection and msg.service != suffix[len("rejected/"):]:
+            why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
+        if why is not None:  # well-formed but not part of this run: counted, never logged as data
+            sh.count_bad(key, why)
+            return
+        if cls is Rejection:
+            self.log_rejection(msg, payload, arrival_ns)
+            return
+        if cls is UplinkSample:
+            self.outages.uplink(msg.k)
+        elif cls is LinkEvent:
+            self.outages.link(msg.k)
+        elif cls is TwinSample:
+            if msg.stale:
+                self.stale.add(msg.k)
+        elif cls is Control:
+            if msg.kind == "start" and not sh.check_start(key, msg.body):
+                return
+            if msg.kind in ("start", "end"):
+                self.taken.add(payload)
+                if from_get and msg.kind == "start" and _under_way(msg.body):
+                    tally.joined(_current_sample(msg.body))
+        self._write(CHANNELS[cls], payload, payload, tally.log_time_ns(msg, arrival_ns), arrival_ns, out)
+        for d in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
+            # (logged_json: the bytes json_bytes(to_obj(d)) would give; the live view gets encode's)
+            self._write(CHANNELS[type(d)], logged_json(d), None if self.live is None else encode(d),
+                        tally.log_time_ns(d, arrival_ns), arrival_ns, out)
+
+    def _write(self, channel: tuple, data: bytes, live_data: bytes | None, log_ns: int, arrival_ns: int,
+               out: list | None) -> None:
+        """One record into the log (``out``: appended there, written with the turn's) and the live view."""
+        topic, name, schema = channel
+        if out is None:
+            self.log.write_json(topic, name, schema, data, log_ns, arrival_ns)
+        else:
+            out.append((topic, name, schema, data, log_ns, arrival_ns))
+        if self.live is not None:
+            self.live.log(topic, name, schema, live_data, log_ns)
+
+    def take_batch(self, batch, cls: type, arrival_ns: int, now: float) -> bool:
+        """A lockstep batch taken as a whole (:meth:`~twinsync.nodes.EvaluatorNode.take_batch`: every item
+        passes, the same verdicts and numbers as :meth:`take` of each), logged at once; False (nothing taken)
+        if it is not such a batch: take each item alone then."""
+        payloads = batch.items  # (msgspec.Raw: the bytes each item came as, logged as they are)
+        msgs = decode_all(payloads, cls)
+        if msgs is None or [m.plant for m in msgs].count(self.plant) != len(msgs):
+            return False
+        got = self.tally.take_batch(msgs, now, arrival_ns)
+        if got is None:
+            return False
+        times, errors, alarms = got
+        k0, k1 = (msgs[0].tick, msgs[-1].tick) if cls is CloudFrame else (msgs[0].k, msgs[-1].k)
+        if cls is UplinkSample:
+            self.outages.uplinks(k0, k1)
+        elif cls is LinkEvent:
+            self.outages.links(k0, k1)
+        elif cls is TwinSample:
+            for m in msgs:
+                if m.stale:
+                    self.stale.add(m.k)
+        channel = CHANNELS[cls]
+        if errors is None:
+            self.log.write_columns([channel], None, payloads, times, arrival_ns)
+            if self.live is not None:
+                for p, t in zip(payloads, times, strict=True):
+                    self.live.log(*channel, bytes(p), t)
+            return True
+        self._write_scored_columns(channel, payloads, times, errors, alarms, arrival_ns)
+        if self.live is not None:
+            j = 0
+            for i, (p, t, d_ns) in enumerate(zip(payloads, times, errors.times, strict=True)):
+                self.live.log(*channel, bytes(p), t)
+                self.live.log(*CHANNELS[ErrorSample], encode(ErrorSample(
+                    self.plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])),
+                    d_ns)
+                while j < len(alarms) and alarms[j][0] == i:
+                    self.live.log(*CHANNELS[AlarmEvent], encode(alarms[j][1]), alarms[j][2])
+                    j += 1
+        return True
+
+    def _write_scored_columns(self, channel: tuple, payloads, times, errors, alarms, arrival_ns: int) -> None:
+        """A scored batch into the log: each item, then its error sample, then the alarm changes it made."""
+        data = logged_errors(self.plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
+        if not alarms:  # each item, then its error sample
+            datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
+            log_times = [x for pair in zip(times, errors.times, strict=True) for x in pair]
+            self.log.write_columns([channel, CHANNELS[ErrorSample]], [0, 1] * len(payloads), datas, log_times,
+                                   arrival_ns)
+            return
+        which, datas, log_times = [], [], []
+        j = 0
+        for i, (p, t, d, d_ns) in enumerate(zip(payloads, times, data, errors.times, strict=True)):
+            which += (0, 1)
+            datas += (p, d)
+            log_times += (t, d_ns)
+            while j < len(alarms) and alarms[j][0] == i:
+                which.append(2)
+                datas.append(logged_json(alarms[j][1]))
+                log_times.append(alarms[j][2])
+                j += 1
+        self.log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent]], which, datas, log_times,
+                               arrival_ns)
+
+    def log_rejection(self, msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
+        """A rejection on /rejected (a service's, or the evaluator's own: the shell's ``on_rejection``); it changes
+        nothing else."""
+        arrival_ns = time.time_ns() if arrival_ns is None else arrival_ns
+        data = encode(msg) if payload is None else payload
+        with self.sh.critical():
+            if self.pending:  # (after the records of the turn taken before it)
+                self.log.write_many(self.pending)
+                self.pending.clear()
+            log_ns = self.tally.log_time_ns(msg, arrival_ns)
+            self.log.write_json(TOPICS[Rejection], *schema_for(Rejection), data, log_ns, arrival_ns)
+            if self.live is not None:
+                self.live.log(TOPICS[Rejection], *schema_for(Rejection), data, log_ns)
+        self.tally.record(msg, time.monotonic())
+
+    def score(self, model, meta: RunMeta, path: Path) -> tuple[bool, dict | None]:
+        """Whether the run is complete, and its result (None: no aligned samples to score): the scores, counts,
+        outages, re-syncs, stale windows and lateness; the evaluator's own final rejection counts logged."""
+        sh, tally, outages, Ts = self.sh, self.tally, self.outages, self.cfg.plant.Ts
+        outages.settle(final=True)
+        complete = tally.complete(self.cfg.clock, outages.lost)
+        if not complete:
+            print(f"evaluator: warning: scoring an incomplete run ({tally.logged['truth']} truth, "
+                  f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
+        scored = tally.finish()
+        if scored is None:
+            return complete, None
         result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
                            samples_expected=tally.n, bounds_for=cached_bounds)  # the bound: without scipy
         for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
             if tally.rejections.latest.get(("evaluator", key, reason)) != count:
-                log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
+                self.log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
         result["log"] = str(path)
         if tally.rejections.latest:  # as `twinsync report` reads them from /rejected
             result["rejected"] = tally.rejections.summary()
         result["counts"] = tally.counts()
         result["packets_unfated"] = outages.lost  # of packets_lost: no proxy drew their fate (it was down)
         result.update(tally.recovery.result(outages.unfated.summary(Ts)))
-        result["twin_stale"] = {"samples": len(stale), "windows": stale.summary(Ts)}
+        result["twin_stale"] = {"samples": len(self.stale), "windows": self.stale.summary(Ts)}
         if result["outages"] or result["twin_gaps"]:
             print(f"evaluator: recovery: {_recovery_line(result)}", flush=True)
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
-        finish_run(sh, log, result, path)
-    if args.json:
-        print(json.dumps(result, indent=2), flush=True)
-    else:
-        print(format_table(result, title=f"run: {tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
-                                         f"{result['packets_lost']} packets lost"), flush=True)
-        print(tally.counts_line(), flush=True)
-        print(f"log: {path}", flush=True)
-    return 0 if complete else INCOMPLETE_EXIT  # scored and logged either way; the code says which
+        return complete, result
 
 
 def _under_way(start: dict) -> bool:

@@ -105,38 +105,114 @@ def parser() -> ServiceParser:
 
 
 def body(sh: Shell) -> int:
-    cfg = sh.cfg
-    Ts = cfg.plant.Ts
-    realtime = cfg.clock == "realtime"
-    clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
-    node = ProxyNode(uplink_link(cfg), clock, cfg.twin.window, Limits.of(cfg))
-    uplink = sh.subscribe(sh.keys.uplink)
-    batch_key, link_key, cloud_key = (sh.keys.batch(stream) for stream in ("uplink", "link", "cloud"))
-    if not realtime:  # lockstep: the plant's (or a replay's) batches, in the same queue
-        sh.subscribe(batch_key, into=uplink)
-    ctl = sh.subscribe(sh.keys.control_all, wake=uplink)  # a control message ends the wait for uplink at once
-    net = cfg.network
-    control = NetService(node, net.label())
-    sh.serve(sh.keys.net, control.handle)
-    evaluator = sh.watch("evaluator")
-    sh.announce()
-    sh.wait_for({"twin", "evaluator"})
-    sh.realtime_settled()
-    plant = sh.keys.plant
-    print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
-    sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
-    trace = sh.hooks.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) if realtime else None
-    seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
-    started = late_start = replay = False
+    return ProxyService(sh).run()
 
-    def lockstep_sample(key: str, s: UplinkSample) -> tuple[LinkEvent, CloudFrame] | None:
+
+class ProxyService:
+    """The proxy service's state around its node (:class:`~twinsync.nodes.ProxyNode`): the subscriptions, the link's
+    queryable, the run's start (retained, for a restart) and, traced, each packet's stamps until it is released."""
+
+    def __init__(self, sh: Shell) -> None:
+        self.sh = sh
+        cfg = sh.cfg
+        self.Ts = cfg.plant.Ts
+        self.realtime = realtime = cfg.clock == "realtime"
+        self.clock = RealtimeClock(0, self.Ts) if realtime else LockstepClock(self.Ts)
+        self.node = ProxyNode(uplink_link(cfg), self.clock, cfg.twin.window, Limits.of(cfg))
+        self.uplink = sh.subscribe(sh.keys.uplink)
+        self.batch_key, self.link_key, self.cloud_key = (sh.keys.batch(s) for s in ("uplink", "link", "cloud"))
+        if not realtime:  # lockstep: the plant's (or a replay's) batches, in the same queue
+            sh.subscribe(self.batch_key, into=self.uplink)
+        ctl = sh.subscribe(sh.keys.control_all, wake=self.uplink)  # a control message ends the wait for uplink at once
+        net = cfg.network
+        self.net = NetService(self.node, net.label())
+        sh.serve(sh.keys.net, self.net.handle)
+        self.evaluator = sh.watch("evaluator")
+        sh.announce()
+        sh.wait_for({"twin", "evaluator"})
+        sh.realtime_settled()
+        self.plant = plant = sh.keys.plant
+        print(f"proxy: {net.label()}, clock {cfg.clock}; link control on {sh.keys.net}", flush=True)
+        sh.publish(sh.keys.net, NetChange(plant, 0, 0.0, net.label(), net.link().to_dict(), "start", time.time_ns()))
+        self.trace = sh.hooks.stage_trace(("k", "sent", "cb", "pickup", "due", "wake", "put", "put_done")) \
+            if realtime else None
+        self.seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
+        self.started = self.late_start = self.replay = False
+        self.run_n = 0  # the run's samples (from the start)
+        self.control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
+
+    def run(self) -> int:
+        """The loop: control first (start, done), then the next uplink item (real time: by the next due time), a
+        link change applied between two uplink samples, and in real time the packets due released."""
+        sh, node, realtime = self.sh, self.node, self.realtime
+        while True:
+            if (gone := self.evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
+                return peer_gone("proxy", "evaluator", gone)
+            if self.take_control():
+                return 0
+            item = get_until(self.uplink, node.next_due()) if realtime else get(self.uplink, 0.1)
+            pickup = time.time_ns() if self.trace is not None else 0
+            self.net.apply_pending(sh, lambda k: k * self.Ts)  # a change takes effect from the next uplink sample
+            if item is not None and not realtime:
+                self.lockstep_item(item)
+            elif item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
+                self.realtime_sample(item, s, pickup)
+            if realtime:
+                self.release()
+
+    def take_control(self) -> bool:
+        """Every control message queued: the start (a faster replay scales delays; a second one counted), ``done``
+        (True: the run is over)."""
+        sh, control = self.sh, self.control
+        while (c := control.next()) is not None:
+            msg = sh.decode(c[0], c[1], Control)
+            if msg is None:
+                continue
+            if msg.kind == "start" and self.started:
+                if not control.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                self.started = True
+                self.run_n = int(msg.body["n"])
+                self.replay = "replay_of" in msg.body
+                control.take(c[1])
+                self.late_start = control.joined_late(c, msg.body)
+                if self.realtime:
+                    self.clock.apply_start(msg.body, self.Ts)
+                    if self.late_start and (k_now := self.clock.sample_at(time.time_ns())) > 0:
+                        self.node.resume(k_now)  # restarted: the samples before now got no fate from this proxy
+                        print(f"proxy: joined the run under way at sample {k_now}", flush=True)
+            elif msg.kind == "done":
+                return True
+        return False
+
+    def lockstep_item(self, item) -> None:
+        """Lockstep: an uplink sample, or a batch answered by one batch of link events and one of frames."""
+        sh, plant = self.sh, self.plant
+        if item[0] == self.batch_key:
+            if (batch := sh.decode_batch(item[0], item[1], "uplink")) is not None:
+                links, frames = [], []
+                for _, s in sh.decode_items(item[0], batch, UplinkSample):
+                    if (out := self.lockstep_sample(item[0], s)) is not None:
+                        links.append(out[0])
+                        frames.append(out[1])
+                if links:  # each item as encode writes it, the lot encoded and checked at once
+                    sh.publisher(self.link_key).put(encode_messages_batch(plant, "link", links))
+                    sh.publisher(self.cloud_key).put(encode_messages_batch(plant, "cloud", frames))
+        elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
+                out := self.lockstep_sample(item[0], s)) is not None:
+            sh.publish(sh.keys.link, out[0])
+            sh.publish(sh.keys.cloud, out[1])
+
+    def lockstep_sample(self, key: str, s: UplinkSample) -> tuple[LinkEvent, CloudFrame] | None:
         """Lockstep: one uplink sample's fate and the one cloud frame of its tick (None: refused, counted)."""
-        if late_start and node.newest < 0 < s.k < run_n:  # never beyond the run
+        node, plant = self.node, self.plant
+        if self.late_start and node.newest < 0 < s.k < self.run_n:  # never beyond the run
             node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
             print(f"proxy: joined the run under way at sample {s.k}", flush=True)
         sent = node.on_uplink(s, s.k)
         if isinstance(sent, Rejected):
-            sh.count_bad(key, sent.reason)
+            self.sh.count_bad(key, sent.reason)
             return None
         now = time.time_ns()
         held = sent.held
@@ -147,68 +223,29 @@ def body(sh: Shell) -> int:
                 CloudFrame(plant, s.k, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
                                               for h in node.release(s.k)])))
 
-    run_n = 0  # the run's samples (from the start)
-    control_q = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
-    while True:
-        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
-            return peer_gone("proxy", "evaluator", gone)
-        while (c := control_q.next()) is not None:  # control first: start (a faster replay scales delays) and done
-            msg = sh.decode(c[0], c[1], Control)
-            if msg is None:
-                continue
-            if msg.kind == "start" and started:
-                if not control_q.taken_again(c[1]):
-                    sh.count_bad(c[0], "a second start message (ignored)")
-            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
-                started = True
-                run_n = int(msg.body["n"])
-                replay = "replay_of" in msg.body
-                control_q.take(c[1])
-                late_start = control_q.joined_late(c, msg.body)
-                if realtime:
-                    clock.apply_start(msg.body, Ts)
-                    if late_start and (k_now := clock.sample_at(time.time_ns())) > 0:
-                        node.resume(k_now)  # restarted: the samples before now got no fate from this proxy
-                        print(f"proxy: joined the run under way at sample {k_now}", flush=True)
-            elif msg.kind == "done":
-                return 0
-        item = get_until(uplink, node.next_due()) if realtime else get(uplink, 0.1)  # realtime: by the next due
-        pickup = time.time_ns() if trace is not None else 0
-        control.apply_pending(sh, lambda k: k * Ts)  # a change takes effect from the next uplink sample
-        if item is not None and not realtime:
-            if item[0] == batch_key:  # lockstep: a batch answered by one batch of link events, one of frames
-                if (batch := sh.decode_batch(item[0], item[1], "uplink")) is not None:
-                    links, frames = [], []
-                    for _, s in sh.decode_items(item[0], batch, UplinkSample):
-                        if (out := lockstep_sample(item[0], s)) is not None:
-                            links.append(out[0])
-                            frames.append(out[1])
-                    if links:  # each item as encode writes it, the lot encoded and checked at once
-                        sh.publisher(link_key).put(encode_messages_batch(plant, "link", links))
-                        sh.publisher(cloud_key).put(encode_messages_batch(plant, "cloud", frames))
-            elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
-                    out := lockstep_sample(item[0], s)) is not None:
-                sh.publish(sh.keys.link, out[0])
-                sh.publish(sh.keys.cloud, out[1])
-        elif item is not None and (s := sh.decode(item[0], item[1], UplinkSample)) is not None:
-            # realtime: the link's delay counts from the plant's send time (the transport to here is part of it),
-            # but not in a replay: its samples carry the recording's send times
-            sent = node.on_uplink(s, item[2], None if replay else s.sent_ns)
+    def realtime_sample(self, item, s: UplinkSample, pickup: int) -> None:
+        """Real time: an uplink sample's fate drawn and published; its copies held until they are due. The link's
+        delay counts from the plant's send time (the transport to here is part of it), but not in a replay: its
+        samples carry the recording's send times."""
+        sent = self.node.on_uplink(s, item[2], None if self.replay else s.sent_ns)
+        if self.trace is not None:
+            self.seen[s.k] = (s.sent_ns, item[2], pickup)
+        if isinstance(sent, Rejected):
+            self.sh.count_bad(item[0], sent.reason)
+        else:
+            arrival = None if sent.held is None else sent.held.arrival_ns
+            self.sh.publish(self.sh.keys.link, link_event(self.plant, s.k, s.t, sent, s.sent_ns, arrival))
+
+    def release(self) -> None:
+        """Real time: each copy due by now, published alone on the cloud key."""
+        sh, plant, trace = self.sh, self.plant, self.trace
+        wake = time.time_ns()
+        for h in self.node.release(wake):
+            put = time.time_ns() if trace is not None else 0
+            sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,
+                                                                         h.crc),)))
             if trace is not None:
-                seen[s.k] = (s.sent_ns, item[2], pickup)
-            if isinstance(sent, Rejected):
-                sh.count_bad(item[0], sent.reason)
-            else:
-                arrival = None if sent.held is None else sent.held.arrival_ns
-                sh.publish(sh.keys.link, link_event(plant, s.k, s.t, sent, s.sent_ns, arrival))
-        if realtime:
-            wake = time.time_ns()
-            for h in node.release(wake):
-                put = time.time_ns() if trace is not None else 0
-                sh.publish(sh.keys.cloud, CloudFrame(plant, None, (Delivered(h.k, h.t, h.u, h.y, h.sent_ns, h.due,
-                                                                             h.crc),)))
-                if trace is not None:
-                    trace.add(h.k, *seen.get(h.k, (None, None, None)), h.due, wake, put, time.time_ns())
+                trace.add(h.k, *self.seen.get(h.k, (None, None, None)), h.due, wake, put, time.time_ns())
 
 
 def main(argv: list[str] | None = None) -> int:

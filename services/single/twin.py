@@ -53,60 +53,124 @@ def parser() -> ServiceParser:
 
 
 def body(sh: Shell) -> int:
-    cfg = sh.cfg
-    model = load_model(sh.args.model, cfg, "twin")
-    # an honest twin's (q, r) from the model cache: the same numbers, without the fit's imports (scipy.optimize)
-    ctx = replace(TwinContext.of_run(cfg, model), noise_fits=cached_noise_fit)
-    twin = make_twin(cfg.twin.arch, ctx)
-    cloud = sh.subscribe(sh.keys.cloud)
-    batch_key = sh.keys.batch("cloud")
-    lockstep = cfg.clock == "lockstep"
-    if lockstep:  # the proxy's batches, in the same queue (a replay sends frames one by one)
-        sh.subscribe(batch_key, into=cloud)
-    ctl = sh.subscribe(sh.keys.control_all, wake=cloud)  # a control message ends the wait for frames at once
-    evaluator = sh.watch("evaluator")
-    sh.announce()
-    sh.wait_for({"evaluator"})
-    sh.realtime_settled()
-    plant, Ts = sh.keys.plant, cfg.plant.Ts
-    window = cfg.twin.window
-    monitor = SyncMonitor.of_context(ctx)
-    stale_after = max(1, round(cfg.twin.stale_after_s / Ts))
-    limits = Limits.of(cfg)
-    node = (TwinNode(twin, LockstepClock(Ts), window, monitor, stale_after=stale_after, limits=limits) if lockstep
-            else None)  # realtime: at the start
-    print(f"twin: architecture {twin.name}, clock {cfg.clock}", flush=True)
-    control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
-    late_start = joined_late = resync_said = False  # the start came from the get / the twin skipped ticks
+    return TwinService(sh).run()
 
-    trace = sh.hooks.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
-    rx = sh.hooks.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
 
-    def publish(t: TwinTick, into: list[TwinSample] | None = None) -> None:
-        """Publish tick t's output (``into``: append it, for a batch)."""
-        nonlocal resync_said
-        out = TwinSample(plant, twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health, t.sync_est,
-                         t.alarm, t.stale)
-        if into is None:
-            sh.publish(sh.keys.twin, out)
-        else:
-            into.append(out)
-        if joined_late and not resync_said and node is not None and node.synced_k is not None:
-            resync_said = True
-            print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
-                  f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
+class TwinService:
+    """The twin service's state around its node (:class:`~twinsync.nodes.TwinNode`, made at the start in real
+    time): the subscriptions, the run's start (retained, for a restart) and whether it joined the run under way."""
 
-    twin_batch_key = sh.keys.batch("twin")
-    last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
+    def __init__(self, sh: Shell) -> None:
+        self.sh = sh
+        cfg = sh.cfg
+        model = load_model(sh.args.model, cfg, "twin")
+        # an honest twin's (q, r) from the model cache: the same numbers, without the fit's imports (scipy.optimize)
+        ctx = replace(TwinContext.of_run(cfg, model), noise_fits=cached_noise_fit)
+        self.twin = make_twin(cfg.twin.arch, ctx)
+        self.cloud = sh.subscribe(sh.keys.cloud)
+        self.batch_key = sh.keys.batch("cloud")
+        self.lockstep = lockstep = cfg.clock == "lockstep"
+        if lockstep:  # the proxy's batches, in the same queue (a replay sends frames one by one)
+            sh.subscribe(self.batch_key, into=self.cloud)
+        ctl = sh.subscribe(sh.keys.control_all, wake=self.cloud)  # a control message ends the wait for frames at once
+        self.evaluator = sh.watch("evaluator")
+        sh.announce()
+        sh.wait_for({"evaluator"})
+        sh.realtime_settled()
+        self.plant, self.Ts = sh.keys.plant, cfg.plant.Ts
+        self.window = cfg.twin.window
+        self.monitor = SyncMonitor.of_context(ctx)
+        self.stale_after = max(1, round(cfg.twin.stale_after_s / self.Ts))
+        self.limits = Limits.of(cfg)
+        self.node = (TwinNode(self.twin, LockstepClock(self.Ts), self.window, self.monitor,
+                              stale_after=self.stale_after, limits=self.limits) if lockstep
+                     else None)  # realtime: at the start
+        print(f"twin: architecture {self.twin.name}, clock {cfg.clock}", flush=True)
+        self.control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
+        # the start came from the get / the twin skipped ticks / its re-sync time was said
+        self.late_start = self.joined_late = self.resync_said = False
+        self.trace = sh.hooks.stage_trace(("k", "due", "wake", "done")) if not lockstep else None
+        self.rx = sh.hooks.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
+        self.twin_batch_key = sh.keys.batch("twin")
+        self.last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
 
-    def step_frame(key: str, frame: CloudFrame, into: list[TwinSample] | None = None, silent_s: float = 0.0) -> None:
+    def run(self) -> int:
+        """The loop: control first (start, done), then a lockstep turn or a real-time tick, until ``done`` (0) or
+        the evaluator is gone for longer than the grace."""
+        sh = self.sh
+        while True:
+            if (gone := self.evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
+                return peer_gone("twin", "evaluator", gone)
+            if self.take_control():
+                _report_lateness(self.node)
+                return 0
+            node = self.node
+            if node is None or node.n is None:
+                time.sleep(0.01)  # not started yet (a restarted twin: the retained start not yet got); cloud queues up
+            elif node.done:
+                get(self.cloud, 0.05)  # finished: idle until 'done' (its wake-up; a frame now would change nothing)
+            elif self.lockstep:
+                self.lockstep_turn()
+            else:
+                self.realtime_tick()
+
+    def take_control(self) -> bool:
+        """Every control message queued: the start (a second one counted), ``done`` (True: the run is over)."""
+        sh, control = self.sh, self.control
+        while (c := control.next()) is not None:
+            msg = sh.decode(c[0], c[1], Control)
+            if msg is None:
+                continue
+            if msg.kind == "start" and self.node is not None and self.node.n is not None:
+                if not control.taken_again(c[1]):
+                    sh.count_bad(c[0], "a second start message (ignored)")
+            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
+                control.take(c[1])
+                self.late_start = control.joined_late(c, msg.body)
+                self.start(msg.body)
+            elif msg.kind == "done":
+                return True
+        return False
+
+    def start(self, body: dict) -> None:
+        """The run's start: the node started (made now in real time, and joining at the current tick if late)."""
+        if self.node is None:
+            self.node = TwinNode(self.twin, RealtimeClock.from_start(body, self.Ts), self.window, self.monitor,
+                                 stale_after=self.stale_after, limits=self.limits)
+        node = self.node
+        node.start(int(body["n"]))
+        if self.late_start and not self.lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
+            node.resume(k_now)
+            self.joined_late = True
+            print(f"twin: joined the run under way at tick {node.k}", flush=True)
+
+    def lockstep_turn(self) -> None:
+        """Lockstep: the next cloud message (a frame, or a batch answered by one batch of outputs), stepped."""
+        sh = self.sh
+        item = get(self.cloud, 0.1)
+        if item is None:
+            return
+        silent_s = 0.0 if self.last_rx_ns is None else (item[2] - self.last_rx_ns) / 1e9
+        self.last_rx_ns = item[2]
+        if item[0] != self.batch_key:
+            if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                self.step_frame(item[0], frame, silent_s=silent_s)
+        elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
+            outputs: list[TwinSample] = []
+            for i, (_, frame) in enumerate(sh.decode_items(item[0], batch, CloudFrame)):
+                self.step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
+            if outputs:  # each item as encode writes it, the lot encoded and checked at once
+                sh.publisher(self.twin_batch_key).put(encode_messages_batch(self.plant, "twin", outputs))
+
+    def step_frame(self, key: str, frame: CloudFrame, into: list[TwinSample] | None = None,
+                   silent_s: float = 0.0) -> None:
         """Lockstep: one cloud frame received and stepped; the outputs of the ticks it lets the twin step.
         ``silent_s``: how long the cloud stream had been silent before this frame's message."""
-        nonlocal joined_late
-        if (late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
+        node, sh = self.node, self.sh
+        if (self.late_start and node.k == node.first_k == 0 and frame.tick is not None and node.n is not None
                 and 0 < frame.tick < node.n):  # never beyond the run: a hostile tick must not move the twin
             node.resume(frame.tick)  # lockstep, restarted: from the first frame on
-            joined_late = True
+            self.joined_late = True
             print(f"twin: joined the run under way at tick {node.k}", flush=True)
         elif (frame.tick is not None and node.n is not None and node.k < frame.tick < node.n
               and silent_s >= _resume_silence_s()):  # a restarted proxy resumes at its first uplink sample
@@ -114,7 +178,7 @@ def body(sh: Shell) -> int:
             while node.k < frame.tick:  # the ticks it never served: stepped without packets (stale), as in real time
                 ticks = node.on_frame(node.k, ())
                 for t in ticks if not isinstance(ticks, Rejected) else ():
-                    publish(t, into)
+                    self.publish(t, into)
             print(f"twin: the cloud stream resumed at tick {frame.tick} after {silent_s:.1f} s of silence (a restarted "
                   f"proxy): ticks {first}..{frame.tick - 1} stepped without packets", flush=True)
         ticks = node.on_frame(frame.tick, frame.packets)
@@ -124,67 +188,38 @@ def body(sh: Shell) -> int:
             sh.count_bad(key, ticks.reason)
             return
         for t in ticks:
-            publish(t, into)
+            self.publish(t, into)
 
-    while True:
-        if (gone := evaluator.gone_for()) is not None and gone > sh.args.peer_grace:
-            return peer_gone("twin", "evaluator", gone)
-        while (c := control.next()) is not None:
-            msg = sh.decode(c[0], c[1], Control)
-            if msg is None:
-                continue
-            if msg.kind == "start" and node is not None and node.n is not None:
-                if not control.taken_again(c[1]):
-                    sh.count_bad(c[0], "a second start message (ignored)")
-            elif msg.kind == "start" and sh.check_start(c[0], msg.body):
-                control.take(c[1])
-                late_start = control.joined_late(c, msg.body)
-                if node is None:
-                    node = TwinNode(twin, RealtimeClock.from_start(msg.body, Ts), window, monitor,
-                                    stale_after=stale_after, limits=limits)
-                node.start(int(msg.body["n"]))
-                if late_start and not lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
-                    node.resume(k_now)
-                    joined_late = True
-                    print(f"twin: joined the run under way at tick {node.k}", flush=True)
-            elif msg.kind == "done":
-                _report_lateness(node)
-                return 0
-        if node is None or node.n is None:
-            time.sleep(0.01)  # not started yet (a restarted twin: the retained start not yet got); cloud items queue up
-            continue
-        if node.done:
-            get(cloud, 0.05)  # finished: idle until 'done' (its wake-up; a frame now would change nothing)
-            continue
-        if lockstep:
-            item = get(cloud, 0.1)
-            if item is None:
-                continue
-            silent_s = 0.0 if last_rx_ns is None else (item[2] - last_rx_ns) / 1e9
-            last_rx_ns = item[2]
-            if item[0] != batch_key:
-                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
-                    step_frame(item[0], frame, silent_s=silent_s)
-            elif (batch := sh.decode_batch(item[0], item[1], "cloud")) is not None:  # one batch of outputs
-                outputs: list[TwinSample] = []
-                for i, (_, frame) in enumerate(sh.decode_items(item[0], batch, CloudFrame)):
-                    step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
-                if outputs:  # each item as encode writes it, the lot encoded and checked at once
-                    sh.publisher(twin_batch_key).put(encode_messages_batch(plant, "twin", outputs))
+    def realtime_tick(self) -> None:
+        """Real time: what arrived until the tick is due (then what is queued) taken in, the tick stepped."""
+        sh, node, rx = self.sh, self.node, self.rx
+        due = node.due()
+        for item in queued_at(self.cloud, due):
+            if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                if rx is not None:
+                    for p in frame.packets:
+                        rx.add(p.k, item[2])
+                node.receive(frame.packets)
+                for why in node.drain_refusals():
+                    sh.count_bad(item[0], why)
+        wake = time.time_ns()
+        self.publish(node.tick(wake))
+        if self.trace is not None:
+            self.trace.add(node.k - 1, due, wake, time.time_ns())
+
+    def publish(self, t: TwinTick, into: list[TwinSample] | None = None) -> None:
+        """Publish tick t's output (``into``: append it, for a batch); once rejoined and in sync, say so."""
+        node, Ts = self.node, self.Ts
+        out = TwinSample(self.plant, self.twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
+                         t.sync_est, t.alarm, t.stale)
+        if into is None:
+            self.sh.publish(self.sh.keys.twin, out)
         else:
-            due = node.due()
-            for item in queued_at(cloud, due):  # what arrived until the tick is due, then what is queued
-                if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
-                    if rx is not None:
-                        for p in frame.packets:
-                            rx.add(p.k, item[2])
-                    node.receive(frame.packets)
-                    for why in node.drain_refusals():
-                        sh.count_bad(item[0], why)
-            wake = time.time_ns()
-            publish(node.tick(wake))
-            if trace is not None:
-                trace.add(node.k - 1, due, wake, time.time_ns())
+            into.append(out)
+        if self.joined_late and not self.resync_said and node is not None and node.synced_k is not None:
+            self.resync_said = True
+            print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
+                  f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
 
 
 def _resume_silence_s() -> float:
