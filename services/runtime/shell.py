@@ -88,7 +88,7 @@ class Shell:
         self.link = ServiceSession(name, args, cfg, self.hooks, open_at_once) if link is None else link
         self.keys = self.link.keys
         self.session: zenoh.Session = self.link.session
-        self._closing = self.link.closing  # (set once the subscriber callbacks drop what arrives)
+        self._closing = self.link.closing  # set once the subscriber callbacks drop what arrives (a shard reads it)
         self.peers = Peers(name, self.link, args, self.hooks)
         self.reports = RejectionReporter(name, self.keys.plant, lambda msg: self.publish(self.keys.rejected(name), msg))
         self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks)
