@@ -14,6 +14,7 @@ from twinsync.fleet.spec import Fleet, FleetPlant, fleet_from_dict, fleet_of_siz
 from twinsync.plant import batch_loop as loop_module
 from twinsync.plant.batch_loop import FleetLoop
 from twinsync.plant.loop import LocalLoop
+from twinsync.scoring.result import Spread, to_json
 from twinsync.studies.experiment import run_experiment
 from twinsync.wire.fleet import FleetCloud, FleetTruth, FleetUplink, decode, encode
 from twinsync.wire.messages import Delivered, WireError
@@ -196,7 +197,7 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
         assert np.array_equal(np.array([m["r"][i] for _, m in truth]), ref.trace.r)
         got = result["plants"][cfg.plant_id]
-        assert got["architectures"] == ref.metrics, cfg.plant_id  # every metric, exactly
+        assert got["architectures"] == to_json(ref.metrics), cfg.plant_id  # every metric, exactly
         assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
     assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
     r = twinsync("report", str(log), "--json")  # the log streamed through the evaluator's core: its result
@@ -359,8 +360,8 @@ def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plan
     assert per["p1"]["architectures"]["kalman"] == score(one([0.0, 0.01]), one([0.2, 0.2]), one([0.2, 0.2]),
                                                          one([0.25, 0.0]), None, one([True, False]))
     means = [per[p]["architectures"]["kalman"]["mean_abs_error_true"] for p in ("p0", "p1")]
-    assert fleet["mean_abs_error_true"] == {"mean": float(np.mean(means)), "min": min(means), "max": max(means),
-                                            "plants": 2}
+    assert fleet["mean_abs_error_true"] == Spread(mean=float(np.mean(means)), min=min(means), max=max(means),
+                                                  plants=2)
 
 
 def test_the_fleet_cores_refuse_a_hostile_column_whole_and_change_nothing(model_seed0):

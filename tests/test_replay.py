@@ -14,6 +14,7 @@ import pytest
 from tests.system import in_fresh_namespace, one_line_error, run_system, twinsync, wait_scored
 from twinsync.logs.mcap_log import LogError, read_log
 from twinsync.logs.run_log import load_run
+from twinsync.scoring.result import to_json
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,7 @@ def test_replaying_a_lockstep_run_reproduces_the_twin_bit_identically(tmp_path, 
     assert np.array_equal(again.y_twin, original.y_twin)
     assert np.array_equal(again.r, original.r)
     assert again.meta.source == str(recording)  # the new log names its source
-    assert json.loads(r.stdout)["architectures"] == original.result()["architectures"]
+    assert json.loads(r.stdout)["architectures"] == to_json(original.result().architectures)
 
 
 def test_replay_into_the_papers_architectures_in_one_command(tmp_path, recording):

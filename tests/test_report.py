@@ -17,6 +17,7 @@ from twinsync.link.impairment import delay_ticks
 from twinsync.logs.export import export_experiment, export_trace
 from twinsync.logs.mcap_log import read_log
 from twinsync.logs.run_log import load_run
+from twinsync.scoring.result import to_json
 from twinsync.studies.experiment import identify, run_experiment
 from twinsync.sysid.armax import fit_armax
 
@@ -117,7 +118,7 @@ def test_report_json_equals_the_in_process_run_exactly(experiment, logs, arch):
     r = twinsync("report", str(logs[arch]), "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert out["architectures"][arch] == experiment.metrics[arch]  # ==, not approx
+    assert out["architectures"][arch] == to_json(experiment.metrics[arch])  # ==, not approx
     assert out == expected_result(experiment, arch)
     assert set(out) == set(experiment.to_json())  # the keys of `twinsync experiment --json`
 

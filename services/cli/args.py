@@ -100,7 +100,9 @@ def progress(msg: str) -> None:
 
 
 def print_json(obj) -> None:
-    print(json.dumps(obj, indent=2, allow_nan=False))
+    from twinsync.scoring.result import to_json
+
+    print(json.dumps(to_json(obj), indent=2, allow_nan=False))
 
 
 def failed_services_exit(codes: dict[str, int], log, what: str = "run") -> int | None:

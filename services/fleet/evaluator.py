@@ -18,6 +18,7 @@ from twinsync.logs.run_log import TOPICS as RUN_TOPICS
 from twinsync.logs.run_log import RunMeta, versions
 from twinsync.logs.run_log import schema_for as run_schema_for
 from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.scoring.result import to_json
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
 from twinsync.wire.fleet import (
@@ -219,7 +220,7 @@ def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
                 result["plants"].setdefault(pid, {}).update(rec)
         finish_run(sh, log, result, path)
     if args.json:
-        print(json.dumps(result, indent=2), flush=True)
+        print(json.dumps(to_json(result), indent=2), flush=True)
     else:
         print(format_fleet(result), flush=True)
     return 0 if complete else INCOMPLETE_EXIT

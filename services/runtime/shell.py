@@ -31,6 +31,7 @@ from twinsync.diagnostics.startup_trace import NoTimeline, startup_timeline
 from twinsync.limits import Refusal
 from twinsync.nodes.rejections import SERVICES as REPORTING_SERVICES
 from twinsync.nodes.rejections import RejectionLimiter, excerpt, reason_of
+from twinsync.scoring.result import to_json
 from twinsync.services.cli.run_args import config_from_args
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.transport.inbox import Inbox
@@ -663,7 +664,7 @@ def finish_run(sh: Shell, log, result: dict, path) -> None:
     """The evaluator's end of a run: the result into the log's summary, then ``done`` to the others (after it
     stops receiving: its own ``done`` must not wait behind its full queue)."""
     with sh.critical():
-        log.add_metadata("summary", {"json": json.dumps(result)})
+        log.add_metadata("summary", {"json": json.dumps(to_json(result))})
     sh.stop_receiving()
     sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
     sh.timeline.mark("finished")

@@ -34,6 +34,7 @@ from twinsync.nodes.outage import KWindows, OutageTracker
 from twinsync.nodes.rejections import excerpt
 from twinsync.report.table import format_table
 from twinsync.scoring.recovery import RecoveryStream
+from twinsync.scoring.result import to_json
 from twinsync.services.cli.run_args import add_config_arguments
 from twinsync.services.runtime.shell import (
     INCOMPLETE_EXIT,
@@ -382,7 +383,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
             result["lateness"] = lateness
         finish_run(sh, log, result, path)
     if args.json:
-        print(json.dumps(result, indent=2), flush=True)
+        print(json.dumps(to_json(result), indent=2), flush=True)
     else:
         print(format_table(result, title=f"run: {tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
                                          f"{result['packets_lost']} packets lost"), flush=True)

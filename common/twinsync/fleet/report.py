@@ -17,6 +17,7 @@ from twinsync.logs.mcap_log import LogError, LogScan
 from twinsync.logs.run_log import TOPICS as RUN_TOPICS
 from twinsync.logs.run_log import RunMeta
 from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.scoring.result import FleetResult, FleetSummary
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.wire.fleet import TOPICS, FleetError, FleetTwinPart, decode
 from twinsync.wire.messages import Control, WireError
@@ -26,16 +27,15 @@ _CONTROL = msgspec.json.Decoder(Control)
 
 
 def result_of(tally: FleetTally, fleet: Fleet, model: IdentifiedModel | None, clock: str, complete: bool,
-              bad_messages: int, log: str, score: bool = True) -> dict:
+              bad_messages: int, log: str, score: bool = True) -> FleetResult:
     """The fleet result object (``twinsync up --fleet --json``, the log's ``summary``) of a tally taken in whole;
     ``score=False``: without metrics (nothing to score: no tick with both truth and twin output)."""
     per, metrics = tally.scores(fleet.configs(), model) if score else ({}, {})
-    result = {"fleet": {"plants": fleet.n, "arch": tally.arch, "clock": clock, "complete": complete,
-                        "samples": tally.samples(), "packets_lost": int(tally.lost.sum()), "metrics": metrics,
-                        "bad_messages": bad_messages},
-              "plants": per, "log": log}
+    summary = FleetSummary(plants=fleet.n, arch=tally.arch, clock=clock, complete=complete, samples=tally.samples(),
+                           packets_lost=int(tally.lost.sum()), metrics=metrics, bad_messages=bad_messages)
+    result = FleetResult(fleet=summary, plants=per, log=log)
     if (lateness := tally.lateness_summary()) is not None:
-        result["lateness"] = lateness
+        result.lateness = lateness
     return result
 
 
@@ -43,7 +43,7 @@ def is_fleet_log(scan: LogScan) -> bool:
     return "fleet" in scan.metadata
 
 
-def fleet_log_result(path: str) -> dict:
+def fleet_log_result(path: str) -> FleetResult:
     """The result of a fleet's MCAP log (as its evaluator computed it, ``bad_messages`` from its summary);
     LogError (one line) for a file that is not a readable fleet log."""
     scan = LogScan(path)

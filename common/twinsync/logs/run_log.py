@@ -26,7 +26,7 @@ import operator
 import platform
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import msgspec
 import numpy as np
@@ -34,6 +34,9 @@ import numpy as np
 from twinsync.config import ConfigError, RunConfig
 from twinsync.logs.mcap_log import LogError, LogScan, RunLog, RunLogWriter
 from twinsync.sysid.model import IdentifiedModel
+
+if TYPE_CHECKING:
+    from twinsync.scoring.result import LinkPeriod, RunResult
 from twinsync.wire.messages import (
     AlarmEvent,
     CloudFrame,
@@ -161,7 +164,7 @@ class RunData:
         """The log holds less than the whole run (stopped early, a service died, or cut short and recovered)."""
         return not self.ended or (self.expected is not None and len(self.k) < self.expected)
 
-    def result(self) -> dict:
+    def result(self) -> RunResult:
         """The same object as ``twinsync experiment --json`` for this run."""
         if self.model is None:
             raise LogError(f"{self.path}: no model metadata; cannot compute the bound")
@@ -175,9 +178,11 @@ class RunData:
                 extra = {key: live.get(key) for key in ("lateness", "counts")}
             except (ValueError, AttributeError):
                 extra = {}
-            out.update({key: value for key, value in extra.items() if value})
+            for key, value in extra.items():
+                if value:
+                    setattr(out, key, value)
         if TOPICS[Rejection] in self.log.topics:  # what services refused (a log with none has no /rejected)
-            out["rejected"] = self.rejected
+            out.rejected = self.rejected
         return out
 
     @property
@@ -193,7 +198,7 @@ class RunData:
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,
                u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
                samples_expected: int | None = None, alarm: np.ndarray | None = None,
-               net_changes: list[tuple[int, str]] | None = None) -> dict:
+               net_changes: list[tuple[int, str]] | None = None) -> RunResult:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one);
     ``alarm`` the twin's sync alarm per sample; ``net_changes`` the link's profiles as (first sample, label):
     with a run-time change, ``link_periods`` gives the twin's error over each profile's span. The evaluator
@@ -209,7 +214,7 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
 
 
 def result_of(meta: RunMeta, model: IdentifiedModel, arch: str, scored, packets_lost: int, complete: bool = True,
-              samples_expected: int | None = None, bounds_for=None) -> dict:
+              samples_expected: int | None = None, bounds_for=None) -> RunResult:
     """The result object of a run from its scored figures (a :class:`twinsync.scoring.streaming.Scored`);
     ``bounds_for``: what gives the bound (:func:`twinsync.studies.experiment.result_json`)."""
     from twinsync.studies.experiment import result_json
@@ -220,16 +225,17 @@ def result_of(meta: RunMeta, model: IdentifiedModel, arch: str, scored, packets_
         samples_expected=samples_expected, bounds_for=bounds_for,
     )
     if len(scored.link_periods) > 1:
-        out["link_periods"] = scored.link_periods
+        out.link_periods = scored.link_periods
     return out
 
 
 def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
-                 changes: list[tuple[int, str]]) -> list[dict]:
+                 changes: list[tuple[int, str]]) -> list[LinkPeriod]:
     """The run split at each change of the link's profile: per span, its first sample and time, the profile's
     label, how many samples were scored in it and the twin's mean |e| and RMS against the truth (m). A later
     change for the same sample replaces an earlier one."""
     from twinsync.scoring.metrics import running_sum
+    from twinsync.scoring.result import LinkPeriod
 
     starts: dict[int, str] = {}
     for k, label in sorted(changes, key=lambda c: c[0]):
@@ -243,9 +249,9 @@ def link_periods(t: np.ndarray, r: np.ndarray, y_twin: np.ndarray, Ts: float,
         sel = (ks >= k0) & (ks < k1) if k1 is not None else ks >= k0
         n = int(np.count_nonzero(sel))
         es = e[sel]
-        out.append({"from_k": k0, "from_s": k0 * Ts, "network": starts[k0], "samples": n,
-                    "mean_abs_error_true": running_sum(np.abs(es)) / n if n else None,
-                    "rms_error_true": math.sqrt(running_sum(es * es) / n) if n else None})
+        out.append(LinkPeriod(from_k=k0, from_s=k0 * Ts, network=starts[k0], samples=n,
+                              mean_abs_error_true=running_sum(np.abs(es)) / n if n else None,
+                              rms_error_true=math.sqrt(running_sum(es * es) / n) if n else None))
     return out
 
 

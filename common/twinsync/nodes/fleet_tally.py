@@ -20,6 +20,7 @@ import numpy as np
 
 from twinsync.nodes.clock import TICK_PHASE, Lateness
 from twinsync.scoring.metrics import SYNC_BAND
+from twinsync.scoring.result import PlantResult, Spread, fleet_spread
 from twinsync.wire.fleet import FleetCloud, FleetError, FleetLink, FleetTruth, FleetTwin, FleetUplink
 from twinsync.wire.run_start import MAX_SAMPLES
 
@@ -216,7 +217,7 @@ class FleetTally:
         return {**{s: c * self.N for s, c in self.ticks.items() if s != "cloud"},
                 "cloud_packets": self.delivered, "expected": (self.n or 0) * self.N}
 
-    def scores(self, cfgs, model) -> tuple[dict[str, dict], dict]:
+    def scores(self, cfgs, model) -> tuple[dict[str, PlantResult], dict[str, Spread | None]]:
         """Per plant (by id) its metrics as ``twinsync experiment`` scores them
         (:func:`twinsync.studies.experiment.score`
         over the ticks with both truth and twin output), and the fleet-wide summary (each numeric metric's mean,
@@ -235,18 +236,11 @@ class FleetTally:
                 block = self.cols.block(ks, i0, min(len(cfgs), i0 + size))
             col = lambda name, b=block, j=i - i0: b[name][j]  # noqa: E731 (plant i's column, read back)
             m = score(t, col("r"), col("y"), col("y_twin"), first_fault_s(cfg), col("alarm"))
-            per[cfg.plant_id] = {"seed": cfg.seed, "samples": len(ks), "packets_lost": int(self.lost[i]),
-                                 "saturation_fraction": float(np.mean(np.abs(col("u")) >= cfg.plant.theta_max))
-                                 if len(ks) else 0.0,
-                                 "samples_off_beam": int(col("off").sum()), "architectures": {self.arch: m}}
-        keys = next(iter(per.values()))["architectures"][self.arch].keys() if per else ()
-        fleet = {}
-        for name in keys:
-            vals = [p["architectures"][self.arch][name] for p in per.values()]
-            nums = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and v == v]
-            fleet[name] = ({"mean": float(np.mean(nums)), "min": float(min(nums)), "max": float(max(nums)),
-                            "plants": len(nums)} if nums else None)
-        return per, fleet
+            per[cfg.plant_id] = PlantResult(
+                seed=cfg.seed, samples=len(ks), packets_lost=int(self.lost[i]),
+                saturation_fraction=float(np.mean(np.abs(col("u")) >= cfg.plant.theta_max)) if len(ks) else 0.0,
+                samples_off_beam=int(col("off").sum()), architectures={self.arch: m})
+        return per, fleet_spread(per, self.arch)
 
     def close(self) -> None:
         """Remove the columns' files."""

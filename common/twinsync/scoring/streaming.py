@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from twinsync.scoring.metrics import SYNC_BAND, SYNC_WINDOW_S
+from twinsync.scoring.result import LinkPeriod, TwinMetrics
 
 
 class Settling:
@@ -284,7 +285,7 @@ class TwinScore:
         if self.alarm is not None:
             self.alarm.add_many(t, rms, r, alarm)
 
-    def metrics(self) -> dict:
+    def metrics(self) -> TwinMetrics:
         vs_true, vs_meas = self.true.metrics(), self.meas.metrics()
         extra: dict = {}
         if self.fault_t is not None:
@@ -292,18 +293,15 @@ class TwinScore:
             extra["resync_time_s"] = None if settled is None else settled - float(self.fault_t)
         if self.alarm is not None:
             extra.update(self.alarm.metrics(self.Ts))
-        return {
-            "mean_abs_error_true": vs_true["mean_abs"],
-            "mean_abs_error_measured": vs_meas["mean_abs"],
-            "rms_error_true": vs_true["rms"],
-            "rms_error_measured": vs_meas["rms"],
-            "max_abs_error_after_25s_true": vs_true["max_abs_after"],
-            "settling_time_s": vs_true["settling_time_s"],
-            "settling_time_robust_s": vs_true["settling_time_robust_s"],
-            "settling_time_measured_s": vs_meas["settling_time_s"],
-            "settling_time_robust_measured_s": vs_meas["settling_time_robust_s"],
+        return TwinMetrics(
+            mean_abs_error_true=vs_true["mean_abs"], mean_abs_error_measured=vs_meas["mean_abs"],
+            rms_error_true=vs_true["rms"], rms_error_measured=vs_meas["rms"],
+            max_abs_error_after_25s_true=vs_true["max_abs_after"],
+            settling_time_s=vs_true["settling_time_s"], settling_time_robust_s=vs_true["settling_time_robust_s"],
+            settling_time_measured_s=vs_meas["settling_time_s"],
+            settling_time_robust_measured_s=vs_meas["settling_time_robust_s"],
             **extra,
-        }
+        )
 
 
 @dataclass
@@ -384,13 +382,13 @@ class LinkPeriods:
             p.sum_abs += abs(e)
             p.sum_sq += e * e
 
-    def periods(self) -> list[dict]:
+    def periods(self) -> list[LinkPeriod]:
         """Every span's figures (the run is over: the samples kept are counted first)."""
         self._count_many(list(self._pending))
         self._pending.clear()
-        return [{"from_k": p.k0, "from_s": p.k0 * self.Ts, "network": p.label, "samples": p.n,
-                 "mean_abs_error_true": p.sum_abs / p.n if p.n else None,
-                 "rms_error_true": math.sqrt(p.sum_sq / p.n) if p.n else None} for p in self._spans]
+        return [LinkPeriod(from_k=p.k0, from_s=p.k0 * self.Ts, network=p.label, samples=p.n,
+                           mean_abs_error_true=p.sum_abs / p.n if p.n else None,
+                           rms_error_true=math.sqrt(p.sum_sq / p.n) if p.n else None) for p in self._spans]
 
 
 @dataclass(frozen=True)
@@ -400,8 +398,8 @@ class Scored:
     samples: int
     saturation_fraction: float
     beam: dict
-    metrics: dict  # the twin's, :func:`twinsync.studies.experiment.score`
-    link_periods: list[dict]
+    metrics: TwinMetrics  # the twin's, as :func:`twinsync.studies.experiment.score` gives them
+    link_periods: list[LinkPeriod]
 
 
 class RunScore:

@@ -24,6 +24,16 @@ from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
 from twinsync.scoring.bound import Bounds, best_twin, bounds_for_run
 from twinsync.scoring.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
+from twinsync.scoring.result import (
+    COUNTED,
+    BoundRatio,
+    MeanOfSeeds,
+    MeanTwinMetrics,
+    RunResult,
+    SeedsResult,
+    TwinMetrics,
+    to_json,
+)
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 from twinsync.twins.noise_model import noise_from_model
@@ -100,8 +110,8 @@ def _once(fn: Callable):
 
 
 def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
-          fault_t: float | None = None, alarm: np.ndarray | None = None) -> dict:
-    """The metrics of one twin against the true and the measured position (JSON-ready); with a fault at
+          fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
+    """The metrics of one twin against the true and the measured position; with a fault at
     ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
     sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
     e = np.asarray(r_true, float) - np.asarray(y_twin, float)
@@ -111,18 +121,15 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
     extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
     if alarm is not None:
         extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
-    return {
-        "mean_abs_error_true": vs_true.mean_abs,
-        "mean_abs_error_measured": vs_meas.mean_abs,
-        "rms_error_true": vs_true.rms,
-        "rms_error_measured": vs_meas.rms,
-        "max_abs_error_after_25s_true": vs_true.max_abs_after,
-        "settling_time_s": vs_true.settling_time_s,
-        "settling_time_robust_s": vs_true.settling_time_robust_s,
-        "settling_time_measured_s": vs_meas.settling_time_s,
-        "settling_time_robust_measured_s": vs_meas.settling_time_robust_s,
+    return TwinMetrics(
+        mean_abs_error_true=vs_true.mean_abs, mean_abs_error_measured=vs_meas.mean_abs,
+        rms_error_true=vs_true.rms, rms_error_measured=vs_meas.rms,
+        max_abs_error_after_25s_true=vs_true.max_abs_after,
+        settling_time_s=vs_true.settling_time_s, settling_time_robust_s=vs_true.settling_time_robust_s,
+        settling_time_measured_s=vs_meas.settling_time_s,
+        settling_time_robust_measured_s=vs_meas.settling_time_robust_s,
         **extra,
-    }
+    )
 
 
 def first_fault_s(cfg: RunConfig) -> float | None:
@@ -136,10 +143,14 @@ class ExperimentResult:
     model: IdentifiedModel
     trace: PlantTrace
     runs: dict[str, TwinRun]
-    metrics: dict[str, dict]
+    metrics: dict[str, TwinMetrics]
 
     def to_json(self, archs: tuple[str, ...] | None = None) -> dict:
-        """The result object (``twinsync experiment --json``), of every architecture run or only ``archs``."""
+        """:meth:`result` as JSON (builtins: ``twinsync experiment --json``)."""
+        return to_json(self.result(archs))
+
+    def result(self, archs: tuple[str, ...] | None = None) -> RunResult:
+        """The scored run, of every architecture run or only ``archs``."""
         metrics = self.metrics if archs is None else {a: self.metrics[resolve(a)] for a in archs}
         return result_json(
             config=self.config, model=self.model, samples=len(self.trace.t),
@@ -150,32 +161,24 @@ class ExperimentResult:
 
 
 def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, saturation_fraction: float,
-                beam: dict, packets_lost: int, metrics: dict[str, dict], complete: bool = True,
-                samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> dict:
+                beam: dict, packets_lost: int, metrics: dict[str, TwinMetrics], complete: bool = True,
+                samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> RunResult:
     """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log.
     ``bounds_for``: what gives the bound, called as :func:`~twinsync.scoring.bound.bounds_for_run` (default; the
     evaluator's is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy)."""
     net = config.network
     bound = (bounds_for or bounds_for_run)(config, model, n_samples=samples, prior_P0=twin_prior(config))
-    out = {
-        "seed": config.seed,
-        "scenario": config.scenario.name,
-        "delay_s": net.mean_delay_s,
-        "loss": net.loss_rate,
-        "network": net.label(),
-        "samples": samples,
-        "samples_expected": samples if samples_expected is None else samples_expected,
-        "complete": complete,
-        "acceleration_gain": model.acceleration_gain,
-        "true_acceleration_gain": config.plant.acceleration_gain,
-        "bound": bound.as_dict() | ({} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
-        "plant": {"saturation_fraction": saturation_fraction, **beam},
-        "packets_lost": packets_lost,
-        "architectures": metrics,
-    }
+    out = RunResult(
+        seed=config.seed, scenario=config.scenario.name, delay_s=net.mean_delay_s, loss=net.loss_rate,
+        network=net.label(), samples=samples,
+        samples_expected=samples if samples_expected is None else samples_expected, complete=complete,
+        acceleration_gain=model.acceleration_gain, true_acceleration_gain=config.plant.acceleration_gain,
+        bound=bound.as_dict() | ({} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
+        plant={"saturation_fraction": saturation_fraction, **beam}, packets_lost=packets_lost, architectures=metrics,
+    )
     if metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
         name, best = best_twin(metrics)
-        out["bound_ratio"] = {"best": name, "mean_abs": best, "ratio": bound.ratio(best), "ratio_sd": bound.ratio_sd}
+        out.bound_ratio = BoundRatio(best=name, mean_abs=best, ratio=bound.ratio(best), ratio_sd=bound.ratio_sd)
     return out
 
 
@@ -213,29 +216,50 @@ def run(cfg: RunConfig | None = None, archs: tuple[str, ...] | None = None,
     return run_experiment(cfg, model, tuple(ARCHITECTURES) if archs is None else archs)
 
 
-#: Times that a run may not have (None: never settled, re-synced, alarmed, lost sync): their mean over seeds is
-#: over the runs that had one, beside how many did (the key they are counted under).
-_COUNTED = {"resync_time_s": "resynced_runs", "alarm_latency_s": "alarmed_runs", "lost_sync_s": "lost_sync_runs"}
-
-
-def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
+def mean_over_seeds(results: list[RunResult]) -> dict[str, MeanTwinMetrics]:
     """Per architecture, the mean of each metric over seeds; a settling time is the mean over the seeds that
     settled (None if none did), beside ``settled_runs*``, how many did (likewise re-sync, alarm latency and loss
-    of sync, :data:`_COUNTED`); false alarms per hour are pooled (all false alarms over all hours in sync)."""
-    out: dict[str, dict] = {}
-    for arch in results[0]["architectures"]:
-        rows = [r["architectures"][arch] for r in results]
+    of sync, :data:`twinsync.scoring.result.COUNTED`); false alarms per hour are pooled (all false alarms over all
+    hours in sync)."""
+    out: dict[str, MeanTwinMetrics] = {}
+    for arch in results[0].architectures:
+        rows = [r.architectures[arch] for r in results]
         agg = {}
-        for key in rows[0]:
-            vals = [row[key] for row in rows]
+        for key in rows[0].keys():
+            vals = [getattr(row, key) for row in rows]
             present = [v for v in vals if v is not None]
             agg[key] = float(np.mean(present)) if present else None  # settling: the mean over the runs that settled
-            if key.startswith("settling"):
-                agg[key.replace("settling_time", "settled_runs").removesuffix("_s")] = len(present)
-            elif key in _COUNTED:
-                agg[_COUNTED[key]] = len(present)
+            if key in COUNTED:
+                agg[COUNTED[key]] = len(present)
         if "false_alarms_per_hour" in agg:
-            hours = sum(row["in_sync_hours"] for row in rows)
-            agg["false_alarms_per_hour"] = sum(row["false_alarms"] for row in rows) / hours if hours > 0 else None
-        out[arch] = agg
+            hours = sum(row.in_sync_hours for row in rows)
+            agg["false_alarms_per_hour"] = sum(row.false_alarms for row in rows) / hours if hours > 0 else None
+        out[arch] = MeanTwinMetrics(**agg)
     return out
+
+
+def mean_bound(results: list[RunResult]) -> dict:
+    """The bound over seeds: each number the mean over the seeds that have one (None if none has), each text (how
+    the bound sees a netem link) as the first seed's."""
+    out = {}
+    for key, first in results[0].bound.items():
+        if isinstance(first, str):
+            out[key] = first
+            continue
+        present = [r.bound[key] for r in results if r.bound[key] is not None]
+        out[key] = sum(present) / len(present) if present else None
+    return out
+
+
+def seeds_result(results: list[RunResult]) -> SeedsResult:
+    """The runs of several seeds and their means; the headline: the mean ratio, and the architecture best in most
+    seeds."""
+    n = len(results)
+    best = [r.bound_ratio.best for r in results]
+    ratio = BoundRatio(best=max(set(best), key=best.count), mean_abs=sum(r.bound_ratio.mean_abs for r in results) / n,
+                       ratio=sum(r.bound_ratio.ratio for r in results) / n)
+    mean = MeanOfSeeds(architectures=mean_over_seeds(results),
+                       acceleration_gain=sum(r.acceleration_gain for r in results) / n,
+                       true_acceleration_gain=results[0].true_acceleration_gain, bound=mean_bound(results),
+                       bound_ratio=ratio)
+    return SeedsResult(seeds=[r.seed for r in results], mean=mean, runs=results)

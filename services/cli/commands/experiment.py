@@ -42,27 +42,6 @@ def _figures(plot_dir: Path, last, result: dict) -> list[str]:
     return [str(f5), str(f6)]
 
 
-def _mean_ratio(results: list[dict]) -> dict:
-    """Best twin / bound (c) over seeds: the mean ratio, and the architecture best in most seeds."""
-    best = [r["bound_ratio"]["best"] for r in results]
-    mean = lambda key: sum(r["bound_ratio"][key] for r in results) / len(results)  # noqa: E731
-    return {"best": max(set(best), key=best.count), "mean_abs": mean("mean_abs"), "ratio": mean("ratio")}
-
-
-def _mean_bound(results: list[dict]) -> dict:
-    """The bound over seeds: each number the mean over the seeds that have one (None if none has), each text (how
-    the bound sees a netem link) as the first seed's."""
-    out = {}
-    for key, first in results[0]["bound"].items():
-        vals = [r["bound"][key] for r in results]
-        if isinstance(first, str):
-            out[key] = first
-            continue
-        present = [v for v in vals if v is not None]
-        out[key] = sum(present) / len(present) if present else None
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
     try:
         base = config_from_args(args)
@@ -72,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError(str(exc)) from None
     from twinsync.report.table import format_table, network_phrase
     from twinsync.services.cli.progress import Progress
-    from twinsync.studies.experiment import mean_over_seeds, run_experiment
+    from twinsync.studies.experiment import run_experiment, seeds_result
 
     archs = args.arch
     results = []
@@ -87,19 +66,11 @@ def run(args: argparse.Namespace) -> int:
                 model, _ = ca.cached_model_or_refuse(cfg)
             progress.update(i, status=f"seed {seed}: running {len(archs)} architectures")
             last = run_experiment(cfg, model, archs)
-            results.append(last.to_json())
+            results.append(last.result())
             progress.update(i + 1, status=f"seed {seed} done")
-    out: dict = results[0] if len(results) == 1 else {
-        "seeds": [r["seed"] for r in results],
-        "mean": {"architectures": mean_over_seeds(results),
-                 "acceleration_gain": sum(r["acceleration_gain"] for r in results) / len(results),
-                 "true_acceleration_gain": results[0]["true_acceleration_gain"],
-                 "bound": _mean_bound(results),
-                 "bound_ratio": _mean_ratio(results)},
-        "runs": results,
-    }
+    out = results[0] if len(results) == 1 else seeds_result(results)
     if not args.no_plots and last is not None:
-        out["plots"] = _figures(args.plot_dir, last, results[-1])
+        out.plots = _figures(args.plot_dir, last, results[-1])
     if args.json:
         ca.print_json(out)
         return 0
@@ -108,9 +79,9 @@ def run(args: argparse.Namespace) -> int:
                                     f"{r['packets_lost']} packets lost"))
         print()
     if len(results) > 1:
-        print(format_table(out["mean"], seeds=len(results),
+        print(format_table(out.mean, seeds=len(results),
                            title=f"mean over {len(results)} seeds ({results[0]['seed']}..{results[-1]['seed']}); "
                                  "settling: mean over the seeds that settled (how many)"))
     if "plots" in out:
-        print("plots: " + ", ".join(out["plots"]))
+        print("plots: " + ", ".join(out.plots))
     return 0

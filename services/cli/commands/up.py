@@ -217,8 +217,9 @@ def run(args: argparse.Namespace) -> int:
     ca.progress(f"up: done; MCAP log {log} (open it in Foxglove, or `twinsync report {log}`)")
     if args.json:
         from twinsync.logs.run_log import load_run
+        from twinsync.scoring.result import to_json
 
         result = load_run(log).result()
         result["log"] = str(log)
-        print(json.dumps(result, indent=2, allow_nan=False))
+        print(json.dumps(to_json(result), indent=2, allow_nan=False))
     return 0
