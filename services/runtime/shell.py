@@ -25,6 +25,7 @@ import twinsync.services as _services
 from twinsync.config import ConfigError, RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
 from twinsync.nodes.rejections import RejectionLimiter
+from twinsync.scoring.result import to_json
 from twinsync.services.cli.run_args import config_from_args
 from twinsync.services.runtime.peers import LATE_JOIN_S, PEER_GRACE_S, Peers, PeerWatch, Retained, peer_gone
 from twinsync.services.runtime.rejections import Intake, RejectionReporter
@@ -229,7 +230,7 @@ def finish_run(sh: Shell, log, result: dict, path) -> None:
     """The evaluator's end of a run: the result into the log's summary, then ``done`` to the others (after it
     stops receiving: its own ``done`` must not wait behind its full queue)."""
     with sh.critical():
-        log.add_metadata("summary", {"json": json.dumps(result)})
+        log.add_metadata("summary", {"json": json.dumps(to_json(result))})
     sh.stop_receiving()
     sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
     sh.hooks.mark("finished")
