@@ -13,6 +13,7 @@ import pytest
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig, load_config, parse_assignment
 from twinsync.plant.loop import LocalLoop, simulate
+from twinsync.scoring.result import to_json
 from twinsync.studies.experiment import run_experiment
 
 CONFIGS = sorted((Path(__file__).parent.parent / "configs").glob("*.toml"))
@@ -196,7 +197,7 @@ def test_lockstep_make_up_with_a_config_is_bit_identical_to_the_experiment(tmp_p
     assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin) and np.array_equal(run.r, ref.trace.r)
     exp = twinsync("experiment", "--config", str(path), "--duration", "20", "--arch", "kalman", "--json", "--no-plots")
     assert exp.returncode == 0, exp.stderr
-    assert json.loads(exp.stdout)["architectures"] == run.result()["architectures"]
+    assert json.loads(exp.stdout)["architectures"] == to_json(run.result()["architectures"])
     rep = twinsync("report", str(log), "--json")
     assert json.loads(rep.stdout)["architectures"] == json.loads(exp.stdout)["architectures"]
 

@@ -29,6 +29,7 @@ from tests.system import (
 )
 from twinsync.config import RunConfig
 from twinsync.logs.run_log import load_run
+from twinsync.scoring.result import to_json
 from twinsync.services.cli import main as cli
 from twinsync.services.runtime.launcher import Launcher
 from twinsync.studies.experiment import run_experiment
@@ -68,7 +69,7 @@ def test_up_deploy_secure_is_bit_identical_to_the_in_process_run(tmp_path, model
     assert r.returncode == 0, r.stderr[-3000:]
     assert "mutual TLS" in r.stderr
     ref = run_experiment(RunConfig().with_overrides({"scenario.duration_s": 5.0}), model_seed0, ("kalman",))
-    assert json.loads(r.stdout)["architectures"] == ref.metrics
+    assert json.loads(r.stdout)["architectures"] == to_json(ref.metrics)
     assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
 
 
@@ -130,7 +131,7 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
     run = load_run(log)
     assert run.expected == cfg.n_samples and not run.partial  # the spoofed done and start changed nothing
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)
-    assert evaluator_json(launcher)["architectures"] == ref.metrics  # byte for byte: the same numbers
+    assert evaluator_json(launcher)["architectures"] == to_json(ref.metrics)  # byte for byte: the same numbers
 
 
 @pytest.mark.parametrize("problem", ["another role's certificate", "a missing deploy file", "a router that is down"])

@@ -21,6 +21,7 @@ from twinsync.link.impairment import FixedDelayBernoulli, Packet
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import EvaluatorNode, LockstepClock, ProxyNode, Rejected, Sent, TwinNode
 from twinsync.nodes.rejections import FIRST, RejectionLimiter, RejectionTally, excerpt, from_log, reason_of
+from twinsync.scoring.result import to_json
 from twinsync.seeds import rng_for
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
@@ -361,7 +362,7 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     assert int(injected.split()[-1]) >= len(puts) and "Traceback" not in out
     ref = run_experiment(RunConfig(seed=2, scenario=PAPER.with_duration(duration)), model_seed0, (arch,))
     live = evaluator_json(launcher)
-    assert live["architectures"] == ref.metrics  # exactly the clean run's numbers
+    assert live["architectures"] == to_json(ref.metrics)  # exactly the clean run's numbers
     run = load_run(log)
     assert np.array_equal(run.y_twin, ref.runs[arch].y_twin) and run.y_twin.shape == (n,)
     data = read_log(str(log))

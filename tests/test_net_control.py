@@ -15,6 +15,7 @@ from tests.system import SERVICES, argv_for, evaluator_json, in_fresh_namespace
 from twinsync.config import RunConfig
 from twinsync.link.netem import NetemProfile, requested_profile
 from twinsync.logs.run_log import load_run
+from twinsync.scoring.result import to_json
 from twinsync.services.cli import main as cli
 from twinsync.services.runtime.launcher import Launcher, listen_endpoint, mesh_flags
 
@@ -79,7 +80,7 @@ def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tm
     periods = evaluator_json(launcher)["link_periods"]
     assert [(p["from_k"], p["samples"]) for p in periods] == [(0, k), (k, cfg.n_samples - k)]
     assert periods[1]["mean_abs_error_true"] > periods[0]["mean_abs_error_true"]  # the twin is on its own
-    assert run.result()["link_periods"] == periods  # `twinsync report` splits the same way
+    assert to_json(run.result()["link_periods"]) == periods  # `twinsync report` splits the same way
 
 
 def test_net_without_a_running_system_says_so():

@@ -20,6 +20,7 @@ from twinsync.logs.mcap_log import read_log
 from twinsync.logs.run_log import load_run
 from twinsync.nodes import fell_behind
 from twinsync.plant.scenario import PAPER
+from twinsync.scoring.result import to_json
 from twinsync.studies.experiment import run_experiment
 from twinsync.twins import ARCHITECTURES
 
@@ -42,12 +43,12 @@ def test_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, model_file, m
     assert np.array_equal(run.alarm, ref.runs[arch].alarm)  # and its sync alarm
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y, ref.trace.y)
     live = evaluator_json(launcher)
-    assert live["architectures"] == ref.metrics  # the live numbers, exactly
+    assert live["architectures"] == to_json(ref.metrics)  # the live numbers, exactly
     assert live["packets_lost"] == int(ref.runs[arch].lost.sum())
     # `twinsync report` on the log gives the same numbers exactly
     r = twinsync("report", str(log), "--json")
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["architectures"] == ref.metrics
+    assert json.loads(r.stdout)["architectures"] == to_json(ref.metrics)
 
 
 def _realtime_run(tmp_path, model_file, duration):

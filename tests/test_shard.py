@@ -26,6 +26,7 @@ from twinsync.fleet.shard import (
 )
 from twinsync.fleet.spec import fleet_of_size
 from twinsync.monitor.health import SyncMonitor
+from twinsync.scoring.result import to_json
 from twinsync.twins import TwinContext, make_twin
 from twinsync.twins.online import OnlineKalmanFleet
 from twinsync.wire.fleet import FleetTwinPart
@@ -244,7 +245,7 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
     for i, (cfg, ref) in enumerate(zip(fleet.configs(), refs, strict=True)):
         assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
-        assert result["plants"][cfg.plant_id]["architectures"] == ref.metrics, cfg.plant_id
+        assert result["plants"][cfg.plant_id]["architectures"] == to_json(ref.metrics), cfg.plant_id
     from twinsync.fleet.report import fleet_log_result
 
     assert fleet_log_result(str(log)) == result  # `twinsync report`: the log streamed again, the shard record kept

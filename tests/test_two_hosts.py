@@ -17,6 +17,7 @@ from tests.system import argv_for, evaluator_json, secure_flags, start_router
 from twinsync.config import RunConfig
 from twinsync.logs.run_log import load_run
 from twinsync.nodes import fell_behind
+from twinsync.scoring.result import to_json
 from twinsync.services.runtime.launcher import Launcher, mesh_flags
 from twinsync.studies.experiment import run_experiment
 from twinsync.transport.zenoh_session import Mesh
@@ -50,7 +51,7 @@ def test_lockstep_across_two_namespaces_is_bit_identical(pair, tmp_path, model_f
     ref = run_experiment(cfg, model_seed0, ("kalman-nowcast",))
     run = load_run(log)
     assert np.array_equal(run.y_twin, ref.runs["kalman-nowcast"].y_twin)
-    assert evaluator_json(launcher)["architectures"] == ref.metrics
+    assert evaluator_json(launcher)["architectures"] == to_json(ref.metrics)
 
 
 def test_kernel_netem_delay_in_place_of_the_proxys(pair, tmp_path, model_file, model_seed0):
@@ -95,4 +96,4 @@ def test_the_secure_deployment_across_two_namespaces(pair, tmp_path, model_file,
     assert set(codes.values()) == {0}, codes
     ref = run_experiment(cfg, model_seed0, ("kalman",))
     assert np.array_equal(load_run(log).y_twin, ref.runs["kalman"].y_twin)
-    assert evaluator_json(launcher)["architectures"] == ref.metrics
+    assert evaluator_json(launcher)["architectures"] == to_json(ref.metrics)
