@@ -16,6 +16,7 @@ from twinsync.logs.export import export_experiment, export_trace
 from twinsync.logs.mcap_log import read_log
 from twinsync.plant.loop import LocalLoop, simulate
 from twinsync.report.table import format_table
+from twinsync.scoring.result import TwinMetrics
 from twinsync.studies.experiment import mean_over_seeds, run_experiment
 from twinsync.twins import ARCHITECTURES
 
@@ -153,7 +154,10 @@ def test_arch_all_means_all_and_paper_the_three(model_file):
 
 def test_settling_over_seeds_is_the_mean_of_those_that_settled():
     def run(s):
-        return {"architectures": {"kalman": {"settling_time_s": s, "mean_abs_error_true": 0.01}}}
+        m = TwinMetrics(mean_abs_error_true=0.01, mean_abs_error_measured=0.02, rms_error_true=0.01,
+                        rms_error_measured=0.02, max_abs_error_after_25s_true=0.02, settling_time_s=s,
+                        settling_time_robust_s=3.0, settling_time_measured_s=None, settling_time_robust_measured_s=None)
+        return {"architectures": {"kalman": m}}
 
     mean = mean_over_seeds([run(10.0), run(None), run(20.0)])["kalman"]
     assert mean["settling_time_s"] == 15.0 and mean["settled_runs"] == 2

@@ -248,7 +248,8 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
         assert result["plants"][cfg.plant_id]["architectures"] == to_json(ref.metrics), cfg.plant_id
     from twinsync.fleet.report import fleet_log_result
 
-    assert fleet_log_result(str(log)) == result  # `twinsync report`: the log streamed again, the shard record kept
+    # `twinsync report`: the log streamed again, the shard record kept
+    assert to_json(fleet_log_result(str(log))) == result
 
 
 def test_a_killed_twin_process_hands_its_buckets_to_the_survivor_and_the_gap_is_recorded(tmp_path, model_file):

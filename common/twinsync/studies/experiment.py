@@ -216,14 +216,14 @@ def run(cfg: RunConfig | None = None, archs: tuple[str, ...] | None = None,
     return run_experiment(cfg, model, tuple(ARCHITECTURES) if archs is None else archs)
 
 
-def mean_over_seeds(results: list[RunResult]) -> dict[str, MeanTwinMetrics]:
+def mean_over_seeds(results: list[RunResult] | list[dict]) -> dict[str, MeanTwinMetrics]:
     """Per architecture, the mean of each metric over seeds; a settling time is the mean over the seeds that
     settled (None if none did), beside ``settled_runs*``, how many did (likewise re-sync, alarm latency and loss
     of sync, :data:`twinsync.scoring.result.COUNTED`); false alarms per hour are pooled (all false alarms over all
     hours in sync)."""
     out: dict[str, MeanTwinMetrics] = {}
-    for arch in results[0].architectures:
-        rows = [r.architectures[arch] for r in results]
+    for arch in results[0]["architectures"]:
+        rows = [r["architectures"][arch] for r in results]
         agg = {}
         for key in rows[0].keys():
             vals = [getattr(row, key) for row in rows]
