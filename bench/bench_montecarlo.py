@@ -24,7 +24,8 @@ from itertools import product
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.studies.experiment import identify, run_experiment
+from twinsync.studies.experiment import run_experiment
+from twinsync.studies.identification import identify
 from twinsync.studies.model_cache import cached_model
 from twinsync.studies.montecarlo import BatchStats, run_experiments
 from twinsync.twins import PAPER_ARCHS, resolve

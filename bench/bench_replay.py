@@ -50,7 +50,8 @@ from twinsync.logs.run_log import RunMeta, load_run
 from twinsync.plant.scenario import PAPER
 from twinsync.services.cli.commands.identify import uplink_arrays
 from twinsync.services.runtime.launcher import Launcher, service_commands, write_config
-from twinsync.studies.experiment import identify, run_experiment
+from twinsync.studies.experiment import run_experiment
+from twinsync.studies.identification import identify
 from twinsync.transport.zenoh_session import endpoint, free_port
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")

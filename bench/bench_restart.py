@@ -35,7 +35,7 @@ from twinsync.services.runtime.launcher import (
     service_commands,
     write_config,
 )
-from twinsync.studies.experiment import identify
+from twinsync.studies.identification import identify
 
 progress = progress_for("restart")
 

@@ -46,7 +46,8 @@ from twinsync.logs.run_log import RunMeta
 from twinsync.plant.loop import LocalLoop, simulate
 from twinsync.plant.scenario import PAPER
 from twinsync.services.runtime.launcher import Launcher, service_commands, write_config
-from twinsync.studies.experiment import identify, run_twin
+from twinsync.studies.experiment import run_twin
+from twinsync.studies.identification import identify
 from twinsync.transport.scheduling import check as check_scheduling
 from twinsync.transport.zenoh_session import SessionSettings, endpoint, free_port, publisher_for, session_scope
 from twinsync.twins import resolve

@@ -36,7 +36,7 @@ from twinsync.fleet.spec import fleet_of_size
 from twinsync.services.cli.commands.fleet import fleet_commands, log_summary
 from twinsync.services.fleet.twin import SHARD_LEASE_MS
 from twinsync.services.runtime.launcher import Launcher
-from twinsync.studies.experiment import identify
+from twinsync.studies.identification import identify
 
 progress = progress_for("shard")
 HANDOVER = re.compile(r"took bucket (\d+) from (\S+) after its tick (\d+) \(hand-over (\d+) ms\)")

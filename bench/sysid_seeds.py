@@ -1,4 +1,4 @@
-"""Identification over seeds: ``twinsync.studies.experiment.identify`` (300 s closed-loop experiment + checked ARMAX
+"""Identification over seeds: ``twinsync.studies.identification.identify`` (300 s closed-loop experiment + checked ARMAX
 PEM fit) for each seed, one row per seed.
 
 Columns: the identified acceleration gain (m/s^2/rad) and its error against the true linearisation (-0.2100),
@@ -23,7 +23,7 @@ import time
 from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
-from twinsync.studies.experiment import identify
+from twinsync.studies.identification import identify
 from twinsync.sysid.armax import IdentificationError, check_model, identify_model
 
 progress = progress_for("sysid_seeds")

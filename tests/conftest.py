@@ -5,7 +5,7 @@ import os
 import pytest
 
 from tests.netns import pair  # noqa: F401 -- the fixture: two network namespaces joined by a veth pair
-from twinsync.studies.experiment import identify
+from twinsync.studies.identification import identify
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -235,7 +235,7 @@ def test_every_twins_output_per_sample_is_unchanged(model_seed0):
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         sys.exit("usage: python tests/test_link_twin_pin.py --write")
-    from twinsync.studies.experiment import identify
+    from twinsync.studies.identification import identify
 
     digests = link_digests() | twin_digests(identify()[0])
     DATA.parent.mkdir(exist_ok=True)

@@ -17,7 +17,8 @@ from twinsync.link.impairment import delay_ticks
 from twinsync.logs.export import export_experiment, export_trace
 from twinsync.logs.mcap_log import read_log
 from twinsync.logs.run_log import load_run
-from twinsync.studies.experiment import identify, run_experiment
+from twinsync.studies.experiment import run_experiment
+from twinsync.studies.identification import identify
 from twinsync.sysid.armax import fit_armax
 
 T0 = 1_700_000_000_000_000_000

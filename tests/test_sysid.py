@@ -5,7 +5,7 @@ import pytest
 
 from twinsync.config import PlantConfig, RunConfig
 from twinsync.plant.loop import LocalLoop, simulate
-from twinsync.studies.experiment import identify
+from twinsync.studies.identification import identify
 from twinsync.sysid.armax import (
     CheckLimits,
     IdentificationError,

@@ -19,7 +19,7 @@ _LAZY = {
     "RunConfig": "twinsync.config",
     "ConfigError": "twinsync.config",
     "load_config": "twinsync.config",
-    "identify": "twinsync.studies.experiment",
+    "identify": "twinsync.studies.identification",
     "run_experiment": "twinsync.studies.experiment",
     "run": "twinsync.studies.experiment",
     "ExperimentResult": "twinsync.studies.experiment",

@@ -328,7 +328,7 @@ class TwinConfig:
                                                         f"(got {self.knowledge!r})")
         _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")
         _need(self.pair_window >= 1, "pair_window", f"must be >= 1 (got {self.pair_window})")
-        from twinsync.twins import resolve
+        from twinsync.twins.names import resolve
 
         try:
             canonical = resolve(self.arch)

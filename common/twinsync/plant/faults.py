@@ -28,9 +28,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from twinsync.config import FaultConfig, PlantConfig
+if TYPE_CHECKING:  # the configuration checks a fault's kind here: the faults import none of it
+    from twinsync.config import FaultConfig, PlantConfig
 
 
 class Fault(Protocol):

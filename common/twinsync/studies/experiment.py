@@ -1,5 +1,5 @@
-"""The paper's experiment in one process: identify, run the plant, push its samples through the impaired
-uplink into each twin, and score y' against the plant.
+"""The paper's experiment in one process: with the identified model (:mod:`twinsync.studies.identification`), run
+the plant, push its samples through the impaired uplink into each twin, and score y' against the plant.
 
 The per-sample order here is the contract the distributed services follow in lockstep: at tick k the
 plant emits sample k, the link takes it, delivers what is due at tick k, the twin receives those packets
@@ -18,7 +18,6 @@ from twinsync.config import RunConfig
 from twinsync.limits import Limits
 from twinsync.link.impairment import Packet
 from twinsync.link.netem import uplink_link
-from twinsync.logs.run_log import versions  # noqa: F401  (re-exported: its old home)
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
@@ -27,19 +26,6 @@ from twinsync.scoring.metrics import alarm_metrics, error_metrics, moving_rms, r
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
 from twinsync.twins.noise_model import noise_from_model
-
-
-def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
-             ) -> tuple[IdentifiedModel, PlantTrace]:
-    """Run the closed-loop identification experiment (steps + PRBS dither) of ``cfg`` and fit the model;
-    ``progress(done, n)`` follows the experiment's samples."""
-    cfg = cfg or RunConfig()
-    scenario = cfg.identify.scenario()
-    trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
-                     progress)
-    from twinsync.sysid.armax import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
-
-    return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
 
 
 @dataclass

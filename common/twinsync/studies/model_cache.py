@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 _PACKAGE = Path(__file__).resolve().parent.parent  # the twinsync package: the code files below are relative to it
 _CODE = ("sysid/armax.py", "plant/ball_beam.py", "plant/controller.py", "plant/loop.py", "seeds.py",
-         "studies/experiment.py")
+         "studies/identification.py")
 
 
 def model_key(cfg: RunConfig) -> str:
@@ -56,9 +56,7 @@ def cached_model(cfg: RunConfig, on_identify=None) -> tuple[IdentifiedModel, Pat
             return model, path, True
         except (OSError, ValueError):
             pass  # corrupt entry, or pruned since: identify afresh
-    from twinsync.studies.experiment import (
-        identify,  # (a miss only: a hit, e.g. `twinsync up`'s, does without its imports)
-    )
+    from twinsync.studies.identification import identify  # a miss only: a hit (`twinsync up`'s) needs no simulation
 
     if on_identify is not None:
         on_identify()

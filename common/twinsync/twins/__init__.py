@@ -37,6 +37,10 @@ from twinsync.config import (
     setpoint_at,
 )
 from twinsync.link.impairment import Packet
+from twinsync.twins.names import ALIASES as ALIASES
+from twinsync.twins.names import ARCHITECTURES as ARCHITECTURES
+from twinsync.twins.names import PAPER_ARCHS as PAPER_ARCHS
+from twinsync.twins.names import resolve as resolve
 
 if TYPE_CHECKING:
     from twinsync.limits import Limits
@@ -138,18 +142,13 @@ class Twin(Protocol):
 PRIOR_VELOCITY_VAR = 1.0
 ORACLE_VELOCITY_VAR = 1e-4
 
-#: Every architecture by name, and the module (in this package) that registers it: imported when first used,
-#: so naming and listing architectures (CLI help, config checks) costs no numerical imports.
-ARCHITECTURES: dict[str, str] = {"controller-copy": "controller_copy", "kalman": "kalman",
-                                 "kalman-nowcast": "kalman", "pid-tracking": "pid_tracking",
-                                 "pid-feedforward": "pid_tracking", "ukf": "ukf"}
+#: The twin classes registered so far, by canonical name: each architecture's module (twinsync.twins.names) is
+#: imported when first used, so naming and listing architectures (CLI help, config checks) costs no numerical imports.
 REGISTRY: dict[str, Callable[[TwinContext], Twin]] = {}
-ALIASES = {"I": "controller-copy", "II": "kalman", "III": "pid-tracking", "III+": "pid-feedforward",
-           "1": "controller-copy", "2": "kalman", "3": "pid-tracking", "3+": "pid-feedforward"}
-PAPER_ARCHS = ("controller-copy", "kalman", "pid-tracking")
 
 
 def register(name: str):
+    """Class decorator: the twin class of architecture ``name`` (an entry of twinsync.twins.names.ARCHITECTURES)."""
     def deco(cls):
         REGISTRY[name] = cls
         cls.name = name
@@ -158,19 +157,10 @@ def register(name: str):
     return deco
 
 
-def resolve(name: str) -> str:
-    """Canonical architecture name for a name or the paper's numeral; ValueError if unknown."""
-    canonical = ALIASES.get(name, ALIASES.get(name.upper(), name))
-    if canonical not in ARCHITECTURES:
-        known = ", ".join(list(ARCHITECTURES) + ["I", "II", "III", "III+"])
-        raise ValueError(f"unknown architecture {name!r} (known: {known})")
-    return canonical
-
-
 def twin_class(name: str) -> Callable[[TwinContext], Twin]:
     canonical = resolve(name)
     if canonical not in REGISTRY:
-        importlib.import_module(f"{__name__}.{ARCHITECTURES[canonical]}")
+        importlib.import_module(f"{__name__}.{ARCHITECTURES[canonical].module}")
     return REGISTRY[canonical]
 
 

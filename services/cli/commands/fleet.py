@@ -122,9 +122,9 @@ def default_log(fleet: Fleet) -> Path:
 
 def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
     """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``log`` the --log given (or None)."""
-    from twinsync.services.cli.commands.up import _secure, _stop_router, check_deploy_flags, resolve_model
     from twinsync.services.cli.progress import Progress
     from twinsync.services.cli.run_args import writable_file
+    from twinsync.services.cli.system import check_deploy_flags, resolve_model, secure, stop_router
     from twinsync.services.runtime.launcher import run_all
 
     try:
@@ -152,7 +152,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
         router = mesh = None
         try:
             if args.deploy == "secure":  # the fleet's keys under the fleet's access control (twinsync.transport.deploy)
-                mesh, router, _ = _secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
+                mesh, router, _ = secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
                                           layout="fleet")
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
                                       evaluator_json=args.json, join_after=join_after, live=args.live,
@@ -163,7 +163,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
                 codes = run_all(commands, args.timeout, out=out, progress=progress)
         finally:
-            _stop_router(router)
+            stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130

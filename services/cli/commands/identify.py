@@ -102,7 +102,7 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from twinsync.studies.experiment import identify  # the simulation and the fit: imported when they run
+    from twinsync.studies.identification import identify  # the simulation and the fit: imported when they run
 
     if args.output.exists() and not args.force:
         raise ca.UsageError(f"{args.output} exists; pass --force to overwrite it, or -o another file")
