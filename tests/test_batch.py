@@ -13,7 +13,9 @@ from twinsync.plant.batch import simulate_batch
 from twinsync.plant.loop import LocalLoop, simulate
 from twinsync.studies.experiment import run_experiment
 from twinsync.studies.montecarlo import BatchStats, run_experiments
-from twinsync.twins.batch import BATCH_ARCHS
+from twinsync.twins.names import ARCHITECTURES
+
+BATCH_ARCHS = tuple(a.name for a in ARCHITECTURES.values() if a.batch)  # the architectures the batch twins have
 
 SHORT = {"scenario.duration_s": 4.0}  # 400 samples: every mechanism (start, losses, the 1 s health window) acts
 

@@ -210,6 +210,7 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
 
 def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
     """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
+    from twinsync.fastpath import fast_paths
     from twinsync.nodes import LockstepClock, ProxyNode
     from twinsync.nodes import fleet_proxy_node as fpn
     from twinsync.services.fleet.proxy import Packet
@@ -218,8 +219,8 @@ def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
     base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
     plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))
     cfgs = Fleet(base, plants).configs()
-    assert fpn.vectorisable(cfgs) and not fpn.vectorisable(
-        [cfgs[0], cfgs[1].with_overrides({"network.delay_s": 0.05})])
+    assert fast_paths(cfgs).link is None and fast_paths(
+        [cfgs[0], cfgs[1].with_overrides({"network.delay_s": 0.05})]).link == "links of different delays"
     clock = LockstepClock(base.plant.Ts)
     fleet = fpn.FleetLinkNode(cfgs, clock)
     nodes = [ProxyNode(uplink_link(c), clock) for c in cfgs]

@@ -7,7 +7,7 @@ import json
 import math
 import sys
 
-from twinsync.twins import ARCHITECTURES, PAPER_ARCHS, resolve
+from twinsync.twins.names import ARCHITECTURES, PAPER_ARCHS, resolve
 
 
 class UsageError(Exception):
@@ -78,7 +78,8 @@ def model_file(text: str):
 
 
 def arch_help(default: str) -> str:
-    return (f"twin architecture(s): {', '.join(ARCHITECTURES)} (or I, II, III), a comma list, 'paper' (I, II, III) "
+    paper = ", ".join(ARCHITECTURES[a].numeral for a in PAPER_ARCHS)
+    return (f"twin architecture(s): {', '.join(ARCHITECTURES)} (or {paper}), a comma list, 'paper' ({paper}) "
             f"or 'all' (default {default})")
 
 

@@ -11,21 +11,22 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from functools import reduce
 from pathlib import Path
 
 from twinsync.config import CLOCKS, ConfigError, RunConfig, load_config, parse_assignment
 
-#: named flag -> (dotted key, help); each is optional on a command that lists it
+#: named flag -> (dotted key, help); each is optional on a command that lists it. ``{}`` in a help is the key's
+#: default in the configuration (twin.arch: the architectures), filled in when a parser is made (:func:`_help`).
 NAMED = {
-    "seed": ("seed", "run seed (default 0)"),
+    "seed": ("seed", "run seed (default {})"),
     "clock": ("clock", "realtime (wall-clock Ts) or lockstep (virtual time, deterministic, as fast as possible)"),
-    "arch": ("twin.arch", "twin architecture: controller-copy, kalman, pid-tracking, kalman-nowcast, "
-                          "pid-feedforward, ukf (or I, II, III, III+)"),
+    "arch": ("twin.arch", "twin architecture: {}"),
     "duration": ("scenario.duration_s", "scenario duration, s"),
-    "delay": ("network.delay_s", "uplink one-way delay, s (default 0.040)"),
-    "loss": ("network.loss", "uplink loss probability in [0, 1) (default 0.025)"),
-    "namespace": ("namespace", "key prefix of every Zenoh key (default twinsync)"),
-    "plant": ("plant_id", "plant instance id (default p0)"),
+    "delay": ("network.delay_s", "uplink one-way delay, s (default {:.3f})"),
+    "loss": ("network.loss", "uplink loss probability in [0, 1) (default {:g})"),
+    "namespace": ("namespace", "key prefix of every Zenoh key (default {})"),
+    "plant": ("plant_id", "plant instance id (default {})"),
 }
 FLAG_TYPES = {"seed": int, "duration": float, "delay": float, "loss": float}
 
@@ -51,7 +52,19 @@ def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tu
         key, text = NAMED[name]
         kw = {"choices": CLOCKS} if name == "clock" else {}
         g.add_argument(f"--{name}", dest=f"cfg_{name}", default=None, metavar=None if kw else name.upper(),
-                       help=f"{text} [{key}]", **kw)
+                       help=f"{_help(key, text)} [{key}]", **kw)
+
+
+def _help(key: str, text: str) -> str:
+    """A named flag's help with its ``{}`` filled in: the default of ``key`` in :class:`~twinsync.config.RunConfig`,
+    or for ``twin.arch`` the architectures and their numerals (twinsync.twins.names)."""
+    if "{}" not in text and "{:" not in text:
+        return text
+    if key == "twin.arch":
+        from twinsync.twins.names import ARCHITECTURES, NUMERALS
+
+        return text.format(f"{', '.join(ARCHITECTURES)} (or {', '.join(NUMERALS)})")
+    return text.format(reduce(getattr, key.split("."), RunConfig()))
 
 
 def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:

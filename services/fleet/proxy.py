@@ -17,9 +17,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from twinsync.fastpath import fast_paths
 from twinsync.limits import Limits
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
-from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
+from twinsync.nodes.fleet_proxy_node import FleetLinkNode
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import PEER_GRACE_S, Shell, get, peer_gone, run_service
 from twinsync.studies.experiment import uplink_link
@@ -133,7 +134,7 @@ def body(sh: Shell) -> int:
     realtime = cfg.clock == "realtime"
     clock = RealtimeClock(0, Ts) if realtime else LockstepClock(Ts)
     cfgs = fs.fleet.configs()
-    links = _Vectorised(cfgs, clock) if vectorisable(cfgs) else _PerPlant(cfgs, clock)
+    links = _Vectorised(cfgs, clock) if fast_paths(cfgs).link is None else _PerPlant(cfgs, clock)
     limits = Limits.widest(cfgs)  # each plant's link checks its own on top (one core per plant)
     bucket = None
     if fs.fleet.buckets is not None:

@@ -85,6 +85,7 @@ class Worker:
         self.Ts = sh.cfg.plant.Ts
         self.n = sh.cfg.n_samples
         self.cfgs = fs.fleet.configs()
+        self.arch = self.cfgs[0].twin.arch  # one for the fleet: the online core's (twinsync.fastpath)
         self.fit = noise_from_model(model)
         self.model = model
         self.plants = bucket_plants(fs.fleet.ids, self.G)
@@ -155,7 +156,7 @@ class Worker:
         twins, monitors = [], []
         for i in self.plants[b]:
             ctx = TwinContext.of_run(self.cfgs[i], self.model)
-            twins.append(twin_class("kalman")(ctx, noise_fit=self.fit))
+            twins.append(twin_class(self.arch)(ctx, noise_fit=self.fit))
             monitors.append(SyncMonitor.of_context(ctx, noise_fit=self.fit))
         return OnlineKalmanFleet(twins, monitors, Limits.widest([self.cfgs[i] for i in self.plants[b]]))
 
@@ -256,7 +257,7 @@ class Worker:
             y, newest, health, est, alarm = ((getattr(ts[0], c) if len(ts) == 1 else np.concatenate(
                 [getattr(t, c) for t in ts])).tolist() for c in ("y", "newest", "health", "sync_est", "alarm"))
             plants = got[bs[0]][0] if len(bs) == 1 else tuple(i for b in bs for i in got[b][0])
-            self.fs.publish(f"twin/{self.me}", FleetTwinPart("kalman", self.me, tuple(bs), k, k * self.Ts,
+            self.fs.publish(f"twin/{self.me}", FleetTwinPart(self.arch, self.me, tuple(bs), k, k * self.Ts,
                                                              time.time_ns(), plants, y, newest, health, est, alarm))
             if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
                 os.kill(os.getpid(), signal.SIGKILL)  # fault injection: a worker that dies (no goodbye, no hand-over)
@@ -474,10 +475,10 @@ def worker_id(args) -> str:
 
 def body(sh: Shell, fs: FleetShell, model) -> int:
     """The worker's run (lockstep): serve, hand over, take over, until the evaluator's ``done``."""
-    from twinsync.services.fleet.twin import vectorised
+    from twinsync.fastpath import fast_paths, online_needs
 
-    if not vectorised(fs):
-        raise BadInput("a sharded fleet needs the vectorised twin core (honest kalman twins on in-order links)")
+    if (why := fast_paths(fs.fleet.configs()).online_twin) is not None:
+        raise BadInput(f"a sharded fleet needs the vectorised twin core ({online_needs()}): {why}")
     me = worker_id(sh.args)
     initial = initial_workers(fs.fleet.twins)
     if not sh.args.join and me not in initial:

@@ -12,10 +12,10 @@ from __future__ import annotations
 import sys
 import time
 
+from twinsync.fastpath import fast_paths
 from twinsync.limits import Limits, Refusal
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, fell_behind
-from twinsync.nodes.fleet_proxy_node import vectorisable
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import (
     PEER_GRACE_S,
@@ -28,7 +28,7 @@ from twinsync.services.runtime.shell import (
     run_service,
 )
 from twinsync.twins import TwinContext, make_twin, twin_class
-from twinsync.twins.online import OnlineKalmanFleet, covered
+from twinsync.twins.online import OnlineKalmanFleet
 from twinsync.wire.fleet import FleetCloud, FleetTwin
 from twinsync.wire.messages import Control
 
@@ -67,7 +67,8 @@ def _nodes(fs: FleetShell, model, clock) -> tuple[list[TwinNode], str]:
 
 
 class _Vectorised:
-    """The honest Kalman twins and monitors of the fleet as one :class:`OnlineKalmanFleet` (in-order links)."""
+    """The fleet's twins and monitors as one :class:`OnlineKalmanFleet` (the ``online_twin`` fast path of
+    :func:`twinsync.fastpath.fast_paths`: one architecture, honest, in-order links)."""
 
     def __init__(self, fs: FleetShell, model) -> None:
         from twinsync.twins.noise_model import noise_from_model
@@ -76,8 +77,9 @@ class _Vectorised:
         twins, monitors = [], []
         for c in fs.fleet.configs():
             ctx = TwinContext.of_run(c, model)
-            twins.append(twin_class("kalman")(ctx, noise_fit=fit))
+            twins.append(twin_class(c.twin.arch)(ctx, noise_fit=fit))
             monitors.append(SyncMonitor.of_context(ctx, noise_fit=fit))
+        self.arch = twins[0].name
         self.core = OnlineKalmanFleet(twins, monitors, Limits.widest(fs.fleet.configs()))
 
     def receive(self, frame: FleetCloud) -> Refusal | None:
@@ -92,12 +94,6 @@ class _Vectorised:
         t = self.core.tick(k)  # (NaN, cannot tell: encoded as null, msgspec's JSON for a non-finite float)
         fs.publish("twin", FleetTwin(arch, k, k * Ts, time.time_ns(), t.y.tolist(), t.newest.tolist(),
                                      t.health.tolist(), t.sync_est.tolist(), t.alarm.tolist()))
-
-
-def vectorised(fs: FleetShell) -> bool:
-    """The fleet twin's vectorised core covers this fleet: honest Kalman twins on in-order links."""
-    cfgs = fs.fleet.configs()
-    return all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)
 
 
 def _publish(fs: FleetShell, arch: str, k: int, Ts: float, ticks) -> None:
@@ -119,8 +115,8 @@ def body(sh: Shell) -> int:
     Ts, N = cfg.plant.Ts, fs.n
     lockstep = cfg.clock == "lockstep"
     clock = LockstepClock(Ts) if lockstep else RealtimeClock(0, Ts)
-    vec = _Vectorised(fs, model) if vectorised(fs) else None
-    nodes, arch = ([], "kalman") if vec is not None else _nodes(fs, model, clock)
+    vec = _Vectorised(fs, model) if fast_paths(fs.fleet.configs()).online_twin is None else None
+    nodes, arch = ([], vec.arch) if vec is not None else _nodes(fs, model, clock)
     cloud = fs.subscribe("cloud")
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")

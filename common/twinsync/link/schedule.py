@@ -3,9 +3,9 @@
 :func:`schedule` calls :func:`twinsync.studies.experiment.uplink_link` (a :class:`~twinsync.link.netem.NetemLink` on
 ``rng_for(seed, "link")``) once per sample in send order, exactly as :class:`~twinsync.nodes.ProxyNode` does in
 :func:`~twinsync.studies.experiment.run_twin` (cheap: ~5 us a packet; for the paper's fixed delay with independent
-loss, the same uniforms drawn at once: :func:`fixed_delay_random_loss`), and keeps when each copy is due (the lockstep
-clock: the delay in whole periods, rounded up). A corrupted copy is dropped by the twin node (its CRC-32 cannot
-match a single flipped bit), so it never reaches a twin or the monitor.
+loss, the same uniforms drawn at once: the ``link`` path of :func:`twinsync.fastpath.fast_paths`), and keeps when
+each copy is due (the lockstep clock: the delay in whole periods, rounded up). A corrupted copy is dropped by the
+twin node (its CRC-32 cannot match a single flipped bit), so it never reaches a twin or the monitor.
 
 The batch twins cover the schedules that are *in order*: the copies that reach the twin, in the order the
 proxy releases them (due tick, then k), have strictly increasing sample indices (no duplicate, no reordering).
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from twinsync.config import RunConfig
+from twinsync.fastpath import fast_paths
 from twinsync.link.impairment import delay_ticks
-from twinsync.link.netem import NetemProfile
 from twinsync.seeds import rng_for
 
 
@@ -43,27 +43,16 @@ class Schedule:
         return out
 
 
-def fixed_delay_random_loss(profile: NetemProfile, Ts: float) -> bool:
-    """Whether a profile is a fixed delay with independent loss and nothing else (the paper's link): then the
-    link's generator draws one uniform per packet, lost if below ``loss``, and every other stream is unused
-    (no jitter, duplicate, corruption, reordering, rate, outage or flapping; fewer packets in flight than the
-    queue limit)."""
-    p = profile
-    return (p.jitter_s == 0 and p.loss_model == "random" and p.loss_correlation == 0 and p.duplicate == 0
-            and p.corrupt == 0 and p.reorder == 0 and p.rate_bps == 0 and not p.outages and p.flap_period_s == 0
-            and p.delay_s / Ts + 2 < p.limit)
-
-
 def schedule(cfg: RunConfig, t: np.ndarray, fast: bool = True) -> Schedule:
     """The schedule of ``cfg``'s uplink for the sample times ``t`` (s) of its plant trace: drawn packet by packet
-    by the scalar link, or (``fast``, for a :func:`fixed_delay_random_loss` profile) its uniforms drawn at once
+    by the scalar link, or (``fast``, for a link the ``link`` fast path covers) its uniforms drawn at once
     from the same generator (``rng.random(n)`` is n calls of ``rng.random()``; tested against the scalar link)."""
     from twinsync.studies.experiment import uplink_link
 
     Ts = cfg.plant.Ts
     n = len(t)
     profile = cfg.network.link()
-    if fast and fixed_delay_random_loss(profile, Ts):
+    if fast and fast_paths(cfg).link is None:
         lost = rng_for(cfg.seed, "link").random(n) < profile.loss
         ks = np.flatnonzero(~lost)
         dues = ks + delay_ticks(profile.delay_s, Ts)

@@ -1,11 +1,10 @@
-"""The fleet proxy's vectorised core, for the paper's link on every plant: a fixed delay with independent loss
-(:func:`twinsync.link.schedule.fixed_delay_random_loss`, the same delay for every plant). Then each plant's link draws
+"""The fleet proxy's vectorised core, for the paper's link on every plant: a fixed delay with independent loss, the
+same delay for every plant (the ``link`` path of :func:`twinsync.fastpath.fast_paths`). Then each plant's link draws
 one uniform per packet from its own generator (lost if below its loss rate), so the fates of a whole tick are one
 comparison of a (N,) array of uniforms drawn ahead in chunks (``rng.random(a)`` then ``rng.random(b)`` is
 ``rng.random(a + b)``, draw for draw) -- the same fates, packet for packet, as one
 :class:`~twinsync.nodes.ProxyNode` per plant on :func:`twinsync.studies.experiment.uplink_link` (tested), and every
-plant's
-packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant (:func:`vectorisable`).
+plant's packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant.
 
 Without corruption no CRC is computed: the twin's CRC check is for corrupted copies, which this link never makes.
 """
@@ -19,18 +18,11 @@ import numpy as np
 
 from twinsync.config import RunConfig
 from twinsync.draws import ChunkedDraws
-from twinsync.link.schedule import fixed_delay_random_loss
+from twinsync.fastpath import fast_paths
 from twinsync.nodes.clock import Clock, Rejected  # noqa: F401 (Rejected: part of the API)
 from twinsync.seeds import rng_for
 
 CHUNK = 1000  # uniforms drawn ahead per plant
-
-
-def vectorisable(cfgs: list[RunConfig]) -> bool:
-    """Every plant's link is a fixed delay with independent loss, with one delay for the fleet."""
-    profiles = [c.network.link() for c in cfgs]
-    return (all(fixed_delay_random_loss(p, c.plant.Ts) for p, c in zip(profiles, cfgs, strict=True))
-            and len({p.delay_s for p in profiles}) == 1)
 
 
 @dataclass(frozen=True)
@@ -61,8 +53,8 @@ class FleetLinkNode:
     """N paper links on a clock (module docstring): ``on_uplink`` per tick, ``release(now)`` the ticks due."""
 
     def __init__(self, cfgs: list[RunConfig], clock: Clock, window: int = 64) -> None:
-        if not vectorisable(cfgs):
-            raise ValueError("not a fleet of fixed-delay, independent-loss links with one delay")
+        if (why := fast_paths(cfgs).link) is not None:
+            raise ValueError(f"not a fleet of fixed-delay, independent-loss links with one delay: {why}")
         self.N = len(cfgs)
         self.clock = clock
         self.window = window

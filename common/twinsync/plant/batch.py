@@ -5,9 +5,9 @@ expression on arrays of shape (B,); each plant's noise comes from its own seeded
 "plant")``), drawn up front in the scalar order (the first measurement, then per sample the velocity noise and
 the next measurement): ``rng.normal(0, s)`` is ``0 + s * standard_normal()``, draw for draw.
 
-Covered (:func:`batchable`): the ideal servo (``servo_tau == 0``), no plant faults, no dither, the ``pid``
-controller; the same scenario, plant, noise and controller for every run of a batch (seeds differ). Anything
-else runs the scalar loop.
+Covered: the runs that :func:`twinsync.fastpath.fast_paths` gives the ``plant`` path (the ideal servo, no plant
+faults, no dither, the ``pid`` controller); the same scenario, plant, noise and controller for every run of a batch
+(seeds differ). Anything else runs the scalar loop.
 """
 
 from __future__ import annotations
@@ -17,18 +17,13 @@ import math
 import numpy as np
 
 from twinsync.config import RunConfig
+from twinsync.fastpath import fast_paths
 from twinsync.plant.loop import LocalLoop, PlantTrace, beam_report, simulate
 from twinsync.seeds import rng_for
 
 #: Fewer plants than this run the scalar loop: a numpy step costs about as much for 1 plant as for 100, ~7x a
 #: scalar step (measured: 0.35 s a scalar 50 s run, 2.5 s a batch of 1 or 20).
 MIN_BATCH = 8
-
-
-def batchable(cfg: RunConfig) -> bool:
-    """Whether the batch plant covers this run's local loop (module docstring)."""
-    return (cfg.plant.servo_tau <= 0 and not cfg.faults and cfg.scenario.dither == 0
-            and cfg.controller.structure == "pid")
 
 
 def plant_key(cfg: RunConfig) -> str:
@@ -73,12 +68,12 @@ class BatchPID:
 
 def simulate_batch(cfgs: list[RunConfig], min_batch: int | None = None) -> list[PlantTrace]:
     """The plant trace of each run (as ``simulate(LocalLoop.of_run(cfg), cfg.n_samples)``), vectorised over the
-    runs that :func:`batchable` covers and share a :func:`plant_key` (at least ``min_batch`` of them, default
+    runs the batch covers (module docstring) and share a :func:`plant_key` (at least ``min_batch`` of them, default
     :data:`MIN_BATCH`), the scalar loop for the others."""
     out: list[PlantTrace | None] = [None] * len(cfgs)
     groups: dict[str, list[int]] = {}
     for i, cfg in enumerate(cfgs):
-        if batchable(cfg):
+        if fast_paths(cfg).plant is None:
             groups.setdefault(plant_key(cfg), []).append(i)
         else:
             out[i] = simulate(LocalLoop.of_run(cfg), cfg.n_samples)

@@ -4,7 +4,7 @@ a fleet's plant process (:mod:`twinsync.plant.batch` runs whole traces; this is 
 :class:`BatchLoop` mirrors :func:`twinsync.plant.batch._simulate_group` expression by expression (so each plant's
 numbers are its scalar loop's, bit for bit); each plant's noise comes from its own generator, drawn ahead in chunks
 of :data:`CHUNK` samples in the scalar order (:class:`~twinsync.draws.ChunkedDraws`). :class:`FleetLoop` steps
-a fleet: the plants the batch covers (:func:`~twinsync.plant.batch.batchable`) grouped by
+a fleet: the plants the batch covers (the ``plant`` path of :func:`twinsync.fastpath.fast_paths`) grouped by
 :func:`~twinsync.plant.batch.plant_key`, any other plant on its own scalar loop.
 """
 
@@ -17,7 +17,8 @@ import numpy as np
 
 from twinsync.config import RunConfig
 from twinsync.draws import ChunkedDraws
-from twinsync.plant.batch import BatchPID, batchable, plant_key
+from twinsync.fastpath import fast_paths
+from twinsync.plant.batch import BatchPID, plant_key
 from twinsync.plant.loop import LocalLoop
 from twinsync.seeds import rng_for
 
@@ -45,7 +46,7 @@ class BatchLoop:
         from twinsync.plant.controller import make_controller
 
         cfg = cfgs[0]
-        if not all(batchable(c) and plant_key(c) == plant_key(cfg) for c in cfgs):
+        if fast_paths(cfgs).plant is not None or any(plant_key(c) != plant_key(cfg) for c in cfgs):
             raise ValueError("a batch loop needs batchable plants of one plant key")
         p, noise = cfg.plant, cfg.noise
         self.p, self.sc, self.Ts, self.b = p, cfg.scenario, p.Ts, len(cfgs)
@@ -108,7 +109,7 @@ class FleetLoop:
         groups: dict[str, list[int]] = {}
         self.scalar: list[tuple[int, LocalLoop]] = []
         for i, c in enumerate(cfgs):
-            if batchable(c):
+            if fast_paths(c).plant is None:
                 groups.setdefault(plant_key(c), []).append(i)
             else:
                 self.scalar.append((i, LocalLoop.of_run(c)))

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from twinsync.scoring.metrics import SYNC_BAND
+from twinsync.twins.names import paper_numeral
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -46,9 +47,6 @@ PANEL_WIDTH_IN = 10.0
 PANEL_HEIGHT_IN = 2.6
 HEADER_HEIGHT_IN = 0.7  # suptitle and the time label
 DPI = 120
-
-#: Paper numerals of the architectures (panel titles, file stems); other names are shown as they are.
-NUMERALS = {"controller-copy": "I", "kalman": "II", "pid-tracking": "III"}
 
 _TWIN_COLORS = ("C0", "C1", "C2", "C5", "C6", "C8", "C9")  # C3 beam end, C4 settling markers
 _BEAM_COLOR = "C3"
@@ -146,7 +144,7 @@ class RunLabel:
         if self.scenario:
             parts.append(Path(self.scenario).stem)
         if self.archs:
-            parts.append("-".join(NUMERALS.get(a, a) for a in self.archs))
+            parts.append("-".join(paper_numeral(a) or a for a in self.archs))
         parts.append(self.key())
         return _safe("_".join(parts))
 
@@ -224,8 +222,10 @@ class RunSeries:
 
 
 def arch_title(arch: str) -> str:
-    """Panel title of an architecture: ``Architecture II · kalman`` (the name alone if it has no numeral)."""
-    return f"Architecture {NUMERALS[arch]} · {arch}" if arch in NUMERALS else arch
+    """Panel title of an architecture: ``Architecture II · kalman`` (the name alone if the paper has no numeral for
+    it)."""
+    numeral = paper_numeral(arch)
+    return f"Architecture {numeral} · {arch}" if numeral is not None else arch
 
 
 def twin_series(t: np.ndarray, y_true: np.ndarray, twins: Mapping[str, np.ndarray], *,

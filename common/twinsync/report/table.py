@@ -2,13 +2,6 @@
 
 from __future__ import annotations
 
-#: The paper's published figures: mean |y - y'| (m) and settling time (s); I was unstable.
-PAPER_RESULTS: dict[str, dict] = {
-    "controller-copy": {"mean_abs_error": None, "settling_time_s": None, "note": "unstable"},
-    "kalman": {"mean_abs_error": 0.0193, "settling_time_s": 11.22, "note": ""},
-    "pid-tracking": {"mean_abs_error": 0.0054, "settling_time_s": 1.77, "note": ""},
-}
-
 
 def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
     if v is None:
@@ -68,16 +61,19 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
     mean over that many seeds)."""
     head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
             "paper mean|e|", "paper settle")
+    from twinsync.twins.names import ARCHITECTURES  # here: the evaluator imports this module, not the twins
+
     rows = [head]
     for arch, m in result["architectures"].items():
         late_max = m["max_abs_error_after_25s_true"]
-        paper = PAPER_RESULTS.get(arch.split()[-1])  # a row may be labelled "<run> <architecture>"
+        registered = ARCHITECTURES.get(arch.split()[-1])  # a row may be labelled "<run> <architecture>"
+        paper = registered.paper if registered is not None else None  # the paper's published figures
         if paper is None:
             pm, ps = "-", "-"
-        elif paper["note"]:
-            pm, ps = paper["note"], paper["note"]
+        elif paper.note:
+            pm, ps = paper.note, paper.note
         else:
-            pm, ps = _f(paper["mean_abs_error"], " m"), _f(paper["settling_time_s"], " s", 2)
+            pm, ps = _f(paper.mean_abs_error, " m"), _f(paper.settling_time_s, " s", 2)
         rows.append((
             arch, _f(m["mean_abs_error_true"], " m"), _f(m["mean_abs_error_measured"], " m"),
             _f(m["rms_error_true"], " m"), "-" if late_max is None else _f(late_max, " m"),

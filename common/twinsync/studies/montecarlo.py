@@ -3,8 +3,8 @@ over a list of (configuration, model) points, every architecture of each, bit-id
 
 A run is one (point, architecture). The plant traces are simulated once per distinct local loop and seed
 (:mod:`twinsync.plant.batch`); each point's uplink is drawn by the scalar link on its own generator
-(:mod:`twinsync.link.schedule`); the runs whose schedule is in order and whose architecture the batch covers
-(:data:`~twinsync.twins.batch.BATCH_ARCHS`: not ``ukf``; I with the ``pid`` controller only) are grouped (same
+(:mod:`twinsync.link.schedule`); the runs whose schedule is in order and that the batch twins cover (the
+``batch_twin`` path of :func:`twinsync.fastpath.fast_paths`) are grouped (same
 architecture, length, sample time, twin settings, setpoints and controller) and run as one numpy computation per
 group of up to :data:`CHUNK` runs (a group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so
 few); every other run goes through the scalar :func:`~twinsync.studies.experiment.run_twin`. Metrics per run with
@@ -14,11 +14,12 @@ few); every other run goes through the scalar :func:`~twinsync.studies.experimen
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from twinsync.config import RunConfig
+from twinsync.fastpath import fast_paths
 from twinsync.link.schedule import Schedule, schedule
 from twinsync.monitor.batch import monitor_batch
 from twinsync.monitor.health import SyncMonitor
@@ -26,8 +27,8 @@ from twinsync.plant.batch import plant_key, simulate_batch
 from twinsync.plant.loop import PlantTrace
 from twinsync.studies.experiment import ExperimentResult, TwinRun, first_fault_s, run_twin, score
 from twinsync.sysid.model import IdentifiedModel
-from twinsync.twins import PAPER_ARCHS, TwinContext, resolve, twin_class
-from twinsync.twins.batch import BATCH_ARCHS, first_received, hold_batch, kalman_batch, newest_received
+from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
+from twinsync.twins.batch import batch_outputs
 from twinsync.twins.gate import MAX_ABS
 
 CHUNK = 256  # runs per numpy computation: (CHUNK, n) arrays of a 50 s run are ~10 MB each
@@ -58,24 +59,15 @@ def _fits(models: Sequence[IdentifiedModel]) -> dict[int, object]:
     return out
 
 
-def _twin(arch: str, ctx: TwinContext, fit):
-    """A fresh scalar twin (for its constants), reusing the model's noise fit where the twin needs one."""
-    cls = twin_class(arch)
-    if arch in ("kalman", "kalman-nowcast") and not ctx.oracle:
+def _context(cfg: RunConfig, model: IdentifiedModel, fit) -> TwinContext:
+    """The run's twin context, whose noise fits are the model's ``fit`` already computed (or the ValueError it
+    raised), so that a twin and its monitor that need one do not fit it again."""
+    def noise_fits(_: IdentifiedModel):
         if isinstance(fit, Exception):
             raise fit
-        return cls(ctx, noise_fit=fit)
-    if arch == "pid-feedforward" and not ctx.oracle:
-        from twinsync.twins.pid_tracking import feedforward_bandwidth
+        return fit
 
-        if isinstance(fit, Exception):
-            raise fit
-        return cls(ctx, w=feedforward_bandwidth(fit.q, fit.r, ctx.model.Ts))
-    return cls(ctx)
-
-
-def _monitor(ctx: TwinContext, fit) -> SyncMonitor:
-    return SyncMonitor.of_context(ctx, noise_fit=None if isinstance(fit, Exception) else fit)
+    return replace(TwinContext.of_run(cfg, model), noise_fits=noise_fits)
 
 
 def _in_range(trace: PlantTrace) -> bool:
@@ -110,8 +102,7 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     for arch in names:
         groups: dict[tuple, list[int]] = {}
         for i, (cfg, model, sch, tr) in enumerate(zip(cfgs, models, scheds, traces, strict=True)):
-            covered = arch in BATCH_ARCHS and (arch != "controller-copy" or cfg.controller.structure == "pid")
-            if covered and sch.in_order and _in_range(tr):
+            if fast_paths(cfg, arch).batch_twin is None and sch.in_order and _in_range(tr):
                 key = (len(tr.t), model.Ts, cfg.twin, cfg.scenario.steps, cfg.scenario.ramps, cfg.controller,
                        cfg.plant)
                 groups.setdefault(key, []).append(i)
@@ -142,17 +133,11 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
 def _run_group(arch: str, cfgs: list[RunConfig], models: list[IdentifiedModel], traces: list[PlantTrace],
                scheds: list[Schedule], fits: dict[int, object]) -> list[TwinRun]:
     n = len(traces[0].t)
-    ctxs = [TwinContext.of_run(c, m) for c, m in zip(cfgs, models, strict=True)]
-    twins = [_twin(arch, ctx, fits[id(m)]) for ctx, m in zip(ctxs, models, strict=True)]
-    monitors = [_monitor(ctx, fits[id(m)]) for ctx, m in zip(ctxs, models, strict=True)]
+    ctxs = [_context(c, m, fits[id(m)]) for c, m in zip(cfgs, models, strict=True)]
     y = np.stack([t.y for t in traces])
     u = np.stack([t.u for t in traces])
     arrival = np.stack([s.arrival(n) for s in scheds])
-    newest = newest_received(arrival)
-    if arch in ("kalman", "kalman-nowcast"):
-        y_twin = kalman_batch(twins, y, u, arrival, newest, nowcast=arch == "kalman-nowcast")
-    else:
-        y_twin = hold_batch(twins, y, u, newest, first_received(arrival))
-    mon = monitor_batch(monitors, y, y_twin, arrival)
+    y_twin = batch_outputs([make_twin(arch, ctx) for ctx in ctxs], y, u, arrival)
+    mon = monitor_batch([SyncMonitor.of_context(ctx) for ctx in ctxs], y, y_twin, arrival)
     return [TwinRun(arch, y_twin[i].copy(), s.lost.copy(), mon.health[i].copy(), mon.sync_est[i].copy(),
                     mon.alarm[i].copy()) for i, s in enumerate(scheds)]

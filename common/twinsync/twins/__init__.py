@@ -149,6 +149,9 @@ REGISTRY: dict[str, Callable[[TwinContext], Twin]] = {}
 
 def register(name: str):
     """Class decorator: the twin class of architecture ``name`` (an entry of twinsync.twins.names.ARCHITECTURES)."""
+    if name not in ARCHITECTURES:
+        raise ValueError(f"architecture {name!r} is not in twinsync.twins.names.ARCHITECTURES")
+
     def deco(cls):
         REGISTRY[name] = cls
         cls.name = name

@@ -1,4 +1,5 @@
-"""Architectures I, II, II-nowcast, III and III+ over B runs whose packets arrive in order.
+"""The architectures registered with ``batch`` (:mod:`twinsync.twins.names`: I, II, II-nowcast, III and III+) over
+B runs whose packets arrive in order: :func:`batch_outputs`.
 
 With packets in order (:mod:`twinsync.link.schedule`) every architecture takes every packet that reaches it, so its
 state at tick k depends on the run's newest received sample ``newest[k]`` alone:
@@ -23,9 +24,17 @@ import numpy as np
 from twinsync.plant.batch import BatchPID
 from twinsync.twins import SetpointSchedule
 from twinsync.twins import linear2 as lin
-from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
+from twinsync.twins.controller_copy import ControllerCopyTwin
+from twinsync.twins.kalman import PRIOR_VELOCITY_VAR, KalmanTwin
 
-BATCH_ARCHS = ("controller-copy", "kalman", "kalman-nowcast", "pid-tracking", "pid-feedforward")
+
+def batch_outputs(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray) -> np.ndarray:
+    """y'_k (B, n) of B twins of one architecture (fresh scalar ``twins``, read for their constants) on the plant
+    samples ``y``, ``u`` (B, n), from each sample's arrival tick (B, n; -1: never arrives)."""
+    newest = newest_received(arrival)
+    if isinstance(twins[0], KalmanTwin):
+        return kalman_batch(twins, y, u, arrival, newest, nowcast=twins[0].nowcast)
+    return hold_batch(twins, y, u, newest, first_received(arrival))
 
 
 def _gather(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -135,7 +144,8 @@ def hold_batch(twins: list, y: np.ndarray, u: np.ndarray, newest: np.ndarray, fi
     rows = np.arange(b)
     out = np.empty((b, n))
     started = np.full(b, oracle)
-    if name == "controller-copy":
+    copy = isinstance(t0, ControllerCopyTwin)
+    if copy:
         c = twins[0]
         pid = BatchPID(c.pid.c, c.pid.Ts, c.pid.u_max, c.pid.sign, b)
         sched = setpoints if setpoints is not None else c.setpoints
@@ -158,7 +168,7 @@ def hold_batch(twins: list, y: np.ndarray, u: np.ndarray, newest: np.ndarray, fi
         idx = np.maximum(nk, 0)
         y_fb = np.where(have, y[rows, idx], r0)  # newest received y (oracle: r0 until the first)
         y_m = lin.output(x0, x1, m)
-        if name == "controller-copy":
+        if copy:
             cmd = pid.step(sched.setpoint(k * Ts), y_fb, started)
         else:
             e = y_fb - y_m

@@ -2,13 +2,13 @@
 fleet twin process's vectorised core (:mod:`twinsync.twins.batch` and :mod:`twinsync.monitor.batch` run whole
 traces; this is the same arithmetic, online).
 
-Covered (:func:`covered`): architecture ``kalman`` with honest knowledge, packets arriving in order (each plant's
-sample indices strictly increasing: the paper's link, :mod:`twinsync.nodes.fleet_proxy_node`). Then the scalar twin
-folds every packet as it comes -- predictions across the lost samples with the input held, then the update -- and
-never rewinds, and the monitor's window is a FIFO (residuals added in increasing sample order, expired oldest
-first): the same additions and subtractions per instance, in the same order, as :class:`twinsync.twins.kalman.
-KalmanTwin` on a :class:`twinsync.nodes.TwinNode` with a :class:`twinsync.monitor.health.SyncMonitor` (tested, bit for
-bit).
+Covered: the ``online_twin`` path of :func:`twinsync.fastpath.fast_paths` -- architecture ``kalman`` with honest
+knowledge, packets arriving in order (each plant's sample indices strictly increasing: the paper's link,
+:mod:`twinsync.nodes.fleet_proxy_node`). Then the scalar twin folds every packet as it comes -- predictions across
+the lost samples with the input held, then the update -- and never rewinds, and the monitor's window is a FIFO
+(residuals added in increasing sample order, expired oldest first): the same additions and subtractions per
+instance, in the same order, as :class:`twinsync.twins.kalman.KalmanTwin` on a :class:`twinsync.nodes.TwinNode`
+with a :class:`twinsync.monitor.health.SyncMonitor` (tested, bit for bit).
 A packet that is not in order (only a hostile sender makes one on such a link) is refused and counted in
 ``refused``: the scalar twin would rewind, which this core does not. A whole frame is checked first
 (:meth:`OnlineKalmanFleet.frame_problem`): a packet outside the run's limits, an index not after its plant's newest
@@ -26,10 +26,6 @@ from twinsync.limits import Limits, Refusal
 from twinsync.monitor.health import SyncMonitor
 from twinsync.twins import linear2 as lin
 from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
-
-
-def covered(arch: str, knowledge: str) -> bool:
-    return arch == "kalman" and knowledge == "honest"
 
 
 @dataclass(frozen=True)

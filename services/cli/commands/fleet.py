@@ -84,13 +84,10 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
 
 def sharding_problem(fleet: Fleet) -> None:
     """ConfigError (one line) for a sharded fleet the twin processes cannot run (they need the vectorised core)."""
-    from twinsync.nodes.fleet_proxy_node import vectorisable
-    from twinsync.twins.online import covered
+    from twinsync.fastpath import fast_paths, online_needs
 
-    cfgs = fleet.configs()
-    if not (all(covered(c.twin.arch, c.twin.knowledge) for c in cfgs) and vectorisable(cfgs)):
-        raise ConfigError("fleet", "a sharded fleet needs honest kalman twins on fixed-delay, random-loss links "
-                          "with one delay (the vectorised twin core)")
+    if (why := fast_paths(fleet.configs()).online_twin) is not None:
+        raise ConfigError("fleet", f"a sharded fleet needs {online_needs()} (the vectorised twin core): {why}")
 
 
 def add_shard_arguments(p: argparse.ArgumentParser) -> None:
