@@ -1,18 +1,17 @@
 """The wire codec, old against new: encode and decode per message, in one run.
 
-"old" is the hand-written JSON codec over dataclasses the wire had before msgspec, kept verbatim in
-``bench/_old_wire.py``; "new" is ``twinsync.wire.messages`` (msgspec Structs). Per message type: microseconds per call
-of
-``encode(msg)`` and ``decode(payload, cls)`` (best of ``--repeat`` timing runs of about 0.2 s each), the speed-up,
-and the payload size; the batch row (new only) is per batch and per sample. The load average is printed before
-and after: the host is shared, compare figures of the same run only.
+"old" is the hand-written JSON codec over dataclasses the wire had before msgspec, kept verbatim as test data in
+``tests/data/_old_wire.py``; "new" is ``twinsync.wire.messages`` (msgspec Structs). Per message type: microseconds
+per call of ``encode(msg)`` and ``decode(payload, cls)`` (best of ``--repeat`` timing runs of about 0.2 s each), the
+speed-up, and the payload size; the batch row (new only) is per batch and per sample. The load average is printed
+before and after: the host is shared, compare figures of the same run only.
 
-The same cases make the golden file of the wire tests (``tests/wire_golden.json``: the old codec's bytes for a set
-of messages of every type, its JSON Schemas, and its verdicts on malformed payloads); ``--write-golden PATH``
+The same cases make the golden file of the wire tests (``tests/data/wire_golden.json``: the old codec's bytes for a
+set of messages of every type, its JSON Schemas, and its verdicts on malformed payloads); ``--write-golden PATH``
 regenerates it from the old codec.
 
     .venv/bin/python bench/bench_wire.py [--repeat 3] [--json]
-    .venv/bin/python bench/bench_wire.py --write-golden tests/wire_golden.json
+    .venv/bin/python bench/bench_wire.py --write-golden tests/data/wire_golden.json
 """
 
 from __future__ import annotations
@@ -27,10 +26,13 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import _old_wire as old
 import benchlib
 
 from twinsync.wire import messages as new
+
+TEST_DATA = Path(__file__).resolve().parent.parent / "tests" / "data"  # the old codec and the golden file
+sys.path.insert(0, str(TEST_DATA))
+import _old_wire as old  # noqa: E402  (from TEST_DATA)
 
 # ------------------------------------------------------------------------------------------------- golden cases
 
@@ -155,7 +157,7 @@ def _payload_cases() -> list[tuple[str, str | None, bytes]]:
 
 
 def write_golden(path: Path) -> None:
-    """tests/wire_golden.json from the old codec."""
+    """tests/data/wire_golden.json from the old codec."""
     messages = []
     for cid, cls_name, args in GOLDEN_CASES:
         msg = build(old, cls_name, args)
@@ -174,8 +176,8 @@ def write_golden(path: Path) -> None:
             text = {"payload_hex": payload.hex()}
         payloads.append({"id": cid, "expected": expected, **text, **verdict})
     golden = {
-        "about": "the old hand-written wire codec's output (bench/_old_wire.py); made by "
-                 "`.venv/bin/python bench/bench_wire.py --write-golden tests/wire_golden.json`",
+        "about": "the old hand-written wire codec's output (tests/data/_old_wire.py); made by "
+                 "`.venv/bin/python bench/bench_wire.py --write-golden tests/data/wire_golden.json`",
         "messages": messages,
         "schemas": {c.__name__: old.json_schema(c) for c in old.MESSAGE_TYPES},
         "fields": {c.__name__: [f.name for f in old.dataclasses.fields(c)]
@@ -245,7 +247,7 @@ def bench(repeat: int) -> dict[str, Any]:
 
 def _print(res: dict[str, Any]) -> None:
     h = res["host"]
-    print(f"wire codec, old (hand-written, bench/_old_wire.py) vs new (msgspec {res['msgspec']}), "
+    print(f"wire codec, old (hand-written, tests/data/_old_wire.py) vs new (msgspec {res['msgspec']}), "
           f"python {h['python']}, {h['cpus']} cpus; us per call, best of timing runs")
     print("load average before: " + " ".join(f"{x:.2f}" for x in res["loadavg_before"]))
     rows = [("message", "bytes", "enc old", "enc new", "x", "dec old", "dec new", "x", "dec new (any type)")]

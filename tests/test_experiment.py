@@ -1,7 +1,8 @@
 import numpy as np
 
+from tests.reference_links import FixedDelayBernoulli, LockstepLink
 from twinsync.config import RunConfig
-from twinsync.link.impairment import FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.link.impairment import Packet
 from twinsync.seeds import rng_for
 from twinsync.studies.experiment import run_experiment
 

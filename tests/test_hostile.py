@@ -16,8 +16,9 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from tests import hostile as H
+from tests.reference_links import FixedDelayBernoulli
 from twinsync.limits import Limits, StreamWindow
-from twinsync.link.impairment import FixedDelayBernoulli, Packet
+from twinsync.link.impairment import Packet
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import EvaluatorNode, LockstepClock, ProxyNode, Rejected, Sent, TwinNode
 from twinsync.nodes.rejections import FIRST, RejectionLimiter, RejectionTally, excerpt, from_log, reason_of

@@ -11,7 +11,7 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from twinsync.link.impairment import FixedDelayBernoulli, make_impairment
+from tests.reference_links import FixedDelayBernoulli, make_impairment
 from twinsync.link.netem import (
     PAYLOAD_BITS,
     PROFILE_DIR,

@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tests.reference_links import FixedDelayBernoulli, LockstepLink
 from twinsync.limits import StreamWindow
-from twinsync.link.impairment import Fate, FixedDelayBernoulli, LockstepLink, Packet
+from twinsync.link.impairment import Fate, Packet
 from twinsync.nodes import (
     EvaluatorNode,
     Lateness,

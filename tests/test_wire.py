@@ -1,6 +1,6 @@
 """Tests of common.wire: keys, encode/decode round trips, strict validation, JSON Schemas; the msgspec wire against
-the old hand-written codec's output (tests/wire_golden.json, made by
-``.venv/bin/python bench/bench_wire.py --write-golden tests/wire_golden.json`` from bench/_old_wire.py)."""
+the old hand-written codec's output (tests/data/wire_golden.json, made by
+``.venv/bin/python bench/bench_wire.py --write-golden tests/data/wire_golden.json`` from tests/data/_old_wire.py)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from twinsync.config import RunConfig
 from twinsync.wire import messages as wire
 from twinsync.wire.messages import (
     MESSAGE_TYPES,
@@ -70,7 +71,7 @@ def _samples() -> list:
 
 
 def test_keys_default_layout() -> None:
-    k = Keys()
+    k = Keys(RunConfig.namespace, RunConfig.plant_id)
     assert k.uplink == "twinsync/p0/uplink"
     assert k.truth == "twinsync/p0/truth"
     assert k.cloud == "twinsync/p0/cloud"
@@ -85,14 +86,14 @@ def test_keys_default_layout() -> None:
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "$x", "q?", "#", "a b", "tab\t"])
 def test_keys_reject_bad_ids(bad: str) -> None:
     with pytest.raises(ValueError, match="plant id") as e:
-        Keys(plant=bad)
+        Keys("twinsync", bad)
     assert repr(bad) in str(e.value)
     with pytest.raises(ValueError, match="namespace"):
-        Keys(namespace=bad)
+        Keys(bad, "p0")
     with pytest.raises(ValueError, match="service name"):
-        Keys().alive(bad)
+        Keys("twinsync", "p0").alive(bad)
     with pytest.raises(ValueError, match="control name"):
-        Keys().control(bad)
+        Keys("twinsync", "p0").control(bad)
 
 
 # ---------------------------------------------------------------------------------- round trips
@@ -314,7 +315,7 @@ def test_json_schema_is_self_contained_and_a_fresh_copy(cls: type) -> None:
 
 # ------------------------------------------------------------------------- the old wire (golden file)
 
-_GOLDEN = json.loads((Path(__file__).parent / "wire_golden.json").read_text(encoding="utf-8"))
+_GOLDEN = json.loads((Path(__file__).parent / "data" / "wire_golden.json").read_text(encoding="utf-8"))
 # Floats the old codec wrote in Python's repr and msgspec in its own shortest form ("1e-05" / "0.00001",
 # "1e+16" / "1e16"): the same float64, spelled differently. Every other message is byte-identical.
 _FLOAT_SPELLING = {"uplink-extremes", "uplink-exponents", "uplink-large", "cloud-one", "twin-unicode-arch", "error"}

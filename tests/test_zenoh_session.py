@@ -87,7 +87,7 @@ def test_mesh_settings() -> None:
 
 
 def test_pubsub_roundtrip_of_encoded_message() -> None:
-    keys = Keys(plant=f"t{free_port()}")
+    keys = Keys("twinsync", f"t{free_port()}")
     mesh = loopback_mesh(["sub", "pub"])
     msg = UplinkSample(keys.plant, 3, 0.03, 0.1, 0.2, time.time_ns())
     with session_scope(mesh.settings("sub")) as a, session_scope(mesh.settings("pub")) as b:
@@ -115,7 +115,7 @@ def test_pubsub_roundtrip_of_encoded_message() -> None:
 
 
 def test_wait_for_present_and_missing() -> None:
-    keys = Keys(plant=f"t{free_port()}")
+    keys = Keys("twinsync", f"t{free_port()}")
     mesh = loopback_mesh(["evaluator", "plant", "proxy"])
     with (
         session_scope(mesh.settings("evaluator")) as ev,
@@ -142,7 +142,7 @@ def test_wait_for_present_and_missing() -> None:
 
 
 def test_wait_for_token_declared_later() -> None:
-    keys = Keys(plant=f"t{free_port()}")
+    keys = Keys("twinsync", f"t{free_port()}")
     mesh = loopback_mesh(["evaluator", "twin"])
     with session_scope(mesh.settings("evaluator")) as ev, session_scope(mesh.settings("twin")) as tw:
         tokens: list[zenoh.LivelinessToken] = []
@@ -157,7 +157,7 @@ def test_wait_for_token_declared_later() -> None:
 
 def test_dropped_token_is_undeclared() -> None:
     """Pitfall: zenoh undeclares a LivelinessToken when the Python object is garbage collected."""
-    keys = Keys(plant=f"t{free_port()}")
+    keys = Keys("twinsync", f"t{free_port()}")
     with session_scope(SessionSettings(listen=[endpoint(free_port())])) as s:
         announce(s, keys, "ghost")  # not kept
         with pytest.raises(MissingServices, match="ghost"):
@@ -166,7 +166,7 @@ def test_dropped_token_is_undeclared() -> None:
 
 def test_start_order_does_not_matter() -> None:
     """The connector opens first; the listener it connects to starts 1 s later; data still flows."""
-    keys = Keys(plant=f"t{free_port()}")
+    keys = Keys("twinsync", f"t{free_port()}")
     mesh = loopback_mesh(["early", "late"])
     early_ep, late_ep = mesh.endpoints["early"], mesh.endpoints["late"]
     early = open_session(SessionSettings(listen=[early_ep], connect=[late_ep]))

@@ -26,8 +26,10 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from twinsync.config import LimitsConfig, PlantConfig, TwinConfig
+
 if TYPE_CHECKING:
-    from twinsync.config import LimitsConfig, PlantConfig, RunConfig
+    from twinsync.config import RunConfig
 
 REASONS = ("non-finite", "out-of-range", "bad-time", "negative-index", "future", "too-old", "duplicate")
 
@@ -47,15 +49,16 @@ class Refusal(str):
 
 @dataclass(frozen=True)
 class Limits:
-    """The values a sample of this run may carry (see the module docstring); all in SI units."""
+    """The values a sample of this run may carry (see the module docstring); all in SI units. The defaults are the
+    default configuration's (:meth:`of_parts`)."""
 
-    y_max: float = 50.0  # m: largest |position|
-    u_max: float = 0.5 + 1e-9  # rad: largest |input|
-    rdot_max: float = 100.0  # m/s: largest |true velocity|
-    delay_max: float = 3600.0  # s: largest link delay
-    Ts: float = 0.01  # s: sample period
-    t_tol: float = 1e-6  # s: largest |t - k Ts|
-    window: int = 64  # samples: W of every stream's window
+    y_max: float = LimitsConfig.beam_multiple * PlantConfig.L / 2  # m: largest |position|
+    u_max: float = PlantConfig.theta_max + LimitsConfig.u_tolerance  # rad: largest |input|
+    rdot_max: float = LimitsConfig.rdot_max  # m/s: largest |true velocity|
+    delay_max: float = LimitsConfig.delay_max  # s: largest link delay
+    Ts: float = PlantConfig.Ts  # s: sample period
+    t_tol: float = LimitsConfig.t_tolerance  # s: largest |t - k Ts|
+    window: int = TwinConfig.window  # samples: W of every stream's window
 
     @classmethod
     def of(cls, cfg: RunConfig) -> Limits:

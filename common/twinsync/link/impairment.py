@@ -7,23 +7,18 @@ in lockstep) through :class:`twinsync.nodes.ProxyNode`.
 
 The run's ``network.model`` is picked by name from :data:`IMPAIRMENTS`, each a way to describe the link as a
 :class:`~twinsync.link.netem.NetemProfile`: ``bernoulli`` (the paper's fixed delay and independent loss: exactly
-the fates of :class:`FixedDelayBernoulli` on the same generator) and ``netem`` (the whole profile of
-``[network.netem]``). :class:`FixedDelayBernoulli` and :class:`LockstepLink` stay as the small reference
-implementations the node cores are tested against.
+the fates of the reference ``FixedDelayBernoulli`` of tests/reference_links.py on the same generator) and
+``netem`` (the whole profile of ``[network.netem]``). An :class:`Impairment` draws one fate per packet; the proxy
+node takes it as a :class:`Link` (:func:`as_link`).
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, NamedTuple, Protocol
+from typing import NamedTuple, Protocol
 
 from twinsync.link.netem import Delivery, NetemProfile
-
-if TYPE_CHECKING:
-    import numpy as np
 
 
 class Packet(NamedTuple):
@@ -49,25 +44,6 @@ class Impairment(Protocol):
         ...
 
 
-@dataclass
-class FixedDelayBernoulli:
-    """Fixed one-way delay (s) and independent (Bernoulli) loss with probability ``loss``."""
-
-    rng: np.random.Generator
-    delay_s: float = 0.040
-    loss: float = 0.025
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.delay_s) and self.delay_s >= 0):
-            raise ValueError(f"delay must be >= 0 s (got {self.delay_s})")
-        if not 0.0 <= self.loss < 1.0:
-            raise ValueError(f"loss must be in [0, 1) (got {self.loss})")
-
-    def fate(self, k: int) -> Fate:
-        # one uniform draw per packet, always, so the stream does not depend on the loss value
-        return Fate(lost=bool(self.rng.random() < self.loss), delay_s=self.delay_s)
-
-
 def _bernoulli_profile(net) -> NetemProfile:
     return NetemProfile(delay_s=net.delay_s, loss=net.loss)
 
@@ -78,13 +54,6 @@ def _netem_profile(net) -> NetemProfile:
 
 #: ``network.model`` -> the link it describes, as a netem profile of the ``[network]`` section.
 IMPAIRMENTS: dict[str, Callable[..., NetemProfile]] = {"bernoulli": _bernoulli_profile, "netem": _netem_profile}
-
-
-def make_impairment(name: str, rng: np.random.Generator, **params) -> Impairment:
-    """The reference model by name (``bernoulli``: :class:`FixedDelayBernoulli`), for tests and studies."""
-    if name != "bernoulli":
-        raise ValueError(f"unknown reference impairment {name!r} (known: bernoulli)")
-    return FixedDelayBernoulli(rng=rng, **params)
 
 
 class Link(Protocol):
@@ -117,34 +86,3 @@ def as_link(x: Link | Impairment) -> Link:
 def delay_ticks(delay_s: float, Ts: float) -> int:
     """A delay in whole sample periods (rounded up; 40 ms at 10 ms -> 4)."""
     return max(0, math.ceil(delay_s / Ts - 1e-9))
-
-
-@dataclass
-class LockstepLink:
-    """Tick-based shell around an impairment: ``send`` at the sample's tick, ``deliver(k)`` at tick k -- the
-    lockstep link's semantics in a dozen lines, kept as the reference the node cores are tested against (runs
-    use :class:`twinsync.nodes.ProxyNode` on a lockstep clock)."""
-
-    impairment: Impairment
-    Ts: float
-    _queue: list[tuple[int, int, Packet]] = field(default_factory=list)
-    sent: int = 0
-    lost: int = 0
-
-    def send(self, pkt: Packet) -> tuple[Fate, int | None]:
-        """Push a packet; returns its fate and arrival tick (None if lost)."""
-        fate = self.impairment.fate(pkt.k)
-        self.sent += 1
-        if fate.lost:
-            self.lost += 1
-            return fate, None
-        arrival = pkt.k + delay_ticks(fate.delay_s, self.Ts)
-        heapq.heappush(self._queue, (arrival, pkt.k, pkt))
-        return fate, arrival
-
-    def deliver(self, tick: int) -> list[Packet]:
-        """Packets whose arrival tick is <= ``tick``, in arrival then sample order."""
-        out = []
-        while self._queue and self._queue[0][0] <= tick:
-            out.append(heapq.heappop(self._queue)[2])
-        return out

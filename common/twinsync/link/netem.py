@@ -55,11 +55,11 @@ quantiles at the same u, combined as netem's table combines them), kept within [
 
 Determinism: the generator passed in drives the loss model only (one uniform per packet for ``random`` and
 ``state``, two for ``gemodel``; lost if u < loss), so a profile with only ``delay_s`` and ``loss`` gives exactly
-the fates of :class:`twinsync.link.impairment.FixedDelayBernoulli` on the same generator. Every other mechanism draws
-from its own child generator spawned from it (``rng.spawn``: delay, duplicate, corrupt, reorder, the duplicate
-copy's delay and corruption, the corrupted bit; new mechanisms must be appended to :data:`_STREAMS`), a fixed
-number of uniforms per packet whether or not the mechanism is active, so changing one parameter never shifts
-another stream.
+the fates of a fixed delay with Bernoulli loss (tests/reference_links.py) on the same generator. Every other
+mechanism draws from its own child generator spawned from it (``rng.spawn``: delay, duplicate, corrupt, reorder,
+the duplicate copy's delay and corruption, the corrupted bit; new mechanisms must be appended to
+:data:`_STREAMS`), a fixed number of uniforms per packet whether or not the mechanism is active, so changing one
+parameter never shifts another stream.
 
 Differences from netem, on purpose: a lost packet is never duplicated (netem's count arithmetic lets a
 duplicated packet survive a loss draw, and sends the clone through loss again); the uniforms are drawn for every

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twinsync.config import RunConfig
+from twinsync.config import RunConfig, TwinConfig
 from twinsync.draws import ChunkedDraws
 from twinsync.fastpath import fast_paths
 from twinsync.nodes.clock import Clock, Rejected  # noqa: F401 (Rejected: part of the API)
@@ -52,7 +52,7 @@ class HeldTick:
 class FleetLinkNode:
     """N paper links on a clock (module docstring): ``on_uplink`` per tick, ``release(now)`` the ticks due."""
 
-    def __init__(self, cfgs: list[RunConfig], clock: Clock, window: int = 64) -> None:
+    def __init__(self, cfgs: list[RunConfig], clock: Clock, window: int = TwinConfig.window) -> None:
         if (why := fast_paths(cfgs).link) is not None:
             raise ValueError(f"not a fleet of fixed-delay, independent-loss links with one delay: {why}")
         self.N = len(cfgs)

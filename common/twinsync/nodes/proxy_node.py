@@ -9,7 +9,7 @@ everything due at or before ``now`` in (due, k) order. Every copy carries the CR
 (:func:`twinsync.link.netem.sample_crc`); a copy the link corrupts has one payload bit flipped, so the receiver's
 check of the CRC finds it. Lockstep (``now`` = the sample's tick): at tick k the shell sends packet k, then
 releases what is due at <= k as the one cloud frame of tick k (possibly empty) -- exactly what
-:class:`twinsync.link.impairment.LockstepLink` does. Realtime (``now`` in ns): the shell waits until
+the reference ``LockstepLink`` of tests/reference_links.py does. Realtime (``now`` in ns): the shell waits until
 :meth:`ProxyNode.next_due` and publishes each released packet.
 
 A sample outside the uplink's window (:class:`twinsync.limits.StreamWindow`: a duplicate, an index far ahead or
@@ -26,6 +26,7 @@ from dataclasses import replace
 from heapq import heappop, heappush
 from typing import NamedTuple, Protocol
 
+from twinsync.config import TwinConfig
 from twinsync.limits import Limits, StreamWindow
 from twinsync.link.impairment import Fate, Impairment, Link, Packet, as_link
 from twinsync.link.netem import corrupt_values, sample_crc
@@ -90,7 +91,8 @@ def link_event(plant: str, k: int, t: float, sent: Sent, sent_ns: int, arrival_n
 class ProxyNode:
     """Impairment + hold queue on a clock (see the module docstring)."""
 
-    def __init__(self, link: Link | Impairment, clock: Clock, window: int = 64, limits: Limits | None = None) -> None:
+    def __init__(self, link: Link | Impairment, clock: Clock, window: int = TwinConfig.window,
+                 limits: Limits | None = None) -> None:
         self.link = as_link(link)
         self.clock = clock
         self.window = window  # an uplink index must be within this many samples of the newest one accepted

@@ -30,6 +30,7 @@ from collections.abc import Iterable
 from dataclasses import replace
 from typing import NamedTuple
 
+from twinsync.config import TwinConfig
 from twinsync.limits import Limits, Refusal
 from twinsync.link.impairment import Packet
 from twinsync.link.netem import sample_crc
@@ -61,7 +62,7 @@ class TwinTick(NamedTuple):
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
-    def __init__(self, twin: Twin, clock: Clock, window: int = 64, monitor: SyncMonitor | None = None,
+    def __init__(self, twin: Twin, clock: Clock, window: int = TwinConfig.window, monitor: SyncMonitor | None = None,
                  stale_after: int | None = None, limits: Limits | None = None) -> None:
         self.twin = twin
         self.stale_after = stale_after  # ticks without a packet after which the output is stale (None: never)

@@ -25,6 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from twinsync.config import RunConfig
 from twinsync.wire.messages import Keys
 
 ROLES = ("router", "plant", "proxy", "twin", "evaluator", "replay", "operator")
@@ -205,8 +206,9 @@ def missing_certs(certs: Path, roles: tuple[str, ...] = ROLES) -> list[str]:
     return [n for n in need if not (certs / n).is_file()]
 
 
-def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: str, namespace: str = "twinsync",
-                  plant: str = "p0", layout: str = "pair") -> list[Path]:
+def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: str,
+                  namespace: str = RunConfig.namespace, plant: str = RunConfig.plant_id,
+                  layout: str = "pair") -> list[Path]:
     """The router's (listening on ``listen``) and every role's (connecting to ``connect``) Zenoh configuration as
     ``out/<role>.json5``, naming the certificates in ``certs`` (the folder as the services will see it: in a
     container, its mount point), for ``deploy/compose.yaml``, the systemd units or ``zenohd -c

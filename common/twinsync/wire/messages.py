@@ -55,10 +55,10 @@ def check_id(value: str, what: str) -> str:
 
 @dataclass(frozen=True)
 class Keys:
-    """Key expressions of one plant's run, ``{namespace}/{plant}/...``."""
+    """Key expressions of one plant's run, ``{namespace}/{plant}/...`` (the run's ``namespace`` and ``plant_id``)."""
 
-    namespace: str = "twinsync"
-    plant: str = "p0"
+    namespace: str
+    plant: str
 
     def __post_init__(self) -> None:
         check_id(self.namespace, "namespace")

@@ -20,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from twinsync.config import ConfigError
+from twinsync.config import ConfigError, RunConfig
 from twinsync.services.cli import args as ca
 
 RUN_DIR = Path("runs")
@@ -41,8 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>.json)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a zenoh client configuration (a secure deployment's operator.json5: its certificate)")
-    p.add_argument("--namespace", default="twinsync", help="the run's namespace (default twinsync)")
-    p.add_argument("--plant", default="p0", help="the run's plant id (default p0)")
+    p.add_argument("--namespace", default=RunConfig.namespace, help="the run's namespace (default %(default)s)")
+    p.add_argument("--plant", default=RunConfig.plant_id, help="the run's plant id (default %(default)s)")
     p.add_argument("--run-dir", type=Path, default=RUN_DIR, help="where `twinsync up` left its control file")
     p.add_argument("--timeout", type=ca.non_negative_float, default=5.0, help="s to wait for the proxy (default 5)")
     p.add_argument("--json", action="store_true", help="print the proxy's reply as JSON")

@@ -29,7 +29,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from twinsync.config import ConfigError
+from twinsync.config import ConfigError, RunConfig
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_dir
 
@@ -45,8 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--net-param", dest="net_params", action="append", default=[], metavar="FIELD=RANGE",
                    help="a netem field to sweep, e.g. jitter_s=0:20ms:5ms (repeatable)")
     g.add_argument("--arch", type=ca.architectures, default=ca.architectures("all"), help=ca.arch_help("all"))
-    g.add_argument("--seeds", type=ca.positive_int, default=10, help="seeds per point, from --first-seed (default 10)")
-    g.add_argument("--first-seed", type=ca.non_negative_int, default=0, help="the first seed (default 0)")
+    g.add_argument("--seeds", type=ca.positive_int, default=10,
+                   help="seeds per point, from --first-seed (default %(default)s)")
+    g.add_argument("--first-seed", type=ca.non_negative_int, default=RunConfig.seed,
+                   help="the first seed (default %(default)s)")
     x = p.add_argument_group("where it runs and what it leaves")
     x.add_argument("--out", type=Path, required=True, metavar="DIR", help="results folder (resumes from it)")
     x.add_argument("--scheduler", default=None, metavar="ADDRESS",

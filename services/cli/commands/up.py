@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "ones for this run")
     p.add_argument("--live", nargs="?", const="8765", default=None, metavar="[HOST:]PORT",
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
-                        "WebSocket (default 127.0.0.1:8765; layout deploy/foxglove/twinsync.json); a fleet's also "
+                        "WebSocket (default 127.0.0.1:%(const)s; layout deploy/foxglove/twinsync.json); a fleet's also "
                         "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
     from twinsync.services.cli.commands.fleet import fleet_arg
 

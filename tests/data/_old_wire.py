@@ -1,5 +1,5 @@
 # The hand-written wire codec as it was before the move to msgspec (common/wire.py at commit a9cd3d5), kept
-# verbatim so bench/bench_wire.py can time old against new in one run and regenerate tests/wire_golden.json.
+# verbatim so bench/bench_wire.py can time old against new in one run and regenerate tests/data/wire_golden.json.
 # Not imported by the package; do not edit.
 """The wire: Zenoh key expressions, message dataclasses, their JSON encoding and JSON Schemas.
 
