@@ -37,10 +37,8 @@ from twinsync.config import (
     setpoint_at,
 )
 from twinsync.link.impairment import Packet
-from twinsync.twins.names import ALIASES as ALIASES
-from twinsync.twins.names import ARCHITECTURES as ARCHITECTURES
-from twinsync.twins.names import PAPER_ARCHS as PAPER_ARCHS
-from twinsync.twins.names import resolve as resolve
+from twinsync.twins.names import ARCHITECTURES, resolve
+from twinsync.twins.names import PAPER_ARCHS as PAPER_ARCHS  # (re-exported)
 
 if TYPE_CHECKING:
     from twinsync.limits import Limits
