@@ -4,10 +4,9 @@ over a list of (configuration, model) points, every architecture of each, bit-id
 A run is one (point, architecture). The plant traces are simulated once per distinct local loop and seed
 (:mod:`twinsync.plant.batch`); each point's uplink is drawn by the scalar link on its own generator
 (:mod:`twinsync.link.schedule`); the runs whose schedule is in order and that the batch twins cover (the
-``batch_twin`` path of :func:`twinsync.fastpath.fast_paths`) are grouped (same
-architecture, length, sample time, twin settings, setpoints and controller) and run as one numpy computation per
-group of up to :data:`CHUNK` runs (a group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so
-few); every other run goes through the scalar :func:`~twinsync.studies.experiment.run_twin`. Metrics per run with
+``batch_twin`` path of :func:`twinsync.fastpath.fast_paths`) are grouped (same architecture, length, sample time,
+twin settings, setpoints and controller) and run as one numpy computation per group of up to :data:`CHUNK` runs (a
+group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so few); every other run goes through the scalar :func:`~twinsync.studies.experiment.run_twin`. Metrics per run with
 :func:`twinsync.studies.experiment.score`, as the scalar experiment scores.
 """
 
