@@ -23,10 +23,10 @@ from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
 from twinsync.link.impairment import Packet
+from twinsync.link.netem import uplink_link
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode
 from twinsync.plant.loop import LocalLoop, simulate
-from twinsync.studies.experiment import uplink_link
 from twinsync.studies.model_cache import cached_model
 from twinsync.twins import ARCHITECTURES, TwinContext, make_twin
 

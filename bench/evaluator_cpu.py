@@ -30,10 +30,9 @@ from types import SimpleNamespace
 
 from twinsync.config import RunConfig
 from twinsync.logs.mcap_log import LogScan
-from twinsync.logs.run_log import RunMeta, open_run_log
+from twinsync.logs.run_log import RunMeta, open_run_log, versions
 from twinsync.services.runtime.shell import Interrupts, RejectionLimiter, Shell
 from twinsync.services.single import evaluator as ev
-from twinsync.studies.experiment import versions
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.wire.messages import Keys, encode_batch
 

@@ -210,10 +210,10 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
 
 def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
     """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
+    from twinsync.link.netem import uplink_link
     from twinsync.nodes import LockstepClock, ProxyNode
     from twinsync.nodes import fleet_proxy_node as fpn
     from twinsync.services.fleet.proxy import Packet
-    from twinsync.studies.experiment import uplink_link
 
     base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
     plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))

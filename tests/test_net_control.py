@@ -92,9 +92,9 @@ def test_net_without_a_running_system_says_so():
 def test_the_proxy_never_reads_a_path_it_is_sent():
     """A change naming a profile by path is refused by the proxy (it would read a file on its own host); a file
     is read by `twinsync net` and sent as its fields."""
+    from twinsync.link.netem import uplink_link
     from twinsync.nodes import LockstepClock, ProxyNode
     from twinsync.services.single.proxy import NetService
-    from twinsync.studies.experiment import uplink_link
 
     svc = NetService(ProxyNode(uplink_link(RunConfig()), LockstepClock(0.01)), "paper")
     ok, body = svc.handle(b'{"profile": "/etc/passwd"}')

@@ -10,11 +10,11 @@ import pytest
 from tests.system import one_line_error, run_system, twinsync
 from twinsync.config import ConfigError, RunConfig, load_config
 from twinsync.link.impairment import Packet
-from twinsync.link.netem import sample_crc
+from twinsync.link.netem import sample_crc, uplink_link
 from twinsync.logs.run_log import load_run
 from twinsync.nodes import LockstepClock, ProxyNode, TwinNode
 from twinsync.plant.loop import LocalLoop, simulate
-from twinsync.studies.experiment import run_experiment, run_twin, uplink_link
+from twinsync.studies.experiment import run_experiment, run_twin
 
 SHORT = {"scenario.duration_s": 8.0}
 

@@ -16,7 +16,7 @@ import pytest
 from tests.system import SERVICES, argv_for, in_fresh_namespace, twinsync, wait_scored
 from twinsync.config import RunConfig
 from twinsync.logs.mcap_log import read_log
-from twinsync.logs.segments import next_segment, segment_path, segments_of
+from twinsync.logs.segment_paths import next_segment, segment_path, segments_of
 from twinsync.nodes import LockstepClock, RealtimeClock, TwinNode
 from twinsync.nodes.outage import KWindows, OutageTracker
 from twinsync.scoring.recovery import gaps

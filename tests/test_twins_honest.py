@@ -13,9 +13,8 @@ from scipy.linalg import solve_discrete_are
 from twinsync.config import NoiseConfig, Ramp, RunConfig, ScenarioConfig, Step, TwinConfig
 from twinsync.link.impairment import Packet
 from twinsync.sysid.model import IdentifiedModel
-from twinsync.twins import ARCHITECTURES, SetpointSchedule, TwinContext, make_twin
+from twinsync.twins import ARCHITECTURES, PRIOR_VELOCITY_VAR, SetpointSchedule, TwinContext, make_twin
 from twinsync.twins.gate import MAX_ABS
-from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
 from twinsync.twins.linear2 import Coeffs, Kalman2, advance, output
 from twinsync.twins.noise_model import dare_filter, innovations_gain, noise_from_model, steady_state
 from twinsync.twins.pid_tracking import PidFeedforwardTwin, PidTrackingTwin, feedforward_bandwidth

@@ -17,7 +17,8 @@ import importlib
 
 _LAZY = {
     "RunConfig": "twinsync.config",
-    "ConfigError": "twinsync.config",
+    "TwinsyncError": "twinsync.errors",
+    "ConfigError": "twinsync.errors",
     "load_config": "twinsync.config",
     "identify": "twinsync.studies.experiment",
     "run_experiment": "twinsync.studies.experiment",

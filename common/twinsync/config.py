@@ -675,3 +675,9 @@ def _diff(a: Any, b: Any, prefix: str, out: list[str]) -> None:
             _diff(a.get(k), b.get(k), _join(prefix, k), out)
     elif a != b:
         out.append(f"{prefix}: {a!r} != {b!r}")
+
+
+__all__ = ["CACHE_MAX_MB", "CLOCKS", "CONTROLLER_STRUCTURES", "ConfigError", "ControllerConfig", "FaultConfig",
+           "IdentifyConfig", "KNOWLEDGE", "LimitsConfig", "LockstepConfig", "MODEL_INPUTS", "NetworkConfig",
+           "NoiseConfig", "PlantConfig", "Ramp", "RealtimeConfig", "RunConfig", "ScenarioConfig", "Step", "TwinConfig",
+           "build_section", "load_config", "parse_assignment", "setpoint_at"]

@@ -47,3 +47,6 @@ class ChunkedDraws:
         for i in range(self._filled, upto):
             self._next[i] = self._draw(self._rngs[i], self._width)
         self._filled = max(self._filled, upto)
+
+
+__all__ = ["ChunkedDraws"]

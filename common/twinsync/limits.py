@@ -199,3 +199,6 @@ class StreamWindow:
     def __len__(self) -> int:
         """Indices held (bounded by about 2 W + 2)."""
         return len(self._seen)
+
+
+__all__ = ["Limits", "REASONS", "Refusal", "StreamWindow"]

@@ -16,3 +16,6 @@ def rng_for(seed: int, stream: str) -> np.random.Generator:
     if seed < 0:
         raise ValueError(f"seed must be >= 0 (got {seed})")
     return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(stream.encode())]))
+
+
+__all__ = ["rng_for"]

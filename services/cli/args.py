@@ -7,11 +7,8 @@ import json
 import math
 import sys
 
+from twinsync.errors import UsageError
 from twinsync.twins import ARCHITECTURES, PAPER_ARCHS, resolve
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed by ``twinsync`` as one line, prefixed with the command, exit code 2."""
 
 
 def non_negative_float(text: str) -> float:

@@ -18,11 +18,11 @@ from typing import NamedTuple
 import numpy as np
 
 from twinsync.limits import Limits
+from twinsync.link.netem import uplink_link
 from twinsync.nodes import LockstepClock, ProxyNode, RealtimeClock, Rejected
 from twinsync.nodes.fleet_proxy_node import FleetLinkNode, vectorisable
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import PEER_GRACE_S, Shell, get, peer_gone, run_service
-from twinsync.studies.experiment import uplink_link
 from twinsync.wire.fleet import CloudColumns, FleetCloud, FleetLink, FleetUplink
 from twinsync.wire.messages import Control
 

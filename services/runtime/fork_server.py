@@ -20,7 +20,7 @@ counts from the fork (the shared imports are the server's).
 What is not forked: anything but ``<this python> -m twinsync.services.<name>``; a child whose environment differs
 from the server's in a variable the interpreter, the C library or BLAS read once at a process's start
 (:data:`STARTUP_VARIABLES`); every child when ``$TWINSYNC_FORK_SERVER`` is ``off``, off Linux, or when the server
-refused or ended. Those start as fresh interpreters (``subprocess.Popen``), as before.
+refused or ended. Those start as fresh interpreters (``subprocess.Popen``).
 
 Protocol (a ``SOCK_SEQPACKET`` socket pair, one JSON object a message): the server says ``{"ready": bool, "why"}``
 once its imports are done; the launcher asks ``{"argv", "env", "cwd"}`` with the child's output pipe attached

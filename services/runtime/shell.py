@@ -28,6 +28,7 @@ import twinsync.services as _services
 from twinsync.config import ConfigError, RunConfig
 from twinsync.diagnostics.stage_trace import StageTrace, stage_trace
 from twinsync.diagnostics.startup_trace import NoTimeline, startup_timeline
+from twinsync.errors import BadInput
 from twinsync.limits import Refusal
 from twinsync.nodes.rejections import SERVICES as REPORTING_SERVICES
 from twinsync.nodes.rejections import RejectionLimiter, excerpt, reason_of
@@ -52,10 +53,6 @@ from twinsync.wire.run_start import start_problem
 
 class Shutdown(Exception):
     """SIGINT or SIGTERM arrived."""
-
-
-class BadInput(Exception):
-    """A bad flag, file or id given to a service: one line on stderr, exit code 2."""
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:

@@ -39,3 +39,6 @@ def use_bytecode_cache() -> None:
     if sys.dont_write_bytecode and sys.pycache_prefix is None and not os.environ.get("PYTHONPYCACHEPREFIX"):
         sys.pycache_prefix = str(pycache_dir())
         sys.dont_write_bytecode = False
+
+
+__all__ = ["cache_dir", "pycache_dir", "use_bytecode_cache", "with_bytecode_cache"]

@@ -60,3 +60,6 @@ def read_traces(folder: Path) -> dict[str, list[dict]]:
         fields = data["fields"]
         out.setdefault(data["service"], []).extend(dict(zip(fields, row, strict=True)) for row in data["rows"])
     return out
+
+
+__all__ = ["StageTrace", "TRACE_ENV", "read_traces", "stage_trace"]

@@ -82,3 +82,6 @@ def read_timelines(folder: Path, what: str = "stamps") -> dict[str, dict[str, in
         data = json.loads(path.read_text())
         out[data["service"]] = {k: int(v) for k, v in data.get(what, {}).items()}
     return out
+
+
+__all__ = ["MOMENTS", "NoTimeline", "STARTUP_TRACE_ENV", "Timeline", "read_timelines", "startup_timeline"]

@@ -80,3 +80,7 @@ class FleetLiveView:
         return FleetLive(k, t, len(scored), math.fsum(a for a, _ in scored) / len(scored) if scored else None,
                          worst[0] if worst else None, self.ids[worst[1]] if worst else None,
                          {pid: e_true[i] for pid, i in self._cols})
+
+
+__all__ = ["DEFAULT_LIVE_PLANTS", "FleetLive", "FleetLiveView", "LIVE_PERIOD_S", "LIVE_TOPIC", "encode_live",
+           "live_schema", "selected_plants"]

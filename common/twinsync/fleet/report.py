@@ -150,4 +150,4 @@ def _g(v) -> str:
     return "-" if v is None else f"{v:.6g}"
 
 
-__all__ = ["fleet_log_result", "format_fleet", "is_fleet_log", "plant_rows", "result_of"]
+__all__ = ["CONTROL_TOPIC", "fleet_log_result", "format_fleet", "is_fleet_log", "plant_rows", "result_of"]

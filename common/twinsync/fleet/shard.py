@@ -303,3 +303,7 @@ class TwinRows:
         return ({"buckets": self.record.buckets, "workers": sorted(self.workers),
                  "duplicates": self.record.duplicates, "missing_bucket_ticks": missing, "per_bucket": per_bucket},
                 per_plant)
+
+
+__all__ = ["MAX_ABS_M", "ServedRecord", "TwinRows", "bucket_plants", "buckets_of", "load_state", "newcomer_takes",
+           "orphans_to", "owned", "owner", "owners", "start_at", "state_of"]

@@ -202,3 +202,7 @@ def load_fleet(base: RunConfig, path: str | Path) -> Fleet:
         return fleet_from_dict(base, data, source=f"fleet file {p}")
     except ConfigError as exc:
         raise ConfigError(exc.key, f"{exc.problem} (in {p})" if str(p) not in exc.problem else exc.problem) from None
+
+
+__all__ = ["DEFAULT_BUCKETS", "FLEET_ID", "Fleet", "FleetPlant", "MAX_BUCKETS", "MAX_FLEET", "MAX_TWINS",
+           "fleet_from_dict", "fleet_of_size", "load_fleet"]

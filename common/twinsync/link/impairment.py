@@ -148,3 +148,7 @@ class LockstepLink:
         while self._queue and self._queue[0][0] <= tick:
             out.append(heapq.heappop(self._queue)[2])
         return out
+
+
+__all__ = ["Fate", "FixedDelayBernoulli", "IMPAIRMENTS", "Impairment", "ImpairmentLink", "Link", "LockstepLink",
+           "Packet", "as_link", "delay_ticks", "make_impairment"]

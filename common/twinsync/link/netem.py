@@ -82,7 +82,7 @@ from pathlib import Path
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-from twinsync.errors import ConfigError
+from twinsync.errors import NetemError
 
 if TYPE_CHECKING:
     import numpy as np  # imported where used: reading and naming profiles needs no numpy
@@ -102,14 +102,6 @@ _EPS_S = 1e-9  # outage boundaries: a time within 1 ns of one counts as on it
 _STREAMS = ("delay", "duplicate", "corrupt", "reorder", "copy", "corrupt_bit")  # child generators, spawn order:
 # append only (a new stream must not renumber the others)
 PAYLOAD_BITS = 128  # a corrupted copy has one bit of its (u, y) payload flipped: u is bits 0-63, y 64-127 (float64 LE)
-
-
-class NetemError(ConfigError):
-    """A profile or assignment that cannot be used; ``field`` (= ``key``) names the profile field at fault."""
-
-    @property
-    def field(self) -> str:
-        return self.key
 
 
 # ---- the profile ---------------------------------------------------------------------------------------
@@ -1009,7 +1001,8 @@ def uplink_link(cfg: RunConfig) -> NetemLink:
 
     return NetemLink(cfg.network.link(), rng_for(cfg.seed, "link"))
 
-__all__ = ["ALIASES", "DISTRIBUTIONS", "LOSS_MODELS", "PAYLOAD_BITS", "PROFILE_DIR", "Delivery", "NetemError",
-           "NetemLink", "NetemProfile", "corrupt_values", "expected_delay_quantile", "expected_loss_rate",
-           "expected_mean_burst", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments", "parse_netem",
-           "parse_probability", "parse_rate", "parse_time", "profile_names", "sample_crc", "uplink_link"]
+__all__ = ["ALIASES", "DISTRIBUTIONS", "Delivery", "LOSS_MODELS", "NetemError", "NetemLink", "NetemProfile",
+           "PAYLOAD_BITS", "PROFILE_DIR", "corrupt_values", "expected_delay_quantile", "expected_loss_rate",
+           "expected_mean_burst", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments", "parse_field",
+           "parse_netem", "parse_probability", "parse_rate", "parse_time", "profile_names", "requested_profile",
+           "sample_crc", "uplink_link"]

@@ -1,6 +1,6 @@
 """Each run's uplink as a delivery schedule: the fates drawn by the scalar link, on the run's own generator.
 
-:func:`schedule` calls :func:`twinsync.studies.experiment.uplink_link` (a :class:`~twinsync.link.netem.NetemLink` on
+:func:`schedule` calls :func:`twinsync.link.netem.uplink_link` (a :class:`~twinsync.link.netem.NetemLink` on
 ``rng_for(seed, "link")``) once per sample in send order, exactly as :class:`~twinsync.nodes.ProxyNode` does in
 :func:`~twinsync.studies.experiment.run_twin` (cheap: ~5 us a packet; for the paper's fixed delay with independent
 loss, the same uniforms drawn at once: :func:`fixed_delay_random_loss`), and keeps when each copy is due (the lockstep
@@ -21,7 +21,7 @@ import numpy as np
 
 from twinsync.config import RunConfig
 from twinsync.link.impairment import delay_ticks
-from twinsync.link.netem import NetemProfile
+from twinsync.link.netem import NetemProfile, uplink_link
 from twinsync.seeds import rng_for
 
 
@@ -58,8 +58,6 @@ def schedule(cfg: RunConfig, t: np.ndarray, fast: bool = True) -> Schedule:
     """The schedule of ``cfg``'s uplink for the sample times ``t`` (s) of its plant trace: drawn packet by packet
     by the scalar link, or (``fast``, for a :func:`fixed_delay_random_loss` profile) its uniforms drawn at once
     from the same generator (``rng.random(n)`` is n calls of ``rng.random()``; tested against the scalar link)."""
-    from twinsync.studies.experiment import uplink_link
-
     Ts = cfg.plant.Ts
     n = len(t)
     profile = cfg.network.link()
@@ -87,3 +85,6 @@ def schedule(cfg: RunConfig, t: np.ndarray, fast: bool = True) -> Schedule:
     ks = np.array([c[1] for c in copies], dtype=np.int64)
     dues = np.array([c[0] for c in copies], dtype=np.int64)
     return Schedule(lost, ks, dues, bool(np.all(np.diff(ks) > 0)))
+
+
+__all__ = ["Schedule", "fixed_delay_random_loss", "schedule"]

@@ -22,13 +22,14 @@ from pathlib import Path
 from twinsync.config import RunConfig
 from twinsync.limits import Limits
 from twinsync.link.impairment import Packet
+from twinsync.link.netem import uplink_link
 from twinsync.logs.log_time import STAGE_OFFSET_NS
 from twinsync.logs.mcap_log import RunLogWriter
-from twinsync.logs.run_log import TOPICS, RunMeta, open_run_log, schema_for
+from twinsync.logs.run_log import TOPICS, RunMeta, open_run_log, schema_for, versions
 from twinsync.nodes import LockstepClock, ProxyNode, link_event
 from twinsync.plant.loop import PlantTrace
 from twinsync.scoring.metrics import SYNC_BAND
-from twinsync.studies.experiment import ExperimentResult, uplink_link, versions
+from twinsync.studies.experiment import ExperimentResult
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import resolve
 from twinsync.wire.messages import (

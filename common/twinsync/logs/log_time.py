@@ -31,3 +31,6 @@ def sample_time_ns(msg, t0_ns: int, Ts: float) -> int | None:
         return None
     k = msg.tick if cls is CloudFrame else getattr(msg, "k", None)
     return None if k is None else t0_ns + round(k * Ts * 1e9) + STAGE_OFFSET_NS[type(msg)]
+
+
+__all__ = ["STAGE_OFFSET_NS", "sample_time_ns"]

@@ -38,6 +38,8 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Header, Message, MessageIndex, Metadata, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from twinsync.errors import LogError
+
 MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = f"twinsync/{LIBRARY_IDENTIFIER}"
 """Header ``library`` of files this module writes; :func:`read_log` requires ``twinsync`` in it."""
@@ -198,10 +200,6 @@ class _Writer(Writer):
                 chunk = self._Writer__chunk_builder
                 stats = self._Writer__statistics
                 buf = chunk.record_writer._buffer
-
-
-class LogError(ValueError):
-    """A run log that cannot be read (one-line message naming the file and the problem)."""
 
 
 def _check_metadata(name: str, data: dict[str, str]) -> dict[str, str]:
@@ -905,5 +903,5 @@ def _recover_stream(src: str, dst: str, size: int) -> RecoverReport:
     return RecoverReport(recovered, hint, False)
 
 
-__all__ = ["LIBRARY", "LogError", "LogScan", "RecoverReport", "RunLog", "RunLogWriter", "open_log", "read_log",
-           "recover"]
+__all__ = ["LIBRARY", "LogError", "LogScan", "MAGIC", "RecoverReport", "RunLog", "RunLogWriter", "json_bytes",
+           "open_log", "read_log", "recover"]

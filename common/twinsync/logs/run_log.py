@@ -345,3 +345,7 @@ def versions() -> dict[str, str]:
             out[pkg] = "unknown"
     return out
 
+
+__all__ = ["ERROR_TOPIC", "REPLAY_STREAMS", "REQUIRED_TOPICS", "RunData", "RunMeta", "SampleIndex", "TOPICS",
+           "TOPIC_OF_TYPE", "link_periods", "load_run", "open_run_log", "result_of", "run_result", "schema_for",
+           "versions"]

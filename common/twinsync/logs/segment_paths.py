@@ -33,3 +33,6 @@ def segments_of(path: str | Path) -> list[Path]:
     while (seg := segment_path(path, len(out))).exists():
         out.append(seg)
     return out
+
+
+__all__ = ["next_segment", "segment_path", "segments_of"]

@@ -138,3 +138,6 @@ def _load_recovered(path: Path) -> Segment:
         seg = Segment.of(load_run(fixed))
     seg.run = replace(seg.run, path=str(path))
     return seg
+
+
+__all__ = ["Segment", "load_stitched", "stitch"]

@@ -106,3 +106,6 @@ def _slots(tick: np.ndarray, n: int) -> tuple[np.ndarray, int]:
     rank = np.arange(tick.shape[1])[None, :] - first
     real = tick < n
     return rank, max(1, int(rank[real].max()) + 1) if real.any() else 1
+
+
+__all__ = ["MonitorOut", "monitor_batch"]

@@ -168,3 +168,6 @@ class SyncMonitor:
         elif est <= b:
             self.alarm = False
         return _new(Health, (est / threshold, est, self.alarm))
+
+
+__all__ = ["CLIP", "Health", "MIN_FRACTION", "SyncMonitor", "WINDOW_S", "Z"]

@@ -204,3 +204,7 @@ def fell_behind(summary: dict[str, Any]) -> str | None:
             f"than {summary['tolerance_ms']:g} ms late (median {summary['median_ms']:.2f} ms, p99 "
             f"{summary['p99_ms']:.2f} ms, max {max_ms:.2f} ms, period {period_ms:g} ms); late ticks see "
             f"packets at other ticks than the in-process run, so these numbers differ from it")
+
+
+__all__ = ["Clock", "FELL_BEHIND_FRACTION", "Lateness", "LockstepClock", "RealtimeClock", "Rejected", "TICK_PHASE",
+           "fell_behind"]

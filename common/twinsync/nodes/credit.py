@@ -70,3 +70,6 @@ class CreditGrant:
             self._sent_at = now
             return self.sent
         return None
+
+
+__all__ = ["CreditGate", "CreditGrant", "REGRANT_S", "STALL_S"]

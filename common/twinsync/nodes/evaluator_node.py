@@ -737,3 +737,7 @@ class EvaluatorNode:
         alarm = " | SYNC ALARM" if f.alarm else ""
         return (f"progress samples {f.scored}/{f.n or 0} | mean|e| {f.mean_abs_error:.4f} m | loss seen "
                 f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms | alarms {f.alarms_raised}{alarm}{late}")
+
+
+__all__ = ["BatchErrors", "BatchTaken", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT", "LATENESS_NODES", "Live",
+           "MAX_COPIES", "MAX_FRAME", "MAX_LABEL", "MAX_NET_CHANGES", "RESUMES", "RESUME_SILENCE_S", "STREAMS"]

@@ -3,7 +3,7 @@
 one uniform per packet from its own generator (lost if below its loss rate), so the fates of a whole tick are one
 comparison of a (N,) array of uniforms drawn ahead in chunks (``rng.random(a)`` then ``rng.random(b)`` is
 ``rng.random(a + b)``, draw for draw) -- the same fates, packet for packet, as one
-:class:`~twinsync.nodes.ProxyNode` per plant on :func:`twinsync.studies.experiment.uplink_link` (tested), and every
+:class:`~twinsync.nodes.ProxyNode` per plant on :func:`twinsync.link.netem.uplink_link` (tested), and every
 plant's packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant (:func:`vectorisable`).
 
 Without corruption no CRC is computed: the twin's CRC check is for corrupted copies, which this link never makes.
@@ -19,7 +19,7 @@ import numpy as np
 from twinsync.config import RunConfig
 from twinsync.draws import ChunkedDraws
 from twinsync.link.schedule import fixed_delay_random_loss
-from twinsync.nodes.clock import Clock, Rejected  # noqa: F401 (Rejected: part of the API)
+from twinsync.nodes.clock import Clock, Rejected
 from twinsync.seeds import rng_for
 
 CHUNK = 1000  # uniforms drawn ahead per plant
@@ -113,3 +113,6 @@ class FleetLinkNode:
 
     def next_due(self) -> int | None:
         return self._queue[0].due if self._queue else None
+
+
+__all__ = ["CHUNK", "FleetLinkNode", "HeldTick", "Rejected", "TickFates", "vectorisable"]

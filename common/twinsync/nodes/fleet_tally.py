@@ -265,3 +265,6 @@ class FleetTally:
         links = self.ticks["link"] * self.N
         return (f"progress samples {got}/{self.n or 0} | fleet of {self.N} | loss seen "
                 f"{lost / links if links else 0.0:.1%}{late}")
+
+
+__all__ = ["Columns", "FleetTally", "MAX_ABS_M", "PROCESSES", "SCORE_BLOCK_BYTES"]

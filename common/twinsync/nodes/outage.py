@@ -174,3 +174,6 @@ class OutageTracker:
     def lost(self) -> int:
         """Uplink samples lost in an outage (no fate drawn) so far."""
         return len(self.unfated)
+
+
+__all__ = ["KWindows", "OutageTracker"]

@@ -204,3 +204,6 @@ class ProxyNode:
     def __len__(self) -> int:
         """Packets held (in flight)."""
         return len(self._heap)
+
+
+__all__ = ["Held", "ProxyNode", "Sample", "Sent", "TRANSIT_CREDIT_MAX_S", "link_event"]

@@ -140,3 +140,7 @@ def from_log(objs) -> dict:
             continue
         latest[triple] = max(n, latest.get(triple, 0))
     return summarize(latest)
+
+
+__all__ = ["EVERY_S", "FIRST", "MAX_KEYS", "MAX_REASONS", "MAX_TRIPLES", "OTHER_KEY", "RejectionLimiter",
+           "RejectionTally", "SERVICES", "excerpt", "from_log", "reason_of", "summarize"]

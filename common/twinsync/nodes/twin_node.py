@@ -195,3 +195,6 @@ class TwinNode:
             if not ahead or self.k not in ahead:
                 return out
             packets = ahead.pop(self.k)
+
+
+__all__ = ["MAX_PENDING_REFUSALS", "TwinNode", "TwinTick"]

@@ -142,7 +142,7 @@ class BallBeamPlant:
         self._physics = phys
         try:
             self._den: float | None = phys.J / phys.R**2 + phys.m
-        except ZeroDivisionError:  # R**2 underflows: rk4_step itself raises it, at the first step as before
+        except ZeroDivisionError:  # R**2 underflows: rk4_step itself raises it, at the first step
             self._den = None
         self._m, self._mg, self._dl, self._tau = phys.m, phys.m * phys.g, phys.d / phys.L, phys.servo_tau
         h = cfg.dt
@@ -281,3 +281,6 @@ class BallBeamPlant:
             self.beam.samples_off += 1
             if self.beam.first_time_s is None:
                 self.beam.first_time_s = self.t
+
+
+__all__ = ["BallBeamPlant", "BeamEndReport", "NOISE_BLOCK", "NormalStream", "State", "ball_beam_rhs", "rk4_step"]

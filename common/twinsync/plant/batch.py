@@ -151,3 +151,6 @@ def _simulate_group(cfgs: list[RunConfig]) -> list[PlantTrace]:
     off = (R < -p.R) | (R > p.L + p.R)
     return [PlantTrace(t=T[i], u=U[i], y=Y[i], r=R[i], rdot=RD[i], setpoint=SP[i], saturated=SAT[i].astype(bool),
                        off_beam=off[i], beam=beam_report(T[i], off[i])) for i in range(b)]
+
+
+__all__ = ["BatchPID", "MIN_BATCH", "batchable", "plant_key", "simulate_batch"]

@@ -155,3 +155,6 @@ def _reorder(s: LoopStep, idx: np.ndarray, n: int) -> LoopStep:
     for f in ("u", "y", "r", "rdot", "setpoint", "off_beam"):
         getattr(out, f)[idx] = getattr(s, f)
     return out
+
+
+__all__ = ["BatchLoop", "CHUNK", "FleetLoop", "LoopStep"]

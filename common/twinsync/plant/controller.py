@@ -106,3 +106,6 @@ def make_controller(config: ControllerConfig, plant: PlantConfig) -> Controller:
     """The controller of ``config.structure`` for a plant: its Ts, saturation and the sign of its gain."""
     sign = math.copysign(1.0, plant.acceleration_gain)
     return STRUCTURES[config.structure](config, plant.Ts, plant.theta_max, sign)
+
+
+__all__ = ["Controller", "FilteredPD", "PID", "STRUCTURES", "make_controller"]

@@ -120,3 +120,6 @@ class FaultSchedule:
         for f in self.active:
             y = f.measurement(y)
         return y
+
+
+__all__ = ["ActuatorGain", "ActuatorStuck", "FAULTS", "Fault", "FaultSchedule", "MassFault", "SensorBias"]

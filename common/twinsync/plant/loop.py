@@ -152,3 +152,6 @@ def simulate(loop: LocalLoop, n: int, progress: Callable[[int, int], None] | Non
     trace = PlantTrace.from_samples(samples, {})
     trace.beam = beam_report(trace.t, trace.off_beam)
     return trace
+
+
+__all__ = ["LocalLoop", "PlantSample", "PlantTrace", "beam_report", "simulate"]

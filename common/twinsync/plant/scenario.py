@@ -23,7 +23,7 @@ from pathlib import Path
 from twinsync.config import ConfigError, IdentifyConfig, Ramp, ScenarioConfig, Step, build_section
 
 Scenario = ScenarioConfig
-__all__ = ["PAPER", "BUILTIN", "Ramp", "Scenario", "Step", "identification_scenario", "load_scenario"]
+__all__ = ["BUILTIN", "PAPER", "Ramp", "Scenario", "Step", "identification_scenario", "load_scenario"]
 
 PAPER = ScenarioConfig()  # the defaults are the paper's: setpoint 1.0 m, +0.01 m/s from 25 s, 50 s
 

@@ -531,3 +531,9 @@ def _overlay_errors(ax: Axes, runs: list[RunSeries], band: float) -> None:
     worst = int(np.argmax([float(np.max(np.abs(_finite(e)), initial=0.0)) for e in errs]))
     _limits(ax, lo, hi, _finite(*errs), _span(*(g[0].y_true for g in groups)), "e", runs[worst].t, errs[worst],
             runs[worst].label if len(runs) > 1 else "")
+
+
+__all__ = ["DEFAULT_BEAM_LENGTH_M", "DPI", "FigurePaths", "HEADER_HEIGHT_IN", "NOT_GIVEN", "NUMERALS",
+           "PANEL_HEIGHT_IN", "PANEL_WIDTH_IN", "RunLabel", "RunSeries", "arch_title", "errors_figure", "figure_paths",
+           "outputs_figure", "plot_errors", "plot_outputs", "plot_runs_errors", "plot_runs_outputs", "twin_series",
+           "unique_stem"]

@@ -132,3 +132,6 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
                      f"first at t = {plant['first_off_beam_s']:.2f} s (the model integrates on as if the beam were "
                      "longer)")
     return "\n".join(lines)
+
+
+__all__ = ["PAPER_RESULTS", "format_table", "network_phrase"]

@@ -729,3 +729,8 @@ def best_twin(architectures: dict[str, dict], key: str = "mean_abs_error_true") 
     """(name, mean |e|) of the architecture with the smallest ``key`` in a result's ``architectures``."""
     name = min(architectures, key=lambda a: architectures[a][key])
     return name, float(architectures[name][key])
+
+
+__all__ = ["Bounds", "IdentifiedBound", "KalmanBound", "LinearController", "LossBound", "SQRT_2_OVER_PI", "Transient",
+           "TrueBound", "best_twin", "bounds", "bounds_for_run", "exact_model", "gaussian_mean_abs", "kalman_bound",
+           "linear_controller", "loss_bound", "ratio", "solve_discrete_are", "solve_discrete_lyapunov", "true_system"]

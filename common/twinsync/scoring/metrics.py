@@ -142,3 +142,7 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
         lost_s = float(t[after][lost[0]]) - float(t_fault) if len(lost) else None
         out.update(alarm_latency_s=latency, lost_sync_s=lost_s, missed_alarm=lost_s is not None and latency is None)
     return out
+
+
+__all__ = ["ErrorMetrics", "SYNC_BAND", "SYNC_WINDOW_S", "alarm_metrics", "error_metrics", "moving_rms", "resync_time",
+           "running_sum", "settling_time", "window_samples"]

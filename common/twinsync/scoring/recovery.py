@@ -161,3 +161,6 @@ class RecoveryStream:
         out_gaps = [{"first_k": a, "last_k": b, "seconds": (b - a + 1) * self.Ts, "resync_s": resync(b)}
                     for a, b in self.gaps]
         return {"twin_gaps": out_gaps, "outages": [{**w, "resync_s": resync(w["last_k"])} for w in outages]}
+
+
+__all__ = ["RecoveryStream", "gaps", "recovery", "resync_after"]

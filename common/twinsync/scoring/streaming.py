@@ -451,3 +451,7 @@ class RunScore:
         return Scored(self.samples, self.saturated / self.samples if self.samples else 0.0,
                       {"samples_off_beam": self.off_beam, "first_off_beam_s": self.first_off_beam_s},
                       self.twin.metrics(), self.links.periods())
+
+
+__all__ = ["AlarmStream", "ErrorStream", "LINK_CHANGE_LAG", "LinkPeriods", "MovingRms", "RunScore", "Scored",
+           "Settling", "TwinScore"]

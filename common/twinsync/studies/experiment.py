@@ -18,7 +18,6 @@ from twinsync.config import RunConfig
 from twinsync.limits import Limits
 from twinsync.link.impairment import Packet
 from twinsync.link.netem import uplink_link
-from twinsync.logs.run_log import versions  # noqa: F401  (re-exported: its old home)
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
@@ -239,3 +238,7 @@ def mean_over_seeds(results: list[dict]) -> dict[str, dict]:
             agg["false_alarms_per_hour"] = sum(row["false_alarms"] for row in rows) / hours if hours > 0 else None
         out[arch] = agg
     return out
+
+
+__all__ = ["ExperimentResult", "LINK_APPROXIMATION", "TwinRun", "first_fault_s", "identify", "mean_over_seeds",
+           "result_json", "run", "run_experiment", "run_twin", "score", "twin_prior"]

@@ -295,3 +295,7 @@ def _plain(obj):
     if isinstance(obj, np.generic):
         return obj.item()
     raise NotImplementedError(f"cannot cache a {type(obj).__name__}")
+
+
+__all__ = ["Entry", "KINDS", "Pruned", "STALE_TMP_S", "bounds_path", "cached_bounds", "cached_model",
+           "cached_noise_fit", "entries", "max_bytes", "model_key", "noise_fit_path", "prune", "victims"]

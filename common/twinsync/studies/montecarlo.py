@@ -156,3 +156,6 @@ def _run_group(arch: str, cfgs: list[RunConfig], models: list[IdentifiedModel], 
     mon = monitor_batch(monitors, y, y_twin, arrival)
     return [TwinRun(arch, y_twin[i].copy(), s.lost.copy(), mon.health[i].copy(), mon.sync_est[i].copy(),
                     mon.alarm[i].copy()) for i, s in enumerate(scheds)]
+
+
+__all__ = ["BatchStats", "CHUNK", "MIN_GROUP", "run_experiments"]

@@ -228,3 +228,7 @@ def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
         own = getattr(link, netem_field(a.name))
         out[a.name] = min(a.values, key=lambda v: abs(v - own))
     return out
+
+
+__all__ = ["Axis", "BOUND_KEYS", "MAX_POINTS", "METRICS", "Point", "doubling_point", "grid", "nearest_point",
+           "netem_field", "parse_axis", "run_point", "run_points", "summarize", "sweep_base"]

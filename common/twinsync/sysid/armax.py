@@ -30,14 +30,15 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import linalg, optimize, signal
 
+from twinsync.errors import TwinsyncError
 from twinsync.sysid.model import MODEL_FORMAT, IdentifiedModel
 
-__all__ = ["MODEL_FORMAT", "IdentifiedModel", "IdentificationError", "CheckLimits", "ModelCheck", "check_model",
-           "identify_model", "fit_armax"]
+__all__ = ["CheckLimits", "DEFAULT_LIMITS", "HR_ORDERS", "IdentificationError", "IdentifiedModel",
+           "MIN_SAMPLES_PER_ORDER", "MODEL_FORMAT", "ModelCheck", "check_model", "fit_armax", "identify_model"]
 
 
 # ---- plausibility limits -----------------------------------------------------------------------------
-class IdentificationError(ValueError):
+class IdentificationError(TwinsyncError, ValueError):
     """Identification refused: a one-line message naming the failed check and its figure.
 
     ``check`` holds every figure (:class:`ModelCheck`, None if the arrays were unusable) and ``model`` the

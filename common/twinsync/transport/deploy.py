@@ -223,3 +223,8 @@ def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: s
         path.write_text(json.dumps(client_config(certs, role, connect), indent=2))
         written.append(path)
     return written
+
+
+__all__ = ["FLEET_PUTS", "FLEET_SHARD", "FLEET_TOKENS", "LAYOUTS", "PUTS", "ROLES", "access_control",
+           "certificate_role", "client_config", "fleet_access_control", "missing_certs", "role_problem",
+           "router_config", "write_configs"]

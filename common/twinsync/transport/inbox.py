@@ -89,3 +89,6 @@ class Inbox:
             self._blocked = False
             self._room.set()
         return item
+
+
+__all__ = ["Inbox"]

@@ -20,16 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from twinsync.config import RealtimeConfig, RunConfig
+from twinsync.errors import SchedulingError
 
 CONTROL_PATH = ("plant", "proxy", "twin")  # the roles on the control path; every other role is the evaluator's
 CAP_IPC_LOCK, CAP_SYS_NICE = 14, 23  # capability bits (linux/capability.h)
 PR_SET_TIMERSLACK = 29  # prctl option (linux/prctl.h)
 MCL_CURRENT, MCL_FUTURE = 1, 2  # mlockall flags (sys/mman.h)
 ZENOH_RECEIVE_THREADS = ("net-", "rx-")  # name prefixes of zenoh's runtime threads that read and route arrivals
-
-
-class SchedulingError(Exception):
-    """The kernel refused a scheduling setting (the one-line reason)."""
 
 
 @dataclass(frozen=True)
@@ -222,3 +219,8 @@ def raise_receive_threads(plan: Plan, calls: Syscalls | None = None) -> list[str
 
 def _prefix(plan: Plan) -> str:
     return "" if plan.role in CONTROL_PATH else "evaluator_"
+
+
+__all__ = ["CAP_IPC_LOCK", "CAP_SYS_NICE", "CONTROL_PATH", "HostGrants", "MCL_CURRENT", "MCL_FUTURE",
+           "PR_SET_TIMERSLACK", "Plan", "SchedulingError", "Syscalls", "ZENOH_RECEIVE_THREADS", "apply", "check",
+           "plan_for", "problem", "raise_receive_threads"]

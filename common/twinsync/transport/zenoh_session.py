@@ -45,6 +45,7 @@ from typing import Any
 
 import zenoh
 
+from twinsync.errors import MissingServices
 from twinsync.wire.messages import Keys, check_id
 
 MODES = ("peer", "client", "router")
@@ -241,15 +242,6 @@ def publisher_for(
     )
 
 
-class MissingServices(RuntimeError):
-    """Some services' liveliness tokens did not appear in time; ``missing`` names them."""
-
-    def __init__(self, missing: Iterable[str], timeout_s: float, prefix: str):
-        self.missing = frozenset(missing)
-        names = ", ".join(sorted(self.missing))
-        super().__init__(f"services not alive after {timeout_s:g} s under {prefix}: {names}")
-
-
 def announce(session: zenoh.Session, keys: Keys, service: str) -> zenoh.LivelinessToken:
     """Declare ``service``'s liveliness token; it lives until undeclared or the session closes.
 
@@ -309,19 +301,5 @@ def wait_for(
         sub.undeclare()
 
 
-__all__ = [
-    "LOOPBACK",
-    "MODES",
-    "Mesh",
-    "MissingServices",
-    "SessionSettings",
-    "announce",
-    "endpoint",
-    "free_port",
-    "free_ports",
-    "loopback_mesh",
-    "open_session",
-    "publisher_for",
-    "session_scope",
-    "wait_for",
-]
+__all__ = ["LOOPBACK", "MODES", "Mesh", "MissingServices", "SessionSettings", "announce", "endpoint", "free_port",
+           "free_ports", "loopback_mesh", "open_session", "publisher_for", "session_scope", "wait_for"]

@@ -13,7 +13,7 @@ What a twin knows is its :class:`TwinContext`, built by :meth:`TwinContext.of_ru
   ``r0`` are None), so no twin can read them by accident; the scenario itself is reduced to its setpoint
   schedule (:class:`SetpointSchedule`, which has no r0).
 * ``oracle``: the same plus ``noise`` (the plant's true :class:`~twinsync.config.NoiseConfig`) and ``r0`` (the
-  true initial position, m): the twins behave as before issue 8, so the cost of each piece of knowledge can be
+  true initial position, m): each twin starts from the truth, so the cost of each piece of knowledge can be
   measured.
 """
 
@@ -133,8 +133,8 @@ class Twin(Protocol):
         ...
 
 
-#: The Kalman twins' velocity priors, (m/s)^2: honest (diffuse, see twins.kalman) and the oracle's (as before
-#: issue 8). Here, not in twins.kalman, so the bound's start-up transient reads them without the filter's imports.
+#: The Kalman twins' velocity priors, (m/s)^2: honest (diffuse, see twins.kalman) and the oracle's (the plant at
+#: rest, known). Here, not in twins.kalman, so the bound's start-up transient reads them without the filter's imports.
 PRIOR_VELOCITY_VAR = 1.0
 ORACLE_VELOCITY_VAR = 1e-4
 
@@ -176,3 +176,7 @@ def twin_class(name: str) -> Callable[[TwinContext], Twin]:
 
 def make_twin(name: str, ctx: TwinContext) -> Twin:
     return twin_class(name)(ctx)
+
+
+__all__ = ["ALIASES", "ARCHITECTURES", "ORACLE_VELOCITY_VAR", "PAPER_ARCHS", "PRIOR_VELOCITY_VAR", "REGISTRY",
+           "SetpointSchedule", "Twin", "TwinContext", "make_twin", "register", "resolve", "twin_class"]

@@ -21,9 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from twinsync.plant.batch import BatchPID
-from twinsync.twins import SetpointSchedule
+from twinsync.twins import PRIOR_VELOCITY_VAR, SetpointSchedule
 from twinsync.twins import linear2 as lin
-from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
 
 BATCH_ARCHS = ("controller-copy", "kalman", "kalman-nowcast", "pid-tracking", "pid-feedforward")
 
@@ -175,3 +174,6 @@ def hold_batch(twins: list, y: np.ndarray, u: np.ndarray, newest: np.ndarray, fi
         x0, x1 = np.where(started, a0, x0), np.where(started, a1, x1)
         out[:, k] = np.where(started, y_m, 0.0)
     return out
+
+
+__all__ = ["BATCH_ARCHS", "first_received", "hold_batch", "kalman_batch", "newest_received"]

@@ -7,8 +7,7 @@ sampling, saturation and gain sign (``ctx.controller_plant``), on the scenario's
 Start: ``honest`` -- the twin does not know where the ball starts. Until the first packet arrives it outputs
 0 m and runs neither the model nor the controller (a controller fed no measurement would only wind up); the
 first received y starts the model at rest there (x = [y, 0]) and the controller from then on. ``oracle`` --
-the model starts at the plant's true r0 at tick 0 and the controller is fed r0 until the first packet (the
-behaviour before issue 8).
+the model starts at the plant's true r0 at tick 0 and the controller is fed r0 until the first packet.
 """
 
 from __future__ import annotations
@@ -58,3 +57,6 @@ class ControllerCopyTwin:
         u = self.pid.step(self.setpoints.setpoint(k * self.Ts), self.y_fb)
         self.model.advance(u)
         return y
+
+
+__all__ = ["ControllerCopyTwin"]

@@ -94,3 +94,6 @@ class HeldSample:
             return self.gate.reject("stale")
         self.k, self.y, self.u = pkt.k, pkt.y, pkt.u
         return True
+
+
+__all__ = ["HeldSample", "MAX_ABS", "PacketGate", "REASONS"]

@@ -27,7 +27,7 @@ What it knows depends on ``settings.knowledge`` (:class:`~twinsync.twins.TwinCon
   Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant yet).
 * ``oracle``: Q = diag(0, noise.process_var), R = noise.measurement_var (the plant's true noise), prior
   x0 = [r0, 0], P0 = diag(measurement_var, 1e-4) at sample 0, predicted to the first received sample (with
-  u = 0 rad, none received yet) and updated with it (the behaviour before issue 8, bit for bit).
+  u = 0 rad, none received yet) and updated with it.
 
 Packets are buffered by sample index and folded in sample order; a gap (a lost packet) is bridged predict-only
 with the last received input held. Nothing that can still be used is thrown away: a packet that arrives late or
@@ -101,7 +101,7 @@ class KalmanTwin:
     # ---- filtering ---------------------------------------------------------------------------------------
     def _start(self, pkt: Packet) -> None:
         """The first sample: the prior at sample 0 predicted to it (the input taken as 0 rad until one is received)
-        and updated with it (oracle, as before issue 8), or the diffuse prior's limit (honest)."""
+        and updated with it (oracle), or the diffuse prior's limit (honest)."""
         kf, m = self.kf, self.m
         if self.oracle:  # the prior is at sample 0: predicted to the first sample with no input received yet
             kf.x, kf.P = self.x0.copy(), self.P0.copy()
@@ -162,3 +162,6 @@ class KalmanTwin:
 @register("kalman-nowcast")
 class KalmanNowcastTwin(KalmanTwin):
     nowcast = True
+
+
+__all__ = ["KalmanNowcastTwin", "KalmanTwin"]

@@ -173,3 +173,6 @@ class Kalman2:
     def update(self, z: Any) -> None:
         """Update with the measurement ``z`` (m; a float or filterpy's [[z]])."""
         self.s = update(self.s, float(np.asarray(z).reshape(-1)[0]), self.m, self.r)
+
+
+__all__ = ["Coeffs", "Kalman2", "Num", "State", "advance", "output", "predict", "predict_update", "update"]

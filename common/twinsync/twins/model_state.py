@@ -34,3 +34,6 @@ class ModelState:
     def advance(self, u: float) -> None:
         """One sample with input ``u`` (rad, absolute: the model's operating point u0 is subtracted)."""
         self.x0, self.x1 = lin.advance(self.x0, self.x1, u - self.u0, self.m)
+
+
+__all__ = ["ModelState"]

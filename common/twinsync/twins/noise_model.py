@@ -176,3 +176,6 @@ def noise_fit_of(ctx: TwinContext) -> NoiseFit:
     twin service's: :func:`twinsync.studies.model_cache.cached_noise_fit`, the same numbers without the fit's
     imports)."""
     return (ctx.noise_fits or noise_from_model)(ctx.model)
+
+
+__all__ = ["NoiseFit", "dare_filter", "innovations_gain", "noise_fit_of", "noise_from_model", "steady_state"]

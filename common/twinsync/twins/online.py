@@ -23,8 +23,8 @@ import numpy as np
 
 from twinsync.limits import Limits, Refusal
 from twinsync.monitor.health import SyncMonitor
+from twinsync.twins import PRIOR_VELOCITY_VAR
 from twinsync.twins import linear2 as lin
-from twinsync.twins.kalman import PRIOR_VELOCITY_VAR
 
 
 def covered(arch: str, knowledge: str) -> bool:
@@ -290,3 +290,6 @@ def _rounds(pl: np.ndarray) -> list[np.ndarray]:
     first = np.maximum.accumulate(np.where(np.r_[True, sp[1:] != sp[:-1]], pos, 0))
     rank = pos - first
     return [order[rank == j] for j in range(int(rank.max()) + 1)]
+
+
+__all__ = ["OnlineKalmanFleet", "TwinTicks", "covered"]

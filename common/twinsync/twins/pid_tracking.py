@@ -39,8 +39,8 @@ A residual gain error dK/K of the model, a step of plant acceleration r'' throug
 
 Both start like architecture I: ``honest`` -- nothing (output 0 m, the model idle) until the first packet,
 whose y starts the model at rest there (x = [y, 0], e = 0: no kick); ``oracle`` -- the model starts at the
-true r0 at tick 0, tracking r0 (and feeding forward u0) until the first packet (III: the behaviour before
-issue 8). Every packet passes :class:`~twinsync.twins.gate.PacketGate`; refusals are counted in ``rejected``.
+true r0 at tick 0, tracking r0 (and feeding forward u0) until the first packet. Every packet passes
+:class:`~twinsync.twins.gate.PacketGate`; refusals are counted in ``rejected``.
 """
 
 from __future__ import annotations
@@ -146,3 +146,6 @@ def feedforward_bandwidth(q: float, r: float, Ts: float) -> float:
         raise ValueError(f"the III+ bandwidth needs q >= 0 and r > 0 (got q {q}, r {r})")
     w = (q / (11.0 * r * Ts * Ts)) ** 0.25
     return min(max(w, W_MIN), W_MAX_TS / Ts)
+
+
+__all__ = ["PidFeedforwardTwin", "PidTrackingTwin", "W_MAX_TS", "W_MIN", "feedforward_bandwidth"]

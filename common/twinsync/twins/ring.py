@@ -119,3 +119,6 @@ class PacketRing:
             for k in old:
                 if k != anchor:
                     del self.posts[k]
+
+
+__all__ = ["FoldPlan", "PacketRing"]

@@ -76,8 +76,7 @@ import numpy as np
 import scipy.linalg
 
 from twinsync.link.impairment import Packet
-from twinsync.twins import TwinContext, register
-from twinsync.twins.kalman import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR
+from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
 from twinsync.twins.noise_model import NoiseFit, noise_fit_of
 from twinsync.twins.ring import PacketRing
 
@@ -370,3 +369,7 @@ class UKFTwin:
             r, v = self._mean_step(r, v, du)
         self._now = (ring.epoch, max(k, kc), (r, v))
         return float(c0 * r + c1 * v)
+
+
+__all__ = ["ALPHA", "BETA", "GAIN_DRIFT_REL", "GAIN_DRIFT_S", "KAPPA", "Mat", "N_STATE", "PRIOR_GAIN_REL", "UKFState",
+           "UKFTwin", "Vec", "robust_sqrt"]

@@ -250,3 +250,8 @@ def schema_for(cls: type) -> tuple[str, dict]:
     if defs:
         schema = {**schema, "$defs": {k: v for k, v in defs.items() if k != cls.__name__}}
     return f"twinsync.{cls.__name__}", schema
+
+
+__all__ = ["CLASS_OF_STAGE", "CloudColumns", "FLEET_TYPES", "FleetCloud", "FleetError", "FleetLink", "FleetTruth",
+           "FleetTwin", "FleetTwinPart", "FleetUplink", "FloatCol", "STAGES", "TOPICS", "decode", "encode", "key",
+           "schema_for", "stage_of"]

@@ -13,7 +13,7 @@ mistyped fields, bool is not int, int is accepted for float, a missing or other 
 same decoder: the message is encoded, decoded back and compared, so :func:`encode` only ever emits what
 :func:`decode` accepts (a NaN, which msgspec would write as ``null``, or a bool in an int field is refused; numpy
 scalars and ints in float fields are written as the plain int/float the decoder returns). A Control's free body is
-written by the standard library's JSON, as it was before msgspec.
+written by the standard library's JSON (its rules for NaN, tuples and int keys).
 
 Times: ``t`` is s since run start (sample time ``k * Ts``); ``*_ns`` are Unix-epoch ns (``time.time_ns()``).
 """
@@ -32,14 +32,12 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
+from twinsync.errors import WireError
+
 WIRE_VERSION = 1
 """Schema version carried in every top-level message as ``v``."""
 
 _BAD_ID_CHARS = frozenset("/*$?#")
-
-
-class WireError(ValueError):
-    """A payload that is not a valid message of this wire version (one-line message)."""
 
 
 def check_id(value: str, what: str) -> str:
@@ -209,7 +207,7 @@ class TruthSample(_Message, tag="truth"):
     v: _V = _DEFAULT_V
 
 
-# omit_defaults: a packet without a CRC (none computed) is written as before the CRC existed
+# omit_defaults: a packet without a CRC (none computed) is written without the field
 class Delivered(msgspec.Struct, frozen=True, forbid_unknown_fields=True, gc=False, omit_defaults=True):
     """One packet the proxy delivered to the twin (an element of :class:`CloudFrame`, no type/v)."""
 
@@ -568,8 +566,8 @@ _json_str = json.encoder.encode_basestring  # a str as _BODY_JSON writes it (ens
 
 
 def _encode_control(msg: Control, dec: msgspec.json.Decoder) -> bytes:
-    """A Control's free body is written by the standard library's JSON (as before msgspec: it refuses NaN and
-    values that are not JSON, takes tuples and int keys); its other fields are checked by decoding them back."""
+    """A Control's free body is written by the standard library's JSON (it refuses NaN and values that are not
+    JSON, takes tuples and int keys); its other fields are checked by decoding them back."""
     body = msg.body
     if not isinstance(body, dict):
         raise ValueError(f"control message: field 'body' must be a dict, got {_tname(body)}")
@@ -914,43 +912,10 @@ def json_schema(cls: type) -> dict[str, Any]:
     return {**s, "properties": dict(s["properties"]), "required": list(s["required"])}
 
 
-__all__ = [
-    "WIRE_VERSION",
-    "BATCH_STREAMS",
-    "Batch",
-    "Credit",
-    "decode_batch",
-    "decode_credit",
-    "encode_batch",
-    "encode_credit",
-    "CONTROL_BODIES",
-    "Control",
-    "CloudFrame",
-    "DoneBody",
-    "EndBody",
-    "Rejection",
-    "StartBody",
-    "control_body",
-    "Delivered",
-    "ErrorSample",
-    "AlarmEvent",
-    "NetChange",
-    "Keys",
-    "LinkEvent",
-    "MESSAGE_TYPES",
-    "Message",
-    "TruthSample",
-    "TwinSample",
-    "UplinkBatch",
-    "UplinkSample",
-    "WireError",
-    "check_id",
-    "decode",
-    "decode_many",
-    "encode",
-    "from_obj",
-    "json_schema",
-    "message_type",
-    "schema_name",
-    "to_obj",
-]
+__all__ = ["AlarmEvent", "BATCH_STREAMS", "Batch", "CONTROL_BODIES", "CloudFrame", "Control", "Credit", "Delivered",
+           "DoneBody", "EndBody", "ErrorSample", "Keys", "LinkEvent", "MAX_BATCH", "MAX_DETAIL", "MAX_KEY",
+           "MAX_REASON", "MESSAGE_TYPES", "Message", "NetChange", "Rejection", "StartBody", "TruthSample", "TwinSample",
+           "UplinkBatch", "UplinkSample", "WIRE_VERSION", "WireError", "check_id", "control_body", "decode",
+           "decode_all", "decode_batch", "decode_credit", "decode_many", "encode", "encode_batch", "encode_credit",
+           "encode_messages_batch", "from_obj", "json_schema", "logged_errors", "logged_json", "message_type",
+           "schema_name", "to_obj"]

@@ -18,3 +18,6 @@ def start_problem(body: object) -> str | None:
     except WireError as exc:
         return f"start message with a bad body ({str(exc).removeprefix('control start body: ')})"
     return None
+
+
+__all__ = ["MAX_SAMPLES", "start_problem"]

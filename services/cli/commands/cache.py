@@ -22,7 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from twinsync.studies.model_cache import KINDS, cache_dir, entries, max_bytes, prune
+    from twinsync.diagnostics.bytecode import cache_dir
+    from twinsync.studies.model_cache import KINDS, entries, max_bytes, prune
 
     try:
         limit = max_bytes()
