@@ -74,6 +74,7 @@ def build_parser(command: str | None = None) -> Parser:
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # the command itself (its console script), not a caller in its own process
         use_bytecode_cache()  # (twinsync.diagnostics.bytecode: no recompiling of every module at every start)
+    from twinsync.errors import MissingExtra
     from twinsync.services.cli.args import UsageError  # (imported after: its imports use the bytecode cache)
 
     argv = sys.argv[1:] if argv is None else argv
@@ -91,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except UsageError as exc:
         print(f"error: twinsync {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except MissingExtra as exc:  # (its message names the command or flag that needs the extra)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

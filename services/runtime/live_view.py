@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable
 
+from twinsync.errors import require_extra
+
 
 def parse_address(text: str) -> tuple[str, int]:
     """``"8765"`` or ``"HOST:PORT"`` -> (host, port); loopback unless a host is given. ValueError if not."""
@@ -32,6 +34,7 @@ class LiveView:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, name: str = "twinsync",
                  topics: Iterable[tuple[str, str, dict]] = ()) -> None:
+        require_extra("foxglove", "live", "the live view")
         import foxglove
 
         self._fx = foxglove

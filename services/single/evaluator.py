@@ -19,6 +19,7 @@ from pathlib import Path
 
 import zenoh
 
+from twinsync.errors import MissingExtra
 from twinsync.limits import Refusal
 from twinsync.logs.run_log import (
     TOPICS,
@@ -120,7 +121,7 @@ def body(sh: Shell) -> int:
         try:
             live = LiveView(*parse_address(args.live),
                             topics=[(topic, *schema_for(cls)) for cls, topic in TOPICS.items()])
-        except (ValueError, RuntimeError, OSError) as exc:
+        except (ValueError, RuntimeError, OSError, MissingExtra) as exc:
             raise BadInput(f"cannot serve the live view on {args.live} ({exc})") from None
         print(f"evaluator: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     with sh.critical():  # a signal never cuts an MCAP write: it is raised once the write is done

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twinsync.errors import require_extra
+
 MODEL_FORMAT = "twinsync-model/1"
 MAX_COEFFICIENT = 1e3  # |a|, |b|, |c|, |u0| and the noise variance of a real fit are far below this (a ~ (-2, 1))
 
@@ -51,7 +53,8 @@ class IdentifiedModel:
         return T @ A @ Ti, T @ B, C @ Ti
 
     def to_statespace(self):
-        """The model as a discrete ``control.StateSpace`` (physical basis)."""
+        """The model as a discrete ``control.StateSpace`` (physical basis): needs the [control] extra."""
+        require_extra("control", "control", "IdentifiedModel.to_statespace")
         import control
 
         A, B, C = self.physical()
@@ -122,3 +125,6 @@ class IdentifiedModel:
             return cls.from_dict(d)
         except ValueError as exc:
             raise ValueError(f"model file {p}: {exc}") from None
+
+
+__all__ = ["IdentifiedModel", "MAX_COEFFICIENT", "MODEL_FORMAT"]

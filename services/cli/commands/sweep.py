@@ -30,6 +30,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from twinsync.config import ConfigError
+from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_dir
 
@@ -82,6 +83,7 @@ def axes_of(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from twinsync.studies.sweep import grid, sweep_base
 
+    require_extra("dask.distributed", "sweep", "twinsync sweep")
     try:
         axes = axes_of(args)
         base = sweep_base(config_from_args(args), axes)

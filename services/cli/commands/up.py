@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from twinsync.config import ConfigError, RunConfig
+from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_file
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
@@ -129,6 +130,8 @@ def check_deploy_flags(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.live is not None:  # before anything is made or started
+        require_extra("foxglove", "live", "twinsync up --live")
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is None and args.live_plants is not None:
