@@ -115,3 +115,6 @@ def online_needs() -> str:
 
     names = " or ".join(a.name for a in ARCHITECTURES.values() if a.online)
     return f"honest {names} twins on fixed-delay, random-loss links with one delay"
+
+
+__all__ = ["FastPaths", "fast_paths", "online_needs"]

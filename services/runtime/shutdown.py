@@ -9,6 +9,8 @@ import signal
 import sys
 from typing import NoReturn
 
+from twinsync.errors import BadInput
+
 __all__ = ["INCOMPLETE_EXIT", "PEER_GONE_EXIT", "BadInput", "Interrupts", "Shutdown", "exit_service"]
 
 INCOMPLETE_EXIT = 3  # the exit code of a run that is not complete (a service gone, the evaluator scoring a part)
@@ -17,10 +19,6 @@ PEER_GONE_EXIT = INCOMPLETE_EXIT  # a service that ended because a peer it needs
 
 class Shutdown(Exception):
     """SIGINT or SIGTERM arrived."""
-
-
-class BadInput(Exception):
-    """A bad flag, file or id given to a service: one line on stderr, exit code 2."""
 
 
 class Interrupts:

@@ -86,3 +86,6 @@ def as_link(x: Link | Impairment) -> Link:
 def delay_ticks(delay_s: float, Ts: float) -> int:
     """A delay in whole sample periods (rounded up; 40 ms at 10 ms -> 4)."""
     return max(0, math.ceil(delay_s / Ts - 1e-9))
+
+
+__all__ = ["Fate", "IMPAIRMENTS", "Impairment", "ImpairmentLink", "Link", "Packet", "as_link", "delay_ticks"]

@@ -249,3 +249,7 @@ def seeds_result(results: list[RunResult]) -> SeedsResult:
                        true_acceleration_gain=results[0].true_acceleration_gain, bound=mean_bound(results),
                        bound_ratio=ratio)
     return SeedsResult(seeds=[r.seed for r in results], mean=mean, runs=results)
+
+
+__all__ = ["ExperimentResult", "LINK_APPROXIMATION", "TwinRun", "first_fault_s", "mean_bound", "mean_over_seeds",
+           "result_json", "run", "run_experiment", "run_twin", "score", "seeds_result", "twin_prior"]

@@ -20,3 +20,6 @@ def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] 
     from twinsync.sysid.armax import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
 
     return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
+
+
+__all__ = ["identify"]

@@ -73,3 +73,7 @@ def paper_numeral(name: str) -> str | None:
     a = ARCHITECTURES.get(name)
     return a.numeral if a is not None and a.paper is not None else None
 
+
+
+__all__ = ["ALIASES", "ARCHITECTURES", "NUMERALS", "PAPER_ARCHS", "Architecture", "PaperFigures", "paper_numeral",
+           "resolve"]
