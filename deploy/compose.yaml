@@ -15,7 +15,7 @@ x-service: &service
     - ../runs:/app/runs
     - ../configs:/app/configs:ro
   restart: on-failure
-  environment: {MALLOC_MMAP_THRESHOLD_: "131072"}  # as the launcher sets it (services/launcher.py SERVICE_ENV)
+  environment: {MALLOC_MMAP_THRESHOLD_: "131072"}  # as the launcher sets it (services/runtime/launcher.py SERVICE_ENV)
 services:
   router:
     <<: *service

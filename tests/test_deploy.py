@@ -173,4 +173,4 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
     assert router["transport"]["link"]["tls"]["root_ca_certificate"] == "/certs/ca.pem"
     unit = Path("deploy/systemd/twinsync@.service").read_text()
-    assert "Restart=on-failure" in unit and "twinsync.services.%i" in unit
+    assert "Restart=on-failure" in unit and "-m twinsync.services.single.%i " in unit

@@ -55,7 +55,7 @@ FLEET_TOKENS: dict[str, tuple[str, ...]] = {
     "plant": ("alive/plant",), "proxy": ("alive/proxy",), "evaluator": ("alive/evaluator",),
     "twin": ("alive/twin", "alive/twin-$*", "twins/*"), "operator": (),
 }
-#: a sharded fleet's state hand-over (``services/fleet_shard.py``): the twin processes alone serve and query
+#: a sharded fleet's state hand-over (``services/fleet/shard.py``): the twin processes alone serve and query
 #: ``shard/<worker>/<bucket>`` (and ``shard/<worker>/serving``)
 FLEET_SHARD = "shard/**"
 LAYOUTS = ("pair", "fleet")  # what a router's access control covers: one plant's run, or a fleet's
