@@ -118,8 +118,8 @@ class ControllerConfig:
     """``[controller]``: the plant's local controller, a structure and its gains.
 
     ``pid``: P and I on e = r_set - y, D on -y through a first-order filter ``tf`` (s); anti-windup by
-    conditional integration (README "Local controller"). ``pd-filtered``: P and D both act on the measurement
-    passed through a first-order low-pass of time constant ``filter_tau`` (s), as CTMS's Kp = Kd = 10 design
+    conditional integration (docs/science.md, "The local controller"). ``pd-filtered``: P and D both act on the
+    measurement passed through a first-order low-pass of time constant ``filter_tau`` (s), as CTMS's Kp = Kd = 10 design
     needs with a noisy sensor; ``ki`` must be 0 and ``tf`` is unused.
     """
 

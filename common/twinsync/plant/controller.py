@@ -8,7 +8,7 @@ so the gear command is ``theta = sign * (P + I + D)`` with ``sign`` the sign of 
 * Anti-windup by conditional integration: the integrator does not grow while the output is saturated in
   the direction the error would push it.
 
-Default gains (see README "Local controller"): the linearised loop is K/s^2 with K = 0.21 m/s^2/rad, so a
+Default gains (see docs/science.md, "The local controller"): the linearised loop is K/s^2 with K = 0.21 m/s^2/rad, so a
 PD gives s^2 + K kd s + K kp; kp = 1.0 rad/m, kd = 3.5 rad s/m put the poles at wn ~ 0.46 rad/s,
 zeta ~ 0.80. The derivative filter tf = 0.7 s keeps the 3.2 cm measurement noise to ~0.16 rad of gear
 angle (kd sigma / tf), so after the first transient the 0.5 rad saturation is hit ~2 % of the time

@@ -1,4 +1,4 @@
-"""Synchronization metrics on aligned sample series (definitions in the README, "Metrics").
+"""Synchronization metrics on aligned sample series (definitions in docs/science.md, "Metrics").
 
 e_k = y_k - y'_k at equal sample times k, against a reference y (the plant's true position or its
 measurement). Settling time (the paper's definition): the first time after which |e| stays within 2 % of

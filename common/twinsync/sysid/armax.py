@@ -52,7 +52,7 @@ class IdentificationError(ValueError):
 
 @dataclass(frozen=True)
 class CheckLimits:
-    """Thresholds of the plausibility checks; the defaults are the ball and beam's (README "Plant")."""
+    """Thresholds of the plausibility checks; the defaults are the ball and beam's (docs/science.md, "The plant")."""
 
     # The gear-angle saturation, rad (None: none known). At the limit the loop is open and the input
     # constant, so those samples carry no information about B.

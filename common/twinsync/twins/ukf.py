@@ -1,6 +1,6 @@
 """A grey-box unscented Kalman twin: the ball and beam with its gain estimated jointly with the state.
 
-**The model.** The plant obeys (README "Plant")::
+**The model.** The plant obeys (docs/science.md, "The plant")::
 
     r'' = (m r alpha'^2 - m g sin(alpha)) / (J/R^2 + m),      alpha = kappa theta,  kappa = d/L
 
@@ -31,7 +31,7 @@ for the bilinear term's second moments.
 
 * ``honest``: q and r from the identified noise model alone (:func:`~twinsync.twins.noise_model.noise_from_model`);
   K starts at K_id with a prior standard deviation of 10 % of it (:data:`PRIOR_GAIN_REL`: twice the 4.6 % RMS
-  error of identification over seeds 0-29, README "System identification"); position diffuse (the first
+  error of identification over seeds 0-29, docs/science.md, "System identification"); position diffuse (the first
   sample taken whole: P11 = r) and velocity (1 m/s)^2, as II.
 * ``oracle``: the plant's true q, r and x0 = [r0, 0, K_id], P0 = diag(measurement_var, 1e-4, prior_K) at
   sample 0, predicted to the first received sample with u = 0 and updated with it. The gain is not the plant's
