@@ -220,6 +220,29 @@ def test_readme_says_how_to_reach_the_command():
     assert ".venv/bin/twinsync" in text and "source .venv/bin/activate" in text
 
 
+def _readme_python_example() -> list[str]:
+    """The lines of the README's one ``python`` code block."""
+    blocks = re.findall(r"^```python\n(.*?)^```", (ROOT / "README.md").read_text(encoding="utf-8"), re.M | re.S)
+    assert len(blocks) == 1, "the README has one Python example"
+    return blocks[0].splitlines()
+
+
+def test_the_readme_python_example_is_the_package_docstrings():
+    import twinsync
+
+    doc = [line.strip() for line in twinsync.__doc__.splitlines() if line.startswith("    ")]
+    assert _readme_python_example() == doc  # the five lines, word for word (twinsync.report.plots included)
+
+
+def test_the_readme_python_example_runs_as_written(tmp_path):
+    """Run from a folder with the clone's configs/ (as from the clone's root), the example writes its figure."""
+    (tmp_path / "configs").symlink_to(ROOT / "configs")
+    code = "\n".join(_readme_python_example())
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "fig5.png").stat().st_size > 10_000
+
+
 def test_progress_is_one_line_in_place_on_a_terminal_and_few_plain_lines_when_piped():
     import io
 
