@@ -53,6 +53,7 @@ from twinsync.services.runtime.launcher import Launcher, service_commands, write
 from twinsync.studies.experiment import run_experiment
 from twinsync.studies.identification import identify
 from twinsync.transport.zenoh_session import endpoint, free_port
+from twinsync.wire.auth import write_secret
 
 DATA_TOPICS = ("/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin")
 REPLAYED = {"uplink": ("/plant/truth", "/plant/uplink"), "cloud": ("/plant/truth", "/plant/uplink", "/cloud", "/link")}
@@ -206,18 +207,19 @@ def republish(tmp: Path, log: Path, stream: str, verbose: bool) -> dict:
     """The replay service into replay_sink.py (its own process, the only subscriber): what both count and time."""
     meta = RunMeta.from_record(open_log(log).metadata.get("run", {}))
     cfg = meta.config.with_overrides({"clock": "lockstep", "namespace": f"bench{uuid.uuid4().hex[:10]}"})
-    config = write_config(cfg, tmp)
+    config, secret = write_config(cfg, tmp), write_secret(tmp / f"republish-{uuid.uuid4().hex[:6]}.secret")
     ep = endpoint(free_port())
     roles = "twin,evaluator" + (",proxy" if stream == "uplink" else "")
     progress(f"republish --stream {stream} of {log.name} into a counting subscriber ...")
     sink = subprocess.Popen([sys.executable, str(HERE / "replay_sink.py"), "--listen", ep, "--namespace",
-                             cfg.namespace, "--plant", cfg.plant_id, "--roles", roles,
+                             cfg.namespace, "--plant", cfg.plant_id, "--roles", roles, "--secret", str(secret),
                              "--window", str(cfg.lockstep.window)], stdout=subprocess.PIPE,
                             stderr=None if verbose else subprocess.DEVNULL, text=True)
     try:
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "twinsync.services.single.replay", str(log), "--stream", stream,
-                            "--config", str(config), "--connect", ep], capture_output=True, text=True, timeout=600)
+                            "--config", str(config), "--secret", str(secret), "--connect", ep], capture_output=True,
+                           text=True, timeout=600)
         wall = time.perf_counter() - t0
         out, _ = sink.communicate(timeout=60)
     finally:

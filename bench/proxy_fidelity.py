@@ -1,8 +1,9 @@
 """The real proxy service in real time against its link model: what ``--packets`` uplink samples at ``--rate`` Hz
 go through, per profile.
 
-This script stands in for the plant (it publishes the uplink on the wall clock, t0 + k Ts) and for the twin
-and the evaluator (their liveliness tokens; it subscribes to the cloud and link keys); the proxy is the real
+This script stands in for the plant (it publishes the uplink on the wall clock, t0 + k Ts, each put with the run's
+MAC) and for the twin and the evaluator (their liveliness tokens; it subscribes to the cloud and link keys); the proxy
+is the real
 service, a separate process over Zenoh on loopback, on the run seed's link stream. Beside it, the same packets
 through the pure model (twinsync.link.netem.NetemLink, same seed): the fates must be the same (loss, duplicates,
 corruption), and each delivered packet's measured one-way time (receipt here - the plant's send time) is the
@@ -33,7 +34,7 @@ from benchlib import host, progress_for, table
 from twinsync.config import RunConfig
 from twinsync.link.netem import NetemLink, sample_crc
 from twinsync.seeds import rng_for
-from twinsync.services.runtime.launcher import write_config
+from twinsync.services.runtime.launcher import run_secret, write_config
 from twinsync.transport.zenoh_session import (
     SessionSettings,
     announce,
@@ -42,6 +43,7 @@ from twinsync.transport.zenoh_session import (
     publisher_for,
     session_scope,
 )
+from twinsync.wire.auth import RunAuth
 from twinsync.wire.messages import CloudFrame, Control, Keys, LinkEvent, UplinkSample, decode, encode
 
 progress = progress_for("proxy_fidelity")
@@ -56,9 +58,10 @@ def run_proxy(cfg: RunConfig, n: int, tmp: Path) -> dict:
     """Drive the real proxy in real time; every cloud packet and link event, with their receipt times."""
     ports = free_ports(2)
     me, proxy_ep = endpoint(ports[0]), endpoint(ports[1])
-    cfg_path = write_config(cfg, tmp)
+    cfg_path, secret = write_config(cfg, tmp), run_secret(tmp)
+    auth = RunAuth.from_file(secret)
     proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg_path),
-                             "--listen", proxy_ep, "--connect", me, "--ready-timeout", "30"],
+                             "--secret", str(secret), "--listen", proxy_ep, "--connect", me, "--ready-timeout", "30"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     keys = Keys(cfg.namespace, cfg.plant_id)
     got: queue.Queue = queue.Queue()
@@ -79,16 +82,21 @@ def run_proxy(cfg: RunConfig, n: int, tmp: Path) -> dict:
             t0 = time.time_ns() + 500_000_000
             body = {"t0_ns": t0, "n": n, "Ts": Ts, "clock": "realtime", "seed": cfg.seed,
                     "scenario": cfg.scenario.name, "config": cfg.to_dict()}
-            ctl.put(encode(Control(keys.plant, "start", body)))
+            start = encode(Control(keys.plant, "start", body))
+            ctl.put(start, attachment=auth.tag(keys.control("start"), start))
+            sign = auth.signer(keys.uplink)
             for k in range(n):
                 wait = t0 + round(k * Ts * 1e9) - time.time_ns()
                 if wait > 0:
                     time.sleep(wait / 1e9)
-                up.put(encode(UplinkSample(keys.plant, k, k * Ts, 0.001 * (k % 97), 0.5 + 1e-5 * k, time.time_ns())))
+                sample = encode(UplinkSample(keys.plant, k, k * Ts, 0.001 * (k % 97), 0.5 + 1e-5 * k, time.time_ns()))
+                up.put(sample, attachment=sign(sample))
                 if k % 10000 == 0 and k:
                     progress(f"  {k}/{n} packets sent")
             time.sleep(2.0 + cfg.network.link().delay_s * 4)
-            publisher_for(s, keys.control("done"), lossless=True).put(encode(Control(keys.plant, "done", {})))
+            done = encode(Control(keys.plant, "done", {}))
+            publisher_for(s, keys.control("done"), lossless=True).put(done, attachment=auth.tag(keys.control("done"),
+                                                                                               done))
             time.sleep(0.3)
             for sub in subs:
                 sub.undeclare()

@@ -4,10 +4,12 @@ proxy of a replay, so the replay service runs unchanged and its republishing is 
 It listens on one endpoint, subscribes to the plant's uplink, truth, cloud and link keys and to their lockstep batch
 keys (a callback that counts each message, or each item of a batch, and notes its arrival), announces the roles'
 liveliness tokens, grants lockstep credit as an evaluator would (the truth counted plus the window), and after the
-replay's ``control/end`` (and once the counts stop growing) answers ``control/done`` and prints one JSON object:
+replay's ``control/end`` (and once the counts stop growing) answers ``control/done`` (its puts with the run's MAC,
+``--secret``) and prints one JSON object:
 messages per key, the first and last arrival (``time.perf_counter_ns``) and messages/s between them.
 
-    python bench/replay_sink.py --listen tcp/127.0.0.1:PORT --namespace NS [--plant p0] [--roles twin,evaluator]
+    python bench/replay_sink.py --listen tcp/127.0.0.1:PORT --namespace NS --secret FILE [--plant p0]
+        [--roles twin,evaluator]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import zenoh
 from twinsync.config import LockstepConfig
 from twinsync.nodes.credit import CreditGrant
 from twinsync.transport.zenoh_session import SessionSettings, announce, publisher_for
+from twinsync.wire.auth import RunAuth
 from twinsync.wire.messages import Control, Keys, decode_batch, encode, encode_credit
 
 
@@ -57,12 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--listen", required=True, help="zenoh endpoint to listen on")
     p.add_argument("--namespace", required=True)
     p.add_argument("--plant", default="p0")
+    p.add_argument("--secret", required=True, help="the run secret (the replay's --secret)")
     p.add_argument("--roles", default="twin,evaluator", help="liveliness tokens to announce, comma-separated")
     p.add_argument("--window", type=int, default=LockstepConfig().window,
                    help="lockstep: the credit window granted beyond the truth counted (default the configuration's)")
     p.add_argument("--timeout", type=float, default=300.0, help="s to wait for the replay's end")
     args = p.parse_args(argv)
     keys = Keys(args.namespace, args.plant)
+    auth = RunAuth.from_file(args.secret)
     session = zenoh.open(SessionSettings(listen=[args.listen]).to_config())
     try:
         counters = {name: Counter() for name in ("truth", "uplink", "cloud", "link")}
@@ -77,15 +82,17 @@ def main(argv: list[str] | None = None) -> int:
         deadline = time.monotonic() + args.timeout
         while not ended.wait(0.001):
             if (upto := grant.due(counters["truth"].n, time.monotonic())) is not None:
-                credit.put(encode_credit(keys.plant, upto))
+                payload = encode_credit(keys.plant, upto)
+                credit.put(payload, attachment=auth.tag(keys.credit, payload))
             if time.monotonic() > deadline:
                 print("replay_sink: no end from the replay", file=sys.stderr)
                 return 1
         total = -1
         while total != (total := sum(c.n for c in counters.values())):  # until the counts stop growing
             time.sleep(0.2)
-        publisher_for(session, keys.control("done"), lossless=True).put(
-            encode(Control(keys.plant, "done", {"messages": total})))
+        done = encode(Control(keys.plant, "done", {"messages": total}))
+        publisher_for(session, keys.control("done"), lossless=True).put(done, attachment=auth.tag(
+            keys.control("done"), done))
         firsts = [c.first for c in counters.values() if c.first is not None]
         lasts = [c.last for c in counters.values() if c.last is not None]
         span = (max(lasts) - min(firsts)) / 1e9 if firsts else 0.0

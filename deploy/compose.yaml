@@ -1,6 +1,7 @@
 # The secure deployment on one host with Docker Compose: the router and the four services, one image, the run
 # logs in ./runs. Before `docker compose -f deploy/compose.yaml up`:
-#   deploy/make-certs.sh deploy/certs router         # the CA and a certificate per role (the router's name: router)
+#   deploy/make-certs.sh deploy/certs router         # the CA, a certificate per role (the router's name: router) and
+#                                                    # the run secret (certs/run.secret: every service's --secret)
 #   python -c "from twinsync.transport.deploy import write_configs; write_configs('/certs', 'deploy/zenoh',
 #              connect='tls/router:7447', listen='tls/0.0.0.0:7447')"     # the configs name the certs' mount point
 # (or `twinsync up --deploy secure`, which does all of it in a temporary folder and needs no Docker).
@@ -24,17 +25,17 @@ services:
   evaluator:
     <<: *service
     command: ["python", "-m", "twinsync.services.single.evaluator", "--zenoh-config", "/zenoh/evaluator.json5",
-              "--config", "/app/configs/paper.toml", "--log", "/app/runs/compose.mcap"]
+              "--secret", "/certs/run.secret", "--config", "/app/configs/paper.toml", "--log", "/app/runs/compose.mcap"]
   twin:
     <<: *service
     command: ["python", "-m", "twinsync.services.single.twin", "--zenoh-config", "/zenoh/twin.json5",
-              "--config", "/app/configs/paper.toml"]
+              "--secret", "/certs/run.secret", "--config", "/app/configs/paper.toml"]
   proxy:
     <<: *service
     command: ["python", "-m", "twinsync.services.single.proxy", "--zenoh-config", "/zenoh/proxy.json5",
-              "--config", "/app/configs/paper.toml"]
+              "--secret", "/certs/run.secret", "--config", "/app/configs/paper.toml"]
   plant:
     <<: *service
     depends_on: [router, evaluator, twin, proxy]
     command: ["python", "-m", "twinsync.services.single.plant", "--zenoh-config", "/zenoh/plant.json5",
-              "--config", "/app/configs/paper.toml"]
+              "--secret", "/certs/run.secret", "--config", "/app/configs/paper.toml"]

@@ -91,16 +91,16 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
         deadline = time.monotonic() + 30
         # no certificate: the service cannot connect, says so in one line, exit 2
         r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config",
-                            str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace], capture_output=True,
-                           text=True, timeout=60)
+                            str(tmp_path / "nocert.json5"), "--namespace", cfg.namespace, "--insecure"],
+                           capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
         # a certificate of another CA: the router refuses the handshake; likewise one line, exit 2
         other = tmp_path / "other-ca"
         subprocess.run(["bash", MAKE_CERTS, str(other)], check=True, capture_output=True)
         (tmp_path / "other.json5").write_text(json.dumps(client_config(other, "plant", endpoint)))
         r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config",
-                            str(tmp_path / "other.json5"), "--namespace", cfg.namespace], capture_output=True,
-                           text=True, timeout=60)
+                            str(tmp_path / "other.json5"), "--namespace", cfg.namespace, "--insecure"],
+                           capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "cannot open" in r.stderr, r.stderr
         for name in SERVICES:
             launcher.start(name, argv_for(name, cfg, model=model_file, log=log, mesh=flags))
@@ -111,7 +111,7 @@ def test_a_wrong_role_cannot_spoof_and_no_certificate_cannot_connect(tmp_path, m
         out, err = io.StringIO(), io.StringIO()
         with redirect_stdout(out), redirect_stderr(err):
             code = cli.main(["net", "get", "--zenoh-config", str(tmp_path / "operator.json5"), "--connect",
-                             endpoint, "--namespace", cfg.namespace])
+                             endpoint, "--namespace", cfg.namespace, "--secret", str(tmp_path / "run.secret")])
         assert code == 0 and "from sample 0" in out.getvalue(), err.getvalue()
         # a valid certificate of the wrong role (the twin's) puts on the plant's and the evaluator's keys
         rogue = zenoh.open(zenoh.Config.from_file(str(tmp_path / "twin.json5")))
@@ -141,8 +141,8 @@ def test_a_bad_secure_set_up_is_one_line_and_exit_2_at_start_up(tmp_path, certs,
     role = "twin" if problem == "another role's certificate" else "plant"
     if problem != "a missing deploy file":
         config.write_text(json.dumps(client_config(certs, role, f"tls/localhost:{port}")))
-    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config", str(config)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--zenoh-config", str(config),
+                        "--insecure"], capture_output=True, text=True, timeout=60)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("plant: error: "), r.stderr
     expected = {"another role's certificate": "is for the role 'twin', not 'plant'",

@@ -74,7 +74,7 @@ def test_the_server_has_one_thread_and_a_child_shows_its_own_command_line(server
     cfg = tmp_path / "run.toml"
     cfg.write_text("")
     argv = [sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg), "--ready-timeout", "60",
-            "--listen", "tcp/127.0.0.1:0"]
+            "--listen", "tcp/127.0.0.1:0", "--insecure"]
     proc = server.spawn(argv, service_env())
     assert proc is not None, server.why
     assert len(os.listdir(f"/proc/{server.pid}/task")) == 1  # no Zenoh runtime, no BLAS pool: a fork is safe
@@ -93,7 +93,7 @@ def test_a_child_outlives_its_server_and_its_end_is_still_seen(tmp_path):
         cfg = tmp_path / "run.toml"
         cfg.write_text("")
         proc = server.spawn([sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg),
-                             "--ready-timeout", "60", "--listen", "tcp/127.0.0.1:0"], service_env())
+                             "--ready-timeout", "60", "--listen", "tcp/127.0.0.1:0", "--insecure"], service_env())
         assert proc is not None, server.why
         os.kill(server.pid, signal.SIGKILL)
         server.proc.wait(timeout=10)
@@ -129,7 +129,7 @@ def _waiting_proxy(tmp_path: Path) -> list[str]:
     cfg = tmp_path / "run.toml"
     cfg.write_text("")
     return [sys.executable, "-m", "twinsync.services.single.proxy", "--config", str(cfg), "--ready-timeout", "60",
-            "--listen", "tcp/127.0.0.1:0"]
+            "--listen", "tcp/127.0.0.1:0", "--insecure"]
 
 
 def test_the_launcher_forks_services_and_starts_the_rest_fresh(tmp_path):

@@ -324,7 +324,7 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     from twinsync.logs.mcap_log import read_log
     from twinsync.logs.run_log import load_run
     from twinsync.plant.scenario import PAPER
-    from twinsync.services.runtime.launcher import Launcher, mesh_flags
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags, run_secret
     from twinsync.studies.experiment import run_experiment
     from twinsync.wire.messages import Keys
 
@@ -346,8 +346,11 @@ def test_hostile_injector_on_every_key_changes_nothing_and_is_logged_on_rejected
     launcher = Launcher(colour=False)
     file = tmp_path / "puts.json"
     file.write_text(json.dumps([[key, base64.b64encode(p).decode()] for key, p in puts]))
+    # with the run's secret (as an insider would): past the MAC, the decoders and windows refuse what no run sends
+    # (tests/test_auth.py: the same without the secret, all refused as bad-mac first)
     injector = subprocess.Popen([sys.executable, "-m", "tests.inject", str(file), mesh["injector"][1],
-                                 *mesh["injector"][3::2]], stdout=subprocess.PIPE, text=True)
+                                 *mesh["injector"][3::2], "--secret", str(run_secret(tmp_path))],
+                                stdout=subprocess.PIPE, text=True)
     try:  # the injector first: a lockstep run of 600 samples is over in well under a second once its services are up
         assert injector.stdout.readline().strip() == "injector: ready"
         for name in SERVICES:

@@ -193,7 +193,7 @@ def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp
         subs.append(session.declare_subscriber(keys.control("end"), lambda _s: ended.set()))
         tokens = [announce(session, keys, role) for role in ("twin", "evaluator")]
         proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.single.replay", str(log), "--stream", "cloud",
-                                 "--config", str(write_config(cfg, tmp_path)), "--connect", ep],
+                                 "--config", str(write_config(cfg, tmp_path)), "--connect", ep, "--insecure"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             assert ended.wait(60), "no end from the replay"

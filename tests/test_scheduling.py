@@ -194,7 +194,8 @@ def test_up_refuses_sched_fifo_for_an_unprivileged_user_in_one_line(tmp_path):
     assert not log.exists()
     # a service started by hand hits the kernel's refusal: one line, exit 2, before it opens a session
     r = subprocess.run([*prefix, sys.executable, "-m", "twinsync.services.single.plant", "--set",
-                        "realtime.priority=50", "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True,
+                        "realtime.priority=50", "--listen", "tcp/127.0.0.1:0", "--insecure"], capture_output=True,
+                       text=True,
                        timeout=60, env=env, cwd="/tmp", preexec_fn=limit_rtprio)
     one_line_error(r, "plant: error: cannot set SCHED_FIFO priority 50 (realtime.priority)", "not permitted")
 

@@ -93,7 +93,7 @@ def test_start_order_does_not_matter(tmp_path, model_file):
 
 def test_a_missing_service_is_named(tmp_path):
     r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--ready-timeout", "1",
-                        "--namespace", "lonely",
+                        "--namespace", "lonely", "--insecure",
                         "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0
     assert "evaluator" in r.stderr and "proxy" in r.stderr and "twin" in r.stderr
@@ -152,8 +152,8 @@ def test_make_up_with_a_short_scenario(tmp_path, model_file):
     (["twinsync.services.single.replay", "/nonexistent.mcap"], "does not exist"),
 ])
 def test_services_reject_bad_input_with_one_line_and_exit_2(argv, needle):
-    r = subprocess.run([sys.executable, "-m", *argv, "--listen", "tcp/127.0.0.1:0", "--ready-timeout", "1"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", *argv, "--listen", "tcp/127.0.0.1:0", "--ready-timeout", "1",
+                        "--insecure"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr

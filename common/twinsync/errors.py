@@ -7,6 +7,7 @@ one-line message. Each kind keeps the built-in base an ``except`` may already na
     │   └── NetemError                   a netem profile or assignment; ``field`` the profile field at fault
     ├── WireError(ValueError)            a payload that is not a valid message of this wire version
     ├── LogError(ValueError)             a run log that cannot be read
+    ├── SecretError(ValueError)          a run secret file that cannot be used (missing, open to others, malformed)
     ├── IdentificationError(ValueError)  identification refused (defined in twinsync.sysid.armax: it carries a
     │                                    ModelCheck and an IdentifiedModel)
     ├── SchedulingError                  the kernel refused a real-time scheduling setting
@@ -55,6 +56,10 @@ class LogError(TwinsyncError, ValueError):
     """A run log that cannot be read (one-line message naming the file and the problem)."""
 
 
+class SecretError(TwinsyncError, ValueError):
+    """A run secret file that cannot be used (one-line message naming the file and the problem)."""
+
+
 class SchedulingError(TwinsyncError):
     """The kernel refused a scheduling setting (the one-line reason)."""
 
@@ -96,4 +101,4 @@ def require_extra(module: str, extra: str, what: str) -> None:
 
 
 __all__ = ["BadInput", "ConfigError", "LogError", "MissingExtra", "MissingServices", "NetemError", "SchedulingError",
-           "TwinsyncError", "UsageError", "WireError", "require_extra"]
+           "SecretError", "TwinsyncError", "UsageError", "WireError", "require_extra"]

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("config", "show the resolved run configuration as TOML"),
     "sweep": ("sweep", "sweep delay x loss (x netem fields) x seeds on Dask: table, curves"),
     "net": ("net", "see or change a running system's uplink (netem profile) over Zenoh"),
+    "secret": ("secret", "make a run secret file for services started by hand or a deployment"),
     "cache": ("cache", "the model cache: its folder, entries and bound; --prune, --clear"),
 }
 

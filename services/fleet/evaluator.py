@@ -248,6 +248,7 @@ class FleetEvaluation:
     def score(self, model, path: Path, complete: bool) -> tuple[dict, bool]:
         """The fleet's result (nothing to score: the counts only, incomplete), and whether the run is complete."""
         sh, fs, tally, cfg = self.sh, self.fs, self.tally, self.sh.cfg
+        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)

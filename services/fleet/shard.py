@@ -106,7 +106,8 @@ class Worker:
 
     # -- zenoh plumbing ----------------------------------------------------------------------------------------
     def _on_cloud(self, sample: zenoh.Sample) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        if (item := self.sh.link.accept(sample, time.time_ns(), self.cloud)) is None:
+            return  # refused unauthenticated (counted)
         while not self.sh._closing.is_set():
             try:
                 self.cloud.put(item, timeout=0.1)
@@ -125,23 +126,28 @@ class Worker:
         self._zsubs.append(self.sh.session.declare_queryable(f"{self.prefix}/shard/{self.me}/*", self._on_query))
 
     def _on_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        if (why := self.sh.link.query_problem(query, payload)) is not None:  # not the run's (counted)
+            query.reply_err(json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
+            query.drop()
+            return
         tail = str(query.key_expr).rsplit("/", 1)[-1]
         if tail == "serving":  # answered at once, here: what this worker serves (a frozenset, replaced whole)
-            query.reply(str(query.key_expr), json.dumps(sorted(self.serving)).encode())
+            self.sh.link.reply(query, str(query.key_expr), json.dumps(sorted(self.serving)).encode())
             query.drop()
             return
         self.queries.put((int(tail) if tail.isdigit() else -1, query))
 
     def ask_serving(self, workers: Iterable[str]) -> dict[str, list[int]]:
         """What each of ``workers`` serves (its answer to ``shard/<w>/serving``; none in time: left out)."""
-        gets = {w: self.sh.session.get(f"{self.prefix}/shard/{w}/serving", timeout=HANDOVER_TIMEOUT_S / 4)
+        gets = {w: self.sh.link.query(f"{self.prefix}/shard/{w}/serving", timeout_s=HANDOVER_TIMEOUT_S / 4)
                 for w in workers if w != self.me}
         out = {self.me: sorted(self.serving)}
         for w, replies in gets.items():
             for r in replies:
-                if r.ok is not None:
+                if (payload := self.sh.link.verified(r)) is not None:
                     try:
-                        got = json.loads(r.ok.payload.to_bytes())
+                        got = json.loads(payload)
                     except ValueError:
                         break
                     if isinstance(got, list) and all(type(b) is int and 0 <= b < self.G for b in got):
@@ -305,8 +311,8 @@ class Worker:
             bk.handover.pop(0)
             return
         state = state_of(bk.core, done) if bk.next_k is not None and not bk.core.has_pending() else None
-        query.reply(str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done,
-                                                     "t0_ns": self.t0_ns}).encode())
+        self.sh.link.reply(query, str(query.key_expr), json.dumps({"bucket": bk.b, "state": state, "k": done,
+                                                                   "t0_ns": self.t0_ns}).encode())
         query.drop()  # the final reply: the asker's get ends now, not when this object is collected
         to = req["worker"]
         for q, _ in bk.handover[1:]:
@@ -359,13 +365,12 @@ class Worker:
             first = max(f0.tick, self.sh.args.join_from) if self.lockstep else 0
             after = {} if self.lockstep else {str(i): k for i, k in zip(f0.plant, f0.k, strict=True)}
             body = json.dumps({"worker": self.me, "from": first, "after": after}).encode()
-            asks[b] = self.sh.session.get(f"{self.prefix}/shard/{was[b]}/{b}", payload=body,
-                                          timeout=HANDOVER_TIMEOUT_S)
+            asks[b] = self.sh.link.query(f"{self.prefix}/shard/{was[b]}/{b}", body, HANDOVER_TIMEOUT_S)
         t0 = time.monotonic()
         for b, replies in asks.items():
             bk = self.mine[b]
             buffered = bk.buffer[0].tick if self.lockstep else -1
-            reply = _first_ok(replies)
+            reply = _first_ok(replies, self.sh.link.verified)
             if reply == "refused":  # the owner is alive and does not serve it: another does; leave it be
                 print(f"twin {self.me}: {was[b]} does not serve bucket {b}: leaving it", flush=True)
                 bk.buffer = None
@@ -451,17 +456,19 @@ class Worker:
                     self.take(b, lost_at=at, next_k=None if self.lockstep else k)
 
 
-def _first_ok(replies) -> dict | str | None:
-    """The first good reply of a get (a dict), ``"refused"`` (an error reply), or None (none in time, not JSON)."""
+def _first_ok(replies, verified) -> dict | str | None:
+    """The first good reply of a get (a dict), ``"refused"`` (an error reply), or None (none in time, not JSON, not
+    the run's: ``verified(reply)``, its payload or None)."""
     for r in replies:
         if r.ok is None:
             return "refused"
-        else:
-            try:
-                out = json.loads(r.ok.payload.to_bytes())
-            except ValueError:
-                return None
-            return out if isinstance(out, dict) else None
+        if (payload := verified(r)) is None:
+            continue  # not the run's (counted): the owner's own may follow
+        try:
+            out = json.loads(payload)
+        except ValueError:
+            return None
+        return out if isinstance(out, dict) else None
     return None
 
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from twinsync.config import ConfigError
 from twinsync.fleet.spec import Fleet, load_fleet
 from twinsync.services.runtime.shell import BadInput, ServiceParser, Shell, add_common_arguments
-from twinsync.transport.zenoh_session import publisher_for
 from twinsync.wire.fleet import decode, encode, key
 from twinsync.wire.messages import WireError
 
@@ -83,8 +82,7 @@ class FleetShell:
         """Declare the publishers of ``stages`` now (before the run's start: not on a tick's path)."""
         for stage in stages:
             if stage not in self._pubs:
-                self._pubs[stage] = publisher_for(self.sh.session, self.key(stage), lossless=True,
-                                                  express=self.sh.cfg.clock == "realtime")
+                self._pubs[stage] = self.sh.publisher(self.key(stage))
 
     def publish(self, stage: str, msg) -> None:
         pub = self._pubs.get(stage)

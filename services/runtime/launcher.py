@@ -356,17 +356,38 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
     return path
 
 
+SECRET_FILE = "run.secret"  # the run secret's name beside a run's configuration
+
+
+def run_secret(folder: Path) -> Path:
+    """The run secret in ``folder`` (:data:`SECRET_FILE`, mode 0600, :func:`twinsync.wire.auth.write_secret`), made
+    now if there is none: the run's services (every one given this folder's) share it. ``folder`` is the run's own
+    and private (``twinsync up``'s is a fresh 0700 temporary folder)."""
+    from twinsync.wire.auth import write_secret
+
+    path = Path(folder) / SECRET_FILE
+    try:
+        write_secret(path)
+    except FileExistsError:
+        pass
+    return path
+
+
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
-                     segments: bool = False, peer_grace: float | None = None) -> dict[str, list[str]]:
+                     segments: bool = False, peer_grace: float | None = None,
+                     secret: Path | None = None) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
-    configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
+    configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration); the twin
+    and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
     ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``segments``: a restarted evaluator
     writes the log's next segment instead of overwriting it; ``peer_grace`` (s): how long a service waits for
     a peer it needs that is gone (longer than a restart takes, under a restart policy)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
-    run = (["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
+    secret = run_secret(Path(config).parent) if secret is None else secret
+    run = (["--config", str(config), "--secret", str(secret)]
+           + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
            + (["--peer-grace", str(peer_grace)] if peer_grace is not None else []))
     own = {
         "plant": [],

@@ -21,8 +21,8 @@ import zenoh
 from twinsync.config import ConfigError, RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
 from twinsync.limits import Refusal
+from twinsync.nodes.rejections import FINAL, RejectionLimiter, excerpt, reason_of
 from twinsync.nodes.rejections import SERVICES as REPORTING_SERVICES
-from twinsync.nodes.rejections import RejectionLimiter, excerpt, reason_of
 from twinsync.services.runtime.peers import PeerWatch
 from twinsync.services.runtime.shutdown import BadInput
 from twinsync.wire.messages import (
@@ -59,14 +59,14 @@ class RejectionReporter:
         #: the evaluator's liveliness, once watched: seen alive, the held reports go
         self.evaluator: PeerWatch | None = None
 
-    def count_bad(self, key: str, why: str, k: int | None = None) -> None:
-        """Count a dropped message by key and reason (:func:`twinsync.nodes.rejections.reason_of`: a
-        :class:`~twinsync.limits.Refusal`'s code, else the text without its numbers); the first three of each,
+    def count_bad(self, key: str, why: str, k: int | None = None, times: int = 1) -> None:
+        """Count a dropped message (``times`` alike) by key and reason (:func:`twinsync.nodes.rejections.reason_of`:
+        a :class:`~twinsync.limits.Refusal`'s code, else the text without its numbers); the first three of each,
         and every thousandth, get a one-line warning; the first few, then one a second with the count, are told
         the evaluator (:class:`~twinsync.wire.messages.Rejection`, logged on ``/rejected``)."""
-        key, reason, n, send = self.limiter.count(key, reason_of(why), time.monotonic())
-        self.bad[key] += 1
-        if n <= 3 or n % 1000 == 0:
+        key, reason, n, send = self.limiter.count(key, reason_of(why), time.monotonic(), times)
+        self.bad[key] += times
+        if n - times < 3 or n // 1000 > (n - times) // 1000:
             print(f"warning: dropped bad message #{self.bad[key]} on {key}: {excerpt(why, 300)}", file=sys.stderr,
                   flush=True)
         if send:
@@ -74,6 +74,15 @@ class RejectionReporter:
             if k is not None and not -(2**63) <= k < 2**63:
                 k = None
             self.reject(Rejection(self.plant, self.name, key, reason, excerpt(why), k, n))
+
+    def report_final(self) -> None:
+        """Tell the evaluator every count the rate held back (:meth:`RejectionLimiter.unreported`), as its final
+        one (:data:`~twinsync.nodes.rejections.FINAL`): at the run's end, so that its summary holds the exact
+        counts (the evaluator logs its own final counts itself)."""
+        if self.name not in REPORTING_SERVICES:
+            return
+        for key, reason, n in self.limiter.unreported():
+            self.reject(Rejection(self.plant, self.name, key, reason, FINAL, None, n))
 
     def reject(self, msg: Rejection) -> None:
         """Tell the evaluator of a rejection (or hand it to :attr:`on_rejection`); never fails the service."""

@@ -2,6 +2,14 @@
 the lease, real-time scheduling that the session's threads inherit), bounded subscriber queues, queryables, lossless
 publishers and gets of what the plant retains; and the reads of a subscriber queue that the services' loops use.
 
+Every message is authenticated (:mod:`twinsync.wire.auth`, with the run secret of ``--secret FILE``; none with
+``--insecure``): a put carries the run id and its MAC in its attachment (a :class:`SignedPublisher`), and the
+subscriber callback checks it before anything else looks at the message -- a bad or missing MAC, another run's id:
+refused, never queued, counted per key and reason (:class:`RefusedTally`; the consumer's thread hands the counts to
+the rejection reports as it reads its queue). So are the queries and replies of the run's queryables (the plant's
+retained start and end, the proxy's link control): an unauthenticated query gets an error reply, a reply that is not
+the run's is dropped.
+
 A subscriber callback puts (key, payload, arrival ns) on a bounded inbox (``twinsync.transport.inbox``); when it is
 full the callback blocks, which blocks Zenoh's reader and (with reliable + BLOCK publishers) the sender:
 backpressure, not drops. The main thread consumes with timeouts, so a signal is handled promptly; the session is
@@ -22,13 +30,16 @@ import zenoh
 
 from twinsync.config import RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
+from twinsync.errors import SecretError
+from twinsync.limits import Refusal
 from twinsync.services.runtime.shutdown import BadInput
 from twinsync.transport.inbox import Inbox
 from twinsync.transport.zenoh_session import SessionSettings, publisher_for
+from twinsync.wire.auth import RunAuth
 from twinsync.wire.messages import Keys, encode
 
-__all__ = ["OPEN_AT_ONCE_DELAY_MS", "RETAINED_TIMEOUT_S", "SPIN_LEAD_NS", "ServiceSession", "arrivals_until", "get",
-           "get_nowait", "get_until", "queued_at"]
+__all__ = ["OPEN_AT_ONCE_DELAY_MS", "RETAINED_TIMEOUT_S", "SPIN_LEAD_NS", "RefusedTally", "ServiceSession",
+           "SignedPublisher", "arrivals_until", "get", "get_nowait", "get_until", "queued_at", "run_auth"]
 
 REALTIME_SWITCH_INTERVAL_S = 1e-4  # s: in real time a Zenoh callback waits at most about this for the GIL (Python's
 # default 5 ms delayed the evaluator's receipt of a packet behind its own MCAP writing by up to that much)
@@ -45,6 +56,110 @@ RETAINED_TIMEOUT_S = 2.0  # s, how long a get for what the plant retains (start,
 # liveliness is seen: ``wait_for`` does, and :class:`~twinsync.services.runtime.peers.Retained` waits for the plant
 # before its get
 OPEN_AT_ONCE_DELAY_MS = 0
+MAX_REFUSED_PAIRS = 256  # (key, reason) pairs a RefusedTally holds between two takes; more keys fold into one
+
+
+def run_auth(args: argparse.Namespace) -> RunAuth | None:
+    """The run's message authentication from ``--secret FILE``, or None with ``--insecure`` (nothing tagged, nothing
+    checked); BadInput (one line) for neither, both, or a secret file that cannot be used."""
+    path, insecure = getattr(args, "secret", None), getattr(args, "insecure", False)
+    if path and insecure:
+        raise BadInput("give --secret FILE or --insecure, not both")
+    if insecure:
+        return None
+    if not path:
+        raise BadInput("no run secret: give --secret FILE (`twinsync up` writes one for each run; `twinsync secret "
+                       "FILE` makes one), or --insecure to run without message authentication")
+    try:
+        return RunAuth.from_file(path)
+    except SecretError as exc:
+        raise BadInput(str(exc)) from None
+
+
+class SignedPublisher:
+    """A publisher whose every put carries the run's MAC of its payload in the attachment
+    (:meth:`twinsync.wire.auth.RunAuth.signer`); ``put(payload)`` as a ``zenoh.Publisher``'s."""
+
+    __slots__ = ("_put", "_sign", "publisher")
+
+    def __init__(self, publisher: zenoh.Publisher, sign: Callable[[bytes], bytes]) -> None:
+        self.publisher = publisher
+        self._put, self._sign = publisher.put, sign
+
+    def put(self, payload: bytes) -> None:
+        self._put(payload, attachment=self._sign(payload))
+
+
+class _Mark:
+    """A subscriber queue's sign that its tally holds refusals: taken by :func:`get` / :func:`get_nowait`, which
+    hand them on (:meth:`RefusedTally.take`) and go on to the next item."""
+
+    __slots__ = ("qid", "tally")
+
+    def __init__(self, tally: RefusedTally, qid: int) -> None:
+        self.tally, self.qid = tally, qid
+
+    def taken(self) -> None:
+        self.tally.unmark(self.qid)
+        self.tally.take()
+
+
+class RefusedTally:
+    """What a session refused before anything else looked at it (a bad MAC, another run's), counted exactly per
+    (key, reason) from any thread, until :meth:`take` hands the counts to ``sink`` on the consumer's thread (the
+    rejection reports are not thread-safe): a refusal on a subscription puts one mark in its queue while none is
+    pending there, which the queue's reader takes; a refusal elsewhere (a query, a reply) marks the session's first
+    queue. At most :data:`MAX_REFUSED_PAIRS` pairs between two takes (the others counted under the last one).
+    ``closing``: once set, a mark no longer waits for room in a full queue."""
+
+    def __init__(self, closing: threading.Event) -> None:
+        self.closing = closing
+        #: the queue marked for a refusal that is not a subscription's (the session's first subscriber queue)
+        self.default_queue: Inbox | queue.Queue | None = None
+        self._lock = threading.Lock()
+        self._counts: dict[tuple[str, str], list] = {}  # (key, reason) -> [the first refusal, count]
+        self._marked: set[int] = set()  # ids of the queues with a mark in them
+        self._marks: dict[int, _Mark] = {}
+        #: where the counts go: sink(key, refusal, count) (the shell's rejection reports)
+        self.sink: Callable[[str, Refusal, int], None] | None = None
+
+    def add(self, key: str, why: Refusal, q: Inbox | queue.Queue | None = None) -> None:
+        """Count one refusal (any thread); ``q``: the queue whose reader hands it on (default :attr:`default_queue`;
+        a mark put there unless one is pending; the put waits for room as an item's does)."""
+        pair = (key, why.code)
+        q = self.default_queue if q is None else q
+        with self._lock:
+            if (entry := self._counts.get(pair)) is not None:
+                entry[1] += 1
+            else:
+                if len(self._counts) >= MAX_REFUSED_PAIRS:
+                    pair = next(reversed(self._counts))
+                    self._counts[pair][1] += 1
+                else:
+                    self._counts[pair] = [why, 1]
+            if q is None or id(q) in self._marked:
+                return
+            self._marked.add(id(q))
+            mark = self._marks.get(id(q)) or self._marks.setdefault(id(q), _Mark(self, id(q)))
+        while not self.closing.is_set():
+            try:
+                q.put(mark, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def unmark(self, qid: int) -> None:
+        with self._lock:
+            self._marked.discard(qid)
+
+    def take(self) -> None:
+        """Hand every count on to ``sink`` (the consumer's thread); kept if there is no sink yet."""
+        if self.sink is None:
+            return
+        with self._lock:
+            counts, self._counts = self._counts, {}
+        for (key, _), (why, n) in counts.items():
+            self.sink(key, why, n)
 
 
 class ServiceSession:
@@ -61,6 +176,10 @@ class ServiceSession:
             raise BadInput(str(exc)) from None
         #: set once the subscriber callbacks drop what arrives (:meth:`stop_receiving`)
         self.closing = threading.Event()
+        #: the run's message authentication (None: ``--insecure``)
+        self.auth = run_auth(args)
+        #: what was refused unauthenticated, until the consumer's thread takes it (:class:`RefusedTally`)
+        self.refused = RefusedTally(self.closing)
         self._declared: list = []  # subscribers and queryables (undeclared at close)
         self._tokens: list = []  # liveliness tokens (dropped at close, after the subscribers)
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -125,13 +244,16 @@ class ServiceSession:
         sees this key's item at once (e.g. the run's ``done`` while it waits for data: :func:`get` returns None,
         as on a timeout)."""
         q = Inbox(maxsize) if into is None else into
-        closing = self.closing
+        closing, accept = self.closing, self.accept
+        if self.refused.default_queue is None:
+            self.refused.default_queue = q
 
         def on_sample(sample: zenoh.Sample) -> None:
             arrival_ns = time.time_ns()  # (first: the stamp is the receipt's, before any conversion)
             if self._receive_plan is not None:
                 self._raise_receive_threads()
-            item = (str(sample.key_expr), sample.payload.to_bytes(), arrival_ns)
+            if (item := accept(sample, arrival_ns, q)) is None:
+                return
             while not closing.is_set():
                 try:
                     q.put(item, timeout=0.1)
@@ -152,18 +274,69 @@ class ServiceSession:
         self._declared.append(self.session.declare_subscriber(key, handler))
         return q
 
+    def accept(self, sample: zenoh.Sample, arrival_ns: int, q: Inbox | queue.Queue | None = None) -> tuple | None:
+        """A subscriber's sample as an item (key, payload bytes, arrival ns), or None: refused unauthenticated
+        (counted, :class:`RefusedTally`; ``q``: the queue whose reader hands the count on)."""
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        if self.auth is not None:
+            att = sample.attachment
+            if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
+                self.refused.add(key, why, q)
+                return None
+        return key, payload, arrival_ns
+
+    def query_problem(self, query: zenoh.Query, payload: bytes) -> Refusal | None:
+        """Why a query (its ``payload``, b"" for none) is not the run's (counted), or None."""
+        if self.auth is None:
+            return None
+        att = query.attachment
+        key = str(query.key_expr)
+        if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
+            self.refused.add(key, why)
+        return why
+
+    def reply(self, query: zenoh.Query, key: str, payload: bytes) -> None:
+        """Reply ``payload`` on ``key`` to ``query``, with the run's MAC."""
+        if self.auth is None:
+            query.reply(key, payload)
+        else:
+            query.reply(key, payload, attachment=self.auth.tag(key, payload))
+
+    def query(self, key: str, payload: bytes | None = None, timeout_s: float = RETAINED_TIMEOUT_S):
+        """A ``get`` on ``key`` with the run's MAC of ``payload`` (none: of b""); its replies, each to be read
+        through :meth:`verified`."""
+        att = None if self.auth is None else self.auth.tag(key, payload or b"")
+        return self.session.get(key, payload=payload, attachment=att, timeout=timeout_s)
+
+    def verified(self, reply: zenoh.Reply) -> bytes | None:
+        """A good reply's payload if it is the run's (else counted and None); None for an error reply."""
+        if reply.ok is None:
+            return None
+        sample = reply.ok
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        if self.auth is not None:
+            att = sample.attachment
+            if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
+                self.refused.add(key, why)
+                return None
+        return payload
+
     def serve(self, key: str, handler: Callable[[bytes], tuple[bool, bytes]]) -> None:
         """A queryable on ``key``: ``handler(payload)`` (b"" for a query without one) returns (ok, reply bytes),
-        sent as a reply or as an error reply. It runs on a Zenoh thread: it must not block for long."""
+        sent as a reply (with the run's MAC) or as an error reply. A query that is not the run's gets an error reply
+        (counted). It runs on a Zenoh thread: it must not block for long."""
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
+            if (why := self.query_problem(query, payload)) is not None:
+                query.reply_err(json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
+                return
             try:
                 ok, reply = handler(payload)
             except Exception as exc:  # noqa: BLE001 - a query never takes the service down
                 ok, reply = False, json.dumps({"error": f"internal error: {exc}"}).encode()
             if ok:
-                query.reply(key, reply)
+                self.reply(query, key, reply)
             else:
                 query.reply_err(reply)
 
@@ -177,14 +350,24 @@ class ServiceSession:
         """Hold a liveliness token until :meth:`close` (after the subscribers are undeclared)."""
         self._tokens.append(token)
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        """The lossless publisher of ``key`` (declared once), for a caller that puts encoded payloads itself."""
+    def publisher(self, key: str) -> zenoh.Publisher | SignedPublisher:
+        """The lossless publisher of ``key`` (declared once, its puts signed), for a caller that puts encoded
+        payloads itself."""
         pub = self._pubs.get(key)
         if pub is None:
             # real time: express (sent at once, never held back to fill a batch); lockstep: batched for throughput
-            pub = self._pubs[key] = publisher_for(self.session, key, lossless=True,
-                                                  express=self.cfg.clock == "realtime")
+            pub = self._pubs[key] = self.signed(publisher_for(self.session, key, lossless=True,
+                                                              express=self.cfg.clock == "realtime"), key)
         return pub
+
+    def tagger(self, key: str) -> Callable[[bytes], bytes | None]:
+        """The attachment of a payload put on ``key`` (None with ``--insecure``), for a caller that puts prepared
+        payloads on the publisher itself (``put(payload, attachment=tag)``)."""
+        return (lambda _payload: None) if self.auth is None else self.auth.signer(key)
+
+    def signed(self, publisher: zenoh.Publisher, key: str) -> zenoh.Publisher | SignedPublisher:
+        """``publisher`` (of ``key``) with its puts carrying the run's MAC (as it is with ``--insecure``)."""
+        return publisher if self.auth is None else SignedPublisher(publisher, self.auth.signer(key))
 
     def publish(self, key: str, msg) -> None:
         self.publisher(key).put(encode(msg))
@@ -195,11 +378,12 @@ class ServiceSession:
         nothing is missed; an item may then come both ways (a service drops the second copy)."""
         out = []
         try:
-            for reply in self.session.get(key, timeout=timeout_s):
-                if reply.ok is not None:
-                    out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns()))
+            for reply in self.query(key, timeout_s=timeout_s):
+                if (payload := self.verified(reply)) is not None:
+                    out.append((str(reply.ok.key_expr), payload, time.time_ns()))
         except zenoh.ZError as exc:
             print(f"{self.name}: warning: cannot get {key} ({exc})", file=sys.stderr, flush=True)
+        self.refused.take()  # (this thread reads the queues: a forged reply counted now)
         return out
 
     def stop_receiving(self) -> None:
@@ -232,18 +416,28 @@ def _check_certificate_role(service: str, config: zenoh.Config) -> None:
 
 
 def get(q: queue.Queue, timeout: float = 0.1):
-    """Next item of a subscriber queue, or None after ``timeout`` (s)."""
+    """Next item of a subscriber queue, or None after ``timeout`` (s). A mark of refusals (:class:`RefusedTally`) is
+    handed on, and the next item queued behind it returned (None if there is none yet, as after a wake-up)."""
     try:
-        return q.get(timeout=timeout)
+        item = q.get(timeout=timeout)
     except queue.Empty:
         return None
+    if type(item) is _Mark:
+        item.taken()
+        return get_nowait(q)
+    return item
 
 
 def get_nowait(q: queue.Queue):
-    try:
-        return q.get_nowait()
-    except queue.Empty:
-        return None
+    """The next item queued, or None; the marks of refusals on the way handed on (:func:`get`)."""
+    while True:
+        try:
+            item = q.get_nowait()
+        except queue.Empty:
+            return None
+        if type(item) is not _Mark:
+            return item
+        item.taken()
 
 
 def arrivals_until(q: queue.Queue, due_ns: int) -> Iterator:

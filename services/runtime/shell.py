@@ -71,6 +71,14 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--peer-grace", type=float, default=PEER_GRACE_S, metavar="S",
                    help=f"seconds a peer this service needs may be gone before it ends, the run incomplete (default "
                         f"{PEER_GRACE_S:g}; `twinsync up --restart on-failure` gives more, time for a restart)")
+    a = p.add_argument_group("message authentication")
+    a.add_argument("--secret", default=None, metavar="FILE",
+                   help="the run secret (64 hex digits, mode 0600): every message is sent with its MAC, and one "
+                        "without the run's is refused (`twinsync up` writes one for each run; `twinsync secret FILE` "
+                        "makes one for a deployment). Required unless --insecure")
+    a.add_argument("--insecure", action="store_true",
+                   help="no message authentication: nothing is tagged, nothing checked (any process that reaches "
+                        "this service's endpoints can send it the run's messages)")
 
 
 class Shell:
@@ -93,6 +101,7 @@ class Shell:
         self.peers = Peers(name, self.link, args, self.hooks)
         self.reports = RejectionReporter(name, self.keys.plant, lambda msg: self.publish(self.keys.rejected(name), msg))
         self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks)
+        self.link.refused.sink = lambda key, why, n: self.reports.count_bad(key, why, times=n)
 
     # -- session and keys (twinsync.services.runtime.session) ----------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
@@ -165,6 +174,17 @@ class Shell:
         """Count a dropped message, warn, tell the evaluator (:meth:`RejectionReporter.count_bad`)."""
         self.reports.count_bad(key, why, k)
 
+    def take_refused(self) -> None:
+        """Count what the session refused unauthenticated and not yet counted (:class:`RefusedTally`): before final
+        counts are read."""
+        self.link.refused.take()
+
+    def report_final(self) -> None:
+        """At the run's end (its ``end`` message): every count not yet told the evaluator, told now as final
+        (:meth:`RejectionReporter.report_final`), so that its summary holds the exact counts."""
+        self.take_refused()
+        self.reports.report_final()
+
     def reject(self, msg: Rejection) -> None:
         """Tell the evaluator of a rejection (:meth:`RejectionReporter.reject`)."""
         self.reports.reject(msg)
@@ -204,6 +224,7 @@ class Shell:
 
     def close(self) -> None:
         """Send what is held, stop receiving, write the stage traces, close the session, then the timeline."""
+        self.report_final()
         self.reports.release()  # (a service that never waited for the evaluator: what it holds, sent now)
         self.link.stop_receiving()
         self.hooks.write_traces()

@@ -32,7 +32,7 @@ from twinsync.logs.run_log import (
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
-from twinsync.nodes.rejections import excerpt
+from twinsync.nodes.rejections import FINAL, excerpt
 from twinsync.report.table import format_table
 from twinsync.scoring.recovery import RecoveryStream
 from twinsync.scoring.result import to_json
@@ -130,8 +130,13 @@ def body(sh: Shell) -> int:
     try:
         return _evaluate(sh, model, meta, path, log, inbox, live)
     finally:
+        sh.on_rejection = _counted_only  # the log is finished: what is refused now is only counted (said at exit)
         if live is not None:
             live.close()
+
+
+def _counted_only(_msg: Rejection) -> None:
+    """A rejection after the log is finished: counted (the shell's count), logged nowhere."""
 
 
 def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> int:
@@ -182,19 +187,19 @@ class Evaluation:
         self.outages = OutageTracker(horizon)
         tally.recovery = RecoveryStream(Ts, 2 * horizon, self.outages.unfated)  # re-syncs, once outages are known
         self.stale = KWindows()  # twin samples flagged stale
-        self.retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         self.taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
         self.pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
-        sh.on_rejection = self.log_rejection
+        sh.on_rejection = self.log_rejection  # (before the get: what it refuses is logged, never published)
+        self.retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         self.trace = sh.hooks.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
         self.grants = CreditGrant(cfg.lockstep.window)  # lockstep: the plant's credit (twinsync.nodes.credit)
         self.credit_key = sh.keys.credit
         # to the plant only (never into this evaluator's own full inbox: its put would wait on itself), and a grant
         # dropped under congestion is superseded by the next (absolute indices, repeated on a timer)
-        self.credit_pub = sh.session.declare_publisher(
+        self.credit_pub = sh.link.signed(sh.session.declare_publisher(
             self.credit_key, encoding=zenoh.Encoding.APPLICATION_JSON, reliability=zenoh.Reliability.RELIABLE,
-            congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE) \
-            if cfg.clock == "lockstep" else None
+            congestion_control=zenoh.CongestionControl.DROP, allowed_destination=zenoh.Locality.REMOTE),
+            self.credit_key) if cfg.clock == "lockstep" else None
         self.next_line = time.monotonic() + 1.0
         self.drain = cfg.clock == "realtime"  # real time: take everything queued in one loop turn (one log write)
 
@@ -401,9 +406,10 @@ class Evaluation:
             return complete, None
         result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
                            samples_expected=tally.n, bounds_for=cached_bounds)  # the bound: without scipy
+        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
         for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
             if tally.rejections.latest.get(("evaluator", key, reason)) != count:
-                self.log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, "the final count", None, count))
+                self.log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, FINAL, None, count))
         result["log"] = str(path)
         if tally.rejections.latest:  # as `twinsync report` reads them from /rejected
             result["rejected"] = tally.rejections.summary()

@@ -85,6 +85,7 @@ def body(sh: Shell) -> int:
     end = Control(plant, "end", {"n": n, **beam})
     retained["end"] = encode(end)
     sh.publish(sh.keys.control("end"), end)
+    sh.report_final()
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
     return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
 

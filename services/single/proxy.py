@@ -161,8 +161,8 @@ class ProxyService:
                 self.release()
 
     def take_control(self) -> bool:
-        """Every control message queued: the start (a faster replay scales delays; a second one counted), ``done``
-        (True: the run is over)."""
+        """Every control message queued: the start (a faster replay scales delays; a second one counted), the end
+        (the final rejection counts told), ``done`` (True: the run is over)."""
         sh, control = self.sh, self.control
         while (c := control.next()) is not None:
             msg = sh.decode(c[0], c[1], Control)
@@ -182,6 +182,8 @@ class ProxyService:
                     if self.late_start and (k_now := self.clock.sample_at(time.time_ns())) > 0:
                         self.node.resume(k_now)  # restarted: the samples before now got no fate from this proxy
                         print(f"proxy: joined the run under way at sample {k_now}", flush=True)
+            elif msg.kind == "end":
+                sh.report_final()  # the exact counts, into the evaluator's summary
             elif msg.kind == "done":
                 return True
         return False

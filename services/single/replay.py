@@ -143,17 +143,18 @@ def body(sh: Shell) -> int:
             wait = t0_ns + round(i * Ts / args.speed * 1e9) - time.time_ns()
             if wait > 0:
                 time.sleep(wait / 1e9)
-            for put, payload in puts:
-                put(payload)
+            for put, payload, tag in puts:
+                put(payload, attachment=tag)
     else:
         for upto, puts in sends:
             credit.wait_for_credit(upto)
-            for put, payload in puts:
-                put(payload)
+            for put, payload, tag in puts:
+                put(payload, attachment=tag)
         if (note := credit.stall_note("replay")) is not None:
             print(note, flush=True)
     took = time.perf_counter() - t0
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n}))
+    sh.report_final()
     print(f"replay: republished {published} messages in {took:.3f} s ({published / max(took, 1e-9):,.0f} msg/s)",
           flush=True)
     return 0 if sh.wait_done(ctl, args.done_timeout) else 1
@@ -162,20 +163,28 @@ def body(sh: Shell) -> int:
 _STREAM_OF = {UplinkSample: "uplink", TruthSample: "truth", LinkEvent: "link", CloudFrame: "cloud"}
 
 
+def _sender(sh: Shell, key: str):
+    """A prepared put on ``key``: payload bytes -> (the publisher's put, the payload, its attachment: the run's MAC,
+    or None with ``--insecure``), so that the loop only puts."""
+    pub = sh.publisher(key)
+    put, tag = getattr(pub, "publisher", pub).put, sh.link.tagger(key)
+    return lambda payload: (put, zenoh.ZBytes(payload), tag(payload))
+
+
 def _realtime_sends(sh: Shell, rec: Recording) -> list[list[tuple]]:
-    """Per sample, its (put, payload) pairs: each message alone on its stream's key, in recorded order."""
+    """Per sample, its prepared puts (:func:`_sender`): each message alone on its stream's key, in recorded order."""
     key_of = {UplinkSample: sh.keys.uplink, TruthSample: sh.keys.truth, CloudFrame: sh.keys.cloud,
               LinkEvent: sh.keys.link}
-    put_of = {cls: sh.publisher(key).put for cls, key in key_of.items()}
+    send_of = {cls: _sender(sh, key) for cls, key in key_of.items()}
     msgs, starts = rec.messages, rec.starts
-    return [[(put_of[cls], zenoh.ZBytes(p)) for cls, p in msgs[starts[i]:starts[i + 1]]] for i in range(rec.n)]
+    return [[send_of[cls](p) for cls, p in msgs[starts[i]:starts[i + 1]]] for i in range(rec.n)]
 
 
 def _lockstep_sends(sh: Shell, rec: Recording, B: int) -> list[tuple[int, list[tuple]]]:
-    """Per B samples, (the sample index the batch reaches, its (put, batch payload) pairs): one :class:`Batch` a
-    stream, the items the logged payloads in recorded order, the streams in the order the plant and the proxy
-    send them (uplink, truth; link, cloud). A stream with more than MAX_BATCH items in B samples is split."""
-    put_of = {cls: sh.publisher(sh.keys.batch(stream)).put for cls, stream in _STREAM_OF.items()}
+    """Per B samples, (the sample index the batch reaches, its prepared puts of batches, :func:`_sender`): one
+    :class:`Batch` a stream, the items the logged payloads in recorded order, the streams in the order the plant and
+    the proxy send them (uplink, truth; link, cloud). A stream with more than MAX_BATCH items in B samples is split."""
+    send_of = {cls: _sender(sh, sh.keys.batch(stream)) for cls, stream in _STREAM_OF.items()}
     msgs, starts, plant, n = rec.messages, rec.starts, sh.keys.plant, rec.n
     sends = []
     for a in range(0, n, B):
@@ -183,7 +192,7 @@ def _lockstep_sends(sh: Shell, rec: Recording, B: int) -> list[tuple[int, list[t
         items: dict[type, list[bytes]] = {cls: [] for cls in _STREAM_OF}
         for cls, p in msgs[starts[a]:starts[b]]:
             items[cls].append(p)
-        puts = [(put_of[cls], zenoh.ZBytes(encode_batch(plant, stream, items[cls][j:j + MAX_BATCH])))
+        puts = [send_of[cls](encode_batch(plant, stream, items[cls][j:j + MAX_BATCH]))
                 for cls, stream in _STREAM_OF.items() for j in range(0, len(items[cls]), MAX_BATCH)]
         sends.append((b, puts))
     return sends

@@ -115,7 +115,8 @@ class TwinService:
                 self.realtime_tick()
 
     def take_control(self) -> bool:
-        """Every control message queued: the start (a second one counted), ``done`` (True: the run is over)."""
+        """Every control message queued: the start (a second one counted), the end (the final rejection counts
+        told), ``done`` (True: the run is over)."""
         sh, control = self.sh, self.control
         while (c := control.next()) is not None:
             msg = sh.decode(c[0], c[1], Control)
@@ -128,6 +129,8 @@ class TwinService:
                 control.take(c[1])
                 self.late_start = control.joined_late(c, msg.body)
                 self.start(msg.body)
+            elif msg.kind == "end":
+                sh.report_final()  # the exact counts, into the evaluator's summary
             elif msg.kind == "done":
                 return True
         return False

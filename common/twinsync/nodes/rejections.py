@@ -23,6 +23,7 @@ from twinsync.wire.messages import MAX_DETAIL, MAX_KEY, MAX_REASON, Rejection
 
 FIRST = 3  # rejections of each (key, reason) published one by one
 EVERY_S = 1.0  # s: then at most one a second, with the count so far
+FINAL = "the final count"  # the detail of a service's last report of a (key, reason) at the run's end (k None)
 MAX_KEYS = 64  # distinct keys counted per service; further ones are counted under OTHER_KEY
 MAX_REASONS = 32  # distinct reasons counted per key; further ones as "other"
 OTHER_KEY = "(other keys)"
@@ -56,10 +57,12 @@ class RejectionLimiter:
         self.counts: Counter[tuple[str, str]] = Counter()
         self._reasons: dict[str, set[str]] = {}
         self._last: dict[tuple[str, str], float] = {}
+        self._reported: dict[tuple[str, str], int] = {}  # the count last published of each
 
-    def count(self, key: str, reason: str, now: float) -> tuple[str, str, int, bool]:
-        """Count one refusal at ``now`` (monotonic s): (key, reason) as counted (folded if there are too many),
-        the count so far, and whether to publish it now."""
+    def count(self, key: str, reason: str, now: float, times: int = 1) -> tuple[str, str, int, bool]:
+        """Count one refusal (``times`` alike) at ``now`` (monotonic s): (key, reason) as counted (folded if there are
+        too many), the count so far, and whether to publish it now (one of the first :data:`FIRST`, or the rate
+        allows)."""
         key = excerpt(key, MAX_KEY)
         if key not in self._reasons and len(self._reasons) >= MAX_KEYS:
             key = OTHER_KEY
@@ -69,12 +72,21 @@ class RejectionLimiter:
                 reason = "other"
             reasons.add(reason)
         pair = (key, reason)
-        self.counts[pair] += 1
+        self.counts[pair] += times
         n = self.counts[pair]
-        if n <= FIRST or now - self._last.get(pair, -EVERY_S) >= EVERY_S:
+        if n - times < FIRST or now - self._last.get(pair, -EVERY_S) >= EVERY_S:
             self._last[pair] = now
+            self._reported[pair] = n
             return key, reason, n, True
         return key, reason, n, False
+
+    def unreported(self) -> list[tuple[str, str, int]]:
+        """(key, reason, count) of each count above the one last published (the rate held it back), now taken as
+        published: a service's final counts."""
+        out = [(key, reason, n) for (key, reason), n in self.counts.items() if n > self._reported.get((key, reason), 0)]
+        for key, reason, n in out:
+            self._reported[(key, reason)] = n
+        return out
 
     def by_reason(self) -> dict[str, int]:
         """The counts summed over keys, by reason."""
@@ -105,7 +117,8 @@ class RejectionTally:
                 return Refusal("bad-rejection", "too many distinct rejections")
         elif msg.count <= last:
             return Refusal("bad-rejection", f"a rejection count {msg.count} not above the last ({last})")
-        elif msg.count > FIRST and msg.count < 2 * last and now - self._when[triple] < EVERY_S / 2:
+        elif (msg.count > FIRST and msg.count < 2 * last and now - self._when[triple] < EVERY_S / 2
+              and not (msg.detail == FINAL and msg.k is None)):  # (a final count comes when the run ends)
             # faster than a service sends them (a backlog may bunch a service's own: a doubled count passes)
             return Refusal("bad-rejection", "rejections faster than a service sends them")
         return None
@@ -142,5 +155,5 @@ def from_log(objs) -> dict:
     return summarize(latest)
 
 
-__all__ = ["EVERY_S", "FIRST", "MAX_KEYS", "MAX_REASONS", "MAX_TRIPLES", "OTHER_KEY", "RejectionLimiter",
+__all__ = ["EVERY_S", "FINAL", "FIRST", "MAX_KEYS", "MAX_REASONS", "MAX_TRIPLES", "OTHER_KEY", "RejectionLimiter",
            "RejectionTally", "SERVICES", "excerpt", "from_log", "reason_of", "summarize"]

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # A CA and one certificate per role for the secure deployment (mutual TLS; the common name is the role, which
-# the router's access control matches): deploy/make-certs.sh OUT_DIR [HOST ...]
+# the router's access control matches), and the run secret beside them (run.secret: 64 hex digits, mode 0600; every
+# service takes it as --secret, twinsync.wire.auth): deploy/make-certs.sh OUT_DIR [HOST ...]
 # HOST: names or addresses the router is reached by (default localhost 127.0.0.1). Needs openssl.
 set -euo pipefail
 out="${1:?usage: make-certs.sh OUT_DIR [HOST ...]}"; shift || true
@@ -20,4 +21,5 @@ for role in router plant proxy twin evaluator replay operator; do
   chmod 600 "$role.key"
 done
 chmod 600 ca.key
-echo "certificates for router plant proxy twin evaluator replay operator in $out (hosts: ${hosts[*]})"
+rm -f run.secret; (umask 077; openssl rand -hex 32 > run.secret)  # a new one with new certificates: a new run id
+echo "certificates for router plant proxy twin evaluator replay operator and run.secret in $out (hosts: ${hosts[*]})"

@@ -2,5 +2,5 @@
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["fleet", "messages", "run_start"]
+__all__ = ["auth", "fleet", "messages", "run_start"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

@@ -51,12 +51,13 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
                    evaluator_json: bool = False, ready_timeout: float | None = None,
                    join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
                    live: str | None = None, live_plants: str | None = None) -> dict[str, list[str]]:
-    """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
+    """Each fleet service's argv: the fleet run's configuration, the fleet file and the run secret written in
+    ``folder`` (:func:`~twinsync.services.runtime.launcher.run_secret`); a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
     joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
     ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants)."""
     from twinsync.services.fleet.twin import SHARD_LEASE_MS
-    from twinsync.services.runtime.launcher import mesh_flags
+    from twinsync.services.runtime.launcher import mesh_flags, run_secret
 
     names = service_names(fleet, len(join_after))
     mesh = mesh if mesh is not None else mesh_flags(names)
@@ -64,7 +65,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     config.write_text(fleet.run.to_toml())
     fleet_file = Path(folder) / "fleet.toml"
     fleet_file.write_text(fleet.to_toml())
-    run = ["--config", str(config), "--fleet", str(fleet_file)]
+    run = ["--config", str(config), "--fleet", str(fleet_file), "--secret", str(run_secret(folder))]
     run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
     stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
     own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],

@@ -9,9 +9,11 @@ one line (exit 2) and the running profile stays; a valid one applies from the ne
 reply names, and the evaluator logs it (``/net`` in the MCAP file; the run's table splits by profile).
 
 Which run: ``twinsync up`` leaves ``control-<namespace>-<plant>.json`` beside its log (``runs/`` by default)
-with the proxy's endpoint; ``--connect ENDPOINT`` (e.g. ``tcp/127.0.0.1:7447``) reaches any other. The query
-is a plain Zenoh ``get`` on ``<namespace>/<plant>/net`` with a JSON payload (none to read): ``{"assign":
-"loss=10%"}``, ``{"set": {"loss": 0.1}}`` or ``{"profile": "wifi-bursty"}``.
+with the proxy's endpoint and the path of the run secret; ``--connect ENDPOINT`` (e.g. ``tcp/127.0.0.1:7447``)
+reaches any other, with ``--secret FILE`` (the run's) or ``--insecure`` (a proxy started with ``--insecure``). The
+query is a Zenoh ``get`` on ``<namespace>/<plant>/net`` with a JSON payload (none to read): ``{"assign":
+"loss=10%"}``, ``{"set": {"loss": 0.1}}`` or ``{"profile": "wifi-bursty"}``, carrying the run's MAC
+(:mod:`twinsync.wire.auth`); a reply without the run's MAC is not taken.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>.json)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a zenoh client configuration (a secure deployment's operator.json5: its certificate)")
+    p.add_argument("--secret", type=Path, default=None, metavar="FILE",
+                   help="the run secret (default: the one `twinsync up` names in its control file)")
+    p.add_argument("--insecure", action="store_true", help="no message authentication (a proxy run with --insecure)")
     p.add_argument("--namespace", default=RunConfig.namespace, help="the run's namespace (default %(default)s)")
     p.add_argument("--plant", default=RunConfig.plant_id, help="the run's plant id (default %(default)s)")
     p.add_argument("--run-dir", type=Path, default=RUN_DIR, help="where `twinsync up` left its control file")
@@ -88,6 +93,8 @@ def endpoints_of(args: argparse.Namespace) -> list[str]:
             raise ValueError("no endpoints")
         if args.zenoh_config is None and isinstance(rec.get("zenoh_config"), str):
             args.zenoh_config = rec["zenoh_config"]
+        if args.secret is None and not args.insecure and isinstance(rec.get("secret"), str):
+            args.secret = Path(rec["secret"])
     except FileNotFoundError:
         raise ca.UsageError(f"no running `twinsync up` for {args.namespace}/{args.plant} ({path} not found; "
                             "give --connect ENDPOINT)") from None
@@ -96,15 +103,40 @@ def endpoints_of(args: argparse.Namespace) -> list[str]:
     return eps
 
 
+def run_auth_of(args: argparse.Namespace):
+    """The run's message authentication (:class:`twinsync.wire.auth.RunAuth`), None with ``--insecure``; UsageError
+    (one line) without a secret or with one that cannot be used."""
+    from twinsync.wire.auth import RunAuth, SecretError
+
+    if args.insecure:
+        if args.secret is not None:
+            raise ca.UsageError("give --secret FILE or --insecure, not both")
+        return None
+    if args.secret is None:
+        raise ca.UsageError("no run secret: give --secret FILE (the run's), or --insecure for a proxy run without "
+                            "message authentication")
+    try:
+        return RunAuth.from_file(args.secret)
+    except SecretError as exc:
+        raise ca.UsageError(str(exc)) from None
+
+
 def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: float,
-          zenoh_config: str | None = None) -> tuple[bool, dict] | None:
-    """One Zenoh get on ``key``: (ok, the reply's JSON), or None if nothing answered."""
+          zenoh_config: str | None = None, auth=None) -> tuple[bool, dict] | None:
+    """One Zenoh get on ``key`` (with the run's MAC: ``auth``, a :class:`twinsync.wire.auth.RunAuth`): (ok, the
+    reply's JSON), or None if nothing answered (a good reply without the run's MAC is passed over)."""
     from twinsync.transport.zenoh_session import SessionSettings, session_scope
 
     settings = SessionSettings(mode="client", connect=[] if zenoh_config else endpoints, config_file=zenoh_config)
+    attachment = None if auth is None else auth.tag(key, payload or b"")
     with session_scope(settings) as session:
-        for reply in session.get(key, payload=payload, timeout=timeout_s):
+        for reply in session.get(key, payload=payload, attachment=attachment, timeout=timeout_s):
             sample = reply.ok if reply.ok is not None else reply.err
+            if auth is not None and reply.ok is not None:
+                att = sample.attachment
+                if auth.check(str(sample.key_expr), sample.payload.to_bytes(),
+                              None if att is None else att.to_bytes()) is not None:
+                    continue  # not the run's proxy
             try:
                 body = json.loads(sample.payload.to_bytes())
             except ValueError:
@@ -122,9 +154,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
     eps = endpoints_of(args)
+    auth = run_auth_of(args)
     try:
         got = query(eps, keys.net, None if req is None else json.dumps(req).encode(), args.timeout,
-                    args.zenoh_config)
+                    args.zenoh_config, auth)
     except Exception as exc:  # noqa: BLE001 - a zenoh configuration error (a bad endpoint) is the user's input
         why = str(exc).split(" at /")[0].strip()
         raise ca.UsageError(f"cannot reach {', '.join(eps)} ({why})") from None

@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     cfg, model, speed, archs, outs = _plan(args)
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import mesh_flags, run_all, service_commands
+    from twinsync.wire.auth import write_secret
 
     with tempfile.TemporaryDirectory(prefix="twinsync-replay-") as tmp:
         model_path = Path(tmp) / "model.json"
@@ -104,10 +105,12 @@ def run(args: argparse.Namespace) -> int:
             config_path.write_text(run_cfg.to_toml())
             roles = ("evaluator", "twin") + (("proxy",) if args.stream == "uplink" else ())
             mesh = mesh_flags([*roles, "replay"])
+            secret = write_secret(Path(tmp) / f"{arch}.secret")  # each replay its own run
             commands = service_commands(config=config_path, model=model_path, log=out, source=str(args.file),
-                                        services=roles, mesh=mesh)
+                                        services=roles, mesh=mesh, secret=secret)
             commands["replay"] = [sys.executable, "-m", "twinsync.services.single.replay", str(args.file), "--stream",
-                                  args.stream, "--speed", str(speed), "--config", str(config_path), *mesh["replay"]]
+                                  args.stream, "--speed", str(speed), "--config", str(config_path), "--secret",
+                                  str(secret), *mesh["replay"]]
             ca.progress(f"replay: {args.file} -> {arch} ({args.stream} stream, {run_cfg.clock}) -> {out}")
             stream = sys.stderr if args.json else sys.stdout
             with Progress(f"replay {arch}", total=run_cfg.n_samples, stream=stream) as progress:

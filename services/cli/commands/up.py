@@ -2,8 +2,9 @@
 
 Resolves the run configuration (--config, flags), checks everything before launching (exit 2, one line),
 takes the identified model from the cache (identifying once per configuration) or --model, picks free
-loopback ports, passes one configuration file to every service, shows the evaluator's live line, and at the
-end prints the evaluator's table and the MCAP path. Ctrl-C / SIGTERM stop everything cleanly.
+loopback ports, passes one configuration file and one run secret (made for this run: every message carries its MAC)
+to every service, shows the evaluator's live line, and at the end prints the evaluator's table and the MCAP path.
+Ctrl-C / SIGTERM stop everything cleanly.
 """
 
 from __future__ import annotations
@@ -101,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         listen_endpoint,
         mesh_flags,
         run_all,
+        run_secret,
         service_commands,
     )
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
@@ -109,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
         config_path = Path(tmp) / "run.toml"
         config_path.write_text(cfg.to_toml())
+        secret = run_secret(Path(tmp))  # this run's own, in its private folder: every service reads it
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
@@ -120,10 +123,11 @@ def run(args: argparse.Namespace) -> int:
             proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
-                                    segments=True,
+                                    segments=True, secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id)
-        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
+        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
+                                       "secret": str(secret)}))
         how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach
                else f"--zenoh-config {reach['zenoh_config']}")
         ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "

@@ -1,0 +1,276 @@
+"""Message authentication (issue 21 item 2, twinsync.wire.auth): every message of a run carries the run's MAC, and a
+message without it -- forged by a process that can reach the services but has no run secret, or an earlier run's
+replayed -- is refused before anything else looks at it, counted as ``bad-mac`` or ``other-run``. Real sessions and
+real processes: an attacker (tests/attack.py) front-runs the uplink, truth and twin streams, fills in lost packets
+with valid CRCs, spoofs start/end/done and credit and replays a captured earlier run; the run's numbers are the clean
+run's."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.system import SERVICES, evaluator_json, one_line_error, run_config, service_argv, twinsync
+from twinsync.limits import Refusal
+from twinsync.wire.auth import ATTACHMENT_BYTES, RunAuth, SecretError, new_secret, read_secret, write_secret
+
+# --- the pieces --------------------------------------------------------------------------------------------------
+
+
+def test_a_tag_is_the_runs_and_anything_else_is_refused():
+    a, b = RunAuth(new_secret()), RunAuth(new_secret())
+    key, payload = "ns/p0/uplink", b'{"type":"uplink"}'
+    tag = a.tag(key, payload)
+    assert len(tag) == ATTACHMENT_BYTES and tag[:8] == a.run and a.check(key, payload, tag) is None
+    assert a.signer(key)(payload) == tag  # one key's prepared state gives the same tag
+    for why, att in [("bad-mac", None), ("bad-mac", tag[:-1]), ("bad-mac", a.run + bytes(16)),
+                     ("other-run", b.tag(key, payload))]:
+        r = a.check(key, payload, att)
+        assert isinstance(r, Refusal) and r.code == why, (why, r)
+    assert a.check("ns/p0/truth", payload, tag).code == "bad-mac"  # another key
+    assert a.check(key, payload + b" ", tag).code == "bad-mac"  # another payload
+
+
+def test_a_secret_file_is_private_never_replaced_and_checked(tmp_path):
+    path = write_secret(tmp_path / "s")
+    assert (path.stat().st_mode & 0o777) == 0o600 and len(path.read_text().strip()) == 64
+    secret = read_secret(path)
+    assert RunAuth(secret).run == RunAuth.from_file(path).run
+    with pytest.raises(FileExistsError):
+        write_secret(path)
+    assert read_secret(path) == secret
+    os.chmod(path, 0o644)
+    with pytest.raises(SecretError, match="open to others"):
+        read_secret(path)
+    for name, text in [("short", "abcd\n"), ("junk", "z" * 64), ("long", "a" * 10_000)]:
+        bad = tmp_path / name
+        bad.write_text(text)
+        os.chmod(bad, 0o600)
+        with pytest.raises(SecretError, match="not 64 hex digits"):
+            read_secret(bad)
+    with pytest.raises(SecretError, match="does not exist"):
+        read_secret(tmp_path / "none")
+    with pytest.raises(SecretError, match="not a regular file"):
+        read_secret(tmp_path)
+
+
+def test_twinsync_secret_makes_one_and_never_replaces_it(tmp_path):
+    r = twinsync("secret", str(tmp_path / "run.secret"))
+    assert r.returncode == 0 and "run id" in r.stdout, r.stderr
+    assert RunAuth.from_file(tmp_path / "run.secret").run.hex() in r.stdout
+    one_line_error(twinsync("secret", str(tmp_path / "run.secret")), "exists")
+
+
+@pytest.mark.parametrize("problem, needle", [
+    ("none", "no run secret: give --secret FILE"), ("both", "not both"), ("missing", "does not exist"),
+    ("open", "open to others"), ("malformed", "not 64 hex digits"), ("deploy folder without it", "does not exist"),
+])
+def test_a_service_without_a_usable_secret_is_one_line_and_exit_2_before_anything_starts(tmp_path, problem, needle):
+    secret = tmp_path / "run.secret"
+    flags = [] if problem == "none" else ["--secret", str(secret)]
+    if problem in ("both", "open"):
+        write_secret(secret)
+    if problem == "both":
+        flags.append("--insecure")
+    if problem == "open":
+        os.chmod(secret, 0o640)
+    if problem == "malformed":
+        secret.write_text("not a secret\n")
+        os.chmod(secret, 0o600)
+    if problem == "deploy folder without it":  # the deployment's configuration, and no run.secret beside the certs
+        from twinsync.transport.deploy import write_configs
+
+        write_configs(tmp_path / "certs", tmp_path, connect="tls/localhost:1", listen="tls/localhost:1")
+        flags = ["--zenoh-config", str(tmp_path / "plant.json5"), "--secret", str(tmp_path / "certs" / "run.secret")]
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--listen", "tcp/127.0.0.1:0",
+                        *flags], capture_output=True, text=True, timeout=60)
+    line = one_line_error(r, "plant: error: ", needle)
+    assert time.monotonic() - t0 < 20 and "alive" not in line  # before it opened a session or waited for anyone
+
+
+# --- real runs: the attacker without the secret -------------------------------------------------------------------
+
+
+def _attacker(tmp_path: Path, mesh: dict, cfg, **spec) -> subprocess.Popen:
+    """The attacker process (tests/attack.py) on the mesh's ``attack`` endpoint, ready."""
+    file = tmp_path / f"attack-{time.monotonic_ns()}.json"
+    file.write_text(json.dumps({"listen": mesh["attack"][1], "connect": mesh["attack"][3::2],
+                                "namespace": cfg.namespace, "plant": cfg.plant_id, "arch": cfg.twin.arch,
+                                "n": cfg.n_samples, "Ts": cfg.plant.Ts, "clock": cfg.clock,
+                                "config": cfg.to_dict(), **spec}))
+    proc = subprocess.Popen([sys.executable, "-m", "tests.attack", str(file)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "attack: ready"
+    return proc
+
+
+def _sent(proc: subprocess.Popen) -> dict:
+    """What the attacker sent: {"sent": per kind, "by_key": per key}."""
+    proc.terminate()
+    out = proc.communicate(timeout=30)[0]
+    return json.loads(out.strip().splitlines()[-1])
+
+
+class Capture:
+    """A session in the mesh that records every message of the run with its attachment (what an eavesdropper on an
+    earlier run has)."""
+
+    def __init__(self, mesh: dict, prefix: str) -> None:
+        from twinsync.transport.zenoh_session import SessionSettings, open_session
+
+        self.got: list[tuple[str, bytes, bytes | None]] = []
+        self._lock = threading.Lock()
+        self.session = open_session(SessionSettings(listen=[mesh["capture"][1]], connect=mesh["capture"][3::2]))
+        self.sub = self.session.declare_subscriber(f"{prefix}/**", self._on)
+
+    def _on(self, sample) -> None:
+        att = sample.attachment
+        with self._lock:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes(), None if att is None else att.to_bytes()))
+
+    def save(self, path: Path) -> Path:
+        self.sub.undeclare()
+        self.session.close()
+        with self._lock:
+            path.write_text(json.dumps([[k, base64.b64encode(p).decode(), None if a is None else
+                                         base64.b64encode(a).decode()] for k, p, a in self.got]))
+        return path
+
+
+def _run(folder: Path, cfg, model_file: Path, mesh: dict, timeout_s: float = 120.0):
+    """The four services of ``cfg`` in ``folder`` (its own run secret beside its configuration); exit codes,
+    launcher, log."""
+    from twinsync.services.runtime.launcher import Launcher
+
+    folder.mkdir(mode=0o700, exist_ok=True)
+    log = folder / "run.mcap"
+    launcher = Launcher(colour=False)
+    for name in SERVICES:
+        launcher.start(name, service_argv(name, arch=cfg.twin.arch, clock=cfg.clock, seed=cfg.seed,
+                                          duration=cfg.scenario.duration_s, model=model_file, log=log,
+                                          namespace=cfg.namespace, mesh=mesh, config=cfg))
+    return launcher.wait(timeout_s), launcher, log
+
+
+def _by(live: dict, service: str) -> dict:
+    return live.get("rejected", {}).get("by_service", {}).get(service, {})
+
+
+def test_forgeries_without_the_secret_and_an_earlier_runs_replay_change_nothing_lockstep(tmp_path, model_file,
+                                                                                         model_seed0):
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.logs.run_log import load_run
+    from twinsync.scoring.result import to_json
+    from twinsync.services.runtime.launcher import mesh_flags
+    from twinsync.studies.experiment import run_experiment
+    from twinsync.wire.messages import Keys
+
+    namespace = f"auth{time.time_ns() % 10**9}"
+    # a short batch and window: the run is paced by its credit, so the attacker's forgeries interleave with it
+    cfg = run_config(arch="kalman", clock="lockstep", seed=3, duration=6.0, namespace=namespace,
+                     lockstep__batch=16, lockstep__window=64)
+    ref = run_experiment(cfg.with_overrides({"lockstep.batch": 256, "lockstep.window": 2048}), model_seed0,
+                         ("kalman",))
+    prefix = Keys(namespace, cfg.plant_id).prefix
+    # run 1, clean, captured with its genuine MACs
+    mesh = mesh_flags(SERVICES + ["capture"])
+    capture = Capture(mesh, prefix)
+    codes, launcher, _ = _run(tmp_path / "run1", cfg, model_file, mesh)
+    captured = capture.save(tmp_path / "captured.json")
+    assert set(codes.values()) == {0}, codes
+    assert evaluator_json(launcher)["architectures"] == to_json(ref.metrics)
+    # run 2, the same namespace and plant, another secret: attacked on every key, and run 1 replayed into it
+    mesh = mesh_flags(SERVICES + ["attack"])
+    attacker = _attacker(tmp_path, mesh, cfg, replay_file=str(captured))
+    try:
+        codes, launcher, log = _run(tmp_path / "run2", cfg, model_file, mesh)
+    finally:
+        sent = _sent(attacker)["sent"]
+    out = "".join(ln for c in launcher.children.values() for ln in c.lines)
+    assert set(codes.values()) == {0}, (codes, out[-3000:])
+    assert "Traceback" not in out and sent.get("replay", 0) > 0 and sent.get("front", 0) > 0, sent
+    live = evaluator_json(launcher)
+    assert live["architectures"] == to_json(ref.metrics)  # exactly the clean run's numbers
+    run = load_run(log)
+    assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin) and np.array_equal(run.r, ref.trace.r)
+    assert run.expected == cfg.n_samples and not run.partial  # no spoofed end, done or start was taken
+    ev = _by(live, "evaluator")
+    assert ev.get("bad-mac", 0) > 0 and ev.get("other-run", 0) > 0, live.get("rejected")
+    # nothing of what it refused reached a decoder: no genuine sample refused as a duplicate or from the future
+    for service in ("evaluator", "proxy", "twin", "plant"):
+        assert not set(_by(live, service)) - {"bad-mac", "other-run"}, (service, live["rejected"])
+    data = read_log(str(log))
+    assert data.counts["/plant/truth"] == cfg.n_samples and data.counts["/rejected"] > 0
+
+
+def test_forgeries_in_real_time_are_refused_and_counted_exactly(tmp_path, model_file):
+    """Front-running, filled-in losses and spoofed control in real time, a fixed number of forged puts: the
+    evaluator (subscribed to every key of the run) counts each one, exactly; no genuine sample is refused, no lost
+    packet is delivered, the run ends as it would (spoofed done and end ignored); a link change without the run's
+    MAC is refused with the profile unchanged."""
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.logs.run_log import load_run
+    from twinsync.plant.loop import LocalLoop, simulate
+    from twinsync.services.cli import main as cli
+    from twinsync.services.runtime.launcher import mesh_flags
+    from twinsync.wire.messages import Keys
+
+    namespace = f"authrt{time.time_ns() % 10**9}"
+    cfg = run_config(arch="kalman", clock="realtime", seed=4, duration=4.0, namespace=namespace,
+                     **{"network.loss": 0.1})
+    mesh = mesh_flags(SERVICES + ["attack"])
+    attacker = _attacker(tmp_path, mesh, cfg, kinds=["front", "fill", "control"], stop_after=900)
+    folder = tmp_path / "rt"
+    try:
+        from tests.system import wait_scored
+        from twinsync.services.runtime.launcher import Launcher
+
+        folder.mkdir(mode=0o700)
+        log = folder / "run.mcap"
+        launcher = Launcher(colour=False)
+        for name in SERVICES:
+            launcher.start(name, service_argv(name, arch="kalman", clock="realtime", seed=4, duration=4.0,
+                                              model=model_file, log=log, namespace=namespace, mesh=mesh, config=cfg))
+        wait_scored(launcher.children["evaluator"], 50)
+        import contextlib
+        import io
+
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):  # a change without the run's MAC: refused, one line
+            code = cli.main(["net", "set", "loss=90%", "--connect", mesh["proxy"][1], "--namespace", namespace,
+                             "--insecure"])
+        assert code == 2 and "refused" in err.getvalue() and "bad-mac" in err.getvalue(), err.getvalue()
+        codes = launcher.wait(120)
+    finally:
+        got = _sent(attacker)
+    out = "".join(ln for c in launcher.children.values() for ln in c.lines)
+    assert set(codes.values()) == {0}, (codes, out[-3000:])
+    live = evaluator_json(launcher)
+    sent, by_key = got["sent"], got["by_key"]
+    total = sum(sent.values())
+    assert total == 900 and sent.get("fill", 0) > 0 and sent.get("control", 0) > 0, sent
+    # each forged put counted exactly once by each service it reached, in the evaluator's summary: the evaluator
+    # (every key of the run), the proxy (uplink, control, and the link change), the twin (cloud, control), the plant
+    # (done)
+    keys = Keys(namespace, cfg.plant_id)
+    control = sum(n for key, n in by_key.items() if key.startswith(f"{keys.prefix}/control/"))
+    expected = {"evaluator": total, "proxy": by_key.get(keys.uplink, 0) + control + 1,
+                "twin": by_key.get(keys.cloud, 0) + control, "plant": by_key.get(keys.control("done"), 0)}
+    assert {s: _by(live, s) for s in expected} == {s: {"bad-mac": n} for s, n in expected.items()}, by_key
+    run = load_run(log)  # (real time: the twin's numbers depend on arrivals; the plant's are the seed's)
+    assert run.expected == cfg.n_samples and not run.partial
+    assert np.array_equal(run.r, simulate(LocalLoop.of_run(cfg), cfg.n_samples).r)  # every truth sample genuine
+    data = read_log(str(log))
+    lost = {o["k"] for _, _, o in data.messages("/link") if o["lost"]}
+    delivered = {p["k"] for _, _, o in data.messages("/cloud") for p in o["packets"]}
+    assert lost and not lost & delivered  # no filled-in loss was taken
+    assert [o["source"] for _, _, o in data.messages("/net")] == ["start"]  # the forged link change: not applied
