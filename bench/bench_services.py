@@ -3,7 +3,9 @@
 a) lockstep: the 50 s paper scenario through plant -> proxy -> twin -> evaluator vs the same twin in process
    (``simulate`` + ``run_twin``), one run each: wall time of the whole distributed run (process start to exit)
    and the data phase (plant's first sample to the evaluator's last message, from the evaluator's MCAP log);
-   ``--compare B:W`` adds runs with other lockstep flows (batch B, window W) side by side, ``--cpu`` each
+   ``--compare B:W`` adds runs with other lockstep flows (batch B, window W) side by side, and runs with and
+   without message authentication (the run's MAC on every message, twinsync.wire.auth; ``--insecure``) alternate,
+   their data-phase samples/s side by side (``--repeats`` each); ``--cpu`` each
    service's CPU per sample; the main run's start-up and end as a timeline per service (each one's moments,
    twinsync.diagnostics.startup_trace, with the launcher's spawn and exit: where the time outside the data phase goes).
 b) realtime (~10 s at each sample rate of --rates, default 100 Hz): plant -> twin latency minus the
@@ -69,18 +71,19 @@ progress = progress_for("bench_services")
 def run_distributed(tmp: Path, model_path: Path, *, arch: str, clock: str, duration: float, seed: int,
                     verbose: bool, timeout_s: float, Ts: float = 0.01, env: dict[str, str] | None = None,
                     base: RunConfig | None = None, flow: tuple[int, int] | None = None,
-                    fork: bool | None = None) -> dict:
+                    fork: bool | None = None, insecure: bool = False) -> dict:
     """Start the four services (evaluator first), wait for the end; exit codes, wall time (and its start as Unix
     ns, ``t0_ns``, to set against the log's times), log path, each process's CPU s. ``flow``: lockstep (batch B,
     window W), else the configuration's defaults. ``fork``: the services forked from the launcher's fork server
-    (None: as ``$TWINSYNC_FORK_SERVER`` says, on by default), or each a fresh interpreter (False)."""
+    (None: as ``$TWINSYNC_FORK_SERVER`` says, on by default), or each a fresh interpreter (False). ``insecure``: the
+    services without message authentication (``--insecure``), else with the run's secret."""
     namespace = f"bench{uuid.uuid4().hex[:10]}"
     log = tmp / f"{arch}-{clock}-{round(1 / Ts)}hz-{uuid.uuid4().hex[:6]}.mcap"
     cfg = replace(base or RunConfig(), seed=seed, clock=clock, namespace=namespace).with_overrides(
         {"twin.arch": arch, "scenario.duration_s": duration, "plant.Ts": Ts,
          **({"lockstep.batch": flow[0], "lockstep.window": flow[1]} if flow else {})})
     commands = service_commands(config=write_config(cfg, tmp), model=model_path, log=log, ready_timeout=30,
-                                evaluator_json=True)
+                                evaluator_json=True, insecure=insecure)
     with contextlib.redirect_stdout(ChildOutput(verbose)):
         t0, t0_ns = time.perf_counter(), time.time_ns()
         launcher = Launcher(colour=False, fork=fork)  # made inside the redirect: it relays to the sys.stdout it sees
@@ -162,11 +165,12 @@ def timeline_ms(run: dict, stamps: dict[str, dict[str, int]], phase: dict) -> di
 
 
 def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple[int, int] | None = None,
-                 cpu: bool = False, fork: bool | None = None) -> dict:
+                 cpu: bool = False, fork: bool | None = None, insecure: bool = False) -> dict:
     """One lockstep run over Zenoh: wall and data phase (s), samples, the log; ``cpu``: each service's CPU s;
-    ``fork``: :func:`run_distributed`'s."""
+    ``fork``, ``insecure``: :func:`run_distributed`'s."""
     arch = resolve(args.arch)
-    label = ("defaults" if flow is None else f"B={flow[0]} W={flow[1]}") + (", fresh" if fork is False else "")
+    label = (("defaults" if flow is None else f"B={flow[0]} W={flow[1]}") + (", fresh" if fork is False else "")
+             + (", no MAC" if insecure else ""))
     progress(f"lockstep: {duration:g} s scenario over Zenoh (4 processes), arch {arch}, {label} ...")
     cpu_dir = tempfile.mkdtemp(prefix="cpu-", dir=tmp) if cpu else None
     if cpu_dir:
@@ -176,7 +180,7 @@ def lockstep_run(tmp: Path, model_path: Path, args, duration: float, flow: tuple
     try:
         run = run_distributed(tmp, model_path, arch=arch, clock="lockstep", duration=duration, seed=0,
                               verbose=args.verbose, timeout_s=duration * 2 + 90, flow=flow,
-                              fork=fork)
+                              fork=fork, insecure=insecure)
     finally:
         os.environ.pop("TWINSYNC_CPU", None)
         os.environ.pop(STARTUP_TRACE_ENV, None)
@@ -225,6 +229,7 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
         else:
             forked.append(_whole(lockstep_run(tmp, model_path, args, duration)))
     compared = [lockstep_run(tmp, model_path, args, duration, flow=f) for f in args.compare]
+    auth = authentication_cost(tmp, model_path, args, duration)
     cpu_per_sample = None
     if args.cpu:  # marginal CPU per sample: against a run a fifth as long (the fixed costs cancel out)
         short = lockstep_run(tmp, model_path, args, duration / 5, cpu=True)
@@ -268,7 +273,20 @@ def lockstep_bench(tmp: Path, model, model_path: Path, args) -> dict:
             "ratio_data_phase_over_in_process": c["data_phase_s"] / inproc,
             "ratio_wall_over_in_process": c["wall_s"] / inproc} for c in compared],
         "cpu_us_per_sample": cpu_per_sample,
+        "authentication": auth,
     }
+
+
+def authentication_cost(tmp: Path, model_path: Path, args, duration: float) -> dict:
+    """Lockstep runs with the run's MAC on every message and without (``--insecure``), alternated
+    (``--repeats`` each): the median data-phase samples/s of each, and the cost in per cent."""
+    runs: dict[str, list[float]] = {"with_mac": [], "without_mac": []}
+    for _ in range(max(1, args.repeats)):
+        for name, insecure in (("with_mac", False), ("without_mac", True)):
+            runs[name].append(lockstep_run(tmp, model_path, args, duration, insecure=insecure)["samples_per_s"])
+    med = {name: float(np.median(v)) for name, v in runs.items()}
+    return {"with_mac_samples_per_s": med["with_mac"], "without_mac_samples_per_s": med["without_mac"],
+            "cost_pct": (1 - med["with_mac"] / med["without_mac"]) * 100, "runs_samples_per_s": runs}
 
 
 def percentiles(xs: list[float]) -> dict:
@@ -550,6 +568,12 @@ def print_report(res: dict) -> None:
                          f"{c['ratio_data_phase_over_in_process']:.1f}"))
             rows.append((f"  {c['flow']}: whole run", f"{c['wall_s']:.3f}", f"{c['samples'] / c['wall_s']:,.0f}",
                          f"{c['ratio_wall_over_in_process']:.1f}"))
+        if a := ls.get("authentication"):
+            n = len(a["runs_samples_per_s"]["with_mac"])
+            rows.append((f"  data phase, every message with the run's MAC (median of {n})", "",
+                         f"{a['with_mac_samples_per_s']:,.0f}", ""))
+            rows.append((f"  data phase, without (--insecure; median of {n}): MAC cost {a['cost_pct']:.1f} %", "",
+                         f"{a['without_mac_samples_per_s']:,.0f}", ""))
         print(table(rows))
         f = ls.get("flow") or {}
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"

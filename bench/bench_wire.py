@@ -1,4 +1,5 @@
-"""The wire codec, old against new: encode and decode per message, in one run.
+"""The wire codec, old against new: encode and decode per message, in one run; and the message authentication's cost
+(tag and check, per message and per lockstep batch).
 
 "old" is the hand-written JSON codec over dataclasses the wire had before msgspec, kept verbatim as test data in
 ``tests/data/_old_wire.py``; "new" is ``twinsync.wire.messages`` (msgspec Structs). Per message type: microseconds
@@ -242,7 +243,32 @@ def bench(repeat: int) -> dict[str, Any]:
                  "encode_new_us": _per_call_us(lambda: new.encode(batch), repeat),
                  "decode_new_us": _per_call_us(lambda: new.decode(pb, new.UplinkBatch), repeat)}
     return {"host": benchlib.host(), "msgspec": new.msgspec.__version__, "loadavg_before": load_before,
-            "loadavg_after": os.getloadavg(), "rows": rows, "batch": batch_row}
+            "loadavg_after": os.getloadavg(), "rows": rows, "batch": batch_row, "auth": auth_bench(repeat)}
+
+
+def auth_bench(repeat: int) -> list[dict[str, Any]]:
+    """The message authentication's cost (twinsync.wire.auth): us per call to tag a payload (the publisher's
+    prepared key) and to check it (the subscriber's), beside the strict decode of it, for one uplink message and one
+    lockstep batch of B uplink samples (one MAC a batch: per sample, the batch's cost / B)."""
+    from twinsync.config import RunConfig
+    from twinsync.wire.auth import RunAuth, new_secret
+
+    auth = RunAuth(new_secret())
+    B = RunConfig().lockstep.batch
+    ups = [new.UplinkSample("p0", 1000 + i, (1000 + i) * 0.01, 0.001 * i, 0.25 + 1e-3 * i, 1715 * 10**15 + i)
+           for i in range(B)]
+    out = []
+    for case, key, payload, samples, dec in [
+            ("uplink", "twinsync/p0/uplink", new.encode(ups[0]), 1, lambda p: new.decode(p, new.UplinkSample)),
+            (f"uplink batch x{B}", "twinsync/p0/batch/uplink", new.encode_messages_batch("p0", "uplink", ups), B,
+             new.decode_batch)]:
+        sign, tag = auth.signer(key), auth.tag(key, payload)
+        assert auth.check(key, payload, tag) is None
+        out.append({"case": case, "bytes": len(payload), "samples": samples,
+                    "tag_us": _per_call_us(lambda sign=sign, payload=payload: sign(payload), repeat),
+                    "check_us": _per_call_us(lambda k=key, p=payload, t=tag: auth.check(k, p, t), repeat),
+                    "decode_us": _per_call_us(lambda dec=dec, p=payload: dec(p), repeat)})
+    return out
 
 
 def _print(res: dict[str, Any]) -> None:
@@ -261,6 +287,12 @@ def _print(res: dict[str, Any]) -> None:
                  "-", ""))
     rows.append(("  per sample", "", "-", f"{b['encode_new_us'] / b['samples']:.3f}", "-", "-",
                  f"{b['decode_new_us'] / b['samples']:.3f}", "-", ""))
+    print(benchlib.table(rows))
+    print("message authentication (keyed BLAKE2b-128 in the Zenoh attachment, twinsync.wire.auth): us per call")
+    rows = [("payload", "bytes", "tag", "check", "decode (strict)", "tag+check per sample")]
+    for r in res["auth"]:
+        rows.append((r["case"], str(r["bytes"]), f"{r['tag_us']:.2f}", f"{r['check_us']:.2f}",
+                     f"{r['decode_us']:.2f}", f"{(r['tag_us'] + r['check_us']) / r['samples']:.3f}"))
     print(benchlib.table(rows))
     print("load average after:  " + " ".join(f"{x:.2f}" for x in res["loadavg_after"]))
 

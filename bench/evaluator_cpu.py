@@ -31,6 +31,7 @@ from twinsync.config import RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
 from twinsync.logs.mcap_log import LogScan
 from twinsync.logs.run_log import RunMeta, open_run_log, versions
+from twinsync.services.runtime.session import RefusedTally
 from twinsync.services.runtime.shell import Shell
 from twinsync.services.single import evaluator as ev
 from twinsync.sysid.model import IdentifiedModel
@@ -56,6 +57,10 @@ class _NoZenoh:
         self.keys = Keys(cfg.namespace, cfg.plant_id)
         self.session = _Session()
         self.closing = threading.Event()
+        self.refused = RefusedTally(self.closing)  # (nothing arrives unauthenticated here)
+
+    def signed(self, publisher, key: str):
+        return publisher
 
     def publish(self, key: str, msg) -> None:
         pass

@@ -87,6 +87,8 @@ def headline(runs: dict) -> dict:
         "lockstep_vs_inprocess": (1 / ls["ratio_data_phase_over_in_process"]
                                   if ls.get("ratio_data_phase_over_in_process") else None),
         "lockstep_samples_per_s": ls.get("distributed_samples_per_s"),
+        "lockstep_samples_per_s_without_mac": dig(ls, "authentication", "without_mac_samples_per_s"),
+        "mac_us_per_message": _mac_cost(w),
         "lockstep_whole_run_x_inprocess": ls.get("ratio_wall_over_in_process"),
         "lockstep_whole_run_x_inprocess_fresh": (ls.get("fresh_interpreters") or {}).get("ratio_wall_over_in_process"),
         "lockstep_bit_identical": ls.get("twin_output_bit_identical"),
@@ -124,6 +126,17 @@ def headline(runs: dict) -> dict:
         "fleet_shard": _shard(runs.get("bench_shard.py", {})),
         "soak": _soak(runs.get("bench_soak.py", {})),
     }
+
+
+def _mac_cost(w: dict) -> dict | None:
+    """bench_wire's message authentication: us to tag and to check one uplink message, and per sample of a lockstep
+    batch (one MAC a batch)."""
+    rows = {r["case"].split(" ")[0] + (" batch" if "batch" in r["case"] else ""): r for r in (dig(w, "auth") or [])}
+    one, batch = rows.get("uplink"), rows.get("uplink batch")
+    if one is None or batch is None:
+        return None
+    return {"tag": one["tag_us"], "check": one["check_us"],
+            "per_batch_sample": (batch["tag_us"] + batch["check_us"]) / batch["samples"]}
 
 
 def _restart(r: dict) -> dict | None:
@@ -238,7 +251,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = [("figure", "value", "its peer in the same run")]
     peers = {
         "lockstep_vs_inprocess": "in-process = 1 (data phase over Zenoh / in process, inverted)",
-        "lockstep_samples_per_s": "",
+        "lockstep_samples_per_s": "with the run's MAC on every message; without (--insecure): "
+                                  + _fmt(head["lockstep_samples_per_s_without_mac"]) + " (target >= 25,000)",
+        "mac_us_per_message": "keyed BLAKE2b-128 (twinsync.wire.auth); the strict decode of an uplink: "
+                              + _fmt((head["wire_decode_us"] or {}).get("new")) + " us",
         "lockstep_whole_run_x_inprocess": "whole run over Zenoh (start-up included; median of 3) / in process "
                                           "(target <= 3); each service a fresh interpreter (no fork server): "
                                           + _fmt(head["lockstep_whole_run_x_inprocess_fresh"]),

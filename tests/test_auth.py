@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -63,6 +64,63 @@ def test_a_secret_file_is_private_never_replaced_and_checked(tmp_path):
         read_secret(tmp_path)
 
 
+def test_the_session_queues_only_the_runs_messages_and_counts_the_rest_on_the_readers_thread(tmp_path):
+    """A shell with the run secret: of the puts on its key, only the one with the run's MAC reaches its queue; the
+    others are counted by reason (a mark in the queue hands the counts on when the reader takes it) -- and its own
+    puts and replies carry the MAC."""
+    import argparse
+
+    import zenoh
+
+    from twinsync.config import RunConfig
+    from twinsync.services.runtime.shell import Shell, get
+    from twinsync.transport.zenoh_session import endpoint, free_port
+    from twinsync.wire.messages import Control, UplinkSample, encode
+
+    ep = endpoint(free_port())
+    secret = write_secret(tmp_path / "run.secret")
+    auth, other = RunAuth.from_file(secret), RunAuth(new_secret())
+    args = argparse.Namespace(listen=[ep], connect=[], zenoh_config=None, ready_timeout=1.0, peer_grace=5.0,
+                              secret=str(secret), insecure=False)
+    sh = Shell("proxy", args, RunConfig(namespace=f"q{time.time_ns() % 10**9}"), open_at_once=True)
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    try:
+        q = sh.subscribe(sh.keys.uplink)
+        sh.serve(sh.keys.net, lambda payload: (True, b'{"ok": true}'))
+        with zenoh.open(conf) as peer:
+            got = peer.declare_subscriber(sh.keys.control("done"))
+            deadline = time.monotonic() + 10
+            while not list(peer.liveliness().get(sh.keys.alive_all, timeout=0.2)) and time.monotonic() < deadline:
+                sh.announce()
+            time.sleep(0.3)
+            key = sh.keys.uplink
+            good = encode(UplinkSample(sh.keys.plant, 1, 0.01, 0.0, 0.1, 1))
+            forged = [None, auth.run + bytes(16), b"x" * 5, other.tag(key, good)]
+            for att in forged:
+                peer.put(key, good, attachment=att)
+            peer.put(key, good, attachment=auth.tag(key, good))
+            item = get(q, 10.0)
+            while item is None:  # (the mark of the refusals ahead of it: handed on, None like a wake-up)
+                item = get(q, 10.0)
+            assert item[1] == good and get(q, 0.3) is None  # only the run's own
+            assert sh.rejections.counts == {(key, "bad-mac"): 3, (key, "other-run"): 1}
+            # its puts carry the run's MAC
+            sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {}))
+            sample = got.recv()
+            assert auth.check(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment.to_bytes()) is None
+            # a query without the run's MAC gets an error reply, one with it a reply with the run's MAC
+            (reply,) = list(peer.get(sh.keys.net, timeout=5.0))
+            assert reply.ok is None and b"bad-mac" in reply.err.payload.to_bytes()
+            (reply,) = list(peer.get(sh.keys.net, attachment=auth.tag(sh.keys.net, b""), timeout=5.0))
+            assert auth.check(sh.keys.net, reply.ok.payload.to_bytes(), reply.ok.attachment.to_bytes()) is None
+            sh.take_refused()
+            assert sh.rejections.counts[(sh.keys.net, "bad-mac")] == 1
+    finally:
+        sh.close()
+
+
 def test_twinsync_secret_makes_one_and_never_replaces_it(tmp_path):
     r = twinsync("secret", str(tmp_path / "run.secret"))
     assert r.returncode == 0 and "run id" in r.stdout, r.stderr
@@ -96,6 +154,34 @@ def test_a_service_without_a_usable_secret_is_one_line_and_exit_2_before_anythin
                         *flags], capture_output=True, text=True, timeout=60)
     line = one_line_error(r, "plant: error: ", needle)
     assert time.monotonic() - t0 < 20 and "alive" not in line  # before it opened a session or waited for anyone
+
+
+def test_twinsync_net_takes_the_secret_twinsync_up_names_and_a_query_without_it_is_refused(tmp_path, model_file):
+    namespace = f"upnet{time.time_ns() % 10**9}"
+    log = tmp_path / "run.mcap"
+    up = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--clock", "realtime",
+                           "--duration", "6", "--model", str(model_file), "--log", str(log), "--namespace", namespace],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        seen = []
+        for line in up.stdout:  # until the run is live (the proxy is up)
+            seen.append(line)
+            if re.search(r"samples [1-9]\d*/", line):
+                break
+        control = tmp_path / f"control-{namespace}-p0.json"
+        assert control.exists(), "".join(seen)
+        secret = Path(json.loads(control.read_text())["secret"])
+        assert secret.stat().st_mode & 0o777 == 0o600 and secret.parent.stat().st_mode & 0o777 == 0o700
+        where = ["--run-dir", str(tmp_path), "--namespace", namespace, "--timeout", "20"]
+        r = twinsync("net", "get", *where)
+        assert r.returncode == 0 and "from sample" in r.stdout, r.stderr
+        one_line_error(twinsync("net", "set", "loss=50%", *where, "--insecure"), "refused (bad-mac)")
+        out = "".join(seen) + up.communicate(timeout=120)[0]
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out[-3000:]
+    assert not secret.exists()  # the run's own: gone with its temporary folder
 
 
 # --- real runs: the attacker without the secret -------------------------------------------------------------------

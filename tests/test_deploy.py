@@ -62,6 +62,13 @@ def test_each_role_may_put_only_its_own_keys():
     assert set(PUTS) == {p["subjects"][0].removeprefix("subject-") for p in acl["policies"]}
 
 
+def test_make_certs_writes_the_run_secret_beside_the_certificates(certs):
+    from twinsync.wire.auth import RunAuth
+
+    assert (certs / "run.secret").stat().st_mode & 0o777 == 0o600
+    assert len(RunAuth.from_file(certs / "run.secret").run_id) == 16
+
+
 def test_up_deploy_secure_is_bit_identical_to_the_in_process_run(tmp_path, model_file, model_seed0, certs):
     log = tmp_path / "run.mcap"
     r = twinsync("up", "--deploy", "secure", "--certs", str(certs), "--clock", "lockstep", "--duration", "5",
@@ -169,9 +176,12 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
         if "--config" in cmd:
             assert (Path("configs") / Path(cmd[cmd.index("--config") + 1]).name).is_file()
         assert svc["image"] == "twinsync:latest" and svc["restart"] == "on-failure"
+        if name != "router":  # the run secret beside the certificates (make-certs.sh writes it)
+            assert cmd[cmd.index("--secret") + 1] == "/certs/run.secret"
     assert Path("deploy/Dockerfile").is_file() and "pip install" in Path("deploy/Dockerfile").read_text()
     router = json.loads((tmp_path / "router.json5").read_text())
     assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
     assert router["transport"]["link"]["tls"]["root_ca_certificate"] == "/certs/ca.pem"
     unit = Path("deploy/systemd/twinsync@.service").read_text()
     assert "Restart=on-failure" in unit and "-m twinsync.services.single.%i " in unit
+    assert "--secret /etc/twinsync/run.secret" in unit

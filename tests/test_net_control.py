@@ -58,6 +58,9 @@ def test_a_set_during_a_lockstep_run_applies_at_the_next_sample_and_is_logged(tm
             assert time.monotonic() < deadline, "the run did not start"
             time.sleep(0.02)
         where = ["--connect", proxy_ep, "--namespace", namespace]
+        code, out, err = net("set", "loss=50%", *where, "--insecure")  # without the run's MAC: refused
+        assert code == 2 and "refused (bad-mac)" in err, err
+        where += ["--secret", str(tmp_path / "run.secret")]  # the run's (twinsync up names it in its control file)
         code, out, err = net("set", "loss=100%", *where)
         assert code == 0, err
         k = int(re.search(r"applies from sample (\d+)", out).group(1))

@@ -142,7 +142,7 @@ def test_a_subscription_can_wake_a_loop_blocked_on_another_queue():
     from twinsync.wire.messages import Control
 
     args = argparse.Namespace(listen=[endpoint(free_port())], connect=[], zenoh_config=None, ready_timeout=1.0,
-                              peer_grace=5.0)
+                              peer_grace=5.0, insecure=True)
     sh = Shell("proxy", args, RunConfig(namespace="wake"), open_at_once=True)
     try:
         data = sh.subscribe(sh.keys.uplink)
@@ -168,7 +168,8 @@ def test_a_reporting_service_holds_its_rejections_until_the_evaluator_is_alive()
     from twinsync.wire.messages import Rejection, decode
 
     ep = endpoint(free_port())
-    args = argparse.Namespace(listen=[ep], connect=[], zenoh_config=None, ready_timeout=10.0, peer_grace=5.0)
+    args = argparse.Namespace(listen=[ep], connect=[], zenoh_config=None, ready_timeout=10.0, peer_grace=5.0,
+                              insecure=True)
     sh = Shell("twin", args, RunConfig(namespace="held"), open_at_once=True)
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")

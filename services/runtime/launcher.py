@@ -377,16 +377,18 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
                      segments: bool = False, peer_grace: float | None = None,
-                     secret: Path | None = None) -> dict[str, list[str]]:
+                     secret: Path | None = None, insecure: bool = False) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
-    configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration); the twin
-    and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
+    configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration;
+    ``insecure``: none, ``--insecure``, a benchmark's comparison); the twin and evaluator the same model; a fresh
+    loopback mesh (or the ``mesh`` given);
     ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``segments``: a restarted evaluator
     writes the log's next segment instead of overwriting it; ``peer_grace`` (s): how long a service waits for
     a peer it needs that is gone (longer than a restart takes, under a restart policy)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
-    secret = run_secret(Path(config).parent) if secret is None else secret
-    run = (["--config", str(config), "--secret", str(secret)]
+    auth = ["--insecure"] if insecure else ["--secret", str(run_secret(Path(config).parent) if secret is None
+                                                           else secret)]
+    run = (["--config", str(config), *auth]
            + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
            + (["--peer-grace", str(peer_grace)] if peer_grace is not None else []))
     own = {

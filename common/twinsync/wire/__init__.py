@@ -1,4 +1,5 @@
-"""The wire: key expressions, message types, their encoding and JSON Schemas (single-plant and fleet)."""
+"""The wire: key expressions, message types, their encoding and JSON Schemas (single-plant and fleet), and their
+authentication (the run secret and every message's MAC)."""
 
 from twinsync._lazy import lazy_submodules
 
