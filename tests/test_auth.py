@@ -41,6 +41,47 @@ def test_a_tag_is_the_runs_and_anything_else_is_refused():
     assert a.check(key, payload + b" ", tag).code == "bad-mac"  # another payload
 
 
+def test_a_second_message_of_an_index_with_other_contents_is_a_conflict_not_a_duplicate():
+    """What the MAC cannot tell (a sender with the secret that sends a sample twice, differently): each consumer
+    counts it as a ``conflict``; the first stands. A copy alike (a link's duplicate, a replay of the same message)
+    stays a ``duplicate``."""
+    from tests.reference_links import FixedDelayBernoulli
+    from twinsync.limits import StreamWindow
+    from twinsync.link.impairment import Packet
+    from twinsync.nodes import EvaluatorNode, LockstepClock, ProxyNode, Rejected
+    from twinsync.seeds import rng_for
+    from twinsync.twins.gate import HeldSample, PacketGate
+    from twinsync.twins.ring import PacketRing
+    from twinsync.wire.messages import Control, TruthSample, TwinSample, UplinkSample
+
+    w = StreamWindow(8, "x", lambda a, b: a == b)
+    w.take(3, "a")
+    assert w.problem(3, None, "a").code == "duplicate" and w.problem(3, None, "b").code == "conflict"
+    assert w.problem(3).code == "duplicate"  # (contents not given: a duplicate)
+    w.take_range(4, 6, ["d", "e", "f"])
+    assert w.problem(5, None, "x").code == "conflict" and w.problem(5, None, "e").code == "duplicate"
+    ev = EvaluatorNode(0.01, now=0.0, clock="lockstep", arch="kalman")
+    ev.record(Control("p0", "start", {"n": 10, "Ts": 0.01, "t0_ns": 0}), 0.0)
+    for msg in (TruthSample("p0", 0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.1, False), TwinSample("p0", "kalman", 0, 0.0, 0.1,
+                                                                                     0, 5)):
+        assert ev.check(msg, 0.0) is None
+        ev.record(msg, 0.0)
+    assert ev.check(TwinSample("p0", "kalman", 0, 0.0, 0.1, 0, 99), 0.0).code == "duplicate"  # only its send time
+    assert ev.check(TwinSample("p0", "kalman", 0, 0.0, 0.2, 0, 5), 0.0).code == "conflict"
+    assert ev.check(TruthSample("p0", 0, 0.0, 0.1, 0.0, 0.0, 0.1, 0.2, False), 0.0).code == "conflict"
+    proxy = ProxyNode(FixedDelayBernoulli(rng_for(1, "link"), 0.02, 0.0), LockstepClock(0.01))
+    proxy.on_uplink(UplinkSample("p0", 0, 0.0, 0.0, 0.1, 1), 0)
+    assert proxy.on_uplink(UplinkSample("p0", 0, 0.0, 0.0, 0.1, 2), 0).reason.code == "duplicate"
+    got = proxy.on_uplink(UplinkSample("p0", 0, 0.0, 0.0, 0.3, 1), 0)
+    assert isinstance(got, Rejected) and got.reason.code == "conflict" and proxy.duplicates == 1
+    ring, held = PacketRing(8), HeldSample(PacketGate(8))
+    for twin in (ring, held):
+        for y in (0.1, 0.1, 0.2):
+            twin.receive(Packet(0, 0.0, 0.0, y))
+        rejected = twin.rejected if twin is ring else twin.gate.rejected
+        assert rejected == {"duplicate": 1, "conflict": 1}
+
+
 def test_a_secret_file_is_private_never_replaced_and_checked(tmp_path):
     path = write_secret(tmp_path / "s")
     assert (path.stat().st_mode & 0o777) == 0o600 and len(path.read_text().strip()) == 64

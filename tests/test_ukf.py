@@ -126,11 +126,11 @@ def test_rejects_hostile_packets_through_the_gate():
         if p.k == 300:
             for bad in (Packet(301, 0.0, math.nan, 0.1), Packet(301, 0.0, 0.1, math.inf),
                         Packet(301, 0.0, 0.1, 1e9), Packet(-1, 0.0, 0.1, 0.1), Packet(10**12, 0.0, 0.1, 0.1),
-                        Packet(300, 0.0, 0.4, 0.9), Packet(100, 0.0, 0.4, 0.9)):
+                        Packet(300, 0.0, 0.4, 0.9), p, Packet(100, 0.0, 0.4, 0.9)):
                 twin.receive(bad)
         out[p.k] = twin.step(p.k)
     assert twin.rejected == {"non-finite": 2, "out-of-range": 1, "negative-index": 1, "future": 1,
-                             "duplicate": 1, "too-old": 1}
+                             "conflict": 1, "duplicate": 1, "too-old": 1}  # (another 300; 300 again, alike)
     assert np.array_equal(out, y_clean)
 
 

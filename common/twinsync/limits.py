@@ -18,20 +18,23 @@ Reasons:
   at a time; W = ``twin.window``).
 * ``too-old``: k more than W before the newest index accepted.
 * ``duplicate``: an index already accepted on the stream (the first copy wins).
+* ``conflict``: an index already accepted on the stream, again with other contents (the first wins): two
+  genuine-looking messages of one sample -- an authenticated sender that sent twice, or a forger with the secret.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from twinsync.config import LimitsConfig, PlantConfig, TwinConfig
 
 if TYPE_CHECKING:
     from twinsync.config import RunConfig
 
-REASONS = ("non-finite", "out-of-range", "bad-time", "negative-index", "future", "too-old", "duplicate")
+REASONS = ("non-finite", "out-of-range", "bad-time", "negative-index", "future", "too-old", "duplicate", "conflict")
 
 
 class Refusal(str):
@@ -142,20 +145,25 @@ class Limits:
 
 class StreamWindow:
     """The sample indices a consumer accepts of one stream: k in [newest - W, newest + W] (newest: the newest
-    index accepted so far, -1 before the first), each once. Memory: the indices within the window only.
+    index accepted so far, -1 before the first), each once. Memory: the indices within the window only (and, with
+    ``same``, the message each was accepted with).
 
-    A consumer that joins a stream part-way (a restart) calls :meth:`resync` with an index it trusts."""
+    ``same(first, again)``: whether a second message of an index carries the first one's contents (its data, not
+    its send time); one that does not is a ``conflict``, not a ``duplicate``. A consumer that joins a stream
+    part-way (a restart) calls :meth:`resync` with an index it trusts."""
 
-    def __init__(self, window: int, name: str = "sample") -> None:
+    def __init__(self, window: int, name: str = "sample", same: Callable[[Any, Any], bool] | None = None) -> None:
         self.window = int(window)
         self.name = name
         self.newest = -1
-        self._seen: set[int] = set()
+        self._same = same
+        self._seen: dict[int, Any] = {}  # index -> the message it was taken with (None: not given)
 
-    def problem(self, k: int, follow: int | None = None) -> Refusal | None:
-        """Why k cannot be taken now (None: it can); nothing changes. ``follow``: the newest index of the stream
-        this one follows (a twin's output follows the plant's truth): the window reaches W beyond the newer of the
-        two, so a stream that resumes after a gap (a restarted service) is taken back at once."""
+    def problem(self, k: int, follow: int | None = None, msg: Any = None) -> Refusal | None:
+        """Why k (of ``msg``, for a conflict) cannot be taken now (None: it can); nothing changes. ``follow``: the
+        newest index of the stream this one follows (a twin's output follows the plant's truth): the window reaches
+        W beyond the newer of the two, so a stream that resumes after a gap (a restarted service) is taken back at
+        once."""
         if k < 0:
             return Refusal("negative-index", f"{self.name} index k={k} is negative", k)
         if k > (top := max(self.newest, -1 if follow is None else follow)) + self.window:
@@ -165,39 +173,42 @@ class StreamWindow:
             return Refusal("too-old", f"{self.name} index k={k} before the window (newest {self.newest}, "
                                       f"W {self.window})", k)
         if k in self._seen:
+            first = self._seen[k]
+            if msg is not None and first is not None and self._same is not None and not self._same(first, msg):
+                return Refusal("conflict", f"{self.name} index k={k} again, with other contents than the first", k)
             return Refusal("duplicate", f"duplicate {self.name} index k={k}", k)
         return None
 
-    def take(self, k: int) -> None:
-        """Record k as accepted (after :meth:`problem` said it can be)."""
-        self._seen.add(k)
+    def take(self, k: int, msg: Any = None) -> None:
+        """Record k (of ``msg``) as accepted (after :meth:`problem` said it can be)."""
+        self._seen[k] = msg
         if k > self.newest:
             self.newest = k
             if len(self._seen) > 2 * self.window + 2:  # amortised: prune below the window
                 cut = self.newest - self.window
-                self._seen = {s for s in self._seen if s >= cut}
+                self._seen = {s: m for s, m in self._seen.items() if s >= cut}
 
-    def take_range(self, a: int, b: int) -> None:
-        """:meth:`take` of each k in [a, b] (a > :attr:`newest`, b - a <= W: each could be taken in turn): the
-        same window (the indices before newest - W it may keep or drop were never consulted again)."""
+    def take_range(self, a: int, b: int, msgs: list | None = None) -> None:
+        """:meth:`take` of each k in [a, b] (of ``msgs[k - a]``; a > :attr:`newest`, b - a <= W: each could be taken
+        in turn): the same window (the indices before newest - W it may keep or drop were never consulted again)."""
         seen = self._seen
-        seen.update(range(a, b + 1))
+        seen.update(zip(range(a, b + 1), msgs, strict=True) if msgs is not None else dict.fromkeys(range(a, b + 1)))
         self.newest = b
         if len(seen) > 2 * self.window + 2:
             cut = b - self.window
-            self._seen = {s for s in seen if s >= cut}
+            self._seen = {s: m for s, m in seen.items() if s >= cut}
 
-    def admit(self, k: int) -> Refusal | None:
+    def admit(self, k: int, msg: Any = None) -> Refusal | None:
         """:meth:`problem`, and :meth:`take` if there is none."""
-        why = self.problem(k)
+        why = self.problem(k, None, msg)
         if why is None:
-            self.take(k)
+            self.take(k, msg)
         return why
 
     def resync(self, k: int) -> None:
         """Follow the stream from index k on (e.g. after a restart): the window moves there."""
         self.newest = int(k)
-        self._seen = {s for s in self._seen if s >= self.newest - self.window}
+        self._seen = {s: m for s, m in self._seen.items() if s >= self.newest - self.window}
 
     def __len__(self) -> int:
         """Indices held (bounded by about 2 W + 2)."""

@@ -21,6 +21,7 @@ Times given to it (``now``) are monotonic seconds.
 from __future__ import annotations
 
 import math
+import operator
 import re
 import time
 from collections import deque
@@ -58,6 +59,23 @@ from twinsync.wire.run_start import MAX_SAMPLES, start_problem
 LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
+
+
+def _packets(frame: CloudFrame) -> list:
+    return [(p.k, p.t, p.u, p.y, p.crc) for p in frame.packets]
+
+
+#: per stream, whether a second message of an index carries the first's contents (its data; send and arrival times
+#: may differ): if not, it is refused as a ``conflict`` rather than a ``duplicate`` (twinsync.limits.StreamWindow)
+SAME_CONTENTS = {
+    TruthSample: operator.eq,
+    TwinSample: lambda a, b: (a.arch, a.t, a.y, a.latest_k, a.health, a.sync_est, a.alarm, a.stale)
+    == (b.arch, b.t, b.y, b.latest_k, b.health, b.sync_est, b.alarm, b.stale),
+    UplinkSample: lambda a, b: (a.t, a.u, a.y) == (b.t, b.u, b.y),
+    LinkEvent: lambda a, b: (a.t, a.lost, a.delay_s, a.cause, a.copies, a.corrupted)
+    == (b.t, b.lost, b.delay_s, b.cause, b.copies, b.corrupted),
+    CloudFrame: lambda a, b: _packets(a) == _packets(b),
+}
 MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
 _CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
@@ -192,10 +210,11 @@ class EvaluatorNode:
         self.expected_arch = arch  # the run's twin architecture (None: any)
         W = self.limits.window
         # per stream, the indices it may take now: within W of its newest, each once (twinsync.limits)
+        # (a second message of an index with other contents: a conflict, SAME_CONTENTS)
         self._windows: dict[type, StreamWindow] = {
-            TruthSample: StreamWindow(W, "TruthSample"), TwinSample: StreamWindow(W, "TwinSample"),
-            UplinkSample: StreamWindow(W, "UplinkSample"), LinkEvent: StreamWindow(W, "LinkEvent"),
-            **({CloudFrame: StreamWindow(W, "cloud frame tick")} if clock == "lockstep" else {})}
+            cls: StreamWindow(W, name, SAME_CONTENTS[cls]) for cls, name in (
+                (TruthSample, "TruthSample"), (TwinSample, "TwinSample"), (UplinkSample, "UplinkSample"),
+                (LinkEvent, "LinkEvent"), *([(CloudFrame, "cloud frame tick")] if clock == "lockstep" else []))}
         self._value_checks = {TruthSample: self._truth_values, TwinSample: self._twin_values,  # check(), by type
                               UplinkSample: self._uplink_values, LinkEvent: self._link_values,
                               CloudFrame: self._frame_values, NetChange: self._net_values}
@@ -275,7 +294,7 @@ class EvaluatorNode:
             if self._join_pending and cls is TruthSample:
                 self.joined(k)
             window = self._windows.get(cls)
-            if window is not None and (why := window.problem(k, self._resume_point(cls, now))) is not None:
+            if window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None:
                 if why.code == "duplicate" and (stream := STREAMS.get(cls)) is not None:
                     self.duplicates[stream] += 1
                 elif why.code == "too-old" and paired:
@@ -415,7 +434,7 @@ class EvaluatorNode:
             return []
         window = self._windows.get(cls)
         if window is not None:
-            window.take(msg.tick if cls is CloudFrame else msg.k)
+            window.take(msg.tick if cls is CloudFrame else msg.k, msg)
             self._last_taken[cls] = now
         if self.lateness:
             self._lateness(msg, arrival_ns)
@@ -499,7 +518,7 @@ class EvaluatorNode:
         if not check(self, msgs, np.arange(k0, k0 + n, dtype=float), limit):
             return None
         # -- every item passes: take them (what record() does, item by item)
-        window.take_range(k0, kl)
+        window.take_range(k0, kl, msgs)
         self._last_taken[cls] = self.last_progress = now
         stream = STREAMS.get(cls)
         if stream is not None:

@@ -99,7 +99,8 @@ class ProxyNode:
         self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
         self._heap: list[tuple[int, int, int, Held]] = []  # (due, k, seq, held): seq breaks any tie
         self._seq = itertools.count()
-        self._uplink = StreamWindow(window, "uplink sample")
+        # a second sample of an index with other data (t, u, y) is a conflict, not a duplicate
+        self._uplink = StreamWindow(window, "uplink sample", lambda a, b: (a.t, a.u, a.y) == (b.t, b.u, b.y))
         self.sent = 0  # accepted packets (fates drawn)
         self.lost = 0
         self.delivered = 0  # released so far
@@ -125,11 +126,11 @@ class ProxyNode:
         if not (newest < k <= newest + window.window and abs(u) <= lim.u_max and abs(y) <= lim.y_max
                 and abs(t - k * lim.Ts) <= lim.t_tol):
             # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
-            why = window.problem(k) or lim.values(k, t, u, y)
+            why = window.problem(k, None, pkt) or lim.values(k, t, u, y)
             if why is not None:
                 self.duplicates += why.code == "duplicate"
                 return Rejected(why)
-        window.take(k)
+        window.take(k, pkt)
         link = self.link
         deliveries = link.send(k, t)
         self.sent += 1

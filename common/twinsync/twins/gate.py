@@ -18,6 +18,8 @@ Reasons (:data:`REASONS`):
   running ahead of the cloud's. Anything further is corrupt, and taking it would make the twin's "newest"
   sample jump ahead (a Kalman twin would predict 10^12 steps; every later, genuine packet would look stale).
 * ``duplicate``: a sample index the twin already holds (the first copy wins).
+* ``conflict``: a sample index the twin already holds, with other values (the first wins): two genuine-looking
+  packets of one sample, which no link delivers (its copies are alike; a corrupted one fails its CRC before).
 * ``too-old``: older than the window the twin keeps (Kalman twins: more than ``window`` samples before the
   newest accepted sample).
 * ``stale``: older than the newest sample a hold-the-newest twin (I, III, III+) already holds: it can no longer
@@ -33,7 +35,7 @@ from twinsync.limits import Limits
 from twinsync.link.impairment import Packet
 
 MAX_ABS = 1e6  # m: no position is ever this large (the backstop of the sync monitor, twinsync.monitor.health)
-REASONS = ("non-finite", "out-of-range", "negative-index", "future", "duplicate", "too-old", "stale")
+REASONS = ("non-finite", "out-of-range", "negative-index", "future", "duplicate", "conflict", "too-old", "stale")
 
 
 class PacketGate:
@@ -89,7 +91,7 @@ class HeldSample:
         if not self.gate.admit(pkt):
             return False
         if pkt.k == self.k:
-            return self.gate.reject("duplicate")
+            return self.gate.reject("duplicate" if (pkt.y, pkt.u) == (self.y, self.u) else "conflict")
         if pkt.k < self.k:
             return self.gate.reject("stale")
         self.k, self.y, self.u = pkt.k, pkt.y, pkt.u

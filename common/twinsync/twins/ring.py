@@ -9,7 +9,8 @@ Used by the Kalman twins (II) and the UKF; the filter itself stays theirs. Per f
     ring.done(plan)
 
 Acceptance (on top of :class:`~twinsync.twins.gate.PacketGate`): a packet older than ``window`` samples behind
-the newest accepted one is "too-old", one already buffered a "duplicate"; both are counted and dropped.
+the newest accepted one is "too-old", one already buffered a "duplicate" (a "conflict" if its values differ); each
+is counted and dropped.
 Memory: the packets and posteriors within the window plus one anchor before it, pruned in amortised batches.
 """
 
@@ -63,8 +64,9 @@ class PacketRing:
         if head >= 0 and k <= head - self.window:
             self.gate.reject("too-old")
             return
-        if k in self.packets:  # every accepted k within the window is still buffered
-            self.gate.reject("duplicate")
+        if (first := self.packets.get(k)) is not None:  # every accepted k within the window is still buffered
+            same = (first.t, first.u, first.y) == (pkt.t, pkt.u, pkt.y)
+            self.gate.reject("duplicate" if same else "conflict")
             return
         self.packets[k] = pkt
         self.pending.append(k)
