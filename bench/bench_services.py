@@ -286,7 +286,9 @@ def authentication_cost(tmp: Path, model_path: Path, args, duration: float) -> d
             runs[name].append(lockstep_run(tmp, model_path, args, duration, insecure=insecure)["samples_per_s"])
     med = {name: float(np.median(v)) for name, v in runs.items()}
     return {"with_mac_samples_per_s": med["with_mac"], "without_mac_samples_per_s": med["without_mac"],
-            "cost_pct": (1 - med["with_mac"] / med["without_mac"]) * 100, "runs_samples_per_s": runs}
+            "cost_pct": (1 - med["with_mac"] / med["without_mac"]) * 100, "runs_samples_per_s": runs,
+            "best_with_mac_samples_per_s": max(runs["with_mac"]),
+            "best_without_mac_samples_per_s": max(runs["without_mac"])}
 
 
 def percentiles(xs: list[float]) -> dict:
@@ -570,10 +572,11 @@ def print_report(res: dict) -> None:
                          f"{c['ratio_wall_over_in_process']:.1f}"))
         if a := ls.get("authentication"):
             n = len(a["runs_samples_per_s"]["with_mac"])
-            rows.append((f"  data phase, every message with the run's MAC (median of {n})", "",
-                         f"{a['with_mac_samples_per_s']:,.0f}", ""))
-            rows.append((f"  data phase, without (--insecure; median of {n}): MAC cost {a['cost_pct']:.1f} %", "",
-                         f"{a['without_mac_samples_per_s']:,.0f}", ""))
+            rows.append((f"  data phase, every message with the run's MAC (median of {n}; best)", "",
+                         f"{a['with_mac_samples_per_s']:,.0f}; {a['best_with_mac_samples_per_s']:,.0f}", ""))
+            rows.append((f"  data phase, without (--insecure; median of {n}; best): MAC cost {a['cost_pct']:.1f} %",
+                         "", f"{a['without_mac_samples_per_s']:,.0f}; {a['best_without_mac_samples_per_s']:,.0f}",
+                         ""))
         print(table(rows))
         f = ls.get("flow") or {}
         print(f"twin output bit-identical to the in-process run: {'yes' if ls['twin_output_bit_identical'] else 'NO'}"

@@ -278,21 +278,21 @@ class ServiceSession:
         """A subscriber's sample as an item (key, payload bytes, arrival ns), or None: refused unauthenticated
         (counted, :class:`RefusedTally`; ``q``: the queue whose reader hands the count on)."""
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        if self.auth is not None:
-            att = sample.attachment
-            if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
-                self.refused.add(key, why, q)
-                return None
+        if self.auth is not None and self._refused(key, payload, sample.attachment, q) is not None:
+            return None
         return key, payload, arrival_ns
 
     def query_problem(self, query: zenoh.Query, payload: bytes) -> Refusal | None:
         """Why a query (its ``payload``, b"" for none) is not the run's (counted), or None."""
-        if self.auth is None:
-            return None
-        att = query.attachment
-        key = str(query.key_expr)
-        if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
-            self.refused.add(key, why)
+        return None if self.auth is None else self._refused(str(query.key_expr), payload, query.attachment)
+
+    def _refused(self, key: str, payload: bytes, attachment: zenoh.ZBytes | None,
+                 q: Inbox | queue.Queue | None = None) -> Refusal | None:
+        """The check of a message's MAC (:meth:`twinsync.wire.auth.RunAuth.check`): its refusal, counted (``q``:
+        :meth:`RefusedTally.add`'s), or None."""
+        why = self.auth.check(key, payload, None if attachment is None else attachment.to_bytes())
+        if why is not None:
+            self.refused.add(key, why, q)
         return why
 
     def reply(self, query: zenoh.Query, key: str, payload: bytes) -> None:
@@ -313,12 +313,9 @@ class ServiceSession:
         if reply.ok is None:
             return None
         sample = reply.ok
-        key, payload = str(sample.key_expr), sample.payload.to_bytes()
-        if self.auth is not None:
-            att = sample.attachment
-            if (why := self.auth.check(key, payload, None if att is None else att.to_bytes())) is not None:
-                self.refused.add(key, why)
-                return None
+        payload = sample.payload.to_bytes()
+        if self.auth is not None and self._refused(str(sample.key_expr), payload, sample.attachment) is not None:
+            return None
         return payload
 
     def serve(self, key: str, handler: Callable[[bytes], tuple[bool, bytes]]) -> None:
