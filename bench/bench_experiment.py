@@ -22,7 +22,8 @@ from benchlib import host, progress_for, table
 
 from twinsync.config import RunConfig
 from twinsync.plant.loop import LocalLoop, simulate
-from twinsync.studies.experiment import run_experiment, run_twin, score
+from twinsync.scoring.metrics import score
+from twinsync.studies.experiment import run_experiment, run_twin
 from twinsync.studies.identification import identify
 from twinsync.twins import PAPER_ARCHS, resolve
 

@@ -355,7 +355,7 @@ def test_the_fleet_tally_refuses_what_is_not_part_of_the_run_and_scores_per_plan
     assert tally.record(msgspec.structs.replace(truth, k=1), 0.0, 0).e_true == [0.1, 0.2]
     assert tally.ticks["truth"] == tally.ticks["twin"] == 2
     per, fleet = tally.scores(fleet_of_size(RunConfig(), 2).configs(), None)
-    from twinsync.studies.experiment import score
+    from twinsync.scoring.metrics import score
 
     one = np.array
     assert per["p1"]["architectures"]["kalman"] == score(one([0.0, 0.01]), one([0.2, 0.2]), one([0.2, 0.2]),

@@ -13,9 +13,11 @@ from hypothesis import strategies as st
 from twinsync.config import RunConfig
 from twinsync.logs.run_log import RunMeta, link_periods, run_result
 from twinsync.nodes import EvaluatorNode
+from twinsync.plant.faults import first_fault_s
 from twinsync.plant.scenario import PAPER
+from twinsync.scoring.metrics import score
 from twinsync.scoring.streaming import LinkPeriods, RunScore, TwinScore
-from twinsync.studies.experiment import first_fault_s, run_experiment, score
+from twinsync.studies.experiment import run_experiment
 from twinsync.wire.messages import Control, TruthSample, TwinSample
 
 THETA_MAX = 0.5

@@ -203,9 +203,10 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
     ``alarm`` the twin's sync alarm per sample; ``net_changes`` the link's profiles as (first sample, label):
     with a run-time change, ``link_periods`` gives the twin's error over each profile's span. The evaluator
     computes the same, bit for bit, one sample at a time (:class:`twinsync.scoring.streaming.RunScore`)."""
+    from twinsync.plant.faults import first_fault_s
     from twinsync.plant.loop import beam_report  # only to score (keeps the services' start-up light)
+    from twinsync.scoring.metrics import score  # scoring: imported when used
     from twinsync.scoring.streaming import Scored
-    from twinsync.studies.experiment import first_fault_s, score  # scoring: imported when used
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
     scored = Scored(len(t), sat, beam_report(t, off_beam), score(t, r, y, y_twin, first_fault_s(meta.config), alarm),

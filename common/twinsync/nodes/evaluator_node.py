@@ -237,7 +237,7 @@ class EvaluatorNode:
     @classmethod
     def of_run(cls, cfg, now: float | None = None) -> EvaluatorNode:
         """The node of a run configuration (a :class:`twinsync.config.RunConfig`)."""
-        from twinsync.studies.experiment import first_fault_s
+        from twinsync.plant.faults import first_fault_s
         from twinsync.twins import resolve
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,

@@ -219,10 +219,11 @@ class FleetTally:
 
     def scores(self, cfgs, model) -> tuple[dict[str, PlantResult], dict[str, Spread | None]]:
         """Per plant (by id) its metrics as ``twinsync experiment`` scores them
-        (:func:`twinsync.studies.experiment.score`
+        (:func:`twinsync.scoring.metrics.score`
         over the ticks with both truth and twin output), and the fleet-wide summary (each numeric metric's mean,
         min, max over the plants)."""
-        from twinsync.studies.experiment import first_fault_s, score
+        from twinsync.plant.faults import first_fault_s
+        from twinsync.scoring.metrics import score
 
         ks = np.flatnonzero(self.have_truth & self.have_twin)
         t = ks * self.Ts  # k * Ts, as the plant computes it (one IEEE product)

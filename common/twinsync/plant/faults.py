@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:  # the configuration checks a fault's kind here: the faults import none of it
-    from twinsync.config import FaultConfig, PlantConfig
+    from twinsync.config import FaultConfig, PlantConfig, RunConfig
 
 
 class Fault(Protocol):
@@ -123,4 +123,10 @@ class FaultSchedule:
         return y
 
 
-__all__ = ["ActuatorGain", "ActuatorStuck", "FAULTS", "Fault", "FaultSchedule", "MassFault", "SensorBias"]
+def first_fault_s(cfg: RunConfig) -> float | None:
+    """The time of the run's first plant fault, s (None without faults)."""
+    return min((f.t_s for f in cfg.faults), default=None)
+
+
+__all__ = ["ActuatorGain", "ActuatorStuck", "FAULTS", "Fault", "FaultSchedule", "MassFault", "SensorBias",
+           "first_fault_s"]

@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from twinsync.scoring.result import TwinMetrics
+
 SYNC_BAND = 0.02  # in sync: |e| (or its 1 s RMS) within this share of |y| (the paper's 2 %)
 SYNC_WINDOW_S = 1.0  # s, the robust rule's trailing window (and the final window that must stay in band)
 
@@ -144,5 +146,28 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
     return out
 
 
+def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
+          fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
+    """The metrics of one twin against the true and the measured position; with a fault at
+    ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
+    sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
+    e = np.asarray(r_true, float) - np.asarray(y_twin, float)
+    rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it
+    vs_true = error_metrics(t, r_true, y_twin, rms=rms)
+    vs_meas = error_metrics(t, y_meas, y_twin)
+    extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
+    if alarm is not None:
+        extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
+    return TwinMetrics(
+        mean_abs_error_true=vs_true.mean_abs, mean_abs_error_measured=vs_meas.mean_abs,
+        rms_error_true=vs_true.rms, rms_error_measured=vs_meas.rms,
+        max_abs_error_after_25s_true=vs_true.max_abs_after,
+        settling_time_s=vs_true.settling_time_s, settling_time_robust_s=vs_true.settling_time_robust_s,
+        settling_time_measured_s=vs_meas.settling_time_s,
+        settling_time_robust_measured_s=vs_meas.settling_time_robust_s,
+        **extra,
+    )
+
+
 __all__ = ["ErrorMetrics", "SYNC_BAND", "SYNC_WINDOW_S", "alarm_metrics", "error_metrics", "moving_rms", "resync_time",
-           "running_sum", "settling_time", "window_samples"]
+           "running_sum", "score", "settling_time", "window_samples"]

@@ -1,6 +1,6 @@
 """The typed result schema: what scoring a run yields, one struct per level.
 
-* :class:`TwinMetrics` -- one architecture's metrics on one run (:func:`twinsync.studies.experiment.score`, the
+* :class:`TwinMetrics` -- one architecture's metrics on one run (:func:`twinsync.scoring.metrics.score`, the
   streaming :class:`twinsync.scoring.streaming.TwinScore`, a fleet plant's).
 * :class:`RunResult` -- one run: the configuration's headline, the bound, the plant's figures and each architecture's
   metrics (``twinsync experiment --json``, ``twinsync report``, the evaluator's summary).

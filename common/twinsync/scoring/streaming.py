@@ -4,7 +4,7 @@ trailing window of n + 1 running sums for the 1 s moving RMS (n samples of ``SYN
 
 The numbers are those of the batch functions bit for bit: every sum is the same left-to-right float sum (the
 batch takes ``np.cumsum``), and every rule is a comparison of the same floats (tests/test_scoring.py checks
-random and real series, sample by sample, against :func:`twinsync.studies.experiment.score`).
+random and real series, sample by sample, against :func:`twinsync.scoring.metrics.score`).
 """
 
 from __future__ import annotations
@@ -247,7 +247,7 @@ class AlarmStream:
 
 class TwinScore:
     """One twin's metrics against the true and the measured position, one aligned sample at a time in k order:
-    the dict of :func:`twinsync.studies.experiment.score` (with ``fault_t``, the re-sync time; with ``alarm``, the alarm
+    the metrics of :func:`twinsync.scoring.metrics.score` (with ``fault_t``, the re-sync time; with ``alarm``, the alarm
     metrics)."""
 
     def __init__(self, fault_t: float | None = None, alarm: bool = True, window_s: float = SYNC_WINDOW_S) -> None:
@@ -398,7 +398,7 @@ class Scored:
     samples: int
     saturation_fraction: float
     beam: dict
-    metrics: TwinMetrics  # the twin's, as :func:`twinsync.studies.experiment.score` gives them
+    metrics: TwinMetrics  # the twin's, as :func:`twinsync.scoring.metrics.score` gives them
     link_periods: list[LinkPeriod]
 
 

@@ -20,9 +20,10 @@ from twinsync.link.impairment import Packet
 from twinsync.link.netem import uplink_link
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
+from twinsync.plant.faults import first_fault_s
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
 from twinsync.scoring.bound import Bounds, best_twin, bounds_for_run
-from twinsync.scoring.metrics import alarm_metrics, error_metrics, moving_rms, resync_time, window_samples
+from twinsync.scoring.metrics import score
 from twinsync.scoring.result import (
     COUNTED,
     BoundRatio,
@@ -93,34 +94,6 @@ def _once(fn: Callable):
         return memo[1]
 
     return once
-
-
-def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
-          fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
-    """The metrics of one twin against the true and the measured position; with a fault at
-    ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
-    sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
-    e = np.asarray(r_true, float) - np.asarray(y_twin, float)
-    rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it
-    vs_true = error_metrics(t, r_true, y_twin, rms=rms)
-    vs_meas = error_metrics(t, y_meas, y_twin)
-    extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
-    if alarm is not None:
-        extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
-    return TwinMetrics(
-        mean_abs_error_true=vs_true.mean_abs, mean_abs_error_measured=vs_meas.mean_abs,
-        rms_error_true=vs_true.rms, rms_error_measured=vs_meas.rms,
-        max_abs_error_after_25s_true=vs_true.max_abs_after,
-        settling_time_s=vs_true.settling_time_s, settling_time_robust_s=vs_true.settling_time_robust_s,
-        settling_time_measured_s=vs_meas.settling_time_s,
-        settling_time_robust_measured_s=vs_meas.settling_time_robust_s,
-        **extra,
-    )
-
-
-def first_fault_s(cfg: RunConfig) -> float | None:
-    """The time of the run's first plant fault, s (None without faults)."""
-    return min((f.t_s for f in cfg.faults), default=None)
 
 
 @dataclass
@@ -251,5 +224,5 @@ def seeds_result(results: list[RunResult]) -> SeedsResult:
     return SeedsResult(seeds=[r.seed for r in results], mean=mean, runs=results)
 
 
-__all__ = ["ExperimentResult", "LINK_APPROXIMATION", "TwinRun", "first_fault_s", "mean_bound", "mean_over_seeds",
-           "result_json", "run", "run_experiment", "run_twin", "score", "seeds_result", "twin_prior"]
+__all__ = ["ExperimentResult", "LINK_APPROXIMATION", "TwinRun", "mean_bound", "mean_over_seeds",
+           "result_json", "run", "run_experiment", "run_twin", "seeds_result", "twin_prior"]

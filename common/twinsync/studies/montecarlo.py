@@ -8,7 +8,7 @@ A run is one (point, architecture). The plant traces are simulated once per dist
 twin settings, setpoints and controller) and run as one numpy computation per group of up to :data:`CHUNK` runs (a
 group of fewer than :data:`MIN_GROUP` runs the scalar core: faster for so few); every other run goes through the
 scalar :func:`~twinsync.studies.experiment.run_twin`. Metrics per run with
-:func:`twinsync.studies.experiment.score`, as the scalar experiment scores.
+:func:`twinsync.scoring.metrics.score`, as the scalar experiment scores.
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ from twinsync.link.schedule import Schedule, schedule
 from twinsync.monitor.batch import monitor_batch
 from twinsync.monitor.health import SyncMonitor
 from twinsync.plant.batch import plant_key, simulate_batch
+from twinsync.plant.faults import first_fault_s
 from twinsync.plant.loop import PlantTrace
-from twinsync.studies.experiment import ExperimentResult, TwinRun, first_fault_s, run_twin, score
+from twinsync.scoring.metrics import score
+from twinsync.studies.experiment import ExperimentResult, TwinRun, run_twin
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, resolve
 from twinsync.twins.batch import batch_outputs
