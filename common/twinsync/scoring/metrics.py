@@ -21,6 +21,9 @@ from twinsync.scoring.result import TwinMetrics
 
 SYNC_BAND = 0.02  # in sync: |e| (or its 1 s RMS) within this share of |y| (the paper's 2 %)
 SYNC_WINDOW_S = 1.0  # s, the robust rule's trailing window (and the final window that must stay in band)
+#: s, the settling window: the steady-state figures (mean |e| after it, the headline's steady ratio) leave out the
+#: samples at t < this from the run's start (the twin's start-up transient and the bound's, ~1.5 s on the paper's link)
+SETTLE_WINDOW_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -30,6 +33,7 @@ class ErrorMetrics:
     max_abs_after: float | None  # max |e| at t >= after_s, m (None: no sample that late)
     settling_time_s: float | None
     settling_time_robust_s: float | None
+    mean_abs_steady: float | None = None  # m, mean |e| at t >= the settling window (None: no sample that late)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -85,14 +89,16 @@ def resync_time(t: np.ndarray, err: np.ndarray, ref: np.ndarray, t_fault: float,
 
 
 def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: float = 25.0,
-                  window_s: float = SYNC_WINDOW_S, rms: np.ndarray | None = None) -> ErrorMetrics:
+                  window_s: float = SYNC_WINDOW_S, rms: np.ndarray | None = None,
+                  settle_window_s: float = SETTLE_WINDOW_S) -> ErrorMetrics:
     """Metrics of e = ref - twin over aligned arrays (t in s, ref and twin in m); ``rms``: the moving RMS of e
-    over ``window_s`` if already computed."""
+    over ``window_s`` if already computed; the steady mean |e| over t >= ``settle_window_s`` (s)."""
     t = np.asarray(t, float)
     e = np.asarray(ref, float) - np.asarray(twin, float)
     if len(e) == 0:
         raise ValueError("no aligned samples to score")
     late = e[t >= after_s]
+    steady = e[t >= settle_window_s]
     n = window_samples(t, window_s)
     return ErrorMetrics(
         mean_abs=running_sum(np.abs(e)) / len(e),
@@ -100,6 +106,7 @@ def error_metrics(t: np.ndarray, ref: np.ndarray, twin: np.ndarray, after_s: flo
         max_abs_after=float(np.max(np.abs(late))) if len(late) else None,
         settling_time_s=settling_time(t, e, ref),
         settling_time_robust_s=settling_time(t, moving_rms(e, n) if rms is None else rms, ref),
+        mean_abs_steady=running_sum(np.abs(steady)) / len(steady) if len(steady) else None,
     )
 
 
@@ -165,9 +172,10 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
         settling_time_s=vs_true.settling_time_s, settling_time_robust_s=vs_true.settling_time_robust_s,
         settling_time_measured_s=vs_meas.settling_time_s,
         settling_time_robust_measured_s=vs_meas.settling_time_robust_s,
+        mean_abs_error_true_steady=vs_true.mean_abs_steady,
         **extra,
     )
 
 
-__all__ = ["ErrorMetrics", "SYNC_BAND", "SYNC_WINDOW_S", "alarm_metrics", "error_metrics", "moving_rms", "resync_time",
-           "running_sum", "score", "settling_time", "window_samples"]
+__all__ = ["ErrorMetrics", "SETTLE_WINDOW_S", "SYNC_BAND", "SYNC_WINDOW_S", "alarm_metrics", "error_metrics",
+           "moving_rms", "resync_time", "running_sum", "score", "settling_time", "window_samples"]

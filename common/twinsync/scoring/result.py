@@ -75,6 +75,9 @@ class TwinMetrics(Record, kw_only=True):
     alarm_latency_s: float | None | UnsetType = UNSET  # s from the fault to the first edge (0: already up; None: none)
     lost_sync_s: float | None | UnsetType = UNSET  # s from the fault until the twin first left sync (None: never)
     missed_alarm: bool | UnsetType = UNSET  # lost sync after the fault and no alarm
+    # m, mean |e| vs the true position at t >= the settling window (scoring.metrics.SETTLE_WINDOW_S; None: no sample
+    # that late)
+    mean_abs_error_true_steady: float | None | UnsetType = UNSET
 
 
 #: Times that a run may not have (None: never settled, re-synced, alarmed, lost sync): over seeds their mean is
@@ -115,6 +118,7 @@ class MeanTwinMetrics(Record, kw_only=True):
     lost_sync_s: float | None | UnsetType = UNSET
     lost_sync_runs: int | UnsetType = UNSET
     missed_alarm: float | UnsetType = UNSET  # the share of seeds with a missed alarm
+    mean_abs_error_true_steady: float | None | UnsetType = UNSET  # m, the mean over the seeds that have one
 
 
 class BoundRatio(Record, kw_only=True):
@@ -124,6 +128,22 @@ class BoundRatio(Record, kw_only=True):
     mean_abs: float  # m
     ratio: float
     ratio_sd: float | None | UnsetType = UNSET  # how much one run's ratio scatters (a twin at the bound)
+
+
+class Headline(Record, kw_only=True):
+    """The headline that cannot flatter (:func:`twinsync.scoring.headline.headline`): one architecture chosen for
+    every seed alike -- the one with the lowest mean steady ratio -- its steady mean |e| (after the settling window)
+    against the steady loss-aware bound (c), with a 95 % t-interval over the seeds, and its whole-run ratio."""
+
+    best_fixed_arch: str
+    ratio_steady: float  # mean over seeds of mean_abs_error_true_steady / bound with_loss_mean_abs
+    ratio_steady_ci95: tuple[float, float] | None  # the 95 % t-interval of that mean over the seeds (None: one run)
+    ratio_run: float  # mean over seeds of its mean_abs_error_true / (c) over the run (Bounds.headline)
+    settle_window_s: float  # s, the samples before it are left out of the steady figures
+    seeds: int  # n, the runs the ratios are over
+    mean_abs_steady: float  # m, its steady mean |e| (mean over seeds)
+    bound_steady: float  # m, the steady bound (c) (mean over seeds)
+    ratio_steady_by_arch: dict[str, float]  # every architecture's mean steady ratio, in the runs' order
 
 
 class LinkPeriod(Record, kw_only=True):
@@ -157,6 +177,7 @@ class RunResult(Record, kw_only=True):
     packets_lost: int
     architectures: dict[str, TwinMetrics]
     bound_ratio: BoundRatio | UnsetType = UNSET
+    headline: Headline | UnsetType = UNSET  # the run's own figures (ci95 None); left out without a steady figure
     link_periods: list[LinkPeriod] | UnsetType = UNSET  # with a run-time change of the link
     lateness: dict[str, Any] | UnsetType = UNSET  # real time: each service's late ticks
     counts: dict[str, Any] | UnsetType = UNSET  # what the evaluator took in, per stream
@@ -185,6 +206,7 @@ class SeedsResult(Record, kw_only=True):
 
     seeds: list[int]
     mean: MeanOfSeeds
+    headline: Headline | UnsetType = UNSET  # over the seeds; left out without a steady figure
     runs: list[RunResult]
     plots: list[str] | UnsetType = UNSET
 
@@ -263,5 +285,6 @@ def fleet_spread(per: dict[str, PlantResult], arch: str) -> dict[str, Spread | N
     return out
 
 
-__all__ = ["COUNTED", "BoundRatio", "FleetResult", "FleetSummary", "LinkPeriod", "MeanOfSeeds", "MeanTwinMetrics",
-           "PlantResult", "Record", "RunResult", "SeedsResult", "Spread", "TwinMetrics", "fleet_spread", "to_json"]
+__all__ = ["COUNTED", "BoundRatio", "FleetResult", "FleetSummary", "Headline", "LinkPeriod", "MeanOfSeeds",
+           "MeanTwinMetrics", "PlantResult", "Record", "RunResult", "SeedsResult", "Spread", "TwinMetrics",
+           "fleet_spread", "to_json"]

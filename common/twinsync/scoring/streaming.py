@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twinsync.scoring.metrics import SYNC_BAND, SYNC_WINDOW_S
+from twinsync.scoring.metrics import SETTLE_WINDOW_S, SYNC_BAND, SYNC_WINDOW_S
 from twinsync.scoring.result import LinkPeriod, TwinMetrics
 
 
@@ -129,6 +129,9 @@ class ErrorStream:
     sum_abs: float = 0.0  # m, left to right
     sum_sq: float = 0.0  # m^2, left to right
     max_after: float | None = None  # m
+    settle_window_s: float = SETTLE_WINDOW_S  # s, the steady sums take the samples at t >= it
+    n_steady: int = 0
+    sum_abs_steady: float = 0.0  # m, left to right
     settling: Settling = field(default_factory=Settling)
     robust: Settling = field(default_factory=Settling)
     rms: MovingRms = field(default_factory=MovingRms)
@@ -142,6 +145,9 @@ class ErrorStream:
         self.sum_sq += e * e
         if t >= self.after_s and (self.max_after is None or a > self.max_after):
             self.max_after = a
+        if t >= self.settle_window_s:
+            self.n_steady += 1
+            self.sum_abs_steady += a
         self.settling.add(t, e, ref)
         m = self.rms.add(e)
         self.robust.add(t, m, ref)
@@ -157,18 +163,24 @@ class ErrorStream:
         late = a[t >= self.after_s]
         if len(late) and (self.max_after is None or late.max() > self.max_after):
             self.max_after = float(late.max())
+        steady = a[t >= self.settle_window_s]
+        if len(steady):
+            self.n_steady += len(steady)
+            self.sum_abs_steady = float(np.cumsum(np.concatenate(([self.sum_abs_steady], steady)))[-1])
         self.settling.add_many(t, e, ref)
         m = self.rms.add_many(e)
         self.robust.add_many(t, m, ref)
         return m
 
     def metrics(self) -> dict:
-        """mean_abs, rms, max_abs_after, settling_time_s, settling_time_robust_s (as ErrorMetrics.as_dict)."""
+        """mean_abs, rms, max_abs_after, settling_time_s, settling_time_robust_s, mean_abs_steady (as
+        ErrorMetrics.as_dict)."""
         if not self.n:
             raise ValueError("no aligned samples to score")
         return {"mean_abs": self.sum_abs / self.n, "rms": math.sqrt(self.sum_sq / self.n),
                 "max_abs_after": self.max_after, "settling_time_s": self.settling.value(),
-                "settling_time_robust_s": self.robust.value()}
+                "settling_time_robust_s": self.robust.value(),
+                "mean_abs_steady": self.sum_abs_steady / self.n_steady if self.n_steady else None}
 
 
 class AlarmStream:
@@ -300,6 +312,7 @@ class TwinScore:
             settling_time_s=vs_true["settling_time_s"], settling_time_robust_s=vs_true["settling_time_robust_s"],
             settling_time_measured_s=vs_meas["settling_time_s"],
             settling_time_robust_measured_s=vs_meas["settling_time_robust_s"],
+            mean_abs_error_true_steady=vs_true["mean_abs_steady"],
             **extra,
         )
 

@@ -23,6 +23,7 @@ from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.plant.faults import first_fault_s
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
 from twinsync.scoring.bound import Bounds, best_twin, bounds_for_run
+from twinsync.scoring.headline import headline
 from twinsync.scoring.metrics import score
 from twinsync.scoring.result import (
     COUNTED,
@@ -138,6 +139,8 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
     if metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
         name, best = best_twin(metrics)
         out.bound_ratio = BoundRatio(best=name, mean_abs=best, ratio=bound.ratio(best), ratio_sd=bound.ratio_sd)
+        if (head := headline([out])) is not None:  # the steady figures of the run alone
+            out.headline = head
     return out
 
 
@@ -211,8 +214,9 @@ def mean_bound(results: list[RunResult]) -> dict:
 
 
 def seeds_result(results: list[RunResult]) -> SeedsResult:
-    """The runs of several seeds and their means; the headline: the mean ratio, and the architecture best in most
-    seeds."""
+    """The runs of several seeds and their means; ``bound_ratio``: the mean ratio, and the architecture best in most
+    seeds; ``headline``: the best fixed architecture's steady ratio with its interval
+    (:func:`twinsync.scoring.headline.headline`)."""
     n = len(results)
     best = [r.bound_ratio.best for r in results]
     ratio = BoundRatio(best=max(set(best), key=best.count), mean_abs=sum(r.bound_ratio.mean_abs for r in results) / n,
@@ -221,7 +225,10 @@ def seeds_result(results: list[RunResult]) -> SeedsResult:
                        acceleration_gain=sum(r.acceleration_gain for r in results) / n,
                        true_acceleration_gain=results[0].true_acceleration_gain, bound=mean_bound(results),
                        bound_ratio=ratio)
-    return SeedsResult(seeds=[r.seed for r in results], mean=mean, runs=results)
+    out = SeedsResult(seeds=[r.seed for r in results], mean=mean, runs=results)
+    if (head := headline(results)) is not None:
+        out.headline = head
+    return out
 
 
 __all__ = ["ExperimentResult", "LINK_APPROXIMATION", "TwinRun", "mean_bound", "mean_over_seeds",
