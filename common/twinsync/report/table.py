@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 
 def _f(v: float | None, unit: str = "", digits: int = 4) -> str:
     if v is None:
@@ -56,9 +58,81 @@ def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
     return out
 
 
-def format_table(result: dict, title: str = "", seeds: int | None = None) -> str:
+def _headline_lines(h: dict, archs: dict[str, dict], bound: dict | None) -> list[str]:
+    """The headline (:class:`twinsync.scoring.result.Headline`): the best fixed architecture's steady ratio with
+    its interval, its whole-run ratio, every architecture's steady ratio, and what the window leaves in."""
+    ci, n, window = h["ratio_steady_ci95"], h["seeds"], h["settle_window_s"]
+    spread = (f", 95 % t-interval [{ci[0]:.3f}, {ci[1]:.3f}] over n = {n} seeds" if ci is not None
+              else " (one run: no interval)")
+    lines = [f"headline: best fixed architecture {h['best_fixed_arch']}, steady (t >= {window:g} s) "
+             f"{h['mean_abs_steady']:.4f} m against the steady bound (c) {h['bound_steady']:.4f} m: "
+             f"{h['ratio_steady']:.3f} x{spread}; whole run {h['ratio_run']:.3f} x (c) over the run",
+             "  steady ratio per architecture: "
+             + ", ".join(f"{a} {r:.3g}" for a, r in h["ratio_steady_by_arch"].items())]
+    late = [f"{a} {m['settling_time_robust_s']:.2f} s" for a, m in archs.items()
+            if (m.get("settling_time_robust_s") or 0.0) > window]
+    settle = (bound or {}).get("run_settle_s")
+    if settle is not None and settle > window:
+        late.insert(0, f"bound (c) {settle:.2f} s")
+    if late:
+        lines.append(f"  settled (robust rule) after the {window:g} s window, so their steady figures hold some "
+                     "transient: " + ", ".join(late))
+    return lines
+
+
+def _paper_lines(archs: dict[str, dict], bound: dict | None) -> list[str]:
+    """How the figures at hand compare with the paper's: which settling rule gives the paper's times, and where
+    and why the ranking differs (nothing without the paper's II and III)."""
+    from twinsync.config import NetworkConfig
+    from twinsync.twins.names import ARCHITECTURES
+
+    name = {a: f"{ARCHITECTURES[a].numeral} {a}".strip() for a in archs if a in ARCHITECTURES}
+    paper = {ARCHITECTURES[a].numeral: (a, ARCHITECTURES[a].paper) for a in name
+             if ARCHITECTURES[a].paper is not None and ARCHITECTURES[a].paper.mean_abs_error is not None}
+    if not {"II", "III"} <= paper.keys() or not bound:
+        return []
+    (ii, p_ii), (iii, p_iii) = paper["II"], paper["III"]
+    net = NetworkConfig()
+    paper_link = math.isclose(bound["delay_s"], net.delay_s) and math.isclose(bound["loss"], net.loss)
+    link = ("the paper's link" if paper_link else
+            f"NOT the paper's link, {net.delay_s * 1e3:g} ms, {net.loss:.1%}")
+    # settling: the rule whose times lie nearest the paper's (log distance over II and III)
+    rules = {"settle": "settling_time_s", "settle robust": "settling_time_robust_s"}
+    dist = {r: sum(abs(math.log(archs[a][k] / p.settling_time_s)) for a, p in paper.values())
+            for r, k in rules.items() if all(archs[a][k] is not None for a, _ in paper.values())}
+    times = "; ".join(f"{r} II {_f(archs[ii][k], ' s', 2)}, III {_f(archs[iii][k], ' s', 2)}"
+                      for r, k in rules.items())
+    near = f"nearest our {min(dist, key=dist.__getitem__)}" if dist else "not matched: no rule of ours settled both"
+    lines = [f"compared with the paper ({link}):",
+             f"  settling: the paper's rule (|y - y'| within 2 % of y) is our settle on raw |e| against the truth "
+             f"(against the measured y the noise alone leaves the band); its times (II {p_ii.settling_time_s:g} s, "
+             f"III {p_iii.settling_time_s:g} s) are {near} ({times}): raw |e|'s is set by the last noise spike"]
+    ours = sorted(name, key=lambda a: archs[a]["mean_abs_error_true"])
+    lines.append("  ranking by mean|e|: here " + " < ".join(f"{name[a]} {archs[a]['mean_abs_error_true']:.4f}"
+                                                          for a in ours)
+                 + f" m; the paper III {p_iii.mean_abs_error:g} < II {p_ii.mean_abs_error:g} m")
+    m_ii, m_iii = archs[ii]["mean_abs_error_true"], archs[iii]["mean_abs_error_true"]
+    s_ii, s_iii = archs[ii].get("mean_abs_error_true_steady"), archs[iii].get("mean_abs_error_true_steady")
+    lines.append(f"  {'II below III: the ranking differs' if m_ii < m_iii else 'III below II, as in the paper'}; "
+                 f"II/III = {m_ii / m_iii:.2f} here, {p_ii.mean_abs_error / p_iii.mean_abs_error:.2f} in the paper. "
+                 f"Its II is {p_ii.mean_abs_error / m_ii:.1f} x ours"
+                 + (f", whose whole run is {m_ii / s_ii - 1:+.0%} on its steady mean|e| (it starts from the first "
+                    f"measurement): the paper's II mean carries a long transient ({p_ii.settling_time_s:g} s)"
+                    if s_ii else ""))
+    if s_ii and s_iii:
+        steady, over_run = bound["with_loss_mean_abs"], bound.get("run_mean_abs", bound["with_loss_mean_abs"])
+        lines.append(f"  steady, III is {s_iii / steady:.2f} x (c), II {s_ii / steady:.2f} x: III's PID tracks the "
+                     f"delayed raw measurement (noise and the {bound['delay_s'] * 1e3:g} ms delay pass through), II "
+                     f"filters and predicts across the delay. The paper's III is {p_iii.mean_abs_error / over_run:.2f} "
+                     "x our (c) over the run, which no twin beats in expectation with what reaches the cloud")
+    return lines
+
+
+def format_table(result: dict, title: str = "", seeds: int | None = None, headline: dict | None = None,
+                 compare: bool = True) -> str:
     """Text table of a result dict as printed by ``twinsync experiment --json`` (one run, or with ``seeds`` the
-    mean over that many seeds)."""
+    mean over that many seeds); under it the headline (``headline``, default the result's own) and, with
+    ``compare``, how the figures compare with the paper's."""
     head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
             "paper mean|e|", "paper settle")
     from twinsync.twins.names import ARCHITECTURES  # here: the evaluator imports this module, not the twins
@@ -106,6 +180,11 @@ def format_table(result: dict, title: str = "", seeds: int | None = None) -> str
     if r:
         lines.append(f"best twin {r['best']}: {r['mean_abs']:.4f} m = {r['ratio']:.2f} x bound (c)"
                      + (f" (one run scatters +-{r['ratio_sd']:.2f})" if "ratio_sd" in r else ""))
+    head = headline if headline is not None else result.get("headline")
+    if head:
+        lines += _headline_lines(head, result["architectures"], b)
+    if compare:
+        lines += _paper_lines(result["architectures"], b)
     if "acceleration_gain" in result:
         lines.append(f"identified acceleration gain {result['acceleration_gain']:.4f} m/s^2/rad "
                      f"(true linearisation {result.get('true_acceleration_gain', float('nan')):.4f})")

@@ -76,10 +76,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     for r in results:
         print(format_table(r, title=f"seed {r['seed']}: scenario {r['scenario']}, {network_phrase(r)}, "
-                                    f"{r['packets_lost']} packets lost"))
+                                    f"{r['packets_lost']} packets lost", compare=len(results) == 1))
         print()
     if len(results) > 1:
-        print(format_table(out.mean, seeds=len(results),
+        print(format_table(out.mean, seeds=len(results), headline=out.get("headline"),
                            title=f"mean over {len(results)} seeds ({results[0]['seed']}..{results[-1]['seed']}); "
                                  "settling: mean over the seeds that settled (how many)"))
     if "plots" in out:
