@@ -36,6 +36,7 @@ SCRIPTS = {
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
     "bench_montecarlo.py": (["--runs", "1000", "--serial-runs", "60"], ["--runs", "150", "--serial-runs", "9",
                                                                         "--seeds", "2"]),
+    "bench_forms.py": ([], ["--runs", "16", "--scalar-runs", "4", "--fleet", "50", "--ticks", "100", "--repeat", "1"]),
     "bench_restart.py": ([], ["--duration", "25"]),
     "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
     "bench_fleet.py": (["--sizes", "1,50,100,200,400,800,1000", "--duration", "15", "--soak", "200", "--scheduled"],
