@@ -3,5 +3,5 @@ batched delivery schedule. Pure: no transport, no clock."""
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["impairment", "netem", "schedule"]
+__all__ = ["forms", "impairment", "netem", "schedule"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

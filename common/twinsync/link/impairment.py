@@ -9,7 +9,7 @@ The run's ``network.model`` is picked by name from :data:`IMPAIRMENTS`, each a w
 :class:`~twinsync.link.netem.NetemProfile`: ``bernoulli`` (the paper's fixed delay and independent loss: exactly
 the fates of the reference ``FixedDelayBernoulli`` of tests/reference_links.py on the same generator) and
 ``netem`` (the whole profile of ``[network.netem]``). An :class:`Impairment` draws one fate per packet; the proxy
-node takes it as a :class:`Link` (:func:`as_link`).
+node takes it as a :class:`~twinsync.link.forms.Link` (:func:`as_link`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
+from twinsync.link.forms import Link
 from twinsync.link.netem import Delivery, NetemProfile
 
 
@@ -56,17 +57,9 @@ def _netem_profile(net) -> NetemProfile:
 IMPAIRMENTS: dict[str, Callable[..., NetemProfile]] = {"bernoulli": _bernoulli_profile, "netem": _netem_profile}
 
 
-class Link(Protocol):
-    """What the proxy needs of a link: the deliveries of each packet, in send order."""
-
-    last_loss: str | None  # why the last packet sent was lost (random, burst, outage, queue), None if it was not
-
-    def send(self, k: int, t: float) -> list[Delivery]:
-        ...
-
-
 class ImpairmentLink:
-    """An :class:`Impairment` (one fate per packet) as a :class:`Link`: no delivery if lost, else one."""
+    """An :class:`Impairment` (one fate per packet) as a :class:`~twinsync.link.forms.Link`: no delivery if lost,
+    else one."""
 
     def __init__(self, impairment: Impairment) -> None:
         self.impairment = impairment

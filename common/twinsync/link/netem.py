@@ -443,7 +443,8 @@ _BLOCK = 1024  # uniforms of the child streams are drawn this many packets at a 
 
 
 class NetemLink:
-    """A :class:`NetemProfile` applied to packets in send order (see the module docstring).
+    """A :class:`NetemProfile` applied to packets in send order (see the module docstring): the reference
+    :class:`~twinsync.link.forms.Link`.
 
     ``rng`` drives the loss model directly (bit-identical with ``FixedDelayBernoulli`` for a delay + random-loss
     profile); the other mechanisms use generators spawned from it. Pure and deterministic: the same profile and

@@ -11,6 +11,9 @@ The batch twins cover the schedules that are *in order*: the copies that reach t
 proxy releases them (due tick, then k), have strictly increasing sample indices (no duplicate, no reordering).
 Then every architecture takes every such packet as it comes (none is stale, too old or a duplicate) and the
 Kalman twin never rewinds. A schedule that is not in order runs the scalar twin (:func:`in_order`).
+
+The uniforms drawn at once are for speed only (the Monte Carlo's links), justified by bench/bench_forms.py: 0.06 ms
+a 10 s run against 1.60 ms packet by packet (26x).
 """
 
 from __future__ import annotations

@@ -2,5 +2,5 @@
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["batch", "health"]
+__all__ = ["batch", "forms", "health"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

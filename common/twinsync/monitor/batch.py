@@ -6,6 +6,9 @@ packets arriving then in increasing sample order (a packet of the tick itself la
 expiry of the residuals a window behind the newest, oldest first: the same additions and subtractions here, per
 run, in the same order (so the float sums are the same numbers). A packet older than the outputs kept (``keep``)
 has no residual, as in the scalar monitor.
+
+A form for speed only (the Monte Carlo's monitors), justified by bench/bench_forms.py: 0.23 ms a 10 s run in a batch
+of 64 against 0.92 ms on a SyncMonitor per run (3.9x).
 """
 
 from __future__ import annotations
@@ -19,11 +22,13 @@ from twinsync.monitor.health import SyncMonitor
 
 @dataclass(frozen=True)
 class MonitorOut:
-    """Per run and tick: the test statistic and estimated sync error (NaN: cannot tell), and the alarm."""
+    """Per run and tick (arrays (B, n)), or per twin at one tick ((B,): :class:`twinsync.twins.online.OnlineMonitor`):
+    the test statistic and estimated sync error (NaN: cannot tell), and the alarm; a
+    :class:`~twinsync.monitor.forms.HealthOut`."""
 
-    health: np.ndarray  # (B, n)
-    sync_est: np.ndarray  # (B, n), m
-    alarm: np.ndarray  # (B, n) bool
+    health: np.ndarray
+    sync_est: np.ndarray  # m
+    alarm: np.ndarray  # bool
 
 
 def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray, arrival: np.ndarray

@@ -57,7 +57,8 @@ _new = tuple.__new__  # a named tuple with every field given, without its __new_
 
 class Health(NamedTuple):
     """The health of a twin at one tick: ``health`` (e^ / threshold, None without enough residuals), ``sync_est``
-    (e^, m, None likewise) and ``alarm`` (raised: the twin has lost sync)."""
+    (e^, m, None likewise) and ``alarm`` (raised: the twin has lost sync); a
+    :class:`~twinsync.monitor.forms.HealthOut`."""
 
     health: float | None
     sync_est: float | None
@@ -65,8 +66,9 @@ class Health(NamedTuple):
 
 
 class SyncMonitor:
-    """The sync test of one twin (module docstring). ``r_var`` the sensor-noise variance R (m^2), ``Ts`` the
-    sample time (s); ``keep`` how many past outputs to keep for residuals (at least the window)."""
+    """The sync test of one twin (module docstring), the reference :class:`~twinsync.monitor.forms.SyncTest`.
+    ``r_var`` the sensor-noise variance R (m^2), ``Ts`` the sample time (s); ``keep`` how many past outputs to keep
+    for residuals (at least the window)."""
 
     def __init__(self, r_var: float, Ts: float, window_s: float = WINDOW_S, band: float = SYNC_BAND, z: float = Z,
                  clip: float = CLIP, min_fraction: float = MIN_FRACTION, keep: int = 0) -> None:

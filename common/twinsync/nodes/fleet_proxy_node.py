@@ -7,6 +7,9 @@ comparison of a (N,) array of uniforms drawn ahead in chunks (``rng.random(a)`` 
 plant's packet of tick k is due at the same time. Any other fleet runs one ProxyNode per plant.
 
 Without corruption no CRC is computed: the twin's CRC check is for corrupted copies, which this link never makes.
+
+A form for speed only (the fleet proxy process), justified by bench/bench_forms.py: a fleet of 200 in 0.009 ms a
+tick against 0.798 ms on a ProxyNode per plant (87x).
 """
 
 from __future__ import annotations
@@ -50,7 +53,8 @@ class HeldTick:
 
 
 class FleetLinkNode:
-    """N paper links on a clock (module docstring): ``on_uplink`` per tick, ``release(now)`` the ticks due."""
+    """N paper links on a clock (module docstring), a :class:`~twinsync.link.forms.HeldLink`: ``on_uplink`` per
+    tick, ``release(now)`` the ticks due."""
 
     def __init__(self, cfgs: list[RunConfig], clock: Clock, window: int = TwinConfig.window) -> None:
         if (why := fast_paths(cfgs).link) is not None:

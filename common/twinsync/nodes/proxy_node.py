@@ -89,7 +89,8 @@ def link_event(plant: str, k: int, t: float, sent: Sent, sent_ns: int, arrival_n
 
 
 class ProxyNode:
-    """Impairment + hold queue on a clock (see the module docstring)."""
+    """Impairment + hold queue on a clock (see the module docstring): the reference
+    :class:`~twinsync.link.forms.HeldLink`."""
 
     def __init__(self, link: Link | Impairment, clock: Clock, window: int = TwinConfig.window,
                  limits: Limits | None = None) -> None:

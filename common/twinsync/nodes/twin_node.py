@@ -47,7 +47,7 @@ class TwinTick(NamedTuple):
     """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
     the tick ran (ns, realtime only) and, with a monitor, its health (:class:`~twinsync.monitor.health.Health`: the
     test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm). Immutable (a
-    named tuple: one per tick)."""
+    named tuple: one per tick); a :class:`~twinsync.twins.forms.TwinTickOut`."""
 
     k: int
     y: float

@@ -3,5 +3,5 @@ scalar and batched."""
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["ball_beam", "batch", "batch_loop", "controller", "faults", "loop", "scenario"]
+__all__ = ["ball_beam", "batch", "batch_loop", "controller", "faults", "forms", "loop", "scenario"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

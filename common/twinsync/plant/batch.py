@@ -8,6 +8,9 @@ the next measurement): ``rng.normal(0, s)`` is ``0 + s * standard_normal()``, dr
 Covered: the runs that :func:`twinsync.fastpath.fast_paths` gives the ``plant`` path (the ideal servo, no plant
 faults, no dither, the ``pid`` controller); the same scenario, plant, noise and controller for every run of a batch
 (seeds differ). Anything else runs the scalar loop.
+
+A form for speed only (the Monte Carlo's plants), justified by bench/bench_forms.py: 0.92 ms a 10 s run in a batch of
+64 against 2.76 ms on the scalar loop (3.0x; 7.3x in a batch of 256).
 """
 
 from __future__ import annotations

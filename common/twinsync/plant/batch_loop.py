@@ -5,7 +5,11 @@ a fleet's plant process (:mod:`twinsync.plant.batch` runs whole traces; this is 
 numbers are its scalar loop's, bit for bit); each plant's noise comes from its own generator, drawn ahead in chunks
 of :data:`CHUNK` samples in the scalar order (:class:`~twinsync.draws.ChunkedDraws`). :class:`FleetLoop` steps
 a fleet: the plants the batch covers (the ``plant`` path of :func:`twinsync.fastpath.fast_paths`) grouped by
-:func:`~twinsync.plant.batch.plant_key`, any other plant on its own scalar loop.
+:func:`~twinsync.plant.batch.plant_key`, any other plant on its own scalar loop. Both are a
+:class:`~twinsync.plant.forms.PlantLoop`.
+
+Forms for speed only (the fleet plant process), justified by bench/bench_forms.py: a fleet of 200 in 0.079 ms a tick
+against 0.468 ms on a LocalLoop per plant (6.0x; 26x at 1,000).
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ CHUNK = 1000  # samples of noise drawn ahead per plant (memory per plant: CHUNK 
 
 @dataclass
 class LoopStep:
-    """Sample k of every plant (arrays of shape (B,), SI units as :class:`twinsync.plant.loop.PlantSample`)."""
+    """Sample k of every plant (arrays of shape (B,), SI units as :class:`twinsync.plant.loop.PlantSample`; a
+    :class:`~twinsync.plant.forms.PlantStep`)."""
 
     k: int
     t: float

@@ -2,5 +2,5 @@
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["bound", "metrics", "recovery", "streaming"]
+__all__ = ["bound", "forms", "metrics", "recovery", "streaming"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

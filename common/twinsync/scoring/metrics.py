@@ -155,8 +155,9 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
 
 def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
           fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
-    """The metrics of one twin against the true and the measured position; with a fault at
-    ``fault_t`` (s), also the time the twin took to re-sync after it; with the twin's ``alarm`` (bool per
+    """The metrics of one twin against the true and the measured position (a
+    :class:`~twinsync.scoring.forms.ScoreSeries`); with a fault at ``fault_t`` (s), also the time the twin took to
+    re-sync after it; with the twin's ``alarm`` (bool per
     sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
     e = np.asarray(r_true, float) - np.asarray(y_twin, float)
     rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it

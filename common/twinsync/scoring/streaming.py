@@ -260,7 +260,9 @@ class AlarmStream:
 class TwinScore:
     """One twin's metrics against the true and the measured position, one aligned sample at a time in k order:
     the metrics of :func:`twinsync.scoring.metrics.score` (with ``fault_t``, the re-sync time; with ``alarm``, the alarm
-    metrics)."""
+    metrics); a :class:`~twinsync.scoring.forms.TwinScoring`. ``add_many`` is for speed only (the evaluator's lockstep
+    batches), justified by bench/bench_forms.py: a run scored in batches of 256 at 0.61 us a sample against 1.61 us
+    one by one (RunScore, 2.6x)."""
 
     def __init__(self, fault_t: float | None = None, alarm: bool = True, window_s: float = SYNC_WINDOW_S) -> None:
         self.fault_t, self.window_s = fault_t, window_s

@@ -15,6 +15,12 @@ state at tick k depends on the run's newest received sample ``newest[k]`` alone:
 
 Every expression is the scalar twin's (:mod:`twinsync.twins.linear2` for the model algebra), elementwise over
 arrays of shape (B,); the per-run constants (model, gains, noise) are read off a scalar twin built per run.
+
+A form for speed only (the Monte Carlo's twins), justified by bench/bench_forms.py, a 10 s run in a batch of 64 with
+its monitor (:mod:`twinsync.monitor.batch`) against ``run_twin``: kalman 0.80 ms against 8.68 (11x), kalman-nowcast
+1.30 against 10.27 (7.9x), controller-copy 0.66 against 6.98 (11x), pid-tracking 0.51 against 6.55 (13x),
+pid-feedforward 0.50 against 6.68 (13x); the whole Monte Carlo: bench/bench_montecarlo.py, 289 runs/s vectorised
+against 21 serial (300 runs of 50 s).
 """
 
 from __future__ import annotations

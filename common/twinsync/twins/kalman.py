@@ -57,7 +57,8 @@ from twinsync.twins.ring import PacketRing
 
 @register("kalman")
 class KalmanTwin:
-    """Architecture II (see the module docstring). ``kf`` is the filter (a filterpy-like view of
+    """Architecture II (see the module docstring), the reference :class:`~twinsync.twins.forms.KalmanFilter`. ``kf``
+    is the filter (a filterpy-like view of
     :class:`~twinsync.twins.linear2.Kalman2`, its arithmetic written out on floats); ``noise_fit`` the derived
     (q, r) (honest; None for oracle; the argument gives it if already known); ``rejected`` the refusals by reason;
     ``refiltered`` the re-folded samples."""

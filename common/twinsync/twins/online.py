@@ -14,6 +14,10 @@ A packet that is not in order (only a hostile sender makes one on such a link) i
 (:meth:`OnlineKalmanFleet.frame_problem`): a packet outside the run's limits, an index not after its plant's newest
 (a duplicate, a past one) or more than W beyond the newer of that and the twins' tick refuses the frame; nothing
 changes.
+
+A form for speed only (the fleet twin process, a sharded fleet's buckets), justified by bench/bench_forms.py: a fleet
+of 200 in 0.174 ms a tick against 1.129 ms on a TwinNode per plant (6.5x; 32x at 1,000); taking a frame at once
+against packet by packet: bench/bench_fleet_core.py.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from twinsync.limits import Limits, Refusal
+from twinsync.monitor.batch import MonitorOut
 from twinsync.monitor.health import SyncMonitor
 from twinsync.twins import PRIOR_VELOCITY_VAR
 from twinsync.twins import linear2 as lin
@@ -31,7 +36,7 @@ from twinsync.twins import linear2 as lin
 @dataclass(frozen=True)
 class TwinTicks:
     """Tick k of every instance: y'_k (m), the newest sample received (-1: none), health and sync estimate (NaN:
-    cannot tell) and the alarm."""
+    cannot tell) and the alarm (a :class:`~twinsync.twins.forms.TwinTickOut`)."""
 
     k: int
     y: np.ndarray
@@ -42,8 +47,9 @@ class TwinTicks:
 
 
 class OnlineKalmanFleet:
-    """B honest Kalman twins and their monitors (module docstring). ``receive(i, k, u, y)`` buffers plant i's
-    packet; ``tick(k)`` folds what came and returns :class:`TwinTicks`."""
+    """B honest Kalman twins and their monitors (module docstring), a :class:`~twinsync.twins.forms.KalmanFilter`
+    over B. ``receive(i, k, u, y)`` buffers plant i's packet; ``tick(k)`` folds what came and returns
+    :class:`TwinTicks`."""
 
     def __init__(self, twins: list, monitors: list[SyncMonitor], limits: Limits | None = None) -> None:
         b = len(twins)
@@ -63,7 +69,7 @@ class OnlineKalmanFleet:
         self.newest = np.full(b, -1, dtype=np.int64)  # newest received (buffered) sample
         self._pending: list[tuple[np.ndarray, ...]] = []  # frames taken, not yet folded: (plant, k, u, y)
         self.refused = 0
-        self.mon = _OnlineMonitor(monitors)
+        self.mon = OnlineMonitor(monitors)
 
     def receive(self, i: int, k: int, u: float, y: float) -> None:
         """Plant i's packet (a duplicate or past one refused and counted)."""
@@ -161,12 +167,14 @@ class OnlineKalmanFleet:
         if self._pending:
             self._fold()
         y = np.where(self.last >= 0, lin.output(self.st[0], self.st[1], self.m), self.init_out)
-        health, est, alarm = self.mon.output(k, y)
-        return TwinTicks(k, y, self.newest.copy(), health, est, alarm)
+        h = self.mon.output(k, y)
+        return TwinTicks(k, y, self.newest.copy(), h.health, h.sync_est, h.alarm)
 
 
-class _OnlineMonitor:
-    """:class:`SyncMonitor` over B instances whose packets come in order (module docstring)."""
+class OnlineMonitor:
+    """:class:`SyncMonitor` over B instances whose packets come in order (module docstring); a
+    :class:`~twinsync.monitor.forms.SyncTest` whose output is a :class:`~twinsync.monitor.batch.MonitorOut` of
+    shape (B,)."""
 
     def __init__(self, monitors: list[SyncMonitor]) -> None:
         m0 = monitors[0]
@@ -264,7 +272,7 @@ class _OnlineMonitor:
         bb = self.band * np.abs(self.sum_y / nn)
         thr = bb + self.z * np.sqrt(self.r_var / nn)
         self.alarm = np.where(cannot, self.alarm, np.where(est > thr, True, np.where(est <= bb, False, self.alarm)))
-        return np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), self.alarm.copy()
+        return MonitorOut(np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), self.alarm.copy())
 
 
 def _increasing_per_plant(pl: np.ndarray, kk: np.ndarray) -> bool:
@@ -289,4 +297,4 @@ def _rounds(pl: np.ndarray) -> list[np.ndarray]:
     return [order[rank == j] for j in range(int(rank.max()) + 1)]
 
 
-__all__ = ["OnlineKalmanFleet", "TwinTicks"]
+__all__ = ["OnlineKalmanFleet", "OnlineMonitor", "TwinTicks"]
