@@ -1,16 +1,14 @@
-"""The vectorised in-process core (twinsync.batch) against the scalar one: every run of a batch equals the same
-run alone, bit for bit (y', the alarm, the health test) and metric for metric (==)."""
+"""The Monte Carlo (twinsync.studies.montecarlo) against the scalar experiment: every run of a batch equals the same
+run alone, bit for bit (y', the alarm, the health test) and metric for metric (==). Each batched form against its
+scalar form (the plant, the link's schedule, the twins, the monitor): tests/test_forms.py."""
 
 from dataclasses import replace
 
 import numpy as np
-import pytest
 
 from twinsync.config import RunConfig
 from twinsync.link.netem import NetemProfile
 from twinsync.link.schedule import schedule
-from twinsync.plant.batch import simulate_batch
-from twinsync.plant.loop import LocalLoop, simulate
 from twinsync.studies.experiment import run_experiment
 from twinsync.studies.montecarlo import BatchStats, run_experiments
 from twinsync.twins.names import ARCHITECTURES
@@ -26,26 +24,6 @@ def short(seed: int, **over) -> RunConfig:
 
 def netem(cfg: RunConfig, profile: NetemProfile) -> RunConfig:
     return replace(cfg, network=replace(cfg.network, model="netem", netem=profile))
-
-
-def test_the_batch_plant_is_the_scalar_plant():
-    cfgs = [short(s) for s in (0, 1, 7)]
-    for cfg, got in zip(cfgs, simulate_batch(cfgs, min_batch=1), strict=True):
-        ref = simulate(LocalLoop.of_run(cfg), cfg.n_samples)
-        for f in ("t", "u", "y", "r", "rdot", "setpoint", "saturated", "off_beam"):
-            assert np.array_equal(getattr(got, f), getattr(ref, f)), f
-        assert got.beam == ref.beam
-
-
-@pytest.mark.parametrize("over", [{}, {"network.delay_s": 0.0, "network.loss": 0.3},
-                                  {"network.delay_s": 0.013, "network.loss": 0.6}])
-def test_the_paper_links_uniforms_drawn_at_once_are_the_scalar_links(over):
-    cfg = short(3, **over)
-    t = np.arange(cfg.n_samples) * cfg.plant.Ts
-    fast, slow = schedule(cfg, t), schedule(cfg, t, fast=False)
-    assert fast.in_order and slow.in_order
-    for f in ("lost", "k", "due"):
-        assert np.array_equal(getattr(fast, f), getattr(slow, f)), f
 
 
 def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):

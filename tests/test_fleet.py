@@ -1,6 +1,7 @@
-"""Fleets (twinsync.fleet.spec, the fleet services): the fleet's definition and its bad input, the steppable batch loop
-against the scalar one, the fleet wire's refusals, and one fleet of 20 in lockstep over Zenoh, bit-identical per
-plant to 20 single in-process runs."""
+"""Fleets (twinsync.fleet.spec, the fleet services): the fleet's definition and its bad input, the fleet cores'
+refusals, the fleet wire's, and one fleet of 20 in lockstep over Zenoh, bit-identical per plant to 20 single
+in-process runs. The fleet forms of the plant loop, the link and the twin against their scalar forms:
+tests/test_forms.py."""
 
 from dataclasses import replace
 
@@ -10,10 +11,7 @@ import pytest
 
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig
-from twinsync.fleet.spec import Fleet, FleetPlant, fleet_from_dict, fleet_of_size
-from twinsync.plant import batch_loop as loop_module
-from twinsync.plant.batch_loop import FleetLoop
-from twinsync.plant.loop import LocalLoop
+from twinsync.fleet.spec import Fleet, fleet_from_dict, fleet_of_size
 from twinsync.scoring.result import Spread, to_json
 from twinsync.studies.experiment import run_experiment
 from twinsync.wire.fleet import FleetCloud, FleetTruth, FleetUplink, decode, encode
@@ -50,26 +48,6 @@ def test_bad_fleets_on_the_command_line_exit_2_with_one_line(tmp_path):
     f = tmp_path / "fleet.toml"
     f.write_text('plants = [{id = "a"}, {id = "b"}, {id = "a"}]\n')
     one_line_error(twinsync("up", "--fleet", str(f), "--clock", "lockstep"), "duplicate plant id 'a'", str(f))
-
-
-@pytest.mark.parametrize("chunk", [60, 1])  # 1: a chunk narrower than a group, each read draws several plants ahead
-def test_the_fleet_loop_is_each_plants_scalar_loop(monkeypatch, chunk):
-    """Batched plants (two groups: the noise differs) and one the batch does not cover (a servo lag: its scalar
-    loop), over more than a noise chunk."""
-    monkeypatch.setattr(loop_module, "CHUNK", chunk)
-    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 1.5})
-    plants = (FleetPlant("a", 2), FleetPlant("b", 5), FleetPlant("c", 6, (("noise.measurement_var", 1e-5),)),
-              FleetPlant("d", 3, (("plant.servo_tau", 0.02),)), FleetPlant("e", 9, (("noise.measurement_var", 1e-5),)))
-    cfgs = Fleet(base, plants).configs()
-    loop = FleetLoop(cfgs)
-    assert len(loop.batches) == 2 and len(loop.scalar) == 1
-    refs = [LocalLoop.of_run(c) for c in cfgs]
-    for _ in range(base.n_samples):
-        s = loop.step()
-        for i, ref in enumerate(refs):
-            x = ref.step()
-            assert (x.u, x.y, x.r, x.rdot, x.setpoint, x.off_beam) == (s.u[i], s.y[i], s.r[i], s.rdot[i],
-                                                                      s.setpoint[i], s.off_beam[i]), (s.k, i)
 
 
 @pytest.mark.parametrize(("b", "width"), [(7, 3), (3, 7), (1, 1), (0, 4)])
@@ -209,36 +187,23 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
         cmd_report.run(argparse.Namespace(logs=[log, log], json=False, plot=None))
 
 
-def test_the_vectorised_fleet_link_is_one_proxy_core_per_plant():
-    """Every plant's fates, due ticks and released packets, over more than a chunk of uniforms."""
+def test_the_vectorised_fleet_link_takes_one_delay_and_every_tick_in_order():
+    """Its fates are each plant's ProxyNode's (tests/test_forms.py); it covers one delay for all, and in lockstep a
+    tick other than the next is refused."""
     from twinsync.fastpath import fast_paths
-    from twinsync.link.netem import uplink_link
-    from twinsync.nodes import LockstepClock, ProxyNode
+    from twinsync.nodes import LockstepClock
     from twinsync.nodes import fleet_proxy_node as fpn
-    from twinsync.services.fleet.proxy import Packet
 
-    base = RunConfig(seed=5).with_overrides({"network.loss": 0.2})
-    plants = tuple(FleetPlant(f"p{i}", 5 + i, (("network.loss", 0.5),) if i == 2 else ()) for i in range(4))
-    cfgs = Fleet(base, plants).configs()
+    cfgs = fleet_of_size(RunConfig(seed=5).with_overrides({"network.loss": 0.2}), 2).configs()
     assert fast_paths(cfgs).link is None and fast_paths(
         [cfgs[0], cfgs[1].with_overrides({"network.delay_s": 0.05})]).link == "links of different delays"
-    clock = LockstepClock(base.plant.Ts)
-    fleet = fpn.FleetLinkNode(cfgs, clock)
-    nodes = [ProxyNode(uplink_link(c), clock) for c in cfgs]
-    rng = np.random.default_rng(0)
-    for k in range(fpn.CHUNK + 30):
-        u, y = rng.uniform(-0.4, 0.4, 4), rng.uniform(0.0, 1.0, 4)  # within the plant's limits
-        f = fleet.on_uplink(k, k * 0.01, u, y, 1000 + k, k)
-        sent = [n.on_uplink(Packet(k, k * 0.01, float(u[i]), float(y[i]), 1000 + k), k) for i, n in enumerate(nodes)]
-        assert f.lost.tolist() == [s.fate.lost for s in sent], k
-        assert all(s.due == f.due and s.held.arrival_ns == f.arrival_ns for s in sent if s.held is not None)
-        got = [(int(i), h.k, float(a), float(b)) for h in fleet.release(k)
-               for i, a, b in zip(h.plants, h.u, h.y, strict=True)]
-        ref = [(i, h.k, h.u, h.y) for i, n in enumerate(nodes) for h in n.release(k)]
-        assert sorted(got) == sorted(ref), k
-    assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 1030)")
-    assert fleet.on_uplink(1040, 10.4, u, y, 0, 1040) == fpn.Rejected(  # lockstep: every tick comes, in order
-        "uplink tick k=1040 out of order (expected 1030)")
+    fleet = fpn.FleetLinkNode(cfgs, LockstepClock(cfgs[0].plant.Ts))
+    u, y = np.zeros(2), np.full(2, 0.2)
+    for k in range(30):
+        fleet.on_uplink(k, k * 0.01, u, y, 1000 + k, k)
+    assert fleet.on_uplink(3, 0.03, u, y, 0, 3) == fpn.Rejected("uplink tick k=3 out of order (expected 30)")
+    assert fleet.on_uplink(40, 0.4, u, y, 0, 40) == fpn.Rejected(  # lockstep: every tick comes, in order
+        "uplink tick k=40 out of order (expected 30)")
 
 
 def test_a_realtime_fleet_link_goes_on_past_ticks_that_never_came_with_the_fates_of_the_whole_run():
@@ -262,48 +227,6 @@ def test_a_realtime_fleet_link_goes_on_past_ticks_that_never_came_with_the_fates
     far = 399 + 50  # 50 samples ahead of the wall clock: hostile or confused, never taken
     assert gappy.on_uplink(far, far * 0.01, u, y, 0, 400 * Ts_ns) == fpn.Rejected(
         f"uplink tick k={far} out of order (expected 400)")
-
-
-def test_the_online_kalman_fleet_is_each_plants_twin_node(model_seed0):
-    """y', the newest sample, the health test and the alarm, tick by tick, on lossy in-order links (the alarm is
-    raised and cleared on the way), against the scalar twin + monitor on a TwinNode per plant."""
-    from twinsync.monitor.health import SyncMonitor
-    from twinsync.nodes import LockstepClock, TwinNode
-    from twinsync.nodes.fleet_proxy_node import FleetLinkNode
-    from twinsync.twins import TwinContext, make_twin
-    from twinsync.twins.online import OnlineKalmanFleet
-
-    base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
-    cfgs = fleet_of_size(base, 4).configs()
-    clock = LockstepClock(base.plant.Ts)
-    ctxs = [TwinContext.of_run(c, model_seed0) for c in cfgs]
-    fleet = OnlineKalmanFleet([make_twin("kalman", c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
-    nodes = [TwinNode(make_twin("kalman", c), clock, c.settings.window, SyncMonitor.of_context(c)) for c in ctxs]
-    loop, link = FleetLoop(cfgs), FleetLinkNode(cfgs, clock)
-    alarms, carry = set(), []
-    for k in range(base.n_samples):
-        s = loop.step()
-        link.on_uplink(k, s.t, s.u, s.y, 0, k)
-        held = link.release(k)
-        held, carry = (carry + held, []) if k % 2 else ([], held)  # an even tick's packets a tick late: two per plant
-        if k % 4 == 1 and held:  # as one frame (a plant's packets in two rounds, one a past sample), or one by one
-            fleet.receive_frame(np.concatenate([h.plants for h in held]),
-                                np.concatenate([np.full(len(h.plants), h.k) for h in held]),
-                                np.concatenate([h.u for h in held]), np.concatenate([h.y for h in held]))
-        for h in held if k % 4 == 3 else ():
-            for i, u, y in zip(h.plants.tolist(), h.u.tolist(), h.y.tolist(), strict=True):
-                fleet.receive(i, h.k, u, y)
-        out = fleet.tick(k)
-        for i, node in enumerate(nodes):
-            pk = [Delivered(h.k, h.t, float(h.u[j]), float(h.y[j]), 0, 0) for h in held
-                  for j, p in enumerate(h.plants) if p == i]
-            (t,) = node.on_frame(k, pk)
-            assert t.y == out.y[i] and (-1 if t.newest is None else t.newest) == out.newest[i], (k, i)
-            assert (t.health, t.sync_est) == ((None, None) if np.isnan(out.health[i])
-                                              else (out.health[i], out.sync_est[i])), (k, i)
-            assert t.alarm == out.alarm[i], (k, i)
-            alarms.add((i, t.alarm))
-    assert {a for _, a in alarms} == {True, False}  # raised (and cleared: every alarm starts down) on the way
 
 
 def test_a_frame_taken_at_once_is_its_packets_one_by_one_duplicates_and_past_ones_refused(model_seed0):
