@@ -7,16 +7,19 @@ scorer on random series and whole runs (tests/test_scoring.py), the evaluator's 
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from tests.reference_links import FixedDelayBernoulli
 from tests.test_scoring import real_runs  # noqa: F401 (the fixture)
 from twinsync.config import RunConfig
 from twinsync.fastpath import fast_paths
 from twinsync.fleet.spec import Fleet, FleetPlant, fleet_of_size
 from twinsync.link import forms as link_forms
+from twinsync.link.impairment import as_link
 from twinsync.link.netem import NetemProfile, uplink_link
 from twinsync.link.schedule import schedule
 from twinsync.monitor import forms as monitor_forms
@@ -68,7 +71,8 @@ def test_every_form_implements_its_concepts_protocol(model_seed0):
     node.start(10)
     loops = (LocalLoop.of_run(cfgs[0]), BatchLoop(cfgs), FleetLoop(cfgs))
     forms = [(plant_forms.PlantLoop, f) for f in loops] + [(plant_forms.PlantStep, f.step()) for f in loops]
-    forms += [(link_forms.Link, uplink_link(cfgs[0])), (link_forms.HeldLink, ProxyNode(uplink_link(cfgs[0]), clock)),
+    forms += [(link_forms.Link, uplink_link(cfgs[0])), (link_forms.Link, as_link(FixedDelayBernoulli(
+        np.random.default_rng(0)))), (link_forms.HeldLink, ProxyNode(uplink_link(cfgs[0]), clock)),
               (link_forms.HeldLink, fpn.FleetLinkNode(cfgs, clock))]
     forms += [(twin_forms.KalmanFilter, make_twin("kalman", ctxs[0])), (twin_forms.KalmanFilter, fleet),
               (twin_forms.TwinTickOut, node.tick()), (twin_forms.TwinTickOut, fleet.tick(0))]
@@ -81,8 +85,10 @@ def test_every_form_implements_its_concepts_protocol(model_seed0):
     for protocol, form in forms:
         assert isinstance(form, protocol), (protocol.__name__, type(form).__name__)
     assert not isinstance(TwinScore(), plant_forms.PlantLoop)  # (a structural check that can fail)
-    score_series: scoring_forms.ScoreSeries = score  # (a callable protocol: checked statically)
-    assert callable(score_series)
+    # a callable protocol: the same parameters, in order, with the same defaults
+    want = list(inspect.signature(scoring_forms.ScoreSeries.__call__).parameters.values())[1:]
+    assert [(p.name, p.default) for p in inspect.signature(score).parameters.values()] == [
+        (p.name, p.default) for p in want]
 
 
 # ---- the plant loop ----------------------------------------------------------------------------------------------
@@ -239,51 +245,48 @@ def test_every_link_form_gives_the_scalar_links_fates(form, case):
 # ---- the Kalman twin and the sync monitor ------------------------------------------------------------------------
 
 
-def _fleet_run(model):
-    """A fleet of 4 on lossy, slow in-order links, each even tick's packets held a tick (two per plant in a frame, one
-    a past sample): the configurations, plant traces, each sample's arrival tick (-1: never) and the frames."""
+def _fleet_run(held: bool):
+    """A fleet of 4 on lossy, slow in-order links, and with ``held`` each even tick's packets held a tick (two per
+    plant in a frame, one a past sample): the configurations, plant traces, each sample's arrival tick (-1: never)
+    and each tick's frame ((plant, sample) in sample order)."""
     base = RunConfig(seed=2).with_overrides({"scenario.duration_s": 8.0, "network.delay_s": 0.2, "network.loss": 0.4})
     cfgs = fleet_of_size(base, 4).configs()
     traces = simulate_batch(cfgs, min_batch=1)
     n = cfgs[0].n_samples
     arrival = np.stack([s.arrival(n) for s in (schedule(c, tr.t) for c, tr in zip(cfgs, traces, strict=True))])
-    arrival = np.where((arrival >= 0) & (arrival % 2 == 0) & (arrival + 1 < n), arrival + 1, arrival)
-    frames: list[list[tuple[int, int]]] = [[] for _ in range(n)]  # tick -> (plant, sample), in sample order
-    for i, j in zip(*np.nonzero(arrival >= 0), strict=True):
+    if held:
+        arrival = np.where((arrival >= 0) & (arrival % 2 == 0) & (arrival + 1 < n), arrival + 1, arrival)
+    frames: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for i, j in sorted(zip(*np.nonzero(arrival >= 0), strict=True), key=lambda p: (p[1], p[0])):
         frames[arrival[i, j]].append((int(i), int(j)))
-    for f in frames:
-        f.sort(key=lambda p: (p[1], p[0]))
     return cfgs, traces, arrival, frames
 
 
-def _outputs(ticks, b: int) -> dict[int, dict]:
-    """Per instance, its outputs over the ticks (None as NaN / -1)."""
-    def col(name, fill):
-        return np.array([[fill if (v := getattr(t, name)) is None else v for t in per] for per in ticks])
-
-    if isinstance(ticks[0], list):  # scalar: per instance, its ticks
-        cols = {"y": col("y", np.nan), "newest": col("newest", -1), "health": col("health", np.nan),
-                "sync_est": col("sync_est", np.nan), "alarm": col("alarm", False)}
-    else:  # fleet: per tick, every instance
-        cols = {f: np.stack([getattr(t, f) for t in ticks], axis=1) for f in ("y", "newest", "health", "sync_est",
-                                                                              "alarm")}
-    return {i: {f: c[i].astype(float if f in ("y", "health", "sync_est") else int if f == "newest" else bool)
-                for f, c in cols.items()} for i in range(b)}
+TICK_FIELDS = {"y": (float, np.nan), "newest": (int, -1), "health": (float, np.nan), "sync_est": (float, np.nan),
+               "alarm": (bool, False)}  # field: (dtype, what None is)
 
 
-def _twin_nodes(arch, model, cfgs, traces, frames) -> dict[int, dict]:
+def _twin_nodes(arch, model, cfgs, traces, arrival, frames) -> dict[int, dict]:
     """The reference: each plant's twin + monitor on a TwinNode, fed each tick's frame."""
-    out = []
+    out = {}
     for i, (c, tr) in enumerate(zip(cfgs, traces, strict=True)):
         ctx = TwinContext.of_run(c, model)
         node = TwinNode(make_twin(arch, ctx), LockstepClock(c.plant.Ts), c.twin.window, SyncMonitor.of_context(ctx))
         node.start(len(frames))
-        out.append([node.on_frame(k, [Delivered(j, float(tr.t[j]), float(tr.u[j]), float(tr.y[j]), 0, 0)
-                                      for p, j in f if p == i])[0] for k, f in enumerate(frames)])
-    return _outputs(out, len(cfgs))
+        ticks = [node.on_frame(k, [Delivered(j, float(tr.t[j]), float(tr.u[j]), float(tr.y[j]), 0, 0)
+                                   for p, j in f if p == i])[0] for k, f in enumerate(frames)]
+        out[i] = {f: np.array([none if (v := getattr(t, f)) is None else v for t in ticks], dtype)
+                  for f, (dtype, none) in TICK_FIELDS.items()}
+    return out
 
 
-def _batch(arch, model, cfgs, traces, arrival) -> dict[int, dict]:
+def _run_twin(arch, model, cfgs, traces, arrival, frames) -> dict[int, dict]:
+    """The in-process experiment's scalar core, on each run's own link (``frames`` unheld)."""
+    return {i: {"y": r.y_twin, "health": r.health, "sync_est": r.sync_est, "alarm": r.alarm} for i, r in
+            enumerate(run_twin(c, model, tr, arch) for c, tr in zip(cfgs, traces, strict=True))}
+
+
+def _batch(arch, model, cfgs, traces, arrival, frames) -> dict[int, dict]:
     ctxs = [TwinContext.of_run(c, model) for c in cfgs]
     y, u = np.stack([tr.y for tr in traces]), np.stack([tr.u for tr in traces])
     y_twin = batch_outputs([make_twin(arch, c) for c in ctxs], y, u, arrival)
@@ -292,49 +295,37 @@ def _batch(arch, model, cfgs, traces, arrival) -> dict[int, dict]:
             for i in range(len(cfgs))}
 
 
-def _online(arch, model, cfgs, traces, frames, at_once: bool) -> dict[int, dict]:
+def _online(arch, model, cfgs, traces, arrival, frames, at_once: bool) -> dict[int, dict]:
     ctxs = [TwinContext.of_run(c, model) for c in cfgs]
     core = OnlineKalmanFleet([make_twin(arch, c) for c in ctxs], [SyncMonitor.of_context(c) for c in ctxs])
-    out = []
+    ticks = []
     for k, f in enumerate(frames):
-        cols = [np.array(v) for v in zip(*[(p, j, traces[p].u[j], traces[p].y[j]) for p, j in f], strict=True)]
         if f and at_once:
-            core.receive_frame(cols[0].astype(np.int64), cols[1].astype(np.int64), cols[2], cols[3])
+            pl, kk = (np.array(c, np.int64) for c in zip(*f, strict=True))
+            core.receive_frame(pl, kk, np.array([traces[p].u[j] for p, j in f]),
+                               np.array([traces[p].y[j] for p, j in f]))
         for p, j in f if not at_once else ():
             core.receive(p, j, float(traces[p].u[j]), float(traces[p].y[j]))
-        out.append(core.tick(k))
-    return _outputs(out, len(cfgs))
+        ticks.append(core.tick(k))
+    return {i: {f: np.array([getattr(t, f)[i] for t in ticks], dtype) for f, (dtype, _) in TICK_FIELDS.items()}
+            for i in range(len(cfgs))}
 
 
-TWIN_FORMS = {
-    "run_twin": lambda arch, model, cfgs, traces, arrival, frames: None,  # (its own link: compared on it, below)
-    "batch_outputs + monitor_batch": lambda arch, model, cfgs, traces, arrival, frames: _batch(
-        arch, model, cfgs, traces, arrival),
-    "OnlineKalmanFleet, frames at once": lambda arch, model, cfgs, traces, arrival, frames: _online(
-        arch, model, cfgs, traces, frames, True),
-    "OnlineKalmanFleet, packet by packet": lambda arch, model, cfgs, traces, arrival, frames: _online(
-        arch, model, cfgs, traces, frames, False),
+TWIN_FORMS = {  # form: (outputs, the architectures it covers, whether its input holds packets a tick)
+    "run_twin": (_run_twin, ("kalman", "kalman-nowcast"), False),
+    "batch_outputs + monitor_batch": (_batch, ("kalman", "kalman-nowcast"), True),
+    "OnlineKalmanFleet, frames at once": (lambda *a: _online(*a, at_once=True), ("kalman",), True),
+    "OnlineKalmanFleet, packet by packet": (lambda *a: _online(*a, at_once=False), ("kalman",), True),
 }
-KALMAN = ("kalman", "kalman-nowcast")
 
 
-@pytest.mark.parametrize(("form", "arch"), [(f, a) for f in TWIN_FORMS for a in KALMAN
-                                            if a == "kalman" or not f.startswith("Online")])
+@pytest.mark.parametrize(("form", "arch"), [(f, a) for f, (_, archs, _) in TWIN_FORMS.items() for a in archs])
 def test_every_kalman_twin_form_is_the_scalar_twin(model_seed0, form, arch):
     """y', the newest sample, the health test and the alarm, tick by tick, against the scalar twin + monitor on a
     TwinNode per plant (the alarm raised and cleared on the way)."""
-    cfgs, traces, arrival, frames = _fleet_run(model_seed0)
-    if form == "run_twin":  # the in-process experiment's scalar core, on the run's own (unheld) link
-        frames = [[] for _ in frames]
-        for i, (c, tr) in enumerate(zip(cfgs, traces, strict=True)):
-            s = schedule(c, tr.t)
-            for j, d in zip(s.k.tolist(), s.due.tolist(), strict=True):
-                frames[d].append((i, j))
-        got = {i: {"y": r.y_twin, "health": r.health, "sync_est": r.sync_est, "alarm": r.alarm} for i, r in
-               enumerate(run_twin(c, model_seed0, tr, arch) for c, tr in zip(cfgs, traces, strict=True))}
-    else:
-        got = TWIN_FORMS[form](arch, model_seed0, cfgs, traces, arrival, frames)
-    want = _twin_nodes(arch, model_seed0, cfgs, traces, frames)
+    outputs, _, held = TWIN_FORMS[form]
+    run = _fleet_run(held)
+    want, got = _twin_nodes(arch, model_seed0, *run), outputs(arch, model_seed0, *run)
     assert {bool(a) for w in want.values() for a in w["alarm"]} == {True, False}
     for i in want:
         assert_bits(got[i], want[i], (form, arch, i))
