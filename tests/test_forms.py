@@ -435,9 +435,31 @@ def _evaluator(t, r, y, u, off, y_twin, alarm, fault_t):
     return ev.finish().metrics
 
 
+def _fleet_tally(t, r, y, u, off, y_twin, alarm, fault_t):
+    """The fleet evaluator's: the ticks' columns in files, read back and scored per plant (a fleet of one)."""
+    from twinsync.nodes.fleet_tally import FleetTally
+    from twinsync.wire.fleet import FleetTruth, FleetTwin
+
+    cfg = RunConfig() if fault_t is None else RunConfig().with_overrides(
+        {"faults": [{"kind": "mass", "t_s": fault_t, "value": 2.0}]})
+    tally = FleetTally(1, 0.01, "lockstep", now=0.0)
+    tally.start({"n": len(t), "t0_ns": 0, "Ts": 0.01}, now=0.0)
+    for k in range(len(t)):
+        for m in (FleetTruth(k, float(t[k]), (float(r[k]),), (0.0,), (float(u[k]),), (float(y[k]),), (0.3,),
+                             (bool(off[k]),)),
+                  FleetTwin("kalman", k, float(t[k]), 0, (float(y_twin[k]),), (k,), (None,), (None,),
+                            (bool(alarm[k]),))):
+            assert tally.check(m) is None
+            tally.record(m, 0.0, 0)
+    try:
+        return tally.scores([cfg], None)[0][cfg.plant_id].architectures["kalman"]
+    finally:
+        tally.close()
+
+
 SCORING_FORMS = {"TwinScore, one by one": lambda *s: _stream(*s, many=False),
                  "TwinScore, add_many": lambda *s: _stream(*s, many=True),
-                 "RunScore, lockstep batches": _run_score, "EvaluatorNode": _evaluator}
+                 "RunScore, lockstep batches": _run_score, "EvaluatorNode": _evaluator, "FleetTally": _fleet_tally}
 
 
 @pytest.mark.parametrize("form", sorted(SCORING_FORMS))

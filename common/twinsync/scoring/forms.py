@@ -3,7 +3,8 @@
 
 * arrays (:mod:`twinsync.scoring.metrics`): :func:`twinsync.scoring.metrics.score` is a :class:`ScoreSeries` of a
   whole series; the in-process experiment, the Monte Carlo, ``report`` (:func:`twinsync.logs.run_log.run_result`)
-  and the fleet evaluator (:meth:`twinsync.nodes.fleet_tally.FleetTally.scores`, per plant) score with it.
+  and the fleet evaluator (:meth:`twinsync.nodes.fleet_tally.FleetTally.scores`, per plant, whose result
+  :mod:`twinsync.fleet.report` reads) score with it.
 * streaming (:mod:`twinsync.scoring.streaming`): :class:`~twinsync.scoring.streaming.TwinScore` is a
   :class:`TwinScoring`, one aligned sample at a time with O(1) state, or many in turn (``add_many``, for speed:
   the evaluator's lockstep batches); :class:`~twinsync.scoring.streaming.RunScore` adds the plant's and the link's
