@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twinsync.monitor.forms import stack_tests
 from twinsync.monitor.health import SyncMonitor
 
 
@@ -37,14 +38,7 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     over the twins' outputs ``y_twin`` (B, n), the measurements ``y`` (B, n) and each sample's arrival tick
     (B, n; -1: never) of in-order schedules."""
     b, n = y.shape
-    m0 = monitors[0]
-    n_window, min_n, keep = m0.n_window, m0.min_n, m0.keep
-    if any((m.n_window, m.min_n, m.keep) != (n_window, min_n, keep) for m in monitors):
-        raise ValueError("a monitor batch needs one window, minimum and keep")
-    limit = np.array([m.limit for m in monitors])
-    r_var = np.array([m.r_var for m in monitors])
-    band = np.array([m.band for m in monitors])
-    z = np.array([m.z for m in monitors])
+    n_window, min_n, keep, limit, r_var, band, z = stack_tests(monitors)
     res = np.minimum(np.maximum(y - y_twin, -limit[:, None]), limit[:, None])  # clipped residual per sample
     j_idx = np.arange(n)
     eligible = (arrival >= 0) & (j_idx[None, :] >= arrival - keep)  # the output of j is still kept on arrival

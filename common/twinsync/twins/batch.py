@@ -31,6 +31,7 @@ from twinsync.plant.batch import BatchPID
 from twinsync.twins import PRIOR_VELOCITY_VAR, SetpointSchedule
 from twinsync.twins import linear2 as lin
 from twinsync.twins.controller_copy import ControllerCopyTwin
+from twinsync.twins.forms import stack_filters
 from twinsync.twins.kalman import KalmanTwin
 
 
@@ -67,17 +68,10 @@ def kalman_batch(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray,
                  nowcast: bool) -> np.ndarray:
     """y'_k (B, n) of B Kalman twins (fresh scalar ``twins``, read for their constants)."""
     b, n = y.shape
-    m = lin.Coeffs.stack([t.m for t in twins])
-    q = np.array([t.q for t in twins])
-    r = np.array([t.r for t in twins])
     oracle = twins[0].oracle
     if any(t.oracle != oracle for t in twins):
         raise ValueError("a Kalman batch needs one knowledge level")
-    x0 = np.array([t.x0[0, 0] for t in twins])
-    x1 = np.array([t.x0[1, 0] for t in twins])
-    P0 = np.array([t.P0 for t in twins])
-    init = (x0, x1, P0[:, 0, 0], P0[:, 0, 1], P0[:, 1, 0], P0[:, 1, 1])
-    init_out = lin.output(x0, x1, m)  # before the first packet: C x of the prior (honest: 0)
+    m, q, r, init, init_out = stack_filters(twins)  # init_out: before the first packet, C x of the prior
     st = init
     started = np.zeros(b, bool)
     all_started = False

@@ -28,9 +28,11 @@ import numpy as np
 
 from twinsync.limits import Limits, Refusal
 from twinsync.monitor.batch import MonitorOut
+from twinsync.monitor.forms import stack_tests
 from twinsync.monitor.health import SyncMonitor
 from twinsync.twins import PRIOR_VELOCITY_VAR
 from twinsync.twins import linear2 as lin
+from twinsync.twins.forms import stack_filters
 
 
 @dataclass(frozen=True)
@@ -55,14 +57,7 @@ class OnlineKalmanFleet:
         b = len(twins)
         self.b = b
         self.limits = limits if limits is not None else Limits()
-        self.m = lin.Coeffs.stack([t.m for t in twins])
-        self.q = np.array([t.q for t in twins])
-        self.r = np.array([t.r for t in twins])
-        x0 = np.array([t.x0[0, 0] for t in twins])
-        x1 = np.array([t.x0[1, 0] for t in twins])
-        P0 = np.array([t.P0 for t in twins])
-        self.st = (x0, x1, P0[:, 0, 0], P0[:, 0, 1], P0[:, 1, 0], P0[:, 1, 1])
-        self.init_out = lin.output(x0, x1, self.m)
+        self.m, self.q, self.r, self.st, self.init_out = stack_filters(twins)
         self.u0 = np.array([t.u0 for t in twins])
         self.last = np.full(b, -1, dtype=np.int64)  # newest folded sample per twin
         self.u_hold = np.zeros(b)
@@ -177,16 +172,9 @@ class OnlineMonitor:
     shape (B,)."""
 
     def __init__(self, monitors: list[SyncMonitor]) -> None:
-        m0 = monitors[0]
-        self.n_window, self.min_n, self.keep = m0.n_window, m0.min_n, m0.keep
-        if any((m.n_window, m.min_n, m.keep) != (self.n_window, self.min_n, self.keep) for m in monitors):
-            raise ValueError("an online monitor needs one window, minimum and keep")
+        self.n_window, self.min_n, self.keep, self.limit, self.r_var, self.band, self.z = stack_tests(monitors)
         b = len(monitors)
         self.b = b
-        self.limit = np.array([m.limit for m in monitors])
-        self.r_var = np.array([m.r_var for m in monitors])
-        self.band = np.array([m.band for m in monitors])
-        self.z = np.array([m.z for m in monitors])
         self.cap = cap = 2 * self.n_window + self.keep + 8  # residuals in the window at most (FIFO ring)
         self.fk = np.zeros((b, cap), dtype=np.int64)
         self.fr, self.fy = np.zeros((b, cap)), np.zeros((b, cap))
