@@ -31,10 +31,12 @@ from twinsync.plant import batch_loop
 from twinsync.plant import forms as plant_forms
 from twinsync.plant.batch import plant_key, simulate_batch
 from twinsync.plant.batch_loop import BatchLoop, FleetLoop
+from twinsync.plant.faults import first_fault_s
 from twinsync.plant.loop import LocalLoop, beam_report, simulate
 from twinsync.scoring import forms as scoring_forms
+from twinsync.scoring.metrics import score
 from twinsync.scoring.streaming import RunScore, TwinScore
-from twinsync.studies.experiment import first_fault_s, run_twin, score
+from twinsync.studies.experiment import run_twin
 from twinsync.twins import TwinContext, make_twin
 from twinsync.twins import forms as twin_forms
 from twinsync.twins.batch import batch_outputs
