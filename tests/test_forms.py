@@ -134,12 +134,18 @@ def _batch_loops(cfgs: list[RunConfig], n: int) -> dict[int, dict]:
     return out
 
 
+def _fleet_loop(cfgs: list[RunConfig], n: int, min_batch: int, shape: tuple[int, int]) -> dict[int, dict]:
+    loop = FleetLoop(cfgs, min_batch)
+    assert (len(loop.batches), len(loop.scalar)) == shape  # (batched groups, plants on their scalar loop)
+    return _stepped(loop, n, list(range(len(cfgs))))
+
+
 PLANT_LOOP_FORMS = {
     "simulate": lambda cfgs, n: _traces([simulate(LocalLoop.of_run(c), n) for c in cfgs]),
     "simulate_batch": lambda cfgs, n: _traces(simulate_batch(cfgs, min_batch=1)),
     "BatchLoop": _batch_loops,
-    "FleetLoop": lambda cfgs, n: _stepped(FleetLoop(cfgs), n, list(range(len(cfgs)))),
-    "FleetLoop, small groups scalar": lambda cfgs, n: _stepped(FleetLoop(cfgs, min_batch=3), n, list(range(len(cfgs)))),
+    "FleetLoop": lambda cfgs, n: _fleet_loop(cfgs, n, 1, (2, 1)),
+    "FleetLoop, small groups scalar": lambda cfgs, n: _fleet_loop(cfgs, n, 3, (0, 5)),
 }
 
 
@@ -208,6 +214,7 @@ def _proxy_nodes(cfgs: list[RunConfig]) -> dict[int, dict]:
 
 def _schedules(cfgs: list[RunConfig], fast: bool) -> dict[int, dict]:
     t = _uplink(cfgs)[0]
+    assert not fast or fast_paths(cfgs).link is None  # (drawn at once only where the link path covers the runs)
     return {i: {"lost": s.lost, "k": s.k, "due": s.due}
             for i, s in enumerate(schedule(c, t, fast=fast) for c in cfgs)}
 

@@ -10,10 +10,10 @@
 
 The scalar and the fleet form are each a :class:`KalmanFilter` (its constants: floats, or arrays of shape (B,),
 :data:`twinsync.twins.linear2.Num`); the batched and the fleet form read them off B scalar twins
-(:func:`stack_filters`). A tick of a twin with its
-monitor is a :class:`TwinTickOut` in either form (:class:`~twinsync.nodes.TwinTick`,
-:class:`~twinsync.twins.online.TwinTicks`). Every form gives each run the outputs of its scalar twin on a TwinNode,
-bit for bit (``test_every_kalman_twin_form_is_the_scalar_twin`` in tests/test_forms.py).
+(:func:`stack_filters`). A tick of a twin with its monitor is a :class:`TwinTickOut` in either form
+(:class:`~twinsync.nodes.TwinTick`, :class:`~twinsync.twins.online.TwinTicks`). Every form gives each run the
+outputs of its scalar twin on a TwinNode, bit for bit (``test_every_kalman_twin_form_is_the_scalar_twin`` in
+tests/test_forms.py).
 """
 
 from __future__ import annotations
