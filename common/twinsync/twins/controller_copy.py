@@ -18,7 +18,7 @@ from twinsync.link.impairment import Packet
 from twinsync.plant.controller import make_controller
 from twinsync.twins import TwinContext, register
 from twinsync.twins.gate import HeldSample, PacketGate
-from twinsync.twins.model_state import ModelState
+from twinsync.twins.linear2 import ModelState
 
 
 @register("controller-copy")

@@ -175,4 +175,34 @@ class Kalman2:
         self.s = update(self.s, float(np.asarray(z).reshape(-1)[0]), self.m, self.r)
 
 
-__all__ = ["Coeffs", "Kalman2", "Num", "State", "advance", "output", "predict", "predict_update", "update"]
+class ModelState:
+    """x_{k+1} = A x_k + B (u_k - u0), y_k = C x_k, from an identified model; starts at rest at ``r0`` (m).
+    The state is two floats, ``x0`` and ``x1``; the arithmetic is this module's (written out)."""
+
+    def __init__(self, model: IdentifiedModel, r0: float = 0.0):
+        self.m = Coeffs.of(model)
+        self.u0 = model.u0
+        self.x0, self.x1 = float(r0), 0.0
+
+    @property
+    def x(self) -> np.ndarray:
+        """The state [position m, velocity m/s]."""
+        return np.array([self.x0, self.x1])
+
+    @property
+    def y(self) -> float:
+        """The model's output C x, m."""
+        return output(self.x0, self.x1, self.m)
+
+    def start(self, r: float) -> None:
+        """Put the model at rest at position ``r`` (m): x = [r, 0] (C = [1, 0] in this basis, so y = r)."""
+        self.x0, self.x1 = float(r), 0.0
+
+    def advance(self, u: float) -> None:
+        """One sample with input ``u`` (rad, absolute: the model's operating point u0 is subtracted)."""
+        self.x0, self.x1 = advance(self.x0, self.x1, u - self.u0, self.m)
+
+
+
+__all__ = ["Coeffs", "Kalman2", "ModelState", "Num", "State", "advance", "output", "predict", "predict_update",
+           "update"]

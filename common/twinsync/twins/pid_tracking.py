@@ -50,7 +50,7 @@ from collections import Counter
 from twinsync.link.impairment import Packet
 from twinsync.twins import TwinContext, register
 from twinsync.twins.gate import HeldSample, PacketGate
-from twinsync.twins.model_state import ModelState
+from twinsync.twins.linear2 import ModelState
 from twinsync.twins.noise_model import noise_fit_of
 
 # The III+ bandwidth is kept within [W_MIN, W_MAX_TS / Ts] whatever the noise model says: slower than 0.1 rad/s
