@@ -436,10 +436,16 @@ class IdentifyConfig:
     levels: tuple[float, ...] = (0.3, 0.7, 0.5, 0.2, 0.8, 0.4, 0.6, 0.3, 0.75, 0.5)  # setpoints, m, equal spans
     dither: float = 0.3  # PRBS amplitude on the gear command, rad
     dither_period_s: float = 0.1  # PRBS minimum hold, s
+    # The fit is refused if its parameter uncertainty would cost the twin more than this fraction of its sync
+    # error (twinsync.scoring.model_cost), unless accept_uncertain (then accepted with a warning).
+    max_cost: float = 0.1
+    accept_uncertain: bool = False
 
     def __post_init__(self) -> None:
         _need(math.isfinite(self.duration_s) and self.duration_s >= 30, "duration_s",
               f"must be >= 30 s (got {self.duration_s})")
+        _need(math.isfinite(self.max_cost) and self.max_cost > 0, "max_cost",
+              f"must be a fraction > 0 (got {self.max_cost})")
         _need(len(self.levels) > 0, "levels", "must hold at least one setpoint")
         _positive(self, "dither", "dither_period_s")
 

@@ -1,6 +1,7 @@
-"""Scoring a run: the metrics, their streaming form, the bounds and recovery after a service was down."""
+"""Scoring a run: the metrics, their streaming form, the bounds, what a model's uncertainty costs and recovery after a
+service was down."""
 
 from twinsync._lazy import lazy_submodules
 
-__all__ = ["bound", "metrics", "recovery", "streaming"]
+__all__ = ["bound", "metrics", "model_cost", "recovery", "streaming"]
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

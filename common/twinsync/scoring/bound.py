@@ -228,8 +228,12 @@ class LinearController:
 
 
 def linear_controller(controller: ControllerConfig, plant: PlantConfig) -> LinearController:
-    Ts = plant.Ts
-    sign = math.copysign(1.0, plant.acceleration_gain)
+    """The local controller of ``plant`` (its sample period and the sign of its gain), linearised."""
+    return linear_controller_for(controller, plant.Ts, math.copysign(1.0, plant.acceleration_gain))
+
+
+def linear_controller_for(controller: ControllerConfig, Ts: float, sign: float) -> LinearController:
+    """The local controller linearised at sample period ``Ts`` (s) for a plant whose gain has the sign ``sign``."""
     c = controller
     if c.structure == "pid":  # state [integral, filtered -dy/dt, y_prev]
         a = c.tf / (c.tf + Ts)
@@ -288,11 +292,12 @@ def _closed_loop_optimum(A, B, C, lc: LinearController, q: float, R: float, D: i
     return math.sqrt(max(float((H @ Pd @ H.T)[0, 0]), 0.0))
 
 
-def _joint(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, design_q: float, design_R: float,
-           D: int):
-    """The true closed loop and a Kalman predictor designed on ``model``: (F, E, b, bs, e_row, e_J) with
-    s' = F s + E [w, v] + b + bs * setpoint and e = r - y' = e_row s + e_J [w, v] (see the module doc)."""
-    A, B, C = true_system(plant)
+def _joint(truth: tuple[np.ndarray, np.ndarray, np.ndarray], model: IdentifiedModel, lc: LinearController,
+           design_q: float, design_R: float, D: int):
+    """The closed loop of the plant ``truth`` = (A, B, C) (physical basis, velocity noise w, measurement noise v)
+    and a Kalman predictor designed on ``model``: (F, E, b, bs, e_row, e_J) with s' = F s + E [w, v] + b +
+    bs * setpoint and e = r - y' = e_row s + e_J [w, v] (see the module doc)."""
+    A, B, C = truth
     Am, Bm, Cm = model.physical()
     Pm = _filter_dare(Am, Cm, np.diag([0.0, design_q]), design_R)
     Lm = (Pm @ Cm.T)[:, 0] / (float((Cm @ Pm @ Cm.T)[0, 0]) + design_R)
@@ -342,11 +347,12 @@ def _joint(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, des
     return F, E, b, bs, y_row - out, -J
 
 
-def _mismatched(plant: PlantConfig, model: IdentifiedModel, lc: LinearController, q: float, R: float,
-                design_q: float, design_R: float, D: int) -> tuple[float, float, float, float] | None:
-    """(sigma, bias at setpoint 0, bias per m of setpoint, sigma vs measured) of the identified-model Kalman
-    predictor on the true closed loop; None if the joint system is not stable (no stationary error)."""
-    F, E, b, bs, e_row, e_J = _joint(plant, model, lc, design_q, design_R, D)
+def mismatched(truth: tuple[np.ndarray, np.ndarray, np.ndarray], model: IdentifiedModel, lc: LinearController,
+               q: float, R: float, design_q: float, design_R: float, D: int) -> tuple[float, float, float, float] | None:
+    """(sigma m, bias m at setpoint 0, bias per m of setpoint, sigma vs measured m) of a Kalman predictor designed
+    on ``model`` (with ``design_q``, ``design_R``) on the closed loop of the plant ``truth`` = (A, B, C) with velocity
+    noise ``q`` and measurement noise ``R``; None if the joint system is not stable (no stationary error)."""
+    F, E, b, bs, e_row, e_J = _joint(truth, model, lc, design_q, design_R, D)
     n = F.shape[0]
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0 - 1e-12:
         return None
@@ -369,7 +375,7 @@ def _run_sd(plant: PlantConfig, lc: LinearController, q: float, R: float, D: int
     """The standard deviation of ONE run's mean |e| over n samples for the optimal predictor (a) in its steady
     state: from the error's autocovariance gamma_tau (the joint system with the true model), the covariance
     of |e_i|, |e_j| for zero-mean Gaussians, (2 gamma_0 / pi) (sqrt(1 - rho^2) + rho asin(rho) - 1), summed."""
-    F, E, _, _, e_row, e_J = _joint(plant, exact_model(plant), lc, q, R, D)
+    F, E, _, _, e_row, e_J = _joint(true_system(plant), exact_model(plant), lc, q, R, D)
     N = np.diag([q, R])
     Sigma = solve_discrete_lyapunov(F, E @ N @ E.T)
     g0 = float(e_row @ Sigma @ e_row + e_J @ N @ e_J)
@@ -688,7 +694,7 @@ def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, 
     if model is not None:
         dn = design_noise or noise
         claimed = kalman_bound(model, dn.process_var, dn.measurement_var, D)
-        mm = _mismatched(plant, model, lc, q, R, dn.process_var, dn.measurement_var, D)
+        mm = mismatched(true_system(plant), model, lc, q, R, dn.process_var, dn.measurement_var, D)
         if mm is None:
             ident = IdentifiedBound(claimed, None, None, None, None, None)
         else:
@@ -733,4 +739,5 @@ def best_twin(architectures: dict[str, dict], key: str = "mean_abs_error_true") 
 
 __all__ = ["Bounds", "IdentifiedBound", "KalmanBound", "LinearController", "LossBound", "SQRT_2_OVER_PI", "Transient",
            "TrueBound", "best_twin", "bounds", "bounds_for_run", "exact_model", "gaussian_mean_abs", "kalman_bound",
-           "linear_controller", "loss_bound", "ratio", "solve_discrete_are", "solve_discrete_lyapunov", "true_system"]
+           "linear_controller", "linear_controller_for", "loss_bound", "mismatched", "ratio", "solve_discrete_are",
+           "solve_discrete_lyapunov", "true_system"]

@@ -1,25 +1,85 @@
-"""The identification of a run's twin model: the closed-loop experiment of ``[identify]`` and the checked ARMAX fit."""
+"""The identification of a run's twin model: the closed-loop experiment of ``[identify]``, the checked ARMAX fit and
+what the fit's uncertainty would cost the twin (refused beyond ``identify.max_cost`` unless ``accept_uncertain``)."""
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
 
 from twinsync.config import RunConfig
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
 from twinsync.sysid.model import IdentifiedModel
 
+if TYPE_CHECKING:
+    from twinsync.scoring.model_cost import ModelCost
+    from twinsync.sysid.armax import ModelCheck
 
-def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
-             ) -> tuple[IdentifiedModel, PlantTrace]:
-    """Run the closed-loop identification experiment (steps + PRBS dither) of ``cfg`` and fit the model;
-    ``progress(done, n)`` follows the experiment's samples."""
+
+class UncertainModelWarning(UserWarning):
+    """A fit whose uncertainty costs the twin more than ``identify.max_cost``, accepted (``accept_uncertain``)."""
+
+
+class Identification(NamedTuple):
+    """An accepted fit: the model, the experiment (None for a fit of recorded data), its checks and its cost."""
+
+    model: IdentifiedModel
+    trace: PlantTrace | None
+    check: ModelCheck
+    cost: ModelCost
+
+
+def cost_delay_samples(cfg: RunConfig) -> int:
+    """The uplink delay (samples) the twin of ``cfg`` predicts across: what the fit's cost is taken at."""
+    from twinsync.link.impairment import delay_ticks
+
+    return delay_ticks(cfg.network.mean_delay_s, cfg.plant.Ts)
+
+
+def fit_checked(u: np.ndarray, y: np.ndarray, cfg: RunConfig, accept_uncertain: bool | None = None,
+                ) -> tuple[IdentifiedModel, ModelCheck, ModelCost]:
+    """The checked fit of input ``u`` (rad) and measured ``y`` (m) sampled at ``cfg.plant.Ts``, and its cost to the
+    twin of ``cfg`` (draws from the seed's stream ``identify-cost``). IdentificationError on a failed check, or on a
+    cost beyond ``identify.max_cost`` unless ``accept_uncertain`` (default ``identify.accept_uncertain``)."""
+    from twinsync.scoring.model_cost import model_cost  # scipy: imported when a fit runs
+    from twinsync.seeds import rng_for
+    from twinsync.sysid.armax import CheckLimits, IdentificationError, identify_model, parameter_covariance
+
+    Ts = cfg.plant.Ts
+    model, check = identify_model(u, y, Ts, limits=CheckLimits.for_plant(cfg.plant))
+    cost = model_cost(model, parameter_covariance(model, u, y), cfg.controller, cost_delay_samples(cfg),
+                      rng_for(cfg.seed, "identify-cost"), setpoints=cfg.identify.levels, limit=cfg.identify.max_cost,
+                      duration_s=len(y) * Ts)
+    accept = cfg.identify.accept_uncertain if accept_uncertain is None else accept_uncertain
+    if not cost.ok and not accept:
+        raise IdentificationError(f"identification refused: {cost.summary()}", check, model, cost)
+    return model, check, cost
+
+
+def identification(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
+                   accept_uncertain: bool | None = None) -> Identification:
+    """Run the closed-loop identification experiment (steps + PRBS dither) of ``cfg`` and fit the model
+    (:func:`fit_checked`); ``progress(done, n)`` follows the experiment's samples."""
     cfg = cfg or RunConfig()
     scenario = cfg.identify.scenario()
     trace = simulate(LocalLoop.of_run(cfg, scenario, streams="identify-"), scenario.n_samples(cfg.plant.Ts),
                      progress)
-    from twinsync.sysid.armax import CheckLimits, fit_armax  # scipy.signal and .optimize: imported when a fit runs
+    model, check, cost = fit_checked(trace.u, trace.y, cfg, accept_uncertain)
+    return Identification(model, trace, check, cost)
 
-    return fit_armax(trace.u, trace.y, cfg.plant.Ts, limits=CheckLimits.for_plant(cfg.plant)), trace
+
+def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] | None = None,
+             ) -> tuple[IdentifiedModel, PlantTrace]:
+    """:func:`identification`'s model and experiment; a fit accepted beyond its cost (``identify.accept_uncertain``)
+    warns (:class:`UncertainModelWarning`)."""
+    found = identification(cfg, progress)
+    if not found.cost.ok:
+        warnings.warn(UncertainModelWarning(f"identification accepted uncertain: {found.cost.summary()}"),
+                      stacklevel=2)
+    return found.model, found.trace
 
 
-__all__ = ["identify"]
+__all__ = ["Identification", "UncertainModelWarning", "cost_delay_samples", "fit_checked", "identification",
+           "identify"]

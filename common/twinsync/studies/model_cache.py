@@ -32,12 +32,16 @@ if TYPE_CHECKING:
 
 _PACKAGE = Path(__file__).resolve().parent.parent  # the twinsync package: the code files below are relative to it
 _CODE = ("sysid/armax.py", "plant/ball_beam.py", "plant/controller.py", "plant/loop.py", "seeds.py",
-         "studies/identification.py")
+         "studies/identification.py", "scoring/model_cost.py")
 
 
 def model_key(cfg: RunConfig) -> str:
-    """Hash of the configuration and code that determine the identified model."""
+    """Hash of the configuration and code that determine the identified model and whether it is accepted (its
+    cost to the twin is taken at the run's uplink delay)."""
+    from twinsync.link.impairment import delay_ticks  # identification.cost_delay_samples, without its imports
+
     h = hashlib.sha256(cfg.digest(*MODEL_INPUTS).encode())
+    h.update(f"delay_samples={delay_ticks(cfg.network.mean_delay_s, cfg.plant.Ts)}".encode())
     here = _PACKAGE
     for name in _CODE:
         h.update((here / name).read_bytes())

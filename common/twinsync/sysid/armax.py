@@ -34,21 +34,25 @@ from twinsync.errors import TwinsyncError
 from twinsync.sysid.model import MODEL_FORMAT, IdentifiedModel
 
 __all__ = ["CheckLimits", "DEFAULT_LIMITS", "HR_ORDERS", "IdentificationError", "IdentifiedModel",
-           "MIN_SAMPLES_PER_ORDER", "MODEL_FORMAT", "ModelCheck", "check_model", "fit_armax", "identify_model"]
+           "MIN_SAMPLES_PER_ORDER", "MODEL_FORMAT", "ModelCheck", "check_model", "fit_armax", "identify_model",
+           "parameter_covariance"]
 
 
 # ---- plausibility limits -----------------------------------------------------------------------------
 class IdentificationError(TwinsyncError, ValueError):
     """Identification refused: a one-line message naming the failed check and its figure.
 
-    ``check`` holds every figure (:class:`ModelCheck`, None if the arrays were unusable) and ``model`` the
-    refused fit (None if the data were refused before fitting).
+    ``check`` holds every figure (:class:`ModelCheck`, None if the arrays were unusable), ``model`` the
+    refused fit (None if the data were refused before fitting) and ``cost`` what its uncertainty would cost the
+    twin (a :class:`twinsync.scoring.model_cost.ModelCost`; None unless that was the reason).
     """
 
-    def __init__(self, message: str, check: ModelCheck | None = None, model: IdentifiedModel | None = None):
+    def __init__(self, message: str, check: ModelCheck | None = None, model: IdentifiedModel | None = None,
+                 cost=None):
         super().__init__(message)
         self.check = check
         self.model = model
+        self.cost = cost
 
 
 @dataclass(frozen=True)
@@ -326,8 +330,9 @@ def _unfit_check(fig: dict, failed: list[str]) -> ModelCheck:
                       off_beam=fig.get("off_beam", nan), failed=tuple(failed))
 
 
-def _gain_se(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, u_scale: float, Ts: float) -> float:
-    """Standard error of the acceleration gain (m/s^2/rad): sigma^2 g' (J'J)^-1 g, J the analytic Jacobian."""
+def _information(theta: np.ndarray, y0: np.ndarray, us: np.ndarray) -> tuple[float, np.ndarray]:
+    """(sigma^2 m^2, J'J) of a scaled theta: the PEM information matrix is J'J / sigma^2, J the analytic Jacobian
+    of the prediction errors."""
     eps = _residuals(theta, y0, us, 1.0)
     c = np.r_[1.0, theta[4:]]
     yf, uf, ef = (signal.lfilter([1.0], c, x) for x in (y0, us, eps))
@@ -336,13 +341,28 @@ def _gain_se(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, u_scale: float, 
         return np.r_[np.zeros(i), x[:-i]]
 
     J = np.column_stack([lag(yf, 1), lag(yf, 2), -lag(uf, 1), -lag(uf, 2), -lag(ef, 1), -lag(ef, 2)])
+    return float(np.mean(eps[_skip(len(eps)):] ** 2)), J.T @ J
+
+
+def _gain_se(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, u_scale: float, Ts: float) -> float:
+    """Standard error of the acceleration gain (m/s^2/rad): sigma^2 g' (J'J)^-1 g, J the analytic Jacobian."""
+    sigma2, JtJ = _information(theta, y0, us)
     grad = u_scale / Ts**2 * np.array([-theta[2], 0.0, -(1.0 + theta[0]), 1.0, 0.0, 0.0])
-    sigma2 = float(np.mean(eps[_skip(len(eps)):] ** 2))
     try:
-        var = sigma2 * float(grad @ np.linalg.solve(J.T @ J, grad))
+        var = sigma2 * float(grad @ np.linalg.solve(JtJ, grad))
     except np.linalg.LinAlgError:
         return float("inf")
     return math.sqrt(var) if var >= 0 else float("inf")
+
+
+def parameter_covariance(model: IdentifiedModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The covariance (6 x 6) of the model's parameters (a1, a2, b1, b2, c1, c2) as the fit on input ``u`` (rad) and
+    output ``y`` (m) determines them: sigma^2 (J'J)^-1, the inverse of the PEM information matrix (b in m/rad)."""
+    u, y = _arrays(u, y)
+    u_scale = 1.0 / float(np.std(u))
+    sigma2, JtJ = _information(_scaled_theta(model, u_scale), y - y.mean(), (u - model.u0) * u_scale)
+    scale = np.array([1.0, 1.0, u_scale, u_scale, 1.0, 1.0])  # b = b_scaled * u_scale
+    return sigma2 * np.linalg.pinv(JtJ) * np.outer(scale, scale)
 
 
 def _validation(theta: np.ndarray, u_scale: float, u: np.ndarray, y: np.ndarray) -> tuple[float, float]:

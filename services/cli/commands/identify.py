@@ -2,7 +2,9 @@
 
 Writes the model as JSON (load it with --model in other commands). The fit uses only the recorded input u
 (rad) and measured position y (m). With --from LOG.mcap the fit uses a run log's /plant/uplink samples (u and
-y in sample order) instead of running the experiment.
+y in sample order) instead of running the experiment. A fit whose parameter uncertainty would cost the twin more
+than identify.max_cost of its sync error (twinsync.scoring.model_cost) is refused (exit 2, naming the cost and the
+experiment length that would do) unless --accept-uncertain (or identify.accept_uncertain): then it warns.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import msgspec
 import numpy as np
@@ -20,6 +23,9 @@ from twinsync.logs.run_log import TOPICS, RunMeta, SampleIndex
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_file
 from twinsync.sysid.model import IdentifiedModel
+
+if TYPE_CHECKING:
+    from twinsync.scoring.model_cost import ModelCost
 from twinsync.wire.messages import TruthSample, UplinkSample
 
 UPLINK = TOPICS[UplinkSample]
@@ -35,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", type=Path, default=Path("model.json"), help="model file to write (default "
                    "model.json; an existing file is kept unless --force)")
     p.add_argument("--force", action="store_true", help="overwrite an existing model file")
+    p.add_argument("--accept-uncertain", action="store_true", default=None,
+                   help="accept, with a warning, a fit whose uncertainty would cost the twin more than "
+                        "identify.max_cost (default 10 %%) of its sync error [identify.accept_uncertain]")
     p.add_argument("--json", action="store_true", help="print the model summary as JSON")
 
 
@@ -73,13 +82,13 @@ def uplink_arrays(path: Path) -> tuple[np.ndarray, np.ndarray, float, dict]:
         info["samples_off_beam"] = len(off)
         info["first_off_beam_s"] = off[0][1] if off else None
     info["theta_max"] = meta.config.plant.theta_max
-    info["plant"] = meta.config.plant
+    info["config"] = meta.config
     info["true_acceleration_gain"] = meta.config.plant.acceleration_gain
     return u, y, meta.config.plant.Ts, info
 
 
-def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
-    from twinsync.sysid.armax import CheckLimits, fit_armax  # scipy: imported when a fit runs
+def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, ModelCost, dict]:
+    from twinsync.studies.identification import fit_checked  # scipy: imported when a fit runs
 
     if args.cfg_seed is not None or args.duration is not None or args.config is not None or args.set_keys:
         raise ca.UsageError("--from fits a recorded log; it cannot be combined with --seed, --duration, --config "
@@ -89,7 +98,7 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
     except LogError as exc:
         raise ca.UsageError(str(exc)) from None
     try:
-        model = fit_armax(u, y, Ts, limits=CheckLimits.for_plant(info.pop("plant")))
+        model, _, cost = fit_checked(u, y, info.pop("config"), args.accept_uncertain)
     except ValueError as exc:
         raise ca.UsageError(f"{args.from_log}: {exc}") from None
     if info["samples_missing"]:
@@ -98,11 +107,11 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
     if not args.json:
         ca.progress(f"identified from {args.from_log}: {len(u)} samples of {UPLINK} (Ts {Ts:g} s)")
     sat = float(np.mean(np.abs(u) >= info.pop("theta_max"))) if len(u) else 0.0
-    return model, {"source": str(args.from_log), "saturation_fraction": sat, **info}
+    return model, cost, {"source": str(args.from_log), "saturation_fraction": sat, **info}
 
 
 def run(args: argparse.Namespace) -> int:
-    from twinsync.studies.identification import identify  # the simulation and the fit: imported when they run
+    from twinsync.studies.identification import identification  # the simulation and the fit: imported when they run
 
     if args.output.exists() and not args.force:
         raise ca.UsageError(f"{args.output} exists; pass --force to overwrite it, or -o another file")
@@ -112,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError(str(exc)) from None
     true = None
     if args.from_log is not None:
-        model, extra = _fit_from_log(args)
+        model, cost, extra = _fit_from_log(args)
     else:
         try:
             cfg = config_from_args(args)
@@ -125,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
         n = cfg.identify.scenario().n_samples(cfg.plant.Ts)
         with Progress(f"identifying (seed {cfg.seed}, {cfg.identify.duration_s:g} s experiment)", total=n) as bar:
             try:
-                model, trace = identify(cfg, progress=lambda done, total: bar.update(done, total))
+                model, trace, _, cost = identification(cfg, lambda done, total: bar.update(done, total),
+                                                       args.accept_uncertain)
             except ValueError as exc:
                 raise ca.UsageError(str(exc)) from None
             bar.update(n, status="fitted")
@@ -139,10 +149,14 @@ def run(args: argparse.Namespace) -> int:
         true = extra.pop("true_acceleration_gain")
     summary = {"model": str(args.output), "acceleration_gain": model.acceleration_gain,
                "true_acceleration_gain": true, "gain_error": model.acceleration_gain / true - 1.0,
-               "poles": [str(p) for p in model.poles], "samples": model.n_samples, **extra}
+               "poles": [str(p) for p in model.poles], "samples": model.n_samples, **extra,
+               "expected_cost": cost.as_dict()}
+    if not cost.ok:
+        ca.progress(f"warning: identification accepted uncertain: {cost.summary()}")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(f"wrote {args.output}: acceleration gain {model.acceleration_gain:.4f} m/s^2/rad "
               f"(true linearisation {true:.4f}, {summary['gain_error']:+.2%}), poles {', '.join(summary['poles'])}")
+        print(f"expected cost: {cost.summary()}")
     return 0
