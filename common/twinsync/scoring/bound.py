@@ -348,7 +348,8 @@ def _joint(truth: tuple[np.ndarray, np.ndarray, np.ndarray], model: IdentifiedMo
 
 
 def mismatched(truth: tuple[np.ndarray, np.ndarray, np.ndarray], model: IdentifiedModel, lc: LinearController,
-               q: float, R: float, design_q: float, design_R: float, D: int) -> tuple[float, float, float, float] | None:
+               q: float, R: float, design_q: float, design_R: float, D: int,
+               ) -> tuple[float, float, float, float] | None:
     """(sigma m, bias m at setpoint 0, bias per m of setpoint, sigma vs measured m) of a Kalman predictor designed
     on ``model`` (with ``design_q``, ``design_R``) on the closed loop of the plant ``truth`` = (A, B, C) with velocity
     noise ``q`` and measurement noise ``R``; None if the joint system is not stable (no stationary error)."""
