@@ -19,8 +19,8 @@ the fit's loop costs infinity. The draws ``z_j`` come from a generator the calle
 ``identify-cost``), so the cost is reproducible.
 
 The standard error shrinks as 1/sqrt(N) with the experiment's length, so an experiment of length T' would give
-Sigma T / T': :attr:`ModelCost.duration_needed_s` is the shortest T' (searched in log T, the same draws scaled by
-sqrt(T / T')) whose cost is within the limit.
+Sigma T / T': :attr:`ModelCost.duration_needed_s` is a T' whose cost lies within 1 % below the limit (searched in
+log T, the same draws scaled by sqrt(T / T')).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from twinsync.sysid.model import IdentifiedModel
 DEFAULT_DRAWS = 32  # models drawn from the fit's distribution (the mean's Monte Carlo error: ~20 % of the cost)
 DEFAULT_LIMIT = 0.10  # the cost allowed, as a fraction of the fit's own figure
 _LONGEST = 1000.0  # the needed duration is searched up to this many times the experiment's length
-_BISECTIONS = 12  # halvings of the log-duration interval (1000x: a relative precision of ~0.2 %)
+_SECANT_STEPS = 12  # at most this many costs computed in the search (2-4 in practice)
 
 
 @dataclass(frozen=True)
@@ -142,7 +142,7 @@ def model_cost(model: IdentifiedModel, cov: np.ndarray, controller: ControllerCo
     gain_se = math.sqrt(max(float(gain @ cov @ gain), 0.0))
     needed = None
     if mean > limit and duration_s is not None:
-        needed = _duration_needed(costs, steps, duration_s, limit)
+        needed = _duration_needed(costs, steps, duration_s, mean, limit)
     return ModelCost(fraction=mean, fraction_se=se, worst_fraction=float(np.max(f)), limit=float(limit), draws=draws,
                      unstable=unstable, delay_samples=int(delay_samples), mean_abs=costs.base,
                      gain_rel_se=gain_se / abs(g) if g else math.inf, duration_s=duration_s,
@@ -155,19 +155,30 @@ def _gain_gradient(model: IdentifiedModel) -> np.ndarray:
     return np.array([-b1, 0.0, -(1.0 + a1), 1.0, 0.0, 0.0]) / model.Ts**2
 
 
-def _duration_needed(costs: _Costs, steps: np.ndarray, T: float, limit: float) -> float | None:
-    """The shortest experiment T' (s) whose draws (``steps`` scaled by sqrt(T / T')) cost <= ``limit`` on average,
-    by bisection in log T' over (T, 1000 T]; None if 1000 T does not do."""
+def _duration_needed(costs: _Costs, steps: np.ndarray, T: float, cost: float, limit: float) -> float | None:
+    """The shortest experiment T' (s) whose draws (``steps`` scaled by sqrt(T / T')) cost <= ``limit`` on average
+    (``cost`` at T), within 1 % of the limit: the secant in (log T', log cost) (the cost falls about as 1/T', second
+    order in the parameters' error), kept within the bracket of the lengths tried; None if 1000 T does not do."""
 
-    def within(t: float) -> bool:
-        return float(np.mean(costs.fractions(steps * math.sqrt(T / t)))) <= limit
+    def log_cost(log_t: float) -> float:
+        c = float(np.mean(costs.fractions(steps * math.sqrt(T / math.exp(log_t)))))
+        return math.log(c) if c > 0 else -math.inf
 
-    lo, hi = math.log(T), math.log(_LONGEST * T)
-    if not within(math.exp(hi)):
+    target = math.log(limit)
+    lo, hi = math.log(T), math.log(_LONGEST * T)  # cost(lo) > limit >= cost(hi)
+    c_lo, c_hi = math.log(cost) if math.isfinite(cost) else math.inf, log_cost(hi)
+    if c_hi > target:
         return None
-    for _ in range(_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if within(math.exp(mid)) else (mid, hi)
+    for _ in range(_SECANT_STEPS):
+        if c_hi >= target + math.log(0.99):  # within 1 % below the limit
+            break
+        if math.isfinite(c_lo) and math.isfinite(c_hi):
+            x = lo + (target - c_lo) * (hi - lo) / (c_hi - c_lo)
+            x = min(max(x, lo + 0.05 * (hi - lo)), hi - 0.05 * (hi - lo))  # a step inside the bracket
+        else:
+            x = 0.5 * (lo + hi)
+        c = log_cost(x)
+        lo, hi, c_lo, c_hi = (lo, x, c_lo, c) if c <= target else (x, hi, c, c_hi)
     return math.exp(hi)
 
 
