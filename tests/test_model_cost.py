@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.system import one_line_error, twinsync
+from tests.system import twinsync
 from twinsync.config import ConfigError, ControllerConfig, PlantConfig, RunConfig
 from twinsync.scoring.bound import exact_model
 from twinsync.scoring.model_cost import model_cost
@@ -43,7 +43,7 @@ def one_error_line(r, *needles: str) -> str:
     """Exit 2, no traceback, one error line on stderr holding every needle (beside the experiment's progress)."""
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     assert "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith("identifying (")]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith(("identifying (", "experiment "))]
     assert len(lines) == 1, r.stderr
     assert all(n in lines[0] for n in needles), lines[0]
     return lines[0]
@@ -77,7 +77,7 @@ def test_the_default_identification_is_accepted_with_its_cost(tmp_path):
 def test_an_experiment_on_a_refused_identification_exits_2(tmp_path):
     r = twinsync("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman",
                  "--set", "identify.duration_s=30", "--seed", "46", env={"TWINSYNC_CACHE": str(tmp_path)})
-    one_line_error(r, "seed 46: identification refused", "would cost the twin")
+    one_error_line(r, "seed 46: identification refused", "would cost the twin")
 
 
 def test_the_cost_uses_the_fit_alone():
@@ -94,3 +94,12 @@ def test_the_cost_uses_the_fit_alone():
 def test_max_cost_must_be_positive(value):
     with pytest.raises(ConfigError, match="identify.max_cost"):
         RunConfig().with_overrides({"identify.max_cost": float(value)})
+
+
+def test_an_experiment_accepting_an_uncertain_identification_warns_in_one_line(tmp_path):
+    r = twinsync("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman",
+                 "--set", "identify.duration_s=30", "--set", "identify.accept_uncertain=true", "--seed", "46",
+                 env={"TWINSYNC_CACHE": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    warned = [ln for ln in r.stderr.splitlines() if "warning" in ln.lower()]
+    assert len(warned) == 1 and warned[0].startswith("warning: seed 46: identification accepted uncertain"), r.stderr

@@ -200,7 +200,7 @@ def test_arch_help_lists_the_names():
 def test_the_model_is_identified_once_per_configuration(tmp_path):
     env = {"TWINSYNC_CACHE": str(tmp_path / "cache")}
     args = ("experiment", "--json", "--no-plots", "--duration", "2", "--arch", "kalman",
-            "--set", "identify.duration_s=60", "--seed", "3")
+            "--set", "identify.duration_s=60", "--set", "identify.accept_uncertain=true", "--seed", "3")
     first = twinsync(*args, env=env)
     second = twinsync(*args, env=env)
     assert first.returncode == 0 and second.returncode == 0

@@ -19,7 +19,7 @@ from twinsync.logs.mcap_log import read_log
 from twinsync.logs.run_log import load_run
 from twinsync.scoring.result import to_json
 from twinsync.studies.experiment import run_experiment
-from twinsync.studies.identification import identify
+from twinsync.studies.identification import identification, identify
 from twinsync.sysid.armax import fit_armax
 
 T0 = 1_700_000_000_000_000_000
@@ -214,7 +214,7 @@ def test_report_bad_input_among_good_logs_names_the_bad_one(logs, bad_files):
 
 
 def test_report_plant_trace_without_twin_is_refused(tmp_path):
-    _, trace = identify(RunConfig().with_overrides({"identify.duration_s": 30.0}))
+    trace = identification(RunConfig().with_overrides({"identify.duration_s": 30.0}), accept_uncertain=True).trace
     p = export_trace(trace, tmp_path / "plant_only.mcap")
     one_line_error(twinsync("report", str(p)), "missing topics /twin")
 

@@ -18,7 +18,8 @@ one-line message. Each kind keeps the built-in base an ``except`` may already na
 Each is also importable from the module that raises it (``twinsync.config.ConfigError``,
 ``twinsync.wire.messages.WireError``, ``twinsync.services.cli.args.UsageError``, ...). Not beneath the root:
 ``twinsync.services.runtime.shell.Shutdown`` (SIGINT or SIGTERM arrived: a signal, not an error, so an
-``except TwinsyncError`` never swallows it). This module imports nothing of twinsync.
+``except TwinsyncError`` never swallows it). One warning: :class:`UncertainModelWarning` (a fit accepted although its
+uncertainty costs the twin more than ``identify.max_cost``). This module imports nothing of twinsync.
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ from collections.abc import Iterable
 
 class TwinsyncError(Exception):
     """The root of every error twinsync raises on purpose (one-line message)."""
+
+
+class UncertainModelWarning(UserWarning):
+    """A fit whose uncertainty costs the twin more than ``identify.max_cost``, accepted (``accept_uncertain``)."""
 
 
 class ConfigError(TwinsyncError, ValueError):
@@ -96,4 +101,4 @@ def require_extra(module: str, extra: str, what: str) -> None:
 
 
 __all__ = ["BadInput", "ConfigError", "LogError", "MissingExtra", "MissingServices", "NetemError", "SchedulingError",
-           "TwinsyncError", "UsageError", "WireError", "require_extra"]
+           "TwinsyncError", "UncertainModelWarning", "UsageError", "WireError", "require_extra"]

@@ -6,8 +6,9 @@ import argparse
 import json
 import math
 import sys
+import warnings
 
-from twinsync.errors import UsageError
+from twinsync.errors import UncertainModelWarning, UsageError
 from twinsync.twins.names import ARCHITECTURES, PAPER_ARCHS, resolve
 
 
@@ -86,9 +87,16 @@ def cached_model_or_refuse(cfg, on_identify=None):
     from twinsync.studies.model_cache import cached_model
 
     try:
-        model, path, _ = cached_model(cfg, on_identify)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UncertainModelWarning)
+            model, path, _ = cached_model(cfg, on_identify)
     except ValueError as exc:  # IdentificationError: the fit was refused (one line says why)
         raise UsageError(f"seed {cfg.seed}: {exc}") from None
+    for w in caught:  # a fit accepted beyond its cost (identify.accept_uncertain): one line, as the command's own
+        if issubclass(w.category, UncertainModelWarning):
+            progress(f"warning: seed {cfg.seed}: {w.message}")
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return model, path
 
 

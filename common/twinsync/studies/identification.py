@@ -10,16 +10,13 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from twinsync.config import RunConfig
+from twinsync.errors import UncertainModelWarning
 from twinsync.plant.loop import LocalLoop, PlantTrace, simulate
 from twinsync.sysid.model import IdentifiedModel
 
 if TYPE_CHECKING:
     from twinsync.scoring.model_cost import ModelCost
     from twinsync.sysid.armax import ModelCheck
-
-
-class UncertainModelWarning(UserWarning):
-    """A fit whose uncertainty costs the twin more than ``identify.max_cost``, accepted (``accept_uncertain``)."""
 
 
 class Identification(NamedTuple):
@@ -81,5 +78,5 @@ def identify(cfg: RunConfig | None = None, progress: Callable[[int, int], None] 
     return found.model, found.trace
 
 
-__all__ = ["Identification", "UncertainModelWarning", "cost_delay_samples", "fit_checked", "identification",
+__all__ = ["Identification", "cost_delay_samples", "fit_checked", "identification",
            "identify"]
