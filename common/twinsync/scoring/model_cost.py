@@ -117,7 +117,10 @@ class _Costs:
         return float(np.mean(gaussian_mean_abs(mu0 + mu1 * self.sp, s)))
 
     def fractions(self, steps: np.ndarray) -> np.ndarray:
-        """The cost of each draw: the fit's parameters moved by the rows of ``steps``."""
+        """The cost of each draw: the fit's parameters moved by the rows of ``steps`` (inf for every draw if the twin
+        built on the fit itself has no stationary error)."""
+        if not math.isfinite(self.base):
+            return np.full(len(steps), math.inf)
         th = _theta(self.fit)
         return np.array([self.figure(_with_theta(self.fit, th + d)) / self.base - 1.0 for d in steps])
 
