@@ -26,12 +26,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import linalg, optimize, signal
 
 from twinsync.errors import TwinsyncError
 from twinsync.sysid.model import MODEL_FORMAT, IdentifiedModel
+
+if TYPE_CHECKING:
+    from twinsync.scoring.model_cost import ModelCost
 
 __all__ = ["CheckLimits", "DEFAULT_LIMITS", "HR_ORDERS", "IdentificationError", "IdentifiedModel",
            "MIN_SAMPLES_PER_ORDER", "MODEL_FORMAT", "ModelCheck", "check_model", "fit_armax", "identify_model",
@@ -48,7 +52,7 @@ class IdentificationError(TwinsyncError, ValueError):
     """
 
     def __init__(self, message: str, check: ModelCheck | None = None, model: IdentifiedModel | None = None,
-                 cost=None):
+                 cost: ModelCost | None = None):
         super().__init__(message)
         self.check = check
         self.model = model
