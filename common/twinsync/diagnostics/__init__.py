@@ -1,6 +1,6 @@
 """Bench-only diagnostics: stage traces, start-up timelines, the bytecode cache location."""
 
-from twinsync._lazy import lazy_submodules
+from twinsync._lazy import lazy_submodules, submodules
 
-__all__ = ["bytecode", "stage_trace", "startup_trace"]
+__all__ = submodules(__path__)
 __getattr__ = lazy_submodules(__name__, tuple(__all__))

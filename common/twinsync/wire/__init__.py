@@ -1,6 +1,6 @@
 """The wire: key expressions, message types, their encoding and JSON Schemas (single-plant and fleet)."""
 
-from twinsync._lazy import lazy_submodules
+from twinsync._lazy import lazy_submodules, submodules
 
-__all__ = ["fleet", "messages", "run_start"]
+__all__ = submodules(__path__)
 __getattr__ = lazy_submodules(__name__, tuple(__all__))
