@@ -164,8 +164,10 @@ def test_every_error_of_twinsync_is_a_twinsync_error_and_keeps_its_builtin_base(
     for name in _modules():
         mod = importlib.import_module(name)
         kinds |= {v for v in vars(mod).values()
-                  if isinstance(v, type) and issubclass(v, BaseException) and v.__module__.startswith("twinsync")}
+                  if isinstance(v, type) and issubclass(v, BaseException) and v.__module__.startswith("twinsync")
+                  and not issubclass(v, Warning)}
     assert kinds - {Shutdown} and all(issubclass(k, e.TwinsyncError) for k in kinds - {Shutdown}), kinds
+    assert issubclass(e.UncertainModelWarning, e.TwinsyncWarning)  # the warnings have a root of their own
     assert not issubclass(Shutdown, e.TwinsyncError)  # a signal, not an error: `except TwinsyncError` never takes it
     for kind, base in [(e.ConfigError, ValueError), (e.NetemError, e.ConfigError), (e.WireError, ValueError),
                        (e.LogError, ValueError), (IdentificationError, ValueError), (e.MissingServices, RuntimeError),

@@ -32,7 +32,11 @@ class TwinsyncError(Exception):
     """The root of every error twinsync raises on purpose (one-line message)."""
 
 
-class UncertainModelWarning(UserWarning):
+class TwinsyncWarning(UserWarning):
+    """The root of twinsync's warnings (something accepted that a user should know about)."""
+
+
+class UncertainModelWarning(TwinsyncWarning):
     """A fit whose uncertainty costs the twin more than ``identify.max_cost``, accepted (``accept_uncertain``)."""
 
 
@@ -101,4 +105,4 @@ def require_extra(module: str, extra: str, what: str) -> None:
 
 
 __all__ = ["BadInput", "ConfigError", "LogError", "MissingExtra", "MissingServices", "NetemError", "SchedulingError",
-           "TwinsyncError", "UncertainModelWarning", "UsageError", "WireError", "require_extra"]
+           "TwinsyncError", "TwinsyncWarning", "UncertainModelWarning", "UsageError", "WireError", "require_extra"]
