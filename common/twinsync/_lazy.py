@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import pkgutil
+from collections.abc import Callable, Iterable
 from types import ModuleType
 
 
@@ -18,4 +19,9 @@ def lazy_submodules(package: str, names: tuple[str, ...]) -> Callable[[str], Mod
     return __getattr__
 
 
-__all__ = ["lazy_submodules"]
+def submodules(path: Iterable[str]) -> list[str]:
+    """The public submodules found in a package's ``__path__`` (no list by hand to drift from the folder)."""
+    return sorted(m.name for m in pkgutil.iter_modules(path) if not m.name.startswith("_"))
+
+
+__all__ = ["lazy_submodules", "submodules"]

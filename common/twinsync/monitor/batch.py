@@ -6,6 +6,9 @@ packets arriving then in increasing sample order (a packet of the tick itself la
 expiry of the residuals a window behind the newest, oldest first: the same additions and subtractions here, per
 run, in the same order (so the float sums are the same numbers). A packet older than the outputs kept (``keep``)
 has no residual, as in the scalar monitor.
+
+A form for speed only (the Monte Carlo's monitors), justified by bench/bench_forms.py: 0.23 ms a 10 s run in a batch
+of 64 against 0.92 ms on a SyncMonitor per run (3.9x).
 """
 
 from __future__ import annotations
@@ -14,16 +17,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twinsync.monitor.forms import stack_tests
 from twinsync.monitor.health import SyncMonitor
 
 
 @dataclass(frozen=True)
 class MonitorOut:
-    """Per run and tick: the test statistic and estimated sync error (NaN: cannot tell), and the alarm."""
+    """Per run and tick (arrays (B, n)), or per twin at one tick ((B,): :class:`twinsync.twins.online.OnlineMonitor`):
+    the test statistic and estimated sync error (NaN: cannot tell), and the alarm; a
+    :class:`~twinsync.monitor.forms.HealthOut`."""
 
-    health: np.ndarray  # (B, n)
-    sync_est: np.ndarray  # (B, n), m
-    alarm: np.ndarray  # (B, n) bool
+    health: np.ndarray
+    sync_est: np.ndarray  # m
+    alarm: np.ndarray  # bool
 
 
 def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray, arrival: np.ndarray
@@ -32,14 +38,7 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     over the twins' outputs ``y_twin`` (B, n), the measurements ``y`` (B, n) and each sample's arrival tick
     (B, n; -1: never) of in-order schedules."""
     b, n = y.shape
-    m0 = monitors[0]
-    n_window, min_n, keep = m0.n_window, m0.min_n, m0.keep
-    if any((m.n_window, m.min_n, m.keep) != (n_window, min_n, keep) for m in monitors):
-        raise ValueError("a monitor batch needs one window, minimum and keep")
-    limit = np.array([m.limit for m in monitors])
-    r_var = np.array([m.r_var for m in monitors])
-    band = np.array([m.band for m in monitors])
-    z = np.array([m.z for m in monitors])
+    n_window, min_n, keep, limit, r_var, band, z = stack_tests(monitors)
     res = np.minimum(np.maximum(y - y_twin, -limit[:, None]), limit[:, None])  # clipped residual per sample
     j_idx = np.arange(n)
     eligible = (arrival >= 0) & (j_idx[None, :] >= arrival - keep)  # the output of j is still kept on arrival

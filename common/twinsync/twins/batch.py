@@ -15,6 +15,12 @@ state at tick k depends on the run's newest received sample ``newest[k]`` alone:
 
 Every expression is the scalar twin's (:mod:`twinsync.twins.linear2` for the model algebra), elementwise over
 arrays of shape (B,); the per-run constants (model, gains, noise) are read off a scalar twin built per run.
+
+A form for speed only (the Monte Carlo's twins), justified by bench/bench_forms.py, a 10 s run in a batch of 64 with
+its monitor (:mod:`twinsync.monitor.batch`) against ``run_twin``: kalman 0.80 ms against 8.68 (11x), kalman-nowcast
+1.30 against 10.27 (7.9x), controller-copy 0.66 against 6.98 (11x), pid-tracking 0.51 against 6.55 (13x),
+pid-feedforward 0.50 against 6.68 (13x); the whole Monte Carlo: bench/bench_montecarlo.py, 289 runs/s vectorised
+against 21 serial (300 runs of 50 s).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from twinsync.plant.batch import BatchPID
 from twinsync.twins import PRIOR_VELOCITY_VAR, SetpointSchedule
 from twinsync.twins import linear2 as lin
 from twinsync.twins.controller_copy import ControllerCopyTwin
+from twinsync.twins.forms import stack_filters
 from twinsync.twins.kalman import KalmanTwin
 
 
@@ -61,17 +68,10 @@ def kalman_batch(twins: list, y: np.ndarray, u: np.ndarray, arrival: np.ndarray,
                  nowcast: bool) -> np.ndarray:
     """y'_k (B, n) of B Kalman twins (fresh scalar ``twins``, read for their constants)."""
     b, n = y.shape
-    m = lin.Coeffs.stack([t.m for t in twins])
-    q = np.array([t.q for t in twins])
-    r = np.array([t.r for t in twins])
     oracle = twins[0].oracle
     if any(t.oracle != oracle for t in twins):
         raise ValueError("a Kalman batch needs one knowledge level")
-    x0 = np.array([t.x0[0, 0] for t in twins])
-    x1 = np.array([t.x0[1, 0] for t in twins])
-    P0 = np.array([t.P0 for t in twins])
-    init = (x0, x1, P0[:, 0, 0], P0[:, 0, 1], P0[:, 1, 0], P0[:, 1, 1])
-    init_out = lin.output(x0, x1, m)  # before the first packet: C x of the prior (honest: 0)
+    m, q, r, init, init_out = stack_filters(twins)  # init_out: before the first packet, C x of the prior
     st = init
     started = np.zeros(b, bool)
     all_started = False
