@@ -324,7 +324,8 @@ def test_forgeries_without_the_secret_and_an_earlier_runs_replay_change_nothing_
         sent = _sent(attacker)["sent"]
     out = "".join(ln for c in launcher.children.values() for ln in c.lines)
     assert set(codes.values()) == {0}, (codes, out[-3000:])
-    assert "Traceback" not in out and sent.get("replay", 0) > 0 and sent.get("front", 0) > 0, sent
+    assert "Traceback" not in out and all(sent.get(k, 0) > 0 for k in ("replay", "front", "fill", "control",
+                                                                       "credit")), sent
     live = evaluator_json(launcher)
     assert live["architectures"] == to_json(ref.metrics)  # exactly the clean run's numbers
     run = load_run(log)
