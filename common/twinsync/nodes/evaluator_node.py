@@ -59,6 +59,8 @@ from twinsync.wire.run_start import MAX_SAMPLES, start_problem
 LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
+MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
+_CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
 
 def _packets(frame: CloudFrame) -> list:
@@ -76,10 +78,6 @@ SAME_CONTENTS = {
     == (b.t, b.lost, b.delay_s, b.cause, b.copies, b.corrupted),
     CloudFrame: lambda a, b: _packets(a) == _packets(b),
 }
-MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
-_CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
-
-
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
 LATENESS_KEPT = 2**14  # lateness values kept per node (exact median/p99 up to this many ticks, then a sample)
 MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each in the link periods)
