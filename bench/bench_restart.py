@@ -36,6 +36,7 @@ from twinsync.services.runtime.launcher import (
     write_config,
 )
 from twinsync.studies.identification import identify
+from twinsync.wire.run_start import new_run_id
 
 progress = progress_for("restart")
 
@@ -66,7 +67,8 @@ def measure(duration_s: float, kills: tuple[float, float, float], seed: int = 0)
         identify(cfg)[0].save(model)
         log = tmp / "run.mcap"
         commands = service_commands(config=write_config(cfg, tmp), model=model, log=log,
-                                    mesh=mesh_flags(list(SERVICES)), segments=True, peer_grace=RESTART_PEER_GRACE_S)
+                                    mesh=mesh_flags(list(SERVICES)), peer_grace=RESTART_PEER_GRACE_S,
+                                    run_id=new_run_id())
         launcher = Launcher(colour=False, out=ChildOutput(False), restart="on-failure")
         load_before = os.getloadavg()[0]
         for name, argv in commands.items():

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from twinsync import toml_input
 from twinsync.errors import ConfigError
 from twinsync.link.netem import NetemProfile, load_profile
 
@@ -47,6 +48,7 @@ if TYPE_CHECKING:
     import numpy as np  # imported where used: naming a configuration (CLI help, checks) needs no numpy
 
 CLOCKS = ("realtime", "lockstep")
+MAX_ID = 64  # characters of a namespace or a plant id (a chunk of every key and of file names)
 CONTROLLER_STRUCTURES = ("pid", "pd-filtered")
 
 
@@ -479,8 +481,11 @@ class RunConfig:
         _need(self.seed >= 0, "seed", f"must be >= 0 (got {self.seed})")
         _need(self.clock in CLOCKS, "clock", f"must be one of {', '.join(CLOCKS)} (got {self.clock!r})")
         for key in ("namespace", "plant_id"):
+            value = getattr(self, key)
+            _need(not isinstance(value, str) or len(value) <= MAX_ID, key,
+                  f"{len(value)} characters: at most {MAX_ID} (it is part of every key and file name of the run)")
             try:
-                check_id(getattr(self, key), key.replace("_", " "))
+                check_id(value, key.replace("_", " "))
             except ValueError as exc:
                 raise ConfigError(key, str(exc)) from None
 
@@ -520,16 +525,14 @@ class RunConfig:
 
     @classmethod
     def from_toml(cls, text: str, source: str = "config") -> RunConfig:
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("", f"{source} is not valid TOML ({exc})") from None
-        return cls.from_dict(data)
+        """The configuration of a TOML text, read with bounds (:func:`twinsync.toml_input.loads`)."""
+        return cls.from_dict(toml_input.loads(text, source))
 
     def with_overrides(self, overrides: dict[str, Any]) -> RunConfig:
         """A copy with dotted keys replaced (``{"network.delay_s": 0.1}``), validated whole."""
         data = self.to_dict()
         for key, value in overrides.items():
+            toml_input.check_bounds({key: value}, "")
             _set_dotted(data, key, _plain(value))
         return RunConfig.from_dict(data)
 
@@ -569,12 +572,9 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         p = Path(path)
         if not p.is_file():
             raise ConfigError("", f"config file {p} not found")
+        data = toml_input.read(p, "config file")
         try:
-            text = p.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError("", f"cannot read config file {p} ({exc})") from None
-        try:
-            cfg = RunConfig.from_toml(text, source=f"config file {p}")
+            cfg = RunConfig.from_dict(data)
         except ConfigError as exc:
             raise ConfigError(exc.key, f"{exc.problem} (in {p})") from None
     return cfg.with_overrides(overrides) if overrides else cfg
@@ -590,6 +590,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
         return key, tomllib.loads(f"v = {value.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         return key, value.strip()
+    except RecursionError:
+        raise ConfigError(key, f"nested too deeply (at most {toml_input.MAX_DEPTH} levels)") from None
 
 
 # ---- the strict converter ------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ one-line message. Each kind keeps the built-in base an ``except`` may already na
     │   └── NetemError                   a netem profile or assignment; ``field`` the profile field at fault
     ├── WireError(ValueError)            a payload that is not a valid message of this wire version
     ├── LogError(ValueError)             a run log that cannot be read
+    ├── LogWriteError(OSError)           a run log that cannot be written (a full disk, an I/O error)
     ├── IdentificationError(ValueError)  identification refused (defined in twinsync.sysid.armax: it carries a
     │                                    ModelCheck and an IdentifiedModel)
     ├── SchedulingError                  the kernel refused a real-time scheduling setting
@@ -26,6 +27,23 @@ from __future__ import annotations
 import importlib.util
 from collections.abc import Iterable
 
+MAX_WORD_SHOWN = 100  # characters of one word (a value, a path) shown in a ConfigError's line
+MAX_KEY_SHOWN = 100  # characters of the key it names
+MAX_LINE = 500  # characters of the whole line (a list of the keys known: a netem profile's take ~450)
+
+
+def cut(text: str, n: int) -> str:
+    """``text``, or its first characters and "..." if it is longer than ``n``."""
+    return text if len(text) <= n else f"{text[:n - 3]}..."
+
+
+def cut_words(text: str) -> str:
+    """A one-line message whose long words (a value given, e.g. a 10 MB string) are cut to :data:`MAX_WORD_SHOWN`
+    characters, and the whole to :data:`MAX_LINE`."""
+    if len(text) > MAX_WORD_SHOWN:
+        text = " ".join(cut(w, MAX_WORD_SHOWN) for w in text.split(" "))
+    return cut(text, MAX_LINE)
+
 
 class TwinsyncError(Exception):
     """The root of every error twinsync raises on purpose (one-line message)."""
@@ -35,6 +53,7 @@ class ConfigError(TwinsyncError, ValueError):
     """A configuration that cannot be used; ``key`` is the dotted key at fault (one-line message)."""
 
     def __init__(self, key: str, problem: str):
+        key, problem = cut(key, MAX_KEY_SHOWN), cut_words(problem)
         self.key, self.problem = key, problem
         super().__init__(f"{key}: {problem}" if key else problem)
 
@@ -53,6 +72,22 @@ class WireError(TwinsyncError, ValueError):
 
 class LogError(TwinsyncError, ValueError):
     """A run log that cannot be read (one-line message naming the file and the problem)."""
+
+
+LOG_WRITE_FAILED = "cannot write the log"  # how a LogWriteError's line begins (a launcher reads it in a service's)
+
+
+class LogWriteError(TwinsyncError, OSError):
+    """A write to a run log that the system refused (``cause``: ENOSPC, EIO, ...): one line naming the file;
+    ``messages`` the writer had taken by then and ``chunks`` it had completed (those a recovery gets back)."""
+
+    def __init__(self, path: str, cause: OSError, messages: int = 0, chunks: int = 0):
+        self.path, self.cause, self.messages, self.chunks = path, cause, messages, chunks
+        why = cause.strerror or type(cause).__name__
+        super().__init__(cause.errno, f"{LOG_WRITE_FAILED} {path} ({why})")
+
+    def __str__(self) -> str:
+        return self.strerror
 
 
 class SchedulingError(TwinsyncError):
@@ -95,5 +130,6 @@ def require_extra(module: str, extra: str, what: str) -> None:
         raise MissingExtra(module, extra, what)
 
 
-__all__ = ["BadInput", "ConfigError", "LogError", "MissingExtra", "MissingServices", "NetemError", "SchedulingError",
-           "TwinsyncError", "UsageError", "WireError", "require_extra"]
+__all__ = ["LOG_WRITE_FAILED", "BadInput", "ConfigError", "LogError", "LogWriteError", "MissingExtra",
+           "MissingServices", "NetemError", "SchedulingError", "TwinsyncError", "UsageError", "WireError",
+           "require_extra"]

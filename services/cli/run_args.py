@@ -10,6 +10,7 @@ defaults to "not given" so that the defaults stay in :mod:`twinsync.config` alon
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import replace
 from functools import reduce
 from pathlib import Path
@@ -127,6 +128,43 @@ def _network(cfg: RunConfig, net: str | None, net_set: list[str]) -> RunConfig:
     return replace(cfg, network=replace(cfg.network, model="netem", netem=netem))
 
 
+def resolved(path: Path, what: str) -> Path:
+    """``path`` as the system will reach it: absolute, symbolic links and ``..`` resolved (``dir/nosuchdir/../x``
+    is ``dir/x``); ValueError (one line) if it, or a folder on the way, is a symbolic link to nothing (a write
+    through it would create a file elsewhere)."""
+    parts = Path(os.path.abspath(path)).parts
+    for i in range(1, len(parts) + 1):
+        step = os.path.join(*parts[:i])
+        if os.path.islink(step) and not os.path.exists(step):
+            raise ValueError(f"the {what} {path} is {'' if i == len(parts) else 'under '}a symbolic link to nothing "
+                             f"({step} -> {os.readlink(step)}); give another path")
+    return Path(os.path.realpath(path))
+
+
+def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Path, ...] = (),
+                segments: bool = False) -> Path:
+    """Where a command writes the file ``path`` (:func:`resolved`), checked before anything is written or started:
+    ValueError (one line) if it is a folder, one of ``inputs`` (a command's input is never its output, ``force`` or
+    not), or an existing file without ``force`` (``segments``: a log whose segments exist counts as existing); its
+    folder is made and a probe left nowhere. Returned: the file to write (with ``force``, the caller replaces what
+    is there), as given if that names it plainly (no symbolic link, no ``..``), else resolved."""
+    real = resolved(path, what)
+    shown = str(path) if real == Path(os.path.abspath(path)) else f"{path} (that is {real})"
+    for inp in inputs:
+        if real == Path(os.path.realpath(inp)) or (real.exists() and Path(inp).exists() and real.samefile(inp)):
+            raise ValueError(f"the {what} {shown} is the input {inp}: a command never writes over its input")
+    if real.is_dir():
+        raise ValueError(f"the {what} {shown} is a folder; give a file")
+    if not force:
+        from twinsync.logs.segment_paths import segments_of
+
+        if real.exists() or (segments and len(segments_of(real)) > 1):
+            raise ValueError(f"the {what} {shown} exists: it is never replaced; give another path, or --force to "
+                             "replace it")
+    writable_file(real, what)
+    return path if real == Path(os.path.abspath(path)) and ".." not in Path(path).parts else real
+
+
 def writable_file(path: Path, what: str) -> Path:
     """``path`` if a file can be created there (its folder is made, a probe left nowhere); ValueError otherwise."""
     existed = path.exists()
@@ -144,12 +182,15 @@ def writable_file(path: Path, what: str) -> Path:
 
 
 def writable_dir(path: Path, what: str) -> Path:
-    """``path`` as a folder that files can be written into (made if missing); ValueError otherwise."""
+    """``path`` as a folder that files can be written into (made if missing, where :func:`resolved` puts it);
+    ValueError otherwise. Returned as given, or resolved if it holds a ``..`` (which only the resolved path
+    reaches)."""
+    real = resolved(path, what)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".twinsync-write-test"
+        real.mkdir(parents=True, exist_ok=True)
+        probe = real / ".twinsync-write-test"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
         raise ValueError(f"cannot write into the {what} {path} ({exc.strerror or exc})") from None
-    return path
+    return real if ".." in Path(path).parts else path

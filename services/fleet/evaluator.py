@@ -14,9 +14,10 @@ from pathlib import Path
 
 from twinsync.fleet.report import format_fleet, result_of
 from twinsync.logs.mcap_log import RunLogWriter
+from twinsync.logs.run_log import RUN_ID_RECORD, RunMeta, versions
 from twinsync.logs.run_log import TOPICS as RUN_TOPICS
-from twinsync.logs.run_log import RunMeta, versions
 from twinsync.logs.run_log import schema_for as run_schema_for
+from twinsync.logs.segment_paths import default_fleet_log
 from twinsync.nodes.fleet_tally import FleetTally
 from twinsync.scoring.result import to_json
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
@@ -43,7 +44,10 @@ MAX_EARLY = 10_000  # messages kept from before the start message (beyond: count
 
 def parser():
     p = fleet_parser("python -m twinsync.services.fleet.evaluator", __doc__.split("\n\n")[0])
-    p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-fleet<N>-<arch>-<clock>.mcap)")
+    p.add_argument("--log", default=None,
+                   help="MCAP file to write (default runs/<time>-fleet<N>-<arch>-<clock>-<run id>.mcap); never an "
+                        "existing one")
+    p.add_argument("--force", action="store_true", help="replace --log if it exists")
     p.add_argument("--model", default=None, help="identified model JSON (default: identify)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--stall-timeout", type=float, default=5.0,
@@ -97,10 +101,10 @@ def body(sh: Shell) -> int:
     args, cfg = sh.args, sh.cfg
     model = load_model(args.model, cfg, "evaluator")
     meta = RunMeta(config=cfg, arch=cfg.twin.arch)
-    path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-fleet{fs.n}-{cfg.twin.arch}-{cfg.clock}.mcap")
+    path = _log_path(sh, fs)
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
     with sh.critical():
-        log = _open_log(path, meta, model)
+        log = _open_log(path, meta, model, sh.run_id, exclusive=not args.force)
         log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
     try:
         log, live = _live(sh, fs, log)
@@ -220,6 +224,9 @@ class FleetEvaluation:
             if tally.n is not None or not self.fs.check_start(key, msg.body):
                 return
             tally.start(msg.body, now)
+            if sh.run_id is None and isinstance(msg.body.get("run_id"), str):
+                with sh.critical():
+                    self.log.add_metadata(RUN_ID_RECORD, {"run_id": msg.body["run_id"]})
         elif msg.kind == "end":
             tally.end(now)
         with sh.critical():
@@ -271,13 +278,35 @@ def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:
     return None if part.worker == key_worker else f"a twin part of worker {part.worker!r} on {key_worker!r}'s key"
 
 
-def _open_log(path: Path, meta: RunMeta, model) -> RunLogWriter:
+def _log_path(sh: Shell, fs: FleetShell) -> Path:
+    """``--log`` (default ``runs/<time>-fleet<N>-<arch>-<clock>-<run id>.mcap``), resolved; BadInput (one line) if it
+    exists (without ``--force``) or is a symbolic link to nothing."""
+    from twinsync.services.cli.run_args import resolved
+    from twinsync.services.runtime.shell import BadInput
+    from twinsync.wire.run_start import new_run_id
+
+    args, cfg = sh.args, sh.cfg
+    given = Path(args.log) if args.log else default_fleet_log(fs.n, cfg.twin.arch, cfg.clock,
+                                                                sh.run_id or new_run_id())
+    try:
+        path = resolved(given, "log")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if path.is_dir() or (path.exists() and not args.force):
+        raise BadInput(f"the log {given} {'is a folder' if path.is_dir() else 'exists'}: it is never overwritten; "
+                       "give another --log, or --force to replace it")
+    return path
+
+
+def _open_log(path: Path, meta: RunMeta, model, run_id: str | None, exclusive: bool) -> RunLogWriter:
     """The run's log (:func:`twinsync.logs.run_log.open_run_log`'s records) in chunks of :data:`CHUNK_BYTES`: a fleet
     writes ~100 kB a tick, and compressing a default 4 MB chunk at once holds up the receipt of what arrives
     meanwhile (its arrival time, the proxy's measured lateness) by tens of ms."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, compression=LOG_COMPRESSION, metadata={
-        "run": meta.to_record(), "model": {"json": model.to_json()}, "versions": versions()})
+    first = {RUN_ID_RECORD: {"run_id": run_id}} if run_id is not None else {}
+    return RunLogWriter(str(path), chunk_size=CHUNK_BYTES, compression=LOG_COMPRESSION, exclusive=exclusive,
+                        metadata={**first, "run": meta.to_record(), "model": {"json": model.to_json()},
+                                  "versions": versions()})
 
 
 def main(argv: list[str] | None = None) -> int:

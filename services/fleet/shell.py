@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 from twinsync.config import ConfigError
 from twinsync.fleet.spec import Fleet, load_fleet
+from twinsync.limits import Refusal
 from twinsync.services.runtime.shell import BadInput, ServiceParser, Shell, add_common_arguments
 from twinsync.transport.zenoh_session import publisher_for
 from twinsync.wire.fleet import decode, encode, key
@@ -105,15 +106,23 @@ class FleetShell:
             return None
 
     def start_body(self, t0_ns: int) -> dict:
+        """The body of a fleet run's ``control/start`` (its run id: ``--run-id``, else a fresh one)."""
+        from twinsync.wire.run_start import new_run_id
+
         cfg = self.sh.cfg
         return {"t0_ns": t0_ns, "n": cfg.n_samples, "Ts": cfg.plant.Ts, "clock": cfg.clock, "seed": cfg.seed,
-                "fleet": self.fleet.digest(), "plants": list(self.fleet.ids), "config": cfg.to_dict()}
+                "fleet": self.fleet.digest(), "plants": list(self.fleet.ids), "config": cfg.to_dict(),
+                "run_id": self.sh.run_id or new_run_id()}
 
     def check_start(self, k: str, body: object) -> bool:
         """A fleet start: True if it is this fleet's; another fleet's refuses (BadInput), a malformed one counts."""
         if not (isinstance(body, dict) and isinstance(body.get("fleet"), str) and isinstance(body.get("n"), int)
                 and isinstance(body.get("t0_ns"), int)):
             self.sh.count_bad(k, "a fleet start message without fleet, n and t0_ns")
+            return False
+        if self.sh.run_id is not None and body.get("run_id") != self.sh.run_id:
+            self.sh.count_bad(k, Refusal("other-run", f"a fleet start of run {body.get('run_id')!r}, not of this "
+                                                      f"run ({self.sh.run_id})"))
             return False
         if body["fleet"] != self.fleet.digest():
             raise BadInput(f"my fleet differs from the run's (digest {self.fleet.digest()} != {body['fleet']}); "

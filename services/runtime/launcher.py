@@ -19,7 +19,9 @@ killed, with the same argv, after a short back-off and at most ``max_restarts`` 
 down and says so in one line. Under either policy the plant is never stopped for a cloud service; a plant that
 dies ends the run (said in one line, the others are stopped). A child that ended with exit 2 (bad input: it
 would fail the same way again) is not restarted; nor is one that ended with exit 3 (it ended by itself, saying
-the run is incomplete: e.g. a peer it needs stayed gone).
+the run is incomplete: e.g. a peer it needs stayed gone). A cloud service that ended with exit 3 saying it cannot
+write its log (:data:`twinsync.errors.LOG_WRITE_FAILED`: a full disk, an I/O error) ends the run too: nothing more
+of it can be kept (``log_failure`` holds its line).
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ class Child:
     exits: list[int] = field(default_factory=list)  # the exit codes of its earlier runs (restarted ones)
     spawned_ns: int = 0  # Unix ns just before its (last) process was spawned
     exited_ns: int | None = None  # Unix ns when the launcher saw that process end (None: running)
+    relay: threading.Thread | None = None  # the thread relaying its (last) process's output
 
 
 PROGRESS = re.compile(r"^progress samples (\d+)/(\d+)(?: \| (.*))?$")
@@ -131,6 +134,8 @@ class Launcher:
             raise ValueError(f"restart policy {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
         self.restart, self.max_restarts, self.backoff_s = restart, int(max_restarts), float(backoff_s)
         self.left_down: dict[str, int] = {}  # cloud services that ended with an error and stay down: exit code
+        self.timed_out = False  # the run was stopped at wait()'s timeout
+        self.log_failure: str | None = None  # the line of a service that could not write its log (the run ended)
         self.events: list[str] = []  # the launcher's one-line notes (restarts, services left down)
         self._due: dict[str, float] = {}  # restarts waiting for their back-off: monotonic time due
         self.children: dict[str, Child] = {}
@@ -178,6 +183,7 @@ class Launcher:
         th = threading.Thread(target=_relay, args=(child, self.colour, self.out, self.progress, self._ended),
                               daemon=True)
         th.start()
+        child.relay = th
         self._threads.append(th)
 
     def say(self, line: str) -> None:
@@ -210,6 +216,11 @@ class Launcher:
                 self._respawn(child)
                 codes[name] = None
         for name, code in codes.items():
+            if code == INCOMPLETE_EXIT and name in CLOUD and self.log_failure is None \
+                    and (line := _log_failure(self.children[name])) is not None:
+                self.log_failure = line
+                self.say(f"the {name} cannot write its log (exit {code}); the run ends")
+                return True
             if code in (None, 0, INCOMPLETE_EXIT) or name in self._due or name in self.left_down:
                 continue  # running, done, or ended by itself saying the run is incomplete (e.g. a peer is gone)
             child = self.children[name]
@@ -259,6 +270,7 @@ class Launcher:
             if self.poll():
                 break
             if deadline is not None and time.monotonic() > deadline:
+                self.timed_out = True
                 self.say("run timed out; stopping everything")
                 self.stop()
                 break
@@ -289,6 +301,16 @@ class Launcher:
                     pass
                 c.proc.wait()
         self.close()
+
+
+def _log_failure(child: Child) -> str | None:
+    """The line in which an ended child said it cannot write its log (:data:`~twinsync.errors.LOG_WRITE_FAILED`),
+    None if it did not (its output read to the end first)."""
+    from twinsync.errors import LOG_WRITE_FAILED
+
+    if child.relay is not None:
+        child.relay.join(timeout=2.0)
+    return next((line.strip() for line in reversed(child.lines[-20:]) if LOG_WRITE_FAILED in line), None)
 
 
 def _how(code: int) -> str:
@@ -359,21 +381,22 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
-                     segments: bool = False, peer_grace: float | None = None) -> dict[str, list[str]]:
+                     peer_grace: float | None = None, run_id: str | None = None) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file; the twin and evaluator the same model; a fresh loopback mesh (or the ``mesh`` given);
-    ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``segments``: a restarted evaluator
-    writes the log's next segment instead of overwriting it; ``peer_grace`` (s): how long a service waits for
-    a peer it needs that is gone (longer than a restart takes, under a restart policy)."""
+    ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove; ``peer_grace`` (s): how long a service
+    waits for a peer it needs that is gone (longer than a restart takes, under a restart policy); ``run_id``: the
+    run's id, given to every service (a restarted evaluator then writes the next segment of its log)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
     run = (["--config", str(config)] + (["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else [])
-           + (["--peer-grace", str(peer_grace)] if peer_grace is not None else []))
+           + (["--peer-grace", str(peer_grace)] if peer_grace is not None else [])
+           + (["--run-id", run_id] if run_id is not None else []))
     own = {
         "plant": [],
         "proxy": [],
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
-                     + (["--live", live] if live is not None else []) + (["--segments"] if segments else []),
+                     + (["--live", live] if live is not None else []),
     }
     return {s: [sys.executable, "-m", f"twinsync.services.single.{s}", *own[s], *run, *mesh[s]] for s in services}

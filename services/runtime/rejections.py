@@ -106,9 +106,11 @@ class Intake:
     """A service's decoding of what arrives: a message, a lockstep batch and its items, a run's start; what it
     refuses is counted (:meth:`RejectionReporter.count_bad`) and comes back as None (False for a start)."""
 
-    def __init__(self, keys: Keys, cfg: RunConfig, count_bad: Callable[[str, str], None], hooks: BenchHooks) -> None:
+    def __init__(self, keys: Keys, cfg: RunConfig, count_bad: Callable[[str, str], None], hooks: BenchHooks,
+                 run_id: str | None = None) -> None:
         self.keys = keys
         self.cfg = cfg
+        self.run_id = run_id  # this service's run (None: it takes any run's start)
         self.count_bad = count_bad
         self.hooks = hooks
 
@@ -168,11 +170,16 @@ class Intake:
         return [(p, m) for p in payloads if (m := self.decode(key, p, expected)) is not None]
 
     def check_start(self, key: str, body: object) -> bool:
-        """A run's start message: True if it carries this service's configuration; a start with another
-        configuration is refused (BadInput: this service must not take part); a malformed one is counted."""
+        """A run's start message: True if it carries this service's configuration (and its run id, if it has one);
+        a start with another configuration is refused (BadInput: this service must not take part); a malformed
+        one, or one of another run, is counted."""
         theirs = body.get("config") if isinstance(body, dict) else None
         if (why := start_problem(body)) is not None:
             self.count_bad(key, Refusal("bad-start", why))
+            return False
+        if self.run_id is not None and body.get("run_id") != self.run_id:
+            self.count_bad(key, Refusal("other-run", f"a start of run {body.get('run_id')!r}, not of this run "
+                                                     f"({self.run_id})"))
             return False
         if not isinstance(theirs, dict):
             self.count_bad(key, Refusal("bad-start", "start message without a configuration"))

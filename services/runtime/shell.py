@@ -24,6 +24,7 @@ import zenoh
 import twinsync.services as _services
 from twinsync.config import ConfigError, RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
+from twinsync.errors import LogWriteError
 from twinsync.nodes.rejections import RejectionLimiter
 from twinsync.scoring.result import to_json
 from twinsync.services.cli.run_args import config_from_args
@@ -68,9 +69,23 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh JSON5 config file (default: $ZENOH_CONFIG, else loopback peer, scouting off)")
     g.add_argument("--ready-timeout", type=float, default=30.0,
                    help="seconds to wait for the other services before naming the missing ones (default 30)")
+    g.add_argument("--run-id", type=_run_id, default=None, metavar="ID",
+                   help="the run's id (`twinsync up` gives every service one): a start of another run is refused, "
+                        "the plant sends it in its start (a plant started without one picks one), the evaluator "
+                        "writes it in the log's metadata (without one: the start's)")
     g.add_argument("--peer-grace", type=float, default=PEER_GRACE_S, metavar="S",
                    help=f"seconds a peer this service needs may be gone before it ends, the run incomplete (default "
                         f"{PEER_GRACE_S:g}; `twinsync up --restart on-failure` gives more, time for a restart)")
+
+
+def _run_id(text: str) -> str:
+    """``--run-id``: a run id (:func:`twinsync.wire.run_start.check_run_id`)."""
+    from twinsync.wire.run_start import check_run_id
+
+    try:
+        return check_run_id(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 class Shell:
@@ -92,7 +107,12 @@ class Shell:
         self._closing = self.link.closing  # set once the subscriber callbacks drop what arrives (a shard reads it)
         self.peers = Peers(name, self.link, args, self.hooks)
         self.reports = RejectionReporter(name, self.keys.plant, lambda msg: self.publish(self.keys.rejected(name), msg))
-        self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks)
+        self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks, getattr(args, "run_id", None))
+
+    @property
+    def run_id(self) -> str | None:
+        """The run's id given to this service (``--run-id``; None: not given)."""
+        return self.intake.run_id
 
     # -- session and keys (twinsync.services.runtime.session) ----------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
@@ -270,6 +290,12 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
     except BadInput as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
+    except LogWriteError as exc:  # a full disk, an I/O error: one line, and not restarted (exit 3)
+        kept = (f"its {exc.chunks} complete chunks (all but about the last second of what it took) stay: "
+                f"`twinsync recover {exc.path} -o OUT` reads them" if exc.chunks else "nothing was kept (the file "
+                "is removed)")
+        print(f"{name}: error: {exc}; the run is incomplete; {kept}", file=sys.stderr, flush=True)
+        return INCOMPLETE_EXIT
     except Shutdown as sig:
         print(f"{name}: {sig}, shutting down", file=sys.stderr, flush=True)
         return 0

@@ -2,9 +2,12 @@
 the run), aligns them by sample index (:class:`twinsync.nodes.EvaluatorNode`), prints a live line each second
 and, at the end, the same table as ``twinsync experiment``; logs every message to an MCAP file.
 
-Restart: with ``--segments`` an existing log is never overwritten: the evaluator writes the next segment
-(``x.seg1.mcap``..., twinsync.logs.segments). It gets the run's start and end with a ``get`` (the plant retains
-them), so one restarted mid-run scores what it sees (an incomplete prefix: counted, exit 3). Uplink samples
+The log is the run's own: an existing file is never replaced (without ``--force``). A log of the same run (its
+``run_id`` record: ``--run-id``, or the run's start got from the plant) gets the next segment (``x.seg1.mcap``...,
+twinsync.logs.segments): a restarted evaluator's; a log of another run, or one with no run under way, is refused
+(one line, exit 2, nothing written). A write that fails (a full disk, an I/O error) ends the evaluator with one line
+naming the file, exit 3 (twinsync.errors.LogWriteError). It gets the run's start and end with a ``get`` (the plant
+retains them), so one restarted mid-run scores what it sees (an incomplete prefix: counted, exit 3). Uplink samples
 that no proxy drew a fate for (it was down) are counted as lost, with the outage windows in the summary
 (``outages``, each with the twin's re-sync time after it), as are the twin's gaps (``twin_gaps``: restarted)
 and the samples it flagged stale.
@@ -12,6 +15,7 @@ and the samples it flagged stale.
 
 from __future__ import annotations
 
+import errno
 import json
 import sys
 import time
@@ -19,9 +23,10 @@ from pathlib import Path
 
 import zenoh
 
-from twinsync.errors import MissingExtra
+from twinsync.errors import LogWriteError, MissingExtra
 from twinsync.limits import Refusal
 from twinsync.logs.run_log import (
+    RUN_ID_RECORD,
     TOPICS,
     RunMeta,
     open_run_log,
@@ -29,6 +34,7 @@ from twinsync.logs.run_log import (
     schema_for,
     versions,
 )
+from twinsync.logs.segment_paths import default_log, is_segment, next_segment, segments_of
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
@@ -85,11 +91,11 @@ REALTIME_TURN_S = 0.002
 
 def parser() -> ServiceParser:
     p = ServiceParser(prog="python -m twinsync.services.single.evaluator", description=__doc__.split("\n\n")[0])
-    p.add_argument("--log", default=None, help="MCAP file to write (default runs/<time>-<arch>-<clock>.mcap)")
+    p.add_argument("--log", default=None,
+                   help="MCAP file to write (default runs/<time>-<arch>-<clock>-seed<seed>-<run id>.mcap); if it is "
+                        "a log of this run, the next segment (x.seg1.mcap...) is written, never over it")
+    p.add_argument("--force", action="store_true", help="replace --log if it exists (of any run)")
     p.add_argument("--model", default=None, help="identified model JSON (for the bound; default: identify)")
-    p.add_argument("--segments", action="store_true",
-                   help="never overwrite: if the log exists, write the next segment (x.seg1.mcap...; what a "
-                        "restarted evaluator does under `twinsync up`)")
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--live", default=None, metavar="[HOST:]PORT",
@@ -107,14 +113,8 @@ def body(sh: Shell) -> int:
     args, cfg = sh.args, sh.cfg
     model = load_model(args.model, cfg, "evaluator")
     meta = RunMeta(config=cfg, arch=cfg.twin.arch, source=args.source)
-    path = Path(args.log or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}.mcap")
-    if args.segments:
-        from twinsync.logs.segment_paths import next_segment
-
-        if (seg := next_segment(path)) != path:
-            print(f"evaluator: {path} exists (an earlier evaluator's); writing the next segment {seg}", flush=True)
-            path = seg
     inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
+    path = log_path(sh)
     live = None
     if args.live is not None:
         from twinsync.services.runtime.live_view import LiveView, parse_address
@@ -126,7 +126,13 @@ def body(sh: Shell) -> int:
             raise BadInput(f"cannot serve the live view on {args.live} ({exc})") from None
         print(f"evaluator: live view on {live.url} (Foxglove: Open connection, Foxglove WebSocket)", flush=True)
     with sh.critical():  # a signal never cuts an MCAP write: it is raised once the write is done
-        log = open_run_log(path, meta, model, versions())
+        try:
+            log = open_run_log(path, meta, model, versions(), run_id=sh.run_id, exclusive=not args.force)
+        except LogWriteError as exc:
+            if exc.errno != errno.EEXIST:
+                raise
+            raise BadInput(f"the log {path} appeared meanwhile (another run's?): it is never overwritten; give "
+                           "another --log, or --force to replace it") from None
     try:
         return _evaluate(sh, model, meta, path, log, inbox, live)
     finally:
@@ -148,7 +154,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         complete, result = run.score(model, meta, path)
         if result is None:
             print("evaluator: no aligned samples to score", file=sys.stderr)
-            if args.segments and path.name != Path(args.log or path).name:  # a later segment: the run goes on
+            if is_segment(path):  # a later segment: the run goes on
                 sh.publish(sh.keys.control("done"), Control(sh.keys.plant, "done", {"log": str(path)}))
                 return INCOMPLETE_EXIT
             return 1
@@ -184,6 +190,7 @@ class Evaluation:
         self.stale = KWindows()  # twin samples flagged stale
         self.retained = sh.retained(sh.keys.control_all)  # the start and end, if the run is under way (a restart)
         self.taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
+        self.run_id = sh.run_id  # the run's id (None: not given; the start's, once it comes, goes into the log)
         self.pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
         sh.on_rejection = self.log_rejection
         self.trace = sh.hooks.stage_trace(("k", "cb", "pickup")) if cfg.clock == "realtime" else None
@@ -287,6 +294,9 @@ class Evaluation:
         elif cls is Control:
             if msg.kind == "start" and not sh.check_start(key, msg.body):
                 return
+            if msg.kind == "start" and self.run_id is None and isinstance(msg.body.get("run_id"), str):
+                self.run_id = msg.body["run_id"]
+                self.log.add_metadata(RUN_ID_RECORD, {"run_id": self.run_id})
             if msg.kind in ("start", "end"):
                 self.taken.add(payload)
                 if from_get and msg.kind == "start" and _under_way(msg.body):
@@ -416,6 +426,49 @@ class Evaluation:
         if (lateness := tally.lateness_summary()) is not None:
             result["lateness"] = lateness
         return complete, result
+
+
+def log_path(sh: Shell) -> Path:
+    """The file this evaluator writes (:func:`~twinsync.services.cli.run_args.resolved`): ``--log`` (default
+    :func:`~twinsync.logs.segment_paths.default_log`) if it does not exist (or ``--force``); the next segment if it
+    is a log of this run (its ``run_id`` record against ``--run-id``, else the run's start got from the plant);
+    BadInput (one line, nothing written) otherwise."""
+    from twinsync.logs.run_log import log_run_id
+    from twinsync.services.cli.run_args import resolved
+    from twinsync.wire.run_start import new_run_id
+
+    args, cfg = sh.args, sh.cfg
+    given = Path(args.log) if args.log else default_log(cfg.twin.arch, cfg.clock, cfg.seed, sh.run_id or new_run_id())
+    try:
+        path = resolved(given, "log")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    if path.is_dir():
+        raise BadInput(f"the log {given} is a folder; give a file")
+    if args.force or not (path.exists() or len(segments_of(path)) > 1):
+        return path
+    never = "it is never overwritten; give another --log, or --force to replace it"
+    theirs = log_run_id(path)
+    if theirs is None:
+        raise BadInput(f"the log {given} exists and records no run id: {never}")
+    ours = sh.run_id or _run_under_way(sh)
+    if ours is None:
+        raise BadInput(f"the log {given} exists (run {theirs}) and no run is under way to add a segment to: {never}")
+    if ours != theirs:
+        raise BadInput(f"the log {given} is run {theirs}'s, not this run's ({ours}): {never}")
+    seg = next_segment(path)
+    print(f"evaluator: {given} exists (run {ours}: an earlier evaluator's); writing the next segment {seg}", flush=True)
+    return seg
+
+
+def _run_under_way(sh: Shell) -> str | None:
+    """The run id of the start the plant retains (a run under way), None if there is none."""
+    for key, payload, _ in sh.retained(sh.keys.control("start")):
+        msg = sh.decode(key, payload, Control)
+        rid = msg.body.get("run_id") if msg is not None and msg.kind == "start" else None
+        if isinstance(rid, str):
+            return rid
+    return None
 
 
 def _under_way(start: dict) -> bool:

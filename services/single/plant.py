@@ -42,10 +42,13 @@ def parser() -> ServiceParser:
 
 
 def start_body(sh: Shell, t0_ns: int, n: int, **extra) -> dict:
-    """The body of a run's ``control/start``: timing, and the whole configuration for the others to check."""
+    """The body of a run's ``control/start``: timing, the whole configuration for the others to check, and the
+    run's id (``--run-id``, else a fresh one: :func:`~twinsync.wire.run_start.new_run_id`)."""
+    from twinsync.wire.run_start import new_run_id
+
     cfg = sh.cfg
     return {"t0_ns": t0_ns, "n": n, "Ts": cfg.plant.Ts, "clock": cfg.clock, "seed": cfg.seed,
-            "scenario": cfg.scenario.name, "config": cfg.to_dict(), **extra}
+            "scenario": cfg.scenario.name, "config": cfg.to_dict(), "run_id": sh.run_id or new_run_id(), **extra}
 
 
 def body(sh: Shell) -> int:

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from twinsync.config import RunConfig
+from twinsync import toml_input
+from twinsync.config import MAX_ID, RunConfig
 from twinsync.errors import ConfigError
 
 FLEET_ID = "fleet"  # the key chunk of a fleet's run (its control and data streams)
@@ -65,6 +65,8 @@ class Fleet:
             raise ConfigError("fleet", f"must have 1 to {MAX_FLEET} plants (got {n})")
         seen: set[str] = set()
         for i, p in enumerate(self.plants):
+            if isinstance(p.id, str) and len(p.id) > MAX_ID:
+                raise ConfigError(f"fleet.plants[{i}].id", f"{len(p.id)} characters: at most {MAX_ID}")
             try:
                 check_id(p.id, "plant id")
             except ValueError as exc:
@@ -192,12 +194,7 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def load_fleet(base: RunConfig, path: str | Path) -> Fleet:
     """A fleet file (TOML), checked whole; ConfigError (one line) naming the key and the file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError("", f"fleet file {p} not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError("", f"cannot read fleet file {p} ({exc})") from None
+    data = toml_input.read(p, "fleet file")
     try:
         return fleet_from_dict(base, data, source=f"fleet file {p}")
     except ConfigError as exc:

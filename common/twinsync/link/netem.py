@@ -74,7 +74,6 @@ import heapq
 import math
 import re
 import struct
-import tomllib
 import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
@@ -82,7 +81,8 @@ from pathlib import Path
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-from twinsync.errors import NetemError
+from twinsync import toml_input
+from twinsync.errors import ConfigError, NetemError
 
 if TYPE_CHECKING:
     import numpy as np  # imported where used: reading and naming profiles needs no numpy
@@ -715,9 +715,9 @@ def load_profile(name_or_path: str | Path) -> NetemProfile:
     if not path.is_file():
         raise NetemError("", f"network profile file {path} not found")
     try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise NetemError("", f"cannot read network profile {path} ({exc})") from None
+        data = toml_input.read(path, "network profile")
+    except ConfigError as exc:
+        raise NetemError(exc.key, exc.problem) from None
     try:
         return NetemProfile.from_dict(data)
     except NetemError as exc:

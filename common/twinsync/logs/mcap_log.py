@@ -5,9 +5,13 @@ plots directly. ``log_time`` is when the evaluator recorded a message, ``publish
 published (both Unix ns). Run configuration, seed, model and versions go in MCAP metadata records.
 
 Crash tolerance: the writer closes the current chunk and flushes the file once the chunk's oldest
-message is ``chunk_period_s`` old (on the next write, or from a background timer while idle), so a
-SIGKILL loses at most about ``chunk_period_s`` of messages (the OS keeps what was written; no fsync).
-A file cut short has no summary or footer; :func:`read_log` refuses it and :func:`recover` rewrites
+message is ``chunk_period_s`` old (on the next write, or from a background timer while idle), and before a
+message that would make the chunk span more than ``chunk_period_s`` of log time (a lockstep run's log time is
+its virtual time, and it runs many times faster than real time: so a chunk holds at most that much of the run's
+data however fast it runs). A SIGKILL, or a write that fails (a full disk, an I/O error), loses at most the open
+chunk: about ``chunk_period_s`` of data (the OS keeps what was written; no fsync). A failed write is one
+:class:`~twinsync.errors.LogWriteError` naming the file; the writer is closed then (a file with no complete chunk
+is removed). A file cut short has no summary or footer; :func:`read_log` refuses it and :func:`recover` rewrites
 every message of its complete chunks into a valid, indexed file.
 
 Reading: :class:`LogScan` streams a finished log chunk by chunk, only the topics asked for, as raw payloads (each
@@ -38,7 +42,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Header, Message, MessageIndex, Metadata, Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from twinsync.errors import LogError
+from twinsync.errors import LogError, LogWriteError
 
 MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = f"twinsync/{LIBRARY_IDENTIFIER}"
@@ -248,9 +252,12 @@ class RunLogWriter:
     """Writes one run's MCAP log; use as a context manager or call :meth:`finish`.
 
     ``chunk_period_s`` (s): the current chunk is closed and the file flushed once its oldest message
-    is that old, checked on every write and, if ``timer`` is True, by a daemon thread while idle.
-    Thread-safe (one lock). Memory stays flat however long the run: the chunk indexes the summary needs wait in a
-    temporary file (:class:`_SpilledChunkIndexes`), not in the process.
+    is that old, checked on every write and, if ``timer`` is True, by a daemon thread while idle; and before a
+    message whose log time would make the chunk's log times span more than that. ``exclusive``: the file must
+    not exist (it is created, never replaced). Thread-safe (one lock). Memory stays flat however long the run: the
+    chunk indexes the summary needs wait in a temporary file (:class:`_SpilledChunkIndexes`), not in the process.
+    A write the system refuses (OSError) raises :class:`~twinsync.errors.LogWriteError` (``failure``), then and
+    on every later call; the file is closed, and removed if it holds no complete chunk.
     """
 
     def __init__(
@@ -262,6 +269,7 @@ class RunLogWriter:
         compression: str = "zstd",
         chunk_size: int = 4 * 1024 * 1024,
         timer: bool = True,
+        exclusive: bool = False,
     ):
         if compression not in _COMPRESSIONS:
             known = ", ".join(_COMPRESSIONS)
@@ -270,8 +278,14 @@ class RunLogWriter:
             raise ValueError(f"chunk_period_s must be > 0, got {chunk_period_s}")
         self.path = os.fspath(path)
         self.chunk_period_s = float(chunk_period_s)
+        self._span_ns = round(self.chunk_period_s * 1e9)  # a chunk's log times span at most this
         self._lock = threading.Lock()
-        self._file: IO[bytes] = open(self.path, "wb")  # closed in finish()
+        self.failure: LogWriteError | None = None  # the write that failed (the writer is closed then)
+        self.message_count = 0
+        try:
+            self._file: IO[bytes] = open(self.path, "xb" if exclusive else "wb")  # closed in finish()
+        except OSError as exc:
+            raise LogWriteError(self.path, exc) from None
         self._writer = _Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSIONS[compression])
         self._indexes: _SpilledChunkIndexes | None = None
         if isinstance(getattr(self._writer, "_Writer__chunk_indices", None), list):  # mcap 1.x's private list
@@ -281,12 +295,15 @@ class RunLogWriter:
         self._sequence: dict[int, int] = {}
         self._chunk_opened: float | None = None  # monotonic time of the open chunk's first message
         self._finished = False
-        self.message_count = 0
-        self._writer.start(profile="", library=LIBRARY)
-        for name, data in (metadata or {}).items():
-            self._writer.add_metadata(name, _check_metadata(name, data))
-        self._file.flush()
         self._stop = threading.Event()
+        records = {name: _check_metadata(name, data) for name, data in (metadata or {}).items()}
+        try:
+            self._writer.start(profile="", library=LIBRARY)
+            for name, data in records.items():
+                self._writer.add_metadata(name, data)
+            self._file.flush()
+        except OSError as exc:
+            raise self._fail(exc) from None
         self._thread: threading.Thread | None = None
         if timer:
             self._thread = threading.Thread(target=self._run_timer, name="mcap-chunk-timer", daemon=True)
@@ -295,7 +312,9 @@ class RunLogWriter:
     def __enter__(self) -> RunLogWriter:
         return self
 
-    def __exit__(self, *_exc: object) -> None:
+    def __exit__(self, exc_type: type | None, *_exc: object) -> None:
+        if self.failure is not None and exc_type is not None:
+            return  # (the failure, or what it led to, is on its way up already)
         self.finish()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -303,8 +322,11 @@ class RunLogWriter:
         data = _check_metadata(name, data)
         with self._lock:
             self._check_open()
-            self._writer.add_metadata(name, data)
-            self._file.flush()
+            try:
+                self._writer.add_metadata(name, data)
+                self._file.flush()
+            except OSError as exc:
+                raise self._fail(exc) from None
 
     def write(
         self,
@@ -339,45 +361,57 @@ class RunLogWriter:
             cid = chan[0]
             seq = self._sequence[cid]
             self._sequence[cid] = seq + 1
-            self._writer.add_message(cid, log_time_ns, data, publish_time_ns, sequence=seq)
-            self._added(1)
+            try:
+                if self._cuts((log_time_ns,)):
+                    self._close_chunk()
+                self._writer.add_message(cid, log_time_ns, data, publish_time_ns, sequence=seq)
+                self._added(1)
+            except OSError as exc:
+                raise self._fail(exc) from None
 
     def write_many(self, records: Iterable[tuple[str, str, dict[str, Any], bytes, int, int]]) -> None:
         """:meth:`write_json` of each (topic, schema name, schema, data, log time ns, publish time ns), in order,
         under one lock: the same file as those calls one by one (the chunk's age is checked once, at the end)."""
         with self._lock:
             self._check_open()
-            channels, sequence = self._channels, self._sequence
-            cids: list[int] = []  # the messages as columns, added to the writer at once
-            log_times: list[int] = []
-            datas: list = []
-            publish_times: list[int] = []
-            seqs: list[int] = []
-            last_topic = last_name = cid = None
-            count = 0
-            for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
-                if topic is not last_topic or schema_name is not last_name:  # (a batch's records: a few channels)
-                    chan = channels.get(topic)
-                    if chan is None:  # (a new channel's records go into the chunk before its first message)
-                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
-                        count += len(cids)
-                        cids, log_times, datas, publish_times, seqs = [], [], [], [], []
-                        chan = self._register(topic, schema_name, schema)
-                    elif chan[1] != schema_name:
-                        self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
-                        raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
-                    last_topic, last_name, cid = topic, schema_name, chan[0]
-                seq = sequence[cid]
-                sequence[cid] = seq + 1
-                cids.append(cid)
-                log_times.append(log_time_ns)
-                datas.append(data)
-                publish_times.append(publish_time_ns)
-                seqs.append(seq)
-            self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
-            count += len(cids)
-            if count:
-                self._added(count)
+            try:
+                self._write_many(records)
+            except OSError as exc:
+                raise self._fail(exc) from None
+
+    def _write_many(self, records: Iterable[tuple[str, str, dict[str, Any], bytes, int, int]]) -> None:
+        """:meth:`write_many` under the lock."""
+        channels, sequence = self._channels, self._sequence
+        cids: list[int] = []  # the messages as columns, added to the writer at once
+        log_times: list[int] = []
+        datas: list = []
+        publish_times: list[int] = []
+        seqs: list[int] = []
+        last_topic = last_name = cid = None
+        count = 0
+        for topic, schema_name, schema, data, log_time_ns, publish_time_ns in records:
+            if topic is not last_topic or schema_name is not last_name:  # (a batch's records: a few channels)
+                chan = channels.get(topic)
+                if chan is None:  # (a new channel's records go into the chunk before its first message)
+                    self._add(cids, log_times, datas, publish_times, seqs)
+                    count += len(cids)
+                    cids, log_times, datas, publish_times, seqs = [], [], [], [], []
+                    chan = self._register(topic, schema_name, schema)
+                elif chan[1] != schema_name:
+                    self._add(cids, log_times, datas, publish_times, seqs)
+                    raise ValueError(f"topic {topic!r} is logged with schema {chan[1]!r}, not {schema_name!r}")
+                last_topic, last_name, cid = topic, schema_name, chan[0]
+            seq = sequence[cid]
+            sequence[cid] = seq + 1
+            cids.append(cid)
+            log_times.append(log_time_ns)
+            datas.append(data)
+            publish_times.append(publish_time_ns)
+            seqs.append(seq)
+        self._add(cids, log_times, datas, publish_times, seqs)
+        count += len(cids)
+        if count:
+            self._added(count)
 
     def write_columns(self, channels: list[tuple[str, str, dict[str, Any]]], which: list[int] | None, datas: list,
                       log_times: list[int], publish_time_ns: int) -> None:
@@ -393,7 +427,10 @@ class RunLogWriter:
                     break
                 ids.append(chan[0])
             else:
-                self._add_columns(ids, which, datas, log_times, publish_time_ns)
+                try:
+                    self._add_columns(ids, which, datas, log_times, publish_time_ns)
+                except OSError as exc:
+                    raise self._fail(exc) from None
                 return
         per = [channels[0]] * len(datas) if which is None else [channels[w] for w in which]
         self.write_many([(*c, d, t, publish_time_ns) for c, d, t in zip(per, datas, log_times, strict=True)])
@@ -426,8 +463,51 @@ class RunLogWriter:
                 seq = sequence[cid]
                 sequence[cid] = seq + 1
                 seqs.append(seq)
-        self._writer.add_columns(cids, log_times, datas, [publish_time_ns] * n, seqs)
+        self._add(cids, log_times, datas, [publish_time_ns] * n, seqs)
         self._added(n)
+
+    def _add(self, cids: list[int], log_times: list[int], datas: list, publish_times: list[int],
+             seqs: list[int]) -> None:
+        """The writer's ``add_columns`` of these messages, the open chunk closed before each one that would make
+        its log times span more than ``chunk_period_s`` (:meth:`_cuts`)."""
+        cuts = self._cuts(log_times)
+        if not cuts:
+            self._writer.add_columns(cids, log_times, datas, publish_times, seqs)
+            return
+        a = 0
+        for c in cuts:
+            if c > a:
+                self._writer.add_columns(cids[a:c], log_times[a:c], datas[a:c], publish_times[a:c], seqs[a:c])
+            self._close_chunk()
+            a = c
+        self._writer.add_columns(cids[a:], log_times[a:], datas[a:], publish_times[a:], seqs[a:])
+
+    def _cuts(self, log_times: list[int] | tuple[int, ...]) -> list[int]:
+        """The indices of ``log_times`` before which the open chunk is to be closed, so that no chunk's log times
+        span more than ``chunk_period_s`` (from the open chunk's first and last times; a chunk the writer closes on
+        size within the same call is taken as still open: a cut too many at most). Empty without the mcap
+        writer's chunk state (another mcap version: chunks close on size and age only)."""
+        chunk = getattr(self._writer, "_Writer__chunk_builder", None)
+        n = getattr(chunk, "num_messages", None)
+        if n is None or not log_times:
+            return []
+        span = self._span_ns
+        lo, hi = (chunk.message_start_time, chunk.message_end_time) if n else (log_times[0], log_times[0])
+        if max(hi, max(log_times)) - min(lo, min(log_times)) <= span:
+            return []  # (the common case: all of them fit)
+        cuts = []
+        for i, t in enumerate(log_times):
+            if t < lo:
+                if hi - t > span:
+                    cuts.append(i)
+                    hi = t
+                lo = t
+            elif t > hi:
+                if t - lo > span:
+                    cuts.append(i)
+                    lo = t
+                hi = t
+        return cuts
 
     def tick(self) -> None:
         """Close the open chunk if its oldest message is ``chunk_period_s`` old (call while idle)."""
@@ -435,25 +515,36 @@ class RunLogWriter:
             if self._finished or self._chunk_opened is None:
                 return
             if time.monotonic() - self._chunk_opened >= self.chunk_period_s:
-                self._close_chunk()
+                try:
+                    self._close_chunk()
+                except OSError as exc:
+                    raise self._fail(exc) from None
 
     def flush(self) -> None:
         """Close the open chunk now and flush the file."""
         with self._lock:
             self._check_open()
-            self._close_chunk()
+            try:
+                self._close_chunk()
+            except OSError as exc:
+                raise self._fail(exc) from None
 
     def finish(self) -> None:
-        """Write the summary and footer and close the file; idempotent."""
+        """Write the summary and footer and close the file; idempotent. After a failed write: the failure again
+        (:class:`~twinsync.errors.LogWriteError`), once; then nothing."""
         with self._lock:
             if self._finished:
                 return
             self._finished = True
             self._stop.set()
+            if self.failure is not None:
+                raise self.failure
             try:
                 self._writer.finish()
-            finally:
                 self._file.close()
+            except OSError as exc:
+                raise self._fail(exc) from None
+            finally:
                 if self._indexes is not None:
                     self._indexes.close()
         if self._thread is not None and self._thread is not threading.current_thread():
@@ -465,8 +556,29 @@ class RunLogWriter:
         return self._finished
 
     def _check_open(self) -> None:
+        if self.failure is not None:
+            raise self.failure
         if self._finished:
             raise ValueError(f"run log {self.path} is already finished")
+
+    def _fail(self, exc: OSError) -> LogWriteError:
+        """A write the system refused (under the lock): the writer closed for good, the file closed (removed if it
+        holds no complete chunk: nothing recover could get back), the failure kept and returned."""
+        if self.failure is None:
+            chunks = len(self._indexes) if self._indexes is not None else len(
+                getattr(self._writer, "_Writer__chunk_indices", ()) or ())
+            self.failure = LogWriteError(self.path, exc, self.message_count, chunks)
+            self._stop.set()
+            try:
+                self._file.close()  # (its buffer is flushed, which fails again: the descriptor is closed anyway)
+            except OSError:
+                pass
+            if chunks == 0:
+                try:
+                    os.remove(self.path)
+                except OSError:
+                    pass
+        return self.failure
 
     def _register(self, topic: str, schema_name: str, schema: dict[str, Any]) -> tuple[int, str]:
         sid = self._schemas.get(schema_name)
@@ -502,7 +614,10 @@ class RunLogWriter:
     def _run_timer(self) -> None:
         period = self.chunk_period_s
         while not self._stop.wait(min(period / 4, 0.25)):
-            self.tick()
+            try:
+                self.tick()
+            except LogWriteError:
+                return  # (kept as ``failure``: the next write or finish raises it)
 
 
 @dataclass
@@ -559,6 +674,49 @@ def _check_file(path: str) -> tuple[int, bool]:
     return size, finished
 
 
+def find_metadata(path: str | os.PathLike[str], name: str) -> dict[str, str] | None:
+    """The first metadata record ``name`` of an MCAP file, finished or cut short, found by walking its top-level
+    records by their lengths (no chunk is read); None if the data section holds none (or the file is not MCAP, or
+    is damaged before one)."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(MAGIC)) != MAGIC:
+                return None
+            size = os.fstat(f.fileno()).st_size
+            off = len(MAGIC)
+            while off + 9 <= size:
+                head = f.read(9)
+                op, (length,) = head[0], _U64.unpack_from(head, 1)
+                if op in (_OP_DATA_END, _OP_FOOTER) or off + 9 + length > size:
+                    return None
+                if op == _OP_METADATA:
+                    found = _metadata_record(f.read(length), name)
+                    if found is not None:
+                        return found
+                else:
+                    f.seek(length, os.SEEK_CUR)
+                off += 9 + length
+    except (OSError, struct.error, UnicodeDecodeError):
+        return None
+    return None
+
+
+def _metadata_record(body: bytes, name: str) -> dict[str, str] | None:
+    """A Metadata record's map if its name is ``name`` (its content: name string, then a map of string pairs)."""
+    (n,) = struct.unpack_from("<I", body, 0)
+    if body[4:4 + n].decode("utf-8") != name:
+        return None
+    (length,) = struct.unpack_from("<I", body, 4 + n)
+    pos, end, out = 8 + n, 8 + n + length, {}
+    while pos < end:
+        (a,) = struct.unpack_from("<I", body, pos)
+        key = body[pos + 4:pos + 4 + a].decode("utf-8")
+        (b,) = struct.unpack_from("<I", body, pos + 4 + a)
+        out[key] = body[pos + 8 + a:pos + 8 + a + b].decode("utf-8")
+        pos += 8 + a + b
+    return out
+
+
 def _cut_short(path: str) -> LogError:
     return LogError(f"{path} is cut short (unfinished MCAP); run `twinsync recover` on it")
 
@@ -569,6 +727,7 @@ def _damaged(path: str, e: BaseException) -> LogError:
 
 # MCAP records (https://mcap.dev/spec): opcode (1 byte), content length (uint64), content; little endian.
 _OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
+_OP_METADATA, _OP_DATA_END, _OP_FOOTER = 0x0C, 0x0F, 0x02
 _MESSAGE_DATA = 31  # a Message record's payload starts after opcode, length, channel id, sequence, log and publish time
 _U64 = struct.Struct("<Q")
 _CHUNK_HEAD = struct.Struct("<QQQQI")  # content length, message start/end time, uncompressed size, uncompressed crc
@@ -903,5 +1062,5 @@ def _recover_stream(src: str, dst: str, size: int) -> RecoverReport:
     return RecoverReport(recovered, hint, False)
 
 
-__all__ = ["LIBRARY", "LogError", "LogScan", "MAGIC", "RecoverReport", "RunLog", "RunLogWriter", "json_bytes",
-           "open_log", "read_log", "recover"]
+__all__ = ["LIBRARY", "LogError", "LogScan", "LogWriteError", "MAGIC", "RecoverReport", "RunLog", "RunLogWriter",
+           "find_metadata", "json_bytes", "open_log", "read_log", "recover"]

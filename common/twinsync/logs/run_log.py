@@ -14,8 +14,10 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /control        Control       run start / end / done
     /rejected       Rejection     a message a service refused, by reason (the first few, then a count a second)
 
-Metadata records: ``run`` (configuration, seed, clock, architecture, source of a replay), ``model`` (the
-identified model's JSON), ``versions`` (Python and packages), and ``summary`` (the result JSON at the end).
+Metadata records: ``run_id`` (the run's id, ``{"run_id": ...}``: first in the file when the evaluator was given
+it, else once the run's start brought it), ``run`` (configuration, seed, clock, architecture, source of a replay),
+``model`` (the identified model's JSON), ``versions`` (Python and packages), and ``summary`` (the result JSON at the
+end).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import msgspec
 import numpy as np
 
 from twinsync.config import ConfigError, RunConfig
-from twinsync.logs.mcap_log import LogError, LogScan, RunLog, RunLogWriter
+from twinsync.logs.mcap_log import LogError, LogScan, RunLog, RunLogWriter, find_metadata
 from twinsync.sysid.model import IdentifiedModel
 
 if TYPE_CHECKING:
@@ -125,15 +127,27 @@ def schema_for(cls: type) -> tuple[str, dict]:
     return schema_name(cls), json_schema(cls)
 
 
+RUN_ID_RECORD = "run_id"  # the metadata record of the run's id: {"run_id": <id>}
+
+
 def open_run_log(path: str | Path, meta: RunMeta, model: IdentifiedModel, versions: dict[str, str],
-                 chunk_period_s: float = 1.0) -> RunLogWriter:
-    """A writer with the run's metadata records in place."""
+                 chunk_period_s: float = 1.0, *, run_id: str | None = None, exclusive: bool = False) -> RunLogWriter:
+    """A writer with the run's metadata records in place (``run_id``'s first, if known); ``exclusive``: the file
+    is created, never replaced (:class:`~twinsync.errors.LogWriteError` if it exists)."""
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    return RunLogWriter(str(path), chunk_period_s=chunk_period_s, metadata={
+    first = {RUN_ID_RECORD: {"run_id": run_id}} if run_id is not None else {}
+    return RunLogWriter(str(path), chunk_period_s=chunk_period_s, exclusive=exclusive, metadata={
+        **first,
         "run": meta.to_record(),
         "model": {"json": model.to_json()},
         "versions": versions,
     })
+
+
+def log_run_id(path: str | Path) -> str | None:
+    """The run id a log (finished or cut short) records, None if it records none (or is not a log)."""
+    rec = find_metadata(path, RUN_ID_RECORD)
+    return None if rec is None else rec.get("run_id")
 
 
 @dataclass
@@ -352,6 +366,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-__all__ = ["ERROR_TOPIC", "REPLAY_STREAMS", "REQUIRED_TOPICS", "RunData", "RunMeta", "SampleIndex", "TOPICS",
-           "TOPIC_OF_TYPE", "link_periods", "load_run", "open_run_log", "result_of", "run_result", "schema_for",
-           "versions"]
+__all__ = ["ERROR_TOPIC", "REPLAY_STREAMS", "REQUIRED_TOPICS", "RUN_ID_RECORD", "RunData", "RunMeta", "SampleIndex",
+           "TOPICS", "TOPIC_OF_TYPE", "link_periods", "load_run", "log_run_id", "open_run_log", "result_of",
+           "run_result", "schema_for", "versions"]

@@ -1,12 +1,30 @@
-"""Where a run log's segments go (``x.mcap``, ``x.seg1.mcap``...): paths only, no log reading, so that
-``twinsync up`` and the evaluator check and pick them without :mod:`twinsync.logs.segments`' imports (numpy, MCAP)."""
+"""Where a run log and its segments go (``runs/<time>-<arch>-<clock>-seed<seed>-<run id>.mcap``, ``x.seg1.mcap``...):
+paths only, no log reading, so that ``twinsync up`` and the evaluator check and pick them without
+:mod:`twinsync.logs.segments`' imports (numpy, MCAP)."""
 
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 _SEGMENT = re.compile(r"^(?P<stem>.+)\.seg(?P<i>[1-9]\d*)$")
+
+
+def default_log(arch: str, clock: str, seed: int, run_id: str, folder: Path = Path("runs")) -> Path:
+    """A run's default log: ``<folder>/<local time to the second>-<arch>-<clock>-seed<seed>-<run id>.mcap`` (the run
+    id makes it the run's own: two runs started in the same second never share it)."""
+    return folder / f"{time.strftime('%Y%m%d-%H%M%S')}-{arch}-{clock}-seed{seed}-{run_id}.mcap"
+
+
+def default_fleet_log(n: int, arch: str, clock: str, run_id: str, folder: Path = Path("runs")) -> Path:
+    """A fleet run's default log: ``<folder>/<local time to the second>-fleet<N>-<arch>-<clock>-<run id>.mcap``."""
+    return folder / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet{n}-{arch}-{clock}-{run_id}.mcap"
+
+
+def is_segment(path: str | Path) -> bool:
+    """``path`` names a later segment (``x.seg<i>.mcap``, i >= 1)."""
+    return _SEGMENT.match(Path(path).stem) is not None
 
 
 def segment_path(path: str | Path, i: int) -> Path:
@@ -27,7 +45,7 @@ def next_segment(path: str | Path) -> Path:
 def segments_of(path: str | Path) -> list[Path]:
     """The log and its existing segments, in order (just ``[path]`` for a path that names a segment itself)."""
     path = Path(path)
-    if _SEGMENT.match(path.stem):
+    if is_segment(path):
         return [path]
     out = [path]
     while (seg := segment_path(path, len(out))).exists():
@@ -35,4 +53,4 @@ def segments_of(path: str | Path) -> list[Path]:
     return out
 
 
-__all__ = ["next_segment", "segment_path", "segments_of"]
+__all__ = ["default_fleet_log", "default_log", "is_segment", "next_segment", "segment_path", "segments_of"]

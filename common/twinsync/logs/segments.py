@@ -5,7 +5,8 @@ file of its own with the run's metadata, holding what that evaluator saw.
 :func:`load_stitched` reads a log with its segments and merges them, a thin layer over
 :func:`twinsync.logs.run_log.load_run` (one per segment): the per-sample messages are de-duplicated by (topic, k),
 the first segment holding a sample wins; the result says how many segments there were and which spans of the
-run none of them holds (the gaps, while no evaluator ran).
+run none of them holds (the gaps, while no evaluator ran). Segments of another run (their ``run_id`` records
+differ) are never stitched: LogError.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from twinsync.logs.mcap_log import LogError, recover
-from twinsync.logs.run_log import RunData, load_run
+from twinsync.logs.run_log import RunData, load_run, log_run_id
 from twinsync.logs.segment_paths import next_segment, segment_path, segments_of  # noqa: F401  (re-exported)
 from twinsync.nodes.outage import KWindows
 from twinsync.scoring.recovery import recovery
@@ -104,6 +105,11 @@ def load_stitched(path: str | Path) -> tuple[RunData, dict | None]:
     paths = segments_of(path)
     if len(paths) == 1:
         return load_run(paths[0]), None
+    ids = {p: log_run_id(p) for p in paths}
+    for p in paths[1:]:
+        if None not in (ids[paths[0]], ids[p]) and ids[p] != ids[paths[0]]:
+            raise LogError(f"{p} is a log of run {ids[p]}, not of {paths[0]}'s run {ids[paths[0]]}: segments of "
+                           "another run are never stitched (move it away)")
     runs, skipped, recovered = [], [], []
     for p in paths:
         try:

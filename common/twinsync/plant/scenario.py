@@ -17,9 +17,9 @@ configuration (an unknown key such as ``[[stepz]]`` is refused)::
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
+from twinsync import toml_input
 from twinsync.config import ConfigError, IdentifyConfig, Ramp, ScenarioConfig, Step, build_section
 
 Scenario = ScenarioConfig
@@ -45,9 +45,9 @@ def load_scenario(name_or_path: str) -> ScenarioConfig:
         raise ConfigError("scenario", f"unknown scenario {name_or_path!r} (built-in: {', '.join(BUILTIN)}; "
                                       "or a .toml file)")
     try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, OSError, UnicodeDecodeError) as exc:
-        raise ConfigError("scenario", f"scenario file {path}: {exc}") from None
+        data = toml_input.read(path, "scenario file")
+    except ConfigError as exc:
+        raise ConfigError("scenario", exc.problem) from None
     data.setdefault("name", path.stem)
     try:
         return build_section(ScenarioConfig, data, "scenario")

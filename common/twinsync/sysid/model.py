@@ -20,6 +20,7 @@ from twinsync.errors import require_extra
 
 MODEL_FORMAT = "twinsync-model/1"
 MAX_COEFFICIENT = 1e3  # |a|, |b|, |c|, |u0| and the noise variance of a real fit are far below this (a ~ (-2, 1))
+MAX_MODEL_BYTES = 1024 * 1024  # a model file is under 2 kB: a larger one is not read
 
 
 @dataclass(frozen=True)
@@ -116,9 +117,13 @@ class IdentifiedModel:
         if not p.is_file():
             raise ValueError(f"model file {p} not found")
         try:
+            if p.stat().st_size > MAX_MODEL_BYTES:
+                raise ValueError(f"model file {p} is {p.stat().st_size} bytes: at most {MAX_MODEL_BYTES} are read")
             d = json.loads(p.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"model file {p} is not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError(f"model file {p} nests arrays or objects too deeply") from None
         if not isinstance(d, dict):
             raise ValueError(f"model file {p} does not hold a JSON object")
         try:

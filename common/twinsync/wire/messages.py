@@ -333,6 +333,7 @@ class Rejection(_Message, tag="rejected"):
 # and a live consumer validates it as the Struct of its kind (control_body): strict, unknown fields refused.
 
 _MAX_SAMPLES = 10**8  # as twinsync.wire.run_start.MAX_SAMPLES (no run is longer)
+_RUN_ID = "^[0-9a-f]{8,32}$"  # as twinsync.wire.run_start.RUN_ID_PATTERN (a run id)
 _Text = Annotated[str, Meta(max_length=4096)]
 
 
@@ -352,6 +353,8 @@ class StartBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     speed: _doc(Annotated[float, Meta(gt=0, le=1e6)] | None, "replay: the speed-up") = None
     fleet: _doc(_Text | None, "a fleet's run: the digest of its definition (twinsync.fleet.spec)") = None
     plants: _doc(list[_Text] | None, "a fleet's run: its plant ids") = None
+    run_id: _doc(Annotated[str, Meta(pattern=_RUN_ID)] | None, "the run's id (twinsync.wire.run_start.new_run_id)") \
+        = None
 
 
 class EndBody(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

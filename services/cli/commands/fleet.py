@@ -10,7 +10,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from twinsync.config import ConfigError, RunConfig
@@ -50,7 +49,8 @@ def service_names(fleet: Fleet, joins: int = 0) -> list[str]:
 def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
                    evaluator_json: bool = False, ready_timeout: float | None = None,
                    join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
-                   live: str | None = None, live_plants: str | None = None) -> dict[str, list[str]]:
+                   live: str | None = None, live_plants: str | None = None,
+                   run_id: str | None = None) -> dict[str, list[str]]:
     """Each fleet service's argv: the fleet run's configuration and the fleet file written in ``folder``; a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
     joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
@@ -66,6 +66,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     fleet_file.write_text(fleet.to_toml())
     run = ["--config", str(config), "--fleet", str(fleet_file)]
     run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
+    run += ["--run-id", run_id] if run_id is not None else []
     stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
     own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
            "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall
@@ -112,17 +113,21 @@ def add_live_arguments(p: argparse.ArgumentParser) -> None:
                         f"and worst plant (default the first {DEFAULT_LIVE_PLANTS})")
 
 
-def default_log(fleet: Fleet) -> Path:
+def default_log(fleet: Fleet, run_id: str) -> Path:
+    """The fleet run's default log (the run id in it: its own)."""
+    from twinsync.logs.segment_paths import default_fleet_log
+
     cfg = fleet.base
-    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet{fleet.n}-{cfg.twin.arch}-{cfg.clock}.mcap"
+    return default_fleet_log(fleet.n, cfg.twin.arch, cfg.clock, run_id)
 
 
-def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
-    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``log`` the --log given (or None)."""
+def run(args: argparse.Namespace, cfg: RunConfig, run_id: str) -> int:
+    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``run_id`` the run's id."""
+    from twinsync.services.cli.commands.up import new_log
     from twinsync.services.cli.progress import Progress
-    from twinsync.services.cli.run_args import writable_file
     from twinsync.services.cli.system import check_deploy_flags, resolve_model, secure, stop_router
-    from twinsync.services.runtime.launcher import run_all
+    from twinsync.services.runtime.launcher import Launcher, run_all
+    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 
     try:
         check_deploy_flags(args)
@@ -137,7 +142,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
             fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
         if fleet.buckets is not None:
             sharding_problem(fleet)
-        log = writable_file(log or default_log(fleet), "log")
+        log = new_log(args, default_log(fleet, run_id))
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     model, model_path = resolve_model(cfg, args.model)
@@ -153,17 +158,21 @@ def run(args: argparse.Namespace, cfg: RunConfig, log: Path | None) -> int:
                                           layout="fleet")
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
                                       evaluator_json=args.json, join_after=join_after, live=args.live,
-                                      live_plants=args.live_plants)
-            ca.progress(f"up: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), {cfg.twin.arch} twins, "
-                        f"clock {cfg.clock}, {cfg.summary()}; log {log}")
+                                      live_plants=args.live_plants, run_id=run_id)
+            ca.progress(f"up: run {run_id}: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), "
+                        f"{cfg.twin.arch} twins, clock {cfg.clock}, {cfg.summary()}; log {log}")
             out = sys.stderr if args.json else sys.stdout
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
-                codes = run_all(commands, args.timeout, out=out, progress=progress)
+                launcher = Launcher(out=out, progress=progress)
+                codes = run_all(commands, args.timeout, launcher=launcher)
         finally:
             stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
+    if launcher.timed_out:
+        ca.progress(f"up: timed out after {args.timeout:g} s; the fleet's log: {log}")
+        return INCOMPLETE_EXIT
     if (code := ca.failed_services_exit(codes, log, "fleet run")) is not None:
         return code
     ca.progress(f"up: done; MCAP log {log}")

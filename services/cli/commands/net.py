@@ -8,8 +8,9 @@ TOML, with any assignments on top. A change is validated whole by the proxy: an 
 one line (exit 2) and the running profile stays; a valid one applies from the next uplink sample, which the
 reply names, and the evaluator logs it (``/net`` in the MCAP file; the run's table splits by profile).
 
-Which run: ``twinsync up`` leaves ``control-<namespace>-<plant>.json`` beside its log (``runs/`` by default)
-with the proxy's endpoint; ``--connect ENDPOINT`` (e.g. ``tcp/127.0.0.1:7447``) reaches any other. The query
+Which run: ``twinsync up`` leaves ``control-<namespace>-<plant>-<run id>.json`` beside its log (``runs/`` by
+default) with the proxy's endpoint, while it runs; with several runs of that namespace and plant up, ``--run-id``
+picks one. ``--connect ENDPOINT`` (e.g. ``tcp/127.0.0.1:7447``) reaches any other. The query
 is a plain Zenoh ``get`` on ``<namespace>/<plant>/net`` with a JSON payload (none to read): ``{"assign":
 "loss=10%"}``, ``{"set": {"loss": 0.1}}`` or ``{"profile": "wifi-bursty"}``.
 """
@@ -17,7 +18,9 @@ is a plain Zenoh ``get`` on ``<namespace>/<plant>/net`` with a JSON payload (non
 from __future__ import annotations
 
 import argparse
+import glob
 import json
+import os
 from pathlib import Path
 
 from twinsync.config import ConfigError, RunConfig
@@ -26,9 +29,46 @@ from twinsync.services.cli import args as ca
 RUN_DIR = Path("runs")
 
 
-def control_file(folder: Path, namespace: str, plant: str) -> Path:
-    """Where ``twinsync up`` records how to reach a running system's link control."""
-    return folder / f"control-{namespace}-{plant}.json"
+def control_file(folder: Path, namespace: str, plant: str, run_id: str) -> Path:
+    """Where ``twinsync up`` records how to reach a running system's link control (one file per run)."""
+    return folder / f"control-{namespace}-{plant}-{run_id}.json"
+
+
+def find_control_file(folder: Path, namespace: str, plant: str, run_id: str | None) -> Path:
+    """The control file of the run of ``namespace``/``plant`` that is up (``run_id``: that run's); UsageError (one
+    line) if there is none, or several and no ``run_id`` to choose."""
+    if run_id is not None:
+        path = control_file(folder, namespace, plant, run_id)
+        if not path.is_file():
+            raise ca.UsageError(f"no running `twinsync up` of run {run_id} for {namespace}/{plant} ({path} not found)")
+        return path
+    found = [p for p in sorted(folder.glob(f"{glob.escape(f'control-{namespace}-{plant}-')}*.json"))
+             if _running(p)]
+    if not found:
+        pattern = control_file(folder, namespace, plant, "<run id>")
+        raise ca.UsageError(f"no running `twinsync up` for {namespace}/{plant} (no {pattern}; give --connect "
+                            "ENDPOINT)")
+    if len(found) > 1:
+        ids = ", ".join(p.stem.rsplit("-", 1)[-1] for p in found)
+        raise ca.UsageError(f"{len(found)} runs of {namespace}/{plant} are up (run ids {ids}): give --run-id ID")
+    return found[0]
+
+
+def _running(path: Path) -> bool:
+    """A control file whose ``twinsync up`` is still running (its ``pid`` alive; a file without one: assumed)."""
+    try:
+        pid = json.loads(path.read_text()).get("pid")
+    except (OSError, ValueError, AttributeError):
+        return True  # (read again, and refused with its reason, by the caller)
+    if type(pid) is not int or pid <= 0:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,11 +78,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default=None, metavar="NAME", help="set: switch to a built-in profile first")
     p.add_argument("--file", type=Path, default=None, metavar="F", help="set: switch to a profile TOML file first")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>.json)")
+                   help="the proxy's zenoh endpoint (default: from runs/control-<namespace>-<plant>-<run id>.json)")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a zenoh client configuration (a secure deployment's operator.json5: its certificate)")
     p.add_argument("--namespace", default=RunConfig.namespace, help="the run's namespace (default %(default)s)")
     p.add_argument("--plant", default=RunConfig.plant_id, help="the run's plant id (default %(default)s)")
+    p.add_argument("--run-id", default=None, metavar="ID",
+                   help="the run (as `twinsync up` names it) when several of this namespace and plant are up")
     p.add_argument("--run-dir", type=Path, default=RUN_DIR, help="where `twinsync up` left its control file")
     p.add_argument("--timeout", type=ca.non_negative_float, default=5.0, help="s to wait for the proxy (default 5)")
     p.add_argument("--json", action="store_true", help="print the proxy's reply as JSON")
@@ -80,7 +122,7 @@ def endpoints_of(args: argparse.Namespace) -> list[str]:
     also names the operator's zenoh configuration: taken unless --zenoh-config is given)."""
     if args.connect:
         return list(args.connect)
-    path = control_file(args.run_dir, args.namespace, args.plant)
+    path = find_control_file(args.run_dir, args.namespace, args.plant, args.run_id)
     try:
         rec = json.loads(path.read_text())
         eps = rec["endpoints"]

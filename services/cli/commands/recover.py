@@ -25,7 +25,9 @@ _LOCKSTEP_CLOCKS = ("lockstep", "in-process")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", type=Path, metavar="IN.mcap", help="the run log to recover")
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap", help="the recovered log to write")
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap",
+                   help="the recovered log to write (never an existing file, nor the input)")
+    p.add_argument("--force", action="store_true", help="replace OUT.mcap if it exists")
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
 
 
@@ -129,7 +131,13 @@ def _ended(log: RunLog) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    from twinsync.services.cli.run_args import output_file
+
     src, dst = args.input, args.output
+    try:
+        real = output_file(dst, "output", force=args.force, inputs=(src,))  # (written there, named as given)
+    except ValueError as exc:
+        raise ca.UsageError(str(exc)) from None
     try:
         lib = _header_library(src) if src.is_file() and src.stat().st_size >= len(MAGIC) else ""
     except OSError as exc:
@@ -139,10 +147,10 @@ def run(args: argparse.Namespace) -> int:
     cut = None
     try:
         size = src.stat().st_size if src.is_file() else 0
-        rep = recover(src, dst)
+        rep = recover(src, real)
         if not rep.intact:
             cut = _find_cut(src, size)
-        log = read_log(dst)
+        log = read_log(real)
     except LogError as exc:
         raise ca.UsageError(str(exc)) from None
     except ValueError as exc:  # destination is the source

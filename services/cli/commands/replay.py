@@ -19,7 +19,7 @@ from twinsync.logs.mcap_log import LogError, open_log
 from twinsync.logs.run_log import REPLAY_STREAMS, REQUIRED_TOPICS, RunMeta
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.args import UsageError
-from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_dir, writable_file
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args, output_file, writable_dir
 from twinsync.sysid.model import IdentifiedModel
 
 
@@ -33,8 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, named=("clock", "seed", "delay", "loss"), scenario=False)
     p.add_argument("--model", type=ca.model_file, default=None, help="model JSON (default: the recording's)")
     p.add_argument("--log", type=Path, default=None,
-                   help="output log (one architecture) or folder (several); default runs/replay-<name>-<arch>.mcap")
+                   help="output log (one architecture) or folder (several); default runs/replay-<name>-<arch>.mcap; "
+                        "never an existing file, nor the recording")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write comparison PNGs into DIR")
+    p.add_argument("--force", action="store_true", help="replace the output logs (and plots) if they exist")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
 
 
@@ -81,10 +83,12 @@ def _plan(args: argparse.Namespace):
             out_dir = writable_dir(args.log if args.log is not None else Path("runs"), "output folder")
             outs = [out_dir / f"replay-{args.file.stem}-{a}.mcap" for a in archs]
         else:
-            out = args.log if args.log is not None else Path("runs") / f"replay-{args.file.stem}-{archs[0]}.mcap"
-            outs = [writable_file(out, "output log")]
+            outs = [args.log if args.log is not None else Path("runs") / f"replay-{args.file.stem}-{archs[0]}.mcap"]
+        outs = [output_file(out, "output log", force=args.force, inputs=(args.file,), segments=True) for out in outs]
         if args.plot is not None:
-            writable_dir(args.plot, "plot folder")
+            from twinsync.services.cli.commands.report import plot_files
+
+            plot_files(args.plot, force=args.force)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return cfg, model, speed, archs, outs
@@ -92,8 +96,13 @@ def _plan(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     cfg, model, speed, archs, outs = _plan(args)
+    from twinsync.logs.segment_paths import segments_of
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import mesh_flags, run_all, service_commands
+    from twinsync.wire.run_start import new_run_id
+
+    for old in [p for out in outs for p in segments_of(out) if p.exists()]:  # (--force: checked in _plan)
+        old.unlink()
 
     with tempfile.TemporaryDirectory(prefix="twinsync-replay-") as tmp:
         model_path = Path(tmp) / "model.json"
@@ -104,10 +113,12 @@ def run(args: argparse.Namespace) -> int:
             config_path.write_text(run_cfg.to_toml())
             roles = ("evaluator", "twin") + (("proxy",) if args.stream == "uplink" else ())
             mesh = mesh_flags([*roles, "replay"])
+            run_id = new_run_id()
             commands = service_commands(config=config_path, model=model_path, log=out, source=str(args.file),
-                                        services=roles, mesh=mesh)
+                                        services=roles, mesh=mesh, run_id=run_id)
             commands["replay"] = [sys.executable, "-m", "twinsync.services.single.replay", str(args.file), "--stream",
-                                  args.stream, "--speed", str(speed), "--config", str(config_path), *mesh["replay"]]
+                                  args.stream, "--speed", str(speed), "--config", str(config_path),
+                                  "--run-id", run_id, *mesh["replay"]]
             ca.progress(f"replay: {args.file} -> {arch} ({args.stream} stream, {run_cfg.clock}) -> {out}")
             stream = sys.stderr if args.json else sys.stdout
             with Progress(f"replay {arch}", total=run_cfg.n_samples, stream=stream) as progress:
@@ -120,5 +131,5 @@ def run(args: argparse.Namespace) -> int:
     from twinsync.services.cli.main import main as cli_main
 
     report = ["report", *map(str, outs)] + (["--json"] if args.json else []) + (
-        ["--plot", str(args.plot)] if args.plot else [])
+        ["--plot", str(args.plot)] if args.plot else []) + (["--force"] if args.force and args.plot else [])
     return cli_main(report)

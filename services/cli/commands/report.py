@@ -25,7 +25,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="run log(s) written by the evaluator")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR",
-                   help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR")
+                   help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR (never over existing "
+                        "ones)")
+    p.add_argument("--force", action="store_true", help="--plot: replace the figures if they exist")
+
+
+PLOT_FILES = ("fig5_outputs.png", "fig6_errors.png")  # what --plot writes: Fig. 5-style outputs, Fig. 6-style errors
+
+
+def plot_files(folder: Path, force: bool = False) -> list[Path]:
+    """The files ``--plot`` writes into ``folder`` (made), each checked as a command's output
+    (:func:`~twinsync.services.cli.run_args.output_file`: resolved, never an existing one without ``force``);
+    ValueError (one line) otherwise."""
+    from twinsync.services.cli.run_args import output_file, writable_dir
+
+    d = writable_dir(folder, "plot folder")
+    for name in PLOT_FILES:
+        output_file(d / name, "plot", force=force)
+    return [d / name for name in PLOT_FILES]
 
 
 def _load(path: Path) -> tuple[RunData, dict]:
@@ -79,18 +96,14 @@ def _notes(runs: list[RunData], results: list[dict] | None = None) -> list[str]:
     return out
 
 
-def _plots(outdir: Path, runs: list[RunData], labels: list[str]) -> list[str]:
+def _plots(paths: list[Path], runs: list[RunData], labels: list[str]) -> list[str]:
     from twinsync.report.plots import RunSeries, plot_runs_errors, plot_runs_outputs
 
-    try:
-        outdir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ca.UsageError(f"cannot create plot directory {outdir} ({exc.strerror or exc})") from None
     series = [RunSeries(lb, r.t, r.r, r.y_twin) for r, lb in zip(runs, labels, strict=True)]
     one = len(runs) == 1
-    f5 = plot_runs_outputs(outdir / "fig5_outputs.png", series,
+    f5 = plot_runs_outputs(paths[0], series,
                            title=f"Plant and twin outputs: {labels[0]}" if one else "Plant and twin outputs")
-    f6 = plot_runs_errors(outdir / "fig6_errors.png", series,
+    f6 = plot_runs_errors(paths[1], series,
                           title=f"Synchronization error y - y' (vs true position): {labels[0]}" if one
                           else "Synchronization error y - y' (vs true position)")
     return [str(f5), str(f6)]
@@ -125,11 +138,15 @@ def _fleet_report(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     if any(_fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
         return _fleet_report(args)
+    try:
+        plot_paths = plot_files(args.plot, args.force) if args.plot is not None else None
+    except ValueError as exc:
+        raise ca.UsageError(str(exc)) from None
     loaded = [_load(p) for p in args.logs]
     runs = [r for r, _ in loaded]
     results = [res for _, res in loaded]
     labels = _labels(runs)
-    plots = _plots(args.plot, runs, labels) if args.plot is not None else None
+    plots = _plots(plot_paths, runs, labels) if plot_paths is not None else None
     if len(runs) == 1:
         out: dict = dict(results[0])
     else:

@@ -4,21 +4,27 @@ Resolves the run configuration (--config, flags), checks everything before launc
 takes the identified model from the cache (identifying once per configuration) or --model, picks free
 loopback ports, passes one configuration file to every service, shows the evaluator's live line, and at the
 end prints the evaluator's table and the MCAP path. Ctrl-C / SIGTERM stop everything cleanly.
+
+Every run has an id (12 random hex characters, twinsync.wire.run_start.new_run_id), given to every service and
+carried in the start message and the log's metadata; the default log and the control file (``twinsync net``)
+have it in their names, so two runs never share either. The log path is resolved (``..``, symbolic links) and an
+existing file is refused (one line, exit 2) unless --force. Exit 3: the run is incomplete (--timeout ended it,
+a service left down, or the evaluator could not write its log).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-from twinsync.config import ConfigError, RunConfig
+from twinsync.config import ConfigError
 from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
-from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_file
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args, output_file
 from twinsync.services.cli.system import check_deploy_flags, resolve_model, secure, stop_router
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
 
@@ -29,9 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="identified model JSON (default: identified once per configuration and cached: twinsync "
                         "cache)")
     p.add_argument("--log", type=Path, default=None,
-                   help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>.mcap)")
+                   help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>-<run id>.mcap); never an "
+                        "existing file")
+    p.add_argument("--force", action="store_true", help="replace --log (and its segments) if it exists")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
-    p.add_argument("--timeout", type=ca.non_negative_float, default=None, help="give up after this many s")
+    p.add_argument("--timeout", type=ca.non_negative_float, default=None,
+                   help="give up after this many s (exit 3; what was scored by then is said)")
     p.add_argument("--restart", choices=RESTART_POLICIES, default="on-failure",
                    help="on-failure (default): restart a cloud service (proxy, twin, evaluator) that dies, with the "
                         "same flags, after a short back-off; never: leave it down (said once). The plant is never "
@@ -59,8 +68,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_live_arguments(p)
 
 
-def default_log(cfg: RunConfig) -> Path:
-    return Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.twin.arch}-{cfg.clock}-seed{cfg.seed}.mcap"
+def new_log(args: argparse.Namespace, default: Path) -> Path:
+    """The run's log: ``--log`` (else ``default``) resolved and checked (:func:`output_file`); with ``--force`` an
+    existing one and its segments are removed first (said in one line). ValueError (one line) otherwise."""
+    from twinsync.logs.segment_paths import segments_of
+
+    log = output_file(args.log or default, "log", force=args.force, segments=True)
+    old = [p for p in segments_of(log) if p.exists()]
+    if old:
+        for p in old:
+            p.unlink()
+        ca.progress(f"up: --force: replaced {', '.join(map(str, old))}")
+    return log
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is None and args.live_plants is not None:
         raise ca.UsageError("--live-plants picks a fleet's plants for --live: give --fleet N|FILE")
+    from twinsync.wire.run_start import new_run_id
+
+    run_id = new_run_id()
     if args.fleet is not None:
         from twinsync.services.cli.commands import fleet as cmd_fleet
 
@@ -77,20 +99,17 @@ def run(args: argparse.Namespace) -> int:
             cfg = config_from_args(args)
         except (ConfigError, ValueError) as exc:
             raise ca.UsageError(str(exc)) from None
-        return cmd_fleet.run(args, cfg, args.log)
+        return cmd_fleet.run(args, cfg, run_id)
     try:
         cfg = config_from_args(args)
         from twinsync.transport.scheduling import check as check_scheduling
 
         if (why := check_scheduling(cfg)) is not None:  # real time: [realtime] permitted here, before launching
             raise ValueError(why)
-        log = writable_file(args.log or default_log(cfg), "log")
-        from twinsync.logs.segment_paths import segments_of
-
-        if log.exists() or len(segments_of(log)) > 1:
-            raise ValueError(f"the log {log} exists: a run's log is never overwritten (a restarted evaluator "
-                             "appends segments to it); give another --log or remove it")
         check_deploy_flags(args)
+        from twinsync.logs.segment_paths import default_log
+
+        log = new_log(args, default_log(cfg.twin.arch, cfg.clock, cfg.seed, run_id))
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
     from twinsync.services.cli.commands.net import control_file
@@ -120,13 +139,14 @@ def run(args: argparse.Namespace) -> int:
             proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
-                                    segments=True,
-                                    peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None)
-        control = control_file(log.parent, cfg.namespace, cfg.plant_id)
-        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log)}))
+                                    peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
+                                    run_id=run_id)
+        control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
+        control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
+                                       "run_id": run_id, "pid": os.getpid()}))
         how = (f"--connect {reach['endpoints'][0]}" if "zenoh_config" not in reach
                else f"--zenoh-config {reach['zenoh_config']}")
-        ca.progress(f"up: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
+        ca.progress(f"up: run {run_id}: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
                     f"link control: twinsync net get {how}")
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
         try:
@@ -139,6 +159,12 @@ def run(args: argparse.Namespace) -> int:
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
+    if launcher.log_failure is not None:
+        ca.progress(f"up: the run ended early: {launcher.log_failure.split('error: ', 1)[-1]}")
+        return INCOMPLETE_EXIT
+    if launcher.timed_out:
+        ca.progress(f"up: timed out after {args.timeout:g} s: {scored_line(log, cfg.n_samples)}")
+        return INCOMPLETE_EXIT
     restarted = {n: c.restarts for n, c in launcher.children.items() if c.restarts}
     if restarted:
         segs = (f"; the evaluator's log is in segments: `twinsync report {log}` stitches them"
@@ -160,3 +186,16 @@ def run(args: argparse.Namespace) -> int:
         result["log"] = str(log)
         print(json.dumps(to_json(result), indent=2, allow_nan=False))
     return 0
+
+
+def scored_line(log: Path, n: int) -> str:
+    """How much of a run stopped early its log holds: ``"270 of 5000 samples scored in LOG"`` (its segments
+    stitched), or why it cannot say."""
+    from twinsync.logs.mcap_log import LogError
+    from twinsync.logs.segments import load_stitched
+
+    try:
+        run, _ = load_stitched(log)
+    except (LogError, OSError) as exc:
+        return f"nothing scored ({exc})"
+    return f"{len(run.k)} of {n} samples scored in {log} (`twinsync report {log}`)"
