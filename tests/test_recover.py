@@ -128,7 +128,8 @@ def test_recover_intact_log_copies_it_unchanged(full, original, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "is intact" in r.stdout and "copied unchanged" in r.stdout
     assert out_path.read_bytes() == full.read_bytes()
-    r = twinsync("recover", str(full), "-o", str(out_path), "--json")
+    one_line_error(twinsync("recover", str(full), "-o", str(out_path)), "never overwritten")  # without --force
+    r = twinsync("recover", str(full), "-o", str(out_path), "--json", "--force")
     out = json.loads(r.stdout)
     assert out["intact"] is True and out["recovered"] == sum(original.counts.values())
     assert out["lost"]["bytes"] == 0 and out["lost"]["samples_per_topic"] is None
@@ -185,7 +186,7 @@ def test_recover_bad_output(full, tmp_path):
     data = full.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
-    one_line_error(twinsync("recover", str(cut), "-o", str(cut)), "is the source")
+    one_line_error(twinsync("recover", str(cut), "-o", str(cut)), "is the input")
     assert cut.read_bytes() == data[: len(data) // 2]
     one_line_error(twinsync("recover", str(cut), "-o", str(tmp_path / "no" / "such" / "dir.mcap")), "cannot write")
     one_line_error(twinsync("recover", str(cut)), "-o/--output")

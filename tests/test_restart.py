@@ -242,7 +242,7 @@ def test_killed_evaluator_appends_a_segment_and_report_stitches_them(tmp_path, m
     """kill -9 the evaluator: the restarted one writes run.seg1.mcap (the first is kept, cut short); `report`
     stitches both, counting the segments and the gap between them."""
     cfg = _realtime(12.0)  # long enough for a restart on a busy host (Python and its imports take seconds)
-    extra = {"evaluator": ["--stall-timeout", "1", "--segments"]}
+    extra = {"evaluator": ["--stall-timeout", "1"]}
     launcher, log = _start(tmp_path, model_file, cfg, "on-failure", extra)
     try:
         wait_scored(launcher.children["evaluator"], 100)

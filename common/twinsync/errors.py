@@ -79,10 +79,11 @@ LOG_WRITE_FAILED = "cannot write the log"  # how a LogWriteError's line begins (
 
 class LogWriteError(TwinsyncError, OSError):
     """A write to a run log that the system refused (``cause``: ENOSPC, EIO, ...): one line naming the file;
-    ``messages`` the writer had taken by then and ``chunks`` it had completed (those a recovery gets back)."""
+    ``chunks`` the writer had completed by then and the ``messages`` in them (what a recovery gets back) of the
+    ``taken`` it had been given (the rest were in the chunk that failed)."""
 
-    def __init__(self, path: str, cause: OSError, messages: int = 0, chunks: int = 0):
-        self.path, self.cause, self.messages, self.chunks = path, cause, messages, chunks
+    def __init__(self, path: str, cause: OSError, messages: int = 0, chunks: int = 0, taken: int = 0):
+        self.path, self.cause, self.messages, self.chunks, self.taken = path, cause, messages, chunks, taken
         why = cause.strerror or type(cause).__name__
         super().__init__(cause.errno, f"{LOG_WRITE_FAILED} {path} ({why})")
 

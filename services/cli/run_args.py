@@ -142,14 +142,16 @@ def resolved(path: Path, what: str) -> Path:
 
 
 def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Path, ...] = (),
-                segments: bool = False) -> Path:
+                segments: bool = False, make_folder: bool = True) -> Path:
     """Where a command writes the file ``path`` (:func:`resolved`), checked before anything is written or started:
     ValueError (one line) if it is a folder, one of ``inputs`` (a command's input is never its output, ``force`` or
     not), or an existing file without ``force`` (``segments``: a log whose segments exist counts as existing); its
-    folder is made and a probe left nowhere. Returned: the file to write (with ``force``, the caller replaces what
-    is there), as given if that names it plainly (no symbolic link, no ``..``), else resolved."""
+    folder is made (``make_folder``; else it must exist) and a probe left nowhere. Returned: the file to write
+    (with ``force``, the caller replaces what is there), as given if that names it plainly (no symbolic link, no
+    ``..``), else resolved."""
     real = resolved(path, what)
-    shown = str(path) if real == Path(os.path.abspath(path)) else f"{path} (that is {real})"
+    plain = real == Path(os.path.abspath(path)) and ".." not in Path(path).parts  # (path names the file itself)
+    shown = str(path) if plain else f"{path} (that is {real})"
     for inp in inputs:
         if real == Path(os.path.realpath(inp)) or (real.exists() and Path(inp).exists() and real.samefile(inp)):
             raise ValueError(f"the {what} {shown} is the input {inp}: a command never writes over its input")
@@ -159,19 +161,21 @@ def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Pat
         from twinsync.logs.segment_paths import segments_of
 
         if real.exists() or (segments and len(segments_of(real)) > 1):
-            raise ValueError(f"the {what} {shown} exists: it is never replaced; give another path, or --force to "
-                             "replace it")
-    writable_file(real, what)
-    return path if real == Path(os.path.abspath(path)) and ".." not in Path(path).parts else real
+            raise ValueError(f"the {what} {shown} exists: it is never overwritten; give another path, or --force "
+                             "to replace it")
+    writable_file(real, what, make_folder)
+    return path if plain else real
 
 
-def writable_file(path: Path, what: str) -> Path:
-    """``path`` if a file can be created there (its folder is made, a probe left nowhere); ValueError otherwise."""
+def writable_file(path: Path, what: str, make_folder: bool = True) -> Path:
+    """``path`` if a file can be created there (its folder is made, unless not ``make_folder``; a probe left
+    nowhere); ValueError otherwise."""
     existed = path.exists()
     try:
         if path.is_dir():
             raise IsADirectoryError(21, "is a folder")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if make_folder:
+            path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "ab"):
             pass
         if not existed:

@@ -291,9 +291,9 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except LogWriteError as exc:  # a full disk, an I/O error: one line, and not restarted (exit 3)
-        kept = (f"its {exc.chunks} complete chunks (all but about the last second of what it took) stay: "
-                f"`twinsync recover {exc.path} -o OUT` reads them" if exc.chunks else "nothing was kept (the file "
-                "is removed)")
+        kept = (f"its {exc.chunks} complete chunks stay, at least {exc.messages} of the {exc.taken} messages taken "
+                f"(all but the last second's at most): `twinsync recover {exc.path} -o OUT` reads them" if exc.chunks
+                else "nothing was kept (the file is removed)")
         print(f"{name}: error: {exc}; the run is incomplete; {kept}", file=sys.stderr, flush=True)
         return INCOMPLETE_EXIT
     except Shutdown as sig:

@@ -76,6 +76,7 @@ from twinsync.wire.messages import (
     logged_json,
 )
 
+UNDER_WAY_WAIT_S = 10.0  # s an evaluator given an existing log waits for the plant, to learn the run under way
 CREDIT_SILENCE_S = 2.0  # s: lockstep credit follows the truth instead of the twin's output once that is this silent
 OUTAGE_HORIZON_S = 2.0  # s: an uplink sample without a link event this long after newer ones had no fate
 DATA_KEYS = {"uplink", "truth", "cloud", "link", "twin", "net"}  # key suffix = message type
@@ -138,6 +139,9 @@ def body(sh: Shell) -> int:
     finally:
         if live is not None:
             live.close()
+        if log.finished and log.failure is None and log.message_count == 0:  # no run came: no empty log is left
+            path.unlink(missing_ok=True)
+            print(f"evaluator: nothing was logged; the empty log {path} is removed", file=sys.stderr, flush=True)
 
 
 def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> int:
@@ -462,7 +466,14 @@ def log_path(sh: Shell) -> Path:
 
 
 def _run_under_way(sh: Shell) -> str | None:
-    """The run id of the start the plant retains (a run under way), None if there is none."""
+    """The run id of the start the plant retains (a run under way: the plant seen alive within
+    :data:`UNDER_WAY_WAIT_S`, or ``--ready-timeout`` if shorter), None if there is none."""
+    from twinsync.transport.zenoh_session import MissingServices, wait_for
+
+    try:
+        wait_for(sh.session, sh.keys, {"plant"}, min(sh.args.ready_timeout, UNDER_WAY_WAIT_S))
+    except MissingServices:
+        return None
     for key, payload, _ in sh.retained(sh.keys.control("start")):
         msg = sh.decode(key, payload, Control)
         rid = msg.body.get("run_id") if msg is not None and msg.kind == "start" else None

@@ -567,7 +567,11 @@ class RunLogWriter:
         if self.failure is None:
             chunks = len(self._indexes) if self._indexes is not None else len(
                 getattr(self._writer, "_Writer__chunk_indices", ()) or ())
-            self.failure = LogWriteError(self.path, exc, self.message_count, chunks)
+            stats = getattr(self._writer, "_Writer__statistics", None)
+            chunk = getattr(self._writer, "_Writer__chunk_builder", None)
+            taken = getattr(stats, "message_count", self.message_count)
+            self.failure = LogWriteError(self.path, exc, taken - getattr(chunk, "num_messages", 0), chunks,
+                                         taken)
             self._stop.set()
             try:
                 self._file.close()  # (its buffer is flushed, which fails again: the descriptor is closed anyway)

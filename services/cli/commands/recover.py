@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
     src, dst = args.input, args.output
     try:
-        real = output_file(dst, "output", force=args.force, inputs=(src,))  # (written there, named as given)
+        real = output_file(dst, "output", force=args.force, inputs=(src,), make_folder=False)  # (named as given)
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
     try:
