@@ -32,17 +32,17 @@ MAX_KEY_SHOWN = 100  # characters of the key it names
 MAX_LINE = 500  # characters of the whole line (a list of the keys known: a netem profile's take ~450)
 
 
-def cut(text: str, n: int) -> str:
+def _cut(text: str, n: int) -> str:
     """``text``, or its first characters and "..." if it is longer than ``n``."""
     return text if len(text) <= n else f"{text[:n - 3]}..."
 
 
-def cut_words(text: str) -> str:
+def _cut_words(text: str) -> str:
     """A one-line message whose long words (a value given, e.g. a 10 MB string) are cut to :data:`MAX_WORD_SHOWN`
     characters, and the whole to :data:`MAX_LINE`."""
     if len(text) > MAX_WORD_SHOWN:
-        text = " ".join(cut(w, MAX_WORD_SHOWN) for w in text.split(" "))
-    return cut(text, MAX_LINE)
+        text = " ".join(_cut(w, MAX_WORD_SHOWN) for w in text.split(" "))
+    return _cut(text, MAX_LINE)
 
 
 class TwinsyncError(Exception):
@@ -53,7 +53,7 @@ class ConfigError(TwinsyncError, ValueError):
     """A configuration that cannot be used; ``key`` is the dotted key at fault (one-line message)."""
 
     def __init__(self, key: str, problem: str):
-        key, problem = cut(key, MAX_KEY_SHOWN), cut_words(problem)
+        key, problem = _cut(key, MAX_KEY_SHOWN), _cut_words(problem)
         self.key, self.problem = key, problem
         super().__init__(f"{key}: {problem}" if key else problem)
 

@@ -18,7 +18,7 @@ from twinsync.config import ConfigError
 from twinsync.logs.mcap_log import LogError, LogScan
 from twinsync.logs.run_log import TOPICS, RunMeta, SampleIndex
 from twinsync.services.cli import args as ca
-from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_file
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args, output_file
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.wire.messages import TruthSample, UplinkSample
 
@@ -104,10 +104,9 @@ def _fit_from_log(args: argparse.Namespace) -> tuple[IdentifiedModel, dict]:
 def run(args: argparse.Namespace) -> int:
     from twinsync.studies.identification import identify  # the simulation and the fit: imported when they run
 
-    if args.output.exists() and not args.force:
-        raise ca.UsageError(f"{args.output} exists; pass --force to overwrite it, or -o another file")
     try:
-        writable_file(args.output, "model file")
+        output_file(args.output, "model file", force=args.force,
+                    inputs=(args.from_log,) if args.from_log is not None else ())
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
     true = None
