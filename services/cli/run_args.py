@@ -141,6 +141,12 @@ def resolved(path: Path, what: str) -> Path:
     return Path(os.path.realpath(path))
 
 
+def as_named(path: Path, real: Path) -> Path:
+    """``path`` if it names the file ``real`` (its :func:`resolved` form) plainly -- no symbolic link, no ``..`` --
+    so that what is shown is what was given; else ``real``."""
+    return path if real == Path(os.path.abspath(path)) and ".." not in Path(path).parts else real
+
+
 def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Path, ...] = (),
                 segments: bool = False, make_folder: bool = True) -> Path:
     """Where a command writes the file ``path`` (:func:`resolved`), checked before anything is written or started:
@@ -150,8 +156,7 @@ def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Pat
     (with ``force``, the caller replaces what is there), as given if that names it plainly (no symbolic link, no
     ``..``), else resolved."""
     real = resolved(path, what)
-    plain = real == Path(os.path.abspath(path)) and ".." not in Path(path).parts  # (path names the file itself)
-    shown = str(path) if plain else f"{path} (that is {real})"
+    shown = str(path) if as_named(path, real) == path else f"{path} (that is {real})"
     for inp in inputs:
         if real == Path(os.path.realpath(inp)) or (real.exists() and Path(inp).exists() and real.samefile(inp)):
             raise ValueError(f"the {what} {shown} is the input {inp}: a command never writes over its input")
@@ -164,7 +169,7 @@ def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Pat
             raise ValueError(f"the {what} {shown} exists: it is never overwritten; give another path, or --force "
                              "to replace it")
     writable_file(real, what, make_folder)
-    return path if plain else real
+    return as_named(path, real)
 
 
 def writable_file(path: Path, what: str, make_folder: bool = True) -> Path:

@@ -281,7 +281,7 @@ def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:
 def _log_path(sh: Shell, fs: FleetShell) -> Path:
     """``--log`` (default ``runs/<time>-fleet<N>-<arch>-<clock>-<run id>.mcap``), resolved; BadInput (one line) if it
     exists (without ``--force``) or is a symbolic link to nothing."""
-    from twinsync.services.cli.run_args import resolved
+    from twinsync.services.cli.run_args import as_named, resolved
     from twinsync.services.runtime.shell import BadInput
     from twinsync.wire.run_start import new_run_id
 
@@ -289,7 +289,7 @@ def _log_path(sh: Shell, fs: FleetShell) -> Path:
     given = Path(args.log) if args.log else default_fleet_log(fs.n, cfg.twin.arch, cfg.clock,
                                                                 sh.run_id or new_run_id())
     try:
-        path = resolved(given, "log")
+        path = as_named(given, resolved(given, "log"))
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     if path.is_dir() or (path.exists() and not args.force):

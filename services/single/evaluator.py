@@ -93,8 +93,9 @@ REALTIME_TURN_S = 0.002
 def parser() -> ServiceParser:
     p = ServiceParser(prog="python -m twinsync.services.single.evaluator", description=__doc__.split("\n\n")[0])
     p.add_argument("--log", default=None,
-                   help="MCAP file to write (default runs/<time>-<arch>-<clock>-seed<seed>-<run id>.mcap); if it is "
-                        "a log of this run, the next segment (x.seg1.mcap...) is written, never over it")
+                   help="MCAP file to write (default runs/<time>-<arch>-<clock>-seed<seed>-<id>.mcap: --run-id, else "
+                        "a random one); if it is a log of this run, the next segment (x.seg1.mcap...) is written, "
+                        "never over it")
     p.add_argument("--force", action="store_true", help="replace --log if it exists (of any run)")
     p.add_argument("--model", default=None, help="identified model JSON (for the bound; default: identify)")
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
@@ -438,13 +439,13 @@ def log_path(sh: Shell) -> Path:
     is a log of this run (its ``run_id`` record against ``--run-id``, else the run's start got from the plant);
     BadInput (one line, nothing written) otherwise."""
     from twinsync.logs.run_log import log_run_id
-    from twinsync.services.cli.run_args import resolved
+    from twinsync.services.cli.run_args import as_named, resolved
     from twinsync.wire.run_start import new_run_id
 
     args, cfg = sh.args, sh.cfg
     given = Path(args.log) if args.log else default_log(cfg.twin.arch, cfg.clock, cfg.seed, sh.run_id or new_run_id())
     try:
-        path = resolved(given, "log")
+        path = as_named(given, resolved(given, "log"))
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     if path.is_dir():
