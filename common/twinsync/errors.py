@@ -8,6 +8,7 @@ one-line message. Each kind keeps the built-in base an ``except`` may already na
     ├── WireError(ValueError)            a payload that is not a valid message of this wire version
     ├── LogError(ValueError)             a run log that cannot be read
     ├── SecretError(ValueError)          a run secret file that cannot be used (missing, open to others, malformed)
+    ├── LogWriteError(OSError)           a run log that cannot be written (a full disk, an I/O error)
     ├── IdentificationError(ValueError)  identification refused (defined in twinsync.sysid.armax: it carries a
     │                                    ModelCheck and an IdentifiedModel)
     ├── SchedulingError                  the kernel refused a real-time scheduling setting
@@ -28,6 +29,23 @@ from __future__ import annotations
 import importlib.util
 from collections.abc import Iterable
 
+MAX_WORD_SHOWN = 100  # characters of one word (a value, a path) shown in a ConfigError's line
+MAX_KEY_SHOWN = 100  # characters of the key it names
+MAX_LINE = 500  # characters of the whole line (a list of the keys known: a netem profile's take ~450)
+
+
+def _cut(text: str, n: int) -> str:
+    """``text``, or its first characters and "..." if it is longer than ``n``."""
+    return text if len(text) <= n else f"{text[:n - 3]}..."
+
+
+def _cut_words(text: str) -> str:
+    """A one-line message whose long words (a value given, e.g. a 10 MB string) are cut to :data:`MAX_WORD_SHOWN`
+    characters, and the whole to :data:`MAX_LINE`."""
+    if len(text) > MAX_WORD_SHOWN:
+        text = " ".join(_cut(w, MAX_WORD_SHOWN) for w in text.split(" "))
+    return _cut(text, MAX_LINE)
+
 
 class TwinsyncError(Exception):
     """The root of every error twinsync raises on purpose (one-line message)."""
@@ -45,6 +63,7 @@ class ConfigError(TwinsyncError, ValueError):
     """A configuration that cannot be used; ``key`` is the dotted key at fault (one-line message)."""
 
     def __init__(self, key: str, problem: str):
+        key, problem = _cut(key, MAX_KEY_SHOWN), _cut_words(problem)
         self.key, self.problem = key, problem
         super().__init__(f"{key}: {problem}" if key else problem)
 
@@ -67,6 +86,23 @@ class LogError(TwinsyncError, ValueError):
 
 class SecretError(TwinsyncError, ValueError):
     """A run secret file that cannot be used (one-line message naming the file and the problem)."""
+
+
+LOG_WRITE_FAILED = "cannot write the log"  # how a LogWriteError's line begins (a launcher reads it in a service's)
+
+
+class LogWriteError(TwinsyncError, OSError):
+    """A write to a run log that the system refused (``cause``: ENOSPC, EIO, ...): one line naming the file;
+    ``chunks`` the writer had completed by then and the ``messages`` in them (what a recovery gets back) of the
+    ``taken`` it had been given (the rest were in the chunk that failed)."""
+
+    def __init__(self, path: str, cause: OSError, messages: int = 0, chunks: int = 0, taken: int = 0):
+        self.path, self.cause, self.messages, self.chunks, self.taken = path, cause, messages, chunks, taken
+        why = cause.strerror or type(cause).__name__
+        super().__init__(cause.errno, f"{LOG_WRITE_FAILED} {path} ({why})")
+
+    def __str__(self) -> str:
+        return self.strerror
 
 
 class SchedulingError(TwinsyncError):
@@ -109,6 +145,7 @@ def require_extra(module: str, extra: str, what: str) -> None:
         raise MissingExtra(module, extra, what)
 
 
-__all__ = ["BadInput", "ConfigError", "LogError", "MissingExtra", "MissingServices", "NetemError", "SchedulingError",
-           "SecretError", "TwinsyncError", "TwinsyncWarning", "UncertainModelWarning", "UsageError", "WireError",
+__all__ = ["LOG_WRITE_FAILED", "BadInput", "ConfigError", "LogError", "LogWriteError", "MissingExtra",
+           "MissingServices", "NetemError", "SchedulingError", "SecretError", "TwinsyncError", "TwinsyncWarning",
+           "UncertainModelWarning", "UsageError", "WireError",
            "require_extra"]

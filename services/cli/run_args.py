@@ -10,6 +10,7 @@ defaults to "not given" so that the defaults stay in :mod:`twinsync.config` alon
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import replace
 from functools import reduce
 from pathlib import Path
@@ -127,13 +128,59 @@ def _network(cfg: RunConfig, net: str | None, net_set: list[str]) -> RunConfig:
     return replace(cfg, network=replace(cfg.network, model="netem", netem=netem))
 
 
-def writable_file(path: Path, what: str) -> Path:
-    """``path`` if a file can be created there (its folder is made, a probe left nowhere); ValueError otherwise."""
+def resolved(path: Path, what: str) -> Path:
+    """``path`` as the system will reach it: absolute, symbolic links and ``..`` resolved (``dir/nosuchdir/../x``
+    is ``dir/x``); ValueError (one line) if it, or a folder on the way, is a symbolic link to nothing (a write
+    through it would create a file elsewhere)."""
+    parts = Path(os.path.abspath(path)).parts
+    for i in range(1, len(parts) + 1):
+        step = os.path.join(*parts[:i])
+        if os.path.islink(step) and not os.path.exists(step):
+            raise ValueError(f"the {what} {path} is {'' if i == len(parts) else 'under '}a symbolic link to nothing "
+                             f"({step} -> {os.readlink(step)}); give another path")
+    return Path(os.path.realpath(path))
+
+
+def as_named(path: Path, real: Path) -> Path:
+    """``path`` if it names the file ``real`` (its :func:`resolved` form) plainly -- no symbolic link, no ``..`` --
+    so that what is shown is what was given; else ``real``."""
+    return path if real == Path(os.path.abspath(path)) and ".." not in Path(path).parts else real
+
+
+def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Path, ...] = (),
+                segments: bool = False, make_folder: bool = True) -> Path:
+    """Where a command writes the file ``path`` (:func:`resolved`), checked before anything is written or started:
+    ValueError (one line) if it is a folder, one of ``inputs`` (a command's input is never its output, ``force`` or
+    not), or an existing file without ``force`` (``segments``: a log whose segments exist counts as existing); its
+    folder is made (``make_folder``; else it must exist) and a probe left nowhere. Returned: the file to write
+    (with ``force``, the caller replaces what is there), as given if that names it plainly (no symbolic link, no
+    ``..``), else resolved."""
+    real = resolved(path, what)
+    shown = str(path) if as_named(path, real) == path else f"{path} (that is {real})"
+    for inp in inputs:
+        if real == Path(os.path.realpath(inp)) or (real.exists() and Path(inp).exists() and real.samefile(inp)):
+            raise ValueError(f"the {what} {shown} is the input {inp}: a command never writes over its input")
+    if real.is_dir():
+        raise ValueError(f"the {what} {shown} is a folder; give a file")
+    if not force:
+        from twinsync.logs.segment_paths import segments_of
+
+        if real.exists() or (segments and len(segments_of(real)) > 1):
+            raise ValueError(f"the {what} {shown} exists: it is never overwritten; give another path, or --force "
+                             "to replace it")
+    writable_file(real, what, make_folder)
+    return as_named(path, real)
+
+
+def writable_file(path: Path, what: str, make_folder: bool = True) -> Path:
+    """``path`` if a file can be created there (its folder is made, unless not ``make_folder``; a probe left
+    nowhere); ValueError otherwise."""
     existed = path.exists()
     try:
         if path.is_dir():
             raise IsADirectoryError(21, "is a folder")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if make_folder:
+            path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "ab"):
             pass
         if not existed:
@@ -144,12 +191,15 @@ def writable_file(path: Path, what: str) -> Path:
 
 
 def writable_dir(path: Path, what: str) -> Path:
-    """``path`` as a folder that files can be written into (made if missing); ValueError otherwise."""
+    """``path`` as a folder that files can be written into (made if missing, where :func:`resolved` puts it);
+    ValueError otherwise. Returned as given, or resolved if it holds a ``..`` (which only the resolved path
+    reaches)."""
+    real = resolved(path, what)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".twinsync-write-test"
+        real.mkdir(parents=True, exist_ok=True)
+        probe = real / ".twinsync-write-test"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
         raise ValueError(f"cannot write into the {what} {path} ({exc.strerror or exc})") from None
-    return path
+    return real if ".." in Path(path).parts else path
