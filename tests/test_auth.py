@@ -209,8 +209,9 @@ def test_twinsync_net_takes_the_secret_twinsync_up_names_and_a_query_without_it_
             seen.append(line)
             if re.search(r"samples [1-9]\d*/", line):
                 break
-        control = tmp_path / f"control-{namespace}-p0.json"
-        assert control.exists(), "".join(seen)
+        controls = list(tmp_path.glob(f"control-{namespace}-p0-*.json"))  # the run's own (its id in the name)
+        assert len(controls) == 1, "".join(seen)
+        control = controls[0]
         secret = Path(json.loads(control.read_text())["secret"])
         assert secret.stat().st_mode & 0o777 == 0o600 and secret.parent.stat().st_mode & 0o777 == 0o700
         where = ["--run-dir", str(tmp_path), "--namespace", namespace, "--timeout", "20"]

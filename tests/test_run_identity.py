@@ -162,7 +162,8 @@ def test_recover_never_writes_over_a_file_or_through_a_link(tmp_path, recording)
 def _evaluator(cfg: RunConfig, tmp: Path, model: Path, *args: str) -> subprocess.CompletedProcess:
     """The evaluator started alone (as compose or systemd start it), no peer coming."""
     return subprocess.run([sys.executable, "-m", "twinsync.services.single.evaluator", "--config",
-                           str(write_config(cfg, tmp)), "--model", str(model), "--ready-timeout", "1", *args],
+                           str(write_config(cfg, tmp)), "--model", str(model), "--ready-timeout", "1", "--insecure",
+                           *args],
                           capture_output=True, text=True, timeout=120)
 
 
