@@ -10,6 +10,7 @@ from pathlib import Path
 
 from twinsync.config import RunConfig
 from twinsync.services.cli import args as ca
+from twinsync.services.cli.run_args import output_file
 
 
 def resolve_model(cfg: RunConfig, given=None):
@@ -76,3 +77,18 @@ def check_deploy_flags(args: argparse.Namespace) -> None:
         if missing := missing_certs(args.certs):
             raise ValueError(f"--certs {args.certs} lacks {', '.join(missing[:3])}"
                              f"{' ...' if len(missing) > 3 else ''} (make them with deploy/make-certs.sh DIR)")
+
+
+def new_log(args: argparse.Namespace, default: Path) -> Path:
+    """The run's log: ``--log`` (else ``default``) resolved and checked (:func:`output_file`); with ``--force`` an
+    existing one and its segments are removed first (said in one line). ValueError (one line) otherwise."""
+    from twinsync.logs.segment_paths import segments_of
+
+    log = output_file(args.log or default, "log", force=args.force, segments=True)
+    old = [p for p in segments_of(log) if p.exists()]
+    if old:
+        for p in old:
+            p.unlink()
+        ca.progress(f"up: --force: replaced {', '.join(map(str, old))}")
+    return log
+

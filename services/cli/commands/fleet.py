@@ -124,9 +124,8 @@ def default_log(fleet: Fleet, run_id: str) -> Path:
 
 def run(args: argparse.Namespace, cfg: RunConfig, run_id: str) -> int:
     """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``run_id`` the run's id."""
-    from twinsync.services.cli.commands.up import new_log
     from twinsync.services.cli.progress import Progress
-    from twinsync.services.cli.system import check_deploy_flags, resolve_model, secure, stop_router
+    from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
     from twinsync.services.runtime.launcher import Launcher, run_all
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 

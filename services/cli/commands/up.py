@@ -25,8 +25,8 @@ from pathlib import Path
 from twinsync.config import ConfigError
 from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
-from twinsync.services.cli.run_args import add_config_arguments, config_from_args, output_file
-from twinsync.services.cli.system import check_deploy_flags, resolve_model, secure, stop_router
+from twinsync.services.cli.run_args import add_config_arguments, config_from_args
+from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
 
 
@@ -67,20 +67,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     add_shard_arguments(p)
     add_live_arguments(p)
-
-
-def new_log(args: argparse.Namespace, default: Path) -> Path:
-    """The run's log: ``--log`` (else ``default``) resolved and checked (:func:`output_file`); with ``--force`` an
-    existing one and its segments are removed first (said in one line). ValueError (one line) otherwise."""
-    from twinsync.logs.segment_paths import segments_of
-
-    log = output_file(args.log or default, "log", force=args.force, segments=True)
-    old = [p for p in segments_of(log) if p.exists()]
-    if old:
-        for p in old:
-            p.unlink()
-        ca.progress(f"up: --force: replaced {', '.join(map(str, old))}")
-    return log
 
 
 def run(args: argparse.Namespace) -> int:
@@ -124,8 +110,6 @@ def run(args: argparse.Namespace) -> int:
         run_secret,
         service_commands,
     )
-    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
-
     model, model_path = resolve_model(cfg, args.model)
     with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
         config_path = Path(tmp) / "run.toml"
@@ -160,6 +144,13 @@ def run(args: argparse.Namespace) -> int:
         finally:
             control.unlink(missing_ok=True)
             stop_router(router)
+    return _outcome(args, cfg, log, codes, launcher)
+
+
+def _outcome(args: argparse.Namespace, cfg, log: Path, codes: dict[str, int] | None, launcher) -> int:
+    """The exit code of a finished single-plant run (said in a line), and with --json its result on stdout."""
+    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
+
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
         return 130
