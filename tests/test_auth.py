@@ -403,3 +403,21 @@ def test_forgeries_in_real_time_are_refused_and_counted_exactly(tmp_path, model_
     delivered = {p["k"] for _, _, o in data.messages("/cloud") for p in o["packets"]}
     assert lost and not lost & delivered  # no filled-in loss was taken
     assert [o["source"] for _, _, o in data.messages("/net")] == ["start"]  # the forged link change: not applied
+
+
+def test_the_runs_id_is_its_secrets_and_a_service_given_another_refuses_before_it_starts(tmp_path):
+    """One run, one id: ``up`` names its run by its secret (run_id_for), the log records it, and a service given a
+    ``--run-id`` that is not its secret's refuses in one line."""
+    from twinsync.logs.run_log import load_run
+    from twinsync.wire.run_start import run_id_for
+
+    secret = write_secret(tmp_path / "run.secret")
+    assert run_id_for(read_secret(secret)) == RunAuth.from_file(secret).run_id[:12]
+    r = subprocess.run([sys.executable, "-m", "twinsync.services.single.plant", "--listen", "tcp/127.0.0.1:0",
+                        "--secret", str(secret), "--run-id", "0" * 12], capture_output=True, text=True, timeout=60)
+    one_line_error(r, "plant: error: --run-id 000000000000 is not the run of --secret")
+    log = tmp_path / "run.mcap"
+    r = twinsync("up", "--clock", "lockstep", "--duration", "1", "--log", str(log))
+    assert r.returncode == 0, r.stderr[-2000:]
+    said = re.search(r"up: run ([0-9a-f]{12}):", r.stderr + r.stdout)
+    assert said and load_run(log).log.metadata["run_id"]["run_id"] == said.group(1)

@@ -381,15 +381,15 @@ def write_config(cfg: RunConfig, folder: Path) -> Path:
 SECRET_FILE = "run.secret"  # the run secret's name beside a run's configuration
 
 
-def run_secret(folder: Path) -> Path:
+def run_secret(folder: Path, secret: bytes | None = None) -> Path:
     """The run secret in ``folder`` (:data:`SECRET_FILE`, mode 0600, :func:`twinsync.wire.auth.write_secret`), made
-    now if there is none: the run's services (every one given this folder's) share it. ``folder`` is the run's own
-    and private (``twinsync up``'s is a fresh 0700 temporary folder)."""
+    now if there is none (``secret``, default a new one): the run's services (every one given this folder's) share
+    it. ``folder`` is the run's own and private (``twinsync up``'s is a fresh 0700 temporary folder)."""
     from twinsync.wire.auth import write_secret
 
     path = Path(folder) / SECRET_FILE
     try:
-        write_secret(path)
+        write_secret(path, secret)
     except FileExistsError:
         pass
     return path

@@ -61,7 +61,8 @@ MAX_REFUSED_PAIRS = 256  # (key, reason) pairs a RefusedTally holds between two 
 
 def run_auth(args: argparse.Namespace) -> RunAuth | None:
     """The run's message authentication from ``--secret FILE``, or None with ``--insecure`` (nothing tagged, nothing
-    checked); BadInput (one line) for neither, both, or a secret file that cannot be used."""
+    checked); BadInput (one line) for neither, both, a secret file that cannot be used, or a ``--run-id`` that is
+    not the secret's run (:func:`twinsync.wire.run_start.run_id_for`)."""
     path, insecure = getattr(args, "secret", None), getattr(args, "insecure", False)
     if path and insecure:
         raise BadInput("give --secret FILE or --insecure, not both")
@@ -71,9 +72,13 @@ def run_auth(args: argparse.Namespace) -> RunAuth | None:
         raise BadInput("no run secret: give --secret FILE (`twinsync up` writes one for each run; `twinsync secret "
                        "FILE` makes one), or --insecure to run without message authentication")
     try:
-        return RunAuth.from_file(path)
+        auth = RunAuth.from_file(path)
     except SecretError as exc:
         raise BadInput(str(exc)) from None
+    run_id = getattr(args, "run_id", None)
+    if run_id is not None and not auth.run_id.startswith(run_id):
+        raise BadInput(f"--run-id {run_id} is not the run of --secret {path} (its run is {auth.run_id[:len(run_id)]})")
+    return auth
 
 
 class SignedPublisher:

@@ -50,6 +50,7 @@ from twinsync.services.runtime.shutdown import (
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.transport.inbox import Inbox
 from twinsync.wire.messages import Batch, Control, Rejection
+from twinsync.wire.run_start import RUN_ID_HEX
 
 __all__ = ["INCOMPLETE_EXIT", "LATE_JOIN_S", "PEER_GONE_EXIT", "PEER_GRACE_S", "SPIN_LEAD_NS", "BadInput",
            "Interrupts", "PeerWatch", "Retained", "ServiceParser", "Shell", "Shutdown", "add_common_arguments",
@@ -115,12 +116,14 @@ class Shell:
         self._closing = self.link.closing  # set once the subscriber callbacks drop what arrives (a shard reads it)
         self.peers = Peers(name, self.link, args, self.hooks)
         self.reports = RejectionReporter(name, self.keys.plant, lambda msg: self.publish(self.keys.rejected(name), msg))
-        self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks, getattr(args, "run_id", None))
+        auth = getattr(self.link, "auth", None)  # the run's id: --run-id, else its secret's (run_start.run_id_for)
+        run_id = getattr(args, "run_id", None) or (auth.run_id[:RUN_ID_HEX] if auth is not None else None)
+        self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks, run_id)
         self.link.refused.sink = lambda key, why, n: self.reports.count_bad(key, why, times=n)
 
     @property
     def run_id(self) -> str | None:
-        """The run's id given to this service (``--run-id``; None: not given)."""
+        """The run's id: ``--run-id``, else the run secret's (None: neither, an ``--insecure`` service alone)."""
         return self.intake.run_id
 
     # -- session and keys (twinsync.services.runtime.session) ----------------------------------------------------

@@ -21,6 +21,14 @@ def new_run_id() -> str:
     return secrets.token_hex(RUN_ID_HEX // 2)
 
 
+def run_id_for(secret: bytes) -> str:
+    """The run id of a run secret: the first :data:`RUN_ID_HEX` hex digits of the id its MAC carries
+    (:func:`twinsync.wire.auth.run_id_of`), so the log's run and the messages' run are one."""
+    from twinsync.wire.auth import run_id_of
+
+    return run_id_of(secret).hex()[:RUN_ID_HEX]
+
+
 def check_run_id(text: str) -> str:
     """``text`` if it is a run id (:data:`RUN_ID_PATTERN`), else ValueError (one line, the text cut)."""
     if not (isinstance(text, str) and re.fullmatch(_RUN_ID, text)):
@@ -45,4 +53,4 @@ def start_problem(body: object) -> str | None:
     return None
 
 
-__all__ = ["MAX_SAMPLES", "RUN_ID_HEX", "RUN_ID_PATTERN", "check_run_id", "new_run_id", "start_problem"]
+__all__ = ["MAX_SAMPLES", "RUN_ID_HEX", "RUN_ID_PATTERN", "check_run_id", "new_run_id", "run_id_for", "start_problem"]

@@ -50,9 +50,10 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
                    evaluator_json: bool = False, ready_timeout: float | None = None,
                    join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
                    live: str | None = None, live_plants: str | None = None,
-                   run_id: str | None = None) -> dict[str, list[str]]:
+                   run_id: str | None = None, secret: bytes | None = None) -> dict[str, list[str]]:
     """Each fleet service's argv: the fleet run's configuration, the fleet file and the run secret written in
-    ``folder`` (:func:`~twinsync.services.runtime.launcher.run_secret`), and the run's id; a sharded
+    ``folder`` (:func:`~twinsync.services.runtime.launcher.run_secret`: ``secret``, default a new one), and the
+    run's id; a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
     joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
     ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants)."""
@@ -65,7 +66,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     config.write_text(fleet.run.to_toml())
     fleet_file = Path(folder) / "fleet.toml"
     fleet_file.write_text(fleet.to_toml())
-    run = ["--config", str(config), "--fleet", str(fleet_file), "--secret", str(run_secret(folder))]
+    run = ["--config", str(config), "--fleet", str(fleet_file), "--secret", str(run_secret(folder, secret))]
     run += ["--ready-timeout", str(ready_timeout)] if ready_timeout is not None else []
     run += ["--run-id", run_id] if run_id is not None else []
     stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
@@ -122,8 +123,9 @@ def default_log(fleet: Fleet, run_id: str) -> Path:
     return default_fleet_log(fleet.n, cfg.twin.arch, cfg.clock, run_id)
 
 
-def run(args: argparse.Namespace, cfg: RunConfig, run_id: str) -> int:
-    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``run_id`` the run's id."""
+def run(args: argparse.Namespace, cfg: RunConfig, run_id: str, secret: bytes | None = None) -> int:
+    """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``run_id`` the run's id, that of
+    ``secret`` (:func:`twinsync.wire.run_start.run_id_for`)."""
     from twinsync.services.cli.progress import Progress
     from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
     from twinsync.services.runtime.launcher import Launcher, run_all
@@ -158,7 +160,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str) -> int:
                                           layout="fleet")
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
                                       evaluator_json=args.json, join_after=join_after, live=args.live,
-                                      live_plants=args.live_plants, run_id=run_id)
+                                      live_plants=args.live_plants, run_id=run_id, secret=secret)
             ca.progress(f"up: run {run_id}: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), "
                         f"{cfg.twin.arch} twins, clock {cfg.clock}, {cfg.summary()}; log {log}")
             out = sys.stderr if args.json else sys.stdout

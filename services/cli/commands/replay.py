@@ -99,8 +99,8 @@ def run(args: argparse.Namespace) -> int:
     from twinsync.logs.segment_paths import segments_of
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import mesh_flags, run_all, service_commands
-    from twinsync.wire.auth import write_secret
-    from twinsync.wire.run_start import new_run_id
+    from twinsync.wire.auth import new_secret, write_secret
+    from twinsync.wire.run_start import run_id_for
 
     for old in [p for out in outs for p in segments_of(out) if p.exists()]:  # (--force: checked in _plan)
         old.unlink()
@@ -114,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
             config_path.write_text(run_cfg.to_toml())
             roles = ("evaluator", "twin") + (("proxy",) if args.stream == "uplink" else ())
             mesh = mesh_flags([*roles, "replay"])
-            secret = write_secret(Path(tmp) / f"{arch}.secret")  # each replay its own run
-            run_id = new_run_id()
+            key = new_secret()  # each replay its own run: its id is its secret's
+            secret, run_id = write_secret(Path(tmp) / f"{arch}.secret", key), run_id_for(key)
             commands = service_commands(config=config_path, model=model_path, log=out, source=str(args.file),
                                         services=roles, mesh=mesh, secret=secret, run_id=run_id)
             commands["replay"] = [sys.executable, "-m", "twinsync.services.single.replay", str(args.file), "--stream",

@@ -6,11 +6,11 @@ loopback ports, passes one configuration file and one run secret (made for this 
 to every service, shows the evaluator's live line, and at the end prints the evaluator's table and the MCAP path.
 Ctrl-C / SIGTERM stop everything cleanly.
 
-Every run has an id (12 random hex characters, twinsync.wire.run_start.new_run_id), given to every service and
-carried in the start message and the log's metadata; the default log and the control file (``twinsync net``)
-have it in their names, so two runs never share either. The log path is resolved (``..``, symbolic links) and an
-existing file is refused (one line, exit 2) unless --force. Exit 3: the run is incomplete (--timeout ended it,
-a service left down, or the evaluator could not write its log).
+Every run has an id (12 hex characters of its secret's run, twinsync.wire.run_start.run_id_for), given to every
+service and carried in the start message, the log's metadata and every message's MAC; the default log and the
+control file (``twinsync net``) have it in their names, so two runs never share either. The log path is resolved
+(``..``, symbolic links) and an existing file is refused (one line, exit 2) unless --force. Exit 3: the run is
+incomplete (--timeout ended it, a service left down, or the evaluator could not write its log).
 """
 
 from __future__ import annotations
@@ -76,9 +76,11 @@ def run(args: argparse.Namespace) -> int:
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is None and args.live_plants is not None:
         raise ca.UsageError("--live-plants picks a fleet's plants for --live: give --fleet N|FILE")
-    from twinsync.wire.run_start import new_run_id
+    from twinsync.wire.auth import new_secret
+    from twinsync.wire.run_start import run_id_for
 
-    run_id = new_run_id()
+    secret_bytes = new_secret()  # the run's: its id is the secret's (the log's run and the messages' are one)
+    run_id = run_id_for(secret_bytes)
     if args.fleet is not None:
         from twinsync.services.cli.commands import fleet as cmd_fleet
 
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = config_from_args(args)
         except (ConfigError, ValueError) as exc:
             raise ca.UsageError(str(exc)) from None
-        return cmd_fleet.run(args, cfg, run_id)
+        return cmd_fleet.run(args, cfg, run_id, secret_bytes)
     try:
         cfg = config_from_args(args)
         from twinsync.transport.scheduling import check as check_scheduling
@@ -114,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="twinsync-run-") as tmp:
         config_path = Path(tmp) / "run.toml"
         config_path.write_text(cfg.to_toml())
-        secret = run_secret(Path(tmp))  # this run's own, in its private folder: every service reads it
+        secret = run_secret(Path(tmp), secret_bytes)  # this run's own, in its private folder: every service reads it
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
