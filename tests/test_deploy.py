@@ -28,13 +28,14 @@ from tests.system import (
     twinsync,
 )
 from twinsync.config import RunConfig
+from twinsync.errors import MissingServices
 from twinsync.logs.run_log import load_run
 from twinsync.scoring.result import to_json
 from twinsync.services.cli import main as cli
 from twinsync.services.runtime.launcher import Launcher
 from twinsync.studies.experiment import run_experiment
-from twinsync.transport.deploy import PUTS, access_control, client_config
-from twinsync.transport.zenoh_session import free_ports
+from twinsync.transport.deploy import PUTS, TOKENS, access_control, client_config, write_configs
+from twinsync.transport.zenoh_session import free_ports, wait_for
 from twinsync.wire.messages import Control, Keys, TruthSample, encode
 
 MAKE_CERTS = "deploy/make-certs.sh"
@@ -60,6 +61,46 @@ def test_each_role_may_put_only_its_own_keys():
     every_put = [r for r in acl["rules"] if "put" in r["messages"] and "ingress" in r["flows"]]
     assert all(r["id"].startswith("put-") for r in every_put)  # nothing else lets a client put
     assert set(PUTS) == {p["subjects"][0].removeprefix("subject-") for p in acl["policies"]}
+
+
+def test_each_role_may_declare_only_its_own_liveliness_token():
+    acl = access_control(Keys("ns", "p0"))
+    ids = {p["subjects"][0].removeprefix("subject-"): p["rules"] for p in acl["policies"]}
+    declare = {role: sorted(k for r in acl["rules"] if r["id"] in ids[role] and "liveliness_token" in r["messages"]
+                            and "ingress" in r["flows"] for k in r["key_exprs"]) for role in PUTS}
+    assert declare == {role: sorted(f"ns/p0/{k}" for k in TOKENS[role]) for role in PUTS}
+    assert declare["twin"] == ["ns/p0/alive/twin"] and declare["replay"] == ["ns/p0/alive/plant", "ns/p0/alive/proxy"]
+    assert declare["operator"] == []
+
+
+def test_the_router_refuses_a_liveliness_token_of_another_role(tmp_path, certs):
+    """The twin's certificate declares the evaluator's token (and one beside it): the router drops both, so a
+    service waiting for the evaluator does not see it; the twin's own token and the replay's as the plant are seen."""
+    cfg = in_fresh_namespace(RunConfig())
+    keys = Keys(cfg.namespace, cfg.plant_id)
+    endpoint = f"tls/localhost:{free_ports(1)[0]}"
+    write_configs(certs, tmp_path, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
+    launcher = Launcher(colour=False)
+    sessions: dict[str, zenoh.Session] = {}
+    try:
+        start_router(launcher, tmp_path / "router.json5")
+        for role in ("twin", "replay", "plant"):
+            sessions[role] = zenoh.open(zenoh.Config.from_file(str(tmp_path / f"{role}.json5")))
+        twin, replay = sessions["twin"].liveliness(), sessions["replay"].liveliness()
+        tokens = [twin.declare_token(keys.alive("evaluator")), twin.declare_token(keys.alive("evaluatorEVIL")),
+                  twin.declare_token(keys.alive("twin")), replay.declare_token(keys.alive("plant"))]
+        assert wait_for(sessions["plant"], keys, {"twin", "plant"}, 20.0) >= {"twin", "plant"}
+        with pytest.raises(MissingServices) as exc:
+            wait_for(sessions["plant"], keys, {"evaluator"}, 1.0)
+        assert exc.value.missing == {"evaluator"}
+        seen = {str(r.ok.key_expr) for r in sessions["plant"].liveliness().get(keys.alive_all, timeout=2.0)
+                if r.ok is not None}
+        assert seen == {keys.alive("twin"), keys.alive("plant")}, seen
+        del tokens
+    finally:
+        for s in sessions.values():
+            s.close()
+        launcher.stop()
 
 
 def test_make_certs_writes_the_run_secret_beside_the_certificates(certs):

@@ -4,7 +4,9 @@ by role on the key layout (pure: it builds configurations, it opens nothing).
 Each role has a certificate whose common name is the role (``deploy/make-certs.sh``). The router authenticates
 every client by its certificate and applies, default deny:
 
-* every role may subscribe, hold and follow liveliness tokens, and receive what is published (egress);
+* every role may subscribe, follow liveliness tokens, and receive what is published (egress);
+* a role may declare only its own liveliness token ``alive/<role>`` (:data:`TOKENS`; a replay the plant's and the
+  proxy's, which it stands in for): a certificate of another role cannot fake a service the others wait for;
 * what a role may *put* (ingress) is only its own keys of the layout (:data:`PUTS`): the plant its uplink,
   truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output (each of
   these also as lockstep batches, and each service its own rejections); the evaluator ``done`` and the lockstep
@@ -38,6 +40,11 @@ PUTS: dict[str, tuple[str, ...]] = {
     "replay": ("uplink", "truth", "cloud", "link", "control/start", "control/end"),
     "operator": (),
 }
+#: the liveliness tokens (below ``<namespace>/<plant>/``) each role may declare: its own
+TOKENS: dict[str, tuple[str, ...]] = {
+    "plant": ("alive/plant",), "proxy": ("alive/proxy",), "twin": ("alive/twin",),
+    "evaluator": ("alive/evaluator",), "replay": ("alive/plant", "alive/proxy"), "operator": (),
+}
 _FOLLOW = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"]
 
 #: a fleet's keys (below ``<namespace>/fleet/``, :data:`twinsync.fleet.spec.FLEET_ID`) each role may put: its batch
@@ -66,6 +73,23 @@ def _rule(rid: str, messages: list[str], flow: str, key_exprs: list[str]) -> dic
     return {"id": rid, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
 
 
+def _follow_rules(every: str) -> list[dict[str, Any]]:
+    """Every role's: subscribe and follow liveliness (ingress, declaring a token excepted), and receive what is
+    published and every token (egress), on all of ``every``."""
+    return [_rule("follow", [m for m in _FOLLOW if m != "liveliness_token"], "ingress", [every]),
+            _rule("follow-out", _FOLLOW, "egress", [every]),
+            _rule("receive", ["put", "delete", "reply"], "egress", [every])]
+
+
+def _own_rules(keys: Keys, puts: dict[str, tuple[str, ...]],
+               tokens: dict[str, tuple[str, ...]]) -> list[dict[str, Any]]:
+    """Each role's ``put-<role>`` (its keys of ``puts``) and ``token-<role>`` (its liveliness tokens of ``tokens``)
+    rules, below ``keys.prefix``; none for a role that owns nothing of the kind."""
+    return [_rule(f"{kind}-{role}", [message], "ingress", [f"{keys.prefix}/{k}" for k in own[role]])
+            for role in puts for kind, message, own in (("put", "put", puts), ("token", "liveliness_token", tokens))
+            if own[role]]
+
+
 def _policies(roles, ids_of) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     subjects = [{"id": f"subject-{role}", "cert_common_names": [role]} for role in roles]
     policies = [{"id": f"policy-{role}", "rules": ids_of(role), "subjects": [f"subject-{role}"]} for role in roles]
@@ -82,10 +106,7 @@ def access_control(keys: Keys, layout: str = "pair") -> dict[str, Any]:
     every = f"{keys.namespace}/**"
     retained = [keys.control("start"), keys.control("end")]
     rules: list[dict[str, Any]] = [
-        {"id": "follow", "messages": _FOLLOW, "flows": ["ingress", "egress"], "permission": "allow",
-         "key_exprs": [every]},
-        {"id": "receive", "messages": ["put", "delete", "reply"], "flows": ["egress"], "permission": "allow",
-         "key_exprs": [every]},
+        *_follow_rules(every),
         {"id": "serve-net", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [keys.net]},
         {"id": "answer-net", "messages": ["query"], "flows": ["egress"], "permission": "allow",
@@ -99,9 +120,8 @@ def access_control(keys: Keys, layout: str = "pair") -> dict[str, Any]:
     ]
 
     def ids_of(role: str) -> list[str]:
-        ids = ["follow", "receive", "ask-start"]
-        if PUTS[role]:
-            ids.append(f"put-{role}")
+        ids = ["follow", "follow-out", "receive", "ask-start"]
+        ids += [f"{kind}-{role}" for kind, own in (("put", PUTS), ("token", TOKENS)) if own[role]]
         if role == "proxy":
             ids += ["serve-net", "answer-net"]
         if role == "operator":
@@ -110,8 +130,7 @@ def access_control(keys: Keys, layout: str = "pair") -> dict[str, Any]:
             ids += ["serve-start", "answer-start"]
         return ids
 
-    rules += [_rule(f"put-{role}", ["put"], "ingress", [f"{keys.prefix}/{k}" for k in own])
-              for role, own in PUTS.items() if own]
+    rules += _own_rules(keys, PUTS, TOKENS)
     subjects, policies = _policies(PUTS, ids_of)
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -125,19 +144,12 @@ def fleet_access_control(keys: Keys) -> dict[str, Any]:
     certificate is refused everything."""
     every, shard = f"{keys.namespace}/**", [f"{keys.prefix}/{FLEET_SHARD}"]
     rules: list[dict[str, Any]] = [
-        _rule("follow", [m for m in _FOLLOW if m != "liveliness_token"], "ingress", [every]),
-        _rule("follow-out", _FOLLOW, "egress", [every]),
-        _rule("receive", ["put", "delete", "reply"], "egress", [every]),
+        *_follow_rules(every),
         _rule("serve-shard", ["declare_queryable", "reply"], "ingress", shard),
         _rule("answer-shard", ["query"], "egress", shard),
         _rule("ask-shard", ["query"], "ingress", shard),
     ]
-    for role in FLEET_PUTS:
-        if FLEET_PUTS[role]:
-            rules.append(_rule(f"put-{role}", ["put"], "ingress", [f"{keys.prefix}/{k}" for k in FLEET_PUTS[role]]))
-        if FLEET_TOKENS[role]:
-            rules.append(_rule(f"token-{role}", ["liveliness_token"], "ingress",
-                               [f"{keys.prefix}/{k}" for k in FLEET_TOKENS[role]]))
+    rules += _own_rules(keys, FLEET_PUTS, FLEET_TOKENS)
 
     def ids_of(role: str) -> list[str]:
         ids = ["follow", "follow-out", "receive"]
@@ -227,6 +239,6 @@ def write_configs(certs: str | Path, out: str | Path, *, connect: str, listen: s
     return written
 
 
-__all__ = ["FLEET_PUTS", "FLEET_SHARD", "FLEET_TOKENS", "LAYOUTS", "PUTS", "ROLES", "access_control",
+__all__ = ["FLEET_PUTS", "FLEET_SHARD", "FLEET_TOKENS", "LAYOUTS", "PUTS", "ROLES", "TOKENS", "access_control",
            "certificate_role", "client_config", "fleet_access_control", "missing_certs", "role_problem",
            "router_config", "write_configs"]
