@@ -226,3 +226,72 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     unit = Path("deploy/systemd/twinsync@.service").read_text()
     assert "Restart=on-failure" in unit and "-m twinsync.services.single.%i " in unit
     assert "--secret /etc/twinsync/run.secret" in unit
+
+
+def test_the_committed_zenoh_configurations_are_what_write_configs_writes(tmp_path):
+    """deploy/zenoh/ (compose mounts it at /zenoh): the router's and every role's, the certificates at /certs."""
+    written = write_configs("/certs", tmp_path, connect="tls/router:7447", listen="tls/0.0.0.0:7447")
+    assert sorted(p.name for p in Path("deploy/zenoh").iterdir()) == sorted(p.name for p in written)
+    for path in written:
+        assert (Path("deploy/zenoh") / path.name).read_text() == path.read_text(), path.name
+
+
+def test_the_image_runs_as_a_user_with_a_healthcheck_and_leaves_secrets_out():
+    ignored = Path(".dockerignore").read_text().split()
+    for entry in (".venv", ".git", "runs/", "deploy/certs/", "*.key", "__pycache__", ".pytest_cache", "out/",
+                  "model.json"):
+        assert entry in ignored, entry
+    lines = [ln.split(maxsplit=1) for ln in Path("deploy/Dockerfile").read_text().splitlines()
+             if ln.strip() and not ln.startswith(("#", " "))]
+    user = [rest for word, rest in lines if word == "USER"]
+    assert user and user[-1].split(":")[0] not in ("root", "0"), user
+    assert any(word == "HEALTHCHECK" for word, _ in lines)
+
+
+def test_compose_starts_each_service_after_a_healthy_router_and_names_each_run_its_own_log():
+    import yaml
+
+    compose = yaml.safe_load(open("deploy/compose.yaml"))
+    services = compose["services"]
+    for name, svc in services.items():
+        assert svc["healthcheck"]["test"][0] == "CMD", name
+        assert svc["user"].startswith("${TWINSYNC_UID"), name
+        if name != "router":
+            assert svc["depends_on"]["router"] == {"condition": "service_healthy"}, name
+    assert "depends_on" not in services["router"] and "7447" in " ".join(services["router"]["healthcheck"]["test"])
+    assert {k: v["condition"] for k, v in services["plant"]["depends_on"].items()} == {
+        "router": "service_healthy", "evaluator": "service_started", "twin": "service_started",
+        "proxy": "service_started"}
+    assert "--log" not in services["evaluator"]["command"]  # the default: a new file per run, never an existing one
+    if shutil.which("docker") and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        r = subprocess.run(["docker", "compose", "-f", "deploy/compose.yaml", "config", "--quiet"],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+
+
+def _unit_keys(path: Path) -> dict[str, list[str]]:
+    keys: dict[str, list[str]] = {}
+    for line in path.read_text().splitlines():
+        if "=" in line and not line.startswith(("#", "[")):
+            key, value = line.split("=", 1)
+            keys.setdefault(key, []).append(value)
+    return keys
+
+
+def test_the_systemd_unit_creates_its_user_is_hardened_and_allows_the_realtime_settings(tmp_path):
+    unit = Path("deploy/systemd/twinsync@.service")
+    keys = _unit_keys(unit)
+    sysusers = [ln.split() for ln in Path("deploy/systemd/twinsync.sysusers").read_text().splitlines()
+                if ln.strip() and not ln.startswith("#")]
+    assert [(f[0], f[1]) for f in sysusers] == [("u", "twinsync")] and keys["User"] == ["twinsync"]
+    assert keys["StateDirectory"] == ["twinsync"] and keys["WorkingDirectory"] == ["/var/lib/twinsync"]
+    assert keys["ReadWritePaths"] == ["/var/lib/twinsync"]
+    for key, value in (("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
+                       ("PrivateTmp", "yes"), ("RestrictRealtime", "no")):
+        assert keys[key] == [value], key
+    assert keys["LimitRTPRIO"] == ["99"] and keys["LimitMEMLOCK"] == ["infinity"]  # [realtime]: SCHED_FIFO, mlockall
+    if shutil.which("systemd-analyze"):
+        shutil.copy(unit, tmp_path / unit.name)
+        r = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "twinsync@plant.service")],
+                           capture_output=True, text=True)
+        assert r.returncode == 0 and unit.name not in r.stderr, r.stderr  # no unknown key, no bad value
