@@ -6,8 +6,12 @@ import os
 import subprocess
 import sys
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+
+import zenoh
 
 from twinsync.config import RunConfig
 from twinsync.services.runtime import launcher
@@ -64,6 +68,29 @@ def start_router(launcher: Launcher, config: Path, prefix: tuple[str, ...] = (),
     while not any("router: up" in ln for ln in launcher.children["router"].lines):
         assert time.monotonic() < deadline, "the router did not start"
         time.sleep(0.05)
+
+
+@contextmanager
+def secure_sessions(certs: Path, folder: Path, namespace: str, plant: str, roles: tuple[str, ...],
+                    layout: str = "pair") -> Iterator[dict[str, zenoh.Session]]:
+    """A router of the secure deployment (its configurations written in ``folder``, a free port) and one zenoh
+    session per role of ``roles`` as its clients, each with the role's certificate; all closed at the end."""
+    from twinsync.transport.deploy import write_configs
+    from twinsync.transport.zenoh_session import free_ports
+
+    endpoint = f"tls/localhost:{free_ports(1)[0]}"
+    write_configs(certs, folder, connect=endpoint, listen=endpoint, namespace=namespace, plant=plant, layout=layout)
+    router = Launcher(colour=False)
+    sessions: dict[str, zenoh.Session] = {}
+    try:
+        start_router(router, folder / "router.json5")
+        for role in roles:
+            sessions[role] = zenoh.open(zenoh.Config.from_file(str(folder / f"{role}.json5")))
+        yield sessions
+    finally:
+        for session in sessions.values():
+            session.close()
+        router.stop()
 
 
 def run_system(tmp: Path, model: Path, *, arch: str = "kalman", clock: str = "lockstep", seed: int = 0,

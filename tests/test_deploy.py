@@ -24,6 +24,7 @@ from tests.system import (
     evaluator_json,
     in_fresh_namespace,
     secure_flags,
+    secure_sessions,
     start_router,
     twinsync,
 )
@@ -78,14 +79,7 @@ def test_the_router_refuses_a_liveliness_token_of_another_role(tmp_path, certs):
     service waiting for the evaluator does not see it; the twin's own token and the replay's as the plant are seen."""
     cfg = in_fresh_namespace(RunConfig())
     keys = Keys(cfg.namespace, cfg.plant_id)
-    endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    write_configs(certs, tmp_path, connect=endpoint, listen=endpoint, namespace=cfg.namespace, plant=cfg.plant_id)
-    launcher = Launcher(colour=False)
-    sessions: dict[str, zenoh.Session] = {}
-    try:
-        start_router(launcher, tmp_path / "router.json5")
-        for role in ("twin", "replay", "plant"):
-            sessions[role] = zenoh.open(zenoh.Config.from_file(str(tmp_path / f"{role}.json5")))
+    with secure_sessions(certs, tmp_path, cfg.namespace, cfg.plant_id, ("twin", "replay", "plant")) as sessions:
         twin, replay = sessions["twin"].liveliness(), sessions["replay"].liveliness()
         tokens = [twin.declare_token(keys.alive("evaluator")), twin.declare_token(keys.alive("evaluatorEVIL")),
                   twin.declare_token(keys.alive("twin")), replay.declare_token(keys.alive("plant"))]
@@ -97,10 +91,6 @@ def test_the_router_refuses_a_liveliness_token_of_another_role(tmp_path, certs):
                 if r.ok is not None}
         assert seen == {keys.alive("twin"), keys.alive("plant")}, seen
         del tokens
-    finally:
-        for s in sessions.values():
-            s.close()
-        launcher.stop()
 
 
 def test_make_certs_writes_the_run_secret_beside_the_certificates(certs):

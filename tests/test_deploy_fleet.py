@@ -13,9 +13,8 @@ import time
 import uuid
 
 import pytest
-import zenoh
 
-from tests.system import start_router
+from tests.system import secure_sessions, start_router
 from twinsync.config import RunConfig
 from twinsync.fleet.spec import FLEET_ID, fleet_of_size
 from twinsync.scoring.result import to_json
@@ -61,14 +60,7 @@ def test_a_fleets_roles_may_put_declare_and_serve_only_their_own_keys():
 
 def test_the_router_refuses_a_fleet_put_token_or_queryable_of_another_role(tmp_path, certs):
     ns = f"t{uuid.uuid4().hex[:10]}"
-    endpoint = f"tls/localhost:{free_ports(1)[0]}"
-    write_configs(certs, tmp_path, connect=endpoint, listen=endpoint, namespace=ns, plant=FLEET_ID, layout="fleet")
-    launcher = Launcher(colour=False)
-    sessions: dict[str, zenoh.Session] = {}
-    try:
-        start_router(launcher, tmp_path / "router.json5")
-        for role in ("evaluator", "twin", "proxy"):
-            sessions[role] = zenoh.open(zenoh.Config.from_file(str(tmp_path / f"{role}.json5")))
+    with secure_sessions(certs, tmp_path, ns, FLEET_ID, ("evaluator", "twin", "proxy"), "fleet") as sessions:
         ev, twin, proxy = sessions["evaluator"], sessions["twin"], sessions["proxy"]
         got: queue.Queue = queue.Queue()
         sub = ev.declare_subscriber(f"{ns}/fleet/**", lambda s: got.put(str(s.key_expr)))  # noqa: F841
@@ -100,10 +92,6 @@ def test_the_router_refuses_a_fleet_put_token_or_queryable_of_another_role(tmp_p
                    if r.ok is not None]
         assert replies == [b"t0"]  # the proxy's hand-over queryable was refused
         del tokens, queryables
-    finally:
-        for s in sessions.values():
-            s.close()
-        launcher.stop()
 
 
 def test_a_secure_sharded_fleet_hands_a_bucket_over_under_the_router(tmp_path, model_file, model_seed0, certs):
