@@ -285,3 +285,22 @@ def test_the_systemd_unit_creates_its_user_is_hardened_and_allows_the_realtime_s
         r = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "twinsync@plant.service")],
                            capture_output=True, text=True)
         assert r.returncode == 0 and unit.name not in r.stderr, r.stderr  # no unknown key, no bad value
+
+
+def test_deploy_init_writes_the_certificates_the_secret_and_the_configs_with_the_ca_key_apart(tmp_path):
+    from twinsync.wire.auth import RunAuth
+
+    out = tmp_path / "dep"
+    r = twinsync("deploy", "init", str(out), "--host", "router", "--namespace", "plantA")
+    assert r.returncode == 0, r.stderr
+    certs, ca_dir, zen = out / "certs", out / "ca", out / "zenoh"
+    roles = {"router", "plant", "proxy", "twin", "evaluator", "replay", "operator"}
+    assert {p.stem for p in certs.glob("*.pem")} == roles | {"ca"} and {p.stem for p in certs.glob("*.key")} == roles
+    assert not (certs / "ca.key").exists() and (ca_dir / "ca.key").is_file()  # the CA key apart: no service mounts it
+    assert ca_dir.stat().st_mode & 0o777 == 0o700
+    assert all(p.stat().st_mode & 0o777 == 0o600 for p in certs.glob("*.key"))
+    RunAuth.from_file(certs / "run.secret")  # a usable run secret beside the certificates
+    assert {p.stem for p in zen.glob("*.json5")} == roles
+    assert "/certs/router.pem" in (zen / "router.json5").read_text() and "plantA" in (zen / "router.json5").read_text()
+    again = twinsync("deploy", "init", str(out))
+    assert again.returncode == 2 and "never written into" in again.stderr and len(again.stderr.splitlines()) == 1
