@@ -118,6 +118,7 @@ def test_a_signal_to_the_launcher_ends_everything_with_a_finished_log(tmp_path, 
     out, _ = proc.communicate(timeout=30)
     elapsed = time.monotonic() - t0
     assert elapsed < 5.0, f"shutdown took {elapsed:.1f} s"
+    assert proc.returncode == 128 + sig, (proc.returncode, out[-2000:])  # the shell's code: 143 SIGTERM, 130 Ctrl-C
     pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
     for pid in pids:  # no orphan service of this run
         try:

@@ -135,6 +135,7 @@ class Launcher:
         self.restart, self.max_restarts, self.backoff_s = restart, int(max_restarts), float(backoff_s)
         self.left_down: dict[str, int] = {}  # cloud services that ended with an error and stay down: exit code
         self.timed_out = False  # the run was stopped at wait()'s timeout
+        self.stopped_by: int | None = None  # the signal that stopped the run (SIGINT or SIGTERM), if one did
         self.log_failure: str | None = None  # the line of a service that could not write its log (the run ended)
         self.events: list[str] = []  # the launcher's one-line notes (restarts, services left down)
         self._due: dict[str, float] = {}  # restarts waiting for their back-off: monotonic time due
@@ -148,6 +149,11 @@ class Launcher:
         self.fork = fork_server.enabled() if fork is None else bool(fork)  # fork services from a fork server
         self.fork_server: ForkServer | None = None  # started with the first service, ended with the run
         self.fork_servers: list[ForkServer] = []  # every one this launcher started (a benchmark reads their pids)
+
+    @property
+    def signal_exit(self) -> int:
+        """The shell's exit code of a run stopped by a signal: 128 + its number (130 for Ctrl-C, 143 for SIGTERM)."""
+        return 128 + (self.stopped_by if self.stopped_by is not None else int(signal.SIGINT))
 
     def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
         spawned_ns = time.time_ns()
@@ -344,7 +350,8 @@ def listen_endpoint(flags: list[str]) -> str:
 def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=None,
             progress: Progress | None = None, restart: str | None = None,
             max_restarts: int = MAX_RESTARTS, launcher: Launcher | None = None) -> dict[str, int | None] | None:
-    """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all and return None.
+    """Start the named commands, wait for all of them; on SIGINT/SIGTERM stop them all, note the signal in the
+    launcher's ``stopped_by`` and return None.
     The children's output goes to ``out`` (default stdout; stderr keeps stdout clean for --json), or through
     ``progress``, which also shows the evaluator's live line. ``restart``: the policy (:class:`Launcher`);
     the codes returned are each service's last run's. ``launcher``: one made by the caller (to read its
@@ -352,6 +359,7 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
     launcher = launcher or Launcher(out=out, progress=progress, restart=restart, max_restarts=max_restarts)
 
     def on_signal(signum, _frame):
+        launcher.stopped_by = signum
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, on_signal)
@@ -360,6 +368,8 @@ def run_all(commands: dict[str, list[str]], timeout_s: float | None = None, out=
             launcher.start(name, argv)
         return launcher.wait(timeout_s)
     except KeyboardInterrupt:
+        if launcher.stopped_by is None:  # Python's own SIGINT handler: Ctrl-C
+            launcher.stopped_by = int(signal.SIGINT)
         launcher.say("interrupted; stopping the services")
         launcher.stop()
         return None

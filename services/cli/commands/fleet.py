@@ -169,7 +169,7 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str) -> int:
             stop_router(router)
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
-        return 130
+        return launcher.signal_exit
     if launcher.timed_out:
         ca.progress(f"up: timed out after {args.timeout:g} s; the fleet's log: {log}")
         return INCOMPLETE_EXIT

@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     cfg, model, speed, archs, outs = _plan(args)
     from twinsync.logs.segment_paths import segments_of
     from twinsync.services.cli.progress import Progress
-    from twinsync.services.runtime.launcher import mesh_flags, run_all, service_commands
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags, run_all, service_commands
     from twinsync.wire.auth import write_secret
     from twinsync.wire.run_start import new_run_id
 
@@ -124,9 +124,10 @@ def run(args: argparse.Namespace) -> int:
             ca.progress(f"replay: {args.file} -> {arch} ({args.stream} stream, {run_cfg.clock}) -> {out}")
             stream = sys.stderr if args.json else sys.stdout
             with Progress(f"replay {arch}", total=run_cfg.n_samples, stream=stream) as progress:
-                codes = run_all(commands, out=stream, progress=progress)
+                launcher = Launcher(out=stream, progress=progress)
+                codes = run_all(commands, launcher=launcher)
             if codes is None:
-                return 130
+                return launcher.signal_exit
             if any(c != 0 for c in codes.values()):
                 ca.progress(f"replay: services failed: {codes}")
                 return 1

@@ -153,7 +153,7 @@ def _outcome(args: argparse.Namespace, cfg, log: Path, codes: dict[str, int] | N
 
     if codes is None:
         ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
-        return 130
+        return launcher.signal_exit
     if launcher.log_failure is not None:
         ca.progress(f"up: the run ended early: {launcher.log_failure.split('error: ', 1)[-1]}")
         return INCOMPLETE_EXIT
