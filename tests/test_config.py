@@ -37,6 +37,18 @@ def test_paper_toml_is_the_default():
     assert load_config(Path(__file__).parent.parent / "configs" / "paper.toml") == RunConfig()
 
 
+@pytest.mark.parametrize("key", ["network.dleay", "plnt"])
+def test_an_unknown_override_names_the_keys_known_there_as_a_file_does(key):
+    with pytest.raises(ConfigError) as in_file:
+        RunConfig.from_toml("[network]\ndleay = 0.1" if "." in key else "plnt = 1")
+    with pytest.raises(ConfigError) as in_set:
+        RunConfig().with_overrides({key: 0.1})
+    known = str(in_file.value).split("(known here: ")[1]
+    assert in_set.value.key == key and str(in_set.value).endswith(f"(known here: {known}"), str(in_set.value)
+    with pytest.raises(ConfigError, match=r"netwrk: unknown section \(known here: .*network"):
+        RunConfig().with_overrides({"netwrk.delay_s": 0.1})
+
+
 @pytest.mark.parametrize("text,key", [
     ("[network]\ndleay = 0.3", "network.dleay"),
     ("delay = 0.3", "delay"),

@@ -36,7 +36,7 @@ import math
 import tomllib
 import types
 import typing
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -539,7 +539,7 @@ class RunConfig:
         data = self.to_dict()
         for key, value in overrides.items():
             toml_input.check_bounds({key: value}, "")
-            _set_dotted(data, key, _plain(value))
+            _set_dotted(data, key, _plain(value), self)
         return RunConfig.from_dict(data)
 
     def digest(self, *sections: str) -> str:
@@ -664,17 +664,26 @@ def build_section(cls: type, data: dict[str, Any], prefix: str) -> Any:
         raise ConfigError(_join(prefix, exc.key) if exc.key else prefix, exc.problem) from None
 
 
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+def _set_dotted(data: dict[str, Any], key: str, value: Any, schema: Any) -> None:
+    """Replace the dotted ``key`` in ``data`` (the plain form of ``schema``, a configuration); an unknown key or
+    section is named with the keys known at its level, as in a file."""
     parts = key.split(".")
-    node = data
+    node, obj = data, schema
     for i, part in enumerate(parts[:-1]):
         child = node.get(part)
         if not isinstance(child, dict):
-            raise ConfigError(".".join(parts[: i + 1]), "unknown section" if child is None else "is not a section")
-        node = child
+            problem = "is not a section" if child is not None else f"unknown section ({_known_here(node, obj)})"
+            raise ConfigError(".".join(parts[: i + 1]), problem)
+        node, obj = child, getattr(obj, part, None)
     if parts[-1] not in node:
-        raise ConfigError(key, "unknown key")
+        raise ConfigError(key, f"unknown key ({_known_here(node, obj)})")
     node[parts[-1]] = value
+
+
+def _known_here(node: dict[str, Any], obj: Any) -> str:
+    """"known here: ..." of one level: the fields of its section ``obj`` (those of a file), else ``node``'s keys."""
+    known = {f.name for f in fields(obj) if f.init} if is_dataclass(obj) else set(node)
+    return f"known here: {', '.join(sorted(known))}"
 
 
 def _diff(a: Any, b: Any, prefix: str, out: list[str]) -> None:
