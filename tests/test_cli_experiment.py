@@ -86,3 +86,11 @@ def test_json_into_a_closed_pipe_exits_quietly():
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 0 and "Traceback" not in err and "BrokenPipe" not in err, err
+
+
+def test_failed_services_are_said_without_python_reprs(capsys):
+    from twinsync.services.cli.args import codes_text, failed_services_exit
+
+    assert codes_text({"evaluator": 0, "twin": 1}) == "evaluator 0, twin 1"
+    assert failed_services_exit({"evaluator": 0, "twin": 1, "plant": 2}, "run.mcap") == 1
+    assert capsys.readouterr().err.strip() == "up: services failed: twin 1, plant 2"

@@ -11,7 +11,7 @@ import pytest
 from tests.system import one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig
 from twinsync.studies.experiment import run_experiment
-from twinsync.studies.sweep import doubling_point, grid, parse_axis, summarize, sweep_base
+from twinsync.studies.sweep import doubling_point, grid, parse_axis, summarize, sweep_base, values_text
 
 
 def test_axes_read_units_ranges_and_lists():
@@ -23,6 +23,11 @@ def test_axes_read_units_ranges_and_lists():
                                ("bogus_s", "0:1:1", "unknown netem field"), ("delay", "0:1", "START:STOP:STEP")]:
         with pytest.raises(ConfigError, match=needle):
             parse_axis(name, spec)
+
+
+def test_a_points_values_read_with_their_units():
+    assert values_text({"delay": 0.04, "loss": 0.1}) == "delay 40 ms, loss 10%"
+    assert values_text({"jitter_s": 0.005, "rate": 1e6, "gap": 5}) == "jitter_s 5 ms, rate 1mbit, gap 5"
 
 
 def test_the_grid_checks_every_link_before_running():
@@ -50,6 +55,7 @@ def test_a_sweep_on_local_dask_equals_each_point_alone_and_resumes(tmp_path, mod
             "--out", str(out), "--workers", "2", "--no-plots", "--batch", "2"]  # one task: two points vectorised
     r = twinsync(*argv)
     assert r.returncode == 0, r.stderr
+    assert "{" not in r.stdout + r.stderr, r.stdout + r.stderr  # no Python reprs in the progress
     rows = list(csv.DictReader(open(out / "runs.csv")))
     assert len(rows) == 4 and len(list((out / "points").glob("*.json"))) == 2
     for delay in (0.0, 0.08):

@@ -111,6 +111,11 @@ def print_json(obj) -> None:
     print(json.dumps(to_json(obj), indent=2, allow_nan=False))
 
 
+def codes_text(codes: dict[str, int | None]) -> str:
+    """Services' exit codes for people: ``evaluator 0, twin 1``."""
+    return ", ".join(f"{name} {code}" for name, code in codes.items())
+
+
 def failed_services_exit(codes: dict[str, int], log, what: str = "run") -> int | None:
     """The exit code of ``twinsync up`` when a service did not end with 0 (said on stderr): 3 (incomplete) if every
     such service ended incomplete (what arrived is scored in ``log``), else 1; None if all ended with 0."""
@@ -122,6 +127,6 @@ def failed_services_exit(codes: dict[str, int], log, what: str = "run") -> int |
                  f"in {log}")
         return INCOMPLETE_EXIT
     if bad:
-        progress(f"up: services failed: {bad}")
+        progress(f"up: services failed: {codes_text(bad)}")
         return 1
     return None

@@ -480,6 +480,11 @@ def worker_id(args) -> str:
         raise BadInput(str(exc)) from None
 
 
+def _buckets_text(buckets: Iterable[int]) -> str:
+    """The buckets a twin serves for people: ``0, 3, 5`` (``none``)."""
+    return ", ".join(map(str, sorted(buckets))) or "none"
+
+
 def body(sh: Shell, fs: FleetShell, model) -> int:
     """The worker's run (lockstep): serve, hand over, take over, until the evaluator's ``done``."""
     from twinsync.fastpath import fast_paths, online_needs
@@ -508,7 +513,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
             sh.announce(f"twin-{me}")
             sh.wait_for({"evaluator"})
         sh.realtime_settled()
-        print(f"twin {me}: sharded fleet of {fs.n} twins in {w.G} buckets; serving {sorted(w.mine)}", flush=True)
+        print(f"twin {me}: sharded fleet of {fs.n} twins in {w.G} buckets; serving {_buckets_text(w.mine)}", flush=True)
         clock = None if w.lockstep else RealtimeClock(0, w.Ts)
         k = min((bk.next_k for bk in w.mine.values()), default=0)
         while True:
@@ -517,7 +522,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
             while (c := get(ctl, 0)) is not None:
                 msg = sh.decode(c[0], c[1], Control)
                 if msg is not None and msg.kind == "done":
-                    print(f"twin {me}: done, serving {sorted(w.mine)}", flush=True)
+                    print(f"twin {me}: done, serving {_buckets_text(w.mine)}", flush=True)
                     return 0
                 if msg is not None and msg.kind == "start" and fs.check_start(c[0], msg.body) and w.t0_ns is None:
                     w.t0_ns = int(msg.body["t0_ns"])

@@ -325,7 +325,8 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
         shell.hooks.mark("returned")
         shell.close()
         if shell.bad:
-            print(f"{name}: dropped bad messages: {dict(shell.bad)}", file=sys.stderr, flush=True)
+            counts = ", ".join(f"{key} {n}" for key, n in shell.bad.items())
+            print(f"{name}: dropped bad messages: {counts}", file=sys.stderr, flush=True)
 
 
 class ServiceParser(argparse.ArgumentParser):

@@ -358,6 +358,18 @@ def _fmt_rate(bps: float) -> str:
     return f"{bps:.17g}bit"
 
 
+def field_text(name: str, value: float) -> str:
+    """One profile field's value for people: times in ms (``40 ms``), probabilities in % (``10%``), rates with
+    their unit (``1mbit``), anything else as a number."""
+    if name in _TIME:
+        return f"{value * 1000:g} ms"
+    if name in _PROB:
+        return f"{value * 100:g}%"
+    if name == "rate_bps":
+        return _fmt_rate(value)
+    return f"{value:g}"
+
+
 # ---- the link --------------------------------------------------------------------------------------------
 class Delivery(NamedTuple):
     """One copy of a packet that arrives: after ``delay_s`` seconds (from its send time), possibly corrupted

@@ -43,6 +43,13 @@ def netem_field(name: str) -> str:
     return {"delay": "delay_s"}.get(name, ALIASES.get(name, name))
 
 
+def values_text(values: dict[str, float]) -> str:
+    """A sweep point's axis values for people: ``delay 40 ms, loss 10%``."""
+    from twinsync.link.netem import field_text
+
+    return ", ".join(f"{name} {field_text(netem_field(name), v)}" for name, v in values.items())
+
+
 @dataclass(frozen=True)
 class Axis:
     """One swept parameter: its name in the table (``delay``, ``loss`` or a netem field) and its values (SI)."""

@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
             if codes is None:
                 return launcher.signal_exit
             if any(c != 0 for c in codes.values()):
-                ca.progress(f"replay: services failed: {codes}")
+                ca.progress(f"replay: services failed: {ca.codes_text(codes)}")
                 return 1
     from twinsync.services.cli.main import main as cli_main
 

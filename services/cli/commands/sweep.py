@@ -121,7 +121,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
     from dask.distributed import Client, LocalCluster, as_completed
 
     from twinsync.services.cli.progress import Progress
-    from twinsync.studies.sweep import run_point, run_points
+    from twinsync.studies.sweep import run_point, run_points, values_text
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     t_start = time.perf_counter()
@@ -160,7 +160,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
                     tmp.write_text(json.dumps(record))
                     tmp.replace(out / "points" / f"{ids[p]}.json")
                 done += len(task)
-                progress.update(done, len(todo), f"{dict(task[-1].values)} seed {task[-1].seed}")
+                progress.update(done, len(todo), f"{values_text(dict(task[-1].values))}, seed {task[-1].seed}")
         seconds = time.perf_counter() - t0
         return {"seconds": seconds, "runs_per_s": len(todo) / seconds, "workers": workers, "start_s": t0 - t_start}
     finally:
