@@ -299,3 +299,14 @@ def test_help_of_the_log_commands():
                          (["identify", "--help"], "--from LOG.mcap")):
         r = twinsync(*args)
         assert r.returncode == 0 and "usage" in r.stdout and needle in r.stdout, r.stdout + r.stderr
+
+
+def test_alarm_counts_are_integers_for_a_run_and_three_figures_over_seeds():
+    from twinsync.report.table import _alarm_lines
+
+    m = {"alarms_raised": 4 / 3, "false_alarms": 1 / 3, "in_sync_hours": 0.01, "false_alarms_per_hour": 33.3333}
+    (line,) = _alarm_lines({"kalman": m}, 3)[1:]
+    assert line.startswith("  kalman  1.33 raised; 0.333 false in 0.01 h (33.3/h)"), line
+    one = dict(m, alarms_raised=2, false_alarms=0)
+    assert _alarm_lines({"kalman": one}, None)[1].startswith("  kalman  2 raised; 0 false in"), _alarm_lines(
+        {"kalman": one}, None)

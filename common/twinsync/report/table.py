@@ -47,7 +47,8 @@ def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
     width = max(len(a) for a in rows)
     for arch, m in rows.items():
         rate = m["false_alarms_per_hour"]
-        text = (f"  {arch.ljust(width)}  {m['alarms_raised']:g} raised; {m['false_alarms']:g} false in "
+        raised, false = _count(m["alarms_raised"], seeds), _count(m["false_alarms"], seeds)
+        text = (f"  {arch.ljust(width)}  {raised} raised; {false} false in "
                 f"{m['in_sync_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
         if "alarm_latency_s" in m:
             lost, late = m["lost_sync_s"], m["alarm_latency_s"]
@@ -56,6 +57,14 @@ def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
                      + _runs(m, "alarmed_runs", seeds))
         out.append(text)
     return out
+
+
+def _count(n: float, seeds: int | None) -> str:
+    """A count for people: a single run's as an integer, a mean over seeds with 3 significant figures at most
+    (``1.33``; whole from 1000 on)."""
+    if not seeds or abs(n) >= 1000:
+        return f"{n:.0f}"
+    return f"{n:.3g}"
 
 
 def _headline_lines(h: dict, archs: dict[str, dict], bound: dict | None) -> list[str]:
