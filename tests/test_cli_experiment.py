@@ -94,3 +94,29 @@ def test_failed_services_are_said_without_python_reprs(capsys):
     assert codes_text({"evaluator": 0, "twin": 1}) == "evaluator 0, twin 1"
     assert failed_services_exit({"evaluator": 0, "twin": 1, "plant": 2}, "run.mcap") == 1
     assert capsys.readouterr().err.strip() == "up: services failed: twin 1, plant 2"
+
+
+def test_experiment_says_identifying_only_when_it_identifies(tmp_path):
+    cache = {"TWINSYNC_CACHE": str(tmp_path / "cache")}
+    argv = ("experiment", "--duration", "2", "--no-plots", "--arch", "II")
+    first, again = twinsync(*argv, env=cache), twinsync(*argv, env=cache)
+    assert first.returncode == 0 and again.returncode == 0, first.stderr + again.stderr
+    assert "seed 0: identifying (cached for next time)" in first.stderr, first.stderr
+    assert "model from the cache" not in first.stderr, first.stderr
+    assert "seed 0: model from the cache; running 1 architecture" in again.stderr, again.stderr
+    assert "identifying" not in again.stderr, again.stderr
+
+
+def test_experiment_over_seeds_prints_a_line_per_seed_then_the_means(tmp_path):
+    argv = ("experiment", "--seeds", "3", "--duration", "3", "--no-plots", "--arch", "paper")
+    r, js = twinsync(*argv), twinsync(*argv, "--json")
+    assert r.returncode == 0 and js.returncode == 0, r.stderr + js.stderr
+    runs = json.loads(js.stdout)["runs"]
+    lines = r.stdout.splitlines()
+    for run in runs:
+        best = run["bound_ratio"]["best"]
+        line = (f"  seed {run['seed']}: {run['packets_lost']} packets lost; best {best}, "
+                f"mean|e| {run['architectures'][best]['mean_abs_error_true']:.4f} m")
+        assert line in lines, r.stdout
+    assert r.stdout.count("architecture ") == 1 and "mean over 3 seeds (0..2)" in r.stdout, r.stdout  # one table
+    assert len(lines) < 40, r.stdout

@@ -42,6 +42,14 @@ def _figures(plot_dir: Path, last, result: dict) -> list[str]:
     return [str(f5), str(f6)]
 
 
+def _seed_line(r: dict) -> str:
+    """One seed's run in a line: its packets lost and its best architecture's mean |e| (true, m)."""
+    best = (r.get("bound_ratio") or {}).get("best") or min(
+        r["architectures"], key=lambda a: r["architectures"][a]["mean_abs_error_true"])
+    return (f"  seed {r['seed']}: {r['packets_lost']} packets lost; best {best}, "
+            f"mean|e| {r['architectures'][best]['mean_abs_error_true']:.4f} m")
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         base = config_from_args(args)
@@ -60,11 +68,18 @@ def run(args: argparse.Namespace) -> int:
     with Progress("seeds" if args.seeds > 1 else "experiment", total=len(seeds)) as progress:
         for i, seed in enumerate(seeds):
             cfg = replace(base, seed=seed)
-            model = args.model
+            model, source = args.model, ""
             if model is None:
-                progress.update(i, status=f"seed {seed}: identifying (cached for next time)")
-                model, _ = ca.cached_model_or_refuse(cfg)
-            progress.update(i, status=f"seed {seed}: running {len(archs)} architectures")
+                identified: list[bool] = []
+
+                def identifying(seed: int = seed, i: int = i, identified: list[bool] = identified) -> None:
+                    identified.append(True)
+                    progress.update(i, status=f"seed {seed}: identifying (cached for next time)")
+
+                model, _ = ca.cached_model_or_refuse(cfg, identifying)
+                source = "" if identified else "model from the cache; "
+            n = f"{len(archs)} architecture{'s' if len(archs) != 1 else ''}"
+            progress.update(i, status=f"seed {seed}: {source}running {n}")
             last = run_experiment(cfg, model, archs)
             results.append(last.result())
             progress.update(i + 1, status=f"seed {seed} done")
@@ -74,11 +89,15 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         ca.print_json(out)
         return 0
-    for r in results:
+    if len(results) == 1:
+        r = results[0]
         print(format_table(r, title=f"seed {r['seed']}: scenario {r['scenario']}, {network_phrase(r)}, "
-                                    f"{r['packets_lost']} packets lost", compare=len(results) == 1))
+                                    f"{r['packets_lost']} packets lost"))
         print()
-    if len(results) > 1:
+    else:
+        print(f"scenario {results[0]['scenario']}, {network_phrase(results[0])}; each seed's best architecture:")
+        print("\n".join(_seed_line(r) for r in results))
+        print()
         print(format_table(out.mean, seeds=len(results), headline=out.get("headline"),
                            title=f"mean over {len(results)} seeds ({results[0]['seed']}..{results[-1]['seed']}); "
                                  "settling: mean over the seeds that settled (how many)"))
