@@ -1016,6 +1016,6 @@ def uplink_link(cfg: RunConfig) -> NetemLink:
 
 __all__ = ["ALIASES", "DISTRIBUTIONS", "Delivery", "LOSS_MODELS", "NetemError", "NetemLink", "NetemProfile",
            "PAYLOAD_BITS", "PROFILE_DIR", "corrupt_values", "expected_delay_quantile", "expected_loss_rate",
-           "expected_mean_burst", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments", "parse_field",
-           "parse_netem", "parse_probability", "parse_rate", "parse_time", "profile_names", "requested_profile",
-           "sample_crc", "uplink_link"]
+           "expected_mean_burst", "field_text", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments",
+           "parse_field", "parse_netem", "parse_probability", "parse_rate", "parse_time", "profile_names",
+           "requested_profile", "sample_crc", "uplink_link"]

@@ -238,4 +238,4 @@ def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
 
 
 __all__ = ["Axis", "BOUND_KEYS", "MAX_POINTS", "METRICS", "Point", "doubling_point", "grid", "nearest_point",
-           "netem_field", "parse_axis", "run_point", "run_points", "summarize", "sweep_base"]
+           "netem_field", "parse_axis", "run_point", "run_points", "summarize", "sweep_base", "values_text"]
