@@ -282,6 +282,7 @@ class RunLogWriter:
         self._lock = threading.Lock()
         self.failure: LogWriteError | None = None  # the write that failed (the writer is closed then)
         self.message_count = 0
+        self._kept = (0, 0)  # (chunks, messages) in the file as of the last flush that returned
         try:
             self._file: IO[bytes] = open(self.path, "xb" if exclusive else "wb")  # closed in finish()
         except OSError as exc:
@@ -565,13 +566,8 @@ class RunLogWriter:
         """A write the system refused (under the lock): the writer closed for good, the file closed (removed if it
         holds no complete chunk: nothing recover could get back), the failure kept and returned."""
         if self.failure is None:
-            chunks = len(self._indexes) if self._indexes is not None else len(
-                getattr(self._writer, "_Writer__chunk_indices", ()) or ())
-            stats = getattr(self._writer, "_Writer__statistics", None)
-            chunk = getattr(self._writer, "_Writer__chunk_builder", None)
-            taken = getattr(stats, "message_count", self.message_count)
-            self.failure = LogWriteError(self.path, exc, taken - getattr(chunk, "num_messages", 0), chunks,
-                                         taken)
+            chunks, kept = self._kept  # what the last flush that returned put in the file: all recover can get
+            self.failure = LogWriteError(self.path, exc, kept, chunks, self._messages_taken())
             self._stop.set()
             try:
                 self._file.close()  # (its buffer is flushed, which fails again: the descriptor is closed anyway)
@@ -614,6 +610,15 @@ class RunLogWriter:
             self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
             self._file.flush()
         self._chunk_opened = None
+        self._kept = (self._chunks_written(), self._messages_taken())
+
+    def _messages_taken(self) -> int:
+        """Messages the writer was given (mcap's own count: it includes a batch whose writing failed midway)."""
+        return getattr(getattr(self._writer, "_Writer__statistics", None), "message_count", self.message_count)
+
+    def _chunks_written(self) -> int:
+        return len(self._indexes) if self._indexes is not None else len(
+            getattr(self._writer, "_Writer__chunk_indices", ()) or ())
 
     def _run_timer(self) -> None:
         period = self.chunk_period_s

@@ -18,7 +18,7 @@ import numpy as np
 
 from twinsync.logs.mcap_log import LogError, recover
 from twinsync.logs.run_log import RunData, load_run, log_run_id
-from twinsync.logs.segment_paths import next_segment, segment_path, segments_of  # noqa: F401  (re-exported)
+from twinsync.logs.segment_paths import segments_of
 from twinsync.nodes.outage import KWindows
 from twinsync.scoring.recovery import recovery
 
