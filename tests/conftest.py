@@ -1,11 +1,18 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
 from tests.netns import pair  # noqa: F401 -- the fixture: two network namespaces joined by a veth pair
 from twinsync.studies.identification import identify
+
+# A suite started in the background of a non-interactive shell inherits SIGINT ignored, and so would every `up` it
+# starts: the Ctrl-C tests would then test a process that may not hear Ctrl-C. A caught SIGINT here is reset to the
+# default in each child at exec, as a terminal gives it.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session", autouse=True)
