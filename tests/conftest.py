@@ -5,6 +5,7 @@ import os
 import pytest
 
 from tests.netns import pair  # noqa: F401 -- the fixture: two network namespaces joined by a veth pair
+from tests.node import node_modules  # noqa: F401 -- the fixture: tests/interop's npm packages, installed
 from twinsync.studies.identification import identify
 
 

@@ -1,23 +1,27 @@
-"""The live view: the evaluator serves the run's channels to Foxglove through the foxglove-sdk WebSocket server;
-a real WebSocket client (the Foxglove protocol, ``foxglove.sdk.v1``) sees every channel advertised with its
-JSON Schema and receives the messages of a real lockstep run as the MCAP file has them."""
+"""The live view: the evaluator serves the run's channels on a Foxglove WebSocket server; real clients under
+either subprotocol (a Python ``websockets`` client, and the reference ``@foxglove/ws-protocol`` FoxgloveClient
+under node) see every channel advertised with its JSON Schema and receive the messages of a real lockstep run as the
+MCAP file has them, a late one the run's start, configuration and /net too; ``--live`` is checked before launch."""
 
 from __future__ import annotations
 
 import json
 import re
+import socket
 import struct
+import subprocess
 import time
 
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from tests.system import SERVICES, argv_for, in_fresh_namespace
+from tests.node import INTEROP, NODE
+from tests.system import SERVICES, argv_for, in_fresh_namespace, one_line_error, twinsync
 from twinsync.config import RunConfig
 from twinsync.logs.run_log import load_run
 from twinsync.services.runtime.launcher import Launcher, mesh_flags
-from twinsync.services.runtime.live_view import parse_address
+from twinsync.services.runtime.live_view import SUBPROTOCOLS, LiveView, check_address, parse_address
 from twinsync.wire.messages import TwinSample, decode, json_schema
 
 TOPICS = {"/plant/truth", "/plant/uplink", "/link", "/cloud", "/twin", "/error", "/control", "/net"}
@@ -28,15 +32,99 @@ def test_live_addresses():
     for bad in ("x", "70000", ":80"):
         with pytest.raises(ValueError, match="--live"):
             parse_address(bad)
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = busy.getsockname()[1]
+        with pytest.raises(ValueError, match=f"--live {port}: cannot listen on 127.0.0.1:{port}"):
+            check_address(str(port))
+    with pytest.raises(ValueError, match="unknown host 'no-such-host.invalid'"):
+        check_address("no-such-host.invalid:8765")
+    assert check_address(str(port)) == ("127.0.0.1", port)  # free again
+
+
+@pytest.mark.parametrize("live", ["busy", "no-such-host.invalid:8765", "127.0.0.1:99999"])
+def test_up_live_is_checked_before_anything_starts(tmp_path, live):
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = str(busy.getsockname()[1])
+        r = twinsync("up", "--clock", "lockstep", "--live", port if live == "busy" else live, cwd=tmp_path)
+    one_line_error(r, "--live", port if live == "busy" else live)
+    assert "plant|" not in r.stdout + r.stderr and not (tmp_path / "runs").exists()  # nothing made or started
+
+
+START = {"type": "control", "plant": "p0", "kind": "start", "body": {"n": 3, "config": {"seed": 7}}}
+
+
+def _early_run(view: LiveView) -> None:
+    """What a run logs before a late viewer comes: its start (with its configuration), /net once, some twin
+    samples."""
+    view.log("/control", "Control", {}, json.dumps(START).encode(), 0)
+    view.log("/net", "NetChange", {}, b'{"k": 0, "label": "start"}', 0)
+    for k in range(3):
+        view.log("/twin", "TwinSample", {}, json.dumps({"k": k}).encode(), k * 10_000_000)
+
+
+def _wait_subscribed(view: LiveView, n: int) -> None:
+    deadline = time.monotonic() + 10
+    while view.subscriptions < n:
+        assert time.monotonic() < deadline, f"{view.subscriptions} of {n} subscriptions"
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("subprotocol", SUBPROTOCOLS)
+def test_a_late_viewer_gets_the_start_its_configuration_and_net_with_either_subprotocol(subprotocol):
+    view = LiveView(port=0, topics=[(t, "S", {"type": "object"}) for t in ("/control", "/twin", "/net")])
+    _early_run(view)
+    got: dict[str, list] = {}
+    with connect(view.url, subprotocols=[subprotocol], open_timeout=10) as ws:
+        assert ws.subprotocol == subprotocol and json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        channels = {c["id"]: c["topic"] for c in json.loads(ws.recv(timeout=10))["channels"]}
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 10 + c, "channelId": c} for c in channels]}))
+        _wait_subscribed(view, 3)
+        with pytest.raises(Exception, match="400"):  # no Foxglove subprotocol offered: refused
+            connect(view.url, subprotocols=["chat"], open_timeout=5)
+        view.log("/twin", "TwinSample", {}, b'{"k": 3}', 30_000_000)
+        view.close()
+        with pytest.raises(ConnectionClosed):
+            while True:
+                frame = ws.recv(timeout=10)
+                sid, t = struct.unpack_from("<IQ", frame, 1)
+                got.setdefault(channels[sid - 10], []).append((t, json.loads(frame[13:])))
+    assert got == {"/control": [(0, START)], "/net": [(0, {"k": 0, "label": "start"})],
+                   "/twin": [(30_000_000, {"k": 3})]}
+    assert (ws.close_code, ws.close_reason) == (1000, "the run ended")
+
+
+def test_foxglove_reference_client_watches_a_run_it_joined_late(node_modules):
+    """``@foxglove/ws-protocol``'s FoxgloveClient (``foxglove.websocket.v1``), tests/interop/watch_live.mjs."""
+    view = LiveView(port=0, name="twinsync test", topics=[(t, "S", {}) for t in ("/control", "/twin", "/net")])
+    _early_run(view)
+    node = subprocess.Popen([NODE, str(INTEROP / "watch_live.mjs"), view.url], cwd=INTEROP, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert node.stdout.readline() == "subscribed 3\n", node.stderr.read()
+        _wait_subscribed(view, 3)
+        view.log("/twin", "TwinSample", {}, b'{"k": 3}', 30_000_000)
+        view.close()
+        out, err = node.communicate(timeout=30)
+    finally:
+        node.kill()
+    seen = json.loads(out)
+    assert (seen["subprotocol"], seen["server"], seen["close"]) == (
+        "foxglove.websocket.v1", "twinsync test", {"code": 1000, "reason": "the run ended"}), err
+    assert {c["topic"] for c in seen["channels"]} == {"/control", "/twin", "/net"}
+    assert all(c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema" for c in seen["channels"])
+    assert seen["messages"] == {"/control": [START], "/net": [{"k": 0, "label": "start"}], "/twin": [{"k": 3}]}
 
 
 def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
+    """``--live-wait``: the four services started at once, the run held until the viewer subscribes."""
     cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=1).with_overrides({"scenario.duration_s": 4.0}))
     log = tmp_path / "run.mcap"
     args = dict(model=model_file, log=log, mesh=mesh_flags(SERVICES))
     launcher = Launcher(colour=False)
     try:
-        launcher.start("evaluator", argv_for("evaluator", cfg, **args, extra=["--live", "0"]))
+        launcher.start("evaluator", argv_for("evaluator", cfg, **args, extra=["--live", "0", "--live-wait", "60"]))
+        for name in ("twin", "proxy", "plant"):
+            launcher.start(name, argv_for(name, cfg, **args, extra=["--ready-timeout", "90"]))
         deadline = time.monotonic() + 30
         url = None
         while url is None:
@@ -46,10 +134,8 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
             url = m.group(1) if m else None
             time.sleep(0.02)
         twin_msgs, channels = [], {}
-        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+        with connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=10) as ws:
             assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
-            for name in ("twin", "proxy", "plant"):  # the run starts once the client is in
-                launcher.start(name, argv_for(name, cfg, **args))
             sub_id = 0
             end = time.monotonic() + 60
             while time.monotonic() < end and not (TOPICS <= {c["topic"] for c in channels.values()}
@@ -72,6 +158,7 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
                     sid, _ = struct.unpack_from("<IQ", frame, 1)
                     if channels[sid]["topic"] == "/twin":
                         twin_msgs.append(decode(frame[13:], TwinSample))
+        assert ws.close_code == 1000  # a clean close at the run's end
         codes = launcher.wait(60)
     finally:
         launcher.stop()
@@ -81,8 +168,9 @@ def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
     assert twin["encoding"] == "json" and twin["schemaEncoding"] == "jsonschema"
     assert json.loads(twin["schema"]) == json_schema(TwinSample)
     run = load_run(log)
-    # subscribed from the twin's first message on (advertised then): every twin sample, as logged
+    # subscribed before the run started (it was held for it): every twin sample, as logged
     assert [m.y for m in twin_msgs] == list(run.y_twin)
+    assert any("a viewer subscribed: starting" in ln for ln in launcher.children["evaluator"].lines)
 
 
 def test_a_fleets_live_summary_is_the_fleet_wide_and_the_selected_plants_error():

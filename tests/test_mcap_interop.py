@@ -2,58 +2,28 @@
 
 tests/interop/read_mcap.mjs reads a log indexed and streamed (zstd chunks via ``fzstd``) and summarises it; we
 compare channels, schema and message encodings, per-topic counts, log-time ranges, metadata and a digest of
-every message's bytes with the Python reader. The npm packages (versions pinned in tests/interop/package.json)
-are installed once into tests/interop/node_modules and reused while their versions match.
+every message's bytes with the Python reader. The npm packages (versions pinned in tests/interop/package-lock.json)
+are installed once into tests/interop/node_modules and reused while their versions match (tests/node.py).
 """
 
 from __future__ import annotations
 
 import base64
-import fcntl
 import hashlib
 import json
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
+from tests.node import INTEROP, NODE
 from twinsync.config import RunConfig
 from twinsync.logs.export import export_experiment
 from twinsync.logs.mcap_log import read_log, recover
 from twinsync.studies.experiment import run_experiment
 
-INTEROP = Path(__file__).parent / "interop"
-MODULES = INTEROP / "node_modules"
 SCRIPT = INTEROP / "read_mcap.mjs"
-
-NODE, NPM = shutil.which("node"), shutil.which("npm")
-pytestmark = pytest.mark.skipif(NODE is None or NPM is None,
-                                reason="node and npm are needed to read MCAP with @mcap/core (TypeScript)")
-
-
-def _installed_ok() -> bool:
-    wanted = json.loads((INTEROP / "package.json").read_text())["dependencies"]
-    for name, version in wanted.items():
-        pj = MODULES / name / "package.json"
-        if not pj.is_file() or json.loads(pj.read_text()).get("version") != version:
-            return False
-    return True
-
-
-@pytest.fixture(scope="session")
-def node_modules() -> Path:
-    """tests/interop/node_modules with the pinned packages (npm install only when missing or stale)."""
-    MODULES.mkdir(exist_ok=True)
-    with open(MODULES / ".twinsync-install.lock", "w") as lock:  # two test runs at once: one installs
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not _installed_ok():
-            r = subprocess.run([NPM, "install", "--no-audit", "--no-fund", "--no-package-lock", "--prefix",
-                                str(INTEROP)], capture_output=True, text=True, timeout=600)
-            assert r.returncode == 0, f"npm install failed:\n{r.stdout}\n{r.stderr}"
-            assert _installed_ok(), "npm install did not leave the pinned versions in tests/interop/node_modules"
-    return MODULES
 
 
 def read_with_node(path: Path) -> dict:

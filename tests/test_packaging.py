@@ -32,8 +32,8 @@ def without(module: str, argv: list[str], cwd: Path) -> subprocess.CompletedProc
 
 @pytest.mark.parametrize("module,argv,extra,what", [
     ("dask", ["sweep", "--out", "sweep"], "sweep", "dask.distributed"),
-    ("foxglove", ["up", "--live", "--clock", "lockstep", "--duration", "1"], "live", "foxglove"),
-    ("foxglove", ["up", "--fleet", "2", "--live", "--clock", "lockstep", "--duration", "1"], "live", "foxglove"),
+    ("websockets", ["up", "--live", "--clock", "lockstep", "--duration", "1"], "live", "websockets"),
+    ("websockets", ["up", "--fleet", "2", "--live", "--clock", "lockstep", "--duration", "1"], "live", "websockets"),
 ], ids=["sweep", "up-live", "fleet-live"])
 def test_a_missing_extra_is_one_line_naming_it_before_anything_starts(tmp_path, module, argv, extra, what):
     r = without(module, argv, tmp_path)
@@ -109,7 +109,7 @@ def test_the_core_requires_no_extra_and_each_extra_brings_its_part(wheel):
     assert not [r for r in core if r.startswith(("dask", "foxglove", "control", "filterpy"))], core
     spec = {re.split(r"[<>=!~ ]", r, maxsplit=1)[0]: r for r in core}
     assert {"mcap", "zstandard", "lz4"} <= set(spec) and {"<1.7", ">=1.6"} <= set(spec["mcap"][4:].split(",")), core
-    for extra, part in [("sweep", "dask[distributed]"), ("live", "foxglove-sdk"), ("control", "control"),
+    for extra, part in [("sweep", "dask[distributed]"), ("live", "websockets"), ("control", "control"),
                         ("dev", "filterpy")]:
         assert any(r.startswith(part) and f'extra == "{extra}"' in r for r in requires), (extra, requires)
     assert any('extra == "all"' in r for r in requires)

@@ -64,11 +64,12 @@ def stop_router(router: subprocess.Popen | None) -> None:
 
 
 def check_deploy_flags(args: argparse.Namespace) -> None:
-    """``--live`` and ``--certs`` checked before anything starts (ValueError, one line)."""
+    """``--live`` (its host known, its port free) and ``--certs`` checked before anything starts (ValueError, one
+    line)."""
     if args.live is not None:
-        from twinsync.services.runtime.live_view import parse_address
+        from twinsync.services.runtime.live_view import check_address
 
-        parse_address(args.live)
+        check_address(args.live)
     if args.certs is not None:
         from twinsync.transport.deploy import missing_certs
 

@@ -56,6 +56,9 @@ def parser():
                    help="serve every logged channel and /fleet/live (twinsync.fleet.live) to the Foxglove app")
     p.add_argument("--live-plants", default=None, metavar="ID,ID",
                    help="--live: the plants whose error /fleet/live carries (default the first 4)")
+    from twinsync.services.runtime.live_view import add_live_wait
+
+    add_live_wait(p)
     return p
 
 
@@ -112,16 +115,18 @@ def body(sh: Shell) -> int:
         log.finish()
         raise
     try:
-        return _evaluate(sh, fs, model, path, log, inbox)
+        return _evaluate(sh, fs, model, path, log, inbox, live)
     finally:
         if live is not None:
             live.close()
 
 
-def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox) -> int:
-    """Take every stream of the fleet's run (``inbox``) into ``log`` until it is complete; score it."""
+def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox, live) -> int:
+    """Take every stream of the fleet's run (``inbox``) into ``log`` (and ``live``) until it is complete; score it."""
     args = sh.args
     with log:
+        if live is not None and args.live_wait is not None:
+            live.hold_start(args.live_wait)
         sh.announce("evaluator")
         sh.wait_for({"plant", "proxy"} | fs.twin_services())
         sh.realtime_settled()

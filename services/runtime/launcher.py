@@ -405,19 +405,31 @@ def run_secret(folder: Path, secret: bytes | None = None) -> Path:
     return path
 
 
+def live_flags(live: str | None, wait_s: float | None, ready_timeout: float | None) -> tuple[list[str], float | None]:
+    """The evaluator's ``--live`` / ``--live-wait`` flags, and every service's ready timeout: with a hold, the
+    ``wait_s`` more than the default 30 s (the others wait for the evaluator, which announces itself after it)."""
+    if live is None:
+        return [], ready_timeout
+    if wait_s is None:
+        return ["--live", live], ready_timeout
+    return ["--live", live, "--live-wait", str(wait_s)], (ready_timeout or 30.0) + wait_s
+
+
 def service_commands(*, config: Path, model: Path, log: Path, source: str = "", evaluator_json: bool = False,
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
-                     peer_grace: float | None = None, run_id: str | None = None,
+                     live_wait: float | None = None, peer_grace: float | None = None, run_id: str | None = None,
                      secret: Path | None = None, insecure: bool = False) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration;
     ``insecure``: none, ``--insecure``, a benchmark's comparison); the twin and evaluator the same model; a fresh
-    loopback mesh (or the ``mesh`` given); ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove;
+    loopback mesh (or the ``mesh`` given); ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove
+    (``live_wait`` s: held until a viewer subscribes, :func:`live_flags`);
     ``peer_grace`` (s): how long a service waits for a peer it needs that is gone (longer than a restart takes,
     under a restart policy); ``run_id``: the run's id, given to every service (a restarted evaluator then writes
     the next segment of its log)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
+    live_argv, ready_timeout = live_flags(live, live_wait, ready_timeout)
     auth = ["--insecure"] if insecure else ["--secret", str(run_secret(Path(config).parent) if secret is None
                                                            else secret)]
     run = (["--config", str(config), *auth]
@@ -430,6 +442,6 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
-                     + (["--live", live] if live is not None else []),
+                     + live_argv,
     }
     return {s: [sys.executable, "-m", f"twinsync.services.single.{s}", *own[s], *run, *mesh[s]] for s in services}

@@ -101,8 +101,11 @@ def parser() -> ServiceParser:
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
     p.add_argument("--live", default=None, metavar="[HOST:]PORT",
-                   help="serve every logged channel live to the Foxglove app (foxglove-sdk WebSocket server, "
+                   help="serve every logged channel live to the Foxglove app (a Foxglove WebSocket server, "
                         "loopback unless a host is given; port 0: any free one)")
+    from twinsync.services.runtime.live_view import add_live_wait
+
+    add_live_wait(p)
     p.add_argument("--stall-timeout", type=float, default=5.0,
                    help="s without progress after the plant's end before scoring what arrived (default 5; "
                         "without an end, six times that)")
@@ -154,6 +157,8 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
     """Take every message of the run into the log (and the live view) until it is complete; score it."""
     args, cfg = sh.args, sh.cfg
     with log:
+        if live is not None and args.live_wait is not None:
+            live.hold_start(args.live_wait)
         sh.announce()
         sh.wait_for({"plant", "proxy", "twin"})
         sh.realtime_settled()

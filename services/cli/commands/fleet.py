@@ -49,16 +49,19 @@ def service_names(fleet: Fleet, joins: int = 0) -> list[str]:
 def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: dict[str, list[str]] | None = None,
                    evaluator_json: bool = False, ready_timeout: float | None = None,
                    join_after: tuple[float | None, ...] = (), stall_timeout: float | None = None,
-                   live: str | None = None, live_plants: str | None = None,
+                   live: str | None = None, live_plants: str | None = None, live_wait: float | None = None,
                    run_id: str | None = None, secret: bytes | None = None) -> dict[str, list[str]]:
     """Each fleet service's argv: the fleet run's configuration, the fleet file and the run secret written in
     ``folder`` (:func:`~twinsync.services.runtime.launcher.run_secret`: ``secret``, default a new one), and the
     run's id; a sharded
     fleet's twin processes one each (``twin-t<j>``), and per ``join_after`` entry one more (``twin-j<j>``) that
     joins the run that many s after it starts (None: as soon as it is up; the caller starts it when it likes).
-    ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants)."""
+    ``live`` ([HOST:]PORT): the evaluator serves the run to Foxglove (``live_plants``: /fleet/live's plants;
+    ``live_wait`` s: held until a viewer subscribes)."""
     from twinsync.services.fleet.twin import SHARD_LEASE_MS
-    from twinsync.services.runtime.launcher import mesh_flags, run_secret
+    from twinsync.services.runtime.launcher import live_flags, mesh_flags, run_secret
+
+    live_argv, ready_timeout = live_flags(live, live_wait, ready_timeout)
 
     names = service_names(fleet, len(join_after))
     mesh = mesh if mesh is not None else mesh_flags(names)
@@ -72,7 +75,7 @@ def fleet_commands(*, fleet: Fleet, folder: Path, model: Path, log: Path, mesh: 
     stall = ["--stall-timeout", str(stall_timeout)] if stall_timeout is not None else []
     own = {"plant": [], "proxy": [], "twin": ["--model", str(model)],
            "evaluator": ["--model", str(model), "--log", str(log)] + (["--json"] if evaluator_json else []) + stall
-           + (["--live", live] if live is not None else [])
+           + live_argv
            + (["--live-plants", live_plants] if live is not None and live_plants is not None else [])}
     for name in names:
         if name.startswith("twin-"):
@@ -160,7 +163,8 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str, secret: bytes | N
                                           layout="fleet")
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
                                       evaluator_json=args.json, join_after=join_after, live=args.live,
-                                      live_plants=args.live_plants, run_id=run_id, secret=secret)
+                                      live_plants=args.live_plants, live_wait=args.live_wait, run_id=run_id,
+                                      secret=secret)
             ca.progress(f"up: run {run_id}: fleet of {fleet.n} plants ({fleet.ids[0]}..{fleet.ids[-1]}), "
                         f"{cfg.twin.arch} twins, clock {cfg.clock}, {cfg.summary()}; log {log}")
             out = sys.stderr if args.json else sys.stdout

@@ -29,6 +29,8 @@ from twinsync.services.cli.run_args import add_config_arguments, config_from_arg
 from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
 
+LIVE_WAIT_S = 300.0  # --live-wait's default hold for a viewer, s
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
@@ -58,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
                         "WebSocket (default 127.0.0.1:%(const)s; layout deploy/foxglove/twinsync.json); a fleet's also "
                         "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
+    p.add_argument("--live-wait", nargs="?", type=ca.non_negative_float, const=LIVE_WAIT_S, default=None, metavar="S",
+                   help="--live (implied, on its default port), and the run starts only once a viewer has "
+                        "subscribed: after S s without one (default %(const)g) it starts anyway; Ctrl-C stops")
     from twinsync.services.cli.commands.fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
@@ -70,8 +75,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.live_wait is not None and args.live is None:
+        args.live = "8765"
     if args.live is not None:  # before anything is made or started
-        require_extra("foxglove", "live", "twinsync up --live")
+        require_extra("websockets", "live", "twinsync up --live")
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is None and args.live_plants is not None:
@@ -128,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
             proxy_ep = listen_endpoint(mesh["proxy"])
             reach = {"endpoints": [proxy_ep]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
-                                    secret=secret,
+                                    live_wait=args.live_wait, secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
                                     run_id=run_id)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
