@@ -270,6 +270,26 @@ def test_progress_is_one_line_in_place_on_a_terminal_and_few_plain_lines_when_pi
     assert out.count("\n") < 10
 
 
+def test_the_live_line_drops_fields_by_priority_to_fit_the_terminal():
+    from types import SimpleNamespace
+
+    from twinsync.nodes.evaluator_node import EvaluatorNode, Live
+    from twinsync.services.cli.progress import fit_line
+    from twinsync.services.runtime.launcher import PROGRESS
+
+    node = EvaluatorNode.__new__(EvaluatorNode)  # the evaluator's own line (as the launcher reads it), of these figures
+    node.live = lambda: Live(1234, 5000, 0.0073, 0.025, 40.0, False, 0)
+    node.lateness = {"plant": SimpleNamespace(late_ticks=0), "twin": SimpleNamespace(late_ticks=3)}
+    status = PROGRESS.match(node.live_line()).group(3)
+    lines = {w: fit_line("samples", 1234, 5000, 72.4, status, w) for w in (80, 120, 200)}
+    assert lines[80] == "samples 1234/5000 | 1:12 | mean|e| 0.0073 m | loss seen 2.5% | twin lag 40 ms"
+    assert lines[120] == lines[80] + " | alarms 0 | late ticks plant 0 twin 3"
+    assert lines[200] == lines[120].replace(" | ", " " + "━" * 10 + "─" * 30 + " | ", 1)  # room for the bar too
+    assert all(len(line) < w for w, line in lines.items())
+    assert fit_line("samples", 1234, 5000, 72.4, status, 40) == "samples 1234/5000 | 1:12"  # whole fields only
+    assert fit_line("identifying (seed 0, 60 s experiment)", 12, 6000, 1, "", 20) == "identifying (seed …"
+
+
 def test_identification_shows_progress(tmp_path):
     r = twinsync("identify", "--duration", "60", "-o", str(tmp_path / "m.json"))
     assert r.returncode == 0, r.stderr
