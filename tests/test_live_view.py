@@ -36,12 +36,12 @@ def test_live_addresses():
         port = busy.getsockname()[1]
         with pytest.raises(ValueError, match=f"--live {port}: cannot listen on 127.0.0.1:{port}"):
             check_address(str(port))
-    with pytest.raises(ValueError, match="unknown host 'no-such-host.invalid'"):
-        check_address("no-such-host.invalid:8765")
+    with pytest.raises(ValueError, match=r"unknown host 'no\.\.such' \(not a host name\)"):  # (no DNS asked)
+        check_address("no..such:8765")
     assert check_address(str(port)) == ("127.0.0.1", port)  # free again
 
 
-@pytest.mark.parametrize("live", ["busy", "no-such-host.invalid:8765", "127.0.0.1:99999"])
+@pytest.mark.parametrize("live", ["busy", "no..such:8765", "127.0.0.1:99999"])
 def test_up_live_is_checked_before_anything_starts(tmp_path, live):
     with socket.create_server(("127.0.0.1", 0)) as busy:
         port = str(busy.getsockname()[1])

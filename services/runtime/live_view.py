@@ -57,7 +57,8 @@ def check_address(text: str) -> tuple[str, int]:
         family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
                                                           flags=socket.AI_PASSIVE)[0]
     except (socket.gaierror, UnicodeError) as exc:
-        raise ValueError(f"--live {text}: unknown host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
+        why = exc.strerror if isinstance(exc, socket.gaierror) else "not a host name"
+        raise ValueError(f"--live {text}: unknown host {host!r} ({why})") from None
     with socket.socket(family, kind, proto) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds: a TIME_WAIT is no conflict
         try:
@@ -74,14 +75,15 @@ class _Client:
     def __init__(self, ws) -> None:
         self.ws, self.subs = ws, {}
         self.out: queue.Queue = queue.Queue(BACKLOG)
-        self.dropped = 0
         self.sender = threading.Thread(target=self.send_all, name="live-view-client", daemon=True)
 
-    def put(self, item) -> None:
+    def put(self, item) -> bool:
+        """Queue ``item`` for sending; False if the queue is full (it is dropped)."""
         try:
             self.out.put_nowait(item)
         except queue.Full:
-            self.dropped += 1
+            return False
+        return True
 
     def send_all(self) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -108,6 +110,7 @@ class LiveView:
         self._channels: dict[str, dict] = {}  # topic -> its advertisement
         self._kept: dict[int, deque] = {}  # channel id -> its last (log time ns, payload) (latched topics)
         self._clients: set[_Client] = set()
+        self.dropped = 0  # messages not sent to slow viewers (their queue was full)
         self._session = str(time.time_ns())  # (a reconnecting viewer can tell a new server from this one)
         self.subscribed = threading.Event()  # set at the first subscription of any viewer
         self.server = serve(self._serve, host, port, subprotocols=list(SUBPROTOCOLS), compression=None)
@@ -119,12 +122,6 @@ class LiveView:
     @property
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
-
-    @property
-    def dropped(self) -> int:
-        """Messages not sent to slow viewers (their queue was full)."""
-        with self._lock:
-            return sum(c.dropped for c in self._clients)
 
     @property
     def subscriptions(self) -> int:
@@ -140,8 +137,8 @@ class LiveView:
             if cid in self._kept:
                 self._kept[cid].append((int(log_time_ns), payload))
             for c in self._clients:
-                if (sid := c.subs.get(cid)) is not None:
-                    c.put(_frame(sid, log_time_ns, payload))
+                if (sid := c.subs.get(cid)) is not None and not c.put(_frame(sid, log_time_ns, payload)):
+                    self.dropped += 1
 
     def hold_start(self, wait_s: float) -> bool:
         """``--live-wait``: return once a viewer has subscribed to some channel (True), or after ``wait_s`` s
@@ -224,6 +221,9 @@ class LiveView:
         for c in clients:
             c.sender.join(timeout=5)
         self.server.shutdown()
+        if self.dropped:
+            print(f"evaluator: the live view dropped {self.dropped} messages for slow viewers (the log has them)",
+                  flush=True)
 
 
 def add_live_wait(p) -> None:
