@@ -50,6 +50,16 @@ def test_up_live_is_checked_before_anything_starts(tmp_path, live):
     assert "plant|" not in r.stdout + r.stderr and not (tmp_path / "runs").exists()  # nothing made or started
 
 
+def test_live_wait_is_the_evaluators_and_the_others_wait_for_it_longer(tmp_path):
+    from twinsync.services.runtime.launcher import service_commands
+
+    cmds = service_commands(config=tmp_path / "run.toml", model=tmp_path / "m.json", log=tmp_path / "x.mcap",
+                            live="0", live_wait=5.0, insecure=True)
+    flag = {s: argv[argv.index("--ready-timeout") + 1] for s, argv in cmds.items()}
+    assert flag == dict.fromkeys(SERVICES, "35.0") and "--live-wait" in cmds["evaluator"]
+    assert not any("--live-wait" in argv for s, argv in cmds.items() if s != "evaluator")
+
+
 START = {"type": "control", "plant": "p0", "kind": "start", "body": {"n": 3, "config": {"seed": 7}}}
 
 
