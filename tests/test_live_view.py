@@ -125,62 +125,85 @@ def test_foxglove_reference_client_watches_a_run_it_joined_late(node_modules):
     assert seen["messages"] == {"/control": [START], "/net": [{"k": 0, "label": "start"}], "/twin": [{"k": 3}]}
 
 
+def _watch(url: str, subprotocol: str, until: float, got: dict[str, list[bytes]], only: str | None = None):
+    """A viewer: subscribes to every channel advertised (or to ``only``), keeps each message's payload in ``got``
+    by topic until the server closes (or ``until``, monotonic s); (the channels by id, the close code)."""
+    channels: dict[int, dict] = {}
+    with connect(url, subprotocols=[subprotocol], open_timeout=10) as ws:
+        assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+        while time.monotonic() < until:
+            try:
+                frame = ws.recv(timeout=2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:  # the evaluator is done
+                break
+            if isinstance(frame, str):
+                if (msg := json.loads(frame))["op"] == "advertise":
+                    channels.update({c["id"]: c for c in msg["channels"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": c["id"], "channelId": c["id"]} for c in msg["channels"] if only in (None, c["topic"])]}))
+            elif frame[0] == 0x01:  # message data: subscription id, log time, payload
+                sid, _ = struct.unpack_from("<IQ", frame, 1)
+                got.setdefault(channels[sid]["topic"], []).append(frame[13:])
+    return channels, ws.close_code
+
+
+def _live_url(launcher: Launcher) -> str:
+    deadline = time.monotonic() + 30
+    while True:
+        assert time.monotonic() < deadline, "no live view"
+        if m := next((re.search(r"live view on (ws://\S+)", ln) for ln in launcher.children["evaluator"].lines
+                      if "live view on" in ln), None):
+            return m.group(1)
+        time.sleep(0.02)
+
+
 def test_a_websocket_client_sees_the_runs_channels_live(tmp_path, model_file):
-    """``--live-wait``: the four services started at once, the run held until the viewer subscribes."""
-    cfg = in_fresh_namespace(RunConfig(clock="lockstep", seed=1).with_overrides({"scenario.duration_s": 4.0}))
+    """``--live-wait``: the four services started at once, the run held until a viewer (``foxglove.websocket.v1``)
+    subscribes; a second (``foxglove.sdk.v1``) that joins once samples flow still gets the start, its
+    configuration and /net (sent once, at k = 0). Real time: the run lasts its 3 s, whatever the host's speed."""
+    import threading
+
+    cfg = in_fresh_namespace(RunConfig(clock="realtime", seed=1).with_overrides({"scenario.duration_s": 3.0}))
     log = tmp_path / "run.mcap"
     args = dict(model=model_file, log=log, mesh=mesh_flags(SERVICES))
     launcher = Launcher(colour=False)
+    got: dict[str, list[bytes]] = {}
+    late: dict[str, list[bytes]] = {}
     try:
         launcher.start("evaluator", argv_for("evaluator", cfg, **args, extra=["--live", "0", "--live-wait", "60"]))
         for name in ("twin", "proxy", "plant"):
             launcher.start(name, argv_for(name, cfg, **args, extra=["--ready-timeout", "90"]))
-        deadline = time.monotonic() + 30
-        url = None
-        while url is None:
-            assert time.monotonic() < deadline, "no live view"
-            m = next((re.search(r"live view on (ws://\S+)", ln) for ln in launcher.children["evaluator"].lines
-                      if "live view on" in ln), None)
-            url = m.group(1) if m else None
-            time.sleep(0.02)
-        twin_msgs, channels = [], {}
-        with connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=10) as ws:
-            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
-            sub_id = 0
-            end = time.monotonic() + 60
-            while time.monotonic() < end and not (TOPICS <= {c["topic"] for c in channels.values()}
-                                                  and len(twin_msgs) >= cfg.n_samples):
-                try:
-                    frame = ws.recv(timeout=2)
-                except TimeoutError:
-                    continue
-                except ConnectionClosed:  # the evaluator is done
-                    break
-                if isinstance(frame, str):
-                    msg = json.loads(frame)
-                    if msg["op"] == "advertise":
-                        for c in msg["channels"]:
-                            channels[c["id"]] = c
-                            sub_id += 1
-                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c["id"],
-                                                                                     "channelId": c["id"]}]}))
-                elif frame[0] == 0x01:  # message data: subscription id, log time, payload
-                    sid, _ = struct.unpack_from("<IQ", frame, 1)
-                    if channels[sid]["topic"] == "/twin":
-                        twin_msgs.append(decode(frame[13:], TwinSample))
-        assert ws.close_code == 1000  # a clean close at the run's end
+        url, until = _live_url(launcher), time.monotonic() + 60
+
+        def join_late() -> None:
+            while len(got.get("/twin", ())) < 20 and time.monotonic() < until:
+                time.sleep(0.005)
+            late["close"] = _watch(url, "foxglove.sdk.v1", until, late)[1]
+
+        joiner = threading.Thread(target=join_late, daemon=True)
+        joiner.start()
+        channels, close = _watch(url, "foxglove.websocket.v1", until, got)
+        joiner.join(30)
         codes = launcher.wait(60)
     finally:
         launcher.stop()
     assert set(codes.values()) == {0}, codes
+    assert close == 1000 and late.pop("close") == 1000  # a clean close at the run's end
     assert TOPICS <= {c["topic"] for c in channels.values()}
     twin = next(c for c in channels.values() if c["topic"] == "/twin")
     assert twin["encoding"] == "json" and twin["schemaEncoding"] == "jsonschema"
     assert json.loads(twin["schema"]) == json_schema(TwinSample)
     run = load_run(log)
     # subscribed before the run started (it was held for it): every twin sample, as logged
-    assert [m.y for m in twin_msgs] == list(run.y_twin)
+    assert [decode(p, TwinSample).y for p in got["/twin"]] == list(run.y_twin)
     assert any("a viewer subscribed: starting" in ln for ln in launcher.children["evaluator"].lines)
+    assert json.loads(late["/twin"][0])["k"] >= 20  # it joined after 20 twin samples ...
+    (start,) = (c for c in (json.loads(p) for p in late["/control"]) if c["kind"] == "start")  # ... yet has the start
+    assert start in [json.loads(p) for p in got["/control"]] and RunConfig.from_dict(start["body"]["config"]) == cfg
+    net = [json.loads(p) for p in late["/net"]]
+    assert [n["k"] for n in net] == [0]  # and /net, sent once at k = 0
 
 
 def test_a_fleets_live_summary_is_the_fleet_wide_and_the_selected_plants_error():
@@ -200,8 +223,8 @@ def test_a_fleets_live_summary_is_the_fleet_wide_and_the_selected_plants_error()
 
 
 def test_a_websocket_client_watches_a_fleet_live(tmp_path, model_file):
-    """``--fleet --live``: every logged channel and /fleet/live, each of its messages the logged /fleet/error's
-    fleet-wide mean and max |e| and the selected plants' e at its tick."""
+    """``--fleet --live --live-wait``: every logged channel and /fleet/live, each of its messages the logged
+    /fleet/error's fleet-wide mean and max |e| and the selected plants' e at its tick."""
     import uuid
 
     from twinsync.fleet.live import LIVE_TOPIC
@@ -214,46 +237,18 @@ def test_a_websocket_client_watches_a_fleet_live(tmp_path, model_file):
     fleet = fleet_of_size(base, 4)
     log = tmp_path / "fleet.mcap"
     cmds = fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, ready_timeout=20,
-                          stall_timeout=3, live="0", live_plants="p3,p1")
+                          stall_timeout=3, live="0", live_plants="p3,p1", live_wait=30.0)
     launcher = Launcher(colour=False)
-    live: list[dict] = []
-    channels: dict[int, dict] = {}
+    got: dict[str, list[bytes]] = {}
     try:
-        launcher.start("evaluator", cmds.pop("evaluator"))
-        deadline = time.monotonic() + 30
-        url = None
-        while url is None:
-            assert time.monotonic() < deadline, "no live view"
-            m = next((re.search(r"live view on (ws://\S+)", ln) for ln in launcher.children["evaluator"].lines
-                      if "live view on" in ln), None)
-            url = m.group(1) if m else None
-            time.sleep(0.02)
-        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
-            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
-            for name, argv in cmds.items():  # the run starts once the client is in
-                launcher.start(name, argv)
-            end = time.monotonic() + 60
-            while time.monotonic() < end:
-                try:
-                    frame = ws.recv(timeout=2)
-                except TimeoutError:
-                    continue
-                except ConnectionClosed:  # the evaluator is done
-                    break
-                if isinstance(frame, str):
-                    msg = json.loads(frame)
-                    if msg["op"] == "advertise":
-                        for c in msg["channels"]:
-                            channels[c["id"]] = c
-                            if c["topic"] == LIVE_TOPIC:
-                                ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c["id"],
-                                                                                         "channelId": c["id"]}]}))
-                elif frame[0] == 0x01:
-                    live.append(json.loads(frame[13:]))
+        for name, argv in cmds.items():  # the run starts once the client has subscribed (--live-wait)
+            launcher.start(name, argv)
+        channels, close = _watch(_live_url(launcher), "foxglove.sdk.v1", time.monotonic() + 60, got, only=LIVE_TOPIC)
         codes = launcher.wait(60)
     finally:
         launcher.stop()
-    assert set(codes.values()) == {0}, codes
+    assert set(codes.values()) == {0} and close == 1000, (codes, close)
+    live = [json.loads(p) for p in got[LIVE_TOPIC]]
     assert {"/fleet/truth", "/fleet/twin", "/fleet/error", "/fleet/link", LIVE_TOPIC} <= {
         c["topic"] for c in channels.values()}
     errors = {m["k"]: m for _, _, m in read_log(log).messages("/fleet/error")}
