@@ -161,7 +161,8 @@ def _outcome(args: argparse.Namespace, cfg, log: Path, codes: dict[str, int] | N
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 
     if codes is None:
-        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}" if log.exists()
+                    else "up: stopped before anything was logged (no log is left)")
         return launcher.signal_exit
     if launcher.log_failure is not None:
         ca.progress(f"up: the run ended early: {launcher.log_failure.split('error: ', 1)[-1]}")
