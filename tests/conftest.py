@@ -6,6 +6,7 @@ import signal
 import pytest
 
 from tests.netns import pair  # noqa: F401 -- the fixture: two network namespaces joined by a veth pair
+from tests.node import node_modules  # noqa: F401 -- the fixture: tests/interop's npm packages, installed
 from twinsync.studies.identification import identify
 
 # A suite started in the background of a non-interactive shell inherits SIGINT ignored, and so would every `up` it
