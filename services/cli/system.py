@@ -4,6 +4,9 @@ flags, and the secure deployment (certificates, Zenoh configurations, the router
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -63,8 +66,109 @@ def stop_router(router: subprocess.Popen | None) -> None:
             router.kill()
 
 
+def zenoh_file(args: argparse.Namespace) -> tuple[str, str] | None:
+    """The user's Zenoh configuration file and how it was given (``--zenoh-config``, else ``$ZENOH_CONFIG``;
+    never under ``--deploy secure``, which writes its own), or None."""
+    if getattr(args, "zenoh_config", None):
+        return args.zenoh_config, f"--zenoh-config {args.zenoh_config}"
+    if args.deploy != "secure" and getattr(args, "router", None) is None and os.environ.get("ZENOH_CONFIG"):
+        return os.environ["ZENOH_CONFIG"], f"ZENOH_CONFIG={os.environ['ZENOH_CONFIG']}"
+    return None
+
+
+def zenoh_error(exc: BaseException) -> str:
+    """A zenoh error in one line: without its source location; a JSON5 syntax error as ``line L, column C: what``."""
+    text = re.sub(r"Single\(([^)]*)\)", r"\1", str(exc).split(" at /")[0].strip())
+    where = re.search(r"-->\s*(\d+):(\d+)", text) or re.search(r"line: (\d+), column: (\d+)", text)
+    what = re.search(r'msg: "([^"]+)', text) or re.search(r"=\s*(.+)", text)
+    if what is not None:
+        return f"{f'line {where.group(1)}, column {where.group(2)}: ' if where else ''}{what.group(1).strip()}"
+    return " ".join(text.split())
+
+
+def _probe(conf, what: str) -> None:
+    """Open and close a client session of ``conf`` (zenoh fails a client whose router refuses at once);
+    ValueError naming ``what``."""
+    import zenoh
+
+    try:
+        zenoh.open(conf).close()
+    except zenoh.ZError as exc:
+        raise ValueError(f"{what}: cannot open a zenoh session ({zenoh_error(exc)}); is the router up?") from None
+
+
+def check_zenoh_flags(args: argparse.Namespace) -> None:
+    """``--router`` and the user's Zenoh configuration (:func:`zenoh_file`) checked before anything starts: the
+    flags do not conflict, the file parses, a client reaches its router (ValueError, one line)."""
+    router, given = getattr(args, "router", None), getattr(args, "zenoh_config", None)
+    if args.deploy == "secure" and (router is not None or given):
+        raise ValueError(f"{'--router' if router is not None else '--zenoh-config'} is for the services' own "
+                         "Zenoh; --deploy secure starts its own router with its own configurations: give one")
+    if router is not None and given:
+        raise ValueError("--router and --zenoh-config both say where the services connect: give one")
+    from twinsync.transport.zenoh_session import SessionSettings
+
+    if router is not None:
+        return _probe(SessionSettings(mode="client", connect=[router]).to_config(), f"--router {router}")
+    if (found := zenoh_file(args)) is None:
+        return
+    import zenoh
+
+    path, what = found
+    if not os.path.isfile(path):
+        raise ValueError(f"{what}: no such file")
+    try:
+        conf = zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ValueError(f"{what}: not a zenoh configuration ({zenoh_error(exc)})") from None
+    mode = json.loads(conf.get_json("mode")) or "peer"
+    if mode == "client":
+        return _probe(conf, what)
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    listen = listen.get(mode, []) if isinstance(listen, dict) else listen
+    if fixed := [ep for ep in listen if not ep.endswith(":0")]:
+        raise ValueError(f"{what}: mode {mode} listens on {fixed[0]}, which the services cannot all listen on: "
+                         "give mode client (every service a client of your router; or --router ENDPOINT), or port 0")
+
+
+def user_zenoh(args: argparse.Namespace, tmp: Path, names) -> tuple[dict[str, list[str]], dict] | None:
+    """The services' flags when the user says where Zenoh runs -- ``--router`` (a client configuration written in
+    ``tmp``), or a configuration file (:func:`zenoh_file`), used alone, no mesh endpoints added -- and how a third
+    party reaches the run (``endpoints``, and the file); None: the launcher's own mesh."""
+    from twinsync.transport.zenoh_session import SessionSettings
+
+    if getattr(args, "router", None) is not None:
+        path = tmp / "router-client.json5"
+        path.write_text(str(SessionSettings(mode="client", connect=[args.router]).to_config()))
+        reach = {"endpoints": [args.router]}
+    elif (found := zenoh_file(args)) is not None:
+        import zenoh
+
+        path = Path(found[0]).resolve()
+        conf = zenoh.Config.from_file(str(path))
+        reach = {"endpoints": json.loads(conf.get_json("connect/endpoints")), "zenoh_config": str(path)}
+    else:
+        return None
+    return {name: ["--zenoh-config", str(path)] for name in names}, reach
+
+
+def reach_line(reach: dict, namespace: str, plant: str, mesh: bool = False) -> str:
+    """Where a third party subscribes to every stream of the run (``<ns>/<plant>/**``): the router, the user's
+    file, or (``mesh``) each service's endpoint, a peer connected to all of them."""
+    eps = " ".join(reach["endpoints"])
+    keys = f"{namespace}/{plant}/**"
+    if mesh:
+        return (f"up: zenoh: a peer mesh; a subscriber to {keys} connects to every service: {eps} (or give --router "
+                "ENDPOINT: one endpoint)")
+    if not eps:
+        return f"up: zenoh: as {reach['zenoh_config']} says; a subscriber to {keys} joins the same way"
+    return f"up: zenoh: every service connects to {eps}; a subscriber to {keys} connects there"
+
+
 def check_deploy_flags(args: argparse.Namespace) -> None:
-    """``--live`` and ``--certs`` checked before anything starts (ValueError, one line)."""
+    """``--live``, ``--certs``, ``--router`` and the Zenoh configuration checked before anything starts
+    (ValueError, one line)."""
+    check_zenoh_flags(args)
     if args.live is not None:
         from twinsync.services.runtime.live_view import parse_address
 

@@ -127,7 +127,14 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str, secret: bytes | N
     """``twinsync up --fleet``: ``cfg`` is the resolved run configuration; ``run_id`` the run's id, that of
     ``secret`` (:func:`twinsync.wire.run_start.run_id_for`)."""
     from twinsync.services.cli.progress import Progress
-    from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
+    from twinsync.services.cli.system import (
+        check_deploy_flags,
+        new_log,
+        resolve_model,
+        secure,
+        stop_router,
+        user_zenoh,
+    )
     from twinsync.services.runtime.launcher import Launcher, run_all
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 
@@ -155,9 +162,11 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str, secret: bytes | N
             model.save(model_path)
         router = mesh = None
         try:
+            names = service_names(fleet, len(join_after))
             if args.deploy == "secure":  # the fleet's keys under the fleet's access control (twinsync.transport.deploy)
-                mesh, router, _ = secure(fleet.run, Path(tmp), args.certs, service_names(fleet, len(join_after)),
-                                          layout="fleet")
+                mesh, router, _ = secure(fleet.run, Path(tmp), args.certs, names, layout="fleet")
+            elif (own := user_zenoh(args, Path(tmp), names)) is not None:  # the user's router or Zenoh file
+                mesh = own[0]
             commands = fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh,
                                       evaluator_json=args.json, join_after=join_after, live=args.live,
                                       live_plants=args.live_plants, run_id=run_id, secret=secret)

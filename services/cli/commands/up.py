@@ -26,7 +26,15 @@ from twinsync.config import ConfigError
 from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args
-from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
+from twinsync.services.cli.system import (
+    check_deploy_flags,
+    new_log,
+    reach_line,
+    resolve_model,
+    secure,
+    stop_router,
+    user_zenoh,
+)
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
 
 
@@ -51,6 +59,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--deploy", choices=("mesh", "secure"), default="mesh",
                    help="mesh (default): peers on loopback, a full mesh; secure: every service a client of one Zenoh "
                         "router over mutual TLS, with access control by role (twinsync.transport.deploy)")
+    p.add_argument("--router", default=None, metavar="ENDPOINT",
+                   help="run every service as a client of your Zenoh router, e.g. tcp/127.0.0.1:7447 (checked before "
+                        "launch)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="every service's Zenoh configuration (JSON5; default $ZENOH_CONFIG): its endpoints, not the "
+                        "launcher's mesh (a peer's listen port must be 0: four services use it)")
     p.add_argument("--certs", type=Path, default=None, metavar="DIR",
                    help="--deploy secure: the CA and role certificates (deploy/make-certs.sh DIR); default: fresh "
                         "ones for this run")
@@ -120,13 +134,14 @@ def run(args: argparse.Namespace) -> int:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        router = None
+        router, own = None, None
         if args.deploy == "secure":
             mesh, router, reach = secure(cfg, Path(tmp), args.certs)
+        elif (own := user_zenoh(args, Path(tmp), SERVICES)) is not None:
+            mesh, reach = own
         else:
             mesh = mesh_flags(list(SERVICES))
-            proxy_ep = listen_endpoint(mesh["proxy"])
-            reach = {"endpoints": [proxy_ep]}
+            reach = {"endpoints": [listen_endpoint(mesh["proxy"])]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
                                     secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
@@ -138,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
                else f"--zenoh-config {reach['zenoh_config']}")
         ca.progress(f"up: run {run_id}: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
                     f"link control: twinsync net get {how}")
+        meshed = own is None and router is None
+        ca.progress(reach_line({"endpoints": [listen_endpoint(mesh[s]) for s in SERVICES]} if meshed else reach,
+                               cfg.namespace, cfg.plant_id, mesh=meshed))
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
         try:
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
