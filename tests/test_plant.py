@@ -81,6 +81,19 @@ def test_ball_off_the_beam_is_reported():
     assert plant.beam.first_time_s is not None and plant.beam.first_time_s > 0
 
 
+def test_the_loops_off_beam_count_is_that_of_the_samples_it_sent():
+    # the default run leaves the beam near 10 s: with the ball off at the last sample, the plant's own count holds
+    # the state after that sample's period too (never sent)
+    from twinsync.config import RunConfig
+    from twinsync.plant.loop import LocalLoop
+
+    loop = LocalLoop.of_run(RunConfig().with_overrides({"scenario.duration_s": 10.0}))
+    samples = [loop.step() for _ in range(1000)]
+    off = [s for s in samples if s.off_beam]
+    assert samples[-1].off_beam and loop.plant.beam.samples_off == len(off) + 1
+    assert loop.beam() == {"samples_off_beam": len(off), "first_off_beam_s": off[0].t}
+
+
 def test_config_rejects_a_step_that_does_not_divide_ts():
     with pytest.raises(ValueError, match="multiple"):
         PlantConfig(Ts=0.01, dt=0.003)

@@ -84,7 +84,7 @@ def body(sh: Shell) -> int:
             sh.publish(sh.keys.truth, TruthSample(plant, s.k, s.t, s.r, s.rdot, s.u, s.y, s.setpoint, s.off_beam))
     else:
         _lockstep(sh, loop, n, credit)
-    beam = loop.plant.beam.as_dict()
+    beam = loop.beam()
     end = Control(plant, "end", {"n": n, **beam})
     retained["end"] = encode(end)
     sh.publish(sh.keys.control("end"), end)

@@ -92,6 +92,16 @@ class LocalLoop:
         p.step(u_applied)
         return sample
 
+    def beam(self) -> dict:
+        """``samples_off_beam`` and ``first_off_beam_s`` (s) of the samples :meth:`step` returned (their
+        ``off_beam`` flags): the plant's count, less its current state (the one after the last sample's period,
+        never a sample of the run)."""
+        report = self.plant.beam.as_dict()
+        if not self.plant.on_beam:
+            n = report["samples_off_beam"] - 1
+            report = {"samples_off_beam": n, "first_off_beam_s": report["first_off_beam_s"] if n else None}
+        return report
+
     @classmethod
     def of_run(cls, cfg: RunConfig, scenario: ScenarioConfig | None = None, streams: str = "") -> LocalLoop:
         """The local loop of a run (its scenario and faults), or of another scenario such as the identification
