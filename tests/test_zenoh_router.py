@@ -97,7 +97,8 @@ def test_up_through_a_users_router_via_zenoh_config_and_a_third_party_subscriber
     assert {s: streams[s]["sha256"] for s in TOPICS} == _canonical_log(log)  # what it decoded is what was logged
 
 
-def test_up_router_runs_every_service_as_a_client_of_it(tmp_path, router, model_file):
+def test_up_router_runs_every_service_as_a_client_of_it_and_the_logs_control_is_on_the_runs_time(
+        tmp_path, router, model_file):
     log = tmp_path / "run.mcap"
     r = twinsync("up", "--router", router, "--clock", "lockstep", "--duration", "1", "--namespace",
                  f"t{os.getpid()}r", "--model", str(model_file), "--log", str(log), "--json",
@@ -106,6 +107,14 @@ def test_up_router_runs_every_service_as_a_client_of_it(tmp_path, router, model_
     assert f"every service connects to {router}" in r.stderr
     result = json.loads(r.stdout)
     assert result["complete"] and result["samples"] == 100, result
+    times: dict[str, list[int]] = {}
+    with open(log, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            key = json.loads(message.data)["kind"] if channel.topic == "/control" else "data"
+            times.setdefault(key, []).append(message.log_time)
+    # lockstep: the start and the end on the run's own (sample-grid) time: start <= every sample <= end
+    assert times["start"][0] <= min(times["data"]) and times["end"][0] >= max(times["data"]), times
+    assert times["end"][0] - times["start"][0] == 1_000_000_000  # 100 samples of 10 ms
 
 
 @pytest.mark.parametrize("case", ["router to nothing", "file that does not parse", "router and secure",

@@ -85,6 +85,7 @@ RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a 
 RESUMES = {TwinSample: TruthSample, LinkEvent: UplinkSample, CloudFrame: UplinkSample}  # stream: the one it follows
 _GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSample, LinkEvent, TwinSample, ErrorSample,
                                                           AlarmEvent)}  # those with an int k always: log_time_ns
+_LAST_STAGE_NS = max(STAGE_OFFSET_NS.values())  # the latest stage's offset within a sample (ns)
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
@@ -608,12 +609,19 @@ class EvaluatorNode:
 
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
-        offset, so the log spans the run's virtual time; a control message takes the latest such time), in real
-        time when it arrived. The arrival time is always kept as the message's publish time."""
+        offset, so the log spans the run's virtual time; the start at its t0, the end at the end of its n samples'
+        time, after their last stage, another control message at the latest such time), in real time when it arrived.
+        The arrival time is always kept as the message's publish time."""
+        cls = type(msg)
+        if cls is Control and self.clock == "lockstep" and msg.kind in ("start", "end") and isinstance(msg.body, dict):
+            t0, n = (msg.body.get("t0_ns"), 0) if msg.kind == "start" else (self._t0_grid, msg.body.get("n"))
+            if type(t0) is int and type(n) is int:
+                grid = t0 + (max(round(n * self.Ts * 1e9), round((n - 1) * self.Ts * 1e9) + _LAST_STAGE_NS) if n else 0)
+                self._last_log_ns = max(self._last_log_ns, grid)
+                return grid
         t0 = self._t0_grid
         if t0 is None:
             return arrival_ns
-        cls = type(msg)
         offset = _GRID_OFFSET_NS.get(cls)
         if offset is not None:  # a sample of the grid (as sample_time_ns, without its dispatch)
             self._last_log_ns = grid = t0 + round(msg.k * self.Ts * 1e9) + offset
