@@ -52,6 +52,38 @@ def test_after_the_first_signal_further_ones_are_ignored(interrupts):
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
 
 
+def test_a_sigterm_while_a_failed_session_open_is_said_ends_the_service_quietly(monkeypatch, capsys):
+    # `up` stops the others when one cannot reach its peers: the SIGTERM came while the evaluator was saying its own
+    # failure (here: as the error's text is read), and the Shutdown left a traceback
+    import zenoh
+
+    from twinsync.services.runtime import shell
+    from twinsync.services.single import evaluator
+
+    class Failed(zenoh.ZError):
+        sent = False
+
+        def __str__(self) -> str:
+            if not Failed.sent:  # (once: a traceback's report reads it again)
+                Failed.sent = True
+                os.kill(os.getpid(), signal.SIGTERM)
+                for _ in range(1000):  # the handler runs at the next bytecode boundary
+                    pass
+            return "Unable to connect to any of [tcp/127.0.0.1:9]!"
+
+    def no_session(*_a, **_k):
+        raise Failed()
+
+    old = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    monkeypatch.setattr(shell, "Shell", no_session)
+    try:
+        assert shell.run_service("evaluator", evaluator.parser(), None, ["--insecure"]) == 143
+    finally:
+        signal.signal(signal.SIGTERM, old[0])
+        signal.signal(signal.SIGINT, old[1])
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_the_waits_for_a_due_time_end_at_it_not_before_and_take_what_arrives():
     import queue
     import time

@@ -106,9 +106,9 @@ def check_zenoh_flags(args: argparse.Namespace) -> None:
                          "Zenoh; --deploy secure starts its own router with its own configurations: give one")
     if router is not None and given:
         raise ValueError("--router and --zenoh-config both say where the services connect: give one")
-    from twinsync.transport.zenoh_session import SessionSettings
-
     if router is not None:
+        from twinsync.transport.zenoh_session import SessionSettings
+
         return _probe(SessionSettings(mode="client", connect=[router]).to_config(), f"--router {router}")
     if (found := zenoh_file(args)) is None:
         return

@@ -296,19 +296,20 @@ def run_service(name: str, parser: argparse.ArgumentParser, body, argv: list[str
     hooks.mark("configured")
     interrupts = Interrupts()
     interrupts.install()
-    try:
-        shell = Shell(name, args, cfg, interrupts, hooks=hooks, open_at_once=open_at_once)
+    try:  # (outer: a SIGTERM while a failed set-up is said -- the launcher stopping the run -- ends it quietly)
+        try:
+            shell = Shell(name, args, cfg, interrupts, hooks=hooks, open_at_once=open_at_once)
+        except BadInput as exc:
+            print(f"{name}: error: {exc}", file=sys.stderr)
+            return 2
+        except zenoh.ZError as exc:  # a router that is down, a certificate it refuses: the set-up is wrong
+            why = str(exc).split(" at /")[0].strip()
+            hint = (" (is the router up, and is this service's certificate one of the run's?)"
+                    if args.zenoh_config else "")
+            print(f"{name}: error: cannot open a zenoh session: {why}{hint}", file=sys.stderr)
+            return 2
     except Shutdown:
         return 143
-    except BadInput as exc:
-        print(f"{name}: error: {exc}", file=sys.stderr)
-        return 2
-    except zenoh.ZError as exc:  # a router that is down, a certificate it refuses: the set-up is wrong
-        why = str(exc).split(" at /")[0].strip()
-        hint = (" (is the router up, and is this service's certificate one of the run's?)"
-                if args.zenoh_config else "")
-        print(f"{name}: error: cannot open a zenoh session: {why}{hint}", file=sys.stderr)
-        return 2
     try:
         return int(hooks.run(body, shell) or 0)
     except BadInput as exc:
