@@ -607,6 +607,11 @@ class EvaluatorNode:
             return max(twin, self._windows[TruthSample].newest + 1)
         return twin
 
+    @property
+    def awaits_grid(self) -> bool:
+        """Lockstep without a start yet: the sample grid's origin (its t0) is not known."""
+        return self.clock == "lockstep" and self._t0_grid is None
+
     def log_time_ns(self, msg: Message | ErrorSample | AlarmEvent, arrival_ns: int) -> int:
         """The log time to record ``msg`` at: in lockstep its place on the sample grid (t0 + k Ts + the stage's
         offset, so the log spans the run's virtual time; the start at its t0, the end at the end of its n samples'
