@@ -79,3 +79,13 @@ def test_the_readme_is_a_short_guide():
 def test_the_anchor_rule():
     text = "# A: b (`c`)\n## A: b (`c`)\n```\n# not a heading\n```\n### Under_score & more\n"
     assert _anchors(text) == {"a-b-c", "a-b-c-1", "under_score--more"}
+
+
+def test_no_merge_conflict_is_left_in_a_tracked_file():
+    import subprocess
+
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    marker = re.compile(r"^(<{7} |>{7} |={7}$)", re.M)
+    left = [f for f in files if (ROOT / f).is_file() and not (ROOT / f).is_symlink()
+            and marker.search((ROOT / f).read_text(errors="replace"))]
+    assert not left, left
