@@ -22,6 +22,7 @@ from twinsync.scoring.bound import (
     bounds,
     kalman_bound,
     linear_controller,
+    link_bound,
     loss_bound,
     ratio,
     true_system,
@@ -276,9 +277,10 @@ def simulate_steady_with_loss(D, loss, P_ss, rng, chains=400, burn=300, steps=20
     return per_all
 
 
-def simulate_predictor_run(D, loss, P0, rng, chains, steps, score_from=0):
+def simulate_predictor_run(D, loss, P0, rng, chains, steps, score_from=0, arrived=None):
     """The time-varying filter with loss from prior P0 (initial error ~ N(0, P0)), the twin's D-step
-    prediction; per chain the mean |r_k - y'_k| over ticks score_from .. steps - 1 (and vs measured)."""
+    prediction; per chain the mean |r_k - y'_k| over ticks score_from .. steps - 1 (and vs measured). Sample k
+    arrives with probability 1 - loss, independently, or where ``arrived[k]`` ((steps, chains) bool) says."""
     A, B, C = true_system(PLANT)
     x = np.zeros((chains, 2))
     xh = x - rng.multivariate_normal(np.zeros(2), P0, size=chains)
@@ -288,7 +290,7 @@ def simulate_predictor_run(D, loss, P0, rng, chains, steps, score_from=0):
     tot, tot_m = np.zeros(chains), np.zeros(chains)
     for k in range(steps):
         y = x[:, 0] + rng.normal(0.0, math.sqrt(R), chains)
-        got = rng.random(chains) >= loss
+        got = rng.random(chains) >= loss if arrived is None else arrived[k]
         S = P[:, 0, 0] + R
         L = P[:, :, 0] / S[:, None] * got[:, None]
         xh = xh + L * (y - xh[:, 0])[:, None]
@@ -336,6 +338,67 @@ def test_a_long_run_converges_to_the_steady_figure_and_the_twin_prior_transient_
     assert c.mean_abs < c.transient.run_mean_abs < 1.02 * c.mean_abs
     long = loss_bound(PLANT, NOISE, 4, 0.025, np.random.default_rng(2), n_samples=10**7, prior_P0=TWIN_P0)
     assert long.transient.run_mean_abs == pytest.approx(long.mean_abs, rel=1e-3)
+
+
+# ---- (c) over the link's own loss process, and on a run's pattern ------------------------------------------
+HONEST_P0 = np.diag([R, 1.0])  # the honest Kalman twin's prior (twinsync.studies.experiment.twin_prior)
+
+
+def test_the_link_monte_carlo_for_independent_loss_agrees_with_the_analytic_bound():
+    """A Bernoulli netem link through the link core: its Monte Carlo gives (c)'s steady figure and its run mean."""
+    from twinsync.link.netem import NetemProfile
+
+    n = 1000
+    mc = link_bound(PLANT, NOISE, 4, NetemProfile(delay_s=0.04, loss=0.2), np.random.default_rng(5), n, HONEST_P0,
+                    5.0, patterns=128, max_patterns=128)
+    c = loss_bound(PLANT, NOISE, 4, 0.2, np.random.default_rng(6), n_samples=n, prior_P0=HONEST_P0)
+    assert c.transient.settle_s < 5.0 and mc.patterns == 128 and abs(mc.loss - 0.2) < 0.01
+    assert abs(mc.steady_mean_abs - c.mean_abs) <= 4 * math.hypot(mc.steady_mean_abs_se, c.mean_abs_se)
+    assert abs(mc.run_mean_abs - c.transient.run_mean_abs) <= 4 * math.hypot(mc.run_mean_abs_se,
+                                                                            c.transient.run_mean_abs_se)
+
+
+def test_gilbert_elliott_bound_matches_a_monte_carlo_of_the_optimal_predictor():
+    """(c) for bursty loss (Gilbert-Elliott, mean burst 10 packets, 1/6 lost) against the realised errors of the
+    Kalman filter with intermittent observations on the noisy linear model, its arrivals drawn by the link core on
+    other generators; and clearly above (c) for independent loss at the same rate (burstiness costs)."""
+    from twinsync.link.netem import NetemProfile, expected_loss_rate
+    from twinsync.link.schedule import arrivals
+
+    ge = NetemProfile(delay_s=0.04, loss_model="gemodel", gemodel_p=0.02, gemodel_r=0.1)
+    n, settle = 1000, 500  # ticks; the steady part t >= 5 s
+    mc = link_bound(PLANT, NOISE, 4, ge, np.random.default_rng(7), n, HONEST_P0, settle * TS, patterns=256,
+                    max_patterns=256)
+    arrived = arrivals(ge, n, TS, np.random.default_rng(8), 1000)
+    per, _ = simulate_predictor_run(4, None, HONEST_P0, np.random.default_rng(9), 1000, n, settle, arrived)
+    m, se = se_of_chains(per)
+    assert abs(m - mc.steady_mean_abs) <= 4 * math.hypot(se, mc.steady_mean_abs_se), (m, se, mc)
+    indep = loss_bound(PLANT, NOISE, 4, expected_loss_rate(ge), np.random.default_rng(10))
+    assert mc.steady_mean_abs - indep.mean_abs > 4 * math.hypot(mc.steady_mean_abs_se, indep.mean_abs_se)
+
+
+def test_a_run_reports_its_link_monte_carlo_and_its_own_pattern_and_the_headline_takes_the_monte_carlo():
+    from twinsync.config import RunConfig
+    from twinsync.link.schedule import schedule
+    from twinsync.scoring.bound import bounds_for_run, pattern_bound
+    from twinsync.scoring.headline import run_bound, steady_bound
+
+    n = 700
+    for net, independent in (("paper", True), ("wifi-bursty", False)):
+        cfg = RunConfig.from_dict({"network": {"profile": net}, "seed": 4})
+        b = bounds_for_run(cfg, SEED0, n_samples=n, prior_P0=HONEST_P0)
+        d = b.as_dict()
+        arrived = np.zeros(n, bool)
+        arrived[schedule(cfg, np.arange(n) * TS).k] = True
+        assert b.pattern == pattern_bound(PLANT, NOISE, b.delay_samples, HONEST_P0, arrived, 5.0)
+        assert d["pattern_patterns"] == 1 and d["pattern_run_mean_abs"] == b.pattern.run_mean_abs
+        if independent:
+            assert b.link_mc is None and not any(k.startswith("link_mc_") for k in d)
+            assert b.headline == b.with_loss.transient.run_mean_abs and steady_bound(d) == d["with_loss_mean_abs"]
+        else:
+            assert b.link_mc.patterns >= 32 and b.headline == b.link_mc.run_mean_abs == run_bound(d)
+            assert steady_bound(d) == d["link_mc_steady_mean_abs"] != d["with_loss_mean_abs"]
+        assert all(isinstance(v, int | float) for v in d.values())  # per-key means over seeds work
 
 
 # ---- the headline ------------------------------------------------------------------------------------------

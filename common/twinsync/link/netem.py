@@ -683,6 +683,15 @@ def expected_loss_rate(profile: NetemProfile) -> float:
     return float(pi @ e)
 
 
+def independent_loss(profile: NetemProfile) -> bool:
+    """Whether every packet is lost independently with the same probability ``loss`` (random loss without
+    correlation, no outage, flapping, rate queue, queue limit below netem's default or corruption): the
+    analytic bound (c) of :mod:`twinsync.scoring.bound` is then exact."""
+    p = profile
+    return (p.loss_model == "random" and p.loss_correlation == 0 and not p.outages and p.flap_down_s == 0
+            and p.rate_bps == 0 and p.limit >= _DEFAULTS["limit"] and p.corrupt == 0)
+
+
 def expected_mean_burst(profile: NetemProfile) -> float:
     """Mean length of a run of consecutive losses of the loss model: P(loss) / P(loss, then not)."""
     import numpy as np
@@ -1016,6 +1025,6 @@ def uplink_link(cfg: RunConfig) -> NetemLink:
 
 __all__ = ["ALIASES", "DISTRIBUTIONS", "Delivery", "LOSS_MODELS", "NetemError", "NetemLink", "NetemProfile",
            "PAYLOAD_BITS", "PROFILE_DIR", "corrupt_values", "expected_delay_quantile", "expected_loss_rate",
-           "expected_mean_burst", "field_text", "jitter_quantile", "load_profile", "loss_chain", "parse_assignments",
-           "parse_field", "parse_netem", "parse_probability", "parse_rate", "parse_time", "profile_names",
-           "requested_profile", "sample_crc", "uplink_link"]
+           "expected_mean_burst", "field_text", "independent_loss", "jitter_quantile", "load_profile", "loss_chain",
+           "parse_assignments", "parse_field", "parse_netem", "parse_probability", "parse_rate", "parse_time",
+           "profile_names", "requested_profile", "sample_crc", "uplink_link"]

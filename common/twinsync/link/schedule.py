@@ -25,7 +25,7 @@ import numpy as np
 from twinsync.config import RunConfig
 from twinsync.fastpath import fast_paths
 from twinsync.link.impairment import delay_ticks
-from twinsync.link.netem import uplink_link
+from twinsync.link.netem import NetemLink, NetemProfile, uplink_link
 from twinsync.seeds import rng_for
 
 
@@ -60,12 +60,18 @@ def schedule(cfg: RunConfig, t: np.ndarray, fast: bool = True) -> Schedule:
         dues = ks + delay_ticks(profile.delay_s, Ts)
         keep = dues < n
         return Schedule(lost, ks[keep], dues[keep], True)
-    link = uplink_link(cfg)
+    return link_schedule(uplink_link(cfg), t, Ts)
+
+
+def link_schedule(link: NetemLink, t: np.ndarray, Ts: float) -> Schedule:
+    """The schedule of ``link`` (a fresh one) for samples sent at the times ``t`` (s), period ``Ts`` (s): packet by
+    packet in send order, as the proxy sends them."""
+    n = len(t)
     lost = np.zeros(n, bool)
     copies: list[tuple[int, int, int]] = []  # (due, k, seq): the proxy's heap order
     seq = 0
-    for k in range(n):
-        deliveries = link.send(k, float(t[k]))
+    for k, tk in enumerate(t.tolist()):
+        deliveries = link.send(k, tk)
         if not deliveries:
             lost[k] = True
             continue
@@ -80,4 +86,16 @@ def schedule(cfg: RunConfig, t: np.ndarray, fast: bool = True) -> Schedule:
     return Schedule(lost, ks, dues, bool(np.all(np.diff(ks) > 0)))
 
 
-__all__ = ["Schedule", "schedule"]
+def arrivals(profile: NetemProfile, n: int, Ts: float, rng: np.random.Generator, patterns: int) -> np.ndarray:
+    """``patterns`` independent arrival patterns of ``profile``'s link over ``n`` samples sent every ``Ts`` s:
+    (n, patterns) bool, True where an intact copy of the sample reaches the twin within the run (its due tick < n).
+    Each pattern is a fresh :class:`~twinsync.link.netem.NetemLink` on its own generator spawned from ``rng``, so
+    the loss process is the link's own (Gilbert-Elliott, 4-state, outages, flapping, queue drops, corruption)."""
+    t = np.arange(n) * Ts
+    out = np.zeros((n, patterns), bool)
+    for i, g in enumerate(rng.spawn(patterns)):
+        out[link_schedule(NetemLink(profile, g), t, Ts).k, i] = True
+    return out
+
+
+__all__ = ["Schedule", "arrivals", "link_schedule", "schedule"]

@@ -93,6 +93,7 @@ def _paper_lines(archs: dict[str, dict], bound: dict | None) -> list[str]:
     """How the figures at hand compare with the paper's: which settling rule gives the paper's times, and where
     and why the ranking differs (nothing without the paper's II and III)."""
     from twinsync.config import NetworkConfig
+    from twinsync.scoring.headline import run_bound, steady_bound
     from twinsync.twins.names import ARCHITECTURES
 
     name = {a: f"{ARCHITECTURES[a].numeral} {a}".strip() for a in archs if a in ARCHITECTURES}
@@ -129,7 +130,7 @@ def _paper_lines(archs: dict[str, dict], bound: dict | None) -> list[str]:
                     f"measurement): the paper's II mean carries a long transient ({p_ii.settling_time_s:g} s)"
                     if s_ii else ""))
     if s_ii and s_iii:
-        steady, over_run = bound["with_loss_mean_abs"], bound.get("run_mean_abs", bound["with_loss_mean_abs"])
+        steady, over_run = steady_bound(bound), run_bound(bound)
         lines.append(f"  steady, III is {s_iii / steady:.2f} x (c), II {s_ii / steady:.2f} x: III's PID tracks the "
                      f"delayed raw measurement (noise and the {bound['delay_s'] * 1e3:g} ms delay pass through), II "
                      f"filters and predicts across the delay. The paper's III is {p_iii.mean_abs_error / over_run:.2f} "
@@ -182,6 +183,15 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
             f"{b['true_mean_abs_predicted']:.4f} m; vs measured {b['run_mean_abs_measured']:.4f} m)")
         if b.get("link_approximation"):
             lines.append(f"  (approximate for this link: {b['link_approximation']})")
+        if "link_mc_run_mean_abs" in b:
+            lines.append(f"  (c) over the link's own loss process ({b['link_mc_patterns']:.0f} patterns, loss "
+                         f"{b['link_mc_loss']:.1%}): {b['link_mc_run_mean_abs']:.4f} m over the run, steady "
+                         f"{_f(b.get('link_mc_steady_mean_abs'), ' m')} (+-{b['link_mc_run_mean_abs_se']:.1e}): the "
+                         "headline's bound, as this loss is not independent")
+        if "pattern_run_mean_abs" in b:
+            lines.append(f"  (c) on this run's arrival pattern (loss {b['pattern_loss']:.1%}): "
+                         f"{b['pattern_run_mean_abs']:.4f} m over the run, steady "
+                         f"{_f(b.get('pattern_steady_mean_abs'), ' m')}")
         lines.append(
             f"bound (b) (identified model): it claims {b['mean_abs_predicted']:.4f} m, a filter on it achieves "
             f"{b['identified_actual_mean_abs']:.4f} m on the true plant")

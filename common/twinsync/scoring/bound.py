@@ -568,6 +568,72 @@ def loss_bound(plant: PlantConfig, noise: NoiseConfig, D: int, loss: float, rng:
     return replace(steady, transient=tr)
 
 
+@dataclass(frozen=True)
+class PatternBound:
+    """(c) on arrival patterns (sample j arrived or not; the delay fixed at D samples): the Riccati recursion with
+    the arrival indicator from the twin's prior, E|e_k| = sqrt(2/pi) sigma_k averaged over the run and over its
+    steady part (t >= ``settle_s``), and over the patterns: a Monte Carlo over the link's own loss process
+    (:func:`link_bound`) or one run's actual pattern (``patterns`` = 1, standard errors 0)."""
+
+    patterns: int
+    loss: float  # fraction of the samples that did not arrive
+    settle_s: float  # s
+    run_mean_abs: float  # m, over k < n
+    run_mean_abs_se: float  # m, Monte Carlo standard error
+    steady_mean_abs: float | None  # m, over t >= settle_s (None: the run is not that long)
+    steady_mean_abs_se: float | None  # m
+
+
+def _on_patterns(plant: PlantConfig, noise: NoiseConfig, D: int, P0: np.ndarray, arrived: np.ndarray,
+                 settle_s: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per pattern of ``arrived`` ((n, patterns) bool), the run's and the steady part's mean E|e_k| (m)."""
+    A, _, _ = true_system(plant)
+    q, R = noise.process_var, noise.measurement_var
+    n, M = arrived.shape
+    pre, _ = _prior_only(A, q, R, P0, min(D, n))
+    sig, _ = _riccati_patterns(A, q, R, D, P0, arrived[: max(n - D, 0)])
+    e = SQRT_2_OVER_PI * np.vstack([np.repeat(pre[:, None], M, axis=1), sig])
+    steady = np.arange(n) * plant.Ts >= settle_s  # as twinsync.scoring.metrics takes the steady part
+    return e.mean(axis=0), e[steady].mean(axis=0) if steady.any() else None
+
+
+def _se(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else 0.0
+
+
+def pattern_bound(plant: PlantConfig, noise: NoiseConfig, D: int, P0: np.ndarray, arrived: np.ndarray,
+                  settle_s: float) -> PatternBound:
+    """(c) on the arrival patterns ``arrived`` ((n,) or (n, patterns) bool, sample j's fate), from the prior ``P0``."""
+    arrived = np.asarray(arrived, bool).reshape(len(arrived), -1)
+    run, steady = _on_patterns(plant, noise, D, np.asarray(P0, float).reshape(2, 2), arrived, settle_s)
+    used = arrived[: max(len(arrived) - D, 1)]  # the samples due within the run
+    return PatternBound(patterns=arrived.shape[1], loss=float(1.0 - used.mean()), settle_s=float(settle_s),
+                        run_mean_abs=float(run.mean()), run_mean_abs_se=_se(run),
+                        steady_mean_abs=None if steady is None else float(steady.mean()),
+                        steady_mean_abs_se=None if steady is None else _se(steady))
+
+
+def link_bound(plant: PlantConfig, noise: NoiseConfig, D: int, profile, rng: np.random.Generator, n: int,
+               P0: np.ndarray, settle_s: float, *, patterns: int = 32, target_rel_se: float = 0.005,
+               max_patterns: int = 512) -> PatternBound:
+    """(c) for the link ``profile`` (a :class:`~twinsync.link.netem.NetemProfile`) over a run of ``n`` samples: a
+    Monte Carlo over the link's own loss process (:func:`twinsync.link.schedule.arrivals`, generators spawned
+    from ``rng``), patterns doubling until the steady figure's (else the run's) relative standard error is
+    <= ``target_rel_se`` or ``max_patterns`` are drawn."""
+    from twinsync.link.schedule import arrivals
+
+    got = np.zeros((n, 0), bool)
+    M = patterns
+    while True:
+        got = np.concatenate([got, arrivals(profile, n, plant.Ts, rng, M)], axis=1)
+        b = pattern_bound(plant, noise, D, P0, got, settle_s)
+        mean, se = ((b.run_mean_abs, b.run_mean_abs_se) if b.steady_mean_abs is None
+                    else (b.steady_mean_abs, b.steady_mean_abs_se))
+        if se <= target_rel_se * mean or got.shape[1] >= max_patterns:
+            return b
+        M = got.shape[1]
+
+
 # ---- the three figures together -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrueBound:
@@ -606,11 +672,18 @@ class Bounds:
     # m, the sampling spread (standard deviation) of ONE run's mean |e| over n_samples for a twin at (a) in its
     # steady state: a run's ratio is uncertain by about run_sd / headline (None without n_samples)
     run_sd: float | None = None
+    # (c) by Monte Carlo over the link's own loss process (None: the loss is independent, (c) above is exact), and
+    # on the run's actual arrival pattern (None without a prior and a run length)
+    link_mc: PatternBound | None = None
+    pattern: PatternBound | None = None
 
     @property
     def headline(self) -> float:
         """The figure to compare a run's mean |e| with: (c) over the run (with the start-up transient) when a
-        prior and a run length were given, else (c)'s steady figure."""
+        prior and a run length were given -- the link's Monte Carlo where its loss is not independent --, else
+        (c)'s steady figure."""
+        if self.link_mc is not None:
+            return self.link_mc.run_mean_abs
         t = self.with_loss.transient
         return t.run_mean_abs if t is not None else self.with_loss.mean_abs
 
@@ -669,21 +742,30 @@ class Bounds:
                 "run_P0_r": t.P0[0][0],
                 "run_P0_v": t.P0[1][1],
             })
+        for prefix, pb in (("link_mc_", self.link_mc), ("pattern_", self.pattern)):
+            if pb is not None:
+                d.update({f"{prefix}{k}": v for k, v in asdict(pb).items() if v is not None})
         return d
 
 
 def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, model: IdentifiedModel | None,
            rng: np.random.Generator, n_samples: int | None = None, prior_P0: np.ndarray | None = None, *,
            controller: ControllerConfig | None = None, setpoint: float | Sequence[float] | np.ndarray = 0.0,
-           design_noise: NoiseConfig | None = None, patterns: int = 256) -> Bounds:
+           design_noise: NoiseConfig | None = None, patterns: int = 256, link=None,
+           arrived: np.ndarray | None = None, settle_s: float | None = None) -> Bounds:
     """The three figures for a plant, its noise, the uplink (delay s, loss probability) and, for (b), the
     identified ``model``. ``rng`` drives (c)'s Monte Carlo; with ``n_samples`` and ``prior_P0`` (the twin's
     initial error covariance in [r, r']) (c) also gives the start-up transient and the run's mean.
     ``controller`` (default: the project's default) closes the true loop for (b2) and the closed-loop optimum;
     ``setpoint`` (m) is (b2)'s operating point: a number, or the run's setpoint at every sample (the bias,
     linear in the setpoint, is then taken quasi-statically at each and E|e| averaged); ``design_noise`` the Q,
-    R the twin's filter is designed with (default: ``noise``)."""
+    R the twin's filter is designed with (default: ``noise``). With ``n_samples`` and ``prior_P0``: ``link`` (a
+    :class:`~twinsync.link.netem.NetemProfile`) whose loss is not independent adds (c) by Monte Carlo over its
+    loss process (:func:`link_bound`), ``arrived`` (bool per sample) (c) on that pattern; their steady part is
+    t >= ``settle_s`` (default :data:`~twinsync.scoring.metrics.SETTLE_WINDOW_S`)."""
     from twinsync.link.impairment import delay_ticks
+    from twinsync.link.netem import independent_loss
+    from twinsync.scoring.metrics import SETTLE_WINDOW_S
 
     D = delay_ticks(delay_s, plant.Ts)
     q, R = noise.process_var, noise.measurement_var
@@ -707,8 +789,15 @@ def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, 
                                     float(np.mean(gaussian_mean_abs(mu, sm))))
     c = loss_bound(plant, noise, D, loss, rng, n_samples, prior_P0, patterns=patterns)
     run_sd = _run_sd(plant, lc, q, R, D, int(n_samples)) if n_samples else None
+    mc = pat = None
+    if n_samples and prior_P0 is not None:
+        settle = SETTLE_WINDOW_S if settle_s is None else settle_s
+        if link is not None and not independent_loss(link):
+            mc = link_bound(plant, noise, D, link, rng, int(n_samples), prior_P0, settle)
+        if arrived is not None:
+            pat = pattern_bound(plant, noise, D, prior_P0, arrived, settle)
     return Bounds(delay_s=float(delay_s), delay_samples=D, loss=float(loss), true=a, identified=ident, with_loss=c,
-                  run_sd=run_sd)
+                  run_sd=run_sd, link_mc=mc, pattern=pat)
 
 
 def bounds_for_run(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int | None = None,
@@ -716,15 +805,22 @@ def bounds_for_run(cfg: RunConfig, model: IdentifiedModel | None, n_samples: int
     """:func:`bounds` for a run configuration: its plant, noise, uplink delay and loss, local controller and
     setpoint schedule (over ``n_samples``, default the scenario's length); (c)'s generator is the run seed's
     stream ``bound``, so the figures are reproducible. ``prior_P0``: the twin's initial error covariance in
-    [r, r'] for the start-up transient (None: steady figures only)."""
+    [r, r'] for the start-up transient (None: steady figures only); with it, (c) on the run's actual arrival
+    pattern (the link's fates on the run seed, :func:`twinsync.link.schedule.schedule`: those the run saw unless
+    the link was changed during it) and, for loss that is not independent, the link's Monte Carlo."""
+    from twinsync.link.schedule import schedule
     from twinsync.seeds import rng_for
 
     n = cfg.n_samples if n_samples is None else int(n_samples)
     sp = cfg.scenario.setpoints(cfg.plant.Ts)[:n]
     net = cfg.network
+    arrived = None
+    if prior_P0 is not None:
+        arrived = np.zeros(n, bool)
+        arrived[schedule(cfg, np.arange(n) * cfg.plant.Ts).k] = True
     return bounds(cfg.plant, cfg.noise, net.mean_delay_s, net.loss_rate, model, rng_for(cfg.seed, "bound"),
                   n_samples=n, prior_P0=prior_P0, controller=cfg.controller,
-                  setpoint=sp if len(sp) else 0.0)
+                  setpoint=sp if len(sp) else 0.0, link=net.link(), arrived=arrived)
 
 
 def ratio(best_mean_abs: float, b: Bounds) -> float:
@@ -738,7 +834,8 @@ def best_twin(architectures: dict[str, dict], key: str = "mean_abs_error_true") 
     return name, float(architectures[name][key])
 
 
-__all__ = ["Bounds", "IdentifiedBound", "KalmanBound", "LinearController", "LossBound", "SQRT_2_OVER_PI", "Transient",
-           "TrueBound", "best_twin", "bounds", "bounds_for_run", "exact_model", "gaussian_mean_abs", "kalman_bound",
-           "linear_controller", "linear_controller_for", "loss_bound", "mismatched", "ratio", "solve_discrete_are",
-           "solve_discrete_lyapunov", "true_system"]
+__all__ = ["Bounds", "IdentifiedBound", "KalmanBound", "LinearController", "LossBound", "PatternBound",
+           "SQRT_2_OVER_PI", "Transient", "TrueBound", "best_twin", "bounds", "bounds_for_run", "exact_model",
+           "gaussian_mean_abs", "kalman_bound", "linear_controller", "linear_controller_for", "link_bound",
+           "loss_bound", "mismatched", "pattern_bound", "ratio", "solve_discrete_are", "solve_discrete_lyapunov",
+           "true_system"]

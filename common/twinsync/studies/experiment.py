@@ -144,8 +144,10 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
     return out
 
 
-#: How the bound sees a netem link: it knows a fixed delay and independent loss only.
-LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss at its stationary rate"
+#: How the bound sees a netem link: a fixed delay; loss independent at its stationary rate, or (where it is not
+#: independent) the link's own loss process in (c)'s Monte Carlo (``link_mc_*``).
+LINK_APPROXIMATION = ("the profile's base delay without jitter; loss independent at its stationary rate, or the "
+                      "link's own loss process where it is not independent")
 
 
 def twin_prior(cfg: RunConfig) -> np.ndarray:

@@ -107,7 +107,8 @@ def _pair(v) -> tuple[float, float]:
     return float(a), float(b)
 
 
-_BOUND_CODE = ("scoring/bound.py", "config.py", "sysid/model.py", "seeds.py")  # what computes a run's bound
+_BOUND_CODE = ("scoring/bound.py", "config.py", "sysid/model.py", "seeds.py", "link/netem.py",
+               "link/schedule.py")  # what computes a run's bound
 
 
 def bounds_path(cfg: RunConfig, model: IdentifiedModel, n_samples: int | None, prior_P0) -> Path:
