@@ -177,17 +177,54 @@ def setpoint_at(steps: tuple[Step, ...], ramps: tuple[Ramp, ...], t: float) -> f
     return value
 
 
+INITIAL_STATES = ("fixed", "uniform", "normal")
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """``[scenario.initial_state]``: the ball's initial position and velocity drawn per run (``distribution``
+    uniform or normal, of mean ``r_mean`` m and standard deviation ``r_sd`` m in position, mean 0 and ``v_sd`` m/s
+    in velocity, independent; uniform: mean +- sqrt(3) sd; normal: cut at +-4 sd), or ``fixed``: the scenario's
+    ``r0``, at rest. The twins are told the distribution (their velocity prior), never the draw."""
+
+    distribution: str = "fixed"
+    r_mean: float = 0.5  # m
+    r_sd: float = 0.0  # m
+    v_sd: float = 0.0  # m/s
+
+    def __post_init__(self) -> None:
+        _need(self.distribution in INITIAL_STATES, "distribution",
+              f"unknown distribution {self.distribution!r} (known: {', '.join(INITIAL_STATES)})")
+        _non_negative(self, "r_sd", "v_sd")
+
+    @property
+    def half_widths(self) -> float:
+        """How many standard deviations the distribution reaches either side of its mean."""
+        return math.sqrt(3.0) if self.distribution == "uniform" else 4.0
+
+    def draw(self, rng: np.random.Generator) -> tuple[float, float]:
+        """(r0 m, r0' m/s) drawn from ``rng`` (two numbers, position then velocity)."""
+        import numpy as np
+
+        if self.distribution == "uniform":
+            x = rng.uniform(-1.0, 1.0, 2) * self.half_widths
+        else:
+            x = np.clip(rng.standard_normal(2), -self.half_widths, self.half_widths)
+        return self.r_mean + self.r_sd * float(x[0]), self.v_sd * float(x[1])
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """``[scenario]``: the setpoint profile, duration and initial condition (default: the paper's)."""
 
     name: str = "paper"
     duration_s: float = 50.0
-    r0: float = 0.0  # initial ball position, m (at rest)
+    r0: float = 0.0  # initial ball position, m (at rest), unless initial_state draws it
     steps: tuple[Step, ...] = (Step(0.0, 1.0),)
     ramps: tuple[Ramp, ...] = (Ramp(25.0, 0.01),)
     dither: float = 0.0  # amplitude of a PRBS added to the gear command, rad (identification)
     dither_period_s: float = 0.1  # PRBS minimum hold time, s
+    initial_state: InitialState = field(default_factory=InitialState)  # fixed: r0, at rest
 
     def __post_init__(self) -> None:
         _need(bool(self.name.strip()), "name", "must not be empty")
@@ -485,6 +522,12 @@ class RunConfig:
             _need(f.t_s < self.scenario.duration_s, f"faults[{i}].t_s",
                   f"{f.t_s:g} s is not within the run (0 to {self.scenario.duration_s:g} s)")
         _need(self.seed >= 0, "seed", f"must be >= 0 (got {self.seed})")
+        ini, L = self.scenario.initial_state, self.plant.L
+        if ini.distribution != "fixed":
+            lo, hi = ini.r_mean - ini.half_widths * ini.r_sd, ini.r_mean + ini.half_widths * ini.r_sd
+            _need(0.0 <= lo and hi <= L, "scenario.initial_state",
+                  f"{ini.distribution} puts the ball outside the beam: r0 in [{lo:g}, {hi:g}] m, the beam spans "
+                  f"0..{L:g} m")
         _need(self.clock in CLOCKS, "clock", f"must be one of {', '.join(CLOCKS)} (got {self.clock!r})")
         for key in ("namespace", "plant_id"):
             value = getattr(self, key)
@@ -499,6 +542,16 @@ class RunConfig:
     def n_samples(self) -> int:
         return self.scenario.n_samples(self.plant.Ts)
 
+    def initial_state(self) -> tuple[float, float]:
+        """(r0 m, r0' m/s) of the run: the scenario's r0 at rest, or its ``initial_state`` drawn on the run seed's
+        stream ``initial-state``."""
+        ini = self.scenario.initial_state
+        if ini.distribution == "fixed":
+            return self.scenario.r0, 0.0
+        from twinsync.seeds import rng_for
+
+        return ini.draw(rng_for(self.seed, "initial-state"))
+
     # ---- conversions ---------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """Plain data (TOML/JSON-ready): tuples as lists, nested sections as tables; a bernoulli link's unused
@@ -507,6 +560,8 @@ class RunConfig:
         net = self.network
         if net.model == "bernoulli" and not net.profile and net.netem == NetemProfile():
             del d["network"]["profile"], d["network"]["netem"]
+        if self.scenario.initial_state == InitialState():
+            del d["scenario"]["initial_state"]
         return d
 
     def to_toml(self) -> str:
@@ -537,6 +592,7 @@ class RunConfig:
     def with_overrides(self, overrides: dict[str, Any]) -> RunConfig:
         """A copy with dotted keys replaced (``{"network.delay_s": 0.1}``), validated whole."""
         data = self.to_dict()
+        data["scenario"].setdefault("initial_state", _plain(self.scenario.initial_state))  # to_dict leaves it out
         for key, value in overrides.items():
             toml_input.check_bounds({key: value}, "")
             _set_dotted(data, key, _plain(value), self)
@@ -695,6 +751,6 @@ def _diff(a: Any, b: Any, prefix: str, out: list[str]) -> None:
 
 
 __all__ = ["CACHE_MAX_MB", "CLOCKS", "CONTROLLER_STRUCTURES", "ConfigError", "ControllerConfig", "FaultConfig",
-           "IdentifyConfig", "KNOWLEDGE", "LimitsConfig", "LockstepConfig", "MODEL_INPUTS", "NetworkConfig",
-           "NoiseConfig", "PlantConfig", "Ramp", "RealtimeConfig", "RunConfig", "ScenarioConfig", "Step", "TwinConfig",
-           "build_section", "load_config", "parse_assignment", "setpoint_at"]
+           "INITIAL_STATES", "IdentifyConfig", "InitialState", "KNOWLEDGE", "LimitsConfig", "LockstepConfig",
+           "MODEL_INPUTS", "NetworkConfig", "NoiseConfig", "PlantConfig", "Ramp", "RealtimeConfig", "RunConfig",
+           "ScenarioConfig", "Step", "TwinConfig", "build_section", "load_config", "parse_assignment", "setpoint_at"]

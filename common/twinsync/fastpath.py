@@ -5,7 +5,8 @@ plants at once. Each covers only some configurations:
 
 ===============  ===================================================================================================
 ``plant``        :mod:`twinsync.plant.batch` and :mod:`twinsync.plant.batch_loop` (B local loops at once): the ideal
-                 servo (``plant.servo_tau`` 0), no plant faults, no dither, the ``pid`` controller.
+                 servo (``plant.servo_tau`` 0), no plant faults, no dither, no drawn initial state, the ``pid``
+                 controller.
 ``link``         the link's fates drawn at once (:mod:`twinsync.link.schedule`, the fleet proxy's
                  :mod:`twinsync.nodes.fleet_proxy_node`): a fixed delay with independent loss and nothing else -- no
                  jitter, duplication, corruption, reordering, rate, outage or flapping; fewer packets in flight than
@@ -15,9 +16,10 @@ plants at once. Each covers only some configurations:
                  architecture registered with ``batch`` (:mod:`twinsync.twins.names`); one that copies the local
                  controller, with the ``pid`` controller only (the batch copies that one). The study also needs
                  each run's packets in order and its samples within the twins' value checks, which it reads off the
-                 drawn schedule and trace.
+                 drawn schedule and trace; no drawn initial state (the batch twins' prior is the fixed one's).
 ``online_twin``  :mod:`twinsync.twins.online` (a fleet's twins tick by tick: the fleet twin process, the sharded
-                 fleet's only core): one architecture, registered with ``online``, honest knowledge, on links the
+                 fleet's only core): one architecture, registered with ``online``, honest knowledge, no drawn
+                 initial state, on links the
                  ``link`` path covers (so every plant's packets arrive in order).
 ===============  ===================================================================================================
 """
@@ -58,6 +60,8 @@ class FastPaths:
                 return "plant faults"
             if c.scenario.dither != 0:
                 return "a dither"
+            if c.scenario.initial_state.distribution != "fixed":
+                return "a drawn initial state"
             if c.controller.structure != "pid":
                 return f"the {c.controller.structure} controller"
         return None
@@ -84,6 +88,8 @@ class FastPaths:
 
         for c, arch in zip(self.cfgs, self.archs, strict=True):
             a = ARCHITECTURES[arch]
+            if c.scenario.initial_state.distribution != "fixed":
+                return "a drawn initial state"
             if not a.batch:
                 return f"{arch} has no batch form"
             if a.copies_controller and c.controller.structure != "pid":
@@ -100,6 +106,8 @@ class FastPaths:
             return f"{self.archs[0]} has no online form"
         if (knowledge := next((c.twin.knowledge for c in self.cfgs if c.twin.knowledge != "honest"), None)):
             return f"{knowledge} knowledge"
+        if any(c.scenario.initial_state.distribution != "fixed" for c in self.cfgs):
+            return "a drawn initial state"
         return self.link
 
 

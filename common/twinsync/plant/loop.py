@@ -61,9 +61,11 @@ class LocalLoop:
         dither_rng: np.random.Generator | None = None,
         faults: tuple[FaultConfig, ...] = (),
         noise_block: int = 1,
+        initial: tuple[float, float] | None = None,
     ):
         self.scenario = scenario
-        self.plant = BallBeamPlant(plant, noise, rng, r0=scenario.r0, faults=faults, noise_block=noise_block)
+        r0, rdot0 = (scenario.r0, 0.0) if initial is None else initial  # m, m/s
+        self.plant = BallBeamPlant(plant, noise, rng, r0=r0, rdot0=rdot0, faults=faults, noise_block=noise_block)
         self.pid = make_controller(controller, plant)
         self.Ts = plant.Ts
         self.dither_rng = dither_rng
@@ -96,10 +98,10 @@ class LocalLoop:
     def of_run(cls, cfg: RunConfig, scenario: ScenarioConfig | None = None, streams: str = "") -> LocalLoop:
         """The local loop of a run (its scenario and faults), or of another scenario such as the identification
         experiment (on the healthy plant), with the run seed's generators ``{streams}plant`` and
-        ``{streams}dither``."""
+        ``{streams}dither``; the run's own scenario starts from :meth:`~twinsync.config.RunConfig.initial_state`."""
         return cls(scenario or cfg.scenario, cfg.plant, cfg.noise, cfg.controller, rng_for(cfg.seed, f"{streams}plant"),
                    rng_for(cfg.seed, f"{streams}dither"), faults=cfg.faults if scenario is None else (),
-                   noise_block=NOISE_BLOCK)
+                   noise_block=NOISE_BLOCK, initial=cfg.initial_state() if scenario is None else None)
 
 
 @dataclass

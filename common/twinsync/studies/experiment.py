@@ -36,7 +36,7 @@ from twinsync.scoring.result import (
     to_json,
 )
 from twinsync.sysid.model import IdentifiedModel
-from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
+from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, prior_velocity_var, resolve
 from twinsync.twins.noise_model import noise_from_model
 
 
@@ -153,7 +153,7 @@ LINK_APPROXIMATION = ("the profile's base delay without jitter; loss independent
 def twin_prior(cfg: RunConfig) -> np.ndarray:
     """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
     honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
-    v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
+    v0 = prior_velocity_var(cfg.twin.knowledge == "oracle", cfg.scenario.initial_state)
     return np.diag([cfg.noise.measurement_var, v0])
 
 

@@ -15,6 +15,10 @@ What a twin knows is its :class:`TwinContext`, built by :meth:`TwinContext.of_ru
 * ``oracle``: the same plus ``noise`` (the plant's true :class:`~twinsync.config.NoiseConfig`) and ``r0`` (the
   true initial position, m): each twin starts from the truth, so the cost of each piece of knowledge can be
   measured.
+
+A scenario whose initial state is drawn (``scenario.initial_state``) tells the twins its distribution, never the
+draw: ``initial_state`` in the context, whose velocity variance is the Kalman twins' velocity prior
+(:func:`prior_velocity_var`; the oracle is handed the drawn position as its ``r0``).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from twinsync.config import (
     ControllerConfig,
+    InitialState,
     LimitsConfig,
     NoiseConfig,
     PlantConfig,
@@ -85,6 +90,7 @@ class TwinContext:
     limit_settings: LimitsConfig = field(default_factory=LimitsConfig)  # the run's [limits]
     noise: NoiseConfig | None = None  # oracle only: the plant's true noise variances
     r0: float | None = None  # oracle only: the plant's true initial position, m
+    initial_state: InitialState | None = None  # the stated distribution of a drawn initial state (None: fixed)
     noise_fits: Callable[[IdentifiedModel], NoiseFit] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -107,13 +113,20 @@ class TwinContext:
         """Whether the twin is handed the plant's true noise and initial position."""
         return self.settings.knowledge == "oracle"
 
+    @property
+    def velocity_var(self) -> float:
+        """The Kalman twins' velocity prior, (m/s)^2 (:func:`prior_velocity_var`)."""
+        return prior_velocity_var(self.oracle, self.initial_state)
+
     @classmethod
     def of_run(cls, cfg: RunConfig, model: IdentifiedModel) -> TwinContext:
         """The context of a run: ``noise`` and ``r0`` only when ``cfg.twin.knowledge`` is ``oracle``."""
         oracle = cfg.twin.knowledge == "oracle"
+        ini = cfg.scenario.initial_state
         return cls(model=model, setpoints=SetpointSchedule.of(cfg.scenario), controller=cfg.controller,
                    controller_plant=cfg.plant, settings=cfg.twin, limit_settings=cfg.limits,
-                   noise=cfg.noise if oracle else None, r0=cfg.scenario.r0 if oracle else None)
+                   noise=cfg.noise if oracle else None, r0=cfg.initial_state()[0] if oracle else None,
+                   initial_state=None if ini.distribution == "fixed" else ini)
 
     @classmethod
     def oracle_of(cls, model: IdentifiedModel, noise: NoiseConfig | None = None, r0: float = 0.0,
@@ -139,6 +152,15 @@ class Twin(Protocol):
 #: rest, known). Here, not in twins.kalman, so the bound's start-up transient reads them without the filter's imports.
 PRIOR_VELOCITY_VAR = 1.0
 ORACLE_VELOCITY_VAR = 1e-4
+
+
+def prior_velocity_var(oracle: bool, initial_state: InitialState | None = None) -> float:
+    """The Kalman twins' velocity prior, (m/s)^2: a drawn initial state's velocity variance (at least the oracle's,
+    so that the prior stays positive definite), else :data:`PRIOR_VELOCITY_VAR` (honest) or
+    :data:`ORACLE_VELOCITY_VAR` (oracle: the plant at rest)."""
+    if initial_state is not None and initial_state.distribution != "fixed":
+        return max(initial_state.v_sd ** 2, ORACLE_VELOCITY_VAR)
+    return ORACLE_VELOCITY_VAR if oracle else PRIOR_VELOCITY_VAR
 
 #: The twin classes registered so far, by canonical name: each architecture's module (twinsync.twins.names) is
 #: imported when first used, so naming and listing architectures (CLI help, config checks) costs no numerical imports.
@@ -170,4 +192,5 @@ def make_twin(name: str, ctx: TwinContext) -> Twin:
 
 
 __all__ = ["ARCHITECTURES", "ORACLE_VELOCITY_VAR", "PAPER_ARCHS", "PRIOR_VELOCITY_VAR", "REGISTRY",
-           "SetpointSchedule", "Twin", "TwinContext", "make_twin", "register", "resolve", "twin_class"]
+           "SetpointSchedule", "Twin", "TwinContext", "make_twin", "prior_velocity_var", "register", "resolve",
+           "twin_class"]

@@ -14,7 +14,8 @@ What it knows depends on ``settings.knowledge`` (:class:`~twinsync.twins.TwinCon
   of a diffuse position prior after that sample's update::
 
       x_0|0 = [y_first, 0]                  (P11 -> infinity: the update takes the measurement whole)
-      P_0|0 = diag(r, V0),  V0 = (1 m/s)^2  (PRIOR_VELOCITY_VAR)
+      P_0|0 = diag(r, V0),  V0 = (1 m/s)^2  (PRIOR_VELOCITY_VAR; a drawn initial state's stated velocity
+                                           variance where the scenario draws it: twinsync.twins.prior_velocity_var)
 
   V0: the twin does not know that the ball starts at rest, only that it is a ball on a beam: from rest at the
   full gear angle it reaches sqrt(2 |K| theta_max L) ~ 0.46 m/s over a 1 m beam, so 1 m/s is a prior that
@@ -49,7 +50,7 @@ from __future__ import annotations
 import numpy as np
 
 from twinsync.link.impairment import Packet
-from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
+from twinsync.twins import TwinContext, register
 from twinsync.twins import linear2 as lin
 from twinsync.twins.noise_model import NoiseFit, noise_fit_of
 from twinsync.twins.ring import PacketRing
@@ -72,12 +73,12 @@ class KalmanTwin:
         if ctx.oracle:
             assert ctx.noise is not None and ctx.r0 is not None  # TwinContext guarantees both for oracle
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
-            x0, P0 = np.array([[ctx.r0], [0.0]]), np.diag([r, ORACLE_VELOCITY_VAR])
+            x0, P0 = np.array([[ctx.r0], [0.0]]), np.diag([r, ctx.velocity_var])
         else:
             self.noise_fit = noise_fit if noise_fit is not None else noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
             # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
-            x0, P0 = np.zeros((2, 1)), np.diag([r, PRIOR_VELOCITY_VAR])
+            x0, P0 = np.zeros((2, 1)), np.diag([r, ctx.velocity_var])
         self.m = lin.Coeffs.of(ctx.model)
         self._c = self.m.floats()
         self.kf = lin.Kalman2(self.m, q, r, x0.copy(), P0.copy())  # floats, written out (twinsync.twins.linear2)
@@ -112,7 +113,7 @@ class KalmanTwin:
             kf.s = lin.update(st, pkt.y, m, self.r)
         else:
             kf.x = np.array([[pkt.y], [0.0]])  # x_0|0 = [y, 0]
-            kf.P = np.diag([self.r, PRIOR_VELOCITY_VAR])  # P_0|0 = diag(r, V0)
+            kf.P = self.P0.copy()  # P_0|0 = diag(r, V0)
 
     def _fold(self) -> None:
         """Fold every buffered sample from the oldest unfolded one on, in sample order (rewinding if needed)."""

@@ -76,7 +76,7 @@ import numpy as np
 import scipy.linalg
 
 from twinsync.link.impairment import Packet
-from twinsync.twins import ORACLE_VELOCITY_VAR, PRIOR_VELOCITY_VAR, TwinContext, register
+from twinsync.twins import TwinContext, register
 from twinsync.twins.noise_model import NoiseFit, noise_fit_of
 from twinsync.twins.ring import PacketRing
 
@@ -176,11 +176,11 @@ class UKFTwin:
         if ctx.oracle:
             assert ctx.noise is not None and ctx.r0 is not None  # TwinContext guarantees both for oracle
             q, r = ctx.noise.process_var, ctx.noise.measurement_var
-            x0, P0 = np.array([ctx.r0, 0.0, K0]), np.diag([r, ORACLE_VELOCITY_VAR, var_K0])
+            x0, P0 = np.array([ctx.r0, 0.0, K0]), np.diag([r, ctx.velocity_var, var_K0])
         else:
             self.noise_fit = noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
-            x0, P0 = np.array([0.0, 0.0, K0]), np.diag([r, PRIOR_VELOCITY_VAR, var_K0])
+            x0, P0 = np.array([0.0, 0.0, K0]), np.diag([r, ctx.velocity_var, var_K0])
         self.q, self.r = float(q), float(r)
         self.q_K = (GAIN_DRIFT_REL * K0) ** 2 / (GAIN_DRIFT_S / Ts)  # q_K = (0.2 K_id)^2 / (20 s / Ts)
         # plain floats for the process and measurement models (each is applied to 7 sigma points per sample)
@@ -323,7 +323,7 @@ class UKFTwin:
                 x, P = self._predict(x, P, du, Q)
             return self._update(x, P, float(pkt.y), R)
         # the diffuse position prior's limit after the first sample: x = [y, 0, K_id]
-        return (float(pkt.y), 0.0, self.K_id), (self.r, 0.0, 0.0, 0.0, PRIOR_VELOCITY_VAR, 0.0,
+        return (float(pkt.y), 0.0, self.K_id), (self.r, 0.0, 0.0, 0.0, float(self.P0[1, 1]), 0.0,
                                                 0.0, 0.0, float(self.P0[2, 2]))
 
     def _fold(self) -> None:
