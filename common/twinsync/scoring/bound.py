@@ -69,6 +69,13 @@ uplink delay (at tick k the twin holds the samples <= k - D), q = process_var, R
     transient (ticks k < D predict from the prior alone) and its mean over a run of n samples,
     ``run_mean_abs``, which is what a run's mean |e| is to be compared with.
 
+    Loss that is not independent (Gilbert-Elliott, 4-state, outages, flapping, queue drops, corruption:
+    :func:`twinsync.link.netem.independent_loss`) takes the same recursion over patterns drawn by the link core
+    itself (:func:`link_bound`: fresh links on generators spawned from ``rng``), over the run from the prior, its
+    steady part at t >= the settling window; :func:`pattern_bound` is the recursion on given patterns, e.g. the
+    run's own (``Bounds.pattern``). The delay stays the profile's base delay D: a queue only delays a packet
+    further, but jitter may bring one in earlier, so on a jittery link the figure is approximate (and says so).
+
 The headline is :func:`ratio`: the best twin's mean |e| over (c)'s run mean (or steady figure), uncertain by
 ``Bounds.ratio_sd`` for one run. :func:`bounds` computes all three; :func:`bounds_for_run` takes them from a
 ``RunConfig``. :func:`kalman_bound` / :class:`KalmanBound` (the old API) are unchanged and give (b1).
@@ -83,6 +90,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from twinsync.config import ControllerConfig, NoiseConfig, PlantConfig, RunConfig
+from twinsync.link.netem import NetemProfile
 from twinsync.sysid.model import IdentifiedModel
 
 
@@ -613,7 +621,7 @@ def pattern_bound(plant: PlantConfig, noise: NoiseConfig, D: int, P0: np.ndarray
                         steady_mean_abs_se=None if steady is None else _se(steady))
 
 
-def link_bound(plant: PlantConfig, noise: NoiseConfig, D: int, profile, rng: np.random.Generator, n: int,
+def link_bound(plant: PlantConfig, noise: NoiseConfig, D: int, profile: NetemProfile, rng: np.random.Generator, n: int,
                P0: np.ndarray, settle_s: float, *, patterns: int = 32, target_rel_se: float = 0.005,
                max_patterns: int = 512) -> PatternBound:
     """(c) for the link ``profile`` (a :class:`~twinsync.link.netem.NetemProfile`) over a run of ``n`` samples: a
@@ -751,7 +759,7 @@ class Bounds:
 def bounds(plant: PlantConfig, noise: NoiseConfig, delay_s: float, loss: float, model: IdentifiedModel | None,
            rng: np.random.Generator, n_samples: int | None = None, prior_P0: np.ndarray | None = None, *,
            controller: ControllerConfig | None = None, setpoint: float | Sequence[float] | np.ndarray = 0.0,
-           design_noise: NoiseConfig | None = None, patterns: int = 256, link=None,
+           design_noise: NoiseConfig | None = None, patterns: int = 256, link: NetemProfile | None = None,
            arrived: np.ndarray | None = None, settle_s: float | None = None) -> Bounds:
     """The three figures for a plant, its noise, the uplink (delay s, loss probability) and, for (b), the
     identified ``model``. ``rng`` drives (c)'s Monte Carlo; with ``n_samples`` and ``prior_P0`` (the twin's
