@@ -11,6 +11,7 @@ import pytest
 
 from tests.system import one_line_error, run_system, twinsync
 from twinsync.config import ConfigError, RunConfig, load_config
+from twinsync.fastpath import fast_paths
 from twinsync.logs.run_log import load_run
 from twinsync.plant.loop import LocalLoop
 from twinsync.studies.experiment import run_experiment, twin_prior
@@ -38,6 +39,9 @@ def test_a_drawn_initial_state_is_seeded_within_its_distribution_and_the_twin_is
     assert TwinContext.of_run(fixed, model_seed0).velocity_var == PRIOR_VELOCITY_VAR
     oracle = TwinContext.of_run(cfg.with_overrides({"twin.knowledge": "oracle"}), model_seed0)
     assert oracle.r0 == r0
+    paths = fast_paths(cfg, "kalman")  # the batch plants and twins start at r0 at rest: the scalar cores run it
+    assert paths.plant == paths.batch_twin == paths.online_twin == "a drawn initial state"
+    assert fast_paths(fixed, "kalman").plant is None
 
 
 @pytest.mark.parametrize("over, needle", [
