@@ -15,7 +15,7 @@ from twinsync.fastpath import fast_paths
 from twinsync.logs.run_log import load_run
 from twinsync.plant.loop import LocalLoop
 from twinsync.studies.experiment import run_experiment, twin_prior
-from twinsync.twins import PRIOR_VELOCITY_VAR, TwinContext
+from twinsync.twins import PRIOR_VELOCITY_VAR, TwinContext, make_twin
 
 DRAWN = {"scenario.initial_state.distribution": "uniform", "scenario.initial_state.r_mean": 0.4,
          "scenario.initial_state.r_sd": 0.1, "scenario.initial_state.v_sd": 0.2}
@@ -36,6 +36,9 @@ def test_a_drawn_initial_state_is_seeded_within_its_distribution_and_the_twin_is
     honest = TwinContext.of_run(cfg, model_seed0)
     assert honest.r0 is None and honest.initial_state == cfg.scenario.initial_state
     assert honest.velocity_var == pytest.approx(0.04) and twin_prior(cfg)[1, 1] == honest.velocity_var
+    assert twin_prior(cfg)[0, 0] == pytest.approx(0.01) and honest.prior_r == 0.4  # the distribution's, not the draw
+    for arch in ("kalman", "ukf", "pid-tracking"):  # before any packet: the stated mean position
+        assert make_twin(arch, honest).step(0) == pytest.approx(0.4, rel=0.02), arch
     assert TwinContext.of_run(fixed, model_seed0).velocity_var == PRIOR_VELOCITY_VAR
     oracle = TwinContext.of_run(cfg.with_overrides({"twin.knowledge": "oracle"}), model_seed0)
     assert oracle.r0 == r0

@@ -152,9 +152,11 @@ LINK_APPROXIMATION = ("the profile's base delay without jitter; loss independent
 
 def twin_prior(cfg: RunConfig) -> np.ndarray:
     """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
-    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
-    v0 = prior_velocity_var(cfg.twin.knowledge == "oracle", cfg.scenario.initial_state)
-    return np.diag([cfg.noise.measurement_var, v0])
+    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior; with a drawn initial
+    state, honest, the distribution's (position and velocity variances), oracle, the drawn position's."""
+    oracle, ini = cfg.twin.knowledge == "oracle", cfg.scenario.initial_state
+    drawn = ini.distribution != "fixed" and not oracle  # the twin knows the distribution: the prior at sample 0
+    return np.diag([ini.r_sd ** 2 if drawn else cfg.noise.measurement_var, prior_velocity_var(oracle, ini)])
 
 
 def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,

@@ -17,8 +17,9 @@ What a twin knows is its :class:`TwinContext`, built by :meth:`TwinContext.of_ru
   measured.
 
 A scenario whose initial state is drawn (``scenario.initial_state``) tells the twins its distribution, never the
-draw: ``initial_state`` in the context, whose velocity variance is the Kalman twins' velocity prior
-(:func:`prior_velocity_var`; the oracle is handed the drawn position as its ``r0``).
+draw: ``initial_state`` in the context, whose position mean is what the twins start from before their first
+packet (``prior_r``) and whose velocity variance is the Kalman twins' velocity prior (:func:`prior_velocity_var`);
+the oracle is handed the drawn position as its ``r0``.
 """
 
 from __future__ import annotations
@@ -112,6 +113,12 @@ class TwinContext:
     def oracle(self) -> bool:
         """Whether the twin is handed the plant's true noise and initial position."""
         return self.settings.knowledge == "oracle"
+
+    @property
+    def prior_r(self) -> float:
+        """The prior mean of the ball's initial position, m: a drawn initial state's ``r_mean``, else 0 m (what
+        the twins output before their first packet)."""
+        return self.initial_state.r_mean if self.initial_state is not None else 0.0
 
     @property
     def velocity_var(self) -> float:

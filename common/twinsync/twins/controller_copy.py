@@ -34,6 +34,7 @@ class ControllerCopyTwin:
         self.pid = make_controller(ctx.controller, ctx.controller_plant)
         r0 = ctx.r0 if ctx.oracle else None
         self.model = ModelState(ctx.model, 0.0 if r0 is None else r0)
+        self.before = ctx.prior_r  # the output before the first packet, m
         self.y_fb: float | None = r0  # newest received measurement (held on loss), m; None: none yet
         self.started = r0 is not None
 
@@ -52,7 +53,7 @@ class ControllerCopyTwin:
     def step(self, k: int) -> float:
         self.gate.stepped(k)
         if not self.started:
-            return 0.0
+            return self.before
         y = self.model.y
         u = self.pid.step(self.setpoints.setpoint(k * self.Ts), self.y_fb)
         self.model.advance(u)

@@ -25,7 +25,8 @@ What it knows depends on ``settings.knowledge`` (:class:`~twinsync.twins.TwinCon
   nowcast's mean |e| is 1.06x the bound against 1.04x for the oracle's prior at rest; a prior of (0.5 m/s)^2
   gains 0.3 %, one of (0.1 m/s)^2 1 % (knowing "at rest" is what closes the gap).
 
-  Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant yet).
+  Before its first packet the twin outputs the diffuse prior's mean, 0 m (it knows nothing of the plant yet), or
+  a drawn initial state's stated mean position (``TwinContext.prior_r``).
 * ``oracle``: Q = diag(0, noise.process_var), R = noise.measurement_var (the plant's true noise), prior
   x0 = [r0, 0], P0 = diag(measurement_var, 1e-4) at sample 0, predicted to the first received sample (with
   u = 0 rad, none received yet) and updated with it.
@@ -77,8 +78,8 @@ class KalmanTwin:
         else:
             self.noise_fit = noise_fit if noise_fit is not None else noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
-            # diffuse: x0 = [0, 0] is only the output before the first packet; _start takes the first sample
-            x0, P0 = np.zeros((2, 1)), np.diag([r, ctx.velocity_var])
+            # diffuse: x0 = [prior_r, 0] is only the output before the first packet; _start takes the first sample
+            x0, P0 = np.array([[ctx.prior_r], [0.0]]), np.diag([r, ctx.velocity_var])
         self.m = lin.Coeffs.of(ctx.model)
         self._c = self.m.floats()
         self.kf = lin.Kalman2(self.m, q, r, x0.copy(), P0.copy())  # floats, written out (twinsync.twins.linear2)

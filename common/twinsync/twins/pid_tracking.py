@@ -71,6 +71,7 @@ class PidTrackingTwin:
         self.w = w  # closed-loop bandwidth, rad/s (three poles at -w)
         r0 = ctx.r0 if ctx.oracle else None
         self.model = ModelState(ctx.model, 0.0 if r0 is None else r0)
+        self.before = ctx.prior_r  # the output before the first packet, m
         self.Ts = ctx.model.Ts
         self.gain = ctx.model.acceleration_gain  # m/s^2 per rad
         self.kp, self.ki, self.kd = 3 * w * w, w**3, 3 * w
@@ -105,7 +106,7 @@ class PidTrackingTwin:
     def step(self, k: int) -> float:
         self.gate.stepped(k)
         if not self.started:
-            return 0.0
+            return self.before
         y = self.model.y
         e = self.ref - y
         a = self.tf / (self.tf + self.Ts)

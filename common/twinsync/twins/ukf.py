@@ -180,7 +180,7 @@ class UKFTwin:
         else:
             self.noise_fit = noise_fit_of(ctx)
             q, r = self.noise_fit.q, self.noise_fit.r
-            x0, P0 = np.array([0.0, 0.0, K0]), np.diag([r, ctx.velocity_var, var_K0])
+            x0, P0 = np.array([ctx.prior_r, 0.0, K0]), np.diag([r, ctx.velocity_var, var_K0])
         self.q, self.r = float(q), float(r)
         self.q_K = (GAIN_DRIFT_REL * K0) ** 2 / (GAIN_DRIFT_S / Ts)  # q_K = (0.2 K_id)^2 / (20 s / Ts)
         # plain floats for the process and measurement models (each is applied to 7 sigma points per sample)
