@@ -185,7 +185,7 @@ class InitialState:
     """``[scenario.initial_state]``: the ball's initial position and velocity drawn per run (``distribution``
     uniform or normal, of mean ``r_mean`` m and standard deviation ``r_sd`` m in position, mean 0 and ``v_sd`` m/s
     in velocity, independent; uniform: mean +- sqrt(3) sd; normal: cut at +-4 sd), or ``fixed``: the scenario's
-    ``r0``, at rest. The twins are told the distribution (their velocity prior), never the draw."""
+    ``r0``, at rest. The twins are told the distribution (their start and velocity prior), never the draw."""
 
     distribution: str = "fixed"
     r_mean: float = 0.5  # m
