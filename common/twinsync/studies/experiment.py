@@ -36,7 +36,7 @@ from twinsync.scoring.result import (
     to_json,
 )
 from twinsync.sysid.model import IdentifiedModel
-from twinsync.twins import ORACLE_VELOCITY_VAR, PAPER_ARCHS, PRIOR_VELOCITY_VAR, TwinContext, make_twin, resolve
+from twinsync.twins import PAPER_ARCHS, TwinContext, make_twin, prior_velocity_var, resolve
 from twinsync.twins.noise_model import noise_from_model
 
 
@@ -144,15 +144,19 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
     return out
 
 
-#: How the bound sees a netem link: it knows a fixed delay and independent loss only.
-LINK_APPROXIMATION = "the profile's base delay without jitter, independent loss at its stationary rate"
+#: How the bound sees a netem link: a fixed delay; loss independent at its stationary rate, or (where it is not
+#: independent) the link's own loss process in (c)'s Monte Carlo (``link_mc_*``).
+LINK_APPROXIMATION = ("the profile's base delay without jitter; loss independent at its stationary rate, or the "
+                      "link's own loss process where it is not independent")
 
 
 def twin_prior(cfg: RunConfig) -> np.ndarray:
     """The Kalman twin's initial error covariance in [r, r'] (m^2, (m/s)^2) for the bound's start-up transient:
-    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior."""
-    v0 = ORACLE_VELOCITY_VAR if cfg.twin.knowledge == "oracle" else PRIOR_VELOCITY_VAR
-    return np.diag([cfg.noise.measurement_var, v0])
+    honest, the first measurement's variance and a diffuse velocity; oracle, the old tight prior; with a drawn initial
+    state, honest, the distribution's (position and velocity variances), oracle, the drawn position's."""
+    oracle, ini = cfg.twin.knowledge == "oracle", cfg.scenario.initial_state
+    drawn = ini.distribution != "fixed" and not oracle  # the twin knows the distribution: the prior at sample 0
+    return np.diag([ini.r_sd ** 2 if drawn else cfg.noise.measurement_var, prior_velocity_var(oracle, ini)])
 
 
 def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...] = PAPER_ARCHS,
