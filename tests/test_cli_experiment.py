@@ -15,6 +15,8 @@ from tests.system import one_line_error, twinsync
         (["experiment", "--delay", "-0.1"], "--delay"),
         (["experiment", "--loss", "1.0"], "[0, 1)"),
         (["experiment", "--loss", "-0.2"], "--loss"),
+        (["experiment", "--loss", "100%"], "`twinsync net set loss=100%` cuts a running one"),
+        (["experiment", "--loss", "ten"], "a probability (0.1) or a percentage (10%)"),
         (["experiment", "--model", "/nonexistent/model.json"], "not found"),
         (["experiment", "--seed", "abc"], "--seed"),
         (["bogus"], "invalid choice"),
@@ -22,6 +24,14 @@ from tests.system import one_line_error, twinsync
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     one_line_error(twinsync(*args), needle)
+
+
+@pytest.mark.parametrize("text", ["10%", "0.1", "2.5%", "0"])
+def test_loss_is_read_by_one_parser_on_the_command_line_and_in_net_set(text):
+    from twinsync.link.netem import parse_assignments
+    from twinsync.services.cli.run_args import FLAG_TYPES
+
+    assert FLAG_TYPES["loss"](text) == parse_assignments([f"loss={text}"])["loss"]
 
 
 def test_corrupt_model_file_is_one_line_and_exit_2(tmp_path):
@@ -35,6 +45,8 @@ def test_identify_then_experiment_json(tmp_path):
     r = twinsync("identify", "--seed", "0", "-o", str(model), "--json")
     assert r.returncode == 0, r.stderr
     assert abs(json.loads(r.stdout)["gain_error"]) < 0.05
+    poles = json.loads(r.stdout)["poles"]  # numbers, [re, im] each
+    assert len(poles) == 2 and all(len(p) == 2 and all(isinstance(x, float) for x in p) for p in poles)
     r = twinsync("experiment", "--model", str(model), "--duration", "20", "--json", "--plot-dir",
                  str(tmp_path / "plots"))
     assert r.returncode == 0, r.stderr

@@ -3,6 +3,7 @@ refusals, the fleet wire's, and one fleet of 20 in lockstep over Zenoh, bit-iden
 in-process runs. The fleet forms of the plant loop, the link and the twin against their scalar forms:
 tests/test_forms.py."""
 
+import re
 from dataclasses import replace
 
 import msgspec
@@ -183,6 +184,9 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     assert json.loads(r.stdout) == result
     table = format_fleet(result, per_plant=True)
     assert "fleet of 20 plants" in table and all(f"  {c.plant_id} " in table for c in fleet.configs())
+    assert "plants by mean|e| (the 5 worst of 20): p" in table and "worst p" not in table  # one label, once
+    assert re.search(r"mean_abs_error_true +mean 0\.\d{4} m  min 0\.\d{4} m  max 0\.\d{4} m", table), table
+    one_line_error(twinsync("replay", str(log)), "a fleet log cannot be replayed (yet)")
     with pytest.raises(UsageError, match="a fleet log is reported on its own"):
         cmd_report.run(argparse.Namespace(logs=[log, log], json=False, plot=None))
 

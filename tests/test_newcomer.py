@@ -99,7 +99,7 @@ def test_report_says_a_run_is_partial(tmp_path, model_file):
     proc.communicate(timeout=30)
     r = twinsync("report", str(log))
     assert r.returncode == 0, r.stderr
-    assert "partial run" in r.stdout and "of 3000 samples" in r.stdout
+    assert r.stdout.count("partial run") == 1 and "of 3000 samples" in r.stdout  # warned once; exit 0: scored
     r = twinsync("report", str(log), "--json")
     assert json.loads(r.stdout)["complete"] is False
 

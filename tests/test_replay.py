@@ -61,6 +61,17 @@ def test_replay_afresh_with_another_impairment_changes_the_loss_pattern(tmp_path
     again = load_run(out)
     assert again.packets_lost > 3 * load_run(recording).packets_lost
     assert np.array_equal(again.r, load_run(recording).r)
+    heads = [ln for ln in r.stdout.splitlines() if "architecture" in ln and "mean|e| true" in ln]
+    assert len(heads) == 1 and heads[0].startswith("architecture"), r.stdout  # one table, the evaluator's not relayed
+    rows = [ln.split()[:2] for ln in r.stdout.splitlines() if ln.startswith(("recorded ", "replayed "))]
+    assert rows == [["recorded", "pid-tracking"], ["replayed", "pid-tracking"]], r.stdout  # beside the recording's
+
+
+def test_replay_log_paths_that_cannot_be_are_refused_in_one_line(tmp_path, recording):
+    one_line_error(replay(str(recording), "--arch", "paper", "--log", str(tmp_path / "x.mcap")), "a folder")
+    assert not (tmp_path / "x.mcap").exists()
+    (tmp_path / "a.mcap").write_bytes(b"")
+    one_line_error(replay(str(recording), "--log", str(tmp_path / "a.mcap" / "x.mcap")), "a.mcap is a file")
 
 
 @pytest.mark.parametrize("content", [b"", b"not an mcap file at all", None])
@@ -136,6 +147,8 @@ def test_realtime_replay_at_a_speed_factor(tmp_path, recording):
     twin_times = [lt for lt, _, _ in again.log.messages("/twin")]
     recorded_s = len(original.k) * 0.01
     assert (max(twin_times) - min(twin_times)) / 1e9 < recorded_s / 2  # paced 8x faster than recorded
+    plant = again.result()["lateness"]["plant"]  # the replay's: against its own clock, not the recording's
+    assert plant["ticks"] == len(original.k) and plant["median_ms"] > -plant["period_ms"]
 
 
 def test_the_replay_service_republishes_every_logged_payload_to_a_subscriber(tmp_path):

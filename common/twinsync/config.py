@@ -263,7 +263,9 @@ class NetworkConfig:
 
         _need(self.model in IMPAIRMENTS, "model", f"unknown model {self.model!r} (known: {', '.join(IMPAIRMENTS)})")
         _non_negative(self, "delay_s")
-        _need(0.0 <= self.loss < 1.0, "loss", f"must be in [0, 1) (got {self.loss})")
+        _need(0.0 <= self.loss < 1.0, "loss", f"must be in [0, 1) (got {self.loss:g}): a run's link passes packets "
+              "(`twinsync net set loss=100%` cuts a running one)" if self.loss >= 1 else
+              f"must be in [0, 1) (got {self.loss:g})")
 
     def link(self) -> NetemProfile:
         """The uplink as a netem profile (``bernoulli``: exactly its delay and loss, the same fates)."""

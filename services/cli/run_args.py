@@ -29,7 +29,14 @@ NAMED = {
     "namespace": ("namespace", "key prefix of every Zenoh key (default {})"),
     "plant": ("plant_id", "plant instance id (default {})"),
 }
-FLAG_TYPES = {"seed": int, "duration": float, "delay": float, "loss": float}
+def _loss(text: str) -> float:
+    """--loss: a probability (0.1) or a percentage (10%), read as ``net set loss=`` reads it."""
+    from twinsync.link.netem import parse_probability
+
+    return parse_probability(text)
+
+
+FLAG_TYPES = {"seed": int, "duration": float, "delay": float, "loss": _loss}
 
 
 def add_config_arguments(p: argparse.ArgumentParser, named: tuple[str, ...] = tuple(NAMED),
@@ -89,8 +96,8 @@ def config_from_args(args: argparse.Namespace, base: RunConfig | None = None) ->
         try:
             over[key] = conv(text)
         except ValueError:
-            raise ConfigError(key, f"--{name} must be {'a whole number' if conv is int else 'a number'} "
-                                   f"(got {text!r})") from None
+            what = {int: "a whole number", _loss: "a probability (0.1) or a percentage (10%)"}.get(conv, "a number")
+            raise ConfigError(key, f"--{name} must be {what} (got {text!r})") from None
     flags = {(_NETEM_KEYS.get(NAMED[name][0], NAMED[name][0]) if cfg.network.model == "netem" else NAMED[name][0]):
              name for name in NAMED if getattr(args, f"cfg_{name}", None) is not None}
     for item in getattr(args, "set_keys", []):
@@ -172,6 +179,14 @@ def output_file(path: Path, what: str, *, force: bool = False, inputs: tuple[Pat
     return as_named(path, real)
 
 
+def _not_a_folder(path: Path) -> Path | None:
+    """The nearest existing one of ``path`` and its parents if it is not a folder (a file in the way), else None."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
+
+
 def writable_file(path: Path, what: str, make_folder: bool = True) -> Path:
     """``path`` if a file can be created there (its folder is made, unless not ``make_folder``; a probe left
     nowhere); ValueError otherwise."""
@@ -179,6 +194,8 @@ def writable_file(path: Path, what: str, make_folder: bool = True) -> Path:
     try:
         if path.is_dir():
             raise IsADirectoryError(21, "is a folder")
+        if (block := _not_a_folder(path.parent)) is not None:
+            raise ValueError(f"cannot write the {what} {path}: {block} is a file, not a folder")
         if make_folder:
             path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "ab"):
@@ -195,6 +212,9 @@ def writable_dir(path: Path, what: str) -> Path:
     ValueError otherwise. Returned as given, or resolved if it holds a ``..`` (which only the resolved path
     reaches)."""
     real = resolved(path, what)
+    if (block := _not_a_folder(real)) is not None:
+        raise ValueError(f"the {what} {path} cannot be a folder: {block} is a file" + (
+            "" if block == real else ", not a folder"))
     try:
         real.mkdir(parents=True, exist_ok=True)
         probe = real / ".twinsync-write-test"

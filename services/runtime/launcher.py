@@ -409,14 +409,14 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
                      peer_grace: float | None = None, run_id: str | None = None,
-                     secret: Path | None = None, insecure: bool = False) -> dict[str, list[str]]:
+                     secret: Path | None = None, insecure: bool = False, quiet: bool = False) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration;
     ``insecure``: none, ``--insecure``, a benchmark's comparison); the twin and evaluator the same model; a fresh
     loopback mesh (or the ``mesh`` given); ``live`` ([HOST:]PORT) has the evaluator serve the run to Foxglove;
     ``peer_grace`` (s): how long a service waits for a peer it needs that is gone (longer than a restart takes,
     under a restart policy); ``run_id``: the run's id, given to every service (a restarted evaluator then writes
-    the next segment of its log)."""
+    the next segment of its log); ``quiet``: the evaluator prints no table at the end (the caller prints its own)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
     auth = ["--insecure"] if insecure else ["--secret", str(run_secret(Path(config).parent) if secret is None
                                                            else secret)]
@@ -430,6 +430,6 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
-                     + (["--live", live] if live is not None else []),
+                     + (["--quiet"] if quiet else []) + (["--live", live] if live is not None else []),
     }
     return {s: [sys.executable, "-m", f"twinsync.services.single.{s}", *own[s], *run, *mesh[s]] for s in services}

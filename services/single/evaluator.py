@@ -100,6 +100,7 @@ def parser() -> ServiceParser:
     p.add_argument("--model", default=None, help="identified model JSON (for the bound; default: identify)")
     p.add_argument("--source", default="", help="the log a replay comes from (run record)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object at the end")
+    p.add_argument("--quiet", action="store_true", help="print no table at the end (its launcher prints its own)")
     p.add_argument("--live", default=None, metavar="[HOST:]PORT",
                    help="serve every logged channel live to the Foxglove app (foxglove-sdk WebSocket server, "
                         "loopback unless a host is given; port 0: any free one)")
@@ -171,7 +172,7 @@ def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> 
         finish_run(sh, log, result, path)
     if args.json:
         print(json.dumps(to_json(result), indent=2), flush=True)
-    else:
+    elif not args.quiet:
         print(format_table(result, title=f"run: {run.tally.arch}, clock {cfg.clock}, {cfg.summary()}, "
                                          f"{result['packets_lost']} packets lost"), flush=True)
         print(run.tally.counts_line(), flush=True)

@@ -206,12 +206,15 @@ class TwinService:
                 for why in node.drain_refusals():
                     sh.count_bad(item[0], why)
         wake = time.time_ns()
-        self.publish(node.tick(wake))
+        sent = self.publish(node.tick()).sent_ns
+        if node.lateness is not None:  # when its output was sent, as the evaluator counts it (one late-tick count)
+            node.lateness.record(sent - due)
         if self.trace is not None:
             self.trace.add(node.k - 1, due, wake, time.time_ns())
 
-    def publish(self, t: TwinTick, into: list[TwinSample] | None = None) -> None:
-        """Publish tick t's output (``into``: append it, for a batch); once rejoined and in sync, say so."""
+    def publish(self, t: TwinTick, into: list[TwinSample] | None = None) -> TwinSample:
+        """Publish tick t's output (``into``: append it, for a batch), and return it; once rejoined and in sync,
+        say so."""
         node, Ts = self.node, self.Ts
         out = TwinSample(self.plant, self.twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
                          t.sync_est, t.alarm, t.stale)
@@ -223,6 +226,7 @@ class TwinService:
             self.resync_said = True
             print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
                   f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
+        return out
 
 
 def _resume_silence_s() -> float:
@@ -234,13 +238,11 @@ def _resume_silence_s() -> float:
 
 
 def _report_lateness(node: TwinNode | None) -> None:
-    """Realtime: the twin's late ticks, and one plain line if it fell behind."""
+    """Realtime: one plain line if the twin fell behind (its late ticks are the evaluator's count: the same
+    outputs' send times against the same due times)."""
     if node is None or node.lateness is None:
         return
-    s = node.lateness.summary()
-    print(f"twin: lateness ticks {s['ticks']} late {s['late_ticks']} median {s['median_ms']:.2f} ms "
-          f"p99 {s['p99_ms']:.2f} ms max {s['max_ms']:.2f} ms", flush=True)
-    if (line := fell_behind(s)) is not None:
+    if (line := fell_behind(node.lateness.summary())) is not None:
         print(f"twin: warning: {line}", file=sys.stderr, flush=True)
 
 

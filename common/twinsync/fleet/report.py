@@ -105,14 +105,17 @@ def format_fleet(result: dict, per_plant: bool = False) -> str:
     for name in ("mean_abs_error_true", "rms_error_true", "settling_time_s", "alarms_raised"):
         s = f["metrics"].get(name)
         if s:
-            lines.append(f"  {name:<24} mean {s['mean']:.6g}  min {s['min']:.6g}  max {s['max']:.6g} "
+            q = _QUANTITY[name]
+            lines.append(f"  {name:<24} mean {q(s['mean'], True)}  min {q(s['min'])}  max {q(s['max'])} "
                          f"({s['plants']} plants)")
     scored = {pid: p for pid, p in result["plants"].items() if "architectures" in p}
     worst = sorted(scored.items(),
                    key=lambda kv: -(kv[1]["architectures"][f["arch"]]["mean_abs_error_true"] or 0))[:5]
-    for pid, p in worst:
-        lines.append(f"  worst {pid}: mean|e| {p['architectures'][f['arch']]['mean_abs_error_true']:.6g} m, "
-                     f"{p['packets_lost']} lost")
+    if worst:
+        which = "worst first" if len(worst) == len(scored) else f"the {len(worst)} worst of {len(scored)}"
+        lines.append(f"  plants by mean|e| ({which}): " + ", ".join(
+            f"{pid} {_m(p['architectures'][f['arch']]['mean_abs_error_true'])} ({p['packets_lost']} lost)"
+            for pid, p in worst))
     for name, s in (result.get("lateness") or {}).items():
         p99 = "" if s.get("p99_ms") is None else f" (p99 {s['p99_ms']:.2f} ms)"
         lines.append(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']}{p99}")
@@ -142,12 +145,27 @@ def plant_rows(result: dict) -> list[tuple[str, ...]]:
             continue  # not scored
         m = p["architectures"][arch]
         rows.append((pid, str(p["seed"]), str(p["samples"]), str(p["packets_lost"]),
-                     _g(m.get("mean_abs_error_true")), _g(m.get("rms_error_true")), _g(m.get("alarms_raised"))))
+                     _m(m.get("mean_abs_error_true"), unit=""), _m(m.get("rms_error_true"), unit=""),
+                     _n(m.get("alarms_raised"))))
     return rows
 
 
-def _g(v) -> str:
-    return "-" if v is None else f"{v:.6g}"
+def _m(v: float | None, mean: bool = False, unit: str = " m") -> str:
+    """An error in m, as every table gives it (4 decimals)."""
+    return "-" if v is None else f"{v:.4f}{unit}"
+
+
+def _s(v: float | None, mean: bool = False) -> str:
+    """A time in s (2 decimals)."""
+    return "-" if v is None else f"{v:.2f} s"
+
+
+def _n(v: float | None, mean: bool = False) -> str:
+    """A count: a plant's whole, a mean over plants with 3 significant figures."""
+    return "-" if v is None else f"{v:.3g}" if mean else f"{v:.0f}"
+
+
+_QUANTITY = {"mean_abs_error_true": _m, "rms_error_true": _m, "settling_time_s": _s, "alarms_raised": _n}
 
 
 __all__ = ["CONTROL_TOPIC", "fleet_log_result", "format_fleet", "is_fleet_log", "plant_rows", "result_of"]

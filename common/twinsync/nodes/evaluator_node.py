@@ -249,6 +249,7 @@ class EvaluatorNode:
         self.ended_at: float | None = None  # monotonic s when the plant's end arrived
         self.lateness: dict[str, Lateness] = {}  # realtime: per node, how late it ran (from the messages' times)
         self.t0_ns = self.period_ns = 0
+        self.replayed = False  # the run is a replay: its uplink carries the recording's send times
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
 
     @classmethod
@@ -470,6 +471,7 @@ class EvaluatorNode:
                 self.n = int(msg.body.get("n", 0))
                 if self.clock == "lockstep" and "t0_ns" in msg.body:
                     self._t0_grid = int(msg.body["t0_ns"])
+                self.replayed = msg.body.get("replay_of") is not None
                 if msg.body.get("clock") == "realtime" and "t0_ns" in msg.body:
                     self._start_lateness(int(msg.body["t0_ns"]), float(msg.body.get("Ts", self.Ts)))
             elif msg.kind == "end":
@@ -624,14 +626,19 @@ class EvaluatorNode:
 
     def _start_lateness(self, t0_ns: int, period_s: float) -> None:
         """Real time: from the start message's t0 and wall period, each node's due times (the plant samples at
-        t0 + k P, the twin ticks at t0 + (k + 1/2) P, the proxy delivers at each packet's arrival time)."""
+        t0 + k P, the twin ticks at t0 + (k + 1/2) P, the proxy delivers at each packet's arrival time). A tick's
+        lateness is when its message was sent (the twin's: its output, stepped and sent) after its due time; a
+        replay republishes the recorded uplink as logged, so there the plant's is the sample's arrival here
+        against the replay's own clock."""
         self.t0_ns, self.period_ns = t0_ns, round(period_s * 1e9)
         self.lateness = {name: Lateness(self.period_ns, capacity=LATENESS_KEPT) for name in LATENESS_NODES}
 
     def _lateness(self, msg: Message, arrival_ns: int | None) -> None:
         cls = type(msg)  # (not isinstance: a Struct class's check costs more than the type's identity)
         if cls is UplinkSample:
-            self.lateness["plant"].record(msg.sent_ns - (self.t0_ns + msg.k * self.period_ns))
+            sent = arrival_ns if self.replayed else msg.sent_ns
+            if sent is not None:
+                self.lateness["plant"].record(sent - (self.t0_ns + msg.k * self.period_ns))
         elif cls is TwinSample:
             self.lateness["twin"].record(msg.sent_ns - (self.t0_ns + round((msg.k + TICK_PHASE) * self.period_ns)))
         elif cls is CloudFrame and arrival_ns is not None and msg.tick is None:

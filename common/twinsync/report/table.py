@@ -207,9 +207,6 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
         for name, s in lateness.items():
             if (why := fell_behind(s)) is not None:
                 lines.append(f"warning: the {name} {why}")
-    if result.get("complete") is False:
-        lines.append(f"warning: partial run: {result['samples']} of {result.get('samples_expected') or '?'} samples "
-                     "scored")
     plant = result.get("plant") or {}
     if plant.get("samples_off_beam"):
         lines.append(f"warning: the ball was beyond the beam's end (0..L) for {plant['samples_off_beam']} samples, "

@@ -148,14 +148,16 @@ def run(args: argparse.Namespace) -> int:
         true = extra.pop("true_acceleration_gain")
     summary = {"model": str(args.output), "acceleration_gain": model.acceleration_gain,
                "true_acceleration_gain": true, "gain_error": model.acceleration_gain / true - 1.0,
-               "poles": [str(p) for p in model.poles], "samples": model.n_samples, **extra,
+               "poles": [[float(p.real), float(p.imag)] for p in model.poles],  # [re, im] each
+               "samples": model.n_samples, **extra,
                "expected_cost": cost.as_dict()}
     if not cost.ok:
         ca.progress(f"warning: identification accepted uncertain: {cost.summary()}")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
+        poles = ", ".join(f"{p.real:.5f}" + (f"{p.imag:+.5f}j" if abs(p.imag) >= 5e-6 else "") for p in model.poles)
         print(f"wrote {args.output}: acceleration gain {model.acceleration_gain:.4f} m/s^2/rad "
-              f"(true linearisation {true:.4f}, {summary['gain_error']:+.2%}), poles {', '.join(summary['poles'])}")
+              f"(true linearisation {true:.4f}, {summary['gain_error']:+.2%}), poles {poles}")
         print(f"expected cost: {cost.summary()}")
     return 0

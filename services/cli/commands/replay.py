@@ -42,7 +42,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _plan(args: argparse.Namespace):
     """Everything checked before a service starts: (replay configuration, model, recorded meta, out logs)."""
+    from twinsync.services.cli.commands.report import fleet_log
+
     args.cfg_clock = args.cfg_clock or "lockstep"  # a replay's default clock, whatever the recording's
+    if args.file.is_file() and fleet_log(args.file):
+        raise UsageError(f"{args.file} is a fleet's log: a fleet log cannot be replayed (yet); `twinsync report` "
+                         "scores it")
     try:
         log = open_log(str(args.file), required_topics=REQUIRED_TOPICS)  # its metadata: no message read
     except LogError as exc:
@@ -80,22 +85,26 @@ def _plan(args: argparse.Namespace):
             raise UsageError(f"{args.file} has no usable model metadata; pass --model") from None
     try:
         if len(archs) > 1:
+            if args.log is not None and args.log.suffix == ".mcap" and not args.log.is_dir():
+                raise ValueError(f"--log {args.log}: {len(archs)} architectures write a log each, into a folder; "
+                                 "give a folder (not a .mcap name), or one --arch")
             out_dir = writable_dir(args.log if args.log is not None else Path("runs"), "output folder")
             outs = [out_dir / f"replay-{args.file.stem}-{a}.mcap" for a in archs]
         else:
             outs = [args.log if args.log is not None else Path("runs") / f"replay-{args.file.stem}-{archs[0]}.mcap"]
         outs = [output_file(out, "output log", force=args.force, inputs=(args.file,), segments=True) for out in outs]
+        plots = None
         if args.plot is not None:
             from twinsync.services.cli.commands.report import plot_files
 
-            plot_files(args.plot, force=args.force)
+            plots = plot_files(args.plot, force=args.force)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return cfg, model, speed, archs, outs
+    return cfg, model, speed, archs, outs, plots
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg, model, speed, archs, outs = _plan(args)
+    cfg, model, speed, archs, outs, plots = _plan(args)
     from twinsync.logs.segment_paths import segments_of
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import Launcher, mesh_flags, run_all, service_commands
@@ -117,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
             key = new_secret()  # each replay its own run: its id is its secret's
             secret, run_id = write_secret(Path(tmp) / f"{arch}.secret", key), run_id_for(key)
             commands = service_commands(config=config_path, model=model_path, log=out, source=str(args.file),
-                                        services=roles, mesh=mesh, secret=secret, run_id=run_id)
+                                        services=roles, mesh=mesh, secret=secret, run_id=run_id, quiet=True)
             commands["replay"] = [sys.executable, "-m", "twinsync.services.single.replay", str(args.file), "--stream",
                                   args.stream, "--speed", str(speed), "--config", str(config_path), "--secret",
                                   str(secret), "--run-id", run_id, *mesh["replay"]]
@@ -131,8 +140,7 @@ def run(args: argparse.Namespace) -> int:
             if any(c != 0 for c in codes.values()):
                 ca.progress(f"replay: services failed: {ca.codes_text(codes)}")
                 return 1
-    from twinsync.services.cli.main import main as cli_main
+    from twinsync.services.cli.commands.report import show
 
-    report = ["report", *map(str, outs)] + (["--json"] if args.json else []) + (
-        ["--plot", str(args.plot)] if args.plot else []) + (["--force"] if args.force and args.plot else [])
-    return cli_main(report)
+    return show([args.file, *outs], args.json, plots, json_from=1, names=["recorded", *["replayed"] * len(outs)],
+                title=f"{args.file} replayed ({args.stream} stream, clock {cfg.clock}) beside the recording's own twin")

@@ -109,7 +109,7 @@ def _plots(paths: list[Path], runs: list[RunData], labels: list[str]) -> list[st
     return [str(f5), str(f6)]
 
 
-def _fleet_log(path: Path) -> bool:
+def fleet_log(path: Path) -> bool:
     from twinsync.fleet.report import is_fleet_log
     from twinsync.logs.mcap_log import LogScan
 
@@ -136,24 +136,33 @@ def _fleet_report(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    if any(_fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
+    """Exit 0: every log scored (a partial run among them too: said in one warning, ``complete: false`` in
+    --json); 2: a log it cannot score (one line)."""
+    if any(fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
         return _fleet_report(args)
     try:
         plot_paths = plot_files(args.plot, args.force) if args.plot is not None else None
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
-    loaded = [_load(p) for p in args.logs]
+    return show(args.logs, args.json, plot_paths)
+
+
+def show(paths: list[Path], as_json: bool = False, plot_paths: list[Path] | None = None,
+         names: list[str] | None = None, title: str | None = None, json_from: int = 0) -> int:
+    """Score the logs at ``paths`` and print their table (one run: the paper-style table; several: a row each,
+    labelled by ``names`` (default the file stem) and architecture, under ``title``) or, ``as_json``, the results
+    of ``paths[json_from:]``; with ``plot_paths``, the figures of every run."""
+    loaded = [_load(p) for p in paths]
     runs = [r for r, _ in loaded]
     results = [res for _, res in loaded]
-    labels = _labels(runs)
+    labels = [f"{n} {r.arch}" for n, r in zip(names, runs, strict=True)] if names else _labels(runs)
     plots = _plots(plot_paths, runs, labels) if plot_paths is not None else None
-    if len(runs) == 1:
-        out: dict = dict(results[0])
-    else:
-        out = {"runs": [{"path": r.path, **res} for r, res in zip(runs, results, strict=True)]}
-    if plots is not None:
-        out["plots"] = plots
-    if args.json:
+    if as_json:
+        runs, results = runs[json_from:], results[json_from:]
+        out: dict = dict(results[0]) if len(runs) == 1 else {
+            "runs": [{"path": r.path, **res} for r, res in zip(runs, results, strict=True)]}
+        if plots is not None:
+            out["plots"] = plots
         for note in _notes(runs, results):
             ca.progress(note)
         ca.print_json(out)
@@ -166,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         bounds = [res["bound"] for res in results]
         if all(b == bounds[0] for b in bounds):
             combined["bound"] = bounds[0]  # one model and delay: one bound line
-        print(format_table(combined, title=f"{len(runs)} runs"))
+        print(format_table(combined, title=title or f"{len(runs)} runs"))
         for r, res, lb in zip(runs, results, labels, strict=True):
             print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
                   f"{network_phrase(res)}, {res['packets_lost']} packets lost, "
