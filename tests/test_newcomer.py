@@ -210,13 +210,18 @@ def test_the_model_is_identified_once_per_configuration(tmp_path):
     assert other.returncode == 0 and len(list((tmp_path / "cache" / "models").glob("*.json"))) == 2
 
 
-def test_figures_never_overwrite_another_run(tmp_path, model_file):
-    for _ in range(2):
+def test_figures_are_named_by_the_configuration_and_a_rerun_replaces_its_own(tmp_path, model_file):
+    """The same configuration twice: its two figures, replaced (no -2 pile-up); another configuration (its file's
+    name and digest) beside them, titled by it."""
+    names = []
+    for config in ([], [], ["--config", str(ROOT / "configs" / "beam-2m.toml")]):
         r = twinsync("experiment", "--model", str(model_file), "--duration", "3", "--arch", "paper", "--plot-dir",
-                     str(tmp_path))
+                     str(tmp_path), "--json", *config)
         assert r.returncode == 0, r.stderr
-    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert len(pngs) == 4 and all("seed0" in p for p in pngs), pngs
+        names.append([Path(p).name for p in json.loads(r.stdout)["plots"]])
+    assert names[0] == names[1] and re.fullmatch(r"fig5_outputs_default-[0-9a-f]{8}\.png", names[0][0]), names
+    assert re.fullmatch(r"fig6_errors_beam-2m-[0-9a-f]{8}\.png", names[2][1]), names
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == sorted(names[0] + names[2])
 
 
 def test_readme_says_how_to_reach_the_command():

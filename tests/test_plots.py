@@ -3,6 +3,8 @@ y-limits (a diverging twin squashes nobody else), settling markers, and file nam
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -108,12 +110,14 @@ def test_outputs_panel_has_setpoint_measured_beam_end_and_settling(run):
     cc, kalman, pid = fig.axes
     for ax in fig.axes:
         lb = legend_texts(ax)
-        assert {"setpoint", "measured y", "plant y (true)", "twin y'", "beam end (r = L = 1 m)"} <= set(lb)
+        assert {"setpoint", "measured y", "plant y (true)", "twin y'", "beyond the beam end (y > L = 1 m)"} <= set(lb)
         lines = {ln.get_label(): ln for ln in ax.get_lines()}
         assert lines["setpoint"].get_linestyle() == "--"
         assert lines["measured y"].get_alpha() <= 0.3
-        beam = lines["beam end (r = L = 1 m)"]
-        assert list(beam.get_ydata()) == [1.0, 1.0]  # horizontal at r = L
+        assert not any("beam" in name for name in lines)  # a shaded region, not a line over a setpoint at L
+        beam = next(p for p in ax.patches if p.get_label().startswith("beyond the beam end"))
+        assert beam.get_y() == 1.0  # from y = L up
+        assert ax.get_ylabel() == "ball position y (m)"  # one notation: y, as the legend
     assert "settled 11.22 s" in legend_texts(kalman)
     assert "settled 1.77 s" in legend_texts(pid)
     assert "never settles" in legend_texts(cc)
@@ -124,10 +128,10 @@ def test_outputs_panel_has_setpoint_measured_beam_end_and_settling(run):
 def test_beam_length_per_run_or_none(run):
     r = P.RunSeries("x", run["t"], run["y_true"], run["twins"]["kalman"], beam_length=1.2)
     ax = P.outputs_figure([r]).axes[0]
-    assert "beam end (r = L = 1.2 m)" in legend_texts(ax)
+    assert "beyond the beam end (y > L = 1.2 m)" in legend_texts(ax)
     r = P.RunSeries("x", run["t"], run["y_true"], run["twins"]["kalman"])
     ax = P.outputs_figure([r], beam_length=None).axes[0]
-    assert not any(s.startswith("beam end") for s in legend_texts(ax))
+    assert not any("beam end" in s for s in legend_texts(ax))
 
 
 def test_no_settling_given_means_no_marker(run):
@@ -226,35 +230,8 @@ def test_figure_paths_names():
     assert P.figure_paths("out", "a b/c").errors.name == "fig6_errors_a-b-c.png"  # file-safe
 
 
-def test_unique_stem_never_overwrites(tmp_path, run):
-    t, y = run["t"][:500], run["y_true"][:500]
-    twins = {"kalman": run["twins"]["kalman"][:500]}
-    written = []
-    for _ in range(3):
-        stem = P.unique_stem("seed0", tmp_path)
-        paths = P.figure_paths(tmp_path, stem)
-        assert not paths.outputs.exists() and not paths.errors.exists()
-        P.plot_outputs(paths.outputs, t, y, twins)
-        P.plot_errors(paths.errors, t, y, twins)
-        written.append(stem)
-    assert written == ["seed0", "seed0-2", "seed0-3"]
-    # one of the pair existing is enough to move on
-    P.figure_paths(tmp_path, "x").errors.write_bytes(b"")
-    assert P.unique_stem("x", tmp_path) == "x-2"
-
-
-def test_unique_stem_reserve_is_exclusive(tmp_path):
-    a = P.unique_stem("run", tmp_path, reserve=True)
-    b = P.unique_stem("run", tmp_path, reserve=True)
-    assert (a, b) == ("run", "run-2")
-    assert all(p.exists() for p in P.figure_paths(tmp_path, a) + P.figure_paths(tmp_path, b))
-    # half a pair taken: nothing of the failed candidate is left behind
-    P.figure_paths(tmp_path, "half-2").errors.write_bytes(b"")
-    P.figure_paths(tmp_path, "half").outputs.write_bytes(b"")
-    assert P.unique_stem("half", tmp_path, reserve=True) == "half-3"
-    assert not P.figure_paths(tmp_path, "half-2").outputs.exists()
-
-
-def test_unique_stem_from_run_label(tmp_path):
-    lb = P.RunLabel(seed=0, delay_s=0.04, loss=0.025, scenario="paper", archs=ARCHS)
-    assert P.unique_stem(lb, tmp_path) == lb.stem()
+def test_figure_stem_is_short_and_the_same_for_the_same_figures():
+    a = P.figure_stem("beam-2m", "digest0", ["kalman"])
+    assert re.fullmatch(r"beam-2m-[0-9a-f]{8}", a) and a == P.figure_stem("beam-2m", "digest0", ["kalman"])
+    assert a != P.figure_stem("beam-2m", "digest1", ["kalman"]) != P.figure_stem("beam-2m", "digest0", ["ukf"])
+    assert len(P.figure_paths("out", a).outputs.name) < 40

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -145,7 +146,9 @@ def test_report_several_logs(experiment, logs, tmp_path):
     assert [run["path"] for run in out["runs"]] == paths
     for run, arch in zip(out["runs"], ("kalman", "pid-tracking"), strict=True):
         assert {k: v for k, v in run.items() if k != "path"} == expected_result(experiment, arch)
-    assert [Path(p).name for p in out["plots"]] == ["fig5_outputs.png", "fig6_errors.png"]
+    stem = logs["kalman"].stem  # the first log's and how many more, and a hash of the logs
+    assert [re.sub(r"[0-9a-f]{8}\.png$", "", Path(p).name) for p in out["plots"]] == [
+        f"fig5_outputs_{stem}-and-1-", f"fig6_errors_{stem}-and-1-"]
     for p in out["plots"]:
         data = Path(p).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000

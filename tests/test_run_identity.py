@@ -130,16 +130,22 @@ def test_replay_never_writes_over_its_input_or_an_existing_log(tmp_path, recordi
     assert recording.read_bytes() == before
 
 
-def test_report_plots_never_replace_existing_figures(tmp_path, recording):
+def test_report_plots_are_named_after_their_logs_and_replace_only_their_own(tmp_path, recording):
     plots = tmp_path / "plots"
     plots.mkdir()
     (plots / "fig5_outputs.png").write_bytes(b"mine")
-    one_line_error(twinsync("report", str(recording), "--plot", str(plots)), "fig5_outputs.png", "never overwritten")
-    assert (plots / "fig5_outputs.png").read_bytes() == b"mine" and not (plots / "fig6_errors.png").exists()
     (tmp_path / "gone").symlink_to(tmp_path / "nowhere")
     one_line_error(twinsync("report", str(recording), "--plot", str(tmp_path / "gone")), "symbolic link to nothing")
-    r = twinsync("report", str(recording), "--plot", str(plots), "--force")
-    assert r.returncode == 0 and (plots / "fig5_outputs.png").read_bytes()[:4] == b"\x89PNG", r.stderr
+    names = []
+    for _ in range(2):  # a rerun replaces its own figures: no -2 pile-up
+        r = twinsync("report", str(recording), "--plot", str(plots), "--json")
+        assert r.returncode == 0, r.stderr
+        names.append([Path(p).name for p in json.loads(r.stdout)["plots"]])
+    stem = names[0][0].removeprefix("fig5_outputs_").removesuffix(".png")
+    assert names[0] == names[1] == [f"fig5_outputs_{stem}.png", f"fig6_errors_{stem}.png"]
+    assert stem.startswith(recording.stem + "-")
+    assert sorted(p.name for p in plots.iterdir()) == sorted(["fig5_outputs.png", *names[0]])
+    assert (plots / "fig5_outputs.png").read_bytes() == b"mine"  # a file it did not name is never touched
 
 
 def test_recover_never_writes_over_a_file_or_through_a_link(tmp_path, recording):

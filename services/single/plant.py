@@ -89,7 +89,7 @@ def body(sh: Shell) -> int:
     retained["end"] = encode(end)
     sh.publish(sh.keys.control("end"), end)
     sh.report_final()
-    print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
+    print(f"plant: sent {n} samples", flush=True)  # (off the beam: the evaluator says it, once)
     return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
 
 

@@ -7,25 +7,23 @@ I: errors of metres) cannot squash the others. Inside a panel the y-range covers
 (truth, setpoint, beam end; the error band) plus at most one plant span more: a twin that leaves it is
 clipped and the panel says where it went ("off scale after ...").
 
-Fig. 5 panel: setpoint (dashed), measured y (light), true y, twin y', the beam end (r = L) and the settling
+Fig. 5 panel: setpoint (dashed), measured y (light), true y, twin y', beyond the beam end (y > L, shaded) and the
+settling
 time (paper definition; "never settles" if None). Fig. 6 panel: e = y - y' against the true position, the
 +-2 % |y| band (shaded) and the settling times (paper definition, and the robust 1 s moving-RMS variant).
 
 Functions are pure: numpy arrays in, a PNG path out (``*_figure`` build the matplotlib Figure without
 saving, for tests or further editing). matplotlib is imported lazily and no pyplot state is used.
 
-File names (:func:`figure_paths`, :func:`unique_stem`): ``fig5_outputs_<stem>.png`` and
-``fig6_errors_<stem>.png`` in the output directory; :meth:`RunLabel.stem` builds a stem from the run's
-configuration plus a short hash of it, and :func:`unique_stem` appends ``-2``, ``-3``, ... until neither
-figure name exists, so a figure never overwrites another run's (``reserve=True`` makes the choice atomic
-between concurrent processes).
+File names (:func:`figure_paths`, :func:`figure_stem`): ``fig5_outputs_<stem>.png`` and
+``fig6_errors_<stem>.png`` in the output directory, the stem a name (the configuration's) and a short hash of
+what the figures show, so a rerun of the same configuration replaces its own figures and no other's.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -167,38 +165,12 @@ def figure_paths(outdir: str | Path, stem: str | RunLabel = "") -> FigurePaths:
     return FigurePaths(outdir / f"fig5_outputs{tail}.png", outdir / f"fig6_errors{tail}.png")
 
 
-def unique_stem(base: str | RunLabel, outdir: str | Path, *, reserve: bool = False) -> str:
-    """The first of ``base``, ``base-2``, ``base-3``, ... for which neither :func:`figure_paths` file exists
-    in ``outdir`` (a :class:`RunLabel` stands for its :meth:`RunLabel.stem`).
-
-    With ``reserve=True`` both files are created empty (exclusive create, ``O_EXCL``) before the stem is
-    returned, so two processes writing into the same directory never pick the same stem; the plot functions
-    then overwrite the placeholders. ``outdir`` must exist when reserving.
-    """
-    b = base.stem() if isinstance(base, RunLabel) else _safe(base) if base else "run"
-    n = 1
-    while True:
-        stem = b if n == 1 else f"{b}-{n}"
-        paths = figure_paths(outdir, stem)
-        if not reserve:
-            if not any(p.exists() for p in paths):
-                return stem
-        elif _reserve(paths):
-            return stem
-        n += 1
-
-
-def _reserve(paths: Sequence[Path]) -> bool:
-    made = []
-    try:
-        for p in paths:
-            os.close(os.open(p, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
-            made.append(p)
-    except FileExistsError:
-        for p in made:
-            p.unlink(missing_ok=True)
-        return False
-    return True
+def figure_stem(name: str, *identity: Any) -> str:
+    """A short file-name stem: ``name`` (e.g. the configuration's file stem) and 8 hex digits of a SHA-1 of
+    ``identity`` (what makes the figures these: the configuration's digest and architectures, the logs): the same
+    figures are always the same files, so a rerun replaces its own and never another's."""
+    key = hashlib.sha1(json.dumps(identity, default=str).encode()).hexdigest()[:8]
+    return f"{_safe(name)}-{key}"
 
 
 # --------------------------------------------------------------------------------------------------- the data
@@ -296,7 +268,7 @@ def outputs_figure(runs: Sequence[RunSeries], title: str | RunLabel = "Plant and
     else:
         for i, (ax, r) in enumerate(zip(axes, runs, strict=True)):
             _outputs_panel(ax, r, _TWIN_COLORS[i % len(_TWIN_COLORS)], ylim_pad, beam_length)
-    _finish(axes, "ball position r (m)")
+    _finish(axes, "ball position y (m)")
     return fig
 
 
@@ -412,8 +384,13 @@ def _limits(ax: Axes, lo: float, hi: float, shown: np.ndarray, pad: float | None
 def _beam_line(ax: Axes, r: RunSeries, beam_length: float | None) -> float | None:
     L = r.beam_length if r.beam_length is not None else beam_length
     if L is not None:
-        ax.axhline(L, color=_BEAM_COLOR, ls="-.", lw=1.0, label=f"beam end (r = L = {_num(L)} m)")
+        _beyond_beam(ax, L)
     return L
+
+
+def _beyond_beam(ax: Axes, L: float) -> None:
+    """Beyond the beam's end (y > L) shaded, not a line: a setpoint at L stays its own line."""
+    ax.axhspan(L, L + 1e6, color=_BEAM_COLOR, alpha=0.08, lw=0, label=f"beyond the beam end (y > L = {_num(L)} m)")
 
 
 def _outputs_panel(ax: Axes, r: RunSeries, color: str, pad: float | None, beam_length: float | None) -> None:
@@ -501,7 +478,7 @@ def _overlay_outputs(ax: Axes, runs: list[RunSeries], pad: float | None, beam_le
         _overlay_marker(ax, r, _TWIN_COLORS[i % len(_TWIN_COLORS)])
     Ls = [L for r in runs if (L := r.beam_length if r.beam_length is not None else beam_length) is not None]
     for L in sorted(set(Ls)):
-        ax.axhline(L, color=_BEAM_COLOR, ls="-.", lw=1.0, label=f"beam end (r = L = {_num(L)} m)")
+        _beyond_beam(ax, L)
     ref = _finite(*(g[0].y_true for g in groups), *(g[0].setpoint for g in groups), np.array(Ls, float))
     lo, hi = (float(ref.min()), float(ref.max())) if ref.size else (-1.0, 1.0)
     worst = max(runs, key=lambda r: float(np.max(np.abs(_finite(r.y_twin)), initial=0.0)))
@@ -535,5 +512,5 @@ def _overlay_errors(ax: Axes, runs: list[RunSeries], band: float) -> None:
 
 __all__ = ["DEFAULT_BEAM_LENGTH_M", "DPI", "FigurePaths", "HEADER_HEIGHT_IN", "NOT_GIVEN",
            "PANEL_HEIGHT_IN", "PANEL_WIDTH_IN", "RunLabel", "RunSeries", "arch_title", "errors_figure", "figure_paths",
-           "outputs_figure", "plot_errors", "plot_outputs", "plot_runs_errors", "plot_runs_outputs", "twin_series",
-           "unique_stem"]
+           "figure_stem", "outputs_figure", "plot_errors", "plot_outputs", "plot_runs_errors", "plot_runs_outputs",
+           "twin_series"]

@@ -1,6 +1,7 @@
 """PNG figures of a sweep (twinsync.studies.sweep): each architecture's mean |e| against one axis (the others held at
 the base configuration's nearest grid point), the spread over seeds shaded; and one heat map per architecture
-over two axes. Pure: summary rows in, PNG paths out; matplotlib imported lazily, no pyplot state."""
+over two axes (a cell per grid point, its value in it, a colour scale per architecture). Pure: summary rows in,
+PNG paths out; matplotlib imported lazily, no pyplot state."""
 
 from __future__ import annotations
 
@@ -62,8 +63,10 @@ def plot_curve(path: str | Path, summary: Sequence[dict], axis: str, fixed: dict
 
 def plot_heatmaps(path: str | Path, summary: Sequence[dict], x_axis: str, y_axis: str, fixed: dict[str, float],
                   title: str) -> Path:
-    """One panel per architecture: mean |e| (mm, log colour scale shared by the panels) over two axes."""
-    from matplotlib.colors import LogNorm
+    """One panel per architecture: mean |e| (mm) over two axes, one cell per grid point (ticks at the swept
+    values), the value written in each cell, and each panel its own colour scale (an architecture metres off,
+    e.g. controller-copy, cannot flatten the others)."""
+    from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
     archs = sorted({s["arch"] for s in summary})
@@ -76,30 +79,44 @@ def plot_heatmaps(path: str | Path, summary: Sequence[dict], x_axis: str, y_axis
             if s["arch"] == arch and all(s[k] == v for k, v in fixed.items() if k not in (x_axis, y_axis)):
                 g[ys.index(s[y_axis]), xs.index(s[x_axis])] = s["mean"] * 1e3
         grids[arch] = g
-    finite = np.concatenate([g[np.isfinite(g)] for g in grids.values()]) if grids else np.array([])
-    norm = LogNorm(vmin=max(float(finite.min()), 1e-6), vmax=max(float(finite.max()), 1e-6)) if finite.size else None
     cols = min(3, len(archs))
     rows = -(-len(archs) // cols)
-    fig = Figure(figsize=(4.2 * cols, 3.4 * rows + 0.5), dpi=DPI, layout="constrained")
+    fig = Figure(figsize=(4.6 * cols, 3.6 * rows + 0.5), dpi=DPI, layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     (xl, xs_scale), (yl, ys_scale) = _axis_label(x_axis), _axis_label(y_axis)
-    mesh = None
     for ax, arch in zip(axes, archs, strict=False):
-        mesh = ax.pcolormesh(_edges(np.array(xs) * xs_scale), _edges(np.array(ys) * ys_scale), grids[arch],
-                             norm=norm, cmap="viridis", shading="flat")
+        g = grids[arch]
+        fin = g[np.isfinite(g)]
+        lo, hi = (float(fin.min()), float(fin.max())) if fin.size else (0.0, 1.0)
+        norm = Normalize(vmin=lo, vmax=hi if hi > lo else lo + 1e-9)
+        mesh = ax.pcolormesh(np.arange(len(xs) + 1), np.arange(len(ys) + 1), g, norm=norm, cmap="viridis")
+        for (i, j), v in np.ndenumerate(g):
+            if np.isfinite(v):
+                dark = norm(v) < 0.6  # white text on viridis' dark end
+                ax.text(j + 0.5, i + 0.5, f"{v:.3g}", ha="center", va="center", fontsize=7,
+                        color="white" if dark else "black")
+        ax.set_xticks(np.arange(len(xs)) + 0.5, [f"{v * xs_scale:g}" for v in xs])
+        ax.set_yticks(np.arange(len(ys)) + 0.5, [f"{v * ys_scale:g}" for v in ys])
         ax.set_title(arch, fontsize=9)
         ax.set_xlabel(xl, fontsize=8)
         ax.set_ylabel(yl, fontsize=8)
         ax.tick_params(labelsize=7)
+        bar = fig.colorbar(mesh, ax=ax, shrink=0.9, pad=0.02)
+        bar.set_label("mean |y - y'| (mm)", fontsize=7)
+        bar.ax.tick_params(labelsize=6)
+        bar.ax.yaxis.set_major_formatter(_plain())
     for ax in axes[len(archs):]:
         ax.set_visible(False)
-    if mesh is not None:
-        bar = fig.colorbar(mesh, ax=list(axes[:len(archs)]), label="mean |y - y'| (mm)", shrink=0.9)
-        _plain_log_ticks(bar.ax.yaxis)
-    fig.suptitle(title, fontsize=11)
+    fig.suptitle(f"{title} (mm; a colour scale per architecture)", fontsize=11)
     path = Path(path)
     fig.savefig(path, dpi=DPI)
     return path
+
+
+def _plain():
+    from matplotlib.ticker import FormatStrFormatter
+
+    return FormatStrFormatter("%g")
 
 
 def _unit(name: str) -> str:
@@ -110,18 +127,8 @@ def _unit(name: str) -> str:
 
 def _plain_log_ticks(axis) -> None:
     """Log-scale ticks written as plain numbers (6, 8, 10 rather than 6x10^0)."""
-    from matplotlib.ticker import FormatStrFormatter
-
-    axis.set_major_formatter(FormatStrFormatter("%g"))
-    axis.set_minor_formatter(FormatStrFormatter("%g"))
-
-
-def _edges(centres: np.ndarray) -> np.ndarray:
-    """Cell edges around grid values (half-way between neighbours; one value: +-0.5)."""
-    if len(centres) == 1:
-        return np.array([centres[0] - 0.5, centres[0] + 0.5])
-    mid = (centres[1:] + centres[:-1]) / 2
-    return np.concatenate([[centres[0] - (mid[0] - centres[0])], mid, [centres[-1] + (centres[-1] - mid[-1])]])
+    axis.set_major_formatter(_plain())
+    axis.set_minor_formatter(_plain())
 
 
 __all__ = ["DPI", "OFF_SCALE", "plot_curve", "plot_heatmaps"]

@@ -209,9 +209,9 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
                 lines.append(f"warning: the {name} {why}")
     plant = result.get("plant") or {}
     if plant.get("samples_off_beam"):
-        lines.append(f"warning: the ball was beyond the beam's end (0..L) for {plant['samples_off_beam']} samples, "
-                     f"first at t = {plant['first_off_beam_s']:.2f} s (the model integrates on as if the beam were "
-                     "longer)")
+        lines.append(f"note: the ball passed the beam's end in {plant['samples_off_beam']} samples from t = "
+                     f"{plant['first_off_beam_s']:.2f} s (the plant rolls on); configs/beam-2m.toml keeps it on a 2 m "
+                     "beam")
     return "\n".join(lines)
 
 

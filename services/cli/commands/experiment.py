@@ -2,7 +2,7 @@
 
 Prints a paper-style table (architecture x metric) with the paper's figures and the Kalman bound beside ours,
 and writes PNGs like the paper's Fig. 5 (outputs, one panel per architecture) and Fig. 6 (errors with the
-2 % band); figure names carry the run's configuration and never overwrite another run's.
+2 % band); figure names carry the run's configuration (a rerun of it replaces its own), never another run's.
 """
 
 from __future__ import annotations
@@ -27,11 +27,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 
-def _figures(plot_dir: Path, last, result: dict) -> list[str]:
-    from twinsync.report.plots import RunLabel, figure_paths, plot_errors, plot_outputs, unique_stem
+def _figures(plot_dir: Path, last, result: dict, name: str) -> list[str]:
+    """Fig. 5 and Fig. 6 of the run ``last``, named and titled by its configuration (``name``: its file's stem)
+    and a hash of it and the architectures: a rerun of the same configuration replaces its own figures."""
+    from twinsync.report.plots import RunLabel, figure_paths, figure_stem, plot_errors, plot_outputs
 
-    label = RunLabel.from_result(result)
-    paths = figure_paths(plot_dir, unique_stem(label, plot_dir, reserve=True))
+    stem = figure_stem(name, last.config.digest(), list(last.runs))
+    label = RunLabel.from_result(result, extra=f"config {stem}")
+    paths = figure_paths(plot_dir, stem)
     t, tr = last.trace.t, last.trace
     twins = {a: r.y_twin for a, r in last.runs.items()}
     settle = {a: m["settling_time_s"] for a, m in last.metrics.items()}
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             progress.update(i + 1, status=f"seed {seed} done")
     out = results[0] if len(results) == 1 else seeds_result(results)
     if not args.no_plots and last is not None:
-        out.plots = _figures(args.plot_dir, last, results[-1])
+        out.plots = _figures(args.plot_dir, last, results[-1], Path(args.config).stem if args.config else "default")
     if args.json:
         ca.print_json(out)
         return 0

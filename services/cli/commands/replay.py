@@ -33,10 +33,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, named=("clock", "seed", "delay", "loss"), scenario=False)
     p.add_argument("--model", type=ca.model_file, default=None, help="model JSON (default: the recording's)")
     p.add_argument("--log", type=Path, default=None,
-                   help="output log (one architecture) or folder (several); default runs/replay-<name>-<arch>.mcap; "
-                        "never an existing file, nor the recording")
-    p.add_argument("--plot", type=Path, default=None, metavar="DIR", help="write comparison PNGs into DIR")
-    p.add_argument("--force", action="store_true", help="replace the output logs (and plots) if they exist")
+                   help="output log (one architecture) or folder (several); default "
+                        "runs/replay-<name>-<arch>-<run id>.mcap; never an existing file, nor the recording")
+    p.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                   help="write comparison PNGs (the recording's twin and the replays) into DIR")
+    p.add_argument("--force", action="store_true", help="replace the output logs if they exist")
     p.add_argument("--json", action="store_true", help="print the comparison as JSON")
 
 
@@ -83,32 +84,38 @@ def _plan(args: argparse.Namespace):
             model = IdentifiedModel.from_dict(json.loads(log.metadata["model"]["json"]))
         except (KeyError, ValueError):
             raise UsageError(f"{args.file} has no usable model metadata; pass --model") from None
+    from twinsync.wire.auth import new_secret
+    from twinsync.wire.run_start import run_id_for
+
+    keys = [new_secret() for _ in archs]  # each replay its own run: its id is its secret's (in its log's name)
     try:
         if len(archs) > 1:
             if args.log is not None and args.log.suffix == ".mcap" and not args.log.is_dir():
                 raise ValueError(f"--log {args.log}: {len(archs)} architectures write a log each, into a folder; "
                                  "give a folder (not a .mcap name), or one --arch")
             out_dir = writable_dir(args.log if args.log is not None else Path("runs"), "output folder")
-            outs = [out_dir / f"replay-{args.file.stem}-{a}.mcap" for a in archs]
+            outs = [out_dir / f"replay-{args.file.stem}-{a}-{run_id_for(k)}.mcap"
+                    for a, k in zip(archs, keys, strict=True)]
         else:
-            outs = [args.log if args.log is not None else Path("runs") / f"replay-{args.file.stem}-{archs[0]}.mcap"]
+            outs = [args.log if args.log is not None
+                    else Path("runs") / f"replay-{args.file.stem}-{archs[0]}-{run_id_for(keys[0])}.mcap"]
         outs = [output_file(out, "output log", force=args.force, inputs=(args.file,), segments=True) for out in outs]
         plots = None
         if args.plot is not None:
             from twinsync.services.cli.commands.report import plot_files
 
-            plots = plot_files(args.plot, force=args.force)
+            plots = plot_files(args.plot, [args.file], cfg.digest(), archs, args.stream)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return cfg, model, speed, archs, outs, plots
+    return cfg, model, speed, archs, outs, plots, keys
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg, model, speed, archs, outs, plots = _plan(args)
+    cfg, model, speed, archs, outs, plots, keys = _plan(args)
     from twinsync.logs.segment_paths import segments_of
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import Launcher, mesh_flags, run_all, service_commands
-    from twinsync.wire.auth import new_secret, write_secret
+    from twinsync.wire.auth import write_secret
     from twinsync.wire.run_start import run_id_for
 
     for old in [p for out in outs for p in segments_of(out) if p.exists()]:  # (--force: checked in _plan)
@@ -117,13 +124,12 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="twinsync-replay-") as tmp:
         model_path = Path(tmp) / "model.json"
         model.save(model_path)
-        for arch, out in zip(archs, outs, strict=True):
+        for arch, out, key in zip(archs, outs, keys, strict=True):
             run_cfg = cfg.with_overrides({"twin.arch": arch})
             config_path = Path(tmp) / f"{arch}.toml"
             config_path.write_text(run_cfg.to_toml())
             roles = ("evaluator", "twin") + (("proxy",) if args.stream == "uplink" else ())
             mesh = mesh_flags([*roles, "replay"])
-            key = new_secret()  # each replay its own run: its id is its secret's
             secret, run_id = write_secret(Path(tmp) / f"{arch}.secret", key), run_id_for(key)
             commands = service_commands(config=config_path, model=model_path, log=out, source=str(args.file),
                                         services=roles, mesh=mesh, secret=secret, run_id=run_id, quiet=True)

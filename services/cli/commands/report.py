@@ -3,8 +3,9 @@
 One log: the paper-style table (or, with --json, exactly the result object of `twinsync experiment --json`).
 Several logs: one table with a row per run (file stem + architecture); --json gives {"runs": [{"path", ...}]}.
 --plot DIR writes Fig. 5-style outputs (y and y') and Fig. 6-style errors (with the 2 % band) overlaid across
-the runs. A log cut short (crash) is refused: run `twinsync recover` on it first. A log with segments (a
-restarted evaluator wrote ``x.seg1.mcap``...) is read with them, stitched (twinsync.logs.segments). A fleet's log
+the runs, named after the logs (a rerun replaces its own figures). A log cut short (crash) is refused: run
+`twinsync recover` on it first. A log with segments (a restarted evaluator wrote ``x.seg1.mcap``...) is read
+with them, stitched (twinsync.logs.segments). A fleet's log
 (``twinsync up --fleet``) is reported on its own: the fleet-wide metrics and a row per plant (--json: the fleet
 result object, as ``up --fleet --json``), streamed from the log (twinsync.fleet.report).
 """
@@ -12,6 +13,7 @@ result object, as ``up --fleet --json``), streamed from the log (twinsync.fleet.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from twinsync.logs.mcap_log import LogError
@@ -25,24 +27,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="run log(s) written by the evaluator")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.add_argument("--plot", type=Path, default=None, metavar="DIR",
-                   help="write fig5_outputs.png and fig6_errors.png (all runs overlaid) into DIR (never over existing "
-                        "ones)")
-    p.add_argument("--force", action="store_true", help="--plot: replace the figures if they exist")
+                   help="write fig5_outputs_<log>-<hash>.png and fig6_errors_<log>-<hash>.png (all runs overlaid; "
+                        "named after the logs: a rerun replaces its own) into DIR")
+    p.add_argument("--force", action="store_true", help="(accepted; figures are named after their logs)")
 
 
-PLOT_FILES = ("fig5_outputs.png", "fig6_errors.png")  # what --plot writes: Fig. 5-style outputs, Fig. 6-style errors
-
-
-def plot_files(folder: Path, force: bool = False) -> list[Path]:
-    """The files ``--plot`` writes into ``folder`` (made), each checked as a command's output
-    (:func:`~twinsync.services.cli.run_args.output_file`: resolved, never an existing one without ``force``);
-    ValueError (one line) otherwise."""
+def plot_files(folder: Path, logs: list[Path], *identity) -> list[Path]:
+    """The files ``--plot`` writes into ``folder`` (made) for ``logs``: Fig. 5-style outputs and Fig. 6-style
+    errors, named after the first log's stem (and how many more) and a hash of ``identity`` (default the logs'
+    resolved paths), so the same figures always are the same files (a rerun replaces its own) and other files are
+    never touched; each
+    checked as a command's output (:func:`~twinsync.services.cli.run_args.output_file`); ValueError (one line)
+    otherwise."""
+    from twinsync.report.plots import figure_paths, figure_stem
     from twinsync.services.cli.run_args import output_file, writable_dir
 
     d = writable_dir(folder, "plot folder")
-    for name in PLOT_FILES:
-        output_file(d / name, "plot", force=force)
-    return [d / name for name in PLOT_FILES]
+    name = Path(logs[0]).stem + (f"-and-{len(logs) - 1}" if len(logs) > 1 else "")
+    paths = list(figure_paths(d, figure_stem(name, *(identity or [os.path.realpath(p) for p in logs]))))
+    return [output_file(p, "plot", force=True, inputs=tuple(logs)) for p in paths]
 
 
 def _load(path: Path) -> tuple[RunData, dict]:
@@ -96,16 +99,18 @@ def _notes(runs: list[RunData], results: list[dict] | None = None) -> list[str]:
     return out
 
 
-def _plots(paths: list[Path], runs: list[RunData], labels: list[str]) -> list[str]:
+def _plots(paths: list[Path], runs: list[RunData], labels: list[str], results: list[dict]) -> list[str]:
+    """Both figures of the runs, titled by what they share: the label of a single run, else the runs' seed,
+    scenario and link where they agree."""
     from twinsync.report.plots import RunSeries, plot_runs_errors, plot_runs_outputs
 
-    series = [RunSeries(lb, r.t, r.r, r.y_twin) for r, lb in zip(runs, labels, strict=True)]
-    one = len(runs) == 1
-    f5 = plot_runs_outputs(paths[0], series,
-                           title=f"Plant and twin outputs: {labels[0]}" if one else "Plant and twin outputs")
-    f6 = plot_runs_errors(paths[1], series,
-                          title=f"Synchronization error y - y' (vs true position): {labels[0]}" if one
-                          else "Synchronization error y - y' (vs true position)")
+    series = [RunSeries(lb, r.t, r.r, r.y_twin, beam_length=r.meta.config.plant.L)
+              for r, lb in zip(runs, labels, strict=True)]
+    same = [v for v in ({f"seed {res['seed']}" for res in results}, {f"scenario {res['scenario']}" for res in results},
+                        {network_phrase(res) for res in results}) if len(v) == 1]
+    sub = labels[0] if len(runs) == 1 else " · ".join(v.pop() for v in same)
+    f5 = plot_runs_outputs(paths[0], series, title=f"Plant and twin outputs\n{sub}".strip())
+    f6 = plot_runs_errors(paths[1], series, title=f"Synchronization error y - y' (vs true position)\n{sub}".strip())
     return [str(f5), str(f6)]
 
 
@@ -141,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     if any(fleet_log(p) for p in args.logs if p.suffix == ".mcap" and p.is_file()):
         return _fleet_report(args)
     try:
-        plot_paths = plot_files(args.plot, args.force) if args.plot is not None else None
+        plot_paths = plot_files(args.plot, args.logs) if args.plot is not None else None
     except ValueError as exc:
         raise ca.UsageError(str(exc)) from None
     return show(args.logs, args.json, plot_paths)
@@ -156,7 +161,7 @@ def show(paths: list[Path], as_json: bool = False, plot_paths: list[Path] | None
     runs = [r for r, _ in loaded]
     results = [res for _, res in loaded]
     labels = [f"{n} {r.arch}" for n, r in zip(names, runs, strict=True)] if names else _labels(runs)
-    plots = _plots(plot_paths, runs, labels) if plot_paths is not None else None
+    plots = _plots(plot_paths, runs, labels, results) if plot_paths is not None else None
     if as_json:
         runs, results = runs[json_from:], results[json_from:]
         out: dict = dict(results[0]) if len(runs) == 1 else {

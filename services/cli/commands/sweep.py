@@ -206,7 +206,8 @@ def _plots(summary, axes, at, base, out: Path) -> list[str]:
     multi = [a for a in axes if len(a.values) > 1]
     if len(multi) >= 2:
         x, y = multi[0].name, multi[1].name
-        paths.append(str(plot_heatmaps(out / f"heatmap_{x}_{y}.png", summary, x, y, at, f"mean |e| over {x} x {y}")))
+        paths.append(str(plot_heatmaps(out / f"heatmap_{x}_{y}.png", summary, x, y, at,
+                                       f"mean |e| over {x} x {y}: {base.scenario.name} scenario")))
     return paths
 
 
