@@ -163,8 +163,15 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
                 progress.update(done, len(todo), f"{values_text(dict(task[-1].values))}, seed {task[-1].seed}")
         seconds = time.perf_counter() - t0
         return {"seconds": seconds, "runs_per_s": len(todo) / seconds, "workers": workers, "start_s": t0 - t_start}
+    except KeyboardInterrupt:  # Ctrl-C: the local workers killed at once (the points done are kept), quietly
+        import multiprocessing
+
+        for child in multiprocessing.active_children():
+            child.kill()
+        cluster = None
+        raise
     finally:
-        client.close()
+        client.close(timeout=1)
         if cluster is not None:
             cluster.close()
 
