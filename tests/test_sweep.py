@@ -87,3 +87,28 @@ def test_a_batch_of_points_gives_each_points_rows(model_seed0):
     assert len(got) == 2
     for (toml, values), rows in zip(tasks, got, strict=True):
         assert rows == run_point(toml, model_seed0.to_json(), ["kalman", "pid-tracking"], values)
+
+
+def test_ctrl_c_during_a_sweep_is_quiet_and_keeps_the_points_done(tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it, workers included) once a point is done: exit
+    130 in a couple of lines, no worker traceback, the finished points kept for a resume."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "sweep", "--delay", "0:200ms:10ms",
+                             "--seeds", "1", "--duration", "4", "--arch", "II", "--batch", "1", "--workers", "2",
+                             "--no-plots", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    for line in proc.stdout:  # until the first point is done (the progress line)
+        lines.append(line)
+        if line.startswith("sweep runs"):
+            break
+    os.killpg(proc.pid, signal.SIGINT)
+    rest = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 130, "".join(lines) + rest
+    assert "Traceback" not in rest and len(rest.strip().splitlines()) <= 2, rest
+    assert list((out / "points").glob("*.json"))  # what finished is kept
