@@ -313,3 +313,12 @@ def test_alarm_counts_are_integers_for_a_run_and_three_figures_over_seeds():
     one = dict(m, alarms_raised=2, false_alarms=0)
     assert _alarm_lines({"kalman": one}, None)[1].startswith("  kalman  2 raised; 0 false in"), _alarm_lines(
         {"kalman": one}, None)
+
+
+def test_the_off_beam_note_is_one_short_line_naming_the_2m_beam():
+    from twinsync.report.table import format_table
+
+    text = format_table({"architectures": {}, "plant": {"samples_off_beam": 3, "first_off_beam_s": 9.99}})
+    (note,) = [ln for ln in text.splitlines() if "beam" in ln]
+    assert note.startswith("note: ") and "3 samples from t = 9.99 s" in note and "configs/beam-2m.toml" in note
+    assert len(note) <= 120

@@ -210,8 +210,7 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
     plant = result.get("plant") or {}
     if plant.get("samples_off_beam"):
         lines.append(f"note: the ball passed the beam's end in {plant['samples_off_beam']} samples from t = "
-                     f"{plant['first_off_beam_s']:.2f} s (the plant rolls on); configs/beam-2m.toml keeps it on a 2 m "
-                     "beam")
+                     f"{plant['first_off_beam_s']:.2f} s; configs/beam-2m.toml keeps it on a 2 m beam")
     return "\n".join(lines)
 
 

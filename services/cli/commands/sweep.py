@@ -207,14 +207,15 @@ def _finish(args, base, axes, points, ids, out: Path) -> int:
 def _plots(summary, axes, at, base, out: Path) -> list[str]:
     from twinsync.report.sweep_plots import plot_curve, plot_heatmaps
 
-    title = f"{base.scenario.name} scenario, {base.network.label()}"
+    # the swept fields are on the axes and in the held values; a netem profile's others in the title
+    title = f"{base.scenario.name} scenario" + (f", {base.network.label()}" if base.network.model == "netem" else "")
     paths = [str(plot_curve(out / f"error_vs_{a.name}.png", summary, a.name, at, f"mean |e| vs {a.name}: {title}"))
              for a in axes if len(a.values) > 1]
     multi = [a for a in axes if len(a.values) > 1]
     if len(multi) >= 2:
         x, y = multi[0].name, multi[1].name
         paths.append(str(plot_heatmaps(out / f"heatmap_{x}_{y}.png", summary, x, y, at,
-                                       f"mean |e| over {x} x {y}: {base.scenario.name} scenario")))
+                                       f"mean |e| over {x} x {y}: {title}")))
     return paths
 
 
