@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -145,7 +146,9 @@ def test_report_several_logs(experiment, logs, tmp_path):
     assert [run["path"] for run in out["runs"]] == paths
     for run, arch in zip(out["runs"], ("kalman", "pid-tracking"), strict=True):
         assert {k: v for k, v in run.items() if k != "path"} == expected_result(experiment, arch)
-    assert [Path(p).name for p in out["plots"]] == ["fig5_outputs.png", "fig6_errors.png"]
+    stem = logs["kalman"].stem  # the first log's and how many more, and a hash of the logs
+    assert [re.sub(r"[0-9a-f]{8}\.png$", "", Path(p).name) for p in out["plots"]] == [
+        f"fig5_outputs_{stem}-and-1-", f"fig6_errors_{stem}-and-1-"]
     for p in out["plots"]:
         data = Path(p).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -310,3 +313,12 @@ def test_alarm_counts_are_integers_for_a_run_and_three_figures_over_seeds():
     one = dict(m, alarms_raised=2, false_alarms=0)
     assert _alarm_lines({"kalman": one}, None)[1].startswith("  kalman  2 raised; 0 false in"), _alarm_lines(
         {"kalman": one}, None)
+
+
+def test_the_off_beam_note_is_one_short_line_naming_the_2m_beam():
+    from twinsync.report.table import format_table
+
+    text = format_table({"architectures": {}, "plant": {"samples_off_beam": 3, "first_off_beam_s": 9.99}})
+    (note,) = [ln for ln in text.splitlines() if "beam" in ln]
+    assert note.startswith("note: ") and "3 samples from t = 9.99 s" in note and "configs/beam-2m.toml" in note
+    assert len(note) <= 120

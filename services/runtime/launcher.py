@@ -419,7 +419,7 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
                      ready_timeout: float | None = None, services: tuple[str, ...] = SERVICES,
                      mesh: dict[str, list[str]] | None = None, live: str | None = None,
                      live_wait: float | None = None, peer_grace: float | None = None, run_id: str | None = None,
-                     secret: Path | None = None, insecure: bool = False) -> dict[str, list[str]]:
+                     secret: Path | None = None, insecure: bool = False, quiet: bool = False) -> dict[str, list[str]]:
     """The argv (``python -m twinsync.services.<name> ...``) of each service of one run: every one reads the same
     configuration file and run secret (``secret``; default: :func:`run_secret` beside the configuration;
     ``insecure``: none, ``--insecure``, a benchmark's comparison); the twin and evaluator the same model; a fresh
@@ -427,7 +427,7 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
     (``live_wait`` s: held until a viewer subscribes, :func:`live_flags`);
     ``peer_grace`` (s): how long a service waits for a peer it needs that is gone (longer than a restart takes,
     under a restart policy); ``run_id``: the run's id, given to every service (a restarted evaluator then writes
-    the next segment of its log)."""
+    the next segment of its log); ``quiet``: the evaluator prints no table at the end (the caller prints its own)."""
     mesh = mesh if mesh is not None else mesh_flags(list(services))
     live_argv, ready_timeout = live_flags(live, live_wait, ready_timeout)
     auth = ["--insecure"] if insecure else ["--secret", str(run_secret(Path(config).parent) if secret is None
@@ -442,6 +442,6 @@ def service_commands(*, config: Path, model: Path, log: Path, source: str = "", 
         "twin": ["--model", str(model)],
         "evaluator": ["--model", str(model), "--log", str(log)]
                      + (["--source", source] if source else []) + (["--json"] if evaluator_json else [])
-                     + live_argv,
+                     + (["--quiet"] if quiet else []) + live_argv,
     }
     return {s: [sys.executable, "-m", f"twinsync.services.single.{s}", *own[s], *run, *mesh[s]] for s in services}
