@@ -383,6 +383,66 @@ class LockstepConfig:
 
 
 @dataclass(frozen=True)
+class OpcuaEdgeConfig:
+    """``[edge.opcua]``: the OPC UA server ``twinsync edge opcua`` feeds the run from (:mod:`twinsync.edge.opcua`).
+    Node ids in OPC UA's string form (``ns=2;s=twinsync.u``); ``r``, ``rdot``, ``setpoint``, ``off_beam``: the
+    truth's nodes (all four, or none: no truth). ``security``: ``None`` or ``Basic256Sha256`` (sign and encrypt,
+    with ``certificate`` / ``private_key``, this client's, and ``server_certificate``, the one the server must
+    present). ``password_file``: a file holding the password of ``user`` (not the password itself: the run's
+    configuration goes into its start message and its log). ``jitter``: how far (a fraction of Ts) a source timestamp
+    may be off its sample's grid point; ``timeout_s``: connect and request time-out, s; ``give_up_s``: the run ends
+    (incomplete) when no sample came for this long, s."""
+
+    endpoint: str = "opc.tcp://127.0.0.1:4840/twinsync/"
+    u: str = "ns=2;s=twinsync.u"
+    y: str = "ns=2;s=twinsync.y"
+    r: str = ""
+    rdot: str = ""
+    setpoint: str = ""
+    off_beam: str = ""
+    security: str = "None"
+    certificate: str = ""
+    private_key: str = ""
+    server_certificate: str = ""
+    user: str = ""
+    password_file: str = ""
+    jitter: float = 0.25
+    timeout_s: float = 5.0
+    give_up_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        _need(self.endpoint.startswith("opc.tcp://"), "endpoint", f"must be opc.tcp://HOST:PORT[/PATH] "
+              f"(got {self.endpoint!r})")
+        for key in ("u", "y"):
+            _need(bool(getattr(self, key)), key, "must name a node id, e.g. ns=2;s=twinsync.u")
+        truth = [bool(self.r), bool(self.rdot), bool(self.setpoint), bool(self.off_beam)]
+        _need(all(truth) or not any(truth), "r", "the truth's nodes are r, rdot, setpoint and off_beam: all or none")
+        _need(self.security in OPCUA_SECURITY, "security", f"must be one of {', '.join(OPCUA_SECURITY)} "
+              f"(got {self.security!r})")
+        if self.security != "None":
+            for key in ("certificate", "private_key", "server_certificate"):
+                _need(bool(getattr(self, key)), key, f"security {self.security} needs a file here")
+        _need(bool(self.user) or not self.password_file, "password_file", "a password needs a user")
+        _need(0 < self.jitter < 0.5, "jitter", f"must be a fraction of Ts in (0, 0.5) (got {self.jitter})")
+        _positive(self, "timeout_s", "give_up_s")
+
+    @property
+    def nodes(self) -> dict[str, str]:
+        """Signal -> node id, of the nodes configured (u, y, and the truth's when given)."""
+        return {s: v for s in ("u", "y", "r", "rdot", "setpoint", "off_beam") if (v := getattr(self, s))}
+
+
+OPCUA_SECURITY = ("None", "Basic256Sha256")
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    """``[edge]``: where a run's plant signals come from when an edge stands in for the simulated plant."""
+
+    opcua: OpcuaEdgeConfig = field(default_factory=OpcuaEdgeConfig)
+
+
+@dataclass(frozen=True)
 class RealtimeConfig:
     """``[realtime]``: how the services are scheduled on the real-time clock (never in lockstep), as an operator of a
     real plant runs them (:mod:`twinsync.transport.scheduling` applies it at each service's start; not permitted: exit
@@ -477,6 +537,7 @@ class RunConfig:
     lockstep: LockstepConfig = field(default_factory=LockstepConfig)
     faults: tuple[FaultConfig, ...] = ()
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)  # scheduling on the real-time clock
+    edge: EdgeConfig | None = None  # an edge's source (twinsync edge); None: none (written only when given)
 
     def __post_init__(self) -> None:
         from twinsync.wire.messages import check_id
@@ -507,6 +568,8 @@ class RunConfig:
         net = self.network
         if net.model == "bernoulli" and not net.profile and net.netem == NetemProfile():
             del d["network"]["profile"], d["network"]["netem"]
+        if self.edge is None:
+            del d["edge"]
         return d
 
     def to_toml(self) -> str:
@@ -694,7 +757,7 @@ def _diff(a: Any, b: Any, prefix: str, out: list[str]) -> None:
         out.append(f"{prefix}: {a!r} != {b!r}")
 
 
-__all__ = ["CACHE_MAX_MB", "CLOCKS", "CONTROLLER_STRUCTURES", "ConfigError", "ControllerConfig", "FaultConfig",
-           "IdentifyConfig", "KNOWLEDGE", "LimitsConfig", "LockstepConfig", "MODEL_INPUTS", "NetworkConfig",
-           "NoiseConfig", "PlantConfig", "Ramp", "RealtimeConfig", "RunConfig", "ScenarioConfig", "Step", "TwinConfig",
-           "build_section", "load_config", "parse_assignment", "setpoint_at"]
+__all__ = ["CACHE_MAX_MB", "CLOCKS", "CONTROLLER_STRUCTURES", "ConfigError", "ControllerConfig", "EdgeConfig",
+           "FaultConfig", "IdentifyConfig", "KNOWLEDGE", "LimitsConfig", "LockstepConfig", "MODEL_INPUTS",
+           "NetworkConfig", "NoiseConfig", "OpcuaEdgeConfig", "PlantConfig", "Ramp", "RealtimeConfig", "RunConfig",
+           "ScenarioConfig", "Step", "TwinConfig", "build_section", "load_config", "parse_assignment", "setpoint_at"]

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "net": ("net", "see or change a running system's uplink (netem profile) over Zenoh"),
     "secret": ("secret", "make a run secret file for services started by hand or a deployment"),
     "cache": ("cache", "the model cache: its folder, entries and bound; --prune, --clear"),
+    "edge": ("edge", "run the system with an edge for its plant: an OPC UA server's nodes ([edge.opcua])"),
     "deploy": ("deploy", "deploy init DIR: a secure deployment's certificates, run secret and Zenoh configs"),
 }
 

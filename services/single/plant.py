@@ -38,6 +38,8 @@ def parser() -> ServiceParser:
     add_config_arguments(p)
     add_common_arguments(p)
     p.add_argument("--done-timeout", type=float, default=30.0, help="s to wait for the evaluator at the end")
+    p.add_argument("--wait-also", action="append", default=[], metavar="SERVICE",
+                   help="a service to wait for besides the proxy, twin and evaluator (e.g. opcua: its OPC UA server)")
     return p
 
 
@@ -64,7 +66,7 @@ def body(sh: Shell) -> int:
     realtime = cfg.clock == "realtime"
     credit = None if realtime else CreditSender(sh, evaluator)  # lockstep: the evaluator's grants
     sh.announce()
-    sh.wait_for({"proxy", "twin", "evaluator"})
+    sh.wait_for({"proxy", "twin", "evaluator", *sh.args.wait_also})
     sh.realtime_settled()
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))

@@ -58,6 +58,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
                         "WebSocket (default 127.0.0.1:%(const)s; layout deploy/foxglove/twinsync.json); a fleet's also "
                         "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
+    p.add_argument("--plant-opcua", default=None, metavar="ENDPOINT",
+                   help="serve the simulated plant as an OPC UA server too (u, y, r, rdot, setpoint, off_beam with "
+                        "units, k, state; e.g. opc.tcp://127.0.0.1:4840/twinsync/): a SCADA client or `twinsync edge "
+                        "opcua` reads it; the plant starts once it is up")
     from twinsync.services.cli.commands.fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
@@ -69,7 +73,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_live_arguments(p)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, edge: str | None = None) -> int:
+    """``edge``: the plant's role is an edge's (``opcua``: :mod:`twinsync.services.edge.opcua`), probed first."""
+    if args.plant_opcua is not None or edge is not None:
+        require_extra("asyncua", "opcua", "twinsync edge opcua" if edge else "twinsync up --plant-opcua")
+    if (args.plant_opcua is not None or edge is not None) and (args.fleet is not None or args.deploy == "secure"):
+        raise ca.UsageError("an OPC UA plant or edge runs one plant over the loopback mesh (not --fleet, nor "
+                            "--deploy secure: docs/running.md says how to deploy it)")
     if args.live is not None:  # before anything is made or started
         require_extra("foxglove", "live", "twinsync up --live")
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
@@ -101,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
         log = new_log(args, default_log(cfg.twin.arch, cfg.clock, cfg.seed, run_id))
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
+    if edge is not None:
+        _probe_edge(cfg)
     from twinsync.services.cli.commands.net import control_file
     from twinsync.services.cli.progress import Progress
     from twinsync.services.runtime.launcher import (
@@ -131,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
                                     secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
                                     run_id=run_id)
+        _opcua_commands(commands, args.plant_opcua, edge, listen_endpoint(mesh["plant"]) if args.deploy == "mesh"
+                        else None)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
                                        "secret": str(secret), "run_id": run_id, "pid": os.getpid()}))
@@ -147,6 +161,34 @@ def run(args: argparse.Namespace) -> int:
             control.unlink(missing_ok=True)
             stop_router(router)
     return _outcome(args, cfg, log, codes, launcher)
+
+
+def _probe_edge(cfg) -> None:
+    """The edge's server, probed before anything starts (:func:`twinsync.services.edge.opcua.probe`)."""
+    from twinsync.errors import BadInput
+
+    if cfg.edge is None:
+        raise ca.UsageError("the run's configuration has no [edge.opcua] section (--config FILE with one)")
+    from twinsync.services.edge.opcua import probe
+
+    try:
+        probe(cfg.edge.opcua)
+    except BadInput as exc:
+        raise ca.UsageError(str(exc)) from None
+
+
+def _opcua_commands(commands: dict[str, list[str]], plant_opcua: str | None, edge: str | None,
+                    plant_endpoint: str | None) -> None:
+    """The plant's command made the edge's (``edge``), and the OPC UA server's added beside the plant
+    (``plant_opcua``: its endpoint), a Zenoh client of the plant's peer; the plant then waits for it too."""
+    plant = commands["plant"]
+    if edge is not None:
+        plant[2] = f"twinsync.services.edge.{edge}"
+    if plant_opcua is not None:
+        run = [a for a in plant[3:] if a not in ("--listen", "--connect") and not a.startswith("tcp/")]
+        commands["opcua"] = [*plant[:2], "twinsync.services.edge.plant_server", "--endpoint", plant_opcua, *run,
+                             "--connect", plant_endpoint]
+        plant += ["--wait-also", "opcua"]
 
 
 def _outcome(args: argparse.Namespace, cfg, log: Path, codes: dict[str, int] | None, launcher) -> int:

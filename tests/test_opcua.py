@@ -1,0 +1,114 @@
+"""The OPC UA edge: the simulated plant served by a real asyncua server (twinsync up --plant-opcua's service) and
+a run fed from it by the edge (twinsync edge opcua) over loopback; the edge's bad input; its stamping core."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("asyncua")
+
+from tests.system import one_line_error, twinsync  # noqa: E402
+from twinsync.config import EdgeConfig, OpcuaEdgeConfig, RunConfig  # noqa: E402
+from twinsync.edge.opcua import Stamper, unit_id, unit_problem  # noqa: E402
+from twinsync.logs.mcap_log import read_log  # noqa: E402
+from twinsync.logs.run_log import load_run  # noqa: E402
+from twinsync.plant.scenario import PAPER  # noqa: E402
+from twinsync.services.cli.commands.up import _opcua_commands  # noqa: E402
+from twinsync.services.runtime import launcher as ln  # noqa: E402
+from twinsync.studies.experiment import run_experiment  # noqa: E402
+from twinsync.transport.zenoh_session import free_ports  # noqa: E402
+
+TRUTH_NODES = {s: f"ns=2;s=twinsync.{s}" for s in ("r", "rdot", "setpoint", "off_beam")}
+
+
+def _endpoint() -> str:
+    return f"opc.tcp://127.0.0.1:{free_ports(1)[0]}/twinsync/"
+
+
+def _commands(cfg: RunConfig, folder, model, log, edge: str | None = None, plant_opcua: str | None = None):
+    folder.mkdir(parents=True, exist_ok=True)
+    mesh = ln.mesh_flags(list(ln.SERVICES))
+    commands = ln.service_commands(config=ln.write_config(cfg, folder), model=model, log=log, ready_timeout=20,
+                                   evaluator_json=True, mesh=mesh)
+    _opcua_commands(commands, plant_opcua, edge, ln.listen_endpoint(mesh["plant"]))
+    return commands
+
+
+def _wait_line(child, text: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not any(text in line for line in child.lines):
+        assert child.proc.poll() is None and time.monotonic() < deadline, "".join(child.lines)
+        time.sleep(0.05)
+
+
+def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, model_seed0):
+    """The plant (real time) served over OPC UA, a lockstep run fed by the edge from it: every sample the server had,
+    with its k (source timestamps on the Ts grid), so the twin's numbers are the in-process run's bit for bit -- the
+    native lockstep run's (tests/test_services.py) -- and the log has the native run's topics and schemas."""
+    duration, seed, endpoint = 1.5, 2, _endpoint()
+    native = RunConfig(seed=seed, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
+        {"scenario.duration_s": duration})
+    edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}",
+                               edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **TRUTH_NODES)))
+    a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
+    a["opcua"] += ["--wait-client", "60"]  # the plant starts once the edge has subscribed
+    b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
+    la, lb = ln.Launcher(colour=False), ln.Launcher(colour=False)
+    try:
+        for name, argv in a.items():
+            la.start(name, argv)
+        _wait_line(la.children["opcua"], "serving the plant")
+        for name, argv in b.items():
+            lb.start(name, argv)
+        codes_b, codes_a = lb.wait(120), la.wait(60)
+    finally:
+        la.stop(), lb.stop()
+    out = "".join(lb.children["plant"].lines)
+    assert set(codes_a.values()) == {0} and set(codes_b.values()) == {0}, (codes_a, codes_b, out)
+    n = round(duration / native.plant.Ts)
+    assert f"edge: published {n} samples; none missing of {n}" in out, out
+    ref = run_experiment(RunConfig(seed=seed, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
+    run = load_run(tmp_path / "b.mcap")
+    assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y, ref.trace.y)
+    assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)  # the twin's output, bit for bit
+    assert np.array_equal(load_run(tmp_path / "a.mcap").y, run.y)  # the samples the plant sent
+    la_log, lb_log = read_log(tmp_path / "a.mcap"), read_log(tmp_path / "b.mcap")
+    assert lb_log.schemas == la_log.schemas  # the same topics, each with the same schema
+
+
+def test_stamping_core():
+    """k from the source timestamps, jitter and stale values refused, a bad status and a gap counted, never
+    invented."""
+    Ts, t0 = 0.01, 1_700_000_000_000_000_000
+    st = Stamper(Ts, ("u", "y"), jitter=0.25)
+    at = lambda k, off=0.0: t0 + round((k + off) * Ts * 1e9)  # noqa: E731
+    assert st.offer("u", 0.1, at(0)) == []  # y of sample 0 not yet
+    (s0,) = st.offer("y", 0.5, at(0))
+    assert (s0.k, s0.t, s0.values) == (0, 0.0, {"u": 0.1, "y": 0.5})
+    assert st.offer("u", 0.2, at(1, 0.2)) == [] and st.offer("y", 0.6, at(1, -0.2))[0].k == 1  # within the jitter
+    assert st.offer("u", 0.3, at(2, 0.4)) == [] and st.counts["jitter"] == 1  # off the grid: refused
+    assert st.offer("u", 0.3, at(1)) == [] and st.counts["stale"] == 1  # at or before the last published
+    st.offer("u", 0.0, at(2), good=False)  # a bad status: sample 2 cannot be complete
+    assert st.offer("y", 0.7, at(2)) == [] and st.counts["bad-status"] == 1
+    st.offer("u", 0.4, at(4))
+    (s4,) = st.offer("y", 0.8, at(4))
+    assert s4.k == 4 and st.counts["gap"] == 2  # 2 (bad status) and 3 (never came) are missing
+    st.finish(10)
+    assert st.counts["gap"] == 7 and st.published == 3
+    assert "gap 7" in st.summary()
+    with pytest.raises(ValueError):
+        Stamper(Ts, jitter=0.5)
+
+
+def test_unit_checks():
+    assert unit_id("MTR") == 5067858 and unit_id("C81") == 4405297
+    assert unit_problem("u", unit_id("C81"), False, True) is None
+    assert "not C81" in unit_problem("u", unit_id("MTR"), False, True)
+    assert "no EngineeringUnits" in unit_problem("y", None, False, True)
+    assert "not a Double" in unit_problem("y", unit_id("MTR"), True, False)
+    assert unit_problem("off_beam", None, True, False) is None and "Boolean" in unit_problem("off_beam", None, False,
+                                                                                             True)
