@@ -112,3 +112,99 @@ def test_unit_checks():
     assert "not a Double" in unit_problem("y", unit_id("MTR"), True, False)
     assert unit_problem("off_beam", None, True, False) is None and "Boolean" in unit_problem("off_beam", None, False,
                                                                                              True)
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    """Application certificates: the server's, the edge's, and another's (a stranger's)."""
+    from twinsync.services.edge.ua import make_certificate
+
+    folder = tmp_path_factory.mktemp("opcua-certs")
+    return {role: make_certificate(folder, role, ["127.0.0.1"]) for role in ("plant-opcua", "edge", "stranger")}
+
+
+@pytest.fixture(scope="module")
+def servers(certs):
+    """The simulated plant's server, open and secure (Basic256Sha256 sign-and-encrypt, the edge's certificate
+    trusted); their endpoints."""
+    from twinsync.services.edge.plant_server import PlantServer
+
+    plain, secure = _endpoint(), _endpoint()
+    (cert, key), (edge_cert, _) = certs["plant-opcua"], certs["edge"]
+    up = [PlantServer(plain), PlantServer(secure, str(cert), str(key), [str(edge_cert)])]
+    yield plain, secure
+    for s in up:
+        s.stop()
+
+
+def _config(tmp_path, **opcua) -> str:
+    import tomli_w
+
+    path = tmp_path / "edge.toml"
+    path.write_text(tomli_w.dumps({"edge": {"opcua": opcua}}))
+    return str(path)
+
+
+def test_bad_input_is_one_line_before_anything_starts(tmp_path, servers, certs):
+    from twinsync.errors import BadInput
+    from twinsync.services.edge.opcua import probe
+
+    plain, secure = servers
+    r = twinsync("edge", "opcua", "--config", _config(tmp_path, endpoint=plain, u="ns=2;s=twinsync.nope"),
+                 "--log", str(tmp_path / "x.mcap"), timeout=60)
+    one_line_error(r, "edge.opcua.u", "ns=2;s=twinsync.nope", "unknown")
+    assert not (tmp_path / "x.mcap").exists()  # nothing started
+    (cert, _), (edge_cert, edge_key), (other, other_key) = certs["plant-opcua"], certs["edge"], certs["stranger"]
+    secure_keys = {"endpoint": secure, "security": "Basic256Sha256", "server_certificate": str(cert)}
+    cases = [({"endpoint": _endpoint()}, "edge.opcua.endpoint: cannot reach"),
+             ({"endpoint": plain, "u": "ns=2;s=twinsync.y"}, "edge.opcua.u: node ns=2;s=twinsync.y is in 'MTR'"),
+             ({"endpoint": plain, "y": "ns=2;s=twinsync.state"}, "edge.opcua.y: node ns=2;s=twinsync.state is not a"),
+             ({**secure_keys, "certificate": str(other), "private_key": str(other_key)}, "edge.opcua.certificate"),
+             ({**secure_keys, "certificate": str(edge_cert), "private_key": str(edge_key),
+               "server_certificate": str(other)}, "edge.opcua.certificate")]
+    for keys, needle in cases:
+        with pytest.raises(BadInput, match=needle) as err:
+            probe(OpcuaEdgeConfig(timeout_s=1.5, **keys))
+        assert "\n" not in str(err.value)
+    probe(OpcuaEdgeConfig(**secure_keys, certificate=str(edge_cert), private_key=str(edge_key)))  # the right one
+
+
+def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(tmp_path):
+    """The edge's source (its asyncua client, reconnecting by itself) and its stamper: the samples before and after
+    the server's outage, the outage's samples counted as a gap, nothing invented, nothing hangs."""
+    from twinsync.services.edge.opcua import Source
+    from twinsync.services.edge.plant_server import PlantServer
+    from twinsync.wire.messages import TruthSample
+
+    endpoint, Ts, t0 = _endpoint(), 0.01, time.time_ns()
+    samples = [TruthSample("p0", k, k * Ts, 0.1, 0.0, 0.01 * k, 0.5, 0.5, False) for k in range(100)]
+    server = PlantServer(endpoint)
+    source = Source(OpcuaEdgeConfig(endpoint=endpoint, timeout_s=3.0), Ts)
+    st, got = Stamper(Ts, ("u", "y")), []
+
+    def take(until_k: int, timeout_s: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while st.last < until_k and time.monotonic() < deadline:
+            try:
+                got.extend(st.offer(*source.items.get(timeout=0.1)))
+            except Exception:  # noqa: BLE001 -- queue.Empty: look again
+                pass
+
+    try:
+        assert source.subscribed.wait(10)
+        server.write(samples[:40], t0, Ts)
+        take(39)
+        server.stop()
+        server = PlantServer(endpoint)  # back, without the samples 40..69 (the outage)
+        deadline = time.monotonic() + 20
+        while not server.watched() and time.monotonic() < deadline:  # the client rejoined and re-subscribed
+            time.sleep(0.05)
+        server.write(samples[70:], t0, Ts)
+        take(99)
+    finally:
+        t = time.monotonic()
+        source.close()
+        server.stop()
+        assert time.monotonic() - t < 5  # a bounded close
+    assert [s.k for s in got] == list(range(40)) + list(range(70, 100))
+    assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]

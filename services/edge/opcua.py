@@ -44,6 +44,7 @@ from twinsync.wire.messages import Control, TruthSample, UplinkSample, encode, e
 
 LEAD_S = 0.25  # real time: s from the first sample's arrival to t0 (covers the start's lead and the OPC UA path)
 QUEUE_S = 5.0  # s of samples the server queues per monitored item
+RECONNECT_S = 1.0  # s between reconnect attempts at most (asyncua backs off up to it)
 EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
 
 
@@ -81,12 +82,17 @@ async def connect(oc: OpcuaEdgeConfig, auto_reconnect: bool = False):
 
         try:
             await client.set_security(SecurityPolicyBasic256Sha256, oc.certificate, oc.private_key,
-                                      oc.server_certificate, ua.MessageSecurityMode.SignAndEncrypt)
+                                      server_certificate=oc.server_certificate,
+                                      mode=ua.MessageSecurityMode.SignAndEncrypt)
         except (ValueError, OSError, ua.UaError) as exc:
             raise BadInput(f"edge.opcua: the certificates cannot be used ({exc})") from None
     try:
-        await asyncio.wait_for(client.connect(auto_reconnect=auto_reconnect), oc.timeout_s)
+        await asyncio.wait_for(client.connect(auto_reconnect=auto_reconnect, reconnect_max_delay=RECONNECT_S),
+                               oc.timeout_s)
     except TimeoutError:
+        if oc.security != "None":  # (a server that refuses a certificate says so in its log, to the client nothing)
+            raise BadInput(f"edge.opcua.certificate: {oc.endpoint} did not accept this client in {oc.timeout_s:g} s "
+                           f"(is {oc.certificate} one the server trusts?)") from None
         raise BadInput(f"edge.opcua.endpoint: {oc.endpoint} did not answer in {oc.timeout_s:g} s") from None
     except OSError as exc:
         raise BadInput(f"edge.opcua.endpoint: cannot reach {oc.endpoint} ({exc.strerror or exc})") from None

@@ -132,3 +132,6 @@ class Stamper:
         """``"published 500 samples; missing: gap 3, bad-status 3"`` (the refusals and gaps by reason)."""
         missing = ", ".join(f"{why} {n}" for why, n in sorted(self.counts.items()) if n)
         return f"published {self.published} samples" + (f"; missing: {missing}" if missing else "; none missing")
+
+
+__all__ = ["SIGNALS", "TRUTH", "UNITS", "UNIT_NS_URI", "UPLINK", "Stamped", "Stamper", "unit_id", "unit_problem"]
