@@ -42,6 +42,7 @@ SCRIPTS = {
     "bench_fleet.py": (["--sizes", "1,50,100,200,400,800,1000", "--duration", "15", "--soak", "200", "--scheduled"],
                        ["--sizes", "1,50", "--duration", "5"]),
     "bench_shard.py": ([], ["--plants", "10", "--buckets", "4", "--duration", "12"]),
+    "bench_opcua.py": ([], ["--seconds", "2"]),
 }
 
 
@@ -126,7 +127,18 @@ def headline(runs: dict) -> dict:
         "restart": _restart(runs.get("bench_restart.py", {})),
         "fleet_shard": _shard(runs.get("bench_shard.py", {})),
         "soak": _soak(runs.get("bench_soak.py", {})),
+        "opcua_edge": _opcua(runs.get("bench_opcua.py", {})),
     }
+
+
+def _opcua(r: dict) -> dict | None:
+    """The OPC UA edge beside the native uplink (bench_opcua): latency medians (ms), the edge's samples/s."""
+    if not r:
+        return None
+    return {"native_latency_ms": dig(r, "paced", "native_latency_ms", "median"),
+            "edge_latency_ms": dig(r, "paced", "edge_latency_ms", "median"),
+            "edge_latency_p99_ms": dig(r, "paced", "edge_latency_ms", "p99"),
+            "edge_samples_per_s": dig(r, "burst", "samples_per_s")}
 
 
 def _mac_cost(w: dict) -> dict | None:

@@ -7,6 +7,10 @@ Writes, in a new folder DIR:
   run secret (``run.secret``, every service's ``--secret``): what the services mount, keys mode 0600;
 * ``DIR/ca/ca.key``: the CA's private key, kept apart (a 0700 folder): only who makes new certificates needs it, no
   service does;
+* ``DIR/opcua/``: with the [opcua] extra, the OPC UA application certificates (Basic256Sha256 sign-and-encrypt,
+  self-signed): ``plant-opcua.der`` for the simulated plant's server (``--certificate``; it trusts ``edge.der``
+  only: ``--trust``) and ``edge.der`` for the edge (``[edge.opcua] certificate``; ``server_certificate`` the
+  server's), each with its key (``*-key.pem``, mode 0600); without the extra it says how to make them;
 * ``DIR/zenoh/``: the router's and each role's Zenoh configuration (mutual TLS, the access control by role,
   :func:`twinsync.transport.deploy.write_configs`), naming the certificates as the services see them (``--certs-at``,
   default ``/certs``: compose's mount point).
@@ -62,4 +66,22 @@ def run(args: argparse.Namespace) -> int:
                             namespace=args.namespace, plant=args.plant_id)
     print(f"deployment in {out}: certificates and run.secret in certs/ (mount it at {args.certs_at}), the CA key "
           f"apart in ca/, {len(written)} Zenoh configurations in zenoh/ (the router on {endpoint})")
+    _opcua_certificates(out / "opcua", hosts)
     return 0
+
+
+def _opcua_certificates(folder: Path, hosts: list[str]) -> None:
+    """The OPC UA server's and the edge's application certificates in ``folder``, or how to make them."""
+    import importlib.util
+
+    if importlib.util.find_spec("asyncua") is None:
+        print("OPC UA certificates: none made (no [opcua] extra); pip install 'twinsync[opcua]' and run `twinsync "
+              "deploy init` again, or make them with any OPC UA tool (Basic256Sha256, an application URI each)")
+        return
+    from twinsync.services.edge.ua import make_certificate
+
+    folder.mkdir(mode=0o700)
+    for role in ("plant-opcua", "edge"):
+        make_certificate(folder, role, hosts)
+    print(f"OPC UA certificates in {folder.name}/: plant-opcua.der (the server's, trusting edge.der) and edge.der "
+          f"(the edge's), keys beside them (docs/running.md, 'OPC UA')")

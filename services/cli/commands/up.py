@@ -62,6 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve the simulated plant as an OPC UA server too (u, y, r, rdot, setpoint, off_beam with "
                         "units, k, state; e.g. opc.tcp://127.0.0.1:4840/twinsync/): a SCADA client or `twinsync edge "
                         "opcua` reads it; the plant starts once it is up")
+    p.add_argument("--opcua-certs", type=Path, default=None, metavar="DIR",
+                   help="--plant-opcua with Basic256Sha256 sign-and-encrypt only: DIR/plant-opcua.der and its key, "
+                        "trusting DIR/edge.der alone (`twinsync deploy init` makes them in opcua/)")
     from twinsync.services.cli.commands.fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
@@ -144,7 +147,7 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
                                     run_id=run_id)
         _opcua_commands(commands, args.plant_opcua, edge, listen_endpoint(mesh["plant"]) if args.deploy == "mesh"
-                        else None)
+                        else None, args.opcua_certs)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
                                        "secret": str(secret), "run_id": run_id, "pid": os.getpid()}))
@@ -178,16 +181,19 @@ def _probe_edge(cfg) -> None:
 
 
 def _opcua_commands(commands: dict[str, list[str]], plant_opcua: str | None, edge: str | None,
-                    plant_endpoint: str | None) -> None:
+                    plant_endpoint: str | None, certs: Path | None = None) -> None:
     """The plant's command made the edge's (``edge``), and the OPC UA server's added beside the plant
-    (``plant_opcua``: its endpoint), a Zenoh client of the plant's peer; the plant then waits for it too."""
+    (``plant_opcua``: its endpoint; ``certs``: the folder of its certificates, else none: no security), a Zenoh client
+    of the plant's peer; the plant then waits for it too."""
     plant = commands["plant"]
     if edge is not None:
         plant[2] = f"twinsync.services.edge.{edge}"
     if plant_opcua is not None:
         run = [a for a in plant[3:] if a not in ("--listen", "--connect") and not a.startswith("tcp/")]
+        secure = [] if certs is None else ["--certificate", str(certs / "plant-opcua.der"), "--private-key",
+                                           str(certs / "plant-opcua-key.pem"), "--trust", str(certs / "edge.der")]
         commands["opcua"] = [*plant[:2], "twinsync.services.edge.plant_server", "--endpoint", plant_opcua, *run,
-                             "--connect", plant_endpoint]
+                             *secure, "--connect", plant_endpoint]
         plant += ["--wait-also", "opcua"]
 
 
