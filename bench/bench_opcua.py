@@ -28,7 +28,7 @@ from twinsync.config import OpcuaEdgeConfig
 from twinsync.edge.opcua import SIGNALS, Stamper
 from twinsync.services.edge.opcua import Source
 from twinsync.services.edge.plant_server import PlantServer
-from twinsync.transport.zenoh_session import SessionSettings, free_ports, loopback_mesh
+from twinsync.transport.zenoh_session import free_ports, loopback_mesh
 from twinsync.wire.messages import TruthSample, UplinkSample, decode, encode
 
 progress = benchlib.progress_for("opcua")

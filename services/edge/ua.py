@@ -28,8 +28,8 @@ def eu_information(code: str) -> ua.EUInformation:
 
 
 def quiet() -> None:
-    """asyncua's own log lines (its reconnect attempts, warnings) below the services' output: errors only."""
-    logging.getLogger("asyncua").setLevel(logging.ERROR)
+    """asyncua's own log lines (its reconnect attempts and their tracebacks) off: the services say what matters."""
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
 
 
 def make_certificate(folder: Path, role: str, hosts: list[str]) -> tuple[Path, Path]:
