@@ -49,13 +49,13 @@ def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, 
     """The plant (real time) served over OPC UA, a lockstep run fed by the edge from it: every sample the server had,
     with its k (source timestamps on the Ts grid), so the twin's numbers are the in-process run's bit for bit -- the
     native lockstep run's (tests/test_services.py) -- and the log has the native run's topics and schemas."""
-    duration, seed, endpoint = 1.5, 2, _endpoint()
+    duration, seed, endpoint = 1.0, 2, _endpoint()
     native = RunConfig(seed=seed, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
         {"scenario.duration_s": duration})
     edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}",
                                edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **TRUTH_NODES)))
     a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
-    a["opcua"] += ["--wait-client", "60"]  # the plant starts once the edge has subscribed
+    a["opcua"] += ["--wait-client", "60", "--linger", "0.5"]  # the plant starts once the edge has subscribed
     b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
     la, lb = ln.Launcher(colour=False), ln.Launcher(colour=False)
     try:
@@ -126,15 +126,14 @@ def certs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def servers(certs):
     """The simulated plant's server, open and secure (Basic256Sha256 sign-and-encrypt, the edge's certificate
-    trusted); their endpoints."""
+    trusted) on one endpoint."""
     from twinsync.services.edge.plant_server import PlantServer
 
-    plain, secure = _endpoint(), _endpoint()
+    endpoint = _endpoint()
     (cert, key), (edge_cert, _) = certs["plant-opcua"], certs["edge"]
-    up = [PlantServer(plain), PlantServer(secure, str(cert), str(key), [str(edge_cert)])]
-    yield plain, secure
-    for s in up:
-        s.stop()
+    server = PlantServer(endpoint, str(cert), str(key), [str(edge_cert)], plain=True)
+    yield endpoint, endpoint
+    server.stop()
 
 
 def _config(tmp_path, **opcua) -> str:

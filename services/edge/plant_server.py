@@ -47,8 +47,9 @@ class PlantServer:
     from any thread (written in order, by one task)."""
 
     def __init__(self, endpoint: str, certificate: str | None = None, private_key: str | None = None,
-                 trust: list[str] | None = None, timeout_s: float = 10.0) -> None:
-        self.endpoint, self.certificate, self.private_key = endpoint, certificate, private_key
+                 trust: list[str] | None = None, timeout_s: float = 10.0, plain: bool = False) -> None:
+        """``certificate``: Basic256Sha256 sign-and-encrypt only (``plain``: and no security, beside it)."""
+        self.endpoint, self.certificate, self.private_key, self.plain = endpoint, certificate, private_key, plain
         self.trusted = {der_of(p) for p in trust or []}
         self.loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self.loop.run_forever, name="opcua-server", daemon=True)
@@ -70,7 +71,8 @@ class PlantServer:
         server.set_endpoint(self.endpoint)
         server.set_server_name("twinsync simulated plant")
         if self.certificate:
-            server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+            server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt]
+                                       + [ua.SecurityPolicyType.NoSecurity] * self.plain)
             await server.load_certificate(self.certificate)
             await server.load_private_key(self.private_key)
             server.set_certificate_validator(self._validate)
@@ -141,8 +143,19 @@ class PlantServer:
                 self._call(self.server.stop(), timeout_s)
         except Exception as exc:  # noqa: BLE001 -- a server that cannot stop cleanly is left to the loop's end
             print(f"opcua: stopping the server: {type(exc).__name__}: {exc}", flush=True)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(timeout_s)
+        try:
+            self._call(_cancel_tasks(), timeout_s)
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(timeout_s)
+
+
+async def _cancel_tasks() -> None:
+    """Every task of the running loop but this one, cancelled and awaited (the server's own, left by its stop)."""
+    tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
 
 
 def parser() -> ServiceParser:
