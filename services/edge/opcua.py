@@ -11,14 +11,13 @@ trigger StatusValueTimestamp: a repeated value is a new sample) and stamps what 
 goes out with the first sample. Real time: sample k goes out at t0 + k Ts, t0 = the first sample's arrival plus
 ``LEAD_S`` (the OPC UA path's latency and jitter absorbed: the run's timing is the plant's); lockstep: in batches,
 at the evaluator's credit. The run ends after n samples (the run's duration), or -- the server gone for
-``give_up_s`` -- with what came (exit 3, incomplete). asyncua's client reconnects by itself meanwhile (the gap
+``give_up_s`` -- with what came (exit 3, incomplete). Meanwhile its client connects and subscribes again (the gap
 counted). SIGTERM / Ctrl-C: the OPC UA client and the Zenoh session closed.
 """
 
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import queue
 import threading
 import time
@@ -28,6 +27,7 @@ from pathlib import Path
 from twinsync.config import OpcuaEdgeConfig
 from twinsync.edge.opcua import SIGNALS, TRUTH, Stamped, Stamper, unit_problem
 from twinsync.services.cli.run_args import add_config_arguments
+from twinsync.services.edge.ua import unix_ns
 from twinsync.services.runtime.credit_sender import CreditSender
 from twinsync.services.runtime.shell import (
     INCOMPLETE_EXIT,
@@ -44,18 +44,7 @@ from twinsync.wire.messages import Control, TruthSample, UplinkSample, encode, e
 
 LEAD_S = 0.25  # real time: s from the first sample's arrival to t0 (covers the start's lead and the OPC UA path)
 QUEUE_S = 5.0  # s of samples the server queues per monitored item
-RECONNECT_S = 1.0  # s between reconnect attempts at most (asyncua backs off up to it)
-EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
-
-
-def unix_ns(when: dt.datetime | None) -> int | None:
-    """An OPC UA DateTime (asyncua's datetime, UTC) as Unix ns."""
-    if when is None:
-        return None
-    when = when if when.tzinfo else when.replace(tzinfo=dt.UTC)
-    return (when - EPOCH) // dt.timedelta(microseconds=1) * 1000
-
-
+RECONNECT_S = 1.0  # s of silence before the edge asks whether the server is there; s between reconnect attempts
 def _password(oc: OpcuaEdgeConfig) -> str | None:
     if not oc.password_file:
         return None
@@ -65,7 +54,7 @@ def _password(oc: OpcuaEdgeConfig) -> str | None:
         raise BadInput(f"edge.opcua.password_file: cannot read {oc.password_file} ({exc.strerror})") from None
 
 
-async def connect(oc: OpcuaEdgeConfig, auto_reconnect: bool = False):
+async def connect(oc: OpcuaEdgeConfig):
     """A connected asyncua client of ``[edge.opcua]`` (BadInput naming what failed)."""
     from asyncua import Client, ua
 
@@ -87,8 +76,7 @@ async def connect(oc: OpcuaEdgeConfig, auto_reconnect: bool = False):
         except (ValueError, OSError, ua.UaError) as exc:
             raise BadInput(f"edge.opcua: the certificates cannot be used ({exc})") from None
     try:
-        await asyncio.wait_for(client.connect(auto_reconnect=auto_reconnect, reconnect_max_delay=RECONNECT_S),
-                               oc.timeout_s)
+        await asyncio.wait_for(client.connect(), oc.timeout_s)
     except TimeoutError:
         if oc.security != "None":  # (a server that refuses a certificate says so in its log, to the client nothing)
             raise BadInput(f"edge.opcua.certificate: {oc.endpoint} did not accept this client in {oc.timeout_s:g} s "
@@ -149,7 +137,8 @@ def probe(oc: OpcuaEdgeConfig) -> None:
 
 class Source:
     """The configured nodes' values, from a subscription on a thread of its own: ``items`` gets (signal, value,
-    source ns, good) per value, ``("#", why, None, False)`` if the client fails for good."""
+    source ns, good) per value, ``("#", why, None, False)`` if the first connection is refused. A lost connection is
+    made again, and the subscription with it."""
 
     def __init__(self, oc: OpcuaEdgeConfig, Ts: float) -> None:
         self.oc, self.Ts = oc, Ts
@@ -162,38 +151,56 @@ class Source:
         self._thread.start()
 
     async def _run(self) -> None:
+        """Connect and subscribe; on a lost connection (an error, or a silence the server does not answer through)
+        connect and subscribe again, every RECONNECT_S, until closed. A first connection refused ends it."""
+        self._stop = asyncio.Event()
+        first = True
+        while not self._stop.is_set():
+            try:
+                client = await connect(self.oc)
+            except BadInput as exc:
+                if first:
+                    self.items.put(("#", str(exc), None, False))
+                    return
+                await asyncio.sleep(RECONNECT_S)  # (gone still: the caller counts the silence)
+                continue
+            first = False
+            try:
+                await self._follow(client)
+            except Exception:  # noqa: BLE001,S110 -- the connection is lost, however asyncua says it: again
+                pass
+            finally:
+                try:
+                    await asyncio.wait_for(client.disconnect(), 1.0)
+                except Exception:  # noqa: BLE001,S110 -- the server is gone: nothing to close
+                    pass
+
+    async def _follow(self, client) -> None:
+        """One connection's subscription: its values into ``items`` until closed (or the connection is lost: an
+        exception)."""
         from asyncua import ua
 
-        self._stop = asyncio.Event()
-        try:
-            client = await connect(self.oc, auto_reconnect=True)
-        except BadInput as exc:
-            self.items.put(("#", str(exc), None, False))
-            return
-        try:
-            ms = self.Ts * 1000
-            sub = await client.create_subscription(ms, None, queue_maxsize=1_000_000)
-            flt = ua.DataChangeFilter(Trigger=ua.DataChangeTrigger.StatusValueTimestamp)
-            size = min(10_000, max(16, round(QUEUE_S / self.Ts)))
-            nodes = {signal: client.get_node(nid) for signal, nid in self.oc.nodes.items()}
-            handles = {node.nodeid: signal for signal, node in nodes.items()}
-            await sub.create_monitored_items([sub._make_monitored_item_request(
-                node, ua.AttributeIds.Value, flt, size, ua.MonitoringMode.Reporting, ms) for node in nodes.values()])
-            self.subscribed.set()
-            put = self.items.put
-            while not self._stop.is_set():
-                ev = await sub.next_event(0.1)
-                if ev is None or not hasattr(ev, "node"):
-                    continue
-                v = ev.data.monitored_item.Value
-                put((handles[ev.node.nodeid], ev.value, unix_ns(v.SourceTimestamp), v.StatusCode.is_good()))
-        except Exception as exc:  # noqa: BLE001 -- the client failed for good: said once, the run ends
-            self.items.put(("#", f"the OPC UA client failed ({type(exc).__name__}: {exc})", None, False))
-        finally:
-            try:
-                await asyncio.wait_for(client.disconnect(), self.oc.timeout_s)
-            except Exception:  # noqa: BLE001,S110 -- the server is gone: nothing to close
-                pass
+        ms = self.Ts * 1000
+        sub = await client.create_subscription(ms, None, queue_maxsize=1_000_000)
+        flt = ua.DataChangeFilter(Trigger=ua.DataChangeTrigger.StatusValueTimestamp)
+        size = min(10_000, max(16, round(QUEUE_S / self.Ts)))
+        nodes = {signal: client.get_node(nid) for signal, nid in self.oc.nodes.items()}
+        handles = {node.nodeid: signal for signal, node in nodes.items()}
+        await sub.create_monitored_items([sub._make_monitored_item_request(
+            node, ua.AttributeIds.Value, flt, size, ua.MonitoringMode.Reporting, ms) for node in nodes.values()])
+        self.subscribed.set()
+        put, quiet_since = self.items.put, time.monotonic()
+        state = client.get_node(ua.ObjectIds.Server_ServerStatus_State)
+        while not self._stop.is_set():
+            ev = await sub.next_event(0.1)
+            if ev is None or not hasattr(ev, "node"):
+                if time.monotonic() - quiet_since > RECONNECT_S:  # silent: is the server there?
+                    await asyncio.wait_for(state.read_value(), RECONNECT_S)
+                    quiet_since = time.monotonic()
+                continue
+            quiet_since = time.monotonic()
+            v = ev.data.monitored_item.Value
+            put((handles[ev.node.nodeid], ev.value, unix_ns(v.SourceTimestamp), v.StatusCode.is_good()))
 
     def close(self) -> None:
         """Unsubscribe and disconnect (bounded by timeout_s)."""
@@ -330,7 +337,7 @@ def _run(sh: Shell, source: Source, stamper: Stamper, out: _Out, n: int, oc: Opc
             break
         elif not quiet_said and time.monotonic() - last_value > max(1.0, 20 * stamper.Ts):
             print(f"edge: no value from {oc.endpoint} for {time.monotonic() - last_value:.1f} s: waiting for it "
-                  f"(up to {oc.give_up_s:g} s; the client reconnects by itself)", flush=True)
+                  f"(up to {oc.give_up_s:g} s; connecting again every {RECONNECT_S:g} s)", flush=True)
             quiet_said = True
         out.send(force=not out.realtime and source.items.empty())
         _tell(sh, stamper, counted, oc.endpoint)

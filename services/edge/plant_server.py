@@ -15,14 +15,13 @@ plant's end (a client reads the last samples), or on SIGTERM / Ctrl-C (the serve
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import threading
 import time
 from pathlib import Path
 
 from twinsync.edge.opcua import SIGNALS
 from twinsync.services.cli.run_args import add_config_arguments
-from twinsync.services.edge.ua import NAMESPACE_URI, der_of, eu_information, node_id, quiet
+from twinsync.services.edge.ua import NAMESPACE_URI, der_of, eu_information, node_id, quiet, ua_time
 from twinsync.services.runtime.shell import (
     BadInput,
     ServiceParser,
@@ -33,13 +32,6 @@ from twinsync.services.runtime.shell import (
     run_service,
 )
 from twinsync.wire.messages import Control, TruthSample
-
-EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
-
-
-def ua_time(ns: int) -> dt.datetime:
-    """A Unix ns time as the datetime asyncua writes (µs resolution, UTC)."""
-    return EPOCH + dt.timedelta(microseconds=ns // 1000)
 
 
 class PlantServer:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 from pathlib import Path
 
@@ -14,6 +15,22 @@ NAMESPACE_URI = "urn:twinsync:plant"
 APP_URI = "urn:twinsync:{role}"  # the application URI in a certificate and in the client's / server's description
 #: the simulated plant's variables: the signals (SIGNALS, in their units), the sample index and the run's state
 VARIABLES = (*SIGNALS, "k", "state")
+
+
+EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
+
+
+def ua_time(ns: int) -> dt.datetime:
+    """A Unix ns time as the datetime asyncua writes (µs resolution, UTC)."""
+    return EPOCH + dt.timedelta(microseconds=ns // 1000)
+
+
+def unix_ns(when: dt.datetime | None) -> int | None:
+    """An OPC UA DateTime (asyncua's datetime; naive ones are UTC) as Unix ns."""
+    if when is None:
+        return None
+    when = when if when.tzinfo else when.replace(tzinfo=dt.UTC)
+    return (when - EPOCH) // dt.timedelta(microseconds=1) * 1000
 
 
 def node_id(name: str, ns: int = 2) -> str:
