@@ -4,6 +4,7 @@ client over mutual TLS with a certificate per role, access control by role. Real
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 import re
@@ -302,5 +303,10 @@ def test_deploy_init_writes_the_certificates_the_secret_and_the_configs_with_the
     RunAuth.from_file(certs / "run.secret")  # a usable run secret beside the certificates
     assert {p.stem for p in zen.glob("*.json5")} == roles
     assert "/certs/router.pem" in (zen / "router.json5").read_text() and "plantA" in (zen / "router.json5").read_text()
+    if importlib.util.find_spec("asyncua") is not None:  # the OPC UA server's and edge's certificates, keys 0600
+        opcua = out / "opcua"
+        assert {p.name for p in opcua.iterdir()} == {"plant-opcua.der", "plant-opcua-key.pem", "edge.der",
+                                                      "edge-key.pem"}
+        assert all(p.stat().st_mode & 0o777 == 0o600 for p in opcua.glob("*-key.pem"))
     again = twinsync("deploy", "init", str(out))
     assert again.returncode == 2 and "never written into" in again.stderr and len(again.stderr.splitlines()) == 1
