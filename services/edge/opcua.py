@@ -39,7 +39,7 @@ from twinsync.services.runtime.shell import (
     get,
     run_service,
 )
-from twinsync.services.single.plant import start_body
+from twinsync.services.single.plant import serve_retained, start_body
 from twinsync.wire.messages import Control, TruthSample, UplinkSample, encode, encode_messages_batch
 
 LEAD_S = 0.25  # real time: s from the first sample's arrival to t0 (covers the start's lead and the OPC UA path)
@@ -223,10 +223,7 @@ class _Out:
     def __init__(self, sh: Shell, truth: bool) -> None:
         self.sh, self.truth, self.cfg = sh, truth, sh.cfg
         self.realtime = self.cfg.clock == "realtime"
-        self.retained: dict[str, bytes] = {}
-        for kind in ("start", "end"):
-            sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in self.retained, self.retained.get(
-                kind, b'{"error": "not yet"}')))
+        self.retained = serve_retained(sh)
         self.evaluator = sh.watch("evaluator")
         self.credit = None if self.realtime else CreditSender(sh, self.evaluator)
         self.t0_ns: int | None = None

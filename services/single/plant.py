@@ -53,15 +53,22 @@ def start_body(sh: Shell, t0_ns: int, n: int, **extra) -> dict:
             "scenario": cfg.scenario.name, "config": cfg.to_dict(), "run_id": sh.run_id or new_run_id(), **extra}
 
 
+def serve_retained(sh: Shell) -> dict[str, bytes]:
+    """The run's start and end, retained: served on ``control/<kind>`` once put in the dict returned (kind ->
+    payload)."""
+    retained: dict[str, bytes] = {}
+    for kind in ("start", "end"):
+        sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
+            kind, b'{"error": "not yet"}')))
+    return retained
+
+
 def body(sh: Shell) -> int:
     cfg = sh.cfg
     loop = LocalLoop.of_run(cfg)
     n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
-    retained: dict[str, bytes] = {}  # kind -> the payload served on control/<kind> (once published)
-    for kind in ("start", "end"):
-        sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
-            kind, b'{"error": "not yet"}')))
+    retained = serve_retained(sh)
     evaluator = sh.watch("evaluator")
     realtime = cfg.clock == "realtime"
     credit = None if realtime else CreditSender(sh, evaluator)  # lockstep: the evaluator's grants
