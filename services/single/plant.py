@@ -38,6 +38,8 @@ def parser() -> ServiceParser:
     add_config_arguments(p)
     add_common_arguments(p)
     p.add_argument("--done-timeout", type=float, default=30.0, help="s to wait for the evaluator at the end")
+    p.add_argument("--wait-also", action="append", default=[], metavar="SERVICE",
+                   help="a service to wait for besides the proxy, twin and evaluator (e.g. opcua: its OPC UA server)")
     return p
 
 
@@ -51,20 +53,27 @@ def start_body(sh: Shell, t0_ns: int, n: int, **extra) -> dict:
             "scenario": cfg.scenario.name, "config": cfg.to_dict(), "run_id": sh.run_id or new_run_id(), **extra}
 
 
+def serve_retained(sh: Shell) -> dict[str, bytes]:
+    """The run's start and end, retained: served on ``control/<kind>`` once put in the dict returned (kind ->
+    payload)."""
+    retained: dict[str, bytes] = {}
+    for kind in ("start", "end"):
+        sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
+            kind, b'{"error": "not yet"}')))
+    return retained
+
+
 def body(sh: Shell) -> int:
     cfg = sh.cfg
     loop = LocalLoop.of_run(cfg)
     n, Ts = cfg.n_samples, cfg.plant.Ts
     ctl = sh.subscribe(sh.keys.control("done"))
-    retained: dict[str, bytes] = {}  # kind -> the payload served on control/<kind> (once published)
-    for kind in ("start", "end"):
-        sh.serve(sh.keys.control(kind), lambda _q, kind=kind: (kind in retained, retained.get(
-            kind, b'{"error": "not yet"}')))
+    retained = serve_retained(sh)
     evaluator = sh.watch("evaluator")
     realtime = cfg.clock == "realtime"
     credit = None if realtime else CreditSender(sh, evaluator)  # lockstep: the evaluator's grants
     sh.announce()
-    sh.wait_for({"proxy", "twin", "evaluator"})
+    sh.wait_for({"proxy", "twin", "evaluator", *sh.args.wait_also})
     sh.realtime_settled()
     t0_ns = time.time_ns() + (int(START_LEAD_S * 1e9) if realtime else 0)
     start = Control(sh.keys.plant, "start", start_body(sh, t0_ns, n))
