@@ -34,7 +34,7 @@ def _commands(cfg: RunConfig, folder, model, log, edge: str | None = None, plant
     mesh = ln.mesh_flags(list(ln.SERVICES))
     commands = ln.service_commands(config=ln.write_config(cfg, folder), model=model, log=log, ready_timeout=20,
                                    evaluator_json=True, mesh=mesh)
-    _opcua_commands(commands, plant_opcua, edge, ln.listen_endpoint(mesh["plant"]))
+    _opcua_commands(commands, plant_opcua, edge, ["--connect", ln.listen_endpoint(mesh["plant"])])
     return commands
 
 

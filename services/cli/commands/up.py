@@ -168,8 +168,9 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
                                     live_wait=args.live_wait, secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
                                     run_id=run_id)
-        _opcua_commands(commands, args.plant_opcua, edge, listen_endpoint(mesh["plant"]) if args.deploy == "mesh"
-                        else None, args.opcua_certs)
+        meshed = own is None and router is None
+        _opcua_commands(commands, args.plant_opcua, edge, ["--connect", listen_endpoint(mesh["plant"])] if meshed
+                        else mesh["plant"], args.opcua_certs)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
                                        "secret": str(secret), "run_id": run_id, "pid": os.getpid()}))
@@ -177,7 +178,6 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
                else f"--zenoh-config {reach['zenoh_config']}")
         ca.progress(f"up: run {run_id}: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
                     f"link control: twinsync net get {how}")
-        meshed = own is None and router is None
         ca.progress(reach_line({"endpoints": [listen_endpoint(mesh[s]) for s in SERVICES]} if meshed else reach,
                                cfg.namespace, cfg.plant_id, mesh=meshed))
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
@@ -205,20 +205,25 @@ def _probe_edge(cfg) -> None:
         raise ca.UsageError(str(exc)) from None
 
 
+ZENOH_FLAGS = ("--listen", "--connect", "--zenoh-config")  # a service's Zenoh flags, each with one value
+
+
 def _opcua_commands(commands: dict[str, list[str]], plant_opcua: str | None, edge: str | None,
-                    plant_endpoint: str | None, certs: Path | None = None) -> None:
+                    zenoh: list[str], certs: Path | None = None) -> None:
     """The plant's command made the edge's (``edge``), and the OPC UA server's added beside the plant
-    (``plant_opcua``: its endpoint; ``certs``: the folder of its certificates, else none: no security), a Zenoh client
-    of the plant's peer; the plant then waits for it too."""
+    (``plant_opcua``: its endpoint; ``certs``: the folder of its certificates, else none: no security), on Zenoh by
+    ``zenoh`` (its flags: the plant's peer to connect to, or the user's configuration); the plant then waits for it
+    too."""
     plant = commands["plant"]
     if edge is not None:
         plant[2] = f"twinsync.services.edge.{edge}"
     if plant_opcua is not None:
-        run = [a for a in plant[3:] if a not in ("--listen", "--connect") and not a.startswith("tcp/")]
+        args = plant[3:]
+        run = [a for i, a in enumerate(args) if a not in ZENOH_FLAGS and (i == 0 or args[i - 1] not in ZENOH_FLAGS)]
         secure = [] if certs is None else ["--certificate", str(certs / "plant-opcua.der"), "--private-key",
                                            str(certs / "plant-opcua-key.pem"), "--trust", str(certs / "edge.der")]
         commands["opcua"] = [*plant[:2], "twinsync.services.edge.plant_server", "--endpoint", plant_opcua, *run,
-                             *secure, "--connect", plant_endpoint]
+                             *secure, *zenoh]
         plant += ["--wait-also", "opcua"]
 
 
