@@ -323,12 +323,16 @@ class TwinConfig:
     window: int = 64  # samples a twin keeps to re-filter late or reordered packets (older ones are dropped)
     stale_after_s: float = 0.5  # s: the twin flags its output stale when no packet has arrived for longer
     pair_window: int = 32768  # evaluator: samples of truth (or twin output) held at most awaiting the other
+    # the fault detector's CUSUM threshold h (twinsync.monitor.fault): ln(3 * 3600 / (Ts alpha)) for at most
+    # alpha = 0.1 false detections per hour at Ts = 10 ms (threshold_for), beside the sync alarm's z = 4
+    fault_threshold: float = 16.2
 
     def __post_init__(self) -> None:
         _positive(self, "stale_after_s")
         _need(self.knowledge in KNOWLEDGE, "knowledge", f"must be one of {', '.join(KNOWLEDGE)} "
                                                         f"(got {self.knowledge!r})")
         _need(self.window >= 1, "window", f"must be >= 1 (got {self.window})")
+        _need(self.fault_threshold > 0, "fault_threshold", f"must be > 0 (got {self.fault_threshold})")
         _need(self.pair_window >= 1, "pair_window", f"must be >= 1 (got {self.pair_window})")
         from twinsync.twins.names import resolve
 

@@ -14,7 +14,9 @@ counted in ``rejected`` by reason and dropped likewise; the twin's own gate then
 (:mod:`twinsync.twins.gate`).
 
 With a :class:`~twinsync.monitor.health.SyncMonitor` the node also tests each tick's health: every delivered packet
-and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
+and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm. With a
+:class:`~twinsync.monitor.fault.FaultDetector` every delivered packet also goes to the fault test, and each tick
+carries its fault flag.
 
 A twin that joins a run under way (restarted) starts at a later tick with :meth:`TwinNode.resume`: the twin is
 stepped once to the tick before, with nothing received (its prior), so its packet checks and its monitor follow
@@ -34,6 +36,7 @@ from twinsync.config import TwinConfig
 from twinsync.limits import Limits, Refusal
 from twinsync.link.impairment import Packet
 from twinsync.link.netem import sample_crc
+from twinsync.monitor.fault import FaultDetector
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes.clock import Clock, Lateness, Rejected
 from twinsync.nodes.proxy_node import Sample
@@ -46,8 +49,8 @@ _new = tuple.__new__  # a named tuple with every field given, without its __new_
 class TwinTick(NamedTuple):
     """One step of the twin: its output y'_k, the newest sample index it had (None if none yet), how late
     the tick ran (ns, realtime only) and, with a monitor, its health (:class:`~twinsync.monitor.health.Health`: the
-    test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm). Immutable (a
-    named tuple: one per tick); a :class:`~twinsync.twins.forms.TwinTickOut`."""
+    test statistic, the estimated sync error in m, both None while it cannot tell, and the alarm); with a detector,
+    its fault flag. Immutable (a named tuple: one per tick); a :class:`~twinsync.twins.forms.TwinTickOut`."""
 
     k: int
     y: float
@@ -57,14 +60,17 @@ class TwinTick(NamedTuple):
     sync_est: float | None = None
     alarm: bool = False
     stale: bool = False
+    fault: bool = False
 
 
 class TwinNode:
     """A twin on a clock: ``k`` is the next tick to step, ``newest`` the newest sample index received."""
 
     def __init__(self, twin: Twin, clock: Clock, window: int = TwinConfig.window, monitor: SyncMonitor | None = None,
-                 stale_after: int | None = None, limits: Limits | None = None) -> None:
+                 stale_after: int | None = None, limits: Limits | None = None,
+                 detector: FaultDetector | None = None) -> None:
         self.twin = twin
+        self.detector = detector
         self.stale_after = stale_after  # ticks without a packet after which the output is stale (None: never)
         self.first_k = 0  # the first tick this node stepped (later than 0 after resume)
         self.synced_k: int | None = None  # the first tick its health test said in sync
@@ -110,7 +116,7 @@ class TwinNode:
     def receive(self, packets: Iterable[Sample]) -> None:
         """Feed delivered packets (anything with k, t, u, y, and optionally crc) to the twin, in the order given;
         a packet whose CRC does not match is counted in ``corrupt`` and dropped."""
-        limits, twin, monitor = self.limits, self.twin, self.monitor
+        limits, twin, monitor, detector = self.limits, self.twin, self.monitor, self.detector
         y_max, u_max, Ts, t_tol = limits.y_max, limits.u_max, limits.Ts, limits.t_tol
         top = self.k + self.window
         for p in packets:
@@ -132,6 +138,8 @@ class TwinNode:
             twin.receive(p if type(p) is Packet else _new(Packet, (k, t, u, y)))  # the twin is given the sample only
             if monitor is not None:
                 monitor.observe(k, y)
+            if detector is not None:
+                detector.observe(k, u, y)
             newest = self.newest
             self.newest = k if newest is None or k > newest else newest
             self.received += 1
@@ -160,11 +168,12 @@ class TwinNode:
         stale = self.stale_after is not None and k - (self.first_k if self._rx_k is None else self._rx_k) \
             > self.stale_after
         monitor = self.monitor
+        fault = self.detector is not None and self.detector.fault
         if monitor is None:
-            out = _new(TwinTick, (k, y, self.newest, late, None, None, False, stale))
+            out = _new(TwinTick, (k, y, self.newest, late, None, None, False, stale, fault))
         else:
             h = monitor.output(k, y)
-            out = _new(TwinTick, (k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale))
+            out = _new(TwinTick, (k, y, self.newest, late, h.health, h.sync_est, h.alarm, stale, fault))
             if self.synced_k is None and h.health is not None and h.health < 1 and not h.alarm:
                 self.synced_k = k
         self.k = k + 1

@@ -59,6 +59,26 @@ def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
     return out
 
 
+def _fault_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
+    """The fault detectors of each architecture (twinsync.monitor.fault), if the runs had them; over seeds, means."""
+    rows = {a: m for a, m in archs.items() if "detections" in m}
+    if not rows:
+        return []
+    out = [f"fault detections{' per run' if seeds else ''}: false (before the fault) per hour"
+           + ("; after the fault: the first detection" if any("detection_latency_s" in m for m in rows.values())
+              else "")]
+    width = max(len(a) for a in rows)
+    for arch, m in rows.items():
+        rate = m["false_detections_per_hour"]
+        text = (f"  {arch.ljust(width)}  {_count(m['false_detections'], seeds)} false in "
+                f"{m['fault_free_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
+        if "detection_latency_s" in m:
+            late = m["detection_latency_s"]
+            text += "; detected " + ("never" if late is None else f"+{late:.2f} s") + _runs(m, "detected_runs", seeds)
+        out.append(text)
+    return out
+
+
 def _count(n: float, seeds: int | None) -> str:
     """A count for people: a single run's as an integer, a mean over seeds with 3 significant figures at most
     (``1.33``; whole from 1000 on)."""
@@ -170,6 +190,7 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines += _alarm_lines(result["architectures"], seeds)
+    lines += _fault_lines(result["architectures"], seeds)
     for p in result.get("link_periods", []):
         err = "-" if p["mean_abs_error_true"] is None else f"{p['mean_abs_error_true']:.4f} m"
         lines.append(f"link from sample {p['from_k']} ({p['from_s']:.2f} s, {p['samples']} samples): mean|e| true "

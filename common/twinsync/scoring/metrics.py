@@ -153,12 +153,37 @@ def alarm_metrics(t: np.ndarray, err: np.ndarray, ref: np.ndarray, alarm: np.nda
     return out
 
 
+def fault_metrics(t: np.ndarray, fault: np.ndarray, t_fault: float | None = None) -> dict:
+    """How a twin's fault detector (bool per sample, :mod:`twinsync.monitor.fault`) did against the plant's fault
+    onset ``t_fault`` (s; None: the run has no fault): ``detections``, its rising edges; ``false_detections``, those
+    before the onset (all, without a fault), over ``fault_free_hours`` (the time before it), and their rate
+    ``false_detections_per_hour``; with a fault, ``detection_latency_s``, the first edge at or after the onset minus
+    the onset (0: the flag was already up; None: none came), and ``missed_detection``."""
+    t, fault = np.asarray(t, float), np.asarray(fault, bool)
+    edges = t[np.flatnonzero(fault & ~np.concatenate([[False], fault[:-1]]))]
+    Ts = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    before = t < t_fault if t_fault is not None else np.ones(len(t), bool)
+    hours = float(np.count_nonzero(before)) * Ts / 3600.0
+    false = int(np.count_nonzero(edges < t_fault)) if t_fault is not None else len(edges)
+    out: dict = {"detections": len(edges), "false_detections": false, "fault_free_hours": hours,
+                 "false_detections_per_hour": false / hours if hours > 0 else None}
+    if t_fault is not None:
+        after = edges[edges >= t_fault]
+        i_fault = int(np.argmax(~before)) if (~before).any() else None
+        latency = 0.0 if i_fault is not None and i_fault > 0 and fault[i_fault - 1] and fault[i_fault] else (
+            float(after[0]) - float(t_fault) if len(after) else None)
+        out.update(detection_latency_s=latency, missed_detection=latency is None)
+    return out
+
+
 def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
-          fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
+          fault_t: float | None = None, alarm: np.ndarray | None = None, fault: np.ndarray | None = None
+          ) -> TwinMetrics:
     """The metrics of one twin against the true and the measured position (a
     :class:`~twinsync.scoring.forms.ScoreSeries`); with a fault at ``fault_t`` (s), also the time the twin took to
     re-sync after it; with the twin's ``alarm`` (bool per
-    sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`)."""
+    sample), how its sync alarm did (:func:`~twinsync.scoring.metrics.alarm_metrics`); with its fault detector's
+    ``fault`` flag (bool per sample), how that did (:func:`fault_metrics`)."""
     e = np.asarray(r_true, float) - np.asarray(y_twin, float)
     rms = moving_rms(e, window_samples(t))  # the true error's 1 s moving RMS, shared by the rules that use it
     vs_true = error_metrics(t, r_true, y_twin, rms=rms)
@@ -166,6 +191,8 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
     extra = {} if fault_t is None else {"resync_time_s": resync_time(t, e, r_true, fault_t, rms=rms)}
     if alarm is not None:
         extra.update(alarm_metrics(t, e, r_true, alarm, fault_t, rms=rms))
+    if fault is not None:
+        extra.update(fault_metrics(t, fault, fault_t))
     return TwinMetrics(
         mean_abs_error_true=vs_true.mean_abs, mean_abs_error_measured=vs_meas.mean_abs,
         rms_error_true=vs_true.rms, rms_error_measured=vs_meas.rms,
@@ -179,4 +206,4 @@ def score(t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndar
 
 
 __all__ = ["ErrorMetrics", "SETTLE_WINDOW_S", "SYNC_BAND", "SYNC_WINDOW_S", "alarm_metrics", "error_metrics",
-           "moving_rms", "resync_time", "running_sum", "score", "settling_time", "window_samples"]
+           "fault_metrics", "moving_rms", "resync_time", "running_sum", "score", "settling_time", "window_samples"]

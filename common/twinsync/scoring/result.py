@@ -75,6 +75,12 @@ class TwinMetrics(Record, kw_only=True):
     alarm_latency_s: float | None | UnsetType = UNSET  # s from the fault to the first edge (0: already up; None: none)
     lost_sync_s: float | None | UnsetType = UNSET  # s from the fault until the twin first left sync (None: never)
     missed_alarm: bool | UnsetType = UNSET  # lost sync after the fault and no alarm
+    detections: int | UnsetType = UNSET  # rising edges of the twin's fault detector (twinsync.monitor.fault)
+    false_detections: int | UnsetType = UNSET  # edges before the plant's fault (all, without a fault)
+    fault_free_hours: float | UnsetType = UNSET  # h before the fault (the whole run without one)
+    false_detections_per_hour: float | None | UnsetType = UNSET  # 1/h
+    detection_latency_s: float | None | UnsetType = UNSET  # s from the fault to the first edge (None: missed)
+    missed_detection: bool | UnsetType = UNSET  # a fault and no detection after it
     # m, mean |e| vs the true position at t >= the settling window (scoring.metrics.SETTLE_WINDOW_S; None: no sample
     # that late)
     mean_abs_error_true_steady: float | None | UnsetType = UNSET
@@ -87,6 +93,7 @@ COUNTED: dict[str, str] = {
     "settling_time_measured_s": "settled_runs_measured",
     "settling_time_robust_measured_s": "settled_runs_robust_measured",
     "resync_time_s": "resynced_runs", "alarm_latency_s": "alarmed_runs", "lost_sync_s": "lost_sync_runs",
+    "detection_latency_s": "detected_runs",
 }
 
 
@@ -118,6 +125,13 @@ class MeanTwinMetrics(Record, kw_only=True):
     lost_sync_s: float | None | UnsetType = UNSET
     lost_sync_runs: int | UnsetType = UNSET
     missed_alarm: float | UnsetType = UNSET  # the share of seeds with a missed alarm
+    detections: float | UnsetType = UNSET
+    false_detections: float | UnsetType = UNSET
+    fault_free_hours: float | UnsetType = UNSET
+    false_detections_per_hour: float | None | UnsetType = UNSET  # pooled over the seeds
+    detection_latency_s: float | None | UnsetType = UNSET
+    detected_runs: int | UnsetType = UNSET
+    missed_detection: float | UnsetType = UNSET  # the share of seeds with a missed detection
     mean_abs_error_true_steady: float | None | UnsetType = UNSET  # m, the mean over the seeds that have one
 
 

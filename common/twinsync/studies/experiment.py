@@ -18,6 +18,7 @@ from twinsync.config import RunConfig
 from twinsync.limits import Limits
 from twinsync.link.impairment import Packet
 from twinsync.link.netem import uplink_link
+from twinsync.monitor.fault import FaultDetector
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, ProxyNode, Rejected, TwinNode
 from twinsync.plant.faults import first_fault_s
@@ -48,6 +49,7 @@ class TwinRun:
     health: np.ndarray  # the sync test's statistic per tick (>= 1 raises the alarm; NaN: cannot tell yet)
     sync_est: np.ndarray  # the twin's estimate of its sync error per tick, m (NaN likewise)
     alarm: np.ndarray  # bool per tick: the twin's sync alarm (twinsync.monitor.health)
+    fault: np.ndarray  # bool per tick: the twin's fault detector (twinsync.monitor.fault)
 
 
 def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: str) -> TwinRun:
@@ -60,11 +62,12 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
     ctx = TwinContext.of_run(cfg, model)
     if ctx.noise_fits is None:  # the twin and its monitor both want the model's (q, r): one fit for the two
         ctx = replace(ctx, noise_fits=_once(noise_from_model))
-    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits=limits)
+    node = TwinNode(make_twin(arch, ctx), clock, cfg.twin.window, SyncMonitor.of_context(ctx), limits=limits,
+                    detector=FaultDetector.of_context(ctx, cfg.twin.fault_threshold))
     n = len(trace.t)
     node.start(n)
     nan = math.nan
-    y_twin, lost, alarm = [0.0] * n, [False] * n, [False] * n
+    y_twin, lost, alarm, fault = [0.0] * n, [False] * n, [False] * n, [False] * n
     health, sync_est = [nan] * n, [nan] * n
     on_uplink, release, on_frame, new = proxy.on_uplink, proxy.release, node.on_frame, tuple.__new__
     for k, t, u, y in zip(range(n), trace.t.tolist(), trace.u.tolist(), trace.y.tolist(), strict=True):
@@ -72,12 +75,12 @@ def run_twin(cfg: RunConfig, model: IdentifiedModel, trace: PlantTrace, arch: st
         lost[k] = type(sent) is Rejected or sent.fate.lost  # refused: beyond the run's limits, never sent on
         (tick,) = on_frame(k, release(k))
         y_twin[k] = tick.y
-        alarm[k] = tick.alarm
+        alarm[k], fault[k] = tick.alarm, tick.fault
         if tick.health is not None:
             health[k], sync_est[k] = tick.health, tick.sync_est
     y_twin, lost, alarm = np.array(y_twin, float), np.array(lost, bool), np.array(alarm, bool)
     health, sync_est = np.array(health, float), np.array(sync_est, float)
-    return TwinRun(resolve(arch), y_twin, lost, health, sync_est, alarm)
+    return TwinRun(resolve(arch), y_twin, lost, health, sync_est, alarm, np.array(fault, bool))
 
 
 def _once(fn: Callable):
@@ -160,7 +163,7 @@ def run_experiment(cfg: RunConfig, model: IdentifiedModel, archs: tuple[str, ...
     """Run the scenario once on the plant and score every architecture on the same samples and link."""
     trace = trace if trace is not None else simulate(LocalLoop.of_run(cfg), cfg.n_samples)
     runs = {resolve(a): run_twin(cfg, model, trace, a) for a in archs}
-    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg), run.alarm)
+    metrics = {a: score(trace.t, trace.r, trace.y, run.y_twin, first_fault_s(cfg), run.alarm, run.fault)
                for a, run in runs.items()}
     return ExperimentResult(cfg, model, trace, runs, metrics)
 
@@ -193,9 +196,11 @@ def mean_over_seeds(results: list[RunResult] | list[dict]) -> dict[str, MeanTwin
             agg[key] = float(np.mean(present)) if present else None  # settling: the mean over the runs that settled
             if key in COUNTED:
                 agg[COUNTED[key]] = len(present)
-        if "false_alarms_per_hour" in agg:
-            hours = sum(row.in_sync_hours for row in rows)
-            agg["false_alarms_per_hour"] = sum(row.false_alarms for row in rows) / hours if hours > 0 else None
+        for rate, count, hours_key in (("false_alarms_per_hour", "false_alarms", "in_sync_hours"),
+                                       ("false_detections_per_hour", "false_detections", "fault_free_hours")):
+            if rate in agg:
+                hours = sum(row[hours_key] for row in rows)
+                agg[rate] = sum(row[count] for row in rows) / hours if hours > 0 else None
         out[arch] = MeanTwinMetrics(**agg)
     return out
 
