@@ -182,15 +182,16 @@ def test_score_add_many_equals_add_one_by_one(n, cuts, seed, fault_t):
     scale = np.where(np.sin(np.arange(n) / (20 + seed % 50)) > -0.3, 0.0002, 0.01)  # in and out of sync
     yt = (np.array(r) + rng.normal(0, 1, n) * scale).tolist()
     alarm = (np.sin(np.arange(n) / (7 + seed % 13)) > 0.6).tolist()
-    one, many = RunScore(Ts, 0.5, fault_t), RunScore(Ts, 0.5, fault_t)
+    fault = (np.sin(np.arange(n) / (11 + seed % 17)) > 0.8).tolist()  # the fault detector's flag
+    one, many = RunScore(Ts, 0.5, fault_t, detector=True), RunScore(Ts, 0.5, fault_t, detector=True)
     one.links.delay = many.links.delay = 50  # (some counted before the end)
     many.links.change(0, "a")
     one.links.change(0, "a")
-    for args in zip(t, r, y, u, off, yt, alarm, strict=True):
+    for args in zip(t, r, y, u, off, yt, alarm, fault, strict=True):
         one.add(*args)
     edges = sorted({0, n, *(c % n for c in cuts)})
     for a, b in zip(edges, edges[1:], strict=False):
-        many.add_many(t[a:b], r[a:b], y[a:b], u[a:b], off[a:b], yt[a:b], alarm[a:b])
+        many.add_many(t[a:b], r[a:b], y[a:b], u[a:b], off[a:b], yt[a:b], alarm[a:b], fault[a:b])
     assert many.scored() == one.scored()
     for x, y in ((many.twin.true, one.twin.true), (many.twin.meas, one.twin.meas)):
         assert (x.n, x.sum_abs, x.sum_sq, x.max_after) == (y.n, y.sum_abs, y.sum_sq, y.max_after)

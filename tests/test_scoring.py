@@ -23,19 +23,21 @@ from twinsync.wire.messages import Control, TruthSample, TwinSample
 THETA_MAX = 0.5
 
 
-def stream_score(t, r, y, y_twin, fault_t=None, alarm=None) -> dict:
-    s = TwinScore(fault_t, alarm is not None)
+def stream_score(t, r, y, y_twin, fault_t=None, alarm=None, fault=None) -> dict:
+    s = TwinScore(fault_t, alarm is not None, detector=fault is not None)
     for i in range(len(t)):
-        s.add(float(t[i]), float(r[i]), float(y[i]), float(y_twin[i]), bool(alarm[i]) if alarm is not None else False)
+        s.add(float(t[i]), float(r[i]), float(y[i]), float(y_twin[i]), bool(alarm[i]) if alarm is not None else False,
+              bool(fault[i]) if fault is not None else False)
     return s.metrics()
 
 
-def stream_run(t, r, y, u, off, y_twin, alarm, Ts, fault_t, changes):
-    s = RunScore(Ts, THETA_MAX, fault_t)
+def stream_run(t, r, y, u, off, y_twin, alarm, Ts, fault_t, changes, fault):
+    s = RunScore(Ts, THETA_MAX, fault_t, detector=True)
     for k0, label in changes:
         s.links.change(k0, label)
     for i in range(len(t)):
-        s.add(float(t[i]), float(r[i]), float(y[i]), float(u[i]), bool(off[i]), float(y_twin[i]), bool(alarm[i]))
+        s.add(float(t[i]), float(r[i]), float(y[i]), float(u[i]), bool(off[i]), float(y_twin[i]), bool(alarm[i]),
+              bool(fault[i]))
     return s.scored()
 
 
@@ -69,6 +71,8 @@ def test_the_stream_scores_random_series_like_the_batch(s):
     t, r, y, y_twin, alarm, fault_t = s
     assert_same(stream_score(t, r, y, y_twin, fault_t, alarm), score(t, r, y, y_twin, fault_t, alarm))
     assert_same(stream_score(t, r, y, y_twin, fault_t), score(t, r, y, y_twin, fault_t))
+    fault = np.roll(alarm, 3)  # a fault detector's flag: another bool series
+    assert_same(stream_score(t, r, y, y_twin, fault_t, alarm, fault), score(t, r, y, y_twin, fault_t, alarm, fault))
 
 
 @settings(max_examples=60, deadline=None)
@@ -113,10 +117,11 @@ def test_the_stream_scores_real_runs_like_the_batch(real_runs, model_seed0, name
     tr, Ts = ref.trace, cfg.plant.Ts
     changes = [(0, "start")] + ([(300, "bad"), (700, "good"), (700, "better")] if name == "netem" else [])
     for arch, run in ref.runs.items():
-        got = stream_run(tr.t, tr.r, tr.y, tr.u, tr.off_beam, run.y_twin, run.alarm, Ts, first_fault_s(cfg), changes)
+        got = stream_run(tr.t, tr.r, tr.y, tr.u, tr.off_beam, run.y_twin, run.alarm, Ts, first_fault_s(cfg), changes,
+                         run.fault)
         assert_same(got.metrics, ref.metrics[arch])  # the in-process experiment's numbers, exactly
         want = run_result(RunMeta(config=cfg, arch=arch), model_seed0, arch, tr.t, tr.r, tr.y, tr.u, tr.off_beam,
-                          run.y_twin, 0, alarm=run.alarm, net_changes=changes)
+                          run.y_twin, 0, alarm=run.alarm, net_changes=changes, fault=run.fault)
         assert want["architectures"][arch] == got.metrics
         assert want["plant"] == {"saturation_fraction": got.saturation_fraction, **got.beam}
         assert want["samples"] == got.samples == len(tr.t)

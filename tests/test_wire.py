@@ -322,7 +322,7 @@ _FLOAT_SPELLING = {"uplink-extremes", "uplink-exponents", "uplink-large", "cloud
 _NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 # Fields added since the old wire, with their defaults: a message built without them encodes as the old one with
 # these before "v" (and an old payload decodes with the defaults filled in).
-_ADDED = {"TwinSample": b',"health":null,"sync_est":null,"alarm":false,"stale":false',
+_ADDED = {"TwinSample": b',"health":null,"sync_est":null,"alarm":false,"stale":false,"fault":false',
           "LinkEvent": b',"cause":null,"copies":1,"corrupted":0'}
 
 
@@ -475,7 +475,8 @@ def test_messages_are_frozen_hashable_values() -> None:
     assert pickle.loads(pickle.dumps(m)) == m
     assert msgspec.structs.replace(m, tick=4).tick == 4 and m.tick == 3
     assert UplinkSample.TYPE == "uplink" and {c.TYPE for c in MESSAGE_TYPES} == {
-        "uplink", "truth", "cloud", "link", "twin", "error", "alarm", "net", "control", "uplink_batch", "rejected"}
+        "uplink", "truth", "cloud", "link", "twin", "error", "alarm", "fault", "net", "control", "uplink_batch",
+        "rejected"}
     with pytest.raises(TypeError):
         hash(Control("p0", "end", {}))  # a dict body, as with the dataclasses
 

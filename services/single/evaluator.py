@@ -65,6 +65,7 @@ from twinsync.wire.messages import (
     CloudFrame,
     Control,
     ErrorSample,
+    FaultEvent,
     LinkEvent,
     Rejection,
     TwinSample,
@@ -365,12 +366,12 @@ class Evaluation:
                     self.plant, errors.k[i], errors.t[i], errors.e_true[i], errors.e_measured[i], errors.band[i])),
                     d_ns)
                 while j < len(alarms) and alarms[j][0] == i:
-                    self.live.log(*CHANNELS[AlarmEvent], encode(alarms[j][1]), alarms[j][2])
+                    self.live.log(*CHANNELS[type(alarms[j][1])], encode(alarms[j][1]), alarms[j][2])
                     j += 1
         return True
 
     def _write_scored_columns(self, channel: tuple, payloads, times, errors, alarms, arrival_ns: int) -> None:
-        """A scored batch into the log: each item, then its error sample, then the alarm changes it made."""
+        """A scored batch into the log: each item, then its error sample, then the alarm and fault changes it made."""
         data = logged_errors(self.plant, errors.k, errors.t, errors.e_true, errors.e_measured, errors.band)
         if not alarms:  # each item, then its error sample
             datas = [x for pair in zip(payloads, data, strict=True) for x in pair]
@@ -385,12 +386,12 @@ class Evaluation:
             datas += (p, d)
             log_times += (t, d_ns)
             while j < len(alarms) and alarms[j][0] == i:
-                which.append(2)
+                which.append(2 if type(alarms[j][1]) is AlarmEvent else 3)
                 datas.append(logged_json(alarms[j][1]))
                 log_times.append(alarms[j][2])
                 j += 1
-        self.log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent]], which, datas, log_times,
-                               arrival_ns)
+        self.log.write_columns([channel, CHANNELS[ErrorSample], CHANNELS[AlarmEvent], CHANNELS[FaultEvent]], which,
+                               datas, log_times, arrival_ns)
 
     def log_rejection(self, msg: Rejection, payload: bytes | None = None, arrival_ns: int | None = None) -> None:
         """A rejection on /rejected (a service's, or the evaluator's own: the shell's ``on_rejection``); it changes

@@ -24,6 +24,7 @@ import time
 from dataclasses import replace
 
 from twinsync.limits import Limits
+from twinsync.monitor.fault import FaultDetector
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.cli.run_args import add_config_arguments
@@ -80,10 +81,11 @@ class TwinService:
         self.plant, self.Ts = sh.keys.plant, cfg.plant.Ts
         self.window = cfg.twin.window
         self.monitor = SyncMonitor.of_context(ctx)
+        self.detector = FaultDetector.of_context(ctx, cfg.twin.fault_threshold)  # beside the sync alarm
         self.stale_after = max(1, round(cfg.twin.stale_after_s / self.Ts))
         self.limits = Limits.of(cfg)
         self.node = (TwinNode(self.twin, LockstepClock(self.Ts), self.window, self.monitor,
-                              stale_after=self.stale_after, limits=self.limits) if lockstep
+                              stale_after=self.stale_after, limits=self.limits, detector=self.detector) if lockstep
                      else None)  # realtime: at the start
         print(f"twin: architecture {self.twin.name}, clock {cfg.clock}", flush=True)
         self.control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
@@ -139,7 +141,7 @@ class TwinService:
         """The run's start: the node started (made now in real time, and joining at the current tick if late)."""
         if self.node is None:
             self.node = TwinNode(self.twin, RealtimeClock.from_start(body, self.Ts), self.window, self.monitor,
-                                 stale_after=self.stale_after, limits=self.limits)
+                                 stale_after=self.stale_after, limits=self.limits, detector=self.detector)
         node = self.node
         node.start(int(body["n"]))
         if self.late_start and not self.lockstep and (k_now := node.clock.tick_at(time.time_ns())) > 0:  # type: ignore
@@ -214,7 +216,7 @@ class TwinService:
         """Publish tick t's output (``into``: append it, for a batch); once rejoined and in sync, say so."""
         node, Ts = self.node, self.Ts
         out = TwinSample(self.plant, self.twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
-                         t.sync_est, t.alarm, t.stale)
+                         t.sync_est, t.alarm, t.stale, t.fault)
         if into is None:
             self.sh.publish(self.sh.keys.twin, out)
         else:

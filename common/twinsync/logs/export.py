@@ -38,6 +38,7 @@ from twinsync.wire.messages import (
     Control,
     Delivered,
     ErrorSample,
+    FaultEvent,
     LinkEvent,
     Message,
     TruthSample,
@@ -54,6 +55,7 @@ _CLOUD_NS = STAGE_OFFSET_NS[CloudFrame]
 _TWIN_NS = STAGE_OFFSET_NS[TwinSample]
 _EVAL_NS = STAGE_OFFSET_NS[ErrorSample]
 _ALARM_NS = STAGE_OFFSET_NS[AlarmEvent]
+_FAULT_NS = STAGE_OFFSET_NS[FaultEvent]
 _NO_AUTO_CHUNK_S = 1e9  # chunks are closed on sample time here, never by the wall-clock timer
 
 
@@ -140,7 +142,7 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
     path = Path(path)
     proxy = ProxyNode(uplink_link(cfg), LockstepClock(cfg.plant.Ts), cfg.twin.window, Limits.of(cfg))
     latest: int | None = None
-    alarm_up = False
+    alarm_up = fault_up = False
     with open_run_log(path, meta, result.model, versions(), chunk_period_s=_NO_AUTO_CHUNK_S) as w:
         log = _Log(w, cfg.plant.Ts, t0_ns, chunk_period_s)
         start = log.tick_ns(0)
@@ -163,11 +165,16 @@ def export_experiment(result: ExperimentResult, arch: str, path: str | Path, *, 
                 latest = p.k if latest is None else max(latest, p.k)
             y_twin = float(run.y_twin[k])
             health, est, alarm = _or_none(run.health[k]), _or_none(run.sync_est[k]), bool(run.alarm[k])
-            log.put(TwinSample(plant, name, k, t, y_twin, latest, ns + _TWIN_NS, health, est, alarm), ns + _TWIN_NS)
+            fault = bool(run.fault[k])
+            log.put(TwinSample(plant, name, k, t, y_twin, latest, ns + _TWIN_NS, health, est, alarm, fault=fault),
+                    ns + _TWIN_NS)
             log.error(plant, k, t, r, y, y_twin)
             if alarm != alarm_up:  # as the evaluator logs it
                 alarm_up = alarm
                 log.put(AlarmEvent(plant, name, k, t, alarm, health, est), ns + _ALARM_NS)
+            if fault != fault_up:
+                fault_up = fault
+                log.put(FaultEvent(plant, name, k, t, fault), ns + _FAULT_NS)
             log.end_of_tick(k)
         end = log.tick_ns(n) + _EVAL_NS
         log.put(Control(plant, "end", {"n": n, **trace.beam}), end)

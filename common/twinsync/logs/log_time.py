@@ -7,6 +7,7 @@ from twinsync.wire.messages import (
     CloudFrame,
     Control,
     ErrorSample,
+    FaultEvent,
     LinkEvent,
     NetChange,
     Rejection,
@@ -19,8 +20,8 @@ from twinsync.wire.messages import (
 #: so a 50 s run spans 50 s in Foxglove and log-time order is the lockstep order (the wall-clock time a message
 #: was received is its publish_time).
 STAGE_OFFSET_NS: dict[type, int] = {UplinkSample: 0, TruthSample: 0, LinkEvent: 50_000, CloudFrame: 100_000,
-                                    TwinSample: 200_000, ErrorSample: 250_000, AlarmEvent: 260_000, NetChange: 40_000,
-                                    Control: 0, Rejection: 0}
+                                    TwinSample: 200_000, ErrorSample: 250_000, AlarmEvent: 260_000, FaultEvent: 270_000,
+                                    NetChange: 40_000, Control: 0, Rejection: 0}
 
 
 def sample_time_ns(msg, t0_ns: int, Ts: float) -> int | None:

@@ -10,6 +10,7 @@ Topics (JSON messages with jsonschema schemas, one per wire message type)::
     /twin           TwinSample    twin output y'_k (m)
     /error          ErrorSample   e_k = y_k - y'_k against the true and the measured position (m)
     /alarm          AlarmEvent    a twin's sync alarm raised or cleared (at sample k, with its health figures)
+    /fault          FaultEvent    a twin's fault detector raised or cleared (at sample k)
     /net            NetChange     the uplink's profile from sample k on (the start's, and each run-time change)
     /control        Control       run start / end / done
     /rejected       Rejection     a message a service refused, by reason (the first few, then a count a second)
@@ -44,6 +45,7 @@ from twinsync.wire.messages import (
     CloudFrame,
     Control,
     ErrorSample,
+    FaultEvent,
     LinkEvent,
     NetChange,
     Rejection,
@@ -62,6 +64,7 @@ TOPICS: dict[type, str] = {
     TwinSample: "/twin",
     ErrorSample: "/error",
     AlarmEvent: "/alarm",
+    FaultEvent: "/fault",
     NetChange: "/net",
     Control: "/control",
     Rejection: "/rejected",
@@ -166,6 +169,7 @@ class RunData:
     off_beam: np.ndarray
     y_twin: np.ndarray  # m
     alarm: np.ndarray  # the twin's sync alarm per sample (False in logs written before it had one)
+    fault: np.ndarray | None  # the twin's fault detector per sample (None in logs written before it had one)
     net_changes: list  # the link's profiles as (first sample, label), from /net (empty before it existed)
     packets_lost: int
     missing: int  # plant samples without a twin output (or the reverse)
@@ -184,7 +188,7 @@ class RunData:
             raise LogError(f"{self.path}: no model metadata; cannot compute the bound")
         out = run_result(self.meta, self.model, self.arch, self.t, self.r, self.y, self.u, self.off_beam,
                          self.y_twin, self.packets_lost, complete=not self.partial, samples_expected=self.expected,
-                         alarm=self.alarm, net_changes=self.net_changes)
+                         alarm=self.alarm, net_changes=self.net_changes, fault=self.fault)
         summary = self.log.metadata.get("summary", {}).get("json")
         if summary:
             try:
@@ -212,10 +216,11 @@ class RunData:
 def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, r: np.ndarray, y: np.ndarray,
                u: np.ndarray, off_beam: np.ndarray, y_twin: np.ndarray, packets_lost: int, complete: bool = True,
                samples_expected: int | None = None, alarm: np.ndarray | None = None,
-               net_changes: list[tuple[int, str]] | None = None) -> RunResult:
+               net_changes: list[tuple[int, str]] | None = None, fault: np.ndarray | None = None) -> RunResult:
     """Result object of one distributed or replayed run from its aligned arrays (as the in-process one);
-    ``alarm`` the twin's sync alarm per sample; ``net_changes`` the link's profiles as (first sample, label):
-    with a run-time change, ``link_periods`` gives the twin's error over each profile's span. The evaluator
+    ``alarm`` the twin's sync alarm per sample, ``fault`` its fault detector's; ``net_changes`` the link's profiles
+    as (first sample, label): with a run-time change, ``link_periods`` gives the twin's error over each profile's
+    span. The evaluator
     computes the same, bit for bit, one sample at a time (:class:`twinsync.scoring.streaming.RunScore`)."""
     from twinsync.plant.faults import first_fault_s
     from twinsync.plant.loop import beam_report  # only to score (keeps the services' start-up light)
@@ -223,7 +228,8 @@ def run_result(meta: RunMeta, model: IdentifiedModel, arch: str, t: np.ndarray, 
     from twinsync.scoring.streaming import Scored
 
     sat = float(np.mean(np.abs(u) >= meta.config.plant.theta_max)) if len(u) else 0.0
-    scored = Scored(len(t), sat, beam_report(t, off_beam), score(t, r, y, y_twin, first_fault_s(meta.config), alarm),
+    scored = Scored(len(t), sat, beam_report(t, off_beam), score(t, r, y, y_twin, first_fault_s(meta.config), alarm,
+                                                                    fault),
                     link_periods(t, r, y_twin, meta.config.plant.Ts, net_changes or []))
     return result_of(meta, model, arch, scored, packets_lost, complete, samples_expected)
 
@@ -289,6 +295,7 @@ class _Twin(msgspec.Struct, gc=False):
     y: float
     arch: str
     alarm: bool = False
+    fault: bool | None = None  # None: a log written before the fault detector
 
 
 class _Link(msgspec.Struct, gc=False):
@@ -336,6 +343,7 @@ def load_run(path: str | Path) -> RunData:
     # columns: one tuple per message (attrgetter, in C), one float array per topic, the aligned rows picked out
     tcols = np.array(list(map(_TRUTH_COLS, truth)), dtype=float).reshape(-1, 5)[ti]
     wcols = np.array(list(map(_TWIN_COLS, twin)), dtype=float).reshape(-1, 2)[wi]
+    fault = np.array([m.fault is True for m in twin], bool)[wi] if twin[0].fault is not None else None
     lost = sum(1 for m in got.get("/link", ()) if m.lost)
     expected, ended = None, False
     for o in got.get("/control", ()):
@@ -347,7 +355,7 @@ def load_run(path: str | Path) -> RunData:
     return RunData(
         path=str(path), meta=meta, model=model, arch=arch, k=ks.astype(int), t=tcols[:, 0].copy(),
         r=tcols[:, 1].copy(), y=tcols[:, 2].copy(), u=tcols[:, 3].copy(), off_beam=tcols[:, 4] != 0,
-        y_twin=wcols[:, 0].copy(), alarm=wcols[:, 1] != 0,
+        y_twin=wcols[:, 0].copy(), alarm=wcols[:, 1] != 0, fault=fault,
         net_changes=[(o["k"], o["label"]) for o in got.get("/net", ())],
         packets_lost=lost, missing=len(truth_ks) + len(twin_ks) - 2 * len(ks), log=scan.run_log(),
         expected=expected, ended=ended,

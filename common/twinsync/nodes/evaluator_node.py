@@ -44,6 +44,7 @@ from twinsync.wire.messages import (
     CloudFrame,
     Control,
     ErrorSample,
+    FaultEvent,
     LinkEvent,
     Message,
     NetChange,
@@ -71,8 +72,8 @@ def _packets(frame: CloudFrame) -> list:
 #: may differ): if not, it is refused as a ``conflict`` rather than a ``duplicate`` (twinsync.limits.StreamWindow)
 SAME_CONTENTS = {
     TruthSample: operator.eq,
-    TwinSample: lambda a, b: (a.arch, a.t, a.y, a.latest_k, a.health, a.sync_est, a.alarm, a.stale)
-    == (b.arch, b.t, b.y, b.latest_k, b.health, b.sync_est, b.alarm, b.stale),
+    TwinSample: lambda a, b: (a.arch, a.t, a.y, a.latest_k, a.health, a.sync_est, a.alarm, a.stale, a.fault)
+    == (b.arch, b.t, b.y, b.latest_k, b.health, b.sync_est, b.alarm, b.stale, b.fault),
     UplinkSample: lambda a, b: (a.t, a.u, a.y) == (b.t, b.u, b.y),
     LinkEvent: lambda a, b: (a.t, a.lost, a.delay_s, a.cause, a.copies, a.corrupted)
     == (b.t, b.lost, b.delay_s, b.cause, b.copies, b.corrupted),
@@ -84,7 +85,7 @@ MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each i
 RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a restarted service; module text)
 RESUMES = {TwinSample: TruthSample, LinkEvent: UplinkSample, CloudFrame: UplinkSample}  # stream: the one it follows
 _GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSample, LinkEvent, TwinSample, ErrorSample,
-                                                          AlarmEvent)}  # those with an int k always: log_time_ns
+                                                          AlarmEvent, FaultEvent)}  # with an int k always: log_time_ns
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
 
 
@@ -175,7 +176,8 @@ class BatchErrors(NamedTuple):
 
 class BatchTaken(NamedTuple):
     """What :meth:`EvaluatorNode.take_batch` took: each item's log time; a twin batch's error samples (item i's
-    right after it) and alarm changes, (item position, AlarmEvent, log time) each after that item's error."""
+    right after it) and alarm and fault changes, (item position, AlarmEvent or FaultEvent, log time) each after that
+    item's error."""
 
     times: list[int]
     errors: BatchErrors | None
@@ -200,7 +202,7 @@ class EvaluatorNode:
     def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime",
                  theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
                  pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
-                 limits: Limits | None = None, arch: str | None = None) -> None:
+                 limits: Limits | None = None, arch: str | None = None, detector: bool = False) -> None:
         self.Ts = Ts
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
@@ -221,7 +223,7 @@ class EvaluatorNode:
         self._last_taken: dict[type, float] = {}  # monotonic s: when each stream last gave a sample
         self._t0_grid: int | None = None  # lockstep: the start's t0 (ns), origin of the sample-grid log times
         self._last_log_ns = 0
-        self.score = RunScore(Ts, theta_max, fault_t)
+        self.score = RunScore(Ts, theta_max, fault_t, detector=detector)  # detector: score the twins' fault flags
         self.recovery: RecoveryStream | None = None  # the re-syncs after a twin's gaps and proxy outages, if set
         self.logged = dict.fromkeys(STREAMS.values(), 0)  # samples taken (and logged) per stream
         self.duplicates = dict.fromkeys(STREAMS.values(), 0)  # refused: index seen before
@@ -230,10 +232,11 @@ class EvaluatorNode:
         self.held_max = 0  # most samples held at once awaiting their partner
         self._low = 0  # the next sample index to score: every one below was scored or given up
         self._truth_wait: dict[int, TruthSample] = {}  # k >= _low: truth not scored yet
-        self._twin_wait: dict[int, tuple[float, bool]] = {}  # k >= _low: (y', alarm) not scored yet
+        self._twin_wait: dict[int, tuple[float, bool, bool]] = {}  # k >= _low: (y', alarm, fault) not scored yet
         self._newest = {"truth": -1, "twin": -1}
         self.alarm_up = False  # the twin's alarm as of its latest sample
         self.alarms_raised = 0
+        self.fault_up = False  # the twin's fault detector as of its latest sample
         self.net_changes = 0  # link profiles taken (the start's and each run-time change)
         self.published: int | None = None  # samples the plant says it published (its end message)
         self.arch = ""
@@ -258,7 +261,7 @@ class EvaluatorNode:
         from twinsync.twins import resolve
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
-                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch))
+                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch), detector=True)
 
     def check(self, msg: Message, now: float | None = None) -> str | None:
         """Why a well-formed message cannot be part of this run (None: it can), a
@@ -420,11 +423,13 @@ class EvaluatorNode:
         for name in self._newest:
             self._newest[name] = max(self._newest[name], self._low - 1)
 
-    def record(self, msg: Message, now: float, arrival_ns: int | None = None) -> list[ErrorSample | AlarmEvent]:
+    def record(self, msg: Message, now: float, arrival_ns: int | None = None
+               ) -> list[ErrorSample | AlarmEvent | FaultEvent]:
         """Take one decoded message into the tally; what it lets the evaluator log: the error sample of msg.k
         once both its truth and its twin output are in (a truth or twin message completing the pair), and an
-        alarm event when a twin sample raises or clears the twin's sync alarm. ``arrival_ns`` (Unix ns, when
-        the message reached the evaluator) measures the proxy's delivery lateness in real time."""
+        alarm (fault) event when a twin sample raises or clears the twin's sync alarm (fault detector).
+        ``arrival_ns`` (Unix ns, when the message reached the evaluator) measures the proxy's delivery lateness in
+        real time."""
         self.last_progress = now
         cls = type(msg)
         if cls is Rejection:
@@ -444,7 +449,7 @@ class EvaluatorNode:
             self.last_truth = now
             return self._pair(msg.k, "truth")
         if cls is TwinSample:
-            self._twin_wait[msg.k] = (msg.y, msg.alarm)
+            self._twin_wait[msg.k] = (msg.y, msg.alarm, msg.fault)
             self.arch = msg.arch
             if msg.latest_k is not None:
                 self.lag.append((msg.k - msg.latest_k) * self.Ts)
@@ -453,6 +458,9 @@ class EvaluatorNode:
                 self.alarm_up = msg.alarm
                 self.alarms_raised += msg.alarm
                 out.append(AlarmEvent(msg.plant, msg.arch, msg.k, msg.t, msg.alarm, msg.health, msg.sync_est))
+            if msg.fault != self.fault_up:
+                self.fault_up = msg.fault
+                out.append(FaultEvent(msg.plant, msg.arch, msg.k, msg.t, msg.fault))
             return out
         if cls is LinkEvent:
             self.links += 1
@@ -573,16 +581,21 @@ class EvaluatorNode:
         errors = BatchErrors(ks, t, e_list, (np.array([s.y for s in pairs], dtype=float) - YT).tolist(),
                              (SYNC_BAND * np.abs(R)).tolist(), self._grid_times(ErrorSample, ks[0], n, arrival_ns))
         derived: list = []
-        alarm_up = self.alarm_up
-        if [m.alarm for m in msgs].count(alarm_up) != n:
+        alarm_up, fault_up = self.alarm_up, self.fault_up
+        faults = [m.fault for m in msgs]
+        if [m.alarm for m in msgs].count(alarm_up) != n or faults.count(fault_up) != n:
             for i, m in enumerate(msgs):
                 if m.alarm != alarm_up:  # in the order the twin published (one publisher: sample order)
                     alarm_up = m.alarm
                     self.alarms_raised += m.alarm
                     a = AlarmEvent(m.plant, m.arch, m.k, m.t, m.alarm, m.health, m.sync_est)
                     derived.append((i, a, self.log_time_ns(a, arrival_ns)))
+                if m.fault != fault_up:
+                    fault_up = m.fault
+                    f = FaultEvent(m.plant, m.arch, m.k, m.t, m.fault)
+                    derived.append((i, f, self.log_time_ns(f, arrival_ns)))
         self.abs_err_sum = abs_sum
-        self.alarm_up = alarm_up
+        self.alarm_up, self.fault_up = alarm_up, fault_up
         self.scored += n
         self.arch = msgs[-1].arch
         self.lag.extend([(m.k - m.latest_k) * Ts for m in msgs[-LAG_WINDOW:] if m.latest_k is not None])
@@ -591,7 +604,7 @@ class EvaluatorNode:
         self._newest["twin"] = ks[-1]
         self._low = ks[-1] + 1
         self.score.add_many(t, r, [s.y for s in pairs], [s.u for s in pairs], [s.off_beam for s in pairs], y_twin,
-                            [m.alarm for m in msgs])
+                            [m.alarm for m in msgs], faults)
         if self.recovery is not None:
             self.recovery.samples(ks, t, r, y_twin)
         return errors, derived
@@ -682,8 +695,8 @@ class EvaluatorNode:
 
     def _feed(self, k: int) -> None:
         s = self._truth_wait.pop(k)
-        y_twin, alarm = self._twin_wait.pop(k)
-        self.score.add(s.t, s.r, s.y, s.u, s.off_beam, y_twin, alarm)
+        y_twin, alarm, fault = self._twin_wait.pop(k)
+        self.score.add(s.t, s.r, s.y, s.u, s.off_beam, y_twin, alarm, fault)
         if self.recovery is not None:
             self.recovery.sample(k, s.t, s.r, y_twin)
 

@@ -28,9 +28,10 @@ class ScoreSeries(Protocol):
     """A twin's metrics from its whole aligned series (arrays in k order)."""
 
     def __call__(self, t: np.ndarray, r_true: np.ndarray, y_meas: np.ndarray, y_twin: np.ndarray,
-                 fault_t: float | None = None, alarm: np.ndarray | None = None) -> TwinMetrics:
+                 fault_t: float | None = None, alarm: np.ndarray | None = None, fault: np.ndarray | None = None
+                 ) -> TwinMetrics:
         """t in s, positions in m; with a fault at ``fault_t`` (s) the re-sync time; with ``alarm`` (bool per
-        sample) the alarm's figures."""
+        sample) the alarm's figures; with ``fault`` (bool per sample) the fault detector's."""
         ...
 
 
@@ -38,11 +39,13 @@ class ScoreSeries(Protocol):
 class TwinScoring(Protocol):
     """A twin's metrics taken one aligned sample at a time, in k order."""
 
-    def add(self, t: float, r: float, y: float, y_twin: float, alarm: bool = False) -> None:
-        """One sample: t s, the true and the measured position and the twin's output (m), its alarm."""
+    def add(self, t: float, r: float, y: float, y_twin: float, alarm: bool = False, fault: bool = False) -> None:
+        """One sample: t s, the true and the measured position and the twin's output (m), its alarm and fault
+        flag."""
         ...
 
-    def add_many(self, t: np.ndarray, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray, alarm: np.ndarray) -> None:
+    def add_many(self, t: np.ndarray, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray, alarm: np.ndarray,
+                 fault: np.ndarray | None = None) -> None:
         """:meth:`add` of each sample in turn (float64 arrays, ``alarm`` bool), once the first two are taken by
         :meth:`add` (they set the series' period): the same state, bit for bit."""
         ...

@@ -257,22 +257,77 @@ class AlarmStream:
         return out
 
 
+class FaultStream:
+    """:func:`twinsync.scoring.metrics.fault_metrics` one sample at a time: the detector's rising edges, those before
+    the fault's onset, the samples before it, the first edge at or after it and whether the flag was up at it."""
+
+    def __init__(self, t_fault: float | None) -> None:
+        self.t_fault = t_fault
+        self.prev = False
+        self.edges = self.false = self.before = 0
+        self.seen_fault = self.up_at_fault = False
+        self.edge_after_t: float | None = None  # s
+
+    def add(self, t: float, fault: bool) -> None:
+        edge = fault and not self.prev
+        self.edges += edge
+        if self.t_fault is None or t < self.t_fault:
+            self.before += 1
+            self.false += edge
+        else:
+            if not self.seen_fault:
+                self.seen_fault, self.up_at_fault = True, self.prev and fault
+            if edge and self.edge_after_t is None:
+                self.edge_after_t = t
+        self.prev = fault
+
+    def add_many(self, t: np.ndarray, fault: np.ndarray) -> None:
+        """:meth:`add` of each sample in turn (float64 ``t``, bool ``fault``)."""
+        if not len(t):
+            return
+        prev = np.concatenate(([self.prev], fault[:-1]))
+        edge = fault & ~prev
+        before = t < self.t_fault if self.t_fault is not None else np.ones(len(t), bool)
+        self.edges += int(np.count_nonzero(edge))
+        self.before += int(np.count_nonzero(before))
+        self.false += int(np.count_nonzero(edge & before))
+        if not before.all():
+            j = int(np.argmax(~before))
+            if not self.seen_fault:
+                self.seen_fault, self.up_at_fault = True, bool(prev[j] and fault[j])
+            if self.edge_after_t is None and (edge & ~before).any():
+                self.edge_after_t = float(t[np.argmax(edge & ~before)])
+        self.prev = bool(fault[-1])
+
+    def metrics(self, Ts: float) -> dict:
+        hours = float(self.before) * Ts / 3600.0
+        out: dict = {"detections": self.edges, "false_detections": self.false, "fault_free_hours": hours,
+                     "false_detections_per_hour": self.false / hours if hours > 0 else None}
+        if self.t_fault is not None:
+            latency = 0.0 if self.up_at_fault else (
+                float(self.edge_after_t) - float(self.t_fault) if self.edge_after_t is not None else None)
+            out.update(detection_latency_s=latency, missed_detection=latency is None)
+        return out
+
+
 class TwinScore:
     """One twin's metrics against the true and the measured position, one aligned sample at a time in k order:
     the metrics of :func:`twinsync.scoring.metrics.score` (with ``fault_t``, the re-sync time; with ``alarm``, the alarm
-    metrics); a :class:`~twinsync.scoring.forms.TwinScoring`. ``add_many`` is for speed only (the evaluator's lockstep
-    batches), justified by bench/bench_forms.py: a run scored in batches of 256 at 0.61 us a sample against 1.61 us
-    one by one (RunScore, 2.6x)."""
+    metrics; with ``detector``, the fault detector's); a :class:`~twinsync.scoring.forms.TwinScoring`. ``add_many``
+    is for speed only (the evaluator's lockstep batches), justified by bench/bench_forms.py: a run scored in batches
+    of 256 at 0.61 us a sample against 1.61 us one by one (RunScore, 2.6x)."""
 
-    def __init__(self, fault_t: float | None = None, alarm: bool = True, window_s: float = SYNC_WINDOW_S) -> None:
+    def __init__(self, fault_t: float | None = None, alarm: bool = True, window_s: float = SYNC_WINDOW_S,
+                 detector: bool = False) -> None:
         self.fault_t, self.window_s = fault_t, window_s
         self.true, self.meas = ErrorStream(), ErrorStream()
         self.resync = Settling()
         self.alarm = AlarmStream(fault_t) if alarm else None
+        self.fault = FaultStream(fault_t) if detector else None  # with the fault detector's flags
         self.t0: float | None = None
         self.Ts = 1.0  # s, the series' first period (t[1] - t[0]); 1.0 for one sample
 
-    def add(self, t: float, r: float, y: float, y_twin: float, alarm: bool = False) -> None:
+    def add(self, t: float, r: float, y: float, y_twin: float, alarm: bool = False, fault: bool = False) -> None:
         if self.t0 is None:
             self.t0 = t
         elif self.true.n == 1:  # the second sample: the series' period, and the RMS window from it
@@ -288,9 +343,13 @@ class TwinScore:
             self.resync.add(t, rms, r)
         if self.alarm is not None:
             self.alarm.add(t, rms, r, alarm)
+        if self.fault is not None:
+            self.fault.add(t, fault)
 
-    def add_many(self, t: np.ndarray, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray, alarm: np.ndarray) -> None:
-        """:meth:`add` of each sample in turn (float64 arrays, ``alarm`` bool; the first two samples taken)."""
+    def add_many(self, t: np.ndarray, r: np.ndarray, y: np.ndarray, y_twin: np.ndarray, alarm: np.ndarray,
+                 fault: np.ndarray | None = None) -> None:
+        """:meth:`add` of each sample in turn (float64 arrays, ``alarm`` and ``fault`` bool; the first two samples
+        taken)."""
         rms = self.true.add_many(t, r, y_twin)
         self.meas.add_many(t, y, y_twin)
         if self.fault_t is not None:
@@ -298,6 +357,8 @@ class TwinScore:
             self.resync.add_many(t[after], rms[after], r[after])
         if self.alarm is not None:
             self.alarm.add_many(t, rms, r, alarm)
+        if self.fault is not None:
+            self.fault.add_many(t, np.zeros(len(t), bool) if fault is None else fault)
 
     def metrics(self) -> TwinMetrics:
         vs_true, vs_meas = self.true.metrics(), self.meas.metrics()
@@ -307,6 +368,8 @@ class TwinScore:
             extra["resync_time_s"] = None if settled is None else settled - float(self.fault_t)
         if self.alarm is not None:
             extra.update(self.alarm.metrics(self.Ts))
+        if self.fault is not None:
+            extra.update(self.fault.metrics(self.Ts))
         return TwinMetrics(
             mean_abs_error_true=vs_true["mean_abs"], mean_abs_error_measured=vs_meas["mean_abs"],
             rms_error_true=vs_true["rms"], rms_error_measured=vs_meas["rms"],
@@ -422,29 +485,32 @@ class RunScore:
     the plant's saturation fraction and beam report, and the link periods -- what the batch
     :func:`twinsync.logs.run_log.run_result` computes from arrays, bit for bit."""
 
-    def __init__(self, Ts: float, theta_max: float, fault_t: float | None = None, alarm: bool = True) -> None:
+    def __init__(self, Ts: float, theta_max: float, fault_t: float | None = None, alarm: bool = True,
+                 detector: bool = False) -> None:
         self.theta_max = theta_max
-        self.twin = TwinScore(fault_t, alarm)
+        self.twin = TwinScore(fault_t, alarm, detector=detector)
         self.links = LinkPeriods(Ts)
         self.samples = self.saturated = self.off_beam = 0
         self.first_off_beam_s: float | None = None
 
-    def add(self, t: float, r: float, y: float, u: float, off_beam: bool, y_twin: float, alarm: bool) -> None:
+    def add(self, t: float, r: float, y: float, u: float, off_beam: bool, y_twin: float, alarm: bool,
+            fault: bool = False) -> None:
         self.samples += 1
         self.saturated += abs(u) >= self.theta_max
         if off_beam:
             self.off_beam += 1
             if self.first_off_beam_s is None:
                 self.first_off_beam_s = float(t)
-        self.twin.add(t, r, y, y_twin, alarm)
+        self.twin.add(t, r, y, y_twin, alarm, fault)
         self.links.add(t, r - y_twin)
 
-    def add_many(self, t: list, r: list, y: list, u: list, off_beam: list, y_twin: list, alarm: list) -> None:
+    def add_many(self, t: list, r: list, y: list, u: list, off_beam: list, y_twin: list, alarm: list,
+                 fault: list | None = None) -> None:
         """:meth:`add` of each aligned sample in turn (lists, in k order): the same state, bit for bit (every sum
         the same left-to-right float sum, numpy's cumsum; every rule the same comparison of the same floats)."""
         w = 0
         while w < len(t) and self.twin.true.n < 2:  # the first two samples set the series' period and window
-            self.add(t[w], r[w], y[w], u[w], off_beam[w], y_twin[w], alarm[w])
+            self.add(t[w], r[w], y[w], u[w], off_beam[w], y_twin[w], alarm[w], bool(fault and fault[w]))
             w += 1
         if w == len(t):
             return
@@ -456,7 +522,8 @@ class RunScore:
             self.off_beam += int(np.count_nonzero(off))
             if self.first_off_beam_s is None:
                 self.first_off_beam_s = float(T[np.argmax(off)])
-        self.twin.add_many(T, R, Y, YT, np.array(alarm[w:], dtype=bool))
+        self.twin.add_many(T, R, Y, YT, np.array(alarm[w:], dtype=bool),
+                           None if fault is None else np.array(fault[w:], dtype=bool))
         self.links.add_many(T, R - YT)
 
     def scored(self) -> Scored:
@@ -466,5 +533,5 @@ class RunScore:
                       self.twin.metrics(), self.links.periods())
 
 
-__all__ = ["AlarmStream", "ErrorStream", "LINK_CHANGE_LAG", "LinkPeriods", "MovingRms", "RunScore", "Scored",
-           "Settling", "TwinScore"]
+__all__ = ["AlarmStream", "ErrorStream", "FaultStream", "LINK_CHANGE_LAG", "LinkPeriods", "MovingRms", "RunScore",
+           "Scored", "Settling", "TwinScore"]

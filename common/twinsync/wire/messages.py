@@ -1,7 +1,8 @@
 """The wire: Zenoh key expressions, message types, their JSON encoding and JSON Schemas.
 
 Every message on the wire is one UTF-8 JSON object with a ``"type"`` field naming the message
-(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"alarm"``, ``"net"``, ``"control"``,
+(``"uplink"``, ``"truth"``, ``"cloud"``, ``"link"``, ``"twin"``, ``"error"``, ``"alarm"``, ``"fault"``, ``"net"``,
+``"control"``,
 ``"uplink_batch"``), a schema version ``"v"`` (:data:`WIRE_VERSION`) and the message's fields, nothing else. JSON
 because Foxglove plots jsonschema-encoded JSON directly and it is self-describing; floats are written in the
 shortest form that reads back as the same float64 (bit-identical replays rely on that). NaN and infinities are
@@ -263,6 +264,8 @@ class TwinSample(_Message, tag="twin"):
     alarm: _doc(bool, "the twin has lost sync (its sync alarm is raised)") = False
     stale: _doc(bool, "no packet has reached the twin for longer than twin.stale_after_s: its output is a "
                       "prediction only (e.g. the proxy is down)") = False
+    fault: _doc(bool, "the twin's fault detector is raised: the arriving samples are inconsistent with the "
+                      "identified model (twinsync.monitor.fault)") = False
     v: _V = _DEFAULT_V
 
 
@@ -288,6 +291,17 @@ class AlarmEvent(_Message, tag="alarm"):
     raised: _doc(bool, "true: raised (the twin lost sync); false: cleared")
     health: _doc(_Float | None, "the twin's health figure at the change (see TwinSample.health)")
     sync_est: _doc(_Float | None, "the twin's estimated sync error at the change, m")
+    v: _V = _DEFAULT_V
+
+
+class FaultEvent(_Message, tag="fault"):
+    """Evaluator (logged, not published): a twin's fault detector was raised or cleared at sample k."""
+
+    plant: _Plant
+    arch: _doc(str, "twin architecture name")
+    k: _K
+    t: _T
+    raised: _doc(bool, "true: raised (the samples left the identified model); false: cleared")
     v: _V = _DEFAULT_V
 
 
@@ -516,12 +530,12 @@ def _decode_envelope(decoder: msgspec.json.Decoder, payload, what: str):
     return msg
 
 
-Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | NetChange
-           | Control | UplinkBatch | Rejection)
+Message = (UplinkSample | TruthSample | CloudFrame | LinkEvent | TwinSample | ErrorSample | AlarmEvent | FaultEvent
+           | NetChange | Control | UplinkBatch | Rejection)
 MESSAGE_TYPES: tuple[type, ...] = (UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample,
-                                   AlarmEvent, NetChange, Control, UplinkBatch, Rejection)
-M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, NetChange,
-            Control, UplinkBatch, Rejection)
+                                   AlarmEvent, FaultEvent, NetChange, Control, UplinkBatch, Rejection)
+M = TypeVar("M", UplinkSample, TruthSample, CloudFrame, LinkEvent, TwinSample, ErrorSample, AlarmEvent, FaultEvent,
+            NetChange, Control, UplinkBatch, Rejection)
 
 for _cls in MESSAGE_TYPES:
     _cls.TYPE = _cls.__struct_config__.tag
@@ -916,7 +930,8 @@ def json_schema(cls: type) -> dict[str, Any]:
 
 
 __all__ = ["AlarmEvent", "BATCH_STREAMS", "Batch", "CONTROL_BODIES", "CloudFrame", "Control", "Credit", "Delivered",
-           "DoneBody", "EndBody", "ErrorSample", "Keys", "LinkEvent", "MAX_BATCH", "MAX_DETAIL", "MAX_KEY",
+           "DoneBody", "EndBody", "ErrorSample", "FaultEvent",
+           "Keys", "LinkEvent", "MAX_BATCH", "MAX_DETAIL", "MAX_KEY",
            "MAX_REASON", "MESSAGE_TYPES", "Message", "NetChange", "Rejection", "StartBody", "TruthSample", "TwinSample",
            "UplinkBatch", "UplinkSample", "WIRE_VERSION", "WireError", "check_id", "control_body", "decode",
            "decode_all", "decode_batch", "decode_credit", "decode_many", "encode", "encode_batch", "encode_credit",
