@@ -35,48 +35,49 @@ def network_phrase(result: dict) -> str:
     return result.get("network") or f"delay {result['delay_s'] * 1000:g} ms, loss {result['loss']:.1%}"
 
 
-def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
-    """The sync alarms of each architecture (twinsync.monitor.health), if the runs had them; over seeds, means."""
-    rows = {a: m for a, m in archs.items() if "alarms_raised" in m}
+def _event_lines(archs: dict[str, dict], has: str, title: str, after: str, latency: str, row) -> list[str]:
+    """A block of per-architecture lines, if the runs had ``has``: the title (and ``after`` if a run had a fault,
+    its ``latency``), then ``row(m)`` of each architecture's metrics."""
+    rows = {a: m for a, m in archs.items() if has in m}
     if not rows:
         return []
-    per = " per run" if seeds else ""
-    out = [f"sync alarms{per}: raised; false (raised after a whole second in sync, by the truth) per hour in sync"
-           + ("; after the fault: lost sync (truth) and the alarm" if any("alarm_latency_s" in m for m in rows.values())
-              else "")]
     width = max(len(a) for a in rows)
-    for arch, m in rows.items():
-        rate = m["false_alarms_per_hour"]
-        raised, false = _count(m["alarms_raised"], seeds), _count(m["false_alarms"], seeds)
-        text = (f"  {arch.ljust(width)}  {raised} raised; {false} false in "
-                f"{m['in_sync_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
+    return [title + (after if any(latency in m for m in rows.values()) else "")] + [
+        f"  {a.ljust(width)}  {row(m)}" for a, m in rows.items()]
+
+
+def _false(count: float, hours: float, rate: float | None, seeds: int | None) -> str:
+    return f"{_count(count, seeds)} false in {hours:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)"
+
+
+def _alarm_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
+    """The sync alarms of each architecture (twinsync.monitor.health), if the runs had them; over seeds, means."""
+    def row(m: dict) -> str:
+        text = (f"{_count(m['alarms_raised'], seeds)} raised; "
+                + _false(m["false_alarms"], m["in_sync_hours"], m["false_alarms_per_hour"], seeds))
         if "alarm_latency_s" in m:
             lost, late = m["lost_sync_s"], m["alarm_latency_s"]
             text += ("; lost sync " + ("never" if lost is None else f"+{lost:.2f} s")
                      + _runs(m, "lost_sync_runs", seeds) + ", alarm " + ("none" if late is None else f"+{late:.2f} s")
                      + _runs(m, "alarmed_runs", seeds))
-        out.append(text)
-    return out
+        return text
+
+    return _event_lines(archs, "alarms_raised", f"sync alarms{' per run' if seeds else ''}: raised; false (raised "
+                        "after a whole second in sync, by the truth) per hour in sync",
+                        "; after the fault: lost sync (truth) and the alarm", "alarm_latency_s", row)
 
 
 def _fault_lines(archs: dict[str, dict], seeds: int | None) -> list[str]:
     """The fault detectors of each architecture (twinsync.monitor.fault), if the runs had them; over seeds, means."""
-    rows = {a: m for a, m in archs.items() if "detections" in m}
-    if not rows:
-        return []
-    out = [f"fault detections{' per run' if seeds else ''}: false (before the fault) per hour"
-           + ("; after the fault: the first detection" if any("detection_latency_s" in m for m in rows.values())
-              else "")]
-    width = max(len(a) for a in rows)
-    for arch, m in rows.items():
-        rate = m["false_detections_per_hour"]
-        text = (f"  {arch.ljust(width)}  {_count(m['false_detections'], seeds)} false in "
-                f"{m['fault_free_hours']:.3g} h ({'-' if rate is None else f'{rate:.3g}'}/h)")
+    def row(m: dict) -> str:
+        text = _false(m["false_detections"], m["fault_free_hours"], m["false_detections_per_hour"], seeds)
         if "detection_latency_s" in m:
             late = m["detection_latency_s"]
             text += "; detected " + ("never" if late is None else f"+{late:.2f} s") + _runs(m, "detected_runs", seeds)
-        out.append(text)
-    return out
+        return text
+
+    return _event_lines(archs, "detections", f"fault detections{' per run' if seeds else ''}: false (before the "
+                        "fault) per hour", "; after the fault: the first detection", "detection_latency_s", row)
 
 
 def _count(n: float, seeds: int | None) -> str:
