@@ -26,8 +26,18 @@ from twinsync.config import ConfigError
 from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args
-from twinsync.services.cli.system import check_deploy_flags, new_log, resolve_model, secure, stop_router
+from twinsync.services.cli.system import (
+    check_deploy_flags,
+    new_log,
+    reach_line,
+    resolve_model,
+    secure,
+    stop_router,
+    user_zenoh,
+)
 from twinsync.services.runtime.launcher import MAX_RESTARTS, RESTART_PEER_GRACE_S, RESTART_POLICIES
+
+LIVE_WAIT_S = 300.0  # --live-wait's default hold for a viewer, s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,6 +61,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--deploy", choices=("mesh", "secure"), default="mesh",
                    help="mesh (default): peers on loopback, a full mesh; secure: every service a client of one Zenoh "
                         "router over mutual TLS, with access control by role (twinsync.transport.deploy)")
+    p.add_argument("--router", default=None, metavar="ENDPOINT",
+                   help="run every service as a client of your Zenoh router, e.g. tcp/127.0.0.1:7447 (checked before "
+                        "launch)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="every service's Zenoh configuration (JSON5; default $ZENOH_CONFIG): its endpoints, not the "
+                        "launcher's mesh (a peer's listen port must be 0: four services use it)")
     p.add_argument("--certs", type=Path, default=None, metavar="DIR",
                    help="--deploy secure: the CA and role certificates (deploy/make-certs.sh DIR); default: fresh "
                         "ones for this run")
@@ -58,6 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="watch it live in the Foxglove app: the evaluator serves every channel on a Foxglove "
                         "WebSocket (default 127.0.0.1:%(const)s; layout deploy/foxglove/twinsync.json); a fleet's also "
                         "/fleet/live (fleet-wide and a few plants' error: --live-plants)")
+    p.add_argument("--live-wait", nargs="?", type=ca.non_negative_float, const=LIVE_WAIT_S, default=None, metavar="S",
+                   help="--live (implied, on its default port), and the run starts only once a viewer has "
+                        "subscribed: after S s without one (default %(const)g) it starts anyway; Ctrl-C stops")
     from twinsync.services.cli.commands.fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
@@ -70,8 +89,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.live_wait is not None and args.live is None:
+        args.live = "8765"
     if args.live is not None:  # before anything is made or started
-        require_extra("foxglove", "live", "twinsync up --live")
+        require_extra("websockets", "live", "twinsync up --live")
     if args.fleet is None and (args.twins is not None or args.buckets is not None or args.join_after):
         raise ca.UsageError("--twins, --buckets and --join-after shard a fleet: give --fleet N|FILE")
     if args.fleet is None and args.live_plants is not None:
@@ -120,15 +141,16 @@ def run(args: argparse.Namespace) -> int:
         if model_path is None:
             model_path = Path(tmp) / "model.json"
             model.save(model_path)
-        router = None
+        router, own = None, None
         if args.deploy == "secure":
             mesh, router, reach = secure(cfg, Path(tmp), args.certs)
+        elif (own := user_zenoh(args, Path(tmp), SERVICES)) is not None:
+            mesh, reach = own
         else:
             mesh = mesh_flags(list(SERVICES))
-            proxy_ep = listen_endpoint(mesh["proxy"])
-            reach = {"endpoints": [proxy_ep]}
+            reach = {"endpoints": [listen_endpoint(mesh["proxy"])]}
         commands = service_commands(config=config_path, model=model_path, log=log, mesh=mesh, live=args.live,
-                                    secret=secret,
+                                    live_wait=args.live_wait, secret=secret,
                                     peer_grace=RESTART_PEER_GRACE_S if args.restart == "on-failure" else None,
                                     run_id=run_id)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
@@ -138,6 +160,9 @@ def run(args: argparse.Namespace) -> int:
                else f"--zenoh-config {reach['zenoh_config']}")
         ca.progress(f"up: run {run_id}: {cfg.twin.arch} twin, clock {cfg.clock}, {cfg.summary()}; log {log}; "
                     f"link control: twinsync net get {how}")
+        meshed = own is None and router is None
+        ca.progress(reach_line({"endpoints": [listen_endpoint(mesh[s]) for s in SERVICES]} if meshed else reach,
+                               cfg.namespace, cfg.plant_id, mesh=meshed))
         out = sys.stderr if args.json else sys.stdout  # --json: stdout holds only the result
         try:
             with Progress("samples", total=cfg.n_samples, stream=out) as progress:
@@ -154,7 +179,8 @@ def _outcome(args: argparse.Namespace, cfg, log: Path, codes: dict[str, int] | N
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 
     if codes is None:
-        ca.progress(f"up: stopped; the log was finished on shutdown: {log}")
+        ca.progress(f"up: stopped; the log was finished on shutdown: {log}" if log.exists()
+                    else "up: stopped before anything was logged (no log is left)")
         return launcher.signal_exit
     if launcher.log_failure is not None:
         ca.progress(f"up: the run ended early: {launcher.log_failure.split('error: ', 1)[-1]}")
