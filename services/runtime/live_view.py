@@ -31,8 +31,8 @@ from twinsync.errors import require_extra
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")  # the same protocol under both names
 BACKLOG = 1024  # messages queued per client at most (more: dropped and counted)
 #: The topics a late subscriber is sent at once, and how many of their last messages: the run's control (start,
-#: with its configuration; end; done), the network's last setting, the last alarm and rejection report.
-LATCHED = {"/control": 8, "/net": 1, "/alarm": 1, "/rejected": 1}
+#: with its configuration; end; done), the network's last setting, the last alarm, fault and rejection report.
+LATCHED = {"/control": 8, "/net": 1, "/alarm": 1, "/fault": 1, "/rejected": 1}
 _CLOSE = object()  # a client queue's last item: close with 1000 once what is before it is sent
 
 
