@@ -1,6 +1,6 @@
 """The Monte Carlo (twinsync.studies.montecarlo) against the scalar experiment: every run of a batch equals the same
-run alone, bit for bit (y', the alarm, the health test) and metric for metric (==). Each batched form against its
-scalar form (the plant, the link's schedule, the twins, the monitor): tests/test_forms.py."""
+run alone, bit for bit (y', the alarm, the health test, the fault detector) and metric for metric (==). Each batched
+form against its scalar form (the plant, the link's schedule, the twins, the monitor): tests/test_forms.py."""
 
 from dataclasses import replace
 
@@ -34,13 +34,14 @@ def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):
                                                                         "network.loss": 0.3}), model_seed0),
               (short(2, **{"network.delay_s": 0.9, "network.loss": 0.5}), other),  # beyond the outputs kept
               (short(1, **{"twin.knowledge": "oracle"}), model_seed0), (netem(short(4), bursty), other),
+              (short(3, faults=[{"kind": "sensor-bias", "t_s": 2.0, "value": 0.3}]), model_seed0),  # detected
               (netem(short(5), dup), model_seed0)]  # duplicates and reordering: the scalar core
     cfgs, models = [p[0] for p in points], [p[1] for p in points]
     archs = BATCH_ARCHS  # every architecture the batch covers (ukf runs the scalar core: not compared here)
     stats = BatchStats()
     got = run_experiments(cfgs, models, archs, stats, min_group=1, min_plants=1)
     assert not schedule(cfgs[-1], got[-1].trace.t).in_order
-    assert stats.vectorised == 6 * 5 and stats.scalar == 5  # the last point's runs: the scalar core
+    assert stats.vectorised == 7 * 5 and stats.scalar == 5  # the last point's runs: the scalar core
     for cfg, model, res in zip(cfgs, models, got, strict=True):
         ref = run_experiment(cfg, model, archs)
         assert list(res.runs) == list(ref.runs)
@@ -48,6 +49,8 @@ def test_every_run_of_a_batch_equals_the_run_alone(model_seed0):
             b = res.runs[arch]
             assert np.array_equal(b.y_twin, run.y_twin), arch
             assert np.array_equal(b.alarm, run.alarm) and np.array_equal(b.lost, run.lost), arch
+            assert np.array_equal(b.fault, run.fault), arch
             assert np.array_equal(b.health, run.health, equal_nan=True), arch
             assert np.array_equal(b.sync_est, run.sync_est, equal_nan=True), arch
             assert res.metrics[arch] == ref.metrics[arch], arch
+    assert got[-2].runs["kalman"].fault.any() and not got[0].runs["kalman"].fault.any()

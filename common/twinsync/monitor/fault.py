@@ -24,8 +24,9 @@ alarm of at least e^h samples (Lorden 1971), so three of them false-alarm at mos
 at 10 ms is h = 16.2 (the ``[twin] fault_threshold`` default). A change of the innovations' mean by d standard
 deviations (d > shift / 2) is raised within about h / (shift d - shift^2 / 2) samples (:func:`detection_samples`).
 
-Pure and per twin instance: :class:`FaultDetector` (``observe`` a delivered packet, ``status`` per tick);
-:func:`cusum_batch`, the same test over B innovation sequences at once (the same arithmetic: :func:`cusum_step`).
+Pure and per twin instance: :class:`FaultDetector` (``observe`` a delivered packet, ``fault`` after it);
+:func:`cusum_batch`, the same test over B innovation sequences at once (the same arithmetic: :func:`cusum_step`);
+:func:`fault_batch`, B detectors over whole in-order runs (the Monte Carlo's).
 """
 
 from __future__ import annotations
@@ -58,33 +59,69 @@ def detection_samples(h: float, d: float, shift: float = SHIFT) -> float:
     return h / (shift * d - shift * shift / 2.0)
 
 
-def cusum_step(g: tuple, z, shift: float, var_ratio: float) -> tuple:
-    """One sample of the three CUSUMs (module docstring): ``g`` = (g+, g-, gv), ``z`` the whitened innovation;
-    floats or arrays alike."""
+def cusum_constants(shift: float = SHIFT, var_ratio: float = VAR_RATIO) -> tuple[float, float, float, float]:
+    """(shift, shift^2 / 2, (1 - 1/var_ratio) / 2, ln(var_ratio) / 2): the constants of :func:`cusum_step`."""
+    return shift, 0.5 * shift * shift, 0.5 * (1.0 - 1.0 / var_ratio), 0.5 * math.log(var_ratio)
+
+
+def cusum_step(g: tuple, z, c: tuple[float, float, float, float], mx=np.maximum) -> tuple:
+    """One sample of the three CUSUMs (module docstring): ``g`` = (g+, g-, gv), ``z`` the whitened innovation,
+    ``c`` :func:`cusum_constants`; arrays with ``mx`` = np.maximum, floats with the builtin max (the same values)."""
     gp, gm, gv = g
-    half = 0.5 * shift * shift
-    a, b = 0.5 * (1.0 - 1.0 / var_ratio), 0.5 * math.log(var_ratio)
-    return (np.maximum(0.0, gp + shift * z - half), np.maximum(0.0, gm - shift * z - half),
-            np.maximum(0.0, gv + a * z * z - b))
+    shift, half, a, b = c
+    return mx(0.0, gp + shift * z - half), mx(0.0, gm - shift * z - half), mx(0.0, gv + a * z * z - b)
 
 
-def cusum_batch(z: np.ndarray, h: float, shift: float = SHIFT, var_ratio: float = VAR_RATIO
+def cusum_batch(z: np.ndarray, h, shift: float = SHIFT, var_ratio: float = VAR_RATIO
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """The test over B sequences of whitened innovations ``z`` (B, n; NaN: no innovation at that sample): the
-    statistic max(g+, g-, gv) and the fault flag per sample, each (B, n)."""
+    """The test over B sequences of whitened innovations ``z`` (B, n; NaN: no innovation at that sample) with the
+    threshold h (one, or one per sequence): the statistic max(g+, g-, gv) and the fault flag per sample, (B, n)."""
     b, n = z.shape
+    c = cusum_constants(shift, var_ratio)
     g = (np.zeros(b), np.zeros(b), np.zeros(b))
     up = np.zeros(b, bool)
     stat, flag = np.zeros((b, n)), np.zeros((b, n), bool)
     for j in range(n):
         zj = z[:, j]
         have = ~np.isnan(zj)
-        new = cusum_step(g, np.where(have, zj, 0.0), shift, var_ratio)
+        new = cusum_step(g, np.where(have, zj, 0.0), c)
         g = tuple(np.where(have, a, c) for a, c in zip(new, g, strict=True))
         top = np.maximum(np.maximum(g[0], g[1]), g[2])
         up = np.where(have, np.where(top > h, True, np.where(top == 0.0, False, up)), up)
         stat[:, j], flag[:, j] = top, up
     return stat, flag
+
+
+def fault_batch(detectors: list[FaultDetector], y: np.ndarray, u: np.ndarray, arrival: np.ndarray) -> np.ndarray:
+    """The fault flag per run and tick (B, n) of B detectors (fresh, read for their constants) on the samples
+    ``y``, ``u`` (B, n) of in-order schedules (each sample's arrival tick, -1: never): the scalar detector's
+    filter over the sample indices (a prediction with the input held at each, the update where received; the first
+    received one starts it), the CUSUMs on its innovations, and at tick k the flag after the newest sample received
+    by then -- the same operations, elementwise."""
+    from twinsync.twins.batch import newest_received
+
+    b, n = y.shape
+    m = lin.Coeffs.stack([d.m for d in detectors])
+    q, r = np.array([d.q for d in detectors]), np.array([d.r for d in detectors])
+    zeros = np.zeros(b)
+    st: lin.State = (zeros,) * 6
+    started, u_hold = np.zeros(b, bool), zeros
+    rec = arrival >= 0
+    z = np.full((b, n), np.nan)
+    for j in range(n):
+        x0, x1, p00, p01, p10, p11 = pred = lin.predict(st, u_hold - m.u0, m, q)
+        yj, go = y[:, j], rec[:, j]
+        sv = m.c0 * (p00 * m.c0 + p01 * m.c1) + m.c1 * (p10 * m.c0 + p11 * m.c1) + r
+        z[:, j] = np.where(go & started, (yj - (m.c0 * x0 + m.c1 * x1)) / np.sqrt(sv), np.nan)
+        start = (yj, zeros, r, zeros, zeros, np.full(b, PRIOR_VELOCITY_VAR))
+        st = tuple(np.where(started, np.where(go, a, c), np.where(go, s0, s)) for a, c, s0, s
+                   in zip(lin.update(pred, yj, m, r), pred, start, st, strict=True))
+        started = started | go
+        u_hold = np.where(go, u[:, j], u_hold)
+    d0 = detectors[0]
+    _, flag = cusum_batch(z, np.array([d.h for d in detectors]), d0.shift, d0.var_ratio)
+    newest = newest_received(arrival)
+    return np.where(newest >= 0, flag[np.arange(b)[:, None], np.maximum(newest, 0)], False)
 
 
 class FaultDetector:
@@ -97,12 +134,12 @@ class FaultDetector:
             raise ValueError(f"the fault detector needs a positive threshold (got {threshold})")
         self.m, self.q, self.r = m, float(q), float(r)
         self.h, self.shift, self.var_ratio = float(threshold), float(shift), float(var_ratio)
+        self._c, self._k = m.floats(), cusum_constants(self.shift, self.var_ratio)
         self._s: lin.State | None = None  # the posterior of the newest folded sample
         self._last = -1  # its index
         self._u = 0.0  # its input, rad
         self.g: tuple = (0.0, 0.0, 0.0)
         self.fault = False
-        self.raised_k: int | None = None  # the sample of the last raise
         self.skipped = 0  # packets older than the newest folded one (not tested)
 
     @classmethod
@@ -128,26 +165,20 @@ class FaultDetector:
         if k <= self._last:
             self.skipped += 1
             return None
-        m, st = self.m, self._s
-        for _ in range(k - self._last):
-            st = lin.predict(st, self._u - m.u0, m, self.q)
-        c0, c1 = m.c0, m.c1
-        s_var = c0 * (st[2] * c0 + st[3] * c1) + c1 * (st[4] * c0 + st[5] * c1) + self.r
-        z = (y - (c0 * st[0] + c1 * st[1])) / math.sqrt(s_var)
-        self._s, self._last, self._u = lin.update(st, y, m, self.r), k, u
-        self.g = tuple(float(v) for v in cusum_step(self.g, z, self.shift, self.var_ratio))
+        c, r = self._c, self.r
+        st = lin.predict_steps(self._s, k - self._last, self._u - self.m.u0, c, self.q)
+        x0, x1, p00, p01, p10, p11 = st
+        c0, c1 = c[6], c[7]
+        z = (y - (c0 * x0 + c1 * x1)) / math.sqrt(c0 * (p00 * c0 + p01 * c1) + c1 * (p10 * c0 + p11 * c1) + r)
+        self._s, self._last, self._u = lin.update(st, y, self.m, r), k, u
+        self.g = cusum_step(self.g, z, self._k, max)
         top = max(self.g)
-        if top > self.h and not self.fault:
-            self.fault, self.raised_k = True, k
+        if top > self.h:
+            self.fault = True
         elif top == 0.0:
             self.fault = False
         return z
 
-    @property
-    def statistic(self) -> float:
-        """max(g+, g-, gv): >= h raises the fault."""
-        return max(self.g)
 
-
-__all__ = ["FaultDetector", "N_CUSUMS", "SHIFT", "VAR_RATIO", "cusum_batch", "cusum_step", "detection_samples",
-           "threshold_for"]
+__all__ = ["FaultDetector", "N_CUSUMS", "SHIFT", "VAR_RATIO", "cusum_batch", "cusum_constants", "cusum_step",
+           "detection_samples", "fault_batch", "threshold_for"]

@@ -22,6 +22,7 @@ from twinsync.config import RunConfig
 from twinsync.fastpath import fast_paths
 from twinsync.link.schedule import Schedule, schedule
 from twinsync.monitor.batch import monitor_batch
+from twinsync.monitor.fault import FaultDetector, fault_batch
 from twinsync.monitor.health import SyncMonitor
 from twinsync.plant.batch import plant_key, simulate_batch
 from twinsync.plant.faults import first_fault_s
@@ -127,7 +128,8 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     out = []
     for cfg, model, tr, per in zip(cfgs, models, traces, runs, strict=True):
         ordered = {a: per[a] for a in names}
-        metrics = {a: score(tr.t, tr.r, tr.y, run.y_twin, first_fault_s(cfg), run.alarm) for a, run in ordered.items()}
+        metrics = {a: score(tr.t, tr.r, tr.y, run.y_twin, first_fault_s(cfg), run.alarm, run.fault)
+                   for a, run in ordered.items()}
         out.append(ExperimentResult(cfg, model, tr, ordered, metrics))
     return out
 
@@ -141,8 +143,11 @@ def _run_group(arch: str, cfgs: list[RunConfig], models: list[IdentifiedModel], 
     arrival = np.stack([s.arrival(n) for s in scheds])
     y_twin = batch_outputs([make_twin(arch, ctx) for ctx in ctxs], y, u, arrival)
     mon = monitor_batch([SyncMonitor.of_context(ctx) for ctx in ctxs], y, y_twin, arrival)
+    fault = fault_batch([FaultDetector.of_context(ctx, c.twin.fault_threshold) for ctx, c in zip(ctxs, cfgs,
+                                                                                                   strict=True)],
+                        y, u, arrival)
     return [TwinRun(arch, y_twin[i].copy(), s.lost.copy(), mon.health[i].copy(), mon.sync_est[i].copy(),
-                    mon.alarm[i].copy()) for i, s in enumerate(scheds)]
+                    mon.alarm[i].copy(), fault[i]) for i, s in enumerate(scheds)]
 
 
 __all__ = ["BatchStats", "CHUNK", "MIN_GROUP", "run_experiments"]

@@ -116,9 +116,15 @@ def _update(s: State, z: Num, c0: Num, c1: Num, r: Num) -> State:
 
 def predict_update(s: State, steps: int, du: float, z: float, c: tuple[float, ...], q: float, r: float) -> State:
     """One twin on floats: ``steps`` (>= 1) :func:`predict` with the input du (rad), then :func:`update` with z (m),
-    with the coefficients ``c`` = :meth:`Coeffs.floats`: the predictions written out (the same operations in the same
-    order as :func:`predict`: the same numbers), without its calls and attribute lookups."""
-    a00, a01, a10, a11, b0, b1, c0, c1 = c
+    with the coefficients ``c`` = :meth:`Coeffs.floats` (:func:`predict_steps`, then the update)."""
+    return _update(predict_steps(s, steps, du, c, q), z, c[6], c[7], r)
+
+
+def predict_steps(s: State, steps: int, du: float, c: tuple[float, ...], q: float) -> State:
+    """``steps`` :func:`predict` on floats with the input du (rad) and the coefficients ``c`` =
+    :meth:`Coeffs.floats`: written out (the same operations in the same order as :func:`predict`: the same numbers),
+    without its calls and attribute lookups."""
+    a00, a01, a10, a11, b0, b1, _, _ = c
     x0, x1, p00, p01, p10, p11 = s
     for _ in range(steps):
         x0, x1 = a00 * x0 + a01 * x1 + b0 * du, a10 * x0 + a11 * x1 + b1 * du
@@ -128,7 +134,7 @@ def predict_update(s: State, steps: int, du: float, z: float, c: tuple[float, ..
         f11 = a10 * p01 + a11 * p11
         p00, p01, p10, p11 = (f00 * a00 + f01 * a01, f00 * a10 + f01 * a11,
                               f10 * a00 + f11 * a01, f10 * a10 + f11 * a11 + q)
-    return _update((x0, x1, p00, p01, p10, p11), z, c0, c1, r)
+    return (x0, x1, p00, p01, p10, p11)
 
 
 class Kalman2:
@@ -204,5 +210,5 @@ class ModelState:
 
 
 
-__all__ = ["Coeffs", "Kalman2", "ModelState", "Num", "State", "advance", "output", "predict", "predict_update",
-           "update"]
+__all__ = ["Coeffs", "Kalman2", "ModelState", "Num", "State", "advance", "output", "predict", "predict_steps",
+           "predict_update", "update"]
