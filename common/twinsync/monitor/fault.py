@@ -4,10 +4,12 @@ sync alarm (:mod:`twinsync.monitor.health`).
 The innovations are those of the identified model's Kalman filter on what arrives (the honest (q, r) of
 :func:`~twinsync.twins.noise_model.noise_from_model`, or the plant's under ``oracle``), folded in sample order: a
 gap is bridged predict-only with the last input held, a packet older than the newest folded one is not used (each
-sample is tested once). For ``kalman`` and ``kalman-nowcast`` this filter *is* the twin's own (the same model,
-(q, r), diffuse start and gap rule: the same innovations on packets in order); every other architecture has no
-covariance of its own, so the detector runs this filter beside it on the same packets. It reads nothing of the plant
-but what arrives. Under the model the whitened innovation is white standard normal::
+sample is tested once; the filter starts diffuse at the first, as the honest Kalman twin). For an honest ``kalman``
+and ``kalman-nowcast`` this filter *is* the twin's own (the same model, (q, r), start and gap rule: the same
+innovations on packets in order; the twin re-filters a late packet, the test does not). I, III and III+ have no
+covariance, and the UKF's innovations are of its own gain-estimating model (a gain fault moves its estimate, not
+its innovations), so this filter runs beside them on the same packets. It reads nothing of the plant but what
+arrives. Under the model the whitened innovation is white standard normal::
 
     nu_k = y_k - C x_k|k-1,   S_k = C P_k|k-1 C' + r,   z_k = nu_k / sqrt(S_k) ~ N(0, 1),   z_k^2 = NIS_k
 
