@@ -156,3 +156,13 @@ def wait_scored(child, samples: int, timeout_s: float = 60.0) -> None:
                 return
         assert time.monotonic() < deadline, f"the run did not reach {samples} scored samples"
         time.sleep(0.05)
+
+
+#: The fault detector's metrics (twinsync.scoring.metrics.fault_metrics): a fleet has no detector, so it has none.
+DETECTOR_KEYS = ("detections", "false_detections", "fault_free_hours", "false_detections_per_hour",
+                 "detection_latency_s", "missed_detection")
+
+
+def fleet_metrics(metrics: dict) -> dict:
+    """A single run's metrics JSON (arch -> fields) as a fleet reports them: without the detector's."""
+    return {arch: {k: v for k, v in m.items() if k not in DETECTOR_KEYS} for arch, m in metrics.items()}

@@ -14,7 +14,7 @@ import uuid
 
 import pytest
 
-from tests.system import secure_sessions, start_router
+from tests.system import fleet_metrics, secure_sessions, start_router
 from twinsync.config import RunConfig
 from twinsync.fleet.spec import FLEET_ID, fleet_of_size
 from twinsync.scoring.result import to_json
@@ -132,7 +132,7 @@ def test_a_secure_sharded_fleet_hands_a_bucket_over_under_the_router(tmp_path, m
     assert result["fleet"]["complete"] and shard["duplicates"] == 0 and shard["missing_bucket_ticks"] == 0, shard
     assert any(rec["served"][-1][0] == "j0" for rec in shard["per_bucket"].values()), shard  # handed over
     for cfg, ref in zip(fleet.configs(), refs, strict=True):
-        assert result["plants"][cfg.plant_id]["architectures"] == to_json(ref.metrics), cfg.plant_id
+        assert result["plants"][cfg.plant_id]["architectures"] == fleet_metrics(to_json(ref.metrics)), cfg.plant_id
 
 
 @pytest.mark.parametrize(("args", "needle"), [

@@ -10,7 +10,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from tests.system import one_line_error, twinsync
+from tests.system import fleet_metrics, one_line_error, twinsync
 from twinsync.config import ConfigError, RunConfig
 from twinsync.fleet.spec import Fleet, fleet_from_dict, fleet_of_size
 from twinsync.scoring.result import Spread, to_json
@@ -176,7 +176,7 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
         assert np.array_equal(np.array([m["r"][i] for _, m in truth]), ref.trace.r)
         got = result["plants"][cfg.plant_id]
-        assert got["architectures"] == to_json(ref.metrics), cfg.plant_id  # every metric, exactly
+        assert got["architectures"] == fleet_metrics(to_json(ref.metrics)), cfg.plant_id  # every metric, exactly
         assert got["packets_lost"] == int(ref.runs["kalman"].lost.sum())
     assert result["plants"]["p4"]["packets_lost"] > 3 * result["plants"]["p3"]["packets_lost"]
     r = twinsync("report", str(log), "--json")  # the log streamed through the evaluator's core: its result

@@ -11,7 +11,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from tests.system import one_line_error, twinsync
+from tests.system import fleet_metrics, one_line_error, twinsync
 from twinsync.config import RunConfig
 from twinsync.fleet.shard import (
     TwinRows,
@@ -245,7 +245,7 @@ def test_two_twin_processes_and_one_joining_mid_run_serve_every_tick_once_as_the
     for i, (cfg, ref) in enumerate(zip(fleet.configs(), refs, strict=True)):
         assert np.array_equal(np.array([m["y"][i] for _, m in twin]), ref.runs["kalman"].y_twin), cfg.plant_id
         assert np.array_equal(np.array([m["alarm"][i] for _, m in twin]), ref.runs["kalman"].alarm)
-        assert result["plants"][cfg.plant_id]["architectures"] == to_json(ref.metrics), cfg.plant_id
+        assert result["plants"][cfg.plant_id]["architectures"] == fleet_metrics(to_json(ref.metrics)), cfg.plant_id
     from twinsync.fleet.report import fleet_log_result
 
     # `twinsync report`: the log streamed again, the shard record kept

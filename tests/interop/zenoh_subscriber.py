@@ -29,7 +29,7 @@ FIELDS = {
     "truth": ("plant k t r rdot u y setpoint off_beam v", ""),
     "link": ("plant k t lost delay_s sent_ns arrival_ns v", "cause copies corrupted"),
     "cloud": ("plant tick packets v", ""),
-    "twin": ("plant arch k t y latest_k sent_ns v", "health sync_est alarm stale"),
+    "twin": ("plant arch k t y latest_k sent_ns v", "health sync_est alarm stale fault"),
     "net": ("plant k t label profile source sent_ns v", ""),
     "control": ("plant kind body v", ""),
     "credit": ("plant upto v", ""),
