@@ -18,6 +18,19 @@ use) checks the data before the fit and the model after it (:func:`check_model`:
 against the data's own double-integrator fit, its standard error, a 70/30 validation split) and raises
 :class:`IdentificationError` with one line naming the failed check and its figure.
 
+Uncertainty. The gain's standard error is sigma^2 g' (J'J)^-1 g from the PEM information matrix, but evaluated at
+the least informative model the data do not reject, not at the fit alone. Over seeds 0-99 the information matrix at
+the fit understates the gain's error on short records (error / SE has a standard deviation of 1.33 at 30 s, 1.25 at
+60 s, 0.94 at 300 s). The residuals are white (lag-1 autocorrelation within 1/sqrt(N)), so a Newey-West covariance
+changes nothing (1.42, 1.26), nor does the gain's second-order term; a parametric bootstrap at the fit reproduces the
+information matrix. The cause is the noise model: the standard error scales with C(1) (the velocity random walk the
+fit believes in; log-correlation 0.88 at 30 s), which a short record estimates biased low and far more scattered
+than its own standard error says (across seeds 3.5x at 30 s, 1.2x at 300 s): a fit that believes in too little
+process noise believes its data too informative. C(1) is a variance near its boundary (0), where Wald and bootstrap
+intervals fail and likelihood-ratio ones hold; so the fit is refitted with C(1) held at the 95 % likelihood-ratio
+upper bound (N ln(V / V0) = 3.84, V the sum of squared prediction errors), and the covariance is taken there
+if it gives the gain the larger variance (:func:`parameter_covariance`; ~10 constrained refits, no simulation).
+
 The model's state-space form uses the "physical" basis x = [position (m), velocity (m/s)]:
 x1 = C x, x2 = (C A - C) x / Ts, which for a zero-order-hold double integrator is exactly [r, r'].
 """
@@ -123,6 +136,9 @@ _VALIDATION_SPLIT = 0.7  # train on the first 70 %, validate on the rest
 # pure-measurement-noise limit is (1 - q^-1)^2); 0.95 (a 0.2 s memory at 10 ms) lies in that basin without
 # being singular. PEM then fits C.
 _C0_ROOT = 0.95
+# The least-informative neighbour (module doc, "Uncertainty"): C(1) raised in steps of e^0.5 until the data reject it
+# at 95 % (chi2_1 = 3.84), at most e^6 above the fit's, then bisected 4 times (to within e^(0.5/16) ~ 3 %).
+_LR_CHI2, _LR_STEP, _LR_MAX, _LR_BISECTIONS = 3.84, 0.5, 6.0, 4
 
 
 @dataclass(frozen=True)
@@ -348,23 +364,72 @@ def _information(theta: np.ndarray, y0: np.ndarray, us: np.ndarray) -> tuple[flo
     return float(np.mean(eps[_skip(len(eps)):] ** 2)), J.T @ J
 
 
+def _c1_fixed(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, c1_sum: float) -> tuple[float, np.ndarray]:
+    """(sum of squared prediction errors m^2, scaled theta) of the PEM fit from ``theta`` with C(1) held at
+    ``c1_sum`` (c2 = c1_sum - 1 - c1)."""
+
+    def full(p: np.ndarray) -> np.ndarray:
+        return np.r_[p[:4], _stabilise(np.r_[1.0, p[4], c1_sum - 1.0 - p[4]])[1:]]
+
+    res = optimize.least_squares(lambda p: _residuals(full(p), y0, us, 1.0), theta[:5], method="lm", x_scale="jac",
+                                 max_nfev=200)
+    return 2.0 * float(res.cost), full(res.x)
+
+
+def _least_informative(theta: np.ndarray, y0: np.ndarray, us: np.ndarray) -> np.ndarray:
+    """The fit (scaled theta) at the 95 % likelihood-ratio upper bound of the noise model's C(1) (module doc)."""
+    eps = _residuals(theta, y0, us, 1.0)
+    v0 = float(eps @ eps)
+    limit = v0 * (1.0 + _LR_CHI2 / len(y0))  # N ln(V / V0) <= chi2_1(0.95)
+    c1 = 1.0 + float(theta[4] + theta[5])
+    if not c1 > 0:
+        return theta
+    lo, hi, best = math.log(c1), math.log(c1) + _LR_STEP, theta
+    while hi - math.log(c1) <= _LR_MAX:  # step up until the data reject C(1) = e^hi
+        v, th = _c1_fixed(best, y0, us, math.exp(hi))
+        if v > limit:
+            break
+        lo, hi, best = hi, hi + _LR_STEP, th
+    for _ in range(_LR_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        v, th = _c1_fixed(best, y0, us, math.exp(mid))
+        if v > limit:
+            hi = mid
+        else:
+            lo, best = mid, th
+    return best
+
+
+def _honest_information(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, u_scale: float,
+                        Ts: float) -> tuple[float, float, np.ndarray]:
+    """(the gain's variance (m/s^2/rad)^2, sigma^2 m^2, J'J) of the fit or of its least-informative neighbour,
+    whichever gives the gain the larger variance (module doc, "Uncertainty")."""
+    out = []
+    for th in (theta, _least_informative(theta, y0, us)):
+        sigma2, JtJ = _information(th, y0, us)
+        grad = u_scale / Ts**2 * np.array([-th[2], 0.0, -(1.0 + th[0]), 1.0, 0.0, 0.0])
+        try:
+            var = sigma2 * float(grad @ np.linalg.solve(JtJ, grad))
+        except np.linalg.LinAlgError:
+            var = math.inf
+        out.append((var if var >= 0 else math.inf, sigma2, JtJ))
+    return max(out, key=lambda o: o[0])
+
+
 def _gain_se(theta: np.ndarray, y0: np.ndarray, us: np.ndarray, u_scale: float, Ts: float) -> float:
-    """Standard error of the acceleration gain (m/s^2/rad): sigma^2 g' (J'J)^-1 g, J the analytic Jacobian."""
-    sigma2, JtJ = _information(theta, y0, us)
-    grad = u_scale / Ts**2 * np.array([-theta[2], 0.0, -(1.0 + theta[0]), 1.0, 0.0, 0.0])
-    try:
-        var = sigma2 * float(grad @ np.linalg.solve(JtJ, grad))
-    except np.linalg.LinAlgError:
-        return float("inf")
-    return math.sqrt(var) if var >= 0 else float("inf")
+    """Standard error of the acceleration gain (m/s^2/rad): sigma^2 g' (J'J)^-1 g, J the analytic Jacobian, at the
+    fit or its least-informative neighbour (module doc, "Uncertainty")."""
+    return math.sqrt(_honest_information(theta, y0, us, u_scale, Ts)[0])
 
 
 def parameter_covariance(model: IdentifiedModel, u: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The covariance (6 x 6) of the model's parameters (a1, a2, b1, b2, c1, c2) as the fit on input ``u`` (rad) and
-    output ``y`` (m) determines them: sigma^2 (J'J)^-1, the inverse of the PEM information matrix (b in m/rad)."""
+    output ``y`` (m) determines them: sigma^2 (J'J)^-1, the inverse of the PEM information matrix (b in m/rad), at the
+    fit or its least-informative neighbour (module doc, "Uncertainty")."""
     u, y = _arrays(u, y)
     u_scale = 1.0 / float(np.std(u))
-    sigma2, JtJ = _information(_scaled_theta(model, u_scale), y - y.mean(), (u - model.u0) * u_scale)
+    _, sigma2, JtJ = _honest_information(_scaled_theta(model, u_scale), y - y.mean(), (u - model.u0) * u_scale,
+                                         u_scale, model.Ts)
     scale = np.array([1.0, 1.0, u_scale, u_scale, 1.0, 1.0])  # b = b_scaled * u_scale
     return sigma2 * np.linalg.pinv(JtJ) * np.outer(scale, scale)
 
