@@ -75,6 +75,23 @@ def test_pem_recovers_a_known_armax_system_on_synthetic_data():
     assert m.noise_var == pytest.approx(0.01, rel=0.05)
 
 
+def test_the_stated_gain_standard_error_covers_the_true_gain_on_short_records():
+    """Ten 30 s records of a known ARMAX system (the ZOH double integrator in closed loop): the gain's stated standard
+    error (refused fits included: their check holds it) covers the true gain at the normal rates, within binomial
+    tolerance (at least 8 of 10 within 2 SE, 4 of 10 within 1 SE), and is neither understated nor far overstated."""
+    z = []
+    for seed in range(100, 110):
+        u, y = closed_loop_double_integrator(seed, n=3000)
+        try:
+            model, check = identify_model(u, y, TS)
+        except IdentificationError as exc:
+            model, check = exc.model, exc.check
+        z.append((model.acceleration_gain - TRUE_GAIN) / check.gain_se)
+    z = np.abs(np.array(z))
+    assert np.sum(z <= 2.0) >= 8 and np.sum(z <= 1.0) >= 4, z
+    assert 0.2 <= float(np.mean(z**2)) <= 2.0, z
+
+
 def test_a_synthetic_double_integrator_is_recovered_and_passes_every_check(di_data):
     u, y = di_data
     model, check = identify_model(u, y, TS)

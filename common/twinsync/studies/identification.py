@@ -42,13 +42,29 @@ def fit_checked(u: np.ndarray, y: np.ndarray, cfg: RunConfig, accept_uncertain: 
     cost beyond ``identify.max_cost`` unless ``accept_uncertain`` (default ``identify.accept_uncertain``)."""
     from twinsync.scoring.model_cost import model_cost  # scipy: imported when a fit runs
     from twinsync.seeds import rng_for
-    from twinsync.sysid.armax import CheckLimits, IdentificationError, identify_model, parameter_covariance
+    from twinsync.sysid.armax import (
+        UNDETERMINED_GAIN,
+        CheckLimits,
+        IdentificationError,
+        identify_model,
+        parameter_covariance,
+    )
 
     Ts = cfg.plant.Ts
-    model, check = identify_model(u, y, Ts, limits=CheckLimits.for_plant(cfg.plant))
-    cost = model_cost(model, parameter_covariance(model, u, y), cfg.controller, cost_delay_samples(cfg),
-                      rng_for(cfg.seed, "identify-cost"), setpoints=cfg.identify.levels, limit=cfg.identify.max_cost,
-                      duration_s=len(y) * Ts)
+
+    def cost_of(model: IdentifiedModel) -> ModelCost:
+        return model_cost(model, parameter_covariance(model, u, y), cfg.controller, cost_delay_samples(cfg),
+                          rng_for(cfg.seed, "identify-cost"), setpoints=cfg.identify.levels,
+                          limit=cfg.identify.max_cost, duration_s=len(y) * Ts)
+
+    try:
+        model, check = identify_model(u, y, Ts, limits=CheckLimits.for_plant(cfg.plant))
+    except IdentificationError as exc:  # a gain the data do not determine: say also what its error would cost
+        if exc.model is None or exc.check is None or not all(f.startswith(UNDETERMINED_GAIN) for f in exc.check.failed):
+            raise
+        cost = cost_of(exc.model)
+        raise IdentificationError(f"{exc}; {cost.summary()}", exc.check, exc.model, cost) from None
+    cost = cost_of(model)
     accept = cfg.identify.accept_uncertain if accept_uncertain is None else accept_uncertain
     if not cost.ok and not accept:
         raise IdentificationError(f"identification refused: {cost.summary()}", check, model, cost)

@@ -52,7 +52,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CheckLimits", "DEFAULT_LIMITS", "HR_ORDERS", "IdentificationError", "IdentifiedModel",
            "MIN_SAMPLES_PER_ORDER", "MODEL_FORMAT", "ModelCheck", "check_model", "fit_armax", "identify_model",
-           "parameter_covariance"]
+           "UNDETERMINED_GAIN", "parameter_covariance"]
 
 
 # ---- plausibility limits -----------------------------------------------------------------------------
@@ -136,6 +136,7 @@ _VALIDATION_SPLIT = 0.7  # train on the first 70 %, validate on the rest
 # pure-measurement-noise limit is (1 - q^-1)^2); 0.95 (a 0.2 s memory at 10 ms) lies in that basin without
 # being singular. PEM then fits C.
 _C0_ROOT = 0.95
+UNDETERMINED_GAIN = "the data do not determine the gain"  # the start of the gain standard error check's line
 # The least-informative neighbour (module doc, "Uncertainty"): C(1) raised in steps of e^0.5 until the data reject it
 # at 95 % (chi2_1 = 3.84), at most e^6 above the fit's, then bisected 4 times (to within e^(0.5/16) ~ 3 %).
 _LR_CHI2, _LR_STEP, _LR_MAX, _LR_BISECTIONS = 3.84, 0.5, 6.0, 4
@@ -484,8 +485,11 @@ def _model_check(model: IdentifiedModel, u: np.ndarray, y: np.ndarray, limits: C
                       f"the data's double-integrator fit {data_gain:+.4g} (allowed 1/{limits.gain_factor:g}.."
                       f"{limits.gain_factor:g}x)")
     if not gain_se <= limits.max_gain_rel_se * abs(gain):
-        failed.append(f"the data do not determine the gain: standard error {gain_se:.3g} m/s^2/rad is "
-                      f"{gain_se / abs(gain):.0%} of {gain:+.4g} (allowed <= {limits.max_gain_rel_se:.0%})")
+        # the standard error falls as 1/sqrt(N): the record that would bring it within the limit
+        need = len(y) * Ts * (gain_se / (limits.max_gain_rel_se * abs(gain))) ** 2
+        need_text = f"; an experiment of >= {math.ceil(need):d} s would determine it" if math.isfinite(need) else ""
+        failed.append(f"{UNDETERMINED_GAIN}: standard error {gain_se:.3g} m/s^2/rad is "
+                      f"{gain_se / abs(gain):.0%} of {gain:+.4g} (allowed <= {limits.max_gain_rel_se:.0%}){need_text}")
     if not val_ratio <= limits.max_val_ratio:
         failed.append(f"validation: the one-step prediction error variance on the last 30 % is {val_ratio:.3g}x "
                       f"the training one (allowed <= {limits.max_val_ratio:g}x; fit {val_fit:.1f} %)")
