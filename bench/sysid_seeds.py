@@ -54,9 +54,9 @@ def one_seed(seed: int, duration_s: float = 300.0, refit: bool = True) -> dict:
         row["refused"] = str(exc).removeprefix("identification refused: ")
     else:
         row.update(cost=cost.fraction, cost_se=cost.fraction_se, needed_s=cost.duration_needed_s)
-        if not cost.ok:
-            row["refused"] = f"cost {cost.fraction:.0%} > {cost.limit:.0%}"
-        if refit:
+        if check.failed or not cost.ok:
+            row["refused"] = check.failed[0] if check.failed else f"cost {cost.fraction:.0%} > {cost.limit:.0%}"
+        if refit and not check.failed:
             t = time.perf_counter()
             again, _ = identify_model(trace.u, trace.y, cfg.plant.Ts)
             row["fit_s"] = time.perf_counter() - t

@@ -12,7 +12,7 @@ from twinsync.scoring.bound import exact_model
 from twinsync.scoring.model_cost import model_cost
 from twinsync.studies.identification import identification
 
-SEED46_30S = ("--seed", "46", "--duration", "30")  # gain -0.1256 (true -0.2100): passes every check of the data
+SEED46_30S = ("--seed", "46", "--duration", "30")  # gain -0.1256 (true -0.2100): its standard error 34 % of it
 
 
 def _cost(cov_scale: float, seed: int = 0, **kw):
@@ -53,7 +53,7 @@ def test_a_short_identification_is_refused_with_its_cost(tmp_path):
     out = tmp_path / "m.json"
     line = one_error_line(twinsync("identify", *SEED46_30S, "-o", str(out)), "identification refused",
                           "would cost the twin", "allowed <= 10%", "an experiment of >=")
-    assert "125.5%" in line and "508 s" in line
+    assert "34%" in line and "32 s would determine it" in line and "322.8%" in line and "1417 s would do" in line
     assert not out.exists()
 
 

@@ -39,7 +39,8 @@ def fit_checked(u: np.ndarray, y: np.ndarray, cfg: RunConfig, accept_uncertain: 
                 ) -> tuple[IdentifiedModel, ModelCheck, ModelCost]:
     """The checked fit of input ``u`` (rad) and measured ``y`` (m) sampled at ``cfg.plant.Ts``, and its cost to the
     twin of ``cfg`` (draws from the seed's stream ``identify-cost``). IdentificationError on a failed check, or on a
-    cost beyond ``identify.max_cost`` unless ``accept_uncertain`` (default ``identify.accept_uncertain``)."""
+    gain the data do not determine or a cost beyond ``identify.max_cost`` (both naming the cost and the experiment
+    that would do) unless ``accept_uncertain`` (default ``identify.accept_uncertain``)."""
     from twinsync.scoring.model_cost import model_cost  # scipy: imported when a fit runs
     from twinsync.seeds import rng_for
     from twinsync.sysid.armax import (
@@ -57,15 +58,18 @@ def fit_checked(u: np.ndarray, y: np.ndarray, cfg: RunConfig, accept_uncertain: 
                           rng_for(cfg.seed, "identify-cost"), setpoints=cfg.identify.levels,
                           limit=cfg.identify.max_cost, duration_s=len(y) * Ts)
 
+    accept = cfg.identify.accept_uncertain if accept_uncertain is None else accept_uncertain
     try:
         model, check = identify_model(u, y, Ts, limits=CheckLimits.for_plant(cfg.plant))
-    except IdentificationError as exc:  # a gain the data do not determine: say also what its error would cost
-        if exc.model is None or exc.check is None or not all(f.startswith(UNDETERMINED_GAIN) for f in exc.check.failed):
+    except IdentificationError as exc:  # a gain the data do not determine: uncertain, and what its error would cost
+        model, check = exc.model, exc.check
+        if model is None or check is None or not all(f.startswith(UNDETERMINED_GAIN) for f in check.failed):
             raise
-        cost = cost_of(exc.model)
-        raise IdentificationError(f"{exc}; {cost.summary()}", exc.check, exc.model, cost) from None
+        cost = cost_of(model)
+        if not accept:
+            raise IdentificationError(f"{exc}; {cost.summary()}", check, model, cost) from None
+        return model, check, cost
     cost = cost_of(model)
-    accept = cfg.identify.accept_uncertain if accept_uncertain is None else accept_uncertain
     if not cost.ok and not accept:
         raise IdentificationError(f"identification refused: {cost.summary()}", check, model, cost)
     return model, check, cost
