@@ -2,7 +2,8 @@
 experiment + checked ARMAX PEM fit + the cost of its uncertainty to the twin) for each seed and duration, one row each.
 
 Columns: the identified acceleration gain (m/s^2/rad) and its error against the true linearisation (-0.2100),
-the gain's standard error (PEM information matrix) relative to the gain, the data's own double-integrator fit,
+the gain's stated standard error (PEM information matrix at the least-informative noise model the data allow)
+relative to the gain, the data's own double-integrator fit,
 the validation fit (one-step NRMSE on the last 30 % of a model fitted on the first 70 %) and variance ratio,
 the share of samples with the ball off the beam, the fit's time (s; the fit alone, re-run on the recorded
 u and y, which also checks it is deterministic; --no-refit skips it), the expected cost of the fit's uncertainty

@@ -1,8 +1,9 @@
 """What an identified model's parameter uncertainty costs the twin: its expected sync error against the fit's own.
 
 A fit determines its six parameters theta = (a1, a2, b1, b2, c1, c2) up to the covariance of the prediction-error
-method, Sigma = sigma^2 (J'J)^-1 (:func:`twinsync.sysid.armax.parameter_covariance`). A cloud knows the fit and its
-data, never the plant: what it believes is the fit, and what it cannot rule out is any theta ~ N(theta^, Sigma).
+method, Sigma = sigma^2 (J'J)^-1 at the fit or its least-informative noise model
+(:func:`twinsync.sysid.armax.parameter_covariance`). A cloud knows the fit and its data, never the plant: what it
+believes is the fit, and what it cannot rule out is any theta ~ N(theta^, Sigma).
 The cost is the bound (b2) of a twin built on such a theta, taken on the loop the fit believes in::
 
     truth   the fit's own model (physical basis) with the (q, r) of its noise model (noise_from_model), closed by
