@@ -61,27 +61,17 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     for i in range(b):
         m = int(lens[i])
         ex[i, :m] = np.maximum(ea[i, :m], np.searchsorted(newest[i], ej[i, :m] + n_window, side="left"))
-    # the running sums as one sequence of additions per run: per tick S_a slots of adds (increasing sample),
-    # then S_e slots of expiries (increasing sample); an empty slot adds 0.0, which changes no sum (x + 0.0 == x)
-    ra, sa = _slots(ea, n)
-    re, se = _slots(ex, n)
-    width_t = sa + se
-    seq_r = np.zeros((b, n * width_t + 1))
-    seq_y = np.zeros((b, n * width_t + 1))
-    seq_c = np.zeros((b, n * width_t + 1), dtype=np.int64)
-    rows = np.repeat(np.arange(b)[:, None], width, axis=1)
-    r_val = res[rows, ej]
-    y_val = y_twin[rows, ej]
-    for slot_of, tick, sign in ((ra, ea, 1), (re + sa, ex, -1)):
-        ok = tick < n
-        pos = np.where(ok, tick * width_t + slot_of, n * width_t)
-        seq_r[rows[ok], pos[ok]] = sign * r_val[ok]
-        seq_y[rows[ok], pos[ok]] = sign * y_val[ok]
-        seq_c[rows[ok], pos[ok]] = sign
-    ends = np.arange(1, n + 1) * width_t - 1
-    sum_r = np.cumsum(seq_r[:, :-1], axis=1)[:, ends]  # add.accumulate: left to right, as the scalar sums
-    sum_y = np.cumsum(seq_y[:, :-1], axis=1)[:, ends]
-    count = np.cumsum(seq_c[:, :-1], axis=1)[:, ends]
+    # the running sums as one sequence of additions per run: its adds and expiries merged by tick, a tick's adds
+    # (increasing sample) before its expiries (increasing sample); the padding (tick n) sorts last, never read
+    rows = np.arange(b)[:, None]
+    key = np.concatenate([2 * ea, 2 * ex + 1], axis=1)
+    order = np.argsort(key, axis=1, kind="stable")  # stable: increasing sample among a tick's adds or expiries
+    r_val, y_val = res[rows, ej], y_twin[rows, ej]
+    last = _last_events(np.take_along_axis(key, order, axis=1), n)
+    sum_r, sum_y = (np.where(last >= 0, np.take_along_axis(np.cumsum(np.concatenate([v, -v], axis=1)[rows, order],
+                                                                     axis=1), np.maximum(last, 0), axis=1), 0.0)
+                    for v in (r_val, y_val))  # cumsum: left to right, as the scalar sums; 0.0 before any event
+    count = np.cumsum(_per_tick(ea, n) - _per_tick(ex, n), axis=1)  # integers: any order
     ticks = np.arange(n)[None, :]
     cannot = (count < min_n) | (newest <= ticks - keep)
     nn = np.maximum(count, 1)
@@ -96,15 +86,21 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     return MonitorOut(np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), alarm)
 
 
-def _slots(tick: np.ndarray, n: int) -> tuple[np.ndarray, int]:
-    """Each entry's rank among the entries of its row at the same tick (rows non-decreasing in tick), and the
-    largest number of entries at one tick (at least 1)."""
-    first = np.zeros_like(tick)
-    for i in range(tick.shape[0]):
-        first[i] = np.searchsorted(tick[i], tick[i], side="left")
-    rank = np.arange(tick.shape[1])[None, :] - first
-    real = tick < n
-    return rank, max(1, int(rank[real].max()) + 1) if real.any() else 1
+def _last_events(keys: np.ndarray, n: int) -> np.ndarray:
+    """(B, n): per row of sorted event ``keys`` (2 tick, + 1 an expiry), the index of the last event at or before
+    each tick 0..n-1 (-1: none yet)."""
+    b, w = keys.shape
+    span = 2 * n + 2  # keys are <= 2 n + 1
+    off = np.arange(b)[:, None]
+    ends = np.searchsorted((keys + span * off).ravel(), 2 * np.arange(1, n + 1)[None, :] + span * off, side="left")
+    return ends - w * off - 1
+
+
+def _per_tick(tick: np.ndarray, n: int) -> np.ndarray:
+    """(B, n): how many entries of each row fall on each tick (tick n: padding, not counted)."""
+    b = tick.shape[0]
+    flat = (tick + (n + 1) * np.arange(b)[:, None]).ravel()
+    return np.bincount(flat, minlength=b * (n + 1)).reshape(b, n + 1)[:, :n]
 
 
 __all__ = ["MonitorOut", "monitor_batch"]
