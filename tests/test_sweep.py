@@ -87,3 +87,17 @@ def test_a_batch_of_points_gives_each_points_rows(model_seed0):
     assert len(got) == 2
     for (toml, values), rows in zip(tasks, got, strict=True):
         assert rows == run_point(toml, model_seed0.to_json(), ["kalman", "pid-tracking"], values)
+
+
+def test_a_pool_of_processes_gives_one_process_rows_in_order(model_seed0):
+    """run_points_pool (tasks of points in forkserver/spawn processes) gives exactly run_points' rows, in order."""
+    from twinsync.studies.sweep import run_points, run_points_pool
+
+    base = RunConfig().with_overrides({"scenario.duration_s": 2.0})
+    axes = [parse_axis("delay", "0,40ms,90ms"), parse_axis("loss", "0,0.2")]
+    tasks = [(p.config(base, axes).to_toml(), p.values) for p in grid(base, axes, [0])]
+    models, archs = {0: model_seed0.to_json()}, ["kalman", "pid-tracking"]
+    got = run_points_pool(tasks, models, archs, workers=2, size=2, min_group=1)
+    assert len(got) == len(tasks) == 6
+    assert got == run_points(tasks, models, archs, min_group=1)
+    assert len({rows[0]["packets_lost"] for rows in got}) > 1  # the points differ: the order is checked

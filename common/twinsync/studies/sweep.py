@@ -33,6 +33,8 @@ from twinsync.config import ConfigError, RunConfig
 METRICS = ("mean_abs_error_true", "rms_error_true", "settling_time_robust_s")
 BOUND_KEYS = {"bound_c": "run_mean_abs", "bound_a": "true_mean_abs_predicted"}
 MAX_POINTS = 100_000  # a grid larger than this is a typo
+#: Grid points per task of :func:`run_points_pool` at most (a task's runs are vectorised together).
+POOL_TASK_POINTS = 128
 
 
 def netem_field(name: str) -> str:
@@ -190,6 +192,28 @@ def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models
     return [_rows(res.to_json(), cfg, values) for res, cfg, (_, values) in zip(results, cfgs, points, strict=True)]
 
 
+def run_points_pool(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
+                    archs: Sequence[str], workers: int, size: int | None = None, min_group: int | None = None
+                    ) -> list[list[dict]]:
+    """:func:`run_points` over tasks of ``size`` points (default: about four tasks a worker, at most
+    :data:`POOL_TASK_POINTS`) in a pool of ``workers`` processes: the same rows as one process, in order (a point's
+    rows do not depend on its batch). The processes start by forkserver (or spawn), never a fork of this one, which
+    may hold Zenoh sessions or threads. Justified by bench/bench_montecarlo.py (its ``pool`` against
+    ``vectorised``: runs/s on all cores against one process, in the same run); ``min_group`` as
+    :func:`run_points`'s."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    if workers < 2 or len(points) < 2:
+        return run_points(points, models_json, archs, min_group)
+    size = size or max(1, min(POOL_TASK_POINTS, -(-len(points) // (4 * workers))))
+    tasks = [list(points[i: i + size]) for i in range(0, len(points), size)]
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context(method)) as pool:
+        futures = [pool.submit(run_points, task, models_json, tuple(archs), min_group) for task in tasks]
+        return [rows for f in futures for rows in f.result()]
+
+
 def summarize(rows: Sequence[dict], axes: Sequence[Axis], metric: str = "mean_abs_error_true") -> list[dict]:
     """Per architecture and combination of the axes: the mean of ``metric`` over the seeds, its standard
     deviation (ddof 1; 0 for one seed) and how many seeds."""
@@ -237,5 +261,6 @@ def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
     return out
 
 
-__all__ = ["Axis", "BOUND_KEYS", "MAX_POINTS", "METRICS", "Point", "doubling_point", "grid", "nearest_point",
-           "netem_field", "parse_axis", "run_point", "run_points", "summarize", "sweep_base", "values_text"]
+__all__ = ["Axis", "BOUND_KEYS", "MAX_POINTS", "METRICS", "POOL_TASK_POINTS", "Point", "doubling_point", "grid",
+           "nearest_point", "netem_field", "parse_axis", "run_point", "run_points", "run_points_pool", "summarize",
+           "sweep_base", "values_text"]
