@@ -87,6 +87,9 @@ def test_a_batch_of_points_gives_each_points_rows(model_seed0):
     assert len(got) == 2
     for (toml, values), rows in zip(tasks, got, strict=True):
         assert rows == run_point(toml, model_seed0.to_json(), ["kalman", "pid-tracking"], values)
+    bare = run_points(tasks, {0: model_seed0.to_json()}, ["kalman", "pid-tracking"], min_group=1, bounds=False)
+    assert bare == [[r | {"bound_c": None, "bound_a": None} for r in rows] for rows in got]
+    assert all(r["bound_c"] is not None for rows in got for r in rows)
 
 
 def test_a_pool_of_processes_gives_one_process_rows_in_order(model_seed0):

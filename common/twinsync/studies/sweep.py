@@ -158,28 +158,37 @@ def run_point(config_toml: str, model_json: str, archs: Sequence[str],
 
     cfg = RunConfig.from_toml(config_toml)
     model = IdentifiedModel.from_dict(json.loads(model_json))
-    return _rows(run_experiment(cfg, model, tuple(archs)).to_json(), cfg, values)
+    return _rows(run_experiment(cfg, model, tuple(archs)), values)
 
 
-def _rows(res: dict, cfg: RunConfig, values: Sequence[tuple[str, float]]) -> list[dict]:
-    """A point's rows from its experiment result (``ExperimentResult.to_json()``)."""
+def _rows(res, values: Sequence[tuple[str, float]], bounds: bool = True) -> list[dict]:
+    """A point's rows from its :class:`~twinsync.studies.experiment.ExperimentResult`; without ``bounds`` the
+    bound's figures are None (the bound costs ~60 ms a point, more than the point's runs on the vectorised core)."""
+    from twinsync.scoring.result import to_json
+
+    if bounds:
+        res = res.to_json()
+    else:
+        lost = int(next(iter(res.runs.values())).lost.sum()) if res.runs else 0
+        res = {"architectures": {a: to_json(m) for a, m in res.metrics.items()}, "bound": None,
+               "packets_lost": lost, "seed": res.config.seed}
     rows = []
     for arch, m in res["architectures"].items():
         row: dict[str, Any] = dict(values)
-        row.update(seed=cfg.seed, arch=arch)
+        row.update(seed=res["seed"], arch=arch)
         row.update({k: m[k] for k in METRICS})
-        row.update({k: res["bound"][src] for k, src in BOUND_KEYS.items()})
+        row.update({k: res["bound"][src] if res["bound"] else None for k, src in BOUND_KEYS.items()})
         row["packets_lost"] = res["packets_lost"]
         rows.append(row)
     return rows
 
 
 def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
-               archs: Sequence[str], min_group: int | None = None) -> list[list[dict]]:
+               archs: Sequence[str], min_group: int | None = None, bounds: bool = True) -> list[list[dict]]:
     """Several grid points' rows at once (one Dask task): ``points`` as (configuration TOML, axes' values),
     ``models_json`` the model of each seed as JSON. The runs go through the vectorised core
     (:func:`twinsync.studies.montecarlo.run_experiments`; ``min_group`` its smallest batch), which gives exactly
-    :func:`run_point`'s rows."""
+    :func:`run_point`'s rows (without ``bounds``: the bound's figures None, :func:`_rows`)."""
     import json
 
     from twinsync.studies.montecarlo import run_experiments
@@ -189,28 +198,28 @@ def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models
     models = {int(s): IdentifiedModel.from_dict(json.loads(m)) for s, m in models_json.items()}
     kw = {} if min_group is None else {"min_group": min_group, "min_plants": min_group}
     results = run_experiments(cfgs, [models[c.seed] for c in cfgs], tuple(archs), **kw)
-    return [_rows(res.to_json(), cfg, values) for res, cfg, (_, values) in zip(results, cfgs, points, strict=True)]
+    return [_rows(res, values, bounds) for res, (_, values) in zip(results, points, strict=True)]
 
 
 def run_points_pool(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
-                    archs: Sequence[str], workers: int, size: int | None = None, min_group: int | None = None
-                    ) -> list[list[dict]]:
+                    archs: Sequence[str], workers: int, size: int | None = None, min_group: int | None = None,
+                    bounds: bool = True) -> list[list[dict]]:
     """:func:`run_points` over tasks of ``size`` points (default: about four tasks a worker, at most
     :data:`POOL_TASK_POINTS`) in a pool of ``workers`` processes: the same rows as one process, in order (a point's
     rows do not depend on its batch). The processes start by forkserver (or spawn), never a fork of this one, which
     may hold Zenoh sessions or threads. Justified by bench/bench_montecarlo.py (its ``pool`` against
-    ``vectorised``: runs/s on all cores against one process, in the same run); ``min_group`` as
+    ``vectorised``: runs/s on all cores against one process, in the same run); ``min_group`` and ``bounds`` as
     :func:`run_points`'s."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     if workers < 2 or len(points) < 2:
-        return run_points(points, models_json, archs, min_group)
+        return run_points(points, models_json, archs, min_group, bounds)
     size = size or max(1, min(POOL_TASK_POINTS, -(-len(points) // (4 * workers))))
     tasks = [list(points[i: i + size]) for i in range(0, len(points), size)]
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context(method)) as pool:
-        futures = [pool.submit(run_points, task, models_json, tuple(archs), min_group) for task in tasks]
+        futures = [pool.submit(run_points, task, models_json, tuple(archs), min_group, bounds) for task in tasks]
         return [rows for f in futures for rows in f.result()]
 
 
