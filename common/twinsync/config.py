@@ -31,6 +31,7 @@ keys, wrong types and out-of-range values are refused with a :class:`ConfigError
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import tomllib
@@ -650,10 +651,16 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     raise TypeError(f"unsupported config type {tp!r} at {key}")  # a programming error, not input
 
 
+@functools.cache
+def _schema(cls: type) -> tuple[dict[str, Any], frozenset[str]]:
+    """A section class's field types and init keys (fixed per class: a third of reading a configuration when
+    evaluated each time, bench/bench_montecarlo.py's TOML per point)."""
+    return typing.get_type_hints(cls), frozenset(f.name for f in fields(cls) if f.init)
+
+
 def build_section(cls: type, data: dict[str, Any], prefix: str) -> Any:
     """A configuration section of type ``cls`` from plain data, checked strictly; keys named under ``prefix``."""
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in fields(cls) if f.init}
+    hints, known = _schema(cls)
     for key in data:
         if key not in known:
             raise ConfigError(_join(prefix, key), f"unknown key (known here: {', '.join(sorted(known))})")
