@@ -48,6 +48,17 @@ def test_bad_fleets_on_the_command_line_exit_2_with_one_line(tmp_path):
     f = tmp_path / "fleet.toml"
     f.write_text('plants = [{id = "a"}, {id = "b"}, {id = "a"}]\n')
     one_line_error(twinsync("up", "--fleet", str(f), "--clock", "lockstep"), "duplicate plant id 'a'", str(f))
+    one_line_error(twinsync("up", "--fleet", "5000", "--clock", "realtime"), "fleet of 5000 plants", "--force")
+
+
+def test_the_fleet_a_host_can_serve_is_estimated_from_per_plant_costs():
+    rt = RunConfig().with_overrides({"clock": "realtime"})
+    assert fleet_of_size(rt, 50).capacity(2) is None
+    assert fleet_of_size(rt, 1000).capacity(2)[0] is False  # served, late ticks to be expected
+    cannot, why = fleet_of_size(rt, 3000).capacity(2)
+    assert cannot and "3000 plants at 100 Hz" in why and "evaluator" in why
+    assert fleet_of_size(rt, 3000).capacity(64)[0]  # the evaluator alone needs more than a tick
+    assert fleet_of_size(rt.with_overrides({"clock": "lockstep"}), 3000).capacity(2) is None
 
 
 @pytest.mark.parametrize(("b", "width"), [(7, 3), (3, 7), (1, 1), (0, 4)])

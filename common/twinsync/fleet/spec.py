@@ -28,6 +28,10 @@ DEFAULT_BUCKETS = 16  # a sharded fleet's shard buckets (twinsync.fleet.shard), 
 MAX_BUCKETS = 4096
 MAX_TWINS = 64  # twin processes (workers) a sharded fleet starts with
 _PLANT_KEYS = {"id", "seed", "set"}
+#: CPU per plant and tick of each fleet process in real time (ms): bench/bench_fleet.py on the 2-CPU development host,
+#: N = 1,000 at 100 Hz (issue 23); the estimate of :meth:`Fleet.capacity`.
+PLANT_CPU_MS = {"evaluator": 4.5e-3, "twin": 2.7e-3, "proxy": 1.6e-3, "plant": 1.2e-3}
+LATE_SHARE = 0.1  # the CPU share (of all CPUs) beyond which late ticks were measured (N = 400: 0.27 % late)
 
 
 @dataclass(frozen=True)
@@ -121,6 +125,25 @@ class Fleet:
         return {**shard, "plants": [{"id": p.id, "seed": p.seed, **({"set": dict(p.overrides)} if p.overrides else {})}
                                     for p in self.plants]}
 
+    def capacity(self, cpus: int) -> tuple[bool, str] | None:
+        """None if ``cpus`` CPUs serve this fleet in real time, estimated from :data:`PLANT_CPU_MS`; else (whether
+        they cannot at all -- a process, a sharded twin one of ``twins``, needing more CPU per tick than the sample
+        time, or all of them more than the CPUs give -- or late ticks are to be expected, beyond
+        :data:`LATE_SHARE`; the one line that says so)."""
+        if self.base.clock != "realtime":
+            return None  # lockstep: no deadline, the run only takes longer
+        period = 1e3 * self.base.plant.Ts  # ms
+        total = sum(PLANT_CPU_MS.values()) * self.n
+        need = {p: c * self.n / (self.twins if p == "twin" else 1) for p, c in PLANT_CPU_MS.items()}
+        busiest = max(need, key=need.__getitem__)
+        said = (f"a fleet of {self.n} plants at {1 / self.base.plant.Ts:g} Hz needs ~{total:.1f} ms CPU per "
+                f"{period:g} ms tick ({busiest} {need[busiest]:.1f} ms; per-plant costs measured by bench_fleet.py)")
+        if need[busiest] > period or total > cpus * period:
+            return True, f"{said}, more than {cpus} CPU(s) give"
+        if total > LATE_SHARE * cpus * period:
+            return False, f"{said}: {total / (cpus * period):.0%} of {cpus} CPU(s), expect late ticks"
+        return None
+
     def sharded(self, buckets: int | None = None, twins: int = 1) -> Fleet:
         """This fleet sharded over ``twins`` worker processes in ``buckets`` buckets (default: the fleet's own, else
         :data:`DEFAULT_BUCKETS`)."""
@@ -201,5 +224,5 @@ def load_fleet(base: RunConfig, path: str | Path) -> Fleet:
         raise ConfigError(exc.key, f"{exc.problem} (in {p})" if str(p) not in exc.problem else exc.problem) from None
 
 
-__all__ = ["DEFAULT_BUCKETS", "FLEET_ID", "Fleet", "FleetPlant", "MAX_BUCKETS", "MAX_FLEET", "MAX_TWINS",
-           "fleet_from_dict", "fleet_of_size", "load_fleet"]
+__all__ = ["DEFAULT_BUCKETS", "FLEET_ID", "Fleet", "FleetPlant", "LATE_SHARE", "MAX_BUCKETS", "MAX_FLEET",
+           "MAX_TWINS", "PLANT_CPU_MS", "fleet_from_dict", "fleet_of_size", "load_fleet"]

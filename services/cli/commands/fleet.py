@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -154,6 +155,10 @@ def run(args: argparse.Namespace, cfg: RunConfig, run_id: str, secret: bytes | N
             fleet = fleet.sharded(args.buckets, 1 if args.twins is None else args.twins)
         if fleet.buckets is not None:
             sharding_problem(fleet)
+        if (cap := fleet.capacity(len(os.sched_getaffinity(0)))) is not None:
+            if cap[0] and not args.force:
+                raise ValueError(f"{cap[1]}: fewer plants, a longer Ts, or --force to run anyway")
+            ca.progress(f"warning: {cap[1]}{' (--force: run anyway)' if cap[0] else ''}")
         log = new_log(args, default_log(fleet, run_id))
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None

@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", type=Path, default=None,
                    help="MCAP path (default runs/<time>-<arch>-<clock>-seed<seed>-<run id>.mcap); never an "
                         "existing file")
-    p.add_argument("--force", action="store_true", help="replace --log (and its segments) if it exists")
+    p.add_argument("--force", action="store_true", help="replace --log (and its segments) if it exists; --fleet: "
+                   "run a fleet the host is estimated not to serve in real time")
     p.add_argument("--json", action="store_true", help="print the run's result (with its log path) as JSON on stdout")
     p.add_argument("--timeout", type=ca.non_negative_float, default=None,
                    help="give up after this many s (exit 3; what was scored by then is said)")
