@@ -14,7 +14,8 @@ On all cores: ``--pool-runs`` runs (a prefix of the same sequence of runs) as th
 configurations' TOML and the pool's start; the metrics, as the vectorised path: the bound is left out, it costs more
 than a run), the rows of the runs the vectorised path also ran checked ``==``; and
 ``--dask-runs`` runs on a Dask LocalCluster of 1, 2, 4 worker processes (``--dask-workers``; one thread each, tasks
-of :data:`DASK_TASK_POINTS` points, the workers' imports done before the clock starts): runs/s against workers.
+of :func:`~twinsync.studies.sweep.task_size` points, the workers' imports done before the clock starts): runs/s
+against workers.
 
     .venv/bin/python bench/bench_montecarlo.py [--runs 1000] [--serial-runs 60] [--seeds 10] [--pool-runs 10000]
         [--workers N] [--dask-runs 3000] [--dask-workers 1,2,4] [--json]
@@ -37,7 +38,7 @@ from twinsync.studies.experiment import run_experiment
 from twinsync.studies.identification import identify
 from twinsync.studies.model_cache import cached_model
 from twinsync.studies.montecarlo import BatchStats, run_experiments
-from twinsync.studies.sweep import _rows, run_points, run_points_pool
+from twinsync.studies.sweep import _rows, run_points, run_points_pool, task_size
 from twinsync.twins import PAPER_ARCHS, resolve
 
 progress = progress_for("bench_montecarlo")
@@ -46,7 +47,6 @@ LOSSES = (0.0, 0.025, 0.05, 0.1, 0.2)
 TARGET_S = 30.0  # issue 10: 1,000 runs in < 30 s
 TARGET_RATIO = 13.0
 TARGET_POOL_S = 30.0  # issue 23: 10,000 runs in < 30 s on all cores
-DASK_TASK_POINTS = 64
 
 
 def tasks_of(cfgs: list[RunConfig]) -> list[tuple[str, tuple]]:
@@ -76,8 +76,8 @@ def dask_rates(cfgs: list[RunConfig], models_json: dict[int, str], archs: tuple[
             t0 = time.perf_counter()
             tasks = tasks_of(cfgs)
             shipped = client.scatter(models_json, broadcast=True)
-            futures = client.map(run_points, [tasks[i: i + DASK_TASK_POINTS]
-                                              for i in range(0, len(tasks), DASK_TASK_POINTS)],
+            size = task_size(len(tasks), w)
+            futures = client.map(run_points, [tasks[i: i + size] for i in range(0, len(tasks), size)],
                                  models_json=shipped, archs=archs, bounds=False, pure=False)
             n = sum(len(r) for r in client.gather(futures))
             seconds = time.perf_counter() - t0

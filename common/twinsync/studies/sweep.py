@@ -33,8 +33,16 @@ from twinsync.config import ConfigError, RunConfig
 METRICS = ("mean_abs_error_true", "rms_error_true", "settling_time_robust_s")
 BOUND_KEYS = {"bound_c": "run_mean_abs", "bound_a": "true_mean_abs_predicted"}
 MAX_POINTS = 100_000  # a grid larger than this is a typo
-#: Grid points per task of :func:`run_points_pool` at most (a task's runs are vectorised together).
-POOL_TASK_POINTS = 128
+#: Grid points per task of :func:`run_points_pool` at most: a task's runs are vectorised together, and a numpy step
+#: costs about as much for 10 runs as for 256 (:data:`twinsync.studies.montecarlo.CHUNK`), so a task fills a chunk.
+POOL_TASK_POINTS = 256
+
+
+def task_size(n: int, workers: int, most: int = POOL_TASK_POINTS) -> int:
+    """Points per task for ``n`` points on ``workers`` processes: tasks of at most ``most``, as even as can be, their
+    number a multiple of the workers (none idle at the end while another runs a last task)."""
+    tasks = -(-max(1, math.ceil(n / most)) // workers) * workers
+    return max(1, math.ceil(n / tasks))
 
 
 def netem_field(name: str) -> str:
@@ -204,18 +212,17 @@ def run_points(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models
 def run_points_pool(points: Sequence[tuple[str, Sequence[tuple[str, float]]]], models_json: dict[int, str],
                     archs: Sequence[str], workers: int, size: int | None = None, min_group: int | None = None,
                     bounds: bool = True) -> list[list[dict]]:
-    """:func:`run_points` over tasks of ``size`` points (default: about four tasks a worker, at most
-    :data:`POOL_TASK_POINTS`) in a pool of ``workers`` processes: the same rows as one process, in order (a point's
-    rows do not depend on its batch). The processes start by forkserver (or spawn), never a fork of this one, which
-    may hold Zenoh sessions or threads. Justified by bench/bench_montecarlo.py (its ``pool`` against
-    ``vectorised``: runs/s on all cores against one process, in the same run); ``min_group`` and ``bounds`` as
-    :func:`run_points`'s."""
+    """:func:`run_points` over tasks of ``size`` points (default: :func:`task_size`) in a pool of ``workers``
+    processes: the same rows as one process, in order (a point's rows do not depend on its batch). The processes
+    start by forkserver (or spawn), never a fork of this one, which may hold Zenoh sessions or threads. Justified by
+    bench/bench_montecarlo.py (its ``pool`` against ``vectorised``: runs/s on all cores against one process, in the
+    same run); ``min_group`` and ``bounds`` as :func:`run_points`'s."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     if workers < 2 or len(points) < 2:
         return run_points(points, models_json, archs, min_group, bounds)
-    size = size or max(1, min(POOL_TASK_POINTS, -(-len(points) // (4 * workers))))
+    size = size or task_size(len(points), workers)
     tasks = [list(points[i: i + size]) for i in range(0, len(points), size)]
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context(method)) as pool:
@@ -272,4 +279,4 @@ def nearest_point(axes: Sequence[Axis], base: RunConfig) -> dict[str, float]:
 
 __all__ = ["Axis", "BOUND_KEYS", "MAX_POINTS", "METRICS", "POOL_TASK_POINTS", "Point", "doubling_point", "grid",
            "nearest_point", "netem_field", "parse_axis", "run_point", "run_points", "run_points_pool", "summarize",
-           "sweep_base", "values_text"]
+           "sweep_base", "task_size", "values_text"]
