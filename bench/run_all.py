@@ -35,7 +35,8 @@ SCRIPTS = {
     "bench_link.py": ([], ["--repeat", "2"]),
     "proxy_fidelity.py": (["--profiles", "paper", "--packets", "30000"], ["--profiles", "paper", "--packets", "3000"]),
     "bench_montecarlo.py": (["--runs", "1000", "--serial-runs", "60"], ["--runs", "150", "--serial-runs", "9",
-                                                                        "--seeds", "2"]),
+                                                                        "--seeds", "2", "--pool-runs", "300",
+                                                                        "--dask-runs", "150", "--dask-workers", "1,2"]),
     "bench_forms.py": ([], ["--runs", "16", "--scalar-runs", "4", "--fleet", "50", "--ticks", "100", "--repeat", "1"]),
     "bench_restart.py": ([], ["--duration", "25"]),
     "bench_soak.py": (["--duration", "600"], ["--duration", "60"]),
@@ -185,12 +186,16 @@ def _fidelity_latency(runs: dict) -> dict | None:
 
 def _monte_carlo(runs: dict) -> dict | None:
     """Runs (seed x grid point x architecture) of the 50 s paper scenario per second, serially and vectorised
-    (bench_montecarlo, side by side in one process), and the ratio."""
+    (bench_montecarlo, side by side in one process), and the ratio; in the same run on all cores (a process pool:
+    ``pool``, its seconds per 10,000 runs) and on Dask LocalClusters (``dask``: runs/s by workers)."""
     mc = runs.get("bench_montecarlo.py", {})
     serial, vector = dig(mc, "serial", "runs_per_s"), dig(mc, "vectorised", "runs_per_s")
     if serial is None or vector is None:
         return None
-    return {"serial": serial, "vectorised": vector, "ratio": vector / serial}
+    pool = mc.get("pool") or {}
+    return {"serial": serial, "vectorised": vector, "ratio": vector / serial, "pool": pool.get("runs_per_s"),
+            "pool_workers": pool.get("workers"), "pool_s_per_10000": 1e4 / pool["runs_per_s"] if pool else None,
+            "dask": {w: d["runs_per_s"] for w, d in (mc.get("dask") or {}).items()} or None}
 
 
 def _fleet_lateness(runs: dict) -> dict | None:
@@ -275,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
         "report_60k_s": "twinsync report command: " + _fmt(head["report_60k_command_s"]) + " s",
         "identify_from_60k_s": "in process, the read and the fit of the same log",
         "wire_decode_us": "old = the hand-written codec",
-        "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs",
+        "monte_carlo_runs_per_s": "serial = one run_experiment per point (the scalar core), same runs; pool = all "
+                                  "cores (run_points_pool); dask = LocalCluster runs/s by workers",
         "fleet_max_n_100hz": "bar 200; worst late fraction by N (N = 1: the host): "
                              + _fmt(head["fleet_late_fraction_by_n"]),
         "fleet_max_n_100hz_scheduled": "the same sizes with SCHED_FIFO (realtime.priority 80, evaluator 70)",
