@@ -15,8 +15,9 @@ OUT/summary.json (per architecture and grid point, mean and sd over seeds; where
 doubles along each axis), and the figures OUT/error_vs_<axis>.png (the other axes at the base
 configuration's nearest grid point) and OUT/heatmap_<x>_<y>.png. ``--net-param jitter_s=0:20ms:5ms`` sweeps
 any netem field (the link then runs on the netem model; a bernoulli link becomes the same fates' profile).
-Each Dask task runs a batch of points (``--batch N``; by default the points split evenly over the workers, at most
-64 a task) through the vectorised in-process core (:mod:`twinsync.batch`): the same rows as one point at a time.
+Each Dask task runs a batch of points (``--batch N``; by default :func:`twinsync.studies.sweep.task_size`: the
+points split evenly over the workers, at most 256 a task) through the vectorised in-process core
+(:mod:`twinsync.batch`): the same rows as one point at a time.
 """
 
 from __future__ import annotations
@@ -33,8 +34,6 @@ from twinsync.config import ConfigError, RunConfig
 from twinsync.errors import require_extra
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, writable_dir
-
-MAX_TASK_POINTS = 64  # grid points per Dask task by default (a task's runs are vectorised together)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"local cluster: worker processes (default: the cores, {os.cpu_count()})")
     x.add_argument("--batch", type=ca.positive_int, default=None, metavar="N",
                    help="grid points per Dask task, run vectorised together (twinsync.batch; the same results); "
-                        f"default: the points split evenly over the workers, at most {MAX_TASK_POINTS} a task; "
+                        "default: the points split evenly over the workers, at most 256 a task; "
                         "1: one point a task on the scalar core")
     x.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     x.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -121,7 +120,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
     from dask.distributed import Client, LocalCluster, as_completed
 
     from twinsync.services.cli.progress import Progress
-    from twinsync.studies.sweep import run_point, run_points, values_text
+    from twinsync.studies.sweep import run_point, run_points, task_size, values_text
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     t_start = time.perf_counter()
@@ -136,7 +135,7 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
         workers = len(client.scheduler_info().get("workers", {})) or 1
         t0 = time.perf_counter()
         shipped = {s: client.scatter(m, broadcast=True) for s, m in models.items()}
-        size = args.batch or min(MAX_TASK_POINTS, -(-len(todo) // workers))
+        size = args.batch or task_size(len(todo), workers)
         tasks = [todo[i: i + size] for i in range(0, len(todo), size)]
         futures = {}
         for task in tasks:
