@@ -54,8 +54,10 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     # ahead of it (the newest residual per tick is known up front: the adds are in order)
     newest = np.full((b, n + 1), -1, dtype=np.int64)
     real = ea < n
-    rr, cc = np.nonzero(real)
-    np.maximum.at(newest, (rr, ea[rr, cc]), ej[rr, cc])
+    rr, cc = np.nonzero(real)  # row-major: per row increasing sample, so non-decreasing arrival
+    cell = rr * (n + 1) + ea[rr, cc]
+    top = np.append(cell[1:] != cell[:-1], True)[: cell.size]  # the last (largest) sample at its (run, tick)
+    newest.ravel()[cell[top]] = ej[rr, cc][top]
     newest = np.maximum.accumulate(newest[:, :n], axis=1)
     ex = np.full((b, width), n, dtype=np.int64)
     for i in range(b):
@@ -67,11 +69,12 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     key = np.concatenate([2 * ea, 2 * ex + 1], axis=1)
     order = np.argsort(key, axis=1, kind="stable")  # stable: increasing sample among a tick's adds or expiries
     r_val, y_val = res[rows, ej], y_twin[rows, ej]
-    last = _last_events(np.take_along_axis(key, order, axis=1), n)
+    adds, expiries = _per_tick(ea, n), _per_tick(ex, n)
+    last = np.cumsum(adds + expiries, axis=1) - 1  # per tick, the index of its last event in order (-1: none yet)
     sum_r, sum_y = (np.where(last >= 0, np.take_along_axis(np.cumsum(np.concatenate([v, -v], axis=1)[rows, order],
                                                                      axis=1), np.maximum(last, 0), axis=1), 0.0)
                     for v in (r_val, y_val))  # cumsum: left to right, as the scalar sums; 0.0 before any event
-    count = np.cumsum(_per_tick(ea, n) - _per_tick(ex, n), axis=1)  # integers: any order
+    count = np.cumsum(adds - expiries, axis=1)  # integers: any order
     ticks = np.arange(n)[None, :]
     cannot = (count < min_n) | (newest <= ticks - keep)
     nn = np.maximum(count, 1)
@@ -84,16 +87,6 @@ def monitor_batch(monitors: list[SyncMonitor], y: np.ndarray, y_twin: np.ndarray
     last = np.maximum.accumulate(last, axis=1)
     alarm = np.where(last >= 0, event[np.arange(b)[:, None], np.maximum(last, 0)] == 1, False)
     return MonitorOut(np.where(cannot, np.nan, est / thr), np.where(cannot, np.nan, est), alarm)
-
-
-def _last_events(keys: np.ndarray, n: int) -> np.ndarray:
-    """(B, n): per row of sorted event ``keys`` (2 tick, + 1 an expiry), the index of the last event at or before
-    each tick 0..n-1 (-1: none yet)."""
-    b, w = keys.shape
-    span = 2 * n + 2  # keys are <= 2 n + 1
-    off = np.arange(b)[:, None]
-    ends = np.searchsorted((keys + span * off).ravel(), 2 * np.arange(1, n + 1)[None, :] + span * off, side="left")
-    return ends - w * off - 1
 
 
 def _per_tick(tick: np.ndarray, n: int) -> np.ndarray:
