@@ -7,8 +7,9 @@ expiry of the residuals a window behind the newest, oldest first: the same addit
 run, in the same order (so the float sums are the same numbers). A packet older than the outputs kept (``keep``)
 has no residual, as in the scalar monitor.
 
-A form for speed only (the Monte Carlo's monitors), justified by bench/bench_forms.py: 0.23 ms a 10 s run in a batch
-of 64 against 0.92 ms on a SyncMonitor per run (3.9x).
+A form for speed only (the Monte Carlo's monitors), justified by bench/bench_forms.py: 0.25 ms a 10 s run in a batch
+of 64 against 1.14 ms on a SyncMonitor per run (4.6x); the sums over the merged events (not a padded grid of slots
+per tick) by bench/bench_montecarlo.py's vectorised runs per CPU-s, old and new alternated.
 """
 
 from __future__ import annotations
