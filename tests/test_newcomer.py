@@ -296,7 +296,7 @@ def test_the_live_line_drops_fields_by_priority_to_fit_the_terminal():
 
 
 def test_identification_shows_progress(tmp_path):
-    r = twinsync("identify", "--duration", "60", "-o", str(tmp_path / "m.json"))
+    r = twinsync("identify", "--duration", "60", "--accept-uncertain", "-o", str(tmp_path / "m.json"))
     assert r.returncode == 0, r.stderr
     assert "identifying" in r.stderr and "6000/6000" in r.stderr
 
