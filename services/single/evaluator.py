@@ -190,7 +190,7 @@ class Evaluation:
         cfg = self.cfg = sh.cfg
         self.prefix_len = len(sh.keys.prefix) + 1
         self.plant = sh.keys.plant
-        self.tally = tally = EvaluatorNode.of_run(cfg)
+        self.tally = tally = EvaluatorNode.of_run(cfg, authenticated=sh.link.auth is not None)
         Ts = cfg.plant.Ts
         horizon = max(cfg.twin.window, round(OUTAGE_HORIZON_S / Ts))
         if cfg.clock == "lockstep":  # the plant's uplink may be up to a window (and a batch) ahead of the link fates

@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import replace
 
-from twinsync.limits import Limits
+from twinsync.limits import Limits, Refusal
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
 from twinsync.services.cli.run_args import add_config_arguments
@@ -93,6 +93,7 @@ class TwinService:
         self.rx = sh.hooks.stage_trace(("k", "cb"), "twin-rx") if not lockstep else None  # each cloud packet's receipt
         self.twin_batch_key = sh.keys.batch("twin")
         self.last_rx_ns: int | None = None  # lockstep: when the previous cloud message arrived
+        self.held: tuple | None = None  # real time: a frame ahead of a twin behind its clock (frames_until)
 
     def run(self) -> int:
         """The loop: control first (start, done), then a lockstep turn or a real-time tick, until ``done`` (0) or
@@ -130,6 +131,8 @@ class TwinService:
                 self.late_start = control.joined_late(c, msg.body)
                 self.start(msg.body)
             elif msg.kind == "end":
+                if self.node is not None:
+                    self.count_gate()
                 sh.report_final()  # the exact counts, into the evaluator's summary
             elif msg.kind == "done":
                 return True
@@ -164,6 +167,7 @@ class TwinService:
                 self.step_frame(item[0], frame, outputs, silent_s if i == 0 else 0.0)
             if outputs:  # each item as encode writes it, the lot encoded and checked at once
                 sh.publisher(self.twin_batch_key).put(encode_messages_batch(self.plant, "twin", outputs))
+        self.count_gate()
 
     def step_frame(self, key: str, frame: CloudFrame, into: list[TwinSample] | None = None,
                    silent_s: float = 0.0) -> None:
@@ -197,18 +201,43 @@ class TwinService:
         """Real time: what arrived until the tick is due (then what is queued) taken in, the tick stepped."""
         sh, node, rx = self.sh, self.node, self.rx
         due = node.due()
-        for item in queued_at(self.cloud, due):
-            if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
-                if rx is not None:
-                    for p in frame.packets:
-                        rx.add(p.k, item[2])
-                node.receive(frame.packets)
-                for why in node.drain_refusals():
-                    sh.count_bad(item[0], why)
+        for item, frame in self.frames_until(due):
+            if rx is not None:
+                for p in frame.packets:
+                    rx.add(p.k, item[2])
+            node.receive(frame.packets)
+            for why in node.drain_refusals():
+                sh.count_bad(item[0], why)
+        self.count_gate()
         wake = time.time_ns()
         self.publish(node.tick(wake))
         if self.trace is not None:
             self.trace.add(node.k - 1, due, wake, time.time_ns())
+
+    def frames_until(self, due: int):
+        """Real time: the cloud frames (item, frame) that arrived until ``due`` (Unix ns), then those queued; one
+        for a tick ahead that the twin, behind its clock, has not reached (:meth:`TwinNode.early`) is held, with
+        everything queued behind it, for the tick that gets there."""
+        node, sh, held = self.node, self.sh, self.held
+        if held is not None:
+            if node.early(held[1].packets, time.time_ns()):
+                if (wait_ns := due - time.time_ns()) > 0:
+                    time.sleep(wait_ns / 1e9)
+                return
+            self.held = None
+            yield held
+        for item in queued_at(self.cloud, due):
+            if (frame := sh.decode(item[0], item[1], CloudFrame)) is not None:
+                if node.early(frame.packets, time.time_ns()):
+                    self.held = (item, frame)
+                    return
+                yield item, frame
+
+    def count_gate(self) -> None:
+        """Count what the twin's own gate refused since the last call (:meth:`TwinNode.gate_refusals`)."""
+        for reason, n in self.node.gate_refusals():
+            self.sh.reports.count_bad(self.sh.keys.cloud, Refusal(reason, f"the twin refused {n} delivered "
+                                                                          f"packet(s): {reason}"), times=n)
 
     def publish(self, t: TwinTick, into: list[TwinSample] | None = None) -> None:
         """Publish tick t's output (``into``: append it, for a batch); once rejoined and in sync, say so."""

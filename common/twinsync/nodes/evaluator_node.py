@@ -5,8 +5,11 @@ when the run is complete (or stalled). Transport-free and log-free: it returns t
 writes it.
 
 Every message is checked first (:meth:`EvaluatorNode.check`): the run's physical limits, and per stream a window
-of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once; a stream
-silent for RESUME_SILENCE_S -- a restarted twin or proxy -- may resume up to W beyond the stream it follows).
+of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once). An
+authenticated run's messages (their MAC verified by the session: each is a service's of the run) may be any
+distance beyond the window: the window follows its sender's own stream there (a restarted or resumed proxy or twin
+goes on from where it is), and its memory stays W. Without authentication a stream silent for RESUME_SILENCE_S
+may resume up to W beyond the stream it follows, and an index further on is refused as ``future``.
 
 Memory is bounded whatever the run's length: those windows, and a pairing buffer -- the truth samples and twin
 outputs not scored yet, at most ``pair_window`` samples behind the newest.
@@ -200,8 +203,9 @@ class EvaluatorNode:
     def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime",
                  theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
                  pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
-                 limits: Limits | None = None, arch: str | None = None) -> None:
+                 limits: Limits | None = None, arch: str | None = None, authenticated: bool = False) -> None:
         self.Ts = Ts
+        self.authenticated = authenticated  # every message checked is the run's own (MAC): its window follows it
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
         self.limits = limits if limits is not None else replace(Limits(), Ts=Ts)
@@ -252,13 +256,14 @@ class EvaluatorNode:
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
 
     @classmethod
-    def of_run(cls, cfg, now: float | None = None) -> EvaluatorNode:
-        """The node of a run configuration (a :class:`twinsync.config.RunConfig`)."""
+    def of_run(cls, cfg, now: float | None = None, authenticated: bool = False) -> EvaluatorNode:
+        """The node of a run configuration (a :class:`twinsync.config.RunConfig`); ``authenticated``: the messages
+        it checks have the run's MAC."""
         from twinsync.plant.faults import first_fault_s
         from twinsync.twins import resolve
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
-                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch))
+                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch), authenticated)
 
     def check(self, msg: Message, now: float | None = None) -> str | None:
         """Why a well-formed message cannot be part of this run (None: it can), a
@@ -292,7 +297,8 @@ class EvaluatorNode:
             if self._join_pending and cls is TruthSample:
                 self.joined(k)
             window = self._windows.get(cls)
-            if window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None:
+            if (window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None
+                    and not (why.code == "future" and self.authenticated)):  # (authenticated: it follows the sender)
                 if why.code == "duplicate" and (stream := STREAMS.get(cls)) is not None:
                     self.duplicates[stream] += 1
                 elif why.code == "too-old" and paired:

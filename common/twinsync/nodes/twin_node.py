@@ -11,7 +11,11 @@ sees it (a corrupt value within the plausible range would otherwise pass every o
 the run's physical limits (:class:`twinsync.limits.Limits`: |y|, |u|, t = k Ts), with a negative index or one
 more than ``window`` beyond the next tick (which would make ``newest`` jump) is
 counted in ``rejected`` by reason and dropped likewise; the twin's own gate then checks its index
-(:mod:`twinsync.twins.gate`).
+(:mod:`twinsync.twins.gate`), and :meth:`TwinNode.gate_refusals` hands its refusals on to be counted.
+
+Real time, a twin behind its clock (stopped, then resumed: SIGSTOP/SIGCONT) catches up tick by tick on what
+queued meanwhile: a frame that arrived for a tick more than ``window`` beyond the next one, which the plant has
+sent by now (:meth:`TwinNode.early`), waits for the twin to get there instead of being refused as ``future``.
 
 With a :class:`~twinsync.monitor.health.SyncMonitor` the node also tests each tick's health: every delivered packet
 and every output go to the monitor, and each tick carries the health, the estimated sync error and the alarm.
@@ -40,6 +44,9 @@ from twinsync.nodes.proxy_node import Sample
 from twinsync.twins import Twin
 
 MAX_PENDING_REFUSALS = 1000  # refusals kept for the shell between two drains (all are counted)
+#: the twin's own refusals (twinsync.twins.gate) that are counted as refused messages; a packet too old or stale for
+#: it is a late one (the link's delay, in the evaluator's link events), taken as far as the twin can use it
+GATE_REFUSALS = ("non-finite", "out-of-range", "negative-index", "future", "duplicate", "conflict")
 _new = tuple.__new__  # a named tuple with every field given, without its __new__'s Python call (hot path)
 
 
@@ -72,6 +79,7 @@ class TwinNode:
         self.limits = limits if limits is not None else replace(Limits(), Ts=getattr(clock, "Ts", Limits.Ts))
         self.rejected: Counter[str] = Counter()  # packets refused here (outside the limits), by reason
         self._refusals: list[Refusal] = []  # ... not yet handed to the shell (drain_refusals)
+        self._gate_told: Counter[str] = Counter()  # the twin's gate's refusals handed on so far (gate_refusals)
         self.monitor = monitor
         self.clock = clock
         self.window = window  # lockstep: frames up to this many ticks ahead are held until their turn
@@ -143,6 +151,30 @@ class TwinNode:
         out, self._refusals = self._refusals, []
         return out
 
+    def gate_refusals(self) -> list[tuple[str, int]]:
+        """The twin's own refusals (its gate's ``rejected``, :mod:`twinsync.twins.gate`) of the reasons in
+        :data:`GATE_REFUSALS` since the last call, as (reason, count): a replayed or duplicate packet, a conflict, a
+        value or index it cannot take."""
+        rejected = getattr(self.twin, "rejected", None)
+        if not isinstance(rejected, Counter) or rejected.total() == self._gate_told.total():
+            return []
+        told, out = self._gate_told, []
+        for reason, n in rejected.items():
+            if n > told[reason]:
+                if reason in GATE_REFUSALS:
+                    out.append((reason, n - told[reason]))
+                told[reason] = n
+        return out
+
+    def early(self, packets: Iterable[Sample], now_ns: int) -> bool:
+        """Real time: whether a frame of ``packets`` is for a tick further than ``window`` beyond the next one
+        that the plant has sent by ``now_ns`` (Unix ns; within ``window`` of its newest sample): a twin behind its
+        clock takes it once it gets there. A packet beyond what the plant has sent is not early: it is refused."""
+        top = max((p.k for p in packets), default=-1)
+        if top <= self.k + self.window:
+            return False
+        return top <= self.clock.sample_at(now_ns) + self.window  # type: ignore[attr-defined]
+
     def due(self) -> int:
         """When the next tick is due (clock units)."""
         return self.clock.tick_due(self.k)
@@ -198,4 +230,4 @@ class TwinNode:
             packets = ahead.pop(self.k)
 
 
-__all__ = ["MAX_PENDING_REFUSALS", "TwinNode", "TwinTick"]
+__all__ = ["GATE_REFUSALS", "MAX_PENDING_REFUSALS", "TwinNode", "TwinTick"]
