@@ -149,6 +149,64 @@ def test_the_evaluators_streamed_recovery_equals_the_batch_one(seed):
     assert any(g["resync_s"] is not None for g in want["twin_gaps"] + want["outages"])
 
 
+def test_an_authenticated_stream_that_resumes_beyond_the_window_is_followed_with_bounded_memory():
+    """A restarted proxy's link events resume ~0.8 s on (beyond W = 64 samples, before RESUME_SILENCE_S): an
+    authenticated evaluator takes them (its window follows the sender's stream), then refuses a duplicate and one
+    before the moved window as ever, holding at most 2 W + 2 indices; without authentication they are ``future``."""
+    from twinsync.nodes import EvaluatorNode
+    from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
+    from twinsync.wire.messages import LinkEvent
+
+    def link(k):
+        return LinkEvent("p0", k, k * 0.01, False, 0.02, 10**9 + k, 10**9 + k + 2 * 10**7)
+
+    for authenticated in (True, False):
+        ev = EvaluatorNode(0.01, now=0.0, authenticated=authenticated)
+        W = ev.limits.window
+        for k in range(100):
+            assert ev.check(link(k), now=k * 0.01) is None
+            ev.record(link(k), now=k * 0.01)
+        now = 0.99 + 0.8 * RESUME_SILENCE_S  # the restart's silence: under RESUME_SILENCE_S
+        first = 99 + W + 80
+        why = ev.check(link(first), now=now)
+        if not authenticated:
+            assert why.code == "future"
+            continue
+        assert why is None
+        for k in range(first, first + 3 * W):
+            assert ev.check(link(k), now=now) is None, k
+            ev.record(link(k), now=now)
+        assert ev.check(link(first + 3 * W - 1), now=now).code == "duplicate"
+        assert ev.check(link(first), now=now).code == "too-old"
+        assert len(ev._windows[LinkEvent]) <= 2 * W + 2 and ev.logged["link"] == 100 + 3 * W
+
+
+def test_a_twin_behind_its_clock_holds_a_frame_it_has_not_reached_and_its_gate_refusals_are_handed_on(
+        model_seed0):
+    from twinsync.monitor.health import SyncMonitor
+    from twinsync.nodes.twin_node import GATE_REFUSALS
+    from twinsync.twins import TwinContext, make_twin
+    from twinsync.wire.messages import Delivered
+
+    cfg = RunConfig(clock="realtime")
+    ctx = TwinContext.of_run(cfg, model_seed0)
+    t0, P = 10**18, 10**7  # ns: the run's t0 and period
+    node = TwinNode(make_twin("kalman", ctx), RealtimeClock(t0_ns=t0, period_s=0.01), 64, SyncMonitor.of_context(ctx))
+    node.start(1000)
+    for k in range(10):
+        node.receive([Delivered(k, k * 0.01, 0.0, 0.4, t0 + k * P, 0)])
+        node.tick()
+    now = t0 + 310 * P  # resumed 3 s on: the plant has sent samples up to 310
+    assert not node.early([Delivered(40, 0.4, 0.0, 0.4, now, 0)], now)  # within the window: taken now
+    assert node.early([Delivered(300, 3.0, 0.0, 0.4, now, 0)], now)  # ahead of the twin, sent by the plant
+    assert not node.early([Delivered(400, 4.0, 0.0, 0.4, now, 0)], now)  # beyond what the plant sent: refused
+    assert node.gate_refusals() == []
+    node.receive([Delivered(9, 0.09, 0.0, 0.4, now, 0)] * 2 + [Delivered(9, 0.09, 0.0, 0.5, now, 0)])
+    node.tick()
+    assert node.gate_refusals() == [("duplicate", 2), ("conflict", 1)] and node.gate_refusals() == []
+    assert {"duplicate", "conflict", "future"} <= set(GATE_REFUSALS) and "too-old" not in GATE_REFUSALS
+
+
 def test_launcher_restarts_up_to_the_cap_never_a_bad_input_and_never_the_plant(tmp_path):
     py = sys.executable
     flaky = tmp_path / "count.txt"
@@ -228,6 +286,9 @@ def test_killed_twin_and_proxy_are_restarted_the_plant_keeps_its_count(tmp_path,
     twin_ks = [o["k"] for _, _, o in data.messages("/twin")]
     assert twin_ks[-1] == n - 1 and len(twin_ks) < n  # resumed to the end, with a gap
     result = json.loads(data.metadata["summary"]["json"])
+    assert "rejected" not in result, result["rejected"]  # not one genuine message refused, by any service
+    c = result["counts"]  # every sample a service sent is logged: the link fates but those no proxy drew
+    assert c["logged"]["link"] + result["packets_unfated"] == n and c["logged"]["twin"] == len(twin_ks)
     assert len(result["twin_gaps"]) == 1, result["twin_gaps"]
     assert result["packets_unfated"] > 0 and result["outages"], result.get("outages")
     w = result["outages"][0]
@@ -264,6 +325,40 @@ def test_killed_evaluator_appends_a_segment_and_report_stitches_them(tmp_path, m
     held = n - sum(g["samples"] for g in s["gaps"])
     assert res["samples"] <= held and res["samples"] > read_log(str(seg)).counts["/error"]
     assert "stitched from 2 segments" in r.stderr
+    assert "rejected" not in json.loads(read_log(str(seg)).metadata["summary"]["json"])  # nothing genuine refused
+
+
+def test_stopped_and_resumed_twin_proxy_and_evaluator_lose_nothing(tmp_path, model_file):
+    """SIGSTOP then SIGCONT the twin, the proxy, then the evaluator, each for longer than the window W and the
+    resume silence: each catches up on what queued meanwhile (the twin tick by tick, taking the frames it had not
+    reached at their ticks), every sample is logged and not one genuine message is refused; the run is
+    complete."""
+    from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
+
+    cfg = _realtime(8.0)
+    stop_s = max(1.2, 2 * cfg.twin.window * cfg.plant.Ts, 1.2 * RESUME_SILENCE_S)  # the twin's: 3 s
+    launcher, log = _start(tmp_path, model_file, cfg, "on-failure", {"evaluator": ["--stall-timeout", "2"]})
+    try:
+        wait_scored(launcher.children["evaluator"], 100)
+        for name in ("twin", "proxy", "evaluator"):
+            pid = launcher.children[name].proc.pid
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(3.0 if name == "twin" else stop_s)
+            os.kill(pid, signal.SIGCONT)
+            time.sleep(0.2)
+        codes = launcher.wait(120)
+    finally:
+        launcher.stop()
+    out = "".join(launcher.children["evaluator"].lines)
+    assert set(codes.values()) == {0} and not any(c.restarts for c in launcher.children.values()), (codes, out[-2000:])
+    data = read_log(str(log))
+    result = json.loads(data.metadata["summary"]["json"])
+    assert "rejected" not in result, result["rejected"]  # not one genuine message refused, by any service
+    n, c = cfg.n_samples, result["counts"]
+    assert c["logged"] == dict.fromkeys(("truth", "twin", "uplink", "link"), n), c
+    assert c["delivered"] == n - sum(o["lost"] for _, _, o in data.messages("/link"))
+    assert result["samples"] == n and result["complete"]
+    assert c["late_ticks"]["twin"] >= 3.0 / cfg.plant.Ts / 2  # it was stopped (and caught up)
 
 
 def test_restart_never_leaves_the_service_down_and_the_plant_completes(tmp_path, model_file):
