@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from tests.system import SERVICES, evaluator_json, one_line_error, run_config, service_argv, twinsync
 from twinsync.limits import Refusal
@@ -403,6 +404,63 @@ def test_forgeries_in_real_time_are_refused_and_counted_exactly(tmp_path, model_
     delivered = {p["k"] for _, _, o in data.messages("/cloud") for p in o["packets"]}
     assert lost and not lost & delivered  # no filled-in loss was taken
     assert [o["source"] for _, _, o in data.messages("/net")] == ["start"]  # the forged link change: not applied
+
+
+def test_a_flood_of_forgeries_is_counted_exactly_in_the_logs_summary(tmp_path, model_file):
+    """An independent session floods the running proxy, twin and evaluator (waiting for the plant) with N forged
+    well-formed messages (beyond every service's rate of reports) and M malformed ones with the run's MAC (an
+    insider): after the run, the log's summary counts each exactly once per service it reached, the sum of the
+    log's /rejected records is that summary, and the run's numbers are untouched."""
+    from twinsync.logs.mcap_log import read_log
+    from twinsync.nodes.rejections import from_log
+    from twinsync.services.runtime.launcher import Launcher, mesh_flags
+    from twinsync.transport.zenoh_session import SessionSettings, open_session
+    from twinsync.wire.messages import Keys, UplinkSample, encode
+
+    namespace = f"flood{time.time_ns() % 10**9}"
+    cfg = run_config(arch="kalman", clock="lockstep", seed=5, duration=2.0, namespace=namespace)
+    keys, N, M = Keys(namespace, cfg.plant_id), 3000, 7
+    mesh = mesh_flags(SERVICES + ["flood"])
+    folder = tmp_path / "run"
+    folder.mkdir(mode=0o700)
+    log, launcher = folder / "run.mcap", Launcher(colour=False)
+    argv = {name: service_argv(name, arch="kalman", clock="lockstep", seed=5, duration=2.0, model=model_file, log=log,
+                               namespace=namespace, mesh=mesh, config=cfg) for name in SERVICES}
+    for name in ("evaluator", "proxy", "twin"):
+        launcher.start(name, argv[name])
+    s = open_session(SessionSettings(listen=[mesh["flood"][1]], connect=mesh["flood"][3::2]))
+    try:
+        deadline = time.monotonic() + 60
+        while {"evaluator", "proxy", "twin"} - {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                                                for r in s.liveliness().get(f"{keys.prefix}/alive/*") if r.ok}:
+            assert time.monotonic() < deadline and not launcher.poll(), launcher.events
+            time.sleep(0.05)
+        auth = RunAuth.from_file(folder / "run.secret")
+        targets = [keys.uplink, keys.cloud, keys.truth, keys.link, keys.twin, keys.control("start")]
+        sent = {key: 0 for key in targets}
+        for i in range(N):  # no attachment, the run's id with a random tag, a cut one, in turn
+            key, payload = targets[i % len(targets)], encode(UplinkSample(cfg.plant_id, i, i * 0.01, 0.0, 0.1, 1))
+            att = (None, auth.run + os.urandom(16), os.urandom(7))[i % 3]
+            s.put(key, payload, attachment=att, congestion_control=zenoh.CongestionControl.BLOCK)
+            sent[key] += 1
+        for _ in range(M):  # the run's MAC on what no service sends
+            s.put(keys.cloud, b"{not json", attachment=auth.tag(keys.cloud, b"{not json"),
+                  congestion_control=zenoh.CongestionControl.BLOCK)
+        launcher.start("plant", argv["plant"])
+        codes = launcher.wait(120)
+    finally:
+        s.close()
+        launcher.stop()
+    assert set(codes.values()) == {0}, codes
+    data = read_log(str(log))
+    summary = json.loads(data.metadata["summary"]["json"])
+    control = sent[keys.control("start")]
+    want = {"evaluator": {"bad-mac": N, "malformed": M}, "proxy": {"bad-mac": sent[keys.uplink] + control},
+            "twin": {"bad-mac": sent[keys.cloud] + control, "malformed": M}}
+    assert summary["rejected"] == {"total": sum(sum(c.values()) for c in want.values()), "by_service": want}
+    assert from_log(o for _, _, o in data.messages("/rejected")) == summary["rejected"]  # the records add up
+    assert data.counts["/rejected"] < 40  # a flood is a handful of reports
+    assert summary["complete"] and summary["samples"] == cfg.n_samples
 
 
 def test_the_runs_id_is_its_secrets_and_a_service_given_another_refuses_before_it_starts(tmp_path):

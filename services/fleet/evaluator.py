@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from twinsync.fleet.report import format_fleet, result_of
+from twinsync.limits import Refusal
 from twinsync.logs.mcap_log import RunLogWriter
 from twinsync.logs.run_log import RUN_ID_RECORD, RunMeta, versions
 from twinsync.logs.run_log import TOPICS as RUN_TOPICS
@@ -102,7 +103,10 @@ def body(sh: Shell) -> int:
     model = load_model(args.model, cfg, "evaluator")
     meta = RunMeta(config=cfg, arch=cfg.twin.arch)
     path = _log_path(sh, fs)
-    inbox = sh.subscribe(f"{sh.keys.prefix}/**", maxsize=16384)
+    # the fleet's keys, and its plants' own (a pair's keys: nothing of a fleet run is sent there, what is is counted)
+    ours, plants = sh.keys.prefix + "/", frozenset(fs.fleet.ids)
+    inbox = sh.subscribe(f"{cfg.namespace}/**", maxsize=16384,
+                         keep=lambda key: key.startswith(ours) or key.split("/", 2)[1] in plants)
     with sh.critical():
         log = _open_log(path, meta, model, sh.run_id, exclusive=not args.force)
         log.add_metadata("fleet", {"toml": fs.fleet.to_toml(), "plants": ",".join(fs.fleet.ids)})
@@ -146,7 +150,8 @@ class FleetEvaluation:
     def __init__(self, sh: Shell, fs: FleetShell, log) -> None:
         self.sh, self.fs, self.log = sh, fs, log
         cfg = sh.cfg
-        self.prefix_len = len(sh.keys.prefix) + 1
+        self.prefix = sh.keys.prefix + "/"
+        self.prefix_len = len(self.prefix)
         self.control_schema = run_schema_for(Control)
         self.tally = FleetTally(fs.n, cfg.plant.Ts, cfg.clock)
         self.rows = None
@@ -181,6 +186,10 @@ class FleetEvaluation:
     def take(self, key: str, payload: bytes, arrival_ns: int, now: float) -> None:
         """One subscriber item: a control message, or a stage's columns checked, logged and recorded."""
         sh, tally, rows = self.sh, self.tally, self.rows
+        if not key.startswith(self.prefix):
+            sh.count_bad(key, Refusal("plant-key", "a message on a plant's own key in a fleet run (the fleet's "
+                                                   f"streams are {self.prefix}...)"))
+            return
         suffix = key[self.prefix_len:]
         if suffix.startswith("control/"):
             self.take_control(key, payload, arrival_ns, now)

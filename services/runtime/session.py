@@ -242,12 +242,13 @@ class ServiceSession:
             print(f"{self.name}: warning: {exc}", file=sys.stderr, flush=True)
 
     def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
-                  wake: Inbox | queue.Queue | None = None) -> Inbox:
+                  wake: Inbox | queue.Queue | None = None, keep: Callable[[str], bool] | None = None) -> Inbox:
         """A bounded queue (:class:`~twinsync.transport.inbox.Inbox`) of (key, payload bytes, arrival ns) for ``key``
         (``into``: that queue, shared with another key's subscription: one queue, in arrival order). ``wake``:
         another queue, which gets a None after each item (unless it is full), so that a main loop blocked on it
         sees this key's item at once (e.g. the run's ``done`` while it waits for data: :func:`get` returns None,
-        as on a timeout)."""
+        as on a timeout). ``keep(key)``: whether a sample's key is one to take at all (else passed over before its
+        MAC is checked: another run's in a namespace shared with it)."""
         q = Inbox(maxsize) if into is None else into
         closing, accept = self.closing, self.accept
         if self.refused.default_queue is None:
@@ -257,6 +258,8 @@ class ServiceSession:
             arrival_ns = time.time_ns()  # (first: the stamp is the receipt's, before any conversion)
             if self._receive_plan is not None:
                 self._raise_receive_threads()
+            if keep is not None and not keep(str(sample.key_expr)):
+                return
             if (item := accept(sample, arrival_ns, q)) is None:
                 return
             while not closing.is_set():

@@ -128,9 +128,9 @@ class Shell:
 
     # -- session and keys (twinsync.services.runtime.session) ----------------------------------------------------
     def subscribe(self, key: str, maxsize: int = 4096, into: Inbox | queue.Queue | None = None,
-                  wake: Inbox | queue.Queue | None = None) -> Inbox:
+                  wake: Inbox | queue.Queue | None = None, keep: Callable[[str], bool] | None = None) -> Inbox:
         """A bounded queue of (key, payload, arrival ns) for ``key`` (:meth:`ServiceSession.subscribe`)."""
-        return self.link.subscribe(key, maxsize, into, wake)
+        return self.link.subscribe(key, maxsize, into, wake, keep)
 
     def serve(self, key: str, handler: Callable[[bytes], tuple[bool, bytes]]) -> None:
         """A queryable on ``key`` (:meth:`ServiceSession.serve`)."""

@@ -87,8 +87,8 @@ def body(sh: Shell) -> int:
     beam = loop.plant.beam.as_dict()
     end = Control(plant, "end", {"n": n, **beam})
     retained["end"] = encode(end)
+    sh.report_final()  # before the end: the evaluator completes the run on it
     sh.publish(sh.keys.control("end"), end)
-    sh.report_final()
     print(f"plant: sent {n} samples; ball off the beam for {beam['samples_off_beam']} samples", flush=True)
     return 0 if sh.wait_done(ctl, sh.args.done_timeout, evaluator) else INCOMPLETE_EXIT
 

@@ -199,10 +199,12 @@ class ProxyService:
                         links.append(out[0])
                         frames.append(out[1])
                 if links:  # each item as encode writes it, the lot encoded and checked at once
+                    self.before(links[-1].k)
                     sh.publisher(self.link_key).put(encode_messages_batch(plant, "link", links))
                     sh.publisher(self.cloud_key).put(encode_messages_batch(plant, "cloud", frames))
         elif (s := sh.decode(item[0], item[1], UplinkSample)) is not None and (
                 out := self.lockstep_sample(item[0], s)) is not None:
+            self.before(s.k)
             sh.publish(sh.keys.link, out[0])
             sh.publish(sh.keys.cloud, out[1])
 
@@ -236,7 +238,14 @@ class ProxyService:
             self.sh.count_bad(item[0], sent.reason)
         else:
             arrival = None if sent.held is None else sent.held.arrival_ns
+            self.before(s.k)
             self.sh.publish(self.sh.keys.link, link_event(self.plant, s.k, s.t, sent, s.sent_ns, arrival))
+
+    def before(self, k: int) -> None:
+        """Before the link event of sample k: if it is the run's last, the final rejection counts (the evaluator
+        completes the run on what follows them; the end's come later)."""
+        if k == self.run_n - 1:
+            self.sh.report_final()
 
     def release(self) -> None:
         """Real time: each copy due by now, published alone on the cloud key."""

@@ -153,8 +153,8 @@ def body(sh: Shell) -> int:
         if (note := credit.stall_note("replay")) is not None:
             print(note, flush=True)
     took = time.perf_counter() - t0
+    sh.report_final()  # before the end: the evaluator completes the run on it
     sh.publish(sh.keys.control("end"), Control(plant, "end", {"n": n}))
-    sh.report_final()
     print(f"replay: republished {published} messages in {took:.3f} s ({published / max(took, 1e-9):,.0f} msg/s)",
           flush=True)
     return 0 if sh.wait_done(ctl, args.done_timeout) else 1

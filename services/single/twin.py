@@ -242,6 +242,9 @@ class TwinService:
     def publish(self, t: TwinTick, into: list[TwinSample] | None = None) -> None:
         """Publish tick t's output (``into``: append it, for a batch); once rejoined and in sync, say so."""
         node, Ts = self.node, self.Ts
+        if node is not None and node.n is not None and t.k == node.n - 1:  # the run's last output: the final counts
+            self.count_gate()  # first (the evaluator completes the run on it; the end's come later)
+            self.sh.report_final()
         out = TwinSample(self.plant, self.twin.name, t.k, t.k * Ts, t.y, t.newest, time.time_ns(), t.health,
                          t.sync_est, t.alarm, t.stale)
         if into is None:
