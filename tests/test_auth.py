@@ -115,6 +115,7 @@ def test_the_session_queues_only_the_runs_messages_and_counts_the_rest_on_the_re
     import zenoh
 
     from twinsync.config import RunConfig
+    from twinsync.services.runtime.session import error_problem
     from twinsync.services.runtime.shell import Shell, get
     from twinsync.transport.zenoh_session import endpoint, free_port
     from twinsync.wire.messages import Control, UplinkSample, encode
@@ -155,6 +156,11 @@ def test_the_session_queues_only_the_runs_messages_and_counts_the_rest_on_the_re
             # a query without the run's MAC gets an error reply, one with it a reply with the run's MAC
             (reply,) = list(peer.get(sh.keys.net, timeout=5.0))
             assert reply.ok is None and b"bad-mac" in reply.err.payload.to_bytes()
+            # ... which is the run's too (its MAC in the encoding's schema: an error reply has no attachment)
+            assert error_problem(auth, sh.keys.net, reply.err) is None
+            assert error_problem(other, sh.keys.net, reply.err).code == "other-run"
+            assert error_problem(auth, sh.keys.uplink, reply.err).code == "bad-mac"  # (another key's)
+            assert sh.link.error_verified(sh.keys.net, reply)
             (reply,) = list(peer.get(sh.keys.net, attachment=auth.tag(sh.keys.net, b""), timeout=5.0))
             assert auth.check(sh.keys.net, reply.ok.payload.to_bytes(), reply.ok.attachment.to_bytes()) is None
             sh.take_refused()

@@ -143,26 +143,36 @@ def test_a_fleet_of_20_in_lockstep_is_bit_identical_per_plant_to_20_single_runs(
     fleet = Fleet(base, tuple(plants))
     log = tmp_path / "fleet.mcap"
     launcher = Launcher(colour=False)
-    mesh = mesh_flags(list(FLEET_SERVICES) + ["injector"])
-    for name, argv in fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, mesh=mesh,
-                                     ready_timeout=20).items():
+    mesh = mesh_flags(list(FLEET_SERVICES) + ["injector", "insider"])
+    commands = fleet_commands(fleet=fleet, folder=tmp_path, model=model_file, log=log, mesh=mesh, ready_timeout=20)
+    for name, argv in commands.items():
         launcher.start(name, argv)
     puts = tmp_path / "puts.json"  # hostile fleet messages, put again and again while the fleet runs
+    plant_key = f"{base.namespace}/p5/uplink"  # and on a plant's own key (a pair's: no fleet service sends there)
+    on_plant = [[plant_key, base64.b64encode(b"{}").decode()]]
     puts.write_text(json.dumps([[f"{base.namespace}/fleet/{stage}", base64.b64encode(p).decode()]
-                                for stage, p in _hostile_fleet_puts(20)]))
-    injector = subprocess.Popen([sys.executable, "-m", "tests.inject", str(puts), mesh["injector"][1],
-                                 *mesh["injector"][3::2]], stdout=subprocess.PIPE, text=True)
+                                for stage, p in _hostile_fleet_puts(20)] + on_plant))
+    (tmp_path / "plant-key.json").write_text(json.dumps(on_plant))
+    secret = commands["evaluator"][commands["evaluator"].index("--secret") + 1]
+    injectors = [subprocess.Popen([sys.executable, "-m", "tests.inject", str(file), mesh[who][1], *mesh[who][3::2],
+                                   *more], stdout=subprocess.PIPE, text=True)
+                 for who, file, more in (("injector", puts, []),
+                                         ("insider", tmp_path / "plant-key.json", ["--secret", secret]))]
     try:
         refs = [run_experiment(cfg, model_seed0, ("kalman",)) for cfg in fleet.configs()]  # while the fleet runs
         codes = launcher.wait(120)
     finally:
-        injector.terminate()
-        injected = int(injector.communicate(timeout=30)[0].split()[-1])
+        for injector in injectors:
+            injector.terminate()
+        injected = [int(injector.communicate(timeout=30)[0].split()[-1]) for injector in injectors]
     out = {name: "".join(c.lines) for name, c in launcher.children.items()}
     assert set(codes.values()) == {0}, (codes, out["evaluator"][-2000:])
-    assert injected > 0 and not any("Traceback" in o for o in out.values())
+    assert min(injected) > 0 and not any("Traceback" in o for o in out.values())
     for name in ("proxy", "twin", "evaluator"):  # each refused (and counted) the hostile messages it takes
         assert "dropped bad message" in out[name], name
+    plant_lines = [ln for ln in out["evaluator"].splitlines() if f"on {plant_key}:" in ln]
+    assert any("not the run's MAC" in ln for ln in plant_lines), out["evaluator"][-2000:]  # counted: bad-mac
+    assert any("a plant's own key in a fleet run" in ln for ln in plant_lines)  # the insider's: plant-key
     result = log_summary(log)
     assert result["fleet"]["complete"] and result["fleet"]["samples"]["truth"] == 20 * base.n_samples
     assert result["fleet"]["bad_messages"] > 0

@@ -128,7 +128,7 @@ class Worker:
     def _on_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         if (why := self.sh.link.query_problem(query, payload)) is not None:  # not the run's (counted)
-            query.reply_err(json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
+            self.sh.link.reply_error(query, json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
             query.drop()
             return
         tail = str(query.key_expr).rsplit("/", 1)[-1]
@@ -281,7 +281,7 @@ class Worker:
             ok = False
         if bk is None or bk.buffer is not None or not ok:
             why = "not serving that bucket" if ok else "a hand-over request needs worker and from (a tick)"
-            query.reply_err(json.dumps({"error": why}).encode())
+            self.sh.link.reply_error(query, json.dumps({"error": why}).encode())
             query.drop()
             if not ok:
                 self.sh.count_bad(str(query.key_expr), why)
@@ -306,7 +306,7 @@ class Worker:
         if bk.core.has_pending() and done < self.n - 1:
             return  # packets taken since the bucket's last tick: its state after the next one (tick() asks again)
         if req["worker"] not in self.live or req["worker"] in self.gone:  # the asker died waiting: keep the bucket
-            query.reply_err(b'{"error": "the asking worker is gone"}')
+            self.sh.link.reply_error(query, b'{"error": "the asking worker is gone"}')
             query.drop()
             bk.handover.pop(0)
             return
@@ -316,7 +316,7 @@ class Worker:
         query.drop()  # the final reply: the asker's get ends now, not when this object is collected
         to = req["worker"]
         for q, _ in bk.handover[1:]:
-            q.reply_err(b'{"error": "handed over"}')
+            self.sh.link.reply_error(q, b'{"error": "handed over"}')
             q.drop()
         bk.handover.clear()
         print(f"twin {self.me}: handed bucket {bk.b} over to {to} after tick {done}", flush=True)
@@ -370,7 +370,8 @@ class Worker:
         for b, replies in asks.items():
             bk = self.mine[b]
             buffered = bk.buffer[0].tick if self.lockstep else -1
-            reply = _first_ok(replies, self.sh.link.verified)
+            key = f"{self.prefix}/shard/{was[b]}/{b}"
+            reply = _first_ok(replies, self.sh.link.verified, lambda r, key=key: self.sh.link.error_verified(key, r))
             if reply == "refused":  # the owner is alive and does not serve it: another does; leave it be
                 print(f"twin {self.me}: {was[b]} does not serve bucket {b}: leaving it", flush=True)
                 bk.buffer = None
@@ -456,11 +457,13 @@ class Worker:
                     self.take(b, lost_at=at, next_k=None if self.lockstep else k)
 
 
-def _first_ok(replies, verified) -> dict | str | None:
+def _first_ok(replies, verified, error_verified) -> dict | str | None:
     """The first good reply of a get (a dict), ``"refused"`` (an error reply), or None (none in time, not JSON, not
-    the run's: ``verified(reply)``, its payload or None)."""
+    the run's: ``verified(reply)``, its payload or None; ``error_verified(reply)``, whether an error reply is)."""
     for r in replies:
         if r.ok is None:
+            if not error_verified(r):
+                continue  # not the run's (counted): the owner's own may follow
             return "refused"
         if (payload := verified(r)) is None:
             continue  # not the run's (counted): the owner's own may follow

@@ -316,6 +316,17 @@ class ServiceSession:
         att = None if self.auth is None else self.auth.tag(key, payload or b"")
         return self.session.get(key, payload=payload, attachment=att, timeout=timeout_s)
 
+    def reply_error(self, query: zenoh.Query, payload: bytes) -> None:
+        """An error reply ``payload`` (JSON) to ``query``, with the run's MAC (:func:`error_encoding`)."""
+        query.reply_err(payload, encoding=error_encoding(self.auth, str(query.key_expr), payload))
+
+    def error_verified(self, key: str, reply: zenoh.Reply) -> bool:
+        """Whether an error reply to a get on ``key`` is the run's (:func:`error_problem`; if not, counted)."""
+        why = error_problem(self.auth, key, reply.err)
+        if why is not None:
+            self.refused.add(key, why)
+        return why is None
+
     def verified(self, reply: zenoh.Reply) -> bytes | None:
         """A good reply's payload if it is the run's (else counted and None); None for an error reply."""
         if reply.ok is None:
@@ -334,7 +345,7 @@ class ServiceSession:
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             if (why := self.query_problem(query, payload)) is not None:
-                query.reply_err(json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
+                self.reply_error(query, json.dumps({"error": f"refused ({why.code}): {why}"}).encode())
                 return
             try:
                 ok, reply = handler(payload)
@@ -343,7 +354,7 @@ class ServiceSession:
             if ok:
                 self.reply(query, key, reply)
             else:
-                query.reply_err(reply)
+                self.reply_error(query, reply)
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
@@ -407,6 +418,27 @@ class ServiceSession:
                 pass
         self._tokens.clear()
         self.session.close()
+
+
+def error_encoding(auth: RunAuth | None, key: str, payload: bytes) -> zenoh.Encoding:
+    """The encoding of an error reply ``payload`` to a query on ``key``: JSON, with the run's MAC (the attachment's
+    bytes, :meth:`twinsync.wire.auth.RunAuth.tag`, as hex) as its schema -- an error reply has no attachment (none
+    with ``--insecure``)."""
+    plain = zenoh.Encoding.APPLICATION_JSON
+    return plain if auth is None else plain.with_schema(auth.tag(key, payload).hex())
+
+
+def error_problem(auth: RunAuth | None, key: str, err: zenoh.ReplyError) -> Refusal | None:
+    """Why an error reply to a get on ``key`` is not the run's (:meth:`twinsync.wire.auth.RunAuth.check` of the MAC
+    in its encoding's schema, :func:`error_encoding`), or None (also with ``--insecure``: ``auth`` None)."""
+    if auth is None:
+        return None
+    _, _, schema = str(err.encoding).partition(";")
+    try:
+        tag = bytes.fromhex(schema) if schema else None
+    except ValueError:
+        tag = b""
+    return auth.check(key, err.payload.to_bytes(), tag)
 
 
 def _check_certificate_role(service: str, config: zenoh.Config) -> None:

@@ -167,6 +167,7 @@ def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: floa
           zenoh_config: str | None = None, auth=None) -> tuple[bool, dict] | None:
     """One Zenoh get on ``key`` (with the run's MAC: ``auth``, a :class:`twinsync.wire.auth.RunAuth`): (ok, the
     reply's JSON), or None if nothing answered (a good reply without the run's MAC is passed over)."""
+    from twinsync.services.runtime.session import error_problem
     from twinsync.transport.zenoh_session import SessionSettings, session_scope
 
     settings = SessionSettings(mode="client", connect=[] if zenoh_config else endpoints, config_file=zenoh_config)
@@ -174,7 +175,10 @@ def query(endpoints: list[str], key: str, payload: bytes | None, timeout_s: floa
     with session_scope(settings) as session:
         for reply in session.get(key, payload=payload, attachment=attachment, timeout=timeout_s):
             sample = reply.ok if reply.ok is not None else reply.err
-            if auth is not None and reply.ok is not None:
+            if reply.ok is None:
+                if error_problem(auth, key, sample) is not None:
+                    continue  # an error reply without the run's MAC: not the run's proxy
+            elif auth is not None:
                 att = sample.attachment
                 if auth.check(str(sample.key_expr), sample.payload.to_bytes(),
                               None if att is None else att.to_bytes()) is not None:
