@@ -150,12 +150,13 @@ def test_the_evaluators_streamed_recovery_equals_the_batch_one(seed):
 
 
 def test_an_authenticated_stream_that_resumes_beyond_the_window_is_followed_with_bounded_memory():
-    """A restarted proxy's link events resume ~0.8 s on (beyond W = 64 samples, before RESUME_SILENCE_S): an
-    authenticated evaluator takes them (its window follows the sender's stream), then refuses a duplicate and one
-    before the moved window as ever, holding at most 2 W + 2 indices; without authentication they are ``future``."""
+    """A restarted proxy's link events resume ~0.8 s on (beyond W = 64 samples, before RESUME_SILENCE_S), where the
+    uplink is: an authenticated evaluator takes them (its window follows the sender's stream), then refuses a
+    duplicate and one before the moved window as ever, holding at most 2 W + 2 indices, and an index beyond what
+    the plant has sent (W past the uplink) as ``future``; without authentication the resumed ones are ``future``."""
     from twinsync.nodes import EvaluatorNode
     from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
-    from twinsync.wire.messages import LinkEvent
+    from twinsync.wire.messages import LinkEvent, UplinkSample
 
     def link(k):
         return LinkEvent("p0", k, k * 0.01, False, 0.02, 10**9 + k, 10**9 + k + 2 * 10**7)
@@ -163,11 +164,13 @@ def test_an_authenticated_stream_that_resumes_beyond_the_window_is_followed_with
     for authenticated in (True, False):
         ev = EvaluatorNode(0.01, now=0.0, authenticated=authenticated)
         W = ev.limits.window
+        first = 99 + W + 80
+        for k in range(first + 3 * W):  # the plant's uplink, on and on
+            ev.record(UplinkSample("p0", k, k * 0.01, 0.0, 0.1, 10**9 + k), now=0.0)
         for k in range(100):
             assert ev.check(link(k), now=k * 0.01) is None
             ev.record(link(k), now=k * 0.01)
         now = 0.99 + 0.8 * RESUME_SILENCE_S  # the restart's silence: under RESUME_SILENCE_S
-        first = 99 + W + 80
         why = ev.check(link(first), now=now)
         if not authenticated:
             assert why.code == "future"
@@ -178,6 +181,7 @@ def test_an_authenticated_stream_that_resumes_beyond_the_window_is_followed_with
             ev.record(link(k), now=now)
         assert ev.check(link(first + 3 * W - 1), now=now).code == "duplicate"
         assert ev.check(link(first), now=now).code == "too-old"
+        assert ev.check(link(first + 4 * W), now=now).code == "future"  # beyond what the plant has sent (+ W)
         assert len(ev._windows[LinkEvent]) <= 2 * W + 2 and ev.logged["link"] == 100 + 3 * W
 
 

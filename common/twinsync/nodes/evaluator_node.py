@@ -5,11 +5,12 @@ when the run is complete (or stalled). Transport-free and log-free: it returns t
 writes it.
 
 Every message is checked first (:meth:`EvaluatorNode.check`): the run's physical limits, and per stream a window
-of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once). An
-authenticated run's messages (their MAC verified by the session: each is a service's of the run) may be any
-distance beyond the window: the window follows its sender's own stream there (a restarted or resumed proxy or twin
-goes on from where it is), and its memory stays W. Without authentication a stream silent for RESUME_SILENCE_S
-may resume up to W beyond the stream it follows, and an index further on is refused as ``future``.
+of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once). A
+restarted or resumed twin or proxy goes on from the current sample: its stream may resume up to W beyond the
+stream it follows (the truth, the uplink), and the window follows it there, its memory still W. In an
+authenticated run (every message's MAC verified by the session: each is a service's of the run) at any time;
+without authentication only after RESUME_SILENCE_S of silence (a forged index ahead of a flowing stream is refused).
+An index beyond what the run has sent is ``future`` either way.
 
 Memory is bounded whatever the run's length: those windows, and a pairing buffer -- the truth samples and twin
 outputs not scored yet, at most ``pair_window`` samples behind the newest.
@@ -205,7 +206,7 @@ class EvaluatorNode:
                  pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
                  limits: Limits | None = None, arch: str | None = None, authenticated: bool = False) -> None:
         self.Ts = Ts
-        self.authenticated = authenticated  # every message checked is the run's own (MAC): its window follows it
+        self.authenticated = authenticated  # every message checked is the run's own (MAC): windows follow senders
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
         self.limits = limits if limits is not None else replace(Limits(), Ts=Ts)
@@ -297,8 +298,7 @@ class EvaluatorNode:
             if self._join_pending and cls is TruthSample:
                 self.joined(k)
             window = self._windows.get(cls)
-            if (window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None
-                    and not (why.code == "future" and self.authenticated)):  # (authenticated: it follows the sender)
+            if window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None:
                 if why.code == "duplicate" and (stream := STREAMS.get(cls)) is not None:
                     self.duplicates[stream] += 1
                 elif why.code == "too-old" and paired:
@@ -316,15 +316,17 @@ class EvaluatorNode:
         return None if values is None else values(msg, k)
 
     def _resume_point(self, kind: type, now: float | None) -> int | None:
-        """Where a stream that went silent may resume (a restarted twin or proxy joins at the current sample):
-        after RESUME_SILENCE_S without a sample, its window reaches W beyond the newest index of the stream it
-        follows (the twin's output the truth, the proxy's link fates and frames the uplink); None while it is
-        flowing -- so a forged index ahead of a running stream is refused, not taken for a resumption."""
+        """Where a stream may resume further on (a restarted or resumed twin or proxy goes on from the current
+        sample): its window reaches W beyond the newest index of the stream it follows (the twin's output the truth,
+        the proxy's link fates and frames the uplink). Authenticated, at any time (a message with the run's MAC is
+        the run's: the window follows its sender, as far as the run has come); without authentication only after
+        RESUME_SILENCE_S without a sample, None while it is flowing -- so a forged index ahead of a running stream
+        is refused, not taken for a resumption."""
         leader = RESUMES.get(kind)
         last = self._last_taken.get(kind)
         if leader is None or last is None:
             return None
-        if (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
+        if not self.authenticated and (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
             return None
         return self._windows[leader].newest
 
