@@ -5,8 +5,12 @@ when the run is complete (or stalled). Transport-free and log-free: it returns t
 writes it.
 
 Every message is checked first (:meth:`EvaluatorNode.check`): the run's physical limits, and per stream a window
-of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once; a stream
-silent for RESUME_SILENCE_S -- a restarted twin or proxy -- may resume up to W beyond the stream it follows).
+of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once). A
+restarted or resumed twin or proxy goes on from the current sample: its stream may resume up to W beyond the
+stream it follows (the truth, the uplink), and the window follows it there, its memory still W. In an
+authenticated run (every message's MAC verified by the session: each is a service's of the run) at any time;
+without authentication only after RESUME_SILENCE_S of silence (a forged index ahead of a flowing stream is refused).
+An index beyond what the run has sent is ``future`` either way.
 
 Memory is bounded whatever the run's length: those windows, and a pairing buffer -- the truth samples and twin
 outputs not scored yet, at most ``pair_window`` samples behind the newest.
@@ -203,8 +207,10 @@ class EvaluatorNode:
     def __init__(self, Ts: float, now: float | None = None, clock: str = "realtime",
                  theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
                  pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
-                 limits: Limits | None = None, arch: str | None = None, detector: bool = False) -> None:
+                 limits: Limits | None = None, arch: str | None = None, detector: bool = False,
+                 authenticated: bool = False) -> None:
         self.Ts = Ts
+        self.authenticated = authenticated  # every message checked is the run's own (MAC): windows follow senders
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
         self.limits = limits if limits is not None else replace(Limits(), Ts=Ts)
@@ -257,13 +263,15 @@ class EvaluatorNode:
         self.last_progress = self.last_truth = time.monotonic() if now is None else now
 
     @classmethod
-    def of_run(cls, cfg, now: float | None = None) -> EvaluatorNode:
-        """The node of a run configuration (a :class:`twinsync.config.RunConfig`)."""
+    def of_run(cls, cfg, now: float | None = None, authenticated: bool = False) -> EvaluatorNode:
+        """The node of a run configuration (a :class:`twinsync.config.RunConfig`); ``authenticated``: the messages
+        it checks have the run's MAC."""
         from twinsync.plant.faults import first_fault_s
         from twinsync.twins import resolve
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
-                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch), detector=True)
+                   cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch), detector=True,
+                   authenticated=authenticated)
 
     def check(self, msg: Message, now: float | None = None) -> str | None:
         """Why a well-formed message cannot be part of this run (None: it can), a
@@ -315,15 +323,17 @@ class EvaluatorNode:
         return None if values is None else values(msg, k)
 
     def _resume_point(self, kind: type, now: float | None) -> int | None:
-        """Where a stream that went silent may resume (a restarted twin or proxy joins at the current sample):
-        after RESUME_SILENCE_S without a sample, its window reaches W beyond the newest index of the stream it
-        follows (the twin's output the truth, the proxy's link fates and frames the uplink); None while it is
-        flowing -- so a forged index ahead of a running stream is refused, not taken for a resumption."""
+        """Where a stream may resume further on (a restarted or resumed twin or proxy goes on from the current
+        sample): its window reaches W beyond the newest index of the stream it follows (the twin's output the truth,
+        the proxy's link fates and frames the uplink). Authenticated, at any time (a message with the run's MAC is
+        the run's: the window follows its sender, as far as the run has come); without authentication only after
+        RESUME_SILENCE_S without a sample, None while it is flowing -- so a forged index ahead of a running stream
+        is refused, not taken for a resumption."""
         leader = RESUMES.get(kind)
         last = self._last_taken.get(kind)
         if leader is None or last is None:
             return None
-        if (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
+        if not self.authenticated and (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
             return None
         return self._windows[leader].newest
 
