@@ -29,7 +29,7 @@ from tests.system import (
     start_router,
     twinsync,
 )
-from twinsync.config import RunConfig
+from twinsync.config import OpcuaEdgeConfig, RunConfig
 from twinsync.errors import MissingServices
 from twinsync.logs.run_log import load_run
 from twinsync.scoring.result import to_json
@@ -310,3 +310,63 @@ def test_deploy_init_writes_the_certificates_the_secret_and_the_configs_with_the
         assert all(p.stat().st_mode & 0o777 == 0o600 for p in opcua.glob("*-key.pem"))
     again = twinsync("deploy", "init", str(out))
     assert again.returncode == 2 and "never written into" in again.stderr and len(again.stderr.splitlines()) == 1
+
+
+def test_up_deploy_secure_serves_the_plant_over_opc_ua_sign_and_encrypt_only(tmp_path, model_file, certs):
+    """``up --deploy secure --plant-opcua``: the server (as the plant's Zenoh role, under the router's access control)
+    serves with Basic256Sha256 sign-and-encrypt only: the edge's certificate reads y (the run's last, once ended);
+    an untrusted one is refused; no OPC UA security under --deploy secure is refused in one line."""
+    import asyncio
+    import socket
+
+    pytest.importorskip("asyncua")
+    from twinsync.errors import BadInput
+    from twinsync.services.edge.opcua import connect
+    from twinsync.services.edge.ua import make_certificate
+
+    port, log, opcua = free_ports(1)[0], tmp_path / "run.mcap", tmp_path
+    endpoint = f"opc.tcp://127.0.0.1:{port}/twinsync/"
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert cli.main(["up", "--deploy", "secure", "--plant-opcua", endpoint, "--model", str(model_file)]) == 2
+    assert "secure end to end" in err.getvalue() and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
+    for role in ("plant-opcua", "edge"):  # as `twinsync deploy init` writes them in opcua/
+        make_certificate(opcua, role, ["127.0.0.1"])
+    keys = {"endpoint": endpoint, "security": "Basic256Sha256", "server_certificate": str(opcua / "plant-opcua.der")}
+    edge = OpcuaEdgeConfig(**keys, certificate=str(opcua / "edge.der"), private_key=str(opcua / "edge-key.pem"))
+    # a valid certificate the server does not trust (it trusts edge.der alone): its own
+    stranger = OpcuaEdgeConfig(**keys, certificate=keys["server_certificate"],
+                               private_key=str(opcua / "plant-opcua-key.pem"), timeout_s=1.0)
+
+    async def watch() -> tuple[float, str]:
+        client = await connect(edge)
+        try:
+            with pytest.raises(BadInput, match="edge.opcua.certificate: .*BadCertificateUntrusted"):
+                await connect(stranger)
+            state = client.get_node("ns=2;s=twinsync.state")
+            while await state.read_value() != "ended":
+                await asyncio.sleep(0.05)
+            return await client.get_node("ns=2;s=twinsync.y").read_value(), client.security_policy.URI
+        finally:
+            await client.disconnect()
+
+    up = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--deploy", "secure", "--certs",
+                           str(certs), "--opcua-certs", str(opcua), "--plant-opcua", endpoint, "--clock", "lockstep",
+                           "--duration", "1", "--model", str(model_file), "--log", str(log)], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # until the server listens
+            try:
+                socket.create_connection(("127.0.0.1", port), 1.0).close()
+                break
+            except OSError:
+                assert up.poll() is None and time.monotonic() < deadline, up.communicate()
+                time.sleep(0.05)
+        y, policy = asyncio.run(watch())
+        out, err = up.communicate(timeout=60)
+    finally:
+        up.kill()
+    assert up.returncode == 0 and "mutual TLS" in err, (out, err)
+    assert policy.endswith("#Basic256Sha256")
+    assert y == load_run(log).y[-1]  # the run's last sample, read over the encrypted channel

@@ -8,9 +8,10 @@ every client by its certificate and applies, default deny:
 * a role may declare only its own liveliness token ``alive/<role>`` (:data:`TOKENS`; a replay the plant's and the
   proxy's, which it stands in for): a certificate of another role cannot fake a service the others wait for;
 * what a role may *put* (ingress) is only its own keys of the layout (:data:`PUTS`): the plant its uplink,
-  truth and start/end; the proxy its cloud frames, link events and link changes; the twin its output (each of
-  these also as lockstep batches, and each service its own rejections); the evaluator ``done`` and the lockstep
-  credit; a replay what the plant and the proxy put (it stands in for them);
+  truth and start/end (its OPC UA server, ``twinsync up --plant-opcua``, runs as the plant's role too: the plant's
+  tokens and puts include its ``opcua`` ones); the proxy its cloud frames, link events and link changes; the twin
+  its output (each of these also as lockstep batches, and each service its own rejections); the evaluator
+  ``done`` and the lockstep credit; a replay what the plant and the proxy put (it stands in for them);
 * the proxy alone may serve the link's queryable, and the operator alone may query it (``twinsync net``);
 * the plant (or a replay) alone may serve the retained start and end (queryables on ``control/start`` and
   ``control/end``), which every role may query (a service that joins late gets them so).
@@ -33,7 +34,8 @@ from twinsync.wire.messages import Keys
 ROLES = ("router", "plant", "proxy", "twin", "evaluator", "replay", "operator")
 #: the keys (below ``<namespace>/<plant>/``) each role may put
 PUTS: dict[str, tuple[str, ...]] = {
-    "plant": ("uplink", "truth", "control/start", "control/end", "batch/uplink", "batch/truth", "rejected/plant"),
+    "plant": ("uplink", "truth", "control/start", "control/end", "batch/uplink", "batch/truth", "rejected/plant",
+              "rejected/opcua"),
     "proxy": ("cloud", "link", "net", "batch/link", "batch/cloud", "rejected/proxy"),
     "twin": ("twin", "batch/twin", "rejected/twin"),
     "evaluator": ("control/done", "credit"),
@@ -42,7 +44,7 @@ PUTS: dict[str, tuple[str, ...]] = {
 }
 #: the liveliness tokens (below ``<namespace>/<plant>/``) each role may declare: its own
 TOKENS: dict[str, tuple[str, ...]] = {
-    "plant": ("alive/plant",), "proxy": ("alive/proxy",), "twin": ("alive/twin",),
+    "plant": ("alive/plant", "alive/opcua"), "proxy": ("alive/proxy",), "twin": ("alive/twin",),
     "evaluator": ("alive/evaluator",), "replay": ("alive/plant", "alive/proxy"), "operator": (),
 }
 _FOLLOW = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "liveliness_token"]

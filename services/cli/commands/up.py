@@ -100,9 +100,8 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
     """``edge``: the plant's role is an edge's (``opcua``: :mod:`twinsync.services.edge.opcua`), probed first."""
     if args.plant_opcua is not None or edge is not None:
         require_extra("asyncua", "opcua", "twinsync edge opcua" if edge else "twinsync up --plant-opcua")
-    if (args.plant_opcua is not None or edge is not None) and (args.fleet is not None or args.deploy == "secure"):
-        raise ca.UsageError("an OPC UA plant or edge runs one plant over the loopback mesh (not --fleet, nor "
-                            "--deploy secure: docs/running.md says how to deploy it)")
+    if (args.plant_opcua is not None or edge is not None) and args.fleet is not None:
+        raise ca.UsageError("an OPC UA plant or edge runs one plant (not --fleet)")
     if args.live_wait is not None and args.live is None:
         args.live = "8765"
     if args.live is not None:  # before anything is made or started
@@ -136,6 +135,7 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
         log = new_log(args, default_log(cfg.twin.arch, cfg.clock, cfg.seed, run_id))
     except (ConfigError, ValueError) as exc:
         raise ca.UsageError(str(exc)) from None
+    opcua_certs = _secure_opcua(args, cfg, edge)
     if edge is not None:
         _probe_edge(cfg)
     from twinsync.services.cli.commands.net import control_file
@@ -171,7 +171,7 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
                                     run_id=run_id)
         meshed = own is None and router is None
         _opcua_commands(commands, args.plant_opcua, edge, ["--connect", listen_endpoint(mesh["plant"])] if meshed
-                        else mesh["plant"], args.opcua_certs)
+                        else mesh["plant"], opcua_certs)
         control = control_file(log.parent, cfg.namespace, cfg.plant_id, run_id)
         control.write_text(json.dumps({**reach, "namespace": cfg.namespace, "plant": cfg.plant_id, "log": str(log),
                                        "secret": str(secret), "run_id": run_id, "pid": os.getpid()}))
@@ -192,6 +192,28 @@ def run(args: argparse.Namespace, edge: str | None = None) -> int:
     return _outcome(args, cfg, log, codes, launcher)
 
 
+def _secure_opcua(args: argparse.Namespace, cfg, edge: str | None) -> Path | None:
+    """The OPC UA server's certificates folder (``--opcua-certs``; under ``--deploy secure`` else the ``opcua/``
+    beside ``--certs``, as ``twinsync deploy init`` writes it); a secure deployment's OPC UA without security
+    refused (UsageError, one line): it is secure end to end."""
+    certs = args.opcua_certs
+    if certs is None and args.deploy == "secure" and args.certs is not None and (args.certs.parent / "opcua").is_dir():
+        certs = args.certs.parent / "opcua"
+    if args.plant_opcua is not None and certs is not None and (missing := [
+            f for f in OPCUA_FILES if not (certs / f).is_file()]):
+        raise ca.UsageError(f"OPC UA certificates: {certs} lacks {', '.join(missing)} (twinsync deploy init makes "
+                            "them)")
+    if args.deploy != "secure":
+        return certs
+    if args.plant_opcua is not None and certs is None:
+        raise ca.UsageError("--deploy secure is secure end to end: --plant-opcua serves Basic256Sha256 only, so give "
+                            "--opcua-certs DIR (or --certs DEPLOY/certs beside DEPLOY/opcua: twinsync deploy init)")
+    if edge is not None and cfg.edge is not None and cfg.edge.opcua.security == "None":
+        raise ca.UsageError("--deploy secure is secure end to end: [edge.opcua] security = \"None\" is refused "
+                            "(give Basic256Sha256 and the certificates)")
+    return certs
+
+
 def _probe_edge(cfg) -> None:
     """The edge's server, probed before anything starts (:func:`twinsync.services.edge.opcua.probe`)."""
     from twinsync.errors import BadInput
@@ -206,6 +228,7 @@ def _probe_edge(cfg) -> None:
         raise ca.UsageError(str(exc)) from None
 
 
+OPCUA_FILES = ("plant-opcua.der", "plant-opcua-key.pem", "edge.der")  # the server's certificate, key, trust list
 ZENOH_FLAGS = ("--listen", "--connect", "--zenoh-config")  # a service's Zenoh flags, each with one value
 
 
@@ -221,8 +244,9 @@ def _opcua_commands(commands: dict[str, list[str]], plant_opcua: str | None, edg
     if plant_opcua is not None:
         args = plant[3:]
         run = [a for i, a in enumerate(args) if a not in ZENOH_FLAGS and (i == 0 or args[i - 1] not in ZENOH_FLAGS)]
-        secure = [] if certs is None else ["--certificate", str(certs / "plant-opcua.der"), "--private-key",
-                                           str(certs / "plant-opcua-key.pem"), "--trust", str(certs / "edge.der")]
+        flags = ("--certificate", "--private-key", "--trust")
+        secure = [a for flag, f in zip(flags, OPCUA_FILES, strict=True) for a in (flag, str(certs / f))] if certs \
+            else []
         commands["opcua"] = [*plant[:2], "twinsync.services.edge.plant_server", "--endpoint", plant_opcua, *run,
                              *secure, *zenoh]
         plant += ["--wait-also", "opcua"]
