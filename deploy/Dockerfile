@@ -3,7 +3,7 @@
 FROM python:3.11-slim
 WORKDIR /app
 COPY . /app
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir ".[opcua]" \
     && useradd --system --uid 10001 --user-group --home-dir /app --no-create-home --shell /usr/sbin/nologin twinsync \
     && mkdir -p /app/runs && chown twinsync:twinsync /app/runs
 # The default user; compose runs each service as the host's TWINSYNC_UID:TWINSYNC_GID (default 10001) so that it

@@ -8,6 +8,8 @@
 # deploy/zenoh/ holds every role's Zenoh configuration, naming the certificates at their mount point /certs
 # (twinsync.transport.deploy.write_configs; tests/test_deploy.py checks they are what it writes).
 # (Or `twinsync up --deploy secure`, which does all of it in a temporary folder and needs no Docker.)
+# A PLC's OPC UA server as the plant (the edge, profile opcua; deploy/edge.toml names its nodes, docs/deploy.md):
+#   docker compose -f deploy/compose.yaml --profile opcua up edge   # the router, evaluator, twin, proxy and the edge
 name: twinsync
 x-service: &service
   image: twinsync:latest
@@ -62,3 +64,19 @@ services:
       proxy: {condition: service_started}
     command: ["python", "-m", "twinsync.services.single.plant", "--zenoh-config", "/zenoh/plant.json5",
               "--secret", "/certs/run.secret", "--config", "/app/configs/paper.toml"]
+  edge:  # the plant's place taken by a PLC's OPC UA server: the plant's role and certificate, Basic256Sha256 only
+    <<: *service
+    profiles: [opcua]
+    volumes:
+      - ./certs:/certs:ro
+      - ./zenoh:/zenoh:ro
+      - ./opcua:/opcua:ro  # `twinsync deploy init`'s opcua/: edge.der, edge-key.pem, and the PLC's plc.der
+      - ./edge.toml:/app/edge.toml:ro
+      - ../runs:/app/runs
+    depends_on:
+      <<: *after-router
+      evaluator: {condition: service_started}
+      twin: {condition: service_started}
+      proxy: {condition: service_started}
+    command: ["python", "-m", "twinsync.services.edge.opcua", "--zenoh-config", "/zenoh/plant.json5",
+              "--secret", "/certs/run.secret", "--config", "/app/edge.toml"]

@@ -29,7 +29,7 @@ from tests.system import (
     start_router,
     twinsync,
 )
-from twinsync.config import OpcuaEdgeConfig, RunConfig
+from twinsync.config import OpcuaEdgeConfig, RunConfig, load_config
 from twinsync.errors import MissingServices
 from twinsync.logs.run_log import load_run
 from twinsync.scoring.result import to_json
@@ -198,15 +198,16 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
 
     compose = yaml.safe_load(open("deploy/compose.yaml"))
     services = compose["services"]
-    assert set(services) == {"router", *SERVICES}
+    assert set(services) == {"router", "edge", *SERVICES}
     written = {p.name for p in write_configs("/certs", tmp_path, connect="tls/router:7447", listen="tls/0.0.0.0:7447")}
     for name, svc in services.items():
         cmd = svc["command"]
-        module = "runtime.router" if name == "router" else f"single.{name}"
+        module = {"router": "runtime.router", "edge": "edge.opcua"}.get(name, f"single.{name}")
         assert cmd[:3] == ["python", "-m", f"twinsync.services.{module}"]
         assert cmd[cmd.index("--zenoh-config") + 1].removeprefix("/zenoh/") in written
         if "--config" in cmd:
-            assert (Path("configs") / Path(cmd[cmd.index("--config") + 1]).name).is_file()
+            assert (Path("configs" if name != "edge" else "deploy") / Path(cmd[cmd.index("--config") + 1]).name
+                    ).is_file()
         assert svc["image"] == "twinsync:latest" and svc["restart"] == "on-failure"
         if name != "router":  # the run secret beside the certificates (make-certs.sh writes it)
             assert cmd[cmd.index("--secret") + 1] == "/certs/run.secret"
@@ -217,6 +218,13 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     unit = Path("deploy/systemd/twinsync@.service").read_text()
     assert "Restart=on-failure" in unit and "-m twinsync.services.single.%i " in unit
     assert "--secret /etc/twinsync/run.secret" in unit
+    # the edge: the plant's role (its Zenoh configuration), Basic256Sha256 with deploy init's opcua/ certificates
+    edge, opcua = services["edge"], load_config("deploy/edge.toml").edge.opcua
+    assert "/zenoh/plant.json5" in edge["command"] and "./opcua:/opcua:ro" in edge["volumes"]
+    assert opcua.security == "Basic256Sha256" and opcua.certificate == "/opcua/edge.der"
+    drop_in = _unit_keys(Path("deploy/systemd/twinsync@edge.service.d/edge.conf"))
+    assert drop_in["ExecStart"][0] == "" and drop_in["BindReadOnlyPaths"] == ["/etc/twinsync/opcua:/opcua"]
+    assert "-m twinsync.services.edge.opcua --zenoh-config /etc/twinsync/plant.json5" in drop_in["ExecStart"][1]
 
 
 def test_the_committed_zenoh_configurations_are_what_write_configs_writes(tmp_path):

@@ -207,4 +207,3 @@ def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(
         assert time.monotonic() - t < 5  # a bounded close
     assert [s.k for s in got] == list(range(40)) + list(range(70, 100))
     assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]
-

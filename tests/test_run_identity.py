@@ -210,7 +210,11 @@ def test_segments_of_another_run_are_never_stitched(tmp_path):
 
 
 def test_a_start_of_another_run_is_refused_and_counted():
+    import dataclasses
+
+    from twinsync.config import EdgeConfig, OpcuaEdgeConfig
     from twinsync.diagnostics.hooks import BenchHooks
+    from twinsync.errors import BadInput
     from twinsync.services.runtime.rejections import Intake
     from twinsync.wire.messages import Keys
 
@@ -221,6 +225,11 @@ def test_a_start_of_another_run_is_refused_and_counted():
     assert not ours.check_start("k", {**body, "run_id": "ba9876543210"}) and refused[-1].code == "other-run"
     assert not ours.check_start("k", body) and refused[-1].code == "other-run"
     assert ours.check_start("k", {**body, "run_id": "0123456789ab"}) and len(refused) == 2
+    # an edge's start ([edge.opcua]: the plant host's own, deploy/compose.yaml's edge) is the run's; another seed not
+    edge = dataclasses.replace(cfg, edge=EdgeConfig(OpcuaEdgeConfig()))
+    assert ours.check_start("k", {**body, "run_id": "0123456789ab", "config": edge.to_dict()})
+    with pytest.raises(BadInput, match="seed: 0 != 1"):
+        ours.check_start("k", {**body, "run_id": "0123456789ab", "config": dataclasses.replace(edge, seed=1).to_dict()})
 
 
 def test_up_timeout_ends_with_exit_3_and_says_how_much_was_scored(tmp_path):

@@ -198,8 +198,9 @@ class Intake:
         except ConfigError as exc:
             self.count_bad(key, Refusal("bad-start", f"start message with a bad configuration ({exc})"))
             return False
-        # (the scheduling is each host's own: [realtime] may differ, it changes no number)
-        diffs = [d for d in self.cfg.differences(other) if not d.startswith("realtime.")]
+        # (the scheduling is each host's own, and [edge] -- the plant's OPC UA server and certificates -- the plant
+        # host's: they may differ, they change no number)
+        diffs = [d for d in self.cfg.differences(other) if not d.startswith(("realtime.", "edge.", "edge:"))]
         if diffs:
             more = f" (and {len(diffs) - 1} more)" if len(diffs) > 1 else ""
             raise BadInput(f"my configuration differs from the run's: {diffs[0]}{more}; refusing to take part")
