@@ -237,8 +237,8 @@ def test_the_committed_zenoh_configurations_are_what_write_configs_writes(tmp_pa
 
 def test_the_image_runs_as_a_user_with_a_healthcheck_and_leaves_secrets_out():
     ignored = Path(".dockerignore").read_text().split()
-    for entry in (".venv", ".git", "runs/", "deploy/certs/", "*.key", "__pycache__", ".pytest_cache", "out/",
-                  "model.json"):
+    for entry in (".venv", ".git", "runs/", "deploy/certs/", "deploy/opcua/", "*.key", "*-key.pem", "__pycache__",
+                  ".pytest_cache", "out/", "model.json"):
         assert entry in ignored, entry
     lines = [ln.split(maxsplit=1) for ln in Path("deploy/Dockerfile").read_text().splitlines()
              if ln.strip() and not ln.startswith(("#", " "))]

@@ -84,7 +84,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "opcua` reads it; the plant starts once it is up")
     p.add_argument("--opcua-certs", type=Path, default=None, metavar="DIR",
                    help="--plant-opcua with Basic256Sha256 sign-and-encrypt only: DIR/plant-opcua.der and its key, "
-                        "trusting DIR/edge.der alone (`twinsync deploy init` makes them in opcua/)")
+                        "trusting DIR/edge.der alone (`twinsync deploy init` makes them in opcua/; --deploy secure: "
+                        "required, default the opcua/ beside --certs)")
     from twinsync.services.cli.commands.fleet import fleet_arg
 
     p.add_argument("--fleet", type=fleet_arg, default=None, metavar="N|FILE",
