@@ -29,7 +29,7 @@ from tests.system import (
     start_router,
     twinsync,
 )
-from twinsync.config import RunConfig
+from twinsync.config import OpcuaEdgeConfig, RunConfig, load_config
 from twinsync.errors import MissingServices
 from twinsync.logs.run_log import load_run
 from twinsync.scoring.result import to_json
@@ -198,15 +198,16 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
 
     compose = yaml.safe_load(open("deploy/compose.yaml"))
     services = compose["services"]
-    assert set(services) == {"router", *SERVICES}
+    assert set(services) == {"router", "edge", *SERVICES}
     written = {p.name for p in write_configs("/certs", tmp_path, connect="tls/router:7447", listen="tls/0.0.0.0:7447")}
     for name, svc in services.items():
         cmd = svc["command"]
-        module = "runtime.router" if name == "router" else f"single.{name}"
+        module = {"router": "runtime.router", "edge": "edge.opcua"}.get(name, f"single.{name}")
         assert cmd[:3] == ["python", "-m", f"twinsync.services.{module}"]
         assert cmd[cmd.index("--zenoh-config") + 1].removeprefix("/zenoh/") in written
         if "--config" in cmd:
-            assert (Path("configs") / Path(cmd[cmd.index("--config") + 1]).name).is_file()
+            assert (Path("configs" if name != "edge" else "deploy") / Path(cmd[cmd.index("--config") + 1]).name
+                    ).is_file()
         assert svc["image"] == "twinsync:latest" and svc["restart"] == "on-failure"
         if name != "router":  # the run secret beside the certificates (make-certs.sh writes it)
             assert cmd[cmd.index("--secret") + 1] == "/certs/run.secret"
@@ -217,6 +218,13 @@ def test_the_compose_file_and_the_units_name_real_things(tmp_path):
     unit = Path("deploy/systemd/twinsync@.service").read_text()
     assert "Restart=on-failure" in unit and "-m twinsync.services.single.%i " in unit
     assert "--secret /etc/twinsync/run.secret" in unit
+    # the edge: the plant's role (its Zenoh configuration), Basic256Sha256 with deploy init's opcua/ certificates
+    edge, opcua = services["edge"], load_config("deploy/edge.toml").edge.opcua
+    assert "/zenoh/plant.json5" in edge["command"] and "./opcua:/opcua:ro" in edge["volumes"]
+    assert opcua.security == "Basic256Sha256" and opcua.certificate == "/opcua/edge.der"
+    drop_in = _unit_keys(Path("deploy/systemd/twinsync@edge.service.d/edge.conf"))
+    assert drop_in["ExecStart"][0] == "" and drop_in["BindReadOnlyPaths"] == ["/etc/twinsync/opcua:/opcua"]
+    assert "-m twinsync.services.edge.opcua --zenoh-config /etc/twinsync/plant.json5" in drop_in["ExecStart"][1]
 
 
 def test_the_committed_zenoh_configurations_are_what_write_configs_writes(tmp_path):
@@ -229,8 +237,8 @@ def test_the_committed_zenoh_configurations_are_what_write_configs_writes(tmp_pa
 
 def test_the_image_runs_as_a_user_with_a_healthcheck_and_leaves_secrets_out():
     ignored = Path(".dockerignore").read_text().split()
-    for entry in (".venv", ".git", "runs/", "deploy/certs/", "*.key", "__pycache__", ".pytest_cache", "out/",
-                  "model.json"):
+    for entry in (".venv", ".git", "runs/", "deploy/certs/", "deploy/opcua/", "*.key", "*-key.pem", "__pycache__",
+                  ".pytest_cache", "out/", "model.json"):
         assert entry in ignored, entry
     lines = [ln.split(maxsplit=1) for ln in Path("deploy/Dockerfile").read_text().splitlines()
              if ln.strip() and not ln.startswith(("#", " "))]
@@ -310,3 +318,63 @@ def test_deploy_init_writes_the_certificates_the_secret_and_the_configs_with_the
         assert all(p.stat().st_mode & 0o777 == 0o600 for p in opcua.glob("*-key.pem"))
     again = twinsync("deploy", "init", str(out))
     assert again.returncode == 2 and "never written into" in again.stderr and len(again.stderr.splitlines()) == 1
+
+
+def test_up_deploy_secure_serves_the_plant_over_opc_ua_sign_and_encrypt_only(tmp_path, model_file, certs):
+    """``up --deploy secure --plant-opcua``: the server (as the plant's Zenoh role, under the router's access control)
+    serves with Basic256Sha256 sign-and-encrypt only: the edge's certificate reads y (the run's last, once ended);
+    an untrusted one is refused; no OPC UA security under --deploy secure is refused in one line."""
+    import asyncio
+    import socket
+
+    pytest.importorskip("asyncua")
+    from twinsync.errors import BadInput
+    from twinsync.services.edge.opcua import connect
+    from twinsync.services.edge.ua import make_certificate
+
+    port, log, opcua = free_ports(1)[0], tmp_path / "run.mcap", tmp_path
+    endpoint = f"opc.tcp://127.0.0.1:{port}/twinsync/"
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert cli.main(["up", "--deploy", "secure", "--plant-opcua", endpoint, "--model", str(model_file)]) == 2
+    assert "secure end to end" in err.getvalue() and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
+    for role in ("plant-opcua", "edge"):  # as `twinsync deploy init` writes them in opcua/
+        make_certificate(opcua, role, ["127.0.0.1"])
+    keys = {"endpoint": endpoint, "security": "Basic256Sha256", "server_certificate": str(opcua / "plant-opcua.der")}
+    edge = OpcuaEdgeConfig(**keys, certificate=str(opcua / "edge.der"), private_key=str(opcua / "edge-key.pem"))
+    # a valid certificate the server does not trust (it trusts edge.der alone): its own
+    stranger = OpcuaEdgeConfig(**keys, certificate=keys["server_certificate"],
+                               private_key=str(opcua / "plant-opcua-key.pem"), timeout_s=1.0)
+
+    async def watch() -> tuple[float, str]:
+        client = await connect(edge)
+        try:
+            with pytest.raises(BadInput, match="edge.opcua.certificate: .*BadCertificateUntrusted"):
+                await connect(stranger)
+            state = client.get_node("ns=2;s=twinsync.state")
+            while await state.read_value() != "ended":
+                await asyncio.sleep(0.05)
+            return await client.get_node("ns=2;s=twinsync.y").read_value(), client.security_policy.URI
+        finally:
+            await client.disconnect()
+
+    up = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--deploy", "secure", "--certs",
+                           str(certs), "--opcua-certs", str(opcua), "--plant-opcua", endpoint, "--clock", "lockstep",
+                           "--duration", "1", "--model", str(model_file), "--log", str(log)], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # until the server listens
+            try:
+                socket.create_connection(("127.0.0.1", port), 1.0).close()
+                break
+            except OSError:
+                assert up.poll() is None and time.monotonic() < deadline, up.communicate()
+                time.sleep(0.05)
+        y, policy = asyncio.run(watch())
+        out, err = up.communicate(timeout=60)
+    finally:
+        up.kill()
+    assert up.returncode == 0 and "mutual TLS" in err, (out, err)
+    assert policy.endswith("#Basic256Sha256")
+    assert y == load_run(log).y[-1]  # the run's last sample, read over the encrypted channel
