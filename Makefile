@@ -39,7 +39,7 @@ experiment: install
 
 test: install
 	$(VENV)/bin/ruff check common services tests bench
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 lint: install
 	$(VENV)/bin/ruff check common services tests bench
