@@ -153,6 +153,10 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path, servers, certs):
                  "--log", str(tmp_path / "x.mcap"), timeout=60)
     one_line_error(r, "edge.opcua.u", "ns=2;s=twinsync.nope", "unknown")
     assert not (tmp_path / "x.mcap").exists()  # nothing started
+    r = twinsync("edge", "opcua", "--config", _config(tmp_path, endpoint=plain), "--log", str(tmp_path / "x.mcap"),
+                 timeout=60)  # u and y only: the evaluator could not score it (it scores against the truth)
+    one_line_error(r, "[edge.opcua] names no truth nodes")
+    assert not (tmp_path / "x.mcap").exists()
     (cert, _), (edge_cert, edge_key), (other, other_key) = certs["plant-opcua"], certs["edge"], certs["stranger"]
     secure_keys = {"endpoint": secure, "security": "Basic256Sha256", "server_certificate": str(cert)}
     cases = [({"endpoint": _endpoint()}, "edge.opcua.endpoint: cannot reach"),
