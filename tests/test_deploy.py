@@ -345,6 +345,7 @@ def test_up_deploy_secure_serves_the_plant_over_opc_ua_sign_and_encrypt_only(tmp
     # a valid certificate the server does not trust (it trusts edge.der alone): its own
     stranger = OpcuaEdgeConfig(**keys, certificate=keys["server_certificate"],
                                private_key=str(opcua / "plant-opcua-key.pem"), timeout_s=1.0)
+    # (real time, 3 s: the two connections and the reads fit in the run and the server's 2 s after it on a busy host)
 
     async def watch() -> tuple[float, str]:
         client = await connect(edge)
@@ -359,8 +360,8 @@ def test_up_deploy_secure_serves_the_plant_over_opc_ua_sign_and_encrypt_only(tmp
             await client.disconnect()
 
     up = subprocess.Popen([sys.executable, "-m", "twinsync.services.cli.main", "up", "--deploy", "secure", "--certs",
-                           str(certs), "--opcua-certs", str(opcua), "--plant-opcua", endpoint, "--clock", "lockstep",
-                           "--duration", "1", "--model", str(model_file), "--log", str(log)], stdout=subprocess.PIPE,
+                           str(certs), "--opcua-certs", str(opcua), "--plant-opcua", endpoint, "--clock", "realtime",
+                           "--duration", "3", "--model", str(model_file), "--log", str(log)], stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
