@@ -67,6 +67,7 @@ from twinsync.wire.messages import (
     ErrorSample,
     FaultEvent,
     LinkEvent,
+    NetChange,
     Rejection,
     TwinSample,
     UplinkSample,
@@ -206,7 +207,9 @@ class Evaluation:
         tally.recovery = RecoveryStream(Ts, 2 * horizon, self.outages.unfated)  # re-syncs, once outages are known
         self.stale = KWindows()  # twin samples flagged stale
         self.taken: set[bytes] = set()  # control payloads taken (a retained one may come by the subscription too)
-        self.early_end: tuple | None = None  # lockstep: an end come before the start (payload, message, arrival ns)
+        # lockstep: an end or a link's /net come before the start (their keys may overtake it, via a router), held to
+        # be logged after it on the run's time: (payload, message, arrival ns)
+        self.early: list[tuple] = []
         self.run_id = sh.run_id  # the run's id (None: not given; the start's, once it comes, goes into the log)
         self.pending: list = []  # the log records of the loop turn, not yet written (one write_many per turn)
         sh.on_rejection = self.log_rejection  # (before the get: what it refuses is logged, never published)
@@ -251,7 +254,7 @@ class Evaluation:
                 print(tally.live_line(), flush=True)
             if tally.complete(clock, outages.lost) or tally.stalled(now, stall_timeout):
                 with self.sh.critical():
-                    self._log_early_end(None)  # (no start came: at its arrival)
+                    self._log_early(None)  # (no start came: at their arrival)
                 return
             if self.drain and item is not None:
                 time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
@@ -321,23 +324,23 @@ class Evaluation:
                 self.taken.add(payload)
                 if from_get and msg.kind == "start" and _under_way(msg.body):
                     tally.joined(_current_sample(msg.body))
-            if msg.kind == "end" and tally.awaits_grid:  # (another key: it may overtake the start, via a router)
-                self.early_end = (payload, msg, arrival_ns)  # logged after the start, on the run's time
-                tally.record(msg, now, arrival_ns)
-                return
+        if tally.awaits_grid and (cls is NetChange or (cls is Control and msg.kind == "end")):
+            self.early.append((payload, msg, arrival_ns))  # (neither makes a record of its own: none is lost)
+            tally.record(msg, now, arrival_ns)
+            return
         self._write(CHANNELS[cls], payload, payload, tally.log_time_ns(msg, arrival_ns), arrival_ns, out)
         for d in tally.record(msg, now, arrival_ns):  # error samples, alarm changes
             # (logged_json: the bytes json_bytes(to_obj(d)) would give; the live view gets encode's)
             self._write(CHANNELS[type(d)], logged_json(d), None if self.live is None else encode(d),
                         tally.log_time_ns(d, arrival_ns), arrival_ns, out)
         if cls is Control and msg.kind == "start":
-            self._log_early_end(out)
+            self._log_early(out)
 
-    def _log_early_end(self, out: list | None) -> None:
-        """The end held until the start came (lockstep), logged now."""
-        if self.early_end is not None:
-            (data, end, arrival_ns), self.early_end = self.early_end, None
-            self._write(CHANNELS[Control], data, data, self.tally.log_time_ns(end, arrival_ns), arrival_ns, out)
+    def _log_early(self, out: list | None) -> None:
+        """What was held until the start came (lockstep: :attr:`early`), logged now."""
+        early, self.early = self.early, []
+        for data, msg, arrival_ns in early:
+            self._write(CHANNELS[type(msg)], data, data, self.tally.log_time_ns(msg, arrival_ns), arrival_ns, out)
 
     def _write(self, channel: tuple, data: bytes, live_data: bytes | None, log_ns: int, arrival_ns: int,
                out: list | None) -> None:
