@@ -20,6 +20,7 @@ from twinsync.logs.run_log import TOPICS as RUN_TOPICS
 from twinsync.logs.run_log import schema_for as run_schema_for
 from twinsync.logs.segment_paths import default_fleet_log
 from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.nodes.rejections import FINAL, RejectionTally, excerpt
 from twinsync.scoring.result import to_json
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
@@ -34,7 +35,8 @@ from twinsync.wire.fleet import (
     schema_for,
     stage_of,
 )
-from twinsync.wire.messages import Control
+from twinsync.wire.messages import Control, Rejection
+from twinsync.wire.messages import encode as encode_message
 
 SCHEMAS = {cls: schema_for(cls) for cls in TOPICS}
 CHUNK_BYTES = 256 * 1024  # MCAP chunk size (see _open_log)
@@ -128,17 +130,20 @@ def body(sh: Shell) -> int:
 def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox, live) -> int:
     """Take every stream of the fleet's run (``inbox``) into ``log`` (and ``live``) until it is complete; score it."""
     args = sh.args
-    with log:
-        if live is not None and args.live_wait is not None:
-            live.hold_start(args.live_wait)
-        sh.announce("evaluator")
-        sh.wait_for({"plant", "proxy"} | fs.twin_services())
-        sh.realtime_settled()
-        print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
-        run = FleetEvaluation(sh, fs, log)
-        complete = run.take_all(inbox)
-        result, complete = run.score(model, path, complete)
-        finish_run(sh, log, result, path)
+    try:
+        with log:
+            run = FleetEvaluation(sh, fs, log)  # (from now on, its own rejections are logged)
+            if live is not None and args.live_wait is not None:
+                live.hold_start(args.live_wait)
+            sh.announce("evaluator")
+            sh.wait_for({"plant", "proxy"} | fs.twin_services())
+            sh.realtime_settled()
+            print(f"evaluator: fleet of {fs.n}, logging to {path}", flush=True)
+            complete = run.take_all(inbox)
+            result, complete = run.score(model, path, complete)
+            finish_run(sh, log, result, path)
+    finally:
+        sh.on_rejection = _counted_only  # (the log is finished)
     if args.json:
         print(json.dumps(to_json(result), indent=2), flush=True)
     else:
@@ -168,6 +173,9 @@ class FleetEvaluation:
         self.lockstep = cfg.clock == "lockstep"
         self.Ts_ns = round(cfg.plant.Ts * 1e9)
         self.early: list[tuple] = []  # data before the start message
+        #: every service's rejections logged (a sharded fleet's twin processes each apart), and the evaluator's own
+        self.rejections = RejectionTally(workers=fs.fleet.buckets is not None)
+        sh.on_rejection = self.own_rejection
 
     def take_all(self, inbox) -> bool:
         """The loop: every item taken, a live line each second, until the run is complete (True) or stalled, or a
@@ -199,9 +207,12 @@ class FleetEvaluation:
         if suffix.startswith("control/"):
             self.take_control(key, payload, arrival_ns, now)
             return
+        if suffix.startswith("rejected/"):
+            self.take_rejection(key, suffix[len("rejected/"):], payload, arrival_ns, now)
+            return
         cls, where = stage_of(suffix)
         if cls is None or (cls is FleetTwinPart and rows is None) or (cls is FleetTwin and rows is not None):
-            if not suffix.startswith(("alive/", "rejected/")):  # (the services' rejections: counted by each)
+            if not suffix.startswith("alive/"):
                 sh.count_bad(key, "not a fleet key")
             return
         if tally.n is None and len(self.early) < MAX_EARLY:
@@ -227,6 +238,47 @@ class FleetEvaluation:
     def _grid_ns(self, k: int) -> int:
         """Lockstep: sample k's log time (Unix ns) on the run's virtual grid, t0 + k Ts."""
         return self.tally.t0_ns + k * self.Ts_ns
+
+    def take_rejection(self, key: str, service: str, payload: bytes, arrival_ns: int, now: float) -> None:
+        """A service's rejection report (on ``rejected/<service>``; a sharded fleet's twin processes each as
+        ``twin-<worker>``): checked (:class:`~twinsync.nodes.rejections.RejectionTally`), logged on ``/rejected``,
+        summed into the run's summary."""
+        msg = self.sh.decode(key, payload, Rejection)
+        if msg is None:
+            return
+        why = (Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
+               if msg.service != service else self.rejections.problem(msg, now))
+        if why is not None:
+            self.sh.count_bad(key, why)
+            return
+        self.log_rejection(msg, payload, arrival_ns)
+
+    def log_rejection(self, msg: Rejection, payload: bytes, arrival_ns: int) -> None:
+        """A rejection on ``/rejected``, at its sample's place on the grid in lockstep (the run's end for a final
+        count), when it arrived in real time."""
+        log_ns = arrival_ns
+        if self.lockstep and self.tally.n is not None:
+            k = msg.k if msg.k is not None and 0 <= msg.k < self.tally.n else self.tally.n
+            log_ns = self._grid_ns(k)
+        with self.sh.critical():
+            self.log.write_json(RUN_TOPICS[Rejection], *run_schema_for(Rejection), payload, log_ns, arrival_ns)
+        self.rejections.add(msg, time.monotonic())
+
+    def own_rejection(self, msg: Rejection) -> None:
+        """The evaluator's own rejection report (the shell's ``on_rejection``): logged, never published."""
+        self.log_rejection(msg, encode_message(msg), time.time_ns())
+
+    def final_counts(self) -> dict:
+        """The evaluator's own counts logged as final ones where the rate held them back, then every service's
+        summed (:meth:`~twinsync.nodes.rejections.RejectionTally.summary`); what it refuses after this is counted
+        only (the log is finishing)."""
+        sh = self.sh
+        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
+        for (key, reason), count in sh.rejections.counts.items():
+            if self.rejections.latest.get(("evaluator", key, reason)) != count:
+                self.own_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, FINAL, None, count))
+        sh.on_rejection = _counted_only
+        return self.rejections.summary()
 
     def take_control(self, key: str, payload: bytes, arrival_ns: int, now: float) -> None:
         """A control message: the start (the fleet's; then what came before it is taken) or the end, logged."""
@@ -268,17 +320,17 @@ class FleetEvaluation:
 
     def score(self, model, path: Path, complete: bool) -> tuple[dict, bool]:
         """The fleet's result (nothing to score: the counts only, incomplete), and whether the run is complete."""
-        sh, fs, tally, cfg = self.sh, self.fs, self.tally, self.sh.cfg
-        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
+        fs, tally, cfg = self.fs, self.tally, self.sh.cfg
+        rejected = self.final_counts()
         samples = tally.samples()
         if not complete:
             print(f"evaluator: warning: scoring an incomplete fleet run ({samples})", file=sys.stderr, flush=True)
         try:
-            result = result_of(tally, fs.fleet, model, cfg.clock, complete, sum(sh.bad.values()), str(path))
+            result = result_of(tally, fs.fleet, model, cfg.clock, complete, rejected, str(path))
         except ValueError as exc:  # no tick with both truth and twin output (e.g. every twin process gone)
             print(f"evaluator: warning: nothing to score ({exc})", file=sys.stderr, flush=True)
             complete = False
-            result = result_of(tally, fs.fleet, None, cfg.clock, False, sum(sh.bad.values()), str(path), score=False)
+            result = result_of(tally, fs.fleet, None, cfg.clock, False, rejected, str(path), score=False)
         finally:
             tally.close()
         if self.rows is not None:
@@ -286,6 +338,10 @@ class FleetEvaluation:
             for pid, rec in per_plant.items():
                 result["plants"].setdefault(pid, {}).update(rec)
         return result, complete
+
+
+def _counted_only(_msg: Rejection) -> None:
+    """A rejection once the log is finishing: counted by the shell, logged nowhere."""
 
 
 def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:

@@ -76,6 +76,7 @@ def body(sh: Shell) -> int:
                 put_trace.append((k, (now - t0_ns) // 1000, (t1 - now) // 1000, (t2 - t1) // 1000,
                                   (_runqueue_wait_ns() - rq0) // 1000))
     off = sum(loop.beam(i)["samples_off_beam"] for i in range(fs.n))
+    sh.report_final()  # before the end: the evaluator's summary holds the exact counts
     sh.publish(sh.keys.control("end"), Control(sh.keys.plant, "end", {"n": n, "samples_off_beam": off}))
     print(f"plant: sent {n} ticks of {fs.n} plants ({n * fs.n} samples)", flush=True)
     if lateness is not None:

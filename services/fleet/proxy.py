@@ -179,6 +179,8 @@ def body(sh: Shell) -> int:
             elif isinstance(link, Rejected):
                 sh.count_bad(item[0], link.reason)
             else:
+                if s.k == cfg.n_samples - 1:  # the run's last link event: the final counts before it
+                    sh.report_final()
                 fs.publish("link", link)
                 if not realtime:  # exactly one frame per tick, possibly empty
                     _publish_cloud(fs, s.k, links.release(s.k, time.time_ns()), bucket)

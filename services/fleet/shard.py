@@ -36,6 +36,7 @@ from twinsync.fleet.shard import bucket_plants, load_state, newcomer_takes, orph
 from twinsync.limits import Limits, Refusal
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import RealtimeClock
+from twinsync.nodes.rejections import WORKER_PREFIX
 from twinsync.services.fleet.shell import FleetShell, initial_workers
 from twinsync.services.runtime.shell import PEER_GRACE_S, BadInput, Shell, arrivals_until, get, get_nowait, peer_gone
 from twinsync.twins import TwinContext, twin_class
@@ -263,6 +264,8 @@ class Worker:
             y, newest, health, est, alarm = ((getattr(ts[0], c) if len(ts) == 1 else np.concatenate(
                 [getattr(t, c) for t in ts])).tolist() for c in ("y", "newest", "health", "sync_est", "alarm"))
             plants = got[bs[0]][0] if len(bs) == 1 else tuple(i for b in bs for i in got[b][0])
+            if k == self.n - 1:  # this worker's last part: its final rejection counts before it
+                self.sh.report_final()
             self.fs.publish(f"twin/{self.me}", FleetTwinPart(self.arch, self.me, tuple(bs), k, k * self.Ts,
                                                              time.time_ns(), plants, y, newest, health, est, alarm))
             if self.sh.args.die_at is not None and k >= self.sh.args.die_at:
@@ -500,6 +503,7 @@ def body(sh: Shell, fs: FleetShell, model) -> int:
         raise BadInput(f"worker {me!r} is not one of the run's initial twin processes ({', '.join(initial)}); "
                        "one more is started with --join")
     w = Worker(sh, fs, model, me)
+    sh.reports.reporter = f"{WORKER_PREFIX}{me}"  # (each twin process's rejections counted apart: twin-<me>)
     ctl = sh.subscribe(sh.keys.control_all)
     evaluator = sh.watch("evaluator")
     w.declare()

@@ -100,7 +100,7 @@ class FleetShell:
         try:
             return decode(item[1], cls, self.n)
         except WireError as exc:
-            self.sh.count_bad(item[0], str(exc))
+            self.sh.count_bad(item[0], Refusal("malformed", str(exc)))
             return None
 
     def start_body(self, t0_ns: int) -> dict:

@@ -102,6 +102,12 @@ def _publish(fs: FleetShell, arch: str, k: int, Ts: float, ticks) -> None:
                                  [t.sync_est for t in ticks], [t.alarm for t in ticks]))
 
 
+def _final_counts(sh: Shell, k: int, n: int) -> None:
+    """Before the run's last output (k = n - 1): the final rejection counts, into the evaluator's summary."""
+    if k == n - 1:
+        sh.report_final()
+
+
 def body(sh: Shell) -> int:
     fs = FleetShell(sh)
     cfg = sh.cfg
@@ -164,6 +170,7 @@ def body(sh: Shell) -> int:
             if (why := vec.receive(frame)) is not None:
                 sh.count_bad(item[0], why)
                 continue
+            _final_counts(sh, k, n)
             vec.publish(fs, arch, k, Ts)
             k += 1
         elif lockstep:
@@ -178,6 +185,7 @@ def body(sh: Shell) -> int:
                 sh.count_bad(item[0], out[0].reason)
                 continue
             for j in range(len(out[0])):
+                _final_counts(sh, k, n)
                 _publish(fs, arch, k, Ts, [o[j] for o in out])
                 k += 1
         else:
@@ -191,6 +199,7 @@ def body(sh: Shell) -> int:
                         for i, p in zip(frame.plant, frame.packets(), strict=True):
                             nodes[i].receive((p,))
             lateness.record(time.time_ns() - due)
+            _final_counts(sh, k, n)
             if vec is not None:
                 vec.publish(fs, arch, k, Ts)
             else:

@@ -49,7 +49,10 @@ class RejectionReporter:
     def __init__(self, name: str, plant: str, publish: Callable[[Rejection], None]) -> None:
         self.name = name
         self.plant = plant
-        self._publish = publish  # (a report on <prefix>/rejected/<name>)
+        #: the service its reports name, and are published under (``<prefix>/rejected/<reporter>``): its own name,
+        #: or a sharded fleet's twin process's (``twin-t0``), so that the evaluator counts each process apart
+        self.reporter = name
+        self._publish = publish  # (a report on <prefix>/rejected/<reporter>)
         self.bad: Counter = Counter()  # dropped messages per key
         self.limiter = RejectionLimiter()  # ... per (key, reason), exactly
         #: where this service's Rejection messages go (default: published on <prefix>/rejected/<name>)
@@ -73,7 +76,7 @@ class RejectionReporter:
             k = getattr(why, "k", None) if k is None else k
             if k is not None and not -(2**63) <= k < 2**63:
                 k = None
-            self.reject(Rejection(self.plant, self.name, key, reason, excerpt(why), k, n))
+            self.reject(Rejection(self.plant, self.reporter, key, reason, excerpt(why), k, n))
 
     def report_final(self) -> None:
         """Tell the evaluator every count the rate held back (:meth:`RejectionLimiter.unreported`), as its final
@@ -82,7 +85,7 @@ class RejectionReporter:
         if self.name not in REPORTING_SERVICES:
             return
         for key, reason, n in self.limiter.unreported():
-            self.reject(Rejection(self.plant, self.name, key, reason, FINAL, None, n))
+            self.reject(Rejection(self.plant, self.reporter, key, reason, FINAL, None, n))
 
     def reject(self, msg: Rejection) -> None:
         """Tell the evaluator of a rejection (or hand it to :attr:`on_rejection`); never fails the service."""

@@ -115,7 +115,8 @@ class Shell:
         self.session: zenoh.Session = self.link.session
         self._closing = self.link.closing  # set once the subscriber callbacks drop what arrives (a shard reads it)
         self.peers = Peers(name, self.link, args, self.hooks)
-        self.reports = RejectionReporter(name, self.keys.plant, lambda msg: self.publish(self.keys.rejected(name), msg))
+        self.reports = RejectionReporter(name, self.keys.plant,
+                                         lambda msg: self.publish(self.keys.rejected(self.reports.reporter), msg))
         auth = getattr(self.link, "auth", None)  # the run's id: --run-id, else its secret's (run_start.run_id_for)
         run_id = getattr(args, "run_id", None) or (auth.run_id[:RUN_ID_HEX] if auth is not None else None)
         self.intake = Intake(self.keys, cfg, self.reports.count_bad, self.hooks, run_id)

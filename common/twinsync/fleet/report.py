@@ -17,23 +17,26 @@ from twinsync.logs.mcap_log import LogError, LogScan
 from twinsync.logs.run_log import TOPICS as RUN_TOPICS
 from twinsync.logs.run_log import RunMeta
 from twinsync.nodes.fleet_tally import FleetTally
+from twinsync.nodes.rejections import from_log, refused_phrase
 from twinsync.scoring.result import FleetResult, FleetSummary
 from twinsync.sysid.model import IdentifiedModel
 from twinsync.wire.fleet import TOPICS, FleetError, FleetTwinPart, decode
-from twinsync.wire.messages import Control, WireError
+from twinsync.wire.messages import Control, Rejection, WireError
 
 CONTROL_TOPIC = RUN_TOPICS[Control]
+REJECTED = RUN_TOPICS[Rejection]
 _CONTROL = msgspec.json.Decoder(Control)
 
 
 def result_of(tally: FleetTally, fleet: Fleet, model: IdentifiedModel | None, clock: str, complete: bool,
-              bad_messages: int, log: str, score: bool = True) -> FleetResult:
+              rejected: dict, log: str, score: bool = True) -> FleetResult:
     """The fleet result object (``twinsync up --fleet --json``, the log's ``summary``) of a tally taken in whole;
-    ``score=False``: without metrics (nothing to score: no tick with both truth and twin output)."""
+    ``rejected``: every service's refusals (:func:`twinsync.nodes.rejections.summarize`), ``bad_messages`` their
+    total; ``score=False``: without metrics (nothing to score: no tick with both truth and twin output)."""
     per, metrics = tally.scores(fleet.configs(), model) if score else ({}, {})
     summary = FleetSummary(plants=fleet.n, arch=tally.arch, clock=clock, complete=complete, samples=tally.samples(),
-                           packets_lost=int(tally.lost.sum()), metrics=metrics, bad_messages=bad_messages)
-    result = FleetResult(fleet=summary, plants=per, log=log)
+                           packets_lost=int(tally.lost.sum()), metrics=metrics, bad_messages=rejected["total"])
+    result = FleetResult(fleet=summary, plants=per, log=log, rejected=rejected)
     if (lateness := tally.lateness_summary()) is not None:
         result.lateness = lateness
     return result
@@ -44,7 +47,7 @@ def is_fleet_log(scan: LogScan) -> bool:
 
 
 def fleet_log_result(path: str) -> FleetResult:
-    """The result of a fleet's MCAP log (as its evaluator computed it, ``bad_messages`` from its summary);
+    """The result of a fleet's MCAP log (as its evaluator computed it; the refusals from ``/rejected``);
     LogError (one line) for a file that is not a readable fleet log."""
     scan = LogScan(path)
     md = scan.metadata
@@ -64,7 +67,9 @@ def fleet_log_result(path: str) -> FleetResult:
         tally.cloud_frames = sum(1 for p in bucket_plants(fleet.ids, fleet.buckets) if p)
     stages = {t: c for c, t in TOPICS.items() if c not in (FleetError, FleetTwinPart)}  # (the parts: in the rows)
     try:
-        for chunk in scan.chunks([CONTROL_TOPIC, *stages], times=True):
+        rejections: list = []  # the /rejected messages, each a JSON object
+        for chunk in scan.chunks([CONTROL_TOPIC, REJECTED, *stages], times=True):
+            rejections += [json.loads(payload) for _, _, payload in chunk.get(REJECTED, ())]
             for _, _, payload in chunk.get(CONTROL_TOPIC, ()):
                 msg = _CONTROL.decode(payload)
                 if msg.kind == "start" and tally.n is None:
@@ -80,9 +85,8 @@ def fleet_log_result(path: str) -> FleetResult:
                         tally.record(msg, 0.0, arrival_ns)
         if tally.n is None:
             raise LogError(f"{path}: no fleet start message in the log")
+        result = result_of(tally, fleet, model, cfg.clock, tally.complete(), from_log(rejections), path)
         logged = json.loads(md["summary"]["json"]) if md.get("summary", {}).get("json") else {}
-        result = result_of(tally, fleet, model, cfg.clock, tally.complete(), logged.get("fleet", {}).get(
-            "bad_messages", 0), path)
         if "shard" in logged:  # who served which ticks: the evaluator's record (the log keeps the parts too)
             result["shard"] = logged["shard"]
             for pid, rec in logged.get("plants", {}).items():
@@ -119,6 +123,8 @@ def format_fleet(result: dict, per_plant: bool = False) -> str:
     for name, s in (result.get("lateness") or {}).items():
         p99 = "" if s.get("p99_ms") is None else f" (p99 {s['p99_ms']:.2f} ms)"
         lines.append(f"  late ticks {name}: {s['late_ticks']} of {s['ticks']}{p99}")
+    if (rej := result.get("rejected")) and rej["total"]:
+        lines.append(f"  {refused_phrase(rej)}; /rejected in the log, by reason in --json)")
     if (sh := result.get("shard")) is not None:
         lines.append(f"  sharded in {sh['buckets']} buckets over twin processes {', '.join(sh['workers'])}: "
                      f"{sh['missing_bucket_ticks']} bucket ticks not served, {sh['duplicates']} duplicates")

@@ -28,6 +28,7 @@ MAX_KEYS = 64  # distinct keys counted per service; further ones are counted und
 MAX_REASONS = 32  # distinct reasons counted per key; further ones as "other"
 OTHER_KEY = "(other keys)"
 SERVICES = ("plant", "proxy", "twin")  # the services whose rejections the evaluator takes from the wire
+WORKER_PREFIX = "twin-"  # ... and a sharded fleet's twin processes' (``twin-t0``: each its own counts)
 MAX_TRIPLES = len(SERVICES) * (MAX_KEYS + 1) * (MAX_REASONS + 1)
 
 _NUMBER = re.compile(r"-?\d[\d.e+-]*")
@@ -97,15 +98,17 @@ class RejectionLimiter:
 
 
 class RejectionTally:
-    """The evaluator's record of the rejections logged: the latest count of each (service, key, reason)."""
+    """The evaluator's record of the rejections logged: the latest count of each (service, key, reason).
+    ``workers``: a sharded fleet's, whose twin processes report each as its own service, ``twin-<worker>``."""
 
-    def __init__(self) -> None:
+    def __init__(self, workers: bool = False) -> None:
         self.latest: dict[tuple[str, str, str], int] = {}
         self._when: dict[tuple[str, str, str], float] = {}
+        self.workers = workers
 
     def problem(self, msg: Rejection, now: float) -> Refusal | None:
         """Why a rejection from the wire is not one a service of this run sends (None: log it)."""
-        if msg.service not in SERVICES:
+        if msg.service not in SERVICES and not (self.workers and msg.service.startswith(WORKER_PREFIX)):
             return Refusal("bad-rejection", f"a rejection from {excerpt(msg.service, 32)!r}, not a service of "
                                             f"the run's ({', '.join(SERVICES)})")
         triple = (msg.service, msg.key, msg.reason)
@@ -143,6 +146,12 @@ def summarize(latest: dict[tuple[str, str, str], int]) -> dict:
             "by_service": {s: dict(sorted(c.items())) for s, c in sorted(by.items())}}
 
 
+def refused_phrase(summary: dict) -> str:
+    """A summary (:func:`summarize`) for people: ``5 messages refused (proxy 3, twin 2``, the caller closing it."""
+    per = ", ".join(f"{svc} {sum(c.values())}" for svc, c in summary["by_service"].items())
+    return f"{summary['total']} messages refused ({per}"
+
+
 def from_log(objs) -> dict:
     """The summary of a log's ``/rejected`` messages (JSON objects), as :meth:`RejectionTally.summary`."""
     latest: dict[tuple[str, str, str], int] = {}
@@ -156,4 +165,5 @@ def from_log(objs) -> dict:
 
 
 __all__ = ["EVERY_S", "FINAL", "FIRST", "MAX_KEYS", "MAX_REASONS", "MAX_TRIPLES", "OTHER_KEY", "RejectionLimiter",
-           "RejectionTally", "SERVICES", "excerpt", "from_log", "reason_of", "summarize"]
+           "RejectionTally", "SERVICES", "WORKER_PREFIX", "excerpt", "from_log", "reason_of", "refused_phrase",
+           "summarize"]

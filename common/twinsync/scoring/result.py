@@ -277,6 +277,7 @@ class FleetResult(Record, kw_only=True):
     log: str
     lateness: dict[str, Any] | UnsetType = UNSET  # real time: each process's late ticks
     shard: dict[str, Any] | UnsetType = UNSET  # sharded: who served which buckets
+    rejected: dict[str, Any] | UnsetType = UNSET  # every service's refusals: total, by service (or worker), reason
 
 
 def to_json(result: Any) -> Any:

@@ -19,6 +19,7 @@ from pathlib import Path
 from twinsync.logs.mcap_log import LogError
 from twinsync.logs.run_log import RunData
 from twinsync.logs.segments import load_stitched
+from twinsync.nodes.rejections import refused_phrase
 from twinsync.report.table import format_table, network_phrase
 from twinsync.services.cli import args as ca
 
@@ -88,9 +89,7 @@ def _notes(runs: list[RunData], results: list[dict] | None = None) -> list[str]:
     for r in runs:
         rej = r.rejected
         if rej["total"]:
-            per = ", ".join(f"{svc} {sum(c.values())}" for svc, c in rej["by_service"].items())
-            out.append(f"note: {r.path}: {rej['total']} messages refused ({per}; /rejected in the log, by reason "
-                       "in --json)")
+            out.append(f"note: {r.path}: {refused_phrase(rej)}; /rejected in the log, by reason in --json)")
         if r.partial:
             of = f" of {r.expected}" if r.expected is not None else ""
             end = "" if r.ended else "; the plant's end is missing"
