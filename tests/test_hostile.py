@@ -400,3 +400,32 @@ def test_a_model_file_with_absurd_coefficients_is_refused(model_seed0, field, va
     d[field] = value
     with pytest.raises(ValueError, match=field):
         IdentifiedModel.from_dict(d)
+
+
+def test_a_realtime_frame_delivering_a_packet_more_often_than_its_link_is_refused():
+    """Real time (a frame a delivered packet, no tick): a copy of a frame already taken (a same-run replay, its MAC
+    genuine), a lost packet filled in, a third copy of a duplicated one -- each refused as a duplicate, never
+    taken; every genuine delivery is (a packet whose fate has not come yet: up to two copies)."""
+    rng = np.random.default_rng(11)
+    ev = EvaluatorNode(Ts, now=0.0, clock="realtime", limits=H.LIM, arch="holder")
+    assert ev.check(start := Control("p0", "start", {"n": N, "Ts": Ts}), 0.0) is None
+    ev.record(start, 0.0)
+    genuine, forged = 0, 0
+    for k in range(N):
+        t, lost, copies = k * Ts, bool(rng.random() < 0.2), 1 + int(rng.random() < 0.2)
+        copies = 0 if lost else copies
+        link = LinkEvent("p0", k, t, lost, 0.01, 1000 + k, None if lost else 5_000 + k, "random" if lost else None,
+                         copies)
+        assert ev.check(link, k * 1e-3) is None
+        ev.record(link, k * 1e-3)
+        frame = CloudFrame("p0", None, (Delivered(k, t, 0.01, 0.1, 1000 + k, 5_000 + k),))
+        for _ in range(copies):
+            assert ev.check(frame, k * 1e-3) is None, k
+            ev.record(frame, k * 1e-3)
+            genuine += 1
+        why = ev.check(frame, k * 1e-3)  # one more: a replay, a filled-in loss
+        assert why is not None and why.code == "duplicate", (k, why)
+        forged += 1
+    assert ev.delivered == genuine and forged == N
+    early = CloudFrame("p0", None, (Delivered(N - 1, (N - 1) * Ts, 0.0, 0.1, 1, 2),) * 3)
+    assert EvaluatorNode(Ts, now=0.0, clock="realtime", limits=H.LIM).check(early, 0.0).code == "duplicate"

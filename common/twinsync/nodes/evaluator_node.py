@@ -64,8 +64,46 @@ from twinsync.wire.run_start import MAX_SAMPLES, start_problem
 LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
+LEDGER_KEPT = 100_000  # packet indices a DeliveryLedger holds at most (1000 s at 100 Hz)
 MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
 _CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
+
+
+class DeliveryLedger:
+    """Real time: each packet's copies as its link fate says (0 if lost; :data:`MAX_COPIES` while its fate has not
+    come) against the deliveries taken in cloud frames. Bounded: the oldest :data:`LEDGER_KEPT` / 2 indices are
+    forgotten once it holds more (a frame's packets are recent ones)."""
+
+    def __init__(self) -> None:
+        self.copies: dict[int, int] = {}
+        self.delivered: dict[int, int] = {}
+
+    def fate(self, k: int, copies: int) -> None:
+        self.copies[k] = copies
+        self._bound(self.copies)
+
+    def problem(self, ks) -> Refusal | None:
+        """Why a frame delivering packets ``ks`` delivers one more often than its link does (None: it does not)."""
+        count: dict[int, int] = {}
+        for k in ks:
+            count[k] = count.get(k, 0) + 1
+        for k, c in count.items():
+            allowed = self.copies.get(k, MAX_COPIES)
+            if self.delivered.get(k, 0) + c > allowed:
+                return Refusal("duplicate", f"packet k={k} delivered more often than its link delivers it "
+                                            f"({allowed} {'copy' if allowed == 1 else 'copies'})", k)
+        return None
+
+    def take(self, ks) -> None:
+        for k in ks:
+            self.delivered[k] = self.delivered.get(k, 0) + 1
+        self._bound(self.delivered)
+
+    @staticmethod
+    def _bound(d: dict[int, int]) -> None:
+        if len(d) > LEDGER_KEPT:
+            for k in sorted(d)[: LEDGER_KEPT // 2]:
+                del d[k]
 
 
 def _packets(frame: CloudFrame) -> list:
@@ -234,6 +272,9 @@ class EvaluatorNode:
         self.recovery: RecoveryStream | None = None  # the re-syncs after a twin's gaps and proxy outages, if set
         self.logged = dict.fromkeys(STREAMS.values(), 0)  # samples taken (and logged) per stream
         self.duplicates = dict.fromkeys(STREAMS.values(), 0)  # refused: index seen before
+        #: real time: the copies of each packet the link said it delivers (its fate) and the deliveries taken, so that
+        #: a frame delivering a packet more often (a replayed frame, a lost one filled in) is refused
+        self._copies = DeliveryLedger()
         self.too_late = 0  # truth or twin samples refused: their index was scored or given up already
         self.unpaired = 0  # indices given up: a truth without its twin output or the reverse
         self.held_max = 0  # most samples held at once awaiting their partner
@@ -419,7 +460,7 @@ class EvaluatorNode:
             if p.crc is None or sample_crc(p.k, p.t, p.u, p.y) == p.crc:  # a corrupted copy is the link's
                 if (why := self.limits.values(p.k, p.t, p.u, p.y)) is not None:
                     return why
-        return None
+        return self._copies.problem(p.k for p in msg.packets) if msg.tick is None else None
 
     def joined(self, k: int | None) -> None:
         """This evaluator joined the run under way (a restart), at about sample k (None: where the next truth
@@ -477,11 +518,14 @@ class EvaluatorNode:
         if cls is LinkEvent:
             self.links += 1
             self.lost += bool(msg.lost)
+            self._copies.fate(msg.k, 0 if msg.lost else msg.copies)
         elif cls is UplinkSample:
             self.uplinks += 1
         elif cls is CloudFrame:
             self.frames += 1
             self.delivered += len(msg.packets)
+            if msg.tick is None:
+                self._copies.take(p.k for p in msg.packets)
         elif cls is NetChange:
             self.net_changes += 1
             self.score.links.change(msg.k, msg.label)
