@@ -23,8 +23,8 @@ def test_experiment_json_of_one_seed_and_of_several_is_the_schema(tmp_path):
     r = twinsync("experiment", "--duration", "5", "--no-plots", "--json", "--arch", "all")
     assert r.returncode == 0, r.stderr
     one = _decodes_whole(r.stdout, RunResult)
-    assert set(one.architectures) == {"controller-copy", "kalman", "kalman-nowcast", "pid-tracking",
-                                      "pid-feedforward", "ukf"}
+    assert set(one.architectures) == {"controller-copy", "kalman", "kalman-nowcast",
+                                      "kalman-input-nowcast", "pid-tracking", "pid-feedforward", "ukf"}
     r = twinsync("experiment", "--duration", "5", "--no-plots", "--json", "--arch", "paper", "--seeds", "2")
     assert r.returncode == 0, r.stderr
     many = _decodes_whole(r.stdout, SeedsResult)

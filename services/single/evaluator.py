@@ -90,6 +90,9 @@ CHANNELS = {cls: (topic, *schema_for(cls)) for cls, topic in TOPICS.items()}  # 
 # woke the main thread for each of them: at 1 kHz (five messages a sample) that cost about 0.3 of a CPU more
 # (bench_services.py, 8.2 against 5.5 CPU-s a 10 s run); arrivals keep their stamps, taken as they come
 REALTIME_TURN_S = 0.002
+#: s: once the run is complete, how long the evaluator still takes the rejection reports queued behind a flood (a
+#: service's final counts held back behind hostile messages that filled the inbox), at most; none when it is empty
+REPORTS_DRAIN_S = 0.5
 
 
 def parser() -> ServiceParser:
@@ -255,9 +258,27 @@ class Evaluation:
             if tally.complete(clock, outages.lost) or tally.stalled(now, stall_timeout):
                 with self.sh.critical():
                     self._log_early(None)  # (no start came: at their arrival)
+                    self.drain_reports()
                 return
             if self.drain and item is not None:
                 time.sleep(REALTIME_TURN_S)  # what arrives meanwhile is stamped by the callback and queued
+
+    def drain_reports(self) -> None:
+        """The run is over: the services' rejection reports still queued (behind a flood that filled the inbox, a
+        final count may come after the data it preceded) are taken, for at most :data:`REPORTS_DRAIN_S` and until
+        the inbox is empty; anything else queued is not the run's any more and is left."""
+        prefix = self.sh.keys.prefix + "/rejected/"
+        end = time.monotonic() + REPORTS_DRAIN_S
+        item = get_nowait(self.inbox)
+        while item is not None:
+            if item[0].startswith(prefix):
+                self.handle(item, False, 0, time.monotonic(), self.pending)
+            if time.monotonic() >= end:
+                break
+            item = get(self.inbox, 0.05)
+        if self.pending:
+            self.log.write_many(self.pending)
+            self.pending.clear()
 
     def handle(self, item, from_get: bool, pickup: int, now: float, records: list) -> None:
         """One subscriber item (key, payload, arrival ns): taken, its log records appended to ``records`` (one

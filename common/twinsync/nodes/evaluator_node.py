@@ -843,5 +843,6 @@ class EvaluatorNode:
                 f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms | alarms {f.alarms_raised}{alarm}{late}")
 
 
-__all__ = ["BatchErrors", "BatchTaken", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT", "LATENESS_NODES", "Live",
-           "MAX_COPIES", "MAX_FRAME", "MAX_LABEL", "MAX_NET_CHANGES", "RESUMES", "RESUME_SILENCE_S", "STREAMS"]
+__all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT",
+           "LATENESS_NODES", "LEDGER_KEPT", "Live", "MAX_COPIES", "MAX_FRAME", "MAX_LABEL", "MAX_NET_CHANGES",
+           "RESUMES", "RESUME_SILENCE_S", "STREAMS"]

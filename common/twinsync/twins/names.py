@@ -46,6 +46,7 @@ ARCHITECTURES: dict[str, Architecture] = {a.name: a for a in (
                  batch=True, copies_controller=True),
     Architecture("kalman", "kalman", "II", ("2",), PaperFigures(0.0193, 11.22), batch=True, online=True),
     Architecture("kalman-nowcast", "kalman", batch=True),
+    Architecture("kalman-input-nowcast", "kalman_input", copies_controller=True),
     Architecture("pid-tracking", "pid_tracking", "III", ("3",), PaperFigures(0.0054, 1.77), batch=True),
     Architecture("pid-feedforward", "pid_tracking", "III+", ("3+",), batch=True),
     Architecture("ukf", "ukf"),
