@@ -228,7 +228,8 @@ def seeds_result(results: list[RunResult]) -> SeedsResult:
     (:func:`twinsync.scoring.headline.headline`)."""
     n = len(results)
     best = [r.bound_ratio.best for r in results]
-    ratio = BoundRatio(best=max(set(best), key=best.count), mean_abs=sum(r.bound_ratio.mean_abs for r in results) / n,
+    ratio = BoundRatio(best=max(best, key=best.count),  # (ties: the first seed's, in seed order)
+                       mean_abs=sum(r.bound_ratio.mean_abs for r in results) / n,
                        ratio=sum(r.bound_ratio.ratio for r in results) / n)
     mean = MeanOfSeeds(architectures=mean_over_seeds(results),
                        acceleration_gain=sum(r.acceleration_gain for r in results) / n,
