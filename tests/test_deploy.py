@@ -88,9 +88,11 @@ def test_the_router_refuses_a_liveliness_token_of_another_role(tmp_path, certs):
         with pytest.raises(MissingServices) as exc:
             wait_for(sessions["plant"], keys, {"evaluator"}, 1.0)
         assert exc.value.missing == {"evaluator"}
-        seen = {str(r.ok.key_expr) for r in sessions["plant"].liveliness().get(keys.alive_all, timeout=2.0)
-                if r.ok is not None}
-        assert seen == {keys.alive("twin"), keys.alive("plant")}, seen
+        want, seen, deadline = {keys.alive("twin"), keys.alive("plant")}, set(), time.monotonic() + 20.0
+        while not seen >= want and time.monotonic() < deadline:  # a get may time out on a busy host: again
+            seen = {str(r.ok.key_expr) for r in sessions["plant"].liveliness().get(keys.alive_all, timeout=2.0)
+                    if r.ok is not None}
+        assert seen == want, seen
         del tokens
 
 

@@ -31,6 +31,7 @@ from twinsync.wire.messages import (
     Control,
     Delivered,
     LinkEvent,
+    NetChange,
     Rejection,
     TruthSample,
     TwinSample,
@@ -189,6 +190,8 @@ def _evaluate(msgs: list) -> tuple[EvaluatorNode, int]:
             ev.record(m, i * 1e-3)
         else:
             refused += 1
+        refused += len(ev.refused_at_start)  # (a link change before the start that it puts outside the run)
+        ev.refused_at_start.clear()
     return ev, refused
 
 
@@ -429,3 +432,17 @@ def test_a_realtime_frame_delivering_a_packet_more_often_than_its_link_is_refuse
     assert ev.delivered == genuine and forged == N
     early = CloudFrame("p0", None, (Delivered(N - 1, (N - 1) * Ts, 0.0, 0.1, 1, 2),) * 3)
     assert EvaluatorNode(Ts, now=0.0, clock="realtime", limits=H.LIM).check(early, 0.0).code == "duplicate"
+
+
+def test_a_link_change_before_the_start_is_applied_or_refused_once_the_start_says_n():
+    """A /net may overtake the start (its key, through a router): held until the start, then applied if the run
+    holds its index, refused (counted by the caller) if not -- whatever the window allowed before n was known."""
+    ev = EvaluatorNode(Ts, now=0.0, clock="lockstep", limits=H.LIM, arch="holder")
+    inside, outside = (NetChange("p0", k, k * Ts, "hostile", {"delay_s": 0.04}, "set", 0) for k in (3, N + 5))
+    for net in (inside, outside):
+        assert ev.check(net, 0.0) is None  # n not known yet
+        ev.record(net, 0.0)
+    assert ev.net_changes == 0 and ev.early_nets == [inside, outside]
+    ev.record(Control("p0", "start", {"n": N, "Ts": Ts, "t0_ns": 0}), 0.0)
+    assert ev.net_changes == 1 and ev.early_nets == []
+    assert [(m, why.code) for m, why in ev.refused_at_start] == [(outside, "outside-run")]

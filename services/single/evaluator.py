@@ -358,9 +358,15 @@ class Evaluation:
             self._log_early(out)
 
     def _log_early(self, out: list | None) -> None:
-        """What was held until the start came (lockstep: :attr:`early`), logged now."""
+        """What was held until the start came (lockstep: :attr:`early`), logged now; a link change the start puts
+        outside the run is refused (counted) instead."""
         early, self.early = self.early, []
+        refused, self.tally.refused_at_start = self.tally.refused_at_start, []
+        for _net, why in refused:
+            self.sh.count_bad(self.sh.keys.net, why)
         for data, msg, arrival_ns in early:
+            if any(msg is net for net, _ in refused):
+                continue
             self._write(CHANNELS[type(msg)], data, data, self.tally.log_time_ns(msg, arrival_ns), arrival_ns, out)
 
     def _write(self, channel: tuple, data: bytes, live_data: bytes | None, log_ns: int, arrival_ns: int,

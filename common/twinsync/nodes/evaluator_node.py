@@ -275,6 +275,10 @@ class EvaluatorNode:
         #: real time: the copies of each packet the link said it delivers (its fate) and the deliveries taken, so that
         #: a frame delivering a packet more often (a replayed frame, a lost one filled in) is refused
         self._copies = DeliveryLedger()
+        #: link changes that came before the start (their key may overtake it), applied once it says the run's n;
+        #: those it puts outside the run are refused then, kept in :attr:`refused_at_start` for the caller to count
+        self.early_nets: list[NetChange] = []
+        self.refused_at_start: list[tuple[NetChange, Refusal]] = []
         self.too_late = 0  # truth or twin samples refused: their index was scored or given up already
         self.unpaired = 0  # indices given up: a truth without its twin output or the reverse
         self.held_max = 0  # most samples held at once awaiting their partner
@@ -425,7 +429,7 @@ class EvaluatorNode:
         if not self.score.links.accepts(msg.k):
             return Refusal("too-old", f"a link change from k={msg.k} long after samples from it on were "
                                       "scored", k)
-        if self.net_changes >= MAX_NET_CHANGES:
+        if self.net_changes + len(self.early_nets) >= MAX_NET_CHANGES:
             return Refusal("bad-profile", f"more than {MAX_NET_CHANGES} link changes", k)
         # a change applies from the proxy's next uplink sample; what this evaluator has of the plant's streams
         # may lag the proxy (its own connection), by at most the pairing buffer
@@ -527,8 +531,11 @@ class EvaluatorNode:
             if msg.tick is None:
                 self._copies.take(p.k for p in msg.packets)
         elif cls is NetChange:
-            self.net_changes += 1
-            self.score.links.change(msg.k, msg.label)
+            if self.n is None:  # before the start: applied once it says the run's n
+                self.early_nets.append(msg)
+            else:
+                self.net_changes += 1
+                self.score.links.change(msg.k, msg.label)
         elif cls is Control:
             if msg.kind == "start":
                 self.n = int(msg.body.get("n", 0))
@@ -537,6 +544,14 @@ class EvaluatorNode:
                 self.replayed = msg.body.get("replay_of") is not None
                 if msg.body.get("clock") == "realtime" and "t0_ns" in msg.body:
                     self._start_lateness(int(msg.body["t0_ns"]), float(msg.body.get("Ts", self.Ts)))
+                early, self.early_nets = self.early_nets, []
+                for net in early:
+                    if net.k < self.n:
+                        self.record(net, now)
+                    else:
+                        self.refused_at_start.append((net, Refusal(
+                            "outside-run", f"a link change from k={net.k}, before the start, outside the run "
+                                           f"(0..{self.n - 1})", net.k)))
             elif msg.kind == "end":
                 self.ended_at = now
                 n = msg.body.get("n") if isinstance(msg.body, dict) else None
