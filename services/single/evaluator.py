@@ -275,7 +275,7 @@ class Evaluation:
                 self.handle(item, False, 0, time.monotonic(), self.pending)
             if time.monotonic() >= end:
                 break
-            item = get(self.inbox, 0.05)
+            item = get(self.inbox, 0.01)  # (a report put as room frees: at once)
         if self.pending:
             self.log.write_many(self.pending)
             self.pending.clear()
