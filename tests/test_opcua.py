@@ -211,3 +211,44 @@ def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(
         assert time.monotonic() - t < 5  # a bounded close
     assert [s.k for s in got] == list(range(40)) + list(range(70, 100))
     assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]
+
+
+def test_a_server_that_stops_mid_run_ends_the_run_with_what_came(tmp_path, model_file):
+    """The plant's OPC UA server killed in the middle of a run fed by the edge, and never back: the edge says it
+    waits, gives up after give_up_s with one clear line, ends the run with what came (exit 3), counts the samples it
+    never got as a gap, and nothing hangs; every sample it published is in the log, scored."""
+    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
+
+    duration, give_up, endpoint = 30.0, 2.0, _endpoint()
+    native = RunConfig(seed=2, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
+        {"scenario.duration_s": duration})
+    edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}", edge=EdgeConfig(
+        OpcuaEdgeConfig(endpoint=endpoint, give_up_s=give_up, **TRUTH_NODES)))
+    a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
+    a["opcua"] += ["--wait-client", "60"]
+    b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
+    la, lb = ln.Launcher(colour=False), ln.Launcher(colour=False)
+    try:
+        for name, argv in a.items():
+            la.start(name, argv)
+        _wait_line(la.children["opcua"], "serving the plant")
+        for name, argv in b.items():
+            lb.start(name, argv)
+        _wait_line(lb.children["plant"], "edge: subscribed")
+        time.sleep(2.0)  # samples flowing
+        la.children["opcua"].proc.kill()  # the server stops mid-run, for good
+        killed = time.monotonic()
+        codes_b = lb.wait(60)
+        ended_s = time.monotonic() - killed
+    finally:
+        la.stop(), lb.stop()
+    out = "".join(lb.children["plant"].lines)
+    assert codes_b is not None and ended_s < give_up + 20, (codes_b, ended_s, out)  # no hang
+    assert codes_b["plant"] == INCOMPLETE_EXIT, (codes_b, out)
+    assert f"edge: no value from {endpoint} for {give_up:g} s; the run ends with what came" in out, out
+    n = round(duration / native.plant.Ts)
+    summary = next(line for line in out.splitlines() if "edge: published" in line)
+    published = int(summary.split("published ")[1].split()[0])
+    gap = int(summary.split("gap ")[1].split()[0].rstrip(",;"))
+    assert 50 < published < n and published + gap <= n, summary  # what came, and the rest counted missing
+    assert len(load_run(tmp_path / "b.mcap").y) == published  # every published sample logged
