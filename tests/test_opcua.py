@@ -23,6 +23,7 @@ from twinsync.studies.experiment import run_experiment  # noqa: E402
 from twinsync.transport.zenoh_session import free_ports  # noqa: E402
 
 TRUTH_NODES = {s: f"ns=2;s=twinsync.{s}" for s in ("r", "rdot", "setpoint", "off_beam")}
+SEED = 2  # the runs through the edge
 
 
 def _endpoint() -> str:
@@ -45,17 +46,16 @@ def _wait_line(child, text: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.05)
 
 
-def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, model_seed0):
-    """The plant (real time) served over OPC UA, a lockstep run fed by the edge from it: every sample the server had,
-    with its k (source timestamps on the Ts grid), so the twin's numbers are the in-process run's bit for bit -- the
-    native lockstep run's (tests/test_services.py) -- and the log has the native run's topics and schemas."""
-    duration, seed, endpoint = 1.0, 2, _endpoint()
-    native = RunConfig(seed=seed, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
+def _plant_and_edge(tmp_path, model_file, duration: float, endpoint: str, server_flags: list[str], **edge_fields):
+    """The native real-time run (a) with its plant served over OPC UA on ``endpoint`` (its server given
+    ``server_flags``), then a lockstep run (b) fed from it by the edge: both started, (a)'s server serving first.
+    Returns (a's configuration, a's launcher, b's launcher); the caller stops both."""
+    native = RunConfig(seed=SEED, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
         {"scenario.duration_s": duration})
     edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}",
-                               edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **TRUTH_NODES)))
+                               edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **TRUTH_NODES, **edge_fields)))
     a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
-    a["opcua"] += ["--wait-client", "60", "--linger", "0.5"]  # the plant starts once the edge has subscribed
+    a["opcua"] += server_flags
     b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
     la, lb = ln.Launcher(colour=False), ln.Launcher(colour=False)
     try:
@@ -64,6 +64,20 @@ def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, 
         _wait_line(la.children["opcua"], "serving the plant")
         for name, argv in b.items():
             lb.start(name, argv)
+    except BaseException:
+        la.stop(), lb.stop()
+        raise
+    return native, la, lb
+
+
+def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, model_seed0):
+    """The plant (real time) served over OPC UA, a lockstep run fed by the edge from it: every sample the server had,
+    with its k (source timestamps on the Ts grid), so the twin's numbers are the in-process run's bit for bit -- the
+    native lockstep run's (tests/test_services.py) -- and the log has the native run's topics and schemas."""
+    duration, endpoint = 1.0, _endpoint()
+    native, la, lb = _plant_and_edge(tmp_path, model_file, duration, endpoint,  # the plant starts once subscribed
+                                     ["--wait-client", "60", "--linger", "0.5"])
+    try:
         codes_b, codes_a = lb.wait(120), la.wait(60)
     finally:
         la.stop(), lb.stop()
@@ -71,7 +85,7 @@ def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, 
     assert set(codes_a.values()) == {0} and set(codes_b.values()) == {0}, (codes_a, codes_b, out)
     n = round(duration / native.plant.Ts)
     assert f"edge: published {n} samples; none missing of {n}" in out, out
-    ref = run_experiment(RunConfig(seed=seed, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
+    ref = run_experiment(RunConfig(seed=SEED, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
     run = load_run(tmp_path / "b.mcap")
     assert np.array_equal(run.r, ref.trace.r) and np.array_equal(run.y, ref.trace.y)
     assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)  # the twin's output, bit for bit
@@ -220,20 +234,9 @@ def test_a_server_that_stops_mid_run_ends_the_run_with_what_came(tmp_path, model
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
 
     duration, give_up, endpoint = 30.0, 2.0, _endpoint()
-    native = RunConfig(seed=2, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
-        {"scenario.duration_s": duration})
-    edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}", edge=EdgeConfig(
-        OpcuaEdgeConfig(endpoint=endpoint, give_up_s=give_up, **TRUTH_NODES)))
-    a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
-    a["opcua"] += ["--wait-client", "60"]
-    b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
-    la, lb = ln.Launcher(colour=False), ln.Launcher(colour=False)
+    native, la, lb = _plant_and_edge(tmp_path, model_file, duration, endpoint, ["--wait-client", "60"],
+                                     give_up_s=give_up)
     try:
-        for name, argv in a.items():
-            la.start(name, argv)
-        _wait_line(la.children["opcua"], "serving the plant")
-        for name, argv in b.items():
-            lb.start(name, argv)
         _wait_line(lb.children["plant"], "edge: subscribed")
         time.sleep(2.0)  # samples flowing
         la.children["opcua"].proc.kill()  # the server stops mid-run, for good
