@@ -60,9 +60,10 @@ def main() -> int:
             tr = res.trace
             late = tr.t >= SETTLE_WINDOW_S
             delay = round(cfg.network.netem.delay_s / cfg.plant.Ts)
+            # every twin is fed through its own link on the same seed: one loss pattern for all
+            g = gap_ticks(res.runs[ARCHS[0]].lost, delay, a.gap) & late
             for x in ARCHS:
                 e = np.abs(res.runs[x].y_twin - tr.r)
-                g = gap_ticks(res.runs[x].lost, delay, a.gap) & late
                 steady[x].append(float(e[late].mean()))
                 if g.any():
                     in_gap[x].append(float(e[g].mean()))

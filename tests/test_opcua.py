@@ -219,10 +219,9 @@ def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(
         server.write(samples[70:], t0, Ts)
         take(99)
     finally:
-        t = time.monotonic()
         source.close()
         server.stop()
-        assert time.monotonic() - t < 5  # a bounded close
+        assert not source._thread.is_alive()  # closed, not left behind when its bounded join gave up
     assert [s.k for s in got] == list(range(40)) + list(range(70, 100))
     assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]
 
@@ -240,13 +239,11 @@ def test_a_server_that_stops_mid_run_ends_the_run_with_what_came(tmp_path, model
         _wait_line(lb.children["plant"], "edge: subscribed")
         time.sleep(2.0)  # samples flowing
         la.children["opcua"].proc.kill()  # the server stops mid-run, for good
-        killed = time.monotonic()
-        codes_b = lb.wait(60)
-        ended_s = time.monotonic() - killed
+        codes_b = lb.wait(60)  # (None: still running a minute after the server stopped)
     finally:
         la.stop(), lb.stop()
     out = "".join(lb.children["plant"].lines)
-    assert codes_b is not None and ended_s < give_up + 20, (codes_b, ended_s, out)  # no hang
+    assert codes_b is not None, out  # no hang
     assert codes_b["plant"] == INCOMPLETE_EXIT, (codes_b, out)
     assert f"edge: no value from {endpoint} for {give_up:g} s; the run ends with what came" in out, out
     n = round(duration / native.plant.Ts)

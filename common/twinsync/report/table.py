@@ -218,13 +218,12 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
             f"bound (b) (identified model): it claims {b['mean_abs_predicted']:.4f} m, a filter on it achieves "
             f"{b['identified_actual_mean_abs']:.4f} m on the true plant")
     r = result.get("bound_ratio")
+    head = headline if headline is not None else result.get("headline")
     if r:
-        head = headline if headline is not None else result.get("headline")
         who = (f"each seed's best twin, picked by the truth (most often {r['best']})"
                if head and head.get("seeds", 1) > 1 else f"best twin {r['best']}")
         lines.append(f"{who}: {r['mean_abs']:.4f} m = {r['ratio']:.2f} x bound (c)"
                      + (f" (one run scatters +-{r['ratio_sd']:.2f})" if "ratio_sd" in r else ""))
-    head = headline if headline is not None else result.get("headline")
     if head:
         lines += _headline_lines(head, result["architectures"], b)
     if compare:
