@@ -4,6 +4,7 @@ a run fed from it by the edge (twinsync edge opcua) over loopback; the edge's ba
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 
 import numpy as np
@@ -46,14 +47,17 @@ def _wait_line(child, text: str, timeout_s: float = 60.0) -> None:
         time.sleep(0.05)
 
 
-def _plant_and_edge(tmp_path, model_file, duration: float, endpoint: str, server_flags: list[str], **edge_fields):
+def _plant_and_edge(tmp_path, model_file, duration: float, endpoint: str, server_flags: list[str], truth: bool = True,
+                    **edge_fields):
     """The native real-time run (a) with its plant served over OPC UA on ``endpoint`` (its server given
-    ``server_flags``), then a lockstep run (b) fed from it by the edge: both started, (a)'s server serving first.
-    Returns (a's configuration, a's launcher, b's launcher); the caller stops both."""
+    ``server_flags``), then a lockstep run (b) fed from it by the edge (of u and y alone without ``truth``: a PLC's
+    tags): both started, (a)'s server serving first. Returns (a's configuration, a's launcher, b's launcher); the
+    caller stops both."""
     native = RunConfig(seed=SEED, clock="realtime", namespace=f"a{free_ports(1)[0]}").with_overrides(
         {"scenario.duration_s": duration})
     edge = dataclasses.replace(native, clock="lockstep", namespace=f"b{free_ports(1)[0]}",
-                               edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **TRUTH_NODES, **edge_fields)))
+                               edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint, **(TRUTH_NODES if truth else {}),
+                                                               **edge_fields)))
     a = _commands(native, tmp_path / "a", model_file, tmp_path / "a.mcap", plant_opcua=endpoint)
     a["opcua"] += server_flags
     b = _commands(edge, tmp_path / "b", model_file, tmp_path / "b.mcap", edge="opcua")
@@ -92,6 +96,44 @@ def test_a_run_through_the_edge_is_the_native_run_exactly(tmp_path, model_file, 
     assert np.array_equal(load_run(tmp_path / "a.mcap").y, run.y)  # the samples the plant sent
     la_log, lb_log = read_log(tmp_path / "a.mcap"), read_log(tmp_path / "b.mcap")
     assert lb_log.schemas == la_log.schemas  # the same topics, each with the same schema
+
+
+def test_a_plc_run_without_truth_is_scored_against_the_measured_y(tmp_path, model_file, model_seed0):
+    """The edge fed u and y alone (a PLC has no truth): the run is scored against the measured y, the paper's
+    mean |y - y'| -- the twin's output the native run's bit for bit, every error y - y' exactly, the result saying
+    so and without a bound; no truth is logged (none invented); `twinsync report` gives the evaluator's numbers."""
+    duration, endpoint = 1.0, _endpoint()
+    native, la, lb = _plant_and_edge(tmp_path, model_file, duration, endpoint, ["--wait-client", "60", "--linger",
+                                                                                "0.5"], truth=False)
+    try:
+        codes_b, codes_a = lb.wait(120), la.wait(60)
+    finally:
+        la.stop(), lb.stop()
+    out = "".join(lb.children["plant"].lines) + "".join(lb.children["evaluator"].lines)
+    assert set(codes_a.values()) == {0} and set(codes_b.values()) == {0}, (codes_a, codes_b, out)
+    ref = run_experiment(RunConfig(seed=SEED, scenario=PAPER.with_duration(duration)), model_seed0, ("kalman",))
+    log = read_log(tmp_path / "b.mcap")
+    assert "/plant/truth" not in log.topics and "/plant/uplink" in log.topics
+    run = load_run(tmp_path / "b.mcap")
+    assert np.array_equal(run.y, ref.trace.y) and np.array_equal(run.r, run.y)  # the reference: the measured y
+    assert np.array_equal(run.y_twin, ref.runs["kalman"].y_twin)
+    e = np.array([m["e_true"] for _, _, m in log.messages("/error")])
+    assert np.array_equal(e, ref.trace.y - ref.runs["kalman"].y_twin)  # y - y', sample by sample
+    live = json.loads(log.metadata["summary"]["json"])  # the evaluator's result
+    r = twinsync("report", "--json", str(tmp_path / "b.mcap"), timeout=120)
+    assert r.returncode == 0, r.stderr
+    reported = json.loads(r.stdout)
+    for res in (live, reported):
+        assert res["reference"] == "measured" and res["bound"] == {} and "bound_ratio" not in res
+        m = res["architectures"]["kalman"]
+        assert m["mean_abs_error_true"] == sum(np.abs(e).tolist()) / len(e) == m["mean_abs_error_measured"]
+    assert reported["architectures"] == live["architectures"]
+    assert "scored against the measured y" in twinsync("report", str(tmp_path / "b.mcap"), timeout=120).stdout
+    r = twinsync("replay", str(tmp_path / "b.mcap"), "--log", str(tmp_path / "again.mcap"), "--json", timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]  # a PLC's log replayed: its uplink again, still no truth
+    again = load_run(tmp_path / "again.mcap")
+    assert np.array_equal(again.y_twin, run.y_twin) and "/plant/truth" not in read_log(tmp_path / "again.mcap").topics
+    assert json.loads(r.stdout)["architectures"] == live["architectures"]
 
 
 def test_stamping_core():
@@ -167,10 +209,6 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path, servers, certs):
                  "--log", str(tmp_path / "x.mcap"), timeout=60)
     one_line_error(r, "edge.opcua.u", "ns=2;s=twinsync.nope", "unknown")
     assert not (tmp_path / "x.mcap").exists()  # nothing started
-    r = twinsync("edge", "opcua", "--config", _config(tmp_path, endpoint=plain), "--log", str(tmp_path / "x.mcap"),
-                 timeout=60)  # u and y only: the evaluator could not score it (it scores against the truth)
-    one_line_error(r, "[edge.opcua] names no truth nodes")
-    assert not (tmp_path / "x.mcap").exists()
     (cert, _), (edge_cert, edge_key), (other, other_key) = certs["plant-opcua"], certs["edge"], certs["stranger"]
     secure_keys = {"endpoint": secure, "security": "Basic256Sha256", "server_certificate": str(cert)}
     cases = [({"endpoint": _endpoint()}, "edge.opcua.endpoint: cannot reach"),
@@ -224,6 +262,68 @@ def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(
         assert not source._thread.is_alive()  # closed, not left behind when its bounded join gave up
     assert [s.k for s in got] == list(range(40)) + list(range(70, 100))
     assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]
+
+
+def test_a_run_goes_on_after_the_server_was_gone_for_longer_than_the_window(tmp_path, model_file):
+    """A PLC's server (u and y alone) gone for 2 s in the middle of a real-time run fed by the edge, then back: the
+    edge rejoins, the 200 samples it missed are a counted gap (never filled in), and the run goes on -- the proxy and
+    the evaluator take the plant's stream again beyond their windows of W = 64 samples, and every sample the edge
+    published, before and after the gap, is in the log and scored."""
+    from twinsync.plant.loop import LocalLoop, simulate
+    from twinsync.services.edge.plant_server import PlantServer
+    from twinsync.services.runtime.shell import INCOMPLETE_EXIT
+    from twinsync.wire.messages import TruthSample
+
+    duration, endpoint = 6.0, _endpoint()
+    cfg = RunConfig(seed=SEED, clock="realtime", namespace=f"c{free_ports(1)[0]}",
+                    edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint))).with_overrides(
+        {"scenario.duration_s": duration})
+    n, Ts = cfg.n_samples, cfg.plant.Ts
+    tr = simulate(LocalLoop.of_run(cfg), n)
+    samples = [TruthSample("p0", k, tr.t[k], tr.r[k], tr.rdot[k], tr.u[k], tr.y[k], tr.setpoint[k],
+                           bool(tr.off_beam[k])) for k in range(n)]
+    server = PlantServer(endpoint)
+    launcher = ln.Launcher(colour=False)
+    try:
+        for name, argv in _commands(cfg, tmp_path / "c", model_file, tmp_path / "c.mcap", edge="opcua").items():
+            launcher.start(name, argv)
+        deadline = time.monotonic() + 60
+        while not server.watched():
+            assert time.monotonic() < deadline, "".join(launcher.children["plant"].lines)
+            time.sleep(0.05)
+        t0 = time.time_ns()
+
+        def serve(a: int, b: int) -> None:  # samples a..b-1, each at its time (10 a write)
+            for k in range(a, b, 10):
+                time.sleep(max(0.0, (t0 + round(k * Ts * 1e9) - time.time_ns()) / 1e9))
+                server.write(samples[k:min(k + 10, b)], t0, Ts)
+
+        serve(0, 200)
+        time.sleep(0.1)  # (the last write served)
+        server.stop()  # gone: samples 200..399 are never served
+        time.sleep(max(0.0, (t0 + round(400 * Ts * 1e9) - time.time_ns()) / 1e9) - 1.0)
+        server = PlantServer(endpoint)  # back; the edge connects and subscribes again
+        deadline = time.monotonic() + 20
+        while not server.watched() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        serve(400, n)
+        codes = launcher.wait(60)
+    finally:
+        launcher.stop()
+        server.stop()
+    out = "".join(launcher.children["plant"].lines)
+    assert codes is not None, out  # no hang
+    summary = next(line for line in out.splitlines() if "edge: published" in line)
+    published = int(summary.split("published ")[1].split()[0])
+    gap = int(summary.split("gap ")[1].split()[0].rstrip(",;"))
+    assert published + gap == n and gap >= 200 and published > 300, summary  # the outage's samples: counted
+    assert "proxy: the plant's stream goes on at sample" in "".join(launcher.children["proxy"].lines)
+    assert codes["evaluator"] == INCOMPLETE_EXIT and codes["twin"] == codes["proxy"] == 0, codes  # the gap: said
+    run = load_run(tmp_path / "c.mcap")
+    assert len(run.k) == published and int(run.k[-1]) == n - 1  # every published sample scored, to the last
+    assert np.array_equal(run.y, tr.y[run.k])  # what the server had, never invented
+    links = [m["k"] for _, _, m in read_log(tmp_path / "c.mcap").messages("/link")]
+    assert sorted(links) == run.k.tolist()  # the proxy drew a fate for each, after the gap too
 
 
 def test_a_server_that_stops_mid_run_ends_the_run_with_what_came(tmp_path, model_file):

@@ -475,6 +475,11 @@ class OpcuaEdgeConfig:
         """Signal -> node id, of the nodes configured (u, y, and the truth's when given)."""
         return {s: v for s in ("u", "y", "r", "rdot", "setpoint", "off_beam") if (v := getattr(self, s))}
 
+    @property
+    def has_truth(self) -> bool:
+        """The server has the truth's nodes (a simulated plant's); a PLC has u and y alone."""
+        return bool(self.r)
+
 
 OPCUA_SECURITY = ("None", "Basic256Sha256")
 
@@ -609,6 +614,13 @@ class RunConfig:
     @property
     def n_samples(self) -> int:
         return self.scenario.n_samples(self.plant.Ts)
+
+    @property
+    def reference(self) -> str:
+        """What the twin's output is scored against: ``"truth"``, the plant's true position r; ``"measured"``, its
+        measured position y, in a run fed by an edge with no truth (a PLC's u and y alone: the paper's |y - y'|,
+        measurement noise included), said so in the run's result."""
+        return "measured" if self.edge is not None and not self.edge.opcua.has_truth else "truth"
 
     def initial_state(self) -> tuple[float, float]:
         """(r0 m, r0' m/s) of the run: the scenario's r0 at rest, or its ``initial_state`` drawn on the run seed's

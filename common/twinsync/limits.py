@@ -34,6 +34,7 @@ from twinsync.config import LimitsConfig, PlantConfig, TwinConfig
 if TYPE_CHECKING:
     from twinsync.config import RunConfig
 
+RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a restarted service, an edge's gap)
 REASONS = ("non-finite", "out-of-range", "bad-time", "negative-index", "future", "too-old", "duplicate", "conflict")
 
 
@@ -215,4 +216,4 @@ class StreamWindow:
         return len(self._seen)
 
 
-__all__ = ["Limits", "REASONS", "Refusal", "StreamWindow"]
+__all__ = ["Limits", "REASONS", "RESUME_SILENCE_S", "Refusal", "StreamWindow"]

@@ -1,6 +1,7 @@
-"""evaluator service: subscribes to the plant's ground truth and the twin's output (and everything else of
-the run), aligns them by sample index (:class:`twinsync.nodes.EvaluatorNode`), prints a live line each second
-and, at the end, the same table as ``twinsync experiment``; logs every message to an MCAP file.
+"""evaluator service: subscribes to the plant's ground truth (a plant without truth, a PLC's edge: its measured y,
+``RunConfig.reference``) and the twin's output (and everything else of the run), aligns them by sample index
+(:class:`twinsync.nodes.EvaluatorNode`), prints a live line each second and, at the end, the same table as
+``twinsync experiment``; logs every message to an MCAP file.
 
 The log is the run's own: an existing file is never replaced (without ``--force``). A log of the same run (its
 ``run_id`` record: ``--run-id``, or the run's start got from the plant) gets the next segment (``x.seg1.mcap``...,
@@ -466,7 +467,8 @@ class Evaluation:
         outages.settle(final=True)
         complete = tally.complete(self.cfg.clock, outages.lost)
         if not complete:
-            print(f"evaluator: warning: scoring an incomplete run ({tally.logged['truth']} truth, "
+            ref = "uplink" if tally.reference == "measured" else "truth"
+            print(f"evaluator: warning: scoring an incomplete run ({tally.logged[ref]} {ref}, "
                   f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
         scored = tally.finish()
         if scored is None:

@@ -139,6 +139,7 @@ class ProxyService:
         self.seen: dict[int, tuple] = {}  # traced: k -> (sent, callback, pickup) until its copies are released
         self.started = self.late_start = self.replay = False
         self.run_n = 0  # the run's samples (from the start)
+        self.last_taken = time.monotonic()  # when an uplink sample within the window last came (its silence)
         self.control = Retained(sh, ctl, sh.keys.control("start"))  # the start, if the run is under way (a restart)
 
     def run(self) -> int:
@@ -214,7 +215,7 @@ class ProxyService:
         if self.late_start and node.newest < 0 < s.k < self.run_n:  # never beyond the run
             node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
             print(f"proxy: joined the run under way at sample {s.k}", flush=True)
-        sent = node.on_uplink(s, s.k)
+        sent = node.on_uplink(s, s.k, go_on=self.go_on(s.k))
         if isinstance(sent, Rejected):
             self.sh.count_bad(key, sent.reason)
             return None
@@ -227,11 +228,25 @@ class ProxyService:
                 CloudFrame(plant, s.k, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
                                               for h in node.release(s.k)])))
 
+    def go_on(self, k: int) -> int | None:
+        """How far the plant's stream may go on beyond the window for sample k (:meth:`ProxyNode.go_on_to`: an
+        edge's source back after a gap), said in a line when it does; the silence is since the last sample taken."""
+        node, now = self.node, time.monotonic()
+        if k <= node.newest + node.window:  # (within the window: the usual case, nothing to decide)
+            self.last_taken = now
+            return None
+        upto = node.go_on_to(self.run_n, self.sh.link.auth is not None, now - self.last_taken)
+        if upto is not None and node.newest >= 0 and k <= upto:
+            print(f"proxy: the plant's stream goes on at sample {k} after a gap (samples {node.newest + 1}..{k - 1} "
+                  "never came)", flush=True)
+            self.last_taken = now
+        return upto
+
     def realtime_sample(self, item, s: UplinkSample, pickup: int) -> None:
         """Real time: an uplink sample's fate drawn and published; its copies held until they are due. The link's
         delay counts from the plant's send time (the transport to here is part of it), but not in a replay: its
         samples carry the recording's send times."""
-        sent = self.node.on_uplink(s, item[2], None if self.replay else s.sent_ns)
+        sent = self.node.on_uplink(s, item[2], None if self.replay else s.sent_ns, self.go_on(s.k))
         if self.trace is not None:
             self.seen[s.k] = (s.sent_ns, item[2], pickup)
         if isinstance(sent, Rejected):

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from twinsync.logs.mcap_log import LogError, LogScan
-from twinsync.logs.run_log import REPLAY_STREAMS, TOPICS
+from twinsync.logs.run_log import REPLAY_STREAMS, TOPICS, RunMeta
 from twinsync.services.cli.run_args import add_config_arguments
 from twinsync.services.runtime.credit_sender import CreditSender
 from twinsync.services.runtime.shell import BadInput, ServiceParser, Shell, add_common_arguments, run_service
@@ -76,9 +76,10 @@ def recorded(path: str, stream: str) -> Recording:
     checked by the wire's strict decoder of its topic's type (what is republished is what a subscriber accepts),
     and republished as logged."""
     plant_cls = (UplinkSample,) if stream == "uplink" else (UplinkSample, CloudFrame, LinkEvent)
-    classes = (TruthSample, *plant_cls)  # the order of one sample's messages
     try:
-        scan = LogScan(path, required_topics=[TOPICS[TruthSample], TOPICS[UplinkSample]])
+        scan = LogScan(path, required_topics=[TOPICS[UplinkSample]])
+        truth = RunMeta.from_record(scan.metadata.get("run", {})).config.reference == "truth"  # (else: a PLC's)
+        classes = (TruthSample, *plant_cls) if truth else plant_cls  # the order of one sample's messages
         for cls in classes:
             if TOPICS[cls] not in scan.schemas:
                 raise BadInput(f"{path} has no {TOPICS[cls]} channel to replay")

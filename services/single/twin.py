@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import replace
 
-from twinsync.limits import Limits, Refusal
+from twinsync.limits import RESUME_SILENCE_S, Limits, Refusal
 from twinsync.monitor.fault import FaultDetector
 from twinsync.monitor.health import SyncMonitor
 from twinsync.nodes import LockstepClock, RealtimeClock, Rejected, TwinNode, TwinTick, fell_behind
@@ -182,7 +182,7 @@ class TwinService:
             self.joined_late = True
             print(f"twin: joined the run under way at tick {node.k}", flush=True)
         elif (frame.tick is not None and node.n is not None and node.k < frame.tick < node.n
-              and silent_s >= _resume_silence_s()):  # a restarted proxy resumes at its first uplink sample
+              and silent_s >= RESUME_SILENCE_S):  # a restarted proxy resumes at its first uplink sample
             first = node.k
             while node.k < frame.tick:  # the ticks it never served: stepped without packets (stale), as in real time
                 ticks = node.on_frame(node.k, ())
@@ -261,14 +261,6 @@ class TwinService:
             print(f"twin: rejoined at tick {node.first_k}; in sync by its own health test from tick {node.synced_k}: "
                   f"re-sync time {(node.synced_k - node.first_k) * Ts:.2f} s", flush=True)
         return out
-
-
-def _resume_silence_s() -> float:
-    """The evaluator's silence (s) after which a stream may resume further on (imported only when needed: the
-    twin does not import the evaluator's cores otherwise)."""
-    from twinsync.nodes.evaluator_node import RESUME_SILENCE_S
-
-    return RESUME_SILENCE_S
 
 
 def _report_lateness(node: TwinNode | None) -> None:

@@ -74,6 +74,8 @@ ERROR_TOPIC = TOPICS[ErrorSample]
 #: What a replay can republish from a log: the raw uplink (impaired afresh) or the recorded proxied stream.
 REPLAY_STREAMS = ("uplink", "cloud")
 REQUIRED_TOPICS = ("/plant/truth", "/twin")
+#: the topic a run's twin output is scored against, by the run's reference (twinsync.config.RunConfig.reference)
+REFERENCE_TOPICS = {"truth": "/plant/truth", "measured": "/plant/uplink"}
 
 
 #: The flat ``run`` record fields of logs written before the configuration travelled whole, as dotted keys.
@@ -290,6 +292,13 @@ class _Truth(msgspec.Struct, gc=False):
     off_beam: bool
 
 
+class _Uplink(msgspec.Struct, gc=False):  # a run without truth: the measured y is the reference
+    k: SampleIndex
+    t: float
+    u: float
+    y: float
+
+
 class _Twin(msgspec.Struct, gc=False):
     k: SampleIndex
     y: float
@@ -304,6 +313,7 @@ class _Link(msgspec.Struct, gc=False):
 
 _K = operator.attrgetter("k")
 _TRUTH_COLS = operator.attrgetter("t", "r", "y", "u", "off_beam")  # bools as 0.0/1.0: exact
+_UPLINK_COLS = operator.attrgetter("t", "y", "y", "u")  # as the truth's, r the measured y (off_beam: never)
 _TWIN_COLS = operator.attrgetter("y", "alarm")
 _OBJECT = msgspec.json.Decoder()  # /control and /net: few messages, read as JSON objects
 
@@ -317,31 +327,40 @@ def _last_of_each(ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def load_run(path: str | Path) -> RunData:
     """Read a run log and align truth and twin output by sample index; LogError on a bad file. The log is
     streamed (a chunk at a time, each topic's messages decoded into typed structs); a sample logged twice counts
-    as its last copy."""
-    scan = LogScan(str(path), required_topics=REQUIRED_TOPICS)
+    as its last copy. A run without truth (its configuration's ``reference`` "measured") is aligned on its uplink:
+    r is the measured y there, as the evaluator scored it."""
+    scan = LogScan(str(path), required_topics=("/twin",))
     meta = RunMeta.from_record(scan.metadata.get("run", {}))
+    ref = REFERENCE_TOPICS[meta.config.reference]
+    if ref not in scan.schemas:
+        raise LogError(f"{path} is not a complete twinsync run log: missing topics {ref}")
     model = None
     if "model" in scan.metadata:
         try:
             model = IdentifiedModel.from_dict(json.loads(scan.metadata["model"]["json"]))
         except (KeyError, ValueError) as exc:
             raise LogError(f"{path}: bad model metadata ({exc})") from None
-    decoders = {"/plant/truth": msgspec.json.Decoder(_Truth), "/twin": msgspec.json.Decoder(_Twin)}
+    measured = ref != "/plant/truth"
+    decoders = {ref: msgspec.json.Decoder(_Uplink if measured else _Truth), "/twin": msgspec.json.Decoder(_Twin)}
     decoders.update({t: msgspec.json.Decoder(_Link) if t == "/link" else _OBJECT
                      for t in ("/link", "/control", "/net") if t in scan.schemas})
     got = scan.decoded(decoders)
-    truth, twin = got["/plant/truth"], got["/twin"]
+    truth, twin = got[ref], got["/twin"]
     truth_k = np.fromiter(map(_K, truth), dtype=np.int64, count=len(truth))
     twin_k = np.fromiter(map(_K, twin), dtype=np.int64, count=len(twin))
     truth_ks, truth_at = _last_of_each(truth_k)
     twin_ks, twin_at = _last_of_each(twin_k)
     ks, in_truth, in_twin = np.intersect1d(truth_ks, twin_ks, assume_unique=True, return_indices=True)
     if len(ks) == 0:
-        raise LogError(f"{path}: no sample has both a plant truth and a twin output")
+        raise LogError(f"{path}: no sample has both a plant {'uplink' if measured else 'truth'} and a twin output")
     ti, wi = truth_at[in_truth], twin_at[in_twin]
     arch = twin[int(twin_at[np.searchsorted(twin_ks, twin_k[0])])].arch  # the first sample's (its last copy's)
     # columns: one tuple per message (attrgetter, in C), one float array per topic, the aligned rows picked out
-    tcols = np.array(list(map(_TRUTH_COLS, truth)), dtype=float).reshape(-1, 5)[ti]
+    if measured:
+        tcols = np.zeros((len(ti), 5))
+        tcols[:, :4] = np.array(list(map(_UPLINK_COLS, truth)), dtype=float).reshape(-1, 4)[ti]
+    else:
+        tcols = np.array(list(map(_TRUTH_COLS, truth)), dtype=float).reshape(-1, 5)[ti]
     wcols = np.array(list(map(_TWIN_COLS, twin)), dtype=float).reshape(-1, 2)[wi]
     fault = np.array([m.fault is True for m in twin], bool)[wi] if twin[0].fault is not None else None
     lost = sum(1 for m in got.get("/link", ()) if m.lost)

@@ -7,7 +7,8 @@ writes it.
 Every message is checked first (:meth:`EvaluatorNode.check`): the run's physical limits, and per stream a window
 of the indices it may take (:class:`~twinsync.limits.StreamWindow`: within W of its newest, each once). A
 restarted or resumed twin or proxy goes on from the current sample: its stream may resume up to W beyond the
-stream it follows (the truth, the uplink), and the window follows it there, its memory still W. In an
+stream it follows (the truth, the uplink), and the window follows it there, its memory still W; the plant's own
+streams may go on anywhere in the run (an edge's source back after a gap: the samples missed never come). In an
 authenticated run (every message's MAC verified by the session: each is a service's of the run) at any time;
 without authentication only after RESUME_SILENCE_S of silence (a forged index ahead of a flowing stream is refused).
 An index beyond what the run has sent is ``future`` either way.
@@ -35,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from twinsync.config import PlantConfig, TwinConfig
-from twinsync.limits import Limits, Refusal, StreamWindow
+from twinsync.limits import RESUME_SILENCE_S, Limits, Refusal, StreamWindow
 from twinsync.link.netem import sample_crc
 from twinsync.logs.log_time import STAGE_OFFSET_NS, sample_time_ns
 from twinsync.nodes.clock import TICK_PHASE, Lateness
@@ -124,12 +125,19 @@ SAME_CONTENTS = {
 LAG_WINDOW = 100  # the live twin lag is the mean over the last this many twin samples
 LATENESS_KEPT = 2**14  # lateness values kept per node (exact median/p99 up to this many ticks, then a sample)
 MAX_NET_CHANGES = 10_000  # run-time link changes taken at most (one span each in the link periods)
-RESUME_SILENCE_S = 1.0  # s: a stream silent this long may resume further on (a restarted service; module text)
 RESUMES = {TwinSample: TruthSample, LinkEvent: UplinkSample, CloudFrame: UplinkSample}  # stream: the one it follows
+LEADERS = (UplinkSample, TruthSample)  # the plant's streams: they follow none, and may go on after a gap
 _GRID_OFFSET_NS = {cls: STAGE_OFFSET_NS[cls] for cls in (UplinkSample, TruthSample, LinkEvent, TwinSample, ErrorSample,
                                                           AlarmEvent, FaultEvent)}  # with an int k always: log_time_ns
 _LAST_STAGE_NS = max(STAGE_OFFSET_NS.values())  # the latest stage's offset within a sample (ns)
 STREAMS = {TruthSample: "truth", TwinSample: "twin", UplinkSample: "uplink", LinkEvent: "link"}  # one per sample
+REFERENCES = ("truth", "measured")  # what a twin's output is scored against (twinsync.config.RunConfig.reference)
+
+
+def measured_reference(msg: UplinkSample) -> TruthSample:
+    """A run without truth: the reference an uplink sample gives (its measured y as r; the velocity and setpoint
+    unknown, NaN; never off the beam) -- held for pairing, never logged as a truth."""
+    return TruthSample(msg.plant, msg.k, msg.t, msg.y, math.nan, msg.u, msg.y, math.nan, False)
 
 
 def _columns(msgs: list, *names: str) -> list[np.ndarray]:
@@ -246,8 +254,17 @@ class EvaluatorNode:
                  theta_max: float = PlantConfig.theta_max, fault_t: float | None = None,
                  pair_window: int = TwinConfig.pair_window, reorder: int = TwinConfig.window,
                  limits: Limits | None = None, arch: str | None = None, detector: bool = False,
-                 authenticated: bool = False) -> None:
+                 authenticated: bool = False, reference: str = "truth") -> None:
+        if reference not in REFERENCES:
+            raise ValueError(f"reference must be one of {', '.join(REFERENCES)} (got {reference!r})")
         self.Ts = Ts
+        #: what the twin's output is paired with: the truth's r, or (``"measured"``: a plant without truth, a PLC's
+        #: edge) the uplink's measured y, the uplink then the stream every pairing rule follows
+        self.reference = reference
+        self._ref: type = UplinkSample if reference == "measured" else TruthSample
+        self._ref_stream = STREAMS[self._ref]
+        self._resumes = {**RESUMES, TwinSample: self._ref}
+        self._published_streams = ("uplink",) if reference == "measured" else ("truth", "uplink")
         self.authenticated = authenticated  # every message checked is the run's own (MAC): windows follow senders
         self.clock = clock
         self.pair_window, self.reorder = pair_window, reorder
@@ -316,7 +333,7 @@ class EvaluatorNode:
 
         return cls(cfg.plant.Ts, now, cfg.clock, cfg.plant.theta_max, first_fault_s(cfg), cfg.twin.pair_window,
                    cfg.twin.window, Limits.of(cfg), resolve(cfg.twin.arch), detector=True,
-                   authenticated=authenticated)
+                   authenticated=authenticated, reference=cfg.reference)
 
     def check(self, msg: Message, now: float | None = None) -> str | None:
         """Why a well-formed message cannot be part of this run (None: it can), a
@@ -342,12 +359,15 @@ class EvaluatorNode:
         if cls is Rejection:
             return self.rejections.problem(msg, time.monotonic() if now is None else now)
         k = msg.tick if cls is CloudFrame else getattr(msg, "k", None)
-        paired = cls is TruthSample or cls is TwinSample
+        if cls is TruthSample and self._ref is not TruthSample:
+            return Refusal("no-truth", f"a truth sample (k={k}) in a run scored on the measured y: its plant has no "
+                                       "truth", k)
+        paired = cls is self._ref or cls is TwinSample
         if k is not None:
             limit = self.n if self.n is not None else MAX_SAMPLES
             if not 0 <= k < limit:
                 return Refusal("outside-run", f"sample index k={k} outside the run (0..{limit - 1})", k)
-            if self._join_pending and cls is TruthSample:
+            if self._join_pending and cls is self._ref:
                 self.joined(k)
             window = self._windows.get(cls)
             if window is not None and (why := window.problem(k, self._resume_point(cls, now), msg)) is not None:
@@ -361,9 +381,9 @@ class EvaluatorNode:
                 self.too_late += 1
                 return Refusal("too-old", f"{cls.__name__} for k={k} too late: samples up to {self._low - 1} "
                                           "are scored", k)
-            if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's truth
-                return Refusal("future", f"{cls.__name__} for k={k} too far ahead of the truth (at most "
-                                         f"k={ahead})", k)
+            if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's reference
+                return Refusal("future", f"{cls.__name__} for k={k} too far ahead of the {self._ref_stream} (at "
+                                         f"most k={ahead})", k)
         values = self._value_checks.get(cls)
         return None if values is None else values(msg, k)
 
@@ -373,13 +393,16 @@ class EvaluatorNode:
         the proxy's link fates and frames the uplink). Authenticated, at any time (a message with the run's MAC is
         the run's: the window follows its sender, as far as the run has come); without authentication only after
         RESUME_SILENCE_S without a sample, None while it is flowing -- so a forged index ahead of a running stream
-        is refused, not taken for a resumption."""
-        leader = RESUMES.get(kind)
+        is refused, not taken for a resumption. The plant's own streams (uplink, truth) under the same rule go on
+        anywhere in the run: an edge's source back after a gap of more than W samples (never filled in)."""
+        leader = self._resumes.get(kind)
         last = self._last_taken.get(kind)
-        if leader is None or last is None:
+        if last is None or (leader is None and kind not in LEADERS):
             return None
         if not self.authenticated and (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
             return None
+        if leader is None:
+            return (self.n if self.n is not None else MAX_SAMPLES) - 1
         return self._windows[leader].newest
 
     def _truth_values(self, msg: TruthSample, k: int) -> Refusal | None:
@@ -501,7 +524,10 @@ class EvaluatorNode:
         stream = STREAMS.get(cls)
         if stream is not None:
             self.logged[stream] += 1
-        if cls is TruthSample:
+        if cls is self._ref:
+            if cls is UplinkSample:
+                self.uplinks += 1
+                msg = measured_reference(msg)
             self._truth_wait[msg.k] = msg
             self.last_truth = now
             return self._pair(msg.k, "truth")
@@ -585,7 +611,7 @@ class EvaluatorNode:
         kl = k0 + n - 1
         truth, twin = self._truth_wait, self._twin_wait
         nt, ntw, low, pw = self._newest["truth"], self._newest["twin"], self._low, self.pair_window
-        if cls is TruthSample:  # none completes a pair (the twin is behind), none given up on the way
+        if cls is self._ref:  # none completes a pair (the twin is behind), none given up on the way
             if (self._join_pending or k0 != nt + 1 or twin or len(truth) != nt - low + 1 or ntw >= low
                     or kl - low >= pw):
                 return None
@@ -603,7 +629,15 @@ class EvaluatorNode:
             self.logged[stream] += n
         times = self._grid_times(cls, k0, n, arrival_ns)
         errors, derived = None, []
-        if cls is UplinkSample:
+        if cls is self._ref:
+            if cls is UplinkSample:
+                self.uplinks += n
+                msgs = [measured_reference(m) for m in msgs]
+            truth.update(zip(ks, msgs, strict=True))
+            self.last_truth = now
+            self._newest["truth"] = kl
+            self.held_max = max(self.held_max, len(truth))
+        elif cls is UplinkSample:
             self.uplinks += n
         elif cls is LinkEvent:
             self.links += n
@@ -611,11 +645,6 @@ class EvaluatorNode:
         elif cls is CloudFrame:
             self.frames += n
             self.delivered += sum(len(m.packets) for m in msgs)
-        elif cls is TruthSample:
-            truth.update(zip(ks, msgs, strict=True))
-            self.last_truth = now
-            self._newest["truth"] = kl
-            self.held_max = max(self.held_max, len(truth))
         else:
             errors, derived = self._twin_batch(msgs, ks, times, arrival_ns)
         return BatchTaken(times, errors, derived)
@@ -688,7 +717,7 @@ class EvaluatorNode:
         twin = self._windows[TwinSample].newest + 1
         last = self._last_taken.get(TwinSample)
         if last is not None and now - last >= silence_s:
-            return max(twin, self._windows[TruthSample].newest + 1)
+            return max(twin, self._windows[self._ref].newest + 1)
         return twin
 
     @property
@@ -808,7 +837,7 @@ class EvaluatorNode:
         pub = self.published
         return {"published": pub, "logged": dict(self.logged), "cloud_frames": self.frames,
                 "delivered": self.delivered, "link_changes": self.net_changes, "scored": self.score.samples,
-                "lost": None if pub is None else {s: pub - self.logged[s] for s in ("truth", "uplink")},
+                "lost": None if pub is None else {s: pub - self.logged[s] for s in self._published_streams},
                 "duplicates_refused": dict(self.duplicates), "too_late_refused": self.too_late,
                 "unpaired": self.unpaired, "held_max": self.held_max,
                 "late_ticks": {name: lat.late_ticks for name, lat in self.lateness.items()}}
@@ -821,17 +850,18 @@ class EvaluatorNode:
         if n is None or self.ended_at is None:
             return False
         cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
-        return (self.logged["truth"] >= n and self.logged["twin"] >= n and self.uplinks >= n
+        return (self.logged[self._ref_stream] >= n and self.logged["twin"] >= n and self.uplinks >= n
                 and self.links + unfated >= n and cloud_done)
 
     def counts_line(self) -> str:
         """The counts in one line (the evaluator's last)."""
         c = self.counts()
         logged = " ".join(f"{name} {n}" for name, n in c["logged"].items())
-        lost = "?" if c["lost"] is None else "/".join(str(n) for n in c["lost"].values())
+        lost = "/".join(self._published_streams) + " " + (
+            "?" if c["lost"] is None else "/".join(str(n) for n in c["lost"].values()))
         late = "" if not c["late_ticks"] else " | late ticks " + " ".join(
             f"{name} {n}" for name, n in c["late_ticks"].items())
-        return (f"counts: published {c['published']} | logged {logged} | lost truth/uplink {lost} | refused "
+        return (f"counts: published {c['published']} | logged {logged} | lost {lost} | refused "
                 f"{sum(c['duplicates_refused'].values())} duplicates, {c['too_late_refused']} too late | unpaired "
                 f"{c['unpaired']}{late}")
 
@@ -859,5 +889,5 @@ class EvaluatorNode:
 
 
 __all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT",
-           "LATENESS_NODES", "LEDGER_KEPT", "Live", "MAX_COPIES", "MAX_FRAME", "MAX_LABEL", "MAX_NET_CHANGES",
-           "RESUMES", "RESUME_SILENCE_S", "STREAMS"]
+           "LATENESS_NODES", "LEADERS", "LEDGER_KEPT", "Live", "MAX_COPIES", "MAX_FRAME", "MAX_LABEL",
+           "MAX_NET_CHANGES", "REFERENCES", "RESUMES", "RESUME_SILENCE_S", "STREAMS", "measured_reference"]

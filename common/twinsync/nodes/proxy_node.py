@@ -27,7 +27,7 @@ from heapq import heappop, heappush
 from typing import NamedTuple, Protocol
 
 from twinsync.config import TwinConfig
-from twinsync.limits import Limits, StreamWindow
+from twinsync.limits import RESUME_SILENCE_S, Limits, StreamWindow
 from twinsync.link.impairment import Fate, Impairment, Link, Packet, as_link
 from twinsync.link.netem import corrupt_values, sample_crc
 from twinsync.nodes.clock import Clock, LockstepClock, Rejected
@@ -109,7 +109,8 @@ class ProxyNode:
         # a lockstep clock's period: its delays in ticks are worked out inline (the same arithmetic)
         self._lockstep_Ts: float | None = clock.Ts if type(clock) is LockstepClock else None
 
-    def on_uplink(self, pkt: Sample, now: int, origin: int | None = None) -> Sent | Rejected:
+    def on_uplink(self, pkt: Sample, now: int, origin: int | None = None, go_on: int | None = None
+                  ) -> Sent | Rejected:
         """Decide one uplink packet's fate at ``now`` (clock units: when it reached the proxy) and hold it if
         delivered. ``pkt`` may carry ``sent_ns`` (a wire UplinkSample does); it is kept for the cloud frame and the
         link event.
@@ -118,7 +119,10 @@ class ProxyNode:
         is due at ``clock.after(origin, delay)``, so the transport to the proxy is part of the delay, not added to
         it -- never before it arrived (a transport slower than the delay: released at once). An origin after
         ``now`` or more than TRANSIT_CREDIT_MAX_S before it is not a transport time (a skewed clock, a hostile
-        value, a recorded send time) and is ignored, as is None (lockstep): the delay starts at ``now``."""
+        value, a recorded send time) and is ignored, as is None (lockstep): the delay starts at ``now``.
+
+        ``go_on``: the plant's stream may go on as far as this index, beyond the window (an edge's source back after
+        a gap; the service says when: :meth:`go_on_to`); None: within the window only."""
         k, t, u, y = pkt.k, pkt.t, pkt.u, pkt.y
         window, lim = self._uplink, self.limits
         newest = window.newest
@@ -127,7 +131,7 @@ class ProxyNode:
         if not (newest < k <= newest + window.window and abs(u) <= lim.u_max and abs(y) <= lim.y_max
                 and abs(t - k * lim.Ts) <= lim.t_tol):
             # hostile or broken: drawing a fate would shift the stream; nothing is drawn, held or framed
-            why = window.problem(k, None, pkt) or lim.values(k, t, u, y)
+            why = window.problem(k, go_on, pkt) or lim.values(k, t, u, y)
             if why is not None:
                 self.duplicates += why.code == "duplicate"
                 return Rejected(why)
@@ -169,6 +173,14 @@ class ProxyNode:
         first = copies[0]
         fate = _new(Fate, (False, deliveries[0].delay_s))
         return _new(Sent, (fate, first.due, first, tuple(copies), None, corrupted))
+
+    @staticmethod
+    def go_on_to(n: int, authenticated: bool, silent_s: float) -> int | None:
+        """How far the plant's stream may go on beyond the window (``on_uplink``'s ``go_on``): anywhere in the run of
+        ``n`` samples once its stream was silent RESUME_SILENCE_S (``silent_s``: since the last sample accepted),
+        or at any time when every message is the run's own (``authenticated``); None: not now (a forged index ahead
+        of a flowing stream is refused) -- as the evaluator's own windows (:mod:`twinsync.nodes.evaluator_node`)."""
+        return n - 1 if n > 0 and (authenticated or silent_s >= RESUME_SILENCE_S) else None
 
     def resume(self, k: int) -> None:
         """Join a run under way (a restarted proxy): sample ``k`` is the first this node takes, so the window

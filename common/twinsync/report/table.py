@@ -164,7 +164,9 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
     """Text table of a result dict as printed by ``twinsync experiment --json`` (one run, or with ``seeds`` the
     mean over that many seeds); under it the headline (``headline``, default the result's own) and, with
     ``compare``, how the figures compare with the paper's."""
-    head = ("architecture", "mean|e| true", "mean|e| meas", "RMS true", "max|e|>25s", "settle", "settle robust",
+    measured = result.get("reference") == "measured"  # no truth: the "true" figures are against the measured y
+    vs = "vs y" if measured else "true"
+    head = ("architecture", f"mean|e| {vs}", "mean|e| meas", f"RMS {vs}", "max|e|>25s", "settle", "settle robust",
             "paper mean|e|", "paper settle")
     from twinsync.twins.names import ARCHITECTURES  # here: the evaluator imports this module, not the twins
 
@@ -191,6 +193,9 @@ def format_table(result: dict, title: str = "", seeds: int | None = None, headli
         lines.append("  ".join(cells))
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    if measured:
+        lines.append("scored against the measured y: the plant has no truth (a PLC's u and y alone), so every error "
+                     "includes the measurement noise, and no bound applies")
     lines += _alarm_lines(result["architectures"], seeds)
     lines += _fault_lines(result["architectures"], seeds)
     for p in result.get("link_periods", []):

@@ -190,6 +190,9 @@ class RunResult(Record, kw_only=True):
     plant: dict[str, Any]  # saturation_fraction, samples_off_beam, first_off_beam_s (s)
     packets_lost: int
     architectures: dict[str, TwinMetrics]
+    #: "measured": scored against the measured y (the plant had no truth: a PLC's u and y alone); the "true"
+    #: figures are then against y, and there is no bound (nor bound ratio, nor headline). Unset: the truth
+    reference: str | UnsetType = UNSET
     bound_ratio: BoundRatio | UnsetType = UNSET
     headline: Headline | UnsetType = UNSET  # the run's own figures (ci95 None); left out without a steady figure
     link_periods: list[LinkPeriod] | UnsetType = UNSET  # with a run-time change of the link

@@ -128,18 +128,25 @@ def result_json(*, config: RunConfig, model: IdentifiedModel, samples: int, satu
                 samples_expected: int | None = None, bounds_for: Callable[..., Bounds] | None = None) -> RunResult:
     """The result object of ``twinsync experiment --json``; ``twinsync report`` builds the same from a log.
     ``bounds_for``: what gives the bound, called as :func:`~twinsync.scoring.bound.bounds_for_run` (default; the
-    evaluator's is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy)."""
+    evaluator's is :func:`twinsync.studies.model_cache.cached_bounds`: the same numbers without scipy). A run scored
+    on the measured y (``config.reference``: a plant without truth) says so (``reference``) and has no bound, no
+    bound ratio and no headline: the bound is the configured plant's, against its truth, not this plant's."""
     net = config.network
-    bound = (bounds_for or bounds_for_run)(config, model, n_samples=samples, prior_P0=twin_prior(config))
+    measured = config.reference == "measured"
+    bound = None if measured else (bounds_for or bounds_for_run)(config, model, n_samples=samples,
+                                                                  prior_P0=twin_prior(config))
     out = RunResult(
         seed=config.seed, scenario=config.scenario.name, delay_s=net.mean_delay_s, loss=net.loss_rate,
         network=net.label(), samples=samples,
         samples_expected=samples if samples_expected is None else samples_expected, complete=complete,
         acceleration_gain=model.acceleration_gain, true_acceleration_gain=config.plant.acceleration_gain,
-        bound=bound.as_dict() | ({} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
+        bound={} if bound is None else bound.as_dict() | (
+            {} if net.model == "bernoulli" else {"link_approximation": LINK_APPROXIMATION}),
         plant={"saturation_fraction": saturation_fraction, **beam}, packets_lost=packets_lost, architectures=metrics,
     )
-    if metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
+    if measured:
+        out.reference = "measured"
+    elif metrics:  # the headline: the best twin against the loss-aware bound (c), including the start-up transient
         name, best = best_twin(metrics)
         out.bound_ratio = BoundRatio(best=name, mean_abs=best, ratio=bound.ratio(best), ratio_sd=bound.ratio_sd)
         if (head := headline([out])) is not None:  # the steady figures of the run alone

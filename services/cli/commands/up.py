@@ -227,9 +227,8 @@ def _probe_edge(cfg) -> None:
         probe(cfg.edge.opcua)
     except BadInput as exc:
         raise ca.UsageError(str(exc)) from None
-    if "r" not in cfg.edge.opcua.nodes:  # the evaluator scores against the truth: without it a run cannot end
-        raise ca.UsageError("[edge.opcua] names no truth nodes (r, rdot, setpoint, off_beam): the evaluator scores "
-                            "the twin against the plant's truth, and a run on u and y alone is not supported yet")
+    if not cfg.edge.opcua.has_truth:
+        ca.progress("edge: the server has u and y alone (no truth nodes): the twin is scored against the measured y")
 
 
 OPCUA_FILES = ("plant-opcua.der", "plant-opcua-key.pem", "edge.der")  # the server's certificate, key, trust list

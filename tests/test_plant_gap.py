@@ -1,0 +1,55 @@
+"""The plant's own stream going on after a gap longer than the window (an edge's source back after an outage): the
+evaluator's and the proxy's cores take it again -- authenticated at once, otherwise once the stream was silent
+RESUME_SILENCE_S -- and refuse a far-ahead index while the stream flows (a forgery). Pure cores, no Zenoh."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.reference_links import FixedDelayBernoulli
+from twinsync.limits import RESUME_SILENCE_S
+from twinsync.nodes import EvaluatorNode, LockstepClock, ProxyNode
+from twinsync.nodes.clock import Rejected
+from twinsync.seeds import rng_for
+from twinsync.wire.messages import Control, TruthSample, UplinkSample
+
+Ts, N, W = 0.01, 1000, 64
+
+
+def _uplink(k: int) -> UplinkSample:
+    return UplinkSample("p0", k, k * Ts, 0.01, 0.1, 10**9 + k)
+
+
+def _truth(k: int) -> TruthSample:
+    return TruthSample("p0", k, k * Ts, 0.1, 0.0, 0.01, 0.1, 0.1, False)
+
+
+@pytest.mark.parametrize("make", [_uplink, _truth])
+@pytest.mark.parametrize("authenticated", [False, True])
+def test_the_evaluator_takes_the_plants_stream_again_after_a_gap(make, authenticated):
+    node = EvaluatorNode(Ts, now=0.0, clock="realtime", authenticated=authenticated)
+    node.record(Control("p0", "start", {"n": N, "Ts": Ts, "t0_ns": 0, "clock": "realtime"}), 0.0)
+    for k in range(100):
+        assert node.check(make(k), 1.0) is None
+        node.record(make(k), 1.0)
+    ahead = make(100 + 3 * W)  # beyond the window
+    why = node.check(ahead, 1.0 + RESUME_SILENCE_S / 2)  # the stream flowing still
+    assert (why is None) == authenticated  # a MAC proves it the plant's; else a forgery ahead of a flowing stream
+    assert node.check(ahead, 1.0 + RESUME_SILENCE_S) is None  # silent long enough: the plant going on
+    assert node.check(make(N), 1.0 + RESUME_SILENCE_S).code == "outside-run"  # never beyond the run
+
+
+@pytest.mark.parametrize("authenticated", [False, True])
+def test_the_proxy_takes_the_plants_stream_again_after_a_gap(authenticated):
+    proxy = ProxyNode(FixedDelayBernoulli(rng_for(1, "link"), 0.02, 0.0), LockstepClock(Ts), W)
+    for k in range(100):
+        assert not isinstance(proxy.on_uplink(_uplink(k), k), Rejected)
+    k = 100 + 3 * W
+    flowing = proxy.go_on_to(N, authenticated, RESUME_SILENCE_S / 2)
+    assert (flowing is not None) == authenticated
+    refused = proxy.on_uplink(_uplink(k), k, go_on=None)
+    assert isinstance(refused, Rejected) and refused.reason.code == "future"
+    sent = proxy.on_uplink(_uplink(k), k, go_on=proxy.go_on_to(N, authenticated, RESUME_SILENCE_S))
+    assert not isinstance(sent, Rejected) and proxy.newest == k
+    assert isinstance(proxy.on_uplink(_uplink(N + W), N + W, go_on=proxy.go_on_to(N, True, 9.0)), Rejected)
+    assert proxy.go_on_to(0, True, 9.0) is None  # no run yet: nowhere to go on to
