@@ -102,6 +102,7 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     fits = _fits(models)
     names = [resolve(a) for a in archs]
     runs: list[dict[str, TwinRun]] = [{} for _ in cfgs]
+    faults: dict[int, np.ndarray] = {}  # per run, its fault flags: one detector for every architecture (_run_group)
     for arch in names:
         groups: dict[tuple, list[int]] = {}
         for i, (cfg, model, sch, tr) in enumerate(zip(cfgs, models, scheds, traces, strict=True)):
@@ -120,8 +121,7 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
                 continue
             for lo in range(0, len(idx), CHUNK):
                 part = idx[lo: lo + CHUNK]
-                for i, run in zip(part, _run_group(arch, [cfgs[i] for i in part], [models[i] for i in part],
-                                                   [traces[i] for i in part], [scheds[i] for i in part], fits),
+                for i, run in zip(part, _run_group(arch, part, cfgs, models, traces, scheds, fits, faults),
                                   strict=True):
                     runs[i][arch] = run
                 stats.vectorised += len(part)
@@ -134,20 +134,26 @@ def run_experiments(cfgs: Sequence[RunConfig], models: Sequence[IdentifiedModel]
     return out
 
 
-def _run_group(arch: str, cfgs: list[RunConfig], models: list[IdentifiedModel], traces: list[PlantTrace],
-               scheds: list[Schedule], fits: dict[int, object]) -> list[TwinRun]:
-    n = len(traces[0].t)
-    ctxs = [_context(c, m, fits[id(m)]) for c, m in zip(cfgs, models, strict=True)]
-    y = np.stack([t.y for t in traces])
-    u = np.stack([t.u for t in traces])
-    arrival = np.stack([s.arrival(n) for s in scheds])
+def _run_group(arch: str, part: list[int], cfgs: list[RunConfig], models: list[IdentifiedModel],
+               traces: list[PlantTrace], scheds: list[Schedule], fits: dict[int, object],
+               faults: dict[int, np.ndarray]) -> list[TwinRun]:
+    """The runs ``part`` (indices into the lists) of one architecture at once. Their fault flags come from
+    ``faults`` when another architecture's group computed them (the detector is the same for every twin of a run:
+    the identified model's filter on the same packets, :mod:`twinsync.monitor.fault`), else are computed and kept
+    there -- once a run instead of once an architecture (bench/bench_montecarlo.py: the vectorised runs/s)."""
+    n = len(traces[part[0]].t)
+    ctxs = [_context(cfgs[i], models[i], fits[id(models[i])]) for i in part]
+    y = np.stack([traces[i].y for i in part])
+    u = np.stack([traces[i].u for i in part])
+    arrival = np.stack([scheds[i].arrival(n) for i in part])
     y_twin = batch_outputs([make_twin(arch, ctx) for ctx in ctxs], y, u, arrival)
     mon = monitor_batch([SyncMonitor.of_context(ctx) for ctx in ctxs], y, y_twin, arrival)
-    fault = fault_batch([FaultDetector.of_context(ctx, c.twin.fault_threshold) for ctx, c in zip(ctxs, cfgs,
-                                                                                                   strict=True)],
-                        y, u, arrival)
-    return [TwinRun(arch, y_twin[i].copy(), s.lost.copy(), mon.health[i].copy(), mon.sync_est[i].copy(),
-                    mon.alarm[i].copy(), fault[i]) for i, s in enumerate(scheds)]
+    if not all(i in faults for i in part):
+        flags = fault_batch([FaultDetector.of_context(ctx, cfgs[i].twin.fault_threshold) for ctx, i
+                             in zip(ctxs, part, strict=True)], y, u, arrival)
+        faults.update(zip(part, flags, strict=True))
+    return [TwinRun(arch, y_twin[j].copy(), scheds[i].lost.copy(), mon.health[j].copy(), mon.sync_est[j].copy(),
+                    mon.alarm[j].copy(), faults[i].copy()) for j, i in enumerate(part)]
 
 
 __all__ = ["BatchStats", "CHUNK", "MIN_GROUP", "run_experiments"]
