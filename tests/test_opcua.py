@@ -129,6 +129,8 @@ def test_a_plc_run_without_truth_is_scored_against_the_measured_y(tmp_path, mode
         assert m["mean_abs_error_true"] == sum(np.abs(e).tolist()) / len(e) == m["mean_abs_error_measured"]
     assert reported["architectures"] == live["architectures"]
     assert "scored against the measured y" in twinsync("report", str(tmp_path / "b.mcap"), timeout=120).stdout
+    both = twinsync("report", str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap"), timeout=120)
+    assert both.returncode == 0 and "scored against the measured y (no truth), not comparable" in both.stdout, both
     r = twinsync("replay", str(tmp_path / "b.mcap"), "--log", str(tmp_path / "again.mcap"), "--json", timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]  # a PLC's log replayed: its uplink again, still no truth
     again = load_run(tmp_path / "again.mcap")

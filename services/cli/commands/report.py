@@ -179,7 +179,13 @@ def show(paths: list[Path], as_json: bool = False, plot_paths: list[Path] | None
         bounds = [res["bound"] for res in results]
         if all(b == bounds[0] for b in bounds):
             combined["bound"] = bounds[0]  # one model and delay: one bound line
+        measured = [lb for res, lb in zip(results, labels, strict=True) if res.get("reference") == "measured"]
+        if measured and len(measured) == len(results):
+            combined["reference"] = "measured"  # every run a PLC's: every figure against its measured y
         print(format_table(combined, title=title or f"{len(runs)} runs"))
+        if measured and len(measured) < len(results):
+            print(f"note: {', '.join(measured)}: scored against the measured y (no truth), not comparable with the "
+                  "other runs' true figures")
         for r, res, lb in zip(runs, results, labels, strict=True):
             print(f"  {lb}: seed {res['seed']}, scenario {res['scenario']}, clock {r.meta.clock}, "
                   f"{network_phrase(res)}, {res['packets_lost']} packets lost, "
