@@ -64,6 +64,7 @@ class Sampler(threading.Thread):
         super().__init__(daemon=True)
         self.launcher, self.every_s = launcher, every_s
         self.samples: dict[str, list[tuple[float, float, float]]] = {p: [] for p in PROCESSES}  # (t, MB, CPU s)
+        # (and any other child's: a router)
         self.stop = threading.Event()
         self.t0 = time.monotonic()
 
@@ -71,27 +72,33 @@ class Sampler(threading.Thread):
         while not self.stop.wait(self.every_s):
             for name, child in self.launcher.children.items():
                 if (s := proc_sample(child.proc.pid)) is not None:
-                    self.samples[name].append((time.monotonic() - self.t0, *s))
+                    self.samples.setdefault(name, []).append((time.monotonic() - self.t0, *s))
 
 
 SCHEDULES = {"default": {}, "scheduled": {"realtime.priority": 80, "realtime.evaluator_priority": 70}}
 
 
 def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, verbose: bool,
-              keep_samples: bool = False, schedule: str = "default") -> dict:
-    """One fleet run; ``schedule``: a :data:`SCHEDULES` entry (scheduled: SCHED_FIFO control path and evaluator)."""
+              keep_samples: bool = False, schedule: str = "default", hosts=None) -> dict:
+    """One fleet run; ``schedule``: a :data:`SCHEDULES` entry (scheduled: SCHED_FIFO control path and evaluator).
+    ``hosts``: where the services run (bench_hosts.TwoHosts: each in a network namespace, Zenoh through a router
+    each; its routers started first and sampled too); None: one host, the launcher's loopback mesh."""
     base = RunConfig(clock="realtime", namespace=f"bench{os.getpid()}n{n_plants}").with_overrides(
         {"scenario.duration_s": duration, **SCHEDULES[schedule]})
     fleet = fleet_of_size(base, n_plants)
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
         log = Path(tmp) / "fleet.mcap"
         launcher = Launcher(colour=False, out=ChildOutput(verbose))
-        for name, argv in fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log).items():
-            launcher.start(name, argv)
+        mesh = None
+        if hosts is not None:
+            hosts.start_routers(launcher, Path(tmp))
+            mesh = hosts.mesh(PROCESSES, Path(tmp))
+        for name, argv in fleet_commands(fleet=fleet, folder=Path(tmp), model=model_path, log=log, mesh=mesh).items():
+            launcher.start(name, argv if hosts is None else hosts.on_host_of(name, argv))
         sampler = Sampler(launcher, every_s)
         sampler.start()
         t0 = time.monotonic()
-        codes = launcher.wait(duration + 120)
+        codes = launcher.wait(duration + 120) if hosts is None else hosts.wait(launcher, PROCESSES, duration + 120)
         wall = time.monotonic() - t0
         sampler.stop.set()
         sampler.join()

@@ -113,8 +113,8 @@ def montecarlo_rows(runs: int, scalar_runs: int, duration: float, repeat: int) -
         for arch in (a.name for a in ARCHITECTURES.values() if a.batch):
             progress(f"monte carlo: {arch} ...")
             every = list(range(runs))  # (a fresh fault store each time: the twin's group computes its flags)
-            fast = best(lambda a=arch: montecarlo._run_group(a, every, cfgs, models, traces, scheds, fits, {}),
-                        repeat) / runs
+            fast = best(lambda a=arch, every=every: montecarlo._run_group(a, every, cfgs, models, traces, scheds,
+                                                                          fits, {}), repeat) / runs
             slow = best(lambda a=arch: [run_twin(cfgs[i], model, traces[i], a) for i in stride], repeat) / len(stride)
             out[f"twin + monitor: {arch}"] = (fast, slow)
     finally:

@@ -44,6 +44,7 @@ SCRIPTS = {
                        ["--sizes", "1,50", "--duration", "5"]),
     "bench_shard.py": ([], ["--plants", "10", "--buckets", "4", "--duration", "12"]),
     "bench_opcua.py": ([], ["--seconds", "2"]),
+    "bench_hosts.py": ([], ["--sizes", "50", "--duration", "5", "--pings", "300"]),
 }
 
 
@@ -129,7 +130,27 @@ def headline(runs: dict) -> dict:
         "fleet_shard": _shard(runs.get("bench_shard.py", {})),
         "soak": _soak(runs.get("bench_soak.py", {})),
         "opcua_edge": _opcua(runs.get("bench_opcua.py", {})),
+        "fleet_two_hosts": _hosts(runs.get("bench_hosts.py", {})),
     }
+
+
+def _hosts(r: dict) -> dict | None:
+    """A fleet split over two hosts (bench_hosts: namespaces, a router each) beside one host: the largest N of each
+    layout (0: none on time), the raw one-way time across both routers and on one host (median, us), the routers'
+    CPU per tick (ms, both, at the largest N run)."""
+    if not r or "runs" not in r:
+        return None
+    split = [x for x in r["runs"] if x.get("layout") == "two hosts" and x.get("process")]
+    routers = (sum(dig(split[-1], "process", k, "cpu_ms_per_tick") or 0.0 for k in ("router-a", "router-b"))
+               if split else None)
+    def max_n(layout: str) -> int | None:  # 0: every size run was late somewhere (None: none run)
+        ran = any(x.get("layout") == layout for x in r["runs"])
+        return dig(r, "fleet_max_n_100hz", layout) or (0 if ran else None)
+
+    return {"max_n_one_host": max_n("one host"), "max_n_two_hosts": max_n("two hosts"),
+            "one_way_us_across_routers": dig(r, "latency", "across_routers", "one_way_median_us"),
+            "one_way_us_one_host": dig(r, "latency", "one_host_peers", "one_way_median_us"),
+            "routers_cpu_ms_per_tick": routers}
 
 
 def _opcua(r: dict) -> dict | None:
@@ -301,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         "restart": "kill -9 each cloud service once in a real-time run",
         "fleet_shard": "hand-over to a newcomer vs takeover after a kill -9, one real-time sharded run",
         "soak": "",
+        "fleet_two_hosts": "one host beside two (namespaces, a router each, sharing this machine's CPUs), one run",
     }
     soak = head["soak"]
     for key, peer in peers.items():
