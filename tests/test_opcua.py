@@ -266,18 +266,19 @@ def test_a_server_that_goes_away_and_comes_back_is_rejoined_and_the_gap_counted(
     assert st.counts["gap"] == 30 and [s.values["u"] for s in got[-2:]] == [0.98, 0.99]
 
 
-def test_a_run_goes_on_after_the_server_was_gone_for_longer_than_the_window(tmp_path, model_file):
-    """A PLC's server (u and y alone) gone for 2 s in the middle of a real-time run fed by the edge, then back: the
-    edge rejoins, the 200 samples it missed are a counted gap (never filled in), and the run goes on -- the proxy and
-    the evaluator take the plant's stream again beyond their windows of W = 64 samples, and every sample the edge
-    published, before and after the gap, is in the log and scored."""
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_a_run_goes_on_after_the_server_was_gone_for_longer_than_the_window(tmp_path, model_file, clock):
+    """A PLC's server (u and y alone) gone for 2 s in the middle of a run fed by the edge (real time, lockstep), then
+    back: the edge rejoins, the 200 samples it missed are a counted gap (never filled in), and the run goes on -- the
+    proxy and the evaluator take the plant's stream again beyond their windows of W = 64 samples, and every sample
+    the edge published, before and after the gap, is in the log and scored."""
     from twinsync.plant.loop import LocalLoop, simulate
     from twinsync.services.edge.plant_server import PlantServer
     from twinsync.services.runtime.shell import INCOMPLETE_EXIT
     from twinsync.wire.messages import TruthSample
 
     duration, endpoint = 6.0, _endpoint()
-    cfg = RunConfig(seed=SEED, clock="realtime", namespace=f"c{free_ports(1)[0]}",
+    cfg = RunConfig(seed=SEED, clock=clock, namespace=f"c{free_ports(1)[0]}",
                     edge=EdgeConfig(OpcuaEdgeConfig(endpoint=endpoint))).with_overrides(
         {"scenario.duration_s": duration})
     n, Ts = cfg.n_samples, cfg.plant.Ts
