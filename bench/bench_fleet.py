@@ -140,6 +140,18 @@ def fleet_run(n_plants: int, duration: float, model_path: Path, every_s: float, 
     return out
 
 
+def late_cell(run: dict) -> str:
+    """A run's late-tick fractions in a table cell: plant/proxy/twin, %."""
+    lf = run.get("late_fraction") or {}
+    return "/".join(f"{100 * lf[k]:.2f}" for k in ("plant", "proxy", "twin") if k in lf)
+
+
+def cpu_cell(run: dict, names) -> str:
+    """A run's CPU per tick of the processes ``names`` in a table cell (ms, /-separated; - if none was sampled)."""
+    cp = run.get("process") or {}
+    return "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in names if k in cp) or "-"
+
+
 def message_cost(n_plants: int, ticks: int) -> dict:
     """One wire message per plant against one per tick for the fleet: the CPU (both ends, one process, two Zenoh
     sessions on loopback) of publishing ``ticks`` ticks of N uplink samples and decoding them at a subscriber,
@@ -283,12 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = [("N", "schedule", "ok", "late plant/proxy/twin %", "logged", "CPU ms/tick plant/proxy/twin/eval",
              "RSS MB max", "load")]
     for r in runs:
-        lf = r.get("late_fraction") or {}
         cp = r.get("process") or {}
-        rows.append((str(r["plants"]), r["schedule"], "yes" if r["ok"] else "no",
-                     "/".join(f"{100 * lf[k]:.2f}" for k in ("plant", "proxy", "twin") if k in lf),
-                     "yes" if r.get("every_sample_logged") else "no",
-                     "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in PROCESSES if k in cp),
+        rows.append((str(r["plants"]), r["schedule"], "yes" if r["ok"] else "no", late_cell(r),
+                     "yes" if r.get("every_sample_logged") else "no", cpu_cell(r, PROCESSES),
                      "/".join(f"{cp[k]['rss_mb_max']:.0f}" for k in PROCESSES if k in cp), f"{r['load_avg']:.2f}"))
     print(table(rows))
     print(f"uplink of 200 plants, CPU per tick (both ends): one message per plant "

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import bench_fleet
-from benchlib import ChildOutput, host, progress_for, table
+from benchlib import ChildOutput, close_child, host, progress_for, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the repository: tests.netns's namespaces
 
@@ -165,12 +165,7 @@ def ping_pong(ping_prefix: list[str], echo_prefix: list[str], ping_conf: Path, e
                            timeout=120)
         got = json.loads(r.stdout.strip().splitlines()[-1]) if r.stdout.strip() else {"error": r.stderr[-500:]}
     finally:
-        if echo.stdin:
-            echo.stdin.close()
-        try:
-            echo.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            echo.kill()
+        close_child(echo)
     if "error" in got:
         raise SystemExit(f"bench_hosts: ping-pong failed: {got['error']}")
     one_way = sorted(x / 2 for x in got["rtt_us"])
@@ -254,12 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = [("N", "layout", "ok", "late plant/proxy/twin %", "proxy p99 ms", "CPU ms/tick services",
              "routers a/b", "load")]
     for r in runs:
-        lf, cp, p99 = r.get("late_fraction") or {}, r.get("process") or {}, r.get("lateness_p99_ms") or {}
-        rows.append((str(r["plants"]), r["layout"], "yes" if r["ok"] else "no",
-                     "/".join(f"{100 * lf[k]:.2f}" for k in ("plant", "proxy", "twin") if k in lf),
+        p99 = r.get("lateness_p99_ms") or {}
+        rows.append((str(r["plants"]), r["layout"], "yes" if r["ok"] else "no", bench_fleet.late_cell(r),
                      "-" if p99.get("proxy") is None else f"{p99['proxy']:.2f}",
-                     "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in bench_fleet.PROCESSES if k in cp),
-                     "/".join(f"{cp[k]['cpu_ms_per_tick']:.2f}" for k in ("router-a", "router-b") if k in cp) or "-",
+                     bench_fleet.cpu_cell(r, bench_fleet.PROCESSES), bench_fleet.cpu_cell(r, ("router-a", "router-b")),
                      f"{r['load_avg']:.2f}"))
     print(table(rows))
     a, o = lat["across_routers"], lat["one_host_peers"]

@@ -39,7 +39,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from benchlib import ChildOutput, host, progress_for, table
+from benchlib import ChildOutput, close_child, host, progress_for, table
 
 from twinsync.config import RealtimeConfig, RunConfig, load_config
 from twinsync.diagnostics.startup_trace import MOMENTS, STARTUP_TRACE_ENV, read_timelines
@@ -494,13 +494,7 @@ def ping_pong(n: int, warmup: int) -> dict:
                 sub.undeclare()
     finally:
         watchdog.cancel()
-        if child.stdin:
-            child.stdin.close()
-        try:
-            child.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
+        close_child(child)
     rtt_us = [x / 1e3 for x in rtt_ns]
     rtt = percentiles(rtt_us)
     one_way = percentiles([x / 2 for x in rtt_us])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 import sys
 import threading
 from collections.abc import Callable
@@ -41,6 +42,17 @@ class ChildOutput:
 
     def isatty(self) -> bool:
         return False
+
+
+def close_child(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """A child that runs until its stdin closes (an echo): closed, waited for, killed after ``timeout_s``."""
+    if proc.stdin:
+        proc.stdin.close()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def host() -> dict:
