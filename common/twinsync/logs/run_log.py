@@ -73,9 +73,18 @@ TOPIC_OF_TYPE: dict[str, str] = {cls.TYPE: topic for cls, topic in TOPICS.items(
 ERROR_TOPIC = TOPICS[ErrorSample]
 #: What a replay can republish from a log: the raw uplink (impaired afresh) or the recorded proxied stream.
 REPLAY_STREAMS = ("uplink", "cloud")
-REQUIRED_TOPICS = ("/plant/truth", "/twin")
+REQUIRED_TOPICS = ("/plant/truth", "/twin")  # a run log with truth (load_run asks the run's reference_topic)
 #: the topic a run's twin output is scored against, by the run's reference (twinsync.config.RunConfig.reference)
 REFERENCE_TOPICS = {"truth": "/plant/truth", "measured": "/plant/uplink"}
+
+
+def reference_topic(meta: RunMeta, topics, path) -> str:
+    """The topic a log's twin output is scored against (:data:`REFERENCE_TOPICS`); LogError if ``topics`` (the
+    log's) lack it."""
+    ref = REFERENCE_TOPICS[meta.config.reference]
+    if ref not in topics:
+        raise LogError(f"{path} is not a complete twinsync run log: missing topics {ref}")
+    return ref
 
 
 #: The flat ``run`` record fields of logs written before the configuration travelled whole, as dotted keys.
@@ -331,9 +340,7 @@ def load_run(path: str | Path) -> RunData:
     r is the measured y there, as the evaluator scored it."""
     scan = LogScan(str(path), required_topics=("/twin",))
     meta = RunMeta.from_record(scan.metadata.get("run", {}))
-    ref = REFERENCE_TOPICS[meta.config.reference]
-    if ref not in scan.schemas:
-        raise LogError(f"{path} is not a complete twinsync run log: missing topics {ref}")
+    ref = reference_topic(meta, scan.schemas, path)
     model = None
     if "model" in scan.metadata:
         try:
@@ -394,6 +401,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-__all__ = ["ERROR_TOPIC", "REPLAY_STREAMS", "REQUIRED_TOPICS", "RUN_ID_RECORD", "RunData", "RunMeta", "SampleIndex",
-           "TOPICS", "TOPIC_OF_TYPE", "link_periods", "load_run", "log_run_id", "open_run_log", "result_of",
-           "run_result", "schema_for", "versions"]
+__all__ = ["ERROR_TOPIC", "REFERENCE_TOPICS", "REPLAY_STREAMS", "REQUIRED_TOPICS", "RUN_ID_RECORD", "RunData",
+           "RunMeta", "SampleIndex", "TOPICS", "TOPIC_OF_TYPE", "link_periods", "load_run", "log_run_id",
+           "open_run_log", "reference_topic", "result_of", "run_result", "schema_for", "versions"]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from twinsync.config import ConfigError
 from twinsync.logs.mcap_log import LogError, open_log
-from twinsync.logs.run_log import REFERENCE_TOPICS, REPLAY_STREAMS, RunMeta
+from twinsync.logs.run_log import REPLAY_STREAMS, RunMeta, reference_topic
 from twinsync.services.cli import args as ca
 from twinsync.services.cli.args import UsageError
 from twinsync.services.cli.run_args import add_config_arguments, config_from_args, output_file, writable_dir
@@ -55,10 +55,9 @@ def _plan(args: argparse.Namespace):
         raise UsageError(f"{exc}") from None
     try:
         meta = RunMeta.from_record(log.metadata.get("run", {}))
+        reference_topic(meta, log.topics, args.file)  # (a run without truth: its uplink)
     except LogError as exc:
         raise UsageError(str(exc)) from None
-    if (ref := REFERENCE_TOPICS[meta.config.reference]) not in log.topics:  # a run without truth: its uplink
-        raise UsageError(f"{args.file} is not a complete twinsync run log: missing topics {ref}")
     if "/plant/uplink" not in log.topics:
         raise UsageError(f"{args.file} has no /plant/uplink channel to replay")
     if args.stream == "cloud":
