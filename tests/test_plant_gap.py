@@ -53,3 +53,22 @@ def test_the_proxy_takes_the_plants_stream_again_after_a_gap(authenticated):
     assert not isinstance(sent, Rejected) and proxy.newest == k
     assert isinstance(proxy.on_uplink(_uplink(N + W), N + W, go_on=proxy.go_on_to(N, True, 9.0)), Rejected)
     assert proxy.go_on_to(0, True, 9.0) is None  # no run yet: nowhere to go on to
+
+
+def test_a_fate_that_overtakes_the_first_sample_after_a_gap_is_taken():
+    """The proxy's link fate of the plant's first sample after a gap may reach the evaluator before that sample does
+    (it comes straight from the plant): with the uplink silent RESUME_SILENCE_S it is taken (authenticated); while
+    the uplink flows, a fate beyond it (+ W) is ``future`` as ever."""
+    from twinsync.wire.messages import LinkEvent
+
+    def link(k: int) -> LinkEvent:
+        return LinkEvent("p0", k, k * Ts, False, 0.02, 10**9 + k, 10**9 + k + 2 * 10**7)
+
+    node = EvaluatorNode(Ts, now=0.0, clock="realtime", authenticated=True)
+    node.record(Control("p0", "start", {"n": N, "Ts": Ts, "t0_ns": 0, "clock": "realtime"}), 0.0)
+    for k in range(100):
+        node.record(_uplink(k), 1.0)
+        node.record(link(k), 1.0)
+    ahead = link(100 + 3 * W)
+    assert node.check(ahead, 1.0 + RESUME_SILENCE_S / 2).code == "future"  # the plant flowing: not yet sent
+    assert node.check(ahead, 1.0 + RESUME_SILENCE_S) is None  # the plant silent: back, its sample on the way

@@ -165,12 +165,12 @@ def test_an_authenticated_stream_that_resumes_beyond_the_window_is_followed_with
         ev = EvaluatorNode(0.01, now=0.0, authenticated=authenticated)
         W = ev.limits.window
         first = 99 + W + 80
-        for k in range(first + 3 * W):  # the plant's uplink, on and on
-            ev.record(UplinkSample("p0", k, k * 0.01, 0.0, 0.1, 10**9 + k), now=0.0)
+        now = 0.99 + 0.8 * RESUME_SILENCE_S  # the restart's silence: under RESUME_SILENCE_S
+        for k in range(first + 3 * W):  # the plant's uplink, on and on (up to now)
+            ev.record(UplinkSample("p0", k, k * 0.01, 0.0, 0.1, 10**9 + k), now=min(now, k * 0.01))
         for k in range(100):
             assert ev.check(link(k), now=k * 0.01) is None
             ev.record(link(k), now=k * 0.01)
-        now = 0.99 + 0.8 * RESUME_SILENCE_S  # the restart's silence: under RESUME_SILENCE_S
         why = ev.check(link(first), now=now)
         if not authenticated:
             assert why.code == "future"

@@ -198,7 +198,7 @@ class ProxyService:
                 for _, s in sh.decode_items(item[0], batch, UplinkSample):
                     if (out := self.lockstep_sample(item[0], s)) is not None:
                         links.append(out[0])
-                        frames.append(out[1])
+                        frames += out[1]
                 if links:  # each item as encode writes it, the lot encoded and checked at once
                     self.before(links[-1].k)
                     sh.publisher(self.link_key).put(encode_messages_batch(plant, "link", links))
@@ -207,14 +207,18 @@ class ProxyService:
                 out := self.lockstep_sample(item[0], s)) is not None:
             self.before(s.k)
             sh.publish(sh.keys.link, out[0])
-            sh.publish(sh.keys.cloud, out[1])
+            for frame in out[1]:
+                sh.publish(sh.keys.cloud, frame)
 
-    def lockstep_sample(self, key: str, s: UplinkSample) -> tuple[LinkEvent, CloudFrame] | None:
-        """Lockstep: one uplink sample's fate and the one cloud frame of its tick (None: refused, counted)."""
+    def lockstep_sample(self, key: str, s: UplinkSample) -> tuple[LinkEvent, list[CloudFrame]] | None:
+        """Lockstep: one uplink sample's fate and the cloud frames up to its tick (None: refused, counted) -- one
+        frame per tick, maybe empty: its own, and before it one for each tick the plant never sent (an edge's gap:
+        the cloud's time goes on, the copies due then delivered then, the twin stepping on as in real time)."""
         node, plant = self.node, self.plant
         if self.late_start and node.newest < 0 < s.k < self.run_n:  # never beyond the run
             node.resume(s.k)  # lockstep, restarted: from the first uplink sample on
             print(f"proxy: joined the run under way at sample {s.k}", flush=True)
+        first = node.newest + 1  # (0 at the start; a restarted proxy's: where it joined)
         sent = node.on_uplink(s, s.k, go_on=self.go_on(s.k))
         if isinstance(sent, Rejected):
             self.sh.count_bad(key, sent.reason)
@@ -224,9 +228,9 @@ class ProxyService:
         # link_event's LinkEvent, built here (the wire is imported already)
         event = LinkEvent(plant, s.k, s.t, sent.fate.lost, sent.fate.delay_s, s.sent_ns,
                           None if held is None else held.arrival_ns, sent.cause, len(sent.copies), sent.corrupted)
-        return (event,  # exactly one frame per tick, maybe empty
-                CloudFrame(plant, s.k, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
-                                              for h in node.release(s.k)])))
+        ticks = range(first, s.k + 1) if s.k >= first else (s.k,)  # (a sample out of order: its own tick, as ever)
+        return event, [CloudFrame(plant, tick, tuple([Delivered(h.k, h.t, h.u, h.y, h.sent_ns, now, h.crc)
+                                                      for h in node.release(tick)])) for tick in ticks]
 
     def go_on(self, k: int) -> int | None:
         """How far the plant's stream may go on beyond the window for sample k (:meth:`ProxyNode.go_on_to`: an

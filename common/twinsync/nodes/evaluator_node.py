@@ -394,15 +394,21 @@ class EvaluatorNode:
         the run's: the window follows its sender, as far as the run has come); without authentication only after
         RESUME_SILENCE_S without a sample, None while it is flowing -- so a forged index ahead of a running stream
         is refused, not taken for a resumption. The plant's own streams (uplink, truth) under the same rule go on
-        anywhere in the run: an edge's source back after a gap of more than W samples (never filled in)."""
+        anywhere in the run: an edge's source back after a gap of more than W samples (never filled in); so does a
+        stream whose leader has been silent RESUME_SILENCE_S itself (the proxy's fate of the plant's first sample
+        after such a gap may overtake that sample, which comes straight from the plant)."""
         leader = self._resumes.get(kind)
         last = self._last_taken.get(kind)
         if last is None or (leader is None and kind not in LEADERS):
             return None
         if not self.authenticated and (time.monotonic() if now is None else now) - last < RESUME_SILENCE_S:
             return None
+        anywhere = (self.n if self.n is not None else MAX_SAMPLES) - 1
         if leader is None:
-            return (self.n if self.n is not None else MAX_SAMPLES) - 1
+            return anywhere
+        led = self._last_taken.get(leader)
+        if led is not None and (time.monotonic() if now is None else now) - led >= RESUME_SILENCE_S:
+            return anywhere  # the stream it follows is in a gap itself: its next sample may still be on its way
         return self._windows[leader].newest
 
     def _truth_values(self, msg: TruthSample, k: int) -> Refusal | None:
