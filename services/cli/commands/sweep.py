@@ -123,6 +123,9 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
     from twinsync.studies.sweep import run_point, run_points, task_size, values_text
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
+    # (Dask's own callbacks on its event loop: a Ctrl-C races its cancel of the wait, which may raise there and log
+    # a traceback of Dask's on the terminal -- distributed.utils.sync's NameError -- nothing of the sweep's)
+    logging.getLogger("tornado.application").setLevel(logging.CRITICAL)
     t_start = time.perf_counter()
     cluster = None
     if args.scheduler:
@@ -164,6 +167,8 @@ def _execute(args, base, axes, todo, ids, models, archs, out: Path) -> dict:
         return {"seconds": seconds, "runs_per_s": len(todo) / seconds, "workers": workers, "start_s": t0 - t_start}
     except KeyboardInterrupt:  # Ctrl-C: the local workers killed at once (the points done are kept), quietly
         import multiprocessing
+
+        logging.disable(logging.CRITICAL)  # (what Dask says of the tasks cut short: nothing the user needs)
 
         for child in multiprocessing.active_children():
             child.kill()
