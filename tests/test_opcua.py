@@ -326,8 +326,13 @@ def test_a_run_goes_on_after_the_server_was_gone_for_longer_than_the_window(tmp_
     allout = "\n".join(f"== {nm}\n" + "".join(c.lines) for nm, c in launcher.children.items())
     assert len(run.k) == published and int(run.k[-1]) == n - 1, allout
     assert np.array_equal(run.y, tr.y[run.k])  # what the server had, never invented
-    links = [m["k"] for _, _, m in read_log(tmp_path / "c.mcap").messages("/link")]
-    assert sorted(links) == run.k.tolist()  # the proxy drew a fate for each, after the gap too
+    log = read_log(tmp_path / "c.mcap")
+    assert sorted(m["k"] for _, _, m in log.messages("/link")) == run.k.tolist()  # a fate for each, after the gap too
+    # the twin stepped on through the gap (in lockstep on the proxy's empty frames): its outputs there logged,
+    # unscored (nothing to pair them with), none refused
+    assert sorted(m["k"] for _, _, m in log.messages("/twin")) == list(range(n))
+    refused = json.loads(log.metadata["summary"]["json"]).get("rejected", {}).get("by_service", {})
+    assert "too-old" not in refused.get("evaluator", {}), refused
 
 
 def test_a_server_that_stops_mid_run_ends_the_run_with_what_came(tmp_path, model_file):

@@ -72,3 +72,27 @@ def test_a_fate_that_overtakes_the_first_sample_after_a_gap_is_taken():
     ahead = link(100 + 3 * W)
     assert node.check(ahead, 1.0 + RESUME_SILENCE_S / 2).code == "future"  # the plant flowing: not yet sent
     assert node.check(ahead, 1.0 + RESUME_SILENCE_S) is None  # the plant silent: back, its sample on the way
+
+
+def test_twin_outputs_for_a_gap_that_come_after_it_are_logged_not_refused():
+    """Lockstep: the twin steps through a plant's gap (the proxy frames each tick), and its outputs for those ticks
+    reach the evaluator after the plant's stream has gone on. The indices had no reference: taken (logged), never
+    scored, not counted as refused; an output for an index given up with its reference there is ``too-old``."""
+    from twinsync.wire.messages import TwinSample
+
+    def twin(k: int) -> TwinSample:
+        return TwinSample("p0", "kalman", k, k * Ts, 0.1, k, 10**9 + k, 0.5, 0.001, False, False)
+
+    node = EvaluatorNode(Ts, now=0.0, clock="lockstep", arch="kalman", reference="measured", authenticated=True)
+    node.record(Control("p0", "start", {"n": N, "Ts": Ts, "t0_ns": 0, "clock": "lockstep"}), 0.0)
+    for k in [*range(100), *range(300, 500)]:  # the plant back after a gap of 200 samples
+        assert node.check(_uplink(k), 3.0) is None
+        node.record(_uplink(k), 3.0)
+    for k in [*range(400), *range(410, 500)]:  # the twin's outputs, the gap's too; none for 400..409
+        assert node.check(twin(k), 3.0) is None, k
+        node.record(twin(k), 3.0)
+    why = node.check(twin(405), 3.0)  # given up with its reference there (the twin 64 past it): as ever
+    assert why is not None and why.code == "too-old"
+    node.finish()
+    assert node.scored == 100 + 100 + 90 and node.unpaired == 200 + 10 and node.too_late == 1
+    assert node.logged["twin"] == 490

@@ -66,6 +66,7 @@ LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
 LEDGER_KEPT = 100_000  # packet indices a DeliveryLedger holds at most (1000 s at 100 Hz)
+UNREFERENCED_KEPT = 64  # ranges of indices given up without a reference kept (the newest: a plant's recent gaps)
 MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
 _CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
@@ -138,6 +139,22 @@ def measured_reference(msg: UplinkSample) -> TruthSample:
     """A run without truth: the reference an uplink sample gives (its measured y as r; the velocity and setpoint
     unknown, NaN; never off the beam) -- held for pairing, never logged as a truth."""
     return TruthSample(msg.plant, msg.k, msg.t, msg.y, math.nan, msg.u, msg.y, math.nan, False)
+
+
+class KRanges:
+    """The newest ``kept`` ranges of sample indices added in increasing order (a contiguous run is one range)."""
+
+    def __init__(self, kept: int) -> None:
+        self._ranges: deque[list[int]] = deque(maxlen=kept)
+
+    def add(self, k: int) -> None:
+        if self._ranges and self._ranges[-1][1] == k - 1:
+            self._ranges[-1][1] = k
+        else:
+            self._ranges.append([k, k])
+
+    def __contains__(self, k: int) -> bool:
+        return any(a <= k <= b for a, b in self._ranges)
 
 
 def _columns(msgs: list, *names: str) -> list[np.ndarray]:
@@ -301,6 +318,9 @@ class EvaluatorNode:
         self.held_max = 0  # most samples held at once awaiting their partner
         self._low = 0  # the next sample index to score: every one below was scored or given up
         self._truth_wait: dict[int, TruthSample] = {}  # k >= _low: truth not scored yet
+        #: the indices given up for want of a reference (a plant's gap: none was ever sent), the newest ranges: a twin
+        #: output for one that comes later is taken (logged, never scored: the log has nothing to pair it with)
+        self._unreferenced = KRanges(UNREFERENCED_KEPT)
         self._twin_wait: dict[int, tuple[float, bool, bool]] = {}  # k >= _low: (y', alarm, fault) not scored yet
         self._newest = {"truth": -1, "twin": -1}
         self.alarm_up = False  # the twin's alarm as of its latest sample
@@ -377,7 +397,7 @@ class EvaluatorNode:
                     self.too_late += 1
                 return why
         if paired:
-            if k < self._low:
+            if k < self._low and not (cls is TwinSample and k in self._unreferenced):
                 self.too_late += 1
                 return Refusal("too-old", f"{cls.__name__} for k={k} too late: samples up to {self._low - 1} "
                                           "are scored", k)
@@ -538,11 +558,15 @@ class EvaluatorNode:
             self.last_truth = now
             return self._pair(msg.k, "truth")
         if cls is TwinSample:
-            self._twin_wait[msg.k] = (msg.y, msg.alarm, msg.fault)
             self.arch = msg.arch
             if msg.latest_k is not None:
                 self.lag.append((msg.k - msg.latest_k) * self.Ts)
-            out = self._pair(msg.k, "twin")
+            if msg.k >= self._low:
+                self._twin_wait[msg.k] = (msg.y, msg.alarm, msg.fault)
+                out = self._pair(msg.k, "twin")
+            else:  # given up already, without a reference: logged, not scored
+                self._newest["twin"] = max(self._newest["twin"], msg.k)
+                out = []
             if msg.alarm != self.alarm_up:  # in the order the twin published (one publisher: sample order)
                 self.alarm_up = msg.alarm
                 self.alarms_raised += msg.alarm
@@ -803,7 +827,8 @@ class EvaluatorNode:
                 self._feed(k)
             elif self._hopeless(k):
                 self.unpaired += 1
-                truth.pop(k, None)
+                if truth.pop(k, None) is None:
+                    self._unreferenced.add(k)
                 twin.pop(k, None)
             else:
                 return
