@@ -919,6 +919,7 @@ class EvaluatorNode:
                 f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms | alarms {f.alarms_raised}{alarm}{late}")
 
 
-__all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT",
+__all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "KRanges", "LAG_WINDOW", "LATENESS_KEPT",
            "LATENESS_NODES", "LEADERS", "LEDGER_KEPT", "Live", "MAX_COPIES", "MAX_FRAME", "MAX_LABEL",
-           "MAX_NET_CHANGES", "REFERENCES", "RESUMES", "RESUME_SILENCE_S", "STREAMS", "measured_reference"]
+           "MAX_NET_CHANGES", "REFERENCES", "RESUMES", "RESUME_SILENCE_S", "STREAMS", "UNREFERENCED_KEPT",
+           "measured_reference"]
