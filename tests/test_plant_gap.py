@@ -96,3 +96,15 @@ def test_twin_outputs_for_a_gap_that_come_after_it_are_logged_not_refused():
     node.finish()
     assert node.scored == 100 + 100 + 90 and node.unpaired == 200 + 10 and node.too_late == 1
     assert node.logged["twin"] == 490
+
+
+def test_the_gaps_remembered_are_bounded_to_the_newest():
+    from twinsync.nodes.evaluator_node import UNREFERENCED_KEPT
+
+    node = EvaluatorNode(Ts, now=0.0)
+    for g in range(3 * UNREFERENCED_KEPT):  # that many gaps of two samples, one sample apart
+        node._unreference(3 * g)
+        node._unreference(3 * g + 1)
+    kept = node._unreferenced
+    assert kept.n_windows == UNREFERENCED_KEPT and len(kept) == 2 * UNREFERENCED_KEPT
+    assert 3 * (3 * UNREFERENCED_KEPT - 1) in kept and 0 not in kept  # the newest kept, the oldest forgotten

@@ -20,7 +20,7 @@ from twinsync.logs.run_log import TOPICS as RUN_TOPICS
 from twinsync.logs.run_log import schema_for as run_schema_for
 from twinsync.logs.segment_paths import default_fleet_log
 from twinsync.nodes.fleet_tally import FleetTally
-from twinsync.nodes.rejections import FINAL, RejectionTally, excerpt
+from twinsync.nodes.rejections import RejectionTally, counted_only, key_problem
 from twinsync.scoring.result import to_json
 from twinsync.services.fleet.shell import FleetShell, fleet_parser
 from twinsync.services.runtime.shell import INCOMPLETE_EXIT, Shell, finish_run, get, load_model, run_service
@@ -143,7 +143,7 @@ def _evaluate(sh: Shell, fs: FleetShell, model, path: Path, log, inbox, live) ->
             result, complete = run.score(model, path, complete)
             finish_run(sh, log, result, path)
     finally:
-        sh.on_rejection = _counted_only  # (the log is finished)
+        sh.on_rejection = counted_only  # (the log is finished)
     if args.json:
         print(json.dumps(to_json(result), indent=2), flush=True)
     else:
@@ -246,8 +246,7 @@ class FleetEvaluation:
         msg = self.sh.decode(key, payload, Rejection)
         if msg is None:
             return
-        why = (Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
-               if msg.service != service else self.rejections.problem(msg, now))
+        why = key_problem(msg, key, service) or self.rejections.problem(msg, now)
         if why is not None:
             self.sh.count_bad(key, why)
             return
@@ -273,11 +272,9 @@ class FleetEvaluation:
         summed (:meth:`~twinsync.nodes.rejections.RejectionTally.summary`); what it refuses after this is counted
         only (the log is finishing)."""
         sh = self.sh
-        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
-        for (key, reason), count in sh.rejections.counts.items():
-            if self.rejections.latest.get(("evaluator", key, reason)) != count:
-                self.own_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, FINAL, None, count))
-        sh.on_rejection = _counted_only
+        for own in sh.own_finals(self.rejections.latest):
+            self.own_rejection(own)
+        sh.on_rejection = counted_only
         return self.rejections.summary()
 
     def take_control(self, key: str, payload: bytes, arrival_ns: int, now: float) -> None:
@@ -338,10 +335,6 @@ class FleetEvaluation:
             for pid, rec in per_plant.items():
                 result["plants"].setdefault(pid, {}).update(rec)
         return result, complete
-
-
-def _counted_only(_msg: Rejection) -> None:
-    """A rejection once the log is finishing: counted by the shell, logged nowhere."""
 
 
 def _worker_problem(part: FleetTwinPart, key_worker: str) -> str | None:

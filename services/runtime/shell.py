@@ -25,7 +25,7 @@ import twinsync.services as _services
 from twinsync.config import ConfigError, RunConfig
 from twinsync.diagnostics.hooks import BenchHooks
 from twinsync.errors import LogWriteError
-from twinsync.nodes.rejections import RejectionLimiter
+from twinsync.nodes.rejections import FINAL, RejectionLimiter
 from twinsync.scoring.result import to_json
 from twinsync.services.cli.run_args import config_from_args
 from twinsync.services.runtime.peers import LATE_JOIN_S, PEER_GRACE_S, Peers, PeerWatch, Retained, peer_gone
@@ -202,6 +202,15 @@ class Shell:
         """Count what the session refused unauthenticated and not yet counted (:class:`RefusedTally`): before final
         counts are read."""
         self.link.refused.take()
+
+    def own_finals(self, latest: dict[tuple[str, str, str], int]) -> list[Rejection]:
+        """The evaluator's own counts (exactly: the session's unauthenticated refusals taken first) that ``latest``
+        (:attr:`~twinsync.nodes.rejections.RejectionTally.latest`, what its log holds) does not hold yet, each as a
+        final report to log."""
+        self.take_refused()
+        return [Rejection(self.keys.plant, "evaluator", key, reason, FINAL, None, count)
+                for (key, reason), count in self.rejections.counts.items()
+                if latest.get(("evaluator", key, reason)) != count]
 
     def report_final(self) -> None:
         """At the run's end (its ``end`` message): every count not yet told the evaluator, told now as final

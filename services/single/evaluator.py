@@ -39,7 +39,7 @@ from twinsync.logs.segment_paths import default_log, is_segment, next_segment, s
 from twinsync.nodes import EvaluatorNode
 from twinsync.nodes.credit import CreditGrant
 from twinsync.nodes.outage import KWindows, OutageTracker
-from twinsync.nodes.rejections import FINAL, excerpt
+from twinsync.nodes.rejections import counted_only, key_problem
 from twinsync.report.table import format_table
 from twinsync.scoring.recovery import RecoveryStream
 from twinsync.scoring.result import to_json
@@ -148,16 +148,12 @@ def body(sh: Shell) -> int:
     try:
         return _evaluate(sh, model, meta, path, log, inbox, live)
     finally:
-        sh.on_rejection = _counted_only  # the log is finished: what is refused now is only counted (said at exit)
+        sh.on_rejection = counted_only  # the log is finished: what is refused now is only counted (said at exit)
         if live is not None:
             live.close()
         if log.finished and log.failure is None and log.message_count == 0:  # no run came: no empty log is left
             path.unlink(missing_ok=True)
             print(f"evaluator: nothing was logged; the empty log {path} is removed", file=sys.stderr, flush=True)
-
-
-def _counted_only(_msg: Rejection) -> None:
-    """A rejection after the log is finished: counted (the shell's count), logged nowhere."""
 
 
 def _evaluate(sh: Shell, model, meta: RunMeta, path: Path, log, inbox, live) -> int:
@@ -321,8 +317,8 @@ class Evaluation:
         tally, sh = self.tally, self.sh
         why = tally.check(msg, now)
         cls = type(msg)  # (the wire's message classes have no subclasses)
-        if why is None and cls is Rejection and msg.service != suffix[len("rejected/"):]:
-            why = Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
+        if why is None and cls is Rejection:
+            why = key_problem(msg, key, suffix[len("rejected/"):])
         if why is not None:  # well-formed but not part of this run: counted, never logged as data
             sh.count_bad(key, why)
             return
@@ -467,7 +463,7 @@ class Evaluation:
         outages.settle(final=True)
         complete = tally.complete(self.cfg.clock, outages.lost)
         if not complete:
-            ref = "uplink" if tally.reference == "measured" else "truth"
+            ref = tally.ref_stream
             print(f"evaluator: warning: scoring an incomplete run ({tally.logged[ref]} {ref}, "
                   f"{tally.logged['twin']} twin samples of {tally.n})", file=sys.stderr, flush=True)
         scored = tally.finish()
@@ -475,10 +471,8 @@ class Evaluation:
             return complete, None
         result = result_of(meta, model, tally.arch, scored, tally.lost + outages.lost, complete=complete,
                            samples_expected=tally.n, bounds_for=cached_bounds)  # the bound: without scipy
-        sh.take_refused()  # (what the session refused unauthenticated and not yet counted)
-        for (key, reason), count in sh.rejections.counts.items():  # the evaluator's own, exactly
-            if tally.rejections.latest.get(("evaluator", key, reason)) != count:
-                self.log_rejection(Rejection(sh.keys.plant, "evaluator", key, reason, FINAL, None, count))
+        for own in sh.own_finals(tally.rejections.latest):  # the evaluator's own, exactly
+            self.log_rejection(own)
         result["log"] = str(path)
         if tally.rejections.latest:  # as `twinsync report` reads them from /rejected
             result["rejected"] = tally.rejections.summary()

@@ -40,6 +40,7 @@ from twinsync.limits import RESUME_SILENCE_S, Limits, Refusal, StreamWindow
 from twinsync.link.netem import sample_crc
 from twinsync.logs.log_time import STAGE_OFFSET_NS, sample_time_ns
 from twinsync.nodes.clock import TICK_PHASE, Lateness
+from twinsync.nodes.outage import KWindows
 from twinsync.nodes.rejections import RejectionTally
 from twinsync.scoring.metrics import SYNC_BAND
 from twinsync.scoring.recovery import RecoveryStream
@@ -66,7 +67,7 @@ LATENESS_NODES = ("plant", "proxy", "twin")
 MAX_LABEL = 1000  # characters: a link change's label longer than this is junk
 MAX_COPIES = 2  # copies of one packet a link delivers (a duplicate is two)
 LEDGER_KEPT = 100_000  # packet indices a DeliveryLedger holds at most (1000 s at 100 Hz)
-UNREFERENCED_KEPT = 64  # ranges of indices given up without a reference kept (the newest: a plant's recent gaps)
+UNREFERENCED_KEPT = 64  # windows of indices given up without a reference kept (the newest: a plant's recent gaps)
 MAX_FRAME = 100_000  # packets in one cloud frame (a lockstep tick delivers what is due: a few; more after an outage)
 _CAUSE = re.compile(r"[a-z][a-z-]{0,15}")  # a loss cause: random, burst, outage, queue...
 
@@ -139,22 +140,6 @@ def measured_reference(msg: UplinkSample) -> TruthSample:
     """A run without truth: the reference an uplink sample gives (its measured y as r; the velocity and setpoint
     unknown, NaN; never off the beam) -- held for pairing, never logged as a truth."""
     return TruthSample(msg.plant, msg.k, msg.t, msg.y, math.nan, msg.u, msg.y, math.nan, False)
-
-
-class KRanges:
-    """The newest ``kept`` ranges of sample indices added in increasing order (a contiguous run is one range)."""
-
-    def __init__(self, kept: int) -> None:
-        self._ranges: deque[list[int]] = deque(maxlen=kept)
-
-    def add(self, k: int) -> None:
-        if self._ranges and self._ranges[-1][1] == k - 1:
-            self._ranges[-1][1] = k
-        else:
-            self._ranges.append([k, k])
-
-    def __contains__(self, k: int) -> bool:
-        return any(a <= k <= b for a, b in self._ranges)
 
 
 def _columns(msgs: list, *names: str) -> list[np.ndarray]:
@@ -279,7 +264,7 @@ class EvaluatorNode:
         #: edge) the uplink's measured y, the uplink then the stream every pairing rule follows
         self.reference = reference
         self._ref: type = UplinkSample if reference == "measured" else TruthSample
-        self._ref_stream = STREAMS[self._ref]
+        self.ref_stream = STREAMS[self._ref]  # its stream's name: "truth" or "uplink"
         self._resumes = {**RESUMES, TwinSample: self._ref}
         self._published_streams = ("uplink",) if reference == "measured" else ("truth", "uplink")
         self.authenticated = authenticated  # every message checked is the run's own (MAC): windows follow senders
@@ -318,9 +303,9 @@ class EvaluatorNode:
         self.held_max = 0  # most samples held at once awaiting their partner
         self._low = 0  # the next sample index to score: every one below was scored or given up
         self._truth_wait: dict[int, TruthSample] = {}  # k >= _low: truth not scored yet
-        #: the indices given up for want of a reference (a plant's gap: none was ever sent), the newest ranges: a twin
+        #: the indices given up for want of a reference (a plant's gap: none was ever sent), the newest windows: a twin
         #: output for one that comes later is taken (logged, never scored: the log has nothing to pair it with)
-        self._unreferenced = KRanges(UNREFERENCED_KEPT)
+        self._unreferenced = KWindows()
         self._twin_wait: dict[int, tuple[float, bool, bool]] = {}  # k >= _low: (y', alarm, fault) not scored yet
         self._newest = {"truth": -1, "twin": -1}
         self.alarm_up = False  # the twin's alarm as of its latest sample
@@ -402,7 +387,7 @@ class EvaluatorNode:
                 return Refusal("too-old", f"{cls.__name__} for k={k} too late: samples up to {self._low - 1} "
                                           "are scored", k)
             if k > (ahead := self._newest["truth"] + self.pair_window):  # both follow the plant's reference
-                return Refusal("future", f"{cls.__name__} for k={k} too far ahead of the {self._ref_stream} (at "
+                return Refusal("future", f"{cls.__name__} for k={k} too far ahead of the {self.ref_stream} (at "
                                          f"most k={ahead})", k)
         values = self._value_checks.get(cls)
         return None if values is None else values(msg, k)
@@ -828,11 +813,18 @@ class EvaluatorNode:
             elif self._hopeless(k):
                 self.unpaired += 1
                 if truth.pop(k, None) is None:
-                    self._unreferenced.add(k)
+                    self._unreference(k)
                 twin.pop(k, None)
             else:
                 return
             self._low = k + 1
+
+    def _unreference(self, k: int) -> None:
+        """Index k given up without a reference; of the windows of such indices the newest UNREFERENCED_KEPT kept."""
+        gone = self._unreferenced
+        gone.add(k)
+        if gone.n_windows > UNREFERENCED_KEPT:
+            gone.discard_range(*gone.first_window)
 
     def _hopeless(self, k: int) -> bool:
         """No partner for index k can come any more: the stream missing it has moved ``reorder`` samples past it,
@@ -881,7 +873,7 @@ class EvaluatorNode:
         if n is None or self.ended_at is None:
             return False
         cloud_done = self.frames >= n if clock == "lockstep" else self.delivered >= self.links - self.lost
-        return (self.logged[self._ref_stream] >= n and self.logged["twin"] >= n and self.uplinks >= n
+        return (self.logged[self.ref_stream] >= n and self.logged["twin"] >= n and self.uplinks >= n
                 and self.links + unfated >= n and cloud_done)
 
     def counts_line(self) -> str:
@@ -919,7 +911,7 @@ class EvaluatorNode:
                 f"{f.loss_seen:.1%} | twin lag {f.twin_lag_ms:.0f} ms | alarms {f.alarms_raised}{alarm}{late}")
 
 
-__all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "KRanges", "LAG_WINDOW", "LATENESS_KEPT",
+__all__ = ["BatchErrors", "BatchTaken", "DeliveryLedger", "EvaluatorNode", "LAG_WINDOW", "LATENESS_KEPT",
            "LATENESS_NODES", "LEADERS", "LEDGER_KEPT", "Live", "MAX_COPIES", "MAX_FRAME", "MAX_LABEL",
            "MAX_NET_CHANGES", "REFERENCES", "RESUMES", "RESUME_SILENCE_S", "STREAMS", "UNREFERENCED_KEPT",
            "measured_reference"]

@@ -108,6 +108,11 @@ class KWindows:
     def n_windows(self) -> int:
         return len(self._firsts)
 
+    @property
+    def first_window(self) -> tuple[int, int]:
+        """The lowest window, (first, last); IndexError when empty."""
+        return self._firsts[0], self._lasts[0]
+
     def windows(self) -> list[tuple[int, int]]:
         """The windows, in order: (first k, last k)."""
         return list(zip(self._firsts, self._lasts, strict=True))

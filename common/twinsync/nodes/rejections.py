@@ -146,6 +146,18 @@ def summarize(latest: dict[tuple[str, str, str], int]) -> dict:
             "by_service": {s: dict(sorted(c.items())) for s, c in sorted(by.items())}}
 
 
+def key_problem(msg: Rejection, key: str, key_service: str) -> Refusal | None:
+    """Why a rejection on ``key`` (``<prefix>/rejected/<key_service>``) is not its key's service's (None: it is)."""
+    if msg.service == key_service:
+        return None
+    return Refusal("bad-rejection", f"a rejection by {excerpt(msg.service, 32)!r} on {key}")
+
+
+def counted_only(_msg: Rejection) -> None:
+    """An evaluator's rejection once its log is finished (a Shell's ``on_rejection``): counted by the shell, logged
+    nowhere."""
+
+
 def refused_phrase(summary: dict) -> str:
     """A summary (:func:`summarize`) for people: ``5 messages refused (proxy 3, twin 2``, the caller closing it."""
     per = ", ".join(f"{svc} {sum(c.values())}" for svc, c in summary["by_service"].items())
@@ -165,5 +177,5 @@ def from_log(objs) -> dict:
 
 
 __all__ = ["EVERY_S", "FINAL", "FIRST", "MAX_KEYS", "MAX_REASONS", "MAX_TRIPLES", "OTHER_KEY", "RejectionLimiter",
-           "RejectionTally", "SERVICES", "WORKER_PREFIX", "excerpt", "from_log", "reason_of", "refused_phrase",
-           "summarize"]
+           "RejectionTally", "SERVICES", "WORKER_PREFIX", "counted_only", "excerpt", "from_log", "key_problem",
+           "reason_of", "refused_phrase", "summarize"]
